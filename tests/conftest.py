@@ -1,0 +1,20 @@
+import pytest
+import torch
+
+
+def random_quaternions(B: int, n: int, seed: int = 0, spread: float = 0.4) -> torch.Tensor:
+    """(B, n+1, 4) unit quaternions of a smooth random shape (neighbours close)."""
+    from torchcont import quaternion as quat
+
+    g = torch.Generator().manual_seed(seed)
+    steps = spread * torch.randn(B, n + 1, 3, generator=g, dtype=torch.float64)
+    q = quat.exp_map(steps[:, :1] * 3)
+    out = [q[:, 0]]
+    for i in range(1, n + 1):
+        out.append(quat.multiply(out[-1], quat.exp_map(steps[:, i])))
+    return torch.stack(out, dim=1)
+
+
+@pytest.fixture
+def rq():
+    return random_quaternions

@@ -1,0 +1,62 @@
+"""The structured LM step against a dense solve of the same normal equations."""
+
+import pytest
+import torch
+
+from torchcont import banded
+
+
+def densify(J: banded.BandedJacobian) -> torch.Tensor:
+    B, n, m, p = J.Jd.shape
+    h, g = J.Jy.shape[-1], J.Jt.shape[-2]
+    A = torch.zeros(B, n * m + g, n * p + h, dtype=J.Jd.dtype)
+    for i in range(n):
+        r = slice(i * m, (i + 1) * m)
+        A[:, r, i * p : (i + 1) * p] = J.Jd[:, i]
+        if i > 0:
+            A[:, r, (i - 1) * p : i * p] = J.Jl[:, i]
+        if i < n - 1:
+            A[:, r, (i + 1) * p : (i + 2) * p] = J.Ju[:, i]
+        A[:, r, n * p :] = J.Jy[:, i]
+        A[:, n * m :, i * p : (i + 1) * p] = J.Jt[:, i]
+    A[:, n * m :, n * p :] = J.Jty
+    return A
+
+
+def random_jacobian(B, n, m, p, h, g, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.randn(*s, generator=gen, dtype=torch.float64)  # noqa: E731
+    Jl, Jd, Ju = r(B, n, m, p), r(B, n, m, p) + 3 * torch.eye(m, p, dtype=torch.float64), r(B, n, m, p)
+    Jl[:, 0] = 0
+    Ju[:, -1] = 0
+    return banded.BandedJacobian(Jl, Jd, Ju, r(B, n, m, h), r(B, n, g, p), r(B, g, h)), r(B, n, m), r(B, g)
+
+
+@pytest.mark.parametrize("n,m,p,h,g", [(5, 3, 3, 3, 3), (6, 3, 3, 3, 3), (7, 5, 4, 0, 3), (4, 3, 3, 0, 0), (1, 3, 3, 3, 3)])
+@pytest.mark.parametrize("marquardt", [True, False])
+def test_lm_step_matches_dense(n, m, p, h, g, marquardt):
+    B = 3
+    J, Fn, Ft = random_jacobian(B, n, m, p, h, g)
+    lam = torch.tensor([1e-3, 0.1, 10.0], dtype=torch.float64)
+    dx, dy, gx, gy, failed = banded.lm_step(J, Fn, Ft, lam, marquardt)
+    A = densify(J)
+    F = torch.cat((Fn.flatten(1), Ft), 1)
+    N = A.mT @ A
+    S = torch.diagonal(N, dim1=-2, dim2=-1) if marquardt else torch.ones(B, N.shape[-1], dtype=torch.float64)
+    grad = (A.mT @ F[..., None])[..., 0]
+    d = -torch.linalg.solve(N + torch.diag_embed(lam[:, None] * S), grad[..., None])[..., 0]
+    assert not failed.any()
+    assert torch.allclose(torch.cat((dx.flatten(1), dy), 1), d, atol=1e-10, rtol=1e-9)
+    assert torch.allclose(torch.cat((gx.flatten(1), gy), 1), grad, atol=1e-12)
+    xn, xt = banded.apply(J, dx, dy)
+    assert torch.allclose(torch.cat((xn.flatten(1), xt), 1), (A @ d[..., None])[..., 0], atol=1e-10)
+
+
+def test_failed_block_is_flagged_not_nan():
+    J, Fn, Ft = random_jacobian(2, 4, 3, 3, 3, 3)
+    J.Jd[1] = float("nan")
+    lam = torch.full((2,), 0.1, dtype=torch.float64)
+    dx, dy, _, _, failed = banded.lm_step(J, Fn, Ft, lam)
+    assert failed[1]
+    assert not failed[0]
+    assert torch.isfinite(dx[0]).all()

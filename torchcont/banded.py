@@ -1,0 +1,221 @@
+"""Structured linear algebra for the LM step: block-banded Jacobians with a small dense border.
+
+Every residual in torchcont has the same shape of Jacobian. Free nodes i = 0..n−1 carry p unknowns
+x_i; a few global unknowns y (h of them: the tip multiplier) touch every node. Node residuals
+F_i (m rows) depend on x_{i−1}, x_i, x_{i+1} and y; a few global rows F_t (g of them: the tip
+position) depend on every x_i and on y:
+
+    J = [ tridiag(Jl, Jd, Ju)   Jy  ]      (n·m + g) × (n·p + h)
+        [ Jt_0 … Jt_{n−1}       Jty ]
+
+The LM step (Table 1) solves (JᵀJ + λS)·d = −JᵀF. JᵀJ restricted to x is block pentadiagonal;
+the dense rank-g part JtᵀJt is kept out of it with an auxiliary z = Jt·d + F_t, which gives the
+bordered system
+
+    [ N + λS   Jtᵀ ] [d]   [ −Jnᵀ F_n ]
+    [ Jt       −I  ] [z] = [ −F_t     ].
+
+Pairing neighbouring nodes makes N block tridiagonal with 2p×2p blocks; it is factorised by
+block Thomas elimination (n/2 sequential steps, each batched over B), and the border of size
+h + g is closed with its Schur complement. Cost per sample and step: O(n·p³); memory O(n·p²).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import Tensor
+
+
+@dataclasses.dataclass
+class BandedJacobian:
+    """Blocks of J. Shapes: Jl, Jd, Ju (B, n, m, p); Jy (B, n, m, h); Jt (B, n, g, p); Jty (B, g, h).
+
+    Jl[:, 0] and Ju[:, -1] must be zero (no neighbour there).
+    """
+
+    Jl: Tensor
+    Jd: Tensor
+    Ju: Tensor
+    Jy: Tensor
+    Jt: Tensor
+    Jty: Tensor
+
+    def index(self, idx: Tensor) -> "BandedJacobian":
+        return BandedJacobian(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
+
+
+def _shift_prev(x: Tensor) -> Tensor:
+    """out[:, i] = x[:, i−1], zero at i = 0."""
+    return torch.cat((torch.zeros_like(x[:, :1]), x[:, :-1]), dim=1)
+
+
+def _shift_next(x: Tensor) -> Tensor:
+    """out[:, i] = x[:, i+1], zero at the last node."""
+    return torch.cat((x[:, 1:], torch.zeros_like(x[:, :1])), dim=1)
+
+
+def apply(J: BandedJacobian, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """J·(x, y). x (B, n, p), y (B, h) → node part (B, n, m), tip part (B, g)."""
+    xn = (J.Jl @ _shift_prev(x)[..., None] + J.Jd @ x[..., None] + J.Ju @ _shift_next(x)[..., None])[..., 0]
+    xn = xn + (J.Jy @ y[:, None, :, None])[..., 0]
+    xt = torch.einsum("bngp,bnp->bg", J.Jt, x) + (J.Jty @ y[..., None])[..., 0]
+    return xn, xt
+
+
+def apply_transpose(J: BandedJacobian, rn: Tensor, rt: Tensor) -> tuple[Tensor, Tensor]:
+    """Jᵀ·(rn, rt). rn (B, n, m), rt (B, g) → x part (B, n, p), y part (B, h)."""
+    gx = (
+        (_shift_prev(J.Ju).mT @ _shift_prev(rn)[..., None])
+        + (J.Jd.mT @ rn[..., None])
+        + (_shift_next(J.Jl).mT @ _shift_next(rn)[..., None])
+    )[..., 0]
+    gx = gx + torch.einsum("bngp,bg->bnp", J.Jt, rt)
+    gy = torch.einsum("bnmh,bnm->bh", J.Jy, rn) + (J.Jty.mT @ rt[..., None])[..., 0]
+    return gx, gy
+
+
+def _inverse(A: Tensor) -> tuple[Tensor, Tensor]:
+    """Batched inverse of small SPD blocks, with a per-sample failure flag (B,)."""
+    if A.shape[-1] <= 6:  # LAPACK's small-matrix inverse is the fastest path up to 6×6 (measured)
+        inv, info = torch.linalg.inv_ex(A)
+    else:
+        L, info = torch.linalg.cholesky_ex(A)
+        inv = torch.cholesky_inverse(L)
+    return inv, info != 0
+
+
+def block_tridiagonal_solve(D: Tensor, U: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
+    """Solve the symmetric block-tridiagonal system with diagonal D_k and super-diagonal U_k.
+
+    Args:
+        D: (B, P, s, s) symmetric positive definite diagonal blocks.
+        U: (B, P, s, s) super-diagonal blocks (U[:, -1] unused).
+        rhs: (B, P, s, r).
+
+    Returns:
+        x (B, P, s, r) and ``failed`` (B,) bool where a pivot block was not invertible.
+    """
+    B, P, s, _ = D.shape
+    failed = torch.zeros(B, dtype=torch.bool, device=D.device)
+    Ys, Zs = [], []
+    Ut_prev = Y_prev = Z_prev = None
+    eye = torch.eye(s, dtype=D.dtype, device=D.device)
+    for k in range(P):
+        A, b = D[:, k], rhs[:, k]
+        if k > 0:
+            A = A - Ut_prev @ Y_prev
+            b = b - Ut_prev @ Z_prev
+        inv, bad = _inverse(A)
+        if bad.any():  # keep the batch finite; the sample is reported and its step rejected
+            failed |= bad
+            inv = torch.where(bad[:, None, None], eye, inv)
+        if k < P - 1:
+            YZ = inv @ torch.cat((U[:, k], b), dim=-1)
+            Y_prev, Z_prev = YZ[..., :s], YZ[..., s:]
+            Ut_prev = U[:, k].mT
+        else:
+            Y_prev, Z_prev = None, inv @ b
+        Ys.append(Y_prev)
+        Zs.append(Z_prev)
+    x = [None] * P
+    x[-1] = Zs[-1]
+    for k in range(P - 2, -1, -1):
+        x[k] = Zs[k] - Ys[k] @ x[k + 1]
+    return torch.stack(x, dim=1), failed
+
+
+def normal_equations(J: BandedJacobian, Fn: Tensor, Ft: Tensor):
+    """Blocks of Jnᵀ Jn (pentadiagonal in x), its border, and the gradient JᵀF.
+
+    Returns (N0, N1, N2, Nxy, Nyy, gx, gy) with N0 (B, n, p, p) = N_{i,i}, N1 = N_{i,i+1},
+    N2 = N_{i,i+2}, Nxy (B, n, p, h), Nyy (B, h, h), gx (B, n, p), gy (B, h).
+    """
+    Ju_prev = _shift_prev(J.Ju)
+    Jl_next = _shift_next(J.Jl)
+    Jy_prev, Jy_next = _shift_prev(J.Jy), _shift_next(J.Jy)
+    Jd_next = _shift_next(J.Jd)
+    N0 = Ju_prev.mT @ Ju_prev + J.Jd.mT @ J.Jd + Jl_next.mT @ Jl_next
+    N1 = J.Jd.mT @ J.Ju + Jl_next.mT @ Jd_next
+    N2 = Jl_next.mT @ _shift_next(J.Ju)
+    Nxy = Ju_prev.mT @ Jy_prev + J.Jd.mT @ J.Jy + Jl_next.mT @ Jy_next
+    Nyy = torch.einsum("bnmh,bnmk->bhk", J.Jy, J.Jy)
+    gx, gy = apply_transpose(J, Fn, torch.zeros_like(Ft))
+    return N0, N1, N2, Nxy, Nyy, gx, gy
+
+
+def lm_step(
+    J: BandedJacobian, Fn: Tensor, Ft: Tensor, lam: Tensor, marquardt: bool = True
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The LM direction d = −(JᵀJ + λS)⁻¹ JᵀF for every sample of the batch.
+
+    Args:
+        J: structured Jacobian (see :class:`BandedJacobian`).
+        Fn: node residuals (B, n, m); Ft: global residuals (B, g).
+        lam: damping λ per sample (B,).
+        marquardt: S = diag(JᵀJ) (scale invariant) if True, else S = I as printed in Table 1.
+
+    Returns:
+        dx (B, n, p), dy (B, h), gx (B, n, p), gy (B, h) (the gradient JᵀF), failed (B,) bool.
+    """
+    B, n, m, p = J.Jd.shape
+    h, g = J.Jy.shape[-1], J.Jt.shape[-2]
+    N0, N1, N2, Nxy, Nyy, gxn, gyn = normal_equations(J, Fn, Ft)
+    gx = gxn + torch.einsum("bngp,bg->bnp", J.Jt, Ft)  # full gradient JᵀF
+    gy = gyn + (J.Jty.mT @ Ft[..., None])[..., 0]
+    if marquardt:
+        Sx = torch.diagonal(N0, dim1=-2, dim2=-1) + (J.Jt * J.Jt).sum(-2)
+        Sy = torch.diagonal(Nyy, dim1=-2, dim2=-1) + (J.Jty * J.Jty).sum(-2)
+        floor = 1e-12 * torch.cat((Sx.flatten(1), Sy), dim=1).amax(1).clamp_min(1e-300)
+        Sx = torch.maximum(Sx, floor[:, None, None])
+        Sy = torch.maximum(Sy, floor[:, None])
+    else:
+        Sx = torch.ones(B, n, p, dtype=Fn.dtype, device=Fn.device)
+        Sy = torch.ones(B, h, dtype=Fn.dtype, device=Fn.device)
+    N0 = N0 + torch.diag_embed(lam[:, None, None] * Sx)
+    # Pair nodes (2k, 2k+1): pentadiagonal 3×3 → tridiagonal 2p×2p.
+    if n % 2:
+        pad = lambda t, fill=0.0: torch.cat((t, torch.full_like(t[:, :1], fill)), dim=1)  # noqa: E731
+        N0 = torch.cat((N0, torch.eye(p, dtype=N0.dtype, device=N0.device).expand(B, 1, p, p)), dim=1)
+        N1, N2 = pad(N1), pad(N2)
+        Nxy_p, Jt_p, gx_p = pad(Nxy), pad(J.Jt), pad(gxn)
+    else:
+        Nxy_p, Jt_p, gx_p = Nxy, J.Jt, gxn
+    ne = N0.shape[1]
+    P = ne // 2
+    N0 = N0.reshape(B, P, 2, p, p)
+    N1 = N1.reshape(B, P, 2, p, p)
+    N2 = N2.reshape(B, P, 2, p, p)
+    Dk = torch.cat(
+        (torch.cat((N0[:, :, 0], N1[:, :, 0]), -1), torch.cat((N1[:, :, 0].mT, N0[:, :, 1]), -1)), -2
+    )
+    Uk = torch.cat(
+        (
+            torch.cat((N2[:, :, 0], torch.zeros_like(N2[:, :, 0])), -1),
+            torch.cat((N1[:, :, 1], N2[:, :, 1]), -1),
+        ),
+        -2,
+    )
+    # Right-hand sides: the gradient and the border columns E = [Nxy, Jtᵀ].
+    E = torch.cat((Nxy_p, Jt_p.mT), dim=-1)  # (B, ne, p, h+g)
+    rhs = torch.cat((-gx_p[..., None], E), dim=-1).reshape(B, P, 2 * p, 1 + h + g)
+    X, failed = block_tridiagonal_solve(Dk, Uk, rhs)
+    X = X.reshape(B, ne, p, 1 + h + g)[:, :n]
+    X0, XE = X[..., 0], X[..., 1:]
+    if h + g == 0:
+        return X0, gy, gx, gy, failed
+    Er = E[:, :n]
+    Z = torch.zeros(B, h + g, h + g, dtype=Fn.dtype, device=Fn.device)
+    Z[:, :h, :h] = Nyy + torch.diag_embed(lam[:, None] * Sy)
+    Z[:, h:, :h] = J.Jty
+    Z[:, :h, h:] = J.Jty.mT
+    Z[:, h:, h:] = -torch.eye(g, dtype=Fn.dtype, device=Fn.device)
+    M = Z - torch.einsum("bnpi,bnpj->bij", Er, XE)
+    bw = torch.cat((-gyn, -Ft), dim=-1) - torch.einsum("bnpi,bnp->bi", Er, X0)
+    w, info = torch.linalg.solve_ex(M, bw[..., None])
+    w = w[..., 0]
+    bad = (info != 0) | ~torch.isfinite(w).all(-1)
+    w = torch.where(bad[:, None], torch.zeros_like(w), w)
+    dx = X0 - (XE @ w[:, None, :, None])[..., 0]
+    return dx, w[:, :h], gx, gy, failed | bad

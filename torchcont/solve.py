@@ -1,0 +1,333 @@
+"""Public entry points: the inverse model :func:`solve` and the forward model :func:`equilibrium`."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import time
+from typing import Any, Optional, Sequence, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import rod
+from .lm import LMConfig, Status, levenberg_marquardt
+from .residuals import RodProblem, State
+from .robot import Robot
+
+ArrayLike = Union[Tensor, np.ndarray, Sequence]
+
+
+@dataclasses.dataclass
+class Solution:
+    """Result of :func:`solve` or :func:`equilibrium`; every tensor keeps the batch dimension B.
+
+    Attributes:
+        positions: (B, n+1, 3) node positions r_0..r_n, mm, world frame.
+        quaternions: (B, n+1, 4) node orientations (unit, scalar first); q_0 is the base.
+        tip_force: (B, 3) external force on the tip, N, world frame. For :func:`solve` (kkt) it is
+            the force that holds the tip at the target (−μ, seed note 3); for :func:`equilibrium`
+            the given force. The ``paper`` formulation has no tip force: zeros.
+        contact_forces: (B, n+1, 3) contact force per node, N (zero without obstacles).
+        status: (B,) int64, values of :class:`Status`.
+        iterations: (B,) LM iterations.
+        residual: (B,) ∞-norm of the scaled residual at the end (non-dimensional: forces in
+            units of EI/L² + wL, lengths in L).
+        tip_error: (B,) |r_n − P_des|, mm (the paper's model error e_m); zeros for equilibrium.
+        curvature: (B, n, 3) body-frame curvature per element, 1/mm (ω_x, ω_y bending, ω_z torsion).
+        formulation: "kkt", "paper" or "forward".
+        seconds: wall-clock time of the solve.
+    """
+
+    positions: Tensor
+    quaternions: Tensor
+    tip_force: Tensor
+    contact_forces: Tensor
+    status: Tensor
+    iterations: Tensor
+    residual: Tensor
+    tip_error: Tensor
+    curvature: Tensor
+    formulation: str
+    seconds: float
+
+    @property
+    def converged(self) -> Tensor:
+        """(B,) bool."""
+        return self.status == int(Status.CONVERGED)
+
+    @property
+    def tip(self) -> Tensor:
+        """(B, 3) tip position r_n, mm."""
+        return self.positions[:, -1]
+
+    def __len__(self) -> int:
+        return self.positions.shape[0]
+
+
+# ------------------------------------------------------------------------------------------------
+# Input validation
+# ------------------------------------------------------------------------------------------------
+
+
+def _as_tensor(x: Any, name: str, dtype=None, device=None) -> Tensor:
+    if isinstance(x, Tensor):
+        if not x.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor, got dtype {x.dtype}")
+        if x.dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"{name} must be float32 or float64, got {x.dtype}")
+        if dtype is not None and x.dtype != dtype:
+            raise TypeError(f"{name} has dtype {x.dtype} but the other inputs are {dtype}")
+        if device is not None and x.device != device:
+            raise ValueError(f"{name} is on {x.device} but the other inputs are on {device}")
+        t = x
+    else:
+        try:
+            arr = np.asarray(x, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"{name} must be a tensor or an array of numbers, got {type(x).__name__}") from exc
+        t = torch.as_tensor(arr, dtype=dtype or torch.float64, device=device)
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} must be finite, got NaN or inf")
+    return t
+
+
+def _check_batch(t: Tensor, name: str, trailing: tuple, B: Optional[int]) -> Tensor:
+    """Accept (*trailing) or (B, *trailing); return (B or 1, *trailing)."""
+    tail = "".join(f", {d}" for d in trailing)
+    if tuple(t.shape) == trailing:
+        t = t[None]
+    if t.dim() != len(trailing) + 1 or tuple(t.shape[1:]) != trailing:
+        raise ValueError(f"{name} must have shape (B{tail}), got {tuple(t.shape)}")
+    if B is not None and t.shape[0] not in (1, B):
+        raise ValueError(f"{name} has batch size {t.shape[0]}, expected {B}")
+    return t
+
+
+def _check_common(robot: Robot, n_elements: Any, obstacles: Any, config: Optional[LMConfig]) -> LMConfig:
+    if not isinstance(robot, Robot):
+        raise TypeError(f"robot must be a torchcont.Robot, got {type(robot).__name__}")
+    if isinstance(n_elements, bool) or not isinstance(n_elements, (int, np.integer)) or n_elements < 1:
+        raise ValueError(f"n_elements must be an integer ≥ 1, got {n_elements!r}")
+    if obstacles is None:
+        obstacles = ()
+    if len(tuple(obstacles)) != 0:
+        raise NotImplementedError(
+            "obstacle contact is not implemented in this version of torchcont; pass obstacles=()"
+        )
+    if config is None:
+        return LMConfig()
+    if not isinstance(config, LMConfig):
+        raise TypeError(f"config must be a torchcont.LMConfig, got {type(config).__name__}")
+    return config
+
+
+def _robot_tensors(robot: Robot, dtype, device):
+    base = torch.tensor(robot.base_position, dtype=dtype, device=device)
+    qb = torch.tensor(robot.base_quaternion, dtype=dtype, device=device)
+    g = torch.tensor(robot.gravity, dtype=dtype, device=device)
+    D = torch.tensor([robot.EI, robot.EI, robot.GJ], dtype=dtype, device=device)
+    return base, qb, g, D
+
+
+def _initial_quaternions(init: Any, B: int, n: int, qb: Tensor, dtype, device) -> Tensor:
+    if init is None or (isinstance(init, str) and init == "straight"):
+        return qb.expand(B, n + 1, 4).clone()
+    if isinstance(init, str):
+        raise ValueError(f"init must be None, 'straight', a Solution or a (B, n+1, 4) tensor, got {init!r}")
+    if isinstance(init, Solution):
+        init = init.quaternions
+    q = _check_batch(_as_tensor(init, "init", dtype, device), "init", (n + 1, 4), B).expand(B, n + 1, 4)
+    norm = q.norm(dim=-1, keepdim=True)
+    if (norm < 1e-6).any():
+        raise ValueError("init quaternions must be non-zero")
+    q = q / norm
+    q = q.clone()
+    q[:, 0] = qb  # the base is clamped (its orientation is the robot's, not the guess's)
+    return q
+
+
+def _scaled(robot: Robot, n: int, F_ref: Tensor, g: Tensor, D: Tensor, dtype, device):
+    L = robot.length
+    W = rod.element_forces(n, robot.weight_per_length, L, g, torch.zeros(1, 3, dtype=dtype, device=device))
+    gravity_forces = W / F_ref[:, None, None]  # (B, n, 3)
+    stiffness = D[None] / (F_ref[:, None] * L * L)
+    return gravity_forces, stiffness
+
+
+def _finish(robot, problem: RodProblem, result, qb, base, F_ref, targets, tip_force, rest, t0) -> Solution:
+    L = robot.length
+    n = problem.n
+    q = result.state.q
+    pos = rod.positions(q, L / n, base)
+    B = q.shape[0]
+    if problem.formulation == "kkt":
+        tip_force = -result.state.y * F_ref[:, None]
+    elif tip_force is None:
+        tip_force = torch.zeros(B, 3, dtype=q.dtype, device=q.device)
+    tip_error = (pos[:, -1] - targets).norm(dim=-1) if targets is not None else torch.zeros_like(F_ref)
+    return Solution(
+        positions=pos,
+        quaternions=q,
+        tip_force=tip_force.expand(B, 3).clone(),
+        contact_forces=torch.zeros(B, n + 1, 3, dtype=q.dtype, device=q.device),
+        status=result.status,
+        iterations=result.iterations,
+        residual=result.residual,
+        tip_error=tip_error,
+        curvature=rod.curvature(q, L / n),
+        formulation=problem.formulation,
+        seconds=time.perf_counter() - t0,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Public API
+# ------------------------------------------------------------------------------------------------
+
+
+def solve(
+    robot: Robot,
+    targets: ArrayLike,
+    n_elements: int = 20,
+    obstacles: Sequence = (),
+    init: Any = None,
+    formulation: str = "kkt",
+    config: Optional[LMConfig] = None,
+    rest_curvature: Optional[ArrayLike] = None,
+) -> Solution:
+    """Inverse model: the equilibrium shape whose tip is at each target (Eqs. 31–33).
+
+    Args:
+        robot: robot parameters.
+        targets: (B, 3) or (3,) desired tip positions P_des, mm, world frame. float64 by default;
+            a float32 tensor solves in float32. Device follows the tensor.
+        n_elements: number of elements n (≥ 1).
+        obstacles: must be empty in this version.
+        init: None or "straight" (every node at the base orientation), a previous
+            :class:`Solution`, or quaternions (B, n+1, 4) to start from (warm start).
+        formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
+        config: :class:`LMConfig`; Table 1 defaults when None.
+        rest_curvature: optional (B, n, 3) or (n, 3) rest curvature ω0 per element, 1/mm.
+
+    Returns:
+        :class:`Solution`. Targets farther than L from the base are ``Status.INFEASIBLE`` and are
+        not solved; they never affect the other samples.
+
+    Raises:
+        TypeError, ValueError: malformed input (shape, dtype, device, NaN/inf, n_elements < 1).
+
+    Example:
+        >>> import torchcont as tc
+        >>> sol = tc.solve(tc.Robot.paper(), [[300.0, 0.0, -800.0]])
+        >>> bool(sol.converged.all()), float(sol.tip_error.max()) < 1e-6
+        (True, True)
+    """
+    t0 = time.perf_counter()
+    config = _check_common(robot, n_elements, obstacles, config)
+    if formulation not in ("kkt", "paper"):
+        raise ValueError(f"formulation must be 'kkt' or 'paper', got {formulation!r}")
+    device = targets.device if isinstance(targets, Tensor) else None
+    P = _check_batch(_as_tensor(targets, "targets", device=device), "targets", (3,), None)
+    dtype, device = P.dtype, P.device
+    B, n = P.shape[0], int(n_elements)
+    if B == 0:
+        raise ValueError("targets must have at least one row, got shape (0, 3)")
+    base, qb, g, D = _robot_tensors(robot, dtype, device)
+    rest = None
+    if rest_curvature is not None:
+        rest = _check_batch(_as_tensor(rest_curvature, "rest_curvature", dtype, device), "rest_curvature", (n, 3), B)
+        rest = rest.expand(B, n, 3)
+    q = _initial_quaternions(init, B, n, qb, dtype, device)
+    L = robot.length
+    F_ref = torch.full((B,), robot.EI / L**2 + robot.weight_per_length * L, dtype=dtype, device=device)
+    gravity_forces, stiffness = _scaled(robot, n, F_ref, g, D, dtype, device)
+    problem = RodProblem(
+        formulation=formulation,
+        n=n,
+        stiffness=stiffness,
+        gravity_forces=gravity_forces,
+        target=(P - base) / L,
+        rest_curvature=None if rest is None else rest * L,
+    )
+    y = torch.zeros(B, problem.n_globals, dtype=dtype, device=device)
+    if formulation == "kkt" and isinstance(init, Solution) and init.formulation == "kkt":
+        y = (-init.tip_force.to(dtype) / F_ref[:, None]).expand(B, 3).clone()
+    reach = (P - base).norm(dim=-1)
+    feasible = reach <= L
+    result = levenberg_marquardt(problem, State(q, y), config, active=feasible)
+    result.status[~feasible] = int(Status.INFEASIBLE)
+    return _finish(robot, problem, result, qb, base, F_ref, P, None, rest, t0)
+
+
+def equilibrium(
+    robot: Robot,
+    tip_force: Optional[ArrayLike] = None,
+    tip_moment: Optional[ArrayLike] = None,
+    rest_curvature: Optional[ArrayLike] = None,
+    n_elements: int = 20,
+    obstacles: Sequence = (),
+    init: Any = None,
+    config: Optional[LMConfig] = None,
+) -> Solution:
+    """Forward model: the equilibrium shape under gravity and the given loads (Eq. 31).
+
+    Args:
+        robot: robot parameters.
+        tip_force: (B, 3) or (3,) external force on the tip, N, world frame.
+        tip_moment: (B, 3) or (3,) external moment on the tip, N·mm, world frame (fixed direction).
+        rest_curvature: (B, n, 3) or (n, 3) rest curvature ω0 per element, 1/mm (actuation).
+        n_elements, obstacles, init, config: as in :func:`solve`.
+
+    Returns:
+        :class:`Solution` with B = the batch size of the loads (1 if none is batched).
+
+    Example:
+        >>> import torchcont as tc
+        >>> robot = tc.Robot(weight_per_length=0.0, base_quaternion=(1, 0, 0, 0))
+        >>> sol = tc.equilibrium(robot, tip_moment=[0.0, robot.EI * 1e-3, 0.0])  # κ = 1e-3 /mm
+        >>> bool(sol.converged.all())
+        True
+    """
+    t0 = time.perf_counter()
+    config = _check_common(robot, n_elements, obstacles, config)
+    n = int(n_elements)
+    given = [x for x in (tip_force, tip_moment, rest_curvature, init) if isinstance(x, Tensor)]
+    dtype = given[0].dtype if given else torch.float64
+    device = given[0].device if given else torch.device("cpu")
+    f = tau = rest = None
+    if tip_force is not None:
+        f = _check_batch(_as_tensor(tip_force, "tip_force", dtype, device), "tip_force", (3,), None)
+    if tip_moment is not None:
+        tau = _check_batch(_as_tensor(tip_moment, "tip_moment", dtype, device), "tip_moment", (3,), None)
+    if rest_curvature is not None:
+        rest = _check_batch(_as_tensor(rest_curvature, "rest_curvature", dtype, device), "rest_curvature", (n, 3), None)
+    sizes = {t.shape[0] for t in (f, tau, rest) if t is not None} - {1}
+    if len(sizes) > 1:
+        raise ValueError(f"tip_force, tip_moment and rest_curvature have incompatible batch sizes {sorted(sizes)}")
+    B = sizes.pop() if sizes else 1
+    f = (f if f is not None else torch.zeros(1, 3, dtype=dtype, device=device)).expand(B, 3)
+    tau = (tau if tau is not None else torch.zeros(1, 3, dtype=dtype, device=device)).expand(B, 3)
+    if rest is not None:
+        rest = rest.expand(B, n, 3)
+    base, qb, g, D = _robot_tensors(robot, dtype, device)
+    q = _initial_quaternions(init, B, n, qb, dtype, device)
+    L = robot.length
+    F_ref = robot.EI / L**2 + robot.weight_per_length * L + f.norm(dim=-1) + tau.norm(dim=-1) / L
+    if rest is not None:
+        F_ref = F_ref + robot.EI * rest.norm(dim=-1).amax(-1) / L
+    gravity_forces, stiffness = _scaled(robot, n, F_ref, g, D, dtype, device)
+    problem = RodProblem(
+        formulation="forward",
+        n=n,
+        stiffness=stiffness,
+        gravity_forces=gravity_forces,
+        tip_force=f / F_ref[:, None],
+        tip_moment=tau / (F_ref[:, None] * L),
+        rest_curvature=None if rest is None else rest * L,
+    )
+    result = levenberg_marquardt(problem, State(q, q.new_zeros(B, 0)), config)
+    return _finish(robot, problem, result, qb, base, F_ref, None, f, rest, t0)
+
+
