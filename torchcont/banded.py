@@ -127,21 +127,31 @@ def block_tridiagonal_solve(D: Tensor, U: Tensor, rhs: Tensor) -> tuple[Tensor, 
 
 
 def normal_equations(J: BandedJacobian, Fn: Tensor, Ft: Tensor):
-    """Blocks of Jnᵀ Jn (pentadiagonal in x), its border, and the gradient JᵀF.
+    """Blocks of N = Jnᵀ Jn (pentadiagonal in x), its border, and the node part of the gradient.
 
-    Returns (N0, N1, N2, Nxy, Nyy, gx, gy) with N0 (B, n, p, p) = N_{i,i}, N1 = N_{i,i+1},
-    N2 = N_{i,i+2}, Nxy (B, n, p, h), Nyy (B, h, h), gx (B, n, p), gy (B, h).
+    Column block j of Jn has non-zero rows only in node rows j−1, j, j+1; stacking them as
+    K_j = [Ju_{j−1}; Jd_j; Jl_{j+1}] (3m × p) gives every block with three batched products:
+    N_{j,j} = K_jᵀK_j, N_{j,j+1} = K_j[m:]ᵀK_{j+1}[:2m], N_{j,j+2} = K_j[2m:]ᵀK_{j+2}[:m].
+
+    Returns (N0, N1, N2, Nxy, Nyy, gx, gy) with N0 (B, n, p, p) = N_{j,j}, N1 = N_{j,j+1},
+    N2 = N_{j,j+2}, Nxy (B, n, p, h), Nyy (B, h, h), gx (B, n, p) = Jnᵀ F_n (x part), gy (B, h).
     """
-    Ju_prev = _shift_prev(J.Ju)
-    Jl_next = _shift_next(J.Jl)
-    Jy_prev, Jy_next = _shift_prev(J.Jy), _shift_next(J.Jy)
-    Jd_next = _shift_next(J.Jd)
-    N0 = Ju_prev.mT @ Ju_prev + J.Jd.mT @ J.Jd + Jl_next.mT @ Jl_next
-    N1 = J.Jd.mT @ J.Ju + Jl_next.mT @ Jd_next
-    N2 = Jl_next.mT @ _shift_next(J.Ju)
-    Nxy = Ju_prev.mT @ Jy_prev + J.Jd.mT @ J.Jy + Jl_next.mT @ Jy_next
-    Nyy = torch.einsum("bnmh,bnmk->bhk", J.Jy, J.Jy)
-    gx, gy = apply_transpose(J, Fn, torch.zeros_like(Ft))
+    B, n, m, p = J.Jd.shape
+    h = J.Jy.shape[-1]
+    K = torch.cat((_shift_prev(J.Ju), J.Jd, _shift_next(J.Jl)), dim=-2)  # (B, n, 3m, p)
+    # Rows of the residual and of Jy that column block j meets, stacked the same way.
+    R = torch.cat((Fn[..., None], J.Jy), dim=-1)  # (B, n, m, 1+h)
+    Rs = torch.cat((_shift_prev(R), R, _shift_next(R)), dim=-2)  # (B, n, 3m, 1+h)
+    KR = K.mT @ torch.cat((K, Rs), dim=-1)  # (B, n, p, p+1+h)
+    N0, gx, Nxy = KR[..., :p], KR[..., p], KR[..., p + 1 :]
+    zero = torch.zeros_like(K[:, :1])
+    K_next = torch.cat((K[:, 1:], zero), dim=1)
+    K_next2 = torch.cat((K[:, 2:], zero, zero), dim=1)[:, :n]
+    N1 = K[..., m:, :].mT @ K_next[..., : 2 * m, :]
+    N2 = K[..., 2 * m :, :].mT @ K_next2[..., :m, :]
+    Jy = J.Jy.flatten(1, 2)  # (B, n·m, h)
+    Nyy = Jy.mT @ Jy
+    gy = (Jy.mT @ Fn.flatten(1)[..., None])[..., 0]
     return N0, N1, N2, Nxy, Nyy, gx, gy
 
 

@@ -1,18 +1,23 @@
 """Batched Levenberg–Marquardt (Table 1 of the paper), one independent problem per sample.
 
-For every sample b of the batch, with cost F_b = ½‖f_b‖² of its scaled residual:
+For every sample b of the batch, with cost F_b = ½‖f_b‖² of its scaled residual f_b:
 
-1. d = −(JᵀJ + λS)⁻¹ ∇F (Table 1; S = diag(JᵀJ) by default, see :class:`LMConfig`), solved with
-   the block-banded factorisation of :mod:`torchcont.banded`.
+1. d = −(JᵀJ + λS)⁻¹ ∇F (Table 1), solved with the block-banded factorisation of
+   :mod:`torchcont.banded`. The damping is λ = μ·‖f‖^δ with Table 1's μ (δ = 1 by default, the
+   Fan–Yuan choice that makes LM converge quadratically near a solution without waiting for μ to
+   shrink; δ = 0 is Table 1 as printed), and S = diag(JᵀJ) (Marquardt's scaling; S = I as
+   printed with ``marquardt=False``).
 2. Armijo backtracking: the smallest m with F(x ⊕ β^m d) ≤ F(x) + α β^m ∇Fᵀd. Table 1 prints the
    loop condition with the inequality reversed and the update as d + β^m d; torchcont uses the
-   standard reading, x ⊕ β^m d.
-3. σ = actual/predicted reduction, with the Gauss–Newton model ∇Fᵀd + ½dᵀJᵀJd; λ ← λ·w when
-   σ < 0.45, λ ← λ/w when σ > 0.75 (Table 1). A step without sufficient decrease after
-   ``max_backtracks`` halvings is rejected and λ ← λ·w (Table 1 has no rejection branch).
+   standard reading x ⊕ β^m d (⊕: the retraction q ⊗ Exp(δ), or + for ``paper``). The trial lengths
+   1, β, β², … of all samples that need them are evaluated in one batched call.
+3. σ = actual/predicted reduction with the Gauss–Newton model ∇Fᵀd + ½dᵀJᵀJd; μ ← μ·w when
+   σ < 0.45, μ ← μ/w when σ > 0.75 (Table 1). A step without sufficient decrease for any m ≤
+   ``max_backtracks`` is rejected and μ ← μ·w (Table 1 has no rejection branch).
 
-All of λ, the step length, acceptance, iteration count and status are tensors of shape (B,).
-Samples leave the active set when they converge or fail, so they stop costing work; a sample
+Damping, step length, acceptance, iteration count and status are tensors of shape (B,). Samples
+leave the active set when they converge, stall (no 2× reduction of ‖f‖∞ in ``stall_iterations``
+iterations: a local minimum of the merit function) or diverge, so they stop costing work; a sample
 whose linear solve fails or whose trial point is not finite has its step rejected and never
 touches the others.
 """
@@ -37,27 +42,31 @@ class Status(enum.IntEnum):
     MAX_ITERATIONS = 1
     DIVERGED = 2
     INFEASIBLE = 3
-    NOT_RUN = 4
+    STALLED = 4
+    NOT_RUN = 5
 
 
 @dataclasses.dataclass(frozen=True)
 class LMConfig:
-    """Levenberg–Marquardt parameters. Defaults of α, β, μ, w and the σ thresholds are Table 1's.
+    """Levenberg–Marquardt parameters. α, β, μ, w and the σ thresholds default to Table 1.
 
     Attributes:
         alpha: Armijo constant α.
         beta: backtracking factor β.
-        mu: initial damping λ⁽⁰⁾ (the paper's μ).
+        mu: initial damping μ⁽⁰⁾.
         w: damping factor w.
-        sigma_low, sigma_high: ratio thresholds; λ·w below, λ/w above.
-        tol: convergence threshold on the ∞-norm of the scaled residual (non-dimensional:
-            forces in F_ref = EI/L² + wL, lengths in L). ``None``: 1e-11 in float64 (tip error
-            ~1e-8 mm on a 1 m robot), 2e-5 in float32.
-        max_iterations: LM iterations per sample.
-        max_backtracks: Armijo halvings before a step is rejected.
-        mu_min, mu_max: bounds of λ; reaching mu_max means the sample diverged.
-        marquardt: scale the damping with diag(JᵀJ) (invariant to the units of each unknown).
-            False reproduces Table 1's μI literally.
+        sigma_low, sigma_high: ratio thresholds: μ·w below, μ/w above.
+        damping_power: δ in λ = μ·‖f‖^δ (1: Fan–Yuan; 0: Table 1 as printed).
+        marquardt: scale the damping by diag(JᵀJ); False gives Table 1's μI.
+        tol: convergence threshold on ‖f‖∞ of the scaled residual (forces in F_ref = EI/L² + wL,
+            lengths in L). ``None``: 1e-11 in float64 (tip error ~1e-8 mm for a 1 m robot), 2e-5
+            in float32.
+        max_iterations: LM iterations per sample and solve stage.
+        max_backtracks: Armijo reductions before a step is rejected.
+        stall_iterations: iterations without halving ‖f‖∞ before a sample is STALLED.
+        mu_min, mu_max: bounds of μ; reaching mu_max means the sample DIVERGED.
+        continuation: re-solve STALLED or MAX_ITERATIONS samples of :func:`torchcont.solve`
+            along the ray of their target (see there); 0 disables it, else the number of stages.
     """
 
     alpha: float = 0.4
@@ -66,12 +75,15 @@ class LMConfig:
     w: float = 2.0
     sigma_low: float = 0.45
     sigma_high: float = 0.75
+    damping_power: float = 1.0
+    marquardt: bool = True
     tol: Optional[float] = None
     max_iterations: int = 100
     max_backtracks: int = 20
+    stall_iterations: int = 12
     mu_min: float = 1e-12
     mu_max: float = 1e12
-    marquardt: bool = True
+    continuation: int = 5
 
     def __post_init__(self) -> None:
         checks = (
@@ -80,10 +92,13 @@ class LMConfig:
             (self.mu > 0, "mu must be > 0"),
             (self.w > 1, "w must be > 1"),
             (0 <= self.sigma_low <= self.sigma_high, "need 0 ≤ sigma_low ≤ sigma_high"),
+            (self.damping_power >= 0, "damping_power must be ≥ 0"),
             (self.tol is None or self.tol > 0, "tol must be > 0"),
             (self.max_iterations >= 0, "max_iterations must be ≥ 0"),
             (self.max_backtracks >= 0, "max_backtracks must be ≥ 0"),
+            (self.stall_iterations >= 1, "stall_iterations must be ≥ 1"),
             (0 < self.mu_min < self.mu_max, "need 0 < mu_min < mu_max"),
+            (self.continuation >= 0, "continuation must be ≥ 0"),
         )
         for ok, msg in checks:
             if not ok:
@@ -112,7 +127,11 @@ def _cost(problem: RodProblem, state: State) -> tuple[Tensor, Tensor]:
 
 
 def levenberg_marquardt(
-    problem: RodProblem, state: State, config: LMConfig, active: Optional[Tensor] = None
+    problem: RodProblem,
+    state: State,
+    config: LMConfig,
+    active: Optional[Tensor] = None,
+    tol: Optional[float] = None,
 ) -> LMResult:
     """Solve every sample of ``problem`` from ``state``.
 
@@ -120,19 +139,20 @@ def levenberg_marquardt(
         problem: batch of B problems.
         state: initial state (B samples).
         config: LM parameters.
-        active: (B,) bool, samples to solve (others get Status.NOT_RUN); default all.
+        active: (B,) bool, samples to solve (the others get Status.NOT_RUN); default all.
+        tol: overrides ``config.tolerance`` (used for intermediate continuation stages).
     """
     q, y = state.q.clone(), state.y.clone()
     B = q.shape[0]
     dev, dt = q.device, q.dtype
-    tol = config.tolerance(dt)
+    tol = config.tolerance(dt) if tol is None else tol
     status = torch.full((B,), int(Status.NOT_RUN), dtype=torch.long, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)
-    lam = torch.full((B,), config.mu, dtype=dt, device=dev)
+    mu = torch.full((B,), config.mu, dtype=dt, device=dev)
     cost, res = _cost(problem, State(q, y))
-    if active is None:
-        active = torch.ones(B, dtype=torch.bool, device=dev)
-    active = active.clone()
+    best = res.clone()
+    since_best = torch.zeros(B, dtype=torch.long, device=dev)
+    active = torch.ones(B, dtype=torch.bool, device=dev) if active is None else active.clone()
     status[active] = int(Status.MAX_ITERATIONS)
     bad0 = active & ~torch.isfinite(cost)
     status[bad0] = int(Status.DIVERGED)
@@ -140,6 +160,7 @@ def levenberg_marquardt(
     done = active & (res <= tol)
     status[done] = int(Status.CONVERGED)
     active &= ~done
+    ladder = config.beta ** torch.arange(1, config.max_backtracks + 1, dtype=dt, device=dev)  # β^m, m ≥ 1
 
     for _ in range(config.max_iterations):
         idx = active.nonzero().squeeze(1)
@@ -147,54 +168,68 @@ def levenberg_marquardt(
             break
         sub = problem.index(idx)
         st = State(q[idx], y[idx])
-        c0, lam_s = cost[idx], lam[idx]
+        c0, mu_s = cost[idx], mu[idx]
         Fn, Ft, J = sub.evaluate(st, jacobian=True)
-        dx, dy, gx, gy, failed = banded.lm_step(J, Fn, Ft, lam_s, config.marquardt)
-        slope = (gx * dx).sum((1, 2)) + (gy * dy).sum(1)  # ∇Fᵀd (< 0 for a descent direction)
+        lam = mu_s * torch.sqrt(2.0 * c0) ** config.damping_power if config.damping_power else mu_s
+        dx, dy, gx, gy, failed = banded.lm_step(J, Fn, Ft, lam, config.marquardt)
+        slope = (gx * dx).sum((1, 2)) + (gy * dy).sum(1)  # ∇Fᵀd, < 0 for a descent direction
         Jdn, Jdt = banded.apply(J, dx, dy)
         quad = 0.5 * ((Jdn * Jdn).sum((1, 2)) + (Jdt * Jdt).sum(1))  # ½‖Jd‖²
         ok = ~failed & torch.isfinite(slope) & (slope < 0) & torch.isfinite(quad)
-        zero_dx = torch.zeros_like(dx)
-        dx = torch.where(ok[:, None, None], dx, zero_dx)
+        dx = torch.where(ok[:, None, None], dx, torch.zeros_like(dx))
         dy = torch.where(ok[:, None], dy, torch.zeros_like(dy))
         slope = torch.where(ok, slope, torch.zeros_like(slope))
-        # Armijo backtracking, per sample, only on the samples still searching.
-        t = torch.ones_like(c0)
-        accepted = torch.zeros_like(ok)
-        c_new = c0.clone()
-        r_new = res[idx].clone()
-        searching = ok.clone()
-        for _m in range(config.max_backtracks + 1):
-            sidx = searching.nonzero().squeeze(1)
-            if sidx.numel() == 0:
-                break
-            sp = sub.index(sidx)
-            trial = sp.retract(st.index(sidx), dx[sidx], dy[sidx], t[sidx])
-            ct, rt = _cost(sp, trial)
-            good = torch.isfinite(ct) & (ct <= c0[sidx] + config.alpha * t[sidx] * slope[sidx])
-            gi = sidx[good]
-            accepted[gi] = True
-            c_new[gi], r_new[gi] = ct[good], rt[good]
-            searching[gi] = False
-            t[sidx[~good]] *= config.beta
-        t = torch.where(accepted, t, torch.zeros_like(t))
-        new = sub.retract(st, dx, dy, t)
+
+        # Armijo: full step for everyone, then all shorter steps at once for those that need them.
+        ones = torch.ones_like(c0)
+        trial = sub.retract(st, dx, dy, ones)
+        c_new, r_new = _cost(sub, trial)
+        accepted = ok & torch.isfinite(c_new) & (c_new <= c0 + config.alpha * slope)
+        t = torch.where(accepted, ones, torch.zeros_like(ones))
+        new_q, new_y = trial.q, trial.y
+        retry = (ok & ~accepted).nonzero().squeeze(1)
+        if retry.numel() and config.max_backtracks:
+            M = ladder.numel()
+            rep = retry.repeat_interleave(M)
+            tt = ladder.repeat(retry.numel())
+            sp = sub.index(rep)
+            tr = sp.retract(st.index(rep), dx[rep], dy[rep], tt)
+            ct, rt = _cost(sp, tr)
+            good = (torch.isfinite(ct) & (ct <= c0[rep] + config.alpha * tt * slope[rep])).reshape(-1, M)
+            first = torch.where(good.any(1), good.float().argmax(1), torch.full_like(retry, -1))
+            hit = first >= 0
+            pick = (torch.arange(retry.numel(), device=dev) * M + first.clamp_min(0))[hit]
+            ri = retry[hit]
+            accepted[ri] = True
+            t[ri] = tt[pick]
+            c_new[ri], r_new[ri] = ct[pick], rt[pick]
+            new_q = new_q.clone()
+            new_y = new_y.clone()
+            new_q[ri], new_y[ri] = tr.q[pick], tr.y[pick]
+
         pred = t * slope + t * t * quad  # Gauss–Newton model of the change of F
         sigma = torch.where(accepted & (pred < 0), (c_new - c0) / pred.clamp(max=-1e-300), torch.zeros_like(c0))
-        lam_s = torch.where(sigma < config.sigma_low, lam_s * config.w, lam_s)
-        lam_s = torch.where(sigma > config.sigma_high, lam_s / config.w, lam_s)
-        lam_s = lam_s.clamp(min=config.mu_min)
+        mu_s = torch.where(sigma < config.sigma_low, mu_s * config.w, mu_s)
+        mu_s = torch.where(sigma > config.sigma_high, mu_s / config.w, mu_s).clamp(min=config.mu_min)
+
         # Write back.
-        q[idx] = torch.where(accepted[:, None, None], new.q, st.q)
-        y[idx] = torch.where(accepted[:, None], new.y, st.y)
+        r_keep = torch.where(accepted, r_new, res[idx])
+        q[idx] = torch.where(accepted[:, None, None], new_q, st.q)
+        y[idx] = torch.where(accepted[:, None], new_y, st.y)
         cost[idx] = torch.where(accepted, c_new, c0)
-        res[idx] = torch.where(accepted, r_new, res[idx])
-        lam[idx] = lam_s
+        res[idx] = r_keep
+        mu[idx] = mu_s
         iters[idx] += 1
-        conv = accepted & (r_new <= tol)
-        div = (lam_s >= config.mu_max) & ~conv
+        improved = r_keep <= 0.5 * best[idx]
+        best[idx] = torch.where(improved, r_keep, best[idx])
+        sb = torch.where(improved, torch.zeros_like(since_best[idx]), since_best[idx] + 1)
+        since_best[idx] = sb
+        conv = r_keep <= tol
+        div = (mu_s >= config.mu_max) & ~conv
+        stall = (sb >= config.stall_iterations) & ~conv & ~div
         status[idx[conv]] = int(Status.CONVERGED)
         status[idx[div]] = int(Status.DIVERGED)
-        active[idx[conv | div]] = False
+        status[idx[stall]] = int(Status.STALLED)
+        active[idx[conv | div | stall]] = False
 
     return LMResult(State(q, y), status, iters, res)

@@ -32,7 +32,7 @@ from torch import Tensor
 
 from . import quaternion as quat
 from .banded import BandedJacobian
-from .rod import ElementDerivatives, element_displacements
+from .rod import ElementDerivatives, TangentTerms, element_displacements
 
 FORMULATIONS = ("kkt", "paper", "forward")
 
@@ -102,58 +102,56 @@ class RodProblem:
 
     def evaluate(self, state: State, jacobian: bool = True):
         """Residual (Fn (B, n, m), Ft (B, g)) and, if asked, the BandedJacobian."""
+        if self.formulation == "paper":
+            return self._evaluate_paper(state, jacobian)
         q = state.q
         B, n = q.shape[0], self.n
-        lr = q.new_tensor(self.element_length).expand(B)
-        ed = ElementDerivatives(q, lr, self.stiffness, self.element_forces(state), self.rest_curvature, jacobian)
-        zero4 = torch.zeros_like(ed.grad_a[:, :1])
-        grad = ed.grad_b + torch.cat((ed.grad_a[:, 1:], zero4), dim=1)  # ∂Π/∂q_j, free nodes 1..n
-        dtip = ed.dd_b + torch.cat((ed.dd_a[:, 1:], torch.zeros_like(ed.dd_a[:, :1])), dim=1)  # ∂r_n/∂q_j
-        qf = q[:, 1:]
-        if self.formulation == "paper":
-            Fn = torch.cat((grad, (qf * qf).sum(-1, keepdim=True) - 1.0), dim=-1)
-            Ft = self.tip_position(q) - self.target
-            if not jacobian:
-                return Fn, Ft, None
-            Hd, Hu, Hl = _node_hessians(ed)
-            zrow = torch.zeros_like(Hd[..., :1, :])
-            Jd = torch.cat((Hd, 2.0 * qf[..., None, :]), dim=-2)
-            Ju = torch.cat((Hu, zrow), dim=-2)
-            Jl = torch.cat((Hl, zrow), dim=-2)
-            Jy = q.new_zeros(B, n, 5, 0)
-            J = BandedJacobian(Jl, Jd, Ju, Jy, dtip, q.new_zeros(B, 3, 0))
-            return Fn, Ft, J
-
-        Qr = quat.right_basis(qf)  # (B, n, 4, 3)
-        Fn = 0.5 * (Qr.mT @ grad[..., None])[..., 0]
+        tt = TangentTerms(q, self.element_length, self.stiffness, self.element_forces(state), self.rest_curvature, jacobian)
+        z3 = torch.zeros_like(tt.ga[:, :1])
+        Fn = tt.gb + torch.cat((tt.ga[:, 1:], z3), dim=1)  # ½Q(q_j)ᵀ ∂Π/∂q_j, free nodes 1..n
         moment_term = None
         if self.formulation == "forward" and self.tip_moment is not None:
-            v = (quat.rotation_matrix(qf[:, -1]).mT @ self.tip_moment[..., None])[..., 0]  # Rᵀτ
+            v = (quat.rotation_matrix(q[:, -1]).mT @ self.tip_moment[..., None])[..., 0]  # Rᵀτ
             Fn = torch.cat((Fn[:, :-1], Fn[:, -1:] - v[:, None]), dim=1)
             moment_term = v
-        if self.formulation == "kkt":
-            Ft = self.tip_position(q) - self.target
-        else:
-            Ft = q.new_zeros(B, 0)
+        Ft = tt.d.sum(1) - self.target if self.formulation == "kkt" else q.new_zeros(B, 0)
         if not jacobian:
             return Fn, Ft, None
-        Hd, Hu, Hl = _node_hessians(ed)
-        nu = (qf * grad).sum(-1)  # q_jᵀ ∂Π/∂q_j = −ν_j
+        z33 = torch.zeros_like(tt.Taa[:, :1])
+        qg = tt.qgb + torch.cat((tt.qga[:, 1:], torch.zeros_like(tt.qga[:, :1])), dim=1)  # q_jᵀ∂Π/∂q_j = −ν_j
         eye3 = torch.eye(3, dtype=q.dtype, device=q.device)
-        Jd = 0.25 * (Qr.mT @ Hd @ Qr) - 0.25 * nu[..., None, None] * eye3
-        Qr_next = torch.cat((Qr[:, 1:], torch.zeros_like(Qr[:, :1])), dim=1)
-        Qr_prev = torch.cat((torch.zeros_like(Qr[:, :1]), Qr[:, :-1]), dim=1)
-        Ju = 0.25 * (Qr.mT @ Hu @ Qr_next)
-        Jl = 0.25 * (Qr.mT @ Hl @ Qr_prev)
+        Jd = tt.Tbb + torch.cat((tt.Taa[:, 1:], z33), dim=1) - 0.25 * qg[..., None, None] * eye3
+        Ju = torch.cat((tt.Tab[:, 1:], z33), dim=1)
+        Jl = torch.cat((z33, tt.Tab[:, 1:].mT), dim=1)
         if moment_term is not None:
             # A fixed-direction moment is not conservative in 3D. In the chart at the current q its
             # generalized force is J_r(δ)ᵀExp(δ)ᵀRᵀτ ≈ v + ½ v×δ, so the Jacobian is −½[v]×.
             Jd = torch.cat((Jd[:, :-1], (Jd[:, -1] - 0.5 * _skew(moment_term))[:, None]), dim=1)
-        C = 0.5 * (Qr.mT @ dtip.mT)  # ∂F_j/∂μ (B, n, 3, 3)
         if self.formulation == "kkt":
-            J = BandedJacobian(Jl, Jd, Ju, C, C.mT, q.new_zeros(B, 3, 3))
+            Jt = tt.Db + torch.cat((tt.Da[:, 1:], z33), dim=1)  # ∂r_n/∂δ_j (B, n, 3, 3)
+            J = BandedJacobian(Jl, Jd, Ju, Jt.mT, Jt, q.new_zeros(B, 3, 3))
         else:
             J = BandedJacobian(Jl, Jd, Ju, q.new_zeros(B, n, 3, 0), q.new_zeros(B, n, 0, 3), q.new_zeros(B, 0, 0))
+        return Fn, Ft, J
+
+    def _evaluate_paper(self, state: State, jacobian: bool):
+        q = state.q
+        B, n = q.shape[0], self.n
+        lr = q.new_tensor(self.element_length).expand(B)
+        ed = ElementDerivatives(q, lr, self.stiffness, self.element_forces(state), self.rest_curvature, jacobian)
+        grad = ed.grad_b + torch.cat((ed.grad_a[:, 1:], torch.zeros_like(ed.grad_a[:, :1])), dim=1)
+        dtip = ed.dd_b + torch.cat((ed.dd_a[:, 1:], torch.zeros_like(ed.dd_a[:, :1])), dim=1)  # ∂r_n/∂q_j
+        qf = q[:, 1:]
+        Fn = torch.cat((grad, (qf * qf).sum(-1, keepdim=True) - 1.0), dim=-1)
+        Ft = self.tip_position(q) - self.target
+        if not jacobian:
+            return Fn, Ft, None
+        Hd, Hu, Hl = _node_hessians(ed)
+        zrow = torch.zeros_like(Hd[..., :1, :])
+        Jd = torch.cat((Hd, 2.0 * qf[..., None, :]), dim=-2)
+        Ju = torch.cat((Hu, zrow), dim=-2)
+        Jl = torch.cat((Hl, zrow), dim=-2)
+        J = BandedJacobian(Jl, Jd, Ju, q.new_zeros(B, n, 5, 0), dtip, q.new_zeros(B, 3, 0))
         return Fn, Ft, J
 
     def retract(self, state: State, dx: Tensor, dy: Tensor, t: Tensor) -> State:

@@ -240,3 +240,103 @@ def _as_b11(x: float | Tensor, like: Tensor) -> Tensor:
     if isinstance(x, Tensor):
         return x.reshape(-1, 1, 1).to(like)
     return like.new_tensor(float(x)).reshape(1, 1, 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Tangent-space element terms (fast path of the kkt and forward formulations).
+#
+# In the chart a → a ⊗ Exp(α), b → b ⊗ Exp(β) (da = ½Q(a)α, Q = quaternion.right_basis) every
+# derivative of the element is bilinear or trilinear in (a, b, load) with constant coefficients,
+# because Q(q) is linear in q. The coefficients are contracted once into constant tensors, so each
+# block costs one GEMM of an outer product instead of chains of tiny 4×4 matrix products.
+# ----------------------------------------------------------------------------------------------
+
+_TCACHE: dict = {}
+
+
+def _tangent_constants(dtype: torch.dtype, device: torch.device) -> dict:
+    key = (dtype, str(device))
+    if key not in _TCACHE:
+        G, S = bases(dtype, device)
+        E = quat.right_basis(torch.eye(4, dtype=dtype, device=device))  # E[i] = Q(e_i), (4, 4, 3)
+        c = {
+            # ∂u_k/∂α_j = Σ b_l a_i CUa[l, i, k, j]   (u_k = aᵀG_k b)
+            "Ua": 0.5 * torch.einsum("krl,irj->likj", G, E).reshape(16, 9),
+            # ∂u_k/∂β_j = Σ a_l b_i CUb[l, i, k, j]
+            "Ub": 0.5 * torch.einsum("klr,irj->likj", G, E).reshape(16, 9),
+            # ½ (S_k x)ᵀ Q(y) = Σ x_l y_i CS[l, i, k, j]
+            "S": 0.5 * torch.einsum("krl,irj->likj", S, E).reshape(16, 9),
+            # ½ Σ_k m_k Q(a)ᵀ G_k Q(b)
+            "M": 0.5 * torch.einsum("irx,krs,jsy->ijkxy", E, G, E).reshape(48, 9),
+            # Σ_k F_k Q(a)ᵀ S_k Q(b)
+            "F": torch.einsum("irx,krs,jsy->ijkxy", E, S, E).reshape(48, 9),
+        }
+        _TCACHE[key] = c
+    return _TCACHE[key]
+
+
+def _outer(x: Tensor, y: Tensor) -> Tensor:
+    return (x[..., :, None] * y[..., None, :]).flatten(-2)
+
+
+def _contract(x: Tensor, y: Tensor, C: Tensor, z: Tensor | None = None) -> Tensor:
+    o = _outer(x, y)
+    if z is not None:
+        o = _outer(o, z)
+    return (o @ C).unflatten(-1, (3, 3))
+
+
+class TangentTerms:
+    """Per-element first and second derivatives of Π_i = E_i + Φ_i·d_i in the (α, β) chart.
+
+    Attributes (B, n elements):
+        omega, moment (B, n, 3): curvature 1/mm and moment D(ω − ω0) N·mm (or scaled units).
+        d (B, n, 3): element displacement (Eq. 26).
+        ga, gb (B, n, 3): ∂Π_i/∂α, ∂Π_i/∂β.
+        qga, qgb (B, n): aᵀ∂Π_i/∂a and bᵀ∂Π_i/∂b (Euclidean), for the unit-norm multipliers.
+        Da, Db (B, n, 3, 3): ∂d_i/∂α, ∂d_i/∂β.
+        Taa, Tab, Tbb (B, n, 3, 3): ∂²Π_i/∂α², ∂²Π_i/∂α∂β, ∂²Π_i/∂β² without the retraction's
+            second-order term (added per node as ¼·(qᵀ∂Π/∂q)·I with a minus sign).
+    """
+
+    def __init__(
+        self,
+        q: Tensor,
+        element_length: float,
+        stiffness: Tensor,
+        forces: Tensor,
+        rest_curvature: Tensor | None = None,
+        hessian: bool = True,
+    ) -> None:
+        C = _tangent_constants(q.dtype, q.device)
+        _, S = bases(q.dtype, q.device)
+        lr = float(element_length)
+        a, b = q[:, :-1], q[:, 1:]
+        D = stiffness.reshape(-1, 1, 3)
+        G, _ = bases(q.dtype, q.device)
+        u = torch.einsum("bni,kij,bnj->bnk", a, G, b)
+        self.omega = 2.0 * u / lr
+        rel = self.omega if rest_curvature is None else self.omega - rest_curvature
+        self.moment = D * rel
+        Taa_ = torch.einsum("bni,kij,bnj->bnk", a, S, a)  # T(a, a) = R(a)e3
+        Tab_ = torch.einsum("bni,kij,bnj->bnk", a, S, b)
+        Tbb_ = torch.einsum("bni,kij,bnj->bnk", b, S, b)
+        self.d = (lr / 3.0) * (Taa_ + Tab_ + Tbb_)
+        Ua = _contract(b, a, C["Ua"])  # (B, n, 3k, 3j)
+        Ub = _contract(a, b, C["Ub"])
+        l3 = lr / 3.0
+        self.Da = l3 * (2.0 * _contract(a, a, C["S"]) + _contract(b, a, C["S"]))
+        self.Db = l3 * (_contract(a, b, C["S"]) + 2.0 * _contract(b, b, C["S"]))
+        two_m = 2.0 * self.moment
+        F = forces
+        self.ga = (Ua.mT @ two_m[..., None] + self.Da.mT @ F[..., None])[..., 0]
+        self.gb = (Ub.mT @ two_m[..., None] + self.Db.mT @ F[..., None])[..., 0]
+        mu = (two_m * u).sum(-1)
+        self.qga = mu + l3 * (F * (2.0 * Taa_ + Tab_)).sum(-1)
+        self.qgb = mu + l3 * (F * (Tab_ + 2.0 * Tbb_)).sum(-1)
+        if not hessian:
+            return
+        c = (4.0 * D / lr)[..., None]  # (B, 1, 3, 1)
+        self.Taa = Ua.mT @ (c * Ua) + (lr / 6.0) * _contract(a, a, C["F"], F)
+        self.Tbb = Ub.mT @ (c * Ub) + (lr / 6.0) * _contract(b, b, C["F"], F)
+        self.Tab = Ua.mT @ (c * Ub) + _contract(a, b, C["M"], self.moment) + (lr / 12.0) * _contract(a, b, C["F"], F)

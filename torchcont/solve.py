@@ -257,8 +257,51 @@ def solve(
     reach = (P - base).norm(dim=-1)
     feasible = reach <= L
     result = levenberg_marquardt(problem, State(q, y), config, active=feasible)
+    if formulation == "kkt" and config.continuation:
+        _ray_continuation(problem, result, qb, config)
     result.status[~feasible] = int(Status.INFEASIBLE)
     return _finish(robot, problem, result, qb, base, F_ref, P, None, rest, t0)
+
+
+def _ray_continuation(problem: RodProblem, result, qb: Tensor, config: LMConfig) -> None:
+    """Re-solve the samples that stalled or ran out of iterations, in place.
+
+    A cold start can end in a local minimum of the least-squares merit ½‖f‖² where the backbone
+    folds onto itself (typical of a heavy, soft robot and a target with slack, |P| ≪ L). The
+    fallback approaches the target along its own ray: the first stage puts the tip at 0.97·L in the
+    target's direction (a taut, easy shape), the following ``config.continuation − 1`` stages shrink
+    the distance linearly to the target's, each warm-started from the previous one (a quasi-static
+    path, like paying out slack). Intermediate stages stop at a loose tolerance.
+    """
+    redo = (result.status == int(Status.STALLED)) | (result.status == int(Status.MAX_ITERATIONS))
+    idx = redo.nonzero().squeeze(1)
+    if idx.numel() == 0:
+        return
+    sub = problem.index(idx)
+    target = sub.target
+    dist = target.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    direction = target / dist
+    start = dist.clamp_min(0.97)
+    K = config.continuation
+    state = State(qb.expand(idx.numel(), problem.n + 1, 4).clone(), target.new_zeros(idx.numel(), 3))
+    iters = torch.zeros_like(idx)
+    ok = torch.ones_like(idx, dtype=torch.bool)
+    for k in range(K):
+        last = k == K - 1
+        frac = 1.0 if K == 1 else k / (K - 1)
+        stage = dataclasses.replace(sub, target=direction * (start + (dist - start) * frac))
+        res = levenberg_marquardt(stage, state, config, active=ok, tol=None if last else 1e-6)
+        iters += res.iterations
+        state = res.state
+        if not last:  # a sample whose intermediate stage failed keeps going: the next stage may recover
+            ok = res.status != int(Status.DIVERGED)
+    better = res.status == int(Status.CONVERGED)
+    keep = idx[better]
+    result.state.q[keep] = res.state.q[better]
+    result.state.y[keep] = res.state.y[better]
+    result.status[keep] = int(Status.CONVERGED)
+    result.residual[keep] = res.residual[better]
+    result.iterations[idx] += iters
 
 
 def equilibrium(
