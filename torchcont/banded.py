@@ -76,9 +76,12 @@ def apply_transpose(J: BandedJacobian, rn: Tensor, rt: Tensor) -> tuple[Tensor, 
     return gx, gy
 
 
-def _inverse(A: Tensor) -> tuple[Tensor, Tensor]:
-    """Batched inverse of small SPD blocks, with a per-sample failure flag (B,)."""
-    if A.shape[-1] <= 6:  # LAPACK's small-matrix inverse is the fastest path up to 6×6 (measured)
+def _inverse(A: Tensor, require_pd: bool = False) -> tuple[Tensor, Tensor]:
+    """Batched inverse of small symmetric blocks, with a per-sample failure flag (B,).
+
+    With ``require_pd`` a block that is not positive definite counts as a failure.
+    """
+    if A.shape[-1] <= 6 and not require_pd:  # LAPACK's small inverse is fastest up to 6×6 (measured)
         inv, info = torch.linalg.inv_ex(A)
     else:
         L, info = torch.linalg.cholesky_ex(A)
@@ -86,16 +89,18 @@ def _inverse(A: Tensor) -> tuple[Tensor, Tensor]:
     return inv, info != 0
 
 
-def block_tridiagonal_solve(D: Tensor, U: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
+def block_tridiagonal_solve(D: Tensor, U: Tensor, rhs: Tensor, require_pd: bool = False) -> tuple[Tensor, Tensor]:
     """Solve the symmetric block-tridiagonal system with diagonal D_k and super-diagonal U_k.
 
     Args:
         D: (B, P, s, s) symmetric positive definite diagonal blocks.
         U: (B, P, s, s) super-diagonal blocks (U[:, -1] unused).
         rhs: (B, P, s, r).
+        require_pd: flag samples whose matrix is not positive definite (block Cholesky).
 
     Returns:
-        x (B, P, s, r) and ``failed`` (B,) bool where a pivot block was not invertible.
+        x (B, P, s, r) and ``failed`` (B,) bool where a pivot block was not invertible (or not
+        positive definite).
     """
     B, P, s, _ = D.shape
     failed = torch.zeros(B, dtype=torch.bool, device=D.device)
@@ -107,7 +112,7 @@ def block_tridiagonal_solve(D: Tensor, U: Tensor, rhs: Tensor) -> tuple[Tensor, 
         if k > 0:
             A = A - Ut_prev @ Y_prev
             b = b - Ut_prev @ Z_prev
-        inv, bad = _inverse(A)
+        inv, bad = _inverse(A, require_pd)
         if bad.any():  # keep the batch finite; the sample is reported and its step rejected
             failed |= bad
             inv = torch.where(bad[:, None, None], eye, inv)
@@ -156,7 +161,7 @@ def normal_equations(J: BandedJacobian, Fn: Tensor, Ft: Tensor):
 
 
 def lm_step(
-    J: BandedJacobian, Fn: Tensor, Ft: Tensor, lam: Tensor, marquardt: bool = True
+    J: BandedJacobian, Fn: Tensor, Ft: Tensor, lam: Tensor, marquardt: bool = False
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The LM direction d = −(JᵀJ + λS)⁻¹ JᵀF for every sample of the batch.
 
@@ -229,3 +234,34 @@ def lm_step(
     w = torch.where(bad[:, None], torch.zeros_like(w), w)
     dx = X0 - (XE @ w[:, None, :, None])[..., 0]
     return dx, w[:, :h], gx, gy, failed | bad
+
+
+def newton_step(J: BandedJacobian, Fn: Tensor, lam: Tensor) -> tuple[Tensor, Tensor]:
+    """d = −(H + λI)⁻¹ g for a symmetric block-tridiagonal Hessian H = J (no border).
+
+    Used by the energy-minimising forward model: ``failed`` (B,) marks samples where H + λI is not
+    positive definite, so that the caller raises λ (the step would not be a descent direction of
+    a convex model).
+
+    Args:
+        J: Jacobian of the gradient g = Fn (B, n, p), i.e. the Hessian; Jy, Jt must be empty.
+        Fn: gradient (B, n, p).
+        lam: (B,) damping.
+    """
+    B, n, p, _ = J.Jd.shape
+    Dg = J.Jd + torch.diag_embed(lam[:, None, None].expand(B, n, p))
+    Up = J.Ju
+    if n % 2:
+        Dg = torch.cat((Dg, torch.eye(p, dtype=Dg.dtype, device=Dg.device).expand(B, 1, p, p)), dim=1)
+        Up = torch.cat((Up, torch.zeros_like(Up[:, :1])), dim=1)
+        g = torch.cat((Fn, torch.zeros_like(Fn[:, :1])), dim=1)
+    else:
+        g = Fn
+    P = Dg.shape[1] // 2
+    Dg = Dg.reshape(B, P, 2, p, p)
+    Up = Up.reshape(B, P, 2, p, p)
+    Dk = torch.cat((torch.cat((Dg[:, :, 0], Up[:, :, 0]), -1), torch.cat((Up[:, :, 0].mT, Dg[:, :, 1]), -1)), -2)
+    z = torch.zeros_like(Up[:, :, 0])
+    Uk = torch.cat((torch.cat((z, z), -1), torch.cat((Up[:, :, 1], z), -1)), -2)
+    x, failed = block_tridiagonal_solve(Dk, Uk, -g.reshape(B, P, 2 * p, 1), require_pd=True)
+    return x.reshape(B, 2 * P, p)[:, :n], failed

@@ -15,6 +15,12 @@ For every sample b of the batch, with cost F_b = ½‖f_b‖² of its scaled res
    σ < 0.45, μ ← μ/w when σ > 0.75 (Table 1). A step without sufficient decrease for any m ≤
    ``max_backtracks`` is rejected and μ ← μ·w (Table 1 has no rejection branch).
 
+The forward model with conservative loads (no tip moment) applies the same steps to the total
+potential F = E_t itself, with its Hessian H in place of JᵀJ: d = −(H + λI)⁻¹∇E_t, and a
+sample whose H + λI is not positive definite has its step rejected (μ·w). Minimising the energy,
+rather than the norm of its gradient, keeps the solver away from unstable equilibria (for the
+heavy paper robot, a straight start otherwise converges to shapes with compressed elements).
+
 Damping, step length, acceptance, iteration count and status are tensors of shape (B,). Samples
 leave the active set when they converge, stall (no 2× reduction of ‖f‖∞ in ``stall_iterations``
 iterations: a local minimum of the merit function) or diverge, so they stop costing work; a sample
@@ -48,16 +54,21 @@ class Status(enum.IntEnum):
 
 @dataclasses.dataclass(frozen=True)
 class LMConfig:
-    """Levenberg–Marquardt parameters. α, β, μ, w and the σ thresholds default to Table 1.
+    """Levenberg–Marquardt parameters. α, β, w and the σ thresholds default to Table 1.
+
+    Two defaults depart from Table 1, both measured (benchmarks/RESULTS.md): the damping is
+    λ = μ·‖f‖ instead of μ, and μ⁽⁰⁾ = 1e-4 instead of 0.1 (fewer iterations and more converged
+    samples for both the heavy paper robot and stiff validation rods). ``LMConfig.table1()`` gives
+    the paper's settings exactly.
 
     Attributes:
         alpha: Armijo constant α.
         beta: backtracking factor β.
-        mu: initial damping μ⁽⁰⁾.
+        mu: initial damping μ⁽⁰⁾ (Table 1: 0.1).
         w: damping factor w.
         sigma_low, sigma_high: ratio thresholds: μ·w below, μ/w above.
         damping_power: δ in λ = μ·‖f‖^δ (1: Fan–Yuan; 0: Table 1 as printed).
-        marquardt: scale the damping by diag(JᵀJ); False gives Table 1's μI.
+        marquardt: scale the damping by diag(JᵀJ) instead of Table 1's μI.
         tol: convergence threshold on ‖f‖∞ of the scaled residual (forces in F_ref = EI/L² + wL,
             lengths in L). ``None``: 1e-11 in float64 (tip error ~1e-8 mm for a 1 m robot), 2e-5
             in float32.
@@ -65,18 +76,19 @@ class LMConfig:
         max_backtracks: Armijo reductions before a step is rejected.
         stall_iterations: iterations without halving ‖f‖∞ before a sample is STALLED.
         mu_min, mu_max: bounds of μ; reaching mu_max means the sample DIVERGED.
-        continuation: re-solve STALLED or MAX_ITERATIONS samples of :func:`torchcont.solve`
-            along the ray of their target (see there); 0 disables it, else the number of stages.
+        continuation: number of stages of the fallback for samples that stall or run out of
+            iterations: along the target's ray for :func:`torchcont.solve`, a load ramp for
+            :func:`torchcont.equilibrium`; 0 disables it.
     """
 
     alpha: float = 0.4
     beta: float = 0.55
-    mu: float = 0.1
+    mu: float = 1e-4
     w: float = 2.0
     sigma_low: float = 0.45
     sigma_high: float = 0.75
     damping_power: float = 1.0
-    marquardt: bool = True
+    marquardt: bool = False
     tol: Optional[float] = None
     max_iterations: int = 100
     max_backtracks: int = 20
@@ -104,6 +116,13 @@ class LMConfig:
             if not ok:
                 raise ValueError(f"LMConfig: {msg}")
 
+    @classmethod
+    def table1(cls, **overrides) -> "LMConfig":
+        """Table 1 exactly: λ = μ (no ‖f‖ factor), μ⁽⁰⁾ = 0.1, μI damping, no fallback."""
+        kw = dict(mu=0.1, damping_power=0.0, marquardt=False, continuation=0)
+        kw.update(overrides)
+        return cls(**kw)
+
     def tolerance(self, dtype: torch.dtype) -> float:
         if self.tol is not None:
             return self.tol
@@ -121,9 +140,11 @@ class LMResult:
 
 
 def _cost(problem: RodProblem, state: State) -> tuple[Tensor, Tensor]:
+    """(merit (B,), ‖f‖∞ (B,)): the merit is ½‖f‖², or the energy for a conservative problem."""
     Fn, Ft, _ = problem.evaluate(state, jacobian=False)
     flat = torch.cat((Fn.flatten(1), Ft), dim=1)
-    return 0.5 * (flat * flat).sum(1), flat.abs().amax(1)
+    merit = problem.energy(state) if problem.conservative else 0.5 * (flat * flat).sum(1)
+    return merit, flat.abs().amax(1)
 
 
 def levenberg_marquardt(
@@ -160,6 +181,7 @@ def levenberg_marquardt(
     done = active & (res <= tol)
     status[done] = int(Status.CONVERGED)
     active &= ~done
+    energy = problem.conservative
     ladder = config.beta ** torch.arange(1, config.max_backtracks + 1, dtype=dt, device=dev)  # β^m, m ≥ 1
 
     for _ in range(config.max_iterations):
@@ -170,11 +192,20 @@ def levenberg_marquardt(
         st = State(q[idx], y[idx])
         c0, mu_s = cost[idx], mu[idx]
         Fn, Ft, J = sub.evaluate(st, jacobian=True)
-        lam = mu_s * torch.sqrt(2.0 * c0) ** config.damping_power if config.damping_power else mu_s
-        dx, dy, gx, gy, failed = banded.lm_step(J, Fn, Ft, lam, config.marquardt)
-        slope = (gx * dx).sum((1, 2)) + (gy * dy).sum(1)  # ∇Fᵀd, < 0 for a descent direction
-        Jdn, Jdt = banded.apply(J, dx, dy)
-        quad = 0.5 * ((Jdn * Jdn).sum((1, 2)) + (Jdt * Jdt).sum(1))  # ½‖Jd‖²
+        fnorm = torch.sqrt((Fn * Fn).sum((1, 2)) + (Ft * Ft).sum(1))
+        lam = mu_s * fnorm**config.damping_power if config.damping_power else mu_s
+        if energy:
+            # Forward model with conservative loads: minimise E_t itself, d = −(H + λI)⁻¹∇E_t.
+            dx, failed = banded.newton_step(J, Fn, lam)
+            dy = Fn.new_zeros(Fn.shape[0], 0)
+            slope = (Fn * dx).sum((1, 2))
+            Hd, _ = banded.apply(J, dx, dy)
+            quad = 0.5 * (dx * Hd).sum((1, 2))  # ½dᵀHd
+        else:
+            dx, dy, gx, gy, failed = banded.lm_step(J, Fn, Ft, lam, config.marquardt)
+            slope = (gx * dx).sum((1, 2)) + (gy * dy).sum(1)  # ∇Fᵀd, < 0 for a descent direction
+            Jdn, Jdt = banded.apply(J, dx, dy)
+            quad = 0.5 * ((Jdn * Jdn).sum((1, 2)) + (Jdt * Jdt).sum(1))  # ½‖Jd‖²
         ok = ~failed & torch.isfinite(slope) & (slope < 0) & torch.isfinite(quad)
         dx = torch.where(ok[:, None, None], dx, torch.zeros_like(dx))
         dy = torch.where(ok[:, None], dy, torch.zeros_like(dy))
@@ -207,7 +238,7 @@ def levenberg_marquardt(
             new_y = new_y.clone()
             new_q[ri], new_y[ri] = tr.q[pick], tr.y[pick]
 
-        pred = t * slope + t * t * quad  # Gauss–Newton model of the change of F
+        pred = t * slope + t * t * quad  # quadratic model of the change of the merit
         sigma = torch.where(accepted & (pred < 0), (c_new - c0) / pred.clamp(max=-1e-300), torch.zeros_like(c0))
         mu_s = torch.where(sigma < config.sigma_low, mu_s * config.w, mu_s)
         mu_s = torch.where(sigma > config.sigma_high, mu_s / config.w, mu_s).clamp(min=config.mu_min)

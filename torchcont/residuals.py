@@ -96,6 +96,20 @@ class RodProblem:
             return self.gravity_forces - self.tip_force[:, None, :]
         return self.gravity_forces  # paper: Eq. 31 carries no tip force
 
+    @property
+    def conservative(self) -> bool:
+        """True for the forward model without a tip moment: its residual is the gradient of an
+        energy, which the solver then minimises directly (selecting stable equilibria)."""
+        return self.formulation == "forward" and (self.tip_moment is None or not bool(self.tip_moment.any()))
+
+    def energy(self, state: State) -> Tensor:
+        """Total potential E_t = E_e + Σ Φ_i·d_i (B,) (non-dimensional), forward model."""
+        q = state.q
+        tt = TangentTerms(q, self.element_length, self.stiffness, self.element_forces(state), self.rest_curvature, False)
+        rel = tt.omega if self.rest_curvature is None else tt.omega - self.rest_curvature
+        elastic = 0.5 * self.element_length * (rel * tt.moment).sum((1, 2))
+        return elastic + (tt.d * self.element_forces(state)).sum((1, 2))
+
     def tip_position(self, q: Tensor) -> Tensor:
         """r_n − r_0 (B, 3), units of L."""
         return element_displacements(q, self.element_length).sum(1)

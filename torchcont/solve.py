@@ -273,8 +273,7 @@ def _ray_continuation(problem: RodProblem, result, qb: Tensor, config: LMConfig)
     the distance linearly to the target's, each warm-started from the previous one (a quasi-static
     path, like paying out slack). Intermediate stages stop at a loose tolerance.
     """
-    redo = (result.status == int(Status.STALLED)) | (result.status == int(Status.MAX_ITERATIONS))
-    idx = redo.nonzero().squeeze(1)
+    idx = _to_redo(result)
     if idx.numel() == 0:
         return
     sub = problem.index(idx)
@@ -283,25 +282,10 @@ def _ray_continuation(problem: RodProblem, result, qb: Tensor, config: LMConfig)
     direction = target / dist
     start = dist.clamp_min(0.97)
     K = config.continuation
+    fracs = [1.0] if K == 1 else [k / (K - 1) for k in range(K)]
+    stages = [dataclasses.replace(sub, target=direction * (start + (dist - start) * f)) for f in fracs]
     state = State(qb.expand(idx.numel(), problem.n + 1, 4).clone(), target.new_zeros(idx.numel(), 3))
-    iters = torch.zeros_like(idx)
-    ok = torch.ones_like(idx, dtype=torch.bool)
-    for k in range(K):
-        last = k == K - 1
-        frac = 1.0 if K == 1 else k / (K - 1)
-        stage = dataclasses.replace(sub, target=direction * (start + (dist - start) * frac))
-        res = levenberg_marquardt(stage, state, config, active=ok, tol=None if last else 1e-6)
-        iters += res.iterations
-        state = res.state
-        if not last:  # a sample whose intermediate stage failed keeps going: the next stage may recover
-            ok = res.status != int(Status.DIVERGED)
-    better = res.status == int(Status.CONVERGED)
-    keep = idx[better]
-    result.state.q[keep] = res.state.q[better]
-    result.state.y[keep] = res.state.y[better]
-    result.status[keep] = int(Status.CONVERGED)
-    result.residual[keep] = res.residual[better]
-    result.iterations[idx] += iters
+    _run_stages(result, idx, stages, state, config)
 
 
 def equilibrium(
@@ -371,6 +355,55 @@ def equilibrium(
         rest_curvature=None if rest is None else rest * L,
     )
     result = levenberg_marquardt(problem, State(q, q.new_zeros(B, 0)), config)
+    if config.continuation:
+        _load_ramp(problem, result, qb, config)
     return _finish(robot, problem, result, qb, base, F_ref, None, f, rest, t0)
+
+
+def _load_ramp(problem: RodProblem, result, qb: Tensor, config: LMConfig) -> None:
+    """Fallback of :func:`equilibrium`: re-solve stalled samples with the loads ramped up.
+
+    Tip force, tip moment and rest curvature are scaled by k/K, k = 1..K (``config.continuation``),
+    each stage warm-started from the previous one; gravity stays on throughout.
+    """
+    idx = _to_redo(result)
+    if idx.numel() == 0:
+        return
+    sub = problem.index(idx)
+    state = State(qb.expand(idx.numel(), problem.n + 1, 4).clone(), result.state.y[idx])
+    K = config.continuation
+
+    def stage(k: int) -> RodProblem:
+        s = k / K
+        scale = lambda t: None if t is None else t * s  # noqa: E731
+        return dataclasses.replace(
+            sub, tip_force=scale(sub.tip_force), tip_moment=scale(sub.tip_moment), rest_curvature=scale(sub.rest_curvature)
+        )
+
+    _run_stages(result, idx, [stage(k) for k in range(1, K + 1)], state, config)
+
+
+def _to_redo(result) -> Tensor:
+    redo = (result.status == int(Status.STALLED)) | (result.status == int(Status.MAX_ITERATIONS))
+    return redo.nonzero().squeeze(1)
+
+
+def _run_stages(result, idx: Tensor, stages: list, state: State, config: LMConfig) -> None:
+    """Solve ``stages`` in order (loose tolerance but the last), write back the samples that converge."""
+    iters = torch.zeros_like(idx)
+    ok = torch.ones_like(idx, dtype=torch.bool)
+    for k, stage in enumerate(stages):
+        last = k == len(stages) - 1
+        res = levenberg_marquardt(stage, state, config, active=ok, tol=None if last else 1e-6)
+        iters += res.iterations
+        state = res.state
+        ok = res.status != int(Status.DIVERGED)  # a failed intermediate stage may still recover
+    better = res.status == int(Status.CONVERGED)
+    keep = idx[better]
+    result.state.q[keep] = res.state.q[better]
+    result.state.y[keep] = res.state.y[better]
+    result.status[keep] = int(Status.CONVERGED)
+    result.residual[keep] = res.residual[better]
+    result.iterations[idx] += iters
 
 
