@@ -10,9 +10,10 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
-from scipy.integrate import quad, solve_bvp
+from scipy.integrate import IntegrationWarning, quad, solve_bvp
 from scipy.optimize import brentq
 
 # α = PL²/EI → (vertical tip deflection δ_v/L, horizontal shortening (L − x_tip)/L)
@@ -39,12 +40,27 @@ def tip_loaded_cantilever(alpha: float) -> tuple[float, float, float]:
 
     def length(theta0: float) -> float:
         s0 = math.sin(theta0)
-        val, _ = quad(lambda u: 1.0 / math.sqrt(1.0 - (s0 - u * u) ** 2), 0.0, math.sqrt(s0), epsabs=1e-13, epsrel=1e-11, limit=200)
+        warnings.simplefilter("ignore", IntegrationWarning)  # brentq probes θ0 → π/2; checked vs the table
+        val, _ = quad(
+            lambda u: 1.0 / math.sqrt(1.0 - (s0 - u * u) ** 2),
+            0.0,
+            math.sqrt(s0),
+            epsabs=1e-13,
+            epsrel=1e-11,
+            limit=200,
+        )
         return math.sqrt(2.0) * val
 
     theta0 = brentq(lambda t: length(t) - math.sqrt(alpha), 1e-9, math.pi / 2 - 1e-6, xtol=1e-15)
     s0 = math.sin(theta0)
-    val, _ = quad(lambda u: (s0 - u * u) / math.sqrt(1.0 - (s0 - u * u) ** 2), 0.0, math.sqrt(s0), epsabs=1e-13, epsrel=1e-11, limit=200)
+    val, _ = quad(
+        lambda u: (s0 - u * u) / math.sqrt(1.0 - (s0 - u * u) ** 2),
+        0.0,
+        math.sqrt(s0),
+        epsabs=1e-13,
+        epsrel=1e-11,
+        limit=200,
+    )
     dv = math.sqrt(2.0 / alpha) * val
     x = math.sqrt(2.0 * s0 / alpha)
     return dv, 1.0 - x, theta0

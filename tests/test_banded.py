@@ -32,7 +32,9 @@ def random_jacobian(B, n, m, p, h, g, seed=0):
     return banded.BandedJacobian(Jl, Jd, Ju, r(B, n, m, h), r(B, n, g, p), r(B, g, h)), r(B, n, m), r(B, g)
 
 
-@pytest.mark.parametrize("n,m,p,h,g", [(5, 3, 3, 3, 3), (6, 3, 3, 3, 3), (7, 5, 4, 0, 3), (4, 3, 3, 0, 0), (1, 3, 3, 3, 3)])
+@pytest.mark.parametrize(
+    "n,m,p,h,g", [(5, 3, 3, 3, 3), (6, 3, 3, 3, 3), (7, 5, 4, 0, 3), (4, 3, 3, 0, 0), (1, 3, 3, 3, 3)]
+)
 @pytest.mark.parametrize("marquardt", [True, False])
 def test_lm_step_matches_dense(n, m, p, h, g, marquardt):
     B = 3

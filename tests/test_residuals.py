@@ -36,7 +36,9 @@ def chart_residual(prob: RodProblem, state: State, b: int):
 
     def energy(qq, y):
         forces = sub.gravity_forces + (y[None, None] if prob.formulation == "kkt" else -sub.tip_force[:, None])
-        return (rod.elastic_energy(qq, 1.0 / n, sub.stiffness, sub.rest_curvature) + rod.potential(qq, 1.0 / n, forces)).sum()
+        return (
+            rod.elastic_energy(qq, 1.0 / n, sub.stiffness, sub.rest_curvature) + rod.potential(qq, 1.0 / n, forces)
+        ).sum()
 
     def f(delta, y):
         d = delta.reshape(n, 3)

@@ -42,7 +42,7 @@ class BandedJacobian:
     Jt: Tensor
     Jty: Tensor
 
-    def index(self, idx: Tensor) -> "BandedJacobian":
+    def index(self, idx: Tensor) -> BandedJacobian:
         return BandedJacobian(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
 
 
@@ -142,7 +142,6 @@ def normal_equations(J: BandedJacobian, Fn: Tensor, Ft: Tensor):
     N2 = N_{j,j+2}, Nxy (B, n, p, h), Nyy (B, h, h), gx (B, n, p) = Jnᵀ F_n (x part), gy (B, h).
     """
     B, n, m, p = J.Jd.shape
-    h = J.Jy.shape[-1]
     K = torch.cat((_shift_prev(J.Ju), J.Jd, _shift_next(J.Jl)), dim=-2)  # (B, n, 3m, p)
     # Rows of the residual and of Jy that column block j meets, stacked the same way.
     R = torch.cat((Fn[..., None], J.Jy), dim=-1)  # (B, n, m, 1+h)
@@ -202,9 +201,7 @@ def lm_step(
     N0 = N0.reshape(B, P, 2, p, p)
     N1 = N1.reshape(B, P, 2, p, p)
     N2 = N2.reshape(B, P, 2, p, p)
-    Dk = torch.cat(
-        (torch.cat((N0[:, :, 0], N1[:, :, 0]), -1), torch.cat((N1[:, :, 0].mT, N0[:, :, 1]), -1)), -2
-    )
+    Dk = torch.cat((torch.cat((N0[:, :, 0], N1[:, :, 0]), -1), torch.cat((N1[:, :, 0].mT, N0[:, :, 1]), -1)), -2)
     Uk = torch.cat(
         (
             torch.cat((N2[:, :, 0], torch.zeros_like(N2[:, :, 0])), -1),

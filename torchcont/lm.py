@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-from typing import Optional
 
 import torch
 from torch import Tensor
@@ -89,7 +88,7 @@ class LMConfig:
     sigma_high: float = 0.75
     damping_power: float = 1.0
     marquardt: bool = False
-    tol: Optional[float] = None
+    tol: float | None = None
     max_iterations: int = 100
     max_backtracks: int = 20
     stall_iterations: int = 12
@@ -117,9 +116,9 @@ class LMConfig:
                 raise ValueError(f"LMConfig: {msg}")
 
     @classmethod
-    def table1(cls, **overrides) -> "LMConfig":
-        """Table 1 exactly: λ = μ (no ‖f‖ factor), μ⁽⁰⁾ = 0.1, μI damping, no fallback."""
-        kw = dict(mu=0.1, damping_power=0.0, marquardt=False, continuation=0)
+    def table1(cls, **overrides) -> LMConfig:
+        """Table 1 exactly: λ = μ (no ‖f‖ factor), μ⁽⁰⁾ = 0.1, μI damping, no stall test, no fallback."""
+        kw = dict(mu=0.1, damping_power=0.0, marquardt=False, continuation=0, stall_iterations=10**9)
         kw.update(overrides)
         return cls(**kw)
 
@@ -151,8 +150,8 @@ def levenberg_marquardt(
     problem: RodProblem,
     state: State,
     config: LMConfig,
-    active: Optional[Tensor] = None,
-    tol: Optional[float] = None,
+    active: Tensor | None = None,
+    tol: float | None = None,
 ) -> LMResult:
     """Solve every sample of ``problem`` from ``state``.
 

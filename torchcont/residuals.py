@@ -25,7 +25,6 @@ Three formulations share the element derivatives of :mod:`torchcont.rod`:
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
 
 import torch
 from torch import Tensor
@@ -44,7 +43,7 @@ class State:
     q: Tensor
     y: Tensor
 
-    def index(self, idx: Tensor) -> "State":
+    def index(self, idx: Tensor) -> State:
         return State(self.q[idx], self.y[idx])
 
 
@@ -67,10 +66,10 @@ class RodProblem:
     n: int
     stiffness: Tensor
     gravity_forces: Tensor
-    target: Optional[Tensor] = None
-    tip_force: Optional[Tensor] = None
-    tip_moment: Optional[Tensor] = None
-    rest_curvature: Optional[Tensor] = None
+    target: Tensor | None = None
+    tip_force: Tensor | None = None
+    tip_moment: Tensor | None = None
+    rest_curvature: Tensor | None = None
 
     @property
     def element_length(self) -> float:
@@ -80,7 +79,7 @@ class RodProblem:
     def n_globals(self) -> int:
         return 3 if self.formulation == "kkt" else 0
 
-    def index(self, idx: Tensor) -> "RodProblem":
+    def index(self, idx: Tensor) -> RodProblem:
         kw = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -105,7 +104,9 @@ class RodProblem:
     def energy(self, state: State) -> Tensor:
         """Total potential E_t = E_e + Σ Φ_i·d_i (B,) (non-dimensional), forward model."""
         q = state.q
-        tt = TangentTerms(q, self.element_length, self.stiffness, self.element_forces(state), self.rest_curvature, False)
+        tt = TangentTerms(
+            q, self.element_length, self.stiffness, self.element_forces(state), self.rest_curvature, False
+        )
         rel = tt.omega if self.rest_curvature is None else tt.omega - self.rest_curvature
         elastic = 0.5 * self.element_length * (rel * tt.moment).sum((1, 2))
         return elastic + (tt.d * self.element_forces(state)).sum((1, 2))
@@ -120,7 +121,9 @@ class RodProblem:
             return self._evaluate_paper(state, jacobian)
         q = state.q
         B, n = q.shape[0], self.n
-        tt = TangentTerms(q, self.element_length, self.stiffness, self.element_forces(state), self.rest_curvature, jacobian)
+        tt = TangentTerms(
+            q, self.element_length, self.stiffness, self.element_forces(state), self.rest_curvature, jacobian
+        )
         z3 = torch.zeros_like(tt.ga[:, :1])
         Fn = tt.gb + torch.cat((tt.ga[:, 1:], z3), dim=1)  # ½Q(q_j)ᵀ ∂Π/∂q_j, free nodes 1..n
         moment_term = None

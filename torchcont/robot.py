@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Optional, Tuple
 
-Vec3 = Tuple[float, float, float]
-Quat = Tuple[float, float, float, float]
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,8 +50,8 @@ class Robot:
     shear_modulus: float = 2.4
     weight_per_length: float = 0.004
     n_sections: int = 10
-    bending_stiffness: Optional[float] = None
-    torsional_stiffness: Optional[float] = None
+    bending_stiffness: float | None = None
+    torsional_stiffness: float | None = None
     base_position: Vec3 = (0.0, 0.0, 0.0)
     base_quaternion: Quat = (0.0, 1.0, 0.0, 0.0)
     gravity: Vec3 = (0.0, 0.0, -1.0)
@@ -91,7 +90,7 @@ class Robot:
         object.__setattr__(self, "gravity", tuple(v / gn for v in self.gravity))
 
     @classmethod
-    def paper(cls) -> "Robot":
+    def paper(cls) -> Robot:
         """The prototype of Table 3: L = 1000 mm, d = 40 mm, d_e = 2.5 mm, E = 6.2 MPa,
         G = 2.4 MPa, f_g = 0.004 N/mm, 10 sections, hanging along −z."""
         return cls()

@@ -102,9 +102,7 @@ def node_weights(n: int, weight_per_length: float, length: float, dtype, device)
     return w
 
 
-def element_forces(
-    n: int, weight_per_length: float, length: float, gravity: Tensor, tip_force: Tensor
-) -> Tensor:
+def element_forces(n: int, weight_per_length: float, length: float, gravity: Tensor, tip_force: Tensor) -> Tensor:
     """Φ_i (B, n, 3), N: minus the force that the distal part exerts through element i.
 
     The potential of weight and tip force is −Σ_j m_j g·r_j − f·r_n = Σ_i Φ_i·d_i with
@@ -191,9 +189,7 @@ class ElementDerivatives:
         self.H_ab = (c * Gb[..., :, None] * Ga[..., None, :]).sum(2) + torch.einsum("bnk,kij->bnij", two_m, G) + FS
 
 
-def assembled_gradient(
-    q: Tensor, element_length: float, stiffness: Tensor, forces: Tensor
-) -> Tensor:
+def assembled_gradient(q: Tensor, element_length: float, stiffness: Tensor, forces: Tensor) -> Tensor:
     """The paper's assembled form q_aᵀK + f_gᵀU of Eqs. 20–31, with l_r restored (seed note 2).
 
     K_i = l_r·Φᵀ Γ_iᵀ Dᵀ (Γ_i Φ − Γ'_i Ψ) (Eq. 22, 8×8 per element), assembled with overlapping
@@ -208,7 +204,6 @@ def assembled_gradient(
         ∂E_t/∂q_a (B, 4(n+1)).
     """
     B, n1, _ = q.shape
-    n = n1 - 1
     lr = float(element_length)
     eye = torch.eye(4, dtype=q.dtype, device=q.device)
     zero = torch.zeros_like(eye)

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
-
 import time
-from typing import Any, Optional, Sequence, Union
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -16,7 +16,7 @@ from .lm import LMConfig, Status, levenberg_marquardt
 from .residuals import RodProblem, State
 from .robot import Robot
 
-ArrayLike = Union[Tensor, np.ndarray, Sequence]
+ArrayLike = Tensor | np.ndarray | Sequence
 
 
 @dataclasses.dataclass
@@ -93,7 +93,7 @@ def _as_tensor(x: Any, name: str, dtype=None, device=None) -> Tensor:
     return t
 
 
-def _check_batch(t: Tensor, name: str, trailing: tuple, B: Optional[int]) -> Tensor:
+def _check_batch(t: Tensor, name: str, trailing: tuple, B: int | None) -> Tensor:
     """Accept (*trailing) or (B, *trailing); return (B or 1, *trailing)."""
     tail = "".join(f", {d}" for d in trailing)
     if tuple(t.shape) == trailing:
@@ -105,7 +105,7 @@ def _check_batch(t: Tensor, name: str, trailing: tuple, B: Optional[int]) -> Ten
     return t
 
 
-def _check_common(robot: Robot, n_elements: Any, obstacles: Any, config: Optional[LMConfig]) -> LMConfig:
+def _check_common(robot: Robot, n_elements: Any, obstacles: Any, config: LMConfig | None) -> LMConfig:
     if not isinstance(robot, Robot):
         raise TypeError(f"robot must be a torchcont.Robot, got {type(robot).__name__}")
     if isinstance(n_elements, bool) or not isinstance(n_elements, (int, np.integer)) or n_elements < 1:
@@ -113,9 +113,7 @@ def _check_common(robot: Robot, n_elements: Any, obstacles: Any, config: Optiona
     if obstacles is None:
         obstacles = ()
     if len(tuple(obstacles)) != 0:
-        raise NotImplementedError(
-            "obstacle contact is not implemented in this version of torchcont; pass obstacles=()"
-        )
+        raise NotImplementedError("obstacle contact is not implemented in this version of torchcont; pass obstacles=()")
     if config is None:
         return LMConfig()
     if not isinstance(config, LMConfig):
@@ -194,8 +192,8 @@ def solve(
     obstacles: Sequence = (),
     init: Any = None,
     formulation: str = "kkt",
-    config: Optional[LMConfig] = None,
-    rest_curvature: Optional[ArrayLike] = None,
+    config: LMConfig | None = None,
+    rest_curvature: ArrayLike | None = None,
 ) -> Solution:
     """Inverse model: the equilibrium shape whose tip is at each target (Eqs. 31–33).
 
@@ -290,13 +288,13 @@ def _ray_continuation(problem: RodProblem, result, qb: Tensor, config: LMConfig)
 
 def equilibrium(
     robot: Robot,
-    tip_force: Optional[ArrayLike] = None,
-    tip_moment: Optional[ArrayLike] = None,
-    rest_curvature: Optional[ArrayLike] = None,
+    tip_force: ArrayLike | None = None,
+    tip_moment: ArrayLike | None = None,
+    rest_curvature: ArrayLike | None = None,
     n_elements: int = 20,
     obstacles: Sequence = (),
     init: Any = None,
-    config: Optional[LMConfig] = None,
+    config: LMConfig | None = None,
 ) -> Solution:
     """Forward model: the equilibrium shape under gravity and the given loads (Eq. 31).
 
@@ -377,7 +375,10 @@ def _load_ramp(problem: RodProblem, result, qb: Tensor, config: LMConfig) -> Non
         s = k / K
         scale = lambda t: None if t is None else t * s  # noqa: E731
         return dataclasses.replace(
-            sub, tip_force=scale(sub.tip_force), tip_moment=scale(sub.tip_moment), rest_curvature=scale(sub.rest_curvature)
+            sub,
+            tip_force=scale(sub.tip_force),
+            tip_moment=scale(sub.tip_moment),
+            rest_curvature=scale(sub.rest_curvature),
         )
 
     _run_stages(result, idx, [stage(k) for k in range(1, K + 1)], state, config)
@@ -405,5 +406,3 @@ def _run_stages(result, idx: Tensor, stages: list, state: State, config: LMConfi
     result.status[keep] = int(Status.CONVERGED)
     result.residual[keep] = res.residual[better]
     result.iterations[idx] += iters
-
-

@@ -1,0 +1,170 @@
+"""Public API: input validation, per-sample statuses, batching, dtypes, formulations."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import torchcont as tc
+
+ROBOT = tc.Robot.paper()
+GOOD = [[300.0, 0.0, -800.0], [-200.0, 350.0, -600.0], [0.0, -450.0, -750.0]]
+
+
+def test_solution_fields_and_shapes():
+    sol = tc.solve(ROBOT, GOOD, n_elements=12)
+    B, n = 3, 12
+    assert sol.positions.shape == (B, n + 1, 3)
+    assert sol.quaternions.shape == (B, n + 1, 4)
+    assert sol.tip_force.shape == (B, 3)
+    assert sol.contact_forces.shape == (B, n + 1, 3) and not sol.contact_forces.any()
+    assert sol.status.shape == sol.iterations.shape == sol.residual.shape == (B,)
+    assert (sol.status == tc.Status.CONVERGED).all()
+    assert torch.allclose(sol.quaternions.norm(dim=-1), torch.ones(B, n + 1, dtype=torch.float64))
+    assert torch.allclose(sol.positions[:, 0], torch.zeros(B, 3, dtype=torch.float64))
+    assert torch.allclose(sol.tip, torch.tensor(GOOD, dtype=torch.float64), atol=1e-6)
+
+
+def test_infeasible_target_is_a_status_and_leaves_neighbours_unchanged():
+    targets = torch.tensor([GOOD[0], [0.0, 0.0, -1500.0], GOOD[1], [2000.0, 0.0, 0.0]], dtype=torch.float64)
+    sol = tc.solve(ROBOT, targets)
+    assert sol.status.tolist() == [tc.Status.CONVERGED, tc.Status.INFEASIBLE, tc.Status.CONVERGED, tc.Status.INFEASIBLE]
+    for field in ("positions", "quaternions", "tip_force", "residual", "tip_error"):
+        assert torch.isfinite(getattr(sol, field)).all(), field
+    alone = tc.solve(ROBOT, targets[[0, 2]])
+    assert torch.allclose(sol.positions[[0, 2]], alone.positions, atol=1e-10)
+    assert torch.equal(sol.iterations[[0, 2]], alone.iterations)
+
+
+def test_batch_results_equal_single_solves():
+    batch = tc.solve(ROBOT, GOOD)
+    for i, t in enumerate(GOOD):
+        one = tc.solve(ROBOT, [t])
+        assert torch.allclose(one.positions[0], batch.positions[i], atol=1e-9)
+
+
+def test_float32_follows_the_input_dtype():
+    sol = tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float32))
+    assert sol.positions.dtype == torch.float32
+    assert sol.converged.all()
+    assert sol.tip_error.max() < 0.05  # mm, float32 tolerance
+
+
+def test_warm_start_from_a_solution_needs_no_iterations():
+    sol = tc.solve(ROBOT, GOOD)
+    again = tc.solve(ROBOT, GOOD, init=sol)
+    assert again.converged.all() and (again.iterations == 0).all()
+    near = tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float64) + 5.0, init=sol)
+    assert near.converged.all() and (near.iterations < sol.iterations).all()
+
+
+def test_paper_formulation_is_overdetermined():
+    kkt = tc.solve(ROBOT, GOOD[:1], n_elements=10)
+    paper = tc.solve(ROBOT, GOOD[:1], n_elements=10, formulation="paper", config=tc.LMConfig(max_iterations=200))
+    assert paper.formulation == "paper"
+    assert torch.isfinite(paper.positions).all()
+    # Eq. 33 has no tip force: its least-squares solution cannot put the tip on the target
+    assert paper.tip_error.item() > 1.0 > 1e3 * kkt.tip_error.item()
+    assert torch.equal(paper.tip_force, torch.zeros_like(paper.tip_force))
+
+
+def test_table1_config_runs_the_paper_settings():
+    cfg = tc.LMConfig.table1()
+    assert (cfg.alpha, cfg.beta, cfg.mu, cfg.w, cfg.sigma_low, cfg.sigma_high) == (0.4, 0.55, 0.1, 2.0, 0.45, 0.75)
+    stiff = dataclasses.replace(ROBOT, weight_per_length=0.0, bending_stiffness=1e4)
+    assert tc.solve(stiff, [[300.0, 0.0, -900.0]], config=cfg).converged.all()
+    # On the heavy paper robot Table 1 as printed ends in a local minimum of ½‖f‖² for this
+    # target (measured; the defaults converge): a clean status, finite fields, no exception.
+    sol = tc.solve(ROBOT, GOOD[:1], config=cfg)
+    assert sol.status.item() in (tc.Status.DIVERGED, tc.Status.MAX_ITERATIONS)
+    assert torch.isfinite(sol.positions).all() and sol.tip_error.item() > 1e-3
+
+
+def test_rest_curvature_bends_the_forward_model():
+    robot = dataclasses.replace(ROBOT, weight_per_length=0.0)
+    kappa = np.zeros((20, 3))
+    kappa[:, 0] = 1e-3  # uniform bending about the body x axis, 1/mm
+    sol = tc.equilibrium(robot, rest_curvature=kappa)
+    assert sol.converged.all()
+    # weightless and unloaded: the shape is the rest shape
+    assert torch.allclose(sol.curvature[0, :, 0], torch.full((20,), 1e-3, dtype=torch.float64), rtol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "targets, exc, msg",
+    [
+        ([[1.0, 2.0]], ValueError, r"targets must have shape \(B, 3\), got \(1, 2\)"),
+        (torch.zeros(2, 3, 1), ValueError, r"targets must have shape \(B, 3\)"),
+        ([[float("nan"), 0.0, -500.0]], ValueError, "finite"),
+        ([[float("inf"), 0.0, -500.0]], ValueError, "finite"),
+        (torch.zeros(2, 3, dtype=torch.int64), TypeError, "floating-point"),
+        (torch.zeros(0, 3, dtype=torch.float64), ValueError, "at least one row"),
+        ("abc", TypeError, "tensor or an array of numbers"),
+    ],
+)
+def test_bad_targets_raise_clear_errors(targets, exc, msg):
+    with pytest.raises(exc, match=msg):
+        tc.solve(ROBOT, targets)
+
+
+def test_other_bad_arguments():
+    with pytest.raises(ValueError, match="n_elements must be an integer ≥ 1, got 0"):
+        tc.solve(ROBOT, GOOD, n_elements=0)
+    with pytest.raises(ValueError, match="n_elements"):
+        tc.solve(ROBOT, GOOD, n_elements=2.5)
+    with pytest.raises(TypeError, match="robot must be a torchcont.Robot"):
+        tc.solve("paper", GOOD)
+    with pytest.raises(ValueError, match="formulation must be 'kkt' or 'paper'"):
+        tc.solve(ROBOT, GOOD, formulation="cosserat")
+    with pytest.raises(TypeError, match="config must be a torchcont.LMConfig"):
+        tc.solve(ROBOT, GOOD, config={"mu": 1})
+    with pytest.raises(TypeError, match="init has dtype torch.float32 but the other inputs are torch.float64"):
+        tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float64), init=torch.ones(3, 21, 4, dtype=torch.float32))
+    with pytest.raises(ValueError, match=r"init must have shape \(B, 21, 4\)"):
+        tc.solve(ROBOT, GOOD, init=torch.ones(3, 20, 4, dtype=torch.float64))
+    with pytest.raises(ValueError, match="init must be None, 'straight'"):
+        tc.solve(ROBOT, GOOD, init="learned")
+    with pytest.raises(NotImplementedError, match="obstacle"):
+        tc.solve(ROBOT, GOOD, obstacles=[object()])
+    with pytest.raises(ValueError, match="tip_force must have shape"):
+        tc.equilibrium(ROBOT, tip_force=[1.0, 2.0])
+    with pytest.raises(ValueError, match="incompatible batch sizes"):
+        tc.equilibrium(
+            ROBOT, tip_force=torch.zeros(2, 3, dtype=torch.float64), tip_moment=torch.zeros(3, 3, dtype=torch.float64)
+        )
+    with pytest.raises(ValueError, match=r"rest_curvature must have shape \(B, 20, 3\)"):
+        tc.equilibrium(ROBOT, rest_curvature=np.zeros((19, 3)))
+
+
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        (dict(length=-1.0), "length must be > 0"),
+        (dict(rod_diameter=float("nan")), "rod_diameter must be a finite number"),
+        (dict(gravity=(0.0, 0.0, 0.0)), "gravity must be a non-zero direction"),
+        (dict(base_quaternion=(0.0, 0.0, 0.0, 0.0)), "base_quaternion must be non-zero"),
+        (dict(base_position=(1.0, 2.0)), "base_position must be 3 finite numbers"),
+        (dict(n_sections=0), "n_sections must be a positive int"),
+    ],
+)
+def test_robot_validation(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        tc.Robot(**kw)
+
+
+def test_robot_paper_parameters_and_replace():
+    r = tc.Robot.paper()
+    assert (r.length, r.diameter, r.rod_diameter, r.young_modulus, r.shear_modulus) == (1000, 40, 2.5, 6.2, 2.4)
+    assert r.weight_per_length == 0.004 and r.n_sections == 10
+    assert abs(r.EI - 6.2 * np.pi * 2.5**4 / 64) < 1e-12 and abs(r.GJ - 2.4 * np.pi * 2.5**4 / 32) < 1e-12
+    for f in dataclasses.fields(r):
+        dataclasses.replace(r, **{f.name: getattr(r, f.name)})
+    assert dataclasses.replace(r, bending_stiffness=5.0).EI == 5.0
+
+
+def test_lmconfig_validation():
+    with pytest.raises(ValueError, match="alpha must be in"):
+        tc.LMConfig(alpha=1.5)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        tc.LMConfig().mu = 3.0
