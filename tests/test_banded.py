@@ -5,22 +5,7 @@ import torch
 
 from torchcont import banded
 
-
-def densify(J: banded.BandedJacobian) -> torch.Tensor:
-    B, n, m, p = J.Jd.shape
-    h, g = J.Jy.shape[-1], J.Jt.shape[-2]
-    A = torch.zeros(B, n * m + g, n * p + h, dtype=J.Jd.dtype)
-    for i in range(n):
-        r = slice(i * m, (i + 1) * m)
-        A[:, r, i * p : (i + 1) * p] = J.Jd[:, i]
-        if i > 0:
-            A[:, r, (i - 1) * p : i * p] = J.Jl[:, i]
-        if i < n - 1:
-            A[:, r, (i + 1) * p : (i + 2) * p] = J.Ju[:, i]
-        A[:, r, n * p :] = J.Jy[:, i]
-        A[:, n * m :, i * p : (i + 1) * p] = J.Jt[:, i]
-    A[:, n * m :, n * p :] = J.Jty
-    return A
+densify = banded.to_dense
 
 
 def random_jacobian(B, n, m, p, h, g, seed=0):

@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from tests.conftest import random_quaternions
-from tests.test_banded import densify
 from torchcont import quaternion as quat
 from torchcont import rod
+from torchcont.banded import to_dense as densify
 from torchcont.residuals import RodProblem, State
 
 

@@ -119,7 +119,7 @@ def test_whole_problem_is_rotation_and_translation_invariant():
 
 def _forward_hessian_min_eig(robot, sol):
     """Smallest eigenvalue of the forward problem's Hessian at ``sol`` under its own tip force."""
-    from tests.test_banded import densify
+    from torchcont.banded import to_dense as densify
     from torchcont.residuals import RodProblem, State
     from torchcont.solve import _robot_tensors, _scaled
 

@@ -46,6 +46,27 @@ class BandedJacobian:
         return BandedJacobian(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
 
 
+def to_dense(J: BandedJacobian) -> Tensor:
+    """The full Jacobian (B, n·m + g, n·p + h), rows and columns ordered node by node then border.
+
+    For tests, debugging and dense reference solvers; the solver never forms it.
+    """
+    B, n, m, p = J.Jd.shape
+    h, g = J.Jy.shape[-1], J.Jt.shape[-2]
+    A = J.Jd.new_zeros(B, n * m + g, n * p + h)
+    for i in range(n):
+        r = slice(i * m, (i + 1) * m)
+        A[:, r, i * p : (i + 1) * p] = J.Jd[:, i]
+        if i > 0:
+            A[:, r, (i - 1) * p : i * p] = J.Jl[:, i]
+        if i < n - 1:
+            A[:, r, (i + 1) * p : (i + 2) * p] = J.Ju[:, i]
+        A[:, r, n * p :] = J.Jy[:, i]
+        A[:, n * m :, i * p : (i + 1) * p] = J.Jt[:, i]
+    A[:, n * m :, n * p :] = J.Jty
+    return A
+
+
 def _shift_prev(x: Tensor) -> Tensor:
     """out[:, i] = x[:, i−1], zero at i = 0."""
     return torch.cat((torch.zeros_like(x[:, :1]), x[:, :-1]), dim=1)

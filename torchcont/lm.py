@@ -91,10 +91,10 @@ class LMConfig:
     tol: float | None = None
     max_iterations: int = 100
     max_backtracks: int = 20
-    stall_iterations: int = 12
+    stall_iterations: int = 8
     mu_min: float = 1e-12
     mu_max: float = 1e12
-    continuation: int = 5
+    continuation: int = 4
 
     def __post_init__(self) -> None:
         checks = (
@@ -216,30 +216,38 @@ def levenberg_marquardt(
         c_new, r_new = _cost(sub, trial)
         accepted = ok & torch.isfinite(c_new) & (c_new <= c0 + config.alpha * slope)
         t = torch.where(accepted, ones, torch.zeros_like(ones))
-        new_q, new_y = trial.q, trial.y
-        retry = (ok & ~accepted).nonzero().squeeze(1)
-        if retry.numel() and config.max_backtracks:
-            M = ladder.numel()
+        # Shorter steps for the samples that need them, in rounds of lengths (β..β³, β⁴..β⁸, β⁹..):
+        # one batched evaluation per round, and most samples are done after the first.
+        new_q, new_y = trial.q.clone(), trial.y.clone()
+        lo = 0
+        for hi in (3, 8, ladder.numel()):
+            retry = (ok & ~accepted).nonzero().squeeze(1)
+            if retry.numel() == 0 or lo >= ladder.numel():
+                break
+            lengths = ladder[lo:hi]
+            M = lengths.numel()
             rep = retry.repeat_interleave(M)
-            tt = ladder.repeat(retry.numel())
+            tt = lengths.repeat(retry.numel())
             sp = sub.index(rep)
             tr = sp.retract(st.index(rep), dx[rep], dy[rep], tt)
             ct, rt = _cost(sp, tr)
             good = (torch.isfinite(ct) & (ct <= c0[rep] + config.alpha * tt * slope[rep])).reshape(-1, M)
-            first = torch.where(good.any(1), good.float().argmax(1), torch.full_like(retry, -1))
-            hit = first >= 0
-            pick = (torch.arange(retry.numel(), device=dev) * M + first.clamp_min(0))[hit]
+            first = good.float().argmax(1)
+            hit = good.any(1)
+            pick = (torch.arange(retry.numel(), device=dev) * M + first)[hit]
             ri = retry[hit]
             accepted[ri] = True
             t[ri] = tt[pick]
             c_new[ri], r_new[ri] = ct[pick], rt[pick]
-            new_q = new_q.clone()
-            new_y = new_y.clone()
             new_q[ri], new_y[ri] = tr.q[pick], tr.y[pick]
+            lo = hi
 
         pred = t * slope + t * t * quad  # quadratic model of the change of the merit
         sigma = torch.where(accepted & (pred < 0), (c_new - c0) / pred.clamp(max=-1e-300), torch.zeros_like(c0))
         mu_s = torch.where(sigma < config.sigma_low, mu_s * config.w, mu_s)
+        # A failed factorisation (H + λI not positive definite in the energy mode) needs a much
+        # larger shift, not one more factor w: jump by w⁴ (a modified-Cholesky shift search).
+        mu_s = torch.where(failed, mu_s * config.w**3, mu_s)
         mu_s = torch.where(sigma > config.sigma_high, mu_s / config.w, mu_s).clamp(min=config.mu_min)
 
         # Write back.

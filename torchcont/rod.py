@@ -281,6 +281,25 @@ def _contract(x: Tensor, y: Tensor, C: Tensor, z: Tensor | None = None) -> Tenso
     return (o @ C).unflatten(-1, (3, 3))
 
 
+def _signed_permutations(dtype: torch.dtype, device: torch.device) -> dict:
+    """G_k and S_k are signed permutation matrices: (M_k x)_r = sign[k, r]·x[idx[k, r]]."""
+    key = ("perm", dtype, str(device))
+    if key not in _TCACHE:
+        G, S = bases(dtype, device)
+        out = {}
+        for name, M in (("G", G), ("S", S)):
+            idx = M.abs().argmax(-1)
+            out[name] = (idx, torch.gather(M, -1, idx[..., None])[..., 0])
+        _TCACHE[key] = out
+    return _TCACHE[key]
+
+
+def _apply_perm(perm, x: Tensor) -> Tensor:
+    """(M_k x) for k = 1..3: x (B, n, 4) → (B, n, 3, 4)."""
+    idx, sign = perm
+    return x[..., idx] * sign
+
+
 class TangentTerms:
     """Per-element first and second derivatives of Π_i = E_i + Φ_i·d_i in the (α, β) chart.
 
@@ -303,34 +322,39 @@ class TangentTerms:
         rest_curvature: Tensor | None = None,
         hessian: bool = True,
     ) -> None:
-        C = _tangent_constants(q.dtype, q.device)
-        _, S = bases(q.dtype, q.device)
         lr = float(element_length)
         a, b = q[:, :-1], q[:, 1:]
         D = stiffness.reshape(-1, 1, 3)
-        G, _ = bases(q.dtype, q.device)
-        u = torch.einsum("bni,kij,bnj->bnk", a, G, b)
+        perms = _signed_permutations(q.dtype, q.device)
+        Gb = _apply_perm(perms["G"], b)  # G_k b = ∂u_k/∂a (B, n, 3, 4)
+        Ga = -_apply_perm(perms["G"], a)  # G_kᵀ a = −G_k a = ∂u_k/∂b
+        Sa, Sb = _apply_perm(perms["S"], a), _apply_perm(perms["S"], b)
+        u = (Gb * a[:, :, None, :]).sum(-1)
         self.omega = 2.0 * u / lr
         rel = self.omega if rest_curvature is None else self.omega - rest_curvature
         self.moment = D * rel
-        Taa_ = torch.einsum("bni,kij,bnj->bnk", a, S, a)  # T(a, a) = R(a)e3
-        Tab_ = torch.einsum("bni,kij,bnj->bnk", a, S, b)
-        Tbb_ = torch.einsum("bni,kij,bnj->bnk", b, S, b)
-        self.d = (lr / 3.0) * (Taa_ + Tab_ + Tbb_)
-        Ua = _contract(b, a, C["Ua"])  # (B, n, 3k, 3j)
-        Ub = _contract(a, b, C["Ub"])
+        a3, b3 = a[:, :, None, :], b[:, :, None, :]
+        Taa_, Tab_, Tbb_ = (a3 * Sa).sum(-1), (a3 * Sb).sum(-1), (b3 * Sb).sum(-1)  # T(x, y)_k = xᵀS_k y
         l3 = lr / 3.0
-        self.Da = l3 * (2.0 * _contract(a, a, C["S"]) + _contract(b, a, C["S"]))
-        self.Db = l3 * (_contract(a, b, C["S"]) + 2.0 * _contract(b, b, C["S"]))
+        self.d = l3 * (Taa_ + Tab_ + Tbb_)
         two_m = 2.0 * self.moment
         F = forces
-        self.ga = (Ua.mT @ two_m[..., None] + self.Da.mT @ F[..., None])[..., 0]
-        self.gb = (Ub.mT @ two_m[..., None] + self.Db.mT @ F[..., None])[..., 0]
+        wm, wF = two_m[..., None], (l3 * F)[..., None]
+        grad_a = (wm * Gb + wF * (2.0 * Sa + Sb)).sum(-2)  # ∂Π_i/∂a
+        grad_b = (wm * Ga + wF * (Sa + 2.0 * Sb)).sum(-2)  # ∂Π_i/∂b
+        # ½Q(q)ᵀg = ½·vec(q̄ ⊗ g): the chart gradient, one quaternion product.
+        self.ga = 0.5 * quat.multiply(quat.conjugate(a), grad_a)[..., 1:]
+        self.gb = 0.5 * quat.multiply(quat.conjugate(b), grad_b)[..., 1:]
         mu = (two_m * u).sum(-1)
         self.qga = mu + l3 * (F * (2.0 * Taa_ + Tab_)).sum(-1)
         self.qgb = mu + l3 * (F * (Tab_ + 2.0 * Tbb_)).sum(-1)
         if not hessian:
             return
+        C = _tangent_constants(q.dtype, q.device)
+        Ua = _contract(b, a, C["Ua"])  # ∂u_k/∂α_j (B, n, 3k, 3j)
+        Ub = _contract(a, b, C["Ub"])
+        self.Da = l3 * (2.0 * _contract(a, a, C["S"]) + _contract(b, a, C["S"]))
+        self.Db = l3 * (_contract(a, b, C["S"]) + 2.0 * _contract(b, b, C["S"]))
         c = (4.0 * D / lr)[..., None]  # (B, 1, 3, 1)
         self.Taa = Ua.mT @ (c * Ua) + (lr / 6.0) * _contract(a, a, C["F"], F)
         self.Tbb = Ub.mT @ (c * Ub) + (lr / 6.0) * _contract(b, b, C["F"], F)

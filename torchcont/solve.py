@@ -395,7 +395,7 @@ def _run_stages(result, idx: Tensor, stages: list, state: State, config: LMConfi
     ok = torch.ones_like(idx, dtype=torch.bool)
     for k, stage in enumerate(stages):
         last = k == len(stages) - 1
-        res = levenberg_marquardt(stage, state, config, active=ok, tol=None if last else 1e-6)
+        res = levenberg_marquardt(stage, state, config, active=ok, tol=None if last else 1e-3)
         iters += res.iterations
         state = res.state
         ok = res.status != int(Status.DIVERGED)  # a failed intermediate stage may still recover

@@ -1,0 +1,233 @@
+"""Throughput of the batched inverse solve, and the same targets with scipy one at a time.
+
+    python benchmarks/solve_throughput.py            # full grid, writes benchmarks/RESULTS.md
+    python benchmarks/solve_throughput.py --quick    # smoke size, prints only
+
+Cold start from the straight configuration, targets from :func:`common.workspace_targets`,
+default LMConfig. Times are medians of repeated runs; ratios are measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+import torchcont as tc  # noqa: E402
+from torchcont import quaternion as quat  # noqa: E402
+from torchcont.banded import to_dense  # noqa: E402
+from torchcont.residuals import RodProblem, State  # noqa: E402
+from torchcont.solve import _robot_tensors, _scaled  # noqa: E402
+
+
+def run_grid(Bs, ns, dtypes, seed=0):
+    robot = tc.Robot.paper()
+    rows = []
+    tc.solve(robot, common.workspace_targets(4, 99), n_elements=10)  # warm-up
+    for dtype in dtypes:
+        for n in ns:
+            for B in Bs:
+                P = common.workspace_targets(B, seed).to(dtype)
+                if B == 1:  # one target at a time: median over distinct targets
+                    Ps = common.workspace_targets(21, seed + 1).to(dtype)
+                    times, sols = [], []
+                    for i in range(len(Ps)):
+                        one = Ps[i : i + 1]
+                        t, s = common.median_time(lambda one=one, n=n: tc.solve(robot, one, n_elements=n), 1)
+                        times.append(t)
+                        sols.append(s)
+                    t = statistics.median(times)
+                    conv = float(np.mean([s.converged.item() for s in sols]))
+                    iters = torch.cat([s.iterations for s in sols]).double()
+                    em = max(s.tip_error.max().item() for s in sols if s.converged.all())
+                else:
+                    reps = 3 if B * n <= 1024 * 40 else 1
+                    t, s = common.median_time(lambda P=P, n=n: tc.solve(robot, P, n_elements=n), reps)
+                    conv = s.converged.double().mean().item()
+                    iters = s.iterations.double()
+                    em = s.tip_error[s.converged].max().item()
+                rows.append(
+                    dict(
+                        dtype=str(dtype).replace("torch.", ""),
+                        n=n,
+                        B=B,
+                        seconds=t,
+                        solves_per_s=B / t,
+                        converged=conv,
+                        it_median=iters.median().item(),
+                        it_p90=iters.quantile(0.9).item(),
+                        it_p99=iters.quantile(0.99).item(),
+                        it_max=iters.max().item(),
+                        em_max_mm=em,
+                        us_per_sample_iteration=1e6 * t / float(iters.sum()),
+                    )
+                )
+                r = rows[-1]
+                print(
+                    f"{r['dtype']:8s} n={n:3d} B={B:5d}  {r['solves_per_s']:9.1f} solves/s  conv {100 * conv:6.2f}%  "
+                    f"it med {r['it_median']:.0f} p99 {r['it_p99']:.0f}  e_m max {em:.1e} mm",
+                    flush=True,
+                )
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# scipy.optimize.least_squares on the same residual and Jacobian, one target at a time.
+# --------------------------------------------------------------------------------------------
+
+
+def _right_jacobian(v: np.ndarray) -> np.ndarray:
+    """J_r(δ) (3, 3): Exp(δ + dδ) = Exp(δ)·Exp(J_r(δ)·dδ) to first order."""
+    th = np.linalg.norm(v)
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    if th < 1e-8:
+        return np.eye(3) - 0.5 * K
+    return np.eye(3) - (1 - math.cos(th)) / th**2 * K + (th - math.sin(th)) / th**3 * K @ K
+
+
+def scipy_solve(robot, target, n):
+    """Solve one target with scipy's MINPACK LM; unknowns x = (δ_1..δ_n, μ) in the chart at the
+    straight configuration, residual and Jacobian from torchcont's (Jacobian mapped by J_r(δ))."""
+    from scipy.optimize import least_squares
+
+    L = robot.length
+    F_ref = torch.tensor([robot.EI / L**2 + robot.weight_per_length * L], dtype=torch.float64)
+    base, qb, g, D = _robot_tensors(robot, torch.float64, torch.device("cpu"))
+    gf, st = _scaled(robot, n, F_ref, g, D, torch.float64, "cpu")
+    prob = RodProblem("kkt", n, st, gf, target=(target[None] - base) / L)
+    q0 = qb.expand(1, n + 1, 4)
+
+    def state(x):
+        d = torch.from_numpy(x[: 3 * n].reshape(1, n, 3))
+        q = torch.cat((q0[:, :1], quat.multiply(q0[:, 1:], quat.exp_map(d))), dim=1)
+        return State(q, torch.from_numpy(x[3 * n :].reshape(1, 3)))
+
+    def fun(x):
+        Fn, Ft, _ = prob.evaluate(state(x), jacobian=False)
+        return torch.cat((Fn.flatten(), Ft.flatten())).numpy()
+
+    def jac(x):
+        _, _, J = prob.evaluate(state(x))
+        A = to_dense(J)[0].numpy().copy()
+        for j in range(n):
+            A[:, 3 * j : 3 * j + 3] = A[:, 3 * j : 3 * j + 3] @ _right_jacobian(x[3 * j : 3 * j + 3])
+        return A
+
+    res = least_squares(
+        fun, np.zeros(3 * n + 3), jac=jac, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000
+    )
+    return res, np.abs(res.fun).max()
+
+
+def run_scipy(ns, count, seed=0):
+    robot = tc.Robot.paper()
+    rows = []
+    for n in ns:
+        P = common.workspace_targets(count, seed)
+        times, ok = [], 0
+        for i in range(count):
+            t0 = time.perf_counter()
+            res, rinf = scipy_solve(robot, P[i], n)
+            times.append(time.perf_counter() - t0)
+            ok += rinf <= 1e-9
+        P1024 = common.workspace_targets(1024, seed)
+        t_batch, s = common.median_time(lambda P1024=P1024, n=n: tc.solve(robot, P1024, n_elements=n), 1)
+        rows.append(
+            dict(
+                n=n,
+                targets=count,
+                scipy_ms_median=1e3 * statistics.median(times),
+                scipy_solves_per_s=count / sum(times),
+                scipy_converged=ok / count,
+                torchcont_B1024_solves_per_s=1024 / t_batch,
+            )
+        )
+        r = rows[-1]
+        ours = r["torchcont_B1024_solves_per_s"]
+        print(
+            f"scipy n={n}: {r['scipy_ms_median']:.1f} ms/solve median, {r['scipy_solves_per_s']:.1f} solves/s, "
+            f"converged {100 * r['scipy_converged']:.0f}% | torchcont B=1024: {ours:.0f}/s "
+            f"→ {ours / r['scipy_solves_per_s']:.0f}×",
+            flush=True,
+        )
+    return rows
+
+
+def markdown(grid, sp, header):
+    lines = [
+        "## Inverse solve throughput (`benchmarks/solve_throughput.py`)",
+        "",
+        header,
+        "",
+        "Paper robot (Table 3), cold start from the straight configuration, default `LMConfig` (kkt, float64",
+        "tolerance ‖f‖∞ ≤ 1e-11, float32 2e-5), targets uniform in direction below the base and in distance",
+        "0.3–0.95 L. B = 1: median over 21 single-target solves. Larger B: median of 3 runs (1 run when",
+        "B·n > 40960). e_m = |r_n − P_des| of converged samples.",
+        "",
+        "| dtype | n | B | solves/s | converged | iterations median / p90 / p99 / max | µs per sample-iteration "
+        "| e_m max (mm) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in grid:
+        lines.append(
+            f"| {r['dtype']} | {r['n']} | {r['B']} | {r['solves_per_s']:.0f} | {100 * r['converged']:.2f}% | "
+            f"{r['it_median']:.0f} / {r['it_p90']:.0f} / {r['it_p99']:.0f} / {r['it_max']:.0f} | "
+            f"{r['us_per_sample_iteration']:.0f} | {r['em_max_mm']:.1e} |"
+        )
+    if sp:
+        lines += [
+            "",
+            "Same targets, one at a time, with `scipy.optimize.least_squares(method='lm')` on the same residual",
+            "and Jacobian (x = rotation increments in the chart at the straight shape, and μ):",
+            "",
+            "| n | targets | scipy ms/solve (median) | scipy solves/s | scipy converged "
+            "| torchcont B=1024 solves/s | ratio |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in sp:
+            ratio = r["torchcont_B1024_solves_per_s"] / r["scipy_solves_per_s"]
+            lines.append(
+                f"| {r['n']} | {r['targets']} | {r['scipy_ms_median']:.1f} | {r['scipy_solves_per_s']:.1f} | "
+                f"{100 * r['scipy_converged']:.0f}% | {r['torchcont_B1024_solves_per_s']:.0f} | {ratio:.0f}× |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="smoke size; print only, do not write RESULTS.md")
+    ap.add_argument("--no-scipy", action="store_true")
+    ap.add_argument("--json", type=Path, help="also write the raw rows here")
+    args = ap.parse_args(argv)
+    if args.quick:
+        grid = run_grid([1, 16], [10], [torch.float64])
+        sp = [] if args.no_scipy else run_scipy([10], 2)
+    else:
+        grid = run_grid([1, 64, 1024, 8192], [10, 20, 40, 80], [torch.float64, torch.float32])
+        sp = [] if args.no_scipy else run_scipy([10, 20, 40, 80], 32)
+    header = f"Machine: {common.machine()}. Date: {common.today()}."
+    text = markdown(grid, sp, header)
+    if args.json:
+        args.json.write_text(
+            json.dumps(dict(grid=grid, scipy=sp, machine=common.machine(), date=common.today()), indent=1)
+        )
+    if not args.quick:
+        common.write_section("solve_throughput", text)
+        print(f"wrote {common.RESULTS}")
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
