@@ -125,30 +125,26 @@ def block_tridiagonal_solve(D: Tensor, U: Tensor, rhs: Tensor, require_pd: bool 
     """
     B, P, s, _ = D.shape
     failed = torch.zeros(B, dtype=torch.bool, device=D.device)
-    Ys, Zs = [], []
-    Ut_prev = Y_prev = Z_prev = None
     eye = torch.eye(s, dtype=D.dtype, device=D.device)
+    UR = torch.cat((U, rhs), dim=-1)  # [U_k | b_k], updated in place below
+    YZ = [None] * P  # YZ_k = Â_k⁻¹ [U_k | b̂_k]
     for k in range(P):
-        A, b = D[:, k], rhs[:, k]
+        A = D[:, k]
+        W = UR[:, k]
         if k > 0:
-            A = A - Ut_prev @ Y_prev
-            b = b - Ut_prev @ Z_prev
+            M = U[:, k - 1].mT @ YZ[k - 1]  # [U_{k−1}ᵀ Y_{k−1} | U_{k−1}ᵀ z_{k−1}]
+            A = A - M[..., :s]
+            W = W.clone()
+            W[..., s:] -= M[..., s:]
         inv, bad = _inverse(A, require_pd)
         if bad.any():  # keep the batch finite; the sample is reported and its step rejected
             failed |= bad
             inv = torch.where(bad[:, None, None], eye, inv)
-        if k < P - 1:
-            YZ = inv @ torch.cat((U[:, k], b), dim=-1)
-            Y_prev, Z_prev = YZ[..., :s], YZ[..., s:]
-            Ut_prev = U[:, k].mT
-        else:
-            Y_prev, Z_prev = None, inv @ b
-        Ys.append(Y_prev)
-        Zs.append(Z_prev)
+        YZ[k] = inv @ (W if k < P - 1 else W[..., s:])
     x = [None] * P
-    x[-1] = Zs[-1]
+    x[-1] = YZ[-1]
     for k in range(P - 2, -1, -1):
-        x[k] = Zs[k] - Ys[k] @ x[k + 1]
+        x[k] = YZ[k][..., s:] - YZ[k][..., :s] @ x[k + 1]
     return torch.stack(x, dim=1), failed
 
 
@@ -163,17 +159,23 @@ def normal_equations(J: BandedJacobian, Fn: Tensor, Ft: Tensor):
     N2 = N_{j,j+2}, Nxy (B, n, p, h), Nyy (B, h, h), gx (B, n, p) = Jnᵀ F_n (x part), gy (B, h).
     """
     B, n, m, p = J.Jd.shape
-    K = torch.cat((_shift_prev(J.Ju), J.Jd, _shift_next(J.Jl)), dim=-2)  # (B, n, 3m, p)
-    # Rows of the residual and of Jy that column block j meets, stacked the same way.
+    h = J.Jy.shape[-1]
+    # K_j = [Ju_{j−1}; Jd_j; Jl_{j+1}] and the matching rows of [F | Jy], in one buffer.
+    KR = J.Jd.new_zeros(B, n, 3 * m, p + 1 + h)
+    KR[:, 1:, :m, :p] = J.Ju[:, :-1]
+    KR[:, :, m : 2 * m, :p] = J.Jd
+    KR[:, :-1, 2 * m :, :p] = J.Jl[:, 1:]
     R = torch.cat((Fn[..., None], J.Jy), dim=-1)  # (B, n, m, 1+h)
-    Rs = torch.cat((_shift_prev(R), R, _shift_next(R)), dim=-2)  # (B, n, 3m, 1+h)
-    KR = K.mT @ torch.cat((K, Rs), dim=-1)  # (B, n, p, p+1+h)
-    N0, gx, Nxy = KR[..., :p], KR[..., p], KR[..., p + 1 :]
-    zero = torch.zeros_like(K[:, :1])
-    K_next = torch.cat((K[:, 1:], zero), dim=1)
-    K_next2 = torch.cat((K[:, 2:], zero, zero), dim=1)[:, :n]
-    N1 = K[..., m:, :].mT @ K_next[..., : 2 * m, :]
-    N2 = K[..., 2 * m :, :].mT @ K_next2[..., :m, :]
+    KR[:, 1:, :m, p:] = R[:, :-1]
+    KR[:, :, m : 2 * m, p:] = R
+    KR[:, :-1, 2 * m :, p:] = R[:, 1:]
+    K = KR[..., :p]
+    out = K.mT @ KR  # (B, n, p, p+1+h)
+    N0, gx, Nxy = out[..., :p], out[..., p], out[..., p + 1 :]
+    N1 = torch.zeros_like(N0)
+    N2 = torch.zeros_like(N0)
+    N1[:, :-1] = K[:, :-1, m:].mT @ K[:, 1:, : 2 * m]
+    N2[:, :-2] = K[:, :-2, 2 * m :].mT @ K[:, 2:, :m]
     Jy = J.Jy.flatten(1, 2)  # (B, n·m, h)
     Nyy = Jy.mT @ Jy
     gy = (Jy.mT @ Fn.flatten(1)[..., None])[..., 0]
@@ -222,14 +224,15 @@ def lm_step(
     N0 = N0.reshape(B, P, 2, p, p)
     N1 = N1.reshape(B, P, 2, p, p)
     N2 = N2.reshape(B, P, 2, p, p)
-    Dk = torch.cat((torch.cat((N0[:, :, 0], N1[:, :, 0]), -1), torch.cat((N1[:, :, 0].mT, N0[:, :, 1]), -1)), -2)
-    Uk = torch.cat(
-        (
-            torch.cat((N2[:, :, 0], torch.zeros_like(N2[:, :, 0])), -1),
-            torch.cat((N1[:, :, 1], N2[:, :, 1]), -1),
-        ),
-        -2,
-    )
+    Dk = N0.new_empty(B, P, 2 * p, 2 * p)
+    Dk[..., :p, :p] = N0[:, :, 0]
+    Dk[..., :p, p:] = N1[:, :, 0]
+    Dk[..., p:, :p] = N1[:, :, 0].mT
+    Dk[..., p:, p:] = N0[:, :, 1]
+    Uk = N0.new_zeros(B, P, 2 * p, 2 * p)
+    Uk[..., :p, :p] = N2[:, :, 0]
+    Uk[..., p:, :p] = N1[:, :, 1]
+    Uk[..., p:, p:] = N2[:, :, 1]
     # Right-hand sides: the gradient and the border columns E = [Nxy, Jtᵀ].
     E = torch.cat((Nxy_p, Jt_p.mT), dim=-1)  # (B, ne, p, h+g)
     rhs = torch.cat((-gx_p[..., None], E), dim=-1).reshape(B, P, 2 * p, 1 + h + g)

@@ -265,6 +265,12 @@ def _tangent_constants(dtype: torch.dtype, device: torch.device) -> dict:
             "M": 0.5 * torch.einsum("irx,krs,jsy->ijkxy", E, G, E).reshape(48, 9),
             # Σ_k F_k Q(a)ᵀ S_k Q(b)
             "F": torch.einsum("irx,krs,jsy->ijkxy", E, S, E).reshape(48, 9),
+            # x @ Gm = (G_k x)_r, x @ Gtm = (G_kᵀ x)_r, x @ Sm = (S_k x)_r, flattened (k, r)
+            "Gm": G.permute(2, 0, 1).reshape(4, 12).contiguous(),
+            "Gtm": G.permute(1, 0, 2).reshape(4, 12).contiguous(),
+            "Sm": S.permute(2, 0, 1).reshape(4, 12).contiguous(),
+            # ½Q(q)ᵀg = Σ q_i g_r P[i, r, j]
+            "P": 0.5 * E.reshape(16, 3).contiguous(),
         }
         _TCACHE[key] = c
     return _TCACHE[key]
@@ -279,25 +285,6 @@ def _contract(x: Tensor, y: Tensor, C: Tensor, z: Tensor | None = None) -> Tenso
     if z is not None:
         o = _outer(o, z)
     return (o @ C).unflatten(-1, (3, 3))
-
-
-def _signed_permutations(dtype: torch.dtype, device: torch.device) -> dict:
-    """G_k and S_k are signed permutation matrices: (M_k x)_r = sign[k, r]·x[idx[k, r]]."""
-    key = ("perm", dtype, str(device))
-    if key not in _TCACHE:
-        G, S = bases(dtype, device)
-        out = {}
-        for name, M in (("G", G), ("S", S)):
-            idx = M.abs().argmax(-1)
-            out[name] = (idx, torch.gather(M, -1, idx[..., None])[..., 0])
-        _TCACHE[key] = out
-    return _TCACHE[key]
-
-
-def _apply_perm(perm, x: Tensor) -> Tensor:
-    """(M_k x) for k = 1..3: x (B, n, 4) → (B, n, 3, 4)."""
-    idx, sign = perm
-    return x[..., idx] * sign
 
 
 class TangentTerms:
@@ -323,38 +310,37 @@ class TangentTerms:
         hessian: bool = True,
     ) -> None:
         lr = float(element_length)
+        C = _tangent_constants(q.dtype, q.device)
         a, b = q[:, :-1], q[:, 1:]
         D = stiffness.reshape(-1, 1, 3)
-        perms = _signed_permutations(q.dtype, q.device)
-        Gb = _apply_perm(perms["G"], b)  # G_k b = ∂u_k/∂a (B, n, 3, 4)
-        Ga = -_apply_perm(perms["G"], a)  # G_kᵀ a = −G_k a = ∂u_k/∂b
-        Sa, Sb = _apply_perm(perms["S"], a), _apply_perm(perms["S"], b)
-        u = (Gb * a[:, :, None, :]).sum(-1)
+        mat = lambda x, M: (x @ M).unflatten(-1, (3, 4))  # noqa: E731  (B, n, 4) → (B, n, 3, 4)
+        Gb, Ga = mat(b, C["Gm"]), mat(a, C["Gtm"])  # ∂u_k/∂a = G_k b, ∂u_k/∂b = G_kᵀ a
+        Sa, Sb = mat(a, C["Sm"]), mat(b, C["Sm"])
+        a3, b3 = a[:, :, None, :], b[:, :, None, :]
+        u = (a3 * Gb).sum(-1)
         self.omega = 2.0 * u / lr
         rel = self.omega if rest_curvature is None else self.omega - rest_curvature
         self.moment = D * rel
-        a3, b3 = a[:, :, None, :], b[:, :, None, :]
         Taa_, Tab_, Tbb_ = (a3 * Sa).sum(-1), (a3 * Sb).sum(-1), (b3 * Sb).sum(-1)  # T(x, y)_k = xᵀS_k y
         l3 = lr / 3.0
         self.d = l3 * (Taa_ + Tab_ + Tbb_)
         two_m = 2.0 * self.moment
         F = forces
         wm, wF = two_m[..., None], (l3 * F)[..., None]
-        grad_a = (wm * Gb + wF * (2.0 * Sa + Sb)).sum(-2)  # ∂Π_i/∂a
-        grad_b = (wm * Ga + wF * (Sa + 2.0 * Sb)).sum(-2)  # ∂Π_i/∂b
-        # ½Q(q)ᵀg = ½·vec(q̄ ⊗ g): the chart gradient, one quaternion product.
-        self.ga = 0.5 * quat.multiply(quat.conjugate(a), grad_a)[..., 1:]
-        self.gb = 0.5 * quat.multiply(quat.conjugate(b), grad_b)[..., 1:]
+        grad_a = (wm * Gb + wF * (2.0 * Sa + Sb)).sum(-2)  # ∂Π_i/∂a (Euclidean)
+        grad_b = (wm * Ga + wF * (Sa + 2.0 * Sb)).sum(-2)
+        self.ga = _outer(a, grad_a) @ C["P"]  # ½Q(a)ᵀ∂Π_i/∂a: the chart gradient
+        self.gb = _outer(b, grad_b) @ C["P"]
         mu = (two_m * u).sum(-1)
         self.qga = mu + l3 * (F * (2.0 * Taa_ + Tab_)).sum(-1)
         self.qgb = mu + l3 * (F * (Tab_ + 2.0 * Tbb_)).sum(-1)
         if not hessian:
             return
-        C = _tangent_constants(q.dtype, q.device)
         Ua = _contract(b, a, C["Ua"])  # ∂u_k/∂α_j (B, n, 3k, 3j)
         Ub = _contract(a, b, C["Ub"])
-        self.Da = l3 * (2.0 * _contract(a, a, C["S"]) + _contract(b, a, C["S"]))
-        self.Db = l3 * (_contract(a, b, C["S"]) + 2.0 * _contract(b, b, C["S"]))
+        # W(x, y) = ½(S_k x)ᵀQ(y) is linear in x: Da = l3·(2W(a, a) + W(b, a)) = l3·W(2a + b, a).
+        self.Da = l3 * _contract(2.0 * a + b, a, C["S"])
+        self.Db = l3 * _contract(a + 2.0 * b, b, C["S"])
         c = (4.0 * D / lr)[..., None]  # (B, 1, 3, 1)
         self.Taa = Ua.mT @ (c * Ua) + (lr / 6.0) * _contract(a, a, C["F"], F)
         self.Tbb = Ub.mT @ (c * Ub) + (lr / 6.0) * _contract(b, b, C["F"], F)
