@@ -190,16 +190,23 @@ def markdown(grid, sp, header):
             "Same targets, one at a time, with `scipy.optimize.least_squares(method='lm')` on the same residual",
             "and Jacobian (x = rotation increments in the chart at the straight shape, and μ):",
             "",
-            "| n | targets | scipy ms/solve (median) | scipy solves/s | scipy converged "
-            "| torchcont B=1024 solves/s | ratio |",
-            "|---|---|---|---|---|---|---|",
+            "| n | targets | scipy ms/solve (median) | scipy solves/s (whole loop) | scipy converged "
+            "| torchcont B=1024 solves/s | ratio to the loop | ratio to scipy's median solve |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in sp:
-            ratio = r["torchcont_B1024_solves_per_s"] / r["scipy_solves_per_s"]
+            ours = r["torchcont_B1024_solves_per_s"]
+            ratio = ours / r["scipy_solves_per_s"]
+            ratio_median = ours * r["scipy_ms_median"] / 1e3
             lines.append(
                 f"| {r['n']} | {r['targets']} | {r['scipy_ms_median']:.1f} | {r['scipy_solves_per_s']:.1f} | "
-                f"{100 * r['scipy_converged']:.0f}% | {r['torchcont_B1024_solves_per_s']:.0f} | {ratio:.0f}× |"
+                f"{100 * r['scipy_converged']:.0f}% | {ours:.0f} | {ratio:.0f}× | {ratio_median:.0f}× |"
             )
+        lines += [
+            "",
+            "The loop ratio counts every scipy solve, including those that end at `max_nfev` = 2000 without",
+            "converging; the median ratio compares with a typical single scipy solve.",
+        ]
     return "\n".join(lines)
 
 
@@ -208,7 +215,14 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smoke size; print only, do not write RESULTS.md")
     ap.add_argument("--no-scipy", action="store_true")
     ap.add_argument("--json", type=Path, help="also write the raw rows here")
+    ap.add_argument("--from-json", type=Path, help="re-render RESULTS.md from rows written earlier")
     args = ap.parse_args(argv)
+    if args.from_json:
+        raw = json.loads(args.from_json.read_text())
+        header = f"Machine: {raw['machine']}. Date: {raw['date']}."
+        common.write_section("solve_throughput", markdown(raw["grid"], raw["scipy"], header))
+        print(f"wrote {common.RESULTS}")
+        return 0
     if args.quick:
         grid = run_grid([1, 16], [10], [torch.float64])
         sp = [] if args.no_scipy else run_scipy([10], 2)

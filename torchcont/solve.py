@@ -154,7 +154,7 @@ def _scaled(robot: Robot, n: int, F_ref: Tensor, g: Tensor, D: Tensor, dtype, de
     return gravity_forces, stiffness
 
 
-def _finish(robot, problem: RodProblem, result, qb, base, F_ref, targets, tip_force, rest, t0) -> Solution:
+def _finish(robot, problem: RodProblem, result, base, F_ref, targets, tip_force, t0) -> Solution:
     L = robot.length
     n = problem.n
     q = result.state.q
@@ -206,7 +206,7 @@ def solve(
         init: None or "straight" (every node at the base orientation), a previous
             :class:`Solution`, or quaternions (B, n+1, 4) to start from (warm start).
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
-        config: :class:`LMConfig`; Table 1 defaults when None.
+        config: :class:`LMConfig`; ``LMConfig()`` when None.
         rest_curvature: optional (B, n, 3) or (n, 3) rest curvature ω0 per element, 1/mm.
 
     Returns:
@@ -258,7 +258,7 @@ def solve(
     if formulation == "kkt" and config.continuation:
         _ray_continuation(problem, result, qb, config)
     result.status[~feasible] = int(Status.INFEASIBLE)
-    return _finish(robot, problem, result, qb, base, F_ref, P, None, rest, t0)
+    return _finish(robot, problem, result, base, F_ref, P, None, t0)
 
 
 def _ray_continuation(problem: RodProblem, result, qb: Tensor, config: LMConfig) -> None:
@@ -355,7 +355,7 @@ def equilibrium(
     result = levenberg_marquardt(problem, State(q, q.new_zeros(B, 0)), config)
     if config.continuation:
         _load_ramp(problem, result, qb, config)
-    return _finish(robot, problem, result, qb, base, F_ref, None, f, rest, t0)
+    return _finish(robot, problem, result, base, F_ref, None, f, t0)
 
 
 def _load_ramp(problem: RodProblem, result, qb: Tensor, config: LMConfig) -> None:
