@@ -30,16 +30,16 @@ from torchcont.residuals import RodProblem, State  # noqa: E402
 from torchcont.solve import _robot_tensors, _scaled  # noqa: E402
 
 
-def run_grid(Bs, ns, dtypes, seed=0):
+def run_grid(Bs, ns, dtypes, seed=0, device="cpu"):
     robot = tc.Robot.paper()
     rows = []
-    tc.solve(robot, common.workspace_targets(4, 99), n_elements=10)  # warm-up
+    tc.solve(robot, common.workspace_targets(4, 99).to(device), n_elements=10)  # warm-up
     for dtype in dtypes:
         for n in ns:
             for B in Bs:
-                P = common.workspace_targets(B, seed).to(dtype)
+                P = common.workspace_targets(B, seed).to(device=device, dtype=dtype)
                 if B == 1:  # one target at a time: median over distinct targets
-                    Ps = common.workspace_targets(21, seed + 1).to(dtype)
+                    Ps = common.workspace_targets(21, seed + 1).to(device=device, dtype=dtype)
                     times, sols = [], []
                     for i in range(len(Ps)):
                         one = Ps[i : i + 1]
@@ -48,17 +48,17 @@ def run_grid(Bs, ns, dtypes, seed=0):
                         sols.append(s)
                     t = statistics.median(times)
                     conv = float(np.mean([s.converged.item() for s in sols]))
-                    iters = torch.cat([s.iterations for s in sols]).double()
+                    iters = torch.cat([s.iterations for s in sols]).double().cpu()
                     em = max(s.tip_error.max().item() for s in sols if s.converged.all())
                 else:
                     reps = 3 if B * n <= 1024 * 40 else 1
                     t, s = common.median_time(lambda P=P, n=n: tc.solve(robot, P, n_elements=n), reps)
                     conv = s.converged.double().mean().item()
-                    iters = s.iterations.double()
+                    iters = s.iterations.double().cpu()
                     em = s.tip_error[s.converged].max().item()
                 rows.append(
                     dict(
-                        dtype=str(dtype).replace("torch.", ""),
+                        dtype=str(dtype).replace("torch.", "") + ("" if device == "cpu" else f" {device}"),
                         n=n,
                         B=B,
                         seconds=t,
@@ -214,6 +214,10 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="smoke size; print only, do not write RESULTS.md")
     ap.add_argument("--no-scipy", action="store_true")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (the scipy baseline always runs on the CPU)")
+    ap.add_argument("--sizes", help="comma-separated batch sizes (default 1,64,1024,8192)")
+    ap.add_argument("--elements", help="comma-separated n (default 10,20,40,80)")
+    ap.add_argument("--section", default="solve_throughput", help="RESULTS.md section to write")
     ap.add_argument("--json", type=Path, help="also write the raw rows here")
     ap.add_argument("--from-json", type=Path, help="re-render RESULTS.md from rows written earlier")
     args = ap.parse_args(argv)
@@ -224,11 +228,13 @@ def main(argv=None):
         print(f"wrote {common.RESULTS}")
         return 0
     if args.quick:
-        grid = run_grid([1, 16], [10], [torch.float64])
+        grid = run_grid([1, 16], [10], [torch.float64], device=args.device)
         sp = [] if args.no_scipy else run_scipy([10], 2)
     else:
-        grid = run_grid([1, 64, 1024, 8192], [10, 20, 40, 80], [torch.float64, torch.float32])
-        sp = [] if args.no_scipy else run_scipy([10, 20, 40, 80], 32)
+        Bs = [int(v) for v in args.sizes.split(",")] if args.sizes else [1, 64, 1024, 8192]
+        ns = [int(v) for v in args.elements.split(",")] if args.elements else [10, 20, 40, 80]
+        grid = run_grid(Bs, ns, [torch.float64, torch.float32], device=args.device)
+        sp = [] if args.no_scipy else run_scipy(ns, 32)
     header = f"Machine: {common.machine()}. Date: {common.today()}."
     text = markdown(grid, sp, header)
     if args.json:
@@ -236,7 +242,7 @@ def main(argv=None):
             json.dumps(dict(grid=grid, scipy=sp, machine=common.machine(), date=common.today()), indent=1)
         )
     if not args.quick:
-        common.write_section("solve_throughput", text)
+        common.write_section(args.section, text)
         print(f"wrote {common.RESULTS}")
     else:
         print(text)

@@ -45,6 +45,7 @@ def plot_configuration(
     path: str | None = None,
     title: str | None = None,
     force_scale: float | None = None,
+    view: tuple[float, float] = (12.0, -35.0),
 ):
     """Draw the backbone of every sample of ``sol`` in 3D, with the base, targets and tip forces.
 
@@ -55,6 +56,7 @@ def plot_configuration(
         path: if given, the figure is saved there (PNG, 150 dpi) and closed.
         title: figure title.
         force_scale: mm per N of the tip-force arrows; default: 0.15·L / largest force.
+        view: (elevation, azimuth) of the camera, degrees.
 
     Returns:
         The matplotlib figure (closed if ``path`` was given).
@@ -84,6 +86,7 @@ def plot_configuration(
     g = np.asarray(robot.gravity) * 0.1 * robot.length
     ax.quiver(*base, *g, color="gray", lw=1, arrow_length_ratio=0.3, label="gravity")
     set_equal_3d(ax, np.concatenate(pts))
+    ax.view_init(elev=view[0], azim=view[1])
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_zlabel("z (mm)")
