@@ -9,8 +9,9 @@ For every sample b of the batch, with cost F_b = ½‖f_b‖² of its scaled res
    printed with ``marquardt=False``).
 2. Armijo backtracking: the smallest m with F(x ⊕ β^m d) ≤ F(x) + α β^m ∇Fᵀd. Table 1 prints the
    loop condition with the inequality reversed and the update as d + β^m d; torchcont uses the
-   standard reading x ⊕ β^m d (⊕: the retraction q ⊗ Exp(δ), or + for ``paper``). The trial lengths
-   1, β, β², … of all samples that need them are evaluated in one batched call.
+   standard reading x ⊕ β^m d (⊕: the retraction q ⊗ Exp(δ), or + for ``paper``). The full step is
+   tried for every sample, then the shorter lengths of the samples that need them in three batched
+   rounds (β..β³, β⁴..β⁸, β⁹..β^max_backtracks).
 3. σ = actual/predicted reduction with the Gauss–Newton model ∇Fᵀd + ½dᵀJᵀJd; μ ← μ·w when
    σ < 0.45, μ ← μ/w when σ > 0.75 (Table 1). A step without sufficient decrease for any m ≤
    ``max_backtracks`` is rejected and μ ← μ·w (Table 1 has no rejection branch).
@@ -140,9 +141,13 @@ class LMResult:
 
 def _cost(problem: RodProblem, state: State) -> tuple[Tensor, Tensor]:
     """(merit (B,), ‖f‖∞ (B,)): the merit is ½‖f‖², or the energy for a conservative problem."""
-    Fn, Ft, _ = problem.evaluate(state, jacobian=False)
+    if problem.conservative:
+        Fn, Ft, merit = problem.residual_and_energy(state)
+    else:
+        Fn, Ft, _ = problem.evaluate(state, jacobian=False)
     flat = torch.cat((Fn.flatten(1), Ft), dim=1)
-    merit = problem.energy(state) if problem.conservative else 0.5 * (flat * flat).sum(1)
+    if not problem.conservative:
+        merit = 0.5 * (flat * flat).sum(1)
     return merit, flat.abs().amax(1)
 
 
@@ -210,7 +215,7 @@ def levenberg_marquardt(
         dy = torch.where(ok[:, None], dy, torch.zeros_like(dy))
         slope = torch.where(ok, slope, torch.zeros_like(slope))
 
-        # Armijo: full step for everyone, then all shorter steps at once for those that need them.
+        # Armijo: the full step for everyone first.
         ones = torch.ones_like(c0)
         trial = sub.retract(st, dx, dy, ones)
         c_new, r_new = _cost(sub, trial)
@@ -246,7 +251,8 @@ def levenberg_marquardt(
         sigma = torch.where(accepted & (pred < 0), (c_new - c0) / pred.clamp(max=-1e-300), torch.zeros_like(c0))
         mu_s = torch.where(sigma < config.sigma_low, mu_s * config.w, mu_s)
         # A failed factorisation (H + λI not positive definite in the energy mode) needs a much
-        # larger shift, not one more factor w: jump by w⁴ (a modified-Cholesky shift search).
+        # larger shift than one factor w: with the σ rule above (σ = 0) μ grows by w⁴ in all,
+        # as in a modified-Cholesky shift search.
         mu_s = torch.where(failed, mu_s * config.w**3, mu_s)
         mu_s = torch.where(sigma > config.sigma_high, mu_s / config.w, mu_s).clamp(min=config.mu_min)
 

@@ -103,13 +103,16 @@ class RodProblem:
 
     def energy(self, state: State) -> Tensor:
         """Total potential E_t = E_e + Σ Φ_i·d_i (B,) (non-dimensional), forward model."""
-        q = state.q
-        tt = TangentTerms(
-            q, self.element_length, self.stiffness, self.element_forces(state), self.rest_curvature, False
-        )
+        return self.residual_and_energy(state)[2]
+
+    def residual_and_energy(self, state: State) -> tuple[Tensor, Tensor, Tensor]:
+        """(Fn, Ft, E_t) from one evaluation of the element terms (the merit of the energy mode)."""
+        forces = self.element_forces(state)
+        tt = TangentTerms(state.q, self.element_length, self.stiffness, forces, self.rest_curvature, False)
         rel = tt.omega if self.rest_curvature is None else tt.omega - self.rest_curvature
-        elastic = 0.5 * self.element_length * (rel * tt.moment).sum((1, 2))
-        return elastic + (tt.d * self.element_forces(state)).sum((1, 2))
+        energy = 0.5 * self.element_length * (rel * tt.moment).sum((1, 2)) + (tt.d * forces).sum((1, 2))
+        Fn, Ft = self._residual(state.q, tt)
+        return Fn, Ft, energy
 
     def tip_position(self, q: Tensor) -> Tensor:
         """r_n − r_0 (B, 3), units of L."""
@@ -124,16 +127,10 @@ class RodProblem:
         tt = TangentTerms(
             q, self.element_length, self.stiffness, self.element_forces(state), self.rest_curvature, jacobian
         )
-        z3 = torch.zeros_like(tt.ga[:, :1])
-        Fn = tt.gb + torch.cat((tt.ga[:, 1:], z3), dim=1)  # ½Q(q_j)ᵀ ∂Π/∂q_j, free nodes 1..n
-        moment_term = None
-        if self.formulation == "forward" and self.tip_moment is not None:
-            v = (quat.rotation_matrix(q[:, -1]).mT @ self.tip_moment[..., None])[..., 0]  # Rᵀτ
-            Fn = torch.cat((Fn[:, :-1], Fn[:, -1:] - v[:, None]), dim=1)
-            moment_term = v
-        Ft = tt.d.sum(1) - self.target if self.formulation == "kkt" else q.new_zeros(B, 0)
+        Fn, Ft = self._residual(q, tt)
         if not jacobian:
             return Fn, Ft, None
+        moment_term = self._moment_term(q)
         z33 = torch.zeros_like(tt.Taa[:, :1])
         qg = tt.qgb + torch.cat((tt.qga[:, 1:], torch.zeros_like(tt.qga[:, :1])), dim=1)  # q_jᵀ∂Π/∂q_j = −ν_j
         eye3 = torch.eye(3, dtype=q.dtype, device=q.device)
@@ -150,6 +147,21 @@ class RodProblem:
         else:
             J = BandedJacobian(Jl, Jd, Ju, q.new_zeros(B, n, 3, 0), q.new_zeros(B, n, 0, 3), q.new_zeros(B, 0, 0))
         return Fn, Ft, J
+
+    def _moment_term(self, q: Tensor) -> Tensor | None:
+        """v = R(q_n)ᵀτ (B, 3): the tip moment in the tip's body frame (forward model), or None."""
+        if self.formulation != "forward" or self.tip_moment is None:
+            return None
+        return (quat.rotation_matrix(q[:, -1]).mT @ self.tip_moment[..., None])[..., 0]
+
+    def _residual(self, q: Tensor, tt: TangentTerms) -> tuple[Tensor, Tensor]:
+        """Node residuals ½Q(q_j)ᵀ∂Π/∂q_j (minus the tip moment's generalized force) and r_n − P."""
+        Fn = tt.gb + torch.cat((tt.ga[:, 1:], torch.zeros_like(tt.ga[:, :1])), dim=1)  # free nodes 1..n
+        v = self._moment_term(q)
+        if v is not None:
+            Fn = torch.cat((Fn[:, :-1], Fn[:, -1:] - v[:, None]), dim=1)
+        Ft = tt.d.sum(1) - self.target if self.formulation == "kkt" else q.new_zeros(q.shape[0], 0)
+        return Fn, Ft
 
     def _evaluate_paper(self, state: State, jacobian: bool):
         q = state.q
