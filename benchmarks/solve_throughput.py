@@ -30,7 +30,7 @@ from torchcont.residuals import RodProblem, State  # noqa: E402
 from torchcont.solve import _robot_tensors, _scaled  # noqa: E402
 
 
-def run_grid(Bs, ns, dtypes, seed=0, device="cpu"):
+def run_grid(Bs, ns, dtypes, seed=0, device="cpu", init="straight"):
     robot = tc.Robot.paper()
     rows = []
     tc.solve(robot, common.workspace_targets(4, 99).to(device), n_elements=10)  # warm-up
@@ -43,7 +43,7 @@ def run_grid(Bs, ns, dtypes, seed=0, device="cpu"):
                     times, sols = [], []
                     for i in range(len(Ps)):
                         one = Ps[i : i + 1]
-                        t, s = common.median_time(lambda one=one, n=n: tc.solve(robot, one, n_elements=n), 1)
+                        t, s = common.median_time(lambda one=one, n=n: tc.solve(robot, one, n_elements=n, init=init), 1)
                         times.append(t)
                         sols.append(s)
                     t = statistics.median(times)
@@ -52,7 +52,7 @@ def run_grid(Bs, ns, dtypes, seed=0, device="cpu"):
                     em = max(s.tip_error.max().item() for s in sols if s.converged.all())
                 else:
                     reps = 3 if B * n <= 1024 * 40 else 1
-                    t, s = common.median_time(lambda P=P, n=n: tc.solve(robot, P, n_elements=n), reps)
+                    t, s = common.median_time(lambda P=P, n=n: tc.solve(robot, P, n_elements=n, init=init), reps)
                     conv = s.converged.double().mean().item()
                     iters = s.iterations.double().cpu()
                     em = s.tip_error[s.converged].max().item()
@@ -141,7 +141,9 @@ def run_scipy(ns, count, seed=0):
             times.append(time.perf_counter() - t0)
             ok += rinf <= 1e-9
         P1024 = common.workspace_targets(1024, seed)
-        t_batch, s = common.median_time(lambda P1024=P1024, n=n: tc.solve(robot, P1024, n_elements=n), 1)
+        t_batch, s = common.median_time(
+            lambda P1024=P1024, n=n: tc.solve(robot, P1024, n_elements=n, init="straight"), 1
+        )
         rows.append(
             dict(
                 n=n,
@@ -163,13 +165,18 @@ def run_scipy(ns, count, seed=0):
     return rows
 
 
-def markdown(grid, sp, header):
+def markdown(grid, sp, header, init="straight"):
+    start = {
+        "straight": "cold start from the straight configuration",
+        "auto": "start from the closed-form hanging-chain shape (`init='auto'`, the default, = catenary here)",
+    }.get(init, f"init={init!r}")
+    title = "" if init == "straight" else f", init = {init}"
     lines = [
-        "## Inverse solve throughput (`benchmarks/solve_throughput.py`)",
+        f"## Inverse solve throughput (`benchmarks/solve_throughput.py`{title})",
         "",
         header,
         "",
-        "Paper robot (Table 3), cold start from the straight configuration, default `LMConfig` (kkt, float64",
+        f"Paper robot (Table 3), {start}, default `LMConfig` (kkt, float64",
         "tolerance ‖f‖∞ ≤ 1e-11, float32 2e-5), targets uniform in direction below the base and in distance",
         "0.3–0.95 L. B = 1: median over 21 single-target solves. Larger B: median of 3 runs (1 run when",
         "B·n > 40960). e_m = |r_n − P_des| of converged samples.",
@@ -218,25 +225,26 @@ def main(argv=None):
     ap.add_argument("--sizes", help="comma-separated batch sizes (default 1,64,1024,8192)")
     ap.add_argument("--elements", help="comma-separated n (default 10,20,40,80)")
     ap.add_argument("--section", default="solve_throughput", help="RESULTS.md section to write")
+    ap.add_argument("--init", default="straight", help="straight (the cold start of issue #2) or auto")
     ap.add_argument("--json", type=Path, help="also write the raw rows here")
     ap.add_argument("--from-json", type=Path, help="re-render RESULTS.md from rows written earlier")
     args = ap.parse_args(argv)
     if args.from_json:
         raw = json.loads(args.from_json.read_text())
         header = f"Machine: {raw['machine']}. Date: {raw['date']}."
-        common.write_section("solve_throughput", markdown(raw["grid"], raw["scipy"], header))
+        common.write_section(args.section, markdown(raw["grid"], raw["scipy"], header, raw.get("init", "straight")))
         print(f"wrote {common.RESULTS}")
         return 0
     if args.quick:
-        grid = run_grid([1, 16], [10], [torch.float64], device=args.device)
+        grid = run_grid([1, 16], [10], [torch.float64], device=args.device, init=args.init)
         sp = [] if args.no_scipy else run_scipy([10], 2)
     else:
         Bs = [int(v) for v in args.sizes.split(",")] if args.sizes else [1, 64, 1024, 8192]
         ns = [int(v) for v in args.elements.split(",")] if args.elements else [10, 20, 40, 80]
-        grid = run_grid(Bs, ns, [torch.float64, torch.float32], device=args.device)
+        grid = run_grid(Bs, ns, [torch.float64, torch.float32], device=args.device, init=args.init)
         sp = [] if args.no_scipy else run_scipy(ns, 32)
     header = f"Machine: {common.machine()}. Date: {common.today()}."
-    text = markdown(grid, sp, header)
+    text = markdown(grid, sp, header, args.init)
     if args.json:
         args.json.write_text(
             json.dumps(dict(grid=grid, scipy=sp, machine=common.machine(), date=common.today()), indent=1)

@@ -51,12 +51,38 @@ def test_float32_follows_the_input_dtype():
     assert sol.tip_error.max() < 0.05  # mm, float32 tolerance
 
 
+def test_initial_guesses():
+    targets = torch.tensor(GOOD, dtype=torch.float64)
+    straight = tc.solve(ROBOT, targets, init="straight")
+    cat = tc.solve(ROBOT, targets, init="catenary")
+    auto = tc.solve(ROBOT, targets)
+    assert straight.converged.all() and cat.converged.all()
+    assert (cat.iterations < straight.iterations).all()  # the heavy robot is close to a chain
+    assert torch.equal(auto.iterations, cat.iterations)  # auto picks the catenary for it
+    stiff = dataclasses.replace(ROBOT, bending_stiffness=1e5)  # w·L³/EI = 40: not heavy
+    assert torch.equal(tc.solve(stiff, targets).iterations, tc.solve(stiff, targets, init="straight").iterations)
+    with pytest.raises(ValueError, match="weight_per_length > 0"):
+        tc.solve(dataclasses.replace(ROBOT, weight_per_length=0.0), targets, init="catenary")
+
+
+def test_catenary_guess_is_a_chain_through_the_target():
+    from torchcont import initial, rod
+
+    targets = torch.tensor(GOOD + [[0.0, 0.0, -400.0], [100.0, 0.0, 200.0]], dtype=torch.float64)
+    q, f = initial.catenary(ROBOT, targets, 200)
+    assert torch.isfinite(q).all() and torch.isfinite(f).all()
+    assert torch.allclose(q.norm(dim=-1), torch.ones(5, 201, dtype=torch.float64))
+    tip = rod.positions(q, ROBOT.length / 200, torch.zeros(3, dtype=torch.float64))[:, -1]
+    assert (tip - targets).norm(dim=-1).max() < 0.02 * ROBOT.length  # the chain ends near the target
+
+
 def test_warm_start_from_a_solution_needs_no_iterations():
     sol = tc.solve(ROBOT, GOOD)
     again = tc.solve(ROBOT, GOOD, init=sol)
     assert again.converged.all() and (again.iterations == 0).all()
     near = tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float64) + 5.0, init=sol)
-    assert near.converged.all() and (near.iterations < sol.iterations).all()
+    cold = tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float64) + 5.0, init="straight")
+    assert near.converged.all() and (near.iterations < cold.iterations).all()
 
 
 def test_paper_formulation_is_overdetermined():
@@ -66,6 +92,7 @@ def test_paper_formulation_is_overdetermined():
     assert torch.isfinite(paper.positions).all()
     # Eq. 33 has no tip force: its least-squares solution cannot put the tip on the target
     assert paper.tip_error.item() > 1.0 > 1e3 * kkt.tip_error.item()
+    assert paper.residual.item() > 1e3 * kkt.residual.item()
     assert torch.equal(paper.tip_force, torch.zeros_like(paper.tip_force))
 
 
@@ -74,9 +101,9 @@ def test_table1_config_runs_the_paper_settings():
     assert (cfg.alpha, cfg.beta, cfg.mu, cfg.w, cfg.sigma_low, cfg.sigma_high) == (0.4, 0.55, 0.1, 2.0, 0.45, 0.75)
     stiff = dataclasses.replace(ROBOT, weight_per_length=0.0, bending_stiffness=1e4)
     assert tc.solve(stiff, [[300.0, 0.0, -900.0]], config=cfg).converged.all()
-    # On the heavy paper robot Table 1 as printed ends in a local minimum of ½‖f‖² for this
-    # target (measured; the defaults converge): a clean status, finite fields, no exception.
-    sol = tc.solve(ROBOT, GOOD[:1], config=cfg)
+    # On the heavy paper robot Table 1 as printed, from the straight shape, ends in a local minimum
+    # of ½‖f‖² for this target (measured; the defaults converge): a clean status, finite fields.
+    sol = tc.solve(ROBOT, GOOD[:1], config=cfg, init="straight")
     assert sol.status.item() in (tc.Status.DIVERGED, tc.Status.MAX_ITERATIONS)
     assert torch.isfinite(sol.positions).all() and sol.tip_error.item() > 1e-3
 
@@ -123,7 +150,7 @@ def test_other_bad_arguments():
         tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float64), init=torch.ones(3, 21, 4, dtype=torch.float32))
     with pytest.raises(ValueError, match=r"init must have shape \(B, 21, 4\)"):
         tc.solve(ROBOT, GOOD, init=torch.ones(3, 20, 4, dtype=torch.float64))
-    with pytest.raises(ValueError, match="init must be None, 'straight'"):
+    with pytest.raises(ValueError, match="init must be one of"):
         tc.solve(ROBOT, GOOD, init="learned")
     with pytest.raises(NotImplementedError, match="obstacle"):
         tc.solve(ROBOT, GOOD, obstacles=[object()])
@@ -168,3 +195,13 @@ def test_lmconfig_validation():
         tc.LMConfig(alpha=1.5)
     with pytest.raises(dataclasses.FrozenInstanceError):
         tc.LMConfig().mu = 3.0
+
+
+def test_chunked_cpu_batches_equal_one_batch():
+    targets = torch.tensor(GOOD * 3, dtype=torch.float64)
+    init = tc.solve(ROBOT, targets, n_elements=10)
+    whole = tc.solve(ROBOT, targets + 3.0, n_elements=10, init=init, config=tc.LMConfig(cpu_chunk=0))
+    parts = tc.solve(ROBOT, targets + 3.0, n_elements=10, init=init, config=tc.LMConfig(cpu_chunk=40))  # 4 per chunk
+    for field in ("positions", "tip_force", "status", "iterations"):
+        assert torch.allclose(getattr(parts, field).double(), getattr(whole, field).double(), atol=1e-10), field
+    assert len(parts) == 9 and parts.seconds > 0

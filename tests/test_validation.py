@@ -156,7 +156,8 @@ def test_forward_model_selects_the_stable_equilibrium():
     # A slack target: the held shape is a U whose last elements would buckle under the same dead
     # load. solve is displacement control; equilibrium is load control and must find a minimum.
     robot = tc.Robot.paper()
-    sol = tc.solve(robot, torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64))
+    target = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64)
+    sol = tc.solve(robot, target, init="straight")
     assert (_forward_hessian_min_eig(robot, sol) < 0).all()
     fwd = tc.equilibrium(robot, tip_force=sol.tip_force)
     assert fwd.converged.all()
@@ -164,6 +165,12 @@ def test_forward_model_selects_the_stable_equilibrium():
     # and the held shape is still an equilibrium of the forward model (zero iterations from it)
     again = tc.equilibrium(robot, tip_force=sol.tip_force, init=sol, config=tc.LMConfig(continuation=0))
     assert again.converged.all() and (again.iterations == 0).all()
+    # The inverse problem has both branches. The default start (the hanging chain) finds the one
+    # that is also stable under load control: the round trip closes.
+    stable = tc.solve(robot, target)
+    assert (_forward_hessian_min_eig(robot, stable) > 0).all()
+    fwd2 = tc.equilibrium(robot, tip_force=stable.tip_force)
+    assert torch.allclose(fwd2.positions, stable.positions, atol=1e-5)
 
 
 @pytest.mark.parametrize("n", [5, 10, 20, 40, 70, 100])

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import rod
+from . import initial, rod
 from .lm import LMConfig, Status, levenberg_marquardt
 from .residuals import RodProblem, State
 from .robot import Robot
@@ -64,6 +64,28 @@ class Solution:
 
     def __len__(self) -> int:
         return self.positions.shape[0]
+
+    def index(self, idx) -> Solution:
+        """The samples ``idx`` (a slice, index tensor or bool mask) as a new Solution."""
+        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name, v in kw.items():
+            if isinstance(v, Tensor):
+                kw[name] = v[idx]
+        return Solution(**kw)
+
+    @staticmethod
+    def cat(parts: Sequence[Solution]) -> Solution:
+        """Concatenate solutions along the batch dimension (seconds add up)."""
+        kw = {}
+        for f in dataclasses.fields(Solution):
+            vals = [getattr(p, f.name) for p in parts]
+            if isinstance(vals[0], Tensor):
+                kw[f.name] = torch.cat(vals, dim=0)
+            elif f.name == "seconds":
+                kw[f.name] = float(sum(vals))
+            else:
+                kw[f.name] = vals[0]
+        return Solution(**kw)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -130,10 +152,7 @@ def _robot_tensors(robot: Robot, dtype, device):
 
 
 def _initial_quaternions(init: Any, B: int, n: int, qb: Tensor, dtype, device) -> Tensor:
-    if init is None or (isinstance(init, str) and init == "straight"):
-        return qb.expand(B, n + 1, 4).clone()
-    if isinstance(init, str):
-        raise ValueError(f"init must be None, 'straight', a Solution or a (B, n+1, 4) tensor, got {init!r}")
+    """Quaternions (B, n+1, 4) from a Solution or a tensor; q_0 set to the base."""
     if isinstance(init, Solution):
         init = init.quaternions
     q = _check_batch(_as_tensor(init, "init", dtype, device), "init", (n + 1, 4), B).expand(B, n + 1, 4)
@@ -144,6 +163,25 @@ def _initial_quaternions(init: Any, B: int, n: int, qb: Tensor, dtype, device) -
     q = q.clone()
     q[:, 0] = qb  # the base is clamped (its orientation is the robot's, not the guess's)
     return q
+
+
+INITS = ("auto", "straight", "catenary")
+
+
+def _batch_slice(x: Any, sl: slice, B: int) -> Any:
+    """Rows ``sl`` of a per-sample input (Solution, tensor or array with batch dimension B)."""
+    if isinstance(x, Solution):
+        return x.index(sl) if len(x) == B else x
+    if isinstance(x, (Tensor, np.ndarray)) and x.ndim == 3 and x.shape[0] == B:
+        return x[sl]
+    if isinstance(x, (list, tuple)) and len(x) == B and np.ndim(x) == 3:
+        return np.asarray(x)[sl]
+    return x
+
+
+def _check_init(init: Any) -> None:
+    if isinstance(init, str) and init not in INITS:
+        raise ValueError(f"init must be one of {INITS}, a Solution or a (B, n+1, 4) tensor, got {init!r}")
 
 
 def _scaled(robot: Robot, n: int, F_ref: Tensor, g: Tensor, D: Tensor, dtype, device):
@@ -203,8 +241,11 @@ def solve(
             a float32 tensor solves in float32. Device follows the tensor.
         n_elements: number of elements n (≥ 1).
         obstacles: must be empty in this version.
-        init: None or "straight" (every node at the base orientation), a previous
-            :class:`Solution`, or quaternions (B, n+1, 4) to start from (warm start).
+        init: "auto" (default: "catenary" for heavy robots, w·L³/EI ≥ 100, with the kkt formulation
+            and no rest curvature; else "straight"), "straight" (every node at the base orientation, the paper's start),
+            "catenary" (the hanging-chain shape through base and target, and its tip tension as
+            the tip-force guess; see :mod:`torchcont.initial`), a previous :class:`Solution`
+            (shape and tip force), or quaternions (B, n+1, 4).
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
         config: :class:`LMConfig`; ``LMConfig()`` when None.
         rest_curvature: optional (B, n, 3) or (n, 3) rest curvature ω0 per element, 1/mm.
@@ -232,14 +273,57 @@ def solve(
     B, n = P.shape[0], int(n_elements)
     if B == 0:
         raise ValueError("targets must have at least one row, got shape (0, 3)")
+    chunk = max(1, config.cpu_chunk // n) if config.cpu_chunk and device.type == "cpu" else B
+    if B > chunk:
+        _check_init(init)
+        parts = []
+        for s in range(0, B, chunk):
+            sl = slice(s, min(s + chunk, B))
+            parts.append(
+                solve(
+                    robot,
+                    P[sl],
+                    n,
+                    obstacles,
+                    _batch_slice(init, sl, B),
+                    formulation,
+                    config,
+                    _batch_slice(rest_curvature, sl, B),
+                )
+            )
+        out = Solution.cat(parts)
+        out.seconds = time.perf_counter() - t0
+        return out
     base, qb, g, D = _robot_tensors(robot, dtype, device)
     rest = None
     if rest_curvature is not None:
         rest = _check_batch(_as_tensor(rest_curvature, "rest_curvature", dtype, device), "rest_curvature", (n, 3), B)
         rest = rest.expand(B, n, 3)
-    q = _initial_quaternions(init, B, n, qb, dtype, device)
+    _check_init(init)
     L = robot.length
     F_ref = torch.full((B,), robot.EI / L**2 + robot.weight_per_length * L, dtype=dtype, device=device)
+    reach = (P - base).norm(dim=-1)
+    feasible = reach <= L
+    y = torch.zeros(B, 3 if formulation == "kkt" else 0, dtype=dtype, device=device)
+    if init is None:
+        init = "auto"
+    if init == "auto":
+        heavy = initial.is_heavy(robot) and rest is None and formulation == "kkt"
+        init = "catenary" if heavy else "straight"
+    if init == "straight":
+        q = initial.straight(robot, B, n, dtype, device)
+    elif init == "catenary":
+        if robot.weight_per_length <= 0:
+            raise ValueError("init='catenary' needs a robot with weight_per_length > 0")
+        # infeasible targets are not solved; give them a reachable point for the guess
+        Pg = torch.where(feasible[:, None], P, base + (P - base) * (0.99 * L / reach.clamp_min(1e-300))[:, None])
+        q, f_guess = initial.catenary(robot, Pg, n)
+        if formulation == "kkt":
+            y = -f_guess / F_ref[:, None]
+    else:
+        q = _initial_quaternions(init, B, n, qb, dtype, device)
+        if formulation == "kkt" and isinstance(init, Solution) and init.formulation == "kkt":
+            y = (-init.tip_force.to(dtype) / F_ref[:, None]).expand(B, 3).clone()
     gravity_forces, stiffness = _scaled(robot, n, F_ref, g, D, dtype, device)
     problem = RodProblem(
         formulation=formulation,
@@ -249,11 +333,6 @@ def solve(
         target=(P - base) / L,
         rest_curvature=None if rest is None else rest * L,
     )
-    y = torch.zeros(B, problem.n_globals, dtype=dtype, device=device)
-    if formulation == "kkt" and isinstance(init, Solution) and init.formulation == "kkt":
-        y = (-init.tip_force.to(dtype) / F_ref[:, None]).expand(B, 3).clone()
-    reach = (P - base).norm(dim=-1)
-    feasible = reach <= L
     result = levenberg_marquardt(problem, State(q, y), config, active=feasible)
     if formulation == "kkt" and config.continuation:
         _ray_continuation(problem, result, qb, config)
@@ -337,7 +416,12 @@ def equilibrium(
     if rest is not None:
         rest = rest.expand(B, n, 3)
     base, qb, g, D = _robot_tensors(robot, dtype, device)
-    q = _initial_quaternions(init, B, n, qb, dtype, device)
+    if init is None or (isinstance(init, str) and init == "straight"):
+        q = initial.straight(robot, B, n, dtype, device)
+    elif isinstance(init, str):
+        raise ValueError(f"init of equilibrium must be None, 'straight', a Solution or a tensor, got {init!r}")
+    else:
+        q = _initial_quaternions(init, B, n, qb, dtype, device)
     L = robot.length
     F_ref = robot.EI / L**2 + robot.weight_per_length * L + f.norm(dim=-1) + tau.norm(dim=-1) / L
     if rest is not None:
