@@ -21,12 +21,15 @@ import common  # noqa: E402
 
 import torchcont as tc  # noqa: E402
 
+# (settings, init): every setting from the straight shape (where they differ most), and the
+# default start once for comparison.
 CONFIGS = {
-    "default": tc.LMConfig(),
-    "default, no fallback": tc.LMConfig(continuation=0),
-    "Table 1 exactly (`LMConfig.table1()`)": tc.LMConfig.table1(),
-    "Table 1 + λ = μ‖f‖": tc.LMConfig.table1(damping_power=1.0),
-    "default with Marquardt scaling": tc.LMConfig(marquardt=True),
+    "default": (tc.LMConfig(), "straight"),
+    "default, no fallback": (tc.LMConfig(continuation=0), "straight"),
+    "Table 1 exactly (`LMConfig.table1()`)": (tc.LMConfig.table1(), "straight"),
+    "Table 1 + λ = μ‖f‖": (tc.LMConfig.table1(damping_power=1.0), "straight"),
+    "default with Marquardt scaling": (tc.LMConfig(marquardt=True), "straight"),
+    "default, default start (`init='auto'`)": (tc.LMConfig(), "auto"),
 }
 
 
@@ -47,7 +50,9 @@ def main(quick: bool = False) -> str:
     lines = [
         "## LM settings (`benchmarks/lm_settings.py`)",
         "",
-        f"Machine: {common.machine()}. Date: {common.today()}. n = 20, float64, cold start, one run each.",
+        f"Machine: {common.machine()}. Date: {common.today()}. n = 20, float64, one run each; start from the",
+        "straight shape except the last row of each case (`auto`: the catenary for the heavy robot, straight",
+        "for the stiff one).",
         "",
         "| case | settings | converged | iterations mean / median / max | solves/s |",
         "|---|---|---|---|---|",
@@ -55,8 +60,10 @@ def main(quick: bool = False) -> str:
     for cname, (robot, P) in cases().items():
         if quick:
             P = P[:8]
-        for name, cfg in CONFIGS.items():
-            t, s = common.median_time(lambda robot=robot, P=P, cfg=cfg: tc.solve(robot, P, config=cfg), 1)
+        for name, (cfg, init) in CONFIGS.items():
+            t, s = common.median_time(
+                lambda robot=robot, P=P, cfg=cfg, init=init: tc.solve(robot, P, config=cfg, init=init), 1
+            )
             it = s.iterations.double()
             row = (
                 f"| {cname} | {name} | {100 * s.converged.double().mean():.2f}% | "

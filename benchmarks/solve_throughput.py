@@ -247,7 +247,9 @@ def main(argv=None):
     text = markdown(grid, sp, header, args.init)
     if args.json:
         args.json.write_text(
-            json.dumps(dict(grid=grid, scipy=sp, machine=common.machine(), date=common.today()), indent=1)
+            json.dumps(
+                dict(grid=grid, scipy=sp, machine=common.machine(), date=common.today(), init=args.init), indent=1
+            )
         )
     if not args.quick:
         common.write_section(args.section, text)

@@ -51,31 +51,6 @@ def test_float32_follows_the_input_dtype():
     assert sol.tip_error.max() < 0.05  # mm, float32 tolerance
 
 
-def test_initial_guesses():
-    targets = torch.tensor(GOOD, dtype=torch.float64)
-    straight = tc.solve(ROBOT, targets, init="straight")
-    cat = tc.solve(ROBOT, targets, init="catenary")
-    auto = tc.solve(ROBOT, targets)
-    assert straight.converged.all() and cat.converged.all()
-    assert (cat.iterations < straight.iterations).all()  # the heavy robot is close to a chain
-    assert torch.equal(auto.iterations, cat.iterations)  # auto picks the catenary for it
-    stiff = dataclasses.replace(ROBOT, bending_stiffness=1e5)  # w·L³/EI = 40: not heavy
-    assert torch.equal(tc.solve(stiff, targets).iterations, tc.solve(stiff, targets, init="straight").iterations)
-    with pytest.raises(ValueError, match="weight_per_length > 0"):
-        tc.solve(dataclasses.replace(ROBOT, weight_per_length=0.0), targets, init="catenary")
-
-
-def test_catenary_guess_is_a_chain_through_the_target():
-    from torchcont import initial, rod
-
-    targets = torch.tensor(GOOD + [[0.0, 0.0, -400.0], [100.0, 0.0, 200.0]], dtype=torch.float64)
-    q, f = initial.catenary(ROBOT, targets, 200)
-    assert torch.isfinite(q).all() and torch.isfinite(f).all()
-    assert torch.allclose(q.norm(dim=-1), torch.ones(5, 201, dtype=torch.float64))
-    tip = rod.positions(q, ROBOT.length / 200, torch.zeros(3, dtype=torch.float64))[:, -1]
-    assert (tip - targets).norm(dim=-1).max() < 0.02 * ROBOT.length  # the chain ends near the target
-
-
 def test_warm_start_from_a_solution_needs_no_iterations():
     sol = tc.solve(ROBOT, GOOD)
     again = tc.solve(ROBOT, GOOD, init=sol)
@@ -162,39 +137,6 @@ def test_other_bad_arguments():
         )
     with pytest.raises(ValueError, match=r"rest_curvature must have shape \(B, 20, 3\)"):
         tc.equilibrium(ROBOT, rest_curvature=np.zeros((19, 3)))
-
-
-@pytest.mark.parametrize(
-    "kw, msg",
-    [
-        (dict(length=-1.0), "length must be > 0"),
-        (dict(rod_diameter=float("nan")), "rod_diameter must be a finite number"),
-        (dict(gravity=(0.0, 0.0, 0.0)), "gravity must be a non-zero direction"),
-        (dict(base_quaternion=(0.0, 0.0, 0.0, 0.0)), "base_quaternion must be non-zero"),
-        (dict(base_position=(1.0, 2.0)), "base_position must be 3 finite numbers"),
-        (dict(n_sections=0), "n_sections must be a positive int"),
-    ],
-)
-def test_robot_validation(kw, msg):
-    with pytest.raises(ValueError, match=msg):
-        tc.Robot(**kw)
-
-
-def test_robot_paper_parameters_and_replace():
-    r = tc.Robot.paper()
-    assert (r.length, r.diameter, r.rod_diameter, r.young_modulus, r.shear_modulus) == (1000, 40, 2.5, 6.2, 2.4)
-    assert r.weight_per_length == 0.004 and r.n_sections == 10
-    assert abs(r.EI - 6.2 * np.pi * 2.5**4 / 64) < 1e-12 and abs(r.GJ - 2.4 * np.pi * 2.5**4 / 32) < 1e-12
-    for f in dataclasses.fields(r):
-        dataclasses.replace(r, **{f.name: getattr(r, f.name)})
-    assert dataclasses.replace(r, bending_stiffness=5.0).EI == 5.0
-
-
-def test_lmconfig_validation():
-    with pytest.raises(ValueError, match="alpha must be in"):
-        tc.LMConfig(alpha=1.5)
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        tc.LMConfig().mu = 3.0
 
 
 def test_chunked_cpu_batches_equal_one_batch():

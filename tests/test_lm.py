@@ -1,0 +1,74 @@
+"""The batched LM directly: per-sample state, isolation of failing samples, statuses."""
+
+import dataclasses
+
+import pytest
+import torch
+
+import torchcont as tc
+from torchcont.lm import levenberg_marquardt
+from torchcont.residuals import RodProblem, State
+
+
+def _problem(B=4, n=8):
+    robot = tc.Robot.paper()
+    from torchcont.solve import _robot_tensors, _scaled
+
+    F_ref = torch.full((B,), robot.EI / 1e6 + 4.0, dtype=torch.float64)
+    _, qb, g, D = _robot_tensors(robot, torch.float64, torch.device("cpu"))
+    gf, st = _scaled(robot, n, F_ref, g, D, torch.float64, "cpu")
+    targets = torch.tensor(
+        [[0.3, 0.0, -0.8], [-0.2, 0.35, -0.6], [0.0, -0.45, -0.75], [0.4, 0.4, -0.5]], dtype=torch.float64
+    )
+    prob = RodProblem("kkt", n, st, gf, target=targets[:B])
+    state = State(qb.expand(B, n + 1, 4).clone(), torch.zeros(B, 3, dtype=torch.float64))
+    return prob, state
+
+
+def test_a_broken_sample_is_a_status_and_leaves_the_others_unchanged():
+    prob, state = _problem()
+    clean = levenberg_marquardt(prob, state, tc.LMConfig())
+    broken = dataclasses.replace(prob, stiffness=prob.stiffness.clone())
+    broken.stiffness[1] = float("nan")
+    res = levenberg_marquardt(broken, state, tc.LMConfig())
+    assert res.status[1] == tc.Status.DIVERGED
+    keep = torch.tensor([0, 2, 3])
+    assert (res.status[keep] == tc.Status.CONVERGED).all()
+    assert torch.equal(res.state.q[keep], clean.state.q[keep])
+    assert torch.equal(res.iterations[keep], clean.iterations[keep])
+    assert torch.isfinite(res.state.q[keep]).all()
+
+
+def test_inactive_samples_are_not_run_and_not_touched():
+    prob, state = _problem()
+    active = torch.tensor([True, False, True, False])
+    res = levenberg_marquardt(prob, state, tc.LMConfig(), active=active)
+    assert res.status.tolist()[1::2] == [tc.Status.NOT_RUN] * 2
+    assert torch.equal(res.state.q[~active], state.q[~active]) and (res.iterations[~active] == 0).all()
+
+
+def test_iteration_budget_gives_max_iterations():
+    prob, state = _problem()
+    res = levenberg_marquardt(prob, state, tc.LMConfig(max_iterations=2, stall_iterations=100))
+    assert (res.status == tc.Status.MAX_ITERATIONS).all() and (res.iterations == 2).all()
+
+
+def test_converged_samples_stop_iterating():
+    prob, state = _problem()
+    res = levenberg_marquardt(prob, state, tc.LMConfig())
+    assert (res.status == tc.Status.CONVERGED).all()
+    assert res.iterations.min() < res.iterations.max()  # each sample stopped on its own
+    assert (res.residual <= tc.LMConfig().tolerance(torch.float64)).all()
+
+
+def test_lmconfig_validation():
+    with pytest.raises(ValueError, match="alpha must be in"):
+        tc.LMConfig(alpha=1.5)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        tc.LMConfig().mu = 3.0
+
+
+def test_lmconfig_bounds():
+    for kw in (dict(beta=0.0), dict(w=1.0), dict(sigma_low=0.8, sigma_high=0.5), dict(mu_min=1.0, mu_max=0.5)):
+        with pytest.raises(ValueError, match="LMConfig"):
+            tc.LMConfig(**kw)

@@ -1,0 +1,32 @@
+import dataclasses
+
+import numpy as np
+import pytest
+
+import torchcont as tc
+
+
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        (dict(length=-1.0), "length must be > 0"),
+        (dict(rod_diameter=float("nan")), "rod_diameter must be a finite number"),
+        (dict(gravity=(0.0, 0.0, 0.0)), "gravity must be a non-zero direction"),
+        (dict(base_quaternion=(0.0, 0.0, 0.0, 0.0)), "base_quaternion must be non-zero"),
+        (dict(base_position=(1.0, 2.0)), "base_position must be 3 finite numbers"),
+        (dict(n_sections=0), "n_sections must be a positive int"),
+    ],
+)
+def test_robot_validation(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        tc.Robot(**kw)
+
+
+def test_robot_paper_parameters_and_replace():
+    r = tc.Robot.paper()
+    assert (r.length, r.diameter, r.rod_diameter, r.young_modulus, r.shear_modulus) == (1000, 40, 2.5, 6.2, 2.4)
+    assert r.weight_per_length == 0.004 and r.n_sections == 10
+    assert abs(r.EI - 6.2 * np.pi * 2.5**4 / 64) < 1e-12 and abs(r.GJ - 2.4 * np.pi * 2.5**4 / 32) < 1e-12
+    for f in dataclasses.fields(r):
+        dataclasses.replace(r, **{f.name: getattr(r, f.name)})
+    assert dataclasses.replace(r, bending_stiffness=5.0).EI == 5.0
