@@ -1,6 +1,7 @@
 """Public API: input validation, per-sample statuses, batching, dtypes, formulations."""
 
 import dataclasses
+import sys
 
 import numpy as np
 import pytest
@@ -143,7 +144,21 @@ def test_chunked_cpu_batches_equal_one_batch():
     targets = torch.tensor(GOOD * 3, dtype=torch.float64)
     init = tc.solve(ROBOT, targets, n_elements=10)
     whole = tc.solve(ROBOT, targets + 3.0, n_elements=10, init=init, config=tc.LMConfig(cpu_chunk=0))
-    parts = tc.solve(ROBOT, targets + 3.0, n_elements=10, init=init, config=tc.LMConfig(cpu_chunk=40))  # 4 per chunk
+    S = sys.modules["torchcont.solve"]
+
+    parts = []
+    orig = S.Solution.cat
+    S.Solution.cat = staticmethod(lambda ps: parts.extend(ps) or orig(ps))
+    try:
+        # 9 samples in chunks of ≥ 1024 are one chunk: nothing is split
+        one = tc.solve(ROBOT, targets + 3.0, n_elements=10, init=init, config=tc.LMConfig(cpu_chunk=40))
+        assert not parts
+        big = torch.cat([targets + 3.0] * 120)  # 1080 samples, n = 10: two chunks (1024 + 56)
+        split = tc.solve(ROBOT, big, n_elements=10, config=tc.LMConfig(cpu_chunk=1))
+        assert [len(p) for p in parts] == [1024, 56]
+    finally:
+        S.Solution.cat = orig
     for field in ("positions", "tip_force", "status", "iterations"):
-        assert torch.allclose(getattr(parts, field).double(), getattr(whole, field).double(), atol=1e-10), field
-    assert len(parts) == 9 and parts.seconds > 0
+        assert torch.allclose(getattr(one, field).double(), getattr(whole, field).double(), atol=1e-10), field
+    ref = tc.solve(ROBOT, big, n_elements=10, config=tc.LMConfig(cpu_chunk=0))
+    assert torch.allclose(split.positions, ref.positions, atol=1e-9) and len(split) == 1080

@@ -80,8 +80,9 @@ class LMConfig:
             iterations: along the target's ray for :func:`torchcont.solve`, a load ramp for
             :func:`torchcont.equilibrium`; 0 disables it.
         cpu_chunk: on the CPU, :func:`torchcont.solve` splits batches into chunks of at most this
-            many elements (B·n) so that the working set stays in cache (measured: ×1.4 at B = 8192,
-            n = 20); 0 disables it. Results do not depend on it; CUDA batches are never split.
+            many elements (B·n), but never below 1024 samples, so that the working set stays in
+            cache (measured: ×1.4 at B = 8192, n = 20); 0 disables it. Results do not depend on
+            it; CUDA batches are never split.
     """
 
     alpha: float = 0.4

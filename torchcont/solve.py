@@ -273,7 +273,8 @@ def solve(
     B, n = P.shape[0], int(n_elements)
     if B == 0:
         raise ValueError("targets must have at least one row, got shape (0, 3)")
-    chunk = max(1, config.cpu_chunk // n) if config.cpu_chunk and device.type == "cpu" else B
+    # chunks of ≥ 1024 samples: smaller batches pay more fixed per-operation cost than they save in cache
+    chunk = max(1024, config.cpu_chunk // n) if config.cpu_chunk and device.type == "cpu" else B
     if B > chunk:
         _check_init(init)
         parts = []
