@@ -47,3 +47,34 @@ def test_failed_block_is_flagged_not_nan():
     assert failed[1]
     assert not failed[0]
     assert torch.isfinite(dx[0]).all()
+
+
+@pytest.mark.parametrize("n,m,p,h,g", [(5, 3, 3, 3, 3), (7, 5, 4, 0, 3), (4, 3, 3, 0, 0)])
+def test_fast_dense_assembly_matches_reference(n, m, p, h, g):
+    J, _, _ = random_jacobian(2, n, m, p, h, g, seed=4)
+    assert torch.equal(banded.to_dense_fast(J), banded.to_dense(J))
+
+
+@pytest.mark.parametrize("marquardt", [True, False])
+def test_small_batches_take_the_dense_path_with_the_same_step(marquardt, monkeypatch):
+    J, Fn, Ft = random_jacobian(3, 9, 3, 3, 3, 3, seed=5)
+    lam = torch.tensor([1e-3, 0.1, 10.0], dtype=torch.float64)
+    dense = banded.lm_step(J, Fn, Ft, lam, marquardt)  # B = 3 < DENSE_BELOW
+    monkeypatch.setattr(banded, "DENSE_BELOW", 0)
+    bandd = banded.lm_step(J, Fn, Ft, lam, marquardt)
+    for a, b in zip(dense, bandd, strict=True):
+        assert torch.allclose(a.double(), b.double(), atol=1e-9, rtol=1e-8)
+
+
+def test_newton_step_dense_and_banded_agree(monkeypatch):
+    from tests.test_residuals import make_problem
+
+    prob, state = make_problem("forward", B=2, n=9, moment=False)
+    Fn, _, J = prob.evaluate(state)
+    lam = torch.tensor([0.5, 5.0], dtype=torch.float64)
+    d1, f1 = banded.newton_step(J, Fn, lam)
+    monkeypatch.setattr(banded, "DENSE_BELOW", 0)
+    d2, f2 = banded.newton_step(J, Fn, lam)
+    assert torch.equal(f1, f2)
+    ok = ~f1
+    assert torch.allclose(d1[ok], d2[ok], atol=1e-9)

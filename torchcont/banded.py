@@ -67,6 +67,73 @@ def to_dense(J: BandedJacobian) -> Tensor:
     return A
 
 
+_DENSE_INDEX: dict = {}
+
+
+def _dense_index(n: int, m: int, p: int, h: int, g: int, device) -> dict:
+    """Row/column index tensors that scatter every block of J into its dense matrix at once."""
+    key = (n, m, p, h, g, str(device))
+    if key not in _DENSE_INDEX:
+        node = torch.arange(n, device=device)
+        r = (node[:, None, None] * m + torch.arange(m, device=device)[None, :, None]).expand(n, m, p)
+        c = node[:, None, None] * p + torch.arange(p, device=device)[None, None, :]
+        idx = {
+            "Jd": (r, c.expand(n, m, p)),
+            "Jl": (r[1:], (c - p).expand(n, m, p)[1:]),
+            "Ju": (r[:-1], (c + p).expand(n, m, p)[:-1]),
+            "Jy": (r[..., :1].expand(n, m, h), (n * p + torch.arange(h, device=device)).expand(n, m, h)),
+            "Jt": (
+                (n * m + torch.arange(g, device=device))[None, :, None].expand(n, g, p),
+                (node[:, None, None] * p + torch.arange(p, device=device)[None, None, :]).expand(n, g, p),
+            ),
+        }
+        _DENSE_INDEX[key] = idx
+    return _DENSE_INDEX[key]
+
+
+def to_dense_fast(J: BandedJacobian) -> Tensor:
+    """Same as :func:`to_dense`, with one scatter per block type (no loop over nodes)."""
+    B, n, m, p = J.Jd.shape
+    h, g = J.Jy.shape[-1], J.Jt.shape[-2]
+    A = J.Jd.new_zeros(B, n * m + g, n * p + h)
+    idx = _dense_index(n, m, p, h, g, J.Jd.device)
+    A[:, idx["Jd"][0], idx["Jd"][1]] = J.Jd
+    if n > 1:
+        A[:, idx["Jl"][0], idx["Jl"][1]] = J.Jl[:, 1:]
+        A[:, idx["Ju"][0], idx["Ju"][1]] = J.Ju[:, :-1]
+    if h:
+        A[:, idx["Jy"][0], idx["Jy"][1]] = J.Jy
+    if g:
+        A[:, idx["Jt"][0], idx["Jt"][1]] = J.Jt
+        A[:, n * m :, n * p :] = J.Jty
+    return A
+
+
+# Below this many samples the dense solve (one LAPACK call) beats n/2 sequential block steps:
+# their fixed per-operation cost dominates small batches (a stalled tail, a single target).
+DENSE_BELOW = 8
+
+
+def _dense_lm_step(J: BandedJacobian, Fn: Tensor, Ft: Tensor, lam: Tensor, marquardt: bool):
+    """:func:`lm_step` for small batches: the same normal equations, formed and solved densely."""
+    B, n, m, p = J.Jd.shape
+    A = to_dense_fast(J)
+    F = torch.cat((Fn.flatten(1), Ft), dim=1)
+    N = A.mT @ A
+    grad = (A.mT @ F[..., None])[..., 0]
+    if marquardt:
+        S = torch.diagonal(N, dim1=-2, dim2=-1)
+        S = torch.maximum(S, 1e-12 * S.amax(1, keepdim=True).clamp_min(1e-300))
+    else:
+        S = torch.ones_like(grad)
+    d, info = torch.linalg.solve_ex(N + torch.diag_embed(lam[:, None] * S), -grad[..., None])
+    d = d[..., 0]
+    failed = (info != 0) | ~torch.isfinite(d).all(-1)
+    d = torch.where(failed[:, None], torch.zeros_like(d), d)
+    dx, dy = d[:, : n * p].reshape(B, n, p), d[:, n * p :]
+    return dx, dy, grad[:, : n * p].reshape(B, n, p), grad[:, n * p :], failed
+
+
 def _shift_prev(x: Tensor) -> Tensor:
     """out[:, i] = x[:, i−1], zero at i = 0."""
     return torch.cat((torch.zeros_like(x[:, :1]), x[:, :-1]), dim=1)
@@ -198,6 +265,8 @@ def lm_step(
     """
     B, n, m, p = J.Jd.shape
     h, g = J.Jy.shape[-1], J.Jt.shape[-2]
+    if B < DENSE_BELOW and n > 2:
+        return _dense_lm_step(J, Fn, Ft, lam, marquardt)
     N0, N1, N2, Nxy, Nyy, gxn, gyn = normal_equations(J, Fn, Ft)
     gx = gxn + torch.einsum("bngp,bg->bnp", J.Jt, Ft)  # full gradient JᵀF
     gy = gyn + (J.Jty.mT @ Ft[..., None])[..., 0]
@@ -270,6 +339,15 @@ def newton_step(J: BandedJacobian, Fn: Tensor, lam: Tensor) -> tuple[Tensor, Ten
         lam: (B,) damping.
     """
     B, n, p, _ = J.Jd.shape
+    if B < DENSE_BELOW and n > 2:
+        H = to_dense_fast(J)
+        H = H + torch.diag_embed(lam[:, None].expand(B, n * p))
+        L, info = torch.linalg.cholesky_ex(H)
+        failed = info != 0
+        L = torch.where(failed[:, None, None], torch.eye(n * p, dtype=H.dtype, device=H.device), L)
+        x = torch.cholesky_solve(-Fn.reshape(B, n * p, 1), L)[..., 0]
+        x = torch.where(failed[:, None], torch.zeros_like(x), x)
+        return x.reshape(B, n, p), failed
     Dg = J.Jd + torch.diag_embed(lam[:, None, None].expand(B, n, p))
     Up = J.Ju
     if n % 2:
