@@ -5,7 +5,23 @@ import torch
 
 from torchcont import banded
 
-densify = banded.to_dense
+
+def densify(J: banded.BandedJacobian) -> torch.Tensor:
+    """Reference dense assembly, block by block (independent of banded.to_dense)."""
+    B, n, m, p = J.Jd.shape
+    h, g = J.Jy.shape[-1], J.Jt.shape[-2]
+    A = torch.zeros(B, n * m + g, n * p + h, dtype=J.Jd.dtype)
+    for i in range(n):
+        r = slice(i * m, (i + 1) * m)
+        A[:, r, i * p : (i + 1) * p] = J.Jd[:, i]
+        if i > 0:
+            A[:, r, (i - 1) * p : i * p] = J.Jl[:, i]
+        if i < n - 1:
+            A[:, r, (i + 1) * p : (i + 2) * p] = J.Ju[:, i]
+        A[:, r, n * p :] = J.Jy[:, i]
+        A[:, n * m :, i * p : (i + 1) * p] = J.Jt[:, i]
+    A[:, n * m :, n * p :] = J.Jty
+    return A
 
 
 def random_jacobian(B, n, m, p, h, g, seed=0):
@@ -52,7 +68,7 @@ def test_failed_block_is_flagged_not_nan():
 @pytest.mark.parametrize("n,m,p,h,g", [(5, 3, 3, 3, 3), (7, 5, 4, 0, 3), (4, 3, 3, 0, 0)])
 def test_fast_dense_assembly_matches_reference(n, m, p, h, g):
     J, _, _ = random_jacobian(2, n, m, p, h, g, seed=4)
-    assert torch.equal(banded.to_dense_fast(J), banded.to_dense(J))
+    assert torch.equal(banded.to_dense(J), densify(J))
 
 
 @pytest.mark.parametrize("marquardt", [True, False])

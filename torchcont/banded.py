@@ -46,27 +46,6 @@ class BandedJacobian:
         return BandedJacobian(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
 
 
-def to_dense(J: BandedJacobian) -> Tensor:
-    """The full Jacobian (B, n·m + g, n·p + h), rows and columns ordered node by node then border.
-
-    For tests, debugging and dense reference solvers; the solver never forms it.
-    """
-    B, n, m, p = J.Jd.shape
-    h, g = J.Jy.shape[-1], J.Jt.shape[-2]
-    A = J.Jd.new_zeros(B, n * m + g, n * p + h)
-    for i in range(n):
-        r = slice(i * m, (i + 1) * m)
-        A[:, r, i * p : (i + 1) * p] = J.Jd[:, i]
-        if i > 0:
-            A[:, r, (i - 1) * p : i * p] = J.Jl[:, i]
-        if i < n - 1:
-            A[:, r, (i + 1) * p : (i + 2) * p] = J.Ju[:, i]
-        A[:, r, n * p :] = J.Jy[:, i]
-        A[:, n * m :, i * p : (i + 1) * p] = J.Jt[:, i]
-    A[:, n * m :, n * p :] = J.Jty
-    return A
-
-
 _DENSE_INDEX: dict = {}
 
 
@@ -91,8 +70,11 @@ def _dense_index(n: int, m: int, p: int, h: int, g: int, device) -> dict:
     return _DENSE_INDEX[key]
 
 
-def to_dense_fast(J: BandedJacobian) -> Tensor:
-    """Same as :func:`to_dense`, with one scatter per block type (no loop over nodes)."""
+def to_dense(J: BandedJacobian) -> Tensor:
+    """The full Jacobian (B, n·m + g, n·p + h), rows and columns ordered node by node then border.
+
+    One scatter per block type. Used by the dense step of small batches, tests and benchmarks.
+    """
     B, n, m, p = J.Jd.shape
     h, g = J.Jy.shape[-1], J.Jt.shape[-2]
     A = J.Jd.new_zeros(B, n * m + g, n * p + h)
@@ -117,7 +99,7 @@ DENSE_BELOW = 8
 def _dense_lm_step(J: BandedJacobian, Fn: Tensor, Ft: Tensor, lam: Tensor, marquardt: bool):
     """:func:`lm_step` for small batches: the same normal equations, formed and solved densely."""
     B, n, m, p = J.Jd.shape
-    A = to_dense_fast(J)
+    A = to_dense(J)
     F = torch.cat((Fn.flatten(1), Ft), dim=1)
     N = A.mT @ A
     grad = (A.mT @ F[..., None])[..., 0]
@@ -340,7 +322,7 @@ def newton_step(J: BandedJacobian, Fn: Tensor, lam: Tensor) -> tuple[Tensor, Ten
     """
     B, n, p, _ = J.Jd.shape
     if B < DENSE_BELOW and n > 2:
-        H = to_dense_fast(J)
+        H = to_dense(J)
         H = H + torch.diag_embed(lam[:, None].expand(B, n * p))
         L, info = torch.linalg.cholesky_ex(H)
         failed = info != 0
