@@ -128,7 +128,7 @@ def test_other_bad_arguments():
         tc.solve(ROBOT, GOOD, init=torch.ones(3, 20, 4, dtype=torch.float64))
     with pytest.raises(ValueError, match="init must be one of"):
         tc.solve(ROBOT, GOOD, init="learned")
-    with pytest.raises(NotImplementedError, match="obstacle"):
+    with pytest.raises(TypeError, match=r"obstacles\[0\] must be a torchcont.Cylinder"):
         tc.solve(ROBOT, GOOD, obstacles=[object()])
     with pytest.raises(ValueError, match="tip_force must have shape"):
         tc.equilibrium(ROBOT, tip_force=[1.0, 2.0])

@@ -38,6 +38,7 @@ import torch
 from torch import Tensor
 
 from . import banded
+from .contact import ContactConfig
 from .residuals import RodProblem, State
 
 
@@ -101,6 +102,7 @@ class LMConfig:
     mu_max: float = 1e12
     continuation: int = 4
     cpu_chunk: int = 32768
+    contact: ContactConfig = ContactConfig()
 
     def __post_init__(self) -> None:
         checks = (
@@ -117,6 +119,7 @@ class LMConfig:
             (0 < self.mu_min < self.mu_max, "need 0 < mu_min < mu_max"),
             (self.continuation >= 0, "continuation must be ≥ 0"),
             (self.cpu_chunk >= 0, "cpu_chunk must be ≥ 0"),
+            (isinstance(self.contact, ContactConfig), "contact must be a ContactConfig"),
         )
         for ok, msg in checks:
             if not ok:

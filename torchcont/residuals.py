@@ -60,6 +60,19 @@ class RodProblem:
         tip_force: (B, 3): f/F_ref (forward).
         tip_moment: (B, 3): τ/(F_ref·L), world frame (forward).
         rest_curvature: (B, n, 3): ω0·L, or None.
+        contact_weights: (B, m, n) or None: contact c sits at r_0 + Σ_e W[c, e]·d_e (1 for the
+            elements before its segment, t on its segment e, 0 after: the point r_e + t·d_e).
+        contact_normals: (B, m, 3): the normal of its supporting plane (zero for an empty slot).
+        contact_offsets: (B, m): the plane n·(r − r_0) = h, units of L.
+        contact_multipliers: (B, m): λ of the augmented Lagrangian, units of F_ref.
+        contact_rho: (B,): penalty ρ, units of F_ref/L.
+        contact_frozen: (B, m) bool or None: if given, the engaged branch of each contact row is
+            fixed to it (a smooth problem), instead of following the sign of λ − ρc.
+
+    With contacts the global unknowns y gain the contact force magnitudes f (B, m) (after μ for
+    ``kkt``), and the global rows gain one per contact, (f − max(0, λ − ρc))/ρ = 0 with
+    c = n·(r_c − r_0) − h: the augmented-Lagrangian form of Eq. 48 (see :mod:`torchcont.contact`),
+    semismooth in c. Empty slots reduce to f = 0.
     """
 
     formulation: str
@@ -70,14 +83,29 @@ class RodProblem:
     tip_force: Tensor | None = None
     tip_moment: Tensor | None = None
     rest_curvature: Tensor | None = None
+    contact_weights: Tensor | None = None
+    contact_normals: Tensor | None = None
+    contact_offsets: Tensor | None = None
+    contact_multipliers: Tensor | None = None
+    contact_rho: Tensor | None = None
+    contact_frozen: Tensor | None = None
 
     @property
     def element_length(self) -> float:
         return 1.0 / self.n
 
     @property
-    def n_globals(self) -> int:
+    def n_contacts(self) -> int:
+        return 0 if self.contact_weights is None else self.contact_weights.shape[1]
+
+    @property
+    def n_tip(self) -> int:
+        """Global unknowns before the contact forces: the tip multiplier μ (kkt) or none."""
         return 3 if self.formulation == "kkt" else 0
+
+    @property
+    def n_globals(self) -> int:
+        return self.n_tip + self.n_contacts
 
     def index(self, idx: Tensor) -> RodProblem:
         kw = {}
@@ -90,16 +118,26 @@ class RodProblem:
     def element_forces(self, state: State) -> Tensor:
         """Φ_i (B, n, 3) for the current state."""
         if self.formulation == "kkt":
-            return self.gravity_forces + state.y[:, None, :]  # μ acts like a tip load of −μ
-        if self.formulation == "forward":
-            return self.gravity_forces - self.tip_force[:, None, :]
-        return self.gravity_forces  # paper: Eq. 31 carries no tip force
+            forces = self.gravity_forces + state.y[:, None, :3]  # μ acts like a tip load of −μ
+        elif self.formulation == "forward":
+            forces = self.gravity_forces - self.tip_force[:, None, :]
+        else:
+            return self.gravity_forces  # paper: Eq. 31 carries no tip force
+        if self.n_contacts:
+            # Eqs. 34–36: a contact force f·n at r_c does virtual work f n·Σ_e W[c, e] δd_e.
+            f = state.y[:, self.n_tip :]
+            forces = forces - torch.einsum("bce,bc,bck->bek", self.contact_weights, f, self.contact_normals)
+        return forces
 
     @property
     def conservative(self) -> bool:
         """True for the forward model without a tip moment: its residual is the gradient of an
         energy, which the solver then minimises directly (selecting stable equilibria)."""
-        return self.formulation == "forward" and (self.tip_moment is None or not bool(self.tip_moment.any()))
+        return (
+            self.formulation == "forward"
+            and (self.tip_moment is None or not bool(self.tip_moment.any()))
+            and not self.n_contacts
+        )
 
     def energy(self, state: State) -> Tensor:
         """Total potential E_t = E_e + Σ Φ_i·d_i (B,) (non-dimensional), forward model."""
@@ -111,7 +149,7 @@ class RodProblem:
         tt = TangentTerms(state.q, self.element_length, self.stiffness, forces, self.rest_curvature, False)
         rel = tt.omega if self.rest_curvature is None else tt.omega - self.rest_curvature
         energy = 0.5 * self.element_length * (rel * tt.moment).sum((1, 2)) + (tt.d * forces).sum((1, 2))
-        Fn, Ft = self._residual(state.q, tt)
+        Fn, Ft = self._residual(state, tt)
         return Fn, Ft, energy
 
     def tip_position(self, q: Tensor) -> Tensor:
@@ -127,7 +165,7 @@ class RodProblem:
         tt = TangentTerms(
             q, self.element_length, self.stiffness, self.element_forces(state), self.rest_curvature, jacobian
         )
-        Fn, Ft = self._residual(q, tt)
+        Fn, Ft = self._residual(state, tt)
         if not jacobian:
             return Fn, Ft, None
         moment_term = self._moment_term(q)
@@ -143,10 +181,53 @@ class RodProblem:
             Jd = torch.cat((Jd[:, :-1], (Jd[:, -1] - 0.5 * _skew(moment_term))[:, None]), dim=1)
         if self.formulation == "kkt":
             Jt = tt.Db + torch.cat((tt.Da[:, 1:], z33), dim=1)  # ∂r_n/∂δ_j (B, n, 3, 3)
-            J = BandedJacobian(Jl, Jd, Ju, Jt.mT, Jt, q.new_zeros(B, 3, 3))
+            Jy, Jty = Jt.mT, q.new_zeros(B, 3, 3)
         else:
-            J = BandedJacobian(Jl, Jd, Ju, q.new_zeros(B, n, 3, 0), q.new_zeros(B, n, 0, 3), q.new_zeros(B, 0, 0))
-        return Fn, Ft, J
+            Jt, Jy, Jty = q.new_zeros(B, n, 0, 3), q.new_zeros(B, n, 3, 0), q.new_zeros(B, 0, 0)
+        if self.n_contacts:
+            Jc = self._contact_jacobian(tt)  # (B, n, m, 3)
+            m, h0 = self.n_contacts, self.n_tip
+            engaged = self.contact_engaged(tt.d)[:, None, :, None]
+            Jt = torch.cat((Jt, torch.where(engaged, Jc, torch.zeros_like(Jc))), dim=2)
+            Jy = torch.cat((Jy, -Jc.mT), dim=3)  # ∂Fn/∂f = −(∂(n·r_c)/∂δ)ᵀ: the force's generalized force
+            Jty = torch.cat(
+                (
+                    torch.cat((Jty, q.new_zeros(B, h0, m)), dim=2),
+                    torch.cat((q.new_zeros(B, m, h0), torch.diag_embed(self._inv_rho().expand(B, m))), dim=2),
+                ),
+                dim=1,
+            )
+        return Fn, Ft, BandedJacobian(Jl, Jd, Ju, Jy, Jt, Jty)
+
+    def _inv_rho(self) -> Tensor:
+        return (1.0 / self.contact_rho)[:, None]
+
+    def _contact_jacobian(self, tt: TangentTerms) -> Tensor:
+        """∂(n_c·r_c)/∂δ_j (B, n, m, 3): node j (free node index) moves elements j (as b) and j+1 (as a)."""
+        W, N = self.contact_weights, self.contact_normals
+        nDb = torch.einsum("bck,bekj->becj", N, tt.Db)  # (B, n, m, 3)
+        nDa = torch.einsum("bck,bekj->becj", N, tt.Da)
+        Wt = W.transpose(1, 2)[..., None]  # (B, n, m, 1)
+        nxt = torch.cat((Wt[:, 1:] * nDa[:, 1:], torch.zeros_like(nDa[:, :1])), dim=1)
+        return Wt * nDb + nxt
+
+    def contact_gap(self, d: Tensor) -> Tensor:
+        """c = n·(r_c − r_0) − h (B, m): the contact point's distance from its plane, units of L."""
+        r = torch.einsum("bce,bek->bck", self.contact_weights, d)
+        return (self.contact_normals * r).sum(-1) - self.contact_offsets
+
+    def contact_engaged(self, d: Tensor) -> Tensor:
+        """(B, m) bool: λ − ρc > 0, the branch of the augmented Lagrangian where the contact pushes."""
+        if self.contact_frozen is not None:
+            return self.contact_frozen
+        return self.contact_multipliers - self.contact_gap(d) / self._inv_rho() > 0
+
+    def _contact_rows(self, state: State, d: Tensor) -> Tensor:
+        """(f − max(0, λ − ρc))/ρ (B, m), units of L: f = c + (f − λ)/ρ where engaged, f/ρ elsewhere."""
+        f = state.y[:, self.n_tip :]
+        c = self.contact_gap(d)
+        inv = self._inv_rho()
+        return torch.where(self.contact_engaged(d), c + (f - self.contact_multipliers) * inv, f * inv)
 
     def _moment_term(self, q: Tensor) -> Tensor | None:
         """v = R(q_n)ᵀτ (B, 3): the tip moment in the tip's body frame (forward model), or None."""
@@ -154,13 +235,17 @@ class RodProblem:
             return None
         return (quat.rotation_matrix(q[:, -1]).mT @ self.tip_moment[..., None])[..., 0]
 
-    def _residual(self, q: Tensor, tt: TangentTerms) -> tuple[Tensor, Tensor]:
-        """Node residuals ½Q(q_j)ᵀ∂Π/∂q_j (minus the tip moment's generalized force) and r_n − P."""
+    def _residual(self, state: State, tt: TangentTerms) -> tuple[Tensor, Tensor]:
+        """Node residuals ½Q(q_j)ᵀ∂Π/∂q_j (minus the tip moment's generalized force), r_n − P
+        (kkt) and the contact rows."""
+        q = state.q
         Fn = tt.gb + torch.cat((tt.ga[:, 1:], torch.zeros_like(tt.ga[:, :1])), dim=1)  # free nodes 1..n
         v = self._moment_term(q)
         if v is not None:
             Fn = torch.cat((Fn[:, :-1], Fn[:, -1:] - v[:, None]), dim=1)
         Ft = tt.d.sum(1) - self.target if self.formulation == "kkt" else q.new_zeros(q.shape[0], 0)
+        if self.n_contacts:
+            Ft = torch.cat((Ft, self._contact_rows(state, tt.d)), dim=1)
         return Fn, Ft
 
     def _evaluate_paper(self, state: State, jacobian: bool):

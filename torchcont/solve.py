@@ -12,7 +12,9 @@ import torch
 from torch import Tensor
 
 from . import initial, rod
+from .contact import solve_contact
 from .lm import LMConfig, Status, levenberg_marquardt
+from .obstacles import Cylinders, as_cylinders, signed_distance
 from .residuals import RodProblem, State
 from .robot import Robot
 
@@ -29,7 +31,8 @@ class Solution:
         tip_force: (B, 3) external force on the tip, N, world frame. For :func:`solve` (kkt) it is
             the force that holds the tip at the target (−μ, seed note 3); for :func:`equilibrium`
             the given force. The ``paper`` formulation has no tip force: zeros.
-        contact_forces: (B, n+1, 3) contact force per node, N (zero without obstacles).
+        contact_forces: (B, n+1, 3) contact force per node, N, world frame (zero without obstacles).
+            A contact inside a segment shares its force with the segment's end nodes.
         status: (B,) int64, values of :class:`Status`.
         iterations: (B,) LM iterations.
         residual: (B,) ∞-norm of the scaled residual at the end (non-dimensional: forces in
@@ -38,6 +41,10 @@ class Solution:
         curvature: (B, n, 3) body-frame curvature per element, 1/mm (ω_x, ω_y bending, ω_z torsion).
         formulation: "kkt", "paper" or "forward".
         seconds: wall-clock time of the solve.
+        contacts: (B, n+1, K) bool: node j carries contact force from obstacle k (K = 0 without
+            obstacles).
+        penetration: (B,) largest depth of any node or segment inside an (inflated) obstacle, mm.
+        outer_iterations: (B,) outer iterations of the contact loop (Table 2); 0 without contact.
     """
 
     positions: Tensor
@@ -51,6 +58,9 @@ class Solution:
     curvature: Tensor
     formulation: str
     seconds: float
+    contacts: Tensor
+    penetration: Tensor
+    outer_iterations: Tensor
 
     @property
     def converged(self) -> Tensor:
@@ -132,10 +142,6 @@ def _check_common(robot: Robot, n_elements: Any, obstacles: Any, config: LMConfi
         raise TypeError(f"robot must be a torchcont.Robot, got {type(robot).__name__}")
     if isinstance(n_elements, bool) or not isinstance(n_elements, (int, np.integer)) or n_elements < 1:
         raise ValueError(f"n_elements must be an integer ≥ 1, got {n_elements!r}")
-    if obstacles is None:
-        obstacles = ()
-    if len(tuple(obstacles)) != 0:
-        raise NotImplementedError("obstacle contact is not implemented in this version of torchcont; pass obstacles=()")
     if config is None:
         return LMConfig()
     if not isinstance(config, LMConfig):
@@ -169,9 +175,11 @@ INITS = ("auto", "straight", "catenary")
 
 
 def _batch_slice(x: Any, sl: slice, B: int) -> Any:
-    """Rows ``sl`` of a per-sample input (Solution, tensor or array with batch dimension B)."""
+    """Rows ``sl`` of a per-sample input (Solution, Cylinders, tensor or array with batch dimension B)."""
     if isinstance(x, Solution):
         return x.index(sl) if len(x) == B else x
+    if isinstance(x, Cylinders):
+        return x.index(sl) if x.batch == B else x
     if isinstance(x, (Tensor, np.ndarray)) and x.ndim == 3 and x.shape[0] == B:
         return x[sl]
     if isinstance(x, (list, tuple)) and len(x) == B and np.ndim(x) == 3:
@@ -184,6 +192,20 @@ def _check_init(init: Any) -> None:
         raise ValueError(f"init must be one of {INITS}, a Solution or a (B, n+1, 4) tensor, got {init!r}")
 
 
+def _obstacles(robot: Robot, obstacles: Any, B: int, base: Tensor) -> Cylinders | None:
+    """The obstacles relative to the base, in units of L, inflated by the robot's radius (seed note 5)."""
+    cyl = as_cylinders(obstacles, B, base.dtype, base.device)
+    if cyl is None:
+        return None
+    return cyl.scaled(base, robot.length, 0.5 * robot.diameter)
+
+
+def _inside(cyl: Cylinders, x: Tensor) -> Tensor:
+    """(B,) bool: the point x (B, 3) (relative to the base, units of L) is inside an inflated obstacle."""
+    phi, _ = signed_distance(cyl, x[:, None, :])
+    return (phi < 0).flatten(1).any(1)
+
+
 def _scaled(robot: Robot, n: int, F_ref: Tensor, g: Tensor, D: Tensor, dtype, device):
     L = robot.length
     W = rod.element_forces(n, robot.weight_per_length, L, g, torch.zeros(1, 3, dtype=dtype, device=device))
@@ -192,22 +214,33 @@ def _scaled(robot: Robot, n: int, F_ref: Tensor, g: Tensor, D: Tensor, dtype, de
     return gravity_forces, stiffness
 
 
-def _finish(robot, problem: RodProblem, result, base, F_ref, targets, tip_force, t0) -> Solution:
+def _finish(robot, problem: RodProblem, result, base, F_ref, targets, tip_force, t0, contact=None) -> Solution:
     L = robot.length
     n = problem.n
     q = result.state.q
     pos = rod.positions(q, L / n, base)
     B = q.shape[0]
     if problem.formulation == "kkt":
-        tip_force = -result.state.y * F_ref[:, None]
+        tip_force = -result.state.y[:, :3] * F_ref[:, None]
     elif tip_force is None:
         tip_force = torch.zeros(B, 3, dtype=q.dtype, device=q.device)
     tip_error = (pos[:, -1] - targets).norm(dim=-1) if targets is not None else torch.zeros_like(F_ref)
+    if contact is None:
+        forces = torch.zeros(B, n + 1, 3, dtype=q.dtype, device=q.device)
+        contacts = torch.zeros(B, n + 1, 0, dtype=torch.bool, device=q.device)
+        penetration = torch.zeros_like(F_ref)
+        outer = torch.zeros_like(result.iterations)
+    else:
+        forces = contact.node_forces * F_ref[:, None, None]
+        contacts, penetration, outer = contact.node_contacts, contact.penetration * L, contact.outer
     return Solution(
         positions=pos,
         quaternions=q,
         tip_force=tip_force.expand(B, 3).clone(),
-        contact_forces=torch.zeros(B, n + 1, 3, dtype=q.dtype, device=q.device),
+        contact_forces=forces,
+        contacts=contacts,
+        penetration=penetration,
+        outer_iterations=outer,
         status=result.status,
         iterations=result.iterations,
         residual=result.residual,
@@ -240,7 +273,11 @@ def solve(
         targets: (B, 3) or (3,) desired tip positions P_des, mm, world frame. float64 by default;
             a float32 tensor solves in float32. Device follows the tensor.
         n_elements: number of elements n (≥ 1).
-        obstacles: must be empty in this version.
+        obstacles: cylinders the backbone may touch but not enter (Sect. 2.4): a
+            :class:`~torchcont.Cylinder`, a sequence of them (shared by every sample) or a
+            :class:`~torchcont.Cylinders` (per sample). They are inflated by the robot's radius;
+            the contact loop is Table 2's (see :mod:`torchcont.contact`, parameters in
+            ``config.contact``). A target or a base inside an inflated obstacle is INFEASIBLE.
         init: "auto" (default: "catenary" for heavy robots, w·L³/EI ≥ 100, with the kkt formulation
             and no rest curvature; else "straight"), "straight" (every node at the base orientation, the paper's start),
             "catenary" (the hanging-chain shape through base and target, and its tip tension as
@@ -251,8 +288,8 @@ def solve(
         rest_curvature: optional (B, n, 3) or (n, 3) rest curvature ω0 per element, 1/mm.
 
     Returns:
-        :class:`Solution`. Targets farther than L from the base are ``Status.INFEASIBLE`` and are
-        not solved; they never affect the other samples.
+        :class:`Solution`. Targets farther than L from the base (or inside an obstacle) are
+        ``Status.INFEASIBLE`` and are not solved; they never affect the other samples.
 
     Raises:
         TypeError, ValueError: malformed input (shape, dtype, device, NaN/inf, n_elements < 1).
@@ -296,6 +333,9 @@ def solve(
         out.seconds = time.perf_counter() - t0
         return out
     base, qb, g, D = _robot_tensors(robot, dtype, device)
+    cyl = _obstacles(robot, obstacles, B, base)
+    if cyl is not None and formulation != "kkt":
+        raise ValueError(f"obstacles need formulation='kkt' (the paper form has no contact), got {formulation!r}")
     rest = None
     if rest_curvature is not None:
         rest = _check_batch(_as_tensor(rest_curvature, "rest_curvature", dtype, device), "rest_curvature", (n, 3), B)
@@ -305,6 +345,8 @@ def solve(
     F_ref = torch.full((B,), robot.EI / L**2 + robot.weight_per_length * L, dtype=dtype, device=device)
     reach = (P - base).norm(dim=-1)
     feasible = reach <= L
+    if cyl is not None:
+        feasible &= ~_inside(cyl, (P - base) / L) & ~_inside(cyl, torch.zeros_like(P))
     y = torch.zeros(B, 3 if formulation == "kkt" else 0, dtype=dtype, device=device)
     if init is None:
         init = "auto"
@@ -337,8 +379,12 @@ def solve(
     result = levenberg_marquardt(problem, State(q, y), config, active=feasible)
     if formulation == "kkt" and config.continuation:
         _ray_continuation(problem, result, qb, config)
+    contact = None
+    if cyl is not None:  # Table 2: the free solution first, then the interference loop
+        contact = solve_contact(problem, result, cyl, config, config.contact, feasible, L)
+        result = contact.result
     result.status[~feasible] = int(Status.INFEASIBLE)
-    return _finish(robot, problem, result, base, F_ref, P, None, t0)
+    return _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
 
 
 def _ray_continuation(problem: RodProblem, result, qb: Tensor, config: LMConfig) -> None:
@@ -383,7 +429,10 @@ def equilibrium(
         tip_force: (B, 3) or (3,) external force on the tip, N, world frame.
         tip_moment: (B, 3) or (3,) external moment on the tip, N·mm, world frame (fixed direction).
         rest_curvature: (B, n, 3) or (n, 3) rest curvature ω0 per element, 1/mm (actuation).
-        n_elements, obstacles, init, config: as in :func:`solve`.
+        n_elements, obstacles, init, config: as in :func:`solve`. With obstacles the batch size is
+            also that of a per-sample :class:`~torchcont.Cylinders`; a base inside an obstacle is
+            INFEASIBLE. (The contact loop solves the equilibrium equations by least squares, so,
+            unlike the free forward model, it does not select the stable branch by energy.)
 
     Returns:
         :class:`Solution` with B = the batch size of the loads (1 if none is batched).
@@ -409,14 +458,19 @@ def equilibrium(
     if rest_curvature is not None:
         rest = _check_batch(_as_tensor(rest_curvature, "rest_curvature", dtype, device), "rest_curvature", (n, 3), None)
     sizes = {t.shape[0] for t in (f, tau, rest) if t is not None} - {1}
+    if isinstance(obstacles, Cylinders) and obstacles.batch != 1:
+        sizes.add(obstacles.batch)
     if len(sizes) > 1:
-        raise ValueError(f"tip_force, tip_moment and rest_curvature have incompatible batch sizes {sorted(sizes)}")
+        raise ValueError(
+            f"tip_force, tip_moment, rest_curvature and obstacles have incompatible batch sizes {sorted(sizes)}"
+        )
     B = sizes.pop() if sizes else 1
     f = (f if f is not None else torch.zeros(1, 3, dtype=dtype, device=device)).expand(B, 3)
     tau = (tau if tau is not None else torch.zeros(1, 3, dtype=dtype, device=device)).expand(B, 3)
     if rest is not None:
         rest = rest.expand(B, n, 3)
     base, qb, g, D = _robot_tensors(robot, dtype, device)
+    cyl = _obstacles(robot, obstacles, B, base)
     if init is None or (isinstance(init, str) and init == "straight"):
         q = initial.straight(robot, B, n, dtype, device)
     elif isinstance(init, str):
@@ -437,10 +491,18 @@ def equilibrium(
         tip_moment=tau / (F_ref[:, None] * L),
         rest_curvature=None if rest is None else rest * L,
     )
-    result = levenberg_marquardt(problem, State(q, q.new_zeros(B, 0)), config)
+    feasible = torch.ones(B, dtype=torch.bool, device=device)
+    if cyl is not None:
+        feasible &= ~_inside(cyl, torch.zeros(B, 3, dtype=dtype, device=device))
+    result = levenberg_marquardt(problem, State(q, q.new_zeros(B, 0)), config, active=feasible)
     if config.continuation:
         _load_ramp(problem, result, qb, config)
-    return _finish(robot, problem, result, base, F_ref, None, f, t0)
+    contact = None
+    if cyl is not None:
+        contact = solve_contact(problem, result, cyl, config, config.contact, feasible, L)
+        result = contact.result
+    result.status[~feasible] = int(Status.INFEASIBLE)
+    return _finish(robot, problem, result, base, F_ref, None, f, t0, contact)
 
 
 def _load_ramp(problem: RodProblem, result, qb: Tensor, config: LMConfig) -> None:

@@ -1,0 +1,303 @@
+"""Cylinder contact: the augmented-Lagrangian interference loop of Table 2, batched (Sect. 2.4).
+
+Table 2 solves the free problem, collects the "interference nodes" Ω (nodes inside an obstacle),
+then alternates LM solves of Eq. 48 with multiplier updates until Ω is empty. torchcont keeps that
+loop and its parameters (ρ = 2, λ⁽⁰⁾ = 0, K = 10 outer iterations, :class:`ContactConfig`) and
+corrects it where the text is not a working method (seed notes 4–6):
+
+* Ω holds nodes **and segments** (seed note 6): the interior point of each backbone segment
+  closest to the obstacle is a candidate too, so a chord cannot cut a corner of the cylinder. A
+  contact at the point r_e + t·d_e of segment e shares its force with nodes e and e+1 as
+  (1 − t, t), which is where ``Solution.contact_forces`` puts it.
+* Each contact in Ω is a force f ≥ 0 along the outward normal n, an unknown of the inner LM
+  solve next to the tip multiplier, with the row
+
+      n·r_c − h + (f − λ)/ρ = 0                      (Eq. 48's ρc − λ⁽ᵏ⁾ = 0, completed)
+
+  where n·r = h is the obstacle's tangent plane at the contact point. At the inner solution
+  f = λ − ρ·c: the augmented-Lagrangian force. The multiplier update is λ ← max(0, f), the
+  standard one (seed note 4; Eq. 47's |ρc − λ| is not). The plane is a supporting half-space of
+  the convex cylinder, so the row's Jacobian is exact and a point on the plane's outer side is
+  never inside; the plane follows the contact point from one outer iteration to the next.
+* Ω is updated as in Table 2 (new interference joins), and a contact whose force comes out
+  ≤ 0 leaves it (complementarity: no pulling, no force across a gap).
+* ρ grows by ``rho_growth`` for the samples whose constraint violation fell by less than 4× in an
+  outer iteration (the usual safeguard; with Table 2's fixed ρ = 2 the loop needs far more than K
+  iterations to reach 0.01 mm for the soft paper robot).
+
+A sample is done when its inner solve converged, nothing penetrates by more than
+``penetration_tol`` and every contact that carries force is within ``gap_tol`` of the surface.
+Each sample leaves the loop when it is done; the others go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+
+from . import rod
+from .obstacles import Cylinders, closest_on_segments, signed_distance
+from .residuals import RodProblem, State
+
+if TYPE_CHECKING:
+    from . import lm
+
+SEGMENT_END = 1e-3  # a segment's closest point within this of an end is that node's contact
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactConfig:
+    """Parameters of the contact loop (Table 2).
+
+    Attributes:
+        rho: initial penalty ρ (Table 2: 2), in units of F_ref/L (F_ref = EI/L² + wL).
+        multiplier: initial multiplier λ⁽⁰⁾ (Table 2: 0), units of F_ref.
+        max_outer: outer iterations K (Table 2: 10).
+        rho_growth: factor on ρ when a sample's violation fell by less than 4× (1: Table 2's fixed ρ).
+        rho_max: upper bound of ρ.
+        penetration_tol: largest accepted penetration of any node or segment, mm.
+        gap_tol: largest accepted gap under a contact that carries force, mm.
+        band: candidates closer to an obstacle than this (mm) get a contact slot in the next
+            solve, so that the backbone can slide into contact within one solve.
+        stall_tol: an inner solve that stalls below this scaled residual (float64; the LM
+            tolerance in float32) counts as converged (see :func:`solve_contact`).
+    """
+
+    rho: float = 2.0
+    multiplier: float = 0.0
+    max_outer: int = 10
+    rho_growth: float = 10.0
+    rho_max: float = 1e9
+    penetration_tol: float = 1e-3
+    gap_tol: float = 1e-3
+    band: float = 25.0
+    stall_tol: float = 1e-8
+
+    def __post_init__(self) -> None:
+        checks = (
+            (self.rho > 0, "rho must be > 0"),
+            (self.multiplier >= 0, "multiplier must be ≥ 0"),
+            (self.max_outer >= 1, "max_outer must be ≥ 1"),
+            (self.rho_growth >= 1, "rho_growth must be ≥ 1"),
+            (self.rho_max >= self.rho, "rho_max must be ≥ rho"),
+            (self.penetration_tol > 0 and self.gap_tol > 0, "tolerances must be > 0"),
+        )
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(f"ContactConfig: {msg}")
+
+
+@dataclasses.dataclass
+class ContactResult:
+    """Outcome of :func:`solve_contact` (non-dimensional, like :class:`LMResult`).
+
+    Attributes:
+        result: the final LM state, status (B,), total LM iterations (B,), residual (B,).
+        node_forces: (B, n+1, 3) contact force per node, units of F_ref.
+        node_contacts: (B, n+1, K) bool: node j carries force from obstacle k.
+        penetration: (B,) largest penetration of any node or segment, units of L (≥ 0).
+        outer: (B,) outer iterations used.
+    """
+
+    result: lm.LMResult
+    node_forces: Tensor
+    node_contacts: Tensor
+    penetration: Tensor
+    outer: Tensor
+
+
+def _candidates(cyl: Cylinders, pos: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Every contact candidate: nodes 1..n and the interior closest point of each segment.
+
+    Args:
+        cyl: obstacles (non-dimensional, relative to the base, inflated).
+        pos: (B, n+1, 3) node positions relative to the base.
+
+    Returns:
+        phi (B, K, 2n) signed distance (+inf for segments whose closest point is an end node),
+        normal (B, K, 2n, 3), element e (2n,) long, t (B, K, 2n): candidate c < n is node c+1
+        (e = c, t = 1); c ≥ n is segment e = c − n at parameter t.
+    """
+    B, n1, _ = pos.shape
+    n = n1 - 1
+    phi_n, nrm_n = signed_distance(cyl, pos[:, 1:])
+    a, b = pos[:, :-1], pos[:, 1:]
+    t = closest_on_segments(cyl, a, b)  # (B, K, n)
+    x = a[:, None] + t[..., None] * (b - a)[:, None]  # (B, K, n, 3)
+    # φ of every cylinder at every segment point, keep the own cylinder's (diagonal in K)
+    K = cyl.count
+    phi_all, nrm_all = signed_distance(cyl, x.reshape(B, K * n, 3))
+    k = torch.arange(K, device=pos.device)
+    phi_s = phi_all.reshape(B, K, K, n)[:, k, k]
+    nrm_s = nrm_all.reshape(B, K, K, n, 3)[:, k, k]
+    interior = (t > SEGMENT_END) & (t < 1 - SEGMENT_END)
+    phi_s = torch.where(interior, phi_s, torch.full_like(phi_s, float("inf")))
+    phi = torch.cat((phi_n, phi_s), dim=2)
+    normal = torch.cat((nrm_n, nrm_s), dim=2)
+    e = torch.cat((torch.arange(n, device=pos.device), torch.arange(n, device=pos.device)))
+    tt = torch.cat((torch.ones_like(t), t), dim=2)
+    return phi, normal, e, tt
+
+
+def _weights(e: Tensor, t: Tensor, n: int) -> Tensor:
+    """W (…, n): 1 for elements before e, t on e, 0 after: r_c − r_0 = Σ W·d."""
+    el = torch.arange(n, device=t.device)
+    before = (el < e[..., None]).to(t.dtype)
+    return torch.where(el == e[..., None], t[..., None], before)
+
+
+def solve_contact(
+    problem: RodProblem,
+    start: lm.LMResult,
+    cyl: Cylinders,
+    config: lm.LMConfig,
+    contact: ContactConfig,
+    active: Tensor,
+    length: float,
+) -> ContactResult:
+    """The contact loop of Table 2 for every ``active`` sample, from the free solution ``start``.
+
+    Args:
+        problem: the free problem (``kkt`` or ``forward``), B samples, non-dimensional.
+        start: its LM result (Table 2, line 1); updated in place and returned.
+        cyl: obstacles relative to the base, in units of L, inflated by the robot's radius.
+        config: LM parameters of the inner solves.
+        contact: loop parameters.
+        active: (B,) bool, samples to solve (the others are left as they are).
+        length: robot length L, mm (converts the tolerances).
+    """
+    from . import lm  # lm's LMConfig holds a ContactConfig: import at call time
+
+    q, y = start.state.q.clone(), start.state.y.clone()
+    B, n1, _ = q.shape
+    n = n1 - 1
+    K = cyl.count
+    h0 = problem.n_tip
+    dev, dt = q.device, q.dtype
+    status, iters, residual = start.status.clone(), start.iterations.clone(), start.residual.clone()
+    lam = torch.zeros(B, K, 2 * n, dtype=dt, device=dev)
+    on = torch.zeros(B, K, 2 * n, dtype=torch.bool, device=dev)
+    rho = torch.full((B,), contact.rho, dtype=dt, device=dev)
+    viol_prev = torch.full((B,), float("inf"), dtype=dt, device=dev)
+    outer = torch.zeros(B, dtype=torch.long, device=dev)
+    inner_ok = status == int(lm.Status.CONVERGED)
+    running = active.clone()
+    finished = torch.zeros(B, dtype=torch.bool, device=dev)
+    tol_pen, tol_gap = contact.penetration_tol / length, contact.gap_tol / length
+    tol = config.tolerance(dt)
+    final_tol = max(tol, contact.stall_tol) if dt == torch.float64 else tol
+    zero3 = torch.zeros(3, dtype=dt, device=dev)
+
+    band = contact.band / length
+    for k in range(contact.max_outer + 1):
+        pos = rod.positions(q, 1.0 / n, zero3)
+        phi, normal, e_idx, t = _candidates(cyl, pos)
+        pen = (-phi).clamp_min(0).flatten(1).amax(1)
+        carrying = on & (lam > 0)
+        gap = torch.where(carrying, phi, torch.full_like(phi, -float("inf"))).flatten(1).amax(1)
+        done = running & inner_ok & (pen <= tol_pen) & (gap <= tol_gap)
+        finished |= done
+        running &= ~done
+        if k == contact.max_outer or not bool(running.any()):
+            break
+        # Ω (Table 2, "update Ω"): every candidate near an obstacle or still carrying force gets a
+        # slot; inside the solve the semismooth row decides whether it pushes.
+        slots = torch.isfinite(phi) & ((phi < band) | carrying)
+        on = torch.where(running[:, None, None], slots, on)
+        viol = torch.where(carrying, phi.abs(), (-phi).clamp_min(0)).flatten(1).amax(1)
+        grow = running & (viol > 0.25 * viol_prev)
+        rho = torch.where(grow, (rho * contact.rho_growth).clamp(max=contact.rho_max), rho)
+        viol_prev = torch.where(running, viol, viol_prev)
+        lam = torch.where(on, lam, torch.zeros_like(lam))
+        if k == 0:
+            lam = torch.where(on & running[:, None, None], torch.full_like(lam, contact.multiplier), lam)
+
+        idx = running.nonzero().squeeze(1)
+        on_r = on[idx].flatten(1)  # (Bi, K·2n)
+        m = int(on_r.sum(1).max())
+        sub = problem.index(idx)
+        if m:
+            order = torch.argsort((~on_r).to(torch.int8), dim=1, stable=True)[:, :m]  # slots first
+            sel = on_r.gather(1, order)
+            flat = lambda x, i=idx: x[i].flatten(1, 2)  # noqa: E731  (Bi, K·2n, …)
+            ph = flat(phi).gather(1, order)
+            nr = flat(normal).gather(1, order[..., None].expand(-1, -1, 3))
+            tc = flat(t).gather(1, order)
+            ec = e_idx.repeat(K)[order]
+            lc = flat(lam).gather(1, order)
+            W = _weights(ec, tc, n)
+            xc = torch.einsum("bce,bek->bck", W, pos[idx, 1:] - pos[idx, :-1])
+            offset = (nr * xc).sum(-1) - ph  # tangent plane n·r = h through the surface point
+            zero = torch.zeros_like(ph)
+            sub = dataclasses.replace(
+                sub,
+                contact_weights=torch.where(sel[..., None], W, torch.zeros_like(W)),
+                contact_normals=torch.where(sel[..., None], nr, torch.zeros_like(nr)),
+                contact_offsets=torch.where(sel, offset, zero),
+                contact_multipliers=torch.where(sel, lc, zero),
+                contact_rho=rho[idx],
+            )
+            y0 = torch.cat((y[idx, :h0], torch.where(sel, lc, zero)), dim=1)
+        else:
+            y0 = y[idx, :h0]
+        # Inexact inner solves while the contact set is far from settled (a tolerance of 1e-3 of
+        # the current violation), full precision near the end.
+        tol_k = torch.maximum(torch.full_like(viol, tol), 1e-3 * viol)[idx].amin().item()
+        res = lm.levenberg_marquardt(sub, State(q[idx], y0), config, tol=tol_k)
+        if m:
+            # A stall on the kink of max(0, λ − ρc): re-solve with each contact's branch frozen
+            # where it stalled (a smooth problem); the next outer iteration checks the branches.
+            stuck = (res.status != int(lm.Status.CONVERGED)) & (res.status != int(lm.Status.DIVERGED))
+            if bool(stuck.any()):
+                si = stuck.nonzero().squeeze(1)
+                s2 = sub.index(si)
+                d = rod.element_displacements(res.state.q[si], 1.0 / n)
+                s2 = dataclasses.replace(s2, contact_frozen=s2.contact_engaged(d))
+                r2 = lm.levenberg_marquardt(s2, res.state.index(si), config, tol=tol_k)
+                _, true_res = lm._cost(sub.index(si), r2.state)  # the residual with free branches
+                r2.residual = true_res
+                better = true_res < res.residual[si]
+                bi = si[better]
+                res.state.q[bi], res.state.y[bi] = r2.state.q[better], r2.state.y[better]
+                res.status[bi], res.residual[bi] = r2.status[better], r2.residual[better]
+                res.iterations[si] += r2.iterations
+        q[idx] = res.state.q
+        y[idx, :h0] = res.state.y[:, :h0]
+        iters[idx] += res.iterations
+        residual[idx] = res.residual
+        # The contact rows are semismooth: a contact that grazes its plane with no force sits on
+        # the kink of max(0, λ − ρc), where LM can stall a little above the tolerance. Such a
+        # solve counts as converged below ``contact.stall_tol``.
+        ok = (res.status == int(lm.Status.CONVERGED)) | (res.residual <= final_tol)
+        status[idx] = torch.where(ok, torch.full_like(res.status, int(lm.Status.CONVERGED)), res.status)
+        inner_ok[idx] = res.residual <= final_tol
+        outer[idx] += 1
+        f_dense = torch.zeros(idx.numel(), K * 2 * n, dtype=dt, device=dev)
+        if m:
+            # λ ← max(0, λ − ρc) (seed note 4), from the geometry of the inner solution: exact zeros
+            # where a gap opened (the force unknown itself is only known to ρ·tol there)
+            d = rod.element_displacements(res.state.q, 1.0 / n)
+            c = sub.contact_gap(d)
+            f_new = torch.clamp(sub.contact_multipliers - c * sub.contact_rho[:, None], min=0.0)
+            f_dense.scatter_(1, order, torch.where(sel, f_new, torch.zeros_like(lc)))
+        lam[idx] = f_dense.reshape(-1, K, 2 * n)
+
+    status = torch.where(finished, torch.full_like(status, int(lm.Status.CONVERGED)), status)
+    unfinished = active & ~finished & (status == int(lm.Status.CONVERGED))
+    status[unfinished] = int(lm.Status.MAX_ITERATIONS)
+    # forces on nodes: a segment contact at t shares (1 − t, t) between its end nodes
+    pos = rod.positions(q, 1.0 / n, zero3)
+    phi, normal, e_idx, t = _candidates(cyl, pos)
+    force = lam[..., None] * normal  # (B, K, 2n, 3)
+    share_lo = torch.where(torch.arange(2 * n, device=dev) < n, torch.zeros_like(t), 1.0 - t)
+    node_forces = q.new_zeros(B, K, n1, 3)
+    e_lo = e_idx.expand(B, K, 2 * n)
+    node_forces.scatter_add_(2, e_lo[..., None].expand(-1, -1, -1, 3), share_lo[..., None] * force)
+    node_forces.scatter_add_(2, (e_lo + 1)[..., None].expand(-1, -1, -1, 3), (1.0 - share_lo)[..., None] * force)
+    node_contacts = (node_forces.norm(dim=-1) > 0).permute(0, 2, 1)
+    penetration = (-phi).clamp_min(0).flatten(1).amax(1)
+    result = lm.LMResult(State(q, y), status, iters, residual)
+    return ContactResult(result, node_forces.sum(1), node_contacts, penetration, outer)

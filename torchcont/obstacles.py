@@ -1,0 +1,354 @@
+"""Cylinder obstacles (Sect. 2.4): geometry, signed distance, closest points, presets.
+
+A cylinder has an axis through ``point`` along ``direction`` and a radius; ``length=None`` makes
+it infinite, otherwise it is a finite cylinder centred on ``point`` with flat caps. The contact
+model checks the backbone's centreline, so obstacles are inflated by the robot's radius d/2
+(seed note 5: the paper's "w2 = w1 + d/2").
+
+Two forms:
+
+* :class:`Cylinder` — one obstacle, plain floats, validated; shared by every sample.
+* :class:`Cylinders` — a batched description: point (B, K, 3), direction (B, K, 3), radius (B, K),
+  half_length (B, K) (``inf`` for infinite) and a mask (B, K) for samples with fewer than K
+  obstacles. Every obstacle argument of :func:`torchcont.solve` becomes one of these.
+
+Signed distance φ > 0 outside, < 0 inside; the outward normal is ∇φ. φ is convex (the cylinder
+is a convex set), so along a backbone segment it has a single minimum, and its tangent plane at
+any point is a supporting half-space: a point on the outer side of the plane cannot be inside.
+
+Example:
+    >>> import torch, torchcont as tc
+    >>> cyl = tc.Cylinder(point=(0.0, 0.0, -400.0), direction=(0.0, 1.0, 0.0), radius=70.0)
+    >>> c = tc.Cylinders.from_obstacles([cyl], batch=1, dtype=torch.float64)
+    >>> phi, normal = signed_distance(c, torch.tensor([[[0.0, 0.0, -300.0]]], dtype=torch.float64))
+    >>> float(phi[0, 0, 0]), normal[0, 0, 0].tolist()
+    (30.0, [0.0, 0.0, 1.0])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import Tensor
+
+Vec3 = tuple[float, float, float]
+
+
+def _vec3(x: Any, name: str) -> Vec3:
+    try:
+        v = tuple(float(c) for c in x)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be 3 numbers, got {x!r}") from None
+    if len(v) != 3 or not all(math.isfinite(c) for c in v):
+        raise ValueError(f"{name} must be 3 finite numbers, got {x!r}")
+    return v  # type: ignore[return-value]
+
+
+@dataclasses.dataclass(frozen=True)
+class Cylinder:
+    """One cylinder obstacle, in mm, world frame.
+
+    Attributes:
+        point: a point of the axis (the centre of a finite cylinder), mm.
+        direction: axis direction (normalised on construction).
+        radius: radius, mm (> 0), before inflation by the robot's radius.
+        length: ``None`` (infinite) or the length of a finite cylinder with flat caps, mm (> 0).
+
+    Raises:
+        ValueError: NaN/inf, a zero direction, a radius or length ≤ 0.
+    """
+
+    point: Vec3
+    direction: Vec3
+    radius: float
+    length: float | None = None
+
+    def __post_init__(self) -> None:
+        p = _vec3(self.point, "Cylinder point")
+        d = _vec3(self.direction, "Cylinder direction")
+        norm = math.sqrt(sum(c * c for c in d))
+        if norm < 1e-12:
+            raise ValueError(f"Cylinder direction must be non-zero, got {self.direction!r}")
+        object.__setattr__(self, "point", p)
+        object.__setattr__(self, "direction", tuple(c / norm for c in d))
+        r = self.radius
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not math.isfinite(r) or r <= 0:
+            raise ValueError(f"Cylinder radius must be a finite number > 0 (mm), got {r!r}")
+        object.__setattr__(self, "radius", float(r))
+        if self.length is not None:
+            h = self.length
+            if isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h) or h <= 0:
+                raise ValueError(f"Cylinder length must be None (infinite) or a finite number > 0 (mm), got {h!r}")
+            object.__setattr__(self, "length", float(h))
+
+    @classmethod
+    def preset(cls, name: str) -> Cylinder:
+        """The obstacles of the paper's Experiment 3 (Sect. 3.4), in torchcont's frame and units.
+
+        The paper gives the axes as −1.42y + z + 37.79 = 0 (E3.1) and 1.42y + z + 37.79 = 0 (E3.2),
+        in cm, radius 7 cm. Read as lines in the y–z plane (x = 0) of a frame with the base at the
+        origin and z up (the robot hangs along −z, seed note 7): the axis passes through
+        (0, 0, −377.9) mm with direction (0, 1, ±1.42)/|·|; radius 70 mm; infinite.
+
+        Names: ``"paper-e3.1"``, ``"paper-e3.2"``.
+        """
+        if name not in PRESETS:
+            raise ValueError(f"unknown obstacle preset {name!r}; choose one of {sorted(PRESETS)}")
+        return PRESETS[name]
+
+
+PRESETS: dict[str, Cylinder] = {
+    "paper-e3.1": Cylinder(point=(0.0, 0.0, -377.9), direction=(0.0, 1.0, 1.42), radius=70.0),
+    "paper-e3.2": Cylinder(point=(0.0, 0.0, -377.9), direction=(0.0, 1.0, -1.42), radius=70.0),
+}
+
+
+@dataclasses.dataclass
+class Cylinders:
+    """A batch of obstacle sets. B samples, up to K cylinders each.
+
+    Attributes:
+        point: (B, K, 3) axis point, mm (or any length unit, see :meth:`scaled`).
+        direction: (B, K, 3) unit axis direction.
+        radius: (B, K) radius.
+        half_length: (B, K) half of the length; ``inf`` for an infinite cylinder.
+        mask: (B, K) bool, True where the cylinder exists.
+    """
+
+    point: Tensor
+    direction: Tensor
+    radius: Tensor
+    half_length: Tensor
+    mask: Tensor
+
+    def __post_init__(self) -> None:
+        B, K = self.radius.shape[:2] if self.radius.dim() == 2 else (None, None)
+        if B is None:
+            raise ValueError(f"Cylinders radius must have shape (B, K), got {tuple(self.radius.shape)}")
+        for name, t, shape in (
+            ("point", self.point, (B, K, 3)),
+            ("direction", self.direction, (B, K, 3)),
+            ("half_length", self.half_length, (B, K)),
+            ("mask", self.mask, (B, K)),
+        ):
+            if tuple(t.shape) != shape:
+                raise ValueError(f"Cylinders {name} must have shape {shape}, got {tuple(t.shape)}")
+        if self.mask.dtype != torch.bool:
+            raise TypeError(f"Cylinders mask must be a bool tensor, got {self.mask.dtype}")
+        m = self.mask
+        if not (torch.isfinite(self.point[m]).all() and torch.isfinite(self.direction[m]).all()):
+            raise ValueError("Cylinders point and direction must be finite")
+        if not (torch.isfinite(self.radius[m]).all() and (self.radius[m] > 0).all()):
+            raise ValueError("Cylinders radius must be finite and > 0")
+        if (self.half_length[m].isnan().any()) or (self.half_length[m] <= 0).any():
+            raise ValueError("Cylinders half_length must be > 0 (inf for an infinite cylinder)")
+        norm = self.direction.norm(dim=-1)
+        if (norm[m] < 1e-12).any():
+            raise ValueError("Cylinders direction must be non-zero")
+        self.direction = self.direction / torch.where(m, norm, torch.ones_like(norm))[..., None]
+
+    @property
+    def batch(self) -> int:
+        return self.radius.shape[0]
+
+    @property
+    def count(self) -> int:
+        return self.radius.shape[1]
+
+    @classmethod
+    def from_tensors(
+        cls,
+        point: Tensor,
+        direction: Tensor,
+        radius: Tensor,
+        length: Tensor | None = None,
+        mask: Tensor | None = None,
+    ) -> Cylinders:
+        """Per-sample obstacles: point (B, K, 3), direction (B, K, 3), radius (B, K), length (B, K)
+        (``inf`` or None: infinite), mask (B, K) (None: all present). Units mm."""
+        half = torch.full_like(radius, math.inf) if length is None else 0.5 * length
+        mask = torch.ones(radius.shape, dtype=torch.bool, device=radius.device) if mask is None else mask
+        return cls(point, direction, radius, half, mask)
+
+    @classmethod
+    def from_obstacles(cls, obstacles: Sequence[Cylinder], batch: int, dtype=torch.float64, device=None) -> Cylinders:
+        """The same cylinders for every one of ``batch`` samples."""
+        K = len(obstacles)
+        kw = dict(dtype=dtype, device=device)
+        point = torch.tensor([c.point for c in obstacles], **kw).reshape(1, K, 3).expand(batch, K, 3)
+        direction = torch.tensor([c.direction for c in obstacles], **kw).reshape(1, K, 3).expand(batch, K, 3)
+        radius = torch.tensor([c.radius for c in obstacles], **kw).reshape(1, K).expand(batch, K)
+        half = torch.tensor([math.inf if c.length is None else 0.5 * c.length for c in obstacles], **kw)
+        half = half.reshape(1, K).expand(batch, K)
+        mask = torch.ones(batch, K, dtype=torch.bool, device=device)
+        return cls(point.clone(), direction.clone(), radius.clone(), half.clone(), mask)
+
+    def index(self, idx) -> Cylinders:
+        return Cylinders(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
+
+    def expand(self, B: int) -> Cylinders:
+        if self.batch == B:
+            return self
+        if self.batch != 1:
+            raise ValueError(f"obstacles have batch size {self.batch}, expected 1 or {B}")
+        return Cylinders(*(getattr(self, f.name).expand(B, *getattr(self, f.name).shape[1:]) for f in _FIELDS))
+
+    def scaled(self, origin: Tensor, length: float, inflate: float) -> Cylinders:
+        """Obstacles relative to ``origin`` (3,) in units of ``length``, radius + ``inflate`` (mm)."""
+        return Cylinders(
+            (self.point - origin) / length,
+            self.direction,
+            (self.radius + inflate) / length,
+            self.half_length / length,
+            self.mask,
+        )
+
+    def to_mm(self, origin: Tensor, length: float) -> Cylinders:
+        """The inverse of :meth:`scaled` (without the inflation)."""
+        p, r, h = self.point * length + origin, self.radius * length, self.half_length * length
+        return Cylinders(p, self.direction, r, h, self.mask)
+
+
+_FIELDS = dataclasses.fields(Cylinders)
+
+
+def as_cylinders(obstacles: Any, batch: int, dtype: torch.dtype, device: torch.device) -> Cylinders | None:
+    """Normalise the ``obstacles`` argument of the public API; None when there are none.
+
+    Accepts ``()``/None, a :class:`Cylinder`, a sequence of them, or a :class:`Cylinders`.
+    """
+    if obstacles is None:
+        return None
+    if isinstance(obstacles, Cylinder):
+        obstacles = (obstacles,)
+    if isinstance(obstacles, Cylinders):
+        c = obstacles
+        for name in ("point", "direction", "radius", "half_length"):
+            t = getattr(c, name)
+            if t.dtype != dtype:
+                raise TypeError(f"obstacles.{name} has dtype {t.dtype} but the targets are {dtype}")
+            if t.device != device:
+                raise ValueError(f"obstacles.{name} is on {t.device} but the targets are on {device}")
+        if c.count == 0:
+            return None
+        return c.expand(batch)
+    try:
+        obstacles = tuple(obstacles)
+    except TypeError:
+        raise TypeError(
+            f"obstacles must be a Cylinder, a sequence of Cylinder or a Cylinders, got {type(obstacles).__name__}"
+        ) from None
+    if not obstacles:
+        return None
+    for k, o in enumerate(obstacles):
+        if not isinstance(o, Cylinder):
+            raise TypeError(f"obstacles[{k}] must be a torchcont.Cylinder, got {type(o).__name__}")
+    return Cylinders.from_obstacles(obstacles, batch, dtype, device)
+
+
+# ------------------------------------------------------------------------------------------------
+# Signed distance and closest points
+# ------------------------------------------------------------------------------------------------
+
+
+def _perpendicular(a: Tensor) -> Tensor:
+    """A unit vector ⟂ a (…, 3), for points exactly on the axis."""
+    e = torch.zeros_like(a)
+    use_x = a[..., 0].abs() < 0.9
+    e[..., 0] = torch.where(use_x, 1.0, 0.0)
+    e[..., 1] = torch.where(use_x, 0.0, 1.0)
+    v = e - (e * a).sum(-1, keepdim=True) * a
+    return v / v.norm(dim=-1, keepdim=True)
+
+
+def signed_distance(cyl: Cylinders, x: Tensor) -> tuple[Tensor, Tensor]:
+    """φ and ∇φ of every cylinder at every point.
+
+    Args:
+        cyl: B samples, K cylinders.
+        x: (B, N, 3) points (same length unit as ``cyl``).
+
+    Returns:
+        phi (B, K, N): signed distance (> 0 outside; +inf for masked cylinders);
+        normal (B, K, N, 3): outward unit normal ∇φ.
+    """
+    v = x[:, None, :, :] - cyl.point[:, :, None, :]  # (B, K, N, 3)
+    a = cyl.direction[:, :, None, :]
+    s = (v * a).sum(-1)  # axial coordinate
+    radial = v - s[..., None] * a
+    rho = radial.norm(dim=-1)
+    on_axis = rho < 1e-12
+    e_r = radial / rho.clamp_min(1e-300)[..., None]
+    e_r = torch.where(on_axis[..., None], _perpendicular(a.expand_as(radial)), e_r)
+    R = cyl.radius[:, :, None]
+    H = cyl.half_length[:, :, None]
+    dr = rho - R
+    da = s.abs() - H  # −inf for infinite cylinders
+    e_a = torch.sign(s)[..., None] * a
+    e_a = torch.where((s == 0)[..., None], a.expand_as(e_a), e_a)
+    # outside the corner region: distance to the rim circle
+    corner = (dr > 0) & (da > 0)
+    dr_p, da_p = dr.clamp_min(0), da.clamp_min(0)
+    outside = torch.sqrt(dr_p * dr_p + da_p * da_p)
+    phi = torch.where(corner, outside, torch.maximum(dr, da))  # inside, or outside a face: the larger
+    nc = (dr_p[..., None] * e_r + da_p[..., None] * e_a) / outside.clamp_min(1e-300)[..., None]
+    normal = torch.where(corner[..., None], nc, torch.where((dr >= da)[..., None], e_r, e_a))
+    phi = torch.where(cyl.mask[:, :, None], phi, torch.full_like(phi, math.inf))
+    return phi, normal
+
+
+def closest_on_segments(cyl: Cylinders, a: Tensor, b: Tensor, iterations: int = 40) -> Tensor:
+    """Parameter t ∈ [0, 1] of the point of each segment a + t(b − a) with the least φ.
+
+    φ is convex along a line, so the minimiser is unique (up to flat stretches). For an infinite
+    cylinder it is closed form (the radial distance is the norm of an affine function of t); for a
+    finite one a golden-section search of ``iterations`` steps refines it.
+
+    Args:
+        cyl: B samples, K cylinders.
+        a, b: (B, N, 3) segment end points.
+
+    Returns:
+        t (B, K, N).
+    """
+    A = cyl.direction[:, :, None, :]
+    va = a[:, None] - cyl.point[:, :, None, :]
+    ab = (b - a)[:, None].expand_as(va)
+    ra = va - (va * A).sum(-1, keepdim=True) * A
+    rab = ab - (ab * A).sum(-1, keepdim=True) * A
+    den = (rab * rab).sum(-1)
+    t = torch.where(den > 1e-30, -(ra * rab).sum(-1) / den.clamp_min(1e-30), torch.zeros_like(den)).clamp(0.0, 1.0)
+    finite = torch.isfinite(cyl.half_length)
+    if bool(finite.any()):
+        lo, hi = torch.zeros_like(t), torch.ones_like(t)
+        g = (math.sqrt(5.0) - 1.0) / 2.0
+
+        def phi_at(tt: Tensor) -> Tensor:
+            x = a[:, None] + tt[..., None] * ab  # (B, K, N, 3)
+            v = x - cyl.point[:, :, None, :]
+            s = (v * A).sum(-1)
+            rho = (v - s[..., None] * A).norm(dim=-1)
+            dr = rho - cyl.radius[:, :, None]
+            da = s.abs() - cyl.half_length[:, :, None]
+            out = torch.sqrt(dr.clamp_min(0) ** 2 + da.clamp_min(0) ** 2)
+            return out + torch.minimum(torch.maximum(dr, da), torch.zeros_like(dr))
+
+        x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+        f1, f2 = phi_at(x1), phi_at(x2)
+        for _ in range(iterations):
+            left = f1 < f2
+            hi = torch.where(left, x2, hi)
+            lo = torch.where(left, lo, x1)
+            x1n, x2n = hi - g * (hi - lo), lo + g * (hi - lo)
+            x1, x2 = x1n, x2n
+            f1, f2 = phi_at(x1), phi_at(x2)
+        tg = 0.5 * (lo + hi)
+        ends = torch.stack((torch.zeros_like(tg), torch.ones_like(tg), tg), -1)
+        vals = torch.stack([phi_at(ends[..., i]) for i in range(3)], -1)
+        tg = ends.gather(-1, vals.argmin(-1, keepdim=True))[..., 0]
+        t = torch.where(finite[:, :, None], tg, t)
+    return t
