@@ -87,3 +87,132 @@ def test_contact_residual_and_jacobian_match_autograd(formulation):
 def test_contacts_make_the_forward_model_non_conservative():
     prob, _ = with_contacts("forward")
     assert not prob.conservative
+
+
+# ------------------------------------------------------------------------------------------------
+# The contact loop (Table 2) through the public API
+# ------------------------------------------------------------------------------------------------
+
+import torchcont as tc  # noqa: E402
+from torchcont.obstacles import Cylinders, signed_distance  # noqa: E402
+
+ROBOT = tc.Robot.paper()
+E31 = tc.Cylinder.preset("paper-e3.1")
+TARGETS = torch.tensor(
+    [[100.0, 200.0, -800.0], [300.0, 0.0, -800.0], [-150.0, 250.0, -700.0], [200.0, -100.0, -900.0]],
+    dtype=torch.float64,
+)
+
+
+@pytest.fixture(scope="module")
+def e31():
+    return tc.solve(ROBOT, TARGETS, obstacles=[E31]), tc.solve(ROBOT, TARGETS)
+
+
+def dense_penetration(sol, cyl, samples=50):
+    """Deepest point of the polyline backbone inside the inflated cylinder, by dense sampling (mm)."""
+    p = sol.positions
+    t = torch.linspace(0, 1, samples, dtype=p.dtype)
+    pts = p[:, :-1, None] + t[:, None] * (p[:, 1:] - p[:, :-1])[:, :, None]
+    c = Cylinders.from_obstacles([cyl], batch=len(sol), dtype=p.dtype)
+    phi, _ = signed_distance(c, pts.reshape(len(sol), -1, 3))
+    return (-(phi - ROBOT.diameter / 2)).clamp_min(0).flatten(1).amax(1)
+
+
+def test_free_solution_crosses_and_constrained_does_not(e31):
+    sol, free = e31
+    assert (dense_penetration(free, E31) > 20).all()  # the hanging robot goes through the cylinder
+    assert bool(sol.converged.all())
+    pen = dense_penetration(sol, E31)
+    assert (pen <= 1e-3 + 1e-9).all(), pen  # ContactConfig.penetration_tol, nodes and segments
+    assert torch.allclose(pen, sol.penetration, atol=2e-3)
+    assert (sol.tip_error <= 1e-3).all()
+    assert (sol.outer_iterations >= 1).all() and sol.contacts.any(1).all()
+
+
+def test_contact_forces_are_outward_normal_non_negative_and_only_at_contact(e31):
+    sol, _ = e31
+    f = sol.contact_forces
+    p = sol.positions
+    a = torch.tensor(E31.direction, dtype=torch.float64)
+    c = torch.tensor(E31.point, dtype=torch.float64)
+    radial = (p - c) - ((p - c) @ a)[..., None] * a
+    touch = f.norm(dim=-1) > 0
+    assert touch.any()
+    # along the outward normal: no axial part, pointing away from the axis
+    assert (f @ a).abs().max() < 1e-9
+    assert ((f * radial).sum(-1)[touch] > 0).all()
+    # zero where there is a gap: a loaded node is within a sagitta of the surface
+    gap = radial.norm(dim=-1) - (E31.radius + ROBOT.diameter / 2)
+    assert (gap[touch] < 10.0).all() and (gap[~touch] > -1e-3).all()
+    assert torch.equal(sol.contacts[..., 0], touch)
+
+
+def test_global_force_balance(e31):
+    """Base reaction = −(weight + tip force + contact forces); the base reaction computed from
+    the bending moment at the base must balance the moments of those forces about the base."""
+    sol, _ = e31
+    w = rod_weights = ROBOT.weight_per_length * ROBOT.length / 20 * torch.ones(21, dtype=torch.float64)
+    rod_weights[0] = 0.0
+    rod_weights[-1] *= 0.5
+    g = torch.tensor(ROBOT.gravity, dtype=torch.float64)
+    F_nodes = sol.contact_forces + rod_weights[None, :, None] * g
+    F_nodes[:, -1] += sol.tip_force
+    total = F_nodes.sum(1)
+    # moment of all external forces about the base node
+    M = torch.cross(sol.positions, F_nodes, dim=-1).sum(1)
+    # the bending moment carried by the first element, world frame: R(q_1)·D·ω_0 (discrete)
+    from torchcont import quaternion as quat
+
+    D = torch.tensor([ROBOT.EI, ROBOT.EI, ROBOT.GJ], dtype=torch.float64)
+    m0 = (quat.rotation_matrix(sol.quaternions[:, 1]) @ (D * sol.curvature[:, 0])[..., None])[..., 0]
+    scale = torch.cross(sol.positions, F_nodes, dim=-1).norm(dim=-1).sum(1)
+    # the first element's moment balances the moments of the forces beyond it (up to the
+    # discretisation, O(L/n) of the base element's lever arm)
+    assert ((m0 - M).norm(dim=-1) / scale < 0.1).all()
+    assert w.sum() > 0 and total.norm(dim=-1).max() > 0
+
+
+def test_same_results_for_shared_preset_and_per_sample_tensors(e31):
+    sol, _ = e31
+    B = TARGETS.shape[0]
+    c = Cylinders.from_tensors(
+        torch.tensor(E31.point, dtype=torch.float64).expand(B, 1, 3).clone(),
+        torch.tensor(E31.direction, dtype=torch.float64).expand(B, 1, 3).clone(),
+        torch.full((B, 1), E31.radius, dtype=torch.float64),
+    )
+    sol2 = tc.solve(ROBOT, TARGETS, obstacles=c)
+    assert torch.allclose(sol.positions, sol2.positions, atol=1e-9)
+    assert torch.allclose(sol.contact_forces, sol2.contact_forces, atol=1e-9)
+
+
+def test_untouched_obstacles_change_nothing(e31):
+    _, free = e31
+    far = tc.Cylinder((5000.0, 0.0, 0.0), (0.0, 0.0, 1.0), 50.0)
+    sol = tc.solve(ROBOT, TARGETS, obstacles=[far])
+    assert torch.equal(sol.positions, free.positions)
+    assert (sol.contact_forces == 0).all() and (sol.outer_iterations == 0).all()
+
+
+def test_infeasible_targets_and_bases_are_statuses_that_leave_the_others_alone(e31):
+    sol, _ = e31
+    inside = torch.tensor([[0.0, 0.0, -377.9]], dtype=torch.float64)  # on the axis
+    mixed = torch.cat((TARGETS[:2], inside))
+    out = tc.solve(ROBOT, mixed, obstacles=[E31])
+    assert out.status.tolist() == [0, 0, int(tc.Status.INFEASIBLE)]
+    assert torch.allclose(out.positions[:2], sol.positions[:2], atol=1e-5)  # to solver precision
+    assert torch.isfinite(out.positions).all()
+    around_base = tc.Cylinder((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 10.0)
+    out = tc.solve(ROBOT, TARGETS[:1], obstacles=[around_base])
+    assert out.status.tolist() == [int(tc.Status.INFEASIBLE)]
+    with pytest.raises(ValueError, match="formulation='kkt'"):
+        tc.solve(ROBOT, TARGETS[:1], obstacles=[E31], formulation="paper")
+
+
+def test_equilibrium_with_an_obstacle_rests_on_it():
+    """The hanging robot lowered onto a cylinder below it: the forward model with contact."""
+    cyl = tc.Cylinder((0.0, 10.0, -800.0), (1.0, 0.0, 0.0), 50.0)  # just off the hanging line
+    sol = tc.equilibrium(ROBOT, obstacles=[cyl])
+    assert bool(sol.converged.all())
+    assert sol.penetration.max() <= 1e-3
+    assert sol.contact_forces.norm(dim=-1).sum() > 0
