@@ -1,0 +1,80 @@
+"""``torchcont airbags …`` (torchcont/actuation/cli.py), through a parser built here."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from torchcont.actuation import cli
+from torchcont.actuation.schedule import Schedule
+from torchcont.actuation.timing import TimingModel
+
+
+def main(argv):
+    p = argparse.ArgumentParser(prog="torchcont")
+    cli.add_parser(p.add_subparsers(dest="command", required=True))
+    return cli.run(p.parse_args(argv))
+
+
+def test_lengths_table_and_json(capsys):
+    assert main(["airbags", "lengths", "--target", "300", "0", "-800"]) == 0
+    out = capsys.readouterr().out
+    assert out.count(" ok") == 30 and "feasible: 0 of 30" in out
+    assert main(["airbags", "lengths", "--target", "300", "0", "-800", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert np.shape(d["lengths_mm"]) == (10, 3) and d["feasible"] is True
+
+
+def test_lengths_infeasible_target_fails_unless_clipped(capsys):
+    # straight below the base at half the length: the slack U needs a section bent by ≈ 3.6 rad
+    assert main(["airbags", "lengths", "--target", "0", "0", "-500"]) == 1
+    assert "INFEASIBLE" in capsys.readouterr().out
+    assert main(["airbags", "lengths", "--target", "0", "0", "-500", "--clip"]) == 0
+    assert "clipped" in capsys.readouterr().out
+
+
+def test_schedule_from_csv_and_preset(tmp_path, capsys):
+    csv = tmp_path / "t.csv"
+    csv.write_text("x,y,z\n300,0,-800\n250,100,-800\n")
+    out = tmp_path / "s.json"
+    assert main(["airbags", "schedule", "--targets", str(csv), "--out", str(out), "--max-open-valves", "4"]) == 0
+    s = Schedule.load(out)
+    assert s.metadata["targets_mm"] == [[300.0, 0.0, -800.0], [250.0, 100.0, -800.0]]
+    assert all(len(st.pulses) <= 4 for st in s.steps)
+    text = capsys.readouterr().out
+    assert "steps" in text and "placeholders" in text
+    assert main(["airbags", "schedule", "--preset", "line", "--out", str(out)]) == 0
+    assert len(Schedule.load(out).metadata["targets_mm"]) == len(cli.PRESETS["line"])
+
+
+def test_calibrate_writes_timing_json(tmp_path, capsys):
+    true = TimingModel(inflate_tau_ms=1000.0, deflate_tau_ms=900.0)
+    t = np.linspace(0.0, 5000.0, 30)
+    rows = ["direction,time_ms,length_mm"]
+    rows += [f"inflate,{a},{b}" for a, b in zip(t, true.inflation_curve(t), strict=True)]
+    rows += [f"deflate,{a},{b}" for a, b in zip(t, true.deflation_curve(t), strict=True)]
+    data = tmp_path / "fig5.csv"
+    data.write_text("\n".join(rows))
+    out = tmp_path / "timing.json"
+    assert main(["airbags", "calibrate", str(data), "--out", str(out)]) == 0
+    fit = TimingModel.load(out)
+    assert fit.measured and abs(fit.inflate_tau_ms - 1000.0) < 1.0
+    assert "tau 1000.0 ms" in capsys.readouterr().out
+    # the fitted parameters drive a schedule
+    s = tmp_path / "s.json"
+    assert main(["airbags", "schedule", "--preset", "line", "--timing", str(out), "--out", str(s)]) == 0
+    assert Schedule.load(s).metadata["timing"]["inflate_tau_ms"] == pytest.approx(1000.0, abs=1.0)
+
+
+def test_bad_input_gives_one_line_errors(tmp_path, capsys):
+    bad = tmp_path / "t.csv"
+    bad.write_text("1,2\n")
+    assert main(["airbags", "schedule", "--targets", str(bad), "--out", str(tmp_path / "s.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("torchcont: error:") and "three" in err and err.count("\n") == 1
+    assert main(["airbags", "calibrate", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "t.json")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+    assert main(["airbags", "lengths", "--target", "0", "0", "-500", "--elements", "15"]) == 2
+    assert "multiple of 10" in capsys.readouterr().err
+    assert not (tmp_path / "s.json").exists()

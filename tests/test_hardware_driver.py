@@ -1,0 +1,378 @@
+"""The host driver against the simulated lower computer: full runs, injected faults, re-sync, bad input."""
+
+from __future__ import annotations
+
+import os
+import random
+import socket
+import threading
+
+import pytest
+
+from torchcont.actuation import Pulse, Schedule, Step
+from torchcont.hardware import protocol as P
+from torchcont.hardware.driver import (
+    Device,
+    DeviceError,
+    DeviceReset,
+    NakError,
+    NoAnswer,
+    PortError,
+    ResyncError,
+    dry_run,
+)
+from torchcont.hardware.protocol import DeviceState, NakReason, Valve
+from torchcont.hardware.simulator import AirbagModel, DeviceConfig, Faults, SimulatedDevice, plan_lengths
+
+MODEL = AirbagModel()
+TIMEOUT = 0.05  # fast retries in tests; the simulator answers in well under a millisecond
+# pyserial's socket:// close() sleeps 0.3 s; most tests use a pty (a real tty path) where there is one
+PTY = hasattr(os, "openpty")
+
+
+def random_schedule(seed: int = 0, n_targets: int = 4) -> Schedule:
+    """A schedule through random airbag lengths; its lengths_mm come from the simulator's airbag model."""
+    rng = random.Random(seed)
+    targets = [[rng.uniform(35.0, 100.0) for _ in range(30)] for _ in range(n_targets)]
+    return plan_lengths(MODEL, [35.0] * 30, targets, settle_ms=50)
+
+
+SCHEDULE = random_schedule()
+
+
+def check_run(sim: SimulatedDevice, schedule: Schedule, result) -> float:
+    """Nothing lost, nothing twice, every step's lengths as planned; returns the worst length error, mm."""
+    fw = sim.firmware
+    with sim.lock:
+        assert result.steps_done == result.n_steps == len(schedule.steps)
+        assert fw.completed_steps(result.run_id) == list(range(len(schedule.steps)))  # each exactly once, in order
+        expected = {
+            (k, p.airbag, int(Valve.from_action(p.action))): p.open_ms
+            for k, s in enumerate(schedule.steps)
+            for p in s.pulses
+        }
+        got = fw.pulse_ms(result.run_id)
+        assert got.keys() == expected.keys()
+        assert max(abs(got[k] - v) for k, v in expected.items()) < 1e-6  # no valve time lost or doubled
+        worst = 0.0
+        for rec in fw.executed:
+            if rec.run_id == result.run_id and rec.completed:
+                want = schedule.steps[rec.step].lengths_mm
+                worst = max(worst, max(abs(a - b) for a, b in zip(rec.lengths_mm, want, strict=True)))
+        assert worst < 1.0  # the issue's criterion: within 1 mm of the commanded lengths
+        assert worst < 1e-6  # and in fact exact: the simulated pneumatics are event-driven
+        assert not fw.open
+    assert sim.snapshot().all_closed
+    return worst
+
+
+def test_schedule_is_nontrivial():
+    assert len(SCHEDULE.steps) >= 15 and SCHEDULE.n_pulses >= 90
+    assert 10_000 < SCHEDULE.total_ms < 60_000
+
+
+def test_full_run_every_command_acknowledged():
+    with SimulatedDevice(time_scale=100) as sim:
+        seen = []
+        with Device(sim.url, timeout=TIMEOUT, log=seen.append) as dev:
+            result = dev.run(SCHEDULE, progress=True)
+        check_run(sim, SCHEDULE, result)
+        assert result.retries == 0 and result.resyncs == 0
+        assert seen[-1].request == "STOP"
+        kinds = {(a.request, a.reply) for a in result.acks}
+        assert kinds <= {
+            ("UPLOAD_BEGIN", "ACK"),
+            ("UPLOAD_STEPS", "ACK"),
+            ("UPLOAD_COMMIT", "ACK"),
+            ("EXECUTE", "ACK"),
+            ("STATUS", "STATUS_REPLY"),
+            ("HEARTBEAT", "ACK"),
+        }
+        assert {"UPLOAD_BEGIN", "UPLOAD_STEPS", "UPLOAD_COMMIT", "EXECUTE", "STATUS"} <= {
+            a.request for a in result.acks
+        }
+        assert result.final_status.device_state == DeviceState.DONE
+        st = sim.snapshot()
+        assert not st.flags & P.FLAG_WATCHDOG_ARMED  # released by the STOP on exit
+
+
+FAULTS = {
+    "drops": Faults(seed=1, drop_rx=0.2, drop_tx=0.2),
+    "corruption": Faults(seed=2, corrupt_rx=0.2, corrupt_tx=0.2),
+    "split frames": Faults(seed=3, split_tx=0.6),
+    "delayed acks": Faults(seed=4, delay_tx=0.2, delay_s=0.12),
+    "reboot mid-step": Faults(seed=5, reboot_at=((6, 150),)),
+    "reboot at a step boundary": Faults(seed=6, reboot_at=((4, 0),)),
+    "everything": Faults(
+        seed=7,
+        drop_rx=0.05,
+        drop_tx=0.05,
+        corrupt_rx=0.05,
+        corrupt_tx=0.05,
+        split_tx=0.3,
+        delay_tx=0.05,
+        delay_s=0.1,
+        reboot_at=((3, 40), (11, 300)),
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(FAULTS))
+def test_full_run_under_faults(name):
+    faults = FAULTS[name]
+    with SimulatedDevice(time_scale=100, faults=faults, pty=PTY and name != "everything") as sim:
+        with Device(sim.url, timeout=TIMEOUT, retries=12, poll_s=0.01) as dev:
+            result = dev.run(SCHEDULE, progress=False)
+        check_run(sim, SCHEDULE, result)
+        fired = set(sim.fault_log)
+        for kind in ("drop_rx", "drop_tx", "corrupt_rx", "corrupt_tx", "split_tx", "delay_tx"):
+            if getattr(faults, kind) >= 0.2:
+                assert kind in fired, f"{kind} never fired: the test did not exercise it"
+        if faults.drop_rx or faults.drop_tx or faults.corrupt_rx or faults.delay_tx:
+            assert result.retries > 0
+        assert result.resyncs == len(faults.reboot_at) == sim.firmware.boot_counter
+        if faults.reboot_at:
+            interrupted = [r for r in sim.firmware.executed if not r.completed]
+            assert len(interrupted) == len(faults.reboot_at)
+            assert [(r.step, r.end_ms) for r in interrupted] == [(s, e) for s, e in faults.reboot_at]
+
+
+def test_power_loss_mid_run_stops_rather_than_guessing():
+    with SimulatedDevice(time_scale=10) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            timer = threading.Timer(0.4, sim.power_cycle)
+            timer.start()
+            try:
+                with pytest.raises(ResyncError, match="lost its progress journal"):
+                    dev.run(SCHEDULE, progress=False)
+            finally:
+                timer.cancel()
+        with sim.lock:
+            done = sim.firmware.completed_steps(sim.firmware.executed[0].run_id)
+            assert done == list(range(len(done))) and 0 < len(done) < len(SCHEDULE.steps)
+        assert sim.snapshot().all_closed
+
+
+def test_reconnects_after_the_link_drops():
+    sched = random_schedule(seed=3, n_targets=2)
+    with SimulatedDevice(time_scale=20) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            timer = threading.Timer(0.2, sim.drop_connection)
+            timer.start()
+            result = dev.run(sched, progress=False)
+            timer.join()
+        check_run(sim, sched, result)
+
+
+def test_the_same_schedule_runs_twice_and_a_finished_run_is_refused():
+    sched = random_schedule(seed=4, n_targets=1)
+    back = plan_lengths(MODEL, sched.steps[-1].lengths_mm, [[35.0] * 30])
+    with SimulatedDevice(time_scale=100, pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            r1 = dev.run(sched, progress=False)
+            dev.run(back, progress=False)
+            r2 = dev.run(sched, progress=False)
+            assert r1.run_id != r2.run_id
+            with pytest.raises(NakError, match="already_executed") as e:
+                dev.execute(r2.run_id, 0)
+            assert e.value.nak.reason == NakReason.ALREADY_EXECUTED
+        for r in (r1, r2):
+            assert sim.firmware.completed_steps(r.run_id) == list(range(len(sched.steps)))
+
+
+def test_schedule_beyond_the_device_limits_is_refused_before_sending():
+    with SimulatedDevice(config=DeviceConfig(max_open_valves=3, max_steps=100), pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            with pytest.raises(ValueError, match="step 0: 6 valves at once, the device allows 3"):
+                dev.run(SCHEDULE, progress=False)
+            small = Schedule(30, (Step((Pulse(0, "inflate", 50),)),) * 101, (50.0,) * 30)
+            with pytest.raises(ValueError, match="101 steps, the device holds 100"):
+                dev.run(small, progress=False)
+        assert "UPLOAD_BEGIN" not in sim.firmware.requests
+
+
+def test_out_of_range_command_gets_a_nak():
+    with SimulatedDevice() as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            dev._request(P.UploadBegin(5, 1))
+            bad = P.UploadSteps(0, (P.WireStep((P.WirePulse(31, Valve.INFLATE, 100),)),))
+            with pytest.raises(NakError, match="refused UPLOAD_STEPS: out_of_range") as e:
+                dev._request(bad)
+            assert e.value.nak.detail == 0
+            assert any(a.reply == "NAK" for a in dev.acks)
+        assert sim.snapshot().all_closed
+
+
+def test_leaving_the_context_on_an_exception_stops_the_device():
+    with SimulatedDevice(time_scale=1, pty=PTY) as sim:
+        with pytest.raises(RuntimeError, match="operator"):
+            with Device(sim.url, timeout=TIMEOUT) as dev:
+                dev.upload(SCHEDULE, 77)
+                dev.execute(77, 0)
+                assert not sim.snapshot().all_closed
+                raise RuntimeError("operator pulled the plug")
+        st = sim.snapshot()
+        assert st.all_closed and st.device_state == DeviceState.STOPPED
+        assert sim.firmware.stop_acks and sim.firmware.stop_acks[-1][1]
+
+
+def test_giving_up_after_a_reset_leaves_the_valves_closed():
+    with SimulatedDevice(time_scale=1) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            timer = threading.Timer(0.3, sim.reset)
+            timer.start()
+            with pytest.raises(ResyncError, match="reset 1 times during the run; giving up"):
+                dev.run(SCHEDULE, progress=False, max_resyncs=0)
+            timer.join()
+        st = sim.snapshot()
+        assert st.all_closed and sim.firmware.stop_acks  # STOP was sent on the way out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("url", [f"socket://127.0.0.1:{free_port()}", "/dev/does-not-exist", "nosuch://x"])
+def test_unknown_port_is_a_one_line_error(url):
+    with pytest.raises(PortError, match="cannot open port") as e:
+        Device(url, timeout=TIMEOUT).open()
+    assert "\n" not in str(e.value) and url in str(e.value)
+
+
+@pytest.mark.parametrize("where", ["mute", "loop"])
+def test_silent_device_is_reported_and_valves_stay_closed(where):
+    if where == "loop":
+        dev = Device("loop://", timeout=0.02, retries=3, heartbeat=False)
+        with pytest.raises(NoAnswer, match="no answer from loop:// to HELLO after 3 tries"):
+            dev.open()
+        return
+    with SimulatedDevice(faults=Faults(mute=True)) as sim:
+        with pytest.raises(NoAnswer, match="no answer from socket://.* to HELLO after 3 tries") as e:
+            Device(sim.url, timeout=0.02, retries=3).open()
+        assert "\n" not in str(e.value)
+        assert sim.snapshot().all_closed and sim.firmware.requests == {}
+
+
+def test_commands_need_an_open_port():
+    dev = Device("loop://")
+    with pytest.raises(DeviceError, match="not open"):
+        dev.status()
+    with pytest.raises(DeviceError, match="not open"):
+        dev.run(SCHEDULE)
+    with pytest.raises(ValueError, match="timeouts must be > 0"):
+        Device("loop://", timeout=0)
+
+
+def test_dry_run_validates_and_describes_without_a_port():
+    text = dry_run(SCHEDULE)
+    assert text.startswith(SCHEDULE.table())
+    last = text.splitlines()[-1]
+    assert f"{len(SCHEDULE.steps)} steps, {SCHEDULE.n_pulses} pulses" in last and "UPLOAD_STEPS frames" in last
+    with pytest.raises(ValueError, match="at most 32 airbags"):
+        dry_run(Schedule(33, (), (50.0,) * 33))
+    with pytest.raises(ValueError, match="payload bytes"):
+        dry_run(SCHEDULE, max_payload=20)
+
+
+def test_commands_outside_run_report_a_reset_and_stop_still_works():
+    with SimulatedDevice() as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            sim.reset()
+            threading.Event().wait(0.1)  # the device boots (deaf for boot_s)
+            with pytest.raises(DeviceReset, match=r"reset \(boot counter 0 → 1\)"):
+                dev.status()
+            dev.stop()  # an emergency stop is never refused for a reset
+            assert dev.hello().boot_counter == 1
+            assert dev.status().boot_counter == 1
+
+
+def test_run_refuses_a_schedule_that_does_not_start_where_the_airbags_are():
+    with SimulatedDevice(config=DeviceConfig(initial_lengths_mm=(50.0,) * 30), pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            with pytest.raises(ValueError, match="airbag 0 is at 50.00 mm, the schedule starts it at 35.00 mm"):
+                dev.run(SCHEDULE, progress=False)
+        assert "UPLOAD_BEGIN" not in sim.firmware.requests
+
+
+def test_simulator_follows_the_actuation_timing_model_with_dead_time():
+    """The simulator takes torchcont.actuation.TimingModel (duck-typed) and the planner's schedules."""
+    import numpy as np
+
+    from torchcont.actuation import TimingModel, build_schedule
+
+    timing = TimingModel(inflate_delay_ms=40.0, deflate_delay_ms=30.0, inflate_tau_ms=1200.0)
+    rng = np.random.default_rng(0)
+    path = np.concatenate([np.full((1, 30), 67.5), rng.uniform(40.0, 95.0, size=(3, 30))])
+    sched = build_schedule(path, timing, settle_ms=20)
+    cfg = DeviceConfig(initial_lengths_mm=tuple(path[0]))
+    with SimulatedDevice(time_scale=100, airbag_model=timing, config=cfg, pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            result = dev.run(sched, progress=False)
+        check_run(sim, sched, result)
+    ends = sched.metadata["path_step_end"]
+    want = path[1:] - np.asarray(sched.metadata["residual_mm"])  # expected = wanted − residual
+    assert np.allclose([sched.steps[k].lengths_mm for k in ends], want, atol=1e-9)
+
+
+EXPERIMENT_1 = [
+    (300.0, 0.0, -800.0),
+    (0.0, 300.0, -800.0),
+    (-300.0, 0.0, -800.0),
+    (0.0, -300.0, -800.0),
+    (0.0, 0.0, -950.0),
+]
+
+
+@pytest.mark.parametrize(
+    "faults", [Faults(), Faults(seed=11, drop_rx=0.1, drop_tx=0.1, corrupt_tx=0.05, split_tx=0.3, reboot_at=((5, 60),))]
+)
+def test_experiment_1_end_to_end(faults):
+    """The paper's Experiment 1: five tip targets → solved shapes → airbag lengths → schedule → device."""
+    import numpy as np
+
+    import torchcont as tc
+    from torchcont.actuation import TimingModel, schedule_for_targets
+
+    robot, timing = tc.Robot.paper(), TimingModel()
+    sched = schedule_for_targets(robot, EXPERIMENT_1, timing=timing)
+    assert sched.metadata["solver_status"] == ["converged"] * 5
+    assert max(sched.metadata["tip_error_mm"]) < 1e-3
+    cfg = DeviceConfig(initial_lengths_mm=sched.initial_lengths_mm)
+    with SimulatedDevice(
+        time_scale=50, airbag_model=timing, config=cfg, faults=faults, pty=PTY and not faults.reboot_at
+    ) as sim:
+        with Device(sim.url, timeout=TIMEOUT, retries=12, poll_s=0.01) as dev:
+            result = dev.run(sched, progress=False)
+        check_run(sim, sched, result)
+        assert result.resyncs == len(faults.reboot_at)
+        # at the end of each target's moves the airbags are within 1 mm of the lengths the geometry wants
+        wanted = np.asarray(sched.metadata["residual_mm"]) + np.asarray(
+            [sched.steps[k].lengths_mm for k in sched.metadata["path_step_end"]]
+        )
+        with sim.lock:
+            done = {r.step: r.lengths_mm for r in sim.firmware.executed if r.completed and r.run_id == result.run_id}
+        got = np.asarray([done[k] for k in sched.metadata["path_step_end"]])
+        assert np.abs(got - wanted).max() < 1.0
+
+
+def test_device_configures_the_watchdog():
+    with SimulatedDevice(pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT, watchdog_ms=300, watchdog_action="vent", vent_ms=500) as dev:
+            assert (dev.info.watchdog_ms, dev.info.watchdog_action) == (300, 1)
+            assert dev.heartbeat_s == pytest.approx(0.075)
+            with sim.lock:
+                fw = sim.firmware
+                assert (fw.watchdog_ms, fw.watchdog_action, fw.vent_ms) == (300, P.WatchdogAction.VENT, 500)
+            with pytest.raises(NakError, match="out_of_range"):
+                dev.configure(watchdog_ms=10)
+
+
+def test_missing_pyserial_says_how_to_install(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "serial", None)
+    with pytest.raises(ImportError, match=r'pip install "torchcont\[hardware\]"'):
+        Device("loop://").open()
+    assert "UPLOAD_STEPS" in dry_run(SCHEDULE)  # the dry run needs no pyserial

@@ -1,0 +1,393 @@
+"""The simulated lower computer: airbag model, firmware rules (on a fake clock), watchdog, STOP, transports."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from torchcont.hardware import protocol as P
+from torchcont.hardware.driver import Device
+from torchcont.hardware.protocol import DeviceState, MsgType, NakReason, Valve, WatchdogAction, WirePulse, WireStep
+from torchcont.hardware.simulator import AirbagModel, DeviceConfig, Faults, Firmware, SimulatedDevice, plan_lengths
+
+MODEL = AirbagModel()
+
+
+# -- airbag model ---------------------------------------------------------------------------------
+def test_airbag_model_closed_form_and_bounds():
+    m = MODEL
+    # inflating from 35 mm: ℓ = 110 − 75 exp(−t/1500), independent evaluation
+    assert m.length_after(35.0, "inflate", 1500.0) == pytest.approx(110 - 75 * math.exp(-1))
+    assert m.length_after(100.0, "deflate", 1000.0) == pytest.approx(25 + 75 * math.exp(-1))
+    assert m.length_after(60.0, "inflate", 1e6) == 100.0 and m.length_after(60.0, "deflate", 1e6) == 35.0
+    assert m.length_after(60.0, "inflate", 0.0) == 60.0
+    with pytest.raises(ValueError, match="action must be"):
+        m.length_after(60.0, "open", 10)
+    with pytest.raises(ValueError, match="outside"):
+        m.time_to(20.0, 50.0)
+    with pytest.raises(ValueError, match="asymptote"):
+        AirbagModel(asymptote_inflate_mm=90.0)
+    # Fig. 5 scale: a full stroke takes seconds, inflation slower than deflation (placeholder defaults)
+    assert 2000 < m.time_to(35.0, 100.0)[1] < 4000 and 1000 < m.time_to(100.0, 35.0)[1] < 3000
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.floats(35.0, 100.0),
+    st.floats(35.0, 100.0),
+    st.floats(0.0, 5000.0),
+    st.floats(0.0, 5000.0),
+    st.sampled_from(["inflate", "deflate"]),
+)
+def test_airbag_model_is_monotone_composes_and_inverts(a, b, t1, t2, action):
+    m = MODEL
+    one = m.length_after(a, action, t1 + t2)
+    two = m.length_after(m.length_after(a, action, t1), action, t2)
+    assert one == pytest.approx(two, abs=1e-9)  # a split pulse gives the same length (needed for resumes)
+    if action == "inflate":
+        assert m.length_after(a, action, t1) >= a - 1e-12
+    else:
+        assert m.length_after(a, action, t1) <= a + 1e-12
+    act, ms = m.time_to(a, b)
+    assert act == ("inflate" if b >= a else "deflate")
+    assert m.length_after(a, act, ms) == pytest.approx(b, abs=1e-9)
+
+
+def test_plan_lengths_respects_limits_and_predicts_lengths():
+    s = plan_lengths(MODEL, [35.0] * 30, [[70.0] * 30, [50.0] * 12 + [35.0] * 18])
+    assert all(len(step.pulses) <= 6 for step in s.steps)
+    assert all(p.open_ms >= 20 for step in s.steps for p in step.pulses)
+    assert s.steps[-1].lengths_mm == pytest.approx([50.0] * 12 + [35.0] * 18, abs=0.05)  # ms rounding only
+    with pytest.raises(ValueError, match="must have 30 lengths"):
+        plan_lengths(MODEL, [35.0] * 30, [[50.0] * 29])
+
+
+# -- firmware on a fake clock ---------------------------------------------------------------------
+class Host:
+    """Drive a Firmware directly with frames and a fake wall clock."""
+
+    def __init__(self, fw: Firmware, now: float = 0.0):
+        self.fw, self.now, self.seq = fw, now, 0
+
+    def send(self, msg: P.Message, seq: int | None = None) -> P.Message | None:
+        if seq is None:
+            self.seq += 1
+            seq = self.seq
+        return self.raw(P.to_frame(msg, seq))
+
+    def raw(self, frame) -> P.Message | None:
+        wire = self.fw.handle(frame, self.now)
+        if wire is None:
+            return None
+        [reply] = P.FrameReader().feed(wire)
+        return P.parse(reply)
+
+    def wait(self, seconds: float) -> None:
+        self.now += seconds
+        self.fw.tick(self.now)
+
+
+def firmware(**kw) -> tuple[Firmware, Host]:
+    scale = kw.pop("time_scale", 1.0)
+    faults = kw.pop("faults", None)
+    kw.setdefault("watchdog_ms", 60_000)  # tests that want the watchdog set it
+    fw = Firmware(DeviceConfig(**kw), time_scale=scale, faults=faults, now=0.0)
+    return fw, Host(fw)
+
+
+def steps(*pulses_per_step, settle=0):
+    return tuple(WireStep(tuple(WirePulse(*p) for p in ps), settle) for ps in pulses_per_step)
+
+
+def upload(h: Host, run_id: int, ws) -> None:
+    assert isinstance(h.send(P.UploadBegin(run_id, len(ws))), P.Ack)
+    for c in P.chunk_steps(ws):
+        assert isinstance(h.send(c), P.Ack)
+    assert isinstance(h.send(P.UploadCommit(P.steps_crc(ws))), P.Ack)
+
+
+def nak(reply) -> tuple[NakReason, int]:
+    assert isinstance(reply, P.Nak), reply
+    return NakReason(reply.reason), reply.detail
+
+
+WS = steps([(0, Valve.INFLATE, 400), (1, Valve.DEFLATE, 200)], [(2, Valve.INFLATE, 300)], settle=100)
+
+
+def test_firmware_runs_a_schedule_with_exact_pulse_times():
+    fw, h = firmware(initial_lengths_mm=(60.0,) * 30)
+    info = h.send(P.Hello())
+    assert isinstance(info, P.HelloReply) and info.n_airbags == 30 and info.boot_counter == 0
+    upload(h, 7, WS)
+    assert isinstance(h.send(P.Execute(7, 0)), P.Ack)
+    h.wait(0.25)  # 250 ms: airbag 0 inflating, 1 closed after 200 ms
+    st_ = h.send(P.Status())
+    assert st_.device_state == DeviceState.RUNNING and st_.inflate_open == 1 and st_.deflate_open == 0
+    h.wait(1.0)
+    st_ = h.send(P.Status())
+    assert st_.device_state == DeviceState.DONE and st_.next_step == 2 and st_.all_closed
+    assert fw.completed_steps(7) == [0, 1]
+    assert fw.pulse_ms(7) == {(0, 0, 1): 400, (0, 1, 2): 200, (1, 2, 1): 300}
+    expect = [MODEL.length_after(60.0, "inflate", 400), MODEL.length_after(60.0, "deflate", 200)]
+    expect += [MODEL.length_after(60.0, "inflate", 300)]
+    assert fw.lengths[:3] == pytest.approx(expect, abs=1e-9) and fw.lengths[3:] == [60.0] * 27
+    assert st_.lengths_mm[:3] == pytest.approx(expect, abs=0.006)  # 0.01 mm on the wire
+
+
+def test_repeated_sequence_number_is_answered_from_the_cache_not_executed_twice():
+    fw, h = firmware()
+    h.send(P.Hello())
+    upload(h, 9, WS)
+    first = h.send(P.Execute(9, 0), seq=100)
+    again = h.send(P.Execute(9, 0), seq=100)
+    assert first == again and isinstance(first, P.Ack)
+    assert fw.requests["EXECUTE"] == 1 and len(fw.executed) == 1
+    assert nak(h.send(P.Stop(), seq=100)) == (NakReason.SEQUENCE, 100)  # same seq, other content
+    h.wait(2.0)
+    assert fw.completed_steps(9) == [0, 1]
+    # an EXECUTE with a new seq for a finished run is refused: steps never run twice
+    assert nak(h.send(P.Execute(9, 0))) == (NakReason.ALREADY_EXECUTED, 2)
+    assert nak(h.send(P.Execute(9, 1))) == (NakReason.ALREADY_EXECUTED, 2)
+
+
+@pytest.mark.parametrize(
+    "bad, detail",
+    [
+        (steps([(30, 1, 100)]), 0),  # airbag out of range
+        (steps([(0, 1, 100)], [(0, 1, 19)]), 1),  # pulse below min_pulse_ms
+        (steps([(0, 1, 20001)]), 0),  # above max_pulse_ms
+        (steps([(0, 3, 100)]), 0),  # no such valve
+        (steps([(0, 1, 100), (0, 2, 100)]), 0),  # inflate and deflate one airbag at once
+        (steps([(a, 1, 100) for a in range(7)]), 0),  # more valves than max_open_valves
+    ],
+)
+def test_out_of_range_steps_are_refused(bad, detail):
+    fw, h = firmware()
+    h.send(P.Hello())
+    assert isinstance(h.send(P.UploadBegin(1, len(bad))), P.Ack)
+    assert nak(h.send(P.UploadSteps(0, bad))) == (NakReason.OUT_OF_RANGE, detail)
+    assert nak(h.send(P.UploadCommit(P.steps_crc(bad)))) == (NakReason.NOT_UPLOADED, 0)
+    assert nak(h.send(P.Execute(1, 0)))[0] == NakReason.NOT_UPLOADED
+    assert fw.executed == [] and not fw.open
+
+
+def test_upload_and_execute_rules():
+    fw, h = firmware(max_steps=10)
+    h.send(P.Hello())
+    assert nak(h.send(P.UploadSteps(0, WS)))[0] == NakReason.NOT_UPLOADED
+    assert nak(h.send(P.UploadBegin(1, 11))) == (NakReason.OUT_OF_RANGE, 10)
+    assert nak(h.send(P.UploadBegin(0, 1)))[0] == NakReason.OUT_OF_RANGE  # run_id 0 is reserved
+    h.send(P.UploadBegin(1, 2))
+    assert nak(h.send(P.UploadSteps(1, WS[:1]))) == (NakReason.BAD_OFFSET, 0)
+    assert nak(h.send(P.UploadSteps(0, WS + WS[:1]))) == (NakReason.OUT_OF_RANGE, 2)
+    assert nak(h.send(P.UploadCommit(0))) == (NakReason.NOT_UPLOADED, 0)
+    h.send(P.UploadSteps(0, WS))
+    assert nak(h.send(P.UploadCommit(P.steps_crc(WS) ^ 1)))[0] == NakReason.BAD_CHECKSUM
+    assert isinstance(h.send(P.UploadCommit(P.steps_crc(WS))), P.Ack)
+    assert nak(h.send(P.Execute(2, 0)))[0] == NakReason.NOT_UPLOADED  # other run id
+    assert nak(h.send(P.Execute(1, 3))) == (NakReason.OUT_OF_RANGE, 2)
+    assert isinstance(h.send(P.Execute(1, 0)), P.Ack)
+    assert nak(h.send(P.Execute(1, 0)))[0] == NakReason.BUSY
+    assert nak(h.send(P.UploadBegin(3, 1)))[0] == NakReason.BUSY
+    assert nak(h.send(P.Config(500, 0, 1000)))[0] == NakReason.BUSY
+    # protocol-level refusals
+    assert nak(h.raw(P.Frame(MsgType.HELLO, 50, version=2))) == (NakReason.BAD_VERSION, 1)
+    assert nak(h.raw(P.Frame(0x42, 51)))[0] == NakReason.UNKNOWN_TYPE
+    assert nak(h.raw(P.Frame(MsgType.ACK, 52, P.Ack(1, 0).pack_payload())))[0] == NakReason.UNKNOWN_TYPE
+    assert nak(h.raw(P.Frame(MsgType.EXECUTE, 53, b"\x01")))[0] == NakReason.BAD_LENGTH
+    h.send(P.Stop())
+    assert nak(h.send(P.Config(10, 0, 1000))) == (NakReason.OUT_OF_RANGE, 0)
+    assert nak(h.send(P.Config(500, 2, 1000)))[0] == NakReason.OUT_OF_RANGE
+
+
+def test_bad_crc_gets_an_advisory_nak_and_is_counted():
+    fw, h = firmware()
+    raw = bytearray(P.to_frame(P.Status(), 77).pack())
+    raw[-1] ^= 0xFF
+    [err] = P.FrameReader().feed(P.cobs_encode(bytes(raw)) + b"\x00")
+    wire = fw.handle(err, 0.0)
+    [reply] = P.FrameReader().feed(wire)
+    assert reply.seq == 77 and nak(P.parse(reply))[0] == NakReason.BAD_CRC
+    assert fw.status().error_count == 1 and fw.status().last_error == NakReason.BAD_CRC
+    assert fw.cache is None  # not cached: the retransmission is acted on
+
+
+@pytest.mark.parametrize("action", [WatchdogAction.HOLD, WatchdogAction.VENT])
+def test_watchdog_closes_inflate_valves_when_the_host_goes_silent(action):
+    fw, h = firmware(initial_lengths_mm=(60.0,) * 30, watchdog_ms=300)
+    h.send(P.Hello())
+    h.send(P.Config(300, int(action), 500))
+    upload(h, 4, steps([(a, Valve.INFLATE, 5000) for a in range(6)]))
+    h.send(P.Execute(4, 0))
+    h.wait(0.29)
+    assert fw.watchdog_trips == [] and fw.status().inflate_open == 0b111111
+    h.wait(0.02)  # 310 ms of silence
+    [trip] = fw.watchdog_trips
+    assert trip.silence_s == pytest.approx(0.31) and trip.action == action
+    s = fw.status()
+    assert s.inflate_open == 0 and s.device_state == DeviceState.WATCHDOG and s.flags & P.FLAG_WATCHDOG_TRIPPED
+    assert fw.executed[0].completed is False and fw.executed[0].end_ms == pytest.approx(310)
+    held = list(fw.lengths)
+    if action == WatchdogAction.HOLD:
+        assert s.deflate_open == 0
+        h.wait(1.0)
+        assert fw.lengths == held
+    else:  # vents in groups of max_open_valves
+        assert s.deflate_open == 0b111111
+        h.wait(0.6)
+        assert fw.status().deflate_open == 0b111111 << 6
+        h.wait(5 * 0.5)
+        assert fw.status().all_closed
+        assert all(x < y for x, y in zip(fw.lengths, held, strict=True))
+    assert nak(h.send(P.Execute(4, 0)))[0] == NakReason.WATCHDOG
+    h.send(P.Hello())  # re-arms and clears the trip; the journal lets the run resume
+    assert fw.status().device_state == DeviceState.READY
+    assert isinstance(h.send(P.Execute(4, 0)), P.Ack)
+    h.wait(0.1)
+    assert fw.executed[-1].start_ms == pytest.approx(310)
+
+
+def test_heartbeats_keep_the_watchdog_quiet_and_release_disarms_it():
+    fw, h = firmware(watchdog_ms=200)
+    h.wait(5.0)
+    assert fw.watchdog_trips == []  # not armed before HELLO
+    h.send(P.Hello())
+    for _ in range(20):
+        h.wait(0.15)
+        h.send(P.Heartbeat())
+    assert fw.watchdog_trips == []
+    h.send(P.Stop(P.STOP_RELEASE))
+    h.wait(5.0)
+    assert fw.watchdog_trips == []
+    h.send(P.Hello())
+    h.wait(0.21)
+    assert len(fw.watchdog_trips) == 1
+
+
+def test_stop_closes_every_valve_before_it_answers():
+    fw, h = firmware(initial_lengths_mm=(50.0,) * 30)
+    h.send(P.Hello())
+    ws = steps([(a, Valve.INFLATE if a % 2 else Valve.DEFLATE, 3000) for a in range(6)])
+    upload(h, 5, ws)
+    h.send(P.Execute(5, 0))
+    h.wait(0.5)
+    assert fw.status().inflate_open and fw.status().deflate_open
+    assert isinstance(h.send(P.Stop()), P.Ack)
+    [(lengths, closed)] = fw.stop_acks
+    assert closed and not fw.open and fw.status().device_state == DeviceState.STOPPED
+    h.wait(1.0)
+    assert tuple(fw.lengths) == lengths  # nothing moves after STOP
+    assert isinstance(h.send(P.Stop()), P.Ack)  # idempotent
+
+
+def test_reset_keeps_the_journal_and_a_resume_completes_the_interrupted_pulses():
+    fw, h = firmware(initial_lengths_mm=(50.0,) * 30, faults=Faults(reboot_at=((1, 120),)))
+    h.send(P.Hello())
+    upload(h, 11, WS)
+    h.send(P.Execute(11, 0))
+    h.wait(2.0)
+    assert fw.boot_counter == 1 and not fw.open  # reset at step 1, 120 ms
+    s = fw.status()
+    assert (s.progress_run_id, s.next_step, s.step_elapsed_ms) == (11, 1, 120)
+    assert s.flags & P.FLAG_REBOOTED and s.device_state == DeviceState.IDLE and s.run_id == 0
+    assert nak(h.send(P.Execute(11, 1)))[0] == NakReason.NOT_UPLOADED  # the schedule was in RAM
+    reply = h.send(P.Hello())
+    assert reply.boot_counter == 1
+    upload(h, 11, WS)
+    assert nak(h.send(P.Execute(11, 0))) == (NakReason.ALREADY_EXECUTED, 1)
+    assert nak(h.send(P.Execute(11, 2))) == (NakReason.OUT_OF_RANGE, 1)
+    assert isinstance(h.send(P.Execute(11, 1)), P.Ack)
+    h.wait(1.0)
+    assert fw.completed_steps(11) == [0, 1]
+    assert fw.pulse_ms(11) == pytest.approx({(0, 0, 1): 400, (0, 1, 2): 200, (1, 2, 1): 300})
+    assert fw.lengths[2] == pytest.approx(MODEL.length_after(50.0, "inflate", 300), abs=1e-9)
+    assert [(r.step, r.boot, r.start_ms, r.completed) for r in fw.executed] == [
+        (0, 0, 0.0, True),
+        (1, 0, 0.0, False),
+        (1, 1, 120.0, True),
+    ]
+
+
+def test_power_cycle_loses_the_journal():
+    fw, h = firmware()
+    h.send(P.Hello())
+    upload(h, 3, WS)
+    h.send(P.Execute(3, 0))
+    h.wait(0.1)
+    fw.power_cycle(h.now)
+    assert fw.status().progress_run_id == 0 and fw.boot_counter == 1
+
+
+def test_time_scale_speeds_up_the_pneumatics_only():
+    fw, h = firmware(time_scale=10.0, watchdog_ms=300)
+    h.send(P.Hello())
+    upload(h, 2, WS)
+    h.send(P.Execute(2, 0))
+    h.wait(0.08)  # 800 ms of pneumatics: both steps (500 + 400 ms) not yet done
+    assert fw.status().next_step == 1
+    h.wait(0.02)
+    assert fw.status().next_step == 2
+    h.wait(0.25)  # 350 ms wall of silence > 300 ms watchdog: wall time, not scaled
+    assert len(fw.watchdog_trips) == 1
+
+
+# -- over real transports -------------------------------------------------------------------------
+def test_watchdog_fires_within_its_time_over_tcp_when_the_host_stops():
+    with SimulatedDevice(time_scale=1.0, config=DeviceConfig(watchdog_ms=250)) as sim:
+        dev = Device(sim.url, heartbeat=False, timeout=0.1).open()
+        try:
+            ws = plan_lengths(MODEL, [35.0] * 30, [[90.0] * 6 + [35.0] * 24])
+            dev.upload(ws, 21)
+            dev.execute(21, 0)
+            t_last = time.monotonic()
+            deadline = t_last + 3.0
+            while not sim.firmware.watchdog_trips and time.monotonic() < deadline:
+                time.sleep(0.01)
+            with sim.lock:
+                [trip] = sim.firmware.watchdog_trips
+                assert 0.25 <= trip.silence_s <= 0.25 + 0.15  # fired within its configured time (+ thread slack)
+                assert trip.last_rx <= t_last + 0.05
+            s = sim.snapshot()
+            assert s.all_closed and s.device_state == DeviceState.WATCHDOG
+        finally:
+            dev._close_port()
+
+
+def test_heartbeat_thread_keeps_an_idle_device_armed():
+    with SimulatedDevice(config=DeviceConfig(watchdog_ms=200, heartbeat_ms=40)) as sim:
+        with Device(sim.url, timeout=0.1) as dev:
+            time.sleep(0.8)
+            assert sim.firmware.watchdog_trips == []
+            assert any(a.request == "HEARTBEAT" for a in dev.acks)
+            assert dev.status().flags & P.FLAG_WATCHDOG_ARMED
+        time.sleep(0.4)  # STOP with RELEASE on exit: no trip afterwards
+        assert sim.firmware.watchdog_trips == []
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pty")
+@pytest.mark.parametrize("spy", [False, True])
+def test_runs_over_a_pty_and_spy(spy, tmp_path):
+    sched = plan_lengths(MODEL, [35.0] * 30, [[45.0] * 30])
+    with SimulatedDevice(pty=True, time_scale=50) as sim:
+        url = f"spy://{sim.url}?file={tmp_path / 'spy.txt'}" if spy else sim.url
+        with Device(url, timeout=0.1) as dev:
+            result = dev.run(sched, progress=False)
+        assert result.steps_done == len(sched.steps)
+        assert sim.firmware.completed_steps(result.run_id) == list(range(len(sched.steps)))
+        assert sim.snapshot().all_closed
+    if spy:
+        log = (tmp_path / "spy.txt").read_text()
+        assert " TX " in log and " RX " in log
+
+
+def test_faults_parse_rejects_bad_specs():
+    assert Faults.parse("") == Faults()
+    assert Faults.parse("split=0.5,delay=0.2,delay_s=0.3,mute=1").mute
+    with pytest.raises(ValueError, match="unknown fault 'explode'"):
+        Faults.parse("explode=1")
+    with pytest.raises(ValueError, match="must be in"):
+        Faults.parse("drop=2")

@@ -1,0 +1,919 @@
+"""A simulated STM32 lower computer speaking ``docs/protocol.md`` over a TCP socket or a pty.
+
+The simulator has three layers:
+
+* :class:`AirbagModel`: the pneumatics. An open inflate valve drives the airbag length ℓ towards an
+  asymptote above 100 mm, an open deflate valve towards one below 35 mm, both as saturating
+  exponentials, clamped to the stroke [35, 100] mm (the shape of the paper's Fig. 5; the paper gives
+  no numbers, so the defaults are placeholders, the same as ``torchcont.actuation.TimingModel()``).
+  Any object with ``length_after(length_mm, action, ms)`` (e.g. a calibrated
+  ``torchcont.actuation.TimingModel``) may replace it. A length is always computed from the moment
+  its valve opened, so models with a dead time are simulated exactly; a pulse resumed after a reset
+  is a new opening (its dead time counts again, as it would on the prototype).
+* :class:`Firmware`: the device logic, transport-free: valves, schedule buffer, execution engine
+  (events at the exact pulse ends, so simulated lengths do not depend on thread timing), the progress
+  journal kept across resets (backup SRAM on the STM32), the boot counter, the watchdog and STOP.
+* :class:`SimulatedDevice`: a thread serving the firmware on ``socket://127.0.0.1:PORT`` or on a pty
+  (``/dev/pts/N``, Linux), with seeded :class:`Faults` on the link.
+
+Time: ``time_scale`` speeds up the pneumatics only (valve pulses, settle times and airbags run
+``time_scale`` times faster than wall time). The watchdog, the boot delay and every protocol timer
+run on the wall clock, so a host needs no knowledge of the scale.
+
+Example:
+    >>> from torchcont.hardware.driver import Device
+    >>> with SimulatedDevice(time_scale=100) as sim, Device(sim.url, heartbeat=False) as dev:
+    ...     dev.info.n_airbags, dev.status().device_state.name
+    (30, 'IDLE')
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import os
+import random
+import select
+import socket
+import threading
+import time
+from collections.abc import Sequence
+
+from . import protocol as P
+from .protocol import DeviceState, MsgType, NakReason, Valve, WatchdogAction, WirePulse, WireStep
+
+FIRMWARE_VERSION = (1, 0, 0)
+
+
+# -- pneumatics -----------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class AirbagModel:
+    """Airbag length under an open valve: saturating exponentials clamped to the stroke (Fig. 5 shape).
+
+    Inflating for t ms: ℓ(t) = min(max_mm, A⁺ − (A⁺ − ℓ₀)·exp(−t/τ⁺)); deflating:
+    ℓ(t) = max(min_mm, A⁻ + (ℓ₀ − A⁻)·exp(−t/τ⁻)). The asymptotes A⁺ > max_mm and A⁻ < min_mm make
+    both ends of the stroke reachable in finite time. Defaults are placeholders (no data in the paper):
+    35 → 100 mm takes ≈ 3.0 s of inflation, 100 → 35 mm ≈ 2.0 s of deflation.
+
+    Attributes:
+        tau_inflate_ms, tau_deflate_ms: time constants τ⁺, τ⁻, ms.
+        asymptote_inflate_mm, asymptote_deflate_mm: A⁺, A⁻, mm.
+        min_mm, max_mm: stroke, mm.
+
+    Example:
+        >>> m = AirbagModel()
+        >>> round(m.length_after(50.0, "inflate", 500), 3), m.length_after(50.0, "deflate", 10_000)
+        (67.008, 35.0)
+        >>> m.time_to(50.0, 67.008)[0], round(m.time_to(50.0, 67.008)[1])
+        ('inflate', 500)
+    """
+
+    tau_inflate_ms: float = 1500.0
+    tau_deflate_ms: float = 1000.0
+    asymptote_inflate_mm: float = 110.0
+    asymptote_deflate_mm: float = 25.0
+    min_mm: float = 35.0
+    max_mm: float = 100.0
+
+    def __post_init__(self) -> None:
+        if not (self.tau_inflate_ms > 0 and self.tau_deflate_ms > 0):
+            raise ValueError(f"time constants must be > 0 ms, got {self.tau_inflate_ms}, {self.tau_deflate_ms}")
+        if not self.asymptote_deflate_mm < self.min_mm < self.max_mm < self.asymptote_inflate_mm:
+            raise ValueError(
+                "need asymptote_deflate_mm < min_mm < max_mm < asymptote_inflate_mm, got "
+                f"{self.asymptote_deflate_mm}, {self.min_mm}, {self.max_mm}, {self.asymptote_inflate_mm}"
+            )
+
+    def length_after(self, length_mm: float, action: str, ms: float) -> float:
+        """Length after ``ms`` of ``action`` ("inflate" or "deflate") starting from ``length_mm``, mm."""
+        if ms < 0:
+            raise ValueError(f"ms must be ≥ 0, got {ms}")
+        if action == "inflate":
+            a = self.asymptote_inflate_mm
+            return min(self.max_mm, a - (a - length_mm) * math.exp(-ms / self.tau_inflate_ms))
+        if action == "deflate":
+            a = self.asymptote_deflate_mm
+            return max(self.min_mm, a + (length_mm - a) * math.exp(-ms / self.tau_deflate_ms))
+        raise ValueError(f"action must be 'inflate' or 'deflate', got {action!r}")
+
+    def time_to(self, start_mm: float, end_mm: float) -> tuple[str, float]:
+        """The valve and open time (ms, not rounded) that take an airbag from ``start_mm`` to ``end_mm``."""
+        for x in (start_mm, end_mm):
+            if not self.min_mm <= x <= self.max_mm:
+                raise ValueError(f"length {x} mm is outside [{self.min_mm}, {self.max_mm}] mm")
+        if end_mm >= start_mm:
+            a = self.asymptote_inflate_mm
+            return "inflate", self.tau_inflate_ms * math.log((a - start_mm) / (a - end_mm))
+        a = self.asymptote_deflate_mm
+        return "deflate", self.tau_deflate_ms * math.log((start_mm - a) / (end_mm - a))
+
+
+# -- configuration and faults ---------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class DeviceConfig:
+    """What the simulated firmware reports in HELLO_REPLY and enforces.
+
+    Attributes:
+        n_airbags: airbags (≤ 32); max_open_valves, min_pulse_ms, max_pulse_ms: the relay limits.
+        max_steps: schedule buffer size, steps. max_payload: largest payload accepted, bytes.
+        watchdog_ms, watchdog_action, vent_ms: watchdog defaults (CONFIG changes them).
+        heartbeat_ms: the heartbeat period the device recommends.
+        initial_lengths_mm: airbag lengths at power-on (default: all at min length 35 mm).
+        sense_lengths: report lengths in STATUS_REPLY (the prototype has no length sensors; the simulator
+            knows them).
+        boot_counter: the boot counter before the first boot.
+        boot_s: wall seconds the device is deaf after a reset.
+    """
+
+    n_airbags: int = 30
+    max_open_valves: int = 6
+    min_pulse_ms: int = 20
+    max_pulse_ms: int = 20_000
+    max_steps: int = 4096
+    max_payload: int = P.MAX_PAYLOAD
+    watchdog_ms: int = 1000
+    watchdog_action: WatchdogAction = WatchdogAction.HOLD
+    vent_ms: int = 3000
+    heartbeat_ms: int = 200
+    initial_lengths_mm: tuple[float, ...] | None = None
+    sense_lengths: bool = True
+    boot_counter: int = 0
+    boot_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_airbags <= P.MAX_AIRBAGS:
+            raise ValueError(f"n_airbags must be in [1, {P.MAX_AIRBAGS}], got {self.n_airbags}")
+        if self.initial_lengths_mm is not None and len(self.initial_lengths_mm) != self.n_airbags:
+            raise ValueError(
+                f"initial_lengths_mm must have {self.n_airbags} values, got {len(self.initial_lengths_mm)}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class Faults:
+    """Seeded fault injection on the simulated link and device.
+
+    Probabilities are per frame. ``rx`` faults act on host → device frames, ``tx`` on replies.
+
+    Attributes:
+        seed: seed of the fault generator (same seed, same sequence of decisions).
+        drop_rx, drop_tx: lose a whole frame.
+        corrupt_rx, corrupt_tx: XOR one byte of the encoded frame with a random non-zero value.
+        split_tx: send a reply in 2–3 pieces a few ms apart.
+        delay_tx, delay_s: hold a reply (and everything after it) for ``delay_s`` wall seconds.
+        reboot_at: ``(step, elapsed_ms)`` pairs: reset the device when a schedule reaches that point.
+        mute: never answer (a device that is switched off or on another port).
+
+    Example:
+        >>> Faults.parse("drop=0.1,corrupt=0.05,reboot=3:250,seed=7")
+        Faults(seed=7, drop_rx=0.1, drop_tx=0.1, corrupt_rx=0.05, corrupt_tx=0.05, split_tx=0.0, delay_tx=0.0, \
+delay_s=0.1, reboot_at=((3, 250),), mute=False)
+    """
+
+    seed: int = 0
+    drop_rx: float = 0.0
+    drop_tx: float = 0.0
+    corrupt_rx: float = 0.0
+    corrupt_tx: float = 0.0
+    split_tx: float = 0.0
+    delay_tx: float = 0.0
+    delay_s: float = 0.1
+    reboot_at: tuple[tuple[int, int], ...] = ()
+    mute: bool = False
+
+    def __post_init__(self) -> None:
+        for f in ("drop_rx", "drop_tx", "corrupt_rx", "corrupt_tx", "split_tx", "delay_tx"):
+            v = getattr(self, f)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"fault probability {f} must be in [0, 1], got {v}")
+        if self.delay_s < 0:
+            raise ValueError(f"delay_s must be ≥ 0, got {self.delay_s}")
+
+    @classmethod
+    def parse(cls, spec: str) -> Faults:
+        """From ``key=value`` pairs separated by commas.
+
+        Keys: ``drop``, ``corrupt`` (both directions), ``drop_rx``, ``drop_tx``, ``corrupt_rx``,
+        ``corrupt_tx``, ``split``, ``delay`` (probability), ``delay_s``, ``reboot=STEP:MS`` (repeatable),
+        ``seed``, ``mute``.
+        """
+        kw: dict = {}
+        reboots = []
+        for item in filter(None, (s.strip() for s in spec.split(","))):
+            key, _, value = item.partition("=")
+            try:
+                if key in ("drop", "corrupt"):
+                    kw[f"{key}_rx"] = kw[f"{key}_tx"] = float(value)
+                elif key in ("drop_rx", "drop_tx", "corrupt_rx", "corrupt_tx", "delay_s"):
+                    kw[key] = float(value)
+                elif key in ("split", "delay"):
+                    kw[f"{key}_tx"] = float(value)
+                elif key == "reboot":
+                    step, _, ms = value.partition(":")
+                    reboots.append((int(step), int(ms or 0)))
+                elif key == "seed":
+                    kw["seed"] = int(value)
+                elif key == "mute":
+                    kw["mute"] = value.lower() not in ("0", "false", "no")
+                else:
+                    raise ValueError(f"unknown fault {key!r}")
+            except ValueError as exc:
+                raise ValueError(f"bad fault spec {item!r}: {exc}") from None
+        return cls(reboot_at=tuple(reboots), **kw)
+
+
+# -- firmware -------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class StepRecord:
+    """One execution of (part of) a step, as the simulated firmware saw it.
+
+    Attributes:
+        run_id, step: which step of which run.
+        boot: the boot counter while it ran.
+        start_ms, end_ms: step-elapsed time at which this execution started and ended, ms.
+        completed: True if the step ran to its end; False if a STOP, the watchdog or a reset cut it.
+        lengths_mm: airbag lengths when the step completed, mm (``None`` if it did not).
+    """
+
+    run_id: int
+    step: int
+    boot: int
+    start_ms: float
+    end_ms: float = 0.0
+    completed: bool = False
+    lengths_mm: tuple[float, ...] | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class WatchdogTrip:
+    """A watchdog event: wall time of the last valid host frame and of the trip, seconds (monotonic)."""
+
+    last_rx: float
+    at: float
+    action: WatchdogAction
+
+    @property
+    def silence_s(self) -> float:
+        return self.at - self.last_rx
+
+
+class Firmware:
+    """The simulated lower computer's logic (transport-free, not thread-safe: the server holds a lock).
+
+    Args:
+        config: limits and defaults.
+        airbag_model: ``length_after(length_mm, action, ms)``; default :class:`AirbagModel`.
+        time_scale: physics runs this many times faster than the wall clock.
+        faults: only ``reboot_at`` is used here (the link faults live in :class:`SimulatedDevice`).
+        now: wall time of power-on, s (``time.monotonic()``).
+    """
+
+    def __init__(
+        self,
+        config: DeviceConfig | None = None,
+        airbag_model=None,
+        time_scale: float = 1.0,
+        faults: Faults | None = None,
+        now: float | None = None,
+    ):
+        if not time_scale > 0:
+            raise ValueError(f"time_scale must be > 0, got {time_scale}")
+        self.config = config or DeviceConfig()
+        self.model = airbag_model if airbag_model is not None else AirbagModel()
+        self.time_scale = float(time_scale)
+        self.t0 = time.monotonic() if now is None else now
+        c = self.config
+        lo = getattr(self.model, "min_mm", getattr(self.model, "min_length", 35.0))
+        self.lengths = list(c.initial_lengths_mm) if c.initial_lengths_mm is not None else [float(lo)] * c.n_airbags
+        self.phys_ms = 0.0
+        self.boot_counter = c.boot_counter
+        self.journal = [0, 0, 0.0]  # retained across resets: run_id, next_step, step_elapsed_ms
+        self.reboots_pending = list(faults.reboot_at) if faults else []
+        # records for tests
+        self.executed: list[StepRecord] = []
+        self.open_ms: collections.Counter = collections.Counter()  # (run_id, step, airbag, valve) -> ms
+        self.watchdog_trips: list[WatchdogTrip] = []
+        self.stop_acks: list[tuple[tuple[float, ...], bool]] = []  # (lengths, all valves closed) at each STOP ACK
+        self.requests: collections.Counter = collections.Counter()  # processed (not cached) requests by type
+        self.boots: list[float] = []
+        self._boot(now=self.t0, first=True)
+
+    # -- reset ----------------------------------------------------------------------------------
+    def _boot(self, now: float, first: bool = False) -> None:
+        c = self.config
+        if not first:
+            self.boot_counter += 1
+        self.boots.append(now)
+        self.open: dict[int, Valve] = {}
+        self._pulse: dict[int, list[float]] = {}  # airbag -> [length when the valve opened, ms open so far]
+        self.state = DeviceState.IDLE
+        self.program: list[WireStep] | None = None
+        self.kind: str | None = None  # "schedule" or "vent"
+        self.cur = 0
+        self.elapsed = 0.0
+        self.record: StepRecord | None = None
+        self.upload: list[WireStep] = []
+        self.upload_run_id = 0
+        self.upload_n = 0
+        self.committed = False
+        self.armed = False
+        self.tripped = False
+        self.rebooted = not first
+        self.watchdog_ms = c.watchdog_ms
+        self.watchdog_action = WatchdogAction(c.watchdog_action)
+        self.vent_ms = c.vent_ms
+        self.last_rx = now
+        self.cache: tuple[int, bytes, bytes] | None = None  # seq, request frame, reply wire bytes
+        self.error_count = 0
+        self.last_error = 0
+        self.deaf_until = now + (0.0 if first else c.boot_s)
+
+    def reset(self, now: float) -> None:
+        """A reset (watchdog reset, brown-out): valves close, RAM is lost, the journal survives."""
+        self.advance(now)
+        self._reset_now(now)
+
+    def _reset_now(self, now: float) -> None:
+        self._abort()
+        self._boot(now)
+
+    def power_cycle(self, now: float) -> None:
+        """Power loss: like :meth:`reset`, and the progress journal is lost too."""
+        self.reset(now)
+        self.journal = [0, 0, 0.0]
+
+    # -- physics --------------------------------------------------------------------------------
+    def physics_ms(self, now: float) -> float:
+        return (now - self.t0) * 1000.0 * self.time_scale
+
+    def advance(self, now: float) -> None:
+        """Run valves and airbags up to wall time ``now``, event by event (pulse ends are exact)."""
+        target = self.physics_ms(now)
+        while self.phys_ms < target:
+            dt = target - self.phys_ms
+            event = None
+            if self.kind is not None:
+                step = self.program[self.cur]
+                ends = [p.open_ms for p in step.pulses if p.open_ms > self.elapsed] + [step.duration_ms]
+                if self.kind == "schedule":
+                    ends += [e for s, e in self.reboots_pending if s == self.cur and e >= self.elapsed]
+                event = min(ends)
+                dt = min(dt, event - self.elapsed)
+            self._flow(dt)
+            self.phys_ms += dt
+            if event is not None and self.elapsed + dt >= event - 1e-9:
+                self.elapsed = float(event)
+                if self._events(now):
+                    self.phys_ms = target  # reset: nothing more happens in this call
+            else:
+                self.elapsed += dt
+
+    def _flow(self, dt: float) -> None:
+        if dt <= 0:
+            return
+        for a, v in self.open.items():
+            pulse = self._pulse[a]
+            pulse[1] += dt  # from the valve's opening: exact for models with a dead time too
+            self.lengths[a] = float(self.model.length_after(pulse[0], v.action, pulse[1]))
+            if self.kind == "schedule":
+                self.open_ms[(self.journal[0], self.cur, a, int(v))] += dt
+        if self.kind == "schedule":
+            self.journal[2] = self.elapsed + dt
+
+    def _events(self, now: float) -> bool:
+        """Handle what happens at ``self.elapsed`` in the current step; True if the device reset."""
+        while self.kind is not None:
+            if self.kind == "schedule":
+                hit = [r for r in self.reboots_pending if r[0] == self.cur and abs(r[1] - self.elapsed) < 1e-9]
+                if hit:
+                    self.reboots_pending.remove(hit[0])
+                    self._reset_now(min(now, self.t0 + self.phys_ms / (1000.0 * self.time_scale)))
+                    return True
+            step = self.program[self.cur]
+            for p in step.pulses:
+                if p.open_ms <= self.elapsed:
+                    self.open.pop(p.airbag, None)
+                    self._pulse.pop(p.airbag, None)
+            if self.elapsed < step.duration_ms:
+                return False
+            if self.kind == "schedule":
+                self.record.end_ms, self.record.completed = self.elapsed, True
+                self.record.lengths_mm = tuple(self.lengths)
+                self.journal[1], self.journal[2] = self.cur + 1, 0.0
+            self.cur += 1
+            if self.cur == len(self.program):
+                self.kind, self.program, self.record = None, None, None
+                if self.state == DeviceState.RUNNING:
+                    self.state = DeviceState.DONE
+                return False
+            self._start_step(0.0)
+        return False
+
+    def _start_step(self, elapsed: float) -> None:
+        self.elapsed = float(elapsed)
+        if self.kind == "schedule":
+            self.record = StepRecord(self.journal[0], self.cur, self.boot_counter, self.elapsed)
+            self.executed.append(self.record)
+        for p in self.program[self.cur].pulses:
+            if p.open_ms > self.elapsed:
+                self.open[p.airbag] = Valve(p.valve)
+                self._pulse[p.airbag] = [self.lengths[p.airbag], 0.0]
+
+    def _start(self, program: list[WireStep], kind: str, first: int, elapsed: float) -> None:
+        self.program, self.kind, self.cur = program, kind, first
+        if first >= len(program):
+            self.kind, self.program = None, None
+            return
+        self._start_step(elapsed)
+
+    def _abort(self) -> None:
+        if self.record is not None and not self.record.completed:
+            self.record.end_ms = self.elapsed
+        self.open.clear()
+        self._pulse.clear()
+        self.kind, self.program, self.record = None, None, None
+
+    # -- watchdog -------------------------------------------------------------------------------
+    def watchdog_deadline(self) -> float | None:
+        if self.armed and not self.tripped:
+            return self.last_rx + self.watchdog_ms / 1000.0
+        return None
+
+    def tick(self, now: float) -> None:
+        """Advance physics and check the watchdog at wall time ``now``."""
+        self.advance(now)
+        deadline = self.watchdog_deadline()
+        if deadline is not None and now > deadline:
+            self._trip(now)
+
+    def _trip(self, now: float) -> None:
+        self._abort()  # every valve closed (inflate valves first on the real board)
+        self.tripped = True
+        self.state = DeviceState.WATCHDOG
+        self.watchdog_trips.append(WatchdogTrip(self.last_rx, now, self.watchdog_action))
+        if self.watchdog_action == WatchdogAction.VENT:
+            g = self.config.max_open_valves
+            groups = [range(a, min(a + g, self.config.n_airbags)) for a in range(0, self.config.n_airbags, g)]
+            program = [WireStep(tuple(WirePulse(a, Valve.DEFLATE, self.vent_ms) for a in grp)) for grp in groups]
+            self._start(program, "vent", 0, 0.0)
+
+    # -- protocol -------------------------------------------------------------------------------
+    def handle(self, item: P.Frame | P.ProtocolError, now: float) -> bytes | None:
+        """Answer one received frame (or framing error) at wall time ``now``; the reply's wire bytes."""
+        self.advance(now)
+        if now < self.deaf_until:  # booting
+            return None
+        if isinstance(item, P.ProtocolError):
+            self.error_count += 1
+            self.last_error = int(item.reason)
+            if item.reason == NakReason.BAD_CRC and item.seq is not None:  # advisory: retransmit now
+                return self._nak_wire(item.type or 0, NakReason.BAD_CRC, 0, item.seq)
+            return None
+        frame = item
+        self.last_rx = now  # any frame with a good CRC feeds the watchdog
+        raw = frame.pack()
+        if self.cache is not None and frame.seq == self.cache[0] and frame.type != MsgType.HELLO:
+            if raw == self.cache[1]:
+                return self.cache[2]  # a retransmission: same answer, nothing done twice
+            return self._nak_wire(frame.type, NakReason.SEQUENCE, self.cache[0], frame.seq)
+        boot = self.boot_counter
+        try:
+            msg = P.parse(frame)
+            reply = self._dispatch(msg, now)
+        except P.ProtocolError as exc:
+            detail = P.PROTOCOL_VERSION if exc.reason == NakReason.BAD_VERSION else 0
+            reply = self._nak(frame.type, exc.reason, detail)
+        if self.boot_counter != boot:  # the device reset while acting on the request: no answer
+            return None
+        wire = P.encode(reply, frame.seq)
+        self.cache = (frame.seq, raw, wire)
+        return wire
+
+    def _nak(self, type_: int, reason: NakReason, detail: int = 0) -> P.Nak:
+        self.last_error = int(reason)
+        return P.Nak(type_ & 0xFF, int(reason), detail & 0xFFFF, self.boot_counter)
+
+    def _nak_wire(self, type_: int, reason: NakReason, detail: int, seq: int) -> bytes:
+        return P.encode(self._nak(type_, reason, detail), seq)
+
+    def _ack(self, msg: P.Message) -> P.Ack:
+        return P.Ack(int(msg.TYPE), self.boot_counter)
+
+    def _dispatch(self, msg: P.Message, now: float) -> P.Message:
+        c = self.config
+        t = msg.TYPE
+        if t >= 0x80:
+            return self._nak(t, NakReason.UNKNOWN_TYPE)
+        self.requests[t.name] += 1
+        running = self.kind == "schedule"
+        if isinstance(msg, P.Hello):
+            self.armed, self.rebooted = True, False
+            if self.tripped:
+                self._abort()  # stop venting
+                self.tripped = False
+                self.state = DeviceState.READY if self.committed else DeviceState.IDLE
+            caps = (P.CAP_LENGTHS_SENSED if c.sense_lengths else 0) | P.CAP_PROGRESS_RETAINED
+            return P.HelloReply(
+                P.PROTOCOL_VERSION,
+                *FIRMWARE_VERSION,
+                self.boot_counter,
+                c.n_airbags,
+                c.max_open_valves,
+                c.min_pulse_ms,
+                c.max_pulse_ms,
+                c.max_steps,
+                c.max_payload,
+                self.watchdog_ms,
+                int(self.watchdog_action),
+                caps,
+                c.heartbeat_ms,
+            )
+        if isinstance(msg, P.Config):
+            if running:
+                return self._nak(t, NakReason.BUSY)
+            if not 50 <= msg.watchdog_ms <= 60_000:
+                return self._nak(t, NakReason.OUT_OF_RANGE, 0)
+            if msg.watchdog_action not in (0, 1):
+                return self._nak(t, NakReason.OUT_OF_RANGE, 1)
+            if not c.min_pulse_ms <= msg.vent_ms <= c.max_pulse_ms:
+                return self._nak(t, NakReason.OUT_OF_RANGE, 2)
+            self.watchdog_ms, self.watchdog_action, self.vent_ms = (
+                msg.watchdog_ms,
+                WatchdogAction(msg.watchdog_action),
+                msg.vent_ms,
+            )
+            return self._ack(msg)
+        if isinstance(msg, P.UploadBegin):
+            if running:
+                return self._nak(t, NakReason.BUSY)
+            if msg.run_id == 0 or msg.n_steps > c.max_steps:
+                return self._nak(t, NakReason.OUT_OF_RANGE, c.max_steps)
+            self.upload, self.upload_run_id, self.upload_n, self.committed = [], msg.run_id, msg.n_steps, False
+            self.state = DeviceState.UPLOADING
+            return self._ack(msg)
+        if isinstance(msg, P.UploadSteps):
+            if self.state != DeviceState.UPLOADING:
+                return self._nak(t, NakReason.NOT_UPLOADED)
+            if msg.first_step != len(self.upload):
+                return self._nak(t, NakReason.BAD_OFFSET, len(self.upload))
+            if msg.first_step + len(msg.steps) > self.upload_n:
+                return self._nak(t, NakReason.OUT_OF_RANGE, self.upload_n)
+            for k, s in enumerate(msg.steps):
+                if not self._step_ok(s):
+                    return self._nak(t, NakReason.OUT_OF_RANGE, msg.first_step + k)
+            self.upload.extend(msg.steps)
+            return self._ack(msg)
+        if isinstance(msg, P.UploadCommit):
+            if self.state != DeviceState.UPLOADING or len(self.upload) != self.upload_n:
+                return self._nak(t, NakReason.NOT_UPLOADED, len(self.upload))
+            if P.steps_crc(self.upload) != msg.steps_crc:
+                return self._nak(t, NakReason.BAD_CHECKSUM)
+            self.committed, self.state = True, DeviceState.READY
+            return self._ack(msg)
+        if isinstance(msg, P.Execute):
+            if self.tripped:
+                return self._nak(t, NakReason.WATCHDOG)
+            if running:
+                return self._nak(t, NakReason.BUSY)
+            if not self.committed or msg.run_id != self.upload_run_id:
+                return self._nak(t, NakReason.NOT_UPLOADED)
+            if msg.from_step > self.upload_n:
+                return self._nak(t, NakReason.OUT_OF_RANGE, self.upload_n)
+            elapsed = 0.0
+            if self.journal[0] == msg.run_id:
+                if msg.from_step < self.journal[1]:
+                    return self._nak(t, NakReason.ALREADY_EXECUTED, self.journal[1])
+                if msg.from_step > self.journal[1]:
+                    return self._nak(t, NakReason.OUT_OF_RANGE, self.journal[1])
+                elapsed = self.journal[2]  # finish the interrupted step's pulses, nothing twice
+            else:
+                self.journal = [msg.run_id, msg.from_step, 0.0]
+            self.state = DeviceState.RUNNING
+            self._start(self.upload, "schedule", msg.from_step, elapsed)
+            if self.kind is None:
+                self.state = DeviceState.DONE
+            else:
+                self._events(now)  # zero-length steps complete at once
+            return self._ack(msg)
+        if isinstance(msg, P.Status):
+            return self.status()
+        if isinstance(msg, P.Stop):
+            self._abort()  # valves closed before the ACK is built
+            if self.state in (DeviceState.RUNNING, DeviceState.WATCHDOG):
+                self.state = DeviceState.STOPPED
+            if msg.flags & P.STOP_RELEASE:
+                self.armed = False
+            self.stop_acks.append((tuple(self.lengths), not self.open))
+            return self._ack(msg)
+        if isinstance(msg, P.Heartbeat):
+            return self._ack(msg)
+        return self._nak(t, NakReason.UNKNOWN_TYPE)  # pragma: no cover - every request type is handled
+
+    def _step_ok(self, s: WireStep) -> bool:
+        c = self.config
+        airbags = [p.airbag for p in s.pulses]
+        return (
+            len(s.pulses) <= c.max_open_valves
+            and len(set(airbags)) == len(airbags)
+            and all(p.airbag < c.n_airbags for p in s.pulses)
+            and all(p.valve in (Valve.INFLATE, Valve.DEFLATE) for p in s.pulses)
+            and all(c.min_pulse_ms <= p.open_ms <= c.max_pulse_ms for p in s.pulses)
+        )
+
+    def status(self) -> P.StatusReply:
+        flags = (
+            (P.FLAG_WATCHDOG_ARMED if self.armed else 0)
+            | (P.FLAG_LENGTHS_SENSED if self.config.sense_lengths else 0)
+            | (P.FLAG_REBOOTED if self.rebooted else 0)
+            | (P.FLAG_WATCHDOG_TRIPPED if self.tripped else 0)
+        )
+        inflate = sum(1 << a for a, v in self.open.items() if v == Valve.INFLATE)
+        deflate = sum(1 << a for a, v in self.open.items() if v == Valve.DEFLATE)
+        return P.StatusReply(
+            int(self.state),
+            flags,
+            self.boot_counter,
+            min(self.error_count, 0xFFFF),
+            self.last_error,
+            self.upload_run_id,
+            self.upload_n,
+            len(self.upload),
+            self.journal[0],
+            self.journal[1],
+            min(int(self.journal[2]), 0xFFFFFFFF),
+            inflate,
+            deflate,
+            tuple(self.lengths) if self.config.sense_lengths else (),
+        )
+
+    # -- for tests ------------------------------------------------------------------------------
+    def completed_steps(self, run_id: int) -> list[int]:
+        """Indices of the steps of ``run_id`` that ran to their end, in execution order."""
+        return [r.step for r in self.executed if r.run_id == run_id and r.completed]
+
+    def pulse_ms(self, run_id: int) -> dict[tuple[int, int, int], float]:
+        """Total time each valve of each step of ``run_id`` was open: (step, airbag, valve) → ms."""
+        return {(s, a, v): ms for (r, s, a, v), ms in self.open_ms.items() if r == run_id}
+
+
+# -- server ---------------------------------------------------------------------------------------
+class SimulatedDevice:
+    """Serve a :class:`Firmware` on a TCP port (``socket://`` URL) or a pty, in a background thread.
+
+    Args:
+        port: TCP port on 127.0.0.1 (0: any free port). Ignored with ``pty=True``.
+        pty: serve on a pseudo-terminal instead (Linux/macOS); :attr:`url` is its path.
+        config, airbag_model, time_scale: see :class:`Firmware`.
+        faults: link and device faults (seeded).
+
+    The firmware's records (``executed``, ``watchdog_trips``, ``lengths``...) are read under
+    :attr:`lock`, or through :meth:`snapshot`.
+    """
+
+    def __init__(
+        self,
+        port: int = 0,
+        pty: bool = False,
+        config: DeviceConfig | None = None,
+        airbag_model=None,
+        time_scale: float = 1.0,
+        faults: Faults | None = None,
+    ):
+        self.faults = faults or Faults()
+        self.firmware = Firmware(config, airbag_model, time_scale, self.faults)
+        self.lock = threading.RLock()
+        self._rng = random.Random(self.faults.seed)
+        self._reader = P.FrameReader()
+        self._rx = bytearray()
+        self._out: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._stop = threading.Event()
+        self._conn: socket.socket | None = None
+        self._listener: socket.socket | None = None
+        self._master: int | None = None
+        self._slave: int | None = None
+        self.fault_log: list[str] = []
+        self._seen_boots = len(self.firmware.boots)
+        if pty:
+            import tty
+
+            self._master, self._slave = os.openpty()
+            tty.setraw(self._slave)
+            self.url = os.ttyname(self._slave)
+        else:
+            self._listener = socket.create_server(("127.0.0.1", port))
+            self._listener.setblocking(False)
+            self.url = f"socket://127.0.0.1:{self._listener.getsockname()[1]}"
+        self._thread = threading.Thread(target=self._serve, name="torchcont-simulated-stm32", daemon=True)
+        self._started = False
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def start(self) -> SimulatedDevice:
+        if not self._started:
+            self._started = True
+            self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._started:
+            self._thread.join(timeout=2.0)
+        for s in (self._conn, self._listener):
+            if s is not None:
+                s.close()
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                os.close(fd)
+        self._conn = self._listener = None
+        self._master = self._slave = None
+
+    def __enter__(self) -> SimulatedDevice:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- test hooks -----------------------------------------------------------------------------
+    def snapshot(self) -> P.StatusReply:
+        """The device's STATUS as of now (read locally, not over the link)."""
+        with self.lock:
+            self.firmware.tick(time.monotonic())
+            return self.firmware.status()
+
+    def reset(self) -> None:
+        with self.lock:
+            self.firmware.reset(time.monotonic())
+            self._reader.reset()
+
+    def power_cycle(self) -> None:
+        with self.lock:
+            self.firmware.power_cycle(time.monotonic())
+            self._reader.reset()
+
+    def drop_connection(self) -> None:
+        """Close the TCP connection from the device side (a Bluetooth link lost)."""
+        with self.lock:
+            if self._conn is not None:
+                self._conn.close()
+                self._conn = None
+
+    # -- loop -----------------------------------------------------------------------------------
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            now = time.monotonic()
+            with self.lock:
+                deadlines = [now + 0.005]
+                wd = self.firmware.watchdog_deadline()
+                if wd is not None:
+                    deadlines.append(wd + 1e-4)
+                if self._out:
+                    deadlines.append(self._out[0][0])
+            timeout = max(0.0, min(deadlines) - now)
+            fds = [x for x in (self._listener, self._conn, self._master) if x is not None]
+            try:
+                readable, _, _ = select.select(fds, [], [], timeout)
+            except (OSError, ValueError):
+                readable = []
+                time.sleep(timeout)
+            with self.lock:
+                for fd in readable:
+                    if fd is self._listener:
+                        self._accept()
+                    else:
+                        self._read(fd)
+                now = time.monotonic()
+                self.firmware.tick(now)
+                if len(self.firmware.boots) != self._seen_boots:  # a reset loses the UART buffers
+                    self._seen_boots = len(self.firmware.boots)
+                    self._out.clear()
+                    self._rx.clear()
+                    self._reader.reset()
+                self._flush(now)
+
+    def _accept(self) -> None:
+        try:
+            conn, _ = self._listener.accept()
+        except OSError:
+            return
+        if self._conn is not None:
+            self._conn.close()
+        conn.setblocking(True)
+        conn.settimeout(1.0)
+        self._conn = conn
+        self._rx.clear()
+        self._reader.reset()
+        self._out.clear()
+
+    def _read(self, fd) -> None:
+        try:
+            data = os.read(fd, 4096) if isinstance(fd, int) else fd.recv(4096)
+        except OSError:
+            data = b""
+        if not data:
+            if fd is self._conn:
+                self._conn.close()
+                self._conn = None
+            elif isinstance(fd, int):
+                time.sleep(0.005)  # pty without a reader on the other side
+            return
+        now = time.monotonic()
+        fw = self.firmware
+        if self.faults.mute or now < fw.deaf_until:
+            return
+        self._rx += data
+        *frames, rest = bytes(self._rx).split(P.DELIMITER)
+        self._rx = bytearray(rest)
+        f, rng = self.faults, self._rng
+        for enc in frames:
+            if not enc:
+                continue
+            if f.drop_rx and rng.random() < f.drop_rx:
+                self.fault_log.append("drop_rx")
+                continue
+            if f.corrupt_rx and rng.random() < f.corrupt_rx:
+                enc = self._corrupt(enc)
+                self.fault_log.append("corrupt_rx")
+            for item in self._reader.feed(enc + P.DELIMITER):
+                reply = fw.handle(item, now)
+                if reply is not None:
+                    self._send(reply, now)
+                if now < fw.deaf_until:  # the request made the device reset
+                    return
+
+    def _corrupt(self, enc: bytes) -> bytes:
+        b = bytearray(enc)
+        i = self._rng.randrange(len(b))
+        b[i] ^= self._rng.randrange(1, 256)
+        return bytes(b)
+
+    def _send(self, wire: bytes, now: float) -> None:
+        f, rng = self.faults, self._rng
+        if f.drop_tx and rng.random() < f.drop_tx:
+            self.fault_log.append("drop_tx")
+            return
+        if f.corrupt_tx and rng.random() < f.corrupt_tx:
+            wire = self._corrupt(wire[:-1]) + P.DELIMITER
+            self.fault_log.append("corrupt_tx")
+        due = max(now, self._out[-1][0] if self._out else now)
+        if f.delay_tx and rng.random() < f.delay_tx:
+            due += f.delay_s
+            self.fault_log.append("delay_tx")
+        pieces = [wire]
+        if f.split_tx and rng.random() < f.split_tx and len(wire) > 2:
+            cuts = sorted(rng.sample(range(1, len(wire)), min(2, len(wire) - 1)))
+            pieces = [wire[i:j] for i, j in zip([0, *cuts], [*cuts, len(wire)], strict=True)]
+            self.fault_log.append("split_tx")
+        for k, piece in enumerate(pieces):
+            self._out.append((due + 0.004 * k, piece))
+
+    def _flush(self, now: float) -> None:
+        while self._out and self._out[0][0] <= now:
+            _, data = self._out.popleft()
+            try:
+                if self._master is not None:
+                    os.write(self._master, data)
+                elif self._conn is not None:
+                    self._conn.sendall(data)
+            except OSError:
+                if self._conn is not None:
+                    self._conn.close()
+                    self._conn = None
+
+
+def plan_lengths(
+    model, start_mm: Sequence[float], targets_mm: Sequence[Sequence[float]], limits=None, settle_ms: int = 0
+):
+    """A :class:`torchcont.actuation.Schedule` that drives the airbags through ``targets_mm`` with ``model``.
+
+    ``model`` is an :class:`AirbagModel` (``time_to(a, b) -> (action, ms)``, ``length_after``).
+
+    A small planner for the simulator and its tests (the real one is ``torchcont.actuation.planning``):
+    each target is reached by steps of at most ``limits.max_open_valves`` pulses, open times rounded
+    to whole ms; changes needing less than ``min_pulse_ms`` are skipped. Every step's ``lengths_mm``
+    is the model's prediction for the rounded times, so a faithful device ends each step there.
+
+    Example:
+        >>> s = plan_lengths(AirbagModel(), [50.0] * 30, [[60.0] * 30])
+        >>> len(s.steps), round(s.steps[-1].lengths_mm[0], 1)
+        (5, 60.0)
+    """
+    from ..actuation.schedule import Pulse, Schedule, ScheduleLimits, Step
+
+    limits = limits or ScheduleLimits()
+    cur = [float(x) for x in start_mm]
+    steps = []
+    for k, target in enumerate(targets_mm):
+        if len(target) != len(cur):
+            raise ValueError(f"targets_mm[{k}] must have {len(cur)} lengths, got {len(target)}")
+        moves = []
+        for a, (x, y) in enumerate(zip(cur, target, strict=True)):
+            action, ms = model.time_to(x, y)
+            ms = min(round(ms), limits.max_pulse_ms)
+            if ms >= limits.min_pulse_ms:
+                moves.append(Pulse(a, action, int(ms)))
+        for k in range(0, len(moves), limits.max_open_valves):
+            group = tuple(moves[k : k + limits.max_open_valves])
+            for p in group:
+                cur[p.airbag] = float(model.length_after(cur[p.airbag], p.action, p.open_ms))
+            steps.append(Step(pulses=group, lengths_mm=tuple(cur), settle_ms=settle_ms))
+    return Schedule(n_airbags=len(cur), steps=tuple(steps), initial_lengths_mm=tuple(start_mm), limits=limits)
