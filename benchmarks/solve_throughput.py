@@ -2,6 +2,7 @@
 
     python benchmarks/solve_throughput.py            # full grid, writes benchmarks/RESULTS.md
     python benchmarks/solve_throughput.py --quick    # smoke size, prints only
+    python benchmarks/solve_throughput.py --obstacles   # the obstacle cases of issue #3
 
 Cold start from the straight configuration, targets from :func:`common.workspace_targets`,
 default LMConfig. Times are medians of repeated runs; ratios are measured in the same run.
@@ -217,6 +218,77 @@ def markdown(grid, sp, header, init="straight"):
     return "\n".join(lines)
 
 
+OBSTACLE_SETS = {
+    "one cylinder (paper E3.1)": [tc.Cylinder.preset("paper-e3.1")],
+    "three cylinders": [
+        tc.Cylinder.preset("paper-e3.1"),
+        tc.Cylinder.preset("paper-e3.2"),
+        tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0),
+    ],
+}
+
+
+def run_obstacles(B, n=20, seed=0):
+    """Free and obstacle solves of the same B feasible targets (default start), timed in one run."""
+    from torchcont.obstacles import Cylinders, signed_distance
+
+    robot = tc.Robot.paper()
+    rows = []
+    for name, cyls in OBSTACLE_SETS.items():
+        P = common.workspace_targets(4 * B, seed)
+        c = Cylinders.from_obstacles(cyls, batch=len(P))
+        phi, _ = signed_distance(c, P[:, None, :])
+        P = P[(phi > robot.diameter / 2).flatten(1).all(1)][:B]  # feasible: outside every inflated cylinder
+        tc.solve(robot, P[:8], n_elements=n, obstacles=cyls)  # warm-up
+        t_free, free = common.median_time(lambda P=P: tc.solve(robot, P, n_elements=n), 1)
+        t_obs, sol = common.median_time(lambda P=P, c=cyls: tc.solve(robot, P, n_elements=n, obstacles=c), 1)
+        touched = sol.contacts.flatten(1).any(1)
+        conv = sol.converged
+        outer = sol.outer_iterations[touched].double()
+        rows.append(
+            dict(
+                obstacles=name,
+                B=len(P),
+                n=n,
+                free_per_s=len(P) / t_free,
+                obstacle_per_s=len(P) / t_obs,
+                ratio=t_obs / t_free,
+                converged=conv.double().mean().item(),
+                touched=touched.double().mean().item(),
+                converged_touched=conv[touched].double().mean().item() if touched.any() else float("nan"),
+                outer_median=outer.median().item() if touched.any() else 0.0,
+                outer_max=int(sol.outer_iterations.max()),
+                iters_free_median=free.iterations.double().median().item(),
+                iters_touched_median=sol.iterations[touched].double().median().item() if touched.any() else 0.0,
+                penetration_max=sol.penetration[conv].max().item(),
+            )
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
+def obstacle_markdown(rows, header):
+    out = [
+        "## Obstacles (issue #3): B feasible targets, n = 20, float64, default start",
+        "",
+        header,
+        "",
+        "Same targets solved free and with the cylinders, timed in the same run (one repetition each).",
+        "",
+        "| obstacles | B | free solves/s | obstacle solves/s | cost ratio | converged | touching | converged "
+        "(touching) | outer its median / max | LM its free / touching (median) | max penetration (mm) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        out.append(
+            f"| {r['obstacles']} | {r['B']} | {r['free_per_s']:,.0f} | {r['obstacle_per_s']:,.0f} | "
+            f"{r['ratio']:.1f}× | {100 * r['converged']:.1f}% | {100 * r['touched']:.1f}% | "
+            f"{100 * r['converged_touched']:.1f}% | {r['outer_median']:.0f} / {r['outer_max']} | "
+            f"{r['iters_free_median']:.0f} / {r['iters_touched_median']:.0f} | {r['penetration_max']:.1e} |"
+        )
+    return "\n".join(out)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="smoke size; print only, do not write RESULTS.md")
@@ -228,7 +300,18 @@ def main(argv=None):
     ap.add_argument("--init", default="straight", help="straight (the cold start of issue #2) or auto")
     ap.add_argument("--json", type=Path, help="also write the raw rows here")
     ap.add_argument("--from-json", type=Path, help="re-render RESULTS.md from rows written earlier")
+    ap.add_argument("--obstacles", action="store_true", help="the obstacle cases (issue #3) instead of the grid")
     args = ap.parse_args(argv)
+    if args.obstacles:
+        rows = obstacle_markdown(
+            run_obstacles(16 if args.quick else 1024), f"Machine: {common.machine()}. Date: {common.today()}."
+        )
+        if args.quick:
+            print(rows)
+        else:
+            common.write_section("solve_obstacles", rows)
+            print(f"wrote {common.RESULTS}")
+        return 0
     if args.from_json:
         raw = json.loads(args.from_json.read_text())
         header = f"Machine: {raw['machine']}. Date: {raw['date']}."

@@ -69,12 +69,12 @@ class ContactConfig:
     rho: float = 2.0
     multiplier: float = 0.0
     max_outer: int = 10
-    rho_growth: float = 10.0
+    rho_growth: float = 100.0
     rho_max: float = 1e9
     penetration_tol: float = 1e-3
     gap_tol: float = 1e-3
     band: float = 25.0
-    stall_tol: float = 1e-8
+    stall_tol: float = 1e-7
 
     def __post_init__(self) -> None:
         checks = (
