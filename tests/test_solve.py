@@ -162,3 +162,13 @@ def test_chunked_cpu_batches_equal_one_batch():
         assert torch.allclose(getattr(one, field).double(), getattr(whole, field).double(), atol=1e-10), field
     ref = tc.solve(ROBOT, big, n_elements=10, config=tc.LMConfig(cpu_chunk=0))
     assert torch.allclose(split.positions, ref.positions, atol=1e-9) and len(split) == 1080
+
+
+def test_model_dispatches_to_the_baselines():
+    T = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64)
+    sol = tc.solve(ROBOT, T, model="pcc")
+    assert sol.formulation == "pcc" and bool(sol.converged.all()) and float(sol.tip_error.max()) < 1e-6
+    with pytest.raises(ValueError, match="model must be one of"):
+        tc.solve(ROBOT, T, model="fem")
+    with pytest.raises(ValueError, match="does not take obstacles"):
+        tc.solve(ROBOT, T, model="pcc", obstacles=[tc.Cylinder.preset("paper-e3.1")])

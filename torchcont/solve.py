@@ -14,7 +14,7 @@ from torch import Tensor
 from . import initial, rod
 from .contact import solve_contact
 from .lm import LMConfig, Status, levenberg_marquardt
-from .obstacles import Cylinders, as_cylinders, signed_distance
+from .obstacles import Cylinder, Cylinders, as_cylinders, signed_distance
 from .residuals import RodProblem, State
 from .robot import Robot
 
@@ -265,6 +265,7 @@ def solve(
     formulation: str = "kkt",
     config: LMConfig | None = None,
     rest_curvature: ArrayLike | None = None,
+    model: str = "vc",
 ) -> Solution:
     """Inverse model: the equilibrium shape whose tip is at each target (Eqs. 31–33).
 
@@ -286,6 +287,11 @@ def solve(
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
         config: :class:`LMConfig`; ``LMConfig()`` when None.
         rest_curvature: optional (B, n, 3) or (n, 3) rest curvature ω0 per element, 1/mm.
+        model: "vc" (the paper's variable-curvature model, default), or one of its baselines
+            (Sect. 3): "pcc" (piecewise constant curvature, minimum bending energy,
+            :mod:`torchcont.baselines.pcc`) or "cosserat" (Kirchhoff rod by multiple shooting,
+            :mod:`torchcont.baselines.cosserat`). The baselines take no obstacles, formulation,
+            rest curvature or LMConfig; ``init`` is passed on.
 
     Returns:
         :class:`Solution`. Targets farther than L from the base (or inside an obstacle) are
@@ -301,6 +307,8 @@ def solve(
         (True, True)
     """
     t0 = time.perf_counter()
+    if model != "vc":
+        return _baseline(model, robot, targets, n_elements, obstacles, init, formulation, config, rest_curvature)
     config = _check_common(robot, n_elements, obstacles, config)
     if formulation not in ("kkt", "paper"):
         raise ValueError(f"formulation must be 'kkt' or 'paper', got {formulation!r}")
@@ -385,6 +393,30 @@ def solve(
         result = contact.result
     result.status[~feasible] = int(Status.INFEASIBLE)
     return _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
+
+
+MODELS = ("vc", "pcc", "cosserat")
+
+
+def _baseline(model, robot, targets, n_elements, obstacles, init, formulation, config, rest_curvature) -> Solution:
+    """``solve(..., model="pcc"|"cosserat")``: the baselines of Sect. 3 behind the same call."""
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+    has_obstacles = isinstance(obstacles, (Cylinder, Cylinders)) or bool(tuple(obstacles or ()))
+    unsupported = {
+        "obstacles": has_obstacles,
+        "formulation": formulation != "kkt",
+        "config": config is not None,
+        "rest_curvature": rest_curvature is not None,
+    }
+    bad = [k for k, v in unsupported.items() if v]
+    if bad:
+        raise ValueError(f"model={model!r} does not take {', '.join(bad)}; those apply to the VC model only")
+    from .baselines import cosserat, pcc
+
+    if model == "pcc":
+        return pcc.solve(robot, targets, n_elements, init=init)
+    return cosserat.solve(robot, targets, n_elements, init="vc" if init is None else init)
 
 
 def _ray_continuation(problem: RodProblem, result, qb: Tensor, config: LMConfig) -> None:
