@@ -216,3 +216,13 @@ def test_equilibrium_with_an_obstacle_rests_on_it():
     assert bool(sol.converged.all())
     assert sol.penetration.max() <= 1e-3
     assert sol.contact_forces.norm(dim=-1).sum() > 0
+
+
+def test_warm_start_from_a_contact_solution_starts_in_contact(e31):
+    sol, _ = e31
+    step = torch.tensor([5.0, -5.0, 0.0], dtype=torch.float64)
+    warm = tc.solve(ROBOT, TARGETS + step, obstacles=[E31], init=sol)
+    cold = tc.solve(ROBOT, TARGETS + step, obstacles=[E31])
+    assert bool(warm.converged.all()) and (warm.penetration <= 1e-3).all()
+    assert warm.iterations.sum() < cold.iterations.sum()
+    assert warm.contact_multipliers.shape == (4, 1, 40) and (warm.contact_multipliers >= 0).all()

@@ -127,7 +127,7 @@ def test_other_bad_arguments():
     with pytest.raises(ValueError, match=r"init must have shape \(B, 21, 4\)"):
         tc.solve(ROBOT, GOOD, init=torch.ones(3, 20, 4, dtype=torch.float64))
     with pytest.raises(ValueError, match="init must be one of"):
-        tc.solve(ROBOT, GOOD, init="learned")
+        tc.solve(ROBOT, GOOD, init="neural")
     with pytest.raises(TypeError, match=r"obstacles\[0\] must be a torchcont.Cylinder"):
         tc.solve(ROBOT, GOOD, obstacles=[object()])
     with pytest.raises(ValueError, match="tip_force must have shape"):

@@ -1,17 +1,24 @@
-"""Command line: ``torchcont solve --target X Y Z [--elements N] [--json] [--plot out.png]``."""
+"""Command line: ``torchcont solve|airbags|hw|dataset ...`` (``torchcont --help``)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
 import torch
 
 from . import __version__
+from .actuation import cli as airbags_cli
+from .data import cli as dataset_cli
+from .hardware import cli as hw_cli
 from .lm import LMConfig, Status
+from .obstacles import PRESETS, Cylinder
 from .robot import Robot
 from .solve import solve
+
+_SUBCOMMANDS = {"airbags": airbags_cli, "hw": hw_cli, "dataset": dataset_cli}
 
 DEFAULT_TARGET = (300.0, 0.0, -800.0)
 
@@ -40,8 +47,26 @@ def _parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--elements", type=int, default=20, help="number of elements n (default 20)")
     s.add_argument("--formulation", choices=("kkt", "paper"), default="kkt", help="default kkt")
+    s.add_argument(
+        "--obstacle",
+        nargs=7,
+        type=float,
+        action="append",
+        default=[],
+        metavar=("PX", "PY", "PZ", "DX", "DY", "DZ", "R"),
+        help="an infinite cylinder: a point of its axis, its direction and radius (mm); repeatable",
+    )
+    s.add_argument(
+        "--preset",
+        action="append",
+        default=[],
+        choices=sorted(PRESETS),
+        help="a cylinder of the paper's Experiment 3 (Sect. 3.4); repeatable",
+    )
     s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     s.add_argument("--plot", metavar="PNG", help="draw the configuration to this file")
+    for module in _SUBCOMMANDS.values():
+        module.add_parser(sub)
     return p
 
 
@@ -54,8 +79,17 @@ def _solve(args) -> int:
     if not torch.isfinite(target).all():
         print("torchcont: error: --target must be finite numbers", file=sys.stderr)
         return 2
+    try:
+        obstacles = [Cylinder(tuple(o[:3]), tuple(o[3:6]), o[6]) for o in args.obstacle]
+    except ValueError as exc:
+        print(f"torchcont: error: --obstacle: {exc}", file=sys.stderr)
+        return 2
+    obstacles += [Cylinder.preset(name) for name in args.preset]
+    if obstacles and args.formulation != "kkt":
+        print("torchcont: error: obstacles need --formulation kkt", file=sys.stderr)
+        return 2
     solve(robot, target, n_elements=2, config=LMConfig(max_iterations=1))  # warm up torch's kernels
-    sol = solve(robot, target, n_elements=args.elements, formulation=args.formulation)
+    sol = solve(robot, target, n_elements=args.elements, formulation=args.formulation, obstacles=obstacles)
     status = Status(int(sol.status[0]))
     out = {
         "status": status.name.lower(),
@@ -69,12 +103,19 @@ def _solve(args) -> int:
         "n_elements": args.elements,
         "formulation": args.formulation,
     }
+    if obstacles:
+        touching = sol.contacts[0].any(-1).nonzero().squeeze(-1).tolist()
+        out["obstacles"] = [dataclasses.asdict(o) for o in obstacles]
+        out["contact_nodes"] = touching
+        out["contact_forces_N"] = {str(j): sol.contact_forces[0, j].tolist() for j in touching}
+        out["penetration_mm"] = float(sol.penetration[0])
+        out["outer_iterations"] = int(sol.outer_iterations[0])
     if args.plot:
         try:
             from .plotting import plot_configuration
 
             title = f"n = {args.elements}, {status.name.lower()}, tip error {out['tip_error_mm']:.2e} mm"
-            plot_configuration(sol, robot, targets=target, path=args.plot, title=title)
+            plot_configuration(sol, robot, targets=target, path=args.plot, title=title, obstacles=obstacles)
         except (ImportError, OSError) as exc:
             print(f"torchcont: error: cannot write the plot: {exc}", file=sys.stderr)
             return 1
@@ -88,6 +129,10 @@ def _solve(args) -> int:
         print(f"tip error   {out['tip_error_mm']:.3e} mm")
         print(f"tip force   ({f[0]:.4f}, {f[1]:.4f}, {f[2]:.4f}) N")
         print(f"iterations  {out['iterations']}")
+        if obstacles:
+            total = sol.contact_forces[0].norm(dim=-1).sum()
+            print(f"contact     nodes {out['contact_nodes']}, total {float(total):.4f} N, ", end="")
+            print(f"penetration {out['penetration_mm']:.1e} mm, {out['outer_iterations']} outer iterations")
         print(f"time        {out['time_ms']:.1f} ms")
         if args.plot:
             print(f"plot        {args.plot}")
@@ -98,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "solve":
         return _solve(args)
+    if args.command in _SUBCOMMANDS:
+        return _SUBCOMMANDS[args.command].run(args)
     return 2  # pragma: no cover - argparse requires a command
 
 

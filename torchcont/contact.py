@@ -64,6 +64,8 @@ class ContactConfig:
             solve, so that the backbone can slide into contact within one solve.
         stall_tol: an inner solve that stalls below this scaled residual (float64; the LM
             tolerance in float32) counts as converged (see :func:`solve_contact`).
+        warm_rho: initial ρ when a solve is warm-started from a previous contact solution (its
+            multipliers are close already, so the soft start of Table 2 is not needed).
     """
 
     rho: float = 2.0
@@ -75,6 +77,7 @@ class ContactConfig:
     gap_tol: float = 1e-3
     band: float = 25.0
     stall_tol: float = 1e-7
+    warm_rho: float = 200.0
 
     def __post_init__(self) -> None:
         checks = (
@@ -100,6 +103,7 @@ class ContactResult:
         node_contacts: (B, n+1, K) bool: node j carries force from obstacle k.
         penetration: (B,) largest penetration of any node or segment, units of L (≥ 0).
         outer: (B,) outer iterations used.
+        multipliers: (B, K, 2n) final λ per candidate (nodes 1..n, then segments), units of F_ref.
     """
 
     result: lm.LMResult
@@ -107,6 +111,7 @@ class ContactResult:
     node_contacts: Tensor
     penetration: Tensor
     outer: Tensor
+    multipliers: Tensor
 
 
 def _candidates(cyl: Cylinders, pos: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -157,6 +162,7 @@ def solve_contact(
     contact: ContactConfig,
     active: Tensor,
     length: float,
+    multipliers: Tensor | None = None,
 ) -> ContactResult:
     """The contact loop of Table 2 for every ``active`` sample, from the free solution ``start``.
 
@@ -168,6 +174,9 @@ def solve_contact(
         contact: loop parameters.
         active: (B,) bool, samples to solve (the others are left as they are).
         length: robot length L, mm (converts the tolerances).
+        multipliers: (B, K, 2n) λ of a previous contact solve (units of F_ref), or None. Given,
+            the loop is a warm start: ``start`` is that solve's state (not a free solution), the
+            contacts that carried force keep it, and ρ starts at ``contact.warm_rho``.
     """
     from . import lm  # lm's LMConfig holds a ContactConfig: import at call time
 
@@ -179,8 +188,11 @@ def solve_contact(
     dev, dt = q.device, q.dtype
     status, iters, residual = start.status.clone(), start.iterations.clone(), start.residual.clone()
     lam = torch.zeros(B, K, 2 * n, dtype=dt, device=dev)
-    on = torch.zeros(B, K, 2 * n, dtype=torch.bool, device=dev)
     rho = torch.full((B,), contact.rho, dtype=dt, device=dev)
+    if multipliers is not None:
+        lam = multipliers.clamp_min(0).to(dt).clone()
+        rho = torch.full((B,), contact.warm_rho, dtype=dt, device=dev)
+    on = lam > 0
     viol_prev = torch.full((B,), float("inf"), dtype=dt, device=dev)
     outer = torch.zeros(B, dtype=torch.long, device=dev)
     inner_ok = status == int(lm.Status.CONVERGED)
@@ -212,7 +224,7 @@ def solve_contact(
         rho = torch.where(grow, (rho * contact.rho_growth).clamp(max=contact.rho_max), rho)
         viol_prev = torch.where(running, viol, viol_prev)
         lam = torch.where(on, lam, torch.zeros_like(lam))
-        if k == 0:
+        if k == 0 and multipliers is None:
             lam = torch.where(on & running[:, None, None], torch.full_like(lam, contact.multiplier), lam)
 
         idx = running.nonzero().squeeze(1)
@@ -300,4 +312,4 @@ def solve_contact(
     node_contacts = (node_forces.norm(dim=-1) > 0).permute(0, 2, 1)
     penetration = (-phi).clamp_min(0).flatten(1).amax(1)
     result = lm.LMResult(State(q, y), status, iters, residual)
-    return ContactResult(result, node_forces.sum(1), node_contacts, penetration, outer)
+    return ContactResult(result, node_forces.sum(1), node_contacts, penetration, outer, lam)

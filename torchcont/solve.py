@@ -13,7 +13,7 @@ from torch import Tensor
 
 from . import initial, rod
 from .contact import solve_contact
-from .lm import LMConfig, Status, levenberg_marquardt
+from .lm import LMConfig, LMResult, Status, levenberg_marquardt
 from .obstacles import Cylinder, Cylinders, as_cylinders, signed_distance
 from .residuals import RodProblem, State
 from .robot import Robot
@@ -45,6 +45,9 @@ class Solution:
             obstacles).
         penetration: (B,) largest depth of any node or segment inside an (inflated) obstacle, mm.
         outer_iterations: (B,) outer iterations of the contact loop (Table 2); 0 without contact.
+        contact_multipliers: (B, K, 2n) augmented-Lagrangian multiplier of every contact
+            candidate (nodes 1..n, then the interior points of segments 0..n−1), N. A Solution
+            passed as ``init=`` hands them on, so that a nearby solve starts in contact.
     """
 
     positions: Tensor
@@ -61,6 +64,7 @@ class Solution:
     contacts: Tensor
     penetration: Tensor
     outer_iterations: Tensor
+    contact_multipliers: Tensor
 
     @property
     def converged(self) -> Tensor:
@@ -171,7 +175,7 @@ def _initial_quaternions(init: Any, B: int, n: int, qb: Tensor, dtype, device) -
     return q
 
 
-INITS = ("auto", "straight", "catenary")
+INITS = ("auto", "straight", "catenary", "learned")
 
 
 def _batch_slice(x: Any, sl: slice, B: int) -> Any:
@@ -230,9 +234,11 @@ def _finish(robot, problem: RodProblem, result, base, F_ref, targets, tip_force,
         contacts = torch.zeros(B, n + 1, 0, dtype=torch.bool, device=q.device)
         penetration = torch.zeros_like(F_ref)
         outer = torch.zeros_like(result.iterations)
+        multipliers = q.new_zeros(B, 0, 2 * n)
     else:
         forces = contact.node_forces * F_ref[:, None, None]
         contacts, penetration, outer = contact.node_contacts, contact.penetration * L, contact.outer
+        multipliers = contact.multipliers * F_ref[:, None, None]
     return Solution(
         positions=pos,
         quaternions=q,
@@ -241,6 +247,7 @@ def _finish(robot, problem: RodProblem, result, base, F_ref, targets, tip_force,
         contacts=contacts,
         penetration=penetration,
         outer_iterations=outer,
+        contact_multipliers=multipliers,
         status=result.status,
         iterations=result.iterations,
         residual=result.residual,
@@ -282,7 +289,9 @@ def solve(
         init: "auto" (default: "catenary" for heavy robots, w·L³/EI ≥ 100, with the kkt formulation
             and no rest curvature; else "straight"), "straight" (every node at the base orientation, the paper's start),
             "catenary" (the hanging-chain shape through base and target, and its tip tension as
-            the tip-force guess; see :mod:`torchcont.initial`), a previous :class:`Solution`
+            the tip-force guess; see :mod:`torchcont.initial`), "learned" (the warm-start network
+            shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; a clear
+            ValueError if there is none), a previous :class:`Solution`
             (shape and tip force), or quaternions (B, n+1, 4).
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
         config: :class:`LMConfig`; ``LMConfig()`` when None.
@@ -371,6 +380,13 @@ def solve(
         q, f_guess = initial.catenary(robot, Pg, n)
         if formulation == "kkt":
             y = -f_guess / F_ref[:, None]
+    elif init == "learned":
+        from .warmstart import learned_start  # the shipped network (checkpoints/), cached
+
+        q, f_guess = learned_start(robot, P, n)
+        q, f_guess = q.to(dtype), f_guess.to(dtype)
+        if formulation == "kkt":
+            y = -f_guess / F_ref[:, None]
     else:
         q = _initial_quaternions(init, B, n, qb, dtype, device)
         if formulation == "kkt" and isinstance(init, Solution) and init.formulation == "kkt":
@@ -384,6 +400,36 @@ def solve(
         target=(P - base) / L,
         rest_curvature=None if rest is None else rest * L,
     )
+    warm = _warm_multipliers(init, cyl, B, n, F_ref)
+    if warm is not None:
+        # A previous contact solution: start the contact loop from it, in contact, instead of
+        # from a free solution that passes through the obstacle. Samples that do not converge
+        # this way are solved again cold (free solve, then Table 2's loop).
+        start = LMResult(
+            State(q, y),
+            _not_converged(B, device),
+            torch.zeros_like(P[:, 0], dtype=torch.long),
+            torch.full_like(P[:, 0], float("inf")),
+        )
+        contact = solve_contact(problem, start, cyl, config, config.contact, feasible, L, multipliers=warm)
+        result = contact.result
+        result.status[~feasible] = int(Status.INFEASIBLE)
+        sol = _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
+        redo = (feasible & ~sol.converged).nonzero().squeeze(1)
+        if redo.numel():
+            cold = solve(
+                robot,
+                P[redo],
+                n,
+                cyl.to_mm(base, L).index(redo),
+                "auto",
+                formulation,
+                config,
+                None if rest is None else rest[redo],
+            )
+            _replace_rows(sol, redo, cold)
+        sol.seconds = time.perf_counter() - t0
+        return sol
     result = levenberg_marquardt(problem, State(q, y), config, active=feasible)
     if formulation == "kkt" and config.continuation:
         _ray_continuation(problem, result, qb, config)
@@ -393,6 +439,28 @@ def solve(
         result = contact.result
     result.status[~feasible] = int(Status.INFEASIBLE)
     return _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
+
+
+def _not_converged(B: int, device) -> Tensor:
+    return torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=device)
+
+
+def _warm_multipliers(init: Any, cyl: Cylinders | None, B: int, n: int, F_ref: Tensor) -> Tensor | None:
+    """λ (B, K, 2n) in units of F_ref from a Solution of a contact solve with the same obstacles, or None."""
+    if cyl is None or not isinstance(init, Solution):
+        return None
+    lam = init.contact_multipliers
+    if lam.shape[1:] != (cyl.count, 2 * n) or lam.shape[0] not in (1, B):
+        return None
+    return lam.to(F_ref.dtype).expand(B, -1, -1) / F_ref[:, None, None]
+
+
+def _replace_rows(sol: Solution, idx: Tensor, part: Solution) -> None:
+    """Write the samples of ``part`` into rows ``idx`` of ``sol`` (in place)."""
+    for f in dataclasses.fields(Solution):
+        v = getattr(sol, f.name)
+        if isinstance(v, Tensor):
+            v[idx] = getattr(part, f.name).to(v.dtype)
 
 
 MODELS = ("vc", "pcc", "cosserat")

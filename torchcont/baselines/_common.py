@@ -82,6 +82,7 @@ def make_solution(
         "contacts": lambda: torch.zeros(B, n1, 0, dtype=torch.bool, device=dev),
         "penetration": lambda: zeros.clone(),
         "outer_iterations": lambda: torch.zeros(B, dtype=torch.long, device=dev),
+        "contact_multipliers": lambda: torch.zeros(B, 0, 2 * (n1 - 1), dtype=dt, device=dev),
     }
     for f in dataclasses.fields(Solution):
         if f.name not in kw and f.name in neutral:

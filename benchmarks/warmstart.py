@@ -1,0 +1,382 @@
+"""Warm starts of the inverse solve compared: cold, closed form, nearest neighbour, previous solution
+along a path, and the learned network (issue 6, section 3).
+
+    python benchmarks/warmstart.py --dataset /tmp/ds100k     # writes the "warmstart" section of RESULTS.md
+    python benchmarks/warmstart.py --dataset DIR --quick      # smoke size, prints only
+
+Paper robot, n = 20, float64, default LMConfig (same tolerance for every start), B = 1024 held-out
+targets drawn with the dataset's sampler from a seed the dataset does not use. Times are medians
+over rounds that run every start once in turn (wall clock and this process's CPU time) and include
+computing the start (network inference, nearest-neighbour search). Starts:
+
+* ``straight``: every node at the base orientation (the cold start of issue 2).
+* ``auto``: the default, the closed-form hanging chain through base and target (initial.catenary).
+* nearest neighbour: the stored solution whose target is closest (torch.cdist over the dataset).
+* previous solution along a path: S-shaped paths of closely spaced targets, each solve started from
+  the previous point's Solution (shape and tip force), 1024 paths batched per step.
+* learned: ``WarmStart.predict`` from the shipped checkpoint (quaternions only, as
+  ``learned_init`` gives them), and with its tip-force guess as well.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+import torchcont as tc  # noqa: E402
+from torchcont import rod  # noqa: E402
+from torchcont import warmstart as ws  # noqa: E402
+from torchcont.data import SamplingConfig, TorchcontDataset, chunk_generator, sample_targets  # noqa: E402
+
+HELDOUT_SEED = 987_654  # no dataset of this repository uses it
+ACCURACY_MM = 1e-6  # issue 2's e_m goal: below it two final tip errors are equally good
+
+
+def solution_init(q: torch.Tensor, tip_force: torch.Tensor, robot: tc.Robot) -> tc.Solution:
+    """A Solution that carries only a shape and a tip force, to pass as ``init`` (tc.solve reads
+    ``quaternions`` and, for kkt, ``tip_force``); the other fields are placeholders of batch size B."""
+    B, n1, _ = q.shape
+    kw = {}
+    for f in dataclasses.fields(tc.Solution):
+        if f.name == "quaternions":
+            kw[f.name] = q
+        elif f.name == "tip_force":
+            kw[f.name] = tip_force
+        elif f.name == "positions":
+            kw[f.name] = rod.positions(q, robot.length / (n1 - 1), torch.tensor(robot.base_position, dtype=q.dtype))
+        elif f.name == "formulation":
+            kw[f.name] = "kkt"
+        elif f.name == "seconds":
+            kw[f.name] = 0.0
+        else:
+            kw[f.name] = torch.zeros(B, dtype=q.dtype)
+    return tc.Solution(**kw)
+
+
+def tip_error_of(q: torch.Tensor, robot: tc.Robot, P: torch.Tensor) -> torch.Tensor:
+    n = q.shape[1] - 1
+    pos = rod.positions(q, robot.length / n, torch.tensor(robot.base_position, dtype=q.dtype))
+    return (pos[:, -1] - P).norm(dim=-1)
+
+
+def stats(name: str, seconds: float, sol: tc.Solution, B: int, start_error=None, note: str = "") -> dict:
+    it = sol.iterations.double()
+    conv = sol.converged
+    e = sol.tip_error[conv].double()
+    row = dict(
+        start=name,
+        B=B,
+        seconds=seconds,
+        solves_per_s=B / seconds,
+        converged=float(conv.double().mean()),
+        it_mean=float(it.mean()),
+        it_median=float(it.median()),
+        it_p90=float(it.quantile(0.9)),
+        it_p99=float(it.quantile(0.99)),
+        it_max=float(it.max()),
+        final_tip_error_median_mm=float(e.median()) if len(e) else float("nan"),
+        final_tip_error_max_mm=float(e.max()) if len(e) else float("nan"),
+        note=note,
+    )
+    if start_error is not None:
+        s = start_error.double()
+        row.update(start_error_median_mm=float(s.median()), start_error_p95_mm=float(s.quantile(0.95)))
+    return row
+
+
+def s_paths(count: int, steps: int, seed: int, L: float, size: float = 200.0) -> torch.Tensor:
+    """(steps+1, count, 3) targets along S-shaped paths ("S" of height ``size`` mm, two half circles),
+    each at a random place within 0.7 L of the base and in a random plane through the vertical."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.linspace(0.0, 1.0, steps + 1, dtype=torch.float64)
+    # the S in its plane (u, v): three quarters of the upper circle (centre (0, r), counter-clockwise
+    # from (r, r) to (0, 0)), then three quarters of the lower one (centre (0, −r), clockwise from
+    # (0, 0) to (−r, −r)); equal steps in t are equal steps of arc length
+    r = size / 4
+    a = 3 * math.pi * t  # upper: angle 0 → 3π/2
+    b = math.pi / 2 - 3 * math.pi * (t - 0.5)  # lower: angle π/2 → −π
+    u = torch.where(t <= 0.5, r * torch.cos(a), r * torch.cos(b))
+    v = torch.where(t <= 0.5, r + r * torch.sin(a), -r + r * torch.sin(b))
+    centre = sample_targets(tc.Robot.paper(), count, g, SamplingConfig(margin=0.3))
+    phi = 2 * math.pi * torch.rand(count, generator=g, dtype=torch.float64)
+    e1 = torch.stack((torch.cos(phi), torch.sin(phi), torch.zeros_like(phi)), -1)  # horizontal
+    e2 = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(count, 3)
+    return centre[None] + u[:, None, None] * e1[None] + v[:, None, None] * e2[None]
+
+
+def run(dataset: Path, checkpoints: list[Path], B: int, rounds: int, paths: int | None, steps: int) -> dict:
+    robot = tc.Robot.paper()
+    n = 20
+    ds = TorchcontDataset(dataset, fields=("targets", "quaternions", "tip_force"))
+    if ds.n_elements != n:
+        raise SystemExit(f"the dataset has n = {ds.n_elements}, the benchmark needs n = {n}")
+    sampling = SamplingConfig(**ds.identity["sampling"])
+    P = sample_targets(robot, B, chunk_generator(HELDOUT_SEED, 0), sampling)
+    nets = []
+    for path in checkpoints or [ws.default_checkpoint()]:
+        net = ws.WarmStart.load(path, robot, n)
+        label = "MLP + chain prior" if net.config.prior == "catenary" else "MLP"
+        nets.append((f"learned {label}", net, path))
+    tc.solve(robot, P[:8], n)  # warm-up
+    T = ds.tensors
+
+    def nn():
+        return torch.cdist(P, T["targets"]).argmin(dim=1)
+
+    def learned(net, with_force):
+        with torch.no_grad():
+            q, f = net.predict_all(P)
+        return solution_init(q, f, robot) if with_force else q
+
+    # (name, function giving the Solution, samples solved, start tip error or None, note)
+    methods = [
+        ("straight (cold)", lambda: tc.solve(robot, P, n, init="straight"), B, None, ""),
+        ("auto (closed-form hanging chain)", lambda: tc.solve(robot, P, n, init="auto"), B, None, ""),
+    ]
+    idx = nn()
+    nn_err = tip_error_of(T["quaternions"][idx], robot, P)
+    methods += [
+        ("nearest neighbour (shape)", lambda: tc.solve(robot, P, n, init=T["quaternions"][nn()]), B, nn_err, ""),
+        (
+            "nearest neighbour (shape + tip force)",
+            lambda: (
+                lambda i: tc.solve(robot, P, n, init=solution_init(T["quaternions"][i], T["tip_force"][i], robot))
+            )(nn()),
+            B,
+            nn_err,
+            "",
+        ),
+    ]
+    L = robot.length
+    network = {}
+    for label, net, path in nets:
+        with torch.no_grad():
+            q_net, _ = net.predict_all(P)
+        net_err = tip_error_of(q_net, robot, P)
+        network[label] = dict(
+            checkpoint=str(path),
+            median_mm=float(net_err.median()),
+            p95_mm=float(net_err.quantile(0.95)),
+            max_mm=float(net_err.max()),
+            median_pct_L=float(100 * net_err.median() / L),
+            p95_pct_L=float(100 * net_err.quantile(0.95) / L),
+        )
+        methods += [
+            (
+                f"{label} (shape, as learned_init)",
+                lambda net=net: tc.solve(robot, P, n, init=learned(net, False)),
+                B,
+                net_err,
+                "",
+            ),
+            (
+                f"{label} (shape + tip force)",
+                lambda net=net: tc.solve(robot, P, n, init=learned(net, True)),
+                B,
+                net_err,
+                "",
+            ),
+        ]
+    # previous solution along S paths
+    path = s_paths(B if paths is None else paths, steps, HELDOUT_SEED + 1, robot.length)
+    first = tc.solve(robot, path[0], n)
+    spacing = (path[1:] - path[:-1]).norm(dim=-1)
+    m = path.shape[1]
+
+    def along():
+        prev, out = first, []
+        for k in range(1, steps + 1):
+            prev = tc.solve(robot, path[k], n, init=prev)
+            out.append(prev)
+        return tc.Solution.cat(out)
+
+    methods.append(
+        (
+            "previous solution along S paths",
+            along,
+            m * steps,
+            torch.cat([(path[k - 1] - path[k]).norm(dim=-1) for k in range(1, steps + 1)]),
+            f"{m} paths × {steps} steps, spacing {float(spacing.median()):.0f} mm; start error = distance to "
+            "the previous target",
+        )
+    )
+    # round-robin: every round runs every start once, so a change of the machine's load hits all
+    walls = {name: [] for name, *_ in methods}
+    cpus = {name: [] for name, *_ in methods}
+    sols = {}
+    for r in range(rounds):
+        for name, fn, _, _, _ in methods:
+            t0, c0 = time.perf_counter(), time.process_time()
+            sols[name] = fn()
+            walls[name].append(time.perf_counter() - t0)
+            cpus[name].append(time.process_time() - c0)
+            print(f"round {r + 1}/{rounds} {name:50s} {walls[name][-1]:7.2f} s", flush=True)
+    rows = []
+    for name, _, count, err, note in methods:
+        row = stats(name, statistics.median(walls[name]), sols[name], count, err, note)
+        row["cpu_seconds"] = statistics.median(cpus[name])
+        row["solves_per_cpu_s"] = count / row["cpu_seconds"]
+        rows.append(row)
+        print(
+            f"{name:50s} {row['solves_per_s']:7.0f} solves/s  {row['solves_per_cpu_s']:7.0f} per CPU-s  "
+            f"conv {100 * row['converged']:6.2f}%  it mean {row['it_mean']:.2f} med {row['it_median']:.0f} "
+            f"p99 {row['it_p99']:.0f} max {row['it_max']:.0f}",
+            flush=True,
+        )
+    # never worse than the cold start on any sample's final accuracy
+    cold = sols["straight (cold)"]
+    checks = {}
+    for name in [k for k in sols if k.startswith("learned")]:
+        s = sols[name]
+        checks[name] = dict(
+            cold_converged_learned_not=int((cold.converged & ~s.converged).sum()),
+            final_error_worse_beyond_1e6mm=int(
+                (s.tip_error > torch.maximum(cold.tip_error, torch.tensor(ACCURACY_MM))).sum()
+            ),
+            final_error_larger_at_all=int((s.tip_error > cold.tip_error).sum()),
+            max_final_error_mm=float(s.tip_error.max()),
+            cold_max_final_error_mm=float(cold.tip_error.max()),
+        )
+        print(name, checks[name])
+    nearest = dict(median_mm=float(nn_err.median()), p95_mm=float(nn_err.quantile(0.95)), dataset_samples=len(ds))
+    print("network-only tip error:", network, "nearest neighbour:", nearest)
+    return dict(
+        rows=rows,
+        checks=checks,
+        network=network,
+        nearest=nearest,
+        machine=common.machine(),
+        date=common.today(),
+        B=B,
+        rounds=rounds,
+        load_average=os.getloadavg() if hasattr(os, "getloadavg") else None,
+    )
+
+
+def markdown(res: dict) -> str:
+    nearest = res["nearest"]
+    rows = res["rows"]
+    cold = rows[0]
+    lines = [
+        "## Warm starts (`benchmarks/warmstart.py`)",
+        "",
+        f"Machine: {res['machine']}. Date: {res['date']}. The machine was shared with other jobs (load average "
+        f"{', '.join(f'{v:.1f}' for v in res['load_average'] or ())} at the end): wall-clock timings are noisy; "
+        "solves per CPU-second (this process's CPU time) are less so.",
+        "",
+        f"Paper robot, n = 20, float64, default `LMConfig` (same tolerance for every start), B = {res['B']} held-out",
+        "targets drawn with the dataset's sampler (uniform in the ball |P| ≤ 0.95 L) from an unused seed. Solves/s",
+        "include computing the start (inference, nearest-neighbour search); medians over "
+        f"{res['rounds']} rounds, each round running every start once in turn.",
+        f"Nearest neighbour searches the {nearest['dataset_samples']:,} samples of the training dataset.",
+        "",
+        "Network alone (forward kinematics of the predicted shape, no solver), on these targets:",
+        "",
+        "| network | checkpoint | tip error median | 95th percentile | max |",
+        "|---|---|---|---|---|",
+    ]
+    shipped = ws.default_checkpoint().resolve()
+    for label, e in res["network"].items():
+        ship = "" if Path(e["checkpoint"]).resolve() == shipped else " (not shipped)"
+        lines.append(
+            f"| {label} | `{Path(e['checkpoint']).name}`{ship} | "
+            f"**{e['median_mm']:.2f} mm ({e['median_pct_L']:.3f} % L)** | "
+            f"{e['p95_mm']:.2f} mm ({e['p95_pct_L']:.3f} % L) | {e['max_mm']:.1f} mm |"
+        )
+    lines += [
+        f"| nearest neighbour | — | {nearest['median_mm']:.2f} mm | {nearest['p95_mm']:.2f} mm | — |",
+        "",
+        "| start | solves/s (wall) | × cold | solves per CPU-second | × cold | converged | iterations mean / median "
+        "/ p90 / p99 / max | × fewer iterations (mean) | start tip error median / p95 (mm) "
+        "| final e_m median / max (mm) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        se = (
+            f"{r['start_error_median_mm']:.1f} / {r['start_error_p95_mm']:.1f}" if "start_error_median_mm" in r else "—"
+        )
+        lines.append(
+            f"| {r['start']} | {r['solves_per_s']:.0f} | {r['solves_per_s'] / cold['solves_per_s']:.1f}× | "
+            f"{r['solves_per_cpu_s']:.0f} | {r['solves_per_cpu_s'] / cold['solves_per_cpu_s']:.1f}× | "
+            f"{100 * r['converged']:.2f}% | {r['it_mean']:.2f} / {r['it_median']:.0f} / {r['it_p90']:.0f} / "
+            f"{r['it_p99']:.0f} / {r['it_max']:.0f} | {cold['it_mean'] / r['it_mean']:.1f}× | {se} | "
+            f"{r['final_tip_error_median_mm']:.1e} / {r['final_tip_error_max_mm']:.1e} |"
+        )
+    notes = [r for r in rows if r["note"]]
+    for r in notes:
+        lines += [
+            "",
+            f"{r['start']}: {r['note']}; every step solves all paths in one batch, sequentially along the paths.",
+        ]
+    lines += [
+        "",
+        "Never worse than the cold start (per sample, same targets):",
+        "",
+        "| start | cold converged, this not | final e_m > max(cold's, 1e-6 mm) | final e_m > cold's at all "
+        "| max final e_m (mm) | cold max final e_m (mm) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, c in res["checks"].items():
+        lines.append(
+            f"| {name} | {c['cold_converged_learned_not']} | {c['final_error_worse_beyond_1e6mm']} | "
+            f"{c['final_error_larger_at_all']} | {c['max_final_error_mm']:.1e} | {c['cold_max_final_error_mm']:.1e} |"
+        )
+    lines += [
+        "",
+        "Unconverged samples keep their real final tip error in this comparison. Below 1e-6 mm (issue 2's e_m goal)",
+        "two converged answers are equally accurate: both meet the same residual tolerance ‖f‖∞ ≤ 1e-11.",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", type=Path, help="dataset directory (n = 20) for the nearest neighbour")
+    ap.add_argument(
+        "--checkpoint",
+        type=Path,
+        action="append",
+        default=[],
+        help="warm-start checkpoint(s) (default: the shipped one)",
+    )
+    ap.add_argument("--quick", action="store_true", help="smoke size; print only, do not write RESULTS.md")
+    ap.add_argument("--json", type=Path, help="also write the raw results here")
+    ap.add_argument("--from-json", type=Path, help="re-render RESULTS.md from results written earlier with --json")
+    ap.add_argument("--section", default="warmstart")
+    ap.add_argument("--rounds", type=int, default=3, help="timing rounds (round-robin over the starts)")
+    args = ap.parse_args(argv)
+    if args.from_json:
+        common.write_section(args.section, markdown(json.loads(args.from_json.read_text())))
+        print(f"wrote {common.RESULTS}")
+        return 0
+    if args.dataset is None:
+        ap.error("--dataset is required (or --from-json)")
+    if args.quick:
+        res = run(args.dataset, args.checkpoint, B=32, rounds=1, paths=8, steps=3)
+    else:
+        res = run(args.dataset, args.checkpoint, B=1024, rounds=args.rounds, paths=None, steps=16)
+    text = markdown(res)
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=1))
+    if args.quick:
+        print(text)
+    else:
+        common.write_section(args.section, text)
+        print(f"wrote {common.RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

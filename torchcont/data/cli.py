@@ -1,0 +1,206 @@
+"""``torchcont dataset generate`` and ``torchcont dataset info``.
+
+The lead's ``torchcont/cli.py`` calls :func:`add_parser` on its subparsers and dispatches
+``args.command == "dataset"`` to :func:`run`.
+
+    torchcont dataset generate --out DIR --samples N [--elements 20] [--seed 0] [--shard i/N] [--chunk 4096]
+    torchcont dataset info DIR [--json]
+
+Under ``torchrun`` without ``--shard``, each rank writes shard RANK/WORLD_SIZE of the same directory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``dataset`` command (with ``generate`` and ``info``) to an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "dataset",
+        help="generate or inspect datasets of solved inverse problems",
+        description="Datasets of solved inverse problems (safetensors chunks, see docs/data.md).",
+    )
+    sub = p.add_subparsers(dest="dataset_command", required=True)
+    g = sub.add_parser(
+        "generate",
+        help="solve targets over the workspace and store the converged samples (resumable)",
+        description="Generate or resume a dataset. Rerunning with the same arguments continues where it stopped.",
+    )
+    g.add_argument("--out", required=True, help="dataset directory")
+    g.add_argument("--samples", type=int, required=True, help="targets drawn in total (all shards)")
+    g.add_argument("--elements", type=int, default=20, help="number of elements n (default 20)")
+    g.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
+    g.add_argument("--chunk", type=int, default=4096, help="targets per chunk file (default 4096)")
+    g.add_argument("--shard", default=None, help="i/N: write chunks k ≡ i mod N (default: RANK/WORLD_SIZE or 0/1)")
+    g.add_argument("--margin", type=float, default=0.05, help="sample |P| ≤ (1 − margin)·L (default 0.05)")
+    g.add_argument(
+        "--robot", metavar="JSON", help="robot parameters: a JSON file of torchcont.Robot fields (default: the paper's)"
+    )
+    g.add_argument("--device", default=None, help="cpu or cuda (default cpu; under torchrun cuda:LOCAL_RANK if any)")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    i = sub.add_parser("info", help="describe a dataset directory", description="Describe a dataset directory.")
+    i.add_argument("path", help="dataset directory")
+    i.add_argument("--json", action="store_true", help="print one JSON object")
+    return p
+
+
+def _err(msg: str, code: int) -> int:
+    print(f"torchcont: error: {msg}", file=sys.stderr)
+    return code
+
+
+def run(args) -> int:
+    """Run ``torchcont dataset ...``: 0 ok, 1 failure, 2 bad input."""
+    if args.dataset_command == "generate":
+        return _generate(args)
+    if args.dataset_command == "info":
+        return _info(args)
+    return _err(f"unknown dataset command {args.dataset_command!r}", 2)
+
+
+def _device(arg, env) -> str:
+    import torch
+
+    if arg is not None:
+        return arg
+    if "LOCAL_RANK" in env and torch.cuda.is_available():
+        return f"cuda:{int(env['LOCAL_RANK']) % torch.cuda.device_count()}"
+    return "cpu"
+
+
+def _generate(args) -> int:
+    import os
+
+    import torch
+
+    from ..lm import LMConfig
+    from ..robot import Robot
+    from .generate import generate
+    from .sampling import SamplingConfig
+    from .storage import parse_shard
+
+    try:
+        shard = parse_shard(args.shard)
+        sampling = SamplingConfig(margin=args.margin)
+        if args.samples < 1 or args.chunk < 1 or args.elements < 1 or args.seed < 0:
+            raise ValueError("--samples, --chunk and --elements must be ≥ 1 and --seed ≥ 0")
+        robot = Robot.paper()
+        if args.robot:
+            with open(args.robot) as f:
+                robot = Robot(**json.load(f))
+        device = _device(args.device, os.environ)
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: CUDA is not available")
+    except (ValueError, TypeError, OSError, json.JSONDecodeError) as exc:
+        return _err(str(exc), 2)
+    try:
+        summary = generate(
+            args.out,
+            robot,
+            samples=args.samples,
+            n_elements=args.elements,
+            seed=args.seed,
+            chunk=args.chunk,
+            shard=shard,
+            sampling=sampling,
+            solver=LMConfig(),
+            device=device,
+            progress=not args.no_progress,
+        )
+    except ValueError as exc:
+        return _err(str(exc), 2)
+    except OSError as exc:
+        return _err(str(exc), 1)
+    if args.json:
+        d = {
+            "path": summary.path,
+            "shard": list(summary.shard),
+            "chunks": summary.chunks,
+            "chunks_written": summary.chunks_written,
+            "chunks_skipped": summary.chunks_skipped,
+            "attempted": summary.attempted,
+            "kept": summary.kept,
+            "failed_share": summary.failed_share,
+            "seconds": summary.seconds,
+            "solve_seconds": summary.solve_seconds,
+            "complete": summary.complete,
+            "coverage": summary.coverage.to_dict(),
+        }
+        print(json.dumps(d))
+    else:
+        print(summary.text())
+    return 0
+
+
+def info(path) -> dict:
+    """Summary of a dataset directory as a dict (manifest, chunks present, samples, failures)."""
+    from . import storage
+
+    m = storage.read_manifest(path)
+    ident = m["identity"]
+    done = storage.completed_chunks(path, storage.identity_hash(ident))
+    kept = failed = 0
+    for f in done.values():
+        h = storage.chunk_header(f)
+        kept += int(h["kept"])
+        failed += int(h["failed"])
+    progress = storage.read_progress(path)
+    solve_s = sum(r["solve_seconds"] for r in progress)
+    return {
+        "path": str(path),
+        "robot": ident["robot"],
+        "n_elements": ident["n_elements"],
+        "seed": ident["seed"],
+        "samples": ident["samples"],
+        "chunk": ident["chunk"],
+        "chunks": ident["chunks"],
+        "chunks_present": len(done),
+        "complete": len(done) == ident["chunks"],
+        "kept": kept,
+        "failed": failed,
+        "failed_share": failed / (kept + failed) if kept + failed else 0.0,
+        "solve_seconds": solve_s,
+        "sampling": ident["sampling"],
+        "solver": ident["solver"],
+        "torchcont_version": ident["torchcont_version"],
+        "created": m["created"],
+    }
+
+
+def _info(args) -> int:
+    try:
+        d = info(args.path)
+    except FileNotFoundError as exc:
+        return _err(str(exc), 2)
+    except ValueError as exc:
+        return _err(str(exc), 1)
+    if args.json:
+        print(json.dumps(d))
+        return 0
+    print(
+        f"{d['path']}: torchcont dataset, n = {d['n_elements']}, seed {d['seed']}, created {d['created']['date']}\n"
+        f"robot: L = {d['robot']['length']} mm, w = {d['robot']['weight_per_length']} N/mm\n"
+        f"chunks: {d['chunks_present']} of {d['chunks']} ({'complete' if d['complete'] else 'INCOMPLETE'}), "
+        f"{d['chunk']} targets each\n"
+        f"samples: {d['kept']} kept, {d['failed']} failed ({100 * d['failed_share']:.2f}%) of "
+        f"{d['kept'] + d['failed']} attempted ({d['samples']} planned)\n"
+        f"sampling: {d['sampling']}\n"
+        f"solve time logged: {d['solve_seconds']:.1f} s"
+    )
+    return 0
+
+
+def main(argv=None) -> int:
+    """Stand-alone entry (``python -m torchcont.data.cli dataset ...``) until the lead wires the CLI."""
+    p = argparse.ArgumentParser(prog="torchcont")
+    sub = p.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,330 @@
+"""Generate a dataset: draw targets per chunk, solve them in batches, store the converged samples.
+
+Chunk k of a dataset with seed s, chunk size C and N samples holds the targets
+j = k·C … min((k+1)·C, N) − 1, drawn from :func:`~torchcont.data.sampling.chunk_generator` (s, k) and
+solved in one call of :func:`torchcont.solve` (init "auto": the closed-form hanging-chain start for
+heavy robots). Its content depends on nothing but (identity, k), so chunks can be produced in any
+order, skipped when already on disk (resume), or split across processes (``shard=(i, N)`` takes the
+chunks k ≡ i mod N).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..lm import LMConfig, Status
+from ..robot import Robot
+from ..solve import solve
+from . import storage
+from .sampling import Coverage, SamplingConfig, chunk_generator, coverage, sample_targets
+
+INIT = "auto"
+
+
+@dataclasses.dataclass
+class GenerateSummary:
+    """What one call of :func:`generate` did, for its shard.
+
+    Attributes:
+        path: dataset directory.
+        shard: (i, N).
+        chunks: chunks of this shard.
+        chunks_written: chunks solved and written by this call.
+        chunks_skipped: chunks already on disk (resume).
+        attempted: targets of this shard's chunks (all, written or skipped).
+        kept: converged samples among them.
+        coverage: :class:`Coverage` of this shard's targets and failures.
+        seconds: wall-clock time of this call.
+        solve_seconds: time spent inside :func:`torchcont.solve` by this call.
+        complete: every chunk of the whole dataset (all shards) is on disk.
+        attempted_now: targets solved by this call.
+    """
+
+    path: str
+    shard: tuple[int, int]
+    chunks: int
+    chunks_written: int
+    chunks_skipped: int
+    attempted: int
+    kept: int
+    coverage: Coverage
+    seconds: float
+    solve_seconds: float
+    complete: bool
+    attempted_now: int = 0
+
+    @property
+    def failed(self) -> int:
+        return self.attempted - self.kept
+
+    @property
+    def failed_share(self) -> float:
+        return self.failed / self.attempted if self.attempted else 0.0
+
+    def text(self) -> str:
+        rate = self.attempted_now / self.solve_seconds if self.solve_seconds > 0 else float("nan")
+        return "\n".join(
+            [
+                f"dataset {self.path} shard {self.shard[0]}/{self.shard[1]}: {self.chunks} chunks "
+                f"({self.chunks_written} written now, {self.chunks_skipped} already on disk)",
+                f"samples: {self.attempted} attempted, {self.kept} kept, {self.failed} failed "
+                f"({100 * self.failed_share:.2f}%)",
+                f"time: {self.seconds:.1f} s ({self.solve_seconds:.1f} s solving, {rate:.0f} solves/s)",
+                "coverage:",
+                self.coverage.text(),
+                "complete" if self.complete else "incomplete: other shards or chunks still missing",
+            ]
+        )
+
+
+def identity(
+    robot: Robot,
+    samples: int,
+    n_elements: int,
+    seed: int,
+    chunk: int,
+    sampling: SamplingConfig,
+    solver: LMConfig,
+) -> dict:
+    """The settings that determine a dataset's content (JSON-normalised: tuples become lists)."""
+    from .. import __version__
+
+    ident = {
+        "robot": dataclasses.asdict(robot),
+        "n_elements": int(n_elements),
+        "samples": int(samples),
+        "chunk": int(chunk),
+        "chunks": -(-int(samples) // int(chunk)),
+        "seed": int(seed),
+        "sampling": dataclasses.asdict(sampling),
+        "solver": dataclasses.asdict(solver),
+        "formulation": "kkt",
+        "init": INIT,
+        "dtype": "float64",
+        "obstacles": None,  # reserved: per-sample obstacle parameters (docs/data.md)
+        "torchcont_version": __version__,
+    }
+    return json.loads(json.dumps(ident))
+
+
+def chunk_targets(robot: Robot, ident: dict, k: int) -> Tensor:
+    """(count, 3) targets of chunk k (count = C, or the remainder for the last chunk)."""
+    C, N = ident["chunk"], ident["samples"]
+    count = min(C, N - k * C)
+    if count <= 0:
+        raise ValueError(f"chunk {k} is out of range for {N} samples in chunks of {C}")
+    return sample_targets(robot, count, chunk_generator(ident["seed"], k), SamplingConfig(**ident["sampling"]))
+
+
+def solve_chunk(
+    robot: Robot,
+    targets: Tensor,
+    n_elements: int,
+    solver: LMConfig | None = None,
+    first_index: int = 0,
+    device: str | torch.device = "cpu",
+) -> dict[str, Tensor]:
+    """Solve ``targets`` (B, 3) and split the result into stored arrays (all on the CPU).
+
+    Returns:
+        the SAMPLE_FIELDS of the converged samples and the FAILED_FIELDS of the others
+        (see :mod:`torchcont.data.storage`).
+
+    Example:
+        >>> import torchcont as tc
+        >>> t = solve_chunk(tc.Robot.paper(), torch.tensor([[300.0, 0.0, -800.0]]), 4)
+        >>> tuple(t["quaternions"].shape), tuple(t["failed_targets"].shape)
+        ((1, 5, 4), (0, 3))
+    """
+    sol = solve(robot, targets.to(device), n_elements=n_elements, init=INIT, config=solver)
+    ok = sol.converged.cpu()
+    index = torch.arange(first_index, first_index + targets.shape[0], dtype=torch.int64)
+
+    def cpu(t: Tensor) -> Tensor:
+        return t.detach().cpu()
+
+    out = {
+        "index": index[ok],
+        "targets": targets[ok].to(torch.float64).cpu(),
+        "quaternions": cpu(sol.quaternions)[ok],
+        "positions": cpu(sol.positions)[ok],
+        "tip_force": cpu(sol.tip_force)[ok],
+        "contact_forces": cpu(sol.contact_forces)[ok],
+        "iterations": cpu(sol.iterations).to(torch.int64)[ok],
+        "status": cpu(sol.status).to(torch.int64)[ok],
+        "residual": cpu(sol.residual)[ok],
+        "tip_error": cpu(sol.tip_error)[ok],
+        "failed_index": index[~ok],
+        "failed_targets": targets[~ok].to(torch.float64).cpu(),
+        "failed_status": cpu(sol.status).to(torch.int64)[~ok],
+    }
+    return {k: v.contiguous() for k, v in out.items()}
+
+
+def _coverage_of_chunk(robot: Robot, t: dict[str, Tensor], sampling: SamplingConfig) -> Coverage:
+    P = torch.cat((t["targets"], t["failed_targets"]))
+    failed = torch.cat(
+        (torch.zeros(len(t["targets"]), dtype=torch.bool), torch.ones(len(t["failed_targets"]), dtype=torch.bool))
+    )
+    return coverage(robot, P, failed, sampling)
+
+
+def generate(
+    out: str | os.PathLike,
+    robot: Robot,
+    samples: int,
+    n_elements: int = 20,
+    seed: int = 0,
+    chunk: int = 4096,
+    shard: tuple[int, int] = (0, 1),
+    sampling: SamplingConfig | None = None,
+    solver: LMConfig | None = None,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+    max_chunks: int | None = None,
+) -> GenerateSummary:
+    """Generate (or resume) the dataset in ``out``: this shard's missing chunks.
+
+    Args:
+        out: dataset directory (created if needed).
+        robot: robot to solve for.
+        samples: number of targets drawn in total (all shards); the dataset keeps the converged ones.
+        n_elements: n.
+        seed: dataset seed; chunk k draws from (seed, k).
+        chunk: targets per chunk (one solve call, one file).
+        shard: (i, N): this process writes chunks k ≡ i (mod N).
+        sampling: :class:`SamplingConfig` (default when None).
+        solver: :class:`LMConfig` (default when None).
+        device: where to solve ("cpu", "cuda", "cuda:1"); stored data are always on the CPU.
+        progress: show a tqdm bar (samples/s, ETA) on stderr.
+        max_chunks: stop after writing this many chunks (for tests and partial runs).
+
+    Returns:
+        :class:`GenerateSummary`.
+
+    Raises:
+        ValueError: bad sizes or shard, or ``out`` holds a dataset made with other settings.
+
+    Example:
+        >>> import tempfile, torchcont as tc
+        >>> d = tempfile.mkdtemp()
+        >>> s = generate(d, tc.Robot.paper(), samples=6, n_elements=8, chunk=4, progress=False)
+        >>> s.attempted, s.chunks_written, s.complete
+        (6, 2, True)
+        >>> generate(d, tc.Robot.paper(), samples=6, n_elements=8, chunk=4, progress=False).chunks_skipped
+        2
+    """
+    t_start = time.perf_counter()
+    for name, v in (("samples", samples), ("chunk", chunk), ("n_elements", n_elements)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an integer ≥ 0, got {seed!r}")
+    i, N = shard
+    if N < 1 or not (0 <= i < N):
+        raise ValueError(f"shard must satisfy 0 ≤ i < N, got {i}/{N}")
+    sampling = sampling or SamplingConfig()
+    solver = solver or LMConfig()
+    ident = identity(robot, samples, n_elements, seed, chunk, sampling, solver)
+    from .. import __version__
+
+    created = {
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "torchcont_version": __version__,
+        "torch_version": torch.__version__,
+        "host": platform.node(),
+    }
+    path = Path(out)
+    storage.open_or_create(path, ident, created)
+    sha = storage.identity_hash(ident)
+    mine = storage.shard_chunks(ident["chunks"], (i, N))
+    storage.remove_stale_temporaries(path / storage.CHUNK_DIR, [storage.chunk_name(k) for k in mine])
+    storage.remove_stale_temporaries(path / storage.PROGRESS_DIR, [f"shard-{i}-of-{N}.json"])
+    done = storage.completed_chunks(path, sha)
+    todo = [k for k in mine if k not in done]
+    progress_file = path / storage.PROGRESS_DIR / f"shard-{i}-of-{N}.json"
+    log = json.loads(progress_file.read_text()) if progress_file.is_file() else {"shard": [i, N], "chunks": []}
+    log["chunks"] = [r for r in log["chunks"] if r["chunk"] in done]
+
+    covs, attempted, kept, solve_s, written, attempted_now = [], 0, 0, 0.0, 0, 0
+    for k in mine:
+        if k in done:
+            t = storage.read_chunk(done[k], ("targets", "failed_targets"))
+            covs.append(_coverage_of_chunk(robot, t, sampling))
+            attempted += len(t["targets"]) + len(t["failed_targets"])
+            kept += len(t["targets"])
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        C = ident["chunk"]
+        total = sum(min(C, ident["samples"] - k * C) for k in todo)
+        bar = tqdm(total=total, unit="sample", unit_scale=True, desc=f"shard {i}/{N}", dynamic_ncols=True)
+    try:
+        for k in todo:
+            if max_chunks is not None and written >= max_chunks:
+                break
+            P = chunk_targets(robot, ident, k)
+            t0 = time.perf_counter()
+            t = solve_chunk(robot, P, n_elements, solver, first_index=k * ident["chunk"], device=device)
+            dt = time.perf_counter() - t0
+            storage.write_chunk(path, k, t, sha)
+            solve_s += dt
+            written += 1
+            attempted_now += len(P)
+            attempted += len(P)
+            kept += len(t["targets"])
+            covs.append(_coverage_of_chunk(robot, t, sampling))
+            log["chunks"].append(
+                {
+                    "chunk": k,
+                    "attempted": len(P),
+                    "kept": len(t["targets"]),
+                    "failed": len(t["failed_targets"]),
+                    "solve_seconds": round(dt, 4),
+                    "iterations_mean": float(t["iterations"].double().mean()) if len(t["iterations"]) else None,
+                    "device": str(device),
+                }
+            )
+            storage.atomic_write_json(progress_file, log)
+            if bar is not None:
+                bar.update(len(P))
+                bar.set_postfix(failed=f"{100 * (attempted - kept) / max(attempted, 1):.2f}%")
+    finally:
+        if bar is not None:
+            bar.close()
+    all_done = storage.completed_chunks(path, sha)
+    if covs:
+        cov = Coverage.merge(covs)
+    else:
+        cov = coverage(robot, torch.zeros(0, 3, dtype=torch.float64), config=sampling)
+    return GenerateSummary(
+        path=str(path),
+        shard=(i, N),
+        chunks=len(mine),
+        chunks_written=written,
+        chunks_skipped=len(mine) - len(todo),
+        attempted=attempted,
+        kept=kept,
+        coverage=cov,
+        seconds=time.perf_counter() - t_start,
+        solve_seconds=solve_s,
+        complete=len(all_done) == ident["chunks"],
+        attempted_now=attempted_now,
+    )
+
+
+def failed_statuses(t: dict[str, Tensor]) -> dict[str, int]:
+    """Counts of the failure statuses in a chunk's tensors, by name."""
+    return {
+        Status(int(s)).name: int(c) for s, c in zip(*torch.unique(t["failed_status"], return_counts=True), strict=True)
+    }

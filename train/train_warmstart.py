@@ -1,0 +1,265 @@
+"""Train the learned warm start (torchcont.warmstart.WarmStart) on a generated dataset.
+
+    torchcont dataset generate --out /tmp/ds100k --samples 100000          # the data (not in the repo)
+    python train/train_warmstart.py --config train/warmstart.json           # → checkpoints/…pt + .json
+
+The config (JSON) names the dataset, the held-out share, the architecture and the optimiser; any key
+can be overridden on the command line (``--set epochs=5``). The script logs the loss curves to
+``<log_dir>/loss.csv`` (and ``loss.png`` when matplotlib is installed), evaluates the network-only
+tip error on the held-out split after every epoch, and writes the checkpoint with its metadata
+(torchcont and torch versions, robot, n_elements, solver config, training config, dataset hash,
+metrics, date).
+
+Loss (all terms dimensionless, per sample):
+    w_inc · mean((n·δ̂ − n·δ)²)          increments (≈ curvature × L), rad
+  + w_pos · mean(|r̂_i − r_i|²) / L²      node positions through rod.positions (Eq. 27)
+  + w_tip · |r̂_n − P|² / L²             the network's own tip error
+  + w_f   · |f̂ − f|² / F_ref²           tip-force guess (the kkt multiplier)
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+import torchcont as tc
+from torchcont import rod
+from torchcont import warmstart as ws
+from torchcont.data import TorchcontDataset
+from torchcont.data.storage import dataset_hash
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_config(path: Path, overrides: list[str]) -> dict:
+    cfg = json.loads(Path(path).read_text())
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if not _:
+            raise SystemExit(f"train_warmstart: --set expects key=value, got {item!r}")
+        try:
+            cfg[key] = json.loads(value)
+        except json.JSONDecodeError:
+            cfg[key] = value
+    return cfg
+
+
+def prepare(ds: TorchcontDataset, cfg: dict):
+    """Float32 training tensors and a seeded held-out split."""
+    T = ds.tensors
+    n = ds.n_elements
+    q = T["quaternions"]
+    data = {
+        "targets": T["targets"].float(),
+        "theta": (ws.increments(q) * n).float(),  # n·δ, O(1)
+        "positions": T["positions"].float(),
+        "tip_force": T["tip_force"].float(),
+    }
+    N = q.shape[0]
+    if cfg.get("prior", "none") != "none":  # the closed-form start, once for the whole dataset
+        tmp = ws.WarmStart(ds.robot, n, ws.WarmStartConfig(hidden=(1,), prior=cfg["prior"]))
+        pd, pf = [], []
+        for s in range(0, N, 16384):
+            d, f = tmp.prior(T["targets"][s : s + 16384])
+            pd.append(d)
+            pf.append(f)
+        data["prior_delta"] = torch.cat(pd).float()
+        data["prior_force"] = torch.cat(pf).float()
+    g = torch.Generator().manual_seed(int(cfg["seed"]))
+    perm = torch.randperm(N, generator=g)
+    n_hold = max(1, int(round(cfg["holdout"] * N)))
+    hold, train = perm[:n_hold], perm[n_hold:]
+    return data, train, hold
+
+
+def losses(net: ws.WarmStart, batch: dict, w: dict) -> tuple[torch.Tensor, dict]:
+    robot, n = net.robot, net.n_elements
+    L = robot.length
+    x = net.features(batch["targets"])
+    prior = (batch["prior_delta"], batch["prior_force"]) if "prior_delta" in batch else None
+    delta, force = net(x, prior)
+    q = ws.compose(net.base_quaternion, delta)
+    pos = rod.positions(q, L / n, net.base)
+    terms = {
+        "increments": ((delta * n - batch["theta"]) ** 2).mean(),
+        "positions": ((pos - batch["positions"]) ** 2).sum(-1).mean() / L**2,
+        "tip": ((pos[:, -1] - batch["targets"]) ** 2).sum(-1).mean() / L**2,
+        "tip_force": ((force - batch["tip_force"]) ** 2).sum(-1).mean() / net.f_ref**2,
+    }
+    total = sum(w[k] * v for k, v in terms.items())
+    return total, {k: float(v.detach()) for k, v in terms.items()}
+
+
+@torch.no_grad()
+def evaluate(net: ws.WarmStart, data: dict, idx: torch.Tensor, w: dict, batch_size: int = 8192) -> dict:
+    net.eval()
+    tips, forces, tot = [], [], 0.0
+    for s in range(0, len(idx), batch_size):
+        b = {k: v[idx[s : s + batch_size]] for k, v in data.items()}
+        loss, _ = losses(net, b, w)
+        tot += float(loss) * len(b["targets"])
+        q, f = net.predict_all(b["targets"])
+        tip = rod.positions(q, net.robot.length / net.n_elements, net.base)[:, -1]
+        tips.append((tip - b["targets"]).norm(dim=-1))
+        forces.append((f - b["tip_force"]).norm(dim=-1))
+    net.train()
+    e = torch.cat(tips).double()
+    fe = torch.cat(forces).double()
+    L = net.robot.length
+    return {
+        "loss": tot / len(idx),
+        "tip_error_median_mm": float(e.median()),
+        "tip_error_p95_mm": float(e.quantile(0.95)),
+        "tip_error_mean_mm": float(e.mean()),
+        "tip_error_max_mm": float(e.max()),
+        "tip_error_median_pct_L": float(100 * e.median() / L),
+        "tip_error_p95_pct_L": float(100 * e.quantile(0.95) / L),
+        "tip_force_error_median_N": float(fe.median()),
+    }
+
+
+def plot(csv_path: Path, png: Path) -> bool:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print('train_warmstart: no plot (pip install "torchcont[plot]")', file=sys.stderr)
+        return False
+    rows = list(csv.DictReader(csv_path.open()))
+    ep = [int(r["epoch"]) for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].semilogy(ep, [float(r["train_loss"]) for r in rows], label="train")
+    ax[0].semilogy(ep, [float(r["holdout_loss"]) for r in rows], label="held out")
+    ax[0].set_xlabel("epoch")
+    ax[0].set_ylabel("loss")
+    ax[0].legend()
+    ax[1].semilogy(ep, [float(r["tip_error_median_mm"]) for r in rows], label="median")
+    ax[1].semilogy(ep, [float(r["tip_error_p95_mm"]) for r in rows], label="95th percentile")
+    ax[1].axhline(10.0, color="k", ls=":", label="1 % L")
+    ax[1].set_xlabel("epoch")
+    ax[1].set_ylabel("held-out network tip error (mm)")
+    ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", type=Path, default=ROOT / "train" / "warmstart.json")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (JSON value)"
+    )
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config, args.set)
+    torch.set_num_threads(int(cfg.get("threads", 1)))
+    torch.manual_seed(int(cfg["seed"]))
+    t_start = time.perf_counter()
+
+    ds = TorchcontDataset(cfg["dataset"], fields=("targets", "quaternions", "positions", "tip_force"))
+    robot, n = ds.robot, ds.n_elements
+    data, train_idx, hold_idx = prepare(ds, cfg)
+    print(f"dataset {cfg['dataset']}: {len(ds)} samples, n = {n}; train {len(train_idx)}, held out {len(hold_idx)}")
+    arch = ws.WarmStartConfig(hidden=tuple(cfg["hidden"]), activation=cfg["activation"], prior=cfg.get("prior", "none"))
+    net = ws.WarmStart(robot, n, arch)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+    B = int(cfg["batch_size"])
+    steps_per_epoch = math.ceil(len(train_idx) / B)
+    total_steps = steps_per_epoch * int(cfg["epochs"])
+    lr0, lr1 = float(cfg["lr"]), float(cfg["lr_final"])
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: (lr1 + 0.5 * (lr0 - lr1) * (1 + math.cos(math.pi * min(s, total_steps) / total_steps))) / lr0
+    )
+    w = cfg["loss_weights"]
+    log_dir = Path(cfg["log_dir"])
+    log_dir = log_dir if log_dir.is_absolute() else ROOT / log_dir
+    log_dir.mkdir(parents=True, exist_ok=True)
+    csv_path = log_dir / "loss.csv"
+    fields = ["epoch", "train_loss", "holdout_loss", "tip_error_median_mm", "tip_error_p95_mm", "lr", "seconds"]
+    fields += [f"train_{k}" for k in w]
+    g = torch.Generator().manual_seed(int(cfg["seed"]) + 1)
+    with csv_path.open("w", newline="") as fcsv:
+        writer = csv.DictWriter(fcsv, fieldnames=fields)
+        writer.writeheader()
+        for epoch in range(1, int(cfg["epochs"]) + 1):
+            perm = train_idx[torch.randperm(len(train_idx), generator=g)]
+            tot, parts, count = 0.0, dict.fromkeys(w, 0.0), 0
+            for s in range(0, len(perm), B):
+                b = {k: v[perm[s : s + B]] for k, v in data.items()}
+                loss, terms = losses(net, b, w)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
+                opt.step()
+                sched.step()
+                m = len(b["targets"])
+                tot += float(loss.detach()) * m
+                count += m
+                for k in parts:
+                    parts[k] += terms[k] * m
+            ev = evaluate(net, data, hold_idx, w)
+            row = {
+                "epoch": epoch,
+                "train_loss": tot / count,
+                "holdout_loss": ev["loss"],
+                "tip_error_median_mm": ev["tip_error_median_mm"],
+                "tip_error_p95_mm": ev["tip_error_p95_mm"],
+                "lr": opt.param_groups[0]["lr"],
+                "seconds": time.perf_counter() - t_start,
+            }
+            row.update({f"train_{k}": parts[k] / count for k in w})
+            writer.writerow(row)
+            fcsv.flush()
+            print(
+                f"epoch {epoch:3d}  train {row['train_loss']:.3e}  held-out {ev['loss']:.3e}  tip error median "
+                f"{ev['tip_error_median_mm']:.2f} mm  p95 {ev['tip_error_p95_mm']:.2f} mm  ({row['seconds']:.0f} s)",
+                flush=True,
+            )
+    metrics = evaluate(net, data, hold_idx, w)
+    metrics.update(
+        train_samples=len(train_idx), holdout_samples=len(hold_idx), train_seconds=time.perf_counter() - t_start
+    )
+    plot(csv_path, log_dir / "loss.png")
+    ident = ds.identity
+    meta = {
+        "torchcont_version": tc.__version__,
+        "torch_version": torch.__version__,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "solver": ident["solver"],
+        "solver_init": ident["init"],
+        "formulation": ident["formulation"],
+        "sampling": ident["sampling"],
+        "dataset": {
+            "path": str(cfg["dataset"]),
+            "hash_sha256": dataset_hash(cfg["dataset"]),
+            "seed": ident["seed"],
+            "samples": len(ds),
+        },
+        "training": cfg,
+        "holdout_indices": "torch.randperm(N, generator=manual_seed(seed))[:round(holdout·N)] "
+        "over the dataset's sample order",
+        "metrics": metrics,
+        "input_features": list(ws.INPUT_FEATURES),
+        "robot_to_dict": robot.to_dict(),
+    }
+    out = Path(cfg["out"])
+    out = out if out.is_absolute() else ROOT / out
+    net.save(out, meta)
+    print(json.dumps(metrics, indent=1))
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and {out.name}.json; logs in {log_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
