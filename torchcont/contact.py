@@ -66,6 +66,12 @@ class ContactConfig:
             tolerance in float32) counts as converged (see :func:`solve_contact`).
         warm_rho: initial ρ when a solve is warm-started from a previous contact solution (its
             multipliers are close already, so the soft start of Table 2 is not needed).
+        inner_tol_factor: inner solves stop at max(tol, factor × current violation) (inexact
+            augmented Lagrangian). 0: always to full tolerance. Measured on 200 workspace
+            targets with the E3.1 cylinder: 1e-3 saves a third of the LM iterations but converges
+            95 % of the touching targets instead of 98 %.
+        inner_max_iterations: LM iterations per inner solve (the next outer iteration goes on
+            from where it stopped, with new planes).
     """
 
     rho: float = 2.0
@@ -78,6 +84,8 @@ class ContactConfig:
     band: float = 25.0
     stall_tol: float = 1e-7
     warm_rho: float = 200.0
+    inner_tol_factor: float = 0.0
+    inner_max_iterations: int = 100
 
     def __post_init__(self) -> None:
         checks = (
@@ -202,6 +210,7 @@ def solve_contact(
     tol = config.tolerance(dt)
     final_tol = max(tol, contact.stall_tol) if dt == torch.float64 else tol
     zero3 = torch.zeros(3, dtype=dt, device=dev)
+    inner_config = dataclasses.replace(config, max_iterations=min(config.max_iterations, contact.inner_max_iterations))
 
     band = contact.band / length
     for k in range(contact.max_outer + 1):
@@ -255,10 +264,9 @@ def solve_contact(
             y0 = torch.cat((y[idx, :h0], torch.where(sel, lc, zero)), dim=1)
         else:
             y0 = y[idx, :h0]
-        # Inexact inner solves while the contact set is far from settled (a tolerance of 1e-3 of
-        # the current violation), full precision near the end.
-        tol_k = torch.maximum(torch.full_like(viol, tol), 1e-3 * viol)[idx].amin().item()
-        res = lm.levenberg_marquardt(sub, State(q[idx], y0), config, tol=tol_k)
+        # Optionally inexact inner solves while the contact set is far from settled.
+        tol_k = torch.maximum(torch.full_like(viol, tol), contact.inner_tol_factor * viol)[idx]  # per sample
+        res = lm.levenberg_marquardt(sub, State(q[idx], y0), inner_config, tol=tol_k)
         if m:
             # A stall on the kink of max(0, λ − ρc): re-solve with each contact's branch frozen
             # where it stalled (a smooth problem); the next outer iteration checks the branches.
@@ -268,7 +276,7 @@ def solve_contact(
                 s2 = sub.index(si)
                 d = rod.element_displacements(res.state.q[si], 1.0 / n)
                 s2 = dataclasses.replace(s2, contact_frozen=s2.contact_engaged(d))
-                r2 = lm.levenberg_marquardt(s2, res.state.index(si), config, tol=tol_k)
+                r2 = lm.levenberg_marquardt(s2, res.state.index(si), inner_config, tol=tol_k[si])
                 _, true_res = lm._cost(sub.index(si), r2.state)  # the residual with free branches
                 r2.residual = true_res
                 better = true_res < res.residual[si]

@@ -174,7 +174,8 @@ def levenberg_marquardt(
         state: initial state (B samples).
         config: LM parameters.
         active: (B,) bool, samples to solve (the others get Status.NOT_RUN); default all.
-        tol: overrides ``config.tolerance`` (used for intermediate continuation stages).
+        tol: overrides ``config.tolerance`` (used for intermediate continuation stages); a float
+            or a per-sample tensor (B,).
     """
     q, y = state.q.clone(), state.y.clone()
     B = q.shape[0]
@@ -277,7 +278,7 @@ def levenberg_marquardt(
         best[idx] = torch.where(improved, r_keep, best[idx])
         sb = torch.where(improved, torch.zeros_like(since_best[idx]), since_best[idx] + 1)
         since_best[idx] = sb
-        conv = r_keep <= tol
+        conv = r_keep <= (tol[idx] if isinstance(tol, Tensor) else tol)
         div = (mu_s >= config.mu_max) & ~conv
         stall = (sb >= config.stall_iterations) & ~conv & ~div
         status[idx[conv]] = int(Status.CONVERGED)
