@@ -226,3 +226,25 @@ def test_warm_start_from_a_contact_solution_starts_in_contact(e31):
     assert bool(warm.converged.all()) and (warm.penetration <= 1e-3).all()
     assert warm.iterations.sum() < cold.iterations.sum()
     assert warm.contact_multipliers.shape == (4, 1, 40) and (warm.contact_multipliers >= 0).all()
+
+
+def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius():
+    """Closed form: where a weightless rod lies on a cylinder it takes the cylinder's curvature
+    1/R (the chords between contact nodes are tangent to it: nodes sit a sagitta l²/8R outside)."""
+    robot = tc.Robot(weight_per_length=0.0, diameter=0.0)
+    R, n = 130.0, 40
+    cyl = tc.Cylinder(point=(0.0, -80.0, -470.0), direction=(1.0, 0.0, 0.0), radius=R)
+    target = torch.tensor([[0.0, 150.0, -750.0]], dtype=torch.float64)
+    free = tc.solve(robot, target, n_elements=n)
+    p = free.positions[0]
+    assert (((p[:, 1] + 80.0) ** 2 + (p[:, 2] + 470.0) ** 2).sqrt() < R).any()  # the free rod crosses it
+    sol = tc.solve(robot, target, n_elements=n, obstacles=[cyl])
+    assert bool(sol.converged.all()) and float(sol.tip_error.max()) < 1e-3
+    idx = sol.contacts[0, :, 0].nonzero().squeeze(1)
+    assert idx.numel() >= 3
+    kappa = sol.curvature[0, idx[0] : idx[-1]].norm(dim=-1)
+    assert torch.allclose(kappa * R, torch.ones_like(kappa), atol=0.05)
+    p = sol.positions[0, idx]
+    radius = ((p[:, 1] + 80.0) ** 2 + (p[:, 2] + 470.0) ** 2).sqrt()
+    sagitta = (robot.length / n) ** 2 / (8 * R)
+    assert ((radius - R) >= -1e-3).all() and ((radius - R) <= 1.2 * sagitta).all()
