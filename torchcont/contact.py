@@ -61,7 +61,8 @@ class ContactConfig:
         penetration_tol: largest accepted penetration of any node or segment, mm.
         gap_tol: largest accepted gap under a contact that carries force, mm.
         band: candidates closer to an obstacle than this (mm) get a contact slot in the next
-            solve, so that the backbone can slide into contact within one solve.
+            solve, so that the backbone can slide into contact within one solve (measured: 5 mm
+            converges as well as 25 mm with fewer slots, i.e. a smaller border in every LM step).
         stall_tol: an inner solve that stalls below this scaled residual (float64; the LM
             tolerance in float32) counts as converged (see :func:`solve_contact`).
         warm_rho: initial ρ when a solve is warm-started from a previous contact solution (its
@@ -81,7 +82,7 @@ class ContactConfig:
     rho_max: float = 1e9
     penetration_tol: float = 1e-3
     gap_tol: float = 1e-3
-    band: float = 25.0
+    band: float = 5.0
     stall_tol: float = 1e-7
     warm_rho: float = 200.0
     inner_tol_factor: float = 0.0
