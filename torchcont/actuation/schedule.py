@@ -21,10 +21,11 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from .._io import atomic_write_bytes
 
 ACTIONS = ("inflate", "deflate")
 FORMAT = "torchcont.schedule"
@@ -241,15 +242,7 @@ class Schedule:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the schedule as JSON atomically (a temporary file, then a rename)."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(self.to_json(indent=1))
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write_bytes(path, self.to_json(indent=1).encode())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> Schedule:

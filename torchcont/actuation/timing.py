@@ -36,11 +36,12 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .._io import atomic_write_bytes
 
 __all__ = ["INFLATE", "DEFLATE", "HOLD", "Move", "TimingModel", "calibrate", "read_timing_csv"]
 
@@ -223,15 +224,7 @@ class TimingModel:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the parameters as JSON atomically."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_dict(), f, indent=1)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write_bytes(path, json.dumps(self.to_dict(), indent=1).encode())
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> TimingModel:

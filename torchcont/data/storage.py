@@ -31,6 +31,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from .. import _io
 from ..robot import Robot
 
 FORMAT = "torchcont-dataset"
@@ -104,26 +105,9 @@ def _before_replace(tmp: Path) -> None:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically: temp file in the same directory, fsync, os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        _before_replace(tmp)
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-    with contextlib.suppress(OSError):  # persist the rename (not supported everywhere)
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+    """Write ``data`` to ``path`` atomically (:func:`torchcont._io.atomic_write_bytes`), with the
+    test hook :func:`_before_replace` between the write and the rename."""
+    _io.atomic_write_bytes(path, data, before_replace=lambda tmp: _before_replace(tmp))
 
 
 def atomic_write_json(path: Path, obj: dict) -> None:
