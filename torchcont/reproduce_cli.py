@@ -1,0 +1,63 @@
+"""Command line: ``torchcont reproduce [--out DIR] [--quick]`` (see :mod:`torchcont.reproduce`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+DEFAULT_OUT = "reproduce_out"
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``reproduce`` subcommand to ``subparsers`` (from ``ArgumentParser.add_subparsers``)."""
+    p = subparsers.add_parser(
+        "reproduce",
+        help="run the paper's experiments with the three models and write a report with figures",
+        description=(
+            "Reproduce Fig. 6 (e_m and time vs n), Experiment 1 (Fig. 7), Experiment 2 (SIA, Fig. 9) and "
+            "Experiment 3 (cylinders, Fig. 11) with the VC, PCC and Cosserat models; writes report.md, "
+            "summary.json and PNG figures."
+        ),
+    )
+    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help="output folder (default %(default)s)")
+    p.add_argument("--quick", action="store_true", help="a small run for CI (under a minute)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        metavar="N",
+        help="torch threads for the run (default 1: robust on shared cores; 0: torch's default)",
+    )
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``torchcont reproduce``; 0 ok, 1 failure, 2 bad input (one line on stderr)."""
+    from pathlib import Path
+
+    out = Path(args.out)
+    threads = getattr(args, "threads", 1)
+    if threads < 0:
+        print(f"torchcont: error: --threads must be ≥ 0, got {threads}", file=sys.stderr)
+        return 2
+    if out.exists() and not out.is_dir():
+        print(f"torchcont: error: --out must be a folder, got the file {out}", file=sys.stderr)
+        return 2
+    try:
+        from . import reproduce
+
+        rep = reproduce.run(
+            out,
+            quick=bool(args.quick),
+            progress=not getattr(args, "no_progress", False),
+            threads=threads or None,
+        )
+    except ImportError as exc:
+        print(f"torchcont: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"torchcont: error: cannot write to {out}: {exc}", file=sys.stderr)
+        return 1
+    print(f"report: {rep.report}  ({len(rep.figures)} figures, summary {rep.summary_path.name}, {rep.seconds:.0f} s)")
+    return 0
