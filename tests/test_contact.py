@@ -248,3 +248,26 @@ def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius():
     radius = ((p[:, 1] + 80.0) ** 2 + (p[:, 2] + 470.0) ** 2).sqrt()
     sagitta = (robot.length / n) ** 2 / (8 * R)
     assert ((radius - R) >= -1e-3).all() and ((radius - R) <= 1.2 * sagitta).all()
+
+
+def test_large_batches_are_chunked_with_their_per_sample_obstacles(monkeypatch):
+    """B above the CPU chunk size: each chunk gets its own rows of a per-sample Cylinders."""
+    import sys
+
+    S = sys.modules["torchcont.solve"]  # the module (tc.solve is the function)
+
+    B = 6
+    T = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64).expand(B, 3).clone()
+    far = torch.tensor([[5000.0, 0.0, 0.0]], dtype=torch.float64)
+    near = torch.tensor([E31.point], dtype=torch.float64)
+    point = torch.where(torch.arange(B)[:, None] % 2 == 0, far, near)
+    c = Cylinders.from_tensors(
+        point[:, None],
+        torch.tensor(E31.direction, dtype=torch.float64).expand(B, 1, 3).clone(),
+        torch.full((B, 1), E31.radius, dtype=torch.float64),
+    )
+    whole = tc.solve(ROBOT, T, obstacles=c)
+    monkeypatch.setattr(S, "MIN_CHUNK", 2)
+    chunked = tc.solve(ROBOT, T, obstacles=c, config=tc.LMConfig(cpu_chunk=40))  # chunks of 2 samples
+    assert chunked.contacts.flatten(1).any(1).tolist() == [False, True] * 3
+    assert torch.allclose(chunked.positions, whole.positions, atol=1e-5)

@@ -181,9 +181,10 @@ def test_fig7_has_one_panel_per_model_plus_the_overlay(tmp_path):
     import matplotlib.pyplot as plt
 
     exp = _shapes(np.array(rp.EXP1_TARGETS))
+    before = set(plt.get_fignums())  # other tests may leave figures open
     p = figures.fig7_configurations(exp, tmp_path / "f7.png")
     assert _is_png(p)
-    assert not plt.get_fignums()  # closed after saving
+    assert set(plt.get_fignums()) <= before  # closed after saving
 
 
 def test_fig9_and_fig11_draw_headless(tmp_path):

@@ -73,6 +73,11 @@ class ContactConfig:
             95 % of the touching targets instead of 98 %.
         inner_max_iterations: LM iterations per inner solve (the next outer iteration goes on
             from where it stopped, with new planes).
+        marquardt: scale the LM damping of the inner solves by diag(JᵀJ). The contact forces and
+            the rotations have very different scales; with Table 1's μI damping the inner solves
+            of the paper robot stall near 1e-6 (measured: 8 of 8 stalled solves converge in 6–27
+            iterations with the scaling).
+        stall_iterations: stall test of the inner solves (at least ``LMConfig.stall_iterations``).
     """
 
     rho: float = 2.0
@@ -87,6 +92,8 @@ class ContactConfig:
     warm_rho: float = 200.0
     inner_tol_factor: float = 0.0
     inner_max_iterations: int = 100
+    marquardt: bool = True
+    stall_iterations: int = 8
 
     def __post_init__(self) -> None:
         checks = (
@@ -211,7 +218,12 @@ def solve_contact(
     tol = config.tolerance(dt)
     final_tol = max(tol, contact.stall_tol) if dt == torch.float64 else tol
     zero3 = torch.zeros(3, dtype=dt, device=dev)
-    inner_config = dataclasses.replace(config, max_iterations=min(config.max_iterations, contact.inner_max_iterations))
+    inner_config = dataclasses.replace(
+        config,
+        max_iterations=min(config.max_iterations, contact.inner_max_iterations),
+        marquardt=config.marquardt or contact.marquardt,
+        stall_iterations=max(config.stall_iterations, contact.stall_iterations),
+    )
 
     band = contact.band / length
     for k in range(contact.max_outer + 1):

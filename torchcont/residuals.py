@@ -187,8 +187,8 @@ class RodProblem:
         if self.n_contacts:
             Jc = self._contact_jacobian(tt)  # (B, n, m, 3)
             m, h0 = self.n_contacts, self.n_tip
-            engaged = self.contact_engaged(tt.d)[:, None, :, None]
-            Jt = torch.cat((Jt, torch.where(engaged, Jc, torch.zeros_like(Jc))), dim=2)
+            _, slope = self._contact_force_and_slope(tt.d)
+            Jt = torch.cat((Jt, slope[:, None, :, None] * Jc), dim=2)
             Jy = torch.cat((Jy, -Jc.mT), dim=3)  # ∂Fn/∂f = −(∂(n·r_c)/∂δ)ᵀ: the force's generalized force
             Jty = torch.cat(
                 (
@@ -222,12 +222,20 @@ class RodProblem:
             return self.contact_frozen
         return self.contact_multipliers - self.contact_gap(d) / self._inv_rho() > 0
 
+    def _contact_force_and_slope(self, d: Tensor) -> tuple[Tensor, Tensor]:
+        """The augmented-Lagrangian force max(0, λ − ρc) and its slope (0 or 1) with respect to
+        λ − ρc, both (B, m); with ``contact_frozen`` the branch is the given one."""
+        lam, rho = self.contact_multipliers, 1.0 / self._inv_rho()
+        s = lam - self.contact_gap(d) * rho
+        if self.contact_frozen is not None:
+            return torch.where(self.contact_frozen, s, torch.zeros_like(s)), self.contact_frozen.to(s.dtype)
+        return s.clamp_min(0.0), (s > 0).to(s.dtype)
+
     def _contact_rows(self, state: State, d: Tensor) -> Tensor:
-        """(f − max(0, λ − ρc))/ρ (B, m), units of L: f = c + (f − λ)/ρ where engaged, f/ρ elsewhere."""
+        """(f − max(0, λ − ρc))/ρ (B, m), units of L: c + (f − λ)/ρ where engaged, f/ρ elsewhere."""
         f = state.y[:, self.n_tip :]
-        c = self.contact_gap(d)
-        inv = self._inv_rho()
-        return torch.where(self.contact_engaged(d), c + (f - self.contact_multipliers) * inv, f * inv)
+        force, _ = self._contact_force_and_slope(d)
+        return (f - force) * self._inv_rho()
 
     def _moment_term(self, q: Tensor) -> Tensor | None:
         """v = R(q_n)ᵀτ (B, 3): the tip moment in the tip's body frame (forward model), or None."""

@@ -176,6 +176,7 @@ def _initial_quaternions(init: Any, B: int, n: int, qb: Tensor, dtype, device) -
 
 
 INITS = ("auto", "straight", "catenary", "learned")
+MIN_CHUNK = 1024  # CPU batches are never split below this many samples (LMConfig.cpu_chunk)
 
 
 def _batch_slice(x: Any, sl: slice, B: int) -> Any:
@@ -328,7 +329,7 @@ def solve(
     if B == 0:
         raise ValueError("targets must have at least one row, got shape (0, 3)")
     # chunks of ≥ 1024 samples: smaller batches pay more fixed per-operation cost than they save in cache
-    chunk = max(1024, config.cpu_chunk // n) if config.cpu_chunk and device.type == "cpu" else B
+    chunk = max(MIN_CHUNK, config.cpu_chunk // n) if config.cpu_chunk and device.type == "cpu" else B
     if B > chunk:
         _check_init(init)
         parts = []
@@ -339,7 +340,7 @@ def solve(
                     robot,
                     P[sl],
                     n,
-                    obstacles,
+                    _batch_slice(obstacles, sl, B),
                     _batch_slice(init, sl, B),
                     formulation,
                     config,
