@@ -1,4 +1,4 @@
-"""Command line: ``torchcont solve|reproduce|airbags|hw|dataset ...`` (``torchcont --help``)."""
+"""Command line: ``torchcont solve|reproduce|airbags|hw|dataset|rl ...`` (``torchcont --help``)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import sys
 
 import torch
 
-from . import __version__, reproduce_cli
+from . import __version__, reproduce_cli, rl_cli
 from .actuation import cli as airbags_cli
 from .data import cli as dataset_cli
 from .hardware import cli as hw_cli
@@ -18,7 +18,13 @@ from .obstacles import PRESETS, Cylinder
 from .robot import Robot
 from .solve import solve
 
-_SUBCOMMANDS = {"reproduce": reproduce_cli, "airbags": airbags_cli, "hw": hw_cli, "dataset": dataset_cli}
+_SUBCOMMANDS = {
+    "reproduce": reproduce_cli,
+    "airbags": airbags_cli,
+    "hw": hw_cli,
+    "dataset": dataset_cli,
+    "rl": rl_cli,
+}
 
 DEFAULT_TARGET = (300.0, 0.0, -800.0)
 

@@ -1,0 +1,56 @@
+"""Gymnasium environments of torchcont (issue 7) and a natively batched stable-baselines3 VecEnv.
+
+Registered ids (on import)::
+
+    TorchCont/Reach-v0        task space: tip displacement → inverse model with contact (envs.reach)
+    TorchCont/AirbagReach-v0  actuator space: airbag length changes → forward model (envs.airbag_reach)
+
+``envs.vec.BatchedVecEnv`` steps N of them in one batched solve (``make_vec``). Needs gymnasium
+(and stable-baselines3 for the VecEnv): ``pip install "torchcont[rl]"``.
+
+This directory is importable as ``envs`` from the repository root and is meant to be installed
+as ``torchcont_envs`` (pyproject ``[tool.setuptools.package-dir]``); every import inside is
+relative and the entry points below use this package's own name, so both work.
+"""
+
+from __future__ import annotations
+
+try:
+    import gymnasium
+except ImportError as exc:  # pragma: no cover - depends on the environment
+    raise ImportError('the torchcont environments need gymnasium: pip install "torchcont[rl]"') from exc
+
+from ._core import NO_OBSTACLES, ObstacleSampling, RewardWeights
+from .airbag_reach import AirbagReachEnv, default_robot
+from .reach import ReachEnv
+
+ENV_IDS = ("TorchCont/Reach-v0", "TorchCont/AirbagReach-v0")
+
+
+def _register() -> None:
+    entries = (f"{__name__}.reach:ReachEnv", f"{__name__}.airbag_reach:AirbagReachEnv")
+    for env_id, entry in zip(ENV_IDS, entries, strict=True):
+        if env_id not in gymnasium.registry:
+            gymnasium.register(id=env_id, entry_point=entry)
+
+
+_register()
+
+
+def make_vec(env_id: str, num_envs: int, **kwargs):
+    """A :class:`envs.vec.BatchedVecEnv` of ``num_envs`` copies of a registered env (see there)."""
+    from .vec import make_vec as _make_vec
+
+    return _make_vec(env_id, num_envs, **kwargs)
+
+
+__all__ = [
+    "ENV_IDS",
+    "NO_OBSTACLES",
+    "AirbagReachEnv",
+    "ObstacleSampling",
+    "ReachEnv",
+    "RewardWeights",
+    "default_robot",
+    "make_vec",
+]

@@ -1,0 +1,344 @@
+"""Evaluation of policies on the batched envs, the scripted baselines, reports and schedule export.
+
+Every evaluation runs E episodes at once: E environments in one :class:`BatchedCore`, each
+recording its first episode only (finished envs keep being stepped with zero actions, their
+numbers frozen). Metrics per episode: success (tip within the tolerance before the time limit),
+final distance (mm), mean and largest total contact force (N), tip path length (mm), steps, failed
+solves, and whether the first cylinder blocks the straight line from the start tip to the goal.
+
+Baselines (issue 7):
+
+* :class:`StraightLine` (Reach): move the tip straight toward the goal, step_mm per step at most.
+* :class:`ModelBased` (AirbagReach): solve the inverse model with the episode's obstacles for the
+  goal once at the start, map the solution to gravity-compensated airbag lengths (clipped to the
+  stroke; ``torchcont.actuation.geometry.airbag_lengths``) and move every airbag toward its length
+  at the largest allowed rate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import torchcont as tc
+from torchcont.actuation import geometry as airbags
+from torchcont.obstacles import signed_distance
+
+from ._core import BatchedCore
+
+Policy = Callable[[BatchedCore, np.ndarray], np.ndarray]
+
+
+class StraightLine:
+    """Reach baseline: a = (goal − tip)·min(1, step_mm/|goal − tip|)/step_mm (straight tip motion)."""
+
+    name = "straight-line"
+
+    def __call__(self, core: BatchedCore, obs: np.ndarray) -> np.ndarray:
+        delta = core.goal - core.sol.tip
+        d = delta.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        step = delta * torch.clamp(core.step_mm / d, max=1.0)
+        return (step / core.step_mm).cpu().numpy()
+
+
+class ModelBased:
+    """AirbagReach baseline: inverse model with contact → gravity-compensated lengths → move there."""
+
+    name = "model-based"
+
+    def __init__(self) -> None:
+        self.target: torch.Tensor | None = None
+        self.solve_status: torch.Tensor | None = None
+
+    def plan(self, core: BatchedCore) -> None:
+        sol = tc.solve(core.robot, core.goal, core.n, obstacles=core.cylinders(), config=core.lm_config)
+        al = airbags.airbag_lengths(core.robot, sol, core.geometry, mode="gravity_compensated", clip=True)
+        ok = sol.converged[:, None]
+        self.target = torch.where(ok, al.flat(), core.lengths)  # a failed inverse solve: stay
+        self.solve_status = sol.status
+
+    def __call__(self, core: BatchedCore, obs: np.ndarray) -> np.ndarray:
+        if self.target is None:
+            self.plan(core)
+        return ((self.target - core.lengths) / core.max_delta).clamp(-1.0, 1.0).cpu().numpy()
+
+
+class SB3Policy:
+    """A trained stable-baselines3 model (with its VecNormalize statistics, if saved) as a policy."""
+
+    def __init__(self, path: str | Path, device: str = "cpu") -> None:
+        path = Path(path)
+        meta_path = path.with_suffix(".json") if path.suffix == ".zip" else Path(str(path) + ".json")
+        self.meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+        algo = str(self.meta.get("config", {}).get("algo", "ppo")).lower()
+        from stable_baselines3 import PPO, SAC
+
+        cls = {"ppo": PPO, "sac": SAC}.get(algo)
+        if cls is None:
+            raise ValueError(f"unknown algorithm {algo!r} in {meta_path}; expected 'ppo' or 'sac'")
+        self.model = cls.load(str(path), device=device)
+        self.obs_rms = None
+        norm = self.meta.get("vecnormalize")
+        if norm:
+            import pickle
+
+            with open(path.parent / norm, "rb") as f:
+                vn = pickle.load(f)
+            self.obs_rms, self.clip_obs, self.epsilon = vn.obs_rms, vn.clip_obs, vn.epsilon
+        self.name = path.name
+
+    def __call__(self, core: BatchedCore, obs: np.ndarray) -> np.ndarray:
+        if self.obs_rms is not None:
+            obs = np.clip(
+                (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon), -self.clip_obs, self.clip_obs
+            ).astype(np.float32)
+        action, _ = self.model.predict(obs, deterministic=True)
+        return action
+
+
+@dataclasses.dataclass
+class EvalResult:
+    """Per-episode numbers of one evaluation (arrays of length E) and what produced them."""
+
+    policy: str
+    env_id: str
+    seed: int
+    success: np.ndarray
+    final_distance_mm: np.ndarray
+    mean_contact_N: np.ndarray
+    max_contact_N: np.ndarray
+    path_length_mm: np.ndarray
+    steps: np.ndarray
+    failed_solves: np.ndarray
+    blocked: np.ndarray
+    n_obstacles: np.ndarray
+
+    def summary(self, subset: np.ndarray | None = None) -> dict[str, float]:
+        m = np.ones_like(self.success, bool) if subset is None else subset
+        if not m.any():
+            return {"episodes": 0}
+        return {
+            "episodes": int(m.sum()),
+            "success_rate": float(self.success[m].mean()),
+            "final_distance_mm_median": float(np.median(self.final_distance_mm[m])),
+            "final_distance_mm_mean": float(self.final_distance_mm[m].mean()),
+            "mean_contact_N": float(self.mean_contact_N[m].mean()),
+            "max_contact_N": float(self.max_contact_N[m].max()),
+            "path_length_mm_mean": float(self.path_length_mm[m].mean()),
+            "steps_mean": float(self.steps[m].mean()),
+            "failed_solves_per_episode": float(self.failed_solves[m].mean()),
+        }
+
+
+def blocked_mask(core: BatchedCore) -> torch.Tensor:
+    """(N,) bool: obstacle slot 0 exists and crosses the straight segment from the tip to the goal."""
+    if core.K == 0:
+        return torch.zeros(core.N, dtype=torch.bool, device=core.device)
+    s = torch.linspace(0, 1, 64, dtype=torch.float64, device=core.device)[None, :, None]
+    line = core.sol.tip[:, None] + s * (core.goal - core.sol.tip)[:, None]
+    phi, _ = signed_distance(core.cylinders(), line)
+    return core.obs_mask[:, 0] & (phi[:, 0].amin(-1) < 0.5 * core.robot.diameter)
+
+
+def run_episodes(
+    core: BatchedCore,
+    policy: Policy,
+    seed: int,
+    env_id: str,
+    frames: list | None = None,
+    frame_env: int = 0,
+    record_tips: list | None = None,
+    record_solutions: list | None = None,
+) -> EvalResult:
+    """Run one episode in each of the core's N envs (seeded) under ``policy``.
+
+    ``frames`` (a list) collects rgb frames of env ``frame_env`` (matplotlib needed);
+    ``record_tips`` / ``record_solutions`` collect env ``frame_env``'s tip and Solution per step.
+    """
+    gen = torch.Generator().manual_seed(int(seed))
+    core.reset_envs(None, gen)
+    N = core.N
+    blocked = blocked_mask(core).cpu().numpy()
+    n_obst = core.obs_mask.sum(1).cpu().numpy()
+    active = np.ones(N, bool)
+    success = np.zeros(N, bool)
+    final = core.distance.cpu().numpy().copy()
+    contact_sum, contact_max = np.zeros(N), np.zeros(N)
+    path, steps, failed = np.zeros(N), np.zeros(N, int), np.zeros(N, int)
+    tip = core.sol.tip.clone()
+    if isinstance(policy, ModelBased):
+        policy.target = None
+
+    def snap():
+        if frames is not None:
+            from .render import render_rgb
+
+            frames.append(render_rgb(core, frame_env))
+        if record_tips is not None:
+            record_tips.append(core.sol.tip[frame_env].cpu().numpy().copy())
+        if record_solutions is not None:
+            record_solutions.append(core.sol.index(torch.tensor([frame_env], device=core.device)))
+
+    snap()
+    while active.any():
+        obs = core.observe().cpu().numpy()
+        a = np.asarray(policy(core, obs), dtype=np.float64)
+        a[~active] = 0.0
+        r = core.step(torch.as_tensor(a, device=core.device))
+        moved = (core.sol.tip - tip).norm(dim=-1).cpu().numpy()
+        tip = core.sol.tip.clone()
+        cf = r.contact_force.cpu().numpy()
+        done = (r.terminated | r.truncated).cpu().numpy()
+        f = r.failed.cpu().numpy()
+        act = active
+        path[act] += moved[act]
+        contact_sum[act] += cf[act]
+        contact_max[act] = np.maximum(contact_max[act], cf[act])
+        steps[act] += 1
+        failed[act] += f[act]
+        final[act] = r.distance.cpu().numpy()[act]
+        success[act] |= r.success.cpu().numpy()[act]
+        if active[frame_env]:
+            snap()
+        active = active & ~done
+    return EvalResult(
+        policy=getattr(policy, "name", type(policy).__name__),
+        env_id=env_id,
+        seed=int(seed),
+        success=success,
+        final_distance_mm=final,
+        mean_contact_N=contact_sum / np.maximum(steps, 1),
+        max_contact_N=contact_max,
+        path_length_mm=path,
+        steps=steps,
+        failed_solves=failed,
+        blocked=blocked,
+        n_obstacles=n_obst,
+    )
+
+
+def env_kwargs_from_config(env_id: str, kwargs: dict) -> dict:
+    """An env's keyword arguments from JSON-style values: ``obstacles``/``rewards`` as dicts of
+    :class:`ObstacleSampling`/:class:`RewardWeights` fields, ``robot`` as a dict of
+    :class:`torchcont.Robot` fields that replace the env's default robot."""
+    from ._core import ObstacleSampling, RewardWeights
+    from .airbag_reach import default_robot
+
+    kw = dict(kwargs)
+    if isinstance(kw.get("obstacles"), dict):
+        o = dict(kw["obstacles"])
+        for k in ("radius_mm", "length_mm"):
+            if k in o:
+                o[k] = tuple(o[k])
+        kw["obstacles"] = ObstacleSampling(**o)
+    if isinstance(kw.get("rewards"), dict):
+        kw["rewards"] = RewardWeights(**kw["rewards"])
+    if isinstance(kw.get("robot"), dict):
+        base = default_robot() if env_id == "TorchCont/AirbagReach-v0" else tc.Robot.paper()
+        kw["robot"] = dataclasses.replace(base, **kw["robot"])
+    return kw
+
+
+def make_core(env_id: str, num_envs: int, device: str = "cpu", **env_kwargs: Any) -> BatchedCore:
+    from .vec import _core_class
+
+    return _core_class(env_id)(num_envs=num_envs, device=device, **env_kwargs)
+
+
+def write_report(results: list[EvalResult], out: Path, frames: list | None = None) -> Path:
+    """``report.md`` (+ ``results.json``, ``frame_XXX.png``) in ``out``; returns the report path."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows, data = [], {}
+    for res in results:
+        for label, m in (("all", None), ("blocked", res.blocked), ("not blocked", ~res.blocked)):
+            s = res.summary(m)
+            data.setdefault(res.policy, {})[label] = s
+            if s["episodes"] == 0:
+                continue
+            rows.append(
+                f"| {res.policy} | {label} | {s['episodes']} | {100 * s['success_rate']:.1f} % | "
+                f"{s['final_distance_mm_median']:.1f} | {s['mean_contact_N']:.3f} | {s['max_contact_N']:.3f} | "
+                f"{s['path_length_mm_mean']:.0f} | {s['steps_mean']:.1f} | {s['failed_solves_per_episode']:.2f} |"
+            )
+    head = (
+        f"# Evaluation on {results[0].env_id} (seed {results[0].seed})\n\n"
+        "Episodes run in one batched env; 'blocked': the first cylinder crosses the straight line from the "
+        "start tip to the goal.\n\n"
+        "| policy | episodes | n | success | final distance median (mm) | mean contact (N) | max contact (N) "
+        "| path length (mm) | steps | failed solves / episode |\n|---|---|---|---|---|---|---|---|---|---|\n"
+    )
+    text = head + "\n".join(rows) + "\n"
+    if frames:
+        import matplotlib.image as mpimg
+
+        for k, img in enumerate(frames):
+            mpimg.imsave(out / f"frame_{k:03d}.png", img)
+        text += f"\nFrames of episode 0 ({results[0].policy}): `frame_000.png` … `frame_{len(frames) - 1:03d}.png`.\n"
+    (out / "results.json").write_text(json.dumps(data, indent=2))
+    path = out / "report.md"
+    path.write_text(text)
+    return path
+
+
+def chosen_path_schedule(robot: tc.Robot, solutions: list[tc.Solution], clip: bool = False, **kw: Any):
+    """The airbag :class:`~torchcont.actuation.schedule.Schedule` of a rolled-out configuration path.
+
+    The configurations are the env's own (with contact), mapped to geometric airbag lengths (Eq. G1,
+    the planner's default mode); row 0 is the start. Uses
+    :func:`torchcont.actuation.planning.build_schedule`, which refuses lengths outside the stroke
+    unless ``clip``.
+    """
+    from torchcont.actuation.planning import build_schedule
+
+    sols = tc.Solution.cat([_strip(s) for s in solutions])
+    al = airbags.airbag_lengths(robot, sols, clip=clip)
+    meta = {
+        "torchcont": tc.__version__,
+        "source": "torchcont rl export-schedule",
+        "robot": robot.to_dict(),
+        "tips_mm": sols.tip.tolist(),
+        "mode": "geometric",
+    }
+    return build_schedule(al.flat(), clip=clip, metadata=meta, **kw)
+
+
+def _strip(sol: tc.Solution) -> tc.Solution:
+    """Only the fields that concatenate whatever the obstacle count (contacts sized by the obstacles)."""
+    kw = {f.name: getattr(sol, f.name) for f in dataclasses.fields(tc.Solution)}
+    B, n1 = sol.positions.shape[:2]
+    for name, v in list(kw.items()):
+        if isinstance(v, torch.Tensor) and name not in (
+            "positions",
+            "quaternions",
+            "tip_force",
+            "contact_forces",
+            "status",
+            "iterations",
+            "residual",
+            "tip_error",
+            "curvature",
+            "penetration",
+            "outer_iterations",
+        ):
+            kw[name] = v.new_zeros((B,) + (0,) * (v.dim() - 1))
+    return tc.Solution(**kw)
+
+
+__all__ = [
+    "EvalResult",
+    "ModelBased",
+    "SB3Policy",
+    "StraightLine",
+    "blocked_mask",
+    "chosen_path_schedule",
+    "env_kwargs_from_config",
+    "make_core",
+    "run_episodes",
+    "write_report",
+]

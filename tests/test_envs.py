@@ -1,0 +1,297 @@
+"""The Gymnasium environments (envs/) and the batched SB3 VecEnv (issue 7)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+gym = pytest.importorskip("gymnasium")
+pytest.importorskip("stable_baselines3")
+
+import envs  # noqa: E402
+import torchcont as tc  # noqa: E402
+from envs._core import ObstacleSampling  # noqa: E402
+from envs.vec import make_vec  # noqa: E402
+
+FEW = dict(max_episode_steps=8)
+
+
+@pytest.mark.parametrize("env_id", envs.ENV_IDS)
+def test_gymnasium_and_sb3_check_env_pass(env_id):
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = gym.make(env_id, **FEW).unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a warning of either checker fails the test
+        gym_check(env, skip_render_check=True)
+        sb3_check(env, warn=True)
+
+
+@pytest.mark.parametrize("env_id", envs.ENV_IDS)
+def test_seeded_rollouts_are_identical_and_seeds_differ(env_id):
+    def rollout(seed):
+        env = gym.make(env_id, **FEW)
+        env.action_space.seed(seed)
+        obs, _ = env.reset(seed=seed)
+        out = [obs]
+        for _ in range(3):
+            obs, r, *_ = env.step(env.action_space.sample())
+            out += [obs, np.array([r], np.float32)]
+        return np.concatenate(out)
+
+    a, b, c = rollout(3), rollout(3), rollout(4)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_reach_obstacles_are_clear_of_start_and_goal_and_block_the_straight_line():
+    core = envs.reach.ReachCore(num_envs=400)
+    core.reset_envs(None, torch.Generator().manual_seed(0))
+    from torchcont.obstacles import signed_distance
+
+    cyl = core.cylinders()
+    pts = torch.cat([core.sol.positions, core.goal[:, None]], dim=1)
+    phi, _ = signed_distance(cyl, pts)  # (N, K, P), real radius
+    assert bool((phi > 0.5 * core.robot.diameter).all())  # clear by at least the robot's radius
+    counts = torch.bincount(core.obs_mask.sum(1), minlength=4)
+    assert (counts > 50).all(), counts  # 0, 1, 2 and 3 cylinders all occur
+    # a blocking slot 0 crosses the straight segment tip → goal
+    seg = torch.linspace(0, 1, 50, dtype=torch.float64)[None, :, None]
+    line = core.sol.tip[:, None] + seg * (core.goal - core.sol.tip)[:, None]
+    phi_line, _ = signed_distance(cyl, line)
+    blocked = (phi_line[:, 0].amin(-1) < 0) & core.obs_mask[:, 0]
+    assert 0.2 < float(blocked.float().mean()) < 0.7
+
+
+def test_observation_layout_matches_state():
+    env = gym.make("TorchCont/Reach-v0").unwrapped
+    obs, _ = env.reset(seed=5)
+    core = env.core
+    L = core.robot.length
+    np.testing.assert_allclose(obs[0:3], core.goal[0].numpy() / L, atol=1e-6)
+    np.testing.assert_allclose(obs[3:6], core.sol.tip[0].numpy() / L, atol=1e-6)
+    np.testing.assert_allclose(obs[6:9], obs[0:3] - obs[3:6], atol=1e-6)
+    K = core.K
+    slots = obs[55:].reshape(K, 9)
+    np.testing.assert_array_equal(slots[:, 8], core.obs_mask[0].numpy().astype(np.float32))
+    assert (slots[slots[:, 8] == 0] == 0).all()  # padding is zero
+
+
+def test_failed_solve_keeps_the_state_and_is_penalised():
+    """A target inside an (inflated) obstacle is INFEASIBLE: nothing moves, the penalty is paid."""
+    core = envs.reach.ReachCore(num_envs=2, obstacles=ObstacleSampling(max_count=1, min_count=1))
+    core.reset_envs(None, torch.Generator().manual_seed(1))
+    tip = core.sol.tip.clone()
+    # put env 0's cylinder right where its next target will be (20 mm along +x), env 1's far away
+    core.obs_point[0, 0] = tip[0] + torch.tensor([20.0, 0.0, 0.0], dtype=torch.float64)
+    core.obs_direction[0, 0] = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    core.obs_radius[0, 0], core.obs_length[0, 0] = 5.0, 20.0
+    core.obs_point[1, 0] = torch.tensor([5000.0, 0.0, 0.0], dtype=torch.float64)
+    core.obs_mask[:] = True
+    before = core.sol.positions.clone()
+    lengths = core.lengths.clone()
+    d0 = core.distance.clone()
+    a = torch.tensor([[2.0 / 3.0, 0.0, 0.0], [2.0 / 3.0, 0.0, 0.0]], dtype=torch.float64)
+    r = core.step(a)
+    assert r.failed.tolist() == [True, False]
+    assert int(r.status[0]) == int(tc.Status.INFEASIBLE)
+    assert torch.equal(core.sol.positions[0], before[0]) and torch.equal(core.lengths[0], lengths[0])
+    assert float(r.reward[0]) == pytest.approx(-core.w.failed_solve, abs=1e-12)  # no progress, no contact
+    assert float(r.distance[0]) == pytest.approx(float(d0[0]))
+    assert float((core.sol.tip[1] - tip[1] - torch.tensor([20.0, 0, 0]).double()).norm()) < 1e-6  # env 1 moved
+
+
+def test_success_terminates_with_is_success():
+    env = gym.make("TorchCont/Reach-v0", obstacles=envs.NO_OBSTACLES).unwrapped
+    env.reset(seed=0)
+    core = env.core
+    core.goal[0] = core.sol.tip[0] + torch.tensor([15.0, -10.0, 5.0], dtype=torch.float64)
+    core.distance[0] = (core.goal[0] - core.sol.tip[0]).norm()
+    _, reward, terminated, truncated, info = env.step(np.array([0.5, -1 / 3, 1 / 6], np.float32))
+    assert terminated and not truncated and info["is_success"] and info["distance_mm"] < 1e-6
+    assert reward > core.w.success
+
+
+def test_vec_env_auto_resets_with_terminal_observation():
+    venv = make_vec("TorchCont/Reach-v0", num_envs=6, seed=0, obstacles=envs.NO_OBSTACLES, max_episode_steps=3)
+    obs = venv.reset()
+    core = venv.core
+    # env 2 reaches its goal on the first step; the others run into the time limit at step 3
+    core.goal[2] = core.sol.tip[2] + torch.tensor([0.0, 6.0, 0.0], dtype=torch.float64)
+    core.distance[2] = 6.0
+    goal_before = core.goal.clone()
+    actions = np.zeros((6, 3), np.float32)
+    actions[2] = (0.0, 0.2, 0.0)
+    obs, rewards, dones, infos = venv.step(actions)
+    assert dones.tolist() == [False, False, True, False, False, False]
+    term = infos[2]["terminal_observation"]
+    assert infos[2]["is_success"] and not infos[2]["TimeLimit.truncated"]
+    np.testing.assert_allclose(term[0:3], goal_before[2].numpy() / 1000.0, atol=1e-6)  # the old goal
+    assert not np.allclose(obs[2, 0:3], term[0:3])  # a new episode started
+    np.testing.assert_allclose(obs[2, 0:3], core.goal[2].numpy() / 1000.0, atol=1e-6)
+    assert "terminal_observation" not in infos[0]
+    for _ in range(2):
+        obs, rewards, dones, infos = venv.step(np.zeros((6, 3), np.float32))
+    assert dones.tolist() == [True, True, False, True, True, True]
+    assert all(infos[i]["TimeLimit.truncated"] for i in (0, 1, 3, 4, 5))
+    assert not infos[2]["TimeLimit.truncated"]
+    assert int(core.steps[0]) == 0 and int(core.steps[2]) == 2
+
+
+def test_vec_env_matches_the_single_env_physics():
+    """The batched step of N envs equals N single steps (same starts, goals, obstacles and actions)."""
+    venv = make_vec("TorchCont/Reach-v0", num_envs=4, seed=1)
+    venv.reset()
+    core = venv.core
+    prev = [core.sol.index(torch.tensor([i])) for i in range(4)]  # copies (index with a tensor)
+    actions = np.random.default_rng(0).uniform(-1, 1, (4, 3)).astype(np.float32)
+    obs_b, rew_b, _, _ = venv.step(actions)
+    for i in range(4):
+        single = envs.reach.ReachCore(num_envs=1)
+        single.reset_envs(None, torch.Generator().manual_seed(0))
+        for name in ("goal", "lengths", "obs_point", "obs_direction", "obs_radius", "obs_length", "obs_mask"):
+            getattr(single, name)[0] = getattr(core, name)[i]
+        single.sol = prev[i]
+        single.distance[0] = (single.sol.tip[0] - single.goal[0]).norm()
+        r = single.step(torch.as_tensor(actions[i : i + 1]))
+        np.testing.assert_allclose(single.observe()[0].numpy(), obs_b[i], atol=1e-5)
+        assert float(r.reward[0]) == pytest.approx(float(rew_b[i]), abs=1e-4)
+
+
+def test_airbag_action_clips_lengths_and_penalises_the_overshoot():
+    env = gym.make("TorchCont/AirbagReach-v0", obstacles=envs.NO_OBSTACLES).unwrapped
+    env.reset(seed=0)
+    core = env.core
+    core.lengths[0, 0] = 99.0  # 1 mm below the stroke end
+    a = np.zeros(30, np.float32)
+    a[0] = 1.0  # asks for 101 mm
+    d0 = float(core.distance[0])
+    _, reward, _, _, info = env.step(a)
+    assert not info["solve_failed"]
+    assert float(core.lengths[0, 0]) == 100.0 and float(core.lengths[0, 1]) == 67.5
+    # reward = progress/30 mm − 0.1·contact − 1·(mean overshoot / max_delta) = … − (1 mm / 30) / 2 mm
+    expected = (d0 - info["distance_mm"]) / 30.0 - 0.1 * info["contact_force_N"] - (1.0 / 30.0) / 2.0
+    assert reward == pytest.approx(expected, abs=1e-9)
+
+
+def test_sb3_ppo_runs_on_the_batched_env():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    venv = VecMonitor(make_vec("TorchCont/Reach-v0", num_envs=16, seed=0, max_episode_steps=10))
+    model = PPO("MlpPolicy", venv, n_steps=16, batch_size=64, n_epochs=1, seed=0, device="cpu", verbose=0)
+    model.learn(total_timesteps=256)
+    assert model.num_timesteps >= 256
+    assert len(model.ep_info_buffer) > 0  # episodes ended and were reported by VecMonitor
+
+
+def test_render_rgb_array():
+    pytest.importorskip("matplotlib")
+    env = gym.make("TorchCont/Reach-v0", render_mode="rgb_array")
+    env.reset(seed=2)
+    img = env.render()
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3 and img.std() > 0
+
+
+def test_bad_arguments_raise():
+    with pytest.raises(ValueError, match="n_elements"):
+        envs.reach.ReachCore(n_elements=15)
+    with pytest.raises(ValueError, match="render_mode"):
+        envs.ReachEnv(render_mode="ansi")
+    with pytest.raises(ValueError, match="env_id"):
+        make_vec("TorchCont/Nope-v0", 2)
+    env = gym.make("TorchCont/Reach-v0").unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(4, np.float32))
+
+
+def _cli(argv):
+    import argparse
+
+    from torchcont import rl_cli
+
+    parser = argparse.ArgumentParser(prog="torchcont")
+    rl_cli.add_parser(parser.add_subparsers(dest="command"))
+    return rl_cli.run(parser.parse_args(argv))
+
+
+def test_rl_cli_evaluate_writes_a_report(tmp_path):
+    import json
+
+    rc = _cli(
+        ["rl", "evaluate", "--policy", "straight-line", "--episodes", "4", "--max-steps", "3", "--out", str(tmp_path)]
+    )
+    assert rc == 0
+    data = json.loads((tmp_path / "results.json").read_text())
+    s = data["straight-line"]["all"]
+    assert s["episodes"] == 4 and 0.0 <= s["success_rate"] <= 1.0 and s["steps_mean"] <= 3
+    assert "| straight-line | all | 4 |" in (tmp_path / "report.md").read_text()
+
+
+def test_rl_cli_bad_input_is_exit_2(tmp_path, capsys):
+    assert _cli(["rl", "evaluate", "--policy", str(tmp_path / "none.zip")]) == 2
+    assert capsys.readouterr().err.startswith("torchcont: error: ")
+    assert _cli(["rl", "evaluate", "--policy", "model-based", "--env", "TorchCont/Reach-v0"]) == 2
+
+
+def test_exported_schedule_is_accepted_by_the_hardware_dry_run(tmp_path):
+    from torchcont.actuation.schedule import Schedule
+    from torchcont.hardware.driver import dry_run
+
+    out = tmp_path / "schedule.json"
+    rc = _cli(["rl", "export-schedule", "--policy", "straight-line", "--seed", "2", "--out", str(out)])
+    assert rc == 0  # this seeded episode reaches its goal
+    schedule = Schedule.load(out)
+    assert schedule.metadata["episode"]["success"] and len(schedule.steps) > 0
+    assert isinstance(dry_run(schedule), str)
+
+
+def test_train_script_smoke(tmp_path):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("rl_train", root / "train" / "rl" / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    sets = [
+        "total_timesteps=128",
+        "num_envs=8",
+        "algo_kwargs.n_steps=8",
+        "algo_kwargs.batch_size=32",
+        "algo_kwargs.n_epochs=1",
+        "env_kwargs.max_episode_steps=4",
+        "env_kwargs.obstacles.max_count=0",
+        "eval.num_envs=4",
+        "eval.n_eval_episodes=4",
+        "eval.eval_freq_steps=64",
+    ]
+    argv = [str(root / "train" / "rl" / "ppo_reach.json"), "--out", str(tmp_path)]
+    for s in sets:
+        argv += ["--set", s]
+    assert train.main(argv) == 0
+    meta = json.loads((tmp_path / "model.json").read_text())
+    assert meta["num_timesteps"] >= 128 and meta["last_eval_success_rate"] is not None
+    assert "eval/success_rate" in (tmp_path / "progress.csv").read_text().splitlines()[0]
+    assert (tmp_path / "model.zip").exists() and (tmp_path / "vecnormalize.pkl").exists()
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_vec_env_on_cuda_matches_cpu():
+    actions = np.random.default_rng(0).uniform(-1, 1, (32, 3)).astype(np.float32)
+    out = []
+    for device in ("cpu", "cuda"):
+        venv = make_vec("TorchCont/Reach-v0", num_envs=32, seed=0, device=device)
+        venv.reset()
+        obs, rewards, dones, _ = venv.step(actions)
+        assert venv.core.sol.positions.device.type == device
+        out.append((obs, rewards))
+    np.testing.assert_allclose(out[0][0], out[1][0], atol=1e-4)
+    np.testing.assert_allclose(out[0][1], out[1][1], atol=1e-3)

@@ -1,0 +1,183 @@
+"""``torchcont rl …``: evaluate RL policies on the torchcont envs and export a chosen path as a valve schedule.
+
+Subcommands::
+
+    torchcont rl evaluate --policy PATH|straight-line|model-based [--env ID] [--episodes 200] [--seed S]
+                          [--out DIR] [--no-baseline] [--frames]
+    torchcont rl export-schedule --policy PATH|straight-line --out schedule.json [--seed S] [--clip]
+
+``evaluate`` runs the episodes in one batched env (``envs.evaluation``), with the scripted baseline
+of the env on the same seeded episodes (straight-line tip motion for Reach, the model-based
+controller for AirbagReach), prints the success rate, final distance, contact force and path
+length, and writes ``report.md``, ``results.json`` and (``--frames``) PNG frames of episode 0 to
+``--out``. ``export-schedule`` rolls out one Reach episode, maps the configurations it passed
+through (with contact) to airbag lengths and writes the valve schedule
+(``torchcont.actuation.planning.build_schedule``) that ``torchcont hardware`` accepts.
+
+Needs gymnasium and stable-baselines3 (``pip install "torchcont[rl]"``) and the ``envs`` package
+of the repository (installed as ``torchcont_envs``). Exit status: 0 ok, 1 the request could not be
+met, 2 bad input; errors are one line on stderr, ``torchcont: error: …``.
+
+Example:
+    >>> import argparse
+    >>> sub = argparse.ArgumentParser(prog="torchcont").add_subparsers(dest="command")
+    >>> _ = add_parser(sub)
+    >>> sub.choices["rl"].parse_args(["evaluate", "--policy", "straight-line", "--episodes", "4"]).episodes
+    4
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+BASELINES = ("straight-line", "model-based")
+ENV_IDS = ("TorchCont/Reach-v0", "TorchCont/AirbagReach-v0")
+
+
+def _err(msg: str) -> None:
+    print(f"torchcont: error: {msg}", file=sys.stderr)
+
+
+def _envs():
+    """The repository's env package: ``torchcont_envs`` when installed, else ``envs`` from the checkout."""
+    try:
+        import torchcont_envs as envs  # type: ignore[import-not-found]
+    except ImportError:
+        try:
+            import envs  # type: ignore[import-not-found,no-redef]
+        except ImportError as exc:
+            raise ImportError(
+                'torchcont rl needs gymnasium, stable-baselines3 and the torchcont envs: pip install "torchcont[rl]" '
+                f"(and run from the repository or install torchcont_envs): {exc}"
+            ) from exc
+    from importlib import import_module
+
+    return envs, import_module(envs.__name__ + ".evaluation")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``rl`` with its subcommands to an ``argparse`` subparsers object."""
+    p = subparsers.add_parser(
+        "rl",
+        help="evaluate RL policies, export a chosen path as an airbag schedule",
+        description="Reinforcement learning on the torchcont environments (envs/, train/rl/).",
+    )
+    sub = p.add_subparsers(dest="rl_command", required=True)
+
+    q = sub.add_parser("evaluate", help="success rate, distance, contact force and path length vs the baseline")
+    q.add_argument("--policy", required=True, help="a trained model (.zip with its .json) or straight-line|model-based")
+    q.add_argument("--env", choices=ENV_IDS, help="env id (default: the model's, or the baseline's env)")
+    q.add_argument("--episodes", type=int, default=200, help="episodes (default 200)")
+    q.add_argument("--seed", type=int, default=12345, help="seed of the held-out episodes (default 12345)")
+    q.add_argument("--out", default="reports/rl", help="report directory (default reports/rl)")
+    q.add_argument("--no-baseline", action="store_true", help="do not run the scripted baseline")
+    q.add_argument("--frames", action="store_true", help="write PNG frames of episode 0 (needs matplotlib)")
+    q.add_argument("--max-steps", type=int, help="episode time limit (default: the env's or the model's)")
+    q.add_argument("--device", default="cpu", help="solver device (default cpu)")
+
+    q = sub.add_parser("export-schedule", help="roll out one Reach episode and write its airbag valve schedule")
+    q.add_argument("--policy", required=True, help="a trained Reach model (.zip) or straight-line")
+    q.add_argument("--seed", type=int, default=0, help="seed of the episode (default 0)")
+    q.add_argument("--out", required=True, metavar="JSON", help="where to write the schedule")
+    q.add_argument("--clip", action="store_true", help="clip airbag lengths outside 35-100 mm (and record it)")
+    q.add_argument("--timing", metavar="JSON", help="timing parameters from 'airbags calibrate' (default placeholders)")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run an ``rl`` subcommand; returns the exit status."""
+    try:
+        if args.rl_command == "evaluate":
+            return _evaluate(args)
+        if args.rl_command == "export-schedule":
+            return _export(args)
+    except (ValueError, FileNotFoundError, ImportError) as exc:
+        _err(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        return 2
+    _err(f"unknown rl command {args.rl_command!r}")
+    return 2
+
+
+def _policy(spec: str, ev, env_id: str | None, device: str):
+    """(policy, env_id, env_kwargs) for a baseline name or a model path."""
+    if spec == "straight-line":
+        return ev.StraightLine(), env_id or ENV_IDS[0], {}
+    if spec == "model-based":
+        return ev.ModelBased(), env_id or ENV_IDS[1], {}
+    path = Path(spec)
+    if not path.exists():
+        raise FileNotFoundError(f"--policy {spec!r}: no such file (or use one of {', '.join(BASELINES)})")
+    pol = ev.SB3Policy(path, device="cpu")
+    cfg = pol.meta.get("config", {})
+    env = env_id or cfg.get("env_id")
+    if env not in ENV_IDS:
+        raise ValueError(f"cannot tell the env of {spec!r}: pass --env")
+    return pol, env, ev.env_kwargs_from_config(env, cfg.get("env_kwargs", {}))
+
+
+def _evaluate(args) -> int:
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be ≥ 1, got {args.episodes}")
+    _, ev = _envs()
+    policy, env_id, kw = _policy(args.policy, ev, args.env, args.device)
+    if isinstance(policy, ev.StraightLine) and env_id != ENV_IDS[0]:
+        raise ValueError("straight-line is a Reach baseline (TorchCont/Reach-v0)")
+    if isinstance(policy, ev.ModelBased) and env_id != ENV_IDS[1]:
+        raise ValueError("model-based is an AirbagReach baseline (TorchCont/AirbagReach-v0)")
+    if args.max_steps is not None:
+        if args.max_steps < 1:
+            raise ValueError(f"--max-steps must be ≥ 1, got {args.max_steps}")
+        kw["max_episode_steps"] = args.max_steps
+    results, frames = [], [] if args.frames else None
+    core = ev.make_core(env_id, args.episodes, device=args.device, **kw)
+    results.append(ev.run_episodes(core, policy, args.seed, env_id, frames=frames))
+    if not args.no_baseline and args.policy not in BASELINES:
+        base = ev.StraightLine() if env_id == ENV_IDS[0] else ev.ModelBased()
+        core = ev.make_core(env_id, args.episodes, device=args.device, **kw)
+        results.append(ev.run_episodes(core, base, args.seed, env_id))
+    path = ev.write_report(results, Path(args.out), frames)
+    for res in results:
+        s, b = res.summary(), res.summary(res.blocked)
+        line = (
+            f"{res.policy}: success {100 * s['success_rate']:.1f} % of {s['episodes']}, "
+            f"final distance median {s['final_distance_mm_median']:.1f} mm, mean contact {s['mean_contact_N']:.3f} N, "
+            f"path {s['path_length_mm_mean']:.0f} mm"
+        )
+        if b["episodes"]:
+            line += f"; blocked: success {100 * b['success_rate']:.1f} % of {b['episodes']}"
+        print(line)
+    print(f"report: {path}")
+    return 0
+
+
+def _export(args) -> int:
+    _, ev = _envs()
+    policy, env_id, kw = _policy(args.policy, ev, ENV_IDS[0], "cpu")
+    if env_id != ENV_IDS[0] or isinstance(policy, ev.ModelBased):
+        raise ValueError("export-schedule takes a Reach policy (TorchCont/Reach-v0) or straight-line")
+    from torchcont.actuation.timing import TimingModel
+
+    timing = TimingModel.load(args.timing) if args.timing else None
+    core = ev.make_core(env_id, 1, **kw)
+    sols: list = []
+    res = ev.run_episodes(core, policy, args.seed, env_id, record_solutions=sols)
+    schedule = ev.chosen_path_schedule(core.robot, sols, clip=args.clip, timing=timing)
+    schedule.metadata["episode"] = {
+        "seed": args.seed,
+        "policy": res.policy,
+        "success": bool(res.success[0]),
+        "final_distance_mm": float(res.final_distance_mm[0]),
+        "obstacles": [o.__dict__ for o in core.obstacle_list(0)],
+        "goal_mm": core.goal[0].tolist(),
+    }
+    schedule.save(args.out)
+    print(
+        f"{len(sols) - 1} path steps → {len(schedule.steps)} schedule steps, {schedule.total_ms} ms, "
+        f"success {bool(res.success[0])}, final distance {float(res.final_distance_mm[0]):.1f} mm → {args.out}"
+    )
+    return 0 if bool(res.success[0]) else 1
+
+
+__all__ = ["add_parser", "run"]

@@ -1,0 +1,157 @@
+"""Train PPO or SAC on a batched torchcont env from a JSON config (issue 7).
+
+    python train/rl/train.py train/rl/ppo_reach.json [--set total_timesteps=4096 --set num_envs=16] [--out DIR]
+
+Config keys (see ``ppo_reach.json``): ``name``, ``algo`` ("ppo" | "sac"), ``env_id``, ``num_envs``,
+``total_timesteps``, ``seed``, ``device`` (solver and policy), ``env_kwargs`` (the env's arguments;
+``obstacles`` and ``rewards`` as dicts of :class:`envs.ObstacleSampling` / :class:`envs.RewardWeights`
+fields, ``robot`` as a dict of :class:`torchcont.Robot` fields replacing the env's default robot),
+``algo_kwargs`` (passed to the SB3 constructor), ``vec_normalize`` (VecNormalize arguments or
+null), ``eval`` (``num_envs``, ``seed``, ``eval_freq_steps``, ``n_eval_episodes``).
+``--set key=value`` overrides a key (dots for nesting, the value parsed as JSON).
+
+Writes to ``--out`` (default ``train/logs/<name>``): ``progress.csv`` (SB3's CSV logger: rollout
+and train statistics, ``eval/mean_reward`` and ``eval/success_rate`` of the EvalCallback),
+``evaluations.npz``, ``best_model.zip``, the final ``model.zip`` with ``vecnormalize.pkl`` and
+``model.json`` (metadata: torchcont, torch and SB3 versions, robot, env and training config,
+date, timesteps, wall time, env steps/s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:  # the envs/ package of the repository
+    sys.path.insert(0, str(ROOT))
+
+
+def load_config(path: str, overrides: list[str]) -> dict:
+    cfg = json.loads(Path(path).read_text())
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"train.py: error: --set needs key=value, got {item!r}")
+        try:
+            v = json.loads(value)
+        except json.JSONDecodeError:
+            v = value
+        node = cfg
+        *parents, last = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[last] = v
+    return cfg
+
+
+def env_kwargs(cfg: dict) -> dict:
+    """The env's keyword arguments from the config (dicts → ObstacleSampling, RewardWeights, Robot)."""
+    from envs.evaluation import env_kwargs_from_config
+
+    return env_kwargs_from_config(cfg["env_id"], cfg.get("env_kwargs", {}))
+
+
+def build_envs(cfg: dict):
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    import envs
+
+    kw = env_kwargs(cfg)
+    dev = cfg.get("device", "cpu")
+    train_env = VecMonitor(envs.make_vec(cfg["env_id"], cfg["num_envs"], seed=cfg["seed"], device=dev, **kw))
+    ev = cfg.get("eval", {})
+    eval_env = VecMonitor(
+        envs.make_vec(cfg["env_id"], ev.get("num_envs", 8), seed=ev.get("seed", cfg["seed"] + 1000), device=dev, **kw)
+    )
+    vn = cfg.get("vec_normalize")
+    if vn:
+        train_env = VecNormalize(train_env, **vn)
+        eval_env = VecNormalize(
+            eval_env, training=False, norm_reward=False, **{k: v for k, v in vn.items() if k == "norm_obs"}
+        )
+    return train_env, eval_env
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("config", help="JSON config (train/rl/*.json)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    ap.add_argument("--out", help="output directory (default train/logs/<name>)")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config, args.set)
+
+    import stable_baselines3 as sb3
+    import torch
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.logger import configure
+
+    import torchcont as tc
+
+    algo = {"ppo": PPO, "sac": SAC}.get(cfg["algo"].lower())
+    if algo is None:
+        raise SystemExit(f"train.py: error: algo must be 'ppo' or 'sac', got {cfg['algo']!r}")
+    out = Path(args.out or ROOT / "train" / "logs" / cfg["name"])
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg["seed"])
+    train_env, eval_env = build_envs(cfg)
+    model = algo(
+        "MlpPolicy", train_env, seed=cfg["seed"], device=cfg.get("device", "cpu"), **cfg.get("algo_kwargs", {})
+    )
+    model.set_logger(configure(str(out), ["csv", "stdout"]))
+    ev = cfg.get("eval", {})
+    freq = max(1, int(ev.get("eval_freq_steps", 50_000)) // cfg["num_envs"])  # EvalCallback counts vec steps
+    callback = EvalCallback(
+        eval_env,
+        n_eval_episodes=int(ev.get("n_eval_episodes", 32)),
+        eval_freq=freq,
+        log_path=str(out),
+        best_model_save_path=str(out),
+        deterministic=True,
+        verbose=0,
+    )
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=int(cfg["total_timesteps"]), callback=callback)
+    wall = time.perf_counter() - t0
+    model.save(str(out / "model.zip"))
+    norm = None
+    if cfg.get("vec_normalize"):
+        norm = "vecnormalize.pkl"
+        train_env.save(str(out / norm))
+    meta = {
+        "torchcont": tc.__version__,
+        "torch": torch.__version__,
+        "stable_baselines3": sb3.__version__,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "config": cfg,
+        "robot": train_env.unwrapped.core.robot.to_dict() if hasattr(train_env, "unwrapped") else None,
+        "num_timesteps": int(model.num_timesteps),
+        "wall_s": wall,
+        "env_steps_per_s": model.num_timesteps / wall,
+        "vecnormalize": norm,
+        "last_eval_success_rate": _last_success(out),
+    }
+    (out / "model.json").write_text(json.dumps(meta, indent=2, default=str))
+    print(f"trained {model.num_timesteps} steps in {wall:.1f} s ({meta['env_steps_per_s']:.0f} steps/s) → {out}")
+    return 0
+
+
+def _last_success(out: Path):
+    import numpy as np
+
+    f = out / "evaluations.npz"
+    if not f.exists():
+        return None
+    d = np.load(f)
+    if "successes" not in d or len(d["successes"]) == 0:
+        return None
+    return float(np.mean(d["successes"][-1]))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
