@@ -207,10 +207,6 @@ class Cylinders:
             self.mask,
         )
 
-    def to_mm(self, origin: Tensor, length: float) -> Cylinders:
-        """The inverse of :meth:`scaled` (without the inflation)."""
-        p, r, h = self.point * length + origin, self.radius * length, self.half_length * length
-        return Cylinders(p, self.direction, r, h, self.mask)
 
 
 _FIELDS = dataclasses.fields(Cylinders)

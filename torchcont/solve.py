@@ -352,6 +352,7 @@ def solve(
         return out
     base, qb, g, D = _robot_tensors(robot, dtype, device)
     cyl = _obstacles(robot, obstacles, B, base)
+    cyl_mm = as_cylinders(obstacles, B, dtype, device)  # as given (not inflated), for re-solves
     if cyl is not None and formulation != "kkt":
         raise ValueError(f"obstacles need formulation='kkt' (the paper form has no contact), got {formulation!r}")
     rest = None
@@ -422,7 +423,7 @@ def solve(
                 robot,
                 P[redo],
                 n,
-                cyl.to_mm(base, L).index(redo),
+                cyl_mm.index(redo),
                 "auto",
                 formulation,
                 config,
@@ -439,7 +440,28 @@ def solve(
         contact = solve_contact(problem, result, cyl, config, config.contact, feasible, L)
         result = contact.result
     result.status[~feasible] = int(Status.INFEASIBLE)
-    return _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
+    sol = _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
+    if cyl is not None and config.contact.marquardt:
+        # The few contact solves that fail with the Marquardt-scaled inner solves are tried once
+        # more with Table 1's μI damping (each setting solves some that the other does not).
+        redo = (feasible & ~sol.converged).nonzero().squeeze(1)
+        if redo.numel():
+            plain = dataclasses.replace(config, contact=dataclasses.replace(config.contact, marquardt=False))
+            again = solve(
+                robot,
+                P[redo],
+                n,
+                cyl_mm.index(redo),
+                None,
+                formulation,
+                plain,
+                None if rest is None else rest[redo],
+            )
+            ok = again.converged
+            _replace_rows(sol, redo[ok], again.index(ok))
+            sol.iterations[redo[~ok]] += again.iterations[~ok]
+        sol.seconds = time.perf_counter() - t0
+    return sol
 
 
 def _not_converged(B: int, device) -> Tensor:
