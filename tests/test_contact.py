@@ -271,3 +271,14 @@ def test_large_batches_are_chunked_with_their_per_sample_obstacles(monkeypatch):
     chunked = tc.solve(ROBOT, T, obstacles=c, config=tc.LMConfig(cpu_chunk=40))  # chunks of 2 samples
     assert chunked.contacts.flatten(1).any(1).tolist() == [False, True] * 3
     assert torch.allclose(chunked.positions, whole.positions, atol=1e-5)
+
+
+def test_equilibrium_warm_started_from_a_contact_solution():
+    cyl = tc.Cylinder((0.0, 10.0, -800.0), (1.0, 0.0, 0.0), 50.0)
+    first = tc.equilibrium(ROBOT, obstacles=[cyl])
+    push = torch.tensor([[0.0, 0.02, 0.0]], dtype=torch.float64)  # a small sideways tip force
+    warm = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl], init=first)
+    cold = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl])
+    assert bool(warm.converged.all()) and warm.penetration.max() <= 1e-3
+    assert torch.allclose(warm.positions, cold.positions, atol=1e-2)
+    assert warm.iterations.sum() <= cold.iterations.sum()

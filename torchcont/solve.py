@@ -617,6 +617,32 @@ def equilibrium(
     feasible = torch.ones(B, dtype=torch.bool, device=device)
     if cyl is not None:
         feasible &= ~_inside(cyl, torch.zeros(B, 3, dtype=dtype, device=device))
+    warm = _warm_multipliers(init, cyl, B, n, F_ref)
+    if warm is not None:  # start in contact from a previous contact solution (see solve)
+        start = LMResult(
+            State(q, q.new_zeros(B, 0)),
+            _not_converged(B, device),
+            torch.zeros_like(f[:, 0], dtype=torch.long),
+            torch.full_like(f[:, 0], float("inf")),
+        )
+        contact = solve_contact(problem, start, cyl, config, config.contact, feasible, L, multipliers=warm)
+        contact.result.status[~feasible] = int(Status.INFEASIBLE)
+        sol = _finish(robot, problem, contact.result, base, F_ref, None, f, t0, contact)
+        redo = (feasible & ~sol.converged).nonzero().squeeze(1)
+        if redo.numel():
+            cold = equilibrium(
+                robot,
+                f[redo],
+                tau[redo],
+                None if rest is None else rest[redo],
+                n,
+                as_cylinders(obstacles, B, dtype, device).index(redo),
+                None,
+                config,
+            )
+            _replace_rows(sol, redo, cold)
+        sol.seconds = time.perf_counter() - t0
+        return sol
     result = levenberg_marquardt(problem, State(q, q.new_zeros(B, 0)), config, active=feasible)
     if config.continuation:
         _load_ramp(problem, result, qb, config)
