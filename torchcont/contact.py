@@ -9,21 +9,24 @@ corrects it where the text is not a working method (seed notes 4–6):
   closest to the obstacle is a candidate too, so a chord cannot cut a corner of the cylinder. A
   contact at the point r_e + t·d_e of segment e shares its force with nodes e and e+1 as
   (1 − t, t), which is where ``Solution.contact_forces`` puts it.
-* Each contact in Ω is a force f ≥ 0 along the outward normal n, an unknown of the inner LM
-  solve next to the tip multiplier, with the row
+* Each candidate in Ω (those within ``band`` of an obstacle, or carrying force) is a force
+  f ≥ 0 along the outward normal n, an unknown of the inner LM solve next to the tip multiplier,
+  with the row
 
-      n·r_c − h + (f − λ)/ρ = 0                      (Eq. 48's ρc − λ⁽ᵏ⁾ = 0, completed)
+      (f − max(0, λ − ρc))/ρ = 0,   c = n·r_c − h          (Eq. 48's ρc − λ⁽ᵏ⁾ = 0, completed)
 
-  where n·r = h is the obstacle's tangent plane at the contact point. At the inner solution
-  f = λ − ρ·c: the augmented-Lagrangian force. The multiplier update is λ ← max(0, f), the
-  standard one (seed note 4; Eq. 47's |ρc − λ| is not). The plane is a supporting half-space of
-  the convex cylinder, so the row's Jacobian is exact and a point on the plane's outer side is
-  never inside; the plane follows the contact point from one outer iteration to the next.
-* Ω is updated as in Table 2 (new interference joins), and a contact whose force comes out
-  ≤ 0 leaves it (complementarity: no pulling, no force across a gap).
+  where n·r = h is the obstacle's tangent plane at the contact point: f = λ − ρc where the
+  contact pushes (the augmented-Lagrangian force), f = 0 where it does not — complementarity
+  inside the solve, no pulling, no force across a gap. The multiplier update is λ ← max(0, λ − ρc),
+  the standard one (seed note 4; Eq. 47's |ρc − λ| is not). The plane is a supporting half-space
+  of the convex cylinder, so the row's Jacobian is exact and a point on its outer side is never
+  inside; the plane follows the contact point from one outer iteration to the next.
 * ρ grows by ``rho_growth`` for the samples whose constraint violation fell by less than 4× in an
   outer iteration (the usual safeguard; with Table 2's fixed ρ = 2 the loop needs far more than K
-  iterations to reach 0.01 mm for the soft paper robot).
+  iterations to reach 0.001 mm for the soft paper robot).
+* The inner solves use Marquardt's scaling; one that stalls on a kink of the max is re-solved with
+  the branches frozen, and one that stalls below ``stall_tol`` counts as converged.
+* A previous contact solution (its multipliers) can start the loop in contact (``multipliers``).
 
 A sample is done when its inner solve converged, nothing penetrates by more than
 ``penetration_tol`` and every contact that carries force is within ``gap_tol`` of the surface.
