@@ -36,6 +36,9 @@ def test_infeasible_target_exits_nonzero(capsys):
         (["solve", "--elements", "0"], "--elements must be ≥ 1"),
         (["solve", "--target", "nan", "0", "0"], "--target must be finite"),
         (["bogus"], "invalid choice"),
+        (["solve", "--obstacle", "0", "0", "-400", "0", "0", "0", "70"], "direction must be non-zero"),
+        (["solve", "--preset", "paper-e9"], "invalid choice"),
+        (["solve", "--preset", "paper-e3.1", "--formulation", "paper"], "obstacles need --formulation kkt"),
     ],
 )
 def test_bad_arguments_one_line_nonzero_exit(argv, msg):
@@ -43,3 +46,14 @@ def test_bad_arguments_one_line_nonzero_exit(argv, msg):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and msg in lines[0], proc.stderr
+
+
+def test_solve_with_a_preset_obstacle_reports_the_contacts(tmp_path, capsys):
+    png = tmp_path / "wrap.png"
+    argv = ["solve", "--target", "100", "200", "-800", "--preset", "paper-e3.1", "--json", "--plot", str(png)]
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "converged" and out["penetration_mm"] <= 1e-3
+    assert out["contact_nodes"] and set(out["contact_forces_N"]) == {str(j) for j in out["contact_nodes"]}
+    assert out["obstacles"][0]["radius"] == 70.0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
