@@ -208,7 +208,6 @@ class Cylinders:
         )
 
 
-
 _FIELDS = dataclasses.fields(Cylinders)
 
 
@@ -297,12 +296,13 @@ def signed_distance(cyl: Cylinders, x: Tensor) -> tuple[Tensor, Tensor]:
     return phi, normal
 
 
-def closest_on_segments(cyl: Cylinders, a: Tensor, b: Tensor, iterations: int = 40) -> Tensor:
+def closest_on_segments(cyl: Cylinders, a: Tensor, b: Tensor, iterations: int = 30) -> Tensor:
     """Parameter t ∈ [0, 1] of the point of each segment a + t(b − a) with the least φ.
 
     φ is convex along a line, so the minimiser is unique (up to flat stretches). For an infinite
     cylinder it is closed form (the radial distance is the norm of an affine function of t); for a
-    finite one a golden-section search of ``iterations`` steps refines it.
+    finite one the same point is right unless it lies beyond a cap or inside, and only those
+    segments are refined by a golden-section search of ``iterations`` steps.
 
     Args:
         cyl: B samples, K cylinders.
@@ -319,32 +319,44 @@ def closest_on_segments(cyl: Cylinders, a: Tensor, b: Tensor, iterations: int = 
     den = (rab * rab).sum(-1)
     t = torch.where(den > 1e-30, -(ra * rab).sum(-1) / den.clamp_min(1e-30), torch.zeros_like(den)).clamp(0.0, 1.0)
     finite = torch.isfinite(cyl.half_length)
-    if bool(finite.any()):
-        lo, hi = torch.zeros_like(t), torch.ones_like(t)
-        g = (math.sqrt(5.0) - 1.0) / 2.0
+    if not bool(finite.any()):
+        return t
+    # For a finite cylinder the closest point of the infinite one is still the answer when it lies
+    # radially outside and between the caps (there φ_finite = φ_infinite ≤ φ_finite elsewhere).
+    # Only the other segments (near a cap, or inside) are refined, by golden section.
+    R = cyl.radius[:, :, None].expand_as(t)
+    H = cyl.half_length[:, :, None].expand_as(t)
+    x = va + t[..., None] * ab  # relative to the axis point
+    s_ax = (x * A).sum(-1)
+    rho = (x - s_ax[..., None] * A).norm(dim=-1)
+    refine = finite[:, :, None] & ((s_ax.abs() > H) | (rho < R))
+    if not bool(refine.any()):
+        return t
+    idx = refine.nonzero(as_tuple=True)
+    va_r, ab_r, A_r = va[idx], ab[idx], A.expand_as(va)[idx]
+    R_r, H_r = R[idx], H[idx]
 
-        def phi_at(tt: Tensor) -> Tensor:
-            x = a[:, None] + tt[..., None] * ab  # (B, K, N, 3)
-            v = x - cyl.point[:, :, None, :]
-            s = (v * A).sum(-1)
-            rho = (v - s[..., None] * A).norm(dim=-1)
-            dr = rho - cyl.radius[:, :, None]
-            da = s.abs() - cyl.half_length[:, :, None]
-            out = torch.sqrt(dr.clamp_min(0) ** 2 + da.clamp_min(0) ** 2)
-            return out + torch.minimum(torch.maximum(dr, da), torch.zeros_like(dr))
+    def phi_at(tt: Tensor) -> Tensor:
+        v = va_r + tt[:, None] * ab_r
+        s_ = (v * A_r).sum(-1)
+        dr = (v - s_[:, None] * A_r).norm(dim=-1) - R_r
+        da = s_.abs() - H_r
+        out = torch.sqrt(dr.clamp_min(0) ** 2 + da.clamp_min(0) ** 2)
+        return out + torch.minimum(torch.maximum(dr, da), torch.zeros_like(dr))
 
+    lo, hi = torch.zeros_like(R_r), torch.ones_like(R_r)
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+    f1, f2 = phi_at(x1), phi_at(x2)
+    for _ in range(iterations):
+        left = f1 < f2
+        hi = torch.where(left, x2, hi)
+        lo = torch.where(left, lo, x1)
         x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
         f1, f2 = phi_at(x1), phi_at(x2)
-        for _ in range(iterations):
-            left = f1 < f2
-            hi = torch.where(left, x2, hi)
-            lo = torch.where(left, lo, x1)
-            x1n, x2n = hi - g * (hi - lo), lo + g * (hi - lo)
-            x1, x2 = x1n, x2n
-            f1, f2 = phi_at(x1), phi_at(x2)
-        tg = 0.5 * (lo + hi)
-        ends = torch.stack((torch.zeros_like(tg), torch.ones_like(tg), tg), -1)
-        vals = torch.stack([phi_at(ends[..., i]) for i in range(3)], -1)
-        tg = ends.gather(-1, vals.argmin(-1, keepdim=True))[..., 0]
-        t = torch.where(finite[:, :, None], tg, t)
+    tg = 0.5 * (lo + hi)
+    ends = torch.stack((torch.zeros_like(tg), torch.ones_like(tg), tg), -1)
+    vals = torch.stack([phi_at(ends[:, i]) for i in range(3)], -1)
+    t = t.clone()
+    t[idx] = ends.gather(-1, vals.argmin(-1, keepdim=True))[:, 0]
     return t
