@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 from torch import Tensor
 
@@ -109,12 +107,7 @@ class ReachCore(BatchedCore):
 
     def _advance(self, a: Tensor):
         target = self.targets(a)
-        config = self.lm_config
-        if self.K and self.device.type == "cpu" and self.N > 1024:
-            # tc.solve's CPU chunking (batches > max(1024, cpu_chunk / n)) slices init but not
-            # per-sample obstacles (torchcont 0.2.0.dev0): solve in one piece until that is fixed
-            config = dataclasses.replace(config or tc.LMConfig(), cpu_chunk=0)
-        new = tc.solve(self.robot, target, self.n, obstacles=self.cylinders(), init=self.sol, config=config)
+        new = tc.solve(self.robot, target, self.n, obstacles=self.cylinders(), init=self.sol, config=self.lm_config)
         lengths, infeasible = geometric_infeasibility(self.robot, new, self.geometry)
         return new, lengths, infeasible
 
