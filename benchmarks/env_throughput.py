@@ -141,8 +141,7 @@ def main(argv=None) -> int:
         + (f"{args.note}\n" if args.note else "")
         + "\n`venv.step` of `envs.make_vec(id, N)` with uniform random actions, after one warm-up step; at most "
         f"{steps} timed steps or {budget:g} s per case (the large obstacle cases time a single step). n = 20, "
-        "float64, default LMConfig (Reach with obstacles at N > 1024: `cpu_chunk=0`, tc.solve's chunking does not "
-        "slice per-sample obstacles yet). Obstacles: 0–3 finite cylinders per env (`ObstacleSampling()`). "
+        "float64, default LMConfig. Obstacles: 0–3 finite cylinders per env (`ObstacleSampling()`). "
         "Failed solves: share of env steps whose solve did not converge (state kept). The env cases time the "
         "first steps after a reset, when few robots touch an obstacle (last column); the PPO case runs into "
         "steady state, where more do, which is why it is slower than the env case of the same N.\n\n"
