@@ -9,9 +9,7 @@ from typing import Any
 from . import cosserat, pcc
 
 
-def compare(
-    robot: Any, targets: Any, n_elements: int = 20, models: Sequence[str] = ("vc", "pcc", "cosserat")
-) -> dict:
+def compare(robot: Any, targets: Any, n_elements: int = 20, models: Sequence[str] = ("vc", "pcc", "cosserat")) -> dict:
     """All models on the same targets in one call: ``{name: Solution}``, each with its own
     ``seconds`` (wall clock of that model's solve) and per-sample status.
 
