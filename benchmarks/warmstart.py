@@ -3,6 +3,7 @@ along a path, and the learned network (issue 6, section 3).
 
     python benchmarks/warmstart.py --dataset /tmp/ds100k     # writes the "warmstart" section of RESULTS.md
     python benchmarks/warmstart.py --dataset DIR --quick      # smoke size, prints only
+    python benchmarks/warmstart.py --obstacles --dataset LAB  # obstacle scenes: section "warmstart_obstacles"
 
 Paper robot, n = 20, float64, default LMConfig (same tolerance for every start), B = 1024 held-out
 targets drawn with the dataset's sampler from a seed the dataset does not use. Times are medians
@@ -265,6 +266,256 @@ def run(dataset: Path, checkpoints: list[Path], B: int, rounds: int, paths: int 
     )
 
 
+# ------------------------------------------------------------------------------------------------
+# With obstacles (--obstacles): a fixed set of obstacle scenes, held-out targets in the same scenes
+# ------------------------------------------------------------------------------------------------
+
+
+def obstacle_stats(name: str, seconds: float, cpu: float, sol: tc.Solution, count: int, touching, note="") -> dict:
+    """stats() plus penetration and the same numbers over the samples that touch (per the cold solve)."""
+    row = stats(name, seconds, sol, count, note=note)
+    row["cpu_seconds"] = cpu
+    row["solves_per_cpu_s"] = count / cpu
+    conv = sol.converged
+    pen = sol.penetration[conv].double()
+    row["penetration_max_mm"] = float(pen.max()) if len(pen) else float("nan")
+    row["in_contact"] = float(sol.contacts.flatten(1).any(1).double().mean())
+    t = touching
+    row["touching"] = int(t.sum())
+    row["touching_converged"] = float(conv[t].double().mean()) if t.any() else float("nan")
+    row["touching_it_mean"] = float(sol.iterations[t].double().mean()) if t.any() else float("nan")
+    row["touching_outer_mean"] = float(sol.outer_iterations[t].double().mean()) if t.any() else float("nan")
+    row["free_it_mean"] = float(sol.iterations[~t].double().mean()) if (~t).any() else float("nan")
+    return row
+
+
+def scene_paths(robot, obs_cfg, scene_set, count: int, steps: int, seed: int):
+    """(steps+1, count, 3) S-paths (as s_paths) and their scene (count,): scenes assigned in turn,
+    paths with a point inside an inflated obstacle of their scene left out (drawn until ``count``)."""
+    from torchcont.data.obstacles import FIELDS, inside
+
+    pad = 0.5 * robot.diameter + obs_cfg.clearance_mm
+    kept_paths, kept_scene, round_ = [], [], 0
+    while sum(p.shape[1] for p in kept_paths) < count and round_ < 50:
+        path = s_paths(2 * count, steps, seed + round_, robot.length)
+        scene = torch.arange(2 * count) % obs_cfg.scenes
+        obs = {f: scene_set[f][scene] for f in FIELDS}
+        bad = torch.zeros(2 * count, dtype=torch.bool)
+        for k in range(steps + 1):
+            bad |= inside(obs, path[k], pad)
+        kept_paths.append(path[:, ~bad])
+        kept_scene.append(scene[~bad])
+        round_ += 1
+    return torch.cat(kept_paths, dim=1)[:, :count], torch.cat(kept_scene)[:count]
+
+
+def run_obstacles(dataset: Path, B: int, rounds: int, paths: int, steps: int) -> dict:
+    from torchcont.data.obstacles import FIELDS, chunk_problems, scenes, to_cylinders
+
+    robot = tc.Robot.paper()
+    n = 20
+    ds = TorchcontDataset(dataset)
+    cfg = ds.obstacle_config
+    if ds.n_elements != n or cfg is None or not cfg.scenes:
+        raise SystemExit(f"--obstacles needs a dataset with n = {n} and obstacle scenes (dataset generate --scenes S)")
+    scene_set = scenes(robot, cfg, n)
+    ident = dict(ds.identity, seed=HELDOUT_SEED, samples=B, chunk=B, chunks=1)
+    P, obs, scene = chunk_problems(robot, ident, 0, scene_set)
+    cyl = to_cylinders(obs)
+    T = ds.tensors
+    tc.solve(robot, P[:8], n, obstacles=cyl.index(slice(0, 8)))  # warm-up
+    path, path_scene = scene_paths(robot, cfg, scene_set, paths, steps, HELDOUT_SEED + 1)
+    m = path.shape[1]
+    path_cyl = to_cylinders({f: scene_set[f][path_scene] for f in FIELDS})
+    path_all = path[1:].reshape(-1, 3)
+    path_all_cyl = to_cylinders({f: scene_set[f][path_scene.repeat(steps)] for f in FIELDS})  # step-major
+    first = tc.solve(robot, path[0], n, obstacles=path_cyl)
+
+    def along():
+        prev, out = first, []
+        for k in range(1, steps + 1):
+            prev = tc.solve(robot, path[k], n, obstacles=path_cyl, init=prev)
+            out.append(prev)
+        return tc.Solution.cat(out)
+
+    def along_shape_only():
+        prev, out = first, []
+        for k in range(1, steps + 1):
+            st = ws.solution_start(robot, prev.quaternions, prev.tip_force)
+            prev = tc.solve(robot, path[k], n, obstacles=path_cyl, init=st)
+            out.append(prev)
+        return tc.Solution.cat(out)
+
+    methods = [
+        ("cold (default start + Table 2's loop)", lambda: tc.solve(robot, P, n, obstacles=cyl), "held"),
+        (
+            "nearest neighbour, same scene (shape + tip force)",
+            lambda: tc.solve(robot, P, n, obstacles=cyl, init=ws.dataset_start(ds, P, scene, multipliers=False)),
+            "held",
+        ),
+        (
+            "nearest neighbour, same scene (shape + tip force + contact multipliers)",
+            lambda: tc.solve(robot, P, n, obstacles=cyl, init=ws.dataset_start(ds, P, scene)),
+            "held",
+        ),
+        ("cold on the path targets", lambda: tc.solve(robot, path_all, n, obstacles=path_all_cyl), "path"),
+        ("previous solution along S paths (shape + tip force)", along_shape_only, "path"),
+        ("previous solution along S paths (with contact multipliers)", along, "path"),
+    ]
+    # Count the samples that a warm contact start leaves unconverged and tc.solve re-solves cold: its
+    # recursive call solve(robot, P[redo], n, obstacles, "auto", ...) goes through the module global,
+    # which this wrapper replaces (tc.solve, called here, is the original function object).
+    solve_module = sys.modules["torchcont.solve"]  # the module (torchcont.solve the attribute is the function)
+    original, redone = solve_module.solve, [0]
+
+    def counting(*a, **k):
+        if len(a) > 4 and isinstance(a[4], str) and a[4] == "auto":
+            redone[0] += len(a[1])
+        return original(*a, **k)
+
+    walls = {name: [] for name, *_ in methods}
+    cpus = {name: [] for name, *_ in methods}
+    resolved = {}
+    sols = {}
+    solve_module.solve = counting
+    try:
+        for r in range(rounds):
+            for name, fn, _ in methods:
+                redone[0] = 0
+                t0, c0 = time.perf_counter(), time.process_time()
+                sols[name] = fn()
+                walls[name].append(time.perf_counter() - t0)
+                cpus[name].append(time.process_time() - c0)
+                resolved[name] = redone[0]
+                print(f"round {r + 1}/{rounds} {name:75s} {walls[name][-1]:7.2f} s", flush=True)
+    finally:
+        solve_module.solve = original
+    cold_held = sols[methods[0][0]]
+    cold_path = sols["cold on the path targets"]
+    touch = {"held": cold_held.contacts.flatten(1).any(1), "path": cold_path.contacts.flatten(1).any(1)}
+    rows, checks = [], {}
+    for name, _, which in methods:
+        count = B if which == "held" else m * steps
+        row = obstacle_stats(
+            name, statistics.median(walls[name]), statistics.median(cpus[name]), sols[name], count, touch[which]
+        )
+        row["targets"] = which
+        row["resolved_cold"] = resolved[name]
+        rows.append(row)
+        cold = cold_held if which == "held" else cold_path
+        s = sols[name]
+        if s is not cold:
+            both = cold.converged & s.converged
+            checks[name] = dict(
+                cold_converged_this_not=int((cold.converged & ~s.converged).sum()),
+                this_converged_cold_not=int((s.converged & ~cold.converged).sum()),
+                both_converged=int(both.sum()),
+                final_error_worse_beyond_1e6mm=int(
+                    (both & (s.tip_error > torch.maximum(cold.tip_error, torch.tensor(ACCURACY_MM)))).sum()
+                ),
+                penetration_worse_beyond_1e3mm=int((both & (s.penetration > cold.penetration + 1e-3)).sum()),
+                max_final_error_mm=float(s.tip_error[s.converged].max()) if s.converged.any() else float("nan"),
+                max_penetration_mm=float(s.penetration[s.converged].max()) if s.converged.any() else float("nan"),
+            )
+        print(
+            f"{name:75s} {row['solves_per_s']:6.0f} solves/s {row['solves_per_cpu_s']:6.0f}/CPU-s "
+            f"conv {100 * row['converged']:6.2f}% it {row['it_mean']:.2f} (touching {row['touching_it_mean']:.2f}, "
+            f"free {row['free_it_mean']:.2f}) pen max {row['penetration_max_mm']:.1e}",
+            flush=True,
+        )
+    nn_idx = ws.nearest_samples(T["targets"], P, T["scene"], scene)
+    nn_dist = (T["targets"][nn_idx] - P).norm(dim=1)
+    return dict(
+        rows=rows,
+        checks=checks,
+        B=B,
+        rounds=rounds,
+        paths=m,
+        steps=steps,
+        spacing_mm=float((path[1:] - path[:-1]).norm(dim=-1).median()),
+        dataset_samples=len(ds),
+        dataset_in_contact=float(T["contacts"].flatten(1).any(1).double().mean()),
+        obstacles=ds.identity["obstacles"],
+        nn_distance_median_mm=float(nn_dist.median()),
+        nn_distance_p95_mm=float(nn_dist.quantile(0.95)),
+        machine=common.machine(),
+        date=common.today(),
+        load_average=os.getloadavg() if hasattr(os, "getloadavg") else None,
+    )
+
+
+def markdown_obstacles(res: dict) -> str:
+    o = res["obstacles"]
+    lines = [
+        "## Warm starts with obstacles (`benchmarks/warmstart.py --obstacles`)",
+        "",
+        f"Machine: {res['machine']}. Date: {res['date']}. Shared machine (load average "
+        f"{', '.join(f'{v:.1f}' for v in res['load_average'] or ())} at the end): wall-clock timings are noisy; "
+        "solves per CPU-second are less so.",
+        "",
+        f"A lab with fixed obstacle layouts: {o['scenes']} scenes of {o['min_count']}–{o['max_count']} "
+        "finite cylinders "
+        f"(radius {o['radius_mm'][0]:.0f}–{o['radius_mm'][1]:.0f} mm, length {o['length_mm'][0]:.0f}–"
+        f"{o['length_mm'][1]:.0f} mm, slot 0 crossing the free backbone of a reference target; "
+        "`torchcont.data.ObstacleConfig`), drawn once from `scene_seed`. The dataset: "
+        f"{res['dataset_samples']:,} converged samples in these scenes "
+        f"({100 * res['dataset_in_contact']:.1f} % in contact). Held-out: B = {res['B']} targets of the dataset's "
+        "sampler (uniform in |P| ≤ 0.95 L, redrawn while inside an inflated obstacle), each in a random scene, "
+        "from an unused seed. Paper robot, n = 20, float64, default `LMConfig` (same tolerances for every start), "
+        f"medians over {res['rounds']} round-robin rounds; solves/s include finding the start.",
+        f"Nearest neighbour: the stored sample of the same scene with the nearest target (distance median "
+        f"{res['nn_distance_median_mm']:.0f} mm, p95 {res['nn_distance_p95_mm']:.0f} mm), passed as a Solution; "
+        "with its contact multipliers the contact loop starts in contact (`tc.solve` then re-solves cold the "
+        "samples that do not converge that way). Paths: "
+        f"{res['paths']} S-shaped paths ({res['steps']} steps of {res['spacing_mm']:.0f} mm, points outside the "
+        "obstacles) in the same scenes, each step started from the previous step's Solution; their cold row solves "
+        "the same path targets cold. 'Touching': samples whose cold solution is in contact.",
+        "",
+        "| start | targets | solves/s (wall) | solves per CPU-s | × cold (CPU) | converged | converged (touching) "
+        "| LM iterations mean / p99 / max | mean iterations, touching / free | outer its (touching) "
+        "| final e_m median / max (mm) | max penetration (mm) | warm start failed, re-solved cold |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    cold = {r["targets"]: r for r in res["rows"] if r["start"].startswith("cold")}
+    for r in res["rows"]:
+        c = cold[r["targets"]]
+        lines.append(
+            f"| {r['start']} | {'held-out' if r['targets'] == 'held' else 'paths'} ({r['B']}) | "
+            f"{r['solves_per_s']:.0f} | {r['solves_per_cpu_s']:.0f} | "
+            f"{r['solves_per_cpu_s'] / c['solves_per_cpu_s']:.2f}× | "
+            f"{100 * r['converged']:.2f}% | {100 * r['touching_converged']:.2f}% ({r['touching']}) | "
+            f"{r['it_mean']:.2f} / {r['it_p99']:.0f} / {r['it_max']:.0f} | "
+            f"{r['touching_it_mean']:.1f} / {r['free_it_mean']:.1f} | {r['touching_outer_mean']:.2f} | "
+            f"{r['final_tip_error_median_mm']:.1e} / {r['final_tip_error_max_mm']:.1e} | "
+            f"{r['penetration_max_mm']:.1e} | {r.get('resolved_cold', 0)} |"
+        )
+    lines += [
+        "",
+        "Against the cold start on the same targets (per sample):",
+        "",
+        "| start | cold converged, this not | this converged, cold not | both converged "
+        "| of these: final e_m > max(cold's, 1e-6 mm) | penetration > cold's + 1e-3 mm "
+        "| max final e_m, converged (mm) | max penetration, converged (mm) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, c in res["checks"].items():
+        lines.append(
+            f"| {name} | {c['cold_converged_this_not']} | {c['this_converged_cold_not']} | {c['both_converged']} | "
+            f"{c['final_error_worse_beyond_1e6mm']} | {c['penetration_worse_beyond_1e3mm']} | "
+            f"{c['max_final_error_mm']:.1e} | {c['max_penetration_mm']:.1e} |"
+        )
+    lines += [
+        "",
+        "Iterations: for a sample that a warm contact start does not converge, `tc.solve` reports the "
+        "iterations of its cold re-solve only (the failed warm attempt is not counted; the last column counts "
+        "these samples); its time is in the solves/s columns. Unconverged samples keep their real final tip "
+        "error and penetration here. The path rows solve 64-target batches one step after the other "
+        "(sequential by nature), the cold rows one batch of all targets: their solves/s are not comparable "
+        "batch for batch.",
+    ]
+    return "\n".join(lines)
+
+
 def markdown(res: dict) -> str:
     nearest = res["nearest"]
     rows = res["rows"]
@@ -356,7 +607,36 @@ def main(argv=None) -> int:
     ap.add_argument("--from-json", type=Path, help="re-render RESULTS.md from results written earlier with --json")
     ap.add_argument("--section", default="warmstart")
     ap.add_argument("--rounds", type=int, default=3, help="timing rounds (round-robin over the starts)")
+    ap.add_argument(
+        "--obstacles",
+        action="store_true",
+        help="the obstacle benchmark: --dataset must hold obstacle scenes (section warmstart_obstacles)",
+    )
+    ap.add_argument("--batch", type=int, default=1024, help="obstacles: held-out targets (default 1024)")
+    ap.add_argument("--paths", type=int, default=64, help="obstacles: S paths (default 64)")
+    ap.add_argument("--steps", type=int, default=16, help="obstacles: steps per path (default 16)")
     args = ap.parse_args(argv)
+    if args.obstacles:
+        section = "warmstart_obstacles" if args.section == "warmstart" else args.section
+        if args.from_json:
+            common.write_section(section, markdown_obstacles(json.loads(args.from_json.read_text())))
+            print(f"wrote {common.RESULTS}")
+            return 0
+        if args.dataset is None:
+            ap.error("--dataset is required (or --from-json)")
+        if args.quick:
+            res = run_obstacles(args.dataset, B=8, rounds=1, paths=4, steps=2)
+        else:
+            res = run_obstacles(args.dataset, B=args.batch, rounds=args.rounds, paths=args.paths, steps=args.steps)
+        text = markdown_obstacles(res)
+        if args.json:
+            args.json.write_text(json.dumps(res, indent=1))
+        if args.quick:
+            print(text)
+        else:
+            common.write_section(section, text)
+            print(f"wrote {common.RESULTS}")
+        return 0
     if args.from_json:
         common.write_section(args.section, markdown(json.loads(args.from_json.read_text())))
         print(f"wrote {common.RESULTS}")

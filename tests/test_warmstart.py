@@ -152,3 +152,51 @@ def test_solve_with_init_learned_uses_the_shipped_network():
     assert float(learned.tip_error[:2].max()) < 1e-6
     with pytest.raises(ValueError):
         tc.solve(robot, T, n_elements=17, init="learned")  # no checkpoint for n = 17
+
+
+def test_nearest_samples_respect_scenes_against_brute_force():
+    g = torch.Generator().manual_seed(0)
+    stored = torch.randn(50, 3, generator=g, dtype=torch.float64) * 300
+    stored_scene = torch.randint(0, 3, (50,), generator=g)
+    P = torch.randn(20, 3, generator=g, dtype=torch.float64) * 300
+    scene = torch.randint(0, 3, (20,), generator=g)
+    idx = ws.nearest_samples(stored, P, stored_scene, scene)
+    for b in range(20):
+        best = min((float((stored[i] - P[b]).norm()), i) for i in range(50) if stored_scene[i] == scene[b])[1]
+        assert int(idx[b]) == best
+    assert torch.equal(ws.nearest_samples(stored, P), torch.cdist(P, stored).argmin(1))
+    with pytest.raises(ValueError, match="no stored sample has scene 7"):
+        ws.nearest_samples(stored, P[:1], stored_scene, torch.tensor([7]))
+    with pytest.raises(ValueError, match="both"):
+        ws.nearest_samples(stored, P, stored_scene)
+
+
+def test_solution_start_carries_shape_force_and_multipliers():
+    P = torch.tensor([[300.0, 0.0, -800.0], [-200.0, 300.0, -700.0]], dtype=torch.float64)
+    sol = tc.solve(ROBOT, P, 8)
+    lam = torch.rand(2, 3, 16, dtype=torch.float64)
+    st = ws.solution_start(ROBOT, sol.quaternions, sol.tip_force, lam)
+    assert torch.allclose(st.positions, sol.positions, atol=1e-9)  # the shape's own forward kinematics
+    assert torch.equal(st.contact_multipliers, lam) and st.contacts.shape == (2, 9, 3)
+    assert (st.status == int(tc.Status.NOT_RUN)).all()
+    again = tc.solve(ROBOT, P, 8, init=ws.solution_start(ROBOT, sol.quaternions, sol.tip_force))
+    assert again.converged.all() and int(again.iterations.max()) <= 1  # started at the solution
+    with pytest.raises(ValueError, match="contact_multipliers"):
+        ws.solution_start(ROBOT, sol.quaternions, sol.tip_force, torch.zeros(2, 3, 5, dtype=torch.float64))
+
+
+def test_benchmark_script_quick_with_obstacle_scenes(tmp_path, capsys):
+    import sys
+    from pathlib import Path
+
+    from torchcont.data import ObstacleConfig, generate
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import warmstart as bench
+
+    cfg = ObstacleConfig(max_count=2, min_count=1, scenes=2)
+    generate(tmp_path, ROBOT, samples=24, n_elements=20, seed=1, chunk=24, progress=False, obstacles=cfg)
+    assert bench.main(["--dataset", str(tmp_path), "--obstacles", "--quick"]) == 0
+    out = capsys.readouterr().out
+    assert "## Warm starts with obstacles" in out and "| cold (default start + Table 2's loop) | held-out (8) |" in out
+    assert "contact multipliers" in out and "previous solution along S paths (with contact multipliers)" in out

@@ -479,11 +479,14 @@ def _warm_multipliers(init: Any, cyl: Cylinders | None, B: int, n: int, F_ref: T
 
 
 def _replace_rows(sol: Solution, idx: Tensor, part: Solution) -> None:
-    """Write the samples of ``part`` into rows ``idx`` of ``sol`` (in place)."""
+    """Write the samples of ``part`` (a re-solve) into rows ``idx`` of ``sol`` (in place); the
+    iterations of both attempts add up, so that ``iterations`` counts all the work done."""
+    spent = sol.iterations[idx].clone()
     for f in dataclasses.fields(Solution):
         v = getattr(sol, f.name)
         if isinstance(v, Tensor):
             v[idx] = getattr(part, f.name).to(v.dtype)
+    sol.iterations[idx] += spent
 
 
 MODELS = ("vc", "pcc", "cosserat")

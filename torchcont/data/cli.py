@@ -4,6 +4,7 @@ The lead's ``torchcont/cli.py`` calls :func:`add_parser` on its subparsers and d
 ``args.command == "dataset"`` to :func:`run`.
 
     torchcont dataset generate --out DIR --samples N [--elements 20] [--seed 0] [--shard i/N] [--chunk 4096]
+                               [--obstacles K [--scenes S] [--scene-seed 0]]
     torchcont dataset info DIR [--json]
 
 Under ``torchrun`` without ``--shard``, each rank writes shard RANK/WORLD_SIZE of the same directory.
@@ -39,6 +40,21 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument(
         "--robot", metavar="JSON", help="robot parameters: a JSON file of torchcont.Robot fields (default: the paper's)"
     )
+    g.add_argument(
+        "--obstacles",
+        type=int,
+        default=0,
+        metavar="K",
+        help="up to K cylinders per sample, solved with contact (default 0: free space)",
+    )
+    g.add_argument(
+        "--scenes",
+        type=int,
+        default=0,
+        metavar="S",
+        help="with --obstacles: S fixed obstacle scenes shared by all samples (default 0: obstacles per sample)",
+    )
+    g.add_argument("--scene-seed", type=int, default=0, help="seed of the fixed scenes (default 0)")
     g.add_argument("--device", default=None, help="cpu or cuda (default cpu; under torchrun cuda:LOCAL_RANK if any)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -80,6 +96,7 @@ def _generate(args) -> int:
     from ..lm import LMConfig
     from ..robot import Robot
     from .generate import generate
+    from .obstacles import ObstacleConfig
     from .sampling import SamplingConfig
     from .storage import parse_shard
 
@@ -92,6 +109,15 @@ def _generate(args) -> int:
         if args.robot:
             with open(args.robot) as f:
                 robot = Robot(**json.load(f))
+        if args.obstacles < 0:
+            raise ValueError(f"--obstacles must be ≥ 0, got {args.obstacles}")
+        if args.obstacles == 0 and args.scenes:
+            raise ValueError("--scenes needs --obstacles K ≥ 1")
+        obstacles = (
+            ObstacleConfig(max_count=args.obstacles, scenes=args.scenes, scene_seed=args.scene_seed)
+            if args.obstacles
+            else None
+        )
         device = _device(args.device, os.environ)
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"--device {device}: CUDA is not available")
@@ -110,6 +136,7 @@ def _generate(args) -> int:
             solver=LMConfig(),
             device=device,
             progress=not args.no_progress,
+            obstacles=obstacles,
         )
     except ValueError as exc:
         return _err(str(exc), 2)
@@ -129,6 +156,7 @@ def _generate(args) -> int:
             "solve_seconds": summary.solve_seconds,
             "complete": summary.complete,
             "coverage": summary.coverage.to_dict(),
+            "in_contact": summary.in_contact if summary.obstacles else None,
         }
         print(json.dumps(d))
     else:
@@ -148,6 +176,14 @@ def info(path) -> dict:
         h = storage.chunk_header(f)
         kept += int(h["kept"])
         failed += int(h["failed"])
+    in_contact = None
+    if ident.get("obstacles"):
+        from safetensors import safe_open
+
+        in_contact = 0
+        for f in done.values():
+            with safe_open(str(f), framework="pt") as st:
+                in_contact += int(st.get_tensor("contacts").flatten(1).any(1).sum())
     progress = storage.read_progress(path)
     solve_s = sum(r["solve_seconds"] for r in progress)
     return {
@@ -165,6 +201,9 @@ def info(path) -> dict:
         "failed_share": failed / (kept + failed) if kept + failed else 0.0,
         "solve_seconds": solve_s,
         "sampling": ident["sampling"],
+        "obstacles": ident.get("obstacles"),
+        "in_contact": in_contact,
+        "in_contact_share": (in_contact / kept if kept else 0.0) if in_contact is not None else None,
         "solver": ident["solver"],
         "torchcont_version": ident["torchcont_version"],
         "created": m["created"],
@@ -189,7 +228,13 @@ def _info(args) -> int:
         f"samples: {d['kept']} kept, {d['failed']} failed ({100 * d['failed_share']:.2f}%) of "
         f"{d['kept'] + d['failed']} attempted ({d['samples']} planned)\n"
         f"sampling: {d['sampling']}\n"
-        f"solve time logged: {d['solve_seconds']:.1f} s"
+        + (
+            f"obstacles: {d['obstacles']}\n"
+            f"in contact: {d['in_contact']} of {d['kept']} kept samples ({100 * d['in_contact_share']:.1f}%)\n"
+            if d["obstacles"]
+            else "obstacles: none (free space)\n"
+        )
+        + f"solve time logged: {d['solve_seconds']:.1f} s"
     )
     return 0
 

@@ -25,6 +25,9 @@ from ..lm import LMConfig, Status
 from ..robot import Robot
 from ..solve import solve
 from . import storage
+from .obstacles import FIELDS as OBSTACLE_FIELDS
+from .obstacles import ObstacleConfig, chunk_problems, to_cylinders
+from .obstacles import scenes as scene_set_of
 from .sampling import Coverage, SamplingConfig, chunk_generator, coverage, sample_targets
 
 INIT = "auto"
@@ -47,6 +50,8 @@ class GenerateSummary:
         solve_seconds: time spent inside :func:`torchcont.solve` by this call.
         complete: every chunk of the whole dataset (all shards) is on disk.
         attempted_now: targets solved by this call.
+        obstacles: the dataset has per-sample obstacles.
+        in_contact: kept samples (this shard) whose solution touches an obstacle.
     """
 
     path: str
@@ -61,6 +66,8 @@ class GenerateSummary:
     solve_seconds: float
     complete: bool
     attempted_now: int = 0
+    obstacles: bool = False
+    in_contact: int = 0
 
     @property
     def failed(self) -> int:
@@ -78,6 +85,14 @@ class GenerateSummary:
                 f"({self.chunks_written} written now, {self.chunks_skipped} already on disk)",
                 f"samples: {self.attempted} attempted, {self.kept} kept, {self.failed} failed "
                 f"({100 * self.failed_share:.2f}%)",
+                *(
+                    [
+                        f"obstacles: {self.in_contact} of {self.kept} kept samples in contact "
+                        f"({100 * self.in_contact / max(self.kept, 1):.1f}%)"
+                    ]
+                    if self.obstacles
+                    else []
+                ),
                 f"time: {self.seconds:.1f} s ({self.solve_seconds:.1f} s solving, {rate:.0f} solves/s)",
                 "coverage:",
                 self.coverage.text(),
@@ -94,8 +109,12 @@ def identity(
     chunk: int,
     sampling: SamplingConfig,
     solver: LMConfig,
+    obstacles: ObstacleConfig | None = None,
 ) -> dict:
-    """The settings that determine a dataset's content (JSON-normalised: tuples become lists)."""
+    """The settings that determine a dataset's content (JSON-normalised: tuples become lists).
+
+    ``obstacles`` is None in free space (the identity, and so its hash, is then the one of the
+    free-space datasets written before obstacles existed)."""
     from .. import __version__
 
     ident = {
@@ -110,7 +129,7 @@ def identity(
         "formulation": "kkt",
         "init": INIT,
         "dtype": "float64",
-        "obstacles": None,  # reserved: per-sample obstacle parameters (docs/data.md)
+        "obstacles": None if obstacles is None else dataclasses.asdict(obstacles),
         "torchcont_version": __version__,
     }
     return json.loads(json.dumps(ident))
@@ -132,12 +151,20 @@ def solve_chunk(
     solver: LMConfig | None = None,
     first_index: int = 0,
     device: str | torch.device = "cpu",
+    obstacles: dict[str, Tensor] | None = None,
+    scene: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """Solve ``targets`` (B, 3) and split the result into stored arrays (all on the CPU).
 
+    Args:
+        obstacles: per-sample cylinders as stored (``point`` (B, K, 3), ``direction``,
+            ``radius`` (B, K), ``length``, ``mask``), or None in free space.
+        scene: (B,) int64 scene index of each sample (scene datasets), stored as ``scene``.
+
     Returns:
         the SAMPLE_FIELDS of the converged samples and the FAILED_FIELDS of the others
-        (see :mod:`torchcont.data.storage`).
+        (see :mod:`torchcont.data.storage`); with obstacles also the OBSTACLE_SAMPLE_FIELDS
+        and OBSTACLE_FAILED_FIELDS.
 
     Example:
         >>> import torchcont as tc
@@ -145,7 +172,12 @@ def solve_chunk(
         >>> tuple(t["quaternions"].shape), tuple(t["failed_targets"].shape)
         ((1, 5, 4), (0, 3))
     """
-    sol = solve(robot, targets.to(device), n_elements=n_elements, init=INIT, config=solver)
+    cyl = None
+    if obstacles is not None:
+        cyl = to_cylinders({f: obstacles[f].to(device) for f in OBSTACLE_FIELDS})
+    sol = solve(
+        robot, targets.to(device), n_elements=n_elements, init=INIT, config=solver, obstacles=() if cyl is None else cyl
+    )
     ok = sol.converged.cpu()
     index = torch.arange(first_index, first_index + targets.shape[0], dtype=torch.int64)
 
@@ -167,6 +199,27 @@ def solve_chunk(
         "failed_targets": targets[~ok].to(torch.float64).cpu(),
         "failed_status": cpu(sol.status).to(torch.int64)[~ok],
     }
+    if obstacles is not None:
+        K = obstacles["radius"].shape[1]
+        B, n1 = sol.positions.shape[:2]
+        contacts = cpu(sol.contacts)
+        lam = cpu(sol.contact_multipliers)
+        if contacts.shape[-1] != K:  # the solver drops an obstacle set with no cylinder at all
+            contacts = torch.zeros(B, n1, K, dtype=torch.bool)
+            lam = torch.zeros(B, K, 2 * (n1 - 1), dtype=sol.positions.dtype)
+        out.update(
+            contacts=contacts[ok],
+            contact_multipliers=lam[ok],
+            penetration=cpu(sol.penetration)[ok],
+            outer_iterations=cpu(sol.outer_iterations).to(torch.int64)[ok],
+        )
+        for f in OBSTACLE_FIELDS:
+            o = obstacles[f].cpu()
+            out[f"obstacles.{f}"] = o[ok]
+            out[f"failed_obstacles.{f}"] = o[~ok]
+        if scene is not None:
+            out["scene"] = scene.cpu().to(torch.int64)[ok]
+            out["failed_scene"] = scene.cpu().to(torch.int64)[~ok]
     return {k: v.contiguous() for k, v in out.items()}
 
 
@@ -191,6 +244,7 @@ def generate(
     device: str | torch.device = "cpu",
     progress: bool = True,
     max_chunks: int | None = None,
+    obstacles: ObstacleConfig | None = None,
 ) -> GenerateSummary:
     """Generate (or resume) the dataset in ``out``: this shard's missing chunks.
 
@@ -207,6 +261,8 @@ def generate(
         device: where to solve ("cpu", "cuda", "cuda:1"); stored data are always on the CPU.
         progress: show a tqdm bar (samples/s, ETA) on stderr.
         max_chunks: stop after writing this many chunks (for tests and partial runs).
+        obstacles: :class:`~torchcont.data.obstacles.ObstacleConfig` for per-sample cylinders
+            (solved with Table 2's contact loop, contact outputs stored); None: free space.
 
     Returns:
         :class:`GenerateSummary`.
@@ -234,7 +290,9 @@ def generate(
         raise ValueError(f"shard must satisfy 0 ≤ i < N, got {i}/{N}")
     sampling = sampling or SamplingConfig()
     solver = solver or LMConfig()
-    ident = identity(robot, samples, n_elements, seed, chunk, sampling, solver)
+    if obstacles is not None and not isinstance(obstacles, ObstacleConfig):
+        raise TypeError(f"obstacles must be an ObstacleConfig or None, got {type(obstacles).__name__}")
+    ident = identity(robot, samples, n_elements, seed, chunk, sampling, solver, obstacles)
     from .. import __version__
 
     created = {
@@ -255,13 +313,16 @@ def generate(
     log = json.loads(progress_file.read_text()) if progress_file.is_file() else {"shard": [i, N], "chunks": []}
     log["chunks"] = [r for r in log["chunks"] if r["chunk"] in done]
 
-    covs, attempted, kept, solve_s, written, attempted_now = [], 0, 0, 0.0, 0, 0
+    covs, attempted, kept, solve_s, written, attempted_now, touching = [], 0, 0, 0.0, 0, 0, 0
     for k in mine:
         if k in done:
-            t = storage.read_chunk(done[k], ("targets", "failed_targets"))
+            t = storage.read_chunk(done[k], ("targets", "failed_targets") + (("contacts",) if obstacles else ()))
             covs.append(_coverage_of_chunk(robot, t, sampling))
             attempted += len(t["targets"]) + len(t["failed_targets"])
             kept += len(t["targets"])
+            if obstacles is not None:
+                touching += int(t["contacts"].flatten(1).any(1).sum())
+    scene_set = scene_set_of(robot, obstacles, n_elements) if obstacles is not None and obstacles.scenes else None
     bar = None
     if progress and todo:
         from tqdm import tqdm
@@ -273,10 +334,18 @@ def generate(
         for k in todo:
             if max_chunks is not None and written >= max_chunks:
                 break
-            P = chunk_targets(robot, ident, k)
             t0 = time.perf_counter()
-            t = solve_chunk(robot, P, n_elements, solver, first_index=k * ident["chunk"], device=device)
+            obs = scene = None
+            if obstacles is None:
+                P = chunk_targets(robot, ident, k)
+            else:  # per-sample obstacles need the free solution (solved here, timed with the chunk)
+                P, obs, scene = chunk_problems(robot, ident, k, scene_set)
+            t = solve_chunk(
+                robot, P, n_elements, solver, first_index=k * ident["chunk"], device=device, obstacles=obs, scene=scene
+            )
             dt = time.perf_counter() - t0
+            in_contact = int(t["contacts"].flatten(1).any(1).sum()) if obstacles is not None else 0
+            touching += in_contact
             storage.write_chunk(path, k, t, sha)
             solve_s += dt
             written += 1
@@ -293,6 +362,7 @@ def generate(
                     "solve_seconds": round(dt, 4),
                     "iterations_mean": float(t["iterations"].double().mean()) if len(t["iterations"]) else None,
                     "device": str(device),
+                    **({"in_contact": in_contact} if obstacles is not None else {}),
                 }
             )
             storage.atomic_write_json(progress_file, log)
@@ -320,6 +390,8 @@ def generate(
         solve_seconds=solve_s,
         complete=len(all_done) == ident["chunks"],
         attempted_now=attempted_now,
+        obstacles=obstacles is not None,
+        in_contact=touching,
     )
 
 

@@ -57,19 +57,22 @@ class SamplingConfig:
         return self.min_radius, 1.0 - self.margin
 
 
-def chunk_generator(seed: int, chunk: int) -> torch.Generator:
+def chunk_generator(seed: int, chunk: int, stream: int = 0) -> torch.Generator:
     """A CPU generator for chunk ``chunk`` of a dataset with seed ``seed``.
 
-    The state depends only on (seed, chunk), never on what was drawn before.
+    The state depends only on (seed, chunk, stream), never on what was drawn before. Stream 0 draws
+    the targets (the free-space datasets' only stream, seeded by (seed, chunk) as before); stream 1
+    draws the obstacles of the chunk, stream 2 the fixed obstacle scenes.
 
     Example:
         >>> a = torch.rand(2, generator=chunk_generator(0, 3))
         >>> bool((a == torch.rand(2, generator=chunk_generator(0, 3))).all())
         True
     """
-    if seed < 0 or chunk < 0:
-        raise ValueError(f"seed and chunk must be ≥ 0, got seed={seed}, chunk={chunk}")
-    state = np.random.SeedSequence([int(seed), int(chunk)]).generate_state(1, dtype=np.uint64)[0]
+    if seed < 0 or chunk < 0 or stream < 0:
+        raise ValueError(f"seed, chunk and stream must be ≥ 0, got seed={seed}, chunk={chunk}, stream={stream}")
+    entropy = [int(seed), int(chunk)] if stream == 0 else [int(seed), int(chunk), int(stream)]
+    state = np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint64)[0]
     return torch.Generator().manual_seed(int(state) & ((1 << 63) - 1))
 
 

@@ -56,6 +56,28 @@ SAMPLE_FIELDS = (
 )
 # Attempted but not converged: kept for coverage reports, never served by the Dataset.
 FAILED_FIELDS = ("failed_index", "failed_targets", "failed_status")
+# Datasets with obstacles (identity.obstacles not null) add, per converged sample (M = max_count):
+OBSTACLE_SAMPLE_FIELDS = (
+    "obstacles.point",  # (K, M, 3) mm
+    "obstacles.direction",  # (K, M, 3) unit
+    "obstacles.radius",  # (K, M) mm, before the solver's inflation by d/2
+    "obstacles.length",  # (K, M) mm
+    "obstacles.mask",  # (K, M) bool: the slot holds a cylinder
+    "contacts",  # (K, n+1, M) bool
+    "contact_multipliers",  # (K, M, 2n) N
+    "penetration",  # (K,) mm
+    "outer_iterations",  # (K,) int64
+)
+SCENE_FIELDS = ("scene",)  # (K,) int64, scene datasets only (identity.obstacles.scenes > 0)
+OBSTACLE_FAILED_FIELDS = tuple(f"failed_{f}" for f in OBSTACLE_SAMPLE_FIELDS[:5])  # + failed_scene
+
+
+def sample_fields(identity: dict) -> tuple[str, ...]:
+    """The per-sample fields served for a dataset with this identity (free space: SAMPLE_FIELDS)."""
+    obstacles = identity.get("obstacles")
+    if not obstacles:
+        return SAMPLE_FIELDS
+    return SAMPLE_FIELDS + OBSTACLE_SAMPLE_FIELDS + (SCENE_FIELDS if obstacles.get("scenes") else ())
 
 
 def chunk_name(k: int) -> str:
@@ -325,6 +347,10 @@ class TorchcontDataset(torch.utils.data.Dataset):
     samples ≈ 180 MB). Item i is a dict of tensors: ``targets`` (3,) mm, ``quaternions``
     (n+1, 4), ``positions`` (n+1, 3) mm, ``tip_force`` (3,) N, ``contact_forces`` (n+1, 3) N,
     ``iterations``, ``status``, ``residual``, ``tip_error`` mm, ``index`` (global sample index).
+    Datasets with obstacles also serve ``obstacles.point`` (M, 3) mm, ``obstacles.direction``
+    (M, 3), ``obstacles.radius`` (M,) mm, ``obstacles.length`` (M,) mm, ``obstacles.mask`` (M,)
+    bool, ``contacts`` (n+1, M) bool, ``contact_multipliers`` (M, 2n) N, ``penetration`` mm,
+    ``outer_iterations``, and with scenes ``scene`` (see :attr:`obstacle_config`).
 
     Args:
         path: a dataset directory, or a sequence of them (same robot and n_elements, e.g.
@@ -340,7 +366,7 @@ class TorchcontDataset(torch.utils.data.Dataset):
 
     Raises:
         FileNotFoundError: a directory has no manifest.
-        ValueError: robots or n_elements differ between directories, the same dataset is given
+        ValueError: robots, n_elements or obstacle configs differ between directories, the same dataset is given
             twice, a chunk belongs to another dataset, or chunks are missing (without
             ``allow_incomplete``).
 
@@ -358,13 +384,14 @@ class TorchcontDataset(torch.utils.data.Dataset):
         paths = [Path(path)] if isinstance(path, (str, os.PathLike)) else [Path(p) for p in path]
         if not paths:
             raise ValueError("path must name at least one dataset directory")
-        if fields is not None:
-            bad = [f for f in fields if f not in SAMPLE_FIELDS]
-            if bad:
-                raise ValueError(f"fields must be among {SAMPLE_FIELDS}, got {bad}")
-        self.fields = tuple(fields) if fields is not None else SAMPLE_FIELDS
         manifests = [read_manifest(p) for p in paths]
         first = manifests[0]["identity"]
+        available = sample_fields(first)
+        if fields is not None:
+            bad = [f for f in fields if f not in available]
+            if bad:
+                raise ValueError(f"fields must be among {available}, got {bad}")
+        self.fields = tuple(fields) if fields is not None else available
         seen = set()
         for p, m in zip(paths, manifests, strict=True):
             ident = m["identity"]
@@ -374,6 +401,11 @@ class TorchcontDataset(torch.utils.data.Dataset):
                 raise ValueError(
                     f"{p} has n_elements={ident['n_elements']} but {paths[0]} has {first['n_elements']}: "
                     "cannot mix discretisations in one Dataset"
+                )
+            if ident.get("obstacles") != first.get("obstacles"):
+                raise ValueError(
+                    f"{p} has other obstacles than {paths[0]} (identity.obstacles differs: "
+                    f"{ident.get('obstacles')} vs {first.get('obstacles')}): cannot mix them in one Dataset"
                 )
             sha = identity_hash(ident)
             if sha in seen:
@@ -402,20 +434,29 @@ class TorchcontDataset(torch.utils.data.Dataset):
                     parts[name].append(t[name])
                 self.chunks_read += 1
         n1 = self.n_elements + 1
+        M = int((first.get("obstacles") or {}).get("max_count", 0))
         empty = {
             "targets": (0, 3),
             "quaternions": (0, n1, 4),
             "positions": (0, n1, 3),
             "tip_force": (0, 3),
             "contact_forces": (0, n1, 3),
+            "obstacles.point": (0, M, 3),
+            "obstacles.direction": (0, M, 3),
+            "obstacles.radius": (0, M),
+            "obstacles.length": (0, M),
+            "obstacles.mask": (0, M),
+            "contacts": (0, n1, M),
+            "contact_multipliers": (0, M, 2 * (n1 - 1)),
         }
+        ints = ("index", "iterations", "status", "outer_iterations", "scene")
         self.tensors = {}
         for name in self.fields:
             if parts[name]:
                 self.tensors[name] = torch.cat(parts[name])
             else:
-                dt = torch.int64 if name in ("index", "iterations", "status") else torch.float64
-                self.tensors[name] = torch.zeros(empty.get(name, (0,)), dtype=dt)
+                dt = torch.int64 if name in ints else torch.bool if name in ("contacts", "obstacles.mask") else None
+                self.tensors[name] = torch.zeros(empty.get(name, (0,)), dtype=dt or torch.float64)
 
     def __len__(self) -> int:
         return int(next(iter(self.tensors.values())).shape[0])
@@ -426,6 +467,27 @@ class TorchcontDataset(torch.utils.data.Dataset):
     @property
     def identity(self) -> dict:
         return self.metadata["identity"]
+
+    @property
+    def obstacle_config(self):
+        """The :class:`~torchcont.data.obstacles.ObstacleConfig` of the data, or None in free space."""
+        from .obstacles import ObstacleConfig
+
+        d = self.identity.get("obstacles")
+        return None if not d else ObstacleConfig.from_dict(d)
+
+    def cylinders(self, idx=slice(None)):
+        """:class:`torchcont.Cylinders` of samples ``idx`` (all by default), for ``tc.solve(obstacles=...)``.
+
+        Raises:
+            ValueError: a free-space dataset, or the obstacle fields were not loaded.
+        """
+        from .obstacles import FIELDS, to_cylinders
+
+        names = [f"obstacles.{f}" for f in FIELDS]
+        if self.obstacle_config is None or any(n not in self.tensors for n in names):
+            raise ValueError("this dataset has no obstacle fields loaded (free space, or left out by fields=)")
+        return to_cylinders({f: self.tensors[f"obstacles.{f}"][idx] for f in FIELDS})
 
 
 def robot_from_dict(d: dict) -> Robot:
