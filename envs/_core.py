@@ -95,6 +95,12 @@ class ObstacleSampling:
 
 
 NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)
+# The solver settings of an env step when no lm_config is given (measured, 1 thread: Reach N = 1024
+# 2,410 → 3,154 steps/s free, 547 → 882 with 0–3 cylinders, failed steps 0.03 → 0.6 % and 0.6 →
+# 0.8 %; AirbagReach N = 512 with cylinders 182 → 355 steps/s, failed 0.3 → 1.1 %).
+STEP_LM_CONFIG = tc.LMConfig(
+    max_iterations=12, continuation=0, contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12)
+)
 N_BACKBONE = 5  # backbone nodes in the observation (besides the tip)
 OBSTACLE_FEATURES = 9  # point (3), direction (3), radius, length, mask
 
@@ -294,6 +300,9 @@ class BatchedCore:
         self.progress_scale = float(progress_scale_mm)
         self.device = torch.device(device)
         self.lm_config = lm_config
+        # step solves start from the previous shape: a small iteration budget, and a solve that
+        # does not make it is a failed step (state kept, penalty) instead of a long tail
+        self.step_config = lm_config if lm_config is not None else STEP_LM_CONFIG
         self.geometry = airbags.AirbagGeometry()
         self.base = torch.tensor(robot.base_position, dtype=torch.float64, device=self.device)
         self._bb_idx = torch.tensor(

@@ -157,7 +157,7 @@ class AirbagCore(BatchedCore):
             n_elements=self.n,
             obstacles=self.cylinders(),
             init=self.sol,
-            config=self.lm_config,
+            config=self.step_config,
         )
         return new, new_lengths, infeasible
 

@@ -107,7 +107,7 @@ class ReachCore(BatchedCore):
 
     def _advance(self, a: Tensor):
         target = self.targets(a)
-        new = tc.solve(self.robot, target, self.n, obstacles=self.cylinders(), init=self.sol, config=self.lm_config)
+        new = tc.solve(self.robot, target, self.n, obstacles=self.cylinders(), init=self.sol, config=self.step_config)
         lengths, infeasible = geometric_infeasibility(self.robot, new, self.geometry)
         return new, lengths, infeasible
 
