@@ -200,3 +200,10 @@ def test_benchmark_script_quick_with_obstacle_scenes(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "## Warm starts with obstacles" in out and "| cold (default start + Table 2's loop) | held-out (8) |" in out
     assert "contact multipliers" in out and "previous solution along S paths (with contact multipliers)" in out
+
+
+def test_checkpoint_folder_can_be_moved_with_an_environment_variable(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    assert ws.checkpoint_dir() == tmp_path
+    with pytest.raises(ValueError, match="TORCHCONT_CHECKPOINTS"):
+        ws.find_checkpoint(tc.Robot.paper(), 20)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -51,8 +52,10 @@ def default_checkpoint() -> Path:
 
 
 def checkpoint_dir() -> Path:
-    """The repository's ``checkpoints/`` folder."""
-    return Path(__file__).resolve().parents[1] / "checkpoints"
+    """Where the learned warm starts are looked for: ``$TORCHCONT_CHECKPOINTS`` if set, else the
+    repository's ``checkpoints/`` folder (an editable install; a wheel does not carry it)."""
+    env = os.environ.get("TORCHCONT_CHECKPOINTS")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "checkpoints"
 
 
 def log_map(q: Tensor) -> Tensor:
@@ -313,7 +316,8 @@ def find_checkpoint(robot: Robot, n_elements: int, search: Sequence[str | Path] 
     raise ValueError(
         f"no learned warm start for this robot at n_elements={n_elements}: "
         + ("; ".join(tried) if tried else "no checkpoints found")
-        + ". Train one with train/train_warmstart.py, or use init='auto'"
+        + f" (searched {checkpoint_dir()}; set TORCHCONT_CHECKPOINTS to another folder). Train one with"
+        " train/train_warmstart.py, or use init='auto'"
     )
 
 
