@@ -21,7 +21,7 @@ from torch import Tensor
 
 import torchcont as tc
 from torchcont.actuation import geometry as airbags
-from torchcont.obstacles import signed_distance
+from torchcont.data.obstacles import check_sampling, empty_slots, place_slot
 
 # ------------------------------------------------------------------------------------------------
 # Configuration
@@ -80,18 +80,7 @@ class ObstacleSampling:
     tries: int = 8
 
     def __post_init__(self) -> None:
-        if not isinstance(self.max_count, int) or self.max_count < 0:
-            raise ValueError(f"ObstacleSampling.max_count must be an int ≥ 0, got {self.max_count!r}")
-        if not isinstance(self.min_count, int) or not 0 <= self.min_count <= self.max_count:
-            raise ValueError(f"ObstacleSampling.min_count must be in [0, max_count], got {self.min_count!r}")
-        if not 0.0 <= self.p_block <= 1.0:
-            raise ValueError(f"ObstacleSampling.p_block must be in [0, 1], got {self.p_block!r}")
-        for name in ("radius_mm", "length_mm"):
-            lo, hi = getattr(self, name)
-            if not 0 < lo <= hi:
-                raise ValueError(f"ObstacleSampling.{name} must be (low, high) with 0 < low ≤ high, got {(lo, hi)!r}")
-        if self.tries < 1:
-            raise ValueError(f"ObstacleSampling.tries must be ≥ 1, got {self.tries!r}")
+        check_sampling(self)
 
 
 NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)
@@ -141,14 +130,9 @@ def sample_obstacles(
         dict of point (M, K, 3), direction (M, K, 3), radius (M, K), length (M, K), mask (M, K) bool.
     """
     M, K, T = start_tip.shape[0], cfg.max_count, cfg.tries
-    point = torch.zeros(M, K, 3, dtype=torch.float64)
-    direction = torch.zeros(M, K, 3, dtype=torch.float64)
-    direction[..., 0] = 1.0
-    radius = torch.ones(M, K, dtype=torch.float64)
-    length = torch.ones(M, K, dtype=torch.float64)
-    mask = torch.zeros(M, K, dtype=torch.bool)
+    out = empty_slots(M, K)
     if K == 0 or M == 0:
-        return dict(point=point, direction=direction, radius=radius, length=length, mask=mask)
+        return out
     count = torch.randint(cfg.min_count, cfg.max_count + 1, (M,), generator=gen)
     seg = goal - start_tip  # (M, 3)
     for k in range(K):  # the ≤ 3 obstacle slots, each vectorised over episodes and tries
@@ -168,18 +152,8 @@ def sample_obstacles(
         axis = _unit(torch.where(degenerate, rnd, axis))
         r = _uniform(gen, (M, T), *cfg.radius_mm)
         h = _uniform(gen, (M, T), *cfg.length_mm)
-        pad = inflate_mm + cfg.clearance_mm
-        probe = tc.Cylinders.from_tensors(centre, axis, r + pad, h + 2 * pad, torch.ones(M, T, dtype=torch.bool))
-        phi, _ = signed_distance(probe, keep_out)  # (M, T, P)
-        ok = phi.amin(-1) > 0
-        first = ok.to(torch.int64).argmax(1)  # first accepted try (0 if none)
-        rows = torch.arange(M)
-        point[:, k] = centre[rows, first]
-        direction[:, k] = axis[rows, first]
-        radius[:, k] = r[rows, first]
-        length[:, k] = h[rows, first]
-        mask[:, k] = ok.any(1) & (k < count)
-    return dict(point=point, direction=direction, radius=radius, length=length, mask=mask)
+        place_slot(out, k, k < count, centre, axis, r, h, keep_out, inflate_mm + cfg.clearance_mm)
+    return out
 
 
 def workspace_points(gen: torch.Generator, M: int, length: float, rmin: float, rmax: float) -> Tensor:

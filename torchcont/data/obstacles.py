@@ -73,29 +73,96 @@ class ObstacleConfig:
     scene_seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("max_count", "min_count", "tries", "scenes", "scene_seed"):
+        check_sampling(self, min_slots=1)
+        for name in ("scenes", "scene_seed"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"ObstacleConfig.{name} must be an integer ≥ 0, got {v!r}")
-        if self.max_count < 1:
-            raise ValueError(f"ObstacleConfig.max_count must be ≥ 1 (no obstacles: None), got {self.max_count}")
-        if self.min_count > self.max_count:
-            raise ValueError(f"ObstacleConfig.min_count must be in [0, max_count], got {self.min_count!r}")
-        if self.tries < 1:
-            raise ValueError(f"ObstacleConfig.tries must be ≥ 1, got {self.tries!r}")
-        if not 0.0 <= self.p_block <= 1.0:
-            raise ValueError(f"ObstacleConfig.p_block must be in [0, 1], got {self.p_block!r}")
-        for name in ("radius_mm", "length_mm"):
-            lo, hi = getattr(self, name)
-            if not 0 < lo <= hi:
-                raise ValueError(f"ObstacleConfig.{name} must be (low, high) with 0 < low ≤ high, got {(lo, hi)!r}")
-        if self.clearance_mm < 0:
-            raise ValueError(f"ObstacleConfig.clearance_mm must be ≥ 0, got {self.clearance_mm!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> ObstacleConfig:
         """Inverse of ``dataclasses.asdict`` after a JSON round trip (lists back to tuples)."""
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+
+def check_sampling(cfg, min_slots: int = 0) -> None:
+    """Validate the cylinder-sampling fields that :class:`ObstacleConfig` and ``envs.ObstacleSampling``
+    share (max_count, min_count, p_block, radius_mm, length_mm, clearance_mm, tries).
+
+    Raises:
+        ValueError: naming the class and the field, with what arrived.
+    """
+    name = type(cfg).__name__
+    for f in ("max_count", "min_count", "tries"):
+        v = getattr(cfg, f)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"{name}.{f} must be an integer ≥ 0, got {v!r}")
+    if cfg.max_count < min_slots:
+        raise ValueError(f"{name}.max_count must be ≥ {min_slots} (no obstacles: None), got {cfg.max_count}")
+    if cfg.min_count > cfg.max_count:
+        raise ValueError(f"{name}.min_count must be in [0, max_count], got {cfg.min_count!r}")
+    if cfg.tries < 1:
+        raise ValueError(f"{name}.tries must be ≥ 1, got {cfg.tries!r}")
+    if not 0.0 <= cfg.p_block <= 1.0:
+        raise ValueError(f"{name}.p_block must be in [0, 1], got {cfg.p_block!r}")
+    for f in ("radius_mm", "length_mm"):
+        lo, hi = getattr(cfg, f)
+        if not 0 < lo <= hi:
+            raise ValueError(f"{name}.{f} must be (low, high) with 0 < low ≤ high, got {(lo, hi)!r}")
+    if cfg.clearance_mm < 0:
+        raise ValueError(f"{name}.clearance_mm must be ≥ 0, got {cfg.clearance_mm!r}")
+
+
+def empty_slots(M: int, K: int) -> dict[str, Tensor]:
+    """M samples of K empty cylinder slots (mask False; harmless placeholder: unit x axis, radius
+    and length 1), float64 on the CPU, in the layout of :func:`sample_cylinders`."""
+    direction = torch.zeros(M, K, 3, dtype=torch.float64)
+    direction[..., 0] = 1.0
+    return dict(
+        point=torch.zeros(M, K, 3, dtype=torch.float64),
+        direction=direction,
+        radius=torch.ones(M, K, dtype=torch.float64),
+        length=torch.ones(M, K, dtype=torch.float64),
+        mask=torch.zeros(M, K, dtype=torch.bool),
+    )
+
+
+def place_slot(
+    out: dict[str, Tensor],
+    k: int,
+    wanted: Tensor,
+    centre: Tensor,
+    axis: Tensor,
+    radius: Tensor,
+    length: Tensor,
+    keep_out: Tensor,
+    pad: float,
+) -> None:
+    """Fill slot k of ``out`` (see :func:`empty_slots`) with the first of T candidates per sample whose
+    cylinder, grown by ``pad`` mm (radius + pad, length + 2·pad), contains none of ``keep_out``.
+
+    Args:
+        out: the slots, updated in place.
+        k: slot index.
+        wanted: (M,) bool, samples that get a cylinder in this slot (the drawn count is > k).
+        centre, axis: (M, T, 3) candidates, mm and unit.
+        radius, length: (M, T) mm.
+        keep_out: (M, P, 3) points to keep clear, mm.
+        pad: extra radius, mm (the robot's radius and a clearance).
+
+    A sample with no accepted candidate keeps the slot empty.
+    """
+    M, T = radius.shape
+    probe = Cylinders.from_tensors(centre, axis, radius + pad, length + 2 * pad, torch.ones(M, T, dtype=torch.bool))
+    phi, _ = signed_distance(probe, keep_out)  # (M, T, P)
+    ok = phi.amin(-1) > 0
+    first = ok.to(torch.int64).argmax(1)  # first accepted try (0 if none)
+    take = ok.any(1) & wanted
+    rows = torch.arange(M)
+    for name, cand in (("point", centre), ("direction", axis), ("radius", radius), ("length", length)):
+        pick = cand[rows, first]
+        out[name][:, k] = torch.where(take.reshape(-1, *([1] * (pick.dim() - 1))), pick, out[name][:, k])
+    out["mask"][:, k] = take
 
 
 def _uniform(gen: torch.Generator, shape, lo: float, hi: float) -> Tensor:
@@ -156,14 +223,9 @@ def sample_cylinders(
     """
     M, n1, _ = backbones.shape
     K, T = cfg.max_count, cfg.tries
-    point = torch.zeros(M, K, 3, dtype=torch.float64)
-    direction = torch.zeros(M, K, 3, dtype=torch.float64)
-    direction[..., 0] = 1.0
-    radius = torch.ones(M, K, dtype=torch.float64)
-    length = torch.ones(M, K, dtype=torch.float64)
-    mask = torch.zeros(M, K, dtype=torch.bool)
+    out = empty_slots(M, K)
     if M == 0:
-        return dict(point=point, direction=direction, radius=radius, length=length, mask=mask)
+        return out
     count = torch.randint(cfg.min_count, cfg.max_count + 1, (M,), generator=gen)
     block = torch.rand(M, generator=gen) < cfg.p_block
     rows = torch.arange(M)
@@ -192,18 +254,8 @@ def sample_cylinders(
         blocking = (block & (k == 0))[:, None, None]
         centre = torch.where(blocking, on, near)
         axis = torch.where(blocking, axis_block, axis_free)
-        pad = inflate_mm + cfg.clearance_mm
-        probe = Cylinders.from_tensors(centre, axis, r + pad, h + 2 * pad, torch.ones(M, T, dtype=torch.bool))
-        phi, _ = signed_distance(probe, keep_out)  # (M, T, P)
-        ok = phi.amin(-1) > 0
-        first = ok.to(torch.int64).argmax(1)  # first accepted try (0 if none)
-        take = ok.any(1) & (k < count)
-        point[:, k] = torch.where(take[:, None], centre[rows, first], point[:, k])
-        direction[:, k] = torch.where(take[:, None], axis[rows, first], direction[:, k])
-        radius[:, k] = torch.where(take, r[rows, first], radius[:, k])
-        length[:, k] = torch.where(take, h[rows, first], length[:, k])
-        mask[:, k] = take
-    return dict(point=point, direction=direction, radius=radius, length=length, mask=mask)
+        place_slot(out, k, k < count, centre, axis, r, h, keep_out, inflate_mm + cfg.clearance_mm)
+    return out
 
 
 def scenes(robot: Robot, cfg: ObstacleConfig, n_elements: int) -> dict[str, Tensor]:
