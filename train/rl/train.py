@@ -7,7 +7,8 @@ Config keys (see ``ppo_reach.json``): ``name``, ``algo`` ("ppo" | "sac"), ``env_
 ``obstacles`` and ``rewards`` as dicts of :class:`envs.ObstacleSampling` / :class:`envs.RewardWeights`
 fields, ``robot`` as a dict of :class:`torchcont.Robot` fields replacing the env's default robot),
 ``algo_kwargs`` (passed to the SB3 constructor), ``vec_normalize`` (VecNormalize arguments or
-null), ``eval`` (``num_envs``, ``seed``, ``eval_freq_steps``, ``n_eval_episodes``).
+null), ``eval`` (``num_envs``, ``seed``, ``eval_freq_steps``, ``n_eval_episodes``),
+``checkpoint_freq_steps`` (optional: model and VecNormalize snapshots in ``checkpoints/``).
 ``--set key=value`` overrides a key (dots for nesting, the value parsed as JSON).
 
 Writes to ``--out`` (default ``train/logs/<name>``): ``progress.csv`` (SB3's CSV logger: rollout
@@ -88,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     import stable_baselines3 as sb3
     import torch
     from stable_baselines3 import PPO, SAC
-    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
     from stable_baselines3.common.logger import configure
 
     import torchcont as tc
@@ -115,6 +116,15 @@ def main(argv: list[str] | None = None) -> int:
         deterministic=True,
         verbose=0,
     )
+    every = int(cfg.get("checkpoint_freq_steps", 0))
+    if every > 0:  # a long run that is stopped keeps its latest policy and normalisation statistics
+        ckpt = CheckpointCallback(
+            max(1, every // cfg["num_envs"]),
+            str(out / "checkpoints"),
+            name_prefix=cfg["name"],
+            save_vecnormalize=bool(cfg.get("vec_normalize")),
+        )
+        callback = CallbackList([callback, ckpt])
     t0 = time.perf_counter()
     model.learn(total_timesteps=int(cfg["total_timesteps"]), callback=callback)
     wall = time.perf_counter() - t0
