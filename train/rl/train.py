@@ -9,6 +9,8 @@ fields, ``robot`` as a dict of :class:`torchcont.Robot` fields replacing the env
 ``algo_kwargs`` (passed to the SB3 constructor), ``vec_normalize`` (VecNormalize arguments or
 null), ``eval`` (``num_envs``, ``seed``, ``eval_freq_steps``, ``n_eval_episodes``),
 ``checkpoint_freq_steps`` (optional: model and VecNormalize snapshots in ``checkpoints/``).
+Ctrl-C (SIGINT) stops the training and still writes the model, its statistics and metadata
+(``"interrupted": true``).
 ``--set key=value`` overrides a key (dots for nesting, the value parsed as JSON).
 
 Writes to ``--out`` (default ``train/logs/<name>``): ``progress.csv`` (SB3's CSV logger: rollout
@@ -126,7 +128,12 @@ def main(argv: list[str] | None = None) -> int:
         )
         callback = CallbackList([callback, ckpt])
     t0 = time.perf_counter()
-    model.learn(total_timesteps=int(cfg["total_timesteps"]), callback=callback)
+    interrupted = False
+    try:
+        model.learn(total_timesteps=int(cfg["total_timesteps"]), callback=callback)
+    except KeyboardInterrupt:  # Ctrl-C / SIGINT: keep what was trained, marked as such
+        interrupted = True
+        print(f"interrupted at {model.num_timesteps} steps: saving the model as it is", file=sys.stderr)
     wall = time.perf_counter() - t0
     model.save(str(out / "model.zip"))
     norm = None
@@ -141,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": cfg,
         "robot": train_env.unwrapped.core.robot.to_dict() if hasattr(train_env, "unwrapped") else None,
         "num_timesteps": int(model.num_timesteps),
+        "interrupted": interrupted,
         "wall_s": wall,
         "env_steps_per_s": model.num_timesteps / wall,
         "vecnormalize": norm,
