@@ -4,6 +4,8 @@ along a path, and the learned network (issue 6, section 3).
     python benchmarks/warmstart.py --dataset /tmp/ds100k     # writes the "warmstart" section of RESULTS.md
     python benchmarks/warmstart.py --dataset DIR --quick      # smoke size, prints only
     python benchmarks/warmstart.py --obstacles --dataset LAB  # obstacle scenes: section "warmstart_obstacles"
+    python benchmarks/warmstart.py --obstacles --dataset /tmp/ds_obst  # per-sample cylinders: learned start
+                                                                         # with obstacles, "warmstart_obstacles_learned"
 
 Paper robot, n = 20, float64, default LMConfig (same tolerance for every start), B = 1024 held-out
 targets drawn with the dataset's sampler from a seed the dataset does not use. Times are medians
@@ -42,6 +44,12 @@ from torchcont import warmstart as ws  # noqa: E402
 from torchcont.data import SamplingConfig, TorchcontDataset, chunk_generator, sample_targets  # noqa: E402
 
 HELDOUT_SEED = 987_654  # no dataset of this repository uses it
+
+
+class _NoScenes:  # a free-space dataset read as "no scenes" (run_obstacles_learned then refuses it)
+    scenes = 0
+
+
 ACCURACY_MM = 1e-6  # issue 2's e_m goal: below it two final tip errors are equally good
 
 
@@ -516,6 +524,285 @@ def markdown_obstacles(res: dict) -> str:
     return "\n".join(lines)
 
 
+# ------------------------------------------------------------------------------------------------
+# With per-sample obstacles (--obstacles on a dataset without scenes): the learned warm start with
+# obstacle inputs against cold and nearest neighbour in a joint target + obstacle feature space
+# ------------------------------------------------------------------------------------------------
+
+
+def joint_features(robot: tc.Robot, targets: torch.Tensor, cyl, slots: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(target/L and the network's cylinder features (B, 3 + 12K), canonical slot order (B, K))."""
+    x, order, _ = ws.obstacle_features(robot, targets, cyl, slots)
+    base = torch.tensor(robot.base_position, dtype=targets.dtype)
+    return torch.cat(((targets - base) / robot.length, x), dim=1), order
+
+
+def joint_nearest_start(robot, stored_x, stored_order, T, targets, cyl, slots: int, multipliers: bool = True):
+    """Nearest stored sample in the joint feature space as a Solution start. Its multipliers go to the
+    query's cylinders slot by slot in the canonical order (stored sorted slot j → query sorted slot j)."""
+    x, order = joint_features(robot, targets, cyl, slots)
+    idx = torch.cdist(x, stored_x).argmin(dim=1)
+    lam = None
+    if multipliers:
+        lam_s = T["contact_multipliers"][idx]
+        src = lam_s.gather(1, stored_order[idx][..., None].expand_as(lam_s))
+        lam = torch.zeros_like(src).scatter(1, order[..., None].expand_as(src), src)
+    return ws.solution_start(robot, T["quaternions"][idx], T["tip_force"][idx], lam), idx
+
+
+def shape_penetration(robot: tc.Robot, q: torch.Tensor, cyl) -> torch.Tensor:
+    """(B,) largest depth (mm) of a node or a segment's closest point of the shape q inside an
+    obstacle inflated by d/2 (as the solver checks it)."""
+    from torchcont.obstacles import closest_on_segments, signed_distance
+
+    n = q.shape[1] - 1
+    base = torch.tensor(robot.base_position, dtype=q.dtype)
+    pos = (rod.positions(q, robot.length / n, base) - base) / robot.length
+    c = cyl.scaled(base, robot.length, 0.5 * robot.diameter)
+    phi_nodes, _ = signed_distance(c, pos)
+    a, b = pos[:, :-1], pos[:, 1:]
+    t = closest_on_segments(c, a, b)  # (B, K, n)
+    x = a[:, None] + t[..., None] * (b - a)[:, None]
+    K = c.count
+    phi_all, _ = signed_distance(c, x.reshape(len(q), K * n, 3))
+    k = torch.arange(K)
+    phi_seg = phi_all.reshape(len(q), K, K, n)[:, k, k]
+    depth = torch.cat((phi_nodes.flatten(1), phi_seg.flatten(1)), 1).neg().clamp_min(0).amax(1)
+    return depth * robot.length
+
+
+def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds: int) -> dict:
+    from torchcont.data.obstacles import chunk_problems, to_cylinders
+
+    robot = tc.Robot.paper()
+    n = 20
+    ds = TorchcontDataset(dataset)
+    cfg = ds.obstacle_config
+    if ds.n_elements != n or cfg is None or cfg.scenes:
+        raise SystemExit(f"this benchmark needs a dataset with n = {n} and per-sample obstacles (--obstacles K)")
+    K = cfg.max_count
+    path = checkpoint or ws.find_checkpoint(robot, n, obstacles=K)
+    net = ws.WarmStart.load(path, robot, n, obstacle_slots=K)
+    # held-out problems: the dataset's own sampler (targets, blocking and free cylinders), unused seed
+    ident = dict(ds.identity, seed=HELDOUT_SEED, samples=B, chunk=B, chunks=1)
+    P, obs, _ = chunk_problems(robot, ident, 0)
+    cyl = to_cylinders(obs)
+    T = ds.tensors
+    stored_x, stored_order = joint_features(robot, T["targets"], ds.cylinders(), K)  # the index, built once
+    tc.solve(robot, P[:8], n, obstacles=cyl.index(slice(0, 8)))  # warm-up
+
+    def learned(with_multipliers: bool):
+        with torch.no_grad():
+            q, f, lam = net.predict_contact(P, cyl)
+        return ws.solution_start(robot, q, f, lam if with_multipliers else None)
+
+    shipped = checkpoint is None
+    methods = [
+        ("cold (default start + Table 2's loop)", lambda: tc.solve(robot, P, n, obstacles=cyl)),
+        (
+            "nearest neighbour, joint target + obstacle features (shape + tip force + contact multipliers)",
+            lambda: tc.solve(
+                robot, P, n, obstacles=cyl, init=joint_nearest_start(robot, stored_x, stored_order, T, P, cyl, K)[0]
+            ),
+        ),
+        ("learned (shape + tip force)", lambda: tc.solve(robot, P, n, obstacles=cyl, init=learned(False))),
+        (
+            "learned (shape + tip force + contact multipliers)" + (", init='learned'" if shipped else ""),
+            (lambda: tc.solve(robot, P, n, obstacles=cyl, init="learned"))
+            if shipped
+            else (lambda: tc.solve(robot, P, n, obstacles=cyl, init=learned(True))),
+        ),
+    ]
+    solve_module = sys.modules["torchcont.solve"]
+    original, redone = solve_module.solve, [0]
+
+    def counting(*a, **k):  # see run_obstacles: counts the warm contact starts re-solved cold
+        if len(a) > 4 and isinstance(a[4], str) and a[4] == "auto":
+            redone[0] += len(a[1])
+        return original(*a, **k)
+
+    walls = {name: [] for name, _ in methods}
+    cpus = {name: [] for name, _ in methods}
+    resolved, sols = {}, {}
+    solve_module.solve = counting
+    try:
+        for r in range(rounds):
+            for name, fn in methods:
+                redone[0] = 0
+                t0, c0 = time.perf_counter(), time.process_time()
+                sols[name] = fn()
+                walls[name].append(time.perf_counter() - t0)
+                cpus[name].append(time.process_time() - c0)
+                resolved[name] = redone[0]
+                print(f"round {r + 1}/{rounds} {name:95s} {walls[name][-1]:7.2f} s", flush=True)
+    finally:
+        solve_module.solve = original
+    cold = sols[methods[0][0]]
+    touch = cold.contacts.flatten(1).any(1)
+    rows, checks = [], {}
+    for name, _ in methods:
+        row = obstacle_stats(name, statistics.median(walls[name]), statistics.median(cpus[name]), sols[name], B, touch)
+        row["targets"] = "held"
+        row["resolved_cold"] = resolved[name]
+        rows.append(row)
+        s = sols[name]
+        if s is not cold:
+            both = cold.converged & s.converged
+            checks[name] = dict(
+                cold_converged_this_not=int((cold.converged & ~s.converged).sum()),
+                this_converged_cold_not=int((s.converged & ~cold.converged).sum()),
+                both_converged=int(both.sum()),
+                final_error_worse_beyond_1e6mm=int(
+                    (both & (s.tip_error > torch.maximum(cold.tip_error, torch.tensor(ACCURACY_MM)))).sum()
+                ),
+                penetration_worse_beyond_1e3mm=int((both & (s.penetration > cold.penetration + 1e-3)).sum()),
+                max_final_error_mm=float(s.tip_error[s.converged].max()) if s.converged.any() else float("nan"),
+                max_penetration_mm=float(s.penetration[s.converged].max()) if s.converged.any() else float("nan"),
+            )
+        print(
+            f"{name:95s} {row['solves_per_s']:6.0f} solves/s {row['solves_per_cpu_s']:6.0f}/CPU-s "
+            f"conv {100 * row['converged']:6.2f}% it {row['it_mean']:.2f} (touching {row['touching_it_mean']:.2f}, "
+            f"free {row['free_it_mean']:.2f}) pen max {row['penetration_max_mm']:.1e} re-solved {resolved[name]}",
+            flush=True,
+        )
+    # the starts alone: tip error, penetration, contact predicted where the cold solution touches
+    L = robot.length
+    with torch.no_grad():
+        q_net, _, lam_net = net.predict_contact(P, cyl)
+    nn_start, nn_idx = joint_nearest_start(robot, stored_x, stored_order, T, P, cyl, K)
+    starts = {}
+    for label, q, lam in (
+        ("learned", q_net, lam_net),
+        ("nearest neighbour", nn_start.quaternions, nn_start.contact_multipliers),
+    ):
+        e = tip_error_of(q, robot, P)
+        pen = shape_penetration(robot, q, cyl)
+        pred = lam.flatten(1).gt(0).any(1)
+        starts[label] = dict(
+            tip_median_mm=float(e.median()),
+            tip_p95_mm=float(e.quantile(0.95)),
+            tip_max_mm=float(e.max()),
+            tip_median_pct_L=float(100 * e.median() / L),
+            tip_p95_pct_L=float(100 * e.quantile(0.95) / L),
+            penetration_median_mm=float(pen.median()),
+            penetration_p95_mm=float(pen.quantile(0.95)),
+            penetration_max_mm=float(pen.max()),
+            penetrating_over_1mm=float((pen > 1.0).double().mean()),
+            contact_predicted=float(pred.double().mean()),
+            contact_recall=float((pred & touch).sum() / touch.sum().clamp_min(1)),
+            contact_precision=float((pred & touch).sum() / pred.sum().clamp_min(1)),
+        )
+        print(label, "start:", starts[label], flush=True)
+    meta = net.metadata
+    return dict(
+        rows=rows,
+        checks=checks,
+        starts=starts,
+        B=B,
+        rounds=rounds,
+        checkpoint=str(path),
+        checkpoint_metrics=meta.get("metrics", {}),
+        dataset_samples=len(ds),
+        dataset_in_contact=float(T["contacts"].flatten(1).any(1).double().mean()),
+        heldout_touching=int(touch.sum()),
+        obstacles=ds.identity["obstacles"],
+        nn_distance_median=float((stored_x[nn_idx] - joint_features(robot, P, cyl, K)[0]).norm(dim=1).median()),
+        machine=common.machine(),
+        date=common.today(),
+        load_average=os.getloadavg() if hasattr(os, "getloadavg") else None,
+        note=NOTE,
+    )
+
+
+NOTE = ""  # set by --note: what else ran on the machine during the measurement
+
+
+def markdown_obstacles_learned(res: dict) -> str:
+    o = res["obstacles"]
+    load = ", ".join(f"{v:.1f}" for v in res["load_average"] or ())
+    lines = [
+        "## Learned warm start with obstacles (`benchmarks/warmstart.py --obstacles`, per-sample cylinders)",
+        "",
+        f"Machine: {res['machine']}. Date: {res['date']}. Load average {load} at the end."
+        + (f" {res['note']}" if res.get("note") else "")
+        + " Wall-clock timings are noisy; compare the solves per CPU-second and the ratios, measured in the "
+        "same run (round-robin).",
+        "",
+        f"Obstacles per sample as in the dataset (`torchcont.data.ObstacleConfig`: {o['min_count']}–{o['max_count']} "
+        f"finite cylinders, radius {o['radius_mm'][0]:.0f}–{o['radius_mm'][1]:.0f} mm, length "
+        f"{o['length_mm'][0]:.0f}–{o['length_mm'][1]:.0f} mm; with probability {o['p_block']} slot 0 crosses the "
+        "sample's free backbone). Held-out: B = "
+        f"{res['B']} targets and their cylinders drawn by the dataset's sampler from an unused seed "
+        f"({res['heldout_touching']} of them touch in the cold solution). The dataset: {res['dataset_samples']:,} "
+        f"converged samples ({100 * res['dataset_in_contact']:.1f} % in contact). Checkpoint "
+        f"`{Path(res['checkpoint']).name}`. Paper robot, n = 20, float64, default `LMConfig` (same tolerances for "
+        f"every start), medians over {res['rounds']} round-robin rounds; solves/s include computing the start "
+        "(network inference; feature computation and nearest-neighbour search).",
+        "Nearest neighbour: the stored sample nearest in the joint space of target/L and the network's cylinder "
+        "features (`torchcont.warmstart.obstacle_features`, slots in canonical order), its multipliers moved to the "
+        "query's cylinders slot by slot. 'learned (shape + tip force)' starts the free LM solve from the network's "
+        "shape, then Table 2's loop; '+ contact multipliers' starts the loop in contact (what `init=\"learned\"` "
+        "does), and `tc.solve` re-solves cold the samples that do not converge that way.",
+        "",
+        "The starts alone (forward kinematics of the start, no solver):",
+        "",
+        "| start | tip error median / p95 / max | penetration of the start's shape median / p95 / max "
+        "| starts deeper than 1 mm | predicts contact | of the touching: predicted (recall) "
+        "| of the predicted: touching (precision) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label, s in res["starts"].items():
+        lines.append(
+            f"| {label} | **{s['tip_median_mm']:.1f} mm ({s['tip_median_pct_L']:.2f} % L)** / {s['tip_p95_mm']:.1f} "
+            f"mm ({s['tip_p95_pct_L']:.2f} % L) / {s['tip_max_mm']:.0f} mm | {s['penetration_median_mm']:.1f} / "
+            f"{s['penetration_p95_mm']:.1f} / {s['penetration_max_mm']:.1f} mm | "
+            f"{100 * s['penetrating_over_1mm']:.1f} % | {100 * s['contact_predicted']:.1f} % | "
+            f"{100 * s['contact_recall']:.1f} % | {100 * s['contact_precision']:.1f} % |"
+        )
+    lines += [
+        "",
+        "| start | solves/s (wall) | solves per CPU-s | × cold (CPU) | converged | converged (touching) "
+        "| LM iterations mean / p99 / max | × fewer iterations (mean) | mean iterations, touching / free "
+        "| outer its (touching) | final e_m median / max (mm) | max penetration (mm) "
+        "| warm start failed, re-solved cold |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    c = res["rows"][0]
+    for r in res["rows"]:
+        lines.append(
+            f"| {r['start']} | {r['solves_per_s']:.0f} | {r['solves_per_cpu_s']:.0f} | "
+            f"{r['solves_per_cpu_s'] / c['solves_per_cpu_s']:.2f}× | {100 * r['converged']:.2f}% | "
+            f"{100 * r['touching_converged']:.2f}% ({r['touching']}) | "
+            f"{r['it_mean']:.2f} / {r['it_p99']:.0f} / {r['it_max']:.0f} | {c['it_mean'] / r['it_mean']:.2f}× | "
+            f"{r['touching_it_mean']:.1f} / {r['free_it_mean']:.1f} | {r['touching_outer_mean']:.2f} | "
+            f"{r['final_tip_error_median_mm']:.1e} / {r['final_tip_error_max_mm']:.1e} | "
+            f"{r['penetration_max_mm']:.1e} | {r['resolved_cold']} |"
+        )
+    lines += [
+        "",
+        "Against the cold start on the same problems (per sample):",
+        "",
+        "| start | cold converged, this not | this converged, cold not | both converged "
+        "| of these: final e_m > max(cold's, 1e-6 mm) | penetration > cold's + 1e-3 mm "
+        "| max final e_m, converged (mm) | max penetration, converged (mm) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, k in res["checks"].items():
+        lines.append(
+            f"| {name} | {k['cold_converged_this_not']} | {k['this_converged_cold_not']} | {k['both_converged']} | "
+            f"{k['final_error_worse_beyond_1e6mm']} | {k['penetration_worse_beyond_1e3mm']} | "
+            f"{k['max_final_error_mm']:.1e} | {k['max_penetration_mm']:.1e} |"
+        )
+    lines += [
+        "",
+        "Iterations count both attempts of a sample whose warm contact start failed and was re-solved cold "
+        "(`tc.solve` adds them up); its time is in the solves/s columns. Unconverged samples keep their real "
+        "final tip error and penetration. Below 1e-6 mm two converged answers are equally accurate (both meet "
+        "the same residual tolerance).",
+    ]
+    return "\n".join(lines)
+
+
 def markdown(res: dict) -> str:
     nearest = res["nearest"]
     rows = res["rows"]
@@ -610,25 +897,46 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--obstacles",
         action="store_true",
-        help="the obstacle benchmark: --dataset must hold obstacle scenes (section warmstart_obstacles)",
+        help="the obstacle benchmark: a dataset with obstacle scenes gives section warmstart_obstacles (cold, "
+        "nearest neighbour, paths); one with per-sample obstacles (scenes = 0) the learned warm start with obstacle "
+        "inputs, section warmstart_obstacles_learned",
     )
     ap.add_argument("--batch", type=int, default=1024, help="obstacles: held-out targets (default 1024)")
     ap.add_argument("--paths", type=int, default=64, help="obstacles: S paths (default 64)")
     ap.add_argument("--steps", type=int, default=16, help="obstacles: steps per path (default 16)")
+    ap.add_argument("--note", default="", help="obstacles: a sentence on what else ran on the machine")
     args = ap.parse_args(argv)
     if args.obstacles:
-        section = "warmstart_obstacles" if args.section == "warmstart" else args.section
+        global NOTE
+        NOTE = args.note
         if args.from_json:
-            common.write_section(section, markdown_obstacles(json.loads(args.from_json.read_text())))
+            res = json.loads(args.from_json.read_text())
+            learned = "starts" in res
+            section = args.section if args.section != "warmstart" else None
+            section = section or ("warmstart_obstacles_learned" if learned else "warmstart_obstacles")
+            common.write_section(section, (markdown_obstacles_learned if learned else markdown_obstacles)(res))
             print(f"wrote {common.RESULTS}")
             return 0
         if args.dataset is None:
             ap.error("--dataset is required (or --from-json)")
-        if args.quick:
-            res = run_obstacles(args.dataset, B=8, rounds=1, paths=4, steps=2)
+        per_sample = not (TorchcontDataset(args.dataset, fields=("targets",)).obstacle_config or _NoScenes).scenes
+        if args.section != "warmstart":
+            section = args.section
         else:
-            res = run_obstacles(args.dataset, B=args.batch, rounds=args.rounds, paths=args.paths, steps=args.steps)
-        text = markdown_obstacles(res)
+            section = "warmstart_obstacles_learned" if per_sample else "warmstart_obstacles"
+        if len(args.checkpoint) > 1:
+            ap.error("--obstacles takes at most one --checkpoint")
+        ckpt = args.checkpoint[0] if args.checkpoint else None
+        if per_sample:
+            B, rounds = (4, 1) if args.quick else (args.batch, args.rounds)
+            res = run_obstacles_learned(args.dataset, ckpt, B=B, rounds=rounds)
+            text = markdown_obstacles_learned(res)
+        else:
+            if args.quick:
+                res = run_obstacles(args.dataset, B=8, rounds=1, paths=4, steps=2)
+            else:
+                res = run_obstacles(args.dataset, B=args.batch, rounds=args.rounds, paths=args.paths, steps=args.steps)
+            text = markdown_obstacles(res)
         if args.json:
             args.json.write_text(json.dumps(res, indent=1))
         if args.quick:

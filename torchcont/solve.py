@@ -291,8 +291,9 @@ def solve(
             and no rest curvature; else "straight"), "straight" (every node at the base orientation, the paper's start),
             "catenary" (the hanging-chain shape through base and target, and its tip tension as
             the tip-force guess; see :mod:`torchcont.initial`), "learned" (the warm-start network
-            shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; a clear
-            ValueError if there is none), a previous :class:`Solution`
+            shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
+            obstacles the one with obstacle slots, whose contact multipliers start the contact
+            loop in contact; a clear ValueError if there is none), a previous :class:`Solution`
             (shape and tip force), or quaternions (B, n+1, 4).
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
         config: :class:`LMConfig`; ``LMConfig()`` when None.
@@ -383,9 +384,13 @@ def solve(
         if formulation == "kkt":
             y = -f_guess / F_ref[:, None]
     elif init == "learned":
-        from .warmstart import learned_start  # the shipped network (checkpoints/), cached
+        from .warmstart import learned_contact_start, learned_start  # the shipped networks, cached
 
-        q, f_guess = learned_start(robot, P, n)
+        if cyl is not None:  # the obstacle network: shape, tip force and contact multipliers (warm below)
+            init = learned_contact_start(robot, P, n, cyl_mm)
+            q, f_guess = init.quaternions, init.tip_force
+        else:
+            q, f_guess = learned_start(robot, P, n)
         q, f_guess = q.to(dtype), f_guess.to(dtype)
         if formulation == "kkt":
             y = -f_guess / F_ref[:, None]

@@ -3,6 +3,9 @@
     torchcont dataset generate --out /tmp/ds100k --samples 100000          # the data (not in the repo)
     python train/train_warmstart.py --config train/warmstart.json           # → checkpoints/…pt + .json
 
+    torchcont dataset generate --out /tmp/ds_obst --samples 36864 --obstacles 3   # per-sample cylinders
+    python train/train_warmstart.py --config train/warmstart_obstacles.json      # → …_k3.pt: obstacle inputs
+
 The config (JSON) names the dataset, the held-out share, the architecture and the optimiser; any key
 can be overridden on the command line (``--set epochs=5``). The script logs the loss curves to
 ``<log_dir>/loss.csv`` (and ``loss.png`` when matplotlib is installed), evaluates the network-only
@@ -15,6 +18,12 @@ Loss (all terms dimensionless, per sample):
   + w_pos · mean(|r̂_i − r_i|²) / L²      node positions through rod.positions (Eq. 27)
   + w_tip · |r̂_n − P|² / L²             the network's own tip error
   + w_f   · |f̂ − f|² / F_ref²           tip-force guess (the kkt multiplier)
+
+and, for a dataset with obstacles (the network then has K = ObstacleConfig.max_count slots,
+torchcont.warmstart.obstacle_features):
+  + w_λ   · Σ_{k,c} (λ̂_kc − λ_kc)² / F_ref²   contact multipliers (B, K, 2n), in the canonical slot order
+  + w_pen · Σ_{k,j} max(0, −φ_k(r̂_j))²        penetration of the predicted nodes into the inflated
+                                              cylinders (φ in units of L; the solution has none)
 """
 
 from __future__ import annotations
@@ -34,7 +43,9 @@ import torchcont as tc
 from torchcont import rod
 from torchcont import warmstart as ws
 from torchcont.data import TorchcontDataset
+from torchcont.data.obstacles import FIELDS as OBSTACLE_FIELDS
 from torchcont.data.storage import dataset_hash
+from torchcont.obstacles import Cylinders, signed_distance
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,8 +63,8 @@ def load_config(path: Path, overrides: list[str]) -> dict:
     return cfg
 
 
-def prepare(ds: TorchcontDataset, cfg: dict):
-    """Float32 training tensors and a seeded held-out split."""
+def prepare(ds: TorchcontDataset, cfg: dict, slots: int = 0):
+    """Float32 training tensors (network inputs included) and a seeded held-out split."""
     T = ds.tensors
     n = ds.n_elements
     q = T["quaternions"]
@@ -64,6 +75,31 @@ def prepare(ds: TorchcontDataset, cfg: dict):
         "tip_force": T["tip_force"].float(),
     }
     N = q.shape[0]
+    backbone = bool(cfg.get("backbone_features", False))
+    tmp = ws.WarmStart(ds.robot, n, ws.WarmStartConfig(hidden=(1,), obstacle_slots=slots, backbone_features=backbone))
+    xs, orders = [], []
+    for s in range(0, N, 16384):
+        cyl = ds.cylinders(slice(s, s + 16384)) if slots else None
+        x, order, _ = tmp.inputs(T["targets"][s : s + 16384], cyl)
+        xs.append(x)
+        orders.append(order)
+    data["x"] = torch.cat(xs).float()
+    if slots:
+        # multipliers in the canonical slot order of the features (the network's output order)
+        order = torch.cat(orders)
+        lam = T["contact_multipliers"]
+        data["multipliers"] = lam.gather(1, order[..., None].expand_as(lam)).float()
+        # the cylinders as the solver sees them: relative to the base, units of L, inflated by d/2
+        c = ds.cylinders().scaled(
+            torch.tensor(ds.robot.base_position, dtype=torch.float64), ds.robot.length, 0.5 * ds.robot.diameter
+        )
+        data.update(
+            cyl_point=c.point.float(),
+            cyl_direction=c.direction.float(),
+            cyl_radius=c.radius.float(),
+            cyl_half=c.half_length.float(),
+            cyl_mask=c.mask,
+        )
     if cfg.get("prior", "none") != "none":  # the closed-form start, once for the whole dataset
         tmp = ws.WarmStart(ds.robot, n, ws.WarmStartConfig(hidden=(1,), prior=cfg["prior"]))
         pd, pf = [], []
@@ -77,15 +113,26 @@ def prepare(ds: TorchcontDataset, cfg: dict):
     perm = torch.randperm(N, generator=g)
     n_hold = max(1, int(round(cfg["holdout"] * N)))
     hold, train = perm[:n_hold], perm[n_hold:]
-    return data, train, hold
+    # Optional outlier filter of the training split (the held-out split keeps every sample): a few
+    # contact solutions have a sign-flipped neighbour pair (an increment angle > π) or a tip force or
+    # contact force far above the robot's weight; squared-error terms of such samples dominate the loss.
+    keep = torch.ones(N, dtype=torch.bool)
+    if "max_increment_rad" in cfg:
+        keep &= (data["theta"] / n).norm(dim=-1).amax(1) <= float(cfg["max_increment_rad"])
+    if "max_tip_force_N" in cfg:
+        keep &= data["tip_force"].norm(dim=-1) <= float(cfg["max_tip_force_N"])
+    if "max_multiplier_sum_N" in cfg and "multipliers" in data:
+        keep &= data["multipliers"].sum((1, 2)) <= float(cfg["max_multiplier_sum_N"])
+    dropped = int((~keep[train]).sum())
+    return data, train[keep[train]], hold, dropped
 
 
 def losses(net: ws.WarmStart, batch: dict, w: dict) -> tuple[torch.Tensor, dict]:
     robot, n = net.robot, net.n_elements
     L = robot.length
-    x = net.features(batch["targets"])
+    x = batch["x"]
     prior = (batch["prior_delta"], batch["prior_force"]) if "prior_delta" in batch else None
-    delta, force = net(x, prior)
+    delta, force, lam = net.head(x, prior)
     q = ws.compose(net.base_quaternion, delta)
     pos = rod.positions(q, L / n, net.base)
     terms = {
@@ -94,27 +141,77 @@ def losses(net: ws.WarmStart, batch: dict, w: dict) -> tuple[torch.Tensor, dict]
         "tip": ((pos[:, -1] - batch["targets"]) ** 2).sum(-1).mean() / L**2,
         "tip_force": ((force - batch["tip_force"]) ** 2).sum(-1).mean() / net.f_ref**2,
     }
+    if net.obstacle_slots:
+        terms["multipliers"] = ((lam - batch["multipliers"]) ** 2).sum((1, 2)).mean() / net.f_ref**2
+        depth = penetration_depth(batch, (pos[:, 1:] - net.base) / L)  # (B, K, n), units of L
+        terms["penetration"] = (depth**2).sum((1, 2)).mean()
     total = sum(w[k] * v for k, v in terms.items())
     return total, {k: float(v.detach()) for k, v in terms.items()}
+
+
+def penetration_depth(batch: dict, x: torch.Tensor) -> torch.Tensor:
+    """max(0, −φ) (B, K, N) of points x (B, N, 3) in the batch's inflated cylinders, differentiable.
+
+    Inside a finite cylinder φ = max(ρ − R, |s| − H); outside φ > 0 and the depth is 0, so only the
+    inside formula is needed (cheaper than obstacles.signed_distance, which also gives normals and
+    the distance outside).
+    """
+    v = x[:, None] - batch["cyl_point"][:, :, None]
+    a = batch["cyl_direction"][:, :, None]
+    s = (v * a).sum(-1)
+    rho = ((v - s[..., None] * a) ** 2).sum(-1).add(1e-12).sqrt()
+    phi = torch.maximum(rho - batch["cyl_radius"][..., None], s.abs() - batch["cyl_half"][..., None])
+    return torch.where(batch["cyl_mask"][..., None], (-phi).clamp_min(0), torch.zeros_like(phi))
+
+
+def cylinders_of(batch: dict) -> Cylinders:
+    return Cylinders(
+        batch["cyl_point"], batch["cyl_direction"], batch["cyl_radius"], batch["cyl_half"], batch["cyl_mask"]
+    )
 
 
 @torch.no_grad()
 def evaluate(net: ws.WarmStart, data: dict, idx: torch.Tensor, w: dict, batch_size: int = 8192) -> dict:
     net.eval()
-    tips, forces, tot = [], [], 0.0
+    tips, forces, tot, pens, lam_err, hits = [], [], 0.0, [], [], []
+    L = net.robot.length
     for s in range(0, len(idx), batch_size):
         b = {k: v[idx[s : s + batch_size]] for k, v in data.items()}
         loss, _ = losses(net, b, w)
         tot += float(loss) * len(b["targets"])
-        q, f = net.predict_all(b["targets"])
-        tip = rod.positions(q, net.robot.length / net.n_elements, net.base)[:, -1]
-        tips.append((tip - b["targets"]).norm(dim=-1))
+        prior = (b["prior_delta"], b["prior_force"]) if "prior_delta" in b else None
+        delta, f, lam = net.head(b["x"], prior)
+        q = ws.compose(net.base_quaternion, delta)
+        pos = rod.positions(q, L / net.n_elements, net.base)
+        tips.append((pos[:, -1] - b["targets"]).norm(dim=-1))
         forces.append((f - b["tip_force"]).norm(dim=-1))
+        if net.obstacle_slots:
+            phi = signed_distance(cylinders_of(b), (pos[:, 1:] - net.base) / L)[0]
+            pens.append((-phi).clamp_min(0).flatten(1).amax(1) * L)  # mm, nodes of the predicted shape
+            floor = net.config.multiplier_floor * net.f_ref
+            lam = torch.where(lam < floor, torch.zeros_like(lam), lam)
+            lam_err.append((lam - b["multipliers"]).abs().sum((1, 2)))
+            hits.append(torch.stack(((lam > 0).flatten(1).any(1), (b["multipliers"] > 0).flatten(1).any(1)), 1))
     net.train()
     e = torch.cat(tips).double()
     fe = torch.cat(forces).double()
-    L = net.robot.length
-    return {
+    extra = {}
+    if net.obstacle_slots:
+        pen = torch.cat(pens).double()
+        le = torch.cat(lam_err).double()
+        h = torch.cat(hits)
+        extra = {
+            "penetration_median_mm": float(pen.median()),
+            "penetration_p95_mm": float(pen.quantile(0.95)),
+            "penetration_max_mm": float(pen.max()),
+            "penetrating_over_1mm_share": float((pen > 1.0).double().mean()),
+            "multiplier_abs_error_sum_mean_N": float(le.mean()),
+            "contact_predicted_share": float(h[:, 0].double().mean()),
+            "contact_true_share": float(h[:, 1].double().mean()),
+            "contact_detection_recall": float((h[:, 0] & h[:, 1]).sum() / h[:, 1].sum().clamp_min(1)),
+            "contact_detection_precision": float((h[:, 0] & h[:, 1]).sum() / h[:, 0].sum().clamp_min(1)),
+        }
+    return extra | {
         "loss": tot / len(idx),
         "tip_error_median_mm": float(e.median()),
         "tip_error_p95_mm": float(e.quantile(0.95)),
@@ -167,12 +264,42 @@ def main(argv=None) -> int:
     torch.manual_seed(int(cfg["seed"]))
     t_start = time.perf_counter()
 
-    ds = TorchcontDataset(cfg["dataset"], fields=("targets", "quaternions", "positions", "tip_force"))
+    fields = ("targets", "quaternions", "positions", "tip_force")
+    obstacle_cfg = TorchcontDataset(cfg["dataset"], fields=("targets",)).obstacle_config
+    slots = 0 if obstacle_cfg is None else obstacle_cfg.max_count
+    if "obstacle_slots" in cfg and int(cfg["obstacle_slots"]) != slots:
+        raise SystemExit(
+            f"train_warmstart: the config asks for obstacle_slots={cfg['obstacle_slots']}, but the dataset has "
+            f"{slots} (ObstacleConfig.max_count; 0: free space)"
+        )
+    if slots:
+        if obstacle_cfg.scenes:
+            raise SystemExit("train_warmstart: obstacle networks are trained on per-sample obstacles (scenes = 0)")
+        fields += tuple(f"obstacles.{f}" for f in OBSTACLE_FIELDS) + ("contact_multipliers",)
+        missing = [k for k in ("multipliers", "penetration") if k not in cfg["loss_weights"]]
+        if missing:
+            raise SystemExit(f"train_warmstart: an obstacle dataset needs loss_weights for {missing}")
+    ds = TorchcontDataset(cfg["dataset"], fields=fields)
     robot, n = ds.robot, ds.n_elements
-    data, train_idx, hold_idx = prepare(ds, cfg)
-    print(f"dataset {cfg['dataset']}: {len(ds)} samples, n = {n}; train {len(train_idx)}, held out {len(hold_idx)}")
-    arch = ws.WarmStartConfig(hidden=tuple(cfg["hidden"]), activation=cfg["activation"], prior=cfg.get("prior", "none"))
+    data, train_idx, hold_idx, dropped = prepare(ds, cfg, slots)
+    print(
+        f"dataset {cfg['dataset']}: {len(ds)} samples, n = {n}, {slots} obstacle slots; "
+        f"train {len(train_idx)} ({dropped} outliers left out), held out {len(hold_idx)}"
+    )
+    arch = ws.WarmStartConfig(
+        hidden=tuple(cfg["hidden"]),
+        activation=cfg["activation"],
+        prior=cfg.get("prior", "none"),
+        obstacle_slots=slots,
+        **({"multiplier_floor": float(cfg["multiplier_floor"])} if "multiplier_floor" in cfg else {}),
+        backbone_features=bool(cfg.get("backbone_features", False)),
+    )
     net = ws.WarmStart(robot, n, arch)
+    if cfg.get("init_checkpoint"):  # fine-tune: start from a checkpoint of the same robot, n, K and architecture
+        start = ws.WarmStart.load(cfg["init_checkpoint"], robot, n, obstacle_slots=slots)
+        if start.config != net.config:
+            raise SystemExit(f"train_warmstart: init_checkpoint has architecture {start.config}, the config {arch}")
+        net.load_state_dict(start.state_dict())
     opt = torch.optim.AdamW(net.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
     B = int(cfg["batch_size"])
     steps_per_epoch = math.ceil(len(train_idx) / B)
@@ -181,13 +308,15 @@ def main(argv=None) -> int:
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: (lr1 + 0.5 * (lr0 - lr1) * (1 + math.cos(math.pi * min(s, total_steps) / total_steps))) / lr0
     )
-    w = cfg["loss_weights"]
+    w = {k: v for k, v in cfg["loss_weights"].items() if slots or k not in ("multipliers", "penetration")}
     log_dir = Path(cfg["log_dir"])
     log_dir = log_dir if log_dir.is_absolute() else ROOT / log_dir
     log_dir.mkdir(parents=True, exist_ok=True)
     csv_path = log_dir / "loss.csv"
     fields = ["epoch", "train_loss", "holdout_loss", "tip_error_median_mm", "tip_error_p95_mm", "lr", "seconds"]
     fields += [f"train_{k}" for k in w]
+    watch = ("penetration_p95_mm", "multiplier_abs_error_sum_mean_N", "contact_detection_recall") if slots else ()
+    fields += [f"holdout_{k}" for k in watch]
     g = torch.Generator().manual_seed(int(cfg["seed"]) + 1)
     with csv_path.open("w", newline="") as fcsv:
         writer = csv.DictWriter(fcsv, fieldnames=fields)
@@ -219,16 +348,27 @@ def main(argv=None) -> int:
                 "seconds": time.perf_counter() - t_start,
             }
             row.update({f"train_{k}": parts[k] / count for k in w})
+            row.update({f"holdout_{k}": ev[k] for k in watch})
             writer.writerow(row)
             fcsv.flush()
             print(
                 f"epoch {epoch:3d}  train {row['train_loss']:.3e}  held-out {ev['loss']:.3e}  tip error median "
-                f"{ev['tip_error_median_mm']:.2f} mm  p95 {ev['tip_error_p95_mm']:.2f} mm  ({row['seconds']:.0f} s)",
+                f"{ev['tip_error_median_mm']:.2f} mm  p95 {ev['tip_error_p95_mm']:.2f} mm"
+                + (
+                    f"  penetration p95 {ev['penetration_p95_mm']:.2f} mm  contact recall "
+                    f"{ev['contact_detection_recall']:.2f}"
+                    if slots
+                    else ""
+                )
+                + f"  ({row['seconds']:.0f} s)",
                 flush=True,
             )
     metrics = evaluate(net, data, hold_idx, w)
     metrics.update(
-        train_samples=len(train_idx), holdout_samples=len(hold_idx), train_seconds=time.perf_counter() - t_start
+        train_samples=len(train_idx),
+        train_outliers_left_out=dropped,
+        holdout_samples=len(hold_idx),
+        train_seconds=time.perf_counter() - t_start,
     )
     plot(csv_path, log_dir / "loss.png")
     ident = ds.identity
@@ -250,7 +390,8 @@ def main(argv=None) -> int:
         "holdout_indices": "torch.randperm(N, generator=manual_seed(seed))[:round(holdout·N)] "
         "over the dataset's sample order",
         "metrics": metrics,
-        "input_features": list(ws.INPUT_FEATURES),
+        "input_features": list(net.config.input_features),
+        "obstacles": ident.get("obstacles"),
         "robot_to_dict": robot.to_dict(),
     }
     out = Path(cfg["out"])

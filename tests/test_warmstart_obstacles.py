@@ -1,0 +1,241 @@
+"""The learned warm start with cylinder obstacles (torchcont.warmstart, obstacle slots): features,
+multipliers, checkpoints, ``tc.solve(..., obstacles=..., init="learned")`` and the shipped network."""
+
+import json
+
+import pytest
+import torch
+
+import torchcont as tc
+from torchcont import rod
+from torchcont import warmstart as ws
+
+torch.set_num_threads(1)
+ROBOT = tc.Robot.paper()
+F = len(ws.SLOT_FEATURES)
+P = torch.tensor([[300.0, 0.0, -800.0], [-200.0, 300.0, -700.0], [100.0, 50.0, -900.0]], dtype=torch.float64)
+# crosses the free (hanging) backbone of all three targets: their cold solutions touch it
+BLOCK = tc.Cylinder((60.0, 0.0, -450.0), (0.0, 1.0, 0.0), 40.0, 400.0)
+SIDE = tc.Cylinder((-400.0, -300.0, -300.0), (1.0, 1.0, 0.0), 30.0, 300.0)
+FAR = tc.Cylinder((0.0, 800.0, 200.0), (0.0, 0.0, 1.0), 50.0, None)
+
+
+def tiny(K=3, n=20, prior="catenary", seed=0, **kw):
+    torch.manual_seed(seed)
+    return ws.WarmStart(ROBOT, n, ws.WarmStartConfig(hidden=(16,), prior=prior, obstacle_slots=K, **kw))
+
+
+def test_features_shape_masking_and_invariance():
+    x, order, count = ws.obstacle_features(ROBOT, P, [BLOCK, SIDE], 3)
+    assert x.shape == (3, 3 * F) and order.shape == (3, 3) and count == 2
+    slots = x.reshape(3, 3, F)
+    # the padding slot is all zeros and last; present slots carry mask 1, radius/L and length/L
+    assert torch.equal(slots[:, 2], torch.zeros(3, F, dtype=torch.float64))
+    assert (order[:, 2] == 2).all() and (slots[:, :2, -1] == 1).all()
+    # the blocking cylinder is nearer the chord base → target than the side one: sorted first
+    assert (order[:, 0] == 0).all()
+    assert torch.allclose(slots[0, 0, :3], torch.tensor([0.06, 0.0, -0.45], dtype=torch.float64))
+    assert torch.allclose(slots[0, 0, 9:11], torch.tensor([0.04, 0.4], dtype=torch.float64))
+    # a·aᵀ of the unit axis: trace 1, and the same for −a
+    assert torch.allclose(slots[:, :2, 3:6].sum(-1), torch.ones(3, 2, dtype=torch.float64))
+    flipped = tc.Cylinder(SIDE.point, tuple(-c for c in SIDE.direction), SIDE.radius, SIDE.length)
+    assert torch.allclose(ws.obstacle_features(ROBOT, P, [BLOCK, flipped], 3)[0], x, atol=1e-15)
+    # the order the cylinders are given in does not matter (the slots are sorted)
+    x2, order2, _ = ws.obstacle_features(ROBOT, P, [SIDE, BLOCK], 3)
+    assert torch.equal(x2, x) and (order2[:, 0] == 1).all()
+    # an infinite cylinder is the same whichever point of its axis is given
+    moved = tc.Cylinder((0.0, 800.0, -700.0), (0.0, 0.0, 1.0), 50.0, None)
+    a = ws.obstacle_features(ROBOT, P, [FAR], 2)[0]
+    assert torch.allclose(ws.obstacle_features(ROBOT, P, [moved], 2)[0], a, atol=1e-12)
+    assert torch.allclose(a[:, :3], torch.tensor([0.0, 0.8, 0.0], dtype=torch.float64).expand(3, 3))
+    assert torch.allclose(a[:, 10], torch.full((3,), ws.LENGTH_CAP, dtype=torch.float64))  # saturated length
+    # per-sample Cylinders with masked slots: the same features as the cylinders given alone
+    c = tc.Cylinders.from_obstacles([BLOCK, SIDE, FAR], 3)
+    c.mask[1, 1:] = False
+    xc = ws.obstacle_features(ROBOT, P, c, 3)[0]
+    assert torch.equal(xc[1], ws.obstacle_features(ROBOT, P[1:2], [BLOCK], 3)[0][0])
+    assert torch.equal(xc[0], ws.obstacle_features(ROBOT, P[:1], [FAR, SIDE, BLOCK], 3)[0][0])
+    with pytest.raises(ValueError, match="3 obstacle slots, got 4 cylinders"):
+        ws.obstacle_features(ROBOT, P, [BLOCK, SIDE, FAR, BLOCK], 3)
+    with pytest.raises(ValueError, match="no obstacle slots"):
+        ws.WarmStart(ROBOT, 20, ws.WarmStartConfig(hidden=(4,))).features(P, [BLOCK])
+    assert tiny().features(P).shape == (3, 3 + 3 * F)  # no obstacles: every slot empty
+
+
+def test_backbone_features_locate_the_obstacle_on_the_hanging_chain(tmp_path):
+    net = tiny(backbone_features=True)
+    assert net.input_dim == 3 + 3 * F + 3 * 4 * 20 == len(ws.input_features(3, 20))
+    x = net.features(P, [BLOCK, SIDE])
+    near = x[:, 3 + 3 * F :].reshape(3, 3, 20, 4)
+    # an independent reference: the closed-form chain's nodes and their distance to the inflated cylinder
+    q, _ = tc.initial.catenary(ROBOT, P, 20)
+    nodes = rod.positions(q, 50.0, torch.zeros(3, dtype=torch.float64))[:, 1:]
+    axis = torch.tensor(BLOCK.direction, dtype=torch.float64)
+    v = nodes - torch.tensor(BLOCK.point, dtype=torch.float64)
+    dr = (v - (v @ axis)[..., None] * axis).norm(dim=-1) - BLOCK.radius - 0.5 * ROBOT.diameter
+    da = (v @ axis).abs() - 0.5 * BLOCK.length - 0.5 * ROBOT.diameter  # inflated: radius and caps
+    # the 2-D box distance in (radial, axial): the signed distance to a finite cylinder
+    phi = torch.hypot(dr.clamp_min(0), da.clamp_min(0)) + torch.maximum(dr, da).clamp_max(0)
+    phi = phi / ROBOT.length
+    assert torch.allclose(near[:, 0, :, 0], (ws.BACKBONE_BAND - phi).clamp_min(0), atol=1e-12)  # slot 0: BLOCK
+    assert bool((near[:, 0, :, 0] > ws.BACKBONE_BAND).any(1)[[0, 2]].all())  # the chain passes through it
+    assert torch.equal(near[:, 2], torch.zeros(3, 20, 4, dtype=torch.float64))  # the empty slot
+    assert torch.equal(net.features(P, [SIDE, BLOCK]), x)  # order-free, as the slot features
+    net.save(tmp_path / "warmstart_bb.pt")
+    back = ws.WarmStart.load(tmp_path / "warmstart_bb.pt", ROBOT, 20, obstacle_slots=3)
+    assert back.config.backbone_features and torch.equal(back.features(P, [BLOCK]), net.features(P, [BLOCK]))
+    with pytest.raises(ValueError, match="needs obstacle_slots"):
+        ws.WarmStartConfig(backbone_features=True)
+
+
+def test_multipliers_are_non_negative_in_the_given_order():
+    net = tiny(prior="none", seed=1)
+    with torch.no_grad():
+        net.net[-1].bias[3 * 20 + 3 :] += 6.0  # well above the floor
+    q, f, lam = net.predict_contact(P, [BLOCK, SIDE])
+    assert q.shape == (3, 21, 4) and f.shape == (3, 3) and lam.shape == (3, 2, 40) and lam.dtype == torch.float64
+    assert (lam > 0).all()
+    # permuting the cylinders permutes their multipliers and changes nothing else
+    q2, f2, lam2 = net.predict_contact(P, [SIDE, BLOCK])
+    assert torch.equal(q2, q) and torch.equal(f2, f) and torch.equal(lam2, lam.flip(1))
+    # fresh network: (almost) no force, and below the floor exactly zero
+    _, _, lam0 = tiny().predict_contact(P, [BLOCK])
+    assert lam0.shape == (3, 1, 40) and torch.equal(lam0, torch.zeros_like(lam0))
+    st = net.predict_start(P, [BLOCK])
+    assert isinstance(st, tc.Solution) and st.contact_multipliers.shape == (3, 1, 40)
+    # the free-space outputs are unchanged in layout: (delta, force) from forward()
+    delta, force = net(net.features(P.float(), [BLOCK]))
+    assert delta.shape == (3, 20, 3) and force.shape == (3, 3)
+
+
+def test_save_load_round_trip_and_refusal_on_wrong_slots(tmp_path):
+    net = tiny(K=2, n=6)
+    path = tmp_path / "warmstart_k2.pt"
+    net.save(path, {"obstacles": {"max_count": 2}})
+    meta = json.loads((tmp_path / "warmstart_k2.pt.json").read_text())
+    assert meta["obstacle_slots"] == 2 and meta["architecture"]["obstacle_slots"] == 2
+    back = ws.WarmStart.load(path, ROBOT, 6, obstacle_slots=2)
+    for a, b in zip(back.predict_contact(P, [BLOCK, SIDE]), net.predict_contact(P, [BLOCK, SIDE]), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="obstacle_slots=2 .*obstacle_slots=3 was asked"):
+        ws.WarmStart.load(path, ROBOT, 6, obstacle_slots=3)
+    with pytest.raises(ValueError, match="obstacle_slots=2 .*obstacle_slots=0 was asked"):
+        ws.WarmStart.load(path, ROBOT, 6)  # a free-space load
+    with pytest.raises(ValueError, match="n_elements=6, but n_elements=7"):
+        ws.WarmStart.load(path, ROBOT, 7, obstacle_slots=2)
+    # the search: one cylinder may use the K = 2 network (padded); three may not; free space not at all
+    free = ws.WarmStart(ROBOT, 6, ws.WarmStartConfig(hidden=(4,)))
+    free.save(tmp_path / "warmstart_free.pt")
+    tiny(K=4, n=6).save(tmp_path / "warmstart_k4.pt")
+    assert ws.find_checkpoint(ROBOT, 6, [tmp_path], obstacles=1) == path  # the fewest slots ≥ 1
+    assert ws.find_checkpoint(ROBOT, 6, [tmp_path], obstacles=3) == tmp_path / "warmstart_k4.pt"
+    assert ws.find_checkpoint(ROBOT, 6, [tmp_path]) == tmp_path / "warmstart_free.pt"
+    with pytest.raises(ValueError, match="with ≥ 5 cylinder slots.*train_warmstart.py"):
+        ws.find_checkpoint(ROBOT, 6, [tmp_path], obstacles=5)
+    # a free-space checkpoint written before obstacle slots existed (no field) still loads
+    blob = torch.load(tmp_path / "warmstart_free.pt", weights_only=True)
+    old = json.loads(blob["metadata"])
+    del old["architecture"]["obstacle_slots"], old["architecture"]["multiplier_floor"], old["obstacle_slots"]
+    torch.save({"state_dict": blob["state_dict"], "metadata": json.dumps(old)}, tmp_path / "old.pt")
+    assert ws.WarmStart.load(tmp_path / "old.pt", ROBOT, 6).obstacle_slots == 0
+
+
+def _check_like_cold(sol, cold):
+    tol = tc.LMConfig().contact.penetration_tol
+    assert torch.equal(sol.converged, cold.converged) and bool(cold.converged.all())
+    assert float(sol.tip_error.max()) < 1e-6
+    assert float(sol.penetration.max()) <= tol + 1e-9
+    # the same equilibrium as the cold solve, up to the contact loop's tolerances (gap and penetration
+    # ≤ 1e-3 mm move this floppy robot's nodes by ~1e-2 mm; another equilibrium differs by tens of mm)
+    assert float((sol.positions - cold.positions).norm(dim=-1).max()) < 0.05
+
+
+@pytest.mark.parametrize("quality", ["fresh", "garbage"])
+def test_init_learned_with_obstacles_converges_as_cold(tmp_path, monkeypatch, quality):
+    """The answer does not depend on the network: a fresh net (the catenary prior, no force) and a
+    garbage one (random shape, several N on every contact candidate) give the cold solution."""
+    if quality == "fresh":
+        net = tiny()
+    else:
+        net = tiny(prior="none", seed=3)
+        with torch.no_grad():
+            net.net[-1].weight.mul_(30.0)
+            net.net[-1].bias[3 * 20 + 3 :] = 1.0
+    net.save(tmp_path / "warmstart_test_k3.pt")
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    cold = tc.solve(ROBOT, P, 20, obstacles=[BLOCK])
+    assert bool(cold.contacts.flatten(1).any(1)[[0, 2]].all())  # the test exercises contact
+    st = net.predict_start(P, [BLOCK])
+    if quality == "garbage":
+        lam = st.contact_multipliers
+        assert (lam > 0).all() and float(lam.mean()) > 1.0  # force on every candidate, N
+        tip = rod.positions(st.quaternions, 50.0, torch.zeros(3, dtype=torch.float64))[:, -1]
+        assert float((tip - P).norm(dim=1).min()) > 50.0  # a bad start indeed
+    _check_like_cold(tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned"), cold)
+    # per-sample obstacles (a Cylinders), with a masked slot
+    c = tc.Cylinders.from_obstacles([BLOCK, SIDE], 3)
+    c.mask[1, 1] = False
+    _check_like_cold(tc.solve(ROBOT, P, 20, obstacles=c, init="learned"), tc.solve(ROBOT, P, 20, obstacles=c))
+
+
+def test_init_learned_with_obstacles_needs_a_matching_checkpoint(tmp_path, monkeypatch):
+    ws.WarmStart(ROBOT, 20, ws.WarmStartConfig(hidden=(4,))).save(tmp_path / "warmstart_free.pt")
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    with pytest.raises(ValueError, match=r"no learned warm start with obstacles.*n_elements=20 with ≥ 1 cylinder"):
+        tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned")
+    with pytest.raises(ValueError, match=r"--obstacles 3.*train/warmstart_obstacles.json"):
+        tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned")
+    # without obstacles the free checkpoint is used, as before
+    assert tc.solve(ROBOT, P, 20, init="learned").converged.all()
+
+
+def test_shipped_obstacle_checkpoint_loads_and_starts_solves():
+    path = ws.checkpoint_dir() / "warmstart_paper_n20_k3.pt"
+    assert path.is_file() and path.stat().st_size < 3e6
+    meta = json.loads(path.with_name(path.name + ".json").read_text())
+    for key in ("torchcont_version", "torch_version", "robot", "solver", "training", "dataset", "metrics"):
+        assert key in meta, key
+    assert meta["obstacle_slots"] == 3 and meta["obstacles"]["max_count"] == 3 and meta["obstacles"]["scenes"] == 0
+    net = ws.WarmStart.load(path, ROBOT, 20, obstacle_slots=3)
+    assert ws.find_checkpoint(ROBOT, 20, obstacles=3) == path
+    assert ws.find_checkpoint(ROBOT, 20) == ws.default_checkpoint()  # free space keeps its network
+    with torch.no_grad():
+        q, f, lam = net.predict_contact(P, [BLOCK])
+    tip = rod.positions(q, 50.0, torch.zeros(3, dtype=torch.float64))[:, -1]
+    assert float((tip - P).norm(dim=1).median()) < 50.0  # near the target (held-out median in the metadata)
+    assert (lam >= 0).all() and bool((lam > 0).flatten(1).any(1)[[0, 2]].all())  # predicts contact where there is
+    cold = tc.solve(ROBOT, P, 20, obstacles=[BLOCK])
+    _check_like_cold(tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned"), cold)
+
+
+def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
+    import sys
+    from pathlib import Path
+
+    from torchcont.data import ObstacleConfig, generate
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import warmstart as bench
+
+    data = tmp_path / "ds"
+    generate(data, ROBOT, samples=16, n_elements=20, seed=1, chunk=16, progress=False, obstacles=ObstacleConfig())
+    tiny().save(tmp_path / "warmstart_tiny_k3.pt")
+    argv = ["--dataset", str(data), "--obstacles", "--quick", "--checkpoint", str(tmp_path / "warmstart_tiny_k3.pt")]
+    assert bench.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "## Learned warm start with obstacles" in out and "| cold (default start + Table 2's loop) | " in out
+    assert "| learned (shape + tip force + contact multipliers) |" in out and "| nearest neighbour |" in out
+    # the nearest neighbour hands its multipliers to the query's cylinders by canonical slot: a stored
+    # sample queried with its own (permuted) cylinders gets its own multipliers back, permuted
+    from torchcont.data import TorchcontDataset
+
+    ds = TorchcontDataset(data)
+    T = ds.tensors
+    sx, so = bench.joint_features(ROBOT, T["targets"], ds.cylinders(), 3)
+    i = int(T["contact_multipliers"].flatten(1).gt(0).any(1).nonzero()[0])
+    c = ds.cylinders(slice(i, i + 1))
+    perm = torch.tensor([2, 0, 1])
+    cp = tc.Cylinders(*(getattr(c, f)[:, perm] for f in ("point", "direction", "radius", "half_length", "mask")))
+    st, idx = bench.joint_nearest_start(ROBOT, sx, so, T, T["targets"][i : i + 1], cp, 3)
+    assert int(idx[0]) == i
+    assert torch.equal(st.contact_multipliers[0], T["contact_multipliers"][i][perm])
