@@ -300,7 +300,7 @@ class BatchedCore:
 
     @property
     def obs_dim(self) -> int:
-        return 3 + 3 + 3 + 3 * N_BACKBONE + 3 * self.robot.n_sections + 1 + OBSTACLE_FEATURES * self.K
+        return 3 + 3 + 3 + 3 * N_BACKBONE + 3 * self.robot.n_sections + 1 + OBSTACLE_FEATURES * self.K + 3
 
     def observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) float32 arrays of the observation, matching the clamps of :meth:`observe`."""
@@ -309,6 +309,8 @@ class BatchedCore:
         hi = [2.0] * 6 + [4.0] * 3 + [2.0] * (3 * N_BACKBONE) + [3.0] * ns + [10.0]
         lo += [-4.0, -4.0, -4.0, -1.0, -1.0, -1.0, 0.0, 0.0, 0.0] * self.K
         hi += [4.0, 4.0, 4.0, 1.0, 1.0, 1.0, 1.0, 4.0, 1.0] * self.K
+        lo += [-1.0] * 3  # the goal offset in steps (see observe)
+        hi += [1.0] * 3
         return np.asarray(lo, np.float32), np.asarray(hi, np.float32)
 
     # -- obstacles ------------------------------------------------------------------------------------
@@ -404,7 +406,10 @@ class BatchedCore:
         Layout: goal (3), tip (3), goal − tip (3), 5 backbone nodes (15) [positions relative to the
         base / L]; 30 airbag lengths (ℓ − ℓ_n)/(ℓ_max − ℓ_n) (35–100 mm ↦ [−1, 1]); total contact
         force / robot weight (1); then K obstacle slots of point (3, relative to the base / L),
-        axis direction (3), radius / L, length / L, mask (1 present, 0 padding; all zero when absent).
+        axis direction (3), radius / L, length / L, mask (1 present, 0 padding; all zero when absent);
+        last the goal offset in steps, (goal − tip)/max(|goal − tip|, s) with s = progress_scale_mm
+        (3: the unit direction far from the goal, linear in the offset within one step of it, so
+        that the last millimetres are as visible to a policy as the first metre).
         Every entry is clamped to ``observation_bounds``.
         """
         L = self.robot.length
@@ -432,6 +437,8 @@ class BatchedCore:
                 * m[..., None]
             )
             parts.append(ob.flatten(1))
+        offset = self.goal - self.sol.tip
+        parts.append(offset / offset.norm(dim=-1, keepdim=True).clamp_min(self.progress_scale))
         obs = torch.cat(parts, dim=1)
         lo, hi = self._bounds_t()
         return torch.maximum(torch.minimum(obs, hi), lo).to(torch.float32)

@@ -128,7 +128,7 @@ class ReachEnv(CoreEnv):
     beyond it.
 
     ## Observation Space
-    ``Box(low, high, (82,), float32)`` with 3 obstacle slots (``9 + 15 + 30 + 1 + 9·K`` in general),
+    ``Box(low, high, (85,), float32)`` with 3 obstacle slots (``9 + 15 + 30 + 1 + 9·K + 3`` in general),
     lengths in units of L, relative to the base:
 
     | index | meaning |
@@ -140,6 +140,7 @@ class ReachEnv(CoreEnv):
     | 24–53 | 30 airbag lengths of the current shape (Eq. G1), (ℓ − 67.5)/32.5: 35–100 mm ↦ [−1, 1], clamped to ±3 |
     | 54 | total contact force / robot weight (clamped to [0, 10]) |
     | 55 + 9k … | slot k: axis point (3), axis direction (3), radius / L, length / L, mask; zero if empty |
+    | 55 + 9K … 57 + 9K | goal − tip in steps, (goal − tip)/max(‖goal − tip‖, step_mm): length ≤ 1 |
 
     ## Rewards
     Per step, with the weights of :class:`RewardWeights`:

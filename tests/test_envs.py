@@ -76,9 +76,14 @@ def test_observation_layout_matches_state():
     np.testing.assert_allclose(obs[3:6], core.sol.tip[0].numpy() / L, atol=1e-6)
     np.testing.assert_allclose(obs[6:9], obs[0:3] - obs[3:6], atol=1e-6)
     K = core.K
-    slots = obs[55:].reshape(K, 9)
+    slots = obs[55 : 55 + 9 * K].reshape(K, 9)
     np.testing.assert_array_equal(slots[:, 8], core.obs_mask[0].numpy().astype(np.float32))
     assert (slots[slots[:, 8] == 0] == 0).all()  # padding is zero
+    # the goal offset in steps: the unit direction far away, offset / step_mm within one step
+    offset = (core.goal[0] - core.sol.tip[0]).numpy()
+    expected = offset / max(np.linalg.norm(offset), core.progress_scale)
+    np.testing.assert_allclose(obs[55 + 9 * K :], expected, atol=1e-6)
+    assert obs.shape == (58 + 9 * K,)
 
 
 def test_failed_solve_keeps_the_state_and_is_penalised():

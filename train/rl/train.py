@@ -9,7 +9,8 @@ fields, ``robot`` as a dict of :class:`torchcont.Robot` fields replacing the env
 ``algo_kwargs`` (passed to the SB3 constructor), ``vec_normalize`` (VecNormalize arguments or
 null), ``eval`` (``num_envs``, ``seed``, ``eval_freq_steps``, ``n_eval_episodes``),
 ``checkpoint_freq_steps`` (optional: model and VecNormalize snapshots in ``checkpoints/``).
-Ctrl-C (SIGINT) stops the training and still writes the model, its statistics and metadata
+``bc_pretrain`` (optional, PPO on Reach: behaviour cloning of the straight-line baseline first, see
+:func:`behaviour_cloning`). Ctrl-C (SIGINT) stops the training and still writes the model, its statistics and metadata
 (``"interrupted": true``).
 ``--set key=value`` overrides a key (dots for nesting, the value parsed as JSON).
 
@@ -107,6 +108,10 @@ def main(argv: list[str] | None = None) -> int:
         "MlpPolicy", train_env, seed=cfg["seed"], device=cfg.get("device", "cpu"), **cfg.get("algo_kwargs", {})
     )
     model.set_logger(configure(str(out), ["csv", "stdout"]))
+    if cfg.get("bc_pretrain"):
+        bc = behaviour_cloning(model, train_env, cfg["bc_pretrain"], cfg["seed"])
+        (out / "bc_pretrain.json").write_text(json.dumps(bc, indent=2))
+        print(f"behaviour cloning of the straight-line baseline: {bc}")
     ev = cfg.get("eval", {})
     freq = max(1, int(ev.get("eval_freq_steps", 50_000)) // cfg["num_envs"])  # EvalCallback counts vec steps
     callback = EvalCallback(
@@ -157,6 +162,72 @@ def main(argv: list[str] | None = None) -> int:
     (out / "model.json").write_text(json.dumps(meta, indent=2, default=str))
     print(f"trained {model.num_timesteps} steps in {wall:.1f} s ({meta['env_steps_per_s']:.0f} steps/s) → {out}")
     return 0
+
+
+def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
+    """Pretrain a PPO actor (and critic) on the straight-line baseline of Reach before RL.
+
+    Rolls out ``steps`` vec steps of the baseline with Gaussian action noise ``noise`` in the
+    training env (which also warms up VecNormalize's statistics), then fits the actor's mean to the
+    baseline's action at every visited observation (MSE, ``epochs`` passes, Adam at ``lr``) and the
+    critic to the discounted returns of those rollouts (bootstrapped with 0 where the collection
+    stops), and sets the policy's log std to ``log_std``. RL then starts from a policy that already
+    reaches unobstructed goals and only has to learn the detours.
+
+    Config keys: steps (default 200), noise (0.3), epochs (20), batch_size (2048), lr (1e-3),
+    log_std (−1.2). Returns the fit's final losses and the collection's success rate.
+    """
+    import numpy as np
+    import torch
+
+    from envs.evaluation import StraightLine
+
+    core = train_env.unwrapped.core
+    base = StraightLine()
+    rng = np.random.default_rng(seed)
+    steps, noise = int(bc.get("steps", 200)), float(bc.get("noise", 0.3))
+    train_env.reset()
+    raw, target, rewards, dones, successes = [], [], [], [], []
+    for _ in range(steps):
+        raw.append(train_env.get_original_obs().copy())
+        a = base(core, None)
+        target.append(a)
+        act = np.clip(a + noise * rng.standard_normal(a.shape), -1.0, 1.0).astype(np.float32)
+        _, r, d, infos = train_env.step(act)
+        rewards.append(r)
+        dones.append(d)
+        successes += [bool(i.get("is_success")) for i, dd in zip(infos, d, strict=True) if dd]
+    gamma = model.gamma
+    ret = np.zeros_like(rewards[0])
+    returns = []
+    for r, d in zip(reversed(rewards), reversed(dones), strict=True):
+        ret = r + gamma * (1.0 - d) * ret
+        returns.append(ret.copy())
+    returns.reverse()
+    policy = model.policy
+    obs = torch.as_tensor(train_env.normalize_obs(np.concatenate(raw)), dtype=torch.float32)
+    act = torch.as_tensor(np.concatenate(target), dtype=torch.float32)
+    ret = torch.as_tensor(np.concatenate(returns), dtype=torch.float32)
+    opt = torch.optim.Adam(policy.parameters(), lr=float(bc.get("lr", 1e-3)))
+    gen = torch.Generator().manual_seed(seed)
+    bs = int(bc.get("batch_size", 2048))
+    for _ in range(int(bc.get("epochs", 20))):
+        for idx in torch.randperm(len(obs), generator=gen).split(bs):
+            mean = policy.get_distribution(obs[idx]).distribution.mean
+            values = policy.predict_values(obs[idx])[:, 0]
+            loss_pi = ((mean - act[idx]) ** 2).mean()
+            loss_v = ((values - ret[idx]) ** 2).mean()
+            opt.zero_grad()
+            (loss_pi + 0.5 * loss_v).backward()
+            opt.step()
+    with torch.no_grad():
+        policy.log_std.fill_(float(bc.get("log_std", -1.2)))
+    return {
+        "samples": len(obs),
+        "actor_mse": float(loss_pi.detach()),
+        "critic_mse": float(loss_v.detach()),
+        "collection_success_rate": float(np.mean(successes)) if successes else None,
+    }
 
 
 def _last_success(out: Path):
