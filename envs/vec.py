@@ -16,7 +16,7 @@ Example:
     >>> import envs
     >>> venv = envs.make_vec("TorchCont/Reach-v0", num_envs=4, seed=0, obstacles=envs.NO_OBSTACLES)
     >>> venv.reset().shape
-    (4, 55)
+    (4, 58)
 """
 
 from __future__ import annotations
