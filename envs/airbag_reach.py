@@ -218,7 +218,7 @@ class AirbagReachEnv(CoreEnv):
         >>> env = gym.make("TorchCont/AirbagReach-v0", obstacles=envs.ObstacleSampling(max_count=0))
         >>> obs, info = env.reset(seed=0)
         >>> obs.shape, env.action_space.shape
-        ((55,), (30,))
+        ((58,), (30,))
     """
 
     def __init__(self, render_mode: str | None = None, **kwargs) -> None:

@@ -176,7 +176,7 @@ class ReachEnv(CoreEnv):
         >>> env = gym.make("TorchCont/Reach-v0", obstacles=envs.ObstacleSampling(max_count=0))
         >>> obs, info = env.reset(seed=0)
         >>> obs.shape, env.action_space.shape
-        ((55,), (3,))
+        ((58,), (3,))
     """
 
     def __init__(self, render_mode: str | None = None, **kwargs) -> None:
