@@ -12,6 +12,7 @@ gym = pytest.importorskip("gymnasium")
 pytest.importorskip("stable_baselines3")
 
 import envs  # noqa: E402
+import envs.evaluation  # noqa: E402
 import torchcont as tc  # noqa: E402
 from envs._core import ObstacleSampling  # noqa: E402
 from envs.vec import make_vec  # noqa: E402
@@ -285,6 +286,50 @@ def test_train_script_smoke(tmp_path):
     assert meta["num_timesteps"] >= 128 and meta["last_eval_success_rate"] is not None
     assert "eval/success_rate" in (tmp_path / "progress.csv").read_text().splitlines()[0]
     assert (tmp_path / "model.zip").exists() and (tmp_path / "vecnormalize.pkl").exists()
+
+
+def test_train_script_behaviour_cloning_fits_the_straight_line(tmp_path):
+    """bc_pretrain: the PPO actor fitted to the baseline reproduces its actions on fresh states."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("rl_train_bc", root / "train" / "rl" / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    cfg = train.load_config(
+        str(root / "train" / "rl" / "ppo_reach_bc.json"),
+        ["num_envs=32", "env_kwargs.obstacles.max_count=0", "eval.num_envs=2"],
+    )
+    from stable_baselines3 import PPO
+
+    tr, _ = train.build_envs(cfg)
+    model = PPO("MlpPolicy", tr, seed=0, **cfg["algo_kwargs"])
+    bc = train.behaviour_cloning(model, tr, dict(cfg["bc_pretrain"], steps=50, epochs=40, batch_size=128), 0)
+    assert bc["samples"] == 1600 and bc["actor_mse"] < 1e-2
+    tr.reset()
+    core = tr.unwrapped.core
+    for _ in range(3):  # states the fit has not seen
+        tr.step(envs.evaluation.StraightLine()(core, None).astype(np.float32))
+    act, _ = model.predict(tr.normalize_obs(tr.get_original_obs()), deterministic=True)
+    want = envs.evaluation.StraightLine()(core, None)
+    assert np.abs(act - want).max() < 0.25, (act, want)
+    assert json.dumps(bc)  # the summary written to bc_pretrain.json
+
+
+def test_shipped_reach_policy_loads_and_acts():
+    """checkpoints/reach_ppo.zip: its metadata, its VecNormalize statistics and the env's observation agree."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / "reach_ppo.zip"
+    pol = envs.evaluation.SB3Policy(path)
+    assert pol.meta["config"]["env_id"] == "TorchCont/Reach-v0" and pol.obs_rms is not None
+    kw = envs.evaluation.env_kwargs_from_config("TorchCont/Reach-v0", pol.meta["config"]["env_kwargs"])
+    core = envs.evaluation.make_core("TorchCont/Reach-v0", 2, **dict(kw, max_episode_steps=3))
+    res = envs.evaluation.run_episodes(core, pol, 0, "TorchCont/Reach-v0")
+    assert res.steps.tolist() == [3, 3] or bool(res.success.any())
+    assert np.isfinite(res.final_distance_mm).all()
 
 
 @pytest.mark.gpu

@@ -10,7 +10,8 @@ fields, ``robot`` as a dict of :class:`torchcont.Robot` fields replacing the env
 null), ``eval`` (``num_envs``, ``seed``, ``eval_freq_steps``, ``n_eval_episodes``),
 ``checkpoint_freq_steps`` (optional: model and VecNormalize snapshots in ``checkpoints/``).
 ``bc_pretrain`` (optional, PPO on Reach: behaviour cloning of the straight-line baseline first, see
-:func:`behaviour_cloning`). Ctrl-C (SIGINT) stops the training and still writes the model, its statistics and metadata
+:func:`behaviour_cloning`). Ctrl-C in a terminal (SIGINT; a background job of a non-interactive
+shell ignores it) stops the training and still writes the model, its statistics and metadata
 (``"interrupted": true``).
 ``--set key=value`` overrides a key (dots for nesting, the value parsed as JSON).
 
