@@ -279,6 +279,22 @@ def run(dataset: Path, checkpoints: list[Path], B: int, rounds: int, paths: int 
 # ------------------------------------------------------------------------------------------------
 
 
+def against_cold(s: tc.Solution, cold: tc.Solution) -> dict:
+    """Per-sample comparison of a warm-started obstacle solve with the cold one on the same problems."""
+    both = cold.converged & s.converged
+    return dict(
+        cold_converged_this_not=int((cold.converged & ~s.converged).sum()),
+        this_converged_cold_not=int((s.converged & ~cold.converged).sum()),
+        both_converged=int(both.sum()),
+        final_error_worse_beyond_1e6mm=int(
+            (both & (s.tip_error > torch.maximum(cold.tip_error, torch.tensor(ACCURACY_MM)))).sum()
+        ),
+        penetration_worse_beyond_1e3mm=int((both & (s.penetration > cold.penetration + 1e-3)).sum()),
+        max_final_error_mm=float(s.tip_error[s.converged].max()) if s.converged.any() else float("nan"),
+        max_penetration_mm=float(s.penetration[s.converged].max()) if s.converged.any() else float("nan"),
+    )
+
+
 def obstacle_stats(name: str, seconds: float, cpu: float, sol: tc.Solution, count: int, touching, note="") -> dict:
     """stats() plus penetration and the same numbers over the samples that touch (per the cold solve)."""
     row = stats(name, seconds, sol, count, note=note)
@@ -413,18 +429,7 @@ def run_obstacles(dataset: Path, B: int, rounds: int, paths: int, steps: int) ->
         cold = cold_held if which == "held" else cold_path
         s = sols[name]
         if s is not cold:
-            both = cold.converged & s.converged
-            checks[name] = dict(
-                cold_converged_this_not=int((cold.converged & ~s.converged).sum()),
-                this_converged_cold_not=int((s.converged & ~cold.converged).sum()),
-                both_converged=int(both.sum()),
-                final_error_worse_beyond_1e6mm=int(
-                    (both & (s.tip_error > torch.maximum(cold.tip_error, torch.tensor(ACCURACY_MM)))).sum()
-                ),
-                penetration_worse_beyond_1e3mm=int((both & (s.penetration > cold.penetration + 1e-3)).sum()),
-                max_final_error_mm=float(s.tip_error[s.converged].max()) if s.converged.any() else float("nan"),
-                max_penetration_mm=float(s.penetration[s.converged].max()) if s.converged.any() else float("nan"),
-            )
+            checks[name] = against_cold(s, cold)
         print(
             f"{name:75s} {row['solves_per_s']:6.0f} solves/s {row['solves_per_cpu_s']:6.0f}/CPU-s "
             f"conv {100 * row['converged']:6.2f}% it {row['it_mean']:.2f} (touching {row['touching_it_mean']:.2f}, "
@@ -647,18 +652,7 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
         rows.append(row)
         s = sols[name]
         if s is not cold:
-            both = cold.converged & s.converged
-            checks[name] = dict(
-                cold_converged_this_not=int((cold.converged & ~s.converged).sum()),
-                this_converged_cold_not=int((s.converged & ~cold.converged).sum()),
-                both_converged=int(both.sum()),
-                final_error_worse_beyond_1e6mm=int(
-                    (both & (s.tip_error > torch.maximum(cold.tip_error, torch.tensor(ACCURACY_MM)))).sum()
-                ),
-                penetration_worse_beyond_1e3mm=int((both & (s.penetration > cold.penetration + 1e-3)).sum()),
-                max_final_error_mm=float(s.tip_error[s.converged].max()) if s.converged.any() else float("nan"),
-                max_penetration_mm=float(s.penetration[s.converged].max()) if s.converged.any() else float("nan"),
-            )
+            checks[name] = against_cold(s, cold)
         print(
             f"{name:95s} {row['solves_per_s']:6.0f} solves/s {row['solves_per_cpu_s']:6.0f}/CPU-s "
             f"conv {100 * row['converged']:6.2f}% it {row['it_mean']:.2f} (touching {row['touching_it_mean']:.2f}, "
