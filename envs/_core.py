@@ -21,7 +21,7 @@ from torch import Tensor
 
 import torchcont as tc
 from torchcont.actuation import geometry as airbags
-from torchcont.data.obstacles import check_sampling, empty_slots, place_slot
+from torchcont.data.obstacles import CylinderSampling, empty_slots, place_slot
 
 # ------------------------------------------------------------------------------------------------
 # Configuration
@@ -48,7 +48,7 @@ class RewardWeights:
 
 
 @dataclasses.dataclass(frozen=True)
-class ObstacleSampling:
+class ObstacleSampling(CylinderSampling):
     """How the 0–``max_count`` cylinders of an episode are drawn.
 
     Slot k of an episode holds a cylinder if k < count, count uniform in [min_count, max_count],
@@ -71,16 +71,7 @@ class ObstacleSampling:
         tries: candidates per slot.
     """
 
-    max_count: int = 3
-    min_count: int = 0
     p_block: float = 0.5
-    radius_mm: tuple[float, float] = (30.0, 80.0)
-    length_mm: tuple[float, float] = (200.0, 500.0)
-    clearance_mm: float = 10.0
-    tries: int = 8
-
-    def __post_init__(self) -> None:
-        check_sampling(self)
 
 
 NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)

@@ -43,7 +43,25 @@ TARGET_ROUNDS = 64  # redraws of a target that falls inside an obstacle of its s
 
 
 @dataclasses.dataclass(frozen=True)
-class ObstacleConfig:
+class CylinderSampling:
+    """The fields every cylinder sampler shares (datasets: :class:`ObstacleConfig`; envs:
+    ``envs.ObstacleSampling``), validated by :func:`check_sampling`. See the subclasses for what
+    ``p_block`` blocks and what is kept clear."""
+
+    max_count: int = 3
+    min_count: int = 0
+    p_block: float = 0.7
+    radius_mm: tuple[float, float] = (30.0, 80.0)
+    length_mm: tuple[float, float] = (200.0, 500.0)
+    clearance_mm: float = 10.0
+    tries: int = 8
+
+    def __post_init__(self) -> None:
+        check_sampling(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class ObstacleConfig(CylinderSampling):
     """How the cylinders of a dataset are drawn (recorded in the manifest's ``identity.obstacles``).
 
     Attributes:
@@ -62,13 +80,6 @@ class ObstacleConfig:
         2
     """
 
-    max_count: int = 3
-    min_count: int = 0
-    p_block: float = 0.7
-    radius_mm: tuple[float, float] = (30.0, 80.0)
-    length_mm: tuple[float, float] = (200.0, 500.0)
-    clearance_mm: float = 10.0
-    tries: int = 8
     scenes: int = 0
     scene_seed: int = 0
 
