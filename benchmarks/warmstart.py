@@ -279,6 +279,43 @@ def run(dataset: Path, checkpoints: list[Path], B: int, rounds: int, paths: int 
 # ------------------------------------------------------------------------------------------------
 
 
+def timed_rounds(methods, rounds: int):
+    """Run every (name, fn) of ``methods`` once per round, in turn (round-robin, so that a change of the
+    machine's load hits every start alike). Returns per name: wall times and CPU times (lists, s),
+    the samples ``tc.solve`` re-solved cold in the last round, and the last round's Solution.
+
+    The re-solves are counted where a warm contact start leaves samples unconverged: tc.solve's
+    recursive call solve(robot, P[redo], n, obstacles, "auto", ...) goes through the module global,
+    which a wrapper replaces for the duration (tc.solve, called by the methods, is the original
+    function object)."""
+    solve_module = sys.modules["torchcont.solve"]  # the module (torchcont.solve the attribute is the function)
+    original, redone = solve_module.solve, [0]
+
+    def counting(*a, **k):
+        if len(a) > 4 and isinstance(a[4], str) and a[4] == "auto":
+            redone[0] += len(a[1])
+        return original(*a, **k)
+
+    walls = {name: [] for name, _ in methods}
+    cpus = {name: [] for name, _ in methods}
+    resolved, sols = {}, {}
+    width = max(len(name) for name, _ in methods)
+    solve_module.solve = counting
+    try:
+        for r in range(rounds):
+            for name, fn in methods:
+                redone[0] = 0
+                t0, c0 = time.perf_counter(), time.process_time()
+                sols[name] = fn()
+                walls[name].append(time.perf_counter() - t0)
+                cpus[name].append(time.process_time() - c0)
+                resolved[name] = redone[0]
+                print(f"round {r + 1}/{rounds} {name:{width}s} {walls[name][-1]:7.2f} s", flush=True)
+    finally:
+        solve_module.solve = original
+    return walls, cpus, resolved, sols
+
+
 def against_cold(s: tc.Solution, cold: tc.Solution) -> dict:
     """Per-sample comparison of a warm-started obstacle solve with the cold one on the same problems."""
     both = cold.converged & s.converged
@@ -386,34 +423,7 @@ def run_obstacles(dataset: Path, B: int, rounds: int, paths: int, steps: int) ->
         ("previous solution along S paths (shape + tip force)", along_shape_only, "path"),
         ("previous solution along S paths (with contact multipliers)", along, "path"),
     ]
-    # Count the samples that a warm contact start leaves unconverged and tc.solve re-solves cold: its
-    # recursive call solve(robot, P[redo], n, obstacles, "auto", ...) goes through the module global,
-    # which this wrapper replaces (tc.solve, called here, is the original function object).
-    solve_module = sys.modules["torchcont.solve"]  # the module (torchcont.solve the attribute is the function)
-    original, redone = solve_module.solve, [0]
-
-    def counting(*a, **k):
-        if len(a) > 4 and isinstance(a[4], str) and a[4] == "auto":
-            redone[0] += len(a[1])
-        return original(*a, **k)
-
-    walls = {name: [] for name, *_ in methods}
-    cpus = {name: [] for name, *_ in methods}
-    resolved = {}
-    sols = {}
-    solve_module.solve = counting
-    try:
-        for r in range(rounds):
-            for name, fn, _ in methods:
-                redone[0] = 0
-                t0, c0 = time.perf_counter(), time.process_time()
-                sols[name] = fn()
-                walls[name].append(time.perf_counter() - t0)
-                cpus[name].append(time.process_time() - c0)
-                resolved[name] = redone[0]
-                print(f"round {r + 1}/{rounds} {name:75s} {walls[name][-1]:7.2f} s", flush=True)
-    finally:
-        solve_module.solve = original
+    walls, cpus, resolved, sols = timed_rounds([(name, fn) for name, fn, _ in methods], rounds)
     cold_held = sols[methods[0][0]]
     cold_path = sols["cold on the path targets"]
     touch = {"held": cold_held.contacts.flatten(1).any(1), "path": cold_path.contacts.flatten(1).any(1)}
@@ -618,30 +628,7 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
             else (lambda: tc.solve(robot, P, n, obstacles=cyl, init=learned(True))),
         ),
     ]
-    solve_module = sys.modules["torchcont.solve"]
-    original, redone = solve_module.solve, [0]
-
-    def counting(*a, **k):  # see run_obstacles: counts the warm contact starts re-solved cold
-        if len(a) > 4 and isinstance(a[4], str) and a[4] == "auto":
-            redone[0] += len(a[1])
-        return original(*a, **k)
-
-    walls = {name: [] for name, _ in methods}
-    cpus = {name: [] for name, _ in methods}
-    resolved, sols = {}, {}
-    solve_module.solve = counting
-    try:
-        for r in range(rounds):
-            for name, fn in methods:
-                redone[0] = 0
-                t0, c0 = time.perf_counter(), time.process_time()
-                sols[name] = fn()
-                walls[name].append(time.perf_counter() - t0)
-                cpus[name].append(time.process_time() - c0)
-                resolved[name] = redone[0]
-                print(f"round {r + 1}/{rounds} {name:95s} {walls[name][-1]:7.2f} s", flush=True)
-    finally:
-        solve_module.solve = original
+    walls, cpus, resolved, sols = timed_rounds(methods, rounds)
     cold = sols[methods[0][0]]
     touch = cold.contacts.flatten(1).any(1)
     rows, checks = [], {}
