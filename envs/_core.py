@@ -14,6 +14,7 @@ Randomness comes only from the ``torch.Generator`` passed to :meth:`BatchedCore.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -81,6 +82,17 @@ NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)
 STEP_LM_CONFIG = tc.LMConfig(
     max_iterations=12, continuation=0, contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12)
 )
+# The steps that run out of that budget (MAX_ITERATIONS or STALLED) are solved again from the same
+# start with a larger one. Measured on 100 Reach episodes (seed 777) of the `Detour` baseline, which
+# slides along the cylinders: with the step budget alone 89 % of the episodes succeed (MAX_ITERATIONS
+# in 8 % of its steps), with the default LMConfig for every step 99 %. The retry budget is smaller
+# than the default (no continuation) because a target pressed against a cylinder fails under any
+# budget, and each retry of it costs (6 blocked episodes of the straight line, 60 steps: 47 s without
+# retry, 200 s with the default LMConfig, 157 s with this one).
+RETRY_LM_CONFIG = tc.LMConfig(
+    max_iterations=30, continuation=0, contact=tc.ContactConfig(max_outer=8, inner_max_iterations=30)
+)
+RETRY_STATUSES = (int(tc.Status.MAX_ITERATIONS), int(tc.Status.STALLED))
 N_BACKBONE = 5  # backbone nodes in the observation (besides the tip)
 OBSTACLE_FEATURES = 9  # point (3), direction (3), radius, length, mask
 
@@ -390,6 +402,24 @@ class BatchedCore:
             + w.success * success.to(torch.float64)
         )
         return StepResult(reward, success, truncated, success, ~ok, d_new, contact, new.status)
+
+    def cylinders_of(self, idx: Tensor) -> tc.Cylinders | tuple:
+        """The obstacles of the envs ``idx`` (``()`` without obstacle slots)."""
+        cyl = self.cylinders()
+        return cyl.index(idx) if isinstance(cyl, tc.Cylinders) else cyl
+
+    def solve_step(self, solve: Callable[[Tensor | None, tc.LMConfig], tc.Solution]) -> tc.Solution:
+        """One batched solve of a step, ``solve(rows, config)`` (rows None: every env), with the
+        budget of ``step_config``; without a user ``lm_config``, the envs whose solve ran out of
+        that budget are solved again with :data:`RETRY_LM_CONFIG` (from the same start)."""
+        new = solve(None, self.step_config)
+        if self.lm_config is not None:
+            return new
+        retry = (new.status[:, None] == torch.tensor(RETRY_STATUSES, device=new.status.device)).any(1)
+        if bool(retry.any()):
+            idx = retry.nonzero().squeeze(1)
+            _set_rows(new, idx, solve(idx, RETRY_LM_CONFIG))
+        return new
 
     def observe(self) -> Tensor:
         """(N, obs_dim) float32 observation.

@@ -151,14 +151,19 @@ class AirbagCore(BatchedCore):
         # infeasibility: mean overshoot past the stroke, in units of one full action step
         infeasible = (wanted - new_lengths).abs().mean(1) / self.max_delta
         rest = airbags.rest_curvature(self.robot, new_lengths, self.n, g)
-        new = tc.equilibrium(
-            self.robot,
-            rest_curvature=rest,
-            n_elements=self.n,
-            obstacles=self.cylinders(),
-            init=self.sol,
-            config=self.step_config,
-        )
+
+        def solve(rows, config):
+            if rows is None:
+                return tc.equilibrium(
+                    self.robot, rest_curvature=rest, n_elements=self.n, obstacles=self.cylinders(), init=self.sol,
+                    config=config,
+                )
+            return tc.equilibrium(
+                self.robot, rest_curvature=rest[rows], n_elements=self.n, obstacles=self.cylinders_of(rows),
+                init=self.sol.index(rows), config=config,
+            )
+
+        new = self.solve_step(solve)
         return new, new_lengths, infeasible
 
 

@@ -9,6 +9,7 @@ solves, and whether the first cylinder blocks the straight line from the start t
 Baselines (issue 7):
 
 * :class:`StraightLine` (Reach): move the tip straight toward the goal, step_mm per step at most.
+* :class:`Detour` (Reach): the straight line, sliding around the cylinders it meets (tangent bug).
 * :class:`ModelBased` (AirbagReach): solve the inverse model with the episode's obstacles for the
   goal once at the start, map the solution to gravity-compensated airbag lengths (clipped to the
   stroke; ``torchcont.actuation.geometry.airbag_lengths``) and move every airbag toward its length
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -44,6 +46,74 @@ class StraightLine:
         delta = core.goal - core.sol.tip
         d = delta.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         step = delta * torch.clamp(core.step_mm / d, max=1.0)
+        return (step / core.step_mm).cpu().numpy()
+
+
+class Detour:
+    """Reach baseline that goes around the cylinders: the straight line, with the tip sliding
+    along the obstacles it meets (a tangent-bug rule on the inflated cylinders).
+
+    Per step, u = (goal − tip)/‖goal − tip‖; for every cylinder whose clearance s = φ(tip) − d/2
+    (the tip centreline's distance from the cylinder inflated by the robot's radius) is below
+    ``influence_mm``, the component of u into the cylinder is removed with weight
+    w = clamp((influence − s)/(influence − margin), 0, 1), and below ``margin_mm`` the tip is pushed
+    back out by (margin − s). Where the goal lies straight behind a cylinder (the tangential part
+    of u under ``tie_break``) the tip goes around the circumference, or over the nearer cap when
+    that is shorter. Within 1.5 steps of the goal the tip goes straight (the goal itself is clear).
+    A step whose solve failed (the tip did not move) is retried with a random sideways kick.
+    The step length is ``step_mm``, or the remaining distance.
+    """
+
+    name = "detour"
+
+    def __init__(self, margin_mm: float = 15.0, influence_mm: float = 45.0, tie_break: float = 0.35, seed: int = 0):
+        if not 0 <= margin_mm < influence_mm:
+            raise ValueError(f"need 0 ≤ margin_mm < influence_mm, got {margin_mm!r}, {influence_mm!r}")
+        self.margin, self.influence, self.tie_break = float(margin_mm), float(influence_mm), float(tie_break)
+        self.gen = torch.Generator().manual_seed(int(seed))
+        self.last_tip: torch.Tensor | None = None
+
+    def direction(self, core: BatchedCore) -> torch.Tensor:
+        """(N, 3) unit tip direction of this step."""
+        tip, goal = core.sol.tip, core.goal
+        delta = goal - tip
+        dist = delta.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        u = delta / dist
+        if core.K:
+            cyl = core.cylinders()
+            phi, nrm = signed_distance(cyl, tip[:, None])
+            s = phi[..., 0] - 0.5 * core.robot.diameter  # (N, K) clearance, +inf for empty slots
+            n = nrm[:, :, 0]  # (N, K, 3)
+            w = ((self.influence - s) / (self.influence - self.margin)).clamp(0.0, 1.0)
+            for k in range(core.K):
+                nk, wk = n[:, k], w[:, k : k + 1]
+                into = (u * nk).sum(-1, keepdim=True).clamp(max=0.0)
+                u = u - wk * into * nk
+                # goal straight behind: go around the circumference, or over the nearer cap
+                a = cyl.direction[:, k]
+                tang = u - (u * nk).sum(-1, keepdim=True) * nk
+                blocked = (wk > 0) & (tang.norm(dim=-1, keepdim=True) < self.tie_break)
+                around = torch.linalg.cross(a, nk)
+                around = around * torch.where((around * delta).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+                axial = ((tip - cyl.point[:, k]) * a).sum(-1, keepdim=True)
+                to_cap = (cyl.half_length[:, k : k + 1] - axial.abs()).clamp_min(0)  # along the axis
+                radius = cyl.radius[:, k : k + 1] + 0.5 * core.robot.diameter
+                over = torch.sign(axial + (axial == 0).double()) * a
+                side = torch.where(to_cap < 0.5 * math.pi * radius, over, around)
+                u = torch.where(blocked, u + self.tie_break * side, u)
+                push = (self.margin - s[:, k : k + 1]).clamp(min=0.0) / core.step_mm
+                u = u + torch.where(torch.isfinite(push), push, torch.zeros_like(push)) * nk
+        if self.last_tip is not None and self.last_tip.shape == tip.shape:
+            stuck = ((tip - self.last_tip).norm(dim=-1, keepdim=True) < 1e-9) & (dist > core.tol)
+            kick = torch.randn(tip.shape, generator=self.gen, dtype=tip.dtype).to(tip.device)
+            u = torch.where(stuck, u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12) + kick, u)
+        self.last_tip = tip.clone()
+        u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return torch.where(dist < 1.5 * core.step_mm, delta / dist, u)
+
+    def __call__(self, core: BatchedCore, obs: np.ndarray) -> np.ndarray:
+        delta = core.goal - core.sol.tip
+        step = self.direction(core) * torch.clamp(delta.norm(dim=-1, keepdim=True), max=core.step_mm)
         return (step / core.step_mm).cpu().numpy()
 
 
@@ -331,6 +401,7 @@ def _strip(sol: tc.Solution) -> tc.Solution:
 
 
 __all__ = [
+    "Detour",
     "EvalResult",
     "ModelBased",
     "SB3Policy",

@@ -107,7 +107,14 @@ class ReachCore(BatchedCore):
 
     def _advance(self, a: Tensor):
         target = self.targets(a)
-        new = tc.solve(self.robot, target, self.n, obstacles=self.cylinders(), init=self.sol, config=self.step_config)
+
+        def solve(rows, config):
+            if rows is None:
+                return tc.solve(self.robot, target, self.n, obstacles=self.cylinders(), init=self.sol, config=config)
+            init = self.sol.index(rows)
+            return tc.solve(self.robot, target[rows], self.n, obstacles=self.cylinders_of(rows), init=init, config=config)
+
+        new = self.solve_step(solve)
         lengths, infeasible = geometric_infeasibility(self.robot, new, self.geometry)
         return new, lengths, infeasible
 

@@ -345,3 +345,34 @@ def test_vec_env_on_cuda_matches_cpu():
         out.append((obs, rewards))
     np.testing.assert_allclose(out[0][0], out[1][0], atol=1e-4)
     np.testing.assert_allclose(out[0][1], out[1][1], atol=1e-3)
+
+
+def test_detour_goes_around_blocking_cylinders():
+    """Episodes whose straight path is blocked by a cylinder (where the straight-line baseline
+    pushes into it: 0 of 73 blocked held-out episodes, benchmarks/RESULTS.md): the detour reaches
+    the goals."""
+    kw = dict(obstacles=ObstacleSampling(min_count=1, max_count=1, p_block=1.0), max_episode_steps=60)
+    core = envs.evaluation.make_core("TorchCont/Reach-v0", 4, **kw)
+    res = envs.evaluation.run_episodes(core, envs.evaluation.Detour(), 5, "TorchCont/Reach-v0")
+    assert res.blocked.all()
+    assert res.success.all(), (res.success, res.final_distance_mm)
+
+
+def test_detour_rejects_bad_margins():
+    with pytest.raises(ValueError, match="margin"):
+        envs.evaluation.Detour(margin_mm=50.0, influence_mm=40.0)
+
+
+def test_env_step_retries_the_solves_that_ran_out_of_the_step_budget():
+    """Without a user lm_config a step that hits the cheap step budget is solved again with the
+    default solver; with a user lm_config the env keeps that config's outcome."""
+    tight = tc.LMConfig(max_iterations=1, continuation=0)
+    a = torch.tensor([[1.0, 1.0, 1.0]], dtype=torch.float64)
+    kw = dict(obstacles=ObstacleSampling(max_count=0))
+    statuses = []
+    for user in (None, tight):
+        core = envs.evaluation.make_core("TorchCont/Reach-v0", 1, lm_config=user, **kw)
+        core.step_config = tight  # the step budget: one LM iteration
+        core.reset_envs(None, torch.Generator().manual_seed(0))
+        statuses.append(int(core.step(a).status[0]))
+    assert statuses == [int(tc.Status.CONVERGED), int(tc.Status.MAX_ITERATIONS)]

@@ -2,13 +2,13 @@
 
 Subcommands::
 
-    torchcont rl evaluate --policy PATH|straight-line|model-based [--env ID] [--episodes 200] [--seed S]
-                          [--out DIR] [--no-baseline] [--frames]
-    torchcont rl export-schedule --policy PATH|straight-line --out schedule.json [--seed S] [--clip]
+    torchcont rl evaluate --policy PATH|straight-line|detour|model-based [--env ID] [--episodes 200]
+                          [--seed S] [--out DIR] [--no-baseline] [--frames]
+    torchcont rl export-schedule --policy PATH|straight-line|detour --out schedule.json [--seed S] [--clip]
 
-``evaluate`` runs the episodes in one batched env (``envs.evaluation``), with the scripted baseline
-of the env on the same seeded episodes (straight-line tip motion for Reach, the model-based
-controller for AirbagReach), prints the success rate, final distance, contact force and path
+``evaluate`` runs the episodes in one batched env (``envs.evaluation``), with the scripted baselines
+of the env on the same seeded episodes (for Reach the straight-line tip motion and the detour that
+slides around the cylinders, for AirbagReach the model-based controller), prints the success rate, final distance, contact force and path
 length, and writes ``report.md``, ``results.json`` and (``--frames``) PNG frames of episode 0 to
 ``--out``. ``export-schedule`` rolls out one Reach episode, maps the configurations it passed
 through (with contact) to airbag lengths and writes the valve schedule
@@ -32,7 +32,8 @@ import argparse
 import sys
 from pathlib import Path
 
-BASELINES = ("straight-line", "model-based")
+BASELINES = ("straight-line", "detour", "model-based")
+REACH_BASELINES = ("straight-line", "detour")
 ENV_IDS = ("TorchCont/Reach-v0", "TorchCont/AirbagReach-v0")
 
 
@@ -67,7 +68,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="rl_command", required=True)
 
     q = sub.add_parser("evaluate", help="success rate, distance, contact force and path length vs the baseline")
-    q.add_argument("--policy", required=True, help="a trained model (.zip with its .json) or straight-line|model-based")
+    q.add_argument(
+        "--policy", required=True, help="a trained model (.zip with its .json) or straight-line|detour|model-based"
+    )
     q.add_argument("--env", choices=ENV_IDS, help="env id (default: the model's, or the baseline's env)")
     q.add_argument("--episodes", type=int, default=200, help="episodes (default 200)")
     q.add_argument("--seed", type=int, default=12345, help="seed of the held-out episodes (default 12345)")
@@ -78,7 +81,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--device", default="cpu", help="solver device (default cpu)")
 
     q = sub.add_parser("export-schedule", help="roll out one Reach episode and write its airbag valve schedule")
-    q.add_argument("--policy", required=True, help="a trained Reach model (.zip) or straight-line")
+    q.add_argument("--policy", required=True, help="a trained Reach model (.zip) or straight-line|detour")
     q.add_argument("--seed", type=int, default=0, help="seed of the episode (default 0)")
     q.add_argument("--out", required=True, metavar="JSON", help="where to write the schedule")
     q.add_argument("--clip", action="store_true", help="clip airbag lengths outside 35-100 mm (and record it)")
@@ -104,6 +107,8 @@ def _policy(spec: str, ev, env_id: str | None, device: str):
     """(policy, env_id, env_kwargs) for a baseline name or a model path."""
     if spec == "straight-line":
         return ev.StraightLine(), env_id or ENV_IDS[0], {}
+    if spec == "detour":
+        return ev.Detour(), env_id or ENV_IDS[0], {}
     if spec == "model-based":
         return ev.ModelBased(), env_id or ENV_IDS[1], {}
     path = Path(spec)
@@ -122,8 +127,8 @@ def _evaluate(args) -> int:
         raise ValueError(f"--episodes must be ≥ 1, got {args.episodes}")
     _, ev = _envs()
     policy, env_id, kw = _policy(args.policy, ev, args.env, args.device)
-    if isinstance(policy, ev.StraightLine) and env_id != ENV_IDS[0]:
-        raise ValueError("straight-line is a Reach baseline (TorchCont/Reach-v0)")
+    if isinstance(policy, (ev.StraightLine, ev.Detour)) and env_id != ENV_IDS[0]:
+        raise ValueError(f"{args.policy} is a Reach baseline (TorchCont/Reach-v0)")
     if isinstance(policy, ev.ModelBased) and env_id != ENV_IDS[1]:
         raise ValueError("model-based is an AirbagReach baseline (TorchCont/AirbagReach-v0)")
     if args.max_steps is not None:
@@ -134,9 +139,10 @@ def _evaluate(args) -> int:
     core = ev.make_core(env_id, args.episodes, device=args.device, **kw)
     results.append(ev.run_episodes(core, policy, args.seed, env_id, frames=frames))
     if not args.no_baseline and args.policy not in BASELINES:
-        base = ev.StraightLine() if env_id == ENV_IDS[0] else ev.ModelBased()
-        core = ev.make_core(env_id, args.episodes, device=args.device, **kw)
-        results.append(ev.run_episodes(core, base, args.seed, env_id))
+        bases = [ev.StraightLine(), ev.Detour()] if env_id == ENV_IDS[0] else [ev.ModelBased()]
+        for base in bases:
+            core = ev.make_core(env_id, args.episodes, device=args.device, **kw)
+            results.append(ev.run_episodes(core, base, args.seed, env_id))
     path = ev.write_report(results, Path(args.out), frames)
     for res in results:
         s, b = res.summary(), res.summary(res.blocked)
@@ -156,7 +162,7 @@ def _export(args) -> int:
     _, ev = _envs()
     policy, env_id, kw = _policy(args.policy, ev, ENV_IDS[0], "cpu")
     if env_id != ENV_IDS[0] or isinstance(policy, ev.ModelBased):
-        raise ValueError("export-schedule takes a Reach policy (TorchCont/Reach-v0) or straight-line")
+        raise ValueError("export-schedule takes a Reach policy (TorchCont/Reach-v0), straight-line or detour")
     from torchcont.actuation.timing import TimingModel
 
     timing = TimingModel.load(args.timing) if args.timing else None

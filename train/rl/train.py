@@ -9,8 +9,8 @@ fields, ``robot`` as a dict of :class:`torchcont.Robot` fields replacing the env
 ``algo_kwargs`` (passed to the SB3 constructor), ``vec_normalize`` (VecNormalize arguments or
 null), ``eval`` (``num_envs``, ``seed``, ``eval_freq_steps``, ``n_eval_episodes``),
 ``checkpoint_freq_steps`` (optional: model and VecNormalize snapshots in ``checkpoints/``).
-``bc_pretrain`` (optional, PPO on Reach: behaviour cloning of the straight-line baseline first, see
-:func:`behaviour_cloning`). Ctrl-C in a terminal (SIGINT; a background job of a non-interactive
+``bc_pretrain`` (optional, PPO on Reach: behaviour cloning of a scripted baseline first, with
+DAgger rounds, see :func:`behaviour_cloning`). Ctrl-C in a terminal (SIGINT; a background job of a non-interactive
 shell ignores it) stops the training and still writes the model, its statistics and metadata
 (``"interrupted": true``).
 ``--set key=value`` overrides a key (dots for nesting, the value parsed as JSON).
@@ -112,7 +112,10 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.get("bc_pretrain"):
         bc = behaviour_cloning(model, train_env, cfg["bc_pretrain"], cfg["seed"])
         (out / "bc_pretrain.json").write_text(json.dumps(bc, indent=2))
-        print(f"behaviour cloning of the straight-line baseline: {bc}")
+        model.save(str(out / "bc_model.zip"))  # the cloned policy before RL, for comparison
+        if cfg.get("vec_normalize"):
+            train_env.save(str(out / "bc_vecnormalize.pkl"))
+        print(f"behaviour cloning of the {bc['teacher']} baseline: {bc}")
     ev = cfg.get("eval", {})
     freq = max(1, int(ev.get("eval_freq_steps", 50_000)) // cfg["num_envs"])  # EvalCallback counts vec steps
     callback = EvalCallback(
@@ -165,50 +168,93 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+TEACHERS = ("straight-line", "detour")
+
+
 def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
-    """Pretrain a PPO actor (and critic) on the straight-line baseline of Reach before RL.
+    """Pretrain a PPO actor (and critic) on a scripted Reach baseline before RL.
 
-    Rolls out ``steps`` vec steps of the baseline with Gaussian action noise ``noise`` in the
-    training env (which also warms up VecNormalize's statistics), then fits the actor's mean to the
-    baseline's action at every visited observation (MSE, ``epochs`` passes, Adam at ``lr``) and the
-    critic to the discounted returns of those rollouts (bootstrapped with 0 where the collection
-    stops), and sets the policy's log std to ``log_std``. RL then starts from a policy that already
-    reaches unobstructed goals and only has to learn the detours.
+    Round 0 rolls out ``steps`` vec steps of the teacher (``envs.evaluation.StraightLine`` or
+    ``Detour``) with Gaussian action noise ``noise`` in the training env (which also warms up
+    VecNormalize's statistics); each of the ``dagger_rounds`` further rounds rolls out the current
+    student (noise ``dagger_noise``) and labels the states it visits with the teacher's action
+    (DAgger: the student learns to recover from its own mistakes). After every round the actor's
+    mean is fitted to the teacher's action at every state collected so far (MSE, ``epochs`` passes,
+    Adam at ``lr``) and the critic to the discounted returns of the rollouts (bootstrapped with 0
+    where a collection stops); at the end the policy's log std is set to ``log_std``.
 
-    Config keys: steps (default 200), noise (0.3), epochs (20), batch_size (2048), lr (1e-3),
-    log_std (−1.2). Returns the fit's final losses and the collection's success rate.
+    Config keys: teacher ("straight-line", default, or "detour"), steps (200), noise (0.3),
+    dagger_rounds (0), dagger_noise (0.1), epochs (20), batch_size (2048), lr (1e-3),
+    log_std (−1.2). Returns the fit's final losses and each round's success rate.
     """
     import numpy as np
     import torch
 
-    from envs.evaluation import StraightLine
+    from envs.evaluation import Detour, StraightLine
 
+    teacher = bc.get("teacher", "straight-line")
+    if teacher not in TEACHERS:
+        raise SystemExit(f"train.py: error: bc_pretrain.teacher must be one of {TEACHERS}, got {teacher!r}")
     core = train_env.unwrapped.core
-    base = StraightLine()
+    base = Detour(seed=seed) if teacher == "detour" else StraightLine()
     rng = np.random.default_rng(seed)
-    steps, noise = int(bc.get("steps", 200)), float(bc.get("noise", 0.3))
-    train_env.reset()
-    raw, target, rewards, dones, successes = [], [], [], [], []
-    for _ in range(steps):
-        raw.append(train_env.get_original_obs().copy())
-        a = base(core, None)
-        target.append(a)
-        act = np.clip(a + noise * rng.standard_normal(a.shape), -1.0, 1.0).astype(np.float32)
-        _, r, d, infos = train_env.step(act)
-        rewards.append(r)
-        dones.append(d)
-        successes += [bool(i.get("is_success")) for i, dd in zip(infos, d, strict=True) if dd]
-    gamma = model.gamma
-    ret = np.zeros_like(rewards[0])
-    returns = []
-    for r, d in zip(reversed(rewards), reversed(dones), strict=True):
-        ret = r + gamma * (1.0 - d) * ret
-        returns.append(ret.copy())
-    returns.reverse()
+    steps = int(bc.get("steps", 200))
     policy = model.policy
-    obs = torch.as_tensor(train_env.normalize_obs(np.concatenate(raw)), dtype=torch.float32)
-    act = torch.as_tensor(np.concatenate(target), dtype=torch.float32)
-    ret = torch.as_tensor(np.concatenate(returns), dtype=torch.float32)
+    gamma = model.gamma
+    obs_all, act_all, ret_all, rates = [], [], [], []
+    train_env.reset()
+    for rnd in range(1 + int(bc.get("dagger_rounds", 0))):
+        noise = float(bc.get("noise", 0.3)) if rnd == 0 else float(bc.get("dagger_noise", 0.1))
+        raw, target, rewards, dones, successes = [], [], [], [], []
+        for _ in range(steps):
+            o = train_env.get_original_obs().copy()
+            raw.append(o)
+            a = base(core, None)
+            target.append(a)
+            if rnd == 0:
+                act = a
+            else:
+                with torch.no_grad():
+                    o_t = torch.as_tensor(train_env.normalize_obs(o), dtype=torch.float32)
+                    act = policy.get_distribution(o_t).distribution.mean.numpy()
+            act = np.clip(act + noise * rng.standard_normal(a.shape), -1.0, 1.0).astype(np.float32)
+            _, r, d, infos = train_env.step(act)
+            rewards.append(r)
+            dones.append(d)
+            successes += [bool(i.get("is_success")) for i, dd in zip(infos, d, strict=True) if dd]
+        ret = np.zeros_like(rewards[0])
+        returns = []
+        for r, d in zip(reversed(rewards), reversed(dones), strict=True):
+            ret = r + gamma * (1.0 - d) * ret
+            returns.append(ret.copy())
+        returns.reverse()
+        obs_all.append(np.concatenate(raw))
+        act_all.append(np.concatenate(target))
+        ret_all.append(np.concatenate(returns))
+        rates.append(float(np.mean(successes)) if successes else None)
+        loss_pi, loss_v = _fit(policy, train_env, obs_all, act_all, ret_all, bc, seed + rnd)
+        print(f"behaviour cloning round {rnd}: {sum(map(len, obs_all))} states, success of the rollouts "
+              f"{rates[-1]}, actor MSE {loss_pi:.2e}", flush=True)
+    with torch.no_grad():
+        policy.log_std.fill_(float(bc.get("log_std", -1.2)))
+    return {
+        "teacher": teacher,
+        "samples": int(sum(map(len, obs_all))),
+        "actor_mse": loss_pi,
+        "critic_mse": loss_v,
+        "collection_success_rate": rates[0],
+        "dagger_success_rates": rates[1:],
+    }
+
+
+def _fit(policy, train_env, obs_all, act_all, ret_all, bc: dict, seed: int) -> tuple[float, float]:
+    """Fit the actor's mean to the teacher's actions and the critic to the returns (MSE, Adam)."""
+    import numpy as np
+    import torch
+
+    obs = torch.as_tensor(train_env.normalize_obs(np.concatenate(obs_all)), dtype=torch.float32)
+    act = torch.as_tensor(np.concatenate(act_all), dtype=torch.float32)
+    ret = torch.as_tensor(np.concatenate(ret_all), dtype=torch.float32)
     opt = torch.optim.Adam(policy.parameters(), lr=float(bc.get("lr", 1e-3)))
     gen = torch.Generator().manual_seed(seed)
     bs = int(bc.get("batch_size", 2048))
@@ -221,14 +267,7 @@ def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
             opt.zero_grad()
             (loss_pi + 0.5 * loss_v).backward()
             opt.step()
-    with torch.no_grad():
-        policy.log_std.fill_(float(bc.get("log_std", -1.2)))
-    return {
-        "samples": len(obs),
-        "actor_mse": float(loss_pi.detach()),
-        "critic_mse": float(loss_v.detach()),
-        "collection_success_rate": float(np.mean(successes)) if successes else None,
-    }
+    return float(loss_pi.detach()), float(loss_v.detach())
 
 
 def _last_success(out: Path):
