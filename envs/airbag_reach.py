@@ -155,12 +155,20 @@ class AirbagCore(BatchedCore):
         def solve(rows, config):
             if rows is None:
                 return tc.equilibrium(
-                    self.robot, rest_curvature=rest, n_elements=self.n, obstacles=self.cylinders(), init=self.sol,
+                    self.robot,
+                    rest_curvature=rest,
+                    n_elements=self.n,
+                    obstacles=self.cylinders(),
+                    init=self.sol,
                     config=config,
                 )
             return tc.equilibrium(
-                self.robot, rest_curvature=rest[rows], n_elements=self.n, obstacles=self.cylinders_of(rows),
-                init=self.sol.index(rows), config=config,
+                self.robot,
+                rest_curvature=rest[rows],
+                n_elements=self.n,
+                obstacles=self.cylinders_of(rows),
+                init=self.sol.index(rows),
+                config=config,
             )
 
         new = self.solve_step(solve)

@@ -111,8 +111,8 @@ class ReachCore(BatchedCore):
         def solve(rows, config):
             if rows is None:
                 return tc.solve(self.robot, target, self.n, obstacles=self.cylinders(), init=self.sol, config=config)
-            init = self.sol.index(rows)
-            return tc.solve(self.robot, target[rows], self.n, obstacles=self.cylinders_of(rows), init=init, config=config)
+            cyl, init = self.cylinders_of(rows), self.sol.index(rows)
+            return tc.solve(self.robot, target[rows], self.n, obstacles=cyl, init=init, config=config)
 
         new = self.solve_step(solve)
         lengths, infeasible = geometric_infeasibility(self.robot, new, self.geometry)

@@ -8,11 +8,11 @@ Subcommands::
 
 ``evaluate`` runs the episodes in one batched env (``envs.evaluation``), with the scripted baselines
 of the env on the same seeded episodes (for Reach the straight-line tip motion and the detour that
-slides around the cylinders, for AirbagReach the model-based controller), prints the success rate, final distance, contact force and path
-length, and writes ``report.md``, ``results.json`` and (``--frames``) PNG frames of episode 0 to
-``--out``. ``export-schedule`` rolls out one Reach episode, maps the configurations it passed
-through (with contact) to airbag lengths and writes the valve schedule
-(``torchcont.actuation.planning.build_schedule``) that ``torchcont hardware`` accepts.
+slides around the cylinders, for AirbagReach the model-based controller), prints the success rate,
+final distance, contact force and path length, and writes ``report.md``, ``results.json`` and
+(``--frames``) PNG frames of episode 0 to ``--out``. ``export-schedule`` rolls out one Reach
+episode, maps the configurations it passed through (with contact) to airbag lengths and writes the
+valve schedule (``torchcont.actuation.planning.build_schedule``) that ``torchcont hardware`` accepts.
 
 Needs gymnasium and stable-baselines3 (``pip install "torchcont[rl]"``) and the ``envs`` package
 of the repository (installed as ``torchcont_envs``). Exit status: 0 ok, 1 the request could not be

@@ -233,8 +233,11 @@ def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
         ret_all.append(np.concatenate(returns))
         rates.append(float(np.mean(successes)) if successes else None)
         loss_pi, loss_v = _fit(policy, train_env, obs_all, act_all, ret_all, bc, seed + rnd)
-        print(f"behaviour cloning round {rnd}: {sum(map(len, obs_all))} states, success of the rollouts "
-              f"{rates[-1]}, actor MSE {loss_pi:.2e}", flush=True)
+        print(
+            f"behaviour cloning round {rnd}: {sum(map(len, obs_all))} states, success of the rollouts "
+            f"{rates[-1]}, actor MSE {loss_pi:.2e}",
+            flush=True,
+        )
     with torch.no_grad():
         policy.log_std.fill_(float(bc.get("log_std", -1.2)))
     return {
