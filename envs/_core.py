@@ -84,11 +84,14 @@ STEP_LM_CONFIG = tc.LMConfig(
 )
 # The steps that run out of that budget (MAX_ITERATIONS or STALLED) are solved again from the same
 # start with a larger one. Measured on 100 Reach episodes (seed 777) of the `Detour` baseline, which
-# slides along the cylinders: with the step budget alone 89 % of the episodes succeed (MAX_ITERATIONS
-# in 8 % of its steps), with the default LMConfig for every step 99 %. The retry budget is smaller
-# than the default (no continuation) because a target pressed against a cylinder fails under any
-# budget, and each retry of it costs (6 blocked episodes of the straight line, 60 steps: 47 s without
-# retry, 200 s with the default LMConfig, 157 s with this one).
+# slides along the cylinders (1 thread, 2026-12-15): with the step budget alone 89 % of the episodes
+# succeed (MAX_ITERATIONS in 8 % of its steps); with this retry 99 %, as with the default LMConfig for
+# every step; retrying MAX_ITERATIONS only, 97 %; a step budget of 20 iterations and 6 outer
+# iterations without retry, 96 %. The price is paid where a target is pressed against a cylinder,
+# which fails under any budget: PPO from a random policy (64 envs, 0–3 cylinders) runs at 65 env
+# steps/s with the retry against 130 without it (95 with the 20/6 budget). The retry budget is below
+# the default (no continuation) for the same reason: 6 blocked straight-line episodes of 60 steps
+# take 47 s without retry, 157 s with this one and 200 s with the default LMConfig.
 RETRY_LM_CONFIG = tc.LMConfig(
     max_iterations=30, continuation=0, contact=tc.ContactConfig(max_outer=8, inner_max_iterations=30)
 )
