@@ -23,6 +23,7 @@ from torch import Tensor
 import torchcont as tc
 from torchcont.actuation import geometry as airbags
 from torchcont.data.obstacles import CylinderSampling, empty_slots, place_slot
+from torchcont.obstacles import signed_distance
 
 # ------------------------------------------------------------------------------------------------
 # Configuration
@@ -97,7 +98,7 @@ RETRY_LM_CONFIG = tc.LMConfig(
 )
 RETRY_STATUSES = (int(tc.Status.MAX_ITERATIONS), int(tc.Status.STALLED))
 N_BACKBONE = 5  # backbone nodes in the observation (besides the tip)
-OBSTACLE_FEATURES = 9  # point (3), direction (3), radius, length, mask
+OBSTACLE_FEATURES = 13  # point (3), direction (3), radius, length, mask, tip clearance, tip normal (3)
 
 
 def _uniform(gen: torch.Generator, shape, lo: float, hi: float) -> Tensor:
@@ -313,8 +314,8 @@ class BatchedCore:
         ns = 3 * self.robot.n_sections
         lo = [-2.0] * 6 + [-4.0] * 3 + [-2.0] * (3 * N_BACKBONE) + [-3.0] * ns + [0.0]
         hi = [2.0] * 6 + [4.0] * 3 + [2.0] * (3 * N_BACKBONE) + [3.0] * ns + [10.0]
-        lo += [-4.0, -4.0, -4.0, -1.0, -1.0, -1.0, 0.0, 0.0, 0.0] * self.K
-        hi += [4.0, 4.0, 4.0, 1.0, 1.0, 1.0, 1.0, 4.0, 1.0] * self.K
+        lo += [-4.0, -4.0, -4.0, -1.0, -1.0, -1.0, 0.0, 0.0, 0.0, -1.0, -1.0, -1.0, -1.0] * self.K
+        hi += [4.0, 4.0, 4.0, 1.0, 1.0, 1.0, 1.0, 4.0, 1.0, 4.0, 1.0, 1.0, 1.0] * self.K
         lo += [-1.0] * 3  # the goal offset in steps (see observe)
         hi += [1.0] * 3
         return np.asarray(lo, np.float32), np.asarray(hi, np.float32)
@@ -430,10 +431,11 @@ class BatchedCore:
         Layout: goal (3), tip (3), goal − tip (3), 5 backbone nodes (15) [positions relative to the
         base / L]; 30 airbag lengths (ℓ − ℓ_n)/(ℓ_max − ℓ_n) (35–100 mm ↦ [−1, 1]); total contact
         force / robot weight (1); then K obstacle slots of point (3, relative to the base / L),
-        axis direction (3), radius / L, length / L, mask (1 present, 0 padding; all zero when absent);
-        last the goal offset in steps, (goal − tip)/max(|goal − tip|, s) with s = progress_scale_mm
-        (3: the unit direction far from the goal, linear in the offset within one step of it, so
-        that the last millimetres are as visible to a policy as the first metre).
+        axis direction (3), radius / L, length / L, mask (1 present, 0 padding), the tip's clearance
+        (φ(tip) − d/2)/s in steps s = progress_scale_mm (clamped to [−1, 4]) and the cylinder's
+        outward normal at the tip (3) (all zero when absent); last the goal offset in steps,
+        (goal − tip)/max(|goal − tip|, s) (3: the unit direction far from the goal, linear in the
+        offset within one step of it, so that the last millimetres are as visible to a policy as the first metre).
         Every entry is clamped to ``observation_bounds``.
         """
         L = self.robot.length
@@ -447,6 +449,9 @@ class BatchedCore:
         parts = [goal, tip, goal - tip, bb, ln, cf]
         if self.K:
             m = self.obs_mask.to(torch.float64)
+            phi, normal = signed_distance(self.cylinders(), self.sol.tip[:, None])
+            clearance = (phi[..., 0] - 0.5 * self.robot.diameter) / self.progress_scale
+            clearance = torch.where(self.obs_mask, clearance, torch.zeros_like(clearance)).clamp(-1.0, 4.0)
             ob = (
                 torch.cat(
                     [
@@ -455,6 +460,8 @@ class BatchedCore:
                         self.obs_radius[..., None] / L,
                         self.obs_length[..., None] / L,
                         m[..., None],
+                        clearance[..., None],
+                        torch.where(self.obs_mask[..., None], normal[:, :, 0], torch.zeros_like(normal[:, :, 0])),
                     ],
                     dim=-1,
                 )

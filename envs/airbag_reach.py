@@ -196,7 +196,7 @@ class AirbagReachEnv(CoreEnv):
     numbering). Lengths are clipped to the 35–100 mm stroke; the overshoot is penalised.
 
     ## Observation Space
-    ``Box(low, high, (85,), float32)``, the same layout as ``TorchCont/Reach-v0``: goal, tip,
+    ``Box(low, high, (97,), float32)``, the same layout as ``TorchCont/Reach-v0``: goal, tip,
     goal − tip, 5 backbone nodes (units of L, relative to the base), the 30 commanded airbag
     lengths (ℓ − 67.5)/32.5 (35–100 mm ↦ [−1, 1]), total contact force / robot weight, 3
     obstacle slots of 9 (point, direction, radius / L, length / L, mask; zero when empty), and the

@@ -73,8 +73,9 @@ class Detour:
         self.gen = torch.Generator().manual_seed(int(seed))
         self.last_tip: torch.Tensor | None = None
 
-    def direction(self, core: BatchedCore) -> torch.Tensor:
-        """(N, 3) unit tip direction of this step."""
+    def direction(self, core: BatchedCore, kick: bool = True) -> torch.Tensor:
+        """(N, 3) unit tip direction of this step (``kick=False``: without the random retry kick,
+        and without recording the tip: a deterministic label of the state, for imitation)."""
         tip, goal = core.sol.tip, core.goal
         delta = goal - tip
         dist = delta.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -103,17 +104,25 @@ class Detour:
                 u = torch.where(blocked, u + self.tie_break * side, u)
                 push = (self.margin - s[:, k : k + 1]).clamp(min=0.0) / core.step_mm
                 u = u + torch.where(torch.isfinite(push), push, torch.zeros_like(push)) * nk
-        if self.last_tip is not None and self.last_tip.shape == tip.shape:
+        if kick and self.last_tip is not None and self.last_tip.shape == tip.shape:
             stuck = ((tip - self.last_tip).norm(dim=-1, keepdim=True) < 1e-9) & (dist > core.tol)
-            kick = torch.randn(tip.shape, generator=self.gen, dtype=tip.dtype).to(tip.device)
-            u = torch.where(stuck, u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12) + kick, u)
-        self.last_tip = tip.clone()
+            jolt = torch.randn(tip.shape, generator=self.gen, dtype=tip.dtype).to(tip.device)
+            u = torch.where(stuck, u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12) + jolt, u)
+        if kick:
+            self.last_tip = tip.clone()
         u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return torch.where(dist < 1.5 * core.step_mm, delta / dist, u)
 
     def __call__(self, core: BatchedCore, obs: np.ndarray) -> np.ndarray:
+        return self._action(core, True)
+
+    def label(self, core: BatchedCore) -> np.ndarray:
+        """The action without the kick (deterministic in the state; the teacher's label for BC)."""
+        return self._action(core, False)
+
+    def _action(self, core: BatchedCore, kick: bool) -> np.ndarray:
         delta = core.goal - core.sol.tip
-        step = self.direction(core) * torch.clamp(delta.norm(dim=-1, keepdim=True), max=core.step_mm)
+        step = self.direction(core, kick) * torch.clamp(delta.norm(dim=-1, keepdim=True), max=core.step_mm)
         return (step / core.step_mm).cpu().numpy()
 
 

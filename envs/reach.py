@@ -135,7 +135,7 @@ class ReachEnv(CoreEnv):
     beyond it.
 
     ## Observation Space
-    ``Box(low, high, (85,), float32)`` with 3 obstacle slots (``9 + 15 + 30 + 1 + 9·K + 3`` in general),
+    ``Box(low, high, (97,), float32)`` with 3 obstacle slots (``9 + 15 + 30 + 1 + 13·K + 3`` in general),
     lengths in units of L, relative to the base:
 
     | index | meaning |
@@ -146,8 +146,12 @@ class ReachEnv(CoreEnv):
     | 9–23 | 5 backbone nodes (evenly spaced, base and tip excluded) |
     | 24–53 | 30 airbag lengths of the current shape (Eq. G1), (ℓ − 67.5)/32.5: 35–100 mm ↦ [−1, 1], clamped to ±3 |
     | 54 | total contact force / robot weight (clamped to [0, 10]) |
-    | 55 + 9k … | slot k: axis point (3), axis direction (3), radius / L, length / L, mask; zero if empty |
-    | 55 + 9K … 57 + 9K | goal − tip in steps, (goal − tip)/max(‖goal − tip‖, step_mm): length ≤ 1 |
+    | 55 + 13k … | slot k: axis point (3), direction (3), radius / L, length / L, mask, tip clearance, tip normal (3) |
+    | 55 + 13K … 57 + 13K | goal − tip in steps, (goal − tip)/max(‖goal − tip‖, step_mm): length ≤ 1 |
+
+    Slot k is zero if empty. Tip clearance: (φ_k(tip) − d/2)/step_mm, the tip centreline's distance
+    from the cylinder inflated by the robot's radius, in steps, clamped to [−1, 4]; tip normal: the
+    cylinder's outward normal ∇φ_k at the tip (what a policy needs to slide around it).
 
     ## Rewards
     Per step, with the weights of :class:`RewardWeights`:

@@ -68,23 +68,38 @@ def test_reach_obstacles_are_clear_of_start_and_goal_and_block_the_straight_line
     assert 0.2 < float(blocked.float().mean()) < 0.7
 
 
-def test_observation_layout_matches_state():
+@pytest.mark.parametrize("seed", [4, 5])  # 4: the tip beside a cylinder
+def test_observation_layout_matches_state(seed):
     env = gym.make("TorchCont/Reach-v0").unwrapped
-    obs, _ = env.reset(seed=5)
+    obs, _ = env.reset(seed=seed)
     core = env.core
     L = core.robot.length
     np.testing.assert_allclose(obs[0:3], core.goal[0].numpy() / L, atol=1e-6)
     np.testing.assert_allclose(obs[3:6], core.sol.tip[0].numpy() / L, atol=1e-6)
     np.testing.assert_allclose(obs[6:9], obs[0:3] - obs[3:6], atol=1e-6)
     K = core.K
-    slots = obs[55 : 55 + 9 * K].reshape(K, 9)
+    F = 13
+    slots = obs[55 : 55 + F * K].reshape(K, F)
     np.testing.assert_array_equal(slots[:, 8], core.obs_mask[0].numpy().astype(np.float32))
     assert (slots[slots[:, 8] == 0] == 0).all()  # padding is zero
+    # the tip's clearance (in steps) and the outward normal, against the lateral-surface geometry
+    tip = core.sol.tip[0].numpy()
+    beside = 0
+    for k in np.flatnonzero(slots[:, 8]):
+        p, a = core.obs_point[0, k].numpy(), core.obs_direction[0, k].numpy()
+        v = tip - p
+        radial = v - (v @ a) * a
+        if abs(v @ a) <= 0.5 * float(core.obs_length[0, k]):  # beside the cylinder, not past a cap
+            gap = np.linalg.norm(radial) - float(core.obs_radius[0, k]) - 0.5 * core.robot.diameter
+            assert slots[k, 9] == pytest.approx(min(gap / core.progress_scale, 4.0), abs=1e-5)
+            np.testing.assert_allclose(slots[k, 10:13], radial / np.linalg.norm(radial), atol=1e-6)
+            beside += 1
+    assert beside == (seed == 4)
     # the goal offset in steps: the unit direction far away, offset / step_mm within one step
     offset = (core.goal[0] - core.sol.tip[0]).numpy()
     expected = offset / max(np.linalg.norm(offset), core.progress_scale)
-    np.testing.assert_allclose(obs[55 + 9 * K :], expected, atol=1e-6)
-    assert obs.shape == (58 + 9 * K,)
+    np.testing.assert_allclose(obs[55 + F * K :], expected, atol=1e-6)
+    assert obs.shape == (58 + F * K,)
 
 
 def test_failed_solve_keeps_the_state_and_is_penalised():
