@@ -333,6 +333,32 @@ def test_train_script_behaviour_cloning_fits_the_straight_line(tmp_path):
     assert json.dumps(bc)  # the summary written to bc_pretrain.json
 
 
+def test_train_script_dagger_rounds_with_the_detour_teacher():
+    """bc_pretrain with the detour teacher: round 0 rolls out the teacher, each DAgger round the
+    student, and every visited state is labelled with the teacher's deterministic action."""
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("rl_train_dagger", root / "train" / "rl" / "train.py")
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    cfg = train.load_config(
+        str(root / "train" / "rl" / "ppo_reach_detour.json"),
+        ["num_envs=8", "env_kwargs.obstacles.max_count=1", "env_kwargs.max_episode_steps=6", "eval.num_envs=2"],
+    )
+    from stable_baselines3 import PPO
+
+    tr, _ = train.build_envs(cfg)
+    model = PPO("MlpPolicy", tr, seed=0, **cfg["algo_kwargs"])
+    bc = dict(cfg["bc_pretrain"], steps=6, dagger_rounds=2, dagger_steps=3, epochs=2, batch_size=16)
+    out = train.behaviour_cloning(model, tr, bc, 0)
+    assert out["teacher"] == "detour" and out["samples"] == 8 * (6 + 3 + 3)
+    assert len(out["dagger_success_rates"]) == 2 and np.isfinite(out["actor_mse"])
+    with pytest.raises(SystemExit, match="teacher"):
+        train.behaviour_cloning(model, tr, dict(bc, teacher="oracle"), 0)
+
+
 def test_shipped_reach_policy_loads_and_acts():
     """checkpoints/reach_ppo.zip: its metadata, its VecNormalize statistics and the env's observation agree."""
     from pathlib import Path

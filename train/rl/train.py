@@ -179,14 +179,15 @@ def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
     VecNormalize's statistics); each of the ``dagger_rounds`` further rounds rolls out the current
     student (noise ``dagger_noise``) and labels the states it visits with the teacher's action
     (DAgger: the student learns to recover from its own mistakes). The labels are the teacher's
-    deterministic action (``Detour.label``: without its random kick out of a failed step). After every round the actor's
-    mean is fitted to the teacher's action at every state collected so far (MSE, ``epochs`` passes,
-    Adam at ``lr``) and the critic to the discounted returns of the rollouts (bootstrapped with 0
-    where a collection stops); at the end the policy's log std is set to ``log_std``.
+    deterministic action (``Detour.label``: without its random kick out of a failed step). After
+    every round the actor's mean is fitted to the teacher's action at every state collected so far
+    (MSE, ``epochs`` passes, Adam at ``lr``) and the critic to the discounted returns of the
+    rollouts (bootstrapped with 0 where a collection stops); at the end the policy's log std is set
+    to ``log_std``.
 
     Config keys: teacher ("straight-line", default, or "detour"), steps (200), noise (0.3),
-    dagger_rounds (0), dagger_steps (= steps), dagger_noise (0.1), epochs (20), batch_size (2048), lr (1e-3),
-    log_std (−1.2). Returns the fit's final losses and each round's success rate.
+    dagger_rounds (0), dagger_steps (= steps), dagger_noise (0.1), epochs (20), batch_size (2048),
+    lr (1e-3), log_std (−1.2). Returns the fit's final losses and each round's success rate.
     """
     import numpy as np
     import torch
@@ -210,12 +211,10 @@ def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
         for _ in range(steps if rnd == 0 else int(bc.get("dagger_steps", steps))):
             o = train_env.get_original_obs().copy()
             raw.append(o)
-            a = base(core, None) if rnd == 0 else None  # the teacher acts in round 0
-            label = base.label(core) if hasattr(base, "label") else base(core, None)
-            target.append(label)
-            if rnd == 0:
-                act = a
-            else:
+            target.append(base.label(core) if hasattr(base, "label") else base(core, None))
+            if rnd == 0:  # the teacher acts
+                act = base(core, None)
+            else:  # the student acts
                 with torch.no_grad():
                     o_t = torch.as_tensor(train_env.normalize_obs(o), dtype=torch.float32)
                     act = policy.get_distribution(o_t).distribution.mean.numpy()
