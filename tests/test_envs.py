@@ -272,15 +272,24 @@ def test_exported_schedule_is_accepted_by_the_hardware_dry_run(tmp_path):
     assert isinstance(dry_run(schedule), str)
 
 
-def test_train_script_smoke(tmp_path):
+def _train_module():
+    """train/rl/train.py as a module (it is a script, not part of a package)."""
     import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "train" / "rl" / "train.py"
+    spec = importlib.util.spec_from_file_location("rl_train", path)
+    train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train)
+    return train
+
+
+def test_train_script_smoke(tmp_path):
     import json
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("rl_train", root / "train" / "rl" / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
+    train = _train_module()
     sets = [
         "total_timesteps=128",
         "num_envs=8",
@@ -305,14 +314,11 @@ def test_train_script_smoke(tmp_path):
 
 def test_train_script_behaviour_cloning_fits_the_straight_line(tmp_path):
     """bc_pretrain: the PPO actor fitted to the baseline reproduces its actions on fresh states."""
-    import importlib.util
     import json
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("rl_train_bc", root / "train" / "rl" / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
+    train = _train_module()
     cfg = train.load_config(
         str(root / "train" / "rl" / "ppo_reach_bc.json"),
         ["num_envs=32", "env_kwargs.obstacles.max_count=0", "eval.num_envs=2"],
@@ -336,13 +342,10 @@ def test_train_script_behaviour_cloning_fits_the_straight_line(tmp_path):
 def test_train_script_dagger_rounds_with_the_detour_teacher():
     """bc_pretrain with the detour teacher: round 0 rolls out the teacher, each DAgger round the
     student, and every visited state is labelled with the teacher's deterministic action."""
-    import importlib.util
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("rl_train_dagger", root / "train" / "rl" / "train.py")
-    train = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train)
+    train = _train_module()
     cfg = train.load_config(
         str(root / "train" / "rl" / "ppo_reach_detour.json"),
         ["num_envs=8", "env_kwargs.obstacles.max_count=1", "env_kwargs.max_episode_steps=6", "eval.num_envs=2"],
