@@ -407,22 +407,24 @@ class BatchedCore:
         )
         return StepResult(reward, success, truncated, success, ~ok, d_new, contact, new.status)
 
-    def cylinders_of(self, idx: Tensor) -> tc.Cylinders | tuple:
-        """The obstacles of the envs ``idx`` (``()`` without obstacle slots)."""
-        cyl = self.cylinders()
-        return cyl.index(idx) if isinstance(cyl, tc.Cylinders) else cyl
-
-    def solve_step(self, solve: Callable[[Tensor | None, tc.LMConfig], tc.Solution]) -> tc.Solution:
-        """One batched solve of a step, ``solve(rows, config)`` (rows None: every env), with the
-        budget of ``step_config``; without a user ``lm_config``, the envs whose solve ran out of
-        that budget are solved again with :data:`RETRY_LM_CONFIG` (from the same start)."""
-        new = solve(None, self.step_config)
+    def solve_step(self, solve: Callable[[Callable, tc.LMConfig], tc.Solution]) -> tc.Solution:
+        """One batched solve of a step, ``solve(pick, config)``, where ``pick(x)`` selects the rows to
+        solve of a tensor, Solution or Cylinders (all of them first), with the budget of
+        ``step_config``; without a user ``lm_config``, the envs whose solve ran out of that budget are
+        solved again with :data:`RETRY_LM_CONFIG` (from the same start)."""
+        new = solve(lambda x: x, self.step_config)
         if self.lm_config is not None:
             return new
         retry = (new.status[:, None] == torch.tensor(RETRY_STATUSES, device=new.status.device)).any(1)
         if bool(retry.any()):
             idx = retry.nonzero().squeeze(1)
-            _set_rows(new, idx, solve(idx, RETRY_LM_CONFIG))
+
+            def pick(x):
+                if isinstance(x, tuple):  # no obstacles
+                    return x
+                return x[idx] if isinstance(x, Tensor) else x.index(idx)
+
+            _set_rows(new, idx, solve(pick, RETRY_LM_CONFIG))
         return new
 
     def observe(self) -> Tensor:

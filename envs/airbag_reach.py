@@ -152,23 +152,10 @@ class AirbagCore(BatchedCore):
         infeasible = (wanted - new_lengths).abs().mean(1) / self.max_delta
         rest = airbags.rest_curvature(self.robot, new_lengths, self.n, g)
 
-        def solve(rows, config):
-            if rows is None:
-                return tc.equilibrium(
-                    self.robot,
-                    rest_curvature=rest,
-                    n_elements=self.n,
-                    obstacles=self.cylinders(),
-                    init=self.sol,
-                    config=config,
-                )
+        def solve(pick, config):
+            cyl, init = pick(self.cylinders()), pick(self.sol)
             return tc.equilibrium(
-                self.robot,
-                rest_curvature=rest[rows],
-                n_elements=self.n,
-                obstacles=self.cylinders_of(rows),
-                init=self.sol.index(rows),
-                config=config,
+                self.robot, rest_curvature=pick(rest), n_elements=self.n, obstacles=cyl, init=init, config=config
             )
 
         new = self.solve_step(solve)

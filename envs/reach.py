@@ -108,11 +108,9 @@ class ReachCore(BatchedCore):
     def _advance(self, a: Tensor):
         target = self.targets(a)
 
-        def solve(rows, config):
-            if rows is None:
-                return tc.solve(self.robot, target, self.n, obstacles=self.cylinders(), init=self.sol, config=config)
-            cyl, init = self.cylinders_of(rows), self.sol.index(rows)
-            return tc.solve(self.robot, target[rows], self.n, obstacles=cyl, init=init, config=config)
+        def solve(pick, config):
+            cyl, init = pick(self.cylinders()), pick(self.sol)
+            return tc.solve(self.robot, pick(target), self.n, obstacles=cyl, init=init, config=config)
 
         new = self.solve_step(solve)
         lengths, infeasible = geometric_infeasibility(self.robot, new, self.geometry)
