@@ -149,9 +149,15 @@ class ModelBased:
 
 
 class SB3Policy:
-    """A trained stable-baselines3 model (with its VecNormalize statistics, if saved) as a policy."""
+    """A trained stable-baselines3 model (with its VecNormalize statistics, if saved) as a policy.
 
-    def __init__(self, path: str | Path, device: str = "cpu") -> None:
+    ``deterministic``: act with the mean action (True) or sample the policy's distribution, as in
+    training (False); None takes the model's metadata (``"deterministic"`` in its .json, default
+    True). Sampling draws from a private torch RNG seeded with ``seed``, so an evaluation is
+    repeatable and the global RNG is left alone.
+    """
+
+    def __init__(self, path: str | Path, device: str = "cpu", deterministic: bool | None = None, seed: int = 0) -> None:
         path = Path(path)
         meta_path = path.with_suffix(".json") if path.suffix == ".zip" else Path(str(path) + ".json")
         self.meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
@@ -170,14 +176,24 @@ class SB3Policy:
             with open(path.parent / norm, "rb") as f:
                 vn = pickle.load(f)
             self.obs_rms, self.clip_obs, self.epsilon = vn.obs_rms, vn.clip_obs, vn.epsilon
-        self.name = path.name
+        self.deterministic = (
+            bool(self.meta.get("deterministic", True)) if deterministic is None else bool(deterministic)
+        )
+        self._rng_state = torch.Generator().manual_seed(int(seed)).get_state()
+        self.name = path.name if self.deterministic else f"{path.name} (stochastic)"
 
     def __call__(self, core: BatchedCore, obs: np.ndarray) -> np.ndarray:
         if self.obs_rms is not None:
             obs = np.clip(
                 (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon), -self.clip_obs, self.clip_obs
             ).astype(np.float32)
-        action, _ = self.model.predict(obs, deterministic=True)
+        if self.deterministic:
+            action, _ = self.model.predict(obs, deterministic=True)
+            return action
+        with torch.random.fork_rng(devices=[]):
+            torch.set_rng_state(self._rng_state)
+            action, _ = self.model.predict(obs, deterministic=False)
+            self._rng_state = torch.get_rng_state()
         return action
 
 

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from torch import Tensor
 
 import torchcont as tc
+from torchcont.obstacles import signed_distance
 
 from ._core import (
     BatchedCore,
@@ -51,6 +54,7 @@ class ReachCore(BatchedCore):
         max_episode_steps: int = 100,
         success_tolerance_mm: float = 10.0,
         max_reach: float = 0.97,
+        target_clearance_mm: float | None = 1.0,
         goal_distance: tuple[float, float] = (0.4, 0.9),
         obstacles: ObstacleSampling | None = None,
         rewards: RewardWeights | None = None,
@@ -62,6 +66,8 @@ class ReachCore(BatchedCore):
             raise ValueError(f"step_mm must be > 0, got {step_mm!r}")
         if not 0 < max_reach < 1:
             raise ValueError(f"max_reach must be in (0, 1) (a fraction of L), got {max_reach!r}")
+        if target_clearance_mm is not None and not target_clearance_mm >= 0:
+            raise ValueError(f"target_clearance_mm must be ≥ 0 or None, got {target_clearance_mm!r}")
         lo, hi = goal_distance
         if not 0 < lo <= hi <= max_reach:
             raise ValueError(
@@ -81,6 +87,7 @@ class ReachCore(BatchedCore):
         )
         self.step_mm = float(step_mm)
         self.max_reach = float(max_reach)
+        self.target_clearance = None if target_clearance_mm is None else float(target_clearance_mm)
         self.goal_distance = (float(lo), float(hi))
         bank = start_bank(robot, n_elements)
         self._bank = pad_contacts(bank, self.K)
@@ -98,12 +105,37 @@ class ReachCore(BatchedCore):
 
     def targets(self, actions: Tensor) -> Tensor:
         """(N, 3) tip targets of actions (N, 3) in [−1, 1]: tip + step_mm·a, pulled back to
-        ``max_reach``·L from the base."""
-        target = self.sol.tip + self.step_mm * actions
+        ``max_reach``·L from the base and, with ``target_clearance_mm``, pushed out of the inflated
+        cylinders (:meth:`clear_of_obstacles`)."""
+        target = self._within_reach(self.sol.tip + self.step_mm * actions)
+        if self.K and self.target_clearance is not None:
+            target = self._within_reach(self.clear_of_obstacles(target))
+        return target
+
+    def _within_reach(self, target: Tensor) -> Tensor:
         rel = target - self.base
         r = rel.norm(dim=-1, keepdim=True)
         limit = self.max_reach * self.robot.length
         return self.base + rel * torch.clamp(limit / r.clamp_min(1e-9), max=1.0)
+
+    def clear_of_obstacles(self, points: Tensor, passes: int = 3) -> Tensor:
+        """(N, 3) points moved out of every cylinder inflated by the robot's radius plus
+        ``target_clearance_mm`` (the solver's inflated cylinder, radius + d/2, plus the clearance),
+        along its outward normal onto its surface: the nearest surface point, exact for one
+        cylinder (φ is the distance to the nearest face inside a convex body); ``passes`` rounds
+        over all cylinders for overlapping ones. Points outside are unchanged."""
+        cyl = self.cylinders()
+        grown = dataclasses.replace(cyl, radius=cyl.radius + 0.5 * self.robot.diameter + self.target_clearance)
+        x = points
+        for _ in range(passes):
+            phi, normal = signed_distance(grown, x[:, None])  # (N, K, 1), (N, K, 1, 3)
+            depth = (-phi[..., 0]).clamp_min(0.0)  # (N, K), 0 outside and for empty slots (φ = +inf)
+            if not bool((depth > 0).any()):
+                break
+            k = depth.argmax(1)  # the deepest cylinder first
+            rows = torch.arange(x.shape[0], device=x.device)
+            x = x + depth[rows, k, None] * normal[rows, k, 0]
+        return x
 
     def _advance(self, a: Tensor):
         target = self.targets(a)
@@ -130,7 +162,10 @@ class ReachEnv(CoreEnv):
     ``Box(-1, 1, (3,), float32)``: a tip displacement in world x, y, z, scaled by ``step_mm``
     (default ±30 mm per axis). Actions outside [−1, 1] are clipped. The new tip target is pulled
     back onto the sphere of radius ``max_reach``·L (default 0.97 L) around the base if it lies
-    beyond it.
+    beyond it, and a target inside a cylinder (inflated by the robot's radius and
+    ``target_clearance_mm``, default 1 mm) is moved to the nearest point of its surface: a tip
+    pushed into an obstacle slides along it, as a real tip would, instead of failing the step
+    (``target_clearance_mm=None`` turns this off; such a step is then INFEASIBLE).
 
     ## Observation Space
     ``Box(low, high, (97,), float32)`` with 3 obstacle slots (``9 + 15 + 30 + 1 + 13·K + 3`` in general),
@@ -168,15 +203,17 @@ class ReachEnv(CoreEnv):
     ## Episode End
     ``terminated`` when the tip is within ``success_tolerance_mm`` (default 10 mm, 1 % of L) of the
     goal (``info["is_success"]`` is then True); ``truncated`` after ``max_episode_steps`` (default
-    100). **A solve that fails** (any status but CONVERGED: the target lies inside an inflated
-    obstacle, INFEASIBLE; or the solver stalled or ran out of iterations) **leaves the state
+    100). **A solve that fails** (any status but CONVERGED: the solver stalled or ran out of
+    iterations, e.g. with the backbone caught on a cylinder; or, with ``target_clearance_mm=None``,
+    the target lies inside an inflated obstacle, INFEASIBLE) **leaves the state
     unchanged** (shape, tip, airbag lengths), costs ``failed_solve`` and sets
     ``info["solve_failed"]``; ``info["solver_status"]`` is the raw :class:`torchcont.Status`.
 
     ## Arguments
     ``robot`` (tc.Robot), ``n_elements`` (20), ``step_mm`` (30), ``max_episode_steps`` (100),
-    ``success_tolerance_mm`` (10), ``max_reach`` (0.97), ``goal_distance`` ((0.4, 0.9) of L),
-    ``obstacles`` (:class:`ObstacleSampling`; ``ObstacleSampling(max_count=0)`` for none),
+    ``success_tolerance_mm`` (10), ``max_reach`` (0.97), ``target_clearance_mm`` (1; None: no
+    projection out of the obstacles), ``goal_distance`` ((0.4, 0.9) of L), ``obstacles``
+    (:class:`ObstacleSampling`; ``ObstacleSampling(max_count=0)`` for none),
     ``rewards`` (:class:`RewardWeights`), ``device`` ("cpu" or "cuda"), ``lm_config``,
     ``render_mode`` (None or "rgb_array": matplotlib Agg drawing of the robot, goal and cylinders).
 

@@ -103,8 +103,11 @@ def test_observation_layout_matches_state(seed):
 
 
 def test_failed_solve_keeps_the_state_and_is_penalised():
-    """A target inside an (inflated) obstacle is INFEASIBLE: nothing moves, the penalty is paid."""
-    core = envs.reach.ReachCore(num_envs=2, obstacles=ObstacleSampling(max_count=1, min_count=1))
+    """A target inside an (inflated) obstacle is INFEASIBLE: nothing moves, the penalty is paid
+    (without the default projection of the targets out of the obstacles)."""
+    core = envs.reach.ReachCore(
+        num_envs=2, obstacles=ObstacleSampling(max_count=1, min_count=1), target_clearance_mm=None
+    )
     core.reset_envs(None, torch.Generator().manual_seed(1))
     tip = core.sol.tip.clone()
     # put env 0's cylinder right where its next target will be (20 mm along +x), env 1's far away
@@ -124,6 +127,39 @@ def test_failed_solve_keeps_the_state_and_is_penalised():
     assert float(r.reward[0]) == pytest.approx(-core.w.failed_solve, abs=1e-12)  # no progress, no contact
     assert float(r.distance[0]) == pytest.approx(float(d0[0]))
     assert float((core.sol.tip[1] - tip[1] - torch.tensor([20.0, 0, 0]).double()).norm()) < 1e-6  # env 1 moved
+
+
+def test_targets_inside_an_obstacle_slide_onto_its_surface():
+    """A tip target inside an inflated cylinder moves to its nearest surface point (plus the
+    clearance): the step succeeds and the tip lands there, computed here by hand."""
+    core = envs.reach.ReachCore(num_envs=2, obstacles=ObstacleSampling(max_count=1, min_count=1))
+    core.reset_envs(None, torch.Generator().manual_seed(1))
+    tip = core.sol.tip.clone()
+    f64 = dict(dtype=torch.float64)
+    # env 0: a thin horizontal cylinder (axis along y) 40 mm beside the tip, 3 mm below it;
+    # env 1: the same 5 m away
+    axis = tip[0] + torch.tensor([40.0, 0.0, -3.0], **f64)
+    core.obs_point[0, 0] = axis
+    core.obs_point[1, 0] = torch.tensor([5000.0, 0.0, 0.0], **f64)
+    core.obs_direction[:, 0] = torch.tensor([0.0, 1.0, 0.0], **f64)
+    core.obs_radius[:, 0], core.obs_length[:, 0] = 2.0, 400.0
+    core.obs_mask[:] = True
+    a = torch.tensor([[2.0 / 3.0, 0.0, 0.0], [2.0 / 3.0, 0.0, 0.0]], **f64)  # 20 mm along +x
+    target = tip + 20.0 * a / (2.0 / 3.0)
+    # by hand: radial vector from the axis (y is along it), pushed to radius 2 + d/2 + 1 mm
+    radial = target[0] - axis
+    radial[1] = 0.0
+    R = 2.0 + 0.5 * core.robot.diameter + 1.0
+    assert float(radial.norm()) < R  # the raw target is inside
+    expected = axis + radial / radial.norm() * R
+    expected[1] = target[0, 1]
+    assert torch.allclose(core.targets(a)[0], expected, atol=1e-9)
+    assert torch.equal(core.targets(a)[1], target[1])  # outside: unchanged
+    r = core.step(a)
+    assert r.failed.tolist() == [False, False], r.status
+    assert float((core.sol.tip[0] - expected).norm()) < 1e-6
+    with pytest.raises(ValueError, match="target_clearance_mm"):
+        envs.reach.ReachCore(target_clearance_mm=-1.0)
 
 
 def test_success_terminates_with_is_success():
@@ -374,6 +410,26 @@ def test_shipped_reach_policy_loads_and_acts():
     res = envs.evaluation.run_episodes(core, pol, 0, "TorchCont/Reach-v0")
     assert res.steps.tolist() == [3, 3] or bool(res.success.any())
     assert np.isfinite(res.final_distance_mm).all()
+
+
+def test_sb3_policy_samples_repeatably_without_touching_the_global_rng():
+    """SB3Policy(deterministic=False): seeded samples around the mean action; the global RNG is untouched."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / "reach_ppo.zip"
+    core = envs.evaluation.make_core("TorchCont/Reach-v0", 4, max_episode_steps=3)
+    core.reset_envs(None, torch.Generator().manual_seed(0))
+    obs = core.observe().numpy()
+    mean = envs.evaluation.SB3Policy(path)(core, obs)
+    a = envs.evaluation.SB3Policy(path, deterministic=False, seed=7)
+    b = envs.evaluation.SB3Policy(path, deterministic=False, seed=7)
+    torch.manual_seed(123)  # (loading an SB3 model reseeds the global RNG itself)
+    state = torch.get_rng_state()
+    a1, a2, b1 = a(core, obs), a(core, obs), b(core, obs)
+    assert torch.equal(torch.get_rng_state(), state)
+    assert np.array_equal(a1, b1) and not np.array_equal(a1, a2)  # same seed, same draws; new draws differ
+    std = float(np.exp(a.model.policy.log_std.detach().numpy()).mean())
+    assert 0 < np.abs(a1 - mean).mean() < 4 * std and "stochastic" in a.name and a.deterministic is False
 
 
 @pytest.mark.gpu

@@ -79,6 +79,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--frames", action="store_true", help="write PNG frames of episode 0 (needs matplotlib)")
     q.add_argument("--max-steps", type=int, help="episode time limit (default: the env's or the model's)")
     q.add_argument("--device", default="cpu", help="solver device (default cpu)")
+    m = q.add_mutually_exclusive_group()
+    m.add_argument(
+        "--stochastic",
+        dest="deterministic",
+        action="store_false",
+        default=None,
+        help="sample the trained policy's actions (seeded) instead of its mean action",
+    )
+    m.add_argument(
+        "--deterministic",
+        dest="deterministic",
+        action="store_true",
+        help="the mean action (default unless the model's metadata says otherwise)",
+    )
 
     q = sub.add_parser("export-schedule", help="roll out one Reach episode and write its airbag valve schedule")
     q.add_argument("--policy", required=True, help="a trained Reach model (.zip) or straight-line|detour")
@@ -86,6 +100,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, metavar="JSON", help="where to write the schedule")
     q.add_argument("--clip", action="store_true", help="clip airbag lengths outside 35-100 mm (and record it)")
     q.add_argument("--timing", metavar="JSON", help="timing parameters from 'airbags calibrate' (default placeholders)")
+    m = q.add_mutually_exclusive_group()
+    m.add_argument(
+        "--stochastic",
+        dest="deterministic",
+        action="store_false",
+        default=None,
+        help="sample the trained policy's actions (seeded) instead of its mean action",
+    )
+    m.add_argument(
+        "--deterministic",
+        dest="deterministic",
+        action="store_true",
+        help="the mean action (default unless the model's metadata says otherwise)",
+    )
     return p
 
 
@@ -103,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
     return 2
 
 
-def _policy(spec: str, ev, env_id: str | None, device: str):
+def _policy(spec: str, ev, env_id: str | None, device: str, deterministic: bool | None = None):
     """(policy, env_id, env_kwargs) for a baseline name or a model path."""
     if spec == "straight-line":
         return ev.StraightLine(), env_id or ENV_IDS[0], {}
@@ -114,7 +142,7 @@ def _policy(spec: str, ev, env_id: str | None, device: str):
     path = Path(spec)
     if not path.exists():
         raise FileNotFoundError(f"--policy {spec!r}: no such file (or use one of {', '.join(BASELINES)})")
-    pol = ev.SB3Policy(path, device="cpu")
+    pol = ev.SB3Policy(path, device="cpu", deterministic=deterministic)
     cfg = pol.meta.get("config", {})
     env = env_id or cfg.get("env_id")
     if env not in ENV_IDS:
@@ -126,7 +154,7 @@ def _evaluate(args) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes must be ≥ 1, got {args.episodes}")
     _, ev = _envs()
-    policy, env_id, kw = _policy(args.policy, ev, args.env, args.device)
+    policy, env_id, kw = _policy(args.policy, ev, args.env, args.device, args.deterministic)
     if isinstance(policy, (ev.StraightLine, ev.Detour)) and env_id != ENV_IDS[0]:
         raise ValueError(f"{args.policy} is a Reach baseline (TorchCont/Reach-v0)")
     if isinstance(policy, ev.ModelBased) and env_id != ENV_IDS[1]:
@@ -160,7 +188,7 @@ def _evaluate(args) -> int:
 
 def _export(args) -> int:
     _, ev = _envs()
-    policy, env_id, kw = _policy(args.policy, ev, ENV_IDS[0], "cpu")
+    policy, env_id, kw = _policy(args.policy, ev, ENV_IDS[0], "cpu", args.deterministic)
     if env_id != ENV_IDS[0] or isinstance(policy, ev.ModelBased):
         raise ValueError("export-schedule takes a Reach policy (TorchCont/Reach-v0), straight-line or detour")
     from torchcont.actuation.timing import TimingModel
