@@ -348,6 +348,39 @@ def test_train_script_smoke(tmp_path):
     assert (tmp_path / "model.zip").exists() and (tmp_path / "vecnormalize.pkl").exists()
 
 
+def test_train_script_fine_tunes_from_the_shipped_policy(tmp_path):
+    """init_from: the training starts from the shipped weights and VecNormalize statistics."""
+    import json
+    import pickle
+    from pathlib import Path
+
+    from stable_baselines3 import PPO
+
+    root = Path(__file__).resolve().parents[1]
+    train = _train_module()
+    sets = ["total_timesteps=32", "num_envs=4", "algo_kwargs.n_steps=8", "algo_kwargs.batch_size=32"]
+    sets += ["algo_kwargs.n_epochs=1", "env_kwargs.max_episode_steps=4", "eval.num_envs=2"]
+    sets += ["eval.n_eval_episodes=2", "eval.eval_freq_steps=10000", "checkpoint_freq_steps=0"]
+    sets += [f"init_from={json.dumps(str(root / 'checkpoints' / 'reach_ppo.zip'))}"]
+    argv = [str(root / "train" / "rl" / "ppo_reach_finetune.json"), "--out", str(tmp_path)]
+    for s in sets:
+        argv += ["--set", s]
+    assert train.main(argv) == 0
+    shipped = PPO.load(str(root / "checkpoints" / "reach_ppo.zip"), device="cpu").policy.state_dict()
+    tuned = PPO.load(str(tmp_path / "model.zip"), device="cpu").policy.state_dict()
+    assert shipped.keys() == tuned.keys()
+    # one small update: close to the start, not equal to it (and not a fresh initialisation)
+    diff = max(float((shipped[k] - tuned[k]).abs().max()) for k in shipped)
+    assert 0 < diff < 0.05
+    with open(root / "checkpoints" / "reach_ppo_vecnormalize.pkl", "rb") as f:
+        start = pickle.load(f).obs_rms
+    with open(tmp_path / "vecnormalize.pkl", "rb") as f:
+        end = pickle.load(f).obs_rms
+    assert end.count > start.count and np.allclose(end.mean[:3], start.mean[:3], atol=0.05)
+    with pytest.raises(SystemExit, match="init_from"):
+        train.main(argv[:1] + ["--out", str(tmp_path), "--set", "init_from=nope.zip"])
+
+
 def test_train_script_behaviour_cloning_fits_the_straight_line(tmp_path):
     """bc_pretrain: the PPO actor fitted to the baseline reproduces its actions on fresh states."""
     import json

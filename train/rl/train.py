@@ -10,9 +10,12 @@ fields, ``robot`` as a dict of :class:`torchcont.Robot` fields replacing the env
 null), ``eval`` (``num_envs``, ``seed``, ``eval_freq_steps``, ``n_eval_episodes``),
 ``checkpoint_freq_steps`` (optional: model and VecNormalize snapshots in ``checkpoints/``).
 ``bc_pretrain`` (optional, PPO on Reach: behaviour cloning of a scripted baseline first, with
-DAgger rounds, see :func:`behaviour_cloning`). Ctrl-C in a terminal (SIGINT; a background job of a non-interactive
-shell ignores it) stops the training and still writes the model, its statistics and metadata
-(``"interrupted": true``).
+DAgger rounds, see :func:`behaviour_cloning`). ``init_from`` (optional, instead of ``bc_pretrain``):
+a trained model's .zip whose weights start the training (fine-tuning), with the observation and
+return statistics of its VecNormalize file (named in its .json); the architecture in
+``algo_kwargs`` must match. ``eval.deterministic`` (default true): the EvalCallback's action mode.
+Ctrl-C in a terminal (SIGINT; a background job of a non-interactive shell ignores it) stops the
+training and still writes the model, its statistics and metadata (``"interrupted": true``).
 ``--set key=value`` overrides a key (dots for nesting, the value parsed as JSON).
 
 Writes to ``--out`` (default ``train/logs/<name>``): ``progress.csv`` (SB3's CSV logger: rollout
@@ -109,6 +112,10 @@ def main(argv: list[str] | None = None) -> int:
         "MlpPolicy", train_env, seed=cfg["seed"], device=cfg.get("device", "cpu"), **cfg.get("algo_kwargs", {})
     )
     model.set_logger(configure(str(out), ["csv", "stdout"]))
+    if cfg.get("init_from"):
+        if cfg.get("bc_pretrain"):
+            raise SystemExit("train.py: error: give either init_from or bc_pretrain, not both")
+        start_from(model, train_env, Path(cfg["init_from"]))
     if cfg.get("bc_pretrain"):
         bc = behaviour_cloning(model, train_env, cfg["bc_pretrain"], cfg["seed"])
         (out / "bc_pretrain.json").write_text(json.dumps(bc, indent=2))
@@ -124,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         eval_freq=freq,
         log_path=str(out),
         best_model_save_path=str(out),
-        deterministic=True,
+        deterministic=bool(ev.get("deterministic", True)),
         verbose=0,
     )
     every = int(cfg.get("checkpoint_freq_steps", 0))
@@ -166,6 +173,25 @@ def main(argv: list[str] | None = None) -> int:
     (out / "model.json").write_text(json.dumps(meta, indent=2, default=str))
     print(f"trained {model.num_timesteps} steps in {wall:.1f} s ({meta['env_steps_per_s']:.0f} steps/s) → {out}")
     return 0
+
+
+def start_from(model, train_env, path: Path) -> None:
+    """Load the weights of the model at ``path`` (.zip) into ``model`` and, if its metadata names
+    one, the observation and return statistics of its VecNormalize file into ``train_env``."""
+    import pickle
+
+    if not path.exists():
+        raise SystemExit(f"train.py: error: init_from: no such file {str(path)!r}")
+    model.set_parameters(str(path), exact_match=True, device=model.device)
+    meta_path = path.with_suffix(".json")
+    norm = json.loads(meta_path.read_text()).get("vecnormalize") if meta_path.exists() else None
+    if norm:
+        if not hasattr(train_env, "obs_rms"):
+            raise SystemExit("train.py: error: init_from has VecNormalize statistics; set vec_normalize in the config")
+        with open(path.parent / norm, "rb") as f:
+            vn = pickle.load(f)
+        train_env.obs_rms, train_env.ret_rms = vn.obs_rms, vn.ret_rms
+    print(f"started from {path}" + (f" with {norm}" if norm else ""), flush=True)
 
 
 TEACHERS = ("straight-line", "detour")
