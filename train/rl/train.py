@@ -168,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": wall,
         "env_steps_per_s": model.num_timesteps / wall,
         "vecnormalize": norm,
+        "deterministic": bool(ev.get("deterministic", True)),  # how the evaluations acted
         "last_eval_success_rate": _last_success(out),
     }
     (out / "model.json").write_text(json.dumps(meta, indent=2, default=str))
