@@ -1,6 +1,6 @@
 """Env steps/s of the batched VecEnv (issue 7) with and without obstacles, and end-to-end PPO steps/s.
 
-    python benchmarks/env_throughput.py                  # N = 1, 64, 512, 4096; writes RESULTS.md
+    python benchmarks/env_throughput.py                  # N = 1, 64, 512, 1024, 4096; writes RESULTS.md
     python benchmarks/env_throughput.py --quick          # smoke size, prints only
     python benchmarks/env_throughput.py --device cuda    # the solves on the GPU
 
@@ -111,7 +111,7 @@ def table(rows: list[dict], ppo: list[dict]) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="smoke size (N = 1, 16), print only")
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 512, 4096])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 512, 1024, 4096])
     ap.add_argument("--steps", type=int, default=5, help="timed steps per case at most (default 5)")
     ap.add_argument("--budget", type=float, default=20.0, help="seconds per case before stopping (default 20)")
     ap.add_argument("--ppo-timesteps", type=int, default=4096)
@@ -141,7 +141,9 @@ def main(argv=None) -> int:
         + (f"{args.note}\n" if args.note else "")
         + "\n`venv.step` of `envs.make_vec(id, N)` with uniform random actions, after one warm-up step; at most "
         f"{steps} timed steps or {budget:g} s per case (the large obstacle cases time a single step). n = 20, "
-        "float64, default LMConfig. Obstacles: 0–3 finite cylinders per env (`ObstacleSampling()`). "
+        "float64, the env's step budget (`envs._core.STEP_LM_CONFIG`), with the steps that run out of it solved "
+        "again with `RETRY_LM_CONFIG`. Reach tip targets inside a cylinder slide onto its surface "
+        "(`target_clearance_mm = 1`). Obstacles: 0–3 finite cylinders per env (`ObstacleSampling()`). "
         "Failed solves: share of env steps whose solve did not converge (state kept). The env cases time the "
         "first steps after a reset, when few robots touch an obstacle (last column); the PPO case runs into "
         "steady state, where more do, which is why it is slower than the env case of the same N.\n\n"

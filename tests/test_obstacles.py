@@ -66,6 +66,26 @@ def test_closest_point_on_segments_matches_dense_sampling():
     assert (phi_t <= phi_dense + 1e-6).all()
 
 
+def test_closest_point_cutoff_is_exact_within_the_cutoff_and_farther_beyond():
+    """cutoff: segments that come within the cutoff get the exact point (the dense minimum);
+    the others may get another point, but φ there stays above the cutoff."""
+    g = torch.Generator().manual_seed(2)
+    c = cyl_batch([tc.Cylinder((0.0, 0.0, 0.0), (0.3, 0.2, 1.0), 3.0, length=8.0)])
+    a = 8 * torch.randn(1, 400, 3, generator=g, dtype=torch.float64)
+    b = a + 3 * torch.randn(1, 400, 3, generator=g, dtype=torch.float64)
+    ts = torch.linspace(0, 1, 4001, dtype=torch.float64)
+    pts = a[:, :, None] + ts[:, None] * (b - a)[:, :, None]
+    phi_dense = signed_distance(c, pts.reshape(1, -1, 3))[0].reshape(400, 4001).amin(-1)
+    cutoff = 3.0
+    t = closest_on_segments(c, a, b, cutoff=cutoff)[0, 0]
+    phi_t = signed_distance(c, (a + t[None, :, None] * (b - a)))[0][0, 0]
+    near = phi_dense <= cutoff
+    assert 20 < int(near.sum()) < 380  # both kinds occur
+    assert (phi_t[near] <= phi_dense[near] + 1e-6).all()
+    assert (phi_t[~near] > cutoff).all()
+    assert torch.equal(t[near], closest_on_segments(c, a, b)[0, 0][near])
+
+
 def test_cylinder_validation_and_presets():
     with pytest.raises(ValueError, match="direction must be non-zero"):
         tc.Cylinder((0, 0, 0), (0, 0, 0), 1.0)

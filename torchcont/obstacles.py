@@ -296,7 +296,9 @@ def signed_distance(cyl: Cylinders, x: Tensor) -> tuple[Tensor, Tensor]:
     return phi, normal
 
 
-def closest_on_segments(cyl: Cylinders, a: Tensor, b: Tensor, iterations: int = 30) -> Tensor:
+def closest_on_segments(
+    cyl: Cylinders, a: Tensor, b: Tensor, iterations: int = 30, cutoff: float | None = None
+) -> Tensor:
     """Parameter t ∈ [0, 1] of the point of each segment a + t(b − a) with the least φ.
 
     φ is convex along a line, so the minimiser is unique (up to flat stretches). For an infinite
@@ -304,9 +306,17 @@ def closest_on_segments(cyl: Cylinders, a: Tensor, b: Tensor, iterations: int = 
     finite one the same point is right unless it lies beyond a cap or inside, and only those
     segments are refined by a golden-section search of ``iterations`` steps.
 
+    With ``cutoff``, a segment that provably stays farther than ``cutoff`` from the cylinder is not
+    refined: φ is 1-Lipschitz, so min_t φ ≥ min(φ(a), φ(b)) − |b − a|/2, and where that bound
+    exceeds ``cutoff`` the returned t is the infinite cylinder's, at which φ > cutoff too. Callers
+    that only need the exact point of the segments within ``cutoff`` (the contact loop's band)
+    skip most of the search.
+
     Args:
         cyl: B samples, K cylinders.
         a, b: (B, N, 3) segment end points.
+        iterations: golden-section steps.
+        cutoff: distance beyond which a segment's point need not be exact (same unit as ``cyl``).
 
     Returns:
         t (B, K, N).
@@ -343,6 +353,15 @@ def closest_on_segments(cyl: Cylinders, a: Tensor, b: Tensor, iterations: int = 
         da = s_.abs() - H_r
         out = torch.sqrt(dr.clamp_min(0) ** 2 + da.clamp_min(0) ** 2)
         return out + torch.minimum(torch.maximum(dr, da), torch.zeros_like(dr))
+
+    if cutoff is not None:
+        zeros = torch.zeros_like(R_r)
+        bound = torch.minimum(phi_at(zeros), phi_at(zeros + 1.0)) - 0.5 * ab_r.norm(dim=-1)
+        near = bound <= cutoff
+        if not bool(near.any()):
+            return t
+        idx = tuple(i[near] for i in idx)
+        va_r, ab_r, A_r, R_r, H_r = va_r[near], ab_r[near], A_r[near], R_r[near], H_r[near]
 
     lo, hi = torch.zeros_like(R_r), torch.ones_like(R_r)
     g = (math.sqrt(5.0) - 1.0) / 2.0
