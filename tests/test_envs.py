@@ -290,6 +290,20 @@ def test_rl_cli_evaluate_writes_a_report(tmp_path):
     assert "| straight-line | all | 4 |" in (tmp_path / "report.md").read_text()
 
 
+def test_rl_cli_runs_the_shipped_policy_sampled_by_default_and_deterministic_on_request(tmp_path):
+    import json
+    from pathlib import Path
+
+    policy = str(Path(__file__).resolve().parents[1] / "checkpoints" / "reach_ppo.zip")
+    base = ["rl", "evaluate", "--policy", policy, "--episodes", "2", "--max-steps", "2", "--no-baseline"]
+    assert _cli(base + ["--out", str(tmp_path / "a")]) == 0
+    assert _cli(base + ["--deterministic", "--out", str(tmp_path / "b")]) == 0
+    assert list(json.loads((tmp_path / "a" / "results.json").read_text())) == ["reach_ppo.zip (stochastic)"]
+    assert list(json.loads((tmp_path / "b" / "results.json").read_text())) == ["reach_ppo.zip"]
+    with pytest.raises(SystemExit):
+        _cli(base + ["--deterministic", "--stochastic"])
+
+
 def test_rl_cli_bad_input_is_exit_2(tmp_path, capsys):
     assert _cli(["rl", "evaluate", "--policy", str(tmp_path / "none.zip")]) == 2
     assert capsys.readouterr().err.startswith("torchcont: error: ")

@@ -79,20 +79,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--frames", action="store_true", help="write PNG frames of episode 0 (needs matplotlib)")
     q.add_argument("--max-steps", type=int, help="episode time limit (default: the env's or the model's)")
     q.add_argument("--device", default="cpu", help="solver device (default cpu)")
-    m = q.add_mutually_exclusive_group()
-    m.add_argument(
-        "--stochastic",
-        dest="deterministic",
-        action="store_false",
-        default=None,
-        help="sample the trained policy's actions (seeded) instead of its mean action",
-    )
-    m.add_argument(
-        "--deterministic",
-        dest="deterministic",
-        action="store_true",
-        help="the mean action (default unless the model's metadata says otherwise)",
-    )
+    _action_mode(q)
 
     q = sub.add_parser("export-schedule", help="roll out one Reach episode and write its airbag valve schedule")
     q.add_argument("--policy", required=True, help="a trained Reach model (.zip) or straight-line|detour")
@@ -100,6 +87,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, metavar="JSON", help="where to write the schedule")
     q.add_argument("--clip", action="store_true", help="clip airbag lengths outside 35-100 mm (and record it)")
     q.add_argument("--timing", metavar="JSON", help="timing parameters from 'airbags calibrate' (default placeholders)")
+    _action_mode(q)
+    return p
+
+
+def _action_mode(q: argparse.ArgumentParser) -> None:
+    """--stochastic / --deterministic (default None: the model's metadata decides)."""
     m = q.add_mutually_exclusive_group()
     m.add_argument(
         "--stochastic",
@@ -114,7 +107,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         action="store_true",
         help="the mean action (default unless the model's metadata says otherwise)",
     )
-    return p
 
 
 def run(args: argparse.Namespace) -> int:
