@@ -93,6 +93,11 @@ STEP_LM_CONFIG = tc.LMConfig(
 # steps/s with the retry against 130 without it (95 with the 20/6 budget). The retry budget is below
 # the default (no continuation) for the same reason: 6 blocked straight-line episodes of 60 steps
 # take 47 s without retry, 157 s with this one and 200 s with the default LMConfig.
+# Both keep ContactConfig.cold_restart: a step whose warm contact start fails is solved cold, which
+# can put the backbone on the other side of a cylinder (a node moved > 150 mm in one 30 mm step in 37
+# of 7,520 converged Detour steps, 256 envs × 30 steps; 8 without the cold restart). Without it, on
+# the 200 held-out episodes (seed 12345, 2026-12-15) the Detour baseline reaches 85.0 % instead of
+# 99.0 % and the shipped policy 85.0 % instead of 99.0 %, so the cold restart stays.
 RETRY_LM_CONFIG = tc.LMConfig(
     max_iterations=30, continuation=0, contact=tc.ContactConfig(max_outer=8, inner_max_iterations=30)
 )

@@ -228,6 +228,33 @@ def test_warm_start_from_a_contact_solution_starts_in_contact(e31):
     assert warm.contact_multipliers.shape == (4, 1, 40) and (warm.contact_multipliers >= 0).all()
 
 
+def test_failed_warm_contact_start_is_solved_again_cold_unless_told_not_to(e31, monkeypatch):
+    """ContactConfig.cold_restart: the samples whose warm contact start fails are re-solved cold
+    by default; with False they keep the warm attempt's failed status (no cold solve runs)."""
+    import sys
+
+    sol, _ = e31
+    step = torch.tensor([60.0, -60.0, 0.0], dtype=torch.float64)
+    module = sys.modules["torchcont.solve"]
+    cold_calls = []
+    real = module.solve
+
+    def spy(robot, targets, n_elements=20, obstacles=(), init=None, *args, **kw):
+        if isinstance(init, str) and init == "auto":
+            cold_calls.append(len(targets))
+        return real(robot, targets, n_elements, obstacles, init, *args, **kw)
+
+    monkeypatch.setattr(module, "solve", spy)
+    tight = tc.LMConfig(max_iterations=1, continuation=0, contact=tc.ContactConfig(max_outer=1, inner_max_iterations=1))
+    out = spy(ROBOT, TARGETS + step, obstacles=[E31], init=sol, config=tight)
+    assert len(cold_calls) == 1 and 0 < cold_calls[0] <= len(TARGETS)  # one cold solve of the failed rows
+    cold_calls.clear()
+    keep = dataclasses.replace(tight, contact=dataclasses.replace(tight.contact, cold_restart=False))
+    out = spy(ROBOT, TARGETS + step, obstacles=[E31], init=sol, config=keep)
+    assert cold_calls == [] and not bool(out.converged.all())
+    assert torch.isfinite(out.positions).all()
+
+
 def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius():
     """Closed form: where a weightless rod lies on a cylinder it takes the cylinder's curvature
     1/R (the chords between contact nodes are tangent to it: nodes sit a sagitta l²/8R outside)."""

@@ -81,6 +81,10 @@ class ContactConfig:
             of the paper robot stall near 1e-6 (measured: 8 of 8 stalled solves converge in 6–27
             iterations with the scaling).
         stall_iterations: stall test of the inner solves (at least ``LMConfig.stall_iterations``).
+        cold_restart: a sample whose warm contact start (``init=`` a contact Solution) does not
+            converge is solved again cold (free solve, then the loop). False: it keeps its failed
+            status instead, e.g. where the caller needs the backbone to stay on its side of an
+            obstacle (a cold solve may converge on the other side).
     """
 
     rho: float = 2.0
@@ -97,6 +101,7 @@ class ContactConfig:
     inner_max_iterations: int = 100
     marquardt: bool = True
     stall_iterations: int = 8
+    cold_restart: bool = True
 
     def __post_init__(self) -> None:
         checks = (

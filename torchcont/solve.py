@@ -411,7 +411,8 @@ def solve(
     if warm is not None:
         # A previous contact solution: start the contact loop from it, in contact, instead of
         # from a free solution that passes through the obstacle. Samples that do not converge
-        # this way are solved again cold (free solve, then Table 2's loop).
+        # this way are solved again cold (free solve, then Table 2's loop), unless
+        # config.contact.cold_restart is False.
         start = LMResult(
             State(q, y),
             _not_converged(B, device),
@@ -423,7 +424,7 @@ def solve(
         result.status[~feasible] = int(Status.INFEASIBLE)
         sol = _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
         redo = (feasible & ~sol.converged).nonzero().squeeze(1)
-        if redo.numel():
+        if redo.numel() and config.contact.cold_restart:
             cold = solve(
                 robot,
                 P[redo],
@@ -637,7 +638,7 @@ def equilibrium(
         contact.result.status[~feasible] = int(Status.INFEASIBLE)
         sol = _finish(robot, problem, contact.result, base, F_ref, None, f, t0, contact)
         redo = (feasible & ~sol.converged).nonzero().squeeze(1)
-        if redo.numel():
+        if redo.numel() and config.contact.cold_restart:
             cold = equilibrium(
                 robot,
                 f[redo],
