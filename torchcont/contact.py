@@ -283,81 +283,74 @@ def solve_contact(
         if k == 0 and multipliers is None:
             lam = torch.where(on & running[:, None, None], torch.full_like(lam, contact.multiplier), lam)
 
-        # The inner solves, in two groups: the samples with no contact slot solve the free problem
-        # (no padded contact unknowns: a warm start from a previous contact solve runs every sample
-        # through here once, and most of them touch nothing), the others with the slots.
-        run = running.nonzero().squeeze(1)
-        has_slots = on[run].flatten(1).any(1)
-        for idx in (run[~has_slots], run[has_slots]):
-            if idx.numel() == 0:
-                continue
-            on_r = on[idx].flatten(1)  # (Bi, K·2n)
-            m = int(on_r.sum(1).max())
-            sub = problem.index(idx)
-            if m:
-                order = torch.argsort((~on_r).to(torch.int8), dim=1, stable=True)[:, :m]  # slots first
-                sel = on_r.gather(1, order)
-                flat = lambda x, i=idx: x[i].flatten(1, 2)  # noqa: E731  (Bi, K·2n, …)
-                ph = flat(phi).gather(1, order)
-                nr = flat(normal).gather(1, order[..., None].expand(-1, -1, 3))
-                tc = flat(t).gather(1, order)
-                ec = e_idx.repeat(K)[order]
-                lc = flat(lam).gather(1, order)
-                W = _weights(ec, tc, n)
-                xc = torch.einsum("bce,bek->bck", W, pos[idx, 1:] - pos[idx, :-1])
-                offset = (nr * xc).sum(-1) - ph  # tangent plane n·r = h through the surface point
-                zero = torch.zeros_like(ph)
-                sub = dataclasses.replace(
-                    sub,
-                    contact_weights=torch.where(sel[..., None], W, torch.zeros_like(W)),
-                    contact_normals=torch.where(sel[..., None], nr, torch.zeros_like(nr)),
-                    contact_offsets=torch.where(sel, offset, zero),
-                    contact_multipliers=torch.where(sel, lc, zero),
-                    contact_rho=rho[idx],
-                )
-                y0 = torch.cat((y[idx, :h0], torch.where(sel, lc, zero)), dim=1)
-            else:
-                y0 = y[idx, :h0]
-            # Optionally inexact inner solves while the contact set is far from settled.
-            tol_k = torch.maximum(torch.full_like(viol, tol), contact.inner_tol_factor * viol)[idx]  # per sample
-            res = lm.levenberg_marquardt(sub, State(q[idx], y0), inner_config, tol=tol_k)
-            if m:
-                # A stall on the kink of max(0, λ − ρc): re-solve with each contact's branch frozen
-                # where it stalled (a smooth problem); the next outer iteration checks the branches.
-                stuck = (res.status != int(lm.Status.CONVERGED)) & (res.status != int(lm.Status.DIVERGED))
-                if bool(stuck.any()):
-                    si = stuck.nonzero().squeeze(1)
-                    s2 = sub.index(si)
-                    d = rod.element_displacements(res.state.q[si], 1.0 / n)
-                    s2 = dataclasses.replace(s2, contact_frozen=s2.contact_engaged(d))
-                    r2 = lm.levenberg_marquardt(s2, res.state.index(si), inner_config, tol=tol_k[si])
-                    _, true_res = lm._cost(sub.index(si), r2.state)  # the residual with free branches
-                    r2.residual = true_res
-                    better = true_res < res.residual[si]
-                    bi = si[better]
-                    res.state.q[bi], res.state.y[bi] = r2.state.q[better], r2.state.y[better]
-                    res.status[bi], res.residual[bi] = r2.status[better], r2.residual[better]
-                    res.iterations[si] += r2.iterations
-            q[idx] = res.state.q
-            y[idx, :h0] = res.state.y[:, :h0]
-            iters[idx] += res.iterations
-            residual[idx] = res.residual
-            # The contact rows are semismooth: a contact that grazes its plane with no force sits on
-            # the kink of max(0, λ − ρc), where LM can stall a little above the tolerance. Such a
-            # solve counts as converged below ``contact.stall_tol``.
-            ok = (res.status == int(lm.Status.CONVERGED)) | (res.residual <= final_tol)
-            status[idx] = torch.where(ok, torch.full_like(res.status, int(lm.Status.CONVERGED)), res.status)
-            inner_ok[idx] = res.residual <= final_tol
-            outer[idx] += 1
-            f_dense = torch.zeros(idx.numel(), K * 2 * n, dtype=dt, device=dev)
-            if m:
-                # λ ← max(0, λ − ρc) (seed note 4), from the geometry of the inner solution: exact zeros
-                # where a gap opened (the force unknown itself is only known to ρ·tol there)
-                d = rod.element_displacements(res.state.q, 1.0 / n)
-                c = sub.contact_gap(d)
-                f_new = torch.clamp(sub.contact_multipliers - c * sub.contact_rho[:, None], min=0.0)
-                f_dense.scatter_(1, order, torch.where(sel, f_new, torch.zeros_like(lc)))
-            lam[idx] = f_dense.reshape(-1, K, 2 * n)
+        idx = running.nonzero().squeeze(1)
+        on_r = on[idx].flatten(1)  # (Bi, K·2n)
+        m = int(on_r.sum(1).max())
+        sub = problem.index(idx)
+        if m:
+            order = torch.argsort((~on_r).to(torch.int8), dim=1, stable=True)[:, :m]  # slots first
+            sel = on_r.gather(1, order)
+            flat = lambda x, i=idx: x[i].flatten(1, 2)  # noqa: E731  (Bi, K·2n, …)
+            ph = flat(phi).gather(1, order)
+            nr = flat(normal).gather(1, order[..., None].expand(-1, -1, 3))
+            tc = flat(t).gather(1, order)
+            ec = e_idx.repeat(K)[order]
+            lc = flat(lam).gather(1, order)
+            W = _weights(ec, tc, n)
+            xc = torch.einsum("bce,bek->bck", W, pos[idx, 1:] - pos[idx, :-1])
+            offset = (nr * xc).sum(-1) - ph  # tangent plane n·r = h through the surface point
+            zero = torch.zeros_like(ph)
+            sub = dataclasses.replace(
+                sub,
+                contact_weights=torch.where(sel[..., None], W, torch.zeros_like(W)),
+                contact_normals=torch.where(sel[..., None], nr, torch.zeros_like(nr)),
+                contact_offsets=torch.where(sel, offset, zero),
+                contact_multipliers=torch.where(sel, lc, zero),
+                contact_rho=rho[idx],
+            )
+            y0 = torch.cat((y[idx, :h0], torch.where(sel, lc, zero)), dim=1)
+        else:
+            y0 = y[idx, :h0]
+        # Optionally inexact inner solves while the contact set is far from settled.
+        tol_k = torch.maximum(torch.full_like(viol, tol), contact.inner_tol_factor * viol)[idx]  # per sample
+        res = lm.levenberg_marquardt(sub, State(q[idx], y0), inner_config, tol=tol_k)
+        if m:
+            # A stall on the kink of max(0, λ − ρc): re-solve with each contact's branch frozen
+            # where it stalled (a smooth problem); the next outer iteration checks the branches.
+            stuck = (res.status != int(lm.Status.CONVERGED)) & (res.status != int(lm.Status.DIVERGED))
+            if bool(stuck.any()):
+                si = stuck.nonzero().squeeze(1)
+                s2 = sub.index(si)
+                d = rod.element_displacements(res.state.q[si], 1.0 / n)
+                s2 = dataclasses.replace(s2, contact_frozen=s2.contact_engaged(d))
+                r2 = lm.levenberg_marquardt(s2, res.state.index(si), inner_config, tol=tol_k[si])
+                _, true_res = lm._cost(sub.index(si), r2.state)  # the residual with free branches
+                r2.residual = true_res
+                better = true_res < res.residual[si]
+                bi = si[better]
+                res.state.q[bi], res.state.y[bi] = r2.state.q[better], r2.state.y[better]
+                res.status[bi], res.residual[bi] = r2.status[better], r2.residual[better]
+                res.iterations[si] += r2.iterations
+        q[idx] = res.state.q
+        y[idx, :h0] = res.state.y[:, :h0]
+        iters[idx] += res.iterations
+        residual[idx] = res.residual
+        # The contact rows are semismooth: a contact that grazes its plane with no force sits on
+        # the kink of max(0, λ − ρc), where LM can stall a little above the tolerance. Such a
+        # solve counts as converged below ``contact.stall_tol``.
+        ok = (res.status == int(lm.Status.CONVERGED)) | (res.residual <= final_tol)
+        status[idx] = torch.where(ok, torch.full_like(res.status, int(lm.Status.CONVERGED)), res.status)
+        inner_ok[idx] = res.residual <= final_tol
+        outer[idx] += 1
+        f_dense = torch.zeros(idx.numel(), K * 2 * n, dtype=dt, device=dev)
+        if m:
+            # λ ← max(0, λ − ρc) (seed note 4), from the geometry of the inner solution: exact zeros
+            # where a gap opened (the force unknown itself is only known to ρ·tol there)
+            d = rod.element_displacements(res.state.q, 1.0 / n)
+            c = sub.contact_gap(d)
+            f_new = torch.clamp(sub.contact_multipliers - c * sub.contact_rho[:, None], min=0.0)
+            f_dense.scatter_(1, order, torch.where(sel, f_new, torch.zeros_like(lc)))
+        lam[idx] = f_dense.reshape(-1, K, 2 * n)
 
     status = torch.where(finished, torch.full_like(status, int(lm.Status.CONVERGED)), status)
     unfinished = active & ~finished & (status == int(lm.Status.CONVERGED))
