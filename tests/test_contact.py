@@ -309,3 +309,31 @@ def test_equilibrium_warm_started_from_a_contact_solution():
     assert bool(warm.converged.all()) and warm.penetration.max() <= 1e-3
     assert torch.allclose(warm.positions, cold.positions, atol=1e-2)
     assert warm.iterations.sum() <= cold.iterations.sum()
+
+
+def test_inner_tolerance_is_never_nan_and_full_near_the_answer():
+    """A carrying candidate that left its segment's interior has an infinite violation: its inner
+    solve must still get a tolerance it can meet (0 × inf used to give NaN: the solve then ran
+    until it stalled)."""
+    from torchcont.contact import _inner_tolerance
+
+    viol = torch.tensor([float("inf"), 1e-2, 1e-5, 1e-9], dtype=torch.float64)
+    exact = _inner_tolerance(viol, 0.0, 1e-11, 1e-5)
+    assert torch.equal(exact, torch.full_like(viol, 1e-11))
+    loose = _inner_tolerance(viol, 1e-3, 1e-11, 1e-5)
+    assert torch.allclose(loose, torch.tensor([1e-11, 1e-5, 1e-11, 1e-11], dtype=torch.float64))
+
+
+def test_inexact_inner_solves_give_equally_accurate_answers(e31):
+    """ContactConfig.inner_tol_factor > 0: same contact tolerances and tip accuracy as exact
+    inner solves (a sample is done only after a solve to the full tolerance)."""
+    sol, _ = e31
+    cfg = tc.LMConfig(contact=tc.ContactConfig(inner_tol_factor=1e-2))
+    fast = tc.solve(ROBOT, TARGETS, obstacles=[E31], config=cfg)
+    assert bool(fast.converged.all())
+    assert (dense_penetration(fast, E31) <= 1e-3 + 1e-9).all()
+    # ContactConfig.stall_tol (1e-7, scaled residual) × L bounds the tip error of either
+    assert (fast.tip_error <= 1e-4).all() and (sol.tip_error <= 1e-4).all()
+    # the soft robot's shape within the contact tolerances differs by up to ≈ 0.2 mm (measured)
+    assert ((fast.positions - sol.positions).norm(dim=-1) <= 0.5).all()
+    assert fast.iterations.sum() < sol.iterations.sum()

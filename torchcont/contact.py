@@ -48,6 +48,7 @@ from .residuals import RodProblem, State
 if TYPE_CHECKING:
     from . import lm
 
+INEXACT_ABOVE = 10.0  # inner solves may be inexact while the violation exceeds this × penetration_tol
 SEGMENT_END = 1e-3  # a segment's closest point within this of an end is that node's contact
 
 
@@ -70,10 +71,12 @@ class ContactConfig:
             tolerance in float32) counts as converged (see :func:`solve_contact`).
         warm_rho: initial ρ when a solve is warm-started from a previous contact solution (its
             multipliers are close already, so the soft start of Table 2 is not needed).
-        inner_tol_factor: inner solves stop at max(tol, factor × current violation) (inexact
-            augmented Lagrangian). 0: always to full tolerance. Measured on 200 workspace
-            targets with the E3.1 cylinder: 1e-3 saves a third of the LM iterations but converges
-            95 % of the touching targets instead of 98 %.
+        inner_tol_factor: while the violation is above 10 × ``penetration_tol``, inner solves
+            stop at factor × the current violation (inexact augmented Lagrangian); a sample is
+            done only after a solve to the full tolerance, and the samples that fail are solved
+            again exactly. 0 (default): always to full tolerance. Measured (B = 1024 workspace
+            targets, 2026-12-15): 1e-3 and 1e-2 take 5–10 % fewer LM iterations than 0 with
+            the same convergence, not enough to be the default.
         inner_max_iterations: LM iterations per inner solve (the next outer iteration goes on
             from where it stopped, with new planes).
         marquardt: scale the LM damping of the inner solves by diag(JᵀJ). The contact forces and
@@ -204,6 +207,18 @@ def _weights(e: Tensor, t: Tensor, n: int) -> Tensor:
     return torch.where(el == e[..., None], t[..., None], before)
 
 
+def _inner_tolerance(viol: Tensor, factor: float, tol: float, floor: float) -> Tensor:
+    """Per-sample tolerance of an inner solve (B,): factor × violation while the violation is
+    above ``floor`` (and that is looser than ``tol``), else ``tol``.
+
+    The violation is +inf where a carrying candidate's closest point has left its segment's
+    interior (φ = inf there); such a sample, and every sample when ``factor`` is 0, gets the
+    full tolerance (0 × inf would be NaN, a tolerance no residual meets).
+    """
+    loose = torch.nan_to_num(factor * viol, nan=0.0, posinf=0.0) if factor > 0 else torch.zeros_like(viol)
+    return torch.where((loose > tol) & (viol > floor), loose, torch.full_like(viol, tol))
+
+
 def solve_contact(
     problem: RodProblem,
     start: lm.LMResult,
@@ -312,7 +327,7 @@ def solve_contact(
         else:
             y0 = y[idx, :h0]
         # Optionally inexact inner solves while the contact set is far from settled.
-        tol_k = torch.maximum(torch.full_like(viol, tol), contact.inner_tol_factor * viol)[idx]  # per sample
+        tol_k = _inner_tolerance(viol, contact.inner_tol_factor, tol, INEXACT_ABOVE * tol_pen)[idx]
         res = lm.levenberg_marquardt(sub, State(q[idx], y0), inner_config, tol=tol_k)
         if m:
             # A stall on the kink of max(0, λ − ρc): re-solve with each contact's branch frozen
@@ -340,7 +355,10 @@ def solve_contact(
         # solve counts as converged below ``contact.stall_tol``.
         ok = (res.status == int(lm.Status.CONVERGED)) | (res.residual <= final_tol)
         status[idx] = torch.where(ok, torch.full_like(res.status, int(lm.Status.CONVERGED)), res.status)
-        inner_ok[idx] = res.residual <= final_tol
+        # A sample is only done after an inner solve to the full tolerance (an inexact one is
+        # followed by one more, short, outer iteration): the answer's accuracy does not depend on
+        # inner_tol_factor.
+        inner_ok[idx] = (res.residual <= final_tol) & (tol_k <= tol)
         outer[idx] += 1
         f_dense = torch.zeros(idx.numel(), K * 2 * n, dtype=dt, device=dev)
         if m:

@@ -447,12 +447,19 @@ def solve(
         result = contact.result
     result.status[~feasible] = int(Status.INFEASIBLE)
     sol = _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
-    if cyl is not None and config.contact.marquardt:
-        # The few contact solves that fail with the Marquardt-scaled inner solves are tried once
-        # more with Table 1's μI damping (each setting solves some that the other does not).
-        redo = (feasible & ~sol.converged).nonzero().squeeze(1)
-        if redo.numel():
-            plain = dataclasses.replace(config, contact=dataclasses.replace(config.contact, marquardt=False))
+    if cyl is not None:
+        # The few contact solves that fail are tried again: with inner solves to full tolerance
+        # where they were inexact, then with Table 1's μI damping instead of the Marquardt
+        # scaling (each setting solves some that the other does not).
+        retries = []
+        if config.contact.inner_tol_factor > 0:
+            retries.append(dict(inner_tol_factor=0.0))
+        if config.contact.marquardt:
+            retries.append(dict(inner_tol_factor=0.0, marquardt=False))
+        for change in retries:
+            redo = (feasible & ~sol.converged).nonzero().squeeze(1)
+            if not redo.numel():
+                break
             again = solve(
                 robot,
                 P[redo],
@@ -460,7 +467,7 @@ def solve(
                 cyl_mm.index(redo),
                 None,
                 formulation,
-                plain,
+                dataclasses.replace(config, contact=dataclasses.replace(config.contact, **change)),
                 None if rest is None else rest[redo],
             )
             ok = again.converged
