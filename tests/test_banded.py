@@ -94,3 +94,53 @@ def test_newton_step_dense_and_banded_agree(monkeypatch):
     assert torch.equal(f1, f2)
     ok = ~f1
     assert torch.allclose(d1[ok], d2[ok], atol=1e-9)
+
+
+def symmetric_jacobian(B, n, p, h, seed=0):
+    """A random symmetric bordered block-tridiagonal J (indefinite, like a KKT matrix)."""
+    J, Fn, Ft = random_jacobian(B, n, p, p, h, h, seed=seed)
+    Jd = 0.5 * (J.Jd + J.Jd.mT)
+    Jl = torch.cat((torch.zeros_like(J.Ju[:, :1]), J.Ju[:, :-1].mT), dim=1)
+    return banded.BandedJacobian(Jl, Jd, J.Ju, J.Jy, J.Jy.mT, torch.zeros(B, h, h, dtype=J.Jd.dtype)), Fn, Ft
+
+
+@pytest.mark.parametrize("n,p,h", [(9, 3, 3), (10, 3, 3), (8, 4, 0), (2, 3, 3)])
+def test_symmetric_step_equals_the_normal_equations_step(n, p, h, monkeypatch):
+    """(JᵀJ + λI)⁻¹JᵀF = Re[(J + i√λ)⁻¹F] for symmetric J: the complex-shift solve gives the
+    LM step of the normal equations, for damping from 1e-12 to 10 (B ≥ DENSE_BELOW: banded)."""
+    B = 8
+    J, Fn, Ft = symmetric_jacobian(B, n, p, h, seed=n)
+    A = densify(J)
+    assert torch.allclose(A, A.mT)
+    lam = torch.logspace(-12, 1, B, dtype=torch.float64)
+    ref = banded.lm_step(J, Fn, Ft, lam, False)
+    sym = banded.symmetric_lm_step(J, Fn, Ft, lam)
+    assert not sym[4].any()
+    for a, b in zip(ref[:4], sym[:4], strict=True):
+        if not a.numel():
+            assert b.shape == a.shape
+            continue
+        scale = a.abs().flatten(1).amax(1).clamp_min(1e-300).reshape(-1, *([1] * (a.dim() - 1)))
+        assert torch.allclose(a / scale, b / scale, atol=1e-8), (a - b).abs().max()
+
+
+def test_symmetric_step_falls_back_where_the_complex_solve_is_not_finite():
+    J, Fn, Ft = symmetric_jacobian(8, 6, 3, 3, seed=2)
+    J.Jd[3] = float("nan")
+    lam = torch.full((8,), 0.1, dtype=torch.float64)
+    dx, dy, _, _, failed = banded.symmetric_lm_step(J, Fn, Ft, lam)
+    ref = banded.lm_step(J, Fn, Ft, lam, False)
+    assert failed[3] and not failed[torch.arange(8) != 3].any()
+    ok = torch.arange(8) != 3
+    assert torch.allclose(dx[ok], ref[0][ok], atol=1e-10) and torch.isfinite(dx[ok]).all()
+
+
+def test_the_kkt_jacobian_is_symmetric():
+    """What lets the free kkt solve use symmetric_lm_step."""
+    from tests.test_residuals import make_problem
+
+    prob, state = make_problem("kkt", B=2, n=7, moment=False)
+    assert prob.symmetric_jacobian
+    _, _, J = prob.evaluate(state)
+    A = densify(J)
+    assert torch.allclose(A, A.mT, atol=1e-13 * A.abs().max())

@@ -308,6 +308,77 @@ def lm_step(
     return dx, w[:, :h], gx, gy, failed | bad
 
 
+def symmetric_lm_step(
+    J: BandedJacobian, Fn: Tensor, Ft: Tensor, lam: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """:func:`lm_step` (S = I) for a symmetric J, without the normal equations.
+
+    For symmetric J, (JᵀJ + λI)⁻¹JᵀF = (J² + λI)⁻¹JF = Re[(J + i√λ·I)⁻¹F], because
+    J/(J² + s²) = ½[(J + is)⁻¹ + (J − is)⁻¹] and the two terms are complex conjugates. So the LM
+    direction is one complex solve with J itself: block tridiagonal with p×p blocks (n sequential
+    steps of block Thomas elimination) and a border of h unknowns, instead of forming JᵀJ
+    (pentadiagonal, 2p×2p blocks after pairing) and a border of h + g. J + isI is invertible for
+    every s > 0 and so is every pivot block (its imaginary part sI is positive definite, a property
+    its Schur complements keep), so no pivoting is needed. The kkt Jacobian without contacts is
+    symmetric: the Hessian of the Lagrangian bordered by the tip constraint (Jy = Jtᵀ, Jl_{j+1} =
+    Ju_jᵀ, Jd_j symmetric, Jty = 0).
+
+    Args and returns as :func:`lm_step`. Samples whose solve is not finite are solved again by
+    :func:`lm_step` (normal equations).
+    """
+    B, n, p, _ = J.Jd.shape
+    h = J.Jy.shape[-1]
+    if B < DENSE_BELOW or n < 2:
+        return lm_step(J, Fn, Ft, lam, False)
+    cdt = torch.complex128 if Fn.dtype == torch.float64 else torch.complex64
+    s = torch.sqrt(lam).to(cdt)
+    shift = (1j * s)[:, None, None, None] * torch.eye(p, dtype=cdt, device=Fn.device)
+    A = J.Jd.to(cdt) + shift  # (B, n, p, p)
+    U = J.Ju.to(cdt)  # super-diagonal blocks; the sub-diagonal ones are their transposes
+    R = torch.cat((J.Jy, Fn[..., None]), dim=-1).to(cdt)  # right-hand sides [Jy | F] (B, n, p, h+1)
+    YU: list = [None] * n  # Â_k⁻¹ U_k
+    YR: list = [None] * n  # Â_k⁻¹ R̂_k
+    for k in range(n):
+        Ak, Rk = A[:, k], R[:, k]
+        if k:
+            L = U[:, k - 1].mT
+            Ak = Ak - L @ YU[k - 1]
+            Rk = Rk - L @ YR[k - 1]
+        inv = torch.linalg.inv_ex(Ak)[0]
+        if k < n - 1:
+            YU[k] = inv @ U[:, k]
+        YR[k] = inv @ Rk
+    X = [None] * n
+    X[-1] = YR[-1]
+    for k in range(n - 2, -1, -1):
+        X[k] = YR[k] - YU[k] @ X[k + 1]
+    X = torch.stack(X, dim=1)  # A_band⁻¹ [Jy | F] (B, n, p, h+1)
+    XJ, XF = X[..., :h], X[..., h]
+    if h:
+        # border: (Jty + isI − Jt A⁻¹Jy) w = F_t − Jt A⁻¹F
+        Jt = J.Jt.to(cdt)
+        M = (
+            J.Jty.to(cdt)
+            + (1j * s)[:, None, None] * torch.eye(h, dtype=cdt, device=Fn.device)
+            - torch.einsum("bngp,bnph->bgh", Jt, XJ)
+        )
+        rhs = Ft.to(cdt) - torch.einsum("bngp,bnp->bg", Jt, XF)
+        w = torch.linalg.solve_ex(M, rhs[..., None])[0][..., 0]
+        z = XF - (XJ @ w[:, None, :, None])[..., 0]
+    else:
+        w, z = XF.new_zeros(B, 0), XF
+    dx, dy = -z.real.contiguous(), -w.real.contiguous()
+    gx, gy = apply_transpose(J, Fn, Ft)
+    failed = ~(torch.isfinite(dx).flatten(1).all(1) & torch.isfinite(dy).all(1))
+    if bool(failed.any()):
+        bad = failed.nonzero().squeeze(1)
+        fx, fy, _, _, ff = lm_step(J.index(bad), Fn[bad], Ft[bad], lam[bad], False)
+        dx[bad], dy[bad] = fx, fy
+        failed = torch.zeros_like(failed)
+        failed[bad] = ff
+    return dx, dy, gx, gy, failed
+
+
 def newton_step(J: BandedJacobian, Fn: Tensor, lam: Tensor) -> tuple[Tensor, Tensor]:
     """d = −(H + λI)⁻¹ g for a symmetric block-tridiagonal Hessian H = J (no border).
 

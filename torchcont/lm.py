@@ -196,6 +196,7 @@ def levenberg_marquardt(
     status[done] = int(Status.CONVERGED)
     active &= ~done
     energy = problem.conservative
+    symmetric = problem.symmetric_jacobian and not config.marquardt
     ladder = config.beta ** torch.arange(1, config.max_backtracks + 1, dtype=dt, device=dev)  # β^m, m ≥ 1
 
     for _ in range(config.max_iterations):
@@ -216,7 +217,10 @@ def levenberg_marquardt(
             Hd, _ = banded.apply(J, dx, dy)
             quad = 0.5 * (dx * Hd).sum((1, 2))  # ½dᵀHd
         else:
-            dx, dy, gx, gy, failed = banded.lm_step(J, Fn, Ft, lam, config.marquardt)
+            if symmetric:
+                dx, dy, gx, gy, failed = banded.symmetric_lm_step(J, Fn, Ft, lam)
+            else:
+                dx, dy, gx, gy, failed = banded.lm_step(J, Fn, Ft, lam, config.marquardt)
             slope = (gx * dx).sum((1, 2)) + (gy * dy).sum(1)  # ∇Fᵀd, < 0 for a descent direction
             Jdn, Jdt = banded.apply(J, dx, dy)
             quad = 0.5 * ((Jdn * Jdn).sum((1, 2)) + (Jdt * Jdt).sum(1))  # ½‖Jd‖²

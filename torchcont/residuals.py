@@ -130,6 +130,12 @@ class RodProblem:
         return forces
 
     @property
+    def symmetric_jacobian(self) -> bool:
+        """True for kkt without contacts: J is the Hessian of the Lagrangian bordered by the tip
+        constraint, symmetric (the LM step then uses :func:`banded.symmetric_lm_step`)."""
+        return self.formulation == "kkt" and not self.n_contacts
+
+    @property
     def conservative(self) -> bool:
         """True for the forward model without a tip moment: its residual is the gradient of an
         energy, which the solver then minimises directly (selecting stable equilibria)."""
