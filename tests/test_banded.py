@@ -144,3 +144,28 @@ def test_the_kkt_jacobian_is_symmetric():
     _, _, J = prob.evaluate(state)
     A = densify(J)
     assert torch.allclose(A, A.mT, atol=1e-13 * A.abs().max())
+
+
+def test_large_batched_dense_solves_do_not_break_with_two_threads():
+    """torch 2.13's threaded batched LU fails ("Parameter 6 was incorrect on entry to DLASWP") and
+    can hang for ≥ 2 systems of order ≳ 160 with 2 threads: a small batch at n = 80 took that path
+    (the dense LM step of B < DENSE_BELOW samples). Run in a subprocess so that a hang is a failure."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch, torchcont as tc\n"
+        "from torchcont import banded\n"
+        "torch.set_num_threads(2)\n"
+        "A = torch.randn(4, 200, 200, dtype=torch.float64); A = A @ A.mT + torch.eye(200)\n"
+        "b = torch.randn(4, 200, 1, dtype=torch.float64)\n"
+        "x, info = banded.solve_ex(A, b)\n"
+        "assert (info == 0).all() and (A @ x - b).abs().max() < 1e-8\n"
+        "assert torch.get_num_threads() == 2\n"
+        "P = torch.tensor([[300.0, 0.0, -800.0], [100.0, 200.0, -700.0]], dtype=torch.float64)\n"
+        "s = tc.solve(tc.Robot.paper(), P, n_elements=80, init='straight')\n"
+        "assert bool(s.converged.all()), s.status\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "oneMKL ERROR" not in out.stderr and "oneMKL ERROR" not in out.stdout

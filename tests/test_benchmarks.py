@@ -45,3 +45,14 @@ def test_results_section_is_replaced_not_duplicated(tmp_path, monkeypatch):
     common.write_section("x", "three")
     text = (tmp_path / "RESULTS.md").read_text()
     assert text.count("<!-- x -->") == 1 and "three" in text and "one" not in text and "two" in text
+
+
+def test_lm_step_script_quick(capsys):
+    import lm_step
+
+    assert lm_step.main(["--quick"]) == 0
+    out = capsys.readouterr().out
+    assert "| LM step alone | 6 | 1 | 16 |" in out and "| solve, init=straight | 6 | 1 | 16 |" in out
+    from torchcont import banded
+
+    assert banded.symmetric_lm_step is lm_step.SYMMETRIC

@@ -91,6 +91,27 @@ def to_dense(J: BandedJacobian) -> Tensor:
     return A
 
 
+# torch 2.13's batched CPU LU (MKL getrf inside torch's own batch loop) fails with "Intel oneMKL
+# ERROR: Parameter 6 was incorrect on entry to DLASWP" and can hang, for batches of ≥ 2 systems of
+# order ≳ 160 with 2 or more threads (measured on this project's 2-core machine; 150 works, single
+# systems and one thread work). Such solves run on one thread.
+_LU_THREADED_MAX = 128
+
+
+def solve_ex(A: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """``torch.linalg.solve_ex(A, b)``, on one thread where the threaded batched LU is unsafe."""
+    if A.device.type != "cpu" or A.shape[-1] <= _LU_THREADED_MAX or A[..., 0, 0].numel() < 2:
+        return torch.linalg.solve_ex(A, b)
+    threads = torch.get_num_threads()
+    if threads == 1:
+        return torch.linalg.solve_ex(A, b)
+    torch.set_num_threads(1)
+    try:
+        return torch.linalg.solve_ex(A, b)
+    finally:
+        torch.set_num_threads(threads)
+
+
 # Below this many samples the dense solve (one LAPACK call) beats n/2 sequential block steps:
 # their fixed per-operation cost dominates small batches (a stalled tail, a single target).
 DENSE_BELOW = 8
@@ -108,7 +129,7 @@ def _dense_lm_step(J: BandedJacobian, Fn: Tensor, Ft: Tensor, lam: Tensor, marqu
         S = torch.maximum(S, 1e-12 * S.amax(1, keepdim=True).clamp_min(1e-300))
     else:
         S = torch.ones_like(grad)
-    d, info = torch.linalg.solve_ex(N + torch.diag_embed(lam[:, None] * S), -grad[..., None])
+    d, info = solve_ex(N + torch.diag_embed(lam[:, None] * S), -grad[..., None])
     d = d[..., 0]
     failed = (info != 0) | ~torch.isfinite(d).all(-1)
     d = torch.where(failed[:, None], torch.zeros_like(d), d)
@@ -300,7 +321,7 @@ def lm_step(
     Z[:, h:, h:] = -torch.eye(g, dtype=Fn.dtype, device=Fn.device)
     M = Z - torch.einsum("bnpi,bnpj->bij", Er, XE)
     bw = torch.cat((-gyn, -Ft), dim=-1) - torch.einsum("bnpi,bnp->bi", Er, X0)
-    w, info = torch.linalg.solve_ex(M, bw[..., None])
+    w, info = solve_ex(M, bw[..., None])
     w = w[..., 0]
     bad = (info != 0) | ~torch.isfinite(w).all(-1)
     w = torch.where(bad[:, None], torch.zeros_like(w), w)
