@@ -107,8 +107,8 @@ def symmetric_jacobian(B, n, p, h, seed=0):
 @pytest.mark.parametrize("n,p,h", [(9, 3, 3), (10, 3, 3), (8, 4, 0), (2, 3, 3)])
 def test_symmetric_step_equals_the_normal_equations_step(n, p, h, monkeypatch):
     """(JᵀJ + λI)⁻¹JᵀF = Re[(J + i√λ)⁻¹F] for symmetric J: the complex-shift solve gives the
-    LM step of the normal equations, for damping from 1e-12 to 10 (B ≥ DENSE_BELOW: banded)."""
-    B = 8
+    LM step of the normal equations, for damping from 1e-12 to 10 (B ≥ SYMMETRIC_FROM)."""
+    B = banded.SYMMETRIC_FROM
     J, Fn, Ft = symmetric_jacobian(B, n, p, h, seed=n)
     A = densify(J)
     assert torch.allclose(A, A.mT)
@@ -125,13 +125,14 @@ def test_symmetric_step_equals_the_normal_equations_step(n, p, h, monkeypatch):
 
 
 def test_symmetric_step_falls_back_where_the_complex_solve_is_not_finite():
-    J, Fn, Ft = symmetric_jacobian(8, 6, 3, 3, seed=2)
+    B = banded.SYMMETRIC_FROM
+    J, Fn, Ft = symmetric_jacobian(B, 6, 3, 3, seed=2)
     J.Jd[3] = float("nan")
-    lam = torch.full((8,), 0.1, dtype=torch.float64)
+    lam = torch.full((B,), 0.1, dtype=torch.float64)
     dx, dy, _, _, failed = banded.symmetric_lm_step(J, Fn, Ft, lam)
     ref = banded.lm_step(J, Fn, Ft, lam, False)
-    assert failed[3] and not failed[torch.arange(8) != 3].any()
-    ok = torch.arange(8) != 3
+    ok = torch.arange(B) != 3
+    assert failed[3] and not failed[ok].any()
     assert torch.allclose(dx[ok], ref[0][ok], atol=1e-10) and torch.isfinite(dx[ok]).all()
 
 

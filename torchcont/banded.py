@@ -329,6 +329,12 @@ def lm_step(
     return dx, w[:, :h], gx, gy, failed | bad
 
 
+# From this many samples the complex-shift step beats the normal equations; below, its n
+# sequential steps (instead of n/2) cost more than the normal equations save (measured, 1 thread:
+# 0.85–0.94× at B = 8, 0.96–1.13× at 16, 1.03–1.15× at 32, 1.44–1.50× at 256; n = 20, 40, 80).
+SYMMETRIC_FROM = 32
+
+
 def symmetric_lm_step(
     J: BandedJacobian, Fn: Tensor, Ft: Tensor, lam: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -345,11 +351,11 @@ def symmetric_lm_step(
     Ju_jᵀ, Jd_j symmetric, Jty = 0).
 
     Args and returns as :func:`lm_step`. Samples whose solve is not finite are solved again by
-    :func:`lm_step` (normal equations).
+    :func:`lm_step` (normal equations), and so are batches smaller than ``SYMMETRIC_FROM``.
     """
     B, n, p, _ = J.Jd.shape
     h = J.Jy.shape[-1]
-    if B < DENSE_BELOW or n < 2:
+    if B < SYMMETRIC_FROM or n < 2:
         return lm_step(J, Fn, Ft, lam, False)
     cdt = torch.complex128 if Fn.dtype == torch.float64 else torch.complex64
     s = torch.sqrt(lam).to(cdt)
