@@ -130,7 +130,9 @@ def markdown(rows: list[dict]) -> str:
         "",
         "Paper robot, float64, B = 1024 workspace targets; the two variants alternate in one process. "
         "Times: CPU seconds of this process (medians), so with 2 threads they count both threads. "
-        "`its`: LM iterations summed over the batch, equal for both variants (same steps).",
+        "`its`: LM iterations summed over the batch, equal for both variants (same steps). "
+        "With 2 threads the gain shrinks: the complex solve's (B, 3, 3) operations are too small for "
+        "torch to split over threads, the normal equations' larger ones are not.",
         "",
         f"| what | n | threads | B | {old} CPU ms | {new} CPU ms | speed-up | its |",
         "|---|---|---|---|---|---|---|---|",
