@@ -76,7 +76,7 @@ class ContactConfig:
             stop at factor × the current violation (inexact augmented Lagrangian); a sample is
             done only after a solve to the full tolerance, and the samples that fail are solved
             again exactly. 0 (default): always to full tolerance. Measured (B = 1024 workspace
-            targets, 2026-12-15): 1e-3 and 1e-2 take 5–10 % fewer LM iterations than 0 with
+            targets, 2026-12-15): 1e-3 and 1e-2 take 1–12 % fewer LM iterations than 0 with
             the same convergence, not enough to be the default.
         inner_max_iterations: LM iterations per inner solve (the next outer iteration goes on
             from where it stopped, with new planes).
