@@ -72,3 +72,19 @@ def test_lmconfig_bounds():
     for kw in (dict(beta=0.0), dict(w=1.0), dict(sigma_low=0.8, sigma_high=0.5), dict(mu_min=1.0, mu_max=0.5)):
         with pytest.raises(ValueError, match="LMConfig"):
             tc.LMConfig(**kw)
+
+
+def test_fused_line_search_of_small_batches_takes_the_same_steps(monkeypatch):
+    """Small batches try the full step and β..β³ in one evaluation: the accepted steps, and so
+    the iterations and the answer, are those of the sequential search."""
+    import torchcont as tc
+    from torchcont import lm
+
+    robot = tc.Robot.paper()
+    P = torch.tensor([[300.0, 0.0, -800.0], [100.0, 200.0, -700.0], [-600.0, 100.0, -500.0]], dtype=torch.float64)
+    monkeypatch.setattr(lm, "FUSED_SEARCH_BELOW", 32)
+    fused = tc.solve(robot, P, init="straight")
+    monkeypatch.setattr(lm, "FUSED_SEARCH_BELOW", 0)
+    plain = tc.solve(robot, P, init="straight")
+    assert bool(fused.converged.all()) and torch.equal(fused.iterations, plain.iterations)
+    assert torch.allclose(fused.positions, plain.positions, atol=1e-9)

@@ -148,6 +148,11 @@ class LMResult:
     residual: Tensor  # (B,) ∞-norm of the scaled residual
 
 
+# Below this many samples an LM iteration tries the full step and β..β³ in one evaluation (the
+# time of an evaluation is then its fixed per-operation cost, not its rows).
+FUSED_SEARCH_BELOW = 32
+
+
 def _cost(problem: RodProblem, state: State) -> tuple[Tensor, Tensor]:
     """(merit (B,), ‖f‖∞ (B,)): the merit is ½‖f‖², or the energy for a conservative problem."""
     if problem.conservative:
@@ -229,26 +234,31 @@ def levenberg_marquardt(
         dy = torch.where(ok[:, None], dy, torch.zeros_like(dy))
         slope = torch.where(ok, slope, torch.zeros_like(slope))
 
-        # Armijo: the full step for everyone first.
-        ones = torch.ones_like(c0)
-        trial = sub.retract(st, dx, dy, ones)
-        c_new, r_new = _cost(sub, trial)
-        accepted = ok & torch.isfinite(c_new) & (c_new <= c0 + config.alpha * slope)
-        t = torch.where(accepted, ones, torch.zeros_like(ones))
-        # Shorter steps for the samples that need them, in rounds of lengths (β..β³, β⁴..β⁸, β⁹..):
-        # one batched evaluation per round, and most samples are done after the first.
-        new_q, new_y = trial.q.clone(), trial.y.clone()
-        lo = 0
-        for hi in (3, 8, ladder.numel()):
+        # Armijo: the full step first, then shorter ones (β..β³, β⁴..β⁸, β⁹..) for the samples that
+        # need them, one batched evaluation per round. A small batch, where an evaluation costs its
+        # fixed overhead rather than its rows, tries 1 and β..β³ in one round.
+        Bi = idx.numel()
+        full = ladder.new_ones(1)
+        if Bi < FUSED_SEARCH_BELOW:
+            rounds = (torch.cat((full, ladder[:3])), ladder[3:8], ladder[8:])
+        else:
+            rounds = (full, ladder[:3], ladder[3:8], ladder[8:])
+        accepted = torch.zeros_like(ok)
+        t = torch.zeros_like(c0)
+        c_new, r_new = c0.clone(), res[idx].clone()
+        new_q, new_y = st.q.clone(), st.y.clone()
+        for lengths in rounds:
             retry = (ok & ~accepted).nonzero().squeeze(1)
-            if retry.numel() == 0 or lo >= ladder.numel():
-                break
-            lengths = ladder[lo:hi]
             M = lengths.numel()
-            rep = retry.repeat_interleave(M)
+            if retry.numel() == 0 or M == 0:
+                break
+            if M == 1 and retry.numel() == Bi:  # the full step for everyone: no gather
+                rep, sp, sr = retry, sub, st
+            else:
+                rep = retry.repeat_interleave(M)
+                sp, sr = sub.index(rep), st.index(rep)
             tt = lengths.repeat(retry.numel())
-            sp = sub.index(rep)
-            tr = sp.retract(st.index(rep), dx[rep], dy[rep], tt)
+            tr = sp.retract(sr, dx[rep], dy[rep], tt)
             ct, rt = _cost(sp, tr)
             good = (torch.isfinite(ct) & (ct <= c0[rep] + config.alpha * tt * slope[rep])).reshape(-1, M)
             first = good.float().argmax(1)
@@ -259,7 +269,6 @@ def levenberg_marquardt(
             t[ri] = tt[pick]
             c_new[ri], r_new[ri] = ct[pick], rt[pick]
             new_q[ri], new_y[ri] = tr.q[pick], tr.y[pick]
-            lo = hi
 
         pred = t * slope + t * t * quad  # quadratic model of the change of the merit
         sigma = torch.where(accepted & (pred < 0), (c_new - c0) / pred.clamp(max=-1e-300), torch.zeros_like(c0))
