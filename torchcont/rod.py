@@ -265,10 +265,9 @@ def _tangent_constants(dtype: torch.dtype, device: torch.device) -> dict:
             "M": 0.5 * torch.einsum("irx,krs,jsy->ijkxy", E, G, E).reshape(48, 9),
             # Σ_k F_k Q(a)ᵀ S_k Q(b)
             "F": torch.einsum("irx,krs,jsy->ijkxy", E, S, E).reshape(48, 9),
-            # x @ Gm = (G_k x)_r, x @ Gtm = (G_kᵀ x)_r, x @ Sm = (S_k x)_r, flattened (k, r)
-            "Gm": G.permute(2, 0, 1).reshape(4, 12).contiguous(),
-            "Gtm": G.permute(1, 0, 2).reshape(4, 12).contiguous(),
-            "Sm": S.permute(2, 0, 1).reshape(4, 12).contiguous(),
+            # (G_k x, S_k x)_r and (G_kᵀ x, S_k x)_r stacked, rows (matrix, k, r), for x (4, N)
+            "GS": torch.stack((G, S)).reshape(24, 4).contiguous(),
+            "GtS": torch.stack((G.transpose(1, 2), S)).reshape(24, 4).contiguous(),
             # ½Q(q)ᵀg = Σ q_i g_r P[i, r, j]
             "P": 0.5 * E.reshape(16, 3).contiguous(),
         }
@@ -277,14 +276,27 @@ def _tangent_constants(dtype: torch.dtype, device: torch.device) -> dict:
 
 
 def _outer(x: Tensor, y: Tensor) -> Tensor:
-    return (x[..., :, None] * y[..., None, :]).flatten(-2)
+    """Outer product of feature-major vectors: x (i, N), y (j, N) → (i·j, N)."""
+    return (x[:, None] * y[None]).flatten(0, 1)
 
 
-def _contract(x: Tensor, y: Tensor, C: Tensor, z: Tensor | None = None) -> Tensor:
+def _contract(C: Tensor, x: Tensor, y: Tensor, z: Tensor | None = None) -> Tensor:
+    """Σ x_l y_i (z_k) C[l, i, (k), :] for feature-major x, y, z; C (·, 9) → (3, 3, N)."""
     o = _outer(x, y)
     if z is not None:
         o = _outer(o, z)
-    return (o @ C).unflatten(-1, (3, 3))
+    return (C.T @ o).unflatten(0, (3, 3))
+
+
+def _batch_major(xs: tuple[Tensor, ...], B: int) -> list[Tensor]:
+    """Feature-major tensors (..., B·n) → views (B, n, ...) of one batch-major copy."""
+    flat = torch.cat([x.reshape(-1, x.shape[-1]) for x in xs]).T.contiguous().unflatten(0, (B, -1))
+    out, k = [], 0
+    for x in xs:
+        w = x.numel() // x.shape[-1]
+        out.append(flat[..., k : k + w].unflatten(-1, x.shape[:-1]) if x.dim() > 2 else flat[..., k : k + w])
+        k += w
+    return out
 
 
 class TangentTerms:
@@ -298,6 +310,11 @@ class TangentTerms:
         Da, Db (B, n, 3, 3): ∂d_i/∂α, ∂d_i/∂β.
         Taa, Tab, Tbb (B, n, 3, 3): ∂²Π_i/∂α², ∂²Π_i/∂α∂β, ∂²Π_i/∂β² without the retraction's
             second-order term (added per node as ¼·(qᵀ∂Π/∂q)·I with a minus sign).
+
+    The terms are computed feature-major, every intermediate of shape (features, B·n), and
+    returned batch-major (views of one copy): with the B·n elements innermost every elementwise
+    and outer product runs over one long contiguous axis (measured: outer products of 4-vectors
+    7× faster than with the features innermost, where each row is 4 to 48 numbers long).
     """
 
     def __init__(
@@ -311,37 +328,40 @@ class TangentTerms:
     ) -> None:
         lr = float(element_length)
         C = _tangent_constants(q.dtype, q.device)
-        a, b = q[:, :-1], q[:, 1:]
-        D = stiffness.reshape(-1, 1, 3)
-        mat = lambda x, M: (x @ M).unflatten(-1, (3, 4))  # noqa: E731  (B, n, 4) → (B, n, 3, 4)
-        Gb, Ga = mat(b, C["Gm"]), mat(a, C["Gtm"])  # ∂u_k/∂a = G_k b, ∂u_k/∂b = G_kᵀ a
-        Sa, Sb = mat(a, C["Sm"]), mat(b, C["Sm"])
-        a3, b3 = a[:, :, None, :], b[:, :, None, :]
-        u = (a3 * Gb).sum(-1)
-        self.omega = 2.0 * u / lr
-        rel = self.omega if rest_curvature is None else self.omega - rest_curvature
-        self.moment = D * rel
-        Taa_, Tab_, Tbb_ = (a3 * Sa).sum(-1), (a3 * Sb).sum(-1), (b3 * Sb).sum(-1)  # T(x, y)_k = xᵀS_k y
+        B, n = q.shape[0], q.shape[1] - 1
+        a, b = q[:, :-1].reshape(-1, 4).T.contiguous(), q[:, 1:].reshape(-1, 4).T.contiguous()  # (4, N)
+        D = stiffness.reshape(-1, 3).T[:, :, None].expand(3, B, n).reshape(3, -1)  # (3, N)
+        F = forces.reshape(-1, 3).T.contiguous()
+        Gb, Sb = (C["GS"] @ b).unflatten(0, (2, 3, 4))  # ∂u_k/∂a = G_k b; S_k b  (3, 4, N)
+        Ga, Sa = (C["GtS"] @ a).unflatten(0, (2, 3, 4))  # ∂u_k/∂b = G_kᵀ a; S_k a
+        u = (a * Gb).sum(1)  # (3, N)
+        omega = 2.0 * u / lr
+        rel = omega if rest_curvature is None else omega - rest_curvature.reshape(-1, 3).T
+        moment = D * rel
+        Taa_, Tab_, Tbb_ = (a * Sa).sum(1), (a * Sb).sum(1), (b * Sb).sum(1)  # T(x, y)_k = xᵀS_k y
         l3 = lr / 3.0
-        self.d = l3 * (Taa_ + Tab_ + Tbb_)
-        two_m = 2.0 * self.moment
-        F = forces
-        wm, wF = two_m[..., None], (l3 * F)[..., None]
-        grad_a = (wm * Gb + wF * (2.0 * Sa + Sb)).sum(-2)  # ∂Π_i/∂a (Euclidean)
-        grad_b = (wm * Ga + wF * (Sa + 2.0 * Sb)).sum(-2)
-        self.ga = _outer(a, grad_a) @ C["P"]  # ½Q(a)ᵀ∂Π_i/∂a: the chart gradient
-        self.gb = _outer(b, grad_b) @ C["P"]
-        mu = (two_m * u).sum(-1)
-        self.qga = mu + l3 * (F * (2.0 * Taa_ + Tab_)).sum(-1)
-        self.qgb = mu + l3 * (F * (Tab_ + 2.0 * Tbb_)).sum(-1)
+        d = l3 * (Taa_ + Tab_ + Tbb_)
+        two_m = 2.0 * moment
+        wm, wF = two_m[:, None], (l3 * F)[:, None]
+        grad_a = (wm * Gb + wF * (2.0 * Sa + Sb)).sum(0)  # ∂Π_i/∂a (Euclidean) (4, N)
+        grad_b = (wm * Ga + wF * (Sa + 2.0 * Sb)).sum(0)
+        ga = C["P"].T @ _outer(a, grad_a)  # ½Q(a)ᵀ∂Π_i/∂a: the chart gradient (3, N)
+        gb = C["P"].T @ _outer(b, grad_b)
+        mu = (two_m * u).sum(0)
+        self.qga = (mu + l3 * (F * (2.0 * Taa_ + Tab_)).sum(0)).reshape(B, n)
+        self.qgb = (mu + l3 * (F * (Tab_ + 2.0 * Tbb_)).sum(0)).reshape(B, n)
+        self.omega, self.moment, self.d, self.ga, self.gb = _batch_major((omega, moment, d, ga, gb), B)
         if not hessian:
             return
-        Ua = _contract(b, a, C["Ua"])  # ∂u_k/∂α_j (B, n, 3k, 3j)
-        Ub = _contract(a, b, C["Ub"])
+        Ua = _contract(C["Ua"], b, a)  # ∂u_k/∂α_j (3k, 3j, N)
+        Ub = _contract(C["Ub"], a, b)
         # W(x, y) = ½(S_k x)ᵀQ(y) is linear in x: Da = l3·(2W(a, a) + W(b, a)) = l3·W(2a + b, a).
-        self.Da = l3 * _contract(2.0 * a + b, a, C["S"])
-        self.Db = l3 * _contract(a + 2.0 * b, b, C["S"])
-        c = (4.0 * D / lr)[..., None]  # (B, 1, 3, 1)
-        self.Taa = Ua.mT @ (c * Ua) + (lr / 6.0) * _contract(a, a, C["F"], F)
-        self.Tbb = Ub.mT @ (c * Ub) + (lr / 6.0) * _contract(b, b, C["F"], F)
-        self.Tab = Ua.mT @ (c * Ub) + _contract(a, b, C["M"], self.moment) + (lr / 12.0) * _contract(a, b, C["F"], F)
+        Da = l3 * _contract(C["S"], 2.0 * a + b, a)
+        Db = l3 * _contract(C["S"], a + 2.0 * b, b)
+        c = (4.0 / lr) * D[:, None]  # c_k = 4·D_k/l_r (3, 1, N)
+        cUb = c * Ub
+        quad = lambda X, Y: (X[:, :, None] * Y[:, None]).sum(0)  # noqa: E731  Σ_k X_ki Y_kj per element
+        Taa = quad(Ua, c * Ua) + (lr / 6.0) * _contract(C["F"], a, a, F)
+        Tbb = quad(Ub, cUb) + (lr / 6.0) * _contract(C["F"], b, b, F)
+        Tab = quad(Ua, cUb) + _contract(C["M"], a, b, moment) + (lr / 12.0) * _contract(C["F"], a, b, F)
+        self.Da, self.Db, self.Taa, self.Tab, self.Tbb = _batch_major((Da, Db, Taa, Tab, Tbb), B)
