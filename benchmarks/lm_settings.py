@@ -26,6 +26,7 @@ import torchcont as tc  # noqa: E402
 CONFIGS = {
     "default": (tc.LMConfig(), "straight"),
     "default, no fallback": (tc.LMConfig(continuation=0), "straight"),
+    "default with Table 1's α = 0.4": (tc.LMConfig(alpha=0.4), "straight"),
     "Table 1 exactly (`LMConfig.table1()`)": (tc.LMConfig.table1(), "straight"),
     "Table 1 + λ = μ‖f‖": (tc.LMConfig.table1(damping_power=1.0), "straight"),
     "default with Marquardt scaling": (tc.LMConfig(marquardt=True), "straight"),

@@ -55,15 +55,17 @@ class Status(enum.IntEnum):
 
 @dataclasses.dataclass(frozen=True)
 class LMConfig:
-    """Levenberg–Marquardt parameters. α, β, w and the σ thresholds default to Table 1.
+    """Levenberg–Marquardt parameters. β, w and the σ thresholds default to Table 1.
 
-    Two defaults depart from Table 1, both measured (benchmarks/RESULTS.md): the damping is
+    Three defaults depart from Table 1, all measured (benchmarks/RESULTS.md): the damping is
     λ = μ·‖f‖ instead of μ, and μ⁽⁰⁾ = 1e-4 instead of 0.1 (fewer iterations and more converged
-    samples for both the heavy paper robot and stiff validation rods). ``LMConfig.table1()`` gives
-    the paper's settings exactly.
+    samples for both the heavy paper robot and stiff validation rods); the Armijo constant is
+    α = 0.01 instead of 0.4 (Table 1's α rejects about 70 % of the full steps from the straight
+    start: 1.2–1.4× less time there, more samples converged, the default start unchanged).
+    ``LMConfig.table1()`` gives the paper's settings exactly.
 
     Attributes:
-        alpha: Armijo constant α.
+        alpha: Armijo constant α (Table 1: 0.4).
         beta: backtracking factor β.
         mu: initial damping μ⁽⁰⁾ (Table 1: 0.1).
         w: damping factor w.
@@ -86,7 +88,7 @@ class LMConfig:
             it; CUDA batches are never split.
     """
 
-    alpha: float = 0.4
+    alpha: float = 0.01
     beta: float = 0.55
     mu: float = 1e-4
     w: float = 2.0
@@ -127,8 +129,8 @@ class LMConfig:
 
     @classmethod
     def table1(cls, **overrides) -> LMConfig:
-        """Table 1 exactly: λ = μ (no ‖f‖ factor), μ⁽⁰⁾ = 0.1, μI damping, no stall test, no fallback."""
-        kw = dict(mu=0.1, damping_power=0.0, marquardt=False, continuation=0, stall_iterations=10**9)
+        """Table 1 exactly: α = 0.4, λ = μ (no ‖f‖ factor), μ⁽⁰⁾ = 0.1, μI damping, no stall test, no fallback."""
+        kw = dict(alpha=0.4, mu=0.1, damping_power=0.0, marquardt=False, continuation=0, stall_iterations=10**9)
         kw.update(overrides)
         return cls(**kw)
 
