@@ -205,14 +205,27 @@ def levenberg_marquardt(
     energy = problem.conservative
     symmetric = problem.symmetric_jacobian and not config.marquardt
     ladder = config.beta ** torch.arange(1, config.max_backtracks + 1, dtype=dt, device=dev)  # β^m, m ≥ 1
+    full = ladder.new_ones(1)
+    fused_rounds = (torch.cat((full, ladder[:3])), ladder[3:8], ladder[8:])
+    plain_rounds = (full, ladder[:3], ladder[3:8], ladder[8:])
 
+    # The samples still running are gathered once per change of the active set into working copies
+    # (problem rows, state, merit, damping, stall counters); they are written back when a sample
+    # leaves the set and at the end. Between changes an iteration does no gathers or scatters.
+    idx = None
     for _ in range(config.max_iterations):
-        idx = active.nonzero().squeeze(1)
-        if idx.numel() == 0:
-            break
-        sub = problem.index(idx)
-        st = State(q[idx], y[idx])
-        c0, mu_s = cost[idx], mu[idx]
+        if idx is None:
+            idx = active.nonzero().squeeze(1)
+            if idx.numel() == 0:
+                idx = None
+                break
+            Bi = idx.numel()
+            sub = problem.index(idx)
+            st = State(q[idx], y[idx])
+            c0, r0, mu_s, best_s, sb, it_s = cost[idx], res[idx], mu[idx], best[idx], since_best[idx], iters[idx]
+            tol_s = tol[idx] if isinstance(tol, Tensor) else tol
+            rounds = fused_rounds if Bi < FUSED_SEARCH_BELOW else plain_rounds
+            everyone = {}  # per round length count M: the problem rows repeated M times for all samples
         Fn, Ft, J = sub.evaluate(st, jacobian=True)
         fnorm = torch.sqrt((Fn * Fn).sum((1, 2)) + (Ft * Ft).sum(1))
         lam = mu_s * fnorm**config.damping_power if config.damping_power else mu_s
@@ -239,23 +252,21 @@ def levenberg_marquardt(
         # Armijo: the full step first, then shorter ones (β..β³, β⁴..β⁸, β⁹..) for the samples that
         # need them, one batched evaluation per round. A small batch, where an evaluation costs its
         # fixed overhead rather than its rows, tries 1 and β..β³ in one round.
-        Bi = idx.numel()
-        full = ladder.new_ones(1)
-        if Bi < FUSED_SEARCH_BELOW:
-            rounds = (torch.cat((full, ladder[:3])), ladder[3:8], ladder[8:])
-        else:
-            rounds = (full, ladder[:3], ladder[3:8], ladder[8:])
         accepted = torch.zeros_like(ok)
         t = torch.zeros_like(c0)
-        c_new, r_new = c0.clone(), res[idx].clone()
+        c_new, r_new = c0.clone(), r0.clone()
         new_q, new_y = st.q.clone(), st.y.clone()
         for lengths in rounds:
             retry = (ok & ~accepted).nonzero().squeeze(1)
             M = lengths.numel()
             if retry.numel() == 0 or M == 0:
                 break
-            if M == 1 and retry.numel() == Bi:  # the full step for everyone: no gather
-                rep, sp, sr = retry, sub, st
+            if retry.numel() == Bi:  # every sample: the repeated problem rows are cached
+                rep = everyone[M][0] if M in everyone else retry.repeat_interleave(M)
+                if M not in everyone:
+                    everyone[M] = (rep, sub if M == 1 else sub.index(rep))
+                sp = everyone[M][1]
+                sr = st if M == 1 else st.index(rep)
             else:
                 rep = retry.repeat_interleave(M)
                 sp, sr = sub.index(rep), st.index(rep)
@@ -281,24 +292,28 @@ def levenberg_marquardt(
         mu_s = torch.where(failed, mu_s * config.w**3, mu_s)
         mu_s = torch.where(sigma > config.sigma_high, mu_s / config.w, mu_s).clamp(min=config.mu_min)
 
-        # Write back.
-        r_keep = torch.where(accepted, r_new, res[idx])
-        q[idx] = torch.where(accepted[:, None, None], new_q, st.q)
-        y[idx] = torch.where(accepted[:, None], new_y, st.y)
-        cost[idx] = torch.where(accepted, c_new, c0)
-        res[idx] = r_keep
-        mu[idx] = mu_s
-        iters[idx] += 1
-        improved = r_keep <= 0.5 * best[idx]
-        best[idx] = torch.where(improved, r_keep, best[idx])
-        sb = torch.where(improved, torch.zeros_like(since_best[idx]), since_best[idx] + 1)
-        since_best[idx] = sb
-        conv = r_keep <= (tol[idx] if isinstance(tol, Tensor) else tol)
+        # Accepted steps (new_q holds the old state where a step was not accepted).
+        r0 = torch.where(accepted, r_new, r0)
+        st = State(new_q, new_y)
+        c0 = torch.where(accepted, c_new, c0)
+        it_s = it_s + 1
+        improved = r0 <= 0.5 * best_s
+        best_s = torch.where(improved, r0, best_s)
+        sb = torch.where(improved, torch.zeros_like(sb), sb + 1)
+        conv = r0 <= tol_s
         div = (mu_s >= config.mu_max) & ~conv
         stall = (sb >= config.stall_iterations) & ~conv & ~div
-        status[idx[conv]] = int(Status.CONVERGED)
-        status[idx[div]] = int(Status.DIVERGED)
-        status[idx[stall]] = int(Status.STALLED)
-        active[idx[conv | div | stall]] = False
+        leave = conv | div | stall
+        if bool(leave.any()):
+            status[idx[conv]] = int(Status.CONVERGED)
+            status[idx[div]] = int(Status.DIVERGED)
+            status[idx[stall]] = int(Status.STALLED)
+            active[idx[leave]] = False
+            q[idx], y[idx], cost[idx], res[idx], mu[idx] = st.q, st.y, c0, r0, mu_s
+            best[idx], since_best[idx], iters[idx] = best_s, sb, it_s
+            idx = None
+    if idx is not None:  # ran out of iterations with samples still running
+        q[idx], y[idx], cost[idx], res[idx], mu[idx] = st.q, st.y, c0, r0, mu_s
+        best[idx], since_best[idx], iters[idx] = best_s, sb, it_s
 
     return LMResult(State(q, y), status, iters, res)
