@@ -337,3 +337,23 @@ def test_inexact_inner_solves_give_equally_accurate_answers(e31):
     # the soft robot's shape within the contact tolerances differs by up to ≈ 0.2 mm (measured)
     assert ((fast.positions - sol.positions).norm(dim=-1) <= 0.5).all()
     assert fast.iterations.sum() < sol.iterations.sum()
+
+
+def test_stalled_contact_solve_is_recovered_along_the_target_ray():
+    """A target behind a horizontal cylinder that the free solution passes through: the contact loop
+    alone stalls; the ray continuation (taut tip at 0.97 L, then paying out slack, warm-started in
+    contact) converges, with every stage's iterations counted."""
+    robot = tc.Robot.paper()
+    cyls = [
+        tc.Cylinder.preset("paper-e3.1"),
+        tc.Cylinder.preset("paper-e3.2"),
+        tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0),
+    ]
+    target = [[-383.0, 79.0, -596.0]]
+    alone = tc.solve(robot, target, obstacles=cyls, config=tc.LMConfig(continuation=0))
+    sol = tc.solve(robot, target, obstacles=cyls)
+    assert not bool(alone.converged)
+    assert bool(sol.converged)
+    assert float(sol.tip_error) < 1e-3 and float(sol.penetration) <= 1e-3 + 1e-9
+    assert int(sol.iterations) > int(alone.iterations)
+    assert bool(sol.contacts.any())

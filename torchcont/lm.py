@@ -80,8 +80,9 @@ class LMConfig:
         stall_iterations: iterations without halving ‖f‖∞ before a sample is STALLED.
         mu_min, mu_max: bounds of μ; reaching mu_max means the sample DIVERGED.
         continuation: number of stages of the fallback for samples that stall or run out of
-            iterations: along the target's ray for :func:`torchcont.solve`, a load ramp for
-            :func:`torchcont.equilibrium`; 0 disables it.
+            iterations: along the target's ray for :func:`torchcont.solve` (also, warm-started in
+            contact, for obstacle solves that still fail after the contact retries), a load ramp
+            for :func:`torchcont.equilibrium`; 0 disables it.
         cpu_chunk: on the CPU, :func:`torchcont.solve` splits batches into chunks of at most this
             many elements (B·n), but never below 1024 samples, so that the working set stays in
             cache (measured: ×1.4 at B = 8192, n = 20); 0 disables it. Results do not depend on

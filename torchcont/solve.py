@@ -274,6 +274,8 @@ def solve(
     config: LMConfig | None = None,
     rest_curvature: ArrayLike | None = None,
     model: str = "vc",
+    *,
+    _fallback: bool = True,
 ) -> Solution:
     """Inverse model: the equilibrium shape whose tip is at each target (Eqs. 31–33).
 
@@ -346,6 +348,7 @@ def solve(
                     formulation,
                     config,
                     _batch_slice(rest_curvature, sl, B),
+                    _fallback=_fallback,
                 )
             )
         out = Solution.cat(parts)
@@ -447,7 +450,7 @@ def solve(
         result = contact.result
     result.status[~feasible] = int(Status.INFEASIBLE)
     sol = _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
-    if cyl is not None:
+    if cyl is not None and _fallback:
         # The few contact solves that fail are tried again: with inner solves to full tolerance
         # where they were inexact, then with Table 1's μI damping instead of the Marquardt
         # scaling (each setting solves some that the other does not).
@@ -469,12 +472,64 @@ def solve(
                 formulation,
                 dataclasses.replace(config, contact=dataclasses.replace(config.contact, **change)),
                 None if rest is None else rest[redo],
+                _fallback=False,
             )
             ok = again.converged
             _replace_rows(sol, redo[ok], again.index(ok))
             sol.iterations[redo[~ok]] += again.iterations[~ok]
+        if config.continuation:
+            _contact_ray_continuation(robot, P, n, cyl_mm, formulation, config, rest, sol, feasible, base)
         sol.seconds = time.perf_counter() - t0
     return sol
+
+
+# Intermediate stages of the contact ray continuation stop at these tolerances (scaled residual;
+# penetration and gap in mm); the last stage uses the caller's.
+CONTACT_STAGE_TOL = 1e-6
+CONTACT_STAGE_MM = 0.1
+CONTACT_STAGE_BUDGET = dict(max_outer=6, inner_max_iterations=20)
+
+
+def _contact_ray_continuation(robot, P, n, cyl_mm, formulation, config, rest, sol, feasible, base) -> None:
+    """Re-solve the obstacle samples that still fail along their target's ray (in place).
+
+    The contact loop starts from the free solution, which for some targets passes deep through an
+    obstacle with the target right behind it (the backbone has to wrap around the cylinder); there
+    the loop can stall far from any solution. Like :func:`_ray_continuation` of free solves, the
+    fallback first puts the tip at 0.97·L along the target's direction (a taut shape, usually clear
+    of the obstacles or barely touching them), then pays out slack in ``config.continuation − 1``
+    stages to the target itself, each stage warm-started in contact from the previous one (a
+    quasi-static path). Intermediate stages stop at loose tolerances; the last one is the caller's.
+    Rows that converge replace the failed ones; the iterations of every stage count.
+    """
+    redo = (feasible & ~sol.converged).nonzero().squeeze(1)
+    if not redo.numel():
+        return
+    rel = P[redo] - base
+    dist = rel.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    start = dist.clamp_min(0.97 * robot.length)
+    K = config.continuation
+    fracs = [1.0] if K == 1 else [k / (K - 1) for k in range(K)]
+    cyl = cyl_mm.index(redo)
+    rest_r = None if rest is None else rest[redo]
+    prev, spent = "auto", torch.zeros_like(sol.iterations[redo])
+    for i, f in enumerate(fracs):
+        last = i == len(fracs) - 1
+        mm = {} if last else dict(penetration_tol=CONTACT_STAGE_MM, gap_tol=CONTACT_STAGE_MM, **CONTACT_STAGE_BUDGET)
+        cfg = dataclasses.replace(
+            config,
+            continuation=0,
+            tol=config.tol if last else CONTACT_STAGE_TOL,
+            contact=dataclasses.replace(config.contact, cold_restart=i == 0, **mm),
+        )
+        target = base + rel / dist * (start + (dist - start) * f)
+        prev = solve(robot, target, n, cyl, prev, formulation, cfg, rest_r, _fallback=False)
+        spent += prev.iterations
+    ok = prev.converged
+    earlier = spent - prev.iterations  # the stages before the last
+    _replace_rows(sol, redo[ok], prev.index(ok))
+    sol.iterations[redo[ok]] += earlier[ok]
+    sol.iterations[redo[~ok]] += spent[~ok]
 
 
 def _not_converged(B: int, device) -> Tensor:
