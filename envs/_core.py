@@ -80,8 +80,11 @@ NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)
 # The solver settings of an env step when no lm_config is given (measured, 1 thread: Reach N = 1024
 # 2,410 → 3,154 steps/s free, 547 → 882 with 0–3 cylinders, failed steps 0.03 → 0.6 % and 0.6 →
 # 0.8 %; AirbagReach N = 512 with cylinders 182 → 355 steps/s, failed 0.3 → 1.1 %).
+# Both keep Table 1's Armijo constant α = 0.4 (the solver's default is 0.01 since 2026-12-15): on the
+# 200 held-out episodes (seed 12345) the shipped policy reaches 99.5 % (98.6 % of the blocked ones)
+# with α = 0.4 in the env and 98.0 % (94.5 %) with 0.01, measured in one session.
 STEP_LM_CONFIG = tc.LMConfig(
-    max_iterations=12, continuation=0, contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12)
+    alpha=0.4, max_iterations=12, continuation=0, contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12)
 )
 # The steps that run out of that budget (MAX_ITERATIONS or STALLED) are solved again from the same
 # start with a larger one. Measured on 100 Reach episodes (seed 777) of the `Detour` baseline, which
@@ -99,7 +102,7 @@ STEP_LM_CONFIG = tc.LMConfig(
 # the 200 held-out episodes (seed 12345, 2026-12-15) the Detour baseline reaches 85.0 % instead of
 # 99.0 % and the shipped policy 85.0 % instead of 99.0 %, so the cold restart stays.
 RETRY_LM_CONFIG = tc.LMConfig(
-    max_iterations=30, continuation=0, contact=tc.ContactConfig(max_outer=8, inner_max_iterations=30)
+    alpha=0.4, max_iterations=30, continuation=0, contact=tc.ContactConfig(max_outer=8, inner_max_iterations=30)
 )
 RETRY_STATUSES = (int(tc.Status.MAX_ITERATIONS), int(tc.Status.STALLED))
 N_BACKBONE = 5  # backbone nodes in the observation (besides the tip)

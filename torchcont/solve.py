@@ -275,7 +275,7 @@ def solve(
     rest_curvature: ArrayLike | None = None,
     model: str = "vc",
     *,
-    _fallback: bool = True,
+    _fallback: bool = True,  # internal: the re-solves inside the obstacle fallbacks run without them
 ) -> Solution:
     """Inverse model: the equilibrium shape whose tip is at each target (Eqs. 31–33).
 
@@ -519,7 +519,7 @@ def _contact_ray_continuation(robot, P, n, cyl_mm, formulation, config, rest, so
         cfg = dataclasses.replace(
             config,
             continuation=0,
-            tol=config.tol if last else CONTACT_STAGE_TOL,
+            tol=config.tol if last else max(CONTACT_STAGE_TOL, config.tolerance(P.dtype)),
             contact=dataclasses.replace(config.contact, cold_restart=i == 0, **mm),
         )
         target = base + rel / dist * (start + (dist - start) * f)
