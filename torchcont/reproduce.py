@@ -918,9 +918,10 @@ def _markdown(
         "seed 0), time per target and median e_m. The paper formulation solves Eq. 33 as least squares (no tip "
         "force, over-determined): its residual cannot vanish and it ends STALLED; kkt is the consistent "
         "constrained minimum (seed note 3). For the paper robot, whose equilibrium without a tip force is "
-        "hanging, the least-squares compromise of Eq. 33 leaves the tip far from most targets (the batch "
-        "median column); its e_m for the one target is therefore not the paper's curve and need not fall "
-        "and rise with n the way Fig. 6 does.",
+        "hanging, the least-squares compromise of Eq. 33 leaves the tip off most targets (the batch "
+        "median column), and where it stalls depends on the LM path (the Armijo constant α = 0.4 of "
+        "Table 1 stalls far earlier than the default 0.01); its e_m for the one target is therefore not "
+        "the paper's curve and need not fall and rise with n the way Fig. 6 does.",
         "",
         "| n | e_m paper (mm) | status | e_m kkt (mm) | time paper (ms) | time kkt (ms) | batch paper (ms/solve) | "
         "batch kkt (ms/solve) | batch median e_m paper (mm) | batch converged kkt |",
