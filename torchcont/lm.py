@@ -263,10 +263,10 @@ def levenberg_marquardt(
             if retry.numel() == 0 or M == 0:
                 break
             if retry.numel() == Bi:  # every sample: the repeated problem rows are cached
-                rep = everyone[M][0] if M in everyone else retry.repeat_interleave(M)
                 if M not in everyone:
-                    everyone[M] = (rep, sub if M == 1 else sub.index(rep))
-                sp = everyone[M][1]
+                    rows = retry.repeat_interleave(M)
+                    everyone[M] = (rows, sub if M == 1 else sub.index(rows))
+                rep, sp = everyone[M]
                 sr = st if M == 1 else st.index(rep)
             else:
                 rep = retry.repeat_interleave(M)
