@@ -69,9 +69,24 @@ def test_lmconfig_validation():
 
 
 def test_lmconfig_bounds():
-    for kw in (dict(beta=0.0), dict(w=1.0), dict(sigma_low=0.8, sigma_high=0.5), dict(mu_min=1.0, mu_max=0.5)):
+    for kw in (
+        dict(beta=0.0),
+        dict(w=1.0),
+        dict(sigma_low=0.8, sigma_high=0.5),
+        dict(mu_min=1.0, mu_max=0.5),
+        dict(mu_warm=0.0),
+    ):
         with pytest.raises(ValueError, match="LMConfig"):
             tc.LMConfig(**kw)
+
+
+def test_warm_damping_applies_to_solution_starts_only():
+    cfg = tc.LMConfig()
+    assert cfg.from_solution().mu == cfg.mu_warm and cfg.from_solution().alpha == cfg.alpha
+    assert tc.LMConfig(mu_warm=None).from_solution().mu == cfg.mu
+    assert tc.LMConfig.table1().mu_warm is None  # Table 1 has one μ⁽⁰⁾
+    with pytest.raises(ValueError, match="stall iterations"):
+        tc.ContactConfig(frozen_stall_iterations=0)
 
 
 def test_fused_line_search_of_small_batches_takes_the_same_steps(monkeypatch):

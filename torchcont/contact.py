@@ -85,6 +85,11 @@ class ContactConfig:
             of the paper robot stall near 1e-6 (measured: 8 of 8 stalled solves converge in 6–27
             iterations with the scaling).
         stall_iterations: stall test of the inner solves (at least ``LMConfig.stall_iterations``).
+        frozen_stall_iterations: stall test of the re-solve with frozen branches after an inner
+            solve stalled (at most ``stall_iterations``). The re-solve starts where the stall
+            left off and either converges within a few iterations or not at all; measured
+            (2026-12-15, B = 1024, one and three cylinders, seeds 0 and 7): 3 instead of 8 takes
+            7–11 % fewer LM iterations, 7 failed targets instead of 9 of 4,096.
         cold_restart: a sample whose warm contact start (``init=`` a contact Solution) does not
             converge is solved again cold (free solve, then the loop). False: it keeps its failed
             status instead, e.g. where the caller needs the backbone to stay on its side of an
@@ -105,6 +110,7 @@ class ContactConfig:
     inner_max_iterations: int = 100
     marquardt: bool = True
     stall_iterations: int = 8
+    frozen_stall_iterations: int = 3
     cold_restart: bool = True
 
     def __post_init__(self) -> None:
@@ -115,6 +121,7 @@ class ContactConfig:
             (self.rho_growth >= 1, "rho_growth must be ≥ 1"),
             (self.rho_max >= self.rho, "rho_max must be ≥ rho"),
             (self.penetration_tol > 0 and self.gap_tol > 0, "tolerances must be > 0"),
+            (self.stall_iterations >= 1 and self.frozen_stall_iterations >= 1, "stall iterations must be ≥ 1"),
         )
         for ok, msg in checks:
             if not ok:
@@ -274,6 +281,9 @@ def solve_contact(
         marquardt=config.marquardt or contact.marquardt,
         stall_iterations=max(config.stall_iterations, contact.stall_iterations),
     )
+    frozen_config = dataclasses.replace(
+        inner_config, stall_iterations=min(inner_config.stall_iterations, contact.frozen_stall_iterations)
+    )
 
     band = contact.band / length
     for k in range(contact.max_outer + 1):
@@ -339,7 +349,7 @@ def solve_contact(
                 s2 = sub.index(si)
                 d = rod.element_displacements(res.state.q[si], 1.0 / n)
                 s2 = dataclasses.replace(s2, contact_frozen=s2.contact_engaged(d))
-                r2 = lm.levenberg_marquardt(s2, res.state.index(si), inner_config, tol=tol_k[si])
+                r2 = lm.levenberg_marquardt(s2, res.state.index(si), frozen_config, tol=tol_k[si])
                 _, true_res = lm._cost(sub.index(si), r2.state)  # the residual with free branches
                 r2.residual = true_res
                 better = true_res < res.residual[si]

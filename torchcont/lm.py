@@ -68,6 +68,16 @@ class LMConfig:
         alpha: Armijo constant α (Table 1: 0.4).
         beta: backtracking factor β.
         mu: initial damping μ⁽⁰⁾ (Table 1: 0.1).
+        mu_warm: μ⁽⁰⁾ of the free solves that :func:`torchcont.solve` starts from a previous
+            :class:`~torchcont.Solution` (a converged neighbour, e.g. the last step of a path),
+            where ``mu`` damps too long: the soft bending and torsion directions of the heavy
+            paper robot have eigenvalues of JᵀJ near 1e-11 (scaled), and λ = μ‖f‖ stays above
+            them for several iterations, so the last digits converge linearly. Measured
+            (2026-12-15, B = 1024, starts 10–200 mm from the target): 5.3–10.6 → 3.5–7.0 mean
+            iterations, as many or more converged; 30 mm steps along paths take 2× less CPU
+            time. From 400 mm (no longer a neighbour) 99.3 % instead of 99.5 % converge with the
+            fallback. The contact loop and :func:`torchcont.equilibrium` (energy mode: no gain
+            measured) keep ``mu``. ``None``: ``mu``.
         w: damping factor w.
         sigma_low, sigma_high: ratio thresholds: μ·w below, μ/w above.
         damping_power: δ in λ = μ·‖f‖^δ (1: Fan–Yuan; 0: Table 1 as printed).
@@ -92,6 +102,7 @@ class LMConfig:
     alpha: float = 0.01
     beta: float = 0.55
     mu: float = 1e-4
+    mu_warm: float | None = 1e-8
     w: float = 2.0
     sigma_low: float = 0.45
     sigma_high: float = 0.75
@@ -112,6 +123,7 @@ class LMConfig:
             (0 < self.alpha < 1, "alpha must be in (0, 1)"),
             (0 < self.beta < 1, "beta must be in (0, 1)"),
             (self.mu > 0, "mu must be > 0"),
+            (self.mu_warm is None or self.mu_warm > 0, "mu_warm must be > 0 or None"),
             (self.w > 1, "w must be > 1"),
             (0 <= self.sigma_low <= self.sigma_high, "need 0 ≤ sigma_low ≤ sigma_high"),
             (self.damping_power >= 0, "damping_power must be ≥ 0"),
@@ -131,9 +143,13 @@ class LMConfig:
     @classmethod
     def table1(cls, **overrides) -> LMConfig:
         """Table 1 exactly: α = 0.4, λ = μ (no ‖f‖ factor), μ⁽⁰⁾ = 0.1, μI damping, no stall test, no fallback."""
-        kw = dict(alpha=0.4, mu=0.1, damping_power=0.0, marquardt=False, continuation=0, stall_iterations=10**9)
+        kw = dict(alpha=0.4, mu=0.1, mu_warm=None, damping_power=0.0, marquardt=False, continuation=0, stall_iterations=10**9)
         kw.update(overrides)
         return cls(**kw)
+
+    def from_solution(self) -> LMConfig:
+        """This config for a solve started from a previous Solution: μ⁽⁰⁾ = ``mu_warm``."""
+        return self if self.mu_warm is None else dataclasses.replace(self, mu=self.mu_warm)
 
     def tolerance(self, dtype: torch.dtype) -> float:
         if self.tol is not None:

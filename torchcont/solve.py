@@ -441,7 +441,8 @@ def solve(
             _replace_rows(sol, redo, cold)
         sol.seconds = time.perf_counter() - t0
         return sol
-    result = levenberg_marquardt(problem, State(q, y), config, active=feasible)
+    start_config = config.from_solution() if isinstance(init, Solution) else config
+    result = levenberg_marquardt(problem, State(q, y), start_config, active=feasible)
     if formulation == "kkt" and config.continuation:
         _ray_continuation(problem, result, qb, config)
     contact = None
