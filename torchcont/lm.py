@@ -143,7 +143,9 @@ class LMConfig:
     @classmethod
     def table1(cls, **overrides) -> LMConfig:
         """Table 1 exactly: α = 0.4, λ = μ (no ‖f‖ factor), μ⁽⁰⁾ = 0.1, μI damping, no stall test, no fallback."""
-        kw = dict(alpha=0.4, mu=0.1, mu_warm=None, damping_power=0.0, marquardt=False, continuation=0, stall_iterations=10**9)
+        kw = dict(
+            alpha=0.4, mu=0.1, mu_warm=None, damping_power=0.0, marquardt=False, continuation=0, stall_iterations=10**9
+        )
         kw.update(overrides)
         return cls(**kw)
 
