@@ -83,21 +83,22 @@ NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)
 # Both keep Table 1's Armijo constant α = 0.4 (the solver's default is 0.01 since 2026-12-15): on the
 # 200 held-out episodes (seed 12345) the shipped policy reaches 99.5 % (98.6 % of the blocked ones)
 # with α = 0.4 in the env and 98.0 % (94.5 %) with 0.01, measured in one session.
-# Both also keep the frozen-branch re-solve's stall test at 8 iterations (the solver's default is 3
-# since 2026-12-15): with 3 in the env, the same 200 held-out episodes gave the shipped policy 98.5 %
-# (97.3 % blocked) with 1.50 failed solves per episode and the straight line 79.0 % (63.0 %) with
-# 17.55, against 99.5 % (98.6 %), 1.52 and 81.5 % (65.8 %), 15.38 with 8. (On replayed random-action
-# steps, 1024 envs × 8 steps, both failed 10 solves: the difference is in the states a policy visits.)
+# The solver changes of 2026-12-15 afternoon (LMConfig.mu_warm, in the free solve that starts the first
+# step from the reset states, and ContactConfig.frozen_stall_iterations = 3) act here as well. They change the
+# iterates at the level of rounding, and the held-out evaluation is chaotic at that level: the same
+# policy measured 99.5 % (98.6 % blocked) before them, 98.5 % (97.3 %) with both, 98.0 % (95.9 %)
+# with mu_warm and a frozen stall test of 8 (the straight line: 81.5 % (65.8 %) before, 79.0 %
+# (63.0 %) with both). On replayed random-action steps (1024 envs × 8 steps) the frozen stall test
+# of 3 and of 8 both fail 10 solves, with 3 % fewer LM iterations for 3.
 # Measured and not adopted (same session): one budget of 30 iterations / 8 outer iterations for every
 # step and no retry. On replayed random-action steps it took 1.21–1.39× less CPU time with as many
-# failures, but with the shipped policy (98.5 %, 98.6 % blocked) 2.43 failed solves per episode
-# instead of 1.50: the retry from the same start recovers solves that running on does not.
-_ENV_CONTACT = dict(frozen_stall_iterations=8)
+# failures, but the shipped policy met 2.43 failed solves per episode instead of 1.50 (98.5 %
+# success): the retry from the same start recovers solves that running on does not.
 STEP_LM_CONFIG = tc.LMConfig(
     alpha=0.4,
     max_iterations=12,
     continuation=0,
-    contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12, **_ENV_CONTACT),
+    contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12),
 )
 # The steps that run out of that budget (MAX_ITERATIONS or STALLED) are solved again from the same
 # start with a larger one. Measured on 100 Reach episodes (seed 777) of the `Detour` baseline, which
@@ -118,7 +119,7 @@ RETRY_LM_CONFIG = tc.LMConfig(
     alpha=0.4,
     max_iterations=30,
     continuation=0,
-    contact=tc.ContactConfig(max_outer=8, inner_max_iterations=30, **_ENV_CONTACT),
+    contact=tc.ContactConfig(max_outer=8, inner_max_iterations=30),
 )
 RETRY_STATUSES = (int(tc.Status.MAX_ITERATIONS), int(tc.Status.STALLED))
 N_BACKBONE = 5  # backbone nodes in the observation (besides the tip)
