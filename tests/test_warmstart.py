@@ -150,6 +150,16 @@ def test_solve_with_init_learned_uses_the_shipped_network():
     assert learned.status.tolist() == [0, 0, int(tc.Status.INFEASIBLE)]
     assert (learned.iterations[:2] < straight.iterations[:2]).all()
     assert float(learned.tip_error[:2].max()) < 1e-6
+    # the network's start is near the answer: it gets the warm damping μ⁽⁰⁾ = mu_warm (measured on
+    # 1024 workspace targets: 3.35 → 2.92 mean LM iterations)
+    g = torch.Generator().manual_seed(3)
+    d = torch.randn(64, 3, generator=g, dtype=torch.float64)
+    d[:, 2] = -d[:, 2].abs()
+    P = d / d.norm(dim=1, keepdim=True) * (400.0 + 500.0 * torch.rand(64, 1, generator=g, dtype=torch.float64))
+    warm = tc.solve(robot, P, init="learned")
+    plain = tc.solve(robot, P, init="learned", config=tc.LMConfig(mu_warm=None))
+    assert warm.converged.all() and plain.converged.all()
+    assert warm.iterations.sum() < plain.iterations.sum()
     with pytest.raises(ValueError):
         tc.solve(robot, T, n_elements=17, init="learned")  # no checkpoint for n = 17
 

@@ -69,7 +69,8 @@ class LMConfig:
         beta: backtracking factor β.
         mu: initial damping μ⁽⁰⁾ (Table 1: 0.1).
         mu_warm: μ⁽⁰⁾ of the free solves that :func:`torchcont.solve` starts from a previous
-            :class:`~torchcont.Solution` (a converged neighbour, e.g. the last step of a path),
+            :class:`~torchcont.Solution` (a converged neighbour, e.g. the last step of a path) or
+            from ``init="learned"`` (the network's shape and tip force, 0.3 mm median tip error),
             where ``mu`` damps too long: the soft bending and torsion directions of the heavy
             paper robot have eigenvalues of JᵀJ near 1e-11 (scaled), and λ = μ‖f‖ stays above
             them for several iterations, so the last digits converge linearly. Measured

@@ -441,7 +441,8 @@ def solve(
             _replace_rows(sol, redo, cold)
         sol.seconds = time.perf_counter() - t0
         return sol
-    start_config = config.from_solution() if isinstance(init, Solution) else config
+    near = isinstance(init, Solution) or (isinstance(init, str) and init == "learned")  # a start near the answer
+    start_config = config.from_solution() if near else config
     result = levenberg_marquardt(problem, State(q, y), start_config, active=feasible)
     if formulation == "kkt" and config.continuation:
         _ray_continuation(problem, result, qb, config)
