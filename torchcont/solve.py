@@ -296,7 +296,8 @@ def solve(
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
             obstacles the one with obstacle slots, whose contact multipliers start the contact
             loop in contact; a clear ValueError if there is none), a previous :class:`Solution`
-            (shape and tip force), or quaternions (B, n+1, 4).
+            (shape and tip force), or quaternions (B, n+1, 4). A Solution and "learned" are
+            starts near the answer: their free solve begins with μ⁽⁰⁾ = ``config.mu_warm``.
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
         config: :class:`LMConfig`; ``LMConfig()`` when None.
         rest_curvature: optional (B, n, 3) or (n, 3) rest curvature ω0 per element, 1/mm.
