@@ -63,7 +63,7 @@ def test_warm_start_from_a_solution_needs_no_iterations():
 
 def test_warm_start_damping_converges_a_path_step_faster():
     """30 mm steps from converged neighbours: with μ⁽⁰⁾ = mu_warm the heavy robot's soft twist
-    and bending directions are not damped for iterations on end (measured 6.5 → 4.2 mean
+    and bending directions are not damped for iterations on end (measured 6.5 → 4.1 mean
     iterations on 1024 such steps); both settings give the same equilibrium."""
     g = torch.Generator().manual_seed(5)
     P = torch.tensor(GOOD, dtype=torch.float64)

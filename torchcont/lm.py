@@ -151,7 +151,8 @@ class LMConfig:
         return cls(**kw)
 
     def from_solution(self) -> LMConfig:
-        """This config for a solve started from a previous Solution: μ⁽⁰⁾ = ``mu_warm``."""
+        """This config for a solve started near the answer (a previous Solution, ``init="learned"``):
+        μ⁽⁰⁾ = ``mu_warm``."""
         return self if self.mu_warm is None else dataclasses.replace(self, mu=self.mu_warm)
 
     def tolerance(self, dtype: torch.dtype) -> float:
