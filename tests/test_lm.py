@@ -82,8 +82,8 @@ def test_lmconfig_bounds():
 
 def test_warm_damping_applies_to_solution_starts_only():
     cfg = tc.LMConfig()
-    assert cfg.from_solution().mu == cfg.mu_warm and cfg.from_solution().alpha == cfg.alpha
-    assert tc.LMConfig(mu_warm=None).from_solution().mu == cfg.mu
+    assert cfg.for_warm_start().mu == cfg.mu_warm and cfg.for_warm_start().alpha == cfg.alpha
+    assert tc.LMConfig(mu_warm=None).for_warm_start().mu == cfg.mu
     assert tc.LMConfig.table1().mu_warm is None  # Table 1 has one μ⁽⁰⁾
     with pytest.raises(ValueError, match="stall iterations"):
         tc.ContactConfig(frozen_stall_iterations=0)

@@ -150,7 +150,7 @@ class LMConfig:
         kw.update(overrides)
         return cls(**kw)
 
-    def from_solution(self) -> LMConfig:
+    def for_warm_start(self) -> LMConfig:
         """This config for a solve started near the answer (a previous Solution, ``init="learned"``):
         μ⁽⁰⁾ = ``mu_warm``."""
         return self if self.mu_warm is None else dataclasses.replace(self, mu=self.mu_warm)

@@ -443,7 +443,7 @@ def solve(
         sol.seconds = time.perf_counter() - t0
         return sol
     near = isinstance(init, Solution) or (isinstance(init, str) and init == "learned")  # a start near the answer
-    start_config = config.from_solution() if near else config
+    start_config = config.for_warm_start() if near else config
     result = levenberg_marquardt(problem, State(q, y), start_config, active=feasible)
     if formulation == "kkt" and config.continuation:
         _ray_continuation(problem, result, qb, config)
