@@ -292,7 +292,8 @@ def timed_rounds(methods, rounds: int):
     original, redone = solve_module.solve, [0]
 
     def counting(*a, **k):
-        if len(a) > 4 and isinstance(a[4], str) and a[4] == "auto":
+        # the cold re-solve of a failed warm start; the fallbacks' own re-solves pass _fallback=False
+        if len(a) > 4 and isinstance(a[4], str) and a[4] == "auto" and k.get("_fallback", True):
             redone[0] += len(a[1])
         return original(*a, **k)
 
