@@ -188,3 +188,31 @@ def test_model_dispatches_to_the_baselines():
         tc.solve(ROBOT, T, model="fem")
     with pytest.raises(ValueError, match="does not take obstacles"):
         tc.solve(ROBOT, T, model="pcc", obstacles=[tc.Cylinder.preset("paper-e3.1")])
+
+
+def test_solutions_are_ordinary_tensors_that_autograd_and_in_place_updates_accept():
+    """The solver runs in torch.inference_mode (solve._without_autograd); what it returns, and the
+    constants it caches on first use, are ordinary tensors."""
+    from torchcont import banded, rod
+
+    rod._CACHE.clear()
+    rod._TCACHE.clear()
+    banded._DENSE_INDEX.clear()
+    cyl = tc.Cylinder.preset("paper-e3.1")
+    sol = tc.solve(ROBOT, GOOD, n_elements=12, obstacles=[cyl])  # builds the caches inside the solve
+    eq = tc.equilibrium(ROBOT, tip_force=[[0.0, 0.0, -0.1]], n_elements=12)
+    for s in (sol, eq):
+        for f in dataclasses.fields(s):
+            v = getattr(s, f.name)
+            assert not (isinstance(v, torch.Tensor) and v.is_inference()), f.name
+    sol.positions[0, 0] += 0.0  # in place: an inference tensor would raise here
+    caches = [*rod._CACHE.values(), *rod._TCACHE.values(), *banded._DENSE_INDEX.values()]
+    flat = [t for c in caches for t in (c.values() if isinstance(c, dict) else c)]
+    flat = [x for t in flat for x in (t if isinstance(t, tuple) else (t,))]
+    assert flat and not any(t.is_inference() for t in flat)
+    q = sol.quaternions.clone().requires_grad_(True)
+    E = rod.elastic_energy(q, ROBOT.length / 12, torch.tensor([ROBOT.EI, ROBOT.EI, ROBOT.GJ], dtype=torch.float64))
+    (g,) = torch.autograd.grad(E.sum(), q)
+    assert torch.isfinite(g).all()
+    with torch.inference_mode():  # a caller already in inference mode gets the solver's tensors
+        assert tc.solve(ROBOT, GOOD[:1], n_elements=12).positions.is_inference()

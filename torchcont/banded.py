@@ -53,20 +53,21 @@ def _dense_index(n: int, m: int, p: int, h: int, g: int, device) -> dict:
     """Row/column index tensors that scatter every block of J into its dense matrix at once."""
     key = (n, m, p, h, g, str(device))
     if key not in _DENSE_INDEX:
-        node = torch.arange(n, device=device)
-        r = (node[:, None, None] * m + torch.arange(m, device=device)[None, :, None]).expand(n, m, p)
-        c = node[:, None, None] * p + torch.arange(p, device=device)[None, None, :]
-        idx = {
-            "Jd": (r, c.expand(n, m, p)),
-            "Jl": (r[1:], (c - p).expand(n, m, p)[1:]),
-            "Ju": (r[:-1], (c + p).expand(n, m, p)[:-1]),
-            "Jy": (r[..., :1].expand(n, m, h), (n * p + torch.arange(h, device=device)).expand(n, m, h)),
-            "Jt": (
-                (n * m + torch.arange(g, device=device))[None, :, None].expand(n, g, p),
-                (node[:, None, None] * p + torch.arange(p, device=device)[None, None, :]).expand(n, g, p),
-            ),
-        }
-        _DENSE_INDEX[key] = idx
+        with torch.inference_mode(False):  # cached index tensors are ordinary tensors
+            node = torch.arange(n, device=device)
+            r = (node[:, None, None] * m + torch.arange(m, device=device)[None, :, None]).expand(n, m, p)
+            c = node[:, None, None] * p + torch.arange(p, device=device)[None, None, :]
+            idx = {
+                "Jd": (r, c.expand(n, m, p)),
+                "Jl": (r[1:], (c - p).expand(n, m, p)[1:]),
+                "Ju": (r[:-1], (c + p).expand(n, m, p)[:-1]),
+                "Jy": (r[..., :1].expand(n, m, h), (n * p + torch.arange(h, device=device)).expand(n, m, h)),
+                "Jt": (
+                    (n * m + torch.arange(g, device=device))[None, :, None].expand(n, g, p),
+                    (node[:, None, None] * p + torch.arange(p, device=device)[None, None, :]).expand(n, g, p),
+                ),
+            }
+            _DENSE_INDEX[key] = idx
     return _DENSE_INDEX[key]
 
 

@@ -58,7 +58,8 @@ def bases(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
     """(G, S), each (3, 4, 4), cached per dtype and device."""
     key = (dtype, str(device))
     if key not in _CACHE:
-        _CACHE[key] = (_bilinear_basis(dtype, device), _tangent_basis(dtype, device))
+        with torch.inference_mode(False):  # cached constants are ordinary tensors (see solve._without_autograd)
+            _CACHE[key] = (_bilinear_basis(dtype, device), _tangent_basis(dtype, device))
     return _CACHE[key]
 
 
@@ -252,27 +253,33 @@ _TCACHE: dict = {}
 def _tangent_constants(dtype: torch.dtype, device: torch.device) -> dict:
     key = (dtype, str(device))
     if key not in _TCACHE:
-        G, S = bases(dtype, device)
-        E = quat.right_basis(torch.eye(4, dtype=dtype, device=device))  # E[i] = Q(e_i), (4, 4, 3)
-        c = {
-            # ∂u_k/∂α_j = Σ b_l a_i CUa[l, i, k, j]   (u_k = aᵀG_k b)
-            "Ua": 0.5 * torch.einsum("krl,irj->likj", G, E).reshape(16, 9),
-            # ∂u_k/∂β_j = Σ a_l b_i CUb[l, i, k, j]
-            "Ub": 0.5 * torch.einsum("klr,irj->likj", G, E).reshape(16, 9),
-            # ½ (S_k x)ᵀ Q(y) = Σ x_l y_i CS[l, i, k, j]
-            "S": 0.5 * torch.einsum("krl,irj->likj", S, E).reshape(16, 9),
-            # ½ Σ_k m_k Q(a)ᵀ G_k Q(b)
-            "M": 0.5 * torch.einsum("irx,krs,jsy->ijkxy", E, G, E).reshape(48, 9),
-            # Σ_k F_k Q(a)ᵀ S_k Q(b)
-            "F": torch.einsum("irx,krs,jsy->ijkxy", E, S, E).reshape(48, 9),
-            # (G_k x, S_k x)_r and (G_kᵀ x, S_k x)_r stacked, rows (matrix, k, r), for x (4, N)
-            "GS": torch.stack((G, S)).reshape(24, 4).contiguous(),
-            "GtS": torch.stack((G.transpose(1, 2), S)).reshape(24, 4).contiguous(),
-            # ½Q(q)ᵀg = Σ q_i g_r P[i, r, j]
-            "P": 0.5 * E.reshape(16, 3).contiguous(),
-        }
-        _TCACHE[key] = c
+        with torch.inference_mode(False):  # cached constants are ordinary tensors
+            _TCACHE[key] = _make_tangent_constants(dtype, device)
     return _TCACHE[key]
+
+
+def _make_tangent_constants(dtype: torch.dtype, device: torch.device) -> dict:
+    """The constant tensors of :class:`TangentTerms` (see :func:`_tangent_constants`)."""
+    G, S = bases(dtype, device)
+    E = quat.right_basis(torch.eye(4, dtype=dtype, device=device))  # E[i] = Q(e_i), (4, 4, 3)
+    c = {
+        # ∂u_k/∂α_j = Σ b_l a_i CUa[l, i, k, j]   (u_k = aᵀG_k b)
+        "Ua": 0.5 * torch.einsum("krl,irj->likj", G, E).reshape(16, 9),
+        # ∂u_k/∂β_j = Σ a_l b_i CUb[l, i, k, j]
+        "Ub": 0.5 * torch.einsum("klr,irj->likj", G, E).reshape(16, 9),
+        # ½ (S_k x)ᵀ Q(y) = Σ x_l y_i CS[l, i, k, j]
+        "S": 0.5 * torch.einsum("krl,irj->likj", S, E).reshape(16, 9),
+        # ½ Σ_k m_k Q(a)ᵀ G_k Q(b)
+        "M": 0.5 * torch.einsum("irx,krs,jsy->ijkxy", E, G, E).reshape(48, 9),
+        # Σ_k F_k Q(a)ᵀ S_k Q(b)
+        "F": torch.einsum("irx,krs,jsy->ijkxy", E, S, E).reshape(48, 9),
+        # (G_k x, S_k x)_r and (G_kᵀ x, S_k x)_r stacked, rows (matrix, k, r), for x (4, N)
+        "GS": torch.stack((G, S)).reshape(24, 4).contiguous(),
+        "GtS": torch.stack((G.transpose(1, 2), S)).reshape(24, 4).contiguous(),
+        # ½Q(q)ᵀg = Σ q_i g_r P[i, r, j]
+        "P": 0.5 * E.reshape(16, 3).contiguous(),
+    }
+    return c
 
 
 def _outer(x: Tensor, y: Tensor) -> Tensor:

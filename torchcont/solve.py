@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -100,6 +101,33 @@ class Solution:
             else:
                 kw[f.name] = vals[0]
         return Solution(**kw)
+
+
+def _without_autograd(fn):
+    """Run a solver entry point under ``torch.inference_mode`` and return ordinary tensors.
+
+    The solver never differentiates through torch's autograd (its Jacobians are analytic), but
+    every torch operation outside inference mode still passes autograd's dispatch and version
+    counting. Inside, a tiny batch, where that fixed cost per operation is the whole cost of an LM
+    iteration, runs faster (measured 2026-12-15, one thread: 12 touching single-target obstacle
+    solves 1.37 → 1.13 s of CPU, the same iterates). The returned Solution's tensors are copied
+    out of inference mode, so that callers may update them in place or use them in autograd.
+    Nested calls (the fallbacks' re-solves) run inside the outer one's mode, and a caller already
+    in inference mode gets the inference tensors as they are. The baselines (``model`` other than
+    "vc") use autograd Jacobians and run as they are.
+    """
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        model = kwargs.get("model", args[8] if fn.__name__ == "solve" and len(args) > 8 else "vc")
+        if torch.is_inference_mode_enabled() or model != "vc":
+            return fn(*args, **kwargs)
+        with torch.inference_mode():
+            sol = fn(*args, **kwargs)
+        fields = {f.name: getattr(sol, f.name) for f in dataclasses.fields(sol)}
+        return dataclasses.replace(sol, **{k: v.clone() for k, v in fields.items() if isinstance(v, Tensor)})
+
+    return run
 
 
 # ------------------------------------------------------------------------------------------------
@@ -264,6 +292,7 @@ def _finish(robot, problem: RodProblem, result, base, F_ref, targets, tip_force,
 # ------------------------------------------------------------------------------------------------
 
 
+@_without_autograd
 def solve(
     robot: Robot,
     targets: ArrayLike,
@@ -609,6 +638,7 @@ def _ray_continuation(problem: RodProblem, result, qb: Tensor, config: LMConfig)
     _run_stages(result, idx, stages, state, config)
 
 
+@_without_autograd
 def equilibrium(
     robot: Robot,
     tip_force: ArrayLike | None = None,

@@ -613,8 +613,9 @@ def load_cached(robot: Robot, n_elements: int, device=None, search=None, obstacl
     if key not in _CACHE:
         path = find_checkpoint(robot, n_elements, search, obstacles)
         meta = json.loads(path.with_name(path.name + ".json").read_text())
-        net = WarmStart.load(path, robot, n_elements, slots_of(meta))
-        _CACHE[key] = net.to(device or "cpu")
+        with torch.inference_mode(False):  # ordinary parameters, also when first loaded inside tc.solve
+            net = WarmStart.load(path, robot, n_elements, slots_of(meta))
+            _CACHE[key] = net.to(device or "cpu")
     return _CACHE[key]
 
 
