@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -117,9 +118,11 @@ def _without_autograd(fn):
     "vc") use autograd Jacobians and run as they are.
     """
 
+    signature = inspect.signature(fn)
+
     @functools.wraps(fn)
     def run(*args, **kwargs):
-        model = kwargs.get("model", args[8] if fn.__name__ == "solve" and len(args) > 8 else "vc")
+        model = signature.bind_partial(*args, **kwargs).arguments.get("model", "vc")
         if torch.is_inference_mode_enabled() or model != "vc":
             return fn(*args, **kwargs)
         with torch.inference_mode():
