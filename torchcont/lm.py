@@ -37,7 +37,7 @@ import enum
 import torch
 from torch import Tensor
 
-from . import banded
+from . import banded, kernels
 from .contact import ContactConfig
 from .residuals import RodProblem, State
 
@@ -94,6 +94,11 @@ class LMConfig:
             iterations: along the target's ray for :func:`torchcont.solve` (also, warm-started in
             contact, for obstacle solves that still fail after the contact retries), a load ramp
             for :func:`torchcont.equilibrium`; 0 disables it.
+        kernels: on the CPU, run free ``kkt`` solves (no contacts, ``marquardt=False``) in the
+            compiled per-sample loop of :mod:`torchcont.kernels` (numba): the same iterates up to
+            rounding, 10–40× faster (benchmarks/RESULTS.md). float32 problems are computed there
+            in float64 and returned in float32, to the float32 tolerance. False: the torch loop
+            (which also runs on CUDA, for contacts, the forward model and ``paper``).
         cpu_chunk: on the CPU, :func:`torchcont.solve` splits batches into chunks of at most this
             many elements (B·n), but never below 1024 samples, so that the working set stays in
             cache (measured: ×1.4 at B = 8192, n = 20); 0 disables it. Results do not depend on
@@ -116,6 +121,7 @@ class LMConfig:
     mu_min: float = 1e-12
     mu_max: float = 1e12
     continuation: int = 4
+    kernels: bool = True
     cpu_chunk: int = 32768
     contact: ContactConfig = ContactConfig()
 
@@ -205,6 +211,8 @@ def levenberg_marquardt(
         tol: overrides ``config.tolerance`` (used for intermediate continuation stages); a float
             or a per-sample tensor (B,).
     """
+    if kernels.applies(problem, state, config):  # free kkt on the CPU: the compiled per-sample loop
+        return kernels.levenberg_marquardt(problem, state, config, active, tol)
     q, y = state.q.clone(), state.y.clone()
     B = q.shape[0]
     dev, dt = q.device, q.dtype

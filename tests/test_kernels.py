@@ -1,0 +1,171 @@
+"""The compiled CPU kernels (torchcont.kernels) against the torch code they replace."""
+
+import dataclasses
+import pathlib
+
+import pytest
+import torch
+
+import torchcont as tc
+from torchcont import banded, initial, kernels, rod
+from torchcont.lm import LMConfig, Status
+from torchcont.residuals import RodProblem, State
+
+LM = __import__("torchcont.lm", fromlist=["levenberg_marquardt"])
+
+pytestmark = pytest.mark.skipif(not kernels.ENABLED, reason="numba kernels disabled")
+
+TORCH = LMConfig(kernels=False)
+
+
+def _targets(B: int, g: torch.Generator) -> torch.Tensor:
+    """Reachable targets (units of L): random directions below the base, 0.3–0.9 L away."""
+    v = torch.randn(B, 3, generator=g, dtype=torch.float64)
+    v[:, 2] = -v[:, 2].abs()
+    return v / v.norm(dim=1, keepdim=True) * (0.3 + 0.6 * torch.rand(B, 1, generator=g, dtype=torch.float64))
+
+
+def _problem(B: int, n: int, seed: int, rest: float = 0.0, spread: float = 0.2) -> tuple[RodProblem, State]:
+    """A kkt problem of the paper robot (scaled as tc.solve scales it) with reachable targets and a
+    state near the straight shape."""
+    g = torch.Generator().manual_seed(seed)
+    robot = tc.Robot.paper()
+    L = robot.length
+    F_ref = robot.EI / L**2 + robot.weight_per_length * L
+    # the weight as tc.solve scales it: Φ_i = −g·Σ_{j≥i} m_j / F_ref (rod.element_forces)
+    gravity = torch.tensor(robot.gravity, dtype=torch.float64)
+    weight = rod.element_forces(n, robot.weight_per_length, L, gravity, torch.zeros(1, 3, dtype=torch.float64))
+    stiffness = torch.tensor([robot.EI, robot.EI, robot.GJ], dtype=torch.float64) / (F_ref * L**2)
+    problem = RodProblem(
+        formulation="kkt",
+        n=n,
+        stiffness=stiffness.expand(B, 3),
+        gravity_forces=(weight / F_ref).expand(B, n, 3).contiguous(),
+        target=_targets(B, g),
+        rest_curvature=rest * torch.randn(B, n, 3, generator=g, dtype=torch.float64) if rest else None,
+    )
+    q = initial.straight(robot, B, n, torch.float64, torch.device("cpu"))  # hanging, tangent −z
+    q[:, 1:] += spread * torch.randn(B, n, 4, generator=g, dtype=torch.float64)
+    q = q / q.norm(dim=-1, keepdim=True)
+    y = 0.3 * spread * torch.randn(B, 3, generator=g, dtype=torch.float64)
+    return problem, State(q, y)
+
+
+@pytest.mark.parametrize("n, rest", [(2, 0.0), (5, 0.5), (20, 0.0), (20, 0.5)])
+def test_residual_and_jacobian_equal_the_torch_terms(n, rest):
+    problem, state = _problem(16, n, seed=n, rest=rest)
+    Fn, Ft, Jd, Ju, Jt = kernels.evaluate(problem, state)
+    Fn0, Ft0, J = problem.evaluate(state)
+    for got, want in ((Fn, Fn0), (Ft, Ft0), (Jd, J.Jd), (Ju, J.Ju), (Jt, J.Jt)):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-13)
+    # the blocks the kernels do not store follow from the symmetry of the kkt Jacobian
+    torch.testing.assert_close(J.Jl[:, 1:], Ju[:, :-1].mT, rtol=0, atol=1e-15)
+    torch.testing.assert_close(J.Jy, Jt.mT, rtol=0, atol=1e-15)
+    assert not J.Jty.any()
+    Fr, Ftr, *_ = kernels.evaluate(problem, state, jacobian=False)
+    torch.testing.assert_close(Fr, Fn0, rtol=1e-12, atol=1e-13)
+    torch.testing.assert_close(Ftr, Ft0, rtol=1e-12, atol=1e-13)
+
+
+@pytest.mark.parametrize("lam", [1e-9, 1e-3, 10.0])
+def test_step_equals_the_banded_steps(lam):
+    problem, state = _problem(40, 20, seed=3)
+    Fn, Ft, Jd, Ju, Jt = kernels.evaluate(problem, state)
+    _, _, J = problem.evaluate(state)
+    lam_b = torch.full((40,), lam, dtype=torch.float64)
+    dx, dy, failed = kernels.symmetric_step(Jd, Ju, Jt, Fn, Ft, lam_b)
+    assert not failed.any()
+    dx0, dy0, *_ = banded.symmetric_lm_step(J, Fn, Ft, lam_b)  # B ≥ 32: the complex-shift step
+    scale = dx0.abs().amax()
+    torch.testing.assert_close(dx, dx0, rtol=0, atol=1e-9 * scale)
+    torch.testing.assert_close(dy, dy0, rtol=0, atol=1e-9 * scale)
+    # the dense Cholesky fallback of the kernels solves the same normal equations
+    dxn, dyn = torch.empty(20, 3, dtype=torch.float64), torch.empty(3, dtype=torch.float64)
+    N = 3 * 20 + 3
+    ok = kernels._normal_step(
+        Jd[0].numpy(),
+        Ju[0].numpy(),
+        Jt[0].numpy(),
+        Fn[0].numpy(),
+        Ft[0].numpy(),
+        lam,
+        torch.empty(N, N, dtype=torch.float64).numpy(),
+        torch.empty(N, N, dtype=torch.float64).numpy(),
+        dxn.numpy(),
+        dyn.numpy(),
+    )
+    assert ok
+    dx1, dy1, *_ = banded.lm_step(J.index(torch.tensor([0])), Fn[:1], Ft[:1], lam_b[:1], False)
+    torch.testing.assert_close(dxn, dx1[0], rtol=0, atol=1e-8 * scale)
+    torch.testing.assert_close(dyn, dy1[0], rtol=0, atol=1e-8 * scale)
+
+
+def test_solve_takes_the_same_iterations_as_the_torch_loop():
+    problem, state = _problem(48, 20, seed=5, rest=0.05, spread=0.0)  # the straight start
+    active = torch.ones(48, dtype=torch.bool)
+    active[7] = False
+    tol = torch.full((48,), 1e-11, dtype=torch.float64)
+    tol[3] = 1e-4
+    config = LMConfig()
+    assert kernels.applies(problem, state, config) and not kernels.applies(problem, state, TORCH)
+    got = LM.levenberg_marquardt(problem, state, config, active=active, tol=tol)
+    want = LM.levenberg_marquardt(problem, state, TORCH, active=active, tol=tol)
+    assert torch.equal(got.status, want.status)
+    assert torch.equal(got.iterations, want.iterations)
+    assert (got.status == int(Status.CONVERGED)).sum() >= 30
+    assert got.status[7] == int(Status.NOT_RUN) and torch.equal(got.state.q[7], state.q[7])
+    torch.testing.assert_close(got.residual[7], want.residual[7])
+    conv = got.status == int(Status.CONVERGED)
+    torch.testing.assert_close(got.state.q[conv], want.state.q[conv], rtol=0, atol=1e-9)
+    torch.testing.assert_close(got.state.y[conv], want.state.y[conv], rtol=0, atol=1e-9)
+    assert got.residual[3] <= 1e-4  # its own, looser tolerance
+
+
+def test_a_bad_sample_does_not_touch_the_others():
+    problem, state = _problem(8, 10, seed=9)
+    clean = LM.levenberg_marquardt(problem, state, LMConfig())
+    q = state.q.clone()
+    q[2, 4] = float("nan")
+    got = LM.levenberg_marquardt(problem, State(q, state.y), LMConfig())
+    assert got.status[2] == int(Status.DIVERGED) and got.iterations[2] == 0
+    others = torch.arange(8) != 2
+    assert torch.equal(got.state.q[others], clean.state.q[others])
+    assert torch.equal(got.iterations[others], clean.iterations[others])
+
+
+def test_public_solve_agrees_and_float32_comes_back_as_float32():
+    robot = tc.Robot.paper()
+    P = torch.tensor([[200.0, 100.0, -700.0], [0.0, 0.0, -2000.0], [-350.0, 250.0, -500.0]], dtype=torch.float64)
+    a = tc.solve(robot, P, init="straight")
+    b = tc.solve(robot, P, init="straight", config=TORCH)
+    assert a.status.tolist() == b.status.tolist() == [0, int(Status.INFEASIBLE), 0]
+    assert torch.equal(a.iterations, b.iterations)
+    torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=1e-6)  # mm
+    assert not a.positions.is_inference()
+    c = tc.solve(robot, P.float(), init="straight")
+    assert c.positions.dtype == torch.float32 and c.status.tolist() == [0, int(Status.INFEASIBLE), 0]
+    torch.testing.assert_close(c.positions[[0, 2]].double(), a.positions[[0, 2]], rtol=0, atol=0.05)
+
+
+def test_torch_thread_count_is_kept():
+    problem, state = _problem(4, 5, seed=1)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        LM.levenberg_marquardt(problem, state, LMConfig())
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_not_used_where_it_does_not_apply():
+    problem, state = _problem(4, 5, seed=2)
+    assert not kernels.applies(problem, state, dataclasses.replace(LMConfig(), marquardt=True))
+    assert not kernels.applies(dataclasses.replace(problem, formulation="forward"), state, LMConfig())
+    assert not kernels.applies(problem, State(state.q.half(), state.y), LMConfig())
+
+
+def test_generated_hessian_is_up_to_date():
+    codegen = pytest.importorskip("torchcont._codegen")  # needs sympy (a dependency of torch)
+    path = pathlib.Path(kernels.__file__).with_name("_element_hessian.py")
+    assert path.read_text() == codegen.generate(), "run: python -m torchcont._codegen"

@@ -1,0 +1,681 @@
+"""Compiled CPU kernels of the free ``kkt`` solve: one Levenberg–Marquardt loop per sample.
+
+The torch solver (:mod:`torchcont.lm`) runs every LM iteration as a few hundred batched tensor
+operations over the whole batch. On a CPU that has two costs the arithmetic does not explain:
+
+* every operation pays a fixed dispatch cost (microseconds), which is most of an iteration at
+  small batches (a single target, the stalled tail of a large batch, an RL env's retries);
+* at large batches the element terms and the block step stream (B, n, 3, 3) tensors through
+  memory once per operation, at a few ns per number.
+
+This module runs the same algorithm with `numba <https://numba.pydata.org>`_, sample by sample:
+the element terms of :class:`torchcont.rod.TangentTerms`, the node assembly of
+:meth:`torchcont.residuals.RodProblem.evaluate`, the complex-shift LM step of
+:func:`torchcont.banded.symmetric_lm_step` and the LM loop of
+:func:`torchcont.lm.levenberg_marquardt` (Table 1: Armijo search over 1, β, β², …, the σ ratio test,
+λ = μ‖f‖^δ, the stall and divergence tests), with all of one sample's data in a few kilobytes
+and the samples spread over the CPU's threads. Each sample converges on its own: there is no
+active set and no tail.
+
+It applies where :func:`torchcont.lm.levenberg_marquardt` would take the symmetric step: the
+``kkt`` formulation without contacts, float64, CPU, ``marquardt=False``, n ≥ 2. It computes the
+same iterates up to rounding (tests/test_kernels.py compares residuals, Jacobians, steps and whole
+solves with the torch code). ``TORCHCONT_KERNELS=0`` in the environment, or :data:`ENABLED` set to
+False, turns it off. The first call compiles the kernels (about 10 s; numba caches them on disk,
+so later processes load them in well under a second).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+
+import numpy as np
+import torch
+
+try:  # numba is a dependency; without it (or with TORCHCONT_KERNELS=0) torch runs everything
+    import numba
+    from numba import njit, prange
+
+    from ._element_hessian import element_hessian
+except ImportError:  # pragma: no cover - exercised only on installs without numba
+    numba = None
+
+ENABLED = numba is not None and os.environ.get("TORCHCONT_KERNELS", "1") != "0"
+
+logger = logging.getLogger("torchcont")
+
+# Status codes, as lm.Status (kept as ints: the kernels cannot import the enum).
+_CONVERGED, _MAX_ITERATIONS, _DIVERGED, _STALLED, _NOT_RUN = 0, 1, 2, 4, 5
+
+
+def applies(problem, state, config) -> bool:
+    """True when :func:`levenberg_marquardt` here can replace the torch loop for this solve."""
+    q = state.q
+    return (
+        ENABLED
+        and problem.formulation == "kkt"
+        and not problem.n_contacts
+        and config.kernels
+        and not config.marquardt
+        and q.device.type == "cpu"
+        and q.dtype in (torch.float64, torch.float32)
+        and problem.n >= 2
+        and q.shape[0] > 0
+    )
+
+
+if numba is not None:
+    _jit = dict(
+        cache=True,
+        nogil=True,
+    )
+
+    @njit(inline="always", **_jit)
+    def _element_gradient(a, b, lr, D, F, w0, g_a, g_b, qg, dvec):
+        """The first-order part of :func:`_element` in scalars: g_a, g_b, qg, dvec.
+
+        u = vec(ā ⊗ b) (Eq. 5), T_k(x, y) = xᵀS_k y (Eq. 41), S_F = Σ_k F_k S_k, and the chart
+        gradient ½Q(x)ᵀ∂Π/∂x, whose columns Q(x) = right_basis(x) are the rows of G_kᵀx.
+        """
+        a0, a1, a2, a3 = a[0], a[1], a[2], a[3]
+        b0, b1, b2, b3 = b[0], b[1], b[2], b[3]
+        F0, F1, F2 = F[0], F[1], F[2]
+        l3 = lr / 3.0
+        u1 = a0 * b1 - a1 * b0 - a2 * b3 + a3 * b2
+        u2 = a0 * b2 + a1 * b3 - a2 * b0 - a3 * b1
+        u3 = a0 * b3 - a1 * b2 + a2 * b1 - a3 * b0
+        m1 = 2.0 * D[0] * (2.0 * u1 / lr - w0[0])  # 2·moment
+        m2 = 2.0 * D[1] * (2.0 * u2 / lr - w0[1])
+        m3 = 2.0 * D[2] * (2.0 * u3 / lr - w0[2])
+        taa0 = 2.0 * (a0 * a2 + a1 * a3)
+        taa1 = 2.0 * (a2 * a3 - a0 * a1)
+        taa2 = a0 * a0 - a1 * a1 - a2 * a2 + a3 * a3
+        tbb0 = 2.0 * (b0 * b2 + b1 * b3)
+        tbb1 = 2.0 * (b2 * b3 - b0 * b1)
+        tbb2 = b0 * b0 - b1 * b1 - b2 * b2 + b3 * b3
+        tab0 = a0 * b2 + a2 * b0 + a1 * b3 + a3 * b1
+        tab1 = -a0 * b1 - a1 * b0 + a2 * b3 + a3 * b2
+        tab2 = a0 * b0 - a1 * b1 - a2 * b2 + a3 * b3
+        dvec[0] = l3 * (taa0 + tab0 + tbb0)
+        dvec[1] = l3 * (taa1 + tab1 + tbb1)
+        dvec[2] = l3 * (taa2 + tab2 + tbb2)
+        mu = m1 * u1 + m2 * u2 + m3 * u3
+        qg[0] = mu + l3 * (F0 * (2.0 * taa0 + tab0) + F1 * (2.0 * taa1 + tab1) + F2 * (2.0 * taa2 + tab2))
+        qg[1] = mu + l3 * (F0 * (tab0 + 2.0 * tbb0) + F1 * (tab1 + 2.0 * tbb1) + F2 * (tab2 + 2.0 * tbb2))
+        # ∂Π/∂a = Σ 2m_k G_k b + (l/3) S_F (2a + b),  ∂Π/∂b = Σ 2m_k G_kᵀa + (l/3) S_F (a + 2b)
+        x0, x1, x2, x3 = l3 * (2.0 * a0 + b0), l3 * (2.0 * a1 + b1), l3 * (2.0 * a2 + b2), l3 * (2.0 * a3 + b3)
+        ga0 = m1 * b1 + m2 * b2 + m3 * b3 + F0 * x2 - F1 * x1 + F2 * x0
+        ga1 = -m1 * b0 + m2 * b3 - m3 * b2 + F0 * x3 - F1 * x0 - F2 * x1
+        ga2 = -m1 * b3 - m2 * b0 + m3 * b1 + F0 * x0 + F1 * x3 - F2 * x2
+        ga3 = m1 * b2 - m2 * b1 - m3 * b0 + F0 * x1 + F1 * x2 + F2 * x3
+        x0, x1, x2, x3 = l3 * (a0 + 2.0 * b0), l3 * (a1 + 2.0 * b1), l3 * (a2 + 2.0 * b2), l3 * (a3 + 2.0 * b3)
+        gb0 = -m1 * a1 - m2 * a2 - m3 * a3 + F0 * x2 - F1 * x1 + F2 * x0
+        gb1 = m1 * a0 - m2 * a3 + m3 * a2 + F0 * x3 - F1 * x0 - F2 * x1
+        gb2 = m1 * a3 + m2 * a0 - m3 * a1 + F0 * x0 + F1 * x3 - F2 * x2
+        gb3 = -m1 * a2 + m2 * a1 + m3 * a0 + F0 * x1 + F1 * x2 + F2 * x3
+        g_a[0] = 0.5 * (-a1 * ga0 + a0 * ga1 + a3 * ga2 - a2 * ga3)
+        g_a[1] = 0.5 * (-a2 * ga0 - a3 * ga1 + a0 * ga2 + a1 * ga3)
+        g_a[2] = 0.5 * (-a3 * ga0 + a2 * ga1 - a1 * ga2 + a0 * ga3)
+        g_b[0] = 0.5 * (-b1 * gb0 + b0 * gb1 + b3 * gb2 - b2 * gb3)
+        g_b[1] = 0.5 * (-b2 * gb0 - b3 * gb1 + b0 * gb2 + b1 * gb3)
+        g_b[2] = 0.5 * (-b3 * gb0 + b2 * gb1 - b1 * gb2 + b0 * gb3)
+
+    @njit(inline="always", **_jit)
+    def _element(a, b, lr, D, F, w0, hessian, mc, g_a, g_b, qg, dvec, Taa, Tab, Tbb, Da, Db):
+        """One element's terms (rod.TangentTerms, same formulas): chart gradients g_a, g_b (3),
+        qg = (qga, qgb), displacement dvec (3) and, with ``hessian``, Taa, Tab, Tbb, Da, Db (3, 3).
+        ``mc`` (6) is scratch for the moment and the factors 4·D_k/l_r."""
+        _element_gradient(a, b, lr, D, F, w0, g_a, g_b, qg, dvec)
+        if not hessian:
+            return
+        m = mc[0:3]
+        c = mc[3:6]
+        a0, a1, a2, a3 = a[0], a[1], a[2], a[3]
+        b0, b1, b2, b3 = b[0], b[1], b[2], b[3]
+        m[0] = D[0] * (2.0 * (a0 * b1 - a1 * b0 - a2 * b3 + a3 * b2) / lr - w0[0])
+        m[1] = D[1] * (2.0 * (a0 * b2 + a1 * b3 - a2 * b0 - a3 * b1) / lr - w0[1])
+        m[2] = D[2] * (2.0 * (a0 * b3 - a1 * b2 + a2 * b1 - a3 * b0) / lr - w0[2])
+        for k in range(3):
+            c[k] = 4.0 * D[k] / lr
+        element_hessian(a, b, lr, F, m, c, Taa, Tab, Tbb, Da, Db)
+
+    @njit(**_jit)
+    def _evaluate(q, y, D, gforces, target, w0, hessian, ws, Fn, Ft, Jd, Ju, Jt):
+        """Residual (Fn (n, 3), Ft (3)) of one kkt sample and, with ``hessian``, its Jacobian
+        blocks Jd, Ju (n, 3, 3) (Jl = Ju shifted and transposed) and Jt (n, 3, 3) (Jy = Jtᵀ, Jty = 0),
+        as residuals.RodProblem.evaluate. Returns (½‖F‖², ‖F‖∞)."""
+        n = Fn.shape[0]
+        lr = 1.0 / n
+        g_a = ws[0:3]
+        g_b = ws[3:6]
+        qg = ws[6:8]
+        dv = ws[8:11]
+        F = ws[11:14]
+        Taa = ws[14:23].reshape(3, 3)
+        Tab = ws[23:32].reshape(3, 3)
+        Tbb = ws[32:41].reshape(3, 3)
+        Da = ws[41:50].reshape(3, 3)
+        Db = ws[50:59].reshape(3, 3)
+        qgn = ws[59:60]
+        mc = ws[64:70]
+        for k in range(3):
+            Ft[k] = -target[k]
+        for e in range(n):  # element e: a = q_e, b = q_{e+1}; node rows j = e − 1 (as a), e (as b)
+            for k in range(3):
+                F[k] = gforces[e, k] + y[k]
+            _element(q[e], q[e + 1], lr, D, F, w0[e], hessian, mc, g_a, g_b, qg, dv, Taa, Tab, Tbb, Da, Db)
+            for k in range(3):
+                Ft[k] += dv[k]
+                Fn[e, k] = g_b[k]
+                if e:
+                    Fn[e - 1, k] += g_a[k]
+            if hessian:
+                for i in range(3):
+                    for j in range(3):
+                        Jd[e, i, j] = Tbb[i, j]
+                        Jt[e, i, j] = Db[i, j]
+                        if e:
+                            Jd[e - 1, i, j] += Taa[i, j]
+                            Jt[e - 1, i, j] += Da[i, j]
+                            Ju[e - 1, i, j] = Tab[i, j]
+                if e:
+                    qgn[0] += qg[0]  # node e − 1 now has both of its elements
+                    for i in range(3):
+                        Jd[e - 1, i, i] -= 0.25 * qgn[0]
+                qgn[0] = qg[1]
+        if hessian:
+            for i in range(3):
+                Jd[n - 1, i, i] -= 0.25 * qgn[0]
+                for j in range(3):
+                    Ju[n - 1, i, j] = 0.0
+        cost = 0.0
+        res = 0.0
+        for e in range(n):
+            for k in range(3):
+                v = Fn[e, k]
+                cost += v * v
+                res = max(res, abs(v))
+        for k in range(3):
+            cost += Ft[k] * Ft[k]
+            res = max(res, abs(Ft[k]))
+        if not (math.isfinite(cost) and math.isfinite(res)):
+            return math.inf, math.inf
+        return 0.5 * cost, res
+
+    @njit(**_jit)
+    def _inv3(A, out):
+        """Inverse of a complex 3×3 matrix by cofactors; False if singular or not finite."""
+        c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+        c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+        c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+        det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+        if det == 0 or not (math.isfinite(det.real) and math.isfinite(det.imag)):
+            return False
+        inv = 1.0 / det
+        out[0, 0] = c00 * inv
+        out[1, 0] = c01 * inv
+        out[2, 0] = c02 * inv
+        out[0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) * inv
+        out[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) * inv
+        out[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) * inv
+        out[0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) * inv
+        out[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) * inv
+        out[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * inv
+        return True
+
+    @njit(**_jit)
+    def _complex_step(Jd, Ju, Jt, Fn, Ft, lam, YU, YR, A, L, inv, M, dx, dy):
+        """d = −Re[(J + i√λ I)⁻¹ F] (banded.symmetric_lm_step) for one sample; False if it failed.
+
+        Block Thomas elimination over the n nodes with the tip multiplier's 3 columns as a border.
+        YU (n, 3, 3), YR (n, 3, 4), A, inv, M (3, 3), L (3, 4) complex scratch.
+        """
+        n = Fn.shape[0]
+        s = 1j * math.sqrt(lam)
+        for k in range(n):
+            for i in range(3):
+                for j in range(3):
+                    A[i, j] = Jd[k, i, j] + (s if i == j else 0j)
+                    L[i, j] = Jt[k, j, i]  # [Jy | F] with Jy = Jtᵀ
+                L[i, 3] = Fn[k, i]
+            if k:
+                for i in range(3):  # A −= Ju_{k−1}ᵀ YU_{k−1}, R −= Ju_{k−1}ᵀ YR_{k−1}
+                    for j in range(3):
+                        t = 0j
+                        for r in range(3):
+                            t += Ju[k - 1, r, i] * YU[k - 1, r, j]
+                        A[i, j] -= t
+                    for j in range(4):
+                        t = 0j
+                        for r in range(3):
+                            t += Ju[k - 1, r, i] * YR[k - 1, r, j]
+                        L[i, j] -= t
+            if not _inv3(A, inv):
+                return False
+            for i in range(3):
+                for j in range(3):
+                    t = 0j
+                    for r in range(3):
+                        t += inv[i, r] * Ju[k, r, j]
+                    YU[k, i, j] = t
+                for j in range(4):
+                    t = 0j
+                    for r in range(3):
+                        t += inv[i, r] * L[r, j]
+                    YR[k, i, j] = t
+        for k in range(n - 2, -1, -1):  # back substitution: X_k = YR_k − YU_k X_{k+1}, in YR
+            for i in range(3):
+                for j in range(4):
+                    t = 0j
+                    for r in range(3):
+                        t += YU[k, i, r] * YR[k + 1, r, j]
+                    YR[k, i, j] -= t
+        # border: (isI − Σ Jt_k XJ_k) w = F_t − Σ Jt_k XF_k
+        rhs = L[:, 3]
+        for i in range(3):
+            rhs[i] = Ft[i]
+            for j in range(3):
+                M[i, j] = s if i == j else 0j
+        for k in range(n):
+            for i in range(3):
+                for r in range(3):
+                    jt = Jt[k, i, r]
+                    for j in range(3):
+                        M[i, j] -= jt * YR[k, r, j]
+                    rhs[i] -= jt * YR[k, r, 3]
+        if not _inv3(M, inv):
+            return False
+        wv = L[:, 0]
+        for i in range(3):
+            t = 0j
+            for j in range(3):
+                t += inv[i, j] * rhs[j]
+            A[i, 0] = t
+        for i in range(3):
+            wv[i] = A[i, 0]
+            dy[i] = -wv[i].real
+        for k in range(n):
+            for i in range(3):
+                t = YR[k, i, 3]
+                for j in range(3):
+                    t -= YR[k, i, j] * wv[j]
+                dx[k, i] = -t.real
+        for k in range(n):
+            for i in range(3):
+                if not math.isfinite(dx[k, i]):
+                    return False
+        for i in range(3):
+            if not math.isfinite(dy[i]):
+                return False
+        return True
+
+    @njit(**_jit)
+    def _dense_jacobian(Jd, Ju, Jt, Jfull):
+        """The full (3n + 3)² Jacobian of one sample from its blocks."""
+        n = Jd.shape[0]
+        Jfull[:] = 0.0
+        for k in range(n):
+            for i in range(3):
+                for j in range(3):
+                    Jfull[3 * k + i, 3 * k + j] = Jd[k, i, j]
+                    if k < n - 1:
+                        Jfull[3 * k + i, 3 * k + 3 + j] = Ju[k, i, j]
+                        Jfull[3 * k + 3 + j, 3 * k + i] = Ju[k, i, j]
+                    Jfull[3 * n + i, 3 * k + j] = Jt[k, i, j]
+                    Jfull[3 * k + j, 3 * n + i] = Jt[k, i, j]
+
+    @njit(**_jit)
+    def _normal_step(Jd, Ju, Jt, Fn, Ft, lam, Jfull, H, dx, dy):
+        """d = −(JᵀJ + λI)⁻¹JᵀF densely (banded.lm_step's answer), where the complex step failed.
+
+        JᵀJ + λI is symmetric positive definite for λ > 0: a plain Cholesky factorisation, written
+        out (numba's LAPACK bindings would add seconds to the first compilation). Jfull, H:
+        (3n + 3)² scratch. False if the matrix or the step is not finite or not positive definite.
+        """
+        n = Fn.shape[0]
+        N = 3 * n + 3
+        _dense_jacobian(Jd, Ju, Jt, Jfull)
+        g = np.zeros(N)
+        for r in range(N):
+            fr = Fn[r // 3, r % 3] if r < 3 * n else Ft[r - 3 * n]
+            for i in range(N):
+                g[i] += Jfull[r, i] * fr
+        for i in range(N):
+            for j in range(i + 1):
+                t = 0.0
+                for r in range(N):
+                    t += Jfull[r, i] * Jfull[r, j]
+                H[i, j] = t + (lam if i == j else 0.0)
+        for j in range(N):  # H = LLᵀ, L in the lower triangle
+            t = H[j, j]
+            for k in range(j):
+                t -= H[j, k] * H[j, k]
+            if not (t > 0.0 and math.isfinite(t)):
+                return False
+            H[j, j] = math.sqrt(t)
+            for i in range(j + 1, N):
+                t = H[i, j]
+                for k in range(j):
+                    t -= H[i, k] * H[j, k]
+                H[i, j] = t / H[j, j]
+        for i in range(N):  # L z = −g, then Lᵀ d = z
+            t = -g[i]
+            for k in range(i):
+                t -= H[i, k] * g[k]
+            g[i] = t / H[i, i]
+        for i in range(N - 1, -1, -1):
+            t = g[i]
+            for k in range(i + 1, N):
+                t -= H[k, i] * g[k]
+            g[i] = t / H[i, i]
+        for i in range(N):
+            if not math.isfinite(g[i]):
+                return False
+        for k in range(n):
+            for i in range(3):
+                dx[k, i] = g[3 * k + i]
+        for i in range(3):
+            dy[i] = g[3 * n + i]
+        return True
+
+    @njit(**_jit)
+    def _slope_and_quad(Jd, Ju, Jt, Fn, Ft, dx, dy):
+        """(∇Fᵀd, ½‖Jd‖²) with ∇F = JᵀF, for the symmetric kkt Jacobian."""
+        n = Fn.shape[0]
+        slope = 0.0
+        quad = 0.0
+        for k in range(n):
+            for i in range(3):
+                jd = 0.0  # (J d) row (k, i)
+                for j in range(3):
+                    jd += Jd[k, i, j] * dx[k, j] + Jt[k, j, i] * dy[j]
+                    if k < n - 1:
+                        jd += Ju[k, i, j] * dx[k + 1, j]
+                    if k:
+                        jd += Ju[k - 1, j, i] * dx[k - 1, j]
+                quad += jd * jd
+                slope += jd * Fn[k, i]  # J symmetric: (JᵀF)ᵀd = Fᵀ(Jd)
+        for i in range(3):
+            jd = 0.0
+            for k in range(n):
+                for j in range(3):
+                    jd += Jt[k, i, j] * dx[k, j]
+            quad += jd * jd
+            slope += jd * Ft[i]
+        return slope, 0.5 * quad
+
+    @njit(**_jit)
+    def _retract(q, y, dx, dy, t, qn, yn):
+        """qn_j = q_j ⊗ Exp(t·dx_j) normalised (residuals.RodProblem.retract), yn = y + t·dy."""
+        n = dx.shape[0]
+        qn[0] = q[0]
+        for j in range(n):
+            v0, v1, v2 = t * dx[j, 0], t * dx[j, 1], t * dx[j, 2]
+            th2 = v0 * v0 + v1 * v1 + v2 * v2
+            if th2 < 1e-8:
+                sc = 0.5 - th2 / 48.0
+                ew = 1.0 - th2 / 8.0
+            else:
+                th = math.sqrt(th2)
+                sc = math.sin(0.5 * th) / th
+                ew = math.cos(0.5 * th)
+            e1, e2, e3 = sc * v0, sc * v1, sc * v2
+            p0, p1, p2, p3 = q[j + 1, 0], q[j + 1, 1], q[j + 1, 2], q[j + 1, 3]
+            r0 = p0 * ew - p1 * e1 - p2 * e2 - p3 * e3
+            r1 = p0 * e1 + p1 * ew + p2 * e3 - p3 * e2
+            r2 = p0 * e2 - p1 * e3 + p2 * ew + p3 * e1
+            r3 = p0 * e3 + p1 * e2 - p2 * e1 + p3 * ew
+            nrm = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3)
+            qn[j + 1, 0], qn[j + 1, 1], qn[j + 1, 2], qn[j + 1, 3] = r0 / nrm, r1 / nrm, r2 / nrm, r3 / nrm
+        for i in range(3):
+            yn[i] = y[i] + t * dy[i]
+
+    @njit(**_jit)
+    def _solve_one(q, y, D, gforces, target, w0, tol, run, prm, iprm, out):
+        """The LM loop of lm.levenberg_marquardt for one sample, in place on q (n+1, 4), y (3).
+
+        prm = (α, β, μ⁽⁰⁾, w, σ_low, σ_high, δ, μ_min, μ_max); iprm = (max_iterations,
+        max_backtracks, stall_iterations). out = (status, iterations, ‖f‖∞) as float64.
+        """
+        alpha, beta, mu, wf, s_low, s_high, power, mu_min, mu_max = (
+            prm[0],
+            prm[1],
+            prm[2],
+            prm[3],
+            prm[4],
+            prm[5],
+            prm[6],
+            prm[7],
+            prm[8],
+        )
+        max_it, max_bt, stall_it = iprm[0], iprm[1], iprm[2]
+        n = q.shape[0] - 1
+        ws = np.empty(208)
+        Fn = np.empty((n, 3))
+        Ft = np.empty(3)
+        Fn2 = np.empty((n, 3))
+        Ft2 = np.empty(3)
+        Jd = np.empty((n, 3, 3))
+        Ju = np.empty((n, 3, 3))
+        Jt = np.empty((n, 3, 3))
+        dx = np.empty((n, 3))
+        dy = np.empty(3)
+        qn = np.empty_like(q)
+        yn = np.empty(3)
+        YU = np.empty((n, 3, 3), dtype=np.complex128)
+        YR = np.empty((n, 3, 4), dtype=np.complex128)
+        A = np.empty((3, 3), dtype=np.complex128)
+        L = np.empty((3, 4), dtype=np.complex128)
+        inv = np.empty((3, 3), dtype=np.complex128)
+        M = np.empty((3, 3), dtype=np.complex128)
+        Jfull = np.empty((3 * n + 3, 3 * n + 3))
+        H = np.empty((3 * n + 3, 3 * n + 3))
+        cost, res = _evaluate(q, y, D, gforces, target, w0, False, ws, Fn, Ft, Jd, Ju, Jt)
+        out[1] = 0.0
+        out[2] = res
+        if not run:  # not active: the residual at the start, as the torch loop reports it
+            out[0] = _NOT_RUN
+            return
+        if not math.isfinite(cost):
+            out[0] = _DIVERGED
+            return
+        if res <= tol:
+            out[0] = _CONVERGED
+            return
+        best = res
+        since_best = 0
+        for it in range(max_it):
+            _evaluate(q, y, D, gforces, target, w0, True, ws, Fn, Ft, Jd, Ju, Jt)
+            fnorm = 0.0
+            for e in range(n):
+                for k in range(3):
+                    fnorm += Fn[e, k] * Fn[e, k]
+            for k in range(3):
+                fnorm += Ft[k] * Ft[k]
+            fnorm = math.sqrt(fnorm)
+            lam = mu * fnorm**power if power != 0.0 else mu
+            failed = not _complex_step(Jd, Ju, Jt, Fn, Ft, lam, YU, YR, A, L, inv, M, dx, dy)
+            if failed:
+                failed = not _normal_step(Jd, Ju, Jt, Fn, Ft, lam, Jfull, H, dx, dy)
+            slope = 0.0
+            quad = 0.0
+            if not failed:
+                slope, quad = _slope_and_quad(Jd, Ju, Jt, Fn, Ft, dx, dy)
+            ok = (not failed) and math.isfinite(slope) and slope < 0 and math.isfinite(quad)
+            accepted = False
+            t = 0.0
+            c_new = cost
+            r_new = res
+            if ok:
+                for m in range(max_bt + 1):
+                    tt = beta**m if m else 1.0
+                    _retract(q, y, dx, dy, tt, qn, yn)
+                    ct, rt = _evaluate(qn, yn, D, gforces, target, w0, False, ws, Fn2, Ft2, Jd, Ju, Jt)
+                    if math.isfinite(ct) and ct <= cost + alpha * tt * slope:
+                        accepted = True
+                        t = tt
+                        c_new = ct
+                        r_new = rt
+                        break
+            pred = t * slope + t * t * quad
+            sigma = 0.0
+            if accepted and pred < 0:
+                sigma = (c_new - cost) / min(pred, -1e-300)
+            if sigma < s_low:
+                mu *= wf
+            if failed:
+                mu *= wf**3
+            if sigma > s_high:
+                mu /= wf
+            mu = max(mu, mu_min)
+            if accepted:
+                res = r_new
+                cost = c_new
+                q[:] = qn
+                y[:] = yn
+            out[1] = it + 1.0
+            out[2] = res
+            if res <= 0.5 * best:
+                best = res
+                since_best = 0
+            else:
+                since_best += 1
+            if res <= tol:
+                out[0] = _CONVERGED
+                return
+            if mu >= mu_max:
+                out[0] = _DIVERGED
+                return
+            if since_best >= stall_it:
+                out[0] = _STALLED
+                return
+        out[0] = _MAX_ITERATIONS
+
+    @njit(parallel=True, **_jit)
+    def _solve_batch(q, y, D, gforces, target, w0, tol, active, prm, iprm, out):
+        for b in prange(q.shape[0]):
+            _solve_one(q[b], y[b], D[b], gforces[b], target[b], w0[b], tol[b], active[b], prm, iprm, out[b])
+
+    @njit(parallel=True, **_jit)
+    def _evaluate_batch(q, y, D, gforces, target, w0, hessian, Fn, Ft, Jd, Ju, Jt):
+        for b in prange(q.shape[0]):
+            ws = np.empty(208)
+            _evaluate(q[b], y[b], D[b], gforces[b], target[b], w0[b], hessian, ws, Fn[b], Ft[b], Jd[b], Ju[b], Jt[b])
+
+    @njit(parallel=True, **_jit)
+    def _step_batch(Jd, Ju, Jt, Fn, Ft, lam, dx, dy, failed):
+        n = Fn.shape[1]
+        for b in prange(Fn.shape[0]):
+            YU = np.empty((n, 3, 3), dtype=np.complex128)
+            YR = np.empty((n, 3, 4), dtype=np.complex128)
+            A = np.empty((3, 3), dtype=np.complex128)
+            L = np.empty((3, 4), dtype=np.complex128)
+            inv = np.empty((3, 3), dtype=np.complex128)
+            M = np.empty((3, 3), dtype=np.complex128)
+            ok = _complex_step(Jd[b], Ju[b], Jt[b], Fn[b], Ft[b], lam[b], YU, YR, A, L, inv, M, dx[b], dy[b])
+            if not ok:
+                Jfull = np.empty((3 * n + 3, 3 * n + 3))
+                H = np.empty((3 * n + 3, 3 * n + 3))
+                ok = _normal_step(Jd[b], Ju[b], Jt[b], Fn[b], Ft[b], lam[b], Jfull, H, dx[b], dy[b])
+            failed[b] = not ok
+
+
+def _array(x: torch.Tensor, *shape: int) -> np.ndarray:
+    """A contiguous float64 numpy copy of x, broadcast to ``shape``."""
+    return np.array(x.detach().to(torch.float64).expand(*shape).numpy(), dtype=np.float64, order="C")
+
+
+def _inputs(problem, state):
+    """The problem's arrays as float64 numpy copies (the kernels write q and y in place)."""
+    B, n = state.q.shape[0], problem.n
+    w0 = problem.rest_curvature
+    return (
+        _array(state.q, B, n + 1, 4),
+        _array(state.y[:, :3], B, 3),
+        _array(problem.stiffness, B, 3),
+        _array(problem.gravity_forces, B, n, 3),
+        _array(problem.target, B, 3),
+        np.zeros((B, n, 3)) if w0 is None else _array(w0, B, n, 3),
+    )
+
+
+def _run(kernel, *args) -> None:
+    """Run a parallel kernel on torch's number of threads. Numba's OpenMP layer shares the
+    OpenMP runtime with torch, and starting it resets the runtime's thread count (measured:
+    torch at 1 thread ran on 2 afterwards), so torch's setting is put back."""
+    threads = torch.get_num_threads()
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        kernel(*args)
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+
+def _announce_compilation() -> None:
+    """Say so when the first solve of this process has to compile the kernels (no disk cache)."""
+    if _solve_batch.signatures:
+        return
+    try:
+        cached = os.path.exists(_solve_batch._cache._cache_file._index_path)
+    except AttributeError:  # another numba version: say nothing
+        return
+    if not cached:
+        logger.warning("torchcont: compiling the CPU solver kernels (numba; once, about 20 s, then cached)")
+
+
+def levenberg_marquardt(problem, state, config, active=None, tol=None):
+    """:func:`torchcont.lm.levenberg_marquardt` for a free kkt problem (see :func:`applies`)."""
+    from . import lm
+    from .residuals import State
+
+    B, dt = state.q.shape[0], state.q.dtype
+    q, y, D, gf, target, w0 = _inputs(problem, state)
+    tol = config.tolerance(dt) if tol is None else tol
+    tol_b = tol.detach().double().numpy().copy() if isinstance(tol, torch.Tensor) else np.full(B, float(tol))
+    act = np.ones(B, dtype=np.bool_) if active is None else active.numpy().copy()
+    prm = np.array(
+        [
+            config.alpha,
+            config.beta,
+            config.mu,
+            config.w,
+            config.sigma_low,
+            config.sigma_high,
+            config.damping_power,
+            config.mu_min,
+            config.mu_max,
+        ],
+        dtype=np.float64,
+    )
+    iprm = np.array([config.max_iterations, config.max_backtracks, config.stall_iterations], dtype=np.int64)
+    out = np.empty((B, 3))
+    _announce_compilation()
+    _run(_solve_batch, q, y, D, gf, target, w0, tol_b, act, prm, iprm, out)
+    yq = state.y.clone()
+    yq[:, :3] = torch.from_numpy(y).to(dt)
+    status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
+    return lm.LMResult(State(torch.from_numpy(q).to(dt), yq), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
+
+
+def evaluate(problem, state, jacobian: bool = True):
+    """Residual and Jacobian blocks of a free kkt problem from the kernels (tests compare them with
+    :meth:`torchcont.residuals.RodProblem.evaluate`): (Fn, Ft, Jd, Ju, Jt) as torch tensors."""
+    q, y, D, gf, target, w0 = _inputs(problem, state)
+    B, n = q.shape[0], problem.n
+    Fn, Ft = np.empty((B, n, 3)), np.empty((B, 3))
+    Jd, Ju, Jt = (np.zeros((B, n, 3, 3)) for _ in range(3))
+    _run(_evaluate_batch, q, y, D, gf, target, w0, jacobian, Fn, Ft, Jd, Ju, Jt)
+    return tuple(torch.from_numpy(x) for x in (Fn, Ft, Jd, Ju, Jt))
+
+
+def symmetric_step(Jd, Ju, Jt, Fn, Ft, lam):
+    """The LM step of the kernels for blocks as :func:`evaluate` returns them: (dx, dy, failed)."""
+    B, n = Fn.shape[:2]
+    dx, dy = np.empty((B, n, 3)), np.empty((B, 3))
+    failed = np.empty(B, dtype=np.bool_)
+    arrays = (_array(x, *x.shape) for x in (Jd, Ju, Jt, Fn, Ft, lam))
+    _run(_step_batch, *arrays, dx, dy, failed)
+    return torch.from_numpy(dx), torch.from_numpy(dy), torch.from_numpy(failed)
