@@ -54,7 +54,7 @@ def _problem(B: int, n: int, seed: int, rest: float = 0.0, spread: float = 0.2) 
 @pytest.mark.parametrize("n, rest", [(2, 0.0), (5, 0.5), (20, 0.0), (20, 0.5)])
 def test_residual_and_jacobian_equal_the_torch_terms(n, rest):
     problem, state = _problem(16, n, seed=n, rest=rest)
-    Fn, Ft, Jd, Ju, Jt = kernels.evaluate(problem, state)
+    Fn, Ft, Jd, Ju, Jt, _, _ = kernels.evaluate(problem, state)
     Fn0, Ft0, J = problem.evaluate(state)
     for got, want in ((Fn, Fn0), (Ft, Ft0), (Jd, J.Jd), (Ju, J.Ju), (Jt, J.Jt)):
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-13)
@@ -70,7 +70,7 @@ def test_residual_and_jacobian_equal_the_torch_terms(n, rest):
 @pytest.mark.parametrize("lam", [1e-9, 1e-3, 10.0])
 def test_step_equals_the_banded_steps(lam):
     problem, state = _problem(40, 20, seed=3)
-    Fn, Ft, Jd, Ju, Jt = kernels.evaluate(problem, state)
+    Fn, Ft, Jd, Ju, Jt, _, _ = kernels.evaluate(problem, state)
     _, _, J = problem.evaluate(state)
     lam_b = torch.full((40,), lam, dtype=torch.float64)
     dx, dy, failed = kernels.symmetric_step(Jd, Ju, Jt, Fn, Ft, lam_b)
@@ -160,7 +160,8 @@ def test_torch_thread_count_is_kept():
 
 def test_not_used_where_it_does_not_apply():
     problem, state = _problem(4, 5, seed=2)
-    assert not kernels.applies(problem, state, dataclasses.replace(LMConfig(), marquardt=True))
+    assert kernels.applies(problem, state, dataclasses.replace(LMConfig(), marquardt=True))
+    assert not kernels.applies(problem, state, TORCH)
     assert not kernels.applies(dataclasses.replace(problem, formulation="forward"), state, LMConfig())
     assert not kernels.applies(problem, State(state.q.half(), state.y), LMConfig())
 
@@ -169,3 +170,97 @@ def test_generated_hessian_is_up_to_date():
     codegen = pytest.importorskip("torchcont._codegen")  # needs sympy (a dependency of torch)
     path = pathlib.Path(kernels.__file__).with_name("_element_hessian.py")
     assert path.read_text() == codegen.generate(), "run: python -m torchcont._codegen"
+
+
+# ---------------------------------------------------------------------------------------------
+# Contacts: the inner solves of the augmented-Lagrangian loop (torchcont.contact)
+# ---------------------------------------------------------------------------------------------
+
+CONTACT_TARGETS = [
+    [100.0, 200.0, -800.0], [0.0, 250.0, -700.0], [-150.0, 300.0, -650.0], [50.0, 150.0, -850.0],
+    [200.0, 350.0, -500.0], [-50.0, 400.0, -550.0], [120.0, -200.0, -800.0], [0.0, 320.0, -600.0],
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def contact_problem():
+    """The first inner solve with contact slots of a torch contact loop (E3.1 cylinder)."""
+    captured = []
+    real = LM.levenberg_marquardt
+
+    def spy(problem, state, config, *args, **kwargs):
+        if problem.n_contacts and not captured:
+            captured.append((problem, State(state.q.clone(), state.y.clone()), config, kwargs.get("tol")))
+        return real(problem, state, config, *args, **kwargs)
+
+    robot = tc.Robot.paper()
+    P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
+    LM.levenberg_marquardt = spy
+    try:
+        tc.solve(robot, P, obstacles=[tc.Cylinder.preset("paper-e3.1")], config=TORCH)
+    finally:
+        LM.levenberg_marquardt = real
+    assert captured, "no contact solve"
+    return captured[0]
+
+
+def test_contact_residual_and_jacobian_equal_the_torch_terms(contact_problem):
+    problem, state, _, _ = contact_problem
+    h0 = 3
+    Fn, Ft, Jd, Ju, Jt, Jc, slope = kernels.evaluate(problem, state)
+    Fn0, Ft0, J = problem.evaluate(state)
+    assert problem.n_contacts >= 2 and bool(slope.any())
+    for got, want in (
+        (Fn, Fn0), (Ft, Ft0), (Jd, J.Jd), (Ju, J.Ju), (Jt, J.Jt[:, :, :h0]),
+        (slope[:, None, :, None] * Jc, J.Jt[:, :, h0:]),  # contact rows: slope · ∂(n·r_c)/∂δ
+        (-Jc.mT, J.Jy[..., h0:]),  # force columns: minus the generalized force
+    ):  # fmt: skip
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(
+        torch.diagonal(J.Jty[:, h0:, h0:], dim1=1, dim2=2), (1 / problem.contact_rho)[:, None].expand_as(slope)
+    )
+
+
+@pytest.mark.parametrize("marquardt", [True, False])
+def test_bordered_step_equals_banded_lm_step(contact_problem, marquardt):
+    problem, state, _, _ = contact_problem
+    Fn, Ft, Jd, Ju, Jt, Jc, slope = kernels.evaluate(problem, state)
+    _, _, J = problem.evaluate(state)
+    lam = torch.full((Fn.shape[0],), 1e-3, dtype=torch.float64)
+    dx, dy, gx, gy, failed = kernels.bordered_step(
+        Jd, Ju, Jt, Jc, slope, 1 / problem.contact_rho, Fn, Ft, lam, marquardt
+    )
+    dx0, dy0, gx0, gy0, failed0 = banded.lm_step(J, Fn, Ft, lam, marquardt)
+    assert not failed.any() and not failed0.any()
+    for got, want in ((dx, dx0), (dy, dy0), (gx, gx0), (gy, gy0)):
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-10 * want.abs().amax())
+
+
+@pytest.mark.parametrize("frozen", [False, True])
+def test_contact_inner_solve_takes_the_same_iterations(contact_problem, frozen):
+    problem, state, config, tol = contact_problem
+    if frozen:  # the re-solve of contact.solve_contact with each contact's branch fixed
+        d = rod.element_displacements(state.q, 1.0 / problem.n)
+        problem = dataclasses.replace(problem, contact_frozen=problem.contact_engaged(d))
+    config = dataclasses.replace(config, kernels=True)  # the captured loop ran on torch
+    assert kernels.applies(problem, state, config)
+    got = LM.levenberg_marquardt(problem, state, config, tol=tol)
+    want = LM.levenberg_marquardt(problem, state, dataclasses.replace(config, kernels=False), tol=tol)
+    assert torch.equal(got.status, want.status) and torch.equal(got.iterations, want.iterations)
+    conv = got.status == int(Status.CONVERGED)
+    assert conv.sum() >= len(conv) // 2
+    torch.testing.assert_close(got.state.q[conv], want.state.q[conv], rtol=0, atol=1e-8)
+    torch.testing.assert_close(got.state.y[conv], want.state.y[conv], rtol=0, atol=1e-8)
+
+
+def test_public_contact_solve_agrees():
+    robot = tc.Robot.paper()
+    P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
+    cyl = [tc.Cylinder.preset("paper-e3.1")]
+    a = tc.solve(robot, P, obstacles=cyl)
+    b = tc.solve(robot, P, obstacles=cyl, config=TORCH)
+    assert a.status.tolist() == b.status.tolist() and bool(a.converged.all())
+    assert torch.equal(a.iterations, b.iterations)
+    assert bool(a.contacts.any())
+    torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=1e-3)  # mm, the contact tolerance
+    torch.testing.assert_close(a.contact_forces, b.contact_forces, rtol=0, atol=1e-5)  # N, to the loop's tolerances

@@ -56,9 +56,7 @@ def applies(problem, state, config) -> bool:
     return (
         ENABLED
         and problem.formulation == "kkt"
-        and not problem.n_contacts
         and config.kernels
-        and not config.marquardt
         and q.device.type == "cpu"
         and q.dtype in (torch.float64, torch.float32)
         and problem.n >= 2
@@ -142,10 +140,19 @@ if numba is not None:
         element_hessian(a, b, lr, F, m, c, Taa, Tab, Tbb, Da, Db)
 
     @njit(**_jit)
-    def _evaluate(q, y, D, gforces, target, w0, hessian, ws, Fn, Ft, Jd, Ju, Jt):
-        """Residual (Fn (n, 3), Ft (3)) of one kkt sample and, with ``hessian``, its Jacobian
-        blocks Jd, Ju (n, 3, 3) (Jl = Ju shifted and transposed) and Jt (n, 3, 3) (Jy = Jtᵀ, Jty = 0),
-        as residuals.RodProblem.evaluate. Returns (½‖F‖², ‖F‖∞)."""
+    def _evaluate(q, y, D, gforces, target, w0, C, hessian, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope):
+        """Residual (Fn (n, 3), Ft (3 + m)) of one kkt sample and, with ``hessian``, its Jacobian
+        blocks, as residuals.RodProblem.evaluate: Jd, Ju (n, 3, 3) (Jl = Ju shifted and
+        transposed), Jt (n, 3, 3) = ∂r_n/∂δ_j (the tip rows; Jy's tip columns are Jtᵀ) and, for the
+        m contacts, Jc (n, m, 3) = ∂(n_c·r_c)/∂δ_j and the branch slopes cslope (m) (the contact
+        rows are cslope·Jc, their force columns −Jcᵀ, Jty = diag(0, 1/ρ)).
+
+        C = (W (m, n), normals (m, 3), offsets h (m), multipliers λ (m), 1/ρ (1,), frozen mode (1,),
+        frozen branches (m,), scratch (m,)): the contact slots (RodProblem.contact_*), m ≥ 0.
+        y = (μ (3), f (m)). Returns (½‖F‖², ‖F‖∞).
+        """
+        Wc, Nc, hc, lamc, inv_rho, frz_mode, frz, rc = C
+        m = hc.shape[0]
         n = Fn.shape[0]
         lr = 1.0 / n
         g_a = ws[0:3]
@@ -162,15 +169,36 @@ if numba is not None:
         mc = ws[64:70]
         for k in range(3):
             Ft[k] = -target[k]
+        for c in range(m):
+            rc[c] = 0.0
+            if hessian:
+                for j in range(n):
+                    for k in range(3):
+                        Jc[j, c, k] = 0.0
         for e in range(n):  # element e: a = q_e, b = q_{e+1}; node rows j = e − 1 (as a), e (as b)
             for k in range(3):
                 F[k] = gforces[e, k] + y[k]
+            for c in range(m):  # Eqs. 34–36: a contact force f·n at r_c works through every element before it
+                wf = Wc[c, e] * y[3 + c]
+                if wf != 0.0:
+                    for k in range(3):
+                        F[k] -= wf * Nc[c, k]
             _element(q[e], q[e + 1], lr, D, F, w0[e], hessian, mc, g_a, g_b, qg, dv, Taa, Tab, Tbb, Da, Db)
             for k in range(3):
                 Ft[k] += dv[k]
                 Fn[e, k] = g_b[k]
                 if e:
                     Fn[e - 1, k] += g_a[k]
+            for c in range(m):
+                w = Wc[c, e]
+                if w == 0.0:
+                    continue
+                rc[c] += w * (Nc[c, 0] * dv[0] + Nc[c, 1] * dv[1] + Nc[c, 2] * dv[2])
+                if hessian:
+                    for j in range(3):
+                        Jc[e, c, j] += w * (Nc[c, 0] * Db[0, j] + Nc[c, 1] * Db[1, j] + Nc[c, 2] * Db[2, j])
+                        if e:
+                            Jc[e - 1, c, j] += w * (Nc[c, 0] * Da[0, j] + Nc[c, 1] * Da[1, j] + Nc[c, 2] * Da[2, j])
             if hessian:
                 for i in range(3):
                     for j in range(3):
@@ -190,6 +218,11 @@ if numba is not None:
                 Jd[n - 1, i, i] -= 0.25 * qgn[0]
                 for j in range(3):
                     Ju[n - 1, i, j] = 0.0
+        for c in range(m):  # (f − max(0, λ − ρc))/ρ, c = n·r_c − h (residuals.RodProblem._contact_rows)
+            s = lamc[c] - (rc[c] - hc[c]) / inv_rho[0]
+            engaged = frz[c] if frz_mode[0] else s > 0.0
+            Ft[3 + c] = (y[3 + c] - (s if engaged else 0.0)) * inv_rho[0]
+            cslope[c] = 1.0 if engaged else 0.0
         cost = 0.0
         res = 0.0
         for e in range(n):
@@ -197,7 +230,7 @@ if numba is not None:
                 v = Fn[e, k]
                 cost += v * v
                 res = max(res, abs(v))
-        for k in range(3):
+        for k in range(3 + m):
             cost += Ft[k] * Ft[k]
             res = max(res, abs(Ft[k]))
         if not (math.isfinite(cost) and math.isfinite(res)):
@@ -407,6 +440,227 @@ if numba is not None:
         return slope, 0.5 * quad
 
     @njit(**_jit)
+    def _full_blocks(Jd, Ju, Jt, Jc, cslope, Tf, Jyf, Jtf):
+        """The node block T (3n, 3n) of J, its global columns Jy (3n, h) and rows Jt (g, 3n)
+        densely, for h = g = 3 + m (tip multiplier, then the m contact forces)."""
+        n = Jd.shape[0]
+        m = cslope.shape[0]
+        Tf[:] = 0.0
+        for j in range(n):
+            for r in range(3):
+                for c in range(3):
+                    Tf[3 * j + r, 3 * j + c] = Jd[j, r, c]
+                    if j < n - 1:
+                        Tf[3 * j + r, 3 * j + 3 + c] = Ju[j, r, c]
+                        Tf[3 * j + 3 + c, 3 * j + r] = Ju[j, r, c]  # Jl_{j+1} = Ju_jᵀ
+                    Jyf[3 * j + r, c] = Jt[j, c, r]
+                    Jtf[c, 3 * j + r] = Jt[j, c, r]
+                for c in range(m):
+                    Jyf[3 * j + r, 3 + c] = -Jc[j, c, r]  # ∂Fn/∂f: the force's generalized force
+                    Jtf[3 + c, 3 * j + r] = cslope[c] * Jc[j, c, r]
+
+    @njit(**_jit)
+    def _bordered_step(Jd, Ju, Jt, Jc, cslope, inv_rho, Fn, Ft, lam, marquardt, sc, dx, dy, gx, gy):
+        """d = −(JᵀJ + λS)⁻¹JᵀF for one sample with m contacts (banded.lm_step, same algebra).
+
+        JᵀJ restricted to the node unknowns is banded (bandwidth 8: pentadiagonal 3×3 blocks) and
+        factorised by a banded Cholesky; the rank-g rows Jt are kept out of it with the auxiliary
+        z = Jt·d + F_t, and the border of h + g unknowns (w = (dy, z)) is closed by its Schur
+        complement, solved with partial pivoting. S = diag(JᵀJ) (floored at 1e-12 of its largest
+        entry) if ``marquardt``, else I. Also returns the gradient JᵀF in gx (n, 3), gy (h).
+        ``sc``: scratch arrays from :func:`_bordered_scratch`. False if it failed.
+        """
+        Tf, Jyf, Jtf, A, X, E, Mb, bw, Sx, Sy, gxn, gyn = sc
+        n = Fn.shape[0]
+        m = cslope.shape[0]
+        nx, h = 3 * n, 3 + m
+        g = h
+        nb = h + g
+        _full_blocks(Jd, Ju, Jt, Jc, cslope, Tf, Jyf, Jtf)
+        kd = 8
+        for i in range(nx):
+            lo, hi = max(0, i - 5), min(nx - 1, i + 5)
+            for k in range(max(0, i - kd), i + 1):  # A = TᵀT in the band (lower half)
+                t = 0.0
+                for r in range(lo, min(hi, k + 5) + 1):
+                    t += Tf[r, i] * Tf[r, k]
+                A[i, k] = t
+            t = 0.0
+            for r in range(lo, hi + 1):
+                t += Tf[r, i] * Fn[r // 3, r % 3]
+            gxn[i] = t
+            for c in range(h):  # E = [Tᵀ Jy | Jtᵀ]
+                t = 0.0
+                for r in range(lo, hi + 1):
+                    t += Tf[r, i] * Jyf[r, c]
+                E[i, c] = t
+            for c in range(g):
+                E[i, h + c] = Jtf[c, i]
+        for c in range(h):
+            t = 0.0
+            for r in range(nx):
+                t += Jyf[r, c] * Fn[r // 3, r % 3]
+            gyn[c] = t
+            for c2 in range(c + 1):  # Nyy = JyᵀJy (symmetric), in Mb for now
+                t = 0.0
+                for r in range(nx):
+                    t += Jyf[r, c] * Jyf[r, c2]
+                Mb[c, c2] = t
+                Mb[c2, c] = t
+        # gradient JᵀF and the Marquardt scale diag(JᵀJ)
+        for i in range(nx):
+            t = gxn[i]
+            u = A[i, i]
+            for c in range(g):
+                t += Jtf[c, i] * Ft[c]
+                u += Jtf[c, i] * Jtf[c, i]
+            gx[i // 3, i % 3] = t
+            Sx[i] = u
+        for c in range(h):
+            gy[c] = gyn[c] + (inv_rho * Ft[c] if c >= 3 else 0.0)
+            Sy[c] = Mb[c, c] + (inv_rho * inv_rho if c >= 3 else 0.0)
+        if marquardt:
+            top = 0.0
+            for i in range(nx):
+                top = max(top, Sx[i])
+            for c in range(h):
+                top = max(top, Sy[c])
+            floor = 1e-12 * max(top, 1e-300)
+            for i in range(nx):
+                Sx[i] = max(Sx[i], floor)
+            for c in range(h):
+                Sy[c] = max(Sy[c], floor)
+        else:
+            Sx[:] = 1.0
+            Sy[:] = 1.0
+        for i in range(nx):
+            A[i, i] += lam * Sx[i]
+        for j in range(nx):  # banded Cholesky A = LLᵀ, in place (lower band)
+            t = A[j, j]
+            for k in range(max(0, j - kd), j):
+                t -= A[j, k] * A[j, k]
+            if not (t > 0.0 and math.isfinite(t)):
+                return False
+            A[j, j] = math.sqrt(t)
+            for i in range(j + 1, min(nx, j + kd + 1)):
+                t = A[i, j]
+                for k in range(max(0, i - kd), j):
+                    t -= A[i, k] * A[j, k]
+                A[i, j] = t / A[j, j]
+        for i in range(nx):  # X = A⁻¹ [−gxn | E]
+            X[i, 0] = -gxn[i]
+            for c in range(nb):
+                X[i, 1 + c] = E[i, c]
+        for i in range(nx):
+            for k in range(max(0, i - kd), i):
+                lik = A[i, k]
+                for c in range(nb + 1):
+                    X[i, c] -= lik * X[k, c]
+            for c in range(nb + 1):
+                X[i, c] /= A[i, i]
+        for i in range(nx - 1, -1, -1):
+            for k in range(i + 1, min(nx, i + kd + 1)):
+                lki = A[k, i]
+                for c in range(nb + 1):
+                    X[i, c] -= lki * X[k, c]
+            for c in range(nb + 1):
+                X[i, c] /= A[i, i]
+        # border: M = Z − Eᵀ A⁻¹ E, Z = [[Nyy + λS_y, Jtyᵀ], [Jty, −I]], Jty = diag(0, 1/ρ)
+        for a in range(nb):
+            for b in range(nb):
+                if a < h and b < h:
+                    z = Mb[a, b] + (lam * Sy[a] if a == b else 0.0)
+                elif a >= h and b >= h:
+                    z = -1.0 if a == b else 0.0
+                else:
+                    z = inv_rho if (a - b == h or b - a == h) and min(a, b) >= 3 else 0.0
+                Mb[a, b] = z
+        for a in range(nb):
+            t = (-gyn[a]) if a < h else -Ft[a - h]
+            for i in range(nx):
+                t -= E[i, a] * X[i, 0]
+            bw[a] = t
+            for b in range(a + 1):  # Eᵀ A⁻¹ E is symmetric
+                t = Mb[a, b]
+                for i in range(nx):
+                    t -= E[i, a] * X[i, 1 + b]
+                Mb[a, b] = t
+                Mb[b, a] = t
+        for k in range(nb):  # Gaussian elimination with partial pivoting, M w = bw
+            p = k
+            for i in range(k + 1, nb):
+                if abs(Mb[i, k]) > abs(Mb[p, k]):
+                    p = i
+            if not (Mb[p, k] != 0.0 and math.isfinite(Mb[p, k])):
+                return False
+            if p != k:
+                for c in range(nb):
+                    Mb[k, c], Mb[p, c] = Mb[p, c], Mb[k, c]
+                bw[k], bw[p] = bw[p], bw[k]
+            for i in range(k + 1, nb):
+                f = Mb[i, k] / Mb[k, k]
+                if f != 0.0:
+                    for c in range(k, nb):
+                        Mb[i, c] -= f * Mb[k, c]
+                    bw[i] -= f * bw[k]
+        for k in range(nb - 1, -1, -1):
+            t = bw[k]
+            for c in range(k + 1, nb):
+                t -= Mb[k, c] * bw[c]
+            bw[k] = t / Mb[k, k]
+        for i in range(nx):
+            t = X[i, 0]
+            for c in range(nb):
+                t -= X[i, 1 + c] * bw[c]
+            dx[i // 3, i % 3] = t
+            if not math.isfinite(t):
+                return False
+        for c in range(h):
+            dy[c] = bw[c]
+            if not math.isfinite(bw[c]):
+                return False
+        return True
+
+    @njit(**_jit)
+    def _bordered_scratch(n, m):
+        """Scratch arrays of :func:`_bordered_step` for n elements and m contacts."""
+        nx, h = 3 * n, 3 + m
+        nb = 2 * h
+        return (
+            np.empty((nx, nx)),
+            np.empty((nx, h)),
+            np.empty((h, nx)),
+            np.zeros((nx, nx)),
+            np.empty((nx, nb + 1)),
+            np.empty((nx, nb)),
+            np.empty((nb, nb)),
+            np.empty(nb),
+            np.empty(nx),
+            np.empty(h),
+            np.empty(nx),
+            np.empty(h),
+        )
+
+    @njit(**_jit)
+    def _quad(Tf, Jyf, Jtf, inv_rho, dx, dy):
+        """½‖J d‖² from the dense blocks of :func:`_full_blocks`."""
+        nx, h = Jyf.shape
+        quad = 0.0
+        for r in range(nx):
+            t = 0.0
+            for i in range(max(0, r - 5), min(nx, r + 6)):
+                t += Tf[r, i] * dx[i // 3, i % 3]
+            for c in range(h):
+                t += Jyf[r, c] * dy[c]
+            quad += t * t
+        for c in range(h):
+            t = inv_rho * dy[c] if c >= 3 else 0.0
+            for i in range(nx):
+                t += Jtf[c, i] * dx[i // 3, i % 3]
+            quad += t * t
+        return 0.5 * quad
+
+    @njit(**_jit)
     def _retract(q, y, dx, dy, t, qn, yn):
         """qn_j = q_j ⊗ Exp(t·dx_j) normalised (residuals.RodProblem.retract), yn = y + t·dy."""
         n = dx.shape[0]
@@ -429,41 +683,43 @@ if numba is not None:
             r3 = p0 * e3 + p1 * e2 - p2 * e1 + p3 * ew
             nrm = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3)
             qn[j + 1, 0], qn[j + 1, 1], qn[j + 1, 2], qn[j + 1, 3] = r0 / nrm, r1 / nrm, r2 / nrm, r3 / nrm
-        for i in range(3):
+        for i in range(y.shape[0]):
             yn[i] = y[i] + t * dy[i]
 
     @njit(**_jit)
-    def _solve_one(q, y, D, gforces, target, w0, tol, run, prm, iprm, out):
-        """The LM loop of lm.levenberg_marquardt for one sample, in place on q (n+1, 4), y (3).
+    def _solve_one(q, y, D, gforces, target, w0, C, tol, run, marquardt, prm, iprm, out):
+        """The LM loop of lm.levenberg_marquardt for one sample, in place on q (n+1, 4), y (3 + m).
 
-        prm = (α, β, μ⁽⁰⁾, w, σ_low, σ_high, δ, μ_min, μ_max); iprm = (max_iterations,
-        max_backtracks, stall_iterations). out = (status, iterations, ‖f‖∞) as float64.
+        C: the sample's contact slots as :func:`_evaluate` takes them (m = 0: a free solve).
+        Free solves without Marquardt scaling take the complex-shift step (J is symmetric), the
+        others the bordered normal equations. prm = (α, β, μ⁽⁰⁾, w, σ_low, σ_high, δ, μ_min,
+        μ_max); iprm = (max_iterations, max_backtracks, stall_iterations). out = (status,
+        iterations, ‖f‖∞) as float64.
         """
-        alpha, beta, mu, wf, s_low, s_high, power, mu_min, mu_max = (
-            prm[0],
-            prm[1],
-            prm[2],
-            prm[3],
-            prm[4],
-            prm[5],
-            prm[6],
-            prm[7],
-            prm[8],
-        )
+        alpha, beta, mu, wf, s_low, s_high, power = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6]
+        mu_min, mu_max = prm[7], prm[8]
         max_it, max_bt, stall_it = iprm[0], iprm[1], iprm[2]
         n = q.shape[0] - 1
+        m = C[2].shape[0]
+        h = 3 + m
+        inv_rho = C[4][0]
+        symmetric = m == 0 and not marquardt
         ws = np.empty(208)
         Fn = np.empty((n, 3))
-        Ft = np.empty(3)
+        Ft = np.empty(h)
         Fn2 = np.empty((n, 3))
-        Ft2 = np.empty(3)
+        Ft2 = np.empty(h)
         Jd = np.empty((n, 3, 3))
         Ju = np.empty((n, 3, 3))
         Jt = np.empty((n, 3, 3))
+        Jc = np.empty((n, m, 3))
+        cslope = np.empty(m)
         dx = np.empty((n, 3))
-        dy = np.empty(3)
+        dy = np.empty(h)
+        gx = np.empty((n, 3))
+        gy = np.empty(h)
         qn = np.empty_like(q)
-        yn = np.empty(3)
+        yn = np.empty(h)
         YU = np.empty((n, 3, 3), dtype=np.complex128)
         YR = np.empty((n, 3, 4), dtype=np.complex128)
         A = np.empty((3, 3), dtype=np.complex128)
@@ -472,7 +728,8 @@ if numba is not None:
         M = np.empty((3, 3), dtype=np.complex128)
         Jfull = np.empty((3 * n + 3, 3 * n + 3))
         H = np.empty((3 * n + 3, 3 * n + 3))
-        cost, res = _evaluate(q, y, D, gforces, target, w0, False, ws, Fn, Ft, Jd, Ju, Jt)
+        sc = _bordered_scratch(n if not symmetric else 1, m)
+        cost, res = _evaluate(q, y, D, gforces, target, w0, C, False, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
         out[1] = 0.0
         out[2] = res
         if not run:  # not active: the residual at the start, as the torch loop reports it
@@ -487,32 +744,42 @@ if numba is not None:
         best = res
         since_best = 0
         for it in range(max_it):
-            _evaluate(q, y, D, gforces, target, w0, True, ws, Fn, Ft, Jd, Ju, Jt)
+            _evaluate(q, y, D, gforces, target, w0, C, True, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
             fnorm = 0.0
             for e in range(n):
                 for k in range(3):
                     fnorm += Fn[e, k] * Fn[e, k]
-            for k in range(3):
+            for k in range(h):
                 fnorm += Ft[k] * Ft[k]
             fnorm = math.sqrt(fnorm)
             lam = mu * fnorm**power if power != 0.0 else mu
-            failed = not _complex_step(Jd, Ju, Jt, Fn, Ft, lam, YU, YR, A, L, inv, M, dx, dy)
-            if failed:
-                failed = not _normal_step(Jd, Ju, Jt, Fn, Ft, lam, Jfull, H, dx, dy)
             slope = 0.0
             quad = 0.0
-            if not failed:
-                slope, quad = _slope_and_quad(Jd, Ju, Jt, Fn, Ft, dx, dy)
+            if symmetric:
+                failed = not _complex_step(Jd, Ju, Jt, Fn, Ft, lam, YU, YR, A, L, inv, M, dx, dy)
+                if failed:
+                    failed = not _normal_step(Jd, Ju, Jt, Fn, Ft, lam, Jfull, H, dx, dy)
+                if not failed:
+                    slope, quad = _slope_and_quad(Jd, Ju, Jt, Fn, Ft, dx, dy)
+            else:
+                failed = not _bordered_step(Jd, Ju, Jt, Jc, cslope, inv_rho, Fn, Ft, lam, marquardt, sc, dx, dy, gx, gy)
+                if not failed:
+                    for e in range(n):
+                        for k in range(3):
+                            slope += gx[e, k] * dx[e, k]
+                    for k in range(h):
+                        slope += gy[k] * dy[k]
+                    quad = _quad(sc[0], sc[1], sc[2], inv_rho, dx, dy)
             ok = (not failed) and math.isfinite(slope) and slope < 0 and math.isfinite(quad)
             accepted = False
             t = 0.0
             c_new = cost
             r_new = res
             if ok:
-                for m in range(max_bt + 1):
-                    tt = beta**m if m else 1.0
+                for k in range(max_bt + 1):
+                    tt = beta**k if k else 1.0
                     _retract(q, y, dx, dy, tt, qn, yn)
-                    ct, rt = _evaluate(qn, yn, D, gforces, target, w0, False, ws, Fn2, Ft2, Jd, Ju, Jt)
+                    ct, rt = _evaluate(qn, yn, D, gforces, target, w0, C, False, ws, Fn2, Ft2, Jd, Ju, Jt, Jc, cslope)
                     if math.isfinite(ct) and ct <= cost + alpha * tt * slope:
                         accepted = True
                         t = tt
@@ -553,16 +820,123 @@ if numba is not None:
                 return
         out[0] = _MAX_ITERATIONS
 
-    @njit(parallel=True, **_jit)
-    def _solve_batch(q, y, D, gforces, target, w0, tol, active, prm, iprm, out):
-        for b in prange(q.shape[0]):
-            _solve_one(q[b], y[b], D[b], gforces[b], target[b], w0[b], tol[b], active[b], prm, iprm, out[b])
+    @njit(**_jit)
+    def _solve_sample(
+        q, y, D, gforces, target, w0, W, N, off, lam, inv_rho, frz_mode, frz, tol, run, marquardt, prm, iprm, out
+    ):
+        """:func:`_solve_one` on the sample's own contact slots: the padded slots of the batch
+        (zero normal; their force stays 0 and their row f/ρ = 0) are left out, so a sample pays
+        for its own contacts, not the batch's largest count."""
+        M = off.shape[0]
+        m = 0
+        for c in range(M):
+            if N[c, 0] != 0.0 or N[c, 1] != 0.0 or N[c, 2] != 0.0:
+                m += 1
+        idx = np.empty(m, dtype=np.int64)
+        k = 0
+        for c in range(M):
+            if N[c, 0] != 0.0 or N[c, 1] != 0.0 or N[c, 2] != 0.0:
+                idx[k] = c
+                k += 1
+        n = q.shape[0] - 1
+        Wl = np.empty((m, n))
+        Nl = np.empty((m, 3))
+        hl = np.empty(m)
+        ll = np.empty(m)
+        fl = np.empty(m, dtype=np.bool_)
+        yl = np.empty(3 + m)
+        yl[:3] = y[:3]
+        for k in range(m):
+            c = idx[k]
+            Wl[k] = W[c]
+            Nl[k] = N[c]
+            hl[k], ll[k], fl[k] = off[c], lam[c], frz[c]
+            yl[3 + k] = y[3 + c]
+        ir = np.full(1, inv_rho)
+        fm = np.full(1, frz_mode)
+        C = (Wl, Nl, hl, ll, ir, fm, fl, np.empty(m))
+        _solve_one(q, yl, D, gforces, target, w0, C, tol, run, marquardt, prm, iprm, out)
+        y[:3] = yl[:3]
+        for k in range(m):
+            y[3 + idx[k]] = yl[3 + k]
 
     @njit(parallel=True, **_jit)
-    def _evaluate_batch(q, y, D, gforces, target, w0, hessian, Fn, Ft, Jd, Ju, Jt):
+    def _solve_batch(
+        q, y, D, gforces, target, w0, W, N, off, lam, inv_rho, frz_mode, frz, tol, active, marquardt, prm, iprm, out
+    ):
+        for b in prange(q.shape[0]):
+            _solve_sample(
+                q[b],
+                y[b],
+                D[b],
+                gforces[b],
+                target[b],
+                w0[b],
+                W[b],
+                N[b],
+                off[b],
+                lam[b],
+                inv_rho[b],
+                frz_mode,
+                frz[b],
+                tol[b],
+                active[b],
+                marquardt,
+                prm,
+                iprm,
+                out[b],
+            )
+
+    @njit(parallel=True, **_jit)
+    def _evaluate_batch(
+        q, y, D, gforces, target, w0, W, N, off, lam, inv_rho, frz_mode, frz, hessian, Fn, Ft, Jd, Ju, Jt, Jc, cslope
+    ):
+        M = off.shape[1]
         for b in prange(q.shape[0]):
             ws = np.empty(208)
-            _evaluate(q[b], y[b], D[b], gforces[b], target[b], w0[b], hessian, ws, Fn[b], Ft[b], Jd[b], Ju[b], Jt[b])
+            C = (W[b], N[b], off[b], lam[b], np.full(1, inv_rho[b]), np.full(1, frz_mode), frz[b], np.empty(M))
+            _evaluate(
+                q[b],
+                y[b],
+                D[b],
+                gforces[b],
+                target[b],
+                w0[b],
+                C,
+                hessian,
+                ws,
+                Fn[b],
+                Ft[b],
+                Jd[b],
+                Ju[b],
+                Jt[b],
+                Jc[b],
+                cslope[b],
+            )
+
+    @njit(parallel=True, **_jit)
+    def _bordered_batch(Jd, Ju, Jt, Jc, cslope, inv_rho, Fn, Ft, lam, marquardt, dx, dy, gx, gy, failed):
+        n, m = Jc.shape[1], Jc.shape[2]
+        for b in prange(Fn.shape[0]):
+            sc = _bordered_scratch(n, m)
+            ok = _bordered_step(
+                Jd[b],
+                Ju[b],
+                Jt[b],
+                Jc[b],
+                cslope[b],
+                inv_rho[b],
+                Fn[b],
+                Ft[b],
+                lam[b],
+                marquardt,
+                sc,
+                dx[b],
+                dy[b],
+                gx[b],
+                gy[b],
+            )
+            failed[b] = not ok
 
     @njit(parallel=True, **_jit)
     def _step_batch(Jd, Ju, Jt, Fn, Ft, lam, dx, dy, failed):
@@ -588,17 +962,41 @@ def _array(x: torch.Tensor, *shape: int) -> np.ndarray:
 
 
 def _inputs(problem, state):
-    """The problem's arrays as float64 numpy copies (the kernels write q and y in place)."""
+    """The problem's arrays as float64 numpy copies (the kernels write q and y in place), the
+    contact slots (B, M, ...) (M = 0 without contacts) and the frozen-branch flag."""
     B, n = state.q.shape[0], problem.n
+    M = problem.n_contacts
     w0 = problem.rest_curvature
-    return (
+    base = (
         _array(state.q, B, n + 1, 4),
-        _array(state.y[:, :3], B, 3),
+        _array(state.y[:, : 3 + M], B, 3 + M),
         _array(problem.stiffness, B, 3),
         _array(problem.gravity_forces, B, n, 3),
         _array(problem.target, B, 3),
         np.zeros((B, n, 3)) if w0 is None else _array(w0, B, n, 3),
     )
+    if M:
+        frozen = problem.contact_frozen
+        contacts = (
+            _array(problem.contact_weights, B, M, n),
+            _array(problem.contact_normals, B, M, 3),
+            _array(problem.contact_offsets, B, M),
+            _array(problem.contact_multipliers, B, M),
+            _array(1.0 / problem.contact_rho, B),
+            frozen is not None,
+            np.zeros((B, M), dtype=np.bool_) if frozen is None else frozen.numpy().copy(),
+        )
+    else:
+        contacts = (
+            np.zeros((B, 0, n)),
+            np.zeros((B, 0, 3)),
+            np.zeros((B, 0)),
+            np.zeros((B, 0)),
+            np.ones(B),
+            False,
+            np.zeros((B, 0), dtype=np.bool_),
+        )
+    return base + contacts
 
 
 def _run(kernel, *args) -> None:
@@ -632,7 +1030,8 @@ def levenberg_marquardt(problem, state, config, active=None, tol=None):
     from .residuals import State
 
     B, dt = state.q.shape[0], state.q.dtype
-    q, y, D, gf, target, w0 = _inputs(problem, state)
+    arrays = _inputs(problem, state)
+    q, y = arrays[:2]
     tol = config.tolerance(dt) if tol is None else tol
     tol_b = tol.detach().double().numpy().copy() if isinstance(tol, torch.Tensor) else np.full(B, float(tol))
     act = np.ones(B, dtype=np.bool_) if active is None else active.numpy().copy()
@@ -653,22 +1052,24 @@ def levenberg_marquardt(problem, state, config, active=None, tol=None):
     iprm = np.array([config.max_iterations, config.max_backtracks, config.stall_iterations], dtype=np.int64)
     out = np.empty((B, 3))
     _announce_compilation()
-    _run(_solve_batch, q, y, D, gf, target, w0, tol_b, act, prm, iprm, out)
+    _run(_solve_batch, *arrays, tol_b, act, bool(config.marquardt), prm, iprm, out)
     yq = state.y.clone()
-    yq[:, :3] = torch.from_numpy(y).to(dt)
+    yq[:, : y.shape[1]] = torch.from_numpy(y).to(dt)
     status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
     return lm.LMResult(State(torch.from_numpy(q).to(dt), yq), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
 
 
 def evaluate(problem, state, jacobian: bool = True):
-    """Residual and Jacobian blocks of a free kkt problem from the kernels (tests compare them with
-    :meth:`torchcont.residuals.RodProblem.evaluate`): (Fn, Ft, Jd, Ju, Jt) as torch tensors."""
-    q, y, D, gf, target, w0 = _inputs(problem, state)
-    B, n = q.shape[0], problem.n
-    Fn, Ft = np.empty((B, n, 3)), np.empty((B, 3))
+    """Residual and Jacobian blocks of a kkt problem from the kernels (tests compare them with
+    :meth:`torchcont.residuals.RodProblem.evaluate`): (Fn, Ft, Jd, Ju, Jt, Jc, slope) as torch
+    tensors (see :func:`_evaluate`; the padded contact slots included)."""
+    arrays = _inputs(problem, state)
+    B, n, M = state.q.shape[0], problem.n, problem.n_contacts
+    Fn, Ft = np.empty((B, n, 3)), np.empty((B, 3 + M))
     Jd, Ju, Jt = (np.zeros((B, n, 3, 3)) for _ in range(3))
-    _run(_evaluate_batch, q, y, D, gf, target, w0, jacobian, Fn, Ft, Jd, Ju, Jt)
-    return tuple(torch.from_numpy(x) for x in (Fn, Ft, Jd, Ju, Jt))
+    Jc, slope = np.zeros((B, n, M, 3)), np.zeros((B, M))
+    _run(_evaluate_batch, *arrays, jacobian, Fn, Ft, Jd, Ju, Jt, Jc, slope)
+    return tuple(torch.from_numpy(x) for x in (Fn, Ft, Jd, Ju, Jt, Jc, slope))
 
 
 def symmetric_step(Jd, Ju, Jt, Fn, Ft, lam):
@@ -679,3 +1080,14 @@ def symmetric_step(Jd, Ju, Jt, Fn, Ft, lam):
     arrays = (_array(x, *x.shape) for x in (Jd, Ju, Jt, Fn, Ft, lam))
     _run(_step_batch, *arrays, dx, dy, failed)
     return torch.from_numpy(dx), torch.from_numpy(dy), torch.from_numpy(failed)
+
+
+def bordered_step(Jd, Ju, Jt, Jc, slope, inv_rho, Fn, Ft, lam, marquardt: bool):
+    """The bordered LM step of the kernels (contacts, Marquardt scaling): (dx, dy, gx, gy, failed)."""
+    B, n = Fn.shape[:2]
+    h = Ft.shape[1]
+    dx, dy, gx, gy = np.empty((B, n, 3)), np.empty((B, h)), np.empty((B, n, 3)), np.empty((B, h))
+    failed = np.empty(B, dtype=np.bool_)
+    arrays = [_array(x, *x.shape) for x in (Jd, Ju, Jt, Jc, slope, inv_rho, Fn, Ft, lam)]
+    _run(_bordered_batch, *arrays, marquardt, dx, dy, gx, gy, failed)
+    return tuple(torch.from_numpy(x) for x in (dx, dy, gx, gy, failed))
