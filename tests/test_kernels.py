@@ -264,3 +264,64 @@ def test_public_contact_solve_agrees():
     assert bool(a.contacts.any())
     torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=1e-3)  # mm, the contact tolerance
     torch.testing.assert_close(a.contact_forces, b.contact_forces, rtol=0, atol=1e-5)  # N, to the loop's tolerances
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry: signed distance and closest points on segments (torchcont.obstacles)
+# ---------------------------------------------------------------------------------------------
+
+
+def _random_cylinders(B: int, K: int, seed: int):
+    from torchcont.obstacles import Cylinders
+
+    g = torch.Generator().manual_seed(seed)
+    rand = lambda *s: torch.rand(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    length = torch.where(rand(B, K) < 0.7, 0.2 + rand(B, K), torch.full((B, K), float("inf"), dtype=torch.float64))
+    cyl = Cylinders.from_tensors(0.3 * (rand(B, K, 3) - 0.5), rand(B, K, 3) - 0.5, 0.05 + 0.1 * rand(B, K), length)
+    cyl.mask[1, -1] = False
+    a = 0.6 * (rand(B, 20, 3) - 0.5)
+    return cyl, a, a + 0.1 * (rand(B, 20, 3) - 0.5)
+
+
+def _torch_geometry(monkeypatch, f, *args):
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "ENABLED", False)
+        return f(*args)
+
+
+def test_signed_distance_equals_the_torch_formulas(monkeypatch):
+    from torchcont.obstacles import signed_distance
+
+    cyl, x, _ = _random_cylinders(64, 3, seed=0)
+    x[0, 0] = cyl.point[0, 0]  # on an axis: the normal is any unit vector ⟂ the axis, as in torch
+    x[2, 1] = cyl.point[2, 1] + 0.5 * cyl.half_length[2, 1].clamp(max=1) * cyl.direction[2, 1]
+    phi, normal = signed_distance(cyl, x)
+    phi0, normal0 = _torch_geometry(monkeypatch, signed_distance, cyl, x)
+    assert torch.equal(torch.isinf(phi), torch.isinf(phi0)) and bool(torch.isinf(phi[1, -1]).all())
+    finite = torch.isfinite(phi0)
+    torch.testing.assert_close(phi[finite], phi0[finite], rtol=0, atol=1e-14)
+    torch.testing.assert_close(normal, normal0, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("cutoff", [None, 0.005])
+def test_closest_points_equal_the_torch_search(monkeypatch, cutoff):
+    from torchcont.obstacles import closest_on_segments
+
+    cyl, a, b = _random_cylinders(64, 3, seed=1)
+    t = closest_on_segments(cyl, a, b, cutoff=cutoff)
+    t0 = _torch_geometry(monkeypatch, closest_on_segments, cyl, a, b, 30, cutoff)
+    # the same 30 golden-section steps; a comparison of two nearly equal φ may go the other way,
+    # which moves t by at most the last bracket (0.618³⁰ ≈ 5e-7)
+    assert (t - t0).abs().max() <= 1e-6
+    assert ((t - t0).abs() > 1e-12).float().mean() < 0.01
+
+
+def test_geometry_keeps_autograd(monkeypatch):
+    from torchcont.obstacles import signed_distance
+
+    cyl, x, _ = _random_cylinders(4, 2, seed=2)
+    x.requires_grad_(True)
+    phi, _ = signed_distance(cyl, x)
+    assert phi.requires_grad  # the torch formulas, differentiable
+    phi[torch.isfinite(phi)].sum().backward()
+    assert x.grad.abs().sum() > 0

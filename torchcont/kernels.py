@@ -956,6 +956,170 @@ if numba is not None:
             failed[b] = not ok
 
 
+if numba is not None:
+
+    @njit(**_jit)
+    def _phi_on_segment(va, ab, A, R, H, t):
+        """φ of a finite cylinder at the point va + t·ab (relative to its axis point)."""
+        v0, v1, v2 = va[0] + t * ab[0], va[1] + t * ab[1], va[2] + t * ab[2]
+        s_ = v0 * A[0] + v1 * A[1] + v2 * A[2]
+        r0, r1, r2 = v0 - s_ * A[0], v1 - s_ * A[1], v2 - s_ * A[2]
+        dr = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2) - R
+        da = abs(s_) - H
+        out = math.sqrt(max(dr, 0.0) ** 2 + max(da, 0.0) ** 2)
+        return out + min(max(dr, da), 0.0)
+
+    @njit(parallel=True, **_jit)
+    def _closest_batch(point, direction, radius, half, a, b, iterations, cutoff, use_cutoff, t_out):
+        """obstacles.closest_on_segments for every (sample, cylinder, segment), same steps."""
+        B, K = radius.shape
+        N = a.shape[1]
+        g = (math.sqrt(5.0) - 1.0) / 2.0
+        for bk in prange(B * K):
+            bb = bk // K
+            k = bk % K
+            A = direction[bb, k]
+            R, H = radius[bb, k], half[bb, k]
+            finite = math.isfinite(H)
+            va = np.empty(3)
+            ab = np.empty(3)
+            for j in range(N):
+                for i in range(3):
+                    va[i] = a[bb, j, i] - point[bb, k, i]
+                    ab[i] = b[bb, j, i] - a[bb, j, i]
+                sa = va[0] * A[0] + va[1] * A[1] + va[2] * A[2]
+                sb = ab[0] * A[0] + ab[1] * A[1] + ab[2] * A[2]
+                ra0, ra1, ra2 = va[0] - sa * A[0], va[1] - sa * A[1], va[2] - sa * A[2]
+                rb0, rb1, rb2 = ab[0] - sb * A[0], ab[1] - sb * A[1], ab[2] - sb * A[2]
+                den = rb0 * rb0 + rb1 * rb1 + rb2 * rb2
+                t = -(ra0 * rb0 + ra1 * rb1 + ra2 * rb2) / max(den, 1e-30) if den > 1e-30 else 0.0
+                t = min(max(t, 0.0), 1.0)
+                t_out[bb, k, j] = t
+                if not finite:
+                    continue
+                x0, x1_, x2_ = va[0] + t * ab[0], va[1] + t * ab[1], va[2] + t * ab[2]
+                s_ax = x0 * A[0] + x1_ * A[1] + x2_ * A[2]
+                q0, q1, q2 = x0 - s_ax * A[0], x1_ - s_ax * A[1], x2_ - s_ax * A[2]
+                if not (abs(s_ax) > H or math.sqrt(q0 * q0 + q1 * q1 + q2 * q2) < R):
+                    continue  # radially outside and between the caps: the infinite cylinder's point
+                if use_cutoff:
+                    nab = math.sqrt(ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2])
+                    bound = (
+                        min(_phi_on_segment(va, ab, A, R, H, 0.0), _phi_on_segment(va, ab, A, R, H, 1.0)) - 0.5 * nab
+                    )
+                    if not bound <= cutoff:
+                        continue
+                lo, hi = 0.0, 1.0
+                x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+                f1, f2 = _phi_on_segment(va, ab, A, R, H, x1), _phi_on_segment(va, ab, A, R, H, x2)
+                for _ in range(iterations):
+                    if f1 < f2:
+                        hi = x2
+                    else:
+                        lo = x1
+                    x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+                    f1, f2 = _phi_on_segment(va, ab, A, R, H, x1), _phi_on_segment(va, ab, A, R, H, x2)
+                tg = 0.5 * (lo + hi)
+                best, tb = _phi_on_segment(va, ab, A, R, H, 0.0), 0.0
+                p1 = _phi_on_segment(va, ab, A, R, H, 1.0)
+                if p1 < best:
+                    best, tb = p1, 1.0
+                if _phi_on_segment(va, ab, A, R, H, tg) < best:
+                    tb = tg
+                t_out[bb, k, j] = tb
+
+
+if numba is not None:
+
+    @njit(parallel=True, **_jit)
+    def _signed_distance_batch(point, direction, radius, half, mask, x, phi, normal):
+        """obstacles.signed_distance for every (sample, cylinder, point), same formulas."""
+        B, K = radius.shape
+        N = x.shape[1]
+        for bk in prange(B * K):
+            bb = bk // K
+            k = bk % K
+            A0, A1, A2 = direction[bb, k, 0], direction[bb, k, 1], direction[bb, k, 2]
+            R, H = radius[bb, k], half[bb, k]
+            for j in range(N):
+                v0 = x[bb, j, 0] - point[bb, k, 0]
+                v1 = x[bb, j, 1] - point[bb, k, 1]
+                v2 = x[bb, j, 2] - point[bb, k, 2]
+                s_ = v0 * A0 + v1 * A1 + v2 * A2
+                r0, r1, r2 = v0 - s_ * A0, v1 - s_ * A1, v2 - s_ * A2
+                rho = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+                if rho < 1e-12:  # on the axis: any unit vector ⟂ the axis (obstacles._perpendicular)
+                    ux = abs(A0) < 0.9
+                    e0, e1, e2 = (1.0, 0.0, 0.0) if ux else (0.0, 1.0, 0.0)
+                    ea = e0 * A0 + e1 * A1 + e2 * A2
+                    e0, e1, e2 = e0 - ea * A0, e1 - ea * A1, e2 - ea * A2
+                    en = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+                    e0, e1, e2 = e0 / en, e1 / en, e2 / en
+                else:
+                    inv = 1.0 / max(rho, 1e-300)
+                    e0, e1, e2 = r0 * inv, r1 * inv, r2 * inv
+                dr = rho - R
+                da = abs(s_) - H
+                sg = 1.0 if s_ > 0 else (-1.0 if s_ < 0 else 1.0)  # e_a = sign(s)·a, a where s = 0
+                a0, a1, a2 = sg * A0, sg * A1, sg * A2
+                drp, dap = max(dr, 0.0), max(da, 0.0)
+                if dr > 0 and da > 0:  # outside the corner region: distance to the rim circle
+                    out = math.sqrt(drp * drp + dap * dap)
+                    phi[bb, k, j] = out
+                    io = 1.0 / max(out, 1e-300)
+                    normal[bb, k, j, 0] = (drp * e0 + dap * a0) * io
+                    normal[bb, k, j, 1] = (drp * e1 + dap * a1) * io
+                    normal[bb, k, j, 2] = (drp * e2 + dap * a2) * io
+                else:
+                    phi[bb, k, j] = max(dr, da)
+                    if dr >= da:
+                        normal[bb, k, j, 0], normal[bb, k, j, 1], normal[bb, k, j, 2] = e0, e1, e2
+                    else:
+                        normal[bb, k, j, 0], normal[bb, k, j, 1], normal[bb, k, j, 2] = a0, a1, a2
+                if not mask[bb, k]:
+                    phi[bb, k, j] = math.inf
+
+
+def _geometry_applies(cyl, *points: torch.Tensor) -> bool:
+    """The geometry kernels take CPU float64 tensors that need no gradient (autograd cannot see
+    through them: a caller that differentiates φ gets the torch version)."""
+    tensors = (*points, cyl.point, cyl.direction, cyl.radius, cyl.half_length)
+    return (
+        ENABLED
+        and all(t.device.type == "cpu" and t.dtype == torch.float64 for t in tensors)
+        and not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+    )
+
+
+def signed_distance(cyl, x) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """obstacles.signed_distance in a compiled loop (CPU, float64), or None where it does not apply."""
+    if not _geometry_applies(cyl, x):
+        return None
+    B, K, N = cyl.radius.shape[0], cyl.count, x.shape[1]
+    phi, normal = np.empty((B, K, N)), np.empty((B, K, N, 3))
+    args = (
+        _array(cyl.point, B, K, 3), _array(cyl.direction, B, K, 3), _array(cyl.radius, B, K),
+        _array(cyl.half_length, B, K), np.ascontiguousarray(cyl.mask.expand(B, K).numpy()), _array(x, B, N, 3),
+    )  # fmt: skip
+    _run(_signed_distance_batch, *args, phi, normal)
+    return torch.from_numpy(phi), torch.from_numpy(normal)
+
+
+def closest_on_segments(cyl, a, b, iterations: int, cutoff) -> torch.Tensor | None:
+    """obstacles.closest_on_segments in a compiled loop (CPU, float64), or None where it does not
+    apply (the caller then runs the torch version)."""
+    if not _geometry_applies(cyl, a, b):
+        return None
+    B, K, N = cyl.radius.shape[0], cyl.count, a.shape[1]
+    t = np.empty((B, K, N))
+    args = (
+        _array(cyl.point, B, K, 3), _array(cyl.direction, B, K, 3), _array(cyl.radius, B, K),
+        _array(cyl.half_length, B, K), _array(a, B, N, 3), _array(b, B, N, 3),
+    )  # fmt: skip
+    _run(_closest_batch, *args, int(iterations), 0.0 if cutoff is None else float(cutoff), cutoff is not None, t)
+    return torch.from_numpy(t)
+
+
 def _array(x: torch.Tensor, *shape: int) -> np.ndarray:
     """A contiguous float64 numpy copy of x, broadcast to ``shape``."""
     return np.array(x.detach().to(torch.float64).expand(*shape).numpy(), dtype=np.float64, order="C")
