@@ -162,7 +162,11 @@ def test_not_used_where_it_does_not_apply():
     problem, state = _problem(4, 5, seed=2)
     assert kernels.applies(problem, state, dataclasses.replace(LMConfig(), marquardt=True))
     assert not kernels.applies(problem, state, TORCH)
-    assert not kernels.applies(dataclasses.replace(problem, formulation="forward"), state, LMConfig())
+    assert not kernels.applies(dataclasses.replace(problem, formulation="paper"), state, LMConfig())
+    forward = dataclasses.replace(problem, formulation="forward", target=None, tip_force=torch.zeros(4, 3))
+    assert kernels.applies(forward, state, LMConfig())  # conservative: the energy mode
+    moment = dataclasses.replace(forward, tip_moment=torch.ones(4, 3))
+    assert not kernels.applies(moment, state, LMConfig())  # a tip moment of fixed direction: torch's LM
     assert not kernels.applies(problem, State(state.q.half(), state.y), LMConfig())
 
 
@@ -325,3 +329,20 @@ def test_geometry_keeps_autograd(monkeypatch):
     assert phi.requires_grad  # the torch formulas, differentiable
     phi[torch.isfinite(phi)].sum().backward()
     assert x.grad.abs().sum() > 0
+
+
+def test_equilibrium_energy_mode_matches_the_torch_loop():
+    """tc.equilibrium minimises E_t (lm.py, energy mode). Near convergence its Armijo test compares
+    energies that differ by less than their rounding, so the kernels and torch may take a different
+    last step: the statuses and iteration counts agree for nearly every sample, not all."""
+    g = torch.Generator().manual_seed(4)
+    robot = tc.Robot.paper()
+    f = 0.5 * torch.randn(128, 3, generator=g, dtype=torch.float64)
+    rest = 0.002 * torch.randn(128, 20, 3, generator=g, dtype=torch.float64)
+    a = tc.equilibrium(robot, tip_force=f, rest_curvature=rest)
+    b = tc.equilibrium(robot, tip_force=f, rest_curvature=rest, config=TORCH)
+    same = (a.iterations == b.iterations) & (a.status == b.status)
+    assert same.float().mean() >= 0.95
+    assert a.converged.float().mean() >= b.converged.float().mean() - 0.02
+    both = a.converged & b.converged & same
+    torch.testing.assert_close(a.positions[both], b.positions[both], rtol=0, atol=1e-6)  # mm

@@ -1,4 +1,4 @@
-"""Compiled CPU kernels of the free ``kkt`` solve: one Levenberg–Marquardt loop per sample.
+"""Compiled CPU kernels of the solver: one Levenberg–Marquardt loop per sample (numba).
 
 The torch solver (:mod:`torchcont.lm`) runs every LM iteration as a few hundred batched tensor
 operations over the whole batch. On a CPU that has two costs the arithmetic does not explain:
@@ -10,19 +10,22 @@ operations over the whole batch. On a CPU that has two costs the arithmetic does
 
 This module runs the same algorithm with `numba <https://numba.pydata.org>`_, sample by sample:
 the element terms of :class:`torchcont.rod.TangentTerms`, the node assembly of
-:meth:`torchcont.residuals.RodProblem.evaluate`, the complex-shift LM step of
-:func:`torchcont.banded.symmetric_lm_step` and the LM loop of
+:meth:`torchcont.residuals.RodProblem.evaluate` (with contact slots), the LM steps of
+:mod:`torchcont.banded` (the complex-shift step of free kkt solves, the bordered normal equations
+with Marquardt scaling of contact solves, Newton's step of the energy mode) and the LM loop of
 :func:`torchcont.lm.levenberg_marquardt` (Table 1: Armijo search over 1, β, β², …, the σ ratio test,
 λ = μ‖f‖^δ, the stall and divergence tests), with all of one sample's data in a few kilobytes
 and the samples spread over the CPU's threads. Each sample converges on its own: there is no
 active set and no tail.
 
-It applies where :func:`torchcont.lm.levenberg_marquardt` would take the symmetric step: the
-``kkt`` formulation without contacts, float64, CPU, ``marquardt=False``, n ≥ 2. It computes the
-same iterates up to rounding (tests/test_kernels.py compares residuals, Jacobians, steps and whole
-solves with the torch code). ``TORCHCONT_KERNELS=0`` in the environment, or :data:`ENABLED` set to
-False, turns it off. The first call compiles the kernels (about 10 s; numba caches them on disk,
-so later processes load them in well under a second).
+It applies to the ``kkt`` formulation (free, and the contact loop's inner solves, with or
+without Marquardt scaling) and to the forward model with conservative loads (its energy mode), on
+the CPU, in float64 (float32 problems are computed in float64), n ≥ 2. It computes the same
+iterates up to rounding (tests/test_kernels.py compares residuals, Jacobians, steps and whole
+solves with the torch code). The contact loop's geometry (signed distances, closest points on
+segments) is compiled here as well. ``TORCHCONT_KERNELS=0`` in the environment, :data:`ENABLED`
+set to False or ``LMConfig(kernels=False)`` turns it off. The first call compiles the kernels
+(about 20 s; numba caches them on disk, so later processes load them in about 0.5 s).
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ def applies(problem, state, config) -> bool:
     q = state.q
     return (
         ENABLED
-        and problem.formulation == "kkt"
+        and (problem.formulation == "kkt" or problem.conservative)
         and config.kernels
         and q.device.type == "cpu"
         and q.dtype in (torch.float64, torch.float32)
@@ -71,7 +74,7 @@ if numba is not None:
     )
 
     @njit(inline="always", **_jit)
-    def _element_gradient(a, b, lr, D, F, w0, g_a, g_b, qg, dvec):
+    def _element_gradient(a, b, lr, D, F, w0, g_a, g_b, qg, dvec, en):
         """The first-order part of :func:`_element` in scalars: g_a, g_b, qg, dvec.
 
         u = vec(ā ⊗ b) (Eq. 5), T_k(x, y) = xᵀS_k y (Eq. 41), S_F = Σ_k F_k S_k, and the chart
@@ -84,9 +87,9 @@ if numba is not None:
         u1 = a0 * b1 - a1 * b0 - a2 * b3 + a3 * b2
         u2 = a0 * b2 + a1 * b3 - a2 * b0 - a3 * b1
         u3 = a0 * b3 - a1 * b2 + a2 * b1 - a3 * b0
-        m1 = 2.0 * D[0] * (2.0 * u1 / lr - w0[0])  # 2·moment
-        m2 = 2.0 * D[1] * (2.0 * u2 / lr - w0[1])
-        m3 = 2.0 * D[2] * (2.0 * u3 / lr - w0[2])
+        e1, e2, e3 = 2.0 * u1 / lr - w0[0], 2.0 * u2 / lr - w0[1], 2.0 * u3 / lr - w0[2]  # ω − ω0
+        m1, m2, m3 = 2.0 * D[0] * e1, 2.0 * D[1] * e2, 2.0 * D[2] * e3  # 2·moment
+        en[0] = 0.25 * lr * (m1 * e1 + m2 * e2 + m3 * e3)  # ½ l (ω − ω0)ᵀD(ω − ω0), Eq. 11
         taa0 = 2.0 * (a0 * a2 + a1 * a3)
         taa1 = 2.0 * (a2 * a3 - a0 * a1)
         taa2 = a0 * a0 - a1 * a1 - a2 * a2 + a3 * a3
@@ -121,11 +124,11 @@ if numba is not None:
         g_b[2] = 0.5 * (-b3 * gb0 + b2 * gb1 - b1 * gb2 + b0 * gb3)
 
     @njit(inline="always", **_jit)
-    def _element(a, b, lr, D, F, w0, hessian, mc, g_a, g_b, qg, dvec, Taa, Tab, Tbb, Da, Db):
+    def _element(a, b, lr, D, F, w0, hessian, mc, g_a, g_b, qg, dvec, en, Taa, Tab, Tbb, Da, Db):
         """One element's terms (rod.TangentTerms, same formulas): chart gradients g_a, g_b (3),
         qg = (qga, qgb), displacement dvec (3) and, with ``hessian``, Taa, Tab, Tbb, Da, Db (3, 3).
         ``mc`` (6) is scratch for the moment and the factors 4·D_k/l_r."""
-        _element_gradient(a, b, lr, D, F, w0, g_a, g_b, qg, dvec)
+        _element_gradient(a, b, lr, D, F, w0, g_a, g_b, qg, dvec, en)
         if not hessian:
             return
         m = mc[0:3]
@@ -140,7 +143,7 @@ if numba is not None:
         element_hessian(a, b, lr, F, m, c, Taa, Tab, Tbb, Da, Db)
 
     @njit(**_jit)
-    def _evaluate(q, y, D, gforces, target, w0, C, hessian, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope):
+    def _evaluate(q, y, D, gforces, target, w0, C, energy, hessian, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope):
         """Residual (Fn (n, 3), Ft (3 + m)) of one kkt sample and, with ``hessian``, its Jacobian
         blocks, as residuals.RodProblem.evaluate: Jd, Ju (n, 3, 3) (Jl = Ju shifted and
         transposed), Jt (n, 3, 3) = ∂r_n/∂δ_j (the tip rows; Jy's tip columns are Jtᵀ) and, for the
@@ -149,7 +152,9 @@ if numba is not None:
 
         C = (W (m, n), normals (m, 3), offsets h (m), multipliers λ (m), 1/ρ (1,), frozen mode (1,),
         frozen branches (m,), scratch (m,)): the contact slots (RodProblem.contact_*), m ≥ 0.
-        y = (μ (3), f (m)). Returns (½‖F‖², ‖F‖∞).
+        y = (μ (3), f (m)). Returns (½‖F‖², ‖F‖∞), or with ``energy`` (the forward model with
+        conservative loads, y = 0, no tip rows) (E_t, ‖Fn‖∞): the total potential of Eq. 11 and
+        the loads (RodProblem.residual_and_energy).
         """
         Wc, Nc, hc, lamc, inv_rho, frz_mode, frz, rc = C
         m = hc.shape[0]
@@ -166,7 +171,9 @@ if numba is not None:
         Da = ws[41:50].reshape(3, 3)
         Db = ws[50:59].reshape(3, 3)
         qgn = ws[59:60]
+        en = ws[60:61]
         mc = ws[64:70]
+        total = 0.0
         for k in range(3):
             Ft[k] = -target[k]
         for c in range(m):
@@ -183,7 +190,8 @@ if numba is not None:
                 if wf != 0.0:
                     for k in range(3):
                         F[k] -= wf * Nc[c, k]
-            _element(q[e], q[e + 1], lr, D, F, w0[e], hessian, mc, g_a, g_b, qg, dv, Taa, Tab, Tbb, Da, Db)
+            _element(q[e], q[e + 1], lr, D, F, w0[e], hessian, mc, g_a, g_b, qg, dv, en, Taa, Tab, Tbb, Da, Db)
+            total += en[0] + F[0] * dv[0] + F[1] * dv[1] + F[2] * dv[2]
             for k in range(3):
                 Ft[k] += dv[k]
                 Fn[e, k] = g_b[k]
@@ -230,6 +238,10 @@ if numba is not None:
                 v = Fn[e, k]
                 cost += v * v
                 res = max(res, abs(v))
+        if energy:
+            if not (math.isfinite(total) and math.isfinite(res)):
+                return math.inf, math.inf
+            return total, res
         for k in range(3 + m):
             cost += Ft[k] * Ft[k]
             res = max(res, abs(Ft[k]))
@@ -661,6 +673,67 @@ if numba is not None:
         return 0.5 * quad
 
     @njit(**_jit)
+    def _newton_step(Jd, Ju, Fn, lam, A, dx):
+        """d = −(H + λI)⁻¹g for the forward model's energy mode (banded.newton_step): H the
+        symmetric block-tridiagonal Hessian (Jd, Ju), by a banded Cholesky factorisation (bandwidth
+        5). False where H + λI is not positive definite, as newton_step's ``failed``. A: (3n, 3n)
+        scratch (lower band used)."""
+        n = Fn.shape[0]
+        nx = 3 * n
+        kd = 5
+        for i in range(nx):  # the band holds the last factorisation's fill-in
+            for k in range(max(0, i - kd), i + 1):
+                A[i, k] = 0.0
+        for j in range(n):
+            for r in range(3):
+                for c in range(3):
+                    A[3 * j + r, 3 * j + c] = Jd[j, r, c] + (lam if r == c else 0.0)
+                    if j < n - 1:
+                        A[3 * j + 3 + c, 3 * j + r] = Ju[j, r, c]  # lower block (j + 1, j) = Ju_jᵀ
+        for j in range(nx):
+            t = A[j, j]
+            for k in range(max(0, j - kd), j):
+                t -= A[j, k] * A[j, k]
+            if not (t > 0.0 and math.isfinite(t)):
+                return False
+            A[j, j] = math.sqrt(t)
+            for i in range(j + 1, min(nx, j + kd + 1)):
+                t = A[i, j]
+                for k in range(max(0, i - kd), j):
+                    t -= A[i, k] * A[j, k]
+                A[i, j] = t / A[j, j]
+        for i in range(nx):
+            t = -Fn[i // 3, i % 3]
+            for k in range(max(0, i - kd), i):
+                t -= A[i, k] * dx[k // 3, k % 3]
+            dx[i // 3, i % 3] = t / A[i, i]
+        for i in range(nx - 1, -1, -1):
+            t = dx[i // 3, i % 3]
+            for k in range(i + 1, min(nx, i + kd + 1)):
+                t -= A[k, i] * dx[k // 3, k % 3]
+            dx[i // 3, i % 3] = t / A[i, i]
+            if not math.isfinite(dx[i // 3, i % 3]):
+                return False
+        return True
+
+    @njit(**_jit)
+    def _hessian_quad(Jd, Ju, dx):
+        """½ dᵀH d for the block-tridiagonal H of (Jd, Ju)."""
+        n = dx.shape[0]
+        quad = 0.0
+        for j in range(n):
+            for r in range(3):
+                t = 0.0
+                for c in range(3):
+                    t += Jd[j, r, c] * dx[j, c]
+                    if j < n - 1:
+                        t += Ju[j, r, c] * dx[j + 1, c]
+                    if j:
+                        t += Ju[j - 1, c, r] * dx[j - 1, c]
+                quad += dx[j, r] * t
+        return 0.5 * quad
+
+    @njit(**_jit)
     def _retract(q, y, dx, dy, t, qn, yn):
         """qn_j = q_j ⊗ Exp(t·dx_j) normalised (residuals.RodProblem.retract), yn = y + t·dy."""
         n = dx.shape[0]
@@ -687,14 +760,15 @@ if numba is not None:
             yn[i] = y[i] + t * dy[i]
 
     @njit(**_jit)
-    def _solve_one(q, y, D, gforces, target, w0, C, tol, run, marquardt, prm, iprm, out):
+    def _solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm, iprm, out):
         """The LM loop of lm.levenberg_marquardt for one sample, in place on q (n+1, 4), y (3 + m).
 
         C: the sample's contact slots as :func:`_evaluate` takes them (m = 0: a free solve).
         Free solves without Marquardt scaling take the complex-shift step (J is symmetric), the
-        others the bordered normal equations. prm = (α, β, μ⁽⁰⁾, w, σ_low, σ_high, δ, μ_min,
-        μ_max); iprm = (max_iterations, max_backtracks, stall_iterations). out = (status,
-        iterations, ‖f‖∞) as float64.
+        others the bordered normal equations. With ``energy`` (forward model, conservative loads,
+        no contacts) the merit is E_t and the step Newton's on its Hessian (lm.py, energy mode).
+        prm = (α, β, μ⁽⁰⁾, w, σ_low, σ_high, δ, μ_min, μ_max); iprm = (max_iterations,
+        max_backtracks, stall_iterations). out = (status, iterations, ‖f‖∞) as float64.
         """
         alpha, beta, mu, wf, s_low, s_high, power = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6]
         mu_min, mu_max = prm[7], prm[8]
@@ -704,6 +778,7 @@ if numba is not None:
         h = 3 + m
         inv_rho = C[4][0]
         symmetric = m == 0 and not marquardt
+        rows = 0 if energy else h  # global rows in ‖f‖ (none in the energy mode)
         ws = np.empty(208)
         Fn = np.empty((n, 3))
         Ft = np.empty(h)
@@ -727,9 +802,9 @@ if numba is not None:
         inv = np.empty((3, 3), dtype=np.complex128)
         M = np.empty((3, 3), dtype=np.complex128)
         Jfull = np.empty((3 * n + 3, 3 * n + 3))
-        H = np.empty((3 * n + 3, 3 * n + 3))
-        sc = _bordered_scratch(n if not symmetric else 1, m)
-        cost, res = _evaluate(q, y, D, gforces, target, w0, C, False, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
+        H = np.zeros((3 * n + 3, 3 * n + 3))
+        sc = _bordered_scratch(n if not (symmetric or energy) else 1, m)
+        cost, res = _evaluate(q, y, D, gforces, target, w0, C, energy, False, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
         out[1] = 0.0
         out[2] = res
         if not run:  # not active: the residual at the start, as the torch loop reports it
@@ -744,18 +819,26 @@ if numba is not None:
         best = res
         since_best = 0
         for it in range(max_it):
-            _evaluate(q, y, D, gforces, target, w0, C, True, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
+            _evaluate(q, y, D, gforces, target, w0, C, energy, True, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
             fnorm = 0.0
             for e in range(n):
                 for k in range(3):
                     fnorm += Fn[e, k] * Fn[e, k]
-            for k in range(h):
+            for k in range(rows):
                 fnorm += Ft[k] * Ft[k]
             fnorm = math.sqrt(fnorm)
             lam = mu * fnorm**power if power != 0.0 else mu
             slope = 0.0
             quad = 0.0
-            if symmetric:
+            if energy:
+                failed = not _newton_step(Jd, Ju, Fn, lam, H, dx)
+                if not failed:
+                    for e in range(n):
+                        for k in range(3):
+                            slope += Fn[e, k] * dx[e, k]
+                    quad = _hessian_quad(Jd, Ju, dx)
+                dy[:] = 0.0
+            elif symmetric:
                 failed = not _complex_step(Jd, Ju, Jt, Fn, Ft, lam, YU, YR, A, L, inv, M, dx, dy)
                 if failed:
                     failed = not _normal_step(Jd, Ju, Jt, Fn, Ft, lam, Jfull, H, dx, dy)
@@ -779,7 +862,9 @@ if numba is not None:
                 for k in range(max_bt + 1):
                     tt = beta**k if k else 1.0
                     _retract(q, y, dx, dy, tt, qn, yn)
-                    ct, rt = _evaluate(qn, yn, D, gforces, target, w0, C, False, ws, Fn2, Ft2, Jd, Ju, Jt, Jc, cslope)
+                    ct, rt = _evaluate(
+                        qn, yn, D, gforces, target, w0, C, energy, False, ws, Fn2, Ft2, Jd, Ju, Jt, Jc, cslope
+                    )
                     if math.isfinite(ct) and ct <= cost + alpha * tt * slope:
                         accepted = True
                         t = tt
@@ -822,7 +907,26 @@ if numba is not None:
 
     @njit(**_jit)
     def _solve_sample(
-        q, y, D, gforces, target, w0, W, N, off, lam, inv_rho, frz_mode, frz, tol, run, marquardt, prm, iprm, out
+        q,
+        y,
+        D,
+        gforces,
+        target,
+        w0,
+        W,
+        N,
+        off,
+        lam,
+        inv_rho,
+        frz_mode,
+        frz,
+        tol,
+        run,
+        marquardt,
+        energy,
+        prm,
+        iprm,
+        out,
     ):
         """:func:`_solve_one` on the sample's own contact slots: the padded slots of the batch
         (zero normal; their force stays 0 and their row f/ρ = 0) are left out, so a sample pays
@@ -855,14 +959,33 @@ if numba is not None:
         ir = np.full(1, inv_rho)
         fm = np.full(1, frz_mode)
         C = (Wl, Nl, hl, ll, ir, fm, fl, np.empty(m))
-        _solve_one(q, yl, D, gforces, target, w0, C, tol, run, marquardt, prm, iprm, out)
+        _solve_one(q, yl, D, gforces, target, w0, C, energy, tol, run, marquardt, prm, iprm, out)
         y[:3] = yl[:3]
         for k in range(m):
             y[3 + idx[k]] = yl[3 + k]
 
     @njit(parallel=True, **_jit)
     def _solve_batch(
-        q, y, D, gforces, target, w0, W, N, off, lam, inv_rho, frz_mode, frz, tol, active, marquardt, prm, iprm, out
+        q,
+        y,
+        D,
+        gforces,
+        target,
+        w0,
+        W,
+        N,
+        off,
+        lam,
+        inv_rho,
+        frz_mode,
+        frz,
+        tol,
+        active,
+        marquardt,
+        energy,
+        prm,
+        iprm,
+        out,
     ):
         for b in prange(q.shape[0]):
             _solve_sample(
@@ -882,6 +1005,7 @@ if numba is not None:
                 tol[b],
                 active[b],
                 marquardt,
+                energy,
                 prm,
                 iprm,
                 out[b],
@@ -903,6 +1027,7 @@ if numba is not None:
                 target[b],
                 w0[b],
                 C,
+                False,
                 hessian,
                 ws,
                 Fn[b],
@@ -1131,12 +1256,17 @@ def _inputs(problem, state):
     B, n = state.q.shape[0], problem.n
     M = problem.n_contacts
     w0 = problem.rest_curvature
+    if problem.formulation == "kkt":
+        y, forces, target = _array(state.y[:, : 3 + M], B, 3 + M), problem.gravity_forces, _array(problem.target, B, 3)
+    else:  # forward, conservative: the tip force is a dead load, Φ = weight − f (RodProblem.element_forces)
+        y, target = np.zeros((B, 3)), np.zeros((B, 3))
+        forces = problem.gravity_forces - problem.tip_force[:, None, :]
     base = (
         _array(state.q, B, n + 1, 4),
-        _array(state.y[:, : 3 + M], B, 3 + M),
+        y,
         _array(problem.stiffness, B, 3),
-        _array(problem.gravity_forces, B, n, 3),
-        _array(problem.target, B, 3),
+        _array(forces, B, n, 3),
+        target,
         np.zeros((B, n, 3)) if w0 is None else _array(w0, B, n, 3),
     )
     if M:
@@ -1216,9 +1346,11 @@ def levenberg_marquardt(problem, state, config, active=None, tol=None):
     iprm = np.array([config.max_iterations, config.max_backtracks, config.stall_iterations], dtype=np.int64)
     out = np.empty((B, 3))
     _announce_compilation()
-    _run(_solve_batch, *arrays, tol_b, act, bool(config.marquardt), prm, iprm, out)
+    energy = problem.formulation != "kkt"
+    _run(_solve_batch, *arrays, tol_b, act, bool(config.marquardt), energy, prm, iprm, out)
     yq = state.y.clone()
-    yq[:, : y.shape[1]] = torch.from_numpy(y).to(dt)
+    if not energy:
+        yq[:, : y.shape[1]] = torch.from_numpy(y).to(dt)
     status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
     return lm.LMResult(State(torch.from_numpy(q).to(dt), yq), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
 
