@@ -79,25 +79,13 @@ def test_step_equals_the_banded_steps(lam):
     scale = dx0.abs().amax()
     torch.testing.assert_close(dx, dx0, rtol=0, atol=1e-9 * scale)
     torch.testing.assert_close(dy, dy0, rtol=0, atol=1e-9 * scale)
-    # the dense Cholesky fallback of the kernels solves the same normal equations
-    dxn, dyn = torch.empty(20, 3, dtype=torch.float64), torch.empty(3, dtype=torch.float64)
-    N = 3 * 20 + 3
-    ok = kernels._normal_step(
-        Jd[0].numpy(),
-        Ju[0].numpy(),
-        Jt[0].numpy(),
-        Fn[0].numpy(),
-        Ft[0].numpy(),
-        lam,
-        torch.empty(N, N, dtype=torch.float64).numpy(),
-        torch.empty(N, N, dtype=torch.float64).numpy(),
-        dxn.numpy(),
-        dyn.numpy(),
-    )
-    assert ok
-    dx1, dy1, *_ = banded.lm_step(J.index(torch.tensor([0])), Fn[:1], Ft[:1], lam_b[:1], False)
-    torch.testing.assert_close(dxn, dx1[0], rtol=0, atol=1e-8 * scale)
-    torch.testing.assert_close(dyn, dy1[0], rtol=0, atol=1e-8 * scale)
+    # the fallback where the complex solve fails: the bordered normal equations without contacts
+    none = torch.zeros(40, 20, 0, 3, dtype=torch.float64), torch.zeros(40, 0, dtype=torch.float64)
+    dxn, dyn, *_, failed = kernels.bordered_step(Jd, Ju, Jt, *none, torch.ones(40), Fn, Ft, lam_b, False)
+    dx1, dy1, *_ = banded.lm_step(J, Fn, Ft, lam_b, False)
+    assert not failed.any()
+    torch.testing.assert_close(dxn, dx1, rtol=0, atol=1e-8 * scale)
+    torch.testing.assert_close(dyn, dy1, rtol=0, atol=1e-8 * scale)
 
 
 def test_solve_takes_the_same_iterations_as_the_torch_loop():

@@ -271,6 +271,15 @@ if numba is not None:
         return True
 
     @njit(**_jit)
+    def _complex_scratch(n):
+        """Scratch of :func:`_complex_step`: YU (n, 3, 3), YR (n, 3, 4), A, L, inv, M."""
+        c = np.complex128
+        return (
+            np.empty((n, 3, 3), dtype=c), np.empty((n, 3, 4), dtype=c), np.empty((3, 3), dtype=c),
+            np.empty((3, 4), dtype=c), np.empty((3, 3), dtype=c), np.empty((3, 3), dtype=c),
+        )  # fmt: skip
+
+    @njit(**_jit)
     def _complex_step(Jd, Ju, Jt, Fn, Ft, lam, YU, YR, A, L, inv, M, dx, dy):
         """d = −Re[(J + i√λ I)⁻¹ F] (banded.symmetric_lm_step) for one sample; False if it failed.
 
@@ -357,75 +366,6 @@ if numba is not None:
         return True
 
     @njit(**_jit)
-    def _dense_jacobian(Jd, Ju, Jt, Jfull):
-        """The full (3n + 3)² Jacobian of one sample from its blocks."""
-        n = Jd.shape[0]
-        Jfull[:] = 0.0
-        for k in range(n):
-            for i in range(3):
-                for j in range(3):
-                    Jfull[3 * k + i, 3 * k + j] = Jd[k, i, j]
-                    if k < n - 1:
-                        Jfull[3 * k + i, 3 * k + 3 + j] = Ju[k, i, j]
-                        Jfull[3 * k + 3 + j, 3 * k + i] = Ju[k, i, j]
-                    Jfull[3 * n + i, 3 * k + j] = Jt[k, i, j]
-                    Jfull[3 * k + j, 3 * n + i] = Jt[k, i, j]
-
-    @njit(**_jit)
-    def _normal_step(Jd, Ju, Jt, Fn, Ft, lam, Jfull, H, dx, dy):
-        """d = −(JᵀJ + λI)⁻¹JᵀF densely (banded.lm_step's answer), where the complex step failed.
-
-        JᵀJ + λI is symmetric positive definite for λ > 0: a plain Cholesky factorisation, written
-        out (numba's LAPACK bindings would add seconds to the first compilation). Jfull, H:
-        (3n + 3)² scratch. False if the matrix or the step is not finite or not positive definite.
-        """
-        n = Fn.shape[0]
-        N = 3 * n + 3
-        _dense_jacobian(Jd, Ju, Jt, Jfull)
-        g = np.zeros(N)
-        for r in range(N):
-            fr = Fn[r // 3, r % 3] if r < 3 * n else Ft[r - 3 * n]
-            for i in range(N):
-                g[i] += Jfull[r, i] * fr
-        for i in range(N):
-            for j in range(i + 1):
-                t = 0.0
-                for r in range(N):
-                    t += Jfull[r, i] * Jfull[r, j]
-                H[i, j] = t + (lam if i == j else 0.0)
-        for j in range(N):  # H = LLᵀ, L in the lower triangle
-            t = H[j, j]
-            for k in range(j):
-                t -= H[j, k] * H[j, k]
-            if not (t > 0.0 and math.isfinite(t)):
-                return False
-            H[j, j] = math.sqrt(t)
-            for i in range(j + 1, N):
-                t = H[i, j]
-                for k in range(j):
-                    t -= H[i, k] * H[j, k]
-                H[i, j] = t / H[j, j]
-        for i in range(N):  # L z = −g, then Lᵀ d = z
-            t = -g[i]
-            for k in range(i):
-                t -= H[i, k] * g[k]
-            g[i] = t / H[i, i]
-        for i in range(N - 1, -1, -1):
-            t = g[i]
-            for k in range(i + 1, N):
-                t -= H[k, i] * g[k]
-            g[i] = t / H[i, i]
-        for i in range(N):
-            if not math.isfinite(g[i]):
-                return False
-        for k in range(n):
-            for i in range(3):
-                dx[k, i] = g[3 * k + i]
-        for i in range(3):
-            dy[i] = g[3 * n + i]
-        return True
-
-    @njit(**_jit)
     def _slope_and_quad(Jd, Ju, Jt, Fn, Ft, dx, dy):
         """(∇Fᵀd, ½‖Jd‖²) with ∇F = JᵀF, for the symmetric kkt Jacobian."""
         n = Fn.shape[0]
@@ -450,6 +390,24 @@ if numba is not None:
             quad += jd * jd
             slope += jd * Ft[i]
         return slope, 0.5 * quad
+
+    @njit(**_jit)
+    def _band_cholesky(A, nx, kd):
+        """A[:nx, :nx] = LLᵀ in place, L in the lower band of half-width kd (entries outside it are
+        neither read nor written). False if A is not positive definite (or not finite)."""
+        for j in range(nx):
+            t = A[j, j]
+            for k in range(max(0, j - kd), j):
+                t -= A[j, k] * A[j, k]
+            if not (t > 0.0 and math.isfinite(t)):
+                return False
+            A[j, j] = math.sqrt(t)
+            for i in range(j + 1, min(nx, j + kd + 1)):
+                t = A[i, j]
+                for k in range(max(0, i - kd), j):
+                    t -= A[i, k] * A[j, k]
+                A[i, j] = t / A[j, j]
+        return True
 
     @njit(**_jit)
     def _full_blocks(Jd, Ju, Jt, Jc, cslope, Tf, Jyf, Jtf):
@@ -547,18 +505,8 @@ if numba is not None:
             Sy[:] = 1.0
         for i in range(nx):
             A[i, i] += lam * Sx[i]
-        for j in range(nx):  # banded Cholesky A = LLᵀ, in place (lower band)
-            t = A[j, j]
-            for k in range(max(0, j - kd), j):
-                t -= A[j, k] * A[j, k]
-            if not (t > 0.0 and math.isfinite(t)):
-                return False
-            A[j, j] = math.sqrt(t)
-            for i in range(j + 1, min(nx, j + kd + 1)):
-                t = A[i, j]
-                for k in range(max(0, i - kd), j):
-                    t -= A[i, k] * A[j, k]
-                A[i, j] = t / A[j, j]
+        if not _band_cholesky(A, nx, kd):
+            return False
         for i in range(nx):  # X = A⁻¹ [−gxn | E]
             X[i, 0] = -gxn[i]
             for c in range(nb):
@@ -690,18 +638,8 @@ if numba is not None:
                     A[3 * j + r, 3 * j + c] = Jd[j, r, c] + (lam if r == c else 0.0)
                     if j < n - 1:
                         A[3 * j + 3 + c, 3 * j + r] = Ju[j, r, c]  # lower block (j + 1, j) = Ju_jᵀ
-        for j in range(nx):
-            t = A[j, j]
-            for k in range(max(0, j - kd), j):
-                t -= A[j, k] * A[j, k]
-            if not (t > 0.0 and math.isfinite(t)):
-                return False
-            A[j, j] = math.sqrt(t)
-            for i in range(j + 1, min(nx, j + kd + 1)):
-                t = A[i, j]
-                for k in range(max(0, i - kd), j):
-                    t -= A[i, k] * A[j, k]
-                A[i, j] = t / A[j, j]
+        if not _band_cholesky(A, nx, kd):
+            return False
         for i in range(nx):
             t = -Fn[i // 3, i % 3]
             for k in range(max(0, i - kd), i):
@@ -767,11 +705,11 @@ if numba is not None:
         Free solves without Marquardt scaling take the complex-shift step (J is symmetric), the
         others the bordered normal equations. With ``energy`` (forward model, conservative loads,
         no contacts) the merit is E_t and the step Newton's on its Hessian (lm.py, energy mode).
-        prm = (α, β, μ⁽⁰⁾, w, σ_low, σ_high, δ, μ_min, μ_max); iprm = (max_iterations,
+        prm = (α, β, μ⁽⁰⁾, w, σ_low, σ_high, δ, μ_min, μ_max, energy slack); iprm = (max_iterations,
         max_backtracks, stall_iterations). out = (status, iterations, ‖f‖∞) as float64.
         """
         alpha, beta, mu, wf, s_low, s_high, power = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6]
-        mu_min, mu_max = prm[7], prm[8]
+        mu_min, mu_max, slack = prm[7], prm[8], prm[9]  # slack: lm.ENERGY_SLACK
         max_it, max_bt, stall_it = iprm[0], iprm[1], iprm[2]
         n = q.shape[0] - 1
         m = C[2].shape[0]
@@ -795,14 +733,8 @@ if numba is not None:
         gy = np.empty(h)
         qn = np.empty_like(q)
         yn = np.empty(h)
-        YU = np.empty((n, 3, 3), dtype=np.complex128)
-        YR = np.empty((n, 3, 4), dtype=np.complex128)
-        A = np.empty((3, 3), dtype=np.complex128)
-        L = np.empty((3, 4), dtype=np.complex128)
-        inv = np.empty((3, 3), dtype=np.complex128)
-        M = np.empty((3, 3), dtype=np.complex128)
-        Jfull = np.empty((3 * n + 3, 3 * n + 3))
-        H = np.zeros((3 * n + 3, 3 * n + 3))
+        YU, YR, A, L, inv, M = _complex_scratch(n)
+        H = np.zeros((3 * n, 3 * n))  # the energy mode's banded factorisation
         sc = _bordered_scratch(n if not (symmetric or energy) else 1, m)
         cost, res = _evaluate(q, y, D, gforces, target, w0, C, energy, False, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
         out[1] = 0.0
@@ -840,8 +772,9 @@ if numba is not None:
                 dy[:] = 0.0
             elif symmetric:
                 failed = not _complex_step(Jd, Ju, Jt, Fn, Ft, lam, YU, YR, A, L, inv, M, dx, dy)
-                if failed:
-                    failed = not _normal_step(Jd, Ju, Jt, Fn, Ft, lam, Jfull, H, dx, dy)
+                if failed:  # banded.symmetric_lm_step solves such samples by the normal equations
+                    sc0 = _bordered_scratch(n, 0)
+                    failed = not _bordered_step(Jd, Ju, Jt, Jc, cslope, 1.0, Fn, Ft, lam, False, sc0, dx, dy, gx, gy)
                 if not failed:
                     slope, quad = _slope_and_quad(Jd, Ju, Jt, Fn, Ft, dx, dy)
             else:
@@ -865,7 +798,7 @@ if numba is not None:
                     ct, rt = _evaluate(
                         qn, yn, D, gforces, target, w0, C, energy, False, ws, Fn2, Ft2, Jd, Ju, Jt, Jc, cslope
                     )
-                    if math.isfinite(ct) and ct <= cost + alpha * tt * slope:
+                    if math.isfinite(ct) and ct <= cost + alpha * tt * slope + (slack * abs(cost) if energy else 0.0):
                         accepted = True
                         t = tt
                         c_new = ct
@@ -906,31 +839,12 @@ if numba is not None:
         out[0] = _MAX_ITERATIONS
 
     @njit(**_jit)
-    def _solve_sample(
-        q,
-        y,
-        D,
-        gforces,
-        target,
-        w0,
-        W,
-        N,
-        off,
-        lam,
-        inv_rho,
-        frz_mode,
-        frz,
-        tol,
-        run,
-        marquardt,
-        energy,
-        prm,
-        iprm,
-        out,
-    ):
+    def _solve_sample(q, y, D, gforces, target, w0, contact, tol, run, marquardt, energy, prm, iprm, out):
         """:func:`_solve_one` on the sample's own contact slots: the padded slots of the batch
         (zero normal; their force stays 0 and their row f/ρ = 0) are left out, so a sample pays
-        for its own contacts, not the batch's largest count."""
+        for its own contacts, not the batch's largest count. ``contact`` = (W, normals, offsets,
+        multipliers, 1/ρ, frozen mode, frozen branches) of the sample, padded."""
+        W, N, off, lam, inv_rho, frz_mode, frz = contact
         M = off.shape[0]
         m = 0
         for c in range(M):
@@ -965,79 +879,26 @@ if numba is not None:
             y[3 + idx[k]] = yl[3 + k]
 
     @njit(parallel=True, **_jit)
-    def _solve_batch(
-        q,
-        y,
-        D,
-        gforces,
-        target,
-        w0,
-        W,
-        N,
-        off,
-        lam,
-        inv_rho,
-        frz_mode,
-        frz,
-        tol,
-        active,
-        marquardt,
-        energy,
-        prm,
-        iprm,
-        out,
-    ):
+    def _solve_batch(q, y, D, gforces, target, w0, contacts, tol, active, marquardt, energy, prm, iprm, out):
+        W, N, off, lam, inv_rho, frz_mode, frz = contacts
         for b in prange(q.shape[0]):
+            contact = (W[b], N[b], off[b], lam[b], inv_rho[b], frz_mode, frz[b])
             _solve_sample(
-                q[b],
-                y[b],
-                D[b],
-                gforces[b],
-                target[b],
-                w0[b],
-                W[b],
-                N[b],
-                off[b],
-                lam[b],
-                inv_rho[b],
-                frz_mode,
-                frz[b],
-                tol[b],
-                active[b],
-                marquardt,
-                energy,
-                prm,
-                iprm,
-                out[b],
-            )
+                q[b], y[b], D[b], gforces[b], target[b], w0[b], contact, tol[b], active[b], marquardt, energy,
+                prm, iprm, out[b],
+            )  # fmt: skip
 
     @njit(parallel=True, **_jit)
-    def _evaluate_batch(
-        q, y, D, gforces, target, w0, W, N, off, lam, inv_rho, frz_mode, frz, hessian, Fn, Ft, Jd, Ju, Jt, Jc, cslope
-    ):
+    def _evaluate_batch(q, y, D, gforces, target, w0, contacts, hessian, Fn, Ft, Jd, Ju, Jt, Jc, cslope):
+        W, N, off, lam, inv_rho, frz_mode, frz = contacts
         M = off.shape[1]
         for b in prange(q.shape[0]):
             ws = np.empty(208)
             C = (W[b], N[b], off[b], lam[b], np.full(1, inv_rho[b]), np.full(1, frz_mode), frz[b], np.empty(M))
             _evaluate(
-                q[b],
-                y[b],
-                D[b],
-                gforces[b],
-                target[b],
-                w0[b],
-                C,
-                False,
-                hessian,
-                ws,
-                Fn[b],
-                Ft[b],
-                Jd[b],
-                Ju[b],
-                Jt[b],
-                Jc[b],
-                cslope[b],
-            )
+                q[b], y[b], D[b], gforces[b], target[b], w0[b], C, False, hessian, ws,
+                Fn[b], Ft[b], Jd[b], Ju[b], Jt[b], Jc[b], cslope[b],
+            )  # fmt: skip
 
     @njit(parallel=True, **_jit)
     def _bordered_batch(Jd, Ju, Jt, Jc, cslope, inv_rho, Fn, Ft, lam, marquardt, dx, dy, gx, gy, failed):
@@ -1067,17 +928,14 @@ if numba is not None:
     def _step_batch(Jd, Ju, Jt, Fn, Ft, lam, dx, dy, failed):
         n = Fn.shape[1]
         for b in prange(Fn.shape[0]):
-            YU = np.empty((n, 3, 3), dtype=np.complex128)
-            YR = np.empty((n, 3, 4), dtype=np.complex128)
-            A = np.empty((3, 3), dtype=np.complex128)
-            L = np.empty((3, 4), dtype=np.complex128)
-            inv = np.empty((3, 3), dtype=np.complex128)
-            M = np.empty((3, 3), dtype=np.complex128)
+            YU, YR, A, L, inv, M = _complex_scratch(n)
             ok = _complex_step(Jd[b], Ju[b], Jt[b], Fn[b], Ft[b], lam[b], YU, YR, A, L, inv, M, dx[b], dy[b])
-            if not ok:
-                Jfull = np.empty((3 * n + 3, 3 * n + 3))
-                H = np.empty((3 * n + 3, 3 * n + 3))
-                ok = _normal_step(Jd[b], Ju[b], Jt[b], Fn[b], Ft[b], lam[b], Jfull, H, dx[b], dy[b])
+            if not ok:  # the normal equations, as banded.symmetric_lm_step
+                g1, g2 = np.empty((n, 3)), np.empty(3)
+                ok = _bordered_step(
+                    Jd[b], Ju[b], Jt[b], np.zeros((n, 0, 3)), np.zeros(0), 1.0, Fn[b], Ft[b], lam[b], False,
+                    _bordered_scratch(n, 0), dx[b], dy[b], g1, g2,
+                )  # fmt: skip
             failed[b] = not ok
 
 
@@ -1290,7 +1148,7 @@ def _inputs(problem, state):
             False,
             np.zeros((B, 0), dtype=np.bool_),
         )
-    return base + contacts
+    return base + (contacts,)
 
 
 def _run(kernel, *args) -> None:
@@ -1340,6 +1198,7 @@ def levenberg_marquardt(problem, state, config, active=None, tol=None):
             config.damping_power,
             config.mu_min,
             config.mu_max,
+            lm.ENERGY_SLACK,
         ],
         dtype=np.float64,
     )

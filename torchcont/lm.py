@@ -182,6 +182,11 @@ class LMResult:
 # time of an evaluation is then its fixed per-operation cost, not its rows).
 FUSED_SEARCH_BELOW = 32
 
+# Relative slack of the energy mode's Armijo test (see levenberg_marquardt): about 5 ulps of E_t.
+# Measured (2026-12-15, AirbagReach, 64 envs × 6 random steps): without it 8 of 384 env solves
+# failed in the compiled loop and 0 in the torch loop, where rounding happened to favour it.
+ENERGY_SLACK = 1e-15
+
 
 def _cost(problem: RodProblem, state: State) -> tuple[Tensor, Tensor]:
     """(merit (B,), ‖f‖∞ (B,)): the merit is ½‖f‖², or the energy for a conservative problem."""
@@ -303,7 +308,12 @@ def levenberg_marquardt(
             tt = lengths.repeat(retry.numel())
             tr = sp.retract(sr, dx[rep], dy[rep], tt)
             ct, rt = _cost(sp, tr)
-            good = (torch.isfinite(ct) & (ct <= c0[rep] + config.alpha * tt * slope[rep])).reshape(-1, M)
+            # In the energy mode the merit E_t does not go to zero: near convergence its decrease
+            # (∝ ‖∇E‖²) falls below its rounding, and the test then only compares rounding errors.
+            # A slack of ENERGY_SLACK·|E_t| (a few ulps) lets such steps through, as in Hager and
+            # Zhang's approximate Armijo condition; least-squares merits get none.
+            slack = ENERGY_SLACK * c0[rep].abs() if energy else 0.0
+            good = (torch.isfinite(ct) & (ct <= c0[rep] + config.alpha * tt * slope[rep] + slack)).reshape(-1, M)
             first = good.float().argmax(1)
             hit = good.any(1)
             pick = (torch.arange(retry.numel(), device=dev) * M + first)[hit]
