@@ -734,7 +734,7 @@ if numba is not None:
         qn = np.empty_like(q)
         yn = np.empty(h)
         YU, YR, A, L, inv, M = _complex_scratch(n)
-        H = np.zeros((3 * n, 3 * n))  # the energy mode's banded factorisation
+        H = np.zeros((3 * n, 3 * n) if energy else (1, 1))  # the energy mode's banded factorisation
         sc = _bordered_scratch(n if not (symmetric or energy) else 1, m)
         cost, res = _evaluate(q, y, D, gforces, target, w0, C, energy, False, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
         out[1] = 0.0
