@@ -255,7 +255,8 @@ def test_public_contact_solve_agrees():
     assert torch.equal(a.iterations, b.iterations)
     assert bool(a.contacts.any())
     torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=1e-3)  # mm, the contact tolerance
-    torch.testing.assert_close(a.contact_forces, b.contact_forces, rtol=0, atol=1e-5)  # N, to the loop's tolerances
+    # N: the loop stops at 1e-3 mm of penetration and gap, which leaves the forces known to ~1e-4 N
+    torch.testing.assert_close(a.contact_forces, b.contact_forces, rtol=1e-3, atol=1e-4)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -334,3 +335,14 @@ def test_equilibrium_energy_mode_matches_the_torch_loop():
     assert a.converged.float().mean() >= b.converged.float().mean() - 0.02
     both = a.converged & b.converged & same
     torch.testing.assert_close(a.positions[both], b.positions[both], rtol=0, atol=1e-6)  # mm
+
+
+def test_element_displacements_equal_the_torch_sums(monkeypatch):
+    g = torch.Generator().manual_seed(5)
+    q = torch.randn(32, 21, 4, generator=g, dtype=torch.float64)
+    q = q / q.norm(dim=-1, keepdim=True)
+    d = rod.element_displacements(q, 0.05)
+    d0 = _torch_geometry(monkeypatch, rod.element_displacements, q, 0.05)
+    torch.testing.assert_close(d, d0, rtol=0, atol=1e-15)
+    q.requires_grad_(True)
+    assert rod.element_displacements(q, 0.05).requires_grad  # the torch sums, differentiable

@@ -1063,6 +1063,46 @@ if numba is not None:
                     phi[bb, k, j] = math.inf
 
 
+if numba is not None:
+
+    @njit(parallel=True, **_jit)
+    def _displacements_batch(q, lr, d):
+        """rod.element_displacements: d_i = (l_r/3)(T(a, a) + T(a, b) + T(b, b)), Eq. 26."""
+        B, n1 = q.shape[0], q.shape[1]
+        l3 = lr / 3.0
+        for b in prange(B):
+            for e in range(n1 - 1):
+                a0, a1, a2, a3 = q[b, e, 0], q[b, e, 1], q[b, e, 2], q[b, e, 3]
+                b0, b1, b2, b3 = q[b, e + 1, 0], q[b, e + 1, 1], q[b, e + 1, 2], q[b, e + 1, 3]
+                d[b, e, 0] = l3 * (
+                    2.0 * (a0 * a2 + a1 * a3) + a0 * b2 + a2 * b0 + a1 * b3 + a3 * b1 + 2.0 * (b0 * b2 + b1 * b3)
+                )
+                d[b, e, 1] = l3 * (
+                    2.0 * (a2 * a3 - a0 * a1) - a0 * b1 - a1 * b0 + a2 * b3 + a3 * b2 + 2.0 * (b2 * b3 - b0 * b1)
+                )
+                d[b, e, 2] = l3 * (
+                    a0 * a0 - a1 * a1 - a2 * a2 + a3 * a3 + a0 * b0 - a1 * b1 - a2 * b2 + a3 * b3
+                    + b0 * b0 - b1 * b1 - b2 * b2 + b3 * b3
+                )  # fmt: skip
+
+
+def element_displacements(q: torch.Tensor, element_length) -> torch.Tensor | None:
+    """rod.element_displacements compiled (CPU, float64, scalar element length, no gradient), or None."""
+    if not (
+        ENABLED
+        and q.device.type == "cpu"
+        and q.dtype == torch.float64
+        and isinstance(element_length, float | int)
+        and not (torch.is_grad_enabled() and q.requires_grad)
+        and q.dim() == 3
+        and q.shape[1] >= 2
+    ):
+        return None
+    d = np.empty((q.shape[0], q.shape[1] - 1, 3))
+    _run(_displacements_batch, _array(q, *q.shape), float(element_length), d)
+    return torch.from_numpy(d)
+
+
 def _geometry_applies(cyl, *points: torch.Tensor) -> bool:
     """The geometry kernels take CPU float64 tensors that need no gradient (autograd cannot see
     through them: a caller that differentiates φ gets the torch version)."""

@@ -81,6 +81,11 @@ def curvature(q: Tensor, element_length: float | Tensor) -> Tensor:
 
 def element_displacements(q: Tensor, element_length: float | Tensor) -> Tensor:
     """d_i = ∫ T dσ over each element, exact for linearly interpolated q (Eq. 26). (B, n, 3), mm."""
+    from . import kernels  # the same sums compiled, on the CPU in float64 without a gradient
+
+    fast = kernels.element_displacements(q, element_length)
+    if fast is not None:
+        return fast
     _, S = bases(q.dtype, q.device)
     a, b = q[:, :-1], q[:, 1:]
     Sa = torch.einsum("kij,bnj->bnki", S, a)
