@@ -346,3 +346,36 @@ def test_element_displacements_equal_the_torch_sums(monkeypatch):
     torch.testing.assert_close(d, d0, rtol=0, atol=1e-15)
     q.requires_grad_(True)
     assert rod.element_displacements(q, 0.05).requires_grad  # the torch sums, differentiable
+
+
+def test_forward_contact_solves_take_the_same_iterations():
+    """tc.equilibrium with an obstacle: the forward model's contact loop (no tip unknowns)."""
+    captured = []
+    real = LM.levenberg_marquardt
+
+    def spy(problem, state, config, *args, **kwargs):
+        if problem.n_contacts and len(captured) < 2:
+            captured.append((problem, State(state.q.clone(), state.y.clone()), config, kwargs.get("tol")))
+        return real(problem, state, config, *args, **kwargs)
+
+    robot = tc.Robot.paper()
+    g = torch.Generator().manual_seed(0)
+    f = torch.zeros(32, 3, dtype=torch.float64)
+    f[:, 1] = 0.02 + 0.3 * torch.rand(32, generator=g, dtype=torch.float64)  # swings the tip into it
+    cyl = [tc.Cylinder(point=(0.0, 80.0, -700.0), direction=(1.0, 0.0, 0.0), radius=40.0)]
+    LM.levenberg_marquardt = spy
+    try:
+        want = tc.equilibrium(robot, tip_force=f, obstacles=cyl, config=TORCH)
+    finally:
+        LM.levenberg_marquardt = real
+    assert len(captured) == 2 and bool(want.contacts.any(1).any(-1).float().mean() > 0.5)
+    for problem, state, config, tol in captured:
+        config = dataclasses.replace(config, kernels=True)
+        assert problem.formulation == "forward" and kernels.applies(problem, state, config)
+        got = LM.levenberg_marquardt(problem, state, config, tol=tol)
+        ref = LM.levenberg_marquardt(problem, state, dataclasses.replace(config, kernels=False), tol=tol)
+        assert torch.equal(got.status, ref.status) and torch.equal(got.iterations, ref.iterations)
+        torch.testing.assert_close(got.state.q, ref.state.q, rtol=0, atol=1e-9)
+    got = tc.equilibrium(robot, tip_force=f, obstacles=cyl)
+    assert got.status.tolist() == want.status.tolist() and torch.equal(got.iterations, want.iterations)
+    torch.testing.assert_close(got.positions, want.positions, rtol=0, atol=1e-3)  # mm

@@ -56,9 +56,11 @@ _CONVERGED, _MAX_ITERATIONS, _DIVERGED, _STALLED, _NOT_RUN = 0, 1, 2, 4, 5
 def applies(problem, state, config) -> bool:
     """True when :func:`levenberg_marquardt` here can replace the torch loop for this solve."""
     q = state.q
+    no_moment = problem.tip_moment is None or not bool(problem.tip_moment.any())
+    forward_contact = problem.formulation == "forward" and problem.n_contacts and no_moment
     return (
         ENABLED
-        and (problem.formulation == "kkt" or problem.conservative)
+        and (problem.formulation == "kkt" or problem.conservative or bool(forward_contact))
         and config.kernels
         and q.device.type == "cpu"
         and q.dtype in (torch.float64, torch.float32)
@@ -144,7 +146,7 @@ if numba is not None:
 
     @njit(**_jit)
     def _evaluate(q, y, D, gforces, target, w0, C, energy, hessian, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope):
-        """Residual (Fn (n, 3), Ft (3 + m)) of one kkt sample and, with ``hessian``, its Jacobian
+        """Residual (Fn (n, 3), Ft (h0 + m)) of one sample and, with ``hessian``, its Jacobian
         blocks, as residuals.RodProblem.evaluate: Jd, Ju (n, 3, 3) (Jl = Ju shifted and
         transposed), Jt (n, 3, 3) = ∂r_n/∂δ_j (the tip rows; Jy's tip columns are Jtᵀ) and, for the
         m contacts, Jc (n, m, 3) = ∂(n_c·r_c)/∂δ_j and the branch slopes cslope (m) (the contact
@@ -152,12 +154,14 @@ if numba is not None:
 
         C = (W (m, n), normals (m, 3), offsets h (m), multipliers λ (m), 1/ρ (1,), frozen mode (1,),
         frozen branches (m,), scratch (m,)): the contact slots (RodProblem.contact_*), m ≥ 0.
-        y = (μ (3), f (m)). Returns (½‖F‖², ‖F‖∞), or with ``energy`` (the forward model with
-        conservative loads, y = 0, no tip rows) (E_t, ‖Fn‖∞): the total potential of Eq. 11 and
-        the loads (RodProblem.residual_and_energy).
+        y = (μ (3), f (m)) for kkt (h0 = 3 tip unknowns and rows), y = f (m) for the forward model
+        with contacts (h0 = 0). Returns (½‖F‖², ‖F‖∞), or with ``energy`` (the forward model with
+        conservative loads, y = 0, its tip rows ignored) (E_t, ‖Fn‖∞): the total potential of Eq. 11
+        and the loads (RodProblem.residual_and_energy).
         """
         Wc, Nc, hc, lamc, inv_rho, frz_mode, frz, rc = C
         m = hc.shape[0]
+        h0 = y.shape[0] - m  # 3 (kkt: the tip multiplier) or 0 (forward: no tip unknowns, no tip rows)
         n = Fn.shape[0]
         lr = 1.0 / n
         g_a = ws[0:3]
@@ -174,7 +178,7 @@ if numba is not None:
         en = ws[60:61]
         mc = ws[64:70]
         total = 0.0
-        for k in range(3):
+        for k in range(h0):
             Ft[k] = -target[k]
         for c in range(m):
             rc[c] = 0.0
@@ -184,16 +188,17 @@ if numba is not None:
                         Jc[j, c, k] = 0.0
         for e in range(n):  # element e: a = q_e, b = q_{e+1}; node rows j = e − 1 (as a), e (as b)
             for k in range(3):
-                F[k] = gforces[e, k] + y[k]
+                F[k] = gforces[e, k] + (y[k] if h0 else 0.0)
             for c in range(m):  # Eqs. 34–36: a contact force f·n at r_c works through every element before it
-                wf = Wc[c, e] * y[3 + c]
+                wf = Wc[c, e] * y[h0 + c]
                 if wf != 0.0:
                     for k in range(3):
                         F[k] -= wf * Nc[c, k]
             _element(q[e], q[e + 1], lr, D, F, w0[e], hessian, mc, g_a, g_b, qg, dv, en, Taa, Tab, Tbb, Da, Db)
             total += en[0] + F[0] * dv[0] + F[1] * dv[1] + F[2] * dv[2]
             for k in range(3):
-                Ft[k] += dv[k]
+                if h0:
+                    Ft[k] += dv[k]
                 Fn[e, k] = g_b[k]
                 if e:
                     Fn[e - 1, k] += g_a[k]
@@ -229,7 +234,7 @@ if numba is not None:
         for c in range(m):  # (f − max(0, λ − ρc))/ρ, c = n·r_c − h (residuals.RodProblem._contact_rows)
             s = lamc[c] - (rc[c] - hc[c]) / inv_rho[0]
             engaged = frz[c] if frz_mode[0] else s > 0.0
-            Ft[3 + c] = (y[3 + c] - (s if engaged else 0.0)) * inv_rho[0]
+            Ft[h0 + c] = (y[h0 + c] - (s if engaged else 0.0)) * inv_rho[0]
             cslope[c] = 1.0 if engaged else 0.0
         cost = 0.0
         res = 0.0
@@ -242,7 +247,7 @@ if numba is not None:
             if not (math.isfinite(total) and math.isfinite(res)):
                 return math.inf, math.inf
             return total, res
-        for k in range(3 + m):
+        for k in range(h0 + m):
             cost += Ft[k] * Ft[k]
             res = max(res, abs(Ft[k]))
         if not (math.isfinite(cost) and math.isfinite(res)):
@@ -412,9 +417,10 @@ if numba is not None:
     @njit(**_jit)
     def _full_blocks(Jd, Ju, Jt, Jc, cslope, Tf, Jyf, Jtf):
         """The node block T (3n, 3n) of J, its global columns Jy (3n, h) and rows Jt (g, 3n)
-        densely, for h = g = 3 + m (tip multiplier, then the m contact forces)."""
+        densely, for h = g = h0 + m (the tip multiplier, h0 = 3, for kkt; then the m contact forces)."""
         n = Jd.shape[0]
         m = cslope.shape[0]
+        h0 = Jyf.shape[1] - m
         Tf[:] = 0.0
         for j in range(n):
             for r in range(3):
@@ -423,11 +429,12 @@ if numba is not None:
                     if j < n - 1:
                         Tf[3 * j + r, 3 * j + 3 + c] = Ju[j, r, c]
                         Tf[3 * j + 3 + c, 3 * j + r] = Ju[j, r, c]  # Jl_{j+1} = Ju_jᵀ
-                    Jyf[3 * j + r, c] = Jt[j, c, r]
-                    Jtf[c, 3 * j + r] = Jt[j, c, r]
+                    if h0:
+                        Jyf[3 * j + r, c] = Jt[j, c, r]
+                        Jtf[c, 3 * j + r] = Jt[j, c, r]
                 for c in range(m):
-                    Jyf[3 * j + r, 3 + c] = -Jc[j, c, r]  # ∂Fn/∂f: the force's generalized force
-                    Jtf[3 + c, 3 * j + r] = cslope[c] * Jc[j, c, r]
+                    Jyf[3 * j + r, h0 + c] = -Jc[j, c, r]  # ∂Fn/∂f: the force's generalized force
+                    Jtf[h0 + c, 3 * j + r] = cslope[c] * Jc[j, c, r]
 
     @njit(**_jit)
     def _bordered_step(Jd, Ju, Jt, Jc, cslope, inv_rho, Fn, Ft, lam, marquardt, sc, dx, dy, gx, gy):
@@ -443,7 +450,8 @@ if numba is not None:
         Tf, Jyf, Jtf, A, X, E, Mb, bw, Sx, Sy, gxn, gyn = sc
         n = Fn.shape[0]
         m = cslope.shape[0]
-        nx, h = 3 * n, 3 + m
+        nx, h = 3 * n, Jyf.shape[1]
+        h0 = h - m
         g = h
         nb = h + g
         _full_blocks(Jd, Ju, Jt, Jc, cslope, Tf, Jyf, Jtf)
@@ -487,8 +495,8 @@ if numba is not None:
             gx[i // 3, i % 3] = t
             Sx[i] = u
         for c in range(h):
-            gy[c] = gyn[c] + (inv_rho * Ft[c] if c >= 3 else 0.0)
-            Sy[c] = Mb[c, c] + (inv_rho * inv_rho if c >= 3 else 0.0)
+            gy[c] = gyn[c] + (inv_rho * Ft[c] if c >= h0 else 0.0)
+            Sy[c] = Mb[c, c] + (inv_rho * inv_rho if c >= h0 else 0.0)
         if marquardt:
             top = 0.0
             for i in range(nx):
@@ -533,7 +541,7 @@ if numba is not None:
                 elif a >= h and b >= h:
                     z = -1.0 if a == b else 0.0
                 else:
-                    z = inv_rho if (a - b == h or b - a == h) and min(a, b) >= 3 else 0.0
+                    z = inv_rho if (a - b == h or b - a == h) and min(a, b) >= h0 else 0.0
                 Mb[a, b] = z
         for a in range(nb):
             t = (-gyn[a]) if a < h else -Ft[a - h]
@@ -582,9 +590,9 @@ if numba is not None:
         return True
 
     @njit(**_jit)
-    def _bordered_scratch(n, m):
-        """Scratch arrays of :func:`_bordered_step` for n elements and m contacts."""
-        nx, h = 3 * n, 3 + m
+    def _bordered_scratch(n, m, h0):
+        """Scratch arrays of :func:`_bordered_step` for n elements, m contacts and h0 tip unknowns."""
+        nx, h = 3 * n, h0 + m
         nb = 2 * h
         return (
             np.empty((nx, nx)),
@@ -602,8 +610,8 @@ if numba is not None:
         )
 
     @njit(**_jit)
-    def _quad(Tf, Jyf, Jtf, inv_rho, dx, dy):
-        """½‖J d‖² from the dense blocks of :func:`_full_blocks`."""
+    def _quad(Tf, Jyf, Jtf, inv_rho, h0, dx, dy):
+        """½‖J d‖² from the dense blocks of :func:`_full_blocks` (h0 tip unknowns)."""
         nx, h = Jyf.shape
         quad = 0.0
         for r in range(nx):
@@ -614,7 +622,7 @@ if numba is not None:
                 t += Jyf[r, c] * dy[c]
             quad += t * t
         for c in range(h):
-            t = inv_rho * dy[c] if c >= 3 else 0.0
+            t = inv_rho * dy[c] if c >= h0 else 0.0
             for i in range(nx):
                 t += Jtf[c, i] * dx[i // 3, i % 3]
             quad += t * t
@@ -699,7 +707,7 @@ if numba is not None:
 
     @njit(**_jit)
     def _solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm, iprm, out):
-        """The LM loop of lm.levenberg_marquardt for one sample, in place on q (n+1, 4), y (3 + m).
+        """The LM loop of lm.levenberg_marquardt for one sample, in place on q (n+1, 4), y (h0 + m).
 
         C: the sample's contact slots as :func:`_evaluate` takes them (m = 0: a free solve).
         Free solves without Marquardt scaling take the complex-shift step (J is symmetric), the
@@ -713,9 +721,10 @@ if numba is not None:
         max_it, max_bt, stall_it = iprm[0], iprm[1], iprm[2]
         n = q.shape[0] - 1
         m = C[2].shape[0]
-        h = 3 + m
+        h = y.shape[0]
+        h0 = h - m  # 3 tip unknowns (kkt) or none (forward)
         inv_rho = C[4][0]
-        symmetric = m == 0 and not marquardt
+        symmetric = m == 0 and not marquardt and h0 == 3
         rows = 0 if energy else h  # global rows in ‖f‖ (none in the energy mode)
         ws = np.empty(208)
         Fn = np.empty((n, 3))
@@ -735,7 +744,7 @@ if numba is not None:
         yn = np.empty(h)
         YU, YR, A, L, inv, M = _complex_scratch(n)
         H = np.zeros((3 * n, 3 * n) if energy else (1, 1))  # the energy mode's banded factorisation
-        sc = _bordered_scratch(n if not (symmetric or energy) else 1, m)
+        sc = _bordered_scratch(n if not (symmetric or energy) else 1, m, h0)
         cost, res = _evaluate(q, y, D, gforces, target, w0, C, energy, False, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
         out[1] = 0.0
         out[2] = res
@@ -773,7 +782,7 @@ if numba is not None:
             elif symmetric:
                 failed = not _complex_step(Jd, Ju, Jt, Fn, Ft, lam, YU, YR, A, L, inv, M, dx, dy)
                 if failed:  # banded.symmetric_lm_step solves such samples by the normal equations
-                    sc0 = _bordered_scratch(n, 0)
+                    sc0 = _bordered_scratch(n, 0, 3)
                     failed = not _bordered_step(Jd, Ju, Jt, Jc, cslope, 1.0, Fn, Ft, lam, False, sc0, dx, dy, gx, gy)
                 if not failed:
                     slope, quad = _slope_and_quad(Jd, Ju, Jt, Fn, Ft, dx, dy)
@@ -785,7 +794,7 @@ if numba is not None:
                             slope += gx[e, k] * dx[e, k]
                     for k in range(h):
                         slope += gy[k] * dy[k]
-                    quad = _quad(sc[0], sc[1], sc[2], inv_rho, dx, dy)
+                    quad = _quad(sc[0], sc[1], sc[2], inv_rho, h0, dx, dy)
             ok = (not failed) and math.isfinite(slope) and slope < 0 and math.isfinite(quad)
             accepted = False
             t = 0.0
@@ -862,21 +871,22 @@ if numba is not None:
         hl = np.empty(m)
         ll = np.empty(m)
         fl = np.empty(m, dtype=np.bool_)
-        yl = np.empty(3 + m)
-        yl[:3] = y[:3]
+        h0 = y.shape[0] - M  # 3 (kkt) or 0 (forward)
+        yl = np.empty(h0 + m)
+        yl[:h0] = y[:h0]
         for k in range(m):
             c = idx[k]
             Wl[k] = W[c]
             Nl[k] = N[c]
             hl[k], ll[k], fl[k] = off[c], lam[c], frz[c]
-            yl[3 + k] = y[3 + c]
+            yl[h0 + k] = y[h0 + c]
         ir = np.full(1, inv_rho)
         fm = np.full(1, frz_mode)
         C = (Wl, Nl, hl, ll, ir, fm, fl, np.empty(m))
         _solve_one(q, yl, D, gforces, target, w0, C, energy, tol, run, marquardt, prm, iprm, out)
-        y[:3] = yl[:3]
+        y[:h0] = yl[:h0]
         for k in range(m):
-            y[3 + idx[k]] = yl[3 + k]
+            y[h0 + idx[k]] = yl[h0 + k]
 
     @njit(parallel=True, **_jit)
     def _solve_batch(q, y, D, gforces, target, w0, contacts, tol, active, marquardt, energy, prm, iprm, out):
@@ -904,7 +914,7 @@ if numba is not None:
     def _bordered_batch(Jd, Ju, Jt, Jc, cslope, inv_rho, Fn, Ft, lam, marquardt, dx, dy, gx, gy, failed):
         n, m = Jc.shape[1], Jc.shape[2]
         for b in prange(Fn.shape[0]):
-            sc = _bordered_scratch(n, m)
+            sc = _bordered_scratch(n, m, dy.shape[1] - m)
             ok = _bordered_step(
                 Jd[b],
                 Ju[b],
@@ -934,7 +944,7 @@ if numba is not None:
                 g1, g2 = np.empty((n, 3)), np.empty(3)
                 ok = _bordered_step(
                     Jd[b], Ju[b], Jt[b], np.zeros((n, 0, 3)), np.zeros(0), 1.0, Fn[b], Ft[b], lam[b], False,
-                    _bordered_scratch(n, 0), dx[b], dy[b], g1, g2,
+                    _bordered_scratch(n, 0, 3), dx[b], dy[b], g1, g2,
                 )  # fmt: skip
             failed[b] = not ok
 
@@ -1154,10 +1164,11 @@ def _inputs(problem, state):
     B, n = state.q.shape[0], problem.n
     M = problem.n_contacts
     w0 = problem.rest_curvature
-    if problem.formulation == "kkt":
+    if problem.formulation == "kkt":  # y = (μ, f)
         y, forces, target = _array(state.y[:, : 3 + M], B, 3 + M), problem.gravity_forces, _array(problem.target, B, 3)
-    else:  # forward, conservative: the tip force is a dead load, Φ = weight − f (RodProblem.element_forces)
-        y, target = np.zeros((B, 3)), np.zeros((B, 3))
+    else:  # forward: the tip force is a dead load, Φ = weight − f (RodProblem.element_forces); y = f
+        y = _array(state.y[:, :M], B, M) if M else np.zeros((B, 3))  # (the energy mode ignores y)
+        target = np.zeros((B, 3))
         forces = problem.gravity_forces - problem.tip_force[:, None, :]
     base = (
         _array(state.q, B, n + 1, 4),
@@ -1245,7 +1256,7 @@ def levenberg_marquardt(problem, state, config, active=None, tol=None):
     iprm = np.array([config.max_iterations, config.max_backtracks, config.stall_iterations], dtype=np.int64)
     out = np.empty((B, 3))
     _announce_compilation()
-    energy = problem.formulation != "kkt"
+    energy = problem.formulation != "kkt" and not problem.n_contacts  # conservative: applies() checked
     _run(_solve_batch, *arrays, tol_b, act, bool(config.marquardt), energy, prm, iprm, out)
     yq = state.y.clone()
     if not energy:
@@ -1260,7 +1271,7 @@ def evaluate(problem, state, jacobian: bool = True):
     tensors (see :func:`_evaluate`; the padded contact slots included)."""
     arrays = _inputs(problem, state)
     B, n, M = state.q.shape[0], problem.n, problem.n_contacts
-    Fn, Ft = np.empty((B, n, 3)), np.empty((B, 3 + M))
+    Fn, Ft = np.empty((B, n, 3)), np.empty((B, (3 if problem.formulation == "kkt" else 0) + M))
     Jd, Ju, Jt = (np.zeros((B, n, 3, 3)) for _ in range(3))
     Jc, slope = np.zeros((B, n, M, 3)), np.zeros((B, M))
     _run(_evaluate_batch, *arrays, jacobian, Fn, Ft, Jd, Ju, Jt, Jc, slope)
