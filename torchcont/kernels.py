@@ -19,7 +19,8 @@ and the samples spread over the CPU's threads. Each sample converges on its own:
 active set and no tail.
 
 It applies to the ``kkt`` formulation (free, and the contact loop's inner solves, with or
-without Marquardt scaling) and to the forward model with conservative loads (its energy mode), on
+without Marquardt scaling) and to the forward model without a tip moment (its energy mode, and
+its contact loop), on
 the CPU, in float64 (float32 problems are computed in float64), n ≥ 2. It computes the same
 iterates up to rounding (tests/test_kernels.py compares residuals, Jacobians, steps and whole
 solves with the torch code). The contact loop's geometry (signed distances, closest points on
