@@ -217,7 +217,7 @@ def levenberg_marquardt(
         tol: overrides ``config.tolerance`` (used for intermediate continuation stages); a float
             or a per-sample tensor (B,).
     """
-    if kernels.applies(problem, state, config):  # free kkt on the CPU: the compiled per-sample loop
+    if kernels.applies(problem, state, config):  # on the CPU: the compiled per-sample loop (kernels.applies)
         return kernels.levenberg_marquardt(problem, state, config, active, tol)
     q, y = state.q.clone(), state.y.clone()
     B = q.shape[0]
