@@ -379,3 +379,123 @@ def test_forward_contact_solves_take_the_same_iterations():
     got = tc.equilibrium(robot, tip_force=f, obstacles=cyl)
     assert got.status.tolist() == want.status.tolist() and torch.equal(got.iterations, want.iterations)
     torch.testing.assert_close(got.positions, want.positions, rtol=0, atol=1e-3)  # mm
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole contact loop compiled (kernels.solve_contact) against the torch loop of contact.py
+# ---------------------------------------------------------------------------------------------
+
+
+def _copy(r):
+    return LM.LMResult(State(r.state.q.clone(), r.state.y.clone()), r.status.clone(), r.iterations.clone(), r.residual.clone())
+
+
+def _captured_loops(run):
+    """The arguments of every contact.solve_contact call that ``run()`` makes."""
+    solve_module = __import__("torchcont.solve", fromlist=["solve_contact"])
+    real, calls = solve_module.solve_contact, []
+
+    def spy(problem, start, cyl, config, contact, active, length, multipliers=None):
+        calls.append((problem, _copy(start), cyl, config, contact, active.clone(), length, multipliers))
+        return real(problem, start, cyl, config, contact, active, length, multipliers)
+
+    solve_module.solve_contact = spy
+    try:
+        run()
+    finally:
+        solve_module.solve_contact = real
+    return calls
+
+
+def _both_loops(monkeypatch, call):
+    from torchcont import contact as contact_module
+
+    problem, start, cyl, config, contact, active, length, multipliers = call
+    assert kernels.contact_applies(problem, start.state, cyl, config)
+
+    def run():
+        return contact_module.solve_contact(problem, _copy(start), cyl, config, contact, active, length, multipliers)
+
+    got = run()
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "contact_applies", lambda *args: False)
+        want = run()
+    return got, want
+
+
+def _assert_same_loop(got, want):
+    """Same statuses, LM and outer iterations, and the same states up to rounding."""
+    assert got.result.status.tolist() == want.result.status.tolist()
+    assert torch.equal(got.result.iterations, want.result.iterations) and torch.equal(got.outer, want.outer)
+    torch.testing.assert_close(got.result.state.q, want.result.state.q, rtol=0, atol=1e-9)
+    torch.testing.assert_close(got.result.state.y, want.result.state.y, rtol=0, atol=1e-8)
+    torch.testing.assert_close(got.multipliers, want.multipliers, rtol=0, atol=1e-8)  # units of F_ref
+    torch.testing.assert_close(got.node_forces, want.node_forces, rtol=0, atol=1e-8)
+    torch.testing.assert_close(got.penetration, want.penetration, rtol=0, atol=1e-12)  # units of L
+    assert torch.equal(got.node_contacts, want.node_contacts)
+
+
+def _assert_same_answer(got, want, mm):
+    """The whole loop: the same statuses and the same answer to the loop's tolerance. (Its stalls
+    and ρ growth amplify rounding: in a few samples the iterates part after a few outer
+    iterations, as they do in the torch loop for a start perturbed by 1e-15.)"""
+    assert got.result.status.tolist() == want.result.status.tolist()
+    conv = got.result.status == int(Status.CONVERGED)
+    n = got.result.state.q.shape[1] - 1
+    r = lambda x: rod.positions(x.result.state.q[conv], 1.0 / n, torch.zeros(3, dtype=torch.float64))  # noqa: E731
+    torch.testing.assert_close(r(got), r(want), rtol=0, atol=mm)
+    assert float(got.penetration[conv].max()) <= 1e-6  # 1e-3 mm in units of L
+
+
+def _first_outer_iterations(call, k=2):
+    problem, start, cyl, config, contact, active, length, multipliers = call
+    return (problem, start, cyl, config, dataclasses.replace(contact, max_outer=k), active, length, multipliers)
+
+
+@pytest.mark.parametrize("obstacles", ["one", "three"])
+def test_compiled_contact_loop_takes_the_same_steps_as_the_torch_loop(monkeypatch, obstacles):
+    robot = tc.Robot.paper()
+    P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
+    cyl = [tc.Cylinder.preset("paper-e3.1")]
+    if obstacles == "three":
+        cyl += [tc.Cylinder(point=(150.0, 300.0, -600.0), direction=(1.0, 0.0, 0.2), radius=30.0, length=200.0),
+                tc.Cylinder(point=(-300.0, 0.0, -500.0), direction=(0.0, 0.0, 1.0), radius=40.0)]  # fmt: skip
+    calls = _captured_loops(lambda: tc.solve(robot, P, obstacles=cyl))
+    got, want = _both_loops(monkeypatch, _first_outer_iterations(calls[0]))
+    assert bool(got.node_contacts.any())
+    _assert_same_loop(got, want)
+    got, want = _both_loops(monkeypatch, calls[0])
+    assert int((got.result.status == int(Status.CONVERGED)).sum()) == len(P)
+    _assert_same_answer(got, want, mm=1e-4)  # units of L: 0.1 mm
+
+
+def test_compiled_contact_loop_warm_start_and_inactive_samples(monkeypatch):
+    """The warm start of a step (multipliers of a previous contact solve, ρ = warm_rho), with one
+    sample left out (``active`` False: returned as it came)."""
+    robot = tc.Robot.paper()
+    P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
+    cyl = [tc.Cylinder.preset("paper-e3.1")]
+    first = tc.solve(robot, P, obstacles=cyl)
+    calls = _captured_loops(lambda: tc.solve(robot, P + torch.tensor([20.0, -15.0, 10.0]), obstacles=cyl, init=first))
+    call = list(calls[0])
+    assert call[7] is not None  # multipliers: a warm start
+    call[5] = call[5].clone()
+    call[5][3] = False
+    got, want = _both_loops(monkeypatch, _first_outer_iterations(tuple(call)))
+    _assert_same_loop(got, want)
+    assert got.outer[3] == 0 and torch.equal(got.result.state.q[3], call[1].state.q[3])
+    assert torch.equal(got.multipliers[3], call[7][3].clamp_min(0))
+    got, want = _both_loops(monkeypatch, tuple(call))
+    _assert_same_answer(got, want, mm=1e-4)
+
+
+def test_compiled_forward_contact_loop_takes_the_same_steps(monkeypatch):
+    robot = tc.Robot.paper()
+    g = torch.Generator().manual_seed(0)
+    f = torch.zeros(32, 3, dtype=torch.float64)
+    f[:, 1] = 0.02 + 0.3 * torch.rand(32, generator=g, dtype=torch.float64)
+    cyl = [tc.Cylinder(point=(0.0, 80.0, -700.0), direction=(1.0, 0.0, 0.0), radius=40.0)]
+    calls = _captured_loops(lambda: tc.equilibrium(robot, tip_force=f, obstacles=cyl))
+    got, want = _both_loops(monkeypatch, calls[0])
+    assert bool(got.node_contacts.any(1).any(-1).float().mean() > 0.5)
+    _assert_same_loop(got, want)

@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from . import rod
+from . import kernels, rod
 from .obstacles import Cylinders, closest_on_segments, signed_distance
 from .residuals import RodProblem, State
 
@@ -281,9 +281,16 @@ def solve_contact(
         marquardt=config.marquardt or contact.marquardt,
         stall_iterations=max(config.stall_iterations, contact.stall_iterations),
     )
+    config_free = dataclasses.replace(inner_config, marquardt=config.marquardt)
     frozen_config = dataclasses.replace(
         inner_config, stall_iterations=min(inner_config.stall_iterations, contact.frozen_stall_iterations)
     )
+
+    if kernels.contact_applies(problem, start.state, cyl, config):  # on the CPU: the compiled loop
+        res, nf, pen, outer, lam = kernels.solve_contact(
+            problem, start, cyl, config, inner_config, config_free, frozen_config, contact, active, length, multipliers
+        )
+        return ContactResult(res, nf.sum(1), (nf.norm(dim=-1) > 0).permute(0, 2, 1), pen, outer, lam)
 
     band = contact.band / length
     for k in range(contact.max_outer + 1):
@@ -339,11 +346,12 @@ def solve_contact(
             y0 = y[idx, :h0]
         # Optionally inexact inner solves while the contact set is far from settled.
         tol_k = _inner_tolerance(viol, contact.inner_tol_factor, tol, INEXACT_ABOVE * tol_pen)[idx]
-        res = lm.levenberg_marquardt(sub, State(q[idx], y0), inner_config, tol=tol_k)
+        # without slots the inner solve is a free solve: the free solve's damping (no contact force scales)
+        res = lm.levenberg_marquardt(sub, State(q[idx], y0), inner_config if m else config_free, tol=tol_k)
         if m:
             # A stall on the kink of max(0, λ − ρc): re-solve with each contact's branch frozen
             # where it stalled (a smooth problem); the next outer iteration checks the branches.
-            stuck = (res.status != int(lm.Status.CONVERGED)) & (res.status != int(lm.Status.DIVERGED))
+            stuck = (res.status != int(lm.Status.CONVERGED)) & (res.status != int(lm.Status.DIVERGED)) & sel.any(1)
             if bool(stuck.any()):
                 si = stuck.nonzero().squeeze(1)
                 s2 = sub.index(si)

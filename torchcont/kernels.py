@@ -963,67 +963,104 @@ if numba is not None:
         out = math.sqrt(max(dr, 0.0) ** 2 + max(da, 0.0) ** 2)
         return out + min(max(dr, da), 0.0)
 
+    @njit(**_jit)
+    def _closest_t(P, A, R, H, a, b, iterations, cutoff, use_cutoff, va, ab):
+        """obstacles.closest_on_segments for one cylinder (axis point P, unit direction A, radius R,
+        half length H) and one segment a → b (3,), same steps; va, ab: (3,) scratch."""
+        for i in range(3):
+            va[i] = a[i] - P[i]
+            ab[i] = b[i] - a[i]
+        sa = va[0] * A[0] + va[1] * A[1] + va[2] * A[2]
+        sb = ab[0] * A[0] + ab[1] * A[1] + ab[2] * A[2]
+        ra0, ra1, ra2 = va[0] - sa * A[0], va[1] - sa * A[1], va[2] - sa * A[2]
+        rb0, rb1, rb2 = ab[0] - sb * A[0], ab[1] - sb * A[1], ab[2] - sb * A[2]
+        den = rb0 * rb0 + rb1 * rb1 + rb2 * rb2
+        t = -(ra0 * rb0 + ra1 * rb1 + ra2 * rb2) / max(den, 1e-30) if den > 1e-30 else 0.0
+        t = min(max(t, 0.0), 1.0)
+        if not math.isfinite(H):
+            return t
+        x0, x1_, x2_ = va[0] + t * ab[0], va[1] + t * ab[1], va[2] + t * ab[2]
+        s_ax = x0 * A[0] + x1_ * A[1] + x2_ * A[2]
+        q0, q1, q2 = x0 - s_ax * A[0], x1_ - s_ax * A[1], x2_ - s_ax * A[2]
+        if not (abs(s_ax) > H or math.sqrt(q0 * q0 + q1 * q1 + q2 * q2) < R):
+            return t  # radially outside and between the caps: the infinite cylinder's point
+        if use_cutoff:
+            nab = math.sqrt(ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2])
+            bound = min(_phi_on_segment(va, ab, A, R, H, 0.0), _phi_on_segment(va, ab, A, R, H, 1.0)) - 0.5 * nab
+            if not bound <= cutoff:
+                return t
+        g = (math.sqrt(5.0) - 1.0) / 2.0
+        lo, hi = 0.0, 1.0
+        x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+        f1, f2 = _phi_on_segment(va, ab, A, R, H, x1), _phi_on_segment(va, ab, A, R, H, x2)
+        for _ in range(iterations):
+            if f1 < f2:
+                hi = x2
+            else:
+                lo = x1
+            x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+            f1, f2 = _phi_on_segment(va, ab, A, R, H, x1), _phi_on_segment(va, ab, A, R, H, x2)
+        tg = 0.5 * (lo + hi)
+        best, tb = _phi_on_segment(va, ab, A, R, H, 0.0), 0.0
+        p1 = _phi_on_segment(va, ab, A, R, H, 1.0)
+        if p1 < best:
+            best, tb = p1, 1.0
+        if _phi_on_segment(va, ab, A, R, H, tg) < best:
+            tb = tg
+        return tb
+
     @njit(parallel=True, **_jit)
     def _closest_batch(point, direction, radius, half, a, b, iterations, cutoff, use_cutoff, t_out):
         """obstacles.closest_on_segments for every (sample, cylinder, segment), same steps."""
         B, K = radius.shape
         N = a.shape[1]
-        g = (math.sqrt(5.0) - 1.0) / 2.0
         for bk in prange(B * K):
             bb = bk // K
             k = bk % K
-            A = direction[bb, k]
-            R, H = radius[bb, k], half[bb, k]
-            finite = math.isfinite(H)
             va = np.empty(3)
             ab = np.empty(3)
             for j in range(N):
-                for i in range(3):
-                    va[i] = a[bb, j, i] - point[bb, k, i]
-                    ab[i] = b[bb, j, i] - a[bb, j, i]
-                sa = va[0] * A[0] + va[1] * A[1] + va[2] * A[2]
-                sb = ab[0] * A[0] + ab[1] * A[1] + ab[2] * A[2]
-                ra0, ra1, ra2 = va[0] - sa * A[0], va[1] - sa * A[1], va[2] - sa * A[2]
-                rb0, rb1, rb2 = ab[0] - sb * A[0], ab[1] - sb * A[1], ab[2] - sb * A[2]
-                den = rb0 * rb0 + rb1 * rb1 + rb2 * rb2
-                t = -(ra0 * rb0 + ra1 * rb1 + ra2 * rb2) / max(den, 1e-30) if den > 1e-30 else 0.0
-                t = min(max(t, 0.0), 1.0)
-                t_out[bb, k, j] = t
-                if not finite:
-                    continue
-                x0, x1_, x2_ = va[0] + t * ab[0], va[1] + t * ab[1], va[2] + t * ab[2]
-                s_ax = x0 * A[0] + x1_ * A[1] + x2_ * A[2]
-                q0, q1, q2 = x0 - s_ax * A[0], x1_ - s_ax * A[1], x2_ - s_ax * A[2]
-                if not (abs(s_ax) > H or math.sqrt(q0 * q0 + q1 * q1 + q2 * q2) < R):
-                    continue  # radially outside and between the caps: the infinite cylinder's point
-                if use_cutoff:
-                    nab = math.sqrt(ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2])
-                    bound = (
-                        min(_phi_on_segment(va, ab, A, R, H, 0.0), _phi_on_segment(va, ab, A, R, H, 1.0)) - 0.5 * nab
-                    )
-                    if not bound <= cutoff:
-                        continue
-                lo, hi = 0.0, 1.0
-                x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
-                f1, f2 = _phi_on_segment(va, ab, A, R, H, x1), _phi_on_segment(va, ab, A, R, H, x2)
-                for _ in range(iterations):
-                    if f1 < f2:
-                        hi = x2
-                    else:
-                        lo = x1
-                    x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
-                    f1, f2 = _phi_on_segment(va, ab, A, R, H, x1), _phi_on_segment(va, ab, A, R, H, x2)
-                tg = 0.5 * (lo + hi)
-                best, tb = _phi_on_segment(va, ab, A, R, H, 0.0), 0.0
-                p1 = _phi_on_segment(va, ab, A, R, H, 1.0)
-                if p1 < best:
-                    best, tb = p1, 1.0
-                if _phi_on_segment(va, ab, A, R, H, tg) < best:
-                    tb = tg
-                t_out[bb, k, j] = tb
+                t_out[bb, k, j] = _closest_t(
+                    point[bb, k], direction[bb, k], radius[bb, k], half[bb, k], a[bb, j], b[bb, j], iterations,
+                    cutoff, use_cutoff, va, ab,
+                )  # fmt: skip
 
-
-if numba is not None:
+    @njit(**_jit)
+    def _signed_distance_point(P, A, R, H, mask, x, nrm):
+        """obstacles.signed_distance of one cylinder at one point x (3,): returns φ, writes ∇φ in nrm (3,)."""
+        A0, A1, A2 = A[0], A[1], A[2]
+        v0, v1, v2 = x[0] - P[0], x[1] - P[1], x[2] - P[2]
+        s_ = v0 * A0 + v1 * A1 + v2 * A2
+        r0, r1, r2 = v0 - s_ * A0, v1 - s_ * A1, v2 - s_ * A2
+        rho = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        if rho < 1e-12:  # on the axis: any unit vector ⟂ the axis (obstacles._perpendicular)
+            ux = abs(A0) < 0.9
+            e0, e1, e2 = (1.0, 0.0, 0.0) if ux else (0.0, 1.0, 0.0)
+            ea = e0 * A0 + e1 * A1 + e2 * A2
+            e0, e1, e2 = e0 - ea * A0, e1 - ea * A1, e2 - ea * A2
+            en = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            e0, e1, e2 = e0 / en, e1 / en, e2 / en
+        else:
+            inv = 1.0 / max(rho, 1e-300)
+            e0, e1, e2 = r0 * inv, r1 * inv, r2 * inv
+        dr = rho - R
+        da = abs(s_) - H
+        sg = 1.0 if s_ > 0 else (-1.0 if s_ < 0 else 1.0)  # e_a = sign(s)·a, a where s = 0
+        a0, a1, a2 = sg * A0, sg * A1, sg * A2
+        drp, dap = max(dr, 0.0), max(da, 0.0)
+        if dr > 0 and da > 0:  # outside the corner region: distance to the rim circle
+            phi = math.sqrt(drp * drp + dap * dap)
+            io = 1.0 / max(phi, 1e-300)
+            nrm[0] = (drp * e0 + dap * a0) * io
+            nrm[1] = (drp * e1 + dap * a1) * io
+            nrm[2] = (drp * e2 + dap * a2) * io
+        else:
+            phi = max(dr, da)
+            if dr >= da:
+                nrm[0], nrm[1], nrm[2] = e0, e1, e2
+            else:
+                nrm[0], nrm[1], nrm[2] = a0, a1, a2
+        return phi if mask else math.inf
 
     @njit(parallel=True, **_jit)
     def _signed_distance_batch(point, direction, radius, half, mask, x, phi, normal):
@@ -1033,68 +1070,252 @@ if numba is not None:
         for bk in prange(B * K):
             bb = bk // K
             k = bk % K
-            A0, A1, A2 = direction[bb, k, 0], direction[bb, k, 1], direction[bb, k, 2]
-            R, H = radius[bb, k], half[bb, k]
             for j in range(N):
-                v0 = x[bb, j, 0] - point[bb, k, 0]
-                v1 = x[bb, j, 1] - point[bb, k, 1]
-                v2 = x[bb, j, 2] - point[bb, k, 2]
-                s_ = v0 * A0 + v1 * A1 + v2 * A2
-                r0, r1, r2 = v0 - s_ * A0, v1 - s_ * A1, v2 - s_ * A2
-                rho = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-                if rho < 1e-12:  # on the axis: any unit vector ⟂ the axis (obstacles._perpendicular)
-                    ux = abs(A0) < 0.9
-                    e0, e1, e2 = (1.0, 0.0, 0.0) if ux else (0.0, 1.0, 0.0)
-                    ea = e0 * A0 + e1 * A1 + e2 * A2
-                    e0, e1, e2 = e0 - ea * A0, e1 - ea * A1, e2 - ea * A2
-                    en = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-                    e0, e1, e2 = e0 / en, e1 / en, e2 / en
-                else:
-                    inv = 1.0 / max(rho, 1e-300)
-                    e0, e1, e2 = r0 * inv, r1 * inv, r2 * inv
-                dr = rho - R
-                da = abs(s_) - H
-                sg = 1.0 if s_ > 0 else (-1.0 if s_ < 0 else 1.0)  # e_a = sign(s)·a, a where s = 0
-                a0, a1, a2 = sg * A0, sg * A1, sg * A2
-                drp, dap = max(dr, 0.0), max(da, 0.0)
-                if dr > 0 and da > 0:  # outside the corner region: distance to the rim circle
-                    out = math.sqrt(drp * drp + dap * dap)
-                    phi[bb, k, j] = out
-                    io = 1.0 / max(out, 1e-300)
-                    normal[bb, k, j, 0] = (drp * e0 + dap * a0) * io
-                    normal[bb, k, j, 1] = (drp * e1 + dap * a1) * io
-                    normal[bb, k, j, 2] = (drp * e2 + dap * a2) * io
-                else:
-                    phi[bb, k, j] = max(dr, da)
-                    if dr >= da:
-                        normal[bb, k, j, 0], normal[bb, k, j, 1], normal[bb, k, j, 2] = e0, e1, e2
-                    else:
-                        normal[bb, k, j, 0], normal[bb, k, j, 1], normal[bb, k, j, 2] = a0, a1, a2
-                if not mask[bb, k]:
-                    phi[bb, k, j] = math.inf
+                phi[bb, k, j] = _signed_distance_point(
+                    point[bb, k], direction[bb, k], radius[bb, k], half[bb, k], mask[bb, k], x[bb, j], normal[bb, k, j]
+                )
+
+    @njit(**_jit)
+    def _displacements(q, lr, d):
+        """rod.element_displacements of one sample: d_i = (l_r/3)(T(a, a) + T(a, b) + T(b, b)), Eq. 26."""
+        l3 = lr / 3.0
+        for e in range(q.shape[0] - 1):
+            a0, a1, a2, a3 = q[e, 0], q[e, 1], q[e, 2], q[e, 3]
+            b0, b1, b2, b3 = q[e + 1, 0], q[e + 1, 1], q[e + 1, 2], q[e + 1, 3]
+            d[e, 0] = l3 * (2.0 * (a0 * a2 + a1 * a3) + a0 * b2 + a2 * b0 + a1 * b3 + a3 * b1 + 2.0 * (b0 * b2 + b1 * b3))
+            d[e, 1] = l3 * (2.0 * (a2 * a3 - a0 * a1) - a0 * b1 - a1 * b0 + a2 * b3 + a3 * b2 + 2.0 * (b2 * b3 - b0 * b1))
+            d[e, 2] = l3 * (
+                a0 * a0 - a1 * a1 - a2 * a2 + a3 * a3 + a0 * b0 - a1 * b1 - a2 * b2 + a3 * b3
+                + b0 * b0 - b1 * b1 - b2 * b2 + b3 * b3
+            )  # fmt: skip
+
+    @njit(parallel=True, **_jit)
+    def _displacements_batch(q, lr, d):
+        """rod.element_displacements for every sample."""
+        for b in prange(q.shape[0]):
+            _displacements(q[b], lr, d[b])
 
 
 if numba is not None:
 
-    @njit(parallel=True, **_jit)
-    def _displacements_batch(q, lr, d):
-        """rod.element_displacements: d_i = (l_r/3)(T(a, a) + T(a, b) + T(b, b)), Eq. 26."""
-        B, n1 = q.shape[0], q.shape[1]
-        l3 = lr / 3.0
-        for b in prange(B):
-            for e in range(n1 - 1):
-                a0, a1, a2, a3 = q[b, e, 0], q[b, e, 1], q[b, e, 2], q[b, e, 3]
-                b0, b1, b2, b3 = q[b, e + 1, 0], q[b, e + 1, 1], q[b, e + 1, 2], q[b, e + 1, 3]
-                d[b, e, 0] = l3 * (
-                    2.0 * (a0 * a2 + a1 * a3) + a0 * b2 + a2 * b0 + a1 * b3 + a3 * b1 + 2.0 * (b0 * b2 + b1 * b3)
-                )
-                d[b, e, 1] = l3 * (
-                    2.0 * (a2 * a3 - a0 * a1) - a0 * b1 - a1 * b0 + a2 * b3 + a3 * b2 + 2.0 * (b2 * b3 - b0 * b1)
-                )
-                d[b, e, 2] = l3 * (
-                    a0 * a0 - a1 * a1 - a2 * a2 + a3 * a3 + a0 * b0 - a1 * b1 - a2 * b2 + a3 * b3
-                    + b0 * b0 - b1 * b1 - b2 * b2 + b3 * b3
+    @njit(**_jit)
+    def _positions(q, lr, d, pos):
+        """rod.positions of one sample relative to its base: d (n, 3) and r_0..r_n (n+1, 3)."""
+        _displacements(q, lr, d)
+        pos[0, :] = 0.0
+        for e in range(d.shape[0]):
+            for k in range(3):
+                pos[e + 1, k] = pos[e, k] + d[e, k]
+
+    @njit(**_jit)
+    def _candidates(cp, ca, cr, ch, cm, pos, cutoff, iterations, seg_end, phi, nrm, tt):
+        """contact._candidates of one sample: φ (K, 2n), ∇φ (K, 2n, 3), t (K, 2n) of nodes 1..n
+        (c < n, t = 1) and of each segment's closest interior point (c = n + e; φ = +inf where that
+        point is within ``seg_end`` of an end)."""
+        K = cr.shape[0]
+        n = pos.shape[0] - 1
+        va = np.empty(3)
+        ab = np.empty(3)
+        x = np.empty(3)
+        for k in range(K):
+            for c in range(n):
+                phi[k, c] = _signed_distance_point(cp[k], ca[k], cr[k], ch[k], cm[k], pos[c + 1], nrm[k, c])
+                tt[k, c] = 1.0
+            for e in range(n):
+                t = _closest_t(cp[k], ca[k], cr[k], ch[k], pos[e], pos[e + 1], iterations, cutoff, True, va, ab)
+                for i in range(3):
+                    x[i] = pos[e, i] + t * (pos[e + 1, i] - pos[e, i])
+                p = _signed_distance_point(cp[k], ca[k], cr[k], ch[k], cm[k], x, nrm[k, n + e])
+                phi[k, n + e] = p if (t > seg_end and t < 1.0 - seg_end) else math.inf
+                tt[k, n + e] = t
+
+    @njit(**_jit)
+    def _contact_sample(
+        q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cm, lam, rho, warm, active, fprm, iprm_c, prm, iprm,
+        iprm_frozen, marquardt, marquardt_free, prm_free, out, node_forces,
+    ):  # fmt: skip
+        """contact.solve_contact for one sample: Table 2's outer loop, its inner LM solves
+        (:func:`_solve_one` on the sample's own slots) and the multiplier updates, same steps.
+
+        q (n+1, 4), ytip (h0) the tip unknowns (both in place); cylinders cp, ca (K, 3), cr, ch, cm
+        (K) (relative to the base, units of L, inflated); lam (K, 2n) the multipliers (in place);
+        fprm = (ρ growth, ρ max, penetration tol, gap tol, band, tol, final tol, λ⁽⁰⁾,
+        inner_tol_factor, inexact floor, segment end); iprm_c = (max_outer, golden-section steps);
+        prm, iprm, iprm_frozen: the inner and the frozen re-solve's LM parameters (see
+        :func:`_solve_one`); ``marquardt``, ``marquardt_free``, ``prm_free``: the damping of inner solves
+        with contact slots, of those without (a free solve) and the LM parameters of the latter. out = (status, iterations, residual, outer, penetration): the start's
+        status, iterations and residual in, the loop's out. node_forces (K, n+1, 3) out.
+        """
+        growth, rho_max, tol_pen, tol_gap, band = fprm[0], fprm[1], fprm[2], fprm[3], fprm[4]
+        tol, final_tol, lam0, factor, floor, seg_end = fprm[5], fprm[6], fprm[7], fprm[8], fprm[9], fprm[10]
+        max_outer, golden = iprm_c[0], iprm_c[1]
+        n = q.shape[0] - 1
+        K = cr.shape[0]
+        h0 = ytip.shape[0]
+        lr = 1.0 / n
+        d = np.empty((n, 3))
+        pos = np.empty((n + 1, 3))
+        phi = np.empty((K, 2 * n))
+        nrm = np.empty((K, 2 * n, 3))
+        tt = np.empty((K, 2 * n))
+        on = np.empty((K, 2 * n), dtype=np.bool_)
+        for k in range(K):
+            for c in range(2 * n):
+                on[k, c] = lam[k, c] > 0.0
+        status, iters, residual = int(out[0]), out[1], out[2]
+        inner_ok = status == _CONVERGED
+        viol_prev = math.inf
+        outer = 0
+        finished = False
+        o3 = np.empty(3)
+        o4 = np.empty(3)
+        ws = np.empty(208)
+        for it in range(max_outer + 1):
+            if not active:
+                break
+            _positions(q, lr, d, pos)
+            _candidates(cp, ca, cr, ch, cm, pos, band, golden, seg_end, phi, nrm, tt)
+            pen = 0.0
+            gap = -math.inf
+            viol = 0.0
+            m = 0
+            for k in range(K):
+                for c in range(2 * n):
+                    p = phi[k, c]
+                    pen = max(pen, -p)
+                    carrying = on[k, c] and lam[k, c] > 0.0
+                    if carrying:
+                        gap = max(gap, p)
+                    viol = max(viol, abs(p) if carrying else max(-p, 0.0))
+                    on[k, c] = math.isfinite(p) and (p < band or carrying)  # Ω, Table 2
+                    if on[k, c]:
+                        m += 1
+            if inner_ok and pen <= tol_pen and gap <= tol_gap:
+                finished = True
+                break
+            if it == max_outer:
+                break
+            if viol > 0.25 * viol_prev:
+                rho = min(rho * growth, rho_max)
+            viol_prev = viol
+            Wl = np.zeros((m, n))
+            Nl = np.empty((m, 3))
+            hl = np.empty(m)
+            ll = np.empty(m)
+            kl = np.empty(m, dtype=np.int64)
+            cl = np.empty(m, dtype=np.int64)
+            yl = np.empty(h0 + m)
+            yl[:h0] = ytip
+            s = 0
+            for k in range(K):
+                for c in range(2 * n):
+                    if not on[k, c]:
+                        lam[k, c] = 0.0
+                        continue
+                    if it == 0 and not warm:
+                        lam[k, c] = lam0
+                    e = c if c < n else c - n
+                    t = tt[k, c]
+                    xc0, xc1, xc2 = 0.0, 0.0, 0.0
+                    for el in range(e + 1):
+                        w = t if el == e else 1.0
+                        Wl[s, el] = w
+                        xc0 += w * (pos[el + 1, 0] - pos[el, 0])
+                        xc1 += w * (pos[el + 1, 1] - pos[el, 1])
+                        xc2 += w * (pos[el + 1, 2] - pos[el, 2])
+                    Nl[s, 0], Nl[s, 1], Nl[s, 2] = nrm[k, c, 0], nrm[k, c, 1], nrm[k, c, 2]
+                    hl[s] = Nl[s, 0] * xc0 + Nl[s, 1] * xc1 + Nl[s, 2] * xc2 - phi[k, c]  # tangent plane
+                    ll[s] = lam[k, c]
+                    yl[h0 + s] = lam[k, c]
+                    kl[s], cl[s] = k, c
+                    s += 1
+            loose = factor * viol if (factor > 0.0 and math.isfinite(viol)) else 0.0
+            tol_k = loose if (loose > tol and viol > floor) else tol  # contact._inner_tolerance
+            ir = np.full(1, 1.0 / rho)
+            fl = np.zeros(m, dtype=np.bool_)
+            C = (Wl, Nl, hl, ll, ir, np.zeros(1, dtype=np.bool_), fl, np.empty(m))
+            if m == 0 and h0 == 0:  # forward model, no slots: the conservative free problem, energy mode
+                y3 = np.zeros(3)
+                _solve_one(q, y3, D, gforces, target, w0, C, True, tol_k, True, marquardt_free, prm_free, iprm, o3)
+            elif m == 0:  # no slots: a free solve, with the free solve's damping
+                _solve_one(q, yl, D, gforces, target, w0, C, False, tol_k, True, marquardt_free, prm_free, iprm, o3)
+            else:
+                _solve_one(q, yl, D, gforces, target, w0, C, False, tol_k, True, marquardt, prm, iprm, o3)
+            if m and o3[0] != _CONVERGED and o3[0] != _DIVERGED:
+                # a stall on the kink of max(0, λ − ρc): re-solve with each branch frozen where it stalled
+                _displacements(q, lr, d)
+                for j in range(m):
+                    r = 0.0
+                    for el in range(n):
+                        w = Wl[j, el]
+                        if w != 0.0:
+                            r += w * (Nl[j, 0] * d[el, 0] + Nl[j, 1] * d[el, 1] + Nl[j, 2] * d[el, 2])
+                    fl[j] = ll[j] - (r - hl[j]) * rho > 0.0
+                Cf = (Wl, Nl, hl, ll, ir, np.ones(1, dtype=np.bool_), fl, np.empty(m))
+                q2 = q.copy()
+                y2 = yl.copy()
+                _solve_one(q2, y2, D, gforces, target, w0, Cf, False, tol_k, True, marquardt, prm, iprm_frozen, o4)
+                Fn = np.empty((n, 3))
+                Ft = np.empty(h0 + m)
+                Jz = np.empty((n, 3, 3))
+                _, true_res = _evaluate(
+                    q2, y2, D, gforces, target, w0, C, False, False, ws, Fn, Ft, Jz, Jz, Jz, np.empty((n, m, 3)),
+                    np.empty(m),
                 )  # fmt: skip
+                if true_res < o3[2]:
+                    q[:] = q2
+                    yl[:] = y2
+                    o3[0], o3[2] = o4[0], true_res
+                o3[1] += o4[1]
+            ytip[:] = yl[:h0]
+            iters += o3[1]
+            residual = o3[2]
+            ok = o3[0] == _CONVERGED or o3[2] <= final_tol  # a stall below stall_tol counts as converged
+            status = _CONVERGED if ok else int(o3[0])
+            inner_ok = o3[2] <= final_tol and tol_k <= tol
+            outer += 1
+            if m:  # λ ← max(0, λ − ρc) from the geometry of the inner solution (seed note 4)
+                _displacements(q, lr, d)
+                for j in range(m):
+                    r = 0.0
+                    for el in range(n):
+                        w = Wl[j, el]
+                        if w != 0.0:
+                            r += w * (Nl[j, 0] * d[el, 0] + Nl[j, 1] * d[el, 1] + Nl[j, 2] * d[el, 2])
+                    lam[kl[j], cl[j]] = max(ll[j] - (r - hl[j]) * rho, 0.0)
+        if finished:
+            status = _CONVERGED
+        elif active and status == _CONVERGED:
+            status = _MAX_ITERATIONS
+        # forces on nodes: a segment contact at t shares (1 − t, t) between its end nodes
+        _positions(q, lr, d, pos)
+        _candidates(cp, ca, cr, ch, cm, pos, band, golden, seg_end, phi, nrm, tt)
+        node_forces[:] = 0.0
+        pen = 0.0
+        for k in range(K):
+            for c in range(2 * n):
+                pen = max(pen, -phi[k, c])
+                f = lam[k, c]
+                if f == 0.0:
+                    continue
+                lo = 0.0 if c < n else 1.0 - tt[k, c]
+                e = c if c < n else c - n
+                for i in range(3):
+                    node_forces[k, e, i] += lo * f * nrm[k, c, i]
+                    node_forces[k, e + 1, i] += (1.0 - lo) * f * nrm[k, c, i]
+        out[0], out[1], out[2], out[3], out[4] = status, iters, residual, outer, pen
+
+    @njit(parallel=True, **_jit)
+    def _contact_batch(
+        q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cm, lam, rho, warm, active, fprm, iprm_c, prm, iprm,
+        iprm_frozen, marquardt, marquardt_free, prm_free, out, node_forces,
+    ):  # fmt: skip
+        for b in prange(q.shape[0]):
+            _contact_sample(
+                q[b], ytip[b], D[b], gforces[b], target[b], w0[b], cp[b], ca[b], cr[b], ch[b], cm[b], lam[b], rho[b],
+                warm, active[b], fprm, iprm_c, prm, iprm, iprm_frozen, marquardt, marquardt_free, prm_free, out[b],
+                node_forces[b],
+            )  # fmt: skip
 
 
 def element_displacements(q: torch.Tensor, element_length) -> torch.Tensor | None:
@@ -1239,6 +1460,22 @@ def levenberg_marquardt(problem, state, config, active=None, tol=None):
     tol = config.tolerance(dt) if tol is None else tol
     tol_b = tol.detach().double().numpy().copy() if isinstance(tol, torch.Tensor) else np.full(B, float(tol))
     act = np.ones(B, dtype=np.bool_) if active is None else active.numpy().copy()
+    prm, iprm = _lm_parameters(config)
+    out = np.empty((B, 3))
+    _announce_compilation()
+    energy = problem.formulation != "kkt" and not problem.n_contacts  # conservative: applies() checked
+    _run(_solve_batch, *arrays, tol_b, act, bool(config.marquardt), energy, prm, iprm, out)
+    yq = state.y.clone()
+    if not energy:
+        yq[:, : y.shape[1]] = torch.from_numpy(y).to(dt)
+    status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
+    return lm.LMResult(State(torch.from_numpy(q).to(dt), yq), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
+
+
+def _lm_parameters(config):
+    """prm, iprm of :func:`_solve_one` for an LMConfig."""
+    from . import lm
+
     prm = np.array(
         [
             config.alpha,
@@ -1255,15 +1492,84 @@ def levenberg_marquardt(problem, state, config, active=None, tol=None):
         dtype=np.float64,
     )
     iprm = np.array([config.max_iterations, config.max_backtracks, config.stall_iterations], dtype=np.int64)
-    out = np.empty((B, 3))
+    return prm, iprm
+
+
+def contact_applies(problem, state, cyl, config) -> bool:
+    """True when :func:`solve_contact` here can run the whole contact loop for this solve."""
+    tensors = (cyl.point, cyl.direction, cyl.radius, cyl.half_length)
+    return (
+        applies(problem, state, config)
+        and problem.n_contacts == 0
+        and all(t.device.type == "cpu" for t in tensors)
+        and not (torch.is_grad_enabled() and any(t.requires_grad for t in (*tensors, state.q, state.y)))
+    )
+
+
+def solve_contact(problem, start, cyl, config, inner, free, frozen, contact, active, length, multipliers):
+    """The loop of :func:`torchcont.contact.solve_contact` compiled, one sample per thread (see
+    :func:`_contact_sample`; ``inner``, ``free`` and ``frozen`` are the LMConfigs of its inner
+    solves with contact slots, of those without and of the frozen re-solve). Returns (LMResult, node forces (B, K, n+1, 3), penetration (B,),
+    outer iterations (B,), multipliers (B, K, 2n)) in the problem's dtype."""
+    from . import lm
+    from .contact import INEXACT_ABOVE, SEGMENT_END
+    from .residuals import State
+
+    q0 = start.state.q
+    B, n, dt = q0.shape[0], problem.n, q0.dtype
+    K = cyl.count
+    arrays = _inputs(problem, start.state)
+    q, _, D, forces, target, w0 = arrays[:6]
+    h0 = problem.n_tip
+    ytip = _array(start.state.y[:, :h0], B, h0)
+    geometry = (
+        _array(cyl.point, B, K, 3),
+        _array(cyl.direction, B, K, 3),
+        _array(cyl.radius, B, K),
+        _array(cyl.half_length, B, K),
+        np.ascontiguousarray(cyl.mask.expand(B, K).numpy()),
+    )
+    warm = multipliers is not None
+    lam = _array(multipliers.clamp_min(0), B, K, 2 * n) if warm else np.zeros((B, K, 2 * n))
+    rho = np.full(B, contact.warm_rho if warm else contact.rho)
+    tol = config.tolerance(dt)
+    final_tol = max(tol, contact.stall_tol) if dt == torch.float64 else tol
+    fprm = np.array(
+        [
+            contact.rho_growth,
+            contact.rho_max,
+            contact.penetration_tol / length,
+            contact.gap_tol / length,
+            contact.band / length,
+            tol,
+            final_tol,
+            contact.multiplier,
+            contact.inner_tol_factor,
+            INEXACT_ABOVE * contact.penetration_tol / length,
+            SEGMENT_END,
+        ]
+    )
+    iprm_c = np.array([contact.max_outer, 30], dtype=np.int64)  # 30: closest_on_segments' golden-section steps
+    prm, iprm = _lm_parameters(inner)
+    prm_free, _ = _lm_parameters(free)
+    _, iprm_frozen = _lm_parameters(frozen)
+    out = np.empty((B, 5))
+    out[:, 0] = start.status.numpy()
+    out[:, 1] = start.iterations.numpy()
+    out[:, 2] = start.residual.detach().double().numpy()
+    node_forces = np.empty((B, K, n + 1, 3))
     _announce_compilation()
-    energy = problem.formulation != "kkt" and not problem.n_contacts  # conservative: applies() checked
-    _run(_solve_batch, *arrays, tol_b, act, bool(config.marquardt), energy, prm, iprm, out)
-    yq = state.y.clone()
-    if not energy:
-        yq[:, : y.shape[1]] = torch.from_numpy(y).to(dt)
+    _run(
+        _contact_batch, q, ytip, D, forces, target, w0, *geometry, lam, rho, warm,
+        active.numpy().copy(), fprm, iprm_c, prm, iprm, iprm_frozen, bool(inner.marquardt), bool(free.marquardt),
+        prm_free, out, node_forces,
+    )  # fmt: skip
+    y = start.state.y.clone()
+    y[:, :h0] = torch.from_numpy(ytip).to(dt)
     status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
-    return lm.LMResult(State(torch.from_numpy(q).to(dt), yq), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
+    result = lm.LMResult(State(torch.from_numpy(q).to(dt), y), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
+    to = lambda x: torch.from_numpy(x).to(dt)  # noqa: E731
+    return result, to(node_forces), to(out[:, 4]), torch.from_numpy(out[:, 3]).long(), to(lam)
 
 
 def evaluate(problem, state, jacobian: bool = True):
