@@ -387,7 +387,8 @@ def test_forward_contact_solves_take_the_same_iterations():
 
 
 def _copy(r):
-    return LM.LMResult(State(r.state.q.clone(), r.state.y.clone()), r.status.clone(), r.iterations.clone(), r.residual.clone())
+    state = State(r.state.q.clone(), r.state.y.clone())
+    return LM.LMResult(state, r.status.clone(), r.iterations.clone(), r.residual.clone())
 
 
 def _captured_loops(run):

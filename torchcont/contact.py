@@ -281,7 +281,11 @@ def solve_contact(
         marquardt=config.marquardt or contact.marquardt,
         stall_iterations=max(config.stall_iterations, contact.stall_iterations),
     )
+    # An inner solve without contact slots is a free solve: the free solve's damping (there are no
+    # force unknowns to scale), and from a previous contact solution the warm start's μ⁽⁰⁾.
     config_free = dataclasses.replace(inner_config, marquardt=config.marquardt)
+    if multipliers is not None:
+        config_free = config_free.for_warm_start()
     frozen_config = dataclasses.replace(
         inner_config, stall_iterations=min(inner_config.stall_iterations, contact.frozen_stall_iterations)
     )
@@ -346,7 +350,6 @@ def solve_contact(
             y0 = y[idx, :h0]
         # Optionally inexact inner solves while the contact set is far from settled.
         tol_k = _inner_tolerance(viol, contact.inner_tol_factor, tol, INEXACT_ABOVE * tol_pen)[idx]
-        # without slots the inner solve is a free solve: the free solve's damping (no contact force scales)
         res = lm.levenberg_marquardt(sub, State(q[idx], y0), inner_config if m else config_free, tol=tol_k)
         if m:
             # A stall on the kink of max(0, λ − ρc): re-solve with each contact's branch frozen

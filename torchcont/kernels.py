@@ -78,7 +78,7 @@ if numba is not None:
 
     @njit(inline="always", **_jit)
     def _element_gradient(a, b, lr, D, F, w0, g_a, g_b, qg, dvec, en):
-        """The first-order part of :func:`_element` in scalars: g_a, g_b, qg, dvec.
+        """The first-order part of one element's terms in scalars: g_a, g_b, qg, dvec, energy en.
 
         u = vec(ā ⊗ b) (Eq. 5), T_k(x, y) = xᵀS_k y (Eq. 41), S_F = Σ_k F_k S_k, and the chart
         gradient ½Q(x)ᵀ∂Π/∂x, whose columns Q(x) = right_basis(x) are the rows of G_kᵀx.
@@ -127,13 +127,12 @@ if numba is not None:
         g_b[2] = 0.5 * (-b3 * gb0 + b2 * gb1 - b1 * gb2 + b0 * gb3)
 
     @njit(inline="always", **_jit)
-    def _element(a, b, lr, D, F, w0, hessian, mc, g_a, g_b, qg, dvec, en, Taa, Tab, Tbb, Da, Db):
-        """One element's terms (rod.TangentTerms, same formulas): chart gradients g_a, g_b (3),
-        qg = (qga, qgb), displacement dvec (3) and, with ``hessian``, Taa, Tab, Tbb, Da, Db (3, 3).
-        ``mc`` (6) is scratch for the moment and the factors 4·D_k/l_r."""
-        _element_gradient(a, b, lr, D, F, w0, g_a, g_b, qg, dvec, en)
-        if not hessian:
-            return
+    def _element_second(a, b, lr, D, F, w0, mc, Taa, Tab, Tbb, Da, Db):
+        """The second-order part of one element's terms (rod.TangentTerms, same formulas): Taa, Tab,
+        Tbb, Da, Db (3, 3). ``mc`` (6) is scratch for the moment and the factors 4·D_k/l_r. (A separate
+        function under ``if hessian`` in the assembly loop: inlined behind an early return of a
+        function that computed both orders, it slowed the first-order pass, which every
+        line-search evaluation runs, from 1.3 to 6.1 µs at n = 20; measured 2026-12-15.)"""
         m = mc[0:3]
         c = mc[3:6]
         a0, a1, a2, a3 = a[0], a[1], a[2], a[3]
@@ -195,7 +194,9 @@ if numba is not None:
                 if wf != 0.0:
                     for k in range(3):
                         F[k] -= wf * Nc[c, k]
-            _element(q[e], q[e + 1], lr, D, F, w0[e], hessian, mc, g_a, g_b, qg, dv, en, Taa, Tab, Tbb, Da, Db)
+            _element_gradient(q[e], q[e + 1], lr, D, F, w0[e], g_a, g_b, qg, dv, en)  # the terms of rod.TangentTerms
+            if hessian:
+                _element_second(q[e], q[e + 1], lr, D, F, w0[e], mc, Taa, Tab, Tbb, Da, Db)
             total += en[0] + F[0] * dv[0] + F[1] * dv[1] + F[2] * dv[2]
             for k in range(3):
                 if h0:
@@ -416,85 +417,119 @@ if numba is not None:
         return True
 
     @njit(**_jit)
-    def _full_blocks(Jd, Ju, Jt, Jc, cslope, Tf, Jyf, Jtf):
-        """The node block T (3n, 3n) of J, its global columns Jy (3n, h) and rows Jt (g, 3n)
-        densely, for h = g = h0 + m (the tip multiplier, h0 = 3, for kkt; then the m contact forces)."""
-        n = Jd.shape[0]
-        m = cslope.shape[0]
-        h0 = Jyf.shape[1] - m
-        Tf[:] = 0.0
-        for j in range(n):
-            for r in range(3):
-                for c in range(3):
-                    Tf[3 * j + r, 3 * j + c] = Jd[j, r, c]
-                    if j < n - 1:
-                        Tf[3 * j + r, 3 * j + 3 + c] = Ju[j, r, c]
-                        Tf[3 * j + 3 + c, 3 * j + r] = Ju[j, r, c]  # Jl_{j+1} = Ju_jᵀ
-                    if h0:
-                        Jyf[3 * j + r, c] = Jt[j, c, r]
-                        Jtf[c, 3 * j + r] = Jt[j, c, r]
-                for c in range(m):
-                    Jyf[3 * j + r, h0 + c] = -Jc[j, c, r]  # ∂Fn/∂f: the force's generalized force
-                    Jtf[h0 + c, 3 * j + r] = cslope[c] * Jc[j, c, r]
-
-    @njit(**_jit)
     def _bordered_step(Jd, Ju, Jt, Jc, cslope, inv_rho, Fn, Ft, lam, marquardt, sc, dx, dy, gx, gy):
         """d = −(JᵀJ + λS)⁻¹JᵀF for one sample with m contacts (banded.lm_step, same algebra).
 
-        JᵀJ restricted to the node unknowns is banded (bandwidth 8: pentadiagonal 3×3 blocks) and
-        factorised by a banded Cholesky; the rank-g rows Jt are kept out of it with the auxiliary
-        z = Jt·d + F_t, and the border of h + g unknowns (w = (dy, z)) is closed by its Schur
-        complement, solved with partial pivoting. S = diag(JᵀJ) (floored at 1e-12 of its largest
+        J = [[T, Jy], [Jtx, Jty]]: T (3n, 3n) the node block, symmetric block tridiagonal (Jd on the
+        diagonal, Ju above, Juᵀ below); Jy (3n, h) the global columns (tip multiplier Jtᵀ, contact
+        forces −Jcᵀ); Jtx (g, 3n) the global rows (tip Jt, contacts cslope·Jc); Jty = diag(0, 1/ρ).
+        With the auxiliary w = Jtx·dx + Jty·dy + F_t (the global rows after the step) the normal
+        equations read
+
+            (TᵀT + λS_x) dx + TᵀJy dy + Jtxᵀ w = −TᵀF_n
+            JyᵀT dx + (JyᵀJy + λS_y) dy + Jtyᵀ w = −JyᵀF_n
+            Jtx dx + Jty dy − w = −F_t.
+
+        A = TᵀT + λS_x is block pentadiagonal, formed from the 3×3 blocks and factorised by a banded
+        Cholesky A = LLᵀ (bandwidth 8); the border v = (dy, w) is closed by its Schur complement
+        M = Z − YᵀY with Y = L⁻¹[TᵀJy | Jtxᵀ] (forward substitution only), solved with partial
+        pivoting, and dx = L⁻ᵀ(y₀ − Y v) with y₀ = −L⁻¹TᵀF_n. A contact whose branch is not engaged
+        (cslope = 0) has no Jtx row; its w = dy/ρ + F_t is eliminated on the spot, so the border
+        holds h + h0 + (engaged contacts) unknowns. S = diag(JᵀJ) (floored at 1e-12 of its largest
         entry) if ``marquardt``, else I. Also returns the gradient JᵀF in gx (n, 3), gy (h).
         ``sc``: scratch arrays from :func:`_bordered_scratch`. False if it failed.
         """
-        Tf, Jyf, Jtf, A, X, E, Mb, bw, Sx, Sy, gxn, gyn = sc
+        A, Y, Mb, bw, Sx, Sy, gxn, gyn, Jy, cols = sc
         n = Fn.shape[0]
         m = cslope.shape[0]
-        nx, h = 3 * n, Jyf.shape[1]
+        nx, h = 3 * n, Ft.shape[0]
         h0 = h - m
-        g = h
-        nb = h + g
-        _full_blocks(Jd, Ju, Jt, Jc, cslope, Tf, Jyf, Jtf)
         kd = 8
-        for i in range(nx):
-            lo, hi = max(0, i - 5), min(nx - 1, i + 5)
-            for k in range(max(0, i - kd), i + 1):  # A = TᵀT in the band (lower half)
-                t = 0.0
-                for r in range(lo, min(hi, k + 5) + 1):
-                    t += Tf[r, i] * Tf[r, k]
-                A[i, k] = t
-            t = 0.0
-            for r in range(lo, hi + 1):
-                t += Tf[r, i] * Fn[r // 3, r % 3]
-            gxn[i] = t
-            for c in range(h):  # E = [Tᵀ Jy | Jtᵀ]
-                t = 0.0
-                for r in range(lo, hi + 1):
-                    t += Tf[r, i] * Jyf[r, c]
-                E[i, c] = t
-            for c in range(g):
-                E[i, h + c] = Jtf[c, i]
+        for j in range(n):
+            for r in range(3):
+                for c in range(h0):
+                    Jy[j, r, c] = Jt[j, c, r]
+                for c in range(m):
+                    Jy[j, r, h0 + c] = -Jc[j, c, r]  # ∂Fn/∂f: the force's generalized force
+        nw = 0  # the w unknowns kept in the border: tip rows, engaged contact rows
         for c in range(h):
-            t = 0.0
-            for r in range(nx):
-                t += Jyf[r, c] * Fn[r // 3, r % 3]
-            gyn[c] = t
-            for c2 in range(c + 1):  # Nyy = JyᵀJy (symmetric), in Mb for now
+            if c < h0 or cslope[c - h0] != 0.0:
+                cols[nw] = c
+                nw += 1
+        nb = h + nw
+        for i in range(nx):  # the band of A (entries of block j − 3 inside it stay zero)
+            for k in range(max(0, i - kd), i + 1):
+                A[i, k] = 0.0
+        for j in range(n):
+            # (Tᵀx)_j = Ju_{j−1}ᵀ x_{j−1} + Jd_jᵀ x_j + Ju_j x_{j+1}: the blocks of T in column j
+            for r in range(3):
+                i = 3 * j + r
                 t = 0.0
-                for r in range(nx):
-                    t += Jyf[r, c] * Jyf[r, c2]
+                for s_ in range(3):
+                    t += Jd[j, s_, r] * Fn[j, s_]
+                    if j:
+                        t += Ju[j - 1, s_, r] * Fn[j - 1, s_]
+                    if j < n - 1:
+                        t += Ju[j, r, s_] * Fn[j + 1, s_]
+                gxn[i] = t
+                for c in range(h):
+                    t = 0.0
+                    for s_ in range(3):
+                        t += Jd[j, s_, r] * Jy[j, s_, c]
+                        if j:
+                            t += Ju[j - 1, s_, r] * Jy[j - 1, s_, c]
+                        if j < n - 1:
+                            t += Ju[j, r, s_] * Jy[j + 1, s_, c]
+                    Y[i, 1 + c] = t
+                for k in range(nw):
+                    c = cols[k]
+                    Y[i, 1 + h + k] = Jt[j, c, r] if c < h0 else cslope[c - h0] * Jc[j, c - h0, r]
+                for s_ in range(r + 1):  # A_jj = Jdᵀ Jd + Ju_{j−1}ᵀ Ju_{j−1} + Ju_j Ju_jᵀ
+                    t = 0.0
+                    for u in range(3):
+                        t += Jd[j, u, r] * Jd[j, u, s_]
+                        if j:
+                            t += Ju[j - 1, u, r] * Ju[j - 1, u, s_]
+                        if j < n - 1:
+                            t += Ju[j, r, u] * Ju[j, s_, u]
+                    A[i, 3 * j + s_] = t
+                if j:
+                    for s_ in range(3):  # A_{j,j−1} = Ju_{j−1}ᵀ Jd_{j−1} + Jd_jᵀ Ju_{j−1}ᵀ
+                        t = 0.0
+                        for u in range(3):
+                            t += Ju[j - 1, u, r] * Jd[j - 1, u, s_] + Jd[j, u, r] * Ju[j - 1, s_, u]
+                        A[i, 3 * j - 3 + s_] = t
+                if j > 1:
+                    for s_ in range(3):  # A_{j,j−2} = Ju_{j−1}ᵀ Ju_{j−2}ᵀ
+                        t = 0.0
+                        for u in range(3):
+                            t += Ju[j - 1, u, r] * Ju[j - 2, s_, u]
+                        A[i, 3 * j - 6 + s_] = t
+        for c in range(h):  # JyᵀF_n and Nyy = JyᵀJy (in Mb for now)
+            t = 0.0
+            for j in range(n):
+                for r in range(3):
+                    t += Jy[j, r, c] * Fn[j, r]
+            gyn[c] = t
+            for c2 in range(c + 1):
+                t = 0.0
+                for j in range(n):
+                    for r in range(3):
+                        t += Jy[j, r, c] * Jy[j, r, c2]
                 Mb[c, c2] = t
                 Mb[c2, c] = t
         # gradient JᵀF and the Marquardt scale diag(JᵀJ)
-        for i in range(nx):
-            t = gxn[i]
-            u = A[i, i]
-            for c in range(g):
-                t += Jtf[c, i] * Ft[c]
-                u += Jtf[c, i] * Jtf[c, i]
-            gx[i // 3, i % 3] = t
-            Sx[i] = u
+        for j in range(n):
+            for r in range(3):
+                i = 3 * j + r
+                t = gxn[i]
+                u = A[i, i]
+                for c in range(h):
+                    v = Jt[j, c, r] if c < h0 else cslope[c - h0] * Jc[j, c - h0, r]
+                    t += v * Ft[c]
+                    u += v * v
+                gx[j, r] = t
+                Sx[i] = u
         for c in range(h):
             gy[c] = gyn[c] + (inv_rho * Ft[c] if c >= h0 else 0.0)
             Sy[c] = Mb[c, c] + (inv_rho * inv_rho if c >= h0 else 0.0)
@@ -510,52 +545,51 @@ if numba is not None:
             for c in range(h):
                 Sy[c] = max(Sy[c], floor)
         else:
-            Sx[:] = 1.0
-            Sy[:] = 1.0
+            Sx[:nx] = 1.0
+            Sy[:h] = 1.0
         for i in range(nx):
             A[i, i] += lam * Sx[i]
         if not _band_cholesky(A, nx, kd):
             return False
-        for i in range(nx):  # X = A⁻¹ [−gxn | E]
-            X[i, 0] = -gxn[i]
-            for c in range(nb):
-                X[i, 1 + c] = E[i, c]
-        for i in range(nx):
+        for i in range(nx):  # Y = L⁻¹ [−TᵀF_n | TᵀJy | Jtxᵀ]
+            Y[i, 0] = -gxn[i]
             for k in range(max(0, i - kd), i):
                 lik = A[i, k]
-                for c in range(nb + 1):
-                    X[i, c] -= lik * X[k, c]
+                if lik != 0.0:
+                    for c in range(nb + 1):
+                        Y[i, c] -= lik * Y[k, c]
+            inv = 1.0 / A[i, i]
             for c in range(nb + 1):
-                X[i, c] /= A[i, i]
-        for i in range(nx - 1, -1, -1):
-            for k in range(i + 1, min(nx, i + kd + 1)):
-                lki = A[k, i]
-                for c in range(nb + 1):
-                    X[i, c] -= lki * X[k, c]
-            for c in range(nb + 1):
-                X[i, c] /= A[i, i]
-        # border: M = Z − Eᵀ A⁻¹ E, Z = [[Nyy + λS_y, Jtyᵀ], [Jty, −I]], Jty = diag(0, 1/ρ)
+                Y[i, c] *= inv
+        # border: M = Z − YᵀY, Z = [[Nyy + λS_y, Jtyᵀ], [Jty, −I]] over (dy, w)
+        for a in range(h):
+            Mb[a, a] += lam * Sy[a]
+            bw[a] = -gyn[a]
+            if a >= h0 and cslope[a - h0] == 0.0:  # w_a = dy_a/ρ + F_t eliminated
+                Mb[a, a] += inv_rho * inv_rho
+                bw[a] -= inv_rho * Ft[a]
+        for k in range(nw):
+            c = cols[k]
+            for b in range(h):
+                z = inv_rho if (b == c and c >= h0) else 0.0
+                Mb[h + k, b] = z
+                Mb[b, h + k] = z
+            for k2 in range(nw):
+                Mb[h + k, h + k2] = -1.0 if k == k2 else 0.0
+            bw[h + k] = -Ft[c]
         for a in range(nb):
-            for b in range(nb):
-                if a < h and b < h:
-                    z = Mb[a, b] + (lam * Sy[a] if a == b else 0.0)
-                elif a >= h and b >= h:
-                    z = -1.0 if a == b else 0.0
-                else:
-                    z = inv_rho if (a - b == h or b - a == h) and min(a, b) >= h0 else 0.0
-                Mb[a, b] = z
-        for a in range(nb):
-            t = (-gyn[a]) if a < h else -Ft[a - h]
+            t = bw[a]
             for i in range(nx):
-                t -= E[i, a] * X[i, 0]
+                t -= Y[i, 1 + a] * Y[i, 0]
             bw[a] = t
-            for b in range(a + 1):  # Eᵀ A⁻¹ E is symmetric
-                t = Mb[a, b]
+            for b in range(a + 1):  # YᵀY is symmetric
+                t = 0.0
                 for i in range(nx):
-                    t -= E[i, a] * X[i, 1 + b]
-                Mb[a, b] = t
-                Mb[b, a] = t
-        for k in range(nb):  # Gaussian elimination with partial pivoting, M w = bw
+                    t += Y[i, 1 + a] * Y[i, 1 + b]
+                Mb[a, b] -= t
+                if b != a:
+                    Mb[b, a] -= t
+        for k in range(nb):  # Gaussian elimination with partial pivoting, M v = bw
             p = k
             for i in range(k + 1, nb):
                 if abs(Mb[i, k]) > abs(Mb[p, k]):
@@ -577,10 +611,17 @@ if numba is not None:
             for c in range(k + 1, nb):
                 t -= Mb[k, c] * bw[c]
             bw[k] = t / Mb[k, k]
-        for i in range(nx):
-            t = X[i, 0]
+        for i in range(nx):  # dx = L⁻ᵀ (y₀ − Y v), in gxn
+            t = Y[i, 0]
             for c in range(nb):
-                t -= X[i, 1 + c] * bw[c]
+                t -= Y[i, 1 + c] * bw[c]
+            gxn[i] = t
+        for i in range(nx - 1, -1, -1):
+            t = gxn[i]
+            for k in range(i + 1, min(nx, i + kd + 1)):
+                t -= A[k, i] * gxn[k]
+            t /= A[i, i]
+            gxn[i] = t
             dx[i // 3, i % 3] = t
             if not math.isfinite(t):
                 return False
@@ -596,36 +637,45 @@ if numba is not None:
         nx, h = 3 * n, h0 + m
         nb = 2 * h
         return (
-            np.empty((nx, nx)),
-            np.empty((nx, h)),
-            np.empty((h, nx)),
             np.zeros((nx, nx)),
             np.empty((nx, nb + 1)),
-            np.empty((nx, nb)),
             np.empty((nb, nb)),
             np.empty(nb),
             np.empty(nx),
             np.empty(h),
             np.empty(nx),
             np.empty(h),
+            np.empty((n, 3, h)),
+            np.empty(h, dtype=np.int64),
         )
 
     @njit(**_jit)
-    def _quad(Tf, Jyf, Jtf, inv_rho, h0, dx, dy):
-        """½‖J d‖² from the dense blocks of :func:`_full_blocks` (h0 tip unknowns)."""
-        nx, h = Jyf.shape
+    def _bordered_quad(Jd, Ju, Jt, Jc, cslope, inv_rho, dx, dy):
+        """½‖J d‖² for the J of :func:`_bordered_step`."""
+        n = dx.shape[0]
+        m = cslope.shape[0]
+        h = dy.shape[0]
+        h0 = h - m
         quad = 0.0
-        for r in range(nx):
-            t = 0.0
-            for i in range(max(0, r - 5), min(nx, r + 6)):
-                t += Tf[r, i] * dx[i // 3, i % 3]
-            for c in range(h):
-                t += Jyf[r, c] * dy[c]
-            quad += t * t
+        for j in range(n):
+            for r in range(3):
+                t = 0.0
+                for s_ in range(3):
+                    t += Jd[j, r, s_] * dx[j, s_]
+                    if j:
+                        t += Ju[j - 1, s_, r] * dx[j - 1, s_]
+                    if j < n - 1:
+                        t += Ju[j, r, s_] * dx[j + 1, s_]
+                for c in range(h0):
+                    t += Jt[j, c, r] * dy[c]
+                for c in range(m):
+                    t -= Jc[j, c, r] * dy[h0 + c]
+                quad += t * t
         for c in range(h):
             t = inv_rho * dy[c] if c >= h0 else 0.0
-            for i in range(nx):
-                t += Jtf[c, i] * dx[i // 3, i % 3]
+            for j in range(n):
+                for r in range(3):
+                    t += (Jt[j, c, r] if c < h0 else cslope[c - h0] * Jc[j, c - h0, r]) * dx[j, r]
             quad += t * t
         return 0.5 * quad
 
@@ -795,7 +845,7 @@ if numba is not None:
                             slope += gx[e, k] * dx[e, k]
                     for k in range(h):
                         slope += gy[k] * dy[k]
-                    quad = _quad(sc[0], sc[1], sc[2], inv_rho, h0, dx, dy)
+                    quad = _bordered_quad(Jd, Ju, Jt, Jc, cslope, inv_rho, dx, dy)
             ok = (not failed) and math.isfinite(slope) and slope < 0 and math.isfinite(quad)
             accepted = False
             t = 0.0
@@ -1082,8 +1132,12 @@ if numba is not None:
         for e in range(q.shape[0] - 1):
             a0, a1, a2, a3 = q[e, 0], q[e, 1], q[e, 2], q[e, 3]
             b0, b1, b2, b3 = q[e + 1, 0], q[e + 1, 1], q[e + 1, 2], q[e + 1, 3]
-            d[e, 0] = l3 * (2.0 * (a0 * a2 + a1 * a3) + a0 * b2 + a2 * b0 + a1 * b3 + a3 * b1 + 2.0 * (b0 * b2 + b1 * b3))
-            d[e, 1] = l3 * (2.0 * (a2 * a3 - a0 * a1) - a0 * b1 - a1 * b0 + a2 * b3 + a3 * b2 + 2.0 * (b2 * b3 - b0 * b1))
+            d[e, 0] = l3 * (
+                2.0 * (a0 * a2 + a1 * a3) + a0 * b2 + a2 * b0 + a1 * b3 + a3 * b1 + 2.0 * (b0 * b2 + b1 * b3)
+            )
+            d[e, 1] = l3 * (
+                2.0 * (a2 * a3 - a0 * a1) - a0 * b1 - a1 * b0 + a2 * b3 + a3 * b2 + 2.0 * (b2 * b3 - b0 * b1)
+            )
             d[e, 2] = l3 * (
                 a0 * a0 - a1 * a1 - a2 * a2 + a3 * a3 + a0 * b0 - a1 * b1 - a2 * b2 + a3 * b3
                 + b0 * b0 - b1 * b1 - b2 * b2 + b3 * b3
@@ -1118,6 +1172,11 @@ if numba is not None:
         ab = np.empty(3)
         x = np.empty(3)
         for k in range(K):
+            if not cm[k]:  # no cylinder in this slot: φ = +inf (never a slot, no force)
+                phi[k, :] = math.inf
+                nrm[k, :, :] = 0.0
+                tt[k, :] = 1.0
+                continue
             for c in range(n):
                 phi[k, c] = _signed_distance_point(cp[k], ca[k], cr[k], ch[k], cm[k], pos[c + 1], nrm[k, c])
                 tt[k, c] = 1.0
@@ -1141,10 +1200,15 @@ if numba is not None:
         (K) (relative to the base, units of L, inflated); lam (K, 2n) the multipliers (in place);
         fprm = (ρ growth, ρ max, penetration tol, gap tol, band, tol, final tol, λ⁽⁰⁾,
         inner_tol_factor, inexact floor, segment end); iprm_c = (max_outer, golden-section steps);
-        prm, iprm, iprm_frozen: the inner and the frozen re-solve's LM parameters (see
-        :func:`_solve_one`); ``marquardt``, ``marquardt_free``, ``prm_free``: the damping of inner solves
-        with contact slots, of those without (a free solve) and the LM parameters of the latter. out = (status, iterations, residual, outer, penetration): the start's
-        status, iterations and residual in, the loop's out. node_forces (K, n+1, 3) out.
+        prm, iprm, iprm_frozen: the LM parameters of the inner solves and of the frozen re-solve (see
+        :func:`_solve_one`); ``marquardt``, ``marquardt_free``, ``prm_free``: the damping of inner
+        solves with contact slots, of those without (free solves) and the latter's prm.
+        out = (status, iterations, residual, outer, penetration): the start's status, iterations
+        and residual in, the loop's out. node_forces (K, n+1, 3) out.
+
+        Per sample where the torch loop decides per batch: an inner solve without slots is a free
+        solve (the forward model's one in its energy mode), and only a solve with slots that stalls
+        gets the frozen re-solve.
         """
         growth, rho_max, tol_pen, tol_gap, band = fprm[0], fprm[1], fprm[2], fprm[3], fprm[4]
         tol, final_tol, lam0, factor, floor, seg_end = fprm[5], fprm[6], fprm[7], fprm[8], fprm[9], fprm[10]
@@ -1170,11 +1234,13 @@ if numba is not None:
         o3 = np.empty(3)
         o4 = np.empty(3)
         ws = np.empty(208)
+        current = False  # phi, nrm, tt are those of the current q
         for it in range(max_outer + 1):
             if not active:
                 break
             _positions(q, lr, d, pos)
             _candidates(cp, ca, cr, ch, cm, pos, band, golden, seg_end, phi, nrm, tt)
+            current = True
             pen = 0.0
             gap = -math.inf
             viol = 0.0
@@ -1267,6 +1333,7 @@ if numba is not None:
                     yl[:] = y2
                     o3[0], o3[2] = o4[0], true_res
                 o3[1] += o4[1]
+            current = False
             ytip[:] = yl[:h0]
             iters += o3[1]
             residual = o3[2]
@@ -1288,8 +1355,9 @@ if numba is not None:
         elif active and status == _CONVERGED:
             status = _MAX_ITERATIONS
         # forces on nodes: a segment contact at t shares (1 − t, t) between its end nodes
-        _positions(q, lr, d, pos)
-        _candidates(cp, ca, cr, ch, cm, pos, band, golden, seg_end, phi, nrm, tt)
+        if not current:
+            _positions(q, lr, d, pos)
+            _candidates(cp, ca, cr, ch, cm, pos, band, golden, seg_end, phi, nrm, tt)
         node_forces[:] = 0.0
         pen = 0.0
         for k in range(K):
@@ -1509,8 +1577,9 @@ def contact_applies(problem, state, cyl, config) -> bool:
 def solve_contact(problem, start, cyl, config, inner, free, frozen, contact, active, length, multipliers):
     """The loop of :func:`torchcont.contact.solve_contact` compiled, one sample per thread (see
     :func:`_contact_sample`; ``inner``, ``free`` and ``frozen`` are the LMConfigs of its inner
-    solves with contact slots, of those without and of the frozen re-solve). Returns (LMResult, node forces (B, K, n+1, 3), penetration (B,),
-    outer iterations (B,), multipliers (B, K, 2n)) in the problem's dtype."""
+    solves with contact slots, of those without and of the frozen re-solve). Returns (LMResult,
+    node forces (B, K, n+1, 3), penetration (B,), outer iterations (B,), multipliers (B, K, 2n))
+    in the problem's dtype."""
     from . import lm
     from .contact import INEXACT_ABOVE, SEGMENT_END
     from .residuals import State
