@@ -577,18 +577,18 @@ if numba is not None:
             for k2 in range(nw):
                 Mb[h + k, h + k2] = -1.0 if k == k2 else 0.0
             bw[h + k] = -Ft[c]
-        for a in range(nb):
-            t = bw[a]
-            for i in range(nx):
-                t -= Y[i, 1 + a] * Y[i, 0]
-            bw[a] = t
-            for b in range(a + 1):  # YᵀY is symmetric
-                t = 0.0
-                for i in range(nx):
-                    t += Y[i, 1 + a] * Y[i, 1 + b]
-                Mb[a, b] -= t
-                if b != a:
-                    Mb[b, a] -= t
+        for i in range(nx):  # M −= YᵀY and b −= Yᵀy₀ as rank-one updates, row i of Y at a time
+            yi = Y[i]
+            y0 = yi[0]
+            for a in range(nb):
+                ya = yi[1 + a]
+                bw[a] -= ya * y0
+                row = Mb[a]
+                for b in range(a + 1):
+                    row[b] -= ya * yi[1 + b]
+        for a in range(nb):  # the upper triangle
+            for b in range(a):
+                Mb[b, a] = Mb[a, b]
         for k in range(nb):  # Gaussian elimination with partial pivoting, M v = bw
             p = k
             for i in range(k + 1, nb):
