@@ -26,7 +26,8 @@ iterates up to rounding (tests/test_kernels.py compares residuals, Jacobians, st
 solves with the torch code). The contact loop's geometry (signed distances, closest points on
 segments) is compiled here as well. ``TORCHCONT_KERNELS=0`` in the environment, :data:`ENABLED`
 set to False or ``LMConfig(kernels=False)`` turns it off. The first call compiles the kernels
-(about 20 s; numba caches them on disk, so later processes load them in about 0.5 s).
+(about 35 s, and 20 s more for the contact loop, measured 2026-12-15; numba caches them on disk,
+so later processes load them in about a second).
 """
 
 from __future__ import annotations
@@ -834,7 +835,9 @@ if numba is not None:
                 failed = not _complex_step(Jd, Ju, Jt, Fn, Ft, lam, YU, YR, A, L, inv, M, dx, dy)
                 if failed:  # banded.symmetric_lm_step solves such samples by the normal equations
                     sc0 = _bordered_scratch(n, 0, 3)
-                    failed = not _bordered_step(Jd, Ju, Jt, Jc, cslope, 1.0, Fn, Ft, lam, False, sc0, dx, dy, gx, gy)
+                    failed = not _bordered_step(
+                        Jd, Ju, Jt, Jc, cslope, 1.0, Fn, Ft, lam, marquardt, sc0, dx, dy, gx, gy
+                    )  # marquardt is False here: the flag, not a literal, keeps one compilation
                 if not failed:
                     slope, quad = _slope_and_quad(Jd, Ju, Jt, Fn, Ft, dx, dy)
             else:
@@ -1300,13 +1303,12 @@ if numba is not None:
             ir = np.full(1, 1.0 / rho)
             fl = np.zeros(m, dtype=np.bool_)
             C = (Wl, Nl, hl, ll, ir, np.zeros(1, dtype=np.bool_), fl, np.empty(m))
-            if m == 0 and h0 == 0:  # forward model, no slots: the conservative free problem, energy mode
-                y3 = np.zeros(3)
-                _solve_one(q, y3, D, gforces, target, w0, C, True, tol_k, True, marquardt_free, prm_free, iprm, o3)
-            elif m == 0:  # no slots: a free solve, with the free solve's damping
-                _solve_one(q, yl, D, gforces, target, w0, C, False, tol_k, True, marquardt_free, prm_free, iprm, o3)
-            else:
-                _solve_one(q, yl, D, gforces, target, w0, C, False, tol_k, True, marquardt, prm, iprm, o3)
+            # No slots: a free solve, with the free solve's damping (the forward model's in its energy
+            # mode, on the conservative free problem). (Runtime flags, not literals: one compilation.)
+            energy = m == 0 and h0 == 0
+            y_in = np.zeros(3) if energy else yl
+            mq = marquardt if m else marquardt_free
+            _solve_one(q, y_in, D, gforces, target, w0, C, energy, tol_k, active, mq, prm if m else prm_free, iprm, o3)
             if m and o3[0] != _CONVERGED and o3[0] != _DIVERGED:
                 # a stall on the kink of max(0, λ − ρc): re-solve with each branch frozen where it stalled
                 _displacements(q, lr, d)
@@ -1320,12 +1322,12 @@ if numba is not None:
                 Cf = (Wl, Nl, hl, ll, ir, np.ones(1, dtype=np.bool_), fl, np.empty(m))
                 q2 = q.copy()
                 y2 = yl.copy()
-                _solve_one(q2, y2, D, gforces, target, w0, Cf, False, tol_k, True, marquardt, prm, iprm_frozen, o4)
+                _solve_one(q2, y2, D, gforces, target, w0, Cf, energy, tol_k, active, marquardt, prm, iprm_frozen, o4)
                 Fn = np.empty((n, 3))
                 Ft = np.empty(h0 + m)
                 Jz = np.empty((n, 3, 3))
                 _, true_res = _evaluate(
-                    q2, y2, D, gforces, target, w0, C, False, False, ws, Fn, Ft, Jz, Jz, Jz, np.empty((n, m, 3)),
+                    q2, y2, D, gforces, target, w0, C, energy, False, ws, Fn, Ft, Jz, Jz, Jz, np.empty((n, m, 3)),
                     np.empty(m),
                 )  # fmt: skip
                 if true_res < o3[2]:
@@ -1505,16 +1507,16 @@ def _run(kernel, *args) -> None:
             torch.set_num_threads(threads)
 
 
-def _announce_compilation() -> None:
-    """Say so when the first solve of this process has to compile the kernels (no disk cache)."""
-    if _solve_batch.signatures:
+def _announce_compilation(kernel, what: str, seconds: int) -> None:
+    """Say so when the first call of ``kernel`` in this process has to compile it (no disk cache)."""
+    if kernel.signatures:
         return
     try:
-        cached = os.path.exists(_solve_batch._cache._cache_file._index_path)
+        cached = os.path.exists(kernel._cache._cache_file._index_path)
     except AttributeError:  # another numba version: say nothing
         return
     if not cached:
-        logger.warning("torchcont: compiling the CPU solver kernels (numba; once, about 20 s, then cached)")
+        logger.warning(f"torchcont: compiling the CPU {what} (numba; once, about {seconds} s, then cached)")
 
 
 def levenberg_marquardt(problem, state, config, active=None, tol=None):
@@ -1530,7 +1532,7 @@ def levenberg_marquardt(problem, state, config, active=None, tol=None):
     act = np.ones(B, dtype=np.bool_) if active is None else active.numpy().copy()
     prm, iprm = _lm_parameters(config)
     out = np.empty((B, 3))
-    _announce_compilation()
+    _announce_compilation(_solve_batch, "solver kernels", 35)
     energy = problem.formulation != "kkt" and not problem.n_contacts  # conservative: applies() checked
     _run(_solve_batch, *arrays, tol_b, act, bool(config.marquardt), energy, prm, iprm, out)
     yq = state.y.clone()
@@ -1627,7 +1629,7 @@ def solve_contact(problem, start, cyl, config, inner, free, frozen, contact, act
     out[:, 1] = start.iterations.numpy()
     out[:, 2] = start.residual.detach().double().numpy()
     node_forces = np.empty((B, K, n + 1, 3))
-    _announce_compilation()
+    _announce_compilation(_contact_batch, "contact loop", 20)
     _run(
         _contact_batch, q, ytip, D, forces, target, w0, *geometry, lam, rho, warm,
         active.numpy().copy(), fprm, iprm_c, prm, iprm, iprm_frozen, bool(inner.marquardt), bool(free.marquardt),
