@@ -94,11 +94,15 @@ NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)
 # step and no retry. On replayed random-action steps it took 1.21–1.39× less CPU time with as many
 # failures, but the shipped policy met 2.43 failed solves per episode instead of 1.50 (98.5 %
 # success): the retry from the same start recovers solves that running on does not.
+# The step budget skips the μI re-solve of the cold restart (ContactConfig.damping_retry): replayed on
+# 6 captured steady steps of 1024 envs (seeds 0 and 1, 1 thread, 2026-12-15 evening) it converged
+# none of its samples, and without it the step and retry passes took 1.07–1.09× less CPU time with
+# the same 26 and 24 failed solves. The retry budget keeps it.
 STEP_LM_CONFIG = tc.LMConfig(
     alpha=0.4,
     max_iterations=12,
     continuation=0,
-    contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12),
+    contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12, damping_retry=False),
 )
 # The steps that run out of that budget (MAX_ITERATIONS or STALLED) are solved again from the same
 # start with a larger one. Measured on 100 Reach episodes (seed 777) of the `Detour` baseline, which

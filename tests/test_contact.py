@@ -255,6 +255,30 @@ def test_failed_warm_contact_start_is_solved_again_cold_unless_told_not_to(e31, 
     assert torch.isfinite(out.positions).all()
 
 
+def test_damping_retry_can_be_turned_off(monkeypatch):
+    """ContactConfig.damping_retry: a cold obstacle solve that fails is solved once more with μI
+    damping (marquardt off) by default; with False that re-solve does not run."""
+    import sys
+
+    module = sys.modules["torchcont.solve"]
+    retries = []
+    real = module.solve
+
+    def spy(robot, targets, n_elements=20, obstacles=(), init=None, formulation="kkt", config=None, *args, **kw):
+        if config is not None and not config.contact.marquardt:
+            retries.append(len(targets))
+        return real(robot, targets, n_elements, obstacles, init, formulation, config, *args, **kw)
+
+    monkeypatch.setattr(module, "solve", spy)
+    tight = tc.LMConfig(max_iterations=2, continuation=0, contact=tc.ContactConfig(max_outer=1, inner_max_iterations=2))
+    out = spy(ROBOT, TARGETS, obstacles=[E31], config=tight)
+    assert not bool(out.converged.all()) and len(retries) == 1  # the failed rows, once
+    retries.clear()
+    off = dataclasses.replace(tight, contact=dataclasses.replace(tight.contact, damping_retry=False))
+    out = spy(ROBOT, TARGETS, obstacles=[E31], config=off)
+    assert retries == [] and not bool(out.converged.all()) and torch.isfinite(out.positions).all()
+
+
 def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius():
     """Closed form: where a weightless rod lies on a cylinder it takes the cylinder's curvature
     1/R (the chords between contact nodes are tangent to it: nodes sit a sagitta l²/8R outside)."""

@@ -94,6 +94,10 @@ class ContactConfig:
             converge is solved again cold (free solve, then the loop). False: it keeps its failed
             status instead, e.g. where the caller needs the backbone to stay on its side of an
             obstacle (a cold solve may converge on the other side).
+        damping_retry: a sample that still fails is solved once more with Table 1's μI damping in
+            the inner solves (``marquardt`` off; see docs/model.md, Retry). False skips it, e.g.
+            under a small iteration budget where it does not pay (the RL envs' step budget:
+            0 of 50 such retries converged in 3 steady steps of 1024 envs, 2026-12-15).
     """
 
     rho: float = 2.0
@@ -112,6 +116,7 @@ class ContactConfig:
     stall_iterations: int = 8
     frozen_stall_iterations: int = 3
     cold_restart: bool = True
+    damping_retry: bool = True
 
     def __post_init__(self) -> None:
         checks = (

@@ -417,6 +417,20 @@ if numba is not None:
                 A[i, j] = t / A[j, j]
         return True
 
+    @njit(inline="always", **_jit)
+    def _t_row(Jd, Ju, x, j, r, transposed):
+        """Row 3j + r of T·x, or of Tᵀ·x, for the symmetric-pattern block-tridiagonal node block T of
+        :func:`_bordered_step` (Jd_j on the diagonal, Ju_j above, Ju_jᵀ below) and x (n, 3)."""
+        n = Jd.shape[0]
+        t = 0.0
+        for s_ in range(3):
+            t += (Jd[j, s_, r] if transposed else Jd[j, r, s_]) * x[j, s_]
+            if j:
+                t += Ju[j - 1, s_, r] * x[j - 1, s_]
+            if j < n - 1:
+                t += Ju[j, r, s_] * x[j + 1, s_]
+        return t
+
     @njit(**_jit)
     def _bordered_step(Jd, Ju, Jt, Jc, cslope, inv_rho, Fn, Ft, lam, marquardt, sc, dx, dy, gx, gy):
         """d = −(JᵀJ + λS)⁻¹JᵀF for one sample with m contacts (banded.lm_step, same algebra).
@@ -465,23 +479,9 @@ if numba is not None:
             # (Tᵀx)_j = Ju_{j−1}ᵀ x_{j−1} + Jd_jᵀ x_j + Ju_j x_{j+1}: the blocks of T in column j
             for r in range(3):
                 i = 3 * j + r
-                t = 0.0
-                for s_ in range(3):
-                    t += Jd[j, s_, r] * Fn[j, s_]
-                    if j:
-                        t += Ju[j - 1, s_, r] * Fn[j - 1, s_]
-                    if j < n - 1:
-                        t += Ju[j, r, s_] * Fn[j + 1, s_]
-                gxn[i] = t
+                gxn[i] = _t_row(Jd, Ju, Fn, j, r, True)
                 for c in range(h):
-                    t = 0.0
-                    for s_ in range(3):
-                        t += Jd[j, s_, r] * Jy[j, s_, c]
-                        if j:
-                            t += Ju[j - 1, s_, r] * Jy[j - 1, s_, c]
-                        if j < n - 1:
-                            t += Ju[j, r, s_] * Jy[j + 1, s_, c]
-                    Y[i, 1 + c] = t
+                    Y[i, 1 + c] = _t_row(Jd, Ju, Jy[:, :, c], j, r, True)
                 for k in range(nw):
                     c = cols[k]
                     Y[i, 1 + h + k] = Jt[j, c, r] if c < h0 else cslope[c - h0] * Jc[j, c - h0, r]
@@ -660,13 +660,7 @@ if numba is not None:
         quad = 0.0
         for j in range(n):
             for r in range(3):
-                t = 0.0
-                for s_ in range(3):
-                    t += Jd[j, r, s_] * dx[j, s_]
-                    if j:
-                        t += Ju[j - 1, s_, r] * dx[j - 1, s_]
-                    if j < n - 1:
-                        t += Ju[j, r, s_] * dx[j + 1, s_]
+                t = _t_row(Jd, Ju, dx, j, r, False)
                 for c in range(h0):
                     t += Jt[j, c, r] * dy[c]
                 for c in range(m):
@@ -1165,15 +1159,21 @@ if numba is not None:
                 pos[e + 1, k] = pos[e, k] + d[e, k]
 
     @njit(**_jit)
-    def _candidates(cp, ca, cr, ch, cm, pos, cutoff, iterations, seg_end, phi, nrm, tt):
+    def _candidates(cp, ca, cr, ch, cm, pos, lam, cutoff, iterations, seg_end, phi, nrm, tt):
         """contact._candidates of one sample: φ (K, 2n), ∇φ (K, 2n, 3), t (K, 2n) of nodes 1..n
         (c < n, t = 1) and of each segment's closest interior point (c = n + e; φ = +inf where that
-        point is within ``seg_end`` of an end)."""
+        point is within ``seg_end`` of an end).
+
+        A segment that carries no force (λ = 0 in ``lam`` (K, 2n)) and provably stays farther than
+        ``cutoff`` (the band) from the cylinder gets that bound as its φ instead, min(φ(a), φ(b)) −
+        |b − a|/2 (φ is 1-Lipschitz), with a zero normal: the loop decides the same from it (no slot,
+        no penetration, no gap to close) and skips the segment's closest-point search."""
         K = cr.shape[0]
         n = pos.shape[0] - 1
         va = np.empty(3)
         ab = np.empty(3)
         x = np.empty(3)
+        n0 = np.empty(3)
         for k in range(K):
             if not cm[k]:  # no cylinder in this slot: φ = +inf (never a slot, no force)
                 phi[k, :] = math.inf
@@ -1183,13 +1183,35 @@ if numba is not None:
             for c in range(n):
                 phi[k, c] = _signed_distance_point(cp[k], ca[k], cr[k], ch[k], cm[k], pos[c + 1], nrm[k, c])
                 tt[k, c] = 1.0
+            phi_a = _signed_distance_point(cp[k], ca[k], cr[k], ch[k], cm[k], pos[0], n0)  # the base
             for e in range(n):
+                if e:
+                    phi_a = phi[k, e - 1]
+                if lam[k, n + e] == 0.0:
+                    l0, l1, l2 = pos[e + 1, 0] - pos[e, 0], pos[e + 1, 1] - pos[e, 1], pos[e + 1, 2] - pos[e, 2]
+                    bound = min(phi_a, phi[k, e]) - 0.5 * math.sqrt(l0 * l0 + l1 * l1 + l2 * l2)
+                    if bound > cutoff:
+                        phi[k, n + e] = bound
+                        nrm[k, n + e, :] = 0.0
+                        tt[k, n + e] = 0.5
+                        continue
                 t = _closest_t(cp[k], ca[k], cr[k], ch[k], pos[e], pos[e + 1], iterations, cutoff, True, va, ab)
                 for i in range(3):
                     x[i] = pos[e, i] + t * (pos[e + 1, i] - pos[e, i])
                 p = _signed_distance_point(cp[k], ca[k], cr[k], ch[k], cm[k], x, nrm[k, n + e])
                 phi[k, n + e] = p if (t > seg_end and t < 1.0 - seg_end) else math.inf
                 tt[k, n + e] = t
+
+    @njit(inline="always", **_jit)
+    def _plane_gap(W, N, h, d, j):
+        """c = n·(r_c − r_0) − h of contact slot j (residuals.RodProblem.contact_gap): W (m, n), N (m, 3),
+        h (m), element displacements d (n, 3)."""
+        r = 0.0
+        for el in range(d.shape[0]):
+            w = W[j, el]
+            if w != 0.0:
+                r += w * (N[j, 0] * d[el, 0] + N[j, 1] * d[el, 1] + N[j, 2] * d[el, 2])
+        return r - h[j]
 
     @njit(**_jit)
     def _contact_sample(
@@ -1242,7 +1264,7 @@ if numba is not None:
             if not active:
                 break
             _positions(q, lr, d, pos)
-            _candidates(cp, ca, cr, ch, cm, pos, band, golden, seg_end, phi, nrm, tt)
+            _candidates(cp, ca, cr, ch, cm, pos, lam, band, golden, seg_end, phi, nrm, tt)
             current = True
             pen = 0.0
             gap = -math.inf
@@ -1313,12 +1335,7 @@ if numba is not None:
                 # a stall on the kink of max(0, λ − ρc): re-solve with each branch frozen where it stalled
                 _displacements(q, lr, d)
                 for j in range(m):
-                    r = 0.0
-                    for el in range(n):
-                        w = Wl[j, el]
-                        if w != 0.0:
-                            r += w * (Nl[j, 0] * d[el, 0] + Nl[j, 1] * d[el, 1] + Nl[j, 2] * d[el, 2])
-                    fl[j] = ll[j] - (r - hl[j]) * rho > 0.0
+                    fl[j] = ll[j] - _plane_gap(Wl, Nl, hl, d, j) * rho > 0.0
                 Cf = (Wl, Nl, hl, ll, ir, np.ones(1, dtype=np.bool_), fl, np.empty(m))
                 q2 = q.copy()
                 y2 = yl.copy()
@@ -1346,12 +1363,7 @@ if numba is not None:
             if m:  # λ ← max(0, λ − ρc) from the geometry of the inner solution (seed note 4)
                 _displacements(q, lr, d)
                 for j in range(m):
-                    r = 0.0
-                    for el in range(n):
-                        w = Wl[j, el]
-                        if w != 0.0:
-                            r += w * (Nl[j, 0] * d[el, 0] + Nl[j, 1] * d[el, 1] + Nl[j, 2] * d[el, 2])
-                    lam[kl[j], cl[j]] = max(ll[j] - (r - hl[j]) * rho, 0.0)
+                    lam[kl[j], cl[j]] = max(ll[j] - _plane_gap(Wl, Nl, hl, d, j) * rho, 0.0)
         if finished:
             status = _CONVERGED
         elif active and status == _CONVERGED:
@@ -1359,7 +1371,7 @@ if numba is not None:
         # forces on nodes: a segment contact at t shares (1 − t, t) between its end nodes
         if not current:
             _positions(q, lr, d, pos)
-            _candidates(cp, ca, cr, ch, cm, pos, band, golden, seg_end, phi, nrm, tt)
+            _candidates(cp, ca, cr, ch, cm, pos, lam, band, golden, seg_end, phi, nrm, tt)
         node_forces[:] = 0.0
         pen = 0.0
         for k in range(K):

@@ -492,7 +492,7 @@ def solve(
         retries = []
         if config.contact.inner_tol_factor > 0:
             retries.append(dict(inner_tol_factor=0.0))
-        if config.contact.marquardt:
+        if config.contact.marquardt and config.contact.damping_retry:
             retries.append(dict(inner_tol_factor=0.0, marquardt=False))
         for change in retries:
             redo = (feasible & ~sol.converged).nonzero().squeeze(1)
