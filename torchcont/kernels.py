@@ -805,8 +805,11 @@ if numba is not None:
             return
         best = res
         since_best = 0
+        have_jacobian = False  # the Jacobian at q is already in Jd, … (a full step's trial point)
         for it in range(max_it):
-            _evaluate(q, y, D, gforces, target, w0, C, energy, True, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
+            if not have_jacobian:
+                _evaluate(q, y, D, gforces, target, w0, C, energy, True, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
+            have_jacobian = False
             fnorm = 0.0
             for e in range(n):
                 for k in range(3):
@@ -852,14 +855,20 @@ if numba is not None:
                 for k in range(max_bt + 1):
                     tt = beta**k if k else 1.0
                     _retract(q, y, dx, dy, tt, qn, yn)
-                    ct, rt = _evaluate(
-                        qn, yn, D, gforces, target, w0, C, energy, False, ws, Fn2, Ft2, Jd, Ju, Jt, Jc, cslope
-                    )
+                    if k == 0:  # the full step, usually accepted: its Jacobian serves the next iteration
+                        ct, rt = _evaluate(
+                            qn, yn, D, gforces, target, w0, C, energy, True, ws, Fn2, Ft2, Jd, Ju, Jt, Jc, cslope
+                        )
+                    else:
+                        ct, rt = _evaluate(
+                            qn, yn, D, gforces, target, w0, C, energy, False, ws, Fn2, Ft2, Jd, Ju, Jt, Jc, cslope
+                        )
                     if math.isfinite(ct) and ct <= cost + alpha * tt * slope + (slack * abs(cost) if energy else 0.0):
                         accepted = True
                         t = tt
                         c_new = ct
                         r_new = rt
+                        have_jacobian = k == 0
                         break
             pred = t * slope + t * t * quad
             sigma = 0.0
@@ -877,6 +886,9 @@ if numba is not None:
                 cost = c_new
                 q[:] = qn
                 y[:] = yn
+                if have_jacobian:
+                    Fn[:] = Fn2
+                    Ft[:] = Ft2
             out[1] = it + 1.0
             out[2] = res
             if res <= 0.5 * best:
