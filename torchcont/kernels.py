@@ -257,113 +257,162 @@ if numba is not None:
             return math.inf, math.inf
         return 0.5 * cost, res
 
+    @njit(inline="always", **_jit)
+    def _cminor(A, i, j, k, l):
+        """A[i, j]·A[k, l] − A[i, l]·A[k, j] for a complex 3×3 A stored as (2, 3, 3): real, imaginary."""
+        pr = A[0, i, j] * A[0, k, l] - A[1, i, j] * A[1, k, l]
+        pi = A[0, i, j] * A[1, k, l] + A[1, i, j] * A[0, k, l]
+        qr = A[0, i, l] * A[0, k, j] - A[1, i, l] * A[1, k, j]
+        qi = A[0, i, l] * A[1, k, j] + A[1, i, l] * A[0, k, j]
+        return pr - qr, pi - qi
+
+    @njit(inline="always", **_jit)
+    def _cstore(out, a, b, cr, ci, ir, ii):
+        """out[a, b] = (cr + i·ci)(ir + i·ii), out (2, 3, 3) real and imaginary parts."""
+        out[0, a, b] = cr * ir - ci * ii
+        out[1, a, b] = cr * ii + ci * ir
+
     @njit(**_jit)
     def _inv3(A, out):
-        """Inverse of a complex 3×3 matrix by cofactors; False if singular or not finite."""
-        c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
-        c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
-        c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
-        det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
-        if det == 0 or not (math.isfinite(det.real) and math.isfinite(det.imag)):
+        """Inverse of a complex 3×3 matrix by cofactors, real and imaginary parts (2, 3, 3) in A and
+        out; False if singular or not finite."""
+        c0r, c0i = _cminor(A, 1, 1, 2, 2)
+        c1r, c1i = _cminor(A, 1, 2, 2, 0)
+        c2r, c2i = _cminor(A, 1, 0, 2, 1)
+        dr = A[0, 0, 0] * c0r - A[1, 0, 0] * c0i + A[0, 0, 1] * c1r - A[1, 0, 1] * c1i
+        dr += A[0, 0, 2] * c2r - A[1, 0, 2] * c2i
+        di = A[0, 0, 0] * c0i + A[1, 0, 0] * c0r + A[0, 0, 1] * c1i + A[1, 0, 1] * c1r
+        di += A[0, 0, 2] * c2i + A[1, 0, 2] * c2r
+        d2 = dr * dr + di * di
+        if d2 == 0.0 or not (math.isfinite(d2) and math.isfinite(dr) and math.isfinite(di)):
             return False
-        inv = 1.0 / det
-        out[0, 0] = c00 * inv
-        out[1, 0] = c01 * inv
-        out[2, 0] = c02 * inv
-        out[0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) * inv
-        out[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) * inv
-        out[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) * inv
-        out[0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) * inv
-        out[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) * inv
-        out[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * inv
+        ir, ii = dr / d2, -di / d2  # 1/det
+        _cstore(out, 0, 0, c0r, c0i, ir, ii)
+        _cstore(out, 1, 0, c1r, c1i, ir, ii)
+        _cstore(out, 2, 0, c2r, c2i, ir, ii)
+        cr, ci = _cminor(A, 0, 2, 2, 1)
+        _cstore(out, 0, 1, cr, ci, ir, ii)
+        cr, ci = _cminor(A, 0, 0, 2, 2)
+        _cstore(out, 1, 1, cr, ci, ir, ii)
+        cr, ci = _cminor(A, 0, 1, 2, 0)
+        _cstore(out, 2, 1, cr, ci, ir, ii)
+        cr, ci = _cminor(A, 0, 1, 1, 2)
+        _cstore(out, 0, 2, cr, ci, ir, ii)
+        cr, ci = _cminor(A, 0, 2, 1, 0)
+        _cstore(out, 1, 2, cr, ci, ir, ii)
+        cr, ci = _cminor(A, 0, 0, 1, 1)
+        _cstore(out, 2, 2, cr, ci, ir, ii)
         return True
 
     @njit(**_jit)
     def _complex_scratch(n):
-        """Scratch of :func:`_complex_step`: YU (n, 3, 3), YR (n, 3, 4), A, L, inv, M."""
-        c = np.complex128
+        """Scratch of :func:`_complex_step`, real and imaginary parts first: YU (2, n, 3, 3),
+        YR (2, n, 3, 4), A, inv, M (2, 3, 3), L (2, 3, 4)."""
         return (
-            np.empty((n, 3, 3), dtype=c), np.empty((n, 3, 4), dtype=c), np.empty((3, 3), dtype=c),
-            np.empty((3, 4), dtype=c), np.empty((3, 3), dtype=c), np.empty((3, 3), dtype=c),
+            np.empty((2, n, 3, 3)), np.empty((2, n, 3, 4)), np.empty((2, 3, 3)),
+            np.empty((2, 3, 4)), np.empty((2, 3, 3)), np.empty((2, 3, 3)),
         )  # fmt: skip
 
     @njit(**_jit)
     def _complex_step(Jd, Ju, Jt, Fn, Ft, lam, YU, YR, A, L, inv, M, dx, dy):
         """d = −Re[(J + i√λ I)⁻¹ F] (banded.symmetric_lm_step) for one sample; False if it failed.
 
-        Block Thomas elimination over the n nodes with the tip multiplier's 3 columns as a border.
-        YU (n, 3, 3), YR (n, 3, 4), A, inv, M (3, 3), L (3, 4) complex scratch.
+        Block Thomas elimination over the n nodes with the tip multiplier's 3 columns as a border,
+        in real arithmetic on (real, imaginary) pairs: J is real, so its products with the complex
+        eliminated blocks cost two multiplications, not four. YU (2, n, 3, 3), YR (2, n, 3, 4),
+        A, inv, M (2, 3, 3), L (2, 3, 4) scratch (see :func:`_complex_scratch`).
         """
         n = Fn.shape[0]
-        s = 1j * math.sqrt(lam)
+        sq = math.sqrt(lam)
         for k in range(n):
             for i in range(3):
                 for j in range(3):
-                    A[i, j] = Jd[k, i, j] + (s if i == j else 0j)
-                    L[i, j] = Jt[k, j, i]  # [Jy | F] with Jy = Jtᵀ
-                L[i, 3] = Fn[k, i]
+                    A[0, i, j] = Jd[k, i, j]
+                    A[1, i, j] = sq if i == j else 0.0
+                    L[0, i, j] = Jt[k, j, i]  # [Jy | F] with Jy = Jtᵀ
+                    L[1, i, j] = 0.0
+                L[0, i, 3] = Fn[k, i]
+                L[1, i, 3] = 0.0
             if k:
-                for i in range(3):  # A −= Ju_{k−1}ᵀ YU_{k−1}, R −= Ju_{k−1}ᵀ YR_{k−1}
+                for i in range(3):  # A −= Ju_{k−1}ᵀ YU_{k−1}, L −= Ju_{k−1}ᵀ YR_{k−1}
                     for j in range(3):
-                        t = 0j
+                        tr, ti = 0.0, 0.0
                         for r in range(3):
-                            t += Ju[k - 1, r, i] * YU[k - 1, r, j]
-                        A[i, j] -= t
+                            u = Ju[k - 1, r, i]
+                            tr += u * YU[0, k - 1, r, j]
+                            ti += u * YU[1, k - 1, r, j]
+                        A[0, i, j] -= tr
+                        A[1, i, j] -= ti
                     for j in range(4):
-                        t = 0j
+                        tr, ti = 0.0, 0.0
                         for r in range(3):
-                            t += Ju[k - 1, r, i] * YR[k - 1, r, j]
-                        L[i, j] -= t
+                            u = Ju[k - 1, r, i]
+                            tr += u * YR[0, k - 1, r, j]
+                            ti += u * YR[1, k - 1, r, j]
+                        L[0, i, j] -= tr
+                        L[1, i, j] -= ti
             if not _inv3(A, inv):
                 return False
             for i in range(3):
-                for j in range(3):
-                    t = 0j
+                for j in range(3):  # YU_k = A⁻¹ Ju_k
+                    tr, ti = 0.0, 0.0
                     for r in range(3):
-                        t += inv[i, r] * Ju[k, r, j]
-                    YU[k, i, j] = t
-                for j in range(4):
-                    t = 0j
+                        u = Ju[k, r, j]
+                        tr += inv[0, i, r] * u
+                        ti += inv[1, i, r] * u
+                    YU[0, k, i, j] = tr
+                    YU[1, k, i, j] = ti
+                for j in range(4):  # YR_k = A⁻¹ L
+                    tr, ti = 0.0, 0.0
                     for r in range(3):
-                        t += inv[i, r] * L[r, j]
-                    YR[k, i, j] = t
+                        a, b, c, d = inv[0, i, r], inv[1, i, r], L[0, r, j], L[1, r, j]
+                        tr += a * c - b * d
+                        ti += a * d + b * c
+                    YR[0, k, i, j] = tr
+                    YR[1, k, i, j] = ti
         for k in range(n - 2, -1, -1):  # back substitution: X_k = YR_k − YU_k X_{k+1}, in YR
             for i in range(3):
                 for j in range(4):
-                    t = 0j
+                    tr, ti = 0.0, 0.0
                     for r in range(3):
-                        t += YU[k, i, r] * YR[k + 1, r, j]
-                    YR[k, i, j] -= t
-        # border: (isI − Σ Jt_k XJ_k) w = F_t − Σ Jt_k XF_k
-        rhs = L[:, 3]
+                        a, b, c, d = YU[0, k, i, r], YU[1, k, i, r], YR[0, k + 1, r, j], YR[1, k + 1, r, j]
+                        tr += a * c - b * d
+                        ti += a * d + b * c
+                    YR[0, k, i, j] -= tr
+                    YR[1, k, i, j] -= ti
+        # border: (isI − Σ Jt_k XJ_k) w = F_t − Σ Jt_k XF_k; the right-hand side in L[:, :, 3]
         for i in range(3):
-            rhs[i] = Ft[i]
+            L[0, i, 3] = Ft[i]
+            L[1, i, 3] = 0.0
             for j in range(3):
-                M[i, j] = s if i == j else 0j
+                M[0, i, j] = 0.0
+                M[1, i, j] = sq if i == j else 0.0
         for k in range(n):
             for i in range(3):
                 for r in range(3):
                     jt = Jt[k, i, r]
                     for j in range(3):
-                        M[i, j] -= jt * YR[k, r, j]
-                    rhs[i] -= jt * YR[k, r, 3]
+                        M[0, i, j] -= jt * YR[0, k, r, j]
+                        M[1, i, j] -= jt * YR[1, k, r, j]
+                    L[0, i, 3] -= jt * YR[0, k, r, 3]
+                    L[1, i, 3] -= jt * YR[1, k, r, 3]
         if not _inv3(M, inv):
             return False
-        wv = L[:, 0]
-        for i in range(3):
-            t = 0j
+        for i in range(3):  # w = M⁻¹ rhs, in A[:, :, 0]
+            tr, ti = 0.0, 0.0
             for j in range(3):
-                t += inv[i, j] * rhs[j]
-            A[i, 0] = t
-        for i in range(3):
-            wv[i] = A[i, 0]
-            dy[i] = -wv[i].real
+                a, b, c, d = inv[0, i, j], inv[1, i, j], L[0, j, 3], L[1, j, 3]
+                tr += a * c - b * d
+                ti += a * d + b * c
+            A[0, i, 0] = tr
+            A[1, i, 0] = ti
+            dy[i] = -tr
         for k in range(n):
             for i in range(3):
-                t = YR[k, i, 3]
+                t = YR[0, k, i, 3]
                 for j in range(3):
-                    t -= YR[k, i, j] * wv[j]
-                dx[k, i] = -t.real
+                    t -= YR[0, k, i, j] * A[0, j, 0] - YR[1, k, i, j] * A[1, j, 0]
+                dx[k, i] = -t
         for k in range(n):
             for i in range(3):
                 if not math.isfinite(dx[k, i]):
