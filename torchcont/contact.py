@@ -176,7 +176,7 @@ def _candidates(cyl: Cylinders, pos: Tensor, cutoff: float | None = None) -> tup
     x = a[:, None] + t[..., None] * (b - a)[:, None]  # (B, K, n, 3)
     # φ of each cylinder at its own segment points: the (B·K) cylinders as a batch of one each
     K = cyl.count
-    own = Cylinders(
+    own = Cylinders._derived(
         cyl.point.reshape(B * K, 1, 3),
         cyl.direction.reshape(B * K, 1, 3),
         cyl.radius.reshape(B * K, 1),

@@ -187,19 +187,27 @@ class Cylinders:
         mask = torch.ones(batch, K, dtype=torch.bool, device=device)
         return cls(point.clone(), direction.clone(), radius.clone(), half.clone(), mask)
 
+    @classmethod
+    def _derived(cls, point, direction, radius, half_length, mask) -> Cylinders:
+        """A Cylinders made from a validated one (rows, broadcast, rescaled): the checks and the
+        normalisation of ``__post_init__`` would only repeat themselves."""
+        obj = object.__new__(cls)
+        obj.point, obj.direction, obj.radius, obj.half_length, obj.mask = point, direction, radius, half_length, mask
+        return obj
+
     def index(self, idx) -> Cylinders:
-        return Cylinders(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
+        return Cylinders._derived(*(getattr(self, f.name)[idx] for f in _FIELDS))
 
     def expand(self, B: int) -> Cylinders:
         if self.batch == B:
             return self
         if self.batch != 1:
             raise ValueError(f"obstacles have batch size {self.batch}, expected 1 or {B}")
-        return Cylinders(*(getattr(self, f.name).expand(B, *getattr(self, f.name).shape[1:]) for f in _FIELDS))
+        return Cylinders._derived(*(getattr(self, f.name).expand(B, *getattr(self, f.name).shape[1:]) for f in _FIELDS))
 
     def scaled(self, origin: Tensor, length: float, inflate: float) -> Cylinders:
         """Obstacles relative to ``origin`` (3,) in units of ``length``, radius + ``inflate`` (mm)."""
-        return Cylinders(
+        return Cylinders._derived(
             (self.point - origin) / length,
             self.direction,
             (self.radius + inflate) / length,
