@@ -18,16 +18,17 @@ with Marquardt scaling of contact solves, Newton's step of the energy mode) and 
 and the samples spread over the CPU's threads. Each sample converges on its own: there is no
 active set and no tail.
 
-It applies to the ``kkt`` formulation (free, and the contact loop's inner solves, with or
-without Marquardt scaling) and to the forward model without a tip moment (its energy mode, and
-its contact loop), on
-the CPU, in float64 (float32 problems are computed in float64), n ≥ 2. It computes the same
-iterates up to rounding (tests/test_kernels.py compares residuals, Jacobians, steps and whole
-solves with the torch code). The contact loop's geometry (signed distances, closest points on
-segments) is compiled here as well. ``TORCHCONT_KERNELS=0`` in the environment, :data:`ENABLED`
-set to False or ``LMConfig(kernels=False)`` turns it off. The first call compiles the kernels
-(about 35 s, and 20 s more for the contact loop, measured 2026-12-15; numba caches them on disk,
-so later processes load them in about a second).
+It applies to the ``kkt`` formulation (free, with or without Marquardt scaling, and the whole
+contact loop of :func:`torchcont.contact.solve_contact`: :func:`solve_contact` here runs each
+sample's outer iterations, candidates, inner solves and multiplier updates in one compiled call)
+and to the forward model without a tip moment (its energy mode, and its contact loop), on the
+CPU, in float64 (float32 problems are computed in float64), n ≥ 2. It computes the same iterates
+up to rounding (tests/test_kernels.py compares residuals, Jacobians, steps, whole solves and the
+contact loop with the torch code). The contact geometry (signed distances, closest points on
+segments) is compiled here as well, also for callers outside the loop. ``TORCHCONT_KERNELS=0``
+in the environment, :data:`ENABLED` set to False or ``LMConfig(kernels=False)`` turns it off.
+The first call compiles the kernels (about 35 s, and 20 s more for the contact loop, measured
+2026-12-15; numba caches them on disk, so later processes load them in about a second).
 """
 
 from __future__ import annotations

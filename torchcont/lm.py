@@ -94,12 +94,12 @@ class LMConfig:
             iterations: along the target's ray for :func:`torchcont.solve` (also, warm-started in
             contact, for obstacle solves that still fail after the contact retries), a load ramp
             for :func:`torchcont.equilibrium`; 0 disables it.
-        kernels: on the CPU, run ``kkt`` solves (free, and the whole contact loop of Table 2)
-            and the forward model without a tip moment in the compiled per-sample loops of
-            :mod:`torchcont.kernels` (numba): the same iterates up to rounding, 9–25× faster
-            for free solves at n = 20 (benchmarks/RESULTS.md). float32 problems are computed there in float64 and returned
-            in float32, to the float32 tolerance. False: the torch loop (which is also what runs
-            on CUDA, for ``paper`` and for the forward model with a tip moment).
+        kernels: on the CPU, run ``kkt`` solves (free, and the whole contact loop of Table 2) and
+            the forward model without a tip moment in the compiled per-sample loops of
+            :mod:`torchcont.kernels` (numba): the same iterates up to rounding, 9–25× faster for
+            free solves at n = 20 (benchmarks/RESULTS.md). float32 problems are computed there in
+            float64 and returned in float32, to the float32 tolerance. False: the torch loop (which
+            is also what runs on CUDA, for ``paper`` and for the forward model with a tip moment).
         cpu_chunk: on the CPU, :func:`torchcont.solve` splits batches into chunks of at most this
             many elements (B·n), but never below 1024 samples, so that the working set stays in
             cache (measured: ×1.4 at B = 8192, n = 20); 0 disables it. Results do not depend on
