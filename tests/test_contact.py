@@ -255,6 +255,12 @@ def test_failed_warm_contact_start_is_solved_again_cold_unless_told_not_to(e31, 
     assert torch.isfinite(out.positions).all()
 
 
+@pytest.mark.parametrize("field, value", [("rho_progress", 0.0), ("rho_progress", 1.5), ("rho_growth", 0.5)])
+def test_contact_config_rejects_bad_rho_schedule(field, value):
+    with pytest.raises(ValueError, match=field):
+        tc.ContactConfig(**{field: value})
+
+
 def test_damping_retry_can_be_turned_off(monkeypatch):
     """ContactConfig.damping_retry: a cold obstacle solve that fails is solved once more with μI
     damping (marquardt off) by default; with False that re-solve does not run."""

@@ -60,7 +60,10 @@ class ContactConfig:
         rho: initial penalty ρ (Table 2: 2), in units of F_ref/L (F_ref = EI/L² + wL).
         multiplier: initial multiplier λ⁽⁰⁾ (Table 2: 0), units of F_ref.
         max_outer: outer iterations K (Table 2: 10).
-        rho_growth: factor on ρ when a sample's violation fell by less than 4× (1: Table 2's fixed ρ).
+        rho_growth: factor on ρ when a sample's violation fell by less than 1/``rho_progress`` in an
+            outer iteration (1: Table 2's fixed ρ).
+        rho_progress: the violation must fall to this share of its previous value in an outer
+            iteration, or ρ grows (0.25: by 4×).
         rho_max: upper bound of ρ.
         penetration_tol: largest accepted penetration of any node or segment, mm.
         gap_tol: largest accepted gap under a contact that carries force, mm. (Both at 0.01 mm,
@@ -104,6 +107,7 @@ class ContactConfig:
     multiplier: float = 0.0
     max_outer: int = 10
     rho_growth: float = 100.0
+    rho_progress: float = 0.25
     rho_max: float = 1e9
     penetration_tol: float = 1e-3
     gap_tol: float = 1e-3
@@ -124,6 +128,7 @@ class ContactConfig:
             (self.multiplier >= 0, "multiplier must be ≥ 0"),
             (self.max_outer >= 1, "max_outer must be ≥ 1"),
             (self.rho_growth >= 1, "rho_growth must be ≥ 1"),
+            (0 < self.rho_progress <= 1, "rho_progress must be in (0, 1]"),
             (self.rho_max >= self.rho, "rho_max must be ≥ rho"),
             (self.penetration_tol > 0 and self.gap_tol > 0, "tolerances must be > 0"),
             (self.stall_iterations >= 1 and self.frozen_stall_iterations >= 1, "stall iterations must be ≥ 1"),
@@ -318,7 +323,7 @@ def solve_contact(
         slots = torch.isfinite(phi) & ((phi < band) | carrying)
         on = torch.where(running[:, None, None], slots, on)
         viol = torch.where(carrying, phi.abs(), (-phi).clamp_min(0)).flatten(1).amax(1)
-        grow = running & (viol > 0.25 * viol_prev)
+        grow = running & (viol > contact.rho_progress * viol_prev)
         rho = torch.where(grow, (rho * contact.rho_growth).clamp(max=contact.rho_max), rho)
         viol_prev = torch.where(running, viol, viol_prev)
         lam = torch.where(on, lam, torch.zeros_like(lam))

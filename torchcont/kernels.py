@@ -1286,7 +1286,7 @@ if numba is not None:
         q (n+1, 4), ytip (h0) the tip unknowns (both in place); cylinders cp, ca (K, 3), cr, ch, cm
         (K) (relative to the base, units of L, inflated); lam (K, 2n) the multipliers (in place);
         fprm = (ρ growth, ρ max, penetration tol, gap tol, band, tol, final tol, λ⁽⁰⁾,
-        inner_tol_factor, inexact floor, segment end); iprm_c = (max_outer, golden-section steps);
+        inner_tol_factor, inexact floor, segment end, ρ progress); iprm_c = (max_outer, golden-section steps);
         prm, iprm, iprm_frozen: the LM parameters of the inner solves and of the frozen re-solve (see
         :func:`_solve_one`); ``marquardt``, ``marquardt_free``, ``prm_free``: the damping of inner
         solves with contact slots, of those without (free solves) and the latter's prm.
@@ -1299,6 +1299,7 @@ if numba is not None:
         """
         growth, rho_max, tol_pen, tol_gap, band = fprm[0], fprm[1], fprm[2], fprm[3], fprm[4]
         tol, final_tol, lam0, factor, floor, seg_end = fprm[5], fprm[6], fprm[7], fprm[8], fprm[9], fprm[10]
+        progress = fprm[11]
         max_outer, golden = iprm_c[0], iprm_c[1]
         n = q.shape[0] - 1
         K = cr.shape[0]
@@ -1348,7 +1349,7 @@ if numba is not None:
                 break
             if it == max_outer:
                 break
-            if viol > 0.25 * viol_prev:
+            if viol > progress * viol_prev:
                 rho = min(rho * growth, rho_max)
             viol_prev = viol
             Wl = np.zeros((m, n))
@@ -1692,6 +1693,7 @@ def solve_contact(problem, start, cyl, config, inner, free, frozen, contact, act
             contact.inner_tol_factor,
             INEXACT_ABOVE * contact.penetration_tol / length,
             SEGMENT_END,
+            contact.rho_progress,
         ]
     )
     iprm_c = np.array([contact.max_outer, 30], dtype=np.int64)  # 30: closest_on_segments' golden-section steps
