@@ -239,3 +239,25 @@ def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
     st, idx = bench.joint_nearest_start(ROBOT, sx, so, T, T["targets"][i : i + 1], cp, 3)
     assert int(idx[0]) == i
     assert torch.equal(st.contact_multipliers[0], T["contact_multipliers"][i][perm])
+
+
+def test_learned_contact_start_uses_table2_rho_a_solution_warm_rho(tmp_path, monkeypatch):
+    """The network's guess is no contact equilibrium: its loop starts at Table 2's ρ⁽⁰⁾; a previous
+    contact Solution (multipliers of a solution) starts at ``warm_rho``."""
+    tiny().save(tmp_path / "warmstart_test_k3.pt")
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    module = __import__("sys").modules["torchcont.solve"]
+    real, seen = module.solve_contact, []
+
+    def spy(problem, start, cyl, config, contact, active, length, multipliers=None):
+        seen.append((multipliers is not None, contact.warm_rho, contact.rho))
+        return real(problem, start, cyl, config, contact, active, length, multipliers=multipliers)
+
+    monkeypatch.setattr(module, "solve_contact", spy)
+    config = tc.LMConfig(contact=tc.ContactConfig(warm_rho=300.0), continuation=0)
+    sol = tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned", config=config)
+    assert seen[0] == (True, 2.0, 2.0)  # the first loop: in contact, from the network, ρ⁽⁰⁾ = rho
+    seen.clear()
+    again = tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init=sol, config=config)
+    assert seen[0] == (True, 300.0, 2.0)
+    assert again.converged.all() and sol.converged.all()

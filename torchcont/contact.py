@@ -75,6 +75,7 @@ class ContactConfig:
             tolerance in float32) counts as converged (see :func:`solve_contact`).
         warm_rho: initial ρ when a solve is warm-started from a previous contact solution (its
             multipliers are close already, so the soft start of Table 2 is not needed).
+            ``init="learned"`` (a network's guess, not a solution) starts at ``rho`` instead.
         inner_tol_factor: while the violation is above 10 × ``penetration_tol``, inner solves
             stop at factor × the current violation (inexact augmented Lagrangian); a sample is
             done only after a solve to the full tolerance, and the samples that fail are solved

@@ -327,7 +327,7 @@ def solve(
             the tip-force guess; see :mod:`torchcont.initial`), "learned" (the warm-start network
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
             obstacles the one with obstacle slots, whose contact multipliers start the contact
-            loop in contact; a clear ValueError if there is none), a previous :class:`Solution`
+            loop in contact, at Table 2's ρ⁽⁰⁾; a clear ValueError if there is none), a previous :class:`Solution`
             (shape and tip force), or quaternions (B, n+1, 4). A Solution and "learned" are
             starts near the answer: their free solve begins with μ⁽⁰⁾ = ``config.mu_warm``.
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
@@ -404,6 +404,7 @@ def solve(
     if cyl is not None:
         feasible &= ~_inside(cyl, (P - base) / L) & ~_inside(cyl, torch.zeros_like(P))
     y = torch.zeros(B, 3 if formulation == "kkt" else 0, dtype=dtype, device=device)
+    predicted = False  # the start is the warm-start network's guess, not a solution
     if init is None:
         init = "auto"
     if init == "auto":
@@ -421,6 +422,8 @@ def solve(
             y = -f_guess / F_ref[:, None]
     elif init == "learned":
         from .warmstart import learned_contact_start, learned_start  # the shipped networks, cached
+
+        predicted = True
 
         if cyl is not None:  # the obstacle network: shape, tip force and contact multipliers (warm below)
             init = learned_contact_start(robot, P, n, cyl_mm)
@@ -455,7 +458,11 @@ def solve(
             torch.zeros_like(P[:, 0], dtype=torch.long),
             torch.full_like(P[:, 0], float("inf")),
         )
-        contact = solve_contact(problem, start, cyl, config, config.contact, feasible, L, multipliers=warm)
+        # The network's guess is no contact equilibrium (its shape may lie deep inside a cylinder):
+        # Table 2's soft ρ⁽⁰⁾, not warm_rho, which assumes the multipliers of a solution (measured
+        # 2026-12-15, docs/data.md: 1.13× the solves per CPU-second of warm_rho = 200).
+        loop = dataclasses.replace(config.contact, warm_rho=config.contact.rho) if predicted else config.contact
+        contact = solve_contact(problem, start, cyl, config, loop, feasible, L, multipliers=warm)
         result = contact.result
         result.status[~feasible] = int(Status.INFEASIBLE)
         sol = _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
