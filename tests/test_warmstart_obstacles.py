@@ -2,6 +2,7 @@
 multipliers, checkpoints, ``tc.solve(..., obstacles=..., init="learned")`` and the shipped network."""
 
 import json
+import sys
 
 import pytest
 import torch
@@ -246,7 +247,7 @@ def test_learned_contact_start_uses_table2_rho_a_solution_warm_rho(tmp_path, mon
     contact Solution (multipliers of a solution) starts at ``warm_rho``."""
     tiny().save(tmp_path / "warmstart_test_k3.pt")
     monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
-    module = __import__("sys").modules["torchcont.solve"]
+    module = sys.modules["torchcont.solve"]  # tc.solve, the function, shadows the module
     real, seen = module.solve_contact, []
 
     def spy(problem, start, cyl, config, contact, active, length, multipliers=None):

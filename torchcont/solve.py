@@ -327,8 +327,8 @@ def solve(
             the tip-force guess; see :mod:`torchcont.initial`), "learned" (the warm-start network
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
             obstacles the one with obstacle slots, whose contact multipliers start the contact
-            loop in contact, at Table 2's ρ⁽⁰⁾; a clear ValueError if there is none), a previous :class:`Solution`
-            (shape and tip force), or quaternions (B, n+1, 4). A Solution and "learned" are
+            loop in contact, at Table 2's ρ⁽⁰⁾; a clear ValueError if there is none), a previous
+            :class:`Solution` (shape and tip force), or quaternions (B, n+1, 4). A Solution and "learned" are
             starts near the answer: their free solve begins with μ⁽⁰⁾ = ``config.mu_warm``.
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
         config: :class:`LMConfig`; ``LMConfig()`` when None.
@@ -460,7 +460,7 @@ def solve(
         )
         # The network's guess is no contact equilibrium (its shape may lie deep inside a cylinder):
         # Table 2's soft ρ⁽⁰⁾, not warm_rho, which assumes the multipliers of a solution (measured
-        # 2026-12-15, docs/data.md: 1.13× the solves per CPU-second of warm_rho = 200).
+        # 2026-12-15, docs/data.md: 51.0 instead of 55.7 mean LM iterations).
         loop = dataclasses.replace(config.contact, warm_rho=config.contact.rho) if predicted else config.contact
         contact = solve_contact(problem, start, cyl, config, loop, feasible, L, multipliers=warm)
         result = contact.result
