@@ -78,3 +78,54 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys):
     assert main(["airbags", "lengths", "--target", "0", "0", "-500", "--elements", "15"]) == 2
     assert "multiple of 10" in capsys.readouterr().err
     assert not (tmp_path / "s.json").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--max-open-valves", "0"], "--max-open-valves must be ≥ 1, got 0"),
+        (["--elements", "15"], "--elements must be a positive multiple of 10, got 15"),
+        (["--settle-ms", "-1"], "--settle-ms must be in [0, 65535] ms"),
+        (["--settle-ms", "70000"], "--settle-ms must be in [0, 65535] ms (a u16 on the wire), got 70000"),
+        (["--min-pulse-ms", "30000"], "--min-pulse-ms must be in [1, 20000] ms"),
+    ],
+    ids=["max-open-valves", "elements", "settle-negative", "settle-u16", "min-pulse"],
+)
+def test_schedule_bad_arguments_are_exit_2_before_planning(tmp_path, capsys, argv, message):
+    out = tmp_path / "s.json"
+    assert main(["airbags", "schedule", "--preset", "line", "--out", str(out), *argv]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("torchcont: error: ") and message in err
+    assert not out.exists()  # nothing written that `hw run` would then refuse
+
+
+def test_rl_export_schedule_with_infeasible_lengths_is_exit_1_and_names_the_flag(tmp_path, capsys, monkeypatch):
+    """`torchcont rl export-schedule` (torchcont/rl_cli.py): lengths outside the stroke cannot be met (1, not 2).
+
+    The env package is replaced by a stub whose rollout visits a length the airbags cannot reach, so the
+    real planner raises its error; no gymnasium needed.
+    """
+    import types
+
+    from torchcont import rl_cli
+    from torchcont.actuation.planning import build_schedule
+
+    ev = types.SimpleNamespace(
+        StraightLine=type("StraightLine", (), {}),
+        Detour=type("Detour", (), {}),
+        ModelBased=type("ModelBased", (), {}),
+        make_core=lambda env_id, n, **kw: types.SimpleNamespace(robot=None),
+        run_episodes=lambda *a, **kw: None,
+        chosen_path_schedule=lambda robot, sols, clip=False, timing=None: build_schedule(
+            np.array([[50.0] * 30, [50.0] * 29 + [33.0]]), clip=clip
+        ),
+    )
+    monkeypatch.setattr(rl_cli, "_envs", lambda: (None, ev))
+    p = argparse.ArgumentParser(prog="torchcont")
+    rl_cli.add_parser(p.add_subparsers(dest="command", required=True))
+    out = tmp_path / "s.json"
+    assert rl_cli.run(p.parse_args(["rl", "export-schedule", "--policy", "detour", "--out", str(out)])) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs 33.00 mm, outside [35.0, 100.0] mm" in err
+    assert "pass --clip" in err and "clip=True" not in err
+    assert not out.exists()

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import signal
 import threading
 
 import pytest
@@ -58,6 +61,7 @@ def test_hw_run_dry_run_needs_no_port(schedule_file, capsys):
         ("{not json", "not valid JSON"),
         (json.dumps({"format": "something else"}), "not a torchcont schedule"),
         ("OUT_OF_RANGE", "outside [35.0, 100.0] mm"),
+        ("METADATA", "metadata must be a JSON object, got str 'abc'"),
     ],
 )
 def test_hw_run_malformed_schedule_is_exit_2(tmp_path, schedule_file, capsys, content, message):
@@ -66,6 +70,8 @@ def test_hw_run_malformed_schedule_is_exit_2(tmp_path, schedule_file, capsys, co
         d = schedule_file[1].to_dict()
         d["steps"][0]["lengths_mm"][3] = 120.0
         content = json.dumps(d)
+    if content == "METADATA":
+        content = json.dumps({**schedule_file[1].to_dict(), "metadata": "abc"})
     path.write_text(content)
     with SimulatedDevice() as sim:
         assert cli.run(parse(["hw", "run", str(path), "--port", sim.url])) == 2
@@ -116,7 +122,7 @@ def test_hw_simulate_serves_and_stops(capsys):
 
 def test_hw_simulate_and_run_talk_to_each_other(schedule_file, capsys):
     """`hw simulate` in one thread (as a user would in one terminal), `hw run` against it."""
-    sim_args = parse(["hw", "simulate", "--pty", "--duration", "1", "--time-scale", "100"])
+    sim_args = parse(["hw", "simulate", "--pty", "--duration", "1", "--time-scale", "100", "--initial-length", "35"])
     rc: list[int] = []
     t = threading.Thread(target=lambda: rc.append(cli.run(sim_args)))
     t.start()
@@ -138,3 +144,185 @@ def test_hw_simulate_and_run_talk_to_each_other(schedule_file, capsys):
 def test_hw_simulate_bad_faults_is_exit_2(capsys):
     assert cli.run(parse(["hw", "simulate", "--faults", "explode=1", "--duration", "0.1"])) == 2
     assert "unknown fault 'explode'" in one_error_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--watchdog-ms", "70000"], r"--watchdog-ms must be an integer in [50, 60000] ms, got 70000"),
+        (["--watchdog-ms", "-1"], r"--watchdog-ms must be an integer in [50, 60000] ms, got -1"),
+        (["--watchdog-ms", "10"], r"--watchdog-ms must be an integer in [50, 60000] ms, got 10"),
+        (["--timeout", "inf"], "--timeout must be a finite number > 0 s"),
+    ],
+    ids=["watchdog-high", "watchdog-negative", "watchdog-low", "timeout-inf"],
+)
+def test_hw_run_out_of_range_arguments_are_exit_2_before_anything_is_sent(schedule_file, capsys, argv, message):
+    with SimulatedDevice() as sim:
+        assert cli.run(parse(["hw", "run", str(schedule_file[0]), "--port", sim.url, *argv])) == 2
+        assert message in one_error_line(capsys.readouterr().err)
+        assert sim.firmware.requests == {} and not sim.firmware.armed
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--port", "99999"], "--port must be an integer in [0, 65535], got 99999"),
+        (["--watchdog-ms", "70000"], "--watchdog-ms must be an integer in [50, 60000] ms, got 70000"),
+    ],
+    ids=["port", "watchdog"],
+)
+def test_hw_simulate_out_of_range_arguments_are_exit_2(capsys, argv, message):
+    assert cli.run(parse(["hw", "simulate", "--duration", "0.1", *argv])) == 2
+    assert message in one_error_line(capsys.readouterr().err)
+
+
+def test_hw_run_step_beyond_the_wire_format_is_exit_2_and_names_the_step(tmp_path, capsys):
+    from torchcont.actuation import Pulse, Schedule, Step
+
+    s = Schedule(30, (Step((Pulse(0, "inflate", 100),), settle_ms=70_000),), (35.0,) * 30)
+    path = tmp_path / "long.json"
+    s.save(path)
+    assert cli.run(parse(["hw", "run", str(path), "--dry-run"])) == 2
+    assert "step 0: does not fit the wire format: settle_ms" in one_error_line(capsys.readouterr().err)
+    with SimulatedDevice() as sim:
+        assert cli.run(parse(["hw", "run", str(path), "--port", sim.url, "--timeout", "0.05", "--quiet"])) == 2
+        assert "step 0: does not fit the wire format: settle_ms" in one_error_line(capsys.readouterr().err)
+        assert "UPLOAD_BEGIN" not in sim.firmware.requests
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGHUP"), reason="POSIX signals")
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_hw_run_terminated_by_a_signal_stops_the_device_like_ctrl_c(tmp_path, capsys, signame):
+    """SIGTERM/SIGHUP mid-run: STOP sent (valves closed, watchdog released), one line, exit 1 as for Ctrl-C."""
+    from torchcont.hardware.protocol import DeviceState
+
+    sig = getattr(signal, signame)
+    before = signal.getsignal(sig)
+    s = plan_lengths(AirbagModel(), [35.0] * 30, [[90.0] * 30])  # ≈ 15 s of valve time at time scale 1
+    path = tmp_path / "long.json"
+    s.save(path)
+    unhandled = []
+
+    def signal_when_running(sim) -> None:
+        for _ in range(300):
+            if sim.snapshot().device_state == DeviceState.RUNNING:
+                break
+            threading.Event().wait(0.01)
+        if signal.getsignal(sig) == before:  # no handler of hw run's: the signal would kill pytest
+            unhandled.append(signame)
+            sim.power_cycle()  # end the run quickly another way; the test fails below
+        else:
+            os.kill(os.getpid(), sig)
+
+    argv = ["hw", "run", str(path), "--timeout", "0.05", "--no-progress", "--quiet"]
+    with SimulatedDevice(time_scale=1, pty=hasattr(os, "openpty")) as sim:
+        t = threading.Thread(target=signal_when_running, args=(sim,))
+        t.start()
+        try:
+            rc = cli.run(parse([*argv, "--port", sim.url]))
+        finally:
+            t.join(timeout=5)
+        assert not unhandled, f"{signame} has no handler during hw run"
+        assert rc == 1
+        assert f"terminated ({signame}); STOP sent" in one_error_line(capsys.readouterr().err)
+        st = sim.snapshot()
+        assert st.all_closed and st.device_state == DeviceState.STOPPED and not sim.firmware.armed
+    assert signal.getsignal(sig) == before  # the handler is hw run's only while it runs
+
+
+@contextlib.contextmanager
+def hw_simulate(capsys, argv: list[str], duration: float = 3.0):
+    """``torchcont hw simulate ARGV`` on a free TCP port in a thread, as in a second terminal; yields its URL."""
+    from torchcont.cli import main
+
+    rc: list[int] = []
+    t = threading.Thread(target=lambda: rc.append(main(["hw", "simulate", "--duration", str(duration), *argv])))
+    t.start()
+    try:
+        out = ""
+        for _ in range(250):
+            out += capsys.readouterr().out
+            if "simulated STM32 on " in out:
+                break
+            threading.Event().wait(0.02)
+        assert "simulated STM32 on socket://127.0.0.1:" in out, out
+        yield out.split("simulated STM32 on ", 1)[1].split()[0]
+    finally:
+        t.join(timeout=duration + 5)
+    assert rc == [0]
+
+
+def test_readme_hardware_workflow_schedule_simulate_run(tmp_path, capsys):
+    """README: `airbags schedule --preset circle`, `hw simulate`, `hw run schedule.json --port socket://...`."""
+    from torchcont.actuation.geometry import AirbagGeometry
+    from torchcont.actuation.schedule import Schedule
+    from torchcont.cli import main
+
+    path = tmp_path / "schedule.json"
+    assert main(["airbags", "schedule", "--preset", "circle", "--out", str(path)]) == 0
+    schedule = Schedule.load(path)
+    assert schedule.initial_lengths_mm == (AirbagGeometry().neutral_length,) * 30 == (cli.NOMINAL_MM,) * 30
+    capsys.readouterr()
+    with hw_simulate(capsys, ["--time-scale", "100"]) as url:  # the default power-on lengths
+        assert url.startswith("socket://127.0.0.1:")
+        assert main(["hw", "run", str(path), "--port", url, "--timeout", "0.05", "--no-progress", "--quiet"]) == 0
+        out, err = capsys.readouterr()
+        n = len(schedule.steps)
+        assert f"done: {n}/{n} steps" in out and "valves closed" in out, err
+        # the schedule ends elsewhere: running it again from there is refused, with the reason
+        assert main(["hw", "run", str(path), "--port", url, "--timeout", "0.05", "--no-progress", "--quiet"]) == 2
+        assert "the schedule starts it at 67.50 mm" in one_error_line(capsys.readouterr().err)
+
+
+def test_hw_simulate_starts_at_a_schedules_initial_lengths(tmp_path, capsys):
+    """A schedule that starts from uneven lengths (as `rl export-schedule` writes): --schedule or 30 values."""
+    from torchcont.cli import main
+
+    start = [35.0 + 2.0 * k for k in range(30)]
+    path = tmp_path / "uneven.json"
+    plan_lengths(AirbagModel(), start, [[60.0] * 30]).save(path)
+    run = ["hw", "run", str(path), "--timeout", "0.05", "--no-progress", "--quiet", "--port"]
+    for argv in (["--schedule", str(path)], ["--initial-length", *map(str, start)]):
+        with hw_simulate(capsys, ["--time-scale", "100", *argv], duration=2.0) as url:
+            assert main([*run, url]) == 0, capsys.readouterr().err
+            assert "done: " in capsys.readouterr().out
+    with hw_simulate(capsys, ["--time-scale", "100"], duration=1.0) as url:  # the nominal start: refused
+        assert main([*run, url]) == 2
+        assert "airbag 0 is at 67.50 mm, the schedule starts it at 35.00 mm" in one_error_line(capsys.readouterr().err)
+
+
+def test_readme_rl_export_schedule_runs_on_the_simulator(tmp_path, capsys):
+    """README: `rl export-schedule --policy checkpoints/reach_ppo.zip --seed 2`, then `hw simulate --schedule`."""
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("stable_baselines3")
+    from pathlib import Path
+
+    from torchcont.actuation.schedule import Schedule
+    from torchcont.cli import main
+
+    policy = Path(__file__).resolve().parents[1] / "checkpoints" / "reach_ppo.zip"
+    if not policy.exists():
+        pytest.skip("checkpoints/reach_ppo.zip is not in this checkout")
+    path = tmp_path / "s.json"
+    assert main(["rl", "export-schedule", "--policy", str(policy), "--seed", "2", "--out", str(path)]) == 0
+    assert len(set(Schedule.load(path).initial_lengths_mm)) > 1  # one length per airbag
+    capsys.readouterr()
+    with hw_simulate(capsys, ["--time-scale", "100", "--schedule", str(path)]) as url:
+        assert main(["hw", "run", str(path), "--port", url, "--timeout", "0.05", "--no-progress", "--quiet"]) == 0
+        assert "valves closed" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--initial-length", "50", "60"], "--initial-length takes 1 or 30 values, got 2"),
+        (["--initial-length", "30"], "--initial-length must be in [35, 100] mm, got 30"),
+        (["--initial-length", *["50"] * 29, "101"], "--initial-length must be in [35, 100] mm, got 101 (airbag 29)"),
+        (["--initial-length", "nan"], "--initial-length must be in [35, 100] mm, got nan"),
+        (["--schedule", "no-such-schedule.json"], "cannot read schedule no-such-schedule.json"),
+    ],
+    ids=["count", "low", "one-of-30", "nan", "missing-schedule"],
+)
+def test_hw_simulate_bad_initial_lengths_are_exit_2(capsys, argv, message):
+    assert cli.run(parse(["hw", "simulate", "--duration", "0.1", *argv])) == 2
+    assert message in one_error_line(capsys.readouterr().err)

@@ -365,8 +365,10 @@ def test_device_configures_the_watchdog():
             with sim.lock:
                 fw = sim.firmware
                 assert (fw.watchdog_ms, fw.watchdog_action, fw.vent_ms) == (300, P.WatchdogAction.VENT, 500)
+            with pytest.raises(ValueError, match=r"watchdog_ms must be an integer in \[50, 60000\] ms, got 10"):
+                dev.configure(watchdog_ms=10)  # checked here, before anything is sent
             with pytest.raises(NakError, match="out_of_range"):
-                dev.configure(watchdog_ms=10)
+                dev._request(P.Config(10, 0, 3000))  # the device checks it too
 
 
 def test_missing_pyserial_says_how_to_install(monkeypatch):
@@ -376,3 +378,187 @@ def test_missing_pyserial_says_how_to_install(monkeypatch):
     with pytest.raises(ImportError, match=r'pip install "torchcont\[hardware\]"'):
         Device("loop://").open()
     assert "UPLOAD_STEPS" in dry_run(SCHEDULE)  # the dry run needs no pyserial
+
+
+# -- reliability: shutdown paths, argument ranges, resets while idle, dead links ------------------
+_CHILD = r"""
+import sys, types
+pkg = types.ModuleType("torchcont")  # the driver without the package __init__ (which imports torch)
+pkg.__path__ = [sys.argv[1]]
+sys.modules["torchcont"] = pkg
+from torchcont.hardware import protocol as P
+from torchcont.hardware.driver import Device
+
+url, mode = sys.argv[2], sys.argv[3]
+dev = Device(url, timeout=0.05).open()  # no `with`, no close()
+step = P.WireStep((P.WirePulse(0, P.Valve.INFLATE, 5000), P.WirePulse(1, P.Valve.INFLATE, 5000)))
+dev._request(P.UploadBegin(9, 1))
+dev._request(P.UploadSteps(0, (step,)))
+dev._request(P.UploadCommit(P.steps_crc([step])))
+dev.execute(9)
+if mode == "exit":
+    sys.exit(0)
+raise RuntimeError("a bug in the script after EXECUTE")
+"""
+
+
+@pytest.mark.parametrize("mode", ["exit", "exception"])
+def test_an_open_device_is_stopped_when_the_interpreter_exits(mode):
+    """No `with`, then sys.exit(0) or an uncaught exception: the valves close at once, not at the watchdog."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import torchcont
+
+    root = str(Path(torchcont.__file__).parent)
+    with SimulatedDevice(config=DeviceConfig(watchdog_ms=10_000), pty=PTY) as sim:
+        p = subprocess.run(
+            [sys.executable, "-c", _CHILD, root, sim.url, mode], capture_output=True, text=True, timeout=30
+        )
+        assert p.returncode == (0 if mode == "exit" else 1), p.stderr
+        with sim.lock:
+            fw = sim.firmware
+            assert fw.requests["EXECUTE"] == 1 and fw.executed  # it was running
+            assert fw.stop_acks and fw.stop_acks[-1][1]  # STOP arrived, valves closed
+            assert not fw.armed  # STOP RELEASE: the host left on purpose
+        st = sim.snapshot()
+        assert st.all_closed and st.device_state == DeviceState.STOPPED
+
+
+def test_a_failed_open_after_hello_releases_the_watchdog():
+    """HELLO arms the watchdog: whatever fails after it, STOP (release) goes out before the port closes."""
+    cfg = DeviceConfig(watchdog_action="vent", watchdog_ms=200)
+    with SimulatedDevice(config=cfg, pty=PTY) as sim:
+        # checked before anything is sent
+        with pytest.raises(ValueError, match=r"watchdog_ms must be an integer in \[50, 60000\] ms, got 10"):
+            Device(sim.url, timeout=TIMEOUT, watchdog_ms=10)
+        assert sim.firmware.requests == {}
+        # the vent time is checked against the device's pulse range, known only after HELLO
+        with pytest.raises(ValueError, match=r"vent_ms must be an integer in \[20, 20000\] ms"):
+            Device(sim.url, timeout=TIMEOUT, vent_ms=5).open()
+        with sim.lock:
+            assert sim.firmware.requests["HELLO"] == 1 and "CONFIG" not in sim.firmware.requests
+            assert sim.firmware.requests["STOP"] == 1 and not sim.firmware.armed
+        # the device refuses CONFIG (BUSY: a schedule left running by a host that went away)
+        with Device(sim.url, timeout=TIMEOUT, heartbeat=False) as dev:
+            dev.upload(SCHEDULE, 5)
+            dev.execute(5)
+            dev._close_port()  # gone without STOP
+        with pytest.raises(NakError, match="refused CONFIG: busy"):
+            Device(sim.url, timeout=TIMEOUT, watchdog_ms=300).open()
+        with sim.lock:
+            assert sim.firmware.requests["STOP"] == 2 and not sim.firmware.armed and not sim.firmware.open
+        threading.Event().wait(0.3)  # longer than the watchdog: it stays quiet, nothing vents
+        assert not sim.firmware.watchdog_trips and sim.snapshot().all_closed
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda dev: dev.configure(watchdog_ms=100_000), r"watchdog_ms must be an integer in \[50, 60000\] ms"),
+        (lambda dev: dev.configure(vent_ms=-1), r"vent_ms must be an integer in \[0, 65535\] ms, got -1"),
+        (lambda dev: dev.configure(watchdog_action="bogus"), "watchdog_action must be 'hold' or 'vent'"),
+        (
+            lambda dev: dev.run(SCHEDULE, progress=False, run_id=2**32),
+            r"run_id must be an integer in \[1, 4294967295\]",
+        ),
+        (lambda dev: dev.run(SCHEDULE, progress=False, run_id=-5), "run_id must be an integer in .* got -5"),
+    ],
+    ids=["watchdog_ms", "vent_ms", "watchdog_action", "run_id-2**32", "run_id-negative"],
+)
+def test_out_of_range_arguments_are_value_errors_before_sending(call, message):
+    with SimulatedDevice(pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT, heartbeat=False) as dev:
+            before = dict(sim.firmware.requests)
+            with pytest.raises(ValueError, match=message):
+                call(dev)
+            assert sim.firmware.requests == before  # nothing was sent
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        ({"poll_s": -1}, "poll_s must be finite and > 0 s"),
+        ({"backoff": 0}, "backoff must be a finite factor ≥ 1"),
+        ({"timeout": float("inf")}, "timeouts must be > 0 s and finite"),
+        ({"watchdog_action": "bogus"}, "watchdog_action must be 'hold' or 'vent'"),
+        ({"watchdog_ms": 70_000}, r"watchdog_ms must be an integer in \[50, 60000\] ms, got 70000"),
+    ],
+    ids=["poll_s", "backoff", "timeout", "watchdog_action", "watchdog_ms"],
+)
+def test_device_arguments_are_checked_on_construction(kw, message):
+    with pytest.raises(ValueError, match=message):
+        Device("loop://", **kw)
+
+
+def test_a_step_beyond_the_wire_format_is_refused_before_anything_is_sent():
+    big = Schedule(
+        30, (Step((Pulse(0, "inflate", 100),)), Step((Pulse(0, "inflate", 100),), settle_ms=70_000)), (35.0,) * 30
+    )
+    message = r"step 1: does not fit the wire format: settle_ms must be an integer in \[0, 65535\] ms, got 70000"
+    with pytest.raises(ValueError, match=message):
+        dry_run(big)
+    with SimulatedDevice(pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT, heartbeat=False) as dev:
+            with pytest.raises(ValueError, match=message):
+                dev.check(big)
+            with pytest.raises(ValueError, match=message):
+                dev.run(big, progress=False)
+        assert "UPLOAD_BEGIN" not in sim.firmware.requests and sim.snapshot().all_closed
+
+
+@pytest.mark.parametrize("sense", [True, False])
+def test_a_reset_while_idle_is_recovered_from_whether_or_not_lengths_are_sensed(sense):
+    sched = random_schedule(0, 1)
+    with SimulatedDevice(time_scale=100, config=DeviceConfig(sense_lengths=sense), pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT, heartbeat=False) as dev:
+            sim.reset()
+            threading.Event().wait(0.1)  # the device boots (deaf for boot_s)
+            result = dev.run(sched, progress=False)
+        assert result.resyncs == 1
+        check_run(sim, sched, result)
+
+
+def test_after_a_dead_link_each_shutdown_stop_gets_one_short_try():
+    """Device silent mid-run: STATUS exhausts its retries, then the STOPs of run() and close() get one try each."""
+    import dataclasses
+    import time
+
+    sent: list[tuple[float, int]] = []  # (time, message type) of every frame written
+    with SimulatedDevice(time_scale=1, pty=PTY) as sim:
+        dev = Device(sim.url, timeout=TIMEOUT, retries=4, heartbeat=False)
+        write = dev._write
+
+        def spy(data: bytes) -> None:
+            for frame in P.FrameReader().feed(data):
+                sent.append((time.monotonic(), frame.type))
+            write(data)
+
+        dev._write = spy
+        with pytest.raises(NoAnswer, match="to STATUS after 4 tries"):
+            with dev:
+                threading.Timer(0.2, lambda: setattr(sim, "faults", dataclasses.replace(sim.faults, mute=True))).start()
+                dev.run(SCHEDULE, progress=False)
+        t_dead = max(t for t, ty in sent if ty == P.MsgType.STATUS)
+        stops = [t for t, ty in sent if ty == P.MsgType.STOP and t > t_dead]
+        assert len(stops) == 2  # one STOP from run(), one STOP RELEASE from close(): one try each
+        assert stops[-1] - stops[0] < 3 * TIMEOUT  # one timeout apart, not a whole retry schedule (≈ 0.4 s)
+        assert dev._port is None
+
+
+def test_close_closes_the_port_even_if_its_stop_is_interrupted():
+    """A second Ctrl-C during close()'s STOP: the interrupt propagates, the port is closed anyway."""
+    with SimulatedDevice(pty=PTY) as sim:
+        dev = Device(sim.url, timeout=TIMEOUT).open()
+
+        def interrupted(release: bool = False) -> None:
+            raise KeyboardInterrupt
+
+        dev.stop = interrupted
+        with pytest.raises(KeyboardInterrupt):
+            dev.close()
+        assert dev._port is None and dev._hb_thread is None
+        from torchcont.hardware import driver
+
+        assert dev not in driver._OPEN_DEVICES  # nothing left for the exit hook

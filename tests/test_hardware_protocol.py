@@ -322,6 +322,37 @@ def test_wire_step_from_schedule_step():
         WireStep((WirePulse(300, 1, 20),)).pack()
 
 
+@pytest.mark.parametrize(
+    "msg, message",
+    [
+        (P.Config(70_000, 0, 3000), r"CONFIG watchdog_ms must be an integer in \[0, 65535\], got 70000"),
+        (P.Config(1000, 0, -1), r"CONFIG vent_ms must be an integer in \[0, 65535\], got -1"),
+        (P.UploadBegin(2**32, 1), r"UPLOAD_BEGIN run_id must be an integer in \[0, 4294967295\]"),
+        (P.Execute(7, 1.5), r"EXECUTE from_step must be an integer in \[0, 65535\], got 1.5"),
+        (P.Stop(True), r"STOP flags must be an integer in \[0, 255\], got True"),
+        (P.UploadSteps(0, (WireStep((), settle_ms=70_000),)), "does not fit the wire format: settle_ms"),
+    ],
+    ids=["watchdog_ms", "vent_ms", "run_id", "from_step", "flags", "settle_ms"],
+)
+def test_fields_beyond_their_wire_width_are_value_errors_naming_the_field(msg, message):
+    with pytest.raises(ValueError, match=message):
+        P.encode(msg, seq=1)
+
+
+def test_range_helpers_name_the_field_and_the_step():
+    assert P.field_max(P.Config, "watchdog_action") == 255 and P.field_max(P.HelloReply, "boot_counter") == 2**32 - 1
+    assert P.check_watchdog_ms(50) == 50
+    with pytest.raises(ValueError, match=r"--watchdog-ms must be an integer in \[50, 60000\] ms, got 70000"):
+        P.check_watchdog_ms(70_000, "--watchdog-ms")
+    assert P.watchdog_action("VENT") is P.WatchdogAction.VENT and P.watchdog_action(0) is P.WatchdogAction.HOLD
+    for bad in ("bogus", 2, True, None):
+        with pytest.raises(ValueError, match="watchdog_action must be 'hold' or 'vent'"):
+            P.watchdog_action(bad)
+    ok = WireStep((WirePulse(0, Valve.INFLATE, 20),))
+    with pytest.raises(ValueError, match=r"step 1: does not fit the wire format: pulse 0 open_ms .* got 70000"):
+        P.chunk_steps([ok, WireStep((WirePulse(0, Valve.INFLATE, 70_000),))])
+
+
 # -- golden vectors -------------------------------------------------------------------------------
 def test_golden_vectors_equal_the_document():
     vectors = doc_vectors()

@@ -391,3 +391,28 @@ def test_faults_parse_rejects_bad_specs():
         Faults.parse("explode=1")
     with pytest.raises(ValueError, match="must be in"):
         Faults.parse("drop=2")
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        ({"watchdog_ms": 70_000}, r"watchdog_ms must be an integer in \[50, 60000\] ms, got 70000"),
+        ({"watchdog_ms": 10}, r"watchdog_ms must be an integer in \[50, 60000\] ms, got 10"),
+        ({"vent_ms": 5}, r"vent_ms must be an integer in \[20, 20000\] ms, got 5"),
+        ({"heartbeat_ms": 70_000}, r"heartbeat_ms must be an integer in \[1, 65535\] ms"),
+        ({"max_pulse_ms": 70_000}, r"max_pulse_ms must be an integer in \[20, 65535\] ms"),
+        ({"max_steps": 0}, r"max_steps must be an integer in \[1, 65535\]"),
+        ({"watchdog_action": "bogus"}, "watchdog_action must be 'hold' or 'vent'"),
+    ],
+    ids=["watchdog_ms-high", "watchdog_ms-low", "vent_ms", "heartbeat_ms", "max_pulse_ms", "max_steps", "action"],
+)
+def test_device_config_is_checked_against_the_fields_it_is_sent_in(kw, message):
+    """A value HELLO_REPLY cannot carry would kill the server thread at the first HELLO; refuse it up front."""
+    with pytest.raises(ValueError, match=message):
+        DeviceConfig(**kw)
+    assert DeviceConfig(watchdog_action="vent").watchdog_action is WatchdogAction.VENT
+
+
+def test_time_scale_must_be_finite():
+    with pytest.raises(ValueError, match="time_scale must be a finite number > 0, got inf"):
+        Firmware(time_scale=math.inf)

@@ -16,7 +16,8 @@ valve schedule (``torchcont.actuation.planning.build_schedule``) that ``torchcon
 
 Needs gymnasium and stable-baselines3 (``pip install "torchcont[rl]"``) and the ``envs`` package
 of the repository (installed as ``torchcont_envs``). Exit status: 0 ok, 1 the request could not be
-met, 2 bad input; errors are one line on stderr, ``torchcont: error: …``.
+met (an exported episode that missed its goal, or whose airbag lengths leave the stroke without
+``--clip``), 2 bad input; errors are one line on stderr, ``torchcont: error: …``.
 
 Example:
     >>> import argparse
@@ -50,8 +51,8 @@ def _envs():
             import envs  # type: ignore[import-not-found,no-redef]
         except ImportError as exc:
             raise ImportError(
-                'torchcont rl needs gymnasium, stable-baselines3 and the torchcont envs: pip install "torchcont[rl]" '
-                f"(and run from the repository or install torchcont_envs): {exc}"
+                "torchcont rl needs gymnasium, stable-baselines3 and the envs package of the torchcont repository: "
+                f'pip install -e ".[rl]" in the repository (it installs envs/ as the package envs): {exc}'
             ) from exc
     from importlib import import_module
 
@@ -189,7 +190,12 @@ def _export(args) -> int:
     core = ev.make_core(env_id, 1, **kw)
     sols: list = []
     res = ev.run_episodes(core, policy, args.seed, env_id, record_solutions=sols)
-    schedule = ev.chosen_path_schedule(core.robot, sols, clip=args.clip, timing=timing)
+    try:
+        schedule = ev.chosen_path_schedule(core.robot, sols, clip=args.clip, timing=timing)
+    except ValueError as exc:  # lengths outside the stroke: the request cannot be met (exit 1, not bad input)
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        _err(msg.replace("pass clip=True to clip", "pass --clip to clip them"))
+        return 1
     schedule.metadata["episode"] = {
         "seed": args.seed,
         "policy": res.policy,

@@ -103,8 +103,7 @@ def _lengths(args) -> int:
     target = torch.tensor([args.target], dtype=torch.float64)
     if not torch.isfinite(target).all():
         raise ValueError("--target must be finite numbers")
-    if args.elements < 1 or args.elements % robot.n_sections:
-        raise ValueError(f"--elements must be a positive multiple of {robot.n_sections}, got {args.elements}")
+    _check_elements(args.elements, robot.n_sections)
     sol = solve(robot, target, n_elements=args.elements)
     status = Status(int(sol.status[0]))
     if status != Status.CONVERGED:
@@ -125,6 +124,26 @@ def _lengths(args) -> int:
         print(f"target ({args.target[0]:.1f}, {args.target[1]:.1f}, {args.target[2]:.1f}) mm, mode {al.mode.value}")
         print(al.table())
     return 0 if bool(al.feasible[0]) or args.clip else 1
+
+
+def _check_elements(elements: int, n_sections: int) -> None:
+    if elements < 1 or elements % n_sections:
+        raise ValueError(f"--elements must be a positive multiple of {n_sections}, got {elements}")
+
+
+def _check_schedule_args(args, n_sections: int) -> None:
+    """Bad ``airbags schedule`` arguments are bad input (exit 2), found before any planning."""
+    from ..hardware.protocol import U16_MAX
+    from .schedule import ScheduleLimits
+
+    max_pulse_ms = ScheduleLimits().max_pulse_ms
+    _check_elements(args.elements, n_sections)
+    if args.max_open_valves < 1:
+        raise ValueError(f"--max-open-valves must be ≥ 1, got {args.max_open_valves}")
+    if not 1 <= args.min_pulse_ms <= max_pulse_ms:
+        raise ValueError(f"--min-pulse-ms must be in [1, {max_pulse_ms}] ms (the pulse limit), got {args.min_pulse_ms}")
+    if not 0 <= args.settle_ms <= U16_MAX:
+        raise ValueError(f"--settle-ms must be in [0, {U16_MAX}] ms (a u16 on the wire), got {args.settle_ms}")
 
 
 def _read_targets(path: str) -> np.ndarray:
@@ -159,6 +178,7 @@ def _schedule(args) -> int:
     from .timing import TimingModel
 
     robot = Robot.paper()
+    _check_schedule_args(args, robot.n_sections)
     targets = np.asarray(PRESETS[args.preset]) if args.preset else _read_targets(args.targets)
     timing = TimingModel.load(args.timing) if args.timing else TimingModel()
     try:
@@ -168,8 +188,6 @@ def _schedule(args) -> int:
             min_length_mm=timing.min_length,
             max_length_mm=timing.max_length,
         )
-        if limits.max_open_valves < 1 or limits.min_pulse_ms < 1:
-            raise ValueError("--max-open-valves and --min-pulse-ms must be ≥ 1")
         sched = schedule_for_targets(
             robot,
             targets,
@@ -180,7 +198,7 @@ def _schedule(args) -> int:
             clip=args.clip,
             settle_ms=args.settle_ms,
         )
-    except ValueError as exc:
+    except ValueError as exc:  # the arguments are checked above: the request cannot be met (infeasible lengths)
         _err(str(exc))
         return 1
     try:

@@ -212,6 +212,9 @@ class Schedule:
             raise ValueError(f"not a torchcont schedule (format {d.get('format')!r}, expected {FORMAT!r})")
         if d.get("version") != VERSION:
             raise ValueError(f"unsupported schedule version {d.get('version')!r} (this torchcont reads {VERSION})")
+        metadata = d.get("metadata", {})
+        if not isinstance(metadata, dict):
+            raise ValueError(f"metadata must be a JSON object, got {type(metadata).__name__} {metadata!r:.40}")
         try:
             limits = ScheduleLimits(**d.get("limits", {}))
             steps = tuple(
@@ -227,7 +230,7 @@ class Schedule:
                 steps=steps,
                 initial_lengths_mm=tuple(d["initial_lengths_mm"]),
                 limits=limits,
-                metadata=dict(d.get("metadata", {})),
+                metadata=dict(metadata),
             )
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed schedule: {type(exc).__name__}: {exc}") from None

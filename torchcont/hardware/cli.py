@@ -3,17 +3,32 @@
 Wire into the main parser with :func:`add_parser` and dispatch with :func:`run`::
 
     torchcont hw simulate [--port TCP_PORT | --pty] [--faults drop=0.1,reboot=3:200,seed=1] [--time-scale 10]
+                          [--schedule schedule.json | --initial-length MM [MM ...]]
     torchcont hw run schedule.json --port URL [--dry-run] [--timeout S] [--retries N] [--no-progress]
 
-Exit codes: 0 done, 1 device or link failure, 2 bad input (malformed schedule, bad arguments).
-Errors are one line on stderr: ``torchcont: error: ...``.
+The simulated airbags power on at the nominal length ℓ_n = 67.5 mm (straight sections), where every
+``torchcont airbags schedule`` starts; ``--schedule FILE`` powers them on at that schedule's
+``initial_lengths_mm`` (e.g. one from ``torchcont rl export-schedule``), ``--initial-length`` at one
+length for all airbags or one per airbag. The simulator senses its lengths, so ``hw run`` refuses a
+schedule that does not start where they are (docs/protocol.md §8).
+
+Exit codes: 0 done, 1 device or link failure or an interrupt (Ctrl-C, SIGTERM, SIGHUP: STOP is sent
+first), 2 bad input (malformed schedule, bad arguments). Errors are one line on stderr:
+``torchcont: error: ...``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import math
+import signal
 import sys
+import threading
 import time
+
+N_AIRBAGS = 30  # the prototype: 10 sections × 3 airbags
+NOMINAL_MM = 67.5  # AirbagGeometry.neutral_length: straight sections, the default start of every planned schedule
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -32,7 +47,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     sim.add_argument("--time-scale", type=float, default=1.0, help="pneumatics run this many times faster")
     sim.add_argument("--watchdog-ms", type=int, default=1000, help="watchdog timeout, ms (default 1000)")
     sim.add_argument("--watchdog-action", choices=("hold", "vent"), default="hold")
-    sim.add_argument("--initial-length", type=float, default=35.0, help="airbag lengths at power-on, mm")
+    start = sim.add_mutually_exclusive_group()
+    start.add_argument(
+        "--initial-length",
+        type=float,
+        nargs="+",
+        metavar="MM",
+        help=f"airbag lengths at power-on, mm: one value for all {N_AIRBAGS} airbags or one per airbag "
+        f"(default {NOMINAL_MM:g}, the nominal length where 'torchcont airbags schedule' starts)",
+    )
+    start.add_argument(
+        "--schedule",
+        metavar="JSON",
+        help="power on at this schedule's initial lengths (e.g. one from 'torchcont rl export-schedule')",
+    )
     sim.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
     r = sub.add_parser("run", help="execute a schedule JSON file on the lower computer")
     r.add_argument("schedule", help="schedule JSON (torchcont.schedule format)")
@@ -52,6 +80,34 @@ def _error(message: str, code: int) -> int:
     return code
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread so that ``hw run`` stops the device as for Ctrl-C."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signame = signal.Signals(signum).name
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """While inside, SIGTERM and SIGHUP raise :class:`_Terminated` (a KeyboardInterrupt) in the main thread."""
+    names = ("SIGTERM", "SIGHUP")
+    sigs = [getattr(signal, n) for n in names if hasattr(signal, n)]
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+
+    def handler(signum, frame):
+        raise _Terminated(signum)
+
+    previous = {sig: signal.signal(sig, handler) for sig in sigs}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``torchcont hw simulate|run``; returns the exit code."""
     if args.hw_command == "simulate":
@@ -60,25 +116,32 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _simulate(args) -> int:
-    from .protocol import WatchdogAction
+    from .protocol import U16_MAX, WatchdogAction, check_int, check_watchdog_ms
     from .simulator import DeviceConfig, Faults, SimulatedDevice
 
     try:
+        if not args.pty:
+            check_int("--port", args.port, 0, U16_MAX)
+        check_watchdog_ms(args.watchdog_ms, "--watchdog-ms")
         faults = Faults.parse(args.faults)
+        lengths, where = _power_on_lengths(args)
         config = DeviceConfig(
+            n_airbags=len(lengths),
             watchdog_ms=args.watchdog_ms,
             watchdog_action=WatchdogAction[args.watchdog_action.upper()],
-            initial_lengths_mm=(args.initial_length,) * 30,
+            initial_lengths_mm=lengths,
         )
-        if not 35.0 <= args.initial_length <= 100.0:
-            raise ValueError(f"--initial-length must be in [35, 100] mm, got {args.initial_length}")
         sim = SimulatedDevice(port=args.port, pty=args.pty, config=config, time_scale=args.time_scale, faults=faults)
     except ValueError as exc:
         return _error(exc, 2)
     except OSError as exc:
         return _error(f"cannot serve on port {args.port}: {exc.strerror or exc}", 1)
     with sim:
-        print(f"simulated STM32 on {sim.url} (time scale {args.time_scale:g}; Ctrl-C to stop)", flush=True)
+        print(
+            f"simulated STM32 on {sim.url} (time scale {args.time_scale:g}; {len(lengths)} airbags at {where}; "
+            "Ctrl-C to stop)",
+            flush=True,
+        )
         try:
             t_end = time.monotonic() + args.duration if args.duration > 0 else float("inf")
             while time.monotonic() < t_end:
@@ -95,8 +158,29 @@ def _simulate(args) -> int:
     return 0
 
 
+def _power_on_lengths(args) -> tuple[tuple[float, ...], str]:
+    """The simulated airbags' power-on lengths (mm) and how to say where they are; ``ValueError`` if bad."""
+    from ..actuation.schedule import Schedule
+
+    lo, hi = 35.0, 100.0  # the stroke (Fig. 5)
+    if args.schedule is not None:
+        schedule = Schedule.load(args.schedule)  # a ValueError names the file and what is wrong
+        return schedule.initial_lengths_mm, f"the start of {args.schedule}"
+    values = [NOMINAL_MM] if args.initial_length is None else list(args.initial_length)
+    if len(values) not in (1, N_AIRBAGS):
+        raise ValueError(f"--initial-length takes 1 or {N_AIRBAGS} values, got {len(values)}")
+    for k, v in enumerate(values):
+        if not (math.isfinite(v) and lo <= v <= hi):
+            which = "" if len(values) == 1 else f" (airbag {k})"
+            raise ValueError(f"--initial-length must be in [{lo:g}, {hi:g}] mm, got {v:g}{which}")
+    if len(values) == 1:
+        return (float(values[0]),) * N_AIRBAGS, f"{values[0]:g} mm"
+    return tuple(float(v) for v in values), f"{min(values):g}–{max(values):g} mm"
+
+
 def _run(args) -> int:
     from ..actuation.schedule import Schedule
+    from . import protocol as P
     from .driver import Device, DeviceError, dry_run
 
     try:
@@ -111,8 +195,13 @@ def _run(args) -> int:
         return 0
     if not args.port:
         return _error("--port is required (or use --dry-run)", 2)
-    if args.timeout <= 0 or args.retries < 1:
-        return _error("--timeout must be > 0 and --retries ≥ 1", 2)
+    if not (math.isfinite(args.timeout) and args.timeout > 0) or args.retries < 1:
+        return _error("--timeout must be a finite number > 0 s and --retries ≥ 1", 2)
+    if args.watchdog_ms is not None:
+        try:
+            P.check_watchdog_ms(args.watchdog_ms, "--watchdog-ms")
+        except ValueError as exc:
+            return _error(exc, 2)
     from tqdm.auto import tqdm
 
     def log(rec) -> None:
@@ -120,14 +209,17 @@ def _run(args) -> int:
             tqdm.write(str(rec), file=sys.stderr)
 
     try:
-        with Device(
-            args.port,
-            timeout=args.timeout,
-            retries=args.retries,
-            watchdog_ms=args.watchdog_ms,
-            watchdog_action=args.watchdog_action,
-            log=log,
-        ) as dev:
+        with (
+            _terminate_as_interrupt(),
+            Device(
+                args.port,
+                timeout=args.timeout,
+                retries=args.retries,
+                watchdog_ms=args.watchdog_ms,
+                watchdog_action=args.watchdog_action,
+                log=log,
+            ) as dev,
+        ):
             info = dev.info
             print(
                 f"device: firmware {info.fw_major}.{info.fw_minor}.{info.fw_patch}, protocol {info.protocol_version}, "
@@ -150,5 +242,7 @@ def _run(args) -> int:
         return _error(exc, 1)
     except ImportError as exc:
         return _error(exc, 1)
+    except _Terminated as exc:
+        return _error(f"terminated ({exc.signame}); STOP sent", 1)
     except KeyboardInterrupt:
         return _error("interrupted; STOP sent", 1)

@@ -13,7 +13,11 @@ so a real port (``/dev/rfcomm0``, ``/dev/ttyUSB0``, ``COM5``), ``socket://host:p
   journal names. The device refuses to run a finished step again; if the journal is gone (power loss)
   the driver stops with :class:`ResyncError` instead of guessing;
 * the watchdog is fed by STATUS polls during a run and by a heartbeat thread in between;
-* leaving the context manager (normally or by an exception) sends STOP: every valve closed.
+* leaving the context manager (normally or by an exception) sends STOP: every valve closed. A device
+  left open without ``with`` or :meth:`Device.close` gets a best-effort STOP (release) when the
+  interpreter exits (``sys.exit``, an uncaught exception), bounded to about a second;
+* once a request went unanswered after every retry (the link is dead), later STOPs get one short
+  try each, so shutting down takes ``timeout`` per STOP instead of the full retry schedule.
 
 Example (against the simulator):
     >>> from torchcont.hardware.simulator import AirbagModel, SimulatedDevice, plan_lengths
@@ -26,11 +30,14 @@ Example (against the simulator):
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
+import math
 import secrets
 import sys
 import threading
 import time
+import weakref
 from collections.abc import Callable
 
 from . import protocol as P
@@ -73,6 +80,15 @@ class DeviceReset(DeviceError):
 
 
 _RETRANSMIT = object()
+_EXIT_STOP_TRIES = 3  # STOP tries at interpreter exit on a live link, at ``timeout`` each
+_OPEN_DEVICES: weakref.WeakSet[Device] = weakref.WeakSet()  # opened and not yet closed
+
+
+@atexit.register
+def _stop_open_devices() -> None:
+    """At interpreter exit: best-effort STOP (release) to every device still open, then close its port."""
+    for dev in list(_OPEN_DEVICES):
+        dev._close_at_exit()
 
 
 def _serial():
@@ -133,7 +149,8 @@ def dry_run(schedule, max_payload: int = P.MAX_PAYLOAD) -> str:
     """Validate ``schedule`` against the wire format and describe what would be sent; no port needed.
 
     Raises:
-        ValueError: if the schedule does not fit the protocol (more than 32 airbags, a step too big).
+        ValueError: if the schedule does not fit the protocol (more than 32 airbags, more than 65535
+            steps, a step with a field too wide such as settle_ms > 65535 ms, a step too big); names the step.
 
     Example:
         >>> from torchcont.actuation import Pulse, Schedule, Step
@@ -141,11 +158,7 @@ def dry_run(schedule, max_payload: int = P.MAX_PAYLOAD) -> str:
         >>> dry_run(s).splitlines()[-1]
         'dry run: 1 steps, 1 pulses, 0.10 s of valve time; would send 1 UPLOAD_STEPS frames, 74 bytes in all'
     """
-    if schedule.n_airbags > P.MAX_AIRBAGS:
-        raise ValueError(
-            f"the protocol addresses at most {P.MAX_AIRBAGS} airbags, the schedule has {schedule.n_airbags}"
-        )
-    steps = [WireStep.from_step(s) for s in schedule.steps]
+    steps = _wire_steps(schedule)
     chunks = P.chunk_steps(steps, max_payload)
     msgs: list[P.Message] = [P.UploadBegin(1, len(steps)), *chunks, P.UploadCommit(P.steps_crc(steps)), P.Execute(1, 0)]
     n_bytes = sum(len(P.encode(m, 0)) for m in msgs)
@@ -154,6 +167,24 @@ def dry_run(schedule, max_payload: int = P.MAX_PAYLOAD) -> str:
         f"dry run: {len(steps)} steps, {schedule.n_pulses} pulses, {schedule.total_ms / 1000:.2f} s of valve time; "
         f"would send {len(chunks)} UPLOAD_STEPS frames, {n_bytes} bytes in all"
     )
+
+
+def _wire_steps(schedule) -> list[WireStep]:
+    """The schedule's step records; ``ValueError`` naming the step if one does not fit the wire format."""
+    if schedule.n_airbags > P.MAX_AIRBAGS:
+        raise ValueError(
+            f"the protocol addresses at most {P.MAX_AIRBAGS} airbags, the schedule has {schedule.n_airbags}"
+        )
+    n_max = P.field_max(P.UploadBegin, "n_steps")
+    if len(schedule.steps) > n_max:
+        raise ValueError(f"the protocol carries at most {n_max} steps, the schedule has {len(schedule.steps)}")
+    steps = []
+    for k, s in enumerate(schedule.steps):
+        try:
+            steps.append(P.check_step(WireStep.from_step(s)))
+        except ValueError as exc:
+            raise ValueError(f"step {k}: {exc}") from None
+    return steps
 
 
 class Device:
@@ -167,12 +198,15 @@ class Device:
         backoff, max_timeout: retry timeout growth factor and cap, s.
         reconnects: reopen attempts after a port error.
         heartbeat: send HEARTBEAT from a background thread whenever the link is idle.
-        watchdog_ms, watchdog_action, vent_ms: sent with CONFIG after HELLO when given.
-        poll_s: STATUS poll period during :meth:`run`, s.
+        watchdog_ms, watchdog_action, vent_ms: sent with CONFIG after HELLO when given: watchdog
+            timeout, ms (50 … 60000), ``"hold"``/``"vent"`` (or a :class:`WatchdogAction`), vent time
+            per group, ms (the device's pulse range, checked after HELLO).
+        poll_s: STATUS poll period during :meth:`run`, s (> 0).
         log: called with each :class:`AckRecord` as it happens (e.g. ``print``).
         baudrate: for real serial ports.
 
     Raises:
+        ValueError: on construction, for an argument out of range (nothing is sent).
         PortError: if the port cannot be opened. NoAnswer: if the device never answers HELLO.
     """
 
@@ -194,17 +228,23 @@ class Device:
         log: Callable[[AckRecord], None] | None = None,
         baudrate: int = 115200,
     ):
-        if not timeout > 0 or not write_timeout > 0:
-            raise ValueError(f"timeouts must be > 0 s, got timeout={timeout}, write_timeout={write_timeout}")
-        if retries < 1:
-            raise ValueError(f"retries must be ≥ 1, got {retries}")
+        if not (_finite_positive(timeout) and _finite_positive(write_timeout)):
+            raise ValueError(f"timeouts must be > 0 s and finite, got timeout={timeout}, write_timeout={write_timeout}")
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 1:
+            raise ValueError(f"retries must be an integer ≥ 1, got {retries!r}")
+        if not (_finite_positive(backoff) and backoff >= 1):
+            raise ValueError(f"backoff must be a finite factor ≥ 1, got {backoff}")
+        if not _finite_positive(max_timeout):
+            raise ValueError(f"max_timeout must be finite and > 0 s, got {max_timeout}")
+        if isinstance(reconnects, bool) or not isinstance(reconnects, int) or reconnects < 0:
+            raise ValueError(f"reconnects must be an integer ≥ 0, got {reconnects!r}")
+        if not _finite_positive(poll_s):
+            raise ValueError(f"poll_s must be finite and > 0 s, got {poll_s}")
         self.url = url
         self.timeout, self.write_timeout, self.retries = timeout, write_timeout, retries
         self.backoff, self.max_timeout, self.reconnects = backoff, max_timeout, reconnects
         self.poll_s, self.log, self.baudrate = poll_s, log, baudrate
-        if isinstance(watchdog_action, str):
-            watchdog_action = WatchdogAction[watchdog_action.upper()]
-        self._config = (watchdog_ms, watchdog_action, vent_ms)
+        self._config = _config_values(watchdog_ms, watchdog_action, vent_ms)
         self._use_heartbeat = heartbeat
         self._lock = threading.RLock()
         self._port = None
@@ -215,22 +255,35 @@ class Device:
         self._last_tx = 0.0
         self._hb_stop = threading.Event()
         self._hb_thread: threading.Thread | None = None
+        self._link_dead = False  # a request went unanswered after every retry; cleared by any reply
+        self._closing = False
         self.info: P.HelloReply | None = None
         self.acks: list[AckRecord] = []
         self.retries_total = 0
 
     # -- port -----------------------------------------------------------------------------------
     def open(self) -> Device:
-        """Open the port, say HELLO (and CONFIG), start the heartbeat; returns self."""
+        """Open the port, say HELLO (and CONFIG), start the heartbeat; returns self.
+
+        HELLO arms the device's watchdog, so if anything after it fails (CONFIG refused, a value out
+        of the device's range, an interrupt) the device is sent STOP (release) before the port closes.
+        """
         with self._lock:
+            self._closing, self._link_dead = False, False
             self._open_port()
             try:
                 self.hello()
                 if any(v is not None for v in self._config):
                     self.configure(*self._config)
             except BaseException:
-                self._close_port()
+                try:
+                    self.stop(release=True)
+                except DeviceError:
+                    pass  # best effort: the error that made open() fail is the one to report
+                finally:
+                    self._close_port()
                 raise
+            _OPEN_DEVICES.add(self)
         if self._use_heartbeat:
             self._hb_stop.clear()
             self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="torchcont-heartbeat", daemon=True)
@@ -270,6 +323,8 @@ class Device:
 
     def _reconnect(self, why: Exception) -> None:
         self._close_port()
+        if self._closing:
+            raise PortError(f"lost port {self.url} ({_one_line(why)}) while closing it")
         delay = self.timeout
         for _ in range(self.reconnects):
             time.sleep(delay)
@@ -281,18 +336,45 @@ class Device:
         raise PortError(f"lost port {self.url} ({_one_line(why)}) and could not reopen it")
 
     def close(self) -> None:
-        """STOP (valves closed, watchdog released), stop the heartbeat, close the port."""
+        """STOP (valves closed, watchdog released), stop the heartbeat, close the port.
+
+        The port is closed whatever happens during the STOP (a second Ctrl-C, a dead link); the
+        interrupt still propagates.
+        """
         self._hb_stop.set()
-        if self._hb_thread is not None:
-            self._hb_thread.join(timeout=2.0)
-            self._hb_thread = None
-        with self._lock:
-            if self._port is not None:
-                try:
-                    self.stop(release=True)
-                except DeviceError:
-                    pass
+        try:
+            if self._hb_thread is not None:
+                self._hb_thread.join(timeout=2.0)
+                self._hb_thread = None
+            with self._lock:
+                if self._port is not None:
+                    try:
+                        self.stop(release=True)
+                    except DeviceError:
+                        pass
+        finally:
+            self._closing = True
+            with self._lock:
                 self._close_port()
+            _OPEN_DEVICES.discard(self)
+
+    def _close_at_exit(self) -> None:
+        """Interpreter exit with the device still open: STOP (release) within about a second, close."""
+        self._hb_stop.set()
+        if not self._lock.acquire(timeout=self.max_timeout + 0.5):  # the heartbeat gives it up within a try
+            return
+        self._closing = True  # a lost port is not reopened on the way out
+        try:
+            if self._port is not None:
+                tries = 1 if self._link_dead else min(self.retries, _EXIT_STOP_TRIES)
+                try:
+                    self._request(P.Stop(P.STOP_RELEASE), check_boot=False, retries=tries, grow=False)
+                except Exception:  # noqa: BLE001 - best effort while the interpreter exits
+                    pass
+        finally:
+            self._close_port()
+            self._lock.release()
+            _OPEN_DEVICES.discard(self)
 
     def __enter__(self) -> Device:
         return self.open()
@@ -319,10 +401,10 @@ class Device:
                     raise PortError(f"cannot write to {self.url}: {_one_line(exc)}") from None
                 self._reconnect(exc)
 
-    def _wait(self, seq: int, timeout: float):
+    def _wait(self, seq: int, timeout: float, abort: threading.Event | None = None):
         serial = _serial()
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not (abort is not None and abort.is_set()):
             try:
                 data = self._port.read(max(1, self._port.in_waiting))
             except (serial.SerialException, OSError) as exc:
@@ -344,32 +426,50 @@ class Device:
                 return msg
         return None
 
-    def _transact(self, msg: P.Message, check_boot: bool = True) -> P.Message:
-        """Send ``msg`` until answered; the reply (ACK, NAK or data). Raises NoAnswer, DeviceReset."""
+    def _transact(
+        self,
+        msg: P.Message,
+        check_boot: bool = True,
+        retries: int | None = None,
+        grow: bool = True,
+        abort: threading.Event | None = None,
+    ) -> P.Message:
+        """Send ``msg`` until answered; the reply (ACK, NAK or data). Raises NoAnswer, DeviceReset.
+
+        ``retries`` (default :attr:`retries`) tries, the timeout growing by ``backoff`` unless not
+        ``grow``; ``abort`` set gives up at once (DeviceError).
+        """
+        retries = self.retries if retries is None else retries
         with self._lock:
             if self._port is None:
                 raise DeviceError(f"port {self.url} is not open")
             seq = self._next_seq()
             wire = P.encode(msg, seq)
             timeout, waited = self.timeout, 0.0
-            for attempt in range(1, self.retries + 1):
+            for attempt in range(1, retries + 1):
+                if abort is not None and abort.is_set():
+                    raise DeviceError(f"{msg.TYPE.name} to {self.url} abandoned")
                 self._write(wire)
                 t = time.monotonic()
-                reply = self._wait(seq, timeout)
+                reply = self._wait(seq, timeout, abort)
                 waited += time.monotonic() - t
                 if reply is None or reply is _RETRANSMIT:
-                    if reply is None:
+                    if reply is None and grow:
                         timeout = min(timeout * self.backoff, self.max_timeout)
                     continue
+                self._link_dead = False
                 self.retries_total += attempt - 1
                 self._record(seq, msg, reply, attempt)
                 boot = getattr(reply, "boot_counter", None)
                 if check_boot and not isinstance(msg, P.Hello) and self._boot is not None and boot != self._boot:
                     raise DeviceReset(self.url, self._boot, boot)
                 return reply
-            self.retries_total += self.retries - 1
+            if abort is not None and abort.is_set():
+                raise DeviceError(f"{msg.TYPE.name} to {self.url} abandoned")
+            self.retries_total += retries - 1
+            self._link_dead = True
             raise NoAnswer(
-                f"no answer from {self.url} to {msg.TYPE.name} after {self.retries} tries ({waited:.1f} s); "
+                f"no answer from {self.url} to {msg.TYPE.name} after {retries} tries ({waited:.1f} s); "
                 "is the device on and is this its port?"
             )
 
@@ -388,8 +488,8 @@ class Device:
         if self.log is not None:
             self.log(rec)
 
-    def _request(self, msg: P.Message, expect: type[P.Message] = P.Ack, check_boot: bool = True) -> P.Message:
-        reply = self._transact(msg, check_boot)
+    def _request(self, msg: P.Message, expect: type[P.Message] = P.Ack, check_boot: bool = True, **kw) -> P.Message:
+        reply = self._transact(msg, check_boot, **kw)
         if isinstance(reply, P.Nak):
             raise NakError(
                 f"device refused {msg.TYPE.name}: {_reason(reply.reason)} (detail {reply.detail})",
@@ -409,13 +509,23 @@ class Device:
         return info
 
     def configure(self, watchdog_ms=None, watchdog_action=None, vent_ms=None) -> None:
-        """CONFIG: watchdog timeout (ms) and action (``"hold"``/``"vent"``), vent time per group (ms)."""
+        """CONFIG: watchdog timeout (ms) and action (``"hold"``/``"vent"``), vent time per group (ms).
+
+        ``None`` keeps the device's value (vent time: 3000 ms, within the device's pulse range).
+
+        Raises:
+            ValueError: a value out of range (watchdog 50 … 60000 ms, vent time within the device's
+                [min_pulse_ms, max_pulse_ms]); checked before anything is sent.
+            NakError: the device refused (e.g. BUSY while a schedule runs).
+        """
         info = self.info
-        if isinstance(watchdog_action, str):
-            watchdog_action = WatchdogAction[watchdog_action.upper()]
-        wd = info.watchdog_ms if watchdog_ms is None else int(watchdog_ms)
+        if info is None:
+            raise DeviceError(f"device {self.url} is not open (use `with Device(url) as dev:`)")
+        watchdog_ms, watchdog_action, vent_ms = _config_values(watchdog_ms, watchdog_action, vent_ms)
+        wd = info.watchdog_ms if watchdog_ms is None else watchdog_ms
         act = info.watchdog_action if watchdog_action is None else int(watchdog_action)
-        vent = 3000 if vent_ms is None else int(vent_ms)
+        vent = min(max(3000, info.min_pulse_ms), info.max_pulse_ms) if vent_ms is None else vent_ms
+        P.check_int("vent_ms", vent, info.min_pulse_ms, info.max_pulse_ms, "ms (the device's pulse range)")
         self._request(P.Config(wd, act, vent))
         self._config = (wd, WatchdogAction(act), vent)
         self.info = dataclasses.replace(info, watchdog_ms=wd, watchdog_action=act)
@@ -428,8 +538,14 @@ class Device:
         self._request(P.Heartbeat())
 
     def stop(self, release: bool = False) -> None:
-        """Emergency stop: the device closes every valve before it answers (also right after a reset)."""
-        self._request(P.Stop(P.STOP_RELEASE if release else 0), check_boot=False)
+        """Emergency stop: the device closes every valve before it answers (also right after a reset).
+
+        Once a request went unanswered after every retry (the link is dead), a STOP gets one try of
+        ``timeout`` s instead of the whole retry schedule, so giving up stays quick; any reply makes the
+        link live again.
+        """
+        tries = 1 if self._link_dead else None
+        self._request(P.Stop(P.STOP_RELEASE if release else 0), check_boot=False, retries=tries)
 
     @property
     def heartbeat_s(self) -> float:
@@ -443,14 +559,23 @@ class Device:
                 try:
                     with self._lock:
                         if self._port is not None and time.monotonic() - self._last_tx >= self.heartbeat_s:
-                            self._transact(P.Heartbeat())
+                            tries = 1 if self._link_dead else None
+                            self._transact(P.Heartbeat(), retries=tries, abort=self._hb_stop)
                 except DeviceError:
                     pass  # the next command sees the same problem and reports it
 
     # -- schedules ------------------------------------------------------------------------------
     def check(self, schedule) -> None:
-        """Raise ``ValueError`` if ``schedule`` breaks the device's limits (checked before anything is sent)."""
+        """Raise ``ValueError`` if ``schedule`` breaks the device's or the wire format's limits.
+
+        Everything an upload could fail on is checked here, before anything is sent: airbag count,
+        steps, valves at once, pulse times, field widths (settle_ms ≤ 65535 ms...), each step's
+        record fitting the device's payload. The message names the step.
+        """
         info = self.info
+        if info is None:
+            raise DeviceError(f"device {self.url} is not open (use `with Device(url) as dev:`)")
+        P.chunk_steps(_wire_steps(schedule), info.max_payload)
         if schedule.n_airbags > info.n_airbags:
             raise ValueError(f"schedule drives {schedule.n_airbags} airbags, the device has {info.n_airbags}")
         if len(schedule.steps) > info.max_steps:
@@ -494,13 +619,14 @@ class Device:
         Args:
             schedule: a :class:`torchcont.actuation.Schedule`.
             progress: show a tqdm progress bar (stderr).
-            run_id: run identifier (default: random).
+            run_id: run identifier, 1 … 2³² − 1 (default: random).
             max_resyncs: device resets to recover from before giving up.
             start_tolerance_mm: if the device senses airbag lengths, refuse to start when they differ
                 from ``schedule.initial_lengths_mm`` by more than this (mm); ``None`` skips the check.
 
         Raises:
-            ValueError: the schedule breaks the device's limits or does not start where the airbags are.
+            ValueError: the schedule breaks the device's limits or does not start where the airbags are,
+                or ``run_id`` is not in [1, 2³² − 1] (checked before anything is sent).
             NakError, NoAnswer, ResyncError, DeviceError: the device refused, went silent, lost its state.
         """
         from tqdm.auto import tqdm
@@ -508,16 +634,10 @@ class Device:
         if self.info is None:
             raise DeviceError(f"device {self.url} is not open (use `with Device(url) as dev:`)")
         self.check(schedule)
-        if start_tolerance_mm is not None and self.info.flags & P.CAP_LENGTHS_SENSED:
-            now = self.status().lengths_mm
-            off = [(abs(a - b), k) for k, (a, b) in enumerate(zip(now, schedule.initial_lengths_mm, strict=False))]
-            worst, k = max(off, key=lambda t: t[0], default=(0.0, 0))  # the first worst airbag
-            if worst > start_tolerance_mm:
-                raise ValueError(
-                    f"airbag {k} is at {now[k]:.2f} mm, the schedule starts it at "
-                    f"{schedule.initial_lengths_mm[k]:.2f} mm (tolerance {start_tolerance_mm} mm)"
-                )
-        run_id = run_id or (secrets.randbits(32) or 1)
+        if run_id is None:
+            run_id = secrets.randbits(32) or 1
+        run_id = P.check_int("run_id", run_id, 1, P.field_max(P.UploadBegin, "run_id"))
+        check_start = start_tolerance_mm is not None and bool(self.info.flags & P.CAP_LENGTHS_SENSED)
         n = len(schedule.steps)
         durations = [s.duration_ms for s in schedule.steps]
         t_start, acks_before, retries_before = time.monotonic(), len(self.acks), self.retries_total
@@ -533,6 +653,9 @@ class Device:
                     if resync_pending:
                         from_step = self._resync(run_id, n, prog["done"], execute_sent)
                         resync_pending, upload_needed = False, True
+                    if check_start:  # in the loop: a reset while idle is recovered from like any other
+                        self._check_start(schedule, start_tolerance_mm)
+                        check_start = False
                     if upload_needed:
                         self.upload(schedule, run_id)
                         upload_needed = False
@@ -567,6 +690,17 @@ class Device:
             acks=tuple(self.acks[acks_before:]),
             final_status=st,
         )
+
+    def _check_start(self, schedule, tolerance_mm: float) -> None:
+        """``ValueError`` if the sensed airbag lengths differ from the schedule's start by > ``tolerance_mm``."""
+        now = self.status().lengths_mm
+        off = [(abs(a - b), k) for k, (a, b) in enumerate(zip(now, schedule.initial_lengths_mm, strict=False))]
+        worst, k = max(off, key=lambda t: t[0], default=(0.0, 0))  # the first worst airbag
+        if worst > tolerance_mm:
+            raise ValueError(
+                f"airbag {k} is at {now[k]:.2f} mm, the schedule starts it at "
+                f"{schedule.initial_lengths_mm[k]:.2f} mm (tolerance {tolerance_mm} mm)"
+            )
 
     def _resync(self, run_id: int, n: int, done: int, execute_sent: bool) -> int:
         """After a device reset: HELLO, CONFIG, read the journal; the step to resume from."""
@@ -620,6 +754,21 @@ def _reason(code: int) -> str:
         return NakReason(code).name.lower()
     except ValueError:
         return f"reason {code}"
+
+
+def _finite_positive(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+def _config_values(watchdog_ms, watchdog_action, vent_ms) -> tuple[int | None, WatchdogAction | None, int | None]:
+    """CONFIG values checked against the protocol (``None``: keep the device's); ``ValueError`` if not."""
+    if watchdog_ms is not None:
+        watchdog_ms = P.check_watchdog_ms(watchdog_ms)
+    if watchdog_action is not None:
+        watchdog_action = P.watchdog_action(watchdog_action)
+    if vent_ms is not None:
+        vent_ms = P.check_int("vent_ms", vent_ms, 0, P.field_max(P.Config, "vent_ms"), "ms")
+    return watchdog_ms, watchdog_action, vent_ms
 
 
 def _one_line(exc: BaseException) -> str:

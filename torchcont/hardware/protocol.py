@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import numbers
 import struct
 import zlib
 from collections.abc import Iterable, Sequence
@@ -41,6 +42,9 @@ MAX_FRAME = OVERHEAD + MAX_PAYLOAD
 MAX_ENCODED = MAX_FRAME + MAX_FRAME // 254 + 2  # COBS worst case, without the delimiter
 MAX_AIRBAGS = 32  # valve bitmaps are u32
 DELIMITER = b"\x00"
+U8_MAX, U16_MAX, U32_MAX = 0xFF, 0xFFFF, 0xFFFF_FFFF
+FIELD_MAX = {"B": U8_MAX, "H": U16_MAX, "I": U32_MAX}  # largest value of each struct field code
+WATCHDOG_MIN_MS, WATCHDOG_MAX_MS = 50, 60_000  # CONFIG watchdog_ms range, ms (docs/protocol.md §4)
 
 
 class MsgType(enum.IntEnum):
@@ -132,6 +136,87 @@ class ProtocolError(ValueError):
         self.reason = reason
         self.seq = seq
         self.type = type_
+
+
+# -- field ranges ---------------------------------------------------------------------------------
+def check_int(name: str, value, lo: int, hi: int, unit: str = "") -> int:
+    """``value`` as an ``int`` if it is an integer in [lo, hi]; ``ValueError`` naming the field otherwise.
+
+    The one range check used for every wire field (host, simulator and CLI), so an out-of-range value
+    is a clear error at the boundary instead of a ``struct.error`` deep inside a send.
+
+    Example:
+        >>> check_int("run_id", 7, 1, U32_MAX)
+        7
+        >>> check_int("settle_ms", 70_000, 0, U16_MAX, "ms")
+        Traceback (most recent call last):
+        ...
+        ValueError: settle_ms must be an integer in [0, 65535] ms, got 70000
+    """
+    unit = f" {unit}" if unit else ""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{name} must be an integer in [{lo}, {hi}]{unit}, got {value!r}")
+    if not lo <= value <= hi:
+        raise ValueError(f"{name} must be an integer in [{lo}, {hi}]{unit}, got {value}")
+    return int(value)
+
+
+def field_max(cls: type[Message], name: str) -> int:
+    """The largest value field ``name`` of fixed-format message ``cls`` can carry (from its ``FORMAT``).
+
+    Example:
+        >>> field_max(Config, "vent_ms"), field_max(UploadBegin, "run_id")
+        (65535, 4294967295)
+    """
+    names = [f.name for f in dataclasses.fields(cls)]
+    return FIELD_MAX[cls.FORMAT[1 + names.index(name)]]
+
+
+def watchdog_action(value) -> WatchdogAction:
+    """A :class:`WatchdogAction` from itself, its value (0, 1) or its name (``"hold"``, ``"vent"``, any case).
+
+    Example:
+        >>> watchdog_action("vent"), watchdog_action(0)
+        (<WatchdogAction.VENT: 1>, <WatchdogAction.HOLD: 0>)
+    """
+    if isinstance(value, str):
+        try:
+            return WatchdogAction[value.upper()]
+        except KeyError:
+            pass
+    elif isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        try:
+            return WatchdogAction(int(value))
+        except ValueError:
+            pass
+    names = " or ".join(repr(a.name.lower()) for a in WatchdogAction)
+    raise ValueError(f"watchdog_action must be {names} (or a WatchdogAction), got {value!r}")
+
+
+def check_watchdog_ms(value, name: str = "watchdog_ms") -> int:
+    """``value`` if it is a valid CONFIG watchdog timeout (50 … 60000 ms), else ``ValueError``."""
+    return check_int(name, value, WATCHDOG_MIN_MS, WATCHDOG_MAX_MS, "ms")
+
+
+def check_step(step: WireStep) -> WireStep:
+    """``step`` if it fits a step record: u16 settle_ms, ≤ 255 pulses of u8 airbag, u8 valve, u16 open_ms.
+
+    Only the field widths: what the device accepts (airbag < n_airbags, valve 1 or 2, pulse limits)
+    is :meth:`torchcont.hardware.driver.Device.check`'s and the device's business.
+
+    Raises:
+        ValueError: naming the first field that does not fit (the caller adds the step index).
+    """
+    try:
+        check_int("settle_ms", step.settle_ms, 0, U16_MAX, "ms")
+        check_int("the number of pulses", len(step.pulses), 0, U8_MAX)
+        for j, p in enumerate(step.pulses):
+            check_int(f"pulse {j} airbag", p.airbag, 0, U8_MAX)
+            check_int(f"pulse {j} valve", p.valve, 0, U8_MAX)
+            check_int(f"pulse {j} open_ms", p.open_ms, 0, U16_MAX, "ms")
+    except ValueError as exc:
+        raise ValueError(f"does not fit the wire format: {exc}") from None
+    return step
 
 
 # -- CRC and COBS ---------------------------------------------------------------------------------
@@ -326,12 +411,10 @@ class WireStep:
         return max((p.open_ms for p in self.pulses), default=0) + self.settle_ms
 
     def pack(self) -> bytes:
-        if not 0 <= self.settle_ms <= 0xFFFF or len(self.pulses) > 255:
-            raise ValueError(f"step does not fit the wire format (settle_ms ≤ 65535, ≤ 255 pulses): {self}")
+        """The step record; ``ValueError`` (see :func:`check_step`) if a field does not fit."""
+        check_step(self)
         out = bytearray(struct.pack("<HB", self.settle_ms, len(self.pulses)))
         for p in self.pulses:
-            if not (0 <= p.airbag <= 255 and 0 <= p.valve <= 255 and 0 <= p.open_ms <= 0xFFFF):
-                raise ValueError(f"pulse does not fit the wire format (u8 airbag, u8 valve, u16 open_ms): {p}")
             out += struct.pack("<BBH", p.airbag, p.valve, p.open_ms)
         return bytes(out)
 
@@ -354,7 +437,11 @@ class Message:
     FORMAT: ClassVar[str] = "<"
 
     def pack_payload(self) -> bytes:
-        return struct.pack(self.FORMAT, *dataclasses.astuple(self))
+        """The payload; ``ValueError`` naming the field if a value does not fit its wire width."""
+        values = dataclasses.astuple(self)
+        for f, code, v in zip(dataclasses.fields(self), self.FORMAT[1:], values, strict=True):
+            check_int(f"{self.TYPE.name} {f.name}", v, 0, FIELD_MAX[code])
+        return struct.pack(self.FORMAT, *values)
 
     @classmethod
     def unpack_payload(cls, payload: bytes) -> Message:
@@ -426,6 +513,8 @@ class UploadSteps(Message):
     steps: tuple[WireStep, ...]
 
     def pack_payload(self) -> bytes:
+        check_int("UPLOAD_STEPS first_step", self.first_step, 0, U16_MAX)
+        check_int("UPLOAD_STEPS count", len(self.steps), 0, U8_MAX)
         return struct.pack("<HB", self.first_step, len(self.steps)) + b"".join(s.pack() for s in self.steps)
 
     @classmethod
@@ -491,6 +580,8 @@ class StatusReply(Message):
 
     def pack_payload(self) -> bytes:
         fields = dataclasses.astuple(self)[:-1]
+        for f, code, v in zip(dataclasses.fields(self)[:-1], self.HEAD[1:], fields, strict=False):
+            check_int(f"STATUS_REPLY {f.name}", v, 0, FIELD_MAX[code])
         lengths = [round(x * 100) for x in self.lengths_mm]
         if any(not 0 <= v <= 0xFFFF for v in lengths):
             raise ValueError(f"lengths must be in [0, 655.35] mm, got {self.lengths_mm}")
@@ -621,7 +712,10 @@ def chunk_steps(steps: Sequence[WireStep], max_payload: int = MAX_PAYLOAD) -> li
     out: list[UploadSteps] = []
     first, cur, size = 0, [], 3
     for k, s in enumerate(steps):
-        n = len(s.pack())
+        try:
+            n = len(s.pack())
+        except ValueError as exc:
+            raise ValueError(f"step {k}: {exc}") from None
         if 3 + n > max_payload:
             raise ValueError(f"step {k} needs {3 + n} payload bytes, the device takes {max_payload}")
         if size + n > max_payload or len(cur) == 255:

@@ -119,11 +119,17 @@ class DeviceConfig:
         max_steps: schedule buffer size, steps. max_payload: largest payload accepted, bytes.
         watchdog_ms, watchdog_action, vent_ms: watchdog defaults (CONFIG changes them).
         heartbeat_ms: the heartbeat period the device recommends.
-        initial_lengths_mm: airbag lengths at power-on (default: all at min length 35 mm).
+        initial_lengths_mm: airbag lengths at power-on, mm (default: all at the stroke minimum, 35 mm, as
+            after a VENT). ``torchcont hw simulate`` powers on at the nominal 67.5 mm instead, where
+            planned schedules start, or at a schedule's ``initial_lengths_mm`` (``--schedule``).
         sense_lengths: report lengths in STATUS_REPLY (the prototype has no length sensors; the simulator
             knows them).
         boot_counter: the boot counter before the first boot.
         boot_s: wall seconds the device is deaf after a reset.
+
+    Raises:
+        ValueError: a value its HELLO_REPLY or CONFIG field cannot carry or the protocol forbids
+            (watchdog_ms outside 50 … 60000, vent_ms outside [min_pulse_ms, max_pulse_ms], ...).
     """
 
     n_airbags: int = 30
@@ -142,8 +148,20 @@ class DeviceConfig:
     boot_s: float = 0.05
 
     def __post_init__(self) -> None:
+        """Check every value against the HELLO_REPLY / CONFIG fields it is sent in (``ValueError``)."""
         if not 1 <= self.n_airbags <= P.MAX_AIRBAGS:
             raise ValueError(f"n_airbags must be in [1, {P.MAX_AIRBAGS}], got {self.n_airbags}")
+        hello = P.HelloReply
+        P.check_int("max_open_valves", self.max_open_valves, 1, P.field_max(hello, "max_open_valves"))
+        P.check_int("min_pulse_ms", self.min_pulse_ms, 1, P.field_max(hello, "min_pulse_ms"), "ms")
+        P.check_int("max_pulse_ms", self.max_pulse_ms, self.min_pulse_ms, P.field_max(hello, "max_pulse_ms"), "ms")
+        P.check_int("max_steps", self.max_steps, 1, P.field_max(hello, "max_steps"))
+        P.check_int("max_payload", self.max_payload, P.OVERHEAD, P.MAX_PAYLOAD)
+        P.check_watchdog_ms(self.watchdog_ms)
+        object.__setattr__(self, "watchdog_action", P.watchdog_action(self.watchdog_action))
+        P.check_int("vent_ms", self.vent_ms, self.min_pulse_ms, self.max_pulse_ms, "ms")
+        P.check_int("heartbeat_ms", self.heartbeat_ms, 1, P.field_max(hello, "heartbeat_ms"), "ms")
+        P.check_int("boot_counter", self.boot_counter, 0, P.field_max(hello, "boot_counter"))
         if self.initial_lengths_mm is not None and len(self.initial_lengths_mm) != self.n_airbags:
             raise ValueError(
                 f"initial_lengths_mm must have {self.n_airbags} values, got {len(self.initial_lengths_mm)}"
@@ -277,8 +295,8 @@ class Firmware:
         faults: Faults | None = None,
         now: float | None = None,
     ):
-        if not time_scale > 0:
-            raise ValueError(f"time_scale must be > 0, got {time_scale}")
+        if not (math.isfinite(time_scale) and time_scale > 0):
+            raise ValueError(f"time_scale must be a finite number > 0, got {time_scale}")
         self.config = config or DeviceConfig()
         self.model = airbag_model if airbag_model is not None else AirbagModel()
         self.time_scale = float(time_scale)
@@ -532,7 +550,7 @@ class Firmware:
         if isinstance(msg, P.Config):
             if running:
                 return self._nak(t, NakReason.BUSY)
-            if not 50 <= msg.watchdog_ms <= 60_000:
+            if not P.WATCHDOG_MIN_MS <= msg.watchdog_ms <= P.WATCHDOG_MAX_MS:
                 return self._nak(t, NakReason.OUT_OF_RANGE, 0)
             if msg.watchdog_action not in (0, 1):
                 return self._nak(t, NakReason.OUT_OF_RANGE, 1)
