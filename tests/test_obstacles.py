@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -110,3 +111,85 @@ def test_cylinder_validation_and_presets():
         Cylinders.from_tensors(torch.zeros(1, 1, 3), torch.ones(1, 1, 3), torch.zeros(1, 1))
     with pytest.raises(ValueError, match="direction must be non-zero"):
         Cylinders.from_tensors(torch.zeros(1, 1, 3), torch.zeros(1, 1, 3), torch.ones(1, 1))
+
+
+def test_cylinder_accepts_numpy_and_0d_torch_scalars():
+    ref = tc.Cylinder((0.0, 0.0, -400.0), (1.0, 0.0, 0.0), 5.0, length=7.0)
+    for radius, length in (
+        (np.float32(5), np.float64(7)),
+        (torch.tensor(5.0), torch.tensor(7.0, dtype=torch.float64)),
+        (np.int64(5), torch.tensor(7)),
+        (np.array(5.0), 7),
+    ):
+        cyl = tc.Cylinder(np.array([0, 0, -400]), torch.tensor([1.0, 0.0, 0.0]), radius, length=length)
+        assert cyl == ref and type(cyl.radius) is float and type(cyl.length) is float
+        assert all(type(c) is float for c in cyl.point + cyl.direction)
+
+
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        (dict(point="123"), "point must be 3 numbers"),  # was: accepted as (1, 2, 3)
+        (dict(point=("0", "0", "1")), "point must be 3 numbers"),
+        (dict(direction=torch.zeros(3, 1)), "direction must be 3 numbers"),
+        (dict(radius=torch.tensor([5.0])), "radius must be a finite number > 0"),
+        (dict(radius=True), "radius must be a finite number > 0"),
+        (dict(radius=np.float32("nan")), "radius must be a finite number > 0"),
+        (dict(length=torch.tensor(-1.0)), "length must be None"),
+    ],
+)
+def test_cylinder_rejects_what_is_not_a_number(kw, msg):
+    args = dict(point=(0.0, 0.0, 0.0), direction=(1.0, 0.0, 0.0), radius=1.0) | kw
+    with pytest.raises(ValueError, match=msg):
+        tc.Cylinder(**args)
+
+
+def test_cylinders_refuse_integer_tensors_and_convert_arrays():
+    """Integer tensors are a TypeError, as for the targets of tc.solve; arrays become float tensors."""
+    point, direction = torch.zeros(1, 1, 3, dtype=torch.float64), torch.tensor([[[1.0, 0.0, 0.0]]], dtype=torch.float64)
+    radius = torch.ones(1, 1, dtype=torch.float64)
+    for args, name in (
+        ((point, direction, torch.ones(1, 1, dtype=torch.long)), "radius"),  # was: RuntimeError (overflow)
+        ((point.long(), direction, radius), "point"),
+        ((point, direction, radius, torch.ones(1, 1, dtype=torch.int32)), "length"),
+        ((point, direction.half(), radius), "direction"),
+    ):
+        with pytest.raises(TypeError, match=f"Cylinders {name} must be a float32 or float64 tensor"):
+            Cylinders.from_tensors(*args)
+    with pytest.raises(TypeError, match="Cylinders point has dtype torch.float32 but radius has torch.float64"):
+        Cylinders.from_tensors(point.float(), direction, radius)
+    with pytest.raises(TypeError, match="Cylinders radius must be a tensor, got ndarray"):
+        Cylinders(point, direction, np.ones((1, 1)), radius, torch.ones(1, 1, dtype=torch.bool))
+    with pytest.raises(TypeError, match="Cylinders point must be a tensor or an array of numbers"):
+        Cylinders.from_tensors("abc", direction, radius)
+    c = Cylinders.from_tensors(np.zeros((1, 1, 3)), np.full((1, 1, 3), 2.0), np.ones((1, 1)), np.full((1, 1), 4.0))
+    assert c.point.dtype == c.radius.dtype == c.half_length.dtype == torch.float64 and c.mask.dtype == torch.bool
+    assert torch.allclose(c.direction, torch.full((1, 1, 3), 3**-0.5, dtype=torch.float64))
+    assert float(c.half_length) == 2.0
+    c32 = Cylinders.from_tensors(np.zeros((1, 1, 3)), direction.float(), [[1.0]], mask=np.ones((1, 1), dtype=bool))
+    assert c32.point.dtype == c32.radius.dtype == torch.float32  # arrays follow the tensors' dtype
+
+
+def test_huge_directions_normalise_without_overflow():
+    """‖(1e200, 1e200, 0)‖ overflows to inf: the direction used to become (0, 0, 0)."""
+    cyl = tc.Cylinder((0.0, 0.0, -400.0), (1e200, 1e200, 0.0), 70.0)
+    assert cyl.direction == pytest.approx((0.5**0.5, 0.5**0.5, 0.0), abs=1e-15)
+    assert math.isfinite(sum(cyl.direction)) and abs(math.hypot(*cyl.direction) - 1.0) < 1e-15
+    tiny = tc.Cylinder((0.0, 0.0, 0.0), (3e-8, 4e-8, 0.0), 1.0)
+    assert tiny.direction == pytest.approx((0.6, 0.8, 0.0), abs=1e-15)
+    for dtype, big in ((torch.float64, 1e200), (torch.float64, 1.7e308), (torch.float32, 1e30)):
+        d = torch.tensor([[[big, big, big], [0.0, -big, 0.0]]], dtype=dtype)
+        c = Cylinders.from_tensors(torch.zeros(1, 2, 3, dtype=dtype), d, torch.ones(1, 2, dtype=dtype))
+        ref = torch.tensor([[[3**-0.5] * 3, [0.0, -1.0, 0.0]]], dtype=dtype)
+        assert torch.isfinite(c.direction).all() and torch.allclose(
+            c.direction, ref, rtol=0, atol=4 * torch.finfo(dtype).eps
+        )
+    # absent slots keep what they hold, and the gradient of the present ones stays finite
+    d = torch.tensor([[[2.0, 0.0, 0.0], [math.nan, 0.0, 0.0]]], dtype=torch.float64, requires_grad=True)
+    mask = torch.tensor([[True, False]])
+    c = Cylinders.from_tensors(
+        torch.zeros(1, 2, 3, dtype=torch.float64), d, torch.ones(1, 2, dtype=torch.float64), mask=mask
+    )
+    assert c.direction[0, 0].detach().tolist() == [1.0, 0.0, 0.0] and math.isnan(c.direction[0, 1, 0])
+    (g,) = torch.autograd.grad(c.direction[0, 0, 1], d)
+    assert torch.isfinite(g[0, 0]).all() and g[0, 0, 1] == 0.5

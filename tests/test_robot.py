@@ -30,3 +30,23 @@ def test_robot_paper_parameters_and_replace():
     for f in dataclasses.fields(r):
         dataclasses.replace(r, **{f.name: getattr(r, f.name)})
     assert dataclasses.replace(r, bending_stiffness=5.0).EI == 5.0
+
+
+@pytest.mark.parametrize(
+    "name, value, unit",
+    [
+        ("gravity", (0.0, 0.0, -1e200), (0.0, 0.0, -1.0)),  # was: (0, 0, -0), a weightless robot
+        ("gravity", (1.7e308, -1.7e308, 0.0), (0.5**0.5, -(0.5**0.5), 0.0)),
+        ("gravity", (0.0, 3e-200, 4e-200), None),  # below the non-zero threshold: still rejected
+        ("base_quaternion", (0.0, 1e200, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0)),  # was: (0, 0, 0, 0)
+        ("base_quaternion", (1e300, 1e300, 1e300, 1e300), (0.5, 0.5, 0.5, 0.5)),
+    ],
+)
+def test_huge_directions_normalise_without_overflow(name, value, unit):
+    if unit is None:
+        with pytest.raises(ValueError, match=f"{name} must be a non-zero"):
+            tc.Robot(**{name: value})
+        return
+    got = getattr(tc.Robot(**{name: value}), name)
+    assert all(np.isfinite(got)) and abs(float(np.linalg.norm(got)) - 1.0) < 1e-15
+    assert np.allclose(got, unit, rtol=0, atol=1e-15)

@@ -33,7 +33,10 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
+import numbers
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -51,6 +54,11 @@ class Status(enum.IntEnum):
     INFEASIBLE = 3
     STALLED = 4
     NOT_RUN = 5
+
+
+# LMConfig's fields that hold counts and switches; the others (but ``contact``) are real numbers.
+_INT_FIELDS = frozenset({"max_iterations", "max_backtracks", "stall_iterations", "continuation", "cpu_chunk"})
+_BOOL_FIELDS = frozenset({"marquardt", "kernels"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +112,11 @@ class LMConfig:
             many elements (B·n), but never below 1024 samples, so that the working set stays in
             cache (measured: ×1.4 at B = 8192, n = 20); 0 disables it. Results do not depend on
             it; CUDA batches are never split.
+
+    Raises:
+        TypeError: a field of the wrong type (a float or bool where an integer is meant, a
+            non-bool switch, a ``contact`` that is not a :class:`ContactConfig`).
+        ValueError: a value out of its range, NaN/inf, or ``mu``/``mu_warm`` ≥ ``mu_max``.
     """
 
     alpha: float = 0.01
@@ -127,22 +140,55 @@ class LMConfig:
     contact: ContactConfig = ContactConfig()
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            name, value = f.name, getattr(self, f.name)
+            if name == "contact":
+                if not isinstance(value, ContactConfig):
+                    raise TypeError(f"LMConfig: contact must be a ContactConfig, got {type(value).__name__}")
+            elif name in _BOOL_FIELDS:
+                if not isinstance(value, (bool, np.bool_)):
+                    raise TypeError(f"LMConfig: {name} must be a bool, got {value!r}")
+                object.__setattr__(self, name, bool(value))
+            elif name in _INT_FIELDS:
+                if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+                    raise TypeError(f"LMConfig: {name} must be an integer, got {value!r}")
+                object.__setattr__(self, name, int(value))
+            elif value is None and name in ("mu_warm", "tol"):
+                pass
+            else:
+                if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+                    none = " or None" if name in ("mu_warm", "tol") else ""
+                    raise TypeError(f"LMConfig: {name} must be a real number{none}, got {value!r}")
+                if not math.isfinite(value):
+                    raise ValueError(f"LMConfig: {name} must be finite, got {value!r}")
+                object.__setattr__(self, name, float(value))
         checks = (
-            (0 < self.alpha < 1, "alpha must be in (0, 1)"),
-            (0 < self.beta < 1, "beta must be in (0, 1)"),
-            (self.mu > 0, "mu must be > 0"),
-            (self.mu_warm is None or self.mu_warm > 0, "mu_warm must be > 0 or None"),
-            (self.w > 1, "w must be > 1"),
-            (0 <= self.sigma_low <= self.sigma_high, "need 0 ≤ sigma_low ≤ sigma_high"),
-            (self.damping_power >= 0, "damping_power must be ≥ 0"),
-            (self.tol is None or self.tol > 0, "tol must be > 0"),
-            (self.max_iterations >= 0, "max_iterations must be ≥ 0"),
-            (self.max_backtracks >= 0, "max_backtracks must be ≥ 0"),
-            (self.stall_iterations >= 1, "stall_iterations must be ≥ 1"),
-            (0 < self.mu_min < self.mu_max, "need 0 < mu_min < mu_max"),
-            (self.continuation >= 0, "continuation must be ≥ 0"),
-            (self.cpu_chunk >= 0, "cpu_chunk must be ≥ 0"),
-            (isinstance(self.contact, ContactConfig), "contact must be a ContactConfig"),
+            (0 < self.alpha < 1, f"alpha must be in (0, 1), got {self.alpha!r}"),
+            (0 < self.beta < 1, f"beta must be in (0, 1), got {self.beta!r}"),
+            (self.mu > 0, f"mu must be > 0, got {self.mu!r}"),
+            (self.mu_warm is None or self.mu_warm > 0, f"mu_warm must be > 0 or None, got {self.mu_warm!r}"),
+            (self.w > 1, f"w must be > 1, got {self.w!r}"),
+            (
+                0 <= self.sigma_low <= self.sigma_high,
+                f"need 0 ≤ sigma_low ≤ sigma_high, got sigma_low={self.sigma_low!r}, sigma_high={self.sigma_high!r}",
+            ),
+            (self.damping_power >= 0, f"damping_power must be ≥ 0, got {self.damping_power!r}"),
+            (self.tol is None or self.tol > 0, f"tol must be > 0 or None, got {self.tol!r}"),
+            (self.max_iterations >= 0, f"max_iterations must be ≥ 0, got {self.max_iterations!r}"),
+            (self.max_backtracks >= 0, f"max_backtracks must be ≥ 0, got {self.max_backtracks!r}"),
+            (self.stall_iterations >= 1, f"stall_iterations must be ≥ 1, got {self.stall_iterations!r}"),
+            (
+                0 < self.mu_min < self.mu_max,
+                f"need 0 < mu_min < mu_max, got mu_min={self.mu_min!r}, mu_max={self.mu_max!r}",
+            ),
+            # μ ≥ mu_max is the divergence test: a start there would mark every sample DIVERGED
+            (self.mu < self.mu_max, f"mu must be < mu_max, got mu={self.mu!r}, mu_max={self.mu_max!r}"),
+            (
+                self.mu_warm is None or self.mu_warm < self.mu_max,
+                f"mu_warm must be < mu_max, got mu_warm={self.mu_warm!r}, mu_max={self.mu_max!r}",
+            ),
+            (self.continuation >= 0, f"continuation must be ≥ 0, got {self.continuation!r}"),
+            (self.cpu_chunk >= 0, f"cpu_chunk must be ≥ 0, got {self.cpu_chunk!r}"),
         )
         for ok, msg in checks:
             if not ok:

@@ -29,23 +29,58 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from .robot import unit
+
 Vec3 = tuple[float, float, float]
+FLOAT_DTYPES = (torch.float32, torch.float64)
+
+
+def _real(x: Any) -> float | None:
+    """x as a float if it is one real number (int, float, a numpy scalar, a 0-d array or tensor), else None."""
+    if isinstance(x, (Tensor, np.ndarray)):
+        if x.ndim != 0:
+            return None
+        x = x.item()
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, numbers.Real):
+        return None
+    return float(x)
 
 
 def _vec3(x: Any, name: str) -> Vec3:
     try:
-        v = tuple(float(c) for c in x)
-    except (TypeError, ValueError):
+        v = tuple(_real(c) for c in x)
+    except TypeError:
         raise ValueError(f"{name} must be 3 numbers, got {x!r}") from None
-    if len(v) != 3 or not all(math.isfinite(c) for c in v):
+    if len(v) != 3 or None in v:
+        raise ValueError(f"{name} must be 3 numbers, got {x!r}")
+    if not all(math.isfinite(c) for c in v):
         raise ValueError(f"{name} must be 3 finite numbers, got {x!r}")
     return v  # type: ignore[return-value]
+
+
+def _float_tensor(x: Any, name: str, dtype: torch.dtype, device: torch.device | None) -> Tensor:
+    """A float32/float64 tensor as it is, anything else as an array of numbers in ``dtype``.
+
+    Integer and other non-float tensors are refused, as :func:`torchcont.solve` refuses them for its
+    targets; numpy arrays and nested sequences are converted, as there.
+    """
+    if isinstance(x, Tensor):
+        if x.dtype not in FLOAT_DTYPES:
+            raise TypeError(f"Cylinders {name} must be a float32 or float64 tensor, got dtype {x.dtype}")
+        return x
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"Cylinders {name} must be a tensor or an array of numbers, got {type(x).__name__}") from exc
+    return torch.as_tensor(arr, dtype=dtype, device=device)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,8 +93,10 @@ class Cylinder:
         radius: radius, mm (> 0), before inflation by the robot's radius.
         length: ``None`` (infinite) or the length of a finite cylinder with flat caps, mm (> 0).
 
+    Numbers may be Python, numpy or 0-d torch scalars; they are stored as Python floats.
+
     Raises:
-        ValueError: NaN/inf, a zero direction, a radius or length ≤ 0.
+        ValueError: not a number, NaN/inf, a zero direction, a radius or length ≤ 0.
     """
 
     point: Vec3
@@ -69,21 +106,22 @@ class Cylinder:
 
     def __post_init__(self) -> None:
         p = _vec3(self.point, "Cylinder point")
-        d = _vec3(self.direction, "Cylinder direction")
-        norm = math.sqrt(sum(c * c for c in d))
+        d, norm = unit(_vec3(self.direction, "Cylinder direction"))  # scaled: no overflow for huge components
         if norm < 1e-12:
             raise ValueError(f"Cylinder direction must be non-zero, got {self.direction!r}")
         object.__setattr__(self, "point", p)
-        object.__setattr__(self, "direction", tuple(c / norm for c in d))
-        r = self.radius
-        if isinstance(r, bool) or not isinstance(r, (int, float)) or not math.isfinite(r) or r <= 0:
-            raise ValueError(f"Cylinder radius must be a finite number > 0 (mm), got {r!r}")
-        object.__setattr__(self, "radius", float(r))
+        object.__setattr__(self, "direction", d)
+        r = _real(self.radius)
+        if r is None or not math.isfinite(r) or r <= 0:
+            raise ValueError(f"Cylinder radius must be a finite number > 0 (mm), got {self.radius!r}")
+        object.__setattr__(self, "radius", r)
         if self.length is not None:
-            h = self.length
-            if isinstance(h, bool) or not isinstance(h, (int, float)) or not math.isfinite(h) or h <= 0:
-                raise ValueError(f"Cylinder length must be None (infinite) or a finite number > 0 (mm), got {h!r}")
-            object.__setattr__(self, "length", float(h))
+            h = _real(self.length)
+            if h is None or not math.isfinite(h) or h <= 0:
+                raise ValueError(
+                    f"Cylinder length must be None (infinite) or a finite number > 0 (mm), got {self.length!r}"
+                )
+            object.__setattr__(self, "length", h)
 
     @classmethod
     def preset(cls, name: str) -> Cylinder:
@@ -117,6 +155,14 @@ class Cylinders:
         radius: (B, K) radius.
         half_length: (B, K) half of the length; ``inf`` for an infinite cylinder.
         mask: (B, K) bool, True where the cylinder exists.
+
+    point, direction, radius and half_length share one dtype (float32 or float64) and device.
+
+    Raises:
+        TypeError: a field that is not a tensor, a non-float (e.g. integer) tensor, mixed dtypes,
+            a mask that is not bool.
+        ValueError: wrong shapes, mixed devices, NaN/inf, a zero direction, a radius or
+            half_length ≤ 0 (in present slots).
     """
 
     point: Tensor
@@ -126,6 +172,21 @@ class Cylinders:
     mask: Tensor
 
     def __post_init__(self) -> None:
+        for name in ("point", "direction", "radius", "half_length", "mask"):
+            t = getattr(self, name)
+            if not isinstance(t, Tensor):
+                kind = type(t).__name__
+                raise TypeError(f"Cylinders {name} must be a tensor, got {kind} (from_tensors converts arrays)")
+        for name in ("point", "direction", "radius", "half_length"):
+            t = getattr(self, name)
+            if t.dtype not in FLOAT_DTYPES:
+                raise TypeError(f"Cylinders {name} must be a float32 or float64 tensor, got dtype {t.dtype}")
+            if t.dtype != self.radius.dtype:
+                raise TypeError(f"Cylinders {name} has dtype {t.dtype} but radius has {self.radius.dtype}")
+        for name in ("point", "direction", "half_length", "mask"):
+            t = getattr(self, name)
+            if t.device != self.radius.device:
+                raise ValueError(f"Cylinders {name} is on {t.device} but radius is on {self.radius.device}")
         B, K = self.radius.shape[:2] if self.radius.dim() == 2 else (None, None)
         if B is None:
             raise ValueError(f"Cylinders radius must have shape (B, K), got {tuple(self.radius.shape)}")
@@ -146,10 +207,15 @@ class Cylinders:
             raise ValueError("Cylinders radius must be finite and > 0")
         if (self.half_length[m].isnan().any()) or (self.half_length[m] <= 0).any():
             raise ValueError("Cylinders half_length must be > 0 (inf for an infinite cylinder)")
-        norm = self.direction.norm(dim=-1)
-        if (norm[m] < 1e-12).any():
+        # Divide by the largest component first: the norm of (1e200, 1e200, 0) would overflow to inf
+        # and the direction become zero. Absent slots keep what they hold.
+        present = m[..., None]
+        big = self.direction.abs().amax(-1, keepdim=True)
+        scaled = self.direction / torch.where(present & (big > 0), big, torch.ones_like(big))
+        norm = scaled.norm(dim=-1, keepdim=True)  # in [1, √3] where present and non-zero
+        if ((big * norm)[..., 0][m] < 1e-12).any():
             raise ValueError("Cylinders direction must be non-zero")
-        self.direction = self.direction / torch.where(m, norm, torch.ones_like(norm))[..., None]
+        self.direction = scaled / torch.where(present, norm, torch.ones_like(norm))
 
     @property
     def batch(self) -> int:
@@ -169,9 +235,30 @@ class Cylinders:
         mask: Tensor | None = None,
     ) -> Cylinders:
         """Per-sample obstacles: point (B, K, 3), direction (B, K, 3), radius (B, K), length (B, K)
-        (``inf`` or None: infinite), mask (B, K) (None: all present). Units mm."""
+        (``inf`` or None: infinite), mask (B, K) (None: all present). Units mm.
+
+        Tensors must be float32 or float64 (an integer tensor is a TypeError, as for the targets of
+        :func:`torchcont.solve`); numpy arrays and sequences are converted to the dtype and device
+        of the tensor arguments (float64 on the CPU if there are none). ``mask`` must be bool.
+
+        Raises:
+            TypeError, ValueError: as :class:`Cylinders`.
+        """
+        ref = next((t for t in (point, direction, radius, length) if isinstance(t, Tensor)), None)
+        dtype = ref.dtype if ref is not None and ref.dtype in FLOAT_DTYPES else torch.float64
+        device = None if ref is None else ref.device
+        point = _float_tensor(point, "point", dtype, device)
+        direction = _float_tensor(direction, "direction", dtype, device)
+        radius = _float_tensor(radius, "radius", dtype, device)
+        length = None if length is None else _float_tensor(length, "length", dtype, device)
         half = torch.full_like(radius, math.inf) if length is None else 0.5 * length
-        mask = torch.ones(radius.shape, dtype=torch.bool, device=radius.device) if mask is None else mask
+        if mask is None:
+            mask = torch.ones(radius.shape, dtype=torch.bool, device=radius.device)
+        elif not isinstance(mask, Tensor):
+            try:
+                mask = torch.as_tensor(np.asarray(mask), device=radius.device)
+            except (TypeError, ValueError, RuntimeError) as exc:
+                raise TypeError(f"Cylinders mask must be a bool tensor or array, got {type(mask).__name__}") from exc
         return cls(point, direction, radius, half, mask)
 
     @classmethod

@@ -13,6 +13,22 @@ Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
 
+def unit(values: tuple[float, ...]) -> tuple[tuple[float, ...], float]:
+    """(values / ‖values‖, ‖values‖) of finite numbers, without overflow or underflow.
+
+    The components are divided by the largest magnitude before the norm is taken, so that
+    (1e200, 1e200, 0) gives (0.707…, 0.707…, 0) rather than 1e400 = inf and a zero vector. The
+    norm returned may be inf (it is only compared with a threshold); the unit vector is finite.
+    All zero: (values, 0.0).
+    """
+    m = max(abs(v) for v in values)
+    if m == 0:
+        return tuple(values), 0.0
+    scaled = [v / m for v in values]
+    s = math.sqrt(sum(v * v for v in scaled))  # in [1, √len]
+    return tuple(v / s for v in scaled), m * s
+
+
 @dataclasses.dataclass(frozen=True)
 class Robot:
     """Parameters of a continuum robot with an elastic backbone.
@@ -80,14 +96,16 @@ class Robot:
             if len(value) != size or not all(math.isfinite(v) for v in value):
                 raise ValueError(f"Robot.{name} must be {size} finite numbers, got {getattr(self, name)!r}")
             object.__setattr__(self, name, value)
-        qn = math.sqrt(sum(v * v for v in self.base_quaternion))
+        q, qn = unit(self.base_quaternion)
         if qn < 1e-12:
-            raise ValueError("Robot.base_quaternion must be non-zero")
-        object.__setattr__(self, "base_quaternion", tuple(v / qn for v in self.base_quaternion))
-        gn = math.sqrt(sum(v * v for v in self.gravity))
+            raise ValueError(f"Robot.base_quaternion must be non-zero, got {self.base_quaternion!r}")
+        object.__setattr__(self, "base_quaternion", q)
+        g, gn = unit(self.gravity)
         if gn < 1e-12:
-            raise ValueError("Robot.gravity must be a non-zero direction (use weight_per_length=0 for none)")
-        object.__setattr__(self, "gravity", tuple(v / gn for v in self.gravity))
+            raise ValueError(
+                f"Robot.gravity must be a non-zero direction (use weight_per_length=0 for none), got {self.gravity!r}"
+            )
+        object.__setattr__(self, "gravity", g)
 
     @classmethod
     def paper(cls) -> Robot:
