@@ -4,6 +4,7 @@ import sys
 
 import pytest
 
+import torchcont as tc
 from torchcont.cli import main
 
 
@@ -53,7 +54,7 @@ def test_solve_with_a_preset_obstacle_reports_the_contacts(tmp_path, capsys):
     argv = ["solve", "--target", "100", "200", "-800", "--preset", "paper-e3.1", "--json", "--plot", str(png)]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["status"] == "converged" and out["penetration_mm"] <= 1e-3
+    assert out["status"] == "converged" and out["penetration_mm"] <= tc.ContactConfig().penetration_tol
     assert out["contact_nodes"] and set(out["contact_forces_N"]) == {str(j) for j in out["contact_nodes"]}
     assert out["obstacles"][0]["radius"] == 70.0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

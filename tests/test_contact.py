@@ -98,6 +98,7 @@ from torchcont.obstacles import Cylinders, signed_distance  # noqa: E402
 
 ROBOT = tc.Robot.paper()
 E31 = tc.Cylinder.preset("paper-e3.1")
+PEN = tc.ContactConfig().penetration_tol  # mm
 TARGETS = torch.tensor(
     [[100.0, 200.0, -800.0], [300.0, 0.0, -800.0], [-150.0, 250.0, -700.0], [200.0, -100.0, -900.0]],
     dtype=torch.float64,
@@ -124,7 +125,7 @@ def test_free_solution_crosses_and_constrained_does_not(e31):
     assert (dense_penetration(free, E31) > 20).all()  # the hanging robot goes through the cylinder
     assert bool(sol.converged.all())
     pen = dense_penetration(sol, E31)
-    assert (pen <= 1e-3 + 1e-9).all(), pen  # ContactConfig.penetration_tol, nodes and segments
+    assert (pen <= PEN + 1e-9).all(), pen  # ContactConfig.penetration_tol, nodes and segments
     assert torch.allclose(pen, sol.penetration, atol=2e-3)
     assert (sol.tip_error <= 1e-3).all()
     assert (sol.outer_iterations >= 1).all() and sol.contacts.any(1).all()
@@ -144,7 +145,7 @@ def test_contact_forces_are_outward_normal_non_negative_and_only_at_contact(e31)
     assert ((f * radial).sum(-1)[touch] > 0).all()
     # zero where there is a gap: a loaded node is within a sagitta of the surface
     gap = radial.norm(dim=-1) - (E31.radius + ROBOT.diameter / 2)
-    assert (gap[touch] < 10.0).all() and (gap[~touch] > -1e-3).all()
+    assert (gap[touch] < 10.0).all() and (gap[~touch] > -PEN).all()
     assert torch.equal(sol.contacts[..., 0], touch)
 
 
@@ -214,7 +215,7 @@ def test_equilibrium_with_an_obstacle_rests_on_it():
     cyl = tc.Cylinder((0.0, 10.0, -800.0), (1.0, 0.0, 0.0), 50.0)  # just off the hanging line
     sol = tc.equilibrium(ROBOT, obstacles=[cyl])
     assert bool(sol.converged.all())
-    assert sol.penetration.max() <= 1e-3
+    assert sol.penetration.max() <= PEN
     assert sol.contact_forces.norm(dim=-1).sum() > 0
 
 
@@ -223,7 +224,7 @@ def test_warm_start_from_a_contact_solution_starts_in_contact(e31):
     step = torch.tensor([5.0, -5.0, 0.0], dtype=torch.float64)
     warm = tc.solve(ROBOT, TARGETS + step, obstacles=[E31], init=sol)
     cold = tc.solve(ROBOT, TARGETS + step, obstacles=[E31])
-    assert bool(warm.converged.all()) and (warm.penetration <= 1e-3).all()
+    assert bool(warm.converged.all()) and (warm.penetration <= PEN).all()
     assert warm.iterations.sum() < cold.iterations.sum()
     assert warm.contact_multipliers.shape == (4, 1, 40) and (warm.contact_multipliers >= 0).all()
 
@@ -299,12 +300,16 @@ def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius():
     assert bool(sol.converged.all()) and float(sol.tip_error.max()) < 1e-3
     idx = sol.contacts[0, :, 0].nonzero().squeeze(1)
     assert idx.numel() >= 3
-    kappa = sol.curvature[0, idx[0] : idx[-1]].norm(dim=-1)
+    # in the middle of the wrap (both elements at the node that carries the largest force; the
+    # wrap's last node carries a small share and its element is still leaving the arc)
+    j = int(sol.contact_forces[0].norm(dim=-1).argmax())
+    assert idx[0] < j < idx[-1]
+    kappa = sol.curvature[0, j - 1 : j + 1].norm(dim=-1)
     assert torch.allclose(kappa * R, torch.ones_like(kappa), atol=0.05)
     p = sol.positions[0, idx]
     radius = ((p[:, 1] + 80.0) ** 2 + (p[:, 2] + 470.0) ** 2).sqrt()
     sagitta = (robot.length / n) ** 2 / (8 * R)
-    assert ((radius - R) >= -1e-3).all() and ((radius - R) <= 1.2 * sagitta).all()
+    assert ((radius - R) >= -PEN).all() and ((radius - R) <= 1.2 * sagitta).all()
 
 
 def test_large_batches_are_chunked_with_their_per_sample_obstacles(monkeypatch):
@@ -336,7 +341,7 @@ def test_equilibrium_warm_started_from_a_contact_solution():
     push = torch.tensor([[0.0, 0.02, 0.0]], dtype=torch.float64)  # a small sideways tip force
     warm = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl], init=first)
     cold = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl])
-    assert bool(warm.converged.all()) and warm.penetration.max() <= 1e-3
+    assert bool(warm.converged.all()) and warm.penetration.max() <= PEN
     assert torch.allclose(warm.positions, cold.positions, atol=1e-2)
     assert warm.iterations.sum() <= cold.iterations.sum()
 
@@ -361,7 +366,7 @@ def test_inexact_inner_solves_give_equally_accurate_answers(e31):
     cfg = tc.LMConfig(contact=tc.ContactConfig(inner_tol_factor=1e-2))
     fast = tc.solve(ROBOT, TARGETS, obstacles=[E31], config=cfg)
     assert bool(fast.converged.all())
-    assert (dense_penetration(fast, E31) <= 1e-3 + 1e-9).all()
+    assert (dense_penetration(fast, E31) <= PEN + 1e-9).all()
     # ContactConfig.stall_tol (1e-7, scaled residual) × L bounds the tip error of either
     assert (fast.tip_error <= 1e-4).all() and (sol.tip_error <= 1e-4).all()
     # the soft robot's shape within the contact tolerances differs by up to ≈ 0.2 mm (measured)
@@ -384,6 +389,54 @@ def test_stalled_contact_solve_is_recovered_along_the_target_ray():
     sol = tc.solve(robot, target, obstacles=cyls)
     assert not bool(alone.converged)
     assert bool(sol.converged)
-    assert float(sol.tip_error) < 1e-3 and float(sol.penetration) <= 1e-3 + 1e-9
+    assert float(sol.tip_error) < 1e-3 and float(sol.penetration) <= PEN + 1e-9
     assert int(sol.iterations) > int(alone.iterations)
     assert bool(sol.contacts.any())
+
+
+def _stationarity(robot, sol):
+    """Largest |∂Π/∂δ_i| of the returned shape under gravity, the tip force and the reported contact
+    forces, relative to the moments of those loads (an independent check: the rod's energy by
+    autograd, the loads as node forces; exact to rounding for a free solve)."""
+    q0 = sol.quaternions
+    B, N, _ = q0.shape
+    n, L = N - 1, robot.length
+    l = L / n  # noqa: E741
+    dt = q0.dtype
+    m = torch.full((n,), robot.weight_per_length * l, dtype=dt)
+    m[-1] *= 0.5
+    nodal = m[None, :, None] * torch.tensor(robot.gravity, dtype=dt) + sol.contact_forces[:, 1:]
+    nodal[:, -1] += sol.tip_force
+    distal = nodal.flip(1).cumsum(1).flip(1)  # Σ_{j ≥ i} F_j: the load beyond element i
+    stiff = torch.tensor([robot.EI, robot.EI, robot.GJ], dtype=dt)
+
+    def chords(q):  # element displacements, Simpson's rule on the quadratic tangent (exact)
+        a, b = q[:, :-1], q[:, 1:]
+        return l / 6 * (quat.tangent(a) + 4 * quat.tangent(0.5 * (a + b)) + quat.tangent(b))
+
+    delta = torch.zeros(B, n, 3, dtype=dt, requires_grad=True)
+    q = torch.cat((q0[:, :1], quat.multiply(q0[:, 1:], quat.exp_map(delta))), 1)
+    w = rod.curvature(q, l)
+    energy = 0.5 * l * (w * w * stiff).sum((1, 2)) - (distal * chords(q)).sum((1, 2))
+    (grad,) = torch.autograd.grad(energy.sum(), delta)
+    scale = distal.norm(dim=-1).amax(1) * l + robot.EI / L
+    return grad.norm(dim=-1).amax(1) / scale
+
+
+def test_reported_contact_forces_balance_the_returned_shape():
+    """The shape is in equilibrium with exactly the forces reported: no force the solve held but
+    does not report (a pulling force, or one across a gap), none reported on a moved plane."""
+    g = torch.Generator().manual_seed(3)
+    u = torch.rand(48, 3, generator=g, dtype=torch.float64)
+    P = torch.stack((400 * u[:, 0] - 200, 1000 * u[:, 1] - 600, -150 - 650 * u[:, 2]), dim=1)
+    P = P[(P.norm(dim=1) < 0.95 * ROBOT.length)]
+    phi, _ = signed_distance(Cylinders.from_obstacles([E31], batch=len(P)), P[:, None, :])
+    P = P[(phi > ROBOT.diameter / 2).flatten(1).all(1)]  # targets outside the inflated cylinder
+    sol = tc.solve(ROBOT, P, obstacles=[E31])
+    touch = sol.contacts.flatten(1).any(1)
+    assert sol.converged.double().mean() >= 0.95 and touch.sum() >= 10
+    free = tc.solve(ROBOT, P)
+    assert float(_stationarity(ROBOT, free).max()) < 1e-9  # the check itself, on free solves
+    rel = _stationarity(ROBOT, sol)[sol.converged]
+    assert float(rel.max()) < 1e-5, rel
+    assert (sol.contact_forces.norm(dim=-1)[sol.contacts.flatten(2).any(-1).logical_not()] == 0).all()

@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -80,12 +81,67 @@ def test_lmconfig_bounds():
             tc.LMConfig(**kw)
 
 
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        (dict(tol=float("inf")), "tol must be finite, got inf"),  # was: every sample CONVERGED in 0 iterations
+        (dict(mu=float("inf")), "mu must be finite"),
+        (dict(alpha=float("nan")), "alpha must be finite"),
+        (dict(mu_max=float("inf")), "mu_max must be finite"),
+        (dict(mu=1e13), "mu must be < mu_max"),  # was: every sample DIVERGED
+        (dict(mu=1e12), "mu must be < mu_max"),
+        (dict(mu_warm=1e13), "mu_warm must be < mu_max"),
+        (dict(tol=0.0), "tol must be > 0 or None, got 0.0"),
+        (dict(max_iterations=-1), "max_iterations must be ≥ 0, got -1"),
+        (dict(stall_iterations=np.int64(0)), "stall_iterations must be ≥ 1, got 0"),
+        (dict(cpu_chunk=-5), "cpu_chunk must be ≥ 0, got -5"),
+    ],
+)
+def test_lmconfig_rejects_non_finite_and_out_of_range_values(kw, msg):
+    with pytest.raises(ValueError, match=f"^LMConfig: {msg}"):
+        tc.LMConfig(**kw)
+
+
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        (dict(max_iterations=2.5), "max_iterations must be an integer, got 2.5"),
+        (dict(max_iterations=5.0), "max_iterations must be an integer"),
+        (dict(stall_iterations=1.5), "stall_iterations must be an integer"),
+        (dict(continuation=2.5), "continuation must be an integer"),
+        (dict(cpu_chunk=1.5), "cpu_chunk must be an integer"),
+        (dict(max_backtracks=True), "max_backtracks must be an integer, got True"),
+        (dict(max_iterations="5"), "max_iterations must be an integer, got '5'"),
+        (dict(max_iterations=None), "max_iterations must be an integer, got None"),
+        (dict(kernels="no"), "kernels must be a bool, got 'no'"),
+        (dict(marquardt=1), "marquardt must be a bool, got 1"),
+        (dict(alpha=None), "alpha must be a real number, got None"),
+        (dict(tol="1e-9"), "tol must be a real number or None"),
+        (dict(mu=True), "mu must be a real number, got True"),
+        (dict(contact=tc.LMConfig()), "contact must be a ContactConfig, got LMConfig"),
+    ],
+)
+def test_lmconfig_rejects_wrong_types(kw, msg):
+    with pytest.raises(TypeError, match=f"^LMConfig: {msg}"):
+        tc.LMConfig(**kw)
+
+
+def test_lmconfig_accepts_numpy_scalars_as_plain_python_values():
+    cfg = tc.LMConfig(
+        max_iterations=np.int64(7), beta=np.float32(0.5), mu=1, kernels=np.bool_(False), tol=None, mu_warm=None
+    )
+    assert cfg.max_iterations == 7 and type(cfg.max_iterations) is int
+    assert cfg.beta == 0.5 and type(cfg.beta) is float and type(cfg.mu) is float
+    assert cfg.kernels is False and cfg.tol is None and cfg.mu_warm is None
+    assert tc.LMConfig.table1() == tc.LMConfig.table1()  # the presets still validate
+
+
 def test_warm_damping_applies_to_solution_starts_only():
     cfg = tc.LMConfig()
     assert cfg.for_warm_start().mu == cfg.mu_warm and cfg.for_warm_start().alpha == cfg.alpha
     assert tc.LMConfig(mu_warm=None).for_warm_start().mu == cfg.mu
     assert tc.LMConfig.table1().mu_warm is None  # Table 1 has one μ⁽⁰⁾
-    with pytest.raises(ValueError, match="stall iterations"):
+    with pytest.raises(ValueError, match="stall_iterations"):
         tc.ContactConfig(frozen_stall_iterations=0)
 
 

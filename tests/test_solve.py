@@ -156,6 +156,35 @@ def test_other_bad_arguments():
         tc.equilibrium(ROBOT, rest_curvature=np.zeros((19, 3)))
 
 
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        (
+            dict(tip_force=torch.zeros(0, 3, dtype=torch.float64)),
+            r"tip_force must have at least one row, got shape \(0, 3\)",
+        ),
+        (dict(tip_moment=np.zeros((0, 3))), "tip_moment must have at least one row"),
+        (
+            dict(n_elements=4, rest_curvature=torch.zeros(0, 4, 3, dtype=torch.float64)),
+            "rest_curvature must have at least",
+        ),
+        (
+            dict(
+                tip_force=torch.zeros(1, 3, dtype=torch.float64),
+                obstacles=tc.Cylinders.from_tensors(
+                    *(torch.ones(0, 1, *t, dtype=torch.float64) for t in ((3,), (3,), ()))
+                ),
+            ),
+            "obstacles must have at least one sample",
+        ),
+    ],
+)
+def test_equilibrium_rejects_an_empty_load_batch(kw, msg):
+    """As solve does for targets (was: RuntimeError 'cannot reshape tensor of 0 elements')."""
+    with pytest.raises(ValueError, match=msg):
+        tc.equilibrium(ROBOT, **kw)
+
+
 def test_chunked_cpu_batches_equal_one_batch():
     targets = torch.tensor(GOOD * 3, dtype=torch.float64)
     init = tc.solve(ROBOT, targets, n_elements=10)

@@ -29,15 +29,20 @@ corrects it where the text is not a working method (seed notes 4–6):
 * A previous contact solution (its multipliers) can start the loop in contact (``multipliers``).
 
 A sample is done when its inner solve converged, nothing penetrates by more than
-``penetration_tol`` and every contact that carries force is within ``gap_tol`` of the surface.
+``penetration_tol``, every contact that carries force is within ``gap_tol`` of the surface, and no
+force unknown pulls or pushes where the contact is free (``force_tol``). The forces reported are
+those of the last inner solve on its planes: the returned shape balances them exactly.
 Each sample leaves the loop when it is done; the others go on.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -49,6 +54,8 @@ if TYPE_CHECKING:
     from . import lm
 
 INEXACT_ABOVE = 10.0  # inner solves may be inexact while the violation exceeds this × penetration_tol
+_BOOL_FIELDS = ("marquardt", "cold_restart", "damping_retry", "resume")
+_INT_FIELDS = ("max_outer", "inner_max_iterations", "stall_iterations", "frozen_stall_iterations")
 SEGMENT_END = 1e-3  # a segment's closest point within this of an end is that node's contact
 
 
@@ -66,8 +73,9 @@ class ContactConfig:
             iteration, or ρ grows (0.25: by 4×).
         rho_max: upper bound of ρ.
         penetration_tol: largest accepted penetration of any node or segment, mm.
-        gap_tol: largest accepted gap under a contact that carries force, mm. (Both at 0.01 mm,
-            issue #3's acceptance level, take 20 % fewer LM iterations; measured 2026-12-15.)
+        gap_tol: largest accepted gap under a contact that carries force, mm. (Both 0.01 mm, issue
+            #3's acceptance level, since the ``force_tol`` test of 2026-12-15: at 0.001 mm that
+            test leaves 94–96 % of the benchmark's targets converged, docs/model.md.)
         band: candidates closer to an obstacle than this (mm) get a contact slot in the next
             solve, so that the backbone can slide into contact within one solve (measured: 5 mm
             converges as well as 25 mm with fewer slots, i.e. a smaller border in every LM step).
@@ -98,6 +106,15 @@ class ContactConfig:
             converge is solved again cold (free solve, then the loop). False: it keeps its failed
             status instead, e.g. where the caller needs the backbone to stay on its side of an
             obstacle (a cold solve may converge on the other side).
+        force_tol: largest accepted force, in units of F_ref, where the answer has none: a pulling
+            (negative) force unknown of the inner solve, or a force unknown of a contact that the
+            augmented Lagrangian leaves free (max(0, λ − ρc) = 0). The contact rows are scaled by
+            1/ρ and pin those unknowns only to ρ × the residual; without this test large ρ let
+            them hold 1e-3…1e-2 F_ref across gaps of millimetres (measured 2026-12-15, docs/model.md).
+        resume: a sample that fails is first solved once more from where its loop stopped (its
+            shape and multipliers, as a warm start at ``warm_rho``, without a cold restart): another
+            ``max_outer`` outer iterations for the samples whose contact points are still sliding
+            into place. False skips it.
         damping_retry: a sample that still fails is solved once more with Table 1's μI damping in
             the inner solves (``marquardt`` off; see docs/model.md, Retry). False skips it, e.g.
             under a small iteration budget where it does not pay (the RL envs' step budget:
@@ -110,8 +127,8 @@ class ContactConfig:
     rho_growth: float = 100.0
     rho_progress: float = 0.25
     rho_max: float = 1e9
-    penetration_tol: float = 1e-3
-    gap_tol: float = 1e-3
+    penetration_tol: float = 1e-2
+    gap_tol: float = 1e-2
     band: float = 5.0
     stall_tol: float = 1e-7
     warm_rho: float = 200.0
@@ -122,17 +139,45 @@ class ContactConfig:
     frozen_stall_iterations: int = 3
     cold_restart: bool = True
     damping_retry: bool = True
+    force_tol: float = 1e-6
+    resume: bool = True
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            name, value = f.name, getattr(self, f.name)
+            is_bool = isinstance(value, (bool, np.bool_))
+            if name in _BOOL_FIELDS:
+                if not is_bool:
+                    raise TypeError(f"ContactConfig: {name} must be a bool, got {value!r}")
+                object.__setattr__(self, name, bool(value))
+            elif name in _INT_FIELDS:
+                if is_bool or not isinstance(value, numbers.Integral):
+                    raise TypeError(f"ContactConfig: {name} must be an integer, got {value!r}")
+                object.__setattr__(self, name, int(value))
+            else:
+                if is_bool or not isinstance(value, numbers.Real):
+                    raise TypeError(f"ContactConfig: {name} must be a real number, got {value!r}")
+                if not math.isfinite(value):
+                    raise ValueError(f"ContactConfig: {name} must be finite, got {value!r}")
+                object.__setattr__(self, name, float(value))
+        c = self
         checks = (
-            (self.rho > 0, "rho must be > 0"),
-            (self.multiplier >= 0, "multiplier must be ≥ 0"),
-            (self.max_outer >= 1, "max_outer must be ≥ 1"),
-            (self.rho_growth >= 1, "rho_growth must be ≥ 1"),
-            (0 < self.rho_progress <= 1, "rho_progress must be in (0, 1]"),
-            (self.rho_max >= self.rho, "rho_max must be ≥ rho"),
-            (self.penetration_tol > 0 and self.gap_tol > 0, "tolerances must be > 0"),
-            (self.stall_iterations >= 1 and self.frozen_stall_iterations >= 1, "stall iterations must be ≥ 1"),
+            (c.rho > 0, f"rho must be > 0, got {c.rho!r}"),
+            (c.multiplier >= 0, f"multiplier must be ≥ 0, got {c.multiplier!r}"),
+            (c.max_outer >= 1, f"max_outer must be ≥ 1, got {c.max_outer!r}"),
+            (c.rho_growth >= 1, f"rho_growth must be ≥ 1, got {c.rho_growth!r}"),
+            (0 < c.rho_progress <= 1, f"rho_progress must be in (0, 1], got {c.rho_progress!r}"),
+            (c.rho_max >= c.rho, f"rho_max must be ≥ rho, got rho_max={c.rho_max!r}, rho={c.rho!r}"),
+            (0 < c.warm_rho <= c.rho_max, f"warm_rho must be in (0, rho_max], got {c.warm_rho!r}"),
+            (c.penetration_tol > 0, f"penetration_tol must be > 0, got {c.penetration_tol!r}"),
+            (c.gap_tol > 0, f"gap_tol must be > 0, got {c.gap_tol!r}"),
+            (c.force_tol > 0, f"force_tol must be > 0, got {c.force_tol!r}"),
+            (c.band >= 0, f"band must be ≥ 0, got {c.band!r}"),
+            (0 <= c.stall_tol < 1, f"stall_tol must be in [0, 1), got {c.stall_tol!r}"),
+            (0 <= c.inner_tol_factor < 1, f"inner_tol_factor must be in [0, 1), got {c.inner_tol_factor!r}"),
+            (c.inner_max_iterations >= 1, f"inner_max_iterations must be ≥ 1, got {c.inner_max_iterations!r}"),
+            (c.stall_iterations >= 1, f"stall_iterations must be ≥ 1, got {c.stall_iterations!r}"),
+            (c.frozen_stall_iterations >= 1, f"frozen_stall_iterations must be ≥ 1, got {c.frozen_stall_iterations!r}"),
         )
         for ok, msg in checks:
             if not ok:
@@ -308,13 +353,21 @@ def solve_contact(
         return ContactResult(res, nf.sum(1), (nf.norm(dim=-1) > 0).permute(0, 2, 1), pen, outer, lam)
 
     band = contact.band / length
+    # The forces of the last inner solve, per candidate: the force unknown f where the contact
+    # pushes (0 elsewhere), the normal of its plane and its point t on the segment. The returned
+    # shape is in equilibrium with exactly these.
+    f_eq = torch.zeros_like(lam)
+    n_eq = q.new_zeros(B, K, 2 * n, 3)
+    t_eq = torch.ones_like(lam)
+    solved = torch.zeros(B, dtype=torch.bool, device=dev)
+    consistent = torch.ones(B, dtype=torch.bool, device=dev)
     for k in range(contact.max_outer + 1):
         pos = rod.positions(q, 1.0 / n, zero3)
         phi, normal, e_idx, t = _running_candidates(cyl, pos, running, band)
         pen = (-phi).clamp_min(0).flatten(1).amax(1)
         carrying = on & (lam > 0)
         gap = torch.where(carrying, phi, torch.full_like(phi, -float("inf"))).flatten(1).amax(1)
-        done = running & inner_ok & (pen <= tol_pen) & (gap <= tol_gap)
+        done = running & inner_ok & consistent & (pen <= tol_pen) & (gap <= tol_gap)
         finished |= done
         running &= ~done
         if k == contact.max_outer or not bool(running.any()):
@@ -402,6 +455,36 @@ def solve_contact(
             f_new = torch.clamp(sub.contact_multipliers - c * sub.contact_rho[:, None], min=0.0)
             f_dense.scatter_(1, order, torch.where(sel, f_new, torch.zeros_like(lc)))
         lam[idx] = f_dense.reshape(-1, K, 2 * n)
+        solved[idx] = True
+        consistent[idx] = True
+        f_eq[idx], n_eq[idx], t_eq[idx] = 0.0, 0.0, 1.0
+        if m:
+            # The equilibrium of the inner solve holds the force unknowns f, which its rows tie to
+            # max(0, λ − ρc) only to ρ × the residual. A pulling f, or an f where the contact is
+            # free, is not an answer (force_tol): λ ← f⁺ and ρ back to at most warm_rho, where the
+            # rows pin f again, and no ρ growth on the way (also after a stalled solve: at large ρ
+            # those stall with such forces; measured 2026-12-15, docs/model.md).
+            fy = torch.where(sel, res.state.y[:, h0:], torch.zeros_like(lc))
+            pushes = f_new > 0
+            stray = torch.where(pushes, (-fy).clamp_min(0.0), fy.abs()).amax(1)
+            cons = stray <= contact.force_tol
+            consistent[idx] = cons
+            fix = ~cons
+            if bool(fix.any()):
+                fi = idx[fix]
+                f_fix = torch.zeros(fi.numel(), K * 2 * n, dtype=dt, device=dev)
+                f_fix.scatter_(1, order[fix], torch.where(sel[fix], fy[fix].clamp_min(0.0), torch.zeros_like(fy[fix])))
+                lam[fi] = f_fix.reshape(-1, K, 2 * n)
+                rho[fi] = rho[fi].clamp(max=contact.warm_rho)
+                viol_prev[fi] = float("inf")
+            fe = torch.zeros(idx.numel(), K * 2 * n, dtype=dt, device=dev)
+            fe.scatter_(1, order, torch.where(pushes, fy.clamp_min(0.0), torch.zeros_like(fy)))
+            ne = q.new_zeros(idx.numel(), K * 2 * n, 3)
+            ne.scatter_(1, order[..., None].expand(-1, -1, 3), torch.where(sel[..., None], nr, torch.zeros_like(nr)))
+            te = torch.ones(idx.numel(), K * 2 * n, dtype=dt, device=dev)
+            te.scatter_(1, order, torch.where(sel, tc, torch.ones_like(tc)))
+            f_eq[idx] = fe.reshape(-1, K, 2 * n)
+            n_eq[idx], t_eq[idx] = ne.reshape(-1, K, 2 * n, 3), te.reshape(-1, K, 2 * n)
 
     status = torch.where(finished, torch.full_like(status, int(lm.Status.CONVERGED)), status)
     unfinished = active & ~finished & (status == int(lm.Status.CONVERGED))
@@ -409,7 +492,12 @@ def solve_contact(
     # forces on nodes: a segment contact at t shares (1 − t, t) between its end nodes
     pos = rod.positions(q, 1.0 / n, zero3)
     phi, normal, e_idx, t = _candidates(cyl, pos, cutoff=band)
-    force = lam[..., None] * normal  # (B, K, 2n, 3)
+    # The forces of the last inner solve on its planes, which the returned shape balances exactly
+    # (their normals are those of the contact points one outer iteration earlier). A sample that
+    # no inner solve touched (a warm start that was done already) keeps its multipliers on the
+    # current normals.
+    force = torch.where(solved[:, None, None, None], f_eq[..., None] * n_eq, lam[..., None] * normal)
+    t = torch.where(solved[:, None, None], t_eq, t)
     share_lo = torch.where(torch.arange(2 * n, device=dev) < n, torch.zeros_like(t), 1.0 - t)
     node_forces = q.new_zeros(B, K, n1, 3)
     e_lo = e_idx.expand(B, K, 2 * n)

@@ -1286,7 +1286,8 @@ if numba is not None:
         q (n+1, 4), ytip (h0) the tip unknowns (both in place); cylinders cp, ca (K, 3), cr, ch, cm
         (K) (relative to the base, units of L, inflated); lam (K, 2n) the multipliers (in place);
         fprm = (ρ growth, ρ max, penetration tol, gap tol, band, tol, final tol, λ⁽⁰⁾,
-        inner_tol_factor, inexact floor, segment end, ρ progress); iprm_c = (max_outer, golden-section steps);
+        inner_tol_factor, inexact floor, segment end, ρ progress, force tol, warm ρ);
+        iprm_c = (max_outer, golden-section steps);
         prm, iprm, iprm_frozen: the LM parameters of the inner solves and of the frozen re-solve (see
         :func:`_solve_one`); ``marquardt``, ``marquardt_free``, ``prm_free``: the damping of inner
         solves with contact slots, of those without (free solves) and the latter's prm.
@@ -1299,7 +1300,7 @@ if numba is not None:
         """
         growth, rho_max, tol_pen, tol_gap, band = fprm[0], fprm[1], fprm[2], fprm[3], fprm[4]
         tol, final_tol, lam0, factor, floor, seg_end = fprm[5], fprm[6], fprm[7], fprm[8], fprm[9], fprm[10]
-        progress = fprm[11]
+        progress, force_tol, warm_rho = fprm[11], fprm[12], fprm[13]
         max_outer, golden = iprm_c[0], iprm_c[1]
         n = q.shape[0] - 1
         K = cr.shape[0]
@@ -1323,6 +1324,13 @@ if numba is not None:
         o4 = np.empty(3)
         ws = np.empty(208)
         current = False  # phi, nrm, tt are those of the current q
+        # the last inner solve's forces (force unknowns where the contact pushes), plane normals and
+        # points t, per candidate: the returned shape balances exactly these
+        feq = np.zeros((K, 2 * n))
+        neq = np.zeros((K, 2 * n, 3))
+        teq = np.ones((K, 2 * n))
+        solved = False
+        consistent = True
         for it in range(max_outer + 1):
             if not active:
                 break
@@ -1344,7 +1352,7 @@ if numba is not None:
                     on[k, c] = math.isfinite(p) and (p < band or carrying)  # Ω, Table 2
                     if on[k, c]:
                         m += 1
-            if inner_ok and pen <= tol_pen and gap <= tol_gap:
+            if inner_ok and consistent and pen <= tol_pen and gap <= tol_gap:
                 finished = True
                 break
             if it == max_outer:
@@ -1358,6 +1366,7 @@ if numba is not None:
             ll = np.empty(m)
             kl = np.empty(m, dtype=np.int64)
             cl = np.empty(m, dtype=np.int64)
+            tl = np.empty(m)
             yl = np.empty(h0 + m)
             yl[:h0] = ytip
             s = 0
@@ -1381,7 +1390,7 @@ if numba is not None:
                     hl[s] = Nl[s, 0] * xc0 + Nl[s, 1] * xc1 + Nl[s, 2] * xc2 - phi[k, c]  # tangent plane
                     ll[s] = lam[k, c]
                     yl[h0 + s] = lam[k, c]
-                    kl[s], cl[s] = k, c
+                    kl[s], cl[s], tl[s] = k, c, t
                     s += 1
             loose = factor * viol if (factor > 0.0 and math.isfinite(viol)) else 0.0
             tol_k = loose if (loose > tol and viol > floor) else tol  # contact._inner_tolerance
@@ -1427,11 +1436,33 @@ if numba is not None:
                 _displacements(q, lr, d)
                 for j in range(m):
                     lam[kl[j], cl[j]] = max(ll[j] - _plane_gap(Wl, Nl, hl, d, j) * rho, 0.0)
+            # The equilibrium holds the force unknowns f, which the rows tie to max(0, λ − ρc) only
+            # to ρ × the residual: a pulling f, or an f where the contact is free, is no answer
+            # (contact.solve_contact: λ ← f⁺, ρ back to at most warm_rho, no growth on the way).
+            solved = True
+            consistent = True
+            feq[:] = 0.0
+            stray = 0.0
+            for j in range(m):
+                fj = yl[h0 + j]
+                pushes = lam[kl[j], cl[j]] > 0.0
+                stray = max(stray, max(-fj, 0.0) if pushes else abs(fj))
+                feq[kl[j], cl[j]] = max(fj, 0.0) if pushes else 0.0
+                neq[kl[j], cl[j], 0], neq[kl[j], cl[j], 1], neq[kl[j], cl[j], 2] = Nl[j, 0], Nl[j, 1], Nl[j, 2]
+                teq[kl[j], cl[j]] = tl[j]
+            if stray > force_tol:
+                consistent = False
+                for j in range(m):
+                    lam[kl[j], cl[j]] = max(yl[h0 + j], 0.0)
+                rho = min(rho, warm_rho)
+                viol_prev = math.inf
         if finished:
             status = _CONVERGED
         elif active and status == _CONVERGED:
             status = _MAX_ITERATIONS
-        # forces on nodes: a segment contact at t shares (1 − t, t) between its end nodes
+        # forces on nodes: a segment contact at t shares (1 − t, t) between its end nodes. Those of
+        # the last inner solve on its planes (the normals of the contact points one outer iteration
+        # earlier); a sample that no inner solve touched keeps its multipliers on the current normals.
         if not current:
             _positions(q, lr, d, pos)
             _candidates(cp, ca, cr, ch, cm, pos, lam, band, golden, seg_end, phi, nrm, tt)
@@ -1440,14 +1471,16 @@ if numba is not None:
         for k in range(K):
             for c in range(2 * n):
                 pen = max(pen, -phi[k, c])
-                f = lam[k, c]
+                f = feq[k, c] if solved else lam[k, c]
                 if f == 0.0:
                     continue
-                lo = 0.0 if c < n else 1.0 - tt[k, c]
+                tc = teq[k, c] if solved else tt[k, c]
+                lo = 0.0 if c < n else 1.0 - tc
                 e = c if c < n else c - n
                 for i in range(3):
-                    node_forces[k, e, i] += lo * f * nrm[k, c, i]
-                    node_forces[k, e + 1, i] += (1.0 - lo) * f * nrm[k, c, i]
+                    ni = neq[k, c, i] if solved else nrm[k, c, i]
+                    node_forces[k, e, i] += lo * f * ni
+                    node_forces[k, e + 1, i] += (1.0 - lo) * f * ni
         out[0], out[1], out[2], out[3], out[4] = status, iters, residual, outer, pen
 
     @njit(parallel=True, **_jit)
@@ -1694,6 +1727,8 @@ def solve_contact(problem, start, cyl, config, inner, free, frozen, contact, act
             INEXACT_ABOVE * contact.penetration_tol / length,
             SEGMENT_END,
             contact.rho_progress,
+            contact.force_tol,
+            contact.warm_rho,
         ]
     )
     iprm_c = np.array([contact.max_outer, 30], dtype=np.int64)  # 30: closest_on_segments' golden-section steps

@@ -493,10 +493,12 @@ def solve(
     result.status[~feasible] = int(Status.INFEASIBLE)
     sol = _finish(robot, problem, result, base, F_ref, P, None, t0, contact)
     if cyl is not None and _fallback:
-        # The few contact solves that fail are tried again: with inner solves to full tolerance
-        # where they were inexact, then with Table 1's μI damping instead of the Marquardt
-        # scaling (each setting solves some that the other does not).
-        retries = []
+        # The few contact solves that fail are tried again: first the loop goes on for another
+        # max_outer iterations from where it stopped (its shape and multipliers, ρ = warm_rho),
+        # then with inner solves to full tolerance where they were inexact, then with Table 1's
+        # μI damping instead of the Marquardt scaling (each setting solves some that the other
+        # does not).
+        retries = [dict(cold_restart=False)] if config.contact.resume else []
         if config.contact.inner_tol_factor > 0:
             retries.append(dict(inner_tol_factor=0.0))
         if config.contact.marquardt and config.contact.damping_retry:
@@ -505,12 +507,13 @@ def solve(
             redo = (feasible & ~sol.converged).nonzero().squeeze(1)
             if not redo.numel():
                 break
+            resume = "cold_restart" in change  # a warm start from the failed attempt itself
             again = solve(
                 robot,
                 P[redo],
                 n,
                 cyl_mm.index(redo),
-                None,
+                sol.index(redo) if resume else None,
                 formulation,
                 dataclasses.replace(config, contact=dataclasses.replace(config.contact, **change)),
                 None if rest is None else rest[redo],
@@ -694,6 +697,13 @@ def equilibrium(
         tau = _check_batch(_as_tensor(tip_moment, "tip_moment", dtype, device), "tip_moment", (3,), None)
     if rest_curvature is not None:
         rest = _check_batch(_as_tensor(rest_curvature, "rest_curvature", dtype, device), "rest_curvature", (n, 3), None)
+    for name, t in (("tip_force", f), ("tip_moment", tau), ("rest_curvature", rest)):
+        if t is not None and t.shape[0] == 0:
+            raise ValueError(f"{name} must have at least one row, got shape {tuple(t.shape)}")
+    if isinstance(obstacles, Cylinders) and obstacles.batch == 0:
+        raise ValueError(
+            f"obstacles must have at least one sample, got radius of shape {tuple(obstacles.radius.shape)}"
+        )
     sizes = {t.shape[0] for t in (f, tau, rest) if t is not None} - {1}
     if isinstance(obstacles, Cylinders) and obstacles.batch != 1:
         sizes.add(obstacles.batch)
