@@ -8,9 +8,11 @@ Registered ids (on import)::
 ``envs.vec.BatchedVecEnv`` steps N of them in one batched solve (``make_vec``). Needs gymnasium
 (and stable-baselines3 for the VecEnv): ``pip install "torchcont[rl]"``.
 
-This directory is importable as ``envs`` from the repository root and is meant to be installed
-as ``torchcont_envs`` (pyproject ``[tool.setuptools.package-dir]``); every import inside is
-relative and the entry points below use this package's own name, so both work.
+This directory is the top-level package ``envs``: importable from the repository root as it is,
+and installed under that name next to ``torchcont`` by ``pip install -e .`` (pyproject
+``[tool.setuptools.packages.find]`` includes ``envs*``; there is no ``package-dir`` renaming). Every
+import inside is relative and the entry points below use this package's own ``__name__``, so it
+also works if vendored under another name.
 """
 
 from __future__ import annotations
