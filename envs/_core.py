@@ -98,11 +98,13 @@ NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)
 # 6 captured steady steps of 1024 envs (seeds 0 and 1, 1 thread, 2026-12-15 evening) it converged
 # none of its samples, and without it the step and retry passes took 1.07–1.09× less CPU time with
 # the same 26 and 24 failed solves. The retry budget keeps it.
+# The step budget skips the `resume` retry (another max_outer outer iterations from where the loop
+# stopped) for the same reason: the retry pass below is the step's second attempt.
 STEP_LM_CONFIG = tc.LMConfig(
     alpha=0.4,
     max_iterations=12,
     continuation=0,
-    contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12, damping_retry=False),
+    contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12, damping_retry=False, resume=False),
 )
 # The steps that run out of that budget (MAX_ITERATIONS or STALLED) are solved again from the same
 # start with a larger one. Measured on 100 Reach episodes (seed 777) of the `Detour` baseline, which
