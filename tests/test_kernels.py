@@ -501,3 +501,21 @@ def test_compiled_forward_contact_loop_takes_the_same_steps(monkeypatch):
     got, want = _both_loops(monkeypatch, calls[0])
     assert bool(got.node_contacts.any(1).any(-1).float().mean() > 0.5)
     _assert_same_loop(got, want)
+
+
+def test_positive_definite_agrees_with_a_dense_cholesky():
+    """The compiled block-Cholesky test of the saddle check against torch's dense Cholesky."""
+    from torchcont import banded
+
+    g = torch.Generator().manual_seed(0)
+    B, n = 200, 6
+    A = torch.randn(B, n, 3, 3, dtype=torch.float64, generator=g)
+    shift = torch.linspace(-1.0, 3.0, B, dtype=torch.float64)[:, None, None, None]
+    D = A @ A.mT + shift * torch.eye(3, dtype=torch.float64)
+    U = 0.5 * torch.randn(B, n, 3, 3, dtype=torch.float64, generator=g)
+    zeros = torch.zeros(B, n, 3, 0, dtype=torch.float64)
+    Jl = torch.cat((torch.zeros_like(U[:, :1]), U[:, :-1].mT), 1)
+    H = banded.to_dense(banded.BandedJacobian(Jl, D, U, zeros, zeros.mT, torch.zeros(B, 0, 0, dtype=torch.float64)))
+    want = torch.linalg.cholesky_ex(H)[1] == 0
+    assert 0.2 < want.double().mean() < 0.8  # both kinds in the batch
+    assert torch.equal(kernels.positive_definite(D, U), want)

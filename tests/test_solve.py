@@ -245,3 +245,50 @@ def test_solutions_are_ordinary_tensors_that_autograd_and_in_place_updates_accep
     assert torch.isfinite(g).all()
     with torch.inference_mode():  # a caller already in inference mode gets the solver's tensors
         assert tc.solve(ROBOT, GOOD[:1], n_elements=12).positions.is_inference()
+
+
+def _hessian_eigenvalues(robot, sol):
+    """Eigenvalues of the energy's Hessian in the chart at the solution, by autograd of the rod's
+    elastic energy and the loads' potential (independent of the solver's Jacobian)."""
+    from torchcont import quaternion as quat
+    from torchcont import rod
+
+    q0 = sol.quaternions[0]
+    n = q0.shape[0] - 1
+    l = robot.length / n  # noqa: E741
+    stiff = torch.tensor([robot.EI, robot.EI, robot.GJ], dtype=q0.dtype)
+    m = torch.full((n,), robot.weight_per_length * l, dtype=q0.dtype)
+    m[-1] *= 0.5
+    nodal = m[:, None] * torch.tensor(robot.gravity, dtype=q0.dtype)
+    nodal[-1] += sol.tip_force[0]
+    distal = nodal.flip(0).cumsum(0).flip(0)
+
+    def energy(delta):
+        q = torch.cat((q0[:1], quat.multiply(q0[1:], quat.exp_map(delta.reshape(n, 3)))))[None]
+        a, b = q[:, :-1], q[:, 1:]
+        d = l / 6 * (quat.tangent(a) + 4 * quat.tangent(0.5 * (a + b)) + quat.tangent(b))
+        w = rod.curvature(q, l)
+        return 0.5 * l * (w * w * stiff).sum() - (distal * d[0]).sum()
+
+    H = torch.autograd.functional.hessian(energy, torch.zeros(3 * n, dtype=q0.dtype))
+    return torch.linalg.eigvalsh(0.5 * (H + H.T))
+
+
+@pytest.mark.parametrize(
+    "robot, force",
+    [
+        (tc.Robot(weight_per_length=0.0, base_quaternion=(1, 0, 0, 0)), (0.0, 0.0, -10.0)),  # a column, compressed
+        (tc.Robot.paper(), (0.0, 0.0, 5.0)),  # the hanging robot pushed up by more than its weight
+    ],
+)
+def test_equilibrium_leaves_the_unstable_straight_shape(robot, force):
+    """Under a compressive axial tip force the straight rod is an equilibrium (zero gradient) but
+    no minimum; the forward model must return a stable one: a lower energy, a Hessian with no
+    negative eigenvalue."""
+    sol = tc.equilibrium(robot, tip_force=[force], n_elements=12)
+    assert bool(sol.converged.all())
+    axis = torch.tensor(force, dtype=torch.float64) / torch.tensor(force).norm()
+    straight_tip = torch.tensor(robot.base_position, dtype=torch.float64) - robot.length * axis  # against the force
+    assert float((sol.tip[0] - straight_tip).norm()) > 0.5 * robot.length  # it folded over
+    ev = _hessian_eigenvalues(robot, sol)
+    assert float(ev[0]) > -1e-9 * float(ev.abs().max()), ev[:3]

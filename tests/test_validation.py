@@ -187,5 +187,11 @@ def test_solve_tip_force_balances_a_stiff_weightless_rod():
     target = torch.tensor([[700.0, 0.0, -550.0]], dtype=torch.float64)
     sol = tc.solve(CANTILEVER, target)
     assert sol.converged.all()
-    fwd = tc.equilibrium(CANTILEVER, tip_force=sol.tip_force, init=sol)
+    # the held shape is an equilibrium under its tip force as a dead load (no fallbacks: as it is)
+    fwd = tc.equilibrium(CANTILEVER, tip_force=sol.tip_force, init=sol, config=tc.LMConfig(continuation=0))
     assert torch.allclose(fwd.tip, target, atol=1e-6)
+    # but not a stable one under that load (this force pulls the tip up and back): by default the
+    # forward model leaves it for a minimum of the energy
+    assert (_forward_hessian_min_eig(CANTILEVER, sol) < 0).all()
+    stable = tc.equilibrium(CANTILEVER, tip_force=sol.tip_force, init=sol)
+    assert stable.converged.all() and (_forward_hessian_min_eig(CANTILEVER, stable) > 0).all()

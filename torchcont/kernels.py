@@ -1009,6 +1009,49 @@ if numba is not None:
             )  # fmt: skip
 
     @njit(parallel=True, **_jit)
+    def _positive_definite_batch(Jd, Ju, out):
+        """out[b]: the symmetric block-tridiagonal matrix (diagonal Jd[b], super-diagonal Ju[b],
+        3×3 blocks) is positive definite (a block Cholesky whose pivots all stay > 0)."""
+        for b in prange(Jd.shape[0]):
+            n = Jd.shape[1]
+            S = np.empty((3, 3))
+            L = np.zeros((3, 3))
+            X = np.empty((3, 3))
+            ok = True
+            for i in range(3):
+                for j in range(3):
+                    S[i, j] = 0.5 * (Jd[b, 0, i, j] + Jd[b, 0, j, i])
+            for k in range(n):
+                for j in range(3):  # L Lᵀ = S
+                    v = S[j, j]
+                    for m in range(j):
+                        v -= L[j, m] * L[j, m]
+                    if not v > 0.0:
+                        ok = False
+                        break
+                    L[j, j] = math.sqrt(v)
+                    for i in range(j + 1, 3):
+                        w = S[i, j]
+                        for m in range(j):
+                            w -= L[i, m] * L[j, m]
+                        L[i, j] = w / L[j, j]
+                if not ok or k == n - 1:
+                    break
+                for c in range(3):  # X = L⁻¹ U_k (forward substitution, column by column)
+                    for i in range(3):
+                        w = Ju[b, k, i, c]
+                        for m in range(i):
+                            w -= L[i, m] * X[m, c]
+                        X[i, c] = w / L[i, i]
+                for i in range(3):  # S = D_{k+1} − XᵀX
+                    for j in range(3):
+                        v = 0.5 * (Jd[b, k + 1, i, j] + Jd[b, k + 1, j, i])
+                        for m in range(3):
+                            v -= X[m, i] * X[m, j]
+                        S[i, j] = v
+            out[b] = ok
+
+    @njit(parallel=True, **_jit)
     def _evaluate_batch(q, y, D, gforces, target, w0, contacts, hessian, Fn, Ft, Jd, Ju, Jt, Jc, cslope):
         W, N, off, lam, inv_rho, frz_mode, frz = contacts
         M = off.shape[1]
@@ -1765,6 +1808,14 @@ def evaluate(problem, state, jacobian: bool = True):
     Jc, slope = np.zeros((B, n, M, 3)), np.zeros((B, M))
     _run(_evaluate_batch, *arrays, jacobian, Fn, Ft, Jd, Ju, Jt, Jc, slope)
     return tuple(torch.from_numpy(x) for x in (Fn, Ft, Jd, Ju, Jt, Jc, slope))
+
+
+def positive_definite(Jd, Ju) -> torch.Tensor:
+    """(B,) bool: the symmetric block-tridiagonal matrices with 3×3 diagonal blocks Jd (B, n, 3, 3)
+    and super-diagonal blocks Ju (B, n, 3, 3) (the last unused) are positive definite."""
+    out = np.empty(Jd.shape[0], dtype=np.bool_)
+    _run(_positive_definite_batch, _array(Jd, *Jd.shape), _array(Ju, *Ju.shape), out)
+    return torch.from_numpy(out)
 
 
 def symmetric_step(Jd, Ju, Jt, Fn, Ft, lam):

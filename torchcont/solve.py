@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import initial, rod
+from . import banded, initial, kernels, rod
 from .contact import solve_contact
 from .lm import LMConfig, LMResult, Status, levenberg_marquardt
 from .obstacles import Cylinder, Cylinders, as_cylinders, signed_distance
@@ -770,12 +770,77 @@ def equilibrium(
     result = levenberg_marquardt(problem, State(q, q.new_zeros(B, 0)), config, active=feasible)
     if config.continuation:
         _load_ramp(problem, result, qb, config)
+    if config.continuation and problem.conservative:
+        _leave_saddles(problem, result, config)
     contact = None
     if cyl is not None:
         contact = solve_contact(problem, result, cyl, config, config.contact, feasible, L)
         result = contact.result
     result.status[~feasible] = int(Status.INFEASIBLE)
     return _finish(robot, problem, result, base, F_ref, None, f, t0, contact)
+
+
+SADDLE_TOL = 1e-9  # smallest Hessian eigenvalue below −this × the largest: not a minimum
+SADDLE_STEP = 0.05  # rad: largest element rotation of the push off a saddle
+SADDLE_TRIES = 3
+SADDLE_ITERATIONS = 300  # LM iterations of each descent from a saddle
+
+
+def _leave_saddles(problem: RodProblem, result, config: LMConfig) -> None:
+    """Second-order check of converged energy-mode solves (in place): a saddle is left downhill.
+
+    A gradient that vanishes is not yet a stable equilibrium: a straight rod under an axial
+    compressive tip force is an equilibrium with zero gradient, and the straight start of the
+    load ramp lands exactly on it. Where the Hessian of the energy (the symmetric Jacobian of the
+    conservative forward problem) has an eigenvalue below −``SADDLE_TOL`` × its largest, the
+    shape is pushed along that eigenvector (largest element rotation ``SADDLE_STEP``) and solved
+    again (up to ``SADDLE_ITERATIONS`` LM iterations), up to ``SADDLE_TRIES`` times; a push is kept
+    only where it converges to a lower energy. Part of the fallbacks: ``config.continuation = 0``
+    turns it off (an equilibrium near ``init`` is then returned as it is, stable or not). Samples
+    that stay on a saddle keep their converged status (they are equilibria).
+    """
+    # the way down from a saddle can be long (a column folding over): a patient stall test
+    descent = dataclasses.replace(
+        config,
+        max_iterations=max(config.max_iterations, SADDLE_ITERATIONS),
+        stall_iterations=max(config.stall_iterations, SADDLE_ITERATIONS),
+    )
+    for _ in range(SADDLE_TRIES):
+        conv = (result.status == int(Status.CONVERGED)).nonzero().squeeze(1)
+        if not conv.numel():
+            return
+        # a block Cholesky (O(n)) clears the minima; the dense eigensolver sees only the rest
+        sub, state = problem.index(conv), result.state.index(conv)
+        if kernels.applies(sub, state, config):
+            Jd, Ju = kernels.evaluate(sub, state)[2:4]
+            suspect = ~kernels.positive_definite(Jd, Ju).to(conv.device)
+        else:
+            _, _, J = sub.evaluate(state)
+            _, suspect = banded.block_tridiagonal_solve(J.Jd, J.Ju, J.Jd.new_zeros(*J.Jd.shape[:3], 1), require_pd=True)
+        if not bool(suspect.any()):
+            return
+        conv = conv[suspect]
+        sub, state = problem.index(conv), result.state.index(conv)
+        H = banded.to_dense(sub.evaluate(state)[2])
+        evals, evecs = torch.linalg.eigh(0.5 * (H + H.mT))
+        saddle = evals[:, 0] < -SADDLE_TOL * evals.abs().amax(1)
+        if not bool(saddle.any()):
+            return
+        si = saddle.nonzero().squeeze(1)
+        v = evecs[si, :, 0].reshape(-1, sub.n, 3)
+        v = v * (SADDLE_STEP / v.norm(dim=-1).amax(1).clamp_min(1e-300))[:, None, None]
+        s_sub = sub.index(si)
+        s_state = state.index(si)
+        e0 = s_sub.energy(s_state)
+        pushed = s_sub.retract(s_state, v, torch.zeros_like(s_state.y), torch.ones_like(e0))
+        res = levenberg_marquardt(s_sub, pushed, descent)
+        better = (res.status == int(Status.CONVERGED)) & (s_sub.energy(res.state) < e0)
+        keep = conv[si[better]]
+        result.state.q[keep] = res.state.q[better]
+        result.residual[keep] = res.residual[better]
+        result.iterations[conv[si]] += res.iterations
+        if not bool(better.any()):
+            return
 
 
 def _load_ramp(problem: RodProblem, result, qb: Tensor, config: LMConfig) -> None:
