@@ -50,3 +50,13 @@ def test_huge_directions_normalise_without_overflow(name, value, unit):
     got = getattr(tc.Robot(**{name: value}), name)
     assert all(np.isfinite(got)) and abs(float(np.linalg.norm(got)) - 1.0) < 1e-15
     assert np.allclose(got, unit, rtol=0, atol=1e-15)
+
+
+def test_robot_takes_numpy_scalars_and_refuses_bools_and_non_vectors():
+    import numpy as np
+
+    r = tc.Robot(length=np.float32(1000.0), weight_per_length=np.float64(0.004), n_sections=np.int64(10))
+    assert type(r.length) is float and r.length == 1000.0 and type(r.n_sections) is int
+    for kw in (dict(n_sections=True), dict(length=True), dict(gravity=5.0), dict(base_position=None)):
+        with pytest.raises(ValueError, match="Robot"):
+            tc.Robot(**kw)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -74,10 +75,11 @@ class Robot:
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float, allow_zero: bool = False) -> None:
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
                 raise ValueError(f"Robot.{name} must be a finite number, got {value!r}")
             if value < 0 or (value == 0 and not allow_zero):
                 raise ValueError(f"Robot.{name} must be {'≥' if allow_zero else '>'} 0, got {value!r}")
+            object.__setattr__(self, name, float(value))  # numpy scalars become plain floats
 
         positive("length", self.length)
         positive("diameter", self.diameter, allow_zero=True)
@@ -85,14 +87,19 @@ class Robot:
         positive("young_modulus", self.young_modulus)
         positive("shear_modulus", self.shear_modulus)
         positive("weight_per_length", self.weight_per_length, allow_zero=True)
-        if not isinstance(self.n_sections, int) or self.n_sections < 1:
+        count = self.n_sections
+        if isinstance(count, bool) or not isinstance(count, numbers.Integral) or count < 1:
             raise ValueError(f"Robot.n_sections must be a positive int, got {self.n_sections!r}")
+        object.__setattr__(self, "n_sections", int(self.n_sections))
         if self.bending_stiffness is not None:
             positive("bending_stiffness", self.bending_stiffness)
         if self.torsional_stiffness is not None:
             positive("torsional_stiffness", self.torsional_stiffness)
         for name, size in (("base_position", 3), ("base_quaternion", 4), ("gravity", 3)):
-            value = tuple(float(v) for v in getattr(self, name))
+            try:
+                value = tuple(float(v) for v in getattr(self, name))
+            except (TypeError, ValueError):
+                raise ValueError(f"Robot.{name} must be {size} finite numbers, got {getattr(self, name)!r}") from None
             if len(value) != size or not all(math.isfinite(v) for v in value):
                 raise ValueError(f"Robot.{name} must be {size} finite numbers, got {getattr(self, name)!r}")
             object.__setattr__(self, name, value)
