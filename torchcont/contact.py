@@ -53,6 +53,7 @@ from .residuals import RodProblem, State
 if TYPE_CHECKING:
     from . import lm
 
+FORCE_TOL_FLOAT32 = 1e-3  # F_ref: in float32 the rows pin the forces only to ρ × 2e-5
 INEXACT_ABOVE = 10.0  # inner solves may be inexact while the violation exceeds this × penetration_tol
 _BOOL_FIELDS = ("marquardt", "cold_restart", "damping_retry", "resume")
 _INT_FIELDS = ("max_outer", "inner_max_iterations", "stall_iterations", "frozen_stall_iterations")
@@ -111,6 +112,7 @@ class ContactConfig:
             augmented Lagrangian leaves free (max(0, λ − ρc) = 0). The contact rows are scaled by
             1/ρ and pin those unknowns only to ρ × the residual; without this test large ρ let
             them hold 1e-3…1e-2 F_ref across gaps of millimetres (measured 2026-12-15, docs/model.md).
+            In float32 at least ``FORCE_TOL_FLOAT32`` (1e-3; see :func:`effective_force_tol`).
         resume: a sample that fails is first solved once more from where its loop stopped (its
             shape and multipliers, as a warm start at ``warm_rho``, without a cold restart): another
             ``max_outer`` outer iterations for the samples whose contact points are still sliding
@@ -203,6 +205,13 @@ class ContactResult:
     penetration: Tensor
     outer: Tensor
     multipliers: Tensor
+
+
+def effective_force_tol(contact: ContactConfig, dtype: torch.dtype) -> float:
+    """``contact.force_tol``, at least ``FORCE_TOL_FLOAT32`` below float64 (measured 2026-12-15, B = 512
+    benchmark targets in float32: 1e-6 converges 94.9 % and 97.1 % (one and three cylinders), 1e-3
+    97.7 % and 100 %)."""
+    return contact.force_tol if dtype == torch.float64 else max(contact.force_tol, FORCE_TOL_FLOAT32)
 
 
 def _candidates(cyl: Cylinders, pos: Tensor, cutoff: float | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -330,6 +339,7 @@ def solve_contact(
     tol_pen, tol_gap = contact.penetration_tol / length, contact.gap_tol / length
     tol = config.tolerance(dt)
     final_tol = max(tol, contact.stall_tol) if dt == torch.float64 else tol
+    force_tol = effective_force_tol(contact, dt)
     zero3 = torch.zeros(3, dtype=dt, device=dev)
     inner_config = dataclasses.replace(
         config,
@@ -467,7 +477,7 @@ def solve_contact(
             fy = torch.where(sel, res.state.y[:, h0:], torch.zeros_like(lc))
             pushes = f_new > 0
             stray = torch.where(pushes, (-fy).clamp_min(0.0), fy.abs()).amax(1)
-            cons = stray <= contact.force_tol
+            cons = stray <= force_tol
             consistent[idx] = cons
             fix = ~cons
             if bool(fix.any()):

@@ -1734,7 +1734,7 @@ def solve_contact(problem, start, cyl, config, inner, free, frozen, contact, act
     node forces (B, K, n+1, 3), penetration (B,), outer iterations (B,), multipliers (B, K, 2n))
     in the problem's dtype."""
     from . import lm
-    from .contact import INEXACT_ABOVE, SEGMENT_END
+    from .contact import INEXACT_ABOVE, SEGMENT_END, effective_force_tol
     from .residuals import State
 
     q0 = start.state.q
@@ -1770,7 +1770,7 @@ def solve_contact(problem, start, cyl, config, inner, free, frozen, contact, act
             INEXACT_ABOVE * contact.penetration_tol / length,
             SEGMENT_END,
             contact.rho_progress,
-            contact.force_tol,
+            effective_force_tol(contact, dt),
             contact.warm_rho,
         ]
     )
