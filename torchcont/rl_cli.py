@@ -15,7 +15,7 @@ episode, maps the configurations it passed through (with contact) to airbag leng
 valve schedule (``torchcont.actuation.planning.build_schedule``) that ``torchcont hardware`` accepts.
 
 Needs gymnasium and stable-baselines3 (``pip install "torchcont[rl]"``) and the ``envs`` package
-of the repository (installed as ``torchcont_envs``). Exit status: 0 ok, 1 the request could not be
+of the repository (``pip install -e ".[rl]"`` installs it as ``envs``). Exit status: 0 ok, 1 the request could not be
 met (an exported episode that missed its goal, or whose airbag lengths leave the stroke without
 ``--clip``), 2 bad input; errors are one line on stderr, ``torchcont: error: …``.
 
@@ -43,17 +43,14 @@ def _err(msg: str) -> None:
 
 
 def _envs():
-    """The repository's env package: ``torchcont_envs`` when installed, else ``envs`` from the checkout."""
+    """The repository's env package ``envs`` (installed by ``pip install -e ".[rl]"``, or the checkout's)."""
     try:
-        import torchcont_envs as envs  # type: ignore[import-not-found]
-    except ImportError:
-        try:
-            import envs  # type: ignore[import-not-found,no-redef]
-        except ImportError as exc:
-            raise ImportError(
-                "torchcont rl needs gymnasium, stable-baselines3 and the envs package of the torchcont repository: "
-                f'pip install -e ".[rl]" in the repository (it installs envs/ as the package envs): {exc}'
-            ) from exc
+        import envs  # type: ignore[import-not-found]
+    except ImportError as exc:
+        raise ImportError(
+            "torchcont rl needs gymnasium, stable-baselines3 and the envs package of the torchcont repository: "
+            f'pip install -e ".[rl]" in the repository (it installs envs/ as the package envs): {exc}'
+        ) from exc
     from importlib import import_module
 
     return envs, import_module(envs.__name__ + ".evaluation")
