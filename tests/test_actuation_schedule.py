@@ -74,9 +74,9 @@ def mutate(fn) -> str:
         ("[]", "must be a JSON object"),
         (mutate(lambda d: d.update(format="x")), "not a torchcont schedule"),
         (mutate(lambda d: d.update(version=99)), "unsupported schedule version"),
-        (mutate(lambda d: d.pop("steps")), "malformed schedule: KeyError"),
-        (mutate(lambda d: d["steps"][0]["pulses"][0].pop("open_ms")), "malformed schedule"),
-        (mutate(lambda d: d["steps"][0]["pulses"][0].update(open_ms=1.5)), "expected an integer"),
+        (mutate(lambda d: d.pop("steps")), "malformed schedule: no 'steps'"),
+        (mutate(lambda d: d["steps"][0]["pulses"][0].pop("open_ms")), "step 0 pulse 0: no 'open_ms'"),
+        (mutate(lambda d: d["steps"][0]["pulses"][0].update(open_ms=1.5)), "open_ms must be an integer, got 1.5"),
         (mutate(lambda d: d["steps"][0]["pulses"][0].update(open_ms=5)), r"step 0 pulse 0: open_ms must be"),
         (mutate(lambda d: d["steps"][0]["pulses"][0].update(action="vent")), "action must be one of"),
         (mutate(lambda d: d["steps"][0]["pulses"][0].update(airbag=30)), r"airbag must be an integer in \[0, 30\)"),
@@ -96,13 +96,27 @@ def mutate(fn) -> str:
         (mutate(lambda d: d["initial_lengths_mm"].__setitem__(5, 120.0)), r"initial_lengths_mm\[5\] = 120.000 mm"),
         (mutate(lambda d: d["steps"][0].update(lengths_mm=[67.5] * 29 + [None])), r"lengths_mm\[29\] must be a finite"),
         (mutate(lambda d: d["limits"].update(max_open_valves=0)), "inconsistent schedule limits"),
-        (mutate(lambda d: d["limits"].update(bogus=1)), "malformed schedule: TypeError"),
-        (mutate(lambda d: d["steps"][0].update(settle_ms=-1)), "expected an integer|settle_ms"),
+        (mutate(lambda d: d["limits"].update(bogus=1)), r"limits: unknown keys \['bogus'\]"),
+        (mutate(lambda d: d["steps"][0].update(settle_ms=-1)), "settle_ms must be an integer ≥ 0"),
+        # hostile input: one ValueError each, never OverflowError / RecursionError / a silent conversion
+        (mutate(lambda d: d["steps"][0].update(settle_ms=1.0)).replace("1.0", "1e999"), "out of the float64 range"),
+        (mutate(lambda d: d["steps"][0].update(settle_ms=1.0)).replace("1.0", "Infinity"), "not a finite number"),
+        (mutate(lambda d: d["steps"][0]["pulses"][0].update(open_ms=10**30)), "integer .* is out of range"),
+        ("[" * 100_000 + "]" * 100_000, "nested more than 64 levels"),
+        ('{"a":' * 70 + "1" + "}" * 70, "nested more than 64 levels"),
+        (mutate(lambda d: d["initial_lengths_mm"].__setitem__(0, "67.5")), r"initial_lengths_mm\[0\] must be a finite"),
+        (mutate(lambda d: d["initial_lengths_mm"].__setitem__(0, True)), r"initial_lengths_mm\[0\] must be a finite"),
+        (mutate(lambda d: d["steps"][0]["pulses"][0].update(airbag=True)), "airbag must be an integer, got True"),
+        (mutate(lambda d: d["limits"].update(max_open_valves="6")), "limits.max_open_valves must be an integer"),
+        (mutate(lambda d: d["limits"].update(min_length_mm=False)), "limits.min_length_mm must be a finite number"),
+        (mutate(lambda d: d.update(steps=5)), "steps must be an array"),
+        (mutate(lambda d: d.update(initial_lengths_mm="67.5")), "initial_lengths_mm must be an array of numbers"),
+        (b"\xff\xfe{", "not UTF-8"),
     ],
 )
 def test_malformed_schedules_are_rejected_with_clear_messages(tmp_path, text, message):
     p = tmp_path / "bad.json"
-    p.write_text(text)
+    p.write_bytes(text if isinstance(text, bytes) else text.encode())
     with pytest.raises(ValueError, match=message) as exc:
         Schedule.load(p)
     assert str(p) in str(exc.value)  # the message names the file

@@ -22,9 +22,9 @@ import json
 import math
 import os
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
+from .. import _io
 from .._io import atomic_write_bytes
 
 ACTIONS = ("inflate", "deflate")
@@ -107,7 +107,9 @@ class Schedule:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "steps", tuple(self.steps))
-        object.__setattr__(self, "initial_lengths_mm", tuple(float(x) for x in self.initial_lengths_mm))
+        object.__setattr__(
+            self, "initial_lengths_mm", _io.numbers(tuple(self.initial_lengths_mm), "initial_lengths_mm")
+        )
         self.validate()
 
     # -- checks ---------------------------------------------------------------------------------
@@ -154,7 +156,7 @@ class Schedule:
         if len(lengths) != self.n_airbags:
             raise ValueError(f"{name} must have {self.n_airbags} values, got {len(lengths)}")
         for k, x in enumerate(lengths):
-            if not (isinstance(x, (int, float)) and math.isfinite(x)):
+            if not (_io.is_number(x) and math.isfinite(x)):
                 raise ValueError(f"{name}[{k}] must be a finite number, got {x!r}")
             if not lim.min_length_mm - 1e-9 <= x <= lim.max_length_mm + 1e-9:
                 raise ValueError(f"{name}[{k}] = {x:.3f} mm is outside [{lim.min_length_mm}, {lim.max_length_mm}] mm")
@@ -205,43 +207,66 @@ class Schedule:
 
     @classmethod
     def from_dict(cls, d: Any) -> Schedule:
-        """Build and validate a schedule from its JSON form; ``ValueError`` says what is wrong."""
-        if not isinstance(d, dict):
-            raise ValueError(f"a schedule must be a JSON object, got {type(d).__name__}")
+        """Build and validate a schedule from its JSON form; ``ValueError`` says what is wrong.
+
+        Numbers must be JSON numbers: ``"67.5"``, ``true`` and non-finite values are refused."""
+        d = _io.json_object(d, "a schedule")
         if d.get("format") != FORMAT:
-            raise ValueError(f"not a torchcont schedule (format {d.get('format')!r}, expected {FORMAT!r})")
+            raise ValueError(f"not a torchcont schedule (format {d.get('format')!r:.40}, expected {FORMAT!r})")
         if d.get("version") != VERSION:
-            raise ValueError(f"unsupported schedule version {d.get('version')!r} (this torchcont reads {VERSION})")
-        metadata = d.get("metadata", {})
-        if not isinstance(metadata, dict):
-            raise ValueError(f"metadata must be a JSON object, got {type(metadata).__name__} {metadata!r:.40}")
-        try:
-            limits = ScheduleLimits(**d.get("limits", {}))
-            steps = tuple(
+            raise ValueError(f"unsupported schedule version {d.get('version')!r:.40} (this torchcont reads {VERSION})")
+        metadata = _io.json_object(d.get("metadata", {}), "metadata")
+        for key in ("n_airbags", "steps", "initial_lengths_mm"):
+            if key not in d:
+                raise ValueError(f"malformed schedule: no {key!r}")
+        n = _io.integer(d["n_airbags"], "n_airbags", 1, 10_000)
+        raw_limits = _io.json_object(d.get("limits", {}), "limits")
+        fields = {f.name: f.type for f in dataclasses.fields(ScheduleLimits)}
+        unknown = sorted(set(raw_limits) - set(fields))
+        if unknown:
+            raise ValueError(f"limits: unknown keys {unknown}")
+        limits = ScheduleLimits(
+            **{
+                k: (_io.integer(v, f"limits.{k}") if fields[k] == "int" else _io.number(v, f"limits.{k}"))
+                for k, v in raw_limits.items()
+            }
+        )
+        if not isinstance(d["steps"], list):
+            raise ValueError(f"steps must be an array, got {type(d['steps']).__name__}")
+        steps = []
+        for k, s in enumerate(d["steps"]):
+            s = _io.json_object(s, f"step {k}")
+            pulses = s.get("pulses", [])
+            if not isinstance(pulses, list):
+                raise ValueError(f"step {k}: pulses must be an array, got {type(pulses).__name__}")
+            ps = []
+            for j, p in enumerate(pulses):
+                at = f"step {k} pulse {j}"
+                p = _io.json_object(p, at)
+                missing = [key for key in ("airbag", "action", "open_ms") if key not in p]
+                if missing:
+                    raise ValueError(f"{at}: no {missing[0]!r}")
+                airbag = _io.integer(p["airbag"], f"{at}: airbag")
+                ps.append(Pulse(airbag, p["action"], _io.integer(p["open_ms"], f"{at}: open_ms")))
+            lengths = s.get("lengths_mm")
+            steps.append(
                 Step(
-                    pulses=tuple(Pulse(int_(p["airbag"]), p["action"], int_(p["open_ms"])) for p in s["pulses"]),
-                    lengths_mm=None if s.get("lengths_mm") is None else tuple(s["lengths_mm"]),
-                    settle_ms=int_(s.get("settle_ms", 0)),
+                    pulses=tuple(ps),
+                    lengths_mm=None if lengths is None else _io.numbers(lengths, f"step {k} lengths_mm", n),
+                    settle_ms=_io.integer(s.get("settle_ms", 0), f"step {k}: settle_ms"),
                 )
-                for s in d["steps"]
             )
-            return cls(
-                n_airbags=int_(d["n_airbags"]),
-                steps=steps,
-                initial_lengths_mm=tuple(d["initial_lengths_mm"]),
-                limits=limits,
-                metadata=dict(metadata),
-            )
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"malformed schedule: {type(exc).__name__}: {exc}") from None
+        return cls(
+            n_airbags=n,
+            steps=tuple(steps),
+            initial_lengths_mm=_io.numbers(d["initial_lengths_mm"], "initial_lengths_mm", n),
+            limits=limits,
+            metadata=dict(metadata),
+        )
 
     @classmethod
     def from_json(cls, text: str) -> Schedule:
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"schedule is not valid JSON: {exc}") from None
-        return cls.from_dict(d)
+        return cls.from_dict(_io.loads_json(text, "schedule"))
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the schedule as JSON atomically (a temporary file, then a rename)."""
@@ -250,18 +275,8 @@ class Schedule:
     @classmethod
     def load(cls, path: str | os.PathLike) -> Schedule:
         """Read and validate a schedule file; ``ValueError`` (with the path) if it is malformed."""
+        d = _io.load_json(path, "schedule")
         try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise ValueError(f"cannot read schedule {path}: {exc.strerror}") from None
-        try:
-            return cls.from_json(text)
+            return cls.from_dict(d)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
-
-
-def int_(x: Any) -> int:
-    """An exact integer from JSON (rejects 1.5 and True)."""
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or int(x) != x:
-        raise TypeError(f"expected an integer, got {x!r}")
-    return int(x)

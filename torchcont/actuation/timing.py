@@ -36,11 +36,11 @@ import dataclasses
 import json
 import math
 import os
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .. import _io
 from .._io import atomic_write_bytes
 
 __all__ = ["INFLATE", "DEFLATE", "HOLD", "Move", "TimingModel", "calibrate", "read_timing_csv"]
@@ -101,10 +101,14 @@ class TimingModel:
         for f in dataclasses.fields(self):
             if f.name in ("measured", "source", "inflate_rms_mm", "deflate_rms_mm"):
                 continue
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"TimingModel.{f.name} must be a finite number, got {v!r}")
-            object.__setattr__(self, f.name, float(v))
+            object.__setattr__(self, f.name, _io.number(getattr(self, f.name), f"TimingModel.{f.name}"))
+        if not isinstance(self.measured, bool):
+            raise ValueError(f"TimingModel.measured must be true or false, got {self.measured!r:.40}")
+        if not isinstance(self.source, str):
+            raise ValueError(f"TimingModel.source must be a string, got {self.source!r:.40}")
+        for name in ("inflate_rms_mm", "deflate_rms_mm"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, _io.number(getattr(self, name), f"TimingModel.{name}"))
         if not 0 < self.min_length < self.max_length:
             raise ValueError(f"TimingModel needs 0 < min_length < max_length, got {self.min_length}, {self.max_length}")
         if not self.inflate_asymptote > self.max_length:
@@ -229,14 +233,9 @@ class TimingModel:
     @classmethod
     def load(cls, path: str | os.PathLike) -> TimingModel:
         """Read parameters written by :meth:`save`; ``ValueError`` names the file if malformed."""
+        d = _io.load_json(path, "timing parameters")
         try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise ValueError(f"cannot read timing parameters {path}: {exc.strerror}") from None
-        try:
-            return cls.from_dict(json.loads(text))
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not valid JSON: {exc}") from None
+            return cls.from_dict(d)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"{path}: {exc}") from None
 

@@ -16,6 +16,8 @@ import argparse
 import json
 import sys
 
+from .. import _io
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``dataset`` command (with ``generate`` and ``info``) to an argparse subparsers object."""
@@ -88,10 +90,25 @@ def _device(arg, env) -> str:
     return "cpu"
 
 
+def _robot_file(path: str):
+    """A Robot from a JSON object of its fields (strict numbers: "300" and true are refused)."""
+    import dataclasses
+
+    from ..robot import Robot
+
+    d = _io.json_object(_io.load_json(path, "robot file"), f"robot file {path}")
+    names = {f.name for f in dataclasses.fields(Robot)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"robot file {path}: unknown fields {unknown} (torchcont.Robot has {sorted(names)})")
+    try:
+        return Robot(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"robot file {path}: {str(exc).splitlines()[0]}") from None
+
+
 def _generate(args) -> int:
     import os
-
-    import torch
 
     from ..lm import LMConfig
     from ..robot import Robot
@@ -105,10 +122,7 @@ def _generate(args) -> int:
         sampling = SamplingConfig(margin=args.margin)
         if args.samples < 1 or args.chunk < 1 or args.elements < 1 or args.seed < 0:
             raise ValueError("--samples, --chunk and --elements must be ≥ 1 and --seed ≥ 0")
-        robot = Robot.paper()
-        if args.robot:
-            with open(args.robot) as f:
-                robot = Robot(**json.load(f))
+        robot = _robot_file(args.robot) if args.robot else Robot.paper()
         if args.obstacles < 0:
             raise ValueError(f"--obstacles must be ≥ 0, got {args.obstacles}")
         if args.obstacles == 0 and args.scenes:
@@ -118,10 +132,8 @@ def _generate(args) -> int:
             if args.obstacles
             else None
         )
-        device = _device(args.device, os.environ)
-        if device.startswith("cuda") and not torch.cuda.is_available():
-            raise ValueError(f"--device {device}: CUDA is not available")
-    except (ValueError, TypeError, OSError, json.JSONDecodeError) as exc:
+        device = str(_io.device(_device(args.device, os.environ)))
+    except (ValueError, TypeError, OSError) as exc:
         return _err(str(exc), 2)
     try:
         summary = generate(
@@ -170,7 +182,8 @@ def info(path) -> dict:
 
     m = storage.read_manifest(path)
     ident = m["identity"]
-    done = storage.completed_chunks(path, storage.identity_hash(ident))
+    scan = storage.scan_chunks(path, storage.identity_hash(ident))
+    done = scan.good
     kept = failed = 0
     for f in done.values():
         h = storage.chunk_header(f)
@@ -185,7 +198,7 @@ def info(path) -> dict:
             with safe_open(str(f), framework="pt") as st:
                 in_contact += int(st.get_tensor("contacts").flatten(1).any(1).sum())
     progress = storage.read_progress(path)
-    solve_s = sum(r["solve_seconds"] for r in progress)
+    solve_s = sum(r["solve_seconds"] for r in progress if _io.is_number(r.get("solve_seconds")))
     return {
         "path": str(path),
         "robot": ident["robot"],
@@ -196,6 +209,8 @@ def info(path) -> dict:
         "chunks": ident["chunks"],
         "chunks_present": len(done),
         "complete": len(done) == ident["chunks"],
+        "chunks_corrupt": {str(k): why for k, (_, why) in sorted(scan.corrupt.items())},
+        "chunks_unverified": len(scan.unverified),
         "kept": kept,
         "failed": failed,
         "failed_share": failed / (kept + failed) if kept + failed else 0.0,
@@ -206,22 +221,24 @@ def info(path) -> dict:
         "in_contact_share": (in_contact / kept if kept else 0.0) if in_contact is not None else None,
         "solver": ident["solver"],
         "torchcont_version": ident["torchcont_version"],
-        "created": m["created"],
+        "created": m.get("created", {}),
     }
 
 
 def _info(args) -> int:
     try:
         d = info(args.path)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ValueError) as exc:  # no dataset there, or a damaged manifest
         return _err(str(exc), 2)
-    except ValueError as exc:
-        return _err(str(exc), 1)
+    code = 1 if d["chunks_corrupt"] else 0
     if args.json:
         print(json.dumps(d))
-        return 0
+        return code
+    for k, why in d["chunks_corrupt"].items():
+        print(f"torchcont: error: chunk {k}: {why}", file=sys.stderr)
     print(
-        f"{d['path']}: torchcont dataset, n = {d['n_elements']}, seed {d['seed']}, created {d['created']['date']}\n"
+        f"{d['path']}: torchcont dataset, n = {d['n_elements']}, seed {d['seed']}, "
+        f"created {d['created'].get('date', '?')}\n"
         f"robot: L = {d['robot']['length']} mm, w = {d['robot']['weight_per_length']} N/mm\n"
         f"chunks: {d['chunks_present']} of {d['chunks']} ({'complete' if d['complete'] else 'INCOMPLETE'}), "
         f"{d['chunk']} targets each\n"
@@ -235,8 +252,19 @@ def _info(args) -> int:
             else "obstacles: none (free space)\n"
         )
         + f"solve time logged: {d['solve_seconds']:.1f} s"
+        + (
+            f"\nCORRUPT: {len(d['chunks_corrupt'])} chunks ({', '.join(d['chunks_corrupt'])}); "
+            "rerun 'torchcont dataset generate' with the same arguments to regenerate them"
+            if d["chunks_corrupt"]
+            else ""
+        )
+        + (
+            f"\nunverified: {d['chunks_unverified']} chunks carry no content hash (written before torchcont 0.2)"
+            if d["chunks_unverified"]
+            else ""
+        )
     )
-    return 0
+    return code
 
 
 def main(argv=None) -> int:

@@ -16,11 +16,13 @@ import json
 import os
 import platform
 import time
+import warnings
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from .. import _io
 from ..lm import LMConfig, Status
 from ..robot import Robot
 from ..solve import solve
@@ -52,6 +54,7 @@ class GenerateSummary:
         attempted_now: targets solved by this call.
         obstacles: the dataset has per-sample obstacles.
         in_contact: kept samples (this shard) whose solution touches an obstacle.
+        chunks_regenerated: chunks found corrupt on disk (content hash) and written again by this call.
     """
 
     path: str
@@ -68,6 +71,7 @@ class GenerateSummary:
     attempted_now: int = 0
     obstacles: bool = False
     in_contact: int = 0
+    chunks_regenerated: int = 0
 
     @property
     def failed(self) -> int:
@@ -82,7 +86,8 @@ class GenerateSummary:
         return "\n".join(
             [
                 f"dataset {self.path} shard {self.shard[0]}/{self.shard[1]}: {self.chunks} chunks "
-                f"({self.chunks_written} written now, {self.chunks_skipped} already on disk)",
+                f"({self.chunks_written} written now, {self.chunks_skipped} already on disk"
+                + (f", {self.chunks_regenerated} corrupt ones regenerated)" if self.chunks_regenerated else ")"),
                 f"samples: {self.attempted} attempted, {self.kept} kept, {self.failed} failed "
                 f"({100 * self.failed_share:.2f}%)",
                 *(
@@ -307,13 +312,17 @@ def generate(
     mine = storage.shard_chunks(ident["chunks"], (i, N))
     storage.remove_stale_temporaries(path / storage.CHUNK_DIR, [storage.chunk_name(k) for k in mine])
     storage.remove_stale_temporaries(path / storage.PROGRESS_DIR, [f"shard-{i}-of-{N}.json"])
-    done = storage.completed_chunks(path, sha)
+    scan = storage.scan_chunks(path, sha)
+    done = {k: f for k, f in scan.good.items() if k in mine}
+    corrupt = sorted(k for k in scan.corrupt if k in mine)
+    for k in corrupt:  # deterministic per chunk: solving it again gives the bytes it should hold
+        warnings.warn(f"{scan.corrupt[k][1]}: regenerating chunk {k}", stacklevel=2)
     todo = [k for k in mine if k not in done]
     progress_file = path / storage.PROGRESS_DIR / f"shard-{i}-of-{N}.json"
-    log = json.loads(progress_file.read_text()) if progress_file.is_file() else {"shard": [i, N], "chunks": []}
+    log = _io.load_json(progress_file, "progress log") if progress_file.is_file() else {"shard": [i, N], "chunks": []}
     log["chunks"] = [r for r in log["chunks"] if r["chunk"] in done]
 
-    covs, attempted, kept, solve_s, written, attempted_now, touching = [], 0, 0, 0.0, 0, 0, 0
+    covs, attempted, kept, solve_s, written, attempted_now, touching, regenerated = [], 0, 0, 0.0, 0, 0, 0, 0
     for k in mine:
         if k in done:
             t = storage.read_chunk(done[k], ("targets", "failed_targets") + (("contacts",) if obstacles else ()))
@@ -347,6 +356,7 @@ def generate(
             in_contact = int(t["contacts"].flatten(1).any(1).sum()) if obstacles is not None else 0
             touching += in_contact
             storage.write_chunk(path, k, t, sha)
+            regenerated += k in corrupt
             solve_s += dt
             written += 1
             attempted_now += len(P)
@@ -383,6 +393,7 @@ def generate(
         chunks=len(mine),
         chunks_written=written,
         chunks_skipped=len(mine) - len(todo),
+        chunks_regenerated=regenerated,
         attempted=attempted,
         kept=kept,
         coverage=cov,

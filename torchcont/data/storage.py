@@ -25,6 +25,7 @@ import json
 import os
 import re
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -40,6 +41,11 @@ MANIFEST = "manifest.json"
 CHUNK_DIR = "chunks"
 PROGRESS_DIR = "progress"
 _CHUNK_RE = re.compile(r"^chunk-(\d{6})\.safetensors$")
+CONTENT_HASH = "content_sha256"  # chunk header key: SHA-256 of the file (see verify_chunk_bytes)
+_HASH_KEY = f'"{CONTENT_HASH}":"'.encode()
+_UNSEALED = b"0" * 64
+_IDENTITY_KEYS = ("robot", "n_elements", "samples", "chunk", "chunks", "seed", "sampling", "solver")
+_UNHASHED_KEYS = {"format", "chunk", "identity_sha256", "kept", "failed"}  # chunks written before the hash
 
 # Per-sample arrays of a chunk file (converged samples only), with their shapes for n elements.
 SAMPLE_FIELDS = (
@@ -162,13 +168,27 @@ def read_manifest(path: Path) -> dict:
     f = Path(path) / MANIFEST
     if not f.is_file():
         raise FileNotFoundError(f"{path} is not a torchcont dataset: {MANIFEST} not found")
-    m = json.loads(f.read_text())
+    m = _io.json_object(_io.load_json(f, "dataset manifest"), str(f))
     if m.get("format") != FORMAT:
-        raise ValueError(f"{f}: format must be {FORMAT!r}, got {m.get('format')!r}")
+        raise ValueError(f"{f}: format must be {FORMAT!r}, got {m.get('format')!r:.40}")
     if m.get("format_version") != FORMAT_VERSION:
         raise ValueError(
-            f"{f}: format_version {m.get('format_version')!r} is not supported (expected {FORMAT_VERSION})"
+            f"{f}: format_version {m.get('format_version')!r:.40} is not supported (expected {FORMAT_VERSION})"
         )
+    ident = m.get("identity")
+    if not isinstance(ident, dict):
+        raise ValueError(f"{f}: no 'identity' object (the settings that made the dataset); the manifest is damaged")
+    missing = [k for k in _IDENTITY_KEYS if k not in ident]
+    if missing:
+        raise ValueError(f"{f}: identity lacks {missing}; the manifest is damaged")
+    for k in ("n_elements", "samples", "chunk", "chunks", "seed"):
+        _io.integer(ident[k], f"{f}: identity.{k}", 0)
+    for k in ("robot", "sampling", "solver"):
+        _io.json_object(ident[k], f"{f}: identity.{k}")
+    if ident["chunks"] != -(-ident["samples"] // max(ident["chunk"], 1)):
+        raise ValueError(f"{f}: identity.chunks does not match samples and chunk; the manifest is damaged")
+    if not isinstance(m.get("created", {}), dict):
+        raise ValueError(f"{f}: 'created' must be a JSON object")
     return m
 
 
@@ -242,7 +262,52 @@ def safetensors_bytes(tensors: dict[str, Tensor], metadata: dict[str, str]) -> b
         offset += len(raw)
     text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
     text += b" " * (-len(text) % 8)
-    return len(text).to_bytes(8, "little") + text + b"".join(blobs)
+    raw = len(text).to_bytes(8, "little") + text + b"".join(blobs)
+    if CONTENT_HASH in metadata:  # seal: the hash of the whole file with the hash's own digits zeroed
+        at = raw.index(_HASH_KEY) + len(_HASH_KEY)
+        if raw[at : at + 64] != _UNSEALED:
+            raise ValueError(f"metadata {CONTENT_HASH!r} must be the placeholder {_UNSEALED.decode()!r}")
+        raw = raw[:at] + hashlib.sha256(raw).hexdigest().encode() + raw[at + 64 :]
+    return raw
+
+
+def verify_chunk_bytes(raw: bytes, name: str = "chunk") -> bool:
+    """Check a chunk file's bytes against the content hash in its own header.
+
+    The hash (``__metadata__.content_sha256``) is the SHA-256 of the whole file with the 64 hex
+    digits of the hash replaced by zeros: it covers the size prefix, the header (shapes, offsets,
+    metadata) and the data, so any changed byte is found.
+
+    Returns:
+        True when the hash matches; False for an intact-looking chunk written before content
+        hashes existed (its metadata holds exactly the keys of that format).
+
+    Raises:
+        ValueError: ``"{name} is corrupt: …"``, the bytes do not match their hash or do not parse.
+    """
+    bad = f"{name} is corrupt"
+    if len(raw) < 8:
+        raise ValueError(f"{bad}: {len(raw)} bytes, shorter than a safetensors size prefix")
+    n = int.from_bytes(raw[:8], "little")
+    if not 2 <= n <= len(raw) - 8:
+        raise ValueError(f"{bad}: header size {n} does not fit the file's {len(raw)} bytes")
+    try:
+        meta = json.loads(raw[8 : 8 + n]).get("__metadata__")
+    except (ValueError, AttributeError):
+        raise ValueError(f"{bad}: its header is not a JSON object") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{bad}: its header has no metadata")
+    at = raw.find(_HASH_KEY, 8, 8 + n)
+    if CONTENT_HASH not in meta or at < 0:
+        if set(meta) == _UNHASHED_KEYS and at < 0:
+            return False
+        raise ValueError(f"{bad}: its header lost the content hash")
+    at += len(_HASH_KEY)
+    stored = raw[at : at + 64]
+    actual = hashlib.sha256(raw[:at] + _UNSEALED + raw[at + 64 :]).hexdigest().encode()
+    if stored != actual:
+        raise ValueError(f"{bad}: its content hash does not match (a changed byte)")
+    return True
 
 
 def write_chunk(path: Path, k: int, tensors: dict[str, Tensor], identity_sha: str) -> Path:
@@ -256,6 +321,7 @@ def write_chunk(path: Path, k: int, tensors: dict[str, Tensor], identity_sha: st
         "identity_sha256": identity_sha,
         "kept": str(int(tensors["targets"].shape[0])),
         "failed": str(int(tensors["failed_targets"].shape[0])),
+        CONTENT_HASH: _UNSEALED.decode(),
     }
     data = safetensors_bytes(tensors, header)
     out = Path(path) / CHUNK_DIR / chunk_name(k)
@@ -301,10 +367,76 @@ def completed_chunks(path: Path, identity_sha: str) -> dict[int, Path]:
 
 
 def read_chunk(file: Path, fields: Sequence[str] | None = None) -> dict[str, Tensor]:
-    from safetensors.torch import load_file
+    """The tensors of a chunk file, after checking its content hash (:func:`verify_chunk_bytes`).
 
-    t = load_file(str(file))
+    A chunk without a hash (written before torchcont 0.2) is read with a warning.
+
+    Raises:
+        ValueError: the file is corrupt (the message says to regenerate it) or lacks a field.
+    """
+    from safetensors.torch import load
+
+    raw = Path(file).read_bytes()
+    try:
+        hashed = verify_chunk_bytes(raw, str(file))
+        t = load(raw)
+    except ValueError as exc:
+        raise ValueError(f"{exc}; rerun 'torchcont dataset generate' (same arguments) to regenerate it") from None
+    except Exception as exc:  # safetensors raises its own error types for malformed files
+        raise ValueError(f"{file} is corrupt ({exc}); rerun 'torchcont dataset generate' to regenerate it") from None
+    if not hashed:
+        warnings.warn(
+            f"chunks of {Path(file).parent.parent} carry no content hash (written before torchcont 0.2): "
+            "they are read unverified; regenerate the dataset to add hashes",
+            stacklevel=2,
+        )
+    missing = [k for k in fields or () if k not in t]
+    if missing:
+        raise ValueError(f"{file} lacks the fields {missing}")
     return t if fields is None else {k: t[k] for k in fields}
+
+
+@dataclasses.dataclass
+class ChunkScan:
+    """Chunk files of a dataset checked byte for byte (:func:`scan_chunks`).
+
+    Attributes:
+        good: chunk index → file, hash verified (or, in ``unverified``, a chunk without a hash).
+        corrupt: chunk index → (file, why): changed bytes, unreadable, or another dataset's chunk.
+        unverified: indices of good chunks written before content hashes existed.
+    """
+
+    good: dict[int, Path]
+    corrupt: dict[int, tuple[Path, str]]
+    unverified: list[int]
+
+
+def scan_chunks(path: Path, identity_sha: str) -> ChunkScan:
+    """Read every chunk file of dataset ``path`` and check its content hash and identity."""
+    scan = ChunkScan({}, {}, [])
+    d = Path(path) / CHUNK_DIR
+    if not d.is_dir():
+        return scan
+    for f in sorted(d.iterdir()):
+        m = _CHUNK_RE.match(f.name)
+        if not m:
+            continue
+        k = int(m.group(1))
+        try:
+            raw = f.read_bytes()
+            hashed = verify_chunk_bytes(raw, f.name)
+            meta = json.loads(raw[8 : 8 + int.from_bytes(raw[:8], "little")])["__metadata__"]
+            if meta.get("format") != FORMAT or meta.get("chunk") != str(k):
+                raise ValueError(f"{f.name} is not chunk {k} of a torchcont dataset")
+            if meta.get("identity_sha256") != identity_sha:
+                raise ValueError(f"{f.name} belongs to another dataset (its identity hash differs from {MANIFEST})")
+        except (OSError, ValueError) as exc:
+            scan.corrupt[k] = (f, str(exc))
+            continue
+        scan.good[k] = f
+        if not hashed:
+            scan.unverified.append(k)
+    return scan
 
 
 def file_sha256(file: Path) -> str:
@@ -331,7 +463,8 @@ def read_progress(path: Path) -> list[dict]:
     d = Path(path) / PROGRESS_DIR
     if d.is_dir():
         for f in sorted(d.glob("shard-*.json")):
-            out.extend(json.loads(f.read_text()).get("chunks", []))
+            log = _io.json_object(_io.load_json(f, "progress log"), str(f))
+            out.extend(r for r in log.get("chunks", []) if isinstance(r, dict) and isinstance(r.get("chunk"), int))
     return sorted(out, key=lambda r: r["chunk"])
 
 
