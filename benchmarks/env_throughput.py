@@ -32,8 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT))
 import common  # noqa: E402
-
-import envs  # noqa: E402
+import torchcont.envs as envs  # noqa: E402
 
 
 def env_case(

@@ -104,7 +104,7 @@ def run(B: int, ns: list[int], threads: list[int], env_N: int) -> list[dict]:
                 rows.append(dict(what=f"solve, init={init}", n=n, threads=th, B=B, old=t[0], new=t[1], its=its))
                 print(rows[-1], flush=True)
         if env_N:
-            import envs
+            import torchcont.envs as envs
 
             def env_step():
                 venv = envs.make_vec("TorchCont/Reach-v0", env_N, seed=0, obstacles=envs.NO_OBSTACLES)

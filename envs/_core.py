@@ -276,7 +276,7 @@ class BatchedCore:
         robot: tc.Robot,
         num_envs: int,
         n_elements: int,
-        max_episode_steps: int,
+        max_episode_steps: int | None,
         success_tolerance_mm: float,
         obstacles: ObstacleSampling,
         rewards: RewardWeights,
@@ -293,8 +293,8 @@ class BatchedCore:
                 f"n_elements must be a multiple of robot.n_sections = {robot.n_sections} (airbag sections), "
                 f"got {n_elements!r}"
             )
-        if not isinstance(max_episode_steps, int) or max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be an int ≥ 1, got {max_episode_steps!r}")
+        if max_episode_steps is not None and (not isinstance(max_episode_steps, int) or max_episode_steps < 1):
+            raise ValueError(f"max_episode_steps must be an int ≥ 1 or None (no limit), got {max_episode_steps!r}")
         if not success_tolerance_mm > 0:
             raise ValueError(f"success_tolerance_mm must be > 0, got {success_tolerance_mm!r}")
         if not isinstance(obstacles, ObstacleSampling):
@@ -425,7 +425,10 @@ class BatchedCore:
         self.distance = d_new
         self.steps += 1
         success = d_new <= self.tol
-        truncated = (self.steps >= self.max_steps) & ~success
+        if self.max_steps is None:  # no limit here: the Gymnasium env leaves it to gymnasium's TimeLimit
+            truncated = torch.zeros_like(success)
+        else:
+            truncated = (self.steps >= self.max_steps) & ~success
         contact = self.sol.contact_forces.norm(dim=-1).sum(-1)
         infeasible = torch.where(ok, infeasible, torch.zeros_like(infeasible))  # a kept state asks for nothing new
         w = self.w

@@ -37,6 +37,17 @@ def info_of(extra: np.ndarray) -> dict[str, Any]:
     }
 
 
+def core_kwargs(kwargs: dict) -> dict:
+    """The single env's arguments for its core, with no time limit of its own: ``gym.make`` adds
+    gymnasium's ``TimeLimit`` (the spec's ``max_episode_steps``, or ``gym.make(..., max_episode_steps=N)``)."""
+    if "max_episode_steps" in kwargs:
+        raise TypeError(
+            "the episode limit of a single env is gymnasium's: gym.make(id, max_episode_steps=N) "
+            "or gymnasium.wrappers.TimeLimit(env, N), not an env argument"
+        )
+    return {**kwargs, "max_episode_steps": None}
+
+
 class CoreEnv(gym.Env):
     """Base of the single environments; subclasses set ``self.core`` and the spaces in ``__init__``."""
 

@@ -11,7 +11,7 @@ import torchcont as tc
 from torchcont.actuation import geometry as airbags
 
 from ._core import BatchedCore, ObstacleSampling, RewardWeights, _index_copy, pad_contacts, robot_key
-from ._gym import CoreEnv
+from ._gym import CoreEnv, core_kwargs
 
 _BANKS: dict = {}
 
@@ -85,7 +85,7 @@ class AirbagCore(BatchedCore):
         num_envs: int = 1,
         n_elements: int = 20,
         max_delta_mm: float = 2.0,
-        max_episode_steps: int = 100,
+        max_episode_steps: int | None = 100,
         success_tolerance_mm: float = 10.0,
         progress_scale_mm: float = 30.0,
         obstacles: ObstacleSampling | None = None,
@@ -203,18 +203,19 @@ class AirbagReachEnv(CoreEnv):
 
     ## Episode End
     ``terminated`` when the tip is within ``success_tolerance_mm`` (default 10 mm) of the goal
-    (``info["is_success"]``); ``truncated`` after ``max_episode_steps`` (default 100). A forward solve
+    (``info["is_success"]``); ``truncated`` by gymnasium's ``TimeLimit`` after the
+    spec's ``max_episode_steps`` (100; ``gym.make(..., max_episode_steps=N)``). A forward solve
     that does not converge leaves the state unchanged (shape and lengths: the command is not
     applied), costs ``failed_solve`` and sets ``info["solve_failed"]``.
 
     ## Arguments
     ``robot`` (default :func:`default_robot`), ``n_elements`` (20, a multiple of 10, ≥ 20),
-    ``max_delta_mm`` (2), ``max_episode_steps`` (100), ``success_tolerance_mm`` (10),
+    ``max_delta_mm`` (2), ``success_tolerance_mm`` (10),
     ``progress_scale_mm`` (30), ``obstacles`` (:class:`ObstacleSampling`), ``rewards``,
     ``device``, ``lm_config``, ``goal_bank_size`` (512), ``render_mode`` (None or "rgb_array").
 
     Example:
-        >>> import gymnasium as gym, envs
+        >>> import gymnasium as gym, torchcont.envs as envs
         >>> env = gym.make("TorchCont/AirbagReach-v0", obstacles=envs.ObstacleSampling(max_count=0))
         >>> obs, info = env.reset(seed=0)
         >>> obs.shape, env.action_space.shape
@@ -222,4 +223,4 @@ class AirbagReachEnv(CoreEnv):
     """
 
     def __init__(self, render_mode: str | None = None, **kwargs) -> None:
-        self._setup(AirbagCore(num_envs=1, **kwargs), render_mode)
+        self._setup(AirbagCore(num_envs=1, **core_kwargs(kwargs)), render_mode)

@@ -148,6 +148,52 @@ class ModelBased:
         return ((self.target - core.lengths) / core.max_delta).clamp(-1.0, 1.0).cpu().numpy()
 
 
+def metadata_path(path: Path) -> Path:
+    """The metadata file of a saved model: ``model.json`` next to ``model.zip``."""
+    return path.with_suffix(".json") if path.suffix == ".zip" else Path(str(path) + ".json")
+
+
+def read_metadata(path: str | Path) -> dict:
+    """The metadata (.json) of the saved model at ``path`` ({} if there is none), read strictly.
+
+    Raises:
+        ValueError: the file is not a JSON object (one line, naming the file).
+    """
+    from torchcont import _io
+
+    meta_path = metadata_path(Path(path))
+    if not meta_path.exists():
+        return {}
+    return _io.json_object(_io.load_json(meta_path, "policy metadata"), f"policy metadata {meta_path}")
+
+
+def vecnormalize_path(path: str | Path, meta: dict) -> Path | None:
+    """The VecNormalize statistics file that the metadata of model ``path`` names, or None.
+
+    The file is unpickled, so it must be a plain file name in the model's own directory (no
+    ``../``, no absolute path, no symbolic link out of it): a model's .json cannot make the loader
+    run a pickle from elsewhere.
+
+    Raises:
+        ValueError: the name is not a plain file name, leaves the directory, or the file is missing.
+    """
+    norm = meta.get("vecnormalize")
+    if norm is None or norm == "":
+        return None
+    folder = Path(path).parent
+    if not isinstance(norm, str) or Path(norm).name != norm or norm in (".", ".."):
+        raise ValueError(
+            f"policy metadata {metadata_path(Path(path))}: vecnormalize must be a file name in {folder}, "
+            f"got {norm!r:.80}"
+        )
+    file = folder / norm
+    if file.resolve().parent != folder.resolve():
+        raise ValueError(f"policy metadata: vecnormalize {norm!r} links out of {folder}; refusing to unpickle it")
+    if not file.is_file():
+        raise ValueError(f"policy metadata names vecnormalize {norm!r}, but {file} does not exist")
+    return file
+
+
 class SB3Policy:
     """A trained stable-baselines3 model (with its VecNormalize statistics, if saved) as a policy.
 
@@ -159,21 +205,25 @@ class SB3Policy:
 
     def __init__(self, path: str | Path, device: str = "cpu", deterministic: bool | None = None, seed: int = 0) -> None:
         path = Path(path)
-        meta_path = path.with_suffix(".json") if path.suffix == ".zip" else Path(str(path) + ".json")
-        self.meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
-        algo = str(self.meta.get("config", {}).get("algo", "ppo")).lower()
+        meta_path = metadata_path(path)
+        self.meta = read_metadata(path)
+        config = self.meta.get("config", {})
+        algo = str(config.get("algo", "ppo") if isinstance(config, dict) else "?").lower()
         from stable_baselines3 import PPO, SAC
 
         cls = {"ppo": PPO, "sac": SAC}.get(algo)
         if cls is None:
             raise ValueError(f"unknown algorithm {algo!r} in {meta_path}; expected 'ppo' or 'sac'")
-        self.model = cls.load(str(path), device=device)
+        norm = vecnormalize_path(path, self.meta)  # checked before anything is unpickled
+        try:
+            self.model = cls.load(str(path), device=device)
+        except Exception as exc:  # SB3 raises zipfile, pickle and torch errors for a damaged file
+            raise ValueError(f"cannot load the {algo.upper()} policy {path}: {type(exc).__name__}: {exc}") from None
         self.obs_rms = None
-        norm = self.meta.get("vecnormalize")
-        if norm:
+        if norm is not None:
             import pickle
 
-            with open(path.parent / norm, "rb") as f:
+            with open(norm, "rb") as f:
                 vn = pickle.load(f)
             self.obs_rms, self.clip_obs, self.epsilon = vn.obs_rms, vn.clip_obs, vn.epsilon
         self.deterministic = (
@@ -250,12 +300,20 @@ def run_episodes(
     frame_env: int = 0,
     record_tips: list | None = None,
     record_solutions: list | None = None,
+    progress: bool = False,
 ) -> EvalResult:
     """Run one episode in each of the core's N envs (seeded) under ``policy``.
 
     ``frames`` (a list) collects rgb frames of env ``frame_env`` (matplotlib needed);
     ``record_tips`` / ``record_solutions`` collect env ``frame_env``'s tip and Solution per step.
+    ``progress``: a tqdm bar on stderr of the finished episodes, with the step count.
     """
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        name = getattr(policy, "name", type(policy).__name__)
+        bar = tqdm(total=core.N, unit="episode", desc=f"{name} on {env_id}", dynamic_ncols=True, leave=False)
     gen = torch.Generator().manual_seed(int(seed))
     core.reset_envs(None, gen)
     N = core.N
@@ -301,7 +359,12 @@ def run_episodes(
         success[act] |= r.success.cpu().numpy()[act]
         if active[frame_env]:
             snap()
+        if bar is not None:
+            bar.update(int((active & done).sum()))
+            bar.set_postfix(step=int(steps.max()), success=int(success.sum()))
         active = active & ~done
+    if bar is not None:
+        bar.close()
     return EvalResult(
         policy=getattr(policy, "name", type(policy).__name__),
         env_id=env_id,

@@ -20,7 +20,7 @@ from ._core import (
     robot_key,
     workspace_points,
 )
-from ._gym import CoreEnv
+from ._gym import CoreEnv, core_kwargs
 
 _START_BANKS: dict = {}
 
@@ -51,7 +51,7 @@ class ReachCore(BatchedCore):
         num_envs: int = 1,
         n_elements: int = 20,
         step_mm: float = 30.0,
-        max_episode_steps: int = 100,
+        max_episode_steps: int | None = 100,
         success_tolerance_mm: float = 10.0,
         max_reach: float = 0.97,
         target_clearance_mm: float | None = 1.0,
@@ -202,23 +202,24 @@ class ReachEnv(CoreEnv):
 
     ## Episode End
     ``terminated`` when the tip is within ``success_tolerance_mm`` (default 10 mm, 1 % of L) of the
-    goal (``info["is_success"]`` is then True); ``truncated`` after ``max_episode_steps`` (default
-    100). **A solve that fails** (any status but CONVERGED: the solver stalled or ran out of
+    goal (``info["is_success"]`` is then True); ``truncated`` by gymnasium's ``TimeLimit`` after the spec's
+    ``max_episode_steps`` (100; ``gym.make(..., max_episode_steps=N)`` changes it, the env itself
+    never truncates). **A solve that fails** (any status but CONVERGED: the solver stalled or ran out of
     iterations, e.g. with the backbone caught on a cylinder; or, with ``target_clearance_mm=None``,
     the target lies inside an inflated obstacle, INFEASIBLE) **leaves the state
     unchanged** (shape, tip, airbag lengths), costs ``failed_solve`` and sets
     ``info["solve_failed"]``; ``info["solver_status"]`` is the raw :class:`torchcont.Status`.
 
     ## Arguments
-    ``robot`` (tc.Robot), ``n_elements`` (20), ``step_mm`` (30), ``max_episode_steps`` (100),
-    ``success_tolerance_mm`` (10), ``max_reach`` (0.97), ``target_clearance_mm`` (1; None: no
-    projection out of the obstacles), ``goal_distance`` ((0.4, 0.9) of L), ``obstacles``
-    (:class:`ObstacleSampling`; ``ObstacleSampling(max_count=0)`` for none),
+    ``robot`` (tc.Robot), ``n_elements`` (20), ``step_mm`` (30), ``success_tolerance_mm`` (10),
+    ``max_reach`` (0.97), ``target_clearance_mm`` (1; None: no projection out of the obstacles),
+    ``goal_distance`` ((0.4, 0.9) of L), ``obstacles`` (:class:`ObstacleSampling`;
+    ``ObstacleSampling(max_count=0)`` for none),
     ``rewards`` (:class:`RewardWeights`), ``device`` ("cpu" or "cuda"), ``lm_config``,
     ``render_mode`` (None or "rgb_array": matplotlib Agg drawing of the robot, goal and cylinders).
 
     Example:
-        >>> import gymnasium as gym, envs
+        >>> import gymnasium as gym, torchcont.envs as envs
         >>> env = gym.make("TorchCont/Reach-v0", obstacles=envs.ObstacleSampling(max_count=0))
         >>> obs, info = env.reset(seed=0)
         >>> obs.shape, env.action_space.shape
@@ -226,4 +227,4 @@ class ReachEnv(CoreEnv):
     """
 
     def __init__(self, render_mode: str | None = None, **kwargs) -> None:
-        self._setup(ReachCore(num_envs=1, **kwargs), render_mode)
+        self._setup(ReachCore(num_envs=1, **core_kwargs(kwargs)), render_mode)

@@ -32,7 +32,12 @@ def render_rgb(core: BatchedCore, i: int = 0, size_px: int = 400) -> np.ndarray:
         targets=core.goal[i : i + 1].cpu(),
         obstacles=core.obstacle_list(i),
         title=f"step {int(core.steps[i])}, distance {d:.0f} mm",
+        max_ticks=4,
     )
+    ax = fig.axes[0]
+    ax.tick_params(labelsize=7, pad=0)  # the figure is drawn at 6.4 in and shown at size_px / 100 in
+    for label in (ax.xaxis.label, ax.yaxis.label, ax.zaxis.label):
+        label.set_fontsize(8)
     fig.set_size_inches(size_px / 100, size_px / 100)
     fig.set_dpi(100)
     canvas = FigureCanvasAgg(fig)

@@ -13,7 +13,7 @@ The N envs share one seeded ``torch.Generator``: ``seed(s)`` followed by ``reset
 convention) makes a run reproducible; env i is not the same episode as a single env seeded s + i.
 
 Example:
-    >>> import envs
+    >>> import torchcont.envs as envs
     >>> venv = envs.make_vec("TorchCont/Reach-v0", num_envs=4, seed=0, obstacles=envs.NO_OBSTACLES)
     >>> venv.reset().shape
     (4, 58)

@@ -11,11 +11,12 @@ import torch
 gym = pytest.importorskip("gymnasium")
 pytest.importorskip("stable_baselines3")
 
-import envs  # noqa: E402
-import envs.evaluation  # noqa: E402
+import torchcont.envs as envs  # noqa: E402
+import torchcont.envs.evaluation  # noqa: E402
+from torchcont.envs._core import ObstacleSampling  # noqa: E402
+from torchcont.envs.vec import make_vec  # noqa: E402
+
 import torchcont as tc  # noqa: E402
-from envs._core import ObstacleSampling  # noqa: E402
-from envs.vec import make_vec  # noqa: E402
 
 FEW = dict(max_episode_steps=8)
 

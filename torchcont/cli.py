@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
+import os
 import sys
+from pathlib import Path
 
 import torch
 
@@ -27,6 +30,9 @@ _SUBCOMMANDS = {
 }
 
 DEFAULT_TARGET = (300.0, 0.0, -800.0)
+PLOT_NAME = "solve.png"  # the file `solve --plot DIR` writes inside DIR
+EXIT_PIPE = 141  # 128 + SIGPIPE: the reader of stdout went away (`torchcont ... | head -1`)
+EXIT_INTERRUPT = 130  # 128 + SIGINT
 
 
 class _Parser(argparse.ArgumentParser):
@@ -63,23 +69,59 @@ def _parser() -> argparse.ArgumentParser:
         help="an infinite cylinder: a point of its axis, its direction and radius (mm); repeatable",
     )
     s.add_argument(
-        "--preset",
+        "--obstacle-preset",
         action="append",
         default=[],
         choices=sorted(PRESETS),
-        help="a cylinder of the paper's Experiment 3 (Sect. 3.4); repeatable",
+        metavar="NAME",
+        help=f"a cylinder of the paper's Experiment 3 (Sect. 3.4): {', '.join(sorted(PRESETS))}; repeatable",
     )
+    s.add_argument("--preset", action="append", default=[], help=argparse.SUPPRESS)  # renamed: a one-line hint
     s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
-    s.add_argument("--plot", metavar="PNG", help="draw the configuration to this file")
+    s.add_argument(
+        "--plot", metavar="PATH", help=f"draw the configuration to this image file (a directory: {PLOT_NAME} in it)"
+    )
     for module in _SUBCOMMANDS.values():
         module.add_parser(sub)
     return p
 
 
+def _error(msg: str, code: int = 2) -> int:
+    print(f"torchcont: error: {msg}", file=sys.stderr)
+    return code
+
+
+def plot_path(arg: str) -> Path:
+    """Where ``--plot ARG`` writes: ARG itself, or ``ARG/solve.png`` for a directory.
+
+    Raises:
+        ValueError: the folder does not exist, or the suffix is not an image format matplotlib writes.
+    """
+    path = Path(arg)
+    if path.is_dir() or arg.endswith(("/", os.sep)):
+        if not path.is_dir():
+            raise ValueError(f"--plot {arg}: no such directory")
+        return path / PLOT_NAME
+    if not path.parent.is_dir():
+        raise ValueError(f"--plot {arg}: the directory {path.parent} does not exist")
+    if path.suffix.lower() not in _PLOT_FORMATS:
+        raise ValueError(f"--plot {arg}: the file name must end in one of {', '.join(_PLOT_FORMATS)}")
+    return path
+
+
+_PLOT_FORMATS = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+
+
 def _solve(args) -> int:
+    if args.preset:
+        return _error("solve --preset is now --obstacle-preset (--preset names a target path in 'airbags schedule')")
     if args.elements < 1:
-        print(f"torchcont: error: --elements must be ≥ 1, got {args.elements}", file=sys.stderr)
-        return 2
+        return _error(f"--elements must be ≥ 1, got {args.elements}")
+    if args.plot:
+        try:
+            args.plot = str(plot_path(args.plot))
+        except ValueError as exc:
+            return _error(str(exc))
     robot = Robot.paper()
     target = torch.tensor([args.target], dtype=torch.float64)
     if not torch.isfinite(target).all():
@@ -90,7 +132,7 @@ def _solve(args) -> int:
     except ValueError as exc:
         print(f"torchcont: error: --obstacle: {exc}", file=sys.stderr)
         return 2
-    obstacles += [Cylinder.preset(name) for name in args.preset]
+    obstacles += [Cylinder.preset(name) for name in args.obstacle_preset]
     if obstacles and args.formulation != "kkt":
         print("torchcont: error: obstacles need --formulation kkt", file=sys.stderr)
         return 2
@@ -98,7 +140,7 @@ def _solve(args) -> int:
     sol = solve(robot, target, n_elements=args.elements, formulation=args.formulation, obstacles=obstacles)
     status = Status(int(sol.status[0]))
     out = {
-        "status": status.name.lower(),
+        "status": status.name,
         "target_mm": list(args.target),
         "tip_mm": sol.tip[0].tolist(),
         "tip_error_mm": float(sol.tip_error[0]),
@@ -120,7 +162,7 @@ def _solve(args) -> int:
         try:
             from .plotting import plot_configuration
 
-            title = f"n = {args.elements}, {status.name.lower()}, tip error {out['tip_error_mm']:.2e} mm"
+            title = f"n = {args.elements}, {status.name}, tip error {out['tip_error_mm']:.2e} mm"
             plot_configuration(sol, robot, targets=target, path=args.plot, title=title, obstacles=obstacles)
         except (ImportError, OSError) as exc:
             print(f"torchcont: error: cannot write the plot: {exc}", file=sys.stderr)
@@ -145,13 +187,32 @@ def _solve(args) -> int:
     return 0 if status == Status.CONVERGED else 1
 
 
-def main(argv: list[str] | None = None) -> int:
+def _run(argv: list[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "solve":
         return _solve(args)
     if args.command in _SUBCOMMANDS:
         return _SUBCOMMANDS[args.command].run(args)
     return 2  # pragma: no cover - argparse requires a command
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``torchcont`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status (docs/cli.md):
+    0 ok, 1 the run finished but the request was not met, 2 bad input, 130 interrupted, 141 the
+    reader of the output went away."""
+    try:
+        try:
+            code = _run(argv)
+        finally:  # also after argparse's SystemExit (--help, --version): a closed pipe shows here, not at exit
+            sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        with contextlib.suppress(OSError):  # stop quietly, as cat does; nothing more can reach the reader
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_PIPE
+    except KeyboardInterrupt:
+        print("torchcont: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPT
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -38,6 +38,17 @@ def set_equal_3d(ax: Any, points: np.ndarray) -> None:
     ax.set_box_aspect((1, 1, 1))
 
 
+def set_ticks(ax: Any, max_ticks: int = 5) -> None:
+    """At most ``max_ticks`` ticks on each axis of a 3D ``ax``, at round values (1, 2, 2.5, 5 × 10^k).
+
+    Matplotlib's default puts 8–10 on an axis of a 3D plot, whose labels (−300, −200, …) overlap
+    on the foreshortened x and y axes."""
+    from matplotlib.ticker import MaxNLocator
+
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_locator(MaxNLocator(nbins=max_ticks, steps=[1, 2, 2.5, 5, 10]))
+
+
 def plot_configuration(
     sol: Solution,
     robot: Robot,
@@ -47,6 +58,7 @@ def plot_configuration(
     force_scale: float | None = None,
     view: tuple[float, float] = (12.0, -35.0),
     obstacles: Any = (),
+    max_ticks: int = 5,
 ):
     """Draw the backbone of every sample of ``sol`` in 3D, with the base, targets and tip forces.
 
@@ -62,6 +74,7 @@ def plot_configuration(
         title: figure title.
         force_scale: mm per N of the tip-force arrows; default: 0.15·L / largest force.
         view: (elevation, azimuth) of the camera, degrees.
+        max_ticks: at most this many labelled ticks per axis (so that 4-digit labels never overlap).
 
     Returns:
         The matplotlib figure (closed if ``path`` was given).
@@ -101,6 +114,7 @@ def plot_configuration(
     g = np.asarray(robot.gravity) * 0.1 * robot.length
     ax.quiver(*base, *g, color="gray", lw=1, arrow_length_ratio=0.3, label="gravity")
     set_equal_3d(ax, np.concatenate(pts))
+    set_ticks(ax, max_ticks)
     ax.view_init(elev=view[0], azim=view[1])
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")

@@ -6,7 +6,7 @@ Subcommands::
                           [--seed S] [--out DIR] [--no-baseline] [--frames]
     torchcont rl export-schedule --policy PATH|straight-line|detour --out schedule.json [--seed S] [--clip]
 
-``evaluate`` runs the episodes in one batched env (``envs.evaluation``), with the scripted baselines
+``evaluate`` runs the episodes in one batched env (``torchcont.envs.evaluation``), with the scripted baselines
 of the env on the same seeded episodes (for Reach the straight-line tip motion and the detour that
 slides around the cylinders, for AirbagReach the model-based controller), prints the success rate,
 final distance, contact force and path length, and writes ``report.md``, ``results.json`` and
@@ -14,10 +14,12 @@ final distance, contact force and path length, and writes ``report.md``, ``resul
 episode, maps the configurations it passed through (with contact) to airbag lengths and writes the
 valve schedule (``torchcont.actuation.planning.build_schedule``) that ``torchcont hardware`` accepts.
 
-Needs gymnasium and stable-baselines3 (``pip install "torchcont[rl]"``) and the ``envs`` package
-of the repository (``pip install -e ".[rl]"`` installs it as ``envs``). Exit status: 0 ok, 1 the request could not be
-met (an exported episode that missed its goal, or whose airbag lengths leave the stroke without
-``--clip``), 2 bad input; errors are one line on stderr, ``torchcont: error: …``.
+Needs gymnasium and stable-baselines3 (``pip install -e ".[rl]"``, which installs the envs as
+``torchcont.envs``). Progress goes to stderr (``--no-progress``: none). Exit status (docs/cli.md):
+0 ok, 1 the request could not be met (an exported episode that missed its goal, or whose airbag
+lengths leave the stroke without ``--clip``), 2 bad input; errors are one line on stderr,
+``torchcont: error: …``. A policy's ``.json`` may name its VecNormalize file only inside the
+policy's own directory (that file is unpickled).
 
 Example:
     >>> import argparse
@@ -43,17 +45,16 @@ def _err(msg: str) -> None:
 
 
 def _envs():
-    """The repository's env package ``envs`` (installed by ``pip install -e ".[rl]"``, or the checkout's)."""
+    """The env package ``torchcont.envs`` and its ``evaluation`` module."""
     try:
-        import envs  # type: ignore[import-not-found]
+        import torchcont.envs as envs
+        import torchcont.envs.evaluation as evaluation
     except ImportError as exc:
         raise ImportError(
-            "torchcont rl needs gymnasium, stable-baselines3 and the envs package of the torchcont repository: "
-            f'pip install -e ".[rl]" in the repository (it installs envs/ as the package envs): {exc}'
+            "torchcont rl needs gymnasium, stable-baselines3 and torchcont.envs: "
+            f'pip install -e ".[rl]" in the repository: {exc}'
         ) from exc
-    from importlib import import_module
-
-    return envs, import_module(envs.__name__ + ".evaluation")
+    return envs, evaluation
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -77,6 +78,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--frames", action="store_true", help="write PNG frames of episode 0 (needs matplotlib)")
     q.add_argument("--max-steps", type=int, help="episode time limit (default: the env's or the model's)")
     q.add_argument("--device", default="cpu", help="solver device (default cpu)")
+    q.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _action_mode(q)
 
     q = sub.add_parser("export-schedule", help="roll out one Reach episode and write its airbag valve schedule")
@@ -141,8 +143,11 @@ def _policy(spec: str, ev, env_id: str | None, device: str, deterministic: bool 
 
 
 def _evaluate(args) -> int:
+    from . import _io
+
     if args.episodes < 1:
         raise ValueError(f"--episodes must be ≥ 1, got {args.episodes}")
+    args.device = str(_io.device(args.device))
     _, ev = _envs()
     policy, env_id, kw = _policy(args.policy, ev, args.env, args.device, args.deterministic)
     if isinstance(policy, (ev.StraightLine, ev.Detour)) and env_id != ENV_IDS[0]:
@@ -154,13 +159,19 @@ def _evaluate(args) -> int:
             raise ValueError(f"--max-steps must be ≥ 1, got {args.max_steps}")
         kw["max_episode_steps"] = args.max_steps
     results, frames = [], [] if args.frames else None
-    core = ev.make_core(env_id, args.episodes, device=args.device, **kw)
-    results.append(ev.run_episodes(core, policy, args.seed, env_id, frames=frames))
+    runs = [policy]
     if not args.no_baseline and args.policy not in BASELINES:
-        bases = [ev.StraightLine(), ev.Detour()] if env_id == ENV_IDS[0] else [ev.ModelBased()]
-        for base in bases:
-            core = ev.make_core(env_id, args.episodes, device=args.device, **kw)
-            results.append(ev.run_episodes(core, base, args.seed, env_id))
+        runs += [ev.StraightLine(), ev.Detour()] if env_id == ENV_IDS[0] else [ev.ModelBased()]
+    show = not args.no_progress
+    if show:  # the first line within seconds: what runs, and how much of it (a few minutes at 200 episodes)
+        names = ", ".join(getattr(p, "name", type(p).__name__) for p in runs)
+        print(f"evaluating {names} on {env_id}: {args.episodes} episodes each, seed {args.seed}", file=sys.stderr)
+    for k, pol in enumerate(runs):
+        core = ev.make_core(env_id, args.episodes, device=args.device, **kw)
+        results.append(ev.run_episodes(core, pol, args.seed, env_id, frames=frames if k == 0 else None, progress=show))
+        if show:
+            s = results[-1].summary()
+            print(f"  {results[-1].policy}: success {100 * s['success_rate']:.1f} %", file=sys.stderr)
     path = ev.write_report(results, Path(args.out), frames)
     for res in results:
         s, b = res.summary(), res.summary(res.blocked)

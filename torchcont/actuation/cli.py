@@ -107,7 +107,7 @@ def _lengths(args) -> int:
     sol = solve(robot, target, n_elements=args.elements)
     status = Status(int(sol.status[0]))
     if status != Status.CONVERGED:
-        _err(f"the solver ended {status.name.lower()} for target {tuple(args.target)}")
+        _err(f"the solver ended {status.name} for target {tuple(args.target)}")
         return 1
     al = airbag_lengths(robot, sol, mode=args.mode, clip=args.clip)
     if args.json:

@@ -281,7 +281,7 @@ def schedule_for_targets(
         if prev is not None and not bool(sol.converged[0]):
             sol = solve(robot, P[s : s + 1], n_elements=n_elements)
         if not bool(sol.converged[0]) and not allow_unconverged:
-            st = Status(int(sol.status[0])).name.lower()
+            st = Status(int(sol.status[0])).name
             raise ValueError(f"target {s} {tuple(round(v, 2) for v in P[s].tolist())} mm: the solver ended {st}")
         sols.append(sol)
         prev = sol if bool(sol.converged[0]) else prev

@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-if str(ROOT) not in sys.path:  # the envs/ package of the repository
+if str(ROOT) not in sys.path:  # torchcont itself when run from a checkout without pip install
     sys.path.insert(0, str(ROOT))
 
 
@@ -59,15 +59,14 @@ def load_config(path: str, overrides: list[str]) -> dict:
 
 def env_kwargs(cfg: dict) -> dict:
     """The env's keyword arguments from the config (dicts → ObstacleSampling, RewardWeights, Robot)."""
-    from envs.evaluation import env_kwargs_from_config
+    from torchcont.envs.evaluation import env_kwargs_from_config
 
     return env_kwargs_from_config(cfg["env_id"], cfg.get("env_kwargs", {}))
 
 
 def build_envs(cfg: dict):
+    import torchcont.envs as envs
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
-
-    import envs
 
     kw = env_kwargs(cfg)
     dev = cfg.get("device", "cpu")
@@ -184,15 +183,19 @@ def start_from(model, train_env, path: Path) -> None:
     if not path.exists():
         raise SystemExit(f"train.py: error: init_from: no such file {str(path)!r}")
     model.set_parameters(str(path), exact_match=True, device=model.device)
-    meta_path = path.with_suffix(".json")
-    norm = json.loads(meta_path.read_text()).get("vecnormalize") if meta_path.exists() else None
+    from torchcont.envs.evaluation import read_metadata, vecnormalize_path
+
+    try:
+        norm = vecnormalize_path(path, read_metadata(path))
+    except ValueError as exc:
+        raise SystemExit(f"train.py: error: init_from: {exc}") from None
     if norm:
         if not hasattr(train_env, "obs_rms"):
             raise SystemExit("train.py: error: init_from has VecNormalize statistics; set vec_normalize in the config")
-        with open(path.parent / norm, "rb") as f:
+        with open(norm, "rb") as f:
             vn = pickle.load(f)
         train_env.obs_rms, train_env.ret_rms = vn.obs_rms, vn.ret_rms
-    print(f"started from {path}" + (f" with {norm}" if norm else ""), flush=True)
+    print(f"started from {path}" + (f" with {norm.name}" if norm else ""), flush=True)
 
 
 TEACHERS = ("straight-line", "detour")
@@ -201,7 +204,7 @@ TEACHERS = ("straight-line", "detour")
 def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
     """Pretrain a PPO actor (and critic) on a scripted Reach baseline before RL.
 
-    Round 0 rolls out ``steps`` vec steps of the teacher (``envs.evaluation.StraightLine`` or
+    Round 0 rolls out ``steps`` vec steps of the teacher (``torchcont.envs.evaluation.StraightLine`` or
     ``Detour``) with Gaussian action noise ``noise`` in the training env (which also warms up
     VecNormalize's statistics); each of the ``dagger_rounds`` further rounds rolls out the current
     student (noise ``dagger_noise``) and labels the states it visits with the teacher's action
@@ -218,8 +221,7 @@ def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
     """
     import numpy as np
     import torch
-
-    from envs.evaluation import Detour, StraightLine
+    from torchcont.envs.evaluation import Detour, StraightLine
 
     teacher = bc.get("teacher", "straight-line")
     if teacher not in TEACHERS:
