@@ -129,3 +129,33 @@ def test_rl_export_schedule_with_infeasible_lengths_is_exit_1_and_names_the_flag
     assert err.count("\n") == 1 and "needs 33.00 mm, outside [35.0, 100.0] mm" in err
     assert "pass --clip" in err and "clip=True" not in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda text: "[" * 100_000 + "]" * 100_000, "nested more than 64 levels"),
+        (lambda text: text.replace('"inflate_tau_ms": 1500.0', '"inflate_tau_ms": 1e999'), "out of the float64 range"),
+        (lambda text: text.replace('"inflate_tau_ms": 1500.0', '"inflate_tau_ms": Infinity'), "not a finite number"),
+        (lambda text: text.replace('"inflate_tau_ms": 1500.0', '"inflate_tau_ms": "400"'), "must be a finite number"),
+        (lambda text: text.replace('"inflate_tau_ms": 1500.0', '"inflate_tau_ms": true'), "must be a finite number"),
+        (lambda text: text.replace('"measured": false', '"measured": "no"'), "measured must be true or false"),
+    ],
+    ids=["deep", "overflow", "infinity", "string", "boolean", "measured"],
+)
+def test_hostile_timing_files_are_exit_2_with_one_line(tmp_path, capsys, edit, message):
+    timing = tmp_path / "t.json"
+    TimingModel().save(timing)
+    text = json.dumps(json.loads(timing.read_text()))  # one line: "key": value
+    assert '"inflate_tau_ms": 1500.0' in text and '"measured": false' in text
+    timing.write_text(edit(text))
+    out = tmp_path / "s.json"
+    assert main(["airbags", "schedule", "--preset", "line", "--timing", str(timing), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("torchcont: error: ") and message in err, err
+    assert not out.exists()
+
+
+def test_lengths_reports_the_status_as_the_enum_spells_it(capsys):
+    assert main(["airbags", "lengths", "--target", "0", "0", "-1500"]) == 1
+    assert "the solver ended INFEASIBLE" in capsys.readouterr().err

@@ -40,14 +40,19 @@ if str(ROOT) not in sys.path:  # torchcont itself when run from a checkout witho
 
 
 def load_config(path: str, overrides: list[str]) -> dict:
-    cfg = json.loads(Path(path).read_text())
+    from torchcont import _io
+
+    try:
+        cfg = _io.json_object(_io.load_json(path, "config"), f"config {path}")
+    except ValueError as exc:
+        raise SystemExit(f"train.py: error: {exc}") from None
     for item in overrides:
         key, sep, value = item.partition("=")
         if not sep:
             raise SystemExit(f"train.py: error: --set needs key=value, got {item!r}")
         try:
-            v = json.loads(value)
-        except json.JSONDecodeError:
+            v = _io.loads_json(value, f"--set {key}")
+        except ValueError:  # not JSON: the text itself (a name, a path)
             v = value
         node = cfg
         *parents, last = key.split(".")
