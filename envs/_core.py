@@ -3,7 +3,7 @@
 One :class:`BatchedCore` holds the state of N environments as tensors with batch dimension N
 (the solved configuration as a :class:`torchcont.Solution`, goals, airbag lengths, obstacles,
 step counters) and advances all of them with one batched solve per step. The Gymnasium envs are
-cores with N = 1; :class:`envs.vec.BatchedVecEnv` is a core with N environments. The physics,
+cores with N = 1; :class:`torchcont.envs.vec.BatchedVecEnv` is a core with N environments. The physics,
 rewards and episode rules are therefore the same code in both.
 
 Units: mm, N. Observations are in units of the robot length L (see :meth:`BatchedCore.observe`).

@@ -1,6 +1,6 @@
 """A stable-baselines3 ``VecEnv`` that steps N environments in one batched solve.
 
-The N environments are rows of one :class:`envs._core.BatchedCore`: one ``tc.solve`` (Reach) or
+The N environments are rows of one :class:`torchcont.envs._core.BatchedCore`: one ``tc.solve`` (Reach) or
 ``tc.equilibrium`` (AirbagReach) call per step for all of them, on CPU or CUDA, no Python loop over
 environments in the physics, and one tensor → numpy copy per step (observations, terminal
 observations, rewards and flags packed in one array). Episodes that end are reset inside
@@ -51,7 +51,7 @@ class BatchedVecEnv(VecEnv):
     """N torchcont environments as one SB3 ``VecEnv``, advanced by one batched solve per step.
 
     Args:
-        core: a :class:`~envs._core.BatchedCore` (ReachCore or AirbagCore) with ``num_envs`` rows.
+        core: a :class:`~torchcont.envs._core.BatchedCore` (ReachCore or AirbagCore) with ``num_envs`` rows.
         seed: seed of the shared generator (None: from the OS entropy); ``seed()`` re-seeds it at
             the next ``reset()``.
         render_mode: None or "rgb_array" (``get_images`` draws every env; slow, for inspection).

@@ -19,7 +19,7 @@ A placement is accepted if the cylinder inflated by the robot's radius d/2 plus 
 (radius + pad, length + 2·pad) contains neither the base, a point 0.05 L down the base's axis, nor
 the sample's target (scenes: the base points only; targets are then redrawn); ``tries`` candidates
 per slot, the first accepted one is used, else the slot stays empty (mask False). This follows
-``envs._core.ObstacleSampling`` (the RL environment's sampler), but blocks the free *backbone*
+``torchcont.envs.ObstacleSampling`` (the RL environment's sampler), but blocks the free *backbone*
 rather than the straight start-to-goal segment (a dataset has no start configuration).
 
 Everything is drawn from generators seeded by (seed, chunk, stream) (see
@@ -45,7 +45,7 @@ TARGET_ROUNDS = 64  # redraws of a target that falls inside an obstacle of its s
 @dataclasses.dataclass(frozen=True)
 class CylinderSampling:
     """The fields every cylinder sampler shares (datasets: :class:`ObstacleConfig`; envs:
-    ``envs.ObstacleSampling``), validated by :func:`check_sampling`. See the subclasses for what
+    ``torchcont.envs.ObstacleSampling``), validated by :func:`check_sampling`. See the subclasses for what
     ``p_block`` blocks and what is kept clear."""
 
     max_count: int = 3
@@ -97,7 +97,7 @@ class ObstacleConfig(CylinderSampling):
 
 
 def check_sampling(cfg, min_slots: int = 0) -> None:
-    """Validate the cylinder-sampling fields that :class:`ObstacleConfig` and ``envs.ObstacleSampling``
+    """Validate the cylinder-sampling fields that :class:`ObstacleConfig` and ``torchcont.envs.ObstacleSampling``
     share (max_count, min_count, p_block, radius_mm, length_mm, clearance_mm, tries).
 
     Raises:

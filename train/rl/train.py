@@ -4,7 +4,8 @@
 
 Config keys (see ``ppo_reach.json``): ``name``, ``algo`` ("ppo" | "sac"), ``env_id``, ``num_envs``,
 ``total_timesteps``, ``seed``, ``device`` (solver and policy), ``env_kwargs`` (the env's arguments;
-``obstacles`` and ``rewards`` as dicts of :class:`envs.ObstacleSampling` / :class:`envs.RewardWeights`
+``obstacles`` and ``rewards`` as dicts of :class:`torchcont.envs.ObstacleSampling` /
+:class:`torchcont.envs.RewardWeights`
 fields, ``robot`` as a dict of :class:`torchcont.Robot` fields replacing the env's default robot),
 ``algo_kwargs`` (passed to the SB3 constructor), ``vec_normalize`` (VecNormalize arguments or
 null), ``eval`` (``num_envs``, ``seed``, ``eval_freq_steps``, ``n_eval_episodes``),
