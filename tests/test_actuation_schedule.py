@@ -26,7 +26,8 @@ def schedules(draw):
         )
         after = draw(st.none() | st.lists(lengths, min_size=N, max_size=N).map(tuple))
         steps.append(Step(pulses=pulses, lengths_mm=after, settle_ms=draw(st.integers(0, 5000))))
-    meta = draw(st.dictionaries(st.text(max_size=8), st.integers() | st.text(max_size=8), max_size=3))
+    int64 = st.integers(-(2**63) + 1, 2**63 - 1)  # the JSON reader's integer range (torchcont._io)
+    meta = draw(st.dictionaries(st.text(max_size=8), int64 | st.text(max_size=8), max_size=3))
     initial = tuple(draw(st.lists(lengths, min_size=N, max_size=N)))
     return Schedule(n_airbags=N, steps=tuple(steps), initial_lengths_mm=initial, limits=limits, metadata=meta)
 

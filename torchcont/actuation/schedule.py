@@ -93,7 +93,8 @@ class Schedule:
         steps: the steps, executed in order.
         initial_lengths_mm: airbag lengths the schedule starts from, mm (n_airbags values).
         limits: the limits the schedule was planned for.
-        metadata: free JSON-serialisable information (robot, targets, timing parameters, version).
+        metadata: free JSON-serialisable information (robot, targets, timing parameters, version);
+            integers within ±(2^63 − 1), the range the JSON reader accepts.
 
     Raises:
         ValueError: on construction, if any pulse or step breaks the limits (message names the step).
