@@ -21,7 +21,7 @@ from __future__ import annotations
 try:
     import gymnasium
 except ImportError as exc:  # pragma: no cover - depends on the environment
-    raise ImportError('the torchcont environments need gymnasium: pip install "torchcont[rl]"') from exc
+    raise ImportError('the torchcont environments need gymnasium: pip install -e ".[rl]" in the checkout') from exc
 
 from ._core import NO_OBSTACLES, ObstacleSampling, RewardWeights
 from .airbag_reach import AirbagReachEnv, default_robot

@@ -13,7 +13,7 @@ try:
     import gymnasium as gym
     from gymnasium import spaces
 except ImportError as exc:  # pragma: no cover - depends on the environment
-    raise ImportError('the torchcont environments need gymnasium: pip install "torchcont[rl]"') from exc
+    raise ImportError('the torchcont environments need gymnasium: pip install -e ".[rl]" in the checkout') from exc
 
 
 def pack(obs: torch.Tensor, r: StepResult) -> np.ndarray:

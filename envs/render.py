@@ -14,12 +14,12 @@ def render_rgb(core: BatchedCore, i: int = 0, size_px: int = 400) -> np.ndarray:
     real radius) with :func:`torchcont.plotting.plot_configuration`, rasterised off-screen.
 
     Raises:
-        ImportError: matplotlib is missing (``pip install "torchcont[plot]"``).
+        ImportError: matplotlib is missing (``pip install matplotlib``).
     """
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError('render_mode="rgb_array" needs matplotlib: pip install "torchcont[plot]"') from exc
+        raise ImportError('render_mode="rgb_array" needs matplotlib: pip install matplotlib') from exc
     import matplotlib.pyplot as plt
 
     from torchcont.plotting import plot_configuration

@@ -1,4 +1,4 @@
-"""Figures (matplotlib, imported lazily: ``pip install "torchcont[plot]"``)."""
+"""Figures (matplotlib, imported lazily: ``pip install matplotlib`` or ``pip install -e ".[plot]"``)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def _pyplot():
             matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError('plotting needs matplotlib: pip install "torchcont[plot]"') from exc
+        raise ImportError('plotting needs matplotlib: pip install matplotlib (or pip install -e ".[plot]")') from exc
     return plt
 
 
