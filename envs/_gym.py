@@ -13,7 +13,7 @@ try:
     import gymnasium as gym
     from gymnasium import spaces
 except ImportError as exc:  # pragma: no cover - depends on the environment
-    raise ImportError('the torchcont environments need gymnasium: pip install "torchcont[rl]"') from exc
+    raise ImportError('the torchcont environments need gymnasium: pip install -e ".[rl]" in the checkout') from exc
 
 
 def pack(obs: torch.Tensor, r: StepResult) -> np.ndarray:
@@ -35,6 +35,17 @@ def info_of(extra: np.ndarray) -> dict[str, Any]:
         "contact_force_N": float(extra[6]),
         "solver_status": int(extra[7]),
     }
+
+
+def core_kwargs(kwargs: dict) -> dict:
+    """The single env's arguments for its core, with no time limit of its own: ``gym.make`` adds
+    gymnasium's ``TimeLimit`` (the spec's ``max_episode_steps``, or ``gym.make(..., max_episode_steps=N)``)."""
+    if "max_episode_steps" in kwargs:
+        raise TypeError(
+            "the episode limit of a single env is gymnasium's: gym.make(id, max_episode_steps=N) "
+            "or gymnasium.wrappers.TimeLimit(env, N), not an env argument"
+        )
+    return {**kwargs, "max_episode_steps": None}
 
 
 class CoreEnv(gym.Env):

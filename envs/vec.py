@@ -1,6 +1,6 @@
 """A stable-baselines3 ``VecEnv`` that steps N environments in one batched solve.
 
-The N environments are rows of one :class:`envs._core.BatchedCore`: one ``tc.solve`` (Reach) or
+The N environments are rows of one :class:`torchcont.envs._core.BatchedCore`: one ``tc.solve`` (Reach) or
 ``tc.equilibrium`` (AirbagReach) call per step for all of them, on CPU or CUDA, no Python loop over
 environments in the physics, and one tensor → numpy copy per step (observations, terminal
 observations, rewards and flags packed in one array). Episodes that end are reset inside
@@ -13,7 +13,7 @@ The N envs share one seeded ``torch.Generator``: ``seed(s)`` followed by ``reset
 convention) makes a run reproducible; env i is not the same episode as a single env seeded s + i.
 
 Example:
-    >>> import envs
+    >>> import torchcont.envs as envs
     >>> venv = envs.make_vec("TorchCont/Reach-v0", num_envs=4, seed=0, obstacles=envs.NO_OBSTACLES)
     >>> venv.reset().shape
     (4, 58)
@@ -51,7 +51,7 @@ class BatchedVecEnv(VecEnv):
     """N torchcont environments as one SB3 ``VecEnv``, advanced by one batched solve per step.
 
     Args:
-        core: a :class:`~envs._core.BatchedCore` (ReachCore or AirbagCore) with ``num_envs`` rows.
+        core: a :class:`~torchcont.envs._core.BatchedCore` (ReachCore or AirbagCore) with ``num_envs`` rows.
         seed: seed of the shared generator (None: from the OS entropy); ``seed()`` re-seeds it at
             the next ``reset()``.
         render_mode: None or "rgb_array" (``get_images`` draws every env; slow, for inspection).
