@@ -138,3 +138,17 @@ def test_bad_arguments():
         cosserat.equilibrium(STIFF, tip_force=torch.zeros(2, 3, dtype=F64), tip_moment=torch.zeros(3, 3, dtype=F64))
     with pytest.raises(ValueError, match="segments"):
         cosserat.CosseratConfig(segments=0)
+
+
+def test_progress_bar_on_stderr_only_when_asked(capsys):
+    paper = tc.Robot.paper()
+    stiff = dataclasses.replace(paper, bending_stiffness=paper.EI * 1e3, torsional_stiffness=paper.GJ * 1e3)
+    P = [[300.0, 0.0, -900.0]]
+    quiet = cosserat.solve(stiff, P, init="straight")
+    assert capsys.readouterr().err == ""
+    shown = cosserat.solve(stiff, P, init="straight", progress=True)
+    err = capsys.readouterr().err
+    assert "Cosserat (1 targets), stage 1/" in err and "LM iteration" in err
+    assert torch.equal(shown.positions, quiet.positions)  # the bar changes nothing
+    cosserat.solve(stiff, P, init="straight", progress=None)  # None: only on a terminal (pytest's is not)
+    assert capsys.readouterr().err == ""

@@ -9,7 +9,9 @@ import pytest
 
 import torchcont as tc
 import torchcont.reproduce as rp
-from torchcont import figures, reproduce_cli
+from torchcont.reproduce import cli as reproduce_cli
+from torchcont.reproduce import experiments as ex
+from torchcont.reproduce import figures, report, runner
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -94,6 +96,8 @@ def test_quick_run_summary_json_has_the_numbers_of_each_experiment(quick):
         assert c["contact_nodes"][0] == 0 and all(k > 0 for k in c["contact_nodes"][1:])  # point 1 free, 2–5 touch
         assert max(c["penetration_mm"]) < 0.1
     assert s["exp3"]["mirror_asymmetry_mm"] < 1e-3  # E3.2 is E3.1 mirrored in y
+    assert s["warm_up_seconds"] > 0 and s["seconds"] > s["warm_up_seconds"]
+    assert f"of which {s['warm_up_seconds']:.0f} s warm-up before the timed solves" in quick.report.read_text()
 
 
 def test_sia_targets_are_the_three_letters_in_the_plane():
@@ -118,18 +122,18 @@ def test_a_missing_or_failing_baseline_is_reported_not_faked(monkeypatch):
     def broken(robot, targets, n_elements):
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(rp, "_baseline", lambda name: (broken, ""))
+    monkeypatch.setattr(ex, "_baseline", lambda name, progress=False: (broken, ""))
     T = torch.tensor(rp.EXP1_TARGETS, dtype=torch.float64)
-    m = rp._run_baseline("PCC", tc.Robot.paper(), T, 20)
+    m = ex._run_baseline("PCC", tc.Robot.paper(), T, 20)
     assert not m.available and "boom" in m.note and m.status == ["NOT_RUN"] * 5
     assert np.isnan(m.tip_error).all()
-    assert rp._model_cell(m, 0) == "n/a"
-    monkeypatch.setattr(rp, "_baseline", lambda name: (None, "module not there"))
-    assert rp._run_baseline("Cosserat", tc.Robot.paper(), T, 20).note == "module not there"
-    vc = rp._from_solution("VC", tc.solve(tc.Robot.paper(), T), T, 0.0)
-    d = rp._differences({"VC": vc, "PCC": m})
+    assert report._model_cell(m, 0) == "n/a"
+    monkeypatch.setattr(ex, "_baseline", lambda name, progress=False: (None, "module not there"))
+    assert ex._run_baseline("Cosserat", tc.Robot.paper(), T, 20).note == "module not there"
+    vc = ex._from_solution("VC", tc.solve(tc.Robot.paper(), T), T, 0.0)
+    d = ex._differences({"VC": vc, "PCC": m})
     assert np.isnan(d["VC–PCC"]).all()
-    d = rp._differences({"VC": vc, "Cosserat": vc})
+    d = ex._differences({"VC": vc, "Cosserat": vc})
     assert np.all(d["VC–Cosserat"] == 0.0)
 
 
@@ -149,12 +153,12 @@ def _shapes(targets, names=("VC", "PCC", "Cosserat"), missing=("Cosserat",)):
     models = {}
     for k, name in enumerate(names):
         if name in missing:
-            models[name] = rp._missing(name, B, "not available in this test")
+            models[name] = ex._missing(name, B, "not available in this test")
         else:
             pos = _hanging(targets) + 5.0 * k
             models[name] = rp.ModelShapes(name, pos, ["CONVERGED"] * B, np.zeros(B), 0.1)
     return rp.ShapeExperiment(
-        np.asarray(targets, float), [f"P{i + 1}" for i in range(B)], models, rp._differences(models)
+        np.asarray(targets, float), [f"P{i + 1}" for i in range(B)], models, ex._differences(models)
     )
 
 
@@ -185,6 +189,26 @@ def test_fig7_has_one_panel_per_model_plus_the_overlay(tmp_path):
     p = figures.fig7_configurations(exp, tmp_path / "f7.png")
     assert _is_png(p)
     assert set(plt.get_fignums()) <= before  # closed after saving
+
+
+def test_fig7_note_of_an_unconverged_target_does_not_cover_the_axes():
+    import matplotlib.pyplot as plt
+
+    exp = _shapes(np.array(rp.EXP1_TARGETS), names=("VC", "PCC"), missing=())
+    exp.models["PCC"].status[4] = "MAX_ITERATIONS"
+    fig = figures._fig7(exp, tc.Robot.paper(), (15.0, -50.0))
+    try:
+        renderer = fig.canvas.get_renderer()
+        ax = fig.axes[1]  # the PCC panel
+        note = [t for t in ax.texts if t.get_text().startswith("not converged")]
+        assert len(note) == 1 and "P5" in note[0].get_text()
+        box = note[0].get_window_extent(renderer)
+        for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+            labels = [t for t in axis.get_ticklabels() if t.get_text()] + [axis.label]
+            for t in labels:
+                assert not box.overlaps(t.get_window_extent(renderer)), f"the note covers {t.get_text()!r}"
+    finally:
+        plt.close(fig)
 
 
 def test_fig9_and_fig11_draw_headless(tmp_path):
@@ -246,7 +270,7 @@ def test_cli_runs_reproduce_with_its_arguments(tmp_path, monkeypatch, capsys):
         (out / "report.md").parent.mkdir(parents=True, exist_ok=True)
         return rp.Report(out, out / "report.md", out / "summary.json", {}, {}, 0.5)
 
-    monkeypatch.setattr(rp, "run", fake_run)
+    monkeypatch.setattr(runner, "run", fake_run)
     code = reproduce_cli.run(_parse(["reproduce", "--out", str(tmp_path / "o"), "--quick", "--no-progress"]))
     assert code == 0
     assert seen["quick"] is True and seen["progress"] is False and str(seen["out"]).endswith("o")
@@ -255,6 +279,47 @@ def test_cli_runs_reproduce_with_its_arguments(tmp_path, monkeypatch, capsys):
     reproduce_cli.run(_parse(["reproduce", "--out", str(tmp_path / "o"), "--threads", "0"]))
     assert seen["threads"] is None and seen["quick"] is False
     assert reproduce_cli.run(_parse(["reproduce", "--threads", "-1"])) == 2
+
+
+def test_first_run_says_it_compiles_before_the_warm_up_and_opens_the_bar_after(tmp_path, monkeypatch):
+    import io
+
+    stream = io.StringIO()
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def warm_up(robot):
+        seen["said"] = stream.getvalue()
+        seen["bar"] = bar.bar
+        return 12.0
+
+    def fig6(*args, **kwargs):
+        seen["bar_at_fig6"] = bar.bar
+        seen["said_at_fig6"] = stream.getvalue()
+        raise Stop
+
+    bar = ex.Progress(True, stream)
+    monkeypatch.setattr(runner, "kernels_cached", lambda: False)
+    monkeypatch.setattr(runner, "warm_up", warm_up)
+    monkeypatch.setattr(runner, "fig6", fig6)
+    with pytest.raises(Stop):
+        runner._run(tmp_path, True, bar)
+    assert seen["said"].startswith("torchcont reproduce: compiling the solver kernels once (about ")
+    assert seen["bar"] is None  # no bar while compiling: its ETA would include the compilation
+    assert seen["bar_at_fig6"] is not None and "warm-up 12 s" in seen["said_at_fig6"]
+    assert bar.bar is None  # closed on the way out
+    monkeypatch.setattr(runner, "kernels_cached", lambda: True)
+    stream.truncate(0)
+    stream.seek(0)
+    with pytest.raises(Stop):
+        runner._run(tmp_path, True, bar)
+    assert seen["said"].startswith("torchcont reproduce: warming up the solver")
+    quiet = ex.Progress(False, stream)
+    quiet.note("x")
+    quiet.open(3)
+    assert quiet.bar is None
 
 
 def test_run_rejects_bad_threads_and_restores_torch_threads(tmp_path):
@@ -267,5 +332,5 @@ def test_run_rejects_bad_threads_and_restores_torch_threads(tmp_path):
 
 
 def test_json_helper_replaces_nan_and_numpy():
-    out = rp._json({"a": np.array([1.0, math.nan]), "b": (np.float64(2.0), np.int64(3)), "c": np.bool_(True)})
+    out = report.to_json({"a": np.array([1.0, math.nan]), "b": (np.float64(2.0), np.int64(3)), "c": np.bool_(True)})
     assert json.loads(json.dumps(out)) == {"a": [1.0, None], "b": [2.0, 3], "c": True}

@@ -9,12 +9,13 @@ import sys
 
 import torch
 
-from . import __version__, reproduce_cli, rl_cli
+from . import __version__, rl_cli
 from .actuation import cli as airbags_cli
 from .data import cli as dataset_cli
 from .hardware import cli as hw_cli
 from .lm import LMConfig, Status
 from .obstacles import PRESETS, Cylinder
+from .reproduce import cli as reproduce_cli
 from .robot import Robot
 from .solve import solve
 

@@ -50,11 +50,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import torch
 from torch import Tensor
+from tqdm.auto import tqdm
 
 from .. import quaternion as quat
 from ..banded import block_tridiagonal_solve
@@ -242,8 +245,16 @@ class _Problem:
         return out[:, :, 0], A.mT
 
 
-def _lm(problem: _Problem, bar: Tensor, active: Tensor, config: CosseratConfig, tol: float):
-    """Batched LM on the multiple-shooting system; bar (B, K, 13) is updated in place."""
+def _lm(
+    problem: _Problem,
+    bar: Tensor,
+    active: Tensor,
+    config: CosseratConfig,
+    tol: float,
+    report: Callable[[int, int, float], None] | None = None,
+):
+    """Batched LM on the multiple-shooting system; bar (B, K, 13) is updated in place.
+    ``report(iteration, samples still active, their largest residual)`` is called after each iteration."""
     B, K = bar.shape[:2]
     dt, dev = bar.dtype, bar.device
     status = torch.full((B,), int(Status.NOT_RUN), dtype=torch.long, device=dev)
@@ -270,7 +281,7 @@ def _lm(problem: _Problem, bar: Tensor, active: Tensor, config: CosseratConfig, 
         active &= ~done
     best = res.clone()
     since = torch.zeros(B, dtype=torch.long, device=dev)
-    for _ in range(config.max_iterations):
+    for it in range(config.max_iterations):
         idx = active.nonzero().squeeze(1)
         if idx.numel() == 0:
             break
@@ -333,6 +344,9 @@ def _lm(problem: _Problem, bar: Tensor, active: Tensor, config: CosseratConfig, 
         status[idx[div]] = int(Status.DIVERGED)
         status[idx[stall]] = int(Status.STALLED)
         active[idx[conv | div | stall]] = False
+        if report is not None:
+            left = int(active.sum())
+            report(it + 1, left, float(res[active].max()) if left else float(r_new.max()))
     return status, iters, res
 
 
@@ -424,7 +438,7 @@ def _sample(robot: Robot, stage: _Stage, s_points: Tensor, steps: int, g: Tensor
     return _to_physical(y, F_ref, L)
 
 
-def _solve_stage(robot, D, mode, P, F, M, bar_phys, config, active, tol, g, qb) -> _Stage:
+def _solve_stage(robot, D, mode, P, F, M, bar_phys, config, active, tol, g, qb, report=None) -> _Stage:
     """One multiple-shooting solve at stiffness D from the physical guess bar_phys (B, K, 13)."""
     dt, dev = P.dtype, P.device
     B, K = bar_phys.shape[:2]
@@ -439,7 +453,7 @@ def _solve_stage(robot, D, mode, P, F, M, bar_phys, config, active, tol, g, qb) 
         tip_ref = torch.cat((zeros6[:, :3], qb.expand(B, 4), F / F_ref[:, None], M / (F_ref[:, None] * L)), -1)
         rows = list(range(6, 12))
     problem = _Problem(K, config.steps, Dinv, gw, tip_ref, rows, config.fd_step)
-    status, iters, res = _lm(problem, bar, active, config, tol)
+    status, iters, res = _lm(problem, bar, active, config, tol, report)
     return _Stage(_to_physical(bar, F_ref, L), K, D, status, iters, res)
 
 
@@ -456,18 +470,48 @@ def _stiffening(robot: Robot, tension: float, config: CosseratConfig) -> list[fl
     return [k0 ** (1.0 - i / stages) for i in range(stages + 1)]
 
 
-def _run(robot, mode, P, F, M, guess, config, active, t0, n_out) -> Solution:
+def _progress_bar(progress: bool | None, stages: int, B: int) -> tqdm | None:
+    """The tqdm bar of a solve on stderr (one step per continuation stage), or None without one."""
+    if progress is False:
+        return None
+    return tqdm(
+        total=stages,
+        desc=f"Cosserat ({B} targets)",
+        unit="stage",
+        leave=False,
+        file=sys.stderr,
+        disable=None if progress is None else False,  # None: tqdm's own test for a terminal
+    )
+
+
+def _run(robot, mode, P, F, M, guess, config, active, t0, n_out, progress=False) -> Solution:
     """Driver: stiffness continuation (if needed), multiple shooting per stage, output sampling.
 
     ``guess(robot_k)`` returns (positions (B, N+1, 3), quaternions (B, N+1, 4), tip force (B, 3))
-    for the first stage's robot."""
+    for the first stage's robot; ``progress`` as in :func:`solve`."""
+    dt = P.dtype
+    B, L, w = P.shape[0], robot.length, robot.weight_per_length
+    tol = config.tol if config.tol is not None else (1e-7 if dt == torch.float64 else 1e-4)
+    pos, quats, F_guess = guess(robot)
+    factors = _stiffening(robot, float((F_guess.norm(dim=-1) + w * L).max()), config)
+    bar = _progress_bar(progress, len(factors), B)
+    try:
+        stage, iters, dropped, active, last_res = _continuation(
+            robot, mode, P, F, M, guess, config, active, factors, (pos, quats, F_guess), tol, bar
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    return _output(robot, mode, P, F, stage, iters, dropped, active, last_res, factors, t0, n_out, config)
+
+
+def _continuation(robot, mode, P, F, M, guess, config, active, factors, start, tol, bar):
+    """The stages of the stiffness continuation (one without it): the last stage's result."""
     dt, dev = P.dtype, P.device
     B, L, w = P.shape[0], robot.length, robot.weight_per_length
     base, qb, g = robot_tensors(robot, dt, dev)
     D1 = torch.tensor([robot.EI, robot.EI, robot.GJ], dtype=dt, device=dev)
-    tol = config.tol if config.tol is not None else (1e-7 if dt == torch.float64 else 1e-4)
-    pos, quats, F_guess = guess(robot)
-    factors = _stiffening(robot, float((F_guess.norm(dim=-1) + w * L).max()), config)
+    pos, quats, F_guess = start
     stage = None
     iters = torch.zeros(B, dtype=torch.long, device=dev)
     dropped = torch.zeros(B, dtype=torch.bool, device=dev)
@@ -491,17 +535,33 @@ def _run(robot, mode, P, F, M, guess, config, active, t0, n_out) -> Solution:
             s_k = torch.arange(K, dtype=torch.float64) / K
             bar_phys = _sample(robot, stage, s_k, config.steps, g)
             bar_phys[:, 0, :3], bar_phys[:, 0, 3:7] = base, qb
+        report = None
+        if bar is not None:
+            bar.set_description(f"Cosserat ({B} targets), stage {i + 1}/{len(factors)}")
+
+            def report(it, left, res, bar=bar):
+                bar.set_postfix_str(f"LM iteration {it}, {left} unsolved, residual {res:.1e}")
+
         stage = _solve_stage(
-            rk, D1 * k, mode, P, F, M, bar_phys, config, active, tol if last else config.stage_tol, g, qb
+            rk, D1 * k, mode, P, F, M, bar_phys, config, active, tol if last else config.stage_tol, g, qb, report
         )
+        if bar is not None:
+            bar.update()
         iters += stage.iterations
         last_res = torch.where(torch.isfinite(stage.residual), stage.residual, last_res)
         if not last:  # a sample whose state blew up leaves the continuation (reported DIVERGED)
             blown = active & ~torch.isfinite(stage.bar).all((1, 2))
             dropped |= blown
             active = active & ~blown
+    return stage, iters, dropped, active, last_res
 
-    # Output: states at nodes s_i = i·L/n and element midpoints.
+
+def _output(robot, mode, P, F, stage, iters, dropped, active, last_res, factors, t0, n_out, config) -> Solution:
+    """The Solution: states at nodes s_i = i·L/n and element midpoints of the last stage."""
+    dt, dev = P.dtype, P.device
+    B = P.shape[0]
+    base, qb, g = robot_tensors(robot, dt, dev)
+    D1 = torch.tensor([robot.EI, robot.EI, robot.GJ], dtype=dt, device=dev)
     n = n_out
     y = _sample(robot, stage, torch.arange(2 * n + 1, dtype=torch.float64) / (2 * n), config.steps, g)
     pos_n, q_n, nn, mm = y[:, 0::2, :3], y[:, 0::2, 3:7], y[..., 7:10], y[..., 10:13]
@@ -560,6 +620,7 @@ def solve(
     n_elements: int = 20,
     config: CosseratConfig | None = None,
     init: Any = "vc",
+    progress: bool | None = False,
 ) -> Solution:
     """Cosserat-rod inverse model: the equilibrium with p(L) = target and a free tip moment.
 
@@ -571,6 +632,9 @@ def solve(
         init: "vc" (default: the VC model's solution and tip force, :func:`torchcont.solve`),
             "straight" (the straight rod and zero tip force: only for stiff rods), or a
             :class:`~torchcont.Solution` (any model) whose shape and tip force are the guess.
+        progress: a tqdm bar on stderr over the continuation stages, with the LM iteration, the
+            unsolved samples and their residual (the soft paper robot takes tens of seconds per
+            target); None: only when stderr is a terminal; False (default): none.
 
     Returns:
         :class:`~torchcont.Solution`, formulation "cosserat": ``tip_force`` (B, 3) N is n(L), the
@@ -622,7 +686,7 @@ def solve(
         guess = lambda rk: shape  # noqa: E731
     else:
         raise ValueError(f"init must be 'vc', 'straight' or a Solution, got {init!r}")
-    out = _run(robot, "position", P, zeros3, zeros3, guess, config, feasible, t0, int(n_elements))
+    out = _run(robot, "position", P, zeros3, zeros3, guess, config, feasible, t0, int(n_elements), progress)
     out.status[~feasible] = int(Status.INFEASIBLE)
     return out
 
@@ -634,6 +698,7 @@ def equilibrium(
     n_elements: int = 20,
     config: CosseratConfig | None = None,
     init: Any = "vc",
+    progress: bool | None = False,
 ) -> Solution:
     """Cosserat-rod forward model: the equilibrium under gravity and given tip loads.
 
@@ -644,6 +709,7 @@ def equilibrium(
         n_elements: n, output sampling s_i = i·L/n.
         config: :class:`CosseratConfig`.
         init: "vc" (default: :func:`torchcont.equilibrium`'s shape), "straight" or a Solution.
+        progress: a progress bar on stderr, as in :func:`solve`.
 
     Returns:
         :class:`~torchcont.Solution` (formulation "cosserat", ``tip_force`` the given force,
@@ -695,4 +761,4 @@ def equilibrium(
     else:
         raise ValueError(f"init must be 'vc', 'straight' or a Solution, got {init!r}")
     active = torch.ones(B, dtype=torch.bool, device=dev)
-    return _run(robot, "loads", torch.zeros_like(F), F, M, guess, config, active, t0, int(n_elements))
+    return _run(robot, "loads", torch.zeros_like(F), F, M, guess, config, active, t0, int(n_elements), progress)

@@ -1,6 +1,6 @@
 """The figures of ``torchcont reproduce``: one function per figure of the paper (matplotlib, Agg).
 
-Every function takes the results of one experiment of :mod:`torchcont.reproduce` and a PNG path,
+Every function takes the results of one experiment of :mod:`torchcont.reproduce.experiments` and a PNG path,
 draws headless and returns the path. 3D axes have equal scales (:func:`torchcont.plotting.set_equal_3d`)
 and show the clamped base (black square), the targets (red crosses), gravity, obstacles (grey
 wireframes) and contact forces (orange arrows). matplotlib is imported lazily:
@@ -8,7 +8,7 @@ wireframes) and contact forces (orange arrows). matplotlib is imported lazily:
 
 Example:
     >>> import numpy as np, tempfile, os
-    >>> from torchcont.reproduce import ModelShapes, ShapeExperiment
+    >>> from torchcont.reproduce.experiments import ModelShapes, ShapeExperiment
     >>> pos = np.zeros((1, 3, 3)); pos[0, :, 2] = [0.0, -500.0, -1000.0]
     >>> vc = ModelShapes("VC", pos, ["CONVERGED"], np.zeros(1), 0.01)
     >>> exp = ShapeExperiment(pos[:, -1], ["P1"], {"VC": vc}, {})
@@ -21,17 +21,16 @@ Example:
 from __future__ import annotations
 
 import os
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from .plotting import _draw_cylinders, _pyplot, set_equal_3d
-from .robot import Robot
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .reproduce import Fig6Result, ObstacleCase, ShapeExperiment
+from ..plotting import _draw_cylinders, _pyplot, set_equal_3d
+from ..robot import Robot
+from .experiments import PAPER, Fig6Result, ObstacleCase, ShapeExperiment
 
 STYLE = {"VC": "-", "PCC": "--", "PCC+g": "-.", "Cosserat": ":"}
 MARKER = {"VC": "o", "PCC": "s", "PCC+g": "D", "Cosserat": "^"}
@@ -101,15 +100,13 @@ def fig6_error_time(result: Fig6Result, path: str | os.PathLike, robot: Robot | 
     3.04 ms at n = 20, and the VC → Cosserat shape convergence where it was measured.
 
     Args:
-        result: :class:`torchcont.reproduce.Fig6Result`.
+        result: :class:`torchcont.reproduce.experiments.Fig6Result`.
         path: PNG file.
         robot: unused (same signature as the other figures).
 
     Returns:
         ``path``.
     """
-    from .reproduce import PAPER
-
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.3))
     n = np.asarray(result.n)
@@ -187,7 +184,7 @@ def fig7_configurations(
     overlaid (line style per model, colour per target), equal axes shared by all panels.
 
     Args:
-        exp: :class:`torchcont.reproduce.ShapeExperiment`.
+        exp: :class:`torchcont.reproduce.experiments.ShapeExperiment`.
         path: PNG file.
         robot: for the base and gravity (default ``Robot.paper()``).
         view: (elevation, azimuth), degrees.
@@ -195,8 +192,12 @@ def fig7_configurations(
     Returns:
         ``path``.
     """
+    return _save(_fig7(exp, robot or Robot.paper(), view), path)
+
+
+def _fig7(exp: ShapeExperiment, robot: Robot, view: tuple[float, float]) -> Any:
+    """The figure of :func:`fig7_configurations` (not saved, not closed)."""
     plt = pyplot()
-    robot = robot or Robot.paper()
     names = list(exp.models)
     panels = names + (["all"] if len(names) > 1 else [])
     cols = min(3, len(panels))
@@ -233,14 +234,17 @@ def fig7_configurations(
             else:
                 _rods(ax, m.positions, "-", lw=1.8, colors=colours, marker="o")
                 bad = [exp.labels[i] for i, s in enumerate(m.status) if s not in ("CONVERGED", "NOT_RUN")]
-                if bad:
+                if bad:  # at the top, over the empty back panes: the bottom holds the x and y axes
                     ax.text2D(
-                        0.02,
-                        0.02,
+                        0.5,
+                        0.99,
                         "not converged: " + ", ".join(bad),
+                        ha="center",
+                        va="top",
                         transform=ax.transAxes,
                         fontsize=7,
                         color="tab:red",
+                        bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=1.0),
                     )
             ax.set_title(name, fontsize=10)
             if k == 0:
@@ -251,12 +255,10 @@ def fig7_configurations(
         _labels3d(ax, view)
     fig.suptitle("Experiment 1 (Fig. 7a): configurations for the five targets", fontsize=11)
     fig.tight_layout()
-    return _save(fig, path)
+    return fig
 
 
 def _wrap(text: str, width: int = 40) -> str:
-    import textwrap
-
     return "\n".join(textwrap.wrap(text, width)[:4])
 
 
@@ -267,7 +269,7 @@ def fig9_sia(
     letters' plane, and the per-point shape differences between the models.
 
     Args:
-        exp: :class:`torchcont.reproduce.ShapeExperiment` (labels "S1"…, letter = first character).
+        exp: :class:`torchcont.reproduce.experiments.ShapeExperiment` (labels "S1"…, letter = first character).
         path: PNG file.
         robot: for the base and gravity (default ``Robot.paper()``).
         view: (elevation, azimuth) of the 3D panel, degrees.
@@ -359,7 +361,7 @@ def fig11_obstacles(
     same seen along the cylinder's axis (the cylinder is a circle, its inflated radius dashed).
 
     Args:
-        cases: :class:`torchcont.reproduce.ObstacleCase` per cylinder.
+        cases: :class:`torchcont.reproduce.experiments.ObstacleCase` per cylinder.
         path: PNG file.
         robot: for the base and gravity (default ``Robot.paper()``).
         views: (elevation, azimuth) per panel; default (30°, ±60°): from +x, turned towards the axis.

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+from . import runner
 
 DEFAULT_OUT = "reproduce_out"
 
@@ -34,8 +37,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``torchcont reproduce``; 0 ok, 1 failure, 2 bad input (one line on stderr)."""
-    from pathlib import Path
-
     out = Path(args.out)
     threads = getattr(args, "threads", 1)
     if threads < 0:
@@ -45,9 +46,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"torchcont: error: --out must be a folder, got the file {out}", file=sys.stderr)
         return 2
     try:
-        from . import reproduce
-
-        rep = reproduce.run(
+        rep = runner.run(
             out,
             quick=bool(args.quick),
             progress=not getattr(args, "no_progress", False),
