@@ -146,7 +146,7 @@ def run(dataset: Path, checkpoints: list[Path], B: int, rounds: int, paths: int 
 
     def learned(net, with_force):
         with torch.no_grad():
-            q, f = net.predict_all(P)
+            q, f, _ = net.predict(P)
         return solution_init(q, f, robot) if with_force else q
 
     # (name, function giving the Solution, samples solved, start tip error or None, note)
@@ -172,7 +172,7 @@ def run(dataset: Path, checkpoints: list[Path], B: int, rounds: int, paths: int 
     network = {}
     for label, net, path in nets:
         with torch.no_grad():
-            q_net, _ = net.predict_all(P)
+            q_net, _, _ = net.predict(P)
         net_err = tip_error_of(q_net, robot, P)
         network[label] = dict(
             checkpoint=str(path),
@@ -609,7 +609,7 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
 
     def learned(with_multipliers: bool):
         with torch.no_grad():
-            q, f, lam = net.predict_contact(P, cyl)
+            q, f, lam = net.predict(P, cyl)
         return ws.solution_start(robot, q, f, lam if with_multipliers else None)
 
     shipped = checkpoint is None
@@ -650,7 +650,7 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
     # the starts alone: tip error, penetration, contact predicted where the cold solution touches
     L = robot.length
     with torch.no_grad():
-        q_net, _, lam_net = net.predict_contact(P, cyl)
+        q_net, _, lam_net = net.predict(P, cyl)
     nn_start, nn_idx = joint_nearest_start(robot, stored_x, stored_order, T, P, cyl, K)
     starts = {}
     for label, q, lam in (

@@ -36,11 +36,11 @@ def test_prediction_is_unit_with_the_base_fixed():
     net = ws.WarmStart(ROBOT, 7, ws.WarmStartConfig(hidden=(16, 16)))
     P = sample_targets(ROBOT, 9, chunk_generator(0, 0))
     for dtype in (torch.float32, torch.float64):
-        q = net.predict(P.to(dtype))
+        q, f, lam = net.predict(P.to(dtype))
         assert q.shape == (9, 8, 4) and q.dtype == dtype
         assert torch.allclose(q.norm(dim=-1), torch.ones(9, 8, dtype=dtype), atol=1e-5)
         assert torch.allclose(q[:, 0], torch.tensor(ROBOT.base_quaternion, dtype=dtype).expand(9, 4))
-    assert net.predict_tip_force(P).shape == (9, 3)
+        assert f.shape == (9, 3) and f.dtype == dtype and lam.shape == (9, 0, 14)
     with pytest.raises(ValueError, match=r"\(B, 3\)"):
         net.predict(P[:, :2])
     with pytest.raises(ValueError, match="n_elements"):
@@ -55,7 +55,8 @@ def test_save_load_round_trip_and_refusals(tmp_path):
     assert side["n_elements"] == 5 and side["note"] == "test" and side["robot"]["length"] == 1000.0
     back = ws.WarmStart.load(path, ROBOT, 5)
     P = sample_targets(ROBOT, 4, chunk_generator(1, 0))
-    assert torch.equal(back.predict(P), net.predict(P))
+    for a, b in zip(back.predict(P), net.predict(P), strict=True):
+        assert torch.equal(a, b)
     with pytest.raises(ValueError, match="n_elements=5, but n_elements=6"):
         ws.WarmStart.load(path, ROBOT, 6)
     stiff = dataclasses.replace(ROBOT, bending_stiffness=100.0)
@@ -217,3 +218,98 @@ def test_checkpoint_folder_can_be_moved_with_an_environment_variable(tmp_path, m
     assert ws.checkpoint_dir() == tmp_path
     with pytest.raises(ValueError, match="TORCHCONT_CHECKPOINTS"):
         ws.find_checkpoint(tc.Robot.paper(), 20)
+
+
+# ------------------------------------------------------------------------------------------------
+# Damaged checkpoints: one ValueError naming the file, also through tc.solve(init="learned")
+# ------------------------------------------------------------------------------------------------
+
+
+def _damage(kind: str, path, good) -> None:
+    """Write a damaged copy of the checkpoint ``good`` (bytes) to ``path``."""
+    if kind == "truncated":
+        path.write_bytes(good[: len(good) // 2])
+    elif kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "random bytes":
+        path.write_bytes(torch.randint(0, 256, (4096,), generator=torch.Generator().manual_seed(0)).byte().numpy())
+    elif kind == "json text":
+        path.write_text('{"format": "torchcont-warmstart"}')
+    elif kind == "a tensor":
+        torch.save(torch.zeros(3), path)
+    elif kind == "metadata not json":
+        torch.save({"state_dict": {}, "metadata": "{not json"}, path)
+    elif kind == "wrong weights":
+        blob = torch.load(ws.default_checkpoint(), weights_only=True)
+        blob["state_dict"] = {k: v[..., :1] for k, v in blob["state_dict"].items()}
+        torch.save(blob, path)
+    else:
+        raise AssertionError(kind)
+
+
+DAMAGE = ("truncated", "empty", "random bytes", "json text", "a tensor", "metadata not json", "wrong weights")
+
+
+@pytest.mark.parametrize("kind", DAMAGE)
+def test_a_damaged_checkpoint_is_one_value_error_naming_the_file(tmp_path, monkeypatch, kind):
+    src = ws.default_checkpoint()
+    path = tmp_path / "warmstart_damaged.pt"
+    _damage(kind, path, src.read_bytes())
+    side = path.with_name(path.name + ".json")
+    side.write_text(src.with_name(src.name + ".json").read_text())  # the sidecar is intact: lookup finds it
+    with pytest.raises(ValueError, match="warmstart_damaged.pt") as info:
+        ws.WarmStart.load(path, ROBOT, 20)
+    assert "\n" not in str(info.value)
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    P = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64)
+    with pytest.raises(ValueError, match="warmstart_damaged.pt"):
+        tc.solve(ROBOT, P, 20, init="learned")
+
+
+def test_a_damaged_sidecar_is_named_in_the_lookup_error(tmp_path, monkeypatch):
+    src = ws.default_checkpoint()
+    (tmp_path / src.name).write_bytes(src.read_bytes())
+    (tmp_path / (src.name + ".json")).write_text('{"format": "torchcont-warm')
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    with pytest.raises(ValueError, match=r"warmstart_paper_n20.pt.json: the metadata is not valid JSON"):
+        tc.solve(ROBOT, torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64), 20, init="learned")
+    (tmp_path / (src.name + ".json")).write_text('{"format": "torchcont-warmstart", "format_version": 1}')
+    with pytest.raises(ValueError, match="lacks n_elements, robot, architecture"):
+        ws.find_checkpoint(ROBOT, 20)
+
+
+# ------------------------------------------------------------------------------------------------
+# The tip-force guess: its value, not only its shape
+# ------------------------------------------------------------------------------------------------
+
+
+def test_tip_force_is_the_chain_prior_plus_the_network_correction():
+    """f = f_chain + Δf·F_ref exactly (a flipped sign of either term fails)."""
+    net = ws.WarmStart(ROBOT, 6, ws.WarmStartConfig(hidden=(4,), prior="catenary"))
+    correction = torch.tensor([0.02, -0.03, 0.05])  # Δf / F_ref
+    with torch.no_grad():
+        net.net[-1].bias[3 * 6 : 3 * 6 + 3] = correction
+    P = sample_targets(ROBOT, 5, chunk_generator(7, 0))
+    _, f, _ = net.predict(P)
+    _, f_chain = net.prior(P)
+    assert f_chain.norm(dim=1).min() > 0.1  # the chain's tip force is not zero (the check has teeth)
+    assert torch.allclose(f, f_chain.float().double() + (correction * net.f_ref).double(), rtol=1e-5, atol=1e-6)
+
+
+def test_shipped_tip_force_guess_is_near_the_solution_and_used_with_its_sign():
+    P = sample_targets(ROBOT, 32, chunk_generator(2024, 0))
+    q, f = ws.learned_start(ROBOT, P, 20)
+    sol = tc.solve(ROBOT, P, 20)
+    assert sol.converged.all()
+    # measured: median 0.2 %, max 1.0 % of |f|; the chain prior alone is 1.3 %, the network's
+    # correction with its sign flipped 2.7 %
+    rel = (f - sol.tip_force).norm(dim=1) / sol.tip_force.norm(dim=1)
+    assert float(rel.median()) < 0.006 and float(rel.max()) < 0.03
+    # tc.solve uses it as the multiplier's start, with its sign: init="learned" is the same solve as
+    # the start (q, f) given by hand, and the same shape with −f costs many more iterations (measured 97 vs 183)
+    learned = tc.solve(ROBOT, P, 20, init="learned")
+    by_hand = tc.solve(ROBOT, P, 20, init=ws.solution_start(ROBOT, q, f))
+    negated = tc.solve(ROBOT, P, 20, init=ws.solution_start(ROBOT, q, -f))
+    assert torch.equal(learned.iterations, by_hand.iterations)
+    assert learned.converged.all()
+    assert int(negated.iterations.sum()) > 1.4 * int(learned.iterations.sum())

@@ -93,20 +93,20 @@ def test_multipliers_are_non_negative_in_the_given_order():
     net = tiny(prior="none", seed=1)
     with torch.no_grad():
         net.net[-1].bias[3 * 20 + 3 :] += 6.0  # well above the floor
-    q, f, lam = net.predict_contact(P, [BLOCK, SIDE])
+    q, f, lam = net.predict(P, [BLOCK, SIDE])
     assert q.shape == (3, 21, 4) and f.shape == (3, 3) and lam.shape == (3, 2, 40) and lam.dtype == torch.float64
     assert (lam > 0).all()
     # permuting the cylinders permutes their multipliers and changes nothing else
-    q2, f2, lam2 = net.predict_contact(P, [SIDE, BLOCK])
+    q2, f2, lam2 = net.predict(P, [SIDE, BLOCK])
     assert torch.equal(q2, q) and torch.equal(f2, f) and torch.equal(lam2, lam.flip(1))
     # fresh network: (almost) no force, and below the floor exactly zero
-    _, _, lam0 = tiny().predict_contact(P, [BLOCK])
+    _, _, lam0 = tiny().predict(P, [BLOCK])
     assert lam0.shape == (3, 1, 40) and torch.equal(lam0, torch.zeros_like(lam0))
-    st = net.predict_start(P, [BLOCK])
+    st = ws.solution_start(ROBOT, *net.predict(P, [BLOCK]))
     assert isinstance(st, tc.Solution) and st.contact_multipliers.shape == (3, 1, 40)
-    # the free-space outputs are unchanged in layout: (delta, force) from forward()
-    delta, force = net(net.features(P.float(), [BLOCK]))
-    assert delta.shape == (3, 20, 3) and force.shape == (3, 3)
+    # forward(): increments, tip force and multipliers in the canonical slot order (K = 3 slots)
+    delta, force, lam_k = net(net.features(P.float(), [BLOCK]))
+    assert delta.shape == (3, 20, 3) and force.shape == (3, 3) and lam_k.shape == (3, 3, 40)
 
 
 def test_save_load_round_trip_and_refusal_on_wrong_slots(tmp_path):
@@ -116,7 +116,7 @@ def test_save_load_round_trip_and_refusal_on_wrong_slots(tmp_path):
     meta = json.loads((tmp_path / "warmstart_k2.pt.json").read_text())
     assert meta["obstacle_slots"] == 2 and meta["architecture"]["obstacle_slots"] == 2
     back = ws.WarmStart.load(path, ROBOT, 6, obstacle_slots=2)
-    for a, b in zip(back.predict_contact(P, [BLOCK, SIDE]), net.predict_contact(P, [BLOCK, SIDE]), strict=True):
+    for a, b in zip(back.predict(P, [BLOCK, SIDE]), net.predict(P, [BLOCK, SIDE]), strict=True):
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="obstacle_slots=2 .*obstacle_slots=3 was asked"):
         ws.WarmStart.load(path, ROBOT, 6, obstacle_slots=3)
@@ -166,7 +166,7 @@ def test_init_learned_with_obstacles_converges_as_cold(tmp_path, monkeypatch, qu
     monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
     cold = tc.solve(ROBOT, P, 20, obstacles=[BLOCK])
     assert bool(cold.contacts.flatten(1).any(1)[[0, 2]].all())  # the test exercises contact
-    st = net.predict_start(P, [BLOCK])
+    st = ws.solution_start(ROBOT, *net.predict(P, [BLOCK]))
     if quality == "garbage":
         lam = st.contact_multipliers
         assert (lam > 0).all() and float(lam.mean()) > 1.0  # force on every candidate, N
@@ -201,7 +201,7 @@ def test_shipped_obstacle_checkpoint_loads_and_starts_solves():
     assert ws.find_checkpoint(ROBOT, 20, obstacles=3) == path
     assert ws.find_checkpoint(ROBOT, 20) == ws.default_checkpoint()  # free space keeps its network
     with torch.no_grad():
-        q, f, lam = net.predict_contact(P, [BLOCK])
+        q, f, lam = net.predict(P, [BLOCK])
     tip = rod.positions(q, 50.0, torch.zeros(3, dtype=torch.float64))[:, -1]
     assert float((tip - P).norm(dim=1).median()) < 50.0  # near the target (held-out median in the metadata)
     assert (lam >= 0).all() and bool((lam > 0).flatten(1).any(1)[[0, 2]].all())  # predicts contact where there is

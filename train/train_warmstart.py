@@ -132,7 +132,7 @@ def losses(net: ws.WarmStart, batch: dict, w: dict) -> tuple[torch.Tensor, dict]
     L = robot.length
     x = batch["x"]
     prior = (batch["prior_delta"], batch["prior_force"]) if "prior_delta" in batch else None
-    delta, force, lam = net.head(x, prior)
+    delta, force, lam = net(x, prior)
     q = ws.compose(net.base_quaternion, delta)
     pos = rod.positions(q, L / n, net.base)
     terms = {
@@ -180,7 +180,7 @@ def evaluate(net: ws.WarmStart, data: dict, idx: torch.Tensor, w: dict, batch_si
         loss, _ = losses(net, b, w)
         tot += float(loss) * len(b["targets"])
         prior = (b["prior_delta"], b["prior_force"]) if "prior_delta" in b else None
-        delta, f, lam = net.head(b["x"], prior)
+        delta, f, lam = net(b["x"], prior)
         q = ws.compose(net.base_quaternion, delta)
         pos = rod.positions(q, L / net.n_elements, net.base)
         tips.append((pos[:, -1] - b["targets"]).norm(dim=-1))

@@ -1,0 +1,183 @@
+"""Which warm-start network a solve uses: the checkpoint lookup, its cache, and ``init="learned"``.
+
+:func:`learned_start` is what ``tc.solve(..., init="learned")`` calls: it finds a checkpoint made
+for that robot and n in ``checkpoints/`` (or ``$TORCHCONT_CHECKPOINTS``) by the sidecar JSON,
+caches the network, and returns the predicted shape and tip force; with obstacles ``tc.solve``
+calls :func:`learned_contact_start` (a checkpoint with K ≥ C obstacle slots; its multipliers
+start the contact loop in contact). The solver result never depends on the network being good:
+the prediction is only LM's starting point; a bad guess costs iterations, not correctness. A
+damaged checkpoint is a ValueError that names the file.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..obstacles import as_cylinders
+from ..robot import Robot
+from .network import WarmStart, check_metadata, parse_metadata, slots_of
+from .starts import solution_start
+
+
+def default_checkpoint() -> Path:
+    """Path of the shipped checkpoint for the paper robot at n = 20."""
+    return checkpoint_dir() / "warmstart_paper_n20.pt"
+
+
+def checkpoint_dir() -> Path:
+    """Where the learned warm starts are looked for: ``$TORCHCONT_CHECKPOINTS`` if set, else the
+    repository's ``checkpoints/`` folder (an editable install; a wheel does not carry it)."""
+    env = os.environ.get("TORCHCONT_CHECKPOINTS")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "checkpoints"
+
+
+_CACHE: dict = {}
+
+
+def find_checkpoint(
+    robot: Robot, n_elements: int, search: Sequence[str | Path] | None = None, obstacles: int = 0
+) -> Path:
+    """The ``warmstart_*.pt`` in ``search`` (default: ``checkpoints/``) whose sidecar JSON matches.
+
+    Args:
+        robot, n_elements: what the checkpoint must be made for.
+        search: folders or files.
+        obstacles: number of cylinders C of the solve: 0 needs a free-space checkpoint; C > 0 the
+            one with the fewest obstacle slots K ≥ C (the extra slots stay empty, as in its data).
+
+    Raises:
+        ValueError: none matches (the error lists what exists, why each does not fit, and how to
+            train one).
+    """
+    files: list[Path] = []
+    tried, found = [], []
+    for s in search if search is not None else [checkpoint_dir()]:
+        s = Path(s)
+        if s.is_dir():
+            files += sorted(s.glob("warmstart_*.pt"))
+        elif s.exists():
+            files.append(s)
+        else:
+            tried.append(f"{s} does not exist")
+    for f in files:
+        side = f.with_name(f.name + ".json")
+        try:
+            meta = parse_metadata(side.read_text(), str(side))
+            check_metadata(meta, robot, n_elements, str(f), None)
+            K = slots_of(meta)
+            if (obstacles == 0 and K != 0) or (obstacles > 0 and K < obstacles):
+                raise ValueError(f"{f} has {K} obstacle slots")
+            found.append((K, str(f), f))
+        except (OSError, ValueError, KeyError) as exc:
+            tried.append(str(exc))
+    if found:
+        return min(found)[2]
+    where = f" (searched {checkpoint_dir()}; set TORCHCONT_CHECKPOINTS to another folder)"
+    if obstacles:
+        raise ValueError(
+            f"no learned warm start with obstacles for this robot at n_elements={n_elements} with ≥ {obstacles} "
+            f"cylinder slots: " + ("; ".join(tried) if tried else "no checkpoints found") + where + ". Train one: "
+            f"torchcont dataset generate --out DIR --samples 36864 --elements {n_elements} --obstacles "
+            f"{max(obstacles, 3)}, then python train/train_warmstart.py --config train/warmstart_obstacles.json "
+            "--set dataset=DIR --set out=checkpoints/warmstart_NAME.pt; or use init='auto'"
+        )
+    raise ValueError(
+        f"no learned warm start for this robot at n_elements={n_elements}: "
+        + ("; ".join(tried) if tried else "no checkpoints found")
+        + where
+        + ". Train one with train/train_warmstart.py, or use init='auto'"
+    )
+
+
+def load_cached(robot: Robot, n_elements: int, device=None, search=None, obstacles: int = 0) -> WarmStart:
+    """The warm-start network for ``robot``, ``n_elements`` and ``obstacles`` cylinders (see
+    :func:`find_checkpoint`), loaded once and cached (per device and checkpoint folder)."""
+    key = (
+        robot,
+        int(n_elements),
+        str(device or "cpu"),
+        str(checkpoint_dir()) if search is None else tuple(map(str, search)),
+        int(obstacles),
+    )
+    if key not in _CACHE:
+        path = find_checkpoint(robot, n_elements, search, obstacles)
+        meta = parse_metadata(path.with_name(path.name + ".json").read_text(), str(path) + ".json")
+        with torch.inference_mode(False):  # ordinary parameters, also when first loaded inside tc.solve
+            net = WarmStart.load(path, robot, n_elements, slots_of(meta))
+            _CACHE[key] = net.to(device or "cpu")
+    return _CACHE[key]
+
+
+def learned_init(robot: Robot, targets: Tensor, n_elements: int) -> Tensor:
+    """Starting quaternions (B, n+1, 4) for ``tc.solve(..., init="learned")``.
+
+    Args:
+        robot: the robot (a checkpoint for exactly this robot and n must exist in ``checkpoints/``).
+        targets: (B, 3) targets, mm; the result has their dtype and device.
+        n_elements: n.
+
+    Raises:
+        ValueError: no checkpoint for this robot and n, or the one found is unreadable (the
+            message names the file).
+
+    Example:
+        >>> import torchcont as tc
+        >>> P = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64)
+        >>> q = learned_init(tc.Robot.paper(), P, 20)
+        >>> sol = tc.solve(tc.Robot.paper(), P, 20, init=q)
+        >>> bool(sol.converged.all())
+        True
+    """
+    return learned_start(robot, targets, n_elements)[0]
+
+
+def learned_start(robot: Robot, targets: Tensor, n_elements: int) -> tuple[Tensor, Tensor]:
+    """Like :func:`learned_init`, with the predicted tip force (B, 3), N, as well.
+
+    For the kkt solve the tip force is the multiplier's start, y = −f / F_ref (F_ref = EI/L² + wL):
+    with it the shipped network's start needs 3.4 LM iterations on average instead of 4.6
+    (benchmarks/RESULTS.md).
+
+    Example:
+        >>> import torchcont as tc
+        >>> q, f = learned_start(tc.Robot.paper(), torch.tensor([[300.0, 0.0, -800.0]]), 20)
+        >>> tuple(q.shape), tuple(f.shape)
+        ((1, 21, 4), (1, 3))
+    """
+    q, f, _ = load_cached(robot, n_elements, targets.device).predict(targets)
+    return q, f
+
+
+def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstacles):
+    """The start of ``tc.solve(..., obstacles=obstacles, init="learned")``: a :class:`torchcont.Solution`
+    with the predicted shape, tip force and contact multipliers (B, C, 2n), N, of the checkpoint
+    with obstacle slots for this robot and n (:func:`find_checkpoint`). ``tc.solve`` starts Table
+    2's loop from it in contact and re-solves cold the samples that do not converge that way.
+
+    Args:
+        robot: the robot.
+        targets: (B, 3) targets, mm.
+        n_elements: n.
+        obstacles: the cylinders as given to ``tc.solve`` (a :class:`~torchcont.Cylinders` of B or 1
+            samples, or Cylinder objects), C of them.
+
+    Raises:
+        ValueError: no checkpoint with ≥ C obstacle slots for this robot and n (the message says
+            how to train one).
+
+    Example:
+        >>> import torchcont as tc
+        >>> cyl = tc.Cylinder((150.0, 0.0, -400.0), (0.0, 1.0, 0.0), 50.0, 300.0)
+        >>> st = learned_contact_start(tc.Robot.paper(), torch.tensor([[300.0, 0.0, -800.0]]), 20, [cyl])
+        >>> tuple(st.contact_multipliers.shape)
+        (1, 1, 40)
+    """
+    cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
+    count = 0 if cyl is None else cyl.count
+    net = load_cached(robot, n_elements, targets.device, obstacles=count)
+    return solution_start(robot, *net.predict(targets, cyl))
