@@ -306,7 +306,8 @@ def test_first_run_says_it_compiles_before_the_warm_up_and_opens_the_bar_after(t
     monkeypatch.setattr(runner, "fig6", fig6)
     with pytest.raises(Stop):
         runner._run(tmp_path, True, bar)
-    assert seen["said"].startswith("torchcont reproduce: compiling the solver kernels once (about ")
+    said = f"torchcont reproduce: compiling the solver kernels once ({ex.COMPILE_TIME} on 2 cores"
+    assert seen["said"].startswith(said)
     assert seen["bar"] is None  # no bar while compiling: its ETA would include the compilation
     assert seen["bar_at_fig6"] is not None and "warm-up 12 s" in seen["said_at_fig6"]
     assert bar.bar is None  # closed on the way out
@@ -334,3 +335,14 @@ def test_run_rejects_bad_threads_and_restores_torch_threads(tmp_path):
 def test_json_helper_replaces_nan_and_numpy():
     out = report.to_json({"a": np.array([1.0, math.nan]), "b": (np.float64(2.0), np.int64(3)), "c": np.bool_(True)})
     assert json.loads(json.dumps(out)) == {"a": [1.0, None], "b": [2.0, 3], "c": True}
+
+
+def test_the_package_has_no_import_cycle_and_no_import_inside_a_function():
+    from import_graph import ROOT, cycle, graph, imports
+
+    g = graph("reproduce")
+    assert "torchcont.reproduce.figures" in g["torchcont.reproduce.runner"]  # the graph sees the imports
+    assert cycle(g) is None, cycle(g)
+    inner = [(f.name, m) for f in (ROOT / "reproduce").glob("*.py") for m, nested in imports(f) if nested]
+    assert inner == [], inner
+    assert cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]  # the check has teeth

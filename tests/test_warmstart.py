@@ -313,3 +313,13 @@ def test_shipped_tip_force_guess_is_near_the_solution_and_used_with_its_sign():
     assert torch.equal(learned.iterations, by_hand.iterations)
     assert learned.converged.all()
     assert int(negated.iterations.sum()) > 1.4 * int(learned.iterations.sum())
+
+
+def test_the_package_has_no_import_cycle_and_no_import_inside_a_function():
+    from import_graph import ROOT, cycle, graph, imports
+
+    g = graph("warmstart")
+    assert "torchcont.warmstart.network" in g["torchcont.warmstart.checkpoints"]
+    assert cycle(g) is None, cycle(g)
+    inner = [(f.name, m) for f in (ROOT / "warmstart").glob("*.py") for m, nested in imports(f) if nested]
+    assert inner == [], inner

@@ -455,9 +455,11 @@ def _median_ms(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
 # ------------------------------------------------------------------------------------------------
 
 
-COMPILE_SECONDS = 60
-"""About how long the first run compiles the solver kernels on two cores, s (measured on a fresh
-clone, docs/reproduce/README.md)."""
+COMPILE_TIME = "1–2 minutes"
+"""How long a first run compiles the solver kernels on two cores (79–124 s measured on a fresh
+clone with other jobs sharing the cores, docs/reproduce/README.md)."""
+RUN_TIME = {"quick": "10–15 s", "full": "1–2 minutes"}
+"""How long the runs take once the kernels are compiled, on two shared cores (docs/reproduce/README.md)."""
 
 
 def kernels_cached() -> bool | None:

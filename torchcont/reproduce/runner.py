@@ -14,7 +14,8 @@ import torch
 from ..robot import Robot
 from . import figures, report
 from .experiments import (
-    COMPILE_SECONDS,
+    COMPILE_TIME,
+    RUN_TIME,
     Progress,
     experiment1,
     experiment2,
@@ -56,8 +57,9 @@ def run(out_dir: str | os.PathLike, quick: bool = False, progress: bool = True, 
     Args:
         out_dir: folder for report.md, summary.json and the PNG figures (created if missing).
         quick: small n list, small batch, Cosserat on one target of Experiment 1 only, no PCC+g
-            (under a minute on two cores once the kernels are compiled; every figure is still drawn).
-        progress: status lines and a tqdm progress bar on stderr (also for the Cosserat solves).
+            (every figure is still drawn; :data:`~torchcont.reproduce.experiments.RUN_TIME`).
+        progress: status lines and a tqdm progress bar on stderr (also for the Cosserat solves);
+            False: nothing on stderr.
         threads: torch intra-op threads during the run (restored afterwards); ``None`` keeps torch's
             setting. Default 1: the solves here are small batches, and on a 2-core machine shared
             with other processes two threads made the quick run 10× slower (91 s instead of 8 s,
@@ -96,8 +98,8 @@ def _run(out_dir: str | os.PathLike, quick: bool, bar: Progress) -> Report:
     robot = Robot.paper()
     if kernels_cached() is False:
         bar.note(
-            f"torchcont reproduce: compiling the solver kernels once (about {COMPILE_SECONDS} s on 2 cores; "
-            "cached for later runs) …"
+            f"torchcont reproduce: compiling the solver kernels once ({COMPILE_TIME} on 2 cores; cached for "
+            "later runs) …"
         )
     else:
         bar.note("torchcont reproduce: warming up the solver …")
@@ -105,10 +107,8 @@ def _run(out_dir: str | os.PathLike, quick: bool, bar: Progress) -> Report:
     n_list = [5, 20, 50] if quick else [5, 10, 15, 20, 25, 30, 40, 50, 60, 80, 100]
     repeats, batch, batch_repeats = (3, 16, 1) if quick else (7, 256, 3)
     steps = 2 * len(n_list) + (4 if quick else 5) + (2 if quick else 3) + 2 + 4 + 1
-    bar.note(
-        f"torchcont reproduce: warm-up {warm:.0f} s; now the {'quick' if quick else 'full'} run "
-        f"({'under a minute' if quick else 'about 5 minutes'} on 2 cores) …"
-    )
+    mode = "quick" if quick else "full"
+    bar.note(f"torchcont reproduce: warm-up {warm:.0f} s; now the {mode} run ({RUN_TIME[mode]} on 2 cores) …")
     bar.open(steps)
     try:
         f6 = fig6(robot, n_list, repeats, batch, bar, batch_repeats)
