@@ -59,14 +59,14 @@ def test_features_shape_masking_and_invariance():
     with pytest.raises(ValueError, match="3 obstacle slots, got 4 cylinders"):
         ws.obstacle_features(ROBOT, P, [BLOCK, SIDE, FAR, BLOCK], 3)
     with pytest.raises(ValueError, match="no obstacle slots"):
-        ws.WarmStart(ROBOT, 20, ws.WarmStartConfig(hidden=(4,))).features(P, [BLOCK])
-    assert tiny().features(P).shape == (3, 3 + 3 * F)  # no obstacles: every slot empty
+        ws.WarmStart(ROBOT, 20, ws.WarmStartConfig(hidden=(4,))).inputs(P, [BLOCK])[0]
+    assert tiny().inputs(P)[0].shape == (3, 3 + 3 * F)  # no obstacles: every slot empty
 
 
 def test_backbone_features_locate_the_obstacle_on_the_hanging_chain(tmp_path):
     net = tiny(backbone_features=True)
     assert net.input_dim == 3 + 3 * F + 3 * 4 * 20 == len(ws.input_features(3, 20))
-    x = net.features(P, [BLOCK, SIDE])
+    x = net.inputs(P, [BLOCK, SIDE])[0]
     near = x[:, 3 + 3 * F :].reshape(3, 3, 20, 4)
     # an independent reference: the closed-form chain's nodes and their distance to the inflated cylinder
     q, _ = tc.initial.catenary(ROBOT, P, 20)
@@ -81,10 +81,10 @@ def test_backbone_features_locate_the_obstacle_on_the_hanging_chain(tmp_path):
     assert torch.allclose(near[:, 0, :, 0], (ws.BACKBONE_BAND - phi).clamp_min(0), atol=1e-12)  # slot 0: BLOCK
     assert bool((near[:, 0, :, 0] > ws.BACKBONE_BAND).any(1)[[0, 2]].all())  # the chain passes through it
     assert torch.equal(near[:, 2], torch.zeros(3, 20, 4, dtype=torch.float64))  # the empty slot
-    assert torch.equal(net.features(P, [SIDE, BLOCK]), x)  # order-free, as the slot features
+    assert torch.equal(net.inputs(P, [SIDE, BLOCK])[0], x)  # order-free, as the slot features
     net.save(tmp_path / "warmstart_bb.pt")
     back = ws.WarmStart.load(tmp_path / "warmstart_bb.pt", ROBOT, 20, obstacle_slots=3)
-    assert back.config.backbone_features and torch.equal(back.features(P, [BLOCK]), net.features(P, [BLOCK]))
+    assert back.config.backbone_features and torch.equal(back.inputs(P, [BLOCK])[0], net.inputs(P, [BLOCK])[0])
     with pytest.raises(ValueError, match="needs obstacle_slots"):
         ws.WarmStartConfig(backbone_features=True)
 
@@ -105,7 +105,7 @@ def test_multipliers_are_non_negative_in_the_given_order():
     st = ws.solution_start(ROBOT, *net.predict(P, [BLOCK]))
     assert isinstance(st, tc.Solution) and st.contact_multipliers.shape == (3, 1, 40)
     # forward(): increments, tip force and multipliers in the canonical slot order (K = 3 slots)
-    delta, force, lam_k = net(net.features(P.float(), [BLOCK]))
+    delta, force, lam_k = net(net.inputs(P.float(), [BLOCK])[0])
     assert delta.shape == (3, 20, 3) and force.shape == (3, 3) and lam_k.shape == (3, 3, 40)
 
 

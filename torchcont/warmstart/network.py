@@ -172,7 +172,16 @@ class WarmStart(nn.Module):
         return self.config.obstacle_slots
 
     def inputs(self, targets: Tensor, obstacles=None) -> tuple[Tensor, Tensor, int]:
-        """(features (B, input_dim), slot order (B, K), given cylinder count); see :meth:`features`."""
+        """The network input for targets (B, 3) mm and cylinders (see :func:`obstacle_features`).
+
+        Returns:
+            features (B, input_dim): (P − base)/L, then K slots of :func:`obstacle_features`
+            (networks with obstacle slots; ``obstacles`` None: every slot empty); the slot order
+            (B, K); the given cylinder count.
+
+        Raises:
+            ValueError: targets not (B, 3); obstacles for a free-space network; more cylinders than slots.
+        """
         if targets.dim() != 2 or targets.shape[1] != 3:
             raise ValueError(f"targets must have shape (B, 3), got {tuple(targets.shape)}")
         x = (targets - self.base.to(targets)) / self.robot.length
@@ -195,15 +204,6 @@ class WarmStart(nn.Module):
         if x.shape[1] != self.input_dim:
             raise ValueError(f"this network expects {self.input_dim} input features, got {x.shape[1]}")
         return x, order, count
-
-    def features(self, targets: Tensor, obstacles=None) -> Tensor:
-        """Network input (B, input_dim): (P − base)/L, then K slots of :func:`obstacle_features`
-        (networks with obstacle slots; ``obstacles`` None: every slot empty).
-
-        Raises:
-            ValueError: targets not (B, 3); obstacles for a free-space network; more cylinders than slots.
-        """
-        return self.inputs(targets, obstacles)[0]
 
     def prior(self, targets: Tensor, force: bool = False) -> tuple[Tensor, Tensor] | None:
         """The closed-form start the network corrects: (increments (B, n, 3), tip force (B, 3) N) of
