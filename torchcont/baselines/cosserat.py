@@ -470,98 +470,67 @@ def _stiffening(robot: Robot, tension: float, config: CosseratConfig) -> list[fl
     return [k0 ** (1.0 - i / stages) for i in range(stages + 1)]
 
 
-def _progress_bar(progress: bool | None, stages: int, B: int) -> tqdm | None:
-    """The tqdm bar of a solve on stderr (one step per continuation stage), or None without one."""
-    if progress is False:
-        return None
-    return tqdm(
-        total=stages,
-        desc=f"Cosserat ({B} targets)",
-        unit="stage",
-        leave=False,
-        file=sys.stderr,
-        disable=None if progress is None else False,  # None: tqdm's own test for a terminal
-    )
-
-
 def _run(robot, mode, P, F, M, guess, config, active, t0, n_out, progress=False) -> Solution:
     """Driver: stiffness continuation (if needed), multiple shooting per stage, output sampling.
 
     ``guess(robot_k)`` returns (positions (B, N+1, 3), quaternions (B, N+1, 4), tip force (B, 3))
     for the first stage's robot; ``progress`` as in :func:`solve`."""
-    dt = P.dtype
-    B, L, w = P.shape[0], robot.length, robot.weight_per_length
-    tol = config.tol if config.tol is not None else (1e-7 if dt == torch.float64 else 1e-4)
-    pos, quats, F_guess = guess(robot)
-    factors = _stiffening(robot, float((F_guess.norm(dim=-1) + w * L).max()), config)
-    bar = _progress_bar(progress, len(factors), B)
-    try:
-        stage, iters, dropped, active, last_res = _continuation(
-            robot, mode, P, F, M, guess, config, active, factors, (pos, quats, F_guess), tol, bar
-        )
-    finally:
-        if bar is not None:
-            bar.close()
-    return _output(robot, mode, P, F, stage, iters, dropped, active, last_res, factors, t0, n_out, config)
-
-
-def _continuation(robot, mode, P, F, M, guess, config, active, factors, start, tol, bar):
-    """The stages of the stiffness continuation (one without it): the last stage's result."""
     dt, dev = P.dtype, P.device
     B, L, w = P.shape[0], robot.length, robot.weight_per_length
     base, qb, g = robot_tensors(robot, dt, dev)
     D1 = torch.tensor([robot.EI, robot.EI, robot.GJ], dtype=dt, device=dev)
-    pos, quats, F_guess = start
+    tol = config.tol if config.tol is not None else (1e-7 if dt == torch.float64 else 1e-4)
+    pos, quats, F_guess = guess(robot)
+    factors = _stiffening(robot, float((F_guess.norm(dim=-1) + w * L).max()), config)
     stage = None
     iters = torch.zeros(B, dtype=torch.long, device=dev)
     dropped = torch.zeros(B, dtype=torch.bool, device=dev)
     last_res = torch.full((B,), torch.finfo(dt).max, dtype=dt, device=dev)  # finite even if never evaluated
-    for i, k in enumerate(factors):
-        rk = dataclasses.replace(robot, bending_stiffness=robot.EI * k, torsional_stiffness=robot.GJ * k)
-        last = i == len(factors) - 1
-        if stage is None:
-            if k != 1.0:
-                pos, quats, F_guess = guess(rk)
-            tension = float((F_guess.norm(dim=-1) + w * L).max())
-            K = _plan(rk, tension, config)
-            bar_phys, _ = _guess(rk, pos[:, -1], F_guess, M, pos, quats, K, base, qb, g)
-        else:
-            # |n(0)| bounds |n| along a hanging rod; plan with the samples that converged
-            nb = stage.bar[:, 0, 7:10].norm(dim=-1)
-            ok = active & (stage.status == int(Status.CONVERGED))
-            ok = ok if ok.any() else active
-            tension = float(torch.where(ok, nb, torch.zeros_like(nb)).max()) if ok.any() else 1.0
-            K = _plan(rk, tension, config)
-            s_k = torch.arange(K, dtype=torch.float64) / K
-            bar_phys = _sample(robot, stage, s_k, config.steps, g)
-            bar_phys[:, 0, :3], bar_phys[:, 0, 3:7] = base, qb
-        report = None
-        if bar is not None:
+    bar = tqdm(
+        total=len(factors),
+        desc=f"Cosserat ({B} targets)",
+        unit="stage",
+        leave=False,
+        file=sys.stderr,
+        disable=True if progress is False else None if progress is None else False,  # None: on a terminal only
+    )
+
+    def report(iteration: int, unsolved: int, residual: float) -> None:
+        bar.set_postfix_str(f"LM iteration {iteration}, {unsolved} unsolved, residual {residual:.1e}")
+
+    with bar:
+        for i, k in enumerate(factors):
+            rk = dataclasses.replace(robot, bending_stiffness=robot.EI * k, torsional_stiffness=robot.GJ * k)
+            last = i == len(factors) - 1
+            if stage is None:
+                if k != 1.0:
+                    pos, quats, F_guess = guess(rk)
+                tension = float((F_guess.norm(dim=-1) + w * L).max())
+                K = _plan(rk, tension, config)
+                bar_phys, _ = _guess(rk, pos[:, -1], F_guess, M, pos, quats, K, base, qb, g)
+            else:
+                # |n(0)| bounds |n| along a hanging rod; plan with the samples that converged
+                nb = stage.bar[:, 0, 7:10].norm(dim=-1)
+                ok = active & (stage.status == int(Status.CONVERGED))
+                ok = ok if ok.any() else active
+                tension = float(torch.where(ok, nb, torch.zeros_like(nb)).max()) if ok.any() else 1.0
+                K = _plan(rk, tension, config)
+                s_k = torch.arange(K, dtype=torch.float64) / K
+                bar_phys = _sample(robot, stage, s_k, config.steps, g)
+                bar_phys[:, 0, :3], bar_phys[:, 0, 3:7] = base, qb
             bar.set_description(f"Cosserat ({B} targets), stage {i + 1}/{len(factors)}")
-
-            def report(it, left, res, bar=bar):
-                bar.set_postfix_str(f"LM iteration {it}, {left} unsolved, residual {res:.1e}")
-
-        stage = _solve_stage(
-            rk, D1 * k, mode, P, F, M, bar_phys, config, active, tol if last else config.stage_tol, g, qb, report
-        )
-        if bar is not None:
+            stage = _solve_stage(
+                rk, D1 * k, mode, P, F, M, bar_phys, config, active, tol if last else config.stage_tol, g, qb, report
+            )
             bar.update()
-        iters += stage.iterations
-        last_res = torch.where(torch.isfinite(stage.residual), stage.residual, last_res)
-        if not last:  # a sample whose state blew up leaves the continuation (reported DIVERGED)
-            blown = active & ~torch.isfinite(stage.bar).all((1, 2))
-            dropped |= blown
-            active = active & ~blown
-    return stage, iters, dropped, active, last_res
+            iters += stage.iterations
+            last_res = torch.where(torch.isfinite(stage.residual), stage.residual, last_res)
+            if not last:  # a sample whose state blew up leaves the continuation (reported DIVERGED)
+                blown = active & ~torch.isfinite(stage.bar).all((1, 2))
+                dropped |= blown
+                active = active & ~blown
 
-
-def _output(robot, mode, P, F, stage, iters, dropped, active, last_res, factors, t0, n_out, config) -> Solution:
-    """The Solution: states at nodes s_i = i·L/n and element midpoints of the last stage."""
-    dt, dev = P.dtype, P.device
-    B = P.shape[0]
-    base, qb, g = robot_tensors(robot, dt, dev)
-    D1 = torch.tensor([robot.EI, robot.EI, robot.GJ], dtype=dt, device=dev)
+    # Output: states at nodes s_i = i·L/n and element midpoints.
     n = n_out
     y = _sample(robot, stage, torch.arange(2 * n + 1, dtype=torch.float64) / (2 * n), config.steps, g)
     pos_n, q_n, nn, mm = y[:, 0::2, :3], y[:, 0::2, 3:7], y[..., 7:10], y[..., 10:13]
