@@ -22,6 +22,7 @@ torch threads (with 2 threads CPU time counts both).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import time
@@ -36,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 import common  # noqa: E402
 
 import torchcont as tc  # noqa: E402
-from torchcont import banded  # noqa: E402
+from torchcont.solver import backends, banded  # noqa: E402
 
 SYMMETRIC = banded.symmetric_lm_step
 
@@ -68,19 +69,18 @@ def _alternate(make_fn, repeats: int) -> list[float]:
 
 
 def _captured_problem(robot, P, n):
-    """The RodProblem and start state of tc.solve's first LM call."""
-    lm = sys.modules["torchcont.solve"]
-    real, box = lm.levenberg_marquardt, {}
+    """The RodProblem and start state of tc.solve's first LM call (on the torch backend)."""
+    real, box = backends.TORCH, {}
 
     def spy(problem, state, config, *a, **k):
         box.setdefault("p", (problem, state))
-        return real(problem, state, config, *a, **k)
+        return real.levenberg_marquardt(problem, state, config, *a, **k)
 
-    lm.levenberg_marquardt = spy
+    backends.TORCH = dataclasses.replace(real, levenberg_marquardt=spy)
     try:
-        tc.solve(robot, P, n_elements=n)
+        tc.solve(robot, P, n_elements=n, backend="torch")
     finally:
-        lm.levenberg_marquardt = real
+        backends.TORCH = real
     return box["p"]
 
 

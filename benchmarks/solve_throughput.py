@@ -25,10 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 import torchcont as tc  # noqa: E402
-from torchcont import quaternion as quat  # noqa: E402
-from torchcont.banded import to_dense  # noqa: E402
-from torchcont.residuals import RodProblem, State  # noqa: E402
-from torchcont.solve import _robot_tensors, _scaled  # noqa: E402
+from torchcont.model import quaternion as quat  # noqa: E402
+from torchcont.solver.banded import to_dense  # noqa: E402
+from torchcont.solver.inputs import robot_tensors, scaled_loads  # noqa: E402
+from torchcont.solver.residuals import RodProblem, State  # noqa: E402
 
 
 def run_grid(Bs, ns, dtypes, seed=0, device="cpu", init="straight"):
@@ -103,8 +103,8 @@ def scipy_solve(robot, target, n):
 
     L = robot.length
     F_ref = torch.tensor([robot.EI / L**2 + robot.weight_per_length * L], dtype=torch.float64)
-    base, qb, g, D = _robot_tensors(robot, torch.float64, torch.device("cpu"))
-    gf, st = _scaled(robot, n, F_ref, g, D, torch.float64, "cpu")
+    base, qb, g, D = robot_tensors(robot, torch.float64, torch.device("cpu"))
+    gf, st = scaled_loads(robot, n, F_ref, g, D, torch.float64, "cpu")
     prob = RodProblem("kkt", n, st, gf, target=(target[None] - base) / L)
     q0 = qb.expand(1, n + 1, 4)
 
@@ -230,7 +230,7 @@ OBSTACLE_SETS = {
 
 def run_obstacles(B, n=20, seed=0):
     """Free and obstacle solves of the same B feasible targets (default start), timed in one run."""
-    from torchcont.obstacles import Cylinders, signed_distance
+    from torchcont.model.obstacles import Cylinders, signed_distance
 
     robot = tc.Robot.paper()
     rows = []

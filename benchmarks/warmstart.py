@@ -39,9 +39,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 import torchcont as tc  # noqa: E402
-from torchcont import rod  # noqa: E402
 from torchcont import warmstart as ws  # noqa: E402
 from torchcont.data import SamplingConfig, TorchcontDataset, chunk_generator, sample_targets  # noqa: E402
+from torchcont.model import rod  # noqa: E402
 
 HELDOUT_SEED = 987_654  # no dataset of this repository uses it
 
@@ -285,15 +285,15 @@ def timed_rounds(methods, rounds: int):
     the samples ``tc.solve`` re-solved cold in the last round, and the last round's Solution.
 
     The re-solves are counted where a warm contact start leaves samples unconverged: tc.solve's
-    recursive call solve(robot, P[redo], n, obstacles, "auto", ...) goes through the module global,
+    recursive call solve(robot, P[redo], n, obstacles, None, ...) goes through the module global,
     which a wrapper replaces for the duration (tc.solve, called by the methods, is the original
     function object)."""
-    solve_module = sys.modules["torchcont.solve"]  # the module (torchcont.solve the attribute is the function)
+    solve_module = sys.modules["torchcont.solver.api"]
     original, redone = solve_module.solve, [0]
 
     def counting(*a, **k):
         # the cold re-solve of a failed warm start; the fallbacks' own re-solves pass _fallback=False
-        if len(a) > 4 and isinstance(a[4], str) and a[4] == "auto" and k.get("_fallback", True):
+        if len(a) > 4 and a[4] is None and k.get("_fallback", True):
             redone[0] += len(a[1])
         return original(*a, **k)
 
@@ -569,7 +569,7 @@ def joint_nearest_start(robot, stored_x, stored_order, T, targets, cyl, slots: i
 def shape_penetration(robot: tc.Robot, q: torch.Tensor, cyl) -> torch.Tensor:
     """(B,) largest depth (mm) of a node or a segment's closest point of the shape q inside an
     obstacle inflated by d/2 (as the solver checks it)."""
-    from torchcont.obstacles import closest_on_segments, signed_distance
+    from torchcont.model.obstacles import closest_on_segments, signed_distance
 
     n = q.shape[1] - 1
     base = torch.tensor(robot.base_position, dtype=q.dtype)

@@ -23,7 +23,8 @@ from torch import Tensor
 import torchcont as tc
 from torchcont.actuation import geometry as airbags
 from torchcont.data.obstacles import CylinderSampling, empty_slots, place_slot
-from torchcont.obstacles import signed_distance
+from torchcont.model.obstacles import signed_distance
+from torchcont.solver.backends import BACKENDS
 
 # ------------------------------------------------------------------------------------------------
 # Configuration
@@ -283,6 +284,7 @@ class BatchedCore:
         progress_scale_mm: float,
         device: str | torch.device = "cpu",
         lm_config: tc.LMConfig | None = None,
+        backend: str = "auto",
     ) -> None:
         if not isinstance(robot, tc.Robot):
             raise TypeError(f"robot must be a torchcont.Robot, got {type(robot).__name__}")
@@ -301,6 +303,8 @@ class BatchedCore:
             raise TypeError(f"obstacles must be an ObstacleSampling, got {type(obstacles).__name__}")
         if not isinstance(rewards, RewardWeights):
             raise TypeError(f"rewards must be a RewardWeights, got {type(rewards).__name__}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.robot = robot
         self.N = num_envs
         self.n = n_elements
@@ -312,6 +316,7 @@ class BatchedCore:
         self.progress_scale = float(progress_scale_mm)
         self.device = torch.device(device)
         self.lm_config = lm_config
+        self.backend = backend  # the solver's loops, passed to every step's tc.solve / tc.equilibrium
         # step solves start from the previous shape: a small iteration budget, and a solve that
         # does not make it is a failed step (state kept, penalty) instead of a long tail
         self.step_config = lm_config if lm_config is not None else STEP_LM_CONFIG

@@ -92,6 +92,7 @@ class AirbagCore(BatchedCore):
         rewards: RewardWeights | None = None,
         device: str | torch.device = "cpu",
         lm_config: tc.LMConfig | None = None,
+        backend: str = "auto",
         goal_bank_size: int = 512,
     ) -> None:
         robot = robot or default_robot()
@@ -108,6 +109,7 @@ class AirbagCore(BatchedCore):
             progress_scale_mm=progress_scale_mm,
             device=device,
             lm_config=lm_config,
+            backend=backend,
         )
         g = self.geometry
         worst = 2.0 / (3.0 * g.radial_offset) * (g.max_length - g.min_length) * 1.5  # largest |Θ| of the stroke
@@ -155,7 +157,13 @@ class AirbagCore(BatchedCore):
         def solve(pick, config):
             cyl, init = pick(self.cylinders()), pick(self.sol)
             return tc.equilibrium(
-                self.robot, rest_curvature=pick(rest), n_elements=self.n, obstacles=cyl, init=init, config=config
+                self.robot,
+                rest_curvature=pick(rest),
+                n_elements=self.n,
+                obstacles=cyl,
+                init=init,
+                config=config,
+                backend=self.backend,
             )
 
         new = self.solve_step(solve)
@@ -211,7 +219,8 @@ class AirbagReachEnv(CoreEnv):
     ``robot`` (default :func:`default_robot`), ``n_elements`` (20, a multiple of 10, ≥ 20),
     ``max_delta_mm`` (2), ``max_episode_steps`` (100), ``success_tolerance_mm`` (10),
     ``progress_scale_mm`` (30), ``obstacles`` (:class:`ObstacleSampling`), ``rewards``,
-    ``device``, ``lm_config``, ``goal_bank_size`` (512), ``render_mode`` (None or "rgb_array").
+    ``device``, ``lm_config``, ``backend`` (as in ``tc.solve``), ``goal_bank_size`` (512), ``render_mode``
+    (None or "rgb_array").
 
     Example:
         >>> import gymnasium as gym, envs

@@ -30,7 +30,7 @@ import torch
 
 import torchcont as tc
 from torchcont.actuation import geometry as airbags
-from torchcont.obstacles import signed_distance
+from torchcont.model.obstacles import signed_distance
 
 from ._core import BatchedCore
 

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 import torchcont as tc
-from torchcont.obstacles import signed_distance
+from torchcont.model.obstacles import signed_distance
 
 from ._core import (
     BatchedCore,
@@ -60,6 +60,7 @@ class ReachCore(BatchedCore):
         rewards: RewardWeights | None = None,
         device: str | torch.device = "cpu",
         lm_config: tc.LMConfig | None = None,
+        backend: str = "auto",
     ) -> None:
         robot = robot or tc.Robot.paper()
         if not step_mm > 0:
@@ -84,6 +85,7 @@ class ReachCore(BatchedCore):
             progress_scale_mm=step_mm,
             device=device,
             lm_config=lm_config,
+            backend=backend,
         )
         self.step_mm = float(step_mm)
         self.max_reach = float(max_reach)
@@ -142,7 +144,9 @@ class ReachCore(BatchedCore):
 
         def solve(pick, config):
             cyl, init = pick(self.cylinders()), pick(self.sol)
-            return tc.solve(self.robot, pick(target), self.n, obstacles=cyl, init=init, config=config)
+            return tc.solve(
+                self.robot, pick(target), self.n, obstacles=cyl, init=init, config=config, backend=self.backend
+            )
 
         new = self.solve_step(solve)
         lengths, infeasible = geometric_infeasibility(self.robot, new, self.geometry)
@@ -214,7 +218,8 @@ class ReachEnv(CoreEnv):
     ``success_tolerance_mm`` (10), ``max_reach`` (0.97), ``target_clearance_mm`` (1; None: no
     projection out of the obstacles), ``goal_distance`` ((0.4, 0.9) of L), ``obstacles``
     (:class:`ObstacleSampling`; ``ObstacleSampling(max_count=0)`` for none),
-    ``rewards`` (:class:`RewardWeights`), ``device`` ("cpu" or "cuda"), ``lm_config``,
+    ``rewards`` (:class:`RewardWeights`), ``device`` ("cpu" or "cuda"), ``lm_config``, ``backend``
+    ("auto", "torch" or "compiled": the solver's loops, as in ``tc.solve``),
     ``render_mode`` (None or "rgb_array": matplotlib Agg drawing of the robot, goal and cylinders).
 
     Example:

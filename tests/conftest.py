@@ -1,10 +1,21 @@
 import pytest
 import torch
 
+from torchcont.solver import backends as _backends
+
+BACKENDS = {"torch": _backends.TORCH, "compiled": _backends.COMPILED}
+
+
+@pytest.fixture(params=["torch", "compiled"])
+def backend(request) -> str:
+    """The solver backend of a core test, which then runs on both on the CPU: "torch" (the batched
+    loops that CUDA runs) and "compiled" (numba). ``BACKENDS[backend]`` gives its loops."""
+    return request.param
+
 
 def random_quaternions(B: int, n: int, seed: int = 0, spread: float = 0.4) -> torch.Tensor:
     """(B, n+1, 4) unit quaternions of a smooth random shape (neighbours close)."""
-    from torchcont import quaternion as quat
+    from torchcont.model import quaternion as quat
 
     g = torch.Generator().manual_seed(seed)
     steps = spread * torch.randn(B, n + 1, 3, generator=g, dtype=torch.float64)

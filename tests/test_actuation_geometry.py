@@ -10,9 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import torchcont as tc
-from torchcont import quaternion as quat
-from torchcont import rod
 from torchcont.actuation import geometry as geo
+from torchcont.model import quaternion as quat
+from torchcont.model import rod
 
 G = geo.AirbagGeometry()
 ROBOT = tc.Robot.paper()

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from torchcont import banded
+from torchcont.solver import banded
 
 
 def densify(J: banded.BandedJacobian) -> torch.Tensor:
@@ -156,7 +156,7 @@ def test_large_batched_dense_solves_do_not_break_with_two_threads():
 
     code = (
         "import torch, torchcont as tc\n"
-        "from torchcont import banded\n"
+        "from torchcont.solver import banded\n"
         "torch.set_num_threads(2)\n"
         "A = torch.randn(4, 200, 200, dtype=torch.float64); A = A @ A.mT + torch.eye(200)\n"
         "b = torch.randn(4, 200, 1, dtype=torch.float64)\n"

@@ -53,6 +53,6 @@ def test_lm_step_script_quick(capsys):
     assert lm_step.main(["--quick"]) == 0
     out = capsys.readouterr().out
     assert "| LM step alone | 6 | 1 | 16 |" in out and "| solve, init=straight | 6 | 1 | 16 |" in out
-    from torchcont import banded
+    from torchcont.solver import banded
 
     assert banded.symmetric_lm_step is lm_step.SYMMETRIC

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from tests.test_residuals import make_problem
-from torchcont import quaternion as quat
-from torchcont import rod
-from torchcont.banded import to_dense
-from torchcont.residuals import State
+from torchcont.model import quaternion as quat
+from torchcont.model import rod
+from torchcont.solver.banded import to_dense
+from torchcont.solver.residuals import State
 
 
 def with_contacts(formulation, B=2, n=5, seed=0):
@@ -94,7 +94,7 @@ def test_contacts_make_the_forward_model_non_conservative():
 # ------------------------------------------------------------------------------------------------
 
 import torchcont as tc  # noqa: E402
-from torchcont.obstacles import Cylinders, signed_distance  # noqa: E402
+from torchcont.model.obstacles import Cylinders, signed_distance  # noqa: E402
 
 ROBOT = tc.Robot.paper()
 E31 = tc.Cylinder.preset("paper-e3.1")
@@ -163,7 +163,7 @@ def test_global_force_balance(e31):
     # moment of all external forces about the base node
     M = torch.cross(sol.positions, F_nodes, dim=-1).sum(1)
     # the bending moment carried by the first element, world frame: R(q_1)·D·ω_0 (discrete)
-    from torchcont import quaternion as quat
+    from torchcont.model import quaternion as quat
 
     D = torch.tensor([ROBOT.EI, ROBOT.EI, ROBOT.GJ], dtype=torch.float64)
     m0 = (quat.rotation_matrix(sol.quaternions[:, 1]) @ (D * sol.curvature[:, 0])[..., None])[..., 0]
@@ -236,12 +236,12 @@ def test_failed_warm_contact_start_is_solved_again_cold_unless_told_not_to(e31, 
 
     sol, _ = e31
     step = torch.tensor([60.0, -60.0, 0.0], dtype=torch.float64)
-    module = sys.modules["torchcont.solve"]
+    module = sys.modules["torchcont.solver.api"]
     cold_calls = []
     real = module.solve
 
     def spy(robot, targets, n_elements=20, obstacles=(), init=None, *args, **kw):
-        if isinstance(init, str) and init == "auto":
+        if init is None and kw.get("_fallback", True):  # a cold solve (the retries run without fallbacks)
             cold_calls.append(len(targets))
         return real(robot, targets, n_elements, obstacles, init, *args, **kw)
 
@@ -267,7 +267,7 @@ def test_damping_retry_can_be_turned_off(monkeypatch):
     damping (marquardt off) by default; with False that re-solve does not run."""
     import sys
 
-    module = sys.modules["torchcont.solve"]
+    module = sys.modules["torchcont.solver.api"]
     retries = []
     real = module.solve
 
@@ -316,7 +316,7 @@ def test_large_batches_are_chunked_with_their_per_sample_obstacles(monkeypatch):
     """B above the CPU chunk size: each chunk gets its own rows of a per-sample Cylinders."""
     import sys
 
-    S = sys.modules["torchcont.solve"]  # the module (tc.solve is the function)
+    S = sys.modules["torchcont.solver.api"]  # the module (tc.solve is the function)
 
     B = 6
     T = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64).expand(B, 3).clone()
@@ -330,7 +330,7 @@ def test_large_batches_are_chunked_with_their_per_sample_obstacles(monkeypatch):
     )
     whole = tc.solve(ROBOT, T, obstacles=c)
     monkeypatch.setattr(S, "MIN_CHUNK", 2)
-    chunked = tc.solve(ROBOT, T, obstacles=c, config=tc.LMConfig(cpu_chunk=40))  # chunks of 2 samples
+    chunked = tc.solve(ROBOT, T, obstacles=c, cpu_chunk=40)  # chunks of 2 samples
     assert chunked.contacts.flatten(1).any(1).tolist() == [False, True] * 3
     assert torch.allclose(chunked.positions, whole.positions, atol=1e-5)
 
@@ -344,34 +344,6 @@ def test_equilibrium_warm_started_from_a_contact_solution():
     assert bool(warm.converged.all()) and warm.penetration.max() <= PEN
     assert torch.allclose(warm.positions, cold.positions, atol=1e-2)
     assert warm.iterations.sum() <= cold.iterations.sum()
-
-
-def test_inner_tolerance_is_never_nan_and_full_near_the_answer():
-    """A carrying candidate that left its segment's interior has an infinite violation: its inner
-    solve must still get a tolerance it can meet (0 × inf used to give NaN: the solve then ran
-    until it stalled)."""
-    from torchcont.contact import _inner_tolerance
-
-    viol = torch.tensor([float("inf"), 1e-2, 1e-5, 1e-9], dtype=torch.float64)
-    exact = _inner_tolerance(viol, 0.0, 1e-11, 1e-5)
-    assert torch.equal(exact, torch.full_like(viol, 1e-11))
-    loose = _inner_tolerance(viol, 1e-3, 1e-11, 1e-5)
-    assert torch.allclose(loose, torch.tensor([1e-11, 1e-5, 1e-11, 1e-11], dtype=torch.float64))
-
-
-def test_inexact_inner_solves_give_equally_accurate_answers(e31):
-    """ContactConfig.inner_tol_factor > 0: same contact tolerances and tip accuracy as exact
-    inner solves (a sample is done only after a solve to the full tolerance)."""
-    sol, _ = e31
-    cfg = tc.LMConfig(contact=tc.ContactConfig(inner_tol_factor=1e-2))
-    fast = tc.solve(ROBOT, TARGETS, obstacles=[E31], config=cfg)
-    assert bool(fast.converged.all())
-    assert (dense_penetration(fast, E31) <= PEN + 1e-9).all()
-    # ContactConfig.stall_tol (1e-7, scaled residual) × L bounds the tip error of either
-    assert (fast.tip_error <= 1e-4).all() and (sol.tip_error <= 1e-4).all()
-    # the soft robot's shape within the contact tolerances differs by up to ≈ 0.2 mm (measured)
-    assert ((fast.positions - sol.positions).norm(dim=-1) <= 0.5).all()
-    assert fast.iterations.sum() < sol.iterations.sum()
 
 
 def test_stalled_contact_solve_is_recovered_along_the_target_ray():

@@ -14,7 +14,7 @@ from torchcont.data import ObstacleConfig, TorchcontDataset, cli, generate, stor
 from torchcont.data.generate import chunk_targets
 from torchcont.data.obstacles import FIELDS, chunk_problems, sample_cylinders, scenes
 from torchcont.data.sampling import chunk_generator
-from torchcont.obstacles import signed_distance
+from torchcont.model.obstacles import signed_distance
 
 torch.set_num_threads(1)
 ROBOT = tc.Robot.paper()

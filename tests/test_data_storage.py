@@ -10,10 +10,10 @@ import pytest
 import torch
 
 import torchcont as tc
-from torchcont import rod
 from torchcont.data import TorchcontDataset, cli, generate, parse_shard, storage
 from torchcont.data.generate import chunk_targets, identity
 from torchcont.data.sampling import SamplingConfig
+from torchcont.model import rod
 
 torch.set_num_threads(1)
 ROBOT = tc.Robot.paper()

@@ -52,7 +52,7 @@ def test_seeded_rollouts_are_identical_and_seeds_differ(env_id):
 def test_reach_obstacles_are_clear_of_start_and_goal_and_block_the_straight_line():
     core = envs.reach.ReachCore(num_envs=400)
     core.reset_envs(None, torch.Generator().manual_seed(0))
-    from torchcont.obstacles import signed_distance
+    from torchcont.model.obstacles import signed_distance
 
     cyl = core.cylinders()
     pts = torch.cat([core.sol.positions, core.goal[:, None]], dim=1)

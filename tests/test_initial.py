@@ -24,7 +24,7 @@ def test_initial_guesses():
 
 
 def test_catenary_guess_is_a_chain_through_the_target():
-    from torchcont import initial, rod
+    from torchcont.model import initial, rod
 
     targets = torch.tensor(GOOD + [[0.0, 0.0, -400.0], [100.0, 0.0, 200.0]], dtype=torch.float64)
     q, f = initial.catenary(ROBOT, targets, 200)

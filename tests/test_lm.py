@@ -7,17 +7,17 @@ import pytest
 import torch
 
 import torchcont as tc
-from torchcont.lm import levenberg_marquardt
-from torchcont.residuals import RodProblem, State
+from tests.conftest import BACKENDS
+from torchcont.solver.residuals import RodProblem, State
 
 
 def _problem(B=4, n=8):
     robot = tc.Robot.paper()
-    from torchcont.solve import _robot_tensors, _scaled
+    from torchcont.solver.inputs import robot_tensors, scaled_loads
 
     F_ref = torch.full((B,), robot.EI / 1e6 + 4.0, dtype=torch.float64)
-    _, qb, g, D = _robot_tensors(robot, torch.float64, torch.device("cpu"))
-    gf, st = _scaled(robot, n, F_ref, g, D, torch.float64, "cpu")
+    _, qb, g, D = robot_tensors(robot, torch.float64, torch.device("cpu"))
+    gf, st = scaled_loads(robot, n, F_ref, g, D, torch.float64, "cpu")
     targets = torch.tensor(
         [[0.3, 0.0, -0.8], [-0.2, 0.35, -0.6], [0.0, -0.45, -0.75], [0.4, 0.4, -0.5]], dtype=torch.float64
     )
@@ -26,7 +26,8 @@ def _problem(B=4, n=8):
     return prob, state
 
 
-def test_a_broken_sample_is_a_status_and_leaves_the_others_unchanged():
+def test_a_broken_sample_is_a_status_and_leaves_the_others_unchanged(backend):
+    levenberg_marquardt = BACKENDS[backend].levenberg_marquardt
     prob, state = _problem()
     clean = levenberg_marquardt(prob, state, tc.LMConfig())
     broken = dataclasses.replace(prob, stiffness=prob.stiffness.clone())
@@ -35,12 +36,15 @@ def test_a_broken_sample_is_a_status_and_leaves_the_others_unchanged():
     assert res.status[1] == tc.Status.DIVERGED
     keep = torch.tensor([0, 2, 3])
     assert (res.status[keep] == tc.Status.CONVERGED).all()
-    assert torch.equal(res.state.q[keep], clean.state.q[keep])
+    # the compiled loop runs each sample alone; the torch loop's smaller active set may round differently
+    atol = 0.0 if backend == "compiled" else 1e-12
+    torch.testing.assert_close(res.state.q[keep], clean.state.q[keep], rtol=0, atol=atol)
     assert torch.equal(res.iterations[keep], clean.iterations[keep])
     assert torch.isfinite(res.state.q[keep]).all()
 
 
-def test_inactive_samples_are_not_run_and_not_touched():
+def test_inactive_samples_are_not_run_and_not_touched(backend):
+    levenberg_marquardt = BACKENDS[backend].levenberg_marquardt
     prob, state = _problem()
     active = torch.tensor([True, False, True, False])
     res = levenberg_marquardt(prob, state, tc.LMConfig(), active=active)
@@ -48,13 +52,15 @@ def test_inactive_samples_are_not_run_and_not_touched():
     assert torch.equal(res.state.q[~active], state.q[~active]) and (res.iterations[~active] == 0).all()
 
 
-def test_iteration_budget_gives_max_iterations():
+def test_iteration_budget_gives_max_iterations(backend):
+    levenberg_marquardt = BACKENDS[backend].levenberg_marquardt
     prob, state = _problem()
     res = levenberg_marquardt(prob, state, tc.LMConfig(max_iterations=2, stall_iterations=100))
     assert (res.status == tc.Status.MAX_ITERATIONS).all() and (res.iterations == 2).all()
 
 
-def test_converged_samples_stop_iterating():
+def test_converged_samples_stop_iterating(backend):
+    levenberg_marquardt = BACKENDS[backend].levenberg_marquardt
     prob, state = _problem()
     res = levenberg_marquardt(prob, state, tc.LMConfig())
     assert (res.status == tc.Status.CONVERGED).all()
@@ -94,7 +100,6 @@ def test_lmconfig_bounds():
         (dict(tol=0.0), "tol must be > 0 or None, got 0.0"),
         (dict(max_iterations=-1), "max_iterations must be ≥ 0, got -1"),
         (dict(stall_iterations=np.int64(0)), "stall_iterations must be ≥ 1, got 0"),
-        (dict(cpu_chunk=-5), "cpu_chunk must be ≥ 0, got -5"),
     ],
 )
 def test_lmconfig_rejects_non_finite_and_out_of_range_values(kw, msg):
@@ -109,11 +114,10 @@ def test_lmconfig_rejects_non_finite_and_out_of_range_values(kw, msg):
         (dict(max_iterations=5.0), "max_iterations must be an integer"),
         (dict(stall_iterations=1.5), "stall_iterations must be an integer"),
         (dict(continuation=2.5), "continuation must be an integer"),
-        (dict(cpu_chunk=1.5), "cpu_chunk must be an integer"),
         (dict(max_backtracks=True), "max_backtracks must be an integer, got True"),
         (dict(max_iterations="5"), "max_iterations must be an integer, got '5'"),
         (dict(max_iterations=None), "max_iterations must be an integer, got None"),
-        (dict(kernels="no"), "kernels must be a bool, got 'no'"),
+        (dict(marquardt="no"), "marquardt must be a bool, got 'no'"),
         (dict(marquardt=1), "marquardt must be a bool, got 1"),
         (dict(alpha=None), "alpha must be a real number, got None"),
         (dict(tol="1e-9"), "tol must be a real number or None"),
@@ -128,11 +132,11 @@ def test_lmconfig_rejects_wrong_types(kw, msg):
 
 def test_lmconfig_accepts_numpy_scalars_as_plain_python_values():
     cfg = tc.LMConfig(
-        max_iterations=np.int64(7), beta=np.float32(0.5), mu=1, kernels=np.bool_(False), tol=None, mu_warm=None
+        max_iterations=np.int64(7), beta=np.float32(0.5), mu=1, marquardt=np.bool_(False), tol=None, mu_warm=None
     )
     assert cfg.max_iterations == 7 and type(cfg.max_iterations) is int
     assert cfg.beta == 0.5 and type(cfg.beta) is float and type(cfg.mu) is float
-    assert cfg.kernels is False and cfg.tol is None and cfg.mu_warm is None
+    assert cfg.marquardt is False and cfg.tol is None and cfg.mu_warm is None
     assert tc.LMConfig.table1() == tc.LMConfig.table1()  # the presets still validate
 
 
@@ -149,13 +153,13 @@ def test_fused_line_search_of_small_batches_takes_the_same_steps(monkeypatch):
     """Small batches try the full step and β..β³ in one evaluation: the accepted steps, and so
     the iterations and the answer, are those of the sequential search."""
     import torchcont as tc
-    from torchcont import lm
+    from torchcont.solver import lm
 
     robot = tc.Robot.paper()
     P = torch.tensor([[300.0, 0.0, -800.0], [100.0, 200.0, -700.0], [-600.0, 100.0, -500.0]], dtype=torch.float64)
     monkeypatch.setattr(lm, "FUSED_SEARCH_BELOW", 32)
-    fused = tc.solve(robot, P, init="straight")
+    fused = tc.solve(robot, P, init="straight", backend="torch")  # the batched line search is the torch loop's
     monkeypatch.setattr(lm, "FUSED_SEARCH_BELOW", 0)
-    plain = tc.solve(robot, P, init="straight")
+    plain = tc.solve(robot, P, init="straight", backend="torch")
     assert bool(fused.converged.all()) and torch.equal(fused.iterations, plain.iterations)
     assert torch.allclose(fused.positions, plain.positions, atol=1e-9)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import torchcont as tc
-from torchcont.obstacles import Cylinders, as_cylinders, closest_on_segments, signed_distance
+from torchcont.model.obstacles import Cylinders, as_cylinders, closest_on_segments, signed_distance
 
 
 def reference_phi(p, a, r, h, x):

@@ -31,7 +31,7 @@ def test_kinematics_equal_a_closed_form_arc(kappa):
         assert torch.allclose(sol.positions[0, i], torch.tensor([x, 0.0, z], dtype=F64), atol=1e-9), i
     # the frames turn by κ·s about the body y axis: tangent (cos κs, 0, −sin κs)
     s = torch.arange(n + 1, dtype=F64) * WEIGHTLESS.length / n
-    t = tc.quaternion.rotation_matrix(sol.quaternions[0])[..., :, 2]
+    t = tc.model.quaternion.rotation_matrix(sol.quaternions[0])[..., :, 2]
     ref = torch.stack((torch.cos(kappa * s), torch.zeros_like(s), -torch.sin(kappa * s)), -1)
     assert torch.allclose(t, ref, atol=1e-12)
     assert torch.allclose(sol.curvature[0, :, 1], torch.full((n,), kappa, dtype=F64), rtol=1e-12)

@@ -2,7 +2,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from torchcont import quaternion as quat
+from torchcont.model import quaternion as quat
 
 
 def _q(vals):

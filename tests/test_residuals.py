@@ -4,10 +4,10 @@ import pytest
 import torch
 
 from tests.conftest import random_quaternions
-from torchcont import quaternion as quat
-from torchcont import rod
-from torchcont.banded import to_dense as densify
-from torchcont.residuals import RodProblem, State
+from torchcont.model import quaternion as quat
+from torchcont.model import rod
+from torchcont.solver.banded import to_dense as densify
+from torchcont.solver.residuals import RodProblem, State
 
 
 def make_problem(formulation, B=2, n=5, seed=0, moment=True, rest=True):

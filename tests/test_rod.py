@@ -1,9 +1,52 @@
 """Hand-written derivatives and the paper's assembled form against autograd (float64)."""
 
 import torch
+from torch import Tensor
 
-from torchcont import quaternion as quat
-from torchcont import rod
+from torchcont.model import quaternion as quat
+from torchcont.model import rod
+
+
+def assembled_gradient(q: Tensor, element_length: float, stiffness: Tensor, forces: Tensor) -> Tensor:
+    """The paper's assembled form q_aᵀK + f_gᵀU of Eqs. 20–31, with l_r restored (seed note 2).
+
+    K_i = l_r·Φᵀ Γ_iᵀ Dᵀ (Γ_i Φ − Γ'_i Ψ) (Eq. 22, 8×8 per element), assembled with overlapping
+    4×4 blocks into the 4(n+1)×4(n+1) matrix K (Eq. 24); the load term is written through the
+    element forces: Σ_i Φ_iᵀ ∂d_i/∂q_{i−1,i}, the matrix U of Eqs. 27–29. Dense and slow: it shows that
+    the solver's residual is the paper's equation (compared with autograd below).
+
+    Args:
+        q: (B, n+1, 4); element_length: l_r, mm; stiffness: (3,) = (EI, EI, GJ); forces: Φ (B, n, 3).
+
+    Returns:
+        ∂E_t/∂q_a (B, 4(n+1)).
+    """
+    B, n1, _ = q.shape
+    lr = float(element_length)
+    eye = torch.eye(4, dtype=q.dtype, device=q.device)
+    zero = torch.zeros_like(eye)
+    Psi = torch.cat((zero, eye), dim=1)  # Eq. 18
+    Phi = torch.cat((-eye, eye), dim=1) / lr
+    D = torch.diag(stiffness)
+    Kq = torch.zeros(B, 4 * n1, dtype=q.dtype, device=q.device)
+    for i in range(1, n1):
+        qq = torch.cat((q[:, i - 1], q[:, i]), dim=-1)  # Eq. 16
+        Gi = quat.gamma(q[:, i])  # Γ at q_i, Eqs. 17, 19
+        dq = qq @ Phi.T  # q'_i
+        Gpi = quat.gamma(dq)  # Γ'_i = Γ(q'_i)
+        K = lr * Phi.T @ Gi.mT @ D.T @ (Gi @ Phi - Gpi @ Psi)  # Eq. 22 (× l_r)
+        Kq[:, 4 * (i - 1) : 4 * (i + 1)] += (qq[:, None, :] @ K)[:, 0]
+    _, S = rod.bases(q.dtype, q.device)
+    a, b = q[:, :-1], q[:, 1:]
+    Sa = torch.einsum("kij,bnj->bnki", S, a)
+    Sb = torch.einsum("kij,bnj->bnki", S, b)
+    ga = (forces[..., None] * (2 * Sa + Sb)).sum(-2) * lr / 3
+    gb = (forces[..., None] * (Sa + 2 * Sb)).sum(-2) * lr / 3
+    U = torch.zeros_like(Kq)
+    for i in range(1, n1):
+        U[:, 4 * (i - 1) : 4 * i] += ga[:, i - 1]
+        U[:, 4 * i : 4 * (i + 1)] += gb[:, i - 1]
+    return Kq + U
 
 
 def _energy(q, lr, D, forces, rest):
@@ -91,7 +134,7 @@ def test_assembled_form_eqs_20_31_equals_autograd():
     forces = torch.randn(B, n, 3, dtype=torch.float64)
     qv = q.clone().requires_grad_(True)
     (g,) = torch.autograd.grad(_energy(qv, lr, D, forces, None).sum(), qv)
-    assembled = rod.assembled_gradient(q, lr, D, forces)
+    assembled = assembled_gradient(q, lr, D, forces)
     assert torch.allclose(assembled, g.reshape(B, -1), atol=1e-12)
 
 

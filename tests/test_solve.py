@@ -13,8 +13,8 @@ ROBOT = tc.Robot.paper()
 GOOD = [[300.0, 0.0, -800.0], [-200.0, 350.0, -600.0], [0.0, -450.0, -750.0]]
 
 
-def test_solution_fields_and_shapes():
-    sol = tc.solve(ROBOT, GOOD, n_elements=12)
+def test_solution_fields_and_shapes(backend):
+    sol = tc.solve(ROBOT, GOOD, n_elements=12, backend=backend)
     B, n = 3, 12
     assert sol.positions.shape == (B, n + 1, 3)
     assert sol.quaternions.shape == (B, n + 1, 4)
@@ -27,41 +27,41 @@ def test_solution_fields_and_shapes():
     assert torch.allclose(sol.tip, torch.tensor(GOOD, dtype=torch.float64), atol=1e-6)
 
 
-def test_infeasible_target_is_a_status_and_leaves_neighbours_unchanged():
+def test_infeasible_target_is_a_status_and_leaves_neighbours_unchanged(backend):
     targets = torch.tensor([GOOD[0], [0.0, 0.0, -1500.0], GOOD[1], [2000.0, 0.0, 0.0]], dtype=torch.float64)
-    sol = tc.solve(ROBOT, targets)
+    sol = tc.solve(ROBOT, targets, backend=backend)
     assert sol.status.tolist() == [tc.Status.CONVERGED, tc.Status.INFEASIBLE, tc.Status.CONVERGED, tc.Status.INFEASIBLE]
     for field in ("positions", "quaternions", "tip_force", "residual", "tip_error"):
         assert torch.isfinite(getattr(sol, field)).all(), field
-    alone = tc.solve(ROBOT, targets[[0, 2]])
+    alone = tc.solve(ROBOT, targets[[0, 2]], backend=backend)
     assert torch.allclose(sol.positions[[0, 2]], alone.positions, atol=1e-10)
     assert torch.equal(sol.iterations[[0, 2]], alone.iterations)
 
 
-def test_batch_results_equal_single_solves():
-    batch = tc.solve(ROBOT, GOOD)
+def test_batch_results_equal_single_solves(backend):
+    batch = tc.solve(ROBOT, GOOD, backend=backend)
     for i, t in enumerate(GOOD):
-        one = tc.solve(ROBOT, [t])
+        one = tc.solve(ROBOT, [t], backend=backend)
         assert torch.allclose(one.positions[0], batch.positions[i], atol=1e-9)
 
 
-def test_float32_follows_the_input_dtype():
-    sol = tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float32))
+def test_float32_follows_the_input_dtype(backend):
+    sol = tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float32), backend=backend)
     assert sol.positions.dtype == torch.float32
     assert sol.converged.all()
     assert sol.tip_error.max() < 0.05  # mm, float32 tolerance
 
 
-def test_warm_start_from_a_solution_needs_no_iterations():
-    sol = tc.solve(ROBOT, GOOD)
-    again = tc.solve(ROBOT, GOOD, init=sol)
+def test_warm_start_from_a_solution_needs_no_iterations(backend):
+    sol = tc.solve(ROBOT, GOOD, backend=backend)
+    again = tc.solve(ROBOT, GOOD, init=sol, backend=backend)
     assert again.converged.all() and (again.iterations == 0).all()
-    near = tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float64) + 5.0, init=sol)
-    cold = tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float64) + 5.0, init="straight")
+    near = tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float64) + 5.0, init=sol, backend=backend)
+    cold = tc.solve(ROBOT, torch.tensor(GOOD, dtype=torch.float64) + 5.0, init="straight", backend=backend)
     assert near.converged.all() and (near.iterations < cold.iterations).all()
 
 
-def test_warm_start_damping_converges_a_path_step_faster():
+def test_warm_start_damping_converges_a_path_step_faster(backend):
     """30 mm steps from converged neighbours: with μ⁽⁰⁾ = mu_warm the heavy robot's soft twist
     and bending directions are not damped for iterations on end (measured 6.5 → 4.1 mean
     iterations on 1024 such steps); both settings give the same equilibrium."""
@@ -69,9 +69,9 @@ def test_warm_start_damping_converges_a_path_step_faster():
     P = torch.tensor(GOOD, dtype=torch.float64)
     d = torch.randn(P.shape, generator=g, dtype=torch.float64)
     P1 = P + 30.0 * d / d.norm(dim=1, keepdim=True)
-    prev = tc.solve(ROBOT, P)
-    warm = tc.solve(ROBOT, P1, init=prev)
-    plain = tc.solve(ROBOT, P1, init=prev, config=tc.LMConfig(mu_warm=None))
+    prev = tc.solve(ROBOT, P, backend=backend)
+    warm = tc.solve(ROBOT, P1, init=prev, backend=backend)
+    plain = tc.solve(ROBOT, P1, init=prev, config=tc.LMConfig(mu_warm=None), backend=backend)
     assert warm.converged.all() and plain.converged.all()
     assert warm.iterations.sum() < plain.iterations.sum()
     assert (warm.positions - plain.positions).abs().max() < 1e-6  # mm
@@ -88,23 +88,23 @@ def test_paper_formulation_is_overdetermined():
     assert torch.equal(paper.tip_force, torch.zeros_like(paper.tip_force))
 
 
-def test_table1_config_runs_the_paper_settings():
+def test_table1_config_runs_the_paper_settings(backend):
     cfg = tc.LMConfig.table1()
     assert (cfg.alpha, cfg.beta, cfg.mu, cfg.w, cfg.sigma_low, cfg.sigma_high) == (0.4, 0.55, 0.1, 2.0, 0.45, 0.75)
     stiff = dataclasses.replace(ROBOT, weight_per_length=0.0, bending_stiffness=1e4)
-    assert tc.solve(stiff, [[300.0, 0.0, -900.0]], config=cfg).converged.all()
+    assert tc.solve(stiff, [[300.0, 0.0, -900.0]], config=cfg, backend=backend).converged.all()
     # On the heavy paper robot Table 1 as printed, from the straight shape, ends in a local minimum
     # of ½‖f‖² for this target (measured; the defaults converge): a clean status, finite fields.
-    sol = tc.solve(ROBOT, GOOD[:1], config=cfg, init="straight")
+    sol = tc.solve(ROBOT, GOOD[:1], config=cfg, init="straight", backend=backend)
     assert sol.status.item() in (tc.Status.DIVERGED, tc.Status.MAX_ITERATIONS)
     assert torch.isfinite(sol.positions).all() and sol.tip_error.item() > 1e-3
 
 
-def test_rest_curvature_bends_the_forward_model():
+def test_rest_curvature_bends_the_forward_model(backend):
     robot = dataclasses.replace(ROBOT, weight_per_length=0.0)
     kappa = np.zeros((20, 3))
     kappa[:, 0] = 1e-3  # uniform bending about the body x axis, 1/mm
-    sol = tc.equilibrium(robot, rest_curvature=kappa)
+    sol = tc.equilibrium(robot, rest_curvature=kappa, backend=backend)
     assert sol.converged.all()
     # weightless and unloaded: the shape is the rest shape
     assert torch.allclose(sol.curvature[0, :, 0], torch.full((20,), 1e-3, dtype=torch.float64), rtol=1e-9)
@@ -188,24 +188,24 @@ def test_equilibrium_rejects_an_empty_load_batch(kw, msg):
 def test_chunked_cpu_batches_equal_one_batch():
     targets = torch.tensor(GOOD * 3, dtype=torch.float64)
     init = tc.solve(ROBOT, targets, n_elements=10)
-    whole = tc.solve(ROBOT, targets + 3.0, n_elements=10, init=init, config=tc.LMConfig(cpu_chunk=0))
-    S = sys.modules["torchcont.solve"]
+    whole = tc.solve(ROBOT, targets + 3.0, n_elements=10, init=init, cpu_chunk=0)
+    S = sys.modules["torchcont.solver.api"]
 
     parts = []
     orig = S.Solution.cat
     S.Solution.cat = staticmethod(lambda ps: parts.extend(ps) or orig(ps))
     try:
         # 9 samples in chunks of ≥ 1024 are one chunk: nothing is split
-        one = tc.solve(ROBOT, targets + 3.0, n_elements=10, init=init, config=tc.LMConfig(cpu_chunk=40))
+        one = tc.solve(ROBOT, targets + 3.0, n_elements=10, init=init, cpu_chunk=40)
         assert not parts
         big = torch.cat([targets + 3.0] * 120)  # 1080 samples, n = 10: two chunks (1024 + 56)
-        split = tc.solve(ROBOT, big, n_elements=10, config=tc.LMConfig(cpu_chunk=1))
+        split = tc.solve(ROBOT, big, n_elements=10, cpu_chunk=1)
         assert [len(p) for p in parts] == [1024, 56]
     finally:
         S.Solution.cat = orig
     for field in ("positions", "tip_force", "status", "iterations"):
         assert torch.allclose(getattr(one, field).double(), getattr(whole, field).double(), atol=1e-10), field
-    ref = tc.solve(ROBOT, big, n_elements=10, config=tc.LMConfig(cpu_chunk=0))
+    ref = tc.solve(ROBOT, big, n_elements=10, cpu_chunk=0)
     assert torch.allclose(split.positions, ref.positions, atol=1e-9) and len(split) == 1080
 
 
@@ -220,9 +220,10 @@ def test_model_dispatches_to_the_baselines():
 
 
 def test_solutions_are_ordinary_tensors_that_autograd_and_in_place_updates_accept():
-    """The solver runs in torch.inference_mode (solve._without_autograd); what it returns, and the
+    """The solver runs in torch.inference_mode (solver.api._without_autograd); what it returns, and the
     constants it caches on first use, are ordinary tensors."""
-    from torchcont import banded, rod
+    from torchcont.model import rod
+    from torchcont.solver import banded
 
     rod._CACHE.clear()
     rod._TCACHE.clear()
@@ -250,8 +251,8 @@ def test_solutions_are_ordinary_tensors_that_autograd_and_in_place_updates_accep
 def _hessian_eigenvalues(robot, sol):
     """Eigenvalues of the energy's Hessian in the chart at the solution, by autograd of the rod's
     elastic energy and the loads' potential (independent of the solver's Jacobian)."""
-    from torchcont import quaternion as quat
-    from torchcont import rod
+    from torchcont.model import quaternion as quat
+    from torchcont.model import rod
 
     q0 = sol.quaternions[0]
     n = q0.shape[0] - 1
@@ -281,11 +282,11 @@ def _hessian_eigenvalues(robot, sol):
         (tc.Robot.paper(), (0.0, 0.0, 5.0)),  # the hanging robot pushed up by more than its weight
     ],
 )
-def test_equilibrium_leaves_the_unstable_straight_shape(robot, force):
+def test_equilibrium_leaves_the_unstable_straight_shape(robot, force, backend):
     """Under a compressive axial tip force the straight rod is an equilibrium (zero gradient) but
     no minimum; the forward model must return a stable one: a lower energy, a Hessian with no
     negative eigenvalue."""
-    sol = tc.equilibrium(robot, tip_force=[force], n_elements=12)
+    sol = tc.equilibrium(robot, tip_force=[force], n_elements=12, backend=backend)
     assert bool(sol.converged.all())
     axis = torch.tensor(force, dtype=torch.float64) / torch.tensor(force).norm()
     straight_tip = torch.tensor(robot.base_position, dtype=torch.float64) - robot.length * axis  # against the force

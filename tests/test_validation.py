@@ -97,7 +97,7 @@ def _random_rotation(seed):
 
 
 def test_whole_problem_is_rotation_and_translation_invariant():
-    from torchcont import quaternion as quat
+    from torchcont.model import quaternion as quat
 
     robot = tc.Robot.paper()
     targets = torch.tensor([[300.0, 0.0, -800.0], [-200.0, 350.0, -600.0]], dtype=torch.float64)
@@ -119,13 +119,13 @@ def test_whole_problem_is_rotation_and_translation_invariant():
 
 def _forward_hessian_min_eig(robot, sol):
     """Smallest eigenvalue of the forward problem's Hessian at ``sol`` under its own tip force."""
-    from torchcont.banded import to_dense as densify
-    from torchcont.residuals import RodProblem, State
-    from torchcont.solve import _robot_tensors, _scaled
+    from torchcont.solver.banded import to_dense as densify
+    from torchcont.solver.inputs import robot_tensors, scaled_loads
+    from torchcont.solver.residuals import RodProblem, State
 
     F_ref = robot.EI / L**2 + robot.weight_per_length * L + sol.tip_force.norm(dim=-1)
-    _, _, g, D = _robot_tensors(robot, torch.float64, torch.device("cpu"))
-    gf, st = _scaled(robot, sol.curvature.shape[1], F_ref, g, D, torch.float64, "cpu")
+    _, _, g, D = robot_tensors(robot, torch.float64, torch.device("cpu"))
+    gf, st = scaled_loads(robot, sol.curvature.shape[1], F_ref, g, D, torch.float64, "cpu")
     prob = RodProblem("forward", sol.curvature.shape[1], st, gf, tip_force=sol.tip_force / F_ref[:, None])
     _, _, J = prob.evaluate(State(sol.quaternions, torch.zeros(len(sol), 0, dtype=torch.float64)))
     return torch.linalg.eigvalsh(densify(J))[:, 0]

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 import torchcont as tc
-from torchcont import quaternion as quat
-from torchcont import rod
 from torchcont import warmstart as ws
 from torchcont.data.sampling import chunk_generator, sample_targets
+from torchcont.model import quaternion as quat
+from torchcont.model import rod
 
 torch.set_num_threads(1)
 ROBOT = tc.Robot.paper()

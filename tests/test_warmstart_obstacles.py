@@ -1,6 +1,7 @@
 """The learned warm start with cylinder obstacles (torchcont.warmstart, obstacle slots): features,
 multipliers, checkpoints, ``tc.solve(..., obstacles=..., init="learned")`` and the shipped network."""
 
+import dataclasses
 import json
 import sys
 
@@ -8,8 +9,8 @@ import pytest
 import torch
 
 import torchcont as tc
-from torchcont import rod
 from torchcont import warmstart as ws
+from torchcont.model import rod
 
 torch.set_num_threads(1)
 ROBOT = tc.Robot.paper()
@@ -69,7 +70,7 @@ def test_backbone_features_locate_the_obstacle_on_the_hanging_chain(tmp_path):
     x = net.features(P, [BLOCK, SIDE])
     near = x[:, 3 + 3 * F :].reshape(3, 3, 20, 4)
     # an independent reference: the closed-form chain's nodes and their distance to the inflated cylinder
-    q, _ = tc.initial.catenary(ROBOT, P, 20)
+    q, _ = tc.model.initial.catenary(ROBOT, P, 20)
     nodes = rod.positions(q, 50.0, torch.zeros(3, dtype=torch.float64))[:, 1:]
     axis = torch.tensor(BLOCK.direction, dtype=torch.float64)
     v = nodes - torch.tensor(BLOCK.point, dtype=torch.float64)
@@ -210,7 +211,6 @@ def test_shipped_obstacle_checkpoint_loads_and_starts_solves():
 
 
 def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
-    import sys
     from pathlib import Path
 
     from torchcont.data import ObstacleConfig, generate
@@ -247,14 +247,15 @@ def test_learned_contact_start_uses_table2_rho_a_solution_warm_rho(tmp_path, mon
     contact Solution (multipliers of a solution) starts at ``warm_rho``."""
     tiny().save(tmp_path / "warmstart_test_k3.pt")
     monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
-    module = sys.modules["torchcont.solve"]  # tc.solve, the function, shadows the module
-    real, seen = module.solve_contact, []
+    from torchcont.solver import backends
+
+    real, seen = backends.COMPILED.solve_contact, []
 
     def spy(problem, start, cyl, config, contact, active, length, multipliers=None):
         seen.append((multipliers is not None, contact.warm_rho, contact.rho))
         return real(problem, start, cyl, config, contact, active, length, multipliers=multipliers)
 
-    monkeypatch.setattr(module, "solve_contact", spy)
+    monkeypatch.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=spy))
     config = tc.LMConfig(contact=tc.ContactConfig(warm_rho=300.0), continuation=0)
     sol = tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned", config=config)
     assert seen[0] == (True, 2.0, 2.0)  # the first loop: in contact, from the network, ρ⁽⁰⁾ = rho

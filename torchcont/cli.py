@@ -13,10 +13,11 @@ from . import __version__, reproduce_cli, rl_cli
 from .actuation import cli as airbags_cli
 from .data import cli as dataset_cli
 from .hardware import cli as hw_cli
-from .lm import LMConfig, Status
-from .obstacles import PRESETS, Cylinder
-from .robot import Robot
-from .solve import solve
+from .model.obstacles import PRESETS, Cylinder
+from .model.robot import Robot
+from .solver.api import solve
+from .solver.config import LMConfig
+from .solver.status import Status
 
 _SUBCOMMANDS = {
     "reproduce": reproduce_cli,

@@ -27,8 +27,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .model.robot import Robot
 from .plotting import _draw_cylinders, _pyplot, set_equal_3d
-from .robot import Robot
 
 if TYPE_CHECKING:  # pragma: no cover
     from .reproduce import Fig6Result, ObstacleCase, ShapeExperiment

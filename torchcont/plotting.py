@@ -6,8 +6,9 @@ from typing import Any
 
 import numpy as np
 
-from .robot import Robot
-from .solve import Solution
+from .model.obstacles import as_cylinders
+from .model.robot import Robot
+from .solver.result import Solution
 
 
 def _pyplot():
@@ -118,8 +119,6 @@ def plot_configuration(
 def _draw_cylinders(ax: Any, obstacles: Any, points: np.ndarray) -> None:
     """Wireframe cylinders (sample 0 of a batch), cut to the extent of ``points`` (N, 3)."""
     import torch
-
-    from .obstacles import as_cylinders
 
     cyl = as_cylinders(obstacles, 1, torch.float64, torch.device("cpu"))
     if cyl is None:

@@ -61,10 +61,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from .lm import Status
-from .obstacles import Cylinder
-from .robot import Robot
-from .solve import Solution, solve
+from .model.obstacles import Cylinder
+from .model.robot import Robot
+from .solver.api import solve
+from .solver.result import Solution
+from .solver.status import Status
 
 FIG6_TARGET: tuple[float, float, float] = (300.0, 0.0, -800.0)
 """The single target of Fig. 6's timing and e_m curve, mm."""

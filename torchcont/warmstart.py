@@ -40,9 +40,13 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from . import quaternion as quat
-from . import rod
-from .robot import Robot
+from .model import quaternion as quat
+from .model import rod
+from .model.initial import catenary
+from .model.obstacles import Cylinders, as_cylinders, closest_on_segments, signed_distance
+from .model.robot import Robot
+from .solver.result import Solution
+from .solver.status import Status
 
 CHECKPOINT_FORMAT = "torchcont-warmstart"
 CHECKPOINT_VERSION = 1
@@ -218,8 +222,6 @@ def obstacle_features(
         >>> tuple(x.shape), order.tolist(), count
         ((1, 36), [[1, 0, 2]], 2)
     """
-    from .obstacles import Cylinders, as_cylinders, closest_on_segments, signed_distance
-
     B = targets.shape[0]
     dt, dev = targets.dtype, targets.device
     cyl = as_cylinders(obstacles, B, dt, dev) if obstacles is not None else None
@@ -397,8 +399,6 @@ class WarmStart(nn.Module):
         the hanging chain, computed in float64; None without a prior (unless ``force``)."""
         if self.config.prior == "none" and not force:
             return None
-        from .initial import catenary
-
         P = targets.detach().to(torch.float64)
         L = self.robot.length
         base = P.new_tensor(self.robot.base_position)
@@ -684,8 +684,6 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
         >>> tuple(st.contact_multipliers.shape)
         (1, 1, 40)
     """
-    from .obstacles import as_cylinders
-
     cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
     count = 0 if cyl is None else cyl.count
     net = load_cached(robot, n_elements, targets.device, obstacles=count)
@@ -717,9 +715,6 @@ def solution_start(robot: Robot, quaternions: Tensor, tip_force: Tensor, contact
         >>> int(tc.solve(tc.Robot.paper(), torch.tensor([[305.0, 0.0, -800.0]]), 8, init=st).iterations[0]) <= 3
         True
     """
-    from .lm import Status
-    from .solve import Solution
-
     B, n1, _ = quaternions.shape
     n = n1 - 1
     if tip_force.shape != (B, 3):

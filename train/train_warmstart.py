@@ -40,12 +40,12 @@ from pathlib import Path
 import torch
 
 import torchcont as tc
-from torchcont import rod
 from torchcont import warmstart as ws
 from torchcont.data import TorchcontDataset
 from torchcont.data.obstacles import FIELDS as OBSTACLE_FIELDS
 from torchcont.data.storage import dataset_hash
-from torchcont.obstacles import Cylinders, signed_distance
+from torchcont.model import rod
+from torchcont.model.obstacles import Cylinders, signed_distance
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -94,9 +94,9 @@ def run(args: argparse.Namespace) -> int:
 def _lengths(args) -> int:
     import torch
 
-    from ..lm import Status
-    from ..robot import Robot
-    from ..solve import solve
+    from ..model.robot import Robot
+    from ..solver.api import solve
+    from ..solver.status import Status
     from .geometry import airbag_lengths
 
     robot = Robot.paper()
@@ -172,7 +172,7 @@ def _read_targets(path: str) -> np.ndarray:
 
 
 def _schedule(args) -> int:
-    from ..robot import Robot
+    from ..model.robot import Robot
     from .planning import schedule_for_targets
     from .schedule import ScheduleLimits
     from .timing import TimingModel

@@ -52,11 +52,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .. import quaternion as quat
-from .. import rod
-from ..lm import Status
-from ..robot import Robot
-from ..solve import Solution, equilibrium, solve
+from ..model import quaternion as quat
+from ..model import rod
+from ..model.robot import Robot
+from ..solver.api import equilibrium, solve
+from ..solver.result import Solution
+from ..solver.status import Status
 
 __all__ = [
     "AirbagGeometry",

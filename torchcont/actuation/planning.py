@@ -35,8 +35,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..robot import Robot
-from ..solve import Solution, solve
+from ..model.robot import Robot
+from ..solver.api import solve
+from ..solver.result import Solution
+from ..solver.status import Status
 from .geometry import AirbagGeometry, AirbagLengths, LengthMode, airbag_lengths
 from .schedule import Pulse, Schedule, ScheduleLimits, Step
 from .timing import DEFLATE, HOLD, INFLATE, TimingModel
@@ -264,7 +266,6 @@ def schedule_for_targets(
         (2, ['converged', 'converged'])
     """
     from .. import __version__
-    from ..lm import Status
 
     g = geometry or AirbagGeometry()
     P = targets if isinstance(targets, torch.Tensor) else torch.as_tensor(np.asarray(targets, dtype=float))

@@ -6,7 +6,20 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from ..solver.api import register_baseline, solve
 from . import cosserat, pcc
+
+
+def _pcc(robot: Any, targets: Any, n_elements: int, init: Any):
+    return pcc.solve(robot, targets, n_elements, init=init)
+
+
+def _cosserat(robot: Any, targets: Any, n_elements: int, init: Any):
+    return cosserat.solve(robot, targets, n_elements, init="vc" if init is None else init)
+
+
+register_baseline("pcc", _pcc)  # solve(model="pcc")
+register_baseline("cosserat", _cosserat)
 
 
 def compare(robot: Any, targets: Any, n_elements: int = 20, models: Sequence[str] = ("vc", "pcc", "cosserat")) -> dict:
@@ -26,8 +39,6 @@ def compare(robot: Any, targets: Any, n_elements: int = 20, models: Sequence[str
         >>> sorted(out), bool(out["pcc"].converged.all())
         (['pcc', 'vc'], True)
     """
-    from ..solve import solve
-
     return {m: solve(robot, targets, n_elements, model=m) for m in models}
 
 

@@ -9,9 +9,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..lm import Status
-from ..robot import Robot
-from ..solve import Solution, _as_tensor, _check_batch, _check_common
+from ..model.robot import Robot
+from ..solver.inputs import as_tensor, check_batch, check_common
+from ..solver.result import Solution
+from ..solver.status import Status
 
 
 def check_targets(robot: Robot, targets: Any, n_elements: Any) -> Tensor:
@@ -20,9 +21,9 @@ def check_targets(robot: Robot, targets: Any, n_elements: Any) -> Tensor:
     Returns:
         (B, 3) tensor (float64 unless a float32 tensor came in).
     """
-    _check_common(robot, n_elements, (), None)
+    check_common(robot, n_elements, (), None)
     device = targets.device if isinstance(targets, Tensor) else None
-    P = _check_batch(_as_tensor(targets, "targets", device=device), "targets", (3,), None)
+    P = check_batch(as_tensor(targets, "targets", device=device), "targets", (3,), None)
     if P.shape[0] == 0:
         raise ValueError("targets must have at least one row, got shape (0, 3)")
     return P

@@ -56,11 +56,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .. import quaternion as quat
-from ..banded import block_tridiagonal_solve
-from ..lm import Status
-from ..robot import Robot
-from ..solve import Solution, _as_tensor, _check_batch, _check_common
+from ..model import quaternion as quat
+from ..model.robot import Robot
+from ..solver.api import equilibrium as vc_equilibrium
+from ..solver.api import solve as vc_solve
+from ..solver.banded import block_tridiagonal_solve
+from ..solver.inputs import as_tensor, check_batch, check_common
+from ..solver.result import Solution
+from ..solver.status import Status
 from ._common import check_targets, make_solution, reachable, robot_tensors
 
 
@@ -602,7 +605,6 @@ def solve(
     Pg = torch.where(feasible[:, None], P, base + 0.5 * L * quat.tangent(qb))
     zeros3 = torch.zeros(B, 3, dtype=dt, device=dev)
     if isinstance(init, str) and init == "vc":
-        from ..solve import solve as vc_solve
 
         def guess(rk: Robot):
             vc = vc_solve(rk, Pg, n_elements=config.n_vc)
@@ -662,15 +664,15 @@ def equilibrium(
     """
     t0 = time.perf_counter()
     config = _check_config(config)
-    _check_common(robot, n_elements, (), None)
+    check_common(robot, n_elements, (), None)
     given = [x for x in (tip_force, tip_moment) if isinstance(x, Tensor)]
     dt = given[0].dtype if given else torch.float64
     dev = given[0].device if given else torch.device("cpu")
     F = M = None
     if tip_force is not None:
-        F = _check_batch(_as_tensor(tip_force, "tip_force", dt, dev), "tip_force", (3,), None)
+        F = check_batch(as_tensor(tip_force, "tip_force", dt, dev), "tip_force", (3,), None)
     if tip_moment is not None:
-        M = _check_batch(_as_tensor(tip_moment, "tip_moment", dt, dev), "tip_moment", (3,), None)
+        M = check_batch(as_tensor(tip_moment, "tip_moment", dt, dev), "tip_moment", (3,), None)
     sizes = {t.shape[0] for t in (F, M) if t is not None} - {1}
     if len(sizes) > 1:
         raise ValueError(f"tip_force and tip_moment have incompatible batch sizes {sorted(sizes)}")
@@ -678,7 +680,6 @@ def equilibrium(
     F = (F if F is not None else torch.zeros(1, 3, dtype=dt, device=dev)).expand(B, 3).clone()
     M = (M if M is not None else torch.zeros(1, 3, dtype=dt, device=dev)).expand(B, 3).clone()
     if isinstance(init, str) and init == "vc":
-        from ..solve import equilibrium as vc_equilibrium
 
         def guess(rk: Robot):
             vc = vc_equilibrium(rk, tip_force=F, tip_moment=M, n_elements=config.n_vc)

@@ -36,10 +36,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .. import quaternion as quat
-from ..lm import Status
-from ..robot import Robot
-from ..solve import Solution, _as_tensor, _check_batch, _check_common
+from ..model import quaternion as quat
+from ..model.robot import Robot
+from ..solver.api import solve as vc_solve
+from ..solver.inputs import as_tensor, check_batch, check_common
+from ..solver.result import Solution
+from ..solver.status import Status
 from ._common import check_targets, default_tol, make_solution, reachable, robot_tensors
 
 _SERIES_T = 0.25  # below this t = θ², the Taylor series (8 terms, error < 1e-19) is used
@@ -243,10 +245,10 @@ def forward(robot: Robot, curvatures: Any, n_elements: int = 20) -> Solution:
         [[0.0, 0.0, 1000.0]]
     """
     t0 = time.perf_counter()
-    _check_common(robot, n_elements, (), None)
+    check_common(robot, n_elements, (), None)
     m = robot.n_sections
     device = curvatures.device if isinstance(curvatures, Tensor) else None
-    k = _check_batch(_as_tensor(curvatures, "curvatures", device=device), "curvatures", (m, 2), None)
+    k = check_batch(as_tensor(curvatures, "curvatures", device=device), "curvatures", (m, 2), None)
     pos, q = configuration(robot, k, n_elements)
     return _solution(robot, k, pos, q, None, n_elements, t0)
 
@@ -347,8 +349,6 @@ def solve(
     if init is None:
         init = "vc" if config.gravity and robot.weight_per_length > 0 else "arc"
     if isinstance(init, str) and init == "vc":
-        from ..solve import solve as vc_solve
-
         # section curvature = mean VC bending curvature over the section's 4 elements
         vc = vc_solve(robot, Pg, n_elements=4 * m)
         kap0 = vc.curvature[..., :2].reshape(B, m, 4, 2).mean(2)
@@ -361,7 +361,7 @@ def solve(
     elif isinstance(init, str):
         raise ValueError(f"init must be None, 'arc', 'vc', 'straight' or curvatures (B, {m}, 2), got {init!r}")
     else:
-        kap0 = _check_batch(_as_tensor(init, "init", dt, dev), "init", (m, 2), B).expand(B, m, 2).clone()
+        kap0 = check_batch(as_tensor(init, "init", dt, dev), "init", (m, 2), B).expand(B, m, 2).clone()
 
     ell = L / m
     w = robot.weight_per_length if config.gravity else 0.0

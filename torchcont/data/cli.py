@@ -93,8 +93,8 @@ def _generate(args) -> int:
 
     import torch
 
-    from ..lm import LMConfig
-    from ..robot import Robot
+    from ..model.robot import Robot
+    from ..solver.config import LMConfig
     from .generate import generate
     from .obstacles import ObstacleConfig
     from .sampling import SamplingConfig

@@ -21,9 +21,10 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..lm import LMConfig, Status
-from ..robot import Robot
-from ..solve import solve
+from ..model.robot import Robot
+from ..solver.api import solve
+from ..solver.config import LMConfig
+from ..solver.status import Status
 from . import storage
 from .obstacles import FIELDS as OBSTACLE_FIELDS
 from .obstacles import ObstacleConfig, chunk_problems, to_cylinders

@@ -34,8 +34,10 @@ import dataclasses
 import torch
 from torch import Tensor
 
-from ..obstacles import Cylinders, signed_distance
-from ..robot import Robot
+from ..model.obstacles import Cylinders, signed_distance
+from ..model.quaternion import tangent
+from ..model.robot import Robot
+from ..solver.api import solve
 from .sampling import SamplingConfig, chunk_generator, sample_targets
 
 FIELDS = ("point", "direction", "radius", "length", "mask")  # stored as "obstacles.<field>"
@@ -186,8 +188,6 @@ def _unit(x: Tensor) -> Tensor:
 
 def _base_points(robot: Robot, M: int) -> Tensor:
     """(M, 2, 3): the base and the point 0.05 L down the base's axis (the clamped first element)."""
-    from ..quaternion import tangent
-
     base = torch.tensor(robot.base_position, dtype=torch.float64)
     t0 = tangent(torch.tensor(robot.base_quaternion, dtype=torch.float64)[None])[0]
     pts = torch.stack((base, base + 0.05 * robot.length * t0))
@@ -279,8 +279,6 @@ def scenes(robot: Robot, cfg: ObstacleConfig, n_elements: int) -> dict[str, Tens
         >>> tuple(s["radius"].shape), bool(s["mask"][:, 0].all())
         ((2, 3), True)
     """
-    from ..solve import solve
-
     if cfg.scenes < 1:
         raise ValueError(f"scenes needs ObstacleConfig.scenes ≥ 1, got {cfg.scenes}")
     gen = chunk_generator(cfg.scene_seed, 0, stream=2)
@@ -305,8 +303,6 @@ def chunk_problems(
         targets (C, 3) mm, obstacles dict (C, K, ...) as in :func:`sample_cylinders`, and the
         scene index (C,) int64 of each sample (None without scenes).
     """
-    from ..solve import solve
-
     cfg = ObstacleConfig.from_dict(ident["obstacles"])
     C, N = ident["chunk"], ident["samples"]
     count = min(C, N - k * C)

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..robot import Robot
+from ..model.robot import Robot
 
 
 @dataclasses.dataclass(frozen=True)

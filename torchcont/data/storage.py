@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from .. import _io
-from ..robot import Robot
+from ..model.robot import Robot
 
 FORMAT = "torchcont-dataset"
 FORMAT_VERSION = 1

@@ -38,152 +38,19 @@ Each sample leaves the loop when it is done; the others go on.
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
-from typing import TYPE_CHECKING
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from . import kernels, rod
-from .obstacles import Cylinders, closest_on_segments, signed_distance
+from ..model import rod
+from ..model.obstacles import Cylinders, closest_on_segments, signed_distance
+from .config import ContactConfig, LMConfig
+from .lm import LMResult, levenberg_marquardt, merit
 from .residuals import RodProblem, State
-
-if TYPE_CHECKING:
-    from . import lm
+from .status import Status
 
 FORCE_TOL_FLOAT32 = 1e-3  # F_ref: in float32 the rows pin the forces only to ρ × 2e-5
-INEXACT_ABOVE = 10.0  # inner solves may be inexact while the violation exceeds this × penetration_tol
-_BOOL_FIELDS = ("marquardt", "cold_restart", "damping_retry", "resume")
-_INT_FIELDS = ("max_outer", "inner_max_iterations", "stall_iterations", "frozen_stall_iterations")
 SEGMENT_END = 1e-3  # a segment's closest point within this of an end is that node's contact
-
-
-@dataclasses.dataclass(frozen=True)
-class ContactConfig:
-    """Parameters of the contact loop (Table 2).
-
-    Attributes:
-        rho: initial penalty ρ (Table 2: 2), in units of F_ref/L (F_ref = EI/L² + wL).
-        multiplier: initial multiplier λ⁽⁰⁾ (Table 2: 0), units of F_ref.
-        max_outer: outer iterations K (Table 2: 10).
-        rho_growth: factor on ρ when a sample's violation fell by less than 1/``rho_progress`` in an
-            outer iteration (1: Table 2's fixed ρ).
-        rho_progress: the violation must fall to this share of its previous value in an outer
-            iteration, or ρ grows (0.25: by 4×).
-        rho_max: upper bound of ρ.
-        penetration_tol: largest accepted penetration of any node or segment, mm.
-        gap_tol: largest accepted gap under a contact that carries force, mm. (Both 0.01 mm, issue
-            #3's acceptance level, since the ``force_tol`` test of 2026-12-15: at 0.001 mm that
-            test leaves 94–96 % of the benchmark's targets converged, docs/model.md.)
-        band: candidates closer to an obstacle than this (mm) get a contact slot in the next
-            solve, so that the backbone can slide into contact within one solve (measured: 5 mm
-            converges as well as 25 mm with fewer slots, i.e. a smaller border in every LM step).
-        stall_tol: an inner solve that stalls below this scaled residual (float64; the LM
-            tolerance in float32) counts as converged (see :func:`solve_contact`).
-        warm_rho: initial ρ when a solve is warm-started from a previous contact solution (its
-            multipliers are close already, so the soft start of Table 2 is not needed).
-            ``init="learned"`` (a network's guess, not a solution) starts at ``rho`` instead.
-        inner_tol_factor: while the violation is above 10 × ``penetration_tol``, inner solves
-            stop at factor × the current violation (inexact augmented Lagrangian); a sample is
-            done only after a solve to the full tolerance, and the samples that fail are solved
-            again exactly. 0 (default): always to full tolerance. Measured (B = 1024 workspace
-            targets, 2026-12-15): 1e-3 and 1e-2 take 1–12 % fewer LM iterations than 0 with
-            the same convergence, not enough to be the default.
-        inner_max_iterations: LM iterations per inner solve (the next outer iteration goes on
-            from where it stopped, with new planes).
-        marquardt: scale the LM damping of the inner solves by diag(JᵀJ). The contact forces and
-            the rotations have very different scales; with Table 1's μI damping the inner solves
-            of the paper robot stall near 1e-6 (measured: 8 of 8 stalled solves converge in 6–27
-            iterations with the scaling).
-        stall_iterations: stall test of the inner solves (at least ``LMConfig.stall_iterations``).
-        frozen_stall_iterations: stall test of the re-solve with frozen branches after an inner
-            solve stalled (at most ``stall_iterations``). The re-solve starts where the stall
-            left off and either converges within a few iterations or not at all; measured
-            (2026-12-15, B = 1024, one and three cylinders, seeds 0 and 7): 3 instead of 8 takes
-            7–11 % fewer LM iterations, 7 failed targets instead of 9 of 4,096.
-        cold_restart: a sample whose warm contact start (``init=`` a contact Solution) does not
-            converge is solved again cold (free solve, then the loop). False: it keeps its failed
-            status instead, e.g. where the caller needs the backbone to stay on its side of an
-            obstacle (a cold solve may converge on the other side).
-        force_tol: largest accepted force, in units of F_ref, where the answer has none: a pulling
-            (negative) force unknown of the inner solve, or a force unknown of a contact that the
-            augmented Lagrangian leaves free (max(0, λ − ρc) = 0). The contact rows are scaled by
-            1/ρ and pin those unknowns only to ρ × the residual; without this test large ρ let
-            them hold 1e-3…1e-2 F_ref across gaps of millimetres (measured 2026-12-15, docs/model.md).
-            In float32 at least ``FORCE_TOL_FLOAT32`` (1e-3; see :func:`effective_force_tol`).
-        resume: a sample that fails is first solved once more from where its loop stopped (its
-            shape and multipliers, as a warm start at ``warm_rho``, without a cold restart): another
-            ``max_outer`` outer iterations for the samples whose contact points are still sliding
-            into place. False skips it.
-        damping_retry: a sample that still fails is solved once more with Table 1's μI damping in
-            the inner solves (``marquardt`` off; see docs/model.md, Retry). False skips it, e.g.
-            under a small iteration budget where it does not pay (the RL envs' step budget:
-            0 of 50 such retries converged in 3 steady steps of 1024 envs, 2026-12-15).
-    """
-
-    rho: float = 2.0
-    multiplier: float = 0.0
-    max_outer: int = 10
-    rho_growth: float = 100.0
-    rho_progress: float = 0.25
-    rho_max: float = 1e9
-    penetration_tol: float = 1e-2
-    gap_tol: float = 1e-2
-    band: float = 5.0
-    stall_tol: float = 1e-7
-    warm_rho: float = 200.0
-    inner_tol_factor: float = 0.0
-    inner_max_iterations: int = 100
-    marquardt: bool = True
-    stall_iterations: int = 8
-    frozen_stall_iterations: int = 3
-    cold_restart: bool = True
-    damping_retry: bool = True
-    force_tol: float = 1e-6
-    resume: bool = True
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            name, value = f.name, getattr(self, f.name)
-            is_bool = isinstance(value, (bool, np.bool_))
-            if name in _BOOL_FIELDS:
-                if not is_bool:
-                    raise TypeError(f"ContactConfig: {name} must be a bool, got {value!r}")
-                object.__setattr__(self, name, bool(value))
-            elif name in _INT_FIELDS:
-                if is_bool or not isinstance(value, numbers.Integral):
-                    raise TypeError(f"ContactConfig: {name} must be an integer, got {value!r}")
-                object.__setattr__(self, name, int(value))
-            else:
-                if is_bool or not isinstance(value, numbers.Real):
-                    raise TypeError(f"ContactConfig: {name} must be a real number, got {value!r}")
-                if not math.isfinite(value):
-                    raise ValueError(f"ContactConfig: {name} must be finite, got {value!r}")
-                object.__setattr__(self, name, float(value))
-        c = self
-        checks = (
-            (c.rho > 0, f"rho must be > 0, got {c.rho!r}"),
-            (c.multiplier >= 0, f"multiplier must be ≥ 0, got {c.multiplier!r}"),
-            (c.max_outer >= 1, f"max_outer must be ≥ 1, got {c.max_outer!r}"),
-            (c.rho_growth >= 1, f"rho_growth must be ≥ 1, got {c.rho_growth!r}"),
-            (0 < c.rho_progress <= 1, f"rho_progress must be in (0, 1], got {c.rho_progress!r}"),
-            (c.rho_max >= c.rho, f"rho_max must be ≥ rho, got rho_max={c.rho_max!r}, rho={c.rho!r}"),
-            (0 < c.warm_rho <= c.rho_max, f"warm_rho must be in (0, rho_max], got {c.warm_rho!r}"),
-            (c.penetration_tol > 0, f"penetration_tol must be > 0, got {c.penetration_tol!r}"),
-            (c.gap_tol > 0, f"gap_tol must be > 0, got {c.gap_tol!r}"),
-            (c.force_tol > 0, f"force_tol must be > 0, got {c.force_tol!r}"),
-            (c.band >= 0, f"band must be ≥ 0, got {c.band!r}"),
-            (0 <= c.stall_tol < 1, f"stall_tol must be in [0, 1), got {c.stall_tol!r}"),
-            (0 <= c.inner_tol_factor < 1, f"inner_tol_factor must be in [0, 1), got {c.inner_tol_factor!r}"),
-            (c.inner_max_iterations >= 1, f"inner_max_iterations must be ≥ 1, got {c.inner_max_iterations!r}"),
-            (c.stall_iterations >= 1, f"stall_iterations must be ≥ 1, got {c.stall_iterations!r}"),
-            (c.frozen_stall_iterations >= 1, f"frozen_stall_iterations must be ≥ 1, got {c.frozen_stall_iterations!r}"),
-        )
-        for ok, msg in checks:
-            if not ok:
-                raise ValueError(f"ContactConfig: {msg}")
 
 
 @dataclasses.dataclass
@@ -199,7 +66,7 @@ class ContactResult:
         multipliers: (B, K, 2n) final λ per candidate (nodes 1..n, then segments), units of F_ref.
     """
 
-    result: lm.LMResult
+    result: LMResult
     node_forces: Tensor
     node_contacts: Tensor
     penetration: Tensor
@@ -280,23 +147,28 @@ def _weights(e: Tensor, t: Tensor, n: int) -> Tensor:
     return torch.where(el == e[..., None], t[..., None], before)
 
 
-def _inner_tolerance(viol: Tensor, factor: float, tol: float, floor: float) -> Tensor:
-    """Per-sample tolerance of an inner solve (B,): factor × violation while the violation is
-    above ``floor`` (and that is looser than ``tol``), else ``tol``.
-
-    The violation is +inf where a carrying candidate's closest point has left its segment's
-    interior (φ = inf there); such a sample, and every sample when ``factor`` is 0, gets the
-    full tolerance (0 × inf would be NaN, a tolerance no residual meets).
-    """
-    loose = torch.nan_to_num(factor * viol, nan=0.0, posinf=0.0) if factor > 0 else torch.zeros_like(viol)
-    return torch.where((loose > tol) & (viol > floor), loose, torch.full_like(viol, tol))
+def inner_configs(config: LMConfig, contact: ContactConfig, warm: bool) -> tuple[LMConfig, LMConfig, LMConfig]:
+    """The LMConfigs of the loop's inner solves: with contact slots, without (a free solve: the free
+    solve's damping, and from a previous contact solution, ``warm``, the warm start's μ⁽⁰⁾), and of
+    the re-solve with frozen branches after a stall."""
+    inner = dataclasses.replace(
+        config,
+        max_iterations=min(config.max_iterations, contact.inner_max_iterations),
+        marquardt=config.marquardt or contact.marquardt,
+        stall_iterations=max(config.stall_iterations, contact.stall_iterations),
+    )
+    free = dataclasses.replace(inner, marquardt=config.marquardt)
+    if warm:
+        free = free.for_warm_start()
+    frozen = dataclasses.replace(inner, stall_iterations=min(inner.stall_iterations, contact.frozen_stall_iterations))
+    return inner, free, frozen
 
 
 def solve_contact(
     problem: RodProblem,
-    start: lm.LMResult,
+    start: LMResult,
     cyl: Cylinders,
-    config: lm.LMConfig,
+    config: LMConfig,
     contact: ContactConfig,
     active: Tensor,
     length: float,
@@ -316,8 +188,6 @@ def solve_contact(
             the loop is a warm start: ``start`` is that solve's state (not a free solution), the
             contacts that carried force keep it, and ρ starts at ``contact.warm_rho``.
     """
-    from . import lm  # lm's LMConfig holds a ContactConfig: import at call time
-
     q, y = start.state.q.clone(), start.state.y.clone()
     B, n1, _ = q.shape
     n = n1 - 1
@@ -333,7 +203,7 @@ def solve_contact(
     on = lam > 0
     viol_prev = torch.full((B,), float("inf"), dtype=dt, device=dev)
     outer = torch.zeros(B, dtype=torch.long, device=dev)
-    inner_ok = status == int(lm.Status.CONVERGED)
+    inner_ok = status == int(Status.CONVERGED)
     running = active.clone()
     finished = torch.zeros(B, dtype=torch.bool, device=dev)
     tol_pen, tol_gap = contact.penetration_tol / length, contact.gap_tol / length
@@ -341,27 +211,7 @@ def solve_contact(
     final_tol = max(tol, contact.stall_tol) if dt == torch.float64 else tol
     force_tol = effective_force_tol(contact, dt)
     zero3 = torch.zeros(3, dtype=dt, device=dev)
-    inner_config = dataclasses.replace(
-        config,
-        max_iterations=min(config.max_iterations, contact.inner_max_iterations),
-        marquardt=config.marquardt or contact.marquardt,
-        stall_iterations=max(config.stall_iterations, contact.stall_iterations),
-    )
-    # An inner solve without contact slots is a free solve: the free solve's damping (there are no
-    # force unknowns to scale), and from a previous contact solution the warm start's μ⁽⁰⁾.
-    config_free = dataclasses.replace(inner_config, marquardt=config.marquardt)
-    if multipliers is not None:
-        config_free = config_free.for_warm_start()
-    frozen_config = dataclasses.replace(
-        inner_config, stall_iterations=min(inner_config.stall_iterations, contact.frozen_stall_iterations)
-    )
-
-    if kernels.contact_applies(problem, start.state, cyl, config):  # on the CPU: the compiled loop
-        res, nf, pen, outer, lam = kernels.solve_contact(
-            problem, start, cyl, config, inner_config, config_free, frozen_config, contact, active, length, multipliers
-        )
-        return ContactResult(res, nf.sum(1), (nf.norm(dim=-1) > 0).permute(0, 2, 1), pen, outer, lam)
-
+    inner_config, config_free, frozen_config = inner_configs(config, contact, multipliers is not None)
     band = contact.band / length
     # The forces of the last inner solve, per candidate: the force unknown f where the contact
     # pushes (0 elsewhere), the normal of its plane and its point t on the segment. The returned
@@ -422,20 +272,18 @@ def solve_contact(
             y0 = torch.cat((y[idx, :h0], torch.where(sel, lc, zero)), dim=1)
         else:
             y0 = y[idx, :h0]
-        # Optionally inexact inner solves while the contact set is far from settled.
-        tol_k = _inner_tolerance(viol, contact.inner_tol_factor, tol, INEXACT_ABOVE * tol_pen)[idx]
-        res = lm.levenberg_marquardt(sub, State(q[idx], y0), inner_config if m else config_free, tol=tol_k)
+        res = levenberg_marquardt(sub, State(q[idx], y0), inner_config if m else config_free)
         if m:
             # A stall on the kink of max(0, λ − ρc): re-solve with each contact's branch frozen
             # where it stalled (a smooth problem); the next outer iteration checks the branches.
-            stuck = (res.status != int(lm.Status.CONVERGED)) & (res.status != int(lm.Status.DIVERGED)) & sel.any(1)
+            stuck = (res.status != int(Status.CONVERGED)) & (res.status != int(Status.DIVERGED)) & sel.any(1)
             if bool(stuck.any()):
                 si = stuck.nonzero().squeeze(1)
                 s2 = sub.index(si)
                 d = rod.element_displacements(res.state.q[si], 1.0 / n)
                 s2 = dataclasses.replace(s2, contact_frozen=s2.contact_engaged(d))
-                r2 = lm.levenberg_marquardt(s2, res.state.index(si), frozen_config, tol=tol_k[si])
-                _, true_res = lm._cost(sub.index(si), r2.state)  # the residual with free branches
+                r2 = levenberg_marquardt(s2, res.state.index(si), frozen_config)
+                _, true_res = merit(sub.index(si), r2.state)  # the residual with free branches
                 r2.residual = true_res
                 better = true_res < res.residual[si]
                 bi = si[better]
@@ -449,12 +297,9 @@ def solve_contact(
         # The contact rows are semismooth: a contact that grazes its plane with no force sits on
         # the kink of max(0, λ − ρc), where LM can stall a little above the tolerance. Such a
         # solve counts as converged below ``contact.stall_tol``.
-        ok = (res.status == int(lm.Status.CONVERGED)) | (res.residual <= final_tol)
-        status[idx] = torch.where(ok, torch.full_like(res.status, int(lm.Status.CONVERGED)), res.status)
-        # A sample is only done after an inner solve to the full tolerance (an inexact one is
-        # followed by one more, short, outer iteration): the answer's accuracy does not depend on
-        # inner_tol_factor.
-        inner_ok[idx] = (res.residual <= final_tol) & (tol_k <= tol)
+        ok = (res.status == int(Status.CONVERGED)) | (res.residual <= final_tol)
+        status[idx] = torch.where(ok, torch.full_like(res.status, int(Status.CONVERGED)), res.status)
+        inner_ok[idx] = res.residual <= final_tol
         outer[idx] += 1
         f_dense = torch.zeros(idx.numel(), K * 2 * n, dtype=dt, device=dev)
         if m:
@@ -496,9 +341,9 @@ def solve_contact(
             f_eq[idx] = fe.reshape(-1, K, 2 * n)
             n_eq[idx], t_eq[idx] = ne.reshape(-1, K, 2 * n, 3), te.reshape(-1, K, 2 * n)
 
-    status = torch.where(finished, torch.full_like(status, int(lm.Status.CONVERGED)), status)
-    unfinished = active & ~finished & (status == int(lm.Status.CONVERGED))
-    status[unfinished] = int(lm.Status.MAX_ITERATIONS)
+    status = torch.where(finished, torch.full_like(status, int(Status.CONVERGED)), status)
+    unfinished = active & ~finished & (status == int(Status.CONVERGED))
+    status[unfinished] = int(Status.MAX_ITERATIONS)
     # forces on nodes: a segment contact at t shares (1 − t, t) between its end nodes
     pos = rod.positions(q, 1.0 / n, zero3)
     phi, normal, e_idx, t = _candidates(cyl, pos, cutoff=band)
@@ -515,5 +360,5 @@ def solve_contact(
     node_forces.scatter_add_(2, (e_lo + 1)[..., None].expand(-1, -1, -1, 3), (1.0 - share_lo)[..., None] * force)
     node_contacts = (node_forces.norm(dim=-1) > 0).permute(0, 2, 1)
     penetration = (-phi).clamp_min(0).flatten(1).amax(1)
-    result = lm.LMResult(State(q, y), status, iters, residual)
+    result = LMResult(State(q, y), status, iters, residual)
     return ContactResult(result, node_forces.sum(1), node_contacts, penetration, outer, lam)

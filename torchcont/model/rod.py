@@ -16,7 +16,8 @@ between a = q_{i−1} and b = q_i. Then
 * gravity (Eq. 25): the integral of the weight's work is taken by the trapezoidal rule on the
   nodes, i.e. lumped weights w·l_r at nodes 1..n−1 and w·l_r/2 at the tip. As printed, Eqs. 27–29
   put the whole weight through one matrix U whose entries carry sign typos; torchcont writes the
-  same virtual work through the internal forces instead (see :func:`assembled_gradient`).
+  same virtual work through the internal forces instead (tests/test_rod.py checks it against the
+  paper's assembled form).
 
 Every load that acts through positions (weight, tip force, the tip multiplier) enters as
 Σ_i Φ_i·d_i with Φ_i (N) the force carried by element i; this is what keeps the problem banded.
@@ -81,11 +82,6 @@ def curvature(q: Tensor, element_length: float | Tensor) -> Tensor:
 
 def element_displacements(q: Tensor, element_length: float | Tensor) -> Tensor:
     """d_i = ∫ T dσ over each element, exact for linearly interpolated q (Eq. 26). (B, n, 3), mm."""
-    from . import kernels  # the same sums compiled, on the CPU in float64 without a gradient
-
-    fast = kernels.element_displacements(q, element_length)
-    if fast is not None:
-        return fast
     _, S = bases(q.dtype, q.device)
     a, b = q[:, :-1], q[:, 1:]
     Sa = torch.einsum("kij,bnj->bnki", S, a)
@@ -193,48 +189,6 @@ class ElementDerivatives:
         self.H_aa = (c * Gb[..., :, None] * Gb[..., None, :]).sum(2) + 2.0 * FS
         self.H_bb = (c * Ga[..., :, None] * Ga[..., None, :]).sum(2) + 2.0 * FS
         self.H_ab = (c * Gb[..., :, None] * Ga[..., None, :]).sum(2) + torch.einsum("bnk,kij->bnij", two_m, G) + FS
-
-
-def assembled_gradient(q: Tensor, element_length: float, stiffness: Tensor, forces: Tensor) -> Tensor:
-    """The paper's assembled form q_aᵀK + f_gᵀU of Eqs. 20–31, with l_r restored (seed note 2).
-
-    K_i = l_r·Φᵀ Γ_iᵀ Dᵀ (Γ_i Φ − Γ'_i Ψ) (Eq. 22, 8×8 per element), assembled with overlapping
-    4×4 blocks into the 4(n+1)×4(n+1) matrix K (Eq. 24); the load term is written through the
-    element forces: Σ_i Φ_iᵀ ∂d_i/∂q_{i−1,i}, the matrix U of Eqs. 27–29. Dense and slow: kept to
-    show that the solver's residual is the paper's equation (tests compare it with autograd).
-
-    Args:
-        q: (B, n+1, 4); element_length: l_r, mm; stiffness: (3,) = (EI, EI, GJ); forces: Φ (B, n, 3).
-
-    Returns:
-        ∂E_t/∂q_a (B, 4(n+1)).
-    """
-    B, n1, _ = q.shape
-    lr = float(element_length)
-    eye = torch.eye(4, dtype=q.dtype, device=q.device)
-    zero = torch.zeros_like(eye)
-    Psi = torch.cat((zero, eye), dim=1)  # Eq. 18
-    Phi = torch.cat((-eye, eye), dim=1) / lr
-    D = torch.diag(stiffness)
-    Kq = torch.zeros(B, 4 * n1, dtype=q.dtype, device=q.device)
-    for i in range(1, n1):
-        qq = torch.cat((q[:, i - 1], q[:, i]), dim=-1)  # Eq. 16
-        Gi = quat.gamma(q[:, i])  # Γ at q_i, Eqs. 17, 19
-        dq = qq @ Phi.T  # q'_i
-        Gpi = quat.gamma(dq)  # Γ'_i = Γ(q'_i)
-        K = lr * Phi.T @ Gi.mT @ D.T @ (Gi @ Phi - Gpi @ Psi)  # Eq. 22 (× l_r)
-        Kq[:, 4 * (i - 1) : 4 * (i + 1)] += (qq[:, None, :] @ K)[:, 0]
-    _, S = bases(q.dtype, q.device)
-    a, b = q[:, :-1], q[:, 1:]
-    Sa = torch.einsum("kij,bnj->bnki", S, a)
-    Sb = torch.einsum("kij,bnj->bnki", S, b)
-    ga = (forces[..., None] * (2 * Sa + Sb)).sum(-2) * lr / 3
-    gb = (forces[..., None] * (Sa + 2 * Sb)).sum(-2) * lr / 3
-    U = torch.zeros_like(Kq)
-    for i in range(1, n1):
-        U[:, 4 * (i - 1) : 4 * i] += ga[:, i - 1]
-        U[:, 4 * i : 4 * (i + 1)] += gb[:, i - 1]
-    return Kq + U
 
 
 def _as_b11(x: float | Tensor, like: Tensor) -> Tensor:

@@ -366,11 +366,6 @@ def signed_distance(cyl: Cylinders, x: Tensor) -> tuple[Tensor, Tensor]:
         phi (B, K, N): signed distance (> 0 outside; +inf for masked cylinders);
         normal (B, K, N, 3): outward unit normal ∇φ.
     """
-    from . import kernels  # the same formulas compiled, on the CPU in float64
-
-    fast = kernels.signed_distance(cyl, x)
-    if fast is not None:
-        return fast
     v = x[:, None, :, :] - cyl.point[:, :, None, :]  # (B, K, N, 3)
     a = cyl.direction[:, :, None, :]
     s = (v * a).sum(-1)  # axial coordinate
@@ -421,11 +416,6 @@ def closest_on_segments(
     Returns:
         t (B, K, N).
     """
-    from . import kernels  # the same steps compiled, on the CPU in float64
-
-    fast = kernels.closest_on_segments(cyl, a, b, iterations, cutoff)
-    if fast is not None:
-        return fast
     A = cyl.direction[:, :, None, :]
     va = a[:, None] - cyl.point[:, :, None, :]
     ab = (b - a)[:, None].expand_as(va)

@@ -29,11 +29,9 @@ import dataclasses
 import torch
 from torch import Tensor
 
-from . import quaternion as quat
+from ..model import quaternion as quat
+from ..model.rod import ElementDerivatives, TangentTerms, element_displacements
 from .banded import BandedJacobian
-from .rod import ElementDerivatives, TangentTerms, element_displacements
-
-FORMULATIONS = ("kkt", "paper", "forward")
 
 
 @dataclasses.dataclass

@@ -3,7 +3,7 @@
 For every sample b of the batch, with cost F_b = ½‖f_b‖² of its scaled residual f_b:
 
 1. d = −(JᵀJ + λS)⁻¹ ∇F (Table 1), solved with the block-banded factorisation of
-   :mod:`torchcont.banded`. The damping is λ = μ·‖f‖^δ with Table 1's μ (δ = 1 by default, the
+   :mod:`torchcont.solver.banded`. The damping is λ = μ·‖f‖^δ with Table 1's μ (δ = 1 by default, the
    Fan–Yuan choice that makes LM converge quadratically near a solution without waiting for μ to
    shrink; δ = 0 is Table 1 as printed), and S = diag(JᵀJ) (Marquardt's scaling; S = I as
    printed with ``marquardt=False``).
@@ -32,186 +32,14 @@ touches the others.
 from __future__ import annotations
 
 import dataclasses
-import enum
-import math
-import numbers
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from . import banded, kernels
-from .contact import ContactConfig
+from . import banded
+from .config import LMConfig
 from .residuals import RodProblem, State
-
-
-class Status(enum.IntEnum):
-    """Per-sample outcome of a solve."""
-
-    CONVERGED = 0
-    MAX_ITERATIONS = 1
-    DIVERGED = 2
-    INFEASIBLE = 3
-    STALLED = 4
-    NOT_RUN = 5
-
-
-# LMConfig's fields that hold counts and switches; the others (but ``contact``) are real numbers.
-_INT_FIELDS = frozenset({"max_iterations", "max_backtracks", "stall_iterations", "continuation", "cpu_chunk"})
-_BOOL_FIELDS = frozenset({"marquardt", "kernels"})
-
-
-@dataclasses.dataclass(frozen=True)
-class LMConfig:
-    """Levenberg–Marquardt parameters. β, w and the σ thresholds default to Table 1.
-
-    Three defaults depart from Table 1, all measured (benchmarks/RESULTS.md): the damping is
-    λ = μ·‖f‖ instead of μ, and μ⁽⁰⁾ = 1e-4 instead of 0.1 (fewer iterations and more converged
-    samples for both the heavy paper robot and stiff validation rods); the Armijo constant is
-    α = 0.01 instead of 0.4 (Table 1's α rejects about 70 % of the full steps from the straight
-    start: 1.2–1.4× less time there, more samples converged, the default start unchanged).
-    ``LMConfig.table1()`` gives the paper's settings exactly.
-
-    Attributes:
-        alpha: Armijo constant α (Table 1: 0.4).
-        beta: backtracking factor β.
-        mu: initial damping μ⁽⁰⁾ (Table 1: 0.1).
-        mu_warm: μ⁽⁰⁾ of the free solves that :func:`torchcont.solve` starts from a previous
-            :class:`~torchcont.Solution` (a converged neighbour, e.g. the last step of a path) or
-            from ``init="learned"`` (the network's shape and tip force, 0.3 mm median tip error),
-            where ``mu`` damps too long: the soft bending and torsion directions of the heavy
-            paper robot have eigenvalues of JᵀJ near 1e-11 (scaled), and λ = μ‖f‖ stays above
-            them for several iterations, so the last digits converge linearly. Measured
-            (2026-12-15, B = 1024, starts 10–200 mm from the target): 5.3–10.6 → 3.5–7.0 mean
-            iterations, as many or more converged; 30 mm steps along paths take 2× less CPU
-            time. From 400 mm (no longer a neighbour) 99.3 % instead of 99.5 % converge with the
-            fallback. The contact loop and :func:`torchcont.equilibrium` (energy mode: no gain
-            measured) keep ``mu``. ``None``: ``mu``.
-        w: damping factor w.
-        sigma_low, sigma_high: ratio thresholds: μ·w below, μ/w above.
-        damping_power: δ in λ = μ·‖f‖^δ (1: Fan–Yuan; 0: Table 1 as printed).
-        marquardt: scale the damping by diag(JᵀJ) instead of Table 1's μI.
-        tol: convergence threshold on ‖f‖∞ of the scaled residual (forces in F_ref = EI/L² + wL,
-            lengths in L). ``None``: 1e-11 in float64 (tip error ~1e-8 mm for a 1 m robot), 2e-5
-            in float32.
-        max_iterations: LM iterations per sample and solve stage.
-        max_backtracks: Armijo reductions before a step is rejected.
-        stall_iterations: iterations without halving ‖f‖∞ before a sample is STALLED.
-        mu_min, mu_max: bounds of μ; reaching mu_max means the sample DIVERGED.
-        continuation: number of stages of the fallback for samples that stall or run out of
-            iterations: along the target's ray for :func:`torchcont.solve` (also, warm-started in
-            contact, for obstacle solves that still fail after the contact retries), a load ramp
-            for :func:`torchcont.equilibrium`; 0 disables it.
-        kernels: on the CPU, run ``kkt`` solves (free, and the whole contact loop of Table 2) and
-            the forward model without a tip moment in the compiled per-sample loops of
-            :mod:`torchcont.kernels` (numba): the same iterates up to rounding, 9–25× faster for
-            free solves at n = 20 (benchmarks/RESULTS.md). float32 problems are computed there in
-            float64 and returned in float32, to the float32 tolerance. False: the torch loop (which
-            is also what runs on CUDA, for ``paper`` and for the forward model with a tip moment).
-        cpu_chunk: on the CPU, :func:`torchcont.solve` splits batches into chunks of at most this
-            many elements (B·n), but never below 1024 samples, so that the working set stays in
-            cache (measured: ×1.4 at B = 8192, n = 20); 0 disables it. Results do not depend on
-            it; CUDA batches are never split.
-
-    Raises:
-        TypeError: a field of the wrong type (a float or bool where an integer is meant, a
-            non-bool switch, a ``contact`` that is not a :class:`ContactConfig`).
-        ValueError: a value out of its range, NaN/inf, or ``mu``/``mu_warm`` ≥ ``mu_max``.
-    """
-
-    alpha: float = 0.01
-    beta: float = 0.55
-    mu: float = 1e-4
-    mu_warm: float | None = 1e-8
-    w: float = 2.0
-    sigma_low: float = 0.45
-    sigma_high: float = 0.75
-    damping_power: float = 1.0
-    marquardt: bool = False
-    tol: float | None = None
-    max_iterations: int = 100
-    max_backtracks: int = 20
-    stall_iterations: int = 8
-    mu_min: float = 1e-12
-    mu_max: float = 1e12
-    continuation: int = 4
-    kernels: bool = True
-    cpu_chunk: int = 32768
-    contact: ContactConfig = ContactConfig()
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            name, value = f.name, getattr(self, f.name)
-            if name == "contact":
-                if not isinstance(value, ContactConfig):
-                    raise TypeError(f"LMConfig: contact must be a ContactConfig, got {type(value).__name__}")
-            elif name in _BOOL_FIELDS:
-                if not isinstance(value, (bool, np.bool_)):
-                    raise TypeError(f"LMConfig: {name} must be a bool, got {value!r}")
-                object.__setattr__(self, name, bool(value))
-            elif name in _INT_FIELDS:
-                if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-                    raise TypeError(f"LMConfig: {name} must be an integer, got {value!r}")
-                object.__setattr__(self, name, int(value))
-            elif value is None and name in ("mu_warm", "tol"):
-                pass
-            else:
-                if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-                    none = " or None" if name in ("mu_warm", "tol") else ""
-                    raise TypeError(f"LMConfig: {name} must be a real number{none}, got {value!r}")
-                if not math.isfinite(value):
-                    raise ValueError(f"LMConfig: {name} must be finite, got {value!r}")
-                object.__setattr__(self, name, float(value))
-        checks = (
-            (0 < self.alpha < 1, f"alpha must be in (0, 1), got {self.alpha!r}"),
-            (0 < self.beta < 1, f"beta must be in (0, 1), got {self.beta!r}"),
-            (self.mu > 0, f"mu must be > 0, got {self.mu!r}"),
-            (self.mu_warm is None or self.mu_warm > 0, f"mu_warm must be > 0 or None, got {self.mu_warm!r}"),
-            (self.w > 1, f"w must be > 1, got {self.w!r}"),
-            (
-                0 <= self.sigma_low <= self.sigma_high,
-                f"need 0 ≤ sigma_low ≤ sigma_high, got sigma_low={self.sigma_low!r}, sigma_high={self.sigma_high!r}",
-            ),
-            (self.damping_power >= 0, f"damping_power must be ≥ 0, got {self.damping_power!r}"),
-            (self.tol is None or self.tol > 0, f"tol must be > 0 or None, got {self.tol!r}"),
-            (self.max_iterations >= 0, f"max_iterations must be ≥ 0, got {self.max_iterations!r}"),
-            (self.max_backtracks >= 0, f"max_backtracks must be ≥ 0, got {self.max_backtracks!r}"),
-            (self.stall_iterations >= 1, f"stall_iterations must be ≥ 1, got {self.stall_iterations!r}"),
-            (
-                0 < self.mu_min < self.mu_max,
-                f"need 0 < mu_min < mu_max, got mu_min={self.mu_min!r}, mu_max={self.mu_max!r}",
-            ),
-            # μ ≥ mu_max is the divergence test: a start there would mark every sample DIVERGED
-            (self.mu < self.mu_max, f"mu must be < mu_max, got mu={self.mu!r}, mu_max={self.mu_max!r}"),
-            (
-                self.mu_warm is None or self.mu_warm < self.mu_max,
-                f"mu_warm must be < mu_max, got mu_warm={self.mu_warm!r}, mu_max={self.mu_max!r}",
-            ),
-            (self.continuation >= 0, f"continuation must be ≥ 0, got {self.continuation!r}"),
-            (self.cpu_chunk >= 0, f"cpu_chunk must be ≥ 0, got {self.cpu_chunk!r}"),
-        )
-        for ok, msg in checks:
-            if not ok:
-                raise ValueError(f"LMConfig: {msg}")
-
-    @classmethod
-    def table1(cls, **overrides) -> LMConfig:
-        """Table 1 exactly: α = 0.4, λ = μ (no ‖f‖ factor), μ⁽⁰⁾ = 0.1, μI damping, no stall test, no fallback."""
-        kw = dict(
-            alpha=0.4, mu=0.1, mu_warm=None, damping_power=0.0, marquardt=False, continuation=0, stall_iterations=10**9
-        )
-        kw.update(overrides)
-        return cls(**kw)
-
-    def for_warm_start(self) -> LMConfig:
-        """This config for a solve started near the answer (a previous Solution, ``init="learned"``):
-        μ⁽⁰⁾ = ``mu_warm``."""
-        return self if self.mu_warm is None else dataclasses.replace(self, mu=self.mu_warm)
-
-    def tolerance(self, dtype: torch.dtype) -> float:
-        if self.tol is not None:
-            return self.tol
-        return 1e-11 if dtype == torch.float64 else 2e-5
+from .status import Status
 
 
 @dataclasses.dataclass
@@ -234,7 +62,7 @@ FUSED_SEARCH_BELOW = 32
 ENERGY_SLACK = 1e-15
 
 
-def _cost(problem: RodProblem, state: State) -> tuple[Tensor, Tensor]:
+def merit(problem: RodProblem, state: State) -> tuple[Tensor, Tensor]:
     """(merit (B,), ‖f‖∞ (B,)): the merit is ½‖f‖², or the energy for a conservative problem."""
     if problem.conservative:
         Fn, Ft, merit = problem.residual_and_energy(state)
@@ -263,8 +91,6 @@ def levenberg_marquardt(
         tol: overrides ``config.tolerance`` (used for intermediate continuation stages); a float
             or a per-sample tensor (B,).
     """
-    if kernels.applies(problem, state, config):  # on the CPU: the compiled per-sample loop (kernels.applies)
-        return kernels.levenberg_marquardt(problem, state, config, active, tol)
     q, y = state.q.clone(), state.y.clone()
     B = q.shape[0]
     dev, dt = q.device, q.dtype
@@ -272,7 +98,7 @@ def levenberg_marquardt(
     status = torch.full((B,), int(Status.NOT_RUN), dtype=torch.long, device=dev)
     iters = torch.zeros(B, dtype=torch.long, device=dev)
     mu = torch.full((B,), config.mu, dtype=dt, device=dev)
-    cost, res = _cost(problem, State(q, y))
+    cost, res = merit(problem, State(q, y))
     best = res.clone()
     since_best = torch.zeros(B, dtype=torch.long, device=dev)
     active = torch.ones(B, dtype=torch.bool, device=dev) if active is None else active.clone()
@@ -353,7 +179,7 @@ def levenberg_marquardt(
                 sp, sr = sub.index(rep), st.index(rep)
             tt = lengths.repeat(retry.numel())
             tr = sp.retract(sr, dx[rep], dy[rep], tt)
-            ct, rt = _cost(sp, tr)
+            ct, rt = merit(sp, tr)
             # In the energy mode the merit E_t does not go to zero: near convergence its decrease
             # (∝ ‖∇E‖²) falls below its rounding, and the test then only compares rounding errors.
             # A slack of ENERGY_SLACK·|E_t| (a few ulps) lets such steps through, as in Hager and

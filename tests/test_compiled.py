@@ -1,21 +1,166 @@
-"""The compiled CPU kernels (torchcont.kernels) against the torch code they replace."""
+"""The compiled backend (torchcont.compiled) against the torch code it replaces."""
 
 import dataclasses
 import pathlib
 
+import numpy as np
 import pytest
 import torch
+from numba import njit, prange
 
 import torchcont as tc
-from torchcont import banded, initial, kernels, rod
-from torchcont.lm import LMConfig, Status
-from torchcont.residuals import RodProblem, State
+from torchcont.compiled import bridge
+from torchcont.compiled.assembly import displacements
+from torchcont.compiled.geometry import closest_t, signed_distance_point
+from torchcont.compiled.steps import (
+    bordered_scratch,
+    bordered_step,
+    complex_scratch,
+    complex_step,
+    positive_definite_batch,
+)
+from torchcont.model import initial, rod
+from torchcont.model.obstacles import Cylinders, closest_on_segments, signed_distance
+from torchcont.solver import backends, banded
+from torchcont.solver import contact as contact_module
+from torchcont.solver import lm as LM
+from torchcont.solver.config import LMConfig
+from torchcont.solver.residuals import RodProblem, State
+from torchcont.solver.status import Status
 
-LM = __import__("torchcont.lm", fromlist=["levenberg_marquardt"])
+# ---------------------------------------------------------------------------------------------
+# Batch wrappers of the per-sample kernels, for the comparisons below (the library calls the
+# kernels only inside its loops)
+# ---------------------------------------------------------------------------------------------
 
-pytestmark = pytest.mark.skipif(not kernels.ENABLED, reason="numba kernels disabled")
 
-TORCH = LMConfig(kernels=False)
+@njit(parallel=True, cache=True)
+def bordered_batch(Jd, Ju, Jt, Jc, cslope, inv_rho, Fn, Ft, lam, marquardt, dx, dy, gx, gy, failed):
+    n, m = Jc.shape[1], Jc.shape[2]
+    for b in prange(Fn.shape[0]):
+        sc = bordered_scratch(n, m, dy.shape[1] - m)
+        ok = bordered_step(
+            Jd[b],
+            Ju[b],
+            Jt[b],
+            Jc[b],
+            cslope[b],
+            inv_rho[b],
+            Fn[b],
+            Ft[b],
+            lam[b],
+            marquardt,
+            sc,
+            dx[b],
+            dy[b],
+            gx[b],
+            gy[b],
+        )
+        failed[b] = not ok
+
+
+@njit(parallel=True, cache=True)
+def step_batch(Jd, Ju, Jt, Fn, Ft, lam, dx, dy, failed):
+    n = Fn.shape[1]
+    for b in prange(Fn.shape[0]):
+        YU, YR, A, L, inv, M = complex_scratch(n)
+        ok = complex_step(Jd[b], Ju[b], Jt[b], Fn[b], Ft[b], lam[b], YU, YR, A, L, inv, M, dx[b], dy[b])
+        if not ok:  # the normal equations, as banded.symmetric_lm_step
+            g1, g2 = np.empty((n, 3)), np.empty(3)
+            ok = bordered_step(
+                Jd[b], Ju[b], Jt[b], np.zeros((n, 0, 3)), np.zeros(0), 1.0, Fn[b], Ft[b], lam[b], False,
+                bordered_scratch(n, 0, 3), dx[b], dy[b], g1, g2,
+            )  # fmt: skip
+        failed[b] = not ok
+
+
+@njit(parallel=True, cache=True)
+def closest_batch(point, direction, radius, half, a, b, iterations, cutoff, use_cutoff, t_out):
+    """obstacles.closest_on_segments for every (sample, cylinder, segment), same steps."""
+    B, K = radius.shape
+    N = a.shape[1]
+    for bk in prange(B * K):
+        bb = bk // K
+        k = bk % K
+        va = np.empty(3)
+        ab = np.empty(3)
+        for j in range(N):
+            t_out[bb, k, j] = closest_t(
+                point[bb, k], direction[bb, k], radius[bb, k], half[bb, k], a[bb, j], b[bb, j], iterations,
+                cutoff, use_cutoff, va, ab,
+            )  # fmt: skip
+
+
+@njit(parallel=True, cache=True)
+def signed_distance_batch(point, direction, radius, half, mask, x, phi, normal):
+    """obstacles.signed_distance for every (sample, cylinder, point), same formulas."""
+    B, K = radius.shape
+    N = x.shape[1]
+    for bk in prange(B * K):
+        bb = bk // K
+        k = bk % K
+        for j in range(N):
+            phi[bb, k, j] = signed_distance_point(
+                point[bb, k], direction[bb, k], radius[bb, k], half[bb, k], mask[bb, k], x[bb, j], normal[bb, k, j]
+            )
+
+
+@njit(parallel=True, cache=True)
+def displacements_batch(q, lr, d):
+    """rod.element_displacements for every sample."""
+    for b in prange(q.shape[0]):
+        displacements(q[b], lr, d[b])
+
+
+def symmetric_step(Jd, Ju, Jt, Fn, Ft, lam):
+    """The kernels' LM step of a free kkt solve for blocks as bridge.blocks returns them: (dx, dy, failed)."""
+    B, n = Fn.shape[:2]
+    dx, dy = np.empty((B, n, 3)), np.empty((B, 3))
+    failed = np.empty(B, dtype=np.bool_)
+    arrays = (bridge._array(x, *x.shape) for x in (Jd, Ju, Jt, Fn, Ft, lam))
+    bridge.run(step_batch, *arrays, dx, dy, failed)
+    return torch.from_numpy(dx), torch.from_numpy(dy), torch.from_numpy(failed)
+
+
+def bordered_lm_step(Jd, Ju, Jt, Jc, slope, inv_rho, Fn, Ft, lam, marquardt: bool):
+    """The kernels' bordered LM step (contacts, Marquardt scaling): (dx, dy, gx, gy, failed)."""
+    B, n = Fn.shape[:2]
+    h = Ft.shape[1]
+    dx, dy, gx, gy = np.empty((B, n, 3)), np.empty((B, h)), np.empty((B, n, 3)), np.empty((B, h))
+    failed = np.empty(B, dtype=np.bool_)
+    arrays = [bridge._array(x, *x.shape) for x in (Jd, Ju, Jt, Jc, slope, inv_rho, Fn, Ft, lam)]
+    bridge.run(bordered_batch, *arrays, marquardt, dx, dy, gx, gy, failed)
+    return tuple(torch.from_numpy(x) for x in (dx, dy, gx, gy, failed))
+
+
+def compiled_signed_distance(cyl, x):
+    B, K, N = cyl.radius.shape[0], cyl.count, x.shape[1]
+    phi, normal = np.empty((B, K, N)), np.empty((B, K, N, 3))
+    a = bridge._array
+    args = (
+        a(cyl.point, B, K, 3), a(cyl.direction, B, K, 3), a(cyl.radius, B, K), a(cyl.half_length, B, K),
+        np.ascontiguousarray(cyl.mask.expand(B, K).numpy()), a(x, B, N, 3),
+    )  # fmt: skip
+    bridge.run(signed_distance_batch, *args, phi, normal)
+    return torch.from_numpy(phi), torch.from_numpy(normal)
+
+
+def compiled_closest_on_segments(cyl, a, b, iterations, cutoff):
+    B, K, N = cyl.radius.shape[0], cyl.count, a.shape[1]
+    t = np.empty((B, K, N))
+    ar = bridge._array
+    args = (
+        ar(cyl.point, B, K, 3), ar(cyl.direction, B, K, 3), ar(cyl.radius, B, K), ar(cyl.half_length, B, K),
+        ar(a, B, N, 3), ar(b, B, N, 3),
+    )  # fmt: skip
+    bridge.run(closest_batch, *args, int(iterations), 0.0 if cutoff is None else float(cutoff), cutoff is not None, t)
+    return torch.from_numpy(t)
+
+
+def compiled_element_displacements(q, element_length):
+    d = np.empty((q.shape[0], q.shape[1] - 1, 3))
+    bridge.run(displacements_batch, bridge._array(q, *q.shape), float(element_length), d)
+    return torch.from_numpy(d)
 
 
 def _targets(B: int, g: torch.Generator) -> torch.Tensor:
@@ -54,7 +199,7 @@ def _problem(B: int, n: int, seed: int, rest: float = 0.0, spread: float = 0.2) 
 @pytest.mark.parametrize("n, rest", [(2, 0.0), (5, 0.5), (20, 0.0), (20, 0.5)])
 def test_residual_and_jacobian_equal_the_torch_terms(n, rest):
     problem, state = _problem(16, n, seed=n, rest=rest)
-    Fn, Ft, Jd, Ju, Jt, _, _ = kernels.evaluate(problem, state)
+    Fn, Ft, Jd, Ju, Jt, _, _ = bridge.blocks(problem, state)
     Fn0, Ft0, J = problem.evaluate(state)
     for got, want in ((Fn, Fn0), (Ft, Ft0), (Jd, J.Jd), (Ju, J.Ju), (Jt, J.Jt)):
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-13)
@@ -62,7 +207,7 @@ def test_residual_and_jacobian_equal_the_torch_terms(n, rest):
     torch.testing.assert_close(J.Jl[:, 1:], Ju[:, :-1].mT, rtol=0, atol=1e-15)
     torch.testing.assert_close(J.Jy, Jt.mT, rtol=0, atol=1e-15)
     assert not J.Jty.any()
-    Fr, Ftr, *_ = kernels.evaluate(problem, state, jacobian=False)
+    Fr, Ftr, *_ = bridge.blocks(problem, state, jacobian=False)
     torch.testing.assert_close(Fr, Fn0, rtol=1e-12, atol=1e-13)
     torch.testing.assert_close(Ftr, Ft0, rtol=1e-12, atol=1e-13)
 
@@ -70,10 +215,10 @@ def test_residual_and_jacobian_equal_the_torch_terms(n, rest):
 @pytest.mark.parametrize("lam", [1e-9, 1e-3, 10.0])
 def test_step_equals_the_banded_steps(lam):
     problem, state = _problem(40, 20, seed=3)
-    Fn, Ft, Jd, Ju, Jt, _, _ = kernels.evaluate(problem, state)
+    Fn, Ft, Jd, Ju, Jt, _, _ = bridge.blocks(problem, state)
     _, _, J = problem.evaluate(state)
     lam_b = torch.full((40,), lam, dtype=torch.float64)
-    dx, dy, failed = kernels.symmetric_step(Jd, Ju, Jt, Fn, Ft, lam_b)
+    dx, dy, failed = symmetric_step(Jd, Ju, Jt, Fn, Ft, lam_b)
     assert not failed.any()
     dx0, dy0, *_ = banded.symmetric_lm_step(J, Fn, Ft, lam_b)  # B ≥ 32: the complex-shift step
     scale = dx0.abs().amax()
@@ -81,7 +226,7 @@ def test_step_equals_the_banded_steps(lam):
     torch.testing.assert_close(dy, dy0, rtol=0, atol=1e-9 * scale)
     # the fallback where the complex solve fails: the bordered normal equations without contacts
     none = torch.zeros(40, 20, 0, 3, dtype=torch.float64), torch.zeros(40, 0, dtype=torch.float64)
-    dxn, dyn, *_, failed = kernels.bordered_step(Jd, Ju, Jt, *none, torch.ones(40), Fn, Ft, lam_b, False)
+    dxn, dyn, *_, failed = bordered_lm_step(Jd, Ju, Jt, *none, torch.ones(40), Fn, Ft, lam_b, False)
     dx1, dy1, *_ = banded.lm_step(J, Fn, Ft, lam_b, False)
     assert not failed.any()
     torch.testing.assert_close(dxn, dx1, rtol=0, atol=1e-8 * scale)
@@ -95,9 +240,8 @@ def test_solve_takes_the_same_iterations_as_the_torch_loop():
     tol = torch.full((48,), 1e-11, dtype=torch.float64)
     tol[3] = 1e-4
     config = LMConfig()
-    assert kernels.applies(problem, state, config) and not kernels.applies(problem, state, TORCH)
-    got = LM.levenberg_marquardt(problem, state, config, active=active, tol=tol)
-    want = LM.levenberg_marquardt(problem, state, TORCH, active=active, tol=tol)
+    got = bridge.levenberg_marquardt(problem, state, config, active=active, tol=tol)
+    want = LM.levenberg_marquardt(problem, state, config, active=active, tol=tol)
     assert torch.equal(got.status, want.status)
     assert torch.equal(got.iterations, want.iterations)
     assert (got.status == int(Status.CONVERGED)).sum() >= 30
@@ -111,10 +255,10 @@ def test_solve_takes_the_same_iterations_as_the_torch_loop():
 
 def test_a_bad_sample_does_not_touch_the_others():
     problem, state = _problem(8, 10, seed=9)
-    clean = LM.levenberg_marquardt(problem, state, LMConfig())
+    clean = bridge.levenberg_marquardt(problem, state, LMConfig())
     q = state.q.clone()
     q[2, 4] = float("nan")
-    got = LM.levenberg_marquardt(problem, State(q, state.y), LMConfig())
+    got = bridge.levenberg_marquardt(problem, State(q, state.y), LMConfig())
     assert got.status[2] == int(Status.DIVERGED) and got.iterations[2] == 0
     others = torch.arange(8) != 2
     assert torch.equal(got.state.q[others], clean.state.q[others])
@@ -125,7 +269,7 @@ def test_public_solve_agrees_and_float32_comes_back_as_float32():
     robot = tc.Robot.paper()
     P = torch.tensor([[200.0, 100.0, -700.0], [0.0, 0.0, -2000.0], [-350.0, 250.0, -500.0]], dtype=torch.float64)
     a = tc.solve(robot, P, init="straight")
-    b = tc.solve(robot, P, init="straight", config=TORCH)
+    b = tc.solve(robot, P, init="straight", backend="torch")
     assert a.status.tolist() == b.status.tolist() == [0, int(Status.INFEASIBLE), 0]
     assert torch.equal(a.iterations, b.iterations)
     torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=1e-6)  # mm
@@ -140,28 +284,33 @@ def test_torch_thread_count_is_kept():
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        LM.levenberg_marquardt(problem, state, LMConfig())
+        bridge.levenberg_marquardt(problem, state, LMConfig())
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(threads)
 
 
-def test_not_used_where_it_does_not_apply():
-    problem, state = _problem(4, 5, seed=2)
-    assert kernels.applies(problem, state, dataclasses.replace(LMConfig(), marquardt=True))
-    assert not kernels.applies(problem, state, TORCH)
-    assert not kernels.applies(dataclasses.replace(problem, formulation="paper"), state, LMConfig())
-    forward = dataclasses.replace(problem, formulation="forward", target=None, tip_force=torch.zeros(4, 3))
-    assert kernels.applies(forward, state, LMConfig())  # conservative: the energy mode
-    moment = dataclasses.replace(forward, tip_moment=torch.ones(4, 3))
-    assert not kernels.applies(moment, state, LMConfig())  # a tip moment of fixed direction: torch's LM
-    assert not kernels.applies(problem, State(state.q.half(), state.y), LMConfig())
+def test_auto_picks_the_compiled_backend_where_it_covers_the_solve():
+    cpu, f64 = torch.device("cpu"), torch.float64
+    select = backends.select
+    assert select("auto", cpu, f64, "kkt", 5) is backends.COMPILED
+    assert select("auto", cpu, torch.float32, "kkt", 5) is backends.COMPILED
+    assert select("auto", cpu, f64, "paper", 5) is backends.TORCH
+    assert select("auto", cpu, f64, "kkt", 1) is backends.TORCH
+    assert select("auto", cpu, f64, "forward", 5, torch.zeros(4, 3)) is backends.COMPILED  # the energy mode
+    assert select("auto", cpu, f64, "forward", 5, torch.ones(4, 3)) is backends.TORCH  # a fixed-direction moment
+    assert select("auto", torch.device("meta"), f64, "kkt", 5) is backends.TORCH  # not the CPU
+    assert select("torch", cpu, f64, "kkt", 5) is backends.TORCH
+    with pytest.raises(ValueError, match="^backend='compiled' runs on the CPU.*formulation 'paper'"):
+        select("compiled", cpu, f64, "paper", 5)
+    with pytest.raises(ValueError, match=r"^backend must be one of \('auto', 'torch', 'compiled'\), got 'numba'"):
+        select("numba", cpu, f64, "kkt", 5)
 
 
 def test_generated_hessian_is_up_to_date():
-    codegen = pytest.importorskip("torchcont._codegen")  # needs sympy (a dependency of torch)
-    path = pathlib.Path(kernels.__file__).with_name("_element_hessian.py")
-    assert path.read_text() == codegen.generate(), "run: python -m torchcont._codegen"
+    codegen = pytest.importorskip("torchcont.compiled._codegen")  # needs sympy (a dependency of torch)
+    path = pathlib.Path(bridge.__file__).with_name("_element_hessian.py")
+    assert path.read_text() == codegen.generate(), "run: python -m torchcont.compiled._codegen"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -178,7 +327,7 @@ CONTACT_TARGETS = [
 def contact_problem():
     """The first inner solve with contact slots of a torch contact loop (E3.1 cylinder)."""
     captured = []
-    real = LM.levenberg_marquardt
+    real = contact_module.levenberg_marquardt
 
     def spy(problem, state, config, *args, **kwargs):
         if problem.n_contacts and not captured:
@@ -187,11 +336,11 @@ def contact_problem():
 
     robot = tc.Robot.paper()
     P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
-    LM.levenberg_marquardt = spy
+    contact_module.levenberg_marquardt = spy  # the torch contact loop's inner solves
     try:
-        tc.solve(robot, P, obstacles=[tc.Cylinder.preset("paper-e3.1")], config=TORCH)
+        tc.solve(robot, P, obstacles=[tc.Cylinder.preset("paper-e3.1")], backend="torch")
     finally:
-        LM.levenberg_marquardt = real
+        contact_module.levenberg_marquardt = real
     assert captured, "no contact solve"
     return captured[0]
 
@@ -199,7 +348,7 @@ def contact_problem():
 def test_contact_residual_and_jacobian_equal_the_torch_terms(contact_problem):
     problem, state, _, _ = contact_problem
     h0 = 3
-    Fn, Ft, Jd, Ju, Jt, Jc, slope = kernels.evaluate(problem, state)
+    Fn, Ft, Jd, Ju, Jt, Jc, slope = bridge.blocks(problem, state)
     Fn0, Ft0, J = problem.evaluate(state)
     assert problem.n_contacts >= 2 and bool(slope.any())
     for got, want in (
@@ -216,12 +365,10 @@ def test_contact_residual_and_jacobian_equal_the_torch_terms(contact_problem):
 @pytest.mark.parametrize("marquardt", [True, False])
 def test_bordered_step_equals_banded_lm_step(contact_problem, marquardt):
     problem, state, _, _ = contact_problem
-    Fn, Ft, Jd, Ju, Jt, Jc, slope = kernels.evaluate(problem, state)
+    Fn, Ft, Jd, Ju, Jt, Jc, slope = bridge.blocks(problem, state)
     _, _, J = problem.evaluate(state)
     lam = torch.full((Fn.shape[0],), 1e-3, dtype=torch.float64)
-    dx, dy, gx, gy, failed = kernels.bordered_step(
-        Jd, Ju, Jt, Jc, slope, 1 / problem.contact_rho, Fn, Ft, lam, marquardt
-    )
+    dx, dy, gx, gy, failed = bordered_lm_step(Jd, Ju, Jt, Jc, slope, 1 / problem.contact_rho, Fn, Ft, lam, marquardt)
     dx0, dy0, gx0, gy0, failed0 = banded.lm_step(J, Fn, Ft, lam, marquardt)
     assert not failed.any() and not failed0.any()
     for got, want in ((dx, dx0), (dy, dy0), (gx, gx0), (gy, gy0)):
@@ -234,10 +381,8 @@ def test_contact_inner_solve_takes_the_same_iterations(contact_problem, frozen):
     if frozen:  # the re-solve of contact.solve_contact with each contact's branch fixed
         d = rod.element_displacements(state.q, 1.0 / problem.n)
         problem = dataclasses.replace(problem, contact_frozen=problem.contact_engaged(d))
-    config = dataclasses.replace(config, kernels=True)  # the captured loop ran on torch
-    assert kernels.applies(problem, state, config)
-    got = LM.levenberg_marquardt(problem, state, config, tol=tol)
-    want = LM.levenberg_marquardt(problem, state, dataclasses.replace(config, kernels=False), tol=tol)
+    got = bridge.levenberg_marquardt(problem, state, config, tol=tol)
+    want = LM.levenberg_marquardt(problem, state, config, tol=tol)
     assert torch.equal(got.status, want.status) and torch.equal(got.iterations, want.iterations)
     conv = got.status == int(Status.CONVERGED)
     assert conv.sum() >= len(conv) // 2
@@ -250,7 +395,7 @@ def test_public_contact_solve_agrees():
     P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
     cyl = [tc.Cylinder.preset("paper-e3.1")]
     a = tc.solve(robot, P, obstacles=cyl)
-    b = tc.solve(robot, P, obstacles=cyl, config=TORCH)
+    b = tc.solve(robot, P, obstacles=cyl, backend="torch")
     assert a.status.tolist() == b.status.tolist() and bool(a.converged.all())
     assert torch.equal(a.iterations, b.iterations)
     assert bool(a.contacts.any())
@@ -265,7 +410,6 @@ def test_public_contact_solve_agrees():
 
 
 def _random_cylinders(B: int, K: int, seed: int):
-    from torchcont.obstacles import Cylinders
 
     g = torch.Generator().manual_seed(seed)
     rand = lambda *s: torch.rand(*s, generator=g, dtype=torch.float64)  # noqa: E731
@@ -276,20 +420,12 @@ def _random_cylinders(B: int, K: int, seed: int):
     return cyl, a, a + 0.1 * (rand(B, 20, 3) - 0.5)
 
 
-def _torch_geometry(monkeypatch, f, *args):
-    with monkeypatch.context() as m:
-        m.setattr(kernels, "ENABLED", False)
-        return f(*args)
-
-
-def test_signed_distance_equals_the_torch_formulas(monkeypatch):
-    from torchcont.obstacles import signed_distance
-
+def test_signed_distance_equals_the_torch_formulas():
     cyl, x, _ = _random_cylinders(64, 3, seed=0)
     x[0, 0] = cyl.point[0, 0]  # on an axis: the normal is any unit vector ⟂ the axis, as in torch
     x[2, 1] = cyl.point[2, 1] + 0.5 * cyl.half_length[2, 1].clamp(max=1) * cyl.direction[2, 1]
-    phi, normal = signed_distance(cyl, x)
-    phi0, normal0 = _torch_geometry(monkeypatch, signed_distance, cyl, x)
+    phi, normal = compiled_signed_distance(cyl, x)
+    phi0, normal0 = signed_distance(cyl, x)
     assert torch.equal(torch.isinf(phi), torch.isinf(phi0)) and bool(torch.isinf(phi[1, -1]).all())
     finite = torch.isfinite(phi0)
     torch.testing.assert_close(phi[finite], phi0[finite], rtol=0, atol=1e-14)
@@ -297,27 +433,14 @@ def test_signed_distance_equals_the_torch_formulas(monkeypatch):
 
 
 @pytest.mark.parametrize("cutoff", [None, 0.005])
-def test_closest_points_equal_the_torch_search(monkeypatch, cutoff):
-    from torchcont.obstacles import closest_on_segments
-
+def test_closest_points_equal_the_torch_search(cutoff):
     cyl, a, b = _random_cylinders(64, 3, seed=1)
-    t = closest_on_segments(cyl, a, b, cutoff=cutoff)
-    t0 = _torch_geometry(monkeypatch, closest_on_segments, cyl, a, b, 30, cutoff)
+    t = compiled_closest_on_segments(cyl, a, b, 30, cutoff)
+    t0 = closest_on_segments(cyl, a, b, 30, cutoff)
     # the same 30 golden-section steps; a comparison of two nearly equal φ may go the other way,
     # which moves t by at most the last bracket (0.618³⁰ ≈ 5e-7)
     assert (t - t0).abs().max() <= 1e-6
     assert ((t - t0).abs() > 1e-12).float().mean() < 0.01
-
-
-def test_geometry_keeps_autograd(monkeypatch):
-    from torchcont.obstacles import signed_distance
-
-    cyl, x, _ = _random_cylinders(4, 2, seed=2)
-    x.requires_grad_(True)
-    phi, _ = signed_distance(cyl, x)
-    assert phi.requires_grad  # the torch formulas, differentiable
-    phi[torch.isfinite(phi)].sum().backward()
-    assert x.grad.abs().sum() > 0
 
 
 def test_equilibrium_energy_mode_matches_the_torch_loop():
@@ -329,7 +452,7 @@ def test_equilibrium_energy_mode_matches_the_torch_loop():
     f = 0.5 * torch.randn(128, 3, generator=g, dtype=torch.float64)
     rest = 0.002 * torch.randn(128, 20, 3, generator=g, dtype=torch.float64)
     a = tc.equilibrium(robot, tip_force=f, rest_curvature=rest)
-    b = tc.equilibrium(robot, tip_force=f, rest_curvature=rest, config=TORCH)
+    b = tc.equilibrium(robot, tip_force=f, rest_curvature=rest, backend="torch")
     same = (a.iterations == b.iterations) & (a.status == b.status)
     assert same.float().mean() >= 0.95
     assert a.converged.float().mean() >= b.converged.float().mean() - 0.02
@@ -337,21 +460,19 @@ def test_equilibrium_energy_mode_matches_the_torch_loop():
     torch.testing.assert_close(a.positions[both], b.positions[both], rtol=0, atol=1e-6)  # mm
 
 
-def test_element_displacements_equal_the_torch_sums(monkeypatch):
+def test_element_displacements_equal_the_torch_sums():
     g = torch.Generator().manual_seed(5)
     q = torch.randn(32, 21, 4, generator=g, dtype=torch.float64)
     q = q / q.norm(dim=-1, keepdim=True)
-    d = rod.element_displacements(q, 0.05)
-    d0 = _torch_geometry(monkeypatch, rod.element_displacements, q, 0.05)
-    torch.testing.assert_close(d, d0, rtol=0, atol=1e-15)
-    q.requires_grad_(True)
-    assert rod.element_displacements(q, 0.05).requires_grad  # the torch sums, differentiable
+    torch.testing.assert_close(
+        compiled_element_displacements(q, 0.05), rod.element_displacements(q, 0.05), rtol=0, atol=1e-15
+    )
 
 
 def test_forward_contact_solves_take_the_same_iterations():
     """tc.equilibrium with an obstacle: the forward model's contact loop (no tip unknowns)."""
     captured = []
-    real = LM.levenberg_marquardt
+    real = contact_module.levenberg_marquardt
 
     def spy(problem, state, config, *args, **kwargs):
         if problem.n_contacts and len(captured) < 2:
@@ -363,17 +484,16 @@ def test_forward_contact_solves_take_the_same_iterations():
     f = torch.zeros(32, 3, dtype=torch.float64)
     f[:, 1] = 0.02 + 0.3 * torch.rand(32, generator=g, dtype=torch.float64)  # swings the tip into it
     cyl = [tc.Cylinder(point=(0.0, 80.0, -700.0), direction=(1.0, 0.0, 0.0), radius=40.0)]
-    LM.levenberg_marquardt = spy
+    contact_module.levenberg_marquardt = spy
     try:
-        want = tc.equilibrium(robot, tip_force=f, obstacles=cyl, config=TORCH)
+        want = tc.equilibrium(robot, tip_force=f, obstacles=cyl, backend="torch")
     finally:
-        LM.levenberg_marquardt = real
+        contact_module.levenberg_marquardt = real
     assert len(captured) == 2 and bool(want.contacts.any(1).any(-1).float().mean() > 0.5)
     for problem, state, config, tol in captured:
-        config = dataclasses.replace(config, kernels=True)
-        assert problem.formulation == "forward" and kernels.applies(problem, state, config)
-        got = LM.levenberg_marquardt(problem, state, config, tol=tol)
-        ref = LM.levenberg_marquardt(problem, state, dataclasses.replace(config, kernels=False), tol=tol)
+        assert problem.formulation == "forward"
+        got = bridge.levenberg_marquardt(problem, state, config, tol=tol)
+        ref = LM.levenberg_marquardt(problem, state, config, tol=tol)
         assert torch.equal(got.status, ref.status) and torch.equal(got.iterations, ref.iterations)
         torch.testing.assert_close(got.state.q, ref.state.q, rtol=0, atol=1e-9)
     got = tc.equilibrium(robot, tip_force=f, obstacles=cyl)
@@ -382,7 +502,7 @@ def test_forward_contact_solves_take_the_same_iterations():
 
 
 # ---------------------------------------------------------------------------------------------
-# The whole contact loop compiled (kernels.solve_contact) against the torch loop of contact.py
+# The whole contact loop compiled (bridge.solve_contact) against the torch loop of solver/contact.py
 # ---------------------------------------------------------------------------------------------
 
 
@@ -391,36 +511,24 @@ def _copy(r):
     return LM.LMResult(state, r.status.clone(), r.iterations.clone(), r.residual.clone())
 
 
-def _captured_loops(run):
-    """The arguments of every contact.solve_contact call that ``run()`` makes."""
-    solve_module = __import__("torchcont.solve", fromlist=["solve_contact"])
-    real, calls = solve_module.solve_contact, []
+def _captured_loops(monkeypatch, run):
+    """The arguments of every contact loop that ``run()`` starts (on the compiled backend)."""
+    real, calls = bridge.solve_contact, []
 
     def spy(problem, start, cyl, config, contact, active, length, multipliers=None):
         calls.append((problem, _copy(start), cyl, config, contact, active.clone(), length, multipliers))
         return real(problem, start, cyl, config, contact, active, length, multipliers)
 
-    solve_module.solve_contact = spy
-    try:
+    with monkeypatch.context() as m:
+        m.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=spy))
         run()
-    finally:
-        solve_module.solve_contact = real
     return calls
 
 
-def _both_loops(monkeypatch, call):
-    from torchcont import contact as contact_module
-
+def _both_loops(call):
     problem, start, cyl, config, contact, active, length, multipliers = call
-    assert kernels.contact_applies(problem, start.state, cyl, config)
-
-    def run():
-        return contact_module.solve_contact(problem, _copy(start), cyl, config, contact, active, length, multipliers)
-
-    got = run()
-    with monkeypatch.context() as m:
-        m.setattr(kernels, "contact_applies", lambda *args: False)
-        want = run()
+    got = bridge.solve_contact(problem, _copy(start), cyl, config, contact, active, length, multipliers)
+    want = contact_module.solve_contact(problem, _copy(start), cyl, config, contact, active, length, multipliers)
     return got, want
 
 
@@ -461,11 +569,11 @@ def test_compiled_contact_loop_takes_the_same_steps_as_the_torch_loop(monkeypatc
     if obstacles == "three":
         cyl += [tc.Cylinder(point=(150.0, 300.0, -600.0), direction=(1.0, 0.0, 0.2), radius=30.0, length=200.0),
                 tc.Cylinder(point=(-300.0, 0.0, -500.0), direction=(0.0, 0.0, 1.0), radius=40.0)]  # fmt: skip
-    calls = _captured_loops(lambda: tc.solve(robot, P, obstacles=cyl))
-    got, want = _both_loops(monkeypatch, _first_outer_iterations(calls[0]))
+    calls = _captured_loops(monkeypatch, lambda: tc.solve(robot, P, obstacles=cyl))
+    got, want = _both_loops(_first_outer_iterations(calls[0]))
     assert bool(got.node_contacts.any())
     _assert_same_loop(got, want)
-    got, want = _both_loops(monkeypatch, calls[0])
+    got, want = _both_loops(calls[0])
     # the bare loop (no retries) converges all but at most one of these targets
     assert int((got.result.status == int(Status.CONVERGED)).sum()) >= len(P) - 1
     _assert_same_answer(got, want, mm=1e-4)  # units of L: 0.1 mm
@@ -478,16 +586,18 @@ def test_compiled_contact_loop_warm_start_and_inactive_samples(monkeypatch):
     P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
     cyl = [tc.Cylinder.preset("paper-e3.1")]
     first = tc.solve(robot, P, obstacles=cyl)
-    calls = _captured_loops(lambda: tc.solve(robot, P + torch.tensor([20.0, -15.0, 10.0]), obstacles=cyl, init=first))
+    calls = _captured_loops(
+        monkeypatch, lambda: tc.solve(robot, P + torch.tensor([20.0, -15.0, 10.0]), obstacles=cyl, init=first)
+    )
     call = list(calls[0])
     assert call[7] is not None  # multipliers: a warm start
     call[5] = call[5].clone()
     call[5][3] = False
-    got, want = _both_loops(monkeypatch, _first_outer_iterations(tuple(call)))
+    got, want = _both_loops(_first_outer_iterations(tuple(call)))
     _assert_same_loop(got, want)
     assert got.outer[3] == 0 and torch.equal(got.result.state.q[3], call[1].state.q[3])
     assert torch.equal(got.multipliers[3], call[7][3].clamp_min(0))
-    got, want = _both_loops(monkeypatch, tuple(call))
+    got, want = _both_loops(tuple(call))
     _assert_same_answer(got, want, mm=1e-4)
 
 
@@ -497,16 +607,14 @@ def test_compiled_forward_contact_loop_takes_the_same_steps(monkeypatch):
     f = torch.zeros(32, 3, dtype=torch.float64)
     f[:, 1] = 0.02 + 0.3 * torch.rand(32, generator=g, dtype=torch.float64)
     cyl = [tc.Cylinder(point=(0.0, 80.0, -700.0), direction=(1.0, 0.0, 0.0), radius=40.0)]
-    calls = _captured_loops(lambda: tc.equilibrium(robot, tip_force=f, obstacles=cyl))
-    got, want = _both_loops(monkeypatch, calls[0])
+    calls = _captured_loops(monkeypatch, lambda: tc.equilibrium(robot, tip_force=f, obstacles=cyl))
+    got, want = _both_loops(calls[0])
     assert bool(got.node_contacts.any(1).any(-1).float().mean() > 0.5)
     _assert_same_loop(got, want)
 
 
 def test_positive_definite_agrees_with_a_dense_cholesky():
     """The compiled block-Cholesky test of the saddle check against torch's dense Cholesky."""
-    from torchcont import banded
-
     g = torch.Generator().manual_seed(0)
     B, n = 200, 6
     A = torch.randn(B, n, 3, 3, dtype=torch.float64, generator=g)
@@ -518,4 +626,6 @@ def test_positive_definite_agrees_with_a_dense_cholesky():
     H = banded.to_dense(banded.BandedJacobian(Jl, D, U, zeros, zeros.mT, torch.zeros(B, 0, 0, dtype=torch.float64)))
     want = torch.linalg.cholesky_ex(H)[1] == 0
     assert 0.2 < want.double().mean() < 0.8  # both kinds in the batch
-    assert torch.equal(kernels.positive_definite(D, U), want)
+    got = np.empty(B, dtype=np.bool_)
+    bridge.run(positive_definite_batch, D.numpy(), U.numpy(), got)
+    assert torch.equal(torch.from_numpy(got), want)

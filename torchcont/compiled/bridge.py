@@ -1,0 +1,251 @@
+"""The one door between the solver and the compiled kernels: tensors in, numpy arrays across, tensors out.
+
+The entry points (:mod:`torchcont.solver.backends`) pick this backend; it then runs
+:func:`levenberg_marquardt`, :func:`solve_contact` and :func:`positive_definite` in place of the
+torch versions, with the same arguments and results. Settings are packed by name
+(:mod:`.layout`); the status codes are those of :class:`torchcont.solver.status.Status`.
+
+Covered (:func:`covers`): CPU, float64 and float32 (computed in float64, returned in the input's
+dtype), n ≥ 2, the ``kkt`` formulation (free and the whole contact loop) and the forward model
+without a tip moment (its energy mode and its contact loop).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+import numba
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..model.obstacles import Cylinders
+from ..solver.config import ContactConfig, LMConfig
+from ..solver.contact import SEGMENT_END, ContactResult, effective_force_tol, inner_configs
+from ..solver.lm import ENERGY_SLACK, LMResult
+from ..solver.residuals import RodProblem, State
+from . import layout
+from .assembly import evaluate_batch
+from .contact import contact_batch
+from .lm import solve_batch
+from .steps import positive_definite_batch
+
+logger = logging.getLogger("torchcont")
+
+GOLDEN_STEPS = 30  # golden-section steps of the closest points on segments (obstacles.closest_on_segments)
+
+
+def covers(device: torch.device, dtype: torch.dtype, formulation: str, n: int, tip_moment: Tensor | None) -> bool:
+    """True where this backend runs every loop of a solve: what ``backend="auto"`` picks it for."""
+    no_moment = tip_moment is None or not bool(tip_moment.any())
+    return (
+        device.type == "cpu"
+        and dtype in (torch.float64, torch.float32)
+        and n >= 2
+        and (formulation == "kkt" or (formulation == "forward" and no_moment))
+    )
+
+
+def _pack(names: tuple[str, ...], dtype, *sources, **values) -> np.ndarray:
+    """The settings ``names`` in order: from ``values``, else the first source that has the attribute."""
+
+    def get(name):
+        if name in values:
+            return values[name]
+        for src in sources:
+            if hasattr(src, name):
+                return getattr(src, name)
+        raise KeyError(f"no value for the kernel setting {name!r}")
+
+    return np.array([get(name) for name in names], dtype=dtype)
+
+
+def _lm_settings(config: LMConfig) -> tuple[np.ndarray, np.ndarray]:
+    prm = _pack(layout.LM_REALS, np.float64, config, energy_slack=ENERGY_SLACK)
+    return prm, _pack(layout.LM_INTS, np.int64, config)
+
+
+def _array(x: Tensor, *shape: int) -> np.ndarray:
+    """A contiguous float64 numpy copy of x, broadcast to ``shape``."""
+    return np.array(x.detach().to(torch.float64).expand(*shape).numpy(), dtype=np.float64, order="C")
+
+
+def _inputs(problem: RodProblem, state: State):
+    """The problem's arrays as float64 numpy copies (the kernels write q and y in place), the
+    contact slots (B, M, ...) (M = 0 without contacts) and the frozen-branch flag."""
+    B, n = state.q.shape[0], problem.n
+    M = problem.n_contacts
+    w0 = problem.rest_curvature
+    if problem.formulation == "kkt":  # y = (μ, f)
+        y, forces, target = _array(state.y[:, : 3 + M], B, 3 + M), problem.gravity_forces, _array(problem.target, B, 3)
+    else:  # forward: the tip force is a dead load, Φ = weight − f (RodProblem.element_forces); y = f
+        y = _array(state.y[:, :M], B, M) if M else np.zeros((B, 3))  # (the energy mode ignores y)
+        target = np.zeros((B, 3))
+        forces = problem.gravity_forces - problem.tip_force[:, None, :]
+    base = (
+        _array(state.q, B, n + 1, 4),
+        y,
+        _array(problem.stiffness, B, 3),
+        _array(forces, B, n, 3),
+        target,
+        np.zeros((B, n, 3)) if w0 is None else _array(w0, B, n, 3),
+    )
+    if M:
+        frozen = problem.contact_frozen
+        contacts = (
+            _array(problem.contact_weights, B, M, n),
+            _array(problem.contact_normals, B, M, 3),
+            _array(problem.contact_offsets, B, M),
+            _array(problem.contact_multipliers, B, M),
+            _array(1.0 / problem.contact_rho, B),
+            frozen is not None,
+            np.zeros((B, M), dtype=np.bool_) if frozen is None else frozen.numpy().copy(),
+        )
+    else:
+        contacts = (
+            np.zeros((B, 0, n)),
+            np.zeros((B, 0, 3)),
+            np.zeros((B, 0)),
+            np.zeros((B, 0)),
+            np.ones(B),
+            False,
+            np.zeros((B, 0), dtype=np.bool_),
+        )
+    return base + (contacts,)
+
+
+def run(kernel, *args) -> None:
+    """Run a parallel kernel on torch's number of threads. Numba's OpenMP layer shares the
+    OpenMP runtime with torch, and starting it resets the runtime's thread count (torch at 1
+    thread ran on 2 afterwards), so torch's setting is put back."""
+    threads = torch.get_num_threads()
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        kernel(*args)
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+
+def _announce_compilation(kernel, what: str, seconds: int) -> None:
+    """Say so when the first call of ``kernel`` in this process has to compile it (no disk cache)."""
+    if kernel.signatures:
+        return
+    try:
+        cached = os.path.exists(kernel._cache._cache_file._index_path)
+    except AttributeError:  # another numba version: say nothing
+        return
+    if not cached:
+        logger.warning(f"torchcont: compiling the CPU {what} (numba; once, about {seconds} s, then cached)")
+
+
+def levenberg_marquardt(
+    problem: RodProblem, state: State, config: LMConfig, active: Tensor | None = None, tol: float | Tensor | None = None
+) -> LMResult:
+    """:func:`torchcont.solver.lm.levenberg_marquardt` in the compiled per-sample loop."""
+    B, dt = state.q.shape[0], state.q.dtype
+    arrays = _inputs(problem, state)
+    q, y = arrays[:2]
+    tol = config.tolerance(dt) if tol is None else tol
+    tol_b = tol.detach().double().numpy().copy() if isinstance(tol, Tensor) else np.full(B, float(tol))
+    act = np.ones(B, dtype=np.bool_) if active is None else active.numpy().copy()
+    prm, iprm = _lm_settings(config)
+    out = np.empty((B, 3))
+    _announce_compilation(solve_batch, "solver kernels", 35)
+    energy = problem.formulation != "kkt" and not problem.n_contacts  # conservative: covers() checked
+    run(solve_batch, *arrays, tol_b, act, bool(config.marquardt), energy, prm, iprm, out)
+    yq = state.y.clone()
+    if not energy:
+        yq[:, : y.shape[1]] = torch.from_numpy(y).to(dt)
+    status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
+    return LMResult(State(torch.from_numpy(q).to(dt), yq), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
+
+
+def solve_contact(
+    problem: RodProblem,
+    start: LMResult,
+    cyl: Cylinders,
+    config: LMConfig,
+    contact: ContactConfig,
+    active: Tensor,
+    length: float,
+    multipliers: Tensor | None = None,
+) -> ContactResult:
+    """:func:`torchcont.solver.contact.solve_contact` compiled: each sample's outer iterations,
+    candidates, inner solves and multiplier updates in one call, one sample per thread."""
+    q0 = start.state.q
+    B, n, dt = q0.shape[0], problem.n, q0.dtype
+    K = cyl.count
+    arrays = _inputs(problem, start.state)
+    q, _, D, forces, target, w0 = arrays[:6]
+    h0 = problem.n_tip
+    ytip = _array(start.state.y[:, :h0], B, h0)
+    geometry = (
+        _array(cyl.point, B, K, 3),
+        _array(cyl.direction, B, K, 3),
+        _array(cyl.radius, B, K),
+        _array(cyl.half_length, B, K),
+        np.ascontiguousarray(cyl.mask.expand(B, K).numpy()),
+    )
+    warm = multipliers is not None
+    lam = _array(multipliers.clamp_min(0), B, K, 2 * n) if warm else np.zeros((B, K, 2 * n))
+    rho = np.full(B, contact.warm_rho if warm else contact.rho)
+    tol = config.tolerance(dt)
+    fprm = _pack(
+        layout.CONTACT_REALS,
+        np.float64,
+        contact,
+        penetration_tol=contact.penetration_tol / length,
+        gap_tol=contact.gap_tol / length,
+        band=contact.band / length,
+        tol=tol,
+        final_tol=max(tol, contact.stall_tol) if dt == torch.float64 else tol,
+        segment_end=SEGMENT_END,
+        force_tol=effective_force_tol(contact, dt),
+    )
+    iprm_c = _pack(layout.CONTACT_INTS, np.int64, contact, golden_steps=GOLDEN_STEPS)
+    inner, free, frozen = inner_configs(config, contact, warm)
+    prm, iprm = _lm_settings(inner)
+    prm_free, _ = _lm_settings(free)
+    _, iprm_frozen = _lm_settings(frozen)
+    out = np.empty((B, 5))
+    out[:, 0] = start.status.numpy()
+    out[:, 1] = start.iterations.numpy()
+    out[:, 2] = start.residual.detach().double().numpy()
+    node_forces = np.empty((B, K, n + 1, 3))
+    _announce_compilation(contact_batch, "contact loop", 20)
+    run(
+        contact_batch, q, ytip, D, forces, target, w0, *geometry, lam, rho, warm,
+        active.numpy().copy(), fprm, iprm_c, prm, iprm, iprm_frozen, bool(inner.marquardt), bool(free.marquardt),
+        prm_free, out, node_forces,
+    )  # fmt: skip
+    y = start.state.y.clone()
+    y[:, :h0] = torch.from_numpy(ytip).to(dt)
+    status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
+    result = LMResult(State(torch.from_numpy(q).to(dt), y), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
+    nf = torch.from_numpy(node_forces).to(dt)
+    contacts = (nf.norm(dim=-1) > 0).permute(0, 2, 1)
+    penetration, outer = torch.from_numpy(out[:, 4]).to(dt), torch.from_numpy(out[:, 3]).long()
+    return ContactResult(result, nf.sum(1), contacts, penetration, outer, torch.from_numpy(lam).to(dt))
+
+
+def blocks(problem: RodProblem, state: State, jacobian: bool = True) -> tuple[Tensor, ...]:
+    """Residual and Jacobian blocks of the kernels' assembly: (Fn, Ft, Jd, Ju, Jt, Jc, slope) in
+    float64 (the padded contact slots included), as :meth:`RodProblem.evaluate` gives them."""
+    arrays = _inputs(problem, state)
+    B, n, M = state.q.shape[0], problem.n, problem.n_contacts
+    Fn, Ft = np.empty((B, n, 3)), np.empty((B, (3 if problem.formulation == "kkt" else 0) + M))
+    Jd, Ju, Jt = (np.zeros((B, n, 3, 3)) for _ in range(3))
+    Jc, slope = np.zeros((B, n, M, 3)), np.zeros((B, M))
+    run(evaluate_batch, *arrays, jacobian, Fn, Ft, Jd, Ju, Jt, Jc, slope)
+    return tuple(torch.from_numpy(x) for x in (Fn, Ft, Jd, Ju, Jt, Jc, slope))
+
+
+def positive_definite(problem: RodProblem, state: State) -> Tensor:
+    """(B,) bool: the Hessian of the energy (the symmetric Jacobian of a conservative forward
+    problem) is positive definite (a block Cholesky whose pivots stay > 0)."""
+    Jd, Ju = blocks(problem, state)[2:4]
+    out = np.empty(Jd.shape[0], dtype=np.bool_)
+    run(positive_definite_batch, _array(Jd, *Jd.shape), _array(Ju, *Ju.shape), out)
+    return torch.from_numpy(out).to(state.q.device)

@@ -1,0 +1,63 @@
+"""The loops a solve runs, chosen once per call by the entry point: torch (any device) or compiled (CPU)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from ..compiled import bridge
+from . import banded, contact, lm
+from .residuals import RodProblem, State
+
+BACKENDS = ("auto", "torch", "compiled")
+
+
+@dataclasses.dataclass(frozen=True)
+class Backend:
+    """The LM loop, the contact loop and the saddle check's positive-definiteness test of one backend.
+
+    Attributes:
+        name: "torch" or "compiled".
+        levenberg_marquardt: as :func:`torchcont.solver.lm.levenberg_marquardt`.
+        solve_contact: as :func:`torchcont.solver.contact.solve_contact`.
+        positive_definite: (problem, state) → (B,) bool, the problem's (symmetric) Jacobian is positive definite.
+    """
+
+    name: str
+    levenberg_marquardt: Callable[..., lm.LMResult]
+    solve_contact: Callable[..., contact.ContactResult]
+    positive_definite: Callable[[RodProblem, State], Tensor]
+
+
+def _positive_definite(problem: RodProblem, state: State) -> Tensor:
+    _, _, J = problem.evaluate(state)
+    _, failed = banded.block_tridiagonal_solve(J.Jd, J.Ju, J.Jd.new_zeros(*J.Jd.shape[:3], 1), require_pd=True)
+    return ~failed
+
+
+TORCH = Backend("torch", lm.levenberg_marquardt, contact.solve_contact, _positive_definite)
+COMPILED = Backend("compiled", bridge.levenberg_marquardt, bridge.solve_contact, bridge.positive_definite)
+
+
+def select(
+    name: str, device: torch.device, dtype: torch.dtype, formulation: str, n: int, tip_moment: Tensor | None = None
+) -> Backend:
+    """The backend of one solve: ``name`` "torch", "compiled", or "auto" (compiled where it covers
+    the solve, :func:`torchcont.compiled.bridge.covers`: on the CPU; torch otherwise).
+
+    Raises:
+        ValueError: an unknown name, or "compiled" for a solve it does not cover.
+    """
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {name!r}")
+    covered = bridge.covers(device, dtype, formulation, n, tip_moment)
+    if name == "compiled" and not covered:
+        raise ValueError(
+            "backend='compiled' runs on the CPU, n_elements ≥ 2, the kkt formulation and the forward model "
+            f"without a tip moment; got device {device.type}, n_elements={n}, formulation {formulation!r}"
+            + (", a tip moment" if tip_moment is not None and bool(tip_moment.any()) else "")
+        )
+    return COMPILED if name == "compiled" or (name == "auto" and covered) else TORCH
