@@ -4,9 +4,21 @@ import torch
 from torchcont.solver import backends as _backends
 
 BACKENDS = {"torch": _backends.TORCH, "compiled": _backends.COMPILED}
+# the torch backend of a test that takes minutes there (the CPU runs it per batch; CUDA's path)
+SLOW_ON_TORCH = ["compiled", pytest.param("torch", marks=pytest.mark.slow)]
 
 
-@pytest.fixture(params=["torch", "compiled"])
+def pytest_collection_modifyitems(config, items):
+    """``slow`` tests are not in the default set (pyproject's marker): ``-m slow`` runs them."""
+    if config.getoption("-m"):
+        return
+    skip = pytest.mark.skip(reason="slow: run with -m slow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture(scope="module", params=["torch", "compiled"])
 def backend(request) -> str:
     """The solver backend of a core test, which then runs on both on the CPU: "torch" (the batched
     loops that CUDA runs) and "compiled" (numba). ``BACKENDS[backend]`` gives its loops."""

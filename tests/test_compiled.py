@@ -629,3 +629,32 @@ def test_positive_definite_agrees_with_a_dense_cholesky():
     got = np.empty(B, dtype=np.bool_)
     bridge.run(positive_definite_batch, D.numpy(), U.numpy(), got)
     assert torch.equal(torch.from_numpy(got), want)
+
+
+def test_the_disk_cache_of_every_kernel_is_keyed_by_the_whole_package():
+    """A kernel compiles in the kernels it calls from the other files of torchcont/compiled: its
+    cache must go stale when any of them changes, not only its own file."""
+    from torchcont.compiled import jit
+    from torchcont.compiled.contact import contact_batch
+    from torchcont.compiled.lm import solve_batch
+
+    for kernel in (solve_batch, contact_batch):
+        locator = kernel._cache._impl._locator
+        assert isinstance(locator, jit._PackageStamp)
+        assert locator.get_source_stamp() == jit._package_stamp()
+    assert {name for name, *_ in jit._package_stamp()} >= {"steps.py", "assembly.py", "layout.py", "lm.py"}
+
+
+def test_settings_are_packed_by_name():
+    """The bridge packs LMConfig's fields in the order of layout.LM_REALS; the kernels read them by
+    the same names."""
+    from torchcont.compiled import layout
+
+    cfg = LMConfig(alpha=0.3, mu_max=1e9, max_backtracks=7)
+    prm, iprm = bridge._lm_settings(cfg)
+    assert prm[layout.LM_REAL.alpha] == 0.3 and prm[layout.LM_REAL.mu_max] == 1e9
+    assert prm[layout.LM_REAL.energy_slack] == LM.ENERGY_SLACK
+    assert iprm[layout.LM_INT.max_backtracks] == 7 and len(prm) == len(layout.LM_REALS)
+    assert (layout.CONVERGED, layout.STALLED, layout.NOT_RUN) == (Status.CONVERGED, Status.STALLED, Status.NOT_RUN)
+    with pytest.raises(KeyError, match="no value for the kernel setting 'nope'"):
+        bridge._pack(("nope",), np.float64, cfg)

@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 import torch
 
+from tests.conftest import SLOW_ON_TORCH
 from tests.test_residuals import make_problem
 from torchcont.model import quaternion as quat
 from torchcont.model import rod
@@ -106,8 +107,8 @@ TARGETS = torch.tensor(
 
 
 @pytest.fixture(scope="module")
-def e31():
-    return tc.solve(ROBOT, TARGETS, obstacles=[E31]), tc.solve(ROBOT, TARGETS)
+def e31(backend):
+    return tc.solve(ROBOT, TARGETS, obstacles=[E31], backend=backend), tc.solve(ROBOT, TARGETS, backend=backend)
 
 
 def dense_penetration(sol, cyl, samples=50):
@@ -120,7 +121,7 @@ def dense_penetration(sol, cyl, samples=50):
     return (-(phi - ROBOT.diameter / 2)).clamp_min(0).flatten(1).amax(1)
 
 
-def test_free_solution_crosses_and_constrained_does_not(e31):
+def test_free_solution_crosses_and_constrained_does_not(e31, backend):
     sol, free = e31
     assert (dense_penetration(free, E31) > 20).all()  # the hanging robot goes through the cylinder
     assert bool(sol.converged.all())
@@ -131,7 +132,7 @@ def test_free_solution_crosses_and_constrained_does_not(e31):
     assert (sol.outer_iterations >= 1).all() and sol.contacts.any(1).all()
 
 
-def test_contact_forces_are_outward_normal_non_negative_and_only_at_contact(e31):
+def test_contact_forces_are_outward_normal_non_negative_and_only_at_contact(e31, backend):
     sol, _ = e31
     f = sol.contact_forces
     p = sol.positions
@@ -149,7 +150,7 @@ def test_contact_forces_are_outward_normal_non_negative_and_only_at_contact(e31)
     assert torch.equal(sol.contacts[..., 0], touch)
 
 
-def test_global_force_balance(e31):
+def test_global_force_balance(e31, backend):
     """Base reaction = −(weight + tip force + contact forces); the base reaction computed from
     the bending moment at the base must balance the moments of those forces about the base."""
     sol, _ = e31
@@ -174,7 +175,7 @@ def test_global_force_balance(e31):
     assert w.sum() > 0 and total.norm(dim=-1).max() > 0
 
 
-def test_same_results_for_shared_preset_and_per_sample_tensors(e31):
+def test_same_results_for_shared_preset_and_per_sample_tensors(e31, backend):
     sol, _ = e31
     B = TARGETS.shape[0]
     c = Cylinders.from_tensors(
@@ -182,48 +183,48 @@ def test_same_results_for_shared_preset_and_per_sample_tensors(e31):
         torch.tensor(E31.direction, dtype=torch.float64).expand(B, 1, 3).clone(),
         torch.full((B, 1), E31.radius, dtype=torch.float64),
     )
-    sol2 = tc.solve(ROBOT, TARGETS, obstacles=c)
+    sol2 = tc.solve(ROBOT, TARGETS, obstacles=c, backend=backend)
     assert torch.allclose(sol.positions, sol2.positions, atol=1e-9)
     assert torch.allclose(sol.contact_forces, sol2.contact_forces, atol=1e-9)
 
 
-def test_untouched_obstacles_change_nothing(e31):
+def test_untouched_obstacles_change_nothing(e31, backend):
     _, free = e31
     far = tc.Cylinder((5000.0, 0.0, 0.0), (0.0, 0.0, 1.0), 50.0)
-    sol = tc.solve(ROBOT, TARGETS, obstacles=[far])
+    sol = tc.solve(ROBOT, TARGETS, obstacles=[far], backend=backend)
     assert torch.equal(sol.positions, free.positions)
     assert (sol.contact_forces == 0).all() and (sol.outer_iterations == 0).all()
 
 
-def test_infeasible_targets_and_bases_are_statuses_that_leave_the_others_alone(e31):
+def test_infeasible_targets_and_bases_are_statuses_that_leave_the_others_alone(e31, backend):
     sol, _ = e31
     inside = torch.tensor([[0.0, 0.0, -377.9]], dtype=torch.float64)  # on the axis
     mixed = torch.cat((TARGETS[:2], inside))
-    out = tc.solve(ROBOT, mixed, obstacles=[E31])
+    out = tc.solve(ROBOT, mixed, obstacles=[E31], backend=backend)
     assert out.status.tolist() == [0, 0, int(tc.Status.INFEASIBLE)]
     assert torch.allclose(out.positions[:2], sol.positions[:2], atol=1e-5)  # to solver precision
     assert torch.isfinite(out.positions).all()
     around_base = tc.Cylinder((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 10.0)
-    out = tc.solve(ROBOT, TARGETS[:1], obstacles=[around_base])
+    out = tc.solve(ROBOT, TARGETS[:1], obstacles=[around_base], backend=backend)
     assert out.status.tolist() == [int(tc.Status.INFEASIBLE)]
     with pytest.raises(ValueError, match="formulation='kkt'"):
-        tc.solve(ROBOT, TARGETS[:1], obstacles=[E31], formulation="paper")
+        tc.solve(ROBOT, TARGETS[:1], obstacles=[E31], formulation="paper", backend=backend)
 
 
-def test_equilibrium_with_an_obstacle_rests_on_it():
+def test_equilibrium_with_an_obstacle_rests_on_it(backend):
     """The hanging robot lowered onto a cylinder below it: the forward model with contact."""
     cyl = tc.Cylinder((0.0, 10.0, -800.0), (1.0, 0.0, 0.0), 50.0)  # just off the hanging line
-    sol = tc.equilibrium(ROBOT, obstacles=[cyl])
+    sol = tc.equilibrium(ROBOT, obstacles=[cyl], backend=backend)
     assert bool(sol.converged.all())
     assert sol.penetration.max() <= PEN
     assert sol.contact_forces.norm(dim=-1).sum() > 0
 
 
-def test_warm_start_from_a_contact_solution_starts_in_contact(e31):
+def test_warm_start_from_a_contact_solution_starts_in_contact(e31, backend):
     sol, _ = e31
     step = torch.tensor([5.0, -5.0, 0.0], dtype=torch.float64)
-    warm = tc.solve(ROBOT, TARGETS + step, obstacles=[E31], init=sol)
-    cold = tc.solve(ROBOT, TARGETS + step, obstacles=[E31])
+    warm = tc.solve(ROBOT, TARGETS + step, obstacles=[E31], init=sol, backend=backend)
+    cold = tc.solve(ROBOT, TARGETS + step, obstacles=[E31], backend=backend)
     assert bool(warm.converged.all()) and (warm.penetration <= PEN).all()
     assert warm.iterations.sum() < cold.iterations.sum()
     assert warm.contact_multipliers.shape == (4, 1, 40) and (warm.contact_multipliers >= 0).all()
@@ -286,17 +287,17 @@ def test_damping_retry_can_be_turned_off(monkeypatch):
     assert retries == [] and not bool(out.converged.all()) and torch.isfinite(out.positions).all()
 
 
-def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius():
+def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius(backend):
     """Closed form: where a weightless rod lies on a cylinder it takes the cylinder's curvature
     1/R (the chords between contact nodes are tangent to it: nodes sit a sagitta l²/8R outside)."""
     robot = tc.Robot(weight_per_length=0.0, diameter=0.0)
     R, n = 130.0, 40
     cyl = tc.Cylinder(point=(0.0, -80.0, -470.0), direction=(1.0, 0.0, 0.0), radius=R)
     target = torch.tensor([[0.0, 150.0, -750.0]], dtype=torch.float64)
-    free = tc.solve(robot, target, n_elements=n)
+    free = tc.solve(robot, target, n_elements=n, backend=backend)
     p = free.positions[0]
     assert (((p[:, 1] + 80.0) ** 2 + (p[:, 2] + 470.0) ** 2).sqrt() < R).any()  # the free rod crosses it
-    sol = tc.solve(robot, target, n_elements=n, obstacles=[cyl])
+    sol = tc.solve(robot, target, n_elements=n, obstacles=[cyl], backend=backend)
     assert bool(sol.converged.all()) and float(sol.tip_error.max()) < 1e-3
     idx = sol.contacts[0, :, 0].nonzero().squeeze(1)
     assert idx.numel() >= 3
@@ -335,18 +336,19 @@ def test_large_batches_are_chunked_with_their_per_sample_obstacles(monkeypatch):
     assert torch.allclose(chunked.positions, whole.positions, atol=1e-5)
 
 
-def test_equilibrium_warm_started_from_a_contact_solution():
+def test_equilibrium_warm_started_from_a_contact_solution(backend):
     cyl = tc.Cylinder((0.0, 10.0, -800.0), (1.0, 0.0, 0.0), 50.0)
-    first = tc.equilibrium(ROBOT, obstacles=[cyl])
+    first = tc.equilibrium(ROBOT, obstacles=[cyl], backend=backend)
     push = torch.tensor([[0.0, 0.02, 0.0]], dtype=torch.float64)  # a small sideways tip force
-    warm = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl], init=first)
-    cold = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl])
+    warm = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl], init=first, backend=backend)
+    cold = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl], backend=backend)
     assert bool(warm.converged.all()) and warm.penetration.max() <= PEN
     assert torch.allclose(warm.positions, cold.positions, atol=1e-2)
     assert warm.iterations.sum() <= cold.iterations.sum()
 
 
-def test_stalled_contact_solve_is_recovered_along_the_target_ray():
+@pytest.mark.parametrize("backend", SLOW_ON_TORCH)
+def test_stalled_contact_solve_is_recovered_along_the_target_ray(backend):
     """A target behind a horizontal cylinder that the free solution passes through: the contact loop
     alone stalls; the ray continuation (taut tip at 0.97 L, then paying out slack, warm-started in
     contact) converges, with every stage's iterations counted."""
@@ -357,8 +359,8 @@ def test_stalled_contact_solve_is_recovered_along_the_target_ray():
         tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0),
     ]
     target = [[-383.0, 79.0, -596.0]]
-    alone = tc.solve(robot, target, obstacles=cyls, config=tc.LMConfig(continuation=0))
-    sol = tc.solve(robot, target, obstacles=cyls)
+    alone = tc.solve(robot, target, obstacles=cyls, config=tc.LMConfig(continuation=0), backend=backend)
+    sol = tc.solve(robot, target, obstacles=cyls, backend=backend)
     assert not bool(alone.converged)
     assert bool(sol.converged)
     assert float(sol.tip_error) < 1e-3 and float(sol.penetration) <= PEN + 1e-9
@@ -395,7 +397,8 @@ def _stationarity(robot, sol):
     return grad.norm(dim=-1).amax(1) / scale
 
 
-def test_reported_contact_forces_balance_the_returned_shape():
+@pytest.mark.parametrize("backend", SLOW_ON_TORCH)
+def test_reported_contact_forces_balance_the_returned_shape(backend):
     """The shape is in equilibrium with exactly the forces reported: no force the solve held but
     does not report (a pulling force, or one across a gap), none reported on a moved plane."""
     g = torch.Generator().manual_seed(3)
@@ -404,10 +407,10 @@ def test_reported_contact_forces_balance_the_returned_shape():
     P = P[(P.norm(dim=1) < 0.95 * ROBOT.length)]
     phi, _ = signed_distance(Cylinders.from_obstacles([E31], batch=len(P)), P[:, None, :])
     P = P[(phi > ROBOT.diameter / 2).flatten(1).all(1)]  # targets outside the inflated cylinder
-    sol = tc.solve(ROBOT, P, obstacles=[E31])
+    sol = tc.solve(ROBOT, P, obstacles=[E31], backend=backend)
     touch = sol.contacts.flatten(1).any(1)
     assert sol.converged.double().mean() >= 0.95 and touch.sum() >= 10
-    free = tc.solve(ROBOT, P)
+    free = tc.solve(ROBOT, P, backend=backend)
     assert float(_stationarity(ROBOT, free).max()) < 1e-9  # the check itself, on free solves
     rel = _stationarity(ROBOT, sol)[sol.converged]
     assert float(rel.max()) < 1e-5, rel

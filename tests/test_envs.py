@@ -102,11 +102,11 @@ def test_observation_layout_matches_state(seed):
     assert obs.shape == (58 + F * K,)
 
 
-def test_failed_solve_keeps_the_state_and_is_penalised():
+def test_failed_solve_keeps_the_state_and_is_penalised(backend):
     """A target inside an (inflated) obstacle is INFEASIBLE: nothing moves, the penalty is paid
     (without the default projection of the targets out of the obstacles)."""
     core = envs.reach.ReachCore(
-        num_envs=2, obstacles=ObstacleSampling(max_count=1, min_count=1), target_clearance_mm=None
+        num_envs=2, obstacles=ObstacleSampling(max_count=1, min_count=1), target_clearance_mm=None, backend=backend
     )
     core.reset_envs(None, torch.Generator().manual_seed(1))
     tip = core.sol.tip.clone()
@@ -199,16 +199,16 @@ def test_vec_env_auto_resets_with_terminal_observation():
     assert int(core.steps[0]) == 0 and int(core.steps[2]) == 2
 
 
-def test_vec_env_matches_the_single_env_physics():
+def test_vec_env_matches_the_single_env_physics(backend):
     """The batched step of N envs equals N single steps (same starts, goals, obstacles and actions)."""
-    venv = make_vec("TorchCont/Reach-v0", num_envs=4, seed=1)
+    venv = make_vec("TorchCont/Reach-v0", num_envs=4, seed=1, backend=backend)
     venv.reset()
     core = venv.core
     prev = [core.sol.index(torch.tensor([i])) for i in range(4)]  # copies (index with a tensor)
     actions = np.random.default_rng(0).uniform(-1, 1, (4, 3)).astype(np.float32)
     obs_b, rew_b, _, _ = venv.step(actions)
     for i in range(4):
-        single = envs.reach.ReachCore(num_envs=1)
+        single = envs.reach.ReachCore(num_envs=1, backend=backend)
         single.reset_envs(None, torch.Generator().manual_seed(0))
         for name in ("goal", "lengths", "obs_point", "obs_direction", "obs_radius", "obs_length", "obs_mask"):
             getattr(single, name)[0] = getattr(core, name)[i]
@@ -219,8 +219,8 @@ def test_vec_env_matches_the_single_env_physics():
         assert float(r.reward[0]) == pytest.approx(float(rew_b[i]), abs=1e-4)
 
 
-def test_airbag_action_clips_lengths_and_penalises_the_overshoot():
-    env = gym.make("TorchCont/AirbagReach-v0", obstacles=envs.NO_OBSTACLES).unwrapped
+def test_airbag_action_clips_lengths_and_penalises_the_overshoot(backend):
+    env = gym.make("TorchCont/AirbagReach-v0", obstacles=envs.NO_OBSTACLES, backend=backend).unwrapped
     env.reset(seed=0)
     core = env.core
     core.lengths[0, 0] = 99.0  # 1 mm below the stroke end
@@ -495,6 +495,28 @@ def test_vec_env_on_cuda_matches_cpu():
         out.append((obs, rewards))
     np.testing.assert_allclose(out[0][0], out[1][0], atol=1e-4)
     np.testing.assert_allclose(out[0][1], out[1][1], atol=1e-3)
+
+
+@pytest.mark.parametrize("env_id", envs.ENV_IDS)
+def test_env_steps_agree_on_both_backends(env_id):
+    """One batched step with obstacles on the torch loops (CUDA's path) and on the compiled ones:
+    the same statuses and, to the solver's tolerance, the same observations."""
+    actions = np.random.default_rng(3).uniform(-1, 1, (8, 30 if "Airbag" in env_id else 3)).astype(np.float32)
+    out = {}
+    for backend in ("torch", "compiled"):
+        venv = make_vec(env_id, num_envs=8, seed=2, backend=backend)
+        venv.reset()
+        obs, rewards, _, _ = venv.step(actions)
+        out[backend] = (obs, rewards, venv.core.sol.status.clone())
+    assert torch.equal(out["torch"][2], out["compiled"][2])
+    assert bool((out["compiled"][2] == int(tc.Status.CONVERGED)).any())
+    np.testing.assert_allclose(out["torch"][0], out["compiled"][0], atol=1e-4)
+    np.testing.assert_allclose(out["torch"][1], out["compiled"][1], atol=1e-3)
+
+
+def test_env_rejects_an_unknown_backend():
+    with pytest.raises(ValueError, match=r"^backend must be one of \('auto', 'torch', 'compiled'\), got 'gpu'"):
+        envs.reach.ReachCore(num_envs=1, backend="gpu")
 
 
 def test_detour_goes_around_blocking_cylinders():

@@ -209,6 +209,27 @@ def test_chunked_cpu_batches_equal_one_batch():
     assert torch.allclose(split.positions, ref.positions, atol=1e-9) and len(split) == 1080
 
 
+@pytest.mark.parametrize(
+    "kw, exc, msg",
+    [
+        (dict(backend="gpu"), ValueError, r"^backend must be one of \('auto', 'torch', 'compiled'\), got 'gpu'"),
+        (dict(backend="compiled", n_elements=1), ValueError, "^backend='compiled' runs on the CPU, n_elements ≥ 2"),
+        (dict(backend="compiled", formulation="paper"), ValueError, "formulation 'paper'"),
+        (dict(cpu_chunk=-1), ValueError, "^cpu_chunk must be ≥ 0, got -1"),
+        (dict(cpu_chunk=1.5), TypeError, "^cpu_chunk must be an integer, got 1.5"),
+    ],
+)
+def test_backend_and_chunk_keywords_are_checked(kw, exc, msg):
+    with pytest.raises(exc, match=msg):
+        tc.solve(ROBOT, GOOD, **kw)
+
+
+def test_equilibrium_with_a_tip_moment_is_not_compiled():
+    with pytest.raises(ValueError, match="^backend='compiled' .*, a tip moment"):
+        tc.equilibrium(ROBOT, tip_moment=[0.0, 1.0, 0.0], backend="compiled")
+    assert tc.equilibrium(ROBOT, tip_moment=[0.0, 1.0, 0.0]).converged.all()  # auto: the torch loop
+
+
 def test_model_dispatches_to_the_baselines():
     T = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64)
     sol = tc.solve(ROBOT, T, model="pcc")

@@ -82,9 +82,9 @@ def test_pure_end_moment_gives_an_arc(turns):
     assert 3.6 < errs[0] / errs[1] < 4.4 and 3.6 < errs[1] / errs[2] < 4.4, errs
 
 
-def test_small_deflection_matches_linear_beam_theory():
+def test_small_deflection_matches_linear_beam_theory(backend):
     P = 1e-4 * CANTILEVER.EI / L**2
-    sol = tc.equilibrium(CANTILEVER, tip_force=[0.0, 0.0, -P], n_elements=20)
+    sol = tc.equilibrium(CANTILEVER, tip_force=[0.0, 0.0, -P], n_elements=20, backend=backend)
     delta = -sol.tip[0, 2].item()
     lin = ref.linear_tip_deflection(P, L, CANTILEVER.EI)
     assert abs(delta - lin) / lin < 2e-3  # O(n⁻²) discretisation error, exact in the limit
@@ -96,12 +96,12 @@ def _random_rotation(seed):
     return q / q.norm()
 
 
-def test_whole_problem_is_rotation_and_translation_invariant():
+def test_whole_problem_is_rotation_and_translation_invariant(backend):
     from torchcont.model import quaternion as quat
 
     robot = tc.Robot.paper()
     targets = torch.tensor([[300.0, 0.0, -800.0], [-200.0, 350.0, -600.0]], dtype=torch.float64)
-    sol = tc.solve(robot, targets)
+    sol = tc.solve(robot, targets, backend=backend)
     qR = _random_rotation(4)
     R = quat.rotation_matrix(qR)
     t = torch.tensor([10.0, -20.0, 5.0], dtype=torch.float64)
@@ -111,7 +111,7 @@ def test_whole_problem_is_rotation_and_translation_invariant():
         base_quaternion=tuple(quat.multiply(qR, torch.tensor(robot.base_quaternion, dtype=torch.float64)).tolist()),
         gravity=tuple((R @ torch.tensor(robot.gravity, dtype=torch.float64)).tolist()),
     )
-    sol2 = tc.solve(moved, targets @ R.T + t)
+    sol2 = tc.solve(moved, targets @ R.T + t, backend=backend)
     assert sol.converged.all() and sol2.converged.all()
     assert torch.allclose(sol2.positions, sol.positions @ R.T + t, atol=1e-7)
     assert torch.allclose(sol2.tip_force, sol.tip_force @ R.T, atol=1e-9)
@@ -132,7 +132,7 @@ def _forward_hessian_min_eig(robot, sol):
 
 
 @pytest.mark.parametrize("which", ["stiff", "paper"])
-def test_solve_and_equilibrium_agree(which):
+def test_solve_and_equilibrium_agree(which, backend):
     # Round trip: a dead tip load → stable equilibrium → its tip as target → solve returns the
     # same shape and the same tip force; and that force fed back to equilibrium gives the shape.
     if which == "stiff":
@@ -141,35 +141,37 @@ def test_solve_and_equilibrium_agree(which):
     else:
         robot = tc.Robot.paper()
         forces = torch.tensor([[1.0, 0.0, -0.5], [0.6, -0.9, 0.8]], dtype=torch.float64)
-    fwd = tc.equilibrium(robot, tip_force=forces)
+    fwd = tc.equilibrium(robot, tip_force=forces, backend=backend)
     assert fwd.converged.all()
     assert (_forward_hessian_min_eig(robot, fwd) > 0).all()
-    sol = tc.solve(robot, fwd.tip)
+    sol = tc.solve(robot, fwd.tip, backend=backend)
     assert sol.converged.all()
     assert torch.allclose(sol.tip_force, forces, atol=1e-7)
     assert torch.allclose(sol.positions, fwd.positions, atol=1e-5)
-    back = tc.equilibrium(robot, tip_force=sol.tip_force)
+    back = tc.equilibrium(robot, tip_force=sol.tip_force, backend=backend)
     assert torch.allclose(back.positions, sol.positions, atol=1e-5)
 
 
-def test_forward_model_selects_the_stable_equilibrium():
+def test_forward_model_selects_the_stable_equilibrium(backend):
     # A slack target: the held shape is a U whose last elements would buckle under the same dead
     # load. solve is displacement control; equilibrium is load control and must find a minimum.
     robot = tc.Robot.paper()
     target = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64)
-    sol = tc.solve(robot, target, init="straight")
+    sol = tc.solve(robot, target, init="straight", backend=backend)
     assert (_forward_hessian_min_eig(robot, sol) < 0).all()
-    fwd = tc.equilibrium(robot, tip_force=sol.tip_force)
+    fwd = tc.equilibrium(robot, tip_force=sol.tip_force, backend=backend)
     assert fwd.converged.all()
     assert (_forward_hessian_min_eig(robot, fwd) > 0).all()
     # and the held shape is still an equilibrium of the forward model (zero iterations from it)
-    again = tc.equilibrium(robot, tip_force=sol.tip_force, init=sol, config=tc.LMConfig(continuation=0))
+    again = tc.equilibrium(
+        robot, tip_force=sol.tip_force, init=sol, config=tc.LMConfig(continuation=0), backend=backend
+    )
     assert again.converged.all() and (again.iterations == 0).all()
     # The inverse problem has both branches. The default start (the hanging chain) finds the one
     # that is also stable under load control: the round trip closes.
-    stable = tc.solve(robot, target)
+    stable = tc.solve(robot, target, backend=backend)
     assert (_forward_hessian_min_eig(robot, stable) > 0).all()
-    fwd2 = tc.equilibrium(robot, tip_force=stable.tip_force)
+    fwd2 = tc.equilibrium(robot, tip_force=stable.tip_force, backend=backend)
     assert torch.allclose(fwd2.positions, stable.positions, atol=1e-5)
 
 
@@ -182,16 +184,18 @@ def test_model_error_at_solver_tolerance_for_every_n(n):
     assert sol.tip_error.max() <= 1e-6
 
 
-def test_solve_tip_force_balances_a_stiff_weightless_rod():
+def test_solve_tip_force_balances_a_stiff_weightless_rod(backend):
     # weightless cantilever bent by the tip force found by solve: equilibrium reproduces the target
     target = torch.tensor([[700.0, 0.0, -550.0]], dtype=torch.float64)
-    sol = tc.solve(CANTILEVER, target)
+    sol = tc.solve(CANTILEVER, target, backend=backend)
     assert sol.converged.all()
     # the held shape is an equilibrium under its tip force as a dead load (no fallbacks: as it is)
-    fwd = tc.equilibrium(CANTILEVER, tip_force=sol.tip_force, init=sol, config=tc.LMConfig(continuation=0))
+    fwd = tc.equilibrium(
+        CANTILEVER, tip_force=sol.tip_force, init=sol, config=tc.LMConfig(continuation=0), backend=backend
+    )
     assert torch.allclose(fwd.tip, target, atol=1e-6)
     # but not a stable one under that load (this force pulls the tip up and back): by default the
     # forward model leaves it for a minimum of the energy
     assert (_forward_hessian_min_eig(CANTILEVER, sol) < 0).all()
-    stable = tc.equilibrium(CANTILEVER, tip_force=sol.tip_force, init=sol)
+    stable = tc.equilibrium(CANTILEVER, tip_force=sol.tip_force, init=sol, backend=backend)
     assert stable.converged.all() and (_forward_hessian_min_eig(CANTILEVER, stable) > 0).all()

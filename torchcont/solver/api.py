@@ -157,37 +157,24 @@ def solve(
     config = check_common(robot, n_elements, obstacles, config)
     P, n = _check_targets(targets, formulation), int(n_elements)
     chunk = _chunk_size(cpu_chunk, P, n)
-    if P.shape[0] > chunk:
+    if P.shape[0] > chunk:  # each chunk a solve of its own (the working set stays in cache)
         check_init(init)
+        rows = [slice(s, s + chunk) for s in range(0, len(P), chunk)]
         parts = [
-            solve(
-                robot, P[sl], n, batch_slice(obstacles, sl, len(P)), batch_slice(init, sl, len(P)), formulation,
-                config, batch_slice(rest_curvature, sl, len(P)), backend=backend, cpu_chunk=0, _fallback=_fallback,
-            )
-            for sl in (slice(s, s + chunk) for s in range(0, len(P), chunk))
+            solve(robot, P[sl], n, batch_slice(obstacles, sl, len(P)), batch_slice(init, sl, len(P)), formulation,
+                  config, batch_slice(rest_curvature, sl, len(P)), backend=backend, cpu_chunk=0, _fallback=_fallback)
+            for sl in rows
         ]  # fmt: skip
         return dataclasses.replace(Solution.cat(parts), seconds=time.perf_counter() - t0)
-    run = backends.select(backend, P.device, P.dtype, formulation, n)
     case = _Inverse.build(robot, P, n, obstacles, formulation, rest_curvature)
+    run = backends.select(backend, P.device, P.dtype, formulation, n)
     start = case.start(robot, init)
 
     def resolve(rows: Tensor, targets: Tensor | None, init: Any, cfg: LMConfig, fallback: bool) -> Solution:
         rest = None if case.rest is None else case.rest[rows]
-        P_rows = P[rows] if targets is None else targets
-        cyl = case.cyl_mm.index(rows)
-        return solve(
-            robot,
-            P_rows,
-            n,
-            cyl,
-            init,
-            formulation,
-            cfg,
-            rest,
-            backend=backend,
-            cpu_chunk=cpu_chunk,
-            _fallback=fallback,
-        )
+        P_rows, cyl = P[rows] if targets is None else targets, case.cyl_mm.index(rows)
+        kw = dict(backend=backend, cpu_chunk=cpu_chunk, _fallback=fallback)
+        return solve(robot, P_rows, n, cyl, init, formulation, cfg, rest, **kw)
 
     L = robot.length
     if start.multipliers is not None:  # a previous contact solution: the contact loop starts in contact
