@@ -78,50 +78,17 @@ class ObstacleSampling(CylinderSampling):
 
 
 NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)
-# The solver settings of an env step when no lm_config is given (measured, 1 thread: Reach N = 1024
-# 2,410 → 3,154 steps/s free, 547 → 882 with 0–3 cylinders, failed steps 0.03 → 0.6 % and 0.6 →
-# 0.8 %; AirbagReach N = 512 with cylinders 182 → 355 steps/s, failed 0.3 → 1.1 %).
-# Both keep Table 1's Armijo constant α = 0.4 (the solver's default is 0.01 since 2026-12-15): on the
-# 200 held-out episodes (seed 12345) the shipped policy reaches 99.5 % (98.6 % of the blocked ones)
-# with α = 0.4 in the env and 98.0 % (94.5 %) with 0.01, measured in one session.
-# The solver changes of 2026-12-15 afternoon (LMConfig.mu_warm, in the free solve that starts the first
-# step from the reset states, and ContactConfig.frozen_stall_iterations = 3) act here as well. They change the
-# iterates at the level of rounding, and the held-out evaluation is chaotic at that level: the same
-# policy measured 99.5 % (98.6 % blocked) before them, 98.5 % (97.3 %) with both, 98.0 % (95.9 %)
-# with mu_warm and a frozen stall test of 8 (the straight line: 81.5 % (65.8 %) before, 79.0 %
-# (63.0 %) with both). On replayed random-action steps (1024 envs × 8 steps) the frozen stall test
-# of 3 and of 8 both fail 10 solves, with 3 % fewer LM iterations for 3.
-# Measured and not adopted (same session): one budget of 30 iterations / 8 outer iterations for every
-# step and no retry. On replayed random-action steps it took 1.21–1.39× less CPU time with as many
-# failures, but the shipped policy met 2.43 failed solves per episode instead of 1.50 (98.5 %
-# success): the retry from the same start recovers solves that running on does not.
-# The step budget skips the μI re-solve of the cold restart (ContactConfig.damping_retry): replayed on
-# 6 captured steady steps of 1024 envs (seeds 0 and 1, 1 thread, 2026-12-15 evening) it converged
-# none of its samples, and without it the step and retry passes took 1.07–1.09× less CPU time with
-# the same 26 and 24 failed solves. The retry budget keeps it.
-# The step budget skips the `resume` retry (another max_outer outer iterations from where the loop
-# stopped) for the same reason: the retry pass below is the step's second attempt.
+# The solver settings of an env step without a user lm_config: a small budget from the previous
+# shape, Table 1's α = 0.4, no continuation, and neither the μI nor the resume retry (the step's
+# second attempt is RETRY_LM_CONFIG below). Measured trade-offs: docs/model.md, History.
 STEP_LM_CONFIG = tc.LMConfig(
     alpha=0.4,
     max_iterations=12,
     continuation=0,
     contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12, damping_retry=False, resume=False),
 )
-# The steps that run out of that budget (MAX_ITERATIONS or STALLED) are solved again from the same
-# start with a larger one. Measured on 100 Reach episodes (seed 777) of the `Detour` baseline, which
-# slides along the cylinders (1 thread, 2026-12-15): with the step budget alone 89 % of the episodes
-# succeed (MAX_ITERATIONS in 8 % of its steps); with this retry 99 %, as with the default LMConfig for
-# every step; retrying MAX_ITERATIONS only, 97 %; a step budget of 20 iterations and 6 outer
-# iterations without retry, 96 %. The price is paid where a target is pressed against a cylinder,
-# which fails under any budget: PPO from a random policy (64 envs, 0–3 cylinders) runs at 65 env
-# steps/s with the retry against 130 without it (95 with the 20/6 budget). The retry budget is below
-# the default (no continuation) for the same reason: 6 blocked straight-line episodes of 60 steps
-# take 47 s without retry, 157 s with this one and 200 s with the default LMConfig.
-# Both keep ContactConfig.cold_restart: a step whose warm contact start fails is solved cold, which
-# can put the backbone on the other side of a cylinder (a node moved > 150 mm in one 30 mm step in 37
-# of 7,520 converged Detour steps, 256 envs × 30 steps; 8 without the cold restart). Without it, on
-# the 200 held-out episodes (seed 12345, 2026-12-15) the Detour baseline reaches 85.0 % instead of
-# 99.0 % and the shipped policy 85.0 % instead of 99.0 %, so the cold restart stays.
+# The steps that ran out of that budget (MAX_ITERATIONS or STALLED) are solved again from the same
+# start with a larger one; both budgets keep ContactConfig.cold_restart (docs/model.md, History).
 RETRY_LM_CONFIG = tc.LMConfig(
     alpha=0.4,
     max_iterations=30,

@@ -314,7 +314,7 @@ def test_generated_hessian_is_up_to_date():
 
 
 # ---------------------------------------------------------------------------------------------
-# Contacts: the inner solves of the augmented-Lagrangian loop (torchcont.contact)
+# Contacts: the inner solves of the augmented-Lagrangian loop (torchcont.solver.contact)
 # ---------------------------------------------------------------------------------------------
 
 CONTACT_TARGETS = [
@@ -405,7 +405,7 @@ def test_public_contact_solve_agrees():
 
 
 # ---------------------------------------------------------------------------------------------
-# Geometry: signed distance and closest points on segments (torchcont.obstacles)
+# Geometry: signed distance and closest points on segments (torchcont.model.obstacles)
 # ---------------------------------------------------------------------------------------------
 
 

@@ -31,3 +31,11 @@ def test_device_mix_is_rejected():
     targets = torch.zeros(1, 3, dtype=torch.float64, device="cuda")
     with pytest.raises(ValueError, match="is on cpu but the other inputs are on cuda"):
         tc.solve(tc.Robot.paper(), targets, init=torch.ones(1, 21, 4, dtype=torch.float64))
+
+
+def test_the_compiled_backend_is_refused_on_cuda_and_auto_runs_torch():
+    targets = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64, device="cuda")
+    with pytest.raises(ValueError, match="^backend='compiled' runs on the CPU.*got device cuda"):
+        tc.solve(tc.Robot.paper(), targets, backend="compiled")
+    sol = tc.solve(tc.Robot.paper(), targets, obstacles=[tc.Cylinder.preset("paper-e3.1")])  # auto: torch loops
+    assert sol.positions.device.type == "cuda" and bool(sol.converged.all())

@@ -18,7 +18,7 @@ multipliers λ (B, K, 2n) of Table 2's loop, so that the solve starts in contact
 * It is the solver's own retraction (q ⊗ Exp(δ)), and the increments are curvature × l.
 
 Training (``train/train_warmstart.py``) fits the increments, the node positions and the tip
-position through :func:`torchcont.rod.positions` (differentiable), so that the network's own tip
+position through :func:`torchcont.model.rod.positions` (differentiable), so that the network's own tip
 error is what is minimised, not just a proxy.
 
 :func:`learned_init` is what ``tc.solve(..., init="learned")`` calls: it finds a checkpoint made for
@@ -124,7 +124,7 @@ class WarmStartConfig:
             ``len(SLOT_FEATURES)`` features per obstacle slot (:func:`input_features`; filled in
             from ``obstacle_slots`` when left at the free-space default).
         prior: "none" (the network gives the increments and tip force itself) or "catenary" (it
-            gives corrections to the closed-form hanging-chain start of :func:`torchcont.initial.catenary`:
+            gives corrections to the closed-form hanging-chain start of :func:`torchcont.model.initial.catenary`:
             δ = δ_chain + Δδ, f = f_chain + Δf; heavy robots with weight only). The prior is the
             free hanging chain, with obstacles too (the network learns the detour).
         obstacle_slots: K, the number of cylinder slots (0: a free-space network). With K > 0 the
@@ -133,7 +133,7 @@ class WarmStartConfig:
             exactly 0 by the predict methods (softplus never gives 0, and a multiplier > 0 gives its
             candidate a contact slot in the solve's first outer iteration).
         backbone_features: with obstacle slots, also give the network where the closed-form hanging
-            chain (:func:`torchcont.initial.catenary`, the free shape's closed form) meets each
+            chain (:func:`torchcont.model.initial.catenary`, the free shape's closed form) meets each
             cylinder: per slot and node j = 1..n, near_j = max(0, b − φ_j) and near_j·∇φ_j, with
             φ_j the signed distance (units of L) of node j to the inflated cylinder and b =
             ``BACKBONE_BAND`` (4n more inputs per slot; needs a robot with weight).

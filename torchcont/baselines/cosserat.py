@@ -22,7 +22,7 @@ force and moment n(0), m(0) and, at every interior segment start, the full state
 continuity of the state at every segment end and the two tip conditions: a square system of
 12K − 6 equations. It is solved by a batched Levenberg–Marquardt iteration (Marquardt damping
 λ·diag(JᵀJ), per-sample λ and status) whose normal equations are block tridiagonal (12×12 blocks,
-:func:`torchcont.banded.block_tridiagonal_solve`). Each segment's 12×12 sensitivity matrix comes
+:func:`torchcont.solver.banded.block_tridiagonal_solve`). Each segment's 12×12 sensitivity matrix comes
 from central finite differences: the 24 perturbed starts of all segments of all samples are
 integrated in one batch, so the sequential depth is only the steps of one segment (forward-mode
 autodiff, ``torch.func.jvp``, gives the same matrix exactly but was measured ~15× slower on the CPU).

@@ -63,9 +63,8 @@ def element_gradient(a, b, lr, D, F, w0, g_a, g_b, qg, dvec, en):
 def element_second(a, b, lr, D, F, w0, mc, Taa, Tab, Tbb, Da, Db):
     """The second-order part of one element's terms (rod.TangentTerms, same formulas): Taa, Tab,
     Tbb, Da, Db (3, 3). ``mc`` (6) is scratch for the moment and the factors 4·D_k/l_r. (A separate
-    function under ``if hessian`` in the assembly loop: inlined behind an early return of a
-    function that computed both orders, it slowed the first-order pass, which every
-    line-search evaluation runs, from 1.3 to 6.1 µs at n = 20; measured 2026-12-15.)"""
+    function under ``if hessian`` in the assembly: inlined into one function with the first-order
+    part, it slowed the first-order pass that every line-search evaluation runs ~5×.)"""
     m = mc[0:3]
     c = mc[3:6]
     a0, a1, a2, a3 = a[0], a[1], a[2], a[3]

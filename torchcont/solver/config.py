@@ -31,12 +31,11 @@ class ContactConfig:
             iteration, or ρ grows (0.25: by 4×).
         rho_max: upper bound of ρ.
         penetration_tol: largest accepted penetration of any node or segment, mm.
-        gap_tol: largest accepted gap under a contact that carries force, mm. (Both 0.01 mm, issue
-            #3's acceptance level, since the ``force_tol`` test of 2026-12-15: at 0.001 mm that
-            test leaves 94–96 % of the benchmark's targets converged, docs/model.md.)
+        gap_tol: largest accepted gap under a contact that carries force, mm (both 0.01 mm, issue
+            #3's acceptance level; docs/model.md, History).
         band: candidates closer to an obstacle than this (mm) get a contact slot in the next
-            solve, so that the backbone can slide into contact within one solve (measured: 5 mm
-            converges as well as 25 mm with fewer slots, i.e. a smaller border in every LM step).
+            solve, so that the backbone can slide into contact within one solve (5 mm converges as
+            well as 25 mm, with fewer slots).
         stall_tol: an inner solve that stalls below this scaled residual (float64; the LM
             tolerance in float32) counts as converged (see :func:`solve_contact`).
         warm_rho: initial ρ when a solve is warm-started from a previous contact solution (its
@@ -44,16 +43,13 @@ class ContactConfig:
             ``init="learned"`` (a network's guess, not a solution) starts at ``rho`` instead.
         inner_max_iterations: LM iterations per inner solve (the next outer iteration goes on
             from where it stopped, with new planes).
-        marquardt: scale the LM damping of the inner solves by diag(JᵀJ). The contact forces and
-            the rotations have very different scales; with Table 1's μI damping the inner solves
-            of the paper robot stall near 1e-6 (measured: 8 of 8 stalled solves converge in 6–27
-            iterations with the scaling).
+        marquardt: scale the LM damping of the inner solves by diag(JᵀJ): the contact forces and
+            the rotations have very different scales, and with Table 1's μI damping the inner
+            solves of the paper robot stall near 1e-6.
         stall_iterations: stall test of the inner solves (at least ``LMConfig.stall_iterations``).
         frozen_stall_iterations: stall test of the re-solve with frozen branches after an inner
-            solve stalled (at most ``stall_iterations``). The re-solve starts where the stall
-            left off and either converges within a few iterations or not at all; measured
-            (2026-12-15, B = 1024, one and three cylinders, seeds 0 and 7): 3 instead of 8 takes
-            7–11 % fewer LM iterations, 7 failed targets instead of 9 of 4,096.
+            solve stalled (at most ``stall_iterations``): the re-solve starts where the stall left
+            off and either converges within a few iterations or not at all.
         cold_restart: a sample whose warm contact start (``init=`` a contact Solution) does not
             converge is solved again cold (free solve, then the loop). False: it keeps its failed
             status instead, e.g. where the caller needs the backbone to stay on its side of an
@@ -61,17 +57,16 @@ class ContactConfig:
         force_tol: largest accepted force, in units of F_ref, where the answer has none: a pulling
             (negative) force unknown of the inner solve, or a force unknown of a contact that the
             augmented Lagrangian leaves free (max(0, λ − ρc) = 0). The contact rows are scaled by
-            1/ρ and pin those unknowns only to ρ × the residual; without this test large ρ let
-            them hold 1e-3…1e-2 F_ref across gaps of millimetres (measured 2026-12-15, docs/model.md).
-            In float32 at least ``FORCE_TOL_FLOAT32`` (1e-3; see :func:`effective_force_tol`).
+            1/ρ and pin those unknowns only to ρ × the residual: without this test a large ρ lets
+            them hold forces across gaps of millimetres (docs/model.md). In float32 at least
+            ``FORCE_TOL_FLOAT32`` (1e-3; see :func:`torchcont.solver.contact.effective_force_tol`).
         resume: a sample that fails is first solved once more from where its loop stopped (its
             shape and multipliers, as a warm start at ``warm_rho``, without a cold restart): another
             ``max_outer`` outer iterations for the samples whose contact points are still sliding
             into place. False skips it.
         damping_retry: a sample that still fails is solved once more with Table 1's μI damping in
             the inner solves (``marquardt`` off; see docs/model.md, Retry). False skips it, e.g.
-            under a small iteration budget where it does not pay (the RL envs' step budget:
-            0 of 50 such retries converged in 3 steady steps of 1024 envs, 2026-12-15).
+            under a small iteration budget where it does not pay (the RL envs' step budget).
     """
 
     rho: float = 2.0
@@ -160,12 +155,9 @@ class LMConfig:
             from ``init="learned"`` (the network's shape and tip force, 0.3 mm median tip error),
             where ``mu`` damps too long: the soft bending and torsion directions of the heavy
             paper robot have eigenvalues of JᵀJ near 1e-11 (scaled), and λ = μ‖f‖ stays above
-            them for several iterations, so the last digits converge linearly. Measured
-            (2026-12-15, B = 1024, starts 10–200 mm from the target): 5.3–10.6 → 3.5–7.0 mean
-            iterations, as many or more converged; 30 mm steps along paths take 2× less CPU
-            time. From 400 mm (no longer a neighbour) 99.3 % instead of 99.5 % converge with the
-            fallback. The contact loop and :func:`torchcont.equilibrium` (energy mode: no gain
-            measured) keep ``mu``. ``None``: ``mu``.
+            them for several iterations, so the last digits converge linearly (docs/model.md,
+            History). The contact loop and :func:`torchcont.equilibrium` keep ``mu``. ``None``:
+            ``mu``.
         w: damping factor w.
         sigma_low, sigma_high: ratio thresholds: μ·w below, μ/w above.
         damping_power: δ in λ = μ·‖f‖^δ (1: Fan–Yuan; 0: Table 1 as printed).

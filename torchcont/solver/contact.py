@@ -75,9 +75,8 @@ class ContactResult:
 
 
 def effective_force_tol(contact: ContactConfig, dtype: torch.dtype) -> float:
-    """``contact.force_tol``, at least ``FORCE_TOL_FLOAT32`` below float64 (measured 2026-12-15, B = 512
-    benchmark targets in float32: 1e-6 converges 94.9 % and 97.1 % (one and three cylinders), 1e-3
-    97.7 % and 100 %)."""
+    """``contact.force_tol``, at least ``FORCE_TOL_FLOAT32`` below float64 (float32 rows pin the forces
+    only to ρ × 2e-5; docs/model.md, History)."""
     return contact.force_tol if dtype == torch.float64 else max(contact.force_tol, FORCE_TOL_FLOAT32)
 
 
@@ -318,7 +317,7 @@ def solve_contact(
             # max(0, λ − ρc) only to ρ × the residual. A pulling f, or an f where the contact is
             # free, is not an answer (force_tol): λ ← f⁺ and ρ back to at most warm_rho, where the
             # rows pin f again, and no ρ growth on the way (also after a stalled solve: at large ρ
-            # those stall with such forces; measured 2026-12-15, docs/model.md).
+            # those stall with such forces; docs/model.md).
             fy = torch.where(sel, res.state.y[:, h0:], torch.zeros_like(lc))
             pushes = f_new > 0
             stray = torch.where(pushes, (-fy).clamp_min(0.0), fy.abs()).amax(1)

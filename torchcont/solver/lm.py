@@ -56,9 +56,8 @@ class LMResult:
 # time of an evaluation is then its fixed per-operation cost, not its rows).
 FUSED_SEARCH_BELOW = 32
 
-# Relative slack of the energy mode's Armijo test (see levenberg_marquardt): about 5 ulps of E_t.
-# Measured (2026-12-15, AirbagReach, 64 envs × 6 random steps): without it 8 of 384 env solves
-# failed in the compiled loop and 0 in the torch loop, where rounding happened to favour it.
+# Relative slack of the energy mode's Armijo test (see levenberg_marquardt): about 5 ulps of E_t,
+# so that steps whose decrease is below the merit's rounding pass (docs/model.md, History).
 ENERGY_SLACK = 1e-15
 
 

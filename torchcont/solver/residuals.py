@@ -2,9 +2,9 @@
 
 Everything here is non-dimensional: lengths in units of the robot length L, forces in units of
 F_ref = EI/L² + w·L (+ the applied loads for the forward model), energies in F_ref·L. The public
-API in :mod:`torchcont.solve` converts to and from mm and N.
+API in :mod:`torchcont.solver.api` converts to and from mm and N.
 
-Three formulations share the element derivatives of :mod:`torchcont.rod`:
+Three formulations share the element derivatives of :mod:`torchcont.model.rod`:
 
 ``kkt`` (default inverse model, seed note 3)
     The constrained minimum of E_t subject to |q_i| = 1 and r_n = P_des. Unknowns: a body-frame
@@ -69,7 +69,7 @@ class RodProblem:
 
     With contacts the global unknowns y gain the contact force magnitudes f (B, m) (after μ for
     ``kkt``), and the global rows gain one per contact, (f − max(0, λ − ρc))/ρ = 0 with
-    c = n·(r_c − r_0) − h: the augmented-Lagrangian form of Eq. 48 (see :mod:`torchcont.contact`),
+    c = n·(r_c − r_0) − h: the augmented-Lagrangian form of Eq. 48 (see :mod:`torchcont.solver.contact`),
     semismooth in c. Empty slots reduce to f = 0.
     """
 
