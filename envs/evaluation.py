@@ -136,7 +136,9 @@ class ModelBased:
         self.solve_status: torch.Tensor | None = None
 
     def plan(self, core: BatchedCore) -> None:
-        sol = tc.solve(core.robot, core.goal, core.n, obstacles=core.cylinders(), config=core.lm_config)
+        sol = tc.solve(
+            core.robot, core.goal, core.n, obstacles=core.cylinders(), config=core.lm_config, backend=core.backend
+        )
         al = airbags.airbag_lengths(core.robot, sol, core.geometry, mode="gravity_compensated", clip=True)
         ok = sol.converged[:, None]
         self.target = torch.where(ok, al.flat(), core.lengths)  # a failed inverse solve: stay

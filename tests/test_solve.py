@@ -238,6 +238,8 @@ def test_model_dispatches_to_the_baselines():
         tc.solve(ROBOT, T, model="fem")
     with pytest.raises(ValueError, match="does not take obstacles"):
         tc.solve(ROBOT, T, model="pcc", obstacles=[tc.Cylinder.preset("paper-e3.1")])
+    with pytest.raises(ValueError, match="does not take backend"):
+        tc.solve(ROBOT, T, model="cosserat", backend="torch")
 
 
 def test_solutions_are_ordinary_tensors_that_autograd_and_in_place_updates_accept():

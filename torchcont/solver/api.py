@@ -153,7 +153,9 @@ def solve(
     """
     t0 = time.perf_counter()
     if model != "vc":
-        return _baseline(model, robot, targets, n_elements, obstacles, init, formulation, config, rest_curvature)
+        return _baseline(
+            model, robot, targets, n_elements, obstacles, init, formulation, config, rest_curvature, backend
+        )
     config = check_common(robot, n_elements, obstacles, config)
     P, n = _check_targets(targets, formulation), int(n_elements)
     chunk = _chunk_size(cpu_chunk, P, n)
@@ -482,7 +484,7 @@ class _Forward:
         return finish(robot, self.problem, result, self.base, self.F_ref, None, self.f, t0, contact)
 
 
-def _baseline(model, robot, targets, n_elements, obstacles, init, formulation, config, rest_curvature) -> Solution:
+def _baseline(model, robot, targets, n_elements, obstacles, init, formulation, config, rest_curvature, backend):
     """``solve(..., model="pcc"|"cosserat")``: the baselines of Sect. 3 behind the same call."""
     if model != "vc" and model not in BASELINES:
         raise ValueError(f"model must be one of {('vc', *BASELINES)}, got {model!r}")
@@ -492,6 +494,7 @@ def _baseline(model, robot, targets, n_elements, obstacles, init, formulation, c
         "formulation": formulation != "kkt",
         "config": config is not None,
         "rest_curvature": rest_curvature is not None,
+        "backend": backend != "auto",
     }
     bad = [k for k, v in unsupported.items() if v]
     if bad:
