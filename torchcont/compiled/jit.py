@@ -34,6 +34,10 @@ class _PackageStamp:
         return _package_stamp()
 
 
+class _UserProvided(_PackageStamp, caching.UserProvidedCacheLocator):  # NUMBA_CACHE_DIR, when set
+    pass
+
+
 class _InTree(_PackageStamp, caching.InTreeCacheLocator):
     pass
 
@@ -42,5 +46,5 @@ class _UserWide(_PackageStamp, caching.UserWideCacheLocator):
     pass
 
 
-# Tried in order before numba's own locators (an unwritable install dir falls through to the user-wide one).
-caching.CacheImpl._locator_classes[:0] = [_InTree, _UserWide]
+# Tried in numba's order, before numba's own locators: NUMBA_CACHE_DIR, next to the module, the user's cache.
+caching.CacheImpl._locator_classes[:0] = [_UserProvided, _InTree, _UserWide]
