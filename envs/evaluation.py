@@ -30,7 +30,7 @@ import torch
 
 import torchcont as tc
 from torchcont.actuation import geometry as airbags
-from torchcont.obstacles import signed_distance
+from torchcont.model.obstacles import signed_distance
 
 from ._core import BatchedCore
 
@@ -136,7 +136,9 @@ class ModelBased:
         self.solve_status: torch.Tensor | None = None
 
     def plan(self, core: BatchedCore) -> None:
-        sol = tc.solve(core.robot, core.goal, core.n, obstacles=core.cylinders(), config=core.lm_config)
+        sol = tc.solve(
+            core.robot, core.goal, core.n, obstacles=core.cylinders(), config=core.lm_config, backend=core.backend
+        )
         al = airbags.airbag_lengths(core.robot, sol, core.geometry, mode="gravity_compensated", clip=True)
         ok = sol.converged[:, None]
         self.target = torch.where(ok, al.flat(), core.lengths)  # a failed inverse solve: stay

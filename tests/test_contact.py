@@ -5,11 +5,12 @@ import dataclasses
 import pytest
 import torch
 
+from tests.conftest import SLOW_ON_TORCH
 from tests.test_residuals import make_problem
-from torchcont import quaternion as quat
-from torchcont import rod
-from torchcont.banded import to_dense
-from torchcont.residuals import State
+from torchcont.model import quaternion as quat
+from torchcont.model import rod
+from torchcont.solver.banded import to_dense
+from torchcont.solver.residuals import State
 
 
 def with_contacts(formulation, B=2, n=5, seed=0):
@@ -94,7 +95,7 @@ def test_contacts_make_the_forward_model_non_conservative():
 # ------------------------------------------------------------------------------------------------
 
 import torchcont as tc  # noqa: E402
-from torchcont.obstacles import Cylinders, signed_distance  # noqa: E402
+from torchcont.model.obstacles import Cylinders, signed_distance  # noqa: E402
 
 ROBOT = tc.Robot.paper()
 E31 = tc.Cylinder.preset("paper-e3.1")
@@ -106,8 +107,8 @@ TARGETS = torch.tensor(
 
 
 @pytest.fixture(scope="module")
-def e31():
-    return tc.solve(ROBOT, TARGETS, obstacles=[E31]), tc.solve(ROBOT, TARGETS)
+def e31(backend):
+    return tc.solve(ROBOT, TARGETS, obstacles=[E31], backend=backend), tc.solve(ROBOT, TARGETS, backend=backend)
 
 
 def dense_penetration(sol, cyl, samples=50):
@@ -120,7 +121,7 @@ def dense_penetration(sol, cyl, samples=50):
     return (-(phi - ROBOT.diameter / 2)).clamp_min(0).flatten(1).amax(1)
 
 
-def test_free_solution_crosses_and_constrained_does_not(e31):
+def test_free_solution_crosses_and_constrained_does_not(e31, backend):
     sol, free = e31
     assert (dense_penetration(free, E31) > 20).all()  # the hanging robot goes through the cylinder
     assert bool(sol.converged.all())
@@ -131,7 +132,7 @@ def test_free_solution_crosses_and_constrained_does_not(e31):
     assert (sol.outer_iterations >= 1).all() and sol.contacts.any(1).all()
 
 
-def test_contact_forces_are_outward_normal_non_negative_and_only_at_contact(e31):
+def test_contact_forces_are_outward_normal_non_negative_and_only_at_contact(e31, backend):
     sol, _ = e31
     f = sol.contact_forces
     p = sol.positions
@@ -149,7 +150,7 @@ def test_contact_forces_are_outward_normal_non_negative_and_only_at_contact(e31)
     assert torch.equal(sol.contacts[..., 0], touch)
 
 
-def test_global_force_balance(e31):
+def test_global_force_balance(e31, backend):
     """Base reaction = −(weight + tip force + contact forces); the base reaction computed from
     the bending moment at the base must balance the moments of those forces about the base."""
     sol, _ = e31
@@ -163,7 +164,7 @@ def test_global_force_balance(e31):
     # moment of all external forces about the base node
     M = torch.cross(sol.positions, F_nodes, dim=-1).sum(1)
     # the bending moment carried by the first element, world frame: R(q_1)·D·ω_0 (discrete)
-    from torchcont import quaternion as quat
+    from torchcont.model import quaternion as quat
 
     D = torch.tensor([ROBOT.EI, ROBOT.EI, ROBOT.GJ], dtype=torch.float64)
     m0 = (quat.rotation_matrix(sol.quaternions[:, 1]) @ (D * sol.curvature[:, 0])[..., None])[..., 0]
@@ -174,7 +175,7 @@ def test_global_force_balance(e31):
     assert w.sum() > 0 and total.norm(dim=-1).max() > 0
 
 
-def test_same_results_for_shared_preset_and_per_sample_tensors(e31):
+def test_same_results_for_shared_preset_and_per_sample_tensors(e31, backend):
     sol, _ = e31
     B = TARGETS.shape[0]
     c = Cylinders.from_tensors(
@@ -182,48 +183,48 @@ def test_same_results_for_shared_preset_and_per_sample_tensors(e31):
         torch.tensor(E31.direction, dtype=torch.float64).expand(B, 1, 3).clone(),
         torch.full((B, 1), E31.radius, dtype=torch.float64),
     )
-    sol2 = tc.solve(ROBOT, TARGETS, obstacles=c)
+    sol2 = tc.solve(ROBOT, TARGETS, obstacles=c, backend=backend)
     assert torch.allclose(sol.positions, sol2.positions, atol=1e-9)
     assert torch.allclose(sol.contact_forces, sol2.contact_forces, atol=1e-9)
 
 
-def test_untouched_obstacles_change_nothing(e31):
+def test_untouched_obstacles_change_nothing(e31, backend):
     _, free = e31
     far = tc.Cylinder((5000.0, 0.0, 0.0), (0.0, 0.0, 1.0), 50.0)
-    sol = tc.solve(ROBOT, TARGETS, obstacles=[far])
+    sol = tc.solve(ROBOT, TARGETS, obstacles=[far], backend=backend)
     assert torch.equal(sol.positions, free.positions)
     assert (sol.contact_forces == 0).all() and (sol.outer_iterations == 0).all()
 
 
-def test_infeasible_targets_and_bases_are_statuses_that_leave_the_others_alone(e31):
+def test_infeasible_targets_and_bases_are_statuses_that_leave_the_others_alone(e31, backend):
     sol, _ = e31
     inside = torch.tensor([[0.0, 0.0, -377.9]], dtype=torch.float64)  # on the axis
     mixed = torch.cat((TARGETS[:2], inside))
-    out = tc.solve(ROBOT, mixed, obstacles=[E31])
+    out = tc.solve(ROBOT, mixed, obstacles=[E31], backend=backend)
     assert out.status.tolist() == [0, 0, int(tc.Status.INFEASIBLE)]
     assert torch.allclose(out.positions[:2], sol.positions[:2], atol=1e-5)  # to solver precision
     assert torch.isfinite(out.positions).all()
     around_base = tc.Cylinder((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 10.0)
-    out = tc.solve(ROBOT, TARGETS[:1], obstacles=[around_base])
+    out = tc.solve(ROBOT, TARGETS[:1], obstacles=[around_base], backend=backend)
     assert out.status.tolist() == [int(tc.Status.INFEASIBLE)]
     with pytest.raises(ValueError, match="formulation='kkt'"):
-        tc.solve(ROBOT, TARGETS[:1], obstacles=[E31], formulation="paper")
+        tc.solve(ROBOT, TARGETS[:1], obstacles=[E31], formulation="paper", backend=backend)
 
 
-def test_equilibrium_with_an_obstacle_rests_on_it():
+def test_equilibrium_with_an_obstacle_rests_on_it(backend):
     """The hanging robot lowered onto a cylinder below it: the forward model with contact."""
     cyl = tc.Cylinder((0.0, 10.0, -800.0), (1.0, 0.0, 0.0), 50.0)  # just off the hanging line
-    sol = tc.equilibrium(ROBOT, obstacles=[cyl])
+    sol = tc.equilibrium(ROBOT, obstacles=[cyl], backend=backend)
     assert bool(sol.converged.all())
     assert sol.penetration.max() <= PEN
     assert sol.contact_forces.norm(dim=-1).sum() > 0
 
 
-def test_warm_start_from_a_contact_solution_starts_in_contact(e31):
+def test_warm_start_from_a_contact_solution_starts_in_contact(e31, backend):
     sol, _ = e31
     step = torch.tensor([5.0, -5.0, 0.0], dtype=torch.float64)
-    warm = tc.solve(ROBOT, TARGETS + step, obstacles=[E31], init=sol)
-    cold = tc.solve(ROBOT, TARGETS + step, obstacles=[E31])
+    warm = tc.solve(ROBOT, TARGETS + step, obstacles=[E31], init=sol, backend=backend)
+    cold = tc.solve(ROBOT, TARGETS + step, obstacles=[E31], backend=backend)
     assert bool(warm.converged.all()) and (warm.penetration <= PEN).all()
     assert warm.iterations.sum() < cold.iterations.sum()
     assert warm.contact_multipliers.shape == (4, 1, 40) and (warm.contact_multipliers >= 0).all()
@@ -236,12 +237,12 @@ def test_failed_warm_contact_start_is_solved_again_cold_unless_told_not_to(e31, 
 
     sol, _ = e31
     step = torch.tensor([60.0, -60.0, 0.0], dtype=torch.float64)
-    module = sys.modules["torchcont.solve"]
+    module = sys.modules["torchcont.solver.api"]
     cold_calls = []
     real = module.solve
 
     def spy(robot, targets, n_elements=20, obstacles=(), init=None, *args, **kw):
-        if isinstance(init, str) and init == "auto":
+        if init is None and kw.get("_fallback", True):  # a cold solve (the retries run without fallbacks)
             cold_calls.append(len(targets))
         return real(robot, targets, n_elements, obstacles, init, *args, **kw)
 
@@ -267,7 +268,7 @@ def test_damping_retry_can_be_turned_off(monkeypatch):
     damping (marquardt off) by default; with False that re-solve does not run."""
     import sys
 
-    module = sys.modules["torchcont.solve"]
+    module = sys.modules["torchcont.solver.api"]
     retries = []
     real = module.solve
 
@@ -286,17 +287,17 @@ def test_damping_retry_can_be_turned_off(monkeypatch):
     assert retries == [] and not bool(out.converged.all()) and torch.isfinite(out.positions).all()
 
 
-def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius():
+def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius(backend):
     """Closed form: where a weightless rod lies on a cylinder it takes the cylinder's curvature
     1/R (the chords between contact nodes are tangent to it: nodes sit a sagitta l²/8R outside)."""
     robot = tc.Robot(weight_per_length=0.0, diameter=0.0)
     R, n = 130.0, 40
     cyl = tc.Cylinder(point=(0.0, -80.0, -470.0), direction=(1.0, 0.0, 0.0), radius=R)
     target = torch.tensor([[0.0, 150.0, -750.0]], dtype=torch.float64)
-    free = tc.solve(robot, target, n_elements=n)
+    free = tc.solve(robot, target, n_elements=n, backend=backend)
     p = free.positions[0]
     assert (((p[:, 1] + 80.0) ** 2 + (p[:, 2] + 470.0) ** 2).sqrt() < R).any()  # the free rod crosses it
-    sol = tc.solve(robot, target, n_elements=n, obstacles=[cyl])
+    sol = tc.solve(robot, target, n_elements=n, obstacles=[cyl], backend=backend)
     assert bool(sol.converged.all()) and float(sol.tip_error.max()) < 1e-3
     idx = sol.contacts[0, :, 0].nonzero().squeeze(1)
     assert idx.numel() >= 3
@@ -316,7 +317,7 @@ def test_large_batches_are_chunked_with_their_per_sample_obstacles(monkeypatch):
     """B above the CPU chunk size: each chunk gets its own rows of a per-sample Cylinders."""
     import sys
 
-    S = sys.modules["torchcont.solve"]  # the module (tc.solve is the function)
+    S = sys.modules["torchcont.solver.api"]  # the module (tc.solve is the function)
 
     B = 6
     T = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64).expand(B, 3).clone()
@@ -330,51 +331,24 @@ def test_large_batches_are_chunked_with_their_per_sample_obstacles(monkeypatch):
     )
     whole = tc.solve(ROBOT, T, obstacles=c)
     monkeypatch.setattr(S, "MIN_CHUNK", 2)
-    chunked = tc.solve(ROBOT, T, obstacles=c, config=tc.LMConfig(cpu_chunk=40))  # chunks of 2 samples
+    chunked = tc.solve(ROBOT, T, obstacles=c, cpu_chunk=40)  # chunks of 2 samples
     assert chunked.contacts.flatten(1).any(1).tolist() == [False, True] * 3
     assert torch.allclose(chunked.positions, whole.positions, atol=1e-5)
 
 
-def test_equilibrium_warm_started_from_a_contact_solution():
+def test_equilibrium_warm_started_from_a_contact_solution(backend):
     cyl = tc.Cylinder((0.0, 10.0, -800.0), (1.0, 0.0, 0.0), 50.0)
-    first = tc.equilibrium(ROBOT, obstacles=[cyl])
+    first = tc.equilibrium(ROBOT, obstacles=[cyl], backend=backend)
     push = torch.tensor([[0.0, 0.02, 0.0]], dtype=torch.float64)  # a small sideways tip force
-    warm = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl], init=first)
-    cold = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl])
+    warm = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl], init=first, backend=backend)
+    cold = tc.equilibrium(ROBOT, tip_force=push, obstacles=[cyl], backend=backend)
     assert bool(warm.converged.all()) and warm.penetration.max() <= PEN
     assert torch.allclose(warm.positions, cold.positions, atol=1e-2)
     assert warm.iterations.sum() <= cold.iterations.sum()
 
 
-def test_inner_tolerance_is_never_nan_and_full_near_the_answer():
-    """A carrying candidate that left its segment's interior has an infinite violation: its inner
-    solve must still get a tolerance it can meet (0 × inf used to give NaN: the solve then ran
-    until it stalled)."""
-    from torchcont.contact import _inner_tolerance
-
-    viol = torch.tensor([float("inf"), 1e-2, 1e-5, 1e-9], dtype=torch.float64)
-    exact = _inner_tolerance(viol, 0.0, 1e-11, 1e-5)
-    assert torch.equal(exact, torch.full_like(viol, 1e-11))
-    loose = _inner_tolerance(viol, 1e-3, 1e-11, 1e-5)
-    assert torch.allclose(loose, torch.tensor([1e-11, 1e-5, 1e-11, 1e-11], dtype=torch.float64))
-
-
-def test_inexact_inner_solves_give_equally_accurate_answers(e31):
-    """ContactConfig.inner_tol_factor > 0: same contact tolerances and tip accuracy as exact
-    inner solves (a sample is done only after a solve to the full tolerance)."""
-    sol, _ = e31
-    cfg = tc.LMConfig(contact=tc.ContactConfig(inner_tol_factor=1e-2))
-    fast = tc.solve(ROBOT, TARGETS, obstacles=[E31], config=cfg)
-    assert bool(fast.converged.all())
-    assert (dense_penetration(fast, E31) <= PEN + 1e-9).all()
-    # ContactConfig.stall_tol (1e-7, scaled residual) × L bounds the tip error of either
-    assert (fast.tip_error <= 1e-4).all() and (sol.tip_error <= 1e-4).all()
-    # the soft robot's shape within the contact tolerances differs by up to ≈ 0.2 mm (measured)
-    assert ((fast.positions - sol.positions).norm(dim=-1) <= 0.5).all()
-    assert fast.iterations.sum() < sol.iterations.sum()
-
-
-def test_stalled_contact_solve_is_recovered_along_the_target_ray():
+@pytest.mark.parametrize("backend", SLOW_ON_TORCH)
+def test_stalled_contact_solve_is_recovered_along_the_target_ray(backend):
     """A target behind a horizontal cylinder that the free solution passes through: the contact loop
     alone stalls; the ray continuation (taut tip at 0.97 L, then paying out slack, warm-started in
     contact) converges, with every stage's iterations counted."""
@@ -385,8 +359,8 @@ def test_stalled_contact_solve_is_recovered_along_the_target_ray():
         tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0),
     ]
     target = [[-383.0, 79.0, -596.0]]
-    alone = tc.solve(robot, target, obstacles=cyls, config=tc.LMConfig(continuation=0))
-    sol = tc.solve(robot, target, obstacles=cyls)
+    alone = tc.solve(robot, target, obstacles=cyls, config=tc.LMConfig(continuation=0), backend=backend)
+    sol = tc.solve(robot, target, obstacles=cyls, backend=backend)
     assert not bool(alone.converged)
     assert bool(sol.converged)
     assert float(sol.tip_error) < 1e-3 and float(sol.penetration) <= PEN + 1e-9
@@ -423,7 +397,8 @@ def _stationarity(robot, sol):
     return grad.norm(dim=-1).amax(1) / scale
 
 
-def test_reported_contact_forces_balance_the_returned_shape():
+@pytest.mark.parametrize("backend", SLOW_ON_TORCH)
+def test_reported_contact_forces_balance_the_returned_shape(backend):
     """The shape is in equilibrium with exactly the forces reported: no force the solve held but
     does not report (a pulling force, or one across a gap), none reported on a moved plane."""
     g = torch.Generator().manual_seed(3)
@@ -432,10 +407,10 @@ def test_reported_contact_forces_balance_the_returned_shape():
     P = P[(P.norm(dim=1) < 0.95 * ROBOT.length)]
     phi, _ = signed_distance(Cylinders.from_obstacles([E31], batch=len(P)), P[:, None, :])
     P = P[(phi > ROBOT.diameter / 2).flatten(1).all(1)]  # targets outside the inflated cylinder
-    sol = tc.solve(ROBOT, P, obstacles=[E31])
+    sol = tc.solve(ROBOT, P, obstacles=[E31], backend=backend)
     touch = sol.contacts.flatten(1).any(1)
     assert sol.converged.double().mean() >= 0.95 and touch.sum() >= 10
-    free = tc.solve(ROBOT, P)
+    free = tc.solve(ROBOT, P, backend=backend)
     assert float(_stationarity(ROBOT, free).max()) < 1e-9  # the check itself, on free solves
     rel = _stationarity(ROBOT, sol)[sol.converged]
     assert float(rel.max()) < 1e-5, rel

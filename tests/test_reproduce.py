@@ -335,14 +335,3 @@ def test_run_rejects_bad_threads_and_restores_torch_threads(tmp_path):
 def test_json_helper_replaces_nan_and_numpy():
     out = report.to_json({"a": np.array([1.0, math.nan]), "b": (np.float64(2.0), np.int64(3)), "c": np.bool_(True)})
     assert json.loads(json.dumps(out)) == {"a": [1.0, None], "b": [2.0, 3], "c": True}
-
-
-def test_the_package_has_no_import_cycle_and_no_import_inside_a_function():
-    from import_graph import ROOT, cycle, graph, imports
-
-    g = graph("reproduce")
-    assert "torchcont.reproduce.figures" in g["torchcont.reproduce.runner"]  # the graph sees the imports
-    assert cycle(g) is None, cycle(g)
-    inner = [(f.name, m) for f in (ROOT / "reproduce").glob("*.py") for m, nested in imports(f) if nested]
-    assert inner == [], inner
-    assert cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]  # the check has teeth

@@ -16,11 +16,12 @@ from . import __version__, rl_cli
 from .actuation import cli as airbags_cli
 from .data import cli as dataset_cli
 from .hardware import cli as hw_cli
-from .lm import LMConfig, Status
-from .obstacles import PRESETS, Cylinder
+from .model.obstacles import PRESETS, Cylinder
+from .model.robot import Robot
 from .reproduce import cli as reproduce_cli
-from .robot import Robot
-from .solve import solve
+from .solver.api import solve
+from .solver.config import LMConfig
+from .solver.status import Status
 
 _SUBCOMMANDS = {
     "reproduce": reproduce_cli,

@@ -94,7 +94,7 @@ def _robot_file(path: str):
     """A Robot from a JSON object of its fields (strict numbers: "300" and true are refused)."""
     import dataclasses
 
-    from ..robot import Robot
+    from ..model.robot import Robot
 
     d = _io.json_object(_io.load_json(path, "robot file"), f"robot file {path}")
     names = {f.name for f in dataclasses.fields(Robot)}
@@ -110,8 +110,8 @@ def _robot_file(path: str):
 def _generate(args) -> int:
     import os
 
-    from ..lm import LMConfig
-    from ..robot import Robot
+    from ..model.robot import Robot
+    from ..solver.config import LMConfig
     from .generate import generate
     from .obstacles import ObstacleConfig
     from .sampling import SamplingConfig

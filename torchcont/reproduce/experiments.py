@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import statistics
 import sys
 import time
@@ -59,13 +58,14 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .. import kernels
 from ..actuation import model_error
 from ..baselines import cosserat, pcc
-from ..lm import Status
-from ..obstacles import Cylinder
-from ..robot import Robot
-from ..solve import Solution, equilibrium, solve
+from ..compiled import bridge
+from ..model.obstacles import Cylinder
+from ..model.robot import Robot
+from ..solver.api import equilibrium, solve
+from ..solver.result import Solution
+from ..solver.status import Status
 
 FIG6_TARGET: tuple[float, float, float] = (300.0, 0.0, -800.0)
 """The single target of Fig. 6's timing and e_m curve, mm."""
@@ -464,15 +464,8 @@ RUN_TIME = {"quick": "10–15 s", "full": "1–2 minutes"}
 
 def kernels_cached() -> bool | None:
     """True when numba's disk cache holds the compiled solver kernels, False when the first solve
-    of this process will compile them, None where the compiled kernels are off (``TORCHCONT_KERNELS=0``)
-    or the numba version hides its cache."""
-    if not kernels.ENABLED:
-        return None
-    try:
-        entries = (kernels._solve_batch, kernels._contact_batch)
-        return all(os.path.exists(k._cache._cache_file._index_path) for k in entries)
-    except AttributeError:
-        return None
+    of this process will compile them, None where the numba version hides its cache."""
+    return bridge.cached()
 
 
 def warm_up(robot: Robot) -> float:

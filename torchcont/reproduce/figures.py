@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from ..model.robot import Robot
 from ..plotting import _draw_cylinders, _pyplot, set_equal_3d
-from ..robot import Robot
 from .experiments import PAPER, Fig6Result, ObstacleCase, ShapeExperiment
 
 STYLE = {"VC": "-", "PCC": "--", "PCC+g": "-.", "Cosserat": ":"}

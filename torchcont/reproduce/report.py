@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..robot import Robot
+from ..model.robot import Robot
 from .experiments import (
     FIG6_TARGET,
     N_ELEMENTS,

@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from ..robot import Robot
+from ..model.robot import Robot
 from . import figures, report
 from .experiments import (
     COMPILE_TIME,

@@ -18,8 +18,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..obstacles import as_cylinders
-from ..robot import Robot
+from ..model.obstacles import as_cylinders
+from ..model.robot import Robot
 from .network import WarmStart, check_metadata, parse_metadata, slots_of
 from .starts import solution_start
 

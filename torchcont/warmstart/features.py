@@ -24,9 +24,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .. import quaternion as quat
-from ..obstacles import Cylinders, as_cylinders, closest_on_segments, signed_distance
-from ..robot import Robot
+from ..model import quaternion as quat
+from ..model.obstacles import Cylinders, as_cylinders, closest_on_segments, signed_distance
+from ..model.robot import Robot
 
 INPUT_FEATURES = ("target_x/L", "target_y/L", "target_z/L")
 # per cylinder slot (see obstacle_features): centre relative to the base / L, the axis as the

@@ -6,10 +6,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .. import rod
-from ..lm import Status
-from ..robot import Robot
-from ..solve import Solution
+from ..model import rod
+from ..model.robot import Robot
+from ..solver.result import Solution
+from ..solver.status import Status
 
 
 def solution_start(robot: Robot, quaternions: Tensor, tip_force: Tensor, contact_multipliers: Tensor | None = None):
