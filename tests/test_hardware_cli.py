@@ -12,6 +12,7 @@ import threading
 import pytest
 
 from torchcont.hardware import cli
+from torchcont.hardware import protocol as P
 from torchcont.hardware.simulator import AirbagModel, Faults, SimulatedDevice, plan_lengths
 
 
@@ -168,12 +169,57 @@ def test_hw_run_out_of_range_arguments_are_exit_2_before_anything_is_sent(schedu
     [
         (["--port", "99999"], "--port must be an integer in [0, 65535], got 99999"),
         (["--watchdog-ms", "70000"], "--watchdog-ms must be an integer in [50, 60000] ms, got 70000"),
+        (["--duration", "nan"], "--duration must be a finite number ≥ 0 s (0: until Ctrl-C), got nan"),
+        (["--duration", "-1"], "--duration must be a finite number ≥ 0 s (0: until Ctrl-C), got -1"),
+        (["--duration", "inf"], "--duration must be a finite number ≥ 0 s (0: until Ctrl-C), got inf"),
+        (["--time-scale", "nan"], "--time-scale must be a finite number > 0, got nan"),
+        (["--time-scale", "0"], "--time-scale must be a finite number > 0, got 0"),
     ],
-    ids=["port", "watchdog"],
+    ids=["port", "watchdog", "duration-nan", "duration-negative", "duration-inf", "time-scale-nan", "time-scale-0"],
 )
 def test_hw_simulate_out_of_range_arguments_are_exit_2(capsys, argv, message):
-    assert cli.run(parse(["hw", "simulate", "--duration", "0.1", *argv])) == 2
+    """Refused before serving: `--duration nan` or `-1` used to serve forever."""
+    t = threading.Timer(5.0, lambda: os.kill(os.getpid(), signal.SIGINT))  # a regression ends, not hangs
+    t.start()
+    try:
+        assert cli.run(parse(["hw", "simulate", "--duration", "0.1", *argv])) == 2
+    finally:
+        t.cancel()
     assert message in one_error_line(capsys.readouterr().err)
+
+
+def test_hw_run_device_fault_is_exit_3_and_valves_closed(schedule_file, capsys):
+    """A device fault (state 200) is its own exit code, not 2 (bad input)."""
+    from torchcont.hardware.protocol import FAULT_MIN
+
+    path, s = schedule_file
+    with SimulatedDevice(time_scale=100, faults=Faults(fault_at=((1, 30),))) as sim:
+        argv = ["hw", "run", str(path), "--port", sim.url, "--timeout", "0.05", "--no-progress", "--quiet"]
+        assert cli.run(parse(argv)) == cli.EXIT_FAULT == 3
+        line = one_error_line(capsys.readouterr().err)
+        assert "device fault at step 1: fault 200" in line
+        st = sim.snapshot()
+        assert st.state == 200 >= FAULT_MIN and st.all_closed
+        # a second run on the faulted device is refused up front with the same code
+        assert cli.run(parse(argv)) == 3
+        assert "device fault (fault 200): UPLOAD_BEGIN refused until the device is reset" in one_error_line(
+            capsys.readouterr().err
+        )
+
+
+def test_hw_run_against_a_device_another_session_holds_is_exit_4(schedule_file, capsys):
+    from torchcont.hardware.driver import Device
+
+    path, s = schedule_file
+    with SimulatedDevice(time_scale=100) as sim:
+        with Device(sim.url, timeout=0.05) as owner:
+            argv = ["hw", "run", str(path), "--port", sim.url, "--timeout", "0.05", "--no-progress", "--quiet"]
+            assert cli.run(parse(argv)) == cli.EXIT_NOT_OWNER == 4
+            line = one_error_line(capsys.readouterr().err)
+            assert "is held by another session: HELLO refused" in line
+            assert owner.status().flags & P.FLAG_OWNER  # still the owner's
+        assert cli.run(parse(argv)) == 0  # released on close: free for the next session
+        assert "done:" in capsys.readouterr().out
 
 
 def test_hw_run_step_beyond_the_wire_format_is_exit_2_and_names_the_step(tmp_path, capsys):
@@ -252,25 +298,36 @@ def hw_simulate(capsys, argv: list[str], duration: float = 3.0):
     assert rc == [0]
 
 
-def test_readme_hardware_workflow_schedule_simulate_run(tmp_path, capsys):
-    """README: `airbags schedule --preset circle`, `hw simulate`, `hw run schedule.json --port socket://...`."""
+def test_readme_hardware_workflow_three_schedules_on_one_simulator(tmp_path, capsys):
+    """README: `airbags schedule --preset circle`, `hw simulate`, then `hw run` three times in a row.
+
+    Each schedule ends away from where the next starts: `hw run` reads the sensed lengths and moves
+    the airbags to the schedule's start first, so no restart of `hw simulate` is needed.
+    """
     from torchcont.actuation.geometry import AirbagGeometry
     from torchcont.actuation.schedule import Schedule
     from torchcont.cli import main
 
-    path = tmp_path / "schedule.json"
-    assert main(["airbags", "schedule", "--preset", "circle", "--out", str(path)]) == 0
-    schedule = Schedule.load(path)
+    circle = tmp_path / "circle.json"
+    assert main(["airbags", "schedule", "--preset", "circle", "--out", str(circle)]) == 0
+    schedule = Schedule.load(circle)
     assert schedule.initial_lengths_mm == (AirbagGeometry().neutral_length,) * 30 == (cli.NOMINAL_MM,) * 30
+    assert max(abs(a - cli.NOMINAL_MM) for a in schedule.steps[-1].lengths_mm) > 1.0  # it ends elsewhere
+    other = tmp_path / "other.json"
+    start = [40.0 + k for k in range(30)]
+    plan_lengths(AirbagModel(), start, [[60.0] * 30]).save(other)
     capsys.readouterr()
-    with hw_simulate(capsys, ["--time-scale", "100"]) as url:  # the default power-on lengths
+    run = ["hw", "run", "--timeout", "0.05", "--no-progress", "--quiet", "--port"]
+    with hw_simulate(capsys, ["--time-scale", "100"], duration=6.0) as url:  # the default power-on lengths
         assert url.startswith("socket://127.0.0.1:")
-        assert main(["hw", "run", str(path), "--port", url, "--timeout", "0.05", "--no-progress", "--quiet"]) == 0
-        out, err = capsys.readouterr()
-        n = len(schedule.steps)
-        assert f"done: {n}/{n} steps" in out and "valves closed" in out, err
-        # the schedule ends elsewhere: running it again from there is refused, with the reason
-        assert main(["hw", "run", str(path), "--port", url, "--timeout", "0.05", "--no-progress", "--quiet"]) == 2
+        for k, path in enumerate([circle, other, circle]):
+            assert main([*run, url, str(path)]) == 0, capsys.readouterr().err
+            out = capsys.readouterr().out
+            n = len(Schedule.load(path).steps)
+            assert f"done: {n}/{n} steps" in out and "valves closed" in out
+            assert ("moving to its start" in out) == (k > 0)  # the first starts where the device powers on
+        # --no-move: the old behaviour, a refusal with the reason (circle ends away from its start)
+        assert main([*run, url, str(circle), "--no-move"]) == 2
         assert "the schedule starts it at 67.50 mm" in one_error_line(capsys.readouterr().err)
 
 
@@ -286,9 +343,11 @@ def test_hw_simulate_starts_at_a_schedules_initial_lengths(tmp_path, capsys):
         with hw_simulate(capsys, ["--time-scale", "100", *argv], duration=2.0) as url:
             assert main([*run, url]) == 0, capsys.readouterr().err
             assert "done: " in capsys.readouterr().out
-    with hw_simulate(capsys, ["--time-scale", "100"], duration=1.0) as url:  # the nominal start: refused
-        assert main([*run, url]) == 2
+    with hw_simulate(capsys, ["--time-scale", "100"], duration=1.5) as url:  # the nominal start
+        assert main([*run, url, "--no-move"]) == 2
         assert "airbag 0 is at 67.50 mm, the schedule starts it at 35.00 mm" in one_error_line(capsys.readouterr().err)
+        assert main([*run, url]) == 0  # moves there first
+        assert "moving to its start" in capsys.readouterr().out
 
 
 def test_readme_rl_export_schedule_runs_on_the_simulator(tmp_path, capsys):

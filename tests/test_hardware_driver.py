@@ -14,11 +14,14 @@ from torchcont.hardware import protocol as P
 from torchcont.hardware.driver import (
     Device,
     DeviceError,
+    DeviceFault,
     DeviceReset,
     NakError,
     NoAnswer,
+    NotOwner,
     PortError,
     ResyncError,
+    WatchdogTripped,
     dry_run,
 )
 from torchcont.hardware.protocol import DeviceState, NakReason, Valve
@@ -40,8 +43,11 @@ def random_schedule(seed: int = 0, n_targets: int = 4) -> Schedule:
 SCHEDULE = random_schedule()
 
 
-def check_run(sim: SimulatedDevice, schedule: Schedule, result) -> float:
-    """Nothing lost, nothing twice, every step's lengths as planned; returns the worst length error, mm."""
+def check_run(sim: SimulatedDevice, schedule: Schedule, result, exact: bool = True) -> float:
+    """Nothing lost, nothing twice, every step's lengths as planned; returns the worst length error, mm.
+
+    ``exact=False`` after a move to the start, which ends within the start tolerance, not exactly on it.
+    """
     fw = sim.firmware
     with sim.lock:
         assert result.steps_done == result.n_steps == len(schedule.steps)
@@ -60,7 +66,7 @@ def check_run(sim: SimulatedDevice, schedule: Schedule, result) -> float:
                 want = schedule.steps[rec.step].lengths_mm
                 worst = max(worst, max(abs(a - b) for a, b in zip(rec.lengths_mm, want, strict=True)))
         assert worst < 1.0  # the issue's criterion: within 1 mm of the commanded lengths
-        assert worst < 1e-6  # and in fact exact: the simulated pneumatics are event-driven
+        assert worst < 1e-6 or not exact  # and in fact exact: the simulated pneumatics are event-driven
         assert not fw.open
     assert sim.snapshot().all_closed
     return worst
@@ -86,7 +92,6 @@ def test_full_run_every_command_acknowledged():
             ("UPLOAD_COMMIT", "ACK"),
             ("EXECUTE", "ACK"),
             ("STATUS", "STATUS_REPLY"),
-            ("HEARTBEAT", "ACK"),
         }
         assert {"UPLOAD_BEGIN", "UPLOAD_STEPS", "UPLOAD_COMMIT", "EXECUTE", "STATUS"} <= {
             a.request for a in result.acks
@@ -361,7 +366,7 @@ def test_device_configures_the_watchdog():
     with SimulatedDevice(pty=PTY) as sim:
         with Device(sim.url, timeout=TIMEOUT, watchdog_ms=300, watchdog_action="vent", vent_ms=500) as dev:
             assert (dev.info.watchdog_ms, dev.info.watchdog_action) == (300, 1)
-            assert dev.heartbeat_s == pytest.approx(0.075)
+            assert dev.heartbeat_s == pytest.approx(0.015)  # a twentieth of the watchdog
             with sim.lock:
                 fw = sim.firmware
                 assert (fw.watchdog_ms, fw.watchdog_action, fw.vent_ms) == (300, P.WatchdogAction.VENT, 500)
@@ -375,7 +380,7 @@ def test_missing_pyserial_says_how_to_install(monkeypatch):
     import sys
 
     monkeypatch.setitem(sys.modules, "serial", None)
-    with pytest.raises(ImportError, match=r'pip install "torchcont\[hardware\]"'):
+    with pytest.raises(ImportError, match=r'pip install pyserial \(in a checkout: pip install -e "\.\[hardware\]"\)'):
         Device("loop://").open()
     assert "UPLOAD_STEPS" in dry_run(SCHEDULE)  # the dry run needs no pyserial
 
@@ -440,15 +445,21 @@ def test_a_failed_open_after_hello_releases_the_watchdog():
         with sim.lock:
             assert sim.firmware.requests["HELLO"] == 1 and "CONFIG" not in sim.firmware.requests
             assert sim.firmware.requests["STOP"] == 1 and not sim.firmware.armed
-        # the device refuses CONFIG (BUSY: a schedule left running by a host that went away)
-        with Device(sim.url, timeout=TIMEOUT, heartbeat=False) as dev:
+        # the device refuses CONFIG (BUSY: a schedule left running by this session's earlier connection)
+        with Device(sim.url, timeout=TIMEOUT) as dev:
             dev.upload(SCHEDULE, 5)
             dev.execute(5)
             dev._close_port()  # gone without STOP
-        with pytest.raises(NakError, match="refused CONFIG: busy"):
+        # another session may not even say HELLO while that lease runs, and sends no STOP
+        with pytest.raises(NotOwner, match="held by another session: HELLO refused"):
             Device(sim.url, timeout=TIMEOUT, watchdog_ms=300).open()
+        again = Device(sim.url, timeout=TIMEOUT, watchdog_ms=300)
+        again.session = dev.session  # the same session, reconnecting
+        with pytest.raises(NakError, match="refused CONFIG: busy"):
+            again.open()
         with sim.lock:
             assert sim.firmware.requests["STOP"] == 2 and not sim.firmware.armed and not sim.firmware.open
+            assert sim.firmware.owner == 0  # released
         threading.Event().wait(0.3)  # longer than the watchdog: it stays quiet, nothing vents
         assert not sim.firmware.watchdog_trips and sim.snapshot().all_closed
 
@@ -562,3 +573,209 @@ def test_close_closes_the_port_even_if_its_stop_is_interrupted():
         from torchcont.hardware import driver
 
         assert dev not in driver._OPEN_DEVICES  # nothing left for the exit hook
+
+
+# -- a lossy link (Bluetooth), schedules in a row, one owner ------------------------------------------
+def lossy_schedule() -> Schedule:
+    """10 steps from the nominal 67.5 mm through two random shapes (≈ 10 s of valve time)."""
+    rng = random.Random(0)
+    targets = [[rng.uniform(45.0, 90.0) for _ in range(30)] for _ in range(2)]
+    return plan_lengths(MODEL, [67.5] * 30, targets, settle_ms=50)
+
+
+LOSSY = {
+    "10% drop + 5% corruption + a reboot": lambda seed: Faults(
+        seed=seed, drop_rx=0.1, drop_tx=0.1, corrupt_rx=0.05, corrupt_tx=0.05, reboot_at=((3, 100),)
+    ),
+    "30% drop": lambda seed: Faults(seed=seed, drop_rx=0.3, drop_tx=0.3),
+}
+# the defaults' proportions (1000 ms watchdog, 0.25 s first timeout, 0.5 s cap) at a quarter of the time
+LOSSY_WATCHDOG_MS, LOSSY_TIMEOUT = 250, 0.0625
+
+
+@pytest.mark.parametrize("name", list(LOSSY))
+def test_twenty_seeded_runs_over_a_lossy_link_complete_without_a_false_trip(name):
+    """Issue #25: 20 seeds each, watchdog action VENT: every run completes, no trip, no vent, no step twice.
+
+    Three lost requests used to be 0.25 + 0.375 + 0.56 s of silence (more than the watchdog) while the
+    heartbeat waited behind the retrying request: now the heartbeat has its own path.
+    """
+    sched = lossy_schedule()
+    assert sched.steps[3].duration_ms > 100  # the reboot point exists
+    final = sched.steps[-1].lengths_mm
+    failures = []
+    for seed in range(20):
+        faults = LOSSY[name](seed)
+        cfg = DeviceConfig(
+            watchdog_ms=LOSSY_WATCHDOG_MS, watchdog_action="vent", initial_lengths_mm=sched.initial_lengths_mm
+        )
+        with SimulatedDevice(time_scale=100, faults=faults, config=cfg, pty=PTY) as sim:
+            try:
+                kw = {"timeout": LOSSY_TIMEOUT, "max_timeout": 2 * LOSSY_TIMEOUT, "watchdog_action": "vent"}
+                with Device(sim.url, **kw) as dev:
+                    result = dev.run(sched, progress=False)
+                    dev.stop()  # what `hw run` does after a run
+                    dev.status()
+            except (DeviceError, ValueError) as exc:  # ValueError: the start check after a vent
+                failures.append(f"seed {seed}: {type(exc).__name__}: {exc}")
+                continue
+            with sim.lock:
+                fw = sim.firmware
+                trips, armed, lengths = list(fw.watchdog_trips), fw.armed, tuple(fw.lengths)
+            if trips:
+                failures.append(f"seed {seed}: {len(trips)} watchdog trips, first after {trips[0].silence_s:.3f} s")
+            if armed:
+                failures.append(f"seed {seed}: the watchdog is still armed after close (STOP RELEASE lost)")
+            if max(abs(a - b) for a, b in zip(lengths, final, strict=True)) > 1e-6:  # e.g. vented after the end
+                failures.append(f"seed {seed}: airbags moved after the schedule completed")
+            if result.resyncs != len(faults.reboot_at):
+                failures.append(f"seed {seed}: {result.resyncs} re-syncs, {len(faults.reboot_at)} reboots")
+            try:
+                check_run(sim, sched, result)  # each step exactly once, exact valve times
+            except AssertionError as exc:
+                failures.append(f"seed {seed}: {exc}")
+    assert not failures, "\n".join(failures)
+
+
+def test_a_finished_schedule_is_not_vented_when_the_host_then_vanishes():
+    """VENT is for a trip that cuts a running schedule; a robot at rest keeps its shape."""
+    sched = random_schedule(seed=8, n_targets=1)
+    cfg = DeviceConfig(watchdog_ms=150, watchdog_action="vent", initial_lengths_mm=sched.initial_lengths_mm)
+    with SimulatedDevice(time_scale=100, config=cfg, pty=PTY) as sim:
+        dev = Device(sim.url, timeout=TIMEOUT, watchdog_action="vent").open()
+        dev.run(sched, progress=False)
+        dev._stop_heartbeat()
+        dev._close_port()  # gone without STOP: a genuine trip follows
+        threading.Event().wait(0.5)
+        with sim.lock:
+            [trip] = sim.firmware.watchdog_trips
+            assert not trip.during_run and trip.action == P.WatchdogAction.VENT
+            assert tuple(sim.firmware.lengths) == sched.steps[-1].lengths_mm  # nothing vented
+        assert sim.snapshot().all_closed
+
+
+def test_a_watchdog_trip_during_upload_is_reported_as_such():
+    sched = random_schedule(seed=9, n_targets=1)
+    steps = [P.WireStep.from_step(s) for s in sched.steps]
+    with SimulatedDevice(config=DeviceConfig(watchdog_ms=100), pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT, heartbeat=False) as dev:
+            dev._request(P.UploadBegin(5, len(steps)))
+            threading.Event().wait(0.3)  # this host goes quiet mid-upload: a genuine trip
+            with pytest.raises(WatchdogTripped, match=r"watchdog tripped .*100 ms\): UPLOAD_STEPS refused until HELLO"):
+                dev._request(P.chunk_steps(steps)[0])
+            assert sim.firmware.watchdog_trips and not sim.firmware.watchdog_trips[0].during_run
+            dev.hello()  # clears the trip: the upload can start again
+            dev.upload(sched, 6)
+
+
+def test_three_schedules_in_a_row_each_start_from_where_the_last_one_ended():
+    """One powered device, three schedules: the driver reads the lengths and moves to each start first."""
+    rng = random.Random(5)
+    first = plan_lengths(MODEL, [67.5] * 30, [[rng.uniform(40, 95) for _ in range(30)]], settle_ms=20)
+    second = plan_lengths(MODEL, [50.0] * 30, [[rng.uniform(40, 95) for _ in range(30)]], settle_ms=20)
+    cfg = DeviceConfig(initial_lengths_mm=(67.5,) * 30)
+    with SimulatedDevice(time_scale=200, config=cfg, pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            results = [dev.run(s, progress=False, move_to_start=True) for s in (first, second, first)]
+            with pytest.raises(ValueError, match="the schedule starts it at 50.00 mm"):
+                dev.run(second, progress=False)  # without move_to_start: refused, as before
+        assert [r.move_steps > 0 for r in results] == [False, True, True]
+        for r, s in zip(results, (first, second, first), strict=True):
+            assert r.steps_done == len(s.steps)
+            check_run(sim, s, r, exact=r.move_steps == 0)  # each step once, ≤ 1 mm from the plan
+        assert sim.snapshot().all_closed
+
+
+def test_the_move_to_the_start_corrects_a_wrong_timing_model_in_passes():
+    """The device's airbags are 25 % slower than the host's timing model: a second pass fixes the error."""
+    from torchcont.actuation import TimingModel
+
+    slow = AirbagModel(tau_inflate_ms=1875.0, tau_deflate_ms=1250.0)
+    sched = plan_lengths(MODEL, [67.5] * 30, [[70.0] * 30])
+    cfg = DeviceConfig(initial_lengths_mm=(90.0,) * 15 + (40.0,) * 15)
+    with SimulatedDevice(time_scale=200, config=cfg, airbag_model=slow, pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            result = dev.run(sched, progress=False, move_to_start=True, timing=TimingModel())
+            with sim.lock:
+                runs = {r.run_id for r in sim.firmware.executed} - {result.run_id}
+        assert len(runs) >= 2  # one move fell short, another finished it
+        assert result.steps_done == len(sched.steps)
+    no_sense = DeviceConfig(initial_lengths_mm=(90.0,) * 30, sense_lengths=False)
+    with SimulatedDevice(time_scale=200, config=no_sense, pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            assert dev.run(sched, progress=False, move_to_start=True).move_steps == 0  # nothing known, nothing moved
+
+
+def test_a_second_client_can_neither_stop_nor_drive_a_run_it_does_not_own():
+    """Two hosts on one link (TCP): the owner's run completes untouched; the other may only read STATUS."""
+    from torchcont.hardware.protocol import FLAG_OWNED, FLAG_OWNER
+
+    out: list = []
+    with SimulatedDevice(time_scale=20) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as owner:
+            t = threading.Thread(target=lambda: out.append(owner.run(SCHEDULE, progress=False)))
+            t.start()
+            try:
+                for _ in range(200):
+                    if sim.snapshot().device_state == DeviceState.RUNNING:
+                        break
+                    threading.Event().wait(0.01)
+                with pytest.raises(NotOwner, match="held by another session: HELLO refused") as e:
+                    Device(sim.url, timeout=TIMEOUT).open()
+                assert 0 < e.value.nak.detail <= 1000  # the lease left, ms
+                other = Device(sim.url, timeout=TIMEOUT, heartbeat=False)
+                other._open_port()
+                try:
+                    for msg in (P.Stop(), P.Stop(P.STOP_RELEASE), P.UploadBegin(7, 1), P.Execute(7, 0)):
+                        with pytest.raises(NotOwner, match=f"{msg.TYPE.name} refused"):
+                            other._request(msg)
+                    st = other._request(P.Status(), P.StatusReply)  # reading is allowed
+                    assert st.device_state == DeviceState.RUNNING and st.flags & FLAG_OWNED
+                    assert not st.flags & FLAG_OWNER
+                    other.heartbeat()  # ignored: it feeds nothing
+                finally:
+                    other._close_port()
+            finally:
+                t.join(timeout=30)
+        [result] = out
+        check_run(sim, SCHEDULE, result)  # every step once, exact valve times: nothing was stopped or driven
+        assert result.retries == 0  # the owner's replies and retransmission cache were never disturbed
+        with sim.lock:
+            fw = sim.firmware
+            assert fw.refused == {"HELLO": 1, "STOP": 2, "UPLOAD_BEGIN": 1, "EXECUTE": 1}
+            assert len(fw.stop_acks) == 1  # the owner's STOP RELEASE on close, nobody else's
+            assert fw.owner == 0  # released
+
+
+def test_the_session_survives_a_reset_and_ends_by_release_or_silence():
+    with SimulatedDevice(config=DeviceConfig(watchdog_ms=200)) as sim:
+        first = Device(sim.url, timeout=TIMEOUT).open()
+        sim.reset()
+        threading.Event().wait(0.3)  # the device boots; the owner's heartbeats keep its lease
+        with pytest.raises(NotOwner):
+            Device(sim.url, timeout=TIMEOUT).open()  # the owner is kept with the journal
+        assert first.hello().boot_counter == 1  # the owner re-syncs
+        first._stop_heartbeat()
+        first._close_port()  # gone without STOP RELEASE
+        threading.Event().wait(0.3)  # longer than the 200 ms lease
+        with Device(sim.url, timeout=TIMEOUT) as second:
+            assert second.status().flags & P.FLAG_OWNER  # the lapsed lease was claimed
+        with Device(sim.url, timeout=TIMEOUT) as third:  # released on close: free at once
+            sim.power_cycle()  # power loss forgets the owner
+            threading.Event().wait(0.1)
+            with Device(sim.url, timeout=TIMEOUT) as fourth:
+                assert fourth.status().flags & P.FLAG_OWNER
+            del third
+
+
+def test_a_device_fault_mid_run_stops_the_run_with_its_code():
+    sched = random_schedule(seed=2, n_targets=1)
+    with SimulatedDevice(time_scale=100, faults=Faults(fault_at=((2, 0),)), pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            with pytest.raises(DeviceFault, match="device fault at step 2: fault 200") as e:
+                dev.run(sched, progress=False)
+            assert e.value.state == 200
+            assert [a.detail for a in dev.acks if a.request == "STATUS"][-1] == "fault 200, next step 2"
+        with sim.lock:
+            assert sim.firmware.completed_steps(sim.firmware.executed[0].run_id) == [0, 1]
+        assert sim.snapshot().all_closed

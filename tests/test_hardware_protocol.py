@@ -43,21 +43,28 @@ STEPS = (
     WireStep((WirePulse(0, Valve.INFLATE, 120), WirePulse(4, Valve.DEFLATE, 80)), settle_ms=50),
     WireStep((WirePulse(29, Valve.INFLATE, 20000),), settle_ms=0),
 )
-# the messages behind docs/protocol.md §9 (name -> message, seq)
+SESSION, OTHER = 0x00C0FFEE, 0x5EC0DD00  # the host's session token (a zero byte, for COBS) and another host's
+# the messages behind docs/protocol.md §11 (name -> message, seq, session)
 GOLDEN = {
-    "HELLO seq=1": (Hello(), 1),
-    "HELLO_REPLY seq=1": (HelloReply(1, 1, 0, 0, 0, 30, 6, 20, 20000, 4096, 512, 1000, 0, 3, 200), 1),
-    "CONFIG seq=2": (Config(1000, 1, 3000), 2),
-    "UPLOAD_BEGIN seq=3": (UploadBegin(RUN, 2), 3),
-    "UPLOAD_STEPS seq=4": (UploadSteps(0, STEPS), 4),
-    "UPLOAD_COMMIT seq=5": (UploadCommit(0xB73D4D23), 5),
-    "EXECUTE seq=6": (Execute(RUN, 0), 6),
-    "ACK seq=6": (Ack(MsgType.EXECUTE, 2), 6),
-    "STATUS seq=7": (Status(), 7),
-    "STATUS_REPLY seq=7": (StatusReply(3, 0x03, 2, 1, 1, RUN, 2, 2, RUN, 1, 40, 1 << 29, 0, (50.0, 62.5, 35.0)), 7),
-    "STOP seq=8": (Stop(P.STOP_RELEASE), 8),
-    "NAK seq=9": (Nak(MsgType.EXECUTE, NakReason.ALREADY_EXECUTED, 1, 2), 9),
-    "HEARTBEAT seq=65535": (Heartbeat(), 0xFFFF),
+    "HELLO seq=1": (Hello(), 1, SESSION),
+    "HELLO_REPLY seq=1": (HelloReply(2, 2, 0, 0, 0, 30, 6, 20, 20000, 4096, 512, 1000, 0, 3, 200), 1, SESSION),
+    "CONFIG seq=2": (Config(1000, 1, 3000), 2, SESSION),
+    "UPLOAD_BEGIN seq=3": (UploadBegin(RUN, 2), 3, SESSION),
+    "UPLOAD_STEPS seq=4": (UploadSteps(0, STEPS), 4, SESSION),
+    "UPLOAD_COMMIT seq=5": (UploadCommit(0xB73D4D23), 5, SESSION),
+    "EXECUTE seq=6": (Execute(RUN, 0), 6, SESSION),
+    "ACK seq=6": (Ack(MsgType.EXECUTE, 2), 6, SESSION),
+    "STATUS seq=7": (Status(), 7, SESSION),
+    "STATUS_REPLY seq=7": (
+        StatusReply(3, 0x33, 2, 1, 1, RUN, 2, 2, RUN, 1, 40, 1 << 29, 0, (50.0, 62.5, 35.0)),
+        7,
+        SESSION,
+    ),
+    "STOP seq=8": (Stop(P.STOP_RELEASE), 8, SESSION),
+    "NAK seq=9": (Nak(MsgType.EXECUTE, NakReason.ALREADY_EXECUTED, 1, 2), 9, SESSION),
+    "HEARTBEAT seq=0": (Heartbeat(), P.HEARTBEAT_SEQ, SESSION),
+    "HELLO seq=40 (another host)": (Hello(), 40, OTHER),
+    "NAK seq=40 (another host)": (Nak(MsgType.HELLO, NakReason.NOT_OWNER, 1000, 2), 40, OTHER),
 }
 
 
@@ -143,6 +150,7 @@ frames = st.builds(
     type=st.integers(0, 255),
     seq=st.integers(0, 0xFFFF),
     payload=st.binary(max_size=P.MAX_PAYLOAD),
+    session=st.integers(0, 0xFFFFFFFF),
 )
 
 
@@ -167,15 +175,15 @@ def test_random_single_byte_corruption_is_detected(frame, where, xor):
     assert not any(isinstance(x, Frame) for x in out)
 
 
-EXHAUSTIVE = ["HELLO seq=1", "UPLOAD_STEPS seq=4", "STATUS_REPLY seq=7", "NAK seq=9", "HEARTBEAT seq=65535"]
+EXHAUSTIVE = ["HELLO seq=1", "UPLOAD_STEPS seq=4", "STATUS_REPLY seq=7", "NAK seq=9", "HEARTBEAT seq=0"]
 
 
 @pytest.mark.parametrize("name", EXHAUSTIVE)
 def test_every_single_byte_corruption_of_the_wire_is_detected(name):
     """All 255 wrong values at every position of the encoded frame, delimiter included."""
-    msg, seq = GOLDEN[name]
-    wire = P.encode(msg, seq)
-    follower = P.encode(Heartbeat(), 1234)
+    msg, seq, session = GOLDEN[name]
+    wire = P.encode(msg, seq, session)
+    follower = P.encode(Heartbeat(), 1234, OTHER)
     n = 0
     for i in range(len(wire)):
         for v in range(256):
@@ -196,8 +204,8 @@ def test_every_single_byte_corruption_of_the_wire_is_detected(name):
 @pytest.mark.parametrize("name", sorted(GOLDEN))
 def test_every_single_byte_corruption_of_the_frame_is_detected(name):
     """Before COBS: CRC-32 catches every error burst of ≤ 32 bits, so every changed byte."""
-    msg, seq = GOLDEN[name]
-    raw = P.to_frame(msg, seq).pack()
+    msg, seq, session = GOLDEN[name]
+    raw = P.to_frame(msg, seq, session).pack()
     for i in range(len(raw)):
         for v in range(256):
             if v != raw[i]:
@@ -211,10 +219,15 @@ def test_frame_errors_name_the_reason():
         Frame.unpack(raw[:5])
     assert e.value.reason == NakReason.BAD_CRC
     # a frame whose length field lies, but with a correct CRC (a buggy sender)
-    body = struct.pack("<BBHH", 1, MsgType.HEARTBEAT, 5, 3)
+    body = struct.pack("<BBHIH", P.PROTOCOL_VERSION, MsgType.HEARTBEAT, 5, 9, 3)
     with pytest.raises(ProtocolError, match="length field") as e:
         Frame.unpack(body + P.CRC.pack(P.crc32(body)))
-    assert e.value.reason == NakReason.BAD_LENGTH and e.value.seq == 5
+    assert e.value.reason == NakReason.BAD_LENGTH and (e.value.seq, e.value.session) == (5, 9)
+    # a good CRC but shorter than this version's header
+    body = struct.pack("<BBHH", P.PROTOCOL_VERSION, MsgType.HEARTBEAT, 5, 0)
+    with pytest.raises(ProtocolError, match="shorter than the 14") as e:
+        Frame.unpack(body + P.CRC.pack(P.crc32(body)))
+    assert e.value.reason == NakReason.BAD_LENGTH
     with pytest.raises(ValueError, match="payload must be at most 512"):
         Frame(1, 1, bytes(513)).pack()
 
@@ -267,11 +280,20 @@ messages = st.one_of(
 
 
 @settings(max_examples=300, deadline=None)
-@given(messages, u16)
-def test_messages_round_trip(msg, seq):
-    [frame] = FrameReader().feed(P.encode(msg, seq))
-    assert frame.seq == seq and frame.type == msg.TYPE
+@given(messages, u16, u32)
+def test_messages_round_trip(msg, seq, session):
+    [frame] = FrameReader().feed(P.encode(msg, seq, session))
+    assert (frame.seq, frame.session, frame.type) == (seq, session, msg.TYPE)
     assert P.parse(frame) == msg
+
+
+def test_state_names_and_faults():
+    assert [P.state_name(s) for s in (0, 3, 6)] == ["idle", "running", "watchdog"]
+    assert P.state_name(200) == "fault 200" and P.state_name(0x80) == "fault 128"
+    assert P.state_name(7) == "unknown state 7"
+    assert [P.is_fault(s) for s in (0, 6, 7, 127, 128, 200, 255)] == [False, False, True, True, True, True, True]
+    with pytest.raises(ValueError, match="session must be an integer in"):
+        Frame(1, 1, session=2**32).pack()
 
 
 @pytest.mark.parametrize("msg", [HelloReply(*[1] * 15), Execute(1, 2), Ack(1, 2), Nak(1, 2, 3, 4), Config(1, 2, 3)])
@@ -287,9 +309,16 @@ def test_parse_rejects_unknown_types_versions_and_truncated_steps():
     with pytest.raises(ProtocolError, match="unknown message type 0x42") as e:
         P.parse(Frame(0x42, 1))
     assert e.value.reason == NakReason.UNKNOWN_TYPE
-    with pytest.raises(ProtocolError, match="protocol version 2") as e:
-        P.parse(Frame(MsgType.HELLO, 1, version=2))
+    with pytest.raises(ProtocolError, match="protocol version 3") as e:
+        P.parse(Frame(MsgType.HELLO, 1, version=3))
     assert e.value.reason == NakReason.BAD_VERSION
+    # a version 1 frame (6-byte header, no session) is recognised as such, not as a bad length
+    v1 = struct.pack("<BBHH", 1, MsgType.HELLO, 7, 0)
+    frame = Frame.unpack(v1 + P.CRC.pack(P.crc32(v1)))
+    assert (frame.version, frame.type, frame.seq) == (1, MsgType.HELLO, 7)
+    with pytest.raises(ProtocolError, match="protocol version 1, expected 2") as e:
+        P.parse(frame)
+    assert e.value.reason == NakReason.BAD_VERSION and e.value.seq == 7
     payload = UploadSteps(0, STEPS).pack_payload()
     for bad in (payload[:-1], payload + b"\x00", payload[:2]):
         with pytest.raises(ProtocolError) as e:
@@ -359,11 +388,11 @@ def test_golden_vectors_equal_the_document():
     assert set(vectors) == set(GOLDEN)
     assert P.steps_crc(STEPS) == 0xB73D4D23
     for name, (frame_bytes, wire) in vectors.items():
-        msg, seq = GOLDEN[name]
-        assert P.to_frame(msg, seq).pack() == frame_bytes, name
-        assert P.encode(msg, seq) == wire, name
+        msg, seq, session = GOLDEN[name]
+        assert P.to_frame(msg, seq, session).pack() == frame_bytes, name
+        assert P.encode(msg, seq, session) == wire, name
         [frame] = FrameReader().feed(wire)
-        assert P.parse(frame) == msg, name
+        assert P.parse(frame) == msg and (frame.seq, frame.session) == (seq, session), name
 
 
 def test_document_sizes_match_the_codec():
@@ -400,7 +429,7 @@ int main(void) {
     exe = tmp_path / "ref"
     subprocess.run([cc, "-std=c99", "-O1", "-o", str(exe), str(src)], check=True, capture_output=True, timeout=60)
     cases = [b"", b"123456789", b"\x00", bytes(range(1, 255)), bytes(range(256)) * 3]
-    cases += [P.to_frame(m, s).pack() for m, s in GOLDEN.values()]
+    cases += [P.to_frame(m, s, t).pack() for m, s, t in GOLDEN.values()]
     for data in cases:
         out = subprocess.run([str(exe)], input=data, capture_output=True, check=True, timeout=10).stdout.split()
         assert int(out[0], 16) == P.crc32(data)

@@ -68,23 +68,30 @@ def test_plan_lengths_respects_limits_and_predicts_lengths():
 
 # -- firmware on a fake clock ---------------------------------------------------------------------
 class Host:
-    """Drive a Firmware directly with frames and a fake wall clock."""
+    """Drive a Firmware directly with frames and a fake wall clock, as session ``session``."""
 
-    def __init__(self, fw: Firmware, now: float = 0.0):
-        self.fw, self.now, self.seq = fw, now, 0
+    def __init__(self, fw: Firmware, now: float = 0.0, session: int = 0x5E55):
+        self.fw, self.now, self.seq, self.session = fw, now, 0, session
 
     def send(self, msg: P.Message, seq: int | None = None) -> P.Message | None:
         if seq is None:
             self.seq += 1
             seq = self.seq
-        return self.raw(P.to_frame(msg, seq))
+        return self.raw(P.to_frame(msg, seq, self.session))
 
     def raw(self, frame) -> P.Message | None:
         wire = self.fw.handle(frame, self.now)
         if wire is None:
             return None
         [reply] = P.FrameReader().feed(wire)
+        assert (reply.seq, reply.session) == (frame.seq, frame.session)  # a reply goes to its requester
         return P.parse(reply)
+
+    def other(self, session: int) -> Host:
+        """Another host on the same device and clock."""
+        h = Host(self.fw, self.now, session)
+        h.seq = 1000
+        return h
 
     def wait(self, seconds: float) -> None:
         self.now += seconds
@@ -195,10 +202,11 @@ def test_upload_and_execute_rules():
     assert nak(h.send(P.UploadBegin(3, 1)))[0] == NakReason.BUSY
     assert nak(h.send(P.Config(500, 0, 1000)))[0] == NakReason.BUSY
     # protocol-level refusals
-    assert nak(h.raw(P.Frame(MsgType.HELLO, 50, version=2))) == (NakReason.BAD_VERSION, 1)
-    assert nak(h.raw(P.Frame(0x42, 51)))[0] == NakReason.UNKNOWN_TYPE
-    assert nak(h.raw(P.Frame(MsgType.ACK, 52, P.Ack(1, 0).pack_payload())))[0] == NakReason.UNKNOWN_TYPE
-    assert nak(h.raw(P.Frame(MsgType.EXECUTE, 53, b"\x01")))[0] == NakReason.BAD_LENGTH
+    sid = h.session
+    assert nak(h.raw(P.Frame(MsgType.HELLO, 50, version=3, session=sid))) == (NakReason.BAD_VERSION, 2)
+    assert nak(h.raw(P.Frame(0x42, 51, session=sid)))[0] == NakReason.UNKNOWN_TYPE
+    assert nak(h.raw(P.Frame(MsgType.ACK, 52, P.Ack(1, 0).pack_payload(), session=sid)))[0] == NakReason.UNKNOWN_TYPE
+    assert nak(h.raw(P.Frame(MsgType.EXECUTE, 53, b"\x01", session=sid)))[0] == NakReason.BAD_LENGTH
     h.send(P.Stop())
     assert nak(h.send(P.Config(10, 0, 1000))) == (NakReason.OUT_OF_RANGE, 0)
     assert nak(h.send(P.Config(500, 2, 1000)))[0] == NakReason.OUT_OF_RANGE
@@ -206,12 +214,12 @@ def test_upload_and_execute_rules():
 
 def test_bad_crc_gets_an_advisory_nak_and_is_counted():
     fw, h = firmware()
-    raw = bytearray(P.to_frame(P.Status(), 77).pack())
+    raw = bytearray(P.to_frame(P.Status(), 77, 0xABCD).pack())
     raw[-1] ^= 0xFF
     [err] = P.FrameReader().feed(P.cobs_encode(bytes(raw)) + b"\x00")
     wire = fw.handle(err, 0.0)
     [reply] = P.FrameReader().feed(wire)
-    assert reply.seq == 77 and nak(P.parse(reply))[0] == NakReason.BAD_CRC
+    assert (reply.seq, reply.session) == (77, 0xABCD) and nak(P.parse(reply))[0] == NakReason.BAD_CRC
     assert fw.status().error_count == 1 and fw.status().last_error == NakReason.BAD_CRC
     assert fw.cache is None  # not cached: the retransmission is acted on
 
@@ -362,10 +370,31 @@ def test_heartbeat_thread_keeps_an_idle_device_armed():
         with Device(sim.url, timeout=0.1) as dev:
             time.sleep(0.8)
             assert sim.firmware.watchdog_trips == []
-            assert any(a.request == "HEARTBEAT" for a in dev.acks)
+            assert sim.firmware.heartbeats > 0 and [a.request for a in dev.acks] == ["HELLO"]  # unanswered
             assert dev.status().flags & P.FLAG_WATCHDOG_ARMED
         time.sleep(0.4)  # STOP with RELEASE on exit: no trip afterwards
         assert sim.firmware.watchdog_trips == []
+
+
+@pytest.mark.parametrize(
+    "watchdog_ms, heartbeat_ms, period_s",
+    [(1000, 40, 0.04), (1000, 0, 0.05), (50, 0, 0.01), (1000, 200, 0.05)],
+    ids=["device-asks-40ms", "no-recommendation", "floor", "a-twentieth-of-the-watchdog"],
+)
+def test_heartbeat_period_follows_the_watchdog_and_never_spins(watchdog_ms, heartbeat_ms, period_s):
+    """A device reporting heartbeat_ms = 0 (or a tiny watchdog) must not busy-loop the heartbeat thread."""
+    with SimulatedDevice(config=DeviceConfig(watchdog_ms=watchdog_ms, heartbeat_ms=heartbeat_ms)) as sim:
+        with Device(sim.url, timeout=0.1) as dev:
+            assert dev.info.heartbeat_ms == heartbeat_ms
+            assert dev.heartbeat_s == pytest.approx(period_s)
+            with sim.lock:
+                before = sim.firmware.heartbeats
+            t0 = time.monotonic()
+            time.sleep(0.5)
+            with sim.lock:
+                sent = sim.firmware.heartbeats - before
+            elapsed = time.monotonic() - t0
+        assert 1 <= sent <= elapsed / period_s + 2  # at most one per period: the thread sleeps between them
 
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pty")
@@ -399,7 +428,7 @@ def test_faults_parse_rejects_bad_specs():
         ({"watchdog_ms": 70_000}, r"watchdog_ms must be an integer in \[50, 60000\] ms, got 70000"),
         ({"watchdog_ms": 10}, r"watchdog_ms must be an integer in \[50, 60000\] ms, got 10"),
         ({"vent_ms": 5}, r"vent_ms must be an integer in \[20, 20000\] ms, got 5"),
-        ({"heartbeat_ms": 70_000}, r"heartbeat_ms must be an integer in \[1, 65535\] ms"),
+        ({"heartbeat_ms": 70_000}, r"heartbeat_ms must be an integer in \[0, 65535\] ms"),
         ({"max_pulse_ms": 70_000}, r"max_pulse_ms must be an integer in \[20, 65535\] ms"),
         ({"max_steps": 0}, r"max_steps must be an integer in \[1, 65535\]"),
         ({"watchdog_action": "bogus"}, "watchdog_action must be 'hold' or 'vent'"),

@@ -3,18 +3,23 @@
 Wire into the main parser with :func:`add_parser` and dispatch with :func:`run`::
 
     torchcont hw simulate [--port TCP_PORT | --pty] [--faults drop=0.1,reboot=3:200,seed=1] [--time-scale 10]
-                          [--schedule schedule.json | --initial-length MM [MM ...]]
+                          [--schedule schedule.json | --initial-length MM [MM ...]] [--duration S]
     torchcont hw run schedule.json --port URL [--dry-run] [--timeout S] [--retries N] [--no-progress]
+                     [--no-move] [--timing timing.json]
 
 The simulated airbags power on at the nominal length ℓ_n = 67.5 mm (straight sections), where every
 ``torchcont airbags schedule`` starts; ``--schedule FILE`` powers them on at that schedule's
 ``initial_lengths_mm`` (e.g. one from ``torchcont rl export-schedule``), ``--initial-length`` at one
-length for all airbags or one per airbag. The simulator senses its lengths, so ``hw run`` refuses a
-schedule that does not start where they are (docs/protocol.md §8).
+length for all airbags or one per airbag. A device that senses its lengths (the simulator does) is
+read before each run: if the airbags are not at the schedule's start, ``hw run`` first moves them
+there (planned with ``--timing``, default the placeholder timing model), so schedules can follow
+each other on one powered device; ``--no-move`` refuses such a schedule instead (docs/protocol.md §9).
 
-Exit codes: 0 done, 1 device or link failure or an interrupt (Ctrl-C, SIGTERM, SIGHUP: STOP is sent
-first), 2 bad input (malformed schedule, bad arguments). Errors are one line on stderr:
-``torchcont: error: ...``.
+Exit codes (docs/protocol.md §10): 0 done, 1 device or link failure (no answer, port lost, a
+refusal, a watchdog trip) or an interrupt (Ctrl-C, SIGTERM, SIGHUP: STOP is sent first), 2 bad input
+(malformed schedule or arguments, a schedule beyond the device's limits, with ``--no-move`` a
+schedule that does not start where the airbags are), 3 the device reports a fault, 4 another session
+holds the device. Errors are one line on stderr: ``torchcont: error: ...``.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import threading
 import time
 
 N_AIRBAGS = 30  # the prototype: 10 sections × 3 airbags
+EXIT_FAULT, EXIT_NOT_OWNER = 3, 4  # hw run: the device reports a fault / another session holds it
 NOMINAL_MM = 67.5  # AirbagGeometry.neutral_length: straight sections, the default start of every planned schedule
 
 
@@ -43,7 +49,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     where = sim.add_mutually_exclusive_group()
     where.add_argument("--port", type=int, default=0, help="TCP port on 127.0.0.1 (default: any free port)")
     where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal instead (Linux)")
-    sim.add_argument("--faults", default="", help="fault injection, e.g. drop=0.1,corrupt=0.05,reboot=3:200,seed=1")
+    sim.add_argument(
+        "--faults", default="", help="fault injection, e.g. drop=0.1,corrupt=0.05,reboot=3:200,fault=5:0,seed=1"
+    )
     sim.add_argument("--time-scale", type=float, default=1.0, help="pneumatics run this many times faster")
     sim.add_argument("--watchdog-ms", type=int, default=1000, help="watchdog timeout, ms (default 1000)")
     sim.add_argument("--watchdog-action", choices=("hold", "vent"), default="hold")
@@ -67,9 +75,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     r.add_argument("--port", help="pyserial URL or port: /dev/rfcomm0, COM5, socket://host:port, spy://...")
     r.add_argument("--dry-run", action="store_true", help="validate and print what would be sent; no port")
     r.add_argument("--timeout", type=float, default=0.25, help="first reply timeout, s (default 0.25)")
-    r.add_argument("--retries", type=int, default=8, help="tries per request (default 8)")
+    r.add_argument("--retries", type=int, default=24, help="tries per request (default 24: ≈ 11.6 s before giving up)")
     r.add_argument("--watchdog-ms", type=int, help="set the device watchdog, ms")
     r.add_argument("--watchdog-action", choices=("hold", "vent"), help="set the device watchdog action")
+    r.add_argument(
+        "--no-move",
+        action="store_true",
+        help="refuse a schedule that does not start where the (sensed) airbags are, instead of moving there first",
+    )
+    r.add_argument("--timing", metavar="JSON", help="timing model that plans the move to the start (airbags calibrate)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--quiet", action="store_true", help="no log of acknowledgements")
     return hw
@@ -123,6 +137,10 @@ def _simulate(args) -> int:
         if not args.pty:
             check_int("--port", args.port, 0, U16_MAX)
         check_watchdog_ms(args.watchdog_ms, "--watchdog-ms")
+        if not (math.isfinite(args.duration) and args.duration >= 0):
+            raise ValueError(f"--duration must be a finite number ≥ 0 s (0: until Ctrl-C), got {args.duration:g}")
+        if not (math.isfinite(args.time_scale) and args.time_scale > 0):
+            raise ValueError(f"--time-scale must be a finite number > 0, got {args.time_scale:g}")
         faults = Faults.parse(args.faults)
         lengths, where = _power_on_lengths(args)
         config = DeviceConfig(
@@ -180,11 +198,13 @@ def _power_on_lengths(args) -> tuple[tuple[float, ...], str]:
 
 def _run(args) -> int:
     from ..actuation.schedule import Schedule
+    from ..actuation.timing import TimingModel
     from . import protocol as P
-    from .driver import Device, DeviceError, dry_run
+    from .driver import Device, DeviceError, DeviceFault, NotOwner, dry_run
 
     try:
         schedule = Schedule.load(args.schedule)
+        timing = TimingModel.load(args.timing) if args.timing is not None else None
     except ValueError as exc:
         return _error(exc, 2)
     if args.dry_run:
@@ -226,18 +246,23 @@ def _run(args) -> int:
                 f"boot {info.boot_counter}, {info.n_airbags} airbags, ≤ {info.max_open_valves} valves at once",
                 flush=True,
             )
-            result = dev.run(schedule, progress=not args.no_progress)
+            result = dev.run(schedule, progress=not args.no_progress, move_to_start=not args.no_move, timing=timing)
             dev.stop()
             st = dev.status()
             polls = sum(a.request == "STATUS" for a in result.acks)
+            moved = f" after {result.move_steps} steps moving to its start" if result.move_steps else ""
             print(
-                f"done: {result.steps_done}/{result.n_steps} steps in {result.seconds:.2f} s, "
+                f"done: {result.steps_done}/{result.n_steps} steps{moved} in {result.seconds:.2f} s, "
                 f"{len(result.acks)} requests answered ({polls} status polls), {result.retries} retries, "
                 f"{result.resyncs} re-syncs; valves {'closed' if st.all_closed else 'OPEN'}"
             )
             return 0 if st.all_closed else 1
     except ValueError as exc:
         return _error(exc, 2)
+    except DeviceFault as exc:
+        return _error(exc, EXIT_FAULT)
+    except NotOwner as exc:
+        return _error(exc, EXIT_NOT_OWNER)
     except DeviceError as exc:
         return _error(exc, 1)
     except ImportError as exc:

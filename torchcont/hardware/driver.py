@@ -1,18 +1,27 @@
-"""Host-side driver for the lower computer: ports, retries, re-sync, heartbeat, running a Schedule.
+"""Host-side driver for the lower computer: ports, sessions, retries, re-sync, heartbeat, running a Schedule.
 
-Ports are opened with ``serial.serial_for_url`` (pyserial, ``pip install "torchcont[hardware]"``),
-so a real port (``/dev/rfcomm0``, ``/dev/ttyUSB0``, ``COM5``), ``socket://host:port``, ``loop://`` and
-``spy://`` URLs all work. The rules the driver follows are in ``docs/protocol.md``:
+Ports are opened with ``serial.serial_for_url`` (pyserial: ``pip install pyserial``, or
+``pip install -e ".[hardware]"`` in a checkout), so a real port (``/dev/rfcomm0``, ``/dev/ttyUSB0``,
+``COM5``), ``socket://host:port``, ``loop://`` and ``spy://`` URLs all work. The rules the driver
+follows are in ``docs/protocol.md``:
 
+* every frame carries this :class:`Device`'s random session token; HELLO claims the device for it
+  and the device refuses other sessions' commands (NAK NOT_OWNER → :class:`NotOwner`) until this
+  one releases it (STOP RELEASE, sent on close) or falls silent for the watchdog time;
 * every request is answered exactly once; a request without an answer within ``timeout`` seconds is
   sent again *with the same sequence number* (the device answers a repeat from its cache and does not
-  act twice), ``retries`` times, the timeout growing by ``backoff`` each try;
+  act twice), ``retries`` times, the timeout growing by ``backoff`` each try up to ``max_timeout``;
+* a heartbeat thread sends HEARTBEAT (unanswered) whenever nothing was written for
+  :attr:`Device.heartbeat_s` (a twentieth of the watchdog), on its own path: it never waits behind a
+  request or its retries, so the watchdog hears from a live host however many frames are lost;
 * a lost port (I/O error) is reopened with backoff, ``reconnects`` times;
 * every reply carries the device's boot counter; a change means the device reset: the driver
   re-syncs (HELLO, CONFIG, re-upload) and resumes from the step the device's retained progress
   journal names. The device refuses to run a finished step again; if the journal is gone (power loss)
   the driver stops with :class:`ResyncError` instead of guessing;
-* the watchdog is fed by STATUS polls during a run and by a heartbeat thread in between;
+* a device that senses its airbag lengths is read before a run; ``move_to_start=True`` first drives
+  the airbags from where they are to the schedule's start (a separate run, planned with a
+  :class:`~torchcont.actuation.TimingModel`), so schedules can follow each other on one session;
 * leaving the context manager (normally or by an exception) sends STOP: every valve closed. A device
   left open without ``with`` or :meth:`Device.close` gets a best-effort STOP (release) when the
   interpreter exits (``sys.exit``, an uncaught exception), bounded to about a second;
@@ -64,6 +73,22 @@ class NakError(DeviceError):
         self.nak = nak
 
 
+class NotOwner(NakError):
+    """Another session holds the device (NAK NOT_OWNER): this one may read STATUS but not drive or stop it."""
+
+
+class WatchdogTripped(DeviceError):
+    """The device's watchdog tripped (it heard nothing from this session for ``watchdog_ms``)."""
+
+
+class DeviceFault(DeviceError):
+    """The device reports a fault state (≥ 0x80, or one this protocol does not define); ``state`` is its code."""
+
+    def __init__(self, message: str, state: int):
+        super().__init__(message)
+        self.state = state
+
+
 class ResyncError(DeviceError):
     """After a device reset the run cannot be resumed without risking a step twice."""
 
@@ -81,6 +106,10 @@ class DeviceReset(DeviceError):
 
 _RETRANSMIT = object()
 _EXIT_STOP_TRIES = 3  # STOP tries at interpreter exit on a live link, at ``timeout`` each
+HEARTBEATS_PER_WATCHDOG = 20  # a false trip needs this many heartbeats lost in a row (0.3²⁰ ≈ 3e-11 at 30 % loss)
+MIN_HEARTBEAT_MS = 10  # floor of the heartbeat period, whatever the device reports (heartbeat_ms = 0 included)
+HELLO_HEARTBEAT_MS = 50  # the period until HELLO_REPLY tells the watchdog (a twentieth of the usual 1000 ms)
+MOVE_PASSES = 3  # moves towards a schedule's start before giving up (each corrects the last one's error)
 _OPEN_DEVICES: weakref.WeakSet[Device] = weakref.WeakSet()  # opened and not yet closed
 
 
@@ -95,7 +124,9 @@ def _serial():
     try:
         import serial
     except ImportError:
-        raise ImportError('torchcont.hardware needs pyserial: pip install "torchcont[hardware]"') from None
+        raise ImportError(
+            'torchcont.hardware needs pyserial: pip install pyserial (in a checkout: pip install -e ".[hardware]")'
+        ) from None
     return serial
 
 
@@ -130,9 +161,10 @@ class RunResult:
         run_id: the run identifier sent to the device.
         n_steps, steps_done: steps in the schedule / completed on the device.
         resyncs: device resets recovered from. retries: requests sent more than once (sum of extra tries).
-        seconds: wall time of the run, s.
+        seconds: wall time of the call (the move to the start included), s.
         acks: every answered request, in order.
         final_status: the last STATUS_REPLY.
+        move_steps: steps run first to bring the airbags to the schedule's start (``move_to_start``).
     """
 
     run_id: int
@@ -143,6 +175,7 @@ class RunResult:
     seconds: float
     acks: tuple[AckRecord, ...]
     final_status: P.StatusReply | None
+    move_steps: int = 0
 
 
 def dry_run(schedule, max_payload: int = P.MAX_PAYLOAD) -> str:
@@ -156,7 +189,7 @@ def dry_run(schedule, max_payload: int = P.MAX_PAYLOAD) -> str:
         >>> from torchcont.actuation import Pulse, Schedule, Step
         >>> s = Schedule(30, (Step((Pulse(0, "inflate", 100),)),), (50.0,) * 30)
         >>> dry_run(s).splitlines()[-1]
-        'dry run: 1 steps, 1 pulses, 0.10 s of valve time; would send 1 UPLOAD_STEPS frames, 74 bytes in all'
+        'dry run: 1 steps, 1 pulses, 0.10 s of valve time; would send 1 UPLOAD_STEPS frames, 90 bytes in all'
     """
     steps = _wire_steps(schedule)
     chunks = P.chunk_steps(steps, max_payload)
@@ -194,10 +227,12 @@ class Device:
         url: a pyserial URL or port name.
         timeout: first reply timeout, s (grows by ``backoff`` each retry, up to ``max_timeout``).
         write_timeout: port write timeout, s.
-        retries: tries per request before :class:`NoAnswer`.
+        retries: tries per request before :class:`NoAnswer` (defaults: 24 tries, ≈ 11.6 s in all,
+            so that even at 30 % loss each way a request fails once in 10⁷).
         backoff, max_timeout: retry timeout growth factor and cap, s.
         reconnects: reopen attempts after a port error.
-        heartbeat: send HEARTBEAT from a background thread whenever the link is idle.
+        heartbeat: send HEARTBEAT from a background thread whenever nothing was written for
+            :attr:`heartbeat_s` (requests and their retries in flight or not).
         watchdog_ms, watchdog_action, vent_ms: sent with CONFIG after HELLO when given: watchdog
             timeout, ms (50 … 60000), ``"hold"``/``"vent"`` (or a :class:`WatchdogAction`), vent time
             per group, ms (the device's pulse range, checked after HELLO).
@@ -216,9 +251,9 @@ class Device:
         *,
         timeout: float = 0.25,
         write_timeout: float = 1.0,
-        retries: int = 8,
+        retries: int = 24,
         backoff: float = 1.5,
-        max_timeout: float = 2.0,
+        max_timeout: float = 0.5,
         reconnects: int = 3,
         heartbeat: bool = True,
         watchdog_ms: int | None = None,
@@ -246,9 +281,11 @@ class Device:
         self.poll_s, self.log, self.baudrate = poll_s, log, baudrate
         self._config = _config_values(watchdog_ms, watchdog_action, vent_ms)
         self._use_heartbeat = heartbeat
-        self._lock = threading.RLock()
+        self._lock = threading.RLock()  # one request at a time
+        self._wlock = threading.Lock()  # one frame written at a time; the heartbeat takes only this one
         self._port = None
         self._reader = P.FrameReader()
+        self.session = secrets.randbits(32) or 1  # this host's session token (0 holds nothing)
         self._seq = secrets.randbelow(0x10000)
         self._boot: int | None = None
         self._t0 = time.monotonic()
@@ -271,8 +308,20 @@ class Device:
         with self._lock:
             self._closing, self._link_dead = False, False
             self._open_port()
+            # the heartbeat runs from before HELLO: the first HELLO to arrive arms the watchdog even if
+            # its reply is lost, and the heartbeats (ignored by a device this session does not hold)
+            # keep it fed while HELLO is retried
+            if self._use_heartbeat:
+                self._hb_stop.clear()
+                self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="torchcont-heartbeat", daemon=True)
+                self._hb_thread.start()
             try:
                 self.hello()
+            except BaseException:  # refused (another session holds the device) or no answer: nothing to stop
+                self._stop_heartbeat()
+                self._close_port()
+                raise
+            try:
                 if any(v is not None for v in self._config):
                     self.configure(*self._config)
             except BaseException:
@@ -281,14 +330,17 @@ class Device:
                 except DeviceError:
                     pass  # best effort: the error that made open() fail is the one to report
                 finally:
+                    self._stop_heartbeat()
                     self._close_port()
                 raise
             _OPEN_DEVICES.add(self)
-        if self._use_heartbeat:
-            self._hb_stop.clear()
-            self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="torchcont-heartbeat", daemon=True)
-            self._hb_thread.start()
         return self
+
+    def _stop_heartbeat(self) -> None:
+        self._hb_stop.set()
+        if self._hb_thread is not None:
+            self._hb_thread.join(timeout=2.0)
+            self._hb_thread = None
 
     def _open_port(self) -> None:
         serial = _serial()
@@ -306,7 +358,8 @@ class Device:
                 )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise PortError(f"cannot open port {self.url}: {_one_line(exc)}") from None
-        self._port = port
+        with self._wlock:
+            self._port = port
         self._reader.reset()
         try:
             port.write(P.DELIMITER)  # flush a receiver that holds half a frame
@@ -314,12 +367,13 @@ class Device:
             pass
 
     def _close_port(self) -> None:
-        if self._port is not None:
+        with self._wlock:
+            port, self._port = self._port, None
+        if port is not None:
             try:
-                self._port.close()
+                port.close()
             except Exception:  # noqa: BLE001 - closing a broken port must not mask the real error
                 pass
-            self._port = None
 
     def _reconnect(self, why: Exception) -> None:
         self._close_port()
@@ -336,16 +390,13 @@ class Device:
         raise PortError(f"lost port {self.url} ({_one_line(why)}) and could not reopen it")
 
     def close(self) -> None:
-        """STOP (valves closed, watchdog released), stop the heartbeat, close the port.
+        """STOP (valves closed, session released), stop the heartbeat, close the port.
 
+        The heartbeat runs until the STOP is answered (its retries must not starve the watchdog).
         The port is closed whatever happens during the STOP (a second Ctrl-C, a dead link); the
         interrupt still propagates.
         """
-        self._hb_stop.set()
         try:
-            if self._hb_thread is not None:
-                self._hb_thread.join(timeout=2.0)
-                self._hb_thread = None
             with self._lock:
                 if self._port is not None:
                     try:
@@ -353,6 +404,7 @@ class Device:
                     except DeviceError:
                         pass
         finally:
+            self._stop_heartbeat()
             self._closing = True
             with self._lock:
                 self._close_port()
@@ -360,8 +412,8 @@ class Device:
 
     def _close_at_exit(self) -> None:
         """Interpreter exit with the device still open: STOP (release) within about a second, close."""
-        self._hb_stop.set()
-        if not self._lock.acquire(timeout=self.max_timeout + 0.5):  # the heartbeat gives it up within a try
+        if not self._lock.acquire(timeout=self.max_timeout + 0.5):  # another thread's request: within a try
+            self._hb_stop.set()
             return
         self._closing = True  # a lost port is not reopened on the way out
         try:
@@ -372,6 +424,7 @@ class Device:
                 except Exception:  # noqa: BLE001 - best effort while the interpreter exits
                     pass
         finally:
+            self._hb_stop.set()
             self._close_port()
             self._lock.release()
             _OPEN_DEVICES.discard(self)
@@ -384,15 +437,18 @@ class Device:
 
     # -- transactions ---------------------------------------------------------------------------
     def _next_seq(self) -> int:
-        self._seq = (self._seq + 1) & 0xFFFF
+        self._seq = (self._seq + 1) & 0xFFFF or 1  # seq 0 is the heartbeat's
         return self._seq
 
     def _write(self, data: bytes) -> None:
         serial = _serial()
         for attempt in range(2):
             try:
-                self._port.write(data)
-                self._last_tx = time.monotonic()
+                with self._wlock:
+                    if self._port is None:
+                        raise serial.SerialException("port closed")
+                    self._port.write(data)
+                    self._last_tx = time.monotonic()
                 return
             except serial.SerialTimeoutException:
                 return  # counts as a lost frame: the retry loop sends it again
@@ -417,6 +473,12 @@ class Device:
                     continue  # a corrupted reply: wait for the retry
                 if item.seq != seq or item.type < 0x80:
                     continue  # a stale reply to an earlier try, or an echo (loop://)
+                if item.version != P.PROTOCOL_VERSION:
+                    raise DeviceError(
+                        f"device {self.url} speaks protocol version {item.version}, this driver {P.PROTOCOL_VERSION}"
+                    )
+                if item.session != self.session:
+                    continue  # another host's reply on a shared link
                 try:
                     msg = P.parse(item)
                 except P.ProtocolError:
@@ -444,7 +506,7 @@ class Device:
             if self._port is None:
                 raise DeviceError(f"port {self.url} is not open")
             seq = self._next_seq()
-            wire = P.encode(msg, seq)
+            wire = P.encode(msg, seq, self.session)
             timeout, waited = self.timeout, 0.0
             for attempt in range(1, retries + 1):
                 if abort is not None and abort.is_set():
@@ -482,7 +544,7 @@ class Device:
         elif isinstance(msg, P.Execute):
             detail = f"from step {msg.from_step}"
         elif isinstance(reply, P.StatusReply):
-            detail = f"{DeviceState(reply.state).name.lower()}, next step {reply.next_step}"
+            detail = f"{P.state_name(reply.state)}, next step {reply.next_step}"
         rec = AckRecord(time.monotonic() - self._t0, seq, msg.TYPE.name, reply.TYPE.name, attempts, detail)
         self.acks.append(rec)
         if self.log is not None:
@@ -491,10 +553,24 @@ class Device:
     def _request(self, msg: P.Message, expect: type[P.Message] = P.Ack, check_boot: bool = True, **kw) -> P.Message:
         reply = self._transact(msg, check_boot, **kw)
         if isinstance(reply, P.Nak):
-            raise NakError(
-                f"device refused {msg.TYPE.name}: {_reason(reply.reason)} (detail {reply.detail})",
-                reply,
-            )
+            name = msg.TYPE.name
+            if reply.reason == NakReason.NOT_OWNER:
+                raise NotOwner(
+                    f"device {self.url} is held by another session: {name} refused (it is free once that session "
+                    f"releases it, or after {reply.detail} ms more of its silence)",
+                    reply,
+                )
+            if reply.reason == NakReason.WATCHDOG:
+                wd = f" for {self.info.watchdog_ms} ms" if self.info is not None else ""
+                raise WatchdogTripped(
+                    f"device watchdog tripped (nothing from this host reached it{wd}): {name} refused until HELLO"
+                )
+            if reply.reason == NakReason.FAULT:
+                raise DeviceFault(
+                    f"device fault ({P.state_name(reply.detail)}): {name} refused until the device is reset",
+                    reply.detail,
+                )
+            raise NakError(f"device refused {name}: {_reason(reply.reason)} (detail {reply.detail})", reply)
         if not isinstance(reply, expect):
             raise DeviceError(f"device answered {msg.TYPE.name} with {reply.TYPE.name}, expected {expect.TYPE.name}")
         return reply
@@ -535,7 +611,15 @@ class Device:
         return self._request(P.Status(), P.StatusReply)
 
     def heartbeat(self) -> None:
-        self._request(P.Heartbeat())
+        """Send one HEARTBEAT (unanswered: it feeds the watchdog and the lease); the thread does this by itself."""
+        with self._wlock:
+            if self._port is None:
+                raise DeviceError(f"port {self.url} is not open")
+            try:
+                self._port.write(P.encode(P.Heartbeat(), P.HEARTBEAT_SEQ, self.session))
+                self._last_tx = time.monotonic()
+            except Exception as exc:  # noqa: BLE001 - pyserial raises several types; the request path reconnects
+                raise PortError(f"cannot write to {self.url}: {_one_line(exc)}") from None
 
     def stop(self, release: bool = False) -> None:
         """Emergency stop: the device closes every valve before it answers (also right after a reset).
@@ -549,20 +633,30 @@ class Device:
 
     @property
     def heartbeat_s(self) -> float:
-        """The heartbeat period, s: the device's recommendation, at most a quarter of its watchdog."""
+        """The heartbeat period, s: a twentieth of the watchdog, shorter if the device asks, never under 10 ms.
+
+        A device's ``heartbeat_ms`` of 0 (no recommendation) or a nonsensical watchdog cannot make
+        the heartbeat thread spin: the period is at least ``MIN_HEARTBEAT_MS``. Before HELLO is
+        answered (the watchdog is not known yet) it is ``HELLO_HEARTBEAT_MS``.
+        """
         info = self.info
-        return min(info.heartbeat_ms, info.watchdog_ms / 4) / 1000.0
+        if info is None:  # HELLO not answered yet
+            return HELLO_HEARTBEAT_MS / 1000.0
+        period = info.watchdog_ms / HEARTBEATS_PER_WATCHDOG
+        if info.heartbeat_ms > 0:
+            period = min(period, info.heartbeat_ms)
+        return max(period, MIN_HEARTBEAT_MS) / 1000.0
 
     def _heartbeat_loop(self) -> None:
-        while not self._hb_stop.wait(self.heartbeat_s / 4):
-            if time.monotonic() - self._last_tx >= self.heartbeat_s:
+        while True:
+            period = self.heartbeat_s
+            if self._hb_stop.wait(period / 4):
+                return
+            if time.monotonic() - self._last_tx >= period:
                 try:
-                    with self._lock:
-                        if self._port is not None and time.monotonic() - self._last_tx >= self.heartbeat_s:
-                            tries = 1 if self._link_dead else None
-                            self._transact(P.Heartbeat(), retries=tries, abort=self._hb_stop)
+                    self.heartbeat()
                 except DeviceError:
-                    pass  # the next command sees the same problem and reports it
+                    pass  # a broken port: the request path reconnects and reports
 
     # -- schedules ------------------------------------------------------------------------------
     def check(self, schedule) -> None:
@@ -610,6 +704,8 @@ class Device:
         run_id: int | None = None,
         max_resyncs: int = 5,
         start_tolerance_mm: float | None = 1.0,
+        move_to_start: bool = False,
+        timing=None,
     ) -> RunResult:
         """Upload and execute ``schedule``, following it to the end with a progress bar.
 
@@ -621,13 +717,21 @@ class Device:
             progress: show a tqdm progress bar (stderr).
             run_id: run identifier, 1 … 2³² − 1 (default: random).
             max_resyncs: device resets to recover from before giving up.
-            start_tolerance_mm: if the device senses airbag lengths, refuse to start when they differ
-                from ``schedule.initial_lengths_mm`` by more than this (mm); ``None`` skips the check.
+            start_tolerance_mm: if the device senses airbag lengths, check before the upload that they
+                are within this (mm) of ``schedule.initial_lengths_mm``; ``None`` skips the check.
+            move_to_start: when they are not, first run a move from the sensed lengths to the
+                schedule's start (planned with ``timing``; up to 3 passes, each correcting what the
+                last one missed) instead of refusing. Without length sensing nothing is known, nothing moves.
+            timing: the :class:`torchcont.actuation.TimingModel` that plans the move (default: its placeholders).
 
         Raises:
-            ValueError: the schedule breaks the device's limits or does not start where the airbags are,
-                or ``run_id`` is not in [1, 2³² − 1] (checked before anything is sent).
-            NakError, NoAnswer, ResyncError, DeviceError: the device refused, went silent, lost its state.
+            ValueError: the schedule breaks the device's limits or does not start where the airbags are
+                (without ``move_to_start``), or ``run_id`` is not in [1, 2³² − 1] (checked before
+                anything is sent).
+            NotOwner: another session holds the device. WatchdogTripped: the device's watchdog tripped.
+            DeviceFault: the device reports a fault state.
+            NakError, NoAnswer, ResyncError, DeviceError: the device refused, went silent, lost its state,
+                or the move did not reach the start.
         """
         from tqdm.auto import tqdm
 
@@ -641,7 +745,7 @@ class Device:
         n = len(schedule.steps)
         durations = [s.duration_ms for s in schedule.steps]
         t_start, acks_before, retries_before = time.monotonic(), len(self.acks), self.retries_total
-        prog = {"done": 0}
+        prog = {"done": 0, "moved": 0, "move_resyncs": 0}
         resyncs, from_step = 0, 0
         upload_needed, execute_sent, finished = True, False, False
         bar = tqdm(total=n, unit="step", desc="schedule", disable=not progress, file=sys.stderr, leave=False)
@@ -654,7 +758,7 @@ class Device:
                         from_step = self._resync(run_id, n, prog["done"], execute_sent)
                         resync_pending, upload_needed = False, True
                     if check_start:  # in the loop: a reset while idle is recovered from like any other
-                        self._check_start(schedule, start_tolerance_mm)
+                        self._reach_start(schedule, start_tolerance_mm, move_to_start, timing, progress, prog)
                         check_start = False
                     if upload_needed:
                         self.upload(schedule, run_id)
@@ -684,23 +788,71 @@ class Device:
             run_id=run_id,
             n_steps=n,
             steps_done=prog["done"],
-            resyncs=resyncs,
+            resyncs=resyncs + prog["move_resyncs"],
             retries=self.retries_total - retries_before,
             seconds=time.monotonic() - t_start,
             acks=tuple(self.acks[acks_before:]),
             final_status=st,
+            move_steps=prog["moved"],
         )
 
-    def _check_start(self, schedule, tolerance_mm: float) -> None:
-        """``ValueError`` if the sensed airbag lengths differ from the schedule's start by > ``tolerance_mm``."""
-        now = self.status().lengths_mm
-        off = [(abs(a - b), k) for k, (a, b) in enumerate(zip(now, schedule.initial_lengths_mm, strict=False))]
-        worst, k = max(off, key=lambda t: t[0], default=(0.0, 0))  # the first worst airbag
-        if worst > tolerance_mm:
-            raise ValueError(
-                f"airbag {k} is at {now[k]:.2f} mm, the schedule starts it at "
-                f"{schedule.initial_lengths_mm[k]:.2f} mm (tolerance {tolerance_mm} mm)"
-            )
+    def _reach_start(self, schedule, tolerance_mm: float, move: bool, timing, progress: bool, prog: dict) -> None:
+        """Check the sensed lengths against the schedule's start; move there first if ``move`` (see :meth:`run`)."""
+        start = schedule.initial_lengths_mm
+        for attempt in range(MOVE_PASSES + 1):
+            now = self.status().lengths_mm
+            off = [(abs(a - b), k) for k, (a, b) in enumerate(zip(now, start, strict=False))]
+            worst, k = max(off, key=lambda t: t[0], default=(0.0, 0))  # the first worst airbag
+            if worst <= tolerance_mm:
+                return
+            where = f"airbag {k} is at {now[k]:.2f} mm, the schedule starts it at {start[k]:.2f} mm"
+            if not move:
+                raise ValueError(f"{where} (tolerance {tolerance_mm} mm)")
+            if attempt == MOVE_PASSES:
+                raise DeviceError(
+                    f"{where} after {MOVE_PASSES} moves towards it (tolerance {tolerance_mm} mm): "
+                    "does the timing model match the airbags?"
+                )
+            plan = self.plan_move(now[: len(start)], start, timing)
+            if not plan.steps:  # every remaining error is below the shortest pulse
+                raise DeviceError(f"{where}, a difference below the device's shortest pulse: cannot move there")
+            result = self.run(plan, progress=progress, start_tolerance_mm=None)
+            prog["moved"] += result.steps_done
+            prog["move_resyncs"] += result.resyncs
+
+    def plan_move(self, from_mm, to_mm, timing=None):
+        """A :class:`~torchcont.actuation.Schedule` from ``from_mm`` to ``to_mm`` within this device's limits.
+
+        Args:
+            from_mm, to_mm: airbag lengths (n_airbags values each), mm; ``from_mm`` is clipped into
+                the timing model's stroke (a sensor may read a hair outside it).
+            timing: :class:`~torchcont.actuation.TimingModel` (default: its placeholders).
+
+        Raises:
+            ValueError: ``to_mm`` outside the stroke, or the two of different lengths.
+        """
+        import numpy as np
+
+        from ..actuation.planning import build_schedule
+        from ..actuation.schedule import ScheduleLimits
+        from ..actuation.timing import TimingModel
+
+        info = self.info
+        if info is None:
+            raise DeviceError(f"device {self.url} is not open (use `with Device(url) as dev:`)")
+        timing = TimingModel() if timing is None else timing
+        if len(from_mm) != len(to_mm):
+            raise ValueError(f"from_mm and to_mm must be as long, got {len(from_mm)} and {len(to_mm)} lengths")
+        limits = ScheduleLimits(
+            max_open_valves=info.max_open_valves,
+            min_pulse_ms=info.min_pulse_ms,
+            max_pulse_ms=info.max_pulse_ms,
+            min_length_mm=timing.min_length,
+            max_length_mm=timing.max_length,
+        )
+        here = np.clip(np.asarray(from_mm, dtype=float), timing.min_length, timing.max_length)
+        path = np.stack([here, np.asarray(to_mm, dtype=float)])
+        return build_schedule(path, timing, limits, metadata={"purpose": "move to the start of the next schedule"})
 
     def _resync(self, run_id: int, n: int, done: int, execute_sent: bool) -> int:
         """After a device reset: HELLO, CONFIG, read the journal; the step to resume from."""
@@ -731,11 +883,20 @@ class Device:
             if st.progress_run_id == run_id and st.next_step > prog["done"]:
                 bar.update(st.next_step - prog["done"])
                 prog["done"] = st.next_step
+            if P.is_fault(st.state):
+                raise DeviceFault(
+                    f"device fault at step {st.next_step}: {P.state_name(st.state)} (the device closes every valve "
+                    "on a fault and refuses to run until it is reset)",
+                    st.state,
+                )
             state = DeviceState(st.state)
             if st.progress_run_id == run_id and st.next_step == n and state in (DeviceState.DONE, DeviceState.READY):
                 return st
             if state == DeviceState.WATCHDOG:
-                raise DeviceError(f"device watchdog tripped at step {st.next_step} (host silent too long)")
+                raise WatchdogTripped(
+                    f"device watchdog tripped at step {st.next_step} (nothing from this host reached it for "
+                    f"{self.info.watchdog_ms} ms)"
+                )
             if state != DeviceState.RUNNING:
                 raise DeviceError(f"device stopped running at step {st.next_step} (state {state.name.lower()})")
             if st.next_step != last_step:
@@ -779,13 +940,16 @@ __all__ = [
     "AckRecord",
     "Device",
     "DeviceError",
+    "DeviceFault",
     "DeviceReset",
     "LowerComputer",
     "MsgType",
     "NakError",
     "NoAnswer",
+    "NotOwner",
     "PortError",
     "ResyncError",
     "RunResult",
+    "WatchdogTripped",
     "dry_run",
 ]

@@ -6,21 +6,22 @@ Pure Python (no pyserial). The normative description, with golden test vectors, 
 On the wire a frame is ``COBS(header ‖ payload ‖ crc) ‖ 0x00``::
 
     offset  size  field
-    0       1     version          PROTOCOL_VERSION (1)
+    0       1     version          PROTOCOL_VERSION (2)
     1       1     type             MsgType (requests < 0x80, replies ≥ 0x80)
     2       2     seq              u16, little-endian; a reply carries its request's seq
-    4       2     length           u16, payload length N (≤ MAX_PAYLOAD)
-    6       N     payload          message fields, little-endian
-    6+N     4     crc              CRC-32/ISO-HDLC of bytes 0 … 5+N, little-endian
+    4       4     session          u32, the sender's session token; a reply carries its request's
+    8       2     length           u16, payload length N (≤ MAX_PAYLOAD)
+    10      N     payload          message fields, little-endian
+    10+N    4     crc              CRC-32/ISO-HDLC of bytes 0 … 9+N, little-endian
 
 Example:
-    >>> wire = encode(Hello(), seq=1)
+    >>> wire = encode(Hello(), seq=1, session=0x0A0B0C0D)
     >>> wire.hex(" ")
-    '04 01 01 01 01 01 05 d3 3c 42 ff 00'
+    '04 02 01 01 05 0d 0c 0b 0a 01 05 9e 50 56 9f 00'
     >>> reader = FrameReader()
     >>> [frame] = reader.feed(wire)
-    >>> parse(frame)
-    Hello()
+    >>> parse(frame), hex(frame.session)
+    (Hello(), '0xa0b0c0d')
 """
 
 from __future__ import annotations
@@ -33,10 +34,11 @@ import zlib
 from collections.abc import Iterable, Sequence
 from typing import ClassVar
 
-PROTOCOL_VERSION = 1
-HEADER = struct.Struct("<BBHH")  # version, type, seq, payload length
+PROTOCOL_VERSION = 2  # 2: session token in the header, HEARTBEAT unanswered, NOT_OWNER and FAULT
+HEADER = struct.Struct("<BBHIH")  # version, type, seq, session, payload length
 CRC = struct.Struct("<I")
-OVERHEAD = HEADER.size + CRC.size  # 10 bytes around the payload
+OVERHEAD = HEADER.size + CRC.size  # 14 bytes around the payload
+MIN_FRAME = 4 + CRC.size  # version, type, seq and the CRC: the shortest frame of any version
 MAX_PAYLOAD = 512
 MAX_FRAME = OVERHEAD + MAX_PAYLOAD
 MAX_ENCODED = MAX_FRAME + MAX_FRAME // 254 + 2  # COBS worst case, without the delimiter
@@ -45,6 +47,8 @@ DELIMITER = b"\x00"
 U8_MAX, U16_MAX, U32_MAX = 0xFF, 0xFFFF, 0xFFFF_FFFF
 FIELD_MAX = {"B": U8_MAX, "H": U16_MAX, "I": U32_MAX}  # largest value of each struct field code
 WATCHDOG_MIN_MS, WATCHDOG_MAX_MS = 50, 60_000  # CONFIG watchdog_ms range, ms (docs/protocol.md §4)
+HEARTBEAT_SEQ = 0  # HEARTBEAT always uses seq 0; requests never do (docs/protocol.md §6)
+FAULT_MIN = 0x80  # STATUS_REPLY state ≥ this is a device fault with a firmware-specific code
 
 
 class MsgType(enum.IntEnum):
@@ -80,10 +84,12 @@ class NakReason(enum.IntEnum):
     ALREADY_EXECUTED = 10
     BAD_CHECKSUM = 11
     WATCHDOG = 12
+    NOT_OWNER = 13
+    FAULT = 14
 
 
 class DeviceState(enum.IntEnum):
-    """The device's execution state (STATUS_REPLY ``state``)."""
+    """The device's execution state (STATUS_REPLY ``state``); a value ≥ :data:`FAULT_MIN` is a fault code."""
 
     IDLE = 0
     UPLOADING = 1
@@ -121,21 +127,51 @@ FLAG_WATCHDOG_ARMED = 0x01
 FLAG_LENGTHS_SENSED = 0x02
 FLAG_REBOOTED = 0x04  # set at boot, cleared by HELLO
 FLAG_WATCHDOG_TRIPPED = 0x08
+FLAG_OWNED = 0x10  # a session holds the device (its lease runs)
+FLAG_OWNER = 0x20  # ... and it is the session that asked
 # HELLO_REPLY flags
 CAP_LENGTHS_SENSED = 0x01
 CAP_PROGRESS_RETAINED = 0x02  # the progress journal survives a reset (backup SRAM)
 # STOP flags
-STOP_RELEASE = 0x01  # also disarm the watchdog until the next HELLO (the host is leaving)
+STOP_RELEASE = 0x01  # also disarm the watchdog and end the session (the host is leaving)
+
+
+def state_name(state: int) -> str:
+    """A STATUS_REPLY ``state`` in words: its :class:`DeviceState` name, or ``fault N`` / ``unknown state N``.
+
+    Example:
+        >>> state_name(3), state_name(200), state_name(9)
+        ('running', 'fault 200', 'unknown state 9')
+    """
+    if state >= FAULT_MIN:
+        return f"fault {state}"
+    try:
+        return DeviceState(state).name.lower()
+    except ValueError:
+        return f"unknown state {state}"
+
+
+def is_fault(state: int) -> bool:
+    """True for a state this protocol version does not define as normal: a fault code (≥ 0x80) or unknown."""
+    return state not in DeviceState._value2member_map_
 
 
 class ProtocolError(ValueError):
     """A frame or message that does not follow the protocol; ``reason`` is the NAK a device answers."""
 
-    def __init__(self, message: str, reason: NakReason, seq: int | None = None, type_: int | None = None):
+    def __init__(
+        self,
+        message: str,
+        reason: NakReason,
+        seq: int | None = None,
+        type_: int | None = None,
+        session: int | None = None,
+    ):
         super().__init__(message)
         self.reason = reason
         self.seq = seq
         self.type = type_
+        self.session = session  # the (untrusted) header's session, when it survived
 
 
 # -- field ranges ---------------------------------------------------------------------------------
@@ -289,20 +325,23 @@ class Frame:
         seq: sequence number, 0 … 65535.
         payload: the message fields.
         version: protocol version byte of the sender.
+        session: the sender's session token (a reply: its request's), 0 … 2³² − 1.
     """
 
     type: int
     seq: int
     payload: bytes = b""
     version: int = PROTOCOL_VERSION
+    session: int = 0
 
     def pack(self) -> bytes:
         """Header ‖ payload ‖ CRC (before COBS)."""
         if not 0 <= self.seq <= 0xFFFF:
             raise ValueError(f"seq must be in [0, 65535], got {self.seq}")
+        check_int("session", self.session, 0, U32_MAX)
         if len(self.payload) > MAX_PAYLOAD:
             raise ValueError(f"payload must be at most {MAX_PAYLOAD} bytes, got {len(self.payload)}")
-        raw = HEADER.pack(self.version, self.type, self.seq, len(self.payload)) + bytes(self.payload)
+        raw = HEADER.pack(self.version, self.type, self.seq, self.session, len(self.payload)) + bytes(self.payload)
         return raw + CRC.pack(crc32(raw))
 
     def encode(self) -> bytes:
@@ -311,22 +350,39 @@ class Frame:
 
     @classmethod
     def unpack(cls, raw: bytes) -> Frame:
-        """Check the CRC and the length field of a decoded frame; ``ProtocolError`` if either is wrong."""
+        """Check the CRC and the length field of a decoded frame; ``ProtocolError`` if either is wrong.
+
+        A frame with a good CRC and another version byte comes back with only its version, type and
+        seq (the fields every version has at the same offsets), so :func:`parse` can answer BAD_VERSION.
+        """
         seq = int.from_bytes(raw[2:4], "little") if len(raw) >= 4 else None
         type_ = raw[1] if len(raw) >= 2 else None
-        if len(raw) < OVERHEAD:
-            raise ProtocolError(f"frame of {len(raw)} bytes is shorter than {OVERHEAD}", NakReason.BAD_CRC, seq, type_)
+        session = int.from_bytes(raw[4:8], "little") if len(raw) >= 12 else None
+        if len(raw) < MIN_FRAME:
+            raise ProtocolError(
+                f"frame of {len(raw)} bytes is shorter than {MIN_FRAME}", NakReason.BAD_CRC, seq, type_, session
+            )
         if crc32(raw[:-4]) != CRC.unpack_from(raw, len(raw) - 4)[0]:
-            raise ProtocolError("CRC mismatch", NakReason.BAD_CRC, seq, type_)
-        version, type_, seq, length = HEADER.unpack_from(raw)
+            raise ProtocolError("CRC mismatch", NakReason.BAD_CRC, seq, type_, session)
+        if raw[0] != PROTOCOL_VERSION:  # version, type and seq sit at the same offsets in every version
+            return cls(type=type_, seq=seq, version=raw[0])  # parse() answers BAD_VERSION
+        if len(raw) < OVERHEAD:
+            raise ProtocolError(
+                f"frame of {len(raw)} bytes is shorter than the {OVERHEAD} of a header and CRC",
+                NakReason.BAD_LENGTH,
+                seq,
+                type_,
+            )
+        version, type_, seq, session, length = HEADER.unpack_from(raw)
         if length != len(raw) - OVERHEAD or length > MAX_PAYLOAD:
             raise ProtocolError(
                 f"length field says {length} payload bytes, the frame has {len(raw) - OVERHEAD}",
                 NakReason.BAD_LENGTH,
                 seq,
                 type_,
+                session,
             )
-        return cls(type=type_, seq=seq, payload=bytes(raw[HEADER.size : -4]), version=version)
+        return cls(type=type_, seq=seq, payload=bytes(raw[HEADER.size : -4]), version=version, session=session)
 
 
 class FrameReader:
@@ -455,7 +511,7 @@ class Message:
 
 @dataclasses.dataclass(frozen=True)
 class Hello(Message):
-    """Host → device: who are you? Arms the watchdog, clears the REBOOTED flag and a watchdog trip."""
+    """Host → device: who are you? Claims the device for the frame's session, arms the watchdog, clears a trip."""
 
     TYPE: ClassVar[MsgType] = MsgType.HELLO
 
@@ -600,6 +656,7 @@ class StatusReply(Message):
 
     @property
     def device_state(self) -> DeviceState:
+        """The state as a :class:`DeviceState`; ``ValueError`` for a fault code (see :func:`is_fault`)."""
         return DeviceState(self.state)
 
     @property
@@ -618,7 +675,7 @@ class Stop(Message):
 
 @dataclasses.dataclass(frozen=True)
 class Heartbeat(Message):
-    """Host → device: I am alive (feeds the watchdog)."""
+    """Host → device: I am alive (feeds the watchdog). Unanswered, seq :data:`HEARTBEAT_SEQ`, never cached."""
 
     TYPE: ClassVar[MsgType] = MsgType.HEARTBEAT
 
@@ -665,19 +722,19 @@ MESSAGES: dict[int, type[Message]] = {
 }
 
 
-def to_frame(msg: Message, seq: int) -> Frame:
-    """The frame carrying ``msg`` with sequence number ``seq``."""
-    return Frame(type=int(msg.TYPE), seq=seq, payload=msg.pack_payload())
+def to_frame(msg: Message, seq: int, session: int = 0) -> Frame:
+    """The frame carrying ``msg`` with sequence number ``seq`` from (or, for a reply, to) ``session``."""
+    return Frame(type=int(msg.TYPE), seq=seq, payload=msg.pack_payload(), session=session)
 
 
-def encode(msg: Message, seq: int) -> bytes:
+def encode(msg: Message, seq: int, session: int = 0) -> bytes:
     """Wire bytes of ``msg`` (COBS-framed, with the delimiter).
 
     Example:
-        >>> encode(Ack(MsgType.STOP, boot_counter=3), seq=9)[-1]
+        >>> encode(Ack(MsgType.STOP, boot_counter=3), seq=9, session=5)[-1]
         0
     """
-    return to_frame(msg, seq).encode()
+    return to_frame(msg, seq, session).encode()
 
 
 def parse(frame: Frame) -> Message:
@@ -692,7 +749,7 @@ def parse(frame: Frame) -> Message:
     try:
         return cls.unpack_payload(frame.payload)
     except ProtocolError as exc:
-        exc.seq, exc.type = frame.seq, frame.type
+        exc.seq, exc.type, exc.session = frame.seq, frame.type, frame.session
         raise
 
 

@@ -12,9 +12,11 @@ The simulator has three layers:
   is a new opening (its dead time counts again, as it would on the prototype).
 * :class:`Firmware`: the device logic, transport-free: valves, schedule buffer, execution engine
   (events at the exact pulse ends, so simulated lengths do not depend on thread timing), the progress
-  journal kept across resets (backup SRAM on the STM32), the boot counter, the watchdog and STOP.
-* :class:`SimulatedDevice`: a thread serving the firmware on ``socket://127.0.0.1:PORT`` or on a pty
-  (``/dev/pts/N``, Linux), with seeded :class:`Faults` on the link.
+  journal and the owning session kept across resets (backup SRAM on the STM32), the boot counter,
+  the session lease, the watchdog, STOP and device faults.
+* :class:`SimulatedDevice`: a thread serving the firmware on ``socket://127.0.0.1:PORT`` (several
+  clients at once, as several hosts on one link) or on a pty (``/dev/pts/N``, Linux), with seeded
+  :class:`Faults` on the link.
 
 Time: ``time_scale`` speeds up the pneumatics only (valve pulses, settle times and airbags run
 ``time_scale`` times faster than wall time). The watchdog, the boot delay and every protocol timer
@@ -43,7 +45,8 @@ from collections.abc import Sequence
 from . import protocol as P
 from .protocol import DeviceState, MsgType, NakReason, Valve, WatchdogAction, WirePulse, WireStep
 
-FIRMWARE_VERSION = (1, 0, 0)
+FIRMWARE_VERSION = (2, 0, 0)
+FAULT_CODE = 200  # the state an injected device fault reports (a firmware-specific code ≥ 0x80)
 
 
 # -- pneumatics -----------------------------------------------------------------------------------
@@ -118,7 +121,7 @@ class DeviceConfig:
         n_airbags: airbags (≤ 32); max_open_valves, min_pulse_ms, max_pulse_ms: the relay limits.
         max_steps: schedule buffer size, steps. max_payload: largest payload accepted, bytes.
         watchdog_ms, watchdog_action, vent_ms: watchdog defaults (CONFIG changes them).
-        heartbeat_ms: the heartbeat period the device recommends.
+        heartbeat_ms: the heartbeat period the device recommends (0: none; the host picks its own).
         initial_lengths_mm: airbag lengths at power-on, mm (default: all at the stroke minimum, 35 mm, as
             after a VENT). ``torchcont hw simulate`` powers on at the nominal 67.5 mm instead, where
             planned schedules start, or at a schedule's ``initial_lengths_mm`` (``--schedule``).
@@ -160,7 +163,7 @@ class DeviceConfig:
         P.check_watchdog_ms(self.watchdog_ms)
         object.__setattr__(self, "watchdog_action", P.watchdog_action(self.watchdog_action))
         P.check_int("vent_ms", self.vent_ms, self.min_pulse_ms, self.max_pulse_ms, "ms")
-        P.check_int("heartbeat_ms", self.heartbeat_ms, 1, P.field_max(hello, "heartbeat_ms"), "ms")
+        P.check_int("heartbeat_ms", self.heartbeat_ms, 0, P.field_max(hello, "heartbeat_ms"), "ms")
         P.check_int("boot_counter", self.boot_counter, 0, P.field_max(hello, "boot_counter"))
         if self.initial_lengths_mm is not None and len(self.initial_lengths_mm) != self.n_airbags:
             raise ValueError(
@@ -181,12 +184,14 @@ class Faults:
         split_tx: send a reply in 2–3 pieces a few ms apart.
         delay_tx, delay_s: hold a reply (and everything after it) for ``delay_s`` wall seconds.
         reboot_at: ``(step, elapsed_ms)`` pairs: reset the device when a schedule reaches that point.
+        fault_at: ``(step, elapsed_ms)`` pairs: a device fault there (valves closed, state
+            :data:`FAULT_CODE`, cleared by a reset).
         mute: never answer (a device that is switched off or on another port).
 
     Example:
         >>> Faults.parse("drop=0.1,corrupt=0.05,reboot=3:250,seed=7")
         Faults(seed=7, drop_rx=0.1, drop_tx=0.1, corrupt_rx=0.05, corrupt_tx=0.05, split_tx=0.0, delay_tx=0.0, \
-delay_s=0.1, reboot_at=((3, 250),), mute=False)
+delay_s=0.1, reboot_at=((3, 250),), fault_at=(), mute=False)
     """
 
     seed: int = 0
@@ -198,6 +203,7 @@ delay_s=0.1, reboot_at=((3, 250),), mute=False)
     delay_tx: float = 0.0
     delay_s: float = 0.1
     reboot_at: tuple[tuple[int, int], ...] = ()
+    fault_at: tuple[tuple[int, int], ...] = ()
     mute: bool = False
 
     def __post_init__(self) -> None:
@@ -213,11 +219,11 @@ delay_s=0.1, reboot_at=((3, 250),), mute=False)
         """From ``key=value`` pairs separated by commas.
 
         Keys: ``drop``, ``corrupt`` (both directions), ``drop_rx``, ``drop_tx``, ``corrupt_rx``,
-        ``corrupt_tx``, ``split``, ``delay`` (probability), ``delay_s``, ``reboot=STEP:MS`` (repeatable),
-        ``seed``, ``mute``.
+        ``corrupt_tx``, ``split``, ``delay`` (probability), ``delay_s``, ``reboot=STEP:MS`` and
+        ``fault=STEP:MS`` (repeatable), ``seed``, ``mute``.
         """
         kw: dict = {}
-        reboots = []
+        events: dict[str, list[tuple[int, int]]] = {"reboot": [], "fault": []}
         for item in filter(None, (s.strip() for s in spec.split(","))):
             key, _, value = item.partition("=")
             try:
@@ -227,9 +233,9 @@ delay_s=0.1, reboot_at=((3, 250),), mute=False)
                     kw[key] = float(value)
                 elif key in ("split", "delay"):
                     kw[f"{key}_tx"] = float(value)
-                elif key == "reboot":
+                elif key in events:
                     step, _, ms = value.partition(":")
-                    reboots.append((int(step), int(ms or 0)))
+                    events[key].append((int(step), int(ms or 0)))
                 elif key == "seed":
                     kw["seed"] = int(value)
                 elif key == "mute":
@@ -238,7 +244,7 @@ delay_s=0.1, reboot_at=((3, 250),), mute=False)
                     raise ValueError(f"unknown fault {key!r}")
             except ValueError as exc:
                 raise ValueError(f"bad fault spec {item!r}: {exc}") from None
-        return cls(reboot_at=tuple(reboots), **kw)
+        return cls(reboot_at=tuple(events["reboot"]), fault_at=tuple(events["fault"]), **kw)
 
 
 # -- firmware -------------------------------------------------------------------------------------
@@ -265,11 +271,12 @@ class StepRecord:
 
 @dataclasses.dataclass(frozen=True)
 class WatchdogTrip:
-    """A watchdog event: wall time of the last valid host frame and of the trip, seconds (monotonic)."""
+    """A watchdog event: wall time of the owner's last valid frame and of the trip, seconds (monotonic)."""
 
     last_rx: float
     at: float
     action: WatchdogAction
+    during_run: bool = True  # a schedule was running (only then does VENT vent)
 
     @property
     def silence_s(self) -> float:
@@ -307,13 +314,17 @@ class Firmware:
         self.phys_ms = 0.0
         self.boot_counter = c.boot_counter
         self.journal = [0, 0, 0.0]  # retained across resets: run_id, next_step, step_elapsed_ms
+        self.owner = 0  # the session holding the device; retained across resets like the journal
         self.reboots_pending = list(faults.reboot_at) if faults else []
+        self.faults_pending = list(faults.fault_at) if faults else []
         # records for tests
         self.executed: list[StepRecord] = []
         self.open_ms: collections.Counter = collections.Counter()  # (run_id, step, airbag, valve) -> ms
         self.watchdog_trips: list[WatchdogTrip] = []
         self.stop_acks: list[tuple[tuple[float, ...], bool]] = []  # (lengths, all valves closed) at each STOP ACK
         self.requests: collections.Counter = collections.Counter()  # processed (not cached) requests by type
+        self.refused: collections.Counter = collections.Counter()  # NOT_OWNER refusals by request type
+        self.heartbeats = 0  # HEARTBEATs from the owner
         self.boots: list[float] = []
         self._boot(now=self.t0, first=True)
 
@@ -341,8 +352,8 @@ class Firmware:
         self.watchdog_ms = c.watchdog_ms
         self.watchdog_action = WatchdogAction(c.watchdog_action)
         self.vent_ms = c.vent_ms
-        self.last_rx = now
-        self.cache: tuple[int, bytes, bytes] | None = None  # seq, request frame, reply wire bytes
+        self.last_rx = now  # the owner's last good frame (feeds the watchdog and the lease); the lease restarts at boot
+        self.cache: tuple[int, bytes, bytes] | None = None  # the owner's last request: seq, frame, reply wire bytes
         self.error_count = 0
         self.last_error = 0
         self.deaf_until = now + (0.0 if first else c.boot_s)
@@ -357,9 +368,21 @@ class Firmware:
         self._boot(now)
 
     def power_cycle(self, now: float) -> None:
-        """Power loss: like :meth:`reset`, and the progress journal is lost too."""
+        """Power loss: like :meth:`reset`, and the progress journal and the owning session are lost too."""
         self.reset(now)
         self.journal = [0, 0, 0.0]
+        self.owner = 0
+
+    def fault(self, now: float, code: int = FAULT_CODE) -> None:
+        """A device fault (over-pressure, a relay driver): valves closed, run aborted, state ``code`` until a reset."""
+        self.advance(now)
+        self._fault_now(code)
+
+    def _fault_now(self, code: int = FAULT_CODE) -> None:
+        if not P.FAULT_MIN <= code <= P.U8_MAX:
+            raise ValueError(f"a fault code must be in [{P.FAULT_MIN}, 255], got {code}")
+        self._abort()
+        self.state = code
 
     # -- physics --------------------------------------------------------------------------------
     def physics_ms(self, now: float) -> float:
@@ -375,7 +398,8 @@ class Firmware:
                 step = self.program[self.cur]
                 ends = [p.open_ms for p in step.pulses if p.open_ms > self.elapsed] + [step.duration_ms]
                 if self.kind == "schedule":
-                    ends += [e for s, e in self.reboots_pending if s == self.cur and e >= self.elapsed]
+                    pending = self.reboots_pending + self.faults_pending
+                    ends += [e for s, e in pending if s == self.cur and e >= self.elapsed]
                 event = min(ends)
                 dt = min(dt, event - self.elapsed)
             self._flow(dt)
@@ -408,6 +432,11 @@ class Firmware:
                     self.reboots_pending.remove(hit[0])
                     self._reset_now(min(now, self.t0 + self.phys_ms / (1000.0 * self.time_scale)))
                     return True
+                hit = [r for r in self.faults_pending if r[0] == self.cur and abs(r[1] - self.elapsed) < 1e-9]
+                if hit:
+                    self.faults_pending.remove(hit[0])
+                    self._fault_now()
+                    return False
             step = self.program[self.cur]
             for p in step.pulses:
                 if p.open_ms <= self.elapsed:
@@ -461,22 +490,35 @@ class Firmware:
     def tick(self, now: float) -> None:
         """Advance physics and check the watchdog at wall time ``now``."""
         self.advance(now)
+        self._check_watchdog(now)
+
+    def _check_watchdog(self, now: float) -> None:
         deadline = self.watchdog_deadline()
         if deadline is not None and now > deadline:
             self._trip(now)
 
     def _trip(self, now: float) -> None:
+        running = self.kind == "schedule"
         self._abort()  # every valve closed (inflate valves first on the real board)
         self.tripped = True
-        self.state = DeviceState.WATCHDOG
-        self.watchdog_trips.append(WatchdogTrip(self.last_rx, now, self.watchdog_action))
-        if self.watchdog_action == WatchdogAction.VENT:
+        if not P.is_fault(int(self.state)):
+            self.state = DeviceState.WATCHDOG
+        self.watchdog_trips.append(WatchdogTrip(self.last_rx, now, self.watchdog_action, running))
+        # VENT only when the trip cut a running schedule: a robot at rest (a finished, stopped or
+        # never started schedule) keeps its shape
+        if self.watchdog_action == WatchdogAction.VENT and running:
             g = self.config.max_open_valves
             groups = [range(a, min(a + g, self.config.n_airbags)) for a in range(0, self.config.n_airbags, g)]
             program = [WireStep(tuple(WirePulse(a, Valve.DEFLATE, self.vent_ms) for a in grp)) for grp in groups]
             self._start(program, "vent", 0, 0.0)
 
     # -- protocol -------------------------------------------------------------------------------
+    def lease_left_ms(self, now: float) -> float:
+        """How long the owner's lease still runs, ms (0: no owner or lapsed): ``watchdog_ms`` past its last frame."""
+        if self.owner == 0:
+            return 0.0
+        return max(0.0, self.last_rx + self.watchdog_ms / 1000.0 - now) * 1000.0
+
     def handle(self, item: P.Frame | P.ProtocolError, now: float) -> bytes | None:
         """Answer one received frame (or framing error) at wall time ``now``; the reply's wire bytes."""
         self.advance(now)
@@ -486,51 +528,84 @@ class Firmware:
             self.error_count += 1
             self.last_error = int(item.reason)
             if item.reason == NakReason.BAD_CRC and item.seq is not None:  # advisory: retransmit now
-                return self._nak_wire(item.type or 0, NakReason.BAD_CRC, 0, item.seq)
+                return self._nak_wire(item.type or 0, NakReason.BAD_CRC, 0, item.seq, item.session or 0)
             return None
         frame = item
-        self.last_rx = now  # any frame with a good CRC feeds the watchdog
-        raw = frame.pack()
-        if self.cache is not None and frame.seq == self.cache[0] and frame.type != MsgType.HELLO:
-            if raw == self.cache[1]:
-                return self.cache[2]  # a retransmission: same answer, nothing done twice
-            return self._nak_wire(frame.type, NakReason.SEQUENCE, self.cache[0], frame.seq)
-        boot = self.boot_counter
+        session = frame.session
+        is_owner = session != 0 and session == self.owner
+        if is_owner:
+            self.last_rx = now  # any good frame from the owner feeds the watchdog and renews the lease
+        else:
+            self._check_watchdog(now)  # a trip that is due comes before another session's claim
         try:
             msg = P.parse(frame)
-            reply = self._dispatch(msg, now)
         except P.ProtocolError as exc:
             detail = P.PROTOCOL_VERSION if exc.reason == NakReason.BAD_VERSION else 0
-            reply = self._nak(frame.type, exc.reason, detail)
+            return P.encode(self._nak(frame.type, exc.reason, detail), frame.seq, session)
+        t = msg.TYPE
+        if t >= 0x80:
+            return P.encode(self._nak(t, NakReason.UNKNOWN_TYPE), frame.seq, session)
+        if isinstance(msg, P.Heartbeat):  # never answered or cached; another session's feeds nothing
+            self.heartbeats += is_owner
+            return None
+        # a frame from another session is refused unless it only reads (STATUS), claims a free device
+        # (HELLO), or stops one nobody holds; it feeds nothing and never touches the owner's cache
+        leased = self.lease_left_ms(now) > 0
+        allowed = isinstance(msg, (P.Hello, P.Status)) or (isinstance(msg, P.Stop) and not leased)
+        if not is_owner and not allowed:
+            self.refused[t.name] += 1
+            detail = min(math.ceil(self.lease_left_ms(now)), P.U16_MAX)
+            return P.encode(self._nak(t, NakReason.NOT_OWNER, detail), frame.seq, session)
+        raw = frame.pack()
+        if is_owner and self.cache is not None and frame.seq == self.cache[0] and t != MsgType.HELLO:
+            if raw == self.cache[1]:
+                return self.cache[2]  # a retransmission: same answer, nothing done twice
+            return self._nak_wire(t, NakReason.SEQUENCE, self.cache[0], frame.seq, session)
+        boot = self.boot_counter
+        reply = self._dispatch(msg, now, session)
         if self.boot_counter != boot:  # the device reset while acting on the request: no answer
             return None
-        wire = P.encode(reply, frame.seq)
-        self.cache = (frame.seq, raw, wire)
+        wire = P.encode(reply, frame.seq, session)
+        if session != 0 and session == self.owner:
+            self.cache = (frame.seq, raw, wire)
         return wire
 
     def _nak(self, type_: int, reason: NakReason, detail: int = 0) -> P.Nak:
         self.last_error = int(reason)
         return P.Nak(type_ & 0xFF, int(reason), detail & 0xFFFF, self.boot_counter)
 
-    def _nak_wire(self, type_: int, reason: NakReason, detail: int, seq: int) -> bytes:
-        return P.encode(self._nak(type_, reason, detail), seq)
+    def _nak_wire(self, type_: int, reason: NakReason, detail: int, seq: int, session: int) -> bytes:
+        return P.encode(self._nak(type_, reason, detail), seq, session)
 
     def _ack(self, msg: P.Message) -> P.Ack:
         return P.Ack(int(msg.TYPE), self.boot_counter)
 
-    def _dispatch(self, msg: P.Message, now: float) -> P.Message:
+    def _dispatch(self, msg: P.Message, now: float, session: int) -> P.Message:
         c = self.config
         t = msg.TYPE
-        if t >= 0x80:
-            return self._nak(t, NakReason.UNKNOWN_TYPE)
         self.requests[t.name] += 1
         running = self.kind == "schedule"
+        drives = isinstance(msg, (P.Config, P.UploadBegin, P.UploadSteps, P.UploadCommit, P.Execute))
+        if drives and P.is_fault(int(self.state)):
+            return self._nak(t, NakReason.FAULT, int(self.state))
+        if drives and self.tripped:
+            return self._nak(t, NakReason.WATCHDOG)
         if isinstance(msg, P.Hello):
+            if session == 0:
+                return self._nak(t, NakReason.OUT_OF_RANGE)  # session 0 cannot hold the device
+            if session != self.owner:
+                if self.lease_left_ms(now) > 0:
+                    self.refused[t.name] += 1
+                    detail = min(math.ceil(self.lease_left_ms(now)), P.U16_MAX)
+                    return self._nak(t, NakReason.NOT_OWNER, detail)
+                self.owner, self.cache = session, None  # a free device (or a lapsed lease): claimed
+            self.last_rx = now
             self.armed, self.rebooted = True, False
             if self.tripped:
                 self._abort()  # stop venting
                 self.tripped = False
-                self.state = DeviceState.READY if self.committed else DeviceState.IDLE
+                if not P.is_fault(int(self.state)):
+                    self.state = DeviceState.READY if self.committed else DeviceState.IDLE
             caps = (P.CAP_LENGTHS_SENSED if c.sense_lengths else 0) | P.CAP_PROGRESS_RETAINED
             return P.HelloReply(
                 P.PROTOCOL_VERSION,
@@ -615,16 +690,14 @@ class Firmware:
                 self._events(now)  # zero-length steps complete at once
             return self._ack(msg)
         if isinstance(msg, P.Status):
-            return self.status()
+            return self.status(session, now)
         if isinstance(msg, P.Stop):
             self._abort()  # valves closed before the ACK is built
             if self.state in (DeviceState.RUNNING, DeviceState.WATCHDOG):
                 self.state = DeviceState.STOPPED
-            if msg.flags & P.STOP_RELEASE:
-                self.armed = False
+            if msg.flags & P.STOP_RELEASE and session == self.owner:
+                self.armed, self.owner = False, 0  # the session ends: the device is free
             self.stop_acks.append((tuple(self.lengths), not self.open))
-            return self._ack(msg)
-        if isinstance(msg, P.Heartbeat):
             return self._ack(msg)
         return self._nak(t, NakReason.UNKNOWN_TYPE)  # pragma: no cover - every request type is handled
 
@@ -639,12 +712,16 @@ class Firmware:
             and all(c.min_pulse_ms <= p.open_ms <= c.max_pulse_ms for p in s.pulses)
         )
 
-    def status(self) -> P.StatusReply:
+    def status(self, session: int = 0, now: float | None = None) -> P.StatusReply:
+        """The STATUS_REPLY for ``session`` (its FLAG_OWNER bit) at wall time ``now`` (default: the last event)."""
+        owned = self.owner != 0 and (now is None or self.lease_left_ms(now) > 0)
         flags = (
             (P.FLAG_WATCHDOG_ARMED if self.armed else 0)
             | (P.FLAG_LENGTHS_SENSED if self.config.sense_lengths else 0)
             | (P.FLAG_REBOOTED if self.rebooted else 0)
             | (P.FLAG_WATCHDOG_TRIPPED if self.tripped else 0)
+            | (P.FLAG_OWNED if owned else 0)
+            | (P.FLAG_OWNER if owned and session == self.owner else 0)
         )
         inflate = sum(1 << a for a, v in self.open.items() if v == Valve.INFLATE)
         deflate = sum(1 << a for a, v in self.open.items() if v == Valve.DEFLATE)
@@ -676,6 +753,19 @@ class Firmware:
 
 
 # -- server ---------------------------------------------------------------------------------------
+class _Client:
+    """One connection to the simulated device: its receive buffer and frame reader."""
+
+    def __init__(self, handle):
+        self.handle = handle  # a socket, or the pty master fd
+        self.rx = bytearray()
+        self.reader = P.FrameReader()
+
+    def reset(self) -> None:
+        self.rx.clear()
+        self.reader.reset()
+
+
 class SimulatedDevice:
     """Serve a :class:`Firmware` on a TCP port (``socket://`` URL) or a pty, in a background thread.
 
@@ -684,6 +774,9 @@ class SimulatedDevice:
         pty: serve on a pseudo-terminal instead (Linux/macOS); :attr:`url` is its path.
         config, airbag_model, time_scale: see :class:`Firmware`.
         faults: link and device faults (seeded).
+
+    Over TCP several clients may connect at once (as several hosts sharing one link): each gets the
+    replies to its own requests, and the firmware's session rules decide who may drive the device.
 
     The firmware's records (``executed``, ``watchdog_trips``, ``lengths``...) are read under
     :attr:`lock`, or through :meth:`snapshot`.
@@ -702,11 +795,9 @@ class SimulatedDevice:
         self.firmware = Firmware(config, airbag_model, time_scale, self.faults)
         self.lock = threading.RLock()
         self._rng = random.Random(self.faults.seed)
-        self._reader = P.FrameReader()
-        self._rx = bytearray()
-        self._out: collections.deque[tuple[float, bytes]] = collections.deque()
+        self._clients: dict[object, _Client] = {}
+        self._out: collections.deque[tuple[float, object, bytes]] = collections.deque()  # (due, handle, bytes)
         self._stop = threading.Event()
-        self._conn: socket.socket | None = None
         self._listener: socket.socket | None = None
         self._master: int | None = None
         self._slave: int | None = None
@@ -718,6 +809,7 @@ class SimulatedDevice:
             self._master, self._slave = os.openpty()
             tty.setraw(self._slave)
             self.url = os.ttyname(self._slave)
+            self._clients[self._master] = _Client(self._master)
         else:
             self._listener = socket.create_server(("127.0.0.1", port))
             self._listener.setblocking(False)
@@ -736,13 +828,16 @@ class SimulatedDevice:
         self._stop.set()
         if self._started:
             self._thread.join(timeout=2.0)
-        for s in (self._conn, self._listener):
-            if s is not None:
-                s.close()
+        for c in list(self._clients.values()):
+            if isinstance(c.handle, socket.socket):
+                c.handle.close()
+        if self._listener is not None:
+            self._listener.close()
         for fd in (self._master, self._slave):
             if fd is not None:
                 os.close(fd)
-        self._conn = self._listener = None
+        self._clients.clear()
+        self._listener = None
         self._master = self._slave = None
 
     def __enter__(self) -> SimulatedDevice:
@@ -755,27 +850,43 @@ class SimulatedDevice:
     def snapshot(self) -> P.StatusReply:
         """The device's STATUS as of now (read locally, not over the link)."""
         with self.lock:
-            self.firmware.tick(time.monotonic())
-            return self.firmware.status()
+            now = time.monotonic()
+            self.firmware.tick(now)
+            return self.firmware.status(now=now)
 
     def reset(self) -> None:
         with self.lock:
             self.firmware.reset(time.monotonic())
-            self._reader.reset()
+            self._lose_buffers()
 
     def power_cycle(self) -> None:
         with self.lock:
             self.firmware.power_cycle(time.monotonic())
-            self._reader.reset()
+            self._lose_buffers()
+
+    def fault(self, code: int = FAULT_CODE) -> None:
+        """A device fault now (valves closed, state ``code`` until a reset)."""
+        with self.lock:
+            self.firmware.fault(time.monotonic(), code)
 
     def drop_connection(self) -> None:
-        """Close the TCP connection from the device side (a Bluetooth link lost)."""
+        """Close every TCP connection from the device side (a Bluetooth link lost)."""
         with self.lock:
-            if self._conn is not None:
-                self._conn.close()
-                self._conn = None
+            for handle in [h for h in self._clients if isinstance(h, socket.socket)]:
+                self._disconnect(handle)
 
     # -- loop -----------------------------------------------------------------------------------
+    def _lose_buffers(self) -> None:
+        """A reset loses the UART buffers."""
+        self._out.clear()
+        for c in self._clients.values():
+            c.reset()
+
+    def _disconnect(self, handle) -> None:
+        self._clients.pop(handle, None)
+        if isinstance(handle, socket.socket):
+            handle.close()
+
     def _serve(self) -> None:
         while not self._stop.is_set():
             now = time.monotonic()
@@ -786,8 +897,8 @@ class SimulatedDevice:
                     deadlines.append(wd + 1e-4)
                 if self._out:
                     deadlines.append(self._out[0][0])
+                fds = [x for x in (self._listener, *self._clients) if x is not None]
             timeout = max(0.0, min(deadlines) - now)
-            fds = [x for x in (self._listener, self._conn, self._master) if x is not None]
             try:
                 readable, _, _ = select.select(fds, [], [], timeout)
             except (OSError, ValueError):
@@ -797,15 +908,13 @@ class SimulatedDevice:
                 for fd in readable:
                     if fd is self._listener:
                         self._accept()
-                    else:
-                        self._read(fd)
+                    elif fd in self._clients:
+                        self._read(self._clients[fd])
                 now = time.monotonic()
                 self.firmware.tick(now)
-                if len(self.firmware.boots) != self._seen_boots:  # a reset loses the UART buffers
+                if len(self.firmware.boots) != self._seen_boots:
                     self._seen_boots = len(self.firmware.boots)
-                    self._out.clear()
-                    self._rx.clear()
-                    self._reader.reset()
+                    self._lose_buffers()
                 self._flush(now)
 
     def _accept(self) -> None:
@@ -813,34 +922,29 @@ class SimulatedDevice:
             conn, _ = self._listener.accept()
         except OSError:
             return
-        if self._conn is not None:
-            self._conn.close()
         conn.setblocking(True)
         conn.settimeout(1.0)
-        self._conn = conn
-        self._rx.clear()
-        self._reader.reset()
-        self._out.clear()
+        self._clients[conn] = _Client(conn)
 
-    def _read(self, fd) -> None:
+    def _read(self, client: _Client) -> None:
+        fd = client.handle
         try:
             data = os.read(fd, 4096) if isinstance(fd, int) else fd.recv(4096)
         except OSError:
             data = b""
         if not data:
-            if fd is self._conn:
-                self._conn.close()
-                self._conn = None
-            elif isinstance(fd, int):
+            if isinstance(fd, int):
                 time.sleep(0.005)  # pty without a reader on the other side
+            else:
+                self._disconnect(fd)
             return
         now = time.monotonic()
         fw = self.firmware
         if self.faults.mute or now < fw.deaf_until:
             return
-        self._rx += data
-        *frames, rest = bytes(self._rx).split(P.DELIMITER)
-        self._rx = bytearray(rest)
+        client.rx += data
+        *frames, rest = bytes(client.rx).split(P.DELIMITER)
+        client.rx = bytearray(rest)
         f, rng = self.faults, self._rng
         for enc in frames:
             if not enc:
@@ -851,10 +955,10 @@ class SimulatedDevice:
             if f.corrupt_rx and rng.random() < f.corrupt_rx:
                 enc = self._corrupt(enc)
                 self.fault_log.append("corrupt_rx")
-            for item in self._reader.feed(enc + P.DELIMITER):
+            for item in client.reader.feed(enc + P.DELIMITER):
                 reply = fw.handle(item, now)
                 if reply is not None:
-                    self._send(reply, now)
+                    self._send(reply, now, fd)
                 if now < fw.deaf_until:  # the request made the device reset
                     return
 
@@ -864,7 +968,7 @@ class SimulatedDevice:
         b[i] ^= self._rng.randrange(1, 256)
         return bytes(b)
 
-    def _send(self, wire: bytes, now: float) -> None:
+    def _send(self, wire: bytes, now: float, handle) -> None:
         f, rng = self.faults, self._rng
         if f.drop_tx and rng.random() < f.drop_tx:
             self.fault_log.append("drop_tx")
@@ -882,20 +986,21 @@ class SimulatedDevice:
             pieces = [wire[i:j] for i, j in zip([0, *cuts], [*cuts, len(wire)], strict=True)]
             self.fault_log.append("split_tx")
         for k, piece in enumerate(pieces):
-            self._out.append((due + 0.004 * k, piece))
+            self._out.append((due + 0.004 * k, handle, piece))
 
     def _flush(self, now: float) -> None:
         while self._out and self._out[0][0] <= now:
-            _, data = self._out.popleft()
+            _, handle, data = self._out.popleft()
+            if handle not in self._clients:
+                continue  # that client has gone
             try:
-                if self._master is not None:
-                    os.write(self._master, data)
-                elif self._conn is not None:
-                    self._conn.sendall(data)
+                if isinstance(handle, int):
+                    os.write(handle, data)
+                else:
+                    handle.sendall(data)
             except OSError:
-                if self._conn is not None:
-                    self._conn.close()
-                    self._conn = None
+                if not isinstance(handle, int):
+                    self._disconnect(handle)
 
 
 def plan_lengths(
