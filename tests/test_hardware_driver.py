@@ -760,12 +760,39 @@ def test_the_session_survives_a_reset_and_ends_by_release_or_silence():
         threading.Event().wait(0.3)  # longer than the 200 ms lease
         with Device(sim.url, timeout=TIMEOUT) as second:
             assert second.status().flags & P.FLAG_OWNER  # the lapsed lease was claimed
-        with Device(sim.url, timeout=TIMEOUT) as third:  # released on close: free at once
+        with Device(sim.url, timeout=TIMEOUT) as third:  # `second` released the device on close: free at once
+            assert third.status().flags & P.FLAG_OWNER
             sim.power_cycle()  # power loss forgets the owner
             threading.Event().wait(0.1)
-            with Device(sim.url, timeout=TIMEOUT) as fourth:
+            with Device(sim.url, timeout=TIMEOUT) as fourth:  # no lease to wait for
                 assert fourth.status().flags & P.FLAG_OWNER
-            del third
+
+
+def test_a_version_1_device_is_named_as_such():
+    """A version-1 device answers a version-2 frame with its own NAK BAD_VERSION; the host says so."""
+    import struct
+
+    server = socket.create_server(("127.0.0.1", 0))
+
+    def serve() -> None:
+        conn, _ = server.accept()
+        reader = P.FrameReader()
+        with conn:
+            while data := conn.recv(4096):
+                for item in reader.feed(data):
+                    if isinstance(item, P.Frame):  # version, type, seq have the same offsets in version 1
+                        body = struct.pack("<BBHH", 1, P.MsgType.NAK, item.seq, 8)
+                        body += struct.pack("<BBHI", item.type, NakReason.BAD_VERSION, 1, 0)
+                        conn.sendall(P.cobs_encode(body + P.CRC.pack(P.crc32(body))) + P.DELIMITER)
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    try:
+        url = f"socket://127.0.0.1:{server.getsockname()[1]}"
+        with pytest.raises(DeviceError, match="speaks protocol version 1, this driver 2"):
+            Device(url, timeout=TIMEOUT, retries=3, heartbeat=False).open()
+    finally:
+        server.close()
 
 
 def test_a_device_fault_mid_run_stops_the_run_with_its_code():

@@ -416,6 +416,7 @@ def test_runs_over_a_pty_and_spy(spy, tmp_path):
 def test_faults_parse_rejects_bad_specs():
     assert Faults.parse("") == Faults()
     assert Faults.parse("split=0.5,delay=0.2,delay_s=0.3,mute=1").mute
+    assert Faults.parse("fault=2:10,reboot=1:5,fault=4").fault_at == ((2, 10), (4, 0))
     with pytest.raises(ValueError, match="unknown fault 'explode'"):
         Faults.parse("explode=1")
     with pytest.raises(ValueError, match="must be in"):
@@ -445,3 +446,107 @@ def test_device_config_is_checked_against_the_fields_it_is_sent_in(kw, message):
 def test_time_scale_must_be_finite():
     with pytest.raises(ValueError, match="time_scale must be a finite number > 0, got inf"):
         Firmware(time_scale=math.inf)
+
+
+# -- sessions, lease, faults (fake clock) ---------------------------------------------------------
+def test_one_session_drives_the_device_others_only_read():
+    fw, a = firmware(watchdog_ms=500)
+    b = a.other(0xB0B)
+    assert isinstance(a.send(P.Hello()), P.HelloReply)
+    upload(a, 8, WS)
+    first = a.send(P.Execute(8, 0), seq=77)
+    assert isinstance(first, P.Ack)
+    a.wait(0.1)
+    b.now = a.now
+    # the other session: HELLO, CONFIG, uploads, EXECUTE, STOP are refused; the lease's ms left in detail
+    assert nak(b.send(P.Hello())) == (NakReason.NOT_OWNER, 400)  # the owner was heard 100 ms ago
+    for msg in (P.Config(1000, 0, 3000), P.UploadBegin(9, 1), P.Execute(8, 0), P.Stop(), P.Stop(P.STOP_RELEASE)):
+        assert nak(b.send(msg))[0] == NakReason.NOT_OWNER
+    assert nak(b.send(P.Execute(8, 0), seq=77))[0] == NakReason.NOT_OWNER  # the owner's seq: no cached answer
+    st_ = b.send(P.Status())  # reading is allowed
+    assert st_.device_state == DeviceState.RUNNING and st_.flags & P.FLAG_OWNED and not st_.flags & P.FLAG_OWNER
+    assert b.send(P.Heartbeat()) is None  # ignored
+    assert a.send(P.Execute(8, 0), seq=77) == first  # the owner's cache is intact: a retransmission, not acted on
+    assert a.send(P.Status()).flags & P.FLAG_OWNER
+    assert fw.requests["EXECUTE"] == 1 and fw.stop_acks == [] and fw.open  # nothing was stopped
+    a.wait(2.0)
+    assert fw.completed_steps(8) == [0, 1]
+    assert nak(a.other(0).send(P.Hello())) == (NakReason.OUT_OF_RANGE, 0)  # session 0 holds nothing
+
+
+def test_the_lease_lapses_with_the_watchdog_and_a_release_frees_the_device_at_once():
+    fw, a = firmware(watchdog_ms=300)
+    b = a.other(0xB0B)
+    a.send(P.Hello())
+    for _ in range(5):  # heartbeats renew the lease
+        a.wait(0.2)
+        assert a.send(P.Heartbeat()) is None
+    b.now = a.now + 0.29
+    assert nak(b.send(P.Hello())) == (NakReason.NOT_OWNER, 10)
+    b.now = a.now + 0.31  # the owner silent for longer than watchdog_ms: the lease has lapsed
+    assert isinstance(b.send(P.Hello()), P.HelloReply) and fw.owner == b.session
+    a.now = b.now
+    assert nak(a.send(P.UploadBegin(1, 1)))[0] == NakReason.NOT_OWNER  # the former owner lost it
+    assert isinstance(b.send(P.Stop(P.STOP_RELEASE)), P.Ack) and fw.owner == 0 and not fw.armed
+    assert isinstance(a.send(P.Hello()), P.HelloReply)  # free at once after a release
+
+
+def test_the_owner_survives_a_reset_but_not_a_power_loss():
+    fw, a = firmware(watchdog_ms=300)
+    b = a.other(0xB0B)
+    a.send(P.Hello())
+    fw.reset(a.now)
+    a.wait(0.1)  # booted
+    b.now = a.now
+    assert nak(b.send(P.Hello()))[0] == NakReason.NOT_OWNER  # the lease restarted at boot
+    assert a.send(P.Hello()).boot_counter == 1  # the owner re-syncs
+    fw.power_cycle(a.now)
+    a.wait(0.1)
+    b.now = a.now
+    assert isinstance(b.send(P.Hello()), P.HelloReply)  # power loss forgot the owner
+
+
+def test_vent_only_cuts_a_running_schedule_and_a_trip_refuses_uploads():
+    fw, h = firmware(initial_lengths_mm=(60.0,) * 30, watchdog_ms=300)
+    h.send(P.Hello())
+    h.send(P.Config(300, int(WatchdogAction.VENT), 500))
+    upload(h, 4, WS)
+    h.send(P.Execute(4, 0))
+    for _ in range(10):
+        h.wait(0.1)
+        h.send(P.Heartbeat())
+    assert fw.status().device_state == DeviceState.DONE
+    done = list(fw.lengths)
+    h.wait(0.4)  # the host goes silent after the schedule completed
+    [trip] = fw.watchdog_trips
+    assert not trip.during_run and fw.status().all_closed and fw.lengths == done  # held, not vented
+    h.wait(5.0)
+    assert fw.lengths == done
+    for msg in (P.UploadBegin(5, 1), P.Config(300, 0, 500), P.Execute(4, 0)):
+        assert nak(h.send(msg))[0] == NakReason.WATCHDOG  # a trip, reported as such
+    h.send(P.Hello())
+    assert isinstance(h.send(P.UploadBegin(5, 1)), P.Ack)
+    h.wait(0.31)  # a trip during the upload: the upload is refused as a trip, not "not uploaded"
+    assert nak(h.send(P.UploadSteps(0, WS[:1]))) == (NakReason.WATCHDOG, 0)
+
+
+def test_a_device_fault_closes_the_valves_and_refuses_to_run_until_a_reset():
+    fw, h = firmware(initial_lengths_mm=(60.0,) * 30)
+    h.send(P.Hello())
+    upload(h, 6, WS)
+    h.send(P.Execute(6, 0))
+    h.wait(0.1)
+    fw.fault(h.now, 201)
+    st_ = h.send(P.Status())
+    assert st_.state == 201 and P.is_fault(st_.state) and st_.all_closed
+    held = list(fw.lengths)
+    h.wait(1.0)
+    assert fw.lengths == held and fw.completed_steps(6) == []
+    for msg in (P.UploadBegin(7, 1), P.Execute(6, 0), P.Config(1000, 0, 3000)):
+        assert nak(h.send(msg)) == (NakReason.FAULT, 201)
+    assert isinstance(h.send(P.Stop()), P.Ack) and h.send(P.Status()).state == 201  # STOP does not clear it
+    with pytest.raises(ValueError, match=r"fault code must be in \[128, 255\]"):
+        fw.fault(h.now, 5)
+    fw.reset(h.now)
+    h.wait(0.1)
+    assert h.send(P.Status()).device_state == DeviceState.IDLE

@@ -554,7 +554,7 @@ class Firmware:
         allowed = isinstance(msg, (P.Hello, P.Status)) or (isinstance(msg, P.Stop) and not leased)
         if not is_owner and not allowed:
             self.refused[t.name] += 1
-            detail = min(math.ceil(self.lease_left_ms(now)), P.U16_MAX)
+            detail = min(math.ceil(round(self.lease_left_ms(now), 6)), P.U16_MAX)
             return P.encode(self._nak(t, NakReason.NOT_OWNER, detail), frame.seq, session)
         raw = frame.pack()
         if is_owner and self.cache is not None and frame.seq == self.cache[0] and t != MsgType.HELLO:
@@ -596,7 +596,7 @@ class Firmware:
             if session != self.owner:
                 if self.lease_left_ms(now) > 0:
                     self.refused[t.name] += 1
-                    detail = min(math.ceil(self.lease_left_ms(now)), P.U16_MAX)
+                    detail = min(math.ceil(round(self.lease_left_ms(now), 6)), P.U16_MAX)
                     return self._nak(t, NakReason.NOT_OWNER, detail)
                 self.owner, self.cache = session, None  # a free device (or a lapsed lease): claimed
             self.last_rx = now
