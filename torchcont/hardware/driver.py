@@ -457,10 +457,10 @@ class Device:
                     raise PortError(f"cannot write to {self.url}: {_one_line(exc)}") from None
                 self._reconnect(exc)
 
-    def _wait(self, seq: int, timeout: float, abort: threading.Event | None = None):
+    def _wait(self, seq: int, timeout: float):
         serial = _serial()
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and not (abort is not None and abort.is_set()):
+        while time.monotonic() < deadline:
             try:
                 data = self._port.read(max(1, self._port.in_waiting))
             except (serial.SerialException, OSError) as exc:
@@ -494,12 +494,11 @@ class Device:
         check_boot: bool = True,
         retries: int | None = None,
         grow: bool = True,
-        abort: threading.Event | None = None,
     ) -> P.Message:
         """Send ``msg`` until answered; the reply (ACK, NAK or data). Raises NoAnswer, DeviceReset.
 
-        ``retries`` (default :attr:`retries`) tries, the timeout growing by ``backoff`` unless not
-        ``grow``; ``abort`` set gives up at once (DeviceError).
+        ``retries`` (default :attr:`retries`) tries, the timeout growing by ``backoff`` (up to
+        ``max_timeout``) unless not ``grow``.
         """
         retries = self.retries if retries is None else retries
         with self._lock:
@@ -509,11 +508,9 @@ class Device:
             wire = P.encode(msg, seq, self.session)
             timeout, waited = self.timeout, 0.0
             for attempt in range(1, retries + 1):
-                if abort is not None and abort.is_set():
-                    raise DeviceError(f"{msg.TYPE.name} to {self.url} abandoned")
                 self._write(wire)
                 t = time.monotonic()
-                reply = self._wait(seq, timeout, abort)
+                reply = self._wait(seq, timeout)
                 waited += time.monotonic() - t
                 if reply is None or reply is _RETRANSMIT:
                     if reply is None and grow:
@@ -526,8 +523,6 @@ class Device:
                 if check_boot and not isinstance(msg, P.Hello) and self._boot is not None and boot != self._boot:
                     raise DeviceReset(self.url, self._boot, boot)
                 return reply
-            if abort is not None and abort.is_set():
-                raise DeviceError(f"{msg.TYPE.name} to {self.url} abandoned")
             self.retries_total += retries - 1
             self._link_dead = True
             raise NoAnswer(
