@@ -68,23 +68,30 @@ def test_plan_lengths_respects_limits_and_predicts_lengths():
 
 # -- firmware on a fake clock ---------------------------------------------------------------------
 class Host:
-    """Drive a Firmware directly with frames and a fake wall clock."""
+    """Drive a Firmware directly with frames and a fake wall clock, as session ``session``."""
 
-    def __init__(self, fw: Firmware, now: float = 0.0):
-        self.fw, self.now, self.seq = fw, now, 0
+    def __init__(self, fw: Firmware, now: float = 0.0, session: int = 0x5E55):
+        self.fw, self.now, self.seq, self.session = fw, now, 0, session
 
     def send(self, msg: P.Message, seq: int | None = None) -> P.Message | None:
         if seq is None:
             self.seq += 1
             seq = self.seq
-        return self.raw(P.to_frame(msg, seq))
+        return self.raw(P.to_frame(msg, seq, self.session))
 
     def raw(self, frame) -> P.Message | None:
         wire = self.fw.handle(frame, self.now)
         if wire is None:
             return None
         [reply] = P.FrameReader().feed(wire)
+        assert (reply.seq, reply.session) == (frame.seq, frame.session)  # a reply goes to its requester
         return P.parse(reply)
+
+    def other(self, session: int) -> Host:
+        """Another host on the same device and clock."""
+        h = Host(self.fw, self.now, session)
+        h.seq = 1000
+        return h
 
     def wait(self, seconds: float) -> None:
         self.now += seconds
@@ -195,10 +202,11 @@ def test_upload_and_execute_rules():
     assert nak(h.send(P.UploadBegin(3, 1)))[0] == NakReason.BUSY
     assert nak(h.send(P.Config(500, 0, 1000)))[0] == NakReason.BUSY
     # protocol-level refusals
-    assert nak(h.raw(P.Frame(MsgType.HELLO, 50, version=2))) == (NakReason.BAD_VERSION, 1)
-    assert nak(h.raw(P.Frame(0x42, 51)))[0] == NakReason.UNKNOWN_TYPE
-    assert nak(h.raw(P.Frame(MsgType.ACK, 52, P.Ack(1, 0).pack_payload())))[0] == NakReason.UNKNOWN_TYPE
-    assert nak(h.raw(P.Frame(MsgType.EXECUTE, 53, b"\x01")))[0] == NakReason.BAD_LENGTH
+    sid = h.session
+    assert nak(h.raw(P.Frame(MsgType.HELLO, 50, version=3, session=sid))) == (NakReason.BAD_VERSION, 2)
+    assert nak(h.raw(P.Frame(0x42, 51, session=sid)))[0] == NakReason.UNKNOWN_TYPE
+    assert nak(h.raw(P.Frame(MsgType.ACK, 52, P.Ack(1, 0).pack_payload(), session=sid)))[0] == NakReason.UNKNOWN_TYPE
+    assert nak(h.raw(P.Frame(MsgType.EXECUTE, 53, b"\x01", session=sid)))[0] == NakReason.BAD_LENGTH
     h.send(P.Stop())
     assert nak(h.send(P.Config(10, 0, 1000))) == (NakReason.OUT_OF_RANGE, 0)
     assert nak(h.send(P.Config(500, 2, 1000)))[0] == NakReason.OUT_OF_RANGE
@@ -206,12 +214,12 @@ def test_upload_and_execute_rules():
 
 def test_bad_crc_gets_an_advisory_nak_and_is_counted():
     fw, h = firmware()
-    raw = bytearray(P.to_frame(P.Status(), 77).pack())
+    raw = bytearray(P.to_frame(P.Status(), 77, 0xABCD).pack())
     raw[-1] ^= 0xFF
     [err] = P.FrameReader().feed(P.cobs_encode(bytes(raw)) + b"\x00")
     wire = fw.handle(err, 0.0)
     [reply] = P.FrameReader().feed(wire)
-    assert reply.seq == 77 and nak(P.parse(reply))[0] == NakReason.BAD_CRC
+    assert (reply.seq, reply.session) == (77, 0xABCD) and nak(P.parse(reply))[0] == NakReason.BAD_CRC
     assert fw.status().error_count == 1 and fw.status().last_error == NakReason.BAD_CRC
     assert fw.cache is None  # not cached: the retransmission is acted on
 
@@ -362,10 +370,31 @@ def test_heartbeat_thread_keeps_an_idle_device_armed():
         with Device(sim.url, timeout=0.1) as dev:
             time.sleep(0.8)
             assert sim.firmware.watchdog_trips == []
-            assert any(a.request == "HEARTBEAT" for a in dev.acks)
+            assert sim.firmware.heartbeats > 0 and [a.request for a in dev.acks] == ["HELLO"]  # unanswered
             assert dev.status().flags & P.FLAG_WATCHDOG_ARMED
         time.sleep(0.4)  # STOP with RELEASE on exit: no trip afterwards
         assert sim.firmware.watchdog_trips == []
+
+
+@pytest.mark.parametrize(
+    "watchdog_ms, heartbeat_ms, period_s",
+    [(1000, 40, 0.04), (1000, 0, 0.05), (50, 0, 0.01), (1000, 200, 0.05)],
+    ids=["device-asks-40ms", "no-recommendation", "floor", "a-twentieth-of-the-watchdog"],
+)
+def test_heartbeat_period_follows_the_watchdog_and_never_spins(watchdog_ms, heartbeat_ms, period_s):
+    """A device reporting heartbeat_ms = 0 (or a tiny watchdog) must not busy-loop the heartbeat thread."""
+    with SimulatedDevice(config=DeviceConfig(watchdog_ms=watchdog_ms, heartbeat_ms=heartbeat_ms)) as sim:
+        with Device(sim.url, timeout=0.1) as dev:
+            assert dev.info.heartbeat_ms == heartbeat_ms
+            assert dev.heartbeat_s == pytest.approx(period_s)
+            with sim.lock:
+                before = sim.firmware.heartbeats
+            t0 = time.monotonic()
+            time.sleep(0.5)
+            with sim.lock:
+                sent = sim.firmware.heartbeats - before
+            elapsed = time.monotonic() - t0
+        assert 1 <= sent <= elapsed / period_s + 2  # at most one per period: the thread sleeps between them
 
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pty")
@@ -387,6 +416,7 @@ def test_runs_over_a_pty_and_spy(spy, tmp_path):
 def test_faults_parse_rejects_bad_specs():
     assert Faults.parse("") == Faults()
     assert Faults.parse("split=0.5,delay=0.2,delay_s=0.3,mute=1").mute
+    assert Faults.parse("fault=2:10,reboot=1:5,fault=4").fault_at == ((2, 10), (4, 0))
     with pytest.raises(ValueError, match="unknown fault 'explode'"):
         Faults.parse("explode=1")
     with pytest.raises(ValueError, match="must be in"):
@@ -399,7 +429,7 @@ def test_faults_parse_rejects_bad_specs():
         ({"watchdog_ms": 70_000}, r"watchdog_ms must be an integer in \[50, 60000\] ms, got 70000"),
         ({"watchdog_ms": 10}, r"watchdog_ms must be an integer in \[50, 60000\] ms, got 10"),
         ({"vent_ms": 5}, r"vent_ms must be an integer in \[20, 20000\] ms, got 5"),
-        ({"heartbeat_ms": 70_000}, r"heartbeat_ms must be an integer in \[1, 65535\] ms"),
+        ({"heartbeat_ms": 70_000}, r"heartbeat_ms must be an integer in \[0, 65535\] ms"),
         ({"max_pulse_ms": 70_000}, r"max_pulse_ms must be an integer in \[20, 65535\] ms"),
         ({"max_steps": 0}, r"max_steps must be an integer in \[1, 65535\]"),
         ({"watchdog_action": "bogus"}, "watchdog_action must be 'hold' or 'vent'"),
@@ -416,3 +446,107 @@ def test_device_config_is_checked_against_the_fields_it_is_sent_in(kw, message):
 def test_time_scale_must_be_finite():
     with pytest.raises(ValueError, match="time_scale must be a finite number > 0, got inf"):
         Firmware(time_scale=math.inf)
+
+
+# -- sessions, lease, faults (fake clock) ---------------------------------------------------------
+def test_one_session_drives_the_device_others_only_read():
+    fw, a = firmware(watchdog_ms=500)
+    b = a.other(0xB0B)
+    assert isinstance(a.send(P.Hello()), P.HelloReply)
+    upload(a, 8, WS)
+    first = a.send(P.Execute(8, 0), seq=77)
+    assert isinstance(first, P.Ack)
+    a.wait(0.1)
+    b.now = a.now
+    # the other session: HELLO, CONFIG, uploads, EXECUTE, STOP are refused; the lease's ms left in detail
+    assert nak(b.send(P.Hello())) == (NakReason.NOT_OWNER, 400)  # the owner was heard 100 ms ago
+    for msg in (P.Config(1000, 0, 3000), P.UploadBegin(9, 1), P.Execute(8, 0), P.Stop(), P.Stop(P.STOP_RELEASE)):
+        assert nak(b.send(msg))[0] == NakReason.NOT_OWNER
+    assert nak(b.send(P.Execute(8, 0), seq=77))[0] == NakReason.NOT_OWNER  # the owner's seq: no cached answer
+    st_ = b.send(P.Status())  # reading is allowed
+    assert st_.device_state == DeviceState.RUNNING and st_.flags & P.FLAG_OWNED and not st_.flags & P.FLAG_OWNER
+    assert b.send(P.Heartbeat()) is None  # ignored
+    assert a.send(P.Execute(8, 0), seq=77) == first  # the owner's cache is intact: a retransmission, not acted on
+    assert a.send(P.Status()).flags & P.FLAG_OWNER
+    assert fw.requests["EXECUTE"] == 1 and fw.stop_acks == [] and fw.open  # nothing was stopped
+    a.wait(2.0)
+    assert fw.completed_steps(8) == [0, 1]
+    assert nak(a.other(0).send(P.Hello())) == (NakReason.OUT_OF_RANGE, 0)  # session 0 holds nothing
+
+
+def test_the_lease_lapses_with_the_watchdog_and_a_release_frees_the_device_at_once():
+    fw, a = firmware(watchdog_ms=300)
+    b = a.other(0xB0B)
+    a.send(P.Hello())
+    for _ in range(5):  # heartbeats renew the lease
+        a.wait(0.2)
+        assert a.send(P.Heartbeat()) is None
+    b.now = a.now + 0.29
+    assert nak(b.send(P.Hello())) == (NakReason.NOT_OWNER, 10)
+    b.now = a.now + 0.31  # the owner silent for longer than watchdog_ms: the lease has lapsed
+    assert isinstance(b.send(P.Hello()), P.HelloReply) and fw.owner == b.session
+    a.now = b.now
+    assert nak(a.send(P.UploadBegin(1, 1)))[0] == NakReason.NOT_OWNER  # the former owner lost it
+    assert isinstance(b.send(P.Stop(P.STOP_RELEASE)), P.Ack) and fw.owner == 0 and not fw.armed
+    assert isinstance(a.send(P.Hello()), P.HelloReply)  # free at once after a release
+
+
+def test_the_owner_survives_a_reset_but_not_a_power_loss():
+    fw, a = firmware(watchdog_ms=300)
+    b = a.other(0xB0B)
+    a.send(P.Hello())
+    fw.reset(a.now)
+    a.wait(0.1)  # booted
+    b.now = a.now
+    assert nak(b.send(P.Hello()))[0] == NakReason.NOT_OWNER  # the lease restarted at boot
+    assert a.send(P.Hello()).boot_counter == 1  # the owner re-syncs
+    fw.power_cycle(a.now)
+    a.wait(0.1)
+    b.now = a.now
+    assert isinstance(b.send(P.Hello()), P.HelloReply)  # power loss forgot the owner
+
+
+def test_vent_only_cuts_a_running_schedule_and_a_trip_refuses_uploads():
+    fw, h = firmware(initial_lengths_mm=(60.0,) * 30, watchdog_ms=300)
+    h.send(P.Hello())
+    h.send(P.Config(300, int(WatchdogAction.VENT), 500))
+    upload(h, 4, WS)
+    h.send(P.Execute(4, 0))
+    for _ in range(10):
+        h.wait(0.1)
+        h.send(P.Heartbeat())
+    assert fw.status().device_state == DeviceState.DONE
+    done = list(fw.lengths)
+    h.wait(0.4)  # the host goes silent after the schedule completed
+    [trip] = fw.watchdog_trips
+    assert not trip.during_run and fw.status().all_closed and fw.lengths == done  # held, not vented
+    h.wait(5.0)
+    assert fw.lengths == done
+    for msg in (P.UploadBegin(5, 1), P.Config(300, 0, 500), P.Execute(4, 0)):
+        assert nak(h.send(msg))[0] == NakReason.WATCHDOG  # a trip, reported as such
+    h.send(P.Hello())
+    assert isinstance(h.send(P.UploadBegin(5, 1)), P.Ack)
+    h.wait(0.31)  # a trip during the upload: the upload is refused as a trip, not "not uploaded"
+    assert nak(h.send(P.UploadSteps(0, WS[:1]))) == (NakReason.WATCHDOG, 0)
+
+
+def test_a_device_fault_closes_the_valves_and_refuses_to_run_until_a_reset():
+    fw, h = firmware(initial_lengths_mm=(60.0,) * 30)
+    h.send(P.Hello())
+    upload(h, 6, WS)
+    h.send(P.Execute(6, 0))
+    h.wait(0.1)
+    fw.fault(h.now, 201)
+    st_ = h.send(P.Status())
+    assert st_.state == 201 and P.is_fault(st_.state) and st_.all_closed
+    held = list(fw.lengths)
+    h.wait(1.0)
+    assert fw.lengths == held and fw.completed_steps(6) == []
+    for msg in (P.UploadBegin(7, 1), P.Execute(6, 0), P.Config(1000, 0, 3000)):
+        assert nak(h.send(msg)) == (NakReason.FAULT, 201)
+    assert isinstance(h.send(P.Stop()), P.Ack) and h.send(P.Status()).state == 201  # STOP does not clear it
+    with pytest.raises(ValueError, match=r"fault code must be in \[128, 255\]"):
+        fw.fault(h.now, 5)
+    fw.reset(h.now)
+    h.wait(0.1)
+    assert h.send(P.Status()).device_state == DeviceState.IDLE
