@@ -6,7 +6,7 @@ Registered ids (on import)::
     TorchCont/AirbagReach-v0  actuator space: airbag length changes → forward model (envs.airbag_reach)
 
 ``torchcont.envs.vec.BatchedVecEnv`` steps N of them in one batched solve (``make_vec``). Needs gymnasium
-(and stable-baselines3 for the VecEnv): ``pip install "torchcont[rl]"``.
+(and stable-baselines3 for the VecEnv): ``pip install -e ".[rl]"`` in the checkout.
 
 Installed as ``torchcont.envs`` (``pip install -e ".[rl]"``; the folder ``envs/`` is mapped to that
 name by ``[tool.setuptools.package-dir]`` in pyproject.toml, and no top-level ``envs`` package is

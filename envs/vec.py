@@ -34,7 +34,9 @@ try:
     from gymnasium import spaces
     from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 except ImportError as exc:  # pragma: no cover - depends on the environment
-    raise ImportError('the batched VecEnv needs stable-baselines3: pip install "torchcont[rl]"') from exc
+    raise ImportError(
+        'the batched VecEnv needs stable-baselines3: pip install stable-baselines3 (in a checkout: pip install -e ".[rl]")'
+    ) from exc
 
 
 def _core_class(env_id: str):

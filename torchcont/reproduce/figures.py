@@ -4,7 +4,7 @@ Every function takes the results of one experiment of :mod:`torchcont.reproduce.
 draws headless and returns the path. 3D axes have equal scales (:func:`torchcont.plotting.set_equal_3d`)
 and show the clamped base (black square), the targets (red crosses), gravity, obstacles (grey
 wireframes) and contact forces (orange arrows). matplotlib is imported lazily:
-``pip install "torchcont[plot]"``.
+``pip install matplotlib``.
 
 Example:
     >>> import numpy as np, tempfile, os
@@ -39,7 +39,7 @@ DPI = 110
 
 def pyplot():
     """matplotlib.pyplot on a headless backend where there is no display (ImportError with the
-    ``pip install "torchcont[plot]"`` that fixes it)."""
+    ``pip install matplotlib`` that fixes it)."""
     return _pyplot()
 
 

@@ -70,7 +70,7 @@ def run(out_dir: str | os.PathLike, quick: bool = False, progress: bool = True, 
         :class:`Report`.
 
     Raises:
-        ImportError: matplotlib is missing (``pip install "torchcont[plot]"``).
+        ImportError: matplotlib is missing (``pip install matplotlib``).
         ValueError: ``threads`` is not None or a positive int.
 
     Example:
