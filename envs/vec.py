@@ -35,7 +35,8 @@ try:
     from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 except ImportError as exc:  # pragma: no cover - depends on the environment
     raise ImportError(
-        'the batched VecEnv needs stable-baselines3: pip install stable-baselines3 (in a checkout: pip install -e ".[rl]")'
+        "the batched VecEnv needs stable-baselines3: pip install stable-baselines3"
+        ' (in a checkout: pip install -e ".[rl]")'
     ) from exc
 
 
