@@ -230,7 +230,7 @@ def plot(csv_path: Path, png: Path) -> bool:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        print('train_warmstart: no plot (pip install matplotlib)', file=sys.stderr)
+        print("train_warmstart: no plot (pip install matplotlib)", file=sys.stderr)
         return False
     rows = list(csv.DictReader(csv_path.open()))
     ep = [int(r["epoch"]) for r in rows]
