@@ -60,3 +60,20 @@ def test_robot_takes_numpy_scalars_and_refuses_bools_and_non_vectors():
     for kw in (dict(n_sections=True), dict(length=True), dict(gravity=5.0), dict(base_position=None)):
         with pytest.raises(ValueError, match="Robot"):
             tc.Robot(**kw)
+
+
+@pytest.mark.parametrize(
+    "kw, scale",
+    [
+        (dict(length=1e300), "L²"),
+        (dict(length=1e-300), "L²"),
+        (dict(rod_diameter=1e-300), "EI"),
+        (dict(bending_stiffness=1e-250), "EI"),
+        (dict(young_modulus=1e250, rod_diameter=1e30), "EI"),
+    ],
+)
+def test_robots_whose_scales_overflow_are_refused_at_construction(kw, scale):
+    # valid fields whose products overflow or vanish failed deep inside solve (OverflowError,
+    # ZeroDivisionError); now the Robot itself says which scale is out of range
+    with pytest.raises(ValueError, match=f"out of range: {scale} ="):
+        tc.Robot(**kw)

@@ -48,6 +48,7 @@ def catenary(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
         quaternions (B, n+1, 4) and tip force guesses (B, 3), N.
     """
     dt, dev = targets.dtype, targets.device
+    eps, tiny = torch.finfo(dt).eps, torch.finfo(dt).tiny  # the guards below hold in float32 too
     L = robot.length
     base = torch.tensor(robot.base_position, dtype=dt, device=dev)
     qb = torch.tensor(robot.base_quaternion, dtype=dt, device=dev)
@@ -61,10 +62,10 @@ def catenary(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     seed = torch.eye(3, dtype=dt, device=dev)[(down.abs()).argmin()]
     perp = seed - (seed @ down) * down
     perp = perp / perp.norm()
-    eh = torch.where(hn[:, None] > 1e-9 * L, hv / hn.clamp_min(1e-300)[:, None], perp)
+    eh = torch.where(hn[:, None] > 1e-9 * L, hv / hn.clamp_min(tiny)[:, None], perp)
     h = hn.clamp_min(1e-3 * L)
-    dy = dy.clamp(-L * (1 - 1e-9), L * (1 - 1e-9))
-    k = (torch.sqrt((L * L - dy * dy).clamp_min(1e-30)) / h).clamp_min(1.0 + 1e-12)
+    dy = dy.clamp(-L * (1 - max(1e-9, 8 * eps)), L * (1 - max(1e-9, 8 * eps)))
+    k = (torch.sqrt((L * L - dy * dy).clamp_min(1e-30)) / h).clamp_min(1.0 + max(1e-12, 64 * eps))
     # sinh(z)/z = k for z = h/2a; start from the small-z or the large-z asymptote, then Newton
     z = torch.where(k > 10.0, torch.log(2.0 * k * torch.log(2.0 * k)), torch.sqrt(6.0 * (k - 1.0)))
     for _ in range(30):
@@ -79,9 +80,9 @@ def catenary(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     rot = torch.cat((1.0 + c, torch.cross(tb.expand_as(t), t, dim=-1)), dim=-1)
     norm = rot.norm(dim=-1, keepdim=True)
     axis = torch.cross(tb.expand_as(eh), eh, dim=-1)
-    axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(tiny)
     flip = torch.cat((torch.zeros_like(axis[:, :1]), axis), dim=-1)[:, None].expand_as(rot)
-    rot = torch.where(norm > 1e-6, rot / norm.clamp_min(1e-300), flip)
+    rot = torch.where(norm > 1e-6, rot / norm.clamp_min(tiny), flip)
     q = quat.multiply(rot, qb.expand_as(rot))
     q[:, 0] = qb
     tension = robot.weight_per_length * a

@@ -113,6 +113,32 @@ class Robot:
                 f"Robot.gravity must be a non-zero direction (use weight_per_length=0 for none), got {self.gravity!r}"
             )
         object.__setattr__(self, "gravity", g)
+        self._check_scales()
+
+    def _check_scales(self) -> None:
+        """The solver's scales (L², L³, EI, GJ, the reference force EI/L² + f_g·L and the loads in its
+        units) must be normal floats, or valid fields would overflow or divide by zero inside a solve."""
+        L, EI, GJ, w = self.length, self.EI, self.GJ, self.weight_per_length
+        scales = {
+            "L²": lambda: L * L,
+            "L³": lambda: L**3,
+            "EI": lambda: EI,
+            "GJ": lambda: GJ,
+            "EI/L²": lambda: EI / (L * L),
+            "GJ/EI": lambda: GJ / EI,
+            "d/L": lambda: max(self.diameter, self.rod_diameter) / L,
+            "f_g·L³/EI": lambda: w * L**3 / EI if w else 1.0,
+        }
+        for name, scale in scales.items():
+            try:
+                value = scale()
+            except (OverflowError, ZeroDivisionError):
+                value = math.inf
+            if not (math.isfinite(value) and 1e-200 <= value <= 1e200):
+                raise ValueError(
+                    f"Robot parameters out of range: {name} = {value:.3g}, the solver needs its scales in "
+                    f"1e-200..1e200 (length={L!r}, rod_diameter={self.rod_diameter!r}, EI={EI!r}, GJ={GJ!r})"
+                )
 
     @classmethod
     def paper(cls) -> Robot:

@@ -177,6 +177,8 @@ def _inverse(A: Tensor, require_pd: bool = False) -> tuple[Tensor, Tensor]:
         inv, info = torch.linalg.inv_ex(A)
     else:
         L, info = torch.linalg.cholesky_ex(A)
+        eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
+        L = torch.where((info != 0)[..., None, None], eye, L)  # a failed sample must not raise for the batch
         inv = torch.cholesky_inverse(L)
     return inv, info != 0
 

@@ -36,14 +36,30 @@ def as_tensor(x: Any, name: str, dtype=None, device=None) -> Tensor:
             raise ValueError(f"{name} is on {x.device} but the other inputs are on {device}")
         t = x
     else:
-        try:
-            arr = np.asarray(x, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise TypeError(f"{name} must be a tensor or an array of numbers, got {type(x).__name__}") from exc
+        arr = _numbers(x, name)
         t = torch.as_tensor(arr, dtype=dtype or torch.float64, device=device)
     if not torch.isfinite(t).all():
         raise ValueError(f"{name} must be finite, got NaN or inf")
     return t
+
+
+def _numbers(x: Any, name: str) -> np.ndarray:
+    """A float64 array of ``x``; strings ("300"), booleans and other objects are refused, also inside lists."""
+    if not isinstance(x, np.ndarray):
+        try:
+            items = np.asarray(x, dtype=object)
+        except ValueError as exc:  # ragged nesting
+            raise TypeError(f"{name} must be a tensor or an array of numbers: {exc}") from None
+        for v in items.flat:
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)):
+                raise TypeError(f"{name} must hold numbers, got {type(v).__name__} {v!r:.30}")
+        x = np.asarray(x)
+    if x.dtype.kind not in "iuf":
+        raise TypeError(f"{name} must hold numbers, got an array of {x.dtype}")
+    try:
+        return x.astype(np.float64)
+    except OverflowError:
+        raise ValueError(f"{name} must be finite, got a number out of the float64 range") from None
 
 
 def check_batch(t: Tensor, name: str, trailing: tuple, B: int | None) -> Tensor:
