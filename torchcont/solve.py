@@ -125,6 +125,13 @@ def _without_autograd(fn):
         model = signature.bind_partial(*args, **kwargs).arguments.get("model", "vc")
         if torch.is_inference_mode_enabled() or model != "vc":
             return fn(*args, **kwargs)
+        if torch.is_grad_enabled():  # inputs that require grad: implicit gradients (torchcont.implicit)
+            from . import implicit
+
+            bound = signature.bind(*args, **kwargs)
+            bound.apply_defaults()
+            if implicit.needs_grad(bound.arguments):
+                return implicit.differentiate(fn.__name__, run, dict(bound.arguments))
         with torch.inference_mode():
             sol = fn(*args, **kwargs)
         fields = {f.name: getattr(sol, f.name) for f in dataclasses.fields(sol)}

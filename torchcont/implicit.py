@@ -1,0 +1,501 @@
+"""Gradients of converged equilibria by implicit differentiation.
+
+A solve returns z* = (δ, y) with R(z*, θ) = 0: the node rotations δ (the chart q_j ⊗ Exp(δ_j)
+at the returned shape, so δ* = 0), the tip multiplier μ (kkt) and the forces of the active
+contacts, for inputs θ (targets, loads, rest curvature, robot tensors, cylinders). By the
+implicit function theorem dz*/dθ = −J⁻¹ ∂R/∂θ with J = ∂R/∂z at z*, so the vector–Jacobian
+product of any output o(z, θ) is
+
+    ḡ_θ = ∂o/∂θᵀ v − ∂R/∂θᵀ λ,    Jᵀλ = ∂o/∂zᵀ v        (one adjoint solve per backward pass)
+
+:func:`attach` builds z = z*.detach() + A(J, R(z*, θ)), where A's forward is zero and its backward
+maps g ↦ −J⁻ᵀg: the outputs keep the solver's values and autograd does the rest (R is the torch
+residual of :mod:`torchcont.residuals`, evaluated with the inputs' own tensors).
+
+Contacts (Sect. 2.4): the contact set the solver ended with (multipliers > 0) is held fixed. Each
+active contact is an equality row φ_k(r_c) = 0 on the exact cylinder (not its tangent plane) and
+its force f·∇φ_k(r_c) acts at r_c, the node or the closest point of the segment (closed form for
+the side of a cylinder), so that a cylinder's point, direction and radius are inputs like any other.
+
+Robot parameters are Python floats in :class:`~torchcont.Robot`; :func:`parametrize` returns a
+Robot that also carries tensors for some of them (their values are the floats, so validation and
+the solver are unchanged) and gradients flow to those tensors.
+
+Example:
+    >>> import torch, torchcont as tc
+    >>> target = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64, requires_grad=True)
+    >>> sol = tc.solve(tc.Robot.paper(), target)
+    >>> sol.tip_force.sum().backward()
+    >>> target.grad.shape
+    torch.Size([1, 3])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from . import quaternion as quat
+from . import rod
+from .lm import Status
+from .obstacles import Cylinders
+from .residuals import RodProblem, State
+from .robot import Robot
+
+__all__ = ["TensorRobot", "parametrize", "PARAMETERS"]
+
+# Robot fields that may carry a tensor, and their shapes.
+PARAMETERS = {
+    "bending_stiffness": (),
+    "torsional_stiffness": (),
+    "weight_per_length": (),
+    "base_position": (3,),
+    "base_quaternion": (4,),
+}
+ACTIVE_FORCE = 1e-9  # a contact whose multiplier is above this × F_ref is in the active set
+JVP_CHUNK = 16  # columns of the Jacobian per vectorised forward-mode pass (bounds memory)
+
+
+@dataclasses.dataclass(frozen=True)
+class TensorRobot(Robot):
+    """A :class:`~torchcont.Robot` whose ``tensors`` give some parameters as (differentiable) tensors.
+
+    Build it with :func:`parametrize`. The float fields hold the tensors' values, so everything
+    that takes a Robot takes it; :func:`torchcont.solve` and :func:`torchcont.equilibrium` give
+    gradients with respect to the tensors.
+    """
+
+    tensors: Mapping[str, Tensor] = dataclasses.field(default_factory=dict, compare=False, repr=False)
+
+    def to_dict(self) -> dict:
+        out = super().to_dict()
+        out.pop("tensors", None)
+        return out
+
+
+def parametrize(robot: Robot, **tensors: Tensor) -> TensorRobot:
+    """``robot`` with some parameters given as tensors, for gradients through solves.
+
+    Args:
+        robot: the robot.
+        **tensors: any of ``bending_stiffness`` (N·mm², 0-d), ``torsional_stiffness`` (N·mm², 0-d),
+            ``weight_per_length`` (N/mm, 0-d), ``base_position`` (3,) mm, ``base_quaternion`` (4,)
+            (normalised inside). Floating-point tensors, usually with ``requires_grad=True``.
+
+    Returns:
+        A :class:`TensorRobot` whose float fields are the tensors' values.
+
+    Raises:
+        ValueError: an unknown name or a wrong shape. TypeError: not a floating-point tensor.
+
+    Example:
+        >>> import torch, torchcont as tc
+        >>> EI = torch.tensor(2e4, dtype=torch.float64, requires_grad=True)
+        >>> robot = tc.implicit.parametrize(tc.Robot.paper(), bending_stiffness=EI)
+        >>> robot.EI
+        20000.0
+    """
+    values: dict[str, Any] = {}
+    for name, t in tensors.items():
+        if name not in PARAMETERS:
+            raise ValueError(f"parametrize takes {sorted(PARAMETERS)}, got {name!r}")
+        if not isinstance(t, Tensor) or not t.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point tensor, got {type(t).__name__}")
+        if tuple(t.shape) != PARAMETERS[name]:
+            raise ValueError(f"{name} must have shape {PARAMETERS[name]}, got {tuple(t.shape)}")
+        v = t.detach().cpu().tolist()
+        values[name] = tuple(v) if isinstance(v, list) else v
+    base = {f.name: getattr(robot, f.name) for f in dataclasses.fields(Robot)}
+    base.update(values)
+    return TensorRobot(**base, tensors=dict(tensors))
+
+
+# ------------------------------------------------------------------------------------------------
+# Which inputs need a gradient
+# ------------------------------------------------------------------------------------------------
+
+
+def _grad_tensors(x: Any) -> list[Tensor]:
+    if isinstance(x, Tensor):
+        return [x] if x.requires_grad else []
+    if isinstance(x, Cylinders):
+        return [t for t in (x.point, x.direction, x.radius, x.half_length) if t.requires_grad]
+    if isinstance(x, TensorRobot):
+        return [t for t in x.tensors.values() if t.requires_grad]
+    return []
+
+
+def needs_grad(arguments: Mapping[str, Any]) -> bool:
+    """True when grad mode is on and an input of a solve requires a gradient."""
+    if not torch.is_grad_enabled():
+        return False
+    names = ("robot", "targets", "tip_force", "tip_moment", "rest_curvature", "obstacles")
+    return any(_grad_tensors(arguments.get(k)) for k in names)
+
+
+def _detached(x: Any) -> Any:
+    if isinstance(x, Tensor):
+        return x.detach()
+    if isinstance(x, Cylinders):
+        return Cylinders._derived(
+            x.point.detach(), x.direction.detach(), x.radius.detach(), x.half_length.detach(), x.mask
+        )
+    return x
+
+
+def differentiate(name: str, fn, arguments: dict) -> Any:
+    """Run the solver entry point ``fn`` on detached inputs and attach implicit gradients."""
+    if arguments.get("formulation", "kkt") != "kkt":
+        raise ValueError(f"gradients need formulation='kkt', got {arguments['formulation']!r}")
+    sol = fn(**{k: _detached(v) for k, v in arguments.items()})
+    return attach(name, sol, arguments)
+
+
+# ------------------------------------------------------------------------------------------------
+# The residual as a function of the unknowns and the inputs
+# ------------------------------------------------------------------------------------------------
+
+
+class _Adjoint(torch.autograd.Function):
+    """Zero forward; backward g ↦ −J⁻ᵀg (J constant). Samples marked bad get zero gradients."""
+
+    @staticmethod
+    def forward(ctx, J: Tensor, good: Tensor, r: Tensor) -> Tensor:
+        ctx.save_for_backward(J, good)
+        return torch.zeros_like(r)
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        J, good = ctx.saved_tensors
+        eye = torch.eye(J.shape[-1], dtype=J.dtype, device=J.device)
+        A = torch.where(good[:, None, None], J.mT, eye)
+        lam, info = torch.linalg.solve_ex(A, torch.where(good[:, None], g, torch.zeros_like(g))[..., None])
+        lam = torch.where((good & (info == 0))[:, None], lam[..., 0], torch.zeros_like(g))
+        return None, None, -lam
+
+
+@dataclasses.dataclass
+class _Inputs:
+    """Non-dimensional problem data as tensors (possibly requiring grad), batch B."""
+
+    formulation: str
+    n: int
+    L: float
+    F_ref: Tensor  # (B,) detached: the solver's scale
+    stiffness: Tensor  # (B, 3)
+    gravity_forces: Tensor  # (B, n, 3)
+    q0: Tensor  # (B, 4)
+    base: Tensor  # (B, 3) mm
+    target: Tensor | None = None  # (B, 3) units of L relative to the base
+    tip_force: Tensor | None = None  # (B, 3) / F_ref
+    tip_moment: Tensor | None = None
+    rest: Tensor | None = None  # (B, n, 3) ω0·L
+    cyl: Cylinders | None = None  # non-dimensional, relative to the base, inflated
+
+
+def _robot_inputs(robot: Robot, B: int, dtype, device):
+    tensors = robot.tensors if isinstance(robot, TensorRobot) else {}
+
+    def get(name: str, value) -> Tensor:
+        t = tensors.get(name)
+        if t is None:
+            return torch.as_tensor(value, dtype=dtype, device=device)
+        return t.to(dtype=dtype, device=device)
+
+    EI = get("bending_stiffness", robot.EI)
+    GJ = get("torsional_stiffness", robot.GJ)
+    w = get("weight_per_length", robot.weight_per_length)
+    base = get("base_position", robot.base_position).expand(B, 3)
+    qb = get("base_quaternion", robot.base_quaternion)
+    qb = (qb / qb.norm()).expand(B, 4)
+    return EI, GJ, w, base, qb
+
+
+def _gravity_forces(n: int, w: Tensor, L: float, g: Tensor) -> Tensor:
+    """Φ of the weight alone (1, n, 3), N: the lumped weights of :func:`rod.node_weights`, differentiable in w."""
+    lump = torch.full((n,), L / n, dtype=g.dtype, device=g.device)
+    lump[-1] *= 0.5
+    below = torch.flip(torch.cumsum(torch.flip(lump, [0]), 0), [0])
+    return -(w * below)[None, :, None] * g
+
+
+def _inputs(name: str, sol, args: Mapping[str, Any]) -> _Inputs:
+    robot: Robot = args["robot"]
+    n = int(args["n_elements"])
+    q = sol.quaternions
+    B, dtype, device = q.shape[0], q.dtype, q.device
+    L = robot.length
+    EI, GJ, w, base, qb = _robot_inputs(robot, B, dtype, device)
+    g = torch.tensor(robot.gravity, dtype=dtype, device=device)
+
+    def batch(x, trailing) -> Tensor | None:
+        if x is None:
+            return None
+        t = x if isinstance(x, Tensor) else torch.as_tensor(x, dtype=dtype, device=device)
+        t = t.to(dtype)
+        if tuple(t.shape) == trailing:
+            t = t[None]
+        return t.expand(B, *trailing)
+
+    rest = batch(args.get("rest_curvature"), (n, 3))
+    f = tau = None
+    if name == "solve":
+        F_ref = torch.full((B,), robot.EI / L**2 + robot.weight_per_length * L, dtype=dtype, device=device)
+    else:
+        f = batch(args.get("tip_force"), (3,))
+        tau = batch(args.get("tip_moment"), (3,))
+        f = f if f is not None else q.new_zeros(B, 3)
+        tau = tau if tau is not None else q.new_zeros(B, 3)
+        F_ref = robot.EI / L**2 + robot.weight_per_length * L + f.detach().norm(dim=-1) + tau.detach().norm(dim=-1) / L
+        if rest is not None:
+            F_ref = F_ref + robot.EI * rest.detach().norm(dim=-1).amax(-1) / L
+    scale = F_ref[:, None] * L * L
+    inp = _Inputs(
+        formulation="kkt" if name == "solve" else "forward",
+        n=n,
+        L=L,
+        F_ref=F_ref,
+        stiffness=torch.stack((EI, EI, GJ)).expand(B, 3) / scale,
+        gravity_forces=_gravity_forces(n, w, L, g) / F_ref[:, None, None],
+        q0=qb,
+        base=base,
+        rest=None if rest is None else rest * L,
+    )
+    if name == "solve":
+        inp.target = (batch(args["targets"], (3,)) - base) / L
+    else:
+        inp.tip_force = f / F_ref[:, None]
+        inp.tip_moment = tau / (F_ref[:, None] * L)
+    obstacles = args.get("obstacles")
+    if obstacles is not None and not (isinstance(obstacles, (tuple, list)) and len(obstacles) == 0):
+        from .obstacles import as_cylinders
+
+        c = as_cylinders(obstacles, B, dtype, device)
+        if c is not None:
+            direction = c.direction / c.direction.norm(dim=-1, keepdim=True)
+            inp.cyl = Cylinders._derived(
+                (c.point - base[:, None]) / L,
+                direction,
+                (c.radius + 0.5 * robot.diameter) / L,
+                c.half_length / L,
+                c.mask,
+            )
+    return inp
+
+
+@dataclasses.dataclass
+class _Contacts:
+    """The active contact set, M slots per sample: obstacle k, candidate c (as in contact.py)."""
+
+    k: Tensor  # (B, M) long
+    c: Tensor  # (B, M) long: c < n is node c+1, c ≥ n the interior of segment c − n
+    on: Tensor  # (B, M) bool
+    f: Tensor  # (B, M) force magnitude at the solution, units of F_ref
+
+
+def _active_contacts(sol, F_ref: Tensor, n: int) -> _Contacts | None:
+    lam = sol.contact_multipliers  # (B, K, 2n), N
+    if lam.numel() == 0:
+        return None
+    B, K, C = lam.shape
+    flat = (lam / F_ref[:, None, None]).reshape(B, K * C)
+    on = flat > ACTIVE_FORCE
+    M = int(on.sum(1).max())
+    if M == 0:
+        return None
+    order = torch.argsort((~on).to(torch.int8), dim=1, stable=True)[:, :M]
+    sel = on.gather(1, order)
+    return _Contacts(order // C, order % C, sel, torch.where(sel, flat.gather(1, order), torch.zeros_like(sel, dtype=flat.dtype)))
+
+
+def _gather_cyl(cyl: Cylinders, k: Tensor):
+    """Cylinder k (B, M) of each slot: point, direction (B, M, 3), radius, half_length (B, M)."""
+    idx3 = k[..., None].expand(*k.shape, 3)
+    return cyl.point.gather(1, idx3), cyl.direction.gather(1, idx3), cyl.radius.gather(1, k), cyl.half_length.gather(1, k)
+
+
+def _phi_normal(x: Tensor, p: Tensor, a: Tensor, R: Tensor, H: Tensor) -> tuple[Tensor, Tensor]:
+    """Signed distance (…) and outward normal (…, 3) of cylinders (p, a, R, H) at points x (the
+    formulas of :func:`torchcont.obstacles.signed_distance`, differentiable)."""
+    v = x - p
+    s = (v * a).sum(-1)
+    radial = v - s[..., None] * a
+    rho = radial.norm(dim=-1).clamp_min(1e-300)
+    e_r = radial / rho[..., None]
+    dr, da = rho - R, s.abs() - H
+    e_a = torch.where(s[..., None] >= 0, a, -a)
+    corner = (dr > 0) & (da > 0)
+    dr_p, da_p = dr.clamp_min(0), da.clamp_min(0)
+    outside = torch.sqrt(dr_p * dr_p + da_p * da_p).clamp_min(1e-300)
+    phi = torch.where(corner, outside, torch.maximum(dr, da))
+    nc = (dr_p[..., None] * e_r + da_p[..., None] * e_a) / outside[..., None]
+    normal = torch.where(corner[..., None], nc, torch.where((dr >= da)[..., None], e_r, e_a))
+    return phi, normal
+
+
+def _contact_geometry(inp: _Inputs, con: _Contacts, d: Tensor):
+    """Weights W (B, M, n), segment parameter t (B, M), gap φ (B, M), normal (B, M, 3) of each slot."""
+    n = inp.n
+    r = torch.cat((torch.zeros_like(d[:, :1]), torch.cumsum(d, 1)), 1)  # nodes rel. base (B, n+1, 3)
+    seg = con.c >= n
+    e = torch.where(seg, con.c - n, con.c)
+    p, a, R, H = _gather_cyl(inp.cyl, con.k)
+    idx3 = e[..., None].expand(*e.shape, 3)
+    ra, de = r.gather(1, idx3), d.gather(1, idx3)
+    # closest point of the segment's line to the axis (the side of the cylinder), clamped inside
+    va = ra - p
+    rva = va - (va * a).sum(-1, keepdim=True) * a
+    rab = de - (de * a).sum(-1, keepdim=True) * a
+    t_seg = (-(rva * rab).sum(-1) / (rab * rab).sum(-1).clamp_min(1e-300)).clamp(0.0, 1.0)
+    t = torch.where(seg, t_seg, torch.ones_like(t_seg))
+    el = torch.arange(n, device=d.device)
+    W = torch.where(el == e[..., None], t[..., None], (el < e[..., None]).to(d.dtype))
+    x = ra + t[..., None] * de
+    phi, normal = _phi_normal(x, p, a, R, H)
+    return W, t, e, phi, normal
+
+
+class _Residual:
+    """R(z; θ) (B, N) with z = (δ (B, 3n), y (B, h), f (B, M)) at the solver's shape q*."""
+
+    def __init__(self, inp: _Inputs, q_star: Tensor, y_star: Tensor, con: _Contacts | None) -> None:
+        self.inp, self.q_star, self.con = inp, q_star[:, 1:].detach(), con
+        self.n = inp.n
+        self.h = 3 if inp.formulation == "kkt" else 0
+        self.M = 0 if con is None else con.k.shape[1]
+        self.z_star = torch.cat(
+            (q_star.new_zeros(q_star.shape[0], 3 * self.n), y_star[:, : self.h].detach())
+            + (() if con is None else (con.f,)),
+            dim=1,
+        )
+
+    def split(self, z: Tensor):
+        n3, h = 3 * self.n, self.h
+        return z[:, :n3].unflatten(1, (self.n, 3)), z[:, n3 : n3 + h], z[:, n3 + h :]
+
+    def quaternions(self, z: Tensor) -> Tensor:
+        delta = self.split(z)[0]
+        qf = quat.multiply(self.q_star, quat.exp_map(delta))
+        qf = qf / qf.norm(dim=-1, keepdim=True)
+        return torch.cat((self.inp.q0[:, None], qf), dim=1)
+
+    def __call__(self, z: Tensor, inp: _Inputs | None = None):
+        """(R (B, N), extras) at z; extras hold the contact geometry for the outputs."""
+        inp = inp or self.inp
+        _, y, f = self.split(z)
+        q = self.quaternions(z) if inp is self.inp else self._with_q0(z, inp)
+        problem = RodProblem(
+            formulation=inp.formulation,
+            n=inp.n,
+            stiffness=inp.stiffness,
+            gravity_forces=inp.gravity_forces,
+            target=inp.target,
+            tip_force=inp.tip_force,
+            tip_moment=inp.tip_moment,
+            rest_curvature=inp.rest,
+        )
+        state = State(q, y)
+        forces = problem.element_forces(state)
+        extras = None
+        if self.M:
+            d = _displacements(q, 1.0 / inp.n)  # torch, not the compiled kernel: dual numbers pass
+            W, t, e, phi, normal = _contact_geometry(inp, self.con, d)
+            fm = torch.where(self.con.on, f, torch.zeros_like(f))
+            forces = forces - torch.einsum("bce,bc,bck->bek", W, fm, normal)  # Eqs. 34–36
+            rows = torch.where(self.con.on, phi, f)  # φ = 0 where active; f = 0 in empty slots
+            extras = (t, e, fm, normal)
+        tt = rod.TangentTerms(q, 1.0 / inp.n, inp.stiffness, forces, inp.rest, False)
+        Fn, Ft = problem._residual(state, tt)
+        parts = [Fn.flatten(1), Ft]
+        if self.M:
+            parts.append(rows)
+        return torch.cat(parts, dim=1), extras
+
+    def _with_q0(self, z: Tensor, inp: _Inputs) -> Tensor:
+        q = self.quaternions(z)
+        return torch.cat((inp.q0[:, None], q[:, 1:]), dim=1)
+
+    def jacobian(self) -> Tensor:
+        """∂R/∂z at z* (B, N, N), by forward-mode autograd (vectorised over columns)."""
+        inp = _detach_inputs(self.inp)
+        z0 = self.z_star.detach()
+        N = z0.shape[1]
+        B = z0.shape[0]
+
+        def column(v: Tensor) -> Tensor:
+            return torch.func.jvp(lambda z: self(z, inp)[0], (z0,), (v,))[1]
+
+        basis = torch.eye(N, dtype=z0.dtype, device=z0.device)[:, None, :].expand(N, B, N)
+        cols = torch.func.vmap(column, chunk_size=JVP_CHUNK)(basis)  # (N, B, N_out)
+        return cols.permute(1, 2, 0)
+
+
+def _displacements(q: Tensor, lr: float) -> Tensor:
+    _, S = rod.bases(q.dtype, q.device)
+    a, b = q[:, :-1], q[:, 1:]
+    Sa = torch.einsum("kij,bnj->bnki", S, a)
+    Sb = torch.einsum("kij,bnj->bnki", S, b)
+    quad = (a[:, :, None, :] * (Sa + Sb)).sum(-1) + (b[:, :, None, :] * Sb).sum(-1)
+    return quad * (lr / 3.0)
+
+
+def _detach_inputs(inp: _Inputs) -> _Inputs:
+    kw = {}
+    for f in dataclasses.fields(inp):
+        v = getattr(inp, f.name)
+        kw[f.name] = _detached(v)
+    return _Inputs(**kw)
+
+
+# ------------------------------------------------------------------------------------------------
+# Attaching the gradients to a Solution
+# ------------------------------------------------------------------------------------------------
+
+
+def attach(name: str, sol, args: Mapping[str, Any]):
+    """``sol`` with positions, quaternions, tip_force, contact_forces, curvature and tip_error
+    replaced by tensors of the same values that carry implicit gradients to the inputs in ``args``
+    (the bound arguments of :func:`torchcont.solve` (``name="solve"``) or :func:`torchcont.equilibrium`).
+
+    Samples that did not converge (or are INFEASIBLE) get zero gradients.
+    """
+    inp = _inputs(name, sol, args)
+    # the solver's y at the end: μ = −tip_force/F_ref (kkt)
+    y_star = -sol.tip_force.detach() / inp.F_ref[:, None] if name == "solve" else sol.tip_force.new_zeros(len(sol), 0)
+    con = None
+    if inp.cyl is not None:
+        con = _active_contacts(sol, inp.F_ref, inp.n)
+    res = _Residual(inp, sol.quaternions, y_star, con)
+    good = sol.status == int(Status.CONVERGED)
+    with torch.enable_grad():
+        J = res.jacobian()
+        R, _ = res(res.z_star, inp)
+        z = res.z_star + _Adjoint.apply(J, good, R)
+        # outputs as functions of z and the inputs (their values are the solver's)
+        _, extras = res(z, inp)
+        q = res.quaternions(z)
+        n, L = inp.n, inp.L
+        d = _displacements(q, L / n)
+        pos = torch.cat((inp.base[:, None], inp.base[:, None] + torch.cumsum(d, 1)), 1)
+        out = {"positions": pos, "quaternions": q, "curvature": rod.curvature(q, L / n)}
+        if name == "solve":
+            out["tip_force"] = -res.split(z)[1] * inp.F_ref[:, None]
+            target = args["targets"]
+            target = target if isinstance(target, Tensor) else torch.as_tensor(target, dtype=q.dtype)
+            out["tip_error"] = (pos[:, -1] - target.to(q.dtype).reshape(-1, 3)).norm(dim=-1)
+        else:
+            out["tip_force"] = inp.tip_force * inp.F_ref[:, None]
+        if extras is not None:
+            t, e, fm, normal = extras
+            force = (fm * inp.F_ref[:, None])[..., None] * normal  # (B, M, 3), N
+            seg = res.con.c >= n
+            lo = torch.where(seg, 1.0 - t, torch.zeros_like(t))[..., None] * force
+            nodes = q.new_zeros(len(sol), n + 1, 3)
+            nodes = nodes.scatter_add(1, e[..., None].expand(-1, -1, 3), lo)
+            nodes = nodes.scatter_add(1, (e + 1)[..., None].expand(-1, -1, 3), force - lo)
+            out["contact_forces"] = nodes
+    return dataclasses.replace(sol, **out)
