@@ -138,6 +138,8 @@ def needs_grad(arguments: Mapping[str, Any]) -> bool:
 
 
 def _detached(x: Any) -> Any:
+    if isinstance(x, TensorRobot):  # the solver takes the floats
+        return Robot(**{f.name: getattr(x, f.name) for f in dataclasses.fields(Robot)})
     if isinstance(x, Tensor):
         return x.detach()
     if isinstance(x, Cylinders):
@@ -309,13 +311,20 @@ def _active_contacts(sol, F_ref: Tensor, n: int) -> _Contacts | None:
         return None
     order = torch.argsort((~on).to(torch.int8), dim=1, stable=True)[:, :M]
     sel = on.gather(1, order)
-    return _Contacts(order // C, order % C, sel, torch.where(sel, flat.gather(1, order), torch.zeros_like(sel, dtype=flat.dtype)))
+    return _Contacts(
+        order // C, order % C, sel, torch.where(sel, flat.gather(1, order), torch.zeros_like(sel, dtype=flat.dtype))
+    )
 
 
 def _gather_cyl(cyl: Cylinders, k: Tensor):
     """Cylinder k (B, M) of each slot: point, direction (B, M, 3), radius, half_length (B, M)."""
     idx3 = k[..., None].expand(*k.shape, 3)
-    return cyl.point.gather(1, idx3), cyl.direction.gather(1, idx3), cyl.radius.gather(1, k), cyl.half_length.gather(1, k)
+    return (
+        cyl.point.gather(1, idx3),
+        cyl.direction.gather(1, idx3),
+        cyl.radius.gather(1, k),
+        cyl.half_length.gather(1, k),
+    )
 
 
 def _phi_normal(x: Tensor, p: Tensor, a: Tensor, R: Tensor, H: Tensor) -> tuple[Tensor, Tensor]:

@@ -1,0 +1,165 @@
+"""Implicit gradients of solves (torchcont.implicit) against central finite differences, float64.
+
+Each test compares the gradient of a random linear functional of the outputs, projected on a
+random direction of the inputs, with the central difference of the same functional along that
+direction (one pair of solves), per sample and batched.
+"""
+
+import pytest
+import torch
+
+import torchcont as tc
+from torchcont import implicit
+
+F64 = torch.float64
+FREE_RTOL = 1e-6  # the issue's acceptance level
+CONTACT_RTOL = 1e-5  # the contact loop stops at 1e-10 mm here: the difference quotient is noisier
+CONTACT = tc.LMConfig(contact=tc.ContactConfig(penetration_tol=1e-10, gap_tol=1e-10, max_outer=60))
+
+
+def directional(fun, x0: torch.Tensor, eps: float, seed: int = 0):
+    """(autograd derivative, central difference) of fun along a random direction at x0."""
+    g = torch.Generator().manual_seed(seed)
+    v = torch.randn(x0.shape, generator=g, dtype=F64)
+    x = x0.clone().requires_grad_(True)
+    value = fun(x)
+    (grad,) = torch.autograd.grad(value, x)
+    with torch.no_grad():
+        fd = (fun(x0 + eps * v) - fun(x0 - eps * v)) / (2 * eps)
+    return float((grad * v).sum()), float(fd)
+
+
+def weights(shape, seed=1):
+    return torch.randn(shape, generator=torch.Generator().manual_seed(seed), dtype=F64)
+
+
+def outputs(sol: tc.Solution, seed=1) -> torch.Tensor:
+    """A random functional of positions, tip force and contact forces."""
+    B = len(sol)
+    return (
+        (sol.positions * weights((B, sol.positions.shape[1], 3), seed)).sum()
+        + (sol.tip_force * weights((B, 3), seed + 1)).sum()
+        + (sol.contact_forces * weights(sol.contact_forces.shape, seed + 2)).sum()
+    )
+
+
+def assert_close(a: float, b: float, rtol: float) -> None:
+    assert abs(a - b) <= rtol * max(abs(b), 1e-12), (a, b)
+
+
+ROBOT = tc.Robot.paper()
+TARGETS = torch.tensor([[300.0, 50.0, -800.0], [100.0, -200.0, -850.0]], dtype=F64)
+
+
+@pytest.mark.parametrize("rows", [slice(0, 1), slice(0, 2)], ids=["one", "batched"])
+def test_inverse_targets(rows):
+    P = TARGETS[rows]
+    a, b = directional(lambda x: outputs(tc.solve(ROBOT, x)), P, 1e-3)
+    assert_close(a, b, FREE_RTOL)
+
+
+def test_forward_tip_force_and_moment():
+    x0 = torch.tensor([[0.02, 0.01, 0.0, 2.0, 1.0, 0.5], [-0.01, 0.03, 0.01, -1.0, 0.5, 0.2]], dtype=F64)
+
+    def fun(x):
+        sol = tc.equilibrium(ROBOT, tip_force=x[:, :3], tip_moment=x[:, 3:])
+        assert bool(sol.converged.all())
+        return outputs(sol)
+
+    a, b = directional(fun, x0, 1e-5)
+    assert_close(a, b, FREE_RTOL)
+
+
+def test_forward_rest_curvature_through_airbag_lengths():
+    from torchcont.actuation import geometry
+
+    lengths0 = 67.5 + 8.0 * weights((2, ROBOT.n_sections, 3), seed=5)
+
+    def fun(lengths):
+        rest = geometry.rest_curvature(ROBOT, lengths, n_elements=20)
+        return outputs(tc.equilibrium(ROBOT, rest_curvature=rest))
+
+    a, b = directional(fun, lengths0, 1e-3)
+    assert_close(a, b, FREE_RTOL)
+
+
+@pytest.mark.parametrize("kind", ["solve", "equilibrium"])
+def test_robot_parameters(kind):
+    x0 = torch.tensor([2.0, 4.0, 1.5, 0.1, 0.2, 0.3, 0.0, 1.0, 0.05, 0.0], dtype=F64)
+
+    def fun(p):
+        robot = implicit.parametrize(
+            ROBOT,
+            bending_stiffness=p[0] * 1e4,
+            weight_per_length=p[1] * 1e-3,
+            torsional_stiffness=p[2] * 1e4,
+            base_position=p[3:6] * 100,
+            base_quaternion=p[6:10],
+        )
+        if kind == "solve":
+            return outputs(tc.solve(robot, TARGETS))
+        return outputs(tc.equilibrium(robot, tip_force=torch.tensor([[0.01, 0.02, 0.0]], dtype=F64)))
+
+    a, b = directional(fun, x0, 1e-5)
+    assert_close(a, b, FREE_RTOL)
+
+
+def _cylinder_solve(x: torch.Tensor) -> tc.Solution:
+    """x (B, 7): target (3), axis point (3), radius; axis direction of the paper's E3.1."""
+    B = x.shape[0]
+    cyl = tc.Cylinders.from_tensors(
+        x[:, None, 3:6], torch.tensor([0.0, 1.0, 1.42], dtype=F64).expand(B, 1, 3), x[:, 6:7]
+    )
+    return tc.solve(ROBOT, x[:, :3], obstacles=cyl, config=CONTACT)
+
+
+@pytest.mark.parametrize("rows", [[0], [1], [0, 1]], ids=["first", "second", "batched"])
+def test_contact_touching(rows):
+    P = torch.tensor([[-50.0, 200.0, -500.0], [40.0, 100.0, -850.0]], dtype=F64)[rows]
+    x0 = torch.cat((P, torch.tensor([0.0, 0.0, -377.9, 70.0], dtype=F64).expand(len(rows), 4)), 1)
+    sol = _cylinder_solve(x0)
+    assert bool(sol.converged.all()) and bool((sol.contact_forces.norm(dim=-1) > 0).any(1).all())
+    a, b = directional(lambda x: outputs(_cylinder_solve(x)), x0, 1e-3)
+    assert_close(a, b, CONTACT_RTOL)
+
+
+def test_contact_not_touching():
+    x0 = torch.tensor([[300.0, 50.0, -800.0, 500.0, 0.0, -377.9, 70.0]], dtype=F64)
+    sol = _cylinder_solve(x0)
+    assert bool(sol.converged.all()) and float(sol.contact_forces.abs().max()) == 0.0
+    x = x0.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(outputs(_cylinder_solve(x)), x)
+    assert float(g[0, 3:].abs().max()) == 0.0  # a cylinder that is not touched has no influence
+    a, b = directional(lambda x: outputs(_cylinder_solve(x)), x0, 1e-3)
+    assert_close(a, b, FREE_RTOL)
+
+
+def test_no_grad_inputs_return_plain_tensors():
+    sol = tc.solve(ROBOT, TARGETS)
+    assert not sol.positions.requires_grad
+
+
+def test_unconverged_samples_get_zero_gradient():
+    # the second target is out of reach: INFEASIBLE, its gradient is zero, the first one's is not
+    P = torch.tensor([[300.0, 50.0, -800.0], [0.0, 0.0, -1200.0]], dtype=F64, requires_grad=True)
+    sol = tc.solve(ROBOT, P)
+    assert sol.status.tolist()[1] == int(tc.Status.INFEASIBLE)
+    (g,) = torch.autograd.grad(sol.positions.sum(), P)
+    assert float(g[1].abs().max()) == 0.0 and float(g[0].abs().max()) > 0
+
+
+def test_parametrize_validation():
+    with pytest.raises(ValueError, match="parametrize takes"):
+        implicit.parametrize(ROBOT, young_modulus=torch.tensor(1.0))
+    with pytest.raises(ValueError, match=r"must have shape \(3,\)"):
+        implicit.parametrize(ROBOT, base_position=torch.zeros(2))
+    with pytest.raises(TypeError, match="floating-point tensor"):
+        implicit.parametrize(ROBOT, bending_stiffness=3.0)
+    robot = implicit.parametrize(ROBOT, bending_stiffness=torch.tensor(5e3, dtype=F64))
+    assert isinstance(robot, tc.Robot) and robot.EI == 5e3 and "tensors" not in robot.to_dict()
+
+
+def test_paper_formulation_refused():
+    P = TARGETS.clone().requires_grad_(True)
+    with pytest.raises(ValueError, match="formulation='kkt'"):
+        tc.solve(ROBOT, P, formulation="paper")
