@@ -39,8 +39,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from . import banded, rod
 from . import quaternion as quat
-from . import rod
 from .lm import Status
 from .obstacles import Cylinders
 from .residuals import RodProblem, State
@@ -208,21 +208,22 @@ def _robot_inputs(robot: Robot, B: int, dtype, device):
             return torch.as_tensor(value, dtype=dtype, device=device)
         return t.to(dtype=dtype, device=device)
 
-    EI = get("bending_stiffness", robot.EI)
-    GJ = get("torsional_stiffness", robot.GJ)
-    w = get("weight_per_length", robot.weight_per_length)
+    # each tensor is one value, or one per sample (leading B: calibration's per-sample Jacobians)
+    EI = get("bending_stiffness", robot.EI).expand(B)
+    GJ = get("torsional_stiffness", robot.GJ).expand(B)
+    w = get("weight_per_length", robot.weight_per_length).expand(B)
     base = get("base_position", robot.base_position).expand(B, 3)
     qb = get("base_quaternion", robot.base_quaternion)
-    qb = (qb / qb.norm()).expand(B, 4)
+    qb = (qb / qb.norm(dim=-1, keepdim=True)).expand(B, 4)
     return EI, GJ, w, base, qb
 
 
 def _gravity_forces(n: int, w: Tensor, L: float, g: Tensor) -> Tensor:
-    """Φ of the weight alone (1, n, 3), N: the lumped weights of :func:`rod.node_weights`, differentiable in w."""
+    """Φ of the weight alone (B, n, 3), N, for w (B,): the lumped weights of :func:`rod.node_weights`."""
     lump = torch.full((n,), L / n, dtype=g.dtype, device=g.device)
     lump[-1] *= 0.5
     below = torch.flip(torch.cumsum(torch.flip(lump, [0]), 0), [0])
-    return -(w * below)[None, :, None] * g
+    return -(w[:, None] * below)[:, :, None] * g
 
 
 def _inputs(name: str, sol, args: Mapping[str, Any]) -> _Inputs:
@@ -261,7 +262,7 @@ def _inputs(name: str, sol, args: Mapping[str, Any]) -> _Inputs:
         n=n,
         L=L,
         F_ref=F_ref,
-        stiffness=torch.stack((EI, EI, GJ)).expand(B, 3) / scale,
+        stiffness=torch.stack((EI, EI, GJ), -1) / scale,
         gravity_forces=_gravity_forces(n, w, L, g) / F_ref[:, None, None],
         q0=qb,
         base=base,
@@ -429,7 +430,75 @@ class _Residual:
         return torch.cat((inp.q0[:, None], q[:, 1:]), dim=1)
 
     def jacobian(self) -> Tensor:
-        """∂R/∂z at z* (B, N, N), by forward-mode autograd (vectorised over columns)."""
+        """∂R/∂z at z* (B, N, N): the solver's analytic Jacobian (:meth:`RodProblem.evaluate`) with
+        the contacts at their points and normals, plus the terms of the points and normals that
+        move with the shape (forward-mode autograd of the contact geometry over the 3n element
+        displacements only)."""
+        inp = _detach_inputs(self.inp)
+        z0 = self.z_star.detach()
+        n, h, M = self.n, self.h, self.M
+        delta, y, f = self.split(z0)
+        q = self.quaternions(z0)
+        B = q.shape[0]
+        problem = RodProblem(
+            formulation=inp.formulation,
+            n=n,
+            stiffness=inp.stiffness,
+            gravity_forces=inp.gravity_forces,
+            target=inp.target,
+            tip_force=inp.tip_force,
+            tip_moment=inp.tip_moment,
+            rest_curvature=inp.rest,
+        )
+        if not M:
+            return banded.to_dense(problem.evaluate(State(q, y))[2])
+        on = self.con.on
+        d = _displacements(q, 1.0 / n)
+        W, t, e, phi, normal = _contact_geometry(inp, self.con, d)
+        fm = torch.where(on, f, torch.zeros_like(f))
+        zeros = torch.zeros_like(fm)
+        problem = dataclasses.replace(
+            problem,
+            contact_weights=torch.where(on[..., None], W, torch.zeros_like(W)),
+            contact_normals=torch.where(on[..., None], normal, torch.zeros_like(normal)),
+            contact_offsets=zeros,
+            contact_multipliers=zeros,
+            contact_rho=torch.ones_like(fm[:, 0]),
+            contact_frozen=on,
+        )
+        state = State(q, torch.cat((y, fm), 1))
+        J = banded.to_dense(problem.evaluate(state)[2])
+        tt = rod.TangentTerms(q, 1.0 / n, problem.stiffness, problem.element_forces(state), inp.rest, True)
+        # E[e, :, j, :] = ∂d_e/∂δ_j (B, n, 3, 3n): element e moves with nodes e (a) and e + 1 (b)
+        E = q.new_zeros(B, n, 3, n, 3)
+        el = torch.arange(n, device=q.device)
+        E[:, el, :, el] = tt.Db.permute(1, 0, 2, 3)
+        E[:, el[1:], :, el[1:] - 1] = tt.Da[:, 1:].permute(1, 0, 2, 3)
+        E = E.reshape(B, n, 3, 3 * n)
+
+        def geometry(dd: Tensor):
+            _, tc_, _, ph, nr = _contact_geometry(inp, self.con, dd)
+            return torch.cat((tc_[..., None], ph[..., None], nr), -1)  # (B, M, 5)
+
+        basis = torch.eye(3 * n, dtype=q.dtype, device=q.device).reshape(3 * n, 1, n, 3).expand(3 * n, B, n, 3)
+        G = torch.func.vmap(lambda v: torch.func.jvp(geometry, (d,), (v,))[1])(basis)  # (3n, B, M, 5)
+        G = torch.einsum("cbmk,bcj->bmkj", G, E.reshape(B, 3 * n, 3 * n))  # ∂/∂δ (B, M, 5, 3n)
+        Tdelta, Pdelta, Ndelta = G[:, :, 0], G[:, :, 1], G[:, :, 2:]
+        X = torch.einsum("bme,bekj->bmkj", W, E)  # ∂r_c/∂δ at fixed t (B, M, 3, 3n)
+        seg = (self.con.c >= n).to(q.dtype)
+        Y = E.gather(1, e[..., None, None].expand(B, M, 3, 3 * n)) * seg[..., None, None]  # ∂²r_c/∂t∂δ
+        nY = torch.einsum("bmk,bmkj->bmj", normal, Y)
+        corr = torch.einsum("bm,bmki,bmkj->bij", fm, X, Ndelta) + torch.einsum("bm,bmi,bmj->bij", fm, nY, Tdelta)
+        n3 = 3 * n
+        J[:, :n3, :n3] -= corr
+        rows = slice(n3 + h, n3 + h + M)
+        J[:, rows, :] = 0.0
+        J[:, rows, :n3] = torch.where(on[..., None], Pdelta, torch.zeros_like(Pdelta))
+        J[:, rows, n3 + h :] = torch.diag_embed((~on).to(q.dtype))
+        return J
+
+    def jacobian_autograd(self) -> Tensor:
+        """∂R/∂z at z* (B, N, N) by forward-mode autograd of the whole residual (slow; tests)."""
         inp = _detach_inputs(self.inp)
         z0 = self.z_star.detach()
         N = z0.shape[1]
