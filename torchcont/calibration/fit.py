@@ -1,0 +1,376 @@
+"""Least-squares calibration of the model to measured poses, over implicit gradients.
+
+The model of a measurement: airbag lengths → rest curvature (Eq. G2 of docs/actuation.md, with
+the fitted airbag offset ρ_a) → forward equilibrium under gravity and the tip load
+(:func:`torchcont.equilibrium`) → tip and marker positions. Its Jacobian with respect to the
+parameters comes from :mod:`torchcont.implicit` (one backward pass per measured coordinate,
+every sample with its own copy of the parameters). ``scipy.optimize.least_squares`` (trust-region
+reflective) fits the residuals (predicted − measured)/σ within bounds, optionally with a robust loss.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .. import implicit, quaternion
+from ..actuation.geometry import AirbagGeometry
+from ..lm import Status
+from ..robot import Robot
+from ..solve import Solution, equilibrium
+from .format import Measurements
+
+
+@dataclasses.dataclass(frozen=True)
+class Parameter:
+    """A fitted parameter: ``log`` ones are fitted as log(p/p_nominal), the others as (p − p_nominal)/scale."""
+
+    name: str
+    unit: str
+    log: bool
+    scale: float = 1.0
+    bounds: tuple[float, float] = (-math.inf, math.inf)  # in the fitted variable
+
+
+PARAMETERS = {
+    p.name: p
+    for p in (
+        Parameter("bending_stiffness", "N·mm²", True, bounds=(math.log(0.05), math.log(20.0))),
+        Parameter("torsional_stiffness", "N·mm²", True, bounds=(math.log(0.05), math.log(20.0))),
+        Parameter("weight_per_length", "N/mm", True, bounds=(math.log(0.1), math.log(10.0))),
+        Parameter("radial_offset", "mm", True, bounds=(math.log(0.25), math.log(4.0))),
+        Parameter("base_x", "mm", False, 10.0, (-10.0, 10.0)),
+        Parameter("base_y", "mm", False, 10.0, (-10.0, 10.0)),
+        Parameter("base_z", "mm", False, 10.0, (-10.0, 10.0)),
+        Parameter("base_tilt_x", "rad", False, 0.1, (-3.0, 3.0)),
+        Parameter("base_tilt_y", "rad", False, 0.1, (-3.0, 3.0)),
+    )
+}
+DEFAULT_FIT = tuple(PARAMETERS)  # all nine: identifiable from tips under airbag bending and hung weights
+LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
+
+
+def nominal_values(robot: Robot, geometry: AirbagGeometry) -> dict[str, float]:
+    """The parameters' values of a robot and airbag layout (base offsets and tilts are 0)."""
+    return {
+        "bending_stiffness": robot.EI,
+        "torsional_stiffness": robot.GJ,
+        "weight_per_length": robot.weight_per_length,
+        "radial_offset": geometry.radial_offset,
+        "base_x": 0.0,
+        "base_y": 0.0,
+        "base_z": 0.0,
+        "base_tilt_x": 0.0,
+        "base_tilt_y": 0.0,
+    }
+
+
+def apply(robot: Robot, geometry: AirbagGeometry, values: dict[str, float]) -> tuple[Robot, AirbagGeometry]:
+    """A robot and layout with ``values`` (names of :data:`PARAMETERS`) in place of theirs; base
+    offsets are added to the base position, tilts rotate the base about its body x and y axes."""
+    v = {**nominal_values(robot, geometry), **values}
+    base = tuple(b + v[k] for b, k in zip(robot.base_position, ("base_x", "base_y", "base_z")))
+    qb = _tilted(torch.tensor(robot.base_quaternion, dtype=torch.float64), v["base_tilt_x"], v["base_tilt_y"])
+    bad = [k for k in ("bending_stiffness", "torsional_stiffness", "radial_offset") if not v[k] > 0]
+    if bad or not v["weight_per_length"] >= 0:
+        raise ValueError(f"calibration values must be positive, got {({k: v[k] for k in bad})}")
+    new = dataclasses.replace(
+        robot,
+        bending_stiffness=float(v["bending_stiffness"]),
+        torsional_stiffness=float(v["torsional_stiffness"]),
+        weight_per_length=float(v["weight_per_length"]),
+        base_position=base,
+        base_quaternion=tuple(qb.tolist()),
+    )
+    return new, dataclasses.replace(geometry, radial_offset=float(v["radial_offset"]))
+
+
+def _tilted(qb: Tensor, tx, ty) -> Tensor:
+    """q_b ⊗ Exp((tx, ty, 0)) (…, 4): the base turned about its body x and y axes."""
+    tx, ty = torch.as_tensor(tx, dtype=qb.dtype), torch.as_tensor(ty, dtype=qb.dtype)
+    v = torch.stack(torch.broadcast_tensors(tx, ty, torch.zeros_like(tx)), -1)
+    return quaternion.multiply(qb.expand(*v.shape[:-1], 4), quaternion.exp_map(v))
+
+
+def rest_curvature(lengths: Tensor, radial_offset: Tensor, geometry: AirbagGeometry, n: int, length: float) -> Tensor:
+    """ω0 (M, n, 3), 1/mm, of :func:`torchcont.actuation.geometry.rest_curvature`, differentiable
+    in the lengths (M, S, 3) and a per-sample airbag offset ρ_a (M,) mm."""
+    S = lengths.shape[1]
+    b = n // S
+    th = torch.tensor(geometry.angles, dtype=lengths.dtype, device=lengths.device)
+    k = (2.0 / (3.0 * radial_offset))[:, None]
+    bx = k * (lengths * torch.sin(th)).sum(-1)  # (G2)
+    by = -k * (lengths * torch.cos(th)).sum(-1)
+    theta = torch.stack((bx, by, torch.zeros_like(bx)), -1) / b  # per element
+    angle = theta.norm(dim=-1, keepdim=True)
+    half = 0.5 * angle.clamp_min(1e-300)
+    scale = torch.where(angle > 1e-12, torch.sin(half) / half, 1.0 - angle * angle / 24.0)
+    return (theta * scale / (length / n)).repeat_interleave(b, dim=1)
+
+
+def marker_positions(positions: Tensor, s: Sequence[float], length: float) -> Tensor:
+    """Points at arc lengths ``s`` (K,) mm along the backbone (B, K, 3), linear between nodes."""
+    n = positions.shape[1] - 1
+    out = []
+    for sk in s:
+        u = min(max(sk / length * n, 0.0), float(n))
+        i = min(int(math.floor(u)), n - 1)
+        t = u - i
+        out.append((1 - t) * positions[:, i] + t * positions[:, i + 1])
+    return torch.stack(out, 1)
+
+
+class Model:
+    """Predictions of the measured coordinates and their Jacobian for parameter values."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        geometry: AirbagGeometry,
+        meas: Measurements,
+        names: Sequence[str],
+        n_elements: int = 20,
+        sigma: float = 1.0,
+    ) -> None:
+        if n_elements % robot.n_sections:
+            raise ValueError(f"n_elements must be a multiple of n_sections = {robot.n_sections}, got {n_elements}")
+        if meas.n_sections != robot.n_sections:
+            raise ValueError(f"the measurements have {meas.n_sections} sections, the robot {robot.n_sections}")
+        unknown = [k for k in names if k not in PARAMETERS]
+        if unknown or not names or len(set(names)) != len(names):
+            raise ValueError(f"parameters must be distinct names of {sorted(PARAMETERS)}, got {list(names)}")
+        self.robot, self.geometry, self.meas, self.names = robot, geometry, meas, tuple(names)
+        self.n, self.sigma = int(n_elements), float(sigma)
+        self.nominal = nominal_values(robot, geometry)
+        self.init: Solution | None = None  # warm start: the last solve
+        self.solves = 0
+
+    def values(self, x: np.ndarray) -> dict[str, float]:
+        """Fitted variables → parameter values."""
+        out = {}
+        for k, xi in zip(self.names, x):
+            p = PARAMETERS[k]
+            out[k] = self.nominal[k] * math.exp(xi) if p.log else self.nominal[k] + p.scale * xi
+        return out
+
+    def variables(self, values: dict[str, float]) -> np.ndarray:
+        x = []
+        for k in self.names:
+            p = PARAMETERS[k]
+            x.append(math.log(values[k] / self.nominal[k]) if p.log else (values[k] - self.nominal[k]) / p.scale)
+        return np.array(x)
+
+    def predict(self, x: np.ndarray, jacobian: bool = True) -> tuple[Tensor, Tensor | None, Tensor]:
+        """(predicted coordinates (M, C) mm, ∂/∂x (M, C, K) or None, converged (M,) bool); C = 3(1 + markers)."""
+        meas, robot, n = self.meas, self.robot, self.n
+        M = len(meas)
+        values = self.values(x)
+        float_robot, geom = apply(robot, self.geometry, values)
+        xt = torch.tensor(x, dtype=torch.float64).expand(M, len(self.names)).clone().requires_grad_(jacobian)
+        v = {k: torch.full((M,), self.nominal[k], dtype=torch.float64) for k in PARAMETERS}
+        for j, k in enumerate(self.names):
+            p = PARAMETERS[k]
+            v[k] = self.nominal[k] * torch.exp(xt[:, j]) if p.log else self.nominal[k] + p.scale * xt[:, j]
+        base0 = torch.tensor(robot.base_position, dtype=torch.float64)
+        base = base0 + torch.stack((v["base_x"], v["base_y"], v["base_z"]), -1)
+        qb = _tilted(torch.tensor(robot.base_quaternion, dtype=torch.float64), v["base_tilt_x"], v["base_tilt_y"])
+        rest = rest_curvature(meas.lengths, v["radial_offset"], self.geometry, n, robot.length)
+        init = self.init if self.init is not None and len(self.init) == M else None
+        sol = equilibrium(float_robot, tip_force=meas.tip_force, rest_curvature=rest.detach(), n_elements=n, init=init)
+        self.solves += 1
+        conv = sol.status == int(Status.CONVERGED)
+        if bool(conv.all()):
+            self.init = sol
+        if jacobian:
+            tensors = {
+                "bending_stiffness": v["bending_stiffness"],
+                "torsional_stiffness": v["torsional_stiffness"],
+                "weight_per_length": v["weight_per_length"],
+                "base_position": base,
+                "base_quaternion": qb,
+            }
+            fields = {f.name: getattr(float_robot, f.name) for f in dataclasses.fields(Robot)}
+            trobot = implicit.TensorRobot(**fields, tensors=tensors)
+            args = {
+                "robot": trobot,
+                "tip_force": meas.tip_force,
+                "tip_moment": None,
+                "rest_curvature": rest,
+                "n_elements": n,
+                "obstacles": (),
+            }
+            with torch.enable_grad():
+                sol = implicit.attach("equilibrium", sol, args)
+        pred = self._coordinates(sol.positions)
+        if not jacobian:
+            return pred.detach(), None, conv
+        C = pred.shape[1]
+        J = torch.zeros(M, C, len(self.names), dtype=torch.float64)
+        for c in range(C):
+            (g,) = torch.autograd.grad(pred[:, c].sum(), xt, retain_graph=c < C - 1)
+            J[:, c] = g
+        return pred.detach(), J, conv
+
+    def _coordinates(self, positions: Tensor) -> Tensor:
+        parts = [positions[:, -1]]
+        if self.meas.marker_s:
+            parts.append(marker_positions(positions, self.meas.marker_s, self.robot.length).flatten(1))
+        return torch.cat(parts, 1)
+
+    def measured(self) -> Tensor:
+        parts = [self.meas.tip]
+        if self.meas.markers is not None:
+            parts.append(self.meas.markers.flatten(1))
+        return torch.cat(parts, 1)
+
+
+@dataclasses.dataclass
+class FitResult:
+    """Outcome of :func:`fit`.
+
+    Attributes:
+        robot, geometry: the calibrated robot and airbag layout.
+        values, std_errors: fitted parameter values and their standard errors (units of PARAMETERS).
+        nominal: the starting values.
+        correlations: (K, K) correlation matrix of the fitted parameters.
+        names: the fitted parameters, in order.
+        cost: final ½Σρ(r²) of the fit (r in units of σ).
+        evaluations: solves of the 200-measurement batch, iterations of least_squares.
+        seconds: wall-clock time of the fit.
+        converged: True if least_squares met a tolerance.
+        message: least_squares' message.
+    """
+
+    robot: Robot
+    geometry: AirbagGeometry
+    values: dict[str, float]
+    std_errors: dict[str, float]
+    nominal: dict[str, float]
+    correlations: np.ndarray
+    names: tuple[str, ...]
+    cost: float
+    evaluations: int
+    seconds: float
+    converged: bool
+    message: str
+
+
+def fit(
+    robot: Robot,
+    meas: Measurements,
+    parameters: Sequence[str] = DEFAULT_FIT,
+    geometry: AirbagGeometry | None = None,
+    n_elements: int = 20,
+    loss: str = "linear",
+    sigma: float = 1.0,
+    max_evaluations: int = 50,
+    progress: bool = False,
+) -> FitResult:
+    """Fit ``parameters`` of ``robot`` (and its airbag layout) to the measurements.
+
+    Args:
+        robot: the nominal robot (the start of the fit).
+        meas: the measurements to fit.
+        parameters: names of :data:`PARAMETERS`.
+        geometry: the nominal airbag layout (default :class:`AirbagGeometry`).
+        n_elements: elements of the model, a multiple of robot.n_sections.
+        loss: least_squares' loss, one of :data:`LOSSES`; robust losses use f_scale = 2σ.
+        sigma: expected measurement noise per coordinate, mm (residuals are divided by it).
+        max_evaluations: largest number of model evaluations.
+        progress: print one line per evaluation to stderr.
+
+    Returns:
+        :class:`FitResult`.
+
+    Raises:
+        ValueError: unknown parameter or loss, inconsistent sections.
+    """
+    from scipy.optimize import least_squares
+
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if not (sigma > 0 and math.isfinite(sigma)):
+        raise ValueError(f"sigma must be a positive number of mm, got {sigma!r}")
+    geometry = geometry or AirbagGeometry()
+    model = Model(robot, geometry, meas, parameters, n_elements, sigma)
+    y = model.measured()
+    cache: dict[bytes, tuple] = {}
+    t0 = time.perf_counter()
+
+    def evaluate(x: np.ndarray):
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        if key not in cache:
+            cache.clear()
+            pred, J, conv = model.predict(x)
+            r = ((pred - y) / sigma).flatten().numpy()
+            r = np.where(np.repeat(conv.numpy(), pred.shape[1]), r, 0.0)  # an unsolved pose adds nothing
+            cache[key] = (r, (J / sigma).reshape(-1, len(parameters)).numpy())
+            if progress:
+                err = (pred - y)[:, :3].norm(dim=-1)
+                vals = ", ".join(f"{k}={v:.4g}" for k, v in model.values(x).items())
+                print(
+                    f"calibrate: eval {model.solves:3d}  median tip error {float(err.median()):7.3f} mm  "
+                    f"unsolved {int((~conv).sum())}  {vals}  ({time.perf_counter() - t0:.1f} s)",
+                    file=sys.stderr,
+                )
+        return cache[key]
+
+    lo = np.array([PARAMETERS[k].bounds[0] for k in parameters])
+    hi = np.array([PARAMETERS[k].bounds[1] for k in parameters])
+    x0 = np.zeros(len(parameters))
+    res = least_squares(
+        lambda x: evaluate(x)[0],
+        x0,
+        jac=lambda x: evaluate(x)[1],
+        bounds=(lo, hi),
+        loss=loss,
+        f_scale=2.0,
+        x_scale="jac",
+        max_nfev=max_evaluations,
+        method="trf",
+        xtol=1e-10,
+        ftol=1e-10,
+        gtol=1e-10,
+    )
+    values = model.values(res.x)
+    r, Jx = evaluate(res.x)
+    # covariance of x from JᵀJ, scaled by the residual variance; then to parameter units
+    dof = max(r.size - len(parameters), 1)
+    s2 = float(r @ r) / dof  # residual variance in units of σ²
+    JtJ = Jx.T @ Jx
+    cov_x = np.linalg.pinv(JtJ) * s2
+    dpdx = np.array(
+        [values[k] if PARAMETERS[k].log else PARAMETERS[k].scale for k in parameters]
+    )  # ∂p/∂x at the solution
+    cov = cov_x * np.outer(dpdx, dpdx)
+    se = np.sqrt(np.clip(np.diag(cov), 0, None))
+    corr = cov / np.outer(np.where(se > 0, se, 1), np.where(se > 0, se, 1))
+    new_robot, new_geom = apply(robot, geometry, values)
+    return FitResult(
+        robot=new_robot,
+        geometry=new_geom,
+        values=values,
+        std_errors=dict(zip(parameters, se.tolist())),
+        nominal={k: model.nominal[k] for k in parameters},
+        correlations=corr,
+        names=tuple(parameters),
+        cost=float(res.cost),
+        evaluations=model.solves,
+        seconds=time.perf_counter() - t0,
+        converged=bool(res.status > 0),
+        message=str(res.message),
+    )
+
+
+def tip_errors(robot: Robot, geometry: AirbagGeometry, meas: Measurements, n_elements: int = 20) -> tuple[Tensor, Tensor]:
+    """(|predicted − measured| of the tip (M,) mm, converged (M,)) for a robot and layout."""
+    model = Model(robot, geometry, meas, ("bending_stiffness",), n_elements)
+    pred, _, conv = model.predict(np.zeros(1), jacobian=False)
+    return (pred[:, :3] - meas.tip).norm(dim=-1), conv

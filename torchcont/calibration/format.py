@@ -1,0 +1,237 @@
+"""Measurement files for calibration: JSON or CSV, units mm and N (docs/calibration.md).
+
+One measurement is one static pose of the robot: the commanded airbag lengths of every section,
+an optional tip load, and the measured tip position (optionally more markers along the body),
+all in the robot's world frame (base at ``Robot.base_position``, gravity along ``Robot.gravity``).
+
+JSON::
+
+    {"format": "torchcont-measurements/1",
+     "units": {"length": "mm", "force": "N"},
+     "markers_mm": [500.0],                       # arc lengths s of extra markers (optional)
+     "measurements": [
+        {"id": "pose-001",
+         "lengths": [[67.5, 67.5, 67.5], ...],   # n_sections × 3 airbag lengths, mm
+         "tip_force": [0.0, 0.0, -0.1],          # N, optional (a hung weight: (0, 0, −m·g))
+         "tip": [12.3, -4.5, -987.6],            # measured tip, mm
+         "markers": [[x, y, z]]},                # one per markers_mm entry, mm (optional)
+        ...]}
+
+CSV: one row per measurement with a header; columns ``id``, ``l{section}_{airbag}`` (1-based,
+e.g. ``l1_1 … l10_3``), optional ``fx, fy, fz`` (N), ``tip_x, tip_y, tip_z`` (mm), and per marker at
+arc length S mm ``m{S}_x, m{S}_y, m{S}_z``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import re
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+FORMAT = "torchcont-measurements/1"
+_MARKER = re.compile(r"^m([0-9.]+)_([xyz])$")
+_LENGTH = re.compile(r"^l([0-9]+)_([123])$")
+
+
+@dataclasses.dataclass
+class Measurements:
+    """M measurements (float64, CPU).
+
+    Attributes:
+        lengths: (M, S, 3) commanded airbag lengths, mm (S = n_sections).
+        tip: (M, 3) measured tip positions, mm.
+        tip_force: (M, 3) tip loads, N (zeros where none).
+        markers: (M, K, 3) measured marker positions, mm, or None (K = 0).
+        marker_s: (K,) arc lengths of the markers from the base, mm.
+        ids: M names.
+    """
+
+    lengths: Tensor
+    tip: Tensor
+    tip_force: Tensor
+    markers: Tensor | None = None
+    marker_s: tuple[float, ...] = ()
+    ids: list[str] = dataclasses.field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        M = self.tip.shape[0] if self.tip.dim() == 2 else -1
+        if self.tip.shape != (M, 3) or M < 1:
+            raise ValueError(f"measurements: tip must have shape (M, 3) with M ≥ 1, got {tuple(self.tip.shape)}")
+        if self.lengths.dim() != 3 or self.lengths.shape[0] != M or self.lengths.shape[2] != 3:
+            raise ValueError(f"measurements: lengths must have shape ({M}, S, 3), got {tuple(self.lengths.shape)}")
+        if self.tip_force.shape != (M, 3):
+            raise ValueError(f"measurements: tip_force must have shape ({M}, 3), got {tuple(self.tip_force.shape)}")
+        K = len(self.marker_s)
+        if K and (self.markers is None or self.markers.shape != (M, K, 3)):
+            shape = None if self.markers is None else tuple(self.markers.shape)
+            raise ValueError(f"measurements: markers must have shape ({M}, {K}, 3), got {shape}")
+        for name in ("lengths", "tip", "tip_force", "markers"):
+            t = getattr(self, name)
+            if t is not None and not bool(torch.isfinite(t).all()):
+                raise ValueError(f"measurements: {name} must be finite numbers")
+        if not self.ids:
+            self.ids = [f"m{i:04d}" for i in range(M)]
+        if len(self.ids) != M:
+            raise ValueError(f"measurements: {len(self.ids)} ids for {M} measurements")
+
+    def __len__(self) -> int:
+        return self.tip.shape[0]
+
+    @property
+    def n_sections(self) -> int:
+        return self.lengths.shape[1]
+
+    def index(self, idx) -> Measurements:
+        ids = [self.ids[i] for i in torch.arange(len(self))[idx].tolist()]
+        markers = None if self.markers is None else self.markers[idx]
+        return Measurements(self.lengths[idx], self.tip[idx], self.tip_force[idx], markers, self.marker_s, ids)
+
+    def to_json(self) -> dict:
+        rows = []
+        for i in range(len(self)):
+            row: dict[str, Any] = {
+                "id": self.ids[i],
+                "lengths": self.lengths[i].tolist(),
+                "tip_force": self.tip_force[i].tolist(),
+                "tip": self.tip[i].tolist(),
+            }
+            if self.markers is not None:
+                row["markers"] = self.markers[i].tolist()
+            rows.append(row)
+        return {
+            "format": FORMAT,
+            "units": {"length": "mm", "force": "N"},
+            "markers_mm": list(self.marker_s),
+            "measurements": rows,
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write JSON (``.json``) or CSV (any other suffix)."""
+        path = Path(path)
+        if path.suffix.lower() == ".json":
+            path.write_text(json.dumps(self.to_json(), indent=1))
+            return
+        S = self.n_sections
+        header = ["id"] + [f"l{s + 1}_{j + 1}" for s in range(S) for j in range(3)] + ["fx", "fy", "fz"]
+        header += ["tip_x", "tip_y", "tip_z"] + [f"m{_fmt(s)}_{a}" for s in self.marker_s for a in "xyz"]
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(header)
+            for i in range(len(self)):
+                row = [self.ids[i], *self.lengths[i].flatten().tolist(), *self.tip_force[i].tolist()]
+                row += self.tip[i].tolist()
+                if self.markers is not None:
+                    row += self.markers[i].flatten().tolist()
+                w.writerow([row[0]] + [repr(float(v)) for v in row[1:]])
+
+
+def _fmt(s: float) -> str:
+    return str(int(s)) if float(s).is_integer() else repr(float(s))
+
+
+def _numbers(x: Any, shape: tuple, what: str) -> Tensor:
+    try:
+        t = torch.tensor(x, dtype=torch.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"measurements: {what} must be numbers, got {x!r}") from None
+    if tuple(t.shape) != shape:
+        raise ValueError(f"measurements: {what} must have shape {shape}, got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"measurements: {what} must be finite")
+    return t
+
+
+def from_json(data: Any) -> Measurements:
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        got = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise ValueError(f"measurements: expected a JSON object with format {FORMAT!r}, got {got!r}")
+    rows = data.get("measurements")
+    if not isinstance(rows, list) or not rows:
+        raise ValueError("measurements: 'measurements' must be a non-empty list")
+    marker_s = tuple(float(s) for s in data.get("markers_mm", []))
+    first = rows[0].get("lengths") if isinstance(rows[0], dict) else None
+    S = len(first) if isinstance(first, list) else 0
+    if S < 1:
+        raise ValueError("measurements: every measurement needs 'lengths', n_sections × 3 numbers")
+    L, T, F, Mk, ids = [], [], [], [], []
+    for i, r in enumerate(rows):
+        if not isinstance(r, dict):
+            raise ValueError(f"measurements[{i}] must be an object, got {type(r).__name__}")
+        for key in ("lengths", "tip"):
+            if key not in r:
+                raise ValueError(f"measurements[{i}] has no {key!r}")
+        L.append(_numbers(r["lengths"], (S, 3), f"measurements[{i}].lengths"))
+        T.append(_numbers(r["tip"], (3,), f"measurements[{i}].tip"))
+        F.append(_numbers(r.get("tip_force", [0.0, 0.0, 0.0]), (3,), f"measurements[{i}].tip_force"))
+        if marker_s:
+            Mk.append(_numbers(r.get("markers"), (len(marker_s), 3), f"measurements[{i}].markers"))
+        ids.append(str(r.get("id", f"m{i:04d}")))
+    markers = torch.stack(Mk) if marker_s else None
+    return Measurements(torch.stack(L), torch.stack(T), torch.stack(F), markers, marker_s, ids)
+
+
+def from_csv(path: str | os.PathLike) -> Measurements:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"measurements: {path} has no rows")
+    cols = list(rows[0].keys())
+    lcols = sorted((c for c in cols if _LENGTH.match(c)), key=lambda c: tuple(int(v) for v in _LENGTH.match(c).groups()))
+    S = len(lcols) // 3
+    if S < 1 or len(lcols) != 3 * S or lcols != [f"l{s + 1}_{j + 1}" for s in range(S) for j in range(3)]:
+        raise ValueError("measurements: CSV needs length columns l1_1, l1_2, l1_3, ... up to l{S}_3")
+    for c in ("tip_x", "tip_y", "tip_z"):
+        if c not in cols:
+            raise ValueError(f"measurements: CSV needs a {c!r} column")
+    marker_s = sorted({float(_MARKER.match(c).group(1)) for c in cols if _MARKER.match(c)})
+
+    def num(row: dict, c: str, i: int) -> float:
+        try:
+            v = float(row[c])
+        except (TypeError, ValueError):
+            raise ValueError(f"measurements: row {i + 1}, column {c!r}: expected a number, got {row[c]!r}") from None
+        if not math.isfinite(v):
+            raise ValueError(f"measurements: row {i + 1}, column {c!r} is not finite")
+        return v
+
+    L, T, F, Mk, ids = [], [], [], [], []
+    for i, r in enumerate(rows):
+        L.append([num(r, c, i) for c in lcols])
+        T.append([num(r, c, i) for c in ("tip_x", "tip_y", "tip_z")])
+        F.append([num(r, c, i) if c in r and r[c] not in ("", None) else 0.0 for c in ("fx", "fy", "fz")])
+        Mk.append([[num(r, f"m{_fmt(s)}_{a}", i) for a in "xyz"] for s in marker_s])
+        ids.append(r.get("id") or f"m{i:04d}")
+    f64 = torch.float64
+    markers = torch.tensor(Mk, dtype=f64) if marker_s else None
+    return Measurements(
+        torch.tensor(L, dtype=f64).reshape(-1, S, 3),
+        torch.tensor(T, dtype=f64),
+        torch.tensor(F, dtype=f64),
+        markers,
+        tuple(marker_s),
+        ids,
+    )
+
+
+def load_measurements(path: str | os.PathLike) -> Measurements:
+    """Read a measurement file (``.json``, else CSV).
+
+    Raises:
+        ValueError: a malformed file (the message names the row and field). OSError: unreadable.
+    """
+    path = Path(path)
+    if path.suffix.lower() == ".json":
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"measurements: {path} is not valid JSON ({exc.msg}, line {exc.lineno})") from None
+        return from_json(data)
+    return from_csv(path)
