@@ -1,4 +1,4 @@
-"""Command line: ``torchcont solve|reproduce|airbags|hw|dataset|rl ...`` (``torchcont --help``)."""
+"""Command line: ``torchcont solve|reproduce|airbags|hw|dataset|rl|calibrate ...`` (``torchcont --help``)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import torch
 
 from . import __version__, reproduce_cli, rl_cli
 from .actuation import cli as airbags_cli
+from .calibration import cli as calibrate_cli
 from .data import cli as dataset_cli
 from .hardware import cli as hw_cli
 from .lm import LMConfig, Status
@@ -24,6 +25,7 @@ _SUBCOMMANDS = {
     "hw": hw_cli,
     "dataset": dataset_cli,
     "rl": rl_cli,
+    "calibrate": calibrate_cli,
 }
 
 DEFAULT_TARGET = (300.0, 0.0, -800.0)

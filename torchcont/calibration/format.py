@@ -184,7 +184,9 @@ def from_csv(path: str | os.PathLike) -> Measurements:
     if not rows:
         raise ValueError(f"measurements: {path} has no rows")
     cols = list(rows[0].keys())
-    lcols = sorted((c for c in cols if _LENGTH.match(c)), key=lambda c: tuple(int(v) for v in _LENGTH.match(c).groups()))
+    lcols = sorted(
+        (c for c in cols if _LENGTH.match(c)), key=lambda c: tuple(int(v) for v in _LENGTH.match(c).groups())
+    )
     S = len(lcols) // 3
     if S < 1 or len(lcols) != 3 * S or lcols != [f"l{s + 1}_{j + 1}" for s in range(S) for j in range(3)]:
         raise ValueError("measurements: CSV needs length columns l1_1, l1_2, l1_3, ... up to l{S}_3")

@@ -15,7 +15,7 @@ import torch
 
 from ..actuation.geometry import AirbagGeometry, lengths_from_bending
 from ..robot import Robot
-from .fit import Model, apply
+from .fitting import Model, apply
 from .format import Measurements
 
 

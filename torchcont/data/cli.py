@@ -38,7 +38,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--shard", default=None, help="i/N: write chunks k ≡ i mod N (default: RANK/WORLD_SIZE or 0/1)")
     g.add_argument("--margin", type=float, default=0.05, help="sample |P| ≤ (1 − margin)·L (default 0.05)")
     g.add_argument(
-        "--robot", metavar="JSON", help="robot parameters: a JSON file of torchcont.Robot fields (default: the paper's)"
+        "--robot", metavar="JSON", help="robot parameters: a JSON file of torchcont.Robot fields or a calibration.json (default: the paper's)"
     )
     g.add_argument(
         "--obstacles",
@@ -106,9 +106,10 @@ def _generate(args) -> int:
         if args.samples < 1 or args.chunk < 1 or args.elements < 1 or args.seed < 0:
             raise ValueError("--samples, --chunk and --elements must be ≥ 1 and --seed ≥ 0")
         robot = Robot.paper()
-        if args.robot:
-            with open(args.robot) as f:
-                robot = Robot(**json.load(f))
+        if args.robot:  # Robot fields or a calibration.json
+            from ..calibration.result import load_robot
+
+            robot = load_robot(args.robot)
         if args.obstacles < 0:
             raise ValueError(f"--obstacles must be ≥ 0, got {args.obstacles}")
         if args.obstacles == 0 and args.scenes:

@@ -80,7 +80,7 @@ def apply(robot: Robot, geometry: AirbagGeometry, values: dict[str, float]) -> t
     qb = _tilted(torch.tensor(robot.base_quaternion, dtype=torch.float64), v["base_tilt_x"], v["base_tilt_y"])
     bad = [k for k in ("bending_stiffness", "torsional_stiffness", "radial_offset") if not v[k] > 0]
     if bad or not v["weight_per_length"] >= 0:
-        raise ValueError(f"calibration values must be positive, got {({k: v[k] for k in bad})}")
+        raise ValueError(f"calibration values must be positive, got { ({k: v[k] for k in bad}) }")
     new = dataclasses.replace(
         robot,
         bending_stiffness=float(v["bending_stiffness"]),
@@ -369,7 +369,9 @@ def fit(
     )
 
 
-def tip_errors(robot: Robot, geometry: AirbagGeometry, meas: Measurements, n_elements: int = 20) -> tuple[Tensor, Tensor]:
+def tip_errors(
+    robot: Robot, geometry: AirbagGeometry, meas: Measurements, n_elements: int = 20
+) -> tuple[Tensor, Tensor]:
     """(|predicted − measured| of the tip (M,) mm, converged (M,)) for a robot and layout."""
     model = Model(robot, geometry, meas, ("bending_stiffness",), n_elements)
     pred, _, conv = model.predict(np.zeros(1), jacobian=False)

@@ -1,0 +1,107 @@
+"""Calibration benchmark (issue #26): recover a hidden robot from 200 synthetic measurements.
+
+The hidden robot (torchcont.calibration.synthetic) is 20–50 % off the stiff stand-in in EI, GJ,
+weight per length and airbag offset, with a shifted and tilted base. Two fits of all nine
+parameters from the stand-in:
+  noise-free — all 200 measurements; the relative error of every recovered parameter (goal ≤ 1 %);
+  1 mm noise — 160 fitted, 40 held out; the calibrated and the nominal model's held-out tip error
+               against the noise-free tips (goal ≤ 1 mm median) and against the noisy ones
+               (floor ≈ 1.6 mm = the noise's median norm); fit time (goal < 1 min on 2 cores).
+
+    python benchmarks/calibration.py            # writes the RESULTS.md section and docs/calibration.png
+    python benchmarks/calibration.py --M 30     # smoke size, prints only
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
+from torchcont.actuation.geometry import AirbagGeometry  # noqa: E402
+from torchcont.calibration import fitting, report, synthetic  # noqa: E402
+
+FIGURE = Path(__file__).resolve().parent.parent / "docs" / "calibration.png"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--M", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    full = args.M == 200
+    clean, noisy, truth = synthetic.generate(args.M, noise_mm=1.0, seed=args.seed)
+    nominal = synthetic.stand_in()
+    names = tuple(fitting.PARAMETERS)
+
+    t0 = time.perf_counter()
+    exact = fitting.fit(nominal, clean, names)
+    t_exact = time.perf_counter() - t0
+    rows = []
+    for k in names:
+        rel = abs(exact.values[k] - truth[k]) / abs(truth[k])
+        nom = fitting.nominal_values(nominal, AirbagGeometry())[k]
+        rows.append(f"| {k} | {nom:.6g} | {truth[k]:.6g} | {exact.values[k]:.6g} | {100 * rel:.2e} % |")
+
+    train, held = report.split(args.M, 0.2, args.seed)
+    t0 = time.perf_counter()
+    res, stats = report.calibrate(
+        noisy, nominal, names, held_out=0.2, seed=args.seed, plot=str(FIGURE) if full else None
+    )
+    t_noisy = time.perf_counter() - t0
+    sub_clean, sub_noisy = clean.index(held), noisy.index(held)
+    lines = {}
+    for label, robot, geom in (
+        ("nominal (stand-in)", nominal, AirbagGeometry()),
+        ("calibrated", res.robot, res.geometry),
+    ):
+        e_clean, conv = report.residuals(robot, geom, sub_clean, 20)
+        e_noisy, _ = report.residuals(robot, geom, sub_noisy, 20)
+        c, nz = e_clean.norm(dim=-1)[conv], e_noisy.norm(dim=-1)[conv]
+        lines[label] = (float(c.median()), float(c.max()), float(nz.median()), int((~conv).sum()))
+    noise_floor = float((sub_noisy.tip - sub_clean.tip).norm(dim=-1).median())
+    se_rows = [
+        f"| {k} | {res.values[k]:.6g} | {res.std_errors[k]:.3g} | {truth[k]:.6g} | "
+        f"{abs(res.values[k] - truth[k]) / max(res.std_errors[k], 1e-300):.2f} |"
+        for k in names
+    ]
+    body = "\n".join(
+        [
+            "## Calibration (`benchmarks/calibration.py`)",
+            "",
+            f"{common.today()}, {common.machine()}. {args.M} synthetic measurements (seed {args.seed}) of the",
+            "hidden robot of `torchcont.calibration.synthetic`; all nine parameters fitted from the stiff stand-in",
+            "(EI = 1e6 N·mm², GJ = 8e5 N·mm², ρ_a = 12 mm, base at the origin); n = 20, linear loss.",
+            "",
+            f"Noise-free, all {args.M} fitted ({exact.evaluations} evaluations, {t_exact:.1f} s):",
+            "",
+            "| parameter | nominal | hidden | recovered | relative error |",
+            "|---|---|---|---|---|",
+            *rows,
+            "",
+            f"1 mm tracker noise per axis, {stats['fitted']} fitted, {stats['held_out_count']} held out "
+            f"({res.evaluations} evaluations, {t_noisy:.1f} s including the before/after evaluation):",
+            "",
+            "| model | held-out tip error vs noise-free tips, median / max mm | vs noisy tips, median mm | unsolved |",
+            "|---|---|---|---|",
+            *[f"| {k} | {v[0]:.3f} / {v[1]:.3f} | {v[2]:.3f} | {v[3]} |" for k, v in lines.items()],
+            "",
+            f"Median norm of the noise itself on the held-out tips: {noise_floor:.3f} mm.",
+            "",
+            "| parameter | fitted (noisy) | standard error | hidden | |error| / standard error |",
+            "|---|---|---|---|---|",
+            *se_rows,
+        ]
+    )
+    print(body)
+    if full:
+        common.write_section("calibration", body)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

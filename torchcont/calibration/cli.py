@@ -1,0 +1,87 @@
+"""``torchcont calibrate MEASUREMENTS --out calibration.json``: fit the model to measured poses."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .fitting import DEFAULT_FIT, LOSSES, PARAMETERS
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="fit robot parameters to measured poses (airbag lengths, loads, tracked tip)",
+        description=(
+            "Fit stiffness, torsion, weight, airbag offset and base pose to measured poses by least squares "
+            "over implicit gradients (docs/calibration.md). Writes calibration.json, which --robot accepts."
+        ),
+    )
+    p.add_argument("measurements", help="measurement file (.json or .csv, docs/calibration.md)")
+    p.add_argument("--out", default="calibration.json", help="output file (default %(default)s)")
+    p.add_argument(
+        "--robot", metavar="JSON", help="nominal robot: Robot fields or a calibration.json (default: the stand-in)"
+    )
+    p.add_argument(
+        "--params",
+        default=",".join(DEFAULT_FIT),
+        help=f"comma-separated parameters to fit, of {','.join(PARAMETERS)} (default: all)",
+    )
+    p.add_argument("--loss", choices=LOSSES, default="linear", help="least-squares loss (default linear)")
+    p.add_argument("--sigma", type=float, default=1.0, help="tracker noise per axis, mm (default 1)")
+    p.add_argument("--held-out", type=float, default=0.2, help="share kept out of the fit (default 0.2)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the held-out split")
+    p.add_argument("--elements", type=int, default=20, help="elements n, a multiple of n_sections (default 20)")
+    p.add_argument("--max-evaluations", type=int, default=50, help="model evaluations at most (default 50)")
+    p.add_argument("--plot", metavar="PNG", help="residual plots before/after to this file")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--json", action="store_true", help="print the statistics as JSON")
+
+
+def _fail(msg: str) -> int:
+    print(f"torchcont: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def run(args: argparse.Namespace) -> int:
+    from . import result as result_io
+    from .format import load_measurements
+    from .report import calibrate, summary
+    from .synthetic import stand_in
+
+    names = tuple(k.strip() for k in args.params.split(",") if k.strip())
+    unknown = [k for k in names if k not in PARAMETERS]
+    if unknown or not names:
+        return _fail(f"--params must name some of {','.join(PARAMETERS)}, got {args.params!r}")
+    if not args.sigma > 0:
+        return _fail(f"--sigma must be > 0 mm, got {args.sigma}")
+    if args.elements < 1 or args.max_evaluations < 1:
+        return _fail("--elements and --max-evaluations must be ≥ 1")
+    try:
+        meas = load_measurements(args.measurements)
+        robot = result_io.load_robot(args.robot) if args.robot else stand_in()
+        res, stats = calibrate(
+            meas,
+            robot,
+            names,
+            held_out=args.held_out,
+            seed=args.seed,
+            loss=args.loss,
+            sigma=args.sigma,
+            n_elements=args.elements,
+            max_evaluations=args.max_evaluations,
+            progress=not args.quiet,
+            plot=args.plot,
+        )
+    except (ValueError, OSError) as exc:
+        return _fail(str(exc))
+    except ImportError as exc:
+        return _fail(str(exc))
+    result_io.save(args.out, res, stats)
+    if args.json:
+        print(json.dumps(stats))
+    else:
+        print(summary(res, stats))
+        print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
+    return 0

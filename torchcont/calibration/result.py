@@ -1,0 +1,97 @@
+"""calibration.json: the calibrated robot, airbag layout and timing model, with the fit's statistics.
+
+::
+
+    {"format": "torchcont-calibration/1",
+     "robot": {Robot fields},                 # loads with Robot(**d["robot"])
+     "airbag_geometry": {AirbagGeometry fields},
+     "timing": {TimingModel fields} | null,   # not fitted by this version: copied if given
+     "parameters": {name: {"value", "std_error", "nominal", "unit"}},
+     "correlations": {"names": [...], "matrix": [[...]]},
+     "fit": {"measurements", "held_out", "loss", "sigma_mm", "tip_error_mm": {...}, ...}}
+
+:func:`load_robot` reads either this file or a plain JSON object of Robot fields, so every
+command that takes ``--robot`` takes a calibration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from ..actuation.geometry import AirbagGeometry
+from ..actuation.timing import TimingModel
+from ..robot import Robot
+from .fitting import PARAMETERS, FitResult
+
+FORMAT = "torchcont-calibration/1"
+
+
+def to_json(result: FitResult, stats: dict[str, Any], timing: TimingModel | None = None) -> dict:
+    robot = dataclasses.asdict(result.robot)
+    return {
+        "format": FORMAT,
+        "robot": robot,
+        "airbag_geometry": dataclasses.asdict(result.geometry),
+        "timing": None if timing is None else timing.to_dict(),
+        "parameters": {
+            k: {
+                "value": result.values[k],
+                "std_error": result.std_errors[k],
+                "nominal": result.nominal[k],
+                "unit": PARAMETERS[k].unit,
+            }
+            for k in result.names
+        },
+        "correlations": {"names": list(result.names), "matrix": result.correlations.tolist()},
+        "fit": stats,
+    }
+
+
+def save(path: str | os.PathLike, result: FitResult, stats: dict[str, Any], timing: TimingModel | None = None) -> None:
+    Path(path).write_text(json.dumps(to_json(result, stats, timing), indent=1))
+
+
+def _read(path: str | os.PathLike) -> Any:
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc.msg}, line {exc.lineno})") from None
+
+
+def load(path: str | os.PathLike) -> tuple[Robot, AirbagGeometry, TimingModel | None]:
+    """(robot, airbag geometry, timing model or None) of a calibration.json.
+
+    Raises:
+        ValueError: not a calibration file, or fields a Robot/AirbagGeometry refuses.
+    """
+    d = _read(path)
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise ValueError(f"{path}: expected a JSON object with format {FORMAT!r}")
+    try:
+        robot = Robot(**d["robot"])
+        geometry = AirbagGeometry(**d.get("airbag_geometry") or {})
+        timing = TimingModel.from_dict(d["timing"]) if d.get("timing") else None
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: malformed calibration ({exc})") from None
+    return robot, geometry, timing
+
+
+def load_robot(path: str | os.PathLike) -> Robot:
+    """The Robot of a calibration.json, or of a JSON object of Robot fields.
+
+    Raises:
+        ValueError: neither.
+    """
+    d = _read(path)
+    if isinstance(d, dict) and d.get("format") == FORMAT:
+        return load(path)[0]
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: expected a JSON object of Robot fields or a calibration")
+    try:
+        return Robot(**d)
+    except TypeError as exc:
+        raise ValueError(f"{path}: not Robot fields ({exc})") from None
