@@ -76,7 +76,7 @@ def apply(robot: Robot, geometry: AirbagGeometry, values: dict[str, float]) -> t
     """A robot and layout with ``values`` (names of :data:`PARAMETERS`) in place of theirs; base
     offsets are added to the base position, tilts rotate the base about its body x and y axes."""
     v = {**nominal_values(robot, geometry), **values}
-    base = tuple(b + v[k] for b, k in zip(robot.base_position, ("base_x", "base_y", "base_z")))
+    base = tuple(b + v[k] for b, k in zip(robot.base_position, ("base_x", "base_y", "base_z"), strict=True))
     qb = _tilted(torch.tensor(robot.base_quaternion, dtype=torch.float64), v["base_tilt_x"], v["base_tilt_y"])
     bad = [k for k in ("bending_stiffness", "torsional_stiffness", "radial_offset") if not v[k] > 0]
     if bad or not v["weight_per_length"] >= 0:
@@ -155,7 +155,7 @@ class Model:
     def values(self, x: np.ndarray) -> dict[str, float]:
         """Fitted variables → parameter values."""
         out = {}
-        for k, xi in zip(self.names, x):
+        for k, xi in zip(self.names, x, strict=True):
             p = PARAMETERS[k]
             out[k] = self.nominal[k] * math.exp(xi) if p.log else self.nominal[k] + p.scale * xi
         return out
@@ -357,7 +357,7 @@ def fit(
         robot=new_robot,
         geometry=new_geom,
         values=values,
-        std_errors=dict(zip(parameters, se.tolist())),
+        std_errors=dict(zip(parameters, se.tolist(), strict=True)),
         nominal={k: model.nominal[k] for k in parameters},
         correlations=corr,
         names=tuple(parameters),

@@ -127,7 +127,7 @@ def plot_residuals(errors: dict, path: str) -> None:
                 continue
             err, conv = errors[name][key]
             e = err[conv]
-            for a, c in zip(range(3), ("C0", "C1", "C2")):
+            for a, c in zip(range(3), ("C0", "C1", "C2"), strict=True):
                 ax.scatter(
                     range(e.shape[0]), e[:, a], s=8, marker=marker, color=c, alpha=0.7, label=f"{'xyz'[a]} ({name})"
                 )

@@ -38,7 +38,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--shard", default=None, help="i/N: write chunks k ≡ i mod N (default: RANK/WORLD_SIZE or 0/1)")
     g.add_argument("--margin", type=float, default=0.05, help="sample |P| ≤ (1 − margin)·L (default 0.05)")
     g.add_argument(
-        "--robot", metavar="JSON", help="robot parameters: a JSON file of torchcont.Robot fields or a calibration.json (default: the paper's)"
+        "--robot",
+        metavar="JSON",
+        help="robot parameters: a JSON file of torchcont.Robot fields or a calibration.json (default: the paper's)",
     )
     g.add_argument(
         "--obstacles",
