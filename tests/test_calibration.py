@@ -1,0 +1,153 @@
+"""torchcont.calibration: measurement files, the model's Jacobian, the fit, calibration.json, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import torchcont as tc
+from torchcont import cli
+from torchcont.actuation import geometry as actuation
+from torchcont.calibration import fitting, report, result, synthetic
+from torchcont.calibration.format import Measurements, load_measurements
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic.generate(24, noise_mm=1.0, seed=3, markers=(500.0,))
+
+
+def test_measurement_files_round_trip(tmp_path, data):
+    clean, _, _ = data
+    for name in ("m.json", "m.csv"):
+        clean.save(tmp_path / name)
+        back = load_measurements(tmp_path / name)
+        assert back.ids == clean.ids and back.marker_s == (500.0,)
+        for f in ("lengths", "tip", "tip_force", "markers"):
+            assert torch.equal(getattr(back, f), getattr(clean, f)), (name, f)
+
+
+def test_measurement_files_refuse_malformed(tmp_path, data):
+    clean, _, _ = data
+    d = clean.to_json()
+    d["measurements"][3]["tip"] = [1.0, 2.0]
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    with pytest.raises(ValueError, match=r"measurements\[3\].tip must have shape \(3,\)"):
+        load_measurements(tmp_path / "bad.json")
+    (tmp_path / "bad.csv").write_text("id,l1_1,l1_2,l1_3,tip_x,tip_y\na,1,2,3,4,5\n")
+    with pytest.raises(ValueError, match="'tip_z'"):
+        load_measurements(tmp_path / "bad.csv")
+    (tmp_path / "nan.csv").write_text("id,l1_1,l1_2,l1_3,tip_x,tip_y,tip_z\na,1,2,x,4,5,6\n")
+    with pytest.raises(ValueError, match="row 1, column 'l1_3'"):
+        load_measurements(tmp_path / "nan.csv")
+    (tmp_path / "other.json").write_text("{}")
+    with pytest.raises(ValueError, match="torchcont-measurements/1"):
+        load_measurements(tmp_path / "other.json")
+
+
+def test_rest_curvature_matches_actuation_geometry():
+    robot = tc.Robot.paper()
+    g = actuation.AirbagGeometry(radial_offset=9.5)
+    lengths = 67.5 + 10 * torch.randn(3, robot.n_sections, 3, generator=torch.Generator().manual_seed(0), dtype=F64)
+    ref = actuation.rest_curvature(robot, lengths, 20, g)
+    ours = fitting.rest_curvature(lengths, torch.full((3,), 9.5, dtype=F64), g, 20, robot.length)
+    torch.testing.assert_close(ours, ref, rtol=1e-13, atol=1e-15)
+
+
+def test_model_jacobian_matches_finite_differences(data):
+    clean, _, _ = data
+    sub = clean.index(slice(0, 4))
+    names = tuple(fitting.PARAMETERS)
+    model = fitting.Model(synthetic.stand_in(), actuation.AirbagGeometry(), sub, names)
+    x0 = np.linspace(-0.2, 0.3, len(names))
+    _, J, conv = model.predict(x0)
+    assert bool(conv.all()) and J.shape == (4, 6, len(names))  # tip and one marker
+    eps = 1e-4
+
+    def cold(x):
+        model.init = None  # the same cold start on both sides
+        return model.predict(x, False)[0]
+
+    for j in range(len(names)):
+        xp, xm = x0.copy(), x0.copy()
+        xp[j] += eps
+        xm[j] -= eps
+        fd = (cold(xp) - cold(xm)) / (2 * eps)
+        torch.testing.assert_close(J[..., j], fd, rtol=1e-6, atol=1e-6 * float(fd.abs().max()))
+
+
+def test_noise_free_fit_recovers_hidden_parameters(data):
+    clean, _, truth = data
+    res = fitting.fit(synthetic.stand_in(), clean, tuple(fitting.PARAMETERS))
+    for k in fitting.PARAMETERS:
+        assert abs(res.values[k] - truth[k]) <= 1e-6 * max(abs(truth[k]), 1e-3), k
+    assert res.converged and res.correlations.shape == (9, 9)
+    np.testing.assert_allclose(np.diag(res.correlations), 1.0)
+
+
+def test_noisy_calibration_beats_nominal_on_held_out(tmp_path, data):
+    clean, noisy, truth = data
+    res, stats = report.calibrate(noisy, synthetic.stand_in(), held_out=0.25, seed=1, plot=str(tmp_path / "r.png"))
+    assert stats["held_out_count"] == 6 and stats["fitted"] == 18
+    assert stats["held_out"]["after"]["median"] < 0.05 * stats["held_out"]["before"]["median"]
+    assert (tmp_path / "r.png").stat().st_size > 10_000
+
+
+def test_robust_loss_resists_outliers(data):
+    clean, _, truth = data
+    tip = clean.tip.clone()
+    tip[[2, 9, 15], 0] += 80.0  # three gross tracker outliers
+    bad = Measurements(clean.lengths, tip, clean.tip_force)
+    names = tuple(fitting.PARAMETERS)
+    errs = {}
+    for loss in ("linear", "soft_l1"):
+        res = fitting.fit(synthetic.stand_in(), bad, names, loss=loss)
+        errs[loss] = abs(res.values["bending_stiffness"] / truth["bending_stiffness"] - 1)
+    assert errs["soft_l1"] < 0.02 and errs["soft_l1"] < 0.25 * errs["linear"], errs
+
+
+def test_calibration_file_loads_as_robot(tmp_path, data):
+    clean, _, _ = data
+    res, stats = report.calibrate(clean, synthetic.stand_in(), ("bending_stiffness", "radial_offset"), held_out=0)
+    path = tmp_path / "calibration.json"
+    result.save(path, res, stats)
+    robot, geom, timing = result.load(path)
+    assert robot == res.robot and geom == res.geometry and timing is None
+    assert result.load_robot(path) == res.robot
+    (tmp_path / "robot.json").write_text(json.dumps({"bending_stiffness": 5e5}))
+    assert result.load_robot(tmp_path / "robot.json").EI == 5e5
+    (tmp_path / "bad.json").write_text(json.dumps({"stiffness": 1}))
+    with pytest.raises(ValueError, match="not Robot fields"):
+        result.load_robot(tmp_path / "bad.json")
+
+
+def test_cli_calibrate(tmp_path, data, capsys):
+    _, noisy, _ = data
+    noisy.save(tmp_path / "m.csv")
+    out = tmp_path / "cal.json"
+    rc = cli.main(["calibrate", str(tmp_path / "m.csv"), "--out", str(out), "--quiet", "--json"])
+    assert rc == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["fitted"] + stats["held_out_count"] == 24
+    assert result.load_robot(out).EI != synthetic.stand_in().EI
+    rc = cli.main(["calibrate", str(tmp_path / "m.csv"), "--params", "stiffness", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "--params" in err
+    rc = cli.main(["calibrate", str(tmp_path / "missing.csv"), "--quiet"])
+    assert rc == 2 and capsys.readouterr().err.startswith("torchcont: error:")
+
+
+def test_dataset_robot_option_takes_a_calibration(tmp_path, data, capsys):
+    clean, _, _ = data
+    res, stats = report.calibrate(clean, synthetic.stand_in(), ("bending_stiffness",), held_out=0)
+    result.save(tmp_path / "cal.json", res, stats)
+    ds = str(tmp_path / "ds")
+    args = ["dataset", "generate", "--out", ds, "--samples", "4", "--chunk", "4", "--robot", str(tmp_path / "cal.json")]
+    assert cli.main(args) == 0
+    capsys.readouterr()
+    assert cli.main(["dataset", "info", ds, "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["robot"]["bending_stiffness"] == pytest.approx(res.robot.EI)
