@@ -1,4 +1,4 @@
-"""Implicit gradients of solves (torchcont.implicit) against central finite differences, float64.
+"""Implicit gradients of solves (torchcont.solver.implicit) against central finite differences, float64.
 
 Each test compares the gradient of a random linear functional of the outputs, projected on a
 random direction of the inputs, with the central difference of the same functional along that
@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import torchcont as tc
-from torchcont import implicit
+from torchcont.solver import implicit
 
 F64 = torch.float64
 FREE_RTOL = 1e-6  # the issue's acceptance level
@@ -52,9 +52,9 @@ TARGETS = torch.tensor([[300.0, 50.0, -800.0], [100.0, -200.0, -850.0]], dtype=F
 
 
 @pytest.mark.parametrize("rows", [slice(0, 1), slice(0, 2)], ids=["one", "batched"])
-def test_inverse_targets(rows):
+def test_inverse_targets(rows, backend):
     P = TARGETS[rows]
-    a, b = directional(lambda x: outputs(tc.solve(ROBOT, x)), P, 1e-3)
+    a, b = directional(lambda x: outputs(tc.solve(ROBOT, x, backend=backend)), P, 1e-3)
     assert_close(a, b, FREE_RTOL)
 
 
@@ -104,22 +104,22 @@ def test_robot_parameters(kind):
     assert_close(a, b, FREE_RTOL)
 
 
-def _cylinder_solve(x: torch.Tensor) -> tc.Solution:
+def _cylinder_solve(x: torch.Tensor, backend: str = "auto") -> tc.Solution:
     """x (B, 7): target (3), axis point (3), radius; axis direction of the paper's E3.1."""
     B = x.shape[0]
     cyl = tc.Cylinders.from_tensors(
         x[:, None, 3:6], torch.tensor([0.0, 1.0, 1.42], dtype=F64).expand(B, 1, 3), x[:, 6:7]
     )
-    return tc.solve(ROBOT, x[:, :3], obstacles=cyl, config=CONTACT)
+    return tc.solve(ROBOT, x[:, :3], obstacles=cyl, config=CONTACT, backend=backend)
 
 
 @pytest.mark.parametrize("rows", [[0], [1], [0, 1]], ids=["first", "second", "batched"])
-def test_contact_touching(rows):
+def test_contact_touching(rows, backend):
     P = torch.tensor([[-50.0, 200.0, -500.0], [40.0, 100.0, -850.0]], dtype=F64)[rows]
     x0 = torch.cat((P, torch.tensor([0.0, 0.0, -377.9, 70.0], dtype=F64).expand(len(rows), 4)), 1)
-    sol = _cylinder_solve(x0)
+    sol = _cylinder_solve(x0, backend)
     assert bool(sol.converged.all()) and bool((sol.contact_forces.norm(dim=-1) > 0).any(1).all())
-    a, b = directional(lambda x: outputs(_cylinder_solve(x)), x0, 1e-3)
+    a, b = directional(lambda x: outputs(_cylinder_solve(x, backend)), x0, 1e-3)
     assert_close(a, b, CONTACT_RTOL)
 
 

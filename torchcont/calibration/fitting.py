@@ -3,7 +3,7 @@
 The model of a measurement: airbag lengths → rest curvature (Eq. G2 of docs/actuation.md, with
 the fitted airbag offset ρ_a) → forward equilibrium under gravity and the tip load
 (:func:`torchcont.equilibrium`) → tip and marker positions. Its Jacobian with respect to the
-parameters comes from :mod:`torchcont.implicit` (one backward pass per measured coordinate,
+parameters comes from :mod:`torchcont.solver.implicit` (one backward pass per measured coordinate,
 every sample with its own copy of the parameters). ``scipy.optimize.least_squares`` (trust-region
 reflective) fits the residuals (predicted − measured)/σ within bounds, optionally with a robust loss.
 """
@@ -20,11 +20,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .. import implicit, quaternion
 from ..actuation.geometry import AirbagGeometry
-from ..lm import Status
-from ..robot import Robot
-from ..solve import Solution, equilibrium
+from ..model import quaternion
+from ..model.robot import Robot
+from ..solver import implicit
+from ..solver.api import equilibrium
+from ..solver.result import Solution
+from ..solver.status import Status
 from .format import Measurements
 
 

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from ..actuation.geometry import AirbagGeometry
-from ..robot import Robot
+from ..model.robot import Robot
 from .fitting import DEFAULT_FIT, PARAMETERS, FitResult, Model, fit
 from .format import Measurements
 

@@ -24,7 +24,7 @@ from typing import Any
 
 from ..actuation.geometry import AirbagGeometry
 from ..actuation.timing import TimingModel
-from ..robot import Robot
+from ..model.robot import Robot
 from .fitting import PARAMETERS, FitResult
 
 FORMAT = "torchcont-calibration/1"

@@ -14,7 +14,7 @@ import dataclasses
 import torch
 
 from ..actuation.geometry import AirbagGeometry, lengths_from_bending
-from ..robot import Robot
+from ..model.robot import Robot
 from .fitting import Model, apply
 from .format import Measurements
 

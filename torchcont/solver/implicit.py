@@ -39,12 +39,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from . import banded, rod
-from . import quaternion as quat
-from .lm import Status
-from .obstacles import Cylinders
+from ..model import quaternion as quat
+from ..model import rod
+from ..model.obstacles import Cylinders, as_cylinders
+from ..model.robot import Robot
+from . import banded
 from .residuals import RodProblem, State
-from .robot import Robot
+from .status import Status
 
 __all__ = ["TensorRobot", "parametrize", "PARAMETERS"]
 
@@ -95,7 +96,7 @@ def parametrize(robot: Robot, **tensors: Tensor) -> TensorRobot:
     Example:
         >>> import torch, torchcont as tc
         >>> EI = torch.tensor(2e4, dtype=torch.float64, requires_grad=True)
-        >>> robot = tc.implicit.parametrize(tc.Robot.paper(), bending_stiffness=EI)
+        >>> robot = tc.solver.implicit.parametrize(tc.Robot.paper(), bending_stiffness=EI)
         >>> robot.EI
         20000.0
     """
@@ -275,8 +276,6 @@ def _inputs(name: str, sol, args: Mapping[str, Any]) -> _Inputs:
         inp.tip_moment = tau / (F_ref[:, None] * L)
     obstacles = args.get("obstacles")
     if obstacles is not None and not (isinstance(obstacles, (tuple, list)) and len(obstacles) == 0):
-        from .obstacles import as_cylinders
-
         c = as_cylinders(obstacles, B, dtype, device)
         if c is not None:
             direction = c.direction / c.direction.norm(dim=-1, keepdim=True)
