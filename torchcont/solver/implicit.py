@@ -553,7 +553,7 @@ def attach(name: str, sol, args: Mapping[str, Any]):
         R, _ = res(res.z_star, inp)
         z = res.z_star + _Adjoint.apply(J, good, R)
         # outputs as functions of z and the inputs (their values are the solver's)
-        _, extras = res(z, inp)
+        extras = res(z, inp)[1] if res.M else None  # contact points, normals and forces at z
         q = res.quaternions(z)
         n, L = inp.n, inp.L
         d = _displacements(q, L / n)
