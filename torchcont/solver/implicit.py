@@ -346,25 +346,34 @@ def _phi_normal(x: Tensor, p: Tensor, a: Tensor, R: Tensor, H: Tensor) -> tuple[
     return phi, normal
 
 
-def _contact_geometry(inp: _Inputs, con: _Contacts, d: Tensor):
-    """Weights W (B, M, n), segment parameter t (B, M), gap φ (B, M), normal (B, M, 3) of each slot."""
-    n = inp.n
+def _slot_ends(inp: _Inputs, con: _Contacts, d: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(element e (B, M), its start node r_e and displacement d_e (B, M, 3)) of each contact slot."""
     r = torch.cat((torch.zeros_like(d[:, :1]), torch.cumsum(d, 1)), 1)  # nodes rel. base (B, n+1, 3)
-    seg = con.c >= n
-    e = torch.where(seg, con.c - n, con.c)
-    p, a, R, H = _gather_cyl(inp.cyl, con.k)
+    e = torch.where(con.c >= inp.n, con.c - inp.n, con.c)
     idx3 = e[..., None].expand(*e.shape, 3)
-    ra, de = r.gather(1, idx3), d.gather(1, idx3)
-    # closest point of the segment's line to the axis (the side of the cylinder), clamped inside
+    return e, r.gather(1, idx3), d.gather(1, idx3)
+
+
+def _slot_geometry(inp: _Inputs, con: _Contacts, ra: Tensor, de: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(t (B, M), φ (B, M), normal (B, M, 3)) of slots on the segments r_e + t·d_e: nodes at t = 1,
+    segment candidates at the closest point of the segment's line to the axis (the side of the
+    cylinder), clamped inside."""
+    p, a, R, H = _gather_cyl(inp.cyl, con.k)
     va = ra - p
     rva = va - (va * a).sum(-1, keepdim=True) * a
     rab = de - (de * a).sum(-1, keepdim=True) * a
     t_seg = (-(rva * rab).sum(-1) / (rab * rab).sum(-1).clamp_min(1e-300)).clamp(0.0, 1.0)
-    t = torch.where(seg, t_seg, torch.ones_like(t_seg))
-    el = torch.arange(n, device=d.device)
+    t = torch.where(con.c >= inp.n, t_seg, torch.ones_like(t_seg))
+    phi, normal = _phi_normal(ra + t[..., None] * de, p, a, R, H)
+    return t, phi, normal
+
+
+def _contact_geometry(inp: _Inputs, con: _Contacts, d: Tensor):
+    """Weights W (B, M, n), segment parameter t (B, M), element e, gap φ (B, M), normal (B, M, 3) of each slot."""
+    e, ra, de = _slot_ends(inp, con, d)
+    t, phi, normal = _slot_geometry(inp, con, ra, de)
+    el = torch.arange(inp.n, device=d.device)
     W = torch.where(el == e[..., None], t[..., None], (el < e[..., None]).to(d.dtype))
-    x = ra + t[..., None] * de
-    phi, normal = _phi_normal(x, p, a, R, H)
     return W, t, e, phi, normal
 
 
@@ -475,13 +484,21 @@ class _Residual:
         E[:, el[1:], :, el[1:] - 1] = tt.Da[:, 1:].permute(1, 0, 2, 3)
         E = E.reshape(B, n, 3, 3 * n)
 
-        def geometry(dd: Tensor):
-            _, tc_, _, ph, nr = _contact_geometry(inp, self.con, dd)
-            return torch.cat((tc_[..., None], ph[..., None], nr), -1)  # (B, M, 5)
+        # the slot geometry depends on the shape through (r_e, d_e) only: 6 forward-mode columns
+        _, ra, de = _slot_ends(inp, self.con, d)
 
-        basis = torch.eye(3 * n, dtype=q.dtype, device=q.device).reshape(3 * n, 1, n, 3).expand(3 * n, B, n, 3)
-        G = torch.func.vmap(lambda v: torch.func.jvp(geometry, (d,), (v,))[1])(basis)  # (3n, B, M, 5)
-        G = torch.einsum("cbmk,bcj->bmkj", G, E.reshape(B, 3 * n, 3 * n))  # ∂/∂δ (B, M, 5, 3n)
+        def geometry(u: Tensor) -> Tensor:
+            t_, ph, nr = _slot_geometry(inp, self.con, u[..., :3], u[..., 3:])
+            return torch.cat((t_[..., None], ph[..., None], nr), -1)  # (B, M, 5)
+
+        u0 = torch.cat((ra, de), -1)
+        basis = torch.eye(6, dtype=q.dtype, device=q.device)[:, None, None, :].expand(6, B, M, 6)
+        G = torch.func.vmap(lambda v: torch.func.jvp(geometry, (u0,), (v,))[1])(basis)  # (6, B, M, 5)
+        idx = e[..., None, None].expand(B, M, 3, 3 * n)
+        Ebefore = torch.cat((torch.zeros_like(E[:, :1]), torch.cumsum(E, 1)[:, :-1]), 1)  # ∂r_e/∂δ
+        G = torch.einsum("cbmk,bmcj->bmkj", G[:3], Ebefore.gather(1, idx)) + torch.einsum(
+            "cbmk,bmcj->bmkj", G[3:], E.gather(1, idx)
+        )  # ∂(t, φ, normal)/∂δ (B, M, 5, 3n)
         Tdelta, Pdelta, Ndelta = G[:, :, 0], G[:, :, 1], G[:, :, 2:]
         X = torch.einsum("bme,bekj->bmkj", W, E)  # ∂r_c/∂δ at fixed t (B, M, 3, 3n)
         seg = (self.con.c >= n).to(q.dtype)
