@@ -163,3 +163,19 @@ def test_paper_formulation_refused():
     P = TARGETS.clone().requires_grad_(True)
     with pytest.raises(ValueError, match="formulation='kkt'"):
         tc.solve(ROBOT, P, formulation="paper")
+
+
+def test_contact_jacobian_matches_forward_mode_autograd():
+    # the analytic J (solver's banded J + moving contact points and normals) against forward-mode
+    # autograd of the whole residual, at converged contact solves
+    P = torch.tensor([[-50.0, 200.0, -500.0], [40.0, 100.0, -850.0], [300.0, 50.0, -800.0]], dtype=F64)
+    cyl = [tc.Cylinder.preset("paper-e3.1")]
+    sol = tc.solve(ROBOT, P, obstacles=cyl, config=CONTACT)
+    assert bool(sol.converged.all())
+    args = dict(robot=ROBOT, targets=P, n_elements=20, obstacles=cyl, rest_curvature=None)
+    inp = implicit._inputs("solve", sol, args)
+    con = implicit._active_contacts(sol, inp.F_ref, 20)
+    assert con is not None and bool(con.on.any(1).all())
+    res = implicit._Residual(inp, sol.quaternions, -sol.tip_force / inp.F_ref[:, None], con)
+    J, Ja = res.jacobian(), res.jacobian_autograd()
+    assert float((J - Ja).abs().max()) <= 1e-7 * float(Ja.abs().max())
