@@ -180,3 +180,29 @@ def test_contact_jacobian_matches_forward_mode_autograd():
     J, Ja = res.jacobian(), res.jacobian_autograd()
     # equal up to terms proportional to the residual the solver leaves (the charts differ there)
     assert float((J - Ja).abs().max()) <= 1e-6 * float(Ja.abs().max())
+
+
+@pytest.mark.parametrize("kind", ["solve", "equilibrium"])
+def test_compiled_free_jacobian_equals_torch_assembly(kind):
+    from torchcont.solver import banded
+    from torchcont.solver.residuals import State
+
+    if kind == "solve":
+        sol = tc.solve(ROBOT, TARGETS)
+        args = dict(robot=ROBOT, targets=TARGETS, n_elements=20, rest_curvature=None)
+        y = -sol.tip_force / ROBOT.EI  # any y: J depends on it through the tip multiplier's load
+    else:
+        f = torch.tensor([[0.01, 0.02, 0.0], [0.0, -0.01, 0.03]], dtype=F64)
+        sol = tc.equilibrium(ROBOT, tip_force=f)
+        args = dict(robot=ROBOT, tip_force=f, tip_moment=None, n_elements=20, rest_curvature=None)
+        y = f.new_zeros(2, 0)
+    inp = implicit._inputs(kind, sol, args)
+    res = implicit._Residual(inp, sol.quaternions, y, None)
+    problem = implicit.RodProblem(
+        inp.formulation, 20, inp.stiffness, inp.gravity_forces, inp.target, inp.tip_force, inp.tip_moment
+    )
+    state = State(sol.quaternions, y)
+    a = banded.to_dense(implicit._free_jacobian(problem, state))
+    b = banded.to_dense(problem.evaluate(state)[2])
+    torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
+    assert res.jacobian().shape == a.shape

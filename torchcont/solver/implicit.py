@@ -39,6 +39,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..compiled import bridge
 from ..model import quaternion as quat
 from ..model import rod
 from ..model.obstacles import Cylinders, as_cylinders
@@ -459,7 +460,7 @@ class _Residual:
             rest_curvature=inp.rest,
         )
         if not M:
-            return banded.to_dense(problem.evaluate(State(q, y))[2])
+            return banded.to_dense(_free_jacobian(problem, State(q, y)))
         on = self.con.on
         d = _displacements(q, 1.0 / n)
         W, t, e, phi, normal = _contact_geometry(inp, self.con, d)
@@ -526,6 +527,23 @@ class _Residual:
         basis = torch.eye(N, dtype=z0.dtype, device=z0.device)[:, None, :].expand(N, B, N)
         cols = torch.func.vmap(column, chunk_size=JVP_CHUNK)(basis)  # (N, B, N_out)
         return cols.permute(1, 2, 0)
+
+
+def _free_jacobian(problem: RodProblem, state: State) -> banded.BandedJacobian:
+    """The solver's banded Jacobian of a problem without contacts: the compiled assembly on the
+    CPU in float64 (symmetric bordered blocks, also for ``forward`` without a tip moment), else
+    :meth:`RodProblem.evaluate`."""
+    q = state.q
+    moment = problem.tip_moment is not None and bool(problem.tip_moment.any())
+    if q.device.type != "cpu" or q.dtype != torch.float64 or moment or problem.n < 2:
+        return problem.evaluate(state)[2]
+    _, _, Jd, Ju, Jt, _, _ = bridge.blocks(problem, state)
+    z = torch.zeros_like(Ju[:, :1])
+    Jl = torch.cat((z, Ju[:, :-1].mT), 1)
+    if problem.formulation == "kkt":
+        return banded.BandedJacobian(Jl, Jd, Ju, Jt.mT, Jt, q.new_zeros(q.shape[0], 3, 3))
+    B, n = q.shape[0], problem.n
+    return banded.BandedJacobian(Jl, Jd, Ju, q.new_zeros(B, n, 3, 0), q.new_zeros(B, n, 0, 3), q.new_zeros(B, 0, 0))
 
 
 def _displacements(q: Tensor, lr: float) -> Tensor:
