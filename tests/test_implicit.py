@@ -206,3 +206,12 @@ def test_compiled_free_jacobian_equals_torch_assembly(kind):
     b = banded.to_dense(problem.evaluate(state)[2])
     torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
     assert res.jacobian().shape == a.shape
+
+
+def test_values_are_the_solvers():
+    x0 = torch.tensor([[-50.0, 200.0, -500.0, 0.0, 0.0, -377.9, 70.0]], dtype=F64)
+    plain = _cylinder_solve(x0)
+    graded = _cylinder_solve(x0.clone().requires_grad_(True))
+    for name in ("positions", "quaternions", "tip_force", "contact_forces", "curvature", "tip_error"):
+        assert torch.equal(getattr(plain, name), getattr(graded, name).detach()), name
+        assert getattr(graded, name).requires_grad, name

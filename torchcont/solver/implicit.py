@@ -610,4 +610,7 @@ def attach(name: str, sol, args: Mapping[str, Any]):
             nodes = nodes.scatter_add(1, e[..., None].expand(-1, -1, 3), lo)
             nodes = nodes.scatter_add(1, (e + 1)[..., None].expand(-1, -1, 3), force - lo)
             out["contact_forces"] = nodes
+    # the solver's values, with the model's derivatives (they agree to the solver's tolerance; the
+    # contact forces it reports sit on planes one outer iteration old)
+    out = {k: getattr(sol, k) + (v - v.detach()) for k, v in out.items()}
     return dataclasses.replace(sol, **out)
