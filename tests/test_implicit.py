@@ -5,6 +5,8 @@ random direction of the inputs, with the central difference of the same function
 direction (one pair of solves), per sample and batched.
 """
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -215,3 +217,19 @@ def test_values_are_the_solvers():
     for name in ("positions", "quaternions", "tip_force", "contact_forces", "curvature", "tip_error"):
         assert torch.equal(getattr(plain, name), getattr(graded, name).detach()), name
         assert getattr(graded, name).requires_grad, name
+
+
+def test_forward_contact_tip_force_and_cylinder():
+    robot = dataclasses.replace(ROBOT, bending_stiffness=1e6, torsional_stiffness=8e5)
+    x0 = torch.tensor([[0.3, 0.0, -0.5, 60.0, 0.0, -700.0, 50.0], [0.5, 0.1, 0.0, 80.0, 0.0, -600.0, 40.0]], dtype=F64)
+
+    def fun(x):
+        B = x.shape[0]
+        axis = torch.tensor([0.0, 1.0, 0.2], dtype=F64).expand(B, 1, 3)
+        cyl = tc.Cylinders.from_tensors(x[:, None, 3:6], axis, x[:, 6:7])
+        sol = tc.equilibrium(robot, tip_force=x[:, :3], obstacles=cyl, config=CONTACT)
+        assert bool(sol.converged.all()) and bool((sol.contact_forces.norm(dim=-1) > 0).any(1).all())
+        return outputs(sol)
+
+    a, b = directional(fun, x0, 1e-3)
+    assert_close(a, b, CONTACT_RTOL)
