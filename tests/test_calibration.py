@@ -1,6 +1,7 @@
 """torchcont.calibration: measurement files, the model's Jacobian, the fit, calibration.json, CLI."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -151,3 +152,33 @@ def test_dataset_robot_option_takes_a_calibration(tmp_path, data, capsys):
     assert cli.main(["dataset", "info", ds, "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["robot"]["bending_stiffness"] == pytest.approx(res.robot.EI)
+
+
+def test_measurements_with_obstacles_round_trip_and_fit(tmp_path):
+    nominal, geom = synthetic.stand_in(), actuation.AirbagGeometry()
+    lengths, force = synthetic.poses(6, 4, nominal, geom)
+    truth = {"bending_stiffness": 1.3e6, "weight_per_length": 0.003}
+    true_robot, true_geom = fitting.apply(nominal, geom, truth)
+    free = Measurements(lengths, torch.zeros(6, 3, dtype=F64), force)
+    free_tips = fitting.Model(true_robot, true_geom, free, ("bending_stiffness",)).predict(np.zeros(1), False)[0]
+    obstacles = []
+    for i in range(6):  # even poses: a vertical post 10 mm into the free tip from outside
+        x, y, z = free_tips[i].tolist()
+        u = torch.tensor([x, y]) / max(math.hypot(x, y), 1e-9)
+        off = 30.0 + 20.0 - 10.0  # post radius + robot radius − overlap
+        post = tc.Cylinder(point=(x + off * float(u[0]), y + off * float(u[1]), z), direction=(0, 0, 1), radius=30.0)
+        obstacles.append((post,) if i % 2 == 0 else ())
+    blank = Measurements(lengths, torch.zeros(6, 3, dtype=F64), force, obstacles=obstacles)
+    tips, _, conv = fitting.Model(true_robot, true_geom, blank, ("bending_stiffness",)).predict(np.zeros(1), False)
+    assert bool(conv.all())
+    moved = (tips[:, :3] - free_tips[:, :3]).norm(dim=-1)
+    assert bool((moved[0::2] > 1.0).all()) and float(moved[1::2].max()) == 0.0  # the posts push the tips
+    meas = Measurements(lengths, tips[:, :3], force, obstacles=obstacles)
+    meas.save(tmp_path / "m.json")
+    back = load_measurements(tmp_path / "m.json")
+    assert back.obstacles == meas.obstacles
+    with pytest.raises(ValueError, match="JSON format"):
+        meas.save(tmp_path / "m.csv")
+    res = fitting.fit(nominal, back, ("bending_stiffness", "weight_per_length"))
+    for k, v in truth.items():  # the contact loop stops at 0.01 mm: noise-free is not exact here
+        assert abs(res.values[k] / v - 1) < 1e-2, k

@@ -185,7 +185,16 @@ class Model:
         qb = _tilted(torch.tensor(robot.base_quaternion, dtype=torch.float64), v["base_tilt_x"], v["base_tilt_y"])
         rest = rest_curvature(meas.lengths, v["radial_offset"], self.geometry, n, robot.length)
         init = self.init if self.init is not None and len(self.init) == M else None
-        sol = equilibrium(float_robot, tip_force=meas.tip_force, rest_curvature=rest.detach(), n_elements=n, init=init)
+        cyl = meas.cylinders()
+        obstacles = () if cyl is None else cyl
+        sol = equilibrium(
+            float_robot,
+            tip_force=meas.tip_force,
+            rest_curvature=rest.detach(),
+            n_elements=n,
+            obstacles=obstacles,
+            init=init,
+        )
         self.solves += 1
         conv = sol.status == int(Status.CONVERGED)
         if bool(conv.all()):
@@ -206,7 +215,7 @@ class Model:
                 "tip_moment": None,
                 "rest_curvature": rest,
                 "n_elements": n,
-                "obstacles": (),
+                "obstacles": obstacles,
             }
             with torch.enable_grad():
                 sol = implicit.attach("equilibrium", sol, args)

@@ -14,12 +14,14 @@ JSON::
          "lengths": [[67.5, 67.5, 67.5], ...],   # n_sections × 3 airbag lengths, mm
          "tip_force": [0.0, 0.0, -0.1],          # N, optional (a hung weight: (0, 0, −m·g))
          "tip": [12.3, -4.5, -987.6],            # measured tip, mm
-         "markers": [[x, y, z]]},                # one per markers_mm entry, mm (optional)
+         "markers": [[x, y, z]],                 # one per markers_mm entry, mm (optional)
+         "obstacles": [{"point": [0, 0, -700], "direction": [0, 1, 0], "radius": 50,
+                        "length": null}]},         # cylinders the body touched, mm (optional)
         ...]}
 
 CSV: one row per measurement with a header; columns ``id``, ``l{section}_{airbag}`` (1-based,
 e.g. ``l1_1 … l10_3``), optional ``fx, fy, fz`` (N), ``tip_x, tip_y, tip_z`` (mm), and per marker at
-arc length S mm ``m{S}_x, m{S}_y, m{S}_z``.
+arc length S mm ``m{S}_x, m{S}_y, m{S}_z``. Obstacles need the JSON form.
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ from typing import Any
 
 import torch
 from torch import Tensor
+
+from ..model.obstacles import Cylinder, Cylinders
 
 FORMAT = "torchcont-measurements/1"
 _MARKER = re.compile(r"^m([0-9.]+)_([xyz])$")
@@ -52,6 +56,7 @@ class Measurements:
         markers: (M, K, 3) measured marker positions, mm, or None (K = 0).
         marker_s: (K,) arc lengths of the markers from the base, mm.
         ids: M names.
+        obstacles: per measurement a tuple of :class:`~torchcont.Cylinder` (mm), or None (none).
     """
 
     lengths: Tensor
@@ -60,6 +65,7 @@ class Measurements:
     markers: Tensor | None = None
     marker_s: tuple[float, ...] = ()
     ids: list[str] = dataclasses.field(default_factory=list)
+    obstacles: list[tuple[Cylinder, ...]] | None = None
 
     def __post_init__(self) -> None:
         M = self.tip.shape[0] if self.tip.dim() == 2 else -1
@@ -81,6 +87,12 @@ class Measurements:
             self.ids = [f"m{i:04d}" for i in range(M)]
         if len(self.ids) != M:
             raise ValueError(f"measurements: {len(self.ids)} ids for {M} measurements")
+        if self.obstacles is not None:
+            if len(self.obstacles) != M:
+                raise ValueError(f"measurements: {len(self.obstacles)} obstacle lists for {M} measurements")
+            self.obstacles = [tuple(o) for o in self.obstacles]
+            if not any(self.obstacles):
+                self.obstacles = None
 
     def __len__(self) -> int:
         return self.tip.shape[0]
@@ -91,8 +103,30 @@ class Measurements:
 
     def index(self, idx) -> Measurements:
         ids = [self.ids[i] for i in torch.arange(len(self))[idx].tolist()]
+        rows = torch.arange(len(self))[idx].tolist()
         markers = None if self.markers is None else self.markers[idx]
-        return Measurements(self.lengths[idx], self.tip[idx], self.tip_force[idx], markers, self.marker_s, ids)
+        obstacles = None if self.obstacles is None else [self.obstacles[i] for i in rows]
+        return Measurements(
+            self.lengths[idx], self.tip[idx], self.tip_force[idx], markers, self.marker_s, ids, obstacles
+        )
+
+    def cylinders(self) -> Cylinders | None:
+        """The obstacles as a per-sample :class:`~torchcont.Cylinders` (padded, masked), or None."""
+        if self.obstacles is None:
+            return None
+        K = max(len(o) for o in self.obstacles)
+        M = len(self)
+        point, direction = torch.zeros(M, K, 3, dtype=torch.float64), torch.zeros(M, K, 3, dtype=torch.float64)
+        direction[..., 2] = 1.0
+        radius, length = torch.ones(M, K, dtype=torch.float64), torch.full((M, K), math.inf, dtype=torch.float64)
+        mask = torch.zeros(M, K, dtype=torch.bool)
+        for i, obs in enumerate(self.obstacles):
+            for k, c in enumerate(obs):
+                point[i, k], direction[i, k] = torch.tensor(c.point), torch.tensor(c.direction)
+                radius[i, k] = c.radius
+                length[i, k] = math.inf if c.length is None else c.length
+                mask[i, k] = True
+        return Cylinders.from_tensors(point, direction, radius, length, mask)
 
     def to_json(self) -> dict:
         rows = []
@@ -105,6 +139,8 @@ class Measurements:
             }
             if self.markers is not None:
                 row["markers"] = self.markers[i].tolist()
+            if self.obstacles is not None and self.obstacles[i]:
+                row["obstacles"] = [dataclasses.asdict(c) for c in self.obstacles[i]]
             rows.append(row)
         return {
             "format": FORMAT,
@@ -119,6 +155,8 @@ class Measurements:
         if path.suffix.lower() == ".json":
             path.write_text(json.dumps(self.to_json(), indent=1))
             return
+        if self.obstacles is not None:
+            raise ValueError("measurements with obstacles need the JSON format (a .json path)")
         S = self.n_sections
         header = ["id"] + [f"l{s + 1}_{j + 1}" for s in range(S) for j in range(3)] + ["fx", "fy", "fz"]
         header += ["tip_x", "tip_y", "tip_z"] + [f"m{_fmt(s)}_{a}" for s in self.marker_s for a in "xyz"]
@@ -161,7 +199,7 @@ def from_json(data: Any) -> Measurements:
     S = len(first) if isinstance(first, list) else 0
     if S < 1:
         raise ValueError("measurements: every measurement needs 'lengths', n_sections × 3 numbers")
-    L, T, F, Mk, ids = [], [], [], [], []
+    L, T, F, Mk, ids, obs = [], [], [], [], [], []
     for i, r in enumerate(rows):
         if not isinstance(r, dict):
             raise ValueError(f"measurements[{i}] must be an object, got {type(r).__name__}")
@@ -174,8 +212,24 @@ def from_json(data: Any) -> Measurements:
         if marker_s:
             Mk.append(_numbers(r.get("markers"), (len(marker_s), 3), f"measurements[{i}].markers"))
         ids.append(str(r.get("id", f"m{i:04d}")))
+        obs.append(_cylinders(r.get("obstacles", []), i))
     markers = torch.stack(Mk) if marker_s else None
-    return Measurements(torch.stack(L), torch.stack(T), torch.stack(F), markers, marker_s, ids)
+    obstacles = obs if any(obs) else None
+    return Measurements(torch.stack(L), torch.stack(T), torch.stack(F), markers, marker_s, ids, obstacles)
+
+
+def _cylinders(x: Any, i: int) -> tuple[Cylinder, ...]:
+    if not isinstance(x, list):
+        raise ValueError(f"measurements[{i}].obstacles must be a list of cylinders, got {type(x).__name__}")
+    out = []
+    for k, c in enumerate(x):
+        if not isinstance(c, dict) or not {"point", "direction", "radius"} <= set(c):
+            raise ValueError(f"measurements[{i}].obstacles[{k}] needs point, direction and radius (mm)")
+        try:
+            out.append(Cylinder(c["point"], c["direction"], c["radius"], c.get("length")))
+        except ValueError as exc:
+            raise ValueError(f"measurements[{i}].obstacles[{k}]: {exc}") from None
+    return tuple(out)
 
 
 def from_csv(path: str | os.PathLike) -> Measurements:
