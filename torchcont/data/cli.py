@@ -40,7 +40,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--shard", default=None, help="i/N: write chunks k ≡ i mod N (default: RANK/WORLD_SIZE or 0/1)")
     g.add_argument("--margin", type=float, default=0.05, help="sample |P| ≤ (1 − margin)·L (default 0.05)")
     g.add_argument(
-        "--robot", metavar="JSON", help="robot parameters: a JSON file of torchcont.Robot fields (default: the paper's)"
+        "--robot",
+        metavar="JSON",
+        help="robot parameters: a JSON file of torchcont.Robot fields or a calibration.json (default: the paper's)",
     )
     g.add_argument(
         "--obstacles",
@@ -90,23 +92,6 @@ def _device(arg, env) -> str:
     return "cpu"
 
 
-def _robot_file(path: str):
-    """A Robot from a JSON object of its fields (strict numbers: "300" and true are refused)."""
-    import dataclasses
-
-    from ..model.robot import Robot
-
-    d = _io.json_object(_io.load_json(path, "robot file"), f"robot file {path}")
-    names = {f.name for f in dataclasses.fields(Robot)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ValueError(f"robot file {path}: unknown fields {unknown} (torchcont.Robot has {sorted(names)})")
-    try:
-        return Robot(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"robot file {path}: {str(exc).splitlines()[0]}") from None
-
-
 def _generate(args) -> int:
     import os
 
@@ -122,7 +107,11 @@ def _generate(args) -> int:
         sampling = SamplingConfig(margin=args.margin)
         if args.samples < 1 or args.chunk < 1 or args.elements < 1 or args.seed < 0:
             raise ValueError("--samples, --chunk and --elements must be ≥ 1 and --seed ≥ 0")
-        robot = _robot_file(args.robot) if args.robot else Robot.paper()
+        robot = Robot.paper()
+        if args.robot:  # Robot fields or a calibration.json
+            from ..calibration.result import load_robot
+
+            robot = load_robot(args.robot)
         if args.obstacles < 0:
             raise ValueError(f"--obstacles must be ≥ 0, got {args.obstacles}")
         if args.obstacles == 0 and args.scenes:
