@@ -6,6 +6,7 @@ along a path, and the learned network (issue 6, section 3).
     python benchmarks/warmstart.py --obstacles --dataset LAB  # obstacle scenes: section "warmstart_obstacles"
     python benchmarks/warmstart.py --obstacles --dataset /tmp/ds_obst  # per-sample cylinders: learned start
                                                                          # with obstacles, "warmstart_obstacles_learned"
+    python benchmarks/warmstart.py --airbag   # forward start of the AirbagReach robot: "warmstart_airbag"
 
 Paper robot, n = 20, float64, default LMConfig (same tolerance for every start), B = 1024 held-out
 targets drawn with the dataset's sampler from a seed the dataset does not use. Times are medians
@@ -861,6 +862,129 @@ def markdown(res: dict) -> str:
     return "\n".join(lines)
 
 
+# --------------------------------------------------------------------------------------------------
+# Free space, forward model: the stiff robot of TorchCont/AirbagReach-v0 (section "warmstart_airbag")
+# --------------------------------------------------------------------------------------------------
+
+
+def run_airbag(checkpoint: Path | None, B: int = 1024, rounds: int = 5) -> dict:
+    """Forward solves ``tc.equilibrium(robot, rest_curvature=ω0)`` of the AirbagReach robot from the
+    straight start (its default), the rest shape (ω0 composed, no gravity) and the learned forward
+    start (inference included), on B airbag settings drawn as the env's goal bank draws them."""
+    from torchcont.envs.airbag_reach import default_robot, goal_lengths
+
+    from torchcont.actuation import geometry as airbags
+
+    torch.set_num_threads(1)
+    robot, n = default_robot(), 20
+    if checkpoint is None:
+        checkpoint = ws.find_checkpoint(robot, n, mode="forward")
+    net = ws.WarmStart.load(checkpoint, robot, n)
+    lengths = goal_lengths(robot, B, HELDOUT_SEED)
+    rest = airbags.rest_curvature(robot, lengths, n)
+    rest_net = ws.WarmStart(robot, n, ws.WarmStartConfig(hidden=(1,), mode="forward", prior="rest_shape"))
+
+    def rest_shape():
+        return ws.compose(torch.tensor(robot.base_quaternion, dtype=torch.float64), rest_net.prior(rest)[0])
+
+    starts = {
+        "straight (default)": lambda: None,
+        "rest shape (closed form, no gravity)": rest_shape,
+        "learned (`warmstart_airbag_n20.pt`)": lambda: net.predict(rest)[0],
+    }
+    tc.equilibrium(robot, rest_curvature=rest[:8], n_elements=n)  # warm-up
+    wall = {k: [] for k in starts}
+    cpu = {k: [] for k in starts}
+    sols: dict = {}
+    starts_q: dict = {}
+    for _ in range(rounds):
+        for name, make in starts.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            q = make()
+            sol = tc.equilibrium(robot, rest_curvature=rest, n_elements=n, init=q)
+            wall[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
+            sols[name], starts_q[name] = sol, q
+    ref = sols["straight (default)"]
+    rows = []
+    for name in starts:
+        sol = sols[name]
+        it = sol.iterations.double()
+        q = starts_q[name]
+        if q is None:
+            start_err = None
+        else:
+            pos = rod.positions(q, robot.length / n, torch.tensor(robot.base_position, dtype=torch.float64))
+            start_err = (pos[:, -1] - ref.tip).norm(dim=-1)
+        both = sol.converged & ref.converged
+        rows.append(
+            {
+                "start": name,
+                "solves_per_s": B / statistics.median(wall[name]),
+                "solves_per_cpu_s": B / statistics.median(cpu[name]),
+                "converged": float(sol.converged.double().mean()),
+                "it_mean": float(it.mean()),
+                "it_median": float(it.median()),
+                "it_p90": float(it.quantile(0.9)),
+                "it_max": float(it.max()),
+                "start_tip_error_median_mm": None if start_err is None else float(start_err.median()),
+                "start_tip_error_p95_mm": None if start_err is None else float(start_err.quantile(0.95)),
+                "max_node_distance_to_straight_mm": float(
+                    (sol.positions - ref.positions).norm(dim=-1).amax(1)[both].max()
+                ),
+            }
+        )
+    return {
+        "machine": common.machine(),
+        "date": common.today(),
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "B": B,
+        "rounds": rounds,
+        "checkpoint": str(checkpoint),
+        "network_tip_error_holdout_median_mm": net.metadata.get("metrics", {}).get("tip_error_median_mm"),
+        "rows": rows,
+    }
+
+
+def markdown_airbag(res: dict) -> str:
+    rows = res["rows"]
+    base = rows[0]
+    lines = [
+        "## Learned forward start for the AirbagReach robot (`benchmarks/warmstart.py --airbag`)",
+        "",
+        f"Machine: {res['machine']}. Date: {res['date']}. Load average "
+        f"{', '.join(f'{v:.1f}' for v in res['load_average'] or ())} at the end (the machine was shared).",
+        "",
+        "`tc.equilibrium(robot, rest_curvature=ω0, n_elements=20)`, free space, gravity, default `LMConfig`, "
+        "float64, 1 thread, for the stiff robot of `TorchCont/AirbagReach-v0` (`envs.airbag_reach.default_robot`: "
+        "EI = 1e6 N·mm², GJ = 8e5 N·mm²). "
+        f"B = {res['B']} airbag settings drawn as the env's goal bank draws them (`goal_lengths`, max bend 0.8 rad, "
+        "an unused seed; the training data used another seed and a wider bend range). Solves/s include computing "
+        f"the start (network inference); medians over {res['rounds']} rounds, each running every start once in turn. "
+        "The env uses the learned start for its goal bank when a checkpoint matches its robot and n; its steps "
+        "start from the previous step's solution.",
+        "",
+        "| start | solves/s (wall) | × straight | solves per CPU-second | × straight | converged "
+        "| iterations mean / median / p90 / max | × fewer iterations (mean) | start tip error median / p95 (mm) "
+        "| max node distance to the straight start's answer (mm) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        se = (
+            "—"
+            if r["start_tip_error_median_mm"] is None
+            else f"{r['start_tip_error_median_mm']:.1f} / {r['start_tip_error_p95_mm']:.1f}"
+        )
+        lines.append(
+            f"| {r['start']} | {r['solves_per_s']:.0f} | {r['solves_per_s'] / base['solves_per_s']:.2f}× | "
+            f"{r['solves_per_cpu_s']:.0f} | {r['solves_per_cpu_s'] / base['solves_per_cpu_s']:.2f}× | "
+            f"{100 * r['converged']:.1f}% | {r['it_mean']:.2f} / {r['it_median']:.0f} / {r['it_p90']:.0f} / "
+            f"{r['it_max']:.0f} | {base['it_mean'] / r['it_mean']:.2f}× | {se} | "
+            f"{r['max_node_distance_to_straight_mm']:.1e} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", type=Path, help="dataset directory (n = 20) for the nearest neighbour")
@@ -887,7 +1011,27 @@ def main(argv=None) -> int:
     ap.add_argument("--paths", type=int, default=64, help="obstacles: S paths (default 64)")
     ap.add_argument("--steps", type=int, default=16, help="obstacles: steps per path (default 16)")
     ap.add_argument("--note", default="", help="obstacles: a sentence on what else ran on the machine")
+    ap.add_argument(
+        "--airbag",
+        action="store_true",
+        help="the forward start of the AirbagReach robot (section warmstart_airbag; no dataset needed)",
+    )
     args = ap.parse_args(argv)
+    if args.airbag:
+        if args.from_json:
+            res = json.loads(args.from_json.read_text())
+        else:
+            ckpt = args.checkpoint[0] if args.checkpoint else None
+            res = run_airbag(ckpt, B=16 if args.quick else args.batch, rounds=1 if args.quick else max(args.rounds, 5))
+        text = markdown_airbag(res)
+        if args.json:
+            args.json.write_text(json.dumps(res, indent=1))
+        if args.quick:
+            print(text)
+        else:
+            common.write_section("warmstart_airbag" if args.section == "warmstart" else args.section, text)
+            print(f"wrote {common.RESULTS}")
+        return 0
     if args.obstacles:
         global NOTE
         NOTE = args.note

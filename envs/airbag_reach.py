@@ -9,6 +9,7 @@ import torch
 
 import torchcont as tc
 from torchcont.actuation import geometry as airbags
+from torchcont.warmstart import find_checkpoint, learned_forward_start
 
 from ._core import BatchedCore, ObstacleSampling, RewardWeights, _index_copy, pad_contacts, robot_key
 from ._gym import CoreEnv, core_kwargs
@@ -42,16 +43,9 @@ def goal_bank(
     """
     key = (robot_key(robot), n_elements, size, seed, max_bend)
     if key not in _BANKS:
-        g = torch.Generator().manual_seed(seed)
-        S = robot.n_sections
-        mag = max_bend * torch.rand(size, S, 1, generator=g, dtype=torch.float64)
-        ang = 2 * math.pi * torch.rand(size, 1, 1, generator=g, dtype=torch.float64)
-        ang = ang + 0.3 * torch.randn(size, S, 1, generator=g, dtype=torch.float64).cumsum(1)
-        theta = torch.cat([mag * torch.cos(ang), mag * torch.sin(ang), torch.zeros_like(mag)], -1)
-        lengths = airbags.lengths_from_bending(theta)
-        sol = tc.equilibrium(
-            robot, rest_curvature=airbags.rest_curvature(robot, lengths, n_elements), n_elements=n_elements
-        )
+        lengths = goal_lengths(robot, size, seed, max_bend)
+        rest = airbags.rest_curvature(robot, lengths, n_elements)
+        sol = tc.equilibrium(robot, rest_curvature=rest, n_elements=n_elements, init=forward_start(robot, rest))
         straight_tip = torch.tensor(robot.base_position).double() - robot.length * torch.tensor(robot.gravity).double()
         # (the straight start hangs along gravity for the default base orientation)
         far = (sol.tip - straight_tip).norm(dim=-1) >= 100.0
@@ -60,6 +54,29 @@ def goal_bank(
             raise RuntimeError("no goal configuration converged; check the robot parameters")
         _BANKS[key] = (sol.index(keep), lengths.reshape(size, -1)[keep])
     return _BANKS[key]
+
+
+def goal_lengths(robot: tc.Robot, size: int, seed: int, max_bend: float = 0.8) -> torch.Tensor:
+    """Airbag lengths (size, n_sections, 3), mm, of the goal bank (:func:`goal_bank`), float64."""
+    g = torch.Generator().manual_seed(seed)
+    S = robot.n_sections
+    mag = max_bend * torch.rand(size, S, 1, generator=g, dtype=torch.float64)
+    ang = 2 * math.pi * torch.rand(size, 1, 1, generator=g, dtype=torch.float64)
+    ang = ang + 0.3 * torch.randn(size, S, 1, generator=g, dtype=torch.float64).cumsum(1)
+    theta = torch.cat([mag * torch.cos(ang), mag * torch.sin(ang), torch.zeros_like(mag)], -1)
+    return airbags.lengths_from_bending(theta)
+
+
+def forward_start(robot: tc.Robot, rest_curvature: torch.Tensor) -> torch.Tensor | None:
+    """The start of a forward solve from rest: the learned forward warm start when a checkpoint for
+    this robot and n exists (``checkpoints/warmstart_airbag_n20.pt`` for :func:`default_robot`), else
+    None (the straight start). The step solves start from the previous step's solution instead."""
+    n = rest_curvature.shape[1]
+    try:
+        find_checkpoint(robot, n, mode="forward")
+    except ValueError:  # none for this robot and n (a damaged one still raises below)
+        return None
+    return learned_forward_start(robot, rest_curvature, n)
 
 
 def straight_start(robot: tc.Robot, n_elements: int, geometry: airbags.AirbagGeometry) -> tc.Solution:

@@ -6,6 +6,8 @@
     torchcont dataset generate --out /tmp/ds_obst --samples 36864 --obstacles 3   # per-sample cylinders
     python train/train_warmstart.py --config train/warmstart_obstacles.json      # → …_k3.pt: obstacle inputs
 
+    python train/train_warmstart.py --config train/warmstart_airbag_forward.json  # forward model, see below
+
 The config (JSON) names the dataset, the held-out share, the architecture and the optimiser; any key
 can be overridden on the command line (``--set epochs=5``). The script logs the loss curves to
 ``<log_dir>/loss.csv`` (and ``loss.png`` when matplotlib is installed), evaluates the network-only
@@ -24,6 +26,14 @@ torchcont.warmstart.obstacle_features):
   + w_λ   · Σ_{k,c} (λ̂_kc − λ_kc)² / F_ref²   contact multipliers (B, K, 2n), in the canonical slot order
   + w_pen · Σ_{k,j} max(0, −φ_k(r̂_j))²        penetration of the predicted nodes into the inflated
                                               cylinders (φ in units of L; the solution has none)
+
+Forward mode (``"mode": "forward"``; the start of ``tc.equilibrium(robot, rest_curvature=ω0)``, as
+``TorchCont/AirbagReach-v0`` solves it): ``torchcont dataset generate`` solves the inverse problem
+only, so the script makes its data itself, seeded and in seconds (:func:`forward_data`): airbag
+lengths drawn as the AirbagReach goal bank draws them (a section bend of U(0, max_bend) rad whose
+direction drifts along the robot), mapped to rest curvature (Eq. G2) and solved from the straight
+start under gravity; the converged solves are kept. ``"robot"`` gives the fields that differ from
+``Robot.paper()``. The tip term compares with the solution's own tip, and there is no tip force.
 """
 
 from __future__ import annotations
@@ -42,6 +52,7 @@ import torch
 import torchcont as tc
 from torchcont import rod
 from torchcont import warmstart as ws
+from torchcont.actuation import geometry as airbags
 from torchcont.data import TorchcontDataset
 from torchcont.data.obstacles import FIELDS as OBSTACLE_FIELDS
 from torchcont.data.storage import dataset_hash
@@ -61,6 +72,85 @@ def load_config(path: Path, overrides: list[str]) -> dict:
         except json.JSONDecodeError:
             cfg[key] = value
     return cfg
+
+
+def forward_data(robot: tc.Robot, n: int, spec: dict) -> dict:
+    """Forward solves (float64, CPU) of random airbag lengths for a forward network.
+
+    ``spec``: samples, seed, max_bend [lo, hi] (the per-sample bound of the section bends, rad),
+    drift [lo, hi] (the per-sample std of the direction's random walk along the sections, rad),
+    chunk. Returns rest_curvature (N, n, 3), quaternions, positions, tip and the solver status
+    counts; the unconverged solves are left out.
+    """
+    g = torch.Generator().manual_seed(int(spec["seed"]))
+    N, S, chunk = int(spec["samples"]), robot.n_sections, int(spec.get("chunk", 4096))
+    lo, hi = (float(v) for v in spec["max_bend"])
+    dlo, dhi = (float(v) for v in spec["drift"])
+    out: dict[str, list] = {"rest_curvature": [], "quaternions": [], "positions": []}
+    dropped = 0
+    for s in range(0, N, chunk):
+        m = min(chunk, N - s)
+        f64 = dict(generator=g, dtype=torch.float64)
+        bound = lo + (hi - lo) * torch.rand(m, 1, 1, **f64)
+        mag = bound * torch.rand(m, S, 1, **f64)
+        drift = dlo + (dhi - dlo) * torch.rand(m, 1, 1, **f64)
+        ang = 2 * math.pi * torch.rand(m, 1, 1, **f64) + (drift * torch.randn(m, S, 1, **f64)).cumsum(1)
+        theta = torch.cat([mag * torch.cos(ang), mag * torch.sin(ang), torch.zeros_like(mag)], -1)
+        rest = airbags.rest_curvature(robot, airbags.lengths_from_bending(theta), n)
+        sol = tc.equilibrium(robot, rest_curvature=rest, n_elements=n)
+        ok = sol.converged
+        dropped += int((~ok).sum())
+        out["rest_curvature"].append(rest[ok])
+        out["quaternions"].append(sol.quaternions[ok])
+        out["positions"].append(sol.positions[ok])
+    data = {k: torch.cat(v) for k, v in out.items()}
+    data["unconverged_left_out"] = dropped
+    return data
+
+
+def tensor_hash(*tensors: torch.Tensor) -> str:
+    """sha256 of the tensors' float64 bytes (the identity of generated data)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for t in tensors:
+        h.update(t.detach().to(torch.float64).contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def prepare_forward(robot: tc.Robot, n: int, gen: dict, cfg: dict):
+    """Float32 training tensors of forward data (:func:`forward_data`) and a seeded held-out split."""
+    q = gen["quaternions"]
+    N = q.shape[0]
+    net = ws.WarmStart(robot, n, ws.WarmStartConfig(hidden=(1,), mode="forward", prior=cfg.get("prior", "none")))
+    rest = gen["rest_curvature"]
+    data = {
+        "targets": gen["positions"][:, -1].float(),  # the tip of the solution (the tip term's reference)
+        "theta": (ws.increments(q) * n).float(),
+        "positions": gen["positions"].float(),
+        "tip_force": torch.zeros(N, 3),
+        "x": net.inputs(rest)[0].float(),
+    }
+    if cfg.get("prior", "none") != "none":
+        d, f = net.prior(rest)
+        data["prior_delta"], data["prior_force"] = d.float(), f.float()
+    g = torch.Generator().manual_seed(int(cfg["seed"]))
+    perm = torch.randperm(N, generator=g)
+    n_hold = max(1, int(round(cfg["holdout"] * N)))
+    return data, perm[n_hold:], perm[:n_hold], 0
+
+
+def robot_of(cfg: dict) -> tc.Robot:
+    """``Robot.paper()`` with the fields of ``cfg["robot"]`` (a dict) replaced."""
+    import dataclasses
+
+    fields = cfg.get("robot") or {}
+    if not isinstance(fields, dict):
+        raise SystemExit(f"train_warmstart: robot must be an object of torchcont.Robot fields, got {fields!r}")
+    try:
+        return dataclasses.replace(tc.Robot.paper(), **fields)
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"train_warmstart: robot: {exc}") from None
 
 
 def prepare(ds: TorchcontDataset, cfg: dict, slots: int = 0):
@@ -145,7 +235,7 @@ def losses(net: ws.WarmStart, batch: dict, w: dict) -> tuple[torch.Tensor, dict]
         terms["multipliers"] = ((lam - batch["multipliers"]) ** 2).sum((1, 2)).mean() / net.f_ref**2
         depth = penetration_depth(batch, (pos[:, 1:] - net.base) / L)  # (B, K, n), units of L
         terms["penetration"] = (depth**2).sum((1, 2)).mean()
-    total = sum(w[k] * v for k, v in terms.items())
+    total = sum(w.get(k, 0.0) * v for k, v in terms.items())  # a forward network has no tip-force weight
     return total, {k: float(v.detach()) for k, v in terms.items()}
 
 
@@ -252,54 +342,9 @@ def plot(csv_path: Path, png: Path) -> bool:
     return True
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", type=Path, default=ROOT / "train" / "warmstart.json")
-    ap.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (JSON value)"
-    )
-    args = ap.parse_args(argv)
-    cfg = load_config(args.config, args.set)
-    torch.set_num_threads(int(cfg.get("threads", 1)))
-    torch.manual_seed(int(cfg["seed"]))
-    t_start = time.perf_counter()
-
-    fields = ("targets", "quaternions", "positions", "tip_force")
-    obstacle_cfg = TorchcontDataset(cfg["dataset"], fields=("targets",)).obstacle_config
-    slots = 0 if obstacle_cfg is None else obstacle_cfg.max_count
-    if "obstacle_slots" in cfg and int(cfg["obstacle_slots"]) != slots:
-        raise SystemExit(
-            f"train_warmstart: the config asks for obstacle_slots={cfg['obstacle_slots']}, but the dataset has "
-            f"{slots} (ObstacleConfig.max_count; 0: free space)"
-        )
-    if slots:
-        if obstacle_cfg.scenes:
-            raise SystemExit("train_warmstart: obstacle networks are trained on per-sample obstacles (scenes = 0)")
-        fields += tuple(f"obstacles.{f}" for f in OBSTACLE_FIELDS) + ("contact_multipliers",)
-        missing = [k for k in ("multipliers", "penetration") if k not in cfg["loss_weights"]]
-        if missing:
-            raise SystemExit(f"train_warmstart: an obstacle dataset needs loss_weights for {missing}")
-    ds = TorchcontDataset(cfg["dataset"], fields=fields)
-    robot, n = ds.robot, ds.n_elements
-    data, train_idx, hold_idx, dropped = prepare(ds, cfg, slots)
-    print(
-        f"dataset {cfg['dataset']}: {len(ds)} samples, n = {n}, {slots} obstacle slots; "
-        f"train {len(train_idx)} ({dropped} outliers left out), held out {len(hold_idx)}"
-    )
-    arch = ws.WarmStartConfig(
-        hidden=tuple(cfg["hidden"]),
-        activation=cfg["activation"],
-        prior=cfg.get("prior", "none"),
-        obstacle_slots=slots,
-        **({"multiplier_floor": float(cfg["multiplier_floor"])} if "multiplier_floor" in cfg else {}),
-        backbone_features=bool(cfg.get("backbone_features", False)),
-    )
-    net = ws.WarmStart(robot, n, arch)
-    if cfg.get("init_checkpoint"):  # fine-tune: start from a checkpoint of the same robot, n, K and architecture
-        start = ws.WarmStart.load(cfg["init_checkpoint"], robot, n, obstacle_slots=slots)
-        if start.config != net.config:
-            raise SystemExit(f"train_warmstart: init_checkpoint has architecture {start.config}, the config {arch}")
-        net.load_state_dict(start.state_dict())
+def fit(net: ws.WarmStart, data: dict, train_idx, hold_idx, cfg: dict, slots: int, t_start: float):
+    """The training loop (AdamW, cosine schedule); logs loss.csv (and loss.png) to ``cfg["log_dir"]``.
+    Returns the held-out metrics and the loss weights used."""
     opt = torch.optim.AdamW(net.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
     B = int(cfg["batch_size"])
     steps_per_epoch = math.ceil(len(train_idx) / B)
@@ -365,12 +410,111 @@ def main(argv=None) -> int:
             )
     metrics = evaluate(net, data, hold_idx, w)
     metrics.update(
-        train_samples=len(train_idx),
-        train_outliers_left_out=dropped,
-        holdout_samples=len(hold_idx),
-        train_seconds=time.perf_counter() - t_start,
+        train_samples=len(train_idx), holdout_samples=len(hold_idx), train_seconds=time.perf_counter() - t_start
     )
     plot(csv_path, log_dir / "loss.png")
+    return metrics, w
+
+
+def main_forward(cfg: dict, t_start: float) -> int:
+    """Forward mode: generate the data (:func:`forward_data`), train, write the checkpoint."""
+    robot, n = robot_of(cfg), int(cfg.get("n_elements", 20))
+    gen = forward_data(robot, n, cfg["data"])
+    t_data = time.perf_counter() - t_start
+    data, train_idx, hold_idx, _ = prepare_forward(robot, n, gen, cfg)
+    print(
+        f"forward data: {len(data['x'])} converged solves ({gen['unconverged_left_out']} unconverged left out) "
+        f"in {t_data:.0f} s; train {len(train_idx)}, held out {len(hold_idx)}",
+        flush=True,
+    )
+    arch = ws.WarmStartConfig(
+        hidden=tuple(cfg["hidden"]), activation=cfg["activation"], prior=cfg.get("prior", "none"), mode="forward"
+    )
+    net = ws.WarmStart(robot, n, arch)
+    metrics, _ = fit(net, data, train_idx, hold_idx, cfg, 0, t_start)
+    metrics.update(data_seconds=t_data, unconverged_left_out=gen["unconverged_left_out"])
+    meta = {
+        "torchcont_version": tc.__version__,
+        "torch_version": torch.__version__,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "solver": "tc.equilibrium defaults (LMConfig()), float64, CPU",
+        "solver_init": "straight",
+        "formulation": "forward",
+        "dataset": {
+            "generated_by": "train/train_warmstart.py forward_data",
+            "spec": cfg["data"],
+            "samples": len(data["x"]),
+            "hash_sha256": tensor_hash(gen["rest_curvature"], gen["quaternions"]),
+        },
+        "training": cfg,
+        "holdout_indices": "torch.randperm(N, generator=manual_seed(seed))[:round(holdout·N)] "
+        "over the converged samples in generation order",
+        "metrics": metrics,
+        "input_features": list(net.config.input_features),
+        "robot_to_dict": robot.to_dict(),
+    }
+    out = Path(cfg["out"])
+    out = out if out.is_absolute() else ROOT / out
+    net.save(out, meta)
+    print(json.dumps(metrics, indent=1))
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) and {out.name}.json")
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", type=Path, default=ROOT / "train" / "warmstart.json")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (JSON value)"
+    )
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config, args.set)
+    torch.set_num_threads(int(cfg.get("threads", 1)))
+    torch.manual_seed(int(cfg["seed"]))
+    t_start = time.perf_counter()
+    if cfg.get("mode", "inverse") == "forward":
+        return main_forward(cfg, t_start)
+
+    fields = ("targets", "quaternions", "positions", "tip_force")
+    obstacle_cfg = TorchcontDataset(cfg["dataset"], fields=("targets",)).obstacle_config
+    slots = 0 if obstacle_cfg is None else obstacle_cfg.max_count
+    if "obstacle_slots" in cfg and int(cfg["obstacle_slots"]) != slots:
+        raise SystemExit(
+            f"train_warmstart: the config asks for obstacle_slots={cfg['obstacle_slots']}, but the dataset has "
+            f"{slots} (ObstacleConfig.max_count; 0: free space)"
+        )
+    if slots:
+        if obstacle_cfg.scenes:
+            raise SystemExit("train_warmstart: obstacle networks are trained on per-sample obstacles (scenes = 0)")
+        fields += tuple(f"obstacles.{f}" for f in OBSTACLE_FIELDS) + ("contact_multipliers",)
+        missing = [k for k in ("multipliers", "penetration") if k not in cfg["loss_weights"]]
+        if missing:
+            raise SystemExit(f"train_warmstart: an obstacle dataset needs loss_weights for {missing}")
+    ds = TorchcontDataset(cfg["dataset"], fields=fields)
+    robot, n = ds.robot, ds.n_elements
+    data, train_idx, hold_idx, dropped = prepare(ds, cfg, slots)
+    print(
+        f"dataset {cfg['dataset']}: {len(ds)} samples, n = {n}, {slots} obstacle slots; "
+        f"train {len(train_idx)} ({dropped} outliers left out), held out {len(hold_idx)}"
+    )
+    arch = ws.WarmStartConfig(
+        hidden=tuple(cfg["hidden"]),
+        activation=cfg["activation"],
+        prior=cfg.get("prior", "none"),
+        obstacle_slots=slots,
+        **({"multiplier_floor": float(cfg["multiplier_floor"])} if "multiplier_floor" in cfg else {}),
+        backbone_features=bool(cfg.get("backbone_features", False)),
+    )
+    net = ws.WarmStart(robot, n, arch)
+    if cfg.get("init_checkpoint"):  # fine-tune: start from a checkpoint of the same robot, n, K and architecture
+        start = ws.WarmStart.load(cfg["init_checkpoint"], robot, n, obstacle_slots=slots)
+        if start.config != net.config:
+            raise SystemExit(f"train_warmstart: init_checkpoint has architecture {start.config}, the config {arch}")
+        net.load_state_dict(start.state_dict())
+    metrics, w = fit(net, data, train_idx, hold_idx, cfg, slots, t_start)
+    metrics.update(train_outliers_left_out=dropped)
+    log_dir = Path(cfg["log_dir"])
+    log_dir = log_dir if log_dir.is_absolute() else ROOT / log_dir
     ident = ds.identity
     meta = {
         "torchcont_version": tc.__version__,

@@ -4,7 +4,8 @@
   (body-frame increments composed from the base);
 * :mod:`.network` — :class:`WarmStart`, the MLP and its checkpoint file;
 * :mod:`.checkpoints` — which checkpoint a solve uses, and ``tc.solve(..., init="learned")``
-  (:func:`learned_start`, :func:`learned_contact_start`);
+  (:func:`learned_start`, :func:`learned_contact_start`), and the forward model's start from the
+  rest curvature (:func:`learned_forward_start`);
 * :mod:`.starts` — starts from stored solutions (a dataset's nearest sample, a previous solution).
 
 Example:
@@ -19,6 +20,7 @@ from .checkpoints import (
     default_checkpoint,
     find_checkpoint,
     learned_contact_start,
+    learned_forward_start,
     learned_init,
     learned_start,
     load_cached,
@@ -29,6 +31,7 @@ from .features import (
     LENGTH_CAP,
     SLOT_FEATURES,
     compose,
+    forward_input_features,
     increments,
     input_features,
     log_map,
@@ -41,6 +44,7 @@ from .network import (
     WarmStart,
     WarmStartConfig,
     check_metadata,
+    mode_of,
     slots_of,
 )
 from .starts import dataset_start, nearest_samples, solution_start
@@ -61,13 +65,16 @@ __all__ = [
     "dataset_start",
     "default_checkpoint",
     "find_checkpoint",
+    "forward_input_features",
     "increments",
     "input_features",
     "learned_contact_start",
+    "learned_forward_start",
     "learned_init",
     "learned_start",
     "load_cached",
     "log_map",
+    "mode_of",
     "nearest_samples",
     "obstacle_features",
     "slots_of",

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from ..obstacles import as_cylinders
 from ..robot import Robot
-from .network import WarmStart, check_metadata, parse_metadata, slots_of
+from .network import WarmStart, check_metadata, mode_of, parse_metadata, slots_of
 from .starts import solution_start
 
 
@@ -40,7 +40,11 @@ _CACHE: dict = {}
 
 
 def find_checkpoint(
-    robot: Robot, n_elements: int, search: Sequence[str | Path] | None = None, obstacles: int = 0
+    robot: Robot,
+    n_elements: int,
+    search: Sequence[str | Path] | None = None,
+    obstacles: int = 0,
+    mode: str = "inverse",
 ) -> Path:
     """The ``warmstart_*.pt`` in ``search`` (default: ``checkpoints/``) whose sidecar JSON matches.
 
@@ -49,11 +53,17 @@ def find_checkpoint(
         search: folders or files.
         obstacles: number of cylinders C of the solve: 0 needs a free-space checkpoint; C > 0 the
             one with the fewest obstacle slots K ≥ C (the extra slots stay empty, as in its data).
+        mode: "inverse" (a start of ``tc.solve``) or "forward" (of ``tc.equilibrium`` with rest
+            curvature, :func:`learned_forward_start`; free space only).
 
     Raises:
         ValueError: none matches (the error lists what exists, why each does not fit, and how to
             train one).
     """
+    if mode not in ("inverse", "forward"):
+        raise ValueError(f"mode must be 'inverse' or 'forward', got {mode!r}")
+    if mode == "forward" and obstacles:
+        raise ValueError(f"forward warm starts are for free space, got obstacles={obstacles}")
     files: list[Path] = []
     tried, found = [], []
     for s in search if search is not None else [checkpoint_dir()]:
@@ -69,6 +79,8 @@ def find_checkpoint(
         try:
             meta = parse_metadata(side.read_text(), str(side))
             check_metadata(meta, robot, n_elements, str(f), None)
+            if mode_of(meta) != mode:
+                raise ValueError(f"{f} is a {mode_of(meta)} network")
             K = slots_of(meta)
             if (obstacles == 0 and K != 0) or (obstacles > 0 and K < obstacles):
                 raise ValueError(f"{f} has {K} obstacle slots")
@@ -86,6 +98,14 @@ def find_checkpoint(
             f"{max(obstacles, 3)}, then python train/train_warmstart.py --config train/warmstart_obstacles.json "
             "--set dataset=DIR --set out=checkpoints/warmstart_NAME.pt; or use init='auto'"
         )
+    if mode == "forward":
+        raise ValueError(
+            f"no learned forward warm start for this robot at n_elements={n_elements}: "
+            + ("; ".join(tried) if tried else "no checkpoints found")
+            + where
+            + ". Train one: python train/train_warmstart.py --config train/warmstart_airbag_forward.json "
+            "--set robot=ROBOT_JSON --set out=checkpoints/warmstart_NAME.pt"
+        )
     raise ValueError(
         f"no learned warm start for this robot at n_elements={n_elements}: "
         + ("; ".join(tried) if tried else "no checkpoints found")
@@ -94,8 +114,10 @@ def find_checkpoint(
     )
 
 
-def load_cached(robot: Robot, n_elements: int, device=None, search=None, obstacles: int = 0) -> WarmStart:
-    """The warm-start network for ``robot``, ``n_elements`` and ``obstacles`` cylinders (see
+def load_cached(
+    robot: Robot, n_elements: int, device=None, search=None, obstacles: int = 0, mode: str = "inverse"
+) -> WarmStart:
+    """The warm-start network for ``robot``, ``n_elements``, ``obstacles`` cylinders and ``mode`` (see
     :func:`find_checkpoint`), loaded once and cached (per device and checkpoint folder)."""
     key = (
         robot,
@@ -103,9 +125,10 @@ def load_cached(robot: Robot, n_elements: int, device=None, search=None, obstacl
         str(device or "cpu"),
         str(checkpoint_dir()) if search is None else tuple(map(str, search)),
         int(obstacles),
+        mode,
     )
     if key not in _CACHE:
-        path = find_checkpoint(robot, n_elements, search, obstacles)
+        path = find_checkpoint(robot, n_elements, search, obstacles, mode)
         meta = parse_metadata(path.with_name(path.name + ".json").read_text(), str(path) + ".json")
         with torch.inference_mode(False):  # ordinary parameters, also when first loaded inside tc.solve
             net = WarmStart.load(path, robot, n_elements, slots_of(meta))
@@ -181,3 +204,34 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     count = 0 if cyl is None else cyl.count
     net = load_cached(robot, n_elements, targets.device, obstacles=count)
     return solution_start(robot, *net.predict(targets, cyl))
+
+
+def learned_forward_start(robot: Robot, rest_curvature: Tensor, n_elements: int) -> Tensor:
+    """Starting quaternions (B, n+1, 4) of ``tc.equilibrium(robot, rest_curvature=..., init=q)``
+    (free space, gravity, no tip load) from the forward network for this robot and n.
+
+    The network (``WarmStartConfig(mode="forward")``) maps the rest curvature to the equilibrium
+    shape; the solve then only refines it. For the stiff robot of ``TorchCont/AirbagReach-v0``
+    (``checkpoints/warmstart_airbag_n20.pt``) the measured gain over the straight start is in
+    benchmarks/RESULTS.md (section "warmstart_airbag").
+
+    Args:
+        robot: the robot (a forward checkpoint for exactly this robot and n must exist).
+        rest_curvature: (B, n, 3) rest curvature ω0, 1/mm; the result has its dtype and device.
+        n_elements: n.
+
+    Raises:
+        ValueError: no forward checkpoint for this robot and n, or rest_curvature not (B, n, 3).
+
+    Example:
+        >>> import dataclasses, torchcont as tc
+        >>> robot = dataclasses.replace(tc.Robot.paper(), bending_stiffness=1e6, torsional_stiffness=8e5)
+        >>> w0 = torch.zeros(1, 20, 3, dtype=torch.float64)
+        >>> w0[:, :, 0] = 0.004
+        >>> q = learned_forward_start(robot, w0, 20)
+        >>> sol = tc.equilibrium(robot, rest_curvature=w0, n_elements=20, init=q)
+        >>> bool(sol.converged.all()), int(sol.iterations[0]) <= 3
+        (True, True)
+    """
+    net = load_cached(robot, n_elements, rest_curvature.device, mode="forward")
+    return net.predict(rest_curvature)[0]

@@ -2,7 +2,7 @@
 
 Inputs: the target over L (``INPUT_FEATURES``) and, for a network with obstacle slots, 12 numbers
 per cylinder slot (:func:`obstacle_features`, optionally 4n per slot where the closed-form hanging
-chain meets the cylinder).
+chain meets the cylinder); for a forward network the rest curvature (:func:`forward_input_features`).
 
 Output shape: per-element rotation increments δ_i in the body frame, composed from the clamped base as
 
@@ -47,6 +47,13 @@ def input_features(obstacle_slots: int = 0, backbone_nodes: int = 0) -> tuple[st
         for j in range(1, backbone_nodes + 1):
             names += [f"obs{k}.near{j}", f"obs{k}.push{j}_x", f"obs{k}.push{j}_y", f"obs{k}.push{j}_z"]
     return INPUT_FEATURES + tuple(names)
+
+
+def forward_input_features(n_elements: int) -> tuple[str, ...]:
+    """Names of the inputs of a forward network (``WarmStartConfig(mode="forward")``) at n: the rest
+    curvature ω0 (B, n, 3) of each element times the section length L / n_sections (rad, the bend
+    of a section; O(1) for the airbag strokes), row by row."""
+    return tuple(f"rest{i}_{c}*L/sections" for i in range(1, n_elements + 1) for c in "xyz")
 
 
 def log_map(q: Tensor) -> Tensor:

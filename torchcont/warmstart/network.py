@@ -3,7 +3,9 @@
 The network outputs n·δ (the increments of :mod:`.features`, ≈ curvature × L), the tip force over
 F_ref = EI/L² + wL and, with K obstacle slots, the logits of the contact multipliers (B, K, 2n)
 of Table 2's loop. With ``prior="catenary"`` the shape and tip force are corrections to the
-closed-form hanging chain (:func:`torchcont.initial.catenary`). Training
+closed-form hanging chain (:func:`torchcont.initial.catenary`). A ``mode="forward"`` network starts
+the forward model ``tc.equilibrium(robot, rest_curvature=ω0)`` instead: from the rest curvature it
+gives the shape (no tip force), with ``prior="rest_shape"`` as a correction to the unloaded shape. Training
 (``train/train_warmstart.py``) fits the increments, the node positions and the tip position
 through :func:`torchcont.rod.positions` (differentiable), so that the network's own tip error is
 what is minimised, not just a proxy.
@@ -25,7 +27,7 @@ from torch import Tensor, nn
 from .. import rod
 from ..initial import catenary
 from ..robot import Robot
-from .features import INPUT_FEATURES, compose, increments, input_features, obstacle_features
+from .features import INPUT_FEATURES, compose, forward_input_features, increments, input_features, obstacle_features
 
 CHECKPOINT_FORMAT = "torchcont-warmstart"
 CHECKPOINT_VERSION = 1
@@ -44,7 +46,12 @@ class WarmStartConfig:
         prior: "none" (the network gives the increments and tip force itself) or "catenary" (it
             gives corrections to the closed-form hanging-chain start of :func:`torchcont.initial.catenary`:
             δ = δ_chain + Δδ, f = f_chain + Δf; heavy robots with weight only). The prior is the
-            free hanging chain, with obstacles too (the network learns the detour).
+            free hanging chain, with obstacles too (the network learns the detour). A forward
+            network: "none" or "rest_shape" (δ = δ_rest + Δδ with δ_rest,i = ω0_i·L/n, the shape
+            without gravity; the network learns the sag).
+        mode: "inverse" (input: the tip target; the start of ``tc.solve``) or "forward" (input:
+            the rest curvature ω0 (B, n, 3), :func:`forward_input_features`; the start of
+            ``tc.equilibrium(robot, rest_curvature=ω0)``, free space, no tip force).
         obstacle_slots: K, the number of cylinder slots (0: a free-space network). With K > 0 the
             network also outputs the contact multipliers (B, K, 2n), N.
         multiplier_floor: predicted multipliers below this share of F_ref = EI/L² + wL are set to
@@ -64,17 +71,30 @@ class WarmStartConfig:
     obstacle_slots: int = 0
     multiplier_floor: float = 0.005
     backbone_features: bool = False
+    mode: str = "inverse"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         object.__setattr__(self, "input_features", tuple(self.input_features))
         K = self.obstacle_slots
+        if self.mode not in ("inverse", "forward"):
+            raise ValueError(f"mode must be 'inverse' or 'forward', got {self.mode!r}")
         if isinstance(K, bool) or not isinstance(K, int) or K < 0:
             raise ValueError(f"obstacle_slots must be an integer ≥ 0, got {K!r}")
         if not (0.0 <= self.multiplier_floor < 1.0):
             raise ValueError(f"multiplier_floor must be in [0, 1), got {self.multiplier_floor!r}")
         if self.backbone_features and not K:
             raise ValueError("backbone_features needs obstacle_slots > 0")
+        if self.mode == "forward":
+            if K:
+                raise ValueError(f"a forward network is for free space: obstacle_slots must be 0, got {K}")
+            if self.prior not in ("none", "rest_shape"):
+                raise ValueError(f"prior of a forward network must be 'none' or 'rest_shape', got {self.prior!r}")
+            if not self.hidden or min(self.hidden) < 1:
+                raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {self.hidden!r}")
+            if self.activation not in ("silu", "tanh"):
+                raise ValueError(f"activation must be 'silu' or 'tanh', got {self.activation!r}")
+            return  # its input names depend on n: WarmStart fills them in
         if K and self.input_features == INPUT_FEATURES and not self.backbone_features:
             object.__setattr__(self, "input_features", input_features(K))
         if self.input_features[3:] and not self.backbone_features and self.input_features != input_features(K):
@@ -129,6 +149,15 @@ class WarmStart(nn.Module):
         self.config = config or WarmStartConfig()
         if self.config.prior == "catenary" and robot.weight_per_length <= 0:
             raise ValueError("prior='catenary' needs a robot with weight_per_length > 0")
+        if self.config.mode == "forward":
+            names = forward_input_features(n_elements)
+            if self.config.input_features == INPUT_FEATURES:
+                self.config = dataclasses.replace(self.config, input_features=names)
+            elif self.config.input_features != names:
+                raise ValueError(
+                    f"input_features of a forward network at n={n_elements} must be torchcont.warmstart."
+                    f"forward_input_features({n_elements}), got {len(self.config.input_features)} names"
+                )
         if self.config.backbone_features:
             if robot.weight_per_length <= 0:
                 raise ValueError("backbone_features needs a robot with weight_per_length > 0 (the hanging chain)")
@@ -148,15 +177,17 @@ class WarmStart(nn.Module):
             layers += [nn.Linear(width, h), act()]
             width = h
         K = self.config.obstacle_slots
-        # outputs: n·δ (3n), tip force / F_ref (3), then K·2n multiplier logits (obstacle networks)
-        layers.append(nn.Linear(width, 3 * n_elements + 3 + K * 2 * n_elements))
+        # outputs: n·δ (3n), tip force / F_ref (3; not for a forward network), then K·2n multiplier
+        # logits (obstacle networks)
+        self._force_outputs = 0 if self.config.mode == "forward" else 3
+        layers.append(nn.Linear(width, 3 * n_elements + self._force_outputs + K * 2 * n_elements))
         self.net = nn.Sequential(*layers)
         if self.config.prior != "none":  # start as the prior itself: the network learns a correction
             nn.init.zeros_(layers[-1].weight)
             nn.init.zeros_(layers[-1].bias)
         if K:
             with torch.no_grad():  # start with (almost) no contact force
-                layers[-1].bias[3 * n_elements + 3 :] = MULTIPLIER_BIAS
+                layers[-1].bias[3 * n_elements + self._force_outputs :] = MULTIPLIER_BIAS
         L = robot.length
         self.register_buffer("base", torch.tensor(robot.base_position, dtype=torch.float32))
         self.register_buffer("base_quaternion", torch.tensor(robot.base_quaternion, dtype=torch.float32))
@@ -172,7 +203,8 @@ class WarmStart(nn.Module):
         return self.config.obstacle_slots
 
     def inputs(self, targets: Tensor, obstacles=None) -> tuple[Tensor, Tensor, int]:
-        """The network input for targets (B, 3) mm and cylinders (see :func:`obstacle_features`).
+        """The network input for targets (B, 3) mm and cylinders (see :func:`obstacle_features`), or
+        for a forward network for the rest curvature ω0 (B, n, 3), 1/mm, in place of the targets.
 
         Returns:
             features (B, input_dim): (P − base)/L, then K slots of :func:`obstacle_features`
@@ -180,8 +212,17 @@ class WarmStart(nn.Module):
             (B, K); the given cylinder count.
 
         Raises:
-            ValueError: targets not (B, 3); obstacles for a free-space network; more cylinders than slots.
+            ValueError: targets not (B, 3) (rest curvature not (B, n, 3)); obstacles for a free-space
+                network; more cylinders than slots.
         """
+        if self.config.mode == "forward":
+            n = self.n_elements
+            if targets.dim() != 3 or targets.shape[1:] != (n, 3):
+                raise ValueError(f"rest_curvature must have shape (B, {n}, 3), got {tuple(targets.shape)}")
+            if obstacles is not None:
+                raise ValueError("a forward warm-start network is for free space: obstacles must be None")
+            x = (targets * (self.robot.length / self.robot.n_sections)).flatten(1)  # rad per section length
+            return x, torch.zeros(targets.shape[0], 0, dtype=torch.long, device=targets.device), 0
         if targets.dim() != 2 or targets.shape[1] != 3:
             raise ValueError(f"targets must have shape (B, 3), got {tuple(targets.shape)}")
         x = (targets - self.base.to(targets)) / self.robot.length
@@ -207,9 +248,13 @@ class WarmStart(nn.Module):
 
     def prior(self, targets: Tensor, force: bool = False) -> tuple[Tensor, Tensor] | None:
         """The closed-form start the network corrects: (increments (B, n, 3), tip force (B, 3) N) of
-        the hanging chain, computed in float64; None without a prior (unless ``force``)."""
+        the hanging chain, computed in float64; None without a prior (unless ``force``). A forward
+        network: the rest shape δ_i = ω0_i·L/n of the rest curvature ``targets`` (B, n, 3), no force."""
         if self.config.prior == "none" and not force:
             return None
+        if self.config.mode == "forward":
+            w0 = targets.detach().to(torch.float64)
+            return w0 * (self.robot.length / self.n_elements), w0.new_zeros(w0.shape[0], 3)
         P = targets.detach().to(torch.float64)
         L = self.robot.length
         base = P.new_tensor(self.robot.base_position)
@@ -224,9 +269,10 @@ class WarmStart(nn.Module):
         features x (B, input_dim) and the prior (required when the config has one)."""
         out = self.net(x)
         n = self.n_elements
+        m = 3 * n + self._force_outputs
         delta = out[:, : 3 * n].reshape(-1, n, 3) / n  # the network outputs δ·n (≈ curvature × L), O(1)
-        force = out[:, 3 * n : 3 * n + 3] * self.f_ref
-        lam = nn.functional.softplus(out[:, 3 * n + 3 :]).reshape(out.shape[0], self.obstacle_slots, 2 * n)
+        force = out[:, 3 * n : m] * self.f_ref if self._force_outputs else out.new_zeros(out.shape[0], 3)
+        lam = nn.functional.softplus(out[:, m:]).reshape(out.shape[0], self.obstacle_slots, 2 * n)
         lam = lam * self.f_ref
         if self.config.prior != "none":
             if prior is None:
@@ -240,7 +286,8 @@ class WarmStart(nn.Module):
     @torch.no_grad()
     def predict(self, targets: Tensor, obstacles=None) -> tuple[Tensor, Tensor, Tensor]:
         """The start for targets (B, 3) mm and C ≤ K cylinders (see :func:`obstacle_features`), in
-        the dtype and on the device of ``targets``.
+        the dtype and on the device of ``targets``; for a forward network, of the forward solve with
+        the rest curvature (B, n, 3), 1/mm, given in place of the targets (tip force zero).
 
         Returns:
             quaternions (B, n+1, 4), unit, q_0 = the base; tip force (B, 3), N; contact multipliers
@@ -339,6 +386,12 @@ def parse_metadata(text: str, where: str) -> dict:
     if not isinstance(meta, dict):
         raise ValueError(f"{where}: the metadata is not a JSON object, got {type(meta).__name__}")
     return meta
+
+
+def mode_of(meta: dict) -> str:
+    """The mode of a checkpoint's metadata, "inverse" or "forward" ("inverse" for the checkpoints
+    that predate the field)."""
+    return str(meta.get("architecture", {}).get("mode", "inverse"))
 
 
 def slots_of(meta: dict) -> int:
