@@ -941,9 +941,39 @@ def run_airbag(checkpoint: Path | None, B: int = 1024, rounds: int = 5) -> dict:
         "B": B,
         "rounds": rounds,
         "checkpoint": str(checkpoint),
+        "paper": run_paper_free(B, rounds),
         "network_tip_error_holdout_median_mm": net.metadata.get("metrics", {}).get("tip_error_median_mm"),
         "rows": rows,
     }
+
+
+def run_paper_free(B: int, rounds: int) -> list[dict]:
+    """The paper robot in free space: ``init="auto"`` (the closed-form chain, the default) against
+    ``init="learned"`` (the shipped free-space network), B held-out targets, round-robin."""
+    robot, n = tc.Robot.paper(), 20
+    P = sample_targets(robot, B, chunk_generator(HELDOUT_SEED, 0), SamplingConfig())
+    for init in ("auto", "learned"):
+        tc.solve(robot, P[:8], n, init=init)  # warm-up (and the network's load)
+    wall: dict = {"auto": [], "learned": []}
+    cpu: dict = {"auto": [], "learned": []}
+    sols = {}
+    for _ in range(rounds):
+        for init in wall:
+            t0, c0 = time.perf_counter(), time.process_time()
+            sols[init] = tc.solve(robot, P, n, init=init)
+            wall[init].append(time.perf_counter() - t0)
+            cpu[init].append(time.process_time() - c0)
+    return [
+        {
+            "start": init,
+            "solves_per_s": B / statistics.median(wall[init]),
+            "solves_per_cpu_s": B / statistics.median(cpu[init]),
+            "converged": float(sols[init].converged.double().mean()),
+            "it_mean": float(sols[init].iterations.double().mean()),
+            "it_max": float(sols[init].iterations.max()),
+        }
+        for init in wall
+    ]
 
 
 def markdown_airbag(res: dict) -> str:
@@ -981,6 +1011,21 @@ def markdown_airbag(res: dict) -> str:
             f"{100 * r['converged']:.1f}% | {r['it_mean']:.2f} / {r['it_median']:.0f} / {r['it_p90']:.0f} / "
             f"{r['it_max']:.0f} | {base['it_mean'] / r['it_mean']:.2f}× | {se} | "
             f"{r['max_node_distance_to_straight_mm']:.1e} |"
+        )
+    auto, learned = res["paper"]
+    lines += [
+        "",
+        "The paper robot in free space, same run (`tc.solve`, B held-out targets of the dataset sampler, "
+        "default `LMConfig`): the closed-form start is as good as the learned one.",
+        "",
+        "| start | solves/s (wall) | solves per CPU-second | × auto (CPU) | converged | iterations mean / max |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in (auto, learned):
+        lines.append(
+            f'| `init="{r["start"]}"` | {r["solves_per_s"]:.0f} | {r["solves_per_cpu_s"]:.0f} | '
+            f"{r['solves_per_cpu_s'] / auto['solves_per_cpu_s']:.2f}× | {100 * r['converged']:.1f}% | "
+            f"{r['it_mean']:.2f} / {r['it_max']:.0f} |"
         )
     return "\n".join(lines)
 

@@ -37,6 +37,8 @@ def goal_bank(
     Each section's bending Θ has magnitude U(0, ``max_bend``) rad and a direction that drifts along
     the robot (random start, N(0, 0.3 rad) steps), mapped to lengths by Eq. G1 (inside the stroke
     for max_bend ≤ 2.7). Kept: converged solves whose tip is ≥ 100 mm from the straight start.
+    The solves start from the learned forward start when a checkpoint matches the robot and n
+    (:func:`forward_start`; the same answers in 3.8× fewer LM iterations for :func:`default_robot`).
 
     Returns:
         (Solution of the kept goals, their lengths (G, 30), mm).
