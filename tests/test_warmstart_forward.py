@@ -11,9 +11,9 @@ import torch
 from torchcont.envs.airbag_reach import default_robot, forward_start, goal_bank, goal_lengths
 
 import torchcont as tc
-from torchcont.model import rod
 from torchcont import warmstart as ws
 from torchcont.actuation import geometry as airbags
+from torchcont.model import rod
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
