@@ -10,6 +10,7 @@ parameters from the stand-in:
 
     python benchmarks/calibration.py            # writes the RESULTS.md section and docs/calibration.png
     python benchmarks/calibration.py --M 30     # smoke size, prints only
+    python benchmarks/calibration.py --write meas.csv   # only write the noisy measurements (JSON or CSV)
 """
 
 from __future__ import annotations
@@ -32,9 +33,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--M", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--write", metavar="FILE", help="write the 1 mm-noise measurements (.json or .csv) and stop")
     args = ap.parse_args(argv)
-    full = args.M == 200
+    full = args.M == 200 and not args.write
     clean, noisy, truth = synthetic.generate(args.M, noise_mm=1.0, seed=args.seed)
+    if args.write:
+        noisy.save(args.write)
+        print(f"wrote {args.M} measurements of a hidden robot (1 mm tracker noise) to {args.write}")
+        return 0
     nominal = synthetic.stand_in()
     names = tuple(fitting.PARAMETERS)
 

@@ -106,3 +106,18 @@ def test_head_minus_one_prints_no_traceback(tmp_path):
     proc = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True, text=True)
     assert proc.stdout.startswith("status") and proc.stderr == "", proc.stderr
     assert proc.returncode in (0, 141)
+
+
+def test_solve_takes_a_robot_file(tmp_path, capsys):
+    # a stiff robot holds (300, 0, -800) with another tip force than the paper's hanging one
+    (tmp_path / "robot.json").write_text(json.dumps({"bending_stiffness": 1e6, "torsional_stiffness": 8e5}))
+    assert main(["solve", "--target", "300", "0", "-800", "--json", "--robot", str(tmp_path / "robot.json")]) == 0
+    stiff = json.loads(capsys.readouterr().out)
+    assert main(["solve", "--target", "300", "0", "-800", "--json"]) == 0
+    paper = json.loads(capsys.readouterr().out)
+    assert stiff["status"] == paper["status"] == "CONVERGED"
+    assert abs(stiff["tip_force_N"][0] - paper["tip_force_N"][0]) > 0.1
+    (tmp_path / "bad.json").write_text('{"length": "1000"}')
+    assert main(["solve", "--target", "300", "0", "-800", "--robot", str(tmp_path / "bad.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("torchcont: error: robot file") and "length" in err and "\n" not in err

@@ -15,6 +15,7 @@ import torch
 from . import __version__, rl_cli
 from .actuation import cli as airbags_cli
 from .calibration import cli as calibrate_cli
+from .calibration.result import load_robot
 from .data import cli as dataset_cli
 from .hardware import cli as hw_cli
 from .model.obstacles import PRESETS, Cylinder
@@ -83,6 +84,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--preset", action="append", default=[], help=argparse.SUPPRESS)  # renamed: a one-line hint
     s.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     s.add_argument(
+        "--robot", metavar="JSON", help="Robot fields or a calibration.json (default: the paper's robot, Table 3)"
+    )
+    s.add_argument(
         "--plot", metavar="PATH", help=f"draw the configuration to this image file (a directory: {PLOT_NAME} in it)"
     )
     for module in _SUBCOMMANDS.values():
@@ -126,7 +130,10 @@ def _solve(args) -> int:
             args.plot = str(plot_path(args.plot))
         except ValueError as exc:
             return _error(str(exc))
-    robot = Robot.paper()
+    try:
+        robot = load_robot(args.robot) if args.robot else Robot.paper()
+    except ValueError as exc:
+        return _error(str(exc))
     target = torch.tensor([args.target], dtype=torch.float64)
     if not torch.isfinite(target).all():
         print("torchcont: error: --target must be finite numbers", file=sys.stderr)
