@@ -91,7 +91,9 @@ def test_paper_formulation_is_overdetermined():
 def test_table1_config_runs_the_paper_settings():
     cfg = tc.LMConfig.table1()
     assert (cfg.alpha, cfg.beta, cfg.mu, cfg.w, cfg.sigma_low, cfg.sigma_high) == (0.4, 0.55, 0.1, 2.0, 0.45, 0.75)
-    stiff = dataclasses.replace(ROBOT, weight_per_length=0.0, bending_stiffness=1e4)
+    # GJ in the paper's ratio to EI: with the paper's GJ (EI/GJ ≈ 1,090) the n = 20 answer is a
+    # saddle of the discrete energy (a zig-zag twist, docs/model.md "Stability"), UNSTABLE
+    stiff = dataclasses.replace(ROBOT, weight_per_length=0.0, bending_stiffness=1e4, torsional_stiffness=7750.0)
     assert tc.solve(stiff, [[300.0, 0.0, -900.0]], config=cfg).converged.all()
     # On the heavy paper robot Table 1 as printed, from the straight shape, ends in a local minimum
     # of ½‖f‖² for this target (measured; the defaults converge): a clean status, finite fields.

@@ -53,7 +53,7 @@ ENABLED = numba is not None and os.environ.get("TORCHCONT_KERNELS", "1") != "0"
 logger = logging.getLogger("torchcont")
 
 # Status codes, as lm.Status (kept as ints: the kernels cannot import the enum).
-_CONVERGED, _MAX_ITERATIONS, _DIVERGED, _STALLED, _NOT_RUN = 0, 1, 2, 4, 5
+_CONVERGED, _MAX_ITERATIONS, _DIVERGED, _STALLED, _NOT_RUN = 0, 1, 2, 4, 5  # INFEASIBLE 3, UNSTABLE 6: not set here
 
 
 def applies(problem, state, config) -> bool:
@@ -809,11 +809,11 @@ if numba is not None:
         Free solves without Marquardt scaling take the complex-shift step (J is symmetric), the
         others the bordered normal equations. With ``energy`` (forward model, conservative loads,
         no contacts) the merit is E_t and the step Newton's on its Hessian (lm.py, energy mode).
-        prm = (α, β, μ⁽⁰⁾, w, σ_low, σ_high, δ, μ_min, μ_max, energy slack); iprm = (max_iterations,
+        prm = (α, β, μ⁽⁰⁾, w, σ_low, σ_high, δ, μ_min, μ_max, energy slack, energy progress); iprm = (max_iterations,
         max_backtracks, stall_iterations). out = (status, iterations, ‖f‖∞) as float64.
         """
         alpha, beta, mu, wf, s_low, s_high, power = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6]
-        mu_min, mu_max, slack = prm[7], prm[8], prm[9]  # slack: lm.ENERGY_SLACK
+        mu_min, mu_max, slack, progress = prm[7], prm[8], prm[9], prm[10]  # lm.ENERGY_SLACK, ENERGY_PROGRESS
         max_it, max_bt, stall_it = iprm[0], iprm[1], iprm[2]
         n = q.shape[0] - 1
         m = C[2].shape[0]
@@ -854,6 +854,7 @@ if numba is not None:
             out[0] = _CONVERGED
             return
         best = res
+        mark = cost  # the energy at the last progress (energy mode)
         since_best = 0
         have_jacobian = False  # the Jacobian at q is already in Jd, … (a full step's trial point)
         for it in range(max_it):
@@ -941,8 +942,11 @@ if numba is not None:
                     Ft[:] = Ft2
             out[1] = it + 1.0
             out[2] = res
-            if res <= 0.5 * best:
-                best = res
+            descended = energy and cost < mark - progress * max(abs(mark), 1.0)
+            if res <= 0.5 * best or descended:
+                if res <= 0.5 * best:
+                    best = res
+                mark = cost
                 since_best = 0
             else:
                 since_best += 1
@@ -1050,6 +1054,86 @@ if numba is not None:
                             v -= X[m, i] * X[m, j]
                         S[i, j] = v
             out[b] = ok
+
+    @njit(parallel=True, **_jit)
+    def _restricted_pd_batch(Jd, Ju, C, E, out):
+        """out[b]: the block-tridiagonal Hessian (Jd[b], Ju[b]) is positive definite on the tangent
+        space of the border C[b] (n, 3, m) with diagonal E[b] (m,): the inertia count of
+        torchcont.stability.inertia_test, by the same block LDLᵀ sweep."""
+        for b in prange(Jd.shape[0]):
+            n = Jd.shape[1]
+            m = C.shape[3]
+            S = np.zeros((m, m))
+            need = 0
+            for c in range(m):
+                S[c, c] = E[b, c]
+                if E[b, c] <= 0.0:
+                    need += 1
+            A = np.empty((3, 3))
+            Ainv = np.eye(3)
+            W = np.zeros((3, m))
+            Wp = np.zeros((3, m))
+            G = np.empty((3, 3))
+            neg = 0
+            ok = True
+            for k in range(n):
+                for i in range(3):
+                    for j in range(3):
+                        A[i, j] = 0.5 * (Jd[b, k, i, j] + Jd[b, k, j, i])
+                    for c in range(m):
+                        W[i, c] = C[b, k, i, c]
+                if k > 0:
+                    for i in range(3):  # G = Uᵀ A_{k−1}⁻¹
+                        for j in range(3):
+                            v = 0.0
+                            for l in range(3):
+                                v += Ju[b, k - 1, l, i] * Ainv[l, j]
+                            G[i, j] = v
+                    for i in range(3):
+                        for j in range(3):
+                            v = 0.0
+                            for l in range(3):
+                                v += G[i, l] * Ju[b, k - 1, l, j]
+                            A[i, j] -= v
+                        for c in range(m):
+                            v = 0.0
+                            for l in range(3):
+                                v += G[i, l] * Wp[l, c]
+                            W[i, c] -= v
+                    for i in range(3):
+                        for j in range(i + 1, 3):
+                            v = 0.5 * (A[i, j] + A[j, i])
+                            A[i, j] = v
+                            A[j, i] = v
+                ev = np.linalg.eigvalsh(A)
+                scale = max(abs(ev[0]), abs(ev[2]), 1e-300)
+                for i in range(3):
+                    if abs(ev[i]) < 1e-13 * scale:
+                        ok = False
+                    if ev[i] < 0.0:
+                        neg += 1
+                if not ok:
+                    break
+                Ainv[:, :] = np.linalg.inv(A)
+                for c in range(m):  # S −= Wᵀ A⁻¹ W
+                    for d in range(m):
+                        v = 0.0
+                        for i in range(3):
+                            for j in range(3):
+                                v += W[i, c] * Ainv[i, j] * W[j, d]
+                        S[c, d] -= v
+                Wp[:, :] = W
+            if ok and m:
+                for c in range(m):
+                    for d in range(c + 1, m):
+                        v = 0.5 * (S[c, d] + S[d, c])
+                        S[c, d] = v
+                        S[d, c] = v
+                es = np.linalg.eigvalsh(S)
+                for c in range(m):
+                    if es[c] < 0.0:
+                        neg += 1
+            out[b] = ok and neg == need
 
     @njit(parallel=True, **_jit)
     def _evaluate_batch(q, y, D, gforces, target, w0, contacts, hessian, Fn, Ft, Jd, Ju, Jt, Jc, cslope):
@@ -1709,6 +1793,7 @@ def _lm_parameters(config):
             config.mu_min,
             config.mu_max,
             lm.ENERGY_SLACK,
+            lm.ENERGY_PROGRESS,
         ],
         dtype=np.float64,
     )
@@ -1815,6 +1900,15 @@ def positive_definite(Jd, Ju) -> torch.Tensor:
     and super-diagonal blocks Ju (B, n, 3, 3) (the last unused) are positive definite."""
     out = np.empty(Jd.shape[0], dtype=np.bool_)
     _run(_positive_definite_batch, _array(Jd, *Jd.shape), _array(Ju, *Ju.shape), out)
+    return torch.from_numpy(out)
+
+
+def restricted_positive_definite(Jd, Ju, C, E) -> torch.Tensor:
+    """(B,) bool: :func:`torchcont.stability.inertia_test` compiled (blocks Jd, Ju (B, n, 3, 3),
+    border C (B, n, 3, m), its diagonal E (B, m))."""
+    out = np.empty(Jd.shape[0], dtype=np.bool_)
+    arrays = [_array(x, *x.shape) for x in (Jd, Ju, C, E)]
+    _run(_restricted_pd_batch, *arrays, out)
     return torch.from_numpy(out)
 
 

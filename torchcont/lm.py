@@ -54,6 +54,7 @@ class Status(enum.IntEnum):
     INFEASIBLE = 3
     STALLED = 4
     NOT_RUN = 5
+    UNSTABLE = 6  # an equilibrium, but not a stable one: no push off it found a stable answer
 
 
 # LMConfig's fields that hold counts and switches; the others (but ``contact``) are real numbers.
@@ -233,6 +234,13 @@ FUSED_SEARCH_BELOW = 32
 # failed in the compiled loop and 0 in the torch loop, where rounding happened to favour it.
 ENERGY_SLACK = 1e-15
 
+# The energy mode's stall test counts an iteration as progress when E_t fell by more than this
+# × max(|E_t|, 1) since the last progress, as well as when ‖f‖∞ halved: on the way down from a
+# saddle or a straight start the gradient may grow for many iterations while E_t falls (issue #23:
+# the paper robot under a (0.14, 0, 0.2) N tip force was STALLED after 8 iterations at n = 40 and
+# 80, 44 and 68 mm from its stable minimum, which it reaches in 12–13 iterations when let on).
+ENERGY_PROGRESS = 1e-8
+
 
 def _cost(problem: RodProblem, state: State) -> tuple[Tensor, Tensor]:
     """(merit (B,), ‖f‖∞ (B,)): the merit is ½‖f‖², or the energy for a conservative problem."""
@@ -274,6 +282,7 @@ def levenberg_marquardt(
     mu = torch.full((B,), config.mu, dtype=dt, device=dev)
     cost, res = _cost(problem, State(q, y))
     best = res.clone()
+    mark = cost.clone()  # the energy at the last progress (energy mode)
     since_best = torch.zeros(B, dtype=torch.long, device=dev)
     active = torch.ones(B, dtype=torch.bool, device=dev) if active is None else active.clone()
     status[active] = int(Status.MAX_ITERATIONS)
@@ -304,6 +313,7 @@ def levenberg_marquardt(
             sub = problem.index(idx)
             st = State(q[idx], y[idx])
             c0, r0, mu_s, best_s, sb, it_s = cost[idx], res[idx], mu[idx], best[idx], since_best[idx], iters[idx]
+            mark_s = mark[idx]
             tol_s = tol[idx] if isinstance(tol, Tensor) else tol
             rounds = fused_rounds if Bi < FUSED_SEARCH_BELOW else plain_rounds
             everyone = {}  # per round length count M: the problem rows repeated M times for all samples
@@ -385,6 +395,10 @@ def levenberg_marquardt(
         it_s = it_s + 1
         improved = r0 <= 0.5 * best_s
         best_s = torch.where(improved, r0, best_s)
+        if energy:
+            descended = c0 < mark_s - ENERGY_PROGRESS * mark_s.abs().clamp_min(1.0)
+            improved = improved | descended
+            mark_s = torch.where(improved, c0, mark_s)
         sb = torch.where(improved, torch.zeros_like(sb), sb + 1)
         conv = r0 <= tol_s
         div = (mu_s >= config.mu_max) & ~conv
@@ -396,10 +410,10 @@ def levenberg_marquardt(
             status[idx[stall]] = int(Status.STALLED)
             active[idx[leave]] = False
             q[idx], y[idx], cost[idx], res[idx], mu[idx] = st.q, st.y, c0, r0, mu_s
-            best[idx], since_best[idx], iters[idx] = best_s, sb, it_s
+            best[idx], since_best[idx], iters[idx], mark[idx] = best_s, sb, it_s, mark_s
             idx = None
     if idx is not None:  # ran out of iterations with samples still running
         q[idx], y[idx], cost[idx], res[idx], mu[idx] = st.q, st.y, c0, r0, mu_s
-        best[idx], since_best[idx], iters[idx] = best_s, sb, it_s
+        best[idx], since_best[idx], iters[idx], mark[idx] = best_s, sb, it_s, mark_s
 
     return LMResult(State(q, y), status, iters, res)

@@ -13,8 +13,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import banded, initial, kernels, rod
-from .contact import solve_contact
+from . import banded, initial, kernels, rod, stability
+from .contact import effective_force_tol, solve_contact
 from .lm import LMConfig, LMResult, Status, levenberg_marquardt
 from .obstacles import Cylinder, Cylinders, as_cylinders, signed_distance
 from .residuals import RodProblem, State
@@ -308,6 +308,7 @@ def solve(
     model: str = "vc",
     *,
     _fallback: bool = True,  # internal: the re-solves inside the obstacle fallbacks run without them
+    _stabilise: bool = True,  # internal: the re-solves from a push off a saddle are not tested again here
 ) -> Solution:
     """Inverse model: the equilibrium shape whose tip is at each target (Eqs. 31–33).
 
@@ -382,6 +383,7 @@ def solve(
                     config,
                     _batch_slice(rest_curvature, sl, B),
                     _fallback=_fallback,
+                    _stabilise=_stabilise,
                 )
             )
         out = Solution.cat(parts)
@@ -477,8 +479,11 @@ def solve(
                 formulation,
                 config,
                 None if rest is None else rest[redo],
+                _stabilise=False,
             )
             _replace_rows(sol, redo, cold)
+        if _stabilise and formulation == "kkt":
+            _stabilise_inverse(robot, P, n, cyl_mm, cyl, config, rest, sol, problem, F_ref)
         sol.seconds = time.perf_counter() - t0
         return sol
     near = isinstance(init, Solution) or (isinstance(init, str) and init == "learned")  # a start near the answer
@@ -518,14 +523,275 @@ def solve(
                 dataclasses.replace(config, contact=dataclasses.replace(config.contact, **change)),
                 None if rest is None else rest[redo],
                 _fallback=False,
+                _stabilise=False,
             )
             ok = again.converged
             _replace_rows(sol, redo[ok], again.index(ok))
             sol.iterations[redo[~ok]] += again.iterations[~ok]
         if config.continuation:
             _contact_ray_continuation(robot, P, n, cyl_mm, formulation, config, rest, sol, feasible, base)
-        sol.seconds = time.perf_counter() - t0
+    if _stabilise and formulation == "kkt":
+        _stabilise_inverse(robot, P, n, cyl_mm, cyl, config, rest, sol, problem, F_ref)
+    sol.seconds = time.perf_counter() - t0
     return sol
+
+
+PUSH_STEPS = (0.05, 0.3)  # rad: largest element rotation of the pushes off an inverse saddle
+
+
+def energy(robot: Robot, sol: Solution, rest_curvature: Tensor | None = None) -> Tensor:
+    """(B,) elastic energy plus the weight's potential of the shapes of ``sol``, N·mm (no tip load)."""
+    q = sol.quaternions
+    n = q.shape[1] - 1
+    _, _, g, D = _robot_tensors(robot, q.dtype, q.device)
+    W = rod.element_forces(n, robot.weight_per_length, robot.length, g, q.new_zeros(1, 3))
+    lr = robot.length / n
+    return rod.elastic_energy(q, lr, D, rest_curvature) + rod.potential(q, lr, W)
+
+
+def _stability_of(problem, sol: Solution, F_ref: Tensor, cyl, config: LMConfig, idx: Tensor):
+    """(B',) stability of rows ``idx`` of ``sol``, and the (Jd, Ju, Border) of the test."""
+    sub = problem.index(idx)
+    y_tip = (
+        (-sol.tip_force[idx] / F_ref[idx, None])
+        if problem.formulation == "kkt"
+        else sol.tip_force.new_zeros(idx.numel(), 0)
+    )
+    lam = sol.contact_multipliers[idx] / F_ref[idx, None, None] if cyl is not None else None
+    ftol = effective_force_tol(config.contact, sol.positions.dtype)
+    slots, state, tang, radius = stability.with_contacts(sub, sol.quaternions[idx], y_tip, lam, _rows(cyl, idx), ftol)
+    compiled = config.kernels and kernels.ENABLED
+    Jd, Ju, b = stability.border(slots, state, tang, radius, use_kernels=compiled)
+    if compiled and state.q.device.type == "cpu":
+        ok = kernels.restricted_positive_definite(Jd, Ju, b.C, b.E).to(state.q.device)
+    else:
+        ok = stability.inertia_test(Jd, Ju, b)
+    return ok, (Jd, Ju, b), state
+
+
+FINE_MESH_OUTER = 3  # × max_outer for the contact loop started from the finer mesh's answer
+
+
+def _from_finer_mesh(robot, P, n, cyl_mm, config, rest) -> tuple[Solution, Tensor]:
+    """Solve on 2n elements, then on n from that answer (every other node; the fine node and
+    segment multipliers gathered on the coarse candidates), in contact: (Solution, iterations)."""
+    fine = solve(robot, P, 2 * n, cyl_mm, None, "kkt", config, None if rest is None else rest.repeat_interleave(2, 1),
+                 _stabilise=False)  # fmt: skip
+    lam = fine.contact_multipliers  # (B, K, 4n): fine nodes 1..2n, then fine segments 0..2n−1
+    nodes, segs = lam[..., : 2 * n], lam[..., 2 * n :]
+    coarse = torch.cat((nodes[..., 1::2], nodes[..., 0::2] + segs[..., 0::2] + segs[..., 1::2]), -1)
+    init = dataclasses.replace(
+        fine, quaternions=fine.quaternions[:, ::2], positions=fine.positions[:, ::2], contact_multipliers=coarse
+    )
+    loop = dataclasses.replace(config.contact, max_outer=FINE_MESH_OUTER * config.contact.max_outer, cold_restart=False)
+    sol = solve(robot, P, n, cyl_mm, init, "kkt", dataclasses.replace(config, contact=loop), rest, _stabilise=False)
+    return sol, fine.iterations + sol.iterations
+
+
+def _rows(cyl, idx):
+    return None if cyl is None else cyl.index(idx)
+
+
+def _stabilise_inverse(robot, P, n, cyl_mm, cyl, config, rest, sol: Solution, problem, F_ref) -> None:
+    """Every CONVERGED inverse answer must be a stable equilibrium (in place; issue #23).
+
+    The restricted Hessian test of :mod:`torchcont.stability` runs on every converged sample (the
+    tip constraint and the contacts that carry force). A sample that fails is solved again from
+    other starts, and the stable converged answer of lowest energy replaces it: pushed along the
+    eigenvector of its most negative restricted eigenvalue, both ways, by ``PUSH_STEPS`` (largest
+    element rotation); then, for a robot with weight, from the hanging-chain start; then, with
+    obstacles, from the answer on a mesh twice as fine (:func:`_from_finer_mesh`). Where none is
+    found (or ``config.continuation`` is 0: no re-solves) the sample is Status.UNSTABLE.
+    """
+    conv = sol.converged.nonzero().squeeze(1)
+    if not conv.numel():
+        return
+    ok, blocks, _ = _stability_of(problem, sol, F_ref, cyl, config, conv)
+    bad = conv[~ok]
+    if not bad.numel():
+        return
+    sel = (~ok).nonzero().squeeze(1)
+    Jd, Ju, b = blocks
+    low, vec = stability.lowest_mode(Jd[sel], Ju[sel], stability.Border(b.C[sel], b.E[sel]))
+    saddle = low < -stability.SADDLE_TOL
+    bad, vec = bad[saddle], vec[saddle]
+    if not bad.numel():  # the O(n) test was inconclusive (a singular pivot), the dense one is not
+        return
+    B = bad.numel()
+    found = torch.zeros(B, dtype=torch.bool, device=P.device)
+    if config.continuation:
+        sub = problem.index(bad)
+        cyl_b = _rows(cyl, bad)
+        rest_b = None if rest is None else rest[bad]
+        best = sol.index(bad)
+        best_e = torch.full((B,), float("inf"), dtype=P.dtype, device=P.device)
+        spent = torch.zeros_like(sol.iterations[bad])
+
+        def offer(rows: Tensor, again: Solution, used: Tensor) -> None:
+            """Keep the answers of ``again`` (for local rows ``rows``) that are stable and lower."""
+            spent[rows] += used
+            conv2 = again.converged.nonzero().squeeze(1)
+            if not conv2.numel():
+                return
+            good = torch.zeros_like(rows, dtype=torch.bool)
+            good[conv2] = _stability_of(sub.index(rows), again, F_ref[bad[rows]], _rows(cyl_b, rows), config, conv2)[0]
+            e = energy(robot, again, None if rest_b is None else rest_b[rows])
+            better = good & (e < best_e[rows])
+            if bool(better.any()):
+                _replace_rows(best, rows[better], again.index(better))
+                best_e[rows[better]] = e[better]
+                found[rows[better]] = True
+
+        def obstacles(rows: Tensor):
+            return cyl_mm.index(bad[rows]) if cyl_mm is not None else ()
+
+        everyone = torch.arange(B, device=P.device)
+        st = State(sol.quaternions[bad], sub.target.new_zeros(B, 3))
+        unit = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
+        ones = torch.ones(B, dtype=P.dtype, device=P.device)
+        for step in PUSH_STEPS:
+            for sign in (1.0, -1.0):
+                pushed = sub.retract(st, sign * step * unit, st.y.new_zeros(st.y.shape), ones).q
+                again = solve(robot, P[bad], n, obstacles(everyone), pushed, "kkt", config, rest_b, _stabilise=False)
+                offer(everyone, again, again.iterations)
+        left = (~found).nonzero().squeeze(1)
+        if left.numel() and robot.weight_per_length > 0 and rest_b is None:
+            # a heavy robot's straight start can end on a folded equilibrium: the hanging-chain start
+            again = solve(robot, P[bad[left]], n, obstacles(left), "catenary", "kkt", config, None, _stabilise=False)
+            offer(left, again, again.iterations)
+        left = (~found).nonzero().squeeze(1)
+        if left.numel() and cyl_mm is not None:
+            # the stable answer may wrap a cylinder that no push reaches: from a finer mesh, in contact
+            rest_l = None if rest_b is None else rest_b[left]
+            again, used = _from_finer_mesh(robot, P[bad[left]], n, obstacles(left), config, rest_l)
+            offer(left, again, used)
+        total = sol.iterations[bad] + spent
+        fi = found.nonzero().squeeze(1)
+        if fi.numel():
+            _replace_rows(sol, bad[fi], best.index(fi))
+        sol.iterations[bad] = total
+    sol.status[bad[~found]] = int(Status.UNSTABLE)
+
+
+FINE_MESH_OUTER = 3  # × max_outer for the contact loop started from the finer mesh's answer
+
+
+def _from_finer_mesh(robot, P, n, cyl_mm, config, rest) -> tuple[Solution, Tensor]:
+    """Solve on 2n elements, then on n from that answer (every other node; the fine node and
+    segment multipliers gathered on the coarse candidates), in contact: (Solution, iterations)."""
+    fine = solve(robot, P, 2 * n, cyl_mm, None, "kkt", config, None if rest is None else rest.repeat_interleave(2, 1),
+                 _stabilise=False)  # fmt: skip
+    lam = fine.contact_multipliers  # (B, K, 4n): fine nodes 1..2n, then fine segments 0..2n−1
+    nodes, segs = lam[..., : 2 * n], lam[..., 2 * n :]
+    coarse = torch.cat((nodes[..., 1::2], nodes[..., 0::2] + segs[..., 0::2] + segs[..., 1::2]), -1)
+    init = dataclasses.replace(
+        fine, quaternions=fine.quaternions[:, ::2], positions=fine.positions[:, ::2], contact_multipliers=coarse
+    )
+    loop = dataclasses.replace(config.contact, max_outer=FINE_MESH_OUTER * config.contact.max_outer, cold_restart=False)
+    sol = solve(robot, P, n, cyl_mm, init, "kkt", dataclasses.replace(config, contact=loop), rest, _stabilise=False)
+    return sol, fine.iterations + sol.iterations
+
+
+def _rows(cyl, idx):
+    return None if cyl is None else cyl.index(idx)
+
+
+def _stabilise_inverse(robot, P, n, cyl_mm, cyl, config, rest, sol: Solution, problem, F_ref) -> None:
+    """Every CONVERGED inverse answer must be a stable equilibrium (in place; issue #23).
+
+    The restricted Hessian test of :mod:`torchcont.stability` runs on every converged sample (the
+    tip constraint and the contacts that carry force). A sample that fails is pushed along the
+    eigenvector of its most negative restricted eigenvalue, both ways, by ``PUSH_STEPS`` (largest
+    element rotation), and solved again from each push (with obstacles: the free solve and the
+    contact loop, with the retries); the stable converged answer of lowest energy replaces it.
+    Where none is found (or ``config.continuation`` is 0: no pushes) the sample is
+    Status.UNSTABLE, never CONVERGED.
+    """
+    conv = sol.converged.nonzero().squeeze(1)
+    if not conv.numel():
+        return
+    ok, blocks, state = _stability_of(problem, sol, F_ref, cyl, config, conv)
+    bad = conv[~ok]
+    if not bad.numel():
+        return
+    sel = (~ok).nonzero().squeeze(1)
+    Jd, Ju, b = blocks
+    low, vec = stability.lowest_mode(Jd[sel], Ju[sel], stability.Border(b.C[sel], b.E[sel]))
+    saddle = low < -stability.SADDLE_TOL
+    bad, vec = bad[saddle], vec[saddle]
+    if not bad.numel():  # the O(n) test was inconclusive (a singular pivot), the dense one is not
+        return
+    found = torch.zeros(bad.numel(), dtype=torch.bool, device=P.device)
+    if config.continuation:
+        sub = problem.index(bad)
+        st = State(sol.quaternions[bad], sub.target.new_zeros(bad.numel(), 3))
+        unit = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
+        best_e = torch.full((bad.numel(),), float("inf"), dtype=P.dtype, device=P.device)
+        best = None
+        spent = torch.zeros_like(sol.iterations[bad])
+        ones = torch.ones(bad.numel(), dtype=P.dtype, device=P.device)
+        rest_b = None if rest is None else rest[bad]
+        for step in PUSH_STEPS:
+            for sign in (1.0, -1.0):
+                pushed = sub.retract(st, sign * step * unit, st.y.new_zeros(st.y.shape), ones).q
+                obst = cyl_mm.index(bad) if cyl_mm is not None else ()
+                again = solve(robot, P[bad], n, obst, pushed, "kkt", config, rest_b, _stabilise=False)
+                spent += again.iterations
+                conv2 = again.converged.nonzero().squeeze(1)
+                if not conv2.numel():
+                    continue
+                good = torch.zeros_like(found)
+                good[conv2] = _stability_of(sub, again, F_ref[bad], _rows(cyl, bad), config, conv2)[0]
+                e = torch.where(good, energy(robot, again, rest_b), best_e)
+                better = good & (e < best_e)
+                if bool(better.any()):
+                    if best is None:
+                        best = again
+                    else:
+                        _replace_rows(best, better.nonzero().squeeze(1), again.index(better))
+                    best_e = torch.where(better, e, best_e)
+                    found |= better
+        if robot.weight_per_length > 0 and rest_b is None and not bool(found.all()):
+            # a heavy robot's straight start can end on a folded equilibrium: the hanging-chain start
+            left = (~found).nonzero().squeeze(1)
+            obst = cyl_mm.index(bad[left]) if cyl_mm is not None else ()
+            again = solve(robot, P[bad[left]], n, obst, "catenary", "kkt", config, None, _stabilise=False)
+            spent[left] += again.iterations
+            conv2 = again.converged.nonzero().squeeze(1)
+            if conv2.numel():
+                good = torch.zeros_like(left, dtype=torch.bool)
+                good[conv2] = _stability_of(sub.index(left), again, F_ref[bad[left]], _rows(cyl, bad[left]), config,
+                                            conv2)[0]  # fmt: skip
+                if bool(good.any()):
+                    gi = left[good]
+                    if best is None:
+                        best = sol.index(bad)
+                    _replace_rows(best, gi, again.index(good))
+                    found[gi] = True
+        if cyl_mm is not None and not bool(found.all()):
+            # with obstacles the stable answer may wrap a cylinder that no push reaches: solve on a
+            # mesh twice as fine and start from its shape and contact multipliers, in contact
+            left = (~found).nonzero().squeeze(1)
+            again, used = _from_finer_mesh(robot, P[bad[left]], n, cyl_mm.index(bad[left]), config,
+                                           None if rest_b is None else rest_b[left])  # fmt: skip
+            spent[left] += used
+            conv2 = again.converged.nonzero().squeeze(1)
+            if conv2.numel():
+                good = torch.zeros_like(left, dtype=torch.bool)
+                good[conv2] = _stability_of(sub.index(left), again, F_ref[bad[left]], _rows(cyl, bad[left]), config,
+                                            conv2)[0]  # fmt: skip
+                if bool(good.any()):
+                    gi = left[good]
+                    if best is None:
+                        best = sol.index(bad)
+                    _replace_rows(best, gi, again.index(good))
+                    found[gi] = True
+        total = sol.iterations[bad] + spent
+        if bool(found.any()):
+            fi = found.nonzero().squeeze(1)
+            _replace_rows(sol, bad[fi], best.index(fi))
+        sol.iterations[bad] = total
+    sol.status[bad[~found]] = int(Status.UNSTABLE)
 
 
 # Intermediate stages of the contact ray continuation stop at these tolerances (scaled residual;
@@ -568,7 +834,7 @@ def _contact_ray_continuation(robot, P, n, cyl_mm, formulation, config, rest, so
             contact=dataclasses.replace(config.contact, cold_restart=i == 0, **mm),
         )
         target = base + rel / dist * (start + (dist - start) * f)
-        prev = solve(robot, target, n, cyl, prev, formulation, cfg, rest_r, _fallback=False)
+        prev = solve(robot, target, n, cyl, prev, formulation, cfg, rest_r, _fallback=False, _stabilise=False)
         spent += prev.iterations
     ok = prev.converged
     earlier = spent - prev.iterations  # the stages before the last
@@ -765,19 +1031,39 @@ def equilibrium(
                 config,
             )
             _replace_rows(sol, redo, cold)
+        if problem.conservative:
+            _mark_unstable(problem, sol, F_ref, cyl, config)
         sol.seconds = time.perf_counter() - t0
         return sol
     result = levenberg_marquardt(problem, State(q, q.new_zeros(B, 0)), config, active=feasible)
     if config.continuation:
         _load_ramp(problem, result, qb, config)
-    if config.continuation and problem.conservative:
-        _leave_saddles(problem, result, config)
+    if problem.conservative:
+        _leave_saddles(problem, result, config, SADDLE_TRIES if config.continuation else 0)
     contact = None
     if cyl is not None:
         contact = solve_contact(problem, result, cyl, config, config.contact, feasible, L)
         result = contact.result
     result.status[~feasible] = int(Status.INFEASIBLE)
-    return _finish(robot, problem, result, base, F_ref, None, f, t0, contact)
+    sol = _finish(robot, problem, result, base, F_ref, None, f, t0, contact)
+    if cyl is not None and problem.conservative:
+        _mark_unstable(problem, sol, F_ref, cyl, config)
+    return sol
+
+
+def _mark_unstable(problem, sol: Solution, F_ref: Tensor, cyl, config: LMConfig) -> None:
+    """Converged forward contact answers that fail the stability test (confirmed densely) are
+    Status.UNSTABLE (in place): the contact loop solves the equilibrium equations by least
+    squares, so it may land on an unstable equilibrium; there is no push off it here."""
+    conv = sol.converged.nonzero().squeeze(1)
+    if not conv.numel():
+        return
+    ok, (Jd, Ju, b), _ = _stability_of(problem, sol, F_ref, cyl, config, conv)
+    sel = (~ok).nonzero().squeeze(1)
+    if not sel.numel():
+        return
+    low, _ = stability.lowest_mode(Jd[sel], Ju[sel], stability.Border(b.C[sel], b.E[sel]))
+    sol.status[conv[sel[low < -stability.SADDLE_TOL]]] = int(Status.UNSTABLE)
 
 
 SADDLE_TOL = 1e-9  # smallest Hessian eigenvalue below −this × the largest: not a minimum
@@ -786,7 +1072,7 @@ SADDLE_TRIES = 3
 SADDLE_ITERATIONS = 300  # LM iterations of each descent from a saddle
 
 
-def _leave_saddles(problem: RodProblem, result, config: LMConfig) -> None:
+def _leave_saddles(problem: RodProblem, result, config: LMConfig, tries: int = SADDLE_TRIES) -> None:
     """Second-order check of converged energy-mode solves (in place): a saddle is left downhill.
 
     A gradient that vanishes is not yet a stable equilibrium: a straight rod under an axial
@@ -796,8 +1082,7 @@ def _leave_saddles(problem: RodProblem, result, config: LMConfig) -> None:
     shape is pushed along that eigenvector (largest element rotation ``SADDLE_STEP``) and solved
     again (up to ``SADDLE_ITERATIONS`` LM iterations), up to ``SADDLE_TRIES`` times; a push is kept
     only where it converges to a lower energy. Part of the fallbacks: ``config.continuation = 0``
-    turns it off (an equilibrium near ``init`` is then returned as it is, stable or not). Samples
-    that stay on a saddle keep their converged status (they are equilibria).
+    turns the pushes off (``tries`` = 0). Samples that stay on a saddle are Status.UNSTABLE.
     """
     # the way down from a saddle can be long (a column folding over): a patient stall test
     descent = dataclasses.replace(
@@ -805,7 +1090,7 @@ def _leave_saddles(problem: RodProblem, result, config: LMConfig) -> None:
         max_iterations=max(config.max_iterations, SADDLE_ITERATIONS),
         stall_iterations=max(config.stall_iterations, SADDLE_ITERATIONS),
     )
-    for _ in range(SADDLE_TRIES):
+    for attempt in range(tries + 1):
         conv = (result.status == int(Status.CONVERGED)).nonzero().squeeze(1)
         if not conv.numel():
             return
@@ -827,6 +1112,9 @@ def _leave_saddles(problem: RodProblem, result, config: LMConfig) -> None:
         if not bool(saddle.any()):
             return
         si = saddle.nonzero().squeeze(1)
+        if attempt == tries:  # still on a saddle after every push: an equilibrium, not a stable one
+            result.status[conv[si]] = int(Status.UNSTABLE)
+            return
         v = evecs[si, :, 0].reshape(-1, sub.n, 3)
         v = v * (SADDLE_STEP / v.norm(dim=-1).amax(1).clamp_min(1e-300))[:, None, None]
         s_sub = sub.index(si)
@@ -840,6 +1128,7 @@ def _leave_saddles(problem: RodProblem, result, config: LMConfig) -> None:
         result.residual[keep] = res.residual[better]
         result.iterations[conv[si]] += res.iterations
         if not bool(better.any()):
+            result.status[conv[si]] = int(Status.UNSTABLE)
             return
 
 

@@ -1,0 +1,230 @@
+"""Second-order test of converged equilibria: is the answer a stable one (issue #23)?
+
+An equilibrium is stable when the Hessian of the Lagrangian, restricted to the tangent space of
+the active constraints, is positive definite: the tip constraint r_n = P for inverse solves, the
+contacts that carry force, nothing for a free forward solve. The unknowns are the node rotations
+δ (3 per free node), so the Hessian H is the symmetric block-tridiagonal δ-block of the solver's
+Jacobian (its element forces include the tip multiplier and the contact forces, so it is the
+Hessian of the Lagrangian already), and the constraints form a border C (B, n, 3, m): the tip's
+∂r_n/∂δ and, per active contact, ∂(n·r_c)/∂δ on its tangent plane. The cylinder's own curvature
+adds −(f/R)·vvᵀ per contact (v = ∂(t·r_c)/∂δ, t the surface direction across the axis): it
+enters as a border column with the entry R/f on the diagonal, so that its Schur complement is
+that rank-one term. By Haynsworth's inertia formula the bordered matrix
+
+    K = [ H   C ]      with  E = diag(0 for a constraint, R/f for a curvature column)
+        [ Cᵀ  E ]
+
+has In(K) = In(H) + In(E − CᵀH⁻¹C), and the restricted Hessian of H − Σ(f/R)vvᵀ is positive
+definite exactly when K has as many negative eigenvalues as there are constraint columns. A
+block LDLᵀ of H (one forward sweep, O(n) 3×3 blocks; Sylvester: In(H) is the sum of the pivots'
+inertias) gives both In(H) and CᵀH⁻¹C = Σ W_kᵀ A_k⁻¹ W_k. The compiled kernels run the same sweep
+per sample (:func:`torchcont.kernels.restricted_positive_definite`); :func:`lowest_mode` gives the
+smallest eigenvalue and its eigenvector of the restricted Hessian densely, for the few samples
+that fail (the push off a saddle).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import Tensor
+
+from . import kernels, rod
+from .residuals import RodProblem, State
+
+# A restricted eigenvalue below −SADDLE_TOL × the largest is a saddle (as the forward model's test).
+SADDLE_TOL = 1e-9
+
+
+@dataclasses.dataclass
+class Border:
+    """The constraints of a stability test: C (B, n, 3, m) and E (B, m) (0: a constraint row,
+    > 0: a curvature column R/f, < 0: an unused slot, decoupled: it counts as one constraint)."""
+
+    C: Tensor
+    E: Tensor
+
+    @property
+    def required(self) -> Tensor:
+        """(B,) long: negative eigenvalues K must have (the constraint and unused columns)."""
+        return (self.E <= 0).sum(1)
+
+
+def inertia_test(Jd: Tensor, Ju: Tensor, border: Border) -> Tensor:
+    """(B,) bool: H (diagonal blocks Jd, super-diagonal Ju, (B, n, 3, 3)) restricted to the
+    tangent space of the border is positive definite (module docstring). Torch, batched."""
+    B, n = Jd.shape[:2]
+    C, E = border.C, border.E
+    m = C.shape[-1]
+    neg = torch.zeros(B, dtype=torch.long, device=Jd.device)
+    bad = torch.zeros(B, dtype=torch.bool, device=Jd.device)
+    S = torch.diag_embed(E)
+    A_prev = W_prev = None
+    eye = torch.eye(3, dtype=Jd.dtype, device=Jd.device)
+    for k in range(n):
+        A = 0.5 * (Jd[:, k] + Jd[:, k].mT)
+        W = C[:, k]
+        if k:
+            U = Ju[:, k - 1]
+            X = torch.linalg.solve(A_prev, torch.cat((U, W_prev), -1))  # A_{k−1}⁻¹ [U | W_{k−1}]
+            A = A - U.mT @ X[..., :3]
+            A = 0.5 * (A + A.mT)
+            W = W - U.mT @ X[..., 3:]
+        ev = torch.linalg.eigvalsh(A)
+        scale = ev.abs().amax(-1).clamp_min(1e-300)
+        bad |= (ev.abs() < 1e-13 * scale[:, None]).any(-1)  # a singular pivot: no inertia count
+        neg += (ev < 0).sum(-1)
+        A = torch.where(bad[:, None, None], eye, A)
+        if m:
+            S = S - W.mT @ torch.linalg.solve(A, W)
+        A_prev, W_prev = A, W
+    if m:
+        neg += (torch.linalg.eigvalsh(0.5 * (S + S.mT)) < 0).sum(-1)
+    return ~bad & (neg == border.required)
+
+
+def border(
+    problem: RodProblem,
+    state: State,
+    tangents: Tensor | None = None,
+    radius: Tensor | None = None,
+    use_kernels: bool = True,
+):
+    """(Jd, Ju, Border) of a converged state: its Hessian blocks and its active constraints.
+
+    ``problem`` carries its active contacts as slots (planes; a zero normal is an unused slot),
+    with their forces f in ``state.y`` after μ. ``tangents`` (B, M, 3) (the surface direction across
+    the cylinder's axis at each contact; zero where the surface is flat) and ``radius`` (B, M)
+    (the inflated radius, units of L) give the curvature columns. Without slots: the tip rows
+    (kkt) or none.
+    """
+    B, n = state.q.shape[0], problem.n
+    h0, M = problem.n_tip, problem.n_contacts
+    dev, dt = state.q.device, state.q.dtype
+    if use_kernels and kernels.ENABLED and state.q.device.type == "cpu" and n >= 2:
+        _, _, Jd, Ju, Jt, Jc, _ = kernels.evaluate(problem, state)
+        Jd, Ju, Jt, Jc = (x.to(dt) for x in (Jd, Ju, Jt, Jc))
+    else:
+        frozen = None if not M else torch.ones(B, M, dtype=torch.bool, device=dev)
+        J = dataclasses.replace(problem, contact_frozen=frozen).evaluate(state)[2]
+        Jd, Ju = J.Jd, J.Ju
+        Jt, Jc = J.Jt[:, :, :h0], J.Jt[:, :, h0:]
+    cols = [Jt.mT] if h0 else []
+    E = [Jd.new_zeros(B, h0)] if h0 else []
+    if M:
+        f = state.y[:, h0:]
+        on = problem.contact_normals.abs().sum(-1) > 0
+        cols.append(torch.where(on[:, None, None, :], Jc.mT, torch.zeros_like(Jc.mT)))
+        E.append(torch.where(on, torch.zeros_like(f), -torch.ones_like(f)))
+        tang = torch.zeros_like(problem.contact_normals) if tangents is None else tangents
+        curved = on & (tang.abs().sum(-1) > 0) & (f > 0)
+        if bool(curved.any()):
+            tprob = dataclasses.replace(problem, contact_normals=torch.where(curved[..., None], tang, 0.0 * tang))
+            tt = rod.TangentTerms(state.q, problem.element_length, problem.stiffness, tprob.element_forces(state),
+                                  problem.rest_curvature, True)  # fmt: skip
+            V = tprob._contact_jacobian(tt)  # (B, n, M, 3)
+            cols.append(torch.where(curved[:, None, None, :], V.mT, torch.zeros_like(V.mT)))
+            ratio = radius / f.clamp_min(1e-300)
+            E.append(torch.where(curved, ratio, -torch.ones_like(f)))
+    C = torch.cat(cols, -1) if cols else Jd.new_zeros(B, n, 3, 0)
+    Eb = torch.cat(E, -1) if E else Jd.new_zeros(B, 0)
+    return Jd, Ju, Border(C.to(dt), Eb.to(dt))
+
+
+def stable(problem: RodProblem, state: State, tangents=None, radius=None, use_kernels: bool = True) -> Tensor:
+    """(B,) bool: the states are stable equilibria of ``problem`` (module docstring; arguments as
+    :func:`border`); compiled kernels on the CPU where they apply, the torch sweep otherwise."""
+    if state.q.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.bool, device=state.q.device)
+    Jd, Ju, b = border(problem, state, tangents, radius, use_kernels)
+    if use_kernels and kernels.ENABLED and state.q.device.type == "cpu":
+        return kernels.restricted_positive_definite(Jd, Ju, b.C, b.E).to(state.q.device)
+    return inertia_test(Jd, Ju, b)
+
+
+def lowest_mode(Jd: Tensor, Ju: Tensor, b: Border) -> tuple[Tensor, Tensor]:
+    """Smallest eigenvalue (B,) of the restricted Hessian, relative to its largest, and its
+    eigenvector (B, n, 3) in δ (dense: for the few samples that fail the test)."""
+    B, n = Jd.shape[:2]
+    N = 3 * n
+    H = Jd.new_zeros(B, n, 3, n, 3)
+    idx = torch.arange(n, device=Jd.device)
+    H[:, idx, :, idx, :] = Jd.transpose(0, 1)
+    H[:, idx[:-1], :, idx[:-1] + 1, :] = Ju[:, :-1].transpose(0, 1)
+    H[:, idx[:-1] + 1, :, idx[:-1], :] = Ju[:, :-1].mT.transpose(0, 1)
+    H = H.reshape(B, N, N)
+    H = 0.5 * (H + H.mT)
+    C = b.C.reshape(B, N, -1)
+    curv = b.E > 0
+    if bool(curv.any()):  # the curvature columns: H − Σ vvᵀ/E
+        Vc = torch.where(curv[:, None, :], C, torch.zeros_like(C))
+        H = H - Vc @ torch.diag_embed(torch.where(curv, 1.0 / b.E, torch.zeros_like(b.E))) @ Vc.mT
+    A = torch.where((b.E == 0)[:, None, :], C, torch.zeros_like(C))  # the constraint columns
+    lo = Jd.new_empty(B)
+    vec = Jd.new_zeros(B, N)
+    for i in range(B):  # dense per sample: its own number of active constraints
+        Ai = A[i][:, A[i].abs().sum(0) > 0]
+        if Ai.shape[1]:
+            U, s, _ = torch.linalg.svd(Ai, full_matrices=True)
+            rank = int((s > 1e-12 * s.max()).sum())
+            Z = U[:, rank:]
+        else:
+            Z = torch.eye(N, dtype=Jd.dtype, device=Jd.device)
+        ev, evec = torch.linalg.eigh(Z.mT @ H[i] @ Z)
+        lo[i] = ev[0] / ev.abs().amax().clamp_min(1e-300)
+        vec[i] = Z @ evec[:, 0]
+    return lo, vec.reshape(B, n, 3)
+
+
+def with_contacts(
+    problem: RodProblem, q: Tensor, y_tip: Tensor, multipliers: Tensor | None, cyl, force_tol: float
+) -> tuple[RodProblem, State, Tensor | None, Tensor | None]:
+    """The problem of a converged answer with its active contacts as slots, for :func:`stable`.
+
+    Args:
+        problem: the free problem (kkt or forward) of the B samples.
+        q: (B, n+1, 4) the answer's quaternions; y_tip: (B, n_tip) its tip multiplier (kkt).
+        multipliers: (B, K, 2n) its contact multipliers (units of F_ref; nodes 1..n, then segment
+            points), or None without obstacles. A contact is active where λ > ``force_tol``.
+        cyl: the inflated obstacles (units of L, relative to the base), or None.
+
+    Returns:
+        (problem with M slots, State(q, (μ, f)), tangents (B, M, 3), radii (B, M)); the last two
+        None without active contacts.
+    """
+    from .contact import _candidates, _weights  # contact imports this module's callers: at call time
+
+    if cyl is None or multipliers is None or not bool((multipliers > force_tol).any()):
+        return problem, State(q, y_tip), None, None
+    B, n = q.shape[0], problem.n
+    pos = rod.positions(q, 1.0 / n, q.new_zeros(3))
+    phi, normal, e_idx, t = _candidates(cyl, pos)
+    K = cyl.count
+    on = (multipliers > force_tol).flatten(1)  # (B, K·2n)
+    M = int(on.sum(1).max())
+    order = torch.argsort((~on).to(torch.int8), dim=1, stable=True)[:, :M]
+    sel = on.gather(1, order)
+    nr = normal.flatten(1, 2).gather(1, order[..., None].expand(-1, -1, 3))
+    tc = t.flatten(1).gather(1, order)
+    W = _weights(e_idx.repeat(K)[order], tc, n)
+    xc = torch.einsum("bce,bek->bck", W, pos[:, 1:] - pos[:, :-1])
+    ph = phi.flatten(1).gather(1, order)
+    lam = multipliers.flatten(1).gather(1, order)
+    zero = torch.zeros_like(lam)
+    order3 = order[..., None].expand(-1, -1, 3)
+    axis = cyl.direction[:, :, None, :].expand(B, K, 2 * n, 3).flatten(1, 2).gather(1, order3)
+    across = torch.linalg.cross(axis, nr)
+    size = across.norm(dim=-1, keepdim=True)
+    tang = torch.where(sel[..., None] & (size > 0.5), across / size.clamp_min(1e-300), torch.zeros_like(across))
+    radius = cyl.radius[:, :, None].expand(B, K, 2 * n).flatten(1).gather(1, order)
+    slots = dataclasses.replace(
+        problem,
+        contact_weights=torch.where(sel[..., None], W, torch.zeros_like(W)),
+        contact_normals=torch.where(sel[..., None], nr, torch.zeros_like(nr)),
+        contact_offsets=torch.where(sel, (nr * xc).sum(-1) - torch.nan_to_num(ph, posinf=0.0), zero),
+        contact_multipliers=torch.where(sel, lam, zero),
+        contact_rho=torch.ones(B, dtype=q.dtype, device=q.device),
+    )
+    y = torch.cat((y_tip, torch.where(sel, lam, zero)), dim=1)
+    return slots, State(q, y), tang, radius
