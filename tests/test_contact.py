@@ -386,12 +386,16 @@ def test_stalled_contact_solve_is_recovered_along_the_target_ray():
     ]
     target = [[-383.0, 79.0, -596.0]]
     alone = tc.solve(robot, target, obstacles=cyls, config=tc.LMConfig(continuation=0))
-    sol = tc.solve(robot, target, obstacles=cyls)
+    sol = tc.solve(robot, target, obstacles=cyls, _stabilise=False)  # the continuation's own answer
     assert not bool(alone.converged)
     assert bool(sol.converged)
     assert float(sol.tip_error) < 1e-3 and float(sol.penetration) <= PEN + 1e-9
     assert int(sol.iterations) > int(alone.iterations)
     assert bool(sol.contacts.any())
+    # That answer fails the stability test (restricted eigenvalue −0.033 of the largest; the
+    # reference rod started there descends 33 mm to 24 N·mm less) and no re-solve finds a stable
+    # one: the public answer is UNSTABLE, not CONVERGED (issue #23).
+    assert tc.solve(robot, target, obstacles=cyls).status.item() == tc.Status.UNSTABLE
 
 
 def _stationarity(robot, sol):

@@ -1055,11 +1055,58 @@ if numba is not None:
                         S[i, j] = v
             out[b] = ok
 
+    @njit(**_jit)
+    def _ldl_negatives(A, k, d, Lm):
+        """Negative pivots of the LDLᵀ factorisation (no pivoting) of the symmetric k×k matrix A,
+        which by Sylvester's law are its negative eigenvalues; −1 where a pivot is ~0 (no count)."""
+        scale = 0.0
+        for i in range(k):
+            scale = max(scale, abs(A[i, i]))
+            for j in range(k):
+                Lm[i, j] = 0.0
+        scale = max(scale, 1e-300)
+        neg = 0
+        for j in range(k):
+            v = A[j, j]
+            for m in range(j):
+                v -= Lm[j, m] * Lm[j, m] * d[m]
+            if not abs(v) > 1e-13 * scale:
+                return -1
+            d[j] = v
+            if v < 0.0:
+                neg += 1
+            Lm[j, j] = 1.0
+            for i in range(j + 1, k):
+                w = A[i, j]
+                for m in range(j):
+                    w -= Lm[i, m] * Lm[j, m] * d[m]
+                Lm[i, j] = w / v
+        return neg
+
+    @njit(**_jit)
+    def _sym_inv3(A, out):
+        """Inverse of a symmetric 3×3 matrix by cofactors."""
+        c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
+        c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
+        c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
+        det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+        inv = 1.0 / det
+        out[0, 0] = c00 * inv
+        out[1, 0] = c01 * inv
+        out[2, 0] = c02 * inv
+        out[0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) * inv
+        out[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) * inv
+        out[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) * inv
+        out[0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) * inv
+        out[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) * inv
+        out[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * inv
+
     @njit(parallel=True, **_jit)
     def _restricted_pd_batch(Jd, Ju, C, E, out):
         """out[b]: the block-tridiagonal Hessian (Jd[b], Ju[b]) is positive definite on the tangent
         space of the border C[b] (n, 3, m) with diagonal E[b] (m,): the inertia count of
-        torchcont.stability.inertia_test, by the same block LDLᵀ sweep."""
+        torchcont.stability.inertia_test, by the same block LDLᵀ sweep (pivot inertias by a
+        scalar LDLᵀ each; a ~singular pivot counts as a failure, which the dense test then reads)."""
         for b in prange(Jd.shape[0]):
             n = Jd.shape[1]
             m = C.shape[3]
@@ -1074,6 +1121,9 @@ if numba is not None:
             W = np.zeros((3, m))
             Wp = np.zeros((3, m))
             G = np.empty((3, 3))
+            AW = np.empty((3, m))
+            d = np.empty(max(m, 3))
+            Lm = np.empty((max(m, 3), max(m, 3)))
             neg = 0
             ok = True
             for k in range(n):
@@ -1105,34 +1155,35 @@ if numba is not None:
                             v = 0.5 * (A[i, j] + A[j, i])
                             A[i, j] = v
                             A[j, i] = v
-                ev = np.linalg.eigvalsh(A)
-                scale = max(abs(ev[0]), abs(ev[2]), 1e-300)
-                for i in range(3):
-                    if abs(ev[i]) < 1e-13 * scale:
-                        ok = False
-                    if ev[i] < 0.0:
-                        neg += 1
-                if not ok:
+                nk = _ldl_negatives(A, 3, d, Lm)
+                if nk < 0:
+                    ok = False
                     break
-                Ainv[:, :] = np.linalg.inv(A)
+                neg += nk
+                _sym_inv3(A, Ainv)
+                for i in range(3):  # AW = A⁻¹ W
+                    for c in range(m):
+                        v = 0.0
+                        for j in range(3):
+                            v += Ainv[i, j] * W[j, c]
+                        AW[i, c] = v
                 for c in range(m):  # S −= Wᵀ A⁻¹ W
-                    for d in range(m):
+                    for e in range(m):
                         v = 0.0
                         for i in range(3):
-                            for j in range(3):
-                                v += W[i, c] * Ainv[i, j] * W[j, d]
-                        S[c, d] -= v
+                            v += W[i, c] * AW[i, e]
+                        S[c, e] -= v
                 Wp[:, :] = W
             if ok and m:
                 for c in range(m):
-                    for d in range(c + 1, m):
-                        v = 0.5 * (S[c, d] + S[d, c])
-                        S[c, d] = v
-                        S[d, c] = v
-                es = np.linalg.eigvalsh(S)
-                for c in range(m):
-                    if es[c] < 0.0:
-                        neg += 1
+                    for e in range(c + 1, m):
+                        v = 0.5 * (S[c, e] + S[e, c])
+                        S[c, e] = v
+                        S[e, c] = v
+                ns = _ldl_negatives(S, m, d, Lm)
+                if ns < 0:
+                    ok = False
+                neg += ns
             out[b] = ok and neg == need
 
     @njit(parallel=True, **_jit)

@@ -597,10 +597,11 @@ def _stabilise_inverse(robot, P, n, cyl_mm, cyl, config, rest, sol: Solution, pr
 
     The restricted Hessian test of :mod:`torchcont.stability` runs on every converged sample (the
     tip constraint and the contacts that carry force). A sample that fails is solved again from
-    other starts, and the stable converged answer of lowest energy replaces it: pushed along the
-    eigenvector of its most negative restricted eigenvalue, both ways, by ``PUSH_STEPS`` (largest
-    element rotation); then, for a robot with weight, from the hanging-chain start; then, with
-    obstacles, from the answer on a mesh twice as fine (:func:`_from_finer_mesh`). Where none is
+    other starts, and the stable converged answer of lowest energy replaces it: for a robot with
+    weight, from the hanging-chain start (a heavy robot's straight start often ends on a folded
+    equilibrium); then pushed along the eigenvector of its most negative restricted eigenvalue,
+    both ways, by ``PUSH_STEPS`` (largest element rotation), until every sample has a stable
+    answer; then, with obstacles, from the answer on a mesh twice as fine (:func:`_from_finer_mesh`). Where none is
     found (or ``config.continuation`` is 0: no re-solves) the sample is Status.UNSTABLE.
     """
     conv = sol.converged.nonzero().squeeze(1)
@@ -646,19 +647,23 @@ def _stabilise_inverse(robot, P, n, cyl_mm, cyl, config, rest, sol: Solution, pr
             return cyl_mm.index(bad[rows]) if cyl_mm is not None else ()
 
         everyone = torch.arange(B, device=P.device)
+        if robot.weight_per_length > 0 and rest_b is None:
+            # a heavy robot's straight start can end on a folded equilibrium: the hanging-chain start
+            again = solve(robot, P[bad], n, obstacles(everyone), "catenary", "kkt", config, None, _stabilise=False)
+            offer(everyone, again, again.iterations)
         st = State(sol.quaternions[bad], sub.target.new_zeros(B, 3))
         unit = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
         ones = torch.ones(B, dtype=P.dtype, device=P.device)
         for step in PUSH_STEPS:
             for sign in (1.0, -1.0):
-                pushed = sub.retract(st, sign * step * unit, st.y.new_zeros(st.y.shape), ones).q
-                again = solve(robot, P[bad], n, obstacles(everyone), pushed, "kkt", config, rest_b, _stabilise=False)
-                offer(everyone, again, again.iterations)
-        left = (~found).nonzero().squeeze(1)
-        if left.numel() and robot.weight_per_length > 0 and rest_b is None:
-            # a heavy robot's straight start can end on a folded equilibrium: the hanging-chain start
-            again = solve(robot, P[bad[left]], n, obstacles(left), "catenary", "kkt", config, None, _stabilise=False)
-            offer(left, again, again.iterations)
+                left = (~found).nonzero().squeeze(1)
+                if not left.numel():
+                    break
+                pushed = sub.index(left).retract(st.index(left), sign * step * unit[left], st.y[left], ones[left]).q
+                start = dataclasses.replace(sol.index(bad[left]), quaternions=pushed)  # tip force, contacts kept
+                rest_l = None if rest_b is None else rest_b[left]
+                again = solve(robot, P[bad[left]], n, obstacles(left), start, "kkt", config, rest_l, _stabilise=False)
+                offer(left, again, again.iterations)
         left = (~found).nonzero().squeeze(1)
         if left.numel() and cyl_mm is not None:
             # the stable answer may wrap a cylinder that no push reaches: from a finer mesh, in contact
@@ -668,127 +673,6 @@ def _stabilise_inverse(robot, P, n, cyl_mm, cyl, config, rest, sol: Solution, pr
         total = sol.iterations[bad] + spent
         fi = found.nonzero().squeeze(1)
         if fi.numel():
-            _replace_rows(sol, bad[fi], best.index(fi))
-        sol.iterations[bad] = total
-    sol.status[bad[~found]] = int(Status.UNSTABLE)
-
-
-FINE_MESH_OUTER = 3  # × max_outer for the contact loop started from the finer mesh's answer
-
-
-def _from_finer_mesh(robot, P, n, cyl_mm, config, rest) -> tuple[Solution, Tensor]:
-    """Solve on 2n elements, then on n from that answer (every other node; the fine node and
-    segment multipliers gathered on the coarse candidates), in contact: (Solution, iterations)."""
-    fine = solve(robot, P, 2 * n, cyl_mm, None, "kkt", config, None if rest is None else rest.repeat_interleave(2, 1),
-                 _stabilise=False)  # fmt: skip
-    lam = fine.contact_multipliers  # (B, K, 4n): fine nodes 1..2n, then fine segments 0..2n−1
-    nodes, segs = lam[..., : 2 * n], lam[..., 2 * n :]
-    coarse = torch.cat((nodes[..., 1::2], nodes[..., 0::2] + segs[..., 0::2] + segs[..., 1::2]), -1)
-    init = dataclasses.replace(
-        fine, quaternions=fine.quaternions[:, ::2], positions=fine.positions[:, ::2], contact_multipliers=coarse
-    )
-    loop = dataclasses.replace(config.contact, max_outer=FINE_MESH_OUTER * config.contact.max_outer, cold_restart=False)
-    sol = solve(robot, P, n, cyl_mm, init, "kkt", dataclasses.replace(config, contact=loop), rest, _stabilise=False)
-    return sol, fine.iterations + sol.iterations
-
-
-def _rows(cyl, idx):
-    return None if cyl is None else cyl.index(idx)
-
-
-def _stabilise_inverse(robot, P, n, cyl_mm, cyl, config, rest, sol: Solution, problem, F_ref) -> None:
-    """Every CONVERGED inverse answer must be a stable equilibrium (in place; issue #23).
-
-    The restricted Hessian test of :mod:`torchcont.stability` runs on every converged sample (the
-    tip constraint and the contacts that carry force). A sample that fails is pushed along the
-    eigenvector of its most negative restricted eigenvalue, both ways, by ``PUSH_STEPS`` (largest
-    element rotation), and solved again from each push (with obstacles: the free solve and the
-    contact loop, with the retries); the stable converged answer of lowest energy replaces it.
-    Where none is found (or ``config.continuation`` is 0: no pushes) the sample is
-    Status.UNSTABLE, never CONVERGED.
-    """
-    conv = sol.converged.nonzero().squeeze(1)
-    if not conv.numel():
-        return
-    ok, blocks, state = _stability_of(problem, sol, F_ref, cyl, config, conv)
-    bad = conv[~ok]
-    if not bad.numel():
-        return
-    sel = (~ok).nonzero().squeeze(1)
-    Jd, Ju, b = blocks
-    low, vec = stability.lowest_mode(Jd[sel], Ju[sel], stability.Border(b.C[sel], b.E[sel]))
-    saddle = low < -stability.SADDLE_TOL
-    bad, vec = bad[saddle], vec[saddle]
-    if not bad.numel():  # the O(n) test was inconclusive (a singular pivot), the dense one is not
-        return
-    found = torch.zeros(bad.numel(), dtype=torch.bool, device=P.device)
-    if config.continuation:
-        sub = problem.index(bad)
-        st = State(sol.quaternions[bad], sub.target.new_zeros(bad.numel(), 3))
-        unit = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
-        best_e = torch.full((bad.numel(),), float("inf"), dtype=P.dtype, device=P.device)
-        best = None
-        spent = torch.zeros_like(sol.iterations[bad])
-        ones = torch.ones(bad.numel(), dtype=P.dtype, device=P.device)
-        rest_b = None if rest is None else rest[bad]
-        for step in PUSH_STEPS:
-            for sign in (1.0, -1.0):
-                pushed = sub.retract(st, sign * step * unit, st.y.new_zeros(st.y.shape), ones).q
-                obst = cyl_mm.index(bad) if cyl_mm is not None else ()
-                again = solve(robot, P[bad], n, obst, pushed, "kkt", config, rest_b, _stabilise=False)
-                spent += again.iterations
-                conv2 = again.converged.nonzero().squeeze(1)
-                if not conv2.numel():
-                    continue
-                good = torch.zeros_like(found)
-                good[conv2] = _stability_of(sub, again, F_ref[bad], _rows(cyl, bad), config, conv2)[0]
-                e = torch.where(good, energy(robot, again, rest_b), best_e)
-                better = good & (e < best_e)
-                if bool(better.any()):
-                    if best is None:
-                        best = again
-                    else:
-                        _replace_rows(best, better.nonzero().squeeze(1), again.index(better))
-                    best_e = torch.where(better, e, best_e)
-                    found |= better
-        if robot.weight_per_length > 0 and rest_b is None and not bool(found.all()):
-            # a heavy robot's straight start can end on a folded equilibrium: the hanging-chain start
-            left = (~found).nonzero().squeeze(1)
-            obst = cyl_mm.index(bad[left]) if cyl_mm is not None else ()
-            again = solve(robot, P[bad[left]], n, obst, "catenary", "kkt", config, None, _stabilise=False)
-            spent[left] += again.iterations
-            conv2 = again.converged.nonzero().squeeze(1)
-            if conv2.numel():
-                good = torch.zeros_like(left, dtype=torch.bool)
-                good[conv2] = _stability_of(sub.index(left), again, F_ref[bad[left]], _rows(cyl, bad[left]), config,
-                                            conv2)[0]  # fmt: skip
-                if bool(good.any()):
-                    gi = left[good]
-                    if best is None:
-                        best = sol.index(bad)
-                    _replace_rows(best, gi, again.index(good))
-                    found[gi] = True
-        if cyl_mm is not None and not bool(found.all()):
-            # with obstacles the stable answer may wrap a cylinder that no push reaches: solve on a
-            # mesh twice as fine and start from its shape and contact multipliers, in contact
-            left = (~found).nonzero().squeeze(1)
-            again, used = _from_finer_mesh(robot, P[bad[left]], n, cyl_mm.index(bad[left]), config,
-                                           None if rest_b is None else rest_b[left])  # fmt: skip
-            spent[left] += used
-            conv2 = again.converged.nonzero().squeeze(1)
-            if conv2.numel():
-                good = torch.zeros_like(left, dtype=torch.bool)
-                good[conv2] = _stability_of(sub.index(left), again, F_ref[bad[left]], _rows(cyl, bad[left]), config,
-                                            conv2)[0]  # fmt: skip
-                if bool(good.any()):
-                    gi = left[good]
-                    if best is None:
-                        best = sol.index(bad)
-                    _replace_rows(best, gi, again.index(good))
-                    found[gi] = True
-        total = sol.iterations[bad] + spent
-        if bool(found.any()):
-            fi = found.nonzero().squeeze(1)
             _replace_rows(sol, bad[fi], best.index(fi))
         sol.iterations[bad] = total
     sol.status[bad[~found]] = int(Status.UNSTABLE)

@@ -60,25 +60,29 @@ def inertia_test(Jd: Tensor, Ju: Tensor, border: Border) -> Tensor:
     neg = torch.zeros(B, dtype=torch.long, device=Jd.device)
     bad = torch.zeros(B, dtype=torch.bool, device=Jd.device)
     S = torch.diag_embed(E)
-    A_prev = W_prev = None
+    pivots = []
+    A_inv = W_prev = None
     eye = torch.eye(3, dtype=Jd.dtype, device=Jd.device)
     for k in range(n):
         A = 0.5 * (Jd[:, k] + Jd[:, k].mT)
         W = C[:, k]
         if k:
             U = Ju[:, k - 1]
-            X = torch.linalg.solve(A_prev, torch.cat((U, W_prev), -1))  # A_{k−1}⁻¹ [U | W_{k−1}]
-            A = A - U.mT @ X[..., :3]
+            G = U.mT @ A_inv  # Uᵀ A_{k−1}⁻¹
+            A = A - G @ U
             A = 0.5 * (A + A.mT)
-            W = W - U.mT @ X[..., 3:]
-        ev = torch.linalg.eigvalsh(A)
-        scale = ev.abs().amax(-1).clamp_min(1e-300)
-        bad |= (ev.abs() < 1e-13 * scale[:, None]).any(-1)  # a singular pivot: no inertia count
-        neg += (ev < 0).sum(-1)
-        A = torch.where(bad[:, None, None], eye, A)
+            W = W - G @ W_prev
+        pivots.append(A)
+        A_inv, info = torch.linalg.inv_ex(A)
+        bad |= info != 0
+        A_inv = torch.where(bad[:, None, None], eye, A_inv)
         if m:
-            S = S - W.mT @ torch.linalg.solve(A, W)
-        A_prev, W_prev = A, W
+            S = S - W.mT @ (A_inv @ W)
+        W_prev = W
+    ev = torch.linalg.eigvalsh(torch.stack(pivots, 1))  # (B, n, 3): one batched call
+    scale = ev.abs().amax(-1).clamp_min(1e-300)
+    bad |= (ev.abs() < 1e-13 * scale[..., None]).flatten(1).any(1)  # a singular pivot: no count
+    neg += (ev < 0).flatten(1).sum(1)
     if m:
         neg += (torch.linalg.eigvalsh(0.5 * (S + S.mT)) < 0).sum(-1)
     return ~bad & (neg == border.required)

@@ -1,0 +1,214 @@
+"""Stability of converged answers (issue #23), against the independent rod of tests/rod_reference.py."""
+
+import dataclasses
+import importlib
+
+import numpy as np
+import pytest
+import torch
+from rod_reference import RodReference
+
+import torchcont as tc
+from torchcont import kernels, stability
+from torchcont.residuals import RodProblem, State
+
+solve_module = importlib.import_module("torchcont.solve")
+
+STIFF = tc.Robot(young_modulus=6200.0, shear_modulus=2400.0, weight_per_length=0.0)
+SOFT_HEAVY = tc.Robot(young_modulus=620.0, shear_modulus=240.0)  # 100× the paper's E and G, its weight
+WEIGHTLESS = tc.Robot(weight_per_length=0.0)
+ONE = [tc.Cylinder((120.0, 0, -500.0), (0, 1, 0), 80.0)]
+TWO = [tc.Cylinder((150.0, 0, -400.0), (0, 1, 0), 60.0), tc.Cylinder((-100.0, 100, -700.0), (1, 0, 0), 50.0)]
+F64 = torch.float64
+
+
+def _reference(robot, sol, target=None, tip_force=None, cylinders=()):
+    """The reference rod (100 segments) solved from torchcont's shape."""
+    ref = RodReference(robot, 100)
+    return ref.solve(target=target, tip_force=tip_force, cylinders=cylinders, x0=ref.kappa_from_positions(sol))
+
+
+# ------------------------------------------------------------------------------------------------
+# The two cases of the issue
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [20, 40, 80])
+def test_inverse_solve_around_a_cylinder_is_not_the_s_shaped_saddle(n):
+    """Issue #23, case 1: n = 20 returned CONVERGED an S-shape (338 N·mm, a restricted Hessian
+    eigenvalue of −58) instead of wrapping the cylinder (54 N·mm)."""
+    P = torch.tensor([[450.0, 0, -560.0]], dtype=F64)
+    sol = tc.solve(STIFF, P, n_elements=n, obstacles=ONE)
+    assert sol.status.item() == tc.Status.CONVERGED
+    assert float(solve_module.energy(STIFF, sol)) < 70.0  # the wrap, not the S (338)
+    ref = _reference(STIFF, sol.positions[0].numpy(), target=P[0].numpy(), cylinders=ONE)
+    assert ref.success and ref.min_eig > 0  # the reference rod near the answer is a stable wrap
+    assert np.linalg.norm(ref.contact_force) > 1.5 and sol.contact_forces.sum(1).norm() > 1.5
+    if n == 80:  # fine enough to compare forces (errors fall as 1/n with segment contact)
+        assert np.abs(ref.tip_force - sol.tip_force[0].numpy()).max() < 0.1  # N
+        assert np.abs(ref.contact_force - sol.contact_forces.sum(1)[0].numpy()).max() < 0.1
+        assert np.abs(ref.at(np.linspace(0, 1, n + 1)) - sol.positions[0].numpy()).max() < 1.5  # mm
+
+
+@pytest.mark.parametrize("kernels_on", [True, False])
+@pytest.mark.parametrize("n", [20, 40, 80])
+def test_forward_model_reaches_the_stable_minimum(n, kernels_on):
+    """Issue #23, case 2: at n = 40 and 80 the energy descent was STALLED 44 and 68 mm away (its
+    stall test watched only ‖∇E‖∞, which grows on the way down)."""
+    f = torch.tensor([[0.14, 0.0, 0.2]], dtype=F64)
+    sol = tc.equilibrium(tc.Robot.paper(), tip_force=f, n_elements=n, config=tc.LMConfig(kernels=kernels_on))
+    assert sol.status.item() == tc.Status.CONVERGED
+    ref = RodReference(tc.Robot.paper(), 100).solve(tip_force=f[0].numpy())
+    assert ref.success and ref.min_eig > 0
+    # the continuum's minimum is at (182.07, 0, −889.87) mm; the model's O(n⁻²) error: 4.7 mm at n = 20
+    assert np.linalg.norm(sol.tip[0].numpy() - ref.tip) < 2400.0 / n**2
+
+
+# ------------------------------------------------------------------------------------------------
+# Agreement with the reference on several more problems
+# ------------------------------------------------------------------------------------------------
+
+CASES = [
+    # (robot, target or tip force, obstacles, n); tolerances below are for n ≥ 20
+    ("inverse stiff 2D, one cylinder", STIFF, dict(target=[450.0, 0, -560.0]), ONE, 80),
+    ("inverse paper 3D", tc.Robot.paper(), dict(target=[-200.0, 350.0, -600.0]), (), 40),
+    ("inverse soft heavy 3D", SOFT_HEAVY, dict(target=[300.0, 200.0, -700.0]), (), 20),
+    ("inverse weightless 3D", WEIGHTLESS, dict(target=[500.0, -300.0, -500.0]), (), 40),
+    ("inverse soft heavy 3D, two cylinders", SOFT_HEAVY, dict(target=[350.0, 150.0, -750.0]), TWO, 40),
+    ("forward paper 2D", tc.Robot.paper(), dict(tip_force=[0.14, 0.0, 0.2]), (), 40),
+    ("forward soft heavy 3D", SOFT_HEAVY, dict(tip_force=[0.3, -0.2, 0.1]), (), 20),
+    ("forward stiff 3D", STIFF, dict(tip_force=[1.0, 2.0, 0.5]), (), 40),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_converged_answers_match_the_reference_rod(case):
+    _, robot, load, cylinders, n = case
+    if "target" in load:
+        sol = tc.solve(robot, torch.tensor([load["target"]], dtype=F64), n_elements=n, obstacles=cylinders)
+    else:
+        sol = tc.equilibrium(robot, tip_force=torch.tensor([load["tip_force"]], dtype=F64), n_elements=n)
+    assert sol.status.item() == tc.Status.CONVERGED
+    ref = _reference(robot, sol.positions[0].numpy(), cylinders=cylinders, **load)
+    assert ref.success and ref.min_eig > 0
+    assert np.abs(ref.at(np.linspace(0, 1, n + 1)) - sol.positions[0].numpy()).max() < 3.0  # mm
+    assert np.abs(ref.tip_force - sol.tip_force[0].numpy()).max() < 0.06  # N
+    assert np.abs(ref.contact_force - sol.contact_forces.sum(1)[0].numpy()).max() < 0.06  # N
+
+
+def test_forward_contact_answer_matches_the_reference_rod():
+    """The tip force of a contact solve, given to the forward model with the same cylinder."""
+    P = torch.tensor([[450.0, 0, -560.0]], dtype=F64)
+    inv = tc.solve(STIFF, P, n_elements=80, obstacles=ONE)
+    fwd = tc.equilibrium(STIFF, tip_force=inv.tip_force, n_elements=80, obstacles=ONE, init=inv)
+    assert fwd.status.item() == tc.Status.CONVERGED
+    ref = _reference(STIFF, fwd.positions[0].numpy(), tip_force=inv.tip_force[0].numpy(), cylinders=ONE)
+    assert ref.success and ref.min_eig > 0
+    assert np.abs(ref.at(np.linspace(0, 1, 81)) - fwd.positions[0].numpy()).max() < 3.0
+    assert np.abs(ref.contact_force - fwd.contact_forces.sum(1)[0].numpy()).max() < 0.1
+
+
+# ------------------------------------------------------------------------------------------------
+# The test itself
+# ------------------------------------------------------------------------------------------------
+
+
+def _kkt_state(robot, P, sol):
+    n = sol.quaternions.shape[1] - 1
+    L = robot.length
+    base, _, g, D = solve_module._robot_tensors(robot, F64, P.device)
+    F_ref = torch.full((P.shape[0],), robot.EI / L**2 + robot.weight_per_length * L, dtype=F64)
+    gf, st = solve_module._scaled(robot, n, F_ref, g, D, F64, P.device)
+    problem = RodProblem(formulation="kkt", n=n, stiffness=st, gravity_forces=gf, target=(P - base) / L)
+    return problem, State(sol.quaternions, -sol.tip_force / F_ref[:, None])
+
+
+def _random_border(B, n, m, seed):
+    g = torch.Generator().manual_seed(seed)
+    C = torch.randn(B, n, 3, m, generator=g, dtype=F64)
+    E = torch.zeros(B, m, dtype=F64)
+    E[:, -1] = 1.0 + torch.rand(B, generator=g, dtype=F64)  # a curvature column (a mild one)
+    C[..., -1] *= 0.2
+    E[::3, 0] = -1.0  # an unused slot
+    C[::3, :, :, 0] = 0.0
+    return stability.Border(C, E)
+
+
+@pytest.mark.parametrize("m", [0, 1, 4])
+def test_inertia_test_agrees_with_the_dense_restricted_hessian(m):
+    """The O(n) sweep (torch and compiled) against the dense eigenvalues of the restricted
+    Hessian, on random symmetric block-tridiagonal matrices shifted around definiteness."""
+    B, n = 60, 7
+    g = torch.Generator().manual_seed(m)
+    X = torch.randn(B, n, 3, 3, generator=g, dtype=F64)
+    Jd = X @ X.mT + torch.linspace(-1.5, 3.0 + m, B, dtype=F64)[:, None, None, None] * torch.eye(3, dtype=F64)
+    Ju = 0.4 * torch.randn(B, n, 3, 3, generator=g, dtype=F64)
+    Ju[:, -1] = 0.0
+    b = _random_border(B, n, m, m) if m else stability.Border(Jd.new_zeros(B, n, 3, 0), Jd.new_zeros(B, 0))
+    low, _ = stability.lowest_mode(Jd, Ju, b)
+    dense = low > 0
+    assert 5 < int(dense.sum()) < B - 5  # both kinds present
+    assert torch.equal(stability.inertia_test(Jd, Ju, b), dense)
+    if kernels.ENABLED:
+        assert torch.equal(kernels.restricted_positive_definite(Jd, Ju, b.C, b.E), dense)
+
+
+def test_saddle_is_flagged_and_unstable_without_fallbacks():
+    """The S-shape of case 1 fails the test in both backends; with ``continuation=0`` (no
+    re-solves) it is reported UNSTABLE, not CONVERGED."""
+    P = torch.tensor([[450.0, 0, -560.0]], dtype=F64)
+    s = tc.solve(STIFF, P, n_elements=20, obstacles=ONE, _stabilise=False)  # the S, clear of the cylinder
+    problem, state = _kkt_state(STIFF, P, s)
+    assert s.converged.all() and not s.contact_forces.any()
+    assert not stability.stable(problem, state).any()
+    assert not stability.stable(problem, state, use_kernels=False).any()
+    ref = _reference(STIFF, s.positions[0].numpy(), target=P[0].numpy())
+    assert ref.min_eig < 0  # the reference agrees: a saddle
+    compressed = tc.equilibrium(WEIGHTLESS, tip_force=[0.0, 0.0, 0.01], config=tc.LMConfig(continuation=0))
+    assert compressed.status.item() == tc.Status.UNSTABLE  # a straight column under 340× its Euler load
+    buckled = tc.equilibrium(WEIGHTLESS, tip_force=[0.0, 0.0, 0.01])
+    straight_tip = torch.tensor([0.0, 0.0, -1000.0], dtype=F64)
+    assert buckled.status.item() == tc.Status.CONVERGED and (buckled.tip[0] - straight_tip).norm() > 100.0
+
+
+def test_stable_answers_pass_in_both_backends():
+    robot = tc.Robot.paper()
+    g = torch.Generator().manual_seed(0)
+    d = torch.randn(48, 3, generator=g, dtype=F64)
+    P = d / d.norm(dim=1, keepdim=True) * (300.0 + 600.0 * torch.rand(48, 1, generator=g, dtype=F64))
+    sol = tc.solve(robot, P)
+    assert sol.converged.all()
+    problem, state = _kkt_state(robot, P, sol)
+    assert stability.stable(problem, state).all() and stability.stable(problem, state, use_kernels=False).all()
+
+
+def test_status_codes_match_the_kernels():
+    assert (kernels._CONVERGED, kernels._MAX_ITERATIONS, kernels._DIVERGED, kernels._STALLED, kernels._NOT_RUN) == (
+        tc.Status.CONVERGED,
+        tc.Status.MAX_ITERATIONS,
+        tc.Status.DIVERGED,
+        tc.Status.STALLED,
+        tc.Status.NOT_RUN,
+    )
+    assert int(tc.Status.UNSTABLE) == 6 and len({int(s) for s in tc.Status}) == len(tc.Status)
+
+
+def test_unstable_samples_do_not_disturb_their_neighbours():
+    f = torch.tensor([[0.0, 0.0, 0.01], [0.01, 0.0, 0.0]], dtype=F64)  # compressing, bending
+    cfg = tc.LMConfig(continuation=0)
+    both = tc.equilibrium(WEIGHTLESS, tip_force=f, config=cfg)
+    alone = tc.equilibrium(WEIGHTLESS, tip_force=f[1:], config=cfg)
+    assert both.status.tolist() == [tc.Status.UNSTABLE, tc.Status.CONVERGED]
+    assert torch.allclose(both.positions[1], alone.positions[0], atol=1e-10)
+
+
+def test_energy_of_a_solution():
+    """solve.energy, which chooses among the re-solves of a saddle."""
+    robot = dataclasses.replace(WEIGHTLESS, base_quaternion=(1.0, 0.0, 0.0, 0.0))
+    kappa = 1e-3
+    sol = tc.equilibrium(robot, tip_moment=[0.0, robot.EI * kappa, 0.0])
+    # an arc of curvature κ: ½ EI κ² L
+    # an arc of curvature κ: ½ EI κ² L (to the model's discretisation of the curvature, Eq. 5)
+    assert float(solve_module.energy(robot, sol)) == pytest.approx(0.5 * robot.EI * kappa**2 * robot.length, rel=2e-3)
+    heavy = tc.equilibrium(tc.Robot.paper())  # hanging straight: −w L²/2 of potential, no bending
+    assert float(solve_module.energy(tc.Robot.paper(), heavy)) == pytest.approx(-0.004 * 1000.0**2 / 2, rel=1e-3)
