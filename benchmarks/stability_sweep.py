@@ -15,7 +15,6 @@ answer of an inverse contact solve (``init=``), and whether they return its shap
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 import time
 from pathlib import Path
@@ -26,10 +25,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 import torchcont as tc  # noqa: E402
-from torchcont import lm, stability  # noqa: E402
-from torchcont.residuals import RodProblem  # noqa: E402
+from torchcont.model.obstacles import Cylinders, signed_distance  # noqa: E402
+from torchcont.solver import backends, fallbacks, lm, stability  # noqa: E402
+from torchcont.solver.inputs import robot_tensors, scaled_loads, scaled_obstacles  # noqa: E402
+from torchcont.solver.residuals import RodProblem  # noqa: E402
 
-S = importlib.import_module("torchcont.solve")
 N = 20
 ROBOTS = {
     "paper (straight start)": (tc.Robot.paper(), "straight"),
@@ -49,11 +49,11 @@ CYLINDERS = {
 def _problem(robot, sol, formulation, targets=None, tip_force=None):
     B, n = sol.quaternions.shape[0], sol.quaternions.shape[1] - 1
     L = robot.length
-    base, _, g, D = S._robot_tensors(robot, torch.float64, torch.device("cpu"))
+    base, _, g, D = robot_tensors(robot, torch.float64, torch.device("cpu"))
     F_ref = torch.full((B,), robot.EI / L**2 + robot.weight_per_length * L, dtype=torch.float64)
     if tip_force is not None:
         F_ref = F_ref + tip_force.norm(dim=-1)
-    gf, st = S._scaled(robot, n, F_ref, g, D, torch.float64, torch.device("cpu"))
+    gf, st = scaled_loads(robot, n, F_ref, g, D, torch.float64, torch.device("cpu"))
     if formulation == "kkt":
         problem = RodProblem(formulation="kkt", n=n, stiffness=st, gravity_forces=gf, target=(targets - base) / L)
     else:
@@ -67,12 +67,12 @@ def _problem(robot, sol, formulation, targets=None, tip_force=None):
 def _tested(robot, sol, formulation, targets=None, tip_force=None, cylinders=()):
     """(fails the O(n) test, dense saddle) per CONVERGED sample (others False)."""
     problem, F_ref, base = _problem(robot, sol, formulation, targets, tip_force)
-    cyl = S._obstacles(robot, cylinders, len(sol), base) if len(cylinders) else None
+    cyl = scaled_obstacles(robot, cylinders, len(sol), base) if len(cylinders) else None
     conv = sol.converged.nonzero().squeeze(1)
     fails = torch.zeros(len(sol), dtype=torch.bool)
     saddle = torch.zeros(len(sol), dtype=torch.bool)
     if conv.numel():
-        ok, (Jd, Ju, b), _ = S._stability_of(problem, sol, F_ref, cyl, tc.LMConfig(), conv)
+        ok, (Jd, Ju, b) = fallbacks.stability_of(problem, sol, F_ref, cyl, tc.LMConfig(), conv, backends.COMPILED)
         fails[conv] = ~ok
         low = torch.cat([stability.lowest_mode(Jd[i : i + 256], Ju[i : i + 256],
                                                stability.Border(b.C[i : i + 256], b.E[i : i + 256]))[0]
@@ -116,8 +116,6 @@ def run(B_inv, B_fwd, B_cyl):
         print(rows[-1], flush=True)
     robot = tc.Robot.paper()
     for name, cyls in CYLINDERS.items():
-        from torchcont.obstacles import Cylinders, signed_distance
-
         P = common.workspace_targets(4 * B_cyl, 2)
         c = Cylinders.from_obstacles(cyls, batch=len(P))
         phi, _ = signed_distance(c, P[:, None, :])

@@ -1,10 +1,33 @@
 import pytest
 import torch
 
+from torchcont.solver import backends as _backends
+
+BACKENDS = {"torch": _backends.TORCH, "compiled": _backends.COMPILED}
+# the torch backend of a test that takes minutes there (the CPU runs it per batch; CUDA's path)
+SLOW_ON_TORCH = ["compiled", pytest.param("torch", marks=pytest.mark.slow)]
+
+
+def pytest_collection_modifyitems(config, items):
+    """``slow`` tests are not in the default set (pyproject's marker): ``-m slow`` runs them."""
+    if config.getoption("-m"):
+        return
+    skip = pytest.mark.skip(reason="slow: run with -m slow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture(scope="module", params=["torch", "compiled"])
+def backend(request) -> str:
+    """The solver backend of a core test, which then runs on both on the CPU: "torch" (the batched
+    loops that CUDA runs) and "compiled" (numba). ``BACKENDS[backend]`` gives its loops."""
+    return request.param
+
 
 def random_quaternions(B: int, n: int, seed: int = 0, spread: float = 0.4) -> torch.Tensor:
     """(B, n+1, 4) unit quaternions of a smooth random shape (neighbours close)."""
-    from torchcont import quaternion as quat
+    from torchcont.model import quaternion as quat
 
     g = torch.Generator().manual_seed(seed)
     steps = spread * torch.randn(B, n + 1, 3, generator=g, dtype=torch.float64)

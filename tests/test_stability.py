@@ -1,7 +1,6 @@
 """Stability of converged answers (issue #23), against the independent rod of tests/rod_reference.py."""
 
 import dataclasses
-import importlib
 
 import numpy as np
 import pytest
@@ -9,10 +8,10 @@ import torch
 from rod_reference import RodReference
 
 import torchcont as tc
-from torchcont import kernels, stability
-from torchcont.residuals import RodProblem, State
-
-solve_module = importlib.import_module("torchcont.solve")
+from torchcont.compiled import bridge, layout
+from torchcont.solver import fallbacks, stability
+from torchcont.solver.inputs import robot_tensors, scaled_loads
+from torchcont.solver.residuals import RodProblem, State
 
 STIFF = tc.Robot(young_modulus=6200.0, shear_modulus=2400.0, weight_per_length=0.0)
 SOFT_HEAVY = tc.Robot(young_modulus=620.0, shear_modulus=240.0)  # 100× the paper's E and G, its weight
@@ -40,7 +39,7 @@ def test_inverse_solve_around_a_cylinder_is_not_the_s_shaped_saddle(n):
     P = torch.tensor([[450.0, 0, -560.0]], dtype=F64)
     sol = tc.solve(STIFF, P, n_elements=n, obstacles=ONE)
     assert sol.status.item() == tc.Status.CONVERGED
-    assert float(solve_module.energy(STIFF, sol)) < 70.0  # the wrap, not the S (338)
+    assert float(fallbacks.energy(STIFF, sol)) < 70.0  # the wrap, not the S (338)
     ref = _reference(STIFF, sol.positions[0].numpy(), target=P[0].numpy(), cylinders=ONE)
     assert ref.success and ref.min_eig > 0  # the reference rod near the answer is a stable wrap
     assert np.linalg.norm(ref.contact_force) > 1.5 and sol.contact_forces.sum(1).norm() > 1.5
@@ -50,13 +49,12 @@ def test_inverse_solve_around_a_cylinder_is_not_the_s_shaped_saddle(n):
         assert np.abs(ref.at(np.linspace(0, 1, n + 1)) - sol.positions[0].numpy()).max() < 1.5  # mm
 
 
-@pytest.mark.parametrize("kernels_on", [True, False])
 @pytest.mark.parametrize("n", [20, 40, 80])
-def test_forward_model_reaches_the_stable_minimum(n, kernels_on):
+def test_forward_model_reaches_the_stable_minimum(n, backend):
     """Issue #23, case 2: at n = 40 and 80 the energy descent was STALLED 44 and 68 mm away (its
     stall test watched only ‖∇E‖∞, which grows on the way down)."""
     f = torch.tensor([[0.14, 0.0, 0.2]], dtype=F64)
-    sol = tc.equilibrium(tc.Robot.paper(), tip_force=f, n_elements=n, config=tc.LMConfig(kernels=kernels_on))
+    sol = tc.equilibrium(tc.Robot.paper(), tip_force=f, n_elements=n, backend=backend)
     assert sol.status.item() == tc.Status.CONVERGED
     ref = RodReference(tc.Robot.paper(), 100).solve(tip_force=f[0].numpy())
     assert ref.success and ref.min_eig > 0
@@ -116,9 +114,9 @@ def test_forward_contact_answer_matches_the_reference_rod():
 def _kkt_state(robot, P, sol):
     n = sol.quaternions.shape[1] - 1
     L = robot.length
-    base, _, g, D = solve_module._robot_tensors(robot, F64, P.device)
+    base, _, g, D = robot_tensors(robot, F64, P.device)
     F_ref = torch.full((P.shape[0],), robot.EI / L**2 + robot.weight_per_length * L, dtype=F64)
-    gf, st = solve_module._scaled(robot, n, F_ref, g, D, F64, P.device)
+    gf, st = scaled_loads(robot, n, F_ref, g, D, F64, P.device)
     problem = RodProblem(formulation="kkt", n=n, stiffness=st, gravity_forces=gf, target=(P - base) / L)
     return problem, State(sol.quaternions, -sol.tip_force / F_ref[:, None])
 
@@ -149,8 +147,7 @@ def test_inertia_test_agrees_with_the_dense_restricted_hessian(m):
     dense = low > 0
     assert 5 < int(dense.sum()) < B - 5  # both kinds present
     assert torch.equal(stability.inertia_test(Jd, Ju, b), dense)
-    if kernels.ENABLED:
-        assert torch.equal(kernels.restricted_positive_definite(Jd, Ju, b.C, b.E), dense)
+    assert torch.equal(bridge.restricted_positive_definite(Jd, Ju, b.C, b.E), dense)
 
 
 def test_saddle_is_flagged_and_unstable_without_fallbacks():
@@ -161,7 +158,7 @@ def test_saddle_is_flagged_and_unstable_without_fallbacks():
     problem, state = _kkt_state(STIFF, P, s)
     assert s.converged.all() and not s.contact_forces.any()
     assert not stability.stable(problem, state).any()
-    assert not stability.stable(problem, state, use_kernels=False).any()
+    assert not stability.stable(problem, state, compiled=False).any()
     ref = _reference(STIFF, s.positions[0].numpy(), target=P[0].numpy())
     assert ref.min_eig < 0  # the reference agrees: a saddle
     compressed = tc.equilibrium(WEIGHTLESS, tip_force=[0.0, 0.0, 0.01], config=tc.LMConfig(continuation=0))
@@ -179,11 +176,11 @@ def test_stable_answers_pass_in_both_backends():
     sol = tc.solve(robot, P)
     assert sol.converged.all()
     problem, state = _kkt_state(robot, P, sol)
-    assert stability.stable(problem, state).all() and stability.stable(problem, state, use_kernels=False).all()
+    assert stability.stable(problem, state).all() and stability.stable(problem, state, compiled=False).all()
 
 
 def test_status_codes_match_the_kernels():
-    assert (kernels._CONVERGED, kernels._MAX_ITERATIONS, kernels._DIVERGED, kernels._STALLED, kernels._NOT_RUN) == (
+    assert (layout.CONVERGED, layout.MAX_ITERATIONS, layout.DIVERGED, layout.STALLED, layout.NOT_RUN) == (
         tc.Status.CONVERGED,
         tc.Status.MAX_ITERATIONS,
         tc.Status.DIVERGED,
@@ -209,6 +206,6 @@ def test_energy_of_a_solution():
     sol = tc.equilibrium(robot, tip_moment=[0.0, robot.EI * kappa, 0.0])
     # an arc of curvature κ: ½ EI κ² L
     # an arc of curvature κ: ½ EI κ² L (to the model's discretisation of the curvature, Eq. 5)
-    assert float(solve_module.energy(robot, sol)) == pytest.approx(0.5 * robot.EI * kappa**2 * robot.length, rel=2e-3)
+    assert float(fallbacks.energy(robot, sol)) == pytest.approx(0.5 * robot.EI * kappa**2 * robot.length, rel=2e-3)
     heavy = tc.equilibrium(tc.Robot.paper())  # hanging straight: −w L²/2 of potential, no bending
-    assert float(solve_module.energy(tc.Robot.paper(), heavy)) == pytest.approx(-0.004 * 1000.0**2 / 2, rel=1e-3)
+    assert float(fallbacks.energy(tc.Robot.paper(), heavy)) == pytest.approx(-0.004 * 1000.0**2 / 2, rel=1e-3)

@@ -18,7 +18,7 @@ multipliers λ (B, K, 2n) of Table 2's loop, so that the solve starts in contact
 * It is the solver's own retraction (q ⊗ Exp(δ)), and the increments are curvature × l.
 
 Training (``train/train_warmstart.py``) fits the increments, the node positions and the tip
-position through :func:`torchcont.rod.positions` (differentiable), so that the network's own tip
+position through :func:`torchcont.model.rod.positions` (differentiable), so that the network's own tip
 error is what is minimised, not just a proxy.
 
 :func:`learned_init` is what ``tc.solve(..., init="learned")`` calls: it finds a checkpoint made for
@@ -40,9 +40,13 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from . import quaternion as quat
-from . import rod
-from .robot import Robot
+from .model import quaternion as quat
+from .model import rod
+from .model.initial import catenary
+from .model.obstacles import Cylinders, as_cylinders, closest_on_segments, signed_distance
+from .model.robot import Robot
+from .solver.result import Solution
+from .solver.status import Status
 
 CHECKPOINT_FORMAT = "torchcont-warmstart"
 CHECKPOINT_VERSION = 1
@@ -120,7 +124,7 @@ class WarmStartConfig:
             ``len(SLOT_FEATURES)`` features per obstacle slot (:func:`input_features`; filled in
             from ``obstacle_slots`` when left at the free-space default).
         prior: "none" (the network gives the increments and tip force itself) or "catenary" (it
-            gives corrections to the closed-form hanging-chain start of :func:`torchcont.initial.catenary`:
+            gives corrections to the closed-form hanging-chain start of :func:`torchcont.model.initial.catenary`:
             δ = δ_chain + Δδ, f = f_chain + Δf; heavy robots with weight only). The prior is the
             free hanging chain, with obstacles too (the network learns the detour).
         obstacle_slots: K, the number of cylinder slots (0: a free-space network). With K > 0 the
@@ -129,7 +133,7 @@ class WarmStartConfig:
             exactly 0 by the predict methods (softplus never gives 0, and a multiplier > 0 gives its
             candidate a contact slot in the solve's first outer iteration).
         backbone_features: with obstacle slots, also give the network where the closed-form hanging
-            chain (:func:`torchcont.initial.catenary`, the free shape's closed form) meets each
+            chain (:func:`torchcont.model.initial.catenary`, the free shape's closed form) meets each
             cylinder: per slot and node j = 1..n, near_j = max(0, b − φ_j) and near_j·∇φ_j, with
             φ_j the signed distance (units of L) of node j to the inflated cylinder and b =
             ``BACKBONE_BAND`` (4n more inputs per slot; needs a robot with weight).
@@ -218,8 +222,6 @@ def obstacle_features(
         >>> tuple(x.shape), order.tolist(), count
         ((1, 36), [[1, 0, 2]], 2)
     """
-    from .obstacles import Cylinders, as_cylinders, closest_on_segments, signed_distance
-
     B = targets.shape[0]
     dt, dev = targets.dtype, targets.device
     cyl = as_cylinders(obstacles, B, dt, dev) if obstacles is not None else None
@@ -397,8 +399,6 @@ class WarmStart(nn.Module):
         the hanging chain, computed in float64; None without a prior (unless ``force``)."""
         if self.config.prior == "none" and not force:
             return None
-        from .initial import catenary
-
         P = targets.detach().to(torch.float64)
         L = self.robot.length
         base = P.new_tensor(self.robot.base_position)
@@ -684,8 +684,6 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
         >>> tuple(st.contact_multipliers.shape)
         (1, 1, 40)
     """
-    from .obstacles import as_cylinders
-
     cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
     count = 0 if cyl is None else cyl.count
     net = load_cached(robot, n_elements, targets.device, obstacles=count)
@@ -717,9 +715,6 @@ def solution_start(robot: Robot, quaternions: Tensor, tip_force: Tensor, contact
         >>> int(tc.solve(tc.Robot.paper(), torch.tensor([[305.0, 0.0, -800.0]]), 8, init=st).iterations[0]) <= 3
         True
     """
-    from .lm import Status
-    from .solve import Solution
-
     B, n1, _ = quaternions.shape
     n = n1 - 1
     if tip_force.shape != (B, 3):

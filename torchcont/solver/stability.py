@@ -18,7 +18,7 @@ has In(K) = In(H) + In(E − CᵀH⁻¹C), and the restricted Hessian of H − �
 definite exactly when K has as many negative eigenvalues as there are constraint columns. A
 block LDLᵀ of H (one forward sweep, O(n) 3×3 blocks; Sylvester: In(H) is the sum of the pivots'
 inertias) gives both In(H) and CᵀH⁻¹C = Σ W_kᵀ A_k⁻¹ W_k. The compiled kernels run the same sweep
-per sample (:func:`torchcont.kernels.restricted_positive_definite`); :func:`lowest_mode` gives the
+per sample (:func:`torchcont.compiled.bridge.restricted_positive_definite`); :func:`lowest_mode` gives the
 smallest eigenvalue and its eigenvector of the restricted Hessian densely, for the few samples
 that fail (the push off a saddle).
 """
@@ -30,7 +30,8 @@ import dataclasses
 import torch
 from torch import Tensor
 
-from . import kernels, rod
+from ..compiled import bridge
+from ..model import rod
 from .residuals import RodProblem, State
 
 # A restricted eigenvalue below −SADDLE_TOL × the largest is a saddle (as the forward model's test).
@@ -93,11 +94,12 @@ def border(
     state: State,
     tangents: Tensor | None = None,
     radius: Tensor | None = None,
-    use_kernels: bool = True,
+    compiled: bool = True,
 ):
     """(Jd, Ju, Border) of a converged state: its Hessian blocks and its active constraints.
 
-    ``problem`` carries its active contacts as slots (planes; a zero normal is an unused slot),
+    ``compiled``: the kernels' assembly (CPU, n ≥ 2), else torch's. ``problem`` carries its
+    active contacts as slots (planes; a zero normal is an unused slot),
     with their forces f in ``state.y`` after μ. ``tangents`` (B, M, 3) (the surface direction across
     the cylinder's axis at each contact; zero where the surface is flat) and ``radius`` (B, M)
     (the inflated radius, units of L) give the curvature columns. Without slots: the tip rows
@@ -106,8 +108,8 @@ def border(
     B, n = state.q.shape[0], problem.n
     h0, M = problem.n_tip, problem.n_contacts
     dev, dt = state.q.device, state.q.dtype
-    if use_kernels and kernels.ENABLED and state.q.device.type == "cpu" and n >= 2:
-        _, _, Jd, Ju, Jt, Jc, _ = kernels.evaluate(problem, state)
+    if compiled:
+        _, _, Jd, Ju, Jt, Jc, _ = bridge.blocks(problem, state)
         Jd, Ju, Jt, Jc = (x.to(dt) for x in (Jd, Ju, Jt, Jc))
     else:
         frozen = None if not M else torch.ones(B, M, dtype=torch.bool, device=dev)
@@ -136,14 +138,14 @@ def border(
     return Jd, Ju, Border(C.to(dt), Eb.to(dt))
 
 
-def stable(problem: RodProblem, state: State, tangents=None, radius=None, use_kernels: bool = True) -> Tensor:
+def stable(problem: RodProblem, state: State, tangents=None, radius=None, compiled: bool = True) -> Tensor:
     """(B,) bool: the states are stable equilibria of ``problem`` (module docstring; arguments as
-    :func:`border`); compiled kernels on the CPU where they apply, the torch sweep otherwise."""
+    :func:`border`); ``compiled``: the kernels' evaluation and sweep (CPU), else torch's."""
     if state.q.shape[0] == 0:
         return torch.zeros(0, dtype=torch.bool, device=state.q.device)
-    Jd, Ju, b = border(problem, state, tangents, radius, use_kernels)
-    if use_kernels and kernels.ENABLED and state.q.device.type == "cpu":
-        return kernels.restricted_positive_definite(Jd, Ju, b.C, b.E).to(state.q.device)
+    Jd, Ju, b = border(problem, state, tangents, radius, compiled)
+    if compiled:
+        return bridge.restricted_positive_definite(Jd, Ju, b.C, b.E)
     return inertia_test(Jd, Ju, b)
 
 

@@ -1,0 +1,414 @@
+"""The fallbacks of :func:`torchcont.solve` and :func:`torchcont.equilibrium`, one named strategy each.
+
+Each works in place on the result of the first attempt and replaces only the samples it solves;
+the iterations of every attempt count. The free-solve strategies run the backend's LM loop on
+sub-problems; the obstacle strategies re-solve through the entry point (``resolve``), with the
+same backend.
+
+* :func:`ray_continuation` (free inverse solves that stall): approach the target along its ray.
+* :func:`load_ramp` (forward solves that stall): ramp the loads up.
+* :func:`leave_saddles` (forward solves with conservative loads): push converged saddles downhill.
+* :func:`cold_restart` (warm contact starts that fail): solve again from the default start.
+* :func:`contact_retries` (contact solves that fail): resume the loop, then μI damping.
+* :func:`contact_ray_continuation` (contact solves that still fail): the ray, warm-started in contact.
+* :func:`stabilise_inverse` (every converged inverse answer): the stability test of
+  :mod:`.stability`; an unstable answer is solved again from other starts, or is UNSTABLE.
+* :func:`mark_unstable` (converged forward contact answers): UNSTABLE where the test fails.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from ..model import rod
+from . import banded, stability
+from .backends import Backend
+from .config import LMConfig
+from .contact import effective_force_tol
+from .inputs import replace_rows, robot_tensors
+from .lm import LMResult
+from .residuals import RodProblem, State
+from .result import Solution
+from .status import Status
+
+# resolve(rows, targets (mm) or None, init, config, fallbacks[, n_elements]): the entry point again
+# for the samples ``rows`` (with their own obstacles, loads and rest curvature), ``targets``
+# replacing theirs, optionally on another number of elements; never with the stability step.
+Resolve = Callable[..., Solution]  # (rows, targets, init, config, fallbacks[, n_elements])
+
+
+def ray_continuation(problem: RodProblem, result: LMResult, qb: Tensor, config: LMConfig, backend: Backend) -> None:
+    """Re-solve the samples that stalled or ran out of iterations, in place.
+
+    A cold start can end in a local minimum of the least-squares merit ½‖f‖² where the backbone
+    folds onto itself (typical of a heavy, soft robot and a target with slack, |P| ≪ L). The
+    fallback approaches the target along its own ray: the first stage puts the tip at 0.97·L in the
+    target's direction (a taut, easy shape), the following ``config.continuation − 1`` stages shrink
+    the distance linearly to the target's, each warm-started from the previous one (a quasi-static
+    path, like paying out slack). Intermediate stages stop at a loose tolerance.
+    """
+    idx = _to_redo(result)
+    if idx.numel() == 0:
+        return
+    sub = problem.index(idx)
+    target = sub.target
+    dist = target.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    direction = target / dist
+    start = dist.clamp_min(0.97)
+    K = config.continuation
+    fracs = [1.0] if K == 1 else [k / (K - 1) for k in range(K)]
+    stages = [dataclasses.replace(sub, target=direction * (start + (dist - start) * f)) for f in fracs]
+    state = State(qb.expand(idx.numel(), problem.n + 1, 4).clone(), target.new_zeros(idx.numel(), 3))
+    _run_stages(result, idx, stages, state, config, backend)
+
+
+SADDLE_TOL = 1e-9  # smallest Hessian eigenvalue below −this × the largest: not a minimum
+SADDLE_STEP = 0.05  # rad: largest element rotation of the push off a saddle
+SADDLE_TRIES = 3
+SADDLE_ITERATIONS = 300  # LM iterations of each descent from a saddle
+
+
+def leave_saddles(
+    problem: RodProblem, result: LMResult, config: LMConfig, backend: Backend, tries: int = SADDLE_TRIES
+) -> None:
+    """Second-order check of converged energy-mode solves (in place): a saddle is left downhill.
+
+    A gradient that vanishes is not yet a stable equilibrium: a straight rod under an axial
+    compressive tip force is an equilibrium with zero gradient, and the straight start of the
+    load ramp lands exactly on it. Where the Hessian of the energy (the symmetric Jacobian of the
+    conservative forward problem) has an eigenvalue below −``SADDLE_TOL`` × its largest, the
+    shape is pushed along that eigenvector (largest element rotation ``SADDLE_STEP``) and solved
+    again (up to ``SADDLE_ITERATIONS`` LM iterations), up to ``SADDLE_TRIES`` times; a push is kept
+    only where it converges to a lower energy. ``tries`` = 0 (``config.continuation = 0``) turns
+    the pushes off. Samples that stay on a saddle are Status.UNSTABLE (issue #23).
+    """
+    # the way down from a saddle can be long (a column folding over): a patient stall test
+    descent = dataclasses.replace(
+        config,
+        max_iterations=max(config.max_iterations, SADDLE_ITERATIONS),
+        stall_iterations=max(config.stall_iterations, SADDLE_ITERATIONS),
+    )
+    for attempt in range(tries + 1):
+        conv = (result.status == int(Status.CONVERGED)).nonzero().squeeze(1)
+        if not conv.numel():
+            return
+        # a block Cholesky (O(n)) clears the minima; the dense eigensolver sees only the rest
+        sub, state = problem.index(conv), result.state.index(conv)
+        suspect = ~backend.positive_definite(sub, state)
+        if not bool(suspect.any()):
+            return
+        conv = conv[suspect]
+        sub, state = problem.index(conv), result.state.index(conv)
+        H = banded.to_dense(sub.evaluate(state)[2])
+        evals, evecs = torch.linalg.eigh(0.5 * (H + H.mT))
+        saddle = evals[:, 0] < -SADDLE_TOL * evals.abs().amax(1)
+        if not bool(saddle.any()):
+            return
+        si = saddle.nonzero().squeeze(1)
+        if attempt == tries:  # still on a saddle after every push: an equilibrium, not a stable one
+            result.status[conv[si]] = int(Status.UNSTABLE)
+            return
+        v = evecs[si, :, 0].reshape(-1, sub.n, 3)
+        v = v * (SADDLE_STEP / v.norm(dim=-1).amax(1).clamp_min(1e-300))[:, None, None]
+        s_sub = sub.index(si)
+        s_state = state.index(si)
+        e0 = s_sub.energy(s_state)
+        pushed = s_sub.retract(s_state, v, torch.zeros_like(s_state.y), torch.ones_like(e0))
+        res = backend.levenberg_marquardt(s_sub, pushed, descent)
+        better = (res.status == int(Status.CONVERGED)) & (s_sub.energy(res.state) < e0)
+        keep = conv[si[better]]
+        result.state.q[keep] = res.state.q[better]
+        result.residual[keep] = res.residual[better]
+        result.iterations[conv[si]] += res.iterations
+        if not bool(better.any()):
+            result.status[conv[si]] = int(Status.UNSTABLE)
+            return
+
+
+def load_ramp(problem: RodProblem, result: LMResult, qb: Tensor, config: LMConfig, backend: Backend) -> None:
+    """Fallback of :func:`equilibrium`: re-solve stalled samples with the loads ramped up.
+
+    Tip force, tip moment and rest curvature are scaled by k/K, k = 1..K (``config.continuation``),
+    each stage warm-started from the previous one; gravity stays on throughout.
+    """
+    idx = _to_redo(result)
+    if idx.numel() == 0:
+        return
+    sub = problem.index(idx)
+    state = State(qb.expand(idx.numel(), problem.n + 1, 4).clone(), result.state.y[idx])
+    K = config.continuation
+
+    def stage(k: int) -> RodProblem:
+        s = k / K
+        scale = lambda t: None if t is None else t * s  # noqa: E731
+        return dataclasses.replace(
+            sub,
+            tip_force=scale(sub.tip_force),
+            tip_moment=scale(sub.tip_moment),
+            rest_curvature=scale(sub.rest_curvature),
+        )
+
+    _run_stages(result, idx, [stage(k) for k in range(1, K + 1)], state, config, backend)
+
+
+def _to_redo(result: LMResult) -> Tensor:
+    redo = (result.status == int(Status.STALLED)) | (result.status == int(Status.MAX_ITERATIONS))
+    return redo.nonzero().squeeze(1)
+
+
+def _run_stages(
+    result: LMResult, idx: Tensor, stages: list[RodProblem], state: State, config: LMConfig, backend: Backend
+) -> None:
+    """Solve ``stages`` in order (loose tolerance but the last), write back the samples that converge."""
+    iters = torch.zeros_like(idx)
+    ok = torch.ones_like(idx, dtype=torch.bool)
+    for k, stage in enumerate(stages):
+        last = k == len(stages) - 1
+        res = backend.levenberg_marquardt(stage, state, config, active=ok, tol=None if last else 1e-3)
+        iters += res.iterations
+        state = res.state
+        ok = res.status != int(Status.DIVERGED)  # a failed intermediate stage may still recover
+    better = res.status == int(Status.CONVERGED)
+    keep = idx[better]
+    result.state.q[keep] = res.state.q[better]
+    result.state.y[keep] = res.state.y[better]
+    result.status[keep] = int(Status.CONVERGED)
+    result.residual[keep] = res.residual[better]
+    result.iterations[idx] += iters
+
+
+# Intermediate stages of the contact ray continuation stop at these tolerances (scaled residual;
+# penetration and gap in mm); the last stage uses the caller's.
+CONTACT_STAGE_TOL = 1e-6
+CONTACT_STAGE_MM = 0.1
+CONTACT_STAGE_BUDGET = dict(max_outer=6, inner_max_iterations=20)
+
+
+def cold_restart(sol: Solution, feasible: Tensor, config: LMConfig, resolve: Resolve) -> None:
+    """A warm contact start (``init=`` a contact Solution) that fails is solved again from the default
+    start (free solve, then Table 2's loop), unless ``config.contact.cold_restart`` is False."""
+    redo = (feasible & ~sol.converged).nonzero().squeeze(1)
+    if redo.numel() and config.contact.cold_restart:
+        replace_rows(sol, redo, resolve(redo, None, None, config, True))
+
+
+def contact_retries(sol: Solution, feasible: Tensor, config: LMConfig, resolve: Resolve) -> None:
+    """The contact solves that fail are tried again (in place): first the loop goes on for another
+    ``max_outer`` outer iterations from where it stopped (its shape and multipliers, ρ = warm_rho;
+    ``ContactConfig.resume``), then with Table 1's μI damping instead of the Marquardt scaling
+    (``ContactConfig.damping_retry``: each setting solves some that the other does not)."""
+    retries = [dict(cold_restart=False)] if config.contact.resume else []
+    if config.contact.marquardt and config.contact.damping_retry:
+        retries.append(dict(marquardt=False))
+    for change in retries:
+        redo = (feasible & ~sol.converged).nonzero().squeeze(1)
+        if not redo.numel():
+            break
+        resume = "cold_restart" in change  # a warm start from the failed attempt itself
+        cfg = dataclasses.replace(config, contact=dataclasses.replace(config.contact, **change))
+        again = resolve(redo, None, sol.index(redo) if resume else None, cfg, False)
+        ok = again.converged
+        replace_rows(sol, redo[ok], again.index(ok))
+        sol.iterations[redo[~ok]] += again.iterations[~ok]
+
+
+def contact_ray_continuation(
+    sol: Solution, feasible: Tensor, targets: Tensor, base: Tensor, length: float, config: LMConfig, resolve: Resolve
+) -> None:
+    """Re-solve the obstacle samples that still fail along their target's ray (in place).
+
+    The contact loop starts from the free solution, which for some targets passes deep through an
+    obstacle with the target right behind it (the backbone has to wrap around the cylinder); there
+    the loop can stall far from any solution. Like :func:`ray_continuation` of free solves, the
+    fallback first puts the tip at 0.97·L along the target's direction (a taut shape, usually clear
+    of the obstacles or barely touching them), then pays out slack in ``config.continuation − 1``
+    stages to the target itself, each stage warm-started in contact from the previous one (a
+    quasi-static path). Intermediate stages stop at loose tolerances; the last one is the caller's.
+    Rows that converge replace the failed ones; the iterations of every stage count.
+
+    Args:
+        targets: (B, 3) the targets, mm; base: (3,) the robot's base, mm; length: L, mm.
+    """
+    redo = (feasible & ~sol.converged).nonzero().squeeze(1)
+    if not redo.numel() or not config.continuation:
+        return
+    rel = targets[redo] - base
+    dist = rel.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    start = dist.clamp_min(0.97 * length)
+    K = config.continuation
+    fracs = [1.0] if K == 1 else [k / (K - 1) for k in range(K)]
+    prev, spent = None, torch.zeros_like(sol.iterations[redo])
+    for i, f in enumerate(fracs):
+        last = i == len(fracs) - 1
+        mm = {} if last else dict(penetration_tol=CONTACT_STAGE_MM, gap_tol=CONTACT_STAGE_MM, **CONTACT_STAGE_BUDGET)
+        cfg = dataclasses.replace(
+            config,
+            continuation=0,
+            tol=config.tol if last else max(CONTACT_STAGE_TOL, config.tolerance(targets.dtype)),
+            contact=dataclasses.replace(config.contact, cold_restart=i == 0, **mm),
+        )
+        prev = resolve(redo, base + rel / dist * (start + (dist - start) * f), prev, cfg, False)
+        spent += prev.iterations
+    ok = prev.converged
+    earlier = spent - prev.iterations  # the stages before the last
+    replace_rows(sol, redo[ok], prev.index(ok))
+    sol.iterations[redo[ok]] += earlier[ok]
+    sol.iterations[redo[~ok]] += spent[~ok]
+
+
+# ------------------------------------------------------------------------------------------------
+# Stability (issue #23): CONVERGED is a stable equilibrium
+# ------------------------------------------------------------------------------------------------
+
+PUSH_STEPS = (0.05, 0.3)  # rad: largest element rotation of the pushes off an inverse saddle
+FINE_MESH_OUTER = 3  # × max_outer for the contact loop started from the finer mesh's answer
+
+
+def energy(robot, sol: Solution, rest_curvature: Tensor | None = None) -> Tensor:
+    """(B,) elastic energy plus the weight's potential of the shapes of ``sol``, N·mm (no tip load)."""
+    q = sol.quaternions
+    n = q.shape[1] - 1
+    _, _, g, D = robot_tensors(robot, q.dtype, q.device)
+    W = rod.element_forces(n, robot.weight_per_length, robot.length, g, q.new_zeros(1, 3))
+    lr = robot.length / n
+    return rod.elastic_energy(q, lr, D, rest_curvature) + rod.potential(q, lr, W)
+
+
+def stability_of(problem: RodProblem, sol: Solution, F_ref: Tensor, cyl, config: LMConfig, idx: Tensor,
+                 backend: Backend):  # fmt: skip
+    """(B',) stability of rows ``idx`` of ``sol`` (``problem``: the free problem of all rows; ``cyl``
+    the inflated obstacles or None), and the (Jd, Ju, Border) of the test."""
+    sub = problem.index(idx)
+    if problem.formulation == "kkt":
+        y_tip = -sol.tip_force[idx] / F_ref[idx, None]
+    else:
+        y_tip = sol.tip_force.new_zeros(idx.numel(), 0)
+    lam = sol.contact_multipliers[idx] / F_ref[idx, None, None] if cyl is not None else None
+    ftol = effective_force_tol(config.contact, sol.positions.dtype)
+    rows = None if cyl is None else cyl.index(idx)
+    slots, state, tang, radius = stability.with_contacts(sub, sol.quaternions[idx], y_tip, lam, rows, ftol)
+    compiled = backend.name == "compiled"
+    Jd, Ju, b = stability.border(slots, state, tang, radius, compiled)
+    if compiled:
+        from ..compiled import bridge
+
+        ok = bridge.restricted_positive_definite(Jd, Ju, b.C, b.E)
+    else:
+        ok = stability.inertia_test(Jd, Ju, b)
+    return ok, (Jd, Ju, b)
+
+
+def _saddles(problem, sol, F_ref, cyl, config, backend) -> tuple[Tensor, Tensor]:
+    """Rows of the CONVERGED samples that fail the test and whose dense restricted Hessian has an
+    eigenvalue below −SADDLE_TOL × the largest, and that eigenvector (B', n, 3)."""
+    conv = sol.converged.nonzero().squeeze(1)
+    empty = conv[:0], sol.quaternions.new_zeros(0, problem.n, 3)
+    if not conv.numel():
+        return empty
+    ok, (Jd, Ju, b) = stability_of(problem, sol, F_ref, cyl, config, conv, backend)
+    sel = (~ok).nonzero().squeeze(1)
+    if not sel.numel():
+        return empty
+    low, vec = stability.lowest_mode(Jd[sel], Ju[sel], stability.Border(b.C[sel], b.E[sel]))
+    saddle = low < -stability.SADDLE_TOL  # the O(n) count may be inconclusive (a ~singular pivot)
+    return conv[sel[saddle]], vec[saddle]
+
+
+def mark_unstable(problem, sol: Solution, F_ref: Tensor, cyl, config: LMConfig, backend: Backend) -> None:
+    """Converged forward contact answers that fail the stability test are Status.UNSTABLE (in
+    place): the contact loop solves the equilibrium equations by least squares, so it may land on
+    an unstable equilibrium; there is no push off it here."""
+    bad, _ = _saddles(problem, sol, F_ref, cyl, config, backend)
+    sol.status[bad] = int(Status.UNSTABLE)
+
+
+def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: bool, rest, config: LMConfig,
+                      backend: Backend, resolve: Resolve) -> None:  # fmt: skip
+    """Every CONVERGED inverse answer must be a stable equilibrium (in place).
+
+    The restricted Hessian test of :mod:`.stability` runs on every converged sample (the tip
+    constraint and the contacts that carry force). A sample that fails is solved again from other
+    starts, and the stable converged answer of lowest energy replaces it: for a robot with weight,
+    from the hanging-chain start (a heavy robot's straight start often ends on a folded
+    equilibrium); then pushed along the eigenvector of its most negative restricted eigenvalue,
+    both ways, by ``PUSH_STEPS`` (largest element rotation), warm (tip force and contacts kept),
+    for the samples still without one; then, with obstacles, from the answer on a mesh twice as
+    fine (:func:`_from_finer_mesh`). Where none is found (or ``config.continuation`` is 0: no
+    re-solves) the sample is Status.UNSTABLE, never CONVERGED.
+    """
+    bad, vec = _saddles(problem, sol, F_ref, cyl, config, backend)
+    if not bad.numel():
+        return
+    B = bad.numel()
+    found = torch.zeros(B, dtype=torch.bool, device=bad.device)
+    if config.continuation:
+        sub = problem.index(bad)
+        cyl_b = None if cyl is None else cyl.index(bad)
+        rest_b = None if rest is None else rest[bad]
+        best = sol.index(bad)
+        best_e = torch.full((B,), float("inf"), dtype=sol.positions.dtype, device=bad.device)
+        spent = torch.zeros_like(sol.iterations[bad])
+
+        def offer(rows: Tensor, again: Solution, used: Tensor) -> None:
+            """Keep the answers of ``again`` (for local rows ``rows``) that are stable and lower."""
+            spent[rows] += used
+            conv2 = again.converged.nonzero().squeeze(1)
+            if not conv2.numel():
+                return
+            good = torch.zeros_like(rows, dtype=torch.bool)
+            c_rows = None if cyl_b is None else cyl_b.index(rows)
+            good[conv2] = stability_of(sub.index(rows), again, F_ref[bad[rows]], c_rows, config, conv2, backend)[0]
+            e = energy(robot, again, None if rest_b is None else rest_b[rows])
+            better = good & (e < best_e[rows])
+            if bool(better.any()):
+                replace_rows(best, rows[better], again.index(better))
+                best_e[rows[better]] = e[better]
+                found[rows[better]] = True
+
+        everyone = torch.arange(B, device=bad.device)
+        if robot.weight_per_length > 0 and rest is None:
+            again = resolve(bad, None, "catenary", config, True)
+            offer(everyone, again, again.iterations)
+        st = State(sol.quaternions[bad], sub.target.new_zeros(B, 3))
+        unit = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
+        ones = torch.ones(B, dtype=unit.dtype, device=unit.device)
+        for step in PUSH_STEPS:
+            for sign in (1.0, -1.0):
+                left = (~found).nonzero().squeeze(1)
+                if not left.numel():
+                    break
+                pushed = sub.index(left).retract(st.index(left), sign * step * unit[left], st.y[left], ones[left]).q
+                start = dataclasses.replace(sol.index(bad[left]), quaternions=pushed)  # tip force, contacts kept
+                again = resolve(bad[left], None, start, config, True)
+                offer(left, again, again.iterations)
+        left = (~found).nonzero().squeeze(1)
+        if left.numel() and has_obstacles:
+            again, used = _from_finer_mesh(bad[left], problem.n, config, resolve)
+            offer(left, again, used)
+        total = sol.iterations[bad] + spent
+        fi = found.nonzero().squeeze(1)
+        if fi.numel():
+            replace_rows(sol, bad[fi], best.index(fi))
+        sol.iterations[bad] = total
+    sol.status[bad[~found]] = int(Status.UNSTABLE)
+
+
+def _from_finer_mesh(rows: Tensor, n: int, config: LMConfig, resolve: Resolve) -> tuple[Solution, Tensor]:
+    """Solve ``rows`` on 2n elements, then on n from that answer (every other node; the fine node
+    and segment multipliers gathered on the coarse candidates), in contact: (Solution, iterations).
+    A wrap around a cylinder that the contact loop on n elements misses from the free answer is
+    often found this way (issue #23's case 1 at n = 20)."""
+    fine = resolve(rows, None, None, config, True, 2 * n)
+    lam = fine.contact_multipliers  # (B, K, 4n): fine nodes 1..2n, then fine segments 0..2n−1
+    nodes, segs = lam[..., : 2 * n], lam[..., 2 * n :]
+    coarse = torch.cat((nodes[..., 1::2], nodes[..., 0::2] + segs[..., 0::2] + segs[..., 1::2]), -1)
+    init = dataclasses.replace(
+        fine, quaternions=fine.quaternions[:, ::2], positions=fine.positions[:, ::2], contact_multipliers=coarse
+    )
+    loop = dataclasses.replace(config.contact, max_outer=FINE_MESH_OUTER * config.contact.max_outer, cold_restart=False)
+    sol = resolve(rows, None, init, dataclasses.replace(config, contact=loop), True)
+    return sol, fine.iterations + sol.iterations
