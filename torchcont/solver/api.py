@@ -176,7 +176,8 @@ def solve(
 
     def resolve(rows: Tensor, targets: Tensor | None, init: Any, cfg: LMConfig, fallback: bool, n_r: int = n):
         rest = None if case.rest is None else case.rest[rows].repeat_interleave(n_r // n, 1)
-        P_rows, cyl = P[rows] if targets is None else targets, case.cyl_mm.index(rows)
+        P_rows = P[rows] if targets is None else targets
+        cyl = () if case.cyl_mm is None else case.cyl_mm.index(rows)
         kw = dict(backend=backend, cpu_chunk=cpu_chunk, _fallback=fallback, _stabilise=False)
         return solve(robot, P_rows, n_r, cyl, init, formulation, cfg, rest, **kw)
 

@@ -302,28 +302,36 @@ def stability_of(problem: RodProblem, sol: Solution, F_ref: Tensor, cyl, config:
     return ok, (Jd, Ju, b)
 
 
-def _saddles(problem, sol, F_ref, cyl, config, backend) -> tuple[Tensor, Tensor]:
-    """Rows of the CONVERGED samples that fail the test and whose dense restricted Hessian has an
-    eigenvalue below −SADDLE_TOL × the largest, and that eigenvector (B', n, 3)."""
+def _failing(problem, sol, F_ref, cyl, config, backend):
+    """Rows of the CONVERGED samples that fail the O(n) test, and the test's (Jd, Ju, Border) of them."""
     conv = sol.converged.nonzero().squeeze(1)
-    empty = conv[:0], sol.quaternions.new_zeros(0, problem.n, 3)
     if not conv.numel():
-        return empty
+        return conv, None
     ok, (Jd, Ju, b) = stability_of(problem, sol, F_ref, cyl, config, conv, backend)
     sel = (~ok).nonzero().squeeze(1)
-    if not sel.numel():
-        return empty
-    low, vec = stability.lowest_mode(Jd[sel], Ju[sel], stability.Border(b.C[sel], b.E[sel]))
-    saddle = low < -stability.SADDLE_TOL  # the O(n) count may be inconclusive (a ~singular pivot)
-    return conv[sel[saddle]], vec[saddle]
+    return conv[sel], (Jd[sel], Ju[sel], stability.Border(b.C[sel], b.E[sel]))
+
+
+def _dense_saddles(blocks) -> tuple[Tensor, Tensor]:
+    """(saddle (B',) bool, eigenvector (B', n, 3)): the dense restricted Hessian has an eigenvalue
+    below −SADDLE_TOL × its largest (the O(n) count is inconclusive at a ~singular pivot)."""
+    low, vec = stability.lowest_mode(*blocks)
+    return low < -stability.SADDLE_TOL, vec
+
+
+def _saddles(problem, sol, F_ref, cyl, config, backend) -> Tensor:
+    """Rows of the CONVERGED samples that are saddles (the O(n) test, confirmed densely)."""
+    bad, blocks = _failing(problem, sol, F_ref, cyl, config, backend)
+    if not bad.numel():
+        return bad
+    return bad[_dense_saddles(blocks)[0]]
 
 
 def mark_unstable(problem, sol: Solution, F_ref: Tensor, cyl, config: LMConfig, backend: Backend) -> None:
     """Converged forward contact answers that fail the stability test are Status.UNSTABLE (in
     place): the contact loop solves the equilibrium equations by least squares, so it may land on
     an unstable equilibrium; there is no push off it here."""
-    bad, _ = _saddles(problem, sol, F_ref, cyl, config, backend)
-    sol.status[bad] = int(Status.UNSTABLE)
+    sol.status[_saddles(problem, sol, F_ref, cyl, config, backend)] = int(Status.UNSTABLE)
 
 
 def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: bool, rest, config: LMConfig,
@@ -340,7 +348,7 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
     fine (:func:`_from_finer_mesh`). Where none is found (or ``config.continuation`` is 0: no
     re-solves) the sample is Status.UNSTABLE, never CONVERGED.
     """
-    bad, vec = _saddles(problem, sol, F_ref, cyl, config, backend)
+    bad, blocks = _failing(problem, sol, F_ref, cyl, config, backend)
     if not bad.numel():
         return
     B = bad.numel()
@@ -373,8 +381,15 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
         if robot.weight_per_length > 0 and rest is None:
             again = resolve(bad, None, "catenary", config, True)
             offer(everyone, again, again.iterations)
+        # the O(n) count is exact but at a ~singular pivot: the dense test decides, and gives the push
+        left = (~found).nonzero().squeeze(1)
+        saddle, vec = _dense_saddles(_rows_of(blocks, left))
+        keep = left[~saddle]  # not a saddle after all (a ~zero eigenvalue): stays CONVERGED
+        found[keep] = True
+        best_e[keep] = -float("inf")  # nothing replaces it
+        unit = torch.zeros_like(sol.quaternions[bad, 1:, :3])
+        unit[left] = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
         st = State(sol.quaternions[bad], sub.target.new_zeros(B, 3))
-        unit = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
         ones = torch.ones(B, dtype=unit.dtype, device=unit.device)
         for step in PUSH_STEPS:
             for sign in (1.0, -1.0):
@@ -394,7 +409,15 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
         if fi.numel():
             replace_rows(sol, bad[fi], best.index(fi))
         sol.iterations[bad] = total
+    else:
+        found = ~_dense_saddles(blocks)[0]
     sol.status[bad[~found]] = int(Status.UNSTABLE)
+
+
+def _rows_of(blocks, rows: Tensor):
+    """(Jd, Ju, Border) of the test, rows ``rows``."""
+    Jd, Ju, b = blocks
+    return Jd[rows], Ju[rows], stability.Border(b.C[rows], b.E[rows])
 
 
 def _from_finer_mesh(rows: Tensor, n: int, config: LMConfig, resolve: Resolve) -> tuple[Solution, Tensor]:

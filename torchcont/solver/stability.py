@@ -151,14 +151,18 @@ def stable(problem: RodProblem, state: State, tangents=None, radius=None, compil
 
 def lowest_mode(Jd: Tensor, Ju: Tensor, b: Border) -> tuple[Tensor, Tensor]:
     """Smallest eigenvalue (B,) of the restricted Hessian, relative to its largest, and its
-    eigenvector (B, n, 3) in δ (dense: for the few samples that fail the test)."""
+    eigenvector (B, n, 3) in δ: dense, for the samples that fail the test (batched over the samples
+    with the same number of active constraints)."""
     B, n = Jd.shape[:2]
     N = 3 * n
+    if B == 0:
+        return Jd.new_zeros(0), Jd.new_zeros(0, n, 3)
     H = Jd.new_zeros(B, n, 3, n, 3)
-    idx = torch.arange(n, device=Jd.device)
-    H[:, idx, :, idx, :] = Jd.transpose(0, 1)
-    H[:, idx[:-1], :, idx[:-1] + 1, :] = Ju[:, :-1].transpose(0, 1)
-    H[:, idx[:-1] + 1, :, idx[:-1], :] = Ju[:, :-1].mT.transpose(0, 1)
+    for k in range(n):
+        H[:, k, :, k, :] = Jd[:, k]
+        if k + 1 < n:
+            H[:, k, :, k + 1, :] = Ju[:, k]
+            H[:, k + 1, :, k, :] = Ju[:, k].mT
     H = H.reshape(B, N, N)
     H = 0.5 * (H + H.mT)
     C = b.C.reshape(B, N, -1)
@@ -166,20 +170,23 @@ def lowest_mode(Jd: Tensor, Ju: Tensor, b: Border) -> tuple[Tensor, Tensor]:
     if bool(curv.any()):  # the curvature columns: H − Σ vvᵀ/E
         Vc = torch.where(curv[:, None, :], C, torch.zeros_like(C))
         H = H - Vc @ torch.diag_embed(torch.where(curv, 1.0 / b.E, torch.zeros_like(b.E))) @ Vc.mT
-    A = torch.where((b.E == 0)[:, None, :], C, torch.zeros_like(C))  # the constraint columns
+    active = (b.E == 0) & (C.abs().sum(1) > 0)  # (B, m): the constraint columns
+    count = active.sum(1)
+    order = torch.argsort((~active).to(torch.int8), dim=1, stable=True)
     lo = Jd.new_empty(B)
     vec = Jd.new_zeros(B, N)
-    for i in range(B):  # dense per sample: its own number of active constraints
-        Ai = A[i][:, A[i].abs().sum(0) > 0]
-        if Ai.shape[1]:
-            U, s, _ = torch.linalg.svd(Ai, full_matrices=True)
-            rank = int((s > 1e-12 * s.max()).sum())
-            Z = U[:, rank:]
+    for k in count.unique().tolist():
+        rows = (count == k).nonzero().squeeze(1)
+        Hk = H[rows]
+        if k:
+            A = C[rows].gather(2, order[rows, None, :k].expand(-1, N, -1))
+            U, _, _ = torch.linalg.svd(A, full_matrices=True)
+            Z = U[:, :, k:]  # (constraints of a converged answer are independent: rank k)
         else:
-            Z = torch.eye(N, dtype=Jd.dtype, device=Jd.device)
-        ev, evec = torch.linalg.eigh(Z.mT @ H[i] @ Z)
-        lo[i] = ev[0] / ev.abs().amax().clamp_min(1e-300)
-        vec[i] = Z @ evec[:, 0]
+            Z = torch.eye(N, dtype=Jd.dtype, device=Jd.device).expand(rows.numel(), N, N)
+        ev, evec = torch.linalg.eigh(Z.mT @ Hk @ Z)
+        lo[rows] = ev[:, 0] / ev.abs().amax(1).clamp_min(1e-300)
+        vec[rows] = (Z @ evec[:, :, :1])[..., 0]
     return lo, vec.reshape(B, n, 3)
 
 
