@@ -398,7 +398,7 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
                     break
                 pushed = sub.index(left).retract(st.index(left), sign * step * unit[left], st.y[left], ones[left]).q
                 start = dataclasses.replace(sol.index(bad[left]), quaternions=pushed)  # tip force, contacts kept
-                again = resolve(bad[left], None, start, config, True)
+                again = resolve(bad[left], None, start, config, False)  # without the contact fallbacks
                 offer(left, again, again.iterations)
         left = (~found).nonzero().squeeze(1)
         if left.numel() and has_obstacles:
@@ -425,7 +425,7 @@ def _from_finer_mesh(rows: Tensor, n: int, config: LMConfig, resolve: Resolve) -
     and segment multipliers gathered on the coarse candidates), in contact: (Solution, iterations).
     A wrap around a cylinder that the contact loop on n elements misses from the free answer is
     often found this way (issue #23's case 1 at n = 20)."""
-    fine = resolve(rows, None, None, config, True, 2 * n)
+    fine = resolve(rows, None, None, config, False, 2 * n)
     lam = fine.contact_multipliers  # (B, K, 4n): fine nodes 1..2n, then fine segments 0..2n−1
     nodes, segs = lam[..., : 2 * n], lam[..., 2 * n :]
     coarse = torch.cat((nodes[..., 1::2], nodes[..., 0::2] + segs[..., 0::2] + segs[..., 1::2]), -1)
@@ -433,5 +433,5 @@ def _from_finer_mesh(rows: Tensor, n: int, config: LMConfig, resolve: Resolve) -
         fine, quaternions=fine.quaternions[:, ::2], positions=fine.positions[:, ::2], contact_multipliers=coarse
     )
     loop = dataclasses.replace(config.contact, max_outer=FINE_MESH_OUTER * config.contact.max_outer, cold_restart=False)
-    sol = resolve(rows, None, init, dataclasses.replace(config, contact=loop), True)
+    sol = resolve(rows, None, init, dataclasses.replace(config, contact=loop), False)
     return sol, fine.iterations + sol.iterations

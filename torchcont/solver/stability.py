@@ -133,8 +133,9 @@ def border(
             cols.append(torch.where(curved[:, None, None, :], V.mT, torch.zeros_like(V.mT)))
             ratio = radius / f.clamp_min(1e-300)
             E.append(torch.where(curved, ratio, -torch.ones_like(f)))
-    C = torch.cat(cols, -1) if cols else Jd.new_zeros(B, n, 3, 0)
-    Eb = torch.cat(E, -1) if E else Jd.new_zeros(B, 0)
+    one = len(cols) == 1  # a free solve: the tip rows alone (no copy)
+    C = cols[0] if one else torch.cat(cols, -1) if cols else Jd.new_zeros(B, n, 3, 0)
+    Eb = E[0] if one else torch.cat(E, -1) if E else Jd.new_zeros(B, 0)
     return Jd, Ju, Border(C.to(dt), Eb.to(dt))
 
 
