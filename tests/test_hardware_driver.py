@@ -325,6 +325,13 @@ EXPERIMENT_1 = [
 ]
 
 
+@pytest.mark.xfail(
+    strict=True,
+    raises=ValueError,
+    reason="issue #23: at n = 20 the (0, 0, −950) mm answer is an unstable equilibrium of the discrete model "
+    "(restricted Hessian eigenvalue −0.003 of the largest), now UNSTABLE; the stable one at n = 40 needs an "
+    "airbag of 28.3 mm, outside [35, 100] mm. For the lead to decide (docs/model.md, Stability).",
+)
 @pytest.mark.parametrize(
     "faults", [Faults(), Faults(seed=11, drop_rx=0.1, drop_tx=0.1, corrupt_tx=0.05, split_tx=0.3, reboot_at=((5, 60),))]
 )

@@ -344,8 +344,8 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
     from the hanging-chain start (a heavy robot's straight start often ends on a folded
     equilibrium); then pushed along the eigenvector of its most negative restricted eigenvalue,
     both ways, by ``PUSH_STEPS`` (largest element rotation), warm (tip force and contacts kept),
-    for the samples still without one; then, with obstacles, from the answer on a mesh twice as
-    fine (:func:`_from_finer_mesh`). Where none is found (or ``config.continuation`` is 0: no
+    for the samples still without one; then from the answer on a mesh twice as fine
+    (:func:`_from_finer_mesh`). Where none is found (or ``config.continuation`` is 0: no
     re-solves) the sample is Status.UNSTABLE, never CONVERGED.
     """
     bad, blocks = _failing(problem, sol, F_ref, cyl, config, backend)
@@ -401,8 +401,8 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
                 again = resolve(bad[left], None, start, config, False)  # without the contact fallbacks
                 offer(left, again, again.iterations)
         left = (~found).nonzero().squeeze(1)
-        if left.numel() and has_obstacles:
-            again, used = _from_finer_mesh(bad[left], problem.n, config, resolve)
+        if left.numel():
+            again, used = _from_finer_mesh(bad[left], problem.n, config, resolve, has_obstacles)
             offer(left, again, used)
         total = sol.iterations[bad] + spent
         fi = found.nonzero().squeeze(1)
@@ -420,11 +420,14 @@ def _rows_of(blocks, rows: Tensor):
     return Jd[rows], Ju[rows], stability.Border(b.C[rows], b.E[rows])
 
 
-def _from_finer_mesh(rows: Tensor, n: int, config: LMConfig, resolve: Resolve) -> tuple[Solution, Tensor]:
+def _from_finer_mesh(
+    rows: Tensor, n: int, config: LMConfig, resolve: Resolve, obstacles: bool
+) -> tuple[Solution, Tensor]:
     """Solve ``rows`` on 2n elements, then on n from that answer (every other node; the fine node
-    and segment multipliers gathered on the coarse candidates), in contact: (Solution, iterations).
-    A wrap around a cylinder that the contact loop on n elements misses from the free answer is
-    often found this way (issue #23's case 1 at n = 20)."""
+    and segment multipliers gathered on the coarse candidates), in contact with ``obstacles``:
+    (Solution, iterations). A wrap around a cylinder that the contact loop on n elements misses
+    from the free answer is often found this way (issue #23's case 1 at n = 20), and so is the
+    stable loop of a hanging robot with slack (the paper robot at (0, 0, −950) mm, n = 20)."""
     fine = resolve(rows, None, None, config, False, 2 * n)
     lam = fine.contact_multipliers  # (B, K, 4n): fine nodes 1..2n, then fine segments 0..2n−1
     nodes, segs = lam[..., : 2 * n], lam[..., 2 * n :]
@@ -432,6 +435,9 @@ def _from_finer_mesh(rows: Tensor, n: int, config: LMConfig, resolve: Resolve) -
     init = dataclasses.replace(
         fine, quaternions=fine.quaternions[:, ::2], positions=fine.positions[:, ::2], contact_multipliers=coarse
     )
-    loop = dataclasses.replace(config.contact, max_outer=FINE_MESH_OUTER * config.contact.max_outer, cold_restart=False)
-    sol = resolve(rows, None, init, dataclasses.replace(config, contact=loop), False)
+    if obstacles:
+        outer = FINE_MESH_OUTER * config.contact.max_outer
+        loop = dataclasses.replace(config.contact, max_outer=outer, cold_restart=False)
+        config = dataclasses.replace(config, contact=loop)
+    sol = resolve(rows, None, init, config, False)
     return sol, fine.iterations + sol.iterations
