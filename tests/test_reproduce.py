@@ -66,7 +66,8 @@ def test_quick_run_summary_json_has_the_numbers_of_each_experiment(quick):
     e1 = s["exp1"]
     assert len(e1["targets_mm"]) == 5
     vc = e1["models"]["VC"]
-    assert vc["available"] and vc["status"] == ["CONVERGED"] * 5
+    # the fifth target, (0, 0, −950) mm, is an unstable equilibrium at n = 20 (issue #23): UNSTABLE
+    assert vc["available"] and vc["status"] == ["CONVERGED"] * 4 + ["UNSTABLE"]
     assert max(vc["tip_error_mm"]) < 1e-6
     for name in ("PCC", "Cosserat"):
         m = e1["models"][name]

@@ -157,16 +157,20 @@ def test_forward_model_selects_the_stable_equilibrium(backend):
     # load. solve is displacement control; equilibrium is load control and must find a minimum.
     robot = tc.Robot.paper()
     target = torch.tensor([[300.0, 0.0, -800.0]], dtype=torch.float64)
-    sol = tc.solve(robot, target, init="straight", backend=backend)
+    # (the straight start's own answer: since issue #23 solve replaces it, as it is not stable even
+    # with the tip held, by the hanging-chain start's)
+    sol = tc.solve(robot, target, init="straight", backend=backend, _stabilise=False)
     assert (_forward_hessian_min_eig(robot, sol) < 0).all()
+    assert (_forward_hessian_min_eig(robot, tc.solve(robot, target, init="straight", backend=backend)) > 0).all()
     fwd = tc.equilibrium(robot, tip_force=sol.tip_force, backend=backend)
     assert fwd.converged.all()
     assert (_forward_hessian_min_eig(robot, fwd) > 0).all()
-    # and the held shape is still an equilibrium of the forward model (zero iterations from it)
+    # and the held shape is still an equilibrium of the forward model (zero iterations from it), an
+    # unstable one: UNSTABLE (issue #23; without the fallbacks nothing pushes it off)
     again = tc.equilibrium(
         robot, tip_force=sol.tip_force, init=sol, config=tc.LMConfig(continuation=0), backend=backend
     )
-    assert again.converged.all() and (again.iterations == 0).all()
+    assert (again.status == tc.Status.UNSTABLE).all() and (again.iterations == 0).all()
     # The inverse problem has both branches. The default start (the hanging chain) finds the one
     # that is also stable under load control: the round trip closes.
     stable = tc.solve(robot, target, backend=backend)
