@@ -334,15 +334,21 @@ EXPERIMENT_1 = [
     "faults", [Faults(), Faults(seed=11, drop_rx=0.1, drop_tx=0.1, corrupt_tx=0.05, split_tx=0.3, reboot_at=((5, 60),))]
 )
 def test_experiment_1_end_to_end(faults):
-    """The paper's Experiment 1: five tip targets → solved shapes → airbag lengths → schedule → device."""
+    """The paper's Experiment 1: tip targets → solved shapes → airbag lengths → schedule → device.
+
+    Its fifth target, (0, 0, −950) mm, is an unstable equilibrium of the discrete model at n = 20
+    (issue #23: UNSTABLE, and the stable shape at n = 40 needs an airbag below 35 mm): the planner
+    refuses it, and the other four run."""
     import numpy as np
 
     import torchcont as tc
     from torchcont.actuation import TimingModel, schedule_for_targets
 
     robot, timing = tc.Robot.paper(), TimingModel()
-    sched = schedule_for_targets(robot, EXPERIMENT_1, timing=timing)
-    assert sched.metadata["solver_status"] == ["converged"] * 5
+    with pytest.raises(ValueError, match=r"\(0.0, 0.0, -950.0\) mm: the solver ended UNSTABLE"):
+        schedule_for_targets(robot, EXPERIMENT_1[4:], timing=timing)
+    sched = schedule_for_targets(robot, EXPERIMENT_1[:4], timing=timing)
+    assert sched.metadata["solver_status"] == ["converged"] * 4
     assert max(sched.metadata["tip_error_mm"]) < 1e-3
     cfg = DeviceConfig(initial_lengths_mm=sched.initial_lengths_mm)
     with SimulatedDevice(

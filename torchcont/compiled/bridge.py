@@ -23,13 +23,13 @@ from torch import Tensor
 from ..model.obstacles import Cylinders
 from ..solver.config import ContactConfig, LMConfig
 from ..solver.contact import SEGMENT_END, ContactResult, effective_force_tol, inner_configs
-from ..solver.lm import ENERGY_SLACK, LMResult
+from ..solver.lm import ENERGY_PROGRESS, ENERGY_SLACK, LMResult
 from ..solver.residuals import RodProblem, State
 from . import layout
 from .assembly import evaluate_batch
 from .contact import contact_batch
 from .lm import solve_batch
-from .steps import positive_definite_batch
+from .steps import positive_definite_batch, restricted_pd_batch
 
 logger = logging.getLogger("torchcont")
 
@@ -62,7 +62,7 @@ def _pack(names: tuple[str, ...], dtype, *sources, **values) -> np.ndarray:
 
 
 def _lm_settings(config: LMConfig) -> tuple[np.ndarray, np.ndarray]:
-    prm = _pack(layout.LM_REALS, np.float64, config, energy_slack=ENERGY_SLACK)
+    prm = _pack(layout.LM_REALS, np.float64, config, energy_slack=ENERGY_SLACK, energy_progress=ENERGY_PROGRESS)
     return prm, _pack(layout.LM_INTS, np.int64, config)
 
 
@@ -258,3 +258,11 @@ def positive_definite(problem: RodProblem, state: State) -> Tensor:
     out = np.empty(Jd.shape[0], dtype=np.bool_)
     run(positive_definite_batch, _array(Jd, *Jd.shape), _array(Ju, *Ju.shape), out)
     return torch.from_numpy(out).to(state.q.device)
+
+
+def restricted_positive_definite(Jd: Tensor, Ju: Tensor, C: Tensor, E: Tensor) -> Tensor:
+    """(B,) bool: :func:`torchcont.solver.stability.inertia_test` compiled (blocks Jd, Ju (B, n, 3, 3),
+    border C (B, n, 3, m), its diagonal E (B, m))."""
+    out = np.empty(Jd.shape[0], dtype=np.bool_)
+    run(restricted_pd_batch, *(_array(x, *x.shape) for x in (Jd, Ju, C, E)), out)
+    return torch.from_numpy(out).to(Jd.device)

@@ -16,10 +16,13 @@ CONVERGED = int(Status.CONVERGED)
 MAX_ITERATIONS = int(Status.MAX_ITERATIONS)
 DIVERGED = int(Status.DIVERGED)
 STALLED = int(Status.STALLED)
-NOT_RUN = int(Status.NOT_RUN)
+NOT_RUN = int(Status.NOT_RUN)  # (INFEASIBLE and UNSTABLE are set outside the kernels)
 
-# The LM loop (lm.solve_one): LMConfig fields, and the energy mode's Armijo slack.
-LM_REALS = ("alpha", "beta", "mu", "w", "sigma_low", "sigma_high", "damping_power", "mu_min", "mu_max", "energy_slack")
+# The LM loop (lm.solve_one): LMConfig fields, and the energy mode's Armijo slack and progress test.
+LM_REALS = (
+    "alpha", "beta", "mu", "w", "sigma_low", "sigma_high", "damping_power", "mu_min", "mu_max", "energy_slack",
+    "energy_progress",
+)  # fmt: skip
 LM_INTS = ("max_iterations", "max_backtracks", "stall_iterations")
 # The contact loop (contact.contact_sample): ContactConfig fields, lengths in units of L, and the
 # tolerances and constants the bridge derives.

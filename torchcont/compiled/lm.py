@@ -65,6 +65,7 @@ def solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm,
     alpha, beta, mu, wf = prm[LM_REAL.alpha], prm[LM_REAL.beta], prm[LM_REAL.mu], prm[LM_REAL.w]
     s_low, s_high, power = prm[LM_REAL.sigma_low], prm[LM_REAL.sigma_high], prm[LM_REAL.damping_power]
     mu_min, mu_max, slack = prm[LM_REAL.mu_min], prm[LM_REAL.mu_max], prm[LM_REAL.energy_slack]
+    progress = prm[LM_REAL.energy_progress]
     max_it, max_bt = iprm[LM_INT.max_iterations], iprm[LM_INT.max_backtracks]
     stall_it = iprm[LM_INT.stall_iterations]
     n = q.shape[0] - 1
@@ -106,6 +107,7 @@ def solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm,
         out[0] = CONVERGED
         return
     best = res
+    mark = cost  # the energy at the last progress (energy mode)
     since_best = 0
     have_jacobian = False  # the Jacobian at q is already in Jd, … (a full step's trial point)
     for it in range(max_it):
@@ -193,8 +195,11 @@ def solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm,
                 Ft[:] = Ft2
         out[1] = it + 1.0
         out[2] = res
-        if res <= 0.5 * best:
-            best = res
+        descended = energy and cost < mark - progress * max(abs(mark), 1.0)  # energy mode: E_t fell
+        if res <= 0.5 * best or descended:
+            if res <= 0.5 * best:
+                best = res
+            mark = cost
             since_best = 0
         else:
             since_best += 1

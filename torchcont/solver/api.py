@@ -103,6 +103,7 @@ def solve(
     backend: str = "auto",
     cpu_chunk: int = CPU_CHUNK,
     _fallback: bool = True,  # internal: the re-solves inside the obstacle fallbacks run without them
+    _stabilise: bool = True,  # internal: the fallbacks' re-solves are tested by their caller
 ) -> Solution:
     """Inverse model: the equilibrium shape whose tip is at each target (Eqs. 31–33).
 
@@ -169,7 +170,8 @@ def solve(
         rows = [slice(s, s + chunk) for s in range(0, len(P), chunk)]
         parts = [
             solve(robot, P[sl], n, batch_slice(obstacles, sl, len(P)), batch_slice(init, sl, len(P)), formulation,
-                  config, batch_slice(rest_curvature, sl, len(P)), backend=backend, cpu_chunk=0, _fallback=_fallback)
+                  config, batch_slice(rest_curvature, sl, len(P)), backend=backend, cpu_chunk=0, _fallback=_fallback,
+                  _stabilise=_stabilise)
             for sl in rows
         ]  # fmt: skip
         return dataclasses.replace(Solution.cat(parts), seconds=time.perf_counter() - t0)
@@ -177,11 +179,12 @@ def solve(
     run = backends.select(backend, P.device, P.dtype, formulation, n)
     start = case.start(robot, init)
 
-    def resolve(rows: Tensor, targets: Tensor | None, init: Any, cfg: LMConfig, fallback: bool) -> Solution:
-        rest = None if case.rest is None else case.rest[rows]
-        P_rows, cyl = P[rows] if targets is None else targets, case.cyl_mm.index(rows)
-        kw = dict(backend=backend, cpu_chunk=cpu_chunk, _fallback=fallback)
-        return solve(robot, P_rows, n, cyl, init, formulation, cfg, rest, **kw)
+    def resolve(rows: Tensor, targets: Tensor | None, init: Any, cfg: LMConfig, fallback: bool, n_r: int = n):
+        rest = None if case.rest is None else case.rest[rows].repeat_interleave(n_r // n, 1)
+        P_rows = P[rows] if targets is None else targets
+        cyl = () if case.cyl_mm is None else case.cyl_mm.index(rows)
+        kw = dict(backend=backend, cpu_chunk=cpu_chunk, _fallback=fallback, _stabilise=False)
+        return solve(robot, P_rows, n_r, cyl, init, formulation, cfg, rest, **kw)
 
     L = robot.length
     if start.multipliers is not None:  # a previous contact solution: the contact loop starts in contact
@@ -205,6 +208,10 @@ def solve(
         if case.cyl is not None and _fallback:
             fallbacks.contact_retries(sol, case.feasible, config, resolve)
             fallbacks.contact_ray_continuation(sol, case.feasible, P, case.base, L, config, resolve)
+    if _stabilise and formulation == "kkt":  # CONVERGED means a stable equilibrium (issue #23)
+        has = case.cyl is not None
+        problem, F_ref = case.problem, case.F_ref
+        fallbacks.stabilise_inverse(robot, sol, problem, F_ref, case.cyl, has, case.rest, config, run, resolve)
     sol.seconds = time.perf_counter() - t0
     return sol
 
@@ -389,18 +396,24 @@ def equilibrium(
         )
         sol = case.finish(robot, contact.result, contact, t0)
         fallbacks.cold_restart(sol, case.feasible, config, resolve)
+        if case.problem.conservative:
+            fallbacks.mark_unstable(case.problem, sol, case.F_ref, case.cyl, config, run)
         sol.seconds = time.perf_counter() - t0
         return sol
     result = run.levenberg_marquardt(case.problem, start.result.state, config, active=case.feasible)
     if config.continuation:
         fallbacks.load_ramp(case.problem, result, case.qb, config, run)
-    if config.continuation and case.problem.conservative:
-        fallbacks.leave_saddles(case.problem, result, config, run)
+    if case.problem.conservative:  # pushes off saddles are a fallback; the test always runs
+        tries = fallbacks.SADDLE_TRIES if config.continuation else 0
+        fallbacks.leave_saddles(case.problem, result, config, run, tries)
     contact = None
     if case.cyl is not None:
         contact = run.solve_contact(case.problem, result, case.cyl, config, config.contact, case.feasible, L)
         result = contact.result
-    return case.finish(robot, result, contact, t0)
+    sol = case.finish(robot, result, contact, t0)
+    if case.cyl is not None and case.problem.conservative:
+        fallbacks.mark_unstable(case.problem, sol, case.F_ref, case.cyl, config, run)
+    return sol
 
 
 @dataclasses.dataclass

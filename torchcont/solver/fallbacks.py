@@ -11,6 +11,9 @@ same backend.
 * :func:`cold_restart` (warm contact starts that fail): solve again from the default start.
 * :func:`contact_retries` (contact solves that fail): resume the loop, then μI damping.
 * :func:`contact_ray_continuation` (contact solves that still fail): the ray, warm-started in contact.
+* :func:`stabilise_inverse` (every converged inverse answer): the stability test of
+  :mod:`.stability`; an unstable answer is solved again from other starts, or is UNSTABLE.
+* :func:`mark_unstable` (converged forward contact answers): UNSTABLE where the test fails.
 """
 
 from __future__ import annotations
@@ -21,18 +24,21 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from . import banded
+from ..model import rod
+from . import banded, stability
 from .backends import Backend
 from .config import LMConfig
-from .inputs import replace_rows
+from .contact import effective_force_tol
+from .inputs import replace_rows, robot_tensors
 from .lm import LMResult
 from .residuals import RodProblem, State
 from .result import Solution
 from .status import Status
 
-# resolve(rows, targets (mm) or None, init, config, fallbacks): the entry point again for the samples
-# ``rows`` (with their own obstacles, loads and rest curvature), ``targets`` replacing theirs.
-Resolve = Callable[[Tensor, "Tensor | None", object, LMConfig, bool], Solution]
+# resolve(rows, targets (mm) or None, init, config, fallbacks[, n_elements]): the entry point again
+# for the samples ``rows`` (with their own obstacles, loads and rest curvature), ``targets``
+# replacing theirs, optionally on another number of elements; never with the stability step.
+Resolve = Callable[..., Solution]  # (rows, targets, init, config, fallbacks[, n_elements])
 
 
 def ray_continuation(problem: RodProblem, result: LMResult, qb: Tensor, config: LMConfig, backend: Backend) -> None:
@@ -66,7 +72,9 @@ SADDLE_TRIES = 3
 SADDLE_ITERATIONS = 300  # LM iterations of each descent from a saddle
 
 
-def leave_saddles(problem: RodProblem, result: LMResult, config: LMConfig, backend: Backend) -> None:
+def leave_saddles(
+    problem: RodProblem, result: LMResult, config: LMConfig, backend: Backend, tries: int = SADDLE_TRIES
+) -> None:
     """Second-order check of converged energy-mode solves (in place): a saddle is left downhill.
 
     A gradient that vanishes is not yet a stable equilibrium: a straight rod under an axial
@@ -75,9 +83,8 @@ def leave_saddles(problem: RodProblem, result: LMResult, config: LMConfig, backe
     conservative forward problem) has an eigenvalue below −``SADDLE_TOL`` × its largest, the
     shape is pushed along that eigenvector (largest element rotation ``SADDLE_STEP``) and solved
     again (up to ``SADDLE_ITERATIONS`` LM iterations), up to ``SADDLE_TRIES`` times; a push is kept
-    only where it converges to a lower energy. ``config.continuation = 0``
-    turns it off (an equilibrium near ``init`` is then returned as it is, stable or not). Samples
-    that stay on a saddle keep their converged status (they are equilibria).
+    only where it converges to a lower energy. ``tries`` = 0 (``config.continuation = 0``) turns
+    the pushes off. Samples that stay on a saddle are Status.UNSTABLE (issue #23).
     """
     # the way down from a saddle can be long (a column folding over): a patient stall test
     descent = dataclasses.replace(
@@ -85,7 +92,7 @@ def leave_saddles(problem: RodProblem, result: LMResult, config: LMConfig, backe
         max_iterations=max(config.max_iterations, SADDLE_ITERATIONS),
         stall_iterations=max(config.stall_iterations, SADDLE_ITERATIONS),
     )
-    for _ in range(SADDLE_TRIES):
+    for attempt in range(tries + 1):
         conv = (result.status == int(Status.CONVERGED)).nonzero().squeeze(1)
         if not conv.numel():
             return
@@ -102,6 +109,9 @@ def leave_saddles(problem: RodProblem, result: LMResult, config: LMConfig, backe
         if not bool(saddle.any()):
             return
         si = saddle.nonzero().squeeze(1)
+        if attempt == tries:  # still on a saddle after every push: an equilibrium, not a stable one
+            result.status[conv[si]] = int(Status.UNSTABLE)
+            return
         v = evecs[si, :, 0].reshape(-1, sub.n, 3)
         v = v * (SADDLE_STEP / v.norm(dim=-1).amax(1).clamp_min(1e-300))[:, None, None]
         s_sub = sub.index(si)
@@ -115,6 +125,7 @@ def leave_saddles(problem: RodProblem, result: LMResult, config: LMConfig, backe
         result.residual[keep] = res.residual[better]
         result.iterations[conv[si]] += res.iterations
         if not bool(better.any()):
+            result.status[conv[si]] = int(Status.UNSTABLE)
             return
 
 
@@ -247,3 +258,181 @@ def contact_ray_continuation(
     replace_rows(sol, redo[ok], prev.index(ok))
     sol.iterations[redo[ok]] += earlier[ok]
     sol.iterations[redo[~ok]] += spent[~ok]
+
+
+# ------------------------------------------------------------------------------------------------
+# Stability (issue #23): CONVERGED is a stable equilibrium
+# ------------------------------------------------------------------------------------------------
+
+PUSH_STEPS = (0.05, 0.3)  # rad: largest element rotation of the pushes off an inverse saddle
+FINE_MESH_OUTER = 3  # × max_outer for the contact loop started from the finer mesh's answer
+
+
+def energy(robot, sol: Solution, rest_curvature: Tensor | None = None) -> Tensor:
+    """(B,) elastic energy plus the weight's potential of the shapes of ``sol``, N·mm (no tip load)."""
+    q = sol.quaternions
+    n = q.shape[1] - 1
+    _, _, g, D = robot_tensors(robot, q.dtype, q.device)
+    W = rod.element_forces(n, robot.weight_per_length, robot.length, g, q.new_zeros(1, 3))
+    lr = robot.length / n
+    return rod.elastic_energy(q, lr, D, rest_curvature) + rod.potential(q, lr, W)
+
+
+def stability_of(problem: RodProblem, sol: Solution, F_ref: Tensor, cyl, config: LMConfig, idx: Tensor,
+                 backend: Backend):  # fmt: skip
+    """(B',) stability of rows ``idx`` of ``sol`` (``problem``: the free problem of all rows; ``cyl``
+    the inflated obstacles or None), and the (Jd, Ju, Border) of the test."""
+    sub = problem.index(idx)
+    if problem.formulation == "kkt":
+        y_tip = -sol.tip_force[idx] / F_ref[idx, None]
+    else:
+        y_tip = sol.tip_force.new_zeros(idx.numel(), 0)
+    lam = sol.contact_multipliers[idx] / F_ref[idx, None, None] if cyl is not None else None
+    ftol = effective_force_tol(config.contact, sol.positions.dtype)
+    rows = None if cyl is None else cyl.index(idx)
+    slots, state, tang, radius = stability.with_contacts(sub, sol.quaternions[idx], y_tip, lam, rows, ftol)
+    compiled = backend.name == "compiled"
+    Jd, Ju, b = stability.border(slots, state, tang, radius, compiled)
+    ok = stability.positive_definite(Jd, Ju, b, compiled)
+    return ok, (Jd, Ju, b)
+
+
+def _failing(problem, sol, F_ref, cyl, config, backend):
+    """Rows of the CONVERGED samples that fail the O(n) test, and the test's (Jd, Ju, Border) of them."""
+    conv = sol.converged.nonzero().squeeze(1)
+    if not conv.numel():
+        return conv, None
+    ok, (Jd, Ju, b) = stability_of(problem, sol, F_ref, cyl, config, conv, backend)
+    sel = (~ok).nonzero().squeeze(1)
+    return conv[sel], (Jd[sel], Ju[sel], stability.Border(b.C[sel], b.E[sel]))
+
+
+def _dense_saddles(blocks) -> tuple[Tensor, Tensor]:
+    """(saddle (B',) bool, eigenvector (B', n, 3)): the dense restricted Hessian has an eigenvalue
+    below −SADDLE_TOL × its largest (the O(n) count is inconclusive at a ~singular pivot)."""
+    low, vec = stability.lowest_mode(*blocks)
+    return low < -stability.SADDLE_TOL, vec
+
+
+def _saddles(problem, sol, F_ref, cyl, config, backend) -> Tensor:
+    """Rows of the CONVERGED samples that are saddles (the O(n) test, confirmed densely)."""
+    bad, blocks = _failing(problem, sol, F_ref, cyl, config, backend)
+    if not bad.numel():
+        return bad
+    return bad[_dense_saddles(blocks)[0]]
+
+
+def mark_unstable(problem, sol: Solution, F_ref: Tensor, cyl, config: LMConfig, backend: Backend) -> None:
+    """Converged forward contact answers that fail the stability test are Status.UNSTABLE (in
+    place): the contact loop solves the equilibrium equations by least squares, so it may land on
+    an unstable equilibrium; there is no push off it here."""
+    sol.status[_saddles(problem, sol, F_ref, cyl, config, backend)] = int(Status.UNSTABLE)
+
+
+def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: bool, rest, config: LMConfig,
+                      backend: Backend, resolve: Resolve) -> None:  # fmt: skip
+    """Every CONVERGED inverse answer must be a stable equilibrium (in place).
+
+    The restricted Hessian test of :mod:`.stability` runs on every converged sample (the tip
+    constraint and the contacts that carry force). A sample that fails is solved again from other
+    starts, and the stable converged answer of lowest energy replaces it: for a robot with weight,
+    from the hanging-chain start (a heavy robot's straight start often ends on a folded
+    equilibrium); then pushed along the eigenvector of its most negative restricted eigenvalue,
+    both ways, by ``PUSH_STEPS`` (largest element rotation), warm (tip force and contacts kept),
+    for the samples still without one; then from the answer on a mesh twice as fine
+    (:func:`_from_finer_mesh`). Where none is found (or ``config.continuation`` is 0: no
+    re-solves) the sample is Status.UNSTABLE, never CONVERGED.
+    """
+    bad, blocks = _failing(problem, sol, F_ref, cyl, config, backend)
+    if not bad.numel():
+        return
+    B = bad.numel()
+    found = torch.zeros(B, dtype=torch.bool, device=bad.device)
+    if config.continuation:
+        sub = problem.index(bad)
+        cyl_b = None if cyl is None else cyl.index(bad)
+        rest_b = None if rest is None else rest[bad]
+        best = sol.index(bad)
+        best_e = torch.full((B,), float("inf"), dtype=sol.positions.dtype, device=bad.device)
+        spent = torch.zeros_like(sol.iterations[bad])
+
+        def offer(rows: Tensor, again: Solution, used: Tensor) -> None:
+            """Keep the answers of ``again`` (for local rows ``rows``) that are stable and lower."""
+            spent[rows] += used
+            conv2 = again.converged.nonzero().squeeze(1)
+            if not conv2.numel():
+                return
+            good = torch.zeros_like(rows, dtype=torch.bool)
+            c_rows = None if cyl_b is None else cyl_b.index(rows)
+            good[conv2] = stability_of(sub.index(rows), again, F_ref[bad[rows]], c_rows, config, conv2, backend)[0]
+            e = energy(robot, again, None if rest_b is None else rest_b[rows])
+            better = good & (e < best_e[rows])
+            if bool(better.any()):
+                replace_rows(best, rows[better], again.index(better))
+                best_e[rows[better]] = e[better]
+                found[rows[better]] = True
+
+        everyone = torch.arange(B, device=bad.device)
+        if robot.weight_per_length > 0 and rest is None:
+            again = resolve(bad, None, "catenary", config, True)
+            offer(everyone, again, again.iterations)
+        # the O(n) count is exact but at a ~singular pivot: the dense test decides, and gives the push
+        left = (~found).nonzero().squeeze(1)
+        saddle, vec = _dense_saddles(_rows_of(blocks, left))
+        keep = left[~saddle]  # not a saddle after all (a ~zero eigenvalue): stays CONVERGED
+        found[keep] = True
+        best_e[keep] = -float("inf")  # nothing replaces it
+        unit = torch.zeros_like(sol.quaternions[bad, 1:, :3])
+        unit[left] = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
+        st = State(sol.quaternions[bad], sub.target.new_zeros(B, 3))
+        ones = torch.ones(B, dtype=unit.dtype, device=unit.device)
+        for step in PUSH_STEPS:
+            for sign in (1.0, -1.0):
+                left = (~found).nonzero().squeeze(1)
+                if not left.numel():
+                    break
+                pushed = sub.index(left).retract(st.index(left), sign * step * unit[left], st.y[left], ones[left]).q
+                start = dataclasses.replace(sol.index(bad[left]), quaternions=pushed)  # tip force, contacts kept
+                again = resolve(bad[left], None, start, config, False)  # without the contact fallbacks
+                offer(left, again, again.iterations)
+        left = (~found).nonzero().squeeze(1)
+        if left.numel():
+            again, used = _from_finer_mesh(bad[left], problem.n, config, resolve, has_obstacles)
+            offer(left, again, used)
+        total = sol.iterations[bad] + spent
+        fi = found.nonzero().squeeze(1)
+        if fi.numel():
+            replace_rows(sol, bad[fi], best.index(fi))
+        sol.iterations[bad] = total
+    else:
+        found = ~_dense_saddles(blocks)[0]
+    sol.status[bad[~found]] = int(Status.UNSTABLE)
+
+
+def _rows_of(blocks, rows: Tensor):
+    """(Jd, Ju, Border) of the test, rows ``rows``."""
+    Jd, Ju, b = blocks
+    return Jd[rows], Ju[rows], stability.Border(b.C[rows], b.E[rows])
+
+
+def _from_finer_mesh(
+    rows: Tensor, n: int, config: LMConfig, resolve: Resolve, obstacles: bool
+) -> tuple[Solution, Tensor]:
+    """Solve ``rows`` on 2n elements, then on n from that answer (every other node; the fine node
+    and segment multipliers gathered on the coarse candidates), in contact with ``obstacles``:
+    (Solution, iterations). A wrap around a cylinder that the contact loop on n elements misses
+    from the free answer is often found this way (issue #23's case 1 at n = 20), and so is the
+    stable loop of a hanging robot with slack (the paper robot at (0, 0, −950) mm, n = 20)."""
+    fine = resolve(rows, None, None, config, False, 2 * n)
+    lam = fine.contact_multipliers  # (B, K, 4n): fine nodes 1..2n, then fine segments 0..2n−1
+    nodes, segs = lam[..., : 2 * n], lam[..., 2 * n :]
+    coarse = torch.cat((nodes[..., 1::2], nodes[..., 0::2] + segs[..., 0::2] + segs[..., 1::2]), -1)
+    init = dataclasses.replace(
+        fine, quaternions=fine.quaternions[:, ::2], positions=fine.positions[:, ::2], contact_multipliers=coarse
+    )
+    if obstacles:
+        outer = FINE_MESH_OUTER * config.contact.max_outer
+        loop = dataclasses.replace(config.contact, max_outer=outer, cold_restart=False)
+        config = dataclasses.replace(config, contact=loop)
+    sol = resolve(rows, None, init, config, False)
+    return sol, fine.iterations + sol.iterations

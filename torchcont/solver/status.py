@@ -14,3 +14,4 @@ class Status(enum.IntEnum):
     INFEASIBLE = 3
     STALLED = 4
     NOT_RUN = 5
+    UNSTABLE = 6  # an equilibrium, but not a stable one: no re-solve found a stable answer
