@@ -132,3 +132,17 @@ def test_benchmark_airbag_quick(capsys):
     assert bench.main(["--airbag", "--quick"]) == 0
     out = capsys.readouterr().out
     assert "| straight (default) |" in out and "| learned (`warmstart_airbag_n20.pt`) |" in out
+
+
+def test_equilibrium_init_learned_uses_the_forward_network():
+    robot = default_robot()
+    w0 = torch.zeros(4, 20, 3, dtype=torch.float64)
+    w0[:, :, 0] = torch.linspace(0.0, 0.004, 4, dtype=torch.float64)[:, None]
+    learned = tc.equilibrium(robot, rest_curvature=w0, n_elements=20, init="learned")
+    by_hand = tc.equilibrium(robot, rest_curvature=w0, n_elements=20, init=ws.learned_forward_start(robot, w0, 20))
+    straight = tc.equilibrium(robot, rest_curvature=w0, n_elements=20)
+    assert learned.converged.all() and torch.equal(learned.iterations, by_hand.iterations)
+    assert int(learned.iterations.sum()) < int(straight.iterations.sum())
+    assert torch.allclose(learned.positions, straight.positions, atol=1e-6)
+    with pytest.raises(ValueError):
+        tc.equilibrium(tc.Robot.paper(), rest_curvature=w0, n_elements=20, init="learned")  # no paper network

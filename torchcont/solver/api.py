@@ -21,7 +21,7 @@ from torch import Tensor
 from ..model import initial
 from ..model.obstacles import Cylinder, Cylinders, as_cylinders
 from ..model.robot import Robot
-from ..warmstart import learned_contact_start, learned_start
+from ..warmstart import learned_contact_start, learned_forward_start, learned_start
 from . import backends, fallbacks, implicit
 from .config import LMConfig
 from .inputs import (
@@ -360,7 +360,10 @@ def equilibrium(
         tip_force: (B, 3) or (3,) external force on the tip, N, world frame.
         tip_moment: (B, 3) or (3,) external moment on the tip, N·mm, world frame (fixed direction).
         rest_curvature: (B, n, 3) or (n, 3) rest curvature ω0 per element, 1/mm (actuation).
-        n_elements, obstacles, init, config, backend: as in :func:`solve` ("auto": compiled on the
+        init: None or "straight" (default), "learned" (the shipped forward network of this robot
+            and n, from the rest curvature; ValueError where none matches), a Solution or
+            quaternions (B, n+1, 4).
+        n_elements, obstacles, config, backend: as in :func:`solve` ("auto": compiled on the
             CPU without a tip moment, n ≥ 2). With obstacles the batch size is
             also that of a per-sample :class:`~torchcont.Cylinders`; a base inside an obstacle is
             INFEASIBLE. (The contact loop solves the equilibrium equations by least squares, so,
@@ -485,13 +488,19 @@ class _Forward:
         return _Forward(problem, feasible, f, tau, rest, base, qb, F_ref, cyl, cyl_mm)
 
     def start(self, robot: Robot, init: Any) -> _Start:
-        """None or "straight" (the paper's start), a Solution (its shape, and in contact its
-        multipliers) or quaternions (B, n+1, 4)."""
+        """None or "straight" (the paper's start), "learned" (the forward network of this robot and
+        n, from the rest curvature), a Solution (its shape, and in contact its multipliers) or
+        quaternions (B, n+1, 4)."""
         B, n, dtype, device = self.f.shape[0], self.problem.n, self.f.dtype, self.f.device
         if init is None or (isinstance(init, str) and init == "straight"):
             q = initial.straight(robot, B, n, dtype, device)
+        elif isinstance(init, str) and init == "learned":
+            rest = self.rest if self.rest is not None else torch.zeros(B, n, 3, dtype=dtype, device=device)
+            q = learned_forward_start(robot, rest.expand(B, n, 3), n).to(dtype)
         elif isinstance(init, str):
-            raise ValueError(f"init of equilibrium must be None, 'straight', a Solution or a tensor, got {init!r}")
+            raise ValueError(
+                f"init of equilibrium must be None, 'straight', 'learned', a Solution or a tensor, got {init!r}"
+            )
         else:
             q = initial_quaternions(init, B, n, self.qb, dtype, device)
         warm = warm_multipliers(init, self.cyl, B, n, self.F_ref)
