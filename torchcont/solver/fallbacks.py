@@ -281,14 +281,38 @@ def energy(robot, sol: Solution, rest_curvature: Tensor | None = None) -> Tensor
 def stability_of(problem: RodProblem, sol: Solution, F_ref: Tensor, cyl, config: LMConfig, idx: Tensor,
                  backend: Backend):  # fmt: skip
     """(B',) stability of rows ``idx`` of ``sol`` (``problem``: the free problem of all rows; ``cyl``
-    the inflated obstacles or None), and the (Jd, Ju, Border) of the test."""
+    the inflated obstacles or None), and the (Jd, Ju, Border) of the test. Rows without a contact
+    that carries force skip the contact geometry (most rows of a batch, and its costliest part)."""
+    ftol = effective_force_tol(config.contact, sol.positions.dtype)
+    touching = None
+    if cyl is not None:
+        touching = (sol.contact_multipliers[idx] / F_ref[idx, None, None] > ftol).flatten(1).any(1)
+    if touching is None or bool(touching.all()) or not bool(touching.any()):
+        return _stability_rows(problem, sol, F_ref, cyl if touching is not None and touching.any() else None,
+                               ftol, idx, backend)  # fmt: skip
+    parts = (touching.nonzero().squeeze(1), (~touching).nonzero().squeeze(1))
+    groups = zip(parts, (cyl, None), strict=True)
+    done = [_stability_rows(problem, sol, F_ref, c, ftol, idx[p], backend) for p, c in groups]
+    m = max(b.C.shape[-1] for _, (_, _, b) in done)
+    (ok0, (Jd0, Ju0, b0)), _ = done
+    ok = ok0.new_empty(idx.numel())
+    Jd, Ju = Jd0.new_empty((idx.numel(),) + Jd0.shape[1:]), Ju0.new_empty((idx.numel(),) + Ju0.shape[1:])
+    C = b0.C.new_zeros((idx.numel(),) + b0.C.shape[1:-1] + (m,))
+    E = b0.E.new_full((idx.numel(), m), -1.0)  # padding: unused slots
+    for p, (ok_p, (Jd_p, Ju_p, b_p)) in zip(parts, done, strict=True):
+        ok[p], Jd[p], Ju[p] = ok_p, Jd_p, Ju_p
+        C[p, ..., : b_p.C.shape[-1]], E[p, : b_p.E.shape[-1]] = b_p.C, b_p.E
+    return ok, (Jd, Ju, stability.Border(C, E))
+
+
+def _stability_rows(problem: RodProblem, sol: Solution, F_ref: Tensor, cyl, ftol: float, idx: Tensor,
+                    backend: Backend):  # fmt: skip
     sub = problem.index(idx)
     if problem.formulation == "kkt":
         y_tip = -sol.tip_force[idx] / F_ref[idx, None]
     else:
         y_tip = sol.tip_force.new_zeros(idx.numel(), 0)
     lam = sol.contact_multipliers[idx] / F_ref[idx, None, None] if cyl is not None else None
-    ftol = effective_force_tol(config.contact, sol.positions.dtype)
     rows = None if cyl is None else cyl.index(idx)
     slots, state, tang, radius = stability.with_contacts(sub, sol.quaternions[idx], y_tip, lam, rows, ftol)
     compiled = backend.name == "compiled"
