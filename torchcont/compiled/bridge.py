@@ -71,6 +71,11 @@ def _array(x: Tensor, *shape: int) -> np.ndarray:
     return np.array(x.detach().to(torch.float64).expand(*shape).numpy(), dtype=np.float64, order="C")
 
 
+def _view(x: Tensor) -> np.ndarray:
+    """x as a contiguous float64 numpy array, without a copy where it already is one (read-only inputs)."""
+    return np.ascontiguousarray(x.detach().to(torch.float64).numpy())
+
+
 def _inputs(problem: RodProblem, state: State):
     """The problem's arrays as float64 numpy copies (the kernels write q and y in place), the
     contact slots (B, M, ...) (M = 0 without contacts) and the frozen-branch flag."""
@@ -256,7 +261,7 @@ def positive_definite(problem: RodProblem, state: State) -> Tensor:
     problem) is positive definite (a block Cholesky whose pivots stay > 0)."""
     Jd, Ju = blocks(problem, state)[2:4]
     out = np.empty(Jd.shape[0], dtype=np.bool_)
-    run(positive_definite_batch, _array(Jd, *Jd.shape), _array(Ju, *Ju.shape), out)
+    run(positive_definite_batch, _view(Jd), _view(Ju), out)
     return torch.from_numpy(out).to(state.q.device)
 
 
@@ -264,5 +269,5 @@ def restricted_positive_definite(Jd: Tensor, Ju: Tensor, C: Tensor, E: Tensor) -
     """(B,) bool: :func:`torchcont.solver.stability.inertia_test` compiled (blocks Jd, Ju (B, n, 3, 3),
     border C (B, n, 3, m), its diagonal E (B, m))."""
     out = np.empty(Jd.shape[0], dtype=np.bool_)
-    run(restricted_pd_batch, *(_array(x, *x.shape) for x in (Jd, Ju, C, E)), out)
+    run(restricted_pd_batch, *(_view(x) for x in (Jd, Ju, C, E)), out)
     return torch.from_numpy(out).to(Jd.device)
