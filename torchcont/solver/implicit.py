@@ -200,6 +200,19 @@ class _Inputs:
     rest: Tensor | None = None  # (B, n, 3) ω0·L
     cyl: Cylinders | None = None  # non-dimensional, relative to the base, inflated
 
+    def problem(self) -> RodProblem:
+        """The free problem (no contact slots) of these inputs."""
+        return RodProblem(
+            formulation=self.formulation,
+            n=self.n,
+            stiffness=self.stiffness,
+            gravity_forces=self.gravity_forces,
+            target=self.target,
+            tip_force=self.tip_force,
+            tip_moment=self.tip_moment,
+            rest_curvature=self.rest,
+        )
+
 
 def _robot_inputs(robot: Robot, B: int, dtype, device):
     tensors = robot.tensors if isinstance(robot, TensorRobot) else {}
@@ -407,16 +420,7 @@ class _Residual:
         inp = inp or self.inp
         _, y, f = self.split(z)
         q = self.quaternions(z) if inp is self.inp else self._with_q0(z, inp)
-        problem = RodProblem(
-            formulation=inp.formulation,
-            n=inp.n,
-            stiffness=inp.stiffness,
-            gravity_forces=inp.gravity_forces,
-            target=inp.target,
-            tip_force=inp.tip_force,
-            tip_moment=inp.tip_moment,
-            rest_curvature=inp.rest,
-        )
+        problem = inp.problem()
         state = State(q, y)
         forces = problem.element_forces(state)
         extras = None
@@ -449,16 +453,7 @@ class _Residual:
         delta, y, f = self.split(z0)
         q = self.quaternions(z0)
         B = q.shape[0]
-        problem = RodProblem(
-            formulation=inp.formulation,
-            n=n,
-            stiffness=inp.stiffness,
-            gravity_forces=inp.gravity_forces,
-            target=inp.target,
-            tip_force=inp.tip_force,
-            tip_moment=inp.tip_moment,
-            rest_curvature=inp.rest,
-        )
+        problem = inp.problem()
         if not M:
             return banded.to_dense(_free_jacobian(problem, State(q, y)))
         on = self.con.on
