@@ -658,3 +658,14 @@ def test_settings_are_packed_by_name():
     assert (layout.CONVERGED, layout.STALLED, layout.NOT_RUN) == (Status.CONVERGED, Status.STALLED, Status.NOT_RUN)
     with pytest.raises(KeyError, match="no value for the kernel setting 'nope'"):
         bridge._pack(("nope",), np.float64, cfg)
+
+
+def test_compiled_positions_equal_the_model_positions():
+    from torchcont.compiled import bridge
+    from torchcont.model import rod
+
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(16, 21, 4, dtype=torch.float64, generator=g)
+    q = q / q.norm(dim=-1, keepdim=True)
+    base = torch.tensor([1.0, -2.0, 3.0], dtype=torch.float64)
+    assert torch.allclose(bridge.positions(q, 50.0, base), rod.positions(q, 50.0, base), atol=1e-12, rtol=0)

@@ -151,6 +151,14 @@ def positions(q, lr, d, pos):
 
 
 @njit(parallel=True, **JIT)
+def positions_batch(q, lr, pos):
+    """rod.positions of every sample relative to its base: q (B, n+1, 4) → pos (B, n+1, 3)."""
+    for b in prange(q.shape[0]):
+        d = np.empty((q.shape[1] - 1, 3))
+        positions(q[b], lr, d, pos[b])
+
+
+@njit(parallel=True, **JIT)
 def evaluate_batch(q, y, D, gforces, target, w0, contacts, hessian, Fn, Ft, Jd, Ju, Jt, Jc, cslope):
     W, N, off, lam, inv_rho, frz_mode, frz = contacts
     M = off.shape[1]

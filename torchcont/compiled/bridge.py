@@ -26,7 +26,7 @@ from ..solver.contact import SEGMENT_END, ContactResult, effective_force_tol, in
 from ..solver.lm import ENERGY_PROGRESS, ENERGY_SLACK, LMResult
 from ..solver.residuals import RodProblem, State
 from . import layout
-from .assembly import evaluate_batch
+from .assembly import evaluate_batch, positions_batch
 from .contact import contact_batch
 from .lm import solve_batch
 from .steps import positive_definite_batch, restricted_pd_batch
@@ -254,6 +254,14 @@ def blocks(problem: RodProblem, state: State, jacobian: bool = True) -> tuple[Te
     Jc, slope = np.zeros((B, n, M, 3)), np.zeros((B, M))
     run(evaluate_batch, *arrays, jacobian, Fn, Ft, Jd, Ju, Jt, Jc, slope)
     return tuple(torch.from_numpy(x) for x in (Fn, Ft, Jd, Ju, Jt, Jc, slope))
+
+
+def positions(q: Tensor, element_length: float, base_position: Tensor) -> Tensor:
+    """:func:`torchcont.model.rod.positions` compiled (CPU): node positions (B, n+1, 3), mm."""
+    qn = _view(q)
+    out = np.empty((q.shape[0], q.shape[1], 3))
+    run(positions_batch, qn, float(element_length), out)
+    return torch.from_numpy(out).to(q.dtype) + base_position.to(q.dtype).expand(q.shape[0], 3)[:, None, :]
 
 
 def positive_definite(problem: RodProblem, state: State) -> Tensor:

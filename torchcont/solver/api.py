@@ -193,7 +193,7 @@ def solve(
         contact = run.solve_contact(
             case.problem, start.result, case.cyl, config, loop, case.feasible, L, start.multipliers
         )
-        sol = case.finish(robot, contact.result, contact, t0)
+        sol = case.finish(robot, contact.result, contact, t0, run)
         fallbacks.cold_restart(sol, case.feasible, config, resolve)
     else:
         free_config = config.for_warm_start() if start.near else config
@@ -204,7 +204,7 @@ def solve(
         if case.cyl is not None:  # Table 2: the free solution first, then the interference loop
             contact = run.solve_contact(case.problem, result, case.cyl, config, config.contact, case.feasible, L)
             result = contact.result
-        sol = case.finish(robot, result, contact, t0)
+        sol = case.finish(robot, result, contact, t0, run)
         if case.cyl is not None and _fallback:
             fallbacks.contact_retries(sol, case.feasible, config, resolve)
             fallbacks.contact_ray_continuation(sol, case.feasible, P, case.base, L, config, resolve)
@@ -335,9 +335,9 @@ class _Inverse:
         warm = warm_multipliers(init, self.cyl, B, n, self.F_ref)
         return _Start(_unsolved(State(q, y)), warm, near=predicted or isinstance(init, Solution), predicted=predicted)
 
-    def finish(self, robot: Robot, result: LMResult, contact: Any, t0: float) -> Solution:
+    def finish(self, robot: Robot, result: LMResult, contact: Any, t0: float, run: backends.Backend) -> Solution:
         result.status[~self.feasible] = int(Status.INFEASIBLE)
-        return finish(robot, self.problem, result, self.base, self.F_ref, self.P, None, t0, contact)
+        return finish(robot, self.problem, result, self.base, self.F_ref, self.P, None, t0, contact, run.positions)
 
 
 @_without_autograd
@@ -397,7 +397,7 @@ def equilibrium(
         contact = run.solve_contact(
             case.problem, start.result, case.cyl, config, config.contact, case.feasible, L, start.multipliers
         )
-        sol = case.finish(robot, contact.result, contact, t0)
+        sol = case.finish(robot, contact.result, contact, t0, run)
         fallbacks.cold_restart(sol, case.feasible, config, resolve)
         if case.problem.conservative:
             fallbacks.mark_unstable(case.problem, sol, case.F_ref, case.cyl, config, run)
@@ -413,7 +413,7 @@ def equilibrium(
     if case.cyl is not None:
         contact = run.solve_contact(case.problem, result, case.cyl, config, config.contact, case.feasible, L)
         result = contact.result
-    sol = case.finish(robot, result, contact, t0)
+    sol = case.finish(robot, result, contact, t0, run)
     if case.cyl is not None and case.problem.conservative:
         fallbacks.mark_unstable(case.problem, sol, case.F_ref, case.cyl, config, run)
     return sol
@@ -506,9 +506,9 @@ class _Forward:
         warm = warm_multipliers(init, self.cyl, B, n, self.F_ref)
         return _Start(_unsolved(State(q, q.new_zeros(B, 0))), warm)
 
-    def finish(self, robot: Robot, result: LMResult, contact: Any, t0: float) -> Solution:
+    def finish(self, robot: Robot, result: LMResult, contact: Any, t0: float, run: backends.Backend) -> Solution:
         result.status[~self.feasible] = int(Status.INFEASIBLE)
-        return finish(robot, self.problem, result, self.base, self.F_ref, None, self.f, t0, contact)
+        return finish(robot, self.problem, result, self.base, self.F_ref, None, self.f, t0, contact, run.positions)
 
 
 def _baseline(model, robot, targets, n_elements, obstacles, init, formulation, config, rest_curvature, backend):

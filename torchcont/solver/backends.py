@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from ..compiled import bridge
+from ..model import rod
 from . import banded, contact, lm
 from .residuals import RodProblem, State
 
@@ -24,12 +25,14 @@ class Backend:
         levenberg_marquardt: as :func:`torchcont.solver.lm.levenberg_marquardt`.
         solve_contact: as :func:`torchcont.solver.contact.solve_contact`.
         positive_definite: (problem, state) → (B,) bool, the problem's (symmetric) Jacobian is positive definite.
+        positions: as :func:`torchcont.model.rod.positions` (the answer's node positions).
     """
 
     name: str
     levenberg_marquardt: Callable[..., lm.LMResult]
     solve_contact: Callable[..., contact.ContactResult]
     positive_definite: Callable[[RodProblem, State], Tensor]
+    positions: Callable[[Tensor, float, Tensor], Tensor]
 
 
 def _positive_definite(problem: RodProblem, state: State) -> Tensor:
@@ -38,8 +41,10 @@ def _positive_definite(problem: RodProblem, state: State) -> Tensor:
     return ~failed
 
 
-TORCH = Backend("torch", lm.levenberg_marquardt, contact.solve_contact, _positive_definite)
-COMPILED = Backend("compiled", bridge.levenberg_marquardt, bridge.solve_contact, bridge.positive_definite)
+TORCH = Backend("torch", lm.levenberg_marquardt, contact.solve_contact, _positive_definite, rod.positions)
+COMPILED = Backend(
+    "compiled", bridge.levenberg_marquardt, bridge.solve_contact, bridge.positive_definite, bridge.positions
+)
 
 
 def select(

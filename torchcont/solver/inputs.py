@@ -161,12 +161,14 @@ def finish(
     tip_force: Tensor | None,
     t0: float,
     contact: ContactResult | None = None,
+    positions=rod.positions,
 ) -> Solution:
-    """The Solution (mm, N) of a non-dimensional result; ``t0``: the start of the solve (perf_counter)."""
+    """The Solution (mm, N) of a non-dimensional result; ``t0``: the start of the solve (perf_counter);
+    ``positions``: the backend's :func:`torchcont.model.rod.positions`."""
     L = robot.length
     n = problem.n
     q = result.state.q
-    pos = rod.positions(q, L / n, base)
+    pos = positions(q, L / n, base)
     B = q.shape[0]
     if problem.formulation == "kkt":
         tip_force = -result.state.y[:, :3] * F_ref[:, None]
