@@ -576,9 +576,9 @@ def test_close_closes_the_port_even_if_its_stop_is_interrupted():
         with pytest.raises(KeyboardInterrupt):
             dev.close()
         assert dev._port is None and dev._hb_thread is None
-        from torchcont.hardware import driver
+        from torchcont.hardware import session
 
-        assert dev not in driver._OPEN_DEVICES  # nothing left for the exit hook
+        assert dev not in session._OPEN_DEVICES  # nothing left for the exit hook
 
 
 # -- a lossy link (Bluetooth), schedules in a row, one owner ------------------------------------------
