@@ -52,3 +52,13 @@ def test_targets_at_exactly_the_length_get_a_status_and_no_nan(dtype):
     assert torch.isfinite(sol.tip_force).all() and torch.isfinite(sol.positions).all()
     assert sol.status[0] == tc.Status.CONVERGED
     assert not sol.converged[1:].any()  # no finite tip force holds them: a status, not CONVERGED
+
+
+def test_ragged_huge_and_zero_d_entries():
+    with pytest.raises(TypeError, match="rectangular"):
+        tc.solve(ROBOT, [[300, 0, -800], [0, 0]], 4)
+    with pytest.raises(ValueError, match="out of the float64 range"):
+        tc.solve(ROBOT, [[10**400, 0, -800]], 4)
+    a = tc.solve(ROBOT, [[torch.tensor(300.0), 0, np.float64(-800.0)]], 4)
+    b = tc.solve(ROBOT, [[300.0, 0.0, -800.0]], 4)
+    assert torch.equal(a.positions, b.positions)

@@ -77,3 +77,7 @@ def test_robots_whose_scales_overflow_are_refused_at_construction(kw, scale):
     # ZeroDivisionError); now the Robot itself says which scale is out of range
     with pytest.raises(ValueError, match=f"out of range: {scale} ="):
         tc.Robot(**kw)
+
+
+def test_a_negligible_weight_is_accepted_like_none():
+    assert tc.Robot(weight_per_length=1e-250).weight_per_length == 1e-250

@@ -127,14 +127,15 @@ class Robot:
             "EI/L²": lambda: EI / (L * L),
             "GJ/EI": lambda: GJ / EI,
             "d/L": lambda: max(self.diameter, self.rod_diameter) / L,
-            "f_g·L³/EI": lambda: w * L**3 / EI if w else 1.0,
+            "f_g·L³/EI": lambda: w * L**3 / EI,
         }
+        small_ok = {"f_g·L³/EI"}  # a negligible weight is as good as none
         for name, scale in scales.items():
             try:
                 value = scale()
             except (OverflowError, ZeroDivisionError):
                 value = math.inf
-            if not (math.isfinite(value) and 1e-200 <= value <= 1e200):
+            if not (math.isfinite(value) and (1e-200 <= value or name in small_ok) and value <= 1e200):
                 raise ValueError(
                     f"Robot parameters out of range: {name} = {value:.3g}, the solver needs its scales in "
                     f"1e-200..1e200 (length={L!r}, rod_diameter={self.rod_diameter!r}, EI={EI!r}, GJ={GJ!r})"

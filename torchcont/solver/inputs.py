@@ -44,22 +44,23 @@ def as_tensor(x: Any, name: str, dtype=None, device=None) -> Tensor:
 
 
 def _numbers(x: Any, name: str) -> np.ndarray:
-    """A float64 array of ``x``; strings ("300"), booleans and other objects are refused, also inside lists."""
+    """A float64 array of ``x``; strings ("300"), booleans, None and ragged nesting are refused, also
+    inside lists (0-d tensors and arrays in a list are numbers)."""
     if not isinstance(x, np.ndarray):
-        try:
-            items = np.asarray(x, dtype=object)
-        except ValueError as exc:  # ragged nesting
-            raise TypeError(f"{name} must be a tensor or an array of numbers: {exc}") from None
+        items = np.asarray(x, dtype=object)
         for v in items.flat:
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)):
+            if isinstance(v, (list, tuple)):
+                raise TypeError(f"{name} must be a rectangular array of numbers (rows of different lengths)")
+            zero_d = isinstance(v, (np.ndarray, Tensor)) and v.ndim == 0 and v.dtype not in (np.bool_, torch.bool)
+            if isinstance(v, (bool, np.bool_)) or not (isinstance(v, (int, float, np.number)) or zero_d):
                 raise TypeError(f"{name} must hold numbers, got {type(v).__name__} {v!r:.30}")
-        x = np.asarray(x)
+        try:
+            return np.array([float(v) for v in items.flat], dtype=np.float64).reshape(items.shape)
+        except OverflowError:
+            raise ValueError(f"{name} must be finite, got a number out of the float64 range") from None
     if x.dtype.kind not in "iuf":
         raise TypeError(f"{name} must hold numbers, got an array of {x.dtype}")
-    try:
-        return x.astype(np.float64)
-    except OverflowError:
-        raise ValueError(f"{name} must be finite, got a number out of the float64 range") from None
+    return x.astype(np.float64)
 
 
 def check_batch(t: Tensor, name: str, trailing: tuple, B: int | None) -> Tensor:
