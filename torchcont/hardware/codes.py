@@ -41,8 +41,10 @@ class MsgType(enum.IntEnum):
     STATUS = 0x07
     STOP = 0x08
     HEARTBEAT = 0x09
+    TRACKER = 0x0A
     HELLO_REPLY = 0x81
     STATUS_REPLY = 0x87
+    TRACKER_REPLY = 0x8A
     ACK = 0x90
     NAK = 0x91
 
@@ -110,6 +112,12 @@ FLAG_OWNER = 0x20  # ... and it is the session that asked
 # HELLO_REPLY flags
 CAP_LENGTHS_SENSED = 0x01
 CAP_PROGRESS_RETAINED = 0x02  # the progress journal survives a reset (backup SRAM)
+CAP_TRACKER = 0x04  # a tip tracker answers TRACKER (docs/protocol.md §4); without it: NAK UNKNOWN_TYPE
+# TRACKER flags and TRACKER_REPLY status
+TRACKER_MARKERS = 0x01  # also report the marker positions
+TRACKER_VALID = 0x01  # the sample holds a position (clear: the tracker lost the tip, a dropout)
+TRACKER_UNIT_MM = 0.01  # positions are i32 in units of 0.01 mm
+MAX_MARKERS = 40  # (512 − 22) // 12 marker positions fit a payload
 # STOP flags
 STOP_RELEASE = 0x01  # also disarm the watchdog and end the session (the host is leaving)
 

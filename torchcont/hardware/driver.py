@@ -39,6 +39,7 @@ Example (against the simulator):
 
 from __future__ import annotations
 
+from . import protocol as P
 from .codes import MsgType
 from .errors import (
     DeviceError,
@@ -83,6 +84,21 @@ class Device(ScheduleRunner, Session):
         ValueError: on construction, for an argument out of range (nothing is sent).
         PortError: if the port cannot be opened. NoAnswer: if the device never answers HELLO.
     """
+
+    def tracker(self, markers: bool = False) -> P.TrackerReply:
+        """TRACKER: the tracker's latest tip sample (and marker positions if ``markers``), read-only.
+
+        Check ``valid`` (a dropout carries no position) and ``sample_ms`` against ``now_ms`` (its age on
+        the device clock, the tracker's latency).
+
+        Raises:
+            DeviceError: the device has no tracker (HELLO_REPLY flags bit 2 clear), or it is not open.
+        """
+        if self.info is None:
+            raise DeviceError(f"device {self.url} is not open (use `with Device(url) as dev:`)")
+        if not self.info.flags & P.CAP_TRACKER:
+            raise DeviceError(f"device {self.url} has no tracker (HELLO_REPLY flags bit 2 is clear)")
+        return self._request(P.Tracker(P.TRACKER_MARKERS if markers else 0), P.TrackerReply)
 
 
 LowerComputer = Device  # the paper's name for the STM32 side

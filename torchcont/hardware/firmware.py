@@ -126,6 +126,12 @@ class Firmware:
         time_scale: physics runs this many times faster than the wall clock.
         faults: only ``reboot_at`` is used here (the link faults live in :class:`SimulatedDevice`).
         now: wall time of power-on, s (``time.monotonic()``).
+        tracker: a tip tracker answering TRACKER (``sample(firmware, now_ms, markers) -> TrackerReply``,
+            e.g. :class:`torchcont.hardware.plant.SimulatedTracker`); None: TRACKER is NAK UNKNOWN_TYPE.
+
+    An airbag model with ``opening(airbag)`` (e.g. :class:`torchcont.hardware.plant.PlantAirbags`) is
+    asked for a token at each valve opening and answers ``length_after(length, action, ms, airbag, token)``:
+    airbags that differ from each other and from one opening to the next.
     """
 
     def __init__(
@@ -135,11 +141,14 @@ class Firmware:
         time_scale: float = 1.0,
         faults: Faults | None = None,
         now: float | None = None,
+        tracker=None,
     ):
         if not (math.isfinite(time_scale) and time_scale > 0):
             raise ValueError(f"time_scale must be a finite number > 0, got {time_scale}")
         self.config = config or DeviceConfig()
         self.model = airbag_model if airbag_model is not None else AirbagModel()
+        self.tracker = tracker
+        self._tokens = hasattr(self.model, "opening")
         self.time_scale = float(time_scale)
         self.t0 = time.monotonic() if now is None else now
         c = self.config
@@ -159,6 +168,9 @@ class Firmware:
         self.requests: collections.Counter = collections.Counter()  # processed (not cached) requests by type
         self.refused: collections.Counter = collections.Counter()  # NOT_OWNER refusals by request type
         self.heartbeats = 0  # HEARTBEATs from the owner
+        # (physics ms, lengths) whenever the lengths moved: what a tracker with a latency sees
+        self.history: collections.deque[tuple[float, tuple[float, ...]]] = collections.deque(maxlen=4096)
+        self.history.append((0.0, tuple(self.lengths)))
         self.boots: list[float] = []
         self._boot(now=self.t0, first=True)
 
@@ -251,9 +263,14 @@ class Firmware:
         for a, v in self.open.items():
             pulse = self._pulse[a]
             pulse[1] += dt  # from the valve's opening: exact for models with a dead time too
-            self.lengths[a] = float(self.model.length_after(pulse[0], v.action, pulse[1]))
+            if self._tokens:
+                self.lengths[a] = float(self.model.length_after(pulse[0], v.action, pulse[1], a, pulse[2]))
+            else:
+                self.lengths[a] = float(self.model.length_after(pulse[0], v.action, pulse[1]))
             if self.kind == "schedule":
                 self.open_ms[(self.journal[0], self.cur, a, int(v))] += dt
+        if self.open:
+            self.history.append((self.phys_ms + dt, tuple(self.lengths)))
         if self.kind == "schedule":
             self.journal[2] = self.elapsed + dt
 
@@ -299,7 +316,8 @@ class Firmware:
         for p in self.program[self.cur].pulses:
             if p.open_ms > self.elapsed:
                 self.open[p.airbag] = Valve(p.valve)
-                self._pulse[p.airbag] = [self.lengths[p.airbag], 0.0]
+                token = self.model.opening(p.airbag) if self._tokens else None
+                self._pulse[p.airbag] = [self.lengths[p.airbag], 0.0, token]
 
     def _start(self, program: list[WireStep], kind: str, first: int, elapsed: float) -> None:
         self.program, self.kind, self.cur = program, kind, first
@@ -385,7 +403,7 @@ class Firmware:
         # a frame from another session is refused unless it only reads (STATUS), claims a free device
         # (HELLO), or stops one nobody holds; it feeds nothing and never touches the owner's cache
         leased = self.lease_left_ms(now) > 0
-        allowed = isinstance(msg, (P.Hello, P.Status)) or (isinstance(msg, P.Stop) and not leased)
+        allowed = isinstance(msg, (P.Hello, P.Status, P.Tracker)) or (isinstance(msg, P.Stop) and not leased)
         if not is_owner and not allowed:
             self.refused[t.name] += 1
             detail = min(math.ceil(round(self.lease_left_ms(now), 6)), P.U16_MAX)
@@ -441,6 +459,7 @@ class Firmware:
                 if not P.is_fault(int(self.state)):
                     self.state = DeviceState.READY if self.committed else DeviceState.IDLE
             caps = (P.CAP_LENGTHS_SENSED if c.sense_lengths else 0) | P.CAP_PROGRESS_RETAINED
+            caps |= P.CAP_TRACKER if self.tracker is not None else 0
             return P.HelloReply(
                 P.PROTOCOL_VERSION,
                 *FIRMWARE_VERSION,
@@ -525,6 +544,10 @@ class Firmware:
             return self._ack(msg)
         if isinstance(msg, P.Status):
             return self.status(session, now)
+        if isinstance(msg, P.Tracker):  # read-only, like STATUS; a device without a tracker does not know it
+            if self.tracker is None:
+                return self._nak(t, NakReason.UNKNOWN_TYPE)
+            return self.tracker.sample(self, self.phys_ms, bool(msg.flags & P.TRACKER_MARKERS))
         if isinstance(msg, P.Stop):
             self._abort()  # valves closed before the ACK is built
             if self.state in (DeviceState.RUNNING, DeviceState.WATCHDOG):
@@ -575,6 +598,13 @@ class Firmware:
             deflate,
             tuple(self.lengths) if self.config.sense_lengths else (),
         )
+
+    def lengths_at(self, phys_ms: float) -> tuple[float, ...]:
+        """The airbag lengths at physics time ``phys_ms`` (the latest recorded at or before it), mm."""
+        for t, lengths in reversed(self.history):
+            if t <= phys_ms:
+                return lengths
+        return self.history[0][1]
 
     # -- for tests ------------------------------------------------------------------------------
     def completed_steps(self, run_id: int) -> list[int]:

@@ -13,8 +13,11 @@ from typing import ClassVar
 
 from .codes import (
     FIELD_MAX,
+    MAX_MARKERS,
     MAX_PAYLOAD,
     PROTOCOL_VERSION,
+    TRACKER_UNIT_MM,
+    TRACKER_VALID,
     U8_MAX,
     U16_MAX,
     DeviceState,
@@ -302,6 +305,75 @@ class Heartbeat(Message):
 
 
 @dataclasses.dataclass(frozen=True)
+class Tracker(Message):
+    """Host → device: the latest tip sample of the tracker (``flags`` bit 0: with the markers). Read-only."""
+
+    TYPE: ClassVar[MsgType] = MsgType.TRACKER
+    FORMAT: ClassVar[str] = "<B"
+    flags: int = 0
+
+
+_I32 = 0x7FFF_FFFF
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerReply(Message):
+    """Device → host: one tracker sample, its device timestamps and whether it is valid.
+
+    Attributes:
+        status: bit 0 :data:`TRACKER_VALID` (clear: a dropout, the position fields are 0).
+        boot_counter: the device's boot counter.
+        sample_ms: device clock when the sample was taken (the tracker's latency before ``now_ms``), ms.
+        now_ms: device clock when the reply was built, ms (u32, wraps after 49.7 days).
+        tip_mm: (x, y, z) tip position, mm, world frame, carried as i32 in 0.01 mm.
+        markers_mm: marker positions, mm (empty unless asked for), each as the tip.
+    """
+
+    TYPE: ClassVar[MsgType] = MsgType.TRACKER_REPLY
+    HEAD: ClassVar[str] = "<BBIIIiii"
+    status: int
+    boot_counter: int
+    sample_ms: int
+    now_ms: int
+    tip_mm: tuple[float, float, float]
+    markers_mm: tuple[tuple[float, float, float], ...] = ()
+
+    @property
+    def valid(self) -> bool:
+        return bool(self.status & TRACKER_VALID)
+
+    def pack_payload(self) -> bytes:
+        check_int("TRACKER_REPLY status", self.status, 0, U8_MAX)
+        check_int("TRACKER_REPLY markers", len(self.markers_mm), 0, MAX_MARKERS)
+        for name in ("boot_counter", "sample_ms", "now_ms"):
+            check_int(f"TRACKER_REPLY {name}", getattr(self, name), 0, FIELD_MAX["I"])
+        units = []
+        for p in (self.tip_mm, *self.markers_mm):
+            if len(p) != 3:
+                raise ValueError(f"TRACKER_REPLY positions need 3 coordinates, got {len(p)}")
+            for x in p:
+                v = round(x / TRACKER_UNIT_MM)
+                if not -_I32 <= v <= _I32:
+                    raise ValueError(f"TRACKER_REPLY coordinates must be within ±21474836.47 mm, got {x}")
+                units.append(v)
+        n = len(self.markers_mm)
+        head = struct.pack(self.HEAD, self.status, n, self.boot_counter, self.sample_ms, self.now_ms, *units[:3])
+        return head + struct.pack(f"<{3 * n}i", *units[3:])
+
+    @classmethod
+    def unpack_payload(cls, payload: bytes) -> TrackerReply:
+        size = struct.calcsize(cls.HEAD)
+        if len(payload) < size:
+            raise ProtocolError(f"TRACKER_REPLY payload shorter than {size} bytes", NakReason.BAD_LENGTH)
+        status, n, boot, sample, now, *tip = struct.unpack_from(cls.HEAD, payload)
+        if len(payload) != size + 12 * n:
+            raise ProtocolError(f"TRACKER_REPLY with {n} markers must be {size + 12 * n} bytes", NakReason.BAD_LENGTH)
+        flat = struct.unpack_from(f"<{3 * n}i", payload, size)
+        markers = tuple(tuple(v * TRACKER_UNIT_MM for v in flat[3 * k : 3 * k + 3]) for k in range(n))
+        return cls(status, boot, sample, now, tuple(v * TRACKER_UNIT_MM for v in tip), markers)
+
+
+@dataclasses.dataclass(frozen=True)
 class Ack(Message):
     """Device → host: request of type ``request_type`` done; the device's current boot counter."""
 
@@ -337,6 +409,8 @@ MESSAGES: dict[int, type[Message]] = {
         StatusReply,
         Stop,
         Heartbeat,
+        Tracker,
+        TrackerReply,
         Ack,
         Nak,
     )

@@ -70,7 +70,8 @@ class SimulatedDevice:
     Args:
         port: TCP port on 127.0.0.1 (0: any free port). Ignored with ``pty=True``.
         pty: serve on a pseudo-terminal instead (Linux/macOS); :attr:`url` is its path.
-        config, airbag_model, time_scale: see :class:`Firmware`.
+        config, airbag_model, time_scale, tracker: see :class:`Firmware` (a simulated robot and its
+            tracker: :func:`torchcont.hardware.plant.simulated_plant`).
         faults: link and device faults (seeded).
 
     Over TCP several clients may connect at once (as several hosts sharing one link): each gets the
@@ -88,9 +89,10 @@ class SimulatedDevice:
         airbag_model=None,
         time_scale: float = 1.0,
         faults: Faults | None = None,
+        tracker=None,
     ):
         self.faults = faults or Faults()
-        self.firmware = Firmware(config, airbag_model, time_scale, self.faults)
+        self.firmware = Firmware(config, airbag_model, time_scale, self.faults, tracker=tracker)
         self.lock = threading.RLock()
         self._rng = random.Random(self.faults.seed)
         self._clients: dict[object, _Client] = {}

@@ -1,0 +1,193 @@
+"""Controllers: (plant measurement, target, obstacles) → airbag lengths.
+
+:class:`ModelController` is the model-based one of docs/control.md: propose a start (the learned
+inverse model where a checkpoint matches the robot, n and obstacle count; else the previous
+waypoint's solution; else the solver's default), refine with the inverse solver (contact included),
+map the shape to airbag lengths (gravity compensated: the rest shape that sags into the solved one,
+``torchcont.actuation.airbag_lengths``), and correct for the measured error by re-solving for a target
+shifted by it. With ``gain=0`` it is the open loop: the model alone. Any object with the
+:class:`LengthController` interface can be run by :func:`torchcont.control.run_path` (a policy, e.g.).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+import torch
+
+
+@dataclasses.dataclass(frozen=True)
+class Measurement:
+    """What the tracker said after a move: the mean of a few fresh valid samples.
+
+    Attributes:
+        tip_mm: (3,) tip position, mm, world frame.
+        markers_mm: (M, 3) marker positions, mm (M = 0 without markers).
+        sample_ms: device time of the newest sample used, ms.
+        samples: how many samples were averaged.
+    """
+
+    tip_mm: np.ndarray
+    markers_mm: np.ndarray
+    sample_ms: int
+    samples: int
+
+
+class ControlStop(RuntimeError):
+    """The loop stopped on purpose, valves closed. ``reason``: tracking, unreachable, length_limit, driver, fault."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+class LengthController(Protocol):
+    """The interface :func:`torchcont.control.run_path` drives.
+
+    ``reset(lengths_mm)`` starts a path with the airbags at ``lengths_mm`` (30,); each call gets the
+    latest :class:`Measurement` (after the previous move; the robot at rest before the first), the
+    waypoint's target (3,) mm and the scene's cylinders, and returns the airbag lengths (30,) mm to
+    go to. Raise :class:`ControlStop` (reason ``unreachable`` or ``length_limit``) to stop safely.
+    """
+
+    def reset(self, lengths_mm: np.ndarray) -> None: ...
+
+    def __call__(self, measurement: Measurement, target: np.ndarray, obstacles: Sequence) -> np.ndarray: ...
+
+
+@dataclasses.dataclass
+class Command:
+    """The last command of a :class:`ModelController`, for the log.
+
+    Attributes:
+        target_mm: the (shifted) target the inverse model was solved for, (3,) mm.
+        lengths_mm: (30,) airbag lengths, mm.
+        contact_force_n: total contact force of the model's solution, N.
+        start: where the solve started ("learned", "previous", "default").
+        compute_ms: wall time of the call, ms (start, refine, lengths).
+        iterations: LM iterations of the solve.
+    """
+
+    target_mm: np.ndarray
+    lengths_mm: np.ndarray
+    contact_force_n: float
+    start: str
+    compute_ms: float
+    iterations: int
+
+
+class ModelController:
+    """Model-based control: learned start, inverse solve with contact, gravity-compensated lengths, correction.
+
+    Each measurement after a command for target T updates a target shift s ← s + gain·(T − measured
+    tip); the next command solves for target + s. The shift carries on to the next waypoint (the
+    model's error varies slowly over the workspace), so later waypoints start nearer. ``gain=0`` is the
+    open loop.
+
+    Args:
+        robot: the controller's model of the robot (e.g. ``torchcont.envs.airbag_reach.default_robot()``
+            or a calibrated one).
+        n_elements: n of the inverse model.
+        gain: correction gain in (0, 1] (1: shift by the whole measured error), or 0 for the open loop.
+        geometry: the airbag layout (``AirbagGeometry()`` when None).
+        max_shift_mm: largest accumulated shift, mm; a larger one means the model cannot reach the target.
+        config: :class:`torchcont.LMConfig` of the solves.
+
+    Example:
+        >>> from torchcont.envs.airbag_reach import default_robot
+        >>> c = ModelController(default_robot())
+        >>> c.reset(np.full(30, 67.5))
+        >>> lengths = c(None, np.array([200.0, 0.0, -900.0]), [])
+        >>> lengths.shape, bool(((lengths >= 35) & (lengths <= 100)).all())
+        ((30,), True)
+    """
+
+    def __init__(
+        self, robot, n_elements: int = 20, gain: float = 1.0, geometry=None, max_shift_mm: float = 150.0, config=None
+    ):
+        from ..actuation.geometry import AirbagGeometry
+
+        if not (isinstance(gain, (int, float)) and 0.0 <= gain <= 1.0):
+            raise ValueError(f"gain must be in [0, 1], got {gain!r}")
+        self.robot, self.n, self.gain = robot, int(n_elements), float(gain)
+        self.geometry = geometry or AirbagGeometry()
+        self.max_shift_mm, self.config = float(max_shift_mm), config
+        self.commands: list[Command] = []
+        self.reset(np.full(3 * robot.n_sections, self.geometry.neutral_length))
+
+    def reset(self, lengths_mm) -> None:
+        self.shift = np.zeros(3)
+        self._target: np.ndarray | None = None
+        self._solution = None
+        self._scene: tuple | None = None
+        self.last: Command | None = None
+
+    def _learned(self, obstacles) -> bool:
+        from ..warmstart import find_checkpoint
+
+        try:
+            find_checkpoint(self.robot, self.n, obstacles=len(obstacles), mode="inverse")
+        except ValueError:
+            return False
+        return True
+
+    def __call__(self, measurement: Measurement | None, target, obstacles: Sequence = ()) -> np.ndarray:
+        import torchcont as tc
+
+        from ..actuation.geometry import airbag_lengths
+
+        t0 = time.perf_counter()
+        target = np.asarray(target, dtype=float).reshape(3)
+        obstacles = tuple(obstacles)
+        if obstacles != self._scene:  # a new scene: the old solution's contacts do not apply
+            self._scene, self._solution = obstacles, None
+        if measurement is not None and self._target is not None and self.gain > 0:
+            self.shift = self.shift + self.gain * (self._target - np.asarray(measurement.tip_mm, dtype=float))
+            if np.linalg.norm(self.shift) > self.max_shift_mm:
+                raise ControlStop(
+                    "unreachable",
+                    f"the measured error needs a target shift of {np.linalg.norm(self.shift):.0f} mm "
+                    f"(> {self.max_shift_mm:.0f} mm): the model cannot bring the tip to {_fmt(target)}",
+                )
+        self._target = target
+        cmd = target + self.shift
+        P = torch.tensor(cmd[None], dtype=torch.float64)
+        if self._solution is not None:
+            start, init = "previous", self._solution
+        elif self._learned(obstacles):
+            start, init = "learned", "learned"
+        else:
+            start, init = "default", "auto"
+        sol = tc.solve(self.robot, P, self.n, obstacles=obstacles, init=init, config=self.config)
+        if not bool(sol.converged[0]) and start != "default":  # a bad start: once more from the default
+            start = "default"
+            sol = tc.solve(self.robot, P, self.n, obstacles=obstacles, config=self.config)
+        if not bool(sol.converged[0]):
+            raise ControlStop(
+                "unreachable",
+                f"the model finds no stable shape with its tip at {_fmt(cmd)} "
+                f"(status {tc.Status(int(sol.status[0])).name})",
+            )
+        al = airbag_lengths(self.robot, sol, self.geometry, mode="gravity_compensated")
+        lengths = al.lengths[0].reshape(-1).detach().cpu().numpy().astype(float)
+        if not bool(al.feasible[0]):
+            k = int(np.argmax(np.maximum(self.geometry.min_length - lengths, lengths - self.geometry.max_length)))
+            raise ControlStop(
+                "length_limit",
+                f"target {_fmt(cmd)} needs airbag {k} at {lengths[k]:.1f} mm, outside "
+                f"[{self.geometry.min_length:g}, {self.geometry.max_length:g}] mm",
+            )
+        self._solution = sol
+        force = float(sol.contact_forces[0].norm(dim=-1).sum())
+        its = int(sol.iterations[0])
+        self.last = Command(cmd, lengths, force, start, 1000.0 * (time.perf_counter() - t0), its)
+        self.commands.append(self.last)
+        return lengths
+
+
+def _fmt(p) -> str:
+    return "(" + ", ".join(f"{float(v):.1f}" for v in p) + ") mm"

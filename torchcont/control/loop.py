@@ -1,0 +1,286 @@
+"""The closed loop on the device: command, schedule, execute, measure, correct; stop safely.
+
+:func:`run_path` drives a :class:`~torchcont.hardware.driver.Device` (the prototype, or the simulated
+plant of :func:`torchcont.hardware.plant.simulated_plant`) along a path of tip targets with any
+:class:`~torchcont.control.controller.LengthController`. Per waypoint: ask the controller for airbag
+lengths (35–100 mm), plan the valve schedule from where the airbags are believed to be
+(:func:`torchcont.actuation.build_schedule`, the device's limits), run it through the driver (each run
+a new run id: the device runs every step once), read the tracker, and repeat up to
+``max_corrections`` times while the measured error exceeds ``tolerance_mm``. Every step is one JSON
+object of the log. Any stop (tracking lost, unreachable target, length limit, driver or device
+fault) sends STOP, checks that every valve is closed, logs the stop and raises :class:`ControlStop`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from ..hardware.errors import DeviceError, DeviceFault
+from .controller import ControlStop, LengthController, Measurement
+
+
+@dataclasses.dataclass
+class PathResult:
+    """What :func:`run_path` did.
+
+    Attributes:
+        records: one dict per step (the JSON lines of the log), in order.
+        final_error_mm: (W,) measured |tip − target| after each waypoint's last move, mm.
+        true_error_mm: (W,) the same from the plant's true tip where ``truth`` was given (else NaN), mm.
+        compute_ms: (W,) controller compute of each waypoint's first command (start, refine, lengths,
+            schedule), ms.
+        correction_compute_ms: the same for every correction, ms.
+        runs: run ids of the schedules executed, in order.
+        lengths_mm: (30,) the airbag lengths the host believes in at the end, mm.
+    """
+
+    records: list[dict]
+    final_error_mm: np.ndarray
+    true_error_mm: np.ndarray
+    compute_ms: np.ndarray
+    correction_compute_ms: np.ndarray
+    runs: list[int]
+    lengths_mm: np.ndarray
+
+
+def _limits(device, timing):
+    from ..actuation.schedule import ScheduleLimits
+
+    info = device.info
+    return ScheduleLimits(
+        max_open_valves=info.max_open_valves,
+        min_pulse_ms=info.min_pulse_ms,
+        max_pulse_ms=info.max_pulse_ms,
+        min_length_mm=timing.min_length,
+        max_length_mm=timing.max_length,
+    )
+
+
+def measure(
+    device, samples: int = 3, lost_after: int = 10, poll_s: float = 0.002, markers: bool = False
+) -> Measurement:
+    """The mean of ``samples`` fresh valid tracker samples (taken after this call began).
+
+    A sample is fresh when its ``sample_ms`` is at or after the device clock of the first reply
+    (older ones predate the move, the tracker's latency); distinct samples are distinct
+    ``sample_ms``. ``lost_after`` invalid samples in a row (dropouts) is lost tracking.
+
+    Raises:
+        ControlStop: reason ``tracking`` (lost tracking).
+    """
+    first = device.tracker(markers)
+    since, seen, tips, marks, invalid = first.now_ms, set(), [], [], 0
+    reply = first
+    while len(tips) < samples:
+        if not reply.valid:
+            invalid += 1
+            if invalid >= lost_after:
+                raise ControlStop("tracking", f"tracking lost: {invalid} invalid tracker samples in a row")
+        else:
+            invalid = 0
+            if reply.sample_ms >= since and reply.sample_ms not in seen:
+                seen.add(reply.sample_ms)
+                tips.append(reply.tip_mm)
+                marks.append(reply.markers_mm)
+        if len(tips) < samples:
+            time.sleep(poll_s)
+            reply = device.tracker(markers)
+    m = np.asarray(marks, dtype=float).reshape(len(tips), -1, 3).mean(0) if marks and marks[0] else np.zeros((0, 3))
+    return Measurement(np.asarray(tips, dtype=float).mean(0), m, max(seen), len(tips))
+
+
+def _safe_stop(device) -> bool:
+    """STOP; True when a STATUS afterwards shows every valve closed (False if the device cannot tell)."""
+    try:
+        device.stop()
+        return bool(device.status().all_closed)
+    except DeviceError:
+        return False
+
+
+def run_path(
+    device,
+    controller: LengthController,
+    path,
+    obstacles: Sequence = (),
+    *,
+    max_corrections: int = 3,
+    tolerance_mm: float = 2.0,
+    samples: int = 3,
+    timing=None,
+    settle_ms: int = 200,
+    initial_lengths_mm=None,
+    log: Callable[[dict], None] | None = None,
+    truth: Callable[[], np.ndarray] | None = None,
+    lost_after: int = 10,
+) -> PathResult:
+    """Drive ``device`` along ``path`` with ``controller`` (see the module).
+
+    Args:
+        device: an open :class:`~torchcont.hardware.driver.Device` with a tracker (HELLO_REPLY flags bit 2).
+        controller: a :class:`LengthController` (:class:`ModelController`, a policy, ...).
+        path: (W, 3) tip targets, mm.
+        obstacles: the scene's :class:`~torchcont.Cylinder` list (given to the controller).
+        max_corrections: moves after the first per waypoint (0: open loop).
+        tolerance_mm: a waypoint is reached when the measured error is at most this, mm.
+        samples: tracker samples averaged per measurement.
+        timing: the host's :class:`~torchcont.actuation.TimingModel` (placeholders when None).
+        settle_ms: wait after each move, ms (device time).
+        initial_lengths_mm: (30,) where the airbags are at the start, mm (default: the neutral 67.5 mm,
+            where ``torchcont hw simulate`` and the plant power on).
+        log: called with every record (e.g. a JSON-lines writer).
+        truth: returns the true tip (3,) mm (a simulated plant's ``true_tip``), logged beside the measurement.
+        lost_after: invalid tracker samples in a row that mean lost tracking.
+
+    Returns:
+        :class:`PathResult`.
+
+    Raises:
+        ControlStop: after STOP (valves closed), with ``reason`` ``tracking``, ``unreachable``,
+            ``length_limit``, ``driver`` or ``fault``; its message is one line.
+        ValueError: a malformed path or argument (before anything moves).
+    """
+    from ..actuation.planning import build_schedule
+    from ..actuation.timing import TimingModel
+
+    targets = np.asarray(path, dtype=float)
+    if targets.ndim != 2 or targets.shape[1] != 3 or len(targets) == 0 or not np.isfinite(targets).all():
+        raise ValueError(f"path must be finite (W, 3) tip targets with W ≥ 1, got shape {targets.shape}")
+    if isinstance(max_corrections, bool) or not isinstance(max_corrections, int) or max_corrections < 0:
+        raise ValueError(f"max_corrections must be an integer ≥ 0, got {max_corrections!r}")
+    if not (isinstance(samples, int) and samples >= 1):
+        raise ValueError(f"samples must be an integer ≥ 1, got {samples!r}")
+    if device.info is None:
+        raise DeviceError(f"device {device.url} is not open")
+    timing = timing or TimingModel()
+    limits = _limits(device, timing)
+    n_airbags = device.info.n_airbags
+    belief = np.full(n_airbags, 67.5) if initial_lengths_mm is None else np.asarray(initial_lengths_mm, dtype=float)
+    if belief.shape != (n_airbags,):
+        raise ValueError(f"initial_lengths_mm must have {n_airbags} values, got shape {belief.shape}")
+    records: list[dict] = []
+    runs: list[int] = []
+    final, true_final, first_ms, corr_ms = [], [], [], []
+    t_start = time.monotonic()
+
+    def emit(rec: dict) -> None:
+        rec = {"t_s": round(time.monotonic() - t_start, 4), **rec}
+        records.append(rec)
+        if log is not None:
+            log(rec)
+
+    def stop(reason: str, message: str, **extra) -> ControlStop:
+        closed = _safe_stop(device)
+        emit({"event": "stop", "reason": reason, "message": message, "valves_closed": closed, **extra})
+        return ControlStop(reason, message)
+
+    controller.reset(belief.copy())
+    try:
+        m = measure(device, samples, lost_after)
+    except ControlStop as exc:
+        raise stop(exc.reason, str(exc)) from None
+    except DeviceFault as exc:
+        raise stop("fault", str(exc)) from None
+    except DeviceError as exc:
+        raise stop("driver", str(exc)) from None
+    emit({"event": "start", "tip_mm": m.tip_mm.tolist(), "lengths_mm": belief.tolist()})
+    for w, target in enumerate(targets):
+        for c in range(max_corrections + 1):
+            t0 = time.perf_counter()
+            try:
+                wanted = np.asarray(controller(m, target, obstacles), dtype=float).reshape(-1)
+                if wanted.shape != (n_airbags,) or not np.isfinite(wanted).all():
+                    raise ValueError(
+                        f"the controller returned lengths of shape {wanted.shape}, expected ({n_airbags},)"
+                    )
+                out = (wanted < limits.min_length_mm - 1e-9) | (wanted > limits.max_length_mm + 1e-9)
+                if out.any():
+                    k = int(np.flatnonzero(out)[0])
+                    raise ControlStop(
+                        "length_limit",
+                        f"airbag {k} asked for {wanted[k]:.2f} mm, outside "
+                        f"[{limits.min_length_mm:g}, {limits.max_length_mm:g}] mm",
+                    )
+                sched = build_schedule(np.stack([belief, wanted]), timing, limits, settle_ms=settle_ms)
+            except ControlStop as exc:
+                raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w) from None
+            compute = 1000.0 * (time.perf_counter() - t0)
+            (first_ms if c == 0 else corr_ms).append(compute)
+            expected = np.asarray(sched.steps[-1].lengths_mm) if sched.steps else belief
+            run = None
+            try:
+                if sched.steps:
+                    result = device.run(sched, progress=False, start_tolerance_mm=None)
+                    run = result.run_id
+                    runs.append(run)
+                belief = expected
+                m = measure(device, samples, lost_after)
+            except ControlStop as exc:
+                raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w) from None
+            except DeviceFault as exc:
+                raise stop("fault", f"waypoint {w}: {exc}", waypoint=w) from None
+            except DeviceError as exc:
+                raise stop("driver", f"waypoint {w}: {exc}", waypoint=w) from None
+            err = float(np.linalg.norm(m.tip_mm - target))
+            cmd = getattr(controller, "last", None)
+            rec = {
+                "event": "step",
+                "waypoint": w,
+                "correction": c,
+                "target_mm": target.tolist(),
+                "command_mm": None if cmd is None else np.asarray(cmd.target_mm).tolist(),
+                "lengths_mm": [round(float(x), 4) for x in wanted],
+                "expected_lengths_mm": [round(float(x), 4) for x in belief],
+                "run_id": run,
+                "steps": len(sched.steps),
+                "valve_ms": int(sched.total_ms),
+                "measured_mm": m.tip_mm.tolist(),
+                "error_mm": err,
+                "compute_ms": compute,
+                "contact_force_n": None if cmd is None else cmd.contact_force_n,
+                "start": None if cmd is None else cmd.start,
+            }
+            true_err = float("nan")
+            if truth is not None:
+                tip = np.asarray(truth(), dtype=float)
+                true_err = float(np.linalg.norm(tip - target))
+                rec["true_mm"], rec["true_error_mm"] = tip.tolist(), true_err
+            emit(rec)
+            if err <= tolerance_mm:
+                break
+        final.append(err)
+        true_final.append(true_err)
+    emit({"event": "done", "waypoints": len(targets), "runs": len(runs)})
+    return PathResult(
+        records=records,
+        final_error_mm=np.asarray(final),
+        true_error_mm=np.asarray(true_final),
+        compute_ms=np.asarray(first_ms),
+        correction_compute_ms=np.asarray(corr_ms),
+        runs=runs,
+        lengths_mm=belief,
+    )
+
+
+def jsonl_writer(path) -> tuple[Callable[[dict], None], Callable[[], None]]:
+    """A log function that appends each record as one JSON line to ``path``, and its close function."""
+    f = open(path, "w", encoding="utf-8")  # noqa: SIM115 - closed by the returned function
+
+    def write(rec: dict) -> None:
+        f.write(json.dumps(rec, allow_nan=False, default=_jsonable) + "\n")
+        f.flush()
+
+    return write, f.close
+
+
+def _jsonable(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
