@@ -57,7 +57,8 @@ class Leg:
 
 CONTROLLERS: dict[str, Leg] = {
     "open loop": Leg(lambda model, n: ModelController(model, n, gain=0.0), max_corrections=0),
-    "closed loop": Leg(lambda model, n: ModelController(model, n), max_corrections=3),
+    "closed loop (shift)": Leg(lambda model, n: ModelController(model, n, correction="shift"), max_corrections=3),
+    "closed loop (jacobian)": Leg(lambda model, n: ModelController(model, n, correction="jacobian"), max_corrections=3),
 }
 
 
@@ -116,7 +117,7 @@ def held_out_paths(P: int, W: int, mismatch: Mismatch, n: int = 20, seed: int = 
 
 def run_leg(name: str, leg: Leg, cases: list[Case], mismatch: Mismatch, time_scale: float, n: int = 20) -> dict:
     model = model_robot()
-    true_err, meas_err, compute, stops, records = [], [], [], [], []
+    true_err, meas_err, compute, cpu, stops, records = [], [], [], [], [], []
     t0 = time.perf_counter()
     for i, case in enumerate(cases):
         tracker = TrackerConfig(seed=SEED + i)
@@ -139,12 +140,14 @@ def run_leg(name: str, leg: Leg, cases: list[Case], mismatch: Mismatch, time_sca
         true_err += res.true_error_mm.tolist()
         meas_err += res.final_error_mm.tolist()
         compute += res.compute_ms.tolist()
+        cpu += res.compute_cpu_ms.tolist()
         records += [dict(r, path=i, obstacles=case.n_obstacles) for r in res.records if r["event"] == "step"]
     return {
         "name": name,
         "true_error_mm": np.asarray(true_err),
         "measured_error_mm": np.asarray(meas_err),
         "compute_ms": np.asarray(compute),
+        "compute_cpu_ms": np.asarray(cpu),
         "stops": stops,
         "records": records,
         "seconds": time.perf_counter() - t0,
@@ -158,15 +161,17 @@ def _pct(x: np.ndarray, q: float) -> float:
 def summary(legs: list[dict], L: float, cases: list[Case]) -> str:
     rows = [
         "| controller | waypoints | true final error median / p95 (mm) | % of L median / p95 | "
-        "measured median (mm) | compute per waypoint median / p95 (ms) | stops | wall (s) |",
-        "|---|---|---|---|---|---|---|---|",
+        "measured median (mm) | compute per waypoint, CPU median / p95 (ms) | wall median (ms) | stops | "
+        "benchmark wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for leg in legs:
         e, c = leg["true_error_mm"], leg["compute_ms"]
         rows.append(
             f"| {leg['name']} | {len(e)} | {_pct(e, 50):.2f} / {_pct(e, 95):.2f} | "
             f"{100 * _pct(e, 50) / L:.2f} / {100 * _pct(e, 95) / L:.2f} | {_pct(leg['measured_error_mm'], 50):.2f} | "
-            f"{_pct(c, 50):.2f} / {_pct(c, 95):.2f} | {len(leg['stops'])} | {leg['seconds']:.0f} |"
+            f"{_pct(leg['compute_cpu_ms'], 50):.2f} / {_pct(leg['compute_cpu_ms'], 95):.2f} | {_pct(c, 50):.2f} | "
+            f"{len(leg['stops'])} | {leg['seconds']:.0f} |"
         )
     return "\n".join(rows)
 

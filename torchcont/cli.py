@@ -1,4 +1,4 @@
-"""Command line: ``torchcont solve|reproduce|airbags|hw|dataset|rl|calibrate ...`` (``torchcont --help``)."""
+"""Command line: ``torchcont solve|reproduce|airbags|hw|control|dataset|rl|calibrate ...`` (``torchcont --help``)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from . import __version__, rl_cli
 from .actuation import cli as airbags_cli
 from .calibration import cli as calibrate_cli
 from .calibration.result import load_robot
+from .control import cli as control_cli
 from .data import cli as dataset_cli
 from .hardware import cli as hw_cli
 from .model.obstacles import PRESETS, Cylinder
@@ -29,6 +30,7 @@ _SUBCOMMANDS = {
     "reproduce": reproduce_cli,
     "airbags": airbags_cli,
     "hw": hw_cli,
+    "control": control_cli,
     "dataset": dataset_cli,
     "rl": rl_cli,
     "calibrate": calibrate_cli,

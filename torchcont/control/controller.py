@@ -29,12 +29,15 @@ class Measurement:
         markers_mm: (M, 3) marker positions, mm (M = 0 without markers).
         sample_ms: device time of the newest sample used, ms.
         samples: how many samples were averaged.
+        lengths_mm: (30,) the airbag lengths the host expects after the last move (its timing model's
+            prediction for the valve times sent; the prototype does not sense them), mm; None if unknown.
     """
 
     tip_mm: np.ndarray
     markers_mm: np.ndarray
     sample_ms: int
     samples: int
+    lengths_mm: np.ndarray | None = None
 
 
 class ControlStop(RuntimeError):
@@ -83,17 +86,30 @@ class Command:
 class ModelController:
     """Model-based control: learned start, inverse solve with contact, gravity-compensated lengths, correction.
 
-    Each measurement after a command for target T updates a target shift s ← s + gain·(T − measured
-    tip); the next command solves for target + s. The shift carries on to the next waypoint (the
-    model's error varies slowly over the workspace), so later waypoints start nearer. ``gain=0`` is the
-    open loop.
+    The first command of a waypoint solves the inverse model for the target plus a shift s, the
+    model's error as last measured (it carries on from waypoint to waypoint: the error of the model
+    varies slowly over the workspace). Each measurement after a command for target T corrects:
+
+    * ``correction="jacobian"`` (default): a step of the airbag lengths through the model's forward
+      map, Δℓ = argmin |J Δℓ − (T − measured)| (J = ∂tip/∂ℓ, 3 × 30, by finite differences of
+      ``tc.equilibrium`` with the obstacles), each airbag's tip motion weighted alike, and only airbags
+      whose move is at least one shortest valve pulse (``min_pulse_ms``): the airbags that do not
+      make the cut are dropped one by one and the step re-solved with the rest. Near the base one
+      pulse moves the tip by ~17 mm; the step uses the airbags near the tip, whose pulses move it by
+      ~1 mm (docs/control.md).
+    * ``correction="shift"``: re-solve the inverse model for T + s with s ← s + gain·(T − measured).
+
+    ``gain=0`` is the open loop (no correction, no shift).
 
     Args:
         robot: the controller's model of the robot (e.g. ``torchcont.envs.airbag_reach.default_robot()``
             or a calibrated one).
         n_elements: n of the inverse model.
-        gain: correction gain in (0, 1] (1: shift by the whole measured error), or 0 for the open loop.
+        gain: correction gain in (0, 1] (1: the whole measured error), or 0 for the open loop.
+        correction: "jacobian" or "shift" (above).
         geometry: the airbag layout (``AirbagGeometry()`` when None).
+        timing: the host's :class:`~torchcont.actuation.TimingModel` (placeholders when None) and
+        min_pulse_ms: the device's shortest pulse, ms: together the smallest move of each airbag.
         max_shift_mm: largest accumulated shift, mm; a larger one means the model cannot reach the target.
         config: :class:`torchcont.LMConfig` of the solves.
 
@@ -107,14 +123,28 @@ class ModelController:
     """
 
     def __init__(
-        self, robot, n_elements: int = 20, gain: float = 1.0, geometry=None, max_shift_mm: float = 150.0, config=None
+        self,
+        robot,
+        n_elements: int = 20,
+        gain: float = 1.0,
+        correction: str = "jacobian",
+        geometry=None,
+        timing=None,
+        min_pulse_ms: int = 20,
+        max_shift_mm: float = 150.0,
+        config=None,
     ):
         from ..actuation.geometry import AirbagGeometry
+        from ..actuation.timing import TimingModel
 
-        if not (isinstance(gain, (int, float)) and 0.0 <= gain <= 1.0):
+        if isinstance(gain, bool) or not (isinstance(gain, (int, float)) and 0.0 <= gain <= 1.0):
             raise ValueError(f"gain must be in [0, 1], got {gain!r}")
-        self.robot, self.n, self.gain = robot, int(n_elements), float(gain)
+        if correction not in ("jacobian", "shift"):
+            raise ValueError(f"correction must be 'jacobian' or 'shift', got {correction!r}")
+        self.robot, self.n, self.gain, self.correction = robot, int(n_elements), float(gain), correction
         self.geometry = geometry or AirbagGeometry()
+        self.timing = timing or TimingModel()
+        self.min_pulse_ms = int(min_pulse_ms)
         self.max_shift_mm, self.config = float(max_shift_mm), config
         self.commands: list[Command] = []
         self.reset(np.full(3 * robot.n_sections, self.geometry.neutral_length))
@@ -123,6 +153,8 @@ class ModelController:
         self.shift = np.zeros(3)
         self._target: np.ndarray | None = None
         self._solution = None
+        self._lengths: np.ndarray | None = None
+        self._applied = np.zeros(3)  # tip motion the Jacobian steps of this waypoint predicted, mm
         self._scene: tuple | None = None
         self.last: Command | None = None
 
@@ -136,25 +168,41 @@ class ModelController:
         return True
 
     def __call__(self, measurement: Measurement | None, target, obstacles: Sequence = ()) -> np.ndarray:
-        import torchcont as tc
-
-        from ..actuation.geometry import airbag_lengths
-
         t0 = time.perf_counter()
         target = np.asarray(target, dtype=float).reshape(3)
         obstacles = tuple(obstacles)
         if obstacles != self._scene:  # a new scene: the old solution's contacts do not apply
-            self._scene, self._solution = obstacles, None
+            self._scene, self._solution, self._lengths = obstacles, None, None
+        same = self._target is not None and np.array_equal(target, self._target)
         if measurement is not None and self._target is not None and self.gain > 0:
-            self.shift = self.shift + self.gain * (self._target - np.asarray(measurement.tip_mm, dtype=float))
+            err = self._target - np.asarray(measurement.tip_mm, dtype=float)
+            if same and self.correction == "jacobian" and self._lengths is not None:
+                if measurement.lengths_mm is not None:  # where the airbags went, not where they were sent
+                    self._lengths = np.asarray(measurement.lengths_mm, dtype=float)
+                step = self._jacobian_step(self.gain * err, obstacles)
+                if step is not None:
+                    lengths, moved, its = step
+                    self._applied = self._applied + moved
+                    return self._command(target + self.shift, lengths, "jacobian", its, t0)
+            # the error of the inverse command itself: the measurement less what the steps moved
+            self.shift = self.shift + self.gain * (err + self._applied)
+            self._applied = np.zeros(3)
             if np.linalg.norm(self.shift) > self.max_shift_mm:
                 raise ControlStop(
                     "unreachable",
                     f"the measured error needs a target shift of {np.linalg.norm(self.shift):.0f} mm "
                     f"(> {self.max_shift_mm:.0f} mm): the model cannot bring the tip to {_fmt(target)}",
                 )
+        elif not same:
+            self._applied = np.zeros(3)
         self._target = target
-        cmd = target + self.shift
+        return self._inverse(target + self.shift, obstacles, t0)
+
+    def _inverse(self, cmd: np.ndarray, obstacles: tuple, t0: float) -> np.ndarray:
+        import torchcont as tc
+
+        from ..actuation.geometry import airbag_lengths
+
         P = torch.tensor(cmd[None], dtype=torch.float64)
         if self._solution is not None:
             start, init = "previous", self._solution
@@ -182,11 +230,45 @@ class ModelController:
                 f"[{self.geometry.min_length:g}, {self.geometry.max_length:g}] mm",
             )
         self._solution = sol
-        force = float(sol.contact_forces[0].norm(dim=-1).sum())
-        its = int(sol.iterations[0])
-        self.last = Command(cmd, lengths, force, start, 1000.0 * (time.perf_counter() - t0), its)
+        return self._command(cmd, lengths, start, int(sol.iterations[0]), t0)
+
+    def _command(self, cmd, lengths: np.ndarray, start: str, its: int, t0: float) -> np.ndarray:
+        self._lengths = lengths
+        force = float(self._solution.contact_forces[0].norm(dim=-1).sum())
+        self.last = Command(np.asarray(cmd), lengths, force, start, 1000.0 * (time.perf_counter() - t0), its)
         self.commands.append(self.last)
         return lengths
+
+    def jacobian(self, lengths: np.ndarray, obstacles: Sequence = (), h: float = 0.05):
+        """∂tip/∂ℓ (3, 30), mm/mm, of the model's forward map at ``lengths`` (forward differences of
+        ``h`` mm, one batched ``tc.equilibrium`` with the obstacles), and the model's tip there (3,);
+        None where a solve did not converge."""
+        import torchcont as tc
+
+        from ..actuation.geometry import rest_curvature
+
+        k = len(lengths)
+        L = torch.tensor(lengths, dtype=torch.float64).repeat(k + 1, 1)
+        L[1:] += h * torch.eye(k, dtype=torch.float64)
+        w0 = rest_curvature(self.robot, L, self.n, self.geometry)
+        init = self._solution.index(torch.zeros(k + 1, dtype=torch.long)) if self._solution is not None else None
+        f = tc.equilibrium(self.robot, rest_curvature=w0, n_elements=self.n, obstacles=tuple(obstacles), init=init)
+        if not bool(f.converged.all()):
+            return None
+        tip = f.tip.detach().cpu().numpy()
+        return (tip[1:] - tip[0]).T / h, tip[0]
+
+    def _jacobian_step(self, err: np.ndarray, obstacles: tuple):
+        """The lengths after a Jacobian step towards ``err`` (see the class), the tip motion it predicts,
+        and its LM iterations; None where the model's forward solves fail (then the shift is used)."""
+        out = self.jacobian(self._lengths, obstacles)
+        if out is None:
+            return None
+        J, _ = out
+        lengths = self._lengths
+        d = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(3), err)  # the least-squares step of least length
+        new = np.clip(lengths + d, self.geometry.min_length, self.geometry.max_length)
+        return new, J @ (new - lengths), 0
 
 
 def _fmt(p) -> str:

@@ -33,8 +33,10 @@ class PathResult:
         final_error_mm: (W,) measured |tip − target| after each waypoint's last move, mm.
         true_error_mm: (W,) the same from the plant's true tip where ``truth`` was given (else NaN), mm.
         compute_ms: (W,) controller compute of each waypoint's first command (start, refine, lengths,
-            schedule), ms.
-        correction_compute_ms: the same for every correction, ms.
+            schedule), wall time, ms.
+        compute_cpu_ms: (W,) the same in CPU time of the calling thread (what other processes on a
+            shared machine do not inflate), ms.
+        correction_compute_ms: wall time of every correction, ms.
         runs: run ids of the schedules executed, in order.
         lengths_mm: (30,) the airbag lengths the host believes in at the end, mm.
     """
@@ -43,6 +45,7 @@ class PathResult:
     final_error_mm: np.ndarray
     true_error_mm: np.ndarray
     compute_ms: np.ndarray
+    compute_cpu_ms: np.ndarray
     correction_compute_ms: np.ndarray
     runs: list[int]
     lengths_mm: np.ndarray
@@ -92,6 +95,38 @@ def measure(
             reply = device.tracker(markers)
     m = np.asarray(marks, dtype=float).reshape(len(tips), -1, 3).mean(0) if marks and marks[0] else np.zeros((0, 3))
     return Measurement(np.asarray(tips, dtype=float).mean(0), m, max(seen), len(tips))
+
+
+def plan_move(belief, wanted, timing, limits, settle_ms: int = 200):
+    """The :class:`~torchcont.actuation.Schedule` from ``belief`` to ``wanted`` (30 lengths each, mm).
+
+    A move shorter than one shortest pulse cannot be made directly (``build_schedule`` drops it,
+    and near the base one such move of 0.5 mm is ~15 mm at the tip). Such an airbag first moves away
+    by 1.25 shortest pulses and then to ``wanted``: two pulses of at least the shortest each, whose
+    difference is the small move (to the ms of the timing model).
+    """
+    from ..actuation.planning import build_schedule
+
+    belief, wanted = np.asarray(belief, dtype=float), np.asarray(wanted, dtype=float)
+    k = len(belief)
+    t = np.full(k, float(limits.min_pulse_ms))
+    up = np.asarray(timing.length_after(belief, np.ones(k), t)) - belief
+    down = belief - np.asarray(timing.length_after(belief, -np.ones(k), t))
+    delta = wanted - belief
+    need = np.abs(delta) >= 0.05  # build_schedule's tolerance: smaller moves are not made at all
+    small = need & (np.abs(delta) < np.where(delta > 0, up, down))
+    rows = [belief]
+    if small.any():
+        away = 1.25 * np.maximum(up, down)
+        via = np.where(small, belief - np.sign(delta) * away, wanted)
+        lo, hi = limits.min_length_mm, limits.max_length_mm
+        # near a stroke end the airbag moves away on the other side first (overshooting the target)
+        flip = small & ((via < lo) | (via > hi))
+        via = np.where(flip, wanted + np.sign(delta) * away, via)
+        via = np.clip(via, lo, hi)
+        rows.append(via)
+    rows.append(wanted)
+    return build_schedule(np.stack(rows), timing, limits, settle_ms=settle_ms)
 
 
 def _safe_stop(device) -> bool:
@@ -145,7 +180,6 @@ def run_path(
             ``length_limit``, ``driver`` or ``fault``; its message is one line.
         ValueError: a malformed path or argument (before anything moves).
     """
-    from ..actuation.planning import build_schedule
     from ..actuation.timing import TimingModel
 
     targets = np.asarray(path, dtype=float)
@@ -165,7 +199,7 @@ def run_path(
         raise ValueError(f"initial_lengths_mm must have {n_airbags} values, got shape {belief.shape}")
     records: list[dict] = []
     runs: list[int] = []
-    final, true_final, first_ms, corr_ms = [], [], [], []
+    final, true_final, first_ms, first_cpu, corr_ms = [], [], [], [], []
     t_start = time.monotonic()
 
     def emit(rec: dict) -> None:
@@ -181,7 +215,7 @@ def run_path(
 
     controller.reset(belief.copy())
     try:
-        m = measure(device, samples, lost_after)
+        m = dataclasses.replace(measure(device, samples, lost_after), lengths_mm=belief.copy())
     except ControlStop as exc:
         raise stop(exc.reason, str(exc)) from None
     except DeviceFault as exc:
@@ -191,7 +225,7 @@ def run_path(
     emit({"event": "start", "tip_mm": m.tip_mm.tolist(), "lengths_mm": belief.tolist()})
     for w, target in enumerate(targets):
         for c in range(max_corrections + 1):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             try:
                 wanted = np.asarray(controller(m, target, obstacles), dtype=float).reshape(-1)
                 if wanted.shape != (n_airbags,) or not np.isfinite(wanted).all():
@@ -206,11 +240,13 @@ def run_path(
                         f"airbag {k} asked for {wanted[k]:.2f} mm, outside "
                         f"[{limits.min_length_mm:g}, {limits.max_length_mm:g}] mm",
                     )
-                sched = build_schedule(np.stack([belief, wanted]), timing, limits, settle_ms=settle_ms)
+                sched = plan_move(belief, wanted, timing, limits, settle_ms)
             except ControlStop as exc:
                 raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w) from None
-            compute = 1000.0 * (time.perf_counter() - t0)
+            compute, cpu = 1000.0 * (time.perf_counter() - t0), 1000.0 * (time.thread_time() - c0)
             (first_ms if c == 0 else corr_ms).append(compute)
+            if c == 0:
+                first_cpu.append(cpu)
             expected = np.asarray(sched.steps[-1].lengths_mm) if sched.steps else belief
             run = None
             try:
@@ -219,7 +255,7 @@ def run_path(
                     run = result.run_id
                     runs.append(run)
                 belief = expected
-                m = measure(device, samples, lost_after)
+                m = dataclasses.replace(measure(device, samples, lost_after), lengths_mm=belief.copy())
             except ControlStop as exc:
                 raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w) from None
             except DeviceFault as exc:
@@ -242,6 +278,7 @@ def run_path(
                 "measured_mm": m.tip_mm.tolist(),
                 "error_mm": err,
                 "compute_ms": compute,
+                "compute_cpu_ms": cpu,
                 "contact_force_n": None if cmd is None else cmd.contact_force_n,
                 "start": None if cmd is None else cmd.start,
             }
@@ -261,6 +298,7 @@ def run_path(
         final_error_mm=np.asarray(final),
         true_error_mm=np.asarray(true_final),
         compute_ms=np.asarray(first_ms),
+        compute_cpu_ms=np.asarray(first_cpu),
         correction_compute_ms=np.asarray(corr_ms),
         runs=runs,
         lengths_mm=belief,
