@@ -17,6 +17,7 @@ CONTROLLERS, each with the corrections it may make; a policy plugs in the same w
     CONTROLLERS["policy"] = Leg(lambda model, n: MyPolicyController(...), max_corrections=10)
 
     python benchmarks/closed_loop.py                # writes its RESULTS.md section and docs/control.png
+    python benchmarks/closed_loop.py --contact      # scenes the path runs into: docs/control_contact.png
     python benchmarks/closed_loop.py --paths 2      # smoke size, prints only
 """
 
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from collections.abc import Callable
@@ -57,8 +57,7 @@ class Leg:
 
 CONTROLLERS: dict[str, Leg] = {
     "open loop": Leg(lambda model, n: ModelController(model, n, gain=0.0), max_corrections=0),
-    "closed loop (shift)": Leg(lambda model, n: ModelController(model, n, correction="shift"), max_corrections=3),
-    "closed loop (jacobian)": Leg(lambda model, n: ModelController(model, n, correction="jacobian"), max_corrections=3),
+    "closed loop": Leg(lambda model, n: ModelController(model, n), max_corrections=3),
 }
 
 
@@ -77,47 +76,66 @@ class Case:
     n_obstacles: int
 
 
-def held_out_paths(P: int, W: int, mismatch: Mismatch, n: int = 20, seed: int = SEED) -> list[Case]:
-    """P paths of W waypoints: true-robot tips along lines between random airbag settings (see the module)."""
+def held_out_paths(
+    P: int, W: int, mismatch: Mismatch, n: int = 20, seed: int = SEED, contact: bool = False
+) -> list[Case]:
+    """P paths of W waypoints: the true robot's tips along lines between random airbag settings.
+
+    Path p has p % 4 cylinders, drawn by the AirbagReach sampler (the first across the path with
+    probability 0.5) clear of the straight start and of every waypoint's free shape (beside the
+    path: the model must plan around them, the true robot does not touch them at the targets).
+    With ``contact``, only of the upper half of each free shape, so the lower half may run into
+    them; the targets are then the true robot's contact equilibria along the path (each solve
+    warm-started from the previous one, as the robot moves). A path whose solves do not all
+    converge is drawn again (up to 5 times), else kept without cylinders.
+    """
     from torchcont.envs._core import ObstacleSampling, sample_obstacles
+    from torchcont.envs.airbag_reach import goal_lengths, straight_start
 
     model = model_robot()
     true = mismatch.apply(model)
     g = torch.Generator().manual_seed(seed)
-    from torchcont.envs.airbag_reach import goal_lengths
-
     ends = goal_lengths(model, 2 * P, seed, max_bend=0.5)
+    straight = straight_start(true, n, airbags.AirbagGeometry())
     cases = []
     for p in range(P):
         u = torch.linspace(0.0, 1.0, W, dtype=torch.float64)[:, None, None]
         lengths = (1 - u) * ends[2 * p] + u * ends[2 * p + 1]
         rest = airbags.rest_curvature(true, lengths, n)
-        sols = tc.equilibrium(true, rest_curvature=rest, n_elements=n)
-        targets = sols.tip.numpy()
+        free = tc.equilibrium(true, rest_curvature=rest, n_elements=n)
+        targets, cyl = free.tip.numpy(), []
         k = p % 4  # 0–3 cylinders, in turn
-        cyl = []
-        if k:
+        upto = n // 2 + 1 if contact else n + 1
+        mids = 0.5 * (free.positions[:, 1:upto] + free.positions[:, : upto - 1])
+        keep = torch.cat([straight.positions[0], free.positions[:, :upto].reshape(-1, 3), mids.reshape(-1, 3)])[None]
+        for _ in range(5 if k else 0):
             cfg = ObstacleSampling(min_count=k, max_count=k)
-            keep = sols.positions.reshape(1, -1, 3)
-            mid = 0.5 * (sols.positions[:, 1:] + sols.positions[:, :-1]).reshape(1, -1, 3)
-            out = sample_obstacles(g, cfg, sols.tip[:1], sols.tip[-1:], torch.cat([keep, mid], 1), true.diameter / 2)
-            for j in range(k):
-                if bool(out["mask"][0, j]):
-                    cyl.append(
-                        tc.Cylinder(
-                            tuple(out["point"][0, j].tolist()),
-                            tuple(out["direction"][0, j].tolist()),
-                            float(out["radius"][0, j]),
-                            float(out["length"][0, j]),
-                        )
-                    )
+            out = sample_obstacles(g, cfg, free.tip[:1], free.tip[-1:], keep, true.diameter / 2)
+            draw = [
+                tc.Cylinder(
+                    tuple(out["point"][0, j].tolist()),
+                    tuple(out["direction"][0, j].tolist()),
+                    float(out["radius"][0, j]),
+                    float(out["length"][0, j]),
+                )
+                for j in range(k)
+                if bool(out["mask"][0, j])
+            ]
+            tips, sol, ok = [], straight, True
+            for w in range(W):
+                sol = tc.equilibrium(true, rest_curvature=rest[w : w + 1], n_elements=n, obstacles=draw, init=sol)
+                ok = ok and bool(sol.converged[0])
+                tips.append(sol.tip[0].numpy())
+            if ok:
+                targets, cyl = np.array(tips), draw
+                break
         cases.append(Case(targets, cyl, len(cyl)))
     return cases
 
 
 def run_leg(name: str, leg: Leg, cases: list[Case], mismatch: Mismatch, time_scale: float, n: int = 20) -> dict:
     model = model_robot()
-    true_err, meas_err, compute, cpu, stops, records = [], [], [], [], [], []
+    true_err, meas_err, compute, cpu, corr, stops, records = [], [], [], [], [], [], []
     t0 = time.perf_counter()
     for i, case in enumerate(cases):
         tracker = TrackerConfig(seed=SEED + i)
@@ -141,6 +159,7 @@ def run_leg(name: str, leg: Leg, cases: list[Case], mismatch: Mismatch, time_sca
         meas_err += res.final_error_mm.tolist()
         compute += res.compute_ms.tolist()
         cpu += res.compute_cpu_ms.tolist()
+        corr += res.correction_compute_ms.tolist()
         records += [dict(r, path=i, obstacles=case.n_obstacles) for r in res.records if r["event"] == "step"]
     return {
         "name": name,
@@ -148,6 +167,7 @@ def run_leg(name: str, leg: Leg, cases: list[Case], mismatch: Mismatch, time_sca
         "measured_error_mm": np.asarray(meas_err),
         "compute_ms": np.asarray(compute),
         "compute_cpu_ms": np.asarray(cpu),
+        "correction_ms": np.asarray(corr),
         "stops": stops,
         "records": records,
         "seconds": time.perf_counter() - t0,
@@ -161,17 +181,18 @@ def _pct(x: np.ndarray, q: float) -> float:
 def summary(legs: list[dict], L: float, cases: list[Case]) -> str:
     rows = [
         "| controller | waypoints | true final error median / p95 (mm) | % of L median / p95 | "
-        "measured median (mm) | compute per waypoint, CPU median / p95 (ms) | wall median (ms) | stops | "
-        "benchmark wall (s) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "measured median (mm) | moves per waypoint (mean) | compute per waypoint, CPU median / p95 (ms) | "
+        "wall median (ms) | per correction, wall median (ms) | stops | benchmark wall (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for leg in legs:
         e, c = leg["true_error_mm"], leg["compute_ms"]
         rows.append(
             f"| {leg['name']} | {len(e)} | {_pct(e, 50):.2f} / {_pct(e, 95):.2f} | "
             f"{100 * _pct(e, 50) / L:.2f} / {100 * _pct(e, 95) / L:.2f} | {_pct(leg['measured_error_mm'], 50):.2f} | "
+            f"{(len(c) + len(leg['correction_ms'])) / max(len(c), 1):.2f} | "
             f"{_pct(leg['compute_cpu_ms'], 50):.2f} / {_pct(leg['compute_cpu_ms'], 95):.2f} | {_pct(c, 50):.2f} | "
-            f"{len(leg['stops'])} | {leg['seconds']:.0f} |"
+            f"{_pct(leg['correction_ms'], 50):.2f} | {len(leg['stops'])} | {leg['seconds']:.0f} |"
         )
     return "\n".join(rows)
 
@@ -182,11 +203,12 @@ def main(argv=None) -> int:
     ap.add_argument("--waypoints", type=int, default=5)
     ap.add_argument("--time-scale", type=float, default=50.0)
     ap.add_argument("--only", action="append", default=[], help="run only this controller (repeatable)")
+    ap.add_argument("--contact", action="store_true", help="scenes whose cylinders the path's shapes run into")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     full = args.paths == 16 and args.waypoints == 5 and not args.only
     mismatch = Mismatch()
-    cases = held_out_paths(args.paths, args.waypoints, mismatch)
+    cases = held_out_paths(args.paths, args.waypoints, mismatch, contact=args.contact)
     legs = [
         run_leg(k, v, cases, mismatch, args.time_scale)
         for k, v in CONTROLLERS.items()
@@ -205,18 +227,39 @@ def main(argv=None) -> int:
 
 def write(legs, table, cases, args) -> None:
     counts = [c.n_obstacles for c in cases]
-    body = (
-        f"## Closed loop (issue #27, `benchmarks/closed_loop.py`)\n\n"
-        f"{common.machine()}, {common.today()}. {len(cases)} held-out paths × {args.waypoints} waypoints "
-        f"(cylinders per path: {', '.join(str(counts.count(k)) + ' with ' + str(k) for k in range(4))}); plant: "
-        f"true robot {Mismatch().stiffness:+.0%} stiffness, {Mismatch().weight:+.0%} weight, tracker 1 mm per axis, "
-        f"20 ms latency; simulator time scale {args.time_scale:g}. Errors are the plant's true tip against the "
-        "target after each waypoint's last move; compute is the controller's first command of a waypoint "
-        "(start, refine, lengths, schedule), one thread.\n\n" + table + "\n"
+    scene = (
+        "cylinders the lower half of the path's shapes runs into (the targets are contact equilibria)"
+        if args.contact
+        else "cylinders beside the path's shapes"
     )
-    common.write_section("closed_loop", body)
-    (Path(__file__).with_name("closed_loop.json")).write_text(
-        json.dumps({leg["name"]: leg["records"] for leg in legs}, indent=None, default=float) + "\n"
+    stops = "".join(f"\n- {leg['name']}: {s}" for leg in legs for s in leg["stops"])
+    body = (
+        f"## Closed loop{' with contact' if args.contact else ''} (issue #27, `benchmarks/closed_loop.py"
+        f"{' --contact' if args.contact else ''}`)\n\n"
+        f"{common.machine()}, {common.today()}. {len(cases)} held-out paths × {args.waypoints} waypoints, "
+        f"{scene} (per path: {', '.join(str(counts.count(k)) + ' with ' + str(k) for k in range(4))}); plant: "
+        f"true robot {Mismatch().stiffness:+.0%} stiffness, {Mismatch().weight:+.0%} weight, scattered airbags "
+        "(5 % τ, 1 mm asymptotes per airbag, 1 % per opening), tracker 1 mm per axis, 20 ms latency, 100 Hz; "
+        f"simulator time scale {args.time_scale:g}. Errors: the plant's true tip against the target after each "
+        "waypoint's last move (waypoints of paths that stopped are not counted; the stops are listed). Compute: "
+        "the controller's first command of a waypoint (start, refine, lengths, schedule), one thread, CPU time of "
+        "the thread and wall time (the 2-core machine was shared with other jobs).\n\n"
+        + table
+        + ("\n\nStops:" + stops if stops else "")
+        + "\n"
+    )
+    common.write_section("closed_loop_contact" if args.contact else "closed_loop", body)
+    from torchcont.control.plots import plot_path
+
+    leg = next(leg for leg in legs if leg["name"].startswith("closed loop"))
+    done = {r["path"] for r in leg["records"]}
+    pick = max(done, key=lambda i: (cases[i].n_obstacles, -i))  # the first path with the most cylinders
+    figure = FIGURE.with_name("control_contact.png") if args.contact else FIGURE
+    plot_path(
+        [r for r in leg["records"] if r["path"] == pick],
+        cases[pick].obstacles,
+        path=str(figure),
+        title=f"{leg['name']}: held-out path {pick}, {cases[pick].n_obstacles} cylinders, simulated plant",
     )
 
 

@@ -56,3 +56,16 @@ def test_lm_step_script_quick(capsys):
     from torchcont.solver import banded
 
     assert banded.symmetric_lm_step is lm_step.SYMMETRIC
+
+
+def test_closed_loop_benchmark_smoke(capsys):
+    """One held-out path of 2 waypoints: both legs run on the plant and are tabulated."""
+    import closed_loop
+
+    cases = closed_loop.held_out_paths(2, 2, closed_loop.Mismatch())
+    assert [c.n_obstacles for c in cases] == [0, 1] and cases[0].targets.shape == (2, 3)
+    again = closed_loop.held_out_paths(2, 2, closed_loop.Mismatch())
+    assert np.array_equal(cases[1].targets, again[1].targets)  # seeded
+    assert closed_loop.main(["--paths", "1", "--waypoints", "2", "--time-scale", "200"]) == 0
+    out = capsys.readouterr().out
+    assert "| open loop | 2 |" in out and "| closed loop | 2 |" in out

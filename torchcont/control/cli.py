@@ -147,9 +147,7 @@ def run(args) -> int:
     code, result = 0, None
     try:
         with _device(args, robot, obstacles, faults) as (dev, truth):
-            ctrl = ModelController(robot, args.elements, timing=timing, min_pulse_ms=dev.info.min_pulse_ms)
-            if args.corrections == 0:
-                ctrl = ModelController(robot, args.elements, gain=0.0, timing=timing)
+            ctrl = ModelController(robot, args.elements, gain=1.0 if args.corrections else 0.0)
             result = run_path(
                 dev,
                 ctrl,

@@ -83,33 +83,28 @@ class Command:
     iterations: int
 
 
+REACH = 0.995  # commands are kept within this fraction of L from the base (the robot is inextensible)
+
+
 class ModelController:
     """Model-based control: learned start, inverse solve with contact, gravity-compensated lengths, correction.
 
     The first command of a waypoint solves the inverse model for the target plus a shift s, the
-    model's error as last measured (it carries on from waypoint to waypoint: the error of the model
-    varies slowly over the workspace). Each measurement after a command for target T corrects:
+    model's error as last measured; each measurement after a command for target T corrects it,
+    s ← s + gain·(T − measured), and the inverse model is solved again for T + s. The shift carries on
+    from waypoint to waypoint (the model's error varies slowly over the workspace), so later waypoints
+    start nearer. A shifted target beyond 0.995 L keeps only its direction; one inside an obstacle
+    falls back to the target itself. ``gain=0`` is the open loop (no correction, no shift).
 
-    * ``correction="jacobian"`` (default): a step of the airbag lengths through the model's forward
-      map, Δℓ = argmin |J Δℓ − (T − measured)| (J = ∂tip/∂ℓ, 3 × 30, by finite differences of
-      ``tc.equilibrium`` with the obstacles), each airbag's tip motion weighted alike, and only airbags
-      whose move is at least one shortest valve pulse (``min_pulse_ms``): the airbags that do not
-      make the cut are dropped one by one and the step re-solved with the rest. Near the base one
-      pulse moves the tip by ~17 mm; the step uses the airbags near the tip, whose pulses move it by
-      ~1 mm (docs/control.md).
-    * ``correction="shift"``: re-solve the inverse model for T + s with s ← s + gain·(T − measured).
-
-    ``gain=0`` is the open loop (no correction, no shift).
+    Re-solving was chosen over a Jacobian step of the lengths through the model's forward map by
+    measurement (docs/control.md): 4.6 / 10.9 mm against 5.7 / 11.8 mm median / p95 on the benchmark.
 
     Args:
         robot: the controller's model of the robot (e.g. ``torchcont.envs.airbag_reach.default_robot()``
             or a calibrated one).
         n_elements: n of the inverse model.
         gain: correction gain in (0, 1] (1: the whole measured error), or 0 for the open loop.
-        correction: "jacobian" or "shift" (above).
         geometry: the airbag layout (``AirbagGeometry()`` when None).
-        timing: the host's :class:`~torchcont.actuation.TimingModel` (placeholders when None) and
-        min_pulse_ms: the device's shortest pulse, ms: together the smallest move of each airbag.
         max_shift_mm: largest accumulated shift, mm; a larger one means the model cannot reach the target.
         config: :class:`torchcont.LMConfig` of the solves.
 
@@ -127,24 +122,16 @@ class ModelController:
         robot,
         n_elements: int = 20,
         gain: float = 1.0,
-        correction: str = "jacobian",
         geometry=None,
-        timing=None,
-        min_pulse_ms: int = 20,
-        max_shift_mm: float = 150.0,
+        max_shift_mm: float = 300.0,
         config=None,
     ):
         from ..actuation.geometry import AirbagGeometry
-        from ..actuation.timing import TimingModel
 
         if isinstance(gain, bool) or not (isinstance(gain, (int, float)) and 0.0 <= gain <= 1.0):
             raise ValueError(f"gain must be in [0, 1], got {gain!r}")
-        if correction not in ("jacobian", "shift"):
-            raise ValueError(f"correction must be 'jacobian' or 'shift', got {correction!r}")
-        self.robot, self.n, self.gain, self.correction = robot, int(n_elements), float(gain), correction
+        self.robot, self.n, self.gain = robot, int(n_elements), float(gain)
         self.geometry = geometry or AirbagGeometry()
-        self.timing = timing or TimingModel()
-        self.min_pulse_ms = int(min_pulse_ms)
         self.max_shift_mm, self.config = float(max_shift_mm), config
         self.commands: list[Command] = []
         self.reset(np.full(3 * robot.n_sections, self.geometry.neutral_length))
@@ -153,8 +140,6 @@ class ModelController:
         self.shift = np.zeros(3)
         self._target: np.ndarray | None = None
         self._solution = None
-        self._lengths: np.ndarray | None = None
-        self._applied = np.zeros(3)  # tip motion the Jacobian steps of this waypoint predicted, mm
         self._scene: tuple | None = None
         self.last: Command | None = None
 
@@ -172,29 +157,22 @@ class ModelController:
         target = np.asarray(target, dtype=float).reshape(3)
         obstacles = tuple(obstacles)
         if obstacles != self._scene:  # a new scene: the old solution's contacts do not apply
-            self._scene, self._solution, self._lengths = obstacles, None, None
-        same = self._target is not None and np.array_equal(target, self._target)
+            self._scene, self._solution = obstacles, None
         if measurement is not None and self._target is not None and self.gain > 0:
-            err = self._target - np.asarray(measurement.tip_mm, dtype=float)
-            if same and self.correction == "jacobian" and self._lengths is not None:
-                if measurement.lengths_mm is not None:  # where the airbags went, not where they were sent
-                    self._lengths = np.asarray(measurement.lengths_mm, dtype=float)
-                step = self._jacobian_step(self.gain * err, obstacles)
-                if step is not None:
-                    lengths, moved, its = step
-                    self._applied = self._applied + moved
-                    return self._command(target + self.shift, lengths, "jacobian", its, t0)
-            # the error of the inverse command itself: the measurement less what the steps moved
-            self.shift = self.shift + self.gain * (err + self._applied)
-            self._applied = np.zeros(3)
+            self.shift = self.shift + self.gain * (self._target - np.asarray(measurement.tip_mm, dtype=float))
             if np.linalg.norm(self.shift) > self.max_shift_mm:
                 raise ControlStop(
                     "unreachable",
                     f"the measured error needs a target shift of {np.linalg.norm(self.shift):.0f} mm "
                     f"(> {self.max_shift_mm:.0f} mm): the model cannot bring the tip to {_fmt(target)}",
                 )
-        elif not same:
-            self._applied = np.zeros(3)
+        base = np.asarray(self.robot.base_position, dtype=float)
+        if np.linalg.norm(target - base) > self.robot.length:
+            raise ControlStop(
+                "unreachable",
+                f"target {_fmt(target)} is {np.linalg.norm(target - base):.0f} mm from the base, beyond the "
+                f"robot's length {self.robot.length:g} mm",
+            )
         self._target = target
         return self._inverse(target + self.shift, obstacles, t0)
 
@@ -203,6 +181,10 @@ class ModelController:
 
         from ..actuation.geometry import airbag_lengths
 
+        base = np.asarray(self.robot.base_position, dtype=float)
+        reach = np.linalg.norm(cmd - base)
+        if reach > REACH * self.robot.length:  # a shift beyond the inextensible robot's reach: only its direction
+            cmd = base + (cmd - base) * (REACH * self.robot.length / reach)
         P = torch.tensor(cmd[None], dtype=torch.float64)
         if self._solution is not None:
             start, init = "previous", self._solution
@@ -213,6 +195,11 @@ class ModelController:
         sol = tc.solve(self.robot, P, self.n, obstacles=obstacles, init=init, config=self.config)
         if not bool(sol.converged[0]) and start != "default":  # a bad start: once more from the default
             start = "default"
+            sol = tc.solve(self.robot, P, self.n, obstacles=obstacles, config=self.config)
+        if int(sol.status[0]) == int(tc.Status.INFEASIBLE) and not np.array_equal(cmd, self._target):
+            # the shifted target lies inside an (inflated) obstacle or out of reach: aim at the target itself
+            P = torch.tensor(self._target[None], dtype=torch.float64)
+            cmd, start = self._target, "default"
             sol = tc.solve(self.robot, P, self.n, obstacles=obstacles, config=self.config)
         if not bool(sol.converged[0]):
             raise ControlStop(
@@ -233,42 +220,10 @@ class ModelController:
         return self._command(cmd, lengths, start, int(sol.iterations[0]), t0)
 
     def _command(self, cmd, lengths: np.ndarray, start: str, its: int, t0: float) -> np.ndarray:
-        self._lengths = lengths
         force = float(self._solution.contact_forces[0].norm(dim=-1).sum())
         self.last = Command(np.asarray(cmd), lengths, force, start, 1000.0 * (time.perf_counter() - t0), its)
         self.commands.append(self.last)
         return lengths
-
-    def jacobian(self, lengths: np.ndarray, obstacles: Sequence = (), h: float = 0.05):
-        """∂tip/∂ℓ (3, 30), mm/mm, of the model's forward map at ``lengths`` (forward differences of
-        ``h`` mm, one batched ``tc.equilibrium`` with the obstacles), and the model's tip there (3,);
-        None where a solve did not converge."""
-        import torchcont as tc
-
-        from ..actuation.geometry import rest_curvature
-
-        k = len(lengths)
-        L = torch.tensor(lengths, dtype=torch.float64).repeat(k + 1, 1)
-        L[1:] += h * torch.eye(k, dtype=torch.float64)
-        w0 = rest_curvature(self.robot, L, self.n, self.geometry)
-        init = self._solution.index(torch.zeros(k + 1, dtype=torch.long)) if self._solution is not None else None
-        f = tc.equilibrium(self.robot, rest_curvature=w0, n_elements=self.n, obstacles=tuple(obstacles), init=init)
-        if not bool(f.converged.all()):
-            return None
-        tip = f.tip.detach().cpu().numpy()
-        return (tip[1:] - tip[0]).T / h, tip[0]
-
-    def _jacobian_step(self, err: np.ndarray, obstacles: tuple):
-        """The lengths after a Jacobian step towards ``err`` (see the class), the tip motion it predicts,
-        and its LM iterations; None where the model's forward solves fail (then the shift is used)."""
-        out = self.jacobian(self._lengths, obstacles)
-        if out is None:
-            return None
-        J, _ = out
-        lengths = self._lengths
-        d = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(3), err)  # the least-squares step of least length
-        new = np.clip(lengths + d, self.geometry.min_length, self.geometry.max_length)
-        return new, J @ (new - lengths), 0
 
 
 def _fmt(p) -> str:

@@ -153,6 +153,7 @@ def run_path(
     log: Callable[[dict], None] | None = None,
     truth: Callable[[], np.ndarray] | None = None,
     lost_after: int = 10,
+    markers: bool = False,
 ) -> PathResult:
     """Drive ``device`` along ``path`` with ``controller`` (see the module).
 
@@ -171,6 +172,7 @@ def run_path(
         log: called with every record (e.g. a JSON-lines writer).
         truth: returns the true tip (3,) mm (a simulated plant's ``true_tip``), logged beside the measurement.
         lost_after: invalid tracker samples in a row that mean lost tracking.
+        markers: also measure the tracker's markers (``Measurement.markers_mm``, for a policy).
 
     Returns:
         :class:`PathResult`.
@@ -215,7 +217,7 @@ def run_path(
 
     controller.reset(belief.copy())
     try:
-        m = dataclasses.replace(measure(device, samples, lost_after), lengths_mm=belief.copy())
+        m = dataclasses.replace(measure(device, samples, lost_after, markers=markers), lengths_mm=belief.copy())
     except ControlStop as exc:
         raise stop(exc.reason, str(exc)) from None
     except DeviceFault as exc:
@@ -255,13 +257,13 @@ def run_path(
                     run = result.run_id
                     runs.append(run)
                 belief = expected
-                m = dataclasses.replace(measure(device, samples, lost_after), lengths_mm=belief.copy())
+                m = dataclasses.replace(measure(device, samples, lost_after, markers=markers), lengths_mm=belief.copy())
             except ControlStop as exc:
-                raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w) from None
+                raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w, run_id=run) from None
             except DeviceFault as exc:
-                raise stop("fault", f"waypoint {w}: {exc}", waypoint=w) from None
+                raise stop("fault", f"waypoint {w}: {exc}", waypoint=w, run_id=run) from None
             except DeviceError as exc:
-                raise stop("driver", f"waypoint {w}: {exc}", waypoint=w) from None
+                raise stop("driver", f"waypoint {w}: {exc}", waypoint=w, run_id=run) from None
             err = float(np.linalg.norm(m.tip_mm - target))
             cmd = getattr(controller, "last", None)
             rec = {

@@ -117,7 +117,7 @@ CAP_TRACKER = 0x04  # a tip tracker answers TRACKER (docs/protocol.md §4); with
 TRACKER_MARKERS = 0x01  # also report the marker positions
 TRACKER_VALID = 0x01  # the sample holds a position (clear: the tracker lost the tip, a dropout)
 TRACKER_UNIT_MM = 0.01  # positions are i32 in units of 0.01 mm
-MAX_MARKERS = 40  # (512 − 22) // 12 marker positions fit a payload
+MAX_MARKERS = 40  # (512 − 26) // 12 marker positions fit a payload
 # STOP flags
 STOP_RELEASE = 0x01  # also disarm the watchdog and end the session (the host is leaving)
 

@@ -79,22 +79,27 @@ class Mismatch:
 class RobotPlant:
     """The true robot's shape for airbag lengths: rest curvature (Eq. G2), forward equilibrium with contact.
 
-    Each solve starts from the previous shape (the robot moves continuously, so it stays on its branch
-    around an obstacle); answers are cached per lengths. Thread-safe.
+    The robot moves continuously, so it stays on its branch around an obstacle: each solve starts
+    from the previous shape, and lengths more than ``step_mm`` from the last solved ones are reached
+    through intermediate lengths (a straight line, at most ``step_mm`` per airbag and solve). Answers
+    are cached per lengths. Thread-safe.
 
     Args:
         robot: the true robot (e.g. ``Mismatch().apply(model)``).
         obstacles: cylinders (as :func:`torchcont.equilibrium` takes them).
         n_elements: n, a multiple of ``robot.n_sections``.
         geometry: the airbag layout (:class:`torchcont.actuation.AirbagGeometry`; default when None).
+        step_mm: largest length change of an airbag between two solves, mm.
     """
 
-    def __init__(self, robot, obstacles: Sequence = (), n_elements: int = 20, geometry=None):
+    def __init__(self, robot, obstacles: Sequence = (), n_elements: int = 20, geometry=None, step_mm: float = 2.0):
         from ..actuation.geometry import AirbagGeometry
 
         self.robot, self.obstacles, self.n = robot, tuple(obstacles), int(n_elements)
         self.geometry = geometry or AirbagGeometry()
         self._last = None
+        self._last_lengths: np.ndarray | None = None
+        self.step_mm = float(step_mm)
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._lock = threading.Lock()
         self.solves = 0
@@ -118,18 +123,21 @@ class RobotPlant:
             if key in self._cache:
                 self._cache.move_to_end(key)
                 return self._cache[key]
-            x = torch.tensor([key], dtype=torch.float64)
-            w0 = rest_curvature(self.robot, x, self.n, self.geometry)
-            sol = tc.equilibrium(
-                self.robot, rest_curvature=w0, n_elements=self.n, obstacles=self.obstacles, init=self._last
-            )
-            if self._last is not None and not bool(sol.converged[0]):  # a bad warm start: from straight
-                sol = tc.equilibrium(self.robot, rest_curvature=w0, n_elements=self.n, obstacles=self.obstacles)
-            self.solves += 1
-            if bool(sol.converged[0]):
-                self._last = sol
-            else:
-                self.failures += 1
+            goal = np.asarray(key)
+            path = [goal]
+            if self._last_lengths is not None:  # through intermediate lengths, as the robot moves
+                steps = max(1, int(np.ceil(np.abs(goal - self._last_lengths).max() / self.step_mm)))
+                path = [self._last_lengths + (goal - self._last_lengths) * (j / steps) for j in range(1, steps + 1)]
+            for x in path:
+                w0 = rest_curvature(self.robot, torch.tensor(x[None], dtype=torch.float64), self.n, self.geometry)
+                sol = tc.equilibrium(
+                    self.robot, rest_curvature=w0, n_elements=self.n, obstacles=self.obstacles, init=self._last
+                )
+                self.solves += 1
+                if not bool(sol.converged[0]):
+                    self.failures += 1
+                    break
+                self._last, self._last_lengths = sol, x
             self._cache[key] = sol
             while len(self._cache) > 64:
                 self._cache.popitem(last=False)
