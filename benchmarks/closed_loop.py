@@ -192,7 +192,9 @@ def summary(legs: list[dict], L: float, cases: list[Case]) -> str:
             f"{100 * _pct(e, 50) / L:.2f} / {100 * _pct(e, 95) / L:.2f} | {_pct(leg['measured_error_mm'], 50):.2f} | "
             f"{(len(c) + len(leg['correction_ms'])) / max(len(c), 1):.2f} | "
             f"{_pct(leg['compute_cpu_ms'], 50):.2f} / {_pct(leg['compute_cpu_ms'], 95):.2f} | {_pct(c, 50):.2f} | "
-            f"{_pct(leg['correction_ms'], 50):.2f} | {len(leg['stops'])} | {leg['seconds']:.0f} |"
+            f"{_pct(leg['correction_ms'], 50):.2f} | {len(leg['stops'])} | {leg['seconds']:.0f} |".replace(
+                "| nan |", "| — |"
+            )
         )
     return "\n".join(rows)
 

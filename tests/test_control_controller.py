@@ -68,10 +68,9 @@ def test_contact_forces_of_a_command_against_a_cylinder():
     lengths = c(None, T, [tc.Cylinder(tuple(mid + [40.0, 0.0, 0.0]), (0.0, 1.0, 0.0), 25.0)])
     assert 5.0 < c.last.contact_force_n < 50.0  # the free shape would pass 5 mm inside it (radius 25 + 20 mm)
     assert not np.allclose(lengths, airbag_lengths(MODEL, free, mode="gravity_compensated").lengths.reshape(-1))
-    # 30 mm beside it the contact needs lengths the airbags cannot make: a safe stop, not a clipped command
-    with pytest.raises(ControlStop, match=r"needs airbag \d+ at -?\d+\.\d mm, outside \[35, 100\] mm") as info:
-        ModelController(MODEL)(None, T, [tc.Cylinder(tuple(mid + [30.0, 0.0, 0.0]), (0.0, 1.0, 0.0), 25.0)])
-    assert info.value.reason == "length_limit"
+    # the rest shape is gravity's only: it does not lean on the cylinder, the tracker corrects the rest
+    free_lengths = airbag_lengths(MODEL, c._solution.quaternions, mode="gravity_compensated").lengths.reshape(-1)
+    assert np.allclose(lengths, free_lengths.numpy())
 
 
 def test_bad_arguments():

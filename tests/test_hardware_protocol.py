@@ -65,6 +65,12 @@ GOLDEN = {
     "HEARTBEAT seq=0": (Heartbeat(), P.HEARTBEAT_SEQ, SESSION),
     "HELLO seq=40 (another host)": (Hello(), 40, OTHER),
     "NAK seq=40 (another host)": (Nak(MsgType.HELLO, NakReason.NOT_OWNER, 1000, 2), 40, OTHER),
+    "TRACKER seq=10": (P.Tracker(P.TRACKER_MARKERS), 10, SESSION),
+    "TRACKER_REPLY seq=10": (
+        P.TrackerReply(P.TRACKER_VALID, 2, 12340, 12360, (150.25, -20.5, -960.0), ((0.0, 0.0, 0.0),)),
+        10,
+        SESSION,
+    ),
 }
 
 

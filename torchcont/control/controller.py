@@ -3,10 +3,11 @@
 :class:`ModelController` is the model-based one of docs/control.md: propose a start (the learned
 inverse model where a checkpoint matches the robot, n and obstacle count; else the previous
 waypoint's solution; else the solver's default), refine with the inverse solver (contact included),
-map the shape to airbag lengths (gravity compensated: the rest shape that sags into the solved one,
-``torchcont.actuation.airbag_lengths``), and correct for the measured error by re-solving for a target
-shifted by it. With ``gain=0`` it is the open loop: the model alone. Any object with the
-:class:`LengthController` interface can be run by :func:`torchcont.control.run_path` (a policy, e.g.).
+map the shape to airbag lengths (gravity compensated: the rest shape that sags into the solved one
+under its weight, ``torchcont.actuation.airbag_lengths``; the model's contact forces are not leaned
+on), and correct for the measured error by re-solving for a target shifted by it. With ``gain=0``
+it is the open loop: the model alone. Any object with the :class:`LengthController` interface can
+be run by :func:`torchcont.control.run_path` (a policy, e.g.).
 """
 
 from __future__ import annotations
@@ -207,7 +208,9 @@ class ModelController:
                 f"the model finds no stable shape with its tip at {_fmt(cmd)} "
                 f"(status {tc.Status(int(sol.status[0])).name})",
             )
-        al = airbag_lengths(self.robot, sol, self.geometry, mode="gravity_compensated")
+        # gravity only: a rest shape that leans on the model's contact forces curls away where the true
+        # robot meets the cylinder elsewhere (benchmark with contact: 7 of 16 paths stopped, 2 without)
+        al = airbag_lengths(self.robot, sol.quaternions, self.geometry, mode="gravity_compensated")
         lengths = al.lengths[0].reshape(-1).detach().cpu().numpy().astype(float)
         if not bool(al.feasible[0]):
             k = int(np.argmax(np.maximum(self.geometry.min_length - lengths, lengths - self.geometry.max_length)))
