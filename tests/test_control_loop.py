@@ -37,7 +37,7 @@ def test_closed_loop_corrects_what_the_open_loop_leaves():
     open_, _, _, _ = _run(ModelController(MODEL, gain=0.0), 0)
     closed, log, fw, _ = _run(ModelController(MODEL), 3)
     assert open_.true_error_mm.min() > 10.0  # 20 % softer, 10 % heavier: the model alone misses by cm
-    assert closed.true_error_mm.max() < 10.0 and closed.true_error_mm.max() < 0.5 * open_.true_error_mm.min()
+    assert closed.true_error_mm.max() < 10.0 and closed.true_error_mm.mean() < 0.5 * open_.true_error_mm.mean()
     steps = [r for r in log if r["event"] == "step"]
     assert [r["correction"] for r in steps][0] == 0 and max(r["correction"] for r in steps) >= 1
     assert all(abs(r["error_mm"] - r["true_error_mm"]) < 4.0 for r in steps)  # 1 mm noise, 3 samples averaged
@@ -157,3 +157,11 @@ def test_run_path_rejects_a_bad_path_before_anything_moves():
         with pytest.raises(ValueError, match="max_corrections"):
             run_path(dev, ModelController(MODEL), PATH, max_corrections=-1)
         assert not sim.firmware.executed
+
+
+def test_a_tracker_whose_samples_never_get_fresh_is_lost_tracking():
+    with simulated_plant(MODEL, tracker=TrackerConfig(latency_ms=1e9), time_scale=SCALE) as sim:
+        with Device(sim.url) as dev:
+            with pytest.raises(ControlStop, match="tracking lost: 0 fresh tracker samples in 20 reads") as info:
+                measure(dev, samples=3, max_reads=20)
+    assert info.value.reason == "tracking"

@@ -65,20 +65,21 @@ def _limits(device, timing):
 
 
 def measure(
-    device, samples: int = 3, lost_after: int = 10, poll_s: float = 0.002, markers: bool = False
+    device, samples: int = 3, lost_after: int = 10, poll_s: float = 0.002, markers: bool = False, max_reads: int = 2000
 ) -> Measurement:
     """The mean of ``samples`` fresh valid tracker samples (taken after this call began).
 
     A sample is fresh when its ``sample_ms`` is at or after the device clock of the first reply
     (older ones predate the move, the tracker's latency); distinct samples are distinct
-    ``sample_ms``. ``lost_after`` invalid samples in a row (dropouts) is lost tracking.
+    ``sample_ms``. ``lost_after`` invalid samples in a row (dropouts) is lost tracking, and so is a
+    tracker that sends no fresh sample in ``max_reads`` reads (a stopped clock).
 
     Raises:
         ControlStop: reason ``tracking`` (lost tracking).
     """
     first = device.tracker(markers)
     since, seen, tips, marks, invalid = first.now_ms, set(), [], [], 0
-    reply = first
+    reply, reads = first, 1
     while len(tips) < samples:
         if not reply.valid:
             invalid += 1
@@ -91,8 +92,10 @@ def measure(
                 tips.append(reply.tip_mm)
                 marks.append(reply.markers_mm)
         if len(tips) < samples:
+            if reads >= max_reads:
+                raise ControlStop("tracking", f"tracking lost: {len(tips)} fresh tracker samples in {reads} reads")
             time.sleep(poll_s)
-            reply = device.tracker(markers)
+            reply, reads = device.tracker(markers), reads + 1
     m = np.asarray(marks, dtype=float).reshape(len(tips), -1, 3).mean(0) if marks and marks[0] else np.zeros((0, 3))
     return Measurement(np.asarray(tips, dtype=float).mean(0), m, max(seen), len(tips))
 
