@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import torchcont as tc
-from torchcont.solver import implicit
+from torchcont.solver import backends, implicit
 
 F64 = torch.float64
 FREE_RTOL = 1e-6  # the issue's acceptance level
@@ -204,10 +204,42 @@ def test_compiled_free_jacobian_equals_torch_assembly(kind):
         inp.formulation, 20, inp.stiffness, inp.gravity_forces, inp.target, inp.tip_force, inp.tip_moment
     )
     state = State(sol.quaternions, y)
-    a = banded.to_dense(implicit._free_jacobian(problem, state))
+    Jc = backends.COMPILED.jacobian(problem, state)
+    a = banded.to_dense(Jc)
     b = banded.to_dense(problem.evaluate(state)[2])
     torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12 * float(b.abs().max()))
     assert res.jacobian().shape == a.shape
+    # the O(n) compiled adjoint solve against the pivoted dense one, and against the torch backend's
+    g = weights((2, a.shape[1]), seed=3)
+    lam, ok = backends.COMPILED.adjoint(Jc, g)
+    ref, ok_ref = backends.TORCH.adjoint(problem.evaluate(state)[2], g)
+    assert bool(ok.all()) and bool(ok_ref.all())
+    torch.testing.assert_close(lam, ref, rtol=1e-9, atol=1e-9 * float(ref.abs().max()))
+    torch.testing.assert_close(a.mT @ lam[..., None], g[..., None], rtol=1e-9, atol=1e-9)
+
+
+def test_compiled_adjoint_falls_back_to_pivoted_solve():
+    """A symmetric J whose first pivot block is zero (block elimination without pivoting fails) is
+    solved by the dense LU for that sample; a singular J gives ok False and zeros."""
+    from torchcont.solver import banded
+
+    B, n = 3, 2
+    eye = torch.eye(3, dtype=F64)
+    Jd = torch.zeros(B, n, 3, 3, dtype=F64)
+    Ju = torch.zeros(B, n, 3, 3, dtype=F64)
+    Ju[:, 0] = eye  # T = [[0, I], [I, 0]]
+    Jt = weights((B, n, 3, 3), seed=4)
+    Jd[0, 0], Jd[0, 1] = 4 * eye, 3 * eye  # sample 0: a plain positive definite T
+    Jt[2] = 0.0  # sample 2: no border coupling, J singular
+    J = banded.BandedJacobian(
+        torch.cat((torch.zeros_like(Ju[:, :1]), Ju[:, :-1].mT), 1), Jd, Ju, Jt.mT, Jt, torch.zeros(B, 3, 3, dtype=F64)
+    )
+    g = weights((B, 3 * n + 3), seed=5)
+    lam, ok = backends.COMPILED.adjoint(J, g)
+    assert ok.tolist() == [True, True, False]
+    A = banded.to_dense(J)
+    torch.testing.assert_close((A.mT @ lam[..., None])[:2, :, 0], g[:2], rtol=1e-10, atol=1e-10)
+    assert bool((lam[2] == 0).all())
 
 
 def test_values_are_the_solvers():

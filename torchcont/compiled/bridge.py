@@ -21,11 +21,13 @@ import torch
 from torch import Tensor
 
 from ..model.obstacles import Cylinders
+from ..solver import banded
 from ..solver.config import ContactConfig, LMConfig
 from ..solver.contact import SEGMENT_END, ContactResult, effective_force_tol, inner_configs
 from ..solver.lm import ENERGY_PROGRESS, ENERGY_SLACK, LMResult
 from ..solver.residuals import RodProblem, State
 from . import layout
+from .adjoint import symmetric_solve_batch
 from .assembly import evaluate_batch, positions_batch
 from .contact import contact_batch
 from .lm import solve_batch
@@ -254,6 +256,35 @@ def blocks(problem: RodProblem, state: State, jacobian: bool = True) -> tuple[Te
     Jc, slope = np.zeros((B, n, M, 3)), np.zeros((B, M))
     run(evaluate_batch, *arrays, jacobian, Fn, Ft, Jd, Ju, Jt, Jc, slope)
     return tuple(torch.from_numpy(x) for x in (Fn, Ft, Jd, Ju, Jt, Jc, slope))
+
+
+def jacobian(problem: RodProblem, state: State) -> banded.BandedJacobian:
+    """The banded Jacobian of a problem without contacts from the kernels' assembly (float64): the
+    symmetric bordered blocks of kkt, or the Hessian blocks of the forward model without a tip moment."""
+    _, _, Jd, Ju, Jt, _, _ = blocks(problem, state)
+    q = state.q
+    B, n = q.shape[0], problem.n
+    Jl = torch.cat((torch.zeros_like(Ju[:, :1]), Ju[:, :-1].mT), 1)
+    if problem.formulation == "kkt":
+        return banded.BandedJacobian(Jl, Jd, Ju, Jt.mT, Jt, Jd.new_zeros(B, 3, 3))
+    return banded.BandedJacobian(Jl, Jd, Ju, Jd.new_zeros(B, n, 3, 0), Jd.new_zeros(B, n, 0, 3), Jd.new_zeros(B, 0, 0))
+
+
+def symmetric_adjoint(J: banded.BandedJacobian, g: Tensor) -> tuple[Tensor, Tensor]:
+    """(λ (B, N), ok (B,) bool) with Jᵀλ = g for the symmetric J of :func:`jacobian` (Jd, Ju, Jt
+    used; N = 3n + 3 for kkt, 3n for forward); O(n) per sample (:mod:`.adjoint`). Samples whose
+    pivot-free elimination fails (ok False) get zeros."""
+    B, n = J.Jd.shape[:2]
+    border = J.Jt.shape[-2] == 3
+    gx = _view(g[:, : 3 * n].reshape(B, n, 3))
+    gy = _view(g[:, 3 * n :]) if border else np.zeros((B, 3))
+    Jt = _view(J.Jt) if border else np.zeros((B, n, 3, 3))
+    x, y, ok = np.zeros((B, n, 3)), np.zeros((B, 3)), np.zeros(B, dtype=np.bool_)
+    run(symmetric_solve_batch, _view(J.Jd), _view(J.Ju), Jt, gx, gy, border, x, y, ok)
+    lam = torch.from_numpy(x).reshape(B, 3 * n)
+    if border:
+        lam = torch.cat((lam, torch.from_numpy(y)), 1)
+    return lam.to(g.dtype), torch.from_numpy(ok)
 
 
 def positions(q: Tensor, element_length: float, base_position: Tensor) -> Tensor:

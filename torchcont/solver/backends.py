@@ -26,6 +26,10 @@ class Backend:
         solve_contact: as :func:`torchcont.solver.contact.solve_contact`.
         positive_definite: (problem, state) → (B,) bool, the problem's (symmetric) Jacobian is positive definite.
         positions: as :func:`torchcont.model.rod.positions` (the answer's node positions).
+        jacobian: (problem, state) → the banded Jacobian of a problem without contacts at ``state``
+            (implicit gradients, :mod:`torchcont.solver.implicit`).
+        adjoint: (J, g (B, N)) → (λ (B, N) with Jᵀλ = g, ok (B,) bool) for a J from ``jacobian``;
+            λ = 0 where ok is False (a singular J).
     """
 
     name: str
@@ -33,6 +37,8 @@ class Backend:
     solve_contact: Callable[..., contact.ContactResult]
     positive_definite: Callable[[RodProblem, State], Tensor]
     positions: Callable[[Tensor, float, Tensor], Tensor]
+    jacobian: Callable[[RodProblem, State], banded.BandedJacobian]
+    adjoint: Callable[[banded.BandedJacobian, Tensor], tuple[Tensor, Tensor]]
 
 
 def _positive_definite(problem: RodProblem, state: State) -> Tensor:
@@ -41,10 +47,36 @@ def _positive_definite(problem: RodProblem, state: State) -> Tensor:
     return ~failed
 
 
-TORCH = Backend("torch", lm.levenberg_marquardt, contact.solve_contact, _positive_definite, rod.positions)
+def _torch_jacobian(problem: RodProblem, state: State) -> banded.BandedJacobian:
+    return problem.evaluate(state)[2]
+
+
+def dense_adjoint(J: banded.BandedJacobian | Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
+    """(λ, ok) with Jᵀλ = g by a pivoted dense LU of J (B, N, N) or of a banded J."""
+    A = banded.to_dense(J) if isinstance(J, banded.BandedJacobian) else J
+    lam, info = banded.solve_ex(A.mT, g.to(A.dtype)[..., None])
+    lam = lam[..., 0].to(g.dtype)
+    ok = (info == 0) & torch.isfinite(lam).all(-1)
+    return torch.where(ok[:, None], lam, torch.zeros_like(lam)), ok
+
+
+def _compiled_adjoint(J: banded.BandedJacobian, g: Tensor) -> tuple[Tensor, Tensor]:
+    """The O(n) symmetric solve of the kernels; a sample it fails on gets the pivoted dense solve."""
+    lam, ok = bridge.symmetric_adjoint(J, g)
+    if not bool(ok.all()):
+        bad = (~ok).nonzero().squeeze(1)
+        lam[bad], ok[bad] = dense_adjoint(J.index(bad), g[bad])
+    return lam, ok
+
+
+TORCH = Backend(
+    "torch", lm.levenberg_marquardt, contact.solve_contact, _positive_definite, rod.positions, _torch_jacobian,
+    dense_adjoint,
+)  # fmt: skip
 COMPILED = Backend(
-    "compiled", bridge.levenberg_marquardt, bridge.solve_contact, bridge.positive_definite, bridge.positions
-)
+    "compiled", bridge.levenberg_marquardt, bridge.solve_contact, bridge.positive_definite, bridge.positions,
+    bridge.jacobian, _compiled_adjoint,
+)  # fmt: skip
 
 
 def select(

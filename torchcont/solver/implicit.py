@@ -39,12 +39,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..compiled import bridge
 from ..model import quaternion as quat
 from ..model import rod
 from ..model.obstacles import Cylinders, as_cylinders
 from ..model.robot import Robot
-from . import banded
+from . import backends, banded
 from .residuals import RodProblem, State
 from .status import Status
 
@@ -165,20 +164,20 @@ def differentiate(name: str, fn, arguments: dict) -> Any:
 
 
 class _Adjoint(torch.autograd.Function):
-    """Zero forward; backward g ↦ −J⁻ᵀg (J constant). Samples marked bad get zero gradients."""
+    """Zero forward; backward g ↦ −J⁻ᵀg with ``solve(g) = (J⁻ᵀg, ok)`` (J constant). Samples that are
+    not ``good`` (or whose J is singular) get zero gradients."""
 
     @staticmethod
-    def forward(ctx, J: Tensor, good: Tensor, r: Tensor) -> Tensor:
-        ctx.save_for_backward(J, good)
+    def forward(ctx, solve, good: Tensor, r: Tensor) -> Tensor:
+        ctx.solve = solve
+        ctx.save_for_backward(good)
         return torch.zeros_like(r)
 
     @staticmethod
     def backward(ctx, g: Tensor):
-        J, good = ctx.saved_tensors
-        eye = torch.eye(J.shape[-1], dtype=J.dtype, device=J.device)
-        A = torch.where(good[:, None, None], J.mT, eye)
-        lam, info = torch.linalg.solve_ex(A, torch.where(good[:, None], g, torch.zeros_like(g))[..., None])
-        lam = torch.where((good & (info == 0))[:, None], lam[..., 0], torch.zeros_like(g))
+        (good,) = ctx.saved_tensors
+        lam, ok = ctx.solve(torch.where(good[:, None], g, torch.zeros_like(g)))
+        lam = torch.where((good & ok.to(good.device))[:, None], lam.to(g.dtype), torch.zeros_like(g))
         return None, None, -lam
 
 
@@ -442,11 +441,37 @@ class _Residual:
         q = self.quaternions(z)
         return torch.cat((inp.q0[:, None], q[:, 1:]), dim=1)
 
+    def adjoint(self, backend: backends.Backend):
+        """g ↦ (J⁻ᵀg, ok (B,)) at z*: without contacts the backend's banded Jacobian and its adjoint
+        solve (O(n) per sample where compiled); with contacts the dense :meth:`jacobian`."""
+        if self.M:
+            J = self.jacobian()
+            return lambda g: backends.dense_adjoint(J, g)
+        inp = _detach_inputs(self.inp)
+        z0 = self.z_star.detach()
+        Jb = backend.jacobian(inp.problem(), State(self.quaternions(z0), self.split(z0)[1]))
+        return lambda g: backend.adjoint(Jb, g)
+
+    def theta_residual(self, inp: _Inputs) -> Tensor:
+        """A tensor with R's derivatives with respect to the inputs at z* (its value is unused: the
+        adjoint's forward is zero). Where only the target needs a gradient it is the tip rows' −P
+        alone, else the whole torch residual."""
+        cyl = () if inp.cyl is None else (inp.cyl.point, inp.cyl.direction, inp.cyl.radius, inp.cyl.half_length)
+        rows = (inp.stiffness, inp.gravity_forces, inp.q0, inp.rest, inp.tip_force, inp.tip_moment, *cyl)
+        if any(t is not None and t.requires_grad for t in rows):
+            return self(self.z_star, inp)[0]
+        B = self.z_star.shape[0]
+        parts = [self.z_star.new_zeros(B, 3 * self.n)]
+        if self.h:
+            parts.append(-inp.target)  # R_t = r_n − P
+        parts.append(self.z_star.new_zeros(B, self.M))
+        return torch.cat(parts, 1)
+
     def jacobian(self) -> Tensor:
-        """∂R/∂z at z* (B, N, N): the solver's analytic Jacobian (:meth:`RodProblem.evaluate`) with
-        the contacts at their points and normals, plus the terms of the points and normals that
-        move with the shape (forward-mode autograd of the contact geometry over the 3n element
-        displacements only)."""
+        """∂R/∂z at z* (B, N, N) of a problem with contacts: the solver's analytic Jacobian
+        (:meth:`RodProblem.evaluate`) with the contacts at their points and normals, plus the terms
+        of the points and normals that move with the shape (forward-mode autograd of the contact
+        geometry over the 3n element displacements only)."""
         inp = _detach_inputs(self.inp)
         z0 = self.z_star.detach()
         n, h, M = self.n, self.h, self.M
@@ -455,7 +480,7 @@ class _Residual:
         B = q.shape[0]
         problem = inp.problem()
         if not M:
-            return banded.to_dense(_free_jacobian(problem, State(q, y)))
+            return banded.to_dense(problem.evaluate(State(q, y))[2])
         on = self.con.on
         d = _displacements(q, 1.0 / n)
         W, t, e, phi, normal = _contact_geometry(inp, self.con, d)
@@ -524,23 +549,6 @@ class _Residual:
         return cols.permute(1, 2, 0)
 
 
-def _free_jacobian(problem: RodProblem, state: State) -> banded.BandedJacobian:
-    """The solver's banded Jacobian of a problem without contacts: the compiled assembly on the
-    CPU in float64 (symmetric bordered blocks, also for ``forward`` without a tip moment), else
-    :meth:`RodProblem.evaluate`."""
-    q = state.q
-    moment = problem.tip_moment is not None and bool(problem.tip_moment.any())
-    if q.device.type != "cpu" or q.dtype != torch.float64 or moment or problem.n < 2:
-        return problem.evaluate(state)[2]
-    _, _, Jd, Ju, Jt, _, _ = bridge.blocks(problem, state)
-    z = torch.zeros_like(Ju[:, :1])
-    Jl = torch.cat((z, Ju[:, :-1].mT), 1)
-    if problem.formulation == "kkt":
-        return banded.BandedJacobian(Jl, Jd, Ju, Jt.mT, Jt, q.new_zeros(q.shape[0], 3, 3))
-    B, n = q.shape[0], problem.n
-    return banded.BandedJacobian(Jl, Jd, Ju, q.new_zeros(B, n, 3, 0), q.new_zeros(B, n, 0, 3), q.new_zeros(B, 0, 0))
-
-
 def _displacements(q: Tensor, lr: float) -> Tensor:
     _, S = rod.bases(q.dtype, q.device)
     a, b = q[:, :-1], q[:, 1:]
@@ -579,9 +587,19 @@ def attach(name: str, sol, args: Mapping[str, Any]):
     res = _Residual(inp, sol.quaternions, y_star, con)
     good = sol.status == int(Status.CONVERGED)
     with torch.enable_grad():
-        J = res.jacobian()
-        R, _ = res(res.z_star, inp)
-        z = res.z_star + _Adjoint.apply(J, good, R)
+        R = res.theta_residual(inp)
+        if R.requires_grad:  # else no input moves the answer: nothing to solve
+            backend = backends.select(
+                args.get("backend", "auto"),
+                sol.quaternions.device,
+                sol.quaternions.dtype,
+                inp.formulation,
+                inp.n,
+                inp.tip_moment,
+            )  # the backend of the solve (solver/backends.py)
+            z = res.z_star + _Adjoint.apply(res.adjoint(backend), good, R)
+        else:
+            z = res.z_star
         # outputs as functions of z and the inputs (their values are the solver's)
         extras = res(z, inp)[1] if res.M else None  # contact points, normals and forces at z
         q = res.quaternions(z)
