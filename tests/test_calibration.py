@@ -1,5 +1,6 @@
 """torchcont.calibration: measurement files, the model's Jacobian, the fit, calibration.json, CLI."""
 
+import dataclasses
 import json
 import math
 
@@ -10,6 +11,7 @@ import torch
 import torchcont as tc
 from torchcont import cli
 from torchcont.actuation import geometry as actuation
+from torchcont.actuation.timing import TimingModel
 from torchcont.calibration import fitting, report, result, synthetic
 from torchcont.calibration.format import Measurements, load_measurements
 
@@ -61,7 +63,7 @@ def test_rest_curvature_matches_actuation_geometry():
 def test_model_jacobian_matches_finite_differences(data):
     clean, _, _ = data
     sub = clean.index(slice(0, 4))
-    names = tuple(fitting.PARAMETERS)
+    names = fitting.DEFAULT_FIT
     model = fitting.Model(synthetic.stand_in(), actuation.AirbagGeometry(), sub, names)
     x0 = np.linspace(-0.2, 0.3, len(names))
     _, J, conv = model.predict(x0)
@@ -82,8 +84,8 @@ def test_model_jacobian_matches_finite_differences(data):
 
 def test_noise_free_fit_recovers_hidden_parameters(data):
     clean, _, truth = data
-    res = fitting.fit(synthetic.stand_in(), clean, tuple(fitting.PARAMETERS))
-    for k in fitting.PARAMETERS:
+    res = fitting.fit(synthetic.stand_in(), clean, fitting.DEFAULT_FIT)
+    for k in fitting.DEFAULT_FIT:
         assert abs(res.values[k] - truth[k]) <= 1e-6 * max(abs(truth[k]), 1e-3), k
     assert res.converged and res.correlations.shape == (9, 9)
     np.testing.assert_allclose(np.diag(res.correlations), 1.0)
@@ -102,7 +104,7 @@ def test_robust_loss_resists_outliers(data):
     tip = clean.tip.clone()
     tip[[2, 9, 15], 0] += 80.0  # three gross tracker outliers
     bad = Measurements(clean.lengths, tip, clean.tip_force)
-    names = tuple(fitting.PARAMETERS)
+    names = fitting.DEFAULT_FIT
     errs = {}
     for loss in ("linear", "soft_l1"):
         res = fitting.fit(synthetic.stand_in(), bad, names, loss=loss)
@@ -182,3 +184,130 @@ def test_measurements_with_obstacles_round_trip_and_fit(tmp_path):
     res = fitting.fit(nominal, back, ("bending_stiffness", "weight_per_length"))
     for k, v in truth.items():  # the contact loop stops at 0.01 mm: noise-free is not exact here
         assert abs(res.values[k] / v - 1) < 1e-2, k
+
+
+# ------------------------------------------------------------------------------------------------
+# Valve times as the command: the timing model fitted jointly
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def valve_data():
+    return synthetic.generate(30, noise_mm=1.0, seed=2, command="valve")
+
+
+def test_valve_lengths_match_the_timing_model():
+    timing = TimingModel(inflate_delay_ms=40.0, deflate_delay_ms=25.0, inflate_tau_ms=1300.0)
+    g = torch.Generator().manual_seed(0)
+    t = (torch.rand(5, 10, 3, generator=g, dtype=F64) * 2 - 1) * 2500.0
+    t[0, 0] = 0.0
+    start = 35.0 + 65.0 * torch.rand(5, 10, 3, generator=g, dtype=F64)
+    v = {k: torch.full((5,), getattr(timing, k), dtype=F64) for k in fitting.TIMING_PARAMETERS}
+    sign = np.sign(t.numpy()).astype(int)
+    for a, default in ((start, None), (torch.where(t < 0, 100.0, 35.0).to(F64), "stops")):
+        ours = fitting.valve_lengths(t, None if default else a, v, timing)
+        ref = timing.length_after(a.numpy(), sign, np.abs(t.numpy()))
+        np.testing.assert_allclose(ours.numpy(), ref, rtol=1e-13, atol=1e-12)
+    assert float(fitting.valve_lengths(t, None, v, timing)[0, 0, 0]) == 35.0  # 0 ms: the vented airbag
+
+
+def test_valve_measurement_files_round_trip_and_refuse_mixtures(tmp_path, valve_data):
+    clean, _, _ = valve_data
+    starts = Measurements(
+        None,
+        clean.tip,
+        clean.tip_force,
+        valve_ms=clean.valve_ms,
+        start_lengths=torch.full_like(clean.valve_ms, 50.0),
+    )
+    for meas in (clean, starts):
+        for name in ("v.json", "v.csv"):
+            meas.save(tmp_path / name)
+            back = load_measurements(tmp_path / name)
+            assert back.lengths is None and back.timed
+            for f in ("valve_ms", "start_lengths", "tip", "tip_force"):
+                a, b = getattr(back, f), getattr(meas, f)
+                assert (a is None and b is None) or torch.equal(a, b), (name, f)
+    with pytest.raises(ValueError, match="either commanded lengths or valve times"):
+        Measurements(clean.valve_ms, clean.tip, clean.tip_force, valve_ms=clean.valve_ms)
+    d = clean.to_json()
+    d["measurements"][1]["lengths"] = d["measurements"][1]["valve_ms"]
+    (tmp_path / "mixed.json").write_text(json.dumps(d))
+    with pytest.raises(ValueError, match=r"measurements\[1\] has 'lengths'"):
+        load_measurements(tmp_path / "mixed.json")
+    (tmp_path / "both.csv").write_text("id,l1_1,l1_2,l1_3,t1_1,t1_2,t1_3,tip_x,tip_y,tip_z\na,1,2,3,4,5,6,7,8,9\n")
+    with pytest.raises(ValueError, match="not both"):
+        load_measurements(tmp_path / "both.csv")
+
+
+def test_timing_parameters_need_valve_times(data):
+    clean, _, _ = data
+    with pytest.raises(ValueError, match="need measurements with valve times"):
+        fitting.fit(synthetic.stand_in(), clean, ("bending_stiffness", "inflate_tau_ms"))
+    assert fitting.default_parameters(clean) == fitting.DEFAULT_FIT
+
+
+def test_valve_model_jacobian_matches_finite_differences(valve_data):
+    clean, _, _ = valve_data
+    sub = clean.index(slice(0, 4))
+    names = ("bending_stiffness", "radial_offset", *fitting.TIMING_PARAMETERS)
+    timing = TimingModel(inflate_delay_ms=30.0, deflate_delay_ms=20.0)  # dead times inside the pulses
+    model = fitting.Model(synthetic.stand_in(), actuation.AirbagGeometry(), sub, names, timing=timing)
+    x0 = np.linspace(-0.1, 0.15, len(names))
+    _, J, conv = model.predict(x0)
+    assert bool(conv.all())
+    eps = 1e-5
+
+    def cold(x):
+        model.init = None
+        return model.predict(x, False)[0]
+
+    for j in range(len(names)):
+        xp, xm = x0.copy(), x0.copy()
+        xp[j] += eps
+        xm[j] -= eps
+        fd = (cold(xp) - cold(xm)) / (2 * eps)
+        torch.testing.assert_close(J[..., j], fd, rtol=1e-6, atol=1e-6 * float(fd.abs().max()), msg=names[j])
+
+
+def test_noise_free_valve_fit_recovers_robot_and_timing(tmp_path, valve_data):
+    clean, _, truth = valve_data
+    names = fitting.default_parameters(clean)
+    assert set(fitting.DEFAULT_TIMING_FIT) <= set(names)
+    res = fitting.fit(synthetic.stand_in(), clean)
+    for k in names:
+        assert abs(res.values[k] - truth[k]) <= 1e-6 * max(abs(truth[k]), 1e-3), k
+    t = res.timing
+    assert t.measured and t.inflate_tau_ms == res.values["inflate_tau_ms"]
+    assert abs(t.deflate_asymptote / truth["deflate_asymptote"] - 1) < 1e-6
+    # the timing model travels in calibration.json and loads where timing is needed
+    path = tmp_path / "calibration.json"
+    result.save(path, res, {"fitted": len(clean)})
+    assert result.load(path)[2] == t and TimingModel.load(path) == t
+    assert "valve times" in json.loads(path.read_text())["provenance"]
+
+
+def test_valve_calibration_with_noise_beats_nominal(valve_data):
+    _, noisy, truth = valve_data
+    res, stats = report.calibrate(noisy, synthetic.stand_in(), held_out=0.2, seed=0)
+    assert stats["held_out"]["after"]["median"] < 0.02 * stats["held_out"]["before"]["median"]
+    for k in fitting.DEFAULT_TIMING_FIT:  # within 4 standard errors of the hidden values
+        assert abs(res.values[k] - truth[k]) < 4 * res.std_errors[k], k
+
+
+def test_timing_load_refuses_a_calibration_without_timing(tmp_path, data):
+    clean, _, _ = data
+    res, stats = report.calibrate(clean, synthetic.stand_in(), ("bending_stiffness",), held_out=0)
+    result.save(tmp_path / "cal.json", res, stats)
+    with pytest.raises(ValueError, match="no timing model"):
+        TimingModel.load(tmp_path / "cal.json")
+
+
+def test_stand_in_file_is_the_stiff_robot_everywhere():
+    from torchcont.envs.airbag_reach import default_robot
+
+    robot, geometry, timing = result.stand_in()
+    assert robot == dataclasses.replace(tc.Robot.paper(), bending_stiffness=1e6, torsional_stiffness=8e5)
+    assert robot.to_dict() == default_robot().to_dict() and synthetic.stand_in() == robot
+    assert geometry == actuation.AirbagGeometry() and timing == TimingModel()
+    assert "not fitted" in json.loads(result.STAND_IN.read_text())["provenance"]

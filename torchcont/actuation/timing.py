@@ -48,6 +48,7 @@ __all__ = ["INFLATE", "DEFLATE", "HOLD", "Move", "TimingModel", "calibrate", "re
 INFLATE, DEFLATE, HOLD = 1, -1, 0
 FORMAT = "torchcont.timing"
 VERSION = 1
+CALIBRATION_FORMAT = "torchcont-calibration/1"  # calibration.json (torchcont.calibration.result) carries one
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,8 +233,16 @@ class TimingModel:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> TimingModel:
-        """Read parameters written by :meth:`save`; ``ValueError`` names the file if malformed."""
+        """Read parameters written by :meth:`save`, or the timing model of a calibration.json
+        (``torchcont calibrate``); ``ValueError`` names the file if malformed or without one."""
         d = _io.load_json(path, "timing parameters")
+        if isinstance(d, dict) and d.get("format") == CALIBRATION_FORMAT:
+            if d.get("timing") is None:
+                raise ValueError(
+                    f"{path}: this calibration has no timing model (it was fitted to commanded lengths); "
+                    "fit one from valve-time poses or with 'torchcont airbags calibrate'"
+                )
+            d = d["timing"]
         try:
             return cls.from_dict(d)
         except (ValueError, TypeError) as exc:

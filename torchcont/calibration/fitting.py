@@ -1,6 +1,7 @@
 """Least-squares calibration of the model to measured poses, over implicit gradients.
 
-The model of a measurement: airbag lengths → rest curvature (Eq. G2 of docs/actuation.md, with
+The model of a measurement: airbag lengths (commanded, or the timing model's (T1)–(T4) of the
+commanded valve times, with fitted rates) → rest curvature (Eq. G2 of docs/actuation.md, with
 the fitted airbag offset ρ_a) → forward equilibrium under gravity and the tip load
 (:func:`torchcont.equilibrium`) → tip and marker positions. Its Jacobian with respect to the
 parameters comes from :mod:`torchcont.solver.implicit` (one backward pass per measured coordinate,
@@ -21,6 +22,7 @@ import torch
 from torch import Tensor
 
 from ..actuation.geometry import AirbagGeometry
+from ..actuation.timing import TimingModel
 from ..model import quaternion
 from ..model.robot import Robot
 from ..solver import implicit
@@ -32,13 +34,17 @@ from .format import Measurements
 
 @dataclasses.dataclass(frozen=True)
 class Parameter:
-    """A fitted parameter: ``log`` ones are fitted as log(p/p_nominal), the others as (p − p_nominal)/scale."""
+    """A fitted parameter: ``log`` ones are fitted as log((p − o)/(p_nominal − o)) with o the
+    timing model's field ``origin`` (0 without one: p stays beyond it), the others as
+    (p − p_nominal)/scale (``nonnegative``: p ≥ 0)."""
 
     name: str
     unit: str
     log: bool
     scale: float = 1.0
     bounds: tuple[float, float] = (-math.inf, math.inf)  # in the fitted variable
+    origin: str | None = None
+    nonnegative: bool = False
 
 
 PARAMETERS = {
@@ -53,15 +59,35 @@ PARAMETERS = {
         Parameter("base_z", "mm", False, 10.0, (-10.0, 10.0)),
         Parameter("base_tilt_x", "rad", False, 0.1, (-3.0, 3.0)),
         Parameter("base_tilt_y", "rad", False, 0.1, (-3.0, 3.0)),
+        # the timing model (T1)–(T4), with valve times as the command: asymptotes beyond the stroke
+        Parameter("inflate_asymptote", "mm", True, bounds=(math.log(0.1), math.log(10.0)), origin="max_length"),
+        Parameter("inflate_tau_ms", "ms", True, bounds=(math.log(0.1), math.log(10.0))),
+        Parameter("inflate_delay_ms", "ms", False, 50.0, (-math.inf, 20.0), nonnegative=True),
+        Parameter("deflate_asymptote", "mm", True, bounds=(math.log(0.1), math.log(10.0)), origin="min_length"),
+        Parameter("deflate_tau_ms", "ms", True, bounds=(math.log(0.1), math.log(10.0))),
+        Parameter("deflate_delay_ms", "ms", False, 50.0, (-math.inf, 20.0), nonnegative=True),
     )
 }
-DEFAULT_FIT = tuple(PARAMETERS)  # all nine: identifiable from tips under airbag bending and hung weights
+TIMING_PARAMETERS = tuple(k for k in PARAMETERS if k.startswith(("inflate_", "deflate_")))
+ROBOT_PARAMETERS = tuple(k for k in PARAMETERS if k not in TIMING_PARAMETERS)
+DEFAULT_FIT = ROBOT_PARAMETERS  # all nine: identifiable from tips under airbag bending and hung weights
+# with valve times: the rates and asymptotes too (dead times only with --params: they need short pulses)
+DEFAULT_TIMING_FIT = ("inflate_asymptote", "inflate_tau_ms", "deflate_asymptote", "deflate_tau_ms")
+
+
+def default_parameters(meas: Measurements) -> tuple[str, ...]:
+    """:data:`DEFAULT_FIT`, and :data:`DEFAULT_TIMING_FIT` where the commands are valve times."""
+    return DEFAULT_FIT + (DEFAULT_TIMING_FIT if meas.timed else ())
+
+
 LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
 
 
-def nominal_values(robot: Robot, geometry: AirbagGeometry) -> dict[str, float]:
-    """The parameters' values of a robot and airbag layout (base offsets and tilts are 0)."""
+def nominal_values(robot: Robot, geometry: AirbagGeometry, timing: TimingModel | None = None) -> dict[str, float]:
+    """The parameters' values of a robot, airbag layout and timing model (base offsets and tilts are 0)."""
+    timing = timing or TimingModel()
     return {
+        **{k: getattr(timing, k) for k in TIMING_PARAMETERS},
         "bending_stiffness": robot.EI,
         "torsional_stiffness": robot.GJ,
         "weight_per_length": robot.weight_per_length,
@@ -92,6 +118,30 @@ def apply(robot: Robot, geometry: AirbagGeometry, values: dict[str, float]) -> t
         base_quaternion=tuple(qb.tolist()),
     )
     return new, dataclasses.replace(geometry, radial_offset=float(v["radial_offset"]))
+
+
+def apply_timing(timing: TimingModel, values: dict[str, float], source: str) -> TimingModel:
+    """``timing`` with the timing values of ``values`` (names of :data:`TIMING_PARAMETERS`), marked measured."""
+    new = {k: float(v) for k, v in values.items() if k in TIMING_PARAMETERS}
+    return dataclasses.replace(timing, **new, measured=True, source=source, inflate_rms_mm=None, deflate_rms_mm=None)
+
+
+def valve_lengths(valve_ms: Tensor, start: Tensor | None, v: dict[str, Tensor], timing: TimingModel) -> Tensor:
+    """Airbag lengths (M, S, 3) mm after signed valve times (M, S, 3) ms (Eqs. T1–T2 from the start:
+    ``start`` (M, S, 3) mm, or the vented airbag for t ≥ 0 and the full one for t < 0),
+    differentiable in the timing values ``v`` (name → (M,) tensor)."""
+    lo, hi = timing.min_length, timing.max_length
+    a = start if start is not None else torch.where(valve_ms < 0, hi, lo).to(valve_ms.dtype)
+
+    def p(k):
+        return v[k][:, None, None]
+
+    ti = torch.clamp(valve_ms - p("inflate_delay_ms"), min=0.0)
+    to = torch.clamp(-valve_ms - p("deflate_delay_ms"), min=0.0)
+    Ai, Ao = p("inflate_asymptote"), p("deflate_asymptote")
+    up = Ai - (Ai - a) * torch.exp(-ti / p("inflate_tau_ms"))  # (T1) from a
+    down = Ao + (a - Ao) * torch.exp(-to / p("deflate_tau_ms"))  # (T2) from a
+    return torch.clamp(torch.where(valve_ms > 0, up, torch.where(valve_ms < 0, down, a)), lo, hi)
 
 
 def _tilted(qb: Tensor, tx, ty) -> Tensor:
@@ -140,6 +190,7 @@ class Model:
         names: Sequence[str],
         n_elements: int = 20,
         sigma: float = 1.0,
+        timing: TimingModel | None = None,
     ) -> None:
         if n_elements % robot.n_sections:
             raise ValueError(f"n_elements must be a multiple of n_sections = {robot.n_sections}, got {n_elements}")
@@ -148,9 +199,17 @@ class Model:
         unknown = [k for k in names if k not in PARAMETERS]
         if unknown or not names or len(set(names)) != len(names):
             raise ValueError(f"parameters must be distinct names of {sorted(PARAMETERS)}, got {list(names)}")
+        timed = [k for k in names if k in TIMING_PARAMETERS]
+        if timed and not meas.timed:
+            raise ValueError(
+                f"the timing parameters {timed} need measurements with valve times (valve_ms); commanded "
+                "lengths do not depend on the timing model"
+            )
         self.robot, self.geometry, self.meas, self.names = robot, geometry, meas, tuple(names)
+        self.timing = timing or TimingModel()
         self.n, self.sigma = int(n_elements), float(sigma)
-        self.nominal = nominal_values(robot, geometry)
+        self.nominal = nominal_values(robot, geometry, self.timing)
+        self.origin = {k: 0.0 if p.origin is None else getattr(self.timing, p.origin) for k, p in PARAMETERS.items()}
         self.init: Solution | None = None  # warm start: the last solve
         self.solves = 0
 
@@ -158,16 +217,32 @@ class Model:
         """Fitted variables → parameter values."""
         out = {}
         for k, xi in zip(self.names, x, strict=True):
-            p = PARAMETERS[k]
-            out[k] = self.nominal[k] * math.exp(xi) if p.log else self.nominal[k] + p.scale * xi
+            p, o = PARAMETERS[k], self.origin[k]
+            out[k] = o + (self.nominal[k] - o) * math.exp(xi) if p.log else self.nominal[k] + p.scale * xi
         return out
 
     def variables(self, values: dict[str, float]) -> np.ndarray:
         x = []
         for k in self.names:
-            p = PARAMETERS[k]
-            x.append(math.log(values[k] / self.nominal[k]) if p.log else (values[k] - self.nominal[k]) / p.scale)
+            p, o = PARAMETERS[k], self.origin[k]
+            x.append(
+                math.log((values[k] - o) / (self.nominal[k] - o)) if p.log else (values[k] - self.nominal[k]) / p.scale
+            )
         return np.array(x)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of the fitted variables (a ``nonnegative`` parameter stays ≥ 0)."""
+        lo = [
+            max(PARAMETERS[k].bounds[0], -self.nominal[k] / PARAMETERS[k].scale)
+            if PARAMETERS[k].nonnegative
+            else PARAMETERS[k].bounds[0]
+            for k in self.names
+        ]
+        return np.array(lo), np.array([PARAMETERS[k].bounds[1] for k in self.names])
+
+    def derivative(self, values: dict[str, float]) -> np.ndarray:
+        """∂p/∂x (K,) at the values."""
+        return np.array([values[k] - self.origin[k] if PARAMETERS[k].log else PARAMETERS[k].scale for k in self.names])
 
     def predict(self, x: np.ndarray, jacobian: bool = True) -> tuple[Tensor, Tensor | None, Tensor]:
         """(predicted coordinates (M, C) mm, ∂/∂x (M, C, K) or None, converged (M,) bool); C = 3(1 + markers)."""
@@ -178,12 +253,13 @@ class Model:
         xt = torch.tensor(x, dtype=torch.float64).expand(M, len(self.names)).clone().requires_grad_(jacobian)
         v = {k: torch.full((M,), self.nominal[k], dtype=torch.float64) for k in PARAMETERS}
         for j, k in enumerate(self.names):
-            p = PARAMETERS[k]
-            v[k] = self.nominal[k] * torch.exp(xt[:, j]) if p.log else self.nominal[k] + p.scale * xt[:, j]
+            p, o = PARAMETERS[k], self.origin[k]
+            v[k] = o + (self.nominal[k] - o) * torch.exp(xt[:, j]) if p.log else self.nominal[k] + p.scale * xt[:, j]
         base0 = torch.tensor(robot.base_position, dtype=torch.float64)
         base = base0 + torch.stack((v["base_x"], v["base_y"], v["base_z"]), -1)
         qb = _tilted(torch.tensor(robot.base_quaternion, dtype=torch.float64), v["base_tilt_x"], v["base_tilt_y"])
-        rest = rest_curvature(meas.lengths, v["radial_offset"], self.geometry, n, robot.length)
+        lengths = meas.lengths if not meas.timed else valve_lengths(meas.valve_ms, meas.start_lengths, v, self.timing)
+        rest = rest_curvature(lengths, v["radial_offset"], self.geometry, n, robot.length)
         init = self.init if self.init is not None and len(self.init) == M else None
         cyl = meas.cylinders()
         obstacles = () if cyl is None else cyl
@@ -248,6 +324,7 @@ class FitResult:
 
     Attributes:
         robot, geometry: the calibrated robot and airbag layout.
+        timing: the calibrated timing model (valve-time measurements), else the nominal one given, or None.
         values, std_errors: fitted parameter values and their standard errors (units of PARAMETERS).
         nominal: the starting values.
         correlations: (K, K) correlation matrix of the fitted parameters.
@@ -261,6 +338,7 @@ class FitResult:
 
     robot: Robot
     geometry: AirbagGeometry
+    timing: TimingModel | None
     values: dict[str, float]
     std_errors: dict[str, float]
     nominal: dict[str, float]
@@ -276,21 +354,25 @@ class FitResult:
 def fit(
     robot: Robot,
     meas: Measurements,
-    parameters: Sequence[str] = DEFAULT_FIT,
+    parameters: Sequence[str] | None = None,
     geometry: AirbagGeometry | None = None,
     n_elements: int = 20,
     loss: str = "linear",
     sigma: float = 1.0,
     max_evaluations: int = 50,
     progress: bool = False,
+    timing: TimingModel | None = None,
 ) -> FitResult:
-    """Fit ``parameters`` of ``robot`` (and its airbag layout) to the measurements.
+    """Fit ``parameters`` of ``robot`` (its airbag layout and, with valve times, its timing model)
+    to the measurements.
 
     Args:
         robot: the nominal robot (the start of the fit).
         meas: the measurements to fit.
-        parameters: names of :data:`PARAMETERS`.
+        parameters: names of :data:`PARAMETERS` (default :func:`default_parameters`); timing ones
+            need valve-time measurements.
         geometry: the nominal airbag layout (default :class:`AirbagGeometry`).
+        timing: the nominal timing model (default :class:`TimingModel`, the placeholders).
         n_elements: elements of the model, a multiple of robot.n_sections.
         loss: least_squares' loss, one of :data:`LOSSES`; robust losses use f_scale = 2σ.
         sigma: expected measurement noise per coordinate, mm (residuals are divided by it).
@@ -301,16 +383,18 @@ def fit(
         :class:`FitResult`.
 
     Raises:
-        ValueError: unknown parameter or loss, inconsistent sections.
+        ValueError: unknown parameter or loss, inconsistent sections, timing parameters with
+            commanded lengths.
     """
     from scipy.optimize import least_squares
 
+    parameters = tuple(default_parameters(meas) if parameters is None else parameters)
     if loss not in LOSSES:
         raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
     if not (sigma > 0 and math.isfinite(sigma)):
         raise ValueError(f"sigma must be a positive number of mm, got {sigma!r}")
     geometry = geometry or AirbagGeometry()
-    model = Model(robot, geometry, meas, parameters, n_elements, sigma)
+    model = Model(robot, geometry, meas, parameters, n_elements, sigma, timing)
     y = model.measured()
     cache: dict[bytes, tuple] = {}
     t0 = time.perf_counter()
@@ -333,8 +417,7 @@ def fit(
                 )
         return cache[key]
 
-    lo = np.array([PARAMETERS[k].bounds[0] for k in parameters])
-    hi = np.array([PARAMETERS[k].bounds[1] for k in parameters])
+    lo, hi = model.bounds()
     x0 = np.zeros(len(parameters))
     res = least_squares(
         lambda x: evaluate(x)[0],
@@ -357,16 +440,19 @@ def fit(
     s2 = float(r @ r) / dof  # residual variance in units of σ²
     JtJ = Jx.T @ Jx
     cov_x = np.linalg.pinv(JtJ) * s2
-    dpdx = np.array(
-        [values[k] if PARAMETERS[k].log else PARAMETERS[k].scale for k in parameters]
-    )  # ∂p/∂x at the solution
+    dpdx = model.derivative(values)  # ∂p/∂x at the solution
     cov = cov_x * np.outer(dpdx, dpdx)
     se = np.sqrt(np.clip(np.diag(cov), 0, None))
     corr = cov / np.outer(np.where(se > 0, se, 1), np.where(se > 0, se, 1))
     new_robot, new_geom = apply(robot, geometry, values)
+    new_timing = timing
+    if meas.timed:
+        source = f"fitted jointly with the robot by torchcont calibrate to {len(meas)} valve-time poses"
+        new_timing = apply_timing(model.timing, values, source)
     return FitResult(
         robot=new_robot,
         geometry=new_geom,
+        timing=new_timing,
         values=values,
         std_errors=dict(zip(parameters, se.tolist(), strict=True)),
         nominal={k: model.nominal[k] for k in parameters},
@@ -381,9 +467,9 @@ def fit(
 
 
 def tip_errors(
-    robot: Robot, geometry: AirbagGeometry, meas: Measurements, n_elements: int = 20
+    robot: Robot, geometry: AirbagGeometry, meas: Measurements, n_elements: int = 20, timing: TimingModel | None = None
 ) -> tuple[Tensor, Tensor]:
-    """(|predicted − measured| of the tip (M,) mm, converged (M,)) for a robot and layout."""
-    model = Model(robot, geometry, meas, ("bending_stiffness",), n_elements)
+    """(|predicted − measured| of the tip (M,) mm, converged (M,)) for a robot, layout and timing model."""
+    model = Model(robot, geometry, meas, ("bending_stiffness",), n_elements, timing=timing)
     pred, _, conv = model.predict(np.zeros(1), jacobian=False)
     return (pred[:, :3] - meas.tip).norm(dim=-1), conv

@@ -10,8 +10,9 @@ import torch
 from torch import Tensor
 
 from ..actuation.geometry import AirbagGeometry
+from ..actuation.timing import TimingModel
 from ..model.robot import Robot
-from .fitting import DEFAULT_FIT, PARAMETERS, FitResult, Model, fit
+from .fitting import PARAMETERS, FitResult, Model, default_parameters, fit
 from .format import Measurements
 
 
@@ -24,9 +25,12 @@ def split(M: int, held_out: float, seed: int) -> tuple[Tensor, Tensor]:
     return perm[k:].sort().values, perm[:k].sort().values
 
 
-def residuals(robot: Robot, geometry: AirbagGeometry, meas: Measurements, n_elements: int) -> tuple[Tensor, Tensor]:
-    """(predicted − measured tip (M, 3) mm, converged (M,)) of a robot on the measurements."""
-    model = Model(robot, geometry, meas, ("bending_stiffness",), n_elements)
+def residuals(
+    robot: Robot, geometry: AirbagGeometry, meas: Measurements, n_elements: int, timing: TimingModel | None = None
+) -> tuple[Tensor, Tensor]:
+    """(predicted − measured tip (M, 3) mm, converged (M,)) of a robot (and timing model, for
+    valve-time measurements) on the measurements."""
+    model = Model(robot, geometry, meas, ("bending_stiffness",), n_elements, timing=timing)
     pred, _, conv = model.predict(torch.zeros(1).numpy(), jacobian=False)
     return pred[:, :3] - meas.tip, conv
 
@@ -46,7 +50,7 @@ def _stats(err: Tensor, conv: Tensor) -> dict[str, float]:
 def calibrate(
     meas: Measurements,
     robot: Robot,
-    parameters: Sequence[str] = DEFAULT_FIT,
+    parameters: Sequence[str] | None = None,
     geometry: AirbagGeometry | None = None,
     held_out: float = 0.2,
     seed: int = 0,
@@ -56,13 +60,14 @@ def calibrate(
     max_evaluations: int = 50,
     progress: bool = False,
     plot: str | None = None,
+    timing: TimingModel | None = None,
 ) -> tuple[FitResult, dict[str, Any]]:
     """Fit on all but a held-out share of the measurements; report tip errors before and after.
 
     Args:
         meas: the measurements.
         robot: the nominal robot (start of the fit).
-        parameters, geometry, loss, sigma, n_elements, max_evaluations, progress: as :func:`fit`.
+        parameters, geometry, loss, sigma, n_elements, max_evaluations, progress, timing: as :func:`fit`.
         held_out: share of the measurements kept out of the fit (0: none).
         seed: of the split.
         plot: a PNG path for the residual plots, or None.
@@ -79,9 +84,10 @@ def calibrate(
         True
     """
     geometry = geometry or AirbagGeometry()
+    parameters = tuple(default_parameters(meas) if parameters is None else parameters)
     rows, rest = split(len(meas), held_out, seed)
     train = meas.index(rows)
-    result = fit(robot, train, parameters, geometry, n_elements, loss, sigma, max_evaluations, progress)
+    result = fit(robot, train, parameters, geometry, n_elements, loss, sigma, max_evaluations, progress, timing)
     stats: dict[str, Any] = {
         "measurements": len(meas),
         "fitted": int(rows.numel()),
@@ -100,8 +106,8 @@ def calibrate(
         if part.numel() == 0:
             continue
         sub = meas.index(part)
-        before = residuals(robot, geometry, sub, n_elements)
-        after = residuals(result.robot, result.geometry, sub, n_elements)
+        before = residuals(robot, geometry, sub, n_elements, timing)
+        after = residuals(result.robot, result.geometry, sub, n_elements, result.timing)
         stats[name] = {"before": _stats(*before), "after": _stats(*after)}
         errors[name] = (before, after)
     if plot:

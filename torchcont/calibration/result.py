@@ -3,37 +3,48 @@
 ::
 
     {"format": "torchcont-calibration/1",
+     "provenance": "where the values come from",
      "robot": {Robot fields},                 # loads with Robot(**d["robot"])
      "airbag_geometry": {AirbagGeometry fields},
-     "timing": {TimingModel fields} | null,   # not fitted by this version: copied if given
+     "timing": {TimingModel fields} | null,   # fitted from valve-time poses, else copied if given
      "parameters": {name: {"value", "std_error", "nominal", "unit"}},
      "correlations": {"names": [...], "matrix": [[...]]},
-     "fit": {"measurements", "held_out", "loss", "sigma_mm", "tip_error_mm": {...}, ...}}
+     "fit": {"measurements", "held_out", "loss", "sigma_mm", "tip_error_mm": {...}, ...} | null}
 
 :func:`load_robot` reads either this file or a plain JSON object of Robot fields, so every
-command that takes ``--robot`` takes a calibration.
+command that takes ``--robot`` takes a calibration. :data:`STAND_IN` is the file of the stiff
+stand-in robot (not fitted: no prototype measurements) that every default uses until a lab's
+calibration.json replaces it (:func:`stand_in`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
+from pathlib import Path
 from typing import Any
 
 from .. import _io
 from ..actuation.geometry import AirbagGeometry
 from ..actuation.timing import TimingModel
 from ..model.robot import Robot
-from .fitting import PARAMETERS, FitResult
+from .fitting import PARAMETERS, TIMING_PARAMETERS, FitResult
 
 FORMAT = "torchcont-calibration/1"
+STAND_IN = Path(__file__).resolve().with_name("robot_standin.json")
 
 
 def to_json(result: FitResult, stats: dict[str, Any], timing: TimingModel | None = None) -> dict:
+    """The calibration.json object of a fit; ``timing`` (default ``result.timing``) fills its timing slot."""
     robot = dataclasses.asdict(result.robot)
+    timing = timing or result.timing
+    fitted = [k for k in result.names if k in TIMING_PARAMETERS]
     return {
         "format": FORMAT,
+        "provenance": f"fitted by torchcont calibrate to {stats.get('fitted', '?')} measured poses"
+        + (" (valve times: the timing model fitted jointly)" if fitted else ""),
         "robot": robot,
         "airbag_geometry": dataclasses.asdict(result.geometry),
         "timing": None if timing is None else timing.to_dict(),
@@ -88,6 +99,23 @@ def load(path: str | os.PathLike) -> tuple[Robot, AirbagGeometry, TimingModel | 
     except (KeyError, TypeError) as exc:
         raise ValueError(f"{path}: malformed calibration ({exc})") from None
     return robot, geometry, timing
+
+
+@functools.lru_cache(maxsize=1)
+def _stand_in() -> tuple[Robot, AirbagGeometry, TimingModel | None]:
+    return load(STAND_IN)
+
+
+def stand_in() -> tuple[Robot, AirbagGeometry, TimingModel | None]:
+    """(robot, airbag geometry, timing model) of :data:`STAND_IN`: Table 3's geometry and weight with
+    EI = 1e6 N·mm², GJ = 8e5 N·mm², ρ_a = 12 mm and the placeholder timing model, not fitted.
+
+    Example:
+        >>> robot, geometry, timing = stand_in()
+        >>> robot.EI, geometry.radial_offset, timing.measured
+        (1000000.0, 12.0, False)
+    """
+    return _stand_in()
 
 
 def load_robot(path: str | os.PathLike) -> Robot:
