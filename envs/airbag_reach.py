@@ -9,6 +9,7 @@ import torch
 
 import torchcont as tc
 from torchcont.actuation import geometry as airbags
+from torchcont.calibration.result import stand_in
 from torchcont.warmstart import find_checkpoint, learned_forward_start
 
 from ._core import BatchedCore, ObstacleSampling, RewardWeights, _index_copy, pad_contacts, robot_key
@@ -18,14 +19,15 @@ _BANKS: dict = {}
 
 
 def default_robot() -> tc.Robot:
-    """The paper's robot with a calibrated-like stiffness EI = 1e6 N·mm², GJ = 8e5 N·mm².
+    """The stand-in robot file's robot (``torchcont/calibration/robot_standin.json``, not fitted):
+    the paper's geometry and weight with EI = 1e6 N·mm², GJ = 8e5 N·mm².
 
     The paper's backbone alone (EI ≈ 11.9 N·mm², w·L³/EI ≈ 3.4e5) cannot hold any airbag shape
     against gravity (docs/actuation.md, seed note 7); the pressurised airbags and the net make the
-    prototype much stiffer, by an amount the paper does not give. 1e6 N·mm² (w·L³/EI = 4) is the
-    stiffness docs/actuation.md uses for its e_m table. Pass your calibrated robot instead.
+    prototype much stiffer, by an amount the paper does not give. Pass the robot of your
+    calibration instead: ``robot=torchcont.calibration.result.load_robot("calibration.json")``.
     """
-    return dataclasses.replace(tc.Robot.paper(), bending_stiffness=1e6, torsional_stiffness=8e5)
+    return stand_in()[0]
 
 
 def goal_bank(

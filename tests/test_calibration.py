@@ -311,3 +311,32 @@ def test_stand_in_file_is_the_stiff_robot_everywhere():
     assert robot.to_dict() == default_robot().to_dict() and synthetic.stand_in() == robot
     assert geometry == actuation.AirbagGeometry() and timing == TimingModel()
     assert "not fitted" in json.loads(result.STAND_IN.read_text())["provenance"]
+
+
+def test_calibration_json_reaches_airbags_schedule_and_reproduce(tmp_path, valve_data, capsys):
+    """One calibration.json replaces the stand-in and the placeholders wherever they are used."""
+    from torchcont.actuation.schedule import Schedule
+    from torchcont.reproduce import experiments
+
+    clean, _, _ = valve_data
+    res, stats = report.calibrate(clean.index(slice(0, 12)), synthetic.stand_in(), held_out=0)
+    cal = tmp_path / "calibration.json"
+    result.save(cal, res, stats)
+    out = tmp_path / "s.json"
+    assert cli.main(["airbags", "schedule", "--preset", "line", "--out", str(out), "--robot", str(cal)]) == 0
+    meta = Schedule.load(out).metadata
+    assert TimingModel.from_dict(meta["timing"]) == res.timing
+    for k, v in res.robot.to_dict().items():  # the robot of the file (its quaternion renormalised on loading)
+        np.testing.assert_allclose(meta["robot"][k], v, rtol=1e-14, atol=1e-15, err_msg=k)
+    assert "placeholders" not in capsys.readouterr().out
+    assert cli.main(["airbags", "schedule", "--preset", "line", "--out", str(out), "--timing", str(cal)]) == 0
+    assert TimingModel.from_dict(Schedule.load(out).metadata["timing"]) == res.timing
+    capsys.readouterr()
+    T = torch.tensor(experiments.EXP1_TARGETS[:1], dtype=F64)
+    rows = experiments._round_trip(tc.Robot.paper(), T, cal)
+    default = experiments._round_trip(tc.Robot.paper(), T)
+    assert rows[2]["robot"].startswith("calibrated") and default[2]["robot"].startswith("stand-in")
+    assert rows[2]["e_m_mm"] != default[2]["e_m_mm"]  # a different robot and airbag layout
+    rc = cli.main(["reproduce", "--quick", "--out", str(tmp_path / "r"), "--robot", str(tmp_path / "missing.json")])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "--robot" in err

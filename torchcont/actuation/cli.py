@@ -52,6 +52,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
             help="lengths of the solved shape (default) or of its gravity-compensated rest shape",
         )
         q.add_argument("--clip", action="store_true", help="clip lengths outside 35-100 mm (and say so)")
+        q.add_argument(
+            "--robot",
+            metavar="JSON",
+            help="Robot fields or a calibration.json (its airbag layout and timing model too; default: the "
+            "paper's robot, Table 3)",
+        )
 
     q = sub.add_parser("lengths", help="the 30 airbag lengths for one tip target")
     q.add_argument("--target", nargs=3, type=float, metavar=("X", "Y", "Z"), required=True, help="tip target, mm")
@@ -63,7 +69,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     src.add_argument("--targets", metavar="CSV", help="targets file: one 'x,y,z' row per target, mm (header optional)")
     src.add_argument("--preset", choices=sorted(PRESETS), help="a demonstration path")
     q.add_argument("--out", required=True, metavar="JSON", help="where to write the schedule")
-    q.add_argument("--timing", metavar="JSON", help="timing parameters from 'airbags calibrate' (default placeholders)")
+    q.add_argument(
+        "--timing",
+        metavar="JSON",
+        help="timing parameters from 'airbags calibrate' or a calibration.json (default: the --robot "
+        "calibration's, else the placeholders)",
+    )
     q.add_argument("--max-open-valves", type=int, default=6, help="valves open at once (default 6)")
     q.add_argument("--min-pulse-ms", type=int, default=20, help="shortest valve pulse, ms (default 20)")
     q.add_argument("--settle-ms", type=int, default=200, help="wait after each path step, ms (default 200)")
@@ -91,15 +102,28 @@ def run(args: argparse.Namespace) -> int:
     return 2
 
 
+def _robot(args):
+    """(robot, airbag geometry, timing model or None) of ``--robot``: the paper's robot by default."""
+    from ..calibration import result
+    from ..model.robot import Robot
+    from .geometry import AirbagGeometry
+
+    path = getattr(args, "robot", None)
+    if path is None:
+        return Robot.paper(), AirbagGeometry(), None
+    if result.is_calibration(path):
+        return result.load(path)
+    return result.load_robot(path), AirbagGeometry(), None
+
+
 def _lengths(args) -> int:
     import torch
 
-    from ..model.robot import Robot
     from ..solver.api import solve
     from ..solver.status import Status
     from .geometry import airbag_lengths
 
-    robot = Robot.paper()
+    robot, geometry, _ = _robot(args)
     target = torch.tensor([args.target], dtype=torch.float64)
     if not torch.isfinite(target).all():
         raise ValueError("--target must be finite numbers")
@@ -109,7 +133,7 @@ def _lengths(args) -> int:
     if status != Status.CONVERGED:
         _err(f"the solver ended {status.name} for target {tuple(args.target)}")
         return 1
-    al = airbag_lengths(robot, sol, mode=args.mode, clip=args.clip)
+    al = airbag_lengths(robot, sol, geometry, mode=args.mode, clip=args.clip)
     if args.json:
         out = {
             "target_mm": list(args.target),
@@ -172,15 +196,14 @@ def _read_targets(path: str) -> np.ndarray:
 
 
 def _schedule(args) -> int:
-    from ..model.robot import Robot
     from .planning import schedule_for_targets
     from .schedule import ScheduleLimits
     from .timing import TimingModel
 
-    robot = Robot.paper()
+    robot, geometry, calibrated_timing = _robot(args)
     _check_schedule_args(args, robot.n_sections)
     targets = np.asarray(PRESETS[args.preset]) if args.preset else _read_targets(args.targets)
-    timing = TimingModel.load(args.timing) if args.timing else TimingModel()
+    timing = TimingModel.load(args.timing) if args.timing else calibrated_timing or TimingModel()
     try:
         limits = ScheduleLimits(
             max_open_valves=args.max_open_valves,
@@ -191,6 +214,7 @@ def _schedule(args) -> int:
         sched = schedule_for_targets(
             robot,
             targets,
+            geometry,
             timing=timing,
             limits=limits,
             mode=args.mode,

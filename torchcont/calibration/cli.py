@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from .fitting import DEFAULT_FIT, LOSSES, PARAMETERS
+from .fitting import DEFAULT_FIT, DEFAULT_TIMING_FIT, LOSSES, PARAMETERS
 
 
 def add_parser(sub) -> None:
@@ -14,19 +14,30 @@ def add_parser(sub) -> None:
         "calibrate",
         help="fit robot parameters to measured poses (airbag lengths, loads, tracked tip)",
         description=(
-            "Fit stiffness, torsion, weight, airbag offset and base pose to measured poses by least squares "
-            "over implicit gradients (docs/calibration.md). Writes calibration.json, which --robot accepts."
+            "Fit stiffness, torsion, weight, airbag offset and base pose (and, when the poses were commanded "
+            "by valve times, the timing model's asymptotes and rates) to measured poses by least squares over "
+            "implicit gradients (docs/calibration.md). Writes calibration.json, which --robot (and --timing) accept."
         ),
     )
     p.add_argument("measurements", help="measurement file (.json or .csv, docs/calibration.md)")
     p.add_argument("--out", default="calibration.json", help="output file (default %(default)s)")
     p.add_argument(
-        "--robot", metavar="JSON", help="nominal robot: Robot fields or a calibration.json (default: the stand-in)"
+        "--robot",
+        metavar="JSON",
+        help="nominal robot: Robot fields or a calibration.json (its airbag layout and timing model too; "
+        "default: the stand-in, torchcont/calibration/robot_standin.json)",
+    )
+    p.add_argument(
+        "--timing",
+        metavar="JSON",
+        help="nominal timing model for valve-time poses: 'airbags calibrate' output or a calibration.json "
+        "(default: the robot file's, else the placeholders)",
     )
     p.add_argument(
         "--params",
-        default=",".join(DEFAULT_FIT),
-        help=f"comma-separated parameters to fit, of {','.join(PARAMETERS)} (default: all)",
+        default=None,
+        help=f"comma-separated parameters to fit, of {','.join(PARAMETERS)} (default: {','.join(DEFAULT_FIT)}, "
+        f"and {','.join(DEFAULT_TIMING_FIT)} for valve-time poses)",
     )
     p.add_argument("--loss", choices=LOSSES, default="linear", help="least-squares loss (default linear)")
     p.add_argument("--sigma", type=float, default=1.0, help="tracker noise per axis, mm (default 1)")
@@ -45,26 +56,41 @@ def _fail(msg: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..actuation.timing import TimingModel
     from . import result as result_io
+    from .fitting import default_parameters
     from .format import load_measurements
     from .report import calibrate, summary
-    from .synthetic import stand_in
 
-    names = tuple(k.strip() for k in args.params.split(",") if k.strip())
-    unknown = [k for k in names if k not in PARAMETERS]
-    if unknown or not names:
-        return _fail(f"--params must name some of {','.join(PARAMETERS)}, got {args.params!r}")
+    names = None
+    if args.params is not None:
+        names = tuple(k.strip() for k in args.params.split(",") if k.strip())
+        unknown = [k for k in names if k not in PARAMETERS]
+        if unknown or not names:
+            return _fail(f"--params must name some of {','.join(PARAMETERS)}, got {args.params!r}")
     if not args.sigma > 0:
         return _fail(f"--sigma must be > 0 mm, got {args.sigma}")
     if args.elements < 1 or args.max_evaluations < 1:
         return _fail("--elements and --max-evaluations must be ≥ 1")
     try:
         meas = load_measurements(args.measurements)
-        robot = result_io.load_robot(args.robot) if args.robot else stand_in()
+        geometry, timing = None, None
+        if args.robot is None:
+            robot, geometry, timing = result_io.stand_in()
+        elif result_io.is_calibration(args.robot):
+            robot, geometry, timing = result_io.load(args.robot)
+        else:
+            robot = result_io.load_robot(args.robot)
+        if args.timing:
+            timing = TimingModel.load(args.timing)
+        if not meas.timed and args.timing is None and (args.robot is None or not result_io.has_timing(args.robot)):
+            timing = None  # commanded lengths fit no timing; the placeholders are not copied into the result
         res, stats = calibrate(
             meas,
             robot,
-            names,
+            names or default_parameters(meas),
+            geometry=geometry,
+            timing=timing,
             held_out=args.held_out,
             seed=args.seed,
             loss=args.loss,

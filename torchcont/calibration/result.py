@@ -101,6 +101,17 @@ def load(path: str | os.PathLike) -> tuple[Robot, AirbagGeometry, TimingModel | 
     return robot, geometry, timing
 
 
+def is_calibration(path: str | os.PathLike) -> bool:
+    """True if ``path`` is a calibration.json (not a plain JSON of Robot fields)."""
+    d = _read(path)
+    return isinstance(d, dict) and d.get("format") == FORMAT
+
+
+def has_timing(path: str | os.PathLike) -> bool:
+    """True if ``path`` is a calibration.json that carries a timing model."""
+    return is_calibration(path) and load(path)[2] is not None
+
+
 @functools.lru_cache(maxsize=1)
 def _stand_in() -> tuple[Robot, AirbagGeometry, TimingModel | None]:
     return load(STAND_IN)

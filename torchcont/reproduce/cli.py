@@ -32,6 +32,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "minutes in silence)",
     )
     p.add_argument(
+        "--robot",
+        metavar="JSON",
+        help="a calibration.json (torchcont calibrate) for Experiment 1's airbag round trip, beside the paper's "
+        "robot (default: the stand-in robot file, not fitted)",
+    )
+    p.add_argument(
         "--threads",
         type=int,
         default=1,
@@ -51,12 +57,22 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         print(f"torchcont: error: --out must be a folder, got the file {out}", file=sys.stderr)
         return 2
+    calibration = getattr(args, "robot", None)
+    if calibration is not None:
+        from ..calibration import result
+
+        try:
+            result.load(calibration)
+        except (ValueError, OSError) as exc:
+            print(f"torchcont: error: --robot: {str(exc).splitlines()[0]}", file=sys.stderr)
+            return 2
     try:
         rep = runner.run(
             out,
             quick=bool(args.quick),
             progress=not getattr(args, "no_progress", False),
             threads=threads or None,
+            calibration=calibration,
         )
     except ImportError as exc:
         print(f"torchcont: error: {exc}", file=sys.stderr)

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import statistics
 import sys
 import time
@@ -60,6 +61,7 @@ from tqdm.auto import tqdm
 
 from ..actuation import model_error
 from ..baselines import cosserat, pcc
+from ..calibration import result
 from ..compiled import bridge
 from ..model.obstacles import Cylinder
 from ..model.robot import Robot
@@ -110,8 +112,6 @@ PAPER = {
 }
 """The paper's numbers (seed README): errors are against the physical prototype, % of L."""
 
-STIFF_EI = 1e6
-"""Bending stiffness of the 'calibrated' robot of the e_m round trip, N·mm² (docs/actuation.md)."""
 
 N_ELEMENTS = 20
 MODELS = ("VC", "PCC", "PCC+g", "Cosserat")
@@ -515,9 +515,15 @@ def fig6(
 
 
 def experiment1(
-    robot: Robot, quick: bool, progress: Progress, fig6_result: Fig6Result | None = None
+    robot: Robot,
+    quick: bool,
+    progress: Progress,
+    fig6_result: Fig6Result | None = None,
+    calibration: str | os.PathLike | None = None,
 ) -> ShapeExperiment:
-    """Experiment 1: five targets, the models side by side, and the airbag round trip e_m.
+    """Experiment 1: five targets, the models side by side, and the airbag round trip e_m (for the
+    paper's robot and the robot of ``calibration``, a calibration.json; default the stand-in file
+    :data:`torchcont.calibration.result.STAND_IN`).
 
     Cosserat is solved with n = 80 output nodes (its integration grid does not depend on n) and
     subsampled to n = 20; the n = 80 shapes also give Fig. 6's VC → Cosserat convergence. The quick
@@ -562,19 +568,25 @@ def experiment1(
     progress.done()
 
     progress.start("Exp. 1 airbag round trip")
-    extra = {"model_error": _round_trip(robot, T)}
+    extra = {"model_error": _round_trip(robot, T, calibration)}
     progress.done()
     return ShapeExperiment(T.numpy(), labels, models, _differences(models), extra)
 
 
-def _round_trip(robot: Robot, T: torch.Tensor) -> list[dict[str, Any]]:
-    """e_m through airbag lengths (torchcont.actuation.model_error) for the paper robot and a stiff one."""
-    stiff = dataclasses.replace(robot, bending_stiffness=STIFF_EI, torsional_stiffness=0.8 * STIFF_EI)
+def _round_trip(robot: Robot, T: torch.Tensor, calibration: str | os.PathLike | None = None) -> list[dict[str, Any]]:
+    """e_m through airbag lengths (torchcont.actuation.model_error) for the paper robot and the robot
+    (and airbag layout) of a calibration.json, by default the stand-in file (not fitted)."""
+    if calibration is None:
+        cal, cal_geom, _ = result.stand_in()
+        cname = f"stand-in (EI = {cal.EI:.0e} N·mm², not fitted: {result.STAND_IN.name})"
+    else:
+        cal, cal_geom, _ = result.load(calibration)
+        cname = f"calibrated (EI = {cal.EI:.3g} N·mm², {Path(calibration).name})"
     rows = []
-    for rname, rb in (("paper (EI = 11.9 N·mm²)", robot), (f"stiff (EI = {STIFF_EI:.0e} N·mm²)", stiff)):
+    for rname, rb, geom in (("paper (EI = 11.9 N·mm²)", robot, None), (cname, cal, cal_geom)):
         for mode in ("geometric", "gravity_compensated"):
             try:
-                me = model_error(rb, T, mode=mode, n_elements=N_ELEMENTS)
+                me = model_error(rb, T, geometry=geom, mode=mode, n_elements=N_ELEMENTS)
             except Exception as exc:  # noqa: BLE001
                 rows.append({"robot": rname, "mode": mode, "error": f"{type(exc).__name__}: {exc}"})
                 continue

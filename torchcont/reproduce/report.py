@@ -450,8 +450,9 @@ def _experiment1_section(e1: ShapeExperiment, figures: dict[str, Path]) -> list[
         "of the rest shape that the weight sags into the solved shape. The paper robot (EI = 11.9 N·mm², "
         "w·L³/EI ≈ 3.4·10⁵) cannot hold any shape against gravity: let go, it hangs, so its e_m is the distance "
         "from the target to the hanging robot's tip, not a model error in the paper's sense; its compensated "
-        "lengths are far outside the 35–100 mm stroke. The stiff robot (EI = 1e6 N·mm², a stand-in for a "
-        "calibrated one) shows what the round trip measures on a robot that can hold a shape.",
+        "lengths are far outside the 35–100 mm stroke. The second robot is that of a calibration.json "
+        "(`torchcont reproduce --robot calibration.json`; by default the stand-in robot file, EI = 1e6 N·mm², "
+        "not fitted) and shows what the round trip measures on a robot that can hold a shape.",
         "",
         "Per target: e_m in mm (% of L); * where the inverse solve did not converge; 'not run' where the lengths "
         "bend an element by more than π (no rest shape).",

@@ -47,7 +47,13 @@ class Report:
     seconds: float
 
 
-def run(out_dir: str | os.PathLike, quick: bool = False, progress: bool = True, threads: int | None = 1) -> Report:
+def run(
+    out_dir: str | os.PathLike,
+    quick: bool = False,
+    progress: bool = True,
+    threads: int | None = 1,
+    calibration: str | os.PathLike | None = None,
+) -> Report:
     """Run every experiment, draw the figures and write ``report.md`` and ``summary.json``.
 
     First a warm-up (:func:`~torchcont.reproduce.experiments.warm_up`) runs each kind of solve
@@ -65,6 +71,8 @@ def run(out_dir: str | os.PathLike, quick: bool = False, progress: bool = True, 
             with other processes two threads made the quick run 10× slower (91 s instead of 8 s,
             measured: OpenMP threads wait for each other when a core is taken). Results do not
             depend on it; the times in the report do, and the report says which was used.
+        calibration: a calibration.json whose robot and airbag layout the airbag round trip of
+            Experiment 1 uses beside the paper's robot (default: the stand-in file, not fitted).
 
     Returns:
         :class:`Report`.
@@ -85,12 +93,12 @@ def run(out_dir: str | os.PathLike, quick: bool = False, progress: bool = True, 
     if threads is not None:
         torch.set_num_threads(threads)
     try:
-        return _run(out_dir, quick, Progress(progress))
+        return _run(out_dir, quick, Progress(progress), calibration)
     finally:
         torch.set_num_threads(old_threads)
 
 
-def _run(out_dir: str | os.PathLike, quick: bool, bar: Progress) -> Report:
+def _run(out_dir: str | os.PathLike, quick: bool, bar: Progress, calibration=None) -> Report:
     t_start = time.perf_counter()
     machine = report.describe_machine()
     out = Path(out_dir)
@@ -112,7 +120,7 @@ def _run(out_dir: str | os.PathLike, quick: bool, bar: Progress) -> Report:
     bar.open(steps)
     try:
         f6 = fig6(robot, n_list, repeats, batch, bar, batch_repeats)
-        e1 = experiment1(robot, quick, bar, f6)
+        e1 = experiment1(robot, quick, bar, f6, calibration)
         e2 = experiment2(robot, quick, bar)
         e3 = experiment3(robot, bar)
         figs: dict[str, Path] = {}
