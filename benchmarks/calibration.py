@@ -1,16 +1,18 @@
 """Calibration benchmark (issue #26): recover a hidden robot from 200 synthetic measurements.
 
 The hidden robot (torchcont.calibration.synthetic) is 20–50 % off the stiff stand-in in EI, GJ,
-weight per length and airbag offset, with a shifted and tilted base. Two fits of all nine
-parameters from the stand-in:
+weight per length and airbag offset, with a shifted and tilted base. Two variants: the poses are
+commanded by airbag lengths (nine parameters), or by valve open times through a hidden timing
+model whose rates and asymptotes are 20–50 % off the placeholders (thirteen parameters: the
+timing model's fitted jointly). Each variant, from the stand-in:
   noise-free — all 200 measurements; the relative error of every recovered parameter (goal ≤ 1 %);
   1 mm noise — 160 fitted, 40 held out; the calibrated and the nominal model's held-out tip error
                against the noise-free tips (goal ≤ 1 mm median) and against the noisy ones
                (floor ≈ 1.6 mm = the noise's median norm); fit time (goal < 1 min on 2 cores).
 
-    python benchmarks/calibration.py            # writes the RESULTS.md section and docs/calibration.png
-    python benchmarks/calibration.py --M 30     # smoke size, prints only
-    python benchmarks/calibration.py --write meas.csv   # only write the noisy measurements (JSON or CSV)
+    python benchmarks/calibration.py            # both variants: the RESULTS.md section and docs/calibration.png
+    python benchmarks/calibration.py --M 30 --command valve   # smoke size, prints only
+    python benchmarks/calibration.py --write meas.csv --command valve   # only write the noisy measurements
 """
 
 from __future__ import annotations
@@ -22,51 +24,39 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
+import torch  # noqa: E402
 
-from torchcont.actuation.geometry import AirbagGeometry  # noqa: E402
-from torchcont.calibration import fitting, report, synthetic  # noqa: E402
+from torchcont.calibration import fitting, report, result, synthetic  # noqa: E402
 
 FIGURE = Path(__file__).resolve().parent.parent / "docs" / "calibration.png"
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--M", type=int, default=200)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--write", metavar="FILE", help="write the 1 mm-noise measurements (.json or .csv) and stop")
-    args = ap.parse_args(argv)
-    full = args.M == 200 and not args.write
-    clean, noisy, truth = synthetic.generate(args.M, noise_mm=1.0, seed=args.seed)
-    if args.write:
-        noisy.save(args.write)
-        print(f"wrote {args.M} measurements of a hidden robot (1 mm tracker noise) to {args.write}")
-        return 0
-    nominal = synthetic.stand_in()
-    names = tuple(fitting.PARAMETERS)
-
+def variant(command: str, M: int, seed: int, figure: Path | None) -> list[str]:
+    """The RESULTS.md lines of one variant: commanded lengths or valve times."""
+    clean, noisy, truth = synthetic.generate(M, noise_mm=1.0, seed=seed, command=command)
+    nominal, geometry, timing = result.stand_in()
+    names = fitting.default_parameters(clean)
     t0 = time.perf_counter()
     exact = fitting.fit(nominal, clean, names)
     t_exact = time.perf_counter() - t0
+    nominal_values = fitting.nominal_values(nominal, geometry, timing)
     rows = []
     for k in names:
         rel = abs(exact.values[k] - truth[k]) / abs(truth[k])
-        nom = fitting.nominal_values(nominal, AirbagGeometry())[k]
-        rows.append(f"| {k} | {nom:.6g} | {truth[k]:.6g} | {exact.values[k]:.6g} | {100 * rel:.2e} % |")
+        rows.append(f"| {k} | {nominal_values[k]:.6g} | {truth[k]:.6g} | {exact.values[k]:.6g} | {100 * rel:.2e} % |")
 
-    train, held = report.split(args.M, 0.2, args.seed)
+    train, held = report.split(M, 0.2, seed)
     t0 = time.perf_counter()
-    res, stats = report.calibrate(
-        noisy, nominal, names, held_out=0.2, seed=args.seed, plot=str(FIGURE) if full else None
-    )
+    res, stats = report.calibrate(noisy, nominal, names, held_out=0.2, seed=seed, plot=figure and str(figure))
     t_noisy = time.perf_counter() - t0
     sub_clean, sub_noisy = clean.index(held), noisy.index(held)
     lines = {}
-    for label, robot, geom in (
-        ("nominal (stand-in)", nominal, AirbagGeometry()),
-        ("calibrated", res.robot, res.geometry),
+    for label, robot, geom, tm in (
+        ("nominal (stand-in)", nominal, geometry, timing),
+        ("calibrated", res.robot, res.geometry, res.timing),
     ):
-        e_clean, conv = report.residuals(robot, geom, sub_clean, 20)
-        e_noisy, _ = report.residuals(robot, geom, sub_noisy, 20)
+        e_clean, conv = report.residuals(robot, geom, sub_clean, 20, tm)
+        e_noisy, _ = report.residuals(robot, geom, sub_noisy, 20, tm)
         c, nz = e_clean.norm(dim=-1)[conv], e_noisy.norm(dim=-1)[conv]
         lines[label] = (float(c.median()), float(c.max()), float(nz.median()), int((~conv).sum()))
     noise_floor = float((sub_noisy.tip - sub_clean.tip).norm(dim=-1).median())
@@ -75,37 +65,70 @@ def main(argv=None) -> int:
         f"{abs(res.values[k] - truth[k]) / max(res.std_errors[k], 1e-300):.2f} |"
         for k in names
     ]
-    body = "\n".join(
-        [
-            "## Calibration (`benchmarks/calibration.py`)",
-            "",
-            f"{common.today()}, {common.machine()}. {args.M} synthetic measurements (seed {args.seed}) of the",
-            "hidden robot of `torchcont.calibration.synthetic`; all nine parameters fitted from the stiff stand-in",
-            "(EI = 1e6 N·mm², GJ = 8e5 N·mm², ρ_a = 12 mm, base at the origin); n = 20, linear loss.",
-            "",
-            f"Noise-free, all {args.M} fitted ({exact.evaluations} evaluations, {t_exact:.1f} s):",
-            "",
-            "| parameter | nominal | hidden | recovered | relative error |",
-            "|---|---|---|---|---|",
-            *rows,
-            "",
-            f"1 mm tracker noise per axis, {stats['fitted']} fitted, {stats['held_out_count']} held out "
-            f"({res.evaluations} evaluations, {t_noisy:.1f} s including the before/after evaluation):",
-            "",
-            "| model | held-out tip error vs noise-free tips, median / max mm | vs noisy tips, median mm | unsolved |",
-            "|---|---|---|---|",
-            *[f"| {k} | {v[0]:.3f} / {v[1]:.3f} | {v[2]:.3f} | {v[3]} |" for k, v in lines.items()],
-            "",
-            f"Median norm of the noise itself on the held-out tips: {noise_floor:.3f} mm.",
-            "",
-            "| parameter | fitted (noisy) | standard error | hidden | |error| / standard error |",
-            "|---|---|---|---|---|",
-            *se_rows,
-        ]
+    what = (
+        "commanded airbag lengths"
+        if command == "lengths"
+        else "valve open times (the nominal timing model's times to wanted lengths, from the vented or the full "
+        "airbag at random; the hidden timing model's rates τ and asymptote distances 20–50 % off the placeholders)"
     )
-    print(body)
+    return [
+        f"### Command: {what}",
+        "",
+        f"{len(names)} parameters fitted from the stand-in. Noise-free, all {M} fitted "
+        f"({exact.evaluations} evaluations, {t_exact:.1f} s):",
+        "",
+        "| parameter | nominal | hidden | recovered | relative error |",
+        "|---|---|---|---|---|",
+        *rows,
+        "",
+        f"1 mm tracker noise per axis, {stats['fitted']} fitted, {stats['held_out_count']} held out "
+        f"({res.evaluations} evaluations, {t_noisy:.1f} s including the before/after evaluation):",
+        "",
+        "| model | held-out tip error vs noise-free tips, median / max mm | vs noisy tips, median mm | unsolved |",
+        "|---|---|---|---|",
+        *[f"| {k} | {v[0]:.3f} / {v[1]:.3f} | {v[2]:.3f} | {v[3]} |" for k, v in lines.items()],
+        "",
+        f"Median norm of the noise itself on the held-out tips: {noise_floor:.3f} mm.",
+        "",
+        "| parameter | fitted (noisy) | standard error | hidden | |error| / standard error |",
+        "|---|---|---|---|---|",
+        *se_rows,
+        "",
+    ]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--M", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--command", choices=("both", *synthetic.COMMANDS), default="both", help="which variant(s)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the box is shared)")
+    ap.add_argument("--write", metavar="FILE", help="write the 1 mm-noise measurements (.json or .csv) and stop")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    full = args.M == 200 and not args.write and args.command == "both"
+    if args.write:
+        command = "lengths" if args.command == "both" else args.command
+        _, noisy, _ = synthetic.generate(args.M, noise_mm=1.0, seed=args.seed, command=command)
+        noisy.save(args.write)
+        print(f"wrote {args.M} measurements ({command}) of a hidden robot (1 mm tracker noise) to {args.write}")
+        return 0
+    commands = synthetic.COMMANDS if args.command == "both" else (args.command,)
+    body = [
+        "## Calibration (`benchmarks/calibration.py`)",
+        "",
+        f"{common.today()}, {common.machine()}. {args.M} synthetic measurements (seed {args.seed}) of the",
+        "hidden robot of `torchcont.calibration.synthetic`, fitted from the stand-in robot file",
+        "(`torchcont/calibration/robot_standin.json`: EI = 1e6 N·mm², GJ = 8e5 N·mm², ρ_a = 12 mm, base at the",
+        "origin, the placeholder timing model); n = 20, linear loss.",
+        "",
+    ]
+    for command in commands:
+        body += variant(command, args.M, args.seed, FIGURE if full and command == "lengths" else None)
+    text = "\n".join(body)
+    print(text)
     if full:
-        common.write_section("calibration", body)
+        common.write_section("calibration", text)
     return 0
 
 

@@ -7,10 +7,12 @@ For B workspace targets (n = 20, float64) the script times, in one process:
   backward  — ``loss.backward()`` for a loss of positions and tip force (one adjoint solve and one
               vector–Jacobian product of the torch residual).
 Free solves and solves against the paper's cylinder E3.1 (the samples touch it or not). Goal:
-attach + backward ≤ 1× forward (free), ≤ 2× (contact).
+attach + backward ≤ 1× forward (free), ≤ 2× (contact). Free problems solve the adjoint with the
+backend's banded Jacobian (compiled: O(n) block elimination); contact problems densely.
 
     python benchmarks/implicit.py            # B = 1024, writes the RESULTS.md section
     python benchmarks/implicit.py --B 16     # smoke size, prints only
+    python benchmarks/implicit.py --threads 2   # torch and kernel threads (default 1: the box is shared)
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
+import torch  # noqa: E402
 
 import torchcont as tc  # noqa: E402
 
@@ -51,7 +54,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--B", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1, help="torch (and kernel) threads, default 1")
     args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
     robot = tc.Robot.paper()
     P = common.workspace_targets(args.B, seed=0)
     for obstacles in ((), [tc.Cylinder.preset("paper-e3.1")]):  # compile the kernels, warm autograd
@@ -70,6 +75,7 @@ def main(argv=None) -> int:
             "## Implicit gradients (`benchmarks/implicit.py`)",
             "",
             f"{common.today()}, {common.machine()}. B = {args.B} workspace targets (seed 0), n = 20, float64,",
+            "both in one process, one after the other per repeat (the ratio is what this measures),",
             f"median of {args.repeats}. Seconds: forward = `tc.solve` without grad; attach = the extra time of the",
             "same solve with `requires_grad` targets (the Jacobian at the answer); backward = `loss.backward()`.",
             "",
