@@ -266,8 +266,8 @@ def test_cli_defaults_and_bad_out(tmp_path, capsys):
 def test_cli_runs_reproduce_with_its_arguments(tmp_path, monkeypatch, capsys):
     seen = {}
 
-    def fake_run(out, quick=False, progress=True, threads=1):
-        seen.update(out=out, quick=quick, progress=progress, threads=threads)
+    def fake_run(out, quick=False, progress=True, threads=1, calibration=None):
+        seen.update(out=out, quick=quick, progress=progress, threads=threads, calibration=calibration)
         (out / "report.md").parent.mkdir(parents=True, exist_ok=True)
         return rp.Report(out, out / "report.md", out / "summary.json", {}, {}, 0.5)
 
@@ -278,8 +278,12 @@ def test_cli_runs_reproduce_with_its_arguments(tmp_path, monkeypatch, capsys):
     assert seen["threads"] == 1
     assert "report.md" in capsys.readouterr().out
     reproduce_cli.run(_parse(["reproduce", "--out", str(tmp_path / "o"), "--threads", "0"]))
-    assert seen["threads"] is None and seen["quick"] is False
+    assert seen["threads"] is None and seen["quick"] is False and seen["calibration"] is None
     assert reproduce_cli.run(_parse(["reproduce", "--threads", "-1"])) == 2
+    from torchcont.calibration import result
+
+    reproduce_cli.run(_parse(["reproduce", "--out", str(tmp_path / "o"), "--robot", str(result.STAND_IN)]))
+    assert seen["calibration"] == str(result.STAND_IN)  # the round trip's robot file
 
 
 def test_first_run_says_it_compiles_before_the_warm_up_and_opens_the_bar_after(tmp_path, monkeypatch):

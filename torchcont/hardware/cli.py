@@ -83,7 +83,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         action="store_true",
         help="refuse a schedule that does not start where the (sensed) airbags are, instead of moving there first",
     )
-    r.add_argument("--timing", metavar="JSON", help="timing model that plans the move to the start (airbags calibrate)")
+    r.add_argument(
+        "--timing",
+        metavar="JSON",
+        help="timing model that plans the move to the start ('airbags calibrate' output or a calibration.json)",
+    )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--quiet", action="store_true", help="no log of acknowledgements")
     return hw
