@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from ..calibration import result
 from . import runner
 
 DEFAULT_OUT = "reproduce_out"
@@ -59,8 +60,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     calibration = getattr(args, "robot", None)
     if calibration is not None:
-        from ..calibration import result
-
         try:
             result.load(calibration)
         except (ValueError, OSError) as exc:
