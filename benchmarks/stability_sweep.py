@@ -8,8 +8,9 @@ the solver before issue #23: its answers are tested here, "caught" are the CONVE
 fail) and as released. Every CONVERGED answer of the release is then checked again with the dense
 restricted Hessian (:func:`torchcont.stability.lowest_mode`, independent of the O(n) inertia
 count): "saddles left" must be 0. Forward groups: the free energy mode with the old stall test
-(``lm.ENERGY_PROGRESS = inf``) and the new one; forward contact solves given the tip force and the
-answer of an inverse contact solve (``init=``), and whether they return its shape.
+(``lm.ENERGY_PROGRESS = inf``) and the new one; forward contact solves given the tip force of an
+inverse contact solve, started from its answer (``init=``) and from the default start, and how
+many return the inverse answer's shape.
 """
 
 from __future__ import annotations
@@ -130,28 +131,21 @@ def run(B_inv, B_fwd, B_cyl):
         _, sa = _tested(robot, after, "kkt", P, cylinders=cyls)
         rows.append(_row(f"inverse, paper, {name}", len(P), before, after, fb, sa, tb, ta))
         print(rows[-1], flush=True)
-        if name == "one cylinder":
-            f = after.tip_force[after.converged][:B_fwd]
-            inv = after.index(after.converged.nonzero().squeeze(1)[:B_fwd])
-            fwd = tc.equilibrium(robot, tip_force=f, n_elements=N, obstacles=cyls, init=inv)
+        f = after.tip_force[after.converged][:B_fwd]
+        inv = after.index(after.converged.nonzero().squeeze(1)[:B_fwd])
+        for start in ("the inverse answer", "the default start"):
+            init = inv if start == "the inverse answer" else None
+            t = time.perf_counter()
+            before = tc.equilibrium(robot, tip_force=f, n_elements=N, obstacles=cyls, init=init, _stabilise=False)
+            tb = time.perf_counter() - t
+            t = time.perf_counter()
+            fwd = tc.equilibrium(robot, tip_force=f, n_elements=N, obstacles=cyls, init=init)
+            ta = time.perf_counter() - t
+            fb, _ = _tested(robot, before, "forward", tip_force=f, cylinders=cyls)
             _, sa = _tested(robot, fwd, "forward", tip_force=f, cylinders=cyls)
             same = ((fwd.positions - inv.positions).norm(dim=-1).amax(1) < 1.0) & fwd.converged
-            rows.append(
-                dict(
-                    group="forward, paper, one cylinder, from the inverse answer",
-                    B=len(f),
-                    converged_before=float("nan"),
-                    caught=0,
-                    caught_converged=0,
-                    caught_unstable=0,
-                    converged_after=fwd.converged.double().mean().item(),
-                    unstable_after=int((fwd.status == tc.Status.UNSTABLE).sum()),
-                    saddles_left=int(sa.sum()),
-                    seconds_before=float("nan"),
-                    seconds_after=fwd.seconds,
-                    note=f"{100 * same.double().mean().item():.1f} % return the inverse answer's shape (< 1 mm)",
-                )
-            )
+            note = f"{100 * same.double().mean().item():.1f} % return the inverse answer's shape (< 1 mm)"
+            rows.append(_row(f"forward, paper, {name}, from {start}", len(f), before, fwd, fb, sa, tb, ta, note))
             print(rows[-1], flush=True)
     g = torch.Generator().manual_seed(3)
     d = torch.randn(B_fwd, 3, generator=g, dtype=torch.float64)

@@ -9,8 +9,9 @@ from rod_reference import RodReference
 
 import torchcont as tc
 from torchcont.compiled import bridge, layout
-from torchcont.solver import fallbacks, stability
-from torchcont.solver.inputs import robot_tensors, scaled_loads
+from torchcont.model import initial
+from torchcont.solver import backends, fallbacks, stability
+from torchcont.solver.inputs import robot_tensors, scaled_loads, scaled_obstacles
 from torchcont.solver.residuals import RodProblem, State
 
 STIFF = tc.Robot(young_modulus=6200.0, shear_modulus=2400.0, weight_per_length=0.0)
@@ -106,6 +107,83 @@ def test_forward_contact_answer_matches_the_reference_rod():
     assert np.abs(ref.contact_force - fwd.contact_forces.sum(1)[0].numpy()).max() < 0.1
 
 
+FORWARD_CONTACT = [
+    # (robot, the tip force (N) or the target (mm) of an inverse contact solve whose tip force it
+    # takes, obstacles, n); the forward solves start from the default start
+    ("paper 3D, one cylinder", tc.Robot.paper(), dict(target=[300.0, 100.0, -700.0]), ONE, 40),
+    ("paper 2D, one cylinder (another branch)", tc.Robot.paper(), dict(target=[400.0, 0.0, -650.0]), ONE, 40),
+    ("soft heavy 3D, two cylinders", SOFT_HEAVY, dict(target=[350.0, 150.0, -750.0]), TWO, 40),
+    ("stiff weightless 2D, one cylinder", STIFF, dict(tip_force=[0.024, 0.0, 0.0]),
+     [tc.Cylinder((361.8, 0.0, -658.2), (0, 1, 0), 40.0)], 40),
+    ("stiff weightless 3D, two cylinders", STIFF, dict(tip_force=[0.024, 0.012, 0.0]),
+     [tc.Cylinder((188.1, 89.0, -458.3), (0, 1, 0), 40.0), tc.Cylinder((402.2, 196.1, -713.0), (1, 0, 0.3), 40.0)],
+     40),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", FORWARD_CONTACT, ids=[c[0] for c in FORWARD_CONTACT])
+def test_forward_contact_answers_are_stable_minima_of_the_reference_rod(case):
+    """The forward contact path lands on a stable minimum (issue #23): the reference rod started
+    from its shape stays there (3 mm) with a positive definite restricted Hessian and the same
+    contact force; gravity on and off, 2D and 3D, one and two cylinders."""
+    _, robot, load, cylinders, n = case
+    if "target" in load:
+        f = tc.solve(robot, torch.tensor([load["target"]], dtype=F64), n_elements=n, obstacles=cylinders).tip_force
+    else:
+        f = torch.tensor([load["tip_force"]], dtype=F64)
+    fwd = tc.equilibrium(robot, tip_force=f, n_elements=n, obstacles=cylinders)
+    assert fwd.status.item() == tc.Status.CONVERGED
+    contact = fwd.contact_forces.sum(1)[0].numpy()
+    assert np.linalg.norm(contact) > 1e-3  # N: in contact
+    ref = _reference(robot, fwd.positions[0].numpy(), tip_force=f[0].numpy(), cylinders=cylinders)
+    assert ref.min_eig > 0
+    assert np.abs(ref.at(np.linspace(0, 1, n + 1)) - fwd.positions[0].numpy()).max() < 3.0  # mm
+    assert np.abs(ref.contact_force - contact).max() < 0.1 * np.linalg.norm(contact) + 2e-3  # N
+
+
+def _forward_saddle(robot, sol, tip_force, cylinders):
+    """(fails the O(n) test, smallest dense restricted eigenvalue / largest) of forward answers."""
+    n, L = sol.quaternions.shape[1] - 1, robot.length
+    base, _, g, D = robot_tensors(robot, F64, tip_force.device)
+    F_ref = robot.EI / L**2 + robot.weight_per_length * L + tip_force.norm(dim=-1)
+    gf, st = scaled_loads(robot, n, F_ref, g, D, F64, tip_force.device)
+    f = tip_force / F_ref[:, None]
+    problem = RodProblem(formulation="forward", n=n, stiffness=st, gravity_forces=gf, tip_force=f,
+                         tip_moment=torch.zeros_like(f))  # fmt: skip
+    cyl = scaled_obstacles(robot, cylinders, len(sol), base)
+    rows = torch.arange(len(sol))
+    ok, blocks = fallbacks.stability_of(problem, sol, F_ref, cyl, tc.LMConfig(), rows, backends.COMPILED)
+    return ~ok, stability.lowest_mode(*blocks)[0]
+
+
+def test_forward_contact_saddle_is_replaced_by_a_stable_answer_of_lower_energy():
+    """Given the tip force and the answer of an inverse contact solve (stable with the tip held),
+    the forward contact loop returns that shape, which under the dead load is a saddle; the
+    release replaces it by the stable answer of lowest total potential among its re-solves. The
+    reference rod agrees: started from the saddle it leaves it, from the new answer it stays."""
+    robot = tc.Robot.paper()
+    cylinders = [tc.Cylinder.preset("paper-e3.1")]
+    P = torch.tensor([[-97.90912282522478, -18.757024000346124, -400.1868191878092]], dtype=F64)
+    inv = tc.solve(robot, P, n_elements=20, obstacles=cylinders)
+    f = inv.tip_force
+    old = tc.equilibrium(robot, tip_force=f, n_elements=20, obstacles=cylinders, init=inv, _stabilise=False)
+    new = tc.equilibrium(robot, tip_force=f, n_elements=20, obstacles=cylinders, init=inv)
+    assert old.status.item() == tc.Status.CONVERGED and (old.positions - inv.positions).norm(dim=-1).max() < 1.0
+    fails, low = _forward_saddle(robot, old, f, cylinders)
+    assert fails.item() and low.item() < -stability.SADDLE_TOL
+    assert new.status.item() == tc.Status.CONVERGED and (new.positions - old.positions).norm(dim=-1).max() > 50.0
+    assert not _forward_saddle(robot, new, f, cylinders)[0].item()
+    e_old, e_new = (fallbacks._forward_energy(robot, s, f, None) for s in (old, new))
+    assert float(e_new) < float(e_old)
+    ref_old = _reference(robot, old.positions[0].numpy(), tip_force=f[0].numpy(), cylinders=cylinders)
+    ref_new = _reference(robot, new.positions[0].numpy(), tip_force=f[0].numpy(), cylinders=cylinders)
+    assert np.abs(ref_old.at(np.linspace(0, 1, 21)) - old.positions[0].numpy()).max() > 50.0  # mm: it leaves
+    assert ref_new.min_eig > 0 and np.abs(ref_new.at(np.linspace(0, 1, 21)) - new.positions[0].numpy()).max() < 15.0
+    no_resolves = tc.LMConfig(continuation=0)
+    held = tc.equilibrium(robot, tip_force=f, n_elements=20, obstacles=cylinders, init=inv, config=no_resolves)
+    assert held.status.item() == tc.Status.UNSTABLE
+
+
 # ------------------------------------------------------------------------------------------------
 # The test itself
 # ------------------------------------------------------------------------------------------------
@@ -177,6 +255,43 @@ def test_stable_answers_pass_in_both_backends():
     assert sol.converged.all()
     problem, state = _kkt_state(robot, P, sol)
     assert stability.stable(problem, state).all() and stability.stable(problem, state, compiled=False).all()
+
+
+def test_loop_verdicts_agree_with_the_separate_test():
+    """The compiled loop's own test of its converged answers (on its last Jacobian, issue #23)
+    gives the verdicts of the O(n) test run on them afterwards: straight-start inverse solves of
+    the paper robot (many land on folded saddles) and forward solves of a weightless robot under
+    tip forces along its axis (straight columns, half of them beyond their Euler load: saddles) and
+    bent by a small lateral force."""
+    robot = tc.Robot.paper()
+    g = torch.Generator().manual_seed(3)
+    d = torch.randn(256, 3, generator=g, dtype=F64)
+    d[:, 2] = -d[:, 2].abs()
+    P = d / d.norm(dim=1, keepdim=True) * (300.0 + 650.0 * torch.rand(256, 1, generator=g, dtype=F64))
+    problem, _ = _kkt_state(robot, P, tc.solve(robot, P[:1].expand(256, 3)))
+    start = State(initial.straight(robot, 256, 20, F64, P.device), P.new_zeros(256, 3))
+    res = bridge.levenberg_marquardt(problem, start, tc.LMConfig(), stability=True)
+    conv = res.status == tc.Status.CONVERGED
+    separate = stability.stable(problem, res.state)
+    assert not bool((res.stable & ~conv).any())
+    assert int((conv & ~separate).sum()) > 10 and int((conv & separate).sum()) > 10  # both kinds
+    assert torch.equal(res.stable[conv], separate[conv])
+
+    f = torch.zeros(64, 3, dtype=F64)
+    f[:, 2] = torch.linspace(-0.01, 0.01, 64, dtype=F64)  # N, along the axis: pulling to pushing
+    f[::2, 0] = 1e-4  # every other one bent: solved by the loop, not converged at the start
+    L, n = WEIGHTLESS.length, 20
+    F_ref = WEIGHTLESS.EI / L**2 + f.norm(dim=-1)
+    _, _, gw, Dw = robot_tensors(WEIGHTLESS, F64, f.device)
+    gf, st = scaled_loads(WEIGHTLESS, n, F_ref, gw, Dw, F64, f.device)
+    fp = RodProblem(formulation="forward", n=n, stiffness=st, gravity_forces=gf, tip_force=f / F_ref[:, None],
+                    tip_moment=torch.zeros_like(f))  # fmt: skip
+    s0 = State(initial.straight(WEIGHTLESS, 64, n, F64, f.device), f.new_zeros(64, 0))
+    res = bridge.levenberg_marquardt(fp, s0, tc.LMConfig(), stability=True)
+    conv = res.status == tc.Status.CONVERGED
+    separate = bridge.positive_definite(fp, res.state)
+    assert int((conv & ~separate).sum()) > 5 and int((conv & separate).sum()) > 5
+    assert torch.equal(res.stable[conv], separate[conv])
 
 
 def test_status_codes_match_the_kernels():

@@ -155,9 +155,16 @@ def _announce_compilation(kernel, what: str, seconds: int) -> None:
 
 
 def levenberg_marquardt(
-    problem: RodProblem, state: State, config: LMConfig, active: Tensor | None = None, tol: float | Tensor | None = None
+    problem: RodProblem,
+    state: State,
+    config: LMConfig,
+    active: Tensor | None = None,
+    tol: float | Tensor | None = None,
+    stability: bool = False,
 ) -> LMResult:
-    """:func:`torchcont.solver.lm.levenberg_marquardt` in the compiled per-sample loop."""
+    """:func:`torchcont.solver.lm.levenberg_marquardt` in the compiled per-sample loop. With
+    ``stability`` (free problems) each converged answer is tested on the loop's last Jacobian
+    (:func:`torchcont.compiled.lm._stable`, issue #23): :attr:`LMResult.stable`."""
     B, dt = state.q.shape[0], state.q.dtype
     arrays = _inputs(problem, state)
     q, y = arrays[:2]
@@ -165,7 +172,8 @@ def levenberg_marquardt(
     tol_b = tol.detach().double().numpy().copy() if isinstance(tol, Tensor) else np.full(B, float(tol))
     act = np.ones(B, dtype=np.bool_) if active is None else active.numpy().copy()
     prm, iprm = _lm_settings(config)
-    out = np.empty((B, 3))
+    test = stability and not problem.n_contacts
+    out = np.empty((B, 4 if test else 3))
     _announce_compilation(solve_batch, "solver kernels", 35)
     energy = problem.formulation != "kkt" and not problem.n_contacts  # conservative: covers() checked
     run(solve_batch, *arrays, tol_b, act, bool(config.marquardt), energy, prm, iprm, out)
@@ -173,7 +181,10 @@ def levenberg_marquardt(
     if not energy:
         yq[:, : y.shape[1]] = torch.from_numpy(y).to(dt)
     status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
-    return LMResult(State(torch.from_numpy(q).to(dt), yq), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
+    stable = torch.from_numpy(out[:, 3] > 0.5) if test else None
+    return LMResult(
+        State(torch.from_numpy(q).to(dt), yq), status, iterations, torch.from_numpy(out[:, 2]).to(dt), stable
+    )
 
 
 def solve_contact(

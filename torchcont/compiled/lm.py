@@ -20,6 +20,7 @@ from .steps import (
     complex_step,
     hessian_quad,
     newton_step,
+    restricted_pd,
     slope_and_quad,
 )
 
@@ -52,6 +53,25 @@ def _retract(q, y, dx, dy, t, qn, yn):
 
 
 @njit(**JIT)
+def _stable(q, y, D, gforces, target, w0, C, energy, have_jacobian, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope):
+    """The converged free answer q is a stable equilibrium (issue #23): its Hessian (Jd, Ju; with
+    the tip multiplier in its forces) is positive definite on the tangent space of the tip
+    constraint (kkt: border C = Jtᵀ, three constraint columns), or on the whole space (energy
+    mode). ``have_jacobian``: Jd, … already hold the Jacobian at q (the last full step's), so the
+    test costs one O(n) sweep; else it is evaluated here."""
+    if not have_jacobian:
+        evaluate(q, y, D, gforces, target, w0, C, energy, True, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
+    n = Jd.shape[0]
+    h0 = 0 if energy else Jt.shape[1]
+    Cb = np.empty((n, 3, h0))
+    for k in range(n):
+        for i in range(3):
+            for c in range(h0):
+                Cb[k, i, c] = Jt[k, c, i]
+    return restricted_pd(Jd, Ju, Cb, np.zeros(h0))
+
+
+@njit(**JIT)
 def solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm, iprm, out):
     """The LM loop of lm.levenberg_marquardt for one sample, in place on q (n+1, 4), y (h0 + m).
 
@@ -60,7 +80,9 @@ def solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm,
     others the bordered normal equations. With ``energy`` (forward model, conservative loads,
     no contacts) the merit is E_t and the step Newton's on its Hessian (lm.py, energy mode).
     prm, iprm: the settings of layout.LM_REALS and layout.LM_INTS. out = (status, iterations,
-    ‖f‖∞) as float64.
+    ‖f‖∞) as float64; a fourth entry asks for the stability test of a converged free answer
+    (m = 0): 1.0 where it is stable (:func:`_stable`), else 0.0 (failed, inconclusive or not
+    converged: the caller tests those).
     """
     alpha, beta, mu, wf = prm[LM_REAL.alpha], prm[LM_REAL.beta], prm[LM_REAL.mu], prm[LM_REAL.w]
     s_low, s_high, power = prm[LM_REAL.sigma_low], prm[LM_REAL.sigma_high], prm[LM_REAL.damping_power]
@@ -97,6 +119,9 @@ def solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm,
     cost, res = evaluate(q, y, D, gforces, target, w0, C, energy, False, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope)
     out[1] = 0.0
     out[2] = res
+    test = out.shape[0] > 3 and m == 0
+    if out.shape[0] > 3:
+        out[3] = 0.0
     if not run:  # not active: the residual at the start, as the torch loop reports it
         out[0] = NOT_RUN
         return
@@ -105,6 +130,8 @@ def solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm,
         return
     if res <= tol:
         out[0] = CONVERGED
+        if test and _stable(q, y, D, gforces, target, w0, C, energy, False, ws, Fn, Ft, Jd, Ju, Jt, Jc, cslope):
+            out[3] = 1.0
         return
     best = res
     mark = cost  # the energy at the last progress (energy mode)
@@ -205,6 +232,9 @@ def solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm,
             since_best += 1
         if res <= tol:
             out[0] = CONVERGED
+            if test and _stable(q, y, D, gforces, target, w0, C, energy, have_jacobian, ws, Fn, Ft, Jd, Ju, Jt,
+                                Jc, cslope):  # fmt: skip
+                out[3] = 1.0
             return
         if mu >= mu_max:
             out[0] = DIVERGED

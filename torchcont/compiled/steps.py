@@ -634,87 +634,94 @@ def _sym_inv3(A, out):
     out[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * inv
 
 
-@njit(parallel=True, **JIT)
-def restricted_pd_batch(Jd, Ju, C, E, out):
-    """out[b]: the block-tridiagonal Hessian (Jd[b], Ju[b]) is positive definite on the tangent
-    space of the border C[b] (n, 3, m) with diagonal E[b] (m,): the inertia count of
-    torchcont.solver.stability.inertia_test, by the same block LDLᵀ sweep (pivot inertias by a
-    scalar LDLᵀ each; a ~singular pivot counts as a failure, which the dense test then reads)."""
-    for b in prange(Jd.shape[0]):
-        n = Jd.shape[1]
-        m = C.shape[3]
-        S = np.zeros((m, m))
-        need = 0
-        for c in range(m):
-            S[c, c] = E[b, c]
-            if E[b, c] <= 0.0:
-                need += 1
-        A = np.empty((3, 3))
-        Ainv = np.eye(3)
-        W = np.zeros((3, m))
-        Wp = np.zeros((3, m))
-        G = np.empty((3, 3))
-        AW = np.empty((3, m))
-        d = np.empty(max(m, 3))
-        Lm = np.empty((max(m, 3), max(m, 3)))
-        neg = 0
-        ok = True
-        for k in range(n):
+@njit(**JIT)
+def restricted_pd(Jd, Ju, C, E):
+    """The block-tridiagonal Hessian (diagonal Jd (n, 3, 3), super-diagonal Ju) of one sample is
+    positive definite on the tangent space of the border C (n, 3, m) with diagonal E (m,): the
+    inertia count of torchcont.solver.stability.inertia_test, by the same block LDLᵀ sweep (pivot
+    inertias by a scalar LDLᵀ each; a ~singular pivot counts as a failure, which the dense test
+    then reads). m = 0: H itself is positive definite."""
+    n = Jd.shape[0]
+    m = C.shape[2]
+    S = np.zeros((m, m))
+    need = 0
+    for c in range(m):
+        S[c, c] = E[c]
+        if E[c] <= 0.0:
+            need += 1
+    A = np.empty((3, 3))
+    Ainv = np.eye(3)
+    W = np.zeros((3, m))
+    Wp = np.zeros((3, m))
+    G = np.empty((3, 3))
+    AW = np.empty((3, m))
+    d = np.empty(max(m, 3))
+    Lm = np.empty((max(m, 3), max(m, 3)))
+    neg = 0
+    for k in range(n):
+        for i in range(3):
+            for j in range(3):
+                A[i, j] = 0.5 * (Jd[k, i, j] + Jd[k, j, i])
+            for c in range(m):
+                W[i, c] = C[k, i, c]
+        if k > 0:
+            for i in range(3):  # G = Uᵀ A_{k−1}⁻¹
+                for j in range(3):
+                    v = 0.0
+                    for l in range(3):
+                        v += Ju[k - 1, l, i] * Ainv[l, j]
+                    G[i, j] = v
             for i in range(3):
                 for j in range(3):
-                    A[i, j] = 0.5 * (Jd[b, k, i, j] + Jd[b, k, j, i])
-                for c in range(m):
-                    W[i, c] = C[b, k, i, c]
-            if k > 0:
-                for i in range(3):  # G = Uᵀ A_{k−1}⁻¹
-                    for j in range(3):
-                        v = 0.0
-                        for l in range(3):
-                            v += Ju[b, k - 1, l, i] * Ainv[l, j]
-                        G[i, j] = v
-                for i in range(3):
-                    for j in range(3):
-                        v = 0.0
-                        for l in range(3):
-                            v += G[i, l] * Ju[b, k - 1, l, j]
-                        A[i, j] -= v
-                    for c in range(m):
-                        v = 0.0
-                        for l in range(3):
-                            v += G[i, l] * Wp[l, c]
-                        W[i, c] -= v
-                for i in range(3):
-                    for j in range(i + 1, 3):
-                        v = 0.5 * (A[i, j] + A[j, i])
-                        A[i, j] = v
-                        A[j, i] = v
-            nk = _ldl_negatives(A, 3, d, Lm)
-            if nk < 0:
-                ok = False
-                break
-            neg += nk
-            _sym_inv3(A, Ainv)
-            for i in range(3):  # AW = A⁻¹ W
+                    v = 0.0
+                    for l in range(3):
+                        v += G[i, l] * Ju[k - 1, l, j]
+                    A[i, j] -= v
                 for c in range(m):
                     v = 0.0
-                    for j in range(3):
-                        v += Ainv[i, j] * W[j, c]
-                    AW[i, c] = v
-            for c in range(m):  # S −= Wᵀ A⁻¹ W
-                for e in range(m):
-                    v = 0.0
-                    for i in range(3):
-                        v += W[i, c] * AW[i, e]
-                    S[c, e] -= v
-            Wp[:, :] = W
-        if ok and m:
+                    for l in range(3):
+                        v += G[i, l] * Wp[l, c]
+                    W[i, c] -= v
+            for i in range(3):
+                for j in range(i + 1, 3):
+                    v = 0.5 * (A[i, j] + A[j, i])
+                    A[i, j] = v
+                    A[j, i] = v
+        nk = _ldl_negatives(A, 3, d, Lm)
+        if nk < 0:
+            return False
+        neg += nk
+        if neg > need:  # more negative pivots than constraints: the Schur part cannot undo them
+            return False
+        _sym_inv3(A, Ainv)
+        for i in range(3):  # AW = A⁻¹ W
             for c in range(m):
-                for e in range(c + 1, m):
-                    v = 0.5 * (S[c, e] + S[e, c])
-                    S[c, e] = v
-                    S[e, c] = v
-            ns = _ldl_negatives(S, m, d, Lm)
-            if ns < 0:
-                ok = False
-            neg += ns
-        out[b] = ok and neg == need
+                v = 0.0
+                for j in range(3):
+                    v += Ainv[i, j] * W[j, c]
+                AW[i, c] = v
+        for c in range(m):  # S −= Wᵀ A⁻¹ W
+            for e in range(m):
+                v = 0.0
+                for i in range(3):
+                    v += W[i, c] * AW[i, e]
+                S[c, e] -= v
+        Wp[:, :] = W
+    if m:
+        for c in range(m):
+            for e in range(c + 1, m):
+                v = 0.5 * (S[c, e] + S[e, c])
+                S[c, e] = v
+                S[e, c] = v
+        ns = _ldl_negatives(S, m, d, Lm)
+        if ns < 0:
+            return False
+        neg += ns
+    return neg == need
+
+
+@njit(parallel=True, **JIT)
+def restricted_pd_batch(Jd, Ju, C, E, out):
+    """out[b] = :func:`restricted_pd` of sample b (Jd, Ju (B, n, 3, 3), C (B, n, 3, m), E (B, m))."""
+    for b in prange(Jd.shape[0]):
+        out[b] = restricted_pd(Jd[b], Ju[b], C[b], E[b])

@@ -197,7 +197,10 @@ def solve(
         fallbacks.cold_restart(sol, case.feasible, config, resolve)
     else:
         free_config = config.for_warm_start() if start.near else config
-        result = run.levenberg_marquardt(case.problem, start.result.state, free_config, active=case.feasible)
+        test = _stabilise and formulation == "kkt" and case.cyl is None  # the loop tests its answers
+        result = run.levenberg_marquardt(
+            case.problem, start.result.state, free_config, active=case.feasible, stability=test
+        )
         if formulation == "kkt" and config.continuation:
             fallbacks.ray_continuation(case.problem, result, case.qb, config, run)
         contact = None
@@ -211,7 +214,8 @@ def solve(
     if _stabilise and formulation == "kkt":  # CONVERGED means a stable equilibrium (issue #23)
         has = case.cyl is not None
         problem, F_ref = case.problem, case.F_ref
-        fallbacks.stabilise_inverse(robot, sol, problem, F_ref, case.cyl, has, case.rest, config, run, resolve)
+        known = result.stable if start.multipliers is None and not has else None
+        fallbacks.stabilise_inverse(robot, sol, problem, F_ref, case.cyl, has, case.rest, config, run, resolve, known)
     sol.seconds = time.perf_counter() - t0
     return sol
 
@@ -352,6 +356,7 @@ def equilibrium(
     config: LMConfig | None = None,
     *,
     backend: str = "auto",
+    _stabilise: bool = True,  # internal: the contact re-solves of a saddle are tested by their caller
 ) -> Solution:
     """Forward model: the equilibrium shape under gravity and the given loads (Eq. 31).
 
@@ -366,8 +371,10 @@ def equilibrium(
         n_elements, obstacles, config, backend: as in :func:`solve` ("auto": compiled on the
             CPU without a tip moment, n ≥ 2). With obstacles the batch size is
             also that of a per-sample :class:`~torchcont.Cylinders`; a base inside an obstacle is
-            INFEASIBLE. (The contact loop solves the equilibrium equations by least squares, so,
-            unlike the free forward model, it does not select the stable branch by energy.)
+            INFEASIBLE. The contact loop solves the equilibrium equations by least squares; an
+            answer that is a saddle of the total potential is replaced by the lowest-energy stable
+            answer of its re-solves (:func:`torchcont.solver.fallbacks.stabilise_forward`), or is
+            UNSTABLE.
 
     Returns:
         :class:`Solution` with B = the batch size of the loads (1 if none is batched).
@@ -385,12 +392,13 @@ def equilibrium(
     run = backends.select(backend, case.f.device, case.f.dtype, "forward", case.problem.n, case.tau)
     start = case.start(robot, init)
 
-    def resolve(rows: Tensor, targets: Tensor | None, init: Any, cfg: LMConfig, fallback: bool) -> Solution:
-        rest = None if case.rest is None else case.rest[rows]
-        n = case.problem.n
-        return equilibrium(
-            robot, case.f[rows], case.tau[rows], rest, n, case.cyl_mm.index(rows), init, cfg, backend=backend
-        )
+    def resolve(rows: Tensor, scale: float | None, init: Any, cfg: LMConfig, fallback: bool) -> Solution:
+        """The rows again, their loads (tip force, tip moment, rest curvature) × ``scale`` (None: 1)."""
+        s = 1.0 if scale is None else scale
+        rest = None if case.rest is None else case.rest[rows] * s
+        n, cyl = case.problem.n, case.cyl_mm.index(rows)
+        return equilibrium(robot, case.f[rows] * s, case.tau[rows] * s, rest, n, cyl, init, cfg, backend=backend,
+                           _stabilise=False)  # fmt: skip
 
     L = robot.length
     if start.multipliers is not None:  # a previous contact solution: the contact loop starts in contact
@@ -399,11 +407,12 @@ def equilibrium(
         )
         sol = case.finish(robot, contact.result, contact, t0, run)
         fallbacks.cold_restart(sol, case.feasible, config, resolve)
-        if case.problem.conservative:
-            fallbacks.mark_unstable(case.problem, sol, case.F_ref, case.cyl, config, run)
+        case.stabilise(robot, sol, config, run, resolve, _stabilise)
         sol.seconds = time.perf_counter() - t0
         return sol
-    result = run.levenberg_marquardt(case.problem, start.result.state, config, active=case.feasible)
+    conservative = case.problem.conservative  # the loop tests its converged answers (leave_saddles)
+    result = run.levenberg_marquardt(case.problem, start.result.state, config, active=case.feasible,
+                                     stability=conservative)  # fmt: skip
     if config.continuation:
         fallbacks.load_ramp(case.problem, result, case.qb, config, run)
     if case.problem.conservative:  # pushes off saddles are a fallback; the test always runs
@@ -414,8 +423,9 @@ def equilibrium(
         contact = run.solve_contact(case.problem, result, case.cyl, config, config.contact, case.feasible, L)
         result = contact.result
     sol = case.finish(robot, result, contact, t0, run)
-    if case.cyl is not None and case.problem.conservative:
-        fallbacks.mark_unstable(case.problem, sol, case.F_ref, case.cyl, config, run)
+    if case.cyl is not None:
+        case.stabilise(robot, sol, config, run, resolve, _stabilise)
+        sol.seconds = time.perf_counter() - t0
     return sol
 
 
@@ -509,6 +519,13 @@ class _Forward:
     def finish(self, robot: Robot, result: LMResult, contact: Any, t0: float, run: backends.Backend) -> Solution:
         result.status[~self.feasible] = int(Status.INFEASIBLE)
         return finish(robot, self.problem, result, self.base, self.F_ref, None, self.f, t0, contact, run.positions)
+
+    def stabilise(self, robot: Robot, sol: Solution, config: LMConfig, run: backends.Backend, resolve, on: bool):
+        """CONVERGED contact answers are stable ones (issue #23; conservative loads: a tip moment
+        is a follower load, not tested); ``on`` False in the re-solves, which their caller tests."""
+        if on and self.problem.conservative:
+            fallbacks.stabilise_forward(robot, sol, self.problem, self.F_ref, self.cyl, self.rest, self.f, config,
+                                        run, resolve)  # fmt: skip
 
 
 def _baseline(model, robot, targets, n_elements, obstacles, init, formulation, config, rest_curvature, backend):

@@ -13,7 +13,9 @@ same backend.
 * :func:`contact_ray_continuation` (contact solves that still fail): the ray, warm-started in contact.
 * :func:`stabilise_inverse` (every converged inverse answer): the stability test of
   :mod:`.stability`; an unstable answer is solved again from other starts, or is UNSTABLE.
-* :func:`mark_unstable` (converged forward contact answers): UNSTABLE where the test fails.
+* :func:`stabilise_forward` (every converged forward contact answer): the same test; a saddle is
+  replaced by the lowest-energy stable answer of its re-solves (pushes, load continuation), or is
+  UNSTABLE.
 """
 
 from __future__ import annotations
@@ -94,6 +96,8 @@ def leave_saddles(
     )
     for attempt in range(tries + 1):
         conv = (result.status == int(Status.CONVERGED)).nonzero().squeeze(1)
+        if attempt == 0 and result.stable is not None:  # shown stable by the loop itself
+            conv = conv[~result.stable[conv]]
         if not conv.numel():
             return
         # a block Cholesky (O(n)) clears the minima; the dense eigensolver sees only the rest
@@ -168,7 +172,8 @@ def _run_stages(
     ok = torch.ones_like(idx, dtype=torch.bool)
     for k, stage in enumerate(stages):
         last = k == len(stages) - 1
-        res = backend.levenberg_marquardt(stage, state, config, active=ok, tol=None if last else 1e-3)
+        test = last and result.stable is not None
+        res = backend.levenberg_marquardt(stage, state, config, active=ok, tol=None if last else 1e-3, stability=test)
         iters += res.iterations
         state = res.state
         ok = res.status != int(Status.DIVERGED)  # a failed intermediate stage may still recover
@@ -179,6 +184,8 @@ def _run_stages(
     result.status[keep] = int(Status.CONVERGED)
     result.residual[keep] = res.residual[better]
     result.iterations[idx] += iters
+    if result.stable is not None:
+        result.stable[keep] = False if res.stable is None else res.stable[better]
 
 
 # Intermediate stages of the contact ray continuation stop at these tolerances (scaled residual;
@@ -264,7 +271,8 @@ def contact_ray_continuation(
 # Stability (issue #23): CONVERGED is a stable equilibrium
 # ------------------------------------------------------------------------------------------------
 
-PUSH_STEPS = (0.05, 0.3)  # rad: largest element rotation of the pushes off an inverse saddle
+PUSH_STEPS = (0.05, 0.3)  # rad: largest element rotation of the pushes off a saddle
+RAMP_STAGES = 2  # × config.continuation: stages of the forward contact load continuation
 FINE_MESH_OUTER = 3  # × max_outer for the contact loop started from the finer mesh's answer
 
 
@@ -321,9 +329,12 @@ def _stability_rows(problem: RodProblem, sol: Solution, F_ref: Tensor, cyl, ftol
     return ok, (Jd, Ju, b)
 
 
-def _failing(problem, sol, F_ref, cyl, config, backend):
-    """Rows of the CONVERGED samples that fail the O(n) test, and the test's (Jd, Ju, Border) of them."""
+def _failing(problem, sol, F_ref, cyl, config, backend, known: Tensor | None = None):
+    """Rows of the CONVERGED samples that fail the O(n) test, and the test's (Jd, Ju, Border) of
+    them; ``known`` (B,) bool: rows the LM loop already showed stable (not tested again)."""
     conv = sol.converged.nonzero().squeeze(1)
+    if known is not None:
+        conv = conv[~known[conv]]
     if not conv.numel():
         return conv, None
     ok, (Jd, Ju, b) = stability_of(problem, sol, F_ref, cyl, config, conv, backend)
@@ -346,15 +357,94 @@ def _saddles(problem, sol, F_ref, cyl, config, backend) -> Tensor:
     return bad[_dense_saddles(blocks)[0]]
 
 
-def mark_unstable(problem, sol: Solution, F_ref: Tensor, cyl, config: LMConfig, backend: Backend) -> None:
-    """Converged forward contact answers that fail the stability test are Status.UNSTABLE (in
-    place): the contact loop solves the equilibrium equations by least squares, so it may land on
-    an unstable equilibrium; there is no push off it here."""
-    sol.status[_saddles(problem, sol, F_ref, cyl, config, backend)] = int(Status.UNSTABLE)
+def _forward_energy(robot, sol: Solution, tip_force: Tensor, rest: Tensor | None) -> Tensor:
+    """(B,) total potential of forward answers, N·mm: elastic + weight − f·(r_tip − r_base) (the
+    tip force f (B, 3), N, is a dead load); the merit that chooses among their re-solves."""
+    lift = ((sol.positions[:, -1] - sol.positions[:, 0]) * tip_force).sum(-1)
+    return energy(robot, sol, rest) - lift
+
+
+def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force: Tensor, config: LMConfig,
+                      backend: Backend, resolve: Resolve) -> None:  # fmt: skip
+    """Every CONVERGED forward contact answer must be a stable equilibrium (in place).
+
+    The contact loop solves the equilibrium equations by least squares, so nothing in it selects
+    a minimum of the total potential: an answer may be a saddle (the restricted Hessian test of
+    :mod:`.stability`, the contacts that carry force as constraints). For each saddle the energy
+    chooses: candidates are the answer from the default start (which a warm start, ``init=`` a
+    contact Solution, did not try), the pushes along its most negative restricted eigenvector,
+    both ways, by ``PUSH_STEPS`` (warm: contact multipliers kept), and a load continuation in
+    contact (the tip force and the rest curvature ramped up in ``RAMP_STAGES ×
+    config.continuation`` stages from the unloaded
+    robot, each stage warm-started from the previous one: a quasi-static path that follows a
+    stable branch); the stable converged candidate of lowest total potential (elastic + weight −
+    f·r_tip) replaces the saddle. Where none is found (or ``config.continuation`` is 0) the sample
+    is Status.UNSTABLE.
+
+    Args:
+        tip_force: (B, 3) the tip forces, N; rest: (B, n, 3) rest curvature, 1/mm, or None.
+        resolve: the forward entry point again for rows ``rows``: ``resolve(rows, scale, init,
+            config, fallback)``, the loads scaled by ``scale`` (None: as given).
+    """
+    bad, blocks = _failing(problem, sol, F_ref, cyl, config, backend)
+    if not bad.numel():
+        return
+    saddle, vec = _dense_saddles(blocks)  # the O(n) count is inconclusive at a ~singular pivot
+    bad, vec = bad[saddle], vec[saddle]
+    if not bad.numel():
+        return
+    B = bad.numel()
+    found = torch.zeros(B, dtype=torch.bool, device=bad.device)
+    if config.continuation:
+        sub = problem.index(bad)
+        rest_b = None if rest is None else rest[bad]
+        best = sol.index(bad)
+        best_e = torch.full((B,), float("inf"), dtype=sol.positions.dtype, device=bad.device)
+        spent = torch.zeros_like(sol.iterations[bad])
+
+        def offer(rows: Tensor, again: Solution) -> None:
+            """Keep the answers of ``again`` (local rows ``rows``) that are stable and lower."""
+            spent[rows] += again.iterations
+            conv = again.converged.nonzero().squeeze(1)
+            if not conv.numel():
+                return
+            good = torch.zeros_like(rows, dtype=torch.bool)
+            good[conv] = stability_of(sub.index(rows), again, F_ref[bad[rows]], cyl.index(bad[rows]), config, conv,
+                                      backend)[0]  # fmt: skip
+            e = _forward_energy(robot, again, tip_force[bad[rows]], None if rest_b is None else rest_b[rows])
+            better = good & (e < best_e[rows])
+            if bool(better.any()):
+                replace_rows(best, rows[better], again.index(better))
+                best_e[rows[better]] = e[better]
+                found[rows[better]] = True
+
+        everyone = torch.arange(B, device=bad.device)
+        offer(everyone, resolve(bad, None, None, config, False))  # the default start (free, then in contact)
+        unit = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
+        st = State(sol.quaternions[bad], sol.quaternions.new_zeros(B, 0))
+        ones = torch.ones(B, dtype=unit.dtype, device=unit.device)
+        for step in PUSH_STEPS:
+            for sign in (1.0, -1.0):
+                pushed = sub.retract(st, sign * step * unit, st.y, ones).q
+                offer(everyone, resolve(bad, None, dataclasses.replace(sol.index(bad), quaternions=pushed), config,
+                                        False))  # fmt: skip
+        K = RAMP_STAGES * config.continuation
+        prev, used = None, torch.zeros_like(spent)
+        for k in range(1, K + 1):  # the loads ramped up in contact, each stage from the previous answer
+            prev = resolve(bad, k / K, prev, config, False)
+            used += prev.iterations
+        prev.iterations[:] = used
+        offer(everyone, prev)
+        total = sol.iterations[bad] + spent
+        fi = found.nonzero().squeeze(1)
+        if fi.numel():
+            replace_rows(sol, bad[fi], best.index(fi))
+        sol.iterations[bad] = total
+    sol.status[bad[~found]] = int(Status.UNSTABLE)
 
 
 def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: bool, rest, config: LMConfig,
-                      backend: Backend, resolve: Resolve) -> None:  # fmt: skip
+                      backend: Backend, resolve: Resolve, known: Tensor | None = None) -> None:  # fmt: skip
     """Every CONVERGED inverse answer must be a stable equilibrium (in place).
 
     The restricted Hessian test of :mod:`.stability` runs on every converged sample (the tip
@@ -365,9 +455,10 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
     both ways, by ``PUSH_STEPS`` (largest element rotation), warm (tip force and contacts kept),
     for the samples still without one; then from the answer on a mesh twice as fine
     (:func:`_from_finer_mesh`). Where none is found (or ``config.continuation`` is 0: no
-    re-solves) the sample is Status.UNSTABLE, never CONVERGED.
+    re-solves) the sample is Status.UNSTABLE, never CONVERGED. ``known`` (B,) bool: the rows
+    that the LM loop already showed stable on its last Jacobian (:attr:`LMResult.stable`).
     """
-    bad, blocks = _failing(problem, sol, F_ref, cyl, config, backend)
+    bad, blocks = _failing(problem, sol, F_ref, cyl, config, backend, known)
     if not bad.numel():
         return
     B = bad.numel()

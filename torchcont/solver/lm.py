@@ -50,6 +50,9 @@ class LMResult:
     status: Tensor  # (B,) int64, Status values
     iterations: Tensor  # (B,) int64
     residual: Tensor  # (B,) ∞-norm of the scaled residual
+    # (B,) bool: True where the loop itself found the CONVERGED free answer stable (the compiled
+    # loop, asked with ``stability=True``); False: not shown (the caller tests it); None: not asked.
+    stable: Tensor | None = None
 
 
 # Below this many samples an LM iteration tries the full step and β..β³ in one evaluation (the
@@ -86,6 +89,7 @@ def levenberg_marquardt(
     config: LMConfig,
     active: Tensor | None = None,
     tol: float | None = None,
+    stability: bool = False,
 ) -> LMResult:
     """Solve every sample of ``problem`` from ``state``.
 
@@ -96,6 +100,8 @@ def levenberg_marquardt(
         active: (B,) bool, samples to solve (the others get Status.NOT_RUN); default all.
         tol: overrides ``config.tolerance`` (used for intermediate continuation stages); a float
             or a per-sample tensor (B,).
+        stability: accepted for the compiled loop's signature, which then tests converged answers
+            on its last Jacobian (:attr:`LMResult.stable`); this loop leaves ``stable`` None.
     """
     q, y = state.q.clone(), state.y.clone()
     B = q.shape[0]
