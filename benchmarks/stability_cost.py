@@ -5,7 +5,8 @@
 
 The free inverse solve of the paper robot (default start, ``common.workspace_targets``), float64,
 timed alternately with the stability step (as released) and without it (``_stabilise=False``), in
-one process; the cost is the difference of the medians over the solve without it.
+one process; the cost is the difference of the medians (and of the fastest runs: the box's load
+from other processes only adds time) over the solve without it.
 """
 
 from __future__ import annotations
@@ -37,8 +38,10 @@ def measure(backend: str, B: int, n: int, repeats: int, seed: int = 0) -> dict:
             times[on].append(time.perf_counter() - t0)
             converged[on] = sol.converged.double().mean().item()
     off, on = statistics.median(times[False]), statistics.median(times[True])
+    lo_off, lo_on = min(times[False]), min(times[True])
     return dict(backend=backend, B=B, n=n, off_ms=1e3 * off, on_ms=1e3 * on, cost=(on - off) / off,
-                converged_off=converged[False], converged_on=converged[True])  # fmt: skip
+                min_cost=(lo_on - lo_off) / lo_off, converged_off=converged[False],
+                converged_on=converged[True])  # fmt: skip
 
 
 def main(argv=None) -> None:
@@ -55,7 +58,8 @@ def main(argv=None) -> None:
         r = measure(backend, args.B, args.n, args.repeats)
         print(
             f"{r['backend']:9s} B = {r['B']}, n = {r['n']}: solve {r['off_ms']:.1f} ms without the test, "
-            f"{r['on_ms']:.1f} ms with it: +{100 * r['cost']:.1f} % "
+            f"{r['on_ms']:.1f} ms with it (medians): +{100 * r['cost']:.1f} %, of the fastest runs "
+            f"+{100 * r['min_cost']:.1f} % "
             f"(converged {100 * r['converged_off']:.1f} % / {100 * r['converged_on']:.1f} %)"
         )
 

@@ -137,7 +137,8 @@ def test_forward_contact_answers_are_stable_minima_of_the_reference_rod(case):
     assert np.linalg.norm(contact) > 1e-3  # N: in contact
     ref = _reference(robot, fwd.positions[0].numpy(), tip_force=f[0].numpy(), cylinders=cylinders)
     assert ref.min_eig > 0
-    assert np.abs(ref.at(np.linspace(0, 1, n + 1)) - fwd.positions[0].numpy()).max() < 3.0  # mm
+    # mm; largest next to the clamp, where n = 40 elements are coarse (3.0 mm for the paper robot in 2D)
+    assert np.abs(ref.at(np.linspace(0, 1, n + 1)) - fwd.positions[0].numpy()).max() < 4.0
     assert np.abs(ref.contact_force - contact).max() < 0.1 * np.linalg.norm(contact) + 2e-3  # N
 
 

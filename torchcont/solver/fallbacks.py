@@ -26,6 +26,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from ..compiled import bridge
 from ..model import rod
 from . import banded, stability
 from .backends import Backend
@@ -323,7 +324,11 @@ def _stability_rows(problem: RodProblem, sol: Solution, F_ref: Tensor, cyl, ftol
     lam = sol.contact_multipliers[idx] / F_ref[idx, None, None] if cyl is not None else None
     rows = None if cyl is None else cyl.index(idx)
     slots, state, tang, radius = stability.with_contacts(sub, sol.quaternions[idx], y_tip, lam, rows, ftol)
-    compiled = backend.name == "compiled"
+    # the kernels' assembly and sweep wherever they cover the problem (the CPU): also for the torch
+    # loop's answers, which it would otherwise test at 3× the cost in its own dtype (float32: verdicts
+    # within rounding of singular differed between the backends)
+    q = sol.quaternions
+    compiled = backend.name == "compiled" or bridge.covers(q.device, q.dtype, problem.formulation, problem.n, None)
     Jd, Ju, b = stability.border(slots, state, tang, radius, compiled)
     ok = stability.positive_definite(Jd, Ju, b, compiled)
     return ok, (Jd, Ju, b)

@@ -53,14 +53,38 @@ class Border:
         return (self.E <= 0).sum(1)
 
 
+def _pivot_signs(A: Tensor) -> tuple[Tensor, Tensor]:
+    """(negatives (...,) long, singular (...,) bool) of symmetric 3×3 matrices A (..., 3, 3): the
+    signs of the scalar LDLᵀ pivots a₁₁, a₂₂ − a₁₂²/a₁₁, det A/(a₁₁·d₂) (Sylvester), in closed form,
+    as the compiled sweep counts them; a pivot below 1e-13 × the largest diagonal entry is no count."""
+    a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]
+    d, e, f = A[..., 1, 1], A[..., 1, 2], A[..., 2, 2]
+    det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - d * c)
+    p2 = d - b * b / a
+    pivots = torch.stack((a, p2, det / (a * p2)), -1)
+    scale = torch.stack((a, d, f), -1).abs().amax(-1).clamp_min(1e-300)
+    singular = ~(pivots.abs() > 1e-13 * scale[..., None]).all(-1)
+    return (pivots < 0).sum(-1), singular
+
+
+def _inverse3(A: Tensor) -> Tensor:
+    """Inverses of symmetric 3×3 matrices A (..., 3, 3) by cofactors (LAPACK per 3×3 block is
+    several times slower); non-finite where A is singular."""
+    a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]
+    d, e, f = A[..., 1, 1], A[..., 1, 2], A[..., 2, 2]
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    adj = torch.stack((c00, c01, c02, c01, c11, c12, c02, c12, c22), -1).unflatten(-1, (3, 3))
+    return adj / det[..., None, None]
+
+
 def inertia_test(Jd: Tensor, Ju: Tensor, border: Border) -> Tensor:
     """(B,) bool: H (diagonal blocks Jd, super-diagonal Ju, (B, n, 3, 3)) restricted to the
     tangent space of the border is positive definite (module docstring). Torch, batched."""
     B, n = Jd.shape[:2]
     C, E = border.C, border.E
     m = C.shape[-1]
-    neg = torch.zeros(B, dtype=torch.long, device=Jd.device)
-    bad = torch.zeros(B, dtype=torch.bool, device=Jd.device)
     S = torch.diag_embed(E)
     pivots = []
     A_inv = W_prev = None
@@ -75,18 +99,18 @@ def inertia_test(Jd: Tensor, Ju: Tensor, border: Border) -> Tensor:
             A = 0.5 * (A + A.mT)
             W = W - G @ W_prev
         pivots.append(A)
-        A_inv, info = torch.linalg.inv_ex(A)
-        bad |= info != 0
-        A_inv = torch.where(bad[:, None, None], eye, A_inv)
+        A_inv = _inverse3(A)
+        A_inv = torch.where(torch.isfinite(A_inv).all(-1).all(-1)[:, None, None], A_inv, eye)  # singular: no count
         if m:
             S = S - W.mT @ (A_inv @ W)
         W_prev = W
-    ev = torch.linalg.eigvalsh(torch.stack(pivots, 1))  # (B, n, 3): one batched call
-    scale = ev.abs().amax(-1).clamp_min(1e-300)
-    bad |= (ev.abs() < 1e-13 * scale[..., None]).flatten(1).any(1)  # a singular pivot: no count
-    neg += (ev < 0).flatten(1).sum(1)
+    neg, singular = _pivot_signs(torch.stack(pivots, 1))  # (B, n)
+    bad = singular.any(1)
+    neg = neg.sum(1)
     if m:
-        neg += (torch.linalg.eigvalsh(0.5 * (S + S.mT)) < 0).sum(-1)
+        S = 0.5 * (S + S.mT)
+        S = torch.where(torch.isfinite(S).all(-1).all(-1)[:, None, None], S, torch.zeros_like(S))
+        neg = neg + (torch.linalg.eigvalsh(S) < 0).sum(-1)
     return ~bad & (neg == border.required)
 
 
