@@ -392,11 +392,14 @@ def equilibrium(
     run = backends.select(backend, case.f.device, case.f.dtype, "forward", case.problem.n, case.tau)
     start = case.start(robot, init)
 
-    def resolve(rows: Tensor, scale: float | None, init: Any, cfg: LMConfig, fallback: bool) -> Solution:
-        """The rows again, their loads (tip force, tip moment, rest curvature) × ``scale`` (None: 1)."""
+    def resolve(rows: Tensor, scale: float | None, init: Any, cfg: LMConfig, fallback: bool,
+                n_r: int | None = None) -> Solution:  # fmt: skip
+        """The rows again (on n_r elements), their loads (tip force, tip moment, rest curvature) ×
+        ``scale`` (None: 1)."""
         s = 1.0 if scale is None else scale
-        rest = None if case.rest is None else case.rest[rows] * s
-        n, cyl = case.problem.n, case.cyl_mm.index(rows)
+        n = case.problem.n if n_r is None else n_r
+        rest = None if case.rest is None else (case.rest[rows] * s).repeat_interleave(n // case.problem.n, 1)
+        cyl = case.cyl_mm.index(rows)
         return equilibrium(robot, case.f[rows] * s, case.tau[rows] * s, rest, n, cyl, init, cfg, backend=backend,
                            _stabilise=False)  # fmt: skip
 

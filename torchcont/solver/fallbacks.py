@@ -380,16 +380,16 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
     contact Solution, did not try), the pushes along its most negative restricted eigenvector,
     both ways, by ``PUSH_STEPS`` (warm: contact multipliers kept), and a load continuation in
     contact (the tip force and the rest curvature ramped up in ``RAMP_STAGES ×
-    config.continuation`` stages from the unloaded
-    robot, each stage warm-started from the previous one: a quasi-static path that follows a
-    stable branch); the stable converged candidate of lowest total potential (elastic + weight −
-    f·r_tip) replaces the saddle. Where none is found (or ``config.continuation`` is 0) the sample
-    is Status.UNSTABLE.
+    config.continuation`` stages from the unloaded robot, each stage warm-started from the
+    previous one: a quasi-static path that follows a stable branch), and the answer on a mesh
+    twice as fine brought back to n (:func:`_from_finer_mesh`); the stable converged candidate of
+    lowest total potential (elastic + weight − f·r_tip) replaces the saddle. Where none is found
+    (or ``config.continuation`` is 0) the sample is Status.UNSTABLE.
 
     Args:
         tip_force: (B, 3) the tip forces, N; rest: (B, n, 3) rest curvature, 1/mm, or None.
         resolve: the forward entry point again for rows ``rows``: ``resolve(rows, scale, init,
-            config, fallback)``, the loads scaled by ``scale`` (None: as given).
+            config, fallback[, n_elements])``, the loads scaled by ``scale`` (None: as given).
     """
     bad, blocks = _failing(problem, sol, F_ref, cyl, config, backend)
     if not bad.numel():
@@ -440,6 +440,9 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
             used += prev.iterations
         prev.iterations[:] = used
         offer(everyone, prev)
+        again, used = _from_finer_mesh(bad, problem.n, config, resolve, True)
+        again.iterations[:] = used
+        offer(everyone, again)
         total = sol.iterations[bad] + spent
         fi = found.nonzero().squeeze(1)
         if fi.numel():
