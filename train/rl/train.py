@@ -10,7 +10,7 @@ fields, ``robot`` as a dict of :class:`torchcont.Robot` fields replacing the env
 ``algo_kwargs`` (passed to the SB3 constructor), ``vec_normalize`` (VecNormalize arguments or
 null), ``eval`` (``num_envs``, ``seed``, ``eval_freq_steps``, ``n_eval_episodes``),
 ``checkpoint_freq_steps`` (optional: model and VecNormalize snapshots in ``checkpoints/``).
-``bc_pretrain`` (optional, PPO on Reach: behaviour cloning of a scripted baseline first, with
+``bc_pretrain`` (optional, PPO: behaviour cloning of a scripted baseline first, with
 DAgger rounds, see :func:`behaviour_cloning`). ``init_from`` (optional, instead of ``bc_pretrain``):
 a trained model's .zip whose weights start the training (fine-tuning), with the observation and
 return statistics of its VecNormalize file (named in its .json); the architecture in
@@ -122,7 +122,9 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit("train.py: error: give either init_from or bc_pretrain, not both")
         start_from(model, train_env, Path(cfg["init_from"]))
     if cfg.get("bc_pretrain"):
+        w0, c0 = time.perf_counter(), time.process_time()
         bc = behaviour_cloning(model, train_env, cfg["bc_pretrain"], cfg["seed"])
+        bc["wall_s"], bc["cpu_s"] = time.perf_counter() - w0, time.process_time() - c0
         (out / "bc_pretrain.json").write_text(json.dumps(bc, indent=2))
         model.save(str(out / "bc_model.zip"))  # the cloned policy before RL, for comparison
         if cfg.get("vec_normalize"):
@@ -151,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     interrupted = False
     try:
-        model.learn(total_timesteps=int(cfg["total_timesteps"]), callback=callback)
+        if int(cfg["total_timesteps"]) > 0:  # 0: the behaviour-cloned policy is the result
+            model.learn(total_timesteps=int(cfg["total_timesteps"]), callback=callback)
     except KeyboardInterrupt:  # Ctrl-C / SIGINT: keep what was trained, marked as such
         interrupted = True
         print(f"interrupted at {model.num_timesteps} steps: saving the model as it is", file=sys.stderr)
@@ -204,36 +207,50 @@ def start_from(model, train_env, path: Path) -> None:
     print(f"started from {path}" + (f" with {norm.name}" if norm else ""), flush=True)
 
 
-TEACHERS = ("straight-line", "detour")
+TEACHERS = ("straight-line", "detour", "plan-then-feedback")
+
+
+def make_teacher(name: str, seed: int, kwargs: dict | None = None):
+    """The scripted teacher ``name`` of :data:`TEACHERS` (plan-then-feedback: AirbagReach, ``airbag_teacher.py``)."""
+    from torchcont.envs.evaluation import Detour, StraightLine
+
+    if name not in TEACHERS:
+        raise SystemExit(f"train.py: error: bc_pretrain.teacher must be one of {TEACHERS}, got {name!r}")
+    if name == "plan-then-feedback":
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location("airbag_teacher", Path(__file__).with_name("airbag_teacher.py"))
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module.PlanThenFeedback(**(kwargs or {}))
+    return Detour(seed=seed) if name == "detour" else StraightLine()
 
 
 def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
-    """Pretrain a PPO actor (and critic) on a scripted Reach baseline before RL.
+    """Pretrain a PPO actor (and critic) on a scripted baseline before RL.
 
-    Round 0 rolls out ``steps`` vec steps of the teacher (``torchcont.envs.evaluation.StraightLine`` or
-    ``Detour``) with Gaussian action noise ``noise`` in the training env (which also warms up
-    VecNormalize's statistics); each of the ``dagger_rounds`` further rounds rolls out the current
-    student (noise ``dagger_noise``) and labels the states it visits with the teacher's action
-    (DAgger: the student learns to recover from its own mistakes). The labels are the teacher's
-    deterministic action (``Detour.label``: without its random kick out of a failed step). After
-    every round the actor's mean is fitted to the teacher's action at every state collected so far
-    (MSE, ``epochs`` passes, Adam at ``lr``) and the critic to the discounted returns of the
-    rollouts (bootstrapped with 0 where a collection stops); at the end the policy's log std is set
-    to ``log_std``.
+    Round 0 rolls out ``steps`` vec steps of the teacher (``torchcont.envs.evaluation.StraightLine``,
+    ``Detour`` or ``airbag_teacher.PlanThenFeedback``) with Gaussian action noise ``noise`` in the
+    training env (which also warms up VecNormalize's statistics); each of the ``dagger_rounds``
+    further rounds rolls out the current student (noise ``dagger_noise``) and labels the states it
+    visits with the teacher's action (DAgger: the student learns to recover from its own mistakes).
+    The labels are the teacher's deterministic action (``Detour.label``: without its random kick out
+    of a failed step). After every round the actor's mean is fitted to the teacher's action at every
+    state collected so far (MSE, ``epochs`` passes, Adam at ``lr``) and the critic to the discounted
+    returns of the rollouts (bootstrapped with 0 where a collection stops); at the end the policy's
+    log std is set to ``log_std``.
 
-    Config keys: teacher ("straight-line", default, or "detour"), steps (200), noise (0.3),
+    Config keys: teacher ("straight-line", default, "detour", or "plan-then-feedback" for AirbagReach,
+    with ``teacher_kwargs`` for :class:`airbag_teacher.PlanThenFeedback`), steps (200), noise (0.3),
     dagger_rounds (0), dagger_steps (= steps), dagger_noise (0.1), epochs (20), batch_size (2048),
     lr (1e-3), log_std (−1.2). Returns the fit's final losses and each round's success rate.
     """
     import numpy as np
     import torch
-    from torchcont.envs.evaluation import Detour, StraightLine
 
     teacher = bc.get("teacher", "straight-line")
-    if teacher not in TEACHERS:
-        raise SystemExit(f"train.py: error: bc_pretrain.teacher must be one of {TEACHERS}, got {teacher!r}")
+    base = make_teacher(teacher, seed, bc.get("teacher_kwargs"))
     core = train_env.unwrapped.core
-    base = Detour(seed=seed) if teacher == "detour" else StraightLine()
     rng = np.random.default_rng(seed)
     steps = int(bc.get("steps", 200))
     policy = model.policy
@@ -247,8 +264,8 @@ def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
             o = train_env.get_original_obs().copy()
             raw.append(o)
             target.append(base.label(core) if hasattr(base, "label") else base(core, None))
-            if rnd == 0:  # the teacher acts
-                act = base(core, None)
+            if rnd == 0:  # the teacher acts (the label itself, but for the detour's random kick)
+                act = base(core, None) if teacher == "detour" else target[-1]
             else:  # the student acts
                 with torch.no_grad():
                     o_t = torch.as_tensor(train_env.normalize_obs(o), dtype=torch.float32)
