@@ -12,7 +12,7 @@ corrects a model that is not the robot (benchmarks/closed_loop.py). Measured aga
 model-based plan (inverse model → gravity-compensated lengths, approached at full rate) and against
 that plan followed by this feedback within 60 mm of the goal: on 128 validation episodes with 0–3
 cylinders (seed 2000) this alone reached 86.7 % (77.4 % of the blocked ones), the plan 76.6 %
-(56.6 %), the plan then feedback 82.0 % (64.2 %); train/README.md.
+(56.6 %), the plan then feedback 82.0 % (64.2 %); train/rl/README.md.
 """
 
 from __future__ import annotations
