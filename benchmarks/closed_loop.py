@@ -60,6 +60,16 @@ CONTROLLERS: dict[str, Leg] = {
     "closed loop": Leg(lambda model, n: ModelController(model, n), max_corrections=3),
 }
 
+# The policy leg (benchmarks/closed_loop_policy.py): the shipped AirbagReach policy, one policy step
+# per move, up to its episode length per waypoint, until the measured error is within its own tolerance.
+from closed_loop_policy import MOVES, SHIPPED, PolicyController, policy_tolerance, preload  # noqa: E402
+
+if SHIPPED.exists():
+    preload()
+    CONTROLLERS["policy"] = Leg(
+        lambda model, n: PolicyController(model, n), max_corrections=MOVES - 1, tolerance_mm=policy_tolerance()
+    )
+
 
 def model_robot() -> tc.Robot:
     from torchcont.envs.airbag_reach import default_robot
