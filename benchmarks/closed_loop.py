@@ -64,6 +64,13 @@ CONTROLLERS: dict[str, Leg] = {
 # per move, up to its episode length per waypoint, until the measured error is within its own tolerance.
 from closed_loop_policy import MOVES, SHIPPED, PolicyController, policy_tolerance, preload  # noqa: E402
 
+POLICY_NOTE = (
+    "\n\nPolicy: `checkpoints/airbag_reach_ppo.zip` (TorchCont/AirbagReach-v0, train/rl/README.md), one policy step "
+    "(at most 2 mm per airbag) per move, up to {moves} moves per waypoint until the measured error is within its "
+    "tolerance of {tol:g} mm; its observation is the env's with the tracker's tip and the commanded lengths (the "
+    "backbone and contact force from the model at those lengths). Its compute per waypoint is one such step "
+    "(observation, network, the model's forward solve), not a whole plan."
+)
 if SHIPPED.exists():
     preload()
     CONTROLLERS["policy"] = Leg(
@@ -255,6 +262,7 @@ def write(legs, table, cases, args) -> None:
         "the controller's first command of a waypoint (start, refine, lengths, schedule), one thread, CPU time of "
         "the thread and wall time (the 2-core machine was shared with other jobs).\n\n"
         + table
+        + (POLICY_NOTE.format(tol=policy_tolerance(), moves=MOVES) if any(x["name"] == "policy" for x in legs) else "")
         + ("\n\nStops:" + stops if stops else "")
         + "\n"
     )
