@@ -34,12 +34,13 @@ def _script(name: str):
 
 def test_teacher_jacobian_matches_finite_differences():
     """∂tip/∂ℓ by implicit differentiation agrees with central differences of the forward model."""
-    teacher = _script("airbag_teacher").TipFeedback()
+    teacher = _script("airbag_teacher").PlanThenFeedback()
     core = ev.make_core(ENV, 2, obstacles=NO_OBSTACLES, max_episode_steps=8)
     core.reset_envs(None, torch.Generator().manual_seed(0))
     for _ in range(4):  # away from the straight start
         core.step(torch.as_tensor(teacher.label(core)))
-    J = teacher.jacobian(core)  # (2, 3, 30)
+    idx = torch.arange(2)
+    J = teacher.jacobian(core, idx)  # (2, 3, 30)
     assert J.shape == (2, 3, 30) and float(J.abs().max()) > 1.0  # mm of tip per mm of airbag: the lever of L
     h = 1e-3
     for k in (0, 7, 29):
@@ -56,20 +57,21 @@ def test_teacher_jacobian_matches_finite_differences():
 
 
 def test_teacher_feedback_reaches_goals_that_the_model_based_plan_misses_by_a_few_mm():
-    """Without obstacles, to a 2 mm tolerance: the plan alone (the ModelBased baseline: inverse model,
-    gravity-compensated lengths) ends a few mm off its goals; the teacher's tip feedback reaches them."""
-    teacher = _script("airbag_teacher").TipFeedback()
+    """Without obstacles, to a 2 mm tolerance: the plan alone (the ModelBased baseline) ends a few mm
+    off its goals (the model's gravity-compensated lengths are not exact); the teacher's tip feedback
+    reaches them."""
+    teacher = _script("airbag_teacher").PlanThenFeedback()
     kw = dict(obstacles=NO_OBSTACLES, success_tolerance_mm=2.0)
     res = ev.run_episodes(ev.make_core(ENV, 8, **kw), teacher, 5, ENV)
     base = ev.run_episodes(ev.make_core(ENV, 8, **kw), ev.ModelBased(), 5, ENV)
     assert res.success.all(), res.final_distance_mm
     assert base.success.mean() < 0.5 and np.median(base.final_distance_mm) > 2.0
     with pytest.raises(ValueError, match="gain must be in"):
-        _script("airbag_teacher").TipFeedback(gain=0.0)
+        _script("airbag_teacher").PlanThenFeedback(gain=0.0)
 
 
 def test_train_script_dagger_with_the_airbag_teacher_and_ship(tmp_path):
-    """train.py: the tip-feedback teacher's DAgger rounds, no PPO steps (total_timesteps 0);
+    """train.py: the plan-then-feedback teacher's DAgger rounds, no PPO steps (total_timesteps 0);
     ship.py: the checkpoint, its VecNormalize file and a sidecar with held-out numbers."""
     train = _script("train")
     sets = ["num_envs=4", "env_kwargs.max_episode_steps=3", "eval.num_envs=2", "bc_pretrain.steps=4"]
@@ -79,7 +81,7 @@ def test_train_script_dagger_with_the_airbag_teacher_and_ship(tmp_path):
         argv += ["--set", s]
     assert train.main(argv) == 0
     bc = json.loads((tmp_path / "run" / "bc_pretrain.json").read_text())
-    assert bc["teacher"] == "tip-feedback" and bc["samples"] == 4 * (4 + 2) and bc["cpu_s"] > 0
+    assert bc["teacher"] == "plan-then-feedback" and bc["samples"] == 4 * (4 + 2) and bc["cpu_s"] > 0
     assert json.loads((tmp_path / "run" / "model.json").read_text())["num_timesteps"] == 0
     ship = _script("ship")
     args = [str(tmp_path / "run"), "--name", "p", "--episodes", "2", "--validation-episodes", "2"]

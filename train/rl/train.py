@@ -207,22 +207,22 @@ def start_from(model, train_env, path: Path) -> None:
     print(f"started from {path}" + (f" with {norm.name}" if norm else ""), flush=True)
 
 
-TEACHERS = ("straight-line", "detour", "tip-feedback")
+TEACHERS = ("straight-line", "detour", "plan-then-feedback")
 
 
 def make_teacher(name: str, seed: int, kwargs: dict | None = None):
-    """The scripted teacher ``name`` of :data:`TEACHERS` (tip-feedback: AirbagReach, ``airbag_teacher.py``)."""
+    """The scripted teacher ``name`` of :data:`TEACHERS` (plan-then-feedback: AirbagReach, ``airbag_teacher.py``)."""
     from torchcont.envs.evaluation import Detour, StraightLine
 
     if name not in TEACHERS:
         raise SystemExit(f"train.py: error: bc_pretrain.teacher must be one of {TEACHERS}, got {name!r}")
-    if name == "tip-feedback":
+    if name == "plan-then-feedback":
         import importlib.util
 
         spec = importlib.util.spec_from_file_location("airbag_teacher", Path(__file__).with_name("airbag_teacher.py"))
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
-        return module.TipFeedback(**(kwargs or {}))
+        return module.PlanThenFeedback(**(kwargs or {}))
     return Detour(seed=seed) if name == "detour" else StraightLine()
 
 
@@ -230,7 +230,7 @@ def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
     """Pretrain a PPO actor (and critic) on a scripted baseline before RL.
 
     Round 0 rolls out ``steps`` vec steps of the teacher (``torchcont.envs.evaluation.StraightLine``,
-    ``Detour`` or ``airbag_teacher.TipFeedback``) with Gaussian action noise ``noise`` in the
+    ``Detour`` or ``airbag_teacher.PlanThenFeedback``) with Gaussian action noise ``noise`` in the
     training env (which also warms up VecNormalize's statistics); each of the ``dagger_rounds``
     further rounds rolls out the current student (noise ``dagger_noise``) and labels the states it
     visits with the teacher's action (DAgger: the student learns to recover from its own mistakes).
@@ -240,8 +240,8 @@ def behaviour_cloning(model, train_env, bc: dict, seed: int) -> dict:
     returns of the rollouts (bootstrapped with 0 where a collection stops); at the end the policy's
     log std is set to ``log_std``.
 
-    Config keys: teacher ("straight-line", default, "detour", or "tip-feedback" for AirbagReach,
-    with ``teacher_kwargs`` for :class:`airbag_teacher.TipFeedback`), steps (200), noise (0.3),
+    Config keys: teacher ("straight-line", default, "detour", or "plan-then-feedback" for AirbagReach,
+    with ``teacher_kwargs`` for :class:`airbag_teacher.PlanThenFeedback`), steps (200), noise (0.3),
     dagger_rounds (0), dagger_steps (= steps), dagger_noise (0.1), epochs (20), batch_size (2048),
     lr (1e-3), log_std (−1.2). Returns the fit's final losses and each round's success rate.
     """
