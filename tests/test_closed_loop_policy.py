@@ -45,3 +45,14 @@ def test_policy_controller_observes_the_measured_tip_and_moves_at_most_one_env_s
     again = ctrl(_Measured(tip), target, cyl)
     assert np.abs(again - lengths).max() <= 2.0 + 1e-9
     assert clp.policy_tolerance() > 0
+
+
+def test_the_benchmark_runs_the_policy_leg_on_the_plant(capsys):
+    """benchmarks/closed_loop.py registers the shipped policy as the "policy" leg; it runs a held-out path."""
+    import closed_loop
+
+    assert closed_loop.CONTROLLERS["policy"].max_corrections == clp.MOVES - 1
+    args = ["--paths", "1", "--waypoints", "2", "--time-scale", "200", "--only", "policy"]
+    assert closed_loop.main(args) == 0
+    out = capsys.readouterr().out
+    assert "| policy | 2 |" in out and "open loop" not in out
