@@ -21,11 +21,13 @@ import torch
 from torch import Tensor
 
 from ..model.obstacles import Cylinders
+from ..solver.active_set import FINISH_JOIN, finish_configs
 from ..solver.config import ContactConfig, LMConfig
 from ..solver.contact import SEGMENT_END, ContactResult, effective_force_tol, inner_configs
 from ..solver.lm import ENERGY_PROGRESS, ENERGY_SLACK, LMResult
 from ..solver.residuals import RodProblem, State
 from . import layout
+from .active_set import finish_batch
 from .assembly import evaluate_batch, positions_batch
 from .contact import contact_batch
 from .lm import solve_batch
@@ -217,6 +219,7 @@ def solve_contact(
         final_tol=max(tol, contact.stall_tol) if dt == torch.float64 else tol,
         segment_end=SEGMENT_END,
         force_tol=effective_force_tol(contact, dt),
+        finish_join=FINISH_JOIN * contact.penetration_tol / length,
     )
     iprm_c = _pack(layout.CONTACT_INTS, np.int64, contact, golden_steps=GOLDEN_STEPS)
     inner, free, frozen = inner_configs(config, contact, warm)
@@ -279,3 +282,67 @@ def restricted_positive_definite(Jd: Tensor, Ju: Tensor, C: Tensor, E: Tensor) -
     out = np.empty(Jd.shape[0], dtype=np.bool_)
     run(restricted_pd_batch, *(_view(x) for x in (Jd, Ju, C, E)), out)
     return torch.from_numpy(out).to(Jd.device)
+
+
+def finish_contact(
+    problem: RodProblem,
+    start: LMResult,
+    cyl: Cylinders,
+    config: LMConfig,
+    contact: ContactConfig,
+    active: Tensor,
+    length: float,
+    forces: Tensor,
+) -> ContactResult:
+    """:func:`torchcont.solver.active_set.finish` compiled: each sample's active-set iterations in
+    one call, one sample per thread."""
+    B, n, dt = start.state.q.shape[0], problem.n, start.state.q.dtype
+    K = cyl.count
+    arrays = _inputs(problem, start.state)
+    q, _, D, gforces, target, w0 = arrays[:6]
+    h0 = problem.n_tip
+    ytip = _array(start.state.y[:, :h0], B, h0)
+    geometry = (
+        _array(cyl.point, B, K, 3),
+        _array(cyl.direction, B, K, 3),
+        _array(cyl.radius, B, K),
+        _array(cyl.half_length, B, K),
+        np.ascontiguousarray(cyl.mask.expand(B, K).numpy()),
+    )
+    lam = _array(forces.clamp_min(0), B, K, 2 * n)
+    tol = config.tolerance(dt)
+    fprm = _pack(
+        layout.CONTACT_REALS,
+        np.float64,
+        contact,
+        penetration_tol=contact.penetration_tol / length,
+        gap_tol=contact.gap_tol / length,
+        band=contact.band / length,
+        tol=tol,
+        final_tol=max(tol, contact.stall_tol) if dt == torch.float64 else tol,
+        segment_end=SEGMENT_END,
+        force_tol=effective_force_tol(contact, dt),
+        finish_join=FINISH_JOIN * contact.penetration_tol / length,
+    )
+    iprm_c = _pack(layout.CONTACT_INTS, np.int64, contact, golden_steps=GOLDEN_STEPS)
+    inner, free = finish_configs(config, contact)
+    prm, iprm = _lm_settings(inner)
+    prm_free, _ = _lm_settings(free)
+    out = np.zeros((B, 5))
+    out[:, 1] = start.iterations.numpy()
+    out[:, 2] = start.residual.detach().double().numpy()
+    node_forces = np.zeros((B, K, n + 1, 3))
+    _announce_compilation(finish_batch, "active-set contact finish", 20)
+    run(
+        finish_batch, q, ytip, D, gforces, target, w0, *geometry, lam, active.numpy().copy(), fprm, iprm_c, prm,
+        iprm, bool(inner.marquardt), bool(free.marquardt), prm_free, out, node_forces,
+    )  # fmt: skip
+    y = start.state.y.clone()
+    y[:, :h0] = torch.from_numpy(ytip).to(dt)
+    status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
+    status = torch.where(active, status, start.status)
+    result = LMResult(State(torch.from_numpy(q).to(dt), y), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
+    nf = torch.from_numpy(node_forces).to(dt)
+    contacts = (nf.norm(dim=-1) > 0).permute(0, 2, 1)
+    penetration, outer = torch.from_numpy(out[:, 4]).to(dt), torch.from_numpy(out[:, 3]).long()
+    return ContactResult(result, nf.sum(1), contacts, penetration, outer, torch.from_numpy(lam).to(dt))

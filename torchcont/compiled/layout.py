@@ -24,13 +24,13 @@ LM_REALS = (
     "energy_progress",
 )  # fmt: skip
 LM_INTS = ("max_iterations", "max_backtracks", "stall_iterations")
-# The contact loop (contact.contact_sample): ContactConfig fields, lengths in units of L, and the
-# tolerances and constants the bridge derives.
+# The contact loop (contact.contact_sample) and the active-set finish (active_set._finish_sample):
+# ContactConfig fields, lengths in units of L, and the tolerances and constants the bridge derives.
 CONTACT_REALS = (
     "rho_growth", "rho_max", "penetration_tol", "gap_tol", "band", "tol", "final_tol", "multiplier", "segment_end",
-    "rho_progress", "force_tol", "warm_rho",
+    "rho_progress", "force_tol", "warm_rho", "finish_rho", "finish_join",
 )  # fmt: skip
-CONTACT_INTS = ("max_outer", "golden_steps")
+CONTACT_INTS = ("max_outer", "golden_steps", "finish_iterations")
 
 
 def _index(name: str, fields: tuple[str, ...]):

@@ -64,6 +64,7 @@ from ..compiled import bridge
 from ..model.obstacles import Cylinder
 from ..model.robot import Robot
 from ..solver.api import equilibrium, solve
+from ..solver.config import ContactConfig, LMConfig
 from ..solver.result import Solution
 from ..solver.status import Status
 
@@ -654,6 +655,10 @@ def _contact_nodes(sol: Solution) -> np.ndarray:
     return sol.contacts.any(-1).numpy()
 
 
+# Experiment 3 is the paper's method: Table 2's contact loop, not the active-set finish
+EXP3_CONFIG = LMConfig(contact=ContactConfig(method="table2"))
+
+
 def experiment3(robot: Robot, progress: Progress) -> list[ObstacleCase]:
     """Experiment 3: the two cylinder presets, five targets each (VC with contact)."""
     cases = []
@@ -662,7 +667,7 @@ def experiment3(robot: Robot, progress: Progress) -> list[ObstacleCase]:
         cyl = Cylinder.preset(name)
         T = torch.tensor(targets, dtype=torch.float64)
         t0 = time.perf_counter()
-        sol = solve(robot, T, n_elements=N_ELEMENTS, obstacles=[cyl])
+        sol = solve(robot, T, n_elements=N_ELEMENTS, obstacles=[cyl], config=EXP3_CONFIG)
         sec = time.perf_counter() - t0
         free = solve(robot, T, n_elements=N_ELEMENTS)
         cases.append(

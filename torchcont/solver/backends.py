@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import torch
@@ -10,7 +11,7 @@ from torch import Tensor
 
 from ..compiled import bridge
 from ..model import rod
-from . import banded, contact, lm
+from . import active_set, banded, contact, lm
 from .residuals import RodProblem, State
 
 BACKENDS = ("auto", "torch", "compiled")
@@ -23,7 +24,7 @@ class Backend:
     Attributes:
         name: "torch" or "compiled".
         levenberg_marquardt: as :func:`torchcont.solver.lm.levenberg_marquardt`.
-        solve_contact: as :func:`torchcont.solver.contact.solve_contact`.
+        solve_contact: as :func:`torchcont.solver.active_set.solve_contact` (Table 2's loop or the active-set finish).
         positive_definite: (problem, state) → (B,) bool, the problem's (symmetric) Jacobian is positive definite.
         positions: as :func:`torchcont.model.rod.positions` (the answer's node positions).
     """
@@ -41,10 +42,19 @@ def _positive_definite(problem: RodProblem, state: State) -> Tensor:
     return ~failed
 
 
-TORCH = Backend("torch", lm.levenberg_marquardt, contact.solve_contact, _positive_definite, rod.positions)
+def _contact(table2: Callable[..., contact.ContactResult], finish: Callable[..., contact.ContactResult]):
+    """The contact solve of ``ContactConfig.method`` on one backend's loop and finish."""
+    return functools.partial(active_set.solve_contact, table2=table2, finish=finish)
+
+
+TORCH = Backend(
+    "torch", lm.levenberg_marquardt, _contact(contact.solve_contact, active_set.finish), _positive_definite,
+    rod.positions,
+)  # fmt: skip
 COMPILED = Backend(
-    "compiled", bridge.levenberg_marquardt, bridge.solve_contact, bridge.positive_definite, bridge.positions
-)
+    "compiled", bridge.levenberg_marquardt, _contact(bridge.solve_contact, bridge.finish_contact),
+    bridge.positive_definite, bridge.positions,
+)  # fmt: skip
 
 
 def select(

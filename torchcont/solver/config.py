@@ -14,7 +14,11 @@ import numpy as np
 import torch
 
 _CONTACT_BOOL_FIELDS = ("marquardt", "cold_restart", "damping_retry", "resume")
-_CONTACT_INT_FIELDS = ("max_outer", "inner_max_iterations", "stall_iterations", "frozen_stall_iterations")
+_CONTACT_INT_FIELDS = (
+    "max_outer", "inner_max_iterations", "stall_iterations", "frozen_stall_iterations", "finish_iterations",
+    "finish_after",
+)  # fmt: skip
+CONTACT_METHODS = ("active_set", "table2")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +71,14 @@ class ContactConfig:
         damping_retry: a sample that still fails is solved once more with Table 1's μI damping in
             the inner solves (``marquardt`` off; see docs/model.md, Retry). False skips it, e.g.
             under a small iteration budget where it does not pay (the RL envs' step budget).
+        method: "table2" (Table 2's augmented-Lagrangian loop alone, :mod:`torchcont.solver.contact`)
+            or "active_set" (:mod:`torchcont.solver.active_set`: the contact set's equality rows,
+            updated by the sign of the forces and the penetrating candidates, from a previous
+            contact solution at once or after ``finish_after`` outer iterations of Table 2's loop;
+            the loop takes over where it fails). The forward model always runs Table 2's loop.
+        finish_iterations: solves of the active-set finish before a sample goes on with Table 2.
+        finish_after: Table 2's outer iterations before the finish on a cold start (at most ``max_outer``).
+        finish_rho: ρ of the finish's proximal rows (f − λ)/ρ + c = 0, units of F_ref/L.
     """
 
     rho: float = 2.0
@@ -88,12 +100,19 @@ class ContactConfig:
     damping_retry: bool = True
     force_tol: float = 1e-6
     resume: bool = True
+    method: str = "table2"
+    finish_iterations: int = 8
+    finish_after: int = 10
+    finish_rho: float = 1e4
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             name, value = f.name, getattr(self, f.name)
             is_bool = isinstance(value, (bool, np.bool_))
-            if name in _CONTACT_BOOL_FIELDS:
+            if name == "method":
+                if not isinstance(value, str) or value not in CONTACT_METHODS:
+                    raise ValueError(f"ContactConfig: method must be one of {CONTACT_METHODS}, got {value!r}")
+            elif name in _CONTACT_BOOL_FIELDS:
                 if not is_bool:
                     raise TypeError(f"ContactConfig: {name} must be a bool, got {value!r}")
                 object.__setattr__(self, name, bool(value))
@@ -124,6 +143,9 @@ class ContactConfig:
             (c.inner_max_iterations >= 1, f"inner_max_iterations must be ≥ 1, got {c.inner_max_iterations!r}"),
             (c.stall_iterations >= 1, f"stall_iterations must be ≥ 1, got {c.stall_iterations!r}"),
             (c.frozen_stall_iterations >= 1, f"frozen_stall_iterations must be ≥ 1, got {c.frozen_stall_iterations!r}"),
+            (c.finish_iterations >= 1, f"finish_iterations must be ≥ 1, got {c.finish_iterations!r}"),
+            (c.finish_after >= 1, f"finish_after must be ≥ 1, got {c.finish_after!r}"),
+            (c.finish_rho > 0, f"finish_rho must be > 0, got {c.finish_rho!r}"),
         )
         for ok, msg in checks:
             if not ok:

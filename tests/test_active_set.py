@@ -1,0 +1,161 @@
+"""The active-set finish of the contact solve (solver/active_set.py, compiled/active_set.py)."""
+
+import dataclasses
+
+import pytest
+import torch
+
+import torchcont as tc
+from tests.conftest import SLOW_ON_TORCH
+from tests.test_compiled import CONTACT_TARGETS, _assert_same_answer, _assert_same_loop, _copy
+from tests.test_contact import _stationarity
+from torchcont.compiled import bridge
+from torchcont.model.obstacles import Cylinders, signed_distance
+from torchcont.solver import active_set, backends
+from torchcont.solver.status import Status
+
+ROBOT = tc.Robot.paper()
+E31 = tc.Cylinder.preset("paper-e3.1")
+PEN = 1e-2  # mm, ContactConfig.penetration_tol
+TABLE2 = tc.LMConfig(contact=tc.ContactConfig(method="table2"))
+ACTIVE = tc.LMConfig(contact=tc.ContactConfig(method="active_set"))
+
+
+def _targets(count=48, seed=3):
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(count, 3, generator=g, dtype=torch.float64)
+    P = torch.stack((400 * u[:, 0] - 200, 1000 * u[:, 1] - 600, -150 - 650 * u[:, 2]), dim=1)
+    P = P[(P.norm(dim=1) < 0.95 * ROBOT.length)]
+    phi, _ = signed_distance(Cylinders.from_obstacles([E31], batch=len(P)), P[:, None, :])
+    return P[(phi > ROBOT.diameter / 2).flatten(1).all(1)]  # outside the inflated cylinder
+
+
+@pytest.fixture(scope="module")
+def touching():
+    """Converged answers (active-set method) of targets whose shape touches the E3.1 cylinder."""
+    P = _targets()
+    sol = tc.solve(ROBOT, P, obstacles=[E31], config=ACTIVE)
+    keep = sol.converged & sol.contacts.flatten(1).any(1)
+    assert int(keep.sum()) >= 10
+    return P[keep], sol.index(keep)
+
+
+def test_contact_config_method_is_checked():
+    assert tc.ContactConfig().method == "table2"
+    with pytest.raises(ValueError, match="method must be one of"):
+        tc.ContactConfig(method="newton")
+    with pytest.raises(ValueError, match="finish_iterations"):
+        tc.ContactConfig(finish_iterations=0)
+
+
+@pytest.mark.parametrize("backend", SLOW_ON_TORCH)
+def test_from_its_own_answer_the_solve_takes_at_most_one_iteration(touching, backend):
+    """The answer holds each contact on its plane with the forces it reports per candidate, so a
+    solve started from it (init=) is done within a median of one LM iteration (Table 2's warm
+    start: a median of 2 and a mean of 5–10 on the obstacle benchmark's targets). A segment
+    contact's point moves along its segment in the new solve, which costs some samples more."""
+    P, sol = touching
+    again = tc.solve(ROBOT, P, obstacles=[E31], init=sol, backend=backend, config=ACTIVE)
+    assert bool(again.converged.all())
+    assert again.iterations.double().median() <= 1, again.iterations
+    near = again.iterations <= 2
+    assert near.double().mean() >= 0.6, again.iterations
+    # the segment contacts' points re-centred: the answers agree to 0.44 mm (measured), not exactly
+    torch.testing.assert_close(again.positions[near], sol.positions[near], rtol=0, atol=1.0)  # mm
+
+
+def test_a_neighbour_start_converges_in_a_few_iterations(touching):
+    """From the answer of a target 10–30 mm away, with its contact set and forces."""
+    P, sol = touching
+    g = torch.Generator().manual_seed(5)
+    step = torch.randn(len(P), 3, generator=g, dtype=torch.float64)
+    step *= (10 + 20 * torch.rand(len(P), 1, generator=g, dtype=torch.float64)) / step.norm(dim=1, keepdim=True)
+    P2 = P + step
+    phi, _ = signed_distance(Cylinders.from_obstacles([E31], batch=len(P2)), P2[:, None, :])
+    ok = (phi > ROBOT.diameter / 2).flatten(1).all(1) & (P2.norm(dim=1) < 0.97 * ROBOT.length)
+    new = tc.solve(ROBOT, P2[ok], obstacles=[E31], init=sol.index(ok), config=ACTIVE)
+    old = tc.solve(ROBOT, P2[ok], obstacles=[E31], init=sol.index(ok), config=TABLE2)
+    assert new.converged.double().mean() >= 0.95
+    assert new.iterations.double().median() <= 5
+    assert new.iterations.double().median() < old.iterations.double().median()
+
+
+@pytest.mark.parametrize("backend", SLOW_ON_TORCH)
+def test_the_answer_balances_its_forces_and_meets_the_acceptance(touching, backend):
+    """Stationarity under the reported forces (autograd of the rod's energy), forces ≥ 0 along the
+    outward normals and only at contacts, penetration ≤ 0.01 mm, for a warm and a cold answer."""
+    P, sol = touching
+    g = torch.Generator().manual_seed(9)
+    warm = tc.solve(ROBOT, P + 15 * torch.randn(len(P), 3, generator=g, dtype=torch.float64).clamp(-1, 1),
+                    obstacles=[E31], init=sol, backend=backend, config=ACTIVE)  # fmt: skip
+    for s in (sol, warm):
+        conv = s.converged
+        assert conv.double().mean() >= 0.9
+        assert float(_stationarity(ROBOT, s)[conv].max()) < 1e-5
+        assert float(s.penetration[conv].max()) <= PEN + 1e-9
+        assert (s.contact_multipliers >= 0).all()
+        f = s.contact_forces.norm(dim=-1)
+        assert (f[~s.contacts.any(-1)] == 0).all()
+        # each node force points away from the cylinder's axis (outward)
+        axis = torch.tensor(E31.direction, dtype=torch.float64)
+        axis = axis / axis.norm()
+        rel = s.positions - torch.tensor(E31.point, dtype=torch.float64)
+        radial = rel - (rel @ axis)[..., None] * axis
+        assert ((s.contact_forces * radial).sum(-1)[s.contacts.any(-1)] > 0).all()
+
+
+def _captured_finishes(monkeypatch, run):
+    """The arguments of every finish that ``run()`` starts on the compiled backend."""
+    real, calls = bridge.finish_contact, []
+
+    def spy(problem, start, cyl, config, contact, active, length, forces):
+        calls.append((problem, _copy(start), cyl, config, contact, active.clone(), length, forces.clone()))
+        return real(problem, start, cyl, config, contact, active, length, forces)
+
+    with monkeypatch.context() as m:
+        m.setattr(bridge, "finish_contact", spy)
+        contact = backends._contact(bridge.solve_contact, spy)
+        m.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=contact))
+        run()
+    return calls
+
+
+def _both(call):
+    problem, start, cyl, config, contact, active, length, forces = call
+    got = bridge.finish_contact(problem, _copy(start), cyl, config, contact, active, length, forces)
+    want = active_set.finish(problem, _copy(start), cyl, config, contact, active, length, forces)
+    return got, want
+
+
+def test_compiled_finish_takes_the_same_steps_as_the_torch_finish(monkeypatch):
+    """A warm start from neighbours' answers, one sample left out: the first two solves step for
+    step, then the whole finish to its tolerance."""
+    P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
+    first = tc.solve(ROBOT, P, obstacles=[E31], config=ACTIVE)
+    step = torch.tensor([20.0, -15.0, 10.0])
+    calls = _captured_finishes(
+        monkeypatch, lambda: tc.solve(ROBOT, P + step, obstacles=[E31], init=first, config=ACTIVE)
+    )
+    call = list(calls[0])
+    call[5] = call[5].clone()
+    call[5][3] = False
+    two = list(call)
+    two[4] = dataclasses.replace(call[4], finish_iterations=2)
+    got, want = _both(tuple(two))
+    assert bool(got.node_contacts.any())
+    _assert_same_loop(got, want)
+    assert got.outer[3] == 0 and got.result.status[3] == call[1].status[3]
+    got, want = _both(tuple(call))
+    assert int((got.result.status == int(Status.CONVERGED)).sum()) >= len(P) - 2
+    _assert_same_answer(got, want, mm=1e-4)
+
+
+def test_table2_stays_available_and_reproduce_uses_it():
+    from torchcont.reproduce import experiments
+
+    assert experiments.EXP3_CONFIG.contact.method == "table2"
+    P = torch.tensor(CONTACT_TARGETS[:4], dtype=torch.float64)
+    a = tc.solve(ROBOT, P, obstacles=[E31], config=TABLE2)
+    b = tc.solve(ROBOT, P, obstacles=[E31], config=ACTIVE)
+    assert bool(a.converged.all()) and bool(b.converged.all())
+    torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=0.05)  # mm: the same answers

@@ -1,0 +1,186 @@
+"""The active-set finishing method of the contact solve (:mod:`torchcont.solver.active_set`), one
+sample per thread (numba): the contacts of the active set as equality rows on their tangent planes,
+the set updated by the sign of the forces and by the penetrating candidates, in one call."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .assembly import positions
+from .geometry import candidates
+from .jit import JIT
+from .layout import CONTACT_INT, CONTACT_REAL, CONVERGED, DIVERGED, MAX_ITERATIONS
+from .lm import solve_one
+
+
+@njit(**JIT)
+def _finish_sample(
+    q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cm, lam, active, fprm, iprm_c, prm, iprm, marquardt,
+    marquardt_free, prm_free, out, node_forces,
+):  # fmt: skip
+    """solver.active_set.finish for one sample, the same steps.
+
+    q (n+1, 4), ytip (3) (in place); cylinders cp, ca (K, 3), cr, ch, cm (K); lam (K, 2n) the start's
+    forces per candidate (its active set is lam > 0), in units of F_ref, in; the answer's forces out.
+    fprm, iprm_c: layout.CONTACT_REALS and layout.CONTACT_INTS; prm, iprm: the LM settings of the
+    solves with slots, prm_free those without. out = (status, iterations, residual, outer,
+    penetration): the start's iterations in, the method's out; node_forces (K, n+1, 3) out.
+    """
+    R = CONTACT_REAL
+    tol_pen, tol_gap, band = fprm[R.penetration_tol], fprm[R.gap_tol], fprm[R.band]
+    final_tol, seg_end, force_tol, rho = fprm[R.final_tol], fprm[R.segment_end], fprm[R.force_tol], fprm[R.finish_rho]
+    join = fprm[R.finish_join]
+    max_outer, golden = iprm_c[CONTACT_INT.finish_iterations], iprm_c[CONTACT_INT.golden_steps]
+    n = q.shape[0] - 1
+    K = cr.shape[0]
+    h0 = ytip.shape[0]
+    lr = 1.0 / n
+    d = np.empty((n, 3))
+    pos = np.empty((n + 1, 3))
+    phi = np.empty((K, 2 * n))
+    nrm = np.empty((K, 2 * n, 3))
+    tt = np.empty((K, 2 * n))
+    on = np.empty((K, 2 * n), dtype=np.bool_)
+    f = lam.copy()
+    for k in range(K):
+        for c in range(2 * n):
+            on[k, c] = f[k, c] > 0.0
+    iters = out[1]
+    status, residual = MAX_ITERATIONS, out[2]
+    inner_ok = False  # the start's equilibrium is not one of these rows: solve at least once
+    outer = 0
+    finished = False
+    o3 = np.empty(3)
+    feq = np.zeros((K, 2 * n))
+    neq = np.zeros((K, 2 * n, 3))
+    teq = np.ones((K, 2 * n))
+    for it in range(max_outer + 1):
+        if not active:
+            break
+        positions(q, lr, d, pos)
+        candidates(cp, ca, cr, ch, cm, pos, f, band, golden, seg_end, phi, nrm, tt)
+        pen = 0.0
+        gap = -math.inf
+        for k in range(K):
+            for c in range(2 * n):
+                pen = max(pen, -phi[k, c])
+                if on[k, c] and f[k, c] > force_tol:
+                    gap = max(gap, phi[k, c])
+        if inner_ok and pen <= tol_pen and gap <= tol_gap:
+            finished = True
+            break
+        if it == max_outer:
+            break
+        # The active set: a contact leaves where its force pulls, a segment contact whose point
+        # reached an end of its segment hands its force to that node, a candidate joins where it
+        # penetrates (the primal-dual active-set rule f − c·φ > 0, with the inactive f = 0).
+        for k in range(K):
+            for c in range(2 * n):
+                if on[k, c] and f[k, c] <= 0.0:
+                    on[k, c] = False
+                if on[k, c] and not math.isfinite(phi[k, c]):
+                    on[k, c] = False
+                    if c >= n:
+                        e = c - n
+                        node = e if tt[k, c] >= 0.5 else e - 1
+                        if node >= 0 and math.isfinite(phi[k, node]):
+                            on[k, node] = True
+                            f[k, node] = max(f[k, node], 0.0) + f[k, c]
+                    f[k, c] = 0.0
+        m = 0
+        for k in range(K):
+            for c in range(2 * n):
+                if not on[k, c] and math.isfinite(phi[k, c]) and phi[k, c] < -join:
+                    on[k, c] = True
+                    f[k, c] = 0.0
+                if not on[k, c]:
+                    f[k, c] = 0.0
+                else:
+                    m += 1
+        Wl = np.zeros((m, n))
+        Nl = np.empty((m, 3))
+        hl = np.empty(m)
+        ll = np.empty(m)
+        kl = np.empty(m, dtype=np.int64)
+        cl = np.empty(m, dtype=np.int64)
+        tl = np.empty(m)
+        yl = np.empty(h0 + m)
+        yl[:h0] = ytip
+        s = 0
+        for k in range(K):
+            for c in range(2 * n):
+                if not on[k, c]:
+                    continue
+                e = c if c < n else c - n
+                t = tt[k, c]
+                xc0, xc1, xc2 = 0.0, 0.0, 0.0
+                for el in range(e + 1):
+                    w = t if el == e else 1.0
+                    Wl[s, el] = w
+                    xc0 += w * (pos[el + 1, 0] - pos[el, 0])
+                    xc1 += w * (pos[el + 1, 1] - pos[el, 1])
+                    xc2 += w * (pos[el + 1, 2] - pos[el, 2])
+                Nl[s, 0], Nl[s, 1], Nl[s, 2] = nrm[k, c, 0], nrm[k, c, 1], nrm[k, c, 2]
+                hl[s] = Nl[s, 0] * xc0 + Nl[s, 1] * xc1 + Nl[s, 2] * xc2 - phi[k, c]  # tangent plane
+                ll[s] = f[k, c]
+                yl[h0 + s] = f[k, c]
+                kl[s], cl[s], tl[s] = k, c, t
+                s += 1
+        # Solved to final_tol, the level Table 2 accepts (a start that meets it costs no iteration).
+        # Every slot engaged (frozen): the row (f − λ)/ρ + c = 0 holds the contact on its plane, a
+        # proximal term with λ the last force; at the answer f = λ and the gap is exactly 0
+        C = (Wl, Nl, hl, ll, np.full(1, 1.0 / rho), np.ones(1, dtype=np.bool_), np.ones(m, dtype=np.bool_), np.empty(m))
+        solve_one(q, yl, D, gforces, target, w0, C, False, final_tol, True, marquardt if m else marquardt_free,
+                  prm if m else prm_free, iprm, o3)  # fmt: skip
+        ytip[:] = yl[:h0]
+        iters += o3[1]
+        residual = o3[2]
+        inner_ok = o3[0] == CONVERGED or o3[2] <= final_tol
+        status = CONVERGED if inner_ok else int(o3[0])
+        outer += 1
+        feq[:] = 0.0
+        for j in range(m):
+            fj = yl[h0 + j]
+            f[kl[j], cl[j]] = fj
+            feq[kl[j], cl[j]] = max(fj, 0.0)
+            neq[kl[j], cl[j], 0], neq[kl[j], cl[j], 1], neq[kl[j], cl[j], 2] = Nl[j, 0], Nl[j, 1], Nl[j, 2]
+            teq[kl[j], cl[j]] = tl[j]
+            if fj < -force_tol:
+                inner_ok = False  # a pulling contact is no answer: it leaves the set next
+        if o3[0] == DIVERGED:
+            status = DIVERGED
+            break
+    if finished:
+        status = CONVERGED
+    elif active and status == CONVERGED:
+        status = MAX_ITERATIONS
+    # the forces of the last solve on its planes, which the returned shape balances exactly; a
+    # segment contact at t shares (1 − t, t) between its end nodes
+    node_forces[:] = 0.0
+    for k in range(K):
+        for c in range(2 * n):
+            lam[k, c] = feq[k, c]
+            fc = feq[k, c]
+            if fc == 0.0:
+                continue
+            lo = 0.0 if c < n else 1.0 - teq[k, c]
+            e = c if c < n else c - n
+            for i in range(3):
+                node_forces[k, e, i] += lo * fc * neq[k, c, i]
+                node_forces[k, e + 1, i] += (1.0 - lo) * fc * neq[k, c, i]
+    out[0], out[1], out[2], out[3], out[4] = status, iters, residual, outer, pen
+
+
+@njit(parallel=True, **JIT)
+def finish_batch(
+    q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cm, lam, active, fprm, iprm_c, prm, iprm, marquardt,
+    marquardt_free, prm_free, out, node_forces,
+):  # fmt: skip
+    for b in prange(q.shape[0]):
+        _finish_sample(
+            q[b], ytip[b], D[b], gforces[b], target[b], w0[b], cp[b], ca[b], cr[b], ch[b], cm[b], lam[b], active[b],
+            fprm, iprm_c, prm, iprm, marquardt, marquardt_free, prm_free, out[b], node_forces[b],
+        )  # fmt: skip

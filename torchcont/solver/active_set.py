@@ -1,0 +1,285 @@
+"""The contact solve's finishing method: a primal-dual active set on the tangent planes (issue #24).
+
+Table 2's loop (:mod:`torchcont.solver.contact`) closes each contact by an outer multiplier
+iteration with a growing penalty ρ, which costs outer iterations even from a start that is already
+in contact. The finish takes a start with a contact set and forces — a previous contact Solution
+passed as ``init=``, a network's proposal, or the state after Table 2's first outer iterations on a
+cold start (globalisation) — and iterates:
+
+* every contact of the active set is an equality row on its tangent plane, (f − λ)/ρ + c = 0 with
+  c = n·r_c − h the distance to the plane and λ the last force (a proximal term: at the answer
+  f = λ and c = 0), its force f a free unknown of the LM solve next to the tip multiplier;
+* after each solve the set changes by the primal-dual active-set rule: a contact whose force pulls
+  leaves it, a candidate (node or segment point) that penetrates by more than ``FINISH_JOIN`` ×
+  ``penetration_tol`` joins it, a segment contact whose point reached an end of its segment hands
+  its force to that node; the planes follow the contact points;
+* it is done under Table 2's acceptance: the solve converged, nothing penetrates by more than
+  ``penetration_tol``, no contact with force farther than ``gap_tol`` from the surface, no force
+  that pulls by more than ``force_tol``. The forces reported are those of the last solve on its
+  planes, which the returned shape balances exactly.
+
+A sample that the finish does not bring home within ``ContactConfig.finish_iterations`` solves
+goes on with Table 2's loop (from the start it was given), so the method keeps the loop's
+convergence. :func:`solve_contact` is the entry point with the loop's signature, for either backend.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from ..model import rod
+from ..model.obstacles import Cylinders
+from .config import ContactConfig, LMConfig
+from .contact import ContactResult, _running_candidates, _weights, effective_force_tol, inner_configs
+from .lm import LMResult, levenberg_marquardt
+from .residuals import RodProblem, State
+from .status import Status
+
+FINISH_JOIN = 0.1  # a candidate joins the set when it penetrates by more than this × penetration_tol
+
+SolveContact = Callable[..., ContactResult]
+
+
+def finish_configs(config: LMConfig, contact: ContactConfig) -> tuple[LMConfig, LMConfig]:
+    """The LMConfigs of the finish's solves with contact slots and without (a free solve): those of
+    Table 2's inner solves, with the warm start's μ⁽⁰⁾ (the finish starts near the answer)."""
+    inner, free, _ = inner_configs(config, contact, True)
+    return inner.for_warm_start(), free
+
+
+def finish(
+    problem: RodProblem,
+    start: LMResult,
+    cyl: Cylinders,
+    config: LMConfig,
+    contact: ContactConfig,
+    active: Tensor,
+    length: float,
+    forces: Tensor,
+) -> ContactResult:
+    """The active-set iterations for every ``active`` sample from ``start`` (batched torch).
+
+    Args:
+        problem: the free ``kkt`` problem, B samples, non-dimensional.
+        start: the state to start from (its shape and tip multiplier) and the iterations so far.
+        cyl: obstacles relative to the base, in units of L, inflated by the robot's radius.
+        config, contact: LM and contact settings (``contact.finish_iterations``, ``finish_rho``).
+        active: (B,) bool, samples to solve.
+        length: robot length L, mm (converts the tolerances).
+        forces: (B, K, 2n) the start's force per candidate (nodes 1..n, then segments), units of
+            F_ref: the initial active set is forces > 0.
+
+    Returns:
+        A :class:`ContactResult`; ``multipliers`` holds the answer's forces per candidate.
+    """
+    q, y = start.state.q.clone(), start.state.y.clone()
+    B, n1, _ = q.shape
+    n = n1 - 1
+    K = cyl.count
+    h0 = problem.n_tip
+    dev, dt = q.device, q.dtype
+    f = forces.clamp_min(0).to(dt).clone()
+    on = f > 0
+    status = torch.full((B,), int(Status.MAX_ITERATIONS), dtype=torch.long, device=dev)
+    iters, residual = start.iterations.clone(), start.residual.clone()
+    inner_ok = torch.zeros(B, dtype=torch.bool, device=dev)  # the start is no solve of these rows
+    running = active.clone()
+    finished = torch.zeros_like(running)
+    outer = torch.zeros(B, dtype=torch.long, device=dev)
+    pen = torch.zeros(B, dtype=dt, device=dev)
+    tol_pen, tol_gap, band = contact.penetration_tol / length, contact.gap_tol / length, contact.band / length
+    join = FINISH_JOIN * tol_pen
+    tol = config.tolerance(dt)
+    final_tol = max(tol, contact.stall_tol) if dt == torch.float64 else tol
+    force_tol = effective_force_tol(contact, dt)
+    inner, free = finish_configs(config, contact)
+    # solved to final_tol, the level Table 2 accepts (a start that meets it costs no iteration)
+    inner, free = dataclasses.replace(inner, tol=final_tol), dataclasses.replace(free, tol=final_tol)
+    rho = torch.full((B,), contact.finish_rho, dtype=dt, device=dev)
+    zero3 = torch.zeros(3, dtype=dt, device=dev)
+    feq = torch.zeros_like(f)
+    neq = q.new_zeros(B, K, 2 * n, 3)
+    teq = torch.ones_like(f)
+    cand = torch.arange(2 * n, device=dev)
+    seg = cand >= n
+    node_of = torch.where(seg, cand - n, cand)  # a segment's end nodes as candidates: e − 1 and e
+    for it in range(contact.finish_iterations + 1):
+        pos = rod.positions(q, 1.0 / n, zero3)
+        phi, normal, e_idx, t = _running_candidates(cyl, pos, running, band)
+        pen = torch.where(running, (-phi).clamp_min(0).flatten(1).amax(1), pen)
+        carrying = on & (f > force_tol)
+        gap = torch.where(carrying, phi, torch.full_like(phi, -float("inf"))).flatten(1).amax(1)
+        done = running & inner_ok & (pen <= tol_pen) & (gap <= tol_gap)
+        finished |= done
+        running &= ~done
+        if it == contact.finish_iterations or not bool(running.any()):
+            break
+        r3 = running[:, None, None]
+        # the active set (primal-dual rule): pulling contacts leave; a segment contact at an end of
+        # its segment hands its force to that node; penetrating candidates join
+        on = on & ~(r3 & (f <= 0))
+        lost = r3 & on & ~torch.isfinite(phi)
+        node = torch.where(t >= 0.5, node_of, node_of - 1)  # (B, K, 2n) the end node's candidate
+        hand = lost & seg & (node >= 0)
+        node_c = node.clamp_min(0)
+        hand = hand & torch.isfinite(phi.gather(2, node_c))
+        if bool(hand.any()):
+            gift = torch.zeros_like(f).scatter_add_(2, node_c, torch.where(hand, f, torch.zeros_like(f)))
+            got = gift > 0
+            f = torch.where(got, f.clamp_min(0) + gift, f)
+            on = on | got
+        on = on & ~lost
+        on = on | (r3 & ~on & torch.isfinite(phi) & (phi < -join))
+        f = torch.where(on, f, torch.where(r3, torch.zeros_like(f), f))
+
+        counts = on.flatten(1).sum(1)
+        for with_slots in (False, True):
+            idx = (running & ((counts > 0) == with_slots)).nonzero().squeeze(1)
+            if not idx.numel():
+                continue
+            sub = problem.index(idx)
+            if with_slots:
+                on_r = on[idx].flatten(1)
+                m = int(counts[idx].max())
+                order = torch.argsort((~on_r).to(torch.int8), dim=1, stable=True)[:, :m]  # slots first
+                sel = on_r.gather(1, order)
+                flat = lambda x, i=idx: x[i].flatten(1, 2)  # noqa: E731  (Bi, K·2n, …)
+                ph = flat(phi).gather(1, order)
+                nr = flat(normal).gather(1, order[..., None].expand(-1, -1, 3))
+                tc = flat(t).gather(1, order)
+                ec = e_idx.repeat(K)[order]
+                lc = flat(f).gather(1, order)
+                W = _weights(ec, tc, n)
+                xc = torch.einsum("bce,bek->bck", W, pos[idx, 1:] - pos[idx, :-1])
+                zero = torch.zeros_like(ph)
+                sub = dataclasses.replace(
+                    sub,
+                    contact_weights=torch.where(sel[..., None], W, torch.zeros_like(W)),
+                    contact_normals=torch.where(sel[..., None], nr, torch.zeros_like(nr)),
+                    contact_offsets=torch.where(sel, (nr * xc).sum(-1) - ph, zero),  # tangent plane
+                    contact_multipliers=torch.where(sel, lc, zero),
+                    contact_rho=rho[idx],
+                    contact_frozen=sel,  # every slot engaged: (f − λ)/ρ + c = 0
+                )
+                y0 = torch.cat((y[idx, :h0], torch.where(sel, lc, zero)), dim=1)
+            else:
+                y0 = y[idx, :h0]
+            res = levenberg_marquardt(sub, State(q[idx], y0), inner if with_slots else free)
+            q[idx] = res.state.q
+            y[idx, :h0] = res.state.y[:, :h0]
+            iters[idx] += res.iterations
+            residual[idx] = res.residual
+            ok = (res.status == int(Status.CONVERGED)) | (res.residual <= final_tol)
+            status[idx] = torch.where(ok, torch.full_like(res.status, int(Status.CONVERGED)), res.status)
+            outer[idx] += 1
+            f_new = torch.zeros(idx.numel(), K * 2 * n, dtype=dt, device=dev)
+            fe = torch.zeros_like(f_new)
+            ne = q.new_zeros(idx.numel(), K * 2 * n, 3)
+            te = torch.ones_like(f_new)
+            if with_slots:
+                fy = torch.where(sel, res.state.y[:, h0:], torch.zeros_like(lc))
+                f_new.scatter_(1, order, fy)
+                fe.scatter_(1, order, fy.clamp_min(0.0))
+                nz = torch.where(sel[..., None], nr, torch.zeros_like(nr))
+                ne.scatter_(1, order[..., None].expand(-1, -1, 3), nz)
+                te.scatter_(1, order, torch.where(sel, tc, torch.ones_like(tc)))
+                ok = ok & ((-fy).amax(1) <= force_tol)  # a pulling contact is no answer: it leaves next
+            inner_ok[idx] = ok
+            f[idx] = f_new.reshape(-1, K, 2 * n)
+            feq[idx], teq[idx] = fe.reshape(-1, K, 2 * n), te.reshape(-1, K, 2 * n)
+            neq[idx] = ne.reshape(-1, K, 2 * n, 3)
+            diverged = res.status == int(Status.DIVERGED)
+            status[idx[diverged]] = int(Status.DIVERGED)
+            running[idx[diverged]] = False
+
+    status = torch.where(finished, torch.full_like(status, int(Status.CONVERGED)), status)
+    status = torch.where(active & ~finished & (status == int(Status.CONVERGED)), int(Status.MAX_ITERATIONS), status)
+    status = torch.where(active, status, start.status)
+    # forces on nodes: a segment contact at t shares (1 − t, t) between its end nodes
+    force = feq[..., None] * neq
+    share_lo = torch.where(~seg, torch.zeros_like(teq), 1.0 - teq)
+    node_forces = q.new_zeros(B, K, n1, 3)
+    e_lo = torch.cat((torch.arange(n, device=dev), torch.arange(n, device=dev))).expand(B, K, 2 * n)
+    node_forces.scatter_add_(2, e_lo[..., None].expand(-1, -1, -1, 3), share_lo[..., None] * force)
+    node_forces.scatter_add_(2, (e_lo + 1)[..., None].expand(-1, -1, -1, 3), (1.0 - share_lo)[..., None] * force)
+    node_contacts = (node_forces.norm(dim=-1) > 0).permute(0, 2, 1)
+    result = LMResult(State(q, y), status, iters, residual)
+    return ContactResult(result, node_forces.sum(1), node_contacts, pen, outer, feq)
+
+
+def _take(dst: ContactResult, rows: Tensor, src: ContactResult) -> None:
+    """Rows ``rows`` (B,) bool of ``src`` into ``dst``, in place (same batch)."""
+    r = dst.result
+    r.state.q[rows], r.state.y[rows] = src.result.state.q[rows], src.result.state.y[rows]
+    for name in ("status", "iterations", "residual"):
+        getattr(r, name)[rows] = getattr(src.result, name)[rows]
+    for name in ("node_forces", "node_contacts", "penetration", "outer", "multipliers"):
+        getattr(dst, name)[rows] = getattr(src, name)[rows]
+
+
+def _copy(result: LMResult) -> LMResult:
+    return LMResult(State(result.state.q.clone(), result.state.y.clone()), result.status.clone(),
+                    result.iterations.clone(), result.residual.clone())  # fmt: skip
+
+
+def solve_contact(
+    problem: RodProblem,
+    start: LMResult,
+    cyl: Cylinders,
+    config: LMConfig,
+    contact: ContactConfig,
+    active: Tensor,
+    length: float,
+    multipliers: Tensor | None = None,
+    *,
+    table2: SolveContact,
+    finish: SolveContact,
+) -> ContactResult:
+    """The contact solve of ``contact.method`` with one backend's ``table2`` loop and ``finish``.
+
+    Same arguments and result as :func:`torchcont.solver.contact.solve_contact`. ``"table2"``
+    (and the forward model, which has no tip rows) runs the loop. ``"active_set"``: from a
+    previous contact solution (``multipliers`` given) the finish starts at once from its contact
+    set; from a free solution Table 2's loop runs its first ``contact.finish_after`` outer
+    iterations (globalisation: the soft first solve pulls the backbone most of the way out of the
+    obstacles), and the finish takes the samples it has not finished. A sample the finish does not
+    converge runs Table 2's loop from the start it was given; the iterations of both count.
+    """
+    if contact.method == "table2" or problem.n_tip == 0:
+        return table2(problem, start, cyl, config, contact, active, length, multipliers)
+    spent = start.iterations
+    if multipliers is None:
+        glob = dataclasses.replace(contact, max_outer=min(contact.finish_after, contact.max_outer))
+        out = table2(problem, _copy(start), cyl, config, glob, active, length)
+        # the finish takes what the loop has not finished, and polishes what it has in contact: its
+        # answer holds each contact exactly on its plane with the forces it reports per candidate,
+        # a start from which the next solve (init= this Solution) costs at most one iteration
+        touching = (out.multipliers > 0).flatten(1).any(1)
+        todo = active & ((out.result.status != int(Status.CONVERGED)) | touching)
+        if bool(todo.any()):
+            fin = finish(problem, _copy(out.result), cyl, config, contact, todo, length, out.multipliers)
+            fin.outer += out.outer
+            ok = todo & (fin.result.status == int(Status.CONVERGED))
+            out.result.iterations[todo] = fin.result.iterations[todo]  # the finish's iterations count
+            out.outer[todo] = fin.outer[todo]
+            _take(out, ok, fin)
+            if glob.max_outer < contact.max_outer:  # the loop has outer iterations left: all of them, from the start
+                failed = active & (out.result.status != int(Status.CONVERGED))
+                if bool(failed.any()):
+                    again = table2(problem, _copy(start), cyl, config, contact, failed, length)
+                    again.result.iterations += out.result.iterations - spent
+                    again.outer += out.outer
+                    _take(out, failed, again)
+        return out
+    out = finish(problem, _copy(start), cyl, config, contact, active, length, multipliers)
+    failed = active & (out.result.status != int(Status.CONVERGED))
+    if bool(failed.any()):  # Table 2's warm start, as without the finish
+        again = table2(problem, _copy(start), cyl, config, contact, failed, length, multipliers)
+        again.result.iterations += out.result.iterations - spent
+        again.outer += out.outer
+        _take(out, failed, again)
+    return out
