@@ -228,8 +228,32 @@ OBSTACLE_SETS = {
 }
 
 
+METHODS = ("table2", "active_set")  # ContactConfig.method, side by side in one run
+
+
+def _warm_rows(robot, P, cyls, sol, n, cfg, seed):
+    """Iterations from the converged touching answers themselves, and from them for targets moved
+    10–30 mm in a random direction (feasible ones only): (own, neighbour) Solutions."""
+    from torchcont.model.obstacles import Cylinders, signed_distance
+
+    ok = sol.converged & sol.contacts.flatten(1).any(1)
+    ok[0] |= not bool(ok.any())  # a smoke-size batch may touch nothing: one row keeps the table filled
+    own = tc.solve(robot, P[ok], n_elements=n, obstacles=cyls, init=sol.index(ok), config=cfg)
+    g = torch.Generator().manual_seed(seed + 1)
+    step = torch.randn(len(P), 3, generator=g, dtype=P.dtype)
+    step *= (10 + 20 * torch.rand(len(P), 1, generator=g, dtype=P.dtype)) / step.norm(dim=1, keepdim=True)
+    P2 = P + step
+    phi, _ = signed_distance(Cylinders.from_obstacles(cyls, batch=len(P2)), P2[:, None, :])
+    near = ok & (phi > robot.diameter / 2).flatten(1).all(1) & (P2.norm(dim=1) < 0.98 * robot.length)
+    near[ok.nonzero()[0]] |= not bool(near.any())
+    t0 = time.perf_counter()
+    nb = tc.solve(robot, P2[near], n_elements=n, obstacles=cyls, init=sol.index(near), config=cfg)
+    return own, nb, time.perf_counter() - t0
+
+
 def run_obstacles(B, n=20, seed=0):
-    """Free and obstacle solves of the same B feasible targets (default start), timed in one run."""
+    """Free and obstacle solves of the same B feasible targets (default start), timed in one run, for
+    each contact method; then the warm starts from the answers (own answer, neighbour)."""
     from torchcont.model.obstacles import Cylinders, signed_distance
 
     robot = tc.Robot.paper()
@@ -239,52 +263,71 @@ def run_obstacles(B, n=20, seed=0):
         c = Cylinders.from_obstacles(cyls, batch=len(P))
         phi, _ = signed_distance(c, P[:, None, :])
         P = P[(phi > robot.diameter / 2).flatten(1).all(1)][:B]  # feasible: outside every inflated cylinder
-        tc.solve(robot, P[:8], n_elements=n, obstacles=cyls)  # warm-up
-        t_free, free = common.median_time(lambda P=P: tc.solve(robot, P, n_elements=n), 1)
-        t_obs, sol = common.median_time(lambda P=P, c=cyls: tc.solve(robot, P, n_elements=n, obstacles=c), 1)
-        touched = sol.contacts.flatten(1).any(1)
-        conv = sol.converged
-        outer = sol.outer_iterations[touched].double()
-        rows.append(
-            dict(
-                obstacles=name,
-                B=len(P),
-                n=n,
-                free_per_s=len(P) / t_free,
-                obstacle_per_s=len(P) / t_obs,
-                ratio=t_obs / t_free,
-                converged=conv.double().mean().item(),
-                touched=touched.double().mean().item(),
-                converged_touched=conv[touched].double().mean().item() if touched.any() else float("nan"),
-                outer_median=outer.median().item() if touched.any() else 0.0,
-                outer_max=int(sol.outer_iterations.max()),
-                iters_free_median=free.iterations.double().median().item(),
-                iters_touched_median=sol.iterations[touched].double().median().item() if touched.any() else 0.0,
-                penetration_max=sol.penetration[conv].max().item(),
+        for method in METHODS:
+            cfg = tc.LMConfig(contact=tc.ContactConfig(method=method))
+            tc.solve(robot, P[:8], n_elements=n, obstacles=cyls, config=cfg)  # warm-up
+            t_free, free = common.median_time(lambda P=P: tc.solve(robot, P, n_elements=n), 1)
+            t_obs, sol = common.median_time(
+                lambda P=P, c=cyls, cfg=cfg: tc.solve(robot, P, n_elements=n, obstacles=c, config=cfg), 1
             )
-        )
-        print(rows[-1], flush=True)
+            touched = sol.contacts.flatten(1).any(1)
+            conv = sol.converged
+            outer = sol.outer_iterations[touched].double()
+            own, nb, t_nb = _warm_rows(robot, P, cyls, sol, n, cfg, seed)
+            rows.append(
+                dict(
+                    obstacles=name,
+                    method=method,
+                    B=len(P),
+                    n=n,
+                    free_per_s=len(P) / t_free,
+                    obstacle_per_s=len(P) / t_obs,
+                    ratio=t_obs / t_free,
+                    converged=conv.double().mean().item(),
+                    touched=touched.double().mean().item(),
+                    converged_touched=conv[touched].double().mean().item() if touched.any() else float("nan"),
+                    outer_median=outer.median().item() if touched.any() else 0.0,
+                    outer_max=int(sol.outer_iterations.max()),
+                    iters_free_median=free.iterations.double().median().item(),
+                    iters_touched_median=sol.iterations[touched].double().median().item() if touched.any() else 0.0,
+                    penetration_max=sol.penetration[conv].max().item(),
+                    own_median=own.iterations.double().median().item(),
+                    own_mean=own.iterations.double().mean().item(),
+                    neighbour_count=len(nb),
+                    neighbour_median=nb.iterations.double().median().item(),
+                    neighbour_mean=nb.iterations.double().mean().item(),
+                    neighbour_converged=nb.converged.double().mean().item(),
+                    neighbour_ratio=t_nb / len(nb) / (t_free / len(P)),
+                )
+            )
+            print(rows[-1], flush=True)
     return rows
 
 
 def obstacle_markdown(rows, header):
     out = [
-        "## Obstacles (issue #3): B feasible targets, n = 20, float64, default start",
+        "## Obstacles (issues #3, #24): B feasible targets, n = 20, float64, default start",
         "",
         header,
         "",
-        "Same targets solved free and with the cylinders, timed in the same run (one repetition each).",
+        "Same targets solved free and with the cylinders, timed in the same run (one repetition each), for",
+        "each `ContactConfig.method`. Own answer: `init=` the converged touching answers themselves;",
+        "neighbour: `init=` those answers for their targets moved 10–30 mm in a random direction (the",
+        "feasible ones; time per solve against the free solve's).",
         "",
-        "| obstacles | B | free solves/s | obstacle solves/s | cost ratio | converged | touching | converged "
-        "(touching) | outer its median / max | LM its free / touching (median) | max penetration (mm) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| obstacles | method | B | free solves/s | obstacle solves/s | cost ratio | converged | touching | "
+        "converged (touching) | outer its median / max | LM its free / touching (median) | max penetration (mm) "
+        "| own answer: LM its median / mean | neighbour: LM its median / mean, converged, cost ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         out.append(
-            f"| {r['obstacles']} | {r['B']} | {r['free_per_s']:,.0f} | {r['obstacle_per_s']:,.0f} | "
+            f"| {r['obstacles']} | {r['method']} | {r['B']} | {r['free_per_s']:,.0f} | {r['obstacle_per_s']:,.0f} | "
             f"{r['ratio']:.1f}× | {100 * r['converged']:.1f}% | {100 * r['touched']:.1f}% | "
             f"{100 * r['converged_touched']:.1f}% | {r['outer_median']:.0f} / {r['outer_max']} | "
-            f"{r['iters_free_median']:.0f} / {r['iters_touched_median']:.0f} | {r['penetration_max']:.1e} |"
+            f"{r['iters_free_median']:.0f} / {r['iters_touched_median']:.0f} | {r['penetration_max']:.1e} | "
+            f"{r['own_median']:.0f} / {r['own_mean']:.1f} | {r['neighbour_median']:.0f} / {r['neighbour_mean']:.1f}, "
+            f"{100 * r['neighbour_converged']:.1f}%, {r['neighbour_ratio']:.1f}× |"
         )
     return "\n".join(out)
 
