@@ -49,15 +49,15 @@ def test_contact_config_method_is_checked():
 
 
 @pytest.mark.parametrize("backend", SLOW_ON_TORCH)
-def test_from_its_own_answer_the_solve_takes_at_most_one_iteration(touching, backend):
-    """The answer holds each contact on its plane with the forces it reports per candidate, so a
-    solve started from it (init=) is done within a median of one LM iteration (Table 2's warm
-    start: a median of 2 and a mean of 5–10 on the obstacle benchmark's targets). A segment
-    contact's point moves along its segment in the new solve, which costs some samples more."""
+def test_from_its_own_answer_the_solve_takes_a_median_of_two_iterations(touching, backend):
+    """The answer holds each contact on its plane with the forces it reports per candidate; a
+    solve started from it (init=) puts the planes at the new contact points and is done in a
+    median of two LM iterations (to 1e-11). A segment contact's point moves along its segment in
+    the new solve, which costs some samples more (the loop's tail, docs/model.md)."""
     P, sol = touching
     again = tc.solve(ROBOT, P, obstacles=[E31], init=sol, backend=backend, config=ACTIVE)
     assert bool(again.converged.all())
-    assert again.iterations.double().median() <= 1, again.iterations
+    assert again.iterations.double().median() <= 2, again.iterations
     near = again.iterations <= 2
     assert near.double().mean() >= 0.6, again.iterations
     # the segment contacts' points re-centred: the answers agree to 0.44 mm (measured), not exactly

@@ -9,7 +9,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .assembly import positions
+from .assembly import evaluate, positions
 from .geometry import candidates
 from .jit import JIT
 from .layout import CONTACT_INT, CONTACT_REAL, CONVERGED, DIVERGED, MAX_ITERATIONS
@@ -30,7 +30,7 @@ def _finish_sample(
     penetration): the start's iterations in, the method's out; node_forces (K, n+1, 3) out.
     """
     R = CONTACT_REAL
-    tol_pen, tol_gap, band = fprm[R.penetration_tol], fprm[R.gap_tol], fprm[R.band]
+    tol_pen, tol_gap, band, tol = fprm[R.penetration_tol], fprm[R.gap_tol], fprm[R.band], fprm[R.tol]
     final_tol, seg_end, force_tol, rho = fprm[R.final_tol], fprm[R.segment_end], fprm[R.force_tol], fprm[R.finish_rho]
     join = fprm[R.finish_join]
     max_outer, golden = iprm_c[CONTACT_INT.finish_iterations], iprm_c[CONTACT_INT.golden_steps]
@@ -54,6 +54,8 @@ def _finish_sample(
     outer = 0
     finished = False
     o3 = np.empty(3)
+    ws = np.empty(208)
+    Fn = np.empty((n, 3))
     feq = np.zeros((K, 2 * n))
     neq = np.zeros((K, 2 * n, 3))
     teq = np.ones((K, 2 * n))
@@ -109,6 +111,7 @@ def _finish_sample(
         tl = np.empty(m)
         yl = np.empty(h0 + m)
         yl[:h0] = ytip
+        Ft = np.empty(h0 + m)
         s = 0
         for k in range(K):
             for c in range(2 * n):
@@ -129,12 +132,20 @@ def _finish_sample(
                 yl[h0 + s] = f[k, c]
                 kl[s], cl[s], tl[s] = k, c, t
                 s += 1
-        # Solved to final_tol, the level Table 2 accepts (a start that meets it costs no iteration).
-        # Every slot engaged (frozen): the row (f − λ)/ρ + c = 0 holds the contact on its plane, a
-        # proximal term with λ the last force; at the answer f = λ and the gap is exactly 0
+        # To the LM tolerance (a stall below final_tol counts, as in Table 2). Every slot engaged
+        # (frozen): the row (f − λ)/ρ + c = 0 holds the contact on its plane, a proximal term with λ
+        # the last force; at the answer f = λ and the gap is exactly 0
         C = (Wl, Nl, hl, ll, np.full(1, 1.0 / rho), np.ones(1, dtype=np.bool_), np.ones(m, dtype=np.bool_), np.empty(m))
-        solve_one(q, yl, D, gforces, target, w0, C, False, final_tol, True, marquardt if m else marquardt_free,
-                  prm if m else prm_free, iprm, o3)  # fmt: skip
+        start_ok = False
+        if it == 0:  # a start that meets Table 2's level already (a previous answer) costs no iteration
+            Jz = np.empty((n, 3, 3))
+            _, r0 = evaluate(q, yl, D, gforces, target, w0, C, False, False, ws, Fn, Ft, Jz, Jz, Jz,
+                             np.empty((n, m, 3)), np.empty(m))  # fmt: skip
+            start_ok = r0 <= final_tol
+            o3[0], o3[1], o3[2] = CONVERGED, 0.0, r0
+        if not start_ok:
+            solve_one(q, yl, D, gforces, target, w0, C, False, tol, True, marquardt if m else marquardt_free,
+                      prm if m else prm_free, iprm, o3)  # fmt: skip
         ytip[:] = yl[:h0]
         iters += o3[1]
         residual = o3[2]

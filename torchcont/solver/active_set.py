@@ -8,7 +8,8 @@ cold start (globalisation) — and iterates:
 
 * every contact of the active set is an equality row on its tangent plane, (f − λ)/ρ + c = 0 with
   c = n·r_c − h the distance to the plane and λ the last force (a proximal term: at the answer
-  f = λ and c = 0), its force f a free unknown of the LM solve next to the tip multiplier;
+  f = λ and c = 0), its force f a free unknown of the LM solve next to the tip multiplier (solved to the LM
+  tolerance; a stall below ``stall_tol`` counts, as in Table 2's inner solves);
 * after each solve the set changes by the primal-dual active-set rule: a contact whose force pulls
   leaves it, a candidate (node or segment point) that penetrates by more than ``FINISH_JOIN`` ×
   ``penetration_tol`` joins it, a segment contact whose point reached an end of its segment hands
@@ -35,7 +36,7 @@ from ..model import rod
 from ..model.obstacles import Cylinders
 from .config import ContactConfig, LMConfig
 from .contact import ContactResult, _running_candidates, _weights, effective_force_tol, inner_configs
-from .lm import LMResult, levenberg_marquardt
+from .lm import LMResult, levenberg_marquardt, merit
 from .residuals import RodProblem, State
 from .status import Status
 
@@ -97,8 +98,6 @@ def finish(
     final_tol = max(tol, contact.stall_tol) if dt == torch.float64 else tol
     force_tol = effective_force_tol(contact, dt)
     inner, free = finish_configs(config, contact)
-    # solved to final_tol, the level Table 2 accepts (a start that meets it costs no iteration)
-    inner, free = dataclasses.replace(inner, tol=final_tol), dataclasses.replace(free, tol=final_tol)
     rho = torch.full((B,), contact.finish_rho, dtype=dt, device=dev)
     zero3 = torch.zeros(3, dtype=dt, device=dev)
     feq = torch.zeros_like(f)
@@ -168,7 +167,13 @@ def finish(
                 y0 = torch.cat((y[idx, :h0], torch.where(sel, lc, zero)), dim=1)
             else:
                 y0 = y[idx, :h0]
-            res = levenberg_marquardt(sub, State(q[idx], y0), inner if with_slots else free)
+            cfg = inner if with_slots else free
+            if it == 0:  # a start that meets Table 2's level already (a previous answer) costs no iteration
+                _, r0 = merit(sub, State(q[idx], y0))
+                res = levenberg_marquardt(sub, State(q[idx], y0), cfg, active=r0 > final_tol)
+                res.status = torch.where(r0 > final_tol, res.status, int(Status.CONVERGED))
+            else:
+                res = levenberg_marquardt(sub, State(q[idx], y0), cfg)
             q[idx] = res.state.q
             y[idx, :h0] = res.state.y[:, :h0]
             iters[idx] += res.iterations
