@@ -100,7 +100,7 @@ class ContactConfig:
     damping_retry: bool = True
     force_tol: float = 1e-6
     resume: bool = True
-    method: str = "active_set"
+    method: str = "table2"
     finish_iterations: int = 8
     finish_after: int = 10
     finish_rho: float = 1e4
