@@ -6,6 +6,8 @@
 * :mod:`.checkpoints` — which checkpoint a solve uses, and ``tc.solve(..., init="learned")``
   (:func:`learned_start`, :func:`learned_contact_start`), and the forward model's start from the
   rest curvature (:func:`learned_forward_start`);
+* :mod:`.projection` — a predicted shape moved out of the cylinders (:func:`project_free`) and the
+  contact set of a start in contact (:func:`contact_set`);
 * :mod:`.starts` — starts from stored solutions (a dataset's nearest sample, a previous solution).
 
 Example:
@@ -30,6 +32,7 @@ from .features import (
     INPUT_FEATURES,
     LENGTH_CAP,
     SLOT_FEATURES,
+    TARGET_FEATURES,
     compose,
     forward_input_features,
     increments,
@@ -47,6 +50,7 @@ from .network import (
     mode_of,
     slots_of,
 )
+from .projection import contact_set, near_multipliers, penetration, project_free
 from .starts import dataset_start, nearest_samples, solution_start
 
 __all__ = [
@@ -57,11 +61,13 @@ __all__ = [
     "LENGTH_CAP",
     "MULTIPLIER_BIAS",
     "SLOT_FEATURES",
+    "TARGET_FEATURES",
     "WarmStart",
     "WarmStartConfig",
     "check_metadata",
     "checkpoint_dir",
     "compose",
+    "contact_set",
     "dataset_start",
     "default_checkpoint",
     "find_checkpoint",
@@ -75,8 +81,11 @@ __all__ = [
     "load_cached",
     "log_map",
     "mode_of",
+    "near_multipliers",
     "nearest_samples",
     "obstacle_features",
+    "penetration",
+    "project_free",
     "slots_of",
     "solution_start",
 ]

@@ -10,20 +10,30 @@ from ..model import rod
 from ..model.robot import Robot
 from ..solver.result import Solution
 from ..solver.status import Status
+from .projection import contact_set, penetration
 
 
-def solution_start(robot: Robot, quaternions: Tensor, tip_force: Tensor, contact_multipliers: Tensor | None = None):
+def solution_start(
+    robot: Robot,
+    quaternions: Tensor,
+    tip_force: Tensor,
+    contact_multipliers: Tensor | None = None,
+    obstacles=None,
+):
     """A :class:`torchcont.Solution` that carries only a start, to pass as ``tc.solve(init=...)``.
 
     ``tc.solve`` reads the shape, the tip force (kkt) and, with obstacles of the same count K, the
-    contact multipliers (the contact loop then starts in contact, see :func:`torchcont.solve`);
-    the other fields are placeholders (status NOT_RUN).
+    contact multipliers (the contact loop then starts in contact, see :func:`torchcont.solve`: the
+    candidates with a multiplier > 0 are the initial contact set, the multipliers its forces). With
+    ``obstacles`` the start also carries that contact set as a Solution reports it (node contact
+    forces, contacts, the shape's penetration); the other fields are placeholders (status NOT_RUN).
 
     Args:
         robot: robot (for the positions of the shape).
         quaternions: (B, n+1, 4) unit, scalar first.
         tip_force: (B, 3) N.
         contact_multipliers: (B, K, 2n) N, or None (no contact start: a (B, 0, 2n) empty tensor).
+        obstacles: the K cylinders of the multipliers (as given to ``tc.solve``), or None.
 
     Example:
         >>> import torchcont as tc
@@ -46,11 +56,17 @@ def solution_start(robot: Robot, quaternions: Tensor, tip_force: Tensor, contact
     K = contact_multipliers.shape[1]
     base = torch.tensor(robot.base_position, dtype=dt, device=dev)
     zeros = torch.zeros(B, dtype=dt, device=dev)
+    forces = torch.zeros(B, n1, 3, dtype=dt, device=dev)
+    contacts = torch.zeros(B, n1, K, dtype=torch.bool, device=dev)
+    depth = zeros
+    if obstacles is not None and K:
+        forces, contacts = contact_set(robot, quaternions, obstacles, contact_multipliers)
+        depth = penetration(robot, quaternions, obstacles)
     return Solution(
         positions=rod.positions(quaternions, robot.length / n, base),
         quaternions=quaternions,
         tip_force=tip_force,
-        contact_forces=torch.zeros(B, n1, 3, dtype=dt, device=dev),
+        contact_forces=forces,
         status=torch.full((B,), int(Status.NOT_RUN), dtype=torch.long, device=dev),
         iterations=torch.zeros(B, dtype=torch.long, device=dev),
         residual=zeros,
@@ -58,8 +74,8 @@ def solution_start(robot: Robot, quaternions: Tensor, tip_force: Tensor, contact
         curvature=torch.zeros(B, n, 3, dtype=dt, device=dev),
         formulation="kkt",
         seconds=0.0,
-        contacts=torch.zeros(B, n1, K, dtype=torch.bool, device=dev),
-        penetration=zeros,
+        contacts=contacts,
+        penetration=depth,
         outer_iterations=torch.zeros(B, dtype=torch.long, device=dev),
         contact_multipliers=contact_multipliers.to(dt),
     )
