@@ -547,50 +547,56 @@ def markdown_obstacles(res: dict) -> str:
 # ------------------------------------------------------------------------------------------------
 
 
-def joint_features(robot: tc.Robot, targets: torch.Tensor, cyl, slots: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(target/L and the network's cylinder features (B, 3 + 12K), canonical slot order (B, K))."""
-    x, order, _ = ws.obstacle_features(robot, targets, cyl, slots)
-    base = torch.tensor(robot.base_position, dtype=targets.dtype)
-    return torch.cat(((targets - base) / robot.length, x), dim=1), order
+def heldout_cases(robot: tc.Robot, ds: TorchcontDataset, B: int) -> dict:
+    """The problems of the learned-start benchmark: B held-out targets with their own cylinders (the
+    dataset's sampler, an unused seed), and B feasible targets with the obstacle benchmark's one- and
+    three-cylinder sets (``solve_throughput.OBSTACLE_SETS``, the same targets as there)."""
+    from solve_throughput import OBSTACLE_SETS
+
+    from torchcont.data.obstacles import chunk_problems, to_cylinders
+    from torchcont.model.obstacles import Cylinders, signed_distance
+
+    ident = dict(ds.identity, seed=HELDOUT_SEED, samples=B, chunk=B, chunks=1)
+    P, obs, _ = chunk_problems(robot, ident, 0)
+    cases = {"held-out, own 0–3 cylinders": (P, to_cylinders(obs))}
+    for name, cyls in OBSTACLE_SETS.items():
+        T = common.workspace_targets(4 * B, 0)
+        c = Cylinders.from_obstacles(cyls, batch=len(T))
+        phi, _ = signed_distance(c, T[:, None, :])
+        T = T[(phi > robot.diameter / 2).flatten(1).all(1)][:B]
+        cases[name] = (T, Cylinders.from_obstacles(cyls, batch=len(T)))
+    return cases
 
 
-def joint_nearest_start(robot, stored_x, stored_order, T, targets, cyl, slots: int, multipliers: bool = True):
-    """Nearest stored sample in the joint feature space as a Solution start. Its multipliers go to the
-    query's cylinders slot by slot in the canonical order (stored sorted slot j → query sorted slot j)."""
-    x, order = joint_features(robot, targets, cyl, slots)
-    idx = torch.cdist(x, stored_x).argmin(dim=1)
-    lam = None
-    if multipliers:
-        lam_s = T["contact_multipliers"][idx]
-        src = lam_s.gather(1, stored_order[idx][..., None].expand_as(lam_s))
-        lam = torch.zeros_like(src).scatter(1, order[..., None].expand_as(src), src)
-    return ws.solution_start(robot, T["quaternions"][idx], T["tip_force"][idx], lam), idx
-
-
-def shape_penetration(robot: tc.Robot, q: torch.Tensor, cyl) -> torch.Tensor:
-    """(B,) largest depth (mm) of a node or a segment's closest point of the shape q inside an
-    obstacle inflated by d/2 (as the solver checks it)."""
-    from torchcont.model.obstacles import closest_on_segments, signed_distance
-
-    n = q.shape[1] - 1
-    base = torch.tensor(robot.base_position, dtype=q.dtype)
-    pos = (rod.positions(q, robot.length / n, base) - base) / robot.length
-    c = cyl.scaled(base, robot.length, 0.5 * robot.diameter)
-    phi_nodes, _ = signed_distance(c, pos)
-    a, b = pos[:, :-1], pos[:, 1:]
-    t = closest_on_segments(c, a, b)  # (B, K, n)
-    x = a[:, None] + t[..., None] * (b - a)[:, None]
-    K = c.count
-    phi_all, _ = signed_distance(c, x.reshape(len(q), K * n, 3))
-    k = torch.arange(K)
-    phi_seg = phi_all.reshape(len(q), K, K, n)[:, k, k]
-    depth = torch.cat((phi_nodes.flatten(1), phi_seg.flatten(1)), 1).neg().clamp_min(0).amax(1)
-    return depth * robot.length
+def start_stats(robot: tc.Robot, P, cyl, q_raw, q_proj, lam, touch, proj_seconds: float) -> dict:
+    """The network's start alone: tip error, penetration before and after the projection, contact set."""
+    pen0, pen1 = ws.penetration(robot, q_raw, cyl), ws.penetration(robot, q_proj, cyl)
+    e0, e1 = tip_error_of(q_raw, robot, P), tip_error_of(q_proj, robot, P)
+    pred = lam.flatten(1).gt(0).any(1)
+    return dict(
+        tip_median_mm=float(e0.median()),
+        tip_p95_mm=float(e0.quantile(0.95)),
+        tip_projected_median_mm=float(e1.median()),
+        tip_projected_p95_mm=float(e1.quantile(0.95)),
+        inside_share=float((pen0 > 0.01).double().mean()),
+        inside_over_1mm=float((pen0 > 1.0).double().mean()),
+        penetration_p95_mm=float(pen0.quantile(0.95)),
+        projected_inside_share=float((pen1 > 0.01).double().mean()),
+        projected_inside_over_1mm=float((pen1 > 1.0).double().mean()),
+        projected_penetration_max_mm=float(pen1.max()),
+        projection_ms=1e3 * proj_seconds,
+        contact_predicted=float(pred.double().mean()),
+        contact_recall=float((pred & touch).sum() / touch.sum().clamp_min(1)),
+        contact_precision=float((pred & touch).sum() / pred.sum().clamp_min(1)),
+    )
 
 
 def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds: int) -> dict:
-    from torchcont.data.obstacles import chunk_problems, to_cylinders
+    """Default start against ``init="learned"`` (with and without the projection onto the free space)
+    on the held-out problems and the one- and three-cylinder sets, round-robin in one run."""
+    import functools
 
+    solve_module = sys.modules["torchcont.solver.api"]
     robot = tc.Robot.paper()
     n = 20
     ds = TorchcontDataset(dataset)
@@ -599,97 +605,66 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
         raise SystemExit(f"this benchmark needs a dataset with n = {n} and per-sample obstacles (--obstacles K)")
     K = cfg.max_count
     path = checkpoint or ws.find_checkpoint(robot, n, obstacles=K)
-    net = ws.WarmStart.load(path, robot, n, obstacle_slots=K)
-    # held-out problems: the dataset's own sampler (targets, blocking and free cylinders), unused seed
-    ident = dict(ds.identity, seed=HELDOUT_SEED, samples=B, chunk=B, chunks=1)
-    P, obs, _ = chunk_problems(robot, ident, 0)
-    cyl = to_cylinders(obs)
-    T = ds.tensors
-    stored_x, stored_order = joint_features(robot, T["targets"], ds.cylinders(), K)  # the index, built once
-    tc.solve(robot, P[:8], n, obstacles=cyl.index(slice(0, 8)))  # warm-up
+    if checkpoint is not None:  # init="learned" reads the checkpoints folder: point it at this file's
+        os.environ["TORCHCONT_CHECKPOINTS"] = str(Path(checkpoint).resolve().parent)
+    net = ws.load_cached(robot, n, obstacles=K)
+    cases = heldout_cases(robot, ds, B)
+    P0, c0 = next(iter(cases.values()))
+    tc.solve(robot, P0[:8], n, obstacles=c0.index(slice(0, 8)), init="learned")  # warm-up
 
-    def learned(with_multipliers: bool):
+    def learned(P, cyl, project: bool):  # init="learned", its shape projected onto the free space or not
+        original = solve_module.learned_contact_start
+        solve_module.learned_contact_start = functools.partial(original, project=project)
+        try:
+            return tc.solve(robot, P, n, obstacles=cyl, init="learned")
+        finally:
+            solve_module.learned_contact_start = original
+
+    out = []
+    for case, (P, cyl) in cases.items():
+        methods = [
+            ("default start", lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c)),
+            ("init='learned' (the network's shape)", lambda P=P, c=cyl: learned(P, c, False)),
+            ("learned, shape projected onto the free space", lambda P=P, c=cyl: learned(P, c, True)),
+        ]
+        print(f"== {case} ({len(P)} targets)", flush=True)
+        walls, cpus, resolved, sols = timed_rounds(methods, rounds)
+        cold = sols[methods[0][0]]
+        touch = cold.contacts.flatten(1).any(1)
+        rows, checks = [], {}
+        for name, _ in methods:
+            s = sols[name]
+            row = obstacle_stats(name, statistics.median(walls[name]), statistics.median(cpus[name]), s, len(P), touch)
+            row["resolved_cold"] = resolved[name]
+            row["touching_it_median"] = float(s.iterations[touch].double().median()) if touch.any() else float("nan")
+            rows.append(row)
+            if s is not cold:
+                checks[name] = against_cold(s, cold)
+            print(
+                f"{name:45s} {row['solves_per_s']:6.0f} solves/s {row['solves_per_cpu_s']:6.0f}/CPU-s conv "
+                f"{100 * row['converged']:6.2f}% it mean {row['it_mean']:.2f} touching median "
+                f"{row['touching_it_median']:.0f} re-solved {resolved[name]}",
+                flush=True,
+            )
         with torch.no_grad():
-            q, f, lam = net.predict(P, cyl)
-        return ws.solution_start(robot, q, f, lam if with_multipliers else None)
-
-    shipped = checkpoint is None
-    methods = [
-        ("cold (default start + Table 2's loop)", lambda: tc.solve(robot, P, n, obstacles=cyl)),
-        (
-            "nearest neighbour, joint target + obstacle features (shape + tip force + contact multipliers)",
-            lambda: tc.solve(
-                robot, P, n, obstacles=cyl, init=joint_nearest_start(robot, stored_x, stored_order, T, P, cyl, K)[0]
-            ),
-        ),
-        ("learned (shape + tip force)", lambda: tc.solve(robot, P, n, obstacles=cyl, init=learned(False))),
-        (
-            "learned (shape + tip force + contact multipliers)" + (", init='learned'" if shipped else ""),
-            (lambda: tc.solve(robot, P, n, obstacles=cyl, init="learned"))
-            if shipped
-            else (lambda: tc.solve(robot, P, n, obstacles=cyl, init=learned(True))),
-        ),
-    ]
-    walls, cpus, resolved, sols = timed_rounds(methods, rounds)
-    cold = sols[methods[0][0]]
-    touch = cold.contacts.flatten(1).any(1)
-    rows, checks = [], {}
-    for name, _ in methods:
-        row = obstacle_stats(name, statistics.median(walls[name]), statistics.median(cpus[name]), sols[name], B, touch)
-        row["targets"] = "held"
-        row["resolved_cold"] = resolved[name]
-        rows.append(row)
-        s = sols[name]
-        if s is not cold:
-            checks[name] = against_cold(s, cold)
-        print(
-            f"{name:95s} {row['solves_per_s']:6.0f} solves/s {row['solves_per_cpu_s']:6.0f}/CPU-s "
-            f"conv {100 * row['converged']:6.2f}% it {row['it_mean']:.2f} (touching {row['touching_it_mean']:.2f}, "
-            f"free {row['free_it_mean']:.2f}) pen max {row['penetration_max_mm']:.1e} re-solved {resolved[name]}",
-            flush=True,
-        )
-    # the starts alone: tip error, penetration, contact predicted where the cold solution touches
-    L = robot.length
-    with torch.no_grad():
-        q_net, _, lam_net = net.predict(P, cyl)
-    nn_start, nn_idx = joint_nearest_start(robot, stored_x, stored_order, T, P, cyl, K)
-    starts = {}
-    for label, q, lam in (
-        ("learned", q_net, lam_net),
-        ("nearest neighbour", nn_start.quaternions, nn_start.contact_multipliers),
-    ):
-        e = tip_error_of(q, robot, P)
-        pen = shape_penetration(robot, q, cyl)
-        pred = lam.flatten(1).gt(0).any(1)
-        starts[label] = dict(
-            tip_median_mm=float(e.median()),
-            tip_p95_mm=float(e.quantile(0.95)),
-            tip_max_mm=float(e.max()),
-            tip_median_pct_L=float(100 * e.median() / L),
-            tip_p95_pct_L=float(100 * e.quantile(0.95) / L),
-            penetration_median_mm=float(pen.median()),
-            penetration_p95_mm=float(pen.quantile(0.95)),
-            penetration_max_mm=float(pen.max()),
-            penetrating_over_1mm=float((pen > 1.0).double().mean()),
-            contact_predicted=float(pred.double().mean()),
-            contact_recall=float((pred & touch).sum() / touch.sum().clamp_min(1)),
-            contact_precision=float((pred & touch).sum() / pred.sum().clamp_min(1)),
-        )
-        print(label, "start:", starts[label], flush=True)
+            q_raw, _, _ = net.predict(P, cyl)
+            t0 = time.perf_counter()
+            q_proj = ws.project_free(robot, q_raw, cyl, P)
+            t_proj = time.perf_counter() - t0
+            lam = net.predict(P, cyl)[2]
+        start = start_stats(robot, P, cyl, q_raw, q_proj, lam, touch, t_proj)
+        print("start:", start, flush=True)
+        out.append(dict(case=case, B=len(P), touching=int(touch.sum()), rows=rows, checks=checks, start=start))
     meta = net.metadata
     return dict(
-        rows=rows,
-        checks=checks,
-        starts=starts,
+        cases=out,
         B=B,
         rounds=rounds,
         checkpoint=str(path),
         checkpoint_metrics=meta.get("metrics", {}),
         dataset_samples=len(ds),
-        dataset_in_contact=float(T["contacts"].flatten(1).any(1).double().mean()),
-        heldout_touching=int(touch.sum()),
+        dataset_in_contact=float(ds.tensors["contacts"].flatten(1).any(1).double().mean()),
         obstacles=ds.identity["obstacles"],
-        nn_distance_median=float((stored_x[nn_idx] - joint_features(robot, P, cyl, K)[0]).norm(dim=1).median()),
         machine=common.machine(),
         date=common.today(),
         load_average=os.getloadavg() if hasattr(os, "getloadavg") else None,
@@ -711,77 +686,74 @@ def markdown_obstacles_learned(res: dict) -> str:
         + " Wall-clock timings are noisy; compare the solves per CPU-second and the ratios, measured in the "
         "same run (round-robin).",
         "",
-        f"Obstacles per sample as in the dataset (`torchcont.data.ObstacleConfig`: {o['min_count']}–{o['max_count']} "
-        f"finite cylinders, radius {o['radius_mm'][0]:.0f}–{o['radius_mm'][1]:.0f} mm, length "
-        f"{o['length_mm'][0]:.0f}–{o['length_mm'][1]:.0f} mm; with probability {o['p_block']} slot 0 crosses the "
-        "sample's free backbone). Held-out: B = "
-        f"{res['B']} targets and their cylinders drawn by the dataset's sampler from an unused seed "
-        f"({res['heldout_touching']} of them touch in the cold solution). The dataset: {res['dataset_samples']:,} "
-        f"converged samples ({100 * res['dataset_in_contact']:.1f} % in contact). Checkpoint "
-        f"`{Path(res['checkpoint']).name}`. Paper robot, n = 20, float64, default `LMConfig` (same tolerances for "
-        f"every start), medians over {res['rounds']} round-robin rounds; solves/s include computing the start "
-        "(network inference; feature computation and nearest-neighbour search).",
-        "Nearest neighbour: the stored sample nearest in the joint space of target/L and the network's cylinder "
-        "features (`torchcont.warmstart.obstacle_features`, slots in canonical order), its multipliers moved to the "
-        "query's cylinders slot by slot. 'learned (shape + tip force)' starts the free LM solve from the network's "
-        "shape, then Table 2's loop; '+ contact multipliers' starts the loop in contact (what `init=\"learned\"` "
-        "does), and `tc.solve` re-solves cold the samples that do not converge that way.",
+        f"Problems, B = {res['B']} each: held-out targets with their own cylinders, drawn by the dataset's sampler "
+        f"from an unused seed (`torchcont.data.ObstacleConfig`: {o['min_count']}–{o['max_count']} finite cylinders, "
+        f"radius {o['radius_mm'][0]:.0f}–{o['radius_mm'][1]:.0f} mm, length {o['length_mm'][0]:.0f}–"
+        f"{o['length_mm'][1]:.0f} mm; with probability {o['p_block']} slot 0 crosses the sample's free backbone), "
+        "and the obstacle benchmark's one- and three-cylinder sets on its feasible targets "
+        "(`benchmarks/solve_throughput.py`, section solve_obstacles). Checkpoint "
+        f"`{Path(res['checkpoint']).name}`, trained on {res['dataset_samples']:,} converged samples "
+        f"({100 * res['dataset_in_contact']:.1f} % in contact). Paper robot, n = 20, float64, default `LMConfig`, "
+        f"medians over {res['rounds']} round-robin rounds; solves/s include computing the start (network "
+        "inference, projection). 'learned, no projection': `init=\"learned\"` as before the projection (the "
+        "network's shape and multipliers as they are); `init='learned'`: the shape moved out of the inflated "
+        "cylinders with its tip held at the target (`torchcont.warmstart.project_free`), the predicted contact "
+        "set the candidates within 5 mm of a cylinder. 'Touching': samples whose default-start solution is in "
+        "contact.",
         "",
-        "The starts alone (forward kinematics of the start, no solver):",
+        "The network's starts alone (forward kinematics, no solver):",
         "",
-        "| start | tip error median / p95 / max | penetration of the start's shape median / p95 / max "
-        "| starts deeper than 1 mm | predicts contact | of the touching: predicted (recall) "
-        "| of the predicted: touching (precision) |",
+        "| problems | tip error median / p95 (mm) | inside > 0.01 mm / > 1 mm, network | inside > 0.01 mm / > 1 mm, "
+        "projected | max depth, projected (mm) | tip error projected, median / p95 (mm) | projection (ms per batch) "
+        "| predicts contact | recall / precision (touching) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in res["cases"]:
+        s = c["start"]
+        lines.append(
+            f"| {c['case']} | {s['tip_median_mm']:.1f} / {s['tip_p95_mm']:.1f} | {100 * s['inside_share']:.1f} % / "
+            f"{100 * s['inside_over_1mm']:.1f} % | {100 * s['projected_inside_share']:.1f} % / "
+            f"{100 * s['projected_inside_over_1mm']:.1f} % | {s['projected_penetration_max_mm']:.1f} | "
+            f"{s['tip_projected_median_mm']:.2f} / {s['tip_projected_p95_mm']:.1f} | {s['projection_ms']:.0f} | "
+            f"{100 * s['contact_predicted']:.1f} % | {100 * s['contact_recall']:.1f} % / "
+            f"{100 * s['contact_precision']:.1f} % |"
+        )
+    lines += [
+        "",
+        "| problems | start | solves/s (wall) | solves per CPU-s | × default (CPU) | converged | converged (touching) "
+        "| LM iterations mean / median / p99 | touching: median / mean LM iterations | outer its (touching) "
+        "| max penetration (mm) | warm start failed, re-solved cold |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in res["cases"]:
+        d = c["rows"][0]
+        for r in c["rows"]:
+            lines.append(
+                f"| {c['case']} | {r['start']} | {r['solves_per_s']:.0f} | {r['solves_per_cpu_s']:.0f} | "
+                f"{r['solves_per_cpu_s'] / d['solves_per_cpu_s']:.2f}× | {100 * r['converged']:.2f}% | "
+                f"{100 * r['touching_converged']:.2f}% ({r['touching']}) | {r['it_mean']:.1f} / {r['it_median']:.0f} / "
+                f"{r['it_p99']:.0f} | {r['touching_it_median']:.0f} / {r['touching_it_mean']:.1f} | "
+                f"{r['touching_outer_mean']:.2f} | {r['penetration_max_mm']:.1e} | {r['resolved_cold']} |"
+            )
+    lines += [
+        "",
+        "Against the default start on the same problems (per sample):",
+        "",
+        "| problems | start | default converged, this not | this converged, default not | both converged "
+        "| of these: final e_m > max(default's, 1e-6 mm) | max final e_m, converged (mm) |",
         "|---|---|---|---|---|---|---|",
     ]
-    for label, s in res["starts"].items():
-        lines.append(
-            f"| {label} | **{s['tip_median_mm']:.1f} mm ({s['tip_median_pct_L']:.2f} % L)** / {s['tip_p95_mm']:.1f} "
-            f"mm ({s['tip_p95_pct_L']:.2f} % L) / {s['tip_max_mm']:.0f} mm | {s['penetration_median_mm']:.1f} / "
-            f"{s['penetration_p95_mm']:.1f} / {s['penetration_max_mm']:.1f} mm | "
-            f"{100 * s['penetrating_over_1mm']:.1f} % | {100 * s['contact_predicted']:.1f} % | "
-            f"{100 * s['contact_recall']:.1f} % | {100 * s['contact_precision']:.1f} % |"
-        )
-    lines += [
-        "",
-        "| start | solves/s (wall) | solves per CPU-s | × cold (CPU) | converged | converged (touching) "
-        "| LM iterations mean / p99 / max | × fewer iterations (mean) | mean iterations, touching / free "
-        "| outer its (touching) | final e_m median / max (mm) | max penetration (mm) "
-        "| warm start failed, re-solved cold |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    c = res["rows"][0]
-    for r in res["rows"]:
-        lines.append(
-            f"| {r['start']} | {r['solves_per_s']:.0f} | {r['solves_per_cpu_s']:.0f} | "
-            f"{r['solves_per_cpu_s'] / c['solves_per_cpu_s']:.2f}× | {100 * r['converged']:.2f}% | "
-            f"{100 * r['touching_converged']:.2f}% ({r['touching']}) | "
-            f"{r['it_mean']:.2f} / {r['it_p99']:.0f} / {r['it_max']:.0f} | {c['it_mean'] / r['it_mean']:.2f}× | "
-            f"{r['touching_it_mean']:.1f} / {r['free_it_mean']:.1f} | {r['touching_outer_mean']:.2f} | "
-            f"{r['final_tip_error_median_mm']:.1e} / {r['final_tip_error_max_mm']:.1e} | "
-            f"{r['penetration_max_mm']:.1e} | {r['resolved_cold']} |"
-        )
-    lines += [
-        "",
-        "Against the cold start on the same problems (per sample):",
-        "",
-        "| start | cold converged, this not | this converged, cold not | both converged "
-        "| of these: final e_m > max(cold's, 1e-6 mm) | penetration > cold's + 1e-3 mm "
-        "| max final e_m, converged (mm) | max penetration, converged (mm) |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for name, k in res["checks"].items():
-        lines.append(
-            f"| {name} | {k['cold_converged_this_not']} | {k['this_converged_cold_not']} | {k['both_converged']} | "
-            f"{k['final_error_worse_beyond_1e6mm']} | {k['penetration_worse_beyond_1e3mm']} | "
-            f"{k['max_final_error_mm']:.1e} | {k['max_penetration_mm']:.1e} |"
-        )
+    for c in res["cases"]:
+        for name, k in c["checks"].items():
+            lines.append(
+                f"| {c['case']} | {name} | {k['cold_converged_this_not']} | {k['this_converged_cold_not']} | "
+                f"{k['both_converged']} | {k['final_error_worse_beyond_1e6mm']} | {k['max_final_error_mm']:.1e} |"
+            )
     lines += [
         "",
         "Iterations count both attempts of a sample whose warm contact start failed and was re-solved cold "
-        "(`tc.solve` adds them up); its time is in the solves/s columns. Unconverged samples keep their real "
-        "final tip error and penetration. Below 1e-6 mm two converged answers are equally accurate (both meet "
-        "the same residual tolerance).",
+        "(`tc.solve` adds them up); its time is in the solves/s columns. Goals (issue #24): `init=\"learned\"` "
+        "≥ 3× the default start's solves/s, a touching target's median ≤ 8 LM iterations, ≥ 99 % converged.",
     ]
     return "\n".join(lines)
 

@@ -10,7 +10,7 @@ import torch
 import torchcont as tc
 from torchcont import warmstart as ws
 from torchcont.model import initial, rod
-from torchcont.warmstart.projection import contact_set, near_multipliers, penetration, project_free
+from torchcont.warmstart.projection import contact_set, penetration, project_free
 
 torch.set_num_threads(1)
 ROBOT = tc.Robot.paper()
@@ -78,18 +78,18 @@ def test_projection_errors():
         project_free(ROBOT, straight(), [ACROSS], margin_mm=-1.0)
 
 
-def test_contact_set_shares_segment_forces_and_drops_far_ones():
+def test_contact_set_shares_segment_forces():
     n = 10
     q = straight(n=n)
     thin = tc.Cylinder((0.0, 0.0, -450.0), (0.0, 1.0, 0.0), 10.0, 300.0)
     lam = torch.zeros(1, 1, 2 * n, dtype=DT)
     lam[0, 0, n + 4] = 2.0  # the segment between nodes 4 and 5, its closest point at t = 1/2
-    lam[0, 0, 0] = 1.0  # node 1, 350 mm from the cylinder
-    forces, contacts = contact_set(ROBOT, q, [thin], near_multipliers(ROBOT, q, [thin], lam, 5.0))
-    assert torch.allclose(forces.norm(dim=-1)[0, 4:6], torch.tensor([1.0, 1.0], dtype=DT))
-    assert contacts[0, :, 0].nonzero().flatten().tolist() == [4, 5]
-    forces, contacts = contact_set(ROBOT, q, [thin], lam)  # without the band, node 1 keeps its force
+    lam[0, 0, 0] = 1.0  # node 1
+    forces, contacts = contact_set(ROBOT, q, [thin], lam)
+    assert torch.allclose(forces.norm(dim=-1)[0, [1, 4, 5]], torch.tensor([1.0, 1.0, 1.0], dtype=DT))
+    assert torch.equal(forces[0, 4], forces[0, 5])  # shared (1 − t, t) = (1/2, 1/2), along one normal
     assert contacts[0, :, 0].nonzero().flatten().tolist() == [1, 4, 5]
+    assert torch.equal(contact_set(ROBOT, q, [thin], torch.zeros_like(lam))[0], torch.zeros(1, n + 1, 3, dtype=DT))
     with pytest.raises(ValueError, match=r"multipliers must have shape \(1, 1, 20\)"):
         contact_set(ROBOT, q, [thin], torch.zeros(1, 2, 2 * n, dtype=DT))
 
@@ -110,21 +110,28 @@ def held_out_problems(B):
     return P, to_cylinders(obs)
 
 
-def test_learned_start_with_obstacles_is_free_and_touches():
+def test_learned_start_with_obstacles_carries_its_contact_set():
     P, cyl = held_out_problems(64)
-    raw = ws.load_cached(ROBOT, 20, obstacles=3).predict(P, cyl)[0]
-    assert (penetration(ROBOT, raw, cyl) > 1.0).any()  # what the network alone gives
+    q, f, lam = ws.load_cached(ROBOT, 20, obstacles=3).predict(P, cyl)
     start = ws.learned_contact_start(ROBOT, P, 20, cyl)
+    assert torch.equal(start.quaternions, q) and torch.equal(start.contact_multipliers, lam)
+    # the contact set as a Solution reports it: node forces and contacts where the multipliers push
+    assert bool(start.contacts.any()) and torch.equal(start.contacts.any(1), lam.gt(0).any(2))
+    assert torch.equal(start.contact_forces, contact_set(ROBOT, q, cyl, lam)[0])
+    assert torch.allclose(start.penetration, penetration(ROBOT, q, cyl))
+    assert (start.penetration > 1.0).any()  # the network's shapes cut into the cylinders
+
+
+def test_projected_learned_start_is_free_with_its_tip_on_the_target():
+    P, cyl = held_out_problems(64)
+    raw = ws.learned_contact_start(ROBOT, P, 20, cyl)
+    start = ws.learned_contact_start(ROBOT, P, 20, cyl, project=True)
     assert float(start.penetration.max()) <= 0.01  # mm, the solver's tolerance
     assert torch.allclose(penetration(ROBOT, start.quaternions, cyl), start.penetration)
-    # the shapes it moved keep their tip on the target; the free ones are the network's
-    moved = (start.quaternions != raw).any(2).any(1)
-    assert bool(moved.any()) and torch.equal(moved, penetration(ROBOT, raw, cyl) > 0)
+    # only the shapes that cut into a cylinder move, and those keep their tip on the target
+    moved = (start.quaternions != raw.quaternions).any(2).any(1)
+    assert torch.equal(moved, raw.penetration > 0)
     assert float((start.positions[moved, -1] - P[moved]).norm(dim=-1).median()) < 0.1  # mm
-    # its contact set: forces only on candidates that touch, the same as the node forces it reports
-    lam = start.contact_multipliers
-    assert torch.equal(near_multipliers(ROBOT, start.quaternions, cyl, lam, 5.0), lam)
-    assert torch.equal(start.contacts.any(1), lam.gt(0).any(2))
-    assert bool(start.contacts.any())
+    assert torch.equal(start.contact_multipliers, raw.contact_multipliers)
     sol = tc.solve(ROBOT, P, 20, obstacles=cyl, init=start)
     assert float(sol.converged.double().mean()) >= 0.95

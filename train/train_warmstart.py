@@ -166,12 +166,7 @@ def prepare(ds: TorchcontDataset, cfg: dict, slots: int = 0):
     }
     N = q.shape[0]
     backbone = bool(cfg.get("backbone_features", False))
-    target = bool(cfg.get("target_features", False))
-    tmp = ws.WarmStart(
-        ds.robot,
-        n,
-        ws.WarmStartConfig(hidden=(1,), obstacle_slots=slots, backbone_features=backbone, target_features=target),
-    )
+    tmp = ws.WarmStart(ds.robot, n, ws.WarmStartConfig(hidden=(1,), obstacle_slots=slots, backbone_features=backbone))
     xs, orders = [], []
     for s in range(0, N, 16384):
         cyl = ds.cylinders(slice(s, s + 16384)) if slots else None
@@ -509,7 +504,6 @@ def main(argv=None) -> int:
         obstacle_slots=slots,
         **({"multiplier_floor": float(cfg["multiplier_floor"])} if "multiplier_floor" in cfg else {}),
         backbone_features=bool(cfg.get("backbone_features", False)),
-        target_features=bool(cfg.get("target_features", False)),
     )
     net = ws.WarmStart(robot, n, arch)
     if cfg.get("init_checkpoint"):  # fine-tune: start from a checkpoint of the same robot, n, K and architecture

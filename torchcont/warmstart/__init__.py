@@ -32,7 +32,6 @@ from .features import (
     INPUT_FEATURES,
     LENGTH_CAP,
     SLOT_FEATURES,
-    TARGET_FEATURES,
     compose,
     forward_input_features,
     increments,
@@ -50,7 +49,7 @@ from .network import (
     mode_of,
     slots_of,
 )
-from .projection import contact_set, near_multipliers, penetration, project_free
+from .projection import contact_set, penetration, project_free
 from .starts import dataset_start, nearest_samples, solution_start
 
 __all__ = [
@@ -61,7 +60,6 @@ __all__ = [
     "LENGTH_CAP",
     "MULTIPLIER_BIAS",
     "SLOT_FEATURES",
-    "TARGET_FEATURES",
     "WarmStart",
     "WarmStartConfig",
     "check_metadata",
@@ -81,7 +79,6 @@ __all__ = [
     "load_cached",
     "log_map",
     "mode_of",
-    "near_multipliers",
     "nearest_samples",
     "obstacle_features",
     "penetration",

@@ -21,10 +21,8 @@ from torch import Tensor
 from ..model.obstacles import as_cylinders
 from ..model.robot import Robot
 from .network import WarmStart, check_metadata, mode_of, parse_metadata, slots_of
-from .projection import near_multipliers, project_free
+from .projection import project_free
 from .starts import solution_start
-
-CONTACT_BAND_MM = 5.0  # a projected start's predicted force counts where its candidate is this close (the loop's band)
 
 
 def default_checkpoint() -> Path:
@@ -179,17 +177,17 @@ def learned_start(robot: Robot, targets: Tensor, n_elements: int) -> tuple[Tenso
     return q, f
 
 
-def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstacles, project: bool = True):
+def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstacles, project: bool = False):
     """The start of ``tc.solve(..., obstacles=obstacles, init="learned")``: a :class:`torchcont.Solution`
     with the predicted shape, tip force and contact multipliers (B, C, 2n), N, of the checkpoint
-    with obstacle slots for this robot and n (:func:`find_checkpoint`). ``tc.solve`` starts its
-    contact method from it in contact and re-solves cold the samples that do not converge that way.
+    with obstacle slots for this robot and n (:func:`find_checkpoint`), and the contact set they
+    give (node contact forces and contacts on the predicted shape, its penetration). ``tc.solve``
+    starts its contact method from it in contact and re-solves cold the samples that do not
+    converge that way.
 
     With ``project`` the shape is first moved out of the inflated cylinders with its tip held at the
-    target (:func:`~torchcont.warmstart.projection.project_free`), and the multipliers of candidates
-    that end up farther than ``CONTACT_BAND_MM`` from a cylinder are dropped: the start is a free
-    shape whose predicted contact set touches. The Solution carries that contact set as node forces
-    and contacts too.
+    target (:func:`~torchcont.warmstart.projection.project_free`). Not the default: measured, the
+    projected start costs more LM iterations than the network's own shape (docs/data.md).
 
     Args:
         robot: the robot.
@@ -197,7 +195,7 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
         n_elements: n.
         obstacles: the cylinders as given to ``tc.solve`` (a :class:`~torchcont.Cylinders` of B or 1
             samples, or Cylinder objects), C of them.
-        project: move the shape onto the free space first (default).
+        project: move the shape onto the free space first.
 
     Raises:
         ValueError: no checkpoint with ≥ C obstacle slots for this robot and n (the message says
@@ -216,7 +214,6 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     q, f, lam = net.predict(targets, cyl)
     if project and count:
         q = project_free(robot, q, cyl, targets)
-        lam = near_multipliers(robot, q, cyl, lam, CONTACT_BAND_MM)
     return solution_start(robot, q, f, lam, cyl)
 
 

@@ -37,18 +37,12 @@ LENGTH_CAP = 3.0  # lengths saturate at 3 L (an infinite cylinder is one of 3 L 
 
 
 BACKBONE_BAND = 0.05  # backbone features: nodes of the reference shape closer than 0.05 L to an obstacle
-# per slot with WarmStartConfig.target_features: the centre relative to the target / L, and the signed
-# distance of the inflated cylinder at the target / L with its outward normal there (the tip's side)
-TARGET_FEATURES = ("rel_x/L", "rel_y/L", "rel_z/L", "target_phi/L", "target_nx", "target_ny", "target_nz")
 
 
-def input_features(obstacle_slots: int = 0, backbone_nodes: int = 0, target_features: bool = False) -> tuple[str, ...]:
+def input_features(obstacle_slots: int = 0, backbone_nodes: int = 0) -> tuple[str, ...]:
     """Names of the network inputs for ``obstacle_slots`` cylinder slots (slot k's as ``obs<k>.<name>``),
-    with ``TARGET_FEATURES`` per slot for a network with ``target_features`` and ``backbone_nodes`` = n
-    per-node features per slot for a network with ``backbone_features``."""
+    with ``backbone_nodes`` = n per-node features per slot for a network with ``backbone_features``."""
     names = [f"obs{k}.{f}" for k in range(obstacle_slots) for f in SLOT_FEATURES]
-    if target_features:
-        names += [f"obs{k}.{f}" for k in range(obstacle_slots) for f in TARGET_FEATURES]
     for k in range(obstacle_slots):
         for j in range(1, backbone_nodes + 1):
             names += [f"obs{k}.near{j}", f"obs{k}.push{j}_x", f"obs{k}.push{j}_y", f"obs{k}.push{j}_z"]
@@ -104,12 +98,7 @@ def compose(base_quaternion: Tensor, delta: Tensor) -> Tensor:
 
 
 def obstacle_features(
-    robot: Robot,
-    targets: Tensor,
-    obstacles,
-    slots: int,
-    backbone: Tensor | None = None,
-    target_features: bool = False,
+    robot: Robot, targets: Tensor, obstacles, slots: int, backbone: Tensor | None = None
 ) -> tuple[Tensor, Tensor, int]:
     """Per-slot cylinder features in a canonical slot order, for a network with ``slots`` slots.
 
@@ -138,13 +127,10 @@ def obstacle_features(
             a :class:`~torchcont.Cylinder` or a sequence of them, or None (every slot empty).
         slots: K, the network's slots; fewer cylinders are padded with empty slots.
         backbone: optional (B, n+1, 3) node positions of a reference shape, mm: then 4n features
-            per slot follow (see ``WarmStartConfig.backbone_features``), slots in the same order.
-        target_features: 7 more per slot after the K·12 (``TARGET_FEATURES``): the centre − target
-            over L, and φ of the inflated cylinder at the target over L with its normal ∇φ there (an
-            empty slot: zeros). Where the target sits next to a cylinder, so does the tip's contact.
+            per slot follow the K·12 (see ``WarmStartConfig.backbone_features``), slots in the same order.
 
     Returns:
-        features (B, K·12 [+ K·7] [+ K·4n]), order (B, K) int64 (sorted slot j holds given slot order[:, j]; the
+        features (B, K·12 [+ K·4n]), order (B, K) int64 (sorted slot j holds given slot order[:, j]; the
         padding slots have indices ≥ the given count), and the given count.
 
     Raises:
@@ -209,11 +195,6 @@ def obstacle_features(
     )
     feats = torch.where(mask[..., None], feats, torch.zeros_like(feats))
     feats = feats.gather(1, order[..., None].expand(-1, -1, feats.shape[-1])).flatten(1)
-    if target_features:
-        phi_t, normal_t = signed_distance(probe, b)  # (B, K, 1), (B, K, 1, 3)
-        rel = torch.cat(((centre - targets[:, None]) / L, phi_t[:, :, 0, None], normal_t[:, :, 0]), -1)
-        rel = torch.where(mask[..., None], rel, torch.zeros_like(rel))
-        feats = torch.cat((feats, rel.gather(1, order[..., None].expand(-1, -1, rel.shape[-1])).flatten(1)), 1)
     if backbone is not None:
         phi, normal = signed_distance(probe, ((backbone[:, 1:].to(dt) - base) / L))  # (B, K, n), (B, K, n, 3)
         near = (BACKBONE_BAND - phi).clamp_min(0)  # 0 for empty slots (φ = +inf)

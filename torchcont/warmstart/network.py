@@ -62,9 +62,6 @@ class WarmStartConfig:
             cylinder: per slot and node j = 1..n, near_j = max(0, b − φ_j) and near_j·∇φ_j, with
             φ_j the signed distance (units of L) of node j to the inflated cylinder and b =
             ``BACKBONE_BAND`` (4n more inputs per slot; needs a robot with weight).
-        target_features: with obstacle slots, also give the network each cylinder seen from the
-            target (``TARGET_FEATURES``, 7 more inputs per slot: the centre − target, φ and ∇φ of
-            the inflated cylinder at the target; :func:`obstacle_features`).
     """
 
     hidden: tuple[int, ...] = (256, 256, 256)
@@ -75,7 +72,6 @@ class WarmStartConfig:
     multiplier_floor: float = 0.005
     backbone_features: bool = False
     mode: str = "inverse"
-    target_features: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
@@ -89,8 +85,6 @@ class WarmStartConfig:
             raise ValueError(f"multiplier_floor must be in [0, 1), got {self.multiplier_floor!r}")
         if self.backbone_features and not K:
             raise ValueError("backbone_features needs obstacle_slots > 0")
-        if self.target_features and not K:
-            raise ValueError("target_features needs obstacle_slots > 0")
         if self.mode == "forward":
             if K:
                 raise ValueError(f"a forward network is for free space: obstacle_slots must be 0, got {K}")
@@ -101,13 +95,12 @@ class WarmStartConfig:
             if self.activation not in ("silu", "tanh"):
                 raise ValueError(f"activation must be 'silu' or 'tanh', got {self.activation!r}")
             return  # its input names depend on n: WarmStart fills them in
-        names = input_features(K, 0, self.target_features)
         if K and self.input_features == INPUT_FEATURES and not self.backbone_features:
-            object.__setattr__(self, "input_features", names)
-        if self.input_features[3:] and not self.backbone_features and self.input_features != names:
+            object.__setattr__(self, "input_features", input_features(K))
+        if self.input_features[3:] and not self.backbone_features and self.input_features != input_features(K):
             raise ValueError(
-                f"input_features for obstacle_slots={K} must be torchcont.warmstart.input_features({K}, 0, "
-                f"{self.target_features}), got {len(self.input_features)} names"
+                f"input_features for obstacle_slots={K} must be torchcont.warmstart.input_features({K}), "
+                f"got {len(self.input_features)} names"
             )
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"hidden must be a non-empty sequence of positive widths, got {self.hidden!r}")
@@ -168,7 +161,7 @@ class WarmStart(nn.Module):
         if self.config.backbone_features:
             if robot.weight_per_length <= 0:
                 raise ValueError("backbone_features needs a robot with weight_per_length > 0 (the hanging chain)")
-            names = input_features(self.config.obstacle_slots, n_elements, self.config.target_features)
+            names = input_features(self.config.obstacle_slots, n_elements)
             if self.config.input_features == INPUT_FEATURES:
                 self.config = dataclasses.replace(self.config, input_features=names)
             elif self.config.input_features != names:
@@ -242,9 +235,7 @@ class WarmStart(nn.Module):
                 d, _ = self.prior(targets, force=True)
                 q = compose(torch.tensor(self.robot.base_quaternion, dtype=d.dtype, device=d.device), d)
                 backbone = rod.positions(q, self.robot.length / self.n_elements, self.base.to(q))
-            feats, order, count = obstacle_features(
-                self.robot, targets, obstacles, K, backbone, self.config.target_features
-            )
+            feats, order, count = obstacle_features(self.robot, targets, obstacles, K, backbone)
             x = torch.cat((x, feats.to(x)), dim=1)
         elif obstacles is not None:
             raise ValueError(

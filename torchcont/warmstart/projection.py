@@ -265,21 +265,3 @@ def contact_set(robot: Robot, quaternions: Tensor, obstacles, multipliers: Tenso
         forces.scatter_add_(2, e + 1, (1.0 - lo)[..., None] * f)
     return forces.sum(1), (forces.norm(dim=-1) > 0).permute(0, 2, 1)
 
-
-def near_multipliers(robot: Robot, quaternions: Tensor, obstacles, multipliers: Tensor, band_mm: float) -> Tensor:
-    """``multipliers`` (B, K, 2n) with those of the candidates farther than ``band_mm`` from their
-    inflated cylinder set to 0: a predicted force across a gap is no contact of the shape.
-
-    Raises:
-        ValueError: multipliers not (B, K, 2n) for the K cylinders.
-    """
-    B, n1, _ = quaternions.shape
-    cyl = _scaled(robot, obstacles, quaternions)
-    K = 0 if cyl is None else cyl.count
-    if tuple(multipliers.shape) != (B, K, 2 * (n1 - 1)):
-        raise ValueError(f"multipliers must have shape ({B}, {K}, {2 * (n1 - 1)}), got {tuple(multipliers.shape)}")
-    if not K:
-        return multipliers
-    pos = rod.positions(quaternions, 1.0 / (n1 - 1), quaternions.new_zeros(3))
-    phi = candidates(cyl, pos, cutoff=2 * band_mm / robot.length)[0]
-    return torch.where(phi * robot.length <= band_mm, multipliers, torch.zeros_like(multipliers))
