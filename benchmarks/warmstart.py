@@ -592,11 +592,8 @@ def start_stats(robot: tc.Robot, P, cyl, q_raw, q_proj, lam, touch, proj_seconds
 
 
 def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds: int) -> dict:
-    """Default start against ``init="learned"`` (with and without the projection onto the free space)
-    on the held-out problems and the one- and three-cylinder sets, round-robin in one run."""
-    import functools
-
-    solve_module = sys.modules["torchcont.solver.api"]
+    """Default start against ``init="learned"`` (and with its contact set, and projected onto the free
+    space) on the held-out problems and the one- and three-cylinder sets, round-robin in one run."""
     robot = tc.Robot.paper()
     n = 20
     ds = TorchcontDataset(dataset)
@@ -605,16 +602,30 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
         raise SystemExit(f"this benchmark needs a dataset with n = {n} and per-sample obstacles (--obstacles K)")
     K = cfg.max_count
     path = checkpoint or ws.find_checkpoint(robot, n, obstacles=K)
+    before = os.environ.get("TORCHCONT_CHECKPOINTS")
     if checkpoint is not None:  # init="learned" reads the checkpoints folder: point it at this file's
         os.environ["TORCHCONT_CHECKPOINTS"] = str(Path(checkpoint).resolve().parent)
+    try:
+        return _obstacles_learned(robot, n, ds, K, path, B, rounds)
+    finally:
+        if before is None:
+            os.environ.pop("TORCHCONT_CHECKPOINTS", None)
+        else:
+            os.environ["TORCHCONT_CHECKPOINTS"] = before
+
+
+def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, path: Path, B: int, rounds: int) -> dict:
+    import functools
+
+    solve_module = sys.modules["torchcont.solver.api"]
     net = ws.load_cached(robot, n, obstacles=K)
     cases = heldout_cases(robot, ds, B)
     P0, c0 = next(iter(cases.values()))
     tc.solve(robot, P0[:8], n, obstacles=c0.index(slice(0, 8)), init="learned")  # warm-up
 
-    def learned(P, cyl, project: bool):  # init="learned", its shape projected onto the free space or not
+    def learned(P, cyl, **kw):  # init="learned" with learned_contact_start's options
         original = solve_module.learned_contact_start
-        solve_module.learned_contact_start = functools.partial(original, project=project)
+        solve_module.learned_contact_start = functools.partial(original, **kw)
         try:
             return tc.solve(robot, P, n, obstacles=cyl, init="learned")
         finally:
@@ -624,9 +635,10 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
     for case, (P, cyl) in cases.items():
         methods = [
             ("default start", lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c)),
-            ("init='learned' (the network's shape)", lambda P=P, c=cyl: learned(P, c, False)),
-            ("learned, shape projected onto the free space", lambda P=P, c=cyl: learned(P, c, True)),
-        ]
+            ("init='learned' (shape + tip force)", lambda P=P, c=cyl: learned(P, c)),
+            ("learned + contact set (multipliers)", lambda P=P, c=cyl: learned(P, c, multipliers=True)),
+            ("learned, projected + contact set", lambda P=P, c=cyl: learned(P, c, multipliers=True, project=True)),
+        ]  # fmt: skip
         print(f"== {case} ({len(P)} targets)", flush=True)
         walls, cpus, resolved, sols = timed_rounds(methods, rounds)
         cold = sols[methods[0][0]]
@@ -752,7 +764,7 @@ def markdown_obstacles_learned(res: dict) -> str:
     lines += [
         "",
         "Iterations count both attempts of a sample whose warm contact start failed and was re-solved cold "
-        "(`tc.solve` adds them up); its time is in the solves/s columns. Goals (issue #24): `init=\"learned\"` "
+        '(`tc.solve` adds them up); its time is in the solves/s columns. Goals (issue #24): `init="learned"` '
         "≥ 3× the default start's solves/s, a touching target's median ≤ 8 LM iterations, ≥ 99 % converged.",
     ]
     return "\n".join(lines)

@@ -113,7 +113,8 @@ def held_out_problems(B):
 def test_learned_start_with_obstacles_carries_its_contact_set():
     P, cyl = held_out_problems(64)
     q, f, lam = ws.load_cached(ROBOT, 20, obstacles=3).predict(P, cyl)
-    start = ws.learned_contact_start(ROBOT, P, 20, cyl)
+    assert ws.learned_contact_start(ROBOT, P, 20, cyl).contact_multipliers.shape == (64, 0, 40)  # the default
+    start = ws.learned_contact_start(ROBOT, P, 20, cyl, multipliers=True)
     assert torch.equal(start.quaternions, q) and torch.equal(start.contact_multipliers, lam)
     # the contact set as a Solution reports it: node forces and contacts where the multipliers push
     assert bool(start.contacts.any()) and torch.equal(start.contacts.any(1), lam.gt(0).any(2))
@@ -124,8 +125,8 @@ def test_learned_start_with_obstacles_carries_its_contact_set():
 
 def test_projected_learned_start_is_free_with_its_tip_on_the_target():
     P, cyl = held_out_problems(64)
-    raw = ws.learned_contact_start(ROBOT, P, 20, cyl)
-    start = ws.learned_contact_start(ROBOT, P, 20, cyl, project=True)
+    raw = ws.learned_contact_start(ROBOT, P, 20, cyl, multipliers=True)
+    start = ws.learned_contact_start(ROBOT, P, 20, cyl, multipliers=True, project=True)
     assert float(start.penetration.max()) <= 0.01  # mm, the solver's tolerance
     assert torch.allclose(penetration(ROBOT, start.quaternions, cyl), start.penetration)
     # only the shapes that cut into a cylinder move, and those keep their tip on the target

@@ -177,17 +177,20 @@ def learned_start(robot: Robot, targets: Tensor, n_elements: int) -> tuple[Tenso
     return q, f
 
 
-def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstacles, project: bool = False):
+def learned_contact_start(
+    robot: Robot, targets: Tensor, n_elements: int, obstacles, multipliers: bool = False, project: bool = False
+):
     """The start of ``tc.solve(..., obstacles=obstacles, init="learned")``: a :class:`torchcont.Solution`
-    with the predicted shape, tip force and contact multipliers (B, C, 2n), N, of the checkpoint
-    with obstacle slots for this robot and n (:func:`find_checkpoint`), and the contact set they
-    give (node contact forces and contacts on the predicted shape, its penetration). ``tc.solve``
-    starts its contact method from it in contact and re-solves cold the samples that do not
-    converge that way.
+    with the predicted shape and tip force of the checkpoint with obstacle slots for this robot and n
+    (:func:`find_checkpoint`). ``tc.solve`` solves the free problem from it, then runs its contact
+    method as from any free solution.
 
-    With ``project`` the shape is first moved out of the inflated cylinders with its tip held at the
-    target (:func:`~torchcont.warmstart.projection.project_free`). Not the default: measured, the
-    projected start costs more LM iterations than the network's own shape (docs/data.md).
+    With ``multipliers`` the start also carries the predicted contact multipliers (B, C, 2n), N, and
+    the contact set they give (node contact forces and contacts on the predicted shape, its
+    penetration): ``tc.solve`` then starts its contact method from that contact set at once. With
+    ``project`` the shape is first moved out of the inflated cylinders with its tip held at the target
+    (:func:`~torchcont.warmstart.projection.project_free`). Neither is the default: measured, both
+    cost more LM iterations than the network's shape and tip force alone (docs/data.md).
 
     Args:
         robot: the robot.
@@ -195,6 +198,7 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
         n_elements: n.
         obstacles: the cylinders as given to ``tc.solve`` (a :class:`~torchcont.Cylinders` of B or 1
             samples, or Cylinder objects), C of them.
+        multipliers: hand on the predicted contact set and its forces.
         project: move the shape onto the free space first.
 
     Raises:
@@ -204,9 +208,11 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     Example:
         >>> import torchcont as tc
         >>> cyl = tc.Cylinder((150.0, 0.0, -400.0), (0.0, 1.0, 0.0), 50.0, 300.0)
-        >>> st = learned_contact_start(tc.Robot.paper(), torch.tensor([[300.0, 0.0, -800.0]]), 20, [cyl])
-        >>> tuple(st.contact_multipliers.shape)
-        (1, 1, 40)
+        >>> P = torch.tensor([[300.0, 0.0, -800.0]])
+        >>> with_set = learned_contact_start(tc.Robot.paper(), P, 20, [cyl], multipliers=True)
+        >>> shape_only = learned_contact_start(tc.Robot.paper(), P, 20, [cyl])
+        >>> tuple(with_set.contact_multipliers.shape), tuple(shape_only.contact_multipliers.shape)
+        ((1, 1, 40), (1, 0, 40))
     """
     cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
     count = 0 if cyl is None else cyl.count
@@ -214,7 +220,7 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     q, f, lam = net.predict(targets, cyl)
     if project and count:
         q = project_free(robot, q, cyl, targets)
-    return solution_start(robot, q, f, lam, cyl)
+    return solution_start(robot, q, f, lam, cyl) if multipliers else solution_start(robot, q, f)
 
 
 def learned_forward_start(robot: Robot, rest_curvature: Tensor, n_elements: int) -> Tensor:
