@@ -674,6 +674,8 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
         rounds=rounds,
         checkpoint=str(path),
         checkpoint_metrics=meta.get("metrics", {}),
+        checkpoint_samples=int(meta.get("dataset", {}).get("samples", 0)),
+        contact_method=tc.LMConfig().contact.method,
         dataset_samples=len(ds),
         dataset_in_contact=float(ds.tensors["contacts"].flatten(1).any(1).double().mean()),
         obstacles=ds.identity["obstacles"],
@@ -704,14 +706,15 @@ def markdown_obstacles_learned(res: dict) -> str:
         f"{o['length_mm'][1]:.0f} mm; with probability {o['p_block']} slot 0 crosses the sample's free backbone), "
         "and the obstacle benchmark's one- and three-cylinder sets on its feasible targets "
         "(`benchmarks/solve_throughput.py`, section solve_obstacles). Checkpoint "
-        f"`{Path(res['checkpoint']).name}`, trained on {res['dataset_samples']:,} converged samples "
-        f"({100 * res['dataset_in_contact']:.1f} % in contact). Paper robot, n = 20, float64, default `LMConfig`, "
-        f"medians over {res['rounds']} round-robin rounds; solves/s include computing the start (network "
-        "inference, projection). 'learned, no projection': `init=\"learned\"` as before the projection (the "
-        "network's shape and multipliers as they are); `init='learned'`: the shape moved out of the inflated "
-        "cylinders with its tip held at the target (`torchcont.warmstart.project_free`), the predicted contact "
-        "set the candidates within 5 mm of a cylinder. 'Touching': samples whose default-start solution is in "
-        "contact.",
+        f"`{Path(res['checkpoint']).name}` ({res['checkpoint_samples']:,} training samples); the sampler is that "
+        f"of the dataset given ({res['dataset_samples']:,} samples, {100 * res['dataset_in_contact']:.1f} % in "
+        f"contact). Paper robot, n = 20, float64, default `LMConfig` (contact method "
+        f"`{res['contact_method']}`), medians over {res['rounds']} round-robin rounds; solves/s include computing "
+        "the start (network inference, projection). `init='learned'`: the network's shape and tip force "
+        "(`learned_contact_start`, its default); '+ contact set': with the predicted multipliers, the contact "
+        "method starts in contact from them (`multipliers=True`); 'projected': the shape first moved out of the "
+        "inflated cylinders with its tip held at the target (`project=True`, `torchcont.warmstart.project_free`). "
+        "'Touching': samples whose default-start solution is in contact.",
         "",
         "The network's starts alone (forward kinematics, no solver):",
         "",
@@ -1066,7 +1069,7 @@ def main(argv=None) -> int:
         NOTE = args.note
         if args.from_json:
             res = json.loads(args.from_json.read_text())
-            learned = "starts" in res
+            learned = "cases" in res
             section = args.section if args.section != "warmstart" else None
             section = section or ("warmstart_obstacles_learned" if learned else "warmstart_obstacles")
             common.write_section(section, (markdown_obstacles_learned if learned else markdown_obstacles)(res))
