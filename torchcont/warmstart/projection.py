@@ -264,4 +264,3 @@ def contact_set(robot: Robot, quaternions: Tensor, obstacles, multipliers: Tenso
         forces.scatter_add_(2, e, lo[..., None] * f)
         forces.scatter_add_(2, e + 1, (1.0 - lo)[..., None] * f)
     return forces.sum(1), (forces.norm(dim=-1) > 0).permute(0, 2, 1)
-
