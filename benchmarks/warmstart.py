@@ -568,23 +568,28 @@ def heldout_cases(robot: tc.Robot, ds: TorchcontDataset, B: int) -> dict:
     return cases
 
 
-def start_stats(robot: tc.Robot, P, cyl, q_raw, q_proj, lam, touch, proj_seconds: float) -> dict:
-    """The network's start alone: tip error, penetration before and after the projection, contact set."""
-    pen0, pen1 = ws.penetration(robot, q_raw, cyl), ws.penetration(robot, q_proj, cyl)
-    e0, e1 = tip_error_of(q_raw, robot, P), tip_error_of(q_proj, robot, P)
+def penetration_mm(robot: tc.Robot, q: torch.Tensor, cyl) -> torch.Tensor:
+    """(B,) deepest node or segment of the shape q (B, n+1, 4) inside a cylinder inflated by the
+    robot's radius, mm (the contact solver's candidates); 0 outside."""
+    from torchcont.solver.contact import _candidates
+
+    base = torch.tensor(robot.base_position, dtype=q.dtype)
+    pos = rod.positions(q, 1.0 / (q.shape[1] - 1), torch.zeros(3, dtype=q.dtype))
+    phi = _candidates(cyl.scaled(base, robot.length, 0.5 * robot.diameter), pos)[0]
+    return (-phi).clamp_min(0).flatten(1).amax(1) * robot.length
+
+
+def start_stats(robot: tc.Robot, P, cyl, q, lam, touch) -> dict:
+    """The network's start alone: tip error, the share of shapes inside a cylinder, its contact set."""
+    pen = penetration_mm(robot, q, cyl)
+    e = tip_error_of(q, robot, P)
     pred = lam.flatten(1).gt(0).any(1)
     return dict(
-        tip_median_mm=float(e0.median()),
-        tip_p95_mm=float(e0.quantile(0.95)),
-        tip_projected_median_mm=float(e1.median()),
-        tip_projected_p95_mm=float(e1.quantile(0.95)),
-        inside_share=float((pen0 > 0.01).double().mean()),
-        inside_over_1mm=float((pen0 > 1.0).double().mean()),
-        penetration_p95_mm=float(pen0.quantile(0.95)),
-        projected_inside_share=float((pen1 > 0.01).double().mean()),
-        projected_inside_over_1mm=float((pen1 > 1.0).double().mean()),
-        projected_penetration_max_mm=float(pen1.max()),
-        projection_ms=1e3 * proj_seconds,
+        tip_median_mm=float(e.median()),
+        tip_p95_mm=float(e.quantile(0.95)),
+        inside_share=float((pen > 0.01).double().mean()),
+        inside_over_1mm=float((pen > 1.0).double().mean()),
+        penetration_p95_mm=float(pen.quantile(0.95)),
         contact_predicted=float(pred.double().mean()),
         contact_recall=float((pred & touch).sum() / touch.sum().clamp_min(1)),
         contact_precision=float((pred & touch).sum() / pred.sum().clamp_min(1)),
@@ -592,8 +597,8 @@ def start_stats(robot: tc.Robot, P, cyl, q_raw, q_proj, lam, touch, proj_seconds
 
 
 def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds: int) -> dict:
-    """Default start against ``init="learned"`` (and with its contact set, and projected onto the free
-    space) on the held-out problems and the one- and three-cylinder sets, round-robin in one run."""
+    """Default start against ``init="learned"`` on the held-out problems and the one- and
+    three-cylinder sets, round-robin in one run."""
     robot = tc.Robot.paper()
     n = 20
     ds = TorchcontDataset(dataset)
@@ -615,30 +620,20 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
 
 
 def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, path: Path, B: int, rounds: int) -> dict:
-    import functools
-
-    solve_module = sys.modules["torchcont.solver.api"]
     net = ws.load_cached(robot, n, obstacles=K)
     cases = heldout_cases(robot, ds, B)
     P0, c0 = next(iter(cases.values()))
     tc.solve(robot, P0[:8], n, obstacles=c0.index(slice(0, 8)), init="learned")  # warm-up
 
-    def learned(P, cyl, **kw):  # init="learned" with learned_contact_start's options
-        original = solve_module.learned_contact_start
-        solve_module.learned_contact_start = functools.partial(original, **kw)
-        try:
-            return tc.solve(robot, P, n, obstacles=cyl, init="learned")
-        finally:
-            solve_module.learned_contact_start = original
-
     out = []
     for case, (P, cyl) in cases.items():
         methods = [
             ("default start", lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c)),
-            ("init='learned' (shape + tip force)", lambda P=P, c=cyl: learned(P, c)),
-            ("learned + contact set (multipliers)", lambda P=P, c=cyl: learned(P, c, multipliers=True)),
-            ("learned, projected + contact set", lambda P=P, c=cyl: learned(P, c, multipliers=True, project=True)),
-        ]  # fmt: skip
+            (
+                "init='learned' (shape + tip force)",
+                lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
+            ),
+        ]
         print(f"== {case} ({len(P)} targets)", flush=True)
         walls, cpus, resolved, sols = timed_rounds(methods, rounds)
         cold = sols[methods[0][0]]
@@ -659,12 +654,8 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
                 flush=True,
             )
         with torch.no_grad():
-            q_raw, _, _ = net.predict(P, cyl)
-            t0 = time.perf_counter()
-            q_proj = ws.project_free(robot, q_raw, cyl, P)
-            t_proj = time.perf_counter() - t0
-            lam = net.predict(P, cyl)[2]
-        start = start_stats(robot, P, cyl, q_raw, q_proj, lam, touch, t_proj)
+            q, _, lam = net.predict(P, cyl)
+        start = start_stats(robot, P, cyl, q, lam, touch)
         print("start:", start, flush=True)
         out.append(dict(case=case, B=len(P), touching=int(touch.sum()), rows=rows, checks=checks, start=start))
     meta = net.metadata
@@ -710,26 +701,20 @@ def markdown_obstacles_learned(res: dict) -> str:
         f"of the dataset given ({res['dataset_samples']:,} samples, {100 * res['dataset_in_contact']:.1f} % in "
         f"contact). Paper robot, n = 20, float64, default `LMConfig` (contact method "
         f"`{res['contact_method']}`), medians over {res['rounds']} round-robin rounds; solves/s include computing "
-        "the start (network inference, projection). `init='learned'`: the network's shape and tip force "
-        "(`learned_contact_start`, its default); '+ contact set': with the predicted multipliers, the contact "
-        "method starts in contact from them (`multipliers=True`); 'projected': the shape first moved out of the "
-        "inflated cylinders with its tip held at the target (`project=True`, `torchcont.warmstart.project_free`). "
-        "'Touching': samples whose default-start solution is in contact.",
+        "the start (network inference). `init='learned'`: the network's shape and tip force "
+        "(`learned_contact_start`). 'Touching': samples whose default-start solution is in contact.",
         "",
         "The network's starts alone (forward kinematics, no solver):",
         "",
-        "| problems | tip error median / p95 (mm) | inside > 0.01 mm / > 1 mm, network | inside > 0.01 mm / > 1 mm, "
-        "projected | max depth, projected (mm) | tip error projected, median / p95 (mm) | projection (ms per batch) "
-        "| predicts contact | recall / precision (touching) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| problems | tip error median / p95 (mm) | inside > 0.01 mm / > 1 mm | depth p95 (mm) | predicts contact "
+        "| recall / precision (touching) |",
+        "|---|---|---|---|---|---|",
     ]
     for c in res["cases"]:
         s = c["start"]
         lines.append(
             f"| {c['case']} | {s['tip_median_mm']:.1f} / {s['tip_p95_mm']:.1f} | {100 * s['inside_share']:.1f} % / "
-            f"{100 * s['inside_over_1mm']:.1f} % | {100 * s['projected_inside_share']:.1f} % / "
-            f"{100 * s['projected_inside_over_1mm']:.1f} % | {s['projected_penetration_max_mm']:.1f} | "
-            f"{s['tip_projected_median_mm']:.2f} / {s['tip_projected_p95_mm']:.1f} | {s['projection_ms']:.0f} | "
+            f"{100 * s['inside_over_1mm']:.1f} % | {s['penetration_p95_mm']:.1f} | "
             f"{100 * s['contact_predicted']:.1f} % | {100 * s['contact_recall']:.1f} % / "
             f"{100 * s['contact_precision']:.1f} % |"
         )

@@ -2,7 +2,6 @@
 multipliers, checkpoints, ``tc.solve(..., obstacles=..., init="learned")`` and the shipped network."""
 
 import dataclasses
-import functools
 import json
 import sys
 
@@ -229,12 +228,12 @@ def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
     assert "## Learned warm start with obstacles" in out
     for case in ("held-out, own 0–3 cylinders", "one cylinder (paper E3.1)", "three cylinders"):
         assert f"| {case} | default start | " in out and f"| {case} | init='learned' (shape + tip force) | " in out
-        assert f"| {case} | learned, projected + contact set | " in out
+        assert "contact set" not in out and "projected" not in out  # the options measured and removed
 
 
-def test_learned_contact_start_uses_table2_rho_a_solution_warm_rho(tmp_path, monkeypatch):
-    """The network's guess is no contact equilibrium: its loop starts at Table 2's ρ⁽⁰⁾; a previous
-    contact Solution (multipliers of a solution) starts at ``warm_rho``."""
+def test_learned_contact_start_is_a_free_start_a_solution_warm_rho(tmp_path, monkeypatch):
+    """The network's guess carries no multipliers: its contact loop starts from the free solution at
+    Table 2's ρ⁽⁰⁾; a previous contact Solution (multipliers of a solution) starts it at ``warm_rho``."""
     tiny().save(tmp_path / "warmstart_test_k3.pt")
     monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
     from torchcont.solver import backends
@@ -247,14 +246,10 @@ def test_learned_contact_start_uses_table2_rho_a_solution_warm_rho(tmp_path, mon
 
     monkeypatch.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=spy))
     config = tc.LMConfig(contact=tc.ContactConfig(warm_rho=300.0), continuation=0)
-    tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned", config=config)
-    assert seen[0] == (False, 300.0, 2.0)  # by default the network's shape and tip force only: a free solve first
-    seen.clear()
-    from torchcont.solver import api
-
-    monkeypatch.setattr(api, "learned_contact_start", functools.partial(ws.learned_contact_start, multipliers=True))
+    start = ws.learned_contact_start(ROBOT, P, 20, [BLOCK])
+    assert start.contact_multipliers.shape == (len(P), 0, 40) and not start.contacts.any()
     sol = tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned", config=config)
-    assert seen[0] == (True, 2.0, 2.0)  # with its contact set: in contact, from the network, ρ⁽⁰⁾ = rho
+    assert seen[0] == (False, 300.0, 2.0)  # the network's shape and tip force only: a free solve first
     seen.clear()
     again = tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init=sol, config=config)
     assert seen[0] == (True, 300.0, 2.0)

@@ -122,8 +122,8 @@ def solve(
             "catenary" (the hanging-chain shape through base and target, and its tip tension as
             the tip-force guess; see :mod:`torchcont.model.initial`), "learned" (the warm-start network
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
-            obstacles the one with obstacle slots, whose contact multipliers start the contact
-            loop in contact, at Table 2's ρ⁽⁰⁾; a clear ValueError if there is none), a previous
+            obstacles the one with obstacle slots: its shape and tip force start the free solve,
+            then the contact loop runs as from a cold start; a clear ValueError if there is none), a previous
             :class:`Solution` (shape and tip force), or quaternions (B, n+1, 4). A Solution and "learned" are
             starts near the answer: their free solve begins with μ⁽⁰⁾ = ``config.mu_warm``.
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
@@ -188,10 +188,8 @@ def solve(
 
     L = robot.length
     if start.multipliers is not None:  # a previous contact solution: the contact loop starts in contact
-        # a network's guess is no contact equilibrium: Table 2's soft ρ⁽⁰⁾, not warm_rho
-        loop = dataclasses.replace(config.contact, warm_rho=config.contact.rho) if start.predicted else config.contact
         contact = run.solve_contact(
-            case.problem, start.result, case.cyl, config, loop, case.feasible, L, start.multipliers
+            case.problem, start.result, case.cyl, config, config.contact, case.feasible, L, start.multipliers
         )
         sol = case.finish(robot, contact.result, contact, t0, run)
         fallbacks.cold_restart(sol, case.feasible, config, resolve)
@@ -243,13 +241,11 @@ def _chunk_size(cpu_chunk: Any, P: Tensor, n: int) -> int:
 @dataclasses.dataclass
 class _Start:
     """The start of a solve: ``result`` (its state, not yet converged), ``multipliers`` (B, K, 2n) of
-    a previous contact solution (or None), ``near``: a start near the answer (μ⁽⁰⁾ = mu_warm),
-    ``predicted``: the warm-start network's guess, not a solution."""
+    a previous contact solution (or None), ``near``: a start near the answer (μ⁽⁰⁾ = mu_warm)."""
 
     result: LMResult
     multipliers: Tensor | None = None
     near: bool = False
-    predicted: bool = False
 
 
 def _unsolved(state: State) -> LMResult:
@@ -325,9 +321,9 @@ class _Inverse:
             )
             y = -f_guess / self.F_ref[:, None] if kkt else y
         elif predicted:
-            if self.cyl is not None:  # the obstacle network: shape, tip force and contact multipliers
-                init = learned_contact_start(robot, P, n, self.cyl_mm)
-                q, f_guess = init.quaternions, init.tip_force
+            if self.cyl is not None:  # the obstacle network: its shape and tip force
+                guess = learned_contact_start(robot, P, n, self.cyl_mm)
+                q, f_guess = guess.quaternions, guess.tip_force
             else:
                 q, f_guess = learned_start(robot, P, n)
             q = q.to(dtype)
@@ -337,7 +333,7 @@ class _Inverse:
             if kkt and isinstance(init, Solution) and init.formulation == "kkt":
                 y = (-init.tip_force.to(dtype) / self.F_ref[:, None]).expand(B, 3).clone()
         warm = warm_multipliers(init, self.cyl, B, n, self.F_ref)
-        return _Start(_unsolved(State(q, y)), warm, near=predicted or isinstance(init, Solution), predicted=predicted)
+        return _Start(_unsolved(State(q, y)), warm, near=predicted or isinstance(init, Solution))
 
     def finish(self, robot: Robot, result: LMResult, contact: Any, t0: float, run: backends.Backend) -> Solution:
         result.status[~self.feasible] = int(Status.INFEASIBLE)

@@ -44,7 +44,7 @@ class ContactConfig:
             tolerance in float32) counts as converged (see :func:`solve_contact`).
         warm_rho: initial ρ when a solve is warm-started from a previous contact solution (its
             multipliers are close already, so the soft start of Table 2 is not needed).
-            ``init="learned"`` (a network's guess, not a solution) starts at ``rho`` instead.
+            ``init="learned"`` carries no multipliers: its loop starts from the free solution at ``rho``.
         inner_max_iterations: LM iterations per inner solve (the next outer iteration goes on
             from where it stopped, with new planes).
         marquardt: scale the LM damping of the inner solves by diag(JᵀJ): the contact forces and

@@ -6,8 +6,6 @@
 * :mod:`.checkpoints` — which checkpoint a solve uses, and ``tc.solve(..., init="learned")``
   (:func:`learned_start`, :func:`learned_contact_start`), and the forward model's start from the
   rest curvature (:func:`learned_forward_start`);
-* :mod:`.projection` — a predicted shape moved out of the cylinders (:func:`project_free`) and the
-  contact set of a start in contact (:func:`contact_set`);
 * :mod:`.starts` — starts from stored solutions (a dataset's nearest sample, a previous solution).
 
 Example:
@@ -49,7 +47,6 @@ from .network import (
     mode_of,
     slots_of,
 )
-from .projection import contact_set, penetration, project_free
 from .starts import dataset_start, nearest_samples, solution_start
 
 __all__ = [
@@ -65,7 +62,6 @@ __all__ = [
     "check_metadata",
     "checkpoint_dir",
     "compose",
-    "contact_set",
     "dataset_start",
     "default_checkpoint",
     "find_checkpoint",
@@ -81,8 +77,6 @@ __all__ = [
     "mode_of",
     "nearest_samples",
     "obstacle_features",
-    "penetration",
-    "project_free",
     "slots_of",
     "solution_start",
 ]

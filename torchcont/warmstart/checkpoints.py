@@ -3,10 +3,10 @@
 :func:`learned_start` is what ``tc.solve(..., init="learned")`` calls: it finds a checkpoint made
 for that robot and n in ``checkpoints/`` (or ``$TORCHCONT_CHECKPOINTS``) by the sidecar JSON,
 caches the network, and returns the predicted shape and tip force; with obstacles ``tc.solve``
-calls :func:`learned_contact_start` (a checkpoint with K ≥ C obstacle slots; its multipliers
-start the contact loop in contact). The solver result never depends on the network being good:
-the prediction is only LM's starting point; a bad guess costs iterations, not correctness. A
-damaged checkpoint is a ValueError that names the file.
+calls :func:`learned_contact_start` (a checkpoint with K ≥ C obstacle slots; its shape and tip
+force start the free solve, then the contact method runs as from any free solution). The solver
+result never depends on the network being good: the prediction is only LM's starting point; a bad
+guess costs iterations, not correctness. A damaged checkpoint is a ValueError that names the file.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from torch import Tensor
 from ..model.obstacles import as_cylinders
 from ..model.robot import Robot
 from .network import WarmStart, check_metadata, mode_of, parse_metadata, slots_of
-from .projection import project_free
 from .starts import solution_start
 
 
@@ -177,20 +176,12 @@ def learned_start(robot: Robot, targets: Tensor, n_elements: int) -> tuple[Tenso
     return q, f
 
 
-def learned_contact_start(
-    robot: Robot, targets: Tensor, n_elements: int, obstacles, multipliers: bool = False, project: bool = False
-):
+def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstacles):
     """The start of ``tc.solve(..., obstacles=obstacles, init="learned")``: a :class:`torchcont.Solution`
     with the predicted shape and tip force of the checkpoint with obstacle slots for this robot and n
     (:func:`find_checkpoint`). ``tc.solve`` solves the free problem from it, then runs its contact
-    method as from any free solution.
-
-    With ``multipliers`` the start also carries the predicted contact multipliers (B, C, 2n), N, and
-    the contact set they give (node contact forces and contacts on the predicted shape, its
-    penetration): ``tc.solve`` then starts its contact method from that contact set at once. With
-    ``project`` the shape is first moved out of the inflated cylinders with its tip held at the target
-    (:func:`~torchcont.warmstart.projection.project_free`). Neither is the default: measured, both
-    cost more LM iterations than the network's shape and tip force alone (docs/data.md).
+    method as from any free solution. The network's contact multipliers are not handed on: as the
+    initial contact set they cost more LM iterations than this start (docs/data.md).
 
     Args:
         robot: the robot.
@@ -198,8 +189,6 @@ def learned_contact_start(
         n_elements: n.
         obstacles: the cylinders as given to ``tc.solve`` (a :class:`~torchcont.Cylinders` of B or 1
             samples, or Cylinder objects), C of them.
-        multipliers: hand on the predicted contact set and its forces.
-        project: move the shape onto the free space first.
 
     Raises:
         ValueError: no checkpoint with ≥ C obstacle slots for this robot and n (the message says
@@ -209,18 +198,15 @@ def learned_contact_start(
         >>> import torchcont as tc
         >>> cyl = tc.Cylinder((150.0, 0.0, -400.0), (0.0, 1.0, 0.0), 50.0, 300.0)
         >>> P = torch.tensor([[300.0, 0.0, -800.0]])
-        >>> with_set = learned_contact_start(tc.Robot.paper(), P, 20, [cyl], multipliers=True)
-        >>> shape_only = learned_contact_start(tc.Robot.paper(), P, 20, [cyl])
-        >>> tuple(with_set.contact_multipliers.shape), tuple(shape_only.contact_multipliers.shape)
-        ((1, 1, 40), (1, 0, 40))
+        >>> start = learned_contact_start(tc.Robot.paper(), P, 20, [cyl])
+        >>> tuple(start.quaternions.shape), tuple(start.contact_multipliers.shape)
+        ((1, 21, 4), (1, 0, 40))
     """
     cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
     count = 0 if cyl is None else cyl.count
     net = load_cached(robot, n_elements, targets.device, obstacles=count)
-    q, f, lam = net.predict(targets, cyl)
-    if project and count:
-        q = project_free(robot, q, cyl, targets)
-    return solution_start(robot, q, f, lam, cyl) if multipliers else solution_start(robot, q, f)
+    q, f, _ = net.predict(targets, cyl)
+    return solution_start(robot, q, f)
 
 
 def learned_forward_start(robot: Robot, rest_curvature: Tensor, n_elements: int) -> Tensor:

@@ -10,7 +10,6 @@ from ..model import rod
 from ..model.robot import Robot
 from ..solver.result import Solution
 from ..solver.status import Status
-from .projection import contact_set, penetration
 
 
 def solution_start(
@@ -18,22 +17,19 @@ def solution_start(
     quaternions: Tensor,
     tip_force: Tensor,
     contact_multipliers: Tensor | None = None,
-    obstacles=None,
 ):
     """A :class:`torchcont.Solution` that carries only a start, to pass as ``tc.solve(init=...)``.
 
     ``tc.solve`` reads the shape, the tip force (kkt) and, with obstacles of the same count K, the
     contact multipliers (the contact loop then starts in contact, see :func:`torchcont.solve`: the
-    candidates with a multiplier > 0 are the initial contact set, the multipliers its forces). With
-    ``obstacles`` the start also carries that contact set as a Solution reports it (node contact
-    forces, contacts, the shape's penetration); the other fields are placeholders (status NOT_RUN).
+    candidates with a multiplier > 0 are the initial contact set, the multipliers its forces). The
+    other fields are placeholders (status NOT_RUN, no contact forces or contacts).
 
     Args:
         robot: robot (for the positions of the shape).
         quaternions: (B, n+1, 4) unit, scalar first.
         tip_force: (B, 3) N.
         contact_multipliers: (B, K, 2n) N, or None (no contact start: a (B, 0, 2n) empty tensor).
-        obstacles: the K cylinders of the multipliers (as given to ``tc.solve``), or None.
 
     Example:
         >>> import torchcont as tc
@@ -58,10 +54,6 @@ def solution_start(
     zeros = torch.zeros(B, dtype=dt, device=dev)
     forces = torch.zeros(B, n1, 3, dtype=dt, device=dev)
     contacts = torch.zeros(B, n1, K, dtype=torch.bool, device=dev)
-    depth = zeros
-    if obstacles is not None and K:
-        forces, contacts = contact_set(robot, quaternions, obstacles, contact_multipliers)
-        depth = penetration(robot, quaternions, obstacles)
     return Solution(
         positions=rod.positions(quaternions, robot.length / n, base),
         quaternions=quaternions,
@@ -75,7 +67,7 @@ def solution_start(
         formulation="kkt",
         seconds=0.0,
         contacts=contacts,
-        penetration=depth,
+        penetration=zeros,
         outer_iterations=torch.zeros(B, dtype=torch.long, device=dev),
         contact_multipliers=contact_multipliers.to(dt),
     )
