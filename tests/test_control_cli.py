@@ -81,3 +81,8 @@ def test_a_device_fault_exits_3(capsys):
     assert main(["control", "--preset", "circle", *FAST, "--faults", "fault=0:10"]) == 3
     err = capsys.readouterr().err
     assert "stopped (fault), valves closed" in err and "device fault" in err
+
+
+def test_a_negative_seed_is_named(capsys):
+    assert main(["control", "--preset", "line", "--simulate", "--seed", "-1"]) == 2
+    assert capsys.readouterr().err.strip() == "torchcont: error: --seed must be ≥ 0, got -1"

@@ -165,3 +165,53 @@ def test_a_tracker_whose_samples_never_get_fresh_is_lost_tracking():
             with pytest.raises(ControlStop, match="tracking lost: 0 fresh tracker samples in 20 reads") as info:
                 measure(dev, samples=3, max_reads=20)
     assert info.value.reason == "tracking"
+
+
+class _FailsSecond(_Fixed):
+    """Moves once, then its planner raises (a bug in a user's controller after the robot has moved)."""
+
+    calls = 0
+
+    def __call__(self, measurement, target, obstacles):
+        self.calls += 1
+        if self.calls > 1:
+            return np.full(30, np.nan)
+        return self.lengths
+
+
+def test_a_controller_error_after_a_move_stops_with_valves_closed():
+    want = np.full(30, 67.5)
+    want[:3] = 72.0
+    res, log, fw, closed = _run(_FailsSecond(want), 2)
+    assert isinstance(res, ControlStop) and res.reason == "controller" and res.valves_closed
+    assert "non-finite lengths (airbag 0)" in str(res) and fw.executed and closed
+    assert log[-1]["event"] == "stop" and log[-1]["valves_closed"]
+
+
+class _WrappingTracker:
+    """A tracker whose u32 device clock wraps 30 ms after the first read."""
+
+    def __init__(self):
+        self.now = (1 << 32) - 30
+
+    def tracker(self, markers=False):
+        from torchcont.hardware import protocol as P
+
+        self.now += 10
+        stamp = (self.now - 5) & P.U32_MAX
+        return P.TrackerReply(P.TRACKER_VALID, 1, stamp, self.now & P.U32_MAX, (1.0, 2.0, 3.0), ())
+
+
+def test_measure_reads_across_the_device_clock_wrap():
+    m = measure(_WrappingTracker(), samples=5, poll_s=0.0, max_reads=50)
+    assert m.samples == 5 and np.allclose(m.tip_mm, (1.0, 2.0, 3.0)) and m.sample_ms < 100  # the newest: after the wrap
+
+
+def test_a_move_to_the_stroke_floor_shorter_than_one_pulse_is_made():
+    timing, limits = TimingModel(), ScheduleLimits()
+    start = np.full(30, 67.5)
+    start[0] = 35.19  # one shortest deflate pulse would overshoot the floor: clamped, it lands on 35 exactly
+    want = start.copy()
+    want[0] = 35.0
+    sched = plan_move(start, want, timing, limits)
+    assert sched.steps and sched.steps[-1].lengths_mm[0] == pytest.approx(35.0, abs=0.05)

@@ -111,6 +111,8 @@ def _check(args) -> None:
         raise ValueError(f"--corrections must be ≥ 0, got {args.corrections}")
     if args.samples < 1:
         raise ValueError(f"--samples must be ≥ 1, got {args.samples}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be ≥ 0, got {args.seed}")
     if args.elements < 10 or args.elements % 10:
         raise ValueError(f"--elements must be a positive multiple of 10, got {args.elements}")
     for name in ("stiffness_mismatch", "weight_mismatch"):
@@ -161,7 +163,8 @@ def run(args) -> int:
                 truth=truth,
             )
     except ControlStop as exc:
-        code = _err(f"stopped ({exc.reason}), valves closed: {exc}", 3 if exc.reason == "fault" else 1)
+        valves = "valves closed" if exc.valves_closed else "valves NOT confirmed closed"
+        code = _err(f"stopped ({exc.reason}), {valves}: {exc}", 3 if exc.reason == "fault" else 1)
     except NotOwner as exc:
         code = _err(str(exc), 4)
     except DeviceFault as exc:

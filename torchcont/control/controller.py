@@ -42,11 +42,12 @@ class Measurement:
 
 
 class ControlStop(RuntimeError):
-    """The loop stopped on purpose, valves closed. ``reason``: tracking, unreachable, length_limit, driver, fault."""
+    """The loop stopped on purpose after STOP. ``reason``: tracking, unreachable, length_limit, controller,
+    driver, fault; ``valves_closed``: a STATUS after the STOP showed every valve closed (None: not asked yet)."""
 
-    def __init__(self, reason: str, message: str):
+    def __init__(self, reason: str, message: str, valves_closed: bool | None = None):
         super().__init__(message)
-        self.reason = reason
+        self.reason, self.valves_closed = reason, valves_closed
 
 
 class LengthController(Protocol):

@@ -20,6 +20,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from ..hardware import protocol as P
 from ..hardware.errors import DeviceError, DeviceFault
 from .controller import ControlStop, LengthController, Measurement
 
@@ -87,7 +88,7 @@ def measure(
                 raise ControlStop("tracking", f"tracking lost: {invalid} invalid tracker samples in a row")
         else:
             invalid = 0
-            if reply.sample_ms >= since and reply.sample_ms not in seen:
+            if _not_before(reply.sample_ms, since) and reply.sample_ms not in seen:
                 seen.add(reply.sample_ms)
                 tips.append(reply.tip_mm)
                 marks.append(reply.markers_mm)
@@ -97,7 +98,13 @@ def measure(
             time.sleep(poll_s)
             reply, reads = device.tracker(markers), reads + 1
     m = np.asarray(marks, dtype=float).reshape(len(tips), -1, 3).mean(0) if marks and marks[0] else np.zeros((0, 3))
-    return Measurement(np.asarray(tips, dtype=float).mean(0), m, max(seen), len(tips))
+    newest = max(seen, key=lambda t: (t - since) & P.U32_MAX)
+    return Measurement(np.asarray(tips, dtype=float).mean(0), m, newest, len(tips))
+
+
+def _not_before(stamp: int, since: int) -> bool:
+    """``stamp`` is at or after ``since`` on the device's u32 ms clock, which wraps (docs/protocol.md)."""
+    return (stamp - since) & P.U32_MAX < 1 << 31
 
 
 def plan_move(belief, wanted, timing, limits, settle_ms: int = 200):
@@ -117,7 +124,8 @@ def plan_move(belief, wanted, timing, limits, settle_ms: int = 200):
     down = belief - np.asarray(timing.length_after(belief, -np.ones(k), t))
     delta = wanted - belief
     need = np.abs(delta) >= 0.05  # build_schedule's tolerance: smaller moves are not made at all
-    small = need & (np.abs(delta) < np.where(delta > 0, up, down))
+    # (≤: a move to a stroke end that one shortest pulse reaches exactly, clamped, is too short as well)
+    small = need & (np.abs(delta) <= np.where(delta > 0, up, down) + 1e-9)
     rows = [belief]
     if small.any():
         away = 1.25 * np.maximum(up, down)
@@ -216,7 +224,7 @@ def run_path(
     def stop(reason: str, message: str, **extra) -> ControlStop:
         closed = _safe_stop(device)
         emit({"event": "stop", "reason": reason, "message": message, "valves_closed": closed, **extra})
-        return ControlStop(reason, message)
+        return ControlStop(reason, message, valves_closed=closed)
 
     controller.reset(belief.copy())
     try:
@@ -233,10 +241,12 @@ def run_path(
             t0, c0 = time.perf_counter(), time.thread_time()
             try:
                 wanted = np.asarray(controller(m, target, obstacles), dtype=float).reshape(-1)
-                if wanted.shape != (n_airbags,) or not np.isfinite(wanted).all():
+                if wanted.shape != (n_airbags,):
                     raise ValueError(
                         f"the controller returned lengths of shape {wanted.shape}, expected ({n_airbags},)"
                     )
+                if not np.isfinite(wanted).all():
+                    raise ValueError(f"the controller returned non-finite lengths (airbag {int(np.flatnonzero(~np.isfinite(wanted))[0])})")
                 out = (wanted < limits.min_length_mm - 1e-9) | (wanted > limits.max_length_mm + 1e-9)
                 if out.any():
                     k = int(np.flatnonzero(out)[0])
@@ -248,6 +258,8 @@ def run_path(
                 sched = plan_move(belief, wanted, timing, limits, settle_ms)
             except ControlStop as exc:
                 raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w) from None
+            except Exception as exc:  # a controller or planner error after the robot has moved: stop safely
+                raise stop("controller", f"waypoint {w}: {type(exc).__name__}: {exc}", waypoint=w) from exc
             compute, cpu = 1000.0 * (time.perf_counter() - t0), 1000.0 * (time.thread_time() - c0)
             (first_ms if c == 0 else corr_ms).append(compute)
             if c == 0:
