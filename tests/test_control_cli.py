@@ -23,7 +23,8 @@ def test_a_path_against_the_simulated_plant_logs_every_step_and_plots(tmp_path, 
     assert records[0]["event"] == "start" and records[-1]["event"] == "done"
     steps = [r for r in records if r["event"] == "step"]
     assert {r["waypoint"] for r in steps} == {0, 1} and all(len(r["lengths_mm"]) == 30 for r in steps)
-    assert steps[-1]["true_error_mm"] < 20.0  # 2 % of L; open loop misses by ~60 mm, closed 2–9 mm (seeded noise, timed reads)
+    # 2 % of L: the open loop misses by ~60 mm, one closed-loop run ends 2–9 mm off (timed tracker reads)
+    assert steps[-1]["true_error_mm"] < 20.0
     assert png.stat().st_size > 10_000
 
 

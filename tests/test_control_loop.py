@@ -37,7 +37,8 @@ def test_closed_loop_corrects_what_the_open_loop_leaves():
     open_, _, _, _ = _run(ModelController(MODEL, gain=0.0), 0)
     closed, log, fw, _ = _run(ModelController(MODEL), 3)
     assert open_.true_error_mm.min() > 10.0  # 20 % softer, 10 % heavier: the model alone misses by cm
-    assert closed.true_error_mm.max() < 20.0 and closed.true_error_mm.mean() < 0.5 * open_.true_error_mm.mean()  # 2 % of L
+    assert closed.true_error_mm.max() < 20.0  # 2 % of L
+    assert closed.true_error_mm.mean() < 0.5 * open_.true_error_mm.mean()
     steps = [r for r in log if r["event"] == "step"]
     assert [r["correction"] for r in steps][0] == 0 and max(r["correction"] for r in steps) >= 1
     assert all(abs(r["error_mm"] - r["true_error_mm"]) < 4.0 for r in steps)  # 1 mm noise, 3 samples averaged

@@ -246,7 +246,8 @@ def run_path(
                         f"the controller returned lengths of shape {wanted.shape}, expected ({n_airbags},)"
                     )
                 if not np.isfinite(wanted).all():
-                    raise ValueError(f"the controller returned non-finite lengths (airbag {int(np.flatnonzero(~np.isfinite(wanted))[0])})")
+                    bad = int(np.flatnonzero(~np.isfinite(wanted))[0])
+                    raise ValueError(f"the controller returned non-finite lengths (airbag {bad})")
                 out = (wanted < limits.min_length_mm - 1e-9) | (wanted > limits.max_length_mm + 1e-9)
                 if out.any():
                     k = int(np.flatnonzero(out)[0])
