@@ -340,3 +340,18 @@ def test_calibration_json_reaches_airbags_schedule_and_reproduce(tmp_path, valve
     rc = cli.main(["reproduce", "--quick", "--out", str(tmp_path / "r"), "--robot", str(tmp_path / "missing.json")])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "--robot" in err
+
+
+def test_commands_outside_the_airbag_stroke_are_refused(data, valve_data):
+    clean, _, _ = data
+    bad = clean.index(torch.arange(len(clean)))
+    bad.lengths = bad.lengths.clone()
+    bad.lengths[2, 1, 0] = 500.0
+    with pytest.raises(ValueError, match=r"measurement m0002: lengths 500 mm is outside the airbag stroke"):
+        fitting.fit(synthetic.stand_in(), bad, ("bending_stiffness",))
+    timed, _, _ = valve_data
+    start = torch.full_like(timed.valve_ms, 67.5)
+    start[0, 0, 0] = -5.0
+    bad = dataclasses.replace(timed, start_lengths=start)
+    with pytest.raises(ValueError, match=r"start_lengths -5 mm is outside the airbag stroke \[35, 100\] mm"):
+        fitting.fit(synthetic.stand_in(), bad, ("bending_stiffness",))

@@ -144,6 +144,18 @@ def valve_lengths(valve_ms: Tensor, start: Tensor | None, v: dict[str, Tensor], 
     return torch.clamp(torch.where(valve_ms > 0, up, torch.where(valve_ms < 0, down, a)), lo, hi)
 
 
+def _check_stroke(lengths: Tensor | None, what: str, lo: float, hi: float, ids: Sequence[str]) -> None:
+    """A commanded or starting airbag length outside the stroke [lo, hi] mm is a one-line error."""
+    if lengths is None:
+        return
+    bad = ((lengths < lo - 1e-9) | (lengths > hi + 1e-9)).flatten(1).any(1).nonzero().flatten()
+    if len(bad):
+        i = int(bad[0])
+        got = lengths[i].flatten()
+        worst = float(got[(got - (lo + hi) / 2).abs().argmax()])
+        raise ValueError(f"measurement {ids[i]}: {what} {worst:g} mm is outside the airbag stroke [{lo:g}, {hi:g}] mm")
+
+
 def _tilted(qb: Tensor, tx, ty) -> Tensor:
     """q_b ⊗ Exp((tx, ty, 0)) (…, 4): the base turned about its body x and y axes."""
     tx, ty = torch.as_tensor(tx, dtype=qb.dtype), torch.as_tensor(ty, dtype=qb.dtype)
@@ -207,6 +219,8 @@ class Model:
             )
         self.robot, self.geometry, self.meas, self.names = robot, geometry, meas, tuple(names)
         self.timing = timing or TimingModel()
+        _check_stroke(meas.lengths, "lengths", geometry.min_length, geometry.max_length, meas.ids)
+        _check_stroke(meas.start_lengths, "start_lengths", self.timing.min_length, self.timing.max_length, meas.ids)
         self.n, self.sigma = int(n_elements), float(sigma)
         self.nominal = nominal_values(robot, geometry, self.timing)
         self.origin = {k: 0.0 if p.origin is None else getattr(self.timing, p.origin) for k, p in PARAMETERS.items()}
