@@ -35,7 +35,7 @@ from torch import Tensor
 from ..model import rod
 from ..model.obstacles import Cylinders
 from .config import ContactConfig, LMConfig
-from .contact import ContactResult, _running_candidates, _weights, effective_force_tol, inner_configs
+from .contact import ContactResult, _running_candidates, effective_force_tol, inner_configs, slot_rows
 from .lm import LMResult, levenberg_marquardt, merit
 from .residuals import RodProblem, State
 from .status import Status
@@ -144,27 +144,9 @@ def finish(
             if with_slots:
                 on_r = on[idx].flatten(1)
                 m = int(counts[idx].max())
-                order = torch.argsort((~on_r).to(torch.int8), dim=1, stable=True)[:, :m]  # slots first
-                sel = on_r.gather(1, order)
-                flat = lambda x, i=idx: x[i].flatten(1, 2)  # noqa: E731  (Bi, K·2n, …)
-                ph = flat(phi).gather(1, order)
-                nr = flat(normal).gather(1, order[..., None].expand(-1, -1, 3))
-                tc = flat(t).gather(1, order)
-                ec = e_idx.repeat(K)[order]
-                lc = flat(f).gather(1, order)
-                W = _weights(ec, tc, n)
-                xc = torch.einsum("bce,bek->bck", W, pos[idx, 1:] - pos[idx, :-1])
-                zero = torch.zeros_like(ph)
-                sub = dataclasses.replace(
-                    sub,
-                    contact_weights=torch.where(sel[..., None], W, torch.zeros_like(W)),
-                    contact_normals=torch.where(sel[..., None], nr, torch.zeros_like(nr)),
-                    contact_offsets=torch.where(sel, (nr * xc).sum(-1) - ph, zero),  # tangent plane
-                    contact_multipliers=torch.where(sel, lc, zero),
-                    contact_rho=rho[idx],
-                    contact_frozen=sel,  # every slot engaged: (f − λ)/ρ + c = 0
-                )
-                y0 = torch.cat((y[idx, :h0], torch.where(sel, lc, zero)), dim=1)
+                sub, f0, order, sel, nr, tc = slot_rows(sub, idx, on_r, m, phi, normal, e_idx, t, f, pos, rho)
+                sub = dataclasses.replace(sub, contact_frozen=sel)  # every slot engaged: (f − λ)/ρ + c = 0
+                y0 = torch.cat((y[idx, :h0], f0), dim=1)
             else:
                 y0 = y[idx, :h0]
             cfg = inner if with_slots else free
@@ -186,7 +168,7 @@ def finish(
             ne = q.new_zeros(idx.numel(), K * 2 * n, 3)
             te = torch.ones_like(f_new)
             if with_slots:
-                fy = torch.where(sel, res.state.y[:, h0:], torch.zeros_like(lc))
+                fy = torch.where(sel, res.state.y[:, h0:], torch.zeros_like(f0))
                 f_new.scatter_(1, order, fy)
                 fe.scatter_(1, order, fy.clamp_min(0.0))
                 nz = torch.where(sel[..., None], nr, torch.zeros_like(nr))

@@ -146,6 +146,44 @@ def _weights(e: Tensor, t: Tensor, n: int) -> Tensor:
     return torch.where(el == e[..., None], t[..., None], before)
 
 
+def slot_rows(
+    sub: RodProblem, idx: Tensor, on: Tensor, m: int, phi: Tensor, normal: Tensor, e_idx: Tensor, t: Tensor,
+    lam: Tensor, pos: Tensor, rho: Tensor,
+) -> tuple[RodProblem, Tensor, Tensor, Tensor, Tensor, Tensor]:  # fmt: skip
+    """The contact rows of the samples ``idx``: one slot per candidate of ``on``, slots first.
+
+    sub: the problem of the samples idx; on (Bi, K·2n) bool the slotted candidates of the rows
+    idx; m ≥ 1 the most slots of a row; phi, t (B, K, 2n), normal (B, K, 2n, 3) of the candidates
+    (units of L); e_idx (2n,) their elements; lam (B, K, 2n) their multipliers (or forces), in
+    units of F_ref; pos (B, n+1, 3) node positions; rho (B,). Returns ``sub`` with the rows on the
+    tangent planes n·r = h through the surface points (unused slots zero), the force unknowns
+    y (Bi, m) that start them, the slots' order (Bi, m) into K·2n, sel (Bi, m) bool the used
+    slots, their normals (Bi, m, 3) and points t (Bi, m).
+    """
+    K, n = phi.shape[1], pos.shape[1] - 1
+    order = torch.argsort((~on).to(torch.int8), dim=1, stable=True)[:, :m]  # slots first
+    sel = on.gather(1, order)
+    flat = lambda x: x[idx].flatten(1, 2)  # noqa: E731  (Bi, K·2n, …)
+    ph = flat(phi).gather(1, order)
+    nr = flat(normal).gather(1, order[..., None].expand(-1, -1, 3))
+    tc = flat(t).gather(1, order)
+    ec = e_idx.repeat(K)[order]
+    lc = flat(lam).gather(1, order)
+    W = _weights(ec, tc, n)
+    xc = torch.einsum("bce,bek->bck", W, pos[idx, 1:] - pos[idx, :-1])
+    offset = (nr * xc).sum(-1) - ph  # tangent plane n·r = h through the surface point
+    zero = torch.zeros_like(ph)
+    sub = dataclasses.replace(
+        sub,
+        contact_weights=torch.where(sel[..., None], W, torch.zeros_like(W)),
+        contact_normals=torch.where(sel[..., None], nr, torch.zeros_like(nr)),
+        contact_offsets=torch.where(sel, offset, zero),
+        contact_multipliers=torch.where(sel, lc, zero),
+        contact_rho=rho[idx],
+    )
+    return sub, torch.where(sel, lc, zero), order, sel, nr, tc
+
+
 def inner_configs(config: LMConfig, contact: ContactConfig, warm: bool) -> tuple[LMConfig, LMConfig, LMConfig]:
     """The LMConfigs of the loop's inner solves: with contact slots, without (a free solve: the free
     solve's damping, and from a previous contact solution, ``warm``, the warm start's μ⁽⁰⁾), and of
@@ -248,27 +286,8 @@ def solve_contact(
         m = int(on_r.sum(1).max())
         sub = problem.index(idx)
         if m:
-            order = torch.argsort((~on_r).to(torch.int8), dim=1, stable=True)[:, :m]  # slots first
-            sel = on_r.gather(1, order)
-            flat = lambda x, i=idx: x[i].flatten(1, 2)  # noqa: E731  (Bi, K·2n, …)
-            ph = flat(phi).gather(1, order)
-            nr = flat(normal).gather(1, order[..., None].expand(-1, -1, 3))
-            tc = flat(t).gather(1, order)
-            ec = e_idx.repeat(K)[order]
-            lc = flat(lam).gather(1, order)
-            W = _weights(ec, tc, n)
-            xc = torch.einsum("bce,bek->bck", W, pos[idx, 1:] - pos[idx, :-1])
-            offset = (nr * xc).sum(-1) - ph  # tangent plane n·r = h through the surface point
-            zero = torch.zeros_like(ph)
-            sub = dataclasses.replace(
-                sub,
-                contact_weights=torch.where(sel[..., None], W, torch.zeros_like(W)),
-                contact_normals=torch.where(sel[..., None], nr, torch.zeros_like(nr)),
-                contact_offsets=torch.where(sel, offset, zero),
-                contact_multipliers=torch.where(sel, lc, zero),
-                contact_rho=rho[idx],
-            )
-            y0 = torch.cat((y[idx, :h0], torch.where(sel, lc, zero)), dim=1)
+            sub, f0, order, sel, nr, tc = slot_rows(sub, idx, on_r, m, phi, normal, e_idx, t, lam, pos, rho)
+            y0 = torch.cat((y[idx, :h0], f0), dim=1)
         else:
             y0 = y[idx, :h0]
         res = levenberg_marquardt(sub, State(q[idx], y0), inner_config if m else config_free)
@@ -307,7 +326,7 @@ def solve_contact(
             d = rod.element_displacements(res.state.q, 1.0 / n)
             c = sub.contact_gap(d)
             f_new = torch.clamp(sub.contact_multipliers - c * sub.contact_rho[:, None], min=0.0)
-            f_dense.scatter_(1, order, torch.where(sel, f_new, torch.zeros_like(lc)))
+            f_dense.scatter_(1, order, torch.where(sel, f_new, torch.zeros_like(f0)))
         lam[idx] = f_dense.reshape(-1, K, 2 * n)
         solved[idx] = True
         consistent[idx] = True
@@ -318,7 +337,7 @@ def solve_contact(
             # free, is not an answer (force_tol): λ ← f⁺ and ρ back to at most warm_rho, where the
             # rows pin f again, and no ρ growth on the way (also after a stalled solve: at large ρ
             # those stall with such forces; docs/model.md).
-            fy = torch.where(sel, res.state.y[:, h0:], torch.zeros_like(lc))
+            fy = torch.where(sel, res.state.y[:, h0:], torch.zeros_like(f0))
             pushes = f_new > 0
             stray = torch.where(pushes, (-fy).clamp_min(0.0), fy.abs()).amax(1)
             cons = stray <= force_tol
