@@ -10,6 +10,7 @@ import numpy as np
 from numba import njit, prange
 
 from .assembly import evaluate, positions
+from .contact import slot_rows
 from .geometry import candidates
 from .jit import JIT
 from .layout import CONTACT_INT, CONTACT_REAL, CONVERGED, DIVERGED, MAX_ITERATIONS
@@ -102,36 +103,8 @@ def _finish_sample(
                     f[k, c] = 0.0
                 else:
                     m += 1
-        Wl = np.zeros((m, n))
-        Nl = np.empty((m, 3))
-        hl = np.empty(m)
-        ll = np.empty(m)
-        kl = np.empty(m, dtype=np.int64)
-        cl = np.empty(m, dtype=np.int64)
-        tl = np.empty(m)
-        yl = np.empty(h0 + m)
-        yl[:h0] = ytip
+        Wl, Nl, hl, ll, kl, cl, tl, yl = slot_rows(on, f, pos, phi, nrm, tt, ytip, m)
         Ft = np.empty(h0 + m)
-        s = 0
-        for k in range(K):
-            for c in range(2 * n):
-                if not on[k, c]:
-                    continue
-                e = c if c < n else c - n
-                t = tt[k, c]
-                xc0, xc1, xc2 = 0.0, 0.0, 0.0
-                for el in range(e + 1):
-                    w = t if el == e else 1.0
-                    Wl[s, el] = w
-                    xc0 += w * (pos[el + 1, 0] - pos[el, 0])
-                    xc1 += w * (pos[el + 1, 1] - pos[el, 1])
-                    xc2 += w * (pos[el + 1, 2] - pos[el, 2])
-                Nl[s, 0], Nl[s, 1], Nl[s, 2] = nrm[k, c, 0], nrm[k, c, 1], nrm[k, c, 2]
-                hl[s] = Nl[s, 0] * xc0 + Nl[s, 1] * xc1 + Nl[s, 2] * xc2 - phi[k, c]  # tangent plane
-                ll[s] = f[k, c]
-                yl[h0 + s] = f[k, c]
-                kl[s], cl[s], tl[s] = k, c, t
-                s += 1
         # To the LM tolerance (a stall below final_tol counts, as in Table 2). Every slot engaged
         # (frozen): the row (f − λ)/ρ + c = 0 holds the contact on its plane, a proximal term with λ
         # the last force; at the answer f = λ and the gap is exactly 0

@@ -191,6 +191,54 @@ def levenberg_marquardt(
     )
 
 
+def _contact_arrays(problem: RodProblem, state: State, cyl: Cylinders) -> tuple:
+    """The kernels' inputs of a contact solve: (q, D, gravity forces, target, w0), the tip unknowns
+    ytip (B, h0) and the cylinders' (point, direction, radius, half_length, mask) per sample."""
+    B, K, h0 = state.q.shape[0], cyl.count, problem.n_tip
+    q, _, D, gforces, target, w0 = _inputs(problem, state)[:6]
+    geometry = (
+        _array(cyl.point, B, K, 3),
+        _array(cyl.direction, B, K, 3),
+        _array(cyl.radius, B, K),
+        _array(cyl.half_length, B, K),
+        np.ascontiguousarray(cyl.mask.expand(B, K).numpy()),
+    )
+    return (q, D, gforces, target, w0), _array(state.y[:, :h0], B, h0), geometry
+
+
+def _contact_settings(config: LMConfig, contact: ContactConfig, length: float, dt: torch.dtype) -> tuple:
+    """(layout.CONTACT_REALS, layout.CONTACT_INTS) of a contact solve, lengths in units of L."""
+    tol = config.tolerance(dt)
+    fprm = _pack(
+        layout.CONTACT_REALS,
+        np.float64,
+        contact,
+        penetration_tol=contact.penetration_tol / length,
+        gap_tol=contact.gap_tol / length,
+        band=contact.band / length,
+        tol=tol,
+        final_tol=max(tol, contact.stall_tol) if dt == torch.float64 else tol,
+        segment_end=SEGMENT_END,
+        force_tol=effective_force_tol(contact, dt),
+        finish_join=FINISH_JOIN * contact.penetration_tol / length,
+    )
+    return fprm, _pack(layout.CONTACT_INTS, np.int64, contact, golden_steps=GOLDEN_STEPS)
+
+
+def _contact_result(start: LMResult, q, ytip, out, node_forces, lam) -> ContactResult:
+    """The ContactResult of a contact kernel's outputs: q (B, n+1, 4), ytip (B, h0), out (B, 5) =
+    (status, iterations, residual, outer, penetration), node_forces (B, K, n+1, 3), lam (B, K, 2n)."""
+    dt, h0 = start.state.q.dtype, ytip.shape[1]
+    y = start.state.y.clone()
+    y[:, :h0] = torch.from_numpy(ytip).to(dt)
+    status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
+    result = LMResult(State(torch.from_numpy(q).to(dt), y), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
+    nf = torch.from_numpy(node_forces).to(dt)
+    contacts = (nf.norm(dim=-1) > 0).permute(0, 2, 1)
+    penetration, outer = torch.from_numpy(out[:, 4]).to(dt), torch.from_numpy(out[:, 3]).long()
+    return ContactResult(result, nf.sum(1), contacts, penetration, outer, torch.from_numpy(lam).to(dt))
+
+
 def solve_contact(
     problem: RodProblem,
     start: LMResult,
@@ -206,35 +254,11 @@ def solve_contact(
     q0 = start.state.q
     B, n, dt = q0.shape[0], problem.n, q0.dtype
     K = cyl.count
-    arrays = _inputs(problem, start.state)
-    q, _, D, forces, target, w0 = arrays[:6]
-    h0 = problem.n_tip
-    ytip = _array(start.state.y[:, :h0], B, h0)
-    geometry = (
-        _array(cyl.point, B, K, 3),
-        _array(cyl.direction, B, K, 3),
-        _array(cyl.radius, B, K),
-        _array(cyl.half_length, B, K),
-        np.ascontiguousarray(cyl.mask.expand(B, K).numpy()),
-    )
+    (q, D, forces, target, w0), ytip, geometry = _contact_arrays(problem, start.state, cyl)
     warm = multipliers is not None
     lam = _array(multipliers.clamp_min(0), B, K, 2 * n) if warm else np.zeros((B, K, 2 * n))
     rho = np.full(B, contact.warm_rho if warm else contact.rho)
-    tol = config.tolerance(dt)
-    fprm = _pack(
-        layout.CONTACT_REALS,
-        np.float64,
-        contact,
-        penetration_tol=contact.penetration_tol / length,
-        gap_tol=contact.gap_tol / length,
-        band=contact.band / length,
-        tol=tol,
-        final_tol=max(tol, contact.stall_tol) if dt == torch.float64 else tol,
-        segment_end=SEGMENT_END,
-        force_tol=effective_force_tol(contact, dt),
-        finish_join=FINISH_JOIN * contact.penetration_tol / length,
-    )
-    iprm_c = _pack(layout.CONTACT_INTS, np.int64, contact, golden_steps=GOLDEN_STEPS)
+    fprm, iprm_c = _contact_settings(config, contact, length, dt)
     inner, free, frozen = inner_configs(config, contact, warm)
     prm, iprm = _lm_settings(inner)
     prm_free, _ = _lm_settings(free)
@@ -250,14 +274,7 @@ def solve_contact(
         active.numpy().copy(), fprm, iprm_c, prm, iprm, iprm_frozen, bool(inner.marquardt), bool(free.marquardt),
         prm_free, out, node_forces,
     )  # fmt: skip
-    y = start.state.y.clone()
-    y[:, :h0] = torch.from_numpy(ytip).to(dt)
-    status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
-    result = LMResult(State(torch.from_numpy(q).to(dt), y), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
-    nf = torch.from_numpy(node_forces).to(dt)
-    contacts = (nf.norm(dim=-1) > 0).permute(0, 2, 1)
-    penetration, outer = torch.from_numpy(out[:, 4]).to(dt), torch.from_numpy(out[:, 3]).long()
-    return ContactResult(result, nf.sum(1), contacts, penetration, outer, torch.from_numpy(lam).to(dt))
+    return _contact_result(start, q, ytip, out, node_forces, lam)
 
 
 def blocks(problem: RodProblem, state: State, jacobian: bool = True) -> tuple[Tensor, ...]:
@@ -340,33 +357,9 @@ def finish_contact(
     one call, one sample per thread."""
     B, n, dt = start.state.q.shape[0], problem.n, start.state.q.dtype
     K = cyl.count
-    arrays = _inputs(problem, start.state)
-    q, _, D, gforces, target, w0 = arrays[:6]
-    h0 = problem.n_tip
-    ytip = _array(start.state.y[:, :h0], B, h0)
-    geometry = (
-        _array(cyl.point, B, K, 3),
-        _array(cyl.direction, B, K, 3),
-        _array(cyl.radius, B, K),
-        _array(cyl.half_length, B, K),
-        np.ascontiguousarray(cyl.mask.expand(B, K).numpy()),
-    )
+    (q, D, gforces, target, w0), ytip, geometry = _contact_arrays(problem, start.state, cyl)
     lam = _array(forces.clamp_min(0), B, K, 2 * n)
-    tol = config.tolerance(dt)
-    fprm = _pack(
-        layout.CONTACT_REALS,
-        np.float64,
-        contact,
-        penetration_tol=contact.penetration_tol / length,
-        gap_tol=contact.gap_tol / length,
-        band=contact.band / length,
-        tol=tol,
-        final_tol=max(tol, contact.stall_tol) if dt == torch.float64 else tol,
-        segment_end=SEGMENT_END,
-        force_tol=effective_force_tol(contact, dt),
-        finish_join=FINISH_JOIN * contact.penetration_tol / length,
-    )
-    iprm_c = _pack(layout.CONTACT_INTS, np.int64, contact, golden_steps=GOLDEN_STEPS)
+    fprm, iprm_c = _contact_settings(config, contact, length, dt)
     inner, free = finish_configs(config, contact)
     prm, iprm = _lm_settings(inner)
     prm_free, _ = _lm_settings(free)
@@ -379,12 +372,6 @@ def finish_contact(
         finish_batch, q, ytip, D, gforces, target, w0, *geometry, lam, active.numpy().copy(), fprm, iprm_c, prm,
         iprm, bool(inner.marquardt), bool(free.marquardt), prm_free, out, node_forces,
     )  # fmt: skip
-    y = start.state.y.clone()
-    y[:, :h0] = torch.from_numpy(ytip).to(dt)
-    status, iterations = torch.from_numpy(out[:, 0]).long(), torch.from_numpy(out[:, 1]).long()
-    status = torch.where(active, status, start.status)
-    result = LMResult(State(torch.from_numpy(q).to(dt), y), status, iterations, torch.from_numpy(out[:, 2]).to(dt))
-    nf = torch.from_numpy(node_forces).to(dt)
-    contacts = (nf.norm(dim=-1) > 0).permute(0, 2, 1)
-    penetration, outer = torch.from_numpy(out[:, 4]).to(dt), torch.from_numpy(out[:, 3]).long()
-    return ContactResult(result, nf.sum(1), contacts, penetration, outer, torch.from_numpy(lam).to(dt))
+    res = _contact_result(start, q, ytip, out, node_forces, lam)
+    res.result.status = torch.where(active, res.result.status, start.status)
+    return res

@@ -28,6 +28,45 @@ def _plane_gap(W, N, h, d, j):
 
 
 @njit(**JIT)
+def slot_rows(on, val, pos, phi, nrm, tt, ytip, m):
+    """The contact rows of one sample, a slot per candidate of ``on`` (K, 2n) bool, in (k, c) order:
+    W (m, n), N (m, 3), h (m) the tangent planes n·r = h through the surface points (positions
+    pos (n+1, 3), candidates phi, tt (K, 2n), nrm (K, 2n, 3)); λ (m) = val (K, 2n) at the slots;
+    the slots' obstacle k, candidate c (m) and point t (m); y (h0 + m): ytip (h0), then λ."""
+    K, n, h0 = on.shape[0], pos.shape[0] - 1, ytip.shape[0]
+    Wl = np.zeros((m, n))
+    Nl = np.empty((m, 3))
+    hl = np.empty(m)
+    ll = np.empty(m)
+    kl = np.empty(m, dtype=np.int64)
+    cl = np.empty(m, dtype=np.int64)
+    tl = np.empty(m)
+    yl = np.empty(h0 + m)
+    yl[:h0] = ytip
+    s = 0
+    for k in range(K):
+        for c in range(2 * n):
+            if not on[k, c]:
+                continue
+            e = c if c < n else c - n
+            t = tt[k, c]
+            xc0, xc1, xc2 = 0.0, 0.0, 0.0
+            for el in range(e + 1):
+                w = t if el == e else 1.0
+                Wl[s, el] = w
+                xc0 += w * (pos[el + 1, 0] - pos[el, 0])
+                xc1 += w * (pos[el + 1, 1] - pos[el, 1])
+                xc2 += w * (pos[el + 1, 2] - pos[el, 2])
+            Nl[s, 0], Nl[s, 1], Nl[s, 2] = nrm[k, c, 0], nrm[k, c, 1], nrm[k, c, 2]
+            hl[s] = Nl[s, 0] * xc0 + Nl[s, 1] * xc1 + Nl[s, 2] * xc2 - phi[k, c]  # tangent plane
+            ll[s] = val[k, c]
+            yl[h0 + s] = val[k, c]
+            kl[s], cl[s], tl[s] = k, c, t
+            s += 1
+    return Wl, Nl, hl, ll, kl, cl, tl, yl
+
+
+@njit(**JIT)
 def _contact_sample(
     q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cm, lam, rho, warm, active, fprm, iprm_c, prm, iprm,
     iprm_frozen, marquardt, marquardt_free, prm_free, out, node_forces,
@@ -112,38 +151,13 @@ def _contact_sample(
         if viol > progress * viol_prev:
             rho = min(rho * growth, rho_max)
         viol_prev = viol
-        Wl = np.zeros((m, n))
-        Nl = np.empty((m, 3))
-        hl = np.empty(m)
-        ll = np.empty(m)
-        kl = np.empty(m, dtype=np.int64)
-        cl = np.empty(m, dtype=np.int64)
-        tl = np.empty(m)
-        yl = np.empty(h0 + m)
-        yl[:h0] = ytip
-        s = 0
         for k in range(K):
             for c in range(2 * n):
                 if not on[k, c]:
                     lam[k, c] = 0.0
-                    continue
-                if it == 0 and not warm:
+                elif it == 0 and not warm:
                     lam[k, c] = lam0
-                e = c if c < n else c - n
-                t = tt[k, c]
-                xc0, xc1, xc2 = 0.0, 0.0, 0.0
-                for el in range(e + 1):
-                    w = t if el == e else 1.0
-                    Wl[s, el] = w
-                    xc0 += w * (pos[el + 1, 0] - pos[el, 0])
-                    xc1 += w * (pos[el + 1, 1] - pos[el, 1])
-                    xc2 += w * (pos[el + 1, 2] - pos[el, 2])
-                Nl[s, 0], Nl[s, 1], Nl[s, 2] = nrm[k, c, 0], nrm[k, c, 1], nrm[k, c, 2]
-                hl[s] = Nl[s, 0] * xc0 + Nl[s, 1] * xc1 + Nl[s, 2] * xc2 - phi[k, c]  # tangent plane
-                ll[s] = lam[k, c]
-                yl[h0 + s] = lam[k, c]
-                kl[s], cl[s], tl[s] = k, c, t
-                s += 1
+        Wl, Nl, hl, ll, kl, cl, tl, yl = slot_rows(on, lam, pos, phi, nrm, tt, ytip, m)
         ir = np.full(1, 1.0 / rho)
         fl = np.zeros(m, dtype=np.bool_)
         C = (Wl, Nl, hl, ll, ir, np.zeros(1, dtype=np.bool_), fl, np.empty(m))
