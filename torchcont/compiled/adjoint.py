@@ -14,6 +14,7 @@ import numpy as np
 from numba import njit, prange
 
 from .jit import JIT
+from .steps import _sym_inv3 as _cofactor_inverse
 
 RESIDUAL_TOL = 1e-9  # ‖Jλ − g‖ ≤ tol·(‖g‖ + ‖J‖·‖λ‖), else the sample falls back to a pivoted dense solve
 
@@ -21,22 +22,14 @@ RESIDUAL_TOL = 1e-9  # ‖Jλ − g‖ ≤ tol·(‖g‖ + ‖J‖·‖λ‖), e
 @njit(**JIT)
 def _inv3(A, out):
     """out = A⁻¹ (3×3) by cofactors; False if singular or not finite."""
-    c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
-    c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
-    c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
-    det = A[0, 0] * c00 + A[0, 1] * c01 + A[0, 2] * c02
+    det = (
+        A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+        + A[0, 1] * (A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2])
+        + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0])
+    )
     if det == 0.0 or not math.isfinite(det):
         return False
-    r = 1.0 / det
-    out[0, 0] = c00 * r
-    out[1, 0] = c01 * r
-    out[2, 0] = c02 * r
-    out[0, 1] = (A[0, 2] * A[2, 1] - A[0, 1] * A[2, 2]) * r
-    out[1, 1] = (A[0, 0] * A[2, 2] - A[0, 2] * A[2, 0]) * r
-    out[2, 1] = (A[0, 1] * A[2, 0] - A[0, 0] * A[2, 1]) * r
-    out[0, 2] = (A[0, 1] * A[1, 2] - A[0, 2] * A[1, 1]) * r
-    out[1, 2] = (A[0, 2] * A[1, 0] - A[0, 0] * A[1, 2]) * r
-    out[2, 2] = (A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]) * r
+    _cofactor_inverse(A, out)
     return True
 
 

@@ -617,7 +617,7 @@ def _ldl_negatives(A, k, d, Lm):
 
 @njit(**JIT)
 def _sym_inv3(A, out):
-    """Inverse of a symmetric 3×3 matrix by cofactors."""
+    """Inverse of a 3×3 matrix by cofactors (unguarded: a singular A gives inf/NaN)."""
     c00 = A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1]
     c01 = A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2]
     c02 = A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]
