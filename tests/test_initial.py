@@ -32,3 +32,45 @@ def test_catenary_guess_is_a_chain_through_the_target():
     assert torch.allclose(q.norm(dim=-1), torch.ones(5, 201, dtype=torch.float64))
     tip = rod.positions(q, ROBOT.length / 200, torch.zeros(3, dtype=torch.float64))[:, -1]
     assert (tip - targets).norm(dim=-1).max() < 0.02 * ROBOT.length  # the chain ends near the target
+
+
+AXIAL = [[0.0, 0.0, -z] for z in (100.0, 500.0, 900.0, 990.0, 999.9, 999.999)]
+
+
+@pytest.mark.parametrize("robot", ["weightless", "stand-in"])
+def test_straight_start_converges_on_the_base_axis(robot):
+    # the straight rod is a critical point of the tip map along its axis: it stalled on all of these
+    from torchcont.calibration.result import stand_in
+
+    robot = {
+        "weightless": tc.Robot(weight_per_length=0.0),
+        "stand-in": stand_in()[0],
+    }[robot]
+    targets = torch.tensor(AXIAL + [[1.0, 0.0, -500.0], [0.0, 10.0, -900.0]], dtype=torch.float64)
+    sol = tc.solve(robot, targets, n_elements=20)
+    assert sol.converged.all(), sol.status
+    assert (sol.positions[:, -1] - targets).norm(dim=-1).max() < 1e-6
+
+
+def test_tilted_start_bends_only_near_the_axis():
+    from torchcont.model import initial
+
+    targets = torch.tensor([[0.0, 0.0, -500.0], [300.0, 0.0, -700.0]], dtype=torch.float64)
+    q, f = initial.tilted(ROBOT, targets, 20)
+    straight = initial.straight(ROBOT, 2, 20, torch.float64, torch.device("cpu"))
+    assert torch.equal(q[1], straight[1]) and torch.equal(f[1], torch.zeros(3, dtype=torch.float64))
+    assert (q[0] - straight[0]).abs().max() > 0.1 and f[0, 2] > 0  # an arc, pushed back along the axis
+    assert torch.equal(q[:, 0], straight[:, 0])  # the base stays clamped
+
+
+@pytest.mark.parametrize("slack", [1e-3, 1e-4, 1e-5, 1e-7, 1e-10])
+def test_catenary_start_converges_up_to_full_reach(slack):
+    # a 1 mm horizontal offset made the chord longer than the chain: a tension guess of 1.8e6 N, and
+    # (0, 0, −999.9999) STALLED 0.4 mm off
+    from torchcont.model import initial
+
+    targets = torch.tensor([[0.0, 0.0, -(1000.0 - slack)], [1e-4, 0.0, -(1000.0 - slack)]], dtype=torch.float64)
+    _, f = initial.catenary(ROBOT, targets, 20)
+    assert f.norm(dim=-1).max() < ROBOT.weight_per_length * ROBOT.length
+    sol = tc.solve(ROBOT, targets, n_elements=20)
+    assert sol.converged.all(), sol.status

@@ -1,6 +1,8 @@
 """Initial guesses for the inverse model (closed form, from the target alone).
 
-* ``straight``: every node at the base orientation (the paper's start).
+* ``straight``: every node at the base orientation (the paper's start), bent into an arc with an axial
+  tip-force guess for targets near the base axis, where the straight rod is a critical point
+  (:func:`tilted`).
 * ``catenary``: the shape of an inextensible chain of length L hung from the base to the target,
   exact in the limit w·L³/EI → ∞ that the paper robot is close to (w·L³/EI ≈ 3.4·10⁵, seed note 7),
   with the chain's tension at the tip as the tip-force guess.
@@ -9,6 +11,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -16,6 +20,8 @@ from . import quaternion as quat
 from .robot import Robot
 
 HEAVY = 100.0  # w·L³/EI above which the catenary is the default start
+AXIAL_CONE = 0.3  # rad about the base tangent within which the straight start is bent (see tilted)
+TAUT = 1e-6  # slack (in L) of an axial target below which catenary hands over to tilted
 
 
 def straight(robot: Robot, B: int, n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
@@ -63,9 +69,12 @@ def catenary(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     perp = seed - (seed @ down) * down
     perp = perp / perp.norm()
     eh = torch.where(hn[:, None] > 1e-9 * L, hv / hn.clamp_min(tiny)[:, None], perp)
-    h = hn.clamp_min(1e-3 * L)
     dy = dy.clamp(-L * (1 - max(1e-9, 8 * eps)), L * (1 - max(1e-9, 8 * eps)))
-    k = (torch.sqrt((L * L - dy * dy).clamp_min(1e-30)) / h).clamp_min(1.0 + max(1e-12, 64 * eps))
+    # a target (almost) straight below or above gets 1 mm of horizontal offset per metre, but never so
+    # much that the chord outgrows the chain (then the tension guess diverges as |target| → L)
+    span = torch.sqrt((L * L - dy * dy).clamp_min(1e-30))
+    h = torch.where(hn < 1e-3 * L, torch.minimum(torch.full_like(hn, 1e-3 * L), 0.5 * span), hn)
+    k = (span / h).clamp_min(1.0 + max(1e-12, 64 * eps))
     # sinh(z)/z = k for z = h/2a; start from the small-z or the large-z asymptote, then Newton
     z = torch.where(k > 10.0, torch.log(2.0 * k * torch.log(2.0 * k)), torch.sqrt(6.0 * (k - 1.0)))
     for _ in range(30):
@@ -87,4 +96,69 @@ def catenary(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     q[:, 0] = qb
     tension = robot.weight_per_length * a
     tip_force = tension[:, None] * (eh + torch.sinh(u[:, -1])[:, None] * (-down))
+    # Near full reach on the base axis the chain's tip tension (≈ w·slack/2) is far below the load
+    # the rod's stiffness takes when pushed along its axis, and the solver stalled from the chain
+    # (slack ≤ 1e-7·L on the paper robot): there the tilted start takes over.
+    taut = (r.norm(dim=-1) > L * (1.0 - TAUT)) & _near_axis(r, tb)
+    if bool(taut.any()):
+        q_t, f_t = tilted(robot, targets, n)
+        q, tip_force = torch.where(taut[:, None, None], q_t, q), torch.where(taut[:, None], f_t, tip_force)
     return q, tip_force
+
+
+def _near_axis(r: Tensor, tb: Tensor) -> Tensor:
+    """(B,) True where r (B, 3) lies within :data:`AXIAL_CONE` of the base tangent tb (3,)."""
+    along = r @ tb
+    return torch.atan2((r - along[:, None] * tb).norm(dim=-1), along) < AXIAL_CONE
+
+
+def _chord_angle(d: Tensor) -> Tensor:
+    """Turning angle θ ∈ (0, π] of a circular arc of unit length whose chord is d ∈ (0, 1]: 2·sin(θ/2)/θ = d."""
+    lo, hi = torch.zeros_like(d), torch.full_like(d, 2 * math.pi)
+    for _ in range(50):  # bisection: the chord falls monotonically in θ on (0, 2π)
+        mid = 0.5 * (lo + hi)
+        longer = 2.0 * torch.sin(0.5 * mid) / mid > d
+        lo, hi = torch.where(longer, mid, lo), torch.where(longer, hi, mid)
+    return (0.5 * (lo + hi)).clamp_max(math.pi)
+
+
+def tilted(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """The straight start, bent where it is a critical point of the tip map (the start of ``straight``).
+
+    The straight rod cannot move its tip along its own axis to first order, so from it the solver
+    stalls on every target within :data:`AXIAL_CONE` of the base tangent. There the start is the
+    circular arc of length L whose chord is the target's distance (turning towards the target, or
+    about a fixed axis for targets on the axis), with the buckling load of the rod pushed along its
+    axis as the tip-force guess: 20.19·EI/L² (clamped–pinned Euler load) + 0.35·w·L for a light rod,
+    2.4·(EI·w²)^(1/3) (hanging column, buckled over its lowest P/w) where that is below w·L; both
+    constants are those of the solved stand-in and paper robots at |P| → L. Other targets keep the
+    straight rod and a zero tip force.
+
+    Args:
+        robot: robot.
+        targets: (B, 3) tip targets, mm.
+        n: number of elements.
+
+    Returns:
+        quaternions (B, n+1, 4) and tip force guesses (B, 3), N.
+    """
+    dt, dev = targets.dtype, targets.device
+    L, EI, w = robot.length, robot.EI, robot.weight_per_length
+    qb = torch.tensor(robot.base_quaternion, dtype=dt, device=dev)
+    tb = quat.tangent(qb)
+    r = (targets - torch.tensor(robot.base_position, dtype=dt, device=dev)) / L
+    along = r @ tb
+    lateral = r - along[:, None] * tb
+    ln = lateral.norm(dim=-1)
+    seed = torch.eye(3, dtype=dt, device=dev)[tb.abs().argmin()]
+    perp = seed - (seed @ tb) * tb
+    e = torch.where(ln[:, None] > 1e-12, lateral / ln.clamp_min(1e-12)[:, None], perp / perp.norm())
+    near = _near_axis(r, tb)
+    theta = torch.where(near, _chord_angle(r.norm(dim=-1).clamp(1e-6, 1.0)), torch.zeros_like(ln))
+    angle = theta[:, None] * torch.linspace(0.0, 1.0, n + 1, dtype=dt, device=dev)
+    rot = quat.exp_map(angle[..., None] * torch.cross(tb.expand_as(e), e, dim=-1)[:, None])
+    q = quat.multiply(rot, qb.expand_as(rot))
+    heavy = 2.4 * (EI * w * w) ** (1.0 / 3.0)
+    load = heavy if heavy < w * L else 20.19 * EI / L**2 + 0.35 * w * L
+    f = torch.where(near[:, None], -load * tb.expand_as(r), torch.zeros_like(r))
+    return q, f

@@ -309,7 +309,8 @@ class _Inverse:
             init = "catenary" if heavy else "straight"
         predicted = isinstance(init, str) and init == "learned"
         if isinstance(init, str) and init == "straight":
-            q = initial.straight(robot, B, n, dtype, device)
+            q, f_guess = initial.tilted(robot, P, n)
+            y = -f_guess / self.F_ref[:, None] if kkt else y
         elif isinstance(init, str) and init == "catenary":
             if robot.weight_per_length <= 0:
                 raise ValueError("init='catenary' needs a robot with weight_per_length > 0")

@@ -1,0 +1,58 @@
+"""Converged share of the default start on targets on and near the base axis and at |P| → L (issue #23).
+
+Grid: polar angles from the base tangent × distances up to full reach, in one vertical plane, for the
+paper robot, a weightless robot and the AirbagReach stand-in, n = 20, ``init="auto"`` (and the paper
+robot from ``init="straight"``). A target counts as reachable when it lies within the chord of the circular
+arc of length L tangent to the base in its direction (d ≤ sin α/α at angle α). Prints one line per
+robot; run it before and after a change.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+import torchcont as tc
+from torchcont.calibration.result import stand_in
+
+ANGLES = (0.0, 1e-6, 1e-3, 1e-2, 0.1, 0.2, 0.3, 0.6, 1.0, 1.5)  # rad from the base tangent (−z)
+DISTANCES = (0.1, 0.3, 0.5, 0.7, 0.9, 0.99, 0.999, 1 - 1e-4, 1 - 1e-6, 1 - 1e-8, 1.0)  # of L
+
+
+def grid(length: float) -> torch.Tensor:
+    """(len(ANGLES)·len(DISTANCES), 3) targets below the base, mm."""
+    a = torch.tensor(ANGLES, dtype=torch.float64)[:, None]
+    d = torch.tensor(DISTANCES, dtype=torch.float64)[None] * length
+    return torch.stack((d * torch.sin(a), torch.zeros_like(d * a), -d * torch.cos(a)), -1).reshape(-1, 3)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--n", type=int, default=20)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    cases = {
+        "paper": (tc.Robot.paper(), "auto"),
+        "paper, init=straight": (tc.Robot.paper(), "straight"),
+        "weightless": (tc.Robot(weight_per_length=0.0), "auto"),
+        "stand-in": (stand_in()[0], "auto"),
+    }
+    for name, (robot, init) in cases.items():
+        P = grid(robot.length)
+        sol = tc.solve(robot, P, n_elements=args.n, init=init)
+        ok = (sol.status == int(tc.Status.CONVERGED)).reshape(len(ANGLES), len(DISTANCES))
+        a = torch.tensor(ANGLES, dtype=torch.float64)[:, None]
+        d = torch.tensor(DISTANCES, dtype=torch.float64)[None]
+        # reachable: within the chord of the circular arc tangent to the base through that direction
+        reach = d <= torch.where(a > 0, torch.sin(a) / a.clamp_min(1e-300), torch.ones_like(a)) + 1e-15
+        rows = {"on the axis": a <= 1e-6, "0 < angle < 0.3 rad": (a > 1e-6) & (a < 0.3), "all": a >= 0}
+        parts = []
+        for label, sel in rows.items():
+            m = (sel & reach).expand_as(ok)
+            parts.append(f"{label} {int(ok[m].sum())}/{int(m.sum())}")
+        print(f"{name}: converged of the reachable targets: " + "; ".join(parts))
+
+
+if __name__ == "__main__":
+    main()
