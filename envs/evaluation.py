@@ -405,6 +405,33 @@ def env_kwargs_from_config(env_id: str, kwargs: dict) -> dict:
     return kw
 
 
+def load_robot_file(path: str | Path, env_id: str) -> tuple[tc.Robot, airbags.AirbagGeometry, Any]:
+    """(robot, airbag geometry, timing model or None) of a ``--robot`` file for the env ``env_id``: a
+    calibration.json (``torchcont calibrate``) or a JSON object of :class:`torchcont.Robot` fields.
+
+    The envs map airbag lengths with the default layout (:class:`~torchcont.actuation.geometry.AirbagGeometry`),
+    so AirbagReach refuses a calibration whose layout differs from it rather than ignore the fit.
+
+    Raises:
+        ValueError: a file that is neither (one line naming the file), or such a layout for AirbagReach.
+    """
+    from torchcont.calibration import result
+
+    try:
+        if result.is_calibration(path):
+            robot, geometry, timing = result.load(path)
+        else:
+            robot, geometry, timing = result.load_robot(path), airbags.AirbagGeometry(), None
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"--robot {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from exc
+    if env_id == "TorchCont/AirbagReach-v0" and geometry != airbags.AirbagGeometry():
+        raise ValueError(
+            f"--robot {path}: AirbagReach uses the default airbag layout {airbags.AirbagGeometry()}, "
+            f"the calibration has {geometry}"
+        )
+    return robot, geometry, timing
+
+
 def make_core(env_id: str, num_envs: int, device: str = "cpu", **env_kwargs: Any) -> BatchedCore:
     from .vec import _core_class
 
@@ -446,18 +473,24 @@ def write_report(results: list[EvalResult], out: Path, frames: list | None = Non
     return path
 
 
-def chosen_path_schedule(robot: tc.Robot, solutions: list[tc.Solution], clip: bool = False, **kw: Any):
+def chosen_path_schedule(
+    robot: tc.Robot,
+    solutions: list[tc.Solution],
+    clip: bool = False,
+    geometry: airbags.AirbagGeometry | None = None,
+    **kw: Any,
+):
     """The airbag :class:`~torchcont.actuation.schedule.Schedule` of a rolled-out configuration path.
 
     The configurations are the env's own (with contact), mapped to geometric airbag lengths (Eq. G1,
     the planner's default mode); row 0 is the start. Uses
     :func:`torchcont.actuation.planning.build_schedule`, which refuses lengths outside the stroke
-    unless ``clip``.
+    unless ``clip``. ``geometry``: the airbag layout (default :class:`~torchcont.actuation.geometry.AirbagGeometry`).
     """
     from torchcont.actuation.planning import build_schedule
 
     sols = tc.Solution.cat([_strip(s) for s in solutions])
-    al = airbags.airbag_lengths(robot, sols, clip=clip)
+    al = airbags.airbag_lengths(robot, sols, geometry, clip=clip)
     meta = {
         "torchcont": tc.__version__,
         "source": "torchcont rl export-schedule",

@@ -311,6 +311,68 @@ def test_rl_cli_bad_input_is_exit_2(tmp_path, capsys):
     assert _cli(["rl", "evaluate", "--policy", "model-based", "--env", "TorchCont/Reach-v0"]) == 2
 
 
+def _calibration_file(tmp_path, name="calibration.json", **geometry):
+    """A copy of the stand-in calibration.json with its robot 10 % stiffer and the given layout changes."""
+    import json
+    from pathlib import Path
+
+    import torchcont
+
+    d = json.loads((Path(torchcont.__file__).parent / "calibration" / "robot_standin.json").read_text())
+    d["robot"]["bending_stiffness"] = 1.1e6
+    d["airbag_geometry"].update(geometry)
+    path = tmp_path / name
+    path.write_text(json.dumps(d))
+    return path
+
+
+def test_rl_cli_robot_replaces_the_envs_robot(tmp_path, monkeypatch):
+    import json
+
+    import torchcont.envs.evaluation as ev
+
+    made = []
+    make_core = ev.make_core
+    monkeypatch.setattr(ev, "make_core", lambda *a, **kw: made.append(make_core(*a, **kw)) or made[-1])
+    fields = tmp_path / "robot.json"
+    fields.write_text(json.dumps({"bending_stiffness": 2e5, "weight_per_length": 0.002}))
+    base = ["rl", "evaluate", "--episodes", "2", "--max-steps", "2", "--no-progress"]
+    assert _cli(base + ["--policy", "straight-line", "--robot", str(fields), "--out", str(tmp_path / "a")]) == 0
+    assert made[-1].robot.EI == 2e5 and made[-1].robot.weight_per_length == 0.002
+    cal = _calibration_file(tmp_path)
+    assert _cli(base + ["--policy", "model-based", "--robot", str(cal), "--out", str(tmp_path / "b")]) == 0
+    assert made[-1].robot.EI == 1.1e6 and made[-1].robot.GJ == 8e5
+
+
+def test_rl_cli_bad_robot_is_exit_2(tmp_path, capsys):
+    base = ["rl", "evaluate", "--episodes", "1", "--max-steps", "1", "--no-progress", "--out", str(tmp_path)]
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"bending_stiffness": "stiff"}')
+    for path in (bad, tmp_path / "missing.json"):
+        assert _cli(base + ["--policy", "straight-line", "--robot", str(path)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"torchcont: error: --robot {path}: ") and err.count("\n") == 1
+    moved = _calibration_file(tmp_path, radial_offset=15.0)  # the envs cannot use another airbag layout
+    assert _cli(base + ["--policy", "model-based", "--robot", str(moved)]) == 2
+    assert "default airbag layout" in capsys.readouterr().err
+    out = tmp_path / "schedule.json"
+    assert _cli(["rl", "export-schedule", "--policy", "straight-line", "--robot", str(bad), "--out", str(out)]) == 2
+    assert not out.exists()
+
+
+def test_rl_cli_export_schedule_uses_the_calibration(tmp_path):
+    from torchcont.actuation.schedule import Schedule
+
+    cal = _calibration_file(tmp_path, radial_offset=15.0)  # Reach maps to airbags only here: any layout
+    out = [tmp_path / "a.json", tmp_path / "b.json"]
+    argv = ["rl", "export-schedule", "--policy", "straight-line", "--seed", "2", "--clip"]
+    assert _cli(argv + ["--out", str(out[0])]) in (0, 1)
+    assert _cli(argv + ["--robot", str(cal), "--out", str(out[1])]) in (0, 1)
+    a, b = Schedule.load(out[0]), Schedule.load(out[1])
+    assert a.metadata["robot"]["bending_stiffness"] < 12.0 and b.metadata["robot"]["bending_stiffness"] == 1.1e6
+    assert a.steps != b.steps  # another robot and layout: other airbag lengths
+
+
 def test_exported_schedule_is_accepted_by_the_hardware_dry_run(tmp_path):
     from torchcont.actuation.schedule import Schedule
     from torchcont.hardware.driver import dry_run

@@ -3,8 +3,9 @@
 Subcommands::
 
     torchcont rl evaluate --policy PATH|straight-line|detour|model-based [--env ID] [--episodes 200]
-                          [--seed S] [--out DIR] [--no-baseline] [--frames]
+                          [--seed S] [--out DIR] [--no-baseline] [--frames] [--robot calibration.json]
     torchcont rl export-schedule --policy PATH|straight-line|detour --out schedule.json [--seed S] [--clip]
+                                 [--robot calibration.json]
 
 ``evaluate`` runs the episodes in one batched env (``torchcont.envs.evaluation``), with the scripted baselines
 of the env on the same seeded episodes (for Reach the straight-line tip motion and the detour that
@@ -13,6 +14,8 @@ final distance, contact force and path length, and writes ``report.md``, ``resul
 (``--frames``) PNG frames of episode 0 to ``--out``. ``export-schedule`` rolls out one Reach
 episode, maps the configurations it passed through (with contact) to airbag lengths and writes the
 valve schedule (``torchcont.actuation.planning.build_schedule``) that ``torchcont hardware`` accepts.
+``--robot`` (a calibration.json or Robot fields) replaces the env's robot (and a policy's recorded
+one); ``export-schedule`` also takes its airbag layout and timing model (``--timing`` wins).
 
 Needs gymnasium and stable-baselines3 (``pip install -e ".[rl]"``, which installs the envs as
 ``torchcont.envs``). Progress goes to stderr (``--no-progress``: none). Exit status (docs/cli.md):
@@ -79,6 +82,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--max-steps", type=int, help="episode time limit (default: the env's or the model's)")
     q.add_argument("--device", default="cpu", help="solver device (default cpu)")
     q.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _robot_option(q)
     _action_mode(q)
 
     q = sub.add_parser("export-schedule", help="roll out one Reach episode and write its airbag valve schedule")
@@ -87,8 +91,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     q.add_argument("--out", required=True, metavar="JSON", help="where to write the schedule")
     q.add_argument("--clip", action="store_true", help="clip airbag lengths outside 35-100 mm (and record it)")
     q.add_argument("--timing", metavar="JSON", help="timing parameters from 'airbags calibrate' (default placeholders)")
+    _robot_option(q)
     _action_mode(q)
     return p
+
+
+def _robot_option(q: argparse.ArgumentParser) -> None:
+    q.add_argument(
+        "--robot",
+        metavar="JSON",
+        help="Robot fields or a calibration.json (default: the env's robot: the paper's for Reach, the stand-in "
+        "for AirbagReach)",
+    )
 
 
 def _action_mode(q: argparse.ArgumentParser) -> None:
@@ -158,6 +172,8 @@ def _evaluate(args) -> int:
         if args.max_steps < 1:
             raise ValueError(f"--max-steps must be ≥ 1, got {args.max_steps}")
         kw["max_episode_steps"] = args.max_steps
+    if args.robot is not None:
+        kw["robot"] = ev.load_robot_file(args.robot, env_id)[0]
     results, frames = [], [] if args.frames else None
     runs = [policy]
     if not args.no_baseline and args.policy not in BASELINES:
@@ -194,12 +210,15 @@ def _export(args) -> int:
         raise ValueError("export-schedule takes a Reach policy (TorchCont/Reach-v0), straight-line or detour")
     from torchcont.actuation.timing import TimingModel
 
-    timing = TimingModel.load(args.timing) if args.timing else None
+    geometry, timing = None, None
+    if args.robot is not None:
+        kw["robot"], geometry, timing = ev.load_robot_file(args.robot, env_id)
+    timing = TimingModel.load(args.timing) if args.timing else timing
     core = ev.make_core(env_id, 1, **kw)
     sols: list = []
     res = ev.run_episodes(core, policy, args.seed, env_id, record_solutions=sols)
     try:
-        schedule = ev.chosen_path_schedule(core.robot, sols, clip=args.clip, timing=timing)
+        schedule = ev.chosen_path_schedule(core.robot, sols, clip=args.clip, geometry=geometry, timing=timing)
     except ValueError as exc:  # lengths outside the stroke: the request cannot be met (exit 1, not bad input)
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         _err(msg.replace("pass clip=True to clip", "pass --clip to clip them"))
