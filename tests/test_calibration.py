@@ -355,3 +355,18 @@ def test_commands_outside_the_airbag_stroke_are_refused(data, valve_data):
     bad = dataclasses.replace(timed, start_lengths=start)
     with pytest.raises(ValueError, match=r"start_lengths -5 mm is outside the airbag stroke \[35, 100\] mm"):
         fitting.fit(synthetic.stand_in(), bad, ("bending_stiffness",))
+
+
+def test_noise_free_fit_recovers_hidden_dead_times():
+    # the dead times start on their bound (the stand-in's are 0 ms), where the fit used to stop at once
+    clean, _, truth = synthetic.generate(40, noise_mm=0.0, seed=1, command="valve", dead_times=True)
+    lo, hi = synthetic.DEAD_TIME_MS
+    assert lo <= truth["inflate_delay_ms"] <= hi and lo <= truth["deflate_delay_ms"] <= hi
+    assert clean.start_lengths is not None and (clean.valve_ms.abs() <= synthetic.SHORT_PULSE_MS).any()
+    names = fitting.default_parameters(clean) + ("inflate_delay_ms", "deflate_delay_ms")
+    res = fitting.fit(synthetic.stand_in(), clean, names)
+    for k in names:
+        assert abs(res.values[k] - truth[k]) <= 1e-6 * max(abs(truth[k]), 1e-3), k
+    assert res.timing.inflate_delay_ms == res.values["inflate_delay_ms"] and not res.timing.composes
+    with pytest.raises(ValueError, match="dead_times needs command='valve'"):
+        synthetic.generate(4, dead_times=True)

@@ -432,7 +432,9 @@ def fit(
         return cache[key]
 
     lo, hi = model.bounds()
-    x0 = np.zeros(len(parameters))
+    # a parameter that starts on its bound (a dead time of 0 ms) stalls the trust-region reflective
+    # method at the start (2 evaluations, nothing moved): it starts 0.2 of its scale inside (10 ms)
+    x0 = np.where(lo == 0.0, np.minimum(0.2, 0.5 * hi), 0.0)
     res = least_squares(
         lambda x: evaluate(x)[0],
         x0,

@@ -11,7 +11,10 @@ The valve-time variant (``command="valve"``) commands valve open times instead o
 times the nominal timing model gives for the wanted lengths, from the vented or the full airbag
 (random per airbag), at levels spread over the stroke. Its hidden timing model has rates τ 20–50 %
 slower or faster than the placeholders and asymptotes whose distance beyond the stroke is 20–50 %
-off, so the true lengths are not the wanted ones.
+off, so the true lengths are not the wanted ones. ``dead_times=True`` adds hidden dead times
+(:data:`DEAD_TIME_MS`, inflating and deflating apart) to that timing model, and a quarter of the
+airbags get short correction pulses from their wanted length (up to :data:`SHORT_PULSE_MS`, some
+shorter than the dead time) that make them identifiable (:func:`dead_time_poses`).
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ from .fitting import Model, apply, apply_timing
 from .format import Measurements
 
 COMMANDS = ("lengths", "valve")
+DEAD_TIME_MS = (40.0, 150.0)  # range of the hidden dead times of the valve-time variant, ms
+SHORT_PULSE_MS = 400.0  # the short pulses of that variant are U(0, 400) ms
 
 
 def stand_in() -> Robot:
@@ -40,9 +45,10 @@ def _off(g: torch.Generator) -> float:
     return 1.0 + (1.0 if float(torch.rand(1, generator=g)) < 0.5 else -1.0) * off
 
 
-def hidden_truth(seed: int = 0, command: str = "lengths") -> dict[str, float]:
+def hidden_truth(seed: int = 0, command: str = "lengths", dead_times: bool = False) -> dict[str, float]:
     """The hidden parameters (names of :data:`fit.PARAMETERS`): 20–50 % off the stand-in, random
-    signs; with ``command="valve"`` also the timing model's rates and asymptotes."""
+    signs; with ``command="valve"`` also the timing model's rates and asymptotes, and with
+    ``dead_times`` its dead times, U(:data:`DEAD_TIME_MS`)."""
     g = torch.Generator().manual_seed(10_000 + seed)
     robot, geom, _ = result.stand_in()
     out = {}
@@ -64,6 +70,10 @@ def hidden_truth(seed: int = 0, command: str = "lengths") -> dict[str, float]:
         out["deflate_tau_ms"] = t.deflate_tau_ms * _off(gt)
         out["inflate_asymptote"] = t.max_length + (t.inflate_asymptote - t.max_length) * _off(gt)
         out["deflate_asymptote"] = t.min_length - (t.min_length - t.deflate_asymptote) * _off(gt)
+        if dead_times:
+            lo, hi = DEAD_TIME_MS
+            d = lo + (hi - lo) * torch.rand(2, generator=torch.Generator().manual_seed(50_000 + seed))
+            out["inflate_delay_ms"], out["deflate_delay_ms"] = float(d[0]), float(d[1])
     return out
 
 
@@ -88,6 +98,28 @@ def valve_poses(M: int, seed: int, robot: Robot, geometry: AirbagGeometry, timin
     """(valve_ms (M, S, 3) signed ms, tip_force (M, 3) N): the nominal timing model's times to the
     lengths of :func:`poses` moved to a random level of the stroke per section (so the times span
     it), each airbag from the vented (t > 0) or the full (t < 0) airbag at random."""
+    valve_ms, _, force = _valve_poses(M, seed, robot, geometry, timing, max_bend)
+    return valve_ms, force
+
+
+def dead_time_poses(
+    M: int, seed: int, robot: Robot, geometry: AirbagGeometry, timing: TimingModel, max_bend: float = 0.2
+):
+    """(valve_ms (M, S, 3) signed ms, tip_force (M, 3) N, start_lengths (M, S, 3) mm): the poses of
+    :func:`valve_poses`, with a quarter of the airbags given a short pulse of ±U(0,
+    :data:`SHORT_PULSE_MS`) ms from the wanted length instead (a correction after a move; some
+    shorter than the dead time, so the airbag does not move); the others start vented or full."""
+    valve_ms, want, force = _valve_poses(M, seed, robot, geometry, timing, max_bend)
+    g = torch.Generator().manual_seed(60_000 + seed)
+    short = torch.rand(valve_ms.shape, generator=g) < 0.25
+    sign = torch.where(torch.rand(valve_ms.shape, generator=g) < 0.5, -1.0, 1.0).to(torch.float64)
+    pulse = sign * SHORT_PULSE_MS * torch.rand(valve_ms.shape, generator=g, dtype=torch.float64)
+    start = torch.where(valve_ms < 0, timing.max_length, timing.min_length).to(torch.float64)
+    return torch.where(short, pulse, valve_ms), force, torch.where(short, want, start)
+
+
+def _valve_poses(M: int, seed: int, robot: Robot, geometry: AirbagGeometry, timing: TimingModel, max_bend: float):
+    """(valve_ms, wanted lengths (M, S, 3) mm, tip_force) of :func:`valve_poses`."""
     lengths, force = poses(M, seed, robot, geometry, max_bend)
     g = torch.Generator().manual_seed(40_000 + seed)
     S = robot.n_sections
@@ -97,7 +129,7 @@ def valve_poses(M: int, seed: int, robot: Robot, geometry: AirbagGeometry, timin
     full = torch.rand(M, S, 3, generator=g) < 0.5
     start = torch.where(full, timing.max_length, timing.min_length).to(torch.float64)
     t = torch.from_numpy(np.asarray(timing.time_to(start.numpy(), want.numpy(), 0.0).open_ms, dtype=np.float64))
-    return torch.where(full, -t, t), force
+    return torch.where(full, -t, t), want, force
 
 
 def generate(
@@ -107,31 +139,39 @@ def generate(
     n_elements: int = 20,
     markers: tuple = (),
     command: str = "lengths",
+    dead_times: bool = False,
 ) -> tuple[Measurements, Measurements, dict[str, float]]:
     """(noise-free measurements, noisy measurements, hidden values) of the benchmark.
 
     ``command``: "lengths" (commanded airbag lengths) or "valve" (valve open times, the hidden
-    timing model in between). Poses the true robot cannot hold (an unconverged equilibrium) are
-    replaced by new ones.
+    timing model in between); ``dead_times`` (valve only): hidden dead times and short pulses.
+    Poses the true robot cannot hold (an unconverged equilibrium) are replaced by new ones.
+
+    Raises:
+        ValueError: an unknown ``command``, or ``dead_times`` without valve times.
     """
     if command not in COMMANDS:
         raise ValueError(f"command must be one of {COMMANDS}, got {command!r}")
+    if dead_times and command != "valve":
+        raise ValueError(f"dead_times needs command='valve', got command={command!r}")
     nominal, geom, timing = result.stand_in()
     timing = timing or TimingModel()
-    truth = hidden_truth(seed, command)
+    truth = hidden_truth(seed, command, dead_times)
     true_robot, true_geom = apply(nominal, geom, truth)
     true_timing = apply_timing(timing, truth, "synthetic: the hidden timing model") if command == "valve" else None
 
     def draw(count: int, s: int):
+        if dead_times:
+            return dead_time_poses(count, s, nominal, geom, timing)
         if command == "valve":
-            return valve_poses(count, s, nominal, geom, timing)
-        return poses(count, s, nominal, geom)
+            return (*valve_poses(count, s, nominal, geom, timing), None)
+        return (*poses(count, s, nominal, geom), None)
 
-    cmd, force = draw(n_measurements, seed)
+    cmd, force, start = draw(n_measurements, seed)
 
     def measurements(tips, mk):
         if command == "valve":
-            return Measurements(None, tips, force, mk, tuple(markers), valve_ms=cmd)
+            return Measurements(None, tips, force, mk, tuple(markers), valve_ms=cmd, start_lengths=start)
         return Measurements(cmd, tips, force, mk, tuple(markers))
 
     for attempt in range(5):
@@ -143,8 +183,10 @@ def generate(
         if bool(conv.all()):
             break
         bad = (~conv).nonzero().squeeze(1)
-        new_c, new_f = draw(bad.numel(), seed + 1 + attempt)
+        new_c, new_f, new_s = draw(bad.numel(), seed + 1 + attempt)
         cmd[bad], force[bad] = new_c, new_f
+        if start is not None:
+            start[bad] = new_s
     else:
         raise RuntimeError("synthetic: the true robot could not hold every pose")
     tips = pred[:, :3]
