@@ -1,10 +1,10 @@
 """Converged share of the default start on targets on and near the base axis and at |P| → L (issue #23).
 
 Grid: polar angles from the base tangent × distances up to full reach, in one vertical plane, for the
-paper robot, a weightless robot and the AirbagReach stand-in, n = 20, ``init="auto"`` (and the paper
-robot from ``init="straight"``). A target counts as reachable when it lies within the chord of the circular
-arc of length L tangent to the base in its direction (d ≤ sin α/α at angle α). Prints one line per
-robot; run it before and after a change.
+paper robot, a weightless robot, the AirbagReach stand-in and two stiffer robots with the paper's
+weight, n = 20, ``init="auto"`` (and the paper robot from ``init="straight"``). A target counts as
+reachable when it lies within the chord of the circular arc of length L tangent to the base in its
+direction (d ≤ sin α/α at angle α). Prints one line per robot; run it before and after a change.
 """
 
 from __future__ import annotations
@@ -37,6 +37,8 @@ def main() -> None:
         "paper, init=straight": (tc.Robot.paper(), "straight"),
         "weightless": (tc.Robot(weight_per_length=0.0), "auto"),
         "stand-in": (stand_in()[0], "auto"),
+        "E = 620 MPa (w·L³/EI = 3,364)": (tc.Robot(young_modulus=620.0, shear_modulus=240.0), "auto"),
+        "E = 6,200 MPa (w·L³/EI = 336)": (tc.Robot(young_modulus=6200.0, shear_modulus=2400.0), "auto"),
     }
     for name, (robot, init) in cases.items():
         P = grid(robot.length)

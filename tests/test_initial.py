@@ -37,33 +37,51 @@ def test_catenary_guess_is_a_chain_through_the_target():
 AXIAL = [[0.0, 0.0, -z] for z in (100.0, 500.0, 900.0, 990.0, 999.9, 999.999)]
 
 
-@pytest.mark.parametrize("robot", ["weightless", "stand-in"])
-def test_straight_start_converges_on_the_base_axis(robot):
-    # the straight rod is a critical point of the tip map along its axis: it stalled on all of these
+def _robot(name):
     from torchcont.calibration.result import stand_in
 
-    robot = {
-        "weightless": tc.Robot(weight_per_length=0.0),
-        "stand-in": stand_in()[0],
-    }[robot]
+    return {
+        "weightless": lambda: tc.Robot(weight_per_length=0.0),
+        "stand-in": lambda: stand_in()[0],
+        "E=620": lambda: tc.Robot(young_modulus=620.0, shear_modulus=240.0),  # w·L³/EI = 3,364: catenary
+        "E=6200": lambda: tc.Robot(young_modulus=6200.0, shear_modulus=2400.0),  # w·L³/EI = 336: catenary
+    }[name]()
+
+
+@pytest.mark.parametrize("robot", ["weightless", "stand-in", "E=620", "E=6200"])
+def test_default_start_converges_on_the_base_axis(robot):
+    # the straight rod is a critical point of the tip map along its axis: the straight start stalled
+    # on all of these, the catenary near full reach
+    robot = _robot(robot)
     targets = torch.tensor(AXIAL + [[1.0, 0.0, -500.0], [0.0, 10.0, -900.0]], dtype=torch.float64)
     sol = tc.solve(robot, targets, n_elements=20)
     assert sol.converged.all(), sol.status
     assert (sol.positions[:, -1] - targets).norm(dim=-1).max() < 1e-6
 
 
+def test_axial_load_is_near_the_solved_tip_force():
+    from torchcont.model import initial
+
+    target = torch.tensor([[0.0, 0.0, -999.9]], dtype=torch.float64)
+    for robot in (_robot("weightless"), _robot("stand-in"), _robot("E=6200"), ROBOT):
+        sol = tc.solve(robot, target, n_elements=20)
+        assert sol.converged.all()
+        assert abs(float(sol.tip_force[0, 2]) / initial.axial_load(robot, 20) - 1.0) < 0.1
+
+
 def test_tilted_start_bends_only_near_the_axis():
     from torchcont.model import initial
 
-    targets = torch.tensor([[0.0, 0.0, -500.0], [300.0, 0.0, -700.0]], dtype=torch.float64)
+    targets = torch.tensor([[0.0, 0.0, -500.0], [300.0, 0.0, -700.0], [0.0, 0.0, -1000.0]], dtype=torch.float64)
     q, f = initial.tilted(ROBOT, targets, 20)
-    straight = initial.straight(ROBOT, 2, 20, torch.float64, torch.device("cpu"))
-    assert torch.equal(q[1], straight[1]) and torch.equal(f[1], torch.zeros(3, dtype=torch.float64))
-    assert (q[0] - straight[0]).abs().max() > 0.1 and f[0, 2] > 0  # an arc, pushed back along the axis
+    straight = initial.straight(ROBOT, 3, 20, torch.float64, torch.device("cpu"))
+    assert torch.equal(q[1], straight[1]) and torch.equal(f[1:], torch.zeros(2, 3, dtype=torch.float64))
+    assert torch.allclose(q[2], straight[2], atol=1e-12)  # full reach: straight and unloaded
+    assert (q[0] - straight[0]).abs().max() > 0.1 and f[0, 2] > 0  # bent, pushed back along the axis
     assert torch.equal(q[:, 0], straight[:, 0])  # the base stays clamped
 
 
-@pytest.mark.parametrize("slack", [1e-3, 1e-4, 1e-5, 1e-7, 1e-10])
+@pytest.mark.parametrize("slack", [1.0, 1e-2, 1e-4, 1e-5])
 def test_catenary_start_converges_up_to_full_reach(slack):
     # a 1 mm horizontal offset made the chord longer than the chain: a tension guess of 1.8e6 N, and
     # (0, 0, −999.9999) STALLED 0.4 mm off

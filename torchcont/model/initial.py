@@ -21,7 +21,7 @@ from .robot import Robot
 
 HEAVY = 100.0  # w·L³/EI above which the catenary is the default start
 AXIAL_CONE = 0.3  # rad about the base tangent within which the straight start is bent (see tilted)
-TAUT = 1e-6  # slack (in L) of an axial target below which catenary hands over to tilted
+TAUT = 3e-2  # slack (in L) of a target near the axis below which catenary hands over to tilted
 
 
 def straight(robot: Robot, B: int, n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
@@ -98,7 +98,7 @@ def catenary(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     tip_force = tension[:, None] * (eh + torch.sinh(u[:, -1])[:, None] * (-down))
     # Near full reach on the base axis the chain's tip tension (≈ w·slack/2) is far below the load
     # the rod's stiffness takes when pushed along its axis, and the solver stalled from the chain
-    # (slack ≤ 1e-7·L on the paper robot): there the tilted start takes over.
+    # (slack ≤ 1e-7·L on the paper robot, up to 1e-2·L for stiffer heavy ones): the tilted start takes over.
     taut = (r.norm(dim=-1) > L * (1.0 - TAUT)) & _near_axis(r, tb)
     if bool(taut.any()):
         q_t, f_t = tilted(robot, targets, n)
@@ -112,26 +112,43 @@ def _near_axis(r: Tensor, tb: Tensor) -> Tensor:
     return torch.atan2((r - along[:, None] * tb).norm(dim=-1), along) < AXIAL_CONE
 
 
-def _chord_angle(d: Tensor) -> Tensor:
-    """Turning angle θ ∈ (0, π] of a circular arc of unit length whose chord is d ∈ (0, 1]: 2·sin(θ/2)/θ = d."""
-    lo, hi = torch.zeros_like(d), torch.full_like(d, 2 * math.pi)
-    for _ in range(50):  # bisection: the chord falls monotonically in θ on (0, 2π)
+def _bend_angle(d: Tensor, b: float) -> Tensor:
+    """Turning angle θ ∈ (0, π] of a unit-length rod, straight over 1 − b and then a circular arc over
+    b, whose tip lies at distance d ∈ (0, 1] from its base (bisection: the distance falls with θ)."""
+
+    def dist(th: Tensor) -> Tensor:
+        return torch.hypot(1.0 - b + b * torch.sin(th) / th, b * (1.0 - torch.cos(th)) / th)
+
+    lo, hi = torch.zeros_like(d), torch.full_like(d, math.pi)
+    for _ in range(50):
         mid = 0.5 * (lo + hi)
-        longer = 2.0 * torch.sin(0.5 * mid) / mid > d
+        longer = dist(mid) > d
         lo, hi = torch.where(longer, mid, lo), torch.where(longer, hi, mid)
-    return (0.5 * (lo + hi)).clamp_max(math.pi)
+    return 0.5 * (lo + hi)
+
+
+def axial_load(robot: Robot, n: int) -> float:
+    """The tip force, N, at which the hanging rod of n elements buckles when its tip is pushed back
+    along its axis: 20.19·EI/L² (clamped–pinned Euler load) + 0.35·w·L for a light rod, and for a
+    heavy one (:func:`is_heavy`) 1.9·(EI·w²)^(1/3), a column buckled over its lowest ℓ = P/w, raised
+    by (h/ℓ)^(1/2) where ℓ is shorter than an element h = L/n. The constants are those of the solved
+    robots at |P| → L (w·L³/EI = 0 to 3.4·10⁵, n = 20 and 40)."""
+    L, EI, w = robot.length, robot.EI, robot.weight_per_length
+    if not is_heavy(robot):
+        return 20.19 * EI / L**2 + 0.35 * w * L
+    load = 1.9 * (EI * w * w) ** (1.0 / 3.0)
+    return load * max(1.0, L / n / (load / w)) ** 0.5
 
 
 def tilted(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     """The straight start, bent where it is a critical point of the tip map (the start of ``straight``).
 
     The straight rod cannot move its tip along its own axis to first order, so from it the solver
-    stalls on every target within :data:`AXIAL_CONE` of the base tangent. There the start is the
-    circular arc of length L whose chord is the target's distance (turning towards the target, or
-    about a fixed axis for targets on the axis), with the buckling load of the rod pushed along its
-    axis as the tip-force guess: 20.19·EI/L² (clamped–pinned Euler load) + 0.35·w·L for a light rod,
-    2.4·(EI·w²)^(1/3) (hanging column, buckled over its lowest P/w) where that is below w·L; both
-    constants are those of the solved stand-in and paper robots at |P| → L. Other targets keep the
+    stalls on every target within :data:`AXIAL_CONE` of the base tangent. There the rod starts
+    straight and ends in a circular arc over its last min(L, P/w) (the part that :func:`axial_load`
+    P compresses against its weight; the whole rod when that arc cannot come close enough), bent
+    so that the tip is at the target's distance, towards the target (about a fixed axis for targets
+    on the axis), with P pushing back along the axis as the tip-force guess. Other targets keep the
     straight rod and a zero tip force.
 
     Args:
@@ -143,7 +160,7 @@ def tilted(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
         quaternions (B, n+1, 4) and tip force guesses (B, 3), N.
     """
     dt, dev = targets.dtype, targets.device
-    L, EI, w = robot.length, robot.EI, robot.weight_per_length
+    L, w = robot.length, robot.weight_per_length
     qb = torch.tensor(robot.base_quaternion, dtype=dt, device=dev)
     tb = quat.tangent(qb)
     r = (targets - torch.tensor(robot.base_position, dtype=dt, device=dev)) / L
@@ -154,11 +171,17 @@ def tilted(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     perp = seed - (seed @ tb) * tb
     e = torch.where(ln[:, None] > 1e-12, lateral / ln.clamp_min(1e-12)[:, None], perp / perp.norm())
     near = _near_axis(r, tb)
-    theta = torch.where(near, _chord_angle(r.norm(dim=-1).clamp(1e-6, 1.0)), torch.zeros_like(ln))
-    angle = theta[:, None] * torch.linspace(0.0, 1.0, n + 1, dtype=dt, device=dev)
+    load = axial_load(robot, n)
+    b = min(1.0, load / (w * L)) if w > 0 else 1.0  # the share of the rod that the load compresses
+    d = r.norm(dim=-1).clamp(1e-6, 1.0)
+    theta = _bend_angle(d, b)
+    whole = theta > math.pi * (1.0 - 1e-9)  # the end arc cannot bring the tip in that far
+    theta = torch.where(whole, _bend_angle(d, 1.0), theta)
+    s = torch.linspace(0.0, 1.0, n + 1, dtype=dt, device=dev)
+    frac = torch.where(whole[:, None], s, ((s - (1.0 - b)) / b).clamp(0.0, 1.0))
+    angle = torch.where(near, theta, torch.zeros_like(theta))[:, None] * frac
     rot = quat.exp_map(angle[..., None] * torch.cross(tb.expand_as(e), e, dim=-1)[:, None])
     q = quat.multiply(rot, qb.expand_as(rot))
-    heavy = 2.4 * (EI * w * w) ** (1.0 / 3.0)
-    load = heavy if heavy < w * L else 20.19 * EI / L**2 + 0.35 * w * L
-    f = torch.where(near[:, None], -load * tb.expand_as(r), torch.zeros_like(r))
+    # at full reach the straight rod is the answer, and pushing it would make it an unstable one
+    f = torch.where((near & (d < 1.0))[:, None], -load * tb.expand_as(r), torch.zeros_like(r))
     return q, f
