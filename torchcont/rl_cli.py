@@ -210,15 +210,15 @@ def _export(args) -> int:
         raise ValueError("export-schedule takes a Reach policy (TorchCont/Reach-v0), straight-line or detour")
     from torchcont.actuation.timing import TimingModel
 
-    geometry, timing = None, None
+    layout, timing = {}, None
     if args.robot is not None:
-        kw["robot"], geometry, timing = ev.load_robot_file(args.robot, env_id)
+        kw["robot"], layout["geometry"], timing = ev.load_robot_file(args.robot, env_id)
     timing = TimingModel.load(args.timing) if args.timing else timing
     core = ev.make_core(env_id, 1, **kw)
     sols: list = []
     res = ev.run_episodes(core, policy, args.seed, env_id, record_solutions=sols)
     try:
-        schedule = ev.chosen_path_schedule(core.robot, sols, clip=args.clip, geometry=geometry, timing=timing)
+        schedule = ev.chosen_path_schedule(core.robot, sols, clip=args.clip, timing=timing, **layout)
     except ValueError as exc:  # lengths outside the stroke: the request cannot be met (exit 1, not bad input)
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         _err(msg.replace("pass clip=True to clip", "pass --clip to clip them"))
