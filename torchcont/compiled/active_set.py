@@ -18,6 +18,44 @@ from .lm import solve_one
 
 
 @njit(**JIT)
+def _exact_slots(Wl, Nl, hl, ll, yl, kl, cl, cp, ca, cr, ch, golden, rho, h0):
+    """The slot tuple of :func:`evaluate` for the m contact slots of :func:`slot_rows` on the exact
+    geometry (assembly.exact_planes), every one engaged (frozen), followed by their stiffness slots
+    (assembly.stiffness_rows: one per contact, one more per segment contact); y (h0 + m) extended
+    by their unknowns (zero)."""
+    m = hl.shape[0]
+    n = Wl.shape[1]
+    ms = 0
+    for j in range(m):
+        ms += 2 if cl[j] >= n else 1
+    mt = m + ms
+    W = np.zeros((mt, n))
+    N = np.zeros((mt, 3))
+    h = np.zeros(mt)
+    lam = np.zeros(mt)
+    y = np.zeros(h0 + mt)
+    y[: h0 + m] = yl
+    W[:m], N[:m], h[:m], lam[:m] = Wl, Nl, hl, ll
+    gP, gA, gR, gH = np.zeros((mt, 3)), np.zeros((mt, 3)), np.ones(mt), np.ones(mt)
+    gc = np.empty(mt, dtype=np.int64)
+    gref = np.empty(mt, dtype=np.int64)
+    a = m
+    for j in range(m):
+        for i in range(3):
+            gP[j, i], gA[j, i] = cp[kl[j], i], ca[kl[j], i]
+        gR[j], gH[j] = cr[kl[j]], ch[kl[j]]
+        gc[j], gref[j] = cl[j], j
+        for kind in range(-1, -3, -1):
+            if kind == -2 and cl[j] < n:
+                continue
+            gc[a], gref[a] = kind, j
+            a += 1
+    G = (gP, gA, gR, gH, gc, gref, np.full(1, golden), np.zeros((mt, 3)), np.zeros((mt, 3)))
+    C = (W, N, h, lam, np.full(1, 1.0 / rho), np.ones(1, dtype=np.bool_), np.ones(mt, dtype=np.bool_), np.empty(mt), G)
+    return C, y
+
+
+@njit(**JIT)
 def _finish_sample(
     q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cm, lam, active, fprm, iprm_c, prm, iprm, marquardt,
     marquardt_free, prm_free, out, node_forces,
@@ -104,21 +142,37 @@ def _finish_sample(
                 else:
                     m += 1
         Wl, Nl, hl, ll, kl, cl, tl, yl = slot_rows(on, f, pos, phi, nrm, tt, ytip, m)
-        Ft = np.empty(h0 + m)
         # To the LM tolerance (a stall below final_tol counts, as in Table 2). Every slot engaged
-        # (frozen): the row (f − λ)/ρ + c = 0 holds the contact on its plane, a proximal term with λ
-        # the last force; at the answer f = λ and the gap is exactly 0
-        C = (Wl, Nl, hl, ll, np.full(1, 1.0 / rho), np.ones(1, dtype=np.bool_), np.ones(m, dtype=np.bool_), np.empty(m))
-        start_ok = False
-        if it == 0:  # a start that meets Table 2's level already (a previous answer) costs no iteration
-            Jz = np.empty((n, 3, 3))
-            _, r0 = evaluate(q, yl, D, gforces, target, w0, C, False, False, ws, Fn, Ft, Jz, Jz, Jz,
-                             np.empty((n, m, 3)), np.empty(m))  # fmt: skip
-            start_ok = r0 <= final_tol
+        # (frozen) and on the exact geometry at every evaluation (exact_planes): the row
+        # (f − λ)/ρ + φ = 0 holds the candidate on the surface, its force at the candidate's
+        # current closest point along the normal there; a proximal term with λ the last force
+        C, yl = _exact_slots(Wl, Nl, hl, ll, yl, kl, cl, cp, ca, cr, ch, golden, rho, h0)
+        Ft = np.empty(yl.shape[0])
+        mt = C[2].shape[0]
+        Jz = np.empty((n, 3, 3))
+        if it == 0:
+            # A start that balances its forces at the exact contact points already (a previous
+            # answer: node and tip rows within final_tol) costs no iteration; its contacts' rows
+            # are the acceptance's (penetration and gap, tested at the top of the next iteration).
+            evaluate(q, yl, D, gforces, target, w0, C, False, False, ws, Fn, Ft, Jz, Jz, Jz, np.empty((n, mt, 3)),
+                     np.empty(mt))  # fmt: skip
+            r0 = 0.0
+            for e in range(n):
+                for k in range(3):
+                    r0 = max(r0, abs(Fn[e, k]))
+            for k in range(h0):
+                r0 = max(r0, abs(Ft[k]))
             o3[0], o3[1], o3[2] = CONVERGED, 0.0, r0
-        if not start_ok:
+        if it > 0 or o3[2] > final_tol:
             solve_one(q, yl, D, gforces, target, w0, C, False, tol, True, marquardt if m else marquardt_free,
                       prm if m else prm_free, iprm, o3)  # fmt: skip
+            # the slots at the answer's shape (the last evaluation may have been a rejected trial step)
+            evaluate(q, yl, D, gforces, target, w0, C, False, False, ws, Fn, Ft, Jz, Jz, Jz, np.empty((n, mt, 3)),
+                     np.empty(mt))  # fmt: skip
+        Wx, Nx = C[0], C[1]  # the contacts' points t and normals at the answer
+        for j in range(m):
+            e = cl[j] if cl[j] < n else cl[j] - n
+            tl[j] = Wx[j, e]
         ytip[:] = yl[:h0]
         iters += o3[1]
         residual = o3[2]
@@ -130,7 +184,7 @@ def _finish_sample(
             fj = yl[h0 + j]
             f[kl[j], cl[j]] = fj
             feq[kl[j], cl[j]] = max(fj, 0.0)
-            neq[kl[j], cl[j], 0], neq[kl[j], cl[j], 1], neq[kl[j], cl[j], 2] = Nl[j, 0], Nl[j, 1], Nl[j, 2]
+            neq[kl[j], cl[j], 0], neq[kl[j], cl[j], 1], neq[kl[j], cl[j], 2] = Nx[j, 0], Nx[j, 1], Nx[j, 2]
             teq[kl[j], cl[j]] = tl[j]
             if fj < -force_tol:
                 inner_ok = False  # a pulling contact is no answer: it leaves the set next

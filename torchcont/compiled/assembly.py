@@ -9,7 +9,101 @@ import numpy as np
 from numba import njit, prange
 
 from .elements import element_gradient, element_second
+from .geometry import closest_t, signed_distance_point
 from .jit import JIT
+
+
+@njit(**JIT)
+def no_geometry():
+    """The ninth entry of an :func:`evaluate` slot tuple C for slots on fixed planes (none exact)."""
+    return (np.empty((0, 3)), np.empty((0, 3)), np.empty(0), np.empty(0), np.empty(0, dtype=np.int64),
+            np.empty(0, dtype=np.int64), np.zeros(1, dtype=np.int64), np.empty((0, 3)), np.empty((0, 3)))  # fmt: skip
+
+
+@njit(**JIT)
+def exact_planes(q, C):
+    """Put every contact slot of C on the exact geometry of the shape q (n+1, 4), in place: its
+    candidate's point (a node, or the point of a segment closest to the cylinder, t recomputed),
+    the outward normal there and the tangent plane through its surface point, so that the row's c
+    is the signed distance φ itself and its Jacobian n·∂r_c/∂δ (t fixed: the envelope theorem).
+
+    C[8] = (axis points (m, 3), axes (m, 3), radii (m), half lengths (m) of each slot's inflated
+    cylinder, candidate (m) as in geometry.candidates, reference (m), golden steps (1,), and
+    scratch v (m, 3), (ρ, v·d_e, kind) (m, 3)); no-op when empty. A slot with candidate −1 or −2
+    is a stiffness slot of the contact slot ``reference`` (:func:`stiffness_rows`): no force, no
+    plane. For a contact on the mantle, v = a × n is the direction the normal turns to, ρ the
+    distance from the axis; kind 1 for a node or segment end, 2 for a segment's interior point,
+    0 off the mantle (no geometric stiffness).
+    """
+    Wc, Nc, hc = C[0], C[1], C[2]
+    gP, gA, gR, gH, gc, _, gi, gV, gS = C[8]
+    m = hc.shape[0]
+    if m == 0 or gc.shape[0] != m:
+        return
+    n = q.shape[0] - 1
+    d = np.empty((n, 3))
+    pos = np.empty((n + 1, 3))
+    positions(q, 1.0 / n, d, pos)
+    va = np.empty(3)
+    ab = np.empty(3)
+    x = np.empty(3)
+    for s in range(m):
+        c = gc[s]
+        if c < 0:
+            Wc[s, :] = 0.0
+            Nc[s, :] = 0.0
+            hc[s] = 0.0
+            continue
+        e = c if c < n else c - n
+        t = 1.0 if c < n else closest_t(gP[s], gA[s], gR[s], gH[s], pos[e], pos[e + 1], gi[0], 0.0, False, va, ab)
+        for i in range(3):
+            x[i] = pos[e, i] + t * (pos[e + 1, i] - pos[e, i])
+        phi = signed_distance_point(gP[s], gA[s], gR[s], gH[s], True, x, Nc[s])
+        for el in range(n):
+            Wc[s, el] = 1.0 if el < e else (t if el == e else 0.0)
+        hc[s] = Nc[s, 0] * x[0] + Nc[s, 1] * x[1] + Nc[s, 2] * x[2] - phi
+        A, N = gA[s], Nc[s]
+        ax = (x[0] - gP[s, 0]) * A[0] + (x[1] - gP[s, 1]) * A[1] + (x[2] - gP[s, 2]) * A[2]
+        gV[s, 0] = A[1] * N[2] - A[2] * N[1]
+        gV[s, 1] = A[2] * N[0] - A[0] * N[2]
+        gV[s, 2] = A[0] * N[1] - A[1] * N[0]
+        lateral = abs(ax) < gH[s] and abs(N[0] * A[0] + N[1] * A[1] + N[2] * A[2]) < 1e-9
+        gS[s, 0] = phi + gR[s]
+        gS[s, 1] = gV[s, 0] * d[e, 0] + gV[s, 1] * d[e, 1] + gV[s, 2] * d[e, 2]
+        gS[s, 2] = 0.0 if not lateral else (2.0 if (c >= n and 0.0 < t < 1.0) else 1.0)
+
+
+@njit(**JIT)
+def stiffness_rows(y, C, h0, Ft, cslope, Jc, hessian):
+    """The geometric stiffness of the exact contact rows (:func:`exact_planes`), as stiffness slots.
+
+    A force f·n(r_c) at a point r_c on the mantle turns with the point: ∂n/∂r = v vᵀ/ρ, so the
+    node rows gain −(f/ρ)·u uᵀ, u = ∂(v·r_c)/∂δ; a segment's closest point also slides (t with
+    n·d_e = 0), which adds f ρ/(v·d_e)²·z zᵀ, z = ∂(n·d_e)/∂δ + (v·d_e/ρ)·u (the derivative of
+    that condition). Each rank-one κ·z zᵀ is a slot with no force in the residual, row value 0,
+    Jacobian row (κ/ρ_p)·z and column −zᵀ (ρ_p the rows' proximal ρ): the step's elimination of
+    its unknown ζ = −κ z·dx puts κ·z zᵀ into the node block, which the bordered step cannot hold
+    itself (it couples every node up to the contact). Jc of these slots (the z) comes in here
+    from :func:`evaluate`; their cslope and rows go out.
+    """
+    gc, gref, gS = C[8][4], C[8][5], C[8][8]
+    inv_rho = C[4][0]
+    m = gc.shape[0]
+    for a in range(m):
+        if gc[a] >= 0:
+            continue
+        s = gref[a]
+        kind, rho, vd = gS[s, 2], gS[s, 0], gS[s, 1]
+        f = y[h0 + s]
+        kappa = 0.0
+        if gc[a] == -1 and kind > 0.0:
+            kappa = -f / rho
+        elif gc[a] == -2 and kind == 2.0 and vd != 0.0:
+            kappa = f * rho / (vd * vd)
+        Ft[h0 + a] = 0.0
+        cslope[a] = kappa * inv_rho
+        if hessian and kappa == 0.0:
+            Jc[:, a, :] = 0.0  # no row, no column: its unknown stays out of the step
 
 
 @njit(**JIT)
@@ -21,13 +115,17 @@ def evaluate(q, y, D, gforces, target, w0, C, energy, hessian, ws, Fn, Ft, Jd, J
     rows are cslope·Jc, their force columns −Jcᵀ, Jty = diag(0, 1/ρ)).
 
     C = (W (m, n), normals (m, 3), offsets h (m), multipliers λ (m), 1/ρ (1,), frozen mode (1,),
-    frozen branches (m,), scratch (m,)): the contact slots (RodProblem.contact_*), m ≥ 0.
+    frozen branches (m,), scratch (m,), geometry): the contact slots (RodProblem.contact_*), m ≥ 0;
+    a non-empty geometry (:func:`exact_planes`) puts them on the exact geometry of q first.
     y = (μ (3), f (m)) for kkt (h0 = 3 tip unknowns and rows), y = f (m) for the forward model
     with contacts (h0 = 0). Returns (½‖F‖², ‖F‖∞), or with ``energy`` (the forward model with
     conservative loads, y = 0, its tip rows ignored) (E_t, ‖Fn‖∞): the total potential of Eq. 11
     and the loads (RodProblem.residual_and_energy).
     """
-    Wc, Nc, hc, lamc, inv_rho, frz_mode, frz, rc = C
+    exact_planes(q, C)
+    Wc, Nc, hc, lamc, inv_rho, frz_mode, frz, rc, G = C
+    gc, gref, gV, gS = G[4], G[5], G[7], G[8]
+    exact = gc.shape[0] > 0
     m = hc.shape[0]
     h0 = y.shape[0] - m  # 3 (kkt: the tip multiplier) or 0 (forward: no tip unknowns, no tip rows)
     n = Fn.shape[0]
@@ -45,6 +143,7 @@ def evaluate(q, y, D, gforces, target, w0, C, energy, hessian, ws, Fn, Ft, Jd, J
     qgn = ws[59:60]
     en = ws[60:61]
     mc = ws[64:70]
+    zv = ws[70:73]
     total = 0.0
     for k in range(h0):
         Ft[k] = -target[k]
@@ -82,6 +181,23 @@ def evaluate(q, y, D, gforces, target, w0, C, energy, hessian, ws, Fn, Ft, Jd, J
                     Jc[e, c, j] += w * (Nc[c, 0] * Db[0, j] + Nc[c, 1] * Db[1, j] + Nc[c, 2] * Db[2, j])
                     if e:
                         Jc[e - 1, c, j] += w * (Nc[c, 0] * Da[0, j] + Nc[c, 1] * Da[1, j] + Nc[c, 2] * Da[2, j])
+        if hessian and exact:
+            for c in range(m):  # the stiffness slots' z = cu·∂(v·r_c)/∂δ + cw·∂(n·d_e)/∂δ of their contact
+                if gc[c] >= 0:
+                    continue
+                s_ = gref[c]
+                w = Wc[s_, e]
+                cs = gc[s_]
+                own = 1.0 if (gc[c] == -2 and (cs if cs < n else cs - n) == e) else 0.0
+                cu = 1.0 if gc[c] == -1 else gS[s_, 1] / gS[s_, 0]
+                if w == 0.0 and own == 0.0:
+                    continue
+                for k in range(3):
+                    zv[k] = cu * w * gV[s_, k] + own * Nc[s_, k]
+                for j in range(3):
+                    Jc[e, c, j] += zv[0] * Db[0, j] + zv[1] * Db[1, j] + zv[2] * Db[2, j]
+                    if e:
+                        Jc[e - 1, c, j] += zv[0] * Da[0, j] + zv[1] * Da[1, j] + zv[2] * Da[2, j]
         if hessian:
             for i in range(3):
                 for j in range(3):
@@ -106,6 +222,8 @@ def evaluate(q, y, D, gforces, target, w0, C, energy, hessian, ws, Fn, Ft, Jd, J
         engaged = frz[c] if frz_mode[0] else s > 0.0
         Ft[h0 + c] = (y[h0 + c] - (s if engaged else 0.0)) * inv_rho[0]
         cslope[c] = 1.0 if engaged else 0.0
+    if exact:
+        stiffness_rows(y, C, h0, Ft, cslope, Jc, hessian)
     cost = 0.0
     res = 0.0
     for e in range(n):
@@ -164,7 +282,8 @@ def evaluate_batch(q, y, D, gforces, target, w0, contacts, hessian, Fn, Ft, Jd, 
     M = off.shape[1]
     for b in prange(q.shape[0]):
         ws = np.empty(208)
-        C = (W[b], N[b], off[b], lam[b], np.full(1, inv_rho[b]), np.full(1, frz_mode), frz[b], np.empty(M))
+        C = (W[b], N[b], off[b], lam[b], np.full(1, inv_rho[b]), np.full(1, frz_mode), frz[b], np.empty(M),
+             no_geometry())  # fmt: skip
         evaluate(
             q[b], y[b], D[b], gforces[b], target[b], w0[b], C, False, hessian, ws,
             Fn[b], Ft[b], Jd[b], Ju[b], Jt[b], Jc[b], cslope[b],

@@ -8,7 +8,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .assembly import displacements, evaluate, positions
+from .assembly import displacements, evaluate, no_geometry, positions
 from .geometry import candidates
 from .jit import JIT
 from .layout import CONTACT_INT, CONTACT_REAL, CONVERGED, DIVERGED, MAX_ITERATIONS
@@ -160,7 +160,7 @@ def _contact_sample(
         Wl, Nl, hl, ll, kl, cl, tl, yl = slot_rows(on, lam, pos, phi, nrm, tt, ytip, m)
         ir = np.full(1, 1.0 / rho)
         fl = np.zeros(m, dtype=np.bool_)
-        C = (Wl, Nl, hl, ll, ir, np.zeros(1, dtype=np.bool_), fl, np.empty(m))
+        C = (Wl, Nl, hl, ll, ir, np.zeros(1, dtype=np.bool_), fl, np.empty(m), no_geometry())
         # No slots: a free solve, with the free solve's damping (the forward model's in its energy
         # mode, on the conservative free problem). (Runtime flags, not literals: one compilation.)
         energy = m == 0 and h0 == 0
@@ -172,7 +172,7 @@ def _contact_sample(
             displacements(q, lr, d)
             for j in range(m):
                 fl[j] = ll[j] - _plane_gap(Wl, Nl, hl, d, j) * rho > 0.0
-            Cf = (Wl, Nl, hl, ll, ir, np.ones(1, dtype=np.bool_), fl, np.empty(m))
+            Cf = (Wl, Nl, hl, ll, ir, np.ones(1, dtype=np.bool_), fl, np.empty(m), no_geometry())
             q2 = q.copy()
             y2 = yl.copy()
             solve_one(q2, y2, D, gforces, target, w0, Cf, energy, tol, active, marquardt, prm, iprm_frozen, o4)

@@ -9,7 +9,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .assembly import evaluate
+from .assembly import evaluate, no_geometry
 from .jit import JIT
 from .layout import CONVERGED, DIVERGED, LM_INT, LM_REAL, MAX_ITERATIONS, NOT_RUN, STALLED
 from .steps import (
@@ -280,7 +280,7 @@ def _solve_sample(q, y, D, gforces, target, w0, contact, tol, run, marquardt, en
         yl[h0 + k] = y[h0 + c]
     ir = np.full(1, inv_rho)
     fm = np.full(1, frz_mode)
-    C = (Wl, Nl, hl, ll, ir, fm, fl, np.empty(m))
+    C = (Wl, Nl, hl, ll, ir, fm, fl, np.empty(m), no_geometry())
     solve_one(q, yl, D, gforces, target, w0, C, energy, tol, run, marquardt, prm, iprm, out)
     y[:h0] = yl[:h0]
     for k in range(m):

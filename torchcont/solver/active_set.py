@@ -52,6 +52,34 @@ def finish_configs(config: LMConfig, contact: ContactConfig) -> tuple[LMConfig, 
     return inner.for_warm_start(), free
 
 
+def exact_slots(sub: RodProblem, cyl: Cylinders, order: Tensor, sel: Tensor, n: int) -> RodProblem:
+    """``sub`` (its m slots from :func:`slot_rows`) with every slot on the exact geometry at each
+    evaluation (RodProblem.contact_geometry) and engaged, followed by 2m stiffness slots (one of
+    each kind per slot; RodProblem._stiffness_slots). cyl: the samples' obstacles; order, sel:
+    the slots' candidates into K·2n and whether they are used."""
+    Bi, m = order.shape
+    k, c = order // (2 * n), order % (2 * n)
+    pick = lambda x: x.gather(1, k.reshape(Bi, m, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:]))  # noqa: E731
+    geo = torch.cat((pick(cyl.point), pick(cyl.direction), pick(cyl.radius)[..., None],
+                     pick(cyl.half_length)[..., None]), dim=2)  # fmt: skip
+    ref = torch.arange(m, device=order.device).expand(Bi, m).to(geo.dtype)
+    cand = torch.where(sel, c.to(geo.dtype), torch.full_like(ref, -3.0))
+    rows = [torch.cat((geo, cand[..., None], ref[..., None]), dim=2)]
+    for kind in (-1.0, -2.0):
+        rows.append(torch.cat((geo, torch.where(sel, kind, -3.0).to(geo.dtype)[..., None], ref[..., None]), dim=2))
+    G = torch.cat(rows, dim=1)
+    pad = lambda x, v: torch.cat((x, torch.full((Bi, 2 * m, *x.shape[2:]), v, dtype=x.dtype, device=x.device)), 1)  # noqa: E731
+    return dataclasses.replace(
+        sub,
+        contact_weights=pad(sub.contact_weights, 0.0),
+        contact_normals=pad(sub.contact_normals, 0.0),
+        contact_offsets=pad(sub.contact_offsets, 0.0),
+        contact_multipliers=pad(sub.contact_multipliers, 0.0),
+        contact_frozen=torch.ones(Bi, 3 * m, dtype=torch.bool, device=order.device),
+        contact_geometry=G,
+    )
+
+
 def finish(
     problem: RodProblem,
     start: LMResult,
@@ -145,17 +173,27 @@ def finish(
                 on_r = on[idx].flatten(1)
                 m = int(counts[idx].max())
                 sub, f0, order, sel, nr, tc = slot_rows(sub, idx, on_r, m, phi, normal, e_idx, t, f, pos, rho)
-                sub = dataclasses.replace(sub, contact_frozen=sel)  # every slot engaged: (f − λ)/ρ + c = 0
-                y0 = torch.cat((y[idx, :h0], f0), dim=1)
+                sub = exact_slots(sub, cyl.index(idx), order, sel, n)
+                y0 = torch.cat((y[idx, :h0], f0, f0.new_zeros(idx.numel(), 2 * m)), dim=1)
             else:
                 y0 = y[idx, :h0]
             cfg = inner if with_slots else free
-            if it == 0:  # a start that meets Table 2's level already (a previous answer) costs no iteration
-                _, r0 = merit(sub, State(q[idx], y0))
+            if it == 0:
+                # A start that balances its forces at the exact contact points already (a previous
+                # answer: node and tip rows within final_tol) costs no iteration; its contacts'
+                # rows are the acceptance's (penetration and gap, tested at the next iteration).
+                Fn0, Ft0, _ = sub.evaluate(State(q[idx], y0), jacobian=False)
+                r0 = torch.maximum(Fn0.abs().flatten(1).amax(1), Ft0[:, :h0].abs().amax(1))
                 res = levenberg_marquardt(sub, State(q[idx], y0), cfg, active=r0 > final_tol)
                 res.status = torch.where(r0 > final_tol, res.status, int(Status.CONVERGED))
+                res.residual = torch.where(r0 > final_tol, res.residual, r0)
             else:
                 res = levenberg_marquardt(sub, State(q[idx], y0), cfg)
+            if with_slots:  # the contacts' normals and points t at the answer's shape
+                at, _ = sub.on_shape(res.state.q)
+                nr = at.contact_normals[:, :m]
+                ec = e_idx.repeat(K)[order]
+                tc = at.contact_weights[:, :m].gather(2, ec[..., None]).squeeze(2)
             q[idx] = res.state.q
             y[idx, :h0] = res.state.y[:, :h0]
             iters[idx] += res.iterations
@@ -168,7 +206,7 @@ def finish(
             ne = q.new_zeros(idx.numel(), K * 2 * n, 3)
             te = torch.ones_like(f_new)
             if with_slots:
-                fy = torch.where(sel, res.state.y[:, h0:], torch.zeros_like(f0))
+                fy = torch.where(sel, res.state.y[:, h0 : h0 + m], torch.zeros_like(f0))
                 f_new.scatter_(1, order, fy)
                 fe.scatter_(1, order, fy.clamp_min(0.0))
                 nz = torch.where(sel[..., None], nr, torch.zeros_like(nr))

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from ..model import quaternion as quat
+from ..model.obstacles import Cylinders, closest_on_segments, signed_distance
 from ..model.rod import ElementDerivatives, TangentTerms, element_displacements
 from .banded import BandedJacobian
 
@@ -66,6 +67,11 @@ class RodProblem:
         contact_rho: (B,): penalty ρ, units of F_ref/L.
         contact_frozen: (B, m) bool or None: if given, the engaged branch of each contact row is
             fixed to it (a smooth problem), instead of following the sign of λ − ρc.
+        contact_geometry: (B, m, 10) or None: if given, every slot is put on the exact geometry of
+            the shape at each evaluation (:meth:`on_shape`; the active-set finish): per slot the
+            axis point (3), axis (3), radius and half length of its inflated cylinder, its
+            candidate (node c < n, segment n + e, as contact._candidates; −1 and −2 a stiffness
+            slot, −3 an unused slot) and the slot a stiffness slot belongs to.
 
     With contacts the global unknowns y gain the contact force magnitudes f (B, m) (after μ for
     ``kkt``), and the global rows gain one per contact, (f − max(0, λ − ρc))/ρ = 0 with
@@ -87,6 +93,7 @@ class RodProblem:
     contact_multipliers: Tensor | None = None
     contact_rho: Tensor | None = None
     contact_frozen: Tensor | None = None
+    contact_geometry: Tensor | None = None
 
     @property
     def element_length(self) -> float:
@@ -149,6 +156,7 @@ class RodProblem:
 
     def residual_and_energy(self, state: State) -> tuple[Tensor, Tensor, Tensor]:
         """(Fn, Ft, E_t) from one evaluation of the element terms (the merit of the energy mode)."""
+        self, _ = self.on_shape(state.q)
         forces = self.element_forces(state)
         tt = TangentTerms(state.q, self.element_length, self.stiffness, forces, self.rest_curvature, False)
         rel = tt.omega if self.rest_curvature is None else tt.omega - self.rest_curvature
@@ -165,6 +173,7 @@ class RodProblem:
         if self.formulation == "paper":
             return self._evaluate_paper(state, jacobian)
         q = state.q
+        self, geometry = self.on_shape(q)
         B, n = q.shape[0], self.n
         tt = TangentTerms(
             q, self.element_length, self.stiffness, self.element_forces(state), self.rest_curvature, jacobian
@@ -192,6 +201,8 @@ class RodProblem:
             Jc = self._contact_jacobian(tt)  # (B, n, m, 3)
             m, h0 = self.n_contacts, self.n_tip
             _, slope = self._contact_force_and_slope(tt.d)
+            if geometry is not None:
+                Jc, slope = self._stiffness_slots(state, tt, geometry, Jc, slope)
             Jt = torch.cat((Jt, slope[:, None, :, None] * Jc), dim=2)
             Jy = torch.cat((Jy, -Jc.mT), dim=3)  # ∂Fn/∂f = −(∂(n·r_c)/∂δ)ᵀ: the force's generalized force
             Jty = torch.cat(
@@ -202,6 +213,86 @@ class RodProblem:
                 dim=1,
             )
         return Fn, Ft, BandedJacobian(Jl, Jd, Ju, Jy, Jt, Jty)
+
+    def on_shape(self, q: Tensor) -> tuple[RodProblem, tuple | None]:
+        """With ``contact_geometry``: the problem with every slot on the exact geometry of the shape
+        q (the candidate's point — a node, or the point of its segment closest to the cylinder, t
+        recomputed — the outward normal there and the tangent plane through its surface point, so
+        that the row's c is the signed distance φ and its Jacobian n·∂r_c/∂δ at fixed t, the
+        envelope theorem), and per slot (v = a × n, ρ the distance from the axis, v·d_e, kind: 1 a
+        node or segment end on the mantle, 2 a segment's interior point there, 0 elsewhere, its
+        element e). Without: (self, None). The compiled finish's assembly.exact_planes."""
+        G = self.contact_geometry
+        if G is None:
+            return self, None
+        B, m, _ = G.shape
+        n = self.n
+        d = element_displacements(q, self.element_length)
+        pos = torch.cat((torch.zeros_like(d[:, :1]), d.cumsum(1)), dim=1)
+        cand = G[..., 8].round().long()
+        real = cand >= 0
+        c = cand.clamp_min(0)
+        seg = c >= n
+        e = torch.where(seg, c - n, c)
+        a = pos.gather(1, e[..., None].expand(-1, -1, 3))
+        b = pos.gather(1, (e + 1)[..., None].expand(-1, -1, 3))
+        one = lambda x: x.reshape(B * m, 1, *x.shape[2:])  # noqa: E731  (each slot its own cylinder)
+        cyl = Cylinders._derived(one(G[..., 0:3]), one(G[..., 3:6]), one(G[..., 6]), one(G[..., 7]),
+                                 torch.ones(B * m, 1, dtype=torch.bool, device=q.device))  # fmt: skip
+        t = closest_on_segments(cyl, one(a), one(b)).reshape(B, m)
+        t = torch.where(seg, t, torch.ones_like(t))
+        de = b - a
+        x = a + t[..., None] * de
+        phi, nrm = signed_distance(cyl, one(x))
+        phi, nrm = phi.reshape(B, m), nrm.reshape(B, m, 3)
+        el = torch.arange(n, device=q.device)
+        W = torch.where(el == e[..., None], t[..., None], (el < e[..., None]).to(t.dtype))
+        h = (nrm * x).sum(-1) - phi
+        A = G[..., 3:6]
+        v = torch.linalg.cross(A, nrm)
+        ax = ((x - G[..., 0:3]) * A).sum(-1)
+        lateral = (ax.abs() < G[..., 7]) & ((nrm * A).sum(-1).abs() < 1e-9)
+        interior = seg & (t > 0) & (t < 1)
+        kind = torch.where(lateral, torch.where(interior, 2.0, 1.0), 0.0).to(t.dtype)
+        sub = dataclasses.replace(
+            self,
+            contact_weights=torch.where(real[..., None], W, torch.zeros_like(W)),
+            contact_normals=torch.where(real[..., None], nrm, torch.zeros_like(nrm)),
+            contact_offsets=torch.where(real, h, torch.zeros_like(h)),
+        )
+        return sub, (v, phi + G[..., 6], (v * de).sum(-1), kind, e)
+
+    def _stiffness_slots(self, state: State, tt: TangentTerms, geometry: tuple, Jc: Tensor, slope: Tensor):
+        """Jc and slopes of the stiffness slots (compiled: assembly.stiffness_rows). A force f·n(r_c)
+        on the mantle turns with its point, ∂n/∂r = v vᵀ/ρ: the node rows gain −(f/ρ)·u uᵀ with
+        u = ∂(v·r_c)/∂δ; a segment's closest point also slides (t with n·d_e = 0), which adds
+        f ρ/(v·d_e)²·z zᵀ with z = ∂(n·d_e)/∂δ + (v·d_e/ρ)·u. Each rank-one κ·z zᵀ is a slot with
+        no force and a zero row, Jacobian row (κ/ρ_p)·z and column −zᵀ: the step's elimination of
+        its unknown puts κ·z zᵀ into the node block, which the banded block cannot hold."""
+        v, rho, vd, kind, e = geometry
+        G = self.contact_geometry
+        B, m, _ = G.shape
+        n = self.n
+        cand = G[..., 8].round().long()
+        ref = G[..., 9].round().long().clamp(0, m - 1)
+        aux = (cand < 0) & (cand > -3)
+        take = lambda x: x.gather(1, ref)  # noqa: E731
+        take3 = lambda x: x.gather(1, ref[..., None].expand(-1, -1, x.shape[-1]))  # noqa: E731
+        f = take(state.y[:, self.n_tip :])
+        k_r, rho_r, vd_r, e_r = take(kind), take(rho), take(vd), take(e)
+        safe = torch.where(vd_r != 0, vd_r, torch.ones_like(vd_r))
+        kappa = torch.where((cand == -1) & (k_r > 0), -f / rho_r, torch.zeros_like(f))
+        kappa = torch.where((cand == -2) & (k_r == 2) & (vd_r != 0), f * rho_r / (safe * safe), kappa)
+        cu = torch.where(cand == -1, torch.ones_like(f), vd_r / rho_r)
+        own = ((cand == -2)[..., None] & (torch.arange(n, device=f.device) == e_r[..., None])).to(f.dtype)
+        V = (cu[..., None] * take3(self.contact_weights))[..., None] * take3(v)[:, :, None, :]
+        V = V + own[..., None] * take3(self.contact_normals)[:, :, None, :]  # (B, m, n, 3) per element
+        nDb = torch.einsum("bcek,bekj->becj", V, tt.Db)
+        nDa = torch.einsum("bcek,bekj->becj", V, tt.Da)
+        Jz = nDb + torch.cat((nDa[:, 1:], torch.zeros_like(nDa[:, :1])), dim=1)
+        keep = aux & (kappa != 0)
+        Jc = torch.where(aux[:, None, :, None], torch.where(keep[:, None, :, None], Jz, torch.zeros_like(Jz)), Jc)
+        return Jc, torch.where(aux, kappa * self._inv_rho(), slope)
 
     def _inv_rho(self) -> Tensor:
         return (1.0 / self.contact_rho)[:, None]
@@ -257,7 +348,11 @@ class RodProblem:
             Fn = torch.cat((Fn[:, :-1], Fn[:, -1:] - v[:, None]), dim=1)
         Ft = tt.d.sum(1) - self.target if self.formulation == "kkt" else q.new_zeros(q.shape[0], 0)
         if self.n_contacts:
-            Ft = torch.cat((Ft, self._contact_rows(state, tt.d)), dim=1)
+            rows = self._contact_rows(state, tt.d)
+            if self.contact_geometry is not None:  # the stiffness slots' rows are zero (_stiffness_slots)
+                cand = self.contact_geometry[..., 8]
+                rows = torch.where((cand < 0) & (cand > -3), torch.zeros_like(rows), rows)
+            Ft = torch.cat((Ft, rows), dim=1)
         return Fn, Ft
 
     def _evaluate_paper(self, state: State, jacobian: bool):
