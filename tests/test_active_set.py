@@ -49,19 +49,17 @@ def test_contact_config_method_is_checked():
 
 
 @pytest.mark.parametrize("backend", SLOW_ON_TORCH)
-def test_from_its_own_answer_the_solve_takes_a_median_of_two_iterations(touching, backend):
-    """The answer holds each contact on its plane with the forces it reports per candidate; a
-    solve started from it (init=) puts the planes at the new contact points and is done in a
-    median of two LM iterations (to 1e-11). A segment contact's point moves along its segment in
-    the new solve, which costs some samples more (the loop's tail, docs/model.md)."""
+def test_its_own_answer_comes_back_unchanged_without_an_iteration(touching, backend):
+    """The answer holds each contact on the exact surface with the forces it reports, at its exact
+    contact points: a solve started from it (init=) finds it balanced before iterating and returns
+    it as it is (on tangent planes put at the previous shape's points it took a median of two LM
+    iterations and moved by up to 0.44 mm)."""
     P, sol = touching
     again = tc.solve(ROBOT, P, obstacles=[E31], init=sol, backend=backend, config=ACTIVE)
     assert bool(again.converged.all())
-    assert again.iterations.double().median() <= 2, again.iterations
-    near = again.iterations <= 2
-    assert near.double().mean() >= 0.6, again.iterations
-    # the segment contacts' points re-centred: the answers agree to 0.44 mm (measured), not exactly
-    torch.testing.assert_close(again.positions[near], sol.positions[near], rtol=0, atol=1.0)  # mm
+    assert (again.iterations == 0).all(), again.iterations
+    torch.testing.assert_close(again.positions, sol.positions, rtol=0, atol=1e-6)  # mm
+    torch.testing.assert_close(again.contact_forces, sol.contact_forces, rtol=0, atol=1e-9)  # N
 
 
 def test_a_neighbour_start_converges_in_a_few_iterations(touching):
@@ -76,9 +74,10 @@ def test_a_neighbour_start_converges_in_a_few_iterations(touching):
     new = tc.solve(ROBOT, P2[ok], obstacles=[E31], init=sol.index(ok), config=ACTIVE)
     old = tc.solve(ROBOT, P2[ok], obstacles=[E31], init=sol.index(ok), config=TABLE2)
     assert new.converged.double().mean() >= 0.95
-    # B = 1024 on the obstacle benchmark: a median of 4 against Table 2's 7–8; these 37: 6
-    assert new.iterations.double().median() <= 7
+    # on tangent planes these took a median of 6 (the obstacle benchmark's B = 1024: 4, Table 2's 7–8)
+    assert new.iterations.double().median() <= 5, new.iterations
     assert new.iterations.double().median() < old.iterations.double().median()
+    assert new.iterations.double().mean() < old.iterations.double().mean()
 
 
 @pytest.mark.parametrize("backend", SLOW_ON_TORCH)
@@ -161,3 +160,83 @@ def test_table2_stays_available_and_reproduce_uses_it():
     assert bool(a.converged.all()) and bool(b.converged.all())
     # the same answers to the acceptance: a segment contact's point is re-centred by the finish
     torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=1.0)  # mm
+
+
+def _exact_problem(n=6, seed=0):
+    """A kkt problem of n elements, a random shape and two exact contact slots on one cylinder: node
+    3 and the interior point of segment 3 (the cylinder put 0.01 L beyond that point)."""
+    from torchcont.model import rod
+    from torchcont.solver.residuals import RodProblem, State
+
+    g = torch.Generator().manual_seed(seed)
+    q = torch.zeros(1, n + 1, 4, dtype=torch.float64)
+    q[..., 0] = 1
+    q[:, 1:] += 0.3 * torch.randn(1, n, 4, generator=g, dtype=torch.float64)
+    q = q / q.norm(dim=-1, keepdim=True)
+    q[:, 0] = torch.tensor([1.0, 0, 0, 0])
+    pos = rod.positions(q, 1.0 / n, torch.zeros(3, dtype=torch.float64))[0]
+    axis = torch.tensor([0.3, 1.0, 0.2], dtype=torch.float64)
+    axis = axis / axis.norm()
+    d3 = pos[4] - pos[3]
+    side = torch.linalg.cross(axis, d3)
+    point = 0.5 * (pos[3] + pos[4]) + 0.06 * side / side.norm()
+    cyl = Cylinders.from_obstacles([tc.Cylinder(tuple(point.tolist()), tuple(axis.tolist()), 0.05)], batch=1)
+    m = 2
+    f64 = dict(dtype=torch.float64)
+    problem = RodProblem(
+        "kkt", n, torch.tensor([[0.5, 0.6, 0.4]], **f64), 0.3 * torch.randn(1, n, 3, generator=g, **f64),
+        target=torch.zeros(1, 3, **f64), contact_weights=torch.zeros(1, m, n, **f64),
+        contact_normals=torch.zeros(1, m, 3, **f64), contact_offsets=torch.zeros(1, m, **f64),
+        contact_multipliers=torch.tensor([[0.2, 0.3]], **f64), contact_rho=torch.tensor([1e4], **f64),
+    )  # fmt: skip
+    order = torch.tensor([[2, n + 3]])  # obstacle 0: node 3, segment 3
+    problem = active_set.exact_slots(problem, cyl, order, torch.ones(1, m, dtype=torch.bool), n)
+    mu = 0.1 * torch.randn(1, 3, generator=g, **f64)
+    y = torch.cat((mu, torch.tensor([[0.25, 0.35]], **f64), torch.zeros(1, 2 * m, **f64)), 1)
+    return problem, State(q, y)
+
+
+def _fd_node_rows(problem, state, eps=1e-6):
+    """∂Fn/∂δ (3n, 3n) by central differences in the chart q_j ⊗ Exp(δ_j)."""
+    n = problem.n
+    out = torch.zeros(3 * n, 3 * n, dtype=torch.float64)
+    for j in range(n):
+        for k in range(3):
+            dx = torch.zeros(1, n, 3, dtype=torch.float64)
+            dx[0, j, k] = eps
+            zero = torch.zeros_like(state.y)
+            one = torch.ones(1, dtype=torch.float64)
+            Fp = problem.evaluate(problem.retract(state, dx, zero, one), jacobian=False)[0]
+            Fm = problem.evaluate(problem.retract(state, -dx, zero, one), jacobian=False)[0]
+            out[:, 3 * j + k] = ((Fp - Fm) / (2 * eps)).flatten()
+    return out
+
+
+def test_exact_rows_carry_the_geometric_stiffness_of_the_turning_normal_and_the_sliding_point():
+    """The node rows' dependence on the contact geometry (the normal that turns with the contact
+    point, a segment's closest point that slides) is the stiffness slots' Σ κ·z zᵀ, against finite
+    differences of the exact rows minus those of the same planes held fixed; the contact rows'
+    Jacobian is n·∂r_c/∂δ (the envelope theorem)."""
+    problem, state = _exact_problem()
+    n, m = problem.n, 2
+    at, geometry = problem.on_shape(state.q)
+    assert geometry[3][0, :m].tolist() == [1.0, 2.0]  # a node, a segment's interior point, on the mantle
+    fixed = dataclasses.replace(at, contact_geometry=None)
+    G = _fd_node_rows(problem, state) - _fd_node_rows(fixed, state)
+    _, Ft, J = problem.evaluate(state)
+    rho = float(problem.contact_rho)
+    Jt, Jy = J.Jt[0, :, 3:], J.Jy[0, :, :, 3:]  # (n, slots, 3), (n, 3, slots): contact rows and columns
+    K = sum(-rho * torch.outer(Jy[:, :, a].flatten(), Jt[:, a].flatten()) for a in range(m, 3 * m))
+    assert float(G.abs().max()) > 1e-3  # the geometry matters here
+    torch.testing.assert_close(K, G, rtol=0, atol=1e-7)
+    assert (Ft[0, 3 + m :] == 0).all()  # the stiffness slots' rows
+    # the contact rows: φ + (f − λ)/ρ, their Jacobian against finite differences
+    eps = 1e-6
+    for j in range(n):
+        for k in range(3):
+            dx = torch.zeros(1, n, 3, dtype=torch.float64)
+            dx[0, j, k] = eps
+            zero, one = torch.zeros_like(state.y), torch.ones(1, dtype=torch.float64)
+            Fp = problem.evaluate(problem.retract(state, dx, zero, one), jacobian=False)[1][0, 3 : 3 + m]
+            Fm = problem.evaluate(problem.retract(state, -dx, zero, one), jacobian=False)[1][0, 3 : 3 + m]
+            torch.testing.assert_close(Jt[j, :m, k], (Fp - Fm) / (2 * eps), rtol=0, atol=1e-8)

@@ -36,7 +36,7 @@ from ..model import rod
 from ..model.obstacles import Cylinders
 from .config import ContactConfig, LMConfig
 from .contact import ContactResult, _running_candidates, effective_force_tol, inner_configs, slot_rows
-from .lm import LMResult, levenberg_marquardt, merit
+from .lm import LMResult, levenberg_marquardt
 from .residuals import RodProblem, State
 from .status import Status
 
