@@ -1,6 +1,7 @@
 """The active-set finishing method of the contact solve (:mod:`torchcont.solver.active_set`), one
-sample per thread (numba): the contacts of the active set as equality rows on their tangent planes,
-the set updated by the sign of the forces and by the penetrating candidates, in one call."""
+sample per thread (numba): the contacts of the active set as equality rows on the exact geometry
+(assembly.exact_planes, with the stiffness slots of assembly.stiffness_rows), the set updated by the
+sign of the forces and by the penetrating candidates, in one call."""
 
 from __future__ import annotations
 

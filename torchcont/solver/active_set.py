@@ -1,4 +1,4 @@
-"""The contact solve's finishing method: a primal-dual active set on the tangent planes (issue #24).
+"""The contact solve's finishing method: a primal-dual active set on the exact geometry (issue #24).
 
 Table 2's loop (:mod:`torchcont.solver.contact`) closes each contact by an outer multiplier
 iteration with a growing penalty ρ, which costs outer iterations even from a start that is already
@@ -6,18 +6,22 @@ in contact. The finish takes a start with a contact set and forces — a previou
 passed as ``init=``, a network's proposal, or the state after Table 2's first outer iterations on a
 cold start (globalisation) — and iterates:
 
-* every contact of the active set is an equality row on its tangent plane, (f − λ)/ρ + c = 0 with
-  c = n·r_c − h the distance to the plane and λ the last force (a proximal term: at the answer
-  f = λ and c = 0), its force f a free unknown of the LM solve next to the tip multiplier (solved to the LM
-  tolerance; a stall below ``stall_tol`` counts, as in Table 2's inner solves);
+* every contact of the active set is an equality row (f − λ)/ρ + φ = 0 with φ the signed distance
+  of its candidate (a node, or the point of its segment closest to the cylinder) and λ the last
+  force (a proximal term), its force f a free unknown of the LM solve next to the tip multiplier
+  (solved to the LM tolerance; a stall below ``stall_tol`` counts, as in Table 2's inner solves),
+  acting at the candidate's current point along the normal there: point, normal and plane are
+  recomputed at every evaluation (RodProblem.on_shape), with the geometric stiffness of the
+  turning normal and of the sliding point as stiffness slots (RodProblem._stiffness_slots);
 * after each solve the set changes by the primal-dual active-set rule: a contact whose force pulls
   leaves it, a candidate (node or segment point) that penetrates by more than ``FINISH_JOIN`` ×
   ``penetration_tol`` joins it, a segment contact whose point reached an end of its segment hands
   its force to that node; the planes follow the contact points;
 * it is done under Table 2's acceptance: the solve converged, nothing penetrates by more than
   ``penetration_tol``, no contact with force farther than ``gap_tol`` from the surface, no force
-  that pulls by more than ``force_tol``. The forces reported are those of the last solve on its
-  planes, which the returned shape balances exactly.
+  that pulls by more than ``force_tol``. The forces reported are those of the last solve at the
+  returned shape's exact contact points, which it balances exactly; a start that balances its
+  forces already (a previous answer) is returned without an iteration.
 
 A sample that the finish does not bring home within ``ContactConfig.finish_iterations`` solves
 goes on with Table 2's loop (from the start it was given), so the method keeps the loop's
