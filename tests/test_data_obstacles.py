@@ -227,3 +227,57 @@ def test_cli_obstacles_and_info_contact_share(tmp_path, capsys):
     assert cli.run(p.parse_args(args + ["--out", str(tmp_path / "x"), "--scenes", "2"])) == 2
     assert "--scenes needs --obstacles" in capsys.readouterr().err
     assert cli.run(p.parse_args(args + ["--out", str(tmp_path / "y"), "--obstacles", "-1"])) == 2
+
+
+def test_a_given_scene_is_every_samples_obstacles_and_the_cli_reads_it(tmp_path, capsys):
+    e31, side = tc.Cylinder.preset("paper-e3.1"), tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0, 400.0)
+    cfg = ObstacleConfig(max_count=3, scenes=1, cylinders=(e31, (-250.0, 0.0, -700.0, 0.0, 2.0, 0.0, 60.0, 400.0)))
+    assert cfg.cylinders[1] == (-250.0, 0.0, -700.0, 0.0, 1.0, 0.0, 60.0, 400.0)  # validated, axis normalised
+    assert ObstacleConfig.from_dict(json.loads(json.dumps(cfg.__dict__))) == cfg
+    sc = scenes(ROBOT, cfg, N_EL)
+    want = tc.Cylinders.from_obstacles([e31, side], 1)
+    assert sc["mask"].tolist() == [[True, True, False]]  # the third slot stays empty
+    assert torch.equal(sc["point"][:, :2], want.point) and torch.equal(sc["direction"][:, :2], want.direction)
+    assert sc["length"][0, 0] == float("inf") and sc["length"][0, 1] == 400.0
+    generate(tmp_path / "a", ROBOT, samples=6, n_elements=N_EL, seed=3, chunk=6, progress=False, obstacles=cfg)
+    T = TorchcontDataset(tmp_path / "a").tensors
+    for f in FIELDS:
+        assert torch.equal(T[f"obstacles.{f}"], sc[f].expand_as(T[f"obstacles.{f}"]))
+    assert not inside_reference(*[T[f"obstacles.{f}"] for f in FIELDS], T["targets"], 0.5 * ROBOT.diameter).any()
+    # drawn scenes keep the identity (and the hash) they had before the field existed
+    from torchcont.data.generate import identity
+    from torchcont.data.sampling import SamplingConfig
+
+    drawn = identity(ROBOT, 6, N_EL, 0, 6, SamplingConfig(), tc.LMConfig(), ObstacleConfig(scenes=2))
+    given = identity(ROBOT, 6, N_EL, 0, 6, SamplingConfig(), tc.LMConfig(), cfg)
+    assert "cylinders" not in drawn["obstacles"] and len(given["obstacles"]["cylinders"]) == 2
+    for bad, match in (
+        (dict(max_count=1, scenes=1, cylinders=(e31, e31)), "more than max_count=1"),
+        (dict(max_count=1, cylinders=(e31,)), "needs scenes=1"),
+        (dict(max_count=1, scenes=1, cylinders=((0.0, 0.0, 1.0),)), r"\(px, py, pz, dx, dy, dz, radius, length\)"),
+        (dict(max_count=1, scenes=1, cylinders=((0.0, 0.0, 0.0, 0.0, 0.0, 1.0, -5.0, None),)), "radius"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            ObstacleConfig(**bad)
+    # the CLI: --scene FILE.json
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps([{"point": [0.0, 0.0, -377.9], "direction": [0.0, 1.0, 1.42], "radius": 70.0}]))
+    p = _parser()
+    args = ["dataset", "generate", "--samples", "4", "--elements", "6", "--chunk", "4", "--no-progress"]
+    assert cli.run(p.parse_args(args + ["--out", str(tmp_path / "c"), "--obstacles", "1", "--scene", str(scene)])) == 0
+    ds = TorchcontDataset(tmp_path / "c")
+    assert ds.obstacle_config.cylinders == ObstacleConfig(max_count=1, scenes=1, cylinders=(e31,)).cylinders
+    capsys.readouterr()
+    for extra, match in (
+        (["--scene", str(scene)], "--scene needs --obstacles"),
+        (["--obstacles", "1", "--scenes", "2", "--scene", str(scene)], "and no --scenes"),
+        (["--obstacles", "1", "--scene", str(tmp_path / "none.json")], "No such file"),
+    ):
+        assert cli.run(p.parse_args(args + ["--out", str(tmp_path / "x")] + extra)) == 2
+        err = capsys.readouterr().err
+        assert match in err and err.count("\n") == 1
+    bad = args + ["--out", str(tmp_path / "x"), "--obstacles", "1", "--scene", str(scene)]
+    for text, match in (("{", "not JSON"), ('[{"point": [0, 0]}]', "must be an object"), ("[]", "non-empty")):
+        scene.write_text(text)
+        assert cli.run(p.parse_args(bad)) == 2
+        assert match in capsys.readouterr().err

@@ -254,3 +254,35 @@ def test_learned_contact_start_is_a_free_start_a_solution_warm_rho(tmp_path, mon
     again = tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init=sol, config=config)
     assert seen[0] == (True, 300.0, 2.0)
     assert again.converged.all() and sol.converged.all()
+
+
+def test_scene_checkpoint_is_used_only_in_its_scene(tmp_path, monkeypatch):
+    e31 = tc.Cylinder.preset("paper-e3.1")
+    key = ws.scene_key([e31])
+    # the key: the same cylinders in another order, with a flipped axis or another point of an
+    # infinite axis, per sample or given once; not another scene, and None when samples differ
+    same = tc.Cylinder((0.0, 100.0, -235.9), (0.0, -1.0, -1.42), 70.0)
+    assert ws.scene_key([same]) == key and ws.scene_key(tc.Cylinders.from_obstacles([e31], 4)) == key
+    assert ws.scene_key([BLOCK, SIDE]) == ws.scene_key([SIDE, BLOCK]) != ws.scene_key([BLOCK])
+    assert ws.scene_key([tc.Cylinder(e31.point, e31.direction, 71.0)]) != key
+    c = tc.Cylinders.from_obstacles([BLOCK, SIDE], 3)
+    assert ws.scene_key(c) == ws.scene_key([BLOCK, SIDE])
+    c.mask[1, 1] = False
+    assert ws.scene_key(c) is None and ws.scene_key([]) is None
+    # the lookup: the scene network for its scene (before a general one), never for another
+    scene_net = tiny(K=1, n=20, seed=1)
+    scene_net.save(tmp_path / "warmstart_scene.pt", {"scene": {"key": key}})
+    with pytest.raises(ValueError, match="for another obstacle scene"):
+        ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1, scene=ws.scene_key([BLOCK]))
+    with pytest.raises(ValueError, match="for another obstacle scene"):
+        ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1)
+    tiny(K=3).save(tmp_path / "warmstart_k3.pt")
+    assert ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1, scene=key) == tmp_path / "warmstart_scene.pt"
+    assert ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1, scene=ws.scene_key([BLOCK])).name == "warmstart_k3.pt"
+    assert ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1).name == "warmstart_k3.pt"
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    start = ws.learned_contact_start(ROBOT, P, 20, [same])
+    q, f, _ = scene_net.predict(P, [same])
+    assert torch.equal(start.quaternions, q) and torch.equal(start.tip_force, f)
+    other = ws.learned_contact_start(ROBOT, P, 20, [BLOCK])
+    assert torch.equal(other.quaternions, tiny(K=3).predict(P, [BLOCK])[0])

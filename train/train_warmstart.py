@@ -484,8 +484,11 @@ def main(argv=None) -> int:
             f"{slots} (ObstacleConfig.max_count; 0: free space)"
         )
     if slots:
-        if obstacle_cfg.scenes:
-            raise SystemExit("train_warmstart: obstacle networks are trained on per-sample obstacles (scenes = 0)")
+        if obstacle_cfg.scenes and not obstacle_cfg.cylinders:
+            raise SystemExit(
+                "train_warmstart: obstacle networks are trained on per-sample obstacles (scenes = 0) or on one "
+                "given scene (torchcont dataset generate --scene FILE)"
+            )
         fields += tuple(f"obstacles.{f}" for f in OBSTACLE_FIELDS) + ("contact_multipliers",)
         missing = [k for k in ("multipliers", "penetration") if k not in cfg["loss_weights"]]
         if missing:
@@ -538,6 +541,8 @@ def main(argv=None) -> int:
         "obstacles": ident.get("obstacles"),
         "robot_to_dict": robot.to_dict(),
     }
+    if slots and obstacle_cfg.cylinders:  # scene-specific: find_checkpoint uses it for this scene only
+        meta["scene"] = {"key": ws.scene_key(ds.cylinders(slice(0, 1))), "cylinders": ident["obstacles"]["cylinders"]}
     out = Path(cfg["out"])
     out = out if out.is_absolute() else ROOT / out
     net.save(out, meta)

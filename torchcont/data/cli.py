@@ -4,7 +4,7 @@ The lead's ``torchcont/cli.py`` calls :func:`add_parser` on its subparsers and d
 ``args.command == "dataset"`` to :func:`run`.
 
     torchcont dataset generate --out DIR --samples N [--elements 20] [--seed 0] [--shard i/N] [--chunk 4096]
-                               [--obstacles K [--scenes S] [--scene-seed 0]]
+                               [--obstacles K [--scenes S] [--scene-seed 0] | --scene FILE.json]
     torchcont dataset info DIR [--json]
 
 Under ``torchrun`` without ``--shard``, each rank writes shard RANK/WORLD_SIZE of the same directory.
@@ -59,6 +59,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="with --obstacles: S fixed obstacle scenes shared by all samples (default 0: obstacles per sample)",
     )
     g.add_argument("--scene-seed", type=int, default=0, help="seed of the fixed scenes (default 0)")
+    g.add_argument(
+        "--scene",
+        metavar="JSON",
+        help="with --obstacles K: one fixed scene, a JSON list of up to K cylinders "
+        '{"point": [x, y, z], "direction": [dx, dy, dz], "radius": r, "length": l or null} (mm)',
+    )
     g.add_argument("--device", default=None, help="cpu or cuda (default cpu; under torchrun cuda:LOCAL_RANK if any)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -92,6 +98,32 @@ def _device(arg, env) -> str:
     return "cpu"
 
 
+def _scene_file(path: str) -> tuple:
+    """The cylinders of a ``--scene`` JSON file as ObstacleConfig.cylinders rows."""
+    try:
+        items = json.loads(open(path, encoding="utf-8").read())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--scene {path}: not JSON ({exc})") from None
+    if not isinstance(items, list) or not items:
+        raise ValueError(f"--scene {path}: expected a non-empty JSON list of cylinders, got {type(items).__name__}")
+    rows = []
+    for i, c in enumerate(items):
+        if (
+            not isinstance(c, dict)
+            or not {"point", "direction", "radius"} <= set(c)
+            or set(c) - {"point", "direction", "radius", "length"}
+        ):
+            raise ValueError(
+                f"--scene {path}: cylinder {i} must be an object with point, direction, radius and optional length, "
+                f"got {c!r}"
+            )
+        p, d = c["point"], c["direction"]
+        if not (isinstance(p, list) and len(p) == 3 and isinstance(d, list) and len(d) == 3):
+            raise ValueError(f"--scene {path}: cylinder {i}: point and direction must be lists of 3 numbers")
+        rows.append((*p, *d, c["radius"], c.get("length")))
+    return tuple(rows)
+
+
 def _generate(args) -> int:
     import os
 
@@ -116,11 +148,16 @@ def _generate(args) -> int:
             raise ValueError(f"--obstacles must be ≥ 0, got {args.obstacles}")
         if args.obstacles == 0 and args.scenes:
             raise ValueError("--scenes needs --obstacles K ≥ 1")
-        obstacles = (
-            ObstacleConfig(max_count=args.obstacles, scenes=args.scenes, scene_seed=args.scene_seed)
-            if args.obstacles
-            else None
-        )
+        if args.scene and (args.obstacles == 0 or args.scenes):
+            raise ValueError("--scene needs --obstacles K ≥ 1 and no --scenes")
+        if args.scene:
+            obstacles = ObstacleConfig(max_count=args.obstacles, scenes=1, cylinders=_scene_file(args.scene))
+        else:
+            obstacles = (
+                ObstacleConfig(max_count=args.obstacles, scenes=args.scenes, scene_seed=args.scene_seed)
+                if args.obstacles
+                else None
+            )
         device = str(_io.device(_device(args.device, os.environ)))
     except (ValueError, TypeError, OSError) as exc:
         return _err(str(exc), 2)

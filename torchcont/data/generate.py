@@ -138,6 +138,8 @@ def identity(
         "obstacles": None if obstacles is None else dataclasses.asdict(obstacles),
         "torchcont_version": __version__,
     }
+    if obstacles is not None and not obstacles.cylinders:
+        del ident["obstacles"]["cylinders"]  # drawn scenes: the identity (and hash) of the datasets before the field
     return json.loads(json.dumps(ident))
 
 

@@ -14,6 +14,8 @@ Two layouts (:class:`ObstacleConfig`):
   targets, share the scenes), each blocking the free solution of a reference target (same rules,
   the reference targets drawn with margin 0.3). Every sample picks a scene uniformly; its target is
   redrawn while it lies inside an inflated cylinder of that scene.
+* ``cylinders`` given (with ``scenes = 1``): the one scene is those cylinders, as given (a known lab
+  layout, e.g. the paper's Experiment 3; the data of a scene-specific warm start).
 
 A placement is accepted if the cylinder inflated by the robot's radius d/2 plus ``clearance_mm``
 (radius + pad, length + 2·pad) contains neither the base, a point 0.05 L down the base's axis, nor
@@ -34,7 +36,7 @@ import dataclasses
 import torch
 from torch import Tensor
 
-from ..model.obstacles import Cylinders, signed_distance
+from ..model.obstacles import Cylinder, Cylinders, signed_distance
 from ..model.quaternion import tangent
 from ..model.robot import Robot
 from ..solver.api import solve
@@ -76,6 +78,9 @@ class ObstacleConfig(CylinderSampling):
         tries: candidates per slot.
         scenes: 0: obstacles per sample; S > 0: S fixed scenes shared by all samples.
         scene_seed: seed of the scenes (independent of the dataset seed).
+        cylinders: () (scenes are drawn), or the one fixed scene (needs ``scenes = 1``): up to
+            ``max_count`` cylinders, each (px, py, pz, dx, dy, dz, radius, length) in mm, length
+            None for an infinite cylinder (see :func:`scene_cylinders`).
 
     Example:
         >>> ObstacleConfig(max_count=2).max_count
@@ -84,6 +89,7 @@ class ObstacleConfig(CylinderSampling):
 
     scenes: int = 0
     scene_seed: int = 0
+    cylinders: tuple = ()
 
     def __post_init__(self) -> None:
         check_sampling(self, min_slots=1)
@@ -91,11 +97,37 @@ class ObstacleConfig(CylinderSampling):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"ObstacleConfig.{name} must be an integer ≥ 0, got {v!r}")
+        if self.cylinders:
+            if self.scenes != 1:
+                raise ValueError(f"ObstacleConfig.cylinders is one fixed scene: it needs scenes=1, got {self.scenes}")
+            if len(self.cylinders) > self.max_count:
+                count, K = len(self.cylinders), self.max_count
+                raise ValueError(f"ObstacleConfig.cylinders has {count} cylinders, more than max_count={K}")
+            object.__setattr__(self, "cylinders", tuple(_cylinder_row(c) for c in self.cylinders))
 
     @classmethod
     def from_dict(cls, d: dict) -> ObstacleConfig:
         """Inverse of ``dataclasses.asdict`` after a JSON round trip (lists back to tuples)."""
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+
+def _cylinder_row(c) -> tuple:
+    """One fixed-scene cylinder as (px, py, pz, dx, dy, dz, radius, length or None), validated by
+    :class:`torchcont.Cylinder` (a Cylinder itself is accepted too)."""
+    if isinstance(c, Cylinder):
+        cyl = c
+    else:
+        if not isinstance(c, (list, tuple)) or len(c) != 8:
+            raise ValueError(
+                f"ObstacleConfig.cylinders: each cylinder must be (px, py, pz, dx, dy, dz, radius, length), got {c!r}"
+            )
+        cyl = Cylinder(tuple(c[:3]), tuple(c[3:6]), c[6], c[7])
+    return (*cyl.point, *cyl.direction, cyl.radius, cyl.length)
+
+
+def scene_cylinders(cfg: ObstacleConfig) -> list[Cylinder]:
+    """The fixed scene of ``cfg.cylinders`` as :class:`torchcont.Cylinder` objects (empty if none)."""
+    return [Cylinder(tuple(c[:3]), tuple(c[3:6]), c[6], c[7]) for c in cfg.cylinders]
 
 
 def check_sampling(cfg, min_slots: int = 0) -> None:
@@ -281,6 +313,14 @@ def scenes(robot: Robot, cfg: ObstacleConfig, n_elements: int) -> dict[str, Tens
     """
     if cfg.scenes < 1:
         raise ValueError(f"scenes needs ObstacleConfig.scenes ≥ 1, got {cfg.scenes}")
+    if cfg.cylinders:  # the one given scene, padded to max_count slots
+        out = empty_slots(1, cfg.max_count)
+        given = Cylinders.from_obstacles(scene_cylinders(cfg), batch=1)
+        C = given.count
+        out["point"][:, :C], out["direction"][:, :C], out["radius"][:, :C] = given.point, given.direction, given.radius
+        out["length"][:, :C] = 2 * given.half_length
+        out["mask"][:, :C] = True
+        return out
     gen = chunk_generator(cfg.scene_seed, 0, stream=2)
     ref = sample_targets(robot, cfg.scenes, gen, SamplingConfig(margin=0.3))
     backbones = solve(robot, ref, n_elements, init="auto").positions.detach().cpu().double()

@@ -24,6 +24,8 @@ from .checkpoints import (
     learned_init,
     learned_start,
     load_cached,
+    scene_key,
+    scene_of,
 )
 from .features import (
     BACKBONE_BAND,
@@ -77,6 +79,8 @@ __all__ = [
     "mode_of",
     "nearest_samples",
     "obstacle_features",
+    "scene_key",
+    "scene_of",
     "slots_of",
     "solution_start",
 ]

@@ -11,6 +11,8 @@ guess costs iterations, not correctness. A damaged checkpoint is a ValueError th
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -18,7 +20,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..model.obstacles import as_cylinders
+from ..model.obstacles import Cylinders, as_cylinders
 from ..model.robot import Robot
 from .network import WarmStart, check_metadata, mode_of, parse_metadata, slots_of
 from .starts import solution_start
@@ -37,6 +39,48 @@ def checkpoint_dir() -> Path:
 
 
 _CACHE: dict = {}
+SCENE_DECIMALS = 6  # the scene key rounds mm and axis components to this many decimals
+
+
+def scene_key(obstacles) -> str | None:
+    """A key of the cylinders of a fixed scene, or None when the samples do not all share them.
+
+    ``obstacles``: :class:`~torchcont.Cylinders` (B samples, mm, as given to ``tc.solve``) or a
+    sequence of Cylinder objects. The key does not depend on the order of the cylinders, on the sign
+    of an axis, on which point of an infinite axis is given, or on empty slots; it is what a
+    scene-specific checkpoint records (``"scene": {"key": ...}`` in its sidecar) and
+    :func:`find_checkpoint` matches.
+
+    Example:
+        >>> import torchcont as tc
+        >>> a = tc.Cylinder((0.0, 0.0, -377.9), (0.0, 1.0, 1.42), 70.0)
+        >>> b = tc.Cylinder((0.0, 100.0, -235.9), (0.0, -1.0, -1.42), 70.0)  # the same infinite cylinder
+        >>> scene_key([a]) == scene_key([b])
+        True
+    """
+    if isinstance(obstacles, Cylinders):
+        cyl = obstacles if obstacles.count else None
+    else:
+        cyl = as_cylinders(obstacles, 1, torch.float64, torch.device("cpu"))
+    if cyl is None:
+        return None
+    p, d, r, h = (t.detach().to("cpu", torch.float64) for t in (cyl.point, cyl.direction, cyl.radius, cyl.half_length))
+    m = cyl.mask.detach().cpu()
+    first = torch.where(d.abs() > 1e-12, d, torch.zeros_like(d))
+    lead = first.gather(-1, (first != 0).to(torch.int64).argmax(-1, keepdim=True))
+    d = torch.where(lead < 0, -d, d)  # a and −a are the same axis
+    inf = torch.isinf(h)
+    foot = p - (p * d).sum(-1, keepdim=True) * d  # any point of an infinite axis: its foot from the origin
+    p = torch.where(inf[..., None], foot, p)
+    rows = torch.cat((p, d, r[..., None], torch.where(inf, -1.0, 2 * h)[..., None]), -1).round(decimals=SCENE_DECIMALS)
+    rows = torch.where(m[..., None], rows, torch.zeros_like(rows))
+    if not bool((rows == rows[:1]).all() & (m == m[:1]).all()):
+        return None
+    present = sorted(tuple(float(v) + 0.0 for v in row) for row, on in zip(rows[0], m[0], strict=True) if bool(on))
+    if not present:
+        return None
+    text = json.dumps(present)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def find_checkpoint(
@@ -45,6 +89,7 @@ def find_checkpoint(
     search: Sequence[str | Path] | None = None,
     obstacles: int = 0,
     mode: str = "inverse",
+    scene: str | None = None,
 ) -> Path:
     """The ``warmstart_*.pt`` in ``search`` (default: ``checkpoints/``) whose sidecar JSON matches.
 
@@ -55,6 +100,9 @@ def find_checkpoint(
             one with the fewest obstacle slots K ≥ C (the extra slots stay empty, as in its data).
         mode: "inverse" (a start of ``tc.solve``) or "forward" (of ``tc.equilibrium`` with rest
             curvature, :func:`learned_forward_start`; free space only).
+        scene: :func:`scene_key` of the solve's cylinders (None: they differ between samples). A
+            scene-specific checkpoint (trained on one fixed scene, ``"scene"`` in its sidecar) is
+            used only for a solve in exactly that scene, and then before any general one.
 
     Raises:
         ValueError: none matches (the error lists what exists, why each does not fit, and how to
@@ -84,11 +132,14 @@ def find_checkpoint(
             K = slots_of(meta)
             if (obstacles == 0 and K != 0) or (obstacles > 0 and K < obstacles):
                 raise ValueError(f"{f} has {K} obstacle slots")
-            found.append((K, str(f), f))
+            own = scene_of(meta)
+            if own is not None and own != scene:
+                raise ValueError(f"{f} is for another obstacle scene (key {own})")
+            found.append((own is None, K, str(f), f))
         except (OSError, ValueError, KeyError) as exc:
             tried.append(str(exc))
     if found:
-        return min(found)[2]
+        return min(found)[3]
     where = f" (searched {checkpoint_dir()}; set TORCHCONT_CHECKPOINTS to another folder)"
     if obstacles:
         raise ValueError(
@@ -114,11 +165,23 @@ def find_checkpoint(
     )
 
 
+def scene_of(meta: dict) -> str | None:
+    """The scene key of a scene-specific checkpoint's metadata (None: a general one)."""
+    scene = meta.get("scene")
+    return None if not scene else str(scene["key"])
+
+
 def load_cached(
-    robot: Robot, n_elements: int, device=None, search=None, obstacles: int = 0, mode: str = "inverse"
+    robot: Robot,
+    n_elements: int,
+    device=None,
+    search=None,
+    obstacles: int = 0,
+    mode: str = "inverse",
+    scene: str | None = None,
 ) -> WarmStart:
-    """The warm-start network for ``robot``, ``n_elements``, ``obstacles`` cylinders and ``mode`` (see
-    :func:`find_checkpoint`), loaded once and cached (per device and checkpoint folder)."""
+    """The warm-start network for ``robot``, ``n_elements``, ``obstacles`` cylinders, ``mode`` and
+    ``scene`` (see :func:`find_checkpoint`), loaded once and cached (per device and checkpoint folder)."""
     key = (
         robot,
         int(n_elements),
@@ -126,9 +189,10 @@ def load_cached(
         str(checkpoint_dir()) if search is None else tuple(map(str, search)),
         int(obstacles),
         mode,
+        scene,
     )
     if key not in _CACHE:
-        path = find_checkpoint(robot, n_elements, search, obstacles, mode)
+        path = find_checkpoint(robot, n_elements, search, obstacles, mode, scene)
         meta = parse_metadata(path.with_name(path.name + ".json").read_text(), str(path) + ".json")
         with torch.inference_mode(False):  # ordinary parameters, also when first loaded inside tc.solve
             net = WarmStart.load(path, robot, n_elements, slots_of(meta))
@@ -204,7 +268,8 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     """
     cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
     count = 0 if cyl is None else cyl.count
-    net = load_cached(robot, n_elements, targets.device, obstacles=count)
+    scene = None if cyl is None else scene_key(cyl)
+    net = load_cached(robot, n_elements, targets.device, obstacles=count, scene=scene)
     q, f, _ = net.predict(targets, cyl)
     return solution_start(robot, q, f)
 
