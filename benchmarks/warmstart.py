@@ -619,21 +619,43 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
             os.environ["TORCHCONT_CHECKPOINTS"] = before
 
 
+ACTIVE_SET = tc.LMConfig(contact=tc.ContactConfig(method="active_set"))
+
+
 def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, path: Path, B: int, rounds: int) -> dict:
     net = ws.load_cached(robot, n, obstacles=K)
     cases = heldout_cases(robot, ds, B)
-    P0, c0 = next(iter(cases.values()))
-    tc.solve(robot, P0[:8], n, obstacles=c0.index(slice(0, 8)), init="learned")  # warm-up
+    for P0, c0 in cases.values():  # warm-up: every network and both contact methods
+        for cfg in (None, ACTIVE_SET):
+            tc.solve(robot, P0[:8], n, obstacles=c0.index(slice(0, 8)), init="learned", config=cfg)
+
+    def start_set(P, c, cfg):  # learned_contact_start: a scene network's contact set goes on with its shape
+        return tc.solve(robot, P, n, obstacles=c, init=ws.learned_contact_start(robot, P, n, c), config=cfg)
 
     out = []
     for case, (P, cyl) in cases.items():
+        scene = ws.scene_key(cyl)
+        case_path = ws.find_checkpoint(robot, n, obstacles=cyl.count, scene=scene)
+        case_net = ws.load_cached(robot, n, obstacles=cyl.count, scene=scene)
         methods = [
             ("default start", lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c)),
+            (
+                "default start, active-set finish",
+                lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, config=ACTIVE_SET),
+            ),
             (
                 "init='learned' (shape + tip force)",
                 lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
             ),
         ]
+        if ws.scene_of(case_net.metadata) is not None:  # a general network's start carries no contact set
+            methods += [
+                ("learned_contact_start (+ contact set)", lambda P=P, c=cyl: start_set(P, c, None)),
+                (
+                    "learned_contact_start (+ contact set), active-set finish",
+                    lambda P=P, c=cyl: start_set(P, c, ACTIVE_SET),
+                ),
+            ]
         print(f"== {case} ({len(P)} targets)", flush=True)
         walls, cpus, resolved, sols = timed_rounds(methods, rounds)
         cold = sols[methods[0][0]]
@@ -654,8 +676,16 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
                 flush=True,
             )
         with torch.no_grad():
-            q, _, lam = net.predict(P, cyl)
+            q, _, lam = case_net.predict(P, cyl)
         start = start_stats(robot, P, cyl, q, lam, touch)
+        pos = rod.positions(q, robot.length / n, torch.tensor(robot.base_position, dtype=q.dtype))
+        start["node_distance_median_mm"] = float((pos - cold.positions).norm(dim=-1).amax(1).median())
+        meta = case_net.metadata
+        start.update(
+            checkpoint=case_path.name,
+            scene_specific=ws.scene_of(meta) is not None,
+            checkpoint_samples=int(meta.get("dataset", {}).get("samples", 0)),
+        )
         print("start:", start, flush=True)
         out.append(dict(case=case, B=len(P), touching=int(touch.sum()), rows=rows, checks=checks, start=start))
     meta = net.metadata
@@ -706,14 +736,19 @@ def markdown_obstacles_learned(res: dict) -> str:
         "",
         "The network's starts alone (forward kinematics, no solver):",
         "",
-        "| problems | tip error median / p95 (mm) | inside > 0.01 mm / > 1 mm | depth p95 (mm) | predicts contact "
+        "| problems | checkpoint (training samples) | tip error median / p95 (mm) | largest node distance to the "
+        "default start's answer, median (mm) | inside > 0.01 mm / > 1 mm | depth p95 (mm) | predicts contact "
         "| recall / precision (touching) |",
-        "|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for c in res["cases"]:
         s = c["start"]
+        kind = "scene-specific, " if s.get("scene_specific") else ""
         lines.append(
-            f"| {c['case']} | {s['tip_median_mm']:.1f} / {s['tip_p95_mm']:.1f} | {100 * s['inside_share']:.1f} % / "
+            f"| {c['case']} | `{s.get('checkpoint', Path(res['checkpoint']).name)}` ({kind}"
+            f"{s.get('checkpoint_samples', res['checkpoint_samples']):,}) | "
+            f"{s['tip_median_mm']:.1f} / {s['tip_p95_mm']:.1f} | {s.get('node_distance_median_mm', math.nan):.1f} | "
+            f"{100 * s['inside_share']:.1f} % / "
             f"{100 * s['inside_over_1mm']:.1f} % | {s['penetration_p95_mm']:.1f} | "
             f"{100 * s['contact_predicted']:.1f} % | {100 * s['contact_recall']:.1f} % / "
             f"{100 * s['contact_precision']:.1f} % |"
@@ -1073,6 +1108,8 @@ def main(argv=None) -> int:
         if per_sample:
             B, rounds = (4, 1) if args.quick else (args.batch, args.rounds)
             res = run_obstacles_learned(args.dataset, ckpt, B=B, rounds=rounds)
+            if args.json:  # before the table: a long run's results survive a rendering error
+                args.json.write_text(json.dumps(res, indent=1))
             text = markdown_obstacles_learned(res)
         else:
             if args.quick:

@@ -222,13 +222,21 @@ def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
     data = tmp_path / "ds"
     generate(data, ROBOT, samples=16, n_elements=20, seed=1, chunk=16, progress=False, obstacles=ObstacleConfig())
     tiny().save(tmp_path / "warmstart_tiny_k3.pt")
+    # a scene network for the one-cylinder case (in the same folder): its rows hand on the contact set
+    tiny(K=1).save(
+        tmp_path / "warmstart_tiny_e31.pt", {"scene": {"key": ws.scene_key([tc.Cylinder.preset("paper-e3.1")])}}
+    )
     argv = ["--dataset", str(data), "--obstacles", "--quick", "--checkpoint", str(tmp_path / "warmstart_tiny_k3.pt")]
     assert bench.main(argv) == 0
     out = capsys.readouterr().out
     assert "## Learned warm start with obstacles" in out
     for case in ("held-out, own 0–3 cylinders", "one cylinder (paper E3.1)", "three cylinders"):
-        assert f"| {case} | default start | " in out and f"| {case} | init='learned' (shape + tip force) | " in out
-        assert "contact set" not in out and "projected" not in out  # the options measured and removed
+        for start in ("default start", "default start, active-set finish", "init='learned' (shape + tip force)"):
+            assert f"| {case} | {start} | " in out
+        scene = case.startswith("one")
+        assert (f"| {case} | learned_contact_start (+ contact set) | " in out) == scene
+        assert (f"| {case} | `warmstart_tiny_e31.pt` (scene-specific, 0) |" in out) == scene
+    assert "projected" not in out  # the option measured and removed
 
 
 def test_learned_contact_start_is_a_free_start_a_solution_warm_rho(tmp_path, monkeypatch):
@@ -282,7 +290,9 @@ def test_scene_checkpoint_is_used_only_in_its_scene(tmp_path, monkeypatch):
     assert ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1).name == "warmstart_k3.pt"
     monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
     start = ws.learned_contact_start(ROBOT, P, 20, [same])
-    q, f, _ = scene_net.predict(P, [same])
+    q, f, lam = scene_net.predict(P, [same])
     assert torch.equal(start.quaternions, q) and torch.equal(start.tip_force, f)
-    other = ws.learned_contact_start(ROBOT, P, 20, [BLOCK])
+    assert torch.equal(start.contact_multipliers, lam) and lam.shape == (3, 1, 40)  # its contact set goes on
+    other = ws.learned_contact_start(ROBOT, P, 20, [BLOCK])  # the general network: shape and tip force only
     assert torch.equal(other.quaternions, tiny(K=3).predict(P, [BLOCK])[0])
+    assert other.contact_multipliers.shape == (3, 0, 40)

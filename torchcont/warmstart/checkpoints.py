@@ -241,11 +241,17 @@ def learned_start(robot: Robot, targets: Tensor, n_elements: int) -> tuple[Tenso
 
 
 def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstacles):
-    """The start of ``tc.solve(..., obstacles=obstacles, init="learned")``: a :class:`torchcont.Solution`
-    with the predicted shape and tip force of the checkpoint with obstacle slots for this robot and n
-    (:func:`find_checkpoint`). ``tc.solve`` solves the free problem from it, then runs its contact
-    method as from any free solution. The network's contact multipliers are not handed on: as the
-    initial contact set they cost more LM iterations than this start (docs/data.md).
+    """The learned start with obstacles, a :class:`torchcont.Solution` to pass as ``init=``: the
+    predicted shape and tip force of the checkpoint with obstacle slots for this robot and n
+    (:func:`find_checkpoint`; a scene-specific one when the cylinders are its scene).
+
+    From a scene-specific network it also carries the predicted contact set and forces, so that
+    ``tc.solve(..., init=learned_contact_start(...))`` starts its contact method in contact (a
+    failure is re-solved from the default start): its shapes are near the scene's contact equilibria
+    (0.8 mm median tip error held out) and that start measured faster. A general network's contact set
+    measured slower than its shape alone (its shapes are not near equilibria), so it carries none;
+    ``tc.solve`` then solves the free problem first and runs its contact method as from any free
+    solution (docs/data.md). ``tc.solve(..., init="learned")`` uses the shape and tip force.
 
     Args:
         robot: the robot.
@@ -270,8 +276,8 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     count = 0 if cyl is None else cyl.count
     scene = None if cyl is None else scene_key(cyl)
     net = load_cached(robot, n_elements, targets.device, obstacles=count, scene=scene)
-    q, f, _ = net.predict(targets, cyl)
-    return solution_start(robot, q, f)
+    q, f, lam = net.predict(targets, cyl)
+    return solution_start(robot, q, f, lam if scene_of(getattr(net, "metadata", {})) is not None else None)
 
 
 def learned_forward_start(robot: Robot, rest_curvature: Tensor, n_elements: int) -> Tensor:
