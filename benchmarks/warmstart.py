@@ -726,13 +726,20 @@ def markdown_obstacles_learned(res: dict) -> str:
         f"radius {o['radius_mm'][0]:.0f}–{o['radius_mm'][1]:.0f} mm, length {o['length_mm'][0]:.0f}–"
         f"{o['length_mm'][1]:.0f} mm; with probability {o['p_block']} slot 0 crosses the sample's free backbone), "
         "and the obstacle benchmark's one- and three-cylinder sets on its feasible targets "
-        "(`benchmarks/solve_throughput.py`, section solve_obstacles). Checkpoint "
-        f"`{Path(res['checkpoint']).name}` ({res['checkpoint_samples']:,} training samples); the sampler is that "
-        f"of the dataset given ({res['dataset_samples']:,} samples, {100 * res['dataset_in_contact']:.1f} % in "
-        f"contact). Paper robot, n = 20, float64, default `LMConfig` (contact method "
-        f"`{res['contact_method']}`), medians over {res['rounds']} round-robin rounds; solves/s include computing "
-        "the start (network inference). `init='learned'`: the network's shape and tip force "
-        "(`learned_contact_start`). 'Touching': samples whose default-start solution is in contact.",
+        "(`benchmarks/solve_throughput.py`, section solve_obstacles). Each case's checkpoint is the one "
+        '`init="learned"` picks (first table): for the held-out problems the general network '
+        f"`{Path(res['checkpoint']).name}`; for the two fixed scenes the scene-specific networks trained on "
+        "other targets in exactly those cylinders (`torchcont dataset generate --scene`, docs/data.md). The "
+        f"held-out sampler is that of the dataset given ({res['dataset_samples']:,} samples, "
+        f"{100 * res['dataset_in_contact']:.1f} % in contact). Paper robot, n = 20, float64, default `LMConfig` "
+        f"(contact method `{res['contact_method']}`) unless a row names the active-set finish "
+        '(`ContactConfig(method="active_set")`), medians over '
+        f"{res['rounds']} round-robin rounds; solves/s include computing the start (network inference). "
+        "`init='learned'`: the network's shape and tip force (the free solve starts from them, then the contact "
+        "method as from any free solution). `learned_contact_start`: `init=` the Solution it returns, which from a "
+        "scene-specific network also carries the predicted contact set and forces (the contact method starts in "
+        "contact; `tc.solve` re-solves a failure from the default start; last column). "
+        "'Touching': samples whose default-start solution is in contact.",
         "",
         "The network's starts alone (forward kinematics, no solver):",
         "",

@@ -296,3 +296,32 @@ def test_scene_checkpoint_is_used_only_in_its_scene(tmp_path, monkeypatch):
     other = ws.learned_contact_start(ROBOT, P, 20, [BLOCK])  # the general network: shape and tip force only
     assert torch.equal(other.quaternions, tiny(K=3).predict(P, [BLOCK])[0])
     assert other.contact_multipliers.shape == (3, 0, 40)
+
+
+@pytest.mark.parametrize("name", ["e31", "three"])
+def test_shipped_scene_checkpoints_serve_their_scene_only(name):
+    e31, e32 = tc.Cylinder.preset("paper-e3.1"), tc.Cylinder.preset("paper-e3.2")
+    scene = [e31] if name == "e31" else [e31, e32, tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0)]
+    path = ws.checkpoint_dir() / f"warmstart_paper_n20_scene_{name}.pt"
+    assert path.is_file() and path.stat().st_size < 2e6
+    meta = json.loads(path.with_name(path.name + ".json").read_text())
+    assert meta["scene"]["key"] == ws.scene_key(scene) and meta["obstacles"]["cylinders"] == meta["scene"]["cylinders"]
+    assert ws.find_checkpoint(ROBOT, 20, obstacles=len(scene), scene=ws.scene_key(scene)) == path
+    assert ws.find_checkpoint(ROBOT, 20, obstacles=len(scene)).name == "warmstart_paper_n20_k3.pt"  # other scenes
+    T = torch.tensor([[300.0, 100.0, -800.0], [150.0, -300.0, -750.0], [100.0, 50.0, -900.0]], dtype=torch.float64)
+    start = ws.learned_contact_start(ROBOT, T, 20, scene)
+    tip = rod.positions(start.quaternions, 50.0, torch.zeros(3, dtype=torch.float64))[:, -1]
+    assert float((tip - T).norm(dim=1).median()) < 20.0  # held-out median 0.8 / 1.3 mm (the metadata)
+    cold = tc.solve(ROBOT, T, 20, obstacles=scene)
+    assert bool(cold.contacts.flatten(1).any(1).any())  # the test exercises contact
+    assert start.contact_multipliers.shape == (3, len(scene), 40)
+    touch = cold.contacts.flatten(1).any(1)
+    assert bool((start.contact_multipliers.flatten(1).gt(0).any(1) | ~touch).all())  # contact predicted where it is
+    warm = tc.solve(ROBOT, T, 20, obstacles=scene, init=start)
+    assert torch.equal(warm.converged, cold.converged) and bool(cold.converged.all())
+    assert float(warm.tip_error.max()) < max(1e-6, 2 * float(cold.tip_error.max()))
+    assert float(warm.penetration.max()) <= tc.LMConfig().contact.penetration_tol + 1e-9
+    # the cold solve's equilibrium up to the contact tolerances: a warm start in contact ends where its
+    # segment contacts settle within gap_tol, 0.2–0.7 mm from the cold answer on this floppy robot
+    # (another equilibrium is tens of mm away)
+    assert float((warm.positions - cold.positions).norm(dim=-1).max()) < 1.0
