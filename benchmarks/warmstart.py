@@ -619,21 +619,43 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
             os.environ["TORCHCONT_CHECKPOINTS"] = before
 
 
+ACTIVE_SET = tc.LMConfig(contact=tc.ContactConfig(method="active_set"))
+
+
 def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, path: Path, B: int, rounds: int) -> dict:
     net = ws.load_cached(robot, n, obstacles=K)
     cases = heldout_cases(robot, ds, B)
-    P0, c0 = next(iter(cases.values()))
-    tc.solve(robot, P0[:8], n, obstacles=c0.index(slice(0, 8)), init="learned")  # warm-up
+    for P0, c0 in cases.values():  # warm-up: every network and both contact methods
+        for cfg in (None, ACTIVE_SET):
+            tc.solve(robot, P0[:8], n, obstacles=c0.index(slice(0, 8)), init="learned", config=cfg)
+
+    def start_set(P, c, cfg):  # learned_contact_start: a scene network's contact set goes on with its shape
+        return tc.solve(robot, P, n, obstacles=c, init=ws.learned_contact_start(robot, P, n, c), config=cfg)
 
     out = []
     for case, (P, cyl) in cases.items():
+        scene = ws.scene_key(cyl)
+        case_path = ws.find_checkpoint(robot, n, obstacles=cyl.count, scene=scene)
+        case_net = ws.load_cached(robot, n, obstacles=cyl.count, scene=scene)
         methods = [
             ("default start", lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c)),
+            (
+                "default start, active-set finish",
+                lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, config=ACTIVE_SET),
+            ),
             (
                 "init='learned' (shape + tip force)",
                 lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
             ),
         ]
+        if ws.scene_of(case_net.metadata) is not None:  # a general network's start carries no contact set
+            methods += [
+                ("learned_contact_start (+ contact set)", lambda P=P, c=cyl: start_set(P, c, None)),
+                (
+                    "learned_contact_start (+ contact set), active-set finish",
+                    lambda P=P, c=cyl: start_set(P, c, ACTIVE_SET),
+                ),
+            ]
         print(f"== {case} ({len(P)} targets)", flush=True)
         walls, cpus, resolved, sols = timed_rounds(methods, rounds)
         cold = sols[methods[0][0]]
@@ -654,8 +676,16 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
                 flush=True,
             )
         with torch.no_grad():
-            q, _, lam = net.predict(P, cyl)
+            q, _, lam = case_net.predict(P, cyl)
         start = start_stats(robot, P, cyl, q, lam, touch)
+        pos = rod.positions(q, robot.length / n, torch.tensor(robot.base_position, dtype=q.dtype))
+        start["node_distance_median_mm"] = float((pos - cold.positions).norm(dim=-1).amax(1).median())
+        meta = case_net.metadata
+        start.update(
+            checkpoint=case_path.name,
+            scene_specific=ws.scene_of(meta) is not None,
+            checkpoint_samples=int(meta.get("dataset", {}).get("samples", 0)),
+        )
         print("start:", start, flush=True)
         out.append(dict(case=case, B=len(P), touching=int(touch.sum()), rows=rows, checks=checks, start=start))
     meta = net.metadata
@@ -696,24 +726,36 @@ def markdown_obstacles_learned(res: dict) -> str:
         f"radius {o['radius_mm'][0]:.0f}–{o['radius_mm'][1]:.0f} mm, length {o['length_mm'][0]:.0f}–"
         f"{o['length_mm'][1]:.0f} mm; with probability {o['p_block']} slot 0 crosses the sample's free backbone), "
         "and the obstacle benchmark's one- and three-cylinder sets on its feasible targets "
-        "(`benchmarks/solve_throughput.py`, section solve_obstacles). Checkpoint "
-        f"`{Path(res['checkpoint']).name}` ({res['checkpoint_samples']:,} training samples); the sampler is that "
-        f"of the dataset given ({res['dataset_samples']:,} samples, {100 * res['dataset_in_contact']:.1f} % in "
-        f"contact). Paper robot, n = 20, float64, default `LMConfig` (contact method "
-        f"`{res['contact_method']}`), medians over {res['rounds']} round-robin rounds; solves/s include computing "
-        "the start (network inference). `init='learned'`: the network's shape and tip force "
-        "(`learned_contact_start`). 'Touching': samples whose default-start solution is in contact.",
+        "(`benchmarks/solve_throughput.py`, section solve_obstacles). Each case's checkpoint is the one "
+        '`init="learned"` picks (first table): for the held-out problems the general network '
+        f"`{Path(res['checkpoint']).name}`; for the two fixed scenes the scene-specific networks trained on "
+        "other targets in exactly those cylinders (`torchcont dataset generate --scene`, docs/data.md). The "
+        f"held-out sampler is that of the dataset given ({res['dataset_samples']:,} samples, "
+        f"{100 * res['dataset_in_contact']:.1f} % in contact). Paper robot, n = 20, float64, default `LMConfig` "
+        f"(contact method `{res['contact_method']}`) unless a row names the active-set finish "
+        '(`ContactConfig(method="active_set")`), medians over '
+        f"{res['rounds']} round-robin rounds; solves/s include computing the start (network inference). "
+        "`init='learned'`: the network's shape and tip force (the free solve starts from them, then the contact "
+        "method as from any free solution). `learned_contact_start`: `init=` the Solution it returns, which from a "
+        "scene-specific network also carries the predicted contact set and forces (the contact method starts in "
+        "contact; `tc.solve` re-solves a failure from the default start; last column). "
+        "'Touching': samples whose default-start solution is in contact.",
         "",
         "The network's starts alone (forward kinematics, no solver):",
         "",
-        "| problems | tip error median / p95 (mm) | inside > 0.01 mm / > 1 mm | depth p95 (mm) | predicts contact "
+        "| problems | checkpoint (training samples) | tip error median / p95 (mm) | largest node distance to the "
+        "default start's answer, median (mm) | inside > 0.01 mm / > 1 mm | depth p95 (mm) | predicts contact "
         "| recall / precision (touching) |",
-        "|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for c in res["cases"]:
         s = c["start"]
+        kind = "scene-specific, " if s.get("scene_specific") else ""
         lines.append(
-            f"| {c['case']} | {s['tip_median_mm']:.1f} / {s['tip_p95_mm']:.1f} | {100 * s['inside_share']:.1f} % / "
+            f"| {c['case']} | `{s.get('checkpoint', Path(res['checkpoint']).name)}` ({kind}"
+            f"{s.get('checkpoint_samples', res['checkpoint_samples']):,}) | "
+            f"{s['tip_median_mm']:.1f} / {s['tip_p95_mm']:.1f} | {s.get('node_distance_median_mm', math.nan):.1f} | "
+            f"{100 * s['inside_share']:.1f} % / "
             f"{100 * s['inside_over_1mm']:.1f} % | {s['penetration_p95_mm']:.1f} | "
             f"{100 * s['contact_predicted']:.1f} % | {100 * s['contact_recall']:.1f} % / "
             f"{100 * s['contact_precision']:.1f} % |"
@@ -1073,6 +1115,8 @@ def main(argv=None) -> int:
         if per_sample:
             B, rounds = (4, 1) if args.quick else (args.batch, args.rounds)
             res = run_obstacles_learned(args.dataset, ckpt, B=B, rounds=rounds)
+            if args.json:  # before the table: a long run's results survive a rendering error
+                args.json.write_text(json.dumps(res, indent=1))
             text = markdown_obstacles_learned(res)
         else:
             if args.quick:

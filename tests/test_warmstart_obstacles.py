@@ -222,13 +222,21 @@ def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
     data = tmp_path / "ds"
     generate(data, ROBOT, samples=16, n_elements=20, seed=1, chunk=16, progress=False, obstacles=ObstacleConfig())
     tiny().save(tmp_path / "warmstart_tiny_k3.pt")
+    # a scene network for the one-cylinder case (in the same folder): its rows hand on the contact set
+    tiny(K=1).save(
+        tmp_path / "warmstart_tiny_e31.pt", {"scene": {"key": ws.scene_key([tc.Cylinder.preset("paper-e3.1")])}}
+    )
     argv = ["--dataset", str(data), "--obstacles", "--quick", "--checkpoint", str(tmp_path / "warmstart_tiny_k3.pt")]
     assert bench.main(argv) == 0
     out = capsys.readouterr().out
     assert "## Learned warm start with obstacles" in out
     for case in ("held-out, own 0–3 cylinders", "one cylinder (paper E3.1)", "three cylinders"):
-        assert f"| {case} | default start | " in out and f"| {case} | init='learned' (shape + tip force) | " in out
-        assert "contact set" not in out and "projected" not in out  # the options measured and removed
+        for start in ("default start", "default start, active-set finish", "init='learned' (shape + tip force)"):
+            assert f"| {case} | {start} | " in out
+        scene = case.startswith("one")
+        assert (f"| {case} | learned_contact_start (+ contact set) | " in out) == scene
+        assert (f"| {case} | `warmstart_tiny_e31.pt` (scene-specific, 0) |" in out) == scene
+    assert "projected" not in out  # the option measured and removed
 
 
 def test_learned_contact_start_is_a_free_start_a_solution_warm_rho(tmp_path, monkeypatch):
@@ -254,3 +262,66 @@ def test_learned_contact_start_is_a_free_start_a_solution_warm_rho(tmp_path, mon
     again = tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init=sol, config=config)
     assert seen[0] == (True, 300.0, 2.0)
     assert again.converged.all() and sol.converged.all()
+
+
+def test_scene_checkpoint_is_used_only_in_its_scene(tmp_path, monkeypatch):
+    e31 = tc.Cylinder.preset("paper-e3.1")
+    key = ws.scene_key([e31])
+    # the key: the same cylinders in another order, with a flipped axis or another point of an
+    # infinite axis, per sample or given once; not another scene, and None when samples differ
+    same = tc.Cylinder((0.0, 100.0, -235.9), (0.0, -1.0, -1.42), 70.0)
+    assert ws.scene_key([same]) == key and ws.scene_key(tc.Cylinders.from_obstacles([e31], 4)) == key
+    assert ws.scene_key([BLOCK, SIDE]) == ws.scene_key([SIDE, BLOCK]) != ws.scene_key([BLOCK])
+    assert ws.scene_key([tc.Cylinder(e31.point, e31.direction, 71.0)]) != key
+    c = tc.Cylinders.from_obstacles([BLOCK, SIDE], 3)
+    assert ws.scene_key(c) == ws.scene_key([BLOCK, SIDE])
+    c.mask[1, 1] = False
+    assert ws.scene_key(c) is None and ws.scene_key([]) is None
+    # the lookup: the scene network for its scene (before a general one), never for another
+    scene_net = tiny(K=1, n=20, seed=1)
+    scene_net.save(tmp_path / "warmstart_scene.pt", {"scene": {"key": key}})
+    with pytest.raises(ValueError, match="for another obstacle scene"):
+        ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1, scene=ws.scene_key([BLOCK]))
+    with pytest.raises(ValueError, match="for another obstacle scene"):
+        ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1)
+    tiny(K=3).save(tmp_path / "warmstart_k3.pt")
+    assert ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1, scene=key) == tmp_path / "warmstart_scene.pt"
+    assert ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1, scene=ws.scene_key([BLOCK])).name == "warmstart_k3.pt"
+    assert ws.find_checkpoint(ROBOT, 20, [tmp_path], obstacles=1).name == "warmstart_k3.pt"
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    start = ws.learned_contact_start(ROBOT, P, 20, [same])
+    q, f, lam = scene_net.predict(P, [same])
+    assert torch.equal(start.quaternions, q) and torch.equal(start.tip_force, f)
+    assert torch.equal(start.contact_multipliers, lam) and lam.shape == (3, 1, 40)  # its contact set goes on
+    other = ws.learned_contact_start(ROBOT, P, 20, [BLOCK])  # the general network: shape and tip force only
+    assert torch.equal(other.quaternions, tiny(K=3).predict(P, [BLOCK])[0])
+    assert other.contact_multipliers.shape == (3, 0, 40)
+
+
+@pytest.mark.parametrize("name", ["e31", "three"])
+def test_shipped_scene_checkpoints_serve_their_scene_only(name):
+    e31, e32 = tc.Cylinder.preset("paper-e3.1"), tc.Cylinder.preset("paper-e3.2")
+    scene = [e31] if name == "e31" else [e31, e32, tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0)]
+    path = ws.checkpoint_dir() / f"warmstart_paper_n20_scene_{name}.pt"
+    assert path.is_file() and path.stat().st_size < 2e6
+    meta = json.loads(path.with_name(path.name + ".json").read_text())
+    assert meta["scene"]["key"] == ws.scene_key(scene) and meta["obstacles"]["cylinders"] == meta["scene"]["cylinders"]
+    assert ws.find_checkpoint(ROBOT, 20, obstacles=len(scene), scene=ws.scene_key(scene)) == path
+    assert ws.find_checkpoint(ROBOT, 20, obstacles=len(scene)).name == "warmstart_paper_n20_k3.pt"  # other scenes
+    T = torch.tensor([[300.0, 100.0, -800.0], [150.0, -300.0, -750.0], [100.0, 50.0, -900.0]], dtype=torch.float64)
+    start = ws.learned_contact_start(ROBOT, T, 20, scene)
+    tip = rod.positions(start.quaternions, 50.0, torch.zeros(3, dtype=torch.float64))[:, -1]
+    assert float((tip - T).norm(dim=1).median()) < 20.0  # held-out median 0.8 / 1.3 mm (the metadata)
+    cold = tc.solve(ROBOT, T, 20, obstacles=scene)
+    assert bool(cold.contacts.flatten(1).any(1).any())  # the test exercises contact
+    assert start.contact_multipliers.shape == (3, len(scene), 40)
+    touch = cold.contacts.flatten(1).any(1)
+    assert bool((start.contact_multipliers.flatten(1).gt(0).any(1) | ~touch).all())  # contact predicted where it is
+    warm = tc.solve(ROBOT, T, 20, obstacles=scene, init=start)
+    assert torch.equal(warm.converged, cold.converged) and bool(cold.converged.all())
+    assert float(warm.tip_error.max()) < max(1e-6, 2 * float(cold.tip_error.max()))
+    assert float(warm.penetration.max()) <= tc.LMConfig().contact.penetration_tol + 1e-9
+    # the cold solve's equilibrium up to the contact tolerances: a warm start in contact ends where its
+    # segment contacts settle within gap_tol, 0.2–0.7 mm from the cold answer on this floppy robot
+    # (another equilibrium is tens of mm away)
+    assert float((warm.positions - cold.positions).norm(dim=-1).max()) < 1.0
