@@ -220,7 +220,9 @@ def test_exact_rows_carry_the_geometric_stiffness_of_the_turning_normal_and_the_
     problem, state = _exact_problem()
     n, m = problem.n, 2
     at, geometry = problem.on_shape(state.q)
-    assert geometry[3][0, :m].tolist() == [1.0, 2.0]  # a node, a segment's interior point, on the mantle
+    terms = geometry[0]
+    assert terms[-1][2][0, :m].tolist() == [-1.0, -1.0] and bool((terms[-2][2][0, :m] != 0).tolist() == [False, True])
+    assert terms[-4][2][0, :m].tolist() == [0.0, 0.0]  # a node and a segment's interior point, on the mantle
     fixed = dataclasses.replace(at, contact_geometry=None)
     G = _fd_node_rows(problem, state) - _fd_node_rows(fixed, state)
     _, Ft, J = problem.evaluate(state)

@@ -19,16 +19,16 @@ from .lm import solve_one
 
 
 @njit(**JIT)
-def _exact_slots(Wl, Nl, hl, ll, yl, kl, cl, cp, ca, cr, ch, golden, rho, h0):
+def _exact_slots(Wl, Nl, hl, ll, yl, kl, cl, cp, ca, cr, ch, cq, golden, rho, h0):
     """The slot tuple of :func:`evaluate` for the m contact slots of :func:`slot_rows` on the exact
     geometry (assembly.exact_planes), every one engaged (frozen), followed by their stiffness slots
-    (assembly.stiffness_rows: one per contact, one more per segment contact); y (h0 + m) extended
-    by their unknowns (zero)."""
+    (assembly.stiffness_rows: one per contact, one more per segment contact, one more on a finite
+    cylinder with a rounded rim); y (h0 + m) extended by their unknowns (zero)."""
     m = hl.shape[0]
     n = Wl.shape[1]
     ms = 0
     for j in range(m):
-        ms += 2 if cl[j] >= n else 1
+        ms += (2 if cl[j] >= n else 1) + (1 if (math.isfinite(ch[kl[j]]) and cq[kl[j]] > 0) else 0)
     mt = m + ms
     W = np.zeros((mt, n))
     N = np.zeros((mt, 3))
@@ -37,33 +37,35 @@ def _exact_slots(Wl, Nl, hl, ll, yl, kl, cl, cp, ca, cr, ch, golden, rho, h0):
     y = np.zeros(h0 + mt)
     y[: h0 + m] = yl
     W[:m], N[:m], h[:m], lam[:m] = Wl, Nl, hl, ll
-    gP, gA, gR, gH = np.zeros((mt, 3)), np.zeros((mt, 3)), np.ones(mt), np.ones(mt)
+    gP, gA, gR, gH, gQ = np.zeros((mt, 3)), np.zeros((mt, 3)), np.ones(mt), np.ones(mt), np.zeros(mt)
     gc = np.empty(mt, dtype=np.int64)
     gref = np.empty(mt, dtype=np.int64)
     a = m
     for j in range(m):
         for i in range(3):
             gP[j, i], gA[j, i] = cp[kl[j], i], ca[kl[j], i]
-        gR[j], gH[j] = cr[kl[j]], ch[kl[j]]
+        gR[j], gH[j], gQ[j] = cr[kl[j]], ch[kl[j]], cq[kl[j]]
         gc[j], gref[j] = cl[j], j
-        for kind in range(-1, -3, -1):
+        for kind in (-1, -2, -4):
             if kind == -2 and cl[j] < n:
+                continue
+            if kind == -4 and not (math.isfinite(gH[j]) and gQ[j] > 0):
                 continue
             gc[a], gref[a] = kind, j
             a += 1
-    G = (gP, gA, gR, gH, gc, gref, np.full(1, golden), np.zeros((mt, 3)), np.zeros((mt, 3)))
+    G = (gP, gA, gR, gH, gc, gref, np.full(1, golden), np.zeros((mt, 3)), np.zeros((mt, 3)), gQ)
     C = (W, N, h, lam, np.full(1, 1.0 / rho), np.ones(1, dtype=np.bool_), np.ones(mt, dtype=np.bool_), np.empty(mt), G)
     return C, y
 
 
 @njit(**JIT)
 def _finish_sample(
-    q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cm, lam, active, fprm, iprm_c, prm, iprm, marquardt,
+    q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cq, cm, lam, active, fprm, iprm_c, prm, iprm, marquardt,
     marquardt_free, prm_free, out, node_forces,
 ):  # fmt: skip
     """solver.active_set.finish for one sample, the same steps.
 
-    q (n+1, 4), ytip (3) (in place); cylinders cp, ca (K, 3), cr, ch, cm (K); lam (K, 2n) the start's
+    q (n+1, 4), ytip (3) (in place); cylinders cp, ca (K, 3), cr, ch, cq (rounding), cm (K); lam (K, 2n) the start's
     forces per candidate (its active set is lam > 0), in units of F_ref, in; the answer's forces out.
     fprm, iprm_c: layout.CONTACT_REALS and layout.CONTACT_INTS; prm, iprm: the LM settings of the
     solves with slots, prm_free those without. out = (status, iterations, residual, outer,
@@ -103,7 +105,7 @@ def _finish_sample(
         if not active:
             break
         positions(q, lr, d, pos)
-        candidates(cp, ca, cr, ch, cm, pos, f, band, golden, seg_end, phi, nrm, tt)
+        candidates(cp, ca, cr, ch, cq, cm, pos, f, band, golden, seg_end, phi, nrm, tt)
         pen = 0.0
         gap = -math.inf
         for k in range(K):
@@ -147,7 +149,7 @@ def _finish_sample(
         # (frozen) and on the exact geometry at every evaluation (exact_planes): the row
         # (f − λ)/ρ + φ = 0 holds the candidate on the surface, its force at the candidate's
         # current closest point along the normal there; a proximal term with λ the last force
-        C, yl = _exact_slots(Wl, Nl, hl, ll, yl, kl, cl, cp, ca, cr, ch, golden, rho, h0)
+        C, yl = _exact_slots(Wl, Nl, hl, ll, yl, kl, cl, cp, ca, cr, ch, cq, golden, rho, h0)
         Ft = np.empty(yl.shape[0])
         mt = C[2].shape[0]
         Jz = np.empty((n, 3, 3))
@@ -215,11 +217,11 @@ def _finish_sample(
 
 @njit(parallel=True, **JIT)
 def finish_batch(
-    q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cm, lam, active, fprm, iprm_c, prm, iprm, marquardt,
+    q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cq, cm, lam, active, fprm, iprm_c, prm, iprm, marquardt,
     marquardt_free, prm_free, out, node_forces,
 ):  # fmt: skip
     for b in prange(q.shape[0]):
         _finish_sample(
-            q[b], ytip[b], D[b], gforces[b], target[b], w0[b], cp[b], ca[b], cr[b], ch[b], cm[b], lam[b], active[b],
+            q[b], ytip[b], D[b], gforces[b], target[b], w0[b], cp[b], ca[b], cr[b], ch[b], cq[b], cm[b], lam[b], active[b],
             fprm, iprm_c, prm, iprm, marquardt, marquardt_free, prm_free, out[b], node_forces[b],
         )  # fmt: skip

@@ -17,7 +17,8 @@ from .jit import JIT
 def no_geometry():
     """The ninth entry of an :func:`evaluate` slot tuple C for slots on fixed planes (none exact)."""
     return (np.empty((0, 3)), np.empty((0, 3)), np.empty(0), np.empty(0), np.empty(0, dtype=np.int64),
-            np.empty(0, dtype=np.int64), np.zeros(1, dtype=np.int64), np.empty((0, 3)), np.empty((0, 3)))  # fmt: skip
+            np.empty(0, dtype=np.int64), np.zeros(1, dtype=np.int64), np.empty((0, 3)), np.empty((0, 3)),
+            np.empty(0))  # fmt: skip
 
 
 @njit(**JIT)
@@ -29,14 +30,20 @@ def exact_planes(q, C):
 
     C[8] = (axis points (m, 3), axes (m, 3), radii (m), half lengths (m) of each slot's inflated
     cylinder, candidate (m) as in geometry.candidates, reference (m), golden steps (1,), and
-    scratch v (m, 3), (ρ, v·d_e, kind) (m, 3)); no-op when empty. A slot with candidate −1 or −2
-    is a stiffness slot of the contact slot ``reference`` (:func:`stiffness_rows`): no force, no
-    plane. For a contact on the mantle, v = a × n is the direction the normal turns to, ρ the
-    distance from the axis; kind 1 for a node or segment end, 2 for a segment's interior point,
-    0 off the mantle (no geometric stiffness).
+    per stiffness slot its direction V (m, 3) and (cu, num, den) (m, 3), roundings (m)); no-op
+    when empty. A slot with a candidate < 0 is a stiffness slot of the contact slot ``reference``
+    (:func:`stiffness_rows`), no force, no plane: −1 the turn of the normal about the axis, −4 its
+    turn in the meridian plane (on a rounded rim), −2 the sliding of a segment's closest point.
+    Its rank-one term is κ z zᵀ with κ = f·num/den and z = ∂(cu·V·r_c + own·n·d_e)/∂δ (own: −2
+    only, on the segment's element); num = 0 where it has none (a cap, or inside).
+
+    The Hessian of φ is κ1 e_φ e_φᵀ + κ2 w wᵀ: on the mantle κ1 = 1/ρ (ρ the distance from the
+    axis), κ2 = 0; on the rim, the torus of tube radius Q about the core's rim circle at distance
+    o = φ + Q, κ1 = n_r/ρ, κ2 = 1/o (w = n_a e_r − n_r e_a the meridian tangent); on a cap none.
+    The slide of the closest point (t with n·d_e = 0) adds f/(p·d_e) z zᵀ, p = ∇²φ d_e.
     """
     Wc, Nc, hc = C[0], C[1], C[2]
-    gP, gA, gR, gH, gc, _, gi, gV, gS = C[8]
+    gP, gA, gR, gH, gc, gref, gi, gV, gS, gQ = C[8]
     m = hc.shape[0]
     if m == 0 or gc.shape[0] != m:
         return
@@ -55,29 +62,75 @@ def exact_planes(q, C):
             hc[s] = 0.0
             continue
         e = c if c < n else c - n
-        t = 1.0 if c < n else closest_t(gP[s], gA[s], gR[s], gH[s], pos[e], pos[e + 1], gi[0], 0.0, False, va, ab)
+        t = 1.0 if c < n else closest_t(gP[s], gA[s], gR[s], gH[s], gQ[s], pos[e], pos[e + 1], gi[0], 0.0, False, va, ab)
         for i in range(3):
             x[i] = pos[e, i] + t * (pos[e + 1, i] - pos[e, i])
-        phi = signed_distance_point(gP[s], gA[s], gR[s], gH[s], True, x, Nc[s])
+        phi = signed_distance_point(gP[s], gA[s], gR[s], gH[s], gQ[s], True, x, Nc[s])
         for el in range(n):
             Wc[s, el] = 1.0 if el < e else (t if el == e else 0.0)
         hc[s] = Nc[s, 0] * x[0] + Nc[s, 1] * x[1] + Nc[s, 2] * x[2] - phi
         A, N = gA[s], Nc[s]
-        ax = (x[0] - gP[s, 0]) * A[0] + (x[1] - gP[s, 1]) * A[1] + (x[2] - gP[s, 2]) * A[2]
-        gV[s, 0] = A[1] * N[2] - A[2] * N[1]
-        gV[s, 1] = A[2] * N[0] - A[0] * N[2]
-        gV[s, 2] = A[0] * N[1] - A[1] * N[0]
-        lateral = abs(ax) < gH[s] and abs(N[0] * A[0] + N[1] * A[1] + N[2] * A[2]) < 1e-9
-        gS[s, 0] = phi + gR[s]
-        gS[s, 1] = gV[s, 0] * d[e, 0] + gV[s, 1] * d[e, 1] + gV[s, 2] * d[e, 2]
-        gS[s, 2] = 0.0 if not lateral else (2.0 if (c >= n and 0.0 < t < 1.0) else 1.0)
+        r0, r1, r2 = x[0] - gP[s, 0], x[1] - gP[s, 1], x[2] - gP[s, 2]
+        ax = r0 * A[0] + r1 * A[1] + r2 * A[2]
+        r0, r1, r2 = r0 - ax * A[0], r1 - ax * A[1], r2 - ax * A[2]
+        rx = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        Q = gQ[s]
+        qr, qa = rx - (gR[s] - Q), abs(ax) - (gH[s] - Q)
+        rim = Q > 0.0 and qr > 0.0 and qa > 0.0 and rx > 0.0
+        interior = c >= n and 0.0 < t < 1.0
+        de0, de1, de2 = d[e, 0], d[e, 1], d[e, 2]
+        o = nr = f0 = f1 = f2 = w0 = w1 = w2 = p0 = p1 = p2 = pd = 0.0
+        v0 = v1 = v2 = rho = vd = 0.0
+        lateral = False
+        if rim:
+            o = math.sqrt(qr * qr + qa * qa)
+            nr, na = qr / o, qa / o
+            er0, er1, er2 = r0 / rx, r1 / rx, r2 / rx
+            sg = 1.0 if ax >= 0 else -1.0
+            f0 = A[1] * er2 - A[2] * er1  # e_φ = a × e_r
+            f1 = A[2] * er0 - A[0] * er2
+            f2 = A[0] * er1 - A[1] * er0
+            w0, w1, w2 = na * er0 - nr * sg * A[0], na * er1 - nr * sg * A[1], na * er2 - nr * sg * A[2]
+            fd = f0 * de0 + f1 * de1 + f2 * de2
+            wd = w0 * de0 + w1 * de1 + w2 * de2
+            k1, k2 = nr / rx, 1.0 / o
+            p0, p1, p2 = k1 * fd * f0 + k2 * wd * w0, k1 * fd * f1 + k2 * wd * w1, k1 * fd * f2 + k2 * wd * w2
+            pd = p0 * de0 + p1 * de1 + p2 * de2
+        else:
+            v0 = A[1] * N[2] - A[2] * N[1]
+            v1 = A[2] * N[0] - A[0] * N[2]
+            v2 = A[0] * N[1] - A[1] * N[0]
+            lateral = abs(ax) < gH[s] and abs(N[0] * A[0] + N[1] * A[1] + N[2] * A[2]) < 1e-9
+            rho = phi + gR[s]
+            vd = v0 * de0 + v1 * de1 + v2 * de2
+        for a in range(m):  # this contact's stiffness slots
+            if gc[a] >= 0 or gref[a] != s:
+                continue
+            gS[a, 0], gS[a, 1], gS[a, 2] = 1.0, 0.0, 1.0
+            if rim:
+                if gc[a] == -1:
+                    gV[a, 0], gV[a, 1], gV[a, 2] = f0, f1, f2
+                    gS[a, 1], gS[a, 2] = -nr, rx
+                elif gc[a] == -4:
+                    gV[a, 0], gV[a, 1], gV[a, 2] = w0, w1, w2
+                    gS[a, 1], gS[a, 2] = -1.0, o
+                elif interior and pd != 0.0:
+                    gV[a, 0], gV[a, 1], gV[a, 2] = p0, p1, p2
+                    gS[a, 1], gS[a, 2] = 1.0, pd
+            elif lateral:
+                gV[a, 0], gV[a, 1], gV[a, 2] = v0, v1, v2
+                if gc[a] == -1:
+                    gS[a, 1], gS[a, 2] = -1.0, rho
+                elif gc[a] == -2 and interior and vd != 0.0:
+                    gS[a, 0], gS[a, 1], gS[a, 2] = vd / rho, rho, vd * vd
 
 
 @njit(**JIT)
 def stiffness_rows(y, C, h0, Ft, cslope, Jc, hessian):
     """The geometric stiffness of the exact contact rows (:func:`exact_planes`), as stiffness slots.
 
-    A force f·n(r_c) at a point r_c on the mantle turns with the point: ∂n/∂r = v vᵀ/ρ, so the
+    (The Hessians of φ behind these: :func:`exact_planes`.) A force f·n(r_c) at a point r_c on the
+    mantle turns with the point: ∂n/∂r = v vᵀ/ρ, so the
     node rows gain −(f/ρ)·u uᵀ, u = ∂(v·r_c)/∂δ; a segment's closest point also slides (t with
     n·d_e = 0), which adds f ρ/(v·d_e)²·z zᵀ, z = ∂(n·d_e)/∂δ + (v·d_e/ρ)·u (the derivative of
     that condition). Each rank-one κ·z zᵀ is a slot with no force in the residual, row value 0,
@@ -92,14 +145,8 @@ def stiffness_rows(y, C, h0, Ft, cslope, Jc, hessian):
     for a in range(m):
         if gc[a] >= 0:
             continue
-        s = gref[a]
-        kind, rho, vd = gS[s, 2], gS[s, 0], gS[s, 1]
-        f = y[h0 + s]
-        kappa = 0.0
-        if gc[a] == -1 and kind > 0.0:
-            kappa = -f / rho
-        elif gc[a] == -2 and kind == 2.0 and vd != 0.0:
-            kappa = f * rho / (vd * vd)
+        f = y[h0 + gref[a]]
+        kappa = f * gS[a, 1] / gS[a, 2] if gS[a, 1] != 0.0 else 0.0
         Ft[h0 + a] = 0.0
         cslope[a] = kappa * inv_rho
         if hessian and kappa == 0.0:
@@ -124,7 +171,7 @@ def evaluate(q, y, D, gforces, target, w0, C, energy, hessian, ws, Fn, Ft, Jd, J
     """
     exact_planes(q, C)
     Wc, Nc, hc, lamc, inv_rho, frz_mode, frz, rc, G = C
-    gc, gref, gV, gS = G[4], G[5], G[7], G[8]
+    gc, gref, gV, gS = G[4], G[5], G[7], G[8]  # (the stiffness slots' z: exact_planes)
     exact = gc.shape[0] > 0
     m = hc.shape[0]
     h0 = y.shape[0] - m  # 3 (kkt: the tip multiplier) or 0 (forward: no tip unknowns, no tip rows)
@@ -189,11 +236,11 @@ def evaluate(q, y, D, gforces, target, w0, C, energy, hessian, ws, Fn, Ft, Jd, J
                 w = Wc[s_, e]
                 cs = gc[s_]
                 own = 1.0 if (gc[c] == -2 and (cs if cs < n else cs - n) == e) else 0.0
-                cu = 1.0 if gc[c] == -1 else gS[s_, 1] / gS[s_, 0]
+                cu = gS[c, 0]
                 if w == 0.0 and own == 0.0:
                     continue
                 for k in range(3):
-                    zv[k] = cu * w * gV[s_, k] + own * Nc[s_, k]
+                    zv[k] = cu * w * gV[c, k] + own * Nc[s_, k]
                 for j in range(3):
                     Jc[e, c, j] += zv[0] * Db[0, j] + zv[1] * Db[1, j] + zv[2] * Db[2, j]
                     if e:

@@ -193,7 +193,7 @@ def levenberg_marquardt(
 
 def _contact_arrays(problem: RodProblem, state: State, cyl: Cylinders) -> tuple:
     """The kernels' inputs of a contact solve: (q, D, gravity forces, target, w0), the tip unknowns
-    ytip (B, h0) and the cylinders' (point, direction, radius, half_length, mask) per sample."""
+    ytip (B, h0) and the cylinders' (point, direction, radius, half_length, rounding, mask) per sample."""
     B, K, h0 = state.q.shape[0], cyl.count, problem.n_tip
     q, _, D, gforces, target, w0 = _inputs(problem, state)[:6]
     geometry = (
@@ -201,6 +201,7 @@ def _contact_arrays(problem: RodProblem, state: State, cyl: Cylinders) -> tuple:
         _array(cyl.direction, B, K, 3),
         _array(cyl.radius, B, K),
         _array(cyl.half_length, B, K),
+        _array(cyl.rounding, B, K),
         np.ascontiguousarray(cyl.mask.expand(B, K).numpy()),
     )
     return (q, D, gforces, target, w0), _array(state.y[:, :h0], B, h0), geometry

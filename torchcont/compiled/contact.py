@@ -68,13 +68,13 @@ def slot_rows(on, val, pos, phi, nrm, tt, ytip, m):
 
 @njit(**JIT)
 def _contact_sample(
-    q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cm, lam, rho, warm, active, fprm, iprm_c, prm, iprm,
+    q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cq, cm, lam, rho, warm, active, fprm, iprm_c, prm, iprm,
     iprm_frozen, marquardt, marquardt_free, prm_free, out, node_forces,
 ):  # fmt: skip
     """contact.solve_contact for one sample: Table 2's outer loop, its inner LM solves
     (:func:`solve_one` on the sample's own slots) and the multiplier updates, same steps.
 
-    q (n+1, 4), ytip (h0) the tip unknowns (both in place); cylinders cp, ca (K, 3), cr, ch, cm
+    q (n+1, 4), ytip (h0) the tip unknowns (both in place); cylinders cp, ca (K, 3), cr, ch, cq (rounding), cm
     (K) (relative to the base, units of L, inflated); lam (K, 2n) the multipliers (in place);
     fprm, iprm_c: the settings of layout.CONTACT_REALS and layout.CONTACT_INTS;
     prm, iprm, iprm_frozen: the LM parameters of the inner solves and of the frozen re-solve (see
@@ -126,7 +126,7 @@ def _contact_sample(
         if not active:
             break
         positions(q, lr, d, pos)
-        candidates(cp, ca, cr, ch, cm, pos, lam, band, golden, seg_end, phi, nrm, tt)
+        candidates(cp, ca, cr, ch, cq, cm, pos, lam, band, golden, seg_end, phi, nrm, tt)
         current = True
         pen = 0.0
         gap = -math.inf
@@ -229,7 +229,7 @@ def _contact_sample(
     # earlier); a sample that no inner solve touched keeps its multipliers on the current normals.
     if not current:
         positions(q, lr, d, pos)
-        candidates(cp, ca, cr, ch, cm, pos, lam, band, golden, seg_end, phi, nrm, tt)
+        candidates(cp, ca, cr, ch, cq, cm, pos, lam, band, golden, seg_end, phi, nrm, tt)
     node_forces[:] = 0.0
     pen = 0.0
     for k in range(K):
@@ -250,12 +250,12 @@ def _contact_sample(
 
 @njit(parallel=True, **JIT)
 def contact_batch(
-    q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cm, lam, rho, warm, active, fprm, iprm_c, prm, iprm,
+    q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cq, cm, lam, rho, warm, active, fprm, iprm_c, prm, iprm,
     iprm_frozen, marquardt, marquardt_free, prm_free, out, node_forces,
 ):  # fmt: skip
     for b in prange(q.shape[0]):
         _contact_sample(
-            q[b], ytip[b], D[b], gforces[b], target[b], w0[b], cp[b], ca[b], cr[b], ch[b], cm[b], lam[b], rho[b],
+            q[b], ytip[b], D[b], gforces[b], target[b], w0[b], cp[b], ca[b], cr[b], ch[b], cq[b], cm[b], lam[b], rho[b],
             warm, active[b], fprm, iprm_c, prm, iprm, iprm_frozen, marquardt, marquardt_free, prm_free, out[b],
             node_forces[b],
         )  # fmt: skip

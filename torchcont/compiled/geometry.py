@@ -13,7 +13,8 @@ from .jit import JIT
 
 @njit(**JIT)
 def _phi_on_segment(va, ab, A, R, H, t):
-    """φ of a finite cylinder at the point va + t·ab (relative to its axis point)."""
+    """φ of a finite cylinder with a sharp rim (radius R, half length H; the core of a rounded
+    one) at the point va + t·ab (relative to its axis point)."""
     v0, v1, v2 = va[0] + t * ab[0], va[1] + t * ab[1], va[2] + t * ab[2]
     s_ = v0 * A[0] + v1 * A[1] + v2 * A[2]
     r0, r1, r2 = v0 - s_ * A[0], v1 - s_ * A[1], v2 - s_ * A[2]
@@ -24,9 +25,9 @@ def _phi_on_segment(va, ab, A, R, H, t):
 
 
 @njit(**JIT)
-def closest_t(P, A, R, H, a, b, iterations, cutoff, use_cutoff, va, ab):
+def closest_t(P, A, R, H, Q, a, b, iterations, cutoff, use_cutoff, va, ab):
     """obstacles.closest_on_segments for one cylinder (axis point P, unit direction A, radius R,
-    half length H) and one segment a → b (3,), same steps; va, ab: (3,) scratch."""
+    half length H, rounding Q) and one segment a → b (3,), same steps; va, ab: (3,) scratch."""
     for i in range(3):
         va[i] = a[i] - P[i]
         ab[i] = b[i] - a[i]
@@ -42,11 +43,12 @@ def closest_t(P, A, R, H, a, b, iterations, cutoff, use_cutoff, va, ab):
     x0, x1_, x2_ = va[0] + t * ab[0], va[1] + t * ab[1], va[2] + t * ab[2]
     s_ax = x0 * A[0] + x1_ * A[1] + x2_ * A[2]
     q0, q1, q2 = x0 - s_ax * A[0], x1_ - s_ax * A[1], x2_ - s_ax * A[2]
-    if not (abs(s_ax) > H or math.sqrt(q0 * q0 + q1 * q1 + q2 * q2) < R):
-        return t  # radially outside and between the caps: the infinite cylinder's point
+    if not (abs(s_ax) > H - Q or math.sqrt(q0 * q0 + q1 * q1 + q2 * q2) < R):
+        return t  # radially outside and along the straight mantle: the infinite cylinder's point
+    R, H = R - Q, H - Q  # φ = φ of the core cylinder − Q: the same minimiser
     if use_cutoff:
         nab = math.sqrt(ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2])
-        bound = min(_phi_on_segment(va, ab, A, R, H, 0.0), _phi_on_segment(va, ab, A, R, H, 1.0)) - 0.5 * nab
+        bound = min(_phi_on_segment(va, ab, A, R, H, 0.0), _phi_on_segment(va, ab, A, R, H, 1.0)) - Q - 0.5 * nab
         if not bound <= cutoff:
             return t
     g = (math.sqrt(5.0) - 1.0) / 2.0
@@ -71,7 +73,7 @@ def closest_t(P, A, R, H, a, b, iterations, cutoff, use_cutoff, va, ab):
 
 
 @njit(**JIT)
-def signed_distance_point(P, A, R, H, mask, x, nrm):
+def signed_distance_point(P, A, R, H, Q, mask, x, nrm):
     """obstacles.signed_distance of one cylinder at one point x (3,): returns φ, writes ∇φ in nrm (3,)."""
     A0, A1, A2 = A[0], A[1], A[2]
     v0, v1, v2 = x[0] - P[0], x[1] - P[1], x[2] - P[2]
@@ -92,10 +94,12 @@ def signed_distance_point(P, A, R, H, mask, x, nrm):
     da = abs(s_) - H
     sg = 1.0 if s_ > 0 else (-1.0 if s_ < 0 else 1.0)  # e_a = sign(s)·a, a where s = 0
     a0, a1, a2 = sg * A0, sg * A1, sg * A2
-    drp, dap = max(dr, 0.0), max(da, 0.0)
-    if dr > 0 and da > 0:  # outside the corner region: distance to the rim circle
-        phi = math.sqrt(drp * drp + dap * dap)
-        io = 1.0 / max(phi, 1e-300)
+    qr, qa = dr + Q, da + Q
+    drp, dap = max(qr, 0.0), max(qa, 0.0)
+    if qr > 0 and qa > 0:  # beyond the core's rim: distance to its rim circle, less the rounding Q
+        out = math.sqrt(drp * drp + dap * dap)
+        phi = out - Q
+        io = 1.0 / max(out, 1e-300)
         nrm[0] = (drp * e0 + dap * a0) * io
         nrm[1] = (drp * e1 + dap * a1) * io
         nrm[2] = (drp * e2 + dap * a2) * io
@@ -109,7 +113,7 @@ def signed_distance_point(P, A, R, H, mask, x, nrm):
 
 
 @njit(**JIT)
-def candidates(cp, ca, cr, ch, cm, pos, lam, cutoff, iterations, seg_end, phi, nrm, tt):
+def candidates(cp, ca, cr, ch, cq, cm, pos, lam, cutoff, iterations, seg_end, phi, nrm, tt):
     """contact._candidates of one sample: φ (K, 2n), ∇φ (K, 2n, 3), t (K, 2n) of nodes 1..n
     (c < n, t = 1) and of each segment's closest interior point (c = n + e; φ = +inf where that
     point is within ``seg_end`` of an end).
@@ -131,9 +135,9 @@ def candidates(cp, ca, cr, ch, cm, pos, lam, cutoff, iterations, seg_end, phi, n
             tt[k, :] = 1.0
             continue
         for c in range(n):
-            phi[k, c] = signed_distance_point(cp[k], ca[k], cr[k], ch[k], cm[k], pos[c + 1], nrm[k, c])
+            phi[k, c] = signed_distance_point(cp[k], ca[k], cr[k], ch[k], cq[k], cm[k], pos[c + 1], nrm[k, c])
             tt[k, c] = 1.0
-        phi_a = signed_distance_point(cp[k], ca[k], cr[k], ch[k], cm[k], pos[0], n0)  # the base
+        phi_a = signed_distance_point(cp[k], ca[k], cr[k], ch[k], cq[k], cm[k], pos[0], n0)  # the base
         for e in range(n):
             if e:
                 phi_a = phi[k, e - 1]
@@ -145,9 +149,9 @@ def candidates(cp, ca, cr, ch, cm, pos, lam, cutoff, iterations, seg_end, phi, n
                     nrm[k, n + e, :] = 0.0
                     tt[k, n + e] = 0.5
                     continue
-            t = closest_t(cp[k], ca[k], cr[k], ch[k], pos[e], pos[e + 1], iterations, cutoff, True, va, ab)
+            t = closest_t(cp[k], ca[k], cr[k], ch[k], cq[k], pos[e], pos[e + 1], iterations, cutoff, True, va, ab)
             for i in range(3):
                 x[i] = pos[e, i] + t * (pos[e + 1, i] - pos[e, i])
-            p = signed_distance_point(cp[k], ca[k], cr[k], ch[k], cm[k], x, nrm[k, n + e])
+            p = signed_distance_point(cp[k], ca[k], cr[k], ch[k], cq[k], cm[k], x, nrm[k, n + e])
             phi[k, n + e] = p if (t > seg_end and t < 1.0 - seg_end) else math.inf
             tt[k, n + e] = t

@@ -3,14 +3,17 @@
 A cylinder has an axis through ``point`` along ``direction`` and a radius; ``length=None`` makes
 it infinite, otherwise it is a finite cylinder centred on ``point`` with flat caps. The contact
 model checks the backbone's centreline, so obstacles are inflated by the robot's radius d/2
-(seed note 5: the paper's "w2 = w1 + d/2").
+(seed note 5: the paper's "w2 = w1 + d/2"): the Minkowski sum with a ball of radius d/2, i.e. the
+mantle at R + d/2, the caps of a finite cylinder moved out by d/2 and its rim rounded (a torus of
+tube radius d/2), so that φ_inflated = φ_raw − d/2 and the normal is defined everywhere outside.
 
 Two forms:
 
 * :class:`Cylinder` — one obstacle, plain floats, validated; shared by every sample.
 * :class:`Cylinders` — a batched description: point (B, K, 3), direction (B, K, 3), radius (B, K),
-  half_length (B, K) (``inf`` for infinite) and a mask (B, K) for samples with fewer than K
-  obstacles. Every obstacle argument of :func:`torchcont.solve` becomes one of these.
+  half_length (B, K) (``inf`` for infinite), a mask (B, K) for samples with fewer than K
+  obstacles and the rounding (B, K) of the rim (0 for the raw obstacles; :meth:`Cylinders.scaled`
+  inflates by d/2 with a rounding of d/2). Every obstacle argument of :func:`torchcont.solve` becomes one of these.
 
 Signed distance φ > 0 outside, < 0 inside; the outward normal is ∇φ. φ is convex (the cylinder
 is a convex set), so along a backbone segment it has a single minimum, and its tangent plane at
@@ -155,14 +158,17 @@ class Cylinders:
         radius: (B, K) radius.
         half_length: (B, K) half of the length; ``inf`` for an infinite cylinder.
         mask: (B, K) bool, True where the cylinder exists.
+        rounding: (B, K) radius of the rounded rim of a finite cylinder (radius and half_length
+            are its outer sizes): the set of points within ``rounding`` of the cylinder of radius
+            radius − rounding and half length half_length − rounding. None: 0 (a sharp rim).
 
-    point, direction, radius and half_length share one dtype (float32 or float64) and device.
+    point, direction, radius, half_length and rounding share one dtype (float32 or float64) and device.
 
     Raises:
         TypeError: a field that is not a tensor, a non-float (e.g. integer) tensor, mixed dtypes,
             a mask that is not bool.
         ValueError: wrong shapes, mixed devices, NaN/inf, a zero direction, a radius or
-            half_length ≤ 0 (in present slots).
+            half_length ≤ 0, a rounding < 0 or above radius or half_length (in present slots).
     """
 
     point: Tensor
@@ -170,20 +176,23 @@ class Cylinders:
     radius: Tensor
     half_length: Tensor
     mask: Tensor
+    rounding: Tensor | None = None
 
     def __post_init__(self) -> None:
-        for name in ("point", "direction", "radius", "half_length", "mask"):
+        if self.rounding is None and isinstance(self.radius, Tensor):
+            self.rounding = torch.zeros_like(self.radius)
+        for name in ("point", "direction", "radius", "half_length", "mask", "rounding"):
             t = getattr(self, name)
             if not isinstance(t, Tensor):
                 kind = type(t).__name__
                 raise TypeError(f"Cylinders {name} must be a tensor, got {kind} (from_tensors converts arrays)")
-        for name in ("point", "direction", "radius", "half_length"):
+        for name in ("point", "direction", "radius", "half_length", "rounding"):
             t = getattr(self, name)
             if t.dtype not in FLOAT_DTYPES:
                 raise TypeError(f"Cylinders {name} must be a float32 or float64 tensor, got dtype {t.dtype}")
             if t.dtype != self.radius.dtype:
                 raise TypeError(f"Cylinders {name} has dtype {t.dtype} but radius has {self.radius.dtype}")
-        for name in ("point", "direction", "half_length", "mask"):
+        for name in ("point", "direction", "half_length", "mask", "rounding"):
             t = getattr(self, name)
             if t.device != self.radius.device:
                 raise ValueError(f"Cylinders {name} is on {t.device} but radius is on {self.radius.device}")
@@ -195,6 +204,7 @@ class Cylinders:
             ("direction", self.direction, (B, K, 3)),
             ("half_length", self.half_length, (B, K)),
             ("mask", self.mask, (B, K)),
+            ("rounding", self.rounding, (B, K)),
         ):
             if tuple(t.shape) != shape:
                 raise ValueError(f"Cylinders {name} must have shape {shape}, got {tuple(t.shape)}")
@@ -207,6 +217,11 @@ class Cylinders:
             raise ValueError("Cylinders radius must be finite and > 0")
         if (self.half_length[m].isnan().any()) or (self.half_length[m] <= 0).any():
             raise ValueError("Cylinders half_length must be > 0 (inf for an infinite cylinder)")
+        rc = self.rounding[m]
+        if not (torch.isfinite(rc).all() and (rc >= 0).all()):
+            raise ValueError("Cylinders rounding must be finite and >= 0")
+        if ((rc > self.radius[m]) | (rc > self.half_length[m])).any():
+            raise ValueError("Cylinders rounding must not exceed the radius or the half_length")
         # Divide by the largest component first: the norm of (1e200, 1e200, 0) would overflow to inf
         # and the direction become zero. Absent slots keep what they hold.
         present = m[..., None]
@@ -275,11 +290,12 @@ class Cylinders:
         return cls(point.clone(), direction.clone(), radius.clone(), half.clone(), mask)
 
     @classmethod
-    def _derived(cls, point, direction, radius, half_length, mask) -> Cylinders:
+    def _derived(cls, point, direction, radius, half_length, mask, rounding=None) -> Cylinders:
         """A Cylinders made from a validated one (rows, broadcast, rescaled): the checks and the
-        normalisation of ``__post_init__`` would only repeat themselves."""
+        normalisation of ``__post_init__`` would only repeat themselves. rounding None: 0."""
         obj = object.__new__(cls)
         obj.point, obj.direction, obj.radius, obj.half_length, obj.mask = point, direction, radius, half_length, mask
+        obj.rounding = torch.zeros_like(radius) if rounding is None else rounding
         return obj
 
     def index(self, idx) -> Cylinders:
@@ -293,13 +309,16 @@ class Cylinders:
         return Cylinders._derived(*(getattr(self, f.name).expand(B, *getattr(self, f.name).shape[1:]) for f in _FIELDS))
 
     def scaled(self, origin: Tensor, length: float, inflate: float) -> Cylinders:
-        """Obstacles relative to ``origin`` (3,) in units of ``length``, radius + ``inflate`` (mm)."""
+        """Obstacles relative to ``origin`` (3,) in units of ``length``, inflated by ``inflate`` (mm):
+        the Minkowski sum with a ball of that radius (radius and half length + ``inflate``, the
+        rounding of the rim + ``inflate``); an infinite cylinder only grows its radius."""
         return Cylinders._derived(
             (self.point - origin) / length,
             self.direction,
             (self.radius + inflate) / length,
-            self.half_length / length,
+            (self.half_length + inflate) / length,
             self.mask,
+            (self.rounding + inflate) / length,
         )
 
 
@@ -376,15 +395,18 @@ def signed_distance(cyl: Cylinders, x: Tensor) -> tuple[Tensor, Tensor]:
     e_r = torch.where(on_axis[..., None], _perpendicular(a.expand_as(radial)), e_r)
     R = cyl.radius[:, :, None]
     H = cyl.half_length[:, :, None]
+    rc = cyl.rounding[:, :, None]
     dr = rho - R
     da = s.abs() - H  # −inf for infinite cylinders
     e_a = torch.sign(s)[..., None] * a
     e_a = torch.where((s == 0)[..., None], a.expand_as(e_a), e_a)
-    # outside the corner region: distance to the rim circle
-    corner = (dr > 0) & (da > 0)
-    dr_p, da_p = dr.clamp_min(0), da.clamp_min(0)
+    # beyond the rim of the core cylinder (radius R − rc, half length H − rc): distance to its rim
+    # circle, less the rounding (a sharp rim where rc = 0)
+    qr, qa = dr + rc, da + rc
+    corner = (qr > 0) & (qa > 0)
+    dr_p, da_p = qr.clamp_min(0), qa.clamp_min(0)
     outside = torch.sqrt(dr_p * dr_p + da_p * da_p)
-    phi = torch.where(corner, outside, torch.maximum(dr, da))  # inside, or outside a face: the larger
+    phi = torch.where(corner, outside - rc, torch.maximum(dr, da))  # else inside, or facing a face: the larger
     nc = (dr_p[..., None] * e_r + da_p[..., None] * e_a) / outside.clamp_min(1e-300)[..., None]
     normal = torch.where(corner[..., None], nc, torch.where((dr >= da)[..., None], e_r, e_a))
     phi = torch.where(cyl.mask[:, :, None], phi, torch.full_like(phi, math.inf))
@@ -427,19 +449,21 @@ def closest_on_segments(
     if not bool(finite.any()):
         return t
     # For a finite cylinder the closest point of the infinite one is still the answer when it lies
-    # radially outside and between the caps (there φ_finite = φ_infinite ≤ φ_finite elsewhere).
-    # Only the other segments (near a cap, or inside) are refined, by golden section.
+    # radially outside and between the ends of the straight mantle (there φ_finite = φ_infinite ≤
+    # φ_finite elsewhere). Only the other segments (near a cap or the rim, or inside) are refined,
+    # by golden section.
     R = cyl.radius[:, :, None].expand_as(t)
     H = cyl.half_length[:, :, None].expand_as(t)
+    Q = cyl.rounding[:, :, None].expand_as(t)
     x = va + t[..., None] * ab  # relative to the axis point
     s_ax = (x * A).sum(-1)
     rho = (x - s_ax[..., None] * A).norm(dim=-1)
-    refine = finite[:, :, None] & ((s_ax.abs() > H) | (rho < R))
+    refine = finite[:, :, None] & ((s_ax.abs() > H - Q) | (rho < R))
     if not bool(refine.any()):
         return t
     idx = refine.nonzero(as_tuple=True)
     va_r, ab_r, A_r = va[idx], ab[idx], A.expand_as(va)[idx]
-    R_r, H_r = R[idx], H[idx]
+    R_r, H_r, Q_r = R[idx] - Q[idx], H[idx] - Q[idx], Q[idx]  # the core cylinder, its rounding
 
     def phi_at(tt: Tensor) -> Tensor:
         v = va_r + tt[:, None] * ab_r
@@ -447,7 +471,7 @@ def closest_on_segments(
         dr = (v - s_[:, None] * A_r).norm(dim=-1) - R_r
         da = s_.abs() - H_r
         out = torch.sqrt(dr.clamp_min(0) ** 2 + da.clamp_min(0) ** 2)
-        return out + torch.minimum(torch.maximum(dr, da), torch.zeros_like(dr))
+        return out + torch.minimum(torch.maximum(dr, da), torch.zeros_like(dr)) - Q_r
 
     if cutoff is not None:
         zeros = torch.zeros_like(R_r)
@@ -456,7 +480,7 @@ def closest_on_segments(
         if not bool(near.any()):
             return t
         idx = tuple(i[near] for i in idx)
-        va_r, ab_r, A_r, R_r, H_r = va_r[near], ab_r[near], A_r[near], R_r[near], H_r[near]
+        va_r, ab_r, A_r, R_r, H_r, Q_r = va_r[near], ab_r[near], A_r[near], R_r[near], H_r[near], Q_r[near]
 
     lo, hi = torch.zeros_like(R_r), torch.ones_like(R_r)
     g = (math.sqrt(5.0) - 1.0) / 2.0

@@ -59,8 +59,10 @@ def finish_configs(config: LMConfig, contact: ContactConfig) -> tuple[LMConfig, 
 def exact_slots(sub: RodProblem, cyl: Cylinders, order: Tensor, sel: Tensor, n: int) -> RodProblem:
     """``sub`` (its m slots from :func:`slot_rows`) with every slot on the exact geometry at each
     evaluation (RodProblem.contact_geometry) and engaged, followed by 2m stiffness slots (one of
-    each kind per slot; RodProblem._stiffness_slots). cyl: the samples' obstacles; order, sel:
-    the slots' candidates into K·2n and whether they are used."""
+    each kind −1, −2 per slot; RodProblem._stiffness_slots) and, where a finite cylinder has a
+    rounded rim, m more (kind −4). cyl: the samples' obstacles; order, sel: the slots' candidates
+    into K·2n and whether they are used. Columns of contact_geometry: point, direction, radius,
+    half length, candidate, reference, rounding."""
     Bi, m = order.shape
     k, c = order // (2 * n), order % (2 * n)
     pick = lambda x: x.gather(1, k.reshape(Bi, m, *([1] * (x.dim() - 2))).expand(-1, -1, *x.shape[2:]))  # noqa: E731
@@ -68,18 +70,23 @@ def exact_slots(sub: RodProblem, cyl: Cylinders, order: Tensor, sel: Tensor, n: 
                      pick(cyl.half_length)[..., None]), dim=2)  # fmt: skip
     ref = torch.arange(m, device=order.device).expand(Bi, m).to(geo.dtype)
     cand = torch.where(sel, c.to(geo.dtype), torch.full_like(ref, -3.0))
-    rows = [torch.cat((geo, cand[..., None], ref[..., None]), dim=2)]
-    for kind in (-1.0, -2.0):
-        rows.append(torch.cat((geo, torch.where(sel, kind, -3.0).to(geo.dtype)[..., None], ref[..., None]), dim=2))
+    rq = pick(cyl.rounding)[..., None]
+    rows = [torch.cat((geo, cand[..., None], ref[..., None], rq), dim=2)]
+    rim = torch.isfinite(pick(cyl.half_length)) & (rq[..., 0] > 0)
+    kinds = (-1.0, -2.0, -4.0) if bool((rim & sel).any()) else (-1.0, -2.0)
+    for kind in kinds:
+        use = sel & rim if kind == -4.0 else sel
+        rows.append(torch.cat((geo, torch.where(use, kind, -3.0).to(geo.dtype)[..., None], ref[..., None], rq), dim=2))
     G = torch.cat(rows, dim=1)
-    pad = lambda x, v: torch.cat((x, torch.full((Bi, 2 * m, *x.shape[2:]), v, dtype=x.dtype, device=x.device)), 1)  # noqa: E731
+    extra = len(kinds) * m
+    pad = lambda x, v: torch.cat((x, torch.full((Bi, extra, *x.shape[2:]), v, dtype=x.dtype, device=x.device)), 1)  # noqa: E731
     return dataclasses.replace(
         sub,
         contact_weights=pad(sub.contact_weights, 0.0),
         contact_normals=pad(sub.contact_normals, 0.0),
         contact_offsets=pad(sub.contact_offsets, 0.0),
         contact_multipliers=pad(sub.contact_multipliers, 0.0),
-        contact_frozen=torch.ones(Bi, 3 * m, dtype=torch.bool, device=order.device),
+        contact_frozen=torch.ones(Bi, m + extra, dtype=torch.bool, device=order.device),
         contact_geometry=G,
     )
 

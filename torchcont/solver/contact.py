@@ -108,6 +108,7 @@ def _candidates(cyl: Cylinders, pos: Tensor, cutoff: float | None = None) -> tup
         cyl.radius.reshape(B * K, 1),
         cyl.half_length.reshape(B * K, 1),
         cyl.mask.reshape(B * K, 1),
+        cyl.rounding.reshape(B * K, 1),
     )
     phi_s, nrm_s = signed_distance(own, x.reshape(B * K, n, 3))
     phi_s, nrm_s = phi_s.reshape(B, K, n), nrm_s.reshape(B, K, n, 3)

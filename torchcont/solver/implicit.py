@@ -145,7 +145,8 @@ def _detached(x: Any) -> Any:
         return x.detach()
     if isinstance(x, Cylinders):
         return Cylinders._derived(
-            x.point.detach(), x.direction.detach(), x.radius.detach(), x.half_length.detach(), x.mask
+            x.point.detach(), x.direction.detach(), x.radius.detach(), x.half_length.detach(), x.mask,
+            x.rounding.detach(),
         )
     return x
 
@@ -296,8 +297,9 @@ def _inputs(name: str, sol, args: Mapping[str, Any]) -> _Inputs:
                 (c.point - base[:, None]) / L,
                 direction,
                 (c.radius + 0.5 * robot.diameter) / L,
-                c.half_length / L,
+                (c.half_length + 0.5 * robot.diameter) / L,  # the Minkowski inflation, as Cylinders.scaled
                 c.mask,
+                (c.rounding + 0.5 * robot.diameter) / L,
             )
     return inp
 
@@ -330,19 +332,20 @@ def _active_contacts(sol, F_ref: Tensor, n: int) -> _Contacts | None:
 
 
 def _gather_cyl(cyl: Cylinders, k: Tensor):
-    """Cylinder k (B, M) of each slot: point, direction (B, M, 3), radius, half_length (B, M)."""
+    """Cylinder k (B, M) of each slot: point, direction (B, M, 3), radius, half_length, rounding (B, M)."""
     idx3 = k[..., None].expand(*k.shape, 3)
     return (
         cyl.point.gather(1, idx3),
         cyl.direction.gather(1, idx3),
         cyl.radius.gather(1, k),
         cyl.half_length.gather(1, k),
+        cyl.rounding.gather(1, k),
     )
 
 
-def _phi_normal(x: Tensor, p: Tensor, a: Tensor, R: Tensor, H: Tensor) -> tuple[Tensor, Tensor]:
-    """Signed distance (…) and outward normal (…, 3) of cylinders (p, a, R, H) at points x (the
-    formulas of :func:`torchcont.obstacles.signed_distance`, differentiable)."""
+def _phi_normal(x: Tensor, p: Tensor, a: Tensor, R: Tensor, H: Tensor, Q: Tensor) -> tuple[Tensor, Tensor]:
+    """Signed distance (…) and outward normal (…, 3) of cylinders (p, a, R, H, rounding Q) at points
+    x (the formulas of :func:`torchcont.obstacles.signed_distance`, differentiable)."""
     v = x - p
     s = (v * a).sum(-1)
     radial = v - s[..., None] * a
@@ -350,10 +353,10 @@ def _phi_normal(x: Tensor, p: Tensor, a: Tensor, R: Tensor, H: Tensor) -> tuple[
     e_r = radial / rho[..., None]
     dr, da = rho - R, s.abs() - H
     e_a = torch.where(s[..., None] >= 0, a, -a)
-    corner = (dr > 0) & (da > 0)
-    dr_p, da_p = dr.clamp_min(0), da.clamp_min(0)
+    corner = (dr + Q > 0) & (da + Q > 0)
+    dr_p, da_p = (dr + Q).clamp_min(0), (da + Q).clamp_min(0)
     outside = torch.sqrt(dr_p * dr_p + da_p * da_p).clamp_min(1e-300)
-    phi = torch.where(corner, outside, torch.maximum(dr, da))
+    phi = torch.where(corner, outside - Q, torch.maximum(dr, da))
     nc = (dr_p[..., None] * e_r + da_p[..., None] * e_a) / outside[..., None]
     normal = torch.where(corner[..., None], nc, torch.where((dr >= da)[..., None], e_r, e_a))
     return phi, normal
@@ -371,13 +374,13 @@ def _slot_geometry(inp: _Inputs, con: _Contacts, ra: Tensor, de: Tensor) -> tupl
     """(t (B, M), φ (B, M), normal (B, M, 3)) of slots on the segments r_e + t·d_e: nodes at t = 1,
     segment candidates at the closest point of the segment's line to the axis (the side of the
     cylinder), clamped inside."""
-    p, a, R, H = _gather_cyl(inp.cyl, con.k)
+    p, a, R, H, Q = _gather_cyl(inp.cyl, con.k)
     va = ra - p
     rva = va - (va * a).sum(-1, keepdim=True) * a
     rab = de - (de * a).sum(-1, keepdim=True) * a
     t_seg = (-(rva * rab).sum(-1) / (rab * rab).sum(-1).clamp_min(1e-300)).clamp(0.0, 1.0)
     t = torch.where(con.c >= inp.n, t_seg, torch.ones_like(t_seg))
-    phi, normal = _phi_normal(ra + t[..., None] * de, p, a, R, H)
+    phi, normal = _phi_normal(ra + t[..., None] * de, p, a, R, H, Q)
     return t, phi, normal
 
 

@@ -67,11 +67,12 @@ class RodProblem:
         contact_rho: (B,): penalty ρ, units of F_ref/L.
         contact_frozen: (B, m) bool or None: if given, the engaged branch of each contact row is
             fixed to it (a smooth problem), instead of following the sign of λ − ρc.
-        contact_geometry: (B, m, 10) or None: if given, every slot is put on the exact geometry of
+        contact_geometry: (B, m, 11) or None: if given, every slot is put on the exact geometry of
             the shape at each evaluation (:meth:`on_shape`; the active-set finish): per slot the
             axis point (3), axis (3), radius and half length of its inflated cylinder, its
-            candidate (node c < n, segment n + e, as contact._candidates; −1 and −2 a stiffness
-            slot, −3 an unused slot) and the slot a stiffness slot belongs to.
+            candidate (node c < n, segment n + e, as contact._candidates; −1, −2 and −4 a
+            stiffness slot, −3 an unused slot), the slot a stiffness slot belongs to and the
+            rounding of the cylinder's rim.
 
     With contacts the global unknowns y gain the contact force magnitudes f (B, m) (after μ for
     ``kkt``), and the global rows gain one per contact, (f − max(0, λ − ρc))/ρ = 0 with
@@ -219,9 +220,10 @@ class RodProblem:
         q (the candidate's point — a node, or the point of its segment closest to the cylinder, t
         recomputed — the outward normal there and the tangent plane through its surface point, so
         that the row's c is the signed distance φ and its Jacobian n·∂r_c/∂δ at fixed t, the
-        envelope theorem), and per slot (v = a × n, ρ the distance from the axis, v·d_e, kind: 1 a
-        node or segment end on the mantle, 2 a segment's interior point there, 0 elsewhere, its
-        element e). Without: (self, None). The compiled finish's assembly.exact_planes."""
+        envelope theorem), and per slot the terms of its stiffness slots (V (B, m, 3), cu, num,
+        den (B, m), as assembly.exact_planes: κ = f·num/den, z = ∂(cu·V·r_c + own·n·d_e)/∂δ, for
+        the slot's own kind taken from its reference) and its element e. Without: (self, None).
+        The compiled finish's assembly.exact_planes."""
         G = self.contact_geometry
         if G is None:
             return self, None
@@ -238,7 +240,7 @@ class RodProblem:
         b = pos.gather(1, (e + 1)[..., None].expand(-1, -1, 3))
         one = lambda x: x.reshape(B * m, 1, *x.shape[2:])  # noqa: E731  (each slot its own cylinder)
         cyl = Cylinders._derived(one(G[..., 0:3]), one(G[..., 3:6]), one(G[..., 6]), one(G[..., 7]),
-                                 torch.ones(B * m, 1, dtype=torch.bool, device=q.device))  # fmt: skip
+                                 torch.ones(B * m, 1, dtype=torch.bool, device=q.device), one(G[..., 10]))  # fmt: skip
         t = closest_on_segments(cyl, one(a), one(b)).reshape(B, m)
         t = torch.where(seg, t, torch.ones_like(t))
         de = b - a
@@ -248,44 +250,75 @@ class RodProblem:
         el = torch.arange(n, device=q.device)
         W = torch.where(el == e[..., None], t[..., None], (el < e[..., None]).to(t.dtype))
         h = (nrm * x).sum(-1) - phi
-        A = G[..., 3:6]
+        A, R, H, Q = G[..., 3:6], G[..., 6], G[..., 7], G[..., 10]
         v = torch.linalg.cross(A, nrm)
-        ax = ((x - G[..., 0:3]) * A).sum(-1)
-        lateral = (ax.abs() < G[..., 7]) & ((nrm * A).sum(-1).abs() < 1e-9)
+        rel = x - G[..., 0:3]
+        ax = (rel * A).sum(-1)
+        radial = rel - ax[..., None] * A
+        rx = radial.norm(dim=-1)
+        qr, qa = rx - (R - Q), ax.abs() - (H - Q)
+        rim = (Q > 0) & (qr > 0) & (qa > 0) & (rx > 0)
+        lateral = ~rim & (ax.abs() < H) & ((nrm * A).sum(-1).abs() < 1e-9)
         interior = seg & (t > 0) & (t < 1)
-        kind = torch.where(lateral, torch.where(interior, 2.0, 1.0), 0.0).to(t.dtype)
+        # the mantle: ∇²φ = v vᵀ/ρ; the rim: n_r/ρ e_φ e_φᵀ + w wᵀ/o (exact_planes); a cap: none
+        rho = phi + R
+        vd = (v * de).sum(-1)
+        o = torch.where(rim, torch.sqrt(qr * qr + qa * qa), torch.ones_like(qr))
+        nr, na = qr / o, qa / o
+        er = radial / torch.where(rim, rx, torch.ones_like(rx))[..., None]
+        ea = torch.where(ax >= 0, 1.0, -1.0).to(ax.dtype)[..., None] * A
+        fe = torch.linalg.cross(A, er)
+        w = na[..., None] * er - nr[..., None] * ea
+        k1 = nr / torch.where(rim, rx, torch.ones_like(rx))
+        p = (k1 * (fe * de).sum(-1))[..., None] * fe + ((w * de).sum(-1) / o)[..., None] * w
+        pd = (p * de).sum(-1)
+        zero, one_ = torch.zeros_like(rho), torch.ones_like(rho)
+        slide_m = lateral & interior & (vd != 0)
+        slide_r = rim & interior & (pd != 0)
+        terms = {  # kind: (V, cu, num, den)
+            -1: (torch.where(rim[..., None], fe, v), one_, torch.where(rim, -nr, torch.where(lateral, -one_, zero)),
+                 torch.where(rim, rx, torch.where(lateral, rho, one_))),
+            -2: (torch.where(rim[..., None], p, v), torch.where(slide_m, vd / rho, one_),
+                 torch.where(slide_m, rho, torch.where(slide_r, one_, zero)),
+                 torch.where(slide_m, vd * vd, torch.where(slide_r, pd, one_))),
+            -4: (w, one_, torch.where(rim, -one_, zero), o),
+        }  # fmt: skip
         sub = dataclasses.replace(
             self,
             contact_weights=torch.where(real[..., None], W, torch.zeros_like(W)),
             contact_normals=torch.where(real[..., None], nrm, torch.zeros_like(nrm)),
             contact_offsets=torch.where(real, h, torch.zeros_like(h)),
         )
-        return sub, (v, phi + G[..., 6], (v * de).sum(-1), kind, e)
+        return sub, (terms, e)
 
     def _stiffness_slots(self, state: State, tt: TangentTerms, geometry: tuple, Jc: Tensor, slope: Tensor):
         """Jc and slopes of the stiffness slots (compiled: assembly.stiffness_rows). A force f·n(r_c)
-        on the mantle turns with its point, ∂n/∂r = v vᵀ/ρ: the node rows gain −(f/ρ)·u uᵀ with
-        u = ∂(v·r_c)/∂δ; a segment's closest point also slides (t with n·d_e = 0), which adds
-        f ρ/(v·d_e)²·z zᵀ with z = ∂(n·d_e)/∂δ + (v·d_e/ρ)·u. Each rank-one κ·z zᵀ is a slot with
-        no force and a zero row, Jacobian row (κ/ρ_p)·z and column −zᵀ: the step's elimination of
-        its unknown puts κ·z zᵀ into the node block, which the banded block cannot hold."""
-        v, rho, vd, kind, e = geometry
+        turns with its point, ∂n/∂r = ∇²φ (on the mantle v vᵀ/ρ; on a rounded rim also the turn
+        in the meridian plane, kind −4; on a cap none): the node rows gain −f·κ_i u_i u_iᵀ; a
+        segment's closest point also slides (t with n·d_e = 0), which adds f/(p·d_e)·z zᵀ with
+        p = ∇²φ d_e, z = ∂(n·d_e)/∂δ + ∂(p·r_c)/∂δ. Each rank-one κ·z zᵀ is a slot with no force
+        and a zero row, Jacobian row (κ/ρ_p)·z and column −zᵀ: the step's elimination of its
+        unknown puts κ·z zᵀ into the node block, which the banded block cannot hold."""
+        terms, e = geometry
         G = self.contact_geometry
         B, m, _ = G.shape
         n = self.n
         cand = G[..., 8].round().long()
         ref = G[..., 9].round().long().clamp(0, m - 1)
-        aux = (cand < 0) & (cand > -3)
+        aux = (cand < 0) & (cand != -3)
         take = lambda x: x.gather(1, ref)  # noqa: E731
         take3 = lambda x: x.gather(1, ref[..., None].expand(-1, -1, x.shape[-1]))  # noqa: E731
         f = take(state.y[:, self.n_tip :])
-        k_r, rho_r, vd_r, e_r = take(kind), take(rho), take(vd), take(e)
-        safe = torch.where(vd_r != 0, vd_r, torch.ones_like(vd_r))
-        kappa = torch.where((cand == -1) & (k_r > 0), -f / rho_r, torch.zeros_like(f))
-        kappa = torch.where((cand == -2) & (k_r == 2) & (vd_r != 0), f * rho_r / (safe * safe), kappa)
-        cu = torch.where(cand == -1, torch.ones_like(f), vd_r / rho_r)
+        V, cu, num, den = (torch.zeros_like(x) for x in terms[-1])
+        for kind, parts in terms.items():
+            here = cand == kind
+            V = torch.where(here[..., None], take3(parts[0]), V)
+            cu, num, den = (torch.where(here, take(x), y) for x, y in zip(parts[1:], (cu, num, den)))
+        den = torch.where(num != 0, den, torch.ones_like(den))
+        kappa = torch.where(aux & (num != 0), f * num / den, torch.zeros_like(f))
+        e_r = take(e)
         own = ((cand == -2)[..., None] & (torch.arange(n, device=f.device) == e_r[..., None])).to(f.dtype)
-        V = (cu[..., None] * take3(self.contact_weights))[..., None] * take3(v)[:, :, None, :]
+        V = (cu[..., None] * take3(self.contact_weights))[..., None] * V[:, :, None, :]
         V = V + own[..., None] * take3(self.contact_normals)[:, :, None, :]  # (B, m, n, 3) per element
         nDb = torch.einsum("bcek,bekj->becj", V, tt.Db)
         nDa = torch.einsum("bcek,bekj->becj", V, tt.Da)
@@ -351,7 +384,7 @@ class RodProblem:
             rows = self._contact_rows(state, tt.d)
             if self.contact_geometry is not None:  # the stiffness slots' rows are zero (_stiffness_slots)
                 cand = self.contact_geometry[..., 8]
-                rows = torch.where((cand < 0) & (cand > -3), torch.zeros_like(rows), rows)
+                rows = torch.where((cand < 0) & (cand != -3), torch.zeros_like(rows), rows)
             Ft = torch.cat((Ft, rows), dim=1)
         return Fn, Ft
 
