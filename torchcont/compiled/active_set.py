@@ -222,6 +222,7 @@ def finish_batch(
 ):  # fmt: skip
     for b in prange(q.shape[0]):
         _finish_sample(
-            q[b], ytip[b], D[b], gforces[b], target[b], w0[b], cp[b], ca[b], cr[b], ch[b], cq[b], cm[b], lam[b], active[b],
+            q[b], ytip[b], D[b], gforces[b], target[b], w0[b], cp[b], ca[b], cr[b], ch[b], cq[b], cm[b], lam[b],
+            active[b],
             fprm, iprm_c, prm, iprm, marquardt, marquardt_free, prm_free, out[b], node_forces[b],
         )  # fmt: skip

@@ -62,7 +62,9 @@ def exact_planes(q, C):
             hc[s] = 0.0
             continue
         e = c if c < n else c - n
-        t = 1.0 if c < n else closest_t(gP[s], gA[s], gR[s], gH[s], gQ[s], pos[e], pos[e + 1], gi[0], 0.0, False, va, ab)
+        t = 1.0
+        if c >= n:
+            t = closest_t(gP[s], gA[s], gR[s], gH[s], gQ[s], pos[e], pos[e + 1], gi[0], 0.0, False, va, ab)
         for i in range(3):
             x[i] = pos[e, i] + t * (pos[e + 1, i] - pos[e, i])
         phi = signed_distance_point(gP[s], gA[s], gR[s], gH[s], gQ[s], True, x, Nc[s])

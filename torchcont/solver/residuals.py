@@ -313,7 +313,7 @@ class RodProblem:
         for kind, parts in terms.items():
             here = cand == kind
             V = torch.where(here[..., None], take3(parts[0]), V)
-            cu, num, den = (torch.where(here, take(x), y) for x, y in zip(parts[1:], (cu, num, den)))
+            cu, num, den = (torch.where(here, take(x), y) for x, y in zip(parts[1:], (cu, num, den), strict=True))
         den = torch.where(num != 0, den, torch.ones_like(den))
         kappa = torch.where(aux & (num != 0), f * num / den, torch.zeros_like(f))
         e_r = take(e)
