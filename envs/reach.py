@@ -122,12 +122,16 @@ class ReachCore(BatchedCore):
 
     def clear_of_obstacles(self, points: Tensor, passes: int = 3) -> Tensor:
         """(N, 3) points moved out of every cylinder inflated by the robot's radius plus
-        ``target_clearance_mm`` (the solver's inflated cylinder, radius + d/2, plus the clearance),
+        ``target_clearance_mm`` (the solver's inflated cylinder, the Minkowski sum with the robot's
+        ball, grown by the clearance),
         along its outward normal onto its surface: the nearest surface point, exact for one
         cylinder (φ is the distance to the nearest face inside a convex body); ``passes`` rounds
         over all cylinders for overlapping ones. Points outside are unchanged."""
         cyl = self.cylinders()
-        grown = dataclasses.replace(cyl, radius=cyl.radius + 0.5 * self.robot.diameter + self.target_clearance)
+        pad = 0.5 * self.robot.diameter + self.target_clearance
+        grown = dataclasses.replace(
+            cyl, radius=cyl.radius + pad, half_length=cyl.half_length + pad, rounding=cyl.rounding + pad
+        )
         x = points
         for _ in range(passes):
             phi, normal = signed_distance(grown, x[:, None])  # (N, K, 1), (N, K, 1, 3)

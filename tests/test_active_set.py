@@ -162,9 +162,12 @@ def test_table2_stays_available_and_reproduce_uses_it():
     torch.testing.assert_close(a.positions, b.positions, rtol=0, atol=1.0)  # mm
 
 
-def _exact_problem(n=6, seed=0):
+def _exact_problem(n=6, seed=0, where="mantle"):
     """A kkt problem of n elements, a random shape and two exact contact slots on one cylinder: node
-    3 and the interior point of segment 3 (the cylinder put 0.01 L beyond that point)."""
+    3 and the interior point of segment 3 (the cylinder put 0.01 L beyond that point). ``where``:
+    "mantle" an infinite cylinder; "rim" a finite one inflated by 0.02 L (Cylinders.scaled) whose
+    core cap lies just before segment 3, so both points face the rounded rim; "cap" the same
+    cylinder turned so that nodes 3 and 4 face a cap."""
     from torchcont.model import rod
     from torchcont.solver.residuals import RodProblem, State
 
@@ -180,7 +183,20 @@ def _exact_problem(n=6, seed=0):
     d3 = pos[4] - pos[3]
     side = torch.linalg.cross(axis, d3)
     point = 0.5 * (pos[3] + pos[4]) + 0.06 * side / side.norm()
-    cyl = Cylinders.from_obstacles([tc.Cylinder(tuple(point.tolist()), tuple(axis.tolist()), 0.05)], batch=1)
+    order = torch.tensor([[2, n + 3]])  # obstacle 0: node 3, segment 3
+    if where == "mantle":
+        cyl = Cylinders.from_obstacles([tc.Cylinder(tuple(point.tolist()), tuple(axis.tolist()), 0.05)], batch=1)
+    elif where == "rim":  # raw radius 0.03, core cap 0.005 before the nearer end of segment 3
+        ends = torch.stack(((pos[3] - point) @ axis, (pos[4] - point) @ axis))
+        centre = point - (0.1 + 0.005 - float(ends.min())) * axis
+        raw = tc.Cylinder(tuple(centre.tolist()), tuple(axis.tolist()), 0.03, length=0.2)
+        cyl = Cylinders.from_obstacles([raw], batch=1).scaled(torch.zeros(3, dtype=torch.float64), 1.0, 0.02)
+    else:  # a cap facing nodes 3 and 4 from 0.01 L beyond their mean axial position
+        ax = d3 / d3.norm()
+        centre = 0.5 * (pos[3] + pos[4]) - (float((pos[4] - pos[3]) @ ax) / 2 + 0.01 + 0.3) * ax
+        raw = tc.Cylinder(tuple(centre.tolist()), tuple(ax.tolist()), 0.5, length=0.6)
+        cyl = Cylinders.from_obstacles([raw], batch=1).scaled(torch.zeros(3, dtype=torch.float64), 1.0, 0.02)
+        order = torch.tensor([[2, 3]])
     m = 2
     f64 = dict(dtype=torch.float64)
     problem = RodProblem(
@@ -189,10 +205,9 @@ def _exact_problem(n=6, seed=0):
         contact_normals=torch.zeros(1, m, 3, **f64), contact_offsets=torch.zeros(1, m, **f64),
         contact_multipliers=torch.tensor([[0.2, 0.3]], **f64), contact_rho=torch.tensor([1e4], **f64),
     )  # fmt: skip
-    order = torch.tensor([[2, n + 3]])  # obstacle 0: node 3, segment 3
     problem = active_set.exact_slots(problem, cyl, order, torch.ones(1, m, dtype=torch.bool), n)
     mu = 0.1 * torch.randn(1, 3, generator=g, **f64)
-    y = torch.cat((mu, torch.tensor([[0.25, 0.35]], **f64), torch.zeros(1, 2 * m, **f64)), 1)
+    y = torch.cat((mu, torch.tensor([[0.25, 0.35]], **f64), torch.zeros(1, problem.n_contacts - m, **f64)), 1)
     return problem, State(q, y)
 
 
@@ -228,7 +243,7 @@ def test_exact_rows_carry_the_geometric_stiffness_of_the_turning_normal_and_the_
     _, Ft, J = problem.evaluate(state)
     rho = float(problem.contact_rho)
     Jt, Jy = J.Jt[0, :, 3:], J.Jy[0, :, :, 3:]  # (n, slots, 3), (n, 3, slots): contact rows and columns
-    K = sum(-rho * torch.outer(Jy[:, :, a].flatten(), Jt[:, a].flatten()) for a in range(m, 3 * m))
+    K = sum(-rho * torch.outer(Jy[:, :, a].flatten(), Jt[:, a].flatten()) for a in range(m, problem.n_contacts))
     assert float(G.abs().max()) > 1e-3  # the geometry matters here
     torch.testing.assert_close(K, G, rtol=0, atol=1e-7)
     assert (Ft[0, 3 + m :] == 0).all()  # the stiffness slots' rows
@@ -242,3 +257,30 @@ def test_exact_rows_carry_the_geometric_stiffness_of_the_turning_normal_and_the_
             Fp = problem.evaluate(problem.retract(state, dx, zero, one), jacobian=False)[1][0, 3 : 3 + m]
             Fm = problem.evaluate(problem.retract(state, -dx, zero, one), jacobian=False)[1][0, 3 : 3 + m]
             torch.testing.assert_close(Jt[j, :m, k], (Fp - Fm) / (2 * eps), rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize("where", ["rim", "cap"])
+def test_exact_rows_carry_the_geometric_stiffness_on_the_rounded_rim_and_none_on_a_cap(where):
+    """On the rim of a finite cylinder inflated by the robot's ball (a torus about the core's rim
+    circle) the normal also turns in the meridian plane (curvature 1/(φ + d/2)) and about the axis
+    with n_r/ρ: the stiffness slots (−1, −4, and −2 for the sliding point) against finite
+    differences, as on the mantle; on a flat cap there is none."""
+    problem, state = _exact_problem(where=where)
+    m = 2
+    cand = problem.contact_geometry[0, :, 8].tolist()
+    assert cand.count(-4.0) == m  # one meridian slot per contact on a finite, rounded cylinder
+    at, (terms, _) = problem.on_shape(state.q)
+    fixed = dataclasses.replace(at, contact_geometry=None)
+    G = _fd_node_rows(problem, state) - _fd_node_rows(fixed, state)
+    _, Ft, J = problem.evaluate(state)
+    rho = float(problem.contact_rho)
+    Jt, Jy = J.Jt[0, :, 3:], J.Jy[0, :, :, 3:]
+    K = sum(-rho * torch.outer(Jy[:, :, a].flatten(), Jt[:, a].flatten()) for a in range(m, problem.n_contacts))
+    if where == "rim":
+        assert (terms[-4][2][0, :m] == -1).all() and float(terms[-2][2][0, 1]) != 0  # on the rim, sliding
+        assert float(G.abs().max()) > 1e-3
+    else:
+        assert (terms[-1][2][0, :m] == 0).all() and (terms[-4][2][0, :m] == 0).all()  # flat: none
+        assert float(K.abs().max()) == 0
+    torch.testing.assert_close(K, G, rtol=0, atol=1e-7)
+    assert (Ft[0, 3 + m :] == 0).all()

@@ -193,3 +193,108 @@ def test_huge_directions_normalise_without_overflow():
     assert c.direction[0, 0].detach().tolist() == [1.0, 0.0, 0.0] and math.isnan(c.direction[0, 1, 0])
     (g,) = torch.autograd.grad(c.direction[0, 0, 1], d)
     assert torch.isfinite(g[0, 0]).all() and g[0, 0, 1] == 0.5
+
+
+def _raw_surface(p, a, r, h, count=400):
+    """Points of a finite cylinder's surface (mantle, caps and the rim circles), (M, 3) numpy."""
+    a = np.asarray(a) / np.linalg.norm(a)
+    u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(a, u)
+    th = np.linspace(0, 2 * np.pi, count, endpoint=False)
+    ring = np.cos(th)[:, None] * u + np.sin(th)[:, None] * w  # (count, 3)
+    s = np.linspace(-h, h, count)
+    mantle = (r * ring[:, None, :] + s[None, :, None] * a).reshape(-1, 3)
+    rr = np.linspace(0, r, count // 2)
+    caps = [(rr[None, :, None] * ring[:, None, :] + sg * h * a).reshape(-1, 3) for sg in (-1.0, 1.0)]
+    return np.asarray(p) + np.concatenate([mantle, *caps])
+
+
+def test_the_minkowski_inflation_is_the_distance_to_the_raw_cylinder_less_the_robot_radius():
+    """Cylinders.scaled inflates a finite cylinder by the ball of radius d/2: φ = dist(raw) − d/2 at
+    points near the rim, the caps and the mantle (brute force over sampled surface points), the
+    normal is φ's gradient there, and torch and numba agree on φ, normals and closest points."""
+    from torchcont.compiled import geometry as cg
+
+    p, a, r, length, inflate = (1.0, -2.0, 0.5), (0.3, 1.0, -0.4), 6.0, 10.0, 2.5
+    raw = cyl_batch([tc.Cylinder(p, a, r, length=length)])
+    c = raw.scaled(torch.zeros(3, dtype=torch.float64), 1.0, inflate)
+    assert float(c.radius[0, 0]) == r + inflate and float(c.half_length[0, 0]) == length / 2 + inflate
+    A, P = raw.direction[0, 0].numpy(), np.asarray(p)
+    u = np.cross(A, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    g = np.random.default_rng(0)
+    pts = []
+    for _ in range(120):  # around the rim, off the caps, off the mantle; outside the raw cylinder
+        kind = g.integers(3)
+        ang = g.uniform(-np.pi, np.pi)
+        e = np.cos(ang) * u + np.sin(ang) * np.cross(A, u)
+        sg = g.choice([-1.0, 1.0])
+        if kind == 0:
+            d, beta = g.uniform(0.5, 4.0), g.uniform(0.05, np.pi / 2 - 0.05)
+            x = P + (r + d * np.cos(beta)) * e + sg * (length / 2 + d * np.sin(beta)) * A
+        elif kind == 1:
+            x = P + g.uniform(0, r - 0.3) * e + sg * (length / 2 + g.uniform(0.5, 4.0)) * A
+        else:
+            x = P + (r + g.uniform(0.5, 4.0)) * e + g.uniform(-length / 2 + 0.3, length / 2 - 0.3) * A
+        pts.append(x)
+    X = np.asarray(pts)
+    surf = _raw_surface(p, A, r, length / 2, count=600)
+    brute = np.sqrt(((X[:, None, :] - surf[None]) ** 2).sum(-1)).min(1) - inflate
+    x = torch.from_numpy(X)[None]
+    phi, normal = signed_distance(c, x)
+    assert np.abs(phi[0, 0].numpy() - brute).max() < 2e-3  # the sampling's spacing, ≈ 0.06 mm
+    assert np.abs(phi[0, 0].numpy() - brute).max() < 0.1 * inflate  # a sharp rim would be off by ~d/2 here
+    eps = 1e-6
+    for i in range(3):
+        dx = torch.zeros(3, dtype=torch.float64)
+        dx[i] = eps
+        fd = (signed_distance(c, x + dx)[0] - signed_distance(c, x - dx)[0]) / (2 * eps)
+        torch.testing.assert_close(fd[0, 0], normal[0, 0, :, i], rtol=0, atol=1e-6)
+    # numba: the same φ and normals, and the closest points of segments through the rim region
+    Pc, Ac = c.point[0, 0].numpy(), c.direction[0, 0].numpy()
+    R, H, Q = float(c.radius[0, 0]), float(c.half_length[0, 0]), float(c.rounding[0, 0])
+    nrm = np.empty(3)
+    for i in range(len(X)):
+        got = cg.signed_distance_point(Pc, Ac, R, H, Q, True, X[i], nrm)
+        assert abs(got - float(phi[0, 0, i])) < 1e-12 and np.abs(nrm - normal[0, 0, i].numpy()).max() < 1e-12
+    a_ = torch.from_numpy(X[None, :60] + 2.0 * g.standard_normal((1, 60, 3)))
+    b_ = torch.from_numpy(X[None, 60:] + 2.0 * g.standard_normal((1, 60, 3)))
+    t = closest_on_segments(c, a_, b_)
+    ts = torch.linspace(0, 1, 4001, dtype=torch.float64)
+    dense = a_[0, :, None] + ts[:, None] * (b_ - a_)[0, :, None]
+    phi_dense = signed_distance(c, dense.reshape(1, -1, 3))[0].reshape(60, 4001).amin(-1)
+    xt = a_[0] + t[0, 0, :, None] * (b_ - a_)[0]
+    assert (signed_distance(c, xt[None])[0][0, 0] <= phi_dense + 1e-7).all()
+    va, ab = np.empty(3), np.empty(3)
+    for i in range(60):
+        tn = cg.closest_t(Pc, Ac, R, H, Q, a_[0, i].numpy(), b_[0, i].numpy(), 30, 0.0, False, va, ab)
+        assert abs(tn - float(t[0, 0, i])) < 1e-12
+
+
+def test_an_infinite_cylinder_is_unchanged_by_the_rounding():
+    """An infinite cylinder inflated by scaled() (rounding d/2) gives bit-identical φ, normals and
+    closest points to the radius-only inflation (rounding 0, the inflation before the Minkowski sum)."""
+    g = torch.Generator().manual_seed(4)
+    raw = cyl_batch([tc.Cylinder((10.0, -5.0, 3.0), (1.0, 2.0, -0.5), 7.0), tc.Cylinder((0, 0, 0), (0, 0, 1), 3.0)])
+    origin = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    new = raw.scaled(origin, 40.0, 2.5)
+    old = Cylinders._derived((raw.point - origin) / 40.0, raw.direction, (raw.radius + 2.5) / 40.0,
+                             raw.half_length / 40.0, raw.mask)  # fmt: skip
+    assert float(new.rounding.min()) > 0 and float(old.rounding.max()) == 0
+    x = torch.randn(1, 300, 3, generator=g, dtype=torch.float64)
+    for got, want in zip(signed_distance(new, x), signed_distance(old, x), strict=True):
+        assert torch.equal(got, want)
+    b = x + 0.5 * torch.randn(1, 300, 3, generator=g, dtype=torch.float64)
+    assert torch.equal(closest_on_segments(new, x, b), closest_on_segments(old, x, b))
+
+
+def test_cylinders_rounding_is_validated():
+    c = cyl_batch([tc.Cylinder((0, 0, 0), (0, 0, 1), 3.0, length=4.0)])
+    with pytest.raises(ValueError, match="rounding must not exceed"):
+        Cylinders(c.point, c.direction, c.radius, c.half_length, c.mask, torch.full_like(c.radius, 2.5))
+    with pytest.raises(ValueError, match="rounding must be finite and >= 0"):
+        Cylinders(c.point, c.direction, c.radius, c.half_length, c.mask, torch.full_like(c.radius, -1.0))
+    with pytest.raises(TypeError, match="rounding must be a float32 or float64"):
+        Cylinders(c.point, c.direction, c.radius, c.half_length, c.mask, torch.zeros(1, 1, dtype=torch.int64))
+    assert float(c.index(slice(0, 1)).rounding) == 0.0 and c.expand(1).rounding.shape == (1, 1)

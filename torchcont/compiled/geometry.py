@@ -8,6 +8,7 @@ import math
 import numpy as np
 from numba import njit
 
+from ..model.obstacles import NEWTON_H, NEWTON_STEPS
 from .jit import JIT
 
 
@@ -69,7 +70,42 @@ def closest_t(P, A, R, H, Q, a, b, iterations, cutoff, use_cutoff, va, ab):
         best, tb = p1, 1.0
     if _phi_on_segment(va, ab, A, R, H, tg) < best:
         tb = tg
+    if not (0.0 < tb < 1.0):
+        return tb
+    # Newton steps on the slope ∇φ·ab after the golden section (obstacles.closest_on_segments)
+    g_best, f_best = abs(_slope_on_segment(va, ab, A, R, H, tb)), _phi_on_segment(va, ab, A, R, H, tb)
+    for _ in range(NEWTON_STEPS):
+        g0 = _slope_on_segment(va, ab, A, R, H, tb)
+        d2 = (_slope_on_segment(va, ab, A, R, H, tb + NEWTON_H) - _slope_on_segment(va, ab, A, R, H, tb - NEWTON_H))
+        d2 = d2 / (2 * NEWTON_H)
+        if not d2 > 0:
+            break
+        tn = tb - g0 / d2
+        if not (0.0 < tn < 1.0):
+            break
+        g_new, f_new = abs(_slope_on_segment(va, ab, A, R, H, tn)), _phi_on_segment(va, ab, A, R, H, tn)
+        if not (g_new < g_best and f_new <= f_best):  # (a kink: no step)
+            break
+        tb, g_best, f_best = tn, g_new, f_new
     return tb
+
+
+@njit(**JIT)
+def _slope_on_segment(va, ab, A, R, H, t):
+    """∇φ·ab of a finite cylinder with a sharp rim (the core) at va + t·ab; φ of the rounded one
+    differs by a constant."""
+    v0, v1, v2 = va[0] + t * ab[0], va[1] + t * ab[1], va[2] + t * ab[2]
+    s_ = v0 * A[0] + v1 * A[1] + v2 * A[2]
+    r0, r1, r2 = v0 - s_ * A[0], v1 - s_ * A[1], v2 - s_ * A[2]
+    rho = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    inv = 1.0 / max(rho, 1e-300)
+    gr = (r0 * ab[0] + r1 * ab[1] + r2 * ab[2]) * inv  # e_r·ab
+    ga = (ab[0] * A[0] + ab[1] * A[1] + ab[2] * A[2]) * (1.0 if s_ >= 0 else -1.0)  # e_a·ab
+    qr, qa = rho - R, abs(s_) - H
+    if qr > 0 and qa > 0:
+        out = math.sqrt(qr * qr + qa * qa)
+        return (qr * gr + qa * ga) / out
+    return gr if qr >= qa else ga
 
 
 @njit(**JIT)

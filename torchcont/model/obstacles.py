@@ -364,6 +364,10 @@ def as_cylinders(obstacles: Any, batch: int, dtype: torch.dtype, device: torch.d
 # ------------------------------------------------------------------------------------------------
 
 
+NEWTON_STEPS = 3  # closest_on_segments: Newton steps after the golden section
+NEWTON_H = 1e-6  # their central difference in t
+
+
 def _perpendicular(a: Tensor) -> Tensor:
     """A unit vector ⟂ a (…, 3), for points exactly on the axis."""
     e = torch.zeros_like(a)
@@ -495,6 +499,38 @@ def closest_on_segments(
     tg = 0.5 * (lo + hi)
     ends = torch.stack((torch.zeros_like(tg), torch.ones_like(tg), tg), -1)
     vals = torch.stack([phi_at(ends[:, i]) for i in range(3)], -1)
+    tb = ends.gather(-1, vals.argmin(-1, keepdim=True))[:, 0]
+
+    # The golden section finds t only to √ε of the flat minimum (≈ 1e-8): Newton steps on the
+    # slope g = ∇φ·(b − a) (exact) with its derivative by central differences bring an interior
+    # point to the root, where the rounded rim and the mantle are smooth (caps: g constant, no step).
+    def slope(tt: Tensor) -> Tensor:
+        v = va_r + tt[:, None] * ab_r
+        s_ = (v * A_r).sum(-1, keepdim=True)
+        radial = v - s_ * A_r
+        rho = radial.norm(dim=-1, keepdim=True)
+        e_r = radial / rho.clamp_min(1e-300)
+        e_a = torch.where(s_ >= 0, A_r, -A_r)
+        qr, qa = rho - R_r[:, None], s_.abs() - H_r[:, None]  # from the core
+        out = torch.sqrt(qr.clamp_min(0) ** 2 + qa.clamp_min(0) ** 2).clamp_min(1e-300)
+        nc = (qr.clamp_min(0) * e_r + qa.clamp_min(0) * e_a) / out
+        nrm = torch.where((qr > 0) & (qa > 0), nc, torch.where(qr >= qa, e_r, e_a))
+        return (nrm * ab_r).sum(-1)
+
+    g_best, f_best = slope(tb).abs(), phi_at(tb)
+    live = (tb > 0) & (tb < 1)
+    for _ in range(NEWTON_STEPS):
+        if not bool(live.any()):
+            break
+        g0 = slope(tb)
+        d2 = (slope(tb + NEWTON_H) - slope(tb - NEWTON_H)) / (2 * NEWTON_H)
+        tn = tb - g0 / torch.where(d2 > 0, d2, torch.ones_like(d2))
+        inside = (tn > 0) & (tn < 1)
+        tn = torch.where(inside, tn, tb)
+        g_new, f_new = slope(tn).abs(), phi_at(tn)
+        better = live & (d2 > 0) & inside & (g_new < g_best) & (f_new <= f_best)  # (a kink: no step)
+        tb, g_best, f_best = (torch.where(better, x, y) for x, y in ((tn, tb), (g_new, g_best), (f_new, f_best)))
+        live = better
     t = t.clone()
-    t[idx] = ends.gather(-1, vals.argmin(-1, keepdim=True))[:, 0]
+    t[idx] = tb
     return t
