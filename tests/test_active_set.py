@@ -284,3 +284,27 @@ def test_exact_rows_carry_the_geometric_stiffness_on_the_rounded_rim_and_none_on
         assert float(K.abs().max()) == 0
     torch.testing.assert_close(K, G, rtol=0, atol=1e-7)
     assert (Ft[0, 3 + m :] == 0).all()
+
+
+def test_compiled_finish_matches_the_torch_finish_on_the_rounded_rim(monkeypatch):
+    """A finite cylinder (300 mm) that the answers touch at its rounded rim or caps: from the
+    neighbours' answers, the first two solves of both finishes step for step (the stiffness slots
+    −1, −2, −4 of assembly.exact_planes against RodProblem._stiffness_slots), every sample in
+    contact at the rim or a cap."""
+    cyl = tc.Cylinder((0.0, 150.0, -377.9 + 1.42 * 150), (0.0, 1.0, 1.42), 70.0, length=300.0)
+    P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
+    first = tc.solve(ROBOT, P, obstacles=[cyl], config=ACTIVE)
+    c = Cylinders.from_obstacles([cyl], batch=1).scaled(torch.zeros(3, dtype=torch.float64), 1.0, ROBOT.diameter / 2)
+    ax = ((first.positions - c.point[0, 0]) @ c.direction[0, 0]).abs()
+    beyond = (ax > float(c.half_length[0, 0] - c.rounding[0, 0])) & first.contacts.any(-1)
+    assert bool(beyond.any())  # contacts beyond the straight mantle: the rim or a cap
+    step = torch.tensor([10.0, -10.0, 5.0])
+    calls = _captured_finishes(
+        monkeypatch, lambda: tc.solve(ROBOT, P + step, obstacles=[cyl], init=first, config=ACTIVE)
+    )
+    call = list(calls[0])
+    two = list(call)
+    two[4] = dataclasses.replace(call[4], finish_iterations=2)
+    got, want = _both(tuple(two))
+    assert bool(got.node_contacts.any())
+    _assert_same_loop(got, want)

@@ -185,7 +185,7 @@ def finish(
                 m = int(counts[idx].max())
                 sub, f0, order, sel, nr, tc = slot_rows(sub, idx, on_r, m, phi, normal, e_idx, t, f, pos, rho)
                 sub = exact_slots(sub, cyl.index(idx), order, sel, n)
-                y0 = torch.cat((y[idx, :h0], f0, f0.new_zeros(idx.numel(), 2 * m)), dim=1)
+                y0 = torch.cat((y[idx, :h0], f0, f0.new_zeros(idx.numel(), sub.n_contacts - m)), dim=1)
             else:
                 y0 = y[idx, :h0]
             cfg = inner if with_slots else free
