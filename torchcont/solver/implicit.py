@@ -145,7 +145,11 @@ def _detached(x: Any) -> Any:
         return x.detach()
     if isinstance(x, Cylinders):
         return Cylinders._derived(
-            x.point.detach(), x.direction.detach(), x.radius.detach(), x.half_length.detach(), x.mask,
+            x.point.detach(),
+            x.direction.detach(),
+            x.radius.detach(),
+            x.half_length.detach(),
+            x.mask,
             x.rounding.detach(),
         )
     return x
