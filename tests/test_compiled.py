@@ -75,7 +75,7 @@ def step_batch(Jd, Ju, Jt, Fn, Ft, lam, dx, dy, failed):
 
 
 @njit(parallel=True, cache=True)
-def closest_batch(point, direction, radius, half, a, b, iterations, cutoff, use_cutoff, t_out):
+def closest_batch(point, direction, radius, half, rounding, a, b, iterations, cutoff, use_cutoff, t_out):
     """obstacles.closest_on_segments for every (sample, cylinder, segment), same steps."""
     B, K = radius.shape
     N = a.shape[1]
@@ -86,13 +86,13 @@ def closest_batch(point, direction, radius, half, a, b, iterations, cutoff, use_
         ab = np.empty(3)
         for j in range(N):
             t_out[bb, k, j] = closest_t(
-                point[bb, k], direction[bb, k], radius[bb, k], half[bb, k], a[bb, j], b[bb, j], iterations,
-                cutoff, use_cutoff, va, ab,
+                point[bb, k], direction[bb, k], radius[bb, k], half[bb, k], rounding[bb, k], a[bb, j], b[bb, j],
+                iterations, cutoff, use_cutoff, va, ab,
             )  # fmt: skip
 
 
 @njit(parallel=True, cache=True)
-def signed_distance_batch(point, direction, radius, half, mask, x, phi, normal):
+def signed_distance_batch(point, direction, radius, half, rounding, mask, x, phi, normal):
     """obstacles.signed_distance for every (sample, cylinder, point), same formulas."""
     B, K = radius.shape
     N = x.shape[1]
@@ -101,8 +101,9 @@ def signed_distance_batch(point, direction, radius, half, mask, x, phi, normal):
         k = bk % K
         for j in range(N):
             phi[bb, k, j] = signed_distance_point(
-                point[bb, k], direction[bb, k], radius[bb, k], half[bb, k], mask[bb, k], x[bb, j], normal[bb, k, j]
-            )
+                point[bb, k], direction[bb, k], radius[bb, k], half[bb, k], rounding[bb, k], mask[bb, k], x[bb, j],
+                normal[bb, k, j],
+            )  # fmt: skip
 
 
 @njit(parallel=True, cache=True)
@@ -139,7 +140,7 @@ def compiled_signed_distance(cyl, x):
     a = bridge._array
     args = (
         a(cyl.point, B, K, 3), a(cyl.direction, B, K, 3), a(cyl.radius, B, K), a(cyl.half_length, B, K),
-        np.ascontiguousarray(cyl.mask.expand(B, K).numpy()), a(x, B, N, 3),
+        a(cyl.rounding, B, K), np.ascontiguousarray(cyl.mask.expand(B, K).numpy()), a(x, B, N, 3),
     )  # fmt: skip
     bridge.run(signed_distance_batch, *args, phi, normal)
     return torch.from_numpy(phi), torch.from_numpy(normal)
@@ -151,7 +152,7 @@ def compiled_closest_on_segments(cyl, a, b, iterations, cutoff):
     ar = bridge._array
     args = (
         ar(cyl.point, B, K, 3), ar(cyl.direction, B, K, 3), ar(cyl.radius, B, K), ar(cyl.half_length, B, K),
-        ar(a, B, N, 3), ar(b, B, N, 3),
+        ar(cyl.rounding, B, K), ar(a, B, N, 3), ar(b, B, N, 3),
     )  # fmt: skip
     bridge.run(closest_batch, *args, int(iterations), 0.0 if cutoff is None else float(cutoff), cutoff is not None, t)
     return torch.from_numpy(t)
@@ -420,8 +421,11 @@ def _random_cylinders(B: int, K: int, seed: int):
     return cyl, a, a + 0.1 * (rand(B, 20, 3) - 0.5)
 
 
-def test_signed_distance_equals_the_torch_formulas():
+@pytest.mark.parametrize("rounded", [False, True])
+def test_signed_distance_equals_the_torch_formulas(rounded):
     cyl, x, _ = _random_cylinders(64, 3, seed=0)
+    if rounded:  # inflated by 0.02 as the solver inflates by d/2: a rounded rim
+        cyl = cyl.scaled(torch.zeros(3, dtype=torch.float64), 1.0, 0.02)
     x[0, 0] = cyl.point[0, 0]  # on an axis: the normal is any unit vector ⟂ the axis, as in torch
     x[2, 1] = cyl.point[2, 1] + 0.5 * cyl.half_length[2, 1].clamp(max=1) * cyl.direction[2, 1]
     phi, normal = compiled_signed_distance(cyl, x)
@@ -433,12 +437,15 @@ def test_signed_distance_equals_the_torch_formulas():
 
 
 @pytest.mark.parametrize("cutoff", [None, 0.005])
-def test_closest_points_equal_the_torch_search(cutoff):
+@pytest.mark.parametrize("rounded", [False, True])
+def test_closest_points_equal_the_torch_search(cutoff, rounded):
     cyl, a, b = _random_cylinders(64, 3, seed=1)
+    if rounded:
+        cyl = cyl.scaled(torch.zeros(3, dtype=torch.float64), 1.0, 0.02)
     t = compiled_closest_on_segments(cyl, a, b, 30, cutoff)
     t0 = closest_on_segments(cyl, a, b, 30, cutoff)
-    # the same 30 golden-section steps; a comparison of two nearly equal φ may go the other way,
-    # which moves t by at most the last bracket (0.618³⁰ ≈ 5e-7)
+    # the same 30 golden-section and Newton steps; a comparison of two nearly equal φ may go the
+    # other way, which moves t by at most the last bracket (0.618³⁰ ≈ 5e-7)
     assert (t - t0).abs().max() <= 1e-6
     assert ((t - t0).abs() > 1e-12).float().mean() < 0.01
 

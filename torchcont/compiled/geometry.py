@@ -76,7 +76,7 @@ def closest_t(P, A, R, H, Q, a, b, iterations, cutoff, use_cutoff, va, ab):
     g_best, f_best = abs(_slope_on_segment(va, ab, A, R, H, tb)), _phi_on_segment(va, ab, A, R, H, tb)
     for _ in range(NEWTON_STEPS):
         g0 = _slope_on_segment(va, ab, A, R, H, tb)
-        d2 = (_slope_on_segment(va, ab, A, R, H, tb + NEWTON_H) - _slope_on_segment(va, ab, A, R, H, tb - NEWTON_H))
+        d2 = _slope_on_segment(va, ab, A, R, H, tb + NEWTON_H) - _slope_on_segment(va, ab, A, R, H, tb - NEWTON_H)
         d2 = d2 / (2 * NEWTON_H)
         if not d2 > 0:
             break
