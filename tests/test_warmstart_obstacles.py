@@ -325,3 +325,7 @@ def test_shipped_scene_checkpoints_serve_their_scene_only(name):
     # segment contacts settle within gap_tol, 0.2–0.7 mm from the cold answer on this floppy robot
     # (another equilibrium is tens of mm away)
     assert float((warm.positions - cold.positions).norm(dim=-1).max()) < 1.0
+    # init="learned" in the scene is that start: the contact method starts in contact from it
+    learned = tc.solve(ROBOT, T, 20, obstacles=scene, init="learned")
+    assert torch.equal(learned.iterations, warm.iterations)
+    assert float((learned.positions - warm.positions).abs().max()) < 1e-4  # the contact tolerance, mm

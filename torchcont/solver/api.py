@@ -118,12 +118,16 @@ def solve(
             the contact loop is Table 2's (see :mod:`torchcont.solver.contact`, parameters in
             ``config.contact``). A target or a base inside an inflated obstacle is INFEASIBLE.
         init: "auto" (default: "catenary" for heavy robots, w·L³/EI ≥ 100, with the kkt formulation
-            and no rest curvature; else "straight"), "straight" (every node at the base orientation, the paper's start),
+            and no rest curvature; else "straight"), "straight" (every node at the base orientation,
+            the paper's start; bent into an arc with an axial tip-force guess for targets near the
+            base axis, where the straight rod is a critical point: :func:`torchcont.model.initial.tilted`),
             "catenary" (the hanging-chain shape through base and target, and its tip tension as
             the tip-force guess; see :mod:`torchcont.model.initial`), "learned" (the warm-start network
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
             obstacles the one with obstacle slots: its shape and tip force start the free solve,
-            then the contact loop runs as from a cold start; a clear ValueError if there is none), a previous
+            then the contact loop runs as from a cold start, except that a network of exactly these
+            cylinders (a scene network) also hands on its contact set, so the contact method starts in
+            contact; a clear ValueError if there is none), a previous
             :class:`Solution` (shape and tip force), or quaternions (B, n+1, 4). A Solution and "learned" are
             starts near the answer: their free solve begins with μ⁽⁰⁾ = ``config.mu_warm``.
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
@@ -322,9 +326,9 @@ class _Inverse:
             )
             y = -f_guess / self.F_ref[:, None] if kkt else y
         elif predicted:
-            if self.cyl is not None:  # the obstacle network: its shape and tip force
-                guess = learned_contact_start(robot, P, n, self.cyl_mm)
-                q, f_guess = guess.quaternions, guess.tip_force
+            if self.cyl is not None:  # the obstacle network: its shape, tip force and (scene networks) contact set
+                init = learned_contact_start(robot, P, n, self.cyl_mm)
+                q, f_guess = init.quaternions, init.tip_force
             else:
                 q, f_guess = learned_start(robot, P, n)
             q = q.to(dtype)
