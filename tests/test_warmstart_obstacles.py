@@ -273,6 +273,10 @@ def test_scene_checkpoint_is_used_only_in_its_scene(tmp_path, monkeypatch):
     assert ws.scene_key([same]) == key and ws.scene_key(tc.Cylinders.from_obstacles([e31], 4)) == key
     assert ws.scene_key([BLOCK, SIDE]) == ws.scene_key([SIDE, BLOCK]) != ws.scene_key([BLOCK])
     assert ws.scene_key([tc.Cylinder(e31.point, e31.direction, 71.0)]) != key
+    # given in float32, or with an axis flipped and a zero component at 1e-11 (audit findings)
+    assert ws.scene_key(tc.Cylinders.from_obstacles([e31], 2, dtype=torch.float32)) == key
+    flipped = tuple(-x for x in e31.direction)
+    assert ws.scene_key([tc.Cylinder(e31.point, (-1e-11,) + flipped[1:], 70.0)]) == key
     c = tc.Cylinders.from_obstacles([BLOCK, SIDE], 3)
     assert ws.scene_key(c) == ws.scene_key([BLOCK, SIDE])
     c.mask[1, 1] = False

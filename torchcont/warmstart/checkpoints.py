@@ -39,7 +39,9 @@ def checkpoint_dir() -> Path:
 
 
 _CACHE: dict = {}
-SCENE_DECIMALS = 6  # the scene key rounds mm and axis components to this many decimals
+# the scene key rounds mm to 1 µm and axis components to 1e-6, coarser than float32 keeps them, so a
+# scene given in float32 has its float64 key
+SCENE_DECIMALS_MM, SCENE_DECIMALS_AXIS = 3, 6
 
 
 def scene_key(obstacles) -> str | None:
@@ -66,13 +68,14 @@ def scene_key(obstacles) -> str | None:
         return None
     p, d, r, h = (t.detach().to("cpu", torch.float64) for t in (cyl.point, cyl.direction, cyl.radius, cyl.half_length))
     m = cyl.mask.detach().cpu()
-    first = torch.where(d.abs() > 1e-12, d, torch.zeros_like(d))
-    lead = first.gather(-1, (first != 0).to(torch.int64).argmax(-1, keepdim=True))
-    d = torch.where(lead < 0, -d, d)  # a and −a are the same axis
+    # a and −a are the same axis: the sign of its first clear component (a unit vector has one ≥ 0.57)
+    lead = d.gather(-1, (d.abs() > 1e-3).to(torch.int64).argmax(-1, keepdim=True))
+    d = torch.where(lead < 0, -d, d)
     inf = torch.isinf(h)
     foot = p - (p * d).sum(-1, keepdim=True) * d  # any point of an infinite axis: its foot from the origin
     p = torch.where(inf[..., None], foot, p)
-    rows = torch.cat((p, d, r[..., None], torch.where(inf, -1.0, 2 * h)[..., None]), -1).round(decimals=SCENE_DECIMALS)
+    mm = torch.cat((p, r[..., None], torch.where(inf, -1.0, 2 * h)[..., None]), -1).round(decimals=SCENE_DECIMALS_MM)
+    rows = torch.cat((mm[..., :3], d.round(decimals=SCENE_DECIMALS_AXIS), mm[..., 3:]), -1)
     rows = torch.where(m[..., None], rows, torch.zeros_like(rows))
     if not bool((rows == rows[:1]).all() & (m == m[:1]).all()):
         return None
