@@ -27,8 +27,8 @@ import torch
 from torch import Tensor
 
 from ..compiled import bridge
-from ..model import rod
-from . import banded, stability
+from ..model import initial, rod
+from . import banded, descent, stability
 from .backends import Backend
 from .config import LMConfig
 from .contact import effective_force_tol
@@ -443,12 +443,30 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
         again, used = _from_finer_mesh(bad, problem.n, config, resolve, True)
         again.iterations[:] = used
         offer(everyone, again)
+        for start in ("answer", "straight"):  # energy descent in contact, for the rows still without one
+            left = (~found).nonzero().squeeze(1)
+            if left.numel():
+                offer(left, _descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve, start))
         total = sol.iterations[bad] + spent
         fi = found.nonzero().squeeze(1)
         if fi.numel():
             replace_rows(sol, bad[fi], best.index(fi))
         sol.iterations[bad] = total
     sol.status[bad[~found]] = int(Status.UNSTABLE)
+
+
+def _descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor, cyl, config: LMConfig, resolve: Resolve,
+             start: str) -> Solution:  # fmt: skip
+    """The forward contact answers of rows ``rows`` by :func:`descent.penalty_descent` from their
+    (saddle) answer (``start`` "answer") or the straight rod ("straight"), finished by the contact
+    loop warm from the descent's shape and penalty forces."""
+    q = sol.quaternions
+    q0 = q[rows] if start == "answer" else initial.straight(robot, rows.numel(), problem.n, q.dtype, q.device)
+    found = descent.penalty_descent(problem.index(rows), q0, cyl.index(rows))
+    lam = found.forces * F_ref[rows, None, None]
+    init = dataclasses.replace(sol.index(rows), quaternions=found.quaternions, contact_multipliers=lam)
+    warm = dataclasses.replace(config, contact=dataclasses.replace(config.contact, cold_restart=False))
+    return resolve(rows, None, init, warm, False)
 
 
 def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: bool, rest, config: LMConfig,

@@ -1,0 +1,185 @@
+"""Energy descent in contact for the forward model with conservative loads (issue #23).
+
+The contact loop (:mod:`.contact`, :mod:`.active_set`) solves the equilibrium equations in
+contact by least squares, so nothing in it goes downhill: from a start near a saddle it may
+converge to the saddle. This module minimises the total potential with the obstacles as a
+penalty,
+
+    Π(δ) = E_t(q) + Σ_c ½ κ max(0, −φ_c)²,
+
+E_t = elastic + weight − f·r_tip (the forward problem's own energy, :meth:`RodProblem.energy`),
+φ_c the signed distance to the (inflated) cylinders of each contact candidate of the contact
+loop (nodes 1..n and the closest interior point of each segment), for a growing κ
+(:data:`KAPPAS`). Each step is a Newton step on a positive-definite modification of the Hessian
+(the energy's exact banded Hessian plus the penalty's Gauss–Newton term κ·GᵀG, dense, its
+eigenvalues replaced by their absolute values above a floor) plus, where the Hessian has a
+negative eigenvalue, a step along that eigenvector downhill; a backtracking line search on Π
+accepts only steps that decrease it. Every step goes down, so the answer is a local minimum of
+Π (a saddle is left along its negative curvature). Its shape and penalty forces κ·max(0, −φ)
+are the start of the exact contact solve (the caller's entry point, warm in contact).
+
+Dense (3n × 3n per sample): meant for the few samples whose contact answer is a saddle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import Tensor
+
+from ..model.obstacles import Cylinders
+from ..model.rod import TangentTerms, element_displacements
+from . import banded
+from .contact import _candidates, _weights
+from .residuals import RodProblem, State
+
+KAPPAS = (1e2, 1e3, 1e4, 1e5)  # penalty stiffness per stage, F_ref/L (penetration ≈ force/κ)
+STAGE_ITERATIONS = 30  # Newton steps per stage at most
+MAX_ROTATION = 0.3  # rad: the largest element rotation of one step (a trust region)
+CURVATURE_FLOOR = 1e-6  # × the energy Hessian's largest diagonal entry: eigenvalues are raised to it
+NEGATIVE_STEP = 0.1  # rad: largest element rotation of the step along a negative eigenvector
+ARMIJO = 1e-4
+LENGTHS = 8  # step lengths 2⁻ᵏ tried per batched evaluation of the line search (3 rounds)
+PROGRESS = 1e-13  # a step that lowers Π by less than this × max(|Π|, 1) ends the stage
+SHORTEST = 2.0**-10  # and so does an accepted step length below this
+GRADIENT_TOL = 1e-10  # ‖∇Π‖∞ (units of F_ref·L) where the last stage stops, if no negative curvature
+STAGE_TOL = 1e-6  # the same for the stages before it
+SADDLE_GRADIENT = 1e-4  # below this ‖∇Π‖∞ a negative curvature is followed by a step of its own
+
+
+@dataclasses.dataclass
+class Descent:
+    """Outcome of :func:`penalty_descent`: quaternions (B, n+1, 4), penalty forces (B, K, 2n) of
+    the contact candidates (units of F_ref), penetration (B,) the largest, units of L, and the
+    total potential Π of the last stage (B,)."""
+
+    quaternions: Tensor
+    forces: Tensor
+    penetration: Tensor
+    energy: Tensor
+
+
+def _penalty(cyl: Cylinders, q: Tensor, n: int, kappa: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(penalty energy (B,), forces p = κ·max(0, −φ) (B, K, 2n), and per candidate c (C = K·2n)
+    the weights W (B, C, n) of r_c = Σ_e W[c, e]·d_e and the outward normals (B, C, 3))."""
+    d = element_displacements(q, 1.0 / n)
+    pos = torch.cat((torch.zeros_like(d[:, :1]), torch.cumsum(d, 1)), 1)
+    phi, normal, e_idx, t = _candidates(cyl, pos)
+    depth = torch.where(torch.isfinite(phi), (-phi).clamp_min(0.0), torch.zeros_like(phi))
+    W = _weights(e_idx.repeat(phi.shape[1]), t.flatten(1), n)
+    return 0.5 * kappa * (depth * depth).sum((1, 2)), kappa * depth, W, normal.flatten(1, 2)
+
+
+def _along(v: Tensor, W: Tensor, tt: TangentTerms) -> Tensor:
+    """∂(v_c·r_c)/∂δ_j (B, C, n, 3) for fixed directions v (B, C, 3): free node j moves element j
+    (as its second node) and element j + 1 (as its first)."""
+    vDb = torch.einsum("bck,bekj->bcej", v, tt.Db)
+    vDa = torch.einsum("bck,bekj->bcej", v, tt.Da)
+    Wt = W[..., None]
+    return Wt * vDb + torch.cat((Wt[:, :, 1:] * vDa[:, :, 1:], torch.zeros_like(vDa[:, :, :1])), dim=2)
+
+
+def _hessian_terms(cyl: Cylinders, q: Tensor, p: Tensor, W: Tensor, N: Tensor, tt: TangentTerms) -> Tensor:
+    """The penalty's Hessian beyond the rod's own (B, 3n, 3n): κ·GᵀG (G = ∂φ/∂δ of the penetrating
+    candidates) minus the cylinder's curvature, (p/ρ)·TᵀT (T = ∂(t·r_c)/∂δ, t the circumferential
+    direction, ρ the distance from the axis); the rod's curvature under the forces p is in the
+    element forces."""
+    B, K = p.shape[:2]
+    pf = p.flatten(1)
+    on = pf > 0
+    kappa_on = torch.where(on, torch.ones_like(pf), torch.zeros_like(pf))
+    G = _along(N, W, tt).flatten(2) * kappa_on[..., None]  # (B, C, 3n)
+    axis = cyl.direction[:, :, None, :].expand(B, K, p.shape[2], 3).flatten(1, 2)
+    tangent = torch.linalg.cross(axis, N)
+    radius = cyl.radius[:, :, None].expand(B, K, p.shape[2]).flatten(1)
+    rho = radius.clamp_min(1e-300)  # at the surface; inside by at most the penetration
+    T = _along(tangent, W, tt).flatten(2) * kappa_on[..., None]
+    return G.mT @ G, T.mT @ ((pf / rho)[..., None] * T)
+
+
+def _merit(problem: RodProblem, cyl: Cylinders, q: Tensor, kappa: float) -> Tensor:
+    B = q.shape[0]
+    e = problem.energy(State(q, q.new_zeros(B, 0)))
+    return e + _penalty(cyl, q, problem.n, kappa)[0]
+
+
+def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
+    """Minimise Π from the shapes ``q`` (B, n+1, 4) for each κ of :data:`KAPPAS` in turn.
+
+    Args:
+        problem: B conservative forward problems without contact slots (non-dimensional).
+        q: the starts; q_0 is the base and stays.
+        cyl: the obstacles of each sample, relative to the base, in L, inflated.
+    """
+    if not problem.conservative:
+        raise ValueError("penalty_descent needs a conservative forward problem without contact slots")
+    n, B = problem.n, q.shape[0]
+    q = q.clone()
+    zero_y = q.new_zeros(B, 0)
+    ladder = 0.5 ** torch.arange(3 * LENGTHS, dtype=q.dtype, device=q.device)
+    rounds = ladder.split(LENGTHS)
+    for k, kappa in enumerate(KAPPAS):
+        last = k == len(KAPPAS) - 1
+        pi = _merit(problem, cyl, q, kappa)
+        active = torch.ones(B, dtype=torch.bool, device=q.device)
+        for _ in range(STAGE_ITERATIONS):
+            rows = active.nonzero().squeeze(1)
+            if not rows.numel():
+                break
+            sub, qs, cyl_r = problem.index(rows), q[rows], cyl.index(rows)
+            st = State(qs, zero_y[rows])
+            _, p, W, N = _penalty(cyl_r, qs, n, kappa)
+            # the penalty forces as dead loads on the rod: its gradient and Hessian then hold them
+            loaded = dataclasses.replace(
+                sub, gravity_forces=sub.gravity_forces - torch.einsum("bce,bc,bck->bek", W, p.flatten(1), N)
+            )
+            Fn, _, J = loaded.evaluate(st)
+            g = Fn.flatten(1)  # ∇Π (b, 3n)
+            H = banded.to_dense(J)
+            H = 0.5 * (H + H.mT)
+            # the energy's own scale (κ would swamp a floor relative to the largest eigenvalue)
+            floor = CURVATURE_FLOOR * H.diagonal(dim1=1, dim2=2).abs().amax(1, keepdim=True).clamp_min(1e-300)
+            tt = TangentTerms(qs, sub.element_length, sub.stiffness, loaded.element_forces(st), sub.rest_curvature)
+            GG, TT = _hessian_terms(cyl_r, qs, p, W, N, tt)
+            H = H + kappa * GG - TT
+            evals, V = torch.linalg.eigh(H)
+            negative = evals[:, 0] < -floor[:, 0]
+            gmax = g.abs().amax(1)
+            done = (gmax <= (GRADIENT_TOL if last else STAGE_TOL)) & ~negative
+            d = -(V @ ((V.mT @ g[..., None]) / evals.abs().clamp_min(floor)[..., None]))[..., 0]
+            # at a ~stationary point with negative curvature (a saddle): a step along it, downhill
+            v0 = V[:, :, 0]
+            sign = torch.where((g * v0).sum(1) > 0, -1.0, 1.0).to(q.dtype)
+            vmax = v0.reshape(-1, n, 3).norm(dim=-1).amax(1).clamp_min(1e-300)
+            escape = negative & (gmax <= SADDLE_GRADIENT)
+            d = d + torch.where(escape, NEGATIVE_STEP / vmax * sign, torch.zeros_like(sign))[:, None] * v0
+            dmax = d.reshape(-1, n, 3).norm(dim=-1).amax(1)
+            d = d * (MAX_ROTATION / dmax.clamp_min(MAX_ROTATION))[:, None]
+            slope = (g * d).sum(1)
+            curv = torch.minimum((d * (H @ d[..., None])[..., 0]).sum(1), torch.zeros_like(slope))
+            p0 = pi[rows]
+            accepted = torch.zeros_like(done)
+            new_q, new_pi, length = qs.clone(), p0.clone(), torch.zeros_like(p0)
+            for lengths in rounds:  # backtracking: LENGTHS step lengths per batched evaluation
+                ti = (~done & ~accepted).nonzero().squeeze(1)
+                if not ti.numel():
+                    break
+                M = lengths.numel()
+                rep = ti.repeat_interleave(M)
+                s = lengths.repeat(ti.numel())
+                trial = sub.index(rep).retract(st.index(rep), d[rep].reshape(-1, n, 3), zero_y[rows][rep], s).q
+                pt = _merit(sub.index(rep), cyl_r.index(rep), trial, kappa)
+                model = ARMIJO * (s * slope[rep] + 0.5 * s * s * curv[rep])
+                good = (torch.isfinite(pt) & (pt <= p0[rep] + model) & (pt < p0[rep])).reshape(-1, M)
+                hit = good.any(1)
+                pick = (torch.arange(ti.numel(), device=q.device) * M + good.to(torch.int8).argmax(1))[hit]
+                accepted[ti[hit]] = True
+                new_q[ti[hit]], new_pi[ti[hit]], length[ti[hit]] = trial[pick], pt[pick], s[pick]
+            # Π no longer falling, or only by tiny steps (a kink where a candidate turns on or off)
+            stuck = accepted & ((p0 - new_pi <= PROGRESS * new_pi.abs().clamp_min(1.0)) | (length < SHORTEST))
+            q[rows], pi[rows] = new_q, new_pi
+            # a stage ends where the gradient vanishes without negative curvature, or Π stops falling
+            active[rows[done | ~accepted | stuck]] = False
+    p = _penalty(cyl, q, n, KAPPAS[-1])[1]
+    return Descent(q, p, p.amax((1, 2)) / KAPPAS[-1], pi)
