@@ -10,7 +10,7 @@ from rod_reference import RodReference
 import torchcont as tc
 from torchcont.compiled import bridge, layout
 from torchcont.model import initial
-from torchcont.solver import backends, fallbacks, stability
+from torchcont.solver import backends, descent, fallbacks, stability
 from torchcont.solver.inputs import robot_tensors, scaled_loads, scaled_obstacles
 from torchcont.solver.residuals import RodProblem, State
 
@@ -183,6 +183,70 @@ def test_forward_contact_saddle_is_replaced_by_a_stable_answer_of_lower_energy()
     no_resolves = tc.LMConfig(continuation=0)
     held = tc.equilibrium(robot, tip_force=f, n_elements=20, obstacles=cylinders, init=inv, config=no_resolves)
     assert held.status.item() == tc.Status.UNSTABLE
+
+
+# Forward contact answers that the candidates before the energy descent (the default start, the
+# pushes, the load ramp in contact, the finer mesh) left UNSTABLE: tip forces of inverse contact
+# solves of the stability sweep, the forward solve from the default start (issue #23).
+DESCENT = [
+    ("paper 3D, one cylinder, n = 20", tc.Robot.paper(),
+     [-0.007252994665235349, -0.21009630485955397, 1.1554866884253865], [tc.Cylinder.preset("paper-e3.1")], 20, 5.0),
+]  # fmt: skip
+
+
+def _without_descent(robot, sol, rows, *args):
+    """A stand-in for ``fallbacks._descent`` that finds nothing (the forward contact path before it)."""
+    failed = sol.index(rows)
+    failed.status[:] = int(tc.Status.MAX_ITERATIONS)
+    return failed
+
+
+@pytest.mark.parametrize("case", DESCENT, ids=[c[0] for c in DESCENT])
+def test_forward_contact_energy_descent_finds_the_stable_minimum(case, monkeypatch):
+    """Where every other re-solve of a forward contact saddle fails, the energy descent in contact
+    (:mod:`torchcont.solver.descent`) finds a stable answer: the reference rod started from it
+    stays there with a positive definite restricted Hessian, the same tip and contact force."""
+    _, robot, force, cylinders, n, mm = case
+    f = torch.tensor([force], dtype=F64)
+    with monkeypatch.context() as m:
+        m.setattr(fallbacks, "_descent", _without_descent)
+        before = tc.equilibrium(robot, tip_force=f, n_elements=n, obstacles=cylinders)
+    assert before.status.item() == tc.Status.UNSTABLE
+    fwd = tc.equilibrium(robot, tip_force=f, n_elements=n, obstacles=cylinders)
+    assert fwd.status.item() == tc.Status.CONVERGED
+    assert not _forward_saddle(robot, fwd, f, cylinders)[0].item()
+    contact = fwd.contact_forces.sum(1)[0].numpy()
+    assert np.linalg.norm(contact) > 1e-3  # N: in contact
+    ref = _reference(robot, fwd.positions[0].numpy(), tip_force=f[0].numpy(), cylinders=cylinders)
+    assert ref.min_eig > 0
+    assert np.abs(ref.at(np.linspace(0, 1, n + 1)) - fwd.positions[0].numpy()).max() < mm
+    assert np.linalg.norm(ref.tip - fwd.tip[0].numpy()) < mm
+    assert np.abs(ref.contact_force - contact).max() < 0.1 * np.linalg.norm(contact) + 2e-3  # N
+
+
+def test_free_solves_do_not_run_the_descent(monkeypatch):
+    """Free forward and inverse solves never reach the contact descent (their cost is unchanged)."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("penalty_descent called for a free solve")
+
+    monkeypatch.setattr(fallbacks.descent, "penalty_descent", refuse)
+    f = torch.tensor([[0.14, 0.0, 0.2], [0.0, 0.3, -0.1]], dtype=F64)
+    assert bool(tc.equilibrium(tc.Robot.paper(), tip_force=f, n_elements=20).converged.all())
+    P = torch.tensor([[300.0, 0.0, -800.0], [-200.0, 350.0, -600.0]], dtype=F64)
+    assert bool(tc.solve(tc.Robot.paper(), P, n_elements=20, init="straight").converged.all())
+
+
+def test_penalty_descent_needs_a_conservative_problem():
+    robot = tc.Robot.paper()
+    sol = tc.equilibrium(robot, tip_force=torch.tensor([[0.1, 0.0, 0.0]], dtype=F64), n_elements=4)
+    base, _, g, D = robot_tensors(robot, F64, torch.device("cpu"))
+    F_ref = torch.full((1,), robot.EI / robot.length**2, dtype=F64)
+    gf, st = scaled_loads(robot, 4, F_ref, g, D, F64, torch.device("cpu"))
+    kkt = RodProblem(formulation="kkt", n=4, stiffness=st, gravity_forces=gf, target=torch.zeros(1, 3, dtype=F64))
+    cyl = scaled_obstacles(robot, ONE, 1, base)
+    with pytest.raises(ValueError, match="conservative forward problem"):
+        descent.penalty_descent(kkt, sol.quaternions, cyl)
 
 
 # ------------------------------------------------------------------------------------------------
