@@ -80,22 +80,19 @@ def _along(v: Tensor, W: Tensor, tt: TangentTerms) -> Tensor:
     return Wt * vDb + torch.cat((Wt[:, :, 1:] * vDa[:, :, 1:], torch.zeros_like(vDa[:, :, :1])), dim=2)
 
 
-def _hessian_terms(cyl: Cylinders, q: Tensor, p: Tensor, W: Tensor, N: Tensor, tt: TangentTerms) -> Tensor:
-    """The penalty's Hessian beyond the rod's own (B, 3n, 3n): κ·GᵀG (G = ∂φ/∂δ of the penetrating
-    candidates) minus the cylinder's curvature, (p/ρ)·TᵀT (T = ∂(t·r_c)/∂δ, t the circumferential
-    direction, ρ the distance from the axis); the rod's curvature under the forces p is in the
-    element forces."""
-    B, K = p.shape[:2]
+def _hessian_terms(cyl: Cylinders, p: Tensor, W: Tensor, N: Tensor, tt: TangentTerms) -> tuple[Tensor, Tensor]:
+    """The penalty's Hessian beyond the rod's own, (GᵀG, (p/ρ)·TᵀT) (B, 3n, 3n) each: G = ∂φ/∂δ of
+    the penetrating candidates (to be scaled by κ) and the cylinder's curvature, T = ∂(t·r_c)/∂δ
+    with t the circumferential direction and ρ ≈ the radius (the point is within its penetration
+    of the surface); the rod's own curvature under the forces p is in its element forces."""
+    B, K, C2 = p.shape
     pf = p.flatten(1)
-    on = pf > 0
-    kappa_on = torch.where(on, torch.ones_like(pf), torch.zeros_like(pf))
-    G = _along(N, W, tt).flatten(2) * kappa_on[..., None]  # (B, C, 3n)
-    axis = cyl.direction[:, :, None, :].expand(B, K, p.shape[2], 3).flatten(1, 2)
-    tangent = torch.linalg.cross(axis, N)
-    radius = cyl.radius[:, :, None].expand(B, K, p.shape[2]).flatten(1)
-    rho = radius.clamp_min(1e-300)  # at the surface; inside by at most the penetration
-    T = _along(tangent, W, tt).flatten(2) * kappa_on[..., None]
-    return G.mT @ G, T.mT @ ((pf / rho)[..., None] * T)
+    on = (pf > 0).to(pf.dtype)[..., None]
+    G = _along(N, W, tt).flatten(2) * on  # (B, C, 3n)
+    axis = cyl.direction[:, :, None, :].expand(B, K, C2, 3).flatten(1, 2)
+    T = _along(torch.linalg.cross(axis, N), W, tt).flatten(2) * on
+    radius = cyl.radius[:, :, None].expand(B, K, C2).flatten(1).clamp_min(1e-300)
+    return G.mT @ G, T.mT @ ((pf / radius)[..., None] * T)
 
 
 def _merit(problem: RodProblem, cyl: Cylinders, q: Tensor, kappa: float) -> Tensor:
@@ -141,7 +138,7 @@ def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
             # the energy's own scale (κ would swamp a floor relative to the largest eigenvalue)
             floor = CURVATURE_FLOOR * H.diagonal(dim1=1, dim2=2).abs().amax(1, keepdim=True).clamp_min(1e-300)
             tt = TangentTerms(qs, sub.element_length, sub.stiffness, loaded.element_forces(st), sub.rest_curvature)
-            GG, TT = _hessian_terms(cyl_r, qs, p, W, N, tt)
+            GG, TT = _hessian_terms(cyl_r, p, W, N, tt)
             H = H + kappa * GG - TT
             evals, V = torch.linalg.eigh(H)
             negative = evals[:, 0] < -floor[:, 0]

@@ -14,8 +14,8 @@ same backend.
 * :func:`stabilise_inverse` (every converged inverse answer): the stability test of
   :mod:`.stability`; an unstable answer is solved again from other starts, or is UNSTABLE.
 * :func:`stabilise_forward` (every converged forward contact answer): the same test; a saddle is
-  replaced by the lowest-energy stable answer of its re-solves (pushes, load continuation), or is
-  UNSTABLE.
+  replaced by the lowest-energy stable answer of its re-solves (pushes, load continuation, the
+  finer mesh, the energy descent in contact), or is UNSTABLE.
 """
 
 from __future__ import annotations
@@ -382,8 +382,10 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
     contact (the tip force and the rest curvature ramped up in ``RAMP_STAGES ×
     config.continuation`` stages from the unloaded robot, each stage warm-started from the
     previous one: a quasi-static path that follows a stable branch), and the answer on a mesh
-    twice as fine brought back to n (:func:`_from_finer_mesh`); the stable converged candidate of
-    lowest total potential (elastic + weight − f·r_tip) replaces the saddle. Where none is found
+    twice as fine brought back to n (:func:`_from_finer_mesh`), and for the saddles still without a
+    stable candidate the energy descent in contact (:func:`.descent.penalty_descent`, finished by
+    the contact loop) from the saddle, then from the straight rod; the stable converged candidate
+    of lowest total potential (elastic + weight − f·r_tip) replaces the saddle. Where none is found
     (or ``config.continuation`` is 0) the sample is Status.UNSTABLE.
 
     Args:
