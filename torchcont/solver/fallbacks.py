@@ -14,8 +14,8 @@ same backend.
 * :func:`stabilise_inverse` (every converged inverse answer): the stability test of
   :mod:`.stability`; an unstable answer is solved again from other starts, or is UNSTABLE.
 * :func:`stabilise_forward` (every converged forward contact answer): the same test; a saddle is
-  replaced by the lowest-energy stable answer of its re-solves (pushes, load continuation), or is
-  UNSTABLE.
+  replaced by the lowest-energy stable answer of its re-solves (pushes, load continuation, the
+  finer mesh, the energy descent in contact), or is UNSTABLE.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ import torch
 from torch import Tensor
 
 from ..compiled import bridge
-from ..model import rod
-from . import banded, stability
+from ..model import initial, rod
+from . import banded, descent, stability
 from .backends import Backend
 from .config import LMConfig
 from .contact import effective_force_tol
@@ -382,8 +382,10 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
     contact (the tip force and the rest curvature ramped up in ``RAMP_STAGES ×
     config.continuation`` stages from the unloaded robot, each stage warm-started from the
     previous one: a quasi-static path that follows a stable branch), and the answer on a mesh
-    twice as fine brought back to n (:func:`_from_finer_mesh`); the stable converged candidate of
-    lowest total potential (elastic + weight − f·r_tip) replaces the saddle. Where none is found
+    twice as fine brought back to n (:func:`_from_finer_mesh`), and for the saddles still without a
+    stable candidate the energy descent in contact (:func:`.descent.penalty_descent`, finished by
+    the contact loop) from the saddle, then from the straight rod; the stable converged candidate
+    of lowest total potential (elastic + weight − f·r_tip) replaces the saddle. Where none is found
     (or ``config.continuation`` is 0) the sample is Status.UNSTABLE.
 
     Args:
@@ -443,12 +445,30 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
         again, used = _from_finer_mesh(bad, problem.n, config, resolve, True)
         again.iterations[:] = used
         offer(everyone, again)
+        for start in ("answer", "straight"):  # energy descent in contact, for the rows still without one
+            left = (~found).nonzero().squeeze(1)
+            if left.numel():
+                offer(left, _descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve, start))
         total = sol.iterations[bad] + spent
         fi = found.nonzero().squeeze(1)
         if fi.numel():
             replace_rows(sol, bad[fi], best.index(fi))
         sol.iterations[bad] = total
     sol.status[bad[~found]] = int(Status.UNSTABLE)
+
+
+def _descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor, cyl, config: LMConfig, resolve: Resolve,
+             start: str) -> Solution:  # fmt: skip
+    """The forward contact answers of rows ``rows`` by :func:`descent.penalty_descent` from their
+    (saddle) answer (``start`` "answer") or the straight rod ("straight"), finished by the contact
+    loop warm from the descent's shape and penalty forces."""
+    q = sol.quaternions
+    q0 = q[rows] if start == "answer" else initial.straight(robot, rows.numel(), problem.n, q.dtype, q.device)
+    found = descent.penalty_descent(problem.index(rows), q0, cyl.index(rows))
+    lam = found.forces * F_ref[rows, None, None]
+    init = dataclasses.replace(sol.index(rows), quaternions=found.quaternions, contact_multipliers=lam)
+    warm = dataclasses.replace(config, contact=dataclasses.replace(config.contact, cold_restart=False))
+    return resolve(rows, None, init, warm, False)
 
 
 def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: bool, rest, config: LMConfig,
