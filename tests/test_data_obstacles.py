@@ -271,13 +271,19 @@ def test_a_given_scene_is_every_samples_obstacles_and_the_cli_reads_it(tmp_path,
     for extra, match in (
         (["--scene", str(scene)], "--scene needs --obstacles"),
         (["--obstacles", "1", "--scenes", "2", "--scene", str(scene)], "and no --scenes"),
-        (["--obstacles", "1", "--scene", str(tmp_path / "none.json")], "No such file"),
+        (["--obstacles", "1", "--scene", str(tmp_path / "none.json")], "none.json: cannot read it (No such file"),
     ):
         assert cli.run(p.parse_args(args + ["--out", str(tmp_path / "x")] + extra)) == 2
         err = capsys.readouterr().err
         assert match in err and err.count("\n") == 1
     bad = args + ["--out", str(tmp_path / "x"), "--obstacles", "1", "--scene", str(scene)]
-    for text, match in (("{", "not JSON"), ('[{"point": [0, 0]}]', "must be an object"), ("[]", "non-empty")):
+    holds_base = '[{"point": [0, 0, 0], "direction": [0, 1, 0], "radius": 50}]'  # every target INFEASIBLE
+    for text, match in (
+        ("{", "not JSON"),
+        ('[{"point": [0, 0]}]', "must be an object"),
+        ("[]", "non-empty"),
+        (holds_base, "scene cylinder 0 holds the robot's base"),
+    ):
         scene.write_text(text)
         assert cli.run(p.parse_args(bad)) == 2
         assert match in capsys.readouterr().err

@@ -104,6 +104,8 @@ def _scene_file(path: str) -> tuple:
         items = json.loads(open(path, encoding="utf-8").read())
     except json.JSONDecodeError as exc:
         raise ValueError(f"--scene {path}: not JSON ({exc})") from None
+    except OSError as exc:
+        raise ValueError(f"--scene {path}: cannot read it ({exc.strerror or exc})") from None
     if not isinstance(items, list) or not items:
         raise ValueError(f"--scene {path}: expected a non-empty JSON list of cylinders, got {type(items).__name__}")
     rows = []

@@ -23,13 +23,15 @@ import torch
 from torch import Tensor
 
 from .. import _io
+from ..model.obstacles import signed_distance
 from ..model.robot import Robot
 from ..solver.api import solve
 from ..solver.config import LMConfig
+from ..solver.inputs import scaled_obstacles
 from ..solver.status import Status
 from . import storage
 from .obstacles import FIELDS as OBSTACLE_FIELDS
-from .obstacles import ObstacleConfig, chunk_problems, to_cylinders
+from .obstacles import ObstacleConfig, chunk_problems, scene_cylinders, to_cylinders
 from .obstacles import scenes as scene_set_of
 from .sampling import Coverage, SamplingConfig, chunk_generator, coverage, sample_targets
 
@@ -239,6 +241,16 @@ def _coverage_of_chunk(robot: Robot, t: dict[str, Tensor], sampling: SamplingCon
     return coverage(robot, P, failed, sampling)
 
 
+def _check_scene(robot: Robot, obstacles: ObstacleConfig) -> None:
+    """A given scene whose cylinder (inflated by the robot's radius) holds the base makes every
+    target INFEASIBLE: refuse it before solving anything."""
+    base = torch.tensor(robot.base_position, dtype=torch.float64)
+    cyl = scaled_obstacles(robot, scene_cylinders(obstacles), 1, base)
+    phi, _ = signed_distance(cyl, torch.zeros(1, 1, 3, dtype=torch.float64))
+    for k in (phi.flatten() <= 0).nonzero().flatten().tolist():
+        raise ValueError(f"scene cylinder {k} holds the robot's base (inflated by d/2): every target is INFEASIBLE")
+
+
 def generate(
     out: str | os.PathLike,
     robot: Robot,
@@ -300,6 +312,8 @@ def generate(
     solver = solver or LMConfig()
     if obstacles is not None and not isinstance(obstacles, ObstacleConfig):
         raise TypeError(f"obstacles must be an ObstacleConfig or None, got {type(obstacles).__name__}")
+    if obstacles is not None and obstacles.cylinders:
+        _check_scene(robot, obstacles)
     ident = identity(robot, samples, n_elements, seed, chunk, sampling, solver, obstacles)
     from .. import __version__
 
