@@ -369,6 +369,49 @@ def _forward_energy(robot, sol: Solution, tip_force: Tensor, rest: Tensor | None
     return energy(robot, sol, rest) - lift
 
 
+class _Lowest:
+    """The stable converged re-solve of lowest energy for each of B failing rows (issue #23): the
+    candidates of :func:`stabilise_forward` and :func:`stabilise_inverse` are offered in turn."""
+
+    def __init__(self, sol: Solution, bad: Tensor, stable: Callable, energy_of: Callable) -> None:
+        """``stable(rows, again, conv)``: (conv.numel(),) bool of the converged rows ``conv`` of
+        ``again`` (local rows ``rows``); ``energy_of(rows, again)``: (rows.numel(),) their merit."""
+        B = bad.numel()
+        self.bad, self.stable, self.energy_of = bad, stable, energy_of
+        self.best = sol.index(bad)
+        self.best_e = torch.full((B,), float("inf"), dtype=sol.positions.dtype, device=bad.device)
+        self.found = torch.zeros(B, dtype=torch.bool, device=bad.device)
+        self.spent = torch.zeros_like(sol.iterations[bad])
+
+    def offer(self, rows: Tensor, again: Solution, used: Tensor | None = None) -> None:
+        """Keep the answers of ``again`` (local rows ``rows``) that are stable and lower; ``used``:
+        the iterations they cost (default ``again.iterations``)."""
+        self.spent[rows] += again.iterations if used is None else used
+        conv = again.converged.nonzero().squeeze(1)
+        if not conv.numel():
+            return
+        good = torch.zeros_like(rows, dtype=torch.bool)
+        good[conv] = self.stable(rows, again, conv)
+        e = self.energy_of(rows, again)
+        better = good & (e < self.best_e[rows])
+        if bool(better.any()):
+            replace_rows(self.best, rows[better], again.index(better))
+            self.best_e[rows[better]] = e[better]
+            self.found[rows[better]] = True
+
+    def left(self) -> Tensor:
+        """Local rows still without a stable candidate."""
+        return (~self.found).nonzero().squeeze(1)
+
+    def commit(self, sol: Solution) -> None:
+        """Write the candidates found into ``sol`` (in place); every row's iterations count all re-solves."""
+        total = sol.iterations[self.bad] + self.spent
+        fi = self.found.nonzero().squeeze(1)
+        if fi.numel():
+            replace_rows(sol, self.bad[fi], self.best.index(fi))
+        sol.iterations[self.bad] = total
+
+
 def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force: Tensor, config: LMConfig,
                       backend: Backend, resolve: Resolve) -> None:  # fmt: skip
     """Every CONVERGED forward contact answer must be a stable equilibrium (in place).
@@ -405,55 +448,41 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
     if config.continuation:
         sub = problem.index(bad)
         rest_b = None if rest is None else rest[bad]
-        best = sol.index(bad)
-        best_e = torch.full((B,), float("inf"), dtype=sol.positions.dtype, device=bad.device)
-        spent = torch.zeros_like(sol.iterations[bad])
 
-        def offer(rows: Tensor, again: Solution) -> None:
-            """Keep the answers of ``again`` (local rows ``rows``) that are stable and lower."""
-            spent[rows] += again.iterations
-            conv = again.converged.nonzero().squeeze(1)
-            if not conv.numel():
-                return
-            good = torch.zeros_like(rows, dtype=torch.bool)
-            good[conv] = stability_of(sub.index(rows), again, F_ref[bad[rows]], cyl.index(bad[rows]), config, conv,
-                                      backend)[0]  # fmt: skip
-            e = _forward_energy(robot, again, tip_force[bad[rows]], None if rest_b is None else rest_b[rows])
-            better = good & (e < best_e[rows])
-            if bool(better.any()):
-                replace_rows(best, rows[better], again.index(better))
-                best_e[rows[better]] = e[better]
-                found[rows[better]] = True
+        def stable(rows, again, conv):
+            return stability_of(sub.index(rows), again, F_ref[bad[rows]], cyl.index(bad[rows]), config, conv,
+                                backend)[0]  # fmt: skip
 
+        def merit(rows, again):
+            return _forward_energy(robot, again, tip_force[bad[rows]], None if rest_b is None else rest_b[rows])
+
+        lowest = _Lowest(sol, bad, stable, merit)
         everyone = torch.arange(B, device=bad.device)
-        offer(everyone, resolve(bad, None, None, config, False))  # the default start (free, then in contact)
+        lowest.offer(everyone, resolve(bad, None, None, config, False))  # the default start (free, then in contact)
         unit = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
         st = State(sol.quaternions[bad], sol.quaternions.new_zeros(B, 0))
         ones = torch.ones(B, dtype=unit.dtype, device=unit.device)
         for step in PUSH_STEPS:
             for sign in (1.0, -1.0):
                 pushed = sub.retract(st, sign * step * unit, st.y, ones).q
-                offer(everyone, resolve(bad, None, dataclasses.replace(sol.index(bad), quaternions=pushed), config,
-                                        False))  # fmt: skip
+                lowest.offer(everyone, resolve(bad, None, dataclasses.replace(sol.index(bad), quaternions=pushed),
+                                               config, False))  # fmt: skip
         K = RAMP_STAGES * config.continuation
-        prev, used = None, torch.zeros_like(spent)
+        prev, used = None, torch.zeros_like(lowest.spent)
         for k in range(1, K + 1):  # the loads ramped up in contact, each stage from the previous answer
             prev = resolve(bad, k / K, prev, config, False)
             used += prev.iterations
         prev.iterations[:] = used
-        offer(everyone, prev)
+        lowest.offer(everyone, prev)
         again, used = _from_finer_mesh(bad, problem.n, config, resolve, True)
         again.iterations[:] = used
-        offer(everyone, again)
+        lowest.offer(everyone, again)
         for start in ("answer", "straight"):  # energy descent in contact, for the rows still without one
-            left = (~found).nonzero().squeeze(1)
+            left = lowest.left()
             if left.numel():
-                offer(left, _descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve, start))
-        total = sol.iterations[bad] + spent
-        fi = found.nonzero().squeeze(1)
-        if fi.numel():
-            replace_rows(sol, bad[fi], best.index(fi))
-        sol.iterations[bad] = total
+                lowest.offer(left, _descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve, start))
+        lowest.commit(sol)
+        found = lowest.found
     sol.status[bad[~found]] = int(Status.UNSTABLE)
 
 
@@ -495,58 +524,42 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
         sub = problem.index(bad)
         cyl_b = None if cyl is None else cyl.index(bad)
         rest_b = None if rest is None else rest[bad]
-        best = sol.index(bad)
-        best_e = torch.full((B,), float("inf"), dtype=sol.positions.dtype, device=bad.device)
-        spent = torch.zeros_like(sol.iterations[bad])
 
-        def offer(rows: Tensor, again: Solution, used: Tensor) -> None:
-            """Keep the answers of ``again`` (for local rows ``rows``) that are stable and lower."""
-            spent[rows] += used
-            conv2 = again.converged.nonzero().squeeze(1)
-            if not conv2.numel():
-                return
-            good = torch.zeros_like(rows, dtype=torch.bool)
+        def stable(rows, again, conv):
             c_rows = None if cyl_b is None else cyl_b.index(rows)
-            good[conv2] = stability_of(sub.index(rows), again, F_ref[bad[rows]], c_rows, config, conv2, backend)[0]
-            e = energy(robot, again, None if rest_b is None else rest_b[rows])
-            better = good & (e < best_e[rows])
-            if bool(better.any()):
-                replace_rows(best, rows[better], again.index(better))
-                best_e[rows[better]] = e[better]
-                found[rows[better]] = True
+            return stability_of(sub.index(rows), again, F_ref[bad[rows]], c_rows, config, conv, backend)[0]
 
+        def merit(rows, again):
+            return energy(robot, again, None if rest_b is None else rest_b[rows])
+
+        lowest = _Lowest(sol, bad, stable, merit)
         everyone = torch.arange(B, device=bad.device)
         if robot.weight_per_length > 0 and rest is None:
-            again = resolve(bad, None, "catenary", config, True)
-            offer(everyone, again, again.iterations)
+            lowest.offer(everyone, resolve(bad, None, "catenary", config, True))
         # the O(n) count is exact but at a ~singular pivot: the dense test decides, and gives the push
-        left = (~found).nonzero().squeeze(1)
+        left = lowest.left()
         saddle, vec = _dense_saddles(_rows_of(blocks, left))
         keep = left[~saddle]  # not a saddle after all (a ~zero eigenvalue): stays CONVERGED
-        found[keep] = True
-        best_e[keep] = -float("inf")  # nothing replaces it
+        lowest.found[keep] = True
+        lowest.best_e[keep] = -float("inf")  # nothing replaces it
         unit = torch.zeros_like(sol.quaternions[bad, 1:, :3])
         unit[left] = vec / vec.norm(dim=-1).amax(1).clamp_min(1e-300)[:, None, None]
         st = State(sol.quaternions[bad], sub.target.new_zeros(B, 3))
         ones = torch.ones(B, dtype=unit.dtype, device=unit.device)
         for step in PUSH_STEPS:
             for sign in (1.0, -1.0):
-                left = (~found).nonzero().squeeze(1)
+                left = lowest.left()
                 if not left.numel():
                     break
                 pushed = sub.index(left).retract(st.index(left), sign * step * unit[left], st.y[left], ones[left]).q
                 start = dataclasses.replace(sol.index(bad[left]), quaternions=pushed)  # tip force, contacts kept
-                again = resolve(bad[left], None, start, config, False)  # without the contact fallbacks
-                offer(left, again, again.iterations)
-        left = (~found).nonzero().squeeze(1)
+                lowest.offer(left, resolve(bad[left], None, start, config, False))  # without the contact fallbacks
+        left = lowest.left()
         if left.numel():
             again, used = _from_finer_mesh(bad[left], problem.n, config, resolve, has_obstacles)
-            offer(left, again, used)
-        total = sol.iterations[bad] + spent
-        fi = found.nonzero().squeeze(1)
-        if fi.numel():
-            replace_rows(sol, bad[fi], best.index(fi))
-        sol.iterations[bad] = total
+            lowest.offer(left, again, used)
+        lowest.commit(sol)
+        found = lowest.found
     else:
         found = ~_dense_saddles(blocks)[0]
     sol.status[bad[~found]] = int(Status.UNSTABLE)
