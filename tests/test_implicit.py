@@ -265,3 +265,25 @@ def test_forward_contact_tip_force_and_cylinder():
 
     a, b = directional(fun, x0, 1e-3)
     assert_close(a, b, CONTACT_RTOL)
+
+
+def _finite_cylinder_solve(x: torch.Tensor) -> tc.Solution:
+    """x (B, 8): target (3), axis point (3), radius, length of a finite cylinder on E3.1's axis."""
+    B = x.shape[0]
+    cyl = tc.Cylinders.from_tensors(
+        x[:, None, 3:6], torch.tensor([0.0, 1.0, 1.42], dtype=F64).expand(B, 1, 3), x[:, 6:7], x[:, 7:8]
+    )
+    return tc.solve(ROBOT, x[:, :3], obstacles=cyl, config=CONTACT)
+
+
+def test_contact_on_the_rim_of_a_finite_cylinder():
+    # a segment draped over the rounded rim: its point is the closest point of the finite cylinder,
+    # not of the infinite axis (which left the row 0.29 mm off the surface and the gradient 0.7 % off)
+    x0 = torch.tensor([[-42.212560725466915, -8.39996177934222, -372.1334575939436,
+                        0.0, 150.0, -377.9 + 1.42 * 150, 70.0, 300.0]], dtype=F64)  # fmt: skip
+    sol = _finite_cylinder_solve(x0)
+    n = sol.quaternions.shape[1] - 1
+    assert bool(sol.converged.all()) and float(sol.contact_multipliers[..., n:].max()) > 0  # a segment contact
+    for seed in range(2):
+        a, b = directional(lambda x, s=seed: outputs(_finite_cylinder_solve(x), s), x0, 1e-3, seed)
+        assert_close(a, b, CONTACT_RTOL)

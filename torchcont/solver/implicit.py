@@ -33,6 +33,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -41,7 +42,7 @@ from torch import Tensor
 
 from ..model import quaternion as quat
 from ..model import rod
-from ..model.obstacles import Cylinders, as_cylinders
+from ..model.obstacles import Cylinders, as_cylinders, closest_on_segments
 from ..model.robot import Robot
 from . import backends, banded
 from .residuals import RodProblem, State
@@ -316,6 +317,10 @@ class _Contacts:
     c: Tensor  # (B, M) long: c < n is node c+1, c ≥ n the interior of segment c − n
     on: Tensor  # (B, M) bool
     f: Tensor  # (B, M) force magnitude at the solution, units of F_ref
+    # finite cylinders: a segment slot's closest point t* at the solution and the curvature of φ
+    # along its segment there (1 where t* is not an interior minimum: no Newton step), see _finite_t
+    t: Tensor | None = None
+    g2: Tensor | None = None
 
 
 def _active_contacts(sol, F_ref: Tensor, n: int) -> _Contacts | None:
@@ -376,16 +381,46 @@ def _slot_ends(inp: _Inputs, con: _Contacts, d: Tensor) -> tuple[Tensor, Tensor,
 
 def _slot_geometry(inp: _Inputs, con: _Contacts, ra: Tensor, de: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """(t (B, M), φ (B, M), normal (B, M, 3)) of slots on the segments r_e + t·d_e: nodes at t = 1,
-    segment candidates at the closest point of the segment's line to the axis (the side of the
-    cylinder), clamped inside."""
+    segment candidates at the point of the segment closest to the cylinder: in closed form on an
+    infinite one (the closest point of the line to the axis, clamped inside), on a finite one one
+    Newton step on the slope ∇φ·d_e from the solver's point t* (exact in value and first derivative)."""
     p, a, R, H, Q = _gather_cyl(inp.cyl, con.k)
     va = ra - p
     rva = va - (va * a).sum(-1, keepdim=True) * a
     rab = de - (de * a).sum(-1, keepdim=True) * a
     t_seg = (-(rva * rab).sum(-1) / (rab * rab).sum(-1).clamp_min(1e-300)).clamp(0.0, 1.0)
+    if con.t is not None:
+        _, nrm = _phi_normal(ra + con.t[..., None] * de, p, a, R, H, Q)
+        t_seg = torch.where(torch.isfinite(H), con.t - (nrm * de).sum(-1) / con.g2, t_seg)
     t = torch.where(con.c >= inp.n, t_seg, torch.ones_like(t_seg))
     phi, normal = _phi_normal(ra + t[..., None] * de, p, a, R, H, Q)
     return t, phi, normal
+
+
+def _finite_t(inp: _Inputs, con: _Contacts, d: Tensor) -> _Contacts:
+    """``con`` with the closest points t* of its segment slots on finite cylinders at the shape of
+    displacements ``d`` (the solver's golden section and Newton steps, detached) and the curvature
+    g2 = d²φ/dt² there (central differences of the slope). _slot_geometry's Newton step from t*
+    then carries ∂t/∂(shape, cylinder) = −∂(∇φ·d_e)/∂(·) / g2 (the slope is 0 at t*)."""
+    p, a, R, H, Q = _gather_cyl(inp.cyl, con.k)
+    finite = torch.isfinite(H) & (con.c >= inp.n)
+    if not bool(finite.any()):
+        return con
+    _, ra, de = _slot_ends(inp, con, d)
+    B, M = con.k.shape
+    flat = Cylinders._derived(
+        p.reshape(B * M, 1, 3), a.reshape(B * M, 1, 3), R.reshape(B * M, 1), H.reshape(B * M, 1),
+        torch.ones(B * M, 1, dtype=torch.bool, device=d.device), Q.reshape(B * M, 1),
+    )  # fmt: skip
+    t = closest_on_segments(flat, ra.reshape(B * M, 1, 3), (ra + de).reshape(B * M, 1, 3)).reshape(B, M)
+
+    def slope(tt: Tensor) -> Tensor:
+        return (_phi_normal(ra + tt[..., None] * de, p, a, R, H, Q)[1] * de).sum(-1)
+
+    h = 1e-6
+    g2 = (slope(t + h) - slope(t - h)) / (2 * h)
+    newton = finite & (t > h) & (t < 1 - h) & (g2 > 1e-8 * (de * de).sum(-1))
+    return dataclasses.replace(con, t=torch.where(finite, t, 0.0), g2=torch.where(newton, g2, math.inf))
 
 
 def _contact_geometry(inp: _Inputs, con: _Contacts, d: Tensor):
@@ -405,6 +440,9 @@ class _Residual:
         self.n = inp.n
         self.h = 3 if inp.formulation == "kkt" else 0
         self.M = 0 if con is None else con.k.shape[1]
+        if self.M and inp.cyl is not None:
+            with torch.no_grad():
+                self.con = _finite_t(_detach_inputs(inp), con, _displacements(q_star.detach(), 1.0 / inp.n))
         self.z_star = torch.cat(
             (q_star.new_zeros(q_star.shape[0], 3 * self.n), y_star[:, : self.h].detach())
             + (() if con is None else (con.f,)),
@@ -463,7 +501,8 @@ class _Residual:
         """A tensor with R's derivatives with respect to the inputs at z* (its value is unused: the
         adjoint's forward is zero). Where only the target needs a gradient it is the tip rows' −P
         alone, else the whole torch residual."""
-        cyl = () if inp.cyl is None else (inp.cyl.point, inp.cyl.direction, inp.cyl.radius, inp.cyl.half_length)
+        c = inp.cyl
+        cyl = () if c is None else (c.point, c.direction, c.radius, c.half_length, c.rounding)
         rows = (inp.stiffness, inp.gravity_forces, inp.q0, inp.rest, inp.tip_force, inp.tip_moment, *cyl)
         if any(t is not None and t.requires_grad for t in rows):
             return self(self.z_star, inp)[0]
