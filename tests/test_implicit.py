@@ -287,3 +287,18 @@ def test_contact_on_the_rim_of_a_finite_cylinder():
     for seed in range(2):
         a, b = directional(lambda x, s=seed: outputs(_finite_cylinder_solve(x), s), x0, 1e-3, seed)
         assert_close(a, b, CONTACT_RTOL)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_phi_normal_derivatives_are_finite_on_the_axis(dtype):
+    # the centre of a cap: ρ = 0, where a clamp at 1e-300 underflowed to 0 in float32 (NaN in reverse mode)
+    p, a = torch.zeros(3, dtype=dtype), torch.tensor([0.0, 0.0, 1.0], dtype=dtype)
+    R, H, Q = (torch.tensor(v, dtype=dtype) for v in (5.0, 4.0, 1.0))
+
+    def f(x):
+        phi, normal = implicit._phi_normal(x, p, a, R, H, Q)
+        return torch.cat((phi[None], normal))
+
+    J = torch.autograd.functional.jacobian(f, torch.tensor([0.0, 0.0, 4.0], dtype=dtype))
+    assert bool(torch.isfinite(J).all())
+    assert torch.allclose(J[0], torch.tensor([0.0, 0.0, 1.0], dtype=dtype))  # ∇φ on the cap: its normal

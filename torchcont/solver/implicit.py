@@ -358,13 +358,14 @@ def _phi_normal(x: Tensor, p: Tensor, a: Tensor, R: Tensor, H: Tensor, Q: Tensor
     v = x - p
     s = (v * a).sum(-1)
     radial = v - s[..., None] * a
-    rho = radial.norm(dim=-1).clamp_min(1e-300)
+    tiny = torch.finfo(x.dtype).tiny  # 1e-300 underflows to 0 in float32
+    rho = radial.norm(dim=-1).clamp_min(tiny)
     e_r = radial / rho[..., None]
     dr, da = rho - R, s.abs() - H
     e_a = torch.where(s[..., None] >= 0, a, -a)
     corner = (dr + Q > 0) & (da + Q > 0)
     dr_p, da_p = (dr + Q).clamp_min(0), (da + Q).clamp_min(0)
-    outside = torch.sqrt(dr_p * dr_p + da_p * da_p).clamp_min(1e-300)
+    outside = torch.sqrt(dr_p * dr_p + da_p * da_p).clamp_min(tiny)
     phi = torch.where(corner, outside - Q, torch.maximum(dr, da))
     nc = (dr_p[..., None] * e_r + da_p[..., None] * e_a) / outside[..., None]
     normal = torch.where(corner[..., None], nc, torch.where((dr >= da)[..., None], e_r, e_a))
