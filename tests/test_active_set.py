@@ -308,3 +308,105 @@ def test_compiled_finish_matches_the_torch_finish_on_the_rounded_rim(monkeypatch
     got, want = _both(tuple(two))
     assert bool(got.node_contacts.any())
     _assert_same_loop(got, want)
+
+
+# The obstacle benchmark's cases (benchmarks/solve_throughput.py OBSTACLE_SETS)
+THREE = [E31, tc.Cylinder.preset("paper-e3.2"), tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0)]
+
+
+def _workspace_targets(obstacles, count, seed=0):
+    """The benchmark's targets (benchmarks/common.workspace_targets): uniform directions below the
+    base, 0.3–0.95 L, outside every inflated cylinder."""
+    g = torch.Generator().manual_seed(seed)
+    d = torch.randn(4 * count, 3, generator=g, dtype=torch.float64)
+    d = d / d.norm(dim=1, keepdim=True)
+    d[:, 2] = -d[:, 2].abs()
+    P = d * (0.3 + 0.65 * torch.rand(4 * count, 1, generator=g, dtype=torch.float64)) * ROBOT.length
+    phi, _ = signed_distance(Cylinders.from_obstacles(obstacles, batch=len(P)), P[:, None, :])
+    return P[(phi > ROBOT.diameter / 2).flatten(1).all(1)][:count]
+
+
+@pytest.mark.parametrize("obstacles", [[E31], THREE], ids=["one", "three"])
+def test_a_cold_start_reaches_the_answers_of_the_whole_loop_then_the_finish(obstacles):
+    """The cold path (``finish_after`` outer iterations of Table 2's loop, then the finish) against
+    the old one (all ``max_outer`` of them first): as many converged, the same answers on the
+    samples both converge (a target near a bifurcation may settle on the other side of a
+    cylinder: at most one in 48 moves by more than 0.1 mm), every answer meeting the acceptance
+    (stationarity with the reported forces, forces ≥ 0 and only at contacts, penetration)."""
+    P = _workspace_targets(obstacles, 48, seed=11)
+    new_cfg = ACTIVE
+    assert new_cfg.contact.finish_after < new_cfg.contact.max_outer
+    old_cfg = tc.LMConfig(contact=dataclasses.replace(ACTIVE.contact, finish_after=ACTIVE.contact.max_outer))
+    new = tc.solve(ROBOT, P, obstacles=obstacles, config=new_cfg)
+    old = tc.solve(ROBOT, P, obstacles=obstacles, config=old_cfg)
+    touching = new.contacts.flatten(1).any(1)
+    assert int(touching.sum()) >= 24
+    assert int(new.converged.sum()) >= int(old.converged.sum())
+    both = new.converged & old.converged
+    moved = (new.positions - old.positions).norm(dim=-1).amax(1)[both]
+    assert int((moved > 0.1).sum()) <= 1, moved  # mm
+    assert float(moved.median()) < 1e-3
+    conv = new.converged
+    assert float(_stationarity(ROBOT, new)[conv].max()) < 1e-5
+    assert float(new.penetration[conv].max()) <= PEN + 1e-9
+    assert (new.contact_multipliers >= 0).all()
+    assert (new.contact_forces.norm(dim=-1)[~new.contacts.any(-1)] == 0).all()
+    # the answers are the finish's: a solve started from them costs no iteration (but where the
+    # finish failed and the loop's answer stands: one in 42 here, a few iterations)
+    again = tc.solve(ROBOT, P[conv & touching], obstacles=obstacles, init=new.index(conv & touching), config=ACTIVE)
+    assert int((again.iterations > 0).sum()) <= 1 and int(again.iterations.max()) <= 5, again.iterations
+
+
+def test_a_cold_start_hands_what_the_finish_leaves_to_the_rest_of_the_loop(monkeypatch):
+    """A sample that the finish does not converge goes on with Table 2's loop from the loop's own
+    state, for the outer iterations it has left; its iterations count all three, and its answer
+    is the loop's."""
+    P = torch.tensor(CONTACT_TARGETS[:4], dtype=torch.float64)
+    real = bridge.finish_contact
+    calls = []
+
+    def failing(problem, start, cyl, config, contact, active, length, forces):
+        out = real(problem, start, cyl, config, contact, active, length, forces)
+        out.result.status = torch.where(active, int(Status.MAX_ITERATIONS), out.result.status)
+        calls.append(int(active.sum()))
+        return out
+
+    loops = []
+    real_loop = bridge.solve_contact
+
+    def loop(problem, start, cyl, config, contact, active, length, multipliers=None):
+        loops.append((contact.max_outer, multipliers is not None, active.clone()))
+        return real_loop(problem, start, cyl, config, contact, active, length, multipliers)
+
+    with monkeypatch.context() as m:
+        contact = backends._contact(loop, failing)
+        m.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=contact))
+        sol = tc.solve(ROBOT, P, obstacles=[E31], config=ACTIVE, _fallback=False)
+    k, K = ACTIVE.contact.finish_after, ACTIVE.contact.max_outer
+    assert len(loops) == 2 and len(calls) == 1
+    assert loops[0][:2] == (k, False)  # the loop's first k outer iterations from the free solution
+    assert loops[1][:2] == (K - k, True)  # then the rest, from its state and multipliers
+    handed = loops[1][2]
+    assert int(handed.sum()) == calls[0] >= 1
+    table2 = tc.solve(ROBOT, P, obstacles=[E31], config=TABLE2, _fallback=False)
+    assert bool(sol.converged.all()) and bool(table2.converged.all())
+    assert (sol.iterations[handed] > table2.iterations[handed]).all()  # loop, finish and loop again
+    # the same contact equilibrium as the loop's, to its acceptance (0.01 mm)
+    torch.testing.assert_close(sol.positions, table2.positions, rtol=0, atol=0.1)  # mm
+
+
+@pytest.mark.parametrize("backend", SLOW_ON_TORCH)
+def test_a_cold_start_reports_infeasible_and_unreachable_targets_as_such(backend):
+    """Targets inside the cylinder or beyond the robot's length are INFEASIBLE without a solve; one
+    straight below the base behind the cylinder, 0.99 L away, has no equilibrium (the backbone
+    cannot wrap the cylinder with 1 % slack) and ends unconverged with its penetration after the
+    loop, the finish and the fallbacks; none of them disturbs the others."""
+    good = torch.tensor(CONTACT_TARGETS[:2], dtype=torch.float64)
+    bad = torch.tensor([[0.0, 0.0, -377.9], [0.0, 0.0, -1100.0], [0.0, 0.0, -990.0]], dtype=torch.float64)
+    sol = tc.solve(ROBOT, torch.cat((good, bad)), obstacles=[E31], config=ACTIVE, backend=backend)
+    alone = tc.solve(ROBOT, good, obstacles=[E31], config=ACTIVE, backend=backend)
+    assert sol.status[:4].tolist() == [0, 0, int(Status.INFEASIBLE), int(Status.INFEASIBLE)]
+    assert int(sol.status[4]) in (int(Status.STALLED), int(Status.MAX_ITERATIONS))
+    assert float(sol.penetration[4]) > PEN
+    assert torch.isfinite(sol.positions).all()
+    torch.testing.assert_close(sol.positions[:2], alone.positions, rtol=0, atol=1e-5)  # mm

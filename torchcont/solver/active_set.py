@@ -280,10 +280,12 @@ def solve_contact(
     Same arguments and result as :func:`torchcont.solver.contact.solve_contact`. ``"table2"``
     (and the forward model, which has no tip rows) runs the loop. ``"active_set"``: from a
     previous contact solution (``multipliers`` given) the finish starts at once from its contact
-    set; from a free solution Table 2's loop runs its first ``contact.finish_after`` outer
-    iterations (globalisation: the soft first solve pulls the backbone most of the way out of the
-    obstacles), and the finish takes the samples it has not finished. A sample the finish does not
-    converge runs Table 2's loop from the start it was given; the iterations of both count.
+    set, and a sample it does not converge runs Table 2's warm start from the same start. From a
+    free solution Table 2's loop runs its first ``contact.finish_after`` outer iterations
+    (globalisation: the soft first solves pull the backbone most of the way out of the
+    obstacles), the finish takes the samples it has not finished and polishes those in contact,
+    and a sample the finish does not converge goes on with the loop's remaining outer iterations
+    from where the loop stopped. The iterations of all of them count.
     """
     if contact.method == "table2" or problem.n_tip == 0:
         return table2(problem, start, cyl, config, contact, active, length, multipliers)
@@ -303,13 +305,14 @@ def solve_contact(
             out.result.iterations[todo] = fin.result.iterations[todo]  # the finish's iterations count
             out.outer[todo] = fin.outer[todo]
             _take(out, ok, fin)
-            if glob.max_outer < contact.max_outer:  # the loop has outer iterations left: all of them, from the start
-                failed = active & (out.result.status != int(Status.CONVERGED))
-                if bool(failed.any()):
-                    again = table2(problem, _copy(start), cyl, config, contact, failed, length)
-                    again.result.iterations += out.result.iterations - spent
-                    again.outer += out.outer
-                    _take(out, failed, again)
+            failed = todo & ~ok
+            if glob.max_outer < contact.max_outer and bool(failed.any()):
+                # the loop's outer iterations left, from where it stopped (its shape and multipliers,
+                # a warm start): a restart from the free solution costs the first ones again
+                rest = dataclasses.replace(contact, max_outer=contact.max_outer - glob.max_outer)
+                again = table2(problem, _copy(out.result), cyl, config, rest, failed, length, out.multipliers)
+                again.outer += out.outer
+                _take(out, failed, again)
         return out
     out = finish(problem, _copy(start), cyl, config, contact, active, length, multipliers)
     failed = active & (out.result.status != int(Status.CONVERGED))

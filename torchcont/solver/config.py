@@ -77,7 +77,10 @@ class ContactConfig:
             contact solution at once or after ``finish_after`` outer iterations of Table 2's loop;
             the loop takes over where it fails). The forward model always runs Table 2's loop.
         finish_iterations: solves of the active-set finish before a sample goes on with Table 2.
-        finish_after: Table 2's outer iterations before the finish on a cold start (at most ``max_outer``).
+        finish_after: Table 2's outer iterations before the finish on a cold start (at most
+            ``max_outer``; a sample the finish leaves goes on with the loop's remaining ones). 4:
+            the loop's late outer iterations gain ≈ 0.7× per iteration, which the finish saves
+            (docs/model.md, "Cold starts of the active-set method").
         finish_rho: ρ of the finish's proximal rows (f − λ)/ρ + c = 0, units of F_ref/L.
     """
 
@@ -102,7 +105,7 @@ class ContactConfig:
     resume: bool = True
     method: str = "table2"
     finish_iterations: int = 8
-    finish_after: int = 10
+    finish_after: int = 4
     finish_rho: float = 1e4
 
     def __post_init__(self) -> None:
