@@ -24,8 +24,9 @@ cold start (globalisation) — and iterates:
   forces already (a previous answer) is returned without an iteration.
 
 A sample that the finish does not bring home within ``ContactConfig.finish_iterations`` solves
-goes on with Table 2's loop (from the start it was given), so the method keeps the loop's
-convergence. :func:`solve_contact` is the entry point with the loop's signature, for either backend.
+goes on with Table 2's loop (a warm start: from the start it was given; a cold start: from where
+the loop's first ``finish_after`` outer iterations stopped, for the ones left), so the method keeps
+the loop's convergence. :func:`solve_contact` is the entry point with the loop's signature, for either backend.
 """
 
 from __future__ import annotations
