@@ -9,7 +9,9 @@ from rod_reference import RodReference
 
 import torchcont as tc
 from torchcont.compiled import bridge, layout
-from torchcont.model import initial
+from torchcont.model import initial, rod
+from torchcont.model import quaternion as quat
+from torchcont.model.obstacles import Cylinders, closest_on_segments, signed_distance
 from torchcont.solver import backends, descent, fallbacks, stability
 from torchcont.solver.inputs import robot_tensors, scaled_loads, scaled_obstacles
 from torchcont.solver.residuals import RodProblem, State
@@ -391,3 +393,187 @@ def test_energy_of_a_solution():
     assert float(fallbacks.energy(robot, sol)) == pytest.approx(0.5 * robot.EI * kappa**2 * robot.length, rel=2e-3)
     heavy = tc.equilibrium(tc.Robot.paper())  # hanging straight: −w L²/2 of potential, no bending
     assert float(fallbacks.energy(tc.Robot.paper(), heavy)) == pytest.approx(-0.004 * 1000.0**2 / 2, rel=1e-3)
+
+
+# ------------------------------------------------------------------------------------------------
+# The contacts' geometric stiffness on the exact geometry (the rounded rim, caps, segment points)
+# ------------------------------------------------------------------------------------------------
+
+VERTICAL = [tc.Cylinder((150.0, 0, -600.0), (0, 0, 1), 60.0, length=200.0)]
+HORIZONTAL = [tc.Cylinder((250.0, 0, -450.0), (1, 0, 0), 40.0, length=200.0)]
+WIDE = [tc.Cylinder((150.0, 0, -750.0), (0, 0, 1), 150.0, length=200.0)]
+# (name, obstacles, target mm, stable by the finite differences, stable by the radius-as-curvature
+# border of the earlier test); paper robot, n = 20, the contact loop's answers (_stabilise=False)
+EXACT_CASES = [
+    ("rim, a segment point over it: stable, the radius said saddle", VERTICAL,
+     [156.1199868927672, 15.903390830841051, -479.4066202568405], True, False),
+    ("rim, a segment point over it: saddle, the radius said stable", HORIZONTAL,
+     [375.2166538055201, 34.98429297114083, -345.9054098096313], False, True),
+    ("cap, nodes on it: stable", WIDE, [281.8744832985753, 43.96771050009374, -476.9241884351191], True, True),
+    ("mantle, a segment point on it: saddle", VERTICAL,
+     [311.24289810898847, -31.620944888752117, -554.1215063725239], False, False),
+]  # fmt: skip
+
+
+def _contact_answer(cylinders, target):
+    """(problem, F_ref, inflated cylinders, Solution, forces (B, K, 2n) units of F_ref) of the
+    paper robot's contact solve of ``target`` (B, 3) without the stability step."""
+    robot = tc.Robot.paper()
+    sol = tc.solve(robot, target, n_elements=20, obstacles=cylinders, _stabilise=False)
+    problem, _ = _kkt_state(robot, target, sol)
+    F_ref = torch.full((target.shape[0],), robot.EI / robot.length**2 + robot.weight_per_length * robot.length,
+                       dtype=F64)  # fmt: skip
+    base = robot_tensors(robot, F64, target.device)[0]
+    return problem, F_ref, scaled_obstacles(robot, cylinders, target.shape[0], base), sol
+
+
+def _chart(q0, X):
+    """The shapes q0 (n+1, 4) rotated by X (E, n, 3) at the free nodes, as the solver's δ."""
+    E, n = X.shape[:2]
+    qf = quat.multiply(q0[None, 1:].expand(E, n, 4), quat.exp_map(X))
+    return torch.cat((q0[None, :1].expand(E, 1, 4), qf / qf.norm(dim=-1, keepdim=True)), 1)
+
+
+def _contact_points(cyl, pos, k, c, t=None):
+    """(φ (E,), point (E, 3), cylinder k alone) of candidate c (node c + 1, or segment c − n at its
+    closest point, or at the fixed t) on the shapes' positions pos (E, n+1, 3)."""
+    n = pos.shape[1] - 1
+    one = lambda v: v[:, k : k + 1]  # noqa: E731
+    ck = Cylinders._derived(one(cyl.point), one(cyl.direction), one(cyl.radius), one(cyl.half_length),
+                            one(cyl.mask), one(cyl.rounding))  # fmt: skip
+    if c < n:
+        x = pos[:, c + 1 : c + 2]
+    else:
+        a, b = pos[:, c - n : c - n + 1], pos[:, c - n + 1 : c - n + 2]
+        tt = closest_on_segments(ck, a, b)[:, 0, :, None] if t is None else t
+        x = a + tt * (b - a)
+    return signed_distance(ck, x)[0][:, 0, 0], x[:, 0], ck
+
+
+def _fd_restricted_spectrum(robot, cylinders, q0, tip_force, forces, radius_model=False, h=1e-4):
+    """Eigenvalues of the Hessian of the Lagrangian L = E + weight − f_tip·r_n − Σ f_c φ_c (N·mm),
+    by central differences of L over the free nodes' rotations, on the null space of the tip's and
+    the active contacts' gradients (by differences too): independent of the solver's assembly.
+    ``radius_model``: φ_c replaced by the earlier test's model, the tangent plane at the answer's
+    point (a segment's t fixed) with the curvature 1/R of the inflated radius across the axis where
+    the normal is within 60° of radial (n·Δr + (v·Δr)²/2R, v = a × n), else flat."""
+    n, L = q0.shape[0] - 1, robot.length
+    N = 3 * n
+    base, _, g, D = robot_tensors(robot, F64, q0.device)
+    W = rod.element_forces(n, robot.weight_per_length, L, g, q0.new_zeros(1, 3))
+    pos0 = rod.positions(q0[None], 1.0 / n, q0.new_zeros(3))
+    cyl0 = scaled_obstacles(robot, cylinders, 1, base)
+    active = (forces > 0).nonzero().tolist()
+    frozen = []  # per contact: (t, x, n, v, R) at the answer
+    for k, c in active:
+        t = None
+        if c >= n:
+            _, _, ck = _contact_points(cyl0, pos0, k, c)
+            t = closest_on_segments(ck, pos0[:, c - n : c - n + 1], pos0[:, c - n + 1 : c - n + 2])[:, 0, :, None]
+        _, x, ck = _contact_points(cyl0, pos0, k, c, t)
+        nrm = signed_distance(ck, x[:, None])[1][0, 0, 0]
+        v = torch.linalg.cross(cyl0.direction[0, k], nrm)
+        v = v / v.norm() if v.norm() > 0.5 else torch.zeros_like(v)
+        frozen.append((t, x[0], nrm, v, cyl0.radius[0, k]))
+
+    def phis(pos):
+        cyl = scaled_obstacles(robot, cylinders, pos.shape[0], base)
+        out = []
+        for (k, c), (t, x0, nrm, v, R) in zip(active, frozen, strict=True):
+            if radius_model:
+                d = _contact_points(cyl, pos, k, c, None if t is None else t.expand(pos.shape[0], 1, 1))[1] - x0
+                out.append(d @ nrm + (d @ v) ** 2 / (2 * R))
+            else:
+                out.append(_contact_points(cyl, pos, k, c)[0])
+        return out
+
+    def lagrangian(X):
+        q = _chart(q0, X.reshape(-1, n, 3))
+        pos = rod.positions(q, 1.0 / n, q.new_zeros(3))
+        val = rod.elastic_energy(q, L / n, D, None) + rod.potential(q, L / n, W) - L * (pos[:, -1] * tip_force).sum(-1)
+        for (k, c), phi in zip(active, phis(pos), strict=True):
+            val = val - L * forces[k, c] * phi
+        return val
+
+    Id = torch.eye(N, dtype=F64) * h
+    pp, pm = (Id[:, None, :] + Id[None, :, :]).reshape(-1, N), (Id[:, None, :] - Id[None, :, :]).reshape(-1, N)
+    val = lagrangian(torch.cat((pp, pm, -pm, -pp))).reshape(4, N, N)
+    H = (val[0] - val[1] - val[2] + val[3]) / (4 * h * h)
+    pos = rod.positions(_chart(q0, torch.cat((Id, -Id)).reshape(-1, n, 3)), 1.0 / n, q0.new_zeros(3))
+    rows = [pos[:, -1, i] for i in range(3)] + phis(pos)
+    G = torch.stack([(r[:N] - r[N:]) / (2 * h) for r in rows], 1)
+    Z = torch.linalg.svd(G, full_matrices=True)[0][:, G.shape[1] :]
+    return torch.linalg.eigvalsh(Z.mT @ (0.5 * (H + H.mT)) @ Z)
+
+
+@pytest.mark.parametrize("case", EXACT_CASES, ids=[c[0] for c in EXACT_CASES])
+def test_contact_stiffness_on_the_exact_geometry_matches_finite_differences(case):
+    """The test's verdict and its lowest restricted eigenvalue against a dense finite-difference
+    Hessian of the Lagrangian on the tangent space (rim, cap, segment contacts). On the rounded rim
+    the earlier border (the inflated radius as every contact's curvature, a segment's t fixed)
+    gave the wrong verdict both ways: the finite differences of that model's Lagrangian agree
+    with it, those of the exact φ with the new test."""
+    _, cylinders, target, stable_fd, stable_radius = case
+    P = torch.tensor([target], dtype=F64)
+    problem, F_ref, cyl, sol = _contact_answer(cylinders, P)
+    assert sol.status.item() == tc.Status.CONVERGED
+    ok, blocks = fallbacks.stability_of(problem, sol, F_ref, cyl, tc.LMConfig(), torch.arange(1), backends.COMPILED)
+    low = stability.lowest_mode(*blocks)[0].item()
+    ftol = fallbacks.effective_force_tol(tc.LMConfig().contact, F64)
+    lam = sol.contact_multipliers[0]
+    forces = torch.where(lam / F_ref[0] > ftol, lam, torch.zeros_like(lam))
+    assert forces.count_nonzero() > 0
+    robot = tc.Robot.paper()
+    ev = _fd_restricted_spectrum(robot, cylinders, sol.quaternions[0], sol.tip_force[0], forces)
+    fd_low = (ev[0] / ev.abs().max()).item()
+    assert (fd_low > 0) == stable_fd and ok.item() == stable_fd
+    assert abs(low - fd_low) < 1e-3 * abs(fd_low) + 1e-7
+    ev_r = _fd_restricted_spectrum(robot, cylinders, sol.quaternions[0], sol.tip_force[0], forces, radius_model=True)
+    assert bool(ev_r[0] > 0) == stable_radius
+
+
+def _dense_parts(Jd, Ju, b):
+    """(H − Σ c cᵀ/E over the stiffness columns (B, N, N), projector on the constraint columns
+    (B, N, N)) of a test's blocks: what the verdict depends on, independent of the column order."""
+    B, n = Jd.shape[:2]
+    H = Jd.new_zeros(B, n, 3, n, 3)
+    for k in range(n):
+        H[:, k, :, k, :] = Jd[:, k]
+        if k + 1 < n:
+            H[:, k, :, k + 1, :], H[:, k + 1, :, k, :] = Ju[:, k], Ju[:, k].mT
+    C = b.C.reshape(B, 3 * n, -1)
+    stiff = torch.where(b.E != 0, 1.0 / b.E, torch.zeros_like(b.E))
+    H = H.reshape(B, 3 * n, 3 * n) - C @ torch.diag_embed(stiff) @ C.mT
+    C0 = torch.where((b.E == 0)[:, None, :], C, torch.zeros_like(C))
+    U, S, _ = torch.linalg.svd(C0, full_matrices=False)
+    U = torch.where((S > 1e-9 * S.amax(1, keepdim=True))[:, None, :], U, torch.zeros_like(U))
+    return 0.5 * (H + H.mT), U @ U.mT
+
+
+@pytest.mark.parametrize(
+    "cylinders, xs, zs",
+    [(VERTICAL, (100, 350), (-300, -750)), (HORIZONTAL, (200, 500), (-300, -700)), (WIDE, (50, 350), (-450, -620))],
+    ids=["vertical", "horizontal", "wide"],
+)
+def test_torch_and_compiled_borders_agree_on_contact_answers(cylinders, xs, zs):
+    """The torch border (CUDA, float32) and the kernels' on the same answers: the same verdicts,
+    the same Hessian with its stiffness terms and the same constraint space, on rim, cap, mantle
+    and segment contacts (and free answers in the same batch)."""
+    g = torch.Generator().manual_seed(5)
+    u = torch.rand(48, 3, generator=g, dtype=F64)
+    P = torch.stack((xs[0] + (xs[1] - xs[0]) * u[:, 0], 200 * (u[:, 1] - 0.5), zs[0] + (zs[1] - zs[0]) * u[:, 2]), 1)
+    problem, F_ref, cyl, sol = _contact_answer(cylinders, P)
+    conv = sol.converged.nonzero().squeeze(1)
+    touching = (sol.contact_multipliers[conv] > 0).flatten(1).any(1)
+    assert int(touching.sum()) >= 6
+    ok_c, (Jd_c, Ju_c, b_c) = fallbacks.stability_of(problem, sol, F_ref, cyl, tc.LMConfig(), conv, backends.COMPILED)
+    ftol = fallbacks.effective_force_tol(tc.LMConfig().contact, F64)
+    ok_t, (Jd_t, Ju_t, b_t) = fallbacks._stability_rows(problem, sol, F_ref, cyl, ftol, conv, False, True)
+    assert torch.equal(ok_c, ok_t)
+    H_c, P_c = _dense_parts(Jd_c, Ju_c, b_c)
+    H_t, P_t = _dense_parts(Jd_t, Ju_t, b_t)
+    scale = H_c.abs().amax((1, 2), keepdim=True)
+    assert ((H_c - H_t).abs() / scale).max() < 1e-7  # (the closest points t: golden steps to ~1e-8)
+    assert (P_c - P_t).abs().max() < 1e-8
+    stiffness = (b_c.E != 0) & (b_c.C.abs().sum((1, 2)) > 0)
+    assert bool(stiffness.any())  # the answers have geometric stiffness

@@ -33,6 +33,7 @@ from .adjoint import symmetric_solve_batch
 from .assembly import evaluate_batch, positions_batch
 from .contact import contact_batch
 from .lm import solve_batch
+from .stability import stability_batch
 from .steps import positive_definite_batch, restricted_pd_batch
 
 logger = logging.getLogger("torchcont")
@@ -342,6 +343,42 @@ def restricted_positive_definite(Jd: Tensor, Ju: Tensor, C: Tensor, E: Tensor) -
     out = np.empty(Jd.shape[0], dtype=np.bool_)
     run(restricted_pd_batch, *(_view(x) for x in (Jd, Ju, C, E)), out)
     return torch.from_numpy(out).to(Jd.device)
+
+
+def stability(
+    problem: RodProblem, state: State, cyl: Cylinders | None, forces: Tensor | None, force_tol: float, blocks: bool
+) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor] | None]:
+    """:func:`torchcont.solver.stability.test` compiled: (stable (B,) bool, and with ``blocks`` the
+    test's Jd, Ju (B, n, 3, 3), border C (B, n, 3, mb) and its diagonal E (B, mb), float64).
+
+    ``problem``: the free kkt or forward problem; ``state``: the answers (y = the tip multiplier,
+    or empty); ``cyl``: inflated obstacles (or None); ``forces`` (B, K, 2n): the answers' forces per
+    candidate in units of F_ref (active where > ``force_tol``)."""
+    B, n, h0 = state.q.shape[0], problem.n, problem.n_tip
+    if cyl is None or forces is None:
+        q, _, D, gforces, target, w0 = _inputs(problem, state)[:6]
+        ytip = _array(state.y[:, :h0], B, h0)
+        geometry = (np.zeros((B, 0, 3)), np.zeros((B, 0, 3)), np.zeros((B, 0)), np.zeros((B, 0)), np.zeros((B, 0)),
+                    np.zeros((B, 0), dtype=np.bool_))  # fmt: skip
+        lam = np.zeros((B, 0, 2 * n))
+        mb = h0
+    else:
+        K = cyl.count
+        (q, D, gforces, target, w0), ytip, geometry = _contact_arrays(problem, state, cyl)
+        lam = _array(forces, B, K, 2 * n)
+        on = (forces.double() > force_tol) & cyl.mask.expand(B, K)[..., None]
+        extra = 2 + (torch.arange(2 * n) >= n).to(torch.long) + (torch.isfinite(cyl.half_length) & (cyl.rounding > 0)
+                                                                  ).expand(B, K)[..., None].to(torch.long)  # fmt: skip
+        mb = h0 + int((on * extra).sum((1, 2)).max()) if B else h0
+    Jd, Ju = (np.zeros((B if blocks else 0, n, 3, 3)) for _ in range(2))
+    Cb, Eb = np.zeros((B if blocks else 0, n, 3, mb)), np.zeros((B if blocks else 0, mb))
+    out = np.zeros(B, dtype=np.bool_)
+    run(stability_batch, q, ytip, D, gforces, target, w0, *geometry, lam, float(force_tol), GOLDEN_STEPS, blocks,
+        Jd, Ju, Cb, Eb, out)  # fmt: skip
+    ok = torch.from_numpy(out).to(state.q.device)
+    if not blocks:
+        return ok, None
+    return ok, tuple(torch.from_numpy(x) for x in (Jd, Ju, Cb, Eb))
 
 
 def finish_contact(

@@ -288,50 +288,51 @@ def energy(robot, sol: Solution, rest_curvature: Tensor | None = None) -> Tensor
 
 
 def stability_of(problem: RodProblem, sol: Solution, F_ref: Tensor, cyl, config: LMConfig, idx: Tensor,
-                 backend: Backend):  # fmt: skip
+                 backend: Backend, blocks: bool = True):  # fmt: skip
     """(B',) stability of rows ``idx`` of ``sol`` (``problem``: the free problem of all rows; ``cyl``
-    the inflated obstacles or None), and the (Jd, Ju, Border) of the test. Rows without a contact
-    that carries force skip the contact geometry (most rows of a batch, and its costliest part)."""
+    the inflated obstacles or None), and the (Jd, Ju, Border) of the test (None without
+    ``blocks``). The kernels test every row in one call wherever they cover the problem (the CPU):
+    also the torch loop's answers, which it would otherwise test at several times the cost in its
+    own dtype (float32: verdicts within rounding of singular differed between the backends). In
+    torch, rows without a contact that carries force skip the contact geometry."""
     ftol = effective_force_tol(config.contact, sol.positions.dtype)
+    q = sol.quaternions
+    if backend.name == "compiled" or bridge.covers(q.device, q.dtype, problem.formulation, problem.n, None):
+        return _stability_rows(problem, sol, F_ref, cyl, ftol, idx, True, blocks)
     touching = None
     if cyl is not None:
         touching = (sol.contact_multipliers[idx] / F_ref[idx, None, None] > ftol).flatten(1).any(1)
     if touching is None or bool(touching.all()) or not bool(touching.any()):
         return _stability_rows(problem, sol, F_ref, cyl if touching is not None and touching.any() else None,
-                               ftol, idx, backend)  # fmt: skip
+                               ftol, idx, False, blocks)  # fmt: skip
     parts = (touching.nonzero().squeeze(1), (~touching).nonzero().squeeze(1))
     groups = zip(parts, (cyl, None), strict=True)
-    done = [_stability_rows(problem, sol, F_ref, c, ftol, idx[p], backend) for p, c in groups]
+    done = [_stability_rows(problem, sol, F_ref, c, ftol, idx[p], False, blocks) for p, c in groups]
+    ok = done[0][0].new_empty(idx.numel())
+    for p, (ok_p, _) in zip(parts, done, strict=True):
+        ok[p] = ok_p
+    if not blocks:
+        return ok, None
     m = max(b.C.shape[-1] for _, (_, _, b) in done)
-    (ok0, (Jd0, Ju0, b0)), _ = done
-    ok = ok0.new_empty(idx.numel())
+    _, (Jd0, Ju0, b0) = done[0]
     Jd, Ju = Jd0.new_empty((idx.numel(),) + Jd0.shape[1:]), Ju0.new_empty((idx.numel(),) + Ju0.shape[1:])
     C = b0.C.new_zeros((idx.numel(),) + b0.C.shape[1:-1] + (m,))
     E = b0.E.new_full((idx.numel(), m), -1.0)  # padding: unused slots
-    for p, (ok_p, (Jd_p, Ju_p, b_p)) in zip(parts, done, strict=True):
-        ok[p], Jd[p], Ju[p] = ok_p, Jd_p, Ju_p
+    for p, (_, (Jd_p, Ju_p, b_p)) in zip(parts, done, strict=True):
+        Jd[p], Ju[p] = Jd_p, Ju_p
         C[p, ..., : b_p.C.shape[-1]], E[p, : b_p.E.shape[-1]] = b_p.C, b_p.E
     return ok, (Jd, Ju, stability.Border(C, E))
 
 
 def _stability_rows(problem: RodProblem, sol: Solution, F_ref: Tensor, cyl, ftol: float, idx: Tensor,
-                    backend: Backend):  # fmt: skip
-    sub = problem.index(idx)
+                    compiled: bool, blocks: bool):  # fmt: skip
     if problem.formulation == "kkt":
         y_tip = -sol.tip_force[idx] / F_ref[idx, None]
     else:
         y_tip = sol.tip_force.new_zeros(idx.numel(), 0)
     lam = sol.contact_multipliers[idx] / F_ref[idx, None, None] if cyl is not None else None
     rows = None if cyl is None else cyl.index(idx)
-    slots, state, tang, radius = stability.with_contacts(sub, sol.quaternions[idx], y_tip, lam, rows, ftol)
-    # the kernels' assembly and sweep wherever they cover the problem (the CPU): also for the torch
-    # loop's answers, which it would otherwise test at 3× the cost in its own dtype (float32: verdicts
-    # within rounding of singular differed between the backends)
-    q = sol.quaternions
-    compiled = backend.name == "compiled" or bridge.covers(q.device, q.dtype, problem.formulation, problem.n, None)
-    Jd, Ju, b = stability.border(slots, state, tang, radius, compiled)
-    ok = stability.positive_definite(Jd, Ju, b, compiled)
-    return ok, (Jd, Ju, b)
+    return stability.test(problem.index(idx), sol.quaternions[idx], y_tip, lam, rows, ftol, compiled, blocks)
 
 
 def _failing(problem, sol, F_ref, cyl, config, backend, known: Tensor | None = None):
@@ -342,9 +343,9 @@ def _failing(problem, sol, F_ref, cyl, config, backend, known: Tensor | None = N
         conv = conv[~known[conv]]
     if not conv.numel():
         return conv, None
-    ok, (Jd, Ju, b) = stability_of(problem, sol, F_ref, cyl, config, conv, backend)
-    sel = (~ok).nonzero().squeeze(1)
-    return conv[sel], (Jd[sel], Ju[sel], stability.Border(b.C[sel], b.E[sel]))
+    ok, _ = stability_of(problem, sol, F_ref, cyl, config, conv, backend, blocks=False)
+    bad = conv[~ok]
+    return bad, stability_of(problem, sol, F_ref, cyl, config, bad, backend)[1]  # the blocks of the few
 
 
 def _dense_saddles(blocks) -> tuple[Tensor, Tensor]:

@@ -1,26 +1,31 @@
 """Second-order test of converged equilibria: is the answer a stable one (issue #23)?
 
-An equilibrium is stable when the Hessian of the Lagrangian, restricted to the tangent space of
-the active constraints, is positive definite: the tip constraint r_n = P for inverse solves, the
-contacts that carry force, nothing for a free forward solve. The unknowns are the node rotations
-δ (3 per free node), so the Hessian H is the symmetric block-tridiagonal δ-block of the solver's
-Jacobian (its element forces include the tip multiplier and the contact forces, so it is the
-Hessian of the Lagrangian already), and the constraints form a border C (B, n, 3, m): the tip's
-∂r_n/∂δ and, per active contact, ∂(n·r_c)/∂δ on its tangent plane. The cylinder's own curvature
-adds −(f/R)·vvᵀ per contact (v = ∂(t·r_c)/∂δ, t the surface direction across the axis): it
-enters as a border column with the entry R/f on the diagonal, so that its Schur complement is
-that rank-one term. By Haynsworth's inertia formula the bordered matrix
+An equilibrium is stable when the Hessian of the Lagrangian L = E_t + μ·(r_n − P) − Σ f_c φ_c,
+restricted to the tangent space of the active constraints, is positive definite: the tip
+constraint r_n = P for inverse solves, the contacts that carry force, nothing for a free forward
+solve. The unknowns are the node rotations δ (3 per free node). H is the symmetric
+block-tridiagonal δ-block of the solver's Jacobian (its element forces include the tip multiplier
+and the contact forces f·n as dead loads) plus the geometric stiffness of the contacts,
+f·∇²(−φ_c): the normal turns with the contact point (on the mantle with curvature 1/ρ about the
+axis, on a rounded rim n_r/ρ about the axis and 1/(φ + d/2) in the meridian plane, on a cap not
+at all) and a segment contact's point slides along its segment. Those terms are the active-set
+finish's stiffness slots, rank-one κ·z zᵀ each, on the exact geometry of the answer
+(RodProblem.on_shape, compiled/assembly.exact_planes). The constraints form a border C
+(B, n, 3, m): the tip's ∂r_n/∂δ and per active contact ∂φ_c/∂δ = n·∂r_c/∂δ; each stiffness slot
+is a column √|κ|·z with the diagonal entry E = −sign κ, whose Schur complement is κ·z zᵀ. By
+Haynsworth's inertia formula the bordered matrix
 
-    K = [ H   C ]      with  E = diag(0 for a constraint, R/f for a curvature column)
+    K = [ H   C ]      with  E = diag(0 for a constraint, ±1 for a stiffness column)
         [ Cᵀ  E ]
 
-has In(K) = In(H) + In(E − CᵀH⁻¹C), and the restricted Hessian of H − Σ(f/R)vvᵀ is positive
-definite exactly when K has as many negative eigenvalues as there are constraint columns. A
-block LDLᵀ of H (one forward sweep, O(n) 3×3 blocks; Sylvester: In(H) is the sum of the pivots'
-inertias) gives both In(H) and CᵀH⁻¹C = Σ W_kᵀ A_k⁻¹ W_k. The compiled kernels run the same sweep
-per sample (:func:`torchcont.compiled.bridge.restricted_positive_definite`); :func:`lowest_mode` gives the
-smallest eigenvalue and its eigenvector of the restricted Hessian densely, for the few samples
-that fail (the push off a saddle).
+has In(K) = In(H) + In(E − CᵀH⁻¹C), and the restricted Hessian of H + Σ κ z zᵀ is positive
+definite exactly when K has as many negative eigenvalues as there are columns with E ≤ 0 (the
+constraints and the stiffening columns). A block LDLᵀ of H (one forward sweep, O(n) 3×3 blocks;
+Sylvester: In(H) is the sum of the pivots' inertias) gives both In(H) and CᵀH⁻¹C =
+Σ W_kᵀ A_k⁻¹ W_k. The compiled kernels assemble and sweep each sample in one call
+(:func:`torchcont.compiled.bridge.stability`); :func:`lowest_mode` gives the smallest eigenvalue
+and its eigenvector of the restricted Hessian densely, for the few samples that fail (the push
+off a saddle).
 """
 
 from __future__ import annotations
@@ -32,7 +37,8 @@ from torch import Tensor
 
 from ..compiled import bridge
 from ..model import rod
-from .contact import _candidates, _weights
+from ..model.obstacles import Cylinders
+from . import active_set
 from .residuals import RodProblem, State
 
 # A restricted eigenvalue below −SADDLE_TOL × the largest is a saddle (as the forward model's test).
@@ -41,8 +47,9 @@ SADDLE_TOL = 1e-9
 
 @dataclasses.dataclass
 class Border:
-    """The constraints of a stability test: C (B, n, 3, m) and E (B, m) (0: a constraint row,
-    > 0: a curvature column R/f, < 0: an unused slot, decoupled: it counts as one constraint)."""
+    """The constraints of a stability test: C (B, n, 3, m) and E (B, m) (0: a constraint row; ≠ 0:
+    a stiffness column c, which adds −c cᵀ/E to H; an unused slot is a zero column with E = −1,
+    decoupled: it counts as one constraint)."""
 
     C: Tensor
     E: Tensor
@@ -114,70 +121,102 @@ def inertia_test(Jd: Tensor, Ju: Tensor, border: Border) -> Tensor:
     return ~bad & (neg == border.required)
 
 
-def border(
+def test(
     problem: RodProblem,
-    state: State,
-    tangents: Tensor | None = None,
-    radius: Tensor | None = None,
+    q: Tensor,
+    y_tip: Tensor,
+    forces: Tensor | None,
+    cyl: Cylinders | None,
+    force_tol: float,
     compiled: bool = True,
-):
-    """(Jd, Ju, Border) of a converged state: its Hessian blocks and its active constraints.
+    blocks: bool = True,
+) -> tuple[Tensor, tuple[Tensor, Tensor, Border] | None]:
+    """The stability test of converged answers: (stable (B,) bool, (Jd, Ju, Border) or None).
 
-    ``compiled``: the kernels' assembly (CPU, n ≥ 2), else torch's. ``problem`` carries its
-    active contacts as slots (planes; a zero normal is an unused slot),
-    with their forces f in ``state.y`` after μ. ``tangents`` (B, M, 3) (the surface direction across
-    the cylinder's axis at each contact; zero where the surface is flat) and ``radius`` (B, M)
-    (the inflated radius, units of L) give the curvature columns. Without slots: the tip rows
-    (kkt) or none.
+    Args:
+        problem: the free problem (kkt or forward) of the B answers, non-dimensional.
+        q: (B, n+1, 4) the answers' quaternions; y_tip: (B, n_tip) their tip multiplier (kkt).
+        forces: (B, K, 2n) their forces per contact candidate (units of F_ref; nodes 1..n, then
+            segment points), or None without obstacles. A contact is active where > ``force_tol``.
+        cyl: the inflated obstacles (units of L, relative to the base), or None.
+        compiled: the kernels' assembly and sweep (CPU, n ≥ 2; :func:`bridge.stability`), else
+            torch's (:func:`with_contacts`, :func:`border`, :func:`inertia_test`).
+        blocks: also return the test's Hessian blocks and border (for :func:`lowest_mode`).
     """
-    B, n = state.q.shape[0], problem.n
+    if q.shape[0] == 0:
+        ok = torch.zeros(0, dtype=torch.bool, device=q.device)
+        n = problem.n
+        return ok, (q.new_zeros(0, n, 3, 3), q.new_zeros(0, n, 3, 3), Border(q.new_zeros(0, n, 3, 0), q.new_zeros(0, 0))
+                    ) if blocks else None  # fmt: skip
+    if compiled:
+        ok, out = bridge.stability(problem, State(q, y_tip), cyl, forces, force_tol, blocks)
+        if out is None:
+            return ok, None
+        Jd, Ju, C, E = (x.to(q.dtype) for x in out)
+        return ok, (Jd, Ju, Border(C, E))
+    slots, state = with_contacts(problem, q, y_tip, forces, cyl, force_tol)
+    Jd, Ju, b = border(slots, state)
+    return inertia_test(Jd, Ju, b), (Jd, Ju, b) if blocks else None
+
+
+def stable(problem: RodProblem, state: State, compiled: bool = True) -> Tensor:
+    """(B,) bool: the answers ``state`` of a problem without obstacles are stable equilibria
+    (:func:`test`)."""
+    return test(problem, state.q, state.y[:, : problem.n_tip], None, None, 0.0, compiled, False)[0]
+
+
+def with_contacts(
+    problem: RodProblem, q: Tensor, y_tip: Tensor, forces: Tensor | None, cyl: Cylinders | None, force_tol: float
+) -> tuple[RodProblem, State]:
+    """The problem of converged answers with their active contacts as slots on the exact geometry
+    and their stiffness slots, as the active-set finish has them (:func:`active_set.exact_slots`;
+    arguments as :func:`test`), and the State(q, (μ, f, 0)) that goes with it. Without an active
+    contact: (problem, State(q, y_tip))."""
+    if cyl is None or forces is None:
+        return problem, State(q, y_tip)
+    B, n, K = q.shape[0], problem.n, cyl.count
+    on = ((forces > force_tol) & cyl.mask.expand(B, K)[..., None]).flatten(1)  # (B, K·2n)
+    if not bool(on.any()):
+        return problem, State(q, y_tip)
+    M = int(on.sum(1).max())
+    order = torch.argsort((~on).to(torch.int8), dim=1, stable=True)[:, :M]
+    sel = on.gather(1, order)
+    lam = torch.where(sel, forces.flatten(1).gather(1, order), 0.0)
+    sub = dataclasses.replace(
+        problem,
+        contact_weights=q.new_zeros(B, M, n),  # (the exact geometry puts every slot on its plane)
+        contact_normals=q.new_zeros(B, M, 3),
+        contact_offsets=q.new_zeros(B, M),
+        contact_multipliers=lam,
+        contact_rho=q.new_ones(B),  # ρ = 1: a stiffness slot's slope is its κ
+    )
+    slots = active_set.exact_slots(sub, cyl, order, sel, n)
+    y = torch.cat((y_tip, lam, lam.new_zeros(B, slots.n_contacts - M)), dim=1)
+    return slots, State(q, y)
+
+
+def border(problem: RodProblem, state: State) -> tuple[Tensor, Tensor, Border]:
+    """(Jd, Ju, Border) of answers in torch: the Hessian blocks and the border of :func:`test`
+    for ``problem`` with the slots of :func:`with_contacts`: the tip rows and the active contacts'
+    rows ∂φ/∂δ (E = 0), and per stiffness slot with κ ≠ 0 the column √|κ|·z with E = −sign κ
+    (its Schur complement adds κ·z zᵀ, f·∇²(−φ) of that contact, to H); other slots unused."""
+    B = state.q.shape[0]
     h0, M = problem.n_tip, problem.n_contacts
-    dev, dt = state.q.device, state.q.dtype
-    if compiled:
-        _, _, Jd, Ju, Jt, Jc, _ = bridge.blocks(problem, state)
-        Jd, Ju, Jt, Jc = (x.to(dt) for x in (Jd, Ju, Jt, Jc))
-    else:
-        frozen = None if not M else torch.ones(B, M, dtype=torch.bool, device=dev)
-        J = dataclasses.replace(problem, contact_frozen=frozen).evaluate(state)[2]
-        Jd, Ju = J.Jd, J.Ju
-        Jt, Jc = J.Jt[:, :, :h0], J.Jt[:, :, h0:]
-    cols = [Jt.mT] if h0 else []
-    E = [Jd.new_zeros(B, h0)] if h0 else []
-    if M:
-        f = state.y[:, h0:]
-        on = problem.contact_normals.abs().sum(-1) > 0
-        cols.append(torch.where(on[:, None, None, :], Jc.mT, torch.zeros_like(Jc.mT)))
-        E.append(torch.where(on, torch.zeros_like(f), -torch.ones_like(f)))
-        tang = torch.zeros_like(problem.contact_normals) if tangents is None else tangents
-        curved = on & (tang.abs().sum(-1) > 0) & (f > 0)
-        if bool(curved.any()):
-            tprob = dataclasses.replace(problem, contact_normals=torch.where(curved[..., None], tang, 0.0 * tang))
-            tt = rod.TangentTerms(state.q, problem.element_length, problem.stiffness, tprob.element_forces(state),
-                                  problem.rest_curvature, True)  # fmt: skip
-            V = tprob._contact_jacobian(tt)  # (B, n, M, 3)
-            cols.append(torch.where(curved[:, None, None, :], V.mT, torch.zeros_like(V.mT)))
-            ratio = radius / f.clamp_min(1e-300)
-            E.append(torch.where(curved, ratio, -torch.ones_like(f)))
-    one = len(cols) == 1  # a free solve: the tip rows alone (no copy)
-    C = cols[0] if one else torch.cat(cols, -1) if cols else Jd.new_zeros(B, n, 3, 0)
-    Eb = E[0] if one else torch.cat(E, -1) if E else Jd.new_zeros(B, 0)
-    return Jd, Ju, Border(C.to(dt), Eb.to(dt))
-
-
-def stable(problem: RodProblem, state: State, tangents=None, radius=None, compiled: bool = True) -> Tensor:
-    """(B,) bool: the states are stable equilibria of ``problem`` (module docstring; arguments as
-    :func:`border`); ``compiled``: the kernels' evaluation and sweep (CPU), else torch's."""
-    if state.q.shape[0] == 0:
-        return torch.zeros(0, dtype=torch.bool, device=state.q.device)
-    return positive_definite(*border(problem, state, tangents, radius, compiled), compiled)
-
-
-def positive_definite(Jd: Tensor, Ju: Tensor, b: Border, compiled: bool = True) -> Tensor:
-    """(B,) bool: the restricted Hessian of :func:`border`'s blocks is positive definite, by the
-    compiled sweep (CPU) or torch's :func:`inertia_test`."""
-    if compiled:
-        return bridge.restricted_positive_definite(Jd, Ju, b.C, b.E)
-    return inertia_test(Jd, Ju, b)
+    J = problem.evaluate(state)[2]
+    Jt = J.Jt[:, :, :h0].mT  # (B, n, 3, h0)
+    if not M:
+        return J.Jd, J.Ju, Border(Jt, J.Jd.new_zeros(B, h0))
+    at, geometry = problem.on_shape(state.q)
+    tt = rod.TangentTerms(state.q, problem.element_length, problem.stiffness, at.element_forces(state),
+                          problem.rest_curvature, True)  # fmt: skip
+    Jc, slope = at._stiffness_slots(state, tt, geometry, at._contact_jacobian(tt), torch.ones_like(state.y[:, h0:]))
+    cand = problem.contact_geometry[..., 8]
+    real = cand >= 0
+    stiff = (cand < 0) & (cand != -3) & (slope != 0)
+    scale = torch.where(real, 1.0, torch.where(stiff, slope.abs().sqrt(), 0.0))
+    E = torch.where(real, 0.0, torch.where(stiff, -torch.sign(slope), -1.0))
+    C = torch.cat((Jt, Jc.mT * scale[:, None, None, :]), dim=-1)
+    return J.Jd, J.Ju, Border(C, torch.cat((J.Jd.new_zeros(B, h0), E), dim=1))
 
 
 def lowest_mode(Jd: Tensor, Ju: Tensor, b: Border) -> tuple[Tensor, Tensor]:
@@ -197,8 +236,8 @@ def lowest_mode(Jd: Tensor, Ju: Tensor, b: Border) -> tuple[Tensor, Tensor]:
     H = H.reshape(B, N, N)
     H = 0.5 * (H + H.mT)
     C = b.C.reshape(B, N, -1)
-    curv = b.E > 0
-    if bool(curv.any()):  # the curvature columns: H − Σ vvᵀ/E
+    curv = b.E != 0
+    if bool(curv.any()):  # the stiffness columns: H − Σ c cᵀ/E
         Vc = torch.where(curv[:, None, :], C, torch.zeros_like(C))
         H = H - Vc @ torch.diag_embed(torch.where(curv, 1.0 / b.E, torch.zeros_like(b.E))) @ Vc.mT
     active = (b.E == 0) & (C.abs().sum(1) > 0)  # (B, m): the constraint columns
@@ -221,52 +260,3 @@ def lowest_mode(Jd: Tensor, Ju: Tensor, b: Border) -> tuple[Tensor, Tensor]:
     return lo, vec.reshape(B, n, 3)
 
 
-def with_contacts(
-    problem: RodProblem, q: Tensor, y_tip: Tensor, multipliers: Tensor | None, cyl, force_tol: float
-) -> tuple[RodProblem, State, Tensor | None, Tensor | None]:
-    """The problem of a converged answer with its active contacts as slots, for :func:`stable`.
-
-    Args:
-        problem: the free problem (kkt or forward) of the B samples.
-        q: (B, n+1, 4) the answer's quaternions; y_tip: (B, n_tip) its tip multiplier (kkt).
-        multipliers: (B, K, 2n) its contact multipliers (units of F_ref; nodes 1..n, then segment
-            points), or None without obstacles. A contact is active where λ > ``force_tol``.
-        cyl: the inflated obstacles (units of L, relative to the base), or None.
-
-    Returns:
-        (problem with M slots, State(q, (μ, f)), tangents (B, M, 3), radii (B, M)); the last two
-        None without active contacts.
-    """
-    if cyl is None or multipliers is None or not bool((multipliers > force_tol).any()):
-        return problem, State(q, y_tip), None, None
-    B, n = q.shape[0], problem.n
-    pos = rod.positions(q, 1.0 / n, q.new_zeros(3))
-    phi, normal, e_idx, t = _candidates(cyl, pos)
-    K = cyl.count
-    on = (multipliers > force_tol).flatten(1)  # (B, K·2n)
-    M = int(on.sum(1).max())
-    order = torch.argsort((~on).to(torch.int8), dim=1, stable=True)[:, :M]
-    sel = on.gather(1, order)
-    nr = normal.flatten(1, 2).gather(1, order[..., None].expand(-1, -1, 3))
-    tc = t.flatten(1).gather(1, order)
-    W = _weights(e_idx.repeat(K)[order], tc, n)
-    xc = torch.einsum("bce,bek->bck", W, pos[:, 1:] - pos[:, :-1])
-    ph = phi.flatten(1).gather(1, order)
-    lam = multipliers.flatten(1).gather(1, order)
-    zero = torch.zeros_like(lam)
-    order3 = order[..., None].expand(-1, -1, 3)
-    axis = cyl.direction[:, :, None, :].expand(B, K, 2 * n, 3).flatten(1, 2).gather(1, order3)
-    across = torch.linalg.cross(axis, nr)
-    size = across.norm(dim=-1, keepdim=True)
-    tang = torch.where(sel[..., None] & (size > 0.5), across / size.clamp_min(1e-300), torch.zeros_like(across))
-    radius = cyl.radius[:, :, None].expand(B, K, 2 * n).flatten(1).gather(1, order)
-    slots = dataclasses.replace(
-        problem,
-        contact_weights=torch.where(sel[..., None], W, torch.zeros_like(W)),
-        contact_normals=torch.where(sel[..., None], nr, torch.zeros_like(nr)),
-        contact_offsets=torch.where(sel, (nr * xc).sum(-1) - torch.nan_to_num(ph, posinf=0.0), zero),
-        contact_multipliers=torch.where(sel, lam, zero),
-        contact_rho=torch.ones(B, dtype=q.dtype, device=q.device),
-    )
-    y = torch.cat((y_tip, torch.where(sel, lam, zero)), dim=1)
-    return slots, State(q, y), tang, radius
