@@ -258,5 +258,3 @@ def lowest_mode(Jd: Tensor, Ju: Tensor, b: Border) -> tuple[Tensor, Tensor]:
         lo[rows] = ev[:, 0] / ev.abs().amax(1).clamp_min(1e-300)
         vec[rows] = (Z @ evec[:, :, :1])[..., 0]
     return lo, vec.reshape(B, n, 3)
-
-
