@@ -226,6 +226,46 @@ def test_forward_contact_energy_descent_finds_the_stable_minimum(case, monkeypat
     assert np.abs(ref.contact_force - contact).max() < 0.1 * np.linalg.norm(contact) + 2e-3  # N
 
 
+# Forward contact saddles of the stability sweep (n = 20, paper robot) that stayed UNSTABLE with 30
+# descent steps per stage: the way down rolls the backbone round the cylinder (about 80 steps at
+# κ = 10²), and the stages after a cut-short one ended on the penalty's kinks (issue #23).
+ROLLING = [
+    ("one cylinder, default start", dict(tip_force=[-0.009906054260133017, -0.057643094979804715, 1.3502848819063893]),
+     [tc.Cylinder.preset("paper-e3.1")], 8.0),
+    ("three cylinders, default start", dict(tip_force=[0.0003633132416200533, 0.12102475425763592, 0.5782046148048011]),
+     [tc.Cylinder.preset("paper-e3.1"), tc.Cylinder.preset("paper-e3.2"),
+      tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0)], 6.0),
+    ("one cylinder, from the inverse answer",
+     dict(target=[-58.75482143297918, -143.17678404457575, -297.14294755741713]), [tc.Cylinder.preset("paper-e3.1")],
+     16.0),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("case", ROLLING, ids=[c[0] for c in ROLLING])
+def test_forward_contact_descent_follows_the_way_down_to_its_end(case):
+    """The energy descent runs each stage to its minimum (or until Π stops falling), so these
+    saddles, UNSTABLE with the cut-short stages, become stable answers: the reference rod started
+    from them stays within the n = 20 discretisation error (segment contact: O(1/n)) with a
+    positive definite restricted Hessian and the same contact force (10 %)."""
+    _, load, cylinders, mm = case
+    robot = tc.Robot.paper()
+    init = None
+    if "target" in load:
+        init = tc.solve(robot, torch.tensor([load["target"]], dtype=F64), n_elements=20, obstacles=cylinders)
+        f = init.tip_force
+    else:
+        f = torch.tensor([load["tip_force"]], dtype=F64)
+    fwd = tc.equilibrium(robot, tip_force=f, n_elements=20, obstacles=cylinders, init=init)
+    assert fwd.status.item() == tc.Status.CONVERGED
+    assert not _forward_saddle(robot, fwd, f, cylinders)[0].item()
+    contact = fwd.contact_forces.sum(1)[0].numpy()
+    assert np.linalg.norm(contact) > 0.1  # N: pressed against the cylinder
+    ref = _reference(robot, fwd.positions[0].numpy(), tip_force=f[0].numpy(), cylinders=cylinders)
+    assert ref.min_eig > 0
+    assert np.abs(ref.at(np.linspace(0, 1, 21)) - fwd.positions[0].numpy()).max() < mm
+    assert np.abs(ref.contact_force - contact).max() < 0.1 * np.linalg.norm(contact)
+
+
 def test_free_solves_do_not_run_the_descent(monkeypatch):
     """Free forward and inverse solves never reach the contact descent (their cost is unchanged)."""
 

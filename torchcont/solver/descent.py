@@ -35,7 +35,9 @@ from .contact import _candidates, _weights
 from .residuals import RodProblem, State
 
 KAPPAS = (1e2, 1e3, 1e4, 1e5)  # penalty stiffness per stage, F_ref/L (penetration ≈ force/κ)
-STAGE_ITERATIONS = 30  # Newton steps per stage at most
+STAGE_ITERATIONS = 200  # Newton steps per stage at most (rolling round a cylinder takes ~80 at κ = 10²)
+STALL_WINDOW = 10  # a stage also ends where Π fell by less than STALL_FALL × max(|Π|, 1) over this many steps
+STALL_FALL = 1e-6
 MAX_ROTATION = 0.3  # rad: the largest element rotation of one step (a trust region)
 CURVATURE_FLOOR = 1e-6  # × the energy Hessian's largest diagonal entry: eigenvalues are raised to it
 NEGATIVE_STEP = 0.1  # rad: largest element rotation of the step along a negative eigenvector
@@ -120,7 +122,8 @@ def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
         last = k == len(KAPPAS) - 1
         pi = _merit(problem, cyl, q, kappa)
         active = torch.ones(B, dtype=torch.bool, device=q.device)
-        for _ in range(STAGE_ITERATIONS):
+        history = pi.new_full((B, STALL_WINDOW), float("inf"))  # Π of the last steps, a ring
+        for it in range(STAGE_ITERATIONS):
             rows = active.nonzero().squeeze(1)
             if not rows.numel():
                 break
@@ -174,7 +177,11 @@ def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
                 accepted[ti[hit]] = True
                 new_q[ti[hit]], new_pi[ti[hit]], length[ti[hit]] = trial[pick], pt[pick], s[pick]
             # Π no longer falling, or only by tiny steps (a kink where a candidate turns on or off)
-            stuck = accepted & ((p0 - new_pi <= PROGRESS * new_pi.abs().clamp_min(1.0)) | (length < SHORTEST))
+            scale = new_pi.abs().clamp_min(1.0)
+            stuck = accepted & ((p0 - new_pi <= PROGRESS * scale) | (length < SHORTEST))
+            # or falling only by crumbs (a negative curvature that the penalty's kinks block)
+            stuck |= history[rows, it % STALL_WINDOW] - new_pi <= STALL_FALL * scale
+            history[rows, it % STALL_WINDOW] = new_pi
             q[rows], pi[rows] = new_q, new_pi
             # a stage ends where the gradient vanishes without negative curvature, or Π stops falling
             active[rows[done | ~accepted | stuck]] = False
