@@ -92,3 +92,31 @@ def test_catenary_start_converges_up_to_full_reach(slack):
     assert f.norm(dim=-1).max() < ROBOT.weight_per_length * ROBOT.length
     sol = tc.solve(ROBOT, targets, n_elements=20)
     assert sol.converged.all(), sol.status
+
+
+BEHIND = [[0.0, 0.0, 300.0], [0.0, 0.0, 700.0], [300.0, 0.0, 300.0], [0.0, -200.0, 500.0], [600.0, 0.0, 100.0]]
+
+
+def test_uturn_start_puts_the_tip_on_targets_behind_the_base():
+    from torchcont.model import initial, rod
+
+    targets = torch.tensor(BEHIND + [[100.0, 0.0, 10.0], [300.0, 0.0, -700.0]], dtype=torch.float64)
+    q, f = initial.uturn(ROBOT, targets, 400)
+    tip = rod.positions(q, ROBOT.length / 400, torch.zeros(3, dtype=torch.float64))[:, -1]
+    assert (tip[:5] - targets[:5]).norm(dim=-1).max() < 2.0  # mm: the arc-then-straight ends on the target
+    r, d = targets[5], targets[5].norm()  # beside the base, closer than one arc's chord: the arc, towards it
+    assert float(tip[5] @ r) / (tip[5].norm() * d) > 0.999 and tip[5].norm() > d
+    straight = initial.straight(ROBOT, 7, 400, torch.float64, torch.device("cpu"))
+    assert torch.equal(q[6], straight[6])  # in front of the tangent plane: straight
+    assert torch.equal(q[:, 0], straight[:, 0]) and torch.equal(f, torch.zeros_like(f))
+
+
+@pytest.mark.parametrize("robot", ["weightless", "stand-in"])
+def test_default_start_converges_behind_the_base(robot):
+    # the straight rod is a critical point of the tip map for a target on its axis behind it:
+    # (0, 0, 300) mm STALLED for a light robot from the straight start
+    robot = _robot(robot)
+    targets = torch.tensor(BEHIND, dtype=torch.float64)
+    sol = tc.solve(robot, targets, n_elements=20)
+    assert sol.converged.all(), sol.status
+    assert (sol.positions[:, -1] - targets).norm(dim=-1).max() < 1e-6

@@ -2,7 +2,7 @@
 
 * ``straight``: every node at the base orientation (the paper's start), bent into an arc with an axial
   tip-force guess for targets near the base axis, where the straight rod is a critical point
-  (:func:`tilted`).
+  (:func:`tilted`), and turned back for targets behind the base tangent plane (:func:`uturn`).
 * ``catenary``: the shape of an inextensible chain of length L hung from the base to the target,
   exact in the limit w·L³/EI → ∞ that the paper robot is close to (w·L³/EI ≈ 3.4·10⁵, seed note 7),
   with the chain's tension at the tip as the tip-force guess.
@@ -140,6 +140,72 @@ def axial_load(robot: Robot, n: int) -> float:
     return load * max(1.0, L / n / (load / w)) ** 0.5
 
 
+def _uturn_angle(d: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
+    """Turning angle θ ∈ [α, 2α] of a unit-length rod that turns at constant curvature through θ
+    over its first a and runs straight after, with its tip on the ray at angle α from the base
+    tangent at distance d ∈ [sin α/α, 1] (bisection: the distance falls from 1 at θ = α, a = 0, to
+    sin α/α at θ = 2α, a = 1, the whole rod an arc). In the plane (u along the tangent, v across),
+    tip(a) = (cos θ, sin θ) + a·w(θ), w = (sin θ/θ − cos θ, (1 − cos θ)/θ − sin θ): the a of
+    the ray is closed form for each θ. Returns (θ, a), rad and units of L."""
+
+    def reach(th: Tensor) -> tuple[Tensor, Tensor]:
+        cu, cv = torch.cos(th), torch.sin(th)
+        wu, wv = torch.sin(th) / th - cu, (1.0 - cu) / th - cv
+        au, av = torch.cos(alpha), torch.sin(alpha)
+        a = -(cu * av - cv * au) / (wu * av - wv * au)  # tip × ray direction = 0
+        return a, (cu + a * wu) * au + (cv + a * wv) * av
+
+    lo, hi = alpha.clone(), 2.0 * alpha
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        farther = reach(mid)[1] > d
+        lo, hi = torch.where(farther, mid, lo), torch.where(farther, hi, mid)
+    th = 0.5 * (lo + hi)
+    return th, reach(th)[0].clamp(1e-6, 1.0)
+
+
+def uturn(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """A start that turns back, for targets behind the base tangent plane ((r − r_0)·t_0 < 0).
+
+    The straight rod is a critical point of the tip map for a target on its axis behind it (no
+    first-order motion of the tip along the axis), and from it a light robot stalls there ((0, 0,
+    300) mm, weight_per_length = 0). This start bends at constant curvature through θ over its
+    first a·L and runs straight after (the shape of a rod pulled back at its tip: no moment at
+    the tip, the most bending at the clamp), θ ∈ [α, 2α] and a chosen so that the tip lies on
+    the target (:func:`_uturn_angle`; α the target's angle from the base tangent); targets closer
+    than sin α/α·L (beside the base) get the whole rod as one arc through 2α, towards them. The
+    turn is towards the target (about a fixed axis for targets on the axis). The tip-force guess
+    is zero. Targets in front of the tangent plane keep the straight rod.
+
+    Args:
+        robot: robot.
+        targets: (B, 3) tip targets, mm.
+        n: number of elements.
+
+    Returns:
+        quaternions (B, n+1, 4) and tip force guesses (B, 3), N (zero).
+    """
+    dt, dev = targets.dtype, targets.device
+    L = robot.length
+    qb = torch.tensor(robot.base_quaternion, dtype=dt, device=dev)
+    tb = quat.tangent(qb)
+    r = (targets - torch.tensor(robot.base_position, dtype=dt, device=dev)) / L
+    along = r @ tb
+    lateral = r - along[:, None] * tb
+    ln = lateral.norm(dim=-1)
+    seed = torch.eye(3, dtype=dt, device=dev)[tb.abs().argmin()]
+    perp = seed - (seed @ tb) * tb
+    e = torch.where(ln[:, None] > 1e-12, lateral / ln.clamp_min(1e-12)[:, None], perp / perp.norm())
+    alpha = torch.atan2(ln, along).clamp(math.pi / 2, math.pi)
+    d = r.norm(dim=-1).clamp(1e-6, 1.0 - 1e-9)
+    theta, a = _uturn_angle(d.clamp_min(torch.sin(alpha) / alpha), alpha)
+    s = torch.linspace(0.0, 1.0, n + 1, dtype=dt, device=dev)
+    behind = along < 0
+    angle = torch.where(behind, theta, torch.zeros_like(theta))[:, None] * (s / a[:, None]).clamp(max=1.0)
+    rot = quat.exp_map(angle[..., None] * torch.cross(tb.expand_as(e), e, dim=-1)[:, None])
+    return quat.multiply(rot, qb.expand_as(rot)), torch.zeros_like(r)
+
+
 def tilted(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     """The straight start, bent where it is a critical point of the tip map (the start of ``straight``).
 
@@ -148,8 +214,9 @@ def tilted(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     straight and ends in a circular arc over its last min(L, P/w) (the part that :func:`axial_load`
     P compresses against its weight; the whole rod when that arc cannot come close enough), bent
     so that the tip is at the target's distance, towards the target (about a fixed axis for targets
-    on the axis), with P pushing back along the axis as the tip-force guess. Other targets keep the
-    straight rod and a zero tip force.
+    on the axis), with P pushing back along the axis as the tip-force guess. Targets behind the
+    base tangent plane start from :func:`uturn`. Other targets keep the straight rod and a zero
+    tip force.
 
     Args:
         robot: robot.
@@ -184,4 +251,8 @@ def tilted(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     q = quat.multiply(rot, qb.expand_as(rot))
     # at full reach the straight rod is the answer, and pushing it would make it an unstable one
     f = torch.where((near & (d < 1.0))[:, None], -load * tb.expand_as(r), torch.zeros_like(r))
+    behind = along < 0
+    if bool(behind.any()):
+        q_u, f_u = uturn(robot, targets, n)
+        q, f = torch.where(behind[:, None, None], q_u, q), torch.where(behind[:, None], f_u, f)
     return q, f

@@ -120,7 +120,8 @@ def solve(
         init: "auto" (default: "catenary" for heavy robots, w·L³/EI ≥ 100, with the kkt formulation
             and no rest curvature; else "straight"), "straight" (every node at the base orientation,
             the paper's start; bent into an arc with an axial tip-force guess for targets near the
-            base axis, where the straight rod is a critical point: :func:`torchcont.model.initial.tilted`),
+            base axis, where the straight rod is a critical point: :func:`torchcont.model.initial.tilted`;
+            turned back for targets behind the base tangent plane: :func:`torchcont.model.initial.uturn`),
             "catenary" (the hanging-chain shape through base and target, and its tip tension as
             the tip-force guess; see :mod:`torchcont.model.initial`), "learned" (the warm-start network
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
