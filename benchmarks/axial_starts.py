@@ -1,22 +1,28 @@
-"""Converged share of the default start on targets on and near the base axis and at |P| → L (issue #23).
+"""Converged share of the default start near the base axis, at |P| → L and behind the base (issue #23).
 
 Grid: polar angles from the base tangent × distances up to full reach, in one vertical plane, for the
-paper robot, a weightless robot, the AirbagReach stand-in and two stiffer robots with the paper's
-weight, n = 20, ``init="auto"`` (and the paper robot from ``init="straight"``). A target counts as
-reachable when it lies within the chord of the circular arc of length L tangent to the base in its
-direction (d ≤ sin α/α at angle α). Prints one line per robot; run it before and after a change.
+paper robot, a weightless robot, the AirbagReach stand-in, a stiff weightless robot and two stiffer
+robots with the paper's weight, n = 20, ``init="auto"`` (and the paper robot from ``init="straight"``).
+In front of the base tangent plane (α ≤ π/2) a target counts as reachable when it lies within the
+chord of the circular arc of length L tangent to the base in its direction (d ≤ sin α/α); behind it
+(α > π/2, above the base of the hanging robot) up to 0.9 L (nearer full reach the rod has to turn
+back within an element or two). Prints one line per robot; run it before and after a change.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 
 import torch
 
 import torchcont as tc
 from torchcont.calibration.result import stand_in
 
-ANGLES = (0.0, 1e-6, 1e-3, 1e-2, 0.1, 0.2, 0.3, 0.6, 1.0, 1.5)  # rad from the base tangent (−z)
+# rad from the base tangent (−z); beyond π/2 behind the base tangent plane, π straight above the base
+ANGLES = (0.0, 1e-6, 1e-3, 1e-2, 0.1, 0.2, 0.3, 0.6, 1.0, 1.5)
+ANGLES += (1.6, 2.0, 2.5, 3.0, math.pi - 0.1, math.pi - 1e-3, math.pi)
+BEHIND_REACH = 0.9  # of L: the farthest target behind the tangent plane that counts
 DISTANCES = (0.1, 0.3, 0.5, 0.7, 0.9, 0.99, 0.999, 1 - 1e-4, 1 - 1e-6, 1 - 1e-8, 1.0)  # of L
 
 
@@ -36,6 +42,10 @@ def main() -> None:
         "paper": (tc.Robot.paper(), "auto"),
         "paper, init=straight": (tc.Robot.paper(), "straight"),
         "weightless": (tc.Robot(weight_per_length=0.0), "auto"),
+        "stiff weightless (E = 6,200 MPa)": (
+            tc.Robot(young_modulus=6200.0, shear_modulus=2400.0, weight_per_length=0.0),
+            "auto",
+        ),
         "stand-in": (stand_in()[0], "auto"),
         "E = 620 MPa (w·L³/EI = 3,364)": (tc.Robot(young_modulus=620.0, shear_modulus=240.0), "auto"),
         "E = 6,200 MPa (w·L³/EI = 336)": (tc.Robot(young_modulus=6200.0, shear_modulus=2400.0), "auto"),
@@ -47,8 +57,15 @@ def main() -> None:
         a = torch.tensor(ANGLES, dtype=torch.float64)[:, None]
         d = torch.tensor(DISTANCES, dtype=torch.float64)[None]
         # reachable: within the chord of the circular arc tangent to the base through that direction
-        reach = d <= torch.where(a > 0, torch.sin(a) / a.clamp_min(1e-300), torch.ones_like(a)) + 1e-15
-        rows = {"on the axis": a <= 1e-6, "0 < angle < 0.3 rad": (a > 1e-6) & (a < 0.3), "all": a >= 0}
+        chord = torch.where(a > 0, torch.sin(a) / a.clamp_min(1e-300), torch.ones_like(a))
+        reach = d <= torch.where(a > math.pi / 2, torch.full_like(a, BEHIND_REACH), chord) + 1e-15
+        rows = {
+            "on the axis": a <= 1e-6,
+            "0 < angle < 0.3 rad": (a > 1e-6) & (a < 0.3),
+            "in front": a <= math.pi / 2,
+            "behind the tangent plane": a > math.pi / 2,
+            "all": a >= 0,
+        }
         parts = []
         for label, sel in rows.items():
             m = (sel & reach).expand_as(ok)
