@@ -63,6 +63,57 @@ def test_forward_model_reaches_the_stable_minimum(n, backend):
     assert np.linalg.norm(sol.tip[0].numpy() - ref.tip) < 2400.0 / n**2
 
 
+def _discrete_minimum(robot, tip_force, n, seed):
+    """The stable minimum of the model's own total potential at n elements, found without the
+    solver: scipy's exact-Hessian trust region on E_t(q) (q_j = Exp(v_j) ⊗ q_base, gradient and
+    Hessian by autograd) from the straight rod turned by random rotations (≤ 0.3 rad per node).
+    Returns (tip (3,) mm, smallest / largest Hessian eigenvalue)."""
+    from scipy.optimize import minimize
+
+    from torchcont.model import quaternion as quat
+
+    L = robot.length
+    _, qb, g, D = robot_tensors(robot, F64, torch.device("cpu"))
+    F_ref = robot.EI / L**2 + robot.weight_per_length * L + tip_force.norm(dim=-1)
+    gf, st = scaled_loads(robot, n, F_ref, g, D, F64, torch.device("cpu"))
+    problem = RodProblem(formulation="forward", n=n, stiffness=st, gravity_forces=gf,
+                         tip_force=tip_force / F_ref[:, None], tip_moment=torch.zeros_like(tip_force))  # fmt: skip
+
+    def shape(v):
+        q = quat.multiply(quat.exp_map(v.reshape(1, n, 3)), qb.expand(1, n, 4))
+        return torch.cat((qb.expand(1, 1, 4), q), 1)
+
+    def energy(v):
+        return problem.energy(State(shape(v), v.new_zeros(1, 0)))[0]
+
+    def fun(x):
+        v = torch.tensor(x, requires_grad=True)
+        e = energy(v)
+        return float(e.detach()), torch.autograd.grad(e, v)[0].numpy()
+
+    def hess(x):
+        return torch.autograd.functional.hessian(energy, torch.tensor(x), vectorize=True).numpy()
+
+    x = 0.3 * torch.rand(3 * n, generator=torch.Generator().manual_seed(seed), dtype=F64).numpy()
+    x = minimize(fun, x, jac=True, hess=hess, method="trust-exact", options=dict(gtol=1e-11, maxiter=500)).x
+    H = hess(x)
+    ev = np.linalg.eigvalsh(0.5 * (H + H.T))
+    tip = problem.tip_position(shape(torch.tensor(x)))[0].numpy() * L + np.asarray(robot.base_position)
+    return tip, ev[0] / ev[-1]
+
+
+@pytest.mark.parametrize("n", [20, 40, pytest.param(80, marks=pytest.mark.slow)])  # n = 80: ~2 min of scipy
+def test_forward_answer_is_the_discrete_models_own_minimum(n):
+    """Issue #23, case 2 at the same n: the forward answer is the stable minimum of the model's own
+    energy (found by scipy from a random start, not by the solver) to 2 mm."""
+    f = torch.tensor([[0.14, 0.0, 0.2]], dtype=F64)
+    sol = tc.equilibrium(tc.Robot.paper(), tip_force=f, n_elements=n)
+    assert sol.status.item() == tc.Status.CONVERGED
+    tip, low = _discrete_minimum(tc.Robot.paper(), f, n, seed=n)
+    assert low > 0  # a minimum
+    assert np.linalg.norm(sol.tip[0].numpy() - tip) < 2.0  # mm
+
+
 # ------------------------------------------------------------------------------------------------
 # Agreement with the reference on several more problems
 # ------------------------------------------------------------------------------------------------
