@@ -1,6 +1,6 @@
 """Sweep of random inverse, forward and contact problems: is every CONVERGED answer stable (issue #23)?
 
-    python benchmarks/stability_sweep.py            # about 7,000 problems, writes benchmarks/RESULTS.md
+    python benchmarks/stability_sweep.py            # about 10,000 problems, writes benchmarks/RESULTS.md
     python benchmarks/stability_sweep.py --quick    # smoke size, prints only
 
 Each group is solved twice, n = 20, float64: without the stability step (``_stabilise=False``,
