@@ -344,6 +344,22 @@ def test_penalty_descent_needs_a_conservative_problem():
         descent.penalty_descent(kkt, sol.quaternions, cyl)
 
 
+def test_penalty_descent_answer_does_not_depend_on_its_batch():
+    # from the straight rod under a tip force ~ along the base axis the slope along the saddle's
+    # negative eigenvector is at rounding level: its side was the eigensolver's sign (alone and in a
+    # batch of two, two minima 0.2 apart in q)
+    from torchcont.solver.api import _Forward
+
+    robot = tc.Robot.paper()
+    f = torch.tensor([[-0.007252994665235349, -0.21009630485955397, 1.1554866884253865]], dtype=F64)
+    out = []
+    for F in (f, f.expand(2, 3).clone()):
+        fw = _Forward.build(robot, F, None, None, 20, [tc.Cylinder.preset("paper-e3.1")], None)
+        q0 = initial.straight(robot, len(F), 20, F64, torch.device("cpu"))
+        out.append(descent.penalty_descent(fw.problem, q0, fw.cyl).quaternions[0])
+    assert float((out[0] - out[1]).abs().max()) < 1e-5
+
+
 # ------------------------------------------------------------------------------------------------
 # The test itself
 # ------------------------------------------------------------------------------------------------

@@ -48,6 +48,7 @@ SHORTEST = 2.0**-10  # and so does an accepted step length below this
 GRADIENT_TOL = 1e-10  # ‖∇Π‖∞ (units of F_ref·L) where the last stage stops, if no negative curvature
 STAGE_TOL = 1e-6  # the same for the stages before it
 SADDLE_GRADIENT = 1e-4  # below this ‖∇Π‖∞ a negative curvature is followed by a step of its own
+TIE_TOL = 1e-8  # |∇Π·v₀| ≤ this × ‖∇Π‖: no downhill side along v₀ (a symmetric start), v₀ by its own sign
 
 
 @dataclasses.dataclass
@@ -150,7 +151,13 @@ def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
             d = -(V @ ((V.mT @ g[..., None]) / evals.abs().clamp_min(floor)[..., None]))[..., 0]
             # at a ~stationary point with negative curvature (a saddle): a step along it, downhill
             v0 = V[:, :, 0]
-            sign = torch.where((g * v0).sum(1) > 0, -1.0, 1.0).to(q.dtype)
+            # downhill along v0; where the slope along it is at rounding level (a symmetric start),
+            # the sign of v0's largest component decides, so that a sample's answer does not depend on
+            # its batch (the eigensolver's sign and the slope's rounding do)
+            gv = (g * v0).sum(1)
+            big = v0.gather(1, v0.abs().argmax(1, keepdim=True))[:, 0]
+            tie = gv.abs() <= TIE_TOL * g.norm(dim=1)
+            sign = torch.where(tie, torch.where(big >= 0, 1.0, -1.0), torch.where(gv > 0, -1.0, 1.0)).to(q.dtype)
             vmax = v0.reshape(-1, n, 3).norm(dim=-1).amax(1).clamp_min(1e-300)
             escape = negative & (gmax <= SADDLE_GRADIENT)
             d = d + torch.where(escape, NEGATIVE_STEP / vmax * sign, torch.zeros_like(sign))[:, None] * v0
