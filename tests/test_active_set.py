@@ -150,6 +150,27 @@ def test_compiled_finish_takes_the_same_steps_as_the_torch_finish(monkeypatch):
     _assert_same_answer(got, want, mm=1e-4)
 
 
+def test_a_sample_whose_solves_keep_failing_leaves_the_finish(monkeypatch):
+    """Solves of one LM iteration fail (neither converged nor stalled below stall_tol): after
+    FINISH_FAILURES of them a sample leaves the finish (for Table 2's loop), not after
+    finish_iterations, on both backends alike."""
+    P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
+    first = tc.solve(ROBOT, P, obstacles=[E31], config=ACTIVE)
+    step = torch.tensor([20.0, -15.0, 10.0])
+    calls = _captured_finishes(
+        monkeypatch, lambda: tc.solve(ROBOT, P + step, obstacles=[E31], init=first, config=ACTIVE)
+    )
+    call = list(calls[0])
+    call[4] = dataclasses.replace(call[4], inner_max_iterations=1)
+    got, want = _both(tuple(call))
+    failed = got.result.status != int(Status.CONVERGED)
+    assert bool(failed.any())
+    assert call[4].finish_iterations > active_set.FINISH_FAILURES
+    assert (got.outer[failed] == active_set.FINISH_FAILURES).all()
+    torch.testing.assert_close(got.outer, want.outer)
+    torch.testing.assert_close(got.result.status, want.result.status)
+
+
 def test_table2_stays_available_and_reproduce_uses_it():
     from torchcont.reproduce import experiments
 

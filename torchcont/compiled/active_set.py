@@ -10,7 +10,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .assembly import evaluate, positions
+from .assembly import evaluate, exact_planes, positions
 from .contact import slot_rows
 from .geometry import candidates
 from .jit import JIT
@@ -76,6 +76,7 @@ def _finish_sample(
     final_tol, seg_end, force_tol, rho = fprm[R.final_tol], fprm[R.segment_end], fprm[R.force_tol], fprm[R.finish_rho]
     join = fprm[R.finish_join]
     max_outer, golden = iprm_c[CONTACT_INT.finish_iterations], iprm_c[CONTACT_INT.golden_steps]
+    max_failed = iprm_c[CONTACT_INT.finish_failures]
     n = q.shape[0] - 1
     K = cr.shape[0]
     h0 = ytip.shape[0]
@@ -94,6 +95,7 @@ def _finish_sample(
     status, residual = MAX_ITERATIONS, out[2]
     inner_ok = False  # the start's equilibrium is not one of these rows: solve at least once
     outer = 0
+    failed = 0  # solves that neither converged nor stalled below final_tol
     finished = False
     o3 = np.empty(3)
     ws = np.empty(208)
@@ -116,8 +118,8 @@ def _finish_sample(
         if inner_ok and pen <= tol_pen and gap <= tol_gap:
             finished = True
             break
-        if it == max_outer:
-            break
+        if it == max_outer or failed >= max_failed:
+            break  # (a sample whose solves keep failing goes on with Table 2's loop at once)
         # The active set: a contact leaves where its force pulls, a segment contact whose point
         # reached an end of its segment hands its force to that node, a candidate joins where it
         # penetrates (the primal-dual active-set rule f − c·φ > 0, with the inactive f = 0).
@@ -169,9 +171,7 @@ def _finish_sample(
         if it > 0 or o3[2] > final_tol:
             solve_one(q, yl, D, gforces, target, w0, C, False, tol, True, marquardt if m else marquardt_free,
                       prm if m else prm_free, iprm, o3)  # fmt: skip
-            # the slots at the answer's shape (the last evaluation may have been a rejected trial step)
-            evaluate(q, yl, D, gforces, target, w0, C, False, False, ws, Fn, Ft, Jz, Jz, Jz, np.empty((n, mt, 3)),
-                     np.empty(mt))  # fmt: skip
+            exact_planes(q, C)  # the slots at the answer's shape (the last evaluation may have been a rejected trial)
         Wx, Nx = C[0], C[1]  # the contacts' points t and normals at the answer
         for j in range(m):
             e = cl[j] if cl[j] < n else cl[j] - n
@@ -181,6 +181,8 @@ def _finish_sample(
         residual = o3[2]
         inner_ok = o3[0] == CONVERGED or o3[2] <= final_tol
         status = CONVERGED if inner_ok else int(o3[0])
+        if not inner_ok:
+            failed += 1
         outer += 1
         feq[:] = 0.0
         for j in range(m):

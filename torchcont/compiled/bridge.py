@@ -22,7 +22,7 @@ from torch import Tensor
 
 from ..model.obstacles import Cylinders
 from ..solver import banded
-from ..solver.active_set import FINISH_JOIN, finish_configs
+from ..solver.active_set import FINISH_FAILURES, FINISH_JOIN, finish_configs
 from ..solver.config import ContactConfig, LMConfig
 from ..solver.contact import SEGMENT_END, ContactResult, effective_force_tol, inner_configs
 from ..solver.lm import ENERGY_PROGRESS, ENERGY_SLACK, LMResult
@@ -223,7 +223,8 @@ def _contact_settings(config: LMConfig, contact: ContactConfig, length: float, d
         force_tol=effective_force_tol(contact, dt),
         finish_join=FINISH_JOIN * contact.penetration_tol / length,
     )
-    return fprm, _pack(layout.CONTACT_INTS, np.int64, contact, golden_steps=GOLDEN_STEPS)
+    ints = _pack(layout.CONTACT_INTS, np.int64, contact, golden_steps=GOLDEN_STEPS, finish_failures=FINISH_FAILURES)
+    return fprm, ints
 
 
 def _contact_result(start: LMResult, q, ytip, out, node_forces, lam) -> ContactResult:

@@ -30,7 +30,7 @@ CONTACT_REALS = (
     "rho_growth", "rho_max", "penetration_tol", "gap_tol", "band", "tol", "final_tol", "multiplier", "segment_end",
     "rho_progress", "force_tol", "warm_rho", "finish_rho", "finish_join",
 )  # fmt: skip
-CONTACT_INTS = ("max_outer", "golden_steps", "finish_iterations")
+CONTACT_INTS = ("max_outer", "golden_steps", "finish_iterations", "finish_failures")
 
 
 def _index(name: str, fields: tuple[str, ...]):

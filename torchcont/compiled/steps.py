@@ -451,7 +451,7 @@ def bordered_scratch(n, m, h0):
     nx, h = 3 * n, h0 + m
     nb = 2 * h
     return (
-        np.zeros((nx, nx)),
+        np.empty((nx, nx)),  # (bordered_step zeroes the band it uses)
         np.empty((nx, nb + 1)),
         np.empty((nb, nb)),
         np.empty(nb),

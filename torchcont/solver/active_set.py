@@ -16,7 +16,8 @@ cold start (globalisation) — and iterates:
 * after each solve the set changes by the primal-dual active-set rule: a contact whose force pulls
   leaves it, a candidate (node or segment point) that penetrates by more than ``FINISH_JOIN`` ×
   ``penetration_tol`` joins it, a segment contact whose point reached an end of its segment hands
-  its force to that node; the planes follow the contact points;
+  its force to that node; the planes follow the contact points; a sample whose solves have failed
+  ``FINISH_FAILURES`` times leaves the finish;
 * it is done under Table 2's acceptance: the solve converged, nothing penetrates by more than
   ``penetration_tol``, no contact with force farther than ``gap_tol`` from the surface, no force
   that pulls by more than ``force_tol``. The forces reported are those of the last solve at the
@@ -45,6 +46,9 @@ from .residuals import RodProblem, State
 from .status import Status
 
 FINISH_JOIN = 0.1  # a candidate joins the set when it penetrates by more than this × penetration_tol
+# A sample whose solves fail this often (neither converged nor stalled below stall_tol) leaves the
+# finish for Table 2's loop at once: such solves repeat their stall with the next set (docs/model.md).
+FINISH_FAILURES = 2
 
 SolveContact = Callable[..., ContactResult]
 
@@ -130,6 +134,7 @@ def finish(
     running = active.clone()
     finished = torch.zeros_like(running)
     outer = torch.zeros(B, dtype=torch.long, device=dev)
+    failed = torch.zeros(B, dtype=torch.long, device=dev)
     pen = torch.zeros(B, dtype=dt, device=dev)
     tol_pen, tol_gap, band = contact.penetration_tol / length, contact.gap_tol / length, contact.band / length
     join = FINISH_JOIN * tol_pen
@@ -153,7 +158,7 @@ def finish(
         gap = torch.where(carrying, phi, torch.full_like(phi, -float("inf"))).flatten(1).amax(1)
         done = running & inner_ok & (pen <= tol_pen) & (gap <= tol_gap)
         finished |= done
-        running &= ~done
+        running &= ~done & (failed < FINISH_FAILURES)
         if it == contact.finish_iterations or not bool(running.any()):
             break
         r3 = running[:, None, None]
@@ -211,6 +216,7 @@ def finish(
             residual[idx] = res.residual
             ok = (res.status == int(Status.CONVERGED)) | (res.residual <= final_tol)
             status[idx] = torch.where(ok, torch.full_like(res.status, int(Status.CONVERGED)), res.status)
+            failed[idx] += (~ok).long()
             outer[idx] += 1
             f_new = torch.zeros(idx.numel(), K * 2 * n, dtype=dt, device=dev)
             fe = torch.zeros_like(f_new)
