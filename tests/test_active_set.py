@@ -150,7 +150,7 @@ def test_compiled_finish_takes_the_same_steps_as_the_torch_finish(monkeypatch):
     _assert_same_answer(got, want, mm=1e-4)
 
 
-def test_a_sample_whose_solves_keep_failing_leaves_the_finish(monkeypatch):
+def test_a_sample_whose_solve_fails_leaves_the_finish(monkeypatch):
     """Solves of one LM iteration fail (neither converged nor stalled below stall_tol): after
     FINISH_FAILURES of them a sample leaves the finish (for Table 2's loop), not after
     finish_iterations, on both backends alike."""

@@ -16,8 +16,8 @@ cold start (globalisation) — and iterates:
 * after each solve the set changes by the primal-dual active-set rule: a contact whose force pulls
   leaves it, a candidate (node or segment point) that penetrates by more than ``FINISH_JOIN`` ×
   ``penetration_tol`` joins it, a segment contact whose point reached an end of its segment hands
-  its force to that node; the planes follow the contact points; a sample whose solves have failed
-  ``FINISH_FAILURES`` times leaves the finish;
+  its force to that node; the planes follow the contact points; a sample whose solve fails
+  (``FINISH_FAILURES``) leaves the finish;
 * it is done under Table 2's acceptance: the solve converged, nothing penetrates by more than
   ``penetration_tol``, no contact with force farther than ``gap_tol`` from the surface, no force
   that pulls by more than ``force_tol``. The forces reported are those of the last solve at the
@@ -46,9 +46,9 @@ from .residuals import RodProblem, State
 from .status import Status
 
 FINISH_JOIN = 0.1  # a candidate joins the set when it penetrates by more than this × penetration_tol
-# A sample whose solves fail this often (neither converged nor stalled below stall_tol) leaves the
+# A sample whose solve fails (neither converged nor stalled below stall_tol) this often leaves the
 # finish for Table 2's loop at once: such solves repeat their stall with the next set (docs/model.md).
-FINISH_FAILURES = 2
+FINISH_FAILURES = 1
 
 SolveContact = Callable[..., ContactResult]
 
