@@ -186,16 +186,7 @@ def uturn(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
         quaternions (B, n+1, 4) and tip force guesses (B, 3), N (zero).
     """
     dt, dev = targets.dtype, targets.device
-    L = robot.length
-    qb = torch.tensor(robot.base_quaternion, dtype=dt, device=dev)
-    tb = quat.tangent(qb)
-    r = (targets - torch.tensor(robot.base_position, dtype=dt, device=dev)) / L
-    along = r @ tb
-    lateral = r - along[:, None] * tb
-    ln = lateral.norm(dim=-1)
-    seed = torch.eye(3, dtype=dt, device=dev)[tb.abs().argmin()]
-    perp = seed - (seed @ tb) * tb
-    e = torch.where(ln[:, None] > 1e-12, lateral / ln.clamp_min(1e-12)[:, None], perp / perp.norm())
+    qb, tb, r, along, ln, e = _target_frame(robot, targets)
     alpha = torch.atan2(ln, along).clamp(math.pi / 2, math.pi)
     d = r.norm(dim=-1).clamp(1e-6, 1.0 - 1e-9)
     theta, a = _uturn_angle(d.clamp_min(torch.sin(alpha) / alpha), alpha)
@@ -204,6 +195,23 @@ def uturn(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     angle = torch.where(behind, theta, torch.zeros_like(theta))[:, None] * (s / a[:, None]).clamp(max=1.0)
     rot = quat.exp_map(angle[..., None] * torch.cross(tb.expand_as(e), e, dim=-1)[:, None])
     return quat.multiply(rot, qb.expand_as(rot)), torch.zeros_like(r)
+
+
+def _target_frame(robot: Robot, targets: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Base quaternion qb (4,) and tangent tb (3,); targets r (B, 3) from the base in L, their
+    components along tb (B,) and across it (norm (B,), unit direction e (B, 3); a fixed
+    perpendicular for targets on the axis)."""
+    dt, dev = targets.dtype, targets.device
+    qb = torch.tensor(robot.base_quaternion, dtype=dt, device=dev)
+    tb = quat.tangent(qb)
+    r = (targets - torch.tensor(robot.base_position, dtype=dt, device=dev)) / robot.length
+    along = r @ tb
+    lateral = r - along[:, None] * tb
+    ln = lateral.norm(dim=-1)
+    seed = torch.eye(3, dtype=dt, device=dev)[tb.abs().argmin()]
+    perp = seed - (seed @ tb) * tb
+    e = torch.where(ln[:, None] > 1e-12, lateral / ln.clamp_min(1e-12)[:, None], perp / perp.norm())
+    return qb, tb, r, along, ln, e
 
 
 def tilted(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
@@ -228,15 +236,7 @@ def tilted(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     """
     dt, dev = targets.dtype, targets.device
     L, w = robot.length, robot.weight_per_length
-    qb = torch.tensor(robot.base_quaternion, dtype=dt, device=dev)
-    tb = quat.tangent(qb)
-    r = (targets - torch.tensor(robot.base_position, dtype=dt, device=dev)) / L
-    along = r @ tb
-    lateral = r - along[:, None] * tb
-    ln = lateral.norm(dim=-1)
-    seed = torch.eye(3, dtype=dt, device=dev)[tb.abs().argmin()]
-    perp = seed - (seed @ tb) * tb
-    e = torch.where(ln[:, None] > 1e-12, lateral / ln.clamp_min(1e-12)[:, None], perp / perp.norm())
+    qb, tb, r, along, ln, e = _target_frame(robot, targets)
     near = _near_axis(r, tb)
     load = axial_load(robot, n)
     b = min(1.0, load / (w * L)) if w > 0 else 1.0  # the share of the rod that the load compresses
