@@ -10,7 +10,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .assembly import evaluate, exact_planes, positions
+from .assembly import WORKSPACE, evaluate, exact_planes, positions
 from .contact import slot_rows
 from .geometry import candidates
 from .jit import JIT
@@ -98,7 +98,7 @@ def _finish_sample(
     failed = 0  # solves that neither converged nor stalled below final_tol
     finished = False
     o3 = np.empty(3)
-    ws = np.empty(208)
+    ws = np.empty(WORKSPACE)
     Fn = np.empty((n, 3))
     feq = np.zeros((K, 2 * n))
     neq = np.zeros((K, 2 * n, 3))

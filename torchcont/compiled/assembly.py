@@ -12,6 +12,8 @@ from .elements import element_gradient, element_second
 from .geometry import closest_t, signed_distance_point
 from .jit import JIT
 
+WORKSPACE = 208  # floats of the scratch ``ws`` that evaluate slices its small per-element vectors from
+
 
 @njit(**JIT)
 def no_geometry():
@@ -330,7 +332,7 @@ def evaluate_batch(q, y, D, gforces, target, w0, contacts, hessian, Fn, Ft, Jd, 
     W, N, off, lam, inv_rho, frz_mode, frz = contacts
     M = off.shape[1]
     for b in prange(q.shape[0]):
-        ws = np.empty(208)
+        ws = np.empty(WORKSPACE)
         C = (W[b], N[b], off[b], lam[b], np.full(1, inv_rho[b]), np.full(1, frz_mode), frz[b], np.empty(M),
              no_geometry())  # fmt: skip
         evaluate(

@@ -8,7 +8,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .assembly import displacements, evaluate, no_geometry, positions
+from .assembly import WORKSPACE, displacements, evaluate, no_geometry, positions
 from .geometry import candidates
 from .jit import JIT
 from .layout import CONTACT_INT, CONTACT_REAL, CONVERGED, DIVERGED, MAX_ITERATIONS
@@ -113,7 +113,7 @@ def _contact_sample(
     finished = False
     o3 = np.empty(3)
     o4 = np.empty(3)
-    ws = np.empty(208)
+    ws = np.empty(WORKSPACE)
     current = False  # phi, nrm, tt are those of the current q
     # the last inner solve's forces (force unknowns where the contact pushes), plane normals and
     # points t, per candidate: the returned shape balances exactly these

@@ -9,7 +9,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .assembly import evaluate, no_geometry
+from .assembly import WORKSPACE, evaluate, no_geometry
 from .jit import JIT
 from .layout import CONVERGED, DIVERGED, LM_INT, LM_REAL, MAX_ITERATIONS, NOT_RUN, STALLED
 from .steps import (
@@ -97,7 +97,7 @@ def solve_one(q, y, D, gforces, target, w0, C, energy, tol, run, marquardt, prm,
     inv_rho = C[4][0]
     symmetric = m == 0 and not marquardt and h0 == 3
     rows = 0 if energy else h  # global rows in ‖f‖ (none in the energy mode)
-    ws = np.empty(208)
+    ws = np.empty(WORKSPACE)
     Fn = np.empty((n, 3))
     Ft = np.empty(h)
     Fn2 = np.empty((n, 3))

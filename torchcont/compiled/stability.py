@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit, prange
 
 from .active_set import _exact_slots
-from .assembly import evaluate
+from .assembly import WORKSPACE, evaluate
 from .jit import JIT
 from .steps import restricted_pd
 
@@ -60,7 +60,7 @@ def border_sample(q, ytip, D, gforces, target, w0, cp, ca, cr, ch, cq, cm, lam, 
                     s += 1
     C, y = _exact_slots(Wl, Nl, hl, ll, yl, kl, cl, cp, ca, cr, ch, cq, golden, 1.0, h0)  # ρ = 1: slope = κ
     mt = C[2].shape[0]
-    ws = np.empty(208)
+    ws = np.empty(WORKSPACE)
     Fn = np.empty((n, 3))
     Ft = np.empty(h0 + mt)
     Jt = np.zeros((n, 3, 3))
