@@ -452,7 +452,7 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
 
         def stable(rows, again, conv):
             return stability_of(sub.index(rows), again, F_ref[bad[rows]], cyl.index(bad[rows]), config, conv,
-                                backend)[0]  # fmt: skip
+                                backend, blocks=False)[0]  # fmt: skip
 
         def merit(rows, again):
             return _forward_energy(robot, again, tip_force[bad[rows]], None if rest_b is None else rest_b[rows])
@@ -528,7 +528,8 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
 
         def stable(rows, again, conv):
             c_rows = None if cyl_b is None else cyl_b.index(rows)
-            return stability_of(sub.index(rows), again, F_ref[bad[rows]], c_rows, config, conv, backend)[0]
+            return stability_of(sub.index(rows), again, F_ref[bad[rows]], c_rows, config, conv, backend,
+                                blocks=False)[0]  # fmt: skip
 
         def merit(rows, again):
             return energy(robot, again, None if rest_b is None else rest_b[rows])
