@@ -431,3 +431,21 @@ def test_a_cold_start_reports_infeasible_and_unreachable_targets_as_such(backend
     assert float(sol.penetration[4]) > PEN
     assert torch.isfinite(sol.positions).all()
     torch.testing.assert_close(sol.positions[:2], alone.positions, rtol=0, atol=1e-5)  # mm
+
+
+@pytest.mark.parametrize("backend", SLOW_ON_TORCH)
+def test_forward_contact_solves_the_loop_leaves_are_finished(backend):
+    """Tip forces of inverse contact solves whose forward solve from the default start ran out of
+    Table 2's outer iterations (a segment's contact point sliding 0.02–0.4 mm off its plane): the
+    finish from the loop's state converges them, stable, balanced and outside the cylinder."""
+    f = torch.tensor(
+        [[-0.08374886647311847, -0.2783580883672843, 1.773948674718432],
+         [-0.04387699090693713, 0.3092836322854771, 0.9359304823699189],
+         [0.033926601554621176, 0.5630468028097669, 1.1705086078435374],
+         [-0.014193013160430768, 0.6062971505735757, 1.6730594693268583]], dtype=torch.float64,
+    )  # fmt: skip
+    sol = tc.equilibrium(ROBOT, tip_force=f, n_elements=20, obstacles=[E31], backend=backend)
+    assert bool(sol.converged.all()), sol.status
+    assert float(_stationarity(ROBOT, sol).max()) < 1e-5
+    assert float(sol.penetration.max()) <= PEN + 1e-9
+    assert (sol.contact_multipliers >= 0).all() and bool(sol.contacts.any(-1).any(-1).all())

@@ -200,7 +200,7 @@ def finish(
                 # answer: node and tip rows within final_tol) costs no iteration; its contacts'
                 # rows are the acceptance's (penetration and gap, tested at the next iteration).
                 Fn0, Ft0, _ = sub.evaluate(State(q[idx], y0), jacobian=False)
-                r0 = torch.maximum(Fn0.abs().flatten(1).amax(1), Ft0[:, :h0].abs().amax(1))
+                r0 = torch.cat((Fn0.flatten(1), Ft0[:, :h0]), 1).abs().amax(1)  # (h0 = 0: forward)
                 res = levenberg_marquardt(sub, State(q[idx], y0), cfg, active=r0 > final_tol)
                 res.status = torch.where(r0 > final_tol, res.status, int(Status.CONVERGED))
                 res.residual = torch.where(r0 > final_tol, res.residual, r0)
@@ -269,6 +269,22 @@ def _copy(result: LMResult) -> LMResult:
                     result.iterations.clone(), result.residual.clone())  # fmt: skip
 
 
+def _forward(problem, start, cyl, config, contact, active, length, multipliers, table2, finish) -> ContactResult:
+    """A forward contact solve: Table 2's loop, and the finish from where it stopped for a sample it
+    leaves unconverged (the loop's planes chase a sliding contact point until its outer iterations
+    run out; on the exact geometry the finish converges most of them)."""
+    out = table2(problem, start, cyl, config, contact, active, length, multipliers)
+    todo = active & (out.result.status != int(Status.CONVERGED)) & torch.isfinite(out.result.residual)
+    if bool(todo.any()):
+        fin = finish(problem, _copy(out.result), cyl, config, contact, todo, length, out.multipliers)
+        fin.outer += out.outer
+        ok = todo & (fin.result.status == int(Status.CONVERGED))
+        out.result.iterations[todo] = fin.result.iterations[todo]  # the finish's iterations count
+        out.outer[todo] = fin.outer[todo]
+        _take(out, ok, fin)
+    return out
+
+
 def solve_contact(
     problem: RodProblem,
     start: LMResult,
@@ -285,7 +301,8 @@ def solve_contact(
     """The contact solve of ``contact.method`` with one backend's ``table2`` loop and ``finish``.
 
     Same arguments and result as :func:`torchcont.solver.contact.solve_contact`. ``"table2"``
-    (and the forward model, which has no tip rows) runs the loop. ``"active_set"``: from a
+    runs the loop. The forward model (no tip rows) runs the loop with either method, and the finish
+    for the samples the loop leaves unconverged (:func:`_forward`). ``"active_set"``: from a
     previous contact solution (``multipliers`` given) the finish starts at once from its contact
     set, and a sample it does not converge runs Table 2's warm start from the same start. From a
     free solution Table 2's loop runs its first ``contact.finish_after`` outer iterations
@@ -294,7 +311,9 @@ def solve_contact(
     and a sample the finish does not converge goes on with the loop's remaining outer iterations
     from where the loop stopped. The iterations of all of them count.
     """
-    if contact.method == "table2" or problem.n_tip == 0:
+    if problem.n_tip == 0:
+        return _forward(problem, start, cyl, config, contact, active, length, multipliers, table2, finish)
+    if contact.method == "table2":
         return table2(problem, start, cyl, config, contact, active, length, multipliers)
     spent = start.iterations
     if multipliers is None:
