@@ -380,8 +380,8 @@ def test_a_cold_start_reaches_the_answers_of_the_whole_loop_then_the_finish(obst
 
 def test_a_cold_start_hands_what_the_finish_leaves_to_the_rest_of_the_loop(monkeypatch):
     """A sample that the finish does not converge goes on with Table 2's loop from the loop's own
-    state, for the outer iterations it has left; its iterations count all three, and its answer
-    is the loop's."""
+    state, for the outer iterations it has left (one the loop had converged keeps that answer);
+    its iterations count all three, and its answer is the loop's."""
     P = torch.tensor(CONTACT_TARGETS[:4], dtype=torch.float64)
     real = bridge.finish_contact
     calls = []
@@ -389,15 +389,16 @@ def test_a_cold_start_hands_what_the_finish_leaves_to_the_rest_of_the_loop(monke
     def failing(problem, start, cyl, config, contact, active, length, forces):
         out = real(problem, start, cyl, config, contact, active, length, forces)
         out.result.status = torch.where(active, int(Status.MAX_ITERATIONS), out.result.status)
-        calls.append(int(active.sum()))
+        calls.append(active.clone())
         return out
 
     loops = []
     real_loop = bridge.solve_contact
 
     def loop(problem, start, cyl, config, contact, active, length, multipliers=None):
-        loops.append((contact.max_outer, multipliers is not None, active.clone()))
-        return real_loop(problem, start, cyl, config, contact, active, length, multipliers)
+        out = real_loop(problem, start, cyl, config, contact, active, length, multipliers)
+        loops.append((contact.max_outer, multipliers is not None, active.clone(), out.result.status.clone()))
+        return out
 
     with monkeypatch.context() as m:
         contact = backends._contact(loop, failing)
@@ -408,7 +409,7 @@ def test_a_cold_start_hands_what_the_finish_leaves_to_the_rest_of_the_loop(monke
     assert loops[0][:2] == (k, False)  # the loop's first k outer iterations from the free solution
     assert loops[1][:2] == (K - k, True)  # then the rest, from its state and multipliers
     handed = loops[1][2]
-    assert int(handed.sum()) == calls[0] >= 1
+    assert bool(handed.any()) and torch.equal(handed, calls[0] & (loops[0][3] != int(Status.CONVERGED)))
     table2 = tc.solve(ROBOT, P, obstacles=[E31], config=TABLE2, _fallback=False)
     assert bool(sol.converged.all()) and bool(table2.converged.all())
     assert (sol.iterations[handed] > table2.iterations[handed]).all()  # loop, finish and loop again

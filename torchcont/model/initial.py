@@ -171,8 +171,10 @@ def uturn(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     first-order motion of the tip along the axis), and from it a light robot stalls there ((0, 0,
     300) mm, weight_per_length = 0). This start bends at constant curvature through θ over its
     first a·L and runs straight after (the shape of a rod pulled back at its tip: no moment at
-    the tip, the most bending at the clamp), θ ∈ [α, 2α] and a chosen so that the tip lies on
-    the target (:func:`_uturn_angle`; α the target's angle from the base tangent); targets closer
+    the tip, the most bending at the clamp), θ ∈ [α, 2α] and a chosen so that the continuous
+    shape's tip lies on the target (:func:`_uturn_angle`; α the target's angle from the base
+    tangent; the n elements' tip is off it where a·L is about an element or less, tens of mm near
+    full reach: a start, not an answer); targets closer
     than sin α/α·L (beside the base) get the whole rod as one arc through 2α, towards them. The
     turn is towards the target (about a fixed axis for targets on the axis). The tip-force guess
     is zero. Targets in front of the tangent plane keep the straight rod.

@@ -331,7 +331,8 @@ def solve_contact(
             out.result.iterations[todo] = fin.result.iterations[todo]  # the finish's iterations count
             out.outer[todo] = fin.outer[todo]
             _take(out, ok, fin)
-            failed = todo & ~ok
+            # a failed polish keeps the loop's converged answer; the others go on with the loop
+            failed = todo & ~ok & (out.result.status != int(Status.CONVERGED))
             if glob.max_outer < contact.max_outer and bool(failed.any()):
                 # the loop's outer iterations left, from where it stopped (its shape and multipliers,
                 # a warm start): a restart from the free solution costs the first ones again

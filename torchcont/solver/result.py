@@ -34,7 +34,8 @@ class Solution:
         contacts: (B, n+1, K) bool: node j carries contact force from obstacle k (K = 0 without
             obstacles).
         penetration: (B,) largest depth of any node or segment inside an (inflated) obstacle, mm.
-        outer_iterations: (B,) outer iterations of the contact loop (Table 2); 0 without contact.
+        outer_iterations: (B,) outer iterations of the contact solve (Table 2's loop, plus the
+            active-set finish's solves where it ran; so it can exceed ``max_outer``); 0 without contact.
         contact_multipliers: (B, K, 2n) augmented-Lagrangian multiplier of every contact
             candidate (nodes 1..n, then the interior points of segments 0..n−1), N. A Solution
             passed as ``init=`` hands them on, so that a nearby solve starts in contact.
