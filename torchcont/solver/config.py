@@ -75,7 +75,8 @@ class ContactConfig:
             or "active_set" (:mod:`torchcont.solver.active_set`: the contact set's equality rows,
             updated by the sign of the forces and the penetrating candidates, from a previous
             contact solution at once or after ``finish_after`` outer iterations of Table 2's loop;
-            the loop takes over where it fails). The forward model always runs Table 2's loop.
+            the loop takes over where it fails). The forward model runs Table 2's loop with either
+            method, and the finish for the samples the loop leaves unconverged.
         finish_iterations: solves of the active-set finish before a sample goes on with Table 2.
         finish_after: Table 2's outer iterations before the finish on a cold start (at most
             ``max_outer``; a sample the finish leaves goes on with the loop's remaining ones). 4:
