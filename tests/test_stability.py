@@ -360,6 +360,23 @@ def test_penalty_descent_answer_does_not_depend_on_its_batch():
     assert float((out[0] - out[1]).abs().max()) < 1e-5
 
 
+def test_lowest_mode_restricts_to_the_null_space_of_dependent_constraints():
+    # a constraint given twice (a node contact and a segment contact at its end) is one constraint:
+    # the restricted Hessian is the same as with it once (it used to drop one more dimension)
+    g = torch.Generator().manual_seed(4)
+    n = 4
+    A = torch.randn(1, 3 * n, 3 * n, generator=g, dtype=F64)
+    H = (A @ A.mT).reshape(1, n, 3, n, 3) - 3.0 * torch.eye(3 * n, dtype=F64).reshape(1, n, 3, n, 3)
+    Jd = torch.stack([H[:, k, :, k] for k in range(n)], 1)
+    Ju = torch.stack([H[:, k, :, k + 1] for k in range(n - 1)] + [torch.zeros(1, 3, 3, dtype=F64)], 1)
+    C = torch.randn(1, n, 3, 2, generator=g, dtype=F64)
+    once = stability.lowest_mode(Jd, Ju, stability.Border(C, torch.zeros(1, 2, dtype=F64)))
+    doubled = stability.Border(torch.cat((C, C[..., 1:]), -1), torch.zeros(1, 3, dtype=F64))
+    twice = stability.lowest_mode(Jd, Ju, doubled)
+    torch.testing.assert_close(twice[0], once[0])
+    torch.testing.assert_close(twice[1].abs(), once[1].abs())
+
+
 # ------------------------------------------------------------------------------------------------
 # The test itself
 # ------------------------------------------------------------------------------------------------

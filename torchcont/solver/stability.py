@@ -43,6 +43,7 @@ from .residuals import RodProblem, State
 
 # A restricted eigenvalue below −SADDLE_TOL × the largest is a saddle (as the forward model's test).
 SADDLE_TOL = 1e-9
+RANK_TOL = 1e-9  # singular values of the constraint columns below this × the largest: dependent
 
 
 @dataclasses.dataclass
@@ -248,13 +249,21 @@ def lowest_mode(Jd: Tensor, Ju: Tensor, b: Border) -> tuple[Tensor, Tensor]:
     for k in count.unique().tolist():
         rows = (count == k).nonzero().squeeze(1)
         Hk = H[rows]
-        if k:
-            A = C[rows].gather(2, order[rows, None, :k].expand(-1, N, -1))
-            U, _, _ = torch.linalg.svd(A, full_matrices=True)
-            Z = U[:, :, k:]  # (constraints of a converged answer are independent: rank k)
-        else:
+        if not k:
             Z = torch.eye(N, dtype=Jd.dtype, device=Jd.device).expand(rows.numel(), N, N)
-        ev, evec = torch.linalg.eigh(Z.mT @ Hk @ Z)
-        lo[rows] = ev[:, 0] / ev.abs().amax(1).clamp_min(1e-300)
-        vec[rows] = (Z @ evec[:, :, :1])[..., 0]
+            parts = [(torch.arange(rows.numel(), device=Jd.device), Z)]
+        else:
+            A = C[rows].gather(2, order[rows, None, :k].expand(-1, N, -1))
+            U, S, _ = torch.linalg.svd(A, full_matrices=True)
+            # the null space of the constraints' own rank (a node contact and a segment contact at
+            # its end are one constraint twice)
+            rank = (S > RANK_TOL * S[:, :1]).sum(1)
+            parts = []
+            for r in rank.unique().tolist():
+                sel = (rank == r).nonzero().squeeze(1)
+                parts.append((sel, U[sel, :, r:]))
+        for sel, Z in parts:
+            ev, evec = torch.linalg.eigh(Z.mT @ Hk[sel] @ Z)
+            lo[rows[sel]] = ev[:, 0] / ev.abs().amax(1).clamp_min(1e-300)
+            vec[rows[sel]] = (Z @ evec[:, :, :1])[..., 0]
     return lo, vec.reshape(B, n, 3)
