@@ -276,13 +276,20 @@ def _forward(problem, start, cyl, config, contact, active, length, multipliers, 
     out = table2(problem, start, cyl, config, contact, active, length, multipliers)
     todo = active & (out.result.status != int(Status.CONVERGED)) & torch.isfinite(out.result.residual)
     if bool(todo.any()):
-        fin = finish(problem, _copy(out.result), cyl, config, contact, todo, length, out.multipliers)
-        fin.outer += out.outer
-        ok = todo & (fin.result.status == int(Status.CONVERGED))
-        out.result.iterations[todo] = fin.result.iterations[todo]  # the finish's iterations count
-        out.outer[todo] = fin.outer[todo]
-        _take(out, ok, fin)
+        _finish_from(out, todo, problem, cyl, config, contact, length, finish)
     return out
+
+
+def _finish_from(out: ContactResult, todo: Tensor, problem, cyl, config, contact, length, finish) -> Tensor:
+    """The finish on rows ``todo`` from the loop's result ``out``, in place: the rows it converges
+    (returned, (B,) bool) replace the loop's, and its iterations count for all of ``todo``."""
+    fin = finish(problem, _copy(out.result), cyl, config, contact, todo, length, out.multipliers)
+    fin.outer += out.outer
+    ok = todo & (fin.result.status == int(Status.CONVERGED))
+    out.result.iterations[todo] = fin.result.iterations[todo]
+    out.outer[todo] = fin.outer[todo]
+    _take(out, ok, fin)
+    return ok
 
 
 def solve_contact(
@@ -325,12 +332,7 @@ def solve_contact(
         touching = (out.multipliers > 0).flatten(1).any(1)
         todo = active & ((out.result.status != int(Status.CONVERGED)) | touching)
         if bool(todo.any()):
-            fin = finish(problem, _copy(out.result), cyl, config, contact, todo, length, out.multipliers)
-            fin.outer += out.outer
-            ok = todo & (fin.result.status == int(Status.CONVERGED))
-            out.result.iterations[todo] = fin.result.iterations[todo]  # the finish's iterations count
-            out.outer[todo] = fin.outer[todo]
-            _take(out, ok, fin)
+            ok = _finish_from(out, todo, problem, cyl, config, contact, length, finish)
             # a failed polish keeps the loop's converged answer; the others go on with the loop
             failed = todo & ~ok & (out.result.status != int(Status.CONVERGED))
             if glob.max_outer < contact.max_outer and bool(failed.any()):
