@@ -127,16 +127,22 @@ def _both(call):
     return got, want
 
 
-def test_compiled_finish_takes_the_same_steps_as_the_torch_finish(monkeypatch):
-    """A warm start from neighbours' answers, one sample left out: the first two solves step for
-    step, then the whole finish to its tolerance."""
-    P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
+def _warm_finish_call(monkeypatch, P):
+    """The arguments (a list) of the first finish of a warm start from the answers of P, moved by
+    (20, −15, 10) mm."""
     first = tc.solve(ROBOT, P, obstacles=[E31], config=ACTIVE)
     step = torch.tensor([20.0, -15.0, 10.0])
     calls = _captured_finishes(
         monkeypatch, lambda: tc.solve(ROBOT, P + step, obstacles=[E31], init=first, config=ACTIVE)
     )
-    call = list(calls[0])
+    return list(calls[0])
+
+
+def test_compiled_finish_takes_the_same_steps_as_the_torch_finish(monkeypatch):
+    """A warm start from neighbours' answers, one sample left out: the first two solves step for
+    step, then the whole finish to its tolerance."""
+    P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
+    call = _warm_finish_call(monkeypatch, P)
     call[5] = call[5].clone()
     call[5][3] = False
     two = list(call)
@@ -155,12 +161,7 @@ def test_a_sample_whose_solve_fails_leaves_the_finish(monkeypatch):
     FINISH_FAILURES of them a sample leaves the finish (for Table 2's loop), not after
     finish_iterations, on both backends alike."""
     P = torch.tensor(CONTACT_TARGETS, dtype=torch.float64)
-    first = tc.solve(ROBOT, P, obstacles=[E31], config=ACTIVE)
-    step = torch.tensor([20.0, -15.0, 10.0])
-    calls = _captured_finishes(
-        monkeypatch, lambda: tc.solve(ROBOT, P + step, obstacles=[E31], init=first, config=ACTIVE)
-    )
-    call = list(calls[0])
+    call = _warm_finish_call(monkeypatch, P)
     call[4] = dataclasses.replace(call[4], inner_max_iterations=1)
     got, want = _both(tuple(call))
     failed = got.result.status != int(Status.CONVERGED)
