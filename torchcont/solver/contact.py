@@ -94,9 +94,23 @@ def _candidates(cyl: Cylinders, pos: Tensor, cutoff: float | None = None) -> tup
         normal (B, K, 2n, 3), element e (2n,) long, t (B, K, 2n): candidate c < n is node c+1
         (e = c, t = 1); c ≥ n is segment e = c − n at parameter t.
     """
-    B, n1, _ = pos.shape
-    n = n1 - 1
+    n = pos.shape[1] - 1
     phi_n, nrm_n = signed_distance(cyl, pos[:, 1:])
+    t, phi_s, nrm_s = segment_points(cyl, pos, cutoff)
+    interior = (t > SEGMENT_END) & (t < 1 - SEGMENT_END)
+    phi_s = torch.where(interior, phi_s, torch.full_like(phi_s, float("inf")))
+    phi = torch.cat((phi_n, phi_s), dim=2)
+    normal = torch.cat((nrm_n, nrm_s), dim=2)
+    e = torch.cat((torch.arange(n, device=pos.device), torch.arange(n, device=pos.device)))
+    tt = torch.cat((torch.ones_like(t), t), dim=2)
+    return phi, normal, e, tt
+
+
+def segment_points(cyl: Cylinders, pos: Tensor, cutoff: float | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Each segment's point of least φ, its ends included: t (B, K, n) ∈ [0, 1] (see
+    :func:`closest_on_segments`, ``cutoff`` as there), φ (B, K, n) and the outward normal
+    (B, K, n, 3) there, for the node positions pos (B, n+1, 3) relative to the base."""
+    B, n1, _ = pos.shape
     a, b = pos[:, :-1], pos[:, 1:]
     t = closest_on_segments(cyl, a, b, cutoff=cutoff)  # (B, K, n)
     x = a[:, None] + t[..., None] * (b - a)[:, None]  # (B, K, n, 3)
@@ -110,15 +124,8 @@ def _candidates(cyl: Cylinders, pos: Tensor, cutoff: float | None = None) -> tup
         cyl.mask.reshape(B * K, 1),
         cyl.rounding.reshape(B * K, 1),
     )
-    phi_s, nrm_s = signed_distance(own, x.reshape(B * K, n, 3))
-    phi_s, nrm_s = phi_s.reshape(B, K, n), nrm_s.reshape(B, K, n, 3)
-    interior = (t > SEGMENT_END) & (t < 1 - SEGMENT_END)
-    phi_s = torch.where(interior, phi_s, torch.full_like(phi_s, float("inf")))
-    phi = torch.cat((phi_n, phi_s), dim=2)
-    normal = torch.cat((nrm_n, nrm_s), dim=2)
-    e = torch.cat((torch.arange(n, device=pos.device), torch.arange(n, device=pos.device)))
-    tt = torch.cat((torch.ones_like(t), t), dim=2)
-    return phi, normal, e, tt
+    phi, normal = signed_distance(own, x.reshape(B * K, n1 - 1, 3))
+    return t, phi.reshape(B, K, n1 - 1), normal.reshape(B, K, n1 - 1, 3)
 
 
 def _running_candidates(

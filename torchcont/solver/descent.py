@@ -8,15 +8,16 @@ penalty,
     Π(δ) = E_t(q) + Σ_c ½ κ max(0, −φ_c)²,
 
 E_t = elastic + weight − f·r_tip (the forward problem's own energy, :meth:`RodProblem.energy`),
-φ_c the signed distance to the (inflated) cylinders of each contact candidate of the contact
-loop (nodes 1..n and the closest interior point of each segment), for a growing κ
+φ_c the signed distance to the (inflated) cylinders of each segment's point of least φ, its end
+nodes included (so that Π is continuous, see :func:`_penalty`), for a growing κ
 (:data:`KAPPAS`). Each step is a Newton step on a positive-definite modification of the Hessian
 (the energy's exact banded Hessian plus the penalty's Gauss–Newton term κ·GᵀG, dense, its
 eigenvalues replaced by their absolute values above a floor) plus, where the Hessian has a
 negative eigenvalue, a step along that eigenvector downhill; a backtracking line search on Π
 accepts only steps that decrease it. Every step goes down, so the answer is a local minimum of
-Π (a saddle is left along its negative curvature). Its shape and penalty forces κ·max(0, −φ)
-are the start of the exact contact solve (the caller's entry point, warm in contact).
+Π (a saddle is left along its negative curvature). Its shape and penalty forces κ·max(0, −φ),
+put on the contact loop's candidates, are the start of the exact contact solve (the caller's
+entry point, warm in contact).
 
 Dense (3n × 3n per sample): meant for the few samples whose contact answer is a saddle.
 """
@@ -31,7 +32,7 @@ from torch import Tensor
 from ..model.obstacles import Cylinders
 from ..model.rod import TangentTerms, element_displacements
 from . import banded
-from .contact import _candidates, _weights
+from .contact import SEGMENT_END, _weights, segment_points
 from .residuals import RodProblem, State
 
 KAPPAS = (1e2, 1e3, 1e4, 1e5)  # penalty stiffness per stage, F_ref/L (penetration ≈ force/κ)
@@ -63,15 +64,35 @@ class Descent:
     energy: Tensor
 
 
-def _penalty(cyl: Cylinders, q: Tensor, n: int, kappa: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """(penalty energy (B,), forces p = κ·max(0, −φ) (B, K, 2n), and per candidate c (C = K·2n)
-    the weights W (B, C, n) of r_c = Σ_e W[c, e]·d_e and the outward normals (B, C, 3))."""
+def _penalty(cyl: Cylinders, q: Tensor, n: int, kappa: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """(penalty energy (B,), forces p = κ·max(0, −φ) (B, K, n), and per segment s (C = K·n)
+    the weights W (B, C, n) of r_s = Σ_e W[s, e]·d_e and the outward normals (B, C, 3), and the
+    points' t (B, K, n)).
+
+    Each segment is penalised at its own point of least φ, its end nodes included: that depth is
+    continuous in the shape. The contact loop's candidates (a node, or a segment's closest point
+    only where it is interior) are not: where a segment's closest point leaves its end node the
+    segment's candidate turns on at the node's depth, and Π jumped by ½κ·φ² (the line search
+    then found no decrease at κ = 10³ beyond a step of 10⁻⁵ rad)."""
     d = element_displacements(q, 1.0 / n)
     pos = torch.cat((torch.zeros_like(d[:, :1]), torch.cumsum(d, 1)), 1)
-    phi, normal, e_idx, t = _candidates(cyl, pos)
+    t, phi, normal = segment_points(cyl, pos)
     depth = torch.where(torch.isfinite(phi), (-phi).clamp_min(0.0), torch.zeros_like(phi))
-    W = _weights(e_idx.repeat(phi.shape[1]), t.flatten(1), n)
-    return 0.5 * kappa * (depth * depth).sum((1, 2)), kappa * depth, W, normal.flatten(1, 2)
+    e = torch.arange(n, device=q.device)
+    W = _weights(e.repeat(phi.shape[1]), t.flatten(1), n)
+    return 0.5 * kappa * (depth * depth).sum((1, 2)), kappa * depth, W, normal.flatten(1, 2), t
+
+
+def _candidate_forces(p: Tensor, t: Tensor) -> Tensor:
+    """The segments' forces p (B, K, n) on the contact loop's candidates (B, K, 2n): a point within
+    SEGMENT_END of an end is that node's (node e is candidate e − 1; none for the base), else
+    the segment's own (n + e)."""
+    B, K, n = p.shape
+    e = torch.arange(n, device=p.device).expand_as(p)
+    c = torch.where(t >= 1.0 - SEGMENT_END, e, torch.where(t <= SEGMENT_END, e - 1, n + e))
+    on = c >= 0
+    out = p.new_zeros(B, K, 2 * n + 1)  # the last column takes the base's share
+    return out.scatter_add_(2, torch.where(on, c, 2 * n), torch.where(on, p, torch.zeros_like(p)))[..., : 2 * n]
 
 
 def _along(v: Tensor, W: Tensor, tt: TangentTerms) -> Tensor:
@@ -130,7 +151,7 @@ def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
                 break
             sub, qs, cyl_r = problem.index(rows), q[rows], cyl.index(rows)
             st = State(qs, zero_y[rows])
-            _, p, W, N = _penalty(cyl_r, qs, n, kappa)
+            _, p, W, N, _ = _penalty(cyl_r, qs, n, kappa)
             # the penalty forces as dead loads on the rod: its gradient and Hessian then hold them
             loaded = dataclasses.replace(
                 sub, gravity_forces=sub.gravity_forces - torch.einsum("bce,bc,bck->bek", W, p.flatten(1), N)
@@ -192,5 +213,5 @@ def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
             q[rows], pi[rows] = new_q, new_pi
             # a stage ends where the gradient vanishes without negative curvature, or Π stops falling
             active[rows[done | ~accepted | stuck]] = False
-    p = _penalty(cyl, q, n, KAPPAS[-1])[1]
-    return Descent(q, p, p.amax((1, 2)) / KAPPAS[-1], pi)
+    _, p, _, _, t = _penalty(cyl, q, n, KAPPAS[-1])
+    return Descent(q, _candidate_forces(p, t), p.amax((1, 2)) / KAPPAS[-1], pi)
