@@ -244,8 +244,10 @@ def test_forward_contact_saddle_is_replaced_by_a_stable_answer_of_lower_energy()
 DESCENT = [
     ("paper 3D, one cylinder, n = 20", tc.Robot.paper(),
      [-0.007252994665235349, -0.21009630485955397, 1.1554866884253865], [tc.Cylinder.preset("paper-e3.1")], 20, 5.0),
+    # since the descent's penalty is continuous (audit3 F3) its answer here is another stable minimum,
+    # 426 N·mm lower, touching lightly; the reference's tip is 4.4 mm from it
     ("paper 3D, two cylinders, n = 40", tc.Robot.paper(), [0.3052478659687337, 0.8826716183609248, 1.622997770651733],
-     TWO, 40, 4.0),
+     TWO, 40, 5.0),
 ]  # fmt: skip
 
 
