@@ -8,6 +8,16 @@ BACKENDS = {"torch": _backends.TORCH, "compiled": _backends.COMPILED}
 SLOW_ON_TORCH = ["compiled", pytest.param("torch", marks=pytest.mark.slow)]
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _sb3_logs_in_pytest_tmp(tmp_path_factory):
+    """stable-baselines3's default logger makes a folder SB3-<time> in the system temp dir on every
+    ``learn`` call; keep those under pytest's own temp dir."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("SB3_LOGDIR", str(tmp_path_factory.mktemp("sb3")))
+    yield
+    mp.undo()
+
+
 def pytest_collection_modifyitems(config, items):
     """``slow`` tests are not in the default set (pyproject's marker): ``-m slow`` runs them."""
     if config.getoption("-m"):
