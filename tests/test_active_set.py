@@ -418,6 +418,40 @@ def test_a_cold_start_hands_what_the_finish_leaves_to_the_rest_of_the_loop(monke
     torch.testing.assert_close(sol.positions, table2.positions, rtol=0, atol=0.1)  # mm
 
 
+def test_a_cold_start_with_many_contacts_left_unconverged_skips_the_finish(monkeypatch):
+    """A sample that the loop's first outer iterations leave unconverged with more than
+    ``FINISH_MAX_CONTACTS`` contacts goes on with the loop's remaining outer iterations without
+    the finish (which converged none of them); the loop's converged samples in contact are still
+    polished, and every sample converges as with Table 2."""
+    P = torch.tensor(CONTACT_TARGETS[:4], dtype=torch.float64)
+    real, real_loop = bridge.finish_contact, bridge.solve_contact
+    calls, loops = [], []
+
+    def fin(problem, start, cyl, config, contact, active, length, forces):
+        calls.append(active.clone())
+        return real(problem, start, cyl, config, contact, active, length, forces)
+
+    def loop(problem, start, cyl, config, contact, active, length, multipliers=None):
+        out = real_loop(problem, start, cyl, config, contact, active, length, multipliers)
+        loops.append((active.clone(), out.result.status.clone(), (out.multipliers > 0).flatten(1).sum(1)))
+        return out
+
+    with monkeypatch.context() as m:
+        m.setattr(active_set, "FINISH_MAX_CONTACTS", 0, raising=False)  # every unconverged one has more
+        contact = backends._contact(loop, fin)
+        m.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=contact))
+        sol = tc.solve(ROBOT, P, obstacles=[E31], config=ACTIVE, _fallback=False)
+    first, status, contacts = loops[0]
+    unfinished = first & (status != int(Status.CONVERGED))
+    assert bool(unfinished.any()) and bool((contacts[unfinished] > 0).all())
+    polished = first & ~unfinished & (contacts > 0)
+    assert len(calls) == (1 if bool(polished.any()) else 0)
+    if calls:
+        assert torch.equal(calls[0], polished)
+    assert len(loops) == 2 and torch.equal(loops[1][0], unfinished)  # straight to the rest of the loop
+    assert bool(sol.converged.all())
+
+
 @pytest.mark.parametrize("backend", SLOW_ON_TORCH)
 def test_a_cold_start_reports_infeasible_and_unreachable_targets_as_such(backend):
     """Targets inside the cylinder or beyond the robot's length are INFEASIBLE without a solve; one
