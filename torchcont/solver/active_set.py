@@ -318,9 +318,10 @@ def solve_contact(
     set, and a sample it does not converge runs Table 2's warm start from the same start. From a
     free solution Table 2's loop runs its first ``contact.finish_after`` outer iterations
     (globalisation: the soft first solves pull the backbone most of the way out of the
-    obstacles), the finish takes the samples it has not finished and polishes those in contact,
-    and a sample the finish does not converge goes on with the loop's remaining outer iterations
-    from where the loop stopped. The iterations of all of them count.
+    obstacles), the finish takes the samples it has not finished (with at most
+    ``FINISH_MAX_CONTACTS`` contacts) and polishes those in contact, and a sample the finish does
+    not converge, or does not take, goes on with the loop's remaining outer iterations from where
+    the loop stopped. The iterations of all of them count.
     """
     if problem.n_tip == 0:
         return _forward(problem, start, cyl, config, contact, active, length, multipliers, table2, finish)
