@@ -127,8 +127,9 @@ def solve(
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
             obstacles the one with obstacle slots: its shape and tip force start the free solve,
             then the contact loop runs as from a cold start, except that a network of exactly these
-            cylinders (a scene network) also hands on its contact set, so the contact method starts in
-            contact; a clear ValueError if there is none), a previous
+            cylinders (a scene network) also hands on its contact set, and the active-set finish
+            (``ContactConfig(method="active_set")``, whatever ``config.contact.method``) starts from it
+            in contact; a clear ValueError if there is none), a previous
             :class:`Solution` (shape and tip force), or quaternions (B, n+1, 4). A Solution and "learned" are
             starts near the answer: their free solve begins with μ⁽⁰⁾ = ``config.mu_warm``.
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
@@ -193,8 +194,9 @@ def solve(
 
     L = robot.length
     if start.multipliers is not None:  # a previous contact solution: the contact loop starts in contact
+        method = dataclasses.replace(config.contact, method="active_set") if start.finish else config.contact
         contact = run.solve_contact(
-            case.problem, start.result, case.cyl, config, config.contact, case.feasible, L, start.multipliers
+            case.problem, start.result, case.cyl, config, method, case.feasible, L, start.multipliers
         )
         sol = case.finish(robot, contact.result, contact, t0, run)
         fallbacks.cold_restart(sol, case.feasible, config, resolve)
@@ -246,11 +248,14 @@ def _chunk_size(cpu_chunk: Any, P: Tensor, n: int) -> int:
 @dataclasses.dataclass
 class _Start:
     """The start of a solve: ``result`` (its state, not yet converged), ``multipliers`` (B, K, 2n) of
-    a previous contact solution (or None), ``near``: a start near the answer (μ⁽⁰⁾ = mu_warm)."""
+    a previous contact solution (or None), ``near``: a start near the answer (μ⁽⁰⁾ = mu_warm),
+    ``finish``: the contact solve from ``multipliers`` is the active-set finish whatever
+    ``config.contact.method`` (``init="learned"`` with a scene network's contact set)."""
 
     result: LMResult
     multipliers: Tensor | None = None
     near: bool = False
+    finish: bool = False
 
 
 def _unsolved(state: State) -> LMResult:
@@ -313,6 +318,7 @@ class _Inverse:
             heavy = initial.is_heavy(robot) and self.rest is None and kkt
             init = "catenary" if heavy else "straight"
         predicted = isinstance(init, str) and init == "learned"
+        use_finish = False
         if isinstance(init, str) and init == "straight":
             q, f_guess = initial.tilted(robot, P, n)
             y = -f_guess / self.F_ref[:, None] if kkt else y
@@ -330,6 +336,9 @@ class _Inverse:
             if self.cyl is not None:  # the obstacle network: its shape, tip force and (scene networks) contact set
                 init = learned_contact_start(robot, P, n, self.cyl_mm)
                 q, f_guess = init.quaternions, init.tip_force
+                # from a contact set the active-set finish, whatever config.contact.method: measured
+                # 2.8× / 1.6× the default start, Table 2's warm loop 1.2× / 1.3× (docs/data.md)
+                use_finish = init.contact_multipliers.shape[1] > 0
             else:
                 q, f_guess = learned_start(robot, P, n)
             q = q.to(dtype)
@@ -339,7 +348,7 @@ class _Inverse:
             if kkt and isinstance(init, Solution) and init.formulation == "kkt":
                 y = (-init.tip_force.to(dtype) / self.F_ref[:, None]).expand(B, 3).clone()
         warm = warm_multipliers(init, self.cyl, B, n, self.F_ref)
-        return _Start(_unsolved(State(q, y)), warm, near=predicted or isinstance(init, Solution))
+        return _Start(_unsolved(State(q, y)), warm, near=predicted or isinstance(init, Solution), finish=use_finish)
 
     def finish(self, robot: Robot, result: LMResult, contact: Any, t0: float, run: backends.Backend) -> Solution:
         result.status[~self.feasible] = int(Status.INFEASIBLE)
@@ -407,8 +416,9 @@ def equilibrium(
 
     L = robot.length
     if start.multipliers is not None:  # a previous contact solution: the contact loop starts in contact
+        method = dataclasses.replace(config.contact, method="active_set") if start.finish else config.contact
         contact = run.solve_contact(
-            case.problem, start.result, case.cyl, config, config.contact, case.feasible, L, start.multipliers
+            case.problem, start.result, case.cyl, config, method, case.feasible, L, start.multipliers
         )
         sol = case.finish(robot, contact.result, contact, t0, run)
         fallbacks.cold_restart(sol, case.feasible, config, resolve)

@@ -254,7 +254,9 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     (0.8 mm median tip error held out) and that start measured faster. A general network's contact set
     measured slower than its shape alone (its shapes are not near equilibria), so it carries none;
     ``tc.solve`` then solves the free problem first and runs its contact method as from any free
-    solution (docs/data.md). ``tc.solve(..., init="learned")`` is this start.
+    solution (docs/data.md). ``tc.solve(..., init="learned")`` is this start; from a contact set it
+    runs the active-set finish whatever ``config.contact.method`` (measured faster than Table 2's
+    warm loop from it), while ``init=`` this Solution follows the config's method.
 
     Args:
         robot: the robot.
