@@ -368,3 +368,39 @@ def test_shipped_scene_checkpoints_serve_their_scene_only(name):
     finish = tc.solve(ROBOT, T, 20, obstacles=scene, init=start, config=ACTIVE_SET)
     assert torch.equal(learned.iterations, finish.iterations) and torch.equal(learned.converged, cold.converged)
     assert float((learned.positions - finish.positions).abs().max()) < 1e-9
+
+
+def test_training_penetration_loss_uses_the_solvers_rounded_rim():
+    """train_warmstart's penetration depth is −φ of obstacles.signed_distance on the solver's
+    inflated cylinders (Cylinders.scaled: the Minkowski sum, a rounded rim), also next to the rim,
+    where a sharp rim would count points outside as inside; its gradient is finite."""
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+    import train_warmstart
+
+    from torchcont.model.obstacles import signed_distance
+
+    base = torch.tensor(ROBOT.base_position, dtype=torch.float64)
+    c = tc.Cylinders.from_obstacles([BLOCK, FAR], 1).scaled(base, ROBOT.length, 0.5 * ROBOT.diameter)
+    batch = dict(cyl_point=c.point, cyl_direction=c.direction, cyl_radius=c.radius, cyl_half=c.half_length,
+                 cyl_rounding=c.rounding, cyl_mask=c.mask)  # fmt: skip
+    assert float(c.rounding[0, 0]) > 0 and not bool(torch.isfinite(c.half_length[0, 1]))
+    # points round BLOCK's rim (axis y, end at y = 200 + d/2 mm) and on FAR's surface, in units of L
+    g = torch.Generator().manual_seed(3)
+    R, H, r = float(c.radius[0, 0]), float(c.half_length[0, 0]), float(c.rounding[0, 0])
+    ang = torch.rand(400, generator=g, dtype=torch.float64) * 2 * torch.pi
+    rho = R - r + (2 * r) * torch.rand(400, generator=g, dtype=torch.float64)
+    s = H - r + (2 * r) * torch.rand(400, generator=g, dtype=torch.float64)
+    x = c.point[0, 0] + torch.stack((rho * torch.cos(ang), s, rho * torch.sin(ang)), 1)
+    x = torch.cat((x, c.point[0, 1] + 0.9 * float(c.radius[0, 1]) * torch.tensor([[1.0, 0.0, 0.0]]))).unsqueeze(0)
+    x.requires_grad_(True)
+    depth = train_warmstart.penetration_depth(batch, x)
+    phi, _ = signed_distance(c, x.detach())
+    expect = (-phi).clamp_min(0)
+    assert torch.allclose(depth.detach(), expect, atol=1e-9)
+    sharp = (rho <= R) & (s <= H)  # inside the sharp cylinder: some of these are outside the rounded one
+    assert bool((sharp & (expect[0, 0, :400] == 0)).sum() > 20) and float(expect[0, 1, -1]) > 0
+    depth.sum().backward()
+    assert bool(torch.isfinite(x.grad).all())
+    assert train_warmstart.cylinders_of(batch).rounding.equal(c.rounding)

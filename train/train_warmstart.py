@@ -188,6 +188,7 @@ def prepare(ds: TorchcontDataset, cfg: dict, slots: int = 0):
             cyl_direction=c.direction.float(),
             cyl_radius=c.radius.float(),
             cyl_half=c.half_length.float(),
+            cyl_rounding=c.rounding.float(),
             cyl_mask=c.mask,
         )
     if cfg.get("prior", "none") != "none":  # the closed-form start, once for the whole dataset
@@ -242,21 +243,33 @@ def losses(net: ws.WarmStart, batch: dict, w: dict) -> tuple[torch.Tensor, dict]
 def penetration_depth(batch: dict, x: torch.Tensor) -> torch.Tensor:
     """max(0, −φ) (B, K, N) of points x (B, N, 3) in the batch's inflated cylinders, differentiable.
 
-    Inside a finite cylinder φ = max(ρ − R, |s| − H); outside φ > 0 and the depth is 0, so only the
-    inside formula is needed (cheaper than obstacles.signed_distance, which also gives normals and
-    the distance outside).
+    The solver's geometry (``Cylinders.scaled``: a finite cylinder's rim rounded by ``rounding``):
+    inside, φ = max(ρ − R, |s| − H), except beyond the core cylinder's rim (ρ > R − r and
+    |s| > H − r), where φ is the distance to the rim circle less r; outside the depth is 0, so
+    nothing else is needed (cheaper than obstacles.signed_distance, which also gives normals).
     """
     v = x[:, None] - batch["cyl_point"][:, :, None]
     a = batch["cyl_direction"][:, :, None]
     s = (v * a).sum(-1)
     rho = ((v - s[..., None] * a) ** 2).sum(-1).add(1e-12).sqrt()
-    phi = torch.maximum(rho - batch["cyl_radius"][..., None], s.abs() - batch["cyl_half"][..., None])
+    dr, da = rho - batch["cyl_radius"][..., None], s.abs() - batch["cyl_half"][..., None]
+    rc = batch["cyl_rounding"][..., None]
+    qr, qa = dr + rc, da + rc  # −inf along an infinite axis: never at a rim
+    corner = (qr > 0) & (qa > 0)
+    rim = (qr.clamp_min(0) ** 2 + qa.clamp_min(0) ** 2).add(1e-24).sqrt() - rc
+    phi = torch.where(corner, rim, torch.maximum(dr, da))
     return torch.where(batch["cyl_mask"][..., None], (-phi).clamp_min(0), torch.zeros_like(phi))
 
 
 def cylinders_of(batch: dict) -> Cylinders:
+    """The batch's inflated cylinders as the solver sees them (with the rounded rim)."""
     return Cylinders(
-        batch["cyl_point"], batch["cyl_direction"], batch["cyl_radius"], batch["cyl_half"], batch["cyl_mask"]
+        batch["cyl_point"],
+        batch["cyl_direction"],
+        batch["cyl_radius"],
+        batch["cyl_half"],
+        batch["cyl_mask"],
+        batch["cyl_rounding"],
     )
 
 
