@@ -202,9 +202,11 @@ class WarmStart(nn.Module):
         """K, the number of cylinder slots (0: free space)."""
         return self.config.obstacle_slots
 
-    def inputs(self, targets: Tensor, obstacles=None) -> tuple[Tensor, Tensor, int]:
+    def inputs(self, targets: Tensor, obstacles=None, prior=None) -> tuple[Tensor, Tensor, int]:
         """The network input for targets (B, 3) mm and cylinders (see :func:`obstacle_features`), or
         for a forward network for the rest curvature ω0 (B, n, 3), 1/mm, in place of the targets.
+
+        ``prior``: ``self.prior(targets, force=True)`` if already computed (the backbone features use it).
 
         Returns:
             features (B, input_dim): (P − base)/L, then K slots of :func:`obstacle_features`
@@ -232,7 +234,7 @@ class WarmStart(nn.Module):
         if K:
             backbone = None
             if self.config.backbone_features:
-                d, _ = self.prior(targets, force=True)
+                d, _ = self.prior(targets, force=True) if prior is None else prior
                 q = compose(torch.tensor(self.robot.base_quaternion, dtype=d.dtype, device=d.device), d)
                 backbone = rod.positions(q, self.robot.length / self.n_elements, self.base.to(q))
             feats, order, count = obstacle_features(self.robot, targets, obstacles, K, backbone)
@@ -298,8 +300,10 @@ class WarmStart(nn.Module):
             ValueError: targets not (B, 3); obstacles for a free-space network; more cylinders than slots.
         """
         p = next(self.parameters())
-        x, order, count = self.inputs(targets, obstacles)
-        delta, force, lam = self(x.to(p.dtype), self.prior(targets))
+        # the closed-form chain once, for the backbone features and the prior the network corrects
+        prior = self.prior(targets, force=bool(self.obstacle_slots and self.config.backbone_features))
+        x, order, count = self.inputs(targets, obstacles, prior)
+        delta, force, lam = self(x.to(p.dtype), prior)
         q = compose(self.base_quaternion.to(delta), delta)
         if self.obstacle_slots:  # back from the canonical order to the given one
             lam = torch.zeros_like(lam).scatter(1, order[..., None].expand_as(lam), lam)[:, :count]
