@@ -629,8 +629,12 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
         for cfg in (None, ACTIVE_SET):
             tc.solve(robot, P0[:8], n, obstacles=c0.index(slice(0, 8)), init="learned", config=cfg)
 
-    def start_set(P, c, cfg):  # learned_contact_start: a scene network's contact set goes on with its shape
-        return tc.solve(robot, P, n, obstacles=c, init=ws.learned_contact_start(robot, P, n, c), config=cfg)
+    def start_set(P, c):  # learned_contact_start with the config's method: Table 2's warm loop from the set
+        return tc.solve(robot, P, n, obstacles=c, init=ws.learned_contact_start(robot, P, n, c))
+
+    def start_shape(P, c):  # the network's shape and tip force alone: the free solve first
+        s = ws.learned_contact_start(robot, P, n, c)
+        return tc.solve(robot, P, n, obstacles=c, init=ws.solution_start(robot, s.quaternions, s.tip_force))
 
     out = []
     for case, (P, cyl) in cases.items():
@@ -643,19 +647,23 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
                 "default start, active-set finish",
                 lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, config=ACTIVE_SET),
             ),
-            (
-                "init='learned' (shape + tip force)",
-                lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
-            ),
         ]
         if ws.scene_of(case_net.metadata) is not None:  # a general network's start carries no contact set
             methods += [
-                ("learned_contact_start (+ contact set)", lambda P=P, c=cyl: start_set(P, c, None)),
                 (
-                    "learned_contact_start (+ contact set), active-set finish",
-                    lambda P=P, c=cyl: start_set(P, c, ACTIVE_SET),
+                    "init='learned' (+ contact set, active-set finish)",
+                    lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
                 ),
+                ("network shape + tip force only", lambda P=P, c=cyl: start_shape(P, c)),
+                ("learned_contact_start (+ contact set), Table 2's warm loop", lambda P=P, c=cyl: start_set(P, c)),
             ]
+        else:
+            methods.append(
+                (
+                    "init='learned' (shape + tip force)",
+                    lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
+                )
+            )
         print(f"== {case} ({len(P)} targets)", flush=True)
         walls, cpus, resolved, sols = timed_rounds(methods, rounds)
         cold = sols[methods[0][0]]
@@ -735,10 +743,12 @@ def markdown_obstacles_learned(res: dict) -> str:
         f"(contact method `{res['contact_method']}`) unless a row names the active-set finish "
         '(`ContactConfig(method="active_set")`), medians over '
         f"{res['rounds']} round-robin rounds; solves/s include computing the start (network inference). "
-        "`init='learned'`: the network's shape and tip force (the free solve starts from them, then the contact "
-        "method as from any free solution). `learned_contact_start`: `init=` the Solution it returns, which from a "
-        "scene-specific network also carries the predicted contact set and forces (the contact method starts in "
-        "contact; `tc.solve` re-solves a failure from the default start; last column). "
+        "`init='learned'`: from the general network its shape and tip force (the free solve starts from them, then "
+        "the contact method as from any free solution); from a scene-specific network also its predicted contact "
+        "set and forces, from which the active-set finish starts in contact whatever the config's method "
+        "(`tc.solve` re-solves a failure from the default start; last column). 'network shape + tip force only': "
+        "the scene network's start without its contact set. `learned_contact_start`: `init=` the Solution it "
+        "returns (with the contact set), solved with the config's method, Table 2's warm loop. "
         "'Touching': samples whose default-start solution is in contact.",
         "",
         "The network's starts alone (forward kinematics, no solver):",

@@ -231,10 +231,16 @@ def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "## Learned warm start with obstacles" in out
     for case in ("held-out, own 0–3 cylinders", "one cylinder (paper E3.1)", "three cylinders"):
-        for start in ("default start", "default start, active-set finish", "init='learned' (shape + tip force)"):
+        for start in ("default start", "default start, active-set finish"):
             assert f"| {case} | {start} | " in out
         scene = case.startswith("one")
-        assert (f"| {case} | learned_contact_start (+ contact set) | " in out) == scene
+        assert (f"| {case} | init='learned' (shape + tip force) | " in out) != scene
+        for start in (
+            "init='learned' (+ contact set, active-set finish)",
+            "network shape + tip force only",
+            "learned_contact_start (+ contact set), Table 2's warm loop",
+        ):
+            assert (f"| {case} | {start} | " in out) == scene
         assert (f"| {case} | `warmstart_tiny_e31.pt` (scene-specific, 0) |" in out) == scene
     assert "projected" not in out  # the option measured and removed
 
