@@ -274,8 +274,9 @@ ACTIVE_SET = tc.LMConfig(contact=tc.ContactConfig(method="active_set"))
 
 
 def test_learned_scene_start_takes_the_active_set_finish(tmp_path, monkeypatch):
-    """init="learned" with a scene network's contact set runs the active-set finish whatever
-    config.contact.method; the same start passed as init= and the default start keep the config's."""
+    """init="learned" with a scene network's contact set runs the active-set method (the finish and the
+    re-solve of a failure) whatever config.contact.method; the same start passed as init= and the
+    default start keep the config's."""
     e31 = tc.Cylinder.preset("paper-e3.1")
     tiny(K=1, seed=1).save(tmp_path / "warmstart_scene.pt", {"scene": {"key": ws.scene_key([e31])}})
     tiny(K=3).save(tmp_path / "warmstart_k3.pt")
@@ -290,9 +291,11 @@ def test_learned_scene_start_takes_the_active_set_finish(tmp_path, monkeypatch):
         return real(problem, start, cyl, config, contact, active, length, multipliers=multipliers)
 
     monkeypatch.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=spy))
-    table2 = tc.LMConfig(contact=tc.ContactConfig(method="table2", cold_restart=False))
+    table2 = tc.LMConfig(contact=tc.ContactConfig(method="table2"))
     tc.solve(ROBOT, P, 20, obstacles=[e31], init="learned", config=table2)
-    assert seen[0] == (True, "active_set", "table2")
+    assert seen[0] == (True, "active_set", "active_set")
+    # the untrained network's start fails for some: their re-solve from the default start is the method's too
+    assert (False, "active_set", "active_set") in seen[1:] and all(m == "active_set" for _, m, _ in seen)
     seen.clear()
     tc.solve(ROBOT, P, 20, obstacles=[e31], init=ws.learned_contact_start(ROBOT, P, 20, [e31]), config=table2)
     assert seen[0] == (True, "table2", "table2")

@@ -184,6 +184,8 @@ def solve(
     case = _Inverse.build(robot, P, n, obstacles, formulation, rest_curvature)
     run = backends.select(backend, P.device, P.dtype, formulation, n)
     start = case.start(robot, init)
+    if start.finish:  # a scene network's contact set: the active-set method, its finish and its fallbacks
+        config = dataclasses.replace(config, contact=dataclasses.replace(config.contact, method="active_set"))
 
     def resolve(rows: Tensor, targets: Tensor | None, init: Any, cfg: LMConfig, fallback: bool, n_r: int = n):
         rest = None if case.rest is None else case.rest[rows].repeat_interleave(n_r // n, 1)
@@ -194,9 +196,8 @@ def solve(
 
     L = robot.length
     if start.multipliers is not None:  # a previous contact solution: the contact loop starts in contact
-        method = dataclasses.replace(config.contact, method="active_set") if start.finish else config.contact
         contact = run.solve_contact(
-            case.problem, start.result, case.cyl, config, method, case.feasible, L, start.multipliers
+            case.problem, start.result, case.cyl, config, config.contact, case.feasible, L, start.multipliers
         )
         sol = case.finish(robot, contact.result, contact, t0, run)
         fallbacks.cold_restart(sol, case.feasible, config, resolve)
@@ -249,8 +250,9 @@ def _chunk_size(cpu_chunk: Any, P: Tensor, n: int) -> int:
 class _Start:
     """The start of a solve: ``result`` (its state, not yet converged), ``multipliers`` (B, K, 2n) of
     a previous contact solution (or None), ``near``: a start near the answer (μ⁽⁰⁾ = mu_warm),
-    ``finish``: the contact solve from ``multipliers`` is the active-set finish whatever
-    ``config.contact.method`` (``init="learned"`` with a scene network's contact set)."""
+    ``finish``: the solve runs ``ContactConfig(method="active_set")`` whatever ``config.contact.method``
+    (``init="learned"`` with a scene network's contact set: the finish from it, and the re-solve of a
+    failure from the default start)."""
 
     result: LMResult
     multipliers: Tensor | None = None
@@ -336,7 +338,7 @@ class _Inverse:
             if self.cyl is not None:  # the obstacle network: its shape, tip force and (scene networks) contact set
                 init = learned_contact_start(robot, P, n, self.cyl_mm)
                 q, f_guess = init.quaternions, init.tip_force
-                # from a contact set the active-set finish, whatever config.contact.method: measured
+                # from a contact set the active-set method, whatever config.contact.method: measured
                 # 2.8× / 1.6× the default start, Table 2's warm loop 1.2× / 1.3× (docs/data.md)
                 use_finish = init.contact_multipliers.shape[1] > 0
             else:
@@ -416,9 +418,8 @@ def equilibrium(
 
     L = robot.length
     if start.multipliers is not None:  # a previous contact solution: the contact loop starts in contact
-        method = dataclasses.replace(config.contact, method="active_set") if start.finish else config.contact
         contact = run.solve_contact(
-            case.problem, start.result, case.cyl, config, method, case.feasible, L, start.multipliers
+            case.problem, start.result, case.cyl, config, config.contact, case.feasible, L, start.multipliers
         )
         sol = case.finish(robot, contact.result, contact, t0, run)
         fallbacks.cold_restart(sol, case.feasible, config, resolve)
