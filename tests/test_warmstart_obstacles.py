@@ -270,13 +270,13 @@ def test_learned_contact_start_is_a_free_start_a_solution_warm_rho(tmp_path, mon
     assert again.converged.all() and sol.converged.all()
 
 
-ACTIVE_SET = tc.LMConfig(contact=tc.ContactConfig(method="active_set"))
+LEARNED = tc.LMConfig(contact=tc.ContactConfig(method="active_set", finish_rho=1e3))
 
 
 def test_learned_scene_start_takes_the_active_set_finish(tmp_path, monkeypatch):
-    """init="learned" with a scene network's contact set runs the active-set method (the finish and the
-    re-solve of a failure) whatever config.contact.method; the same start passed as init= and the
-    default start keep the config's."""
+    """init="learned" with a scene network's contact set runs the active-set method with finish_rho 1e3
+    (the finish and the re-solve of a failure) whatever config.contact's; the same start passed as
+    init= and the default start keep the config's."""
     e31 = tc.Cylinder.preset("paper-e3.1")
     tiny(K=1, seed=1).save(tmp_path / "warmstart_scene.pt", {"scene": {"key": ws.scene_key([e31])}})
     tiny(K=3).save(tmp_path / "warmstart_k3.pt")
@@ -287,24 +287,24 @@ def test_learned_scene_start_takes_the_active_set_finish(tmp_path, monkeypatch):
 
     def spy(problem, start, cyl, config, contact, active, length, multipliers=None):
         if bool(active.any()):
-            seen.append((multipliers is not None, contact.method, config.contact.method))
+            seen.append((multipliers is not None, contact.method, config.contact.method, contact.finish_rho))
         return real(problem, start, cyl, config, contact, active, length, multipliers=multipliers)
 
     monkeypatch.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=spy))
     table2 = tc.LMConfig(contact=tc.ContactConfig(method="table2"))
     tc.solve(ROBOT, P, 20, obstacles=[e31], init="learned", config=table2)
-    assert seen[0] == (True, "active_set", "active_set")
+    assert seen[0] == (True, "active_set", "active_set", 1e3)
     # the untrained network's start fails for some: their re-solve from the default start is the method's too
-    assert (False, "active_set", "active_set") in seen[1:] and all(m == "active_set" for _, m, _ in seen)
+    assert (False, "active_set", "active_set", 1e3) in seen[1:] and all(m == "active_set" for _, m, _, _ in seen)
     seen.clear()
     tc.solve(ROBOT, P, 20, obstacles=[e31], init=ws.learned_contact_start(ROBOT, P, 20, [e31]), config=table2)
-    assert seen[0] == (True, "table2", "table2")
+    assert seen[0] == (True, "table2", "table2", 1e4)
     seen.clear()
     tc.solve(ROBOT, P, 20, obstacles=[e31], config=table2)
-    assert seen[0] == (False, "table2", "table2")
+    assert seen[0] == (False, "table2", "table2", 1e4)
     seen.clear()
     tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned", config=table2)  # the general network: no set
-    assert seen[0] == (False, "table2", "table2")
+    assert seen[0] == (False, "table2", "table2", 1e4)
 
 
 def test_scene_checkpoint_is_used_only_in_its_scene(tmp_path, monkeypatch):
@@ -374,7 +374,7 @@ def test_shipped_scene_checkpoints_serve_their_scene_only(name):
     assert float((warm.positions - cold.positions).norm(dim=-1).max()) < 1.0
     # init="learned" in the scene is that start with the active-set finish (config's method table2)
     learned = tc.solve(ROBOT, T, 20, obstacles=scene, init="learned")
-    finish = tc.solve(ROBOT, T, 20, obstacles=scene, init=start, config=ACTIVE_SET)
+    finish = tc.solve(ROBOT, T, 20, obstacles=scene, init=start, config=LEARNED)
     assert torch.equal(learned.iterations, finish.iterations) and torch.equal(learned.converged, cold.converged)
     assert float((learned.positions - finish.positions).abs().max()) < 1e-9
 

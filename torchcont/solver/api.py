@@ -127,9 +127,10 @@ def solve(
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
             obstacles the one with obstacle slots: its shape and tip force start the free solve,
             then the contact loop runs as from a cold start, except that a network of exactly these
-            cylinders (a scene network) also hands on its contact set, and the active-set finish
-            (``ContactConfig(method="active_set")``, whatever ``config.contact.method``) starts from it
-            in contact; a clear ValueError if there is none), a previous
+            cylinders (a scene network) also hands on its contact set, and the active-set finish starts
+            from it in contact (``method="active_set"``, ``finish_rho=1e3`` in place of those fields of
+            ``config.contact``; ``init=learned_contact_start(...)`` keeps the config's); a clear
+            ValueError if there is none), a previous
             :class:`Solution` (shape and tip force), or quaternions (B, n+1, 4). A Solution and "learned" are
             starts near the answer: their free solve begins with μ⁽⁰⁾ = ``config.mu_warm``.
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
@@ -185,7 +186,7 @@ def solve(
     run = backends.select(backend, P.device, P.dtype, formulation, n)
     start = case.start(robot, init)
     if start.finish:  # a scene network's contact set: the active-set method, its finish and its fallbacks
-        config = dataclasses.replace(config, contact=dataclasses.replace(config.contact, method="active_set"))
+        config = dataclasses.replace(config, contact=dataclasses.replace(config.contact, **LEARNED_CONTACT))
 
     def resolve(rows: Tensor, targets: Tensor | None, init: Any, cfg: LMConfig, fallback: bool, n_r: int = n):
         rest = None if case.rest is None else case.rest[rows].repeat_interleave(n_r // n, 1)
@@ -246,13 +247,20 @@ def _chunk_size(cpu_chunk: Any, P: Tensor, n: int) -> int:
     return max(MIN_CHUNK, int(cpu_chunk) // n) if cpu_chunk and P.device.type == "cpu" else P.shape[0]
 
 
+# The contact settings of init="learned" from a scene network's contact set, whatever config.contact's:
+# the active-set method (2.5× / 1.6× the default start's solves per CPU-second in the obstacle benchmark's
+# one- and three-cylinder scenes; Table 2's warm loop from the same start 1.2× / 1.2×), its finish with a
+# softer proximal ρ than a previous answer's (the forces are a network's guess: 8.4 / 14.6 mean LM
+# iterations against 10.1 / 15.8 at finish_rho = 1e4; 1e2, 3e2 and 3e3 measured between). docs/data.md.
+LEARNED_CONTACT = dict(method="active_set", finish_rho=1e3)
+
+
 @dataclasses.dataclass
 class _Start:
     """The start of a solve: ``result`` (its state, not yet converged), ``multipliers`` (B, K, 2n) of
     a previous contact solution (or None), ``near``: a start near the answer (μ⁽⁰⁾ = mu_warm),
-    ``finish``: the solve runs ``ContactConfig(method="active_set")`` whatever ``config.contact.method``
-    (``init="learned"`` with a scene network's contact set: the finish from it, and the re-solve of a
-    failure from the default start)."""
+    ``finish``: the solve runs with :data:`LEARNED_CONTACT` in ``config.contact`` (``init="learned"``
+    with a scene network's contact set: the finish from it, and the re-solve of a failure)."""
 
     result: LMResult
     multipliers: Tensor | None = None
@@ -338,8 +346,6 @@ class _Inverse:
             if self.cyl is not None:  # the obstacle network: its shape, tip force and (scene networks) contact set
                 init = learned_contact_start(robot, P, n, self.cyl_mm)
                 q, f_guess = init.quaternions, init.tip_force
-                # from a contact set the active-set method, whatever config.contact.method: measured
-                # 2.8× / 1.6× the default start, Table 2's warm loop 1.2× / 1.3× (docs/data.md)
                 use_finish = init.contact_multipliers.shape[1] > 0
             else:
                 q, f_guess = learned_start(robot, P, n)
