@@ -673,6 +673,9 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
             s = sols[name]
             row = obstacle_stats(name, statistics.median(walls[name]), statistics.median(cpus[name]), s, len(P), touch)
             row["resolved_cold"] = resolved[name]
+            # the ratio within each round, then its median: robust to load that changes between rounds
+            d_cpu = cpus[methods[0][0]]
+            row["x_default_paired"] = statistics.median([a / b for a, b in zip(d_cpu, cpus[name], strict=True)])
             row["touching_it_median"] = float(s.iterations[touch].double().median()) if touch.any() else float("nan")
             rows.append(row)
             if s is not cold:
@@ -772,7 +775,8 @@ def markdown_obstacles_learned(res: dict) -> str:
         )
     lines += [
         "",
-        "| problems | start | solves/s (wall) | solves per CPU-s | × default (CPU) | converged | converged (touching) "
+        "| problems | start | solves/s (wall) | solves per CPU-s | × default (CPU, median of the rounds' ratios) "
+        "| converged | converged (touching) "
         "| LM iterations mean / median / p99 | touching: median / mean LM iterations | outer its (touching) "
         "| max penetration (mm) | warm start failed, re-solved cold |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -782,7 +786,8 @@ def markdown_obstacles_learned(res: dict) -> str:
         for r in c["rows"]:
             lines.append(
                 f"| {c['case']} | {r['start']} | {r['solves_per_s']:.0f} | {r['solves_per_cpu_s']:.0f} | "
-                f"{r['solves_per_cpu_s'] / d['solves_per_cpu_s']:.2f}× | {100 * r['converged']:.2f}% | "
+                f"{r.get('x_default_paired', r['solves_per_cpu_s'] / d['solves_per_cpu_s']):.2f}× | "
+                f"{100 * r['converged']:.2f}% | "
                 f"{100 * r['touching_converged']:.2f}% ({r['touching']}) | {r['it_mean']:.1f} / {r['it_median']:.0f} / "
                 f"{r['it_p99']:.0f} | {r['touching_it_median']:.0f} / {r['touching_it_mean']:.1f} | "
                 f"{r['touching_outer_mean']:.2f} | {r['penetration_max_mm']:.1e} | {r['resolved_cold']} |"
