@@ -629,8 +629,12 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
         for cfg in (None, ACTIVE_SET):
             tc.solve(robot, P0[:8], n, obstacles=c0.index(slice(0, 8)), init="learned", config=cfg)
 
-    def start_set(P, c, cfg):  # learned_contact_start: a scene network's contact set goes on with its shape
-        return tc.solve(robot, P, n, obstacles=c, init=ws.learned_contact_start(robot, P, n, c), config=cfg)
+    def start_set(P, c):  # learned_contact_start with the config's method: Table 2's warm loop from the set
+        return tc.solve(robot, P, n, obstacles=c, init=ws.learned_contact_start(robot, P, n, c))
+
+    def start_shape(P, c):  # the network's shape and tip force alone: the free solve first
+        s = ws.learned_contact_start(robot, P, n, c)
+        return tc.solve(robot, P, n, obstacles=c, init=ws.solution_start(robot, s.quaternions, s.tip_force))
 
     out = []
     for case, (P, cyl) in cases.items():
@@ -643,19 +647,23 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
                 "default start, active-set finish",
                 lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, config=ACTIVE_SET),
             ),
-            (
-                "init='learned' (shape + tip force)",
-                lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
-            ),
         ]
         if ws.scene_of(case_net.metadata) is not None:  # a general network's start carries no contact set
             methods += [
-                ("learned_contact_start (+ contact set)", lambda P=P, c=cyl: start_set(P, c, None)),
                 (
-                    "learned_contact_start (+ contact set), active-set finish",
-                    lambda P=P, c=cyl: start_set(P, c, ACTIVE_SET),
+                    "init='learned' (+ contact set, active-set finish)",
+                    lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
                 ),
+                ("network shape + tip force only", lambda P=P, c=cyl: start_shape(P, c)),
+                ("learned_contact_start (+ contact set), Table 2's warm loop", lambda P=P, c=cyl: start_set(P, c)),
             ]
+        else:
+            methods.append(
+                (
+                    "init='learned' (shape + tip force)",
+                    lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
+                )
+            )
         print(f"== {case} ({len(P)} targets)", flush=True)
         walls, cpus, resolved, sols = timed_rounds(methods, rounds)
         cold = sols[methods[0][0]]
@@ -665,6 +673,9 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
             s = sols[name]
             row = obstacle_stats(name, statistics.median(walls[name]), statistics.median(cpus[name]), s, len(P), touch)
             row["resolved_cold"] = resolved[name]
+            # the ratio within each round, then its median: robust to load that changes between rounds
+            d_cpu = cpus[methods[0][0]]
+            row["x_default_paired"] = statistics.median([a / b for a, b in zip(d_cpu, cpus[name], strict=True)])
             row["touching_it_median"] = float(s.iterations[touch].double().median()) if touch.any() else float("nan")
             rows.append(row)
             if s is not cold:
@@ -735,10 +746,12 @@ def markdown_obstacles_learned(res: dict) -> str:
         f"(contact method `{res['contact_method']}`) unless a row names the active-set finish "
         '(`ContactConfig(method="active_set")`), medians over '
         f"{res['rounds']} round-robin rounds; solves/s include computing the start (network inference). "
-        "`init='learned'`: the network's shape and tip force (the free solve starts from them, then the contact "
-        "method as from any free solution). `learned_contact_start`: `init=` the Solution it returns, which from a "
-        "scene-specific network also carries the predicted contact set and forces (the contact method starts in "
-        "contact; `tc.solve` re-solves a failure from the default start; last column). "
+        "`init='learned'`: from the general network its shape and tip force (the free solve starts from them, then "
+        "the contact method as from any free solution); from a scene-specific network also its predicted contact "
+        "set and forces, from which the active-set finish starts in contact whatever the config's method "
+        "(`tc.solve` re-solves a failure from the default start; last column). 'network shape + tip force only': "
+        "the scene network's start without its contact set. `learned_contact_start`: `init=` the Solution it "
+        "returns (with the contact set), solved with the config's method, Table 2's warm loop. "
         "'Touching': samples whose default-start solution is in contact.",
         "",
         "The network's starts alone (forward kinematics, no solver):",
@@ -762,7 +775,8 @@ def markdown_obstacles_learned(res: dict) -> str:
         )
     lines += [
         "",
-        "| problems | start | solves/s (wall) | solves per CPU-s | × default (CPU) | converged | converged (touching) "
+        "| problems | start | solves/s (wall) | solves per CPU-s | × default (CPU, median of the rounds' ratios) "
+        "| converged | converged (touching) "
         "| LM iterations mean / median / p99 | touching: median / mean LM iterations | outer its (touching) "
         "| max penetration (mm) | warm start failed, re-solved cold |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -772,7 +786,8 @@ def markdown_obstacles_learned(res: dict) -> str:
         for r in c["rows"]:
             lines.append(
                 f"| {c['case']} | {r['start']} | {r['solves_per_s']:.0f} | {r['solves_per_cpu_s']:.0f} | "
-                f"{r['solves_per_cpu_s'] / d['solves_per_cpu_s']:.2f}× | {100 * r['converged']:.2f}% | "
+                f"{r.get('x_default_paired', r['solves_per_cpu_s'] / d['solves_per_cpu_s']):.2f}× | "
+                f"{100 * r['converged']:.2f}% | "
                 f"{100 * r['touching_converged']:.2f}% ({r['touching']}) | {r['it_mean']:.1f} / {r['it_median']:.0f} / "
                 f"{r['it_p99']:.0f} | {r['touching_it_median']:.0f} / {r['touching_it_mean']:.1f} | "
                 f"{r['touching_outer_mean']:.2f} | {r['penetration_max_mm']:.1e} | {r['resolved_cold']} |"

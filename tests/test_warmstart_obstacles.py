@@ -231,10 +231,16 @@ def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "## Learned warm start with obstacles" in out
     for case in ("held-out, own 0–3 cylinders", "one cylinder (paper E3.1)", "three cylinders"):
-        for start in ("default start", "default start, active-set finish", "init='learned' (shape + tip force)"):
+        for start in ("default start", "default start, active-set finish"):
             assert f"| {case} | {start} | " in out
         scene = case.startswith("one")
-        assert (f"| {case} | learned_contact_start (+ contact set) | " in out) == scene
+        assert (f"| {case} | init='learned' (shape + tip force) | " in out) != scene
+        for start in (
+            "init='learned' (+ contact set, active-set finish)",
+            "network shape + tip force only",
+            "learned_contact_start (+ contact set), Table 2's warm loop",
+        ):
+            assert (f"| {case} | {start} | " in out) == scene
         assert (f"| {case} | `warmstart_tiny_e31.pt` (scene-specific, 0) |" in out) == scene
     assert "projected" not in out  # the option measured and removed
 
@@ -262,6 +268,43 @@ def test_learned_contact_start_is_a_free_start_a_solution_warm_rho(tmp_path, mon
     again = tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init=sol, config=config)
     assert seen[0] == (True, 300.0, 2.0)
     assert again.converged.all() and sol.converged.all()
+
+
+LEARNED = tc.LMConfig(contact=tc.ContactConfig(method="active_set", finish_rho=1e3))
+
+
+def test_learned_scene_start_takes_the_active_set_finish(tmp_path, monkeypatch):
+    """init="learned" with a scene network's contact set runs the active-set method with finish_rho 1e3
+    (the finish and the re-solve of a failure) whatever config.contact's; the same start passed as
+    init= and the default start keep the config's."""
+    e31 = tc.Cylinder.preset("paper-e3.1")
+    tiny(K=1, seed=1).save(tmp_path / "warmstart_scene.pt", {"scene": {"key": ws.scene_key([e31])}})
+    tiny(K=3).save(tmp_path / "warmstart_k3.pt")
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    from torchcont.solver import backends
+
+    real, seen = backends.COMPILED.solve_contact, []
+
+    def spy(problem, start, cyl, config, contact, active, length, multipliers=None):
+        if bool(active.any()):
+            seen.append((multipliers is not None, contact.method, config.contact.method, contact.finish_rho))
+        return real(problem, start, cyl, config, contact, active, length, multipliers=multipliers)
+
+    monkeypatch.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=spy))
+    table2 = tc.LMConfig(contact=tc.ContactConfig(method="table2"))
+    tc.solve(ROBOT, P, 20, obstacles=[e31], init="learned", config=table2)
+    assert seen[0] == (True, "active_set", "active_set", 1e3)
+    # the untrained network's start fails for some: their re-solve from the default start is the method's too
+    assert (False, "active_set", "active_set", 1e3) in seen[1:] and all(m == "active_set" for _, m, _, _ in seen)
+    seen.clear()
+    tc.solve(ROBOT, P, 20, obstacles=[e31], init=ws.learned_contact_start(ROBOT, P, 20, [e31]), config=table2)
+    assert seen[0] == (True, "table2", "table2", 1e4)
+    seen.clear()
+    tc.solve(ROBOT, P, 20, obstacles=[e31], config=table2)
+    assert seen[0] == (False, "table2", "table2", 1e4)
+    seen.clear()
+    tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned", config=table2)  # the general network: no set
+    assert seen[0] == (False, "table2", "table2", 1e4)
 
 
 def test_scene_checkpoint_is_used_only_in_its_scene(tmp_path, monkeypatch):
@@ -329,7 +372,44 @@ def test_shipped_scene_checkpoints_serve_their_scene_only(name):
     # segment contacts settle within gap_tol, 0.2–0.7 mm from the cold answer on this floppy robot
     # (another equilibrium is tens of mm away)
     assert float((warm.positions - cold.positions).norm(dim=-1).max()) < 1.0
-    # init="learned" in the scene is that start: the contact method starts in contact from it
+    # init="learned" in the scene is that start with the active-set finish (config's method table2)
     learned = tc.solve(ROBOT, T, 20, obstacles=scene, init="learned")
-    assert torch.equal(learned.iterations, warm.iterations)
-    assert float((learned.positions - warm.positions).abs().max()) < 1e-4  # the contact tolerance, mm
+    finish = tc.solve(ROBOT, T, 20, obstacles=scene, init=start, config=LEARNED)
+    assert torch.equal(learned.iterations, finish.iterations) and torch.equal(learned.converged, cold.converged)
+    assert float((learned.positions - finish.positions).abs().max()) < 1e-9
+
+
+def test_training_penetration_loss_uses_the_solvers_rounded_rim():
+    """train_warmstart's penetration depth is −φ of obstacles.signed_distance on the solver's
+    inflated cylinders (Cylinders.scaled: the Minkowski sum, a rounded rim), also next to the rim,
+    where a sharp rim would count points outside as inside; its gradient is finite."""
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "train"))
+    import train_warmstart
+
+    from torchcont.model.obstacles import signed_distance
+
+    base = torch.tensor(ROBOT.base_position, dtype=torch.float64)
+    c = tc.Cylinders.from_obstacles([BLOCK, FAR], 1).scaled(base, ROBOT.length, 0.5 * ROBOT.diameter)
+    batch = dict(cyl_point=c.point, cyl_direction=c.direction, cyl_radius=c.radius, cyl_half=c.half_length,
+                 cyl_rounding=c.rounding, cyl_mask=c.mask)  # fmt: skip
+    assert float(c.rounding[0, 0]) > 0 and not bool(torch.isfinite(c.half_length[0, 1]))
+    # points round BLOCK's rim (axis y, end at y = 200 + d/2 mm) and on FAR's surface, in units of L
+    g = torch.Generator().manual_seed(3)
+    R, H, r = float(c.radius[0, 0]), float(c.half_length[0, 0]), float(c.rounding[0, 0])
+    ang = torch.rand(400, generator=g, dtype=torch.float64) * 2 * torch.pi
+    rho = R - r + (2 * r) * torch.rand(400, generator=g, dtype=torch.float64)
+    s = H - r + (2 * r) * torch.rand(400, generator=g, dtype=torch.float64)
+    x = c.point[0, 0] + torch.stack((rho * torch.cos(ang), s, rho * torch.sin(ang)), 1)
+    x = torch.cat((x, c.point[0, 1] + 0.9 * float(c.radius[0, 1]) * torch.tensor([[1.0, 0.0, 0.0]]))).unsqueeze(0)
+    x.requires_grad_(True)
+    depth = train_warmstart.penetration_depth(batch, x)
+    phi, _ = signed_distance(c, x.detach())
+    expect = (-phi).clamp_min(0)
+    assert torch.allclose(depth.detach(), expect, atol=1e-9)
+    sharp = (rho <= R) & (s <= H)  # inside the sharp cylinder: some of these are outside the rounded one
+    assert bool((sharp & (expect[0, 0, :400] == 0)).sum() > 20) and float(expect[0, 1, -1]) > 0
+    depth.sum().backward()
+    assert bool(torch.isfinite(x.grad).all())
+    assert train_warmstart.cylinders_of(batch).rounding.equal(c.rounding)
