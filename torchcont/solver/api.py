@@ -248,10 +248,8 @@ def _chunk_size(cpu_chunk: Any, P: Tensor, n: int) -> int:
 
 
 # The contact settings of init="learned" from a scene network's contact set, whatever config.contact's:
-# the active-set method (3.1× / 1.7× the default start's solves per CPU-second in the obstacle benchmark's
-# one- and three-cylinder scenes; Table 2's warm loop from the same start 1.15× / 1.23×), its finish with a
-# softer proximal ρ than a previous answer's (the forces are a network's guess: 8.4 / 14.6 mean LM
-# iterations against 10.1 / 15.8 at finish_rho = 1e4; 1e2, 3e2 and 3e3 measured between). docs/data.md.
+# the active-set finish from that set, with a softer proximal ρ than a previous answer's (the forces are a
+# network's guess). Measured against Table 2's warm loop and other ρ in docs/data.md.
 LEARNED_CONTACT = dict(method="active_set", finish_rho=1e3)
 
 
