@@ -701,3 +701,32 @@ def test_torch_and_compiled_borders_agree_on_contact_answers(cylinders, xs, zs):
     assert (P_c - P_t).abs().max() < 1e-8
     stiffness = (b_c.E != 0) & (b_c.C.abs().sum((1, 2)) > 0)
     assert bool(stiffness.any())  # the answers have geometric stiffness
+
+
+def test_unstable_contact_answer_is_not_resolved_from_the_start_it_came_from(monkeypatch):
+    """A heavy robot's default start is the hanging chain, so the stability step's re-solve "from
+    the hanging-chain start" would repeat the whole solve and its contact fallbacks and find the
+    same saddle (issue #24: ≈ 100–660 LM iterations per UNSTABLE held-out target): it is skipped,
+    the verdict stays UNSTABLE; with a straight start it is still tried."""
+    from torchcont.solver import api
+
+    robot = tc.Robot.paper()
+    cyls = [
+        tc.Cylinder.preset("paper-e3.1"),
+        tc.Cylinder.preset("paper-e3.2"),
+        tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0),
+    ]
+    target = [[-383.0, 79.0, -596.0]]  # the ray continuation's saddle of tests/test_contact.py
+    starts, solve = [], api.solve
+
+    def spy(*args, **kwargs):  # the re-solves call api.solve; record their starts
+        starts.append(args[4] if len(args) > 4 else kwargs.get("init"))
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(api, "solve", spy)
+    sol = solve(robot, target, obstacles=cyls)
+    assert sol.status.item() == tc.Status.UNSTABLE
+    assert initial.is_heavy(robot) and starts and "catenary" not in starts
+    starts.clear()
+    solve(robot, target, obstacles=cyls, init="straight")
+    assert "catenary" in starts

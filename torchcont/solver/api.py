@@ -218,7 +218,8 @@ def solve(
         has = case.cyl is not None
         problem, F_ref = case.problem, case.F_ref
         known = result.stable if start.multipliers is None and not has else None
-        fallbacks.stabilise_inverse(robot, sol, problem, F_ref, case.cyl, has, case.rest, config, run, resolve, known)
+        fallbacks.stabilise_inverse(robot, sol, problem, F_ref, case.cyl, has, case.rest, config, run, resolve, known,
+                                    catenary_tried=start.catenary)  # fmt: skip
     sol.seconds = time.perf_counter() - t0
     return sol
 
@@ -251,6 +252,7 @@ class _Start:
     result: LMResult
     multipliers: Tensor | None = None
     near: bool = False
+    catenary: bool = False  # the hanging-chain start (a re-solve from it would repeat the solve)
 
 
 def _unsolved(state: State) -> LMResult:
@@ -339,7 +341,8 @@ class _Inverse:
             if kkt and isinstance(init, Solution) and init.formulation == "kkt":
                 y = (-init.tip_force.to(dtype) / self.F_ref[:, None]).expand(B, 3).clone()
         warm = warm_multipliers(init, self.cyl, B, n, self.F_ref)
-        return _Start(_unsolved(State(q, y)), warm, near=predicted or isinstance(init, Solution))
+        catenary = isinstance(init, str) and init == "catenary"
+        return _Start(_unsolved(State(q, y)), warm, near=predicted or isinstance(init, Solution), catenary=catenary)
 
     def finish(self, robot: Robot, result: LMResult, contact: Any, t0: float, run: backends.Backend) -> Solution:
         result.status[~self.feasible] = int(Status.INFEASIBLE)

@@ -502,7 +502,8 @@ def _descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor, cyl, co
 
 
 def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: bool, rest, config: LMConfig,
-                      backend: Backend, resolve: Resolve, known: Tensor | None = None) -> None:  # fmt: skip
+                      backend: Backend, resolve: Resolve, known: Tensor | None = None,
+                      catenary_tried: bool = False) -> None:  # fmt: skip
     """Every CONVERGED inverse answer must be a stable equilibrium (in place).
 
     The restricted Hessian test of :mod:`.stability` runs on every converged sample (the tip
@@ -515,6 +516,9 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
     (:func:`_from_finer_mesh`). Where none is found (or ``config.continuation`` is 0: no
     re-solves) the sample is Status.UNSTABLE, never CONVERGED. ``known`` (B,) bool: the rows
     that the LM loop already showed stable on its last Jacobian (:attr:`LMResult.stable`).
+    ``catenary_tried``: the solve started from the hanging chain already (the default start of a
+    heavy robot), so the re-solve from it, which would repeat that solve and its fallbacks to the
+    same answer, is skipped.
     """
     bad, blocks = _failing(problem, sol, F_ref, cyl, config, backend, known)
     if not bad.numel():
@@ -536,7 +540,7 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
 
         lowest = _Lowest(sol, bad, stable, merit)
         everyone = torch.arange(B, device=bad.device)
-        if robot.weight_per_length > 0 and rest is None:
+        if robot.weight_per_length > 0 and rest is None and not catenary_tried:
             lowest.offer(everyone, resolve(bad, None, "catenary", config, True))
         # the O(n) count is exact but at a ~singular pivot: the dense test decides, and gives the push
         left = lowest.left()
