@@ -4,6 +4,7 @@ import pytest
 import torch
 
 import torchcont as tc
+from torchcont.model import initial
 
 ROBOT = tc.Robot.paper()
 GOOD = [[300.0, 0.0, -800.0], [-200.0, 350.0, -600.0], [0.0, -450.0, -750.0]]
@@ -120,3 +121,24 @@ def test_default_start_converges_behind_the_base(robot):
     sol = tc.solve(robot, targets, n_elements=20)
     assert sol.converged.all(), sol.status
     assert (sol.positions[:, -1] - targets).norm(dim=-1).max() < 1e-6
+
+
+def test_starts_and_solves_do_not_depend_on_the_batch():
+    """A sample's start, and its solve, are bit-identical alone and in any batch: torch's vectorised
+    sinh/cosh/atan2 round differently from their scalar tails, which made a failing sample's answer
+    (and status) depend on its neighbours."""
+    robot = tc.Robot.paper()
+    g = torch.Generator().manual_seed(3)
+    d = torch.randn(13, 3, generator=g, dtype=torch.float64)
+    P = torch.tensor(robot.base_position, dtype=torch.float64) + 700.0 * d / d.norm(dim=1, keepdim=True)
+    P[-1] = torch.tensor(robot.base_position, dtype=torch.float64) + torch.tensor([0.0, 10.0, 400.0])  # behind
+    for start in (initial.catenary, initial.tilted, initial.uturn):
+        q, f = start(robot, P, 20)
+        for i in range(len(P)):
+            q1, f1 = start(robot, P[i : i + 1], 20)
+            assert torch.equal(q1[0], q[i]) and torch.equal(f1[0], f[i]), (start.__name__, i)
+    cyl = [tc.Cylinder.preset("paper-e3.1")]
+    every = tc.solve(robot, P[:7], 20, obstacles=cyl)
+    for i in range(7):
+        one = tc.solve(robot, P[i : i + 1], 20, obstacles=cyl)
+        assert torch.equal(one.positions[0], every.positions[i]) and int(one.iterations[0]) == int(every.iterations[i])

@@ -35,6 +35,25 @@ def is_heavy(robot: Robot) -> bool:
     return robot.weight_per_length * robot.length**3 / robot.EI >= HEAVY
 
 
+# torch's vectorised sinh, cosh and atan2 round differently from their scalar tails, so a sample's
+# start would depend on its place in the batch; these forms go through exp, expm1 and atan, which do not.
+def _sinh(x: Tensor) -> Tensor:
+    return 0.5 * (torch.expm1(x) - torch.expm1(-x))
+
+
+def _cosh(x: Tensor) -> Tensor:
+    return 0.5 * (torch.exp(x) + torch.exp(-x))
+
+
+def _angle(y: Tensor, x: Tensor) -> Tensor:
+    """atan2(y, x) ∈ [0, π] for y ≥ 0, by the half-angle tangent (both denominators > 0)."""
+    r = torch.sqrt(x * x + y * y)
+    tiny = torch.finfo(x.dtype).tiny
+    ahead = 2.0 * torch.atan(y / (r + x).clamp_min(tiny))
+    behind = math.pi - 2.0 * torch.atan(y / (r - x).clamp_min(tiny))
+    return torch.where(x >= 0, ahead, behind)
+
+
 def catenary(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     """Chain shape from the base to each target and the tip force that holds it.
 
@@ -78,12 +97,12 @@ def catenary(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     # sinh(z)/z = k for z = h/2a; start from the small-z or the large-z asymptote, then Newton
     z = torch.where(k > 10.0, torch.log(2.0 * k * torch.log(2.0 * k)), torch.sqrt(6.0 * (k - 1.0)))
     for _ in range(30):
-        z = (z - (torch.sinh(z) - k * z) / (torch.cosh(z) - k)).clamp_min(1e-8)
+        z = (z - (_sinh(z) - k * z) / (_cosh(z) - k)).clamp_min(1e-8)
     a = h / (2.0 * z)
     u0 = 0.5 * (torch.log((L + dy) / (L - dy)) - h / a)
     s = torch.linspace(0.0, L, n + 1, dtype=dt, device=dev)
-    u = torch.asinh(torch.sinh(u0)[:, None] + s[None] / a[:, None])
-    t = (1.0 / torch.cosh(u))[..., None] * eh[:, None] + torch.tanh(u)[..., None] * (-down)
+    u = torch.asinh(_sinh(u0)[:, None] + s[None] / a[:, None])
+    t = (1.0 / _cosh(u))[..., None] * eh[:, None] + torch.tanh(u)[..., None] * (-down)
     # minimal rotation tb → t; antiparallel tangents turn by π about an axis ⟂ tb
     c = (t * tb).sum(-1, keepdim=True)
     rot = torch.cat((1.0 + c, torch.cross(tb.expand_as(t), t, dim=-1)), dim=-1)
@@ -95,7 +114,7 @@ def catenary(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     q = quat.multiply(rot, qb.expand_as(rot))
     q[:, 0] = qb
     tension = robot.weight_per_length * a
-    tip_force = tension[:, None] * (eh + torch.sinh(u[:, -1])[:, None] * (-down))
+    tip_force = tension[:, None] * (eh + _sinh(u[:, -1])[:, None] * (-down))
     # Near full reach on the base axis the chain's tip tension (≈ w·slack/2) is far below the load
     # the rod's stiffness takes when pushed along its axis, and the solver stalled from the chain
     # (slack ≤ 1e-7·L on the paper robot, up to 1e-2·L for stiffer heavy ones): the tilted start takes over.
@@ -109,7 +128,7 @@ def catenary(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
 def _near_axis(r: Tensor, tb: Tensor) -> Tensor:
     """(B,) True where r (B, 3) lies within :data:`AXIAL_CONE` of the base tangent tb (3,)."""
     along = r @ tb
-    return torch.atan2((r - along[:, None] * tb).norm(dim=-1), along) < AXIAL_CONE
+    return _angle((r - along[:, None] * tb).norm(dim=-1), along) < AXIAL_CONE
 
 
 def _bend_angle(d: Tensor, b: float) -> Tensor:
@@ -189,7 +208,7 @@ def uturn(robot: Robot, targets: Tensor, n: int) -> tuple[Tensor, Tensor]:
     """
     dt, dev = targets.dtype, targets.device
     qb, tb, r, along, ln, e = _target_frame(robot, targets)
-    alpha = torch.atan2(ln, along).clamp(math.pi / 2, math.pi)
+    alpha = _angle(ln, along).clamp(math.pi / 2, math.pi)
     d = r.norm(dim=-1).clamp(1e-6, 1.0 - 1e-9)
     theta, a = _uturn_angle(d.clamp_min(torch.sin(alpha) / alpha), alpha)
     s = torch.linspace(0.0, 1.0, n + 1, dtype=dt, device=dev)
