@@ -452,6 +452,16 @@ def test_a_cold_start_with_many_contacts_left_unconverged_skips_the_finish(monke
     assert bool(sol.converged.all())
 
 
+def test_the_contact_limit_keeps_the_finish_where_no_outer_iteration_is_left():
+    """With ``max_outer`` = ``finish_after`` the loop has nothing left for a sample with many
+    contacts, so the finish still takes it (audit5 F1: a 10-contact E3.1 sample came back
+    MAX_ITERATIONS instead of CONVERGED)."""
+    P = _targets(40, seed=5)[15:16]
+    cfg = tc.LMConfig(contact=tc.ContactConfig(method="active_set", max_outer=4))
+    sol = tc.solve(ROBOT, P, obstacles=[E31], config=cfg, _fallback=False)
+    assert sol.status.tolist() == [int(Status.CONVERGED)]
+
+
 @pytest.mark.parametrize("backend", SLOW_ON_TORCH)
 def test_a_cold_start_reports_infeasible_and_unreachable_targets_as_such(backend):
     """Targets inside the cylinder or beyond the robot's length are INFEASIBLE without a solve; one

@@ -51,8 +51,8 @@ FINISH_JOIN = 0.1  # a candidate joins the set when it penetrates by more than t
 # finish for Table 2's loop at once: such solves repeat their stall with the next set (docs/model.md).
 FINISH_FAILURES = 1
 # A cold start's sample that Table 2's first outer iterations leave unconverged with more contacts
-# than this skips the finish for the loop's remaining ones: the finish converged none of them and
-# they took half of its time (held-out finite cylinders, B = 1024; docs/model.md).
+# (candidate slots with λ > 0) than this skips the finish for the loop's remaining ones, where there
+# are any: the finish rarely converges them and they took half of its time (docs/model.md).
 FINISH_MAX_CONTACTS = 6
 
 SolveContact = Callable[..., ContactResult]
@@ -336,14 +336,16 @@ def solve_contact(
         # a start from which the next solve (init= this Solution) costs at most one iteration
         contacts = (out.multipliers > 0).flatten(1).sum(1)
         unfinished = active & (out.result.status != int(Status.CONVERGED))
-        todo = (unfinished & (contacts <= FINISH_MAX_CONTACTS)) | (active & ~unfinished & (contacts > 0))
+        more = glob.max_outer < contact.max_outer  # the loop has outer iterations left for the skipped
+        many = (contacts > FINISH_MAX_CONTACTS) & more
+        todo = (unfinished & ~many) | (active & ~unfinished & (contacts > 0))
         ok = torch.zeros_like(todo)
         if bool(todo.any()):
             ok = _finish_from(out, todo, problem, cyl, config, contact, length, finish)
         # a failed polish keeps the loop's converged answer; the others go on with the loop (those
         # with many contacts without the finish: it converged none of them)
         failed = unfinished & ~ok
-        if glob.max_outer < contact.max_outer and bool(failed.any()):
+        if more and bool(failed.any()):
             # the loop's outer iterations left, from where it stopped (its shape and multipliers,
             # a warm start): a restart from the free solution costs the first ones again
             rest = dataclasses.replace(contact, max_outer=contact.max_outer - glob.max_outer)

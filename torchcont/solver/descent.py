@@ -73,7 +73,9 @@ def _penalty(cyl: Cylinders, q: Tensor, n: int, kappa: float) -> tuple[Tensor, T
     continuous in the shape. The contact loop's candidates (a node, or a segment's closest point
     only where it is interior) are not: where a segment's closest point leaves its end node the
     segment's candidate turns on at the node's depth, and Π jumped by ½κ·φ² (the line search
-    then found no decrease at κ = 10³ beyond a step of 10⁻⁵ rad)."""
+    then found no decrease at κ = 10³ beyond a step of 10⁻⁵ rad). A node that is the deepest point
+    of both its segments counts twice (continuous, and its mapped force is the sum: consistent);
+    the resulting ripple of a sliding contact's penalty vanishes as κ grows."""
     d = element_displacements(q, 1.0 / n)
     pos = torch.cat((torch.zeros_like(d[:, :1]), torch.cumsum(d, 1)), 1)
     t, phi, normal = segment_points(cyl, pos)
