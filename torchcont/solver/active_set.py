@@ -343,7 +343,7 @@ def solve_contact(
         if bool(todo.any()):
             ok = _finish_from(out, todo, problem, cyl, config, contact, length, finish)
         # a failed polish keeps the loop's converged answer; the others go on with the loop (those
-        # with many contacts without the finish: it converged none of them)
+        # with many contacts without the finish, which rarely converges them)
         failed = unfinished & ~ok
         if more and bool(failed.any()):
             # the loop's outer iterations left, from where it stopped (its shape and multipliers,
