@@ -456,12 +456,13 @@ def test_a_cold_start_with_many_contacts_left_unconverged_skips_the_finish(monke
     assert bool(sol.converged.all())
 
 
-def test_the_contact_limit_keeps_the_finish_where_no_outer_iteration_is_left():
-    """With ``max_outer`` = ``finish_after`` the loop has nothing left for a sample with many
-    contacts, so the finish still takes it (audit5 F1: a 10-contact E3.1 sample came back
-    MAX_ITERATIONS instead of CONVERGED)."""
+@pytest.mark.parametrize("max_outer", [4, 5, 6, 7])
+def test_the_contact_limit_keeps_the_finish_where_few_outer_iterations_are_left(max_outer):
+    """Where the loop has fewer than ``FINISH_SKIP_LEFT`` outer iterations left after the finish, a
+    sample with many contacts still gets the finish (audit5 F1 and audit6 F3: a 10-contact E3.1
+    sample came back MAX_ITERATIONS or STALLED instead of CONVERGED with 0–3 left)."""
     P = _targets(40, seed=5)[15:16]
-    cfg = tc.LMConfig(contact=tc.ContactConfig(method="active_set", max_outer=4))
+    cfg = tc.LMConfig(contact=tc.ContactConfig(method="active_set", max_outer=max_outer))
     sol = tc.solve(ROBOT, P, obstacles=[E31], config=cfg, _fallback=False)
     assert sol.status.tolist() == [int(Status.CONVERGED)]
 

@@ -51,9 +51,12 @@ FINISH_JOIN = 0.1  # a candidate joins the set when it penetrates by more than t
 # finish for Table 2's loop at once: such solves repeat their stall with the next set (docs/model.md).
 FINISH_FAILURES = 1
 # A cold start's sample that Table 2's first outer iterations leave unconverged with more contacts
-# (candidate slots with λ > 0) than this skips the finish for the loop's remaining ones, where there
-# are any: the finish rarely converges them and they took half of its time (docs/model.md).
+# (candidate slots with λ > 0) than this skips the finish for the loop's remaining ones: the finish
+# rarely converges them and they took half of its time (docs/model.md).
 FINISH_MAX_CONTACTS = 6
+# ... only where the loop then has at least this many outer iterations left for them (the budget the
+# limit was measured with: the defaults' max_outer 10 − finish_after 4); with fewer the finish takes them
+FINISH_SKIP_LEFT = 6
 
 SolveContact = Callable[..., ContactResult]
 
@@ -336,8 +339,8 @@ def solve_contact(
         # a start from which the next solve (init= this Solution) costs at most one iteration
         contacts = (out.multipliers > 0).flatten(1).sum(1)
         unfinished = active & (out.result.status != int(Status.CONVERGED))
-        more = glob.max_outer < contact.max_outer  # the loop has outer iterations left for the skipped
-        many = (contacts > FINISH_MAX_CONTACTS) & more
+        left = contact.max_outer - glob.max_outer  # the loop's outer iterations after the finish
+        many = (contacts > FINISH_MAX_CONTACTS) & (left >= FINISH_SKIP_LEFT)
         todo = (unfinished & ~many) | (active & ~unfinished & (contacts > 0))
         ok = torch.zeros_like(todo)
         if bool(todo.any()):
@@ -345,7 +348,7 @@ def solve_contact(
         # a failed polish keeps the loop's converged answer; the others go on with the loop (those
         # with many contacts without the finish, which rarely converges them)
         failed = unfinished & ~ok
-        if more and bool(failed.any()):
+        if left > 0 and bool(failed.any()):
             # the loop's outer iterations left, from where it stopped (its shape and multipliers,
             # a warm start): a restart from the free solution costs the first ones again
             rest = dataclasses.replace(contact, max_outer=contact.max_outer - glob.max_outer)
