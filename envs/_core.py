@@ -104,6 +104,12 @@ def _uniform(gen: torch.Generator, shape, lo: float, hi: float) -> Tensor:
     return lo + (hi - lo) * torch.rand(shape, generator=gen, dtype=torch.float64)
 
 
+def _normal(gen: torch.Generator, shape) -> Tensor:
+    """Standard normal draws as float64, drawn in float32 whatever torch's default dtype (the
+    scenes' stream: a float64 draw would consume the generator differently)."""
+    return torch.randn(shape, generator=gen, dtype=torch.float32).double()
+
+
 def _unit(x: Tensor) -> Tensor:
     return x / x.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
@@ -144,15 +150,15 @@ def sample_obstacles(
     for k in range(K):  # the ≤ 3 obstacle slots, each vectorised over episodes and tries
         if k == 0:
             u = _uniform(gen, (M, T, 1), 0.3, 0.7)
-            centre_block = start_tip[:, None] + u * seg[:, None] + 20.0 * torch.randn(M, T, 3, generator=gen).double()
+            centre_block = start_tip[:, None] + u * seg[:, None] + 20.0 * _normal(gen, (M, T, 3))
             u = _uniform(gen, (M, T, 1), 0.0, 1.0)
-            centre_free = start_tip[:, None] + u * seg[:, None] + 150.0 * torch.randn(M, T, 3, generator=gen).double()
-            block = torch.rand(M, generator=gen) < cfg.p_block
+            centre_free = start_tip[:, None] + u * seg[:, None] + 150.0 * _normal(gen, (M, T, 3))
+            block = torch.rand(M, generator=gen, dtype=torch.float32) < cfg.p_block
             centre = torch.where(block[:, None, None], centre_block, centre_free)
         else:
             u = _uniform(gen, (M, T, 1), 0.0, 1.0)
-            centre = start_tip[:, None] + u * seg[:, None] + 150.0 * torch.randn(M, T, 3, generator=gen).double()
-        rnd = torch.randn(M, T, 3, generator=gen).double()
+            centre = start_tip[:, None] + u * seg[:, None] + 150.0 * _normal(gen, (M, T, 3))
+        rnd = _normal(gen, (M, T, 3))
         axis = torch.linalg.cross(seg[:, None].expand(M, T, 3), rnd)
         degenerate = axis.norm(dim=-1, keepdim=True) < 1e-9
         axis = _unit(torch.where(degenerate, rnd, axis))

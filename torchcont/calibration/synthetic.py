@@ -41,8 +41,8 @@ def stand_in() -> Robot:
 
 def _off(g: torch.Generator) -> float:
     """1 ± U(0.2, 0.5), the sign at random."""
-    off = 0.2 + 0.3 * float(torch.rand(1, generator=g))
-    return 1.0 + (1.0 if float(torch.rand(1, generator=g)) < 0.5 else -1.0) * off
+    off = 0.2 + 0.3 * float(torch.rand(1, generator=g, dtype=torch.float32))
+    return 1.0 + (1.0 if float(torch.rand(1, generator=g, dtype=torch.float32)) < 0.5 else -1.0) * off
 
 
 def hidden_truth(seed: int = 0, command: str = "lengths", dead_times: bool = False) -> dict[str, float]:
@@ -72,7 +72,8 @@ def hidden_truth(seed: int = 0, command: str = "lengths", dead_times: bool = Fal
         out["deflate_asymptote"] = t.min_length - (t.min_length - t.deflate_asymptote) * _off(gt)
         if dead_times:
             lo, hi = DEAD_TIME_MS
-            d = lo + (hi - lo) * torch.rand(2, generator=torch.Generator().manual_seed(50_000 + seed))
+            gd = torch.Generator().manual_seed(50_000 + seed)
+            d = lo + (hi - lo) * torch.rand(2, generator=gd, dtype=torch.float32)
             out["inflate_delay_ms"], out["deflate_delay_ms"] = float(d[0]), float(d[1])
     return out
 
@@ -111,8 +112,8 @@ def dead_time_poses(
     shorter than the dead time, so the airbag does not move); the others start vented or full."""
     valve_ms, want, force = _valve_poses(M, seed, robot, geometry, timing, max_bend)
     g = torch.Generator().manual_seed(60_000 + seed)
-    short = torch.rand(valve_ms.shape, generator=g) < 0.25
-    sign = torch.where(torch.rand(valve_ms.shape, generator=g) < 0.5, -1.0, 1.0).to(torch.float64)
+    short = torch.rand(valve_ms.shape, generator=g, dtype=torch.float32) < 0.25
+    sign = torch.where(torch.rand(valve_ms.shape, generator=g, dtype=torch.float32) < 0.5, -1.0, 1.0).to(torch.float64)
     pulse = sign * SHORT_PULSE_MS * torch.rand(valve_ms.shape, generator=g, dtype=torch.float64)
     start = torch.where(valve_ms < 0, timing.max_length, timing.min_length).to(torch.float64)
     return torch.where(short, pulse, valve_ms), force, torch.where(short, want, start)
@@ -126,7 +127,7 @@ def _valve_poses(M: int, seed: int, robot: Robot, geometry: AirbagGeometry, timi
     lo, hi = timing.min_length + 3.0, timing.max_length - 3.0
     level = lo + (hi - lo) * torch.rand(M, S, 1, generator=g, dtype=torch.float64)
     want = (lengths - geometry.neutral_length + level).clamp(timing.min_length + 0.5, timing.max_length - 0.5)
-    full = torch.rand(M, S, 3, generator=g) < 0.5
+    full = torch.rand(M, S, 3, generator=g, dtype=torch.float32) < 0.5
     start = torch.where(full, timing.max_length, timing.min_length).to(torch.float64)
     t = torch.from_numpy(np.asarray(timing.time_to(start.numpy(), want.numpy(), 0.0).open_ms, dtype=np.float64))
     return torch.where(full, -t, t), want, force

@@ -270,7 +270,7 @@ def sample_cylinders(
     if M == 0:
         return out
     count = torch.randint(cfg.min_count, cfg.max_count + 1, (M,), generator=gen)
-    block = torch.rand(M, generator=gen) < cfg.p_block
+    block = torch.rand(M, generator=gen, dtype=torch.float32) < cfg.p_block
     rows = torch.arange(M)
     n = n1 - 1
     for k in range(K):
