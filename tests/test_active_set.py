@@ -502,11 +502,11 @@ def test_forward_contact_solves_the_loop_leaves_are_finished(backend):
     assert (sol.contact_multipliers >= 0).all() and bool(sol.contacts.any(-1).any(-1).all())
 
 
-def test_resume_retry_of_the_active_set_method_runs_table2_from_the_failed_answer():
+def test_resume_retry_of_the_active_set_method_runs_table2_first_from_the_failed_answer():
     """fallbacks.contact_retries: the resume (a warm start from the failed answer) runs Table 2's
-    loop with either method; with ``"active_set"`` a finish from that answer, which the finish has
-    just failed from or skipped, converged 6 of 64 held-out samples at the largest cost of the
-    finish after the first polish (docs/model.md). The damping retry keeps the method."""
+    loop first (``finish_first=False``, then the polish); a finish from that answer, which the
+    finish has just failed from or skipped, converged 6 of 64 held-out samples at the largest cost
+    of the finish after the first polish (docs/model.md). The damping retry is a cold start."""
     from torchcont.solver import fallbacks
 
     P = _targets(count=8)[:2]
@@ -522,5 +522,5 @@ def test_resume_retry_of_the_active_set_method_runs_table2_from_the_failed_answe
     assert len(calls) == 2
     (rows, init, resume), (_, init2, damping) = calls
     assert rows.tolist() == [1] and init is not None and init2 is None
-    assert resume.method == "table2" and not resume.cold_restart
-    assert damping.method == "active_set" and not damping.marquardt
+    assert resume.method == "active_set" and not resume.finish_first and not resume.cold_restart
+    assert damping.method == "active_set" and damping.finish_first and not damping.marquardt

@@ -318,7 +318,8 @@ def solve_contact(
     runs the loop. The forward model (no tip rows) runs the loop with either method, and the finish
     for the samples the loop leaves unconverged (:func:`_forward`). ``"active_set"``: from a
     previous contact solution (``multipliers`` given) the finish starts at once from its contact
-    set, and a sample it does not converge runs Table 2's warm start from the same start. From a
+    set, and a sample it does not converge runs Table 2's warm start from the same start (with
+    ``contact.finish_first`` False the other way round: the loop, then the polish). From a
     free solution Table 2's loop runs its first ``contact.finish_after`` outer iterations
     (globalisation: the soft first solves pull the backbone most of the way out of the
     obstacles), the finish takes the samples it has not finished (with at most
@@ -355,6 +356,15 @@ def solve_contact(
             again = table2(problem, _copy(out.result), cyl, config, rest, failed, length, out.multipliers)
             again.outer += out.outer
             _take(out, failed, again)
+        return out
+    if not contact.finish_first:
+        # a start the finish has just failed from (the resume retry): Table 2's warm start, then the
+        # polish of what it converges in contact (a failed polish keeps the loop's answer)
+        out = table2(problem, _copy(start), cyl, config, contact, active, length, multipliers)
+        touching = (out.multipliers > 0).flatten(1).any(1)
+        todo = active & (out.result.status == int(Status.CONVERGED)) & touching
+        if bool(todo.any()):
+            _finish_from(out, todo, problem, cyl, config, contact, length, finish)
         return out
     out = finish(problem, _copy(start), cyl, config, contact, active, length, multipliers)
     failed = active & (out.result.status != int(Status.CONVERGED))

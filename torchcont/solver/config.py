@@ -13,7 +13,7 @@ import numbers
 import numpy as np
 import torch
 
-_CONTACT_BOOL_FIELDS = ("marquardt", "cold_restart", "damping_retry", "resume")
+_CONTACT_BOOL_FIELDS = ("marquardt", "cold_restart", "damping_retry", "resume", "finish_first")
 _CONTACT_INT_FIELDS = (
     "max_outer", "inner_max_iterations", "stall_iterations", "frozen_stall_iterations", "finish_iterations",
     "finish_after",
@@ -83,6 +83,10 @@ class ContactConfig:
             the loop's late outer iterations gain ≈ 0.7× per iteration, which the finish saves
             (docs/model.md, "Cold starts of the active-set method").
         finish_rho: ρ of the finish's proximal rows (f − λ)/ρ + c = 0, units of F_ref/L.
+        finish_first: "active_set" from a previous contact solution runs the finish first (Table 2's
+            loop where it fails). False: Table 2's warm start first and the finish as the polish of
+            what it converges in contact, for starts that the finish has just failed from (the resume
+            retry, :func:`torchcont.solver.fallbacks.contact_retries`; docs/model.md).
     """
 
     rho: float = 2.0
@@ -108,6 +112,7 @@ class ContactConfig:
     finish_iterations: int = 8
     finish_after: int = 4
     finish_rho: float = 1e4
+    finish_first: bool = True
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

@@ -209,9 +209,9 @@ def contact_retries(sol: Solution, feasible: Tensor, config: LMConfig, resolve: 
     ``max_outer`` outer iterations from where it stopped (its shape and multipliers, ρ = warm_rho;
     ``ContactConfig.resume``), then with Table 1's μI damping instead of the Marquardt scaling
     (``ContactConfig.damping_retry``: each setting solves some that the other does not). The resume
-    is Table 2's loop with either method: ``"active_set"``'s answer that failed is one its finish
-    has just failed from or skipped, which a finish from it rarely converges (docs/model.md)."""
-    retries = [dict(cold_restart=False, method="table2")] if config.contact.resume else []
+    runs Table 2's loop first with either method (``finish_first=False``): an ``"active_set"``
+    answer that failed is one its finish has just failed from or skipped (docs/model.md)."""
+    retries = [dict(cold_restart=False, finish_first=False)] if config.contact.resume else []
     if config.contact.marquardt and config.contact.damping_retry:
         retries.append(dict(marquardt=False))
     for change in retries:
