@@ -524,3 +524,20 @@ def test_resume_retry_of_the_active_set_method_runs_table2_first_from_the_failed
     assert rows.tolist() == [1] and init is not None and init2 is None
     assert resume.method == "active_set" and not resume.finish_first and not resume.cold_restart
     assert damping.method == "active_set" and damping.finish_first and not damping.marquardt
+
+
+def test_finish_first_false_runs_the_loop_then_polishes_to_an_answer_that_costs_nothing(touching):
+    """ContactConfig.finish_first=False (the resume retry): Table 2's warm start first — from an own
+    answer it iterates, where the finish first costs nothing — then the finish polishes what the
+    loop converged in contact, so the next solve from that answer costs no iteration again."""
+    P, sol = touching
+    loop_first = tc.LMConfig(contact=tc.ContactConfig(method="active_set", finish_first=False))
+    again = tc.solve(ROBOT, P, obstacles=[E31], init=sol, config=loop_first)
+    assert bool(again.converged.all())
+    assert int(again.iterations.sum()) > 0  # the loop ran: its multiplier updates move the start
+    assert float(again.penetration.max()) <= PEN
+    third = tc.solve(ROBOT, P, obstacles=[E31], init=again, config=ACTIVE)
+    assert bool(third.converged.all())
+    assert (third.iterations == 0).all(), third.iterations
+    with pytest.raises(TypeError, match="finish_first must be a bool"):
+        tc.ContactConfig(finish_first=1)
