@@ -413,3 +413,55 @@ def test_training_penetration_loss_uses_the_solvers_rounded_rim():
     depth.sum().backward()
     assert bool(torch.isfinite(x.grad).all())
     assert train_warmstart.cylinders_of(batch).rounding.equal(c.rounding)
+
+
+def test_chunked_learned_solve_takes_the_whole_batchs_scene(tmp_path, monkeypatch):
+    """audit6 F2: cylinders that are a scene in one cpu_chunk chunk only (E3.1 there, another cylinder in
+    the other) are no scene for the batch: every chunk takes the general network and the config's contact
+    method, as the unchunked solve does (was: the first chunk the scene network and the active-set finish)."""
+    e31 = tc.Cylinder.preset("paper-e3.1")
+    tiny(K=1, seed=1).save(tmp_path / "warmstart_scene.pt", {"scene": {"key": ws.scene_key([e31])}})
+    tiny(K=3).save(tmp_path / "warmstart_k3.pt")
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    T = torch.cat((P[:2], P[:2]))
+    cyl = [tc.Cylinders.from_obstacles([c], 2) for c in (e31, BLOCK)]
+    both = tc.Cylinders.from_tensors(
+        *(torch.cat((getattr(cyl[0], f), getattr(cyl[1], f))) for f in ("point", "direction", "radius")),
+        length=torch.cat((cyl[0].half_length, cyl[1].half_length)) * 2,
+    )
+    assert ws.scene_key(both) is None and ws.scene_key(both.index(slice(0, 2))) == ws.scene_key([e31])
+    from torchcont.solver import api, backends
+
+    real, seen = backends.COMPILED.solve_contact, []
+
+    def spy(problem, start, cyl, config, contact, active, length, multipliers=None):
+        seen.append(contact.method)
+        return real(problem, start, cyl, config, contact, active, length, multipliers=multipliers)
+
+    monkeypatch.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=spy))
+    table2 = tc.LMConfig(contact=tc.ContactConfig(method="table2"))
+    whole = tc.solve(ROBOT, T, 20, obstacles=both, init="learned", config=table2, cpu_chunk=0)
+    monkeypatch.setattr(api, "MIN_CHUNK", 2)
+    chunked = tc.solve(ROBOT, T, 20, obstacles=both, init="learned", config=table2, cpu_chunk=40)  # 2 + 2
+    assert set(seen) == {"table2"}
+    for field in ("quaternions", "iterations", "status", "contact_forces"):
+        assert torch.equal(getattr(chunked, field), getattr(whole, field)), field
+
+
+@pytest.mark.parametrize("name", ["warmstart_paper_n20", "warmstart_paper_n20_k3", "warmstart_paper_n20_scene_three"])
+def test_learned_start_does_not_depend_on_the_batch(name):
+    """audit6 F1: a sample's learned start, and the solve from it, are bit-identical alone and in any
+    batch (was: the float32 layers rounded a batch of 1–3 rows differently, 7.5e-9 in a start)."""
+    K = {"warmstart_paper_n20": 0, "warmstart_paper_n20_k3": 3, "warmstart_paper_n20_scene_three": 3}[name]
+    meta = json.loads((ws.checkpoint_dir() / f"{name}.pt.json").read_text())
+    net = ws.WarmStart.load(ws.checkpoint_dir() / f"{name}.pt", ROBOT, 20, K)
+    g = torch.Generator().manual_seed(3)
+    T = torch.randn(40, 3, generator=g, dtype=torch.float64) * 200 + torch.tensor([0.0, 0.0, -700.0])
+    scene = meta.get("scene", {}).get("cylinders")
+    three = [tc.Cylinder.preset("paper-e3.1"), tc.Cylinder.preset("paper-e3.2"), tc.Cylinder((-250.0, 0.0, -700.0),
+                                                                                            (0.0, 1.0, 0.0), 60.0)]
+    cyl = None if not K else (three if scene else [BLOCK, SIDE])
+    whole = net.predict(T, cyl)
+    for rows in (slice(0, 1), slice(5, 7), slice(13, 16), slice(3, 20), slice(39, 40)):
+        for a, b in zip(net.predict(T[rows], cyl), whole, strict=True):
+            assert torch.equal(a, b[rows]), rows

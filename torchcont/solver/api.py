@@ -104,6 +104,7 @@ def solve(
     cpu_chunk: int = CPU_CHUNK,
     _fallback: bool = True,  # internal: the re-solves inside the obstacle fallbacks run without them
     _stabilise: bool = True,  # internal: the fallbacks' re-solves are tested by their caller
+    _learned: Solution | None = None,  # internal: init="learned"'s start with obstacles, made for the whole batch
 ) -> Solution:
     """Inverse model: the equilibrium shape whose tip is at each target (Eqs. 31–33).
 
@@ -174,17 +175,22 @@ def solve(
     chunk = _chunk_size(cpu_chunk, P, n)
     if P.shape[0] > chunk:  # each chunk a solve of its own (the working set stays in cache)
         check_init(init)
+        # init="learned" with obstacles: the network (a scene's or the general one) and with it the contact
+        # method are the whole batch's, not each chunk's (cylinders that are a scene in some chunks only)
+        learned_init = isinstance(init, str) and init == "learned" and formulation == "kkt"
+        cyl_mm = as_cylinders(obstacles, len(P), P.dtype, P.device) if learned_init else None
+        learned = learned_contact_start(robot, P, n, cyl_mm) if cyl_mm is not None else None
         rows = [slice(s, s + chunk) for s in range(0, len(P), chunk)]
         parts = [
             solve(robot, P[sl], n, batch_slice(obstacles, sl, len(P)), batch_slice(init, sl, len(P)), formulation,
                   config, batch_slice(rest_curvature, sl, len(P)), backend=backend, cpu_chunk=0, _fallback=_fallback,
-                  _stabilise=_stabilise)
+                  _stabilise=_stabilise, _learned=batch_slice(learned, sl, len(P)))
             for sl in rows
         ]  # fmt: skip
         return dataclasses.replace(Solution.cat(parts), seconds=time.perf_counter() - t0)
     case = _Inverse.build(robot, P, n, obstacles, formulation, rest_curvature)
     run = backends.select(backend, P.device, P.dtype, formulation, n)
-    start = case.start(robot, init)
+    start = case.start(robot, init, _learned)
     if start.finish:  # a scene network's contact set: the active-set method, its finish and its fallbacks
         config = dataclasses.replace(config, contact=dataclasses.replace(config.contact, **LEARNED_CONTACT))
 
@@ -318,8 +324,9 @@ class _Inverse:
         cyl_mm = as_cylinders(obstacles, B, dtype, device)
         return _Inverse(problem, feasible, P, base, qb, F_ref, cyl, cyl_mm, rest)
 
-    def start(self, robot: Robot, init: Any) -> _Start:
-        """The start named by ``init`` (see :func:`solve`)."""
+    def start(self, robot: Robot, init: Any, learned: Solution | None = None) -> _Start:
+        """The start named by ``init`` (see :func:`solve`); ``learned``: init="learned"'s start with
+        obstacles if already made (for the whole batch of a chunked solve)."""
         check_init(init)
         P, B, n, kkt = self.P, self.P.shape[0], self.problem.n, self.problem.formulation == "kkt"
         dtype, device = P.dtype, P.device
@@ -344,7 +351,7 @@ class _Inverse:
             y = -f_guess / self.F_ref[:, None] if kkt else y
         elif predicted:
             if self.cyl is not None:  # the obstacle network: its shape, tip force and (scene networks) contact set
-                init = learned_contact_start(robot, P, n, self.cyl_mm)
+                init = learned if learned is not None else learned_contact_start(robot, P, n, self.cyl_mm)
                 q, f_guess = init.quaternions, init.tip_force
                 use_finish = init.contact_multipliers.shape[1] > 0
             else:

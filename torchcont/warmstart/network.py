@@ -31,6 +31,7 @@ from .features import INPUT_FEATURES, compose, forward_input_features, increment
 
 CHECKPOINT_FORMAT = "torchcont-warmstart"
 CHECKPOINT_VERSION = 1
+ROW_BLOCK = 16  # rows per matrix product in WarmStart.rows (a fixed shape: the same kernel for any batch)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -265,11 +266,14 @@ class WarmStart(nn.Module):
         q, f = catenary(self.robot, P, self.n_elements)
         return increments(q), f
 
-    def forward(self, x: Tensor, prior: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(
+        self, x: Tensor, prior: tuple[Tensor, Tensor] | None = None, rowwise: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Increments δ (B, n, 3) rad, tip force (B, 3) N and contact multipliers (B, K, 2n) N
         (softplus × F_ref, ≥ 0, in the canonical slot order of the features; K = 0: empty) from
-        features x (B, input_dim) and the prior (required when the config has one)."""
-        out = self.net(x)
+        features x (B, input_dim) and the prior (required when the config has one). ``rowwise``:
+        each row's output does not depend on the batch (:meth:`rows`; what :meth:`predict` uses)."""
+        out = self.rows(x) if rowwise else self.net(x)
         n = self.n_elements
         m = 3 * n + self._force_outputs
         delta = out[:, : 3 * n].reshape(-1, n, 3) / n  # the network outputs δ·n (≈ curvature × L), O(1)
@@ -284,6 +288,20 @@ class WarmStart(nn.Module):
             delta = delta + prior[0].to(delta)  # δ = δ_chain + Δδ
             force = force + prior[1].to(force)  # f = f_chain + Δf
         return delta, force, lam
+
+    def rows(self, x: Tensor) -> Tensor:
+        """``self.net(x)`` with every row computed alone of the batch: in blocks of ``ROW_BLOCK`` rows
+        (zero-padded), so every matrix product has the same shape whatever B. A plain ``nn.Linear``
+        takes another kernel for a batch of 1–3 rows, and its float32 rounding then made a start (and
+        a solve from it) depend on the sample's neighbours."""
+        B = x.shape[0]
+        h = torch.cat((x, x.new_zeros((-B) % ROW_BLOCK, x.shape[1]))).reshape(-1, ROW_BLOCK, x.shape[1])
+        for layer in self.net:
+            if isinstance(layer, nn.Linear):
+                h = torch.baddbmm(layer.bias, h, layer.weight.t().expand(h.shape[0], -1, -1))
+            else:
+                h = layer(h)
+        return h.reshape(-1, h.shape[-1])[:B]
 
     @torch.no_grad()
     def predict(self, targets: Tensor, obstacles=None) -> tuple[Tensor, Tensor, Tensor]:
@@ -303,7 +321,7 @@ class WarmStart(nn.Module):
         # the closed-form chain once, for the backbone features and the prior the network corrects
         prior = self.prior(targets, force=bool(self.obstacle_slots and self.config.backbone_features))
         x, order, count = self.inputs(targets, obstacles, prior)
-        delta, force, lam = self(x.to(p.dtype), prior)
+        delta, force, lam = self(x.to(p.dtype), prior, rowwise=True)
         q = compose(self.base_quaternion.to(delta), delta)
         if self.obstacle_slots:  # back from the canonical order to the given one
             lam = torch.zeros_like(lam).scatter(1, order[..., None].expand_as(lam), lam)[:, :count]
