@@ -636,6 +636,16 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
         s = ws.learned_contact_start(robot, P, n, c)
         return tc.solve(robot, P, n, obstacles=c, init=ws.solution_start(robot, s.quaternions, s.tip_force))
 
+    def network_set(P, c, path):  # init="learned" without the scene's bank: the network's contact set
+        from torchcont.warmstart import checkpoints
+
+        bank = checkpoints._BANKS.get(path)
+        checkpoints._BANKS[path] = None
+        try:
+            return tc.solve(robot, P, n, obstacles=c, init="learned")
+        finally:
+            checkpoints._BANKS[path] = bank
+
     out = []
     for case, (P, cyl) in cases.items():
         scene = ws.scene_key(cyl)
@@ -653,6 +663,10 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
                 (
                     "init='learned' (+ contact set, active-set finish)",
                     lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
+                ),
+                (
+                    "init='learned' without the bank (the network's contact set, active-set finish)",
+                    lambda P=P, c=cyl, p=case_path: network_set(P, c, p),
                 ),
                 ("network shape + tip force only", lambda P=P, c=cyl: start_shape(P, c)),
                 ("learned_contact_start (+ contact set), Table 2's warm loop", lambda P=P, c=cyl: start_set(P, c)),
@@ -748,10 +762,13 @@ def markdown_obstacles_learned(res: dict) -> str:
         f"{res['rounds']} round-robin rounds; solves/s include computing the start (network inference). "
         "`init='learned'`: from the general network its shape and tip force (the free solve starts from them, then "
         "the contact method as from any free solution); from a scene-specific network also its predicted contact "
-        "set and forces, from which the active-set finish starts in contact whatever the config's method "
+        "set and forces, or where the scene's bank of stored solutions (`<checkpoint>.bank`, the scene "
+        "dataset's converged samples) has a target within 80 mm, the nearest stored contact solution; from "
+        "either the active-set finish starts in contact whatever the config's method "
         "(`tc.solve` re-solves a failure from the default start; last column). 'network shape + tip force only': "
         "the scene network's start without its contact set. `learned_contact_start`: `init=` the Solution it "
-        "returns (with the contact set), solved with the config's method, Table 2's warm loop. "
+        "returns (with the contact set or the stored solution), solved with the config's method, Table 2's warm "
+        "loop. 'The network's starts alone' are the network's, without the bank. "
         "'Touching': samples whose default-start solution is in contact.",
         "",
         "The network's starts alone (forward kinematics, no solver):",

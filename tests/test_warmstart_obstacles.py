@@ -458,10 +458,53 @@ def test_learned_start_does_not_depend_on_the_batch(name):
     g = torch.Generator().manual_seed(3)
     T = torch.randn(40, 3, generator=g, dtype=torch.float64) * 200 + torch.tensor([0.0, 0.0, -700.0])
     scene = meta.get("scene", {}).get("cylinders")
-    three = [tc.Cylinder.preset("paper-e3.1"), tc.Cylinder.preset("paper-e3.2"), tc.Cylinder((-250.0, 0.0, -700.0),
-                                                                                            (0.0, 1.0, 0.0), 60.0)]
+    three = [
+        tc.Cylinder.preset("paper-e3.1"),
+        tc.Cylinder.preset("paper-e3.2"),
+        tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0),
+    ]
     cyl = None if not K else (three if scene else [BLOCK, SIDE])
     whole = net.predict(T, cyl)
     for rows in (slice(0, 1), slice(5, 7), slice(13, 16), slice(3, 20), slice(39, 40)):
         for a, b in zip(net.predict(T[rows], cyl), whole, strict=True):
             assert torch.equal(a, b[rows]), rows
+
+
+def test_scene_bank_finds_the_nearest_stored_target_within_its_radius():
+    from torchcont.warmstart.bank import SceneBank
+
+    g = torch.Generator().manual_seed(5)
+    stored = torch.rand(400, 3, generator=g, dtype=torch.float64) * 400
+    T = torch.rand(300, 3, generator=g, dtype=torch.float64) * 600 - 100  # some beyond the radius of any
+    bank = SceneBank(stored, torch.zeros(400, 3, 4), torch.zeros(400, 3), torch.zeros(400, 1, 6), torch.zeros(1, 8),
+                     "k", radius=30.0)  # fmt: skip
+    idx, dist = bank.nearest(T)
+    d = torch.cdist(T, stored, compute_mode="donot_use_mm_for_euclid_dist")
+    near = d.amin(1) <= 30.0
+    assert 0 < int(near.sum()) < len(T)
+    assert torch.equal(idx[near], d.argmin(1)[near]) and bool(torch.isinf(dist[~near]).all())
+    assert torch.allclose(dist[near], d.amin(1)[near], rtol=0, atol=1e-12)
+
+
+def test_shipped_scene_bank_starts_from_the_stored_neighbour():
+    """In a scene with a bank, init="learned" starts from the nearest stored contact solution (its shape,
+    tip force and multipliers, in the order the cylinders are given), alone as in any batch."""
+    e31, e32 = tc.Cylinder.preset("paper-e3.1"), tc.Cylinder.preset("paper-e3.2")
+    third = tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0)
+    path = ws.checkpoint_dir() / "warmstart_paper_n20_scene_three.pt"
+    from torchcont.warmstart.bank import load_bank
+
+    bank = load_bank(path, ROBOT, ws.scene_key([e31, e32, third]))
+    touching = bank.multipliers.flatten(1).gt(0).any(1).nonzero()[:, 0]
+    pick = touching[[0, 7, 300, 1000]]
+    T = bank.targets[pick] + torch.tensor([1.0, -1.0, 0.5], dtype=torch.float64)
+    start = ws.learned_contact_start(ROBOT, T, 20, [third, e31, e32])  # the bank's order is e31, e32, third
+    assert torch.equal(start.quaternions, bank.quaternions[pick]) and torch.equal(start.tip_force, bank.tip_force[pick])
+    assert torch.equal(start.contact_multipliers, bank.multipliers[pick][:, [2, 0, 1]])
+    sol = tc.solve(ROBOT, T, 20, obstacles=[third, e31, e32], init="learned")
+    assert bool(sol.converged.all()) and int(sol.iterations.max()) <= 8
+    for i in range(len(T)):
+        one = tc.solve(ROBOT, T[i : i + 1], 20, obstacles=[third, e31, e32], init="learned")
+        assert torch.equal(one.quaternions, sol.quaternions[i : i + 1]) and torch.equal(
+            one.iterations, sol.iterations[i : i + 1]
+        )

@@ -128,7 +128,8 @@ def solve(
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
             obstacles the one with obstacle slots: its shape and tip force start the free solve,
             then the contact loop runs as from a cold start, except that a network of exactly these
-            cylinders (a scene network) also hands on its contact set, and the active-set finish starts
+            cylinders (a scene network) also hands on its contact set (or, where its bank of stored
+            solutions has a neighbour, that contact solution), and the active-set finish starts
             from it in contact (``method="active_set"``, ``finish_rho=1e3`` in place of those fields of
             ``config.contact``; ``init=learned_contact_start(...)`` keeps the config's); a clear
             ValueError if there is none), a previous

@@ -6,7 +6,8 @@
 * :mod:`.checkpoints` — which checkpoint a solve uses, and ``tc.solve(..., init="learned")``
   (:func:`learned_start`, :func:`learned_contact_start`), and the forward model's start from the
   rest curvature (:func:`learned_forward_start`);
-* :mod:`.starts` — starts from stored solutions (a dataset's nearest sample, a previous solution).
+* :mod:`.starts` — starts from stored solutions (a dataset's nearest sample, a previous solution);
+* :mod:`.bank` — a scene checkpoint's stored solutions, the start of `init="learned"` near one.
 
 Example:
     >>> import torch, torchcont as tc

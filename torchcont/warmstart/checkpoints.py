@@ -22,6 +22,7 @@ from torch import Tensor
 
 from ..model.obstacles import Cylinders, as_cylinders
 from ..model.robot import Robot
+from .bank import load_bank
 from .network import WarmStart, check_metadata, mode_of, parse_metadata, slots_of
 from .starts import solution_start
 
@@ -39,6 +40,7 @@ def checkpoint_dir() -> Path:
 
 
 _CACHE: dict = {}
+_BANKS: dict = {}  # checkpoint path → its SceneBank (or None: it has none)
 # the scene key rounds mm to 1 µm and axis components to 1e-6, coarser than float32 keeps them, so a
 # scene given in float32 has its float64 key
 SCENE_DECIMALS_MM, SCENE_DECIMALS_AXIS = 3, 6
@@ -60,6 +62,24 @@ def scene_key(obstacles) -> str | None:
         >>> scene_key([a]) == scene_key([b])
         True
     """
+    canon = canonical_rows(obstacles)
+    if canon is None:
+        return None
+    rows, m = canon
+    if not bool((rows == rows[:1]).all() & (m == m[:1]).all()):
+        return None
+    present = sorted(tuple(float(v) + 0.0 for v in row) for row, on in zip(rows[0], m[0], strict=True) if bool(on))
+    if not present:
+        return None
+    text = json.dumps(present)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def canonical_rows(obstacles) -> tuple[Tensor, Tensor] | None:
+    """Each cylinder as the row that :func:`scene_key` hashes: (B, K, 8) float64 (the point, or for an
+    infinite axis its foot from the origin, mm; the axis with the sign of its first clear component; radius,
+    mm; length, mm, −1 for infinite; rounded to SCENE_DECIMALS_*; zeros in empty slots) and the mask (B, K);
+    None without cylinders."""
     if isinstance(obstacles, Cylinders):
         cyl = obstacles if obstacles.count else None
     else:
@@ -76,14 +96,7 @@ def scene_key(obstacles) -> str | None:
     p = torch.where(inf[..., None], foot, p)
     mm = torch.cat((p, r[..., None], torch.where(inf, -1.0, 2 * h)[..., None]), -1).round(decimals=SCENE_DECIMALS_MM)
     rows = torch.cat((mm[..., :3], d.round(decimals=SCENE_DECIMALS_AXIS), mm[..., 3:]), -1)
-    rows = torch.where(m[..., None], rows, torch.zeros_like(rows))
-    if not bool((rows == rows[:1]).all() & (m == m[:1]).all()):
-        return None
-    present = sorted(tuple(float(v) + 0.0 for v in row) for row, on in zip(rows[0], m[0], strict=True) if bool(on))
-    if not present:
-        return None
-    text = json.dumps(present)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    return torch.where(m[..., None], rows, torch.zeros_like(rows)), m
 
 
 def find_checkpoint(
@@ -199,6 +212,7 @@ def load_cached(
         meta = parse_metadata(path.with_name(path.name + ".json").read_text(), str(path) + ".json")
         with torch.inference_mode(False):  # ordinary parameters, also when first loaded inside tc.solve
             net = WarmStart.load(path, robot, n_elements, slots_of(meta))
+            net.path = path
             _CACHE[key] = net.to(device or "cpu")
     return _CACHE[key]
 
@@ -248,6 +262,11 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     predicted shape and tip force of the checkpoint with obstacle slots for this robot and n
     (:func:`find_checkpoint`; a scene-specific one when the cylinders are its scene).
 
+    In a scene whose checkpoint has a bank of stored solutions beside it (``<checkpoint>.bank``,
+    :mod:`.bank`), a target with a stored neighbour within ``BANK_RADIUS_MM`` starts from that neighbour's
+    contact solution (shape, tip force, multipliers) instead of the network's: an exact equilibrium 20 mm
+    away (median) measured half the network's LM iterations (docs/data.md).
+
     From a scene-specific network it also carries the predicted contact set and forces, so that
     ``tc.solve(..., init=learned_contact_start(...))`` starts its contact method in contact (a
     failure is re-solved from the default start): its shapes are near the scene's contact equilibria
@@ -282,7 +301,27 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     scene = None if cyl is None else scene_key(cyl)
     net = load_cached(robot, n_elements, targets.device, obstacles=count, scene=scene)
     q, f, lam = net.predict(targets, cyl)
-    return solution_start(robot, q, f, lam if scene_of(getattr(net, "metadata", {})) is not None else None)
+    if scene_of(getattr(net, "metadata", {})) is None:
+        return solution_start(robot, q, f, None)
+    path = getattr(net, "path", None)
+    if path is not None and path not in _BANKS:
+        _BANKS[path] = load_bank(path, robot, str(scene))
+    bank = _BANKS.get(path)
+    if bank is not None:  # a stored neighbour's contact solution where one is near, else the network's start
+        idx, dist = bank.nearest(targets)
+        near = (dist < torch.inf).to(targets.device)
+        idx = idx.to(targets.device)
+        dt = targets.dtype
+        q = torch.where(near[:, None, None], bank.quaternions.to(targets.device, dt)[idx], q)
+        f = torch.where(near[:, None], bank.tip_force.to(targets.device, dt)[idx], f)
+        stored = torch.zeros_like(lam)
+        rows, mask = canonical_rows(cyl)
+        for j in range(count):  # the bank's cylinders in the order given
+            if bool(mask[0, j]):
+                k = int((bank.rows == rows[0, j]).all(-1).nonzero()[0, 0])
+                stored[:, j] = bank.multipliers[:, k].to(targets.device, dt)[idx]
+        lam = torch.where(near[:, None, None], stored, lam)
+    return solution_start(robot, q, f, lam)
 
 
 def learned_forward_start(robot: Robot, rest_curvature: Tensor, n_elements: int) -> Tensor:

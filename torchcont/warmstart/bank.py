@@ -1,0 +1,109 @@
+"""Stored solutions of one obstacle scene: ``init="learned"``'s start where a solved target lies near.
+
+A scene checkpoint (``warmstart_*_scene_*.pt``) may have a bank beside it, ``<checkpoint>.bank``: the
+converged samples of its scene's dataset (targets, shapes, tip forces, contact multipliers). For a target
+whose nearest stored target is within :data:`BANK_RADIUS_MM`, the stored contact solution is the start
+(an exact equilibrium of a neighbour, with its contact set and forces); elsewhere the network's. The
+nearest stored target is found in a uniform grid of cells of that radius (the 27 cells round the target),
+each pair's distance computed alone, so a sample's start does not depend on its batch.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..model.robot import Robot
+
+BANK_FORMAT = "torchcont-scene-bank"
+BANK_RADIUS_MM = 80.0  # beyond it the network's start (the stored targets lie 20 mm apart, median; from 40–80 mm
+# the stored neighbour measured fewer iterations than the network)
+
+
+class SceneBank:
+    """The stored solutions of a scene, with their grid.
+
+    Attributes:
+        targets (N, 3): mm. quaternions (N, n+1, 4), tip_force (N, 3) N, multipliers (N, K, 2n) N, in the
+        order of ``rows`` (K, 8), the bank's cylinders as :func:`canonical_rows` gives them.
+    """
+
+    def __init__(self, targets: Tensor, quaternions: Tensor, tip_force: Tensor, multipliers: Tensor, rows: Tensor,
+                 key: str, radius: float = BANK_RADIUS_MM) -> None:  # fmt: skip
+        self.targets, self.quaternions, self.tip_force, self.multipliers = targets, quaternions, tip_force, multipliers
+        self.rows, self.key, self.radius = rows, key, float(radius)
+        self.lo = targets.amin(0) - radius
+        cell = ((targets - self.lo) / radius).floor().long()
+        self.shape = cell.amax(0) + 2
+        ids = self._linear(cell)
+        order = torch.argsort(ids, stable=True)
+        counts = torch.bincount(ids, minlength=int(self.shape.prod()))
+        cap = int(counts.max())
+        start = torch.cumsum(counts, 0) - counts
+        rank = torch.arange(len(ids)) - start[ids[order]]
+        self.grid = torch.full((int(self.shape.prod()), cap), -1, dtype=torch.long)
+        self.grid[ids[order], rank] = order
+        self.offsets = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), dtype=torch.long)
+
+    def _linear(self, cell: Tensor) -> Tensor:
+        return (cell[..., 0] * self.shape[1] + cell[..., 1]) * self.shape[2] + cell[..., 2]
+
+    def nearest(self, targets: Tensor) -> tuple[Tensor, Tensor]:
+        """Index (B,) of the nearest stored target and its distance (B,), mm (inf: none within the radius)."""
+        P = targets.detach().to("cpu", torch.float64)
+        cell = ((P - self.lo.to(P)) / self.radius).floor().long()[:, None, :] + self.offsets
+        inside = ((cell >= 0) & (cell < self.shape)).all(-1)
+        cand = self.grid[self._linear(cell.clamp_min(0).minimum(self.shape - 1))]  # (B, 27, cap)
+        cand = torch.where(inside[..., None], cand, -1).flatten(1)
+        d = (self.targets.to(P)[cand.clamp_min(0)] - P[:, None, :]).norm(dim=-1)
+        d = torch.where((cand >= 0) & (d <= self.radius), d, torch.inf)
+        best = d.argmin(1)
+        return cand.gather(1, best[:, None])[:, 0].clamp_min(0), d.gather(1, best[:, None])[:, 0]
+
+
+def save_bank(path: str | Path, targets: Tensor, quaternions: Tensor, tip_force: Tensor, multipliers: Tensor,
+              rows: Tensor, key: str) -> None:  # fmt: skip
+    """Write a bank (float16 shapes and forces, float32 targets, the multipliers as their non-zero entries)."""
+    nz = multipliers.nonzero()
+    blob = {
+        "format": BANK_FORMAT,
+        "scene_key": key,
+        "rows": rows.to(torch.float64),
+        "targets": targets.to(torch.float32),
+        "quaternions": quaternions[:, 1:].to(torch.float16),  # q_0 is the base
+        "tip_force": tip_force.to(torch.float32),
+        "multiplier_shape": torch.tensor(multipliers.shape),
+        "multiplier_index": nz.to(torch.int32),
+        "multiplier_value": multipliers[tuple(nz.t())].to(torch.float32),
+    }
+    torch.save(blob, path)
+
+
+def load_bank(checkpoint: Path, robot: Robot, key: str) -> SceneBank | None:
+    """The bank beside ``checkpoint`` (``<checkpoint>.bank``) for the scene ``key``, or None if there is none.
+
+    Raises:
+        ValueError: the file is not a bank of this scene (names the file).
+    """
+    path = checkpoint.with_name(checkpoint.name + ".bank")
+    if not path.is_file():
+        return None
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        if blob.get("format") != BANK_FORMAT:
+            raise ValueError(f"format {blob.get('format')!r}")
+        if blob["scene_key"] != key:
+            raise ValueError(f"scene key {blob['scene_key']} instead of {key}")
+        q = blob["quaternions"].to(torch.float64)
+        base = q.new_tensor(robot.base_quaternion).expand(len(q), 1, 4)
+        q = torch.cat((base, q), 1)
+        q = q / q.norm(dim=-1, keepdim=True)
+        lam = torch.zeros(*blob["multiplier_shape"].tolist(), dtype=torch.float64)
+        lam[tuple(blob["multiplier_index"].long().t())] = blob["multiplier_value"].to(torch.float64)
+        T = blob["targets"].to(torch.float64)
+        return SceneBank(T, q, blob["tip_force"].to(torch.float64), lam, blob["rows"], key)
+    except (OSError, RuntimeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ValueError(f"{path} is not a readable scene bank for this scene: {exc}") from exc
