@@ -486,7 +486,7 @@ def test_scene_bank_finds_the_nearest_stored_target_within_its_radius():
     assert torch.allclose(dist[near], d.amin(1)[near], rtol=0, atol=1e-12)
 
 
-def test_shipped_scene_bank_starts_from_the_stored_neighbour():
+def test_shipped_scene_bank_starts_from_the_stored_neighbour(monkeypatch):
     """In a scene with a bank, init="learned" starts from the nearest stored contact solution (its shape,
     tip force and multipliers, in the order the cylinders are given), alone as in any batch."""
     e31, e32 = tc.Cylinder.preset("paper-e3.1"), tc.Cylinder.preset("paper-e3.2")
@@ -508,3 +508,17 @@ def test_shipped_scene_bank_starts_from_the_stored_neighbour():
         assert torch.equal(one.quaternions, sol.quaternions[i : i + 1]) and torch.equal(
             one.iterations, sol.iterations[i : i + 1]
         )
+    # beyond the bank's radius the network's start, computed for those rows only
+    from torchcont.warmstart import checkpoints
+    from torchcont.warmstart.bank import SceneBank
+
+    small = SceneBank(bank.targets, bank.quaternions, bank.tip_force, bank.multipliers, bank.rows, bank.key, radius=2.0)
+    monkeypatch.setitem(checkpoints._BANKS, path, small)
+    T2 = torch.cat((T, torch.tensor([[230.0, 140.0, -790.0]], dtype=torch.float64)))
+    far = torch.isinf(small.nearest(T2)[1])
+    assert far.tolist() == [False] * 4 + [True]
+    mixed = ws.learned_contact_start(ROBOT, T2, 20, [third, e31, e32])
+    net = ws.load_cached(ROBOT, 20, obstacles=3, scene=ws.scene_key([e31, e32, third]))
+    q, f, lam = net.predict(T2[4:], [third, e31, e32])
+    assert torch.equal(mixed.quaternions[4:], q) and torch.equal(mixed.contact_multipliers[4:], lam)
+    assert torch.equal(mixed.quaternions[:4], start.quaternions) and torch.equal(mixed.tip_force[4:], f)

@@ -39,13 +39,9 @@ class SceneBank:
         cell = ((targets - self.lo) / radius).floor().long()
         self.shape = cell.amax(0) + 2
         ids = self._linear(cell)
-        order = torch.argsort(ids, stable=True)
-        counts = torch.bincount(ids, minlength=int(self.shape.prod()))
-        cap = int(counts.max())
-        start = torch.cumsum(counts, 0) - counts
-        rank = torch.arange(len(ids)) - start[ids[order]]
-        self.grid = torch.full((int(self.shape.prod()), cap), -1, dtype=torch.long)
-        self.grid[ids[order], rank] = order
+        self.order = torch.argsort(ids, stable=True)  # the stored samples by cell; the occupied cells only
+        self.cells, self.counts = torch.unique_consecutive(ids[self.order], return_counts=True)
+        self.first = torch.cumsum(self.counts, 0) - self.counts
         self.offsets = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), dtype=torch.long)
 
     def _linear(self, cell: Tensor) -> Tensor:
@@ -54,10 +50,14 @@ class SceneBank:
     def nearest(self, targets: Tensor) -> tuple[Tensor, Tensor]:
         """Index (B,) of the nearest stored target and its distance (B,), mm (inf: none within the radius)."""
         P = targets.detach().to("cpu", torch.float64)
-        cell = ((P - self.lo.to(P)) / self.radius).floor().long()[:, None, :] + self.offsets
+        cell = ((P - self.lo.to(P)) / self.radius).floor().long()[:, None, :] + self.offsets  # (B, 27, 3)
         inside = ((cell >= 0) & (cell < self.shape)).all(-1)
-        cand = self.grid[self._linear(cell.clamp_min(0).minimum(self.shape - 1))]  # (B, 27, cap)
-        cand = torch.where(inside[..., None], cand, -1).flatten(1)
+        ids = self._linear(cell.clamp_min(0).minimum(self.shape - 1))
+        pos = torch.searchsorted(self.cells, ids).clamp_max(len(self.cells) - 1)
+        count = torch.where(inside & (self.cells[pos] == ids), self.counts[pos], 0)
+        slot = torch.arange(int(self.counts.max()))
+        cand = torch.where(slot < count[..., None], self.first[pos][..., None] + slot, -1).flatten(1)
+        cand = torch.where(cand >= 0, self.order[cand.clamp_min(0)], -1)
         d = (self.targets.to(P)[cand.clamp_min(0)] - P[:, None, :]).norm(dim=-1)
         d = torch.where((cand >= 0) & (d <= self.radius), d, torch.inf)
         best = d.argmin(1)

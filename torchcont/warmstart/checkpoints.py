@@ -300,27 +300,29 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     count = 0 if cyl is None else cyl.count
     scene = None if cyl is None else scene_key(cyl)
     net = load_cached(robot, n_elements, targets.device, obstacles=count, scene=scene)
-    q, f, lam = net.predict(targets, cyl)
     if scene_of(getattr(net, "metadata", {})) is None:
+        q, f, _ = net.predict(targets, cyl)
         return solution_start(robot, q, f, None)
     path = getattr(net, "path", None)
     if path is not None and path not in _BANKS:
         _BANKS[path] = load_bank(path, robot, str(scene))
     bank = _BANKS.get(path)
-    if bank is not None:  # a stored neighbour's contact solution where one is near, else the network's start
-        idx, dist = bank.nearest(targets)
-        near = (dist < torch.inf).to(targets.device)
-        idx = idx.to(targets.device)
-        dt = targets.dtype
-        q = torch.where(near[:, None, None], bank.quaternions.to(targets.device, dt)[idx], q)
-        f = torch.where(near[:, None], bank.tip_force.to(targets.device, dt)[idx], f)
-        stored = torch.zeros_like(lam)
-        rows, mask = canonical_rows(cyl)
-        for j in range(count):  # the bank's cylinders in the order given
-            if bool(mask[0, j]):
-                k = int((bank.rows == rows[0, j]).all(-1).nonzero()[0, 0])
-                stored[:, j] = bank.multipliers[:, k].to(targets.device, dt)[idx]
-        lam = torch.where(near[:, None, None], stored, lam)
+    if bank is None:
+        return solution_start(robot, *net.predict(targets, cyl))
+    # a stored neighbour's contact solution where one is near; the network's start (only) elsewhere
+    idx, dist = bank.nearest(targets)
+    dev, dt = targets.device, targets.dtype
+    q = bank.quaternions[idx].to(dev, dt)
+    f = bank.tip_force[idx].to(dev, dt)
+    lam = torch.zeros(len(idx), count, 2 * n_elements, dtype=dt, device=dev)
+    rows, mask = canonical_rows(cyl)
+    for j in range(count):  # the bank's cylinders in the order given
+        if bool(mask[0, j]):
+            k = int((bank.rows == rows[0, j]).all(-1).nonzero()[0, 0])
+            lam[:, j] = bank.multipliers[idx, k].to(dev, dt)
+    far = torch.isinf(dist).nonzero()[:, 0].to(dev)
+    if far.numel():
+        q[far], f[far], lam[far] = net.predict(targets[far], cyl.index(far))
     return solution_start(robot, q, f, lam)
 
 
