@@ -413,3 +413,112 @@ def test_training_penetration_loss_uses_the_solvers_rounded_rim():
     depth.sum().backward()
     assert bool(torch.isfinite(x.grad).all())
     assert train_warmstart.cylinders_of(batch).rounding.equal(c.rounding)
+
+
+def test_chunked_learned_solve_takes_the_whole_batchs_scene(tmp_path, monkeypatch):
+    """audit6 F2: cylinders that are a scene in one cpu_chunk chunk only (E3.1 there, another cylinder in
+    the other) are no scene for the batch: every chunk takes the general network and the config's contact
+    method, as the unchunked solve does (was: the first chunk the scene network and the active-set finish)."""
+    e31 = tc.Cylinder.preset("paper-e3.1")
+    tiny(K=1, seed=1).save(tmp_path / "warmstart_scene.pt", {"scene": {"key": ws.scene_key([e31])}})
+    tiny(K=3).save(tmp_path / "warmstart_k3.pt")
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    T = torch.cat((P[:2], P[:2]))
+    cyl = [tc.Cylinders.from_obstacles([c], 2) for c in (e31, BLOCK)]
+    both = tc.Cylinders.from_tensors(
+        *(torch.cat((getattr(cyl[0], f), getattr(cyl[1], f))) for f in ("point", "direction", "radius")),
+        length=torch.cat((cyl[0].half_length, cyl[1].half_length)) * 2,
+    )
+    assert ws.scene_key(both) is None and ws.scene_key(both.index(slice(0, 2))) == ws.scene_key([e31])
+    from torchcont.solver import api, backends
+
+    real, seen = backends.COMPILED.solve_contact, []
+
+    def spy(problem, start, cyl, config, contact, active, length, multipliers=None):
+        seen.append(contact.method)
+        return real(problem, start, cyl, config, contact, active, length, multipliers=multipliers)
+
+    monkeypatch.setattr(backends, "COMPILED", dataclasses.replace(backends.COMPILED, solve_contact=spy))
+    table2 = tc.LMConfig(contact=tc.ContactConfig(method="table2"))
+    whole = tc.solve(ROBOT, T, 20, obstacles=both, init="learned", config=table2, cpu_chunk=0)
+    monkeypatch.setattr(api, "MIN_CHUNK", 2)
+    chunked = tc.solve(ROBOT, T, 20, obstacles=both, init="learned", config=table2, cpu_chunk=40)  # 2 + 2
+    assert set(seen) == {"table2"}
+    for field in ("quaternions", "iterations", "status", "contact_forces"):
+        assert torch.equal(getattr(chunked, field), getattr(whole, field)), field
+
+
+@pytest.mark.parametrize("name", ["warmstart_paper_n20", "warmstart_paper_n20_k3", "warmstart_paper_n20_scene_three"])
+def test_learned_start_does_not_depend_on_the_batch(name):
+    """audit6 F1: a sample's learned start, and the solve from it, are bit-identical alone and in any
+    batch (was: the float32 layers rounded a batch of 1–3 rows differently, 7.5e-9 in a start)."""
+    K = {"warmstart_paper_n20": 0, "warmstart_paper_n20_k3": 3, "warmstart_paper_n20_scene_three": 3}[name]
+    meta = json.loads((ws.checkpoint_dir() / f"{name}.pt.json").read_text())
+    net = ws.WarmStart.load(ws.checkpoint_dir() / f"{name}.pt", ROBOT, 20, K)
+    g = torch.Generator().manual_seed(3)
+    T = torch.randn(40, 3, generator=g, dtype=torch.float64) * 200 + torch.tensor([0.0, 0.0, -700.0])
+    scene = meta.get("scene", {}).get("cylinders")
+    three = [
+        tc.Cylinder.preset("paper-e3.1"),
+        tc.Cylinder.preset("paper-e3.2"),
+        tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0),
+    ]
+    cyl = None if not K else (three if scene else [BLOCK, SIDE])
+    whole = net.predict(T, cyl)
+    for rows in (slice(0, 1), slice(5, 7), slice(13, 16), slice(3, 20), slice(39, 40)):
+        for a, b in zip(net.predict(T[rows], cyl), whole, strict=True):
+            assert torch.equal(a, b[rows]), rows
+
+
+def test_scene_bank_finds_the_nearest_stored_target_within_its_radius():
+    from torchcont.warmstart.bank import SceneBank
+
+    g = torch.Generator().manual_seed(5)
+    stored = torch.rand(400, 3, generator=g, dtype=torch.float64) * 400
+    T = torch.rand(300, 3, generator=g, dtype=torch.float64) * 600 - 100  # some beyond the radius of any
+    bank = SceneBank(stored, torch.zeros(400, 3, 4), torch.zeros(400, 3), torch.zeros(400, 1, 6), torch.zeros(1, 8),
+                     "k", radius=30.0)  # fmt: skip
+    idx, dist = bank.nearest(T)
+    d = torch.cdist(T, stored, compute_mode="donot_use_mm_for_euclid_dist")
+    near = d.amin(1) <= 30.0
+    assert 0 < int(near.sum()) < len(T)
+    assert torch.equal(idx[near], d.argmin(1)[near]) and bool(torch.isinf(dist[~near]).all())
+    assert torch.allclose(dist[near], d.amin(1)[near], rtol=0, atol=1e-12)
+
+
+def test_shipped_scene_bank_starts_from_the_stored_neighbour(monkeypatch):
+    """In a scene with a bank, init="learned" starts from the nearest stored contact solution (its shape,
+    tip force and multipliers, in the order the cylinders are given), alone as in any batch."""
+    e31, e32 = tc.Cylinder.preset("paper-e3.1"), tc.Cylinder.preset("paper-e3.2")
+    third = tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0)
+    path = ws.checkpoint_dir() / "warmstart_paper_n20_scene_three.pt"
+    from torchcont.warmstart.bank import load_bank
+
+    bank = load_bank(path, ROBOT, ws.scene_key([e31, e32, third]))
+    touching = bank.multipliers.flatten(1).gt(0).any(1).nonzero()[:, 0]
+    pick = touching[[0, 7, 300, 1000]]
+    T = bank.targets[pick] + torch.tensor([1.0, -1.0, 0.5], dtype=torch.float64)
+    start = ws.learned_contact_start(ROBOT, T, 20, [third, e31, e32])  # the bank's order is e31, e32, third
+    assert torch.equal(start.quaternions, bank.quaternions[pick]) and torch.equal(start.tip_force, bank.tip_force[pick])
+    assert torch.equal(start.contact_multipliers, bank.multipliers[pick][:, [2, 0, 1]])
+    sol = tc.solve(ROBOT, T, 20, obstacles=[third, e31, e32], init="learned")
+    assert bool(sol.converged.all()) and int(sol.iterations.max()) <= 8
+    for i in range(len(T)):
+        one = tc.solve(ROBOT, T[i : i + 1], 20, obstacles=[third, e31, e32], init="learned")
+        assert torch.equal(one.quaternions, sol.quaternions[i : i + 1]) and torch.equal(
+            one.iterations, sol.iterations[i : i + 1]
+        )
+    # beyond the bank's radius the network's start, computed for those rows only
+    from torchcont.warmstart import checkpoints
+    from torchcont.warmstart.bank import SceneBank
+
+    small = SceneBank(bank.targets, bank.quaternions, bank.tip_force, bank.multipliers, bank.rows, bank.key, radius=2.0)
+    monkeypatch.setitem(checkpoints._BANKS, path, small)
+    T2 = torch.cat((T, torch.tensor([[230.0, 140.0, -790.0]], dtype=torch.float64)))
+    far = torch.isinf(small.nearest(T2)[1])
+    assert far.tolist() == [False] * 4 + [True]
+    mixed = ws.learned_contact_start(ROBOT, T2, 20, [third, e31, e32])
+    net = ws.load_cached(ROBOT, 20, obstacles=3, scene=ws.scene_key([e31, e32, third]))
+    q, f, lam = net.predict(T2[4:], [third, e31, e32])
+    assert torch.equal(mixed.quaternions[4:], q) and torch.equal(mixed.contact_multipliers[4:], lam)
+    assert torch.equal(mixed.quaternions[:4], start.quaternions) and torch.equal(mixed.tip_force[4:], f)
