@@ -218,6 +218,9 @@ def solve(
         if case.cyl is not None and _fallback:
             fallbacks.contact_retries(sol, case.feasible, config, resolve)
             fallbacks.contact_ray_continuation(sol, case.feasible, P, case.base, L, config, resolve)
+            if formulation == "kkt":
+                fallbacks.contact_descent(robot, sol, case.feasible, case.problem, case.F_ref, case.cyl, case.rest,
+                                          config, run, resolve)  # fmt: skip
     if _stabilise and formulation == "kkt":  # CONVERGED means a stable equilibrium (issue #23)
         has = case.cyl is not None
         problem, F_ref = case.problem, case.F_ref

@@ -54,14 +54,17 @@ TIE_TOL = 1e-8  # |∇Π·v₀| ≤ this × ‖∇Π‖: no downhill side along 
 
 @dataclasses.dataclass
 class Descent:
-    """Outcome of :func:`penalty_descent`: quaternions (B, n+1, 4), penalty forces (B, K, 2n) of
-    the contact candidates (units of F_ref), penetration (B,) the largest, units of L, and the
-    total potential Π of the last stage (B,)."""
+    """Outcome of :func:`penalty_descent` and :func:`inverse_descent`: quaternions (B, n+1, 4),
+    penalty forces (B, K, 2n) of the contact candidates (units of F_ref), penetration (B,) the
+    largest, units of L, the total potential Π of the last stage (B,); inverse only: the tip
+    multiplier μ (B, 3) (tip force −μ, units of F_ref) and the tip's miss (B,), L."""
 
     quaternions: Tensor
     forces: Tensor
     penetration: Tensor
     energy: Tensor
+    tip_multiplier: Tensor | None = None
+    tip_miss: Tensor | None = None
 
 
 def _penalty(cyl: Cylinders, q: Tensor, n: int, kappa: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -121,10 +124,109 @@ def _hessian_terms(cyl: Cylinders, p: Tensor, W: Tensor, N: Tensor, tt: TangentT
     return G.mT @ G, T.mT @ ((pf / radius)[..., None] * T)
 
 
-def _merit(problem: RodProblem, cyl: Cylinders, q: Tensor, kappa: float) -> Tensor:
+def _tip_terms(problem: RodProblem, q: Tensor, k_tip: float) -> tuple[Tensor, Tensor]:
+    """(½k‖r_tip − target‖² (B,), r_tip − target (B, 3)) of the augmented-Lagrangian tip term; zeros
+    for the forward problem (``problem.target`` None or ``k_tip`` 0)."""
+    if problem.target is None or not k_tip:
+        z = q.new_zeros(q.shape[0], 3)
+        return z[:, 0], z
+    miss = problem.tip_position(q) - problem.target
+    return 0.5 * k_tip * (miss * miss).sum(1), miss
+
+
+def _merit(problem: RodProblem, cyl: Cylinders, q: Tensor, kappa: float, k_tip: float = 0.0) -> Tensor:
     B = q.shape[0]
     e = problem.energy(State(q, q.new_zeros(B, 0)))
-    return e + _penalty(cyl, q, problem.n, kappa)[0]
+    return e + _penalty(cyl, q, problem.n, kappa)[0] + _tip_terms(problem, q, k_tip)[0]
+
+
+def _minimise(problem: RodProblem, q: Tensor, cyl: Cylinders, kappa: float, k_tip: float, tol: float) -> Tensor:
+    """One stage: minimise Π (+ the tip term ½k_tip‖r_tip − target‖², the tip force −μ of the
+    augmented Lagrangian in ``problem.tip_force``) from ``q`` (B, n+1, 4), in place; (B,) its Π."""
+    n, B = problem.n, q.shape[0]
+    zero_y = q.new_zeros(B, 0)
+    ladder = 0.5 ** torch.arange(3 * LENGTHS, dtype=q.dtype, device=q.device)
+    rounds = ladder.split(LENGTHS)
+    pi = _merit(problem, cyl, q, kappa, k_tip)
+    active = torch.ones(B, dtype=torch.bool, device=q.device)
+    history = pi.new_full((B, STALL_WINDOW), float("inf"))  # Π of the last steps, a ring
+    for it in range(STAGE_ITERATIONS):
+        rows = active.nonzero().squeeze(1)
+        if not rows.numel():
+            break
+        sub, qs, cyl_r = problem.index(rows), q[rows], cyl.index(rows)
+        st = State(qs, zero_y[rows])
+        _, p, W, N, _ = _penalty(cyl_r, qs, n, kappa)
+        _, miss = _tip_terms(sub, qs, k_tip)
+        # the penalty forces (and the tip term's k·(r_tip − target)) as dead loads on the rod: its
+        # gradient and Hessian then hold them
+        loaded = dataclasses.replace(
+            sub,
+            gravity_forces=sub.gravity_forces - torch.einsum("bce,bc,bck->bek", W, p.flatten(1), N),
+            tip_force=sub.tip_force - k_tip * miss,
+        )
+        Fn, _, J = loaded.evaluate(st)
+        g = Fn.flatten(1)  # ∇Π (b, 3n)
+        H = banded.to_dense(J)
+        H = 0.5 * (H + H.mT)
+        # the energy's own scale (κ would swamp a floor relative to the largest eigenvalue)
+        floor = CURVATURE_FLOOR * H.diagonal(dim1=1, dim2=2).abs().amax(1, keepdim=True).clamp_min(1e-300)
+        tt = TangentTerms(qs, sub.element_length, sub.stiffness, loaded.element_forces(st), sub.rest_curvature)
+        GG, TT = _hessian_terms(cyl_r, p, W, N, tt)
+        H = H + kappa * GG - TT
+        if k_tip:  # the tip term's Gauss–Newton part k·JᵀJ, J = ∂r_tip/∂δ (its curvature is in the loads)
+            eye = torch.eye(3, dtype=q.dtype, device=q.device).expand(rows.numel(), 3, 3)
+            Jt = _along(eye, torch.ones_like(W[:, :3]), tt).flatten(2)  # (b, 3, 3n)
+            H = H + k_tip * Jt.mT @ Jt
+        evals, V = torch.linalg.eigh(H)
+        negative = evals[:, 0] < -floor[:, 0]
+        gmax = g.abs().amax(1)
+        done = (gmax <= tol) & ~negative
+        d = -(V @ ((V.mT @ g[..., None]) / evals.abs().clamp_min(floor)[..., None]))[..., 0]
+        # at a ~stationary point with negative curvature (a saddle): a step along it, downhill
+        v0 = V[:, :, 0]
+        # downhill along v0; where the slope along it is at rounding level (a symmetric start),
+        # the sign of v0's largest component decides, so that a sample's answer does not depend on
+        # its batch (the eigensolver's sign and the slope's rounding do)
+        gv = (g * v0).sum(1)
+        big = v0.gather(1, v0.abs().argmax(1, keepdim=True))[:, 0]
+        tie = gv.abs() <= TIE_TOL * g.norm(dim=1)
+        sign = torch.where(tie, torch.where(big >= 0, 1.0, -1.0), torch.where(gv > 0, -1.0, 1.0)).to(q.dtype)
+        vmax = v0.reshape(-1, n, 3).norm(dim=-1).amax(1).clamp_min(1e-300)
+        escape = negative & (gmax <= SADDLE_GRADIENT)
+        d = d + torch.where(escape, NEGATIVE_STEP / vmax * sign, torch.zeros_like(sign))[:, None] * v0
+        dmax = d.reshape(-1, n, 3).norm(dim=-1).amax(1)
+        d = d * (MAX_ROTATION / dmax.clamp_min(MAX_ROTATION))[:, None]
+        slope = (g * d).sum(1)
+        curv = torch.minimum((d * (H @ d[..., None])[..., 0]).sum(1), torch.zeros_like(slope))
+        p0 = pi[rows]
+        accepted = torch.zeros_like(done)
+        new_q, new_pi, length = qs.clone(), p0.clone(), torch.zeros_like(p0)
+        for lengths in rounds:  # backtracking: LENGTHS step lengths per batched evaluation
+            ti = (~done & ~accepted).nonzero().squeeze(1)
+            if not ti.numel():
+                break
+            M = lengths.numel()
+            rep = ti.repeat_interleave(M)
+            s = lengths.repeat(ti.numel())
+            trial = sub.index(rep).retract(st.index(rep), d[rep].reshape(-1, n, 3), zero_y[rows][rep], s).q
+            pt = _merit(sub.index(rep), cyl_r.index(rep), trial, kappa, k_tip)
+            model = ARMIJO * (s * slope[rep] + 0.5 * s * s * curv[rep])
+            good = (torch.isfinite(pt) & (pt <= p0[rep] + model) & (pt < p0[rep])).reshape(-1, M)
+            hit = good.any(1)
+            pick = (torch.arange(ti.numel(), device=q.device) * M + good.to(torch.int8).argmax(1))[hit]
+            accepted[ti[hit]] = True
+            new_q[ti[hit]], new_pi[ti[hit]], length[ti[hit]] = trial[pick], pt[pick], s[pick]
+        # Π no longer falling, or only by tiny steps (a kink where a candidate turns on or off)
+        scale = new_pi.abs().clamp_min(1.0)
+        stuck = accepted & ((p0 - new_pi <= PROGRESS * scale) | (length < SHORTEST))
+        # or falling only by crumbs (a negative curvature that the penalty's kinks block)
+        stuck |= history[rows, it % STALL_WINDOW] - new_pi <= STALL_FALL * scale
+        history[rows, it % STALL_WINDOW] = new_pi
+        q[rows], pi[rows] = new_q, new_pi
+        # a stage ends where the gradient vanishes without negative curvature, or Π stops falling
+        active[rows[done | ~accepted | stuck]] = False
+    return pi
 
 
 def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
@@ -137,83 +239,53 @@ def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
     """
     if not problem.conservative:
         raise ValueError("penalty_descent needs a conservative forward problem without contact slots")
-    n, B = problem.n, q.shape[0]
     q = q.clone()
-    zero_y = q.new_zeros(B, 0)
-    ladder = 0.5 ** torch.arange(3 * LENGTHS, dtype=q.dtype, device=q.device)
-    rounds = ladder.split(LENGTHS)
     for k, kappa in enumerate(KAPPAS):
-        last = k == len(KAPPAS) - 1
-        pi = _merit(problem, cyl, q, kappa)
-        active = torch.ones(B, dtype=torch.bool, device=q.device)
-        history = pi.new_full((B, STALL_WINDOW), float("inf"))  # Π of the last steps, a ring
-        for it in range(STAGE_ITERATIONS):
-            rows = active.nonzero().squeeze(1)
-            if not rows.numel():
-                break
-            sub, qs, cyl_r = problem.index(rows), q[rows], cyl.index(rows)
-            st = State(qs, zero_y[rows])
-            _, p, W, N, _ = _penalty(cyl_r, qs, n, kappa)
-            # the penalty forces as dead loads on the rod: its gradient and Hessian then hold them
-            loaded = dataclasses.replace(
-                sub, gravity_forces=sub.gravity_forces - torch.einsum("bce,bc,bck->bek", W, p.flatten(1), N)
-            )
-            Fn, _, J = loaded.evaluate(st)
-            g = Fn.flatten(1)  # ∇Π (b, 3n)
-            H = banded.to_dense(J)
-            H = 0.5 * (H + H.mT)
-            # the energy's own scale (κ would swamp a floor relative to the largest eigenvalue)
-            floor = CURVATURE_FLOOR * H.diagonal(dim1=1, dim2=2).abs().amax(1, keepdim=True).clamp_min(1e-300)
-            tt = TangentTerms(qs, sub.element_length, sub.stiffness, loaded.element_forces(st), sub.rest_curvature)
-            GG, TT = _hessian_terms(cyl_r, p, W, N, tt)
-            H = H + kappa * GG - TT
-            evals, V = torch.linalg.eigh(H)
-            negative = evals[:, 0] < -floor[:, 0]
-            gmax = g.abs().amax(1)
-            done = (gmax <= (GRADIENT_TOL if last else STAGE_TOL)) & ~negative
-            d = -(V @ ((V.mT @ g[..., None]) / evals.abs().clamp_min(floor)[..., None]))[..., 0]
-            # at a ~stationary point with negative curvature (a saddle): a step along it, downhill
-            v0 = V[:, :, 0]
-            # downhill along v0; where the slope along it is at rounding level (a symmetric start),
-            # the sign of v0's largest component decides, so that a sample's answer does not depend on
-            # its batch (the eigensolver's sign and the slope's rounding do)
-            gv = (g * v0).sum(1)
-            big = v0.gather(1, v0.abs().argmax(1, keepdim=True))[:, 0]
-            tie = gv.abs() <= TIE_TOL * g.norm(dim=1)
-            sign = torch.where(tie, torch.where(big >= 0, 1.0, -1.0), torch.where(gv > 0, -1.0, 1.0)).to(q.dtype)
-            vmax = v0.reshape(-1, n, 3).norm(dim=-1).amax(1).clamp_min(1e-300)
-            escape = negative & (gmax <= SADDLE_GRADIENT)
-            d = d + torch.where(escape, NEGATIVE_STEP / vmax * sign, torch.zeros_like(sign))[:, None] * v0
-            dmax = d.reshape(-1, n, 3).norm(dim=-1).amax(1)
-            d = d * (MAX_ROTATION / dmax.clamp_min(MAX_ROTATION))[:, None]
-            slope = (g * d).sum(1)
-            curv = torch.minimum((d * (H @ d[..., None])[..., 0]).sum(1), torch.zeros_like(slope))
-            p0 = pi[rows]
-            accepted = torch.zeros_like(done)
-            new_q, new_pi, length = qs.clone(), p0.clone(), torch.zeros_like(p0)
-            for lengths in rounds:  # backtracking: LENGTHS step lengths per batched evaluation
-                ti = (~done & ~accepted).nonzero().squeeze(1)
-                if not ti.numel():
-                    break
-                M = lengths.numel()
-                rep = ti.repeat_interleave(M)
-                s = lengths.repeat(ti.numel())
-                trial = sub.index(rep).retract(st.index(rep), d[rep].reshape(-1, n, 3), zero_y[rows][rep], s).q
-                pt = _merit(sub.index(rep), cyl_r.index(rep), trial, kappa)
-                model = ARMIJO * (s * slope[rep] + 0.5 * s * s * curv[rep])
-                good = (torch.isfinite(pt) & (pt <= p0[rep] + model) & (pt < p0[rep])).reshape(-1, M)
-                hit = good.any(1)
-                pick = (torch.arange(ti.numel(), device=q.device) * M + good.to(torch.int8).argmax(1))[hit]
-                accepted[ti[hit]] = True
-                new_q[ti[hit]], new_pi[ti[hit]], length[ti[hit]] = trial[pick], pt[pick], s[pick]
-            # Π no longer falling, or only by tiny steps (a kink where a candidate turns on or off)
-            scale = new_pi.abs().clamp_min(1.0)
-            stuck = accepted & ((p0 - new_pi <= PROGRESS * scale) | (length < SHORTEST))
-            # or falling only by crumbs (a negative curvature that the penalty's kinks block)
-            stuck |= history[rows, it % STALL_WINDOW] - new_pi <= STALL_FALL * scale
-            history[rows, it % STALL_WINDOW] = new_pi
-            q[rows], pi[rows] = new_q, new_pi
-            # a stage ends where the gradient vanishes without negative curvature, or Π stops falling
-            active[rows[done | ~accepted | stuck]] = False
+        pi = _minimise(problem, q, cyl, kappa, 0.0, GRADIENT_TOL if k == len(KAPPAS) - 1 else STAGE_TOL)
+    return _descent_of(q, cyl, problem.n, pi, None, None)
+
+
+def _descent_of(q: Tensor, cyl: Cylinders, n: int, pi: Tensor, y: Tensor | None, miss: Tensor | None) -> Descent:
     _, p, _, _, t = _penalty(cyl, q, n, KAPPAS[-1])
-    return Descent(q, _candidate_forces(p, t), p.amax((1, 2)) / KAPPAS[-1], pi)
+    return Descent(q, _candidate_forces(p, t), p.amax((1, 2)) / KAPPAS[-1], pi, y, miss)
+
+
+# The inverse descent's stages: (contact κ, tip stiffness k), F_ref/L; after each stage the tip
+# multiplier takes the augmented-Lagrangian update μ ← μ + k·(r_tip − target), and the last stage is
+# repeated up to TIP_ROUNDS times until the tip is within TIP_TOL of the target.
+INVERSE_STAGES = ((1e2, 1e2), (1e3, 1e3), (1e4, 1e3), (1e5, 1e3))
+TIP_ROUNDS = 4
+TIP_TOL = 1e-5  # L: the tip's miss where the augmented Lagrangian stops (the exact solve finishes it)
+
+
+def inverse_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, multiplier: Tensor) -> Descent:
+    """Minimise the energy with the tip held at the target and the obstacles as a penalty.
+
+    The inverse problem's energy (elastic + weight) with the tip constraint r_tip = target as an
+    augmented Lagrangian, Π + μ·(r_tip − target) + ½k‖r_tip − target‖², minimised by the forward
+    descent's steps (:func:`penalty_descent`: every step downhill, a saddle left along its negative
+    curvature) for the (κ, k) of :data:`INVERSE_STAGES`, μ updated after each stage. Its answer (shape,
+    penalty forces, μ) starts the exact contact solve warm; the stability test then decides.
+
+    Args:
+        problem: B inverse (kkt) problems without contact slots (non-dimensional).
+        q: (B, n+1, 4) the starts; q_0 is the base and stays.
+        cyl: the obstacles of each sample, relative to the base, in L, inflated.
+        multiplier: (B, 3) the start's tip multiplier μ (the tip force is −μ), units of F_ref.
+
+    Returns:
+        :class:`Descent` with ``tip_multiplier`` (B, 3) μ and ``tip_miss`` (B,) ‖r_tip − target‖, L.
+    """
+    if problem.formulation != "kkt" or problem.n_contacts:
+        raise ValueError("inverse_descent needs an inverse (kkt) problem without contact slots")
+    fwd = dataclasses.replace(problem, formulation="forward", tip_force=-multiplier.clone(), tip_moment=None)
+    q = q.clone()
+    stages = list(INVERSE_STAGES) + [INVERSE_STAGES[-1]] * (TIP_ROUNDS - 1)
+    for k, (kappa, k_tip) in enumerate(stages):
+        last = k >= len(INVERSE_STAGES) - 1
+        pi = _minimise(fwd, q, cyl, kappa, k_tip, GRADIENT_TOL if last else STAGE_TOL)
+        miss = fwd.tip_position(q) - fwd.target
+        fwd.tip_force = fwd.tip_force - k_tip * miss  # μ ← μ + k·(r_tip − target)
+        if last and bool((miss.norm(dim=1) <= TIP_TOL).all()):
+            break
+    return _descent_of(q, cyl, problem.n, pi, -fwd.tip_force, miss.norm(dim=1))

@@ -11,6 +11,8 @@ same backend.
 * :func:`cold_restart` (warm contact starts that fail): solve again from the default start.
 * :func:`contact_retries` (contact solves that fail): resume the loop, then μI damping.
 * :func:`contact_ray_continuation` (contact solves that still fail): the ray, warm-started in contact.
+* :func:`contact_descent` (inverse contact solves that still fail): the energy descent in contact
+  with the tip held, finished by the contact loop.
 * :func:`stabilise_inverse` (every converged inverse answer): the stability test of
   :mod:`.stability`; an unstable answer is solved again from other starts, or is UNSTABLE.
 * :func:`stabilise_forward` (every converged forward contact answer): the same test; a saddle is
@@ -560,6 +562,12 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
                 pushed = sub.index(left).retract(st.index(left), sign * step * unit[left], st.y[left], ones[left]).q
                 start = dataclasses.replace(sol.index(bad[left]), quaternions=pushed)  # tip force, contacts kept
                 lowest.offer(left, resolve(bad[left], None, start, config, False))  # without the contact fallbacks
+        if has_obstacles:  # the energy descent in contact with the tip held, for the rows still without one
+            for start in DESCENT_STARTS:
+                left = lowest.left()
+                if left.numel():
+                    lowest.offer(left, _inverse_descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve,
+                                                        start))  # fmt: skip
         left = lowest.left()
         if left.numel():
             again, used = _from_finer_mesh(bad[left], problem.n, config, resolve, has_obstacles)
@@ -569,6 +577,59 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
     else:
         found = ~_dense_saddles(blocks)[0]
     sol.status[bad[~found]] = int(Status.UNSTABLE)
+
+
+DESCENT_STARTS = ("answer", "straight")  # the inverse descent's starts, in turn, for the rows still failing
+
+
+def _inverse_descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor, cyl, config: LMConfig,
+                     resolve: Resolve, start: str) -> Solution:  # fmt: skip
+    """The inverse contact answers of rows ``rows`` by :func:`descent.inverse_descent` (the tip held
+    at the target) from their answer (``start`` "answer": its shape and tip force) or the straight
+    rod ("straight", no tip force), finished by the contact loop warm from the descent's shape, tip
+    multiplier and penalty forces."""
+    q, B = sol.quaternions, rows.numel()
+    if start == "answer":
+        q0, mu = q[rows], -sol.tip_force[rows] / F_ref[rows, None]
+    else:
+        q0, mu = initial.straight(robot, B, problem.n, q.dtype, q.device), q.new_zeros(B, 3)
+    found = descent.inverse_descent(problem.index(rows), q0, cyl.index(rows), mu)
+    init = dataclasses.replace(sol.index(rows), quaternions=found.quaternions,
+                               tip_force=-found.tip_multiplier * F_ref[rows, None],
+                               contact_multipliers=found.forces * F_ref[rows, None, None])  # fmt: skip
+    warm = dataclasses.replace(config, contact=dataclasses.replace(config.contact, cold_restart=False))
+    return resolve(rows, None, init, warm, False)
+
+
+def contact_descent(robot, sol: Solution, feasible: Tensor, problem, F_ref: Tensor, cyl, rest, config: LMConfig,
+                    backend: Backend, resolve: Resolve) -> None:  # fmt: skip
+    """The inverse contact solves that still fail (STALLED, MAX_ITERATIONS) after every other fallback,
+    by the energy descent in contact with the tip held (:func:`_inverse_descent`) from their last
+    shape, then from the straight rod (in place): the penalty with a growing κ rolls a backbone that
+    lies deep in a cylinder round it, which the contact loop's exact normals cannot. A stable
+    converged answer replaces the failure; the iterations of every attempt count.
+
+    Args:
+        rest: (B, n, 3) rest curvature, 1/mm, or None.
+    """
+    redo = (feasible & ~sol.converged).nonzero().squeeze(1)
+    if not redo.numel() or not config.continuation:
+        return
+    sub, cyl_r = problem.index(redo), cyl.index(redo)
+
+    def stable(rows, again, conv):
+        return stability_of(sub.index(rows), again, F_ref[redo[rows]], cyl_r.index(rows), config, conv, backend,
+                            blocks=False)[0]  # fmt: skip
+
+    def merit(rows, again):
+        return energy(robot, again, None if rest is None else rest[redo[rows]])
+
+    lowest = _Lowest(sol, redo, stable, merit)
+    for start in DESCENT_STARTS:
+        left = lowest.left()
+        if left.numel():
+            lowest.offer(left, _inverse_descent(robot, sol, redo[left], problem, F_ref, cyl, config, resolve, start))
+    lowest.commit(sol)
 
 
 def _rows_of(blocks, rows: Tensor):
