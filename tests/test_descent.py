@@ -2,14 +2,15 @@
 
 import dataclasses
 
+import pytest
 import torch
 
 import torchcont as tc
 from torchcont.model import initial
 from torchcont.model import quaternion as quat
 from torchcont.model.obstacles import Cylinders
-from torchcont.solver import descent, fallbacks
-from torchcont.solver.api import _Forward
+from torchcont.solver import backends, descent, fallbacks
+from torchcont.solver.api import _Forward, _Inverse
 
 F64 = torch.float64
 E31 = [tc.Cylinder.preset("paper-e3.1")]
@@ -54,3 +55,79 @@ def test_descent_from_the_straight_rod_leaves_the_cylinder():
     energy = fallbacks._forward_energy(robot, done, f, None)
     assert float(energy[0]) < float(fallbacks._forward_energy(robot, public, f, None)[0]) + 0.01  # N·mm
     assert float((done.positions - public.positions).norm(dim=-1).max()) < 1.0  # mm
+
+
+# Held-out targets (ObstacleConfig() per sample, chunk_problems seed 991, B = 1024; rows 265 and 103)
+# that every stage before the inverse descent left failing (issue #24): a backbone whose free shape
+# lies deep in a finite cylinder (STALLED), and a saddle among three (UNSTABLE).
+HELD_OUT = {
+    "stalled": (
+        [92.6082348250422, -353.1274362415918, -401.75252916553956],
+        [((56.964371990281066, -187.22818509693712, -552.2933435686),
+          (-0.9377068081314913, -0.3370218064752731, 0.0843933880348098), 74.68096019353649, 2 * 124.16473057103228)],
+    ),
+    "unstable": (
+        [421.05015017331624, -563.9323251999069, -451.5330503444401],
+        [((174.0341246051881, -170.77076375427689, -478.6436075309397),
+          (-0.8814574971244693, -0.24116101251207878, -0.4060468529704611), 57.6114057407177, 2 * 105.45864125374634),
+         ((52.57663058320375, -234.10274801273226, -468.7659320174542),
+          (-0.21493671488649482, 0.7468178054691701, -0.6293372498335169), 71.7410133417199, 2 * 141.4420797102089),
+         ((246.5904490552374, -193.47466298369682, -407.846986550485),
+          (-0.9759901239227965, -0.21181712398687763, -0.05076203296846954), 60.07966867017789, 344.92398787632294)],
+    ),
+}  # fmt: skip
+
+
+def _held_out(name):
+    target, cyls = HELD_OUT[name]
+    return torch.tensor([target], dtype=F64), [tc.Cylinder(p, d, r, length) for p, d, r, length in cyls]
+
+
+@pytest.mark.parametrize("name", sorted(HELD_OUT))
+def test_inverse_descent_converts_a_failed_held_out_target(name, monkeypatch):
+    robot = tc.Robot.paper()
+    target, cyls = _held_out(name)
+    monkeypatch.setattr(fallbacks, "DESCENT_STARTS", ())  # the solve without the inverse descent
+    before = tc.solve(robot, target, obstacles=cyls)
+    assert before.status.item() == (tc.Status.STALLED if name == "stalled" else tc.Status.UNSTABLE)
+    monkeypatch.undo()
+    sol = tc.solve(robot, target, obstacles=cyls)
+    assert sol.status.item() == tc.Status.CONVERGED
+    assert float(sol.tip_error) < 1e-6 and float(sol.penetration) <= 0.01  # mm
+    assert bool(sol.contacts.any()) and float(sol.contact_multipliers.min()) >= 0.0
+    # stable: the restricted Hessian test on the returned answer
+    case = _Inverse.build(robot, target, 20, cyls, "kkt", None)
+    ok, _ = fallbacks.stability_of(case.problem, sol, case.F_ref, case.cyl, tc.LMConfig(), torch.tensor([0]),
+                                   backends.select("auto", target.device, F64, "kkt", 20), blocks=False)  # fmt: skip
+    assert bool(ok.all())
+
+
+def test_inverse_descent_goes_downhill_from_a_saddle_and_holds_the_tip():
+    # issue #23's case 1: without the stability step the solve returns an S-shaped saddle round the
+    # cylinder (no contact, 338 N·mm); the stable answer wraps the cylinder at 54 N·mm
+    robot = tc.Robot(young_modulus=6200.0, shear_modulus=2400.0, weight_per_length=0.0)
+    target = torch.tensor([[450.0, 0, -560.0]], dtype=F64)
+    cyls = [tc.Cylinder((120.0, 0, -500.0), (0, 1, 0), 80.0)]
+    saddle = tc.solve(robot, target, obstacles=cyls, _stabilise=False)
+    assert saddle.status.item() == tc.Status.CONVERGED and not bool(saddle.contacts.any())
+    case = _Inverse.build(robot, target, 20, cyls, "kkt", None)
+    mu = -saddle.tip_force / case.F_ref[:, None]
+    fwd = dataclasses.replace(case.problem, formulation="forward", tip_force=-mu, tip_moment=None)
+    pi0 = descent._merit(fwd, case.cyl, saddle.quaternions, 1e2, 1e2)
+    q = saddle.quaternions.clone()
+    pi = descent._minimise(fwd, q, case.cyl, 1e2, 1e2, descent.STAGE_TOL)
+    assert float(pi) < float(pi0) - 0.1  # a stage goes downhill, off the saddle
+    found = descent.inverse_descent(case.problem, saddle.quaternions, case.cyl, mu)
+    assert float(found.tip_miss) * robot.length < 0.05  # mm
+    assert float(found.penetration) * robot.length < 0.5  # mm: ≈ force/κ at κ = 10⁵ (the exact solve ends it)
+    shape = dataclasses.replace(saddle, quaternions=found.quaternions)
+    e_saddle, e_found = (float(fallbacks.energy(robot, s)) for s in (saddle, shape))
+    assert e_found < e_saddle - 100.0  # N·mm: the wrap (≈ 54) against the saddle (≈ 338)
+
+
+def test_inverse_descent_needs_an_inverse_problem():
+    robot = tc.Robot.paper()
+    fw = _Forward.build(robot, torch.tensor([[0.1, 0.0, 0.1]], dtype=F64), None, None, 20, E31, None)
+    with pytest.raises(ValueError, match="inverse"):
+        descent.inverse_descent(fw.problem, initial.straight(robot, 1, 20, F64, torch.device("cpu")), fw.cyl,
+                                torch.zeros(1, 3, dtype=F64))  # fmt: skip

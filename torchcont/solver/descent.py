@@ -25,6 +25,7 @@ Dense (3n × 3n per sample): meant for the few samples whose contact answer is a
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import torch
 from torch import Tensor
@@ -229,6 +230,26 @@ def _minimise(problem: RodProblem, q: Tensor, cyl: Cylinders, kappa: float, k_ti
     return pi
 
 
+def _one_thread(fn):
+    """Run ``fn`` on one CPU thread: its tensors are a few samples of 3n numbers, where torch's
+    intra-op threads only wait on each other (measured on the shared 2-core box, B = 1: 6.0× the CPU
+    time of one thread, 18.4 s against 3.1 s for a held-out target's inverse descent)."""
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        threads = torch.get_num_threads()
+        if threads == 1:
+            return fn(*args, **kwargs)
+        torch.set_num_threads(1)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.set_num_threads(threads)
+
+    return run
+
+
+@_one_thread
 def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
     """Minimise Π from the shapes ``q`` (B, n+1, 4) for each κ of :data:`KAPPAS` in turn.
 
@@ -258,6 +279,7 @@ TIP_ROUNDS = 4
 TIP_TOL = 1e-5  # L: the tip's miss where the augmented Lagrangian stops (the exact solve finishes it)
 
 
+@_one_thread
 def inverse_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, multiplier: Tensor) -> Descent:
     """Minimise the energy with the tip held at the target and the obstacles as a penalty.
 
