@@ -367,9 +367,15 @@ def test_stalled_contact_solve_is_recovered_along_the_target_ray(backend):
     assert int(sol.iterations) > int(alone.iterations)
     assert bool(sol.contacts.any())
     # That answer fails the stability test (restricted eigenvalue −0.033 of the largest; the
-    # reference rod started there descends 33 mm to 24 N·mm less) and no re-solve finds a stable
-    # one: the public answer is UNSTABLE, not CONVERGED (issue #23).
-    assert tc.solve(robot, target, obstacles=cyls).status.item() == tc.Status.UNSTABLE
+    # reference rod started there descends 33 mm to 24 N·mm less). The pushes and the finer mesh
+    # return to saddles (UNSTABLE, issue #23); the inverse energy descent in contact finds a stable
+    # answer of lower energy (issue #24)
+    from torchcont.solver import fallbacks
+
+    public = tc.solve(robot, target, obstacles=cyls, backend=backend)
+    assert public.status.item() == tc.Status.CONVERGED
+    assert float(public.tip_error) < 1e-6 and float(public.penetration) <= PEN + 1e-9
+    assert float(fallbacks.energy(robot, public)) < float(fallbacks.energy(robot, sol))
 
 
 def _stationarity(robot, sol):

@@ -728,6 +728,7 @@ def test_unstable_contact_answer_is_not_resolved_from_the_start_it_came_from(mon
         return solve(*args, **kwargs)
 
     monkeypatch.setattr(api, "solve", spy)
+    monkeypatch.setattr(fallbacks, "DESCENT_STARTS", ())  # the inverse descent would find a stable answer
     sol = solve(robot, target, obstacles=cyls)
     assert sol.status.item() == tc.Status.UNSTABLE
     assert initial.is_heavy(robot) and starts and "catenary" not in starts
