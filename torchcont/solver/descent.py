@@ -1,4 +1,5 @@
-"""Energy descent in contact for the forward model with conservative loads (issue #23).
+"""Energy descent in contact: the forward model with conservative loads (issue #23), and the
+inverse model with the tip held at its target (issue #24, :func:`inverse_descent`).
 
 The contact loop (:mod:`.contact`, :mod:`.active_set`) solves the equilibrium equations in
 contact by least squares, so nothing in it goes downhill: from a start near a saddle it may
@@ -19,7 +20,14 @@ accepts only steps that decrease it. Every step goes down, so the answer is a lo
 put on the contact loop's candidates, are the start of the exact contact solve (the caller's
 entry point, warm in contact).
 
-Dense (3n × 3n per sample): meant for the few samples whose contact answer is a saddle.
+The inverse descent minimises the same Π (elastic + weight, no tip load) with the tip held by an
+augmented Lagrangian, μ·(r_tip − target) + ½k‖r_tip − target‖², μ updated between stages: the
+contact loop solves the KKT equations, so from near a saddle it returns to it, and a backbone
+whose free shape lies deep in a cylinder is pulled apart by the exact normals rather than rolled
+round; the penalty with a growing κ rolls it round.
+
+Dense (3n × 3n per sample), on one CPU thread: meant for the few samples whose contact answer is
+a saddle or fails.
 """
 
 from __future__ import annotations

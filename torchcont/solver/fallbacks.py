@@ -14,7 +14,8 @@ same backend.
 * :func:`contact_descent` (inverse contact solves that still fail): the energy descent in contact
   with the tip held, finished by the contact loop.
 * :func:`stabilise_inverse` (every converged inverse answer): the stability test of
-  :mod:`.stability`; an unstable answer is solved again from other starts, or is UNSTABLE.
+  :mod:`.stability`; an unstable answer is solved again from other starts (with obstacles also
+  the inverse energy descent in contact), or is UNSTABLE.
 * :func:`stabilise_forward` (every converged forward contact answer): the same test; a saddle is
   replaced by the lowest-energy stable answer of its re-solves (pushes, load continuation, the
   finer mesh, the energy descent in contact), or is UNSTABLE.
@@ -514,8 +515,10 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
     from the hanging-chain start (a heavy robot's straight start often ends on a folded
     equilibrium); then pushed along the eigenvector of its most negative restricted eigenvalue,
     both ways, by ``PUSH_STEPS`` (largest element rotation), warm (tip force and contacts kept),
-    for the samples still without one; then from the answer on a mesh twice as fine
-    (:func:`_from_finer_mesh`). Where none is found (or ``config.continuation`` is 0: no
+    for the samples still without one; with obstacles, then the energy descent in contact with the
+    tip held (:func:`_inverse_descent`, from the answer, then from the straight rod: the pushes
+    return to the saddle, the descent goes downhill off it); then from the answer on a mesh twice
+    as fine (:func:`_from_finer_mesh`). Where none is found (or ``config.continuation`` is 0: no
     re-solves) the sample is Status.UNSTABLE, never CONVERGED. ``known`` (B,) bool: the rows
     that the LM loop already showed stable on its last Jacobian (:attr:`LMResult.stable`).
     ``catenary_tried``: the solve started from the hanging chain already (the default start of a
