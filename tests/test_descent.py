@@ -131,3 +131,17 @@ def test_inverse_descent_needs_an_inverse_problem():
     with pytest.raises(ValueError, match="inverse"):
         descent.inverse_descent(fw.problem, initial.straight(robot, 1, 20, F64, torch.device("cpu")), fw.cyl,
                                 torch.zeros(1, 3, dtype=F64))  # fmt: skip
+
+
+def test_contact_descent_keeps_only_stable_answers(monkeypatch):
+    # every answer "unstable": the descent's converged contact answers must not turn the STALLED
+    # held-out target CONVERGED (the fallback offers them to the stability test, not the status)
+    robot = tc.Robot.paper()
+    target, cyls = _held_out("stalled")
+
+    def unstable(problem, sol, F_ref, cyl, config, idx, backend, blocks=True):
+        return torch.zeros(idx.numel(), dtype=torch.bool), None
+
+    monkeypatch.setattr(fallbacks, "stability_of", unstable)
+    sol = tc.solve(robot, target, obstacles=cyls, config=tc.LMConfig())
+    assert sol.status.item() == tc.Status.STALLED
