@@ -11,7 +11,7 @@ from numba import njit, prange
 import torchcont as tc
 from torchcont.compiled import bridge
 from torchcont.compiled.assembly import displacements
-from torchcont.compiled.geometry import closest_t, signed_distance_point
+from torchcont.compiled.geometry import signed_distance_point
 from torchcont.compiled.steps import (
     bordered_scratch,
     bordered_step,
@@ -75,23 +75,6 @@ def step_batch(Jd, Ju, Jt, Fn, Ft, lam, dx, dy, failed):
 
 
 @njit(parallel=True, cache=True)
-def closest_batch(point, direction, radius, half, rounding, a, b, iterations, cutoff, use_cutoff, t_out):
-    """obstacles.closest_on_segments for every (sample, cylinder, segment), same steps."""
-    B, K = radius.shape
-    N = a.shape[1]
-    for bk in prange(B * K):
-        bb = bk // K
-        k = bk % K
-        va = np.empty(3)
-        ab = np.empty(3)
-        for j in range(N):
-            t_out[bb, k, j] = closest_t(
-                point[bb, k], direction[bb, k], radius[bb, k], half[bb, k], rounding[bb, k], a[bb, j], b[bb, j],
-                iterations, cutoff, use_cutoff, va, ab,
-            )  # fmt: skip
-
-
-@njit(parallel=True, cache=True)
 def signed_distance_batch(point, direction, radius, half, rounding, mask, x, phi, normal):
     """obstacles.signed_distance for every (sample, cylinder, point), same formulas."""
     B, K = radius.shape
@@ -144,18 +127,6 @@ def compiled_signed_distance(cyl, x):
     )  # fmt: skip
     bridge.run(signed_distance_batch, *args, phi, normal)
     return torch.from_numpy(phi), torch.from_numpy(normal)
-
-
-def compiled_closest_on_segments(cyl, a, b, iterations, cutoff):
-    B, K, N = cyl.radius.shape[0], cyl.count, a.shape[1]
-    t = np.empty((B, K, N))
-    ar = bridge._array
-    args = (
-        ar(cyl.point, B, K, 3), ar(cyl.direction, B, K, 3), ar(cyl.radius, B, K), ar(cyl.half_length, B, K),
-        ar(cyl.rounding, B, K), ar(a, B, N, 3), ar(b, B, N, 3),
-    )  # fmt: skip
-    bridge.run(closest_batch, *args, int(iterations), 0.0 if cutoff is None else float(cutoff), cutoff is not None, t)
-    return torch.from_numpy(t)
 
 
 def compiled_element_displacements(q, element_length):
@@ -442,7 +413,7 @@ def test_closest_points_equal_the_torch_search(cutoff, rounded):
     cyl, a, b = _random_cylinders(64, 3, seed=1)
     if rounded:
         cyl = cyl.scaled(torch.zeros(3, dtype=torch.float64), 1.0, 0.02)
-    t = compiled_closest_on_segments(cyl, a, b, 30, cutoff)
+    t = bridge.closest_on_segments(cyl, a, b, 30, cutoff)
     t0 = closest_on_segments(cyl, a, b, 30, cutoff)
     # the same 30 golden-section and Newton steps; a comparison of two nearly equal φ may go the
     # other way, which moves t by at most the last bracket (0.618³⁰ ≈ 5e-7)

@@ -8,7 +8,7 @@ import torch
 import torchcont as tc
 from torchcont.model import initial
 from torchcont.model import quaternion as quat
-from torchcont.model.obstacles import Cylinders
+from torchcont.model.obstacles import Cylinders, closest_on_segments
 from torchcont.solver import backends, descent, fallbacks
 from torchcont.solver.api import _Forward, _Inverse
 
@@ -29,7 +29,8 @@ def test_penalty_is_continuous_where_a_segment_point_leaves_its_end_node():
     # segment points only away from their ends) then count node 1's depth twice: Π jumped by ½κ·φ²
     cyl = Cylinders.from_obstacles([tc.Cylinder((-0.05, 0.0, -0.5), (0.0, 1.0, 0.0), 0.1)], batch=1)
     kappa = 1e3
-    pi = torch.tensor([float(descent._penalty(cyl, _kinked(e), 2, kappa)[0]) for e in torch.arange(-40, 41) * 5e-4])
+    angles = torch.arange(-40, 41) * 5e-4
+    pi = torch.tensor([float(descent._penalty(cyl, _kinked(e), 2, kappa, closest_on_segments)[0]) for e in angles])
     assert float(pi.min()) > 1.0  # in contact all along
     assert float(pi.diff().abs().max()) < 1e-3  # the jump was 1.25
 
@@ -113,9 +114,9 @@ def test_inverse_descent_goes_downhill_from_a_saddle_and_holds_the_tip():
     case = _Inverse.build(robot, target, 20, cyls, "kkt", None)
     mu = -saddle.tip_force / case.F_ref[:, None]
     fwd = dataclasses.replace(case.problem, formulation="forward", tip_force=-mu, tip_moment=None)
-    pi0 = descent._merit(fwd, case.cyl, saddle.quaternions, 1e2, 1e2)
+    pi0 = descent._merit(fwd, case.cyl, saddle.quaternions, 1e2, 1e2, closest_on_segments)
     q = saddle.quaternions.clone()
-    pi = descent._minimise(fwd, q, case.cyl, 1e2, 1e2, descent.STAGE_TOL)
+    pi = descent._minimise(fwd, q, case.cyl, 1e2, 1e2, descent.STAGE_TOL, closest_on_segments)
     assert float(pi) < float(pi0) - 0.1  # a stage goes downhill, off the saddle
     found = descent.inverse_descent(case.problem, saddle.quaternions, case.cyl, mu)
     assert float(found.tip_miss) * robot.length < 0.05  # mm

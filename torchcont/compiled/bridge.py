@@ -32,6 +32,7 @@ from .active_set import finish_batch
 from .adjoint import symmetric_solve_batch
 from .assembly import evaluate_batch, positions_batch
 from .contact import contact_batch
+from .geometry import closest_batch
 from .lm import solve_batch
 from .stability import stability_batch
 from .steps import positive_definite_batch, restricted_pd_batch
@@ -240,6 +241,18 @@ def _contact_result(start: LMResult, q, ytip, out, node_forces, lam) -> ContactR
     contacts = (nf.norm(dim=-1) > 0).permute(0, 2, 1)
     penetration, outer = torch.from_numpy(out[:, 4]).to(dt), torch.from_numpy(out[:, 3]).long()
     return ContactResult(result, nf.sum(1), contacts, penetration, outer, torch.from_numpy(lam).to(dt))
+
+
+def closest_on_segments(
+    cyl: Cylinders, a: Tensor, b: Tensor, iterations: int = GOLDEN_STEPS, cutoff: float | None = None
+) -> Tensor:
+    """:func:`torchcont.model.obstacles.closest_on_segments` (CPU, float64) by one kernel: t (B, K, N)."""
+    B, N, K = a.shape[0], a.shape[1], cyl.count
+    out = np.zeros((B, K, N))
+    run(closest_batch, _array(cyl.point, B, K, 3), _array(cyl.direction, B, K, 3), _array(cyl.radius, B, K),
+        _array(cyl.half_length, B, K), _array(cyl.rounding, B, K), _array(a, B, N, 3), _array(b, B, N, 3),
+        int(iterations), 0.0 if cutoff is None else float(cutoff), cutoff is not None, out)  # fmt: skip
+    return torch.from_numpy(out).to(a.dtype)
 
 
 def solve_contact(

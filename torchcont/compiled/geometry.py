@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from ..model.obstacles import NEWTON_H, NEWTON_STEPS
 from .jit import JIT
@@ -88,6 +88,19 @@ def closest_t(P, A, R, H, Q, a, b, iterations, cutoff, use_cutoff, va, ab):
             break
         tb, g_best, f_best = tn, g_new, f_new
     return tb
+
+
+@njit(parallel=True, **JIT)
+def closest_batch(P, A, R, H, Q, a, b, iterations, cutoff, use_cutoff, out):
+    """:func:`closest_t` of every sample's segments a[s] → b[s] (B, N, 3) and cylinders (B, K, ...)
+    into out (B, K, N): obstacles.closest_on_segments as one kernel."""
+    B, K, N = out.shape
+    for bk in prange(B * K):
+        s, k = bk // K, bk % K
+        va, ab = np.empty(3), np.empty(3)
+        for j in range(N):
+            out[s, k, j] = closest_t(P[s, k], A[s, k], R[s, k], H[s, k], Q[s, k], a[s, j], b[s, j], iterations,
+                                     cutoff, use_cutoff, va, ab)  # fmt: skip
 
 
 @njit(**JIT)

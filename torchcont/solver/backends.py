@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from ..compiled import bridge
-from ..model import rod
+from ..model import obstacles, rod
 from . import active_set, banded, contact, lm
 from .residuals import RodProblem, State
 
@@ -31,6 +31,8 @@ class Backend:
             (implicit gradients, :mod:`torchcont.solver.implicit`).
         adjoint: (J, g (B, N)) → (λ (B, N) with Jᵀλ = g, ok (B,) bool) for a J from ``jacobian``;
             λ = 0 where ok is False (a singular J).
+        closest_on_segments: as :func:`torchcont.model.obstacles.closest_on_segments` (the energy
+            descents' penalty, :mod:`torchcont.solver.descent`).
     """
 
     name: str
@@ -40,6 +42,7 @@ class Backend:
     positions: Callable[[Tensor, float, Tensor], Tensor]
     jacobian: Callable[[RodProblem, State], banded.BandedJacobian]
     adjoint: Callable[[banded.BandedJacobian, Tensor], tuple[Tensor, Tensor]]
+    closest_on_segments: Callable[..., Tensor]
 
 
 def _positive_definite(problem: RodProblem, state: State) -> Tensor:
@@ -77,11 +80,11 @@ def _contact(table2: Callable[..., contact.ContactResult], finish: Callable[...,
 
 TORCH = Backend(
     "torch", lm.levenberg_marquardt, _contact(contact.solve_contact, active_set.finish), _positive_definite,
-    rod.positions, _torch_jacobian, dense_adjoint,
+    rod.positions, _torch_jacobian, dense_adjoint, obstacles.closest_on_segments,
 )  # fmt: skip
 COMPILED = Backend(
     "compiled", bridge.levenberg_marquardt, _contact(bridge.solve_contact, bridge.finish_contact),
-    bridge.positive_definite, bridge.positions, bridge.jacobian, _compiled_adjoint,
+    bridge.positive_definite, bridge.positions, bridge.jacobian, _compiled_adjoint, bridge.closest_on_segments,
 )  # fmt: skip
 
 

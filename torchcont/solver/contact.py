@@ -106,13 +106,16 @@ def _candidates(cyl: Cylinders, pos: Tensor, cutoff: float | None = None) -> tup
     return phi, normal, e, tt
 
 
-def segment_points(cyl: Cylinders, pos: Tensor, cutoff: float | None = None) -> tuple[Tensor, Tensor, Tensor]:
+def segment_points(
+    cyl: Cylinders, pos: Tensor, cutoff: float | None = None, closest=closest_on_segments
+) -> tuple[Tensor, Tensor, Tensor]:
     """Each segment's point of least φ, its ends included: t (B, K, n) ∈ [0, 1] (see
     :func:`closest_on_segments`, ``cutoff`` as there), φ (B, K, n) and the outward normal
-    (B, K, n, 3) there, for the node positions pos (B, n+1, 3) relative to the base."""
+    (B, K, n, 3) there, for the node positions pos (B, n+1, 3) relative to the base; ``closest``:
+    the backend's :func:`closest_on_segments`."""
     B, n1, _ = pos.shape
     a, b = pos[:, :-1], pos[:, 1:]
-    t = closest_on_segments(cyl, a, b, cutoff=cutoff)  # (B, K, n)
+    t = closest(cyl, a, b, cutoff=cutoff)  # (B, K, n)
     x = a[:, None] + t[..., None] * (b - a)[:, None]  # (B, K, n, 3)
     # φ of each cylinder at its own segment points: the (B·K) cylinders as a batch of one each
     K = cyl.count

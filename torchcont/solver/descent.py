@@ -34,15 +34,18 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
 
-from ..model.obstacles import Cylinders
+from ..model.obstacles import Cylinders, closest_on_segments
 from ..model.rod import TangentTerms, element_displacements
 from . import banded
 from .contact import SEGMENT_END, _weights, segment_points
 from .residuals import RodProblem, State
+
+Closest = Callable[..., Tensor]  # (cyl, a, b, cutoff=) → t (B, K, N), as obstacles.closest_on_segments
 
 KAPPAS = (1e2, 1e3, 1e4, 1e5)  # penalty stiffness per stage, F_ref/L (penetration ≈ force/κ)
 STAGE_ITERATIONS = 200  # Newton steps per stage at most (rolling round a cylinder takes ~80 at κ = 10²)
@@ -76,7 +79,9 @@ class Descent:
     tip_miss: Tensor | None = None
 
 
-def _penalty(cyl: Cylinders, q: Tensor, n: int, kappa: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _penalty(
+    cyl: Cylinders, q: Tensor, n: int, kappa: float, closest: Closest
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """(penalty energy (B,), forces p = κ·max(0, −φ) (B, K, n), and per segment s (C = K·n)
     the weights W (B, C, n) of r_s = Σ_e W[s, e]·d_e and the outward normals (B, C, 3), and the
     points' t (B, K, n)).
@@ -90,7 +95,7 @@ def _penalty(cyl: Cylinders, q: Tensor, n: int, kappa: float) -> tuple[Tensor, T
     the resulting ripple of a sliding contact's penalty vanishes as κ grows."""
     d = element_displacements(q, 1.0 / n)
     pos = torch.cat((torch.zeros_like(d[:, :1]), torch.cumsum(d, 1)), 1)
-    t, phi, normal = segment_points(cyl, pos)
+    t, phi, normal = segment_points(cyl, pos, cutoff=0.0, closest=closest)  # a segment clear of a cylinder adds nothing
     depth = torch.where(torch.isfinite(phi), (-phi).clamp_min(0.0), torch.zeros_like(phi))
     e = torch.arange(n, device=q.device)
     W = _weights(e.repeat(phi.shape[1]), t.flatten(1), n)
@@ -143,20 +148,22 @@ def _tip_terms(problem: RodProblem, q: Tensor, k_tip: float) -> tuple[Tensor, Te
     return 0.5 * k_tip * (miss * miss).sum(1), miss
 
 
-def _merit(problem: RodProblem, cyl: Cylinders, q: Tensor, kappa: float, k_tip: float = 0.0) -> Tensor:
+def _merit(problem: RodProblem, cyl: Cylinders, q: Tensor, kappa: float, k_tip: float, closest: Closest) -> Tensor:
     B = q.shape[0]
     e = problem.energy(State(q, q.new_zeros(B, 0)))
-    return e + _penalty(cyl, q, problem.n, kappa)[0] + _tip_terms(problem, q, k_tip)[0]
+    return e + _penalty(cyl, q, problem.n, kappa, closest)[0] + _tip_terms(problem, q, k_tip)[0]
 
 
-def _minimise(problem: RodProblem, q: Tensor, cyl: Cylinders, kappa: float, k_tip: float, tol: float) -> Tensor:
+def _minimise(
+    problem: RodProblem, q: Tensor, cyl: Cylinders, kappa: float, k_tip: float, tol: float, closest: Closest
+) -> Tensor:
     """One stage: minimise Π (+ the tip term ½k_tip‖r_tip − target‖², the tip force −μ of the
     augmented Lagrangian in ``problem.tip_force``) from ``q`` (B, n+1, 4), in place; (B,) its Π."""
     n, B = problem.n, q.shape[0]
     zero_y = q.new_zeros(B, 0)
     ladder = 0.5 ** torch.arange(3 * LENGTHS, dtype=q.dtype, device=q.device)
     rounds = ladder.split(LENGTHS)
-    pi = _merit(problem, cyl, q, kappa, k_tip)
+    pi = _merit(problem, cyl, q, kappa, k_tip, closest)
     active = torch.ones(B, dtype=torch.bool, device=q.device)
     history = pi.new_full((B, STALL_WINDOW), float("inf"))  # Π of the last steps, a ring
     for it in range(STAGE_ITERATIONS):
@@ -165,7 +172,7 @@ def _minimise(problem: RodProblem, q: Tensor, cyl: Cylinders, kappa: float, k_ti
             break
         sub, qs, cyl_r = problem.index(rows), q[rows], cyl.index(rows)
         st = State(qs, zero_y[rows])
-        _, p, W, N, _ = _penalty(cyl_r, qs, n, kappa)
+        _, p, W, N, _ = _penalty(cyl_r, qs, n, kappa, closest)
         _, miss = _tip_terms(sub, qs, k_tip)
         # the penalty forces (and the tip term's k·(r_tip − target)) as dead loads on the rod: its
         # gradient and Hessian then hold them
@@ -219,7 +226,7 @@ def _minimise(problem: RodProblem, q: Tensor, cyl: Cylinders, kappa: float, k_ti
             rep = ti.repeat_interleave(M)
             s = lengths.repeat(ti.numel())
             trial = sub.index(rep).retract(st.index(rep), d[rep].reshape(-1, n, 3), zero_y[rows][rep], s).q
-            pt = _merit(sub.index(rep), cyl_r.index(rep), trial, kappa, k_tip)
+            pt = _merit(sub.index(rep), cyl_r.index(rep), trial, kappa, k_tip, closest)
             model = ARMIJO * (s * slope[rep] + 0.5 * s * s * curv[rep])
             good = (torch.isfinite(pt) & (pt <= p0[rep] + model) & (pt < p0[rep])).reshape(-1, M)
             hit = good.any(1)
@@ -258,24 +265,27 @@ def _one_thread(fn):
 
 
 @_one_thread
-def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> Descent:
+def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, closest: Closest = closest_on_segments) -> Descent:
     """Minimise Π from the shapes ``q`` (B, n+1, 4) for each κ of :data:`KAPPAS` in turn.
 
     Args:
         problem: B conservative forward problems without contact slots (non-dimensional).
         q: the starts; q_0 is the base and stays.
         cyl: the obstacles of each sample, relative to the base, in L, inflated.
+        closest: the backend's :func:`~torchcont.model.obstacles.closest_on_segments`.
     """
     if not problem.conservative:
         raise ValueError("penalty_descent needs a conservative forward problem without contact slots")
     q = q.clone()
     for k, kappa in enumerate(KAPPAS):
-        pi = _minimise(problem, q, cyl, kappa, 0.0, GRADIENT_TOL if k == len(KAPPAS) - 1 else STAGE_TOL)
-    return _descent_of(q, cyl, problem.n, pi, None, None)
+        pi = _minimise(problem, q, cyl, kappa, 0.0, GRADIENT_TOL if k == len(KAPPAS) - 1 else STAGE_TOL, closest)
+    return _descent_of(q, cyl, problem.n, pi, None, None, closest)
 
 
-def _descent_of(q: Tensor, cyl: Cylinders, n: int, pi: Tensor, y: Tensor | None, miss: Tensor | None) -> Descent:
-    _, p, _, _, t = _penalty(cyl, q, n, KAPPAS[-1])
+def _descent_of(
+    q: Tensor, cyl: Cylinders, n: int, pi: Tensor, y: Tensor | None, miss: Tensor | None, closest: Closest
+) -> Descent:
+    _, p, _, _, t = _penalty(cyl, q, n, KAPPAS[-1], closest)
     return Descent(q, _candidate_forces(p, t), p.amax((1, 2)) / KAPPAS[-1], pi, y, miss)
 
 
@@ -288,7 +298,9 @@ TIP_TOL = 1e-5  # L: the tip's miss where the augmented Lagrangian stops (the ex
 
 
 @_one_thread
-def inverse_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, multiplier: Tensor) -> Descent:
+def inverse_descent(
+    problem: RodProblem, q: Tensor, cyl: Cylinders, multiplier: Tensor, closest: Closest = closest_on_segments
+) -> Descent:
     """Minimise the energy with the tip held at the target and the obstacles as a penalty.
 
     The inverse problem's energy (elastic + weight) with the tip constraint r_tip = target as an
@@ -302,6 +314,7 @@ def inverse_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, multiplier: 
         q: (B, n+1, 4) the starts; q_0 is the base and stays.
         cyl: the obstacles of each sample, relative to the base, in L, inflated.
         multiplier: (B, 3) the start's tip multiplier μ (the tip force is −μ), units of F_ref.
+        closest: the backend's :func:`~torchcont.model.obstacles.closest_on_segments`.
 
     Returns:
         :class:`Descent` with ``tip_multiplier`` (B, 3) μ and ``tip_miss`` (B,) ‖r_tip − target‖, L.
@@ -313,9 +326,9 @@ def inverse_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, multiplier: 
     stages = list(INVERSE_STAGES) + [INVERSE_STAGES[-1]] * (TIP_ROUNDS - 1)
     for k, (kappa, k_tip) in enumerate(stages):
         last = k >= len(INVERSE_STAGES) - 1
-        pi = _minimise(fwd, q, cyl, kappa, k_tip, GRADIENT_TOL if last else STAGE_TOL)
+        pi = _minimise(fwd, q, cyl, kappa, k_tip, GRADIENT_TOL if last else STAGE_TOL, closest)
         miss = fwd.tip_position(q) - fwd.target
         fwd.tip_force = fwd.tip_force - k_tip * miss  # μ ← μ + k·(r_tip − target)
         if last and bool((miss.norm(dim=1) <= TIP_TOL).all()):
             break
-    return _descent_of(q, cyl, problem.n, pi, -fwd.tip_force, miss.norm(dim=1))
+    return _descent_of(q, cyl, problem.n, pi, -fwd.tip_force, miss.norm(dim=1), closest)

@@ -486,20 +486,21 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
         for start in ("answer", "straight"):  # energy descent in contact, for the rows still without one
             left = lowest.left()
             if left.numel():
-                lowest.offer(left, _descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve, start))
+                again = _descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve, start, backend)
+                lowest.offer(left, again)
         lowest.commit(sol)
         found = lowest.found
     sol.status[bad[~found]] = int(Status.UNSTABLE)
 
 
 def _descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor, cyl, config: LMConfig, resolve: Resolve,
-             start: str) -> Solution:  # fmt: skip
+             start: str, backend: Backend) -> Solution:  # fmt: skip
     """The forward contact answers of rows ``rows`` by :func:`descent.penalty_descent` from their
     (saddle) answer (``start`` "answer") or the straight rod ("straight"), finished by the contact
     loop warm from the descent's shape and penalty forces."""
     q = sol.quaternions
     q0 = q[rows] if start == "answer" else initial.straight(robot, rows.numel(), problem.n, q.dtype, q.device)
-    found = descent.penalty_descent(problem.index(rows), q0, cyl.index(rows))
+    found = descent.penalty_descent(problem.index(rows), q0, cyl.index(rows), backend.closest_on_segments)
     lam = found.forces * F_ref[rows, None, None]
     init = dataclasses.replace(sol.index(rows), quaternions=found.quaternions, contact_multipliers=lam)
     warm = dataclasses.replace(config, contact=dataclasses.replace(config.contact, cold_restart=False))
@@ -572,7 +573,7 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
                 left = lowest.left()
                 if left.numel():
                     lowest.offer(left, _inverse_descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve,
-                                                        start))  # fmt: skip
+                                                        start, backend))  # fmt: skip
         left = lowest.left()
         if left.numel():
             again, used = _from_finer_mesh(bad[left], problem.n, config, resolve, has_obstacles)
@@ -588,7 +589,7 @@ DESCENT_STARTS = ("answer", "straight")  # the inverse descent's starts, in turn
 
 
 def _inverse_descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor, cyl, config: LMConfig,
-                     resolve: Resolve, start: str) -> Solution:  # fmt: skip
+                     resolve: Resolve, start: str, backend: Backend) -> Solution:  # fmt: skip
     """The inverse contact answers of rows ``rows`` by :func:`descent.inverse_descent` (the tip held
     at the target) from their answer (``start`` "answer": its shape and tip force) or the straight
     rod ("straight", no tip force), finished by the contact loop warm from the descent's shape, tip
@@ -598,7 +599,7 @@ def _inverse_descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor,
         q0, mu = q[rows], -sol.tip_force[rows] / F_ref[rows, None]
     else:
         q0, mu = initial.straight(robot, B, problem.n, q.dtype, q.device), q.new_zeros(B, 3)
-    found = descent.inverse_descent(problem.index(rows), q0, cyl.index(rows), mu)
+    found = descent.inverse_descent(problem.index(rows), q0, cyl.index(rows), mu, backend.closest_on_segments)
     init = dataclasses.replace(sol.index(rows), quaternions=found.quaternions,
                                tip_force=-found.tip_multiplier * F_ref[rows, None],
                                contact_multipliers=found.forces * F_ref[rows, None, None])  # fmt: skip
@@ -633,7 +634,9 @@ def contact_descent(robot, sol: Solution, feasible: Tensor, problem, F_ref: Tens
     for start in DESCENT_STARTS:
         left = lowest.left()
         if left.numel():
-            lowest.offer(left, _inverse_descent(robot, sol, redo[left], problem, F_ref, cyl, config, resolve, start))
+            lowest.offer(
+                left, _inverse_descent(robot, sol, redo[left], problem, F_ref, cyl, config, resolve, start, backend)
+            )
     lowest.commit(sol)
 
 
