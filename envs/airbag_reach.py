@@ -50,7 +50,8 @@ def goal_bank(
         lengths = goal_lengths(robot, size, seed, max_bend)
         rest = airbags.rest_curvature(robot, lengths, n_elements)
         sol = tc.equilibrium(robot, rest_curvature=rest, n_elements=n_elements, init=forward_start(robot, rest))
-        straight_tip = torch.tensor(robot.base_position).double() - robot.length * torch.tensor(robot.gravity).double()
+        f64 = dict(dtype=torch.float64)
+        straight_tip = torch.tensor(robot.base_position, **f64) - robot.length * torch.tensor(robot.gravity, **f64)
         # (the straight start hangs along gravity for the default base orientation)
         far = (sol.tip - straight_tip).norm(dim=-1) >= 100.0
         keep = (sol.converged & far).nonzero().squeeze(1)

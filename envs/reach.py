@@ -31,7 +31,7 @@ def start_bank(robot: tc.Robot, n_elements: int, size: int = 128, seed: int = 12
     key = (robot_key(robot), n_elements, size, seed)
     if key not in _START_BANKS:
         gen = torch.Generator().manual_seed(seed)
-        P = workspace_points(gen, size, robot.length, 0.5, 0.9) + torch.tensor(robot.base_position).double()
+        P = workspace_points(gen, size, robot.length, 0.5, 0.9) + torch.tensor(robot.base_position, dtype=torch.float64)
         sol = tc.solve(robot, P, n_elements)
         keep = sol.converged.nonzero().squeeze(1)
         if keep.numel() == 0:

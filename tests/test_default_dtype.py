@@ -3,6 +3,7 @@ same datasets, env scenes and calibration poses as one that does not)."""
 
 import torch
 
+import torchcont as tc
 from envs._core import ObstacleSampling, sample_obstacles
 from torchcont.actuation.timing import TimingModel
 from torchcont.calibration import result, synthetic
@@ -59,3 +60,13 @@ def test_calibration_poses_are_independent_of_the_default_dtype():
     assert _under(torch.float32, truth) == _under(torch.float64, truth)
     for x, y in zip(_under(torch.float32, valve), _under(torch.float64, valve), strict=True):
         assert torch.equal(x, y)
+
+
+def test_measured_obstacles_keep_their_float64_values():
+    from torchcont.calibration.format import Measurements
+
+    cyl = tc.Cylinder((0.1, 0.0, -377.9), (0.0, 1.0, 0.3), 40.0)
+    m = Measurements(torch.full((1, 10, 3), 60.0, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64),
+                     torch.zeros(1, 3, dtype=torch.float64), obstacles=[[cyl]])  # fmt: skip
+    point = _under(torch.float32, m.cylinders).point
+    assert point[0, 0].tolist() == [0.1, 0.0, -377.9]

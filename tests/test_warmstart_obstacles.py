@@ -494,7 +494,7 @@ def test_shipped_scene_bank_starts_from_the_stored_neighbour(monkeypatch):
     path = ws.checkpoint_dir() / "warmstart_paper_n20_scene_three.pt"
     from torchcont.warmstart.bank import load_bank
 
-    bank = load_bank(path, ROBOT, ws.scene_key([e31, e32, third]))
+    bank = load_bank(path, ROBOT, ws.scene_key([e31, e32, third]), 20)
     touching = bank.multipliers.flatten(1).gt(0).any(1).nonzero()[:, 0]
     pick = touching[[0, 7, 300, 1000]]
     T = bank.targets[pick] + torch.tensor([1.0, -1.0, 0.5], dtype=torch.float64)
@@ -522,3 +522,28 @@ def test_shipped_scene_bank_starts_from_the_stored_neighbour(monkeypatch):
     q, f, lam = net.predict(T2[4:], [third, e31, e32])
     assert torch.equal(mixed.quaternions[4:], q) and torch.equal(mixed.contact_multipliers[4:], lam)
     assert torch.equal(mixed.quaternions[:4], start.quaternions) and torch.equal(mixed.tip_force[4:], f)
+
+
+def test_bank_lookup_in_blocks_and_unreadable_banks_are_one_line_errors(tmp_path, monkeypatch):
+    """The lookup runs in blocks of NEAREST_BLOCK rows (bounded scratch, the same answers); a bank file
+    that is damaged or of another mesh is a ValueError naming the file."""
+    from torchcont.warmstart import bank as bank_module
+
+    e31 = tc.Cylinder.preset("paper-e3.1")
+    path = ws.checkpoint_dir() / "warmstart_paper_n20_scene_e31.pt"
+    key = ws.scene_key([e31])
+    bank = bank_module.load_bank(path, ROBOT, key, 20)
+    g = torch.Generator().manual_seed(3)
+    T = bank.targets[torch.randint(len(bank.targets), (300,), generator=g)]
+    T = T + 30.0 * torch.randn(300, 3, generator=g, dtype=torch.float64)
+    whole = bank.nearest(T)
+    monkeypatch.setattr(bank_module, "NEAREST_BLOCK", 64)
+    blocks = bank.nearest(T)
+    assert torch.equal(whole[0], blocks[0]) and torch.equal(whole[1], blocks[1])
+    with pytest.raises(ValueError, match=r"\.pt\.bank is not a readable scene bank.*n = 10"):
+        bank_module.load_bank(path, ROBOT, key, 10)  # a bank of another mesh
+    ck = tmp_path / "scene.pt"
+    for damage in (b"", b"\x80\x04garbage" * 7, b"not a bank"):
+        (tmp_path / "scene.pt.bank").write_bytes(damage)
+        with pytest.raises(ValueError, match="scene.pt.bank is not a readable scene bank"):
+            bank_module.load_bank(ck, ROBOT, key, 20)

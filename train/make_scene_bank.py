@@ -4,7 +4,7 @@
         --checkpoint checkpoints/warmstart_paper_n20_scene_e31.pt
 
 Every converged sample of the dataset goes in (``<checkpoint>.bank``); the dataset must be of the checkpoint's
-scene (the same cylinders, ``torchcont dataset generate --scene``).
+scene (the same cylinders, ``torchcont dataset generate --scene``), robot and n_elements.
 """
 
 from __future__ import annotations
@@ -35,6 +35,11 @@ def main(argv=None) -> int:
     import torchcont as tc
 
     cylinders = [tc.Cylinder(tuple(c[:3]), tuple(c[3:6]), c[6], c[7]) for c in cyl]
+    for field in ("robot", "n_elements"):  # the checkpoint's robot and mesh, or the starts are another robot's
+        if ds.identity.get(field) != meta.get(field):
+            ours, theirs = ds.identity.get(field), meta.get(field)
+            print(f"make_scene_bank: the dataset's {field} is {ours}, the checkpoint's {theirs}", file=sys.stderr)
+            return 2
     if scene_key(cylinders) != key:
         print(f"make_scene_bank: the dataset's cylinders are scene {scene_key(cylinders)}, the checkpoint's {key}",
               file=sys.stderr)  # fmt: skip

@@ -159,7 +159,8 @@ class Measurements:
         mask = torch.zeros(M, K, dtype=torch.bool)
         for i, obs in enumerate(self.obstacles):
             for k, c in enumerate(obs):
-                point[i, k], direction[i, k] = torch.tensor(c.point), torch.tensor(c.direction)
+                point[i, k] = torch.tensor(c.point, dtype=torch.float64)
+                direction[i, k] = torch.tensor(c.direction, dtype=torch.float64)
                 radius[i, k] = c.radius
                 length[i, k] = math.inf if c.length is None else c.length
                 mask[i, k] = True

@@ -11,6 +11,7 @@ each pair's distance computed alone, so a sample's start does not depend on its 
 from __future__ import annotations
 
 import itertools
+import pickle
 from pathlib import Path
 
 import torch
@@ -19,6 +20,7 @@ from torch import Tensor
 from ..model.robot import Robot
 
 BANK_FORMAT = "torchcont-scene-bank"
+NEAREST_BLOCK = 4096  # targets per block of the lookup (its scratch is ~40 kB a target)
 BANK_RADIUS_MM = 80.0  # beyond it the network's start (the stored targets lie 20 mm apart, median; from 40–80 mm
 # the stored neighbour measured fewer iterations than the network)
 
@@ -50,6 +52,9 @@ class SceneBank:
     def nearest(self, targets: Tensor) -> tuple[Tensor, Tensor]:
         """Index (B,) of the nearest stored target and its distance (B,), mm (inf: none within the radius)."""
         P = targets.detach().to("cpu", torch.float64)
+        if len(P) > NEAREST_BLOCK:  # in blocks: the same answers (each row alone), bounded scratch
+            parts = [self.nearest(blk) for blk in P.split(NEAREST_BLOCK)]
+            return torch.cat([i for i, _ in parts]), torch.cat([d for _, d in parts])
         cell = ((P - self.lo.to(P)) / self.radius).floor().long()[:, None, :] + self.offsets  # (B, 27, 3)
         inside = ((cell >= 0) & (cell < self.shape)).all(-1)
         ids = self._linear(cell.clamp_min(0).minimum(self.shape - 1))
@@ -82,8 +87,9 @@ def save_bank(path: str | Path, targets: Tensor, quaternions: Tensor, tip_force:
     torch.save(blob, path)
 
 
-def load_bank(checkpoint: Path, robot: Robot, key: str) -> SceneBank | None:
-    """The bank beside ``checkpoint`` (``<checkpoint>.bank``) for the scene ``key``, or None if there is none.
+def load_bank(checkpoint: Path, robot: Robot, key: str, n_elements: int) -> SceneBank | None:
+    """The bank beside ``checkpoint`` (``<checkpoint>.bank``) for the scene ``key`` and ``n_elements``, or None
+    if there is none (the checkpoint's robot: :func:`train/make_scene_bank.py` checks the dataset's).
 
     Raises:
         ValueError: the file is not a bank of this scene (names the file).
@@ -101,9 +107,15 @@ def load_bank(checkpoint: Path, robot: Robot, key: str) -> SceneBank | None:
         base = q.new_tensor(robot.base_quaternion).expand(len(q), 1, 4)
         q = torch.cat((base, q), 1)
         q = q / q.norm(dim=-1, keepdim=True)
-        lam = torch.zeros(*blob["multiplier_shape"].tolist(), dtype=torch.float64)
+        T, f, rows = blob["targets"].to(torch.float64), blob["tip_force"].to(torch.float64), blob["rows"]
+        N, K = len(T), len(rows)
+        shape = tuple(blob["multiplier_shape"].tolist())
+        if q.shape != (N, n_elements + 1, 4) or f.shape != (N, 3) or shape != (N, K, 2 * n_elements):
+            raise ValueError(f"shapes {tuple(q.shape)}, {tuple(f.shape)}, {shape} for {N} samples, {K} cylinders "
+                             f"and n = {n_elements}")  # fmt: skip
+        lam = torch.zeros(shape, dtype=torch.float64)
         lam[tuple(blob["multiplier_index"].long().t())] = blob["multiplier_value"].to(torch.float64)
-        T = blob["targets"].to(torch.float64)
-        return SceneBank(T, q, blob["tip_force"].to(torch.float64), lam, blob["rows"], key)
-    except (OSError, RuntimeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        return SceneBank(T, q, f, lam, rows, key)
+    except (OSError, EOFError, pickle.UnpicklingError, RuntimeError, KeyError, IndexError, TypeError, ValueError,
+            AttributeError) as exc:  # fmt: skip
         raise ValueError(f"{path} is not a readable scene bank for this scene: {exc}") from exc

@@ -305,7 +305,7 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
         return solution_start(robot, q, f, None)
     path = getattr(net, "path", None)
     if path is not None and path not in _BANKS:
-        _BANKS[path] = load_bank(path, robot, str(scene))
+        _BANKS[path] = load_bank(path, robot, str(scene), n_elements)
     bank = _BANKS.get(path)
     if bank is None:
         return solution_start(robot, *net.predict(targets, cyl))
@@ -318,7 +318,10 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     rows, mask = canonical_rows(cyl)
     for j in range(count):  # the bank's cylinders in the order given
         if bool(mask[0, j]):
-            k = int((bank.rows == rows[0, j]).all(-1).nonzero()[0, 0])
+            match = (bank.rows == rows[0, j]).all(-1).nonzero()
+            if not match.numel():
+                raise ValueError(f"{path}.bank is not a readable scene bank for this scene: cylinder {j} is not in it")
+            k = int(match[0, 0])
             lam[:, j] = bank.multipliers[idx, k].to(dev, dt)
     far = torch.isinf(dist).nonzero()[:, 0].to(dev)
     if far.numel():
