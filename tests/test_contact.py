@@ -368,11 +368,13 @@ def test_stalled_contact_solve_is_recovered_along_the_target_ray(backend):
     assert bool(sol.contacts.any())
     # That answer fails the stability test (restricted eigenvalue −0.033 of the largest; the
     # reference rod started there descends 33 mm to 24 N·mm less). The pushes and the finer mesh
-    # return to saddles (UNSTABLE, issue #23); the inverse energy descent in contact finds a stable
-    # answer of lower energy (issue #24)
+    # return to saddles (UNSTABLE, issue #23); the inverse energy descent in contact
+    # (ContactConfig.descent) finds a stable answer of lower energy (issue #24)
     from torchcont.solver import fallbacks
 
-    public = tc.solve(robot, target, obstacles=cyls, backend=backend)
+    assert tc.solve(robot, target, obstacles=cyls, backend=backend).status.item() == tc.Status.UNSTABLE
+    config = tc.LMConfig(contact=tc.ContactConfig(descent=True))
+    public = tc.solve(robot, target, obstacles=cyls, backend=backend, config=config)
     assert public.status.item() == tc.Status.CONVERGED
     assert float(public.tip_error) < 1e-6 and float(public.penetration) <= PEN + 1e-9
     assert float(fallbacks.energy(robot, public)) < float(fallbacks.energy(robot, sol))

@@ -84,15 +84,16 @@ def _held_out(name):
     return torch.tensor([target], dtype=F64), [tc.Cylinder(p, d, r, length) for p, d, r, length in cyls]
 
 
+DESCENT = tc.LMConfig(contact=tc.ContactConfig(descent=True))
+
+
 @pytest.mark.parametrize("name", sorted(HELD_OUT))
-def test_inverse_descent_converts_a_failed_held_out_target(name, monkeypatch):
+def test_inverse_descent_converts_a_failed_held_out_target(name):
     robot = tc.Robot.paper()
     target, cyls = _held_out(name)
-    monkeypatch.setattr(fallbacks, "DESCENT_STARTS", ())  # the solve without the inverse descent
-    before = tc.solve(robot, target, obstacles=cyls)
+    before = tc.solve(robot, target, obstacles=cyls)  # by default without the inverse descent
     assert before.status.item() == (tc.Status.STALLED if name == "stalled" else tc.Status.UNSTABLE)
-    monkeypatch.undo()
-    sol = tc.solve(robot, target, obstacles=cyls)
+    sol = tc.solve(robot, target, obstacles=cyls, config=DESCENT)
     assert sol.status.item() == tc.Status.CONVERGED
     assert float(sol.tip_error) < 1e-6 and float(sol.penetration) <= 0.01  # mm
     assert bool(sol.contacts.any()) and float(sol.contact_multipliers.min()) >= 0.0
@@ -144,5 +145,5 @@ def test_contact_descent_keeps_only_stable_answers(monkeypatch):
         return torch.zeros(idx.numel(), dtype=torch.bool), None
 
     monkeypatch.setattr(fallbacks, "stability_of", unstable)
-    sol = tc.solve(robot, target, obstacles=cyls, config=tc.LMConfig())
+    sol = tc.solve(robot, target, obstacles=cyls, config=DESCENT)
     assert sol.status.item() == tc.Status.STALLED

@@ -44,13 +44,8 @@ def test_inverse_solve_around_a_cylinder_is_not_the_s_shaped_saddle(n):
     assert sol.status.item() == tc.Status.CONVERGED
     assert float(fallbacks.energy(STIFF, sol)) < 70.0  # the wrap, not the S (338)
     ref = _reference(STIFF, sol.positions[0].numpy(), target=P[0].numpy(), cylinders=ONE)
-    assert ref.success and ref.min_eig > 0  # the reference rod near the answer is stable
-    if n == 20:
-        # the inverse descent in contact (issue #24) finds an out-of-plane stable shape, touching
-        # lightly, below the wrap's energy on this mesh (60.5 against 62.8 N·mm): the lowest found wins
-        assert float(fallbacks.energy(STIFF, sol)) < 62.0
-    else:  # the wrap
-        assert np.linalg.norm(ref.contact_force) > 1.5 and sol.contact_forces.sum(1).norm() > 1.5
+    assert ref.success and ref.min_eig > 0  # the reference rod near the answer is a stable wrap
+    assert np.linalg.norm(ref.contact_force) > 1.5 and sol.contact_forces.sum(1).norm() > 1.5
     if n == 80:  # fine enough to compare forces (errors fall as 1/n with segment contact)
         assert np.abs(ref.tip_force - sol.tip_force[0].numpy()).max() < 0.1  # N
         assert np.abs(ref.contact_force - sol.contact_forces.sum(1)[0].numpy()).max() < 0.1
@@ -733,7 +728,6 @@ def test_unstable_contact_answer_is_not_resolved_from_the_start_it_came_from(mon
         return solve(*args, **kwargs)
 
     monkeypatch.setattr(api, "solve", spy)
-    monkeypatch.setattr(fallbacks, "DESCENT_STARTS", ())  # the inverse descent would find a stable answer
     sol = solve(robot, target, obstacles=cyls)
     assert sol.status.item() == tc.Status.UNSTABLE
     assert initial.is_heavy(robot) and starts and "catenary" not in starts

@@ -13,7 +13,7 @@ import numbers
 import numpy as np
 import torch
 
-_CONTACT_BOOL_FIELDS = ("marquardt", "cold_restart", "damping_retry", "resume", "finish_first")
+_CONTACT_BOOL_FIELDS = ("marquardt", "cold_restart", "damping_retry", "resume", "finish_first", "descent")
 _CONTACT_INT_FIELDS = (
     "max_outer", "inner_max_iterations", "stall_iterations", "frozen_stall_iterations", "finish_iterations",
     "finish_after",
@@ -87,6 +87,11 @@ class ContactConfig:
             loop where it fails). False: Table 2's warm start first and the finish as the polish of
             what it converges in contact, for starts that the finish has just failed from (the resume
             retry, :func:`torchcont.solver.fallbacks.contact_retries`; docs/model.md).
+        descent: inverse solves with obstacles whose answer is a saddle or whose contact solve
+            fails after every other fallback run the inverse energy descent in contact
+            (:func:`torchcont.solver.descent.inverse_descent`, the tip held) and keep the stable
+            answer it leads to: more targets CONVERGED (held-out 96.8 → 99.5 %), at a cost of ~2 CPU s
+            per call that has such samples, whatever their number (docs/model.md, "The failing tail").
     """
 
     rho: float = 2.0
@@ -113,6 +118,7 @@ class ContactConfig:
     finish_after: int = 4
     finish_rho: float = 1e4
     finish_first: bool = True
+    descent: bool = False
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

@@ -11,11 +11,11 @@ same backend.
 * :func:`cold_restart` (warm contact starts that fail): solve again from the default start.
 * :func:`contact_retries` (contact solves that fail): resume the loop, then μI damping.
 * :func:`contact_ray_continuation` (contact solves that still fail): the ray, warm-started in contact.
-* :func:`contact_descent` (inverse contact solves that still fail): the energy descent in contact
-  with the tip held, finished by the contact loop.
+* :func:`contact_descent` (inverse contact solves that still fail, ``ContactConfig.descent``): the
+  energy descent in contact with the tip held, finished by the contact loop.
 * :func:`stabilise_inverse` (every converged inverse answer): the stability test of
   :mod:`.stability`; an unstable answer is solved again from other starts (with obstacles also
-  the inverse energy descent in contact), or is UNSTABLE.
+  the inverse energy descent in contact with ``ContactConfig.descent``), or is UNSTABLE.
 * :func:`stabilise_forward` (every converged forward contact answer): the same test; a saddle is
   replaced by the lowest-energy stable answer of its re-solves (pushes, load continuation, the
   finer mesh, the energy descent in contact), or is UNSTABLE.
@@ -518,12 +518,13 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
     from the hanging-chain start (a heavy robot's straight start often ends on a folded
     equilibrium); then pushed along the eigenvector of its most negative restricted eigenvalue,
     both ways, by ``PUSH_STEPS`` (largest element rotation), warm (tip force and contacts kept),
-    for the samples still without one; with obstacles, then the energy descent in contact with the
-    tip held (:func:`_inverse_descent`, from the answer, then from the straight rod: the pushes
-    return to the saddle, the descent goes downhill off it); then from the answer on a mesh twice
-    as fine (:func:`_from_finer_mesh`). Where none is found (or ``config.continuation`` is 0: no
-    re-solves) the sample is Status.UNSTABLE, never CONVERGED. ``known`` (B,) bool: the rows
-    that the LM loop already showed stable on its last Jacobian (:attr:`LMResult.stable`).
+    for the samples still without one; with obstacles and ``config.contact.descent``, then the
+    energy descent in contact with the tip held (:func:`_inverse_descent`, from the answer, then
+    from the straight rod: the pushes return to the saddle, the descent goes downhill off it);
+    then from the answer on a mesh twice as fine (:func:`_from_finer_mesh`). Where none is found
+    (or ``config.continuation`` is 0: no re-solves) the sample is Status.UNSTABLE, never
+    CONVERGED. ``known`` (B,) bool: the rows that the LM loop already showed stable on its last
+    Jacobian (:attr:`LMResult.stable`).
     ``catenary_tried``: the solve started from the hanging chain already (the default start of a
     heavy robot), so the re-solve from it, which would repeat that solve and its fallbacks to the
     same answer, is skipped.
@@ -568,7 +569,7 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
                 pushed = sub.index(left).retract(st.index(left), sign * step * unit[left], st.y[left], ones[left]).q
                 start = dataclasses.replace(sol.index(bad[left]), quaternions=pushed)  # tip force, contacts kept
                 lowest.offer(left, resolve(bad[left], None, start, config, False))  # without the contact fallbacks
-        if has_obstacles:  # the energy descent in contact with the tip held, for the rows still without one
+        if has_obstacles and config.contact.descent:  # the energy descent in contact, the tip held
             for start in DESCENT_STARTS:
                 left = lowest.left()
                 if left.numel():
@@ -613,13 +614,14 @@ def contact_descent(robot, sol: Solution, feasible: Tensor, problem, F_ref: Tens
     by the energy descent in contact with the tip held (:func:`_inverse_descent`) from their last
     shape, then from the straight rod (in place): the penalty with a growing κ rolls a backbone that
     lies deep in a cylinder round it, which the contact loop's exact normals cannot. A stable
-    converged answer replaces the failure; the iterations of every attempt count.
+    converged answer replaces the failure; the iterations of every attempt count. Only with
+    ``config.contact.descent`` (its cost is ~2 CPU s a call whatever the rows: docs/model.md).
 
     Args:
         rest: (B, n, 3) rest curvature, 1/mm, or None.
     """
     redo = (feasible & ~sol.converged).nonzero().squeeze(1)
-    if not redo.numel() or not config.continuation:
+    if not redo.numel() or not config.continuation or not config.contact.descent:
         return
     sub, cyl_r = problem.index(redo), cyl.index(redo)
 
