@@ -547,3 +547,10 @@ def test_bank_lookup_in_blocks_and_unreadable_banks_are_one_line_errors(tmp_path
         (tmp_path / "scene.pt.bank").write_bytes(damage)
         with pytest.raises(ValueError, match="scene.pt.bank is not a readable scene bank"):
             bank_module.load_bank(ck, ROBOT, key, 20)
+    blob = torch.load(path.with_name(path.name + ".bank"), weights_only=True)
+    bad_index = blob["multiplier_index"].clone()
+    bad_index[0, 0] = -1
+    for field, value in (("rows", blob["rows"][:, :5]), ("multiplier_index", bad_index)):
+        torch.save({**blob, field: value}, tmp_path / "scene.pt.bank")
+        with pytest.raises(ValueError, match="scene.pt.bank is not a readable scene bank"):
+            bank_module.load_bank(ck, ROBOT, key, 20)

@@ -323,12 +323,20 @@ def inverse_descent(
         raise ValueError("inverse_descent needs an inverse (kkt) problem without contact slots")
     fwd = dataclasses.replace(problem, formulation="forward", tip_force=-multiplier.clone(), tip_moment=None)
     q = q.clone()
+    B = q.shape[0]
+    pi, miss = q.new_zeros(B), q.new_zeros(B)
+    live = torch.ones(B, dtype=torch.bool, device=q.device)
     stages = list(INVERSE_STAGES) + [INVERSE_STAGES[-1]] * (TIP_ROUNDS - 1)
     for k, (kappa, k_tip) in enumerate(stages):
         last = k >= len(INVERSE_STAGES) - 1
-        pi = _minimise(fwd, q, cyl, kappa, k_tip, GRADIENT_TOL if last else STAGE_TOL, closest)
-        miss = fwd.tip_position(q) - fwd.target
-        fwd.tip_force = fwd.tip_force - k_tip * miss  # μ ← μ + k·(r_tip − target)
-        if last and bool((miss.norm(dim=1) <= TIP_TOL).all()):
+        rows = live.nonzero().squeeze(1)
+        if not rows.numel():
             break
-    return _descent_of(q, cyl, problem.n, pi, -fwd.tip_force, miss.norm(dim=1), closest)
+        sub, qr = fwd.index(rows), q[rows]
+        pi[rows] = _minimise(sub, qr, cyl.index(rows), kappa, k_tip, GRADIENT_TOL if last else STAGE_TOL, closest)
+        off = sub.tip_position(qr) - sub.target
+        q[rows], miss[rows] = qr, off.norm(dim=1)
+        fwd.tip_force[rows] = sub.tip_force - k_tip * off  # μ ← μ + k·(r_tip − target)
+        if last:  # the last stage is repeated for each row until its own tip is within TIP_TOL
+            live[rows] = miss[rows] > TIP_TOL
+    return _descent_of(q, cyl, problem.n, pi, -fwd.tip_force, miss, closest)

@@ -110,11 +110,17 @@ def load_bank(checkpoint: Path, robot: Robot, key: str, n_elements: int) -> Scen
         T, f, rows = blob["targets"].to(torch.float64), blob["tip_force"].to(torch.float64), blob["rows"]
         N, K = len(T), len(rows)
         shape = tuple(blob["multiplier_shape"].tolist())
-        if q.shape != (N, n_elements + 1, 4) or f.shape != (N, 3) or shape != (N, K, 2 * n_elements):
-            raise ValueError(f"shapes {tuple(q.shape)}, {tuple(f.shape)}, {shape} for {N} samples, {K} cylinders "
-                             f"and n = {n_elements}")  # fmt: skip
+        if (q.shape != (N, n_elements + 1, 4) or f.shape != (N, 3) or shape != (N, K, 2 * n_elements)
+                or rows.shape != (K, 8) or T.shape != (N, 3)):  # fmt: skip
+            raise ValueError(f"shapes {tuple(q.shape)}, {tuple(f.shape)}, {shape}, rows {tuple(rows.shape)} for "
+                             f"{N} samples, {K} cylinders and n = {n_elements}")  # fmt: skip
+        index = blob["multiplier_index"]
+        if index.dtype.is_floating_point or bool(((index < 0) | (index >= torch.tensor(shape))).any()):
+            raise ValueError("multiplier indices outside the multipliers")
+        if not bool(torch.isfinite(T).all() & torch.isfinite(q).all() & torch.isfinite(f).all()):
+            raise ValueError("non-finite targets, shapes or forces")
         lam = torch.zeros(shape, dtype=torch.float64)
-        lam[tuple(blob["multiplier_index"].long().t())] = blob["multiplier_value"].to(torch.float64)
+        lam[tuple(index.long().t())] = blob["multiplier_value"].to(torch.float64)
         return SceneBank(T, q, f, lam, rows, key)
     except (OSError, EOFError, pickle.UnpicklingError, RuntimeError, KeyError, IndexError, TypeError, ValueError,
             AttributeError) as exc:  # fmt: skip
