@@ -247,8 +247,7 @@ def _minimise(
 
 def _one_thread(fn):
     """Run ``fn`` on one CPU thread: its tensors are a few samples of 3n numbers, where torch's
-    intra-op threads only wait on each other (measured on the shared 2-core box, B = 1: 6.0× the CPU
-    time of one thread, 18.4 s against 3.1 s for a held-out target's inverse descent)."""
+    intra-op threads only wait on each other (6× the CPU time of one thread; docs/model.md)."""
 
     @functools.wraps(fn)
     def run(*args, **kwargs):
