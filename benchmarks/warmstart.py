@@ -620,6 +620,8 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
 
 
 ACTIVE_SET = tc.LMConfig(contact=tc.ContactConfig(method="active_set"))
+# init="learned"'s contact settings from a scene network's contact set (solver/api.py LEARNED_CONTACT)
+LEARNED = tc.LMConfig(contact=tc.ContactConfig(method="active_set", finish_rho=1e3))
 
 
 def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, path: Path, B: int, rounds: int) -> dict:
@@ -671,13 +673,20 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
                 ("network shape + tip force only", lambda P=P, c=cyl: start_shape(P, c)),
                 ("learned_contact_start (+ contact set), Table 2's warm loop", lambda P=P, c=cyl: start_set(P, c)),
             ]
-        else:
-            methods.append(
+        else:  # a general network: init="learned" is the default start; the network's own starts for reference
+            methods += [
                 (
-                    "init='learned' (shape + tip force)",
+                    "init='learned' (general network: the default start)",
                     lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, init="learned"),
-                )
-            )
+                ),
+                ("network shape + tip force (learned_contact_start)", lambda P=P, c=cyl: start_shape(P, c)),
+                (
+                    "the network's contact set, active-set finish",
+                    lambda P=P, c=cyl, net=case_net: tc.solve(
+                        robot, P, n, obstacles=c, init=ws.solution_start(robot, *net.predict(P, c)), config=LEARNED
+                    ),
+                ),
+            ]
         print(f"== {case} ({len(P)} targets)", flush=True)
         walls, cpus, resolved, sols = timed_rounds(methods, rounds)
         cold = sols[methods[0][0]]
@@ -760,11 +769,12 @@ def markdown_obstacles_learned(res: dict) -> str:
         f"(contact method `{res['contact_method']}`) unless a row names the active-set finish "
         '(`ContactConfig(method="active_set")`), medians over '
         f"{res['rounds']} round-robin rounds; solves/s include computing the start (network inference). "
-        "`init='learned'`: from the general network its shape and tip force (the free solve starts from them, then "
-        "the contact method as from any free solution); from a scene-specific network also its predicted contact "
-        "set and forces, or where the scene's bank of stored solutions (`<checkpoint>.bank`, the scene "
-        "dataset's converged samples) has a target within 80 mm, the nearest stored contact solution; from "
-        "either the active-set finish starts in contact whatever the config's method "
+        "`init='learned'`: with the general network the default start (its starts measured slower, "
+        "`warmstart.learned_solve_start`; the network's shape and tip force as `init=`, the free solve first, and its "
+        "contact set with the active-set finish are the rows after it); from a scene-specific network its shape, "
+        "tip force and predicted contact set and forces, or where the scene's bank of stored solutions "
+        "(`<checkpoint>.bank`, the scene dataset's converged samples) has a target within 80 mm, the nearest "
+        "stored contact solution; from either the active-set finish starts in contact whatever the config's method "
         "(`tc.solve` re-solves a failure from the default start; last column). 'network shape + tip force only': "
         "the scene network's start without its contact set. `learned_contact_start`: `init=` the Solution it "
         "returns (with the contact set or the stored solution), solved with the config's method, Table 2's warm "

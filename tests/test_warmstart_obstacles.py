@@ -154,9 +154,10 @@ def _check_like_cold(sol, cold):
 
 
 @pytest.mark.parametrize("quality", ["fresh", "garbage"])
-def test_init_learned_with_obstacles_converges_as_cold(tmp_path, monkeypatch, quality):
-    """The answer does not depend on the network: a fresh net (the catenary prior, no force) and a
-    garbage one (random shape, several N on every contact candidate) give the cold solution."""
+def test_general_network_start_converges_as_cold(tmp_path, monkeypatch, quality):
+    """The answer does not depend on the network: from a fresh net (the catenary prior, no force) and a
+    garbage one (random shape, several N on every contact candidate), as init= its start (shape and tip
+    force; its contact set with the active-set finish) or init="learned", the cold solution."""
     if quality == "fresh":
         net = tiny()
     else:
@@ -175,10 +176,42 @@ def test_init_learned_with_obstacles_converges_as_cold(tmp_path, monkeypatch, qu
         tip = rod.positions(st.quaternions, 50.0, torch.zeros(3, dtype=torch.float64))[:, -1]
         assert float((tip - P).norm(dim=1).min()) > 50.0  # a bad start indeed
     _check_like_cold(tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init="learned"), cold)
+    _check_like_cold(
+        tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init=ws.learned_contact_start(ROBOT, P, 20, [BLOCK])), cold
+    )
+    with_set = ws.solution_start(ROBOT, *net.predict(P, [BLOCK]))
+    _check_like_cold(tc.solve(ROBOT, P, 20, obstacles=[BLOCK], init=with_set, config=LEARNED), cold)
     # per-sample obstacles (a Cylinders), with a masked slot
     c = tc.Cylinders.from_obstacles([BLOCK, SIDE], 3)
     c.mask[1, 1] = False
-    _check_like_cold(tc.solve(ROBOT, P, 20, obstacles=c, init="learned"), tc.solve(ROBOT, P, 20, obstacles=c))
+    start = ws.learned_contact_start(ROBOT, P, 20, c)
+    _check_like_cold(tc.solve(ROBOT, P, 20, obstacles=c, init=start), tc.solve(ROBOT, P, 20, obstacles=c))
+
+
+def test_init_learned_with_a_general_network_is_the_default_start(tmp_path, monkeypatch):
+    """issue #24: with per-sample cylinders (no scene network) init="learned" solves from the default
+    start, bit for bit and chunked or not (the general network's starts measured slower); the network's
+    start stays available as init=learned_contact_start(...), and a scene network's start is used."""
+    net = tiny(seed=2)
+    net.save(tmp_path / "warmstart_test_k3.pt")
+    e31 = tc.Cylinder.preset("paper-e3.1")
+    tiny(K=1, seed=1).save(tmp_path / "warmstart_scene.pt", {"scene": {"key": ws.scene_key([e31])}})
+    monkeypatch.setenv("TORCHCONT_CHECKPOINTS", str(tmp_path))
+    c = tc.Cylinders.from_obstacles([BLOCK, SIDE], 3)
+    c.mask[1, 1] = False
+    assert ws.learned_solve_start(ROBOT, P, 20, c) is None and ws.learned_solve_start(ROBOT, P, 20, [BLOCK]) is None
+    scene = ws.learned_solve_start(ROBOT, P, 20, [e31])
+    assert scene is not None and scene.contact_multipliers.shape == (3, 1, 40)
+    default = tc.solve(ROBOT, P, 20, obstacles=c)
+    network = tc.solve(ROBOT, P, 20, obstacles=c, init=ws.learned_contact_start(ROBOT, P, 20, c))
+    assert not torch.equal(network.iterations, default.iterations)  # the network's start is another start
+    from torchcont.solver import api
+
+    for chunk in (0, 40):
+        monkeypatch.setattr(api, "MIN_CHUNK", 2 if chunk else api.MIN_CHUNK)
+        learned = tc.solve(ROBOT, P, 20, obstacles=c, init="learned", cpu_chunk=chunk)
+        for field in ("quaternions", "iterations", "status", "contact_forces", "tip_force"):
+            assert torch.equal(getattr(learned, field), getattr(default, field)), (chunk, field)
 
 
 def test_init_learned_with_obstacles_needs_a_matching_checkpoint(tmp_path, monkeypatch):
@@ -234,7 +267,12 @@ def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
         for start in ("default start", "default start, active-set finish"):
             assert f"| {case} | {start} | " in out
         scene = case.startswith("one")
-        assert (f"| {case} | init='learned' (shape + tip force) | " in out) != scene
+        for start in (
+            "init='learned' (general network: the default start)",
+            "network shape + tip force (learned_contact_start)",
+            "the network's contact set, active-set finish",
+        ):
+            assert (f"| {case} | {start} | " in out) != scene
         for start in (
             "init='learned' (+ contact set, active-set finish)",
             "network shape + tip force only",

@@ -21,7 +21,7 @@ from torch import Tensor
 from ..model import initial
 from ..model.obstacles import Cylinder, Cylinders, as_cylinders
 from ..model.robot import Robot
-from ..warmstart import learned_contact_start, learned_forward_start, learned_start
+from ..warmstart import learned_forward_start, learned_solve_start, learned_start
 from . import backends, fallbacks, implicit
 from .config import LMConfig
 from .inputs import (
@@ -126,13 +126,14 @@ def solve(
             "catenary" (the hanging-chain shape through base and target, and its tip tension as
             the tip-force guess; see :mod:`torchcont.model.initial`), "learned" (the warm-start network
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
-            obstacles the one with obstacle slots: its shape and tip force start the free solve,
-            then the contact loop runs as from a cold start, except that a network of exactly these
-            cylinders (a scene network) also hands on its contact set (or, where its bank of stored
+            obstacles the one with obstacle slots: a network of exactly these cylinders (a scene
+            network) hands on its shape, tip force and contact set (or, where its bank of stored
             solutions has a neighbour, that contact solution), and the active-set finish starts
             from it in contact (``method="active_set"``, ``finish_rho=1e3`` in place of those fields of
-            ``config.contact``; ``init=learned_contact_start(...)`` keeps the config's); a clear
-            ValueError if there is none), a previous
+            ``config.contact``; ``init=learned_contact_start(...)`` keeps the config's); a general
+            network (per-sample cylinders) gives the default start, which measured faster than any
+            start of it (:func:`torchcont.warmstart.learned_solve_start`); a clear ValueError if
+            there is none), a previous
             :class:`Solution` (shape and tip force), or quaternions (B, n+1, 4). A Solution and "learned" are
             starts near the answer: their free solve begins with μ⁽⁰⁾ = ``config.mu_warm``.
         formulation: "kkt" (constrained minimum, seed note 3) or "paper" (Eq. 33 as least squares).
@@ -180,7 +181,9 @@ def solve(
         # method are the whole batch's, not each chunk's (cylinders that are a scene in some chunks only)
         learned_init = isinstance(init, str) and init == "learned" and formulation == "kkt"
         cyl_mm = as_cylinders(obstacles, len(P), P.dtype, P.device) if learned_init else None
-        learned = learned_contact_start(robot, P, n, cyl_mm) if cyl_mm is not None else None
+        learned = learned_solve_start(robot, P, n, cyl_mm) if cyl_mm is not None else None
+        if cyl_mm is not None and learned is None:  # a general network: the default start, in every chunk
+            init = "auto"
         rows = [slice(s, s + chunk) for s in range(0, len(P), chunk)]
         parts = [
             solve(robot, P[sl], n, batch_slice(obstacles, sl, len(P)), batch_slice(init, sl, len(P)), formulation,
@@ -335,6 +338,10 @@ class _Inverse:
         P, B, n, kkt = self.P, self.P.shape[0], self.problem.n, self.problem.formulation == "kkt"
         dtype, device = P.dtype, P.device
         y = torch.zeros(B, 3 if kkt else 0, dtype=dtype, device=device)
+        if isinstance(init, str) and init == "learned" and self.cyl is not None:
+            # a scene network's start; elsewhere (a general network) the default start, measured faster
+            learned = learned if learned is not None else learned_solve_start(robot, P, n, self.cyl_mm)
+            init = "auto" if learned is None else init
         if init is None or (isinstance(init, str) and init == "auto"):
             heavy = initial.is_heavy(robot) and self.rest is None and kkt
             init = "catenary" if heavy else "straight"
@@ -354,8 +361,8 @@ class _Inverse:
             )
             y = -f_guess / self.F_ref[:, None] if kkt else y
         elif predicted:
-            if self.cyl is not None:  # the obstacle network: its shape, tip force and (scene networks) contact set
-                init = learned if learned is not None else learned_contact_start(robot, P, n, self.cyl_mm)
+            if self.cyl is not None:  # a scene network's start: its shape, tip force and contact set
+                init = learned
                 q, f_guess = init.quaternions, init.tip_force
                 use_finish = init.contact_multipliers.shape[1] > 0
             else:

@@ -3,8 +3,8 @@
 :func:`learned_start` is what ``tc.solve(..., init="learned")`` calls: it finds a checkpoint made
 for that robot and n in ``checkpoints/`` (or ``$TORCHCONT_CHECKPOINTS``) by the sidecar JSON,
 caches the network, and returns the predicted shape and tip force; with obstacles ``tc.solve``
-calls :func:`learned_contact_start` (a checkpoint with K ≥ C obstacle slots; its shape and tip
-force start the free solve, then the contact method runs as from any free solution). The solver
+calls :func:`learned_solve_start`: a scene-specific checkpoint's start (:func:`learned_contact_start`)
+in its scene, the default start elsewhere (the general network's start measured slower). The solver
 result never depends on the network being good: the prediction is only LM's starting point; a bad
 guess costs iterations, not correctness. A damaged checkpoint is a ValueError that names the file.
 """
@@ -273,9 +273,10 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     (0.8 mm median tip error held out) and that start measured faster. A general network's contact set
     measured slower than its shape alone (its shapes are not near equilibria), so it carries none;
     ``tc.solve`` then solves the free problem first and runs its contact method as from any free
-    solution (docs/data.md). ``tc.solve(..., init="learned")`` is this start; from a contact set it
-    runs the active-set finish whatever ``config.contact.method`` (measured faster than Table 2's
-    warm loop from it), while ``init=`` this Solution follows the config's method.
+    solution (docs/data.md). ``tc.solve(..., init="learned")`` is this start in a scene with its own
+    checkpoint, the default start elsewhere (:func:`learned_solve_start`); from a contact set it runs
+    the active-set finish whatever ``config.contact.method`` (measured faster than Table 2's warm
+    loop from it), while ``init=`` this Solution follows the config's method.
 
     Args:
         robot: the robot.
@@ -327,6 +328,36 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     if far.numel():
         q[far], f[far], lam[far] = net.predict(targets[far], cyl.index(far))
     return solution_start(robot, q, f, lam)
+
+
+def learned_solve_start(robot: Robot, targets: Tensor, n_elements: int, obstacles):
+    """What ``tc.solve(..., obstacles=..., init="learned")`` starts from: :func:`learned_contact_start`
+    where the cylinders are the scene of a scene-specific checkpoint, None (the default start) where the
+    checkpoint found is a general one (per-sample cylinders).
+
+    The general network's start, in every form measured, cost more than the default start on held-out
+    targets with their own cylinders (its shape and tip force 0.82× the default start's solves per
+    CPU-second; its contact set with the active-set finish converged 92.6 % against 96.6 %), and even the
+    per-target better of the two would save 7 % of the LM iterations (docs/data.md, "Routing the general
+    network"): a user who asks for ``init="learned"`` never pays for it. ``init=learned_contact_start(...)``
+    still solves from the network's start.
+
+    Args, Raises: as :func:`learned_contact_start` (a ValueError where no checkpoint with ≥ C obstacle
+    slots exists for this robot and n).
+
+    Example:
+        >>> import torchcont as tc
+        >>> cyl = tc.Cylinder((150.0, 0.0, -400.0), (0.0, 1.0, 0.0), 50.0, 300.0)
+        >>> learned_solve_start(tc.Robot.paper(), torch.tensor([[300.0, 0.0, -800.0]]), 20, [cyl]) is None
+        True
+    """
+    cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
+    count = 0 if cyl is None else cyl.count
+    scene = None if cyl is None else scene_key(cyl)
+    net = load_cached(robot, n_elements, targets.device, obstacles=count, scene=scene)
+    if scene_of(getattr(net, "metadata", {})) is None:
+        return None
+    return learned_contact_start(robot, targets, n_elements, cyl)
 
 
 def learned_forward_start(robot: Robot, rest_curvature: Tensor, n_elements: int) -> Tensor:
