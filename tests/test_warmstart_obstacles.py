@@ -154,7 +154,7 @@ def _check_like_cold(sol, cold):
 
 
 @pytest.mark.parametrize("quality", ["fresh", "garbage"])
-def test_general_network_start_converges_as_cold(tmp_path, monkeypatch, quality):
+def test_init_learned_with_obstacles_converges_as_cold(tmp_path, monkeypatch, quality):
     """The answer does not depend on the network: from a fresh net (the catenary prior, no force) and a
     garbage one (random shape, several N on every contact candidate), as init= its start (shape and tip
     force; its contact set with the active-set finish) or init="learned", the cold solution."""

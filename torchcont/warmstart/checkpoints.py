@@ -335,12 +335,11 @@ def learned_solve_start(robot: Robot, targets: Tensor, n_elements: int, obstacle
     where the cylinders are the scene of a scene-specific checkpoint, None (the default start) where the
     checkpoint found is a general one (per-sample cylinders).
 
-    The general network's start, in every form measured, cost more than the default start on held-out
-    targets with their own cylinders (its shape and tip force 0.82× the default start's solves per
-    CPU-second; its contact set with the active-set finish converged 92.6 % against 96.6 %), and even the
-    per-target better of the two would save 7 % of the LM iterations (docs/data.md, "Routing the general
-    network"): a user who asks for ``init="learned"`` never pays for it. ``init=learned_contact_start(...)``
-    still solves from the network's start.
+    The general network's start, in every form measured (its shape and tip force; its contact set with
+    the active-set finish; per-target routes between it and the default start), cost more than the default
+    start on held-out targets with their own cylinders (docs/data.md, "Routing the general network"), so a
+    user who asks for ``init="learned"`` does not pay for it. ``init=learned_contact_start(...)`` still
+    solves from the network's start.
 
     Args, Raises: as :func:`learned_contact_start` (a ValueError where no checkpoint with ≥ C obstacle
     slots exists for this robot and n).
