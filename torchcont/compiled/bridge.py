@@ -5,6 +5,8 @@ The entry points (:mod:`torchcont.solver.backends`) pick this backend; it then r
 torch versions, with the same arguments and results. Settings are packed by name
 (:mod:`.layout`); the status codes are those of :class:`torchcont.solver.status.Status`.
 
+The energy descents in contact (:func:`penalty_descent`, :func:`inverse_descent`) run in one kernel too.
+
 Covered (:func:`covers`): CPU, float64 and float32 (computed in float64, returned in the input's
 dtype), n ≥ 2, the ``kkt`` formulation (free and the whole contact loop) and the forward model
 without a tip moment (its energy mode and its contact loop).
@@ -22,6 +24,7 @@ from torch import Tensor
 
 from ..model.obstacles import Cylinders
 from ..solver import banded
+from ..solver import descent as _descent
 from ..solver.active_set import FINISH_FAILURES, FINISH_JOIN, finish_configs
 from ..solver.config import ContactConfig, LMConfig
 from ..solver.contact import SEGMENT_END, ContactResult, effective_force_tol, inner_configs
@@ -32,6 +35,7 @@ from .active_set import finish_batch
 from .adjoint import symmetric_solve_batch
 from .assembly import evaluate_batch, positions_batch
 from .contact import contact_batch
+from .descent import descent_batch, model_batch
 from .geometry import closest_batch
 from .lm import solve_batch
 from .stability import stability_batch
@@ -427,3 +431,85 @@ def finish_contact(
     res = _contact_result(start, q, ytip, out, node_forces, lam)
     res.result.status = torch.where(active, res.result.status, start.status)
     return res
+
+
+def _descent_settings() -> tuple[np.ndarray, np.ndarray]:
+    """(layout.DESCENT_REALS, layout.DESCENT_INTS) from the constants of :mod:`torchcont.solver.descent`."""
+    derived = dict(final_kappa=_descent.KAPPAS[-1], segment_end=SEGMENT_END, lengths=3 * _descent.LENGTHS,
+                   golden_steps=GOLDEN_STEPS)  # fmt: skip
+    values = {name: derived.get(name, getattr(_descent, name.upper(), None)) for name in layout.DESCENT_REALS}
+    values.update({name: derived.get(name, getattr(_descent, name.upper(), None)) for name in layout.DESCENT_INTS})
+    return _pack(layout.DESCENT_REALS, np.float64, **values), _pack(layout.DESCENT_INTS, np.int64, **values)
+
+
+def _descent_arrays(problem: RodProblem, q: Tensor, cyl: Cylinders, tip_force: Tensor) -> tuple:
+    """The descent kernel's per-sample inputs: q, D, weight loads, tip force (a dead load), w0, target
+    and the cylinders' (point, direction, radius, half_length, rounding, mask)."""
+    B, n, K = q.shape[0], problem.n, cyl.count
+    w0 = problem.rest_curvature
+    target = np.zeros((B, 3)) if problem.target is None else _array(problem.target, B, 3)
+    geometry = (
+        _array(cyl.point, B, K, 3),
+        _array(cyl.direction, B, K, 3),
+        _array(cyl.radius, B, K),
+        _array(cyl.half_length, B, K),
+        _array(cyl.rounding, B, K),
+        np.ascontiguousarray(cyl.mask.expand(B, K).numpy()),
+    )
+    return (
+        _array(q, B, n + 1, 4),
+        _array(problem.stiffness, B, 3),
+        _array(problem.gravity_forces, B, n, 3),
+        _array(tip_force, B, 3),
+        np.zeros((B, n, 3)) if w0 is None else _array(w0, B, n, 3),
+        target,
+    ) + geometry
+
+
+def _run_descent(problem, q, cyl, tip_force, stages, main, inverse) -> tuple:
+    arrays = _descent_arrays(problem, q, cyl, tip_force)
+    B, n, K = q.shape[0], problem.n, cyl.count
+    kappas = np.array([k for k, _ in stages], dtype=np.float64)
+    ktips = np.array([k for _, k in stages], dtype=np.float64)
+    prm, iprm = _descent_settings()
+    forces, out = np.zeros((B, K, 2 * n)), np.zeros((B, 4))
+    _announce_compilation(descent_batch, "energy descent", 30)
+    run(descent_batch, *arrays, kappas, ktips, int(main), bool(inverse), prm, iprm, forces, out)
+    dt = q.dtype
+    return arrays[0], arrays[3], forces, out, dt
+
+
+def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> _descent.Descent:
+    """:func:`torchcont.solver.descent.penalty_descent` compiled, one sample per thread (its answer is
+    the same alone and in any batch)."""
+    _descent.check_forward(problem)
+    stages = [(k, 0.0) for k in _descent.KAPPAS]
+    qn, _, forces, out, dt = _run_descent(problem, q, cyl, problem.tip_force, stages, len(stages), False)
+    t = torch.from_numpy
+    return _descent.Descent(t(qn).to(dt), t(forces).to(dt), t(out[:, 2]).to(dt), t(out[:, 0]).to(dt))
+
+
+def inverse_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, multiplier: Tensor) -> _descent.Descent:
+    """:func:`torchcont.solver.descent.inverse_descent` compiled, one sample per thread: every stage,
+    the augmented-Lagrangian updates and each row's own tip rounds in one call (its answer is the
+    same alone and in any batch)."""
+    _descent.check_inverse(problem)
+    stages = list(_descent.INVERSE_STAGES) + [_descent.INVERSE_STAGES[-1]] * (_descent.TIP_ROUNDS - 1)
+    qn, tipf, forces, out, dt = _run_descent(problem, q, cyl, -multiplier, stages, len(_descent.INVERSE_STAGES), True)
+    t = torch.from_numpy
+    return _descent.Descent(t(qn).to(dt), t(forces).to(dt), t(out[:, 2]).to(dt), t(out[:, 0]).to(dt),
+                            -t(tipf).to(dt), t(out[:, 1]).to(dt))  # fmt: skip
+
+
+def descent_model(
+    problem: RodProblem, q: Tensor, cyl: Cylinders, kappa: float, k_tip: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(Π (B,), ∇Π (B, 3n), the modified Hessian (B, 3n, 3n), its eigenvalue floor (B,)) of the
+    descent kernel's Newton model at q for the forward problem ``problem`` (tip force a dead load,
+    ``problem.target`` held by k_tip): what :func:`torchcont.solver.descent._model` computes."""
+    arrays = _descent_arrays(problem, q, cyl, problem.tip_force)
+    B, n = q.shape[0], problem.n
+    prm, iprm = _descent_settings()
+    pi, g, H, floor = np.zeros(B), np.zeros((B, 3 * n)), np.zeros((B, 3 * n, 3 * n)), np.zeros(B)
+    run(model_batch, *arrays, float(kappa), float(k_tip), prm, iprm, pi, g, H, floor)
+    return tuple(torch.from_numpy(x) for x in (pi, g, H, floor))

@@ -10,8 +10,8 @@ import torch
 from torch import Tensor
 
 from ..compiled import bridge
-from ..model import obstacles, rod
-from . import active_set, banded, contact, lm
+from ..model import rod
+from . import active_set, banded, contact, descent, lm
 from .residuals import RodProblem, State
 
 BACKENDS = ("auto", "torch", "compiled")
@@ -31,8 +31,10 @@ class Backend:
             (implicit gradients, :mod:`torchcont.solver.implicit`).
         adjoint: (J, g (B, N)) → (λ (B, N) with Jᵀλ = g, ok (B,) bool) for a J from ``jacobian``;
             λ = 0 where ok is False (a singular J).
-        closest_on_segments: as :func:`torchcont.model.obstacles.closest_on_segments` (the energy
-            descents' penalty, :mod:`torchcont.solver.descent`).
+        penalty_descent: (problem, q, cyl) → :class:`~torchcont.solver.descent.Descent`, as
+            :func:`torchcont.solver.descent.penalty_descent` (the forward energy descent in contact).
+        inverse_descent: (problem, q, cyl, multiplier) → Descent, as
+            :func:`torchcont.solver.descent.inverse_descent` (the tip held at the target).
     """
 
     name: str
@@ -42,7 +44,8 @@ class Backend:
     positions: Callable[[Tensor, float, Tensor], Tensor]
     jacobian: Callable[[RodProblem, State], banded.BandedJacobian]
     adjoint: Callable[[banded.BandedJacobian, Tensor], tuple[Tensor, Tensor]]
-    closest_on_segments: Callable[..., Tensor]
+    penalty_descent: Callable[..., descent.Descent]
+    inverse_descent: Callable[..., descent.Descent]
 
 
 def _positive_definite(problem: RodProblem, state: State) -> Tensor:
@@ -80,11 +83,12 @@ def _contact(table2: Callable[..., contact.ContactResult], finish: Callable[...,
 
 TORCH = Backend(
     "torch", lm.levenberg_marquardt, _contact(contact.solve_contact, active_set.finish), _positive_definite,
-    rod.positions, _torch_jacobian, dense_adjoint, obstacles.closest_on_segments,
+    rod.positions, _torch_jacobian, dense_adjoint, descent.penalty_descent, descent.inverse_descent,
 )  # fmt: skip
 COMPILED = Backend(
     "compiled", bridge.levenberg_marquardt, _contact(bridge.solve_contact, bridge.finish_contact),
-    bridge.positive_definite, bridge.positions, bridge.jacobian, _compiled_adjoint, bridge.closest_on_segments,
+    bridge.positive_definite, bridge.positions, bridge.jacobian, _compiled_adjoint, bridge.penalty_descent,
+    bridge.inverse_descent,
 )  # fmt: skip
 
 

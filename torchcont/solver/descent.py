@@ -154,6 +154,39 @@ def _merit(problem: RodProblem, cyl: Cylinders, q: Tensor, kappa: float, k_tip: 
     return e + _penalty(cyl, q, problem.n, kappa, closest)[0] + _tip_terms(problem, q, k_tip)[0]
 
 
+def _model(
+    problem: RodProblem, q: Tensor, cyl: Cylinders, kappa: float, k_tip: float, closest: Closest
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The Newton model of one step at q (B, n+1, 4): (∇Π (B, 3n), the Hessian (B, 3n, 3n), the
+    eigenvalue floor (B, 1)). The Hessian is the energy's under the penalty forces and the tip
+    term's k·(r_tip − target) as dead loads (its own curvature under them), symmetrised, plus the
+    penalty's κ·GᵀG − (p/ρ)·TᵀT and the tip term's k·JᵀJ; the floor is CURVATURE_FLOOR × the
+    energy Hessian's largest diagonal entry (κ would swamp a floor relative to the largest eigenvalue)."""
+    n, B = problem.n, q.shape[0]
+    st = State(q, q.new_zeros(B, 0))
+    _, p, W, N, _ = _penalty(cyl, q, n, kappa, closest)
+    _, miss = _tip_terms(problem, q, k_tip)
+    # the penalty forces (and the tip term's k·(r_tip − target)) as dead loads on the rod: its
+    # gradient and Hessian then hold them
+    loaded = dataclasses.replace(
+        problem,
+        gravity_forces=problem.gravity_forces - torch.einsum("bce,bc,bck->bek", W, p.flatten(1), N),
+        tip_force=problem.tip_force - k_tip * miss,
+    )
+    Fn, _, J = loaded.evaluate(st)
+    H = banded.to_dense(J)
+    H = 0.5 * (H + H.mT)
+    floor = CURVATURE_FLOOR * H.diagonal(dim1=1, dim2=2).abs().amax(1, keepdim=True).clamp_min(1e-300)
+    tt = TangentTerms(q, problem.element_length, problem.stiffness, loaded.element_forces(st), problem.rest_curvature)
+    GG, TT = _hessian_terms(cyl, p, W, N, tt)
+    H = H + kappa * GG - TT
+    if k_tip:  # the tip term's Gauss–Newton part k·JᵀJ, J = ∂r_tip/∂δ (its curvature is in the loads)
+        eye = torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3)
+        Jt = _along(eye, torch.ones_like(W[:, :3]), tt).flatten(2)  # (b, 3, 3n)
+        H = H + k_tip * Jt.mT @ Jt
+    return Fn.flatten(1), H, floor
+
+
 def _minimise(
     problem: RodProblem, q: Tensor, cyl: Cylinders, kappa: float, k_tip: float, tol: float, closest: Closest
 ) -> Tensor:
@@ -172,28 +205,7 @@ def _minimise(
             break
         sub, qs, cyl_r = problem.index(rows), q[rows], cyl.index(rows)
         st = State(qs, zero_y[rows])
-        _, p, W, N, _ = _penalty(cyl_r, qs, n, kappa, closest)
-        _, miss = _tip_terms(sub, qs, k_tip)
-        # the penalty forces (and the tip term's k·(r_tip − target)) as dead loads on the rod: its
-        # gradient and Hessian then hold them
-        loaded = dataclasses.replace(
-            sub,
-            gravity_forces=sub.gravity_forces - torch.einsum("bce,bc,bck->bek", W, p.flatten(1), N),
-            tip_force=sub.tip_force - k_tip * miss,
-        )
-        Fn, _, J = loaded.evaluate(st)
-        g = Fn.flatten(1)  # ∇Π (b, 3n)
-        H = banded.to_dense(J)
-        H = 0.5 * (H + H.mT)
-        # the energy's own scale (κ would swamp a floor relative to the largest eigenvalue)
-        floor = CURVATURE_FLOOR * H.diagonal(dim1=1, dim2=2).abs().amax(1, keepdim=True).clamp_min(1e-300)
-        tt = TangentTerms(qs, sub.element_length, sub.stiffness, loaded.element_forces(st), sub.rest_curvature)
-        GG, TT = _hessian_terms(cyl_r, p, W, N, tt)
-        H = H + kappa * GG - TT
-        if k_tip:  # the tip term's Gauss–Newton part k·JᵀJ, J = ∂r_tip/∂δ (its curvature is in the loads)
-            eye = torch.eye(3, dtype=q.dtype, device=q.device).expand(rows.numel(), 3, 3)
-            Jt = _along(eye, torch.ones_like(W[:, :3]), tt).flatten(2)  # (b, 3, 3n)
-            H = H + k_tip * Jt.mT @ Jt
+        g, H, floor = _model(sub, qs, cyl_r, kappa, k_tip, closest)
         evals, V = torch.linalg.eigh(H)
         negative = evals[:, 0] < -floor[:, 0]
         gmax = g.abs().amax(1)
@@ -263,6 +275,18 @@ def _one_thread(fn):
     return run
 
 
+def check_forward(problem: RodProblem) -> None:
+    """Raises ValueError unless ``problem`` is what :func:`penalty_descent` (either backend) takes."""
+    if not problem.conservative:
+        raise ValueError("penalty_descent needs a conservative forward problem without contact slots")
+
+
+def check_inverse(problem: RodProblem) -> None:
+    """Raises ValueError unless ``problem`` is what :func:`inverse_descent` (either backend) takes."""
+    if problem.formulation != "kkt" or problem.n_contacts:
+        raise ValueError("inverse_descent needs an inverse (kkt) problem without contact slots")
+
+
 @_one_thread
 def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, closest: Closest = closest_on_segments) -> Descent:
     """Minimise Π from the shapes ``q`` (B, n+1, 4) for each κ of :data:`KAPPAS` in turn.
@@ -273,8 +297,7 @@ def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, closest: Clo
         cyl: the obstacles of each sample, relative to the base, in L, inflated.
         closest: the backend's :func:`~torchcont.model.obstacles.closest_on_segments`.
     """
-    if not problem.conservative:
-        raise ValueError("penalty_descent needs a conservative forward problem without contact slots")
+    check_forward(problem)
     q = q.clone()
     for k, kappa in enumerate(KAPPAS):
         pi = _minimise(problem, q, cyl, kappa, 0.0, GRADIENT_TOL if k == len(KAPPAS) - 1 else STAGE_TOL, closest)
@@ -318,8 +341,7 @@ def inverse_descent(
     Returns:
         :class:`Descent` with ``tip_multiplier`` (B, 3) μ and ``tip_miss`` (B,) ‖r_tip − target‖, L.
     """
-    if problem.formulation != "kkt" or problem.n_contacts:
-        raise ValueError("inverse_descent needs an inverse (kkt) problem without contact slots")
+    check_inverse(problem)
     fwd = dataclasses.replace(problem, formulation="forward", tip_force=-multiplier.clone(), tip_moment=None)
     q = q.clone()
     B = q.shape[0]

@@ -500,11 +500,45 @@ def _descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor, cyl, co
     loop warm from the descent's shape and penalty forces."""
     q = sol.quaternions
     q0 = q[rows] if start == "answer" else initial.straight(robot, rows.numel(), problem.n, q.dtype, q.device)
-    found = descent.penalty_descent(problem.index(rows), q0, cyl.index(rows), backend.closest_on_segments)
-    lam = found.forces * F_ref[rows, None, None]
-    init = dataclasses.replace(sol.index(rows), quaternions=found.quaternions, contact_multipliers=lam)
-    warm = dataclasses.replace(config, contact=dataclasses.replace(config.contact, cold_restart=False))
-    return resolve(rows, None, init, warm, False)
+
+    def run(sub: Tensor) -> descent.Descent:
+        return backend.penalty_descent(problem.index(rows[sub]), q0[sub], cyl.index(rows[sub]))
+
+    def init(sub: Tensor, found: descent.Descent) -> Solution:
+        lam = found.forces * F_ref[rows[sub], None, None]
+        return dataclasses.replace(sol.index(rows[sub]), quaternions=found.quaternions, contact_multipliers=lam)
+
+    return _finished(sol, rows, _finite(q0), run, init, config, resolve)
+
+
+def _finite(*xs: Tensor) -> Tensor:
+    """(B,) bool: every entry of each x (B, ...) of the row is finite."""
+    ok = torch.ones(xs[0].shape[0], dtype=torch.bool, device=xs[0].device)
+    for x in xs:
+        ok &= torch.isfinite(x.flatten(1)).all(1)
+    return ok
+
+
+def _finished(sol: Solution, rows: Tensor, ok: Tensor, run: Callable, init: Callable, config: LMConfig,
+              resolve: Resolve) -> Solution:  # fmt: skip
+    """The rows' answers after a descent ``run(sub)`` (local rows ``sub``) finished by the contact
+    loop warm from ``init(sub, found)``. A row whose start (``ok`` False) or descent is not finite is
+    neither descended nor re-solved: it keeps its own answer and status, at no iterations (audit8 F3:
+    its NaN start made the re-solve raise)."""
+    again = sol.index(rows)
+    again.iterations = torch.zeros_like(again.iterations)
+    sub = ok.nonzero().squeeze(1)
+    if not sub.numel():
+        return again
+    found = run(sub)
+    good = _finite(found.quaternions, found.forces, *(() if found.tip_multiplier is None else (found.tip_multiplier,)))
+    sub = sub[good]
+    if sub.numel():
+        found = dataclasses.replace(found, **{f.name: getattr(found, f.name)[good] for f in dataclasses.fields(found)
+                                              if getattr(found, f.name) is not None})  # fmt: skip
+        warm = dataclasses.replace(config, contact=dataclasses.replace(config.contact, cold_restart=False))
+        replace_rows(again, sub, resolve(rows[sub], None, init(sub, found), warm, False))
+    return again
 
 
 def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: bool, rest, config: LMConfig,
@@ -600,12 +634,17 @@ def _inverse_descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor,
         q0, mu = q[rows], -sol.tip_force[rows] / F_ref[rows, None]
     else:
         q0, mu = initial.straight(robot, B, problem.n, q.dtype, q.device), q.new_zeros(B, 3)
-    found = descent.inverse_descent(problem.index(rows), q0, cyl.index(rows), mu, backend.closest_on_segments)
-    init = dataclasses.replace(sol.index(rows), quaternions=found.quaternions,
-                               tip_force=-found.tip_multiplier * F_ref[rows, None],
-                               contact_multipliers=found.forces * F_ref[rows, None, None])  # fmt: skip
-    warm = dataclasses.replace(config, contact=dataclasses.replace(config.contact, cold_restart=False))
-    return resolve(rows, None, init, warm, False)
+
+    def run(sub: Tensor) -> descent.Descent:
+        return backend.inverse_descent(problem.index(rows[sub]), q0[sub], cyl.index(rows[sub]), mu[sub])
+
+    def init(sub: Tensor, found: descent.Descent) -> Solution:
+        r = rows[sub]
+        return dataclasses.replace(sol.index(r), quaternions=found.quaternions,
+                                   tip_force=-found.tip_multiplier * F_ref[r, None],
+                                   contact_multipliers=found.forces * F_ref[r, None, None])  # fmt: skip
+
+    return _finished(sol, rows, _finite(q0, mu), run, init, config, resolve)
 
 
 def contact_descent(robot, sol: Solution, feasible: Tensor, problem, F_ref: Tensor, cyl, rest, config: LMConfig,
