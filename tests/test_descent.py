@@ -6,11 +6,14 @@ import pytest
 import torch
 
 import torchcont as tc
+from torchcont.compiled import bridge
 from torchcont.model import initial
 from torchcont.model import quaternion as quat
 from torchcont.model.obstacles import Cylinders, closest_on_segments
+from torchcont.model.rod import TangentTerms
 from torchcont.solver import backends, descent, fallbacks
 from torchcont.solver.api import _Forward, _Inverse
+from torchcont.solver.residuals import State
 
 F64 = torch.float64
 E31 = [tc.Cylinder.preset("paper-e3.1")]
@@ -147,3 +150,118 @@ def test_contact_descent_keeps_only_stable_answers(monkeypatch):
     monkeypatch.setattr(fallbacks, "stability_of", unstable)
     sol = tc.solve(robot, target, obstacles=cyls, config=DESCENT)
     assert sol.status.item() == tc.Status.STALLED
+
+
+# ---------------------------------------------------------------------------------------------
+# The compiled descent (compiled/descent.py) against the torch reference
+# ---------------------------------------------------------------------------------------------
+
+
+def _shapes_in_contact():
+    """Two forward problems under E3.1's cylinder (n = 20) and two perturbed straight shapes that
+    lie 7–8 segments deep in it; a target for the tip term."""
+    robot = tc.Robot.paper()
+    f = (torch.randn(16, 3, generator=torch.Generator().manual_seed(0), dtype=F64) * 0.6)[1:3]
+    fw = _Forward.build(robot, f, None, None, 20, E31, None)
+    q0 = initial.straight(robot, 2, 20, F64, torch.device("cpu"))
+    dx = 0.05 * torch.randn(2, 20, 3, generator=torch.Generator().manual_seed(1), dtype=F64)
+    q = fw.problem.retract(State(q0, q0.new_zeros(2, 0)), dx, q0.new_zeros(2, 0), torch.ones(2, dtype=F64)).q
+    target = torch.tensor([[0.3, 0.1, -0.8]], dtype=F64).expand(2, 3)
+    return fw, q, target
+
+
+@pytest.mark.parametrize("kappa, k_tip", [(1e3, 0.0), (1e4, 1e3)])
+def test_compiled_newton_model_matches_torch(kappa, k_tip):
+    # Π, ∇Π and the modified Hessian of one step: every term (the energy's Hessian under the
+    # penalty loads, κ·GᵀG, −(p/ρ)·TᵀT, k·JᵀJ) is well above the tolerance, so dropping one fails
+    fw, q, target = _shapes_in_contact()
+    problem = dataclasses.replace(fw.problem, target=target) if k_tip else fw.problem
+    g, H, floor = descent._model(problem, q, fw.cyl, kappa, k_tip, closest_on_segments)
+    pi = descent._merit(problem, fw.cyl, q, kappa, k_tip, closest_on_segments)
+    pi_c, g_c, H_c, floor_c = bridge.descent_model(problem, q, fw.cyl, kappa, k_tip)
+    p = descent._penalty(fw.cyl, q, 20, kappa, closest_on_segments)[1]
+    assert bool(((p > 0).sum((1, 2)) >= 5).all())  # in contact
+    scale = H.abs().amax((1, 2), keepdim=True)
+    assert float(((H - H_c).abs() / scale).max()) < 1e-12
+    assert float(((g - g_c).abs() / g.abs().amax(1, keepdim=True)).max()) < 1e-12
+    assert torch.allclose(pi, pi_c, rtol=1e-13, atol=0) and torch.allclose(floor[:, 0], floor_c, rtol=1e-13, atol=0)
+    _, p, W, N, _ = descent._penalty(fw.cyl, q, 20, kappa, closest_on_segments)
+    tt = TangentTerms(q, 1 / 20, problem.stiffness, problem.element_forces(State(q, q.new_zeros(2, 0))), None)
+    GG, TT = descent._hessian_terms(fw.cyl, p, W, N, tt)
+    assert float((TT.abs().amax((1, 2)) / scale[:, 0, 0]).min()) > 1e-6  # the smallest term, still resolved
+
+
+def test_compiled_descent_matches_torch():
+    # the whole forward descent (4 stages) and the inverse descent (AL stages and tip rounds) from
+    # issue #23's saddle: the same minimum, forces and tip multiplier
+    fw, q, _ = _shapes_in_contact()
+    a, b = descent.penalty_descent(fw.problem, q, fw.cyl), bridge.penalty_descent(fw.problem, q, fw.cyl)
+    assert float((a.quaternions - b.quaternions).abs().max()) < 1e-9
+    assert float((a.forces - b.forces).abs().max()) < 1e-8 and torch.allclose(a.energy, b.energy, rtol=1e-12)
+    assert torch.allclose(a.penetration, b.penetration, rtol=1e-6)
+    robot = tc.Robot(young_modulus=6200.0, shear_modulus=2400.0, weight_per_length=0.0)
+    target = torch.tensor([[450.0, 0, -560.0]], dtype=F64)
+    cyls = [tc.Cylinder((120.0, 0, -500.0), (0, 1, 0), 80.0)]
+    saddle = tc.solve(robot, target, n_elements=10, obstacles=cyls, _stabilise=False)
+    case = _Inverse.build(robot, target, 10, cyls, "kkt", None)
+    mu = -saddle.tip_force / case.F_ref[:, None]
+    a = descent.inverse_descent(case.problem, saddle.quaternions, case.cyl, mu)
+    b = bridge.inverse_descent(case.problem, saddle.quaternions, case.cyl, mu)
+    assert float(a.penetration) > 1e-7  # in contact
+    assert float((a.quaternions - b.quaternions).abs().max()) < 1e-8
+    assert float((a.tip_multiplier - b.tip_multiplier).abs().max()) < 1e-6 * float(a.tip_multiplier.abs().max())
+    assert float((a.forces - b.forces).abs().max()) < 1e-6 * float(a.forces.abs().max())
+    assert torch.allclose(a.tip_miss, b.tip_miss, rtol=1e-4, atol=1e-12)
+
+
+def test_compiled_descent_answer_does_not_depend_on_its_batch():
+    # audit8 F1: one sample per thread, nothing shared: a row's descent is bit-identical alone and
+    # among other rows (the torch path's vectorised transcendentals round per batch size)
+    robot = tc.Robot.paper()
+    target, cyls = _held_out("unstable")
+    others = target + torch.tensor([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, -30.0, 10.0]], dtype=F64)
+    case = _Inverse.build(robot, others, 20, cyls, "kkt", None)
+    q0 = initial.straight(robot, 3, 20, F64, torch.device("cpu"))
+    mu = torch.zeros(3, 3, dtype=F64)
+    batch = bridge.inverse_descent(case.problem, q0, case.cyl, mu)
+    alone = bridge.inverse_descent(case.problem.index(torch.tensor([0])), q0[:1], case.cyl.index(torch.tensor([0])),
+                                   mu[:1])  # fmt: skip
+    for name in ("quaternions", "forces", "penetration", "energy", "tip_multiplier", "tip_miss"):
+        assert torch.equal(getattr(batch, name)[:1], getattr(alone, name)), name
+
+
+@pytest.mark.parametrize("which", ["inverse", "forward"])
+def test_descent_skips_a_row_that_is_not_finite(which):
+    # audit8 F3: a failed row whose answer is NaN, handed to the descent, must keep its answer and
+    # status (no descent, no re-solve from a NaN start), and its batch-mate is descended as usual
+    robot = tc.Robot.paper()
+    target, cyls = _held_out("stalled")
+    P = target.expand(2, 3).clone()
+    if which == "inverse":
+        case = _Inverse.build(robot, P, 20, cyls, "kkt", None)
+        sol = tc.solve(robot, P, obstacles=cyls)
+    else:
+        f = torch.tensor([[0.3, 0.0, 0.4]], dtype=F64).expand(2, 3)
+        case = _Forward.build(robot, f, None, None, 20, E31, None)
+        sol = tc.equilibrium(robot, tip_force=f, n_elements=20, obstacles=E31)
+    sol.quaternions[1] = float("nan")
+    sol.tip_force[1] = float("nan")
+    sol.status[1] = int(tc.Status.DIVERGED)
+    seen = []
+
+    def resolve(rows, scale, init, config, fallbacks_, n_elements=None):
+        seen.append(rows.clone())
+        assert bool(torch.isfinite(init.quaternions).all())
+        return init
+
+    backend = backends.select("auto", P.device, F64, case.problem.formulation, 20)
+    rows = torch.tensor([0, 1])
+    if which == "inverse":
+        out = fallbacks._inverse_descent(robot, sol, rows, case.problem, case.F_ref, case.cyl, tc.LMConfig(), resolve,
+                                         "answer", backend)  # fmt: skip
+    else:
+        out = fallbacks._descent(robot, sol, rows, case.problem, case.F_ref, case.cyl, tc.LMConfig(), resolve, "answer",
+                                 backend)  # fmt: skip
+    assert [r.tolist() for r in seen] == [[0]]
+    assert out.status[1].item() == tc.Status.DIVERGED and int(out.iterations[1]) == 0
+    assert bool(torch.isnan(out.quaternions[1]).all()) and bool(torch.isfinite(out.quaternions[0]).all())

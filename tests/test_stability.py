@@ -328,7 +328,9 @@ def test_free_solves_do_not_run_the_descent(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("penalty_descent called for a free solve")
 
-    monkeypatch.setattr(fallbacks.descent, "penalty_descent", refuse)
+    for name in ("TORCH", "COMPILED"):  # the backend's descents (compiled/descent.py on the CPU)
+        patched = dataclasses.replace(getattr(backends, name), penalty_descent=refuse, inverse_descent=refuse)
+        monkeypatch.setattr(backends, name, patched)
     f = torch.tensor([[0.14, 0.0, 0.2], [0.0, 0.3, -0.1]], dtype=F64)
     assert bool(tc.equilibrium(tc.Robot.paper(), tip_force=f, n_elements=20).converged.all())
     P = torch.tensor([[300.0, 0.0, -800.0], [-200.0, 350.0, -600.0]], dtype=F64)

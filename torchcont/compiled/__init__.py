@@ -12,8 +12,9 @@ converges on its own (no active set, no tail). The iterates are the torch loop's
 Modules, by the solver's concepts: :mod:`.elements` (element terms; the scalar Hessian is generated
 by :mod:`._codegen`), :mod:`.assembly` (node residual and Jacobian blocks, backbone sums),
 :mod:`.steps` (the LM steps), :mod:`.lm` (the LM loop), :mod:`.geometry` (cylinder distances,
-closest points, contact candidates), :mod:`.contact` (Table 2's loop), :mod:`.layout` (status codes
-and settings by name) and :mod:`.bridge` (the only module the solver calls).
+closest points, contact candidates), :mod:`.contact` (Table 2's loop), :mod:`.descent` (the energy
+descents in contact), :mod:`.layout` (status codes and settings by name) and :mod:`.bridge` (the
+only module the solver calls).
 
 The first call compiles the kernels (about 35 s, and 20 s more for the contact loop); numba caches
 them on disk (:mod:`.jit`), so later processes load them in about a second.

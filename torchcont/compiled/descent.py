@@ -124,8 +124,11 @@ def _model(q, D, gforces, tipf, w0, target, k_tip, cp, ca, cr, ch, cq, cm, kappa
             c += 1
     f0, f1, f2 = tipf[0], tipf[1], tipf[2]
     if k_tip:  # the tip term's force −k·(r_tip − target) as a dead load
-        f0, f1, f2 = f0 - k_tip * (pos[n, 0] - target[0]), f1 - k_tip * (pos[n, 1] - target[1]), f2 - k_tip * (
-            pos[n, 2] - target[2])
+        f0, f1, f2 = (
+            f0 - k_tip * (pos[n, 0] - target[0]),
+            f1 - k_tip * (pos[n, 1] - target[1]),
+            f2 - k_tip * (pos[n, 2] - target[2]),
+        )
     for e in range(n):
         forces[e, 0], forces[e, 1], forces[e, 2] = gforces[e, 0] - f0, gforces[e, 1] - f1, gforces[e, 2] - f2
     C = (W, N, np.zeros(m), np.zeros(m), np.ones(1), np.zeros(1, dtype=np.bool_), np.zeros(m, dtype=np.bool_),
@@ -173,6 +176,43 @@ def _model(q, D, gforces, tipf, w0, target, k_tip, cp, ca, cr, ch, cq, cm, kappa
 
 
 @njit(**JIT)
+def _cholesky(H, shift, L):
+    """The lower Cholesky factor L of H − shift·I (N, N), in place; False where a pivot is not > 0."""
+    N = H.shape[0]
+    for j in range(N):
+        s = H[j, j] - shift
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return False
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, N):
+            s = H[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    return True
+
+
+@njit(**JIT)
+def _cholesky_solve(L, g, d):
+    """d = −(L Lᵀ)⁻¹ g."""
+    N = L.shape[0]
+    for i in range(N):
+        s = g[i]
+        for k in range(i):
+            s -= L[i, k] * d[k]
+        d[i] = s / L[i, i]
+    for i in range(N - 1, -1, -1):
+        s = d[i]
+        for k in range(i + 1, N):
+            s -= L[k, i] * d[k]
+        d[i] = s / L[i, i]
+    for i in range(N):
+        d[i] = -d[i]
+
+
+@njit(**JIT)
 def _stage(q, D, gforces, tipf, w0, target, k_tip, cp, ca, cr, ch, cq, cm, kappa, tol, prm, iprm):
     """One stage of descent._minimise for one sample, q (n+1, 4) in place: returns (Π, steps)."""
     n = q.shape[0] - 1
@@ -182,7 +222,7 @@ def _stage(q, D, gforces, tipf, w0, target, k_tip, cp, ca, cr, ch, cq, cm, kappa
     armijo, progress, shortest = prm[DESCENT_REAL.armijo], prm[DESCENT_REAL.progress], prm[DESCENT_REAL.shortest]
     window, stall_fall = iprm[DESCENT_INT.stall_window], prm[DESCENT_REAL.stall_fall]
     s = _scratch(n, cr.shape[0])
-    g, H, dx = np.empty(N3), np.empty((N3, N3)), np.empty((n, 3))
+    g, H, L, dx = np.empty(N3), np.empty((N3, N3)), np.empty((N3, N3)), np.empty((n, 3))
     qt, ye = np.empty_like(q), np.empty(0)
     pi = _merit(q, D, gforces, tipf, w0, target, k_tip, cp, ca, cr, ch, cq, cm, kappa, golden, s)
     history = np.full(window, np.inf)
@@ -192,23 +232,30 @@ def _stage(q, D, gforces, tipf, w0, target, k_tip, cp, ca, cr, ch, cq, cm, kappa
                        prm[DESCENT_REAL.curvature_floor], s, g, H)  # fmt: skip
         if floor < 0.0:  # not finite: the stage ends here
             break
-        evals, V = np.linalg.eigh(H)
-        negative = evals[0] < -floor
         gmax, gnorm = 0.0, 0.0
         for i in range(N3):
             gmax = max(gmax, abs(g[i]))
             gnorm += g[i] * g[i]
         gnorm = math.sqrt(gnorm)
+        d = np.zeros(N3)
+        # every eigenvalue above the floor (H − floor·I has a Cholesky factor): the step on |H| is
+        # the Newton step −H⁻¹g, at a fraction of the eigendecomposition's cost
+        clear = _cholesky(H, floor, L) and _cholesky(H, 0.0, L)
+        if clear:
+            _cholesky_solve(L, g, d)
+            negative = False
+        else:
+            evals, V = np.linalg.eigh(H)
+            negative = evals[0] < -floor
+            for k in range(N3):  # −V·(Vᵀg / max(|λ|, floor))
+                vg = 0.0
+                for i in range(N3):
+                    vg += V[i, k] * g[i]
+                vg /= max(abs(evals[k]), floor)
+                for i in range(N3):
+                    d[i] -= V[i, k] * vg
         if gmax <= tol and not negative:
             break
-        d = np.zeros(N3)
-        for k in range(N3):  # −V·(Vᵀg / max(|λ|, floor))
-            vg = 0.0
-            for i in range(N3):
-                vg += V[i, k] * g[i]
-            vg /= max(abs(evals[k]), floor)
-            for i in range(N3):
-                d[i] -= V[i, k] * vg
         if negative and gmax <= prm[DESCENT_REAL.saddle_gradient]:  # a saddle: a step along v₀, downhill
             gv, big, vmax = 0.0, 0.0, 0.0
             for i in range(N3):

@@ -90,8 +90,8 @@ class ContactConfig:
         descent: inverse solves with obstacles whose answer is a saddle or whose contact solve
             fails after every other fallback run the inverse energy descent in contact
             (:func:`torchcont.solver.descent.inverse_descent`, the tip held) and keep the stable
-            answer it leads to: more targets CONVERGED, at a cost per call that has such samples
-            nearly independent of their number (off by default: docs/model.md, "The failing tail").
+            answer it leads to: more targets CONVERGED, at ~50 ms of one CPU thread per such
+            sample and start (off by default: docs/model.md, "The failing tail").
     """
 
     rho: float = 2.0

@@ -26,8 +26,9 @@ contact loop solves the KKT equations, so from near a saddle it returns to it, a
 whose free shape lies deep in a cylinder is pulled apart by the exact normals rather than rolled
 round; the penalty with a growing κ rolls it round.
 
-Dense (3n × 3n per sample), on one CPU thread: meant for the few samples whose contact answer is
-a saddle or fails.
+Dense (3n × 3n per sample): meant for the few samples whose contact answer is a saddle or fails.
+This module is the torch backend's (any device, one CPU thread); on the CPU the compiled backend
+runs the same steps per sample in :mod:`torchcont.compiled.descent`.
 """
 
 from __future__ import annotations

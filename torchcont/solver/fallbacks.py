@@ -654,7 +654,7 @@ def contact_descent(robot, sol: Solution, feasible: Tensor, problem, F_ref: Tens
     shape, then from the straight rod (in place): the penalty with a growing κ rolls a backbone that
     lies deep in a cylinder round it, which the contact loop's exact normals cannot. A stable
     converged answer replaces the failure; the iterations of every attempt count. Only with
-    ``config.contact.descent`` (its cost is ~2 CPU s a call whatever the rows: docs/model.md).
+    ``config.contact.descent`` (docs/model.md, "The failing tail": its cost).
 
     Args:
         rest: (B, n, 3) rest curvature, 1/mm, or None.
