@@ -90,7 +90,7 @@ class ContactConfig:
         descent: inverse solves with obstacles whose answer is a saddle or whose contact solve
             fails after every other fallback run the inverse energy descent in contact
             (:func:`torchcont.solver.descent.inverse_descent`, the tip held) and keep the stable
-            answer it leads to: more targets CONVERGED, at ~50 ms of one CPU thread per such
+            answer it leads to: more targets CONVERGED, at ~30–50 ms of one CPU thread per such
             sample and start (off by default: docs/model.md, "The failing tail").
     """
 
