@@ -228,7 +228,12 @@ OBSTACLE_SETS = {
 }
 
 
-METHODS = ("table2", "active_set")  # ContactConfig.method, side by side in one run
+# contact settings side by side in one run: the default, it without the energy descent, Experiment 3's
+METHODS = {
+    "active_set (default)": tc.ContactConfig(),
+    "active_set, no descent": tc.ContactConfig(descent=False),
+    "table2, no descent": tc.ContactConfig(method="table2", descent=False),
+}
 
 
 def _warm_rows(robot, P, cyls, sol, n, cfg, seed):
@@ -263,8 +268,8 @@ def run_obstacles(B, n=20, seed=0):
         c = Cylinders.from_obstacles(cyls, batch=len(P))
         phi, _ = signed_distance(c, P[:, None, :])
         P = P[(phi > robot.diameter / 2).flatten(1).all(1)][:B]  # feasible: outside every inflated cylinder
-        for method in METHODS:
-            cfg = tc.LMConfig(contact=tc.ContactConfig(method=method))
+        for method, contact in METHODS.items():
+            cfg = tc.LMConfig(contact=contact)
             tc.solve(robot, P[:8], n_elements=n, obstacles=cyls, config=cfg)  # warm-up
             t_free, free = common.median_time(lambda P=P: tc.solve(robot, P, n_elements=n), 1)
             t_obs, sol = common.median_time(
@@ -311,7 +316,8 @@ def obstacle_markdown(rows, header):
         header,
         "",
         "Same targets solved free and with the cylinders, timed in the same run (one repetition each), for",
-        "each `ContactConfig.method`. Own answer: `init=` the converged touching answers themselves;",
+        "each contact setting (the default `ContactConfig`, it without `descent`, Table 2's loop alone).",
+        "Own answer: `init=` the converged touching answers themselves;",
         "neighbour: `init=` those answers for their targets moved 10–30 mm in a random direction (the",
         "feasible ones; time per solve against the free solve's).",
         "",

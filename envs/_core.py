@@ -80,12 +80,16 @@ class ObstacleSampling(CylinderSampling):
 NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)
 # The solver settings of an env step without a user lm_config: a small budget from the previous
 # shape, Table 1's α = 0.4, no continuation, and neither the μI nor the resume retry (the step's
-# second attempt is RETRY_LM_CONFIG below). Measured trade-offs: docs/model.md, History.
+# second attempt is RETRY_LM_CONFIG below); Table 2's loop, measured 1.05–1.07x cheaper per step than
+# the active-set finish from the previous step's shape, and no energy descent. Measured trade-offs:
+# docs/model.md, History.
 STEP_LM_CONFIG = tc.LMConfig(
     alpha=0.4,
     max_iterations=12,
     continuation=0,
-    contact=tc.ContactConfig(max_outer=4, inner_max_iterations=12, damping_retry=False, resume=False),
+    contact=tc.ContactConfig(
+        max_outer=4, inner_max_iterations=12, damping_retry=False, resume=False, method="table2", descent=False
+    ),
 )
 # The steps that ran out of that budget (MAX_ITERATIONS or STALLED) are solved again from the same
 # start with a larger one; both budgets keep ContactConfig.cold_restart (docs/model.md, History).
@@ -93,7 +97,7 @@ RETRY_LM_CONFIG = tc.LMConfig(
     alpha=0.4,
     max_iterations=30,
     continuation=0,
-    contact=tc.ContactConfig(max_outer=8, inner_max_iterations=30),
+    contact=tc.ContactConfig(max_outer=8, inner_max_iterations=30, method="table2", descent=False),
 )
 RETRY_STATUSES = (int(tc.Status.MAX_ITERATIONS), int(tc.Status.STALLED))
 N_BACKBONE = 5  # backbone nodes in the observation (besides the tip)

@@ -41,7 +41,7 @@ def touching():
 
 
 def test_contact_config_method_is_checked():
-    assert tc.ContactConfig().method == "table2"  # the finish is opt-in (docs/model.md)
+    assert tc.ContactConfig().method == "active_set" and tc.ContactConfig().descent  # the defaults (docs/model.md)
     with pytest.raises(ValueError, match="method must be one of"):
         tc.ContactConfig(method="newton")
     with pytest.raises(ValueError, match="finish_iterations"):

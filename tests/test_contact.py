@@ -372,11 +372,13 @@ def test_stalled_contact_solve_is_recovered_along_the_target_ray(backend):
     # (ContactConfig.descent) finds a stable answer of lower energy (issue #24)
     from torchcont.solver import fallbacks
 
-    assert tc.solve(robot, target, obstacles=cyls, backend=backend).status.item() == tc.Status.UNSTABLE
-    config = tc.LMConfig(contact=tc.ContactConfig(descent=True))
-    public = tc.solve(robot, target, obstacles=cyls, backend=backend, config=config)
+    no_descent = tc.LMConfig(contact=tc.ContactConfig(descent=False))
+    unstable = tc.solve(robot, target, obstacles=cyls, backend=backend, config=no_descent)
+    assert unstable.status.item() == tc.Status.UNSTABLE
+    public = tc.solve(robot, target, obstacles=cyls, backend=backend)  # the descent is the default
     assert public.status.item() == tc.Status.CONVERGED
-    assert float(public.tip_error) < 1e-6 and float(public.penetration) <= PEN + 1e-9
+    # the finish accepts a stall below stall_tol (1e-7 of the scaled residual): ~1e-4 mm at the tip
+    assert float(public.tip_error) < 1e-3 and float(public.penetration) <= PEN + 1e-9
     assert float(fallbacks.energy(robot, public)) < float(fallbacks.energy(robot, sol))
 
 

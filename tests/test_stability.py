@@ -17,6 +17,7 @@ from torchcont.solver.inputs import robot_tensors, scaled_loads, scaled_obstacle
 from torchcont.solver.residuals import RodProblem, State
 
 STIFF = tc.Robot(young_modulus=6200.0, shear_modulus=2400.0, weight_per_length=0.0)
+WRAP = tc.LMConfig(contact=tc.ContactConfig(method="table2", descent=False))  # issue #23's stability step alone
 SOFT_HEAVY = tc.Robot(young_modulus=620.0, shear_modulus=240.0)  # 100× the paper's E and G, its weight
 WEIGHTLESS = tc.Robot(weight_per_length=0.0)
 ONE = [tc.Cylinder((120.0, 0, -500.0), (0, 1, 0), 80.0)]
@@ -38,9 +39,17 @@ def _reference(robot, sol, target=None, tip_force=None, cylinders=()):
 @pytest.mark.parametrize("n", [20, 40, 80])
 def test_inverse_solve_around_a_cylinder_is_not_the_s_shaped_saddle(n):
     """Issue #23, case 1: n = 20 returned CONVERGED an S-shape (338 N·mm, a restricted Hessian
-    eigenvalue of −58) instead of wrapping the cylinder (54 N·mm)."""
+    eigenvalue of −58) instead of wrapping the cylinder (54 N·mm). With Table 2's loop and no
+    energy descent the stability step finds the wrap; the default (the active-set method and the
+    descent) ends at n = 20 and 40 on an out-of-plane shape that barely touches (≈ 60.5 N·mm, below
+    the S's and, at these n, the wrap's), at n = 80 on the wrap: stable either way."""
     P = torch.tensor([[450.0, 0, -560.0]], dtype=F64)
-    sol = tc.solve(STIFF, P, n_elements=n, obstacles=ONE)
+    default = tc.solve(STIFF, P, n_elements=n, obstacles=ONE)
+    assert default.status.item() == tc.Status.CONVERGED
+    assert float(fallbacks.energy(STIFF, default)) < 70.0
+    ref = _reference(STIFF, default.positions[0].numpy(), target=P[0].numpy(), cylinders=ONE)
+    assert ref.success and ref.min_eig > 0
+    sol = tc.solve(STIFF, P, n_elements=n, obstacles=ONE, config=WRAP)
     assert sol.status.item() == tc.Status.CONVERGED
     assert float(fallbacks.energy(STIFF, sol)) < 70.0  # the wrap, not the S (338)
     ref = _reference(STIFF, sol.positions[0].numpy(), target=P[0].numpy(), cylinders=ONE)
@@ -730,9 +739,10 @@ def test_unstable_contact_answer_is_not_resolved_from_the_start_it_came_from(mon
         return solve(*args, **kwargs)
 
     monkeypatch.setattr(api, "solve", spy)
-    sol = solve(robot, target, obstacles=cyls)
+    no_descent = tc.LMConfig(contact=tc.ContactConfig(descent=False))  # the descent would convert it
+    sol = solve(robot, target, obstacles=cyls, config=no_descent)
     assert sol.status.item() == tc.Status.UNSTABLE
     assert initial.is_heavy(robot) and starts and "catenary" not in starts
     starts.clear()
-    solve(robot, target, obstacles=cyls, init="straight")
+    solve(robot, target, obstacles=cyls, init="straight", config=no_descent)
     assert "catenary" in starts

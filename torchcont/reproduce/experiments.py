@@ -667,8 +667,8 @@ def _contact_nodes(sol: Solution) -> np.ndarray:
     return sol.contacts.any(-1).numpy()
 
 
-# Experiment 3 is the paper's method: Table 2's contact loop, not the active-set finish
-EXP3_CONFIG = LMConfig(contact=ContactConfig(method="table2"))
+# Experiment 3 is the paper's method: Table 2's contact loop, not the active-set finish nor the descent
+EXP3_CONFIG = LMConfig(contact=ContactConfig(method="table2", descent=False))
 
 
 def experiment3(robot: Robot, progress: Progress) -> list[ObstacleCase]:

@@ -71,12 +71,12 @@ class ContactConfig:
         damping_retry: a sample that still fails is solved once more with Table 1's μI damping in
             the inner solves (``marquardt`` off; see docs/model.md, Retry). False skips it, e.g.
             under a small iteration budget where it does not pay (the RL envs' step budget).
-        method: "table2" (Table 2's augmented-Lagrangian loop alone, :mod:`torchcont.solver.contact`)
-            or "active_set" (:mod:`torchcont.solver.active_set`: the contact set's equality rows,
+        method: "active_set" (the default; :mod:`torchcont.solver.active_set`: the contact set's equality rows,
             updated by the sign of the forces and the penetrating candidates, from a previous
             contact solution at once or after ``finish_after`` outer iterations of Table 2's loop;
-            the loop takes over where it fails). The forward model runs Table 2's loop with either
-            method, and the finish for the samples the loop leaves unconverged.
+            the loop takes over where it fails) or "table2" (Table 2's augmented-Lagrangian loop alone,
+            :mod:`torchcont.solver.contact`; Experiment 3 of the reproduction). The forward model runs
+            Table 2's loop with either method, and the finish for the samples the loop leaves unconverged.
         finish_iterations: solves of the active-set finish before a sample goes on with Table 2.
         finish_after: Table 2's outer iterations before the finish on a cold start (at most
             ``max_outer``; a sample the finish leaves goes on with the loop's remaining ones). 4:
@@ -91,7 +91,8 @@ class ContactConfig:
             fails after every other fallback run the inverse energy descent in contact
             (:func:`torchcont.solver.descent.inverse_descent`, the tip held) and keep the stable
             answer it leads to: more targets CONVERGED, at ~30–50 ms of one CPU thread per such
-            sample and start (off by default: docs/model.md, "The failing tail").
+            sample and start (docs/model.md, "The failing tail"). False: the UNSTABLE or failed status
+            stays (the RL envs' step budget and Experiment 3 turn it off).
     """
 
     rho: float = 2.0
@@ -113,12 +114,12 @@ class ContactConfig:
     damping_retry: bool = True
     force_tol: float = 1e-6
     resume: bool = True
-    method: str = "table2"
+    method: str = "active_set"
     finish_iterations: int = 8
     finish_after: int = 4
     finish_rho: float = 1e4
     finish_first: bool = True
-    descent: bool = False
+    descent: bool = True
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
