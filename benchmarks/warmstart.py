@@ -619,7 +619,7 @@ def run_obstacles_learned(dataset: Path, checkpoint: Path | None, B: int, rounds
             os.environ["TORCHCONT_CHECKPOINTS"] = before
 
 
-ACTIVE_SET = tc.LMConfig(contact=tc.ContactConfig(method="active_set"))
+TABLE2 = tc.LMConfig(contact=tc.ContactConfig(method="table2", descent=False))  # Table 2's loop alone
 # init="learned"'s contact settings from a scene network's contact set (solver/api.py LEARNED_CONTACT)
 LEARNED = tc.LMConfig(contact=tc.ContactConfig(method="active_set", finish_rho=1e3))
 
@@ -628,11 +628,11 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
     net = ws.load_cached(robot, n, obstacles=K)
     cases = heldout_cases(robot, ds, B)
     for P0, c0 in cases.values():  # warm-up: every network and both contact methods
-        for cfg in (None, ACTIVE_SET):
+        for cfg in (None, TABLE2):
             tc.solve(robot, P0[:8], n, obstacles=c0.index(slice(0, 8)), init="learned", config=cfg)
 
-    def start_set(P, c):  # learned_contact_start with the config's method: Table 2's warm loop from the set
-        return tc.solve(robot, P, n, obstacles=c, init=ws.learned_contact_start(robot, P, n, c))
+    def start_set(P, c):  # learned_contact_start with Table 2's warm loop from the set
+        return tc.solve(robot, P, n, obstacles=c, init=ws.learned_contact_start(robot, P, n, c), config=TABLE2)
 
     def start_shape(P, c):  # the network's shape and tip force alone: the free solve first
         s = ws.learned_contact_start(robot, P, n, c)
@@ -656,8 +656,8 @@ def _obstacles_learned(robot: tc.Robot, n: int, ds: TorchcontDataset, K: int, pa
         methods = [
             ("default start", lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c)),
             (
-                "default start, active-set finish",
-                lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, config=ACTIVE_SET),
+                "default start, Table 2's loop (no descent)",
+                lambda P=P, c=cyl: tc.solve(robot, P, n, obstacles=c, config=TABLE2),
             ),
         ]
         if ws.scene_of(case_net.metadata) is not None:  # a general network's start carries no contact set
@@ -766,8 +766,8 @@ def markdown_obstacles_learned(res: dict) -> str:
         "other targets in exactly those cylinders (`torchcont dataset generate --scene`, docs/data.md). The "
         f"held-out sampler is that of the dataset given ({res['dataset_samples']:,} samples, "
         f"{100 * res['dataset_in_contact']:.1f} % in contact). Paper robot, n = 20, float64, default `LMConfig` "
-        f"(contact method `{res['contact_method']}`) unless a row names the active-set finish "
-        '(`ContactConfig(method="active_set")`), medians over '
+        f"(contact method `{res['contact_method']}`, with its energy descent) unless a row names Table 2's loop "
+        '(`ContactConfig(method="table2", descent=False)`), medians over '
         f"{res['rounds']} round-robin rounds; solves/s include computing the start (network inference). "
         "`init='learned'`: with the general network the default start (its starts measured slower, "
         "`warmstart.learned_solve_start`; the network's shape and tip force as `init=`, the free solve first, and its "
@@ -777,7 +777,7 @@ def markdown_obstacles_learned(res: dict) -> str:
         "stored contact solution; from either the active-set finish starts in contact whatever the config's method "
         "(`tc.solve` re-solves a failure from the default start; last column). 'network shape + tip force only': "
         "the scene network's start without its contact set. `learned_contact_start`: `init=` the Solution it "
-        "returns (with the contact set or the stored solution), solved with the config's method, Table 2's warm "
+        "returns (with the contact set or the stored solution), solved with Table 2's warm "
         "loop. 'The network's starts alone' are the network's, without the bank. "
         "'Touching': samples whose default-start solution is in contact.",
         "",

@@ -264,7 +264,7 @@ def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "## Learned warm start with obstacles" in out
     for case in ("held-out, own 0–3 cylinders", "one cylinder (paper E3.1)", "three cylinders"):
-        for start in ("default start", "default start, active-set finish"):
+        for start in ("default start", "default start, Table 2's loop (no descent)"):
             assert f"| {case} | {start} | " in out
         scene = case.startswith("one")
         for start in (
