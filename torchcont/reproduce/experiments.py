@@ -476,7 +476,7 @@ def warm_up(robot: Robot) -> float:
     t0 = time.perf_counter()
     target = torch.tensor([EXP3_TARGETS["paper-e3.1"][1]], dtype=torch.float64)
     solve(robot, target, n_elements=N_ELEMENTS)
-    solve(robot, target, n_elements=N_ELEMENTS, obstacles=[Cylinder.preset("paper-e3.1")])
+    solve(robot, target, n_elements=N_ELEMENTS, obstacles=[Cylinder.preset("paper-e3.1")], config=EXP3_CONFIG)
     equilibrium(robot, tip_force=torch.zeros(1, 3, dtype=torch.float64), n_elements=N_ELEMENTS)
     return time.perf_counter() - t0
 
