@@ -377,8 +377,8 @@ def test_stalled_contact_solve_is_recovered_along_the_target_ray(backend):
     assert unstable.status.item() == tc.Status.UNSTABLE
     public = tc.solve(robot, target, obstacles=cyls, backend=backend)  # the descent is the default
     assert public.status.item() == tc.Status.CONVERGED
-    # the finish accepts a stall below stall_tol (1e-7 of the scaled residual): ~1e-4 mm at the tip
-    assert float(public.tip_error) < 1e-3 and float(public.penetration) <= PEN + 1e-9
+    # a contact solve accepts a stall below stall_tol (1e-7 scaled): tip error ≲ 1e-4 mm (docs/model.md)
+    assert float(public.tip_error) < 1e-4 and float(public.penetration) <= PEN + 1e-9
     assert float(fallbacks.energy(robot, public)) < float(fallbacks.energy(robot, sol))
 
 

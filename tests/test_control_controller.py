@@ -76,3 +76,12 @@ def test_contact_forces_of_a_command_against_a_cylinder():
 def test_bad_arguments():
     with pytest.raises(ValueError, match=r"gain must be in \[0, 1\]"):
         ModelController(MODEL, gain=1.5)
+
+
+def test_the_learned_start_is_reported_only_where_tc_solve_uses_a_network():
+    # audit9 F6: with a general network (cylinders that are no shipped scene) init="learned" is the
+    # default start; the controller called it "learned" and re-solved a failure from the same start
+    c = ModelController(tc.Robot.paper())
+    assert c._learned(())  # the free-space network
+    assert c._learned((tc.Cylinder.preset("paper-e3.1"),))  # the E3.1 scene's network
+    assert not c._learned((tc.Cylinder((150.0, 0.0, -400.0), (0.0, 1.0, 0.0), 50.0, 300.0),))

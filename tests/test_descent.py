@@ -99,8 +99,8 @@ def test_inverse_descent_converts_a_failed_held_out_target(name):
     assert not bool(before.converged) and (name == "stalled") == (before.status.item() != tc.Status.UNSTABLE)
     sol = tc.solve(robot, target, obstacles=cyls, config=DESCENT)
     assert sol.status.item() == tc.Status.CONVERGED
-    # the finish accepts a stall below stall_tol (1e-7 of the scaled residual): ~1e-4 mm at the tip
-    assert float(sol.tip_error) < 1e-3 and float(sol.penetration) <= 0.01  # mm
+    # a contact solve accepts a stall below stall_tol (1e-7 scaled): tip error ≲ 1e-4 mm (docs/model.md)
+    assert float(sol.tip_error) < 1e-4 and float(sol.penetration) <= 0.01  # mm
     assert bool(sol.contacts.any()) and float(sol.contact_multipliers.min()) >= 0.0
     # stable: the restricted Hessian test on the returned answer
     case = _Inverse.build(robot, target, 20, cyls, "kkt", None)
@@ -268,3 +268,26 @@ def test_descent_skips_a_row_that_is_not_finite(which):
     assert [r.tolist() for r in seen] == [[0]]
     assert out.status[1].item() == tc.Status.DIVERGED and int(out.iterations[1]) == 0
     assert bool(torch.isnan(out.quaternions[1]).all()) and bool(torch.isfinite(out.quaternions[0]).all())
+
+
+def test_torch_descent_ignores_an_absent_slot_holding_nan():
+    # audit9 F2: Cylinders allows NaN in an absent slot; the torch descent multiplied its zero force
+    # by the slot's NaN normal, t and radius, and stalled (the compiled kernel skips absent slots)
+    robot = tc.Robot.paper()
+    c = tc.Cylinders.from_obstacles([tc.Cylinder.preset("paper-e3.1")], batch=1)
+    nan = float("nan")
+
+    def pad(x):
+        return torch.cat([x, torch.full_like(x[:, :1], nan)], 1)
+
+    cyl = tc.Cylinders(pad(c.point), pad(c.direction), pad(c.radius), pad(c.half_length),
+                       torch.tensor([[True, False]]), pad(c.rounding))  # fmt: skip
+    target = torch.tensor([[0.3, 0.0, 0.4]], dtype=F64)
+    padded = _Forward.build(robot, target, None, None, 20, cyl, None)
+    alone = _Forward.build(robot, target, None, None, 20, c, None)
+    q = initial.straight(robot, 1, 20, F64, torch.device("cpu"))
+    g, H, _ = descent._model(padded.problem, q, padded.cyl, 1e3, 0.0, closest_on_segments)
+    assert bool(torch.isfinite(g).all() & torch.isfinite(H).all())
+    a = descent.penalty_descent(padded.problem, q, padded.cyl)
+    b = descent.penalty_descent(alone.problem, q, alone.cyl)
+    torch.testing.assert_close(a.quaternions, b.quaternions, rtol=0, atol=1e-12)

@@ -41,8 +41,9 @@ def test_inverse_solve_around_a_cylinder_is_not_the_s_shaped_saddle(n):
     """Issue #23, case 1: n = 20 returned CONVERGED an S-shape (338 N·mm, a restricted Hessian
     eigenvalue of −58) instead of wrapping the cylinder (54 N·mm). With Table 2's loop and no
     energy descent the stability step finds the wrap; the default (the active-set method and the
-    descent) ends at n = 20 and 40 on an out-of-plane shape that barely touches (≈ 60.5 N·mm, below
-    the S's and, at these n, the wrap's), at n = 80 on the wrap: stable either way."""
+    descent) ends at n = 20 and 40 on an out-of-plane shape that barely touches (≈ 60.5 N·mm: below
+    the S's; below the wrap's 62.8 at n = 20, above its 55.7 at n = 40, where the descent's stable
+    answer comes before the finer mesh's), at n = 80 on the wrap: stable either way."""
     P = torch.tensor([[450.0, 0, -560.0]], dtype=F64)
     default = tc.solve(STIFF, P, n_elements=n, obstacles=ONE)
     assert default.status.item() == tc.Status.CONVERGED

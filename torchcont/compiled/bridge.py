@@ -19,7 +19,9 @@ import os
 
 import numba
 import numpy as np
+import scipy.linalg.cython_lapack  # noqa: F401  (the LAPACK numba's eigh calls: loaded before the BLAS limit)
 import torch
+from threadpoolctl import threadpool_limits
 from torch import Tensor
 
 from ..model.obstacles import Cylinders
@@ -474,7 +476,10 @@ def _run_descent(problem, q, cyl, tip_force, stages, main, inverse) -> tuple:
     prm, iprm = _descent_settings()
     forces, out = np.zeros((B, K, 2 * n)), np.zeros((B, 4))
     _announce_compilation(descent_batch, "energy descent", 30)
-    run(descent_batch, *arrays, kappas, ktips, int(main), bool(inverse), prm, iprm, forces, out)
+    # the kernel's eigh calls scipy's LAPACK inside numba's parallel loop: its BLAS must not start
+    # threads of its own there (OpenBLAS warns that it may hang, and it would oversubscribe the cores)
+    with threadpool_limits(limits=1, user_api="blas"):
+        run(descent_batch, *arrays, kappas, ktips, int(main), bool(inverse), prm, iprm, forces, out)
     dt = q.dtype
     return arrays[0], arrays[3], forces, out, dt
 

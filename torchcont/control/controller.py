@@ -1,7 +1,7 @@
 """Controllers: (plant measurement, target, obstacles) → airbag lengths.
 
 :class:`ModelController` is the model-based one of docs/control.md: propose a start (the learned
-inverse model where a checkpoint matches the robot, n and obstacle count; else the previous
+inverse model where a checkpoint matches the robot, n and, with obstacles, the scene; else the previous
 waypoint's solution; else the solver's default), refine with the inverse solver (contact included),
 map the shape to airbag lengths (gravity compensated: the rest shape that sags into the solved one
 under its weight, ``torchcont.actuation.airbag_lengths``; the model's contact forces are not leaned
@@ -146,13 +146,17 @@ class ModelController:
         self.last: Command | None = None
 
     def _learned(self, obstacles) -> bool:
-        from ..warmstart import find_checkpoint
+        """Whether ``init="learned"`` starts anywhere but the default start: a checkpoint for the robot
+        and n, and with obstacles one of exactly this scene (``tc.solve`` takes the default start for a
+        general network's, :func:`torchcont.warmstart.learned_solve_start`)."""
+        from ..warmstart import load_cached, scene_key, scene_of
 
+        scene = scene_key(list(obstacles)) if obstacles else None
         try:
-            find_checkpoint(self.robot, self.n, obstacles=len(obstacles), mode="inverse")
+            net = load_cached(self.robot, self.n, obstacles=len(obstacles), scene=scene)
         except ValueError:
             return False
-        return True
+        return not obstacles or scene_of(getattr(net, "metadata", {})) is not None
 
     def __call__(self, measurement: Measurement | None, target, obstacles: Sequence = ()) -> np.ndarray:
         t0 = time.perf_counter()

@@ -97,7 +97,9 @@ def _penalty(
     d = element_displacements(q, 1.0 / n)
     pos = torch.cat((torch.zeros_like(d[:, :1]), torch.cumsum(d, 1)), 1)
     t, phi, normal = segment_points(cyl, pos, cutoff=0.0, closest=closest)  # a segment clear of a cylinder adds nothing
-    depth = torch.where(torch.isfinite(phi), (-phi).clamp_min(0.0), torch.zeros_like(phi))
+    on = cyl.mask.expand(phi.shape[:2])[..., None]  # an absent slot may hold NaN: nothing of it enters
+    t, normal = torch.where(on, t, torch.ones_like(t)), torch.where(on[..., None], normal, torch.zeros_like(normal))
+    depth = torch.where(on & torch.isfinite(phi), (-phi).clamp_min(0.0), torch.zeros_like(phi))
     e = torch.arange(n, device=q.device)
     W = _weights(e.repeat(phi.shape[1]), t.flatten(1), n)
     return 0.5 * kappa * (depth * depth).sum((1, 2)), kappa * depth, W, normal.flatten(1, 2), t
@@ -133,9 +135,11 @@ def _hessian_terms(cyl: Cylinders, p: Tensor, W: Tensor, N: Tensor, tt: TangentT
     pf = p.flatten(1)
     on = (pf > 0).to(pf.dtype)[..., None]
     G = _along(N, W, tt).flatten(2) * on  # (B, C, 3n)
-    axis = cyl.direction[:, :, None, :].expand(B, K, C2, 3).flatten(1, 2)
+    direction = torch.where(cyl.mask[..., None], cyl.direction, torch.zeros_like(cyl.direction))
+    axis = direction[:, :, None, :].expand(B, K, C2, 3).flatten(1, 2)
     T = _along(torch.linalg.cross(axis, N), W, tt).flatten(2) * on
-    radius = cyl.radius[:, :, None].expand(B, K, C2).flatten(1).clamp_min(1e-300)
+    radius = torch.where(cyl.mask, cyl.radius, torch.ones_like(cyl.radius))[:, :, None].expand(B, K, C2)
+    radius = radius.flatten(1).clamp_min(1e-300)
     return G.mT @ G, T.mT @ ((pf / radius)[..., None] * T)
 
 
