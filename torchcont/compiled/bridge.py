@@ -199,12 +199,10 @@ def levenberg_marquardt(
     )
 
 
-def _contact_arrays(problem: RodProblem, state: State, cyl: Cylinders) -> tuple:
-    """The kernels' inputs of a contact solve: (q, D, gravity forces, target, w0), the tip unknowns
-    ytip (B, h0) and the cylinders' (point, direction, radius, half_length, rounding, mask) per sample."""
-    B, K, h0 = state.q.shape[0], cyl.count, problem.n_tip
-    q, _, D, gforces, target, w0 = _inputs(problem, state)[:6]
-    geometry = (
+def _cylinder_arrays(cyl: Cylinders, B: int) -> tuple:
+    """The kernels' cylinders per sample: (point, direction, radius, half_length, rounding, mask)."""
+    K = cyl.count
+    return (
         _array(cyl.point, B, K, 3),
         _array(cyl.direction, B, K, 3),
         _array(cyl.radius, B, K),
@@ -212,6 +210,14 @@ def _contact_arrays(problem: RodProblem, state: State, cyl: Cylinders) -> tuple:
         _array(cyl.rounding, B, K),
         np.ascontiguousarray(cyl.mask.expand(B, K).numpy()),
     )
+
+
+def _contact_arrays(problem: RodProblem, state: State, cyl: Cylinders) -> tuple:
+    """The kernels' inputs of a contact solve: (q, D, gravity forces, target, w0), the tip unknowns
+    ytip (B, h0) and the cylinders' (point, direction, radius, half_length, rounding, mask) per sample."""
+    B, h0 = state.q.shape[0], problem.n_tip
+    q, _, D, gforces, target, w0 = _inputs(problem, state)[:6]
+    geometry = _cylinder_arrays(cyl, B)
     return (q, D, gforces, target, w0), _array(state.y[:, :h0], B, h0), geometry
 
 
@@ -447,17 +453,10 @@ def _descent_settings() -> tuple[np.ndarray, np.ndarray]:
 def _descent_arrays(problem: RodProblem, q: Tensor, cyl: Cylinders, tip_force: Tensor) -> tuple:
     """The descent kernel's per-sample inputs: q, D, weight loads, tip force (a dead load), w0, target
     and the cylinders' (point, direction, radius, half_length, rounding, mask)."""
-    B, n, K = q.shape[0], problem.n, cyl.count
+    B, n = q.shape[0], problem.n
     w0 = problem.rest_curvature
     target = np.zeros((B, 3)) if problem.target is None else _array(problem.target, B, 3)
-    geometry = (
-        _array(cyl.point, B, K, 3),
-        _array(cyl.direction, B, K, 3),
-        _array(cyl.radius, B, K),
-        _array(cyl.half_length, B, K),
-        _array(cyl.rounding, B, K),
-        np.ascontiguousarray(cyl.mask.expand(B, K).numpy()),
-    )
+    geometry = _cylinder_arrays(cyl, B)
     return (
         _array(q, B, n + 1, 4),
         _array(problem.stiffness, B, 3),
