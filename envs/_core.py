@@ -80,9 +80,8 @@ class ObstacleSampling(CylinderSampling):
 NO_OBSTACLES = ObstacleSampling(max_count=0, min_count=0)
 # The solver settings of an env step without a user lm_config: a small budget from the previous
 # shape, Table 1's α = 0.4, no continuation, and neither the μI nor the resume retry (the step's
-# second attempt is RETRY_LM_CONFIG below); Table 2's loop, measured 1.05–1.07x cheaper per step than
-# the active-set finish from the previous step's shape, and no energy descent. Measured trade-offs:
-# docs/model.md, History.
+# second attempt is RETRY_LM_CONFIG below); Table 2's loop (cheaper per step here than the active-set
+# finish) and no energy descent. Measured trade-offs: docs/model.md, History and "Defaults".
 STEP_LM_CONFIG = tc.LMConfig(
     alpha=0.4,
     max_iterations=12,
