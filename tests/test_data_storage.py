@@ -148,6 +148,39 @@ def test_mixed_or_foreign_data_is_refused(full, tmp_path):
         TorchcontDataset(tmp_path)
 
 
+def test_free_space_resume_across_a_change_of_the_contact_defaults(full, tmp_path):
+    # audit9 F5: a free-space dataset begun under other contact settings (the defaults before the active-set
+    # finish) resumes: contact settings never run without obstacles. It keeps its own identity and hash.
+    before = tc.LMConfig(contact=tc.ContactConfig(method="table2", descent=False))
+    s1 = generate(tmp_path, ROBOT, **KW, solver=before, max_chunks=1)
+    assert s1.chunks_written == 1 and not s1.complete
+    manifest = (tmp_path / "manifest.json").read_text()
+    s2 = generate(tmp_path, ROBOT, **KW)  # today's defaults
+    assert s2.chunks_skipped == 1 and s2.chunks_written == 2 and s2.complete
+    assert (tmp_path / "manifest.json").read_text() == manifest
+    a, b = TorchcontDataset(tmp_path).tensors, TorchcontDataset(full).tensors
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # any other solver field is still refused
+    with pytest.raises(ValueError, match=r"differ: solver"):
+        generate(tmp_path, ROBOT, **KW, solver=tc.LMConfig(max_iterations=7))
+
+
+def test_obstacle_identities_differing_in_contact_settings_are_refused(tmp_path):
+    from torchcont.data.obstacles import ObstacleConfig
+
+    old = identity(ROBOT, 20, 4, 3, 8, SamplingConfig(), tc.LMConfig(contact=tc.ContactConfig(method="table2")),
+                   ObstacleConfig(max_count=1))  # fmt: skip
+    new = identity(ROBOT, 20, 4, 3, 8, SamplingConfig(), tc.LMConfig(), ObstacleConfig(max_count=1))
+    storage.open_or_create(tmp_path, old, {})
+    with pytest.raises(ValueError, match=r"differ: solver"):
+        storage.open_or_create(tmp_path, new, {})
+    assert storage.open_or_create(tmp_path, old, {})["identity"] == old
+    free_old = identity(ROBOT, 20, 4, 3, 8, SamplingConfig(), tc.LMConfig(contact=tc.ContactConfig(method="table2")))
+    free_new = identity(ROBOT, 20, 4, 3, 8, SamplingConfig(), tc.LMConfig())
+    assert storage.same_content(free_old, free_new) and not storage.same_content(old, new)
+    assert not storage.same_content(free_old, {**free_new, "torchcont_version": "9.9"})
+
+
 def test_identity_is_json_and_hash_is_stable():
     a = identity(ROBOT, 20, 4, 3, 8, SamplingConfig(), tc.LMConfig())
     assert a == json.loads(json.dumps(a)) and a["chunks"] == 3 and a["obstacles"] is None

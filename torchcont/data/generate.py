@@ -324,7 +324,7 @@ def generate(
         "host": platform.node(),
     }
     path = Path(out)
-    storage.open_or_create(path, ident, created)
+    ident = storage.open_or_create(path, ident, created)["identity"]  # a resumed dataset keeps its own
     sha = storage.identity_hash(ident)
     mine = storage.shard_chunks(ident["chunks"], (i, N))
     storage.remove_stale_temporaries(path / storage.CHUNK_DIR, [storage.chunk_name(k) for k in mine])

@@ -192,8 +192,28 @@ def read_manifest(path: Path) -> dict:
     return m
 
 
+def same_content(old: dict, new: dict) -> bool:
+    """Whether identities ``old`` and ``new`` make the same chunks: equal, or both free space and differing
+    only in ``solver.contact`` (the contact settings never run without obstacles, so a free-space dataset
+    begun before a change of the contact defaults is resumed, under its own identity)."""
+    if old == new:
+        return True
+    if old.get("obstacles") is not None or new.get("obstacles") is not None:
+        return False
+
+    def without_contact(ident: dict) -> dict:
+        solver = ident.get("solver")
+        if not isinstance(solver, dict):
+            return ident
+        return {**ident, "solver": {k: v for k, v in solver.items() if k != "contact"}}
+
+    return without_contact(old) == without_contact(new)
+
+
 def open_or_create(path: Path, identity: dict, created: dict) -> dict:
-    """Create the manifest of a new dataset, or check that an existing one has the same identity.
+    """Create the manifest of a new dataset, or check that an existing one makes the same chunks
+    (:func:`same_content`). Returns the manifest on disk: its identity (and hash) is the dataset's, also
+    where it differs from ``identity`` in the contact settings of a free-space dataset.
 
     Raises:
         ValueError: the directory holds a dataset made with other settings (the differing keys are named).
@@ -203,7 +223,7 @@ def open_or_create(path: Path, identity: dict, created: dict) -> dict:
     manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "identity": identity, "created": created}
     if f.is_file():
         old = read_manifest(path)
-        if old["identity"] != identity:
+        if not same_content(old["identity"], identity):
             keys = sorted(k for k in set(old["identity"]) | set(identity) if old["identity"].get(k) != identity.get(k))
             raise ValueError(
                 f"{path} holds a dataset made with other settings (differ: {', '.join(keys)}); "
