@@ -592,3 +592,50 @@ def test_bank_lookup_in_blocks_and_unreadable_banks_are_one_line_errors(tmp_path
         torch.save({**blob, field: value}, tmp_path / "scene.pt.bank")
         with pytest.raises(ValueError, match="scene.pt.bank is not a readable scene bank"):
             bank_module.load_bank(ck, ROBOT, key, 20)
+
+
+def test_a_padding_slot_keeps_the_scene_checkpoint_and_bank(monkeypatch):
+    """audit7: a Cylinders batch with an absent (padding) slot is still its scene: the scene checkpoint (one
+    slot for E3.1) and its bank serve it, the start equals the unpadded one, the padding slot's multipliers
+    are zero (was: a checkpoint with ≥ 2 slots was asked for, the general network answered)."""
+    from torchcont.model.obstacles import Cylinders
+    from torchcont.warmstart import checkpoints
+    from torchcont.warmstart.bank import SceneBank
+
+    e31 = tc.Cylinder.preset("paper-e3.1")
+    T = torch.tensor([[300.0, 100.0, -800.0], [150.0, -300.0, -750.0], [230.0, 140.0, -790.0]], dtype=torch.float64)
+    one = Cylinders.from_obstacles([e31], batch=len(T))
+    pad = lambda t, fill: torch.cat((torch.full_like(t[:, :1], fill), t), 1)  # noqa: E731  the empty slot first
+    padded = Cylinders.from_tensors(pad(one.point, 0.0), pad(one.direction, 1.0), pad(one.radius, 1.0),
+                                    pad(2 * one.half_length, 1.0), pad(one.mask, False))  # fmt: skip
+    assert ws.scene_key(padded) == ws.scene_key([e31])
+    path = ws.checkpoint_dir() / "warmstart_paper_n20_scene_e31.pt"
+    ws.learned_contact_start(ROBOT, T[:1], 20, [e31])  # loads the bank
+    bank = checkpoints._BANKS[path]
+    small = SceneBank(bank.targets, bank.quaternions, bank.tip_force, bank.multipliers, bank.rows, bank.key, radius=2.0)
+    for b in (bank, small, None):  # the bank's starts, the network's for the far rows, the network alone
+        monkeypatch.setitem(checkpoints._BANKS, path, b)
+        ref = ws.learned_contact_start(ROBOT, T, 20, [e31])
+        got = ws.learned_contact_start(ROBOT, T, 20, padded)
+        assert torch.equal(got.quaternions, ref.quaternions) and torch.equal(got.tip_force, ref.tip_force)
+        assert got.contact_multipliers.shape == (3, 2, 40)
+        assert torch.equal(got.contact_multipliers[:, 1], ref.contact_multipliers[:, 0])
+        assert not bool(got.contact_multipliers[:, 0].any())
+        assert bool(ref.contact_multipliers.any())
+    monkeypatch.setitem(checkpoints._BANKS, path, bank)
+    assert ws.learned_solve_start(ROBOT, T, 20, padded) is not None  # not the general network's None
+    sol = tc.solve(ROBOT, T, 20, obstacles=padded, init="learned")
+    ref = tc.solve(ROBOT, T, 20, obstacles=[e31], init="learned")
+    assert torch.equal(sol.iterations, ref.iterations) and bool(sol.converged.all())
+    assert float((sol.positions - ref.positions).abs().max()) < 1e-9
+
+
+def test_learned_contact_start_of_no_targets_is_a_value_error():
+    """audit7: B = 0 is refused as tc.solve refuses it (was an IndexError in the scene lookup)."""
+    e31 = tc.Cylinder.preset("paper-e3.1")
+    for cyl in ([e31], [BLOCK]):
+        with pytest.raises(ValueError, match=r"targets must be .*\(B, 3\) with B ≥ 1, got \(0, 3\)"):
+            ws.learned_contact_start(ROBOT, torch.zeros(0, 3, dtype=torch.float64), 20, cyl)
+        with pytest.raises(ValueError, match=r"B ≥ 1"):
+            ws.learned_solve_start(ROBOT, torch.zeros(0, 3, dtype=torch.float64), 20, cyl)
+    assert ws.scene_key(tc.Cylinders.from_obstacles([e31], batch=0)) is None

@@ -66,6 +66,8 @@ def scene_key(obstacles) -> str | None:
     if canon is None:
         return None
     rows, m = canon
+    if not len(rows):  # no samples: no scene they share
+        return None
     if not bool((rows == rows[:1]).all() & (m == m[:1]).all()):
         return None
     present = sorted(tuple(float(v) + 0.0 for v in row) for row, on in zip(rows[0], m[0], strict=True) if bool(on))
@@ -287,7 +289,8 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
 
     Raises:
         ValueError: no checkpoint with ≥ C obstacle slots for this robot and n (the message says
-            how to train one).
+            how to train one). C counts the slots that hold a cylinder where the samples share a scene
+            (a padding slot, empty in every sample, does not count). Targets not (B, 3) with B ≥ 1.
 
     Example:
         >>> import torchcont as tc
@@ -297,19 +300,26 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
         >>> tuple(start.quaternions.shape), tuple(start.contact_multipliers.shape)
         ((1, 21, 4), (1, 0, 40))
     """
-    cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
-    count = 0 if cyl is None else cyl.count
-    scene = None if cyl is None else scene_key(cyl)
-    net = load_cached(robot, n_elements, targets.device, obstacles=count, scene=scene)
+    cyl, count, scene, slots = _obstacles_of(targets, obstacles)
+    net = load_cached(robot, n_elements, targets.device, obstacles=len(slots), scene=scene)
+    seen = None if cyl is None or len(slots) == count else cyl.index((slice(None), slots))
+    seen = cyl if seen is None else seen  # the network sees the scene's cylinders, not its empty slots
+
+    def widen(lam: Tensor) -> Tensor:  # (B', K', 2n) multipliers of the cylinders seen → (B', K, 2n), the slots given
+        out = lam.new_zeros(lam.shape[0], count, lam.shape[2])
+        out[:, slots.to(lam.device)] = lam
+        return out
+
     if scene_of(getattr(net, "metadata", {})) is None:
-        q, f, _ = net.predict(targets, cyl)
+        q, f, _ = net.predict(targets, seen)
         return solution_start(robot, q, f, None)
     path = getattr(net, "path", None)
     if path is not None and path not in _BANKS:
         _BANKS[path] = load_bank(path, robot, str(scene), n_elements)
     bank = _BANKS.get(path)
     if bank is None:
-        return solution_start(robot, *net.predict(targets, cyl))
+        q, f, lam = net.predict(targets, seen)
+        return solution_start(robot, q, f, widen(lam))
     # a stored neighbour's contact solution where one is near; the network's start (only) elsewhere
     idx, dist = bank.nearest(targets)
     dev, dt = targets.device, targets.dtype
@@ -326,8 +336,30 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
             lam[:, j] = bank.multipliers[idx, k].to(dev, dt)
     far = torch.isinf(dist).nonzero()[:, 0].to(dev)
     if far.numel():
-        q[far], f[far], lam[far] = net.predict(targets[far], cyl.index(far))
+        q[far], f[far], lam_far = net.predict(targets[far], seen.index(far))
+        lam[far] = widen(lam_far)
     return solution_start(robot, q, f, lam)
+
+
+def _obstacles_of(targets: Tensor, obstacles):
+    """The cylinders of a learned start: (Cylinders or None, their slot count K, :func:`scene_key`, the slots the
+    network sees (K',) int64). In a scene those are the slots that hold a cylinder (a padding slot, empty in every
+    sample, would otherwise ask for a checkpoint with more slots than the scene's); elsewhere all K.
+
+    Raises:
+        ValueError: targets not (B, 3) with B ≥ 1 (as :func:`torchcont.solve`).
+    """
+    if not isinstance(targets, Tensor) or targets.dim() != 2 or targets.shape[1] != 3 or not len(targets):
+        shape = tuple(targets.shape) if isinstance(targets, Tensor) else type(targets).__name__
+        raise ValueError(f"targets must be a tensor of shape (B, 3) with B ≥ 1, got {shape}")
+    cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
+    if cyl is None:
+        return None, 0, None, torch.zeros(0, dtype=torch.long)
+    scene = scene_key(cyl)
+    slots = torch.arange(cyl.count)
+    if scene is not None:  # every sample has the same slots filled
+        slots = cyl.mask[0].cpu().nonzero()[:, 0]
+    return cyl, cyl.count, scene, slots
 
 
 def learned_solve_start(robot: Robot, targets: Tensor, n_elements: int, obstacles):
@@ -350,10 +382,8 @@ def learned_solve_start(robot: Robot, targets: Tensor, n_elements: int, obstacle
         >>> learned_solve_start(tc.Robot.paper(), torch.tensor([[300.0, 0.0, -800.0]]), 20, [cyl]) is None
         True
     """
-    cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
-    count = 0 if cyl is None else cyl.count
-    scene = None if cyl is None else scene_key(cyl)
-    net = load_cached(robot, n_elements, targets.device, obstacles=count, scene=scene)
+    cyl, _, scene, slots = _obstacles_of(targets, obstacles)
+    net = load_cached(robot, n_elements, targets.device, obstacles=len(slots), scene=scene)
     if scene_of(getattr(net, "metadata", {})) is None:
         return None
     return learned_contact_start(robot, targets, n_elements, cyl)
