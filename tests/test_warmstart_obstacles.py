@@ -639,3 +639,26 @@ def test_learned_contact_start_of_no_targets_is_a_value_error():
         with pytest.raises(ValueError, match=r"B ≥ 1"):
             ws.learned_solve_start(ROBOT, torch.zeros(0, 3, dtype=torch.float64), 20, cyl)
     assert ws.scene_key(tc.Cylinders.from_obstacles([e31], batch=0)) is None
+
+
+def test_a_failed_bank_start_is_retried_from_another_branch():
+    """Two of the benchmark's three-cylinder targets (benchmarks/warmstart.py --obstacles) whose nearest stored
+    neighbours (21 / 27 mm away) lie on a branch of equilibria that ends before the target: their finish stalls
+    and the default start's re-solve took 968 / 474 LM iterations in all. The nearest stored solution on the
+    other branch (68 / 61 mm away) converges to the default start's answer in 9."""
+    e31, e32 = tc.Cylinder.preset("paper-e3.1"), tc.Cylinder.preset("paper-e3.2")
+    scene = [e31, e32, tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0)]
+    T = torch.tensor([[-325.7607562855435, 340.96607693885676, -818.578841076372],
+                      [-351.26499236536085, 118.98617083335024, -681.6157713319913]], dtype=torch.float64)  # fmt: skip
+    first = ws.learned_contact_start(ROBOT, T, 20, scene)
+    alt, has = ws.learned_retry_start(ROBOT, T, 20, scene)
+    assert has.tolist() == [True, True]
+    x = lambda s: rod.positions(s.quaternions, 50.0, torch.zeros(3, dtype=torch.float64))  # noqa: E731
+    assert bool(((x(alt) - x(first)).norm(dim=-1).amax(1) > 100.0).all())  # another branch
+    sol = tc.solve(ROBOT, T, 20, obstacles=scene, init="learned")
+    cold = tc.solve(ROBOT, T, 20, obstacles=scene)
+    assert bool(sol.converged.all()) and int(sol.iterations.max()) < 250  # the failed start's ~150 included
+    assert float((sol.positions - cold.positions).norm(dim=-1).max()) < 0.05
+    # a free-space target of no scene has no second start
+    none, rows = ws.learned_retry_start(ROBOT, T, 20, [BLOCK])
+    assert none is None and not bool(rows.any())

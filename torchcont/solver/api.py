@@ -21,7 +21,7 @@ from torch import Tensor
 from ..model import initial
 from ..model.obstacles import Cylinder, Cylinders, as_cylinders
 from ..model.robot import Robot
-from ..warmstart import learned_forward_start, learned_solve_start, learned_start
+from ..warmstart import learned_forward_start, learned_retry_start, learned_solve_start, learned_start
 from . import backends, fallbacks, implicit
 from .config import LMConfig
 from .inputs import (
@@ -35,6 +35,7 @@ from .inputs import (
     initial_quaternions,
     inside,
     not_converged,
+    replace_rows,
     robot_tensors,
     scaled_loads,
     scaled_obstacles,
@@ -211,6 +212,8 @@ def solve(
             case.problem, start.result, case.cyl, config, config.contact, case.feasible, L, start.multipliers
         )
         sol = case.finish(robot, contact.result, contact, t0, run)
+        if start.finish and _fallback:  # init="learned" from the scene's bank: another branch before the cold re-solve
+            _retry_learned(robot, sol, case, n, config, resolve)
         fallbacks.cold_restart(sol, case.feasible, config, resolve)
     else:
         free_config = config.for_warm_start() if start.near else config
@@ -239,6 +242,23 @@ def solve(
                                     catenary_tried=start.catenary)  # fmt: skip
     sol.seconds = time.perf_counter() - t0
     return sol
+
+
+def _retry_learned(robot: Robot, sol: Solution, case: _Inverse, n: int, config: LMConfig, resolve) -> None:
+    """The samples whose start from a stored neighbour failed, solved again (in place) from the nearest stored
+    solution on another branch (:func:`torchcont.warmstart.learned_retry_start`); the iterations of both add up."""
+    redo = (case.feasible & ~sol.converged).nonzero().squeeze(1)
+    if not redo.numel():
+        return
+    alt, has = learned_retry_start(robot, case.P[redo], n, case.cyl_mm.index(redo))
+    if alt is None:
+        return
+    rows = redo[has]
+    cfg = dataclasses.replace(config, contact=dataclasses.replace(config.contact, cold_restart=False))
+    again = resolve(rows, None, alt, cfg, False)
+    ok = again.converged
+    replace_rows(sol, rows[ok], again.index(ok))
+    sol.iterations[rows[~ok]] += again.iterations[~ok]
 
 
 def _check_targets(targets: Any, formulation: str) -> Tensor:

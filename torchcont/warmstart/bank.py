@@ -23,6 +23,7 @@ BANK_FORMAT = "torchcont-scene-bank"
 NEAREST_BLOCK = 4096  # targets per block of the lookup (its scratch is ~40 kB a target)
 BANK_RADIUS_MM = 80.0  # beyond it the network's start (the stored targets lie 20 mm apart, median; from 40–80 mm
 # the stored neighbour measured fewer iterations than the network)
+BRANCH_RATIO, BRANCH_MIN_MM = 2.0, 50.0  # SceneBank.other_branch: shapes this far apart lie on other branches
 
 
 class SceneBank:
@@ -55,6 +56,14 @@ class SceneBank:
         if len(P) > NEAREST_BLOCK:  # in blocks: the same answers (each row alone), bounded scratch
             parts = [self.nearest(blk) for blk in P.split(NEAREST_BLOCK)]
             return torch.cat([i for i, _ in parts]), torch.cat([d for _, d in parts])
+        cand, d = self.candidates(P)
+        best = d.argmin(1)
+        return cand.gather(1, best[:, None])[:, 0].clamp_min(0), d.gather(1, best[:, None])[:, 0]
+
+    def candidates(self, targets: Tensor) -> tuple[Tensor, Tensor]:
+        """The stored samples in the 27 cells round each target: indices (B, C) (−1: none) and distances
+        (B, C), mm (inf beyond the radius or none); C is the fullest cell's count × 27."""
+        P = targets.detach().to("cpu", torch.float64)
         cell = ((P - self.lo.to(P)) / self.radius).floor().long()[:, None, :] + self.offsets  # (B, 27, 3)
         inside = ((cell >= 0) & (cell < self.shape)).all(-1)
         ids = self._linear(cell.clamp_min(0).minimum(self.shape - 1))
@@ -64,9 +73,38 @@ class SceneBank:
         cand = torch.where(slot < count[..., None], self.first[pos][..., None] + slot, -1).flatten(1)
         cand = torch.where(cand >= 0, self.order[cand.clamp_min(0)], -1)
         d = (self.targets.to(P)[cand.clamp_min(0)] - P[:, None, :]).norm(dim=-1)
-        d = torch.where((cand >= 0) & (d <= self.radius), d, torch.inf)
-        best = d.argmin(1)
-        return cand.gather(1, best[:, None])[:, 0].clamp_min(0), d.gather(1, best[:, None])[:, 0]
+        return cand, torch.where((cand >= 0) & (d <= self.radius), d, torch.inf)
+
+    def other_branch(self, targets: Tensor, segment: float, base: Tensor) -> tuple[Tensor, Tensor]:
+        """For targets (B, 3) mm whose start from :meth:`nearest` failed: the nearest stored sample within the
+        radius on another branch of equilibria, index (B,) and distance (B,) mm (inf: none). Another branch:
+        the largest node distance of its shape from the nearest's exceeds ``BRANCH_RATIO`` × the distance of
+        their targets and ``BRANCH_MIN_MM`` (on one branch it is about the targets' distance, 1.4× at p99 in the
+        three-cylinder bank). ``segment``: L / n, mm; ``base`` (3,): the base, mm.
+
+        Stored neighbours 20–30 mm away on a branch that ends before the target made two of 1,024 benchmark
+        targets fail their start (the finish then stalls); a neighbour 60–70 mm away on the other branch
+        converged in 9 LM iterations where the default start's re-solve took 330–800 (docs/data.md)."""
+        from ..model import rod
+
+        P = targets.detach().to("cpu", torch.float64)
+        first, _ = self.nearest(P)
+        cand, d = self.candidates(P)
+        out_i = torch.zeros(len(P), dtype=torch.long)
+        out_d = torch.full((len(P),), torch.inf, dtype=torch.float64)
+        for b in range(len(P)):  # few rows (the failures): each alone
+            ok = torch.isfinite(d[b])
+            c, db = cand[b][ok], d[b][ok]
+            if not len(c):
+                continue
+            x = rod.positions(self.quaternions[torch.cat((first[b : b + 1], c))], segment, base.to(torch.float64))
+            apart = (x[1:] - x[:1]).norm(dim=-1).amax(1)
+            gap = (self.targets[c] - self.targets[first[b]]).norm(dim=-1)
+            other = (apart > BRANCH_RATIO * gap) & (apart > BRANCH_MIN_MM)
+            if bool(other.any()):
+                k = torch.where(other, db, torch.inf).argmin()
+                out_i[b], out_d[b] = c[k], db[k]
+        return out_i, out_d
 
 
 def save_bank(path: str | Path, targets: Tensor, quaternions: Tensor, tip_force: Tensor, multipliers: Tensor,

@@ -322,23 +322,59 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
         return solution_start(robot, q, f, widen(lam))
     # a stored neighbour's contact solution where one is near; the network's start (only) elsewhere
     idx, dist = bank.nearest(targets)
-    dev, dt = targets.device, targets.dtype
-    q = bank.quaternions[idx].to(dev, dt)
-    f = bank.tip_force[idx].to(dev, dt)
-    lam = torch.zeros(len(idx), count, 2 * n_elements, dtype=dt, device=dev)
-    rows, mask = canonical_rows(cyl)
-    for j in range(count):  # the bank's cylinders in the order given
-        if bool(mask[0, j]):
-            match = (bank.rows == rows[0, j]).all(-1).nonzero()
-            if not match.numel():
-                raise ValueError(f"{path}.bank is not a readable scene bank for this scene: cylinder {j} is not in it")
-            k = int(match[0, 0])
-            lam[:, j] = bank.multipliers[idx, k].to(dev, dt)
-    far = torch.isinf(dist).nonzero()[:, 0].to(dev)
+    q, f, lam = _stored(bank, idx, cyl, n_elements, targets, path)
+    far = torch.isinf(dist).nonzero()[:, 0].to(targets.device)
     if far.numel():
         q[far], f[far], lam_far = net.predict(targets[far], seen.index(far))
         lam[far] = widen(lam_far)
     return solution_start(robot, q, f, lam)
+
+
+def _stored(bank, idx: Tensor, cyl: Cylinders, n_elements: int, targets: Tensor, path) -> tuple[Tensor, Tensor, Tensor]:
+    """Stored samples ``idx`` (B,) of ``bank``: shapes (B, n+1, 4), tip forces (B, 3), multipliers (B, K, 2n) with
+    the bank's cylinders in the order of ``cyl`` (zero in empty slots), in the dtype and on the device of targets."""
+    dev, dt = targets.device, targets.dtype
+    q = bank.quaternions[idx].to(dev, dt)
+    f = bank.tip_force[idx].to(dev, dt)
+    lam = torch.zeros(len(idx), cyl.count, 2 * n_elements, dtype=dt, device=dev)
+    rows, mask = canonical_rows(cyl)
+    for j in range(cyl.count):  # the bank's cylinders in the order given
+        if bool(mask[0, j]):
+            match = (bank.rows == rows[0, j]).all(-1).nonzero()
+            if not match.numel():
+                raise ValueError(f"{path}.bank is not a readable scene bank for this scene: cylinder {j} is not in it")
+            lam[:, j] = bank.multipliers[idx, int(match[0, 0])].to(dev, dt)
+    return q, f, lam
+
+
+def learned_retry_start(robot: Robot, targets: Tensor, n_elements: int, obstacles) -> tuple[object, Tensor]:
+    """A second start for targets whose ``init="learned"`` start from the scene's bank failed: the nearest stored
+    solution on another branch of equilibria (:meth:`~torchcont.warmstart.bank.SceneBank.other_branch`), tried
+    by ``tc.solve`` before its re-solve from the default start.
+
+    Args:
+        robot, targets (B, 3) mm, n_elements, obstacles: as :func:`learned_contact_start`.
+
+    Returns:
+        (a :class:`torchcont.Solution` start of the rows that have one, or None; which rows (B,) bool). None and
+        no rows where the cylinders are no scene with a bank.
+    """
+    cyl, count, scene, slots = _obstacles_of(targets, obstacles)
+    none = None, torch.zeros(len(targets), dtype=torch.bool, device=targets.device)
+    if scene is None:
+        return none
+    net = load_cached(robot, n_elements, targets.device, obstacles=len(slots), scene=scene)
+    path = getattr(net, "path", None)
+    bank = _BANKS.get(path) if scene_of(getattr(net, "metadata", {})) is not None else None
+    if bank is None:
+        return none
+    idx, dist = bank.other_branch(targets, robot.length / n_elements, torch.tensor(robot.base_position))
+    has = torch.isfinite(dist)
+    if not bool(has.any()):
+        return none
+    rows = has.nonzero()[:, 0]
+    q, f, lam = _stored(bank, idx[rows], cyl.index(rows.to(targets.device)), n_elements, targets, path)
+    return solution_start(robot, q, f, lam), has.to(targets.device)
 
 
 def _obstacles_of(targets: Tensor, obstacles):
