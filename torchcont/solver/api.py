@@ -131,7 +131,9 @@ def solve(
             network) hands on its shape, tip force and contact set (or, where its bank of stored
             solutions has a neighbour, that contact solution), and the active-set finish starts
             from it in contact (``method="active_set"``, ``finish_rho=1e3`` in place of those fields of
-            ``config.contact``; ``init=learned_contact_start(...)`` keeps the config's); a general
+            ``config.contact``; ``init=learned_contact_start(...)`` keeps the config's; a failed start from
+            the bank is tried again from a stored solution on another branch of equilibria,
+            :func:`torchcont.warmstart.learned_retry_start`, before the default start's re-solve); a general
             network (per-sample cylinders) gives the default start, which measured faster than any
             start of it (:func:`torchcont.warmstart.learned_solve_start`); a clear ValueError if
             there is none), a previous
