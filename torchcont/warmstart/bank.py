@@ -17,6 +17,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from ..model import rod
 from ..model.robot import Robot
 
 BANK_FORMAT = "torchcont-scene-bank"
@@ -85,8 +86,6 @@ class SceneBank:
         Stored neighbours 20–30 mm away on a branch that ends before the target made two of 1,024 benchmark
         targets fail their start (the finish then stalls); a neighbour 60–70 mm away on the other branch
         converged in 9 LM iterations where the default start's re-solve took 330–800 (docs/data.md)."""
-        from ..model import rod
-
         P = targets.detach().to("cpu", torch.float64)
         first, _ = self.nearest(P)
         cand, d = self.candidates(P)
