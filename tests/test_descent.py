@@ -61,9 +61,10 @@ def test_descent_from_the_straight_rod_leaves_the_cylinder():
     assert float((done.positions - public.positions).norm(dim=-1).max()) < 1.0  # mm
 
 
-# Held-out targets (ObstacleConfig() per sample, chunk_problems seed 991, B = 1024; rows 265 and 103)
-# that every stage before the inverse descent left failing (issue #24): a backbone whose free shape
-# lies deep in a finite cylinder (STALLED), and a saddle among three (UNSTABLE).
+# Held-out targets (ObstacleConfig() per sample, chunk_problems seed 991, B = 1024; rows 265, 103
+# and 134) that every stage before the inverse descent left failing (issue #24): a backbone whose
+# free shape lies deep in a finite cylinder (STALLED), and saddles among three (UNSTABLE). Rows 265
+# and 134 ended at a tip error of 7.4e-5 and 9.8e-6 mm before the descent's answers were polished.
 HELD_OUT = {
     "stalled": (
         [92.6082348250422, -353.1274362415918, -401.75252916553956],
@@ -78,6 +79,15 @@ HELD_OUT = {
           (-0.21493671488649482, 0.7468178054691701, -0.6293372498335169), 71.7410133417199, 2 * 141.4420797102089),
          ((246.5904490552374, -193.47466298369682, -407.846986550485),
           (-0.9759901239227965, -0.21181712398687763, -0.05076203296846954), 60.07966867017789, 344.92398787632294)],
+    ),
+    "unstable, polished": (
+        [-469.8516967495784, -185.92979453283513, -259.17009922459783],
+        [((-91.07083556527148, -28.06368696293787, -357.53798640748687),
+          (0.8955622843648252, -0.27894130931228917, -0.3466409392763668), 61.96302591016966, 2 * 186.3058715456354),
+         ((-106.32170661686827, -83.43098492072576, -347.98022284738266),
+          (-0.5181450631278195, -0.548929867507774, -0.6558976247206311), 39.23878100258983, 2 * 132.89881807174498),
+         ((-397.6165064121568, 61.93034125997545, -329.3328169929466),
+          (-0.7557258036535757, 0.6194433893729542, -0.2125285793824059), 46.802197332628566, 2 * 242.60626089326368)],
     ),
 }  # fmt: skip
 
@@ -99,8 +109,9 @@ def test_inverse_descent_converts_a_failed_held_out_target(name):
     assert not bool(before.converged) and (name == "stalled") == (before.status.item() != tc.Status.UNSTABLE)
     sol = tc.solve(robot, target, obstacles=cyls, config=DESCENT)
     assert sol.status.item() == tc.Status.CONVERGED
-    # a contact solve accepts a stall below stall_tol (1e-7 scaled): tip error ≲ 1e-4 mm (docs/model.md)
-    assert float(sol.tip_error) < 1e-4 and float(sol.penetration) <= 0.01  # mm
+    # converged to the LM tolerance (Table 2: tip error ≤ 1.3e-8 mm), not only to stall_tol (audit9 F3)
+    assert float(sol.residual) <= DESCENT.tolerance(F64)
+    assert float(sol.tip_error) < 1e-7 and float(sol.penetration) <= 0.01  # mm
     assert bool(sol.contacts.any()) and float(sol.contact_multipliers.min()) >= 0.0
     # stable: the restricted Hessian test on the returned answer
     case = _Inverse.build(robot, target, 20, cyls, "kkt", None)

@@ -538,7 +538,26 @@ def _finished(sol: Solution, rows: Tensor, ok: Tensor, run: Callable, init: Call
                                               if getattr(found, f.name) is not None})  # fmt: skip
         warm = dataclasses.replace(config, contact=dataclasses.replace(config.contact, cold_restart=False))
         replace_rows(again, sub, resolve(rows[sub], None, init(sub, found), warm, False))
+        _polish(again, rows, sub, warm, resolve)
     return again
+
+
+def _polish(again: Solution, rows: Tensor, sub: Tensor, config: LMConfig, resolve: Resolve) -> None:
+    """Converge the finished descent answers ``sub`` of ``again`` (rows ``rows``) to the LM tolerance, in
+    place (audit9 F3). The contact finish takes a start whose residual at its exact contacts is
+    below ``stall_tol`` as converged at no iteration; the descent's answer often is one (its tip
+    within ``TIP_TOL``), so its tip error stayed up to ~1e-4 mm. Those rows are solved once more
+    from their answer and contacts with ``stall_tol`` 0; an answer that does not converge to the
+    tolerance keeps the one it had."""
+    tol = config.tolerance(again.residual.dtype)
+    loose = sub[again.converged[sub] & (again.residual[sub] > tol)]
+    if not loose.numel():
+        return
+    tight = dataclasses.replace(config, contact=dataclasses.replace(config.contact, stall_tol=0.0))
+    done = resolve(rows[loose], None, again.index(loose), tight, False)
+    ok = done.converged & (done.residual <= tol)
+    replace_rows(again, loose[ok], done.index(ok))
+    again.iterations[loose[~ok]] += done.iterations[~ok]
 
 
 def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: bool, rest, config: LMConfig,
