@@ -205,11 +205,13 @@ def test_compiled_newton_model_matches_torch(kappa, k_tip):
     assert float((TT.abs().amax((1, 2)) / scale[:, 0, 0]).min()) > 1e-6  # the smallest term, still resolved
 
 
-def test_compiled_descent_matches_torch():
+@pytest.mark.parametrize("shifted", [False, True])
+def test_compiled_descent_matches_torch(shifted):
     # the whole forward descent (4 stages) and the inverse descent (AL stages and tip rounds) from
-    # issue #23's saddle: the same minimum, forces and tip multiplier
+    # issue #23's saddle, with either step: the same minimum, forces and tip multiplier
     fw, q, _ = _shapes_in_contact()
-    a, b = descent.penalty_descent(fw.problem, q, fw.cyl), bridge.penalty_descent(fw.problem, q, fw.cyl)
+    a = descent.penalty_descent(fw.problem, q, fw.cyl, shifted=shifted)
+    b = bridge.penalty_descent(fw.problem, q, fw.cyl, shifted=shifted)
     assert float((a.quaternions - b.quaternions).abs().max()) < 1e-9
     assert float((a.forces - b.forces).abs().max()) < 1e-8 and torch.allclose(a.energy, b.energy, rtol=1e-12)
     assert torch.allclose(a.penetration, b.penetration, rtol=1e-6)
@@ -219,8 +221,8 @@ def test_compiled_descent_matches_torch():
     saddle = tc.solve(robot, target, n_elements=10, obstacles=cyls, _stabilise=False)
     case = _Inverse.build(robot, target, 10, cyls, "kkt", None)
     mu = -saddle.tip_force / case.F_ref[:, None]
-    a = descent.inverse_descent(case.problem, saddle.quaternions, case.cyl, mu)
-    b = bridge.inverse_descent(case.problem, saddle.quaternions, case.cyl, mu)
+    a = descent.inverse_descent(case.problem, saddle.quaternions, case.cyl, mu, shifted=shifted)
+    b = bridge.inverse_descent(case.problem, saddle.quaternions, case.cyl, mu, shifted=shifted)
     assert float(a.penetration) > 1e-7  # in contact
     assert float((a.quaternions - b.quaternions).abs().max()) < 1e-8
     assert float((a.tip_multiplier - b.tip_multiplier).abs().max()) < 1e-6 * float(a.tip_multiplier.abs().max())

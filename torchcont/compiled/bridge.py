@@ -467,7 +467,7 @@ def _descent_arrays(problem: RodProblem, q: Tensor, cyl: Cylinders, tip_force: T
     ) + geometry
 
 
-def _run_descent(problem, q, cyl, tip_force, stages, main, inverse) -> tuple:
+def _run_descent(problem, q, cyl, tip_force, stages, main, inverse, shifted) -> tuple:
     arrays = _descent_arrays(problem, q, cyl, tip_force)
     B, n, K = q.shape[0], problem.n, cyl.count
     kappas = np.array([k for k, _ in stages], dtype=np.float64)
@@ -478,28 +478,31 @@ def _run_descent(problem, q, cyl, tip_force, stages, main, inverse) -> tuple:
     # the kernel's eigh calls scipy's LAPACK inside numba's parallel loop: its BLAS must not start
     # threads of its own there (OpenBLAS warns that it may hang, and it would oversubscribe the cores)
     with threadpool_limits(limits=1, user_api="blas"):
-        run(descent_batch, *arrays, kappas, ktips, int(main), bool(inverse), prm, iprm, forces, out)
+        run(descent_batch, *arrays, kappas, ktips, int(main), bool(inverse), prm, iprm, bool(shifted), forces, out)
     dt = q.dtype
     return arrays[0], arrays[3], forces, out, dt
 
 
-def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders) -> _descent.Descent:
+def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, shifted: bool = False) -> _descent.Descent:
     """:func:`torchcont.solver.descent.penalty_descent` compiled, one sample per thread (its answer is
     the same alone and in any batch)."""
     _descent.check_forward(problem)
     stages = [(k, 0.0) for k in _descent.KAPPAS]
-    qn, _, forces, out, dt = _run_descent(problem, q, cyl, problem.tip_force, stages, len(stages), False)
+    qn, _, forces, out, dt = _run_descent(problem, q, cyl, problem.tip_force, stages, len(stages), False, shifted)
     t = torch.from_numpy
     return _descent.Descent(t(qn).to(dt), t(forces).to(dt), t(out[:, 2]).to(dt), t(out[:, 0]).to(dt))
 
 
-def inverse_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, multiplier: Tensor) -> _descent.Descent:
+def inverse_descent(
+    problem: RodProblem, q: Tensor, cyl: Cylinders, multiplier: Tensor, shifted: bool = False
+) -> _descent.Descent:
     """:func:`torchcont.solver.descent.inverse_descent` compiled, one sample per thread: every stage,
     the augmented-Lagrangian updates and each row's own tip rounds in one call (its answer is the
     same alone and in any batch)."""
     _descent.check_inverse(problem)
     stages = list(_descent.INVERSE_STAGES) + [_descent.INVERSE_STAGES[-1]] * (_descent.TIP_ROUNDS - 1)
-    qn, tipf, forces, out, dt = _run_descent(problem, q, cyl, -multiplier, stages, len(_descent.INVERSE_STAGES), True)
+    main = len(_descent.INVERSE_STAGES)
+    qn, tipf, forces, out, dt = _run_descent(problem, q, cyl, -multiplier, stages, main, True, shifted)
     t = torch.from_numpy
     return _descent.Descent(t(qn).to(dt), t(forces).to(dt), t(out[:, 2]).to(dt), t(out[:, 0]).to(dt),
                             -t(tipf).to(dt), t(out[:, 1]).to(dt))  # fmt: skip

@@ -195,6 +195,21 @@ def _cholesky(H, shift, L):
 
 
 @njit(**JIT)
+def _shift_factor(H, L, start):
+    """The Cholesky factor L of H + τI for the first τ of start × max|H_ii| × 4ᵏ (k < 40) that has one
+    (descent.SHIFT_START); False where none has."""
+    top = 0.0
+    for i in range(H.shape[0]):
+        top = max(top, abs(H[i, i]))
+    tau = start * max(top, 1e-300)
+    for _ in range(40):
+        if _cholesky(H, -tau, L):
+            return True
+        tau *= 4.0
+    return False
+
+
+@njit(**JIT)
 def _cholesky_solve(L, g, d):
     """d = −(L Lᵀ)⁻¹ g."""
     N = L.shape[0]
@@ -213,8 +228,9 @@ def _cholesky_solve(L, g, d):
 
 
 @njit(**JIT)
-def _stage(q, D, gforces, tipf, w0, target, k_tip, cp, ca, cr, ch, cq, cm, kappa, tol, prm, iprm):
-    """One stage of descent._minimise for one sample, q (n+1, 4) in place: returns (Π, steps)."""
+def _stage(q, D, gforces, tipf, w0, target, k_tip, cp, ca, cr, ch, cq, cm, kappa, tol, prm, iprm, shifted):
+    """One stage of descent._minimise for one sample, q (n+1, 4) in place: returns (Π, steps).
+    ``shifted``: away from a stationary point an indefinite H takes the step on H + τI instead of |H|."""
     n = q.shape[0] - 1
     N3 = 3 * n
     golden = iprm[DESCENT_INT.golden_steps]
@@ -241,6 +257,8 @@ def _stage(q, D, gforces, tipf, w0, target, k_tip, cp, ca, cr, ch, cq, cm, kappa
         # every eigenvalue above the floor (H − floor·I has a Cholesky factor): the step on |H| is
         # the Newton step −H⁻¹g, at a fraction of the eigendecomposition's cost
         clear = _cholesky(H, floor, L) and _cholesky(H, 0.0, L)
+        if not clear and shifted and gmax > prm[DESCENT_REAL.saddle_gradient]:
+            clear = _shift_factor(H, L, prm[DESCENT_REAL.shift_start])
         if clear:
             _cholesky_solve(L, g, d)
             negative = False
@@ -310,7 +328,7 @@ def _stage(q, D, gforces, tipf, w0, target, k_tip, cp, ca, cr, ch, cq, cm, kappa
 
 @njit(**JIT)
 def descent_sample(q, D, gforces, tipf, w0, target, cp, ca, cr, ch, cq, cm, kappas, ktips, main, inverse, prm, iprm,
-                   forces, out):  # fmt: skip
+                   shifted, forces, out):  # fmt: skip
     """descent.penalty_descent (``inverse`` False) or descent.inverse_descent of one sample, q
     (n+1, 4) and the tip force ``tipf`` (3) (−μ) in place: the stages (κ, k) of ``kappas``,
     ``ktips`` (S) in turn, the last of the first ``main`` to a tight gradient and repeated (inverse)
@@ -334,7 +352,7 @@ def descent_sample(q, D, gforces, tipf, w0, target, cp, ca, cr, ch, cq, cm, kapp
         last = st >= main - 1
         tol = prm[DESCENT_REAL.gradient_tol] if last else prm[DESCENT_REAL.stage_tol]
         pi, used = _stage(q, D, gforces, tipf, w0, target, ktips[st], cp, ca, cr, ch, cq, cm, kappas[st], tol, prm,
-                          iprm)  # fmt: skip
+                          iprm, shifted)  # fmt: skip
         steps += used
         if inverse:
             positions(q, 1.0 / n, d, pos)
@@ -365,11 +383,11 @@ def descent_sample(q, D, gforces, tipf, w0, target, cp, ca, cr, ch, cq, cm, kapp
 
 @njit(parallel=True, **JIT)
 def descent_batch(q, D, gforces, tipf, w0, target, cp, ca, cr, ch, cq, cm, kappas, ktips, main, inverse, prm, iprm,
-                  forces, out):  # fmt: skip
+                  shifted, forces, out):  # fmt: skip
     """:func:`descent_sample` of every sample (B, ...), one per thread."""
     for b in prange(q.shape[0]):
         descent_sample(q[b], D[b], gforces[b], tipf[b], w0[b], target[b], cp[b], ca[b], cr[b], ch[b], cq[b], cm[b],
-                       kappas, ktips, main, inverse, prm, iprm, forces[b], out[b])  # fmt: skip
+                       kappas, ktips, main, inverse, prm, iprm, shifted, forces[b], out[b])  # fmt: skip
 
 
 @njit(parallel=True, **JIT)

@@ -46,7 +46,7 @@ CONTACT_INT = _index("ContactInt", CONTACT_INTS)
 # The energy descents in contact (descent.descent_sample): the constants of solver/descent.py by name.
 DESCENT_REALS = (
     "max_rotation", "curvature_floor", "negative_step", "armijo", "progress", "shortest", "gradient_tol", "stage_tol",
-    "saddle_gradient", "tie_tol", "stall_fall", "tip_tol", "final_kappa", "segment_end",
+    "saddle_gradient", "tie_tol", "stall_fall", "tip_tol", "final_kappa", "segment_end", "shift_start",
 )  # fmt: skip
 DESCENT_INTS = ("stage_iterations", "stall_window", "lengths", "golden_steps")
 DESCENT_REAL = _index("DescentReal", DESCENT_REALS)

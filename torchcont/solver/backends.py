@@ -31,9 +31,9 @@ class Backend:
             (implicit gradients, :mod:`torchcont.solver.implicit`).
         adjoint: (J, g (B, N)) → (λ (B, N) with Jᵀλ = g, ok (B,) bool) for a J from ``jacobian``;
             λ = 0 where ok is False (a singular J).
-        penalty_descent: (problem, q, cyl) → :class:`~torchcont.solver.descent.Descent`, as
+        penalty_descent: (problem, q, cyl, shifted=False) → :class:`~torchcont.solver.descent.Descent`, as
             :func:`torchcont.solver.descent.penalty_descent` (the forward energy descent in contact).
-        inverse_descent: (problem, q, cyl, multiplier) → Descent, as
+        inverse_descent: (problem, q, cyl, multiplier, shifted=False) → Descent, as
             :func:`torchcont.solver.descent.inverse_descent` (the tip held at the target).
     """
 

@@ -63,6 +63,10 @@ GRADIENT_TOL = 1e-10  # ‖∇Π‖∞ (units of F_ref·L) where the last stage 
 STAGE_TOL = 1e-6  # the same for the stages before it
 SADDLE_GRADIENT = 1e-4  # below this ‖∇Π‖∞ a negative curvature is followed by a step of its own
 TIE_TOL = 1e-8  # |∇Π·v₀| ≤ this × ‖∇Π‖: no downhill side along v₀ (a symmetric start), v₀ by its own sign
+# The shifted step (``shifted=True``): where H is indefinite and ‖∇Π‖∞ > SADDLE_GRADIENT, the Newton
+# step on H + τI, τ = SHIFT_START × max|H_ii| × 4ᵏ for the first k (< 40) with a Cholesky factor,
+# instead of the step on |H| (an eigendecomposition, ~30× a Cholesky factor at 3n = 60)
+SHIFT_START = 1e-4
 
 
 @dataclasses.dataclass
@@ -193,10 +197,19 @@ def _model(
 
 
 def _minimise(
-    problem: RodProblem, q: Tensor, cyl: Cylinders, kappa: float, k_tip: float, tol: float, closest: Closest
+    problem: RodProblem,
+    q: Tensor,
+    cyl: Cylinders,
+    kappa: float,
+    k_tip: float,
+    tol: float,
+    closest: Closest,
+    shifted: bool = False,
 ) -> Tensor:
     """One stage: minimise Π (+ the tip term ½k_tip‖r_tip − target‖², the tip force −μ of the
-    augmented Lagrangian in ``problem.tip_force``) from ``q`` (B, n+1, 4), in place; (B,) its Π."""
+    augmented Lagrangian in ``problem.tip_force``) from ``q`` (B, n+1, 4), in place; (B,) its Π.
+    ``shifted``: the step on H + τI (:data:`SHIFT_START`) where H is indefinite away from a
+    stationary point."""
     n, B = problem.n, q.shape[0]
     zero_y = q.new_zeros(B, 0)
     ladder = 0.5 ** torch.arange(3 * LENGTHS, dtype=q.dtype, device=q.device)
@@ -228,6 +241,10 @@ def _minimise(
         vmax = v0.reshape(-1, n, 3).norm(dim=-1).amax(1).clamp_min(1e-300)
         escape = negative & (gmax <= SADDLE_GRADIENT)
         d = d + torch.where(escape, NEGATIVE_STEP / vmax * sign, torch.zeros_like(sign))[:, None] * v0
+        if shifted:  # as the kernel: where H − floor·I has no Cholesky factor (an eigenvalue ≤ floor)
+            far = (evals[:, 0] <= floor[:, 0]) & (gmax > SADDLE_GRADIENT)
+            if bool(far.any()):
+                d = torch.where(far[:, None], _shifted_step(H, g), d)
         dmax = d.reshape(-1, n, 3).norm(dim=-1).amax(1)
         d = d * (MAX_ROTATION / dmax.clamp_min(MAX_ROTATION))[:, None]
         slope = (g * d).sum(1)
@@ -262,6 +279,24 @@ def _minimise(
     return pi
 
 
+def _shifted_step(H: Tensor, g: Tensor) -> Tensor:
+    """−(H + τI)⁻¹g (B, 3n), τ the first of SHIFT_START × max|H_ii| × 4ᵏ (k < 40) for which H + τI has a
+    Cholesky factor (zero where none has)."""
+    eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device)
+    top = H.diagonal(dim1=1, dim2=2).abs().amax(1).clamp_min(1e-300)
+    L = torch.zeros_like(H)
+    found = torch.zeros(H.shape[0], dtype=torch.bool, device=H.device)
+    for k in range(40):
+        Lk, info = torch.linalg.cholesky_ex(H + (SHIFT_START * 4.0**k * top)[:, None, None] * eye)
+        ok = (info == 0) & ~found
+        L = torch.where(ok[:, None, None], Lk, L)
+        found |= ok
+        if bool(found.all()):
+            break
+    d = -torch.cholesky_solve(g[..., None], torch.where(found[:, None, None], L, eye))[..., 0]
+    return torch.where(found[:, None], d, torch.zeros_like(d))
+
+
 def _one_thread(fn):
     """Run ``fn`` on one CPU thread: its tensors are a few samples of 3n numbers, where torch's
     intra-op threads only wait on each other (6× the CPU time of one thread; docs/model.md)."""
@@ -293,7 +328,9 @@ def check_inverse(problem: RodProblem) -> None:
 
 
 @_one_thread
-def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, closest: Closest = closest_on_segments) -> Descent:
+def penalty_descent(
+    problem: RodProblem, q: Tensor, cyl: Cylinders, closest: Closest = closest_on_segments, shifted: bool = False
+) -> Descent:
     """Minimise Π from the shapes ``q`` (B, n+1, 4) for each κ of :data:`KAPPAS` in turn.
 
     Args:
@@ -301,11 +338,14 @@ def penalty_descent(problem: RodProblem, q: Tensor, cyl: Cylinders, closest: Clo
         q: the starts; q_0 is the base and stays.
         cyl: the obstacles of each sample, relative to the base, in L, inflated.
         closest: the backend's :func:`~torchcont.model.obstacles.closest_on_segments`.
+        shifted: away from a stationary point, an indefinite Hessian takes the step on H + τI
+            (:data:`SHIFT_START`) instead of the step on |H| (its eigendecomposition).
     """
     check_forward(problem)
     q = q.clone()
     for k, kappa in enumerate(KAPPAS):
-        pi = _minimise(problem, q, cyl, kappa, 0.0, GRADIENT_TOL if k == len(KAPPAS) - 1 else STAGE_TOL, closest)
+        tol = GRADIENT_TOL if k == len(KAPPAS) - 1 else STAGE_TOL
+        pi = _minimise(problem, q, cyl, kappa, 0.0, tol, closest, shifted)
     return _descent_of(q, cyl, problem.n, pi, None, None, closest)
 
 
@@ -326,7 +366,12 @@ TIP_TOL = 1e-5  # L: the tip's miss where the augmented Lagrangian stops (the ex
 
 @_one_thread
 def inverse_descent(
-    problem: RodProblem, q: Tensor, cyl: Cylinders, multiplier: Tensor, closest: Closest = closest_on_segments
+    problem: RodProblem,
+    q: Tensor,
+    cyl: Cylinders,
+    multiplier: Tensor,
+    closest: Closest = closest_on_segments,
+    shifted: bool = False,
 ) -> Descent:
     """Minimise the energy with the tip held at the target and the obstacles as a penalty.
 
@@ -342,6 +387,7 @@ def inverse_descent(
         cyl: the obstacles of each sample, relative to the base, in L, inflated.
         multiplier: (B, 3) the start's tip multiplier μ (the tip force is −μ), units of F_ref.
         closest: the backend's :func:`~torchcont.model.obstacles.closest_on_segments`.
+        shifted: as :func:`penalty_descent`.
 
     Returns:
         :class:`Descent` with ``tip_multiplier`` (B, 3) μ and ``tip_miss`` (B,) ‖r_tip − target‖, L.
@@ -359,7 +405,8 @@ def inverse_descent(
         if not rows.numel():
             break
         sub, qr = fwd.index(rows), q[rows]
-        pi[rows] = _minimise(sub, qr, cyl.index(rows), kappa, k_tip, GRADIENT_TOL if last else STAGE_TOL, closest)
+        tol = GRADIENT_TOL if last else STAGE_TOL
+        pi[rows] = _minimise(sub, qr, cyl.index(rows), kappa, k_tip, tol, closest, shifted)
         off = sub.tip_position(qr) - sub.target
         q[rows], miss[rows] = qr, off.norm(dim=1)
         fwd.tip_force[rows] = sub.tip_force - k_tip * off  # μ ← μ + k·(r_tip − target)

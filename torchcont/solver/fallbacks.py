@@ -623,11 +623,11 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
                 start = dataclasses.replace(sol.index(bad[left]), quaternions=pushed)  # tip force, contacts kept
                 lowest.offer(left, resolve(bad[left], None, start, config, False))  # without the contact fallbacks
         if has_obstacles and config.contact.descent:  # the energy descent in contact, the tip held
-            for start in DESCENT_STARTS:
+            for start, shifted in DESCENT_TRIES:
                 left = lowest.left()
                 if left.numel():
                     lowest.offer(left, _inverse_descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve,
-                                                        start, backend))  # fmt: skip
+                                                        start, backend, shifted))  # fmt: skip
         left = lowest.left()
         if left.numel():
             again, used = _from_finer_mesh(bad[left], problem.n, config, resolve, has_obstacles)
@@ -639,15 +639,18 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
     sol.status[bad[~found]] = int(Status.UNSTABLE)
 
 
-DESCENT_STARTS = ("answer", "straight")  # the inverse descent's starts, in turn, for the rows still failing
+# The inverse descent's (start, shifted step) in turn, for the rows still failing: the shifted step
+# (no eigendecomposition away from stationary points) from both starts first, then the step on |H|
+# (docs/model.md, "The failing tail of cold solves": 4-5x cheaper, and each converts rows the other does not)
+DESCENT_TRIES = (("answer", True), ("straight", True), ("answer", False), ("straight", False))
 
 
 def _inverse_descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor, cyl, config: LMConfig,
-                     resolve: Resolve, start: str, backend: Backend) -> Solution:  # fmt: skip
+                     resolve: Resolve, start: str, backend: Backend, shifted: bool = False) -> Solution:  # fmt: skip
     """The inverse contact answers of rows ``rows`` by :func:`descent.inverse_descent` (the tip held
     at the target) from their answer (``start`` "answer": its shape and tip force) or the straight
-    rod ("straight", no tip force), finished by the contact loop warm from the descent's shape, tip
-    multiplier and penalty forces."""
+    rod ("straight", no tip force), with the ``shifted`` step or not, finished by the contact loop
+    warm from the descent's shape, tip multiplier and penalty forces."""
     q, B = sol.quaternions, rows.numel()
     if start == "answer":
         q0, mu = q[rows], -sol.tip_force[rows] / F_ref[rows, None]
@@ -655,7 +658,8 @@ def _inverse_descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor,
         q0, mu = initial.straight(robot, B, problem.n, q.dtype, q.device), q.new_zeros(B, 3)
 
     def run(sub: Tensor) -> descent.Descent:
-        return backend.inverse_descent(problem.index(rows[sub]), q0[sub], cyl.index(rows[sub]), mu[sub])
+        return backend.inverse_descent(problem.index(rows[sub]), q0[sub], cyl.index(rows[sub]), mu[sub],
+                                       shifted=shifted)  # fmt: skip
 
     def init(sub: Tensor, found: descent.Descent) -> Solution:
         r = rows[sub]
@@ -691,12 +695,12 @@ def contact_descent(robot, sol: Solution, feasible: Tensor, problem, F_ref: Tens
         return energy(robot, again, None if rest is None else rest[redo[rows]])
 
     lowest = _Lowest(sol, redo, stable, merit)
-    for start in DESCENT_STARTS:
+    for start, shifted in DESCENT_TRIES:
         left = lowest.left()
         if left.numel():
-            lowest.offer(
-                left, _inverse_descent(robot, sol, redo[left], problem, F_ref, cyl, config, resolve, start, backend)
-            )
+            rows = redo[left]
+            lowest.offer(left, _inverse_descent(robot, sol, rows, problem, F_ref, cyl, config, resolve, start, backend,
+                                                shifted))  # fmt: skip
     lowest.commit(sol)
 
 
