@@ -163,6 +163,9 @@ def test_free_space_resume_across_a_change_of_the_contact_defaults(full, tmp_pat
     # any other solver field is still refused
     with pytest.raises(ValueError, match=r"differ: solver"):
         generate(tmp_path, ROBOT, **KW, solver=tc.LMConfig(max_iterations=7))
+    # the same samples under other contact settings are one dataset when read together too (audit10 F1)
+    with pytest.raises(ValueError, match="same dataset"):
+        TorchcontDataset([full, tmp_path])
 
 
 def test_obstacle_identities_differing_in_contact_settings_are_refused(tmp_path):

@@ -11,6 +11,7 @@ import torch
 import torchcont as tc
 from torchcont import warmstart as ws
 from torchcont.model import rod
+from torchcont.warmstart import checkpoints
 
 torch.set_num_threads(1)
 ROBOT = tc.Robot.paper()
@@ -650,8 +651,9 @@ def test_a_failed_bank_start_is_retried_from_another_branch():
     scene = [e31, e32, tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0)]
     T = torch.tensor([[-325.7607562855435, 340.96607693885676, -818.578841076372],
                       [-351.26499236536085, 118.98617083335024, -681.6157713319913]], dtype=torch.float64)  # fmt: skip
-    first = ws.learned_contact_start(ROBOT, T, 20, scene)
+    checkpoints._BANKS.clear()  # audit10 F2: the second start loads the bank itself (a fresh process)
     alt, has = ws.learned_retry_start(ROBOT, T, 20, scene)
+    first = ws.learned_contact_start(ROBOT, T, 20, scene)
     assert has.tolist() == [True, True]
     x = lambda s: rod.positions(s.quaternions, 50.0, torch.zeros(3, dtype=torch.float64))  # noqa: E731
     assert bool(((x(alt) - x(first)).norm(dim=-1).amax(1) > 100.0).all())  # another branch

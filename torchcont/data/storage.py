@@ -545,7 +545,7 @@ class TorchcontDataset(torch.utils.data.Dataset):
             if bad:
                 raise ValueError(f"fields must be among {available}, got {bad}")
         self.fields = tuple(fields) if fields is not None else available
-        seen = set()
+        seen: list[dict] = []
         for p, m in zip(paths, manifests, strict=True):
             ident = m["identity"]
             if ident["robot"] != first["robot"]:
@@ -560,12 +560,11 @@ class TorchcontDataset(torch.utils.data.Dataset):
                     f"{p} has other obstacles than {paths[0]} (identity.obstacles differs: "
                     f"{ident.get('obstacles')} vs {first.get('obstacles')}): cannot mix them in one Dataset"
                 )
-            sha = identity_hash(ident)
-            if sha in seen:
+            if any(same_content(other, ident) for other in seen):
                 raise ValueError(
                     f"{p} is the same dataset as an earlier directory (same identity): samples would repeat"
                 )
-            seen.add(sha)
+            seen.append(ident)
         self.metadata = manifests[0]
         self.paths = paths
         self.n_elements = int(first["n_elements"])

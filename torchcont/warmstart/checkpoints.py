@@ -314,9 +314,7 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
         q, f, _ = net.predict(targets, seen)
         return solution_start(robot, q, f, None)
     path = getattr(net, "path", None)
-    if path is not None and path not in _BANKS:
-        _BANKS[path] = load_bank(path, robot, str(scene), n_elements)
-    bank = _BANKS.get(path)
+    bank = _bank_of(path, robot, scene, n_elements)
     if bank is None:
         q, f, lam = net.predict(targets, seen)
         return solution_start(robot, q, f, widen(lam))
@@ -365,7 +363,7 @@ def learned_retry_start(robot: Robot, targets: Tensor, n_elements: int, obstacle
         return none
     net = load_cached(robot, n_elements, targets.device, obstacles=len(slots), scene=scene)
     path = getattr(net, "path", None)
-    bank = _BANKS.get(path) if scene_of(getattr(net, "metadata", {})) is not None else None
+    bank = _bank_of(path, robot, scene, n_elements) if scene_of(getattr(net, "metadata", {})) is not None else None
     if bank is None:
         return none
     idx, dist = bank.other_branch(targets, robot.length / n_elements, torch.tensor(robot.base_position))
@@ -375,6 +373,13 @@ def learned_retry_start(robot: Robot, targets: Tensor, n_elements: int, obstacle
     rows = has.nonzero()[:, 0]
     q, f, lam = _stored(bank, idx[rows], cyl.index(rows.to(targets.device)), n_elements, targets, path)
     return solution_start(robot, q, f, lam), has.to(targets.device)
+
+
+def _bank_of(path, robot: Robot, scene, n_elements: int):
+    """The :class:`~.bank.SceneBank` beside scene checkpoint ``path`` (loaded once; None: it has none)."""
+    if path is not None and path not in _BANKS:
+        _BANKS[path] = load_bank(path, robot, str(scene), n_elements)
+    return _BANKS.get(path)
 
 
 def _obstacles_of(targets: Tensor, obstacles):
