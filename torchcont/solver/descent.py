@@ -244,7 +244,8 @@ def _minimise(
         if shifted:  # as the kernel: where H − floor·I has no Cholesky factor (an eigenvalue ≤ floor)
             far = (evals[:, 0] <= floor[:, 0]) & (gmax > SADDLE_GRADIENT)
             if bool(far.any()):
-                d = torch.where(far[:, None], _shifted_step(H, g), d)
+                step, found = _shifted_step(H, g)
+                d = torch.where((far & found)[:, None], step, d)  # no factor: the step on |H|, as the kernel
         dmax = d.reshape(-1, n, 3).norm(dim=-1).amax(1)
         d = d * (MAX_ROTATION / dmax.clamp_min(MAX_ROTATION))[:, None]
         slope = (g * d).sum(1)
@@ -279,9 +280,9 @@ def _minimise(
     return pi
 
 
-def _shifted_step(H: Tensor, g: Tensor) -> Tensor:
+def _shifted_step(H: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
     """−(H + τI)⁻¹g (B, 3n), τ the first of SHIFT_START × max|H_ii| × 4ᵏ (k < 40) for which H + τI has a
-    Cholesky factor (zero where none has)."""
+    Cholesky factor, and where one has (B,) bool (the step is zero elsewhere)."""
     eye = torch.eye(H.shape[-1], dtype=H.dtype, device=H.device)
     top = H.diagonal(dim1=1, dim2=2).abs().amax(1).clamp_min(1e-300)
     L = torch.zeros_like(H)
@@ -294,7 +295,7 @@ def _shifted_step(H: Tensor, g: Tensor) -> Tensor:
         if bool(found.all()):
             break
     d = -torch.cholesky_solve(g[..., None], torch.where(found[:, None, None], L, eye))[..., 0]
-    return torch.where(found[:, None], d, torch.zeros_like(d))
+    return torch.where(found[:, None], d, torch.zeros_like(d)), found
 
 
 def _one_thread(fn):
