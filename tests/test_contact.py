@@ -287,6 +287,36 @@ def test_damping_retry_can_be_turned_off(monkeypatch):
     assert retries == [] and not bool(out.converged.all()) and torch.isfinite(out.positions).all()
 
 
+def test_contact_retries_are_skipped_where_the_energy_descent_follows(monkeypatch):
+    """With ``ContactConfig.descent`` (the default) an inverse obstacle solve that fails goes to the
+    ray continuation and the descent without the resume and the μI re-solve: on the held-out set
+    those cost more CPU than the later fallbacks' conversions of the same samples (docs/model.md).
+    Without the descent both still run."""
+    import sys
+
+    from torchcont.solver import fallbacks
+
+    module = sys.modules["torchcont.solver.api"]
+    retries = []
+    real = module.solve
+
+    def spy(robot, targets, n_elements=20, obstacles=(), init=None, formulation="kkt", config=None, *args, **kw):
+        if config is not None and (not config.contact.marquardt or not config.contact.finish_first):
+            retries.append("damping" if not config.contact.marquardt else "resume")
+        return real(robot, targets, n_elements, obstacles, init, formulation, config, *args, **kw)
+
+    monkeypatch.setattr(module, "solve", spy)
+    # the later fallbacks would convert the failed rows: this test is about the retries alone
+    monkeypatch.setattr(fallbacks, "contact_ray_continuation", lambda *a, **k: None)
+    monkeypatch.setattr(fallbacks, "contact_descent", lambda *a, **k: None)
+    tight = tc.LMConfig(max_iterations=2, contact=tc.ContactConfig(max_outer=1, inner_max_iterations=2))
+    out = spy(ROBOT, TARGETS, obstacles=[E31], config=tight, _stabilise=False)
+    assert retries == [] and not bool(out.converged.all())
+    off = dataclasses.replace(tight, contact=dataclasses.replace(tight.contact, descent=False))
+    out = spy(ROBOT, TARGETS, obstacles=[E31], config=off, _stabilise=False)
+    assert retries == ["resume", "damping"] and not bool(out.converged.all())
+
+
 def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius(backend):
     """Closed form: where a weightless rod lies on a cylinder it takes the cylinder's curvature
     1/R (the chords between contact nodes are tangent to it: nodes sit a sagitta l²/8R outside)."""

@@ -120,6 +120,32 @@ def test_inverse_descent_converts_a_failed_held_out_target(name):
     assert bool(ok.all())
 
 
+# Held-out row 221 (seed 991, B = 1024): the contact solve fails (MAX_ITERATIONS); the shifted step's
+# descents from both starts end on answers that are not stable, the step on |H| from the answer converts it.
+OLD_STEP = (
+    [702.6362161717262, 596.267392300413, -96.66299398586652],
+    [((503.8243692498207, 445.7969836521011, -195.6571297842782),
+      (0.3863856790265353, -0.1981800578016082, -0.9007945224816559), 33.74235791398224, 322.99282349431235),
+     ((461.3995154158841, 300.91123810637066, -174.29963989782658),
+      (0.04517841944881027, 0.8835756431001485, 0.4661040584850836), 62.87003343135076, 462.6081319252748),
+     ((93.67828528846492, 158.60794381244543, -362.4046941022075),
+      (0.8173659099161932, -0.24551299173689312, -0.5211874328830982), 52.08481143042315, 207.6109072748793)],
+)  # fmt: skip
+
+
+def test_inverse_fallback_goes_on_to_the_old_step_where_the_shifted_step_fails(monkeypatch):
+    # fallbacks.DESCENT_TRIES: the step on |H| after the shifted step, for the rows it leaves failing
+    robot = tc.Robot.paper()
+    target = torch.tensor([OLD_STEP[0]], dtype=F64)
+    cyls = [tc.Cylinder(p, d, r, length) for p, d, r, length in OLD_STEP[1]]
+    sol = tc.solve(robot, target, obstacles=cyls)
+    assert sol.status.item() == tc.Status.CONVERGED and float(sol.residual) <= DESCENT.tolerance(F64)
+    assert float(sol.penetration) <= 0.01 and bool(sol.contacts.any())  # mm
+    monkeypatch.setattr(fallbacks, "DESCENT_TRIES", tuple(t for t in fallbacks.DESCENT_TRIES if t[1]))
+    assert len(fallbacks.DESCENT_TRIES) == 2  # the shifted step from both starts
+    assert tc.solve(robot, target, obstacles=cyls).status.item() != tc.Status.CONVERGED
+
+
 def test_inverse_descent_goes_downhill_from_a_saddle_and_holds_the_tip():
     # issue #23's case 1: without the stability step the solve returns an S-shaped saddle round the
     # cylinder (no contact, 338 N·mm); the stable answer wraps the cylinder at 54 N·mm

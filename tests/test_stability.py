@@ -556,9 +556,12 @@ EXACT_CASES = [
 
 def _contact_answer(cylinders, target):
     """(problem, F_ref, inflated cylinders, Solution, forces (B, K, 2n) units of F_ref) of the
-    paper robot's contact solve of ``target`` (B, 3) without the stability step."""
+    paper robot's contact solve of ``target`` (B, 3) without the stability step. Without the
+    descent, so that the contact retries run (they find the rim answer of EXACT_CASES' "rim, a
+    segment point over it"; the ray continuation a free one)."""
     robot = tc.Robot.paper()
-    sol = tc.solve(robot, target, n_elements=20, obstacles=cylinders, _stabilise=False)
+    config = tc.LMConfig(contact=tc.ContactConfig(descent=False))
+    sol = tc.solve(robot, target, n_elements=20, obstacles=cylinders, config=config, _stabilise=False)
     problem, _ = _kkt_state(robot, target, sol)
     F_ref = torch.full((target.shape[0],), robot.EI / robot.length**2 + robot.weight_per_length * robot.length,
                        dtype=F64)  # fmt: skip

@@ -231,7 +231,8 @@ def solve(
             result = contact.result
         sol = case.finish(robot, result, contact, t0, run)
         if case.cyl is not None and _fallback:
-            fallbacks.contact_retries(sol, case.feasible, config, resolve)
+            descends = formulation == "kkt" and config.contact.descent and bool(config.continuation)
+            fallbacks.contact_retries(sol, case.feasible, config, resolve, descends)
             fallbacks.contact_ray_continuation(sol, case.feasible, P, case.base, L, config, resolve)
             if formulation == "kkt":
                 fallbacks.contact_descent(robot, sol, case.feasible, case.problem, case.F_ref, case.cyl, case.rest,

@@ -67,10 +67,13 @@ class ContactConfig:
         resume: a sample that fails is first solved once more from where its loop stopped (its
             shape and multipliers, as a warm start at ``warm_rho``, without a cold restart): another
             ``max_outer`` outer iterations for the samples whose contact points are still sliding
-            into place. False skips it.
+            into place. False skips it. Neither retry runs where the energy descent follows (an
+            inverse solve with ``descent`` and ``LMConfig.continuation``): the ray continuation and
+            the descent convert the same samples at less CPU time (docs/model.md).
         damping_retry: a sample that still fails is solved once more with Table 1's μI damping in
             the inner solves (``marquardt`` off; see docs/model.md, Retry). False skips it, e.g.
-            under a small iteration budget where it does not pay (the RL envs' step budget).
+            under a small iteration budget where it does not pay (the RL envs' step budget). As
+            ``resume``, not where the energy descent follows.
         method: "active_set" (the default; :mod:`torchcont.solver.active_set`: the contact set's equality rows,
             updated by the sign of the forces and the penetrating candidates, from a previous
             contact solution at once or after ``finish_after`` outer iterations of Table 2's loop;
@@ -90,8 +93,9 @@ class ContactConfig:
         descent: inverse solves with obstacles whose answer is a saddle or whose contact solve
             fails after every other fallback run the inverse energy descent in contact
             (:func:`torchcont.solver.descent.inverse_descent`, the tip held) and keep the stable
-            answer it leads to: more targets CONVERGED, at ~30–50 ms of one CPU thread per such
-            sample and start (docs/model.md, "The failing tail"). False: the UNSTABLE or failed status
+            answer it leads to: more targets CONVERGED, at ~2–10 ms of one CPU thread per such
+            sample and start (docs/model.md, "The failing tail"). It replaces the contact retries
+            (``resume``, ``damping_retry``) of inverse solves. False: the UNSTABLE or failed status
             stays (the RL envs' step budget and Experiment 3 turn it off).
     """
 

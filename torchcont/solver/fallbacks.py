@@ -9,7 +9,7 @@ same backend.
 * :func:`load_ramp` (forward solves that stall): ramp the loads up.
 * :func:`leave_saddles` (forward solves with conservative loads): push converged saddles downhill.
 * :func:`cold_restart` (warm contact starts that fail): solve again from the default start.
-* :func:`contact_retries` (contact solves that fail): resume the loop, then μI damping.
+* :func:`contact_retries` (contact solves that fail, unless the descent follows): resume the loop, then μI damping.
 * :func:`contact_ray_continuation` (contact solves that still fail): the ray, warm-started in contact.
 * :func:`contact_descent` (inverse contact solves that still fail, ``ContactConfig.descent``): the
   energy descent in contact with the tip held, finished by the contact loop.
@@ -207,13 +207,19 @@ def cold_restart(sol: Solution, feasible: Tensor, config: LMConfig, resolve: Res
         replace_rows(sol, redo, resolve(redo, None, None, config, True))
 
 
-def contact_retries(sol: Solution, feasible: Tensor, config: LMConfig, resolve: Resolve) -> None:
+def contact_retries(sol: Solution, feasible: Tensor, config: LMConfig, resolve: Resolve,
+                    descent_follows: bool = False) -> None:  # fmt: skip
     """The contact solves that fail are tried again (in place): first the loop goes on for another
     ``max_outer`` outer iterations from where it stopped (its shape and multipliers, ρ = warm_rho;
     ``ContactConfig.resume``), then with Table 1's μI damping instead of the Marquardt scaling
     (``ContactConfig.damping_retry``: each setting solves some that the other does not). The resume
     runs Table 2's loop first with either method (``finish_first=False``): an ``"active_set"``
-    answer that failed is one its finish has just failed from or skipped (docs/model.md)."""
+    answer that failed is one its finish has just failed from or skipped (docs/model.md).
+    ``descent_follows`` (:func:`contact_descent` runs after the ray continuation): neither retry
+    runs; the ray continuation and the descent convert the same samples at less CPU time
+    (docs/model.md, "Where a cold default solve's time goes")."""
+    if descent_follows:
+        return
     retries = [dict(cold_restart=False, finish_first=False)] if config.contact.resume else []
     if config.contact.marquardt and config.contact.damping_retry:
         retries.append(dict(marquardt=False))
@@ -433,7 +439,8 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
     previous one: a quasi-static path that follows a stable branch), and the answer on a mesh
     twice as fine brought back to n (:func:`_from_finer_mesh`), and for the saddles still without a
     stable candidate the energy descent in contact (:func:`.descent.penalty_descent`, finished by
-    the contact loop) from the saddle, then from the straight rod; the stable converged candidate
+    the contact loop) from the saddle, then from the straight rod, with the shifted step, then the
+    step on |H| (:data:`DESCENT_TRIES`); the stable converged candidate
     of lowest total potential (elastic + weight − f·r_tip) replaces the saddle. Where none is found
     (or ``config.continuation`` is 0) the sample is Status.UNSTABLE.
 
@@ -483,10 +490,10 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
         again, used = _from_finer_mesh(bad, problem.n, config, resolve, True)
         again.iterations[:] = used
         lowest.offer(everyone, again)
-        for start in ("answer", "straight"):  # energy descent in contact, for the rows still without one
+        for start, shifted in DESCENT_TRIES:  # energy descent in contact, for the rows still without one
             left = lowest.left()
             if left.numel():
-                again = _descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve, start, backend)
+                again = _descent(robot, sol, bad[left], problem, F_ref, cyl, config, resolve, start, backend, shifted)
                 lowest.offer(left, again)
         lowest.commit(sol)
         found = lowest.found
@@ -494,15 +501,15 @@ def stabilise_forward(robot, sol: Solution, problem, F_ref, cyl, rest, tip_force
 
 
 def _descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor, cyl, config: LMConfig, resolve: Resolve,
-             start: str, backend: Backend) -> Solution:  # fmt: skip
+             start: str, backend: Backend, shifted: bool = False) -> Solution:  # fmt: skip
     """The forward contact answers of rows ``rows`` by :func:`descent.penalty_descent` from their
-    (saddle) answer (``start`` "answer") or the straight rod ("straight"), finished by the contact
-    loop warm from the descent's shape and penalty forces."""
+    (saddle) answer (``start`` "answer") or the straight rod ("straight"), with the ``shifted`` step
+    or not, finished by the contact loop warm from the descent's shape and penalty forces."""
     q = sol.quaternions
     q0 = q[rows] if start == "answer" else initial.straight(robot, rows.numel(), problem.n, q.dtype, q.device)
 
     def run(sub: Tensor) -> descent.Descent:
-        return backend.penalty_descent(problem.index(rows[sub]), q0[sub], cyl.index(rows[sub]))
+        return backend.penalty_descent(problem.index(rows[sub]), q0[sub], cyl.index(rows[sub]), shifted=shifted)
 
     def init(sub: Tensor, found: descent.Descent) -> Solution:
         lam = found.forces * F_ref[rows[sub], None, None]
@@ -639,9 +646,10 @@ def stabilise_inverse(robot, sol: Solution, problem, F_ref, cyl, has_obstacles: 
     sol.status[bad[~found]] = int(Status.UNSTABLE)
 
 
-# The inverse descent's (start, shifted step) in turn, for the rows still failing: the shifted step
-# (no eigendecomposition away from stationary points) from both starts first, then the step on |H|
-# (docs/model.md, "The failing tail of cold solves": 4-5x cheaper, and each converts rows the other does not)
+# The descents' (start, shifted step) in turn, for the rows still failing (inverse and forward): the
+# shifted step (no eigendecomposition away from stationary points) from both starts first, then the
+# step on |H| (docs/model.md, "The failing tail of cold solves": 3-5x cheaper, and each converts rows
+# the other does not)
 DESCENT_TRIES = (("answer", True), ("straight", True), ("answer", False), ("straight", False))
 
 
