@@ -332,6 +332,22 @@ def test_forward_contact_descent_follows_the_way_down_to_its_end(case):
     assert np.abs(ref.contact_force - contact).max() < 0.1 * np.linalg.norm(contact)
 
 
+def test_forward_contact_descent_takes_the_shifted_step_first(monkeypatch):
+    """``fallbacks.DESCENT_TRIES`` in the forward fallback as in the inverse ones: the shifted step
+    (3x less descent CPU on these saddles, the same answers; docs/model.md) from the saddle first."""
+    _, load, cylinders, _ = ROLLING[0]
+    real, calls = fallbacks._descent, []
+
+    def spy(robot, sol, rows, problem, F_ref, cyl, config, resolve, start, backend, shifted=False):
+        calls.append((start, shifted))
+        return real(robot, sol, rows, problem, F_ref, cyl, config, resolve, start, backend, shifted)
+
+    monkeypatch.setattr(fallbacks, "_descent", spy)
+    f = torch.tensor([load["tip_force"]], dtype=F64)
+    fwd = tc.equilibrium(tc.Robot.paper(), tip_force=f, n_elements=20, obstacles=cylinders)
+    assert fwd.status.item() == tc.Status.CONVERGED and calls[0] == ("answer", True)
+
+
 def test_free_solves_do_not_run_the_descent(monkeypatch):
     """Free forward and inverse solves never reach the contact descent (their cost is unchanged)."""
 
