@@ -327,7 +327,10 @@ def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius(bac
     free = tc.solve(robot, target, n_elements=n, backend=backend)
     p = free.positions[0]
     assert (((p[:, 1] + 80.0) ** 2 + (p[:, 2] + 470.0) ** 2).sqrt() < R).any()  # the free rod crosses it
-    sol = tc.solve(robot, target, n_elements=n, obstacles=[cyl], backend=backend)
+    # the contact loop's answer (its resume retry): the default's descent ends instead on a lower,
+    # barely touching shape (0.058 against 0.062 N·mm), where no arc is to be checked
+    wrap = tc.LMConfig(contact=tc.ContactConfig(descent=False))
+    sol = tc.solve(robot, target, n_elements=n, obstacles=[cyl], backend=backend, config=wrap)
     assert bool(sol.converged.all()) and float(sol.tip_error.max()) < 1e-3
     idx = sol.contacts[0, :, 0].nonzero().squeeze(1)
     assert idx.numel() >= 3
@@ -389,7 +392,8 @@ def test_stalled_contact_solve_is_recovered_along_the_target_ray(backend):
         tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0),
     ]
     target = [[-383.0, 79.0, -596.0]]
-    alone = tc.solve(robot, target, obstacles=cyls, config=tc.LMConfig(continuation=0), backend=backend)
+    loop = tc.ContactConfig(resume=False, damping_retry=False)  # the contact loop alone, no retries
+    alone = tc.solve(robot, target, obstacles=cyls, config=tc.LMConfig(continuation=0, contact=loop), backend=backend)
     sol = tc.solve(robot, target, obstacles=cyls, backend=backend, _stabilise=False)  # the continuation's own answer
     assert not bool(alone.converged)
     assert bool(sol.converged)
