@@ -315,6 +315,28 @@ def test_contact_retries_are_skipped_where_the_energy_descent_follows(monkeypatc
     off = dataclasses.replace(tight, contact=dataclasses.replace(tight.contact, descent=False))
     out = spy(ROBOT, TARGETS, obstacles=[E31], config=off, _stabilise=False)
     assert retries == ["resume", "damping"] and not bool(out.converged.all())
+    retries.clear()  # float32 keeps them (its first loop fails where float64's converges: audit11 F1)
+    out = spy(ROBOT, TARGETS.float(), obstacles=[E31], config=tight, _stabilise=False)
+    assert retries == ["resume", "damping"] and not bool(out.converged.all())
+
+
+def test_float32_obstacle_solve_keeps_the_float64_answer():
+    """Held-out row 398 (seed 991, two finite cylinders): float32's first contact loop ends at its
+    iteration limit where float64's converges; without the resume retry its later fallbacks led to
+    another stable answer, 187 N·mm higher in energy and 100 mm away (audit11 F1)."""
+    P = [[-631.0901597810068, -349.48244013502443, 455.6739301767161]]
+    pt = [[[-407.7934476158832, -163.1879790857945, -21.514683723508007],
+           [-183.56832018840493, -200.0511738853112, 38.55471668564032]]]  # fmt: skip
+    di = [[[-0.13314655176728313, -0.7664657820873276, -0.6283328740737217],
+           [0.4182234534722987, -0.39573956128694965, -0.8176058601784337]]]  # fmt: skip
+    ra, le = [[55.48931684455751, 59.68443907549967]], [[441.5041612580377, 217.06784886593442]]
+    sols = []
+    for dt in (torch.float32, torch.float64):
+        T = lambda x, dt=dt: torch.tensor(x, dtype=dt)  # noqa: E731
+        cyl = tc.Cylinders.from_tensors(T(pt), T(di), T(ra), T(le), torch.ones(1, 2, dtype=torch.bool))
+        sols.append(tc.solve(ROBOT, T(P), obstacles=cyl))
+    assert all(bool(s.converged.all()) for s in sols)
+    assert float((sols[0].positions.double() - sols[1].positions).norm(dim=-1).max()) < 1.0
 
 
 def test_weightless_rod_pulled_over_a_cylinder_wraps_on_an_arc_of_its_radius(backend):

@@ -67,9 +67,10 @@ class ContactConfig:
         resume: a sample that fails is first solved once more from where its loop stopped (its
             shape and multipliers, as a warm start at ``warm_rho``, without a cold restart): another
             ``max_outer`` outer iterations for the samples whose contact points are still sliding
-            into place. False skips it. Neither retry runs where the energy descent follows (an
-            inverse solve with ``descent`` and ``LMConfig.continuation``): the ray continuation and
-            the descent convert the same samples at less CPU time (docs/model.md).
+            into place. False skips it. Neither retry runs where the energy descent follows (a
+            float64 inverse solve with ``descent`` and ``LMConfig.continuation``): the ray
+            continuation and the descent convert the same samples at less CPU time (docs/model.md);
+            in float32 the resume brings first-loop failures to the float64 answer, so both run.
         damping_retry: a sample that still fails is solved once more with Table 1's μI damping in
             the inner solves (``marquardt`` off; see docs/model.md, Retry). False skips it, e.g.
             under a small iteration budget where it does not pay (the RL envs' step budget). As
