@@ -302,8 +302,8 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     """
     cyl, count, scene, slots = _obstacles_of(targets, obstacles)
     net = load_cached(robot, n_elements, targets.device, obstacles=len(slots), scene=scene)
-    seen = None if cyl is None or len(slots) == count else cyl.index((slice(None), slots))
-    seen = cyl if seen is None else seen  # the network sees the scene's cylinders, not its empty slots
+    # the network sees the scene's cylinders, not its empty slots
+    seen = cyl if cyl is None or len(slots) == count else cyl.index((slice(None), slots))
 
     def widen(lam: Tensor) -> Tensor:  # (B', K', 2n) multipliers of the cylinders seen → (B', K, 2n), the slots given
         out = lam.new_zeros(lam.shape[0], count, lam.shape[2])
