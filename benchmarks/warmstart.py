@@ -1086,6 +1086,58 @@ def markdown_airbag(res: dict) -> str:
     return "\n".join(lines)
 
 
+def _set_threads(count: int) -> tuple[int, int]:
+    """Set torch's intra-op threads and numba's parallel-loop threads (at most its pool's size); the old pair."""
+    import numba
+
+    old = torch.get_num_threads(), numba.get_num_threads()
+    torch.set_num_threads(count)
+    numba.set_num_threads(min(count, numba.config.NUMBA_NUM_THREADS))
+    return old
+
+
+def _main_obstacles(ap: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """The --obstacles sections (per-sample cylinders: the learned start; scenes: cold, neighbour, paths)."""
+    if args.from_json:
+        res = json.loads(args.from_json.read_text())
+        learned = "cases" in res
+        section = args.section if args.section != "warmstart" else None
+        section = section or ("warmstart_obstacles_learned" if learned else "warmstart_obstacles")
+        common.write_section(section, (markdown_obstacles_learned if learned else markdown_obstacles)(res))
+        print(f"wrote {common.RESULTS}")
+        return 0
+    if args.dataset is None:
+        ap.error("--dataset is required (or --from-json)")
+    per_sample = not (TorchcontDataset(args.dataset, fields=("targets",)).obstacle_config or _NoScenes).scenes
+    if args.section != "warmstart":
+        section = args.section
+    else:
+        section = "warmstart_obstacles_learned" if per_sample else "warmstart_obstacles"
+    if len(args.checkpoint) > 1:
+        ap.error("--obstacles takes at most one --checkpoint")
+    ckpt = args.checkpoint[0] if args.checkpoint else None
+    if per_sample:
+        B, rounds = (4, 1) if args.quick else (args.batch, args.rounds)
+        res = run_obstacles_learned(args.dataset, ckpt, B=B, rounds=rounds)
+        if args.json:  # before the table: a long run's results survive a rendering error
+            args.json.write_text(json.dumps(res, indent=1))
+        text = markdown_obstacles_learned(res)
+    else:
+        if args.quick:
+            res = run_obstacles(args.dataset, B=8, rounds=1, paths=4, steps=2)
+        else:
+            res = run_obstacles(args.dataset, B=args.batch, rounds=args.rounds, paths=args.paths, steps=args.steps)
+        text = markdown_obstacles(res)
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=1))
+    if args.quick:
+        print(text)
+    else:
+        common.write_section(section, text)
+        print(f"wrote {common.RESULTS}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", type=Path, help="dataset directory (n = 20) for the nearest neighbour")
@@ -1113,6 +1165,12 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=16, help="obstacles: steps per path (default 16)")
     ap.add_argument("--note", default="", help="obstacles: a sentence on what else ran on the machine")
     ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="obstacles: torch and numba threads (default 1: the documented figures are one thread)",
+    )
+    ap.add_argument(
         "--airbag",
         action="store_true",
         help="the forward start of the AirbagReach robot (section warmstart_airbag; no dataset needed)",
@@ -1136,44 +1194,16 @@ def main(argv=None) -> int:
     if args.obstacles:
         global NOTE
         NOTE = args.note
-        if args.from_json:
-            res = json.loads(args.from_json.read_text())
-            learned = "cases" in res
-            section = args.section if args.section != "warmstart" else None
-            section = section or ("warmstart_obstacles_learned" if learned else "warmstart_obstacles")
-            common.write_section(section, (markdown_obstacles_learned if learned else markdown_obstacles)(res))
-            print(f"wrote {common.RESULTS}")
-            return 0
-        if args.dataset is None:
-            ap.error("--dataset is required (or --from-json)")
-        per_sample = not (TorchcontDataset(args.dataset, fields=("targets",)).obstacle_config or _NoScenes).scenes
-        if args.section != "warmstart":
-            section = args.section
-        else:
-            section = "warmstart_obstacles_learned" if per_sample else "warmstart_obstacles"
-        if len(args.checkpoint) > 1:
-            ap.error("--obstacles takes at most one --checkpoint")
-        ckpt = args.checkpoint[0] if args.checkpoint else None
-        if per_sample:
-            B, rounds = (4, 1) if args.quick else (args.batch, args.rounds)
-            res = run_obstacles_learned(args.dataset, ckpt, B=B, rounds=rounds)
-            if args.json:  # before the table: a long run's results survive a rendering error
-                args.json.write_text(json.dumps(res, indent=1))
-            text = markdown_obstacles_learned(res)
-        else:
-            if args.quick:
-                res = run_obstacles(args.dataset, B=8, rounds=1, paths=4, steps=2)
-            else:
-                res = run_obstacles(args.dataset, B=args.batch, rounds=args.rounds, paths=args.paths, steps=args.steps)
-            text = markdown_obstacles(res)
-        if args.json:
-            args.json.write_text(json.dumps(res, indent=1))
-        if args.quick:
-            print(text)
-        else:
-            common.write_section(section, text)
-            print(f"wrote {common.RESULTS}")
-        return 0
+        if args.threads < 1:
+            ap.error(f"--threads must be ≥ 1, got {args.threads}")
+        torch_threads, numba_threads = _set_threads(args.threads)
+        try:
+            return _main_obstacles(ap, args)
+        finally:  # an in-process caller (the tests) keeps its threads
+            import numba
+
+            torch.set_num_threads(torch_threads)
+            numba.set_num_threads(numba_threads)
     if args.from_json:
         common.write_section(args.section, markdown(json.loads(args.from_json.read_text())))
         print(f"wrote {common.RESULTS}")

@@ -261,9 +261,15 @@ def test_benchmark_script_quick_with_per_sample_obstacles(tmp_path, capsys):
         tmp_path / "warmstart_tiny_e31.pt", {"scene": {"key": ws.scene_key([tc.Cylinder.preset("paper-e3.1")])}}
     )
     argv = ["--dataset", str(data), "--obstacles", "--quick", "--checkpoint", str(tmp_path / "warmstart_tiny_k3.pt")]
-    assert bench.main(argv) == 0
+    with pytest.raises(SystemExit) as bad:
+        bench.main([*argv, "--threads", "0"])
+    assert bad.value.code == 2
+    threads = torch.get_num_threads()
+    assert bench.main([*argv, "--threads", "1"]) == 0
+    assert torch.get_num_threads() == threads  # the caller's threads come back
     out = capsys.readouterr().out
     assert "## Learned warm start with obstacles" in out
+    assert "(1 threads)" in out  # measured on the threads asked for
     for case in ("held-out, own 0–3 cylinders", "one cylinder (paper E3.1)", "three cylinders"):
         for start in ("default start", "default start, Table 2's loop (no descent)"):
             assert f"| {case} | {start} | " in out
