@@ -510,19 +510,29 @@ def test_learned_start_does_not_depend_on_the_batch(name):
 
 
 def test_scene_bank_finds_the_nearest_stored_target_within_its_radius():
+    """The k-d tree's answer is brute force's: the nearest stored target within the radius (one exactly at it
+    included), inf beyond; the k nearest in order; each row's answer that of the row alone."""
     from torchcont.warmstart.bank import SceneBank
 
     g = torch.Generator().manual_seed(5)
     stored = torch.rand(400, 3, generator=g, dtype=torch.float64) * 400
     T = torch.rand(300, 3, generator=g, dtype=torch.float64) * 600 - 100  # some beyond the radius of any
+    T = torch.cat((T, torch.tensor([[-30.0, 0.0, 0.0]], dtype=torch.float64)))
+    stored[0] = 0.0  # the last target lies exactly 30 mm from it, all others farther
     bank = SceneBank(stored, torch.zeros(400, 3, 4), torch.zeros(400, 3), torch.zeros(400, 1, 6), torch.zeros(1, 8),
                      "k", radius=30.0)  # fmt: skip
     idx, dist = bank.nearest(T)
     d = torch.cdist(T, stored, compute_mode="donot_use_mm_for_euclid_dist")
     near = d.amin(1) <= 30.0
-    assert 0 < int(near.sum()) < len(T)
+    assert 0 < int(near.sum()) < len(T) and bool(near[-1]) and int(idx[-1]) == 0 and float(dist[-1]) == 30.0
     assert torch.equal(idx[near], d.argmin(1)[near]) and bool(torch.isinf(dist[~near]).all())
     assert torch.allclose(dist[near], d.amin(1)[near], rtol=0, atol=1e-12)
+    k_idx, k_dist = bank.neighbours(T, 4)
+    order = d.argsort(1)[:, :4]
+    inside = d.gather(1, order) <= 30.0
+    assert torch.equal(torch.where(inside, order, 0), k_idx) and torch.equal(torch.isinf(k_dist), ~inside)
+    for rows in (slice(0, 1), slice(7, 9), slice(100, 301)):
+        assert torch.equal(bank.nearest(T[rows])[0], idx[rows]) and torch.equal(bank.nearest(T[rows])[1], dist[rows])
 
 
 def test_shipped_scene_bank_starts_from_the_stored_neighbour(monkeypatch):
@@ -563,22 +573,13 @@ def test_shipped_scene_bank_starts_from_the_stored_neighbour(monkeypatch):
     assert torch.equal(mixed.quaternions[:4], start.quaternions) and torch.equal(mixed.tip_force[4:], f)
 
 
-def test_bank_lookup_in_blocks_and_unreadable_banks_are_one_line_errors(tmp_path, monkeypatch):
-    """The lookup runs in blocks of NEAREST_BLOCK rows (bounded scratch, the same answers); a bank file
-    that is damaged or of another mesh is a ValueError naming the file."""
+def test_unreadable_banks_are_one_line_errors(tmp_path):
+    """A bank file that is damaged or of another mesh is a ValueError naming the file."""
     from torchcont.warmstart import bank as bank_module
 
     e31 = tc.Cylinder.preset("paper-e3.1")
     path = ws.checkpoint_dir() / "warmstart_paper_n20_scene_e31.pt"
     key = ws.scene_key([e31])
-    bank = bank_module.load_bank(path, ROBOT, key, 20)
-    g = torch.Generator().manual_seed(3)
-    T = bank.targets[torch.randint(len(bank.targets), (300,), generator=g)]
-    T = T + 30.0 * torch.randn(300, 3, generator=g, dtype=torch.float64)
-    whole = bank.nearest(T)
-    monkeypatch.setattr(bank_module, "NEAREST_BLOCK", 64)
-    blocks = bank.nearest(T)
-    assert torch.equal(whole[0], blocks[0]) and torch.equal(whole[1], blocks[1])
     with pytest.raises(ValueError, match=r"\.pt\.bank is not a readable scene bank.*n = 10"):
         bank_module.load_bank(path, ROBOT, key, 10)  # a bank of another mesh
     ck = tmp_path / "scene.pt"

@@ -4,31 +4,31 @@ A scene checkpoint (``warmstart_*_scene_*.pt``) may have a bank beside it, ``<ch
 converged samples of its scene's dataset (targets, shapes, tip forces, contact multipliers). For a target
 whose nearest stored target is within :data:`BANK_RADIUS_MM`, the stored contact solution is the start
 (an exact equilibrium of a neighbour, with its contact set and forces); elsewhere the network's. The
-nearest stored target is found in a uniform grid of cells of that radius (the 27 cells round the target),
-each pair's distance computed alone, so a sample's start does not depend on its batch.
+nearest stored target is found in a k-d tree of the stored targets (``scipy.spatial.cKDTree``, built with the
+bank), each target's query alone, so a sample's start does not depend on its batch.
 """
 
 from __future__ import annotations
 
-import itertools
 import pickle
 from pathlib import Path
 
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from ..model import rod
 from ..model.robot import Robot
 
 BANK_FORMAT = "torchcont-scene-bank"
-NEAREST_BLOCK = 4096  # targets per block of the lookup (its scratch is ~40 kB a target)
 BANK_RADIUS_MM = 80.0  # beyond it the network's start (the stored targets lie 20 mm apart, median; from 40–80 mm
 # the stored neighbour measured fewer iterations than the network)
 BRANCH_RATIO, BRANCH_MIN_MM = 2.0, 50.0  # SceneBank.other_branch: shapes this far apart lie on other branches
 
 
 class SceneBank:
-    """The stored solutions of a scene, with their grid.
+    """The stored solutions of a scene, with a k-d tree of their targets.
 
     Attributes:
         targets (N, 3): mm. quaternions (N, n+1, 4), tip_force (N, 3) N, multipliers (N, K, 2n) N, in the
@@ -39,42 +39,23 @@ class SceneBank:
                  key: str, radius: float = BANK_RADIUS_MM) -> None:  # fmt: skip
         self.targets, self.quaternions, self.tip_force, self.multipliers = targets, quaternions, tip_force, multipliers
         self.rows, self.key, self.radius = rows, key, float(radius)
-        self.lo = targets.amin(0) - radius
-        cell = ((targets - self.lo) / radius).floor().long()
-        self.shape = cell.amax(0) + 2
-        ids = self._linear(cell)
-        self.order = torch.argsort(ids, stable=True)  # the stored samples by cell; the occupied cells only
-        self.cells, self.counts = torch.unique_consecutive(ids[self.order], return_counts=True)
-        self.first = torch.cumsum(self.counts, 0) - self.counts
-        self.offsets = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), dtype=torch.long)
-
-    def _linear(self, cell: Tensor) -> Tensor:
-        return (cell[..., 0] * self.shape[1] + cell[..., 1]) * self.shape[2] + cell[..., 2]
+        self.tree = cKDTree(targets.detach().to("cpu", torch.float64).numpy())
 
     def nearest(self, targets: Tensor) -> tuple[Tensor, Tensor]:
-        """Index (B,) of the nearest stored target and its distance (B,), mm (inf: none within the radius)."""
-        P = targets.detach().to("cpu", torch.float64)
-        if len(P) > NEAREST_BLOCK:  # in blocks: the same answers (each row alone), bounded scratch
-            parts = [self.nearest(blk) for blk in P.split(NEAREST_BLOCK)]
-            return torch.cat([i for i, _ in parts]), torch.cat([d for _, d in parts])
-        cand, d = self.candidates(P)
-        best = d.argmin(1)
-        return cand.gather(1, best[:, None])[:, 0].clamp_min(0), d.gather(1, best[:, None])[:, 0]
+        """Index (B,) of the nearest stored target and its distance (B,), mm (inf and index 0: none within the
+        radius)."""
+        idx, d = self.neighbours(targets, 1)
+        return idx[:, 0], d[:, 0]
 
-    def candidates(self, targets: Tensor) -> tuple[Tensor, Tensor]:
-        """The stored samples in the 27 cells round each target: indices (B, C) (−1: none) and distances
-        (B, C), mm (inf beyond the radius or none); C is the fullest cell's count × 27."""
-        P = targets.detach().to("cpu", torch.float64)
-        cell = ((P - self.lo.to(P)) / self.radius).floor().long()[:, None, :] + self.offsets  # (B, 27, 3)
-        inside = ((cell >= 0) & (cell < self.shape)).all(-1)
-        ids = self._linear(cell.clamp_min(0).minimum(self.shape - 1))
-        pos = torch.searchsorted(self.cells, ids).clamp_max(len(self.cells) - 1)
-        count = torch.where(inside & (self.cells[pos] == ids), self.counts[pos], 0)
-        slot = torch.arange(int(self.counts.max()))
-        cand = torch.where(slot < count[..., None], self.first[pos][..., None] + slot, -1).flatten(1)
-        cand = torch.where(cand >= 0, self.order[cand.clamp_min(0)], -1)
-        d = (self.targets.to(P)[cand.clamp_min(0)] - P[:, None, :]).norm(dim=-1)
-        return cand, torch.where((cand >= 0) & (d <= self.radius), d, torch.inf)
+    def neighbours(self, targets: Tensor, k: int) -> tuple[Tensor, Tensor]:
+        """The k nearest stored targets within the radius of each target (B, 3) mm, nearest first: indices (B, k)
+        (0 where fewer lie within it) and distances (B, k), mm (inf there)."""
+        P = targets.detach().to("cpu", torch.float64).numpy()
+        # cKDTree keeps distances < its bound: the next float above the radius keeps those equal to it
+        d, i = self.tree.query(P, k=[*range(1, k + 1)], distance_upper_bound=np.nextafter(self.radius, np.inf))
+        d, i = torch.from_numpy(d), torch.from_numpy(i).to(torch.long)
+        near = d <= self.radius
+        return torch.where(near, i, 0), torch.where(near, d, torch.inf)
 
     def other_branch(self, targets: Tensor, segment: float, base: Tensor) -> tuple[Tensor, Tensor]:
         """For targets (B, 3) mm whose start from :meth:`nearest` failed: the nearest stored sample within the
@@ -88,12 +69,12 @@ class SceneBank:
         converged in 9 LM iterations where the default start's re-solve took 330–800 (docs/data.md)."""
         P = targets.detach().to("cpu", torch.float64)
         first, _ = self.nearest(P)
-        cand, d = self.candidates(P)
         out_i = torch.zeros(len(P), dtype=torch.long)
         out_d = torch.full((len(P),), torch.inf, dtype=torch.float64)
         for b in range(len(P)):  # few rows (the failures): each alone
-            ok = torch.isfinite(d[b])
-            c, db = cand[b][ok], d[b][ok]
+            c = torch.tensor(sorted(self.tree.query_ball_point(P[b].numpy(), self.radius)), dtype=torch.long)
+            db = (self.targets[c] - P[b]).norm(dim=-1)
+            c, db = c[db <= self.radius], db[db <= self.radius]
             if not len(c):
                 continue
             x = rod.positions(self.quaternions[torch.cat((first[b : b + 1], c))], segment, base.to(torch.float64))
