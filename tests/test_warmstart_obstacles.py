@@ -535,9 +535,109 @@ def test_scene_bank_finds_the_nearest_stored_target_within_its_radius():
         assert torch.equal(bank.nearest(T[rows])[0], idx[rows]) and torch.equal(bank.nearest(T[rows])[1], dist[rows])
 
 
+def _linear_bank(offsets, extra=None):
+    """A SceneBank (n = 2, one cylinder) whose stored samples at ``offsets`` (mm) from the origin have a tip force
+    and a multiplier linear in their target, f = (0.01 x, 1 + 0.02 y, −0.03 z) N and λ[0, 1] = 0.5 + 0.01 x N, and
+    straight shapes turned by 0.001 rad/mm about x; ``extra``: (offset, quaternion (4,), tip force, multipliers
+    (1, 4)) of one more sample."""
+    from torchcont.warmstart.bank import SceneBank
+
+    p = torch.tensor(offsets, dtype=torch.float64)
+    f = torch.stack((0.01 * p[:, 0], 1 + 0.02 * p[:, 1], -0.03 * p[:, 2]), 1)
+    lam = torch.zeros(len(p), 1, 4, dtype=torch.float64)
+    lam[:, 0, 1] = 0.5 + 0.01 * p[:, 0]
+    half = 0.0005 * p[:, 0]
+    q = torch.stack((half.cos(), half.sin(), 0 * half, 0 * half), 1)[:, None].expand(len(p), 3, 4).clone()
+    if extra is not None:
+        p = torch.cat((p, torch.tensor([extra[0]], dtype=torch.float64)))
+        q = torch.cat((q, torch.tensor(extra[1], dtype=torch.float64).expand(1, 3, 4)))
+        f = torch.cat((f, torch.tensor([extra[2]], dtype=torch.float64)))
+        lam = torch.cat((lam, torch.as_tensor(extra[3], dtype=torch.float64)[None]))
+    return SceneBank(p, q, f, lam, torch.zeros(1, 8, dtype=torch.float64), "k", radius=30.0)
+
+
+AROUND = [(2.0, 0.0, 0.0), (0.0, 3.0, 0.0), (0.0, 0.0, 4.0), (-5.0, 0.0, 0.0), (0.0, -6.0, 0.0), (4.0, 4.0, 4.0)]
+
+
+def _bank_start(bank, target=(0.0, 0.0, 0.0)):
+    return bank.start(torch.tensor([target], dtype=torch.float64), 50.0, torch.zeros(3, dtype=torch.float64))
+
+
+def test_bank_start_fits_its_neighbours_of_one_branch_and_contact_pattern():
+    """The bank's start is the first-order fit through the nearest stored neighbours: exact for data linear in the
+    target (the nearest alone is 2 mm off); a neighbour with another contact pattern, or on another branch (its
+    shape far from the nearest's), or stored with the other quaternion sign, changes nothing; fewer than FIT_MIN
+    neighbours, or neighbours' targets in a plane (singular, or an extrapolation off it), give the nearest alone."""
+    idx, d, q, f, lam = _bank_start(_linear_bank(AROUND))
+    assert int(idx[0]) == 0 and float(d[0]) == 2.0
+    assert torch.allclose(f[0], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), rtol=0, atol=1e-12)
+    assert float(lam[0, 0, 1]) == pytest.approx(0.5, abs=1e-12) and int((lam != 0).sum()) == 1
+    assert torch.allclose(q[0], torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(3, 4), rtol=0, atol=1e-6)
+    ref = (q, f, lam)
+    odd = torch.tensor([[[0.0, 0.7, 0.0, 0.9]]], dtype=torch.float64)  # another contact pattern
+    turned = (0.5**0.5, 0.5**0.5, 0.0, 0.0)  # 90° about x: its nodes 141 mm from the nearest's
+    flipped = (-1.0, 0.0, 0.0, 0.0)  # the nearest's rotation, the other sign: the same sample as at (0, 0, −2.5)
+    for extra in (((0.0, 0.0, -2.5), (1.0, 0.0, 0.0, 0.0), (100.0, 100.0, 100.0), odd[0]),
+                  ((0.0, 0.0, -2.5), turned, (100.0, 100.0, 100.0), [[0.0, 0.5, 0.0, 0.0]])):  # fmt: skip
+        got = _bank_start(_linear_bank(AROUND, extra))[2:]
+        assert all(torch.allclose(a, b, rtol=0, atol=1e-12) for a, b in zip(got, ref, strict=True)), extra
+    same = (0.0, 0.0, -2.5), (1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.075), [[0.0, 0.5, 0.0, 0.0]]
+    plus = _bank_start(_linear_bank(AROUND, same))[2:]
+    minus = _bank_start(_linear_bank(AROUND, (same[0], flipped, *same[2:])))[2:]
+    assert all(torch.equal(a, b) for a, b in zip(plus, minus, strict=True))
+    assert torch.allclose(plus[1][0], ref[1][0], rtol=0, atol=1e-12)  # it fits the linear data as well
+    for offsets, target in ((AROUND[:3], (0.0, 0.0, 0.0)),  # three neighbours
+                            ([(2.0, 0, 0), (0, 3.0, 0), (-5.0, 0, 0), (0, -6.0, 0), (3.0, 3.0, 0)], (0, 0, 0)),
+                            ([(2.0, 0, 0.01), (0, 3.0, -0.02), (-5.0, 0, 0.02), (0, -6.0, 0), (3.0, 3.0, -0.01)],
+                             (0.0, 0.0, 2.0))):  # fmt: skip
+        bank = _linear_bank(offsets)
+        _, _, q, f, lam = _bank_start(bank, target)
+        assert torch.equal(q[0], bank.quaternions[0]) and torch.equal(f[0], bank.tip_force[0]), offsets
+        assert torch.equal(lam[0], bank.multipliers[0])
+
+
+def test_bank_start_between_stored_neighbours_is_nearer_its_answer(monkeypatch):
+    """Three E3.1 benchmark targets (benchmarks/warmstart.py --obstacles) 21–31 mm from their nearest stored
+    neighbour: the fit's start is within 4 mm of the answer (the nearest's shape 21–31 mm), and init="learned"
+    takes 3 LM iterations each instead of 6–7 from the nearest alone. The start of a row is that of the row alone."""
+    from torchcont.warmstart.bank import SceneBank
+
+    e31 = [tc.Cylinder.preset("paper-e3.1")]
+    T = torch.tensor([[-180.23514515238224, 294.5095592013044, -48.736690392838405],
+                      [-78.38820050347502, 252.68851639648466, -423.4539131454553],
+                      [14.175011157409717, 387.1419365436604, -184.12103303956636]], dtype=torch.float64)  # fmt: skip
+    cold = tc.solve(ROBOT, T, 20, obstacles=e31)
+    start = ws.learned_contact_start(ROBOT, T, 20, e31)
+    bank = checkpoints._BANKS[ws.checkpoint_dir() / "warmstart_paper_n20_scene_e31.pt"]
+    idx, _ = bank.nearest(T)
+    x = lambda q: rod.positions(q, 50.0, torch.zeros(3, dtype=torch.float64))  # noqa: E731
+    off = lambda q: (x(q) - x(cold.quaternions)).norm(dim=-1).amax(1)  # noqa: E731
+    assert bool((off(start.quaternions) < 4.0).all()) and bool((off(bank.quaternions[idx]) > 20.0).all())
+    fit = tc.solve(ROBOT, T, 20, obstacles=e31, init="learned")
+
+    def nearest_alone(self, targets, segment, base):
+        i, d = self.nearest(targets)
+        return i, d, self.quaternions[i], self.tip_force[i], self.multipliers[i]
+
+    monkeypatch.setattr(SceneBank, "start", nearest_alone)
+    near = tc.solve(ROBOT, T, 20, obstacles=e31, init="learned")
+    assert fit.iterations.tolist() == [3, 3, 3] and bool((near.iterations >= 6).all())
+    assert bool(fit.converged.all()) and float((fit.positions - cold.positions).norm(dim=-1).max()) < 0.05
+    monkeypatch.undo()
+    g = torch.Generator().manual_seed(11)
+    P = bank.targets[torch.randint(len(bank.targets), (200,), generator=g)]
+    P = P + 15.0 * torch.randn(200, 3, generator=g, dtype=torch.float64)
+    seg, base = 50.0, torch.tensor(ROBOT.base_position)
+    whole = bank.start(P, seg, base)
+    for rows in (slice(0, 1), slice(5, 7), slice(60, 200)):
+        part = bank.start(P[rows], seg, base)
+        assert all(torch.equal(a, b[rows]) for a, b in zip(part, whole, strict=True)), rows
+
+
 def test_shipped_scene_bank_starts_from_the_stored_neighbour(monkeypatch):
-    """In a scene with a bank, init="learned" starts from the nearest stored contact solution (its shape,
-    tip force and multipliers, in the order the cylinders are given), alone as in any batch."""
+    """In a scene with a bank, init="learned" starts from the bank's start (the fit through the stored contact
+    solutions near the target: shape, tip force and multipliers, in the order the cylinders are given), alone as
+    in any batch."""
     e31, e32 = tc.Cylinder.preset("paper-e3.1"), tc.Cylinder.preset("paper-e3.2")
     third = tc.Cylinder((-250.0, 0.0, -700.0), (0.0, 1.0, 0.0), 60.0)
     path = ws.checkpoint_dir() / "warmstart_paper_n20_scene_three.pt"
@@ -548,8 +648,9 @@ def test_shipped_scene_bank_starts_from_the_stored_neighbour(monkeypatch):
     pick = touching[[0, 7, 300, 1000]]
     T = bank.targets[pick] + torch.tensor([1.0, -1.0, 0.5], dtype=torch.float64)
     start = ws.learned_contact_start(ROBOT, T, 20, [third, e31, e32])  # the bank's order is e31, e32, third
-    assert torch.equal(start.quaternions, bank.quaternions[pick]) and torch.equal(start.tip_force, bank.tip_force[pick])
-    assert torch.equal(start.contact_multipliers, bank.multipliers[pick][:, [2, 0, 1]])
+    idx, _, q, f, lam = bank.start(T, ROBOT.length / 20, torch.tensor(ROBOT.base_position))
+    assert torch.equal(idx, pick) and torch.equal(start.quaternions, q) and torch.equal(start.tip_force, f)
+    assert torch.equal(start.contact_multipliers, lam[:, [2, 0, 1]]) and bool(lam.any())
     sol = tc.solve(ROBOT, T, 20, obstacles=[third, e31, e32], init="learned")
     assert bool(sol.converged.all()) and int(sol.iterations.max()) <= 8
     for i in range(len(T)):
@@ -570,7 +671,8 @@ def test_shipped_scene_bank_starts_from_the_stored_neighbour(monkeypatch):
     net = ws.load_cached(ROBOT, 20, obstacles=3, scene=ws.scene_key([e31, e32, third]))
     q, f, lam = net.predict(T2[4:], [third, e31, e32])
     assert torch.equal(mixed.quaternions[4:], q) and torch.equal(mixed.contact_multipliers[4:], lam)
-    assert torch.equal(mixed.quaternions[:4], start.quaternions) and torch.equal(mixed.tip_force[4:], f)
+    near = small.start(T, ROBOT.length / 20, torch.tensor(ROBOT.base_position))[2]  # the neighbours within 2 mm
+    assert torch.equal(mixed.quaternions[:4], near) and torch.equal(mixed.tip_force[4:], f)
 
 
 def test_unreadable_banks_are_one_line_errors(tmp_path):

@@ -25,6 +25,12 @@ BANK_FORMAT = "torchcont-scene-bank"
 BANK_RADIUS_MM = 80.0  # beyond it the network's start (the stored targets lie 20 mm apart, median; from 40–80 mm
 # the stored neighbour measured fewer iterations than the network)
 BRANCH_RATIO, BRANCH_MIN_MM = 2.0, 50.0  # SceneBank.other_branch: shapes this far apart lie on other branches
+# SceneBank.start's fit: through the FIT_NEIGHBOURS nearest of the FIT_CANDIDATES nearest stored samples that have
+# the nearest's contact pattern and lie on its branch (shapes ≤ FIT_RATIO × their targets' distance + FIT_MM apart;
+# tested on the FIT_NEIGHBOURS + FIT_SPARE nearest with its pattern); the nearest alone where fewer than FIT_MIN
+# qualify or a coefficient exceeds FIT_MAX_COEF (an extrapolation: measured 30–800 mm from the answer)
+FIT_NEIGHBOURS, FIT_MIN, FIT_CANDIDATES, FIT_SPARE = 5, 4, 16, 2
+FIT_RATIO, FIT_MM, FIT_MAX_COEF = 2.0, 20.0, 3.0
 
 
 class SceneBank:
@@ -40,6 +46,86 @@ class SceneBank:
         self.targets, self.quaternions, self.tip_force, self.multipliers = targets, quaternions, tip_force, multipliers
         self.rows, self.key, self.radius = rows, key, float(radius)
         self.tree = cKDTree(targets.detach().to("cpu", torch.float64).numpy())
+        self._positions: dict = {}
+        self._codes: Tensor | None = None
+
+    def positions(self, segment: float, base: Tensor) -> Tensor:
+        """Node positions (N, n+1, 3) of the stored shapes, mm, float32 (computed once per segment and base)."""
+        key = (float(segment), tuple(base.tolist()))
+        if key not in self._positions:
+            b = base.to(torch.float64)
+            self._positions[key] = torch.cat([rod.positions(q, segment, b).to(torch.float32)
+                                              for q in self.quaternions.split(512)])  # fmt: skip
+        return self._positions[key]
+
+    def start(self, targets: Tensor, segment: float, base: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """The bank's start of each target p (B, 3) mm: a first-order fit y ≈ a + B·(p_k − p) (least squares, weights
+        1 / (d_k + 1 mm)) through the stored neighbours p_k on the nearest's branch with its contact pattern, of
+        their quaternions (each node's sign aligned to the nearest's), tip forces and multipliers; the start is a
+        (quaternions normalised, multipliers ≥ 0 and only where the nearest's are > 0). The nearest's own solution
+        where too few neighbours qualify (module constants FIT_*). Each row alone (batch-independent).
+
+        Args:
+            targets: (B, 3) mm. segment: L / n, mm. base: (3,) the base, mm.
+
+        Returns:
+            The nearest stored target's index (B,) and distance (B,) mm (inf: none within the radius, its rows then
+            stored sample 0's), quaternions (B, n+1, 4), tip forces (B, 3) N and multipliers (B, K, 2n) N in the
+            bank's cylinder order, float64 on the CPU.
+        """
+        P = targets.detach().to("cpu", torch.float64)
+        idx, d = self.neighbours(P, FIT_CANDIDATES)
+        first = idx[:, 0]
+        q0, f0, lam0 = _rows(self.quaternions, first), _rows(self.tip_force, first), _rows(self.multipliers, first)
+        code = self.codes()
+        ok = (_rows(code, idx) == _rows(code, first)[:, None]).all(-1) & torch.isfinite(d)  # the nearest's pattern
+        pick = _first(ok, FIT_NEIGHBOURS + FIT_SPARE)  # the branch test on these only (it costs a shape gather)
+        idx, d, ok = idx.gather(1, pick), d.gather(1, pick), ok.gather(1, pick)
+        x = self.positions(segment, base)
+        apart = (_rows(x, idx) - _rows(x, first)[:, None]).norm(dim=-1).amax(-1)  # largest node distance
+        gap = (_rows(self.targets, idx) - _rows(self.targets, first)[:, None]).norm(dim=-1)
+        ok &= apart <= FIT_RATIO * gap + FIT_MM
+        sel = _first(ok, FIT_NEIGHBOURS)
+        c, used = idx.gather(1, sel), ok.gather(1, sel)
+        w = torch.where(used, 1.0 / (d.gather(1, sel).clamp_max(self.radius) + 1.0), 0.0)  # (B, k); 0: not used
+        # a = Σ_k coef_k y_k with coef = W X (XᵀWX)⁻¹ e₁, X = [1, (p_k − p) / radius] (B, k, 4). The sums over k are
+        # written out (elementwise, the same operations in any batch).
+        X = torch.cat((torch.ones_like(w)[..., None], (_rows(self.targets, c) - P[:, None]) / self.radius), -1)
+        k = c.shape[1]
+        A = sum(w[:, j, None, None] * X[:, j, :, None] * X[:, j, None, :] for j in range(k))
+        fit = used.sum(1) >= FIT_MIN
+        A = torch.where(fit[:, None, None], A, torch.eye(4, dtype=A.dtype))
+        e1 = torch.zeros(len(P), 4, 1, dtype=A.dtype)
+        e1[:, 0] = 1.0
+        v, info = torch.linalg.solve_ex(A, e1)  # info > 0: singular (the neighbours' targets in a plane)
+        coef = w * sum(X[..., i] * v[:, i, None, 0] for i in range(4))  # (B, k)
+        fit &= (info == 0) & (coef.abs().amax(1) <= FIT_MAX_COEF)  # NaN fails it too
+        qk = _rows(self.quaternions, c)  # (B, k, n+1, 4)
+        cq = coef[..., None] * torch.where((qk * q0[:, None]).sum(-1) < 0, -1.0, 1.0)  # (B, k, n+1)
+        q = sum(cq[:, j, :, None] * qk[:, j] for j in range(k))
+        q = q / q.norm(dim=-1, keepdim=True)
+        fk = _rows(self.tip_force, c)
+        f = sum(coef[:, j, None] * fk[:, j] for j in range(k))
+        fit &= torch.isfinite(q).flatten(1).all(1)
+        # the multipliers at the nearest's non-zero entries only (those of the neighbours with its pattern)
+        flat = lam0.flatten(1)
+        nz = flat > 0
+        pos = _first(nz, max(int(nz.sum(1).max()), 1))  # (B, m)
+        vals = torch.take(self.multipliers, c[..., None] * flat.shape[1] + pos[:, None, :])  # (B, k, m)
+        lam = sum(coef[:, j, None] * vals[:, j] for j in range(k)).clamp_min(0.0)
+        keep = fit[:, None] & nz.gather(1, pos)
+        lam = flat.scatter(1, pos, torch.where(keep, lam, flat.gather(1, pos))).view(lam0.shape)
+        q = torch.where(fit[:, None, None], q, q0)
+        f = torch.where(fit[:, None], f, f0)
+        return first, d[:, 0], q, f, lam
+
+    def codes(self) -> Tensor:
+        """The contact pattern of each stored sample (which multipliers are > 0) as (N, W) int64 bit words."""
+        if self._codes is None:
+            bits = (self.multipliers > 0).flatten(1)
+            bits = torch.cat((bits, bits.new_zeros(len(bits), -bits.shape[1] % 62)), 1).view(len(bits), -1, 62)
+            self._codes = (bits.long() << torch.arange(62)).sum(-1)
+        return self._codes
 
     def nearest(self, targets: Tensor) -> tuple[Tensor, Tensor]:
         """Index (B,) of the nearest stored target and its distance (B,), mm (inf and index 0: none within the
@@ -85,6 +171,16 @@ class SceneBank:
                 k = torch.where(other, db, torch.inf).argmin()
                 out_i[b], out_d[b] = c[k], db[k]
         return out_i, out_d
+
+
+def _first(mask: Tensor, k: int) -> Tensor:
+    """Columns (B, k) of each row of ``mask`` (B, M): its first k True ones in order, then the others."""
+    return torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :k]
+
+
+def _rows(t: Tensor, idx: Tensor) -> Tensor:
+    """``t[idx]`` for an index tensor of any shape (index_select: several times faster than advanced indexing)."""
+    return t.index_select(0, idx.flatten()).view(*idx.shape, *t.shape[1:])
 
 
 def save_bank(path: str | Path, targets: Tensor, quaternions: Tensor, tip_force: Tensor, multipliers: Tensor,

@@ -319,8 +319,8 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
         q, f, lam = net.predict(targets, seen)
         return solution_start(robot, q, f, widen(lam))
     # a stored neighbour's contact solution where one is near; the network's start (only) elsewhere
-    idx, dist = bank.nearest(targets)
-    q, f, lam = _stored(bank, idx, cyl, n_elements, targets, path)
+    _, dist, q, f, lam = bank.start(targets, robot.length / n_elements, torch.tensor(robot.base_position))
+    q, f, lam = _in_order(bank, q, f, lam, cyl, n_elements, targets, path)
     far = torch.isinf(dist).nonzero()[:, 0].to(targets.device)
     if far.numel():
         q[far], f[far], lam_far = net.predict(targets[far], seen.index(far))
@@ -329,19 +329,26 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
 
 
 def _stored(bank, idx: Tensor, cyl: Cylinders, n_elements: int, targets: Tensor, path) -> tuple[Tensor, Tensor, Tensor]:
-    """Stored samples ``idx`` (B,) of ``bank``: shapes (B, n+1, 4), tip forces (B, 3), multipliers (B, K, 2n) with
-    the bank's cylinders in the order of ``cyl`` (zero in empty slots), in the dtype and on the device of targets."""
+    """Stored samples ``idx`` (B,) of ``bank``, as :func:`_in_order` gives them."""
+    return _in_order(bank, bank.quaternions[idx], bank.tip_force[idx], bank.multipliers[idx], cyl, n_elements,
+                     targets, path)  # fmt: skip
+
+
+def _in_order(bank, q: Tensor, f: Tensor, lam_bank: Tensor, cyl: Cylinders, n_elements: int, targets: Tensor,
+              path) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
+    """A start from ``bank`` (shapes (B, n+1, 4), tip forces (B, 3), multipliers (B, K', 2n) in the bank's cylinder
+    order) with the multipliers in the order of ``cyl`` (B, K, 2n) (zero in empty slots), in the dtype and on the
+    device of targets."""
     dev, dt = targets.device, targets.dtype
-    q = bank.quaternions[idx].to(dev, dt)
-    f = bank.tip_force[idx].to(dev, dt)
-    lam = torch.zeros(len(idx), cyl.count, 2 * n_elements, dtype=dt, device=dev)
+    q, f = q.to(dev, dt), f.to(dev, dt)
+    lam = torch.zeros(len(q), cyl.count, 2 * n_elements, dtype=dt, device=dev)
     rows, mask = canonical_rows(cyl)
     for j in range(cyl.count):  # the bank's cylinders in the order given
         if bool(mask[0, j]):
             match = (bank.rows == rows[0, j]).all(-1).nonzero()
             if not match.numel():
                 raise ValueError(f"{path}.bank is not a readable scene bank for this scene: cylinder {j} is not in it")
-            lam[:, j] = bank.multipliers[idx, int(match[0, 0])].to(dev, dt)
+            lam[:, j] = lam_bank[:, int(match[0, 0])].to(dev, dt)
     return q, f, lam
 
 
