@@ -129,7 +129,7 @@ def solve(
             shipped in ``checkpoints/`` for this robot and n, :mod:`torchcont.warmstart`; with
             obstacles the one with obstacle slots: a network of exactly these cylinders (a scene
             network) hands on its shape, tip force and contact set (or, where its bank of stored
-            solutions has a neighbour, that contact solution), and the active-set finish starts
+            solutions has neighbours, their contact solution fitted to the target), and the active-set finish starts
             from it in contact (``method="active_set"``, ``finish_rho=1e3`` in place of those fields of
             ``config.contact``; ``init=learned_contact_start(...)`` keeps the config's; a failed start from
             the bank is tried again from a stored solution on another branch of equilibria,

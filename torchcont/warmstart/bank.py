@@ -2,10 +2,11 @@
 
 A scene checkpoint (``warmstart_*_scene_*.pt``) may have a bank beside it, ``<checkpoint>.bank``: the
 converged samples of its scene's dataset (targets, shapes, tip forces, contact multipliers). For a target
-whose nearest stored target is within :data:`BANK_RADIUS_MM`, the stored contact solution is the start
-(an exact equilibrium of a neighbour, with its contact set and forces); elsewhere the network's. The
-nearest stored target is found in a k-d tree of the stored targets (``scipy.spatial.cKDTree``, built with the
-bank), each target's query alone, so a sample's start does not depend on its batch.
+whose nearest stored target is within :data:`BANK_RADIUS_MM`, the start is a first-order fit through the stored
+contact solutions round it that share the nearest's branch and contact set (:meth:`SceneBank.start`; the
+nearest's own solution where too few do); elsewhere the network's. The stored targets are found in a k-d tree
+(``scipy.spatial.cKDTree``, built with the bank), each target's query alone, so a sample's start does not depend
+on its batch (docs/data.md, "Stored solutions of the scene").
 """
 
 from __future__ import annotations

@@ -265,9 +265,11 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     (:func:`find_checkpoint`; a scene-specific one when the cylinders are its scene).
 
     In a scene whose checkpoint has a bank of stored solutions beside it (``<checkpoint>.bank``,
-    :mod:`.bank`), a target with a stored neighbour within ``BANK_RADIUS_MM`` starts from that neighbour's
-    contact solution (shape, tip force, multipliers) instead of the network's: an exact equilibrium 20 mm
-    away (median) measured half the network's LM iterations (docs/data.md).
+    :mod:`.bank`), a target with a stored neighbour within ``BANK_RADIUS_MM`` starts from the stored contact
+    solutions round it (shape, tip force, multipliers; a first-order fit through the neighbours of the nearest's
+    branch and contact set, :meth:`~.bank.SceneBank.start`) instead of the network's: the nearest's exact
+    equilibrium 20 mm away (median) measured half the network's LM iterations, the fit about a fifth fewer
+    again (docs/data.md).
 
     From a scene-specific network it also carries the predicted contact set and forces, so that
     ``tc.solve(..., init=learned_contact_start(...))`` starts its contact method in contact (a
@@ -318,7 +320,7 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     if bank is None:
         q, f, lam = net.predict(targets, seen)
         return solution_start(robot, q, f, widen(lam))
-    # a stored neighbour's contact solution where one is near; the network's start (only) elsewhere
+    # the stored neighbours' contact solution where one is near; the network's start (only) elsewhere
     _, dist, q, f, lam = bank.start(targets, robot.length / n_elements, torch.tensor(robot.base_position))
     q, f, lam = _in_order(bank, q, f, lam, cyl, n_elements, targets, path)
     far = torch.isinf(dist).nonzero()[:, 0].to(targets.device)
