@@ -600,6 +600,7 @@ def test_bank_start_between_stored_neighbours_is_nearer_its_answer(monkeypatch):
     """Three E3.1 benchmark targets (benchmarks/warmstart.py --obstacles) 21–31 mm from their nearest stored
     neighbour: the fit's start is within 4 mm of the answer (the nearest's shape 21–31 mm), and init="learned"
     takes 3 LM iterations each instead of 6–7 from the nearest alone. The start of a row is that of the row alone."""
+    from torchcont.warmstart import bank as bank_module
     from torchcont.warmstart.bank import SceneBank
 
     e31 = [tc.Cylinder.preset("paper-e3.1")]
@@ -632,6 +633,8 @@ def test_bank_start_between_stored_neighbours_is_nearer_its_answer(monkeypatch):
     for rows in (slice(0, 1), slice(5, 7), slice(60, 200)):
         part = bank.start(P[rows], seg, base)
         assert all(torch.equal(a, b[rows]) for a, b in zip(part, whole, strict=True)), rows
+    monkeypatch.setattr(bank_module, "START_BLOCK", 64)  # in blocks: the same answers
+    assert all(torch.equal(a, b) for a, b in zip(bank.start(P, seg, base), whole, strict=True))
 
 
 def test_shipped_scene_bank_starts_from_the_stored_neighbour(monkeypatch):

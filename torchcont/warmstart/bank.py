@@ -32,6 +32,7 @@ BRANCH_RATIO, BRANCH_MIN_MM = 2.0, 50.0  # SceneBank.other_branch: shapes this f
 # qualify or a coefficient exceeds FIT_MAX_COEF (an extrapolation: measured 30–800 mm from the answer)
 FIT_NEIGHBOURS, FIT_MIN, FIT_CANDIDATES, FIT_SPARE = 5, 4, 16, 2
 FIT_RATIO, FIT_MM, FIT_MAX_COEF = 2.0, 20.0, 3.0
+START_BLOCK = 4096  # targets per block of SceneBank.start (its scratch is ~20 kB a target)
 
 
 class SceneBank:
@@ -75,6 +76,9 @@ class SceneBank:
             bank's cylinder order, float64 on the CPU.
         """
         P = targets.detach().to("cpu", torch.float64)
+        if len(P) > START_BLOCK:  # in blocks: the same answers (each row alone), bounded scratch
+            parts = [self.start(blk, segment, base) for blk in P.split(START_BLOCK)]
+            return tuple(torch.cat(t) for t in zip(*parts, strict=True))  # type: ignore[return-value]
         idx, d = self.neighbours(P, FIT_CANDIDATES)
         first = idx[:, 0]
         q0, f0, lam0 = _rows(self.quaternions, first), _rows(self.tip_force, first), _rows(self.multipliers, first)
