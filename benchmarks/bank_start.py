@@ -6,8 +6,9 @@
 
 The one- and three-cylinder cases of ``benchmarks/warmstart.py --obstacles`` (``heldout_cases``, B = 1,024),
 n = 20, one thread. Each round runs every start once, in turn (the order reversed every other round), in this
-one process; CPU time (``time.process_time``) includes the start. "× default" is the median of the rounds'
-ratios. "moved": targets whose answer is > 1 mm (largest node distance) from the default start's.
+one process; CPU time (``time.process_time``) includes the start. "× default" and "× nearest" are the medians
+of the rounds' ratios (solves per CPU-second against those of that start). "moved": targets whose answer is > 1 mm
+(largest node distance) from the default start's.
 """
 
 from __future__ import annotations
@@ -72,8 +73,9 @@ def main() -> None:
             it = s.iterations.double()
             moved = int(((s.positions - sols["default"].positions).norm(dim=-1).amax(1) > 1).sum())
             ratio = statistics.median(a / b for a, b in zip(cpu["default"], cpu[k], strict=True))
-            print(f"  {k:8s} CPU {statistics.median(cpu[k]):.4f} s ({ratio:.2f}× default)  LM its mean "
-                  f"{it.mean():.3f} median {it.median():.0f} p90 {it.quantile(0.9):.0f} max {it.max():.0f}  "
+            near = statistics.median(a / b for a, b in zip(cpu["nearest"], cpu[k], strict=True))
+            print(f"  {k:8s} CPU {statistics.median(cpu[k]):.4f} s ({ratio:.2f}× default, {near:.2f}× nearest)  "
+                  f"LM its mean {it.mean():.3f} median {it.median():.0f} p90 {it.quantile(0.9):.0f} max {it.max():.0f} "
                   f"converged {s.converged.double().mean():.2%}  moved {moved}  rounds "
                   f"{' '.join(f'{x:.3f}' for x in cpu[k])}", flush=True)  # fmt: skip
 
