@@ -32,7 +32,7 @@ BRANCH_RATIO, BRANCH_MIN_MM = 2.0, 50.0  # SceneBank.other_branch: shapes this f
 # qualify or a coefficient exceeds FIT_MAX_COEF (an extrapolation: measured 30–800 mm from the answer)
 FIT_NEIGHBOURS, FIT_MIN, FIT_CANDIDATES, FIT_SPARE = 5, 4, 16, 2
 FIT_RATIO, FIT_MM, FIT_MAX_COEF = 2.0, 20.0, 3.0
-START_BLOCK = 4096  # targets per block of SceneBank.start (its scratch is ~20 kB a target)
+START_BLOCK = 4096  # targets per block of SceneBank.start (its scratch: ~7 kB a target, peak RSS measured)
 
 
 class SceneBank:
