@@ -29,7 +29,7 @@ BRANCH_RATIO, BRANCH_MIN_MM = 2.0, 50.0  # SceneBank.other_branch: shapes this f
 # SceneBank.start's fit: through the FIT_NEIGHBOURS nearest of the FIT_CANDIDATES nearest stored samples that have
 # the nearest's contact pattern and lie on its branch (shapes ≤ FIT_RATIO × their targets' distance + FIT_MM apart;
 # tested on the FIT_NEIGHBOURS + FIT_SPARE nearest with its pattern); the nearest alone where fewer than FIT_MIN
-# qualify or a coefficient exceeds FIT_MAX_COEF (an extrapolation: measured 30–800 mm from the answer)
+# qualify or a coefficient exceeds FIT_MAX_COEF (an extrapolation: such starts measured 70–840 mm from the answer)
 FIT_NEIGHBOURS, FIT_MIN, FIT_CANDIDATES, FIT_SPARE = 5, 4, 16, 2
 FIT_RATIO, FIT_MM, FIT_MAX_COEF = 2.0, 20.0, 3.0
 START_BLOCK = 4096  # targets per block of SceneBank.start (its scratch: ~7 kB a target, peak RSS measured)
@@ -80,7 +80,7 @@ class SceneBank:
             parts = [self.start(blk, segment, base) for blk in P.split(START_BLOCK)]
             return tuple(torch.cat(t) for t in zip(*parts, strict=True))  # type: ignore[return-value]
         idx, d = self.neighbours(P, FIT_CANDIDATES)
-        first = idx[:, 0]
+        first, d0 = idx[:, 0], d[:, 0]
         q0, f0, lam0 = _rows(self.quaternions, first), _rows(self.tip_force, first), _rows(self.multipliers, first)
         code = self.codes()
         ok = (_rows(code, idx) == _rows(code, first)[:, None]).all(-1) & torch.isfinite(d)  # the nearest's pattern
@@ -122,7 +122,7 @@ class SceneBank:
         lam = flat.scatter(1, pos, torch.where(keep, lam, flat.gather(1, pos))).view(lam0.shape)
         q = torch.where(fit[:, None, None], q, q0)
         f = torch.where(fit[:, None], f, f0)
-        return first, d[:, 0], q, f, lam
+        return first, d0, q, f, lam
 
     def codes(self) -> Tensor:
         """The contact pattern of each stored sample (which multipliers are > 0) as (N, W) int64 bit words."""
