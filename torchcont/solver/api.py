@@ -232,11 +232,10 @@ def solve(
         sol = case.finish(robot, result, contact, t0, run)
         if case.cyl is not None and _fallback:
             # float32's first loop fails on rows its resume brings to the float64 answer: it keeps the retries
-            descends = formulation == "kkt" and config.contact.descent and bool(config.continuation)
-            descends = descends and P.dtype == torch.float64
+            descends = fallbacks.descent_runs(config, formulation) and P.dtype == torch.float64
             fallbacks.contact_retries(sol, case.feasible, config, resolve, descends)
             fallbacks.contact_ray_continuation(sol, case.feasible, P, case.base, L, config, resolve)
-            if formulation == "kkt":
+            if fallbacks.descent_runs(config, formulation):
                 fallbacks.contact_descent(robot, sol, case.feasible, case.problem, case.F_ref, case.cyl, case.rest,
                                           config, run, resolve)  # fmt: skip
     if _stabilise and formulation == "kkt":  # CONVERGED means a stable equilibrium (issue #23)

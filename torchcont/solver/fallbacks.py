@@ -678,20 +678,25 @@ def _inverse_descent(robot, sol: Solution, rows: Tensor, problem, F_ref: Tensor,
     return _finished(sol, rows, _finite(q0, mu), run, init, config, resolve)
 
 
+def descent_runs(config: LMConfig, formulation: str) -> bool:
+    """Whether :func:`contact_descent` runs on the inverse contact solves that still fail."""
+    return formulation == "kkt" and bool(config.continuation) and config.contact.descent
+
+
 def contact_descent(robot, sol: Solution, feasible: Tensor, problem, F_ref: Tensor, cyl, rest, config: LMConfig,
                     backend: Backend, resolve: Resolve) -> None:  # fmt: skip
     """The inverse contact solves that still fail (STALLED, MAX_ITERATIONS) after every other fallback,
     by the energy descent in contact with the tip held (:func:`_inverse_descent`) from their last
     shape, then from the straight rod (in place): the penalty with a growing κ rolls a backbone that
     lies deep in a cylinder round it, which the contact loop's exact normals cannot. A stable
-    converged answer replaces the failure; the iterations of every attempt count. Only with
-    ``config.contact.descent`` (docs/model.md, "The failing tail": its cost).
+    converged answer replaces the failure; the iterations of every attempt count. The caller runs it
+    where :func:`descent_runs` (docs/model.md, "The failing tail": its cost).
 
     Args:
         rest: (B, n, 3) rest curvature, 1/mm, or None.
     """
     redo = (feasible & ~sol.converged).nonzero().squeeze(1)
-    if not redo.numel() or not config.continuation or not config.contact.descent:
+    if not redo.numel():
         return
     sub, cyl_r = problem.index(redo), cyl.index(redo)
 
