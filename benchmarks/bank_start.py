@@ -1,8 +1,7 @@
 """A/B of the scene bank's start (issue #24): ``init="learned"`` with the fit through stored neighbours
 (``SceneBank.start``, the default) against the nearest stored solution alone, and the default start.
 
-    OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \\
-        python benchmarks/bank_start.py --dataset /tmp/cstart/ds_obst --rounds 7
+    python benchmarks/bank_start.py --dataset /tmp/cstart/ds_obst --rounds 7
 
 The one- and three-cylinder cases of ``benchmarks/warmstart.py --obstacles`` (``heldout_cases``, B = 1,024),
 n = 20, one thread. Each round runs every start once, in turn (the order reversed every other round), in this
@@ -18,8 +17,6 @@ import statistics
 import sys
 import time
 from pathlib import Path
-
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import warmstart  # noqa: E402
@@ -41,7 +38,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--batch", type=int, default=1024)
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    warmstart._set_threads(1)  # torch's and numba's
     robot, n = tc.Robot.paper(), 20
     cases = warmstart.heldout_cases(robot, TorchcontDataset(args.dataset), args.batch)
     fit = bank.SceneBank.start
