@@ -705,6 +705,32 @@ def test_unreadable_banks_are_one_line_errors(tmp_path):
         torch.save({**blob, field: value}, tmp_path / "scene.pt.bank")
         with pytest.raises(ValueError, match="scene.pt.bank is not a readable scene bank"):
             bank_module.load_bank(ck, ROBOT, key, 20)
+    empty = {k: blob[k][:0] for k in ("targets", "quaternions", "tip_force", "multiplier_index", "multiplier_value")}
+    empty = {**blob, **empty, "multiplier_shape": torch.tensor([0, 1, 40])}
+    torch.save(empty, tmp_path / "scene.pt.bank")
+    with pytest.raises(ValueError, match="scene.pt.bank is not a readable scene bank.*no stored samples"):
+        bank_module.load_bank(ck, ROBOT, key, 20)  # a bank of no samples (it used to fail deep in the start)
+
+
+def test_bank_start_nearest_and_bad_targets():
+    """``nearest`` and ``start`` name the same nearest stored target where distances tie; a start of no targets is
+    empty; ``learned_contact_start`` refuses targets that are not finite in one line, as ``tc.solve`` does."""
+    from torchcont.warmstart.bank import SceneBank
+
+    pts = torch.tensor([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 1.0, 0.0]], dtype=torch.float64)
+    q = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64).expand(4, 3, 4).clone()
+    bank = SceneBank(pts, q, torch.zeros(4, 3, dtype=torch.float64), torch.zeros(4, 1, 4, dtype=torch.float64),
+                     torch.zeros(1, 8), "k", radius=30.0)  # fmt: skip
+    P = torch.zeros(1, 3, dtype=torch.float64)  # all four 1 mm away
+    base = torch.zeros(3, dtype=torch.float64)
+    assert torch.equal(bank.nearest(P)[0], bank.start(P, 50.0, base)[0])
+    first, d, q0, f0, lam0 = bank.start(P[:0], 50.0, base)
+    assert first.shape == (0,) and d.shape == (0,) and q0.shape == (0, 3, 4) and f0.shape == (0, 3)
+    assert lam0.shape == (0, 1, 4)
+    cyl = [tc.Cylinder.preset("paper-e3.1")]
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="targets must be finite"):
+            ws.learned_contact_start(ROBOT, torch.tensor([[bad, 0.0, -800.0]], dtype=torch.float64), 20, cyl)
 
 
 def test_a_padding_slot_keeps_the_scene_checkpoint_and_bank(monkeypatch):

@@ -76,6 +76,11 @@ class SceneBank:
             bank's cylinder order, float64 on the CPU.
         """
         P = targets.detach().to("cpu", torch.float64)
+        if not len(P):
+            n1, K, m = self.quaternions.shape[1], self.multipliers.shape[1], self.multipliers.shape[2]
+            empty = torch.zeros(0, dtype=torch.float64)
+            return (torch.zeros(0, dtype=torch.long), empty, empty.new_zeros(0, n1, 4), empty.new_zeros(0, 3),
+                    empty.new_zeros(0, K, m))  # fmt: skip
         if len(P) > START_BLOCK:  # in blocks: the same answers (each row alone), bounded scratch
             parts = [self.start(blk, segment, base) for blk in P.split(START_BLOCK)]
             return tuple(torch.cat(t) for t in zip(*parts, strict=True))  # type: ignore[return-value]
@@ -135,7 +140,7 @@ class SceneBank:
     def nearest(self, targets: Tensor) -> tuple[Tensor, Tensor]:
         """Index (B,) of the nearest stored target and its distance (B,), mm (inf and index 0: none within the
         radius)."""
-        idx, d = self.neighbours(targets, 1)
+        idx, d = self.neighbours(targets, FIT_CANDIDATES)  # start's query: the same nearest where distances tie
         return idx[:, 0], d[:, 0]
 
     def neighbours(self, targets: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -149,7 +154,7 @@ class SceneBank:
         return torch.where(near, i, 0), torch.where(near, d, torch.inf)
 
     def other_branch(self, targets: Tensor, segment: float, base: Tensor) -> tuple[Tensor, Tensor]:
-        """For targets (B, 3) mm whose start from :meth:`nearest` failed: the nearest stored sample within the
+        """For targets (B, 3) mm whose start from :meth:`start` failed: the nearest stored sample within the
         radius on another branch of equilibria, index (B,) and distance (B,) mm (inf: none). Another branch:
         the largest node distance of its shape from the nearest's exceeds ``BRANCH_RATIO`` × the distance of
         their targets and ``BRANCH_MIN_MM`` (on one branch it is about the targets' distance, 1.4× at p99 in the
@@ -228,6 +233,8 @@ def load_bank(checkpoint: Path, robot: Robot, key: str, n_elements: int) -> Scen
         q = q / q.norm(dim=-1, keepdim=True)
         T, f, rows = blob["targets"].to(torch.float64), blob["tip_force"].to(torch.float64), blob["rows"]
         N, K = len(T), len(rows)
+        if N == 0:
+            raise ValueError("no stored samples")
         shape = tuple(blob["multiplier_shape"].tolist())
         if (q.shape != (N, n_elements + 1, 4) or f.shape != (N, 3) or shape != (N, K, 2 * n_elements)
                 or rows.shape != (K, 8) or T.shape != (N, 3)):  # fmt: skip

@@ -292,7 +292,7 @@ def learned_contact_start(robot: Robot, targets: Tensor, n_elements: int, obstac
     Raises:
         ValueError: no checkpoint with ≥ C obstacle slots for this robot and n (the message says
             how to train one). C counts the slots that hold a cylinder where the samples share a scene
-            (a padding slot, empty in every sample, does not count). Targets not (B, 3) with B ≥ 1.
+            (a padding slot, empty in every sample, does not count). Targets not (B, 3) with B ≥ 1, or not finite.
 
     Example:
         >>> import torchcont as tc
@@ -397,11 +397,13 @@ def _obstacles_of(targets: Tensor, obstacles):
     sample, would otherwise ask for a checkpoint with more slots than the scene's); elsewhere all K.
 
     Raises:
-        ValueError: targets not (B, 3) with B ≥ 1 (as :func:`torchcont.solve`).
+        ValueError: targets not (B, 3) with B ≥ 1, or not finite (as :func:`torchcont.solve`).
     """
     if not isinstance(targets, Tensor) or targets.dim() != 2 or targets.shape[1] != 3 or not len(targets):
         shape = tuple(targets.shape) if isinstance(targets, Tensor) else type(targets).__name__
         raise ValueError(f"targets must be a tensor of shape (B, 3) with B ≥ 1, got {shape}")
+    if not bool(torch.isfinite(targets).all()):
+        raise ValueError("targets must be finite, got NaN or inf")  # as torchcont.solve
     cyl = as_cylinders(obstacles, targets.shape[0], targets.dtype, targets.device)
     if cyl is None:
         return None, 0, None, torch.zeros(0, dtype=torch.long)
