@@ -16,6 +16,7 @@ closest points, contact candidates), :mod:`.contact` (Table 2's loop), :mod:`.de
 descents in contact), :mod:`.layout` (status codes and settings by name) and :mod:`.bridge` (the
 only module the solver calls).
 
-The first call compiles the kernels (about 35 s, and 20 s more for the contact loop); numba caches
-them on disk (:mod:`.jit`), so later processes load them in about a second.
+The first call compiles the kernels (about 80 s on two cores; the contact loop, the active-set finish and
+the energy descent about 70, 50 and 45 s more at their first use); numba caches them on disk (:mod:`.jit`),
+so later processes load them in about a second.
 """

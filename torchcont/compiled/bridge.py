@@ -186,7 +186,7 @@ def levenberg_marquardt(
     prm, iprm = _lm_settings(config)
     test = stability and not problem.n_contacts
     out = np.empty((B, 4 if test else 3))
-    _announce_compilation(solve_batch, "solver kernels", 35)
+    _announce_compilation(solve_batch, "solver kernels", 80)
     energy = problem.formulation != "kkt" and not problem.n_contacts  # conservative: covers() checked
     run(solve_batch, *arrays, tol_b, act, bool(config.marquardt), energy, prm, iprm, out)
     yq = state.y.clone()
@@ -296,7 +296,7 @@ def solve_contact(
     out[:, 1] = start.iterations.numpy()
     out[:, 2] = start.residual.detach().double().numpy()
     node_forces = np.empty((B, K, n + 1, 3))
-    _announce_compilation(contact_batch, "contact loop", 20)
+    _announce_compilation(contact_batch, "contact loop", 70)
     run(
         contact_batch, q, ytip, D, forces, target, w0, *geometry, lam, rho, warm,
         active.numpy().copy(), fprm, iprm_c, prm, iprm, iprm_frozen, bool(inner.marquardt), bool(free.marquardt),
@@ -431,7 +431,7 @@ def finish_contact(
     out[:, 1] = start.iterations.numpy()
     out[:, 2] = start.residual.detach().double().numpy()
     node_forces = np.zeros((B, K, n + 1, 3))
-    _announce_compilation(finish_batch, "active-set contact finish", 20)
+    _announce_compilation(finish_batch, "active-set contact finish", 50)
     run(
         finish_batch, q, ytip, D, gforces, target, w0, *geometry, lam, active.numpy().copy(), fprm, iprm_c, prm,
         iprm, bool(inner.marquardt), bool(free.marquardt), prm_free, out, node_forces,
@@ -474,7 +474,7 @@ def _run_descent(problem, q, cyl, tip_force, stages, main, inverse, shifted) -> 
     ktips = np.array([k for _, k in stages], dtype=np.float64)
     prm, iprm = _descent_settings()
     forces, out = np.zeros((B, K, 2 * n)), np.zeros((B, 4))
-    _announce_compilation(descent_batch, "energy descent", 30)
+    _announce_compilation(descent_batch, "energy descent", 45)
     # the kernel's eigh calls scipy's LAPACK inside numba's parallel loop: its BLAS must not start
     # threads of its own there (OpenBLAS warns that it may hang, and it would oversubscribe the cores)
     with threadpool_limits(limits=1, user_api="blas"):

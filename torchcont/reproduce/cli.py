@@ -20,7 +20,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description=(
             "Reproduce Fig. 6 (e_m and time vs n), Experiment 1 (Fig. 7), Experiment 2 (SIA, Fig. 9) and "
             "Experiment 3 (cylinders, Fig. 11) with the VC, PCC and Cosserat models; writes report.md, "
-            "summary.json and PNG figures. A first run compiles the solver kernels once (1–2 minutes on 2 "
+            "summary.json and PNG figures. A first run compiles the solver kernels once (2–3 minutes on 2 "
             "cores) before the timed solves; no published time includes it."
         ),
     )

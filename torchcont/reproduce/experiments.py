@@ -456,9 +456,9 @@ def _median_ms(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
 # ------------------------------------------------------------------------------------------------
 
 
-COMPILE_TIME = "1–2 minutes"
-"""How long a first run compiles the solver kernels on two cores (79–124 s measured on a fresh
-clone with other jobs sharing the cores, docs/reproduce/README.md)."""
+COMPILE_TIME = "2–3 minutes"
+"""How long a first run compiles the solver kernels on two cores (165 s measured on a fresh clone of a
+quiet box, the free, contact-loop and active-set finish kernels; docs/reproduce/README.md)."""
 RUN_TIME = {"quick": "10–15 s", "full": "1–2 minutes"}
 """How long the runs take once the kernels are compiled, on two shared cores (docs/reproduce/README.md)."""
 
