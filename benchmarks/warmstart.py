@@ -1097,6 +1097,18 @@ def _set_threads(count: int) -> tuple[int, int]:
     return old
 
 
+def _emit(args: argparse.Namespace, res: dict, text: str, section: str) -> int:
+    """Write the raw results (--json) and print the table (--quick) or write it into RESULTS.md's section."""
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=1))
+    if args.quick:
+        print(text)
+    else:
+        common.write_section(section, text)
+        print(f"wrote {common.RESULTS}")
+    return 0
+
+
 def _main_obstacles(ap: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     """The --obstacles sections (per-sample cylinders: the learned start; scenes: cold, neighbour, paths)."""
     if args.from_json:
@@ -1129,14 +1141,7 @@ def _main_obstacles(ap: argparse.ArgumentParser, args: argparse.Namespace) -> in
         else:
             res = run_obstacles(args.dataset, B=args.batch, rounds=args.rounds, paths=args.paths, steps=args.steps)
         text = markdown_obstacles(res)
-    if args.json:
-        args.json.write_text(json.dumps(res, indent=1))
-    if args.quick:
-        print(text)
-    else:
-        common.write_section(section, text)
-        print(f"wrote {common.RESULTS}")
-    return 0
+    return _emit(args, res, text, section)
 
 
 def main(argv=None) -> int:
@@ -1183,15 +1188,8 @@ def main(argv=None) -> int:
         else:
             ckpt = args.checkpoint[0] if args.checkpoint else None
             res = run_airbag(ckpt, B=16 if args.quick else args.batch, rounds=1 if args.quick else max(args.rounds, 5))
-        text = markdown_airbag(res)
-        if args.json:
-            args.json.write_text(json.dumps(res, indent=1))
-        if args.quick:
-            print(text)
-        else:
-            common.write_section("warmstart_airbag" if args.section == "warmstart" else args.section, text)
-            print(f"wrote {common.RESULTS}")
-        return 0
+        section = "warmstart_airbag" if args.section == "warmstart" else args.section
+        return _emit(args, res, markdown_airbag(res), section)
     if args.obstacles:
         global NOTE
         NOTE = args.note
@@ -1215,15 +1213,7 @@ def main(argv=None) -> int:
         res = run(args.dataset, args.checkpoint, B=32, rounds=1, paths=8, steps=3)
     else:
         res = run(args.dataset, args.checkpoint, B=1024, rounds=args.rounds, paths=None, steps=16)
-    text = markdown(res)
-    if args.json:
-        args.json.write_text(json.dumps(res, indent=1))
-    if args.quick:
-        print(text)
-    else:
-        common.write_section(args.section, text)
-        print(f"wrote {common.RESULTS}")
-    return 0
+    return _emit(args, res, markdown(res), args.section)
 
 
 if __name__ == "__main__":
