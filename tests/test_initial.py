@@ -1,4 +1,5 @@
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -118,6 +119,19 @@ def test_default_start_converges_behind_the_base(robot):
     # (0, 0, 300) mm STALLED for a light robot from the straight start
     robot = _robot(robot)
     targets = torch.tensor(BEHIND, dtype=torch.float64)
+    sol = tc.solve(robot, targets, n_elements=20)
+    assert sol.converged.all(), sol.status
+    assert (sol.positions[:, -1] - targets).norm(dim=-1).max() < 1e-6
+
+
+def test_light_robot_reaches_targets_straight_above_its_base():
+    # 0.9 L on the axis above the base (and 1e-3 rad off it): the KKT Jacobian is nearly singular
+    # (the shape turned about the base tangent keeps base, tip and energy), LM approaches without
+    # halving ‖f‖∞ in 8 iterations and STALLED 49–64 mm off; the patient restart converges them
+    robot = _robot("weightless")
+    d = 0.9 * robot.length
+    targets = torch.tensor([[0.0, 0.0, d], [d * math.sin(1e-3), 0.0, d * math.cos(1e-3)]], dtype=torch.float64)
+    targets = targets + torch.tensor(robot.base_position, dtype=torch.float64)
     sol = tc.solve(robot, targets, n_elements=20)
     assert sol.converged.all(), sol.status
     assert (sol.positions[:, -1] - targets).norm(dim=-1).max() < 1e-6

@@ -225,6 +225,7 @@ def solve(
         )
         if formulation == "kkt" and config.continuation:
             fallbacks.ray_continuation(case.problem, result, case.qb, config, run)
+            fallbacks.patient_restart(case.problem, result, start.result.state, free_config, run)
         contact = None
         if case.cyl is not None:  # Table 2: the free solution first, then the interference loop
             contact = run.solve_contact(case.problem, result, case.cyl, config, config.contact, case.feasible, L)

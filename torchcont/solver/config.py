@@ -215,7 +215,8 @@ class LMConfig:
         continuation: number of stages of the fallback for samples that stall or run out of
             iterations: along the target's ray for :func:`torchcont.solve` (also, warm-started in
             contact, for obstacle solves that still fail after the contact retries), a load ramp
-            for :func:`torchcont.equilibrium`; 0 disables it.
+            for :func:`torchcont.equilibrium`; 0 disables it (and, for :func:`torchcont.solve`, the
+            patient restart of samples that still stall, :func:`torchcont.solver.fallbacks.patient_restart`).
 
     Raises:
         TypeError: a field of the wrong type (a float or bool where an integer is meant, a

@@ -6,6 +6,7 @@ sub-problems; the obstacle strategies re-solve through the entry point (``resolv
 same backend.
 
 * :func:`ray_continuation` (free inverse solves that stall): approach the target along its ray.
+* :func:`patient_restart` (free inverse solves that still stall): the first solve again, with a patient stall test.
 * :func:`load_ramp` (forward solves that stall): ramp the loads up.
 * :func:`leave_saddles` (forward solves with conservative loads): push converged saddles downhill.
 * :func:`cold_restart` (warm contact starts that fail): solve again from the default start.
@@ -70,6 +71,24 @@ def ray_continuation(problem: RodProblem, result: LMResult, qb: Tensor, config: 
     stages = [dataclasses.replace(sub, target=direction * (start + (dist - start) * f)) for f in fracs]
     state = State(qb.expand(idx.numel(), problem.n + 1, 4).clone(), target.new_zeros(idx.numel(), 3))
     _run_stages(result, idx, stages, state, config, backend)
+
+
+PATIENT_STALL = 16  # LM iterations without halving ‖f‖∞ before a restarted sample is STALLED
+
+
+def patient_restart(problem: RodProblem, result: LMResult, start: State, config: LMConfig, backend: Backend) -> None:
+    """Re-solve the samples that still stalled after :func:`ray_continuation` from their first start, in place.
+
+    Near a symmetry of the problem (a light robot's target straight above its base: the shape turned
+    about the base tangent keeps base, tip and energy) the KKT Jacobian is nearly singular and LM
+    approaches the answer steadily but without halving ‖f‖∞ within ``config.stall_iterations``; a
+    stall test of ``PATIENT_STALL`` iterations lets it arrive (docs/model.md, "Targets behind the base").
+    """
+    idx = (result.status == int(Status.STALLED)).nonzero().squeeze(1)
+    if idx.numel() == 0 or config.stall_iterations >= PATIENT_STALL:
+        return
+    patient = dataclasses.replace(config, stall_iterations=PATIENT_STALL)
+    _run_stages(result, idx, [problem.index(idx)], start.index(idx), patient, backend)
 
 
 SADDLE_TOL = 1e-9  # smallest Hessian eigenvalue below −this × the largest: not a minimum
