@@ -370,3 +370,11 @@ def test_noise_free_fit_recovers_hidden_dead_times():
     assert res.timing.inflate_delay_ms == res.values["inflate_delay_ms"] and not res.timing.composes
     with pytest.raises(ValueError, match="dead_times needs command='valve'"):
         synthetic.generate(4, dead_times=True)
+
+
+def test_calibrate_cli_missing_measurements_is_one_line(tmp_path, capsys):
+    from torchcont.cli import main
+
+    assert main(["calibrate", str(tmp_path / "nope.csv")]) == 2
+    want = f"torchcont: error: cannot read measurements file {tmp_path / 'nope.csv'}: No such file or directory"
+    assert capsys.readouterr().err.strip() == want

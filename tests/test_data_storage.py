@@ -247,3 +247,30 @@ def test_cli_robot_file_and_unavailable_device(tmp_path, capsys):
     if not torch.cuda.is_available():
         assert cli.run(p.parse_args(args + ["--device", "cuda"])) == 2
         assert "CUDA is not available" in capsys.readouterr().err
+
+
+def test_generate_cli_names_the_bad_option_and_sets_threads(tmp_path, capsys, monkeypatch):
+    """One line naming the option and its value; ``--threads`` applies to the run and is restored after it."""
+    import torch
+
+    from torchcont.cli import main
+
+    assert main(["dataset", "generate", "--out", str(tmp_path / "a"), "--samples", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "torchcont: error: --samples must be ≥ 1, got 0"
+    assert main(["dataset", "generate", "--out", str(tmp_path / "a"), "--samples", "4", "--threads", "-1"]) == 2
+    assert "--threads must be ≥ 0, got -1" in capsys.readouterr().err
+    import importlib
+
+    gen = importlib.import_module("torchcont.data.generate")  # the module (the package exports the function)
+    before, seen, real = torch.get_num_threads(), [], gen.generate
+
+    def spy(*a, **k):
+        seen.append(torch.get_num_threads())
+        return real(*a, **k)
+
+    monkeypatch.setattr(gen, "generate", spy)
+    argv = ["dataset", "generate", "--out", str(tmp_path / "b"), "--samples", "8", "--chunk", "4", "--threads", "1"]
+    assert main(argv + ["--no-progress"]) == 0
+    assert main(argv + ["--no-progress"]) == 0  # everything on disk: no solve, no "nan solves/s"
+    assert seen == [1, 1] and torch.get_num_threads() == before
+    assert "nothing left to solve" in capsys.readouterr().out

@@ -118,3 +118,18 @@ def test_shipped_airbag_policy_loads_acts_and_rl_evaluate_finds_its_env(tmp_path
     args = ["rl", "evaluate", "--policy", str(SHIPPED), "--episodes", "2", "--max-steps", "2", "--no-baseline"]
     assert cli.main(args + ["--out", str(out), "--no-progress"]) == 0
     assert list(json.loads((out / "results.json").read_text())) == [pol.name]
+
+
+@pytest.mark.skipif(not SHIPPED.exists(), reason="checkpoints/airbag_reach_ppo.zip is not in this checkout")
+@pytest.mark.parametrize("command", ["evaluate --env TorchCont/Reach-v0 --episodes 1", "export-schedule"])
+def test_a_policy_for_the_other_env_is_one_line(tmp_path, capsys, command):
+    """``--env`` (or export-schedule's Reach env) against the env the policy was trained on: one line, exit 2
+    (it used to reach the env's constructor with the other env's keywords and raise a TypeError)."""
+    from torchcont import cli
+
+    argv = ["rl", *command.split(), "--policy", str(SHIPPED), "--out", str(tmp_path / "x.json"), "--no-progress"]
+    if command == "export-schedule":
+        argv.remove("--no-progress")
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and ("trained on TorchCont/AirbagReach-v0" in err or "takes a Reach policy" in err), err

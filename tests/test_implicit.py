@@ -302,3 +302,25 @@ def test_phi_normal_derivatives_are_finite_on_the_axis(dtype):
     J = torch.autograd.functional.jacobian(f, torch.tensor([0.0, 0.0, 4.0], dtype=dtype))
     assert bool(torch.isfinite(J).all())
     assert torch.allclose(J[0], torch.tensor([0.0, 0.0, 1.0], dtype=dtype))  # ∇φ on the cap: its normal
+
+
+def test_the_calibration_docs_snippet_gives_the_finite_difference_gradient():
+    """docs/calibration.md's example runs verbatim, converges and its EI gradient matches a central difference
+    (with EI raised alone its answer was UNSTABLE and every gradient silently zero)."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "calibration.md").read_text()
+    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    scope: dict = {}
+    exec(code, scope)
+    EI, GJ, target = scope["EI"], scope["GJ"], scope["target"]
+    h = 1e2
+
+    def force(ei):
+        robot = implicit.parametrize(tc.Robot.paper(), bending_stiffness=ei, torsional_stiffness=GJ)
+        return float(tc.solve(robot, target.detach()).tip_force.norm())
+
+    fd = (force(EI.detach() + h) - force(EI.detach() - h)) / (2 * h)
+    assert float(EI.grad) != 0.0 and float(EI.grad) == pytest.approx(fd, rel=1e-4)
+    assert target.grad.abs().max() > 0

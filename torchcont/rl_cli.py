@@ -150,7 +150,10 @@ def _policy(spec: str, ev, env_id: str | None, device: str, deterministic: bool 
         raise FileNotFoundError(f"--policy {spec!r}: no such file (or use one of {', '.join(BASELINES)})")
     pol = ev.SB3Policy(path, device="cpu", deterministic=deterministic)
     cfg = pol.meta.get("config", {})
-    env = env_id or cfg.get("env_id")
+    trained = cfg.get("env_id")
+    if env_id is not None and trained is not None and env_id != trained:
+        raise ValueError(f"--policy {spec!r} was trained on {trained}, not {env_id}")
+    env = env_id or trained
     if env not in ENV_IDS:
         raise ValueError(f"cannot tell the env of {spec!r}: pass --env")
     return pol, env, ev.env_kwargs_from_config(env, cfg.get("env_kwargs", {}))
@@ -205,7 +208,7 @@ def _evaluate(args) -> int:
 
 def _export(args) -> int:
     _, ev = _envs()
-    policy, env_id, kw = _policy(args.policy, ev, ENV_IDS[0], "cpu", args.deterministic)
+    policy, env_id, kw = _policy(args.policy, ev, None, "cpu", args.deterministic)
     if env_id != ENV_IDS[0] or isinstance(policy, ev.ModelBased):
         raise ValueError("export-schedule takes a Reach policy (TorchCont/Reach-v0), straight-line or detour")
     from torchcont.actuation.timing import TimingModel

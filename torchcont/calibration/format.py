@@ -290,8 +290,11 @@ def _cylinders(x: Any, i: int) -> tuple[Cylinder, ...]:
 
 
 def from_csv(path: str | os.PathLike) -> Measurements:
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as exc:
+        raise ValueError(f"cannot read measurements file {path}: {exc.strerror or exc}") from None
     if not rows:
         raise ValueError(f"measurements: {path} has no rows")
     cols = list(rows[0].keys())
@@ -354,7 +357,7 @@ def load_measurements(path: str | os.PathLike) -> Measurements:
     """Read a measurement file (``.json``, else CSV).
 
     Raises:
-        ValueError: a malformed file (the message names the row and field). OSError: unreadable.
+        ValueError: an unreadable or malformed file (the message names the row and field).
     """
     path = Path(path)
     if path.suffix.lower() == ".json":

@@ -15,6 +15,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
+
+import torch
 
 from .. import _io
 
@@ -66,6 +69,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         '{"point": [x, y, z], "direction": [dx, dy, dz], "radius": r, "length": l or null} (mm)',
     )
     g.add_argument("--device", default=None, help="cpu or cuda (default cpu; under torchrun cuda:LOCAL_RANK if any)")
+    g.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        metavar="N",
+        help="CPU threads of the solves (default 0: torch's default, every core; 1 where other jobs share the cores: "
+        "two threads then wait for each other, 3–6× slower)",
+    )
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     i = sub.add_parser("info", help="describe a dataset directory", description="Describe a dataset directory.")
@@ -130,8 +141,6 @@ def _generate(args) -> int:
     import os
 
     from ..model.robot import Robot
-    from ..solver.config import LMConfig
-    from .generate import generate
     from .obstacles import ObstacleConfig
     from .sampling import SamplingConfig
     from .storage import parse_shard
@@ -139,8 +148,13 @@ def _generate(args) -> int:
     try:
         shard = parse_shard(args.shard)
         sampling = SamplingConfig(margin=args.margin)
-        if args.samples < 1 or args.chunk < 1 or args.elements < 1 or args.seed < 0:
-            raise ValueError("--samples, --chunk and --elements must be ≥ 1 and --seed ≥ 0")
+        for name in ("samples", "chunk", "elements"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name} must be ≥ 1, got {getattr(args, name)}")
+        if args.seed < 0:
+            raise ValueError(f"--seed must be ≥ 0, got {args.seed}")
+        if args.threads < 0:
+            raise ValueError(f"--threads must be ≥ 0, got {args.threads}")
         robot = Robot.paper()
         if args.robot:  # Robot fields or a calibration.json
             from ..calibration.result import load_robot
@@ -163,6 +177,18 @@ def _generate(args) -> int:
         device = str(_io.device(_device(args.device, os.environ)))
     except (ValueError, TypeError, OSError) as exc:
         return _err(str(exc), 2)
+    threads = torch.get_num_threads()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    with warnings.catch_warnings():  # e.g. a corrupt chunk regenerated: one line, not Python's warning format
+        warnings.showwarning = lambda message, *_, **__: print(f"torchcont: {message}", file=sys.stderr)
+        return _run_generate(args, robot, shard, sampling, obstacles, device, threads)
+
+
+def _run_generate(args, robot, shard, sampling, obstacles, device, threads) -> int:
+    from ..solver.config import LMConfig
+    from .generate import generate
+
     try:
         summary = generate(
             args.out,
@@ -182,6 +208,8 @@ def _generate(args) -> int:
         return _err(str(exc), 2)
     except OSError as exc:
         return _err(str(exc), 1)
+    finally:
+        torch.set_num_threads(threads)
     if args.json:
         d = {
             "path": summary.path,

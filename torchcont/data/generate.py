@@ -85,7 +85,8 @@ class GenerateSummary:
         return self.failed / self.attempted if self.attempted else 0.0
 
     def text(self) -> str:
-        rate = self.attempted_now / self.solve_seconds if self.solve_seconds > 0 else float("nan")
+        solving = (f"{self.solve_seconds:.1f} s solving, {self.attempted_now / self.solve_seconds:.0f} solves/s"
+                   if self.solve_seconds > 0 else "nothing left to solve")  # fmt: skip
         return "\n".join(
             [
                 f"dataset {self.path} shard {self.shard[0]}/{self.shard[1]}: {self.chunks} chunks "
@@ -101,7 +102,7 @@ class GenerateSummary:
                     if self.obstacles
                     else []
                 ),
-                f"time: {self.seconds:.1f} s ({self.solve_seconds:.1f} s solving, {rate:.0f} solves/s)",
+                f"time: {self.seconds:.1f} s ({solving})",
                 "coverage:",
                 self.coverage.text(),
                 "complete" if self.complete else "incomplete: other shards or chunks still missing",

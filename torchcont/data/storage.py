@@ -357,7 +357,10 @@ def chunk_header(file: Path) -> dict:
         with safe_open(str(file), framework="pt") as f:
             meta = f.metadata() or {}
     except Exception as exc:  # safetensors raises its own error types for corrupt headers
-        raise ValueError(f"{file} is not a readable safetensors chunk ({exc}); delete it to regenerate it") from exc
+        raise ValueError(
+            f"{file} is not a readable safetensors chunk ({exc}); rerun 'torchcont dataset generate' "
+            "(same arguments) to regenerate it"
+        ) from exc
     if meta.get("format") != FORMAT:
         raise ValueError(f"{file} is not a torchcont chunk")
     return meta

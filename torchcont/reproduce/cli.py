@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..calibration import result
 from . import runner
+from .experiments import COMPILE_TIME, RUN_TIME
 
 DEFAULT_OUT = "reproduce_out"
 
@@ -20,17 +21,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description=(
             "Reproduce Fig. 6 (e_m and time vs n), Experiment 1 (Fig. 7), Experiment 2 (SIA, Fig. 9) and "
             "Experiment 3 (cylinders, Fig. 11) with the VC, PCC and Cosserat models; writes report.md, "
-            "summary.json and PNG figures. A first run compiles the solver kernels once (2–3 minutes on 2 "
+            f"summary.json and PNG figures. A first run compiles the solver kernels once ({COMPILE_TIME} on 2 "
             "cores) before the timed solves; no published time includes it."
         ),
     )
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help="output folder (default %(default)s)")
-    p.add_argument("--quick", action="store_true", help="a small run for CI (10–15 s once the kernels are compiled)")
+    p.add_argument(
+        "--quick", action="store_true", help=f"a small run for CI ({RUN_TIME['quick']} once the kernels are compiled)"
+    )
     p.add_argument(
         "--no-progress",
         action="store_true",
-        help="nothing on stderr: no progress bars and no status lines (a first run then compiles for 1–2 "
-        "minutes in silence)",
+        help=f"nothing on stderr: no progress bars and no status lines (a first run then compiles for {COMPILE_TIME} "
+        "in silence)",
     )
     p.add_argument(
         "--robot",
