@@ -91,13 +91,9 @@ STEP_LM_CONFIG = tc.LMConfig(
     ),
 )
 # The steps that ran out of that budget (MAX_ITERATIONS or STALLED) are solved again from the same
-# start with a larger one; both budgets keep ContactConfig.cold_restart (docs/model.md, History).
-RETRY_LM_CONFIG = tc.LMConfig(
-    alpha=0.4,
-    max_iterations=30,
-    continuation=0,
-    contact=tc.ContactConfig(max_outer=8, inner_max_iterations=30, method="table2", descent=False),
-)
+# start with a larger one and the default active-set method, which finishes in contact where Table 2's
+# loop keeps running out of iterations; both budgets keep ContactConfig.cold_restart (docs/model.md, History).
+RETRY_LM_CONFIG = tc.LMConfig(alpha=0.4, max_iterations=30, continuation=0, contact=tc.ContactConfig(descent=False))
 RETRY_STATUSES = (int(tc.Status.MAX_ITERATIONS), int(tc.Status.STALLED))
 N_BACKBONE = 5  # backbone nodes in the observation (besides the tip)
 OBSTACLE_FEATURES = 13  # point (3), direction (3), radius, length, mask, tip clearance, tip normal (3)

@@ -525,6 +525,25 @@ def test_shipped_reach_policy_loads_and_acts():
     assert np.isfinite(res.final_distance_mm).all()
 
 
+def test_step_retry_finishes_a_solve_that_table2_runs_out_on():
+    """Episode seed 0 of the shipped Reach policy (the README's export-schedule example): from step 7 on, Table 2's
+    loop ran out of iterations in both the step and the retry budget on every step (the tip on its target, the
+    contact forces not balanced) and the episode ended 628 mm from its goal; the retry's active-set method
+    converges them (docs/model.md, "The RL envs' step budgets")."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / "reach_ppo.zip"
+    pol = envs.evaluation.SB3Policy(path)
+    kw = envs.evaluation.env_kwargs_from_config("TorchCont/Reach-v0", pol.meta["config"]["env_kwargs"])
+    core = envs.evaluation.make_core("TorchCont/Reach-v0", 1, **kw)
+    core.reset_envs(None, torch.Generator().manual_seed(0))
+    statuses = []
+    for _ in range(12):
+        r = core.step(torch.as_tensor(np.asarray(pol(core, core.observe().numpy()), dtype=np.float64)))
+        statuses.append(int(r.status[0]))
+    assert statuses == [int(tc.Status.CONVERGED)] * 12, statuses
+
+
 def test_sb3_policy_samples_repeatably_without_touching_the_global_rng():
     """SB3Policy(deterministic=False): seeded samples around the mean action; the global RNG is untouched."""
     from pathlib import Path
