@@ -442,7 +442,10 @@ def check_metadata(
     mine = json.loads(json.dumps(dataclasses.asdict(robot)))
     if meta["robot"] != mine:
         diff = sorted(k for k in set(mine) | set(meta["robot"]) if mine.get(k) != meta["robot"].get(k))
-        detail = ", ".join(f"{k}: checkpoint {meta['robot'].get(k)!r} vs {mine.get(k)!r}" for k in diff)
+        def show(v):  # a stiffness left None is derived from the material and the rod's diameter
+            return "unset (derived)" if v is None else repr(v)
+
+        detail = ", ".join(f"{k}: checkpoint {show(meta['robot'].get(k))} vs {show(mine.get(k))}" for k in diff)
         raise ValueError(f"{where} was trained for another robot ({detail})")
     if obstacle_slots is not None and slots_of(meta) != int(obstacle_slots):
         raise ValueError(
