@@ -1,8 +1,10 @@
 """The pinned answers (tests/pin_answers.py): a change to the solver's answers needs a version bump.
 
-Measured spread of the pins under 1 and 2 threads, a permuted batch, halves, one row at a time and
-separate processes: SPREAD_MM / SPREAD_N; tolerance MM / NEWTON, far below a real change (≥ 0.1 mm or a status).
+Spread measured over 1/2 threads, permuted, halved and one-row batches, processes, the torch backend and numba's
+generic CPU target: 1.8e-3 mm, 6.6e-5 N (one 10-outer-iteration contact row; the others ≤ 8e-6 mm, 2e-6 N).
 """
+
+import copy
 
 import pin_answers as pa
 import pytest
@@ -11,8 +13,8 @@ import torch
 import torchcont as tc
 from torchcont.solver import api
 
-MM = 1e-3  # positions, mm
-NEWTON = 1e-5  # tip and contact forces, N
+MM = 0.02  # positions, mm: 10× the spread, 5× below a real change (≥ 0.1 mm)
+NEWTON = 1e-3  # tip and contact forces, N: 15× the spread
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +60,7 @@ def test_pins_cover_every_case(pinned):
         (dict(contact=tc.ContactConfig(descent=False)), ["solve/e3.1", "solve/three cylinders"]),
         (dict(continuation=0), ["solve/e3.1", "learned/e3.1"]),  # statuses flip
         (dict(stall_iterations=4), ["solve/free"]),
-        (dict(tol=1e-7), ["solve/sampled cylinders"]),  # 0.03 mm
+        (dict(tol=1e-5), ["solve/three cylinders", "equilibrium/e3.1", "equilibrium/free"]),
     ],
     ids=["descent", "continuation", "stall", "tol"],
 )
@@ -79,3 +81,19 @@ def test_another_version_is_told_to_repin(pinned):
     other = dict(pinned, torchcont_version="0.0.0")
     with pytest.raises(pytest.fail.Exception, match=r"pins are for 0\.0\.0, package is .*: rewrite them with `python"):
         check(other, {})
+
+
+def test_differences_names_the_row_and_the_distance(pinned):
+    """A node moved by 0.1 mm, a contact force by 2·NEWTON or a status is reported; smaller moves are not."""
+    case = pinned["cases"]["solve/e3.1"]
+    i = next(k for k, row in enumerate(case["contact_forces"]) if row)
+    small, large = copy.deepcopy(case), copy.deepcopy(case)
+    small["positions"][i][5][0] += 0.5 * MM
+    small["contact_forces"][i][0][1] += 0.5 * NEWTON
+    assert pa.differences({"c": case}, {"c": small}, MM, NEWTON) == []
+    large["positions"][i][5][0] += 0.1
+    large["contact_forces"][i][0][1] += 2 * NEWTON
+    large["status"][0] = "STALLED"
+    (moved,) = pa.differences({"c": case}, {"c": large}, MM, NEWTON)
+    assert moved.startswith("c: row 0 CONVERGED → STALLED") and f"positions by 0.1 mm (row {i})" in moved
+    assert f"contact forces by {2 * NEWTON:.3g} N (row {i})" in moved
