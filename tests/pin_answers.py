@@ -89,7 +89,7 @@ def cases() -> dict[str, Callable[[], tuple[dict, tc.Solution]]]:
     pool = _outside(_workspace(300, 3), THREE)
     three = torch.cat((pool[:12], pool[[56, 84, 151, 194, 240]]))
     forces = _t([[0.0, 0.0, 0.0], [0.02, 0.0, 0.0], [0.0, -0.03, 0.01], [0.05, 0.05, 0.0], [0.0, 0.0, 0.04]])
-    push = _t([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [-0.03, 0.0, 0.0]])  # toward and away from the E3.1 cylinder
+    push = _t([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [-0.03, 0.0, 0.0]])  # the E3.1 cylinder touched by each
     rest = _airbag_rest()
 
     def inv(robot, P, obstacles=(), init=None):
