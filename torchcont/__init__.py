@@ -22,7 +22,7 @@ from .solver.config import ContactConfig, LMConfig
 from .solver.result import Solution
 from .solver.status import Status
 
-__version__ = "0.2.0.dev1"
+__version__ = "0.2.0.dev2"
 
 __all__ = [
     "ContactConfig",
