@@ -147,15 +147,19 @@ def test_hw_simulate_bad_faults_is_exit_2(capsys):
     assert "unknown fault 'explode'" in one_error_line(capsys.readouterr().err)
 
 
+HB = "(20 heartbeats of ≥ 10 ms per period)"  # why a host asks for no watchdog under 200 ms
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["--watchdog-ms", "70000"], r"--watchdog-ms must be an integer in [50, 60000] ms, got 70000"),
-        (["--watchdog-ms", "-1"], r"--watchdog-ms must be an integer in [50, 60000] ms, got -1"),
-        (["--watchdog-ms", "10"], r"--watchdog-ms must be an integer in [50, 60000] ms, got 10"),
+        (["--watchdog-ms", "70000"], f"--watchdog-ms must be an integer in [200, 60000] ms {HB}, got 70000"),
+        (["--watchdog-ms", "-1"], f"--watchdog-ms must be an integer in [200, 60000] ms {HB}, got -1"),
+        (["--watchdog-ms", "10"], f"--watchdog-ms must be an integer in [200, 60000] ms {HB}, got 10"),
+        (["--watchdog-ms", "150"], f"--watchdog-ms must be an integer in [200, 60000] ms {HB}, got 150"),
         (["--timeout", "inf"], "--timeout must be a finite number > 0 s"),
     ],
-    ids=["watchdog-high", "watchdog-negative", "watchdog-low", "timeout-inf"],
+    ids=["watchdog-high", "watchdog-negative", "watchdog-low", "watchdog-below-20-heartbeats", "timeout-inf"],
 )
 def test_hw_run_out_of_range_arguments_are_exit_2_before_anything_is_sent(schedule_file, capsys, argv, message):
     with SimulatedDevice() as sim:
@@ -270,10 +274,59 @@ def test_hw_run_terminated_by_a_signal_stops_the_device_like_ctrl_c(tmp_path, ca
             t.join(timeout=5)
         assert not unhandled, f"{signame} has no handler during hw run"
         assert rc == 1
-        assert f"terminated ({signame}); STOP sent" in one_error_line(capsys.readouterr().err)
+        err = capsys.readouterr().err
+        assert f"terminated ({signame}); STOP acknowledged: valves closed" in one_error_line(err)
+        assert err.index(f"torchcont: terminated ({signame}); sending STOP…") < err.index("torchcont: error:")
         st = sim.snapshot()
         assert st.all_closed and st.device_state == DeviceState.STOPPED and not sim.firmware.armed
     assert signal.getsignal(sig) == before  # the handler is hw run's only while it runs
+
+
+def test_hw_run_interrupted_while_the_link_is_down_says_the_stop_was_not_acknowledged(tmp_path, capsys):
+    """Ctrl-C with the link gone: "sending STOP…" at once, the unanswered STOPs in the log, and no claim of a STOP."""
+    import dataclasses
+
+    from torchcont.hardware.protocol import DeviceState
+
+    s = plan_lengths(AirbagModel(), [35.0] * 30, [[90.0] * 30])
+    path = tmp_path / "long.json"
+    s.save(path)
+
+    def cut_then_interrupt(sim) -> None:
+        for _ in range(300):
+            if sim.snapshot().device_state == DeviceState.RUNNING:
+                break
+            threading.Event().wait(0.01)
+        sim.faults = dataclasses.replace(sim.faults, mute=True)  # the link goes
+        threading.Event().wait(0.1)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    argv = ["hw", "run", str(path), "--timeout", "0.05", "--retries", "3", "--no-progress"]
+    with SimulatedDevice(time_scale=1, pty=hasattr(os, "openpty")) as sim:
+        t = threading.Thread(target=cut_then_interrupt, args=(sim,))
+        t.start()
+        try:
+            rc = cli.run(parse([*argv, "--port", sim.url]))
+        finally:
+            t.join(timeout=5)
+        assert rc == 1
+        err = capsys.readouterr().err
+        line = one_error_line(err)
+        assert "interrupted; STOP not acknowledged; the device's watchdog closes the valves within 1000 ms" in line
+        assert "STOP sent" not in line
+        assert err.index("torchcont: interrupted; sending STOP…") < err.index("torchcont: error:")
+        log = [ln for ln in err.splitlines() if "STOP" in ln and "NO ANSWER" in ln]
+        assert len(log) == 2  # run()'s STOP and close()'s STOP RELEASE, each logged unanswered
+        assert "INTERRUPTED" in err  # the request the Ctrl-C cut short is in the log too
+
+
+def test_hw_run_resyncs_a_reset_during_its_config(schedule_file, capsys):
+    """The device resets as CONFIG (from --watchdog-ms) arrives: hw run says HELLO again and completes."""
+    with SimulatedDevice(time_scale=50, faults=Faults(reboot_on=("CONFIG",))) as sim:
+        argv = ["hw", "run", str(schedule_file[0]), "--port", sim.url, "--watchdog-ms", "2000", "--no-progress"]
+        assert cli.run(parse([*argv, "--quiet"])) == 0, capsys.readouterr().err
+        assert "boot 1" in capsys.readouterr().out
+        assert sim.firmware.watchdog_ms == 2000 and sim.firmware.boot_counter == 1
 
 
 @contextlib.contextmanager

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import socket
 import threading
 
@@ -376,7 +377,7 @@ def test_device_configures_the_watchdog():
             with sim.lock:
                 fw = sim.firmware
                 assert (fw.watchdog_ms, fw.watchdog_action, fw.vent_ms) == (300, P.WatchdogAction.VENT, 500)
-            with pytest.raises(ValueError, match=r"watchdog_ms must be an integer in \[50, 60000\] ms, got 10"):
+            with pytest.raises(ValueError, match=r"watchdog_ms must be an integer in \[200, 60000\] ms .*got 10"):
                 dev.configure(watchdog_ms=10)  # checked here, before anything is sent
             with pytest.raises(NakError, match="out_of_range"):
                 dev._request(P.Config(10, 0, 3000))  # the device checks it too
@@ -442,7 +443,7 @@ def test_a_failed_open_after_hello_releases_the_watchdog():
     cfg = DeviceConfig(watchdog_action="vent", watchdog_ms=200)
     with SimulatedDevice(config=cfg, pty=PTY) as sim:
         # checked before anything is sent
-        with pytest.raises(ValueError, match=r"watchdog_ms must be an integer in \[50, 60000\] ms, got 10"):
+        with pytest.raises(ValueError, match=r"watchdog_ms must be an integer in \[200, 60000\] ms .*got 10"):
             Device(sim.url, timeout=TIMEOUT, watchdog_ms=10)
         assert sim.firmware.requests == {}
         # the vent time is checked against the device's pulse range, known only after HELLO
@@ -460,7 +461,7 @@ def test_a_failed_open_after_hello_releases_the_watchdog():
         with pytest.raises(NotOwner, match="held by another session: HELLO refused"):
             Device(sim.url, timeout=TIMEOUT, watchdog_ms=300).open()
         again = Device(sim.url, timeout=TIMEOUT, watchdog_ms=300)
-        again.session = dev.session  # the same session, reconnecting
+        again.session, again._seq = dev.session, dev._seq  # the same session (token and numbering), reconnecting
         with pytest.raises(NakError, match="refused CONFIG: busy"):
             again.open()
         with sim.lock:
@@ -473,7 +474,7 @@ def test_a_failed_open_after_hello_releases_the_watchdog():
 @pytest.mark.parametrize(
     "call, message",
     [
-        (lambda dev: dev.configure(watchdog_ms=100_000), r"watchdog_ms must be an integer in \[50, 60000\] ms"),
+        (lambda dev: dev.configure(watchdog_ms=100_000), r"watchdog_ms must be an integer in \[200, 60000\] ms"),
         (lambda dev: dev.configure(vent_ms=-1), r"vent_ms must be an integer in \[0, 65535\] ms, got -1"),
         (lambda dev: dev.configure(watchdog_action="bogus"), "watchdog_action must be 'hold' or 'vent'"),
         (
@@ -500,7 +501,7 @@ def test_out_of_range_arguments_are_value_errors_before_sending(call, message):
         ({"backoff": 0}, "backoff must be a finite factor ≥ 1"),
         ({"timeout": float("inf")}, "timeouts must be > 0 s and finite"),
         ({"watchdog_action": "bogus"}, "watchdog_action must be 'hold' or 'vent'"),
-        ({"watchdog_ms": 70_000}, r"watchdog_ms must be an integer in \[50, 60000\] ms, got 70000"),
+        ({"watchdog_ms": 70_000}, r"watchdog_ms must be an integer in \[200, 60000\] ms .*got 70000"),
     ],
     ids=["poll_s", "backoff", "timeout", "watchdog_action", "watchdog_ms"],
 )
@@ -812,3 +813,180 @@ def test_a_device_fault_mid_run_stops_the_run_with_its_code():
         with sim.lock:
             assert sim.firmware.completed_steps(sim.firmware.executed[0].run_id) == [0, 1]
         assert sim.snapshot().all_closed
+
+
+# -- bursts, reordered duplicates, interrupted opens, resets in CONFIG, terminated scripts --------------
+def test_a_burst_of_crc_corruption_mid_run_costs_time_not_tries():
+    """0.5 s of host frames with a bad CRC (the header intact: NAK BAD_CRC each) during a run: it completes.
+
+    Each NAK BAD_CRC used to be an immediate retransmission counted as one of the 24 tries, so the
+    burst used the whole retry budget in milliseconds and the run died with the valves open.
+    """
+    import dataclasses
+    import time
+
+    sched = SCHEDULE  # ≈ 1.9 s at time scale 20: the burst falls well inside it
+    with SimulatedDevice(time_scale=20, pty=PTY) as sim:
+
+        def burst_after_execute(rec) -> None:
+            if rec.request == "EXECUTE":  # open a 0.5 s window 50 ms after the run starts
+                t = time.monotonic() - sim.t_start + 0.05
+                sim.faults = dataclasses.replace(sim.faults, windows=(("crc_rx", t, t + 0.5),))
+
+        with Device(sim.url, log=burst_after_execute) as dev:
+            result = dev.run(sched, progress=False)
+        check_run(sim, sched, result)
+        assert sim.fault_log.count("crc_rx") >= 10  # the burst hit the polls (and heartbeats) of the run
+        assert not sim.firmware.watchdog_trips
+        assert result.retries > 0
+
+
+def test_a_device_that_hears_only_corrupted_frames_waits_out_every_try_and_says_so():
+    """Every host frame with a bad CRC: NoAnswer after the whole retry schedule in time, naming the corruption."""
+    import time
+
+    with SimulatedDevice(faults=Faults(windows=(("crc_rx", 0.0, 1e9),)), pty=PTY) as sim:
+        dev = Device(sim.url, timeout=TIMEOUT, retries=4, backoff=1.5, max_timeout=1.0)
+        t = time.monotonic()
+        with pytest.raises(NoAnswer, match=r"to HELLO after 4 tries .*only corrupted frames") as info:
+            dev.open()
+        elapsed = time.monotonic() - t
+        budget = TIMEOUT * (1 + 1.5 + 1.5**2 + 1.5**3)  # the four tries' timeouts
+        assert elapsed >= budget + TIMEOUT  # …and the one-try STOP RELEASE on the way out waits its own timeout
+        naks = int(re.search(r"\((\d+) NAK BAD_CRC\)", str(info.value)).group(1))
+        assert 4 <= naks <= 4 * (1 + 3)  # at most 3 immediate resends a try: no storm
+
+
+def test_a_reordered_duplicate_of_execute_after_stop_is_not_executed_again():
+    """Every host frame delivered again 0.3 s later (EXECUTE's after STOP): older seqs are refused, valves stay shut."""
+    import time
+
+    sched = plan_lengths(MODEL, [35.0] * 30, [[90.0] * 3 + [35.0] * 27])  # ≈ 2 s of inflation
+    with SimulatedDevice(faults=Faults(dup_rx=1.0, dup_s=0.3), pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT) as dev:
+            dev.upload(sched, run_id=42)
+            dev.execute(42)
+            time.sleep(0.05)
+            dev.stop()
+            time.sleep(0.5)  # every duplicate (EXECUTE's included) has arrived
+            st = dev.status()
+            assert st.device_state == DeviceState.STOPPED and st.all_closed
+        with sim.lock:
+            fw = sim.firmware
+            assert fw.requests["EXECUTE"] == 1 and len(fw.executed) == 1
+            assert fw.stale["EXECUTE"] == 1 and fw.stale["UPLOAD_BEGIN"] == 1  # seen and refused
+            assert "dup_rx" in sim.fault_log
+
+
+@pytest.mark.parametrize("how", ["no answer", "Ctrl-C"])
+def test_an_open_that_fails_during_hello_releases_the_device(how):
+    """HELLO arrived (claimed, armed) but its reply was lost; the open fails: STOP RELEASE, one try, goes out."""
+    with SimulatedDevice(faults=Faults(windows=(("drop_tx", 0.0, 1e9),)), pty=PTY) as sim:
+        dev = Device(sim.url, timeout=TIMEOUT, retries=3)
+        if how == "Ctrl-C":
+            wait = dev._wait
+            calls = []
+
+            def interrupted(seq, deadline):
+                calls.append(seq)
+                if len(calls) == 1:
+                    raise KeyboardInterrupt
+                return wait(seq, deadline)
+
+            dev._wait = interrupted
+        with pytest.raises(KeyboardInterrupt if how == "Ctrl-C" else NoAnswer):
+            dev.open()
+        with sim.lock:
+            fw = sim.firmware
+            assert fw.requests["HELLO"] >= 1 and fw.requests["STOP"] == 1
+            assert fw.owner == 0 and not fw.armed  # released: another host may claim it at once
+        assert dev._port is None and dev._hb_thread is None and dev.stop_acked is False
+
+
+def test_a_reset_while_open_sends_config_is_resynced():
+    """The device resets as CONFIG arrives: open() says HELLO again and sends CONFIG again, once."""
+    with SimulatedDevice(faults=Faults(reboot_on=("CONFIG",)), pty=PTY) as sim:
+        with Device(sim.url, timeout=TIMEOUT, watchdog_ms=2000, watchdog_action="vent") as dev:
+            assert dev.info.boot_counter == 1 and dev.info.watchdog_ms == 2000
+            with sim.lock:
+                fw = sim.firmware
+                assert fw.boot_counter == 1 and fw.watchdog_ms == 2000 and fw.requests["HELLO"] == 2  # and the re-sync
+            assert dev.status().boot_counter == 1  # no DeviceReset afterwards
+
+
+@pytest.mark.parametrize("ms", [50, 199])
+def test_a_watchdog_below_20_heartbeats_is_refused(ms):
+    """20 heartbeats of ≥ 10 ms must fit in the watchdog, or a false trip needs fewer than 20 frames lost."""
+    with pytest.raises(ValueError, match=rf"watchdog_ms must be an integer in \[200, 60000\] ms .*got {ms}$"):
+        Device("loop://", watchdog_ms=ms)
+    with SimulatedDevice(pty=PTY) as sim, Device(sim.url, timeout=TIMEOUT) as dev:
+        with pytest.raises(ValueError, match=r"\[200, 60000\]"):
+            dev.configure(watchdog_ms=ms)
+        assert "CONFIG" not in sim.firmware.requests
+
+
+_TERM_CHILD = r"""
+import sys
+sys.path.insert(0, sys.argv[1])
+from torchcont.hardware.driver import Device
+from torchcont.hardware.simulator import AirbagModel, plan_lengths
+s = plan_lengths(AirbagModel(), [35.0] * 30, [[90.0] * 30])
+with Device(sys.argv[2]) as dev:
+    dev.run(s, progress=False, start_tolerance_mm=None)
+"""
+
+
+@pytest.mark.skipif(not hasattr(__import__("signal"), "SIGHUP"), reason="POSIX signals")
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_a_library_script_killed_by_a_signal_stops_the_device_then_dies_by_it(signame):
+    """`with Device(url) as dev: dev.run(...)` and SIGTERM/SIGHUP: STOP RELEASE first, then the signal's exit status."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    import torchcont
+
+    root = str(Path(torchcont.__file__).parent.parent)
+    with SimulatedDevice(config=DeviceConfig(watchdog_ms=10_000), pty=PTY) as sim:
+        p = subprocess.Popen([sys.executable, "-c", _TERM_CHILD, root, sim.url], stderr=subprocess.PIPE, text=True)
+        try:
+            for _ in range(1500):
+                if sim.snapshot().device_state == DeviceState.RUNNING:
+                    break
+                time.sleep(0.01)
+            time.sleep(0.1)
+            p.send_signal(getattr(signal, signame))
+            p.wait(timeout=30)
+        finally:
+            p.kill()
+        assert p.returncode == -getattr(signal, signame), p.stderr.read()
+        with sim.lock:
+            fw = sim.firmware
+            assert fw.executed and fw.stop_acks and fw.stop_acks[-1][1]  # it ran, then STOP closed every valve
+            assert not fw.armed and fw.owner == 0  # STOP RELEASE: gone on purpose, not by the watchdog
+        assert sim.snapshot().all_closed and not sim.firmware.watchdog_trips
+
+
+def test_open_devices_hold_the_signal_handlers_and_give_them_back():
+    """While a device is open SIGTERM raises in the main thread; a program's own handler is never replaced."""
+    import signal
+
+    from torchcont.hardware import signals
+
+    before = signal.getsignal(signal.SIGTERM)
+    with SimulatedDevice(pty=PTY) as sim, SimulatedDevice(pty=PTY) as other:
+        if before is signal.SIG_DFL:
+            with Device(sim.url, timeout=TIMEOUT), Device(other.url, timeout=TIMEOUT) as second:
+                assert signal.getsignal(signal.SIGTERM) is signals._handler
+                second.close()  # one device still open: still held
+                assert signal.getsignal(signal.SIGTERM) is signals._handler
+            assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+        mine = signal.signal(signal.SIGTERM, lambda *a: None)
+        try:
+            ours = signal.getsignal(signal.SIGTERM)
+            with Device(sim.url, timeout=TIMEOUT):
+                assert signal.getsignal(signal.SIGTERM) is ours
+        finally:
+            signal.signal(signal.SIGTERM, mine)

@@ -77,6 +77,8 @@ class Host:
         if seq is None:
             self.seq += 1
             seq = self.seq
+        elif P.seq_newer(seq, self.seq):
+            self.seq = seq  # later requests are numbered on from here, as a host does
         return self.raw(P.to_frame(msg, seq, self.session))
 
     def raw(self, frame) -> P.Message | None:
@@ -550,3 +552,118 @@ def test_a_device_fault_closes_the_valves_and_refuses_to_run_until_a_reset():
     fw.reset(h.now)
     h.wait(0.1)
     assert h.send(P.Status()).device_state == DeviceState.IDLE
+
+
+# -- the sequence window, the lease boundary, injected link faults -------------------------------------
+def test_an_older_seq_of_the_holder_is_refused_without_acting():
+    """A delayed duplicate of EXECUTE (reordered by the link) arriving after STOP: NAK SEQUENCE, valves stay shut."""
+    fw, h = firmware()
+    h.send(P.Hello())
+    upload(h, 9, WS)
+    assert isinstance(h.send(P.Execute(9, 0), seq=500), P.Ack)
+    execute = P.to_frame(P.Execute(9, 0), 500, h.session)  # the same frame, as the link delivers it again
+    h.wait(0.05)
+    assert isinstance(h.send(P.Stop()), P.Ack) and not fw.open  # seq 501
+    assert nak(h.raw(execute)) == (NakReason.SEQUENCE, 501)  # seq 500 is older than the last one acted on
+    assert nak(h.send(P.Status(), seq=400)) == (NakReason.SEQUENCE, 501)  # any type, reads included
+    assert fw.requests["EXECUTE"] == 1 and len(fw.executed) == 1 and not fw.open
+    assert fw.stale == {"EXECUTE": 1, "STATUS": 1}
+    assert fw.cache[0] == 501  # refusing did not move the window
+    st_ = h.send(P.Status())  # newer: acted on
+    assert st_.device_state == DeviceState.STOPPED and st_.all_closed
+
+
+@pytest.mark.parametrize(
+    "last, seq, newer",
+    [
+        (65535, 1, True),
+        (65534, 65535, True),
+        (65535, 65534, False),
+        (1, 65535, False),
+        (10, 10 + 0x7FFF, True),
+        (10, 10 + 0x8000, False),
+        (7, 7, False),
+    ],
+)
+def test_the_window_is_serial_number_arithmetic_across_the_wrap(last, seq, newer):
+    """The host wraps 65535 → 1 (seq 0 is the heartbeat's): 1 is newer than 65535; half the circle ahead is not."""
+    assert P.seq_newer(seq, last) is newer
+    fw, h = firmware()
+    h.send(P.Hello(), seq=last)
+    reply = h.send(P.Status(), seq=seq)
+    if seq == last:
+        assert isinstance(reply, P.Nak) and reply.reason == NakReason.SEQUENCE  # same seq, other content
+    elif newer:
+        assert isinstance(reply, P.StatusReply) and fw.cache[0] == seq
+    else:
+        assert nak(reply) == (NakReason.SEQUENCE, last) and fw.cache[0] == last
+
+
+def test_a_new_holder_and_a_reset_start_a_new_window():
+    fw, a = firmware(watchdog_ms=200)
+    a.send(P.Hello(), seq=30000)
+    a.send(P.Stop(P.STOP_RELEASE))  # released: the device is free
+    b = a.other(0xB0B)
+    b.seq = 5  # far "older" than a's numbering, but b is a new session
+    assert isinstance(b.send(P.Hello()), P.HelloReply) and isinstance(b.send(P.Status()), P.StatusReply)
+    fw.reset(b.now)
+    b.wait(0.1)
+    assert isinstance(b.send(P.Status(), seq=3), P.StatusReply)  # the reset lost the window with the cache
+
+
+def test_the_lease_lapses_exactly_when_the_watchdog_trips():
+    """At last_rx + watchdog_ms the lease still runs (no trip yet); an instant later the watchdog has tripped."""
+    fw, a = firmware(watchdog_ms=1000)
+    a.send(P.Hello())
+    upload(a, 7, steps([(0, Valve.INFLATE, 5000)]))
+    assert isinstance(a.send(P.Execute(7, 0)), P.Ack)
+    b = a.other(0xB0B)
+    b.now = a.now + 1.0  # exactly watchdog_ms after a's last frame
+    fw.tick(b.now)
+    assert nak(b.send(P.Hello()))[0] == NakReason.NOT_OWNER and fw.owner == a.session
+    assert fw.status(now=b.now).flags & P.FLAG_OWNED and fw.open and not fw.watchdog_trips
+    b.now += 0.001
+    assert isinstance(b.send(P.Hello()), P.HelloReply)  # the trip came first: valves closed, then the claim
+    assert fw.owner == b.session and len(fw.watchdog_trips) == 1 and not fw.open
+    # and a late frame of the old holder cannot revive a watchdog that is due
+    fw2, c = firmware(watchdog_ms=1000)
+    c.send(P.Hello())
+    upload(c, 7, steps([(0, Valve.INFLATE, 5000)]))
+    c.send(P.Execute(7, 0))
+    c.now += 1.001
+    assert nak(c.send(P.UploadBegin(8, 1))) == (NakReason.WATCHDOG, 0) and len(fw2.watchdog_trips) == 1
+
+
+def test_faults_parse_windows_duplicates_and_resets_on_a_request():
+    f = Faults.parse("window=crc_rx:0.5:1.0,window=stall:2:3,dup=0.2,dup_s=0.4,reboot_on=config,seed=3")
+    assert f.windows == (("crc_rx", 0.5, 1.0), ("stall", 2.0, 3.0)) and f.reboot_on == ("CONFIG",)
+    assert (f.dup_rx, f.dup_s, f.seed) == (0.2, 0.4, 3)
+    assert f.in_window("crc_rx", 0.5) and not f.in_window("crc_rx", 1.0) and f.window_end("stall", 2.5) == 3.0
+    for spec, message in [
+        ("window=melt:0:1", "fault window must be"),
+        ("window=crc_rx:2:1", "fault window must be"),
+        ("window=crc_rx:1", "bad fault spec"),
+        ("reboot_on=ACK", "reboot_on takes request type names"),
+        ("dup=1.5", "must be in"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            Faults.parse(spec)
+
+
+def test_a_stall_holds_replies_until_it_ends_then_delivers_them():
+    with SimulatedDevice(faults=Faults(windows=(("stall", 0.0, 0.4),))) as sim:
+        with Device(sim.url, timeout=0.1, retries=12, heartbeat=False) as dev:
+            assert time.monotonic() - sim.t_start >= 0.4  # HELLO's reply waited for the end of the stall
+            assert dev.info is not None and dev.acks[0].attempts > 1 and "stall" in sim.fault_log
+
+
+def test_duplicated_frames_are_deterministic_under_a_seed():
+    logs = []
+    for _ in range(2):
+        with SimulatedDevice(faults=Faults(seed=11, dup_rx=0.5, dup_s=0.05)) as sim:
+            with Device(sim.url, timeout=0.1, heartbeat=False) as dev:
+                for _ in range(10):
+                    dev.status()
+            time.sleep(0.1)
+            logs.append(list(sim.fault_log))
+    assert logs[0] == logs[1] and 0 < logs[0].count("dup_rx") < 12

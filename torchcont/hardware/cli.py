@@ -98,32 +98,42 @@ def _error(message: str, code: int) -> int:
     return code
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM or SIGHUP, raised in the main thread so that ``hw run`` stops the device as for Ctrl-C."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signame = signal.Signals(signum).name
-
-
 @contextlib.contextmanager
-def _terminate_as_interrupt():
-    """While inside, SIGTERM and SIGHUP raise :class:`_Terminated` (a KeyboardInterrupt) in the main thread."""
-    names = ("SIGTERM", "SIGHUP")
-    sigs = [getattr(signal, n) for n in names if hasattr(signal, n)]
+def _interrupts_say_stop():
+    """While inside, Ctrl-C, SIGTERM and SIGHUP raise in the main thread and say at once that STOP goes out.
+
+    SIGTERM and SIGHUP raise :class:`~torchcont.hardware.signals.Terminated` (a KeyboardInterrupt), so
+    ``hw run`` stops the device as for Ctrl-C; the line on stderr comes before the STOP's tries.
+    """
+    from .signals import SIGNALS, Terminated
+
     if threading.current_thread() is not threading.main_thread():
         yield  # signal handlers can only be set from the main thread
         return
 
     def handler(signum, frame):
-        raise _Terminated(signum)
+        what = "interrupted" if signum == signal.SIGINT else f"terminated ({signal.Signals(signum).name})"
+        print(f"torchcont: {what}; sending STOP… (interrupt again to stop waiting for its answer)", file=sys.stderr)
+        raise KeyboardInterrupt if signum == signal.SIGINT else Terminated(signum)
 
-    previous = {sig: signal.signal(sig, handler) for sig in sigs}
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, *SIGNALS)}
     try:
         yield
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+def _stop_outcome(dev) -> str:
+    """What the STOP after an interrupt achieved, for the last line of ``hw run``."""
+    acked = None if dev is None else dev.stop_acked
+    if acked:
+        return "STOP acknowledged: valves closed"
+    if acked is None:
+        return "no STOP went out (the port was not open)"
+    wd = dev.info.watchdog_ms if dev.info is not None else None
+    within = f"within {wd} ms" if wd is not None else "within its watchdog period"
+    return f"STOP not acknowledged; the device's watchdog closes the valves {within} of the last frame it heard"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -203,8 +213,9 @@ def _power_on_lengths(args) -> tuple[tuple[float, ...], str]:
 def _run(args) -> int:
     from ..actuation.schedule import Schedule
     from ..actuation.timing import TimingModel
-    from . import protocol as P
     from .driver import Device, DeviceError, DeviceFault, NotOwner, dry_run
+    from .session import check_host_watchdog_ms
+    from .signals import Terminated
 
     try:
         schedule = Schedule.load(args.schedule)
@@ -223,27 +234,26 @@ def _run(args) -> int:
         return _error("--timeout must be a finite number > 0 s and --retries ≥ 1", 2)
     if args.watchdog_ms is not None:
         try:
-            P.check_watchdog_ms(args.watchdog_ms, "--watchdog-ms")
+            check_host_watchdog_ms(args.watchdog_ms, "--watchdog-ms")
         except ValueError as exc:
             return _error(exc, 2)
     from tqdm.auto import tqdm
 
     def log(rec) -> None:
-        if not args.quiet and rec.request != "STATUS":
+        if not args.quiet and (rec.request != "STATUS" or rec.reply in ("NO ANSWER", "INTERRUPTED")):
             tqdm.write(str(rec), file=sys.stderr)
 
+    dev = None
     try:
-        with (
-            _terminate_as_interrupt(),
-            Device(
-                args.port,
-                timeout=args.timeout,
-                retries=args.retries,
-                watchdog_ms=args.watchdog_ms,
-                watchdog_action=args.watchdog_action,
-                log=log,
-            ) as dev,
-        ):
+        dev = Device(
+            args.port,
+            timeout=args.timeout,
+            retries=args.retries,
+            watchdog_ms=args.watchdog_ms,
+            watchdog_action=args.watchdog_action,
+            log=log,
+        )
+        with _interrupts_say_stop(), dev:
             info = dev.info
             print(
                 f"device: firmware {info.fw_major}.{info.fw_minor}.{info.fw_patch}, protocol {info.protocol_version}, "
@@ -271,7 +281,7 @@ def _run(args) -> int:
         return _error(exc, 1)
     except ImportError as exc:
         return _error(exc, 1)
-    except _Terminated as exc:
-        return _error(f"terminated ({exc.signame}); STOP sent", 1)
+    except Terminated as exc:
+        return _error(f"terminated ({exc.signame}); {_stop_outcome(dev)}", 1)
     except KeyboardInterrupt:
-        return _error("interrupted; STOP sent", 1)
+        return _error(f"interrupted; {_stop_outcome(dev)}", 1)

@@ -204,6 +204,19 @@ def watchdog_action(value) -> WatchdogAction:
     raise ValueError(f"watchdog_action must be {names} (or a WatchdogAction), got {value!r}")
 
 
+def seq_newer(seq: int, than: int) -> bool:
+    """Whether request ``seq`` is newer than ``than`` by 16-bit serial-number arithmetic (RFC 1982).
+
+    Newer means 1 … 32767 ahead modulo 65536, so the host's wrap 65535 → 1 (it skips the heartbeat's
+    seq 0) is two ahead; 32768 … 65535 ahead (and equal) is not newer.
+
+    Example:
+        >>> seq_newer(1, 65535), seq_newer(65535, 1), seq_newer(7, 7)
+        (True, False, False)
+    """
+    return 0 < (seq - than) & U16_MAX < 0x8000
+
+
 def check_watchdog_ms(value, name: str = "watchdog_ms") -> int:
     """``value`` if it is a valid CONFIG watchdog timeout (50 … 60000 ms), else ``ValueError``."""
     return check_int(name, value, WATCHDOG_MIN_MS, WATCHDOG_MAX_MS, "ms")

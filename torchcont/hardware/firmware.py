@@ -159,6 +159,7 @@ class Firmware:
         self.journal = [0, 0, 0.0]  # retained across resets: run_id, next_step, step_elapsed_ms
         self.owner = 0  # the session holding the device; retained across resets like the journal
         self.reboots_pending = list(faults.reboot_at) if faults else []
+        self.reboots_on = list(faults.reboot_on) if faults else []  # request types that reset the device
         self.faults_pending = list(faults.fault_at) if faults else []
         # records for tests
         self.executed: list[StepRecord] = []
@@ -166,6 +167,7 @@ class Firmware:
         self.watchdog_trips: list[WatchdogTrip] = []
         self.stop_acks: list[tuple[tuple[float, ...], bool]] = []  # (lengths, all valves closed) at each STOP ACK
         self.requests: collections.Counter = collections.Counter()  # processed (not cached) requests by type
+        self.stale: collections.Counter = collections.Counter()  # the holder's requests refused as older (§6)
         self.refused: collections.Counter = collections.Counter()  # NOT_OWNER refusals by request type
         self.heartbeats = 0  # HEARTBEATs from the owner
         # (physics ms, lengths) whenever the lengths moved: what a tracker with a latency sees
@@ -365,11 +367,23 @@ class Firmware:
             self._start(program, "vent", 0, 0.0)
 
     # -- protocol -------------------------------------------------------------------------------
+    def leased(self, now: float) -> bool:
+        """Whether the owner's lease runs at ``now``: up to and including ``watchdog_ms`` past its last frame.
+
+        The same comparison as the watchdog's (it trips only when ``now`` is past that instant), so the
+        lease lapses exactly when the watchdog trips, never an instant before.
+        """
+        return self.owner != 0 and now <= self.last_rx + self.watchdog_ms / 1000.0
+
     def lease_left_ms(self, now: float) -> float:
         """How long the owner's lease still runs, ms (0: no owner or lapsed): ``watchdog_ms`` past its last frame."""
-        if self.owner == 0:
+        if not self.leased(now):
             return 0.0
         return max(0.0, self.last_rx + self.watchdog_ms / 1000.0 - now) * 1000.0
+
+    def _not_owner_detail(self, now: float) -> int:
+        """NAK NOT_OWNER's detail: the ms left of the lease, at least 1 while it runs (0 would read as lapsed)."""
+        return min(max(1, math.ceil(round(self.lease_left_ms(now), 6))), P.U16_MAX)
 
     def handle(self, item: P.Frame | P.ProtocolError, now: float) -> bytes | None:
         """Answer one received frame (or framing error) at wall time ``now``; the reply's wire bytes."""
@@ -385,10 +399,9 @@ class Firmware:
         frame = item
         session = frame.session
         is_owner = session != 0 and session == self.owner
+        self._check_watchdog(now)  # a trip that is due comes first, before any frame (the owner's too) counts
         if is_owner:
             self.last_rx = now  # any good frame from the owner feeds the watchdog and renews the lease
-        else:
-            self._check_watchdog(now)  # a trip that is due comes before another session's claim
         try:
             msg = P.parse(frame)
         except P.ProtocolError as exc:
@@ -402,17 +415,25 @@ class Firmware:
             return None
         # a frame from another session is refused unless it only reads (STATUS), claims a free device
         # (HELLO), or stops one nobody holds; it feeds nothing and never touches the owner's cache
-        leased = self.lease_left_ms(now) > 0
+        leased = self.leased(now)
         allowed = isinstance(msg, (P.Hello, P.Status, P.Tracker)) or (isinstance(msg, P.Stop) and not leased)
         if not is_owner and not allowed:
             self.refused[t.name] += 1
-            detail = min(math.ceil(round(self.lease_left_ms(now), 6)), P.U16_MAX)
-            return P.encode(self._nak(t, NakReason.NOT_OWNER, detail), frame.seq, session)
+            return P.encode(self._nak(t, NakReason.NOT_OWNER, self._not_owner_detail(now)), frame.seq, session)
         raw = frame.pack()
         if is_owner and self.cache is not None and frame.seq == self.cache[0] and t != MsgType.HELLO:
             if raw == self.cache[1]:
                 return self.cache[2]  # a retransmission: same answer, nothing done twice
             return self._nak_wire(t, NakReason.SEQUENCE, self.cache[0], frame.seq, session)
+        stale = self.cache is not None and frame.seq != self.cache[0] and not P.seq_newer(frame.seq, self.cache[0])
+        if is_owner and stale:
+            # older than the last request acted on: a delayed duplicate the link reordered; never act on it
+            self.stale[t.name] += 1
+            return self._nak_wire(t, NakReason.SEQUENCE, self.cache[0], frame.seq, session)
+        if self.reboots_on and t.name in self.reboots_on:  # injected: the device resets as this request arrives
+            self.reboots_on.remove(t.name)
+            self._reset_now(now)
+            return None
         boot = self.boot_counter
         reply = self._dispatch(msg, now, session)
         if self.boot_counter != boot:  # the device reset while acting on the request: no answer
@@ -446,10 +467,9 @@ class Firmware:
             if session == 0:
                 return self._nak(t, NakReason.OUT_OF_RANGE)  # session 0 cannot hold the device
             if session != self.owner:
-                if self.lease_left_ms(now) > 0:
+                if self.leased(now):
                     self.refused[t.name] += 1
-                    detail = min(math.ceil(round(self.lease_left_ms(now), 6)), P.U16_MAX)
-                    return self._nak(t, NakReason.NOT_OWNER, detail)
+                    return self._nak(t, NakReason.NOT_OWNER, self._not_owner_detail(now))
                 self.owner, self.cache = session, None  # a free device (or a lapsed lease): claimed
             self.last_rx = now
             self.armed, self.rebooted = True, False
@@ -571,7 +591,7 @@ class Firmware:
 
     def status(self, session: int = 0, now: float | None = None) -> P.StatusReply:
         """The STATUS_REPLY for ``session`` (its FLAG_OWNER bit) at wall time ``now`` (default: the last event)."""
-        owned = self.owner != 0 and (now is None or self.lease_left_ms(now) > 0)
+        owned = self.owner != 0 and (now is None or self.leased(now))
         flags = (
             (P.FLAG_WATCHDOG_ARMED if self.armed else 0)
             | (P.FLAG_LENGTHS_SENSED if self.config.sense_lengths else 0)

@@ -16,6 +16,7 @@ from .errors import DeviceError, PortError, _one_line
 
 HEARTBEATS_PER_WATCHDOG = 20  # a false trip needs this many heartbeats lost in a row (0.3²⁰ ≈ 3e-11 at 30 % loss)
 MIN_HEARTBEAT_MS = 10  # floor of the heartbeat period, whatever the device reports (heartbeat_ms = 0 included)
+MIN_WATCHDOG_MS = HEARTBEATS_PER_WATCHDOG * MIN_HEARTBEAT_MS  # the shortest watchdog a host asks for (200 ms)
 HELLO_HEARTBEAT_MS = 50  # the period until HELLO_REPLY tells the watchdog (a twentieth of the usual 1000 ms)
 
 

@@ -71,6 +71,7 @@ from .codes import (
     check_int,
     check_watchdog_ms,
     is_fault,
+    seq_newer,
     state_name,
     watchdog_action,
 )
@@ -155,6 +156,7 @@ __all__ = [
     "field_max",
     "watchdog_action",
     "check_watchdog_ms",
+    "seq_newer",
     "check_step",
     "crc32",
     "cobs_encode",

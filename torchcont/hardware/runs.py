@@ -132,6 +132,7 @@ class ScheduleRunner:
 
     def execute(self, run_id: int, from_step: int = 0) -> None:
         """EXECUTE the committed schedule from ``from_step`` (the device refuses steps it already ran)."""
+        self.stop_acked = None  # valves may open from here on: a STOP before this no longer counts
         self._request(P.Execute(run_id, from_step))
 
     def run(
@@ -296,7 +297,7 @@ class ScheduleRunner:
         self.hello()
         wd, act, vent = self._config
         if any(v is not None for v in (wd, act, vent)):
-            self.configure(wd, act, vent)
+            self._configure(wd, act, vent)
         st = self.status()
         if st.progress_run_id == run_id:
             if st.next_step < done:

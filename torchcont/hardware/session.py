@@ -21,6 +21,7 @@ from collections.abc import Callable
 from typing import TypeVar
 
 from . import protocol as P
+from . import signals
 from .errors import (
     DeviceError,
     DeviceFault,
@@ -32,11 +33,14 @@ from .errors import (
     WatchdogTripped,
     _one_line,
 )
-from .heartbeat import HeartbeatMixin
+from .heartbeat import MIN_WATCHDOG_MS, HeartbeatMixin
 from .protocol import NakReason, WatchdogAction
 
 _RETRANSMIT = object()
 _EXIT_STOP_TRIES = 3  # STOP tries at interpreter exit on a live link, at ``timeout`` each
+# immediate retransmissions on NAK BAD_CRC within one try; they keep that try's deadline, so a burst of
+# corruption costs time, not tries, and the retry budget stays ≈ 11.6 s whatever the link does
+CRC_RETRANSMITS_PER_TRY = 3
 _OPEN_DEVICES: weakref.WeakSet[Session] = weakref.WeakSet()  # opened and not yet closed
 _S = TypeVar("_S", bound="Session")
 
@@ -136,16 +140,27 @@ class Session(HeartbeatMixin):
         self.info: P.HelloReply | None = None
         self.acks: list[AckRecord] = []
         self.retries_total = 0
+        # whether a STOP was acknowledged since the last EXECUTE (None: none sent since; False: sent, never ACKed)
+        self.stop_acked: bool | None = None
+        self._signals_held = False
 
     def open(self: _S) -> _S:
         """Open the port, say HELLO (and CONFIG), start the heartbeat; returns self.
 
         HELLO arms the device's watchdog, so if anything after it fails (CONFIG refused, a value out
-        of the device's range, an interrupt) the device is sent STOP (release) before the port closes.
+        of the device's range, an interrupt) the device is sent STOP (release) before the port closes;
+        a HELLO that was written but not answered (no answer, an interrupt) may have claimed the
+        device, so that path sends STOP (release) with one try. A device reset while CONFIG is sent
+        is re-synced once (HELLO again, CONFIG again).
+
+        In the main thread, while the device is open, SIGTERM and SIGHUP whose handler is the default
+        raise :class:`~torchcont.hardware.signals.Terminated` (a KeyboardInterrupt): the ``with`` block
+        sends its STOP, and the process dies by the signal once the last device is closed.
         """
         with self._lock:
             self._closing, self._link_dead = False, False
             self._open_port()
+            self._signals_held = signals.hold()
             # the heartbeat runs from before HELLO: the first HELLO to arrive arms the watchdog even if
             # its reply is lost, and the heartbeats (ignored by a device this session does not hold)
             # keep it fed while HELLO is retried
@@ -153,24 +168,42 @@ class Session(HeartbeatMixin):
                 self._start_heartbeat()
             try:
                 self.hello()
-            except BaseException:  # refused (another session holds the device) or no answer: nothing to stop
-                self._stop_heartbeat()
-                self._close_port()
+            except NakError:  # refused (another session holds the device): nothing claimed, nothing to stop
+                self._leave()
+                raise
+            except BaseException:  # no answer, an interrupt, a reply we cannot use: HELLO may have claimed it
+                try:
+                    self.stop(release=True, tries=1)
+                except DeviceError:
+                    pass  # best effort: the error that made open() fail is the one to report
+                finally:
+                    self._leave()
                 raise
             try:
                 if any(v is not None for v in self._config):
-                    self.configure(*self._config)
+                    try:
+                        self._configure(*self._config)
+                    except DeviceReset:  # the device reset as CONFIG went out: re-sync once
+                        self.hello()
+                        self._configure(*self._config)
             except BaseException:
                 try:
                     self.stop(release=True)
                 except DeviceError:
                     pass  # best effort: the error that made open() fail is the one to report
                 finally:
-                    self._stop_heartbeat()
-                    self._close_port()
+                    self._leave()
                 raise
             _OPEN_DEVICES.add(self)
         return self
+
+    def _leave(self) -> None:
+        """Stop the heartbeat, close the port, give back the signal handlers (open() failed or close())."""
+        self._stop_heartbeat()
+        self._close_port()
+        if self._signals_held:
+            self._signals_held = False
+            signals.release()
 
     def _open_port(self) -> None:
         serial = _serial()
@@ -236,9 +269,9 @@ class Session(HeartbeatMixin):
         finally:
             self._stop_heartbeat()
             self._closing = True
-            with self._lock:
-                self._close_port()
             _OPEN_DEVICES.discard(self)
+            with self._lock:
+                self._leave()
 
     def _close_at_exit(self) -> None:
         """Interpreter exit with the device still open: STOP (release) within about a second, close."""
@@ -255,9 +288,14 @@ class Session(HeartbeatMixin):
                     pass
         finally:
             self._hb_stop.set()
-            self._close_port()
-            self._lock.release()
             _OPEN_DEVICES.discard(self)
+            try:
+                self._close_port()
+                if self._signals_held:
+                    self._signals_held = False
+                    signals.release()
+            finally:
+                self._lock.release()
 
     def __enter__(self: _S) -> _S:
         return self.open()
@@ -287,9 +325,9 @@ class Session(HeartbeatMixin):
                     raise PortError(f"cannot write to {self.url}: {_one_line(exc)}") from None
                 self._reconnect(exc)
 
-    def _wait(self, seq: int, timeout: float):
+    def _wait(self, seq: int, deadline: float):
+        """The reply to ``seq`` that arrives before ``deadline`` (monotonic s), ``_RETRANSMIT`` or None."""
         serial = _serial()
-        deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
                 data = self._port.read(max(1, self._port.in_waiting))
@@ -336,29 +374,49 @@ class Session(HeartbeatMixin):
                 raise DeviceError(f"port {self.url} is not open")
             seq = self._next_seq()
             wire = P.encode(msg, seq, self.session)
-            timeout, waited = self.timeout, 0.0
-            for attempt in range(1, retries + 1):
-                self._write(wire)
-                t = time.monotonic()
-                reply = self._wait(seq, timeout)
-                waited += time.monotonic() - t
-                if reply is None or reply is _RETRANSMIT:
-                    if reply is None and grow:
-                        timeout = min(timeout * self.backoff, self.max_timeout)
-                    continue
-                self._link_dead = False
-                self.retries_total += attempt - 1
-                self._record(seq, msg, reply, attempt)
-                boot = getattr(reply, "boot_counter", None)
-                if check_boot and not isinstance(msg, P.Hello) and self._boot is not None and boot != self._boot:
-                    raise DeviceReset(self.url, self._boot, boot)
-                return reply
-            self.retries_total += retries - 1
+            timeout, t_first, sent, bad_crc = self.timeout, time.monotonic(), 0, 0
+            try:
+                for _ in range(retries):
+                    self._write(wire)
+                    sent += 1
+                    deadline, resent = time.monotonic() + timeout, 0
+                    reply = self._wait(seq, deadline)
+                    while reply is _RETRANSMIT:  # NAK BAD_CRC: resend at once, within this try's deadline
+                        bad_crc += 1
+                        if resent < CRC_RETRANSMITS_PER_TRY:
+                            resent += 1
+                            self._write(wire)
+                            sent += 1
+                        reply = self._wait(seq, deadline)
+                    if reply is None:
+                        if grow:
+                            timeout = min(timeout * self.backoff, self.max_timeout)
+                        continue
+                    self._link_dead = False
+                    self.retries_total += sent - 1
+                    self._record(seq, msg, reply, sent)
+                    boot = getattr(reply, "boot_counter", None)
+                    if check_boot and not isinstance(msg, P.Hello) and self._boot is not None and boot != self._boot:
+                        raise DeviceReset(self.url, self._boot, boot)
+                    return reply
+            except KeyboardInterrupt:
+                self._log_unanswered(seq, msg, "INTERRUPTED", sent, f"after {time.monotonic() - t_first:.1f} s")
+                raise
+            waited = time.monotonic() - t_first
+            self.retries_total += sent - 1
             self._link_dead = True
+            why = "is the device on and is this its port?"
+            if bad_crc:
+                why = f"the device heard only corrupted frames ({bad_crc} NAK BAD_CRC): the link corrupts data"
+            self._log_unanswered(seq, msg, "NO ANSWER", sent, f"after {waited:.1f} s")
             raise NoAnswer(
-                f"no answer from {self.url} to {msg.TYPE.name} after {retries} tries ({waited:.1f} s); "
-                "is the device on and is this its port?"
+                f"no answer from {self.url} to {msg.TYPE.name} after {retries} tries ({waited:.1f} s); {why}"
             )
+
+    def _log_unanswered(self, seq: int, msg: P.Message, what: str, attempts: int, detail: str) -> None:
+        """Tell ``log`` about a request that got no reply (it is not in :attr:`acks`, which holds answered ones)."""
+        if self.log is not None:
+            self.log(AckRecord(time.monotonic() - self._t0, seq, msg.TYPE.name, what, max(attempts, 1), detail))
 
     def _record(self, seq: int, msg: P.Message, reply: P.Message, attempts: int) -> None:
         detail = ""
@@ -415,14 +473,17 @@ class Session(HeartbeatMixin):
         ``None`` keeps the device's value (vent time: 3000 ms, within the device's pulse range).
 
         Raises:
-            ValueError: a value out of range (watchdog 50 … 60000 ms, vent time within the device's
+            ValueError: a value out of range (watchdog 200 … 60000 ms, vent time within the device's
                 [min_pulse_ms, max_pulse_ms]); checked before anything is sent.
             NakError: the device refused (e.g. BUSY while a schedule runs).
         """
+        self._configure(*_config_values(watchdog_ms, watchdog_action, vent_ms))
+
+    def _configure(self, watchdog_ms, watchdog_action, vent_ms) -> None:
+        """CONFIG with values already checked (the constructor's, or the last CONFIG's on a re-sync)."""
         info = self.info
         if info is None:
             raise DeviceError(f"device {self.url} is not open (use `with Device(url) as dev:`)")
-        watchdog_ms, watchdog_action, vent_ms = _config_values(watchdog_ms, watchdog_action, vent_ms)
         wd = info.watchdog_ms if watchdog_ms is None else watchdog_ms
         act = info.watchdog_action if watchdog_action is None else int(watchdog_action)
         vent = min(max(3000, info.min_pulse_ms), info.max_pulse_ms) if vent_ms is None else vent_ms
@@ -435,15 +496,24 @@ class Session(HeartbeatMixin):
         """STATUS: state, progress, valve bitmaps, lengths (if sensed)."""
         return self._request(P.Status(), P.StatusReply)
 
-    def stop(self, release: bool = False) -> None:
+    def stop(self, release: bool = False, tries: int | None = None) -> None:
         """Emergency stop: the device closes every valve before it answers (also right after a reset).
 
-        Once a request went unanswered after every retry (the link is dead), a STOP gets one try of
-        ``timeout`` s instead of the whole retry schedule, so giving up stays quick; any reply makes the
-        link live again.
+        Once a request went unanswered after every retry (the link is dead), or a STOP was interrupted
+        (the user stopped waiting), a STOP gets one try of ``timeout`` s instead of the whole retry
+        schedule (``tries``, default :attr:`retries`), so giving up stays quick; any reply makes the link
+        live again. :attr:`stop_acked` says whether a STOP was acknowledged since the last EXECUTE.
         """
-        tries = 1 if self._link_dead else None
-        self._request(P.Stop(P.STOP_RELEASE if release else 0), check_boot=False, retries=tries)
+        tries = 1 if self._link_dead else tries
+        try:
+            self._request(P.Stop(P.STOP_RELEASE if release else 0), check_boot=False, retries=tries, grow=tries != 1)
+        except BaseException as exc:
+            if self.stop_acked is not True:
+                self.stop_acked = False
+            if isinstance(exc, KeyboardInterrupt):
+                self._link_dead = True
+            raise
+        self.stop_acked = True
 
 
 def _reason(code: int) -> str:
@@ -457,10 +527,19 @@ def _finite_positive(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
 
 
+def check_host_watchdog_ms(value, name: str = "watchdog_ms") -> int:
+    """``value`` if this host may ask for it as the watchdog (200 … 60000 ms), else ``ValueError``.
+
+    The protocol allows 50 ms, but the heartbeat never runs faster than every 10 ms, and a false trip
+    must need 20 heartbeats lost in a row (docs/protocol.md §7): 20 × 10 ms = 200 ms.
+    """
+    return P.check_int(name, value, MIN_WATCHDOG_MS, P.WATCHDOG_MAX_MS, "ms (20 heartbeats of ≥ 10 ms per period)")
+
+
 def _config_values(watchdog_ms, watchdog_action, vent_ms) -> tuple[int | None, WatchdogAction | None, int | None]:
     """CONFIG values checked against the protocol (``None``: keep the device's); ``ValueError`` if not."""
     if watchdog_ms is not None:
-        watchdog_ms = P.check_watchdog_ms(watchdog_ms)
+        watchdog_ms = check_host_watchdog_ms(watchdog_ms)
     if watchdog_action is not None:
         watchdog_action = P.watchdog_action(watchdog_action)
     if vent_ms is not None:

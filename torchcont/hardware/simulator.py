@@ -97,6 +97,8 @@ class SimulatedDevice:
         self._rng = random.Random(self.faults.seed)
         self._clients: dict[object, _Client] = {}
         self._out: collections.deque[tuple[float, object, bytes]] = collections.deque()  # (due, handle, bytes)
+        self._dups: list[tuple[float, object, bytes]] = []  # host frames to deliver again: (due, handle, encoded)
+        self.t_start = time.monotonic()  # fault windows count from here (reset by start())
         self._stop = threading.Event()
         self._listener: socket.socket | None = None
         self._master: int | None = None
@@ -121,6 +123,7 @@ class SimulatedDevice:
     def start(self) -> SimulatedDevice:
         if not self._started:
             self._started = True
+            self.t_start = time.monotonic()
             self._thread.start()
         return self
 
@@ -197,6 +200,7 @@ class SimulatedDevice:
                     deadlines.append(wd + 1e-4)
                 if self._out:
                     deadlines.append(self._out[0][0])
+                deadlines += [due for due, _, _ in self._dups]
                 fds = [x for x in (self._listener, *self._clients) if x is not None]
             timeout = max(0.0, min(deadlines) - now)
             try:
@@ -211,6 +215,7 @@ class SimulatedDevice:
                     elif fd in self._clients:
                         self._read(self._clients[fd])
                 now = time.monotonic()
+                self._deliver_dups(now)
                 self.firmware.tick(now)
                 if len(self.firmware.boots) != self._seen_boots:
                     self._seen_boots = len(self.firmware.boots)
@@ -239,28 +244,50 @@ class SimulatedDevice:
                 self._disconnect(fd)
             return
         now = time.monotonic()
-        fw = self.firmware
-        if self.faults.mute or now < fw.deaf_until:
+        if self.faults.mute or now < self.firmware.deaf_until:
             return
         client.rx += data
         *frames, rest = bytes(client.rx).split(P.DELIMITER)
         client.rx = bytearray(rest)
         f, rng = self.faults, self._rng
+        t = now - self.t_start
         for enc in frames:
             if not enc:
                 continue
-            if f.drop_rx and rng.random() < f.drop_rx:
+            if (f.drop_rx and rng.random() < f.drop_rx) or f.in_window("drop_rx", t):
                 self.fault_log.append("drop_rx")
                 continue
-            if f.corrupt_rx and rng.random() < f.corrupt_rx:
+            if (f.corrupt_rx and rng.random() < f.corrupt_rx) or f.in_window("corrupt_rx", t):
                 enc = self._corrupt(enc)
                 self.fault_log.append("corrupt_rx")
-            for item in client.reader.feed(enc + P.DELIMITER):
-                reply = fw.handle(item, now)
-                if reply is not None:
-                    self._send(reply, now, fd)
-                if now < fw.deaf_until:  # the request made the device reset
-                    return
+            elif f.in_window("crc_rx", t):
+                enc = self._corrupt_crc(enc)
+                self.fault_log.append("crc_rx")
+            if f.dup_rx and rng.random() < f.dup_rx:
+                self._dups.append((now + f.dup_s, fd, enc))
+                self.fault_log.append("dup_rx")
+            if not self._handle(client, enc, now):
+                return
+
+    def _handle(self, client: _Client, enc: bytes, now: float) -> bool:
+        """Feed one encoded frame to the firmware and queue its reply; False if it made the device reset."""
+        fw = self.firmware
+        for item in client.reader.feed(enc + P.DELIMITER):
+            reply = fw.handle(item, now)
+            if reply is not None:
+                self._send(reply, now, client.handle)
+            if now < fw.deaf_until:  # the request made the device reset
+                return False
+        return True
+
+    def _deliver_dups(self, now: float) -> None:
+        """Deliver the duplicated host frames that are due (after the frames that overtook them)."""
+        due = [d for d in self._dups if d[0] <= now]
+        self._dups = [d for d in self._dups if d[0] > now]
+        for _, handle, enc in due:
+            client = self._clients.get(handle)
+            if client is not None and not self.faults.mute and now >= self.firmware.deaf_until:
+                self._handle(client, enc, now)
 
     def _corrupt(self, enc: bytes) -> bytes:
         b = bytearray(enc)
@@ -268,15 +295,29 @@ class SimulatedDevice:
         b[i] ^= self._rng.randrange(1, 256)
         return bytes(b)
 
+    def _corrupt_crc(self, enc: bytes) -> bytes:
+        """The frame with one bit of its CRC flipped: the header survives, so the device can NAK BAD_CRC."""
+        try:
+            raw = bytearray(P.cobs_decode(enc))
+        except P.ProtocolError:
+            return enc
+        raw[-1] ^= 0x01
+        return P.cobs_encode(bytes(raw))
+
     def _send(self, wire: bytes, now: float, handle) -> None:
         f, rng = self.faults, self._rng
-        if f.drop_tx and rng.random() < f.drop_tx:
+        t = now - self.t_start
+        if (f.drop_tx and rng.random() < f.drop_tx) or f.in_window("drop_tx", t):
             self.fault_log.append("drop_tx")
             return
-        if f.corrupt_tx and rng.random() < f.corrupt_tx:
+        if (f.corrupt_tx and rng.random() < f.corrupt_tx) or f.in_window("corrupt_tx", t):
             wire = self._corrupt(wire[:-1]) + P.DELIMITER
             self.fault_log.append("corrupt_tx")
         due = max(now, self._out[-1][0] if self._out else now)
+        stall_end = f.window_end("stall", t)
+        if stall_end is not None:
+            due = max(due, self.t_start + stall_end)
+            self.fault_log.append("stall")
         if f.delay_tx and rng.random() < f.delay_tx:
             due += f.delay_s
             self.fault_log.append("delay_tx")
