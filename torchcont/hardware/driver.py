@@ -10,7 +10,8 @@ follows are in ``docs/protocol.md``:
   one releases it (STOP RELEASE, sent on close) or falls silent for the watchdog time;
 * every request is answered exactly once; a request without an answer within ``timeout`` seconds is
   sent again *with the same sequence number* (the device answers a repeat from its cache and does not
-  act twice), ``retries`` times, the timeout growing by ``backoff`` each try up to ``max_timeout``;
+  act twice, and refuses an older seq: a reordered copy), ``retries`` times, the timeout growing by
+  ``backoff`` each try up to ``max_timeout``; a NAK BAD_CRC is resent at once within the try;
 * a heartbeat thread sends HEARTBEAT (unanswered) whenever nothing was written for
   :attr:`Device.heartbeat_s` (a twentieth of the watchdog), on its own path: it never waits behind a
   request or its retries, so the watchdog hears from a live host however many frames are lost;
@@ -24,7 +25,10 @@ follows are in ``docs/protocol.md``:
   :class:`~torchcont.actuation.TimingModel`), so schedules can follow each other on one session;
 * leaving the context manager (normally or by an exception) sends STOP: every valve closed. A device
   left open without ``with`` or :meth:`Device.close` gets a best-effort STOP (release) when the
-  interpreter exits (``sys.exit``, an uncaught exception), bounded to about a second;
+  interpreter exits (``sys.exit``, an uncaught exception), bounded to about a second. While a device
+  is open, SIGTERM and SIGHUP with their default handler raise
+  :class:`~torchcont.hardware.signals.Terminated` in the main thread, so a terminated script stops the
+  device the same way, then dies by the signal;
 * once a request went unanswered after every retry (the link is dead), later STOPs get one short
   try each, so shutting down takes ``timeout`` per STOP instead of the full retry schedule.
 
@@ -74,7 +78,7 @@ class Device(ScheduleRunner, Session):
         heartbeat: send HEARTBEAT from a background thread whenever nothing was written for
             :attr:`heartbeat_s` (requests and their retries in flight or not).
         watchdog_ms, watchdog_action, vent_ms: sent with CONFIG after HELLO when given: watchdog
-            timeout, ms (50 … 60000), ``"hold"``/``"vent"`` (or a :class:`WatchdogAction`), vent time
+            timeout, ms (200 … 60000: 20 heartbeats of ≥ 10 ms fit in it), ``"hold"``/``"vent"`` (or a :class:`WatchdogAction`), vent time
             per group, ms (the device's pulse range, checked after HELLO).
         poll_s: STATUS poll period during :meth:`run`, s (> 0).
         log: called with each :class:`AckRecord` as it happens (e.g. ``print``).
