@@ -78,10 +78,11 @@ class Device(ScheduleRunner, Session):
         heartbeat: send HEARTBEAT from a background thread whenever nothing was written for
             :attr:`heartbeat_s` (requests and their retries in flight or not).
         watchdog_ms, watchdog_action, vent_ms: sent with CONFIG after HELLO when given: watchdog
-            timeout, ms (200 … 60000: 20 heartbeats of ≥ 10 ms fit in it), ``"hold"``/``"vent"`` (or a :class:`WatchdogAction`), vent time
-            per group, ms (the device's pulse range, checked after HELLO).
+            timeout, ms (200 … 60000: 20 heartbeats of ≥ 10 ms fit in it), ``"hold"``/``"vent"`` (or a
+            :class:`WatchdogAction`), vent time per group, ms (the device's pulse range, checked after HELLO).
         poll_s: STATUS poll period during :meth:`run`, s (> 0).
-        log: called with each :class:`AckRecord` as it happens (e.g. ``print``).
+        log: called with each :class:`AckRecord` as it happens (e.g. ``print``), and with a record whose
+            reply is ``"NO ANSWER"`` or ``"INTERRUPTED"`` for a request that got none (not in ``acks``).
         baudrate: for real serial ports.
 
     Raises:
