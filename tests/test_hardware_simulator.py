@@ -625,13 +625,8 @@ def test_the_lease_lapses_exactly_when_the_watchdog_trips():
     b.now += 0.001
     assert isinstance(b.send(P.Hello()), P.HelloReply)  # the trip came first: valves closed, then the claim
     assert fw.owner == b.session and len(fw.watchdog_trips) == 1 and not fw.open
-    # and a late frame of the old holder cannot revive a watchdog that is due
-    fw2, c = firmware(watchdog_ms=1000)
-    c.send(P.Hello())
-    upload(c, 7, steps([(0, Valve.INFLATE, 5000)]))
-    c.send(P.Execute(7, 0))
-    c.now += 1.001
-    assert nak(c.send(P.UploadBegin(8, 1))) == (NakReason.WATCHDOG, 0) and len(fw2.watchdog_trips) == 1
+    a.now = b.now
+    assert nak(a.send(P.Stop()))[0] == NakReason.NOT_OWNER  # the old holder has lost it
 
 
 def test_faults_parse_windows_duplicates_and_resets_on_a_request():

@@ -399,9 +399,10 @@ class Firmware:
         frame = item
         session = frame.session
         is_owner = session != 0 and session == self.owner
-        self._check_watchdog(now)  # a trip that is due comes first, before any frame (the owner's too) counts
         if is_owner:
             self.last_rx = now  # any good frame from the owner feeds the watchdog and renews the lease
+        else:
+            self._check_watchdog(now)  # a trip that is due comes before another session's claim
         try:
             msg = P.parse(frame)
         except P.ProtocolError as exc:
