@@ -848,12 +848,12 @@ def test_a_device_that_hears_only_corrupted_frames_waits_out_every_try_and_says_
     with SimulatedDevice(faults=Faults(windows=(("crc_rx", 0.0, 1e9),)), pty=PTY) as sim:
         dev = Device(sim.url, timeout=TIMEOUT, retries=4, backoff=1.5, max_timeout=1.0)
         t = time.monotonic()
-        with pytest.raises(NoAnswer, match=r"to HELLO after 4 tries .*only corrupted frames") as info:
+        with pytest.raises(NoAnswer, match=r"to HELLO after 4 tries .*answered only NAK BAD_CRC") as info:
             dev.open()
         elapsed = time.monotonic() - t
         budget = TIMEOUT * (1 + 1.5 + 1.5**2 + 1.5**3)  # the four tries' timeouts
         assert elapsed >= budget + TIMEOUT  # …and the one-try STOP RELEASE on the way out waits its own timeout
-        naks = int(re.search(r"\((\d+) NAK BAD_CRC\)", str(info.value)).group(1))
+        naks = int(re.search(r"NAK BAD_CRC \((\d+)\)", str(info.value)).group(1))
         assert 4 <= naks <= 4 * (1 + 3)  # at most 3 immediate resends a try: no storm
 
 

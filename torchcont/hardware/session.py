@@ -407,7 +407,7 @@ class Session(HeartbeatMixin):
             self._link_dead = True
             why = "is the device on and is this its port?"
             if bad_crc:
-                why = f"the device heard only corrupted frames ({bad_crc} NAK BAD_CRC): the link corrupts data"
+                why = f"the device answered only NAK BAD_CRC ({bad_crc}): the link corrupts what this host sends"
             self._log_unanswered(seq, msg, "NO ANSWER", sent, f"after {waited:.1f} s")
             raise NoAnswer(
                 f"no answer from {self.url} to {msg.TYPE.name} after {retries} tries ({waited:.1f} s); {why}"

@@ -5,7 +5,8 @@
 ``close()``: while a device is open, a signal whose handler is the default (terminate) raises
 :class:`Terminated` in the main thread instead, the ``with`` block sends its STOP, and when the last
 device closes the default handler is put back and the signal raised again, so the process still dies
-by it (exit status −15 / −1). Handlers a program installed itself are never replaced.
+by it (exit status −15 / −1); a second signal before that has its default effect at once. Handlers
+a program installed itself are never replaced.
 """
 
 from __future__ import annotations
@@ -39,12 +40,12 @@ def _in_main_thread() -> bool:
 
 def _handler(signum, frame) -> None:
     global _pending
-    if _holders == 0:  # the last device closed from another thread: behave as the default handler
+    if _holders == 0 or _pending is not None:
+        # the last device closed from another thread, or a second signal (the first one's STOP is taking
+        # too long, or the program caught Terminated and went on): the default action, now
         _restore()
         os.kill(os.getpid(), signum)
         return
-    if _pending is not None:
-        return  # a second signal while the first one's STOP goes out: let the STOP finish
     _pending = signum
     raise Terminated(signum)
 
