@@ -374,11 +374,10 @@ class Session(HeartbeatMixin):
                 raise DeviceError(f"port {self.url} is not open")
             seq = self._next_seq()
             wire = P.encode(msg, seq, self.session)
-            timeout, t_first, sent, bad_crc = self.timeout, time.monotonic(), 0, 0
+            timeout, t_first, tries, bad_crc = self.timeout, time.monotonic(), 0, 0
             try:
-                for _ in range(retries):
+                for tries in range(1, retries + 1):
                     self._write(wire)
-                    sent += 1
                     deadline, resent = time.monotonic() + timeout, 0
                     reply = self._wait(seq, deadline)
                     while reply is _RETRANSMIT:  # NAK BAD_CRC: resend at once, within this try's deadline
@@ -386,29 +385,28 @@ class Session(HeartbeatMixin):
                         if resent < CRC_RETRANSMITS_PER_TRY:
                             resent += 1
                             self._write(wire)
-                            sent += 1
                         reply = self._wait(seq, deadline)
                     if reply is None:
                         if grow:
                             timeout = min(timeout * self.backoff, self.max_timeout)
                         continue
                     self._link_dead = False
-                    self.retries_total += sent - 1
-                    self._record(seq, msg, reply, sent)
+                    self.retries_total += tries - 1
+                    self._record(seq, msg, reply, tries)
                     boot = getattr(reply, "boot_counter", None)
                     if check_boot and not isinstance(msg, P.Hello) and self._boot is not None and boot != self._boot:
                         raise DeviceReset(self.url, self._boot, boot)
                     return reply
             except KeyboardInterrupt:
-                self._log_unanswered(seq, msg, "INTERRUPTED", sent, f"after {time.monotonic() - t_first:.1f} s")
+                self._log_unanswered(seq, msg, "INTERRUPTED", tries, f"after {time.monotonic() - t_first:.1f} s")
                 raise
             waited = time.monotonic() - t_first
-            self.retries_total += sent - 1
+            self.retries_total += retries - 1
             self._link_dead = True
             why = "is the device on and is this its port?"
             if bad_crc:
                 why = f"the device answered only NAK BAD_CRC ({bad_crc}): the link corrupts what this host sends"
-            self._log_unanswered(seq, msg, "NO ANSWER", sent, f"after {waited:.1f} s")
+            self._log_unanswered(seq, msg, "NO ANSWER", retries, f"after {waited:.1f} s")
             raise NoAnswer(
                 f"no answer from {self.url} to {msg.TYPE.name} after {retries} tries ({waited:.1f} s); {why}"
             )
