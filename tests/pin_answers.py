@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import sys
 from collections.abc import Callable
@@ -89,6 +90,15 @@ def cases() -> dict[str, Callable[[], tuple[dict, tc.Solution]]]:
     pool = _outside(_workspace(300, 3), THREE)
     three = torch.cat((pool[:12], pool[[56, 84, 151, 194, 240]]))
     forces = _t([[0.0, 0.0, 0.0], [0.02, 0.0, 0.0], [0.0, -0.03, 0.01], [0.05, 0.05, 0.0], [0.0, 0.0, 0.04]])
+    compressed = _t([[0.0, 0.0, 0.2], [0.0, 0.0, 1.0]])  # upward tip loads: the straight start is a saddle
+    # the fallbacks of free solves: a light robot straight above its base (the patient restart), a soft heavy
+    # robot from the straight start with slack (the ray continuation)
+    weightless = tc.Robot(weight_per_length=0.0)
+    above = _t([[0.0, 0.0, 900.0], [900.0 * math.sin(1e-3), 0.0, 900.0 * math.cos(1e-3)]])
+    soft = tc.Robot(young_modulus=620.0, shear_modulus=620.0 / 2.58)
+    slack = _workspace(1000, 22, 0.02, 0.6)[[3, 8, 11]]
+    # warm contact starts from other targets' answers that fail, then the default start's re-solve (cold_restart)
+    far = _outside(_workspace(300, 2), [E31])[[2, 3, 7, 8, 59, 60, 0, 1]]
     push = _t([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [-0.03, 0.0, 0.0]])  # the E3.1 cylinder touched by each
     rest = _airbag_rest()
 
@@ -105,6 +115,10 @@ def cases() -> dict[str, Callable[[], tuple[dict, tc.Solution]]]:
 
         return run
 
+    def from_far():
+        start = tc.solve(PAPER, far[4:], N, obstacles=[E31])
+        return {"targets": far.tolist()}, tc.solve(PAPER, far[:4], N, obstacles=[E31], init=start)
+
     def sampled():
         P, cyl = _sampled()
         return {"targets": P.tolist(), "radius": cyl.radius.tolist()}, tc.solve(PAPER, P, N, obstacles=cyl)
@@ -115,7 +129,11 @@ def cases() -> dict[str, Callable[[], tuple[dict, tc.Solution]]]:
         "solve/e3.1": inv(PAPER, e31, [E31]),
         "solve/three cylinders": inv(PAPER, three, THREE),
         "solve/sampled cylinders": sampled,
+        "solve/weightless above the base": inv(weightless, above),
+        "solve/soft from straight": inv(soft, slack, init="straight"),
+        "solve/e3.1 from far answers": from_far,
         "equilibrium/free": fwd(PAPER, forces),
+        "equilibrium/compressed": fwd(PAPER, compressed),
         "equilibrium/e3.1": fwd(PAPER, push, obstacles=[E31]),
         "equilibrium/airbag": fwd(airbag, rest=rest),
         "learned/free": inv(PAPER, free[:12], init="learned"),

@@ -376,5 +376,9 @@ def test_calibrate_cli_missing_measurements_is_one_line(tmp_path, capsys):
     from torchcont.cli import main
 
     assert main(["calibrate", str(tmp_path / "nope.csv")]) == 2
-    want = f"torchcont: error: cannot read measurements file {tmp_path / 'nope.csv'}: No such file or directory"
+    want = f"torchcont: error: cannot read measurements {tmp_path / 'nope.csv'}: No such file or directory"
     assert capsys.readouterr().err.strip() == want
+    (tmp_path / "bin.csv").write_bytes(b"\xff\xfe\x00binary")
+    assert main(["calibrate", str(tmp_path / "bin.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"{tmp_path / 'bin.csv'} is not a text CSV file" in err

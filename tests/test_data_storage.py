@@ -262,6 +262,8 @@ def test_generate_cli_names_the_bad_option_and_sets_threads(tmp_path, capsys, mo
     import importlib
 
     gen = importlib.import_module("torchcont.data.generate")  # the module (the package exports the function)
+    outer = torch.get_num_threads()
+    torch.set_num_threads(2)  # so that the run's one thread is the option's doing
     before, seen, real = torch.get_num_threads(), [], gen.generate
 
     def spy(*a, **k):
@@ -272,5 +274,7 @@ def test_generate_cli_names_the_bad_option_and_sets_threads(tmp_path, capsys, mo
     argv = ["dataset", "generate", "--out", str(tmp_path / "b"), "--samples", "8", "--chunk", "4", "--threads", "1"]
     assert main(argv + ["--no-progress"]) == 0
     assert main(argv + ["--no-progress"]) == 0  # everything on disk: no solve, no "nan solves/s"
-    assert seen == [1, 1] and torch.get_num_threads() == before
+    after = torch.get_num_threads()
+    torch.set_num_threads(outer)
+    assert seen == [1, 1] and after == before == 2
     assert "nothing left to solve" in capsys.readouterr().out

@@ -36,7 +36,7 @@ def check(pinned: dict, current: dict) -> None:
         pytest.fail(
             f"pins are for {pinned['torchcont_version']}, package is {tc.__version__}: rewrite them with `{pa.WRITE}`"
         )
-    moved = pa.differences({k: pinned["cases"][k] for k in current}, current, MM, NEWTON)
+    moved = pa.differences({k: v for k, v in pinned["cases"].items() if k in current}, current, MM, NEWTON)
     if moved:
         shown = "; ".join(moved[:6]) + (f"; and {len(moved) - 6} more cases" if len(moved) > 6 else "")
         pytest.fail(

@@ -137,8 +137,10 @@ def run(args: argparse.Namespace) -> int:
     return 2
 
 
-def _policy(spec: str, ev, env_id: str | None, device: str, deterministic: bool | None = None):
-    """(policy, env_id, env_kwargs) for a baseline name or a model path."""
+def _policy(spec: str, ev, env_id: str | None, device: str, deterministic: bool | None = None,
+            default_env: str | None = None):  # fmt: skip
+    """(policy, env_id, env_kwargs) for a baseline name or a model path (``default_env``: the env of a policy
+    whose metadata names none, where no ``env_id`` is given)."""
     if spec == "straight-line":
         return ev.StraightLine(), env_id or ENV_IDS[0], {}
     if spec == "detour":
@@ -153,7 +155,7 @@ def _policy(spec: str, ev, env_id: str | None, device: str, deterministic: bool 
     trained = cfg.get("env_id")
     if env_id is not None and trained is not None and env_id != trained:
         raise ValueError(f"--policy {spec!r} was trained on {trained}, not {env_id}")
-    env = env_id or trained
+    env = env_id or trained or default_env
     if env not in ENV_IDS:
         raise ValueError(f"cannot tell the env of {spec!r}: pass --env")
     return pol, env, ev.env_kwargs_from_config(env, cfg.get("env_kwargs", {}))
@@ -208,7 +210,7 @@ def _evaluate(args) -> int:
 
 def _export(args) -> int:
     _, ev = _envs()
-    policy, env_id, kw = _policy(args.policy, ev, None, "cpu", args.deterministic)
+    policy, env_id, kw = _policy(args.policy, ev, None, "cpu", args.deterministic, default_env=ENV_IDS[0])
     if env_id != ENV_IDS[0] or isinstance(policy, ev.ModelBased):
         raise ValueError("export-schedule takes a Reach policy (TorchCont/Reach-v0), straight-line or detour")
     from torchcont.actuation.timing import TimingModel

@@ -294,7 +294,9 @@ def from_csv(path: str | os.PathLike) -> Measurements:
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
     except OSError as exc:
-        raise ValueError(f"cannot read measurements file {path}: {exc.strerror or exc}") from None
+        raise ValueError(f"cannot read measurements {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"measurements: {path} is not a text CSV file ({exc.reason} at byte {exc.start})") from None
     if not rows:
         raise ValueError(f"measurements: {path} has no rows")
     cols = list(rows[0].keys())

@@ -91,7 +91,12 @@ class GenerateSummary:
             [
                 f"dataset {self.path} shard {self.shard[0]}/{self.shard[1]}: {self.chunks} chunks "
                 f"({self.chunks_written} written now, {self.chunks_skipped} already on disk"
-                + (f", {self.chunks_regenerated} corrupt ones regenerated)" if self.chunks_regenerated else ")"),
+                + (
+                    f", {self.chunks_regenerated} corrupt {'one' if self.chunks_regenerated == 1 else 'ones'} "
+                    "regenerated)"
+                    if self.chunks_regenerated
+                    else ")"
+                ),
                 f"samples: {self.attempted} attempted, {self.kept} kept, {self.failed} failed "
                 f"({100 * self.failed_share:.2f}%)",
                 *(
