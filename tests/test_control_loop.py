@@ -20,12 +20,12 @@ PATH = np.array([[150.0, 0.0, -960.0], [200.0, 60.0, -930.0]])  # reachable, ~15
 SCALE = 200.0
 
 
-def _run(controller, corrections, *, path=PATH, obstacles=(), tracker=None, faults=None, **kw):
-    log = []
+def _run(controller, corrections, *, path=PATH, obstacles=(), tracker=None, faults=None, log=None, **kw):
+    log = [] if log is None else log
     with simulated_plant(MODEL, obstacles, tracker=tracker, time_scale=SCALE, faults=faults) as sim:
         with Device(sim.url) as dev:
             try:
-                res = run_path(dev, controller, path, obstacles, max_corrections=corrections, log=log.append, **kw,
+                res = run_path(dev, controller, path, obstacles, max_corrections=corrections, log=getattr(log, "append", log), **kw,
                                truth=sim.true_tip)  # fmt: skip
             except ControlStop as exc:
                 res = exc
@@ -216,3 +216,90 @@ def test_a_move_to_the_stroke_floor_shorter_than_one_pulse_is_made():
     want[0] = 35.0
     sched = plan_move(start, want, timing, limits)
     assert sched.steps and sched.steps[-1].lengths_mm[0] == pytest.approx(35.0, abs=0.05)
+
+
+class _ScriptedTracker:
+    """A 100 Hz tracker on a clock the test steps: each read advances ``step_ms``; sample k (stamp 10 k ms)
+    is a dropout when k is in ``drop``, and ``outliers`` maps k to an offset of its tip (a reflection)."""
+
+    def __init__(self, drop=(), outliers=None, step_ms=1):
+        self.now, self.step, self.drop, self.outliers, self.reads = 100, step_ms, set(drop), outliers or {}, 0
+
+    def tracker(self, markers=False):
+        from torchcont.hardware import protocol as P
+
+        self.reads += 1
+        self.now += self.step
+        k = self.now // 10
+        if k in self.drop:
+            return P.TrackerReply(0, 1, 10 * k, self.now, (0.0, 0.0, 0.0), ())
+        tip = np.array([100.0, 0.0, -950.0]) + np.asarray(self.outliers.get(k, (0.0, 0.0, 0.0)))
+        return P.TrackerReply(P.TRACKER_VALID, 1, 10 * k, self.now, tuple(tip), ())
+
+
+def test_a_blink_of_a_few_samples_is_not_lost_tracking_however_fast_the_host_polls():
+    # 3 samples (30 ms) invalid, polled every 1 ms: 30 invalid replies but 3 invalid samples
+    dev = _ScriptedTracker(drop={11, 12, 13})
+    m = measure(dev, samples=3, poll_s=0.0)
+    assert m.samples == 3 and np.allclose(m.tip_mm, (100.0, 0.0, -950.0)) and dev.reads > 30
+    with pytest.raises(ControlStop, match=r"tracking lost: 10 invalid tracker samples in a row \(distinct sample"):
+        measure(_ScriptedTracker(drop=set(range(11, 40))), samples=3, poll_s=0.0)
+
+
+def test_one_outlier_sample_does_not_move_the_measurement():
+    dev = _ScriptedTracker(outliers={12: (150.0, 0.0, 0.0)}, step_ms=10)
+    m = measure(dev, samples=3, poll_s=0.0)
+    assert np.allclose(m.tip_mm, (100.0, 0.0, -950.0)) and m.samples == 2 and m.rejected == 1
+    with pytest.raises(ControlStop, match="only 0 of 2 tracker samples within 10 mm of their median"):
+        measure(_ScriptedTracker(outliers={12: (150.0, 0.0, 0.0)}, step_ms=10), samples=2, poll_s=0.0)
+
+
+def test_a_nan_in_a_record_is_written_as_null(tmp_path):
+    import json
+
+    from torchcont.control.loop import jsonl_writer
+
+    write, close = jsonl_writer(tmp_path / "l.jsonl")
+    write({"error_mm": float("nan"), "true_mm": [1.0, float("inf"), np.float64("nan")], "n": 3})
+    close()
+    assert json.loads((tmp_path / "l.jsonl").read_text()) == {"error_mm": None, "true_mm": [1.0, None, None], "n": 3}
+
+
+class _Interrupts(_Fixed):
+    """Moves once, then Ctrl-C arrives while it computes the next command."""
+
+    calls = 0
+
+    def __call__(self, measurement, target, obstacles):
+        self.calls += 1
+        if self.calls > 1:
+            raise KeyboardInterrupt
+        return self.lengths
+
+
+def test_ctrl_c_stops_logs_and_confirms_the_valves_then_reraises():
+    want = np.full(30, 67.5)
+    want[:3] = 72.0
+    with simulated_plant(MODEL, time_scale=SCALE) as sim, Device(sim.url) as dev:
+        log = []
+        with pytest.raises(KeyboardInterrupt) as info:
+            run_path(dev, _Interrupts(want), PATH, max_corrections=2, log=log.append)
+        assert sim.snapshot().all_closed and sim.firmware.requests["STOP"] >= 1
+    assert log[-1]["event"] == "stop" and log[-1]["reason"] == "interrupted" and log[-1]["valves_closed"]
+    assert info.value.valves_closed is True
+
+
+def test_a_log_that_fails_mid_run_stops_safely():
+    want = np.full(30, 67.5)
+    want[:3] = 72.0
+    seen = []
+
+    def log(rec):
+        if rec["event"] == "step":
+            raise OSError(28, "No space left on device")
+        seen.append(rec)
+
+    res, _, fw, closed = _run(_Fixed(want), 1, log=log)
+    assert isinstance(res, ControlStop) and res.reason == "log" and res.valves_closed
+    assert "the log failed: OSError" in str(res) and closed and fw.executed
+    assert [r["event"] for r in seen] == ["start"]  # nothing after the failure was written

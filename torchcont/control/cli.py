@@ -3,9 +3,11 @@
     torchcont control --preset circle --simulate --log steps.jsonl --plot control.png
     torchcont control --targets path.csv --obstacles scene.json --port /dev/rfcomm0 --robot calibration.json
 
-Exit status: 0 every waypoint done; 1 a safe stop (lost tracking, an unreachable target, a length
-limit, a driver failure: valves closed, one line on stderr); 2 bad input (nothing moved); 3 a device
-fault; 4 another session holds the device.
+Exit status: 0 every waypoint done (one not reached within --tolerance is named on stdout and in the
+log's ``done`` record); 1 a safe stop (lost tracking, an unreachable target, a length
+limit, a driver failure, a log that cannot be written: valves closed, one line on stderr); 2 bad input
+(nothing moved); 3 a device fault; 4 another session holds the device; 130 interrupted (Ctrl-C: STOP sent,
+a ``stop`` record with reason ``interrupted`` logged).
 """
 
 from __future__ import annotations
@@ -39,12 +41,30 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--simulate", action="store_true", help="against the simulated plant (a true robot off the model, a tracker)"
     )
     p.add_argument("--obstacles", metavar="JSON", help="cylinders: a list of {point, direction, radius[, length]}, mm")
-    p.add_argument("--robot", metavar="JSON", help="the controller's robot: a calibration result (default: stand-in)")
+    p.add_argument(
+        "--robot",
+        metavar="JSON",
+        help="the controller's robot: a calibration.json (its robot, airbag layout and timing model) or Robot "
+        "fields (default: the stand-in)",
+    )
     p.add_argument("--elements", type=int, default=20, help="elements n of the model, a multiple of 10 (default 20)")
     p.add_argument("--corrections", type=int, default=3, help="corrections per waypoint (default 3; 0: open loop)")
     p.add_argument("--tolerance", type=float, default=2.0, help="waypoint reached within this, mm (default 2)")
-    p.add_argument("--samples", type=int, default=3, help="tracker samples averaged per measurement (default 3)")
-    p.add_argument("--timing", metavar="JSON", help="the airbags' timing model (torchcont airbags calibrate)")
+    p.add_argument(
+        "--samples", type=int, default=3, help="tracker samples per measurement, outliers left out (default 3)"
+    )
+    p.add_argument(
+        "--lost-after",
+        type=int,
+        default=10,
+        help="tracking is lost after this many invalid tracker samples in a row (distinct sample times; default 10)",
+    )
+    p.add_argument(
+        "--timing",
+        metavar="JSON",
+        help="the airbags' timing model (torchcont airbags calibrate, or a calibration.json; default: the "
+        "--robot calibration's, else the placeholders)",
+    )
     p.add_argument("--log", metavar="JSONL", help="write every step as one JSON line")
     p.add_argument("--plot", metavar="PNG", help="plot path, errors and contact forces")
     s = p.add_argument_group("simulated plant (--simulate)")
@@ -111,6 +131,8 @@ def _check(args) -> None:
         raise ValueError(f"--corrections must be ≥ 0, got {args.corrections}")
     if args.samples < 1:
         raise ValueError(f"--samples must be ≥ 1, got {args.samples}")
+    if args.lost_after < 1:
+        raise ValueError(f"--lost-after must be ≥ 1, got {args.lost_after}")
     if args.seed < 0:
         raise ValueError(f"--seed must be ≥ 0, got {args.seed}")
     if args.elements < 10 or args.elements % 10:
@@ -128,8 +150,8 @@ def run(args) -> int:
         _check(args)
         targets = _targets(args)
         obstacles = _obstacles(args.obstacles)
-        robot = _robot(args.robot)
-        timing = _timing(args.timing)
+        robot, geometry, fitted_timing = _robot(args.robot)
+        timing = _timing(args.timing) if args.timing else fitted_timing or _timing(None)
         faults = None
         if args.faults:
             from ..hardware.faults import Faults
@@ -146,10 +168,18 @@ def run(args) -> int:
             log, close = jsonl_writer(args.log)
         except OSError as exc:
             return _err(f"cannot write {args.log}: {exc.strerror}", 2)
-    code, result = 0, None
+    code, result, stopped = 0, None, {}
+
+    def record(rec: dict) -> None:
+        if rec.get("event") == "stop":
+            stopped.update(rec)
+        if log is not None:
+            log(rec)
+
     try:
-        with _device(args, robot, obstacles, faults) as (dev, truth):
-            ctrl = ModelController(robot, args.elements, gain=1.0 if args.corrections else 0.0)
+        ctrl = ModelController(robot, args.elements, gain=1.0 if args.corrections else 0.0, geometry=geometry)
+        ctrl.warm_up(targets[0], obstacles)  # compile before the device is open: its watchdog does not wait
+        with _device(args, robot, geometry, obstacles, faults) as (dev, truth):
             result = run_path(
                 dev,
                 ctrl,
@@ -159,8 +189,9 @@ def run(args) -> int:
                 tolerance_mm=args.tolerance,
                 samples=args.samples,
                 timing=timing,
-                log=log,
+                log=record,
                 truth=truth,
+                lost_after=args.lost_after,
             )
     except ControlStop as exc:
         valves = "valves closed" if exc.valves_closed else "valves NOT confirmed closed"
@@ -173,6 +204,12 @@ def run(args) -> int:
         code = _err(str(exc), 1)
     except ValueError as exc:
         code = _err(str(exc), 2)
+    except KeyboardInterrupt:
+        if stopped.get("reason") == "interrupted":
+            valves = "valves closed" if stopped.get("valves_closed") else "valves NOT confirmed closed"
+            code = _err(f"interrupted, STOP sent, {valves}", 130)
+        else:  # before anything moved
+            code = _err("interrupted", 130)
     finally:
         if close is not None:
             close()
@@ -185,6 +222,12 @@ def run(args) -> int:
         )
         if np.isfinite(result.true_error_mm).all():
             print(f"true final tip error (simulated plant): median {np.median(result.true_error_mm):.2f} mm")
+        missed = np.flatnonzero(~(e <= args.tolerance))
+        if len(missed):
+            print(
+                f"{len(missed)} of {len(e)} waypoints not reached within {args.tolerance:g} mm "
+                f"(waypoints {', '.join(str(int(w)) for w in missed[:10])}{', ...' if len(missed) > 10 else ''})"
+            )
     records = result.records if result is not None else None
     if args.plot and records is None and args.log:
         records = _read_log(args.log)
@@ -215,13 +258,18 @@ def _read_log(path: str) -> list[dict]:
 
 
 def _robot(path: str | None):
+    """(robot, airbag geometry, timing model or None): a calibration.json gives all three."""
+    from ..actuation.geometry import AirbagGeometry
+
     if path is None:
         from ..envs.airbag_reach import default_robot
 
-        return default_robot()
-    from ..calibration.result import load_robot
+        return default_robot(), AirbagGeometry(), None
+    from ..calibration import result
 
-    return load_robot(path)
+    if result.is_calibration(path):
+        return result.load(path)
+    return result.load_robot(path), AirbagGeometry(), None
 
 
 def _timing(path: str | None):
@@ -233,8 +281,8 @@ def _timing(path: str | None):
 class _device:
     """``with _device(args, ...) as (dev, truth)``: the port, or a simulated plant and its true tip."""
 
-    def __init__(self, args, robot, obstacles, faults):
-        self.args, self.robot, self.obstacles, self.faults = args, robot, obstacles, faults
+    def __init__(self, args, robot, geometry, obstacles, faults):
+        self.args, self.robot, self.geometry, self.obstacles, self.faults = args, robot, geometry, obstacles, faults
         self.sim = None
         self.dev = None
 
@@ -256,7 +304,11 @@ class _device:
                 n_elements=a.elements,
                 time_scale=a.time_scale,
                 faults=self.faults,
-            ).start()
+            )
+            # the true robot bends with the controller's airbag offset ρ_a (simulated_plant takes no layout;
+            # its power-on shape at the neutral lengths is straight whatever ρ_a)
+            self.sim.plant.geometry = self.geometry
+            self.sim.start()
             url, truth = self.sim.url, self.sim.true_tip
         try:
             self.dev = Device(url).open()

@@ -23,13 +23,14 @@ import torch
 
 @dataclasses.dataclass(frozen=True)
 class Measurement:
-    """What the tracker said after a move: the mean of a few fresh valid samples.
+    """What the tracker said after a move: the mean of a few fresh valid samples (outliers left out).
 
     Attributes:
         tip_mm: (3,) tip position, mm, world frame.
         markers_mm: (M, 3) marker positions, mm (M = 0 without markers).
         sample_ms: device time of the newest sample used, ms.
         samples: how many samples were averaged.
+        rejected: samples left out as outliers (farther than ``reject_mm`` from their median).
         lengths_mm: (30,) the airbag lengths the host expects after the last move (its timing model's
             prediction for the valve times sent; the prototype does not sense them), mm; None if unknown.
     """
@@ -39,6 +40,7 @@ class Measurement:
     sample_ms: int
     samples: int
     lengths_mm: np.ndarray | None = None
+    rejected: int = 0
 
 
 class ControlStop(RuntimeError):
@@ -144,6 +146,23 @@ class ModelController:
         self._solution = None
         self._scene: tuple | None = None
         self.last: Command | None = None
+
+    def warm_up(self, target, obstacles: Sequence = ()) -> None:
+        """Compile the kernels this controller runs (≈ 1 min on a cold numba cache) before a device is open.
+
+        Commands ``target`` (3,) mm once without the obstacles and once with them, as a path would
+        (start, inverse solve, gravity-compensated lengths), then forgets both: a first command
+        compiled while the device waits for heartbeats would trip its watchdog. A target the model
+        cannot reach is no error here (the path stops on it later, safely).
+        """
+        scenes = [()] + ([tuple(obstacles)] if len(obstacles) else [])
+        for scene in scenes:
+            try:
+                self(None, target, scene)
+            except ControlStop:
+                pass
+        self.commands.clear()
+        self.reset(np.full(3 * self.robot.n_sections, self.geometry.neutral_length))
 
     def _learned(self, obstacles) -> bool:
         """Whether ``init="learned"`` starts anywhere but the default start: a checkpoint for the robot

@@ -66,28 +66,48 @@ def _limits(device, timing):
 
 
 def measure(
-    device, samples: int = 3, lost_after: int = 10, poll_s: float = 0.002, markers: bool = False, max_reads: int = 2000
+    device,
+    samples: int = 3,
+    lost_after: int = 10,
+    poll_s: float = 0.002,
+    markers: bool = False,
+    max_reads: int = 2000,
+    reject_mm: float = 10.0,
 ) -> Measurement:
-    """The mean of ``samples`` fresh valid tracker samples (taken after this call began).
+    """The mean of ``samples`` fresh valid tracker samples (taken after this call began), outliers rejected.
 
     A sample is fresh when its ``sample_ms`` is at or after the device clock of the first reply
     (older ones predate the move, the tracker's latency); distinct samples are distinct
-    ``sample_ms``. ``lost_after`` invalid samples in a row (dropouts) is lost tracking, and so is a
-    tracker that sends no fresh sample in ``max_reads`` reads (a stopped clock).
+    ``sample_ms``. ``lost_after`` distinct invalid samples in a row (dropouts: distinct
+    ``sample_ms``, not polls, so a blink of a few samples does not stop the robot however fast the
+    host polls) is lost tracking, and so is a tracker that sends no fresh sample in ``max_reads``
+    reads (a stopped clock).
+
+    A sample whose tip is more than ``reject_mm`` from the per-axis median of the samples (a
+    reflection, a marker swap) is left out of the mean and counted in ``Measurement.rejected``;
+    when fewer than half of them agree with the median the tracker cannot be trusted: lost tracking.
 
     Raises:
         ControlStop: reason ``tracking`` (lost tracking).
     """
+    if not (isinstance(lost_after, int) and lost_after >= 1):
+        raise ValueError(f"lost_after must be an integer ≥ 1, got {lost_after!r}")
+    if not reject_mm > 0:
+        raise ValueError(f"reject_mm must be > 0 mm, got {reject_mm!r}")
     first = device.tracker(markers)
-    since, seen, tips, marks, invalid = first.now_ms, set(), [], [], 0
+    since, seen, tips, marks, invalid = first.now_ms, set(), [], [], set()
     reply, reads = first, 1
     while len(tips) < samples:
         if not reply.valid:
-            invalid += 1
-            if invalid >= lost_after:
-                raise ControlStop("tracking", f"tracking lost: {invalid} invalid tracker samples in a row")
+            invalid.add(reply.sample_ms)
+            if len(invalid) >= lost_after:
+                raise ControlStop(
+                    "tracking",
+                    f"tracking lost: {len(invalid)} invalid tracker samples in a row "
+                    f"(distinct sample times, {reads} reads)",
+                )
         else:
-            invalid = 0
+            invalid.clear()
             if _not_before(reply.sample_ms, since) and reply.sample_ms not in seen:
                 seen.add(reply.sample_ms)
                 tips.append(reply.tip_mm)
@@ -97,9 +117,21 @@ def measure(
                 raise ControlStop("tracking", f"tracking lost: {len(tips)} fresh tracker samples in {reads} reads")
             time.sleep(poll_s)
             reply, reads = device.tracker(markers), reads + 1
-    m = np.asarray(marks, dtype=float).reshape(len(tips), -1, 3).mean(0) if marks and marks[0] else np.zeros((0, 3))
+    tip = np.asarray(tips, dtype=float)
+    keep = np.linalg.norm(tip - np.median(tip, axis=0), axis=1) <= reject_mm
+    if 2 * int(keep.sum()) < len(tips):
+        raise ControlStop(
+            "tracking",
+            f"tracking lost: only {int(keep.sum())} of {len(tips)} tracker samples within {reject_mm:g} mm "
+            "of their median",
+        )
+    m = (
+        np.asarray(marks, dtype=float).reshape(len(tips), -1, 3)[keep].mean(0)
+        if marks and marks[0]
+        else np.zeros((0, 3))
+    )
     newest = max(seen, key=lambda t: (t - since) & P.U32_MAX)
-    return Measurement(np.asarray(tips, dtype=float).mean(0), m, newest, len(tips))
+    return Measurement(tip[keep].mean(0), m, newest, int(keep.sum()), rejected=int((~keep).sum()))
 
 
 def _not_before(stamp: int, since: int) -> bool:
@@ -140,6 +172,10 @@ def plan_move(belief, wanted, timing, limits, settle_ms: int = 200):
     return build_schedule(np.stack(rows), timing, limits, settle_ms=settle_ms)
 
 
+class _LogFailed(Exception):
+    """The ``log`` function of :func:`run_path` raised (after the record was kept)."""
+
+
 def _safe_stop(device) -> bool:
     """STOP; True when a STATUS afterwards shows every valve closed (False if the device cannot tell)."""
     try:
@@ -165,6 +201,7 @@ def run_path(
     truth: Callable[[], np.ndarray] | None = None,
     lost_after: int = 10,
     markers: bool = False,
+    reject_mm: float = 10.0,
 ) -> PathResult:
     """Drive ``device`` along ``path`` with ``controller`` (see the module).
 
@@ -175,22 +212,27 @@ def run_path(
         obstacles: the scene's :class:`~torchcont.Cylinder` list (given to the controller).
         max_corrections: moves after the first per waypoint (0: open loop).
         tolerance_mm: a waypoint is reached when the measured error is at most this, mm.
-        samples: tracker samples averaged per measurement.
+        samples: tracker samples averaged per measurement (3 or more reject one outlier).
         timing: the host's :class:`~torchcont.actuation.TimingModel` (placeholders when None).
         settle_ms: wait after each move, ms (device time).
         initial_lengths_mm: (30,) where the airbags are at the start, mm (default: the neutral 67.5 mm,
             where ``torchcont hw simulate`` and the plant power on).
         log: called with every record (e.g. a JSON-lines writer).
         truth: returns the true tip (3,) mm (a simulated plant's ``true_tip``), logged beside the measurement.
-        lost_after: invalid tracker samples in a row that mean lost tracking.
+        lost_after: distinct invalid tracker samples in a row (distinct ``sample_ms``) that mean lost tracking.
         markers: also measure the tracker's markers (``Measurement.markers_mm``, for a policy).
+        reject_mm: a tracker sample this far from the median of a measurement's samples is an
+            outlier, left out (:func:`measure`; counted in the log's ``rejected_samples``), mm.
 
     Returns:
         :class:`PathResult`.
 
     Raises:
         ControlStop: after STOP (valves closed), with ``reason`` ``tracking``, ``unreachable``,
-            ``length_limit``, ``driver`` or ``fault``; its message is one line.
+            ``length_limit``, ``controller``, ``driver``, ``fault`` or ``log`` (the ``log`` function
+            raised); its message is one line.
+        KeyboardInterrupt: re-raised after STOP and a ``stop`` record with reason ``interrupted``;
+            its ``valves_closed`` attribute says whether a STATUS showed every valve closed.
         ValueError: a malformed path or argument (before anything moves).
     """
     from ..actuation.timing import TimingModel
@@ -215,102 +257,127 @@ def run_path(
     final, true_final, first_ms, first_cpu, corr_ms = [], [], [], [], []
     t_start = time.monotonic()
 
+    log_failed: list[BaseException] = []
+
     def emit(rec: dict) -> None:
         rec = {"t_s": round(time.monotonic() - t_start, 4), **rec}
         records.append(rec)
-        if log is not None:
-            log(rec)
+        if log is not None and not log_failed:
+            try:
+                log(rec)
+            except Exception as exc:  # a full disk, an unserialisable value: stop the robot, not the record
+                log_failed.append(exc)
+                raise _LogFailed(f"the log failed: {type(exc).__name__}: {exc}") from exc
 
     def stop(reason: str, message: str, **extra) -> ControlStop:
         closed = _safe_stop(device)
-        emit({"event": "stop", "reason": reason, "message": message, "valves_closed": closed, **extra})
+        try:
+            emit({"event": "stop", "reason": reason, "message": message, "valves_closed": closed, **extra})
+        except _LogFailed:
+            pass  # the stop record is in ``records``; the log had failed before
         return ControlStop(reason, message, valves_closed=closed)
 
-    controller.reset(belief.copy())
+    def read():
+        return measure(device, samples, lost_after, markers=markers, reject_mm=reject_mm)
+
+    def drive() -> None:
+        nonlocal belief
+        controller.reset(belief.copy())
+        try:
+            m = dataclasses.replace(read(), lengths_mm=belief.copy())
+        except ControlStop as exc:
+            raise stop(exc.reason, str(exc)) from None
+        except DeviceFault as exc:
+            raise stop("fault", str(exc)) from None
+        except DeviceError as exc:
+            raise stop("driver", str(exc)) from None
+        emit({"event": "start", "tip_mm": m.tip_mm.tolist(), "lengths_mm": belief.tolist(), "rejected_samples": m.rejected})
+        for w, target in enumerate(targets):
+            for c in range(max_corrections + 1):
+                t0, c0 = time.perf_counter(), time.thread_time()
+                try:
+                    wanted = np.asarray(controller(m, target, obstacles), dtype=float).reshape(-1)
+                    if wanted.shape != (n_airbags,):
+                        raise ValueError(
+                            f"the controller returned lengths of shape {wanted.shape}, expected ({n_airbags},)"
+                        )
+                    if not np.isfinite(wanted).all():
+                        bad = int(np.flatnonzero(~np.isfinite(wanted))[0])
+                        raise ValueError(f"the controller returned non-finite lengths (airbag {bad})")
+                    out = (wanted < limits.min_length_mm - 1e-9) | (wanted > limits.max_length_mm + 1e-9)
+                    if out.any():
+                        k = int(np.flatnonzero(out)[0])
+                        raise ControlStop(
+                            "length_limit",
+                            f"airbag {k} asked for {wanted[k]:.2f} mm, outside "
+                            f"[{limits.min_length_mm:g}, {limits.max_length_mm:g}] mm",
+                        )
+                    sched = plan_move(belief, wanted, timing, limits, settle_ms)
+                except ControlStop as exc:
+                    raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w) from None
+                except Exception as exc:  # a controller or planner error after the robot has moved: stop safely
+                    raise stop("controller", f"waypoint {w}: {type(exc).__name__}: {exc}", waypoint=w) from exc
+                compute, cpu = 1000.0 * (time.perf_counter() - t0), 1000.0 * (time.thread_time() - c0)
+                (first_ms if c == 0 else corr_ms).append(compute)
+                if c == 0:
+                    first_cpu.append(cpu)
+                expected = np.asarray(sched.steps[-1].lengths_mm) if sched.steps else belief
+                run = None
+                try:
+                    if sched.steps:
+                        result = device.run(sched, progress=False, start_tolerance_mm=None)
+                        run = result.run_id
+                        runs.append(run)
+                    belief = expected
+                    m = dataclasses.replace(read(), lengths_mm=belief.copy())
+                except ControlStop as exc:
+                    raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w, run_id=run) from None
+                except DeviceFault as exc:
+                    raise stop("fault", f"waypoint {w}: {exc}", waypoint=w, run_id=run) from None
+                except DeviceError as exc:
+                    raise stop("driver", f"waypoint {w}: {exc}", waypoint=w, run_id=run) from None
+                err = float(np.linalg.norm(m.tip_mm - target))
+                cmd = getattr(controller, "last", None)
+                rec = {
+                    "event": "step",
+                    "waypoint": w,
+                    "correction": c,
+                    "target_mm": target.tolist(),
+                    "command_mm": None if cmd is None else np.asarray(cmd.target_mm).tolist(),
+                    "lengths_mm": [round(float(x), 4) for x in wanted],
+                    "expected_lengths_mm": [round(float(x), 4) for x in belief],
+                    "run_id": run,
+                    "steps": len(sched.steps),
+                    "valve_ms": int(sched.total_ms),
+                    "measured_mm": m.tip_mm.tolist(),
+                    "rejected_samples": m.rejected,
+                    "error_mm": err,
+                    "reached": err <= tolerance_mm,
+                    "compute_ms": compute,
+                    "compute_cpu_ms": cpu,
+                    "contact_force_n": None if cmd is None else cmd.contact_force_n,
+                    "start": None if cmd is None else cmd.start,
+                }
+                true_err = float("nan")
+                if truth is not None:
+                    tip = np.asarray(truth(), dtype=float)
+                    true_err = float(np.linalg.norm(tip - target))
+                    rec["true_mm"], rec["true_error_mm"] = tip.tolist(), true_err
+                emit(rec)
+                if err <= tolerance_mm:
+                    break
+            final.append(err)
+            true_final.append(true_err)
+        missed = [w for w, e in enumerate(final) if not e <= tolerance_mm]
+        emit({"event": "done", "waypoints": len(targets), "runs": len(runs), "not_reached": missed})
+
     try:
-        m = dataclasses.replace(measure(device, samples, lost_after, markers=markers), lengths_mm=belief.copy())
-    except ControlStop as exc:
-        raise stop(exc.reason, str(exc)) from None
-    except DeviceFault as exc:
-        raise stop("fault", str(exc)) from None
-    except DeviceError as exc:
-        raise stop("driver", str(exc)) from None
-    emit({"event": "start", "tip_mm": m.tip_mm.tolist(), "lengths_mm": belief.tolist()})
-    for w, target in enumerate(targets):
-        for c in range(max_corrections + 1):
-            t0, c0 = time.perf_counter(), time.thread_time()
-            try:
-                wanted = np.asarray(controller(m, target, obstacles), dtype=float).reshape(-1)
-                if wanted.shape != (n_airbags,):
-                    raise ValueError(
-                        f"the controller returned lengths of shape {wanted.shape}, expected ({n_airbags},)"
-                    )
-                if not np.isfinite(wanted).all():
-                    bad = int(np.flatnonzero(~np.isfinite(wanted))[0])
-                    raise ValueError(f"the controller returned non-finite lengths (airbag {bad})")
-                out = (wanted < limits.min_length_mm - 1e-9) | (wanted > limits.max_length_mm + 1e-9)
-                if out.any():
-                    k = int(np.flatnonzero(out)[0])
-                    raise ControlStop(
-                        "length_limit",
-                        f"airbag {k} asked for {wanted[k]:.2f} mm, outside "
-                        f"[{limits.min_length_mm:g}, {limits.max_length_mm:g}] mm",
-                    )
-                sched = plan_move(belief, wanted, timing, limits, settle_ms)
-            except ControlStop as exc:
-                raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w) from None
-            except Exception as exc:  # a controller or planner error after the robot has moved: stop safely
-                raise stop("controller", f"waypoint {w}: {type(exc).__name__}: {exc}", waypoint=w) from exc
-            compute, cpu = 1000.0 * (time.perf_counter() - t0), 1000.0 * (time.thread_time() - c0)
-            (first_ms if c == 0 else corr_ms).append(compute)
-            if c == 0:
-                first_cpu.append(cpu)
-            expected = np.asarray(sched.steps[-1].lengths_mm) if sched.steps else belief
-            run = None
-            try:
-                if sched.steps:
-                    result = device.run(sched, progress=False, start_tolerance_mm=None)
-                    run = result.run_id
-                    runs.append(run)
-                belief = expected
-                m = dataclasses.replace(measure(device, samples, lost_after, markers=markers), lengths_mm=belief.copy())
-            except ControlStop as exc:
-                raise stop(exc.reason, f"waypoint {w}: {exc}", waypoint=w, run_id=run) from None
-            except DeviceFault as exc:
-                raise stop("fault", f"waypoint {w}: {exc}", waypoint=w, run_id=run) from None
-            except DeviceError as exc:
-                raise stop("driver", f"waypoint {w}: {exc}", waypoint=w, run_id=run) from None
-            err = float(np.linalg.norm(m.tip_mm - target))
-            cmd = getattr(controller, "last", None)
-            rec = {
-                "event": "step",
-                "waypoint": w,
-                "correction": c,
-                "target_mm": target.tolist(),
-                "command_mm": None if cmd is None else np.asarray(cmd.target_mm).tolist(),
-                "lengths_mm": [round(float(x), 4) for x in wanted],
-                "expected_lengths_mm": [round(float(x), 4) for x in belief],
-                "run_id": run,
-                "steps": len(sched.steps),
-                "valve_ms": int(sched.total_ms),
-                "measured_mm": m.tip_mm.tolist(),
-                "error_mm": err,
-                "compute_ms": compute,
-                "compute_cpu_ms": cpu,
-                "contact_force_n": None if cmd is None else cmd.contact_force_n,
-                "start": None if cmd is None else cmd.start,
-            }
-            true_err = float("nan")
-            if truth is not None:
-                tip = np.asarray(truth(), dtype=float)
-                true_err = float(np.linalg.norm(tip - target))
-                rec["true_mm"], rec["true_error_mm"] = tip.tolist(), true_err
-            emit(rec)
-            if err <= tolerance_mm:
-                break
-        final.append(err)
-        true_final.append(true_err)
-    emit({"event": "done", "waypoints": len(targets), "runs": len(runs)})
+        drive()
+    except KeyboardInterrupt as exc:  # Ctrl-C (or SIGTERM raised as one): stop, confirm the valves, log it
+        exc.valves_closed = stop("interrupted", "interrupted (KeyboardInterrupt)").valves_closed
+        raise
+    except _LogFailed as exc:
+        raise stop("log", str(exc)) from exc.__cause__
     return PathResult(
         records=records,
         final_error_mm=np.asarray(final),
@@ -324,14 +391,30 @@ def run_path(
 
 
 def jsonl_writer(path) -> tuple[Callable[[dict], None], Callable[[], None]]:
-    """A log function that appends each record as one JSON line to ``path``, and its close function."""
+    """A log function that appends each record as one JSON line to ``path``, and its close function.
+
+    Non-finite numbers (NaN, ±inf) are written as ``null``.
+    """
     f = open(path, "w", encoding="utf-8")  # noqa: SIM115 - closed by the returned function
 
     def write(rec: dict) -> None:
-        f.write(json.dumps(rec, allow_nan=False, default=_jsonable) + "\n")
+        f.write(json.dumps(_finite(rec), allow_nan=False, default=_jsonable) + "\n")
         f.flush()
 
     return write, f.close
+
+
+def _finite(x):
+    """``x`` with every non-finite float (NaN, ±inf) as None: JSON has no NaN (a lost true tip, a failed solve)."""
+    if isinstance(x, float):
+        return x if x == x and abs(x) != float("inf") else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, (np.floating, np.ndarray)):
+        return _finite(x.tolist())
+    return x
 
 
 def _jsonable(x):
