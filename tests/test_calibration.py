@@ -378,3 +378,76 @@ def test_calibrate_cli_missing_measurements_is_one_line(tmp_path, capsys):
     assert main(["calibrate", str(tmp_path / "nope.csv")]) == 2
     want = f"torchcont: error: cannot read measurements file {tmp_path / 'nope.csv'}: No such file or directory"
     assert capsys.readouterr().err.strip() == want
+
+
+def test_fewer_coordinates_than_parameters_is_refused(data):
+    clean, _, _ = data
+    with pytest.raises(ValueError, match="2 poses give 6 measured coordinates, which cannot determine 9 parameters"):
+        fitting.fit(synthetic.stand_in(), Measurements(clean.lengths[:2], clean.tip[:2], clean.tip_force[:2]))
+
+
+def test_tips_in_metres_are_a_one_line_error(data):
+    clean, _, _ = data
+    metres = dataclasses.replace(clean, tip=clean.tip / 1000.0, markers=None, marker_s=())
+    with pytest.raises(ValueError, match=r"tips must be in mm \(metres\?\)"):
+        fitting.fit(synthetic.stand_in(), metres, ("bending_stiffness",))
+
+
+def test_undetermined_parameters_get_infinite_errors_and_are_named(data):
+    clean, _, _ = data
+    straight = Measurements(torch.full_like(clean.lengths, 67.5), clean.tip, clean.tip_force)
+    # equal lengths bend nothing: the airbag offset cannot matter
+    res = fitting.fit(synthetic.stand_in(), straight, ("bending_stiffness", "radial_offset"), max_evaluations=4)
+    assert res.std_errors["radial_offset"] == math.inf and "radial_offset" in res.undetermined
+    assert "undetermined by these poses: " in report.summary(res, _stats_of(res))
+    assert json.loads(json.dumps(result.to_json(res, {})))["parameters"]["radial_offset"]["std_error"] is None
+
+
+def _stats_of(res):
+    return {"fitted": 24, "held_out_count": 0, "loss": "linear", "evaluations": res.evaluations, "seconds": 0.0,
+            "message": res.message, "sigma_mm": 1.0}  # fmt: skip
+
+
+def test_a_parameter_that_ends_on_its_bound_is_flagged(data):
+    clean, _, truth = data
+    far = actuation.AirbagGeometry(radial_offset=100.0)  # its bounds 25–400 mm exclude the true ~9 mm
+    res = fitting.fit(synthetic.stand_in(), clean, ("radial_offset",), geometry=far, max_evaluations=15)
+    assert res.at_bound == ("radial_offset",) and res.values["radial_offset"] == pytest.approx(25.0)
+    assert "AT A BOUND" in report.summary(res, _stats_of(res))
+
+
+def test_robust_standard_errors_are_not_inflated_by_an_outlier(data):
+    _, noisy, _ = data
+    tip = noisy.tip.clone()
+    tip[3, 0] += 300.0
+    bad = Measurements(noisy.lengths, tip, noisy.tip_force)
+    plain = Measurements(noisy.lengths, noisy.tip, noisy.tip_force)
+    clean = fitting.fit(synthetic.stand_in(), plain, fitting.DEFAULT_FIT)
+    robust = fitting.fit(synthetic.stand_in(), bad, fitting.DEFAULT_FIT, loss="soft_l1")
+    for k in fitting.DEFAULT_FIT:  # within 30 % of the outlier-free fit's (raw residuals: ~6–50×)
+        assert robust.std_errors[k] < 1.3 * clean.std_errors[k], k
+
+
+def test_summary_names_the_worst_measurements_and_the_outliers(data):
+    _, noisy, _ = data
+    tip = noisy.tip.clone()
+    tip[5, 1] += 60.0
+    bad = Measurements(noisy.lengths, tip, noisy.tip_force, ids=noisy.ids)
+    res, stats = report.calibrate(bad, synthetic.stand_in(), loss="soft_l1", held_out=0)
+    assert stats["worst"][0]["id"] == noisy.ids[5] and stats["outliers"] == [noisy.ids[5]]
+    text = report.summary(res, stats)
+    assert f"worst fitted: {noisy.ids[5]}" in text and "off by > 5σ (1 mm)" in text and "unsolved 0 → 0" in text
+
+
+def test_cli_an_unconverged_fit_exits_1_and_writes_nothing(tmp_path, data, capsys):
+    _, noisy, _ = data
+    noisy.save(tmp_path / "m.csv")
+    out = tmp_path / "cal.json"
+    args = ["calibrate", str(tmp_path / "m.csv"), "--out", str(out), "--quiet", "--max-evaluations", "2"]
+    assert cli.main(args) == 1
+    err = capsys.readouterr().err
+    assert "the calibration did not converge" in err and "not written" in err and not out.exists()
+    assert cli.main([*args, "--allow-unconverged"]) == 0
+    assert "did not converge" in capsys.readouterr().err
+    saved = json.loads(out.read_text())
+    assert "DID NOT CONVERGE" in saved["provenance"] and saved["converged"] is False

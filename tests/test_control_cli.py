@@ -87,3 +87,121 @@ def test_a_device_fault_exits_3(capsys):
 def test_a_negative_seed_is_named(capsys):
     assert main(["control", "--preset", "line", "--simulate", "--seed", "-1"]) == 2
     assert capsys.readouterr().err.strip() == "torchcont: error: --seed must be ≥ 0, got -1"
+
+
+def _calibration(tmp_path):
+    """A calibration.json with ρ_a = 10 mm and a fitted (measured) timing model."""
+    import dataclasses
+
+    from torchcont.actuation import TimingModel
+    from torchcont.actuation.geometry import AirbagGeometry
+    from torchcont.calibration.result import FORMAT
+    from torchcont.envs.airbag_reach import default_robot
+
+    timing = dataclasses.replace(TimingModel(), inflate_tau_ms=1400.0, measured=True, source="fitted")
+    cal = {
+        "format": FORMAT,
+        "robot": dataclasses.asdict(default_robot()),
+        "airbag_geometry": dataclasses.asdict(AirbagGeometry(radial_offset=10.0)),
+        "timing": timing.to_dict(),
+    }
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps(cal))
+    return path, timing
+
+
+def _spy(monkeypatch):
+    """Record the controller and timing run_path gets, the plant's airbag layout, and the order of
+    warm-up and Device.open."""
+    import torchcont.control.controller as controller
+    import torchcont.control.loop as loop
+    import torchcont.hardware.plant as plant
+    from torchcont.hardware.driver import Device
+
+    seen, order = {}, []
+    real_run, real_plant, real_open = loop.run_path, plant.simulated_plant, Device.open
+    real_warm = controller.ModelController.warm_up
+
+    def run_path(dev, ctrl, *a, **kw):
+        seen["geometry"], seen["timing"] = ctrl.geometry, kw["timing"]
+        return real_run(dev, ctrl, *a, **kw)
+
+    def simulated_plant(*a, **kw):
+        seen["sim"] = real_plant(*a, **kw)
+        return seen["sim"]
+
+    def warm_up(self, *a, **kw):
+        order.append("warm_up")
+        return real_warm(self, *a, **kw)
+
+    def open_(self, *a, **kw):
+        order.append("open")
+        return real_open(self, *a, **kw)
+
+    monkeypatch.setattr(loop, "run_path", run_path)
+    monkeypatch.setattr(plant, "simulated_plant", simulated_plant)
+    monkeypatch.setattr(controller.ModelController, "warm_up", warm_up)
+    monkeypatch.setattr(Device, "open", open_)
+    return seen, order
+
+
+def test_a_calibration_gives_the_controller_and_plant_its_airbag_offset_and_timing(tmp_path, monkeypatch, capsys):
+    import dataclasses
+
+    cal, timing = _calibration(tmp_path)
+    seen, order = _spy(monkeypatch)
+    code = main(["control", "--preset", "line", "--robot", str(cal), "--corrections", "0", *FAST])
+    assert code == 0, capsys.readouterr().err
+    assert seen["geometry"].radial_offset == 10.0 and seen["sim"].plant.geometry.radial_offset == 10.0
+    assert seen["timing"] == timing
+    assert order == ["warm_up", "open"]  # the kernels compile before the device's watchdog runs
+    # --timing overrides the calibration's
+    (tmp_path / "t.json").write_text(json.dumps(dataclasses.replace(timing, inflate_tau_ms=1600.0).to_dict()))
+    assert main(["control", "--preset", "line", "--robot", str(cal), "--timing", str(tmp_path / "t.json"),
+                 "--corrections", "0", *FAST]) == 0  # fmt: skip
+    assert seen["timing"].inflate_tau_ms == 1600.0
+
+
+def test_the_warm_up_solves_the_scene_before_the_device_opens(tmp_path, monkeypatch, capsys):
+    import torchcont as tc
+
+    seen, order = _spy(monkeypatch)
+    real_solve = tc.solve
+
+    def solve(*a, **kw):
+        if "open" not in order:
+            order.append("obstacles" if kw.get("obstacles") else "free")
+        return real_solve(*a, **kw)
+
+    monkeypatch.setattr(tc, "solve", solve)
+    (tmp_path / "p.json").write_text(json.dumps([[150.0, 0.0, -960.0]]))
+    far = [{"point": [600.0, 0.0, 0.0], "direction": [0.0, 1.0, 0.0], "radius": 20.0, "length": 100.0}]
+    (tmp_path / "o.json").write_text(json.dumps(far))
+    code = main(["control", "--targets", str(tmp_path / "p.json"), "--obstacles", str(tmp_path / "o.json"), *FAST])
+    assert code == 0, capsys.readouterr().err
+    assert order.index("free") < order.index("open") and order.index("obstacles") < order.index("open")
+
+
+def test_ctrl_c_exits_130_with_the_stop_logged(tmp_path, monkeypatch, capsys):
+    import torchcont.control.controller as controller
+
+    real = controller.ModelController.__call__
+    calls = []
+
+    def call(self, *a, **kw):
+        calls.append(1)
+        if len(calls) > 2:  # the warm-up command, the first move, then Ctrl-C
+            raise KeyboardInterrupt
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(controller.ModelController, "__call__", call)
+    log = tmp_path / "steps.jsonl"
+    assert main(["control", "--preset", "line", *FAST, "--log", str(log)]) == 130
+    assert capsys.readouterr().err == "torchcont: error: interrupted, STOP sent, valves closed\n"
+    last = json.loads(log.read_text().splitlines()[-1])
+    assert last["event"] == "stop" and last["reason"] == "interrupted" and last["valves_closed"] is True
+
+
+def test_waypoints_beyond_the_tolerance_are_named_not_reached(capsys):
+    assert main(["control", "--preset", "line", *FAST, "--corrections", "0", "--tolerance", "0.01"]) == 0
+    assert "waypoints not reached within 0.01 mm" in capsys.readouterr().out

@@ -22,10 +22,11 @@ SCALE = 200.0
 
 def _run(controller, corrections, *, path=PATH, obstacles=(), tracker=None, faults=None, log=None, **kw):
     log = [] if log is None else log
+    write = getattr(log, "append", log)
     with simulated_plant(MODEL, obstacles, tracker=tracker, time_scale=SCALE, faults=faults) as sim:
         with Device(sim.url) as dev:
             try:
-                res = run_path(dev, controller, path, obstacles, max_corrections=corrections, log=getattr(log, "append", log), **kw,
+                res = run_path(dev, controller, path, obstacles, max_corrections=corrections, log=write, **kw,
                                truth=sim.true_tip)  # fmt: skip
             except ControlStop as exc:
                 res = exc

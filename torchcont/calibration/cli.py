@@ -1,4 +1,8 @@
-"""``torchcont calibrate MEASUREMENTS --out calibration.json``: fit the model to measured poses."""
+"""``torchcont calibrate MEASUREMENTS --out calibration.json``: fit the model to measured poses.
+
+Exit status: 0 fitted and written; 1 the fit did not converge (nothing written unless
+--allow-unconverged); 2 bad input (a malformed file, too few poses, tips not in mm).
+"""
 
 from __future__ import annotations
 
@@ -48,6 +52,11 @@ def add_parser(sub) -> None:
     p.add_argument("--plot", metavar="PNG", help="residual plots before/after to this file")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--json", action="store_true", help="print the statistics as JSON")
+    p.add_argument(
+        "--allow-unconverged",
+        action="store_true",
+        help="write --out even when the fit did not converge (marked in its provenance; exit 0)",
+    )
 
 
 def _fail(msg: str) -> int:
@@ -104,10 +113,24 @@ def run(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     except ImportError as exc:
         return _fail(str(exc))
-    result_io.save(args.out, res, stats)
     if args.json:
         print(json.dumps(stats))
     else:
         print(summary(res, stats))
+    if res.at_bound:
+        print(f"torchcont: warning: fitted parameters at a bound: {', '.join(res.at_bound)}", file=sys.stderr)
+    if res.undetermined:
+        print(f"torchcont: warning: undetermined by the poses: {', '.join(res.undetermined)}", file=sys.stderr)
+    if not res.converged and not args.allow_unconverged:
+        print(
+            f"torchcont: error: the calibration did not converge ({res.message}); {args.out} not written "
+            "(more --max-evaluations, or --allow-unconverged to write it anyway)",
+            file=sys.stderr,
+        )
+        return 1
+    if not res.converged:
+        print(f"torchcont: warning: the calibration did not converge ({res.message})", file=sys.stderr)
+    result_io.save(args.out, res, stats)
+    if not args.json:
         print(f"wrote {args.out}" + (f" and {args.plot}" if args.plot else ""))
     return 0

@@ -348,6 +348,10 @@ class FitResult:
         seconds: wall-clock time of the fit.
         converged: True if least_squares met a tolerance.
         message: least_squares' message.
+        at_bound: fitted parameters that ended on a bound of :data:`PARAMETERS` (their value is the
+            bound's, not the data's).
+        undetermined: fitted parameters the measurements do not determine (a direction of the
+            Jacobian with a singular value below 1e-8 of the largest involves them): std_error inf.
     """
 
     robot: Robot
@@ -363,6 +367,37 @@ class FitResult:
     seconds: float
     converged: bool
     message: str
+    at_bound: tuple[str, ...] = ()
+    undetermined: tuple[str, ...] = ()
+
+
+RANK_RTOL = 1e-8  # singular values of J below this fraction of the largest: an undetermined direction
+RANK_ATOL = 1e-6  # ... or below this at all (σ per unit of the fitted variable: a doubling moves nothing)
+
+
+def _rho_prime(z: np.ndarray, loss: str) -> np.ndarray:
+    """ρ′(z) of least_squares' losses at z = (r / f_scale)²: the weight of each residual at the solution."""
+    if loss == "linear":
+        return np.ones_like(z)
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1.0 + z)
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z)
+    return 1.0 / (1.0 + z * z)  # arctan
+
+
+def _covariance(J: np.ndarray, s2: float) -> tuple[np.ndarray, np.ndarray]:
+    """(covariance of x (K, K) from the SVD of J (N, K) scaled by s², undetermined (K,) bool): a
+    direction with a singular value below RANK_RTOL of the largest (or RANK_ATOL) has infinite variance."""
+    _, S, Vt = np.linalg.svd(J, full_matrices=False)
+    ok = S > max(RANK_RTOL * (S[0] if S.size else 0.0), RANK_ATOL)
+    V = Vt.T
+    cov = (V[:, ok] / S[ok] ** 2) @ V[:, ok].T * s2
+    # a parameter with a share of an undetermined direction (normalised component ≥ 1e-6) is undetermined itself
+    bad = (np.abs(V[:, ~ok]) > 1e-6).any(1) if (~ok).any() else np.zeros(J.shape[1], dtype=bool)
+    return cov, bad
 
 
 def fit(
@@ -398,7 +433,7 @@ def fit(
 
     Raises:
         ValueError: unknown parameter or loss, inconsistent sections, timing parameters with
-            commanded lengths.
+            commanded lengths, fewer measured coordinates than parameters, tips that are not in mm.
     """
     from scipy.optimize import least_squares
 
@@ -410,6 +445,17 @@ def fit(
     geometry = geometry or AirbagGeometry()
     model = Model(robot, geometry, meas, parameters, n_elements, sigma, timing)
     y = model.measured()
+    if y.numel() <= len(parameters):
+        raise ValueError(
+            f"{len(meas)} poses give {y.numel()} measured coordinates, which cannot determine "
+            f"{len(parameters)} parameters: measure more poses (or fit fewer parameters)"
+        )
+    reach = (meas.tip - torch.tensor(robot.base_position, dtype=meas.tip.dtype)).norm(dim=-1)
+    if float(reach.max()) < 0.05 * robot.length:
+        raise ValueError(
+            f"every measured tip is within {float(reach.max()):.3g} mm of the base, the robot is {robot.length:g} mm "
+            "long: tips must be in mm (metres?) in the robot's base frame"
+        )
     cache: dict[bytes, tuple] = {}
     t0 = time.perf_counter()
 
@@ -451,15 +497,31 @@ def fit(
     )
     values = model.values(res.x)
     r, Jx = evaluate(res.x)
-    # covariance of x from JᵀJ, scaled by the residual variance; then to parameter units
-    dof = max(r.size - len(parameters), 1)
-    s2 = float(r @ r) / dof  # residual variance in units of σ²
-    JtJ = Jx.T @ Jx
-    cov_x = np.linalg.pinv(JtJ) * s2
+    # covariance of x from the loss-weighted Jacobian (√ρ′ J) and the loss-weighted residual variance
+    # Σρ′r²/dof, in units of σ². With a robust loss the residuals beyond 5 robust σ (1.4826 × the median
+    # |r|) are the outliers the loss set aside: they are left out of both (a 300 mm outlier otherwise
+    # inflates every standard error 6×, its ρ′r² still ~2·f_scale·|r|)
+    keep = np.ones(r.size, dtype=bool)
+    if loss != "linear":
+        spread = 1.4826 * float(np.median(np.abs(r[r != 0]))) if (r != 0).any() else 0.0
+        keep = np.abs(r) <= 5.0 * spread if spread > 0 else keep
+    dof = int(keep.sum()) - len(parameters)
+    if dof < 1:
+        raise ValueError(
+            f"{int(keep.sum())} residuals are left for {len(parameters)} parameters: nothing is left to estimate "
+            "their errors from (measure more poses)"
+        )
+    w = np.sqrt(_rho_prime((r[keep] / 2.0) ** 2, loss))  # f_scale = 2 as in least_squares above
+    s2 = float(np.sum((w * r[keep]) ** 2)) / dof
+    Jx = Jx[keep]
+    Jw = Jx * w[:, None]
+    cov_x, undetermined = _covariance(Jw, s2)
     dpdx = model.derivative(values)  # ∂p/∂x at the solution
     cov = cov_x * np.outer(dpdx, dpdx)
-    se = np.sqrt(np.clip(np.diag(cov), 0, None))
-    corr = cov / np.outer(np.where(se > 0, se, 1), np.where(se > 0, se, 1))
+    se = np.where(undetermined, math.inf, np.sqrt(np.clip(np.diag(cov), 0, None)))
+    scale = np.where((se > 0) & np.isfinite(se), se, 1.0)
+    corr = np.where(undetermined[:, None] | undetermined[None, :], math.nan, cov / np.outer(scale, scale))
+    on_bound = np.isclose(res.x, lo, rtol=0, atol=1e-6) | np.isclose(res.x, hi, rtol=0, atol=1e-6)
     new_robot, new_geom = apply(robot, geometry, values)
     new_timing = timing
     if meas.timed:
@@ -479,6 +541,8 @@ def fit(
         seconds=time.perf_counter() - t0,
         converged=bool(res.status > 0),
         message=str(res.message),
+        at_bound=tuple(k for k, b in zip(parameters, on_bound, strict=True) if b),
+        undetermined=tuple(k for k, b in zip(parameters, undetermined, strict=True) if b),
     )
 
 

@@ -100,6 +100,8 @@ def calibrate(
         "seconds": result.seconds,
         "converged": result.converged,
         "message": result.message,
+        "at_bound": list(result.at_bound),
+        "undetermined": list(result.undetermined),
     }
     errors = {}
     for name, part in (("fit", rows), ("held_out", rest)):
@@ -110,10 +112,26 @@ def calibrate(
         after = residuals(result.robot, result.geometry, sub, n_elements, result.timing)
         stats[name] = {"before": _stats(*before), "after": _stats(*after)}
         errors[name] = (before, after)
+        if name == "fit":
+            stats["worst"], stats["outliers"] = _worst(after[0], after[1], sub.ids, sigma)
     if plot:
         plot_residuals(errors, plot)
         stats["plot"] = str(plot)
     return result, stats
+
+
+OUTLIER_SIGMA = 5.0  # a fitted measurement with a tip coordinate off by more than this many σ is flagged
+WORST = 3
+
+
+def _worst(err: Tensor, conv: Tensor, ids: Sequence[str], sigma: float) -> tuple[list[dict], list[str]]:
+    """(the WORST fitted measurements by |tip residual| of the calibrated model, ids of those with a
+    coordinate beyond OUTLIER_SIGMA·σ): where to look for a bad measurement (a swapped marker, a typo)."""
+    e = err.norm(dim=-1).masked_fill(~conv, -1.0)
+    order = torch.argsort(e, descending=True)[:WORST]
+    worst = [{"id": ids[int(i)], "error_mm": float(e[i])} for i in order if e[i] >= 0]
+    far = ((err.abs() > OUTLIER_SIGMA * sigma).any(-1) & conv).nonzero().flatten()
+    return worst, [ids[int(i)] for i in far]
 
 
 def plot_residuals(errors: dict, path: str) -> None:
@@ -161,16 +179,34 @@ def summary(result: FitResult, stats: dict[str, Any]) -> str:
     """A few lines of text: parameters with standard errors, tip errors before/after."""
     lines = [f"fitted {stats['fitted']} measurements ({stats['held_out_count']} held out), loss {stats['loss']}, "]
     lines[0] += f"{stats['evaluations']} evaluations, {stats['seconds']:.1f} s: {stats['message']}"
+    if not result.converged:
+        lines.append("  DID NOT CONVERGE: the values below are where the fit stopped, not a calibration")
     for k in result.names:
         v, s, nom = result.values[k], result.std_errors[k], result.nominal[k]
-        lines.append(f"  {k:20s} {v:14.6g} ± {s:9.3g} {PARAMETERS[k].unit:6s} (nominal {nom:.6g})")
+        flag = " UNDETERMINED" if k in result.undetermined else ""
+        flag += " AT A BOUND" if k in result.at_bound else ""
+        lines.append(f"  {k:20s} {v:14.6g} ± {s:9.3g} {PARAMETERS[k].unit:6s} (nominal {nom:.6g}){flag}")
+    if result.undetermined:
+        lines.append(
+            f"  undetermined by these poses: {', '.join(result.undetermined)} (bend the robot more ways, hang "
+            "weights, or fit fewer parameters)"
+        )
     for name in ("fit", "held_out"):
         if name in stats:
             b, a = stats[name]["before"], stats[name]["after"]
             lines.append(
                 f"  tip error {name:8s} median {b['median']:8.3f} → {a['median']:7.3f} mm, "
-                f"rms {b['rms']:8.3f} → {a['rms']:7.3f} mm"
+                f"rms {b['rms']:8.3f} → {a['rms']:7.3f} mm, unsolved {b['unsolved']} → {a['unsolved']}"
             )
+    if stats.get("worst"):
+        worst = ", ".join(f"{w['id']} {w['error_mm']:.2f} mm" for w in stats["worst"])
+        lines.append(f"  worst fitted: {worst}")
+    if stats.get("outliers"):
+        ids = stats["outliers"]
+        lines.append(
+            f"  {len(ids)} fitted measurements off by > {OUTLIER_SIGMA:g}σ ({stats['sigma_mm']:g} mm): "
+            f"{', '.join(ids[:10])}{', ...' if len(ids) > 10 else ''} (check them; --loss soft_l1 down-weights them)"
+        )
     big = [
         (result.names[i], result.names[j], float(result.correlations[i, j]))
         for i in range(len(result.names))

@@ -9,6 +9,7 @@
      "timing": {TimingModel fields} | null,   # fitted from valve-time poses, else copied if given
      "parameters": {name: {"value", "std_error", "nominal", "unit"}},
      "correlations": {"names": [...], "matrix": [[...]]},
+     "converged": bool, "at_bound": [names], "undetermined": [names],  # of the fit (absent: not fitted)
      "fit": {"measurements", "held_out", "loss", "sigma_mm", "tip_error_mm": {...}, ...} | null}
 
 :func:`load_robot` reads either this file or a plain JSON object of Robot fields, so every
@@ -22,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -44,22 +46,36 @@ def to_json(result: FitResult, stats: dict[str, Any], timing: TimingModel | None
     return {
         "format": FORMAT,
         "provenance": f"fitted by torchcont calibrate to {stats.get('fitted', '?')} measured poses"
-        + (" (valve times: the timing model fitted jointly)" if fitted else ""),
+        + (" (valve times: the timing model fitted jointly)" if fitted else "")
+        + ("" if result.converged else f"; DID NOT CONVERGE ({result.message})")
+        + (f"; at a bound: {', '.join(result.at_bound)}" if result.at_bound else "")
+        + (f"; undetermined: {', '.join(result.undetermined)}" if result.undetermined else ""),
         "robot": robot,
         "airbag_geometry": dataclasses.asdict(result.geometry),
         "timing": None if timing is None else timing.to_dict(),
         "parameters": {
             k: {
                 "value": result.values[k],
-                "std_error": result.std_errors[k],
+                "std_error": _finite(result.std_errors[k]),  # null: undetermined (infinite)
                 "nominal": result.nominal[k],
                 "unit": PARAMETERS[k].unit,
             }
             for k in result.names
         },
-        "correlations": {"names": list(result.names), "matrix": result.correlations.tolist()},
+        "correlations": {
+            "names": list(result.names),
+            "matrix": [[_finite(c) for c in row] for row in result.correlations.tolist()],
+        },
+        "converged": result.converged,
+        "at_bound": list(result.at_bound),
+        "undetermined": list(result.undetermined),
         "fit": stats,
     }
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no inf or NaN: None for them."""
+    return x if math.isfinite(x) else None
 
 
 def save(path: str | os.PathLike, result: FitResult, stats: dict[str, Any], timing: TimingModel | None = None) -> None:

@@ -291,7 +291,8 @@ def run_path(
             raise stop("fault", str(exc)) from None
         except DeviceError as exc:
             raise stop("driver", str(exc)) from None
-        emit({"event": "start", "tip_mm": m.tip_mm.tolist(), "lengths_mm": belief.tolist(), "rejected_samples": m.rejected})
+        start = {"tip_mm": m.tip_mm.tolist(), "lengths_mm": belief.tolist(), "rejected_samples": m.rejected}
+        emit({"event": "start", **start})
         for w, target in enumerate(targets):
             for c in range(max_corrections + 1):
                 t0, c0 = time.perf_counter(), time.thread_time()
