@@ -93,10 +93,11 @@ def _calibration(tmp_path):
     """A calibration.json with ρ_a = 10 mm and a fitted (measured) timing model."""
     import dataclasses
 
+    from torchcont.envs.airbag_reach import default_robot
+
     from torchcont.actuation import TimingModel
     from torchcont.actuation.geometry import AirbagGeometry
     from torchcont.calibration.result import FORMAT
-    from torchcont.envs.airbag_reach import default_robot
 
     timing = dataclasses.replace(TimingModel(), inflate_tau_ms=1400.0, measured=True, source="fitted")
     cal = {
@@ -190,7 +191,7 @@ def test_ctrl_c_exits_130_with_the_stop_logged(tmp_path, monkeypatch, capsys):
 
     def call(self, *a, **kw):
         calls.append(1)
-        if len(calls) > 2:  # the warm-up command, the first move, then Ctrl-C
+        if len(calls) > 3:  # two warm-up commands (a command, a correction), the first move, then Ctrl-C
             raise KeyboardInterrupt
         return real(self, *a, **kw)
 

@@ -148,21 +148,26 @@ class ModelController:
         self.last: Command | None = None
 
     def warm_up(self, target, obstacles: Sequence = ()) -> None:
-        """Compile the kernels this controller runs (≈ 1 min on a cold numba cache) before a device is open.
+        """Compile the kernels this controller runs (minutes on a cold numba cache) before a device is open.
 
-        Commands ``target`` (3,) mm once without the obstacles and once with them, as a path would
-        (start, inverse solve, gravity-compensated lengths), then forgets both: a first command
-        compiled while the device waits for heartbeats would trip its watchdog. A target the model
-        cannot reach is no error here (the path stops on it later, safely).
+        Per scene (without the obstacles, then with them) commands ``target`` (3,) mm as a path
+        would: once from the learned or default start, once more as a correction from that solution
+        (the contact finish compiles only there), each with its gravity-compensated lengths; then
+        forgets it all. A first command compiled while the device waits for heartbeats would trip
+        its watchdog. A target the model cannot reach is no error here (the path stops on it later).
         """
-        scenes = [()] + ([tuple(obstacles)] if len(obstacles) else [])
-        for scene in scenes:
+        target = np.asarray(target, dtype=float).reshape(3)
+        off = Measurement(target + np.array([2.0, 0.0, 0.0]), np.zeros((0, 3)), 0, 1)
+        neutral = np.full(3 * self.robot.n_sections, self.geometry.neutral_length)
+        for scene in [()] + ([tuple(obstacles)] if len(obstacles) else []):
+            self.reset(neutral)
             try:
                 self(None, target, scene)
+                self(off, target, scene)
             except ControlStop:
                 pass
         self.commands.clear()
-        self.reset(np.full(3 * self.robot.n_sections, self.geometry.neutral_length))
+        self.reset(neutral)
 
     def _learned(self, obstacles) -> bool:
         """Whether ``init="learned"`` starts anywhere but the default start: a checkpoint for the robot
