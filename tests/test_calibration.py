@@ -451,3 +451,19 @@ def test_cli_an_unconverged_fit_exits_1_and_writes_nothing(tmp_path, data, capsy
     assert "did not converge" in capsys.readouterr().err
     saved = json.loads(out.read_text())
     assert "DID NOT CONVERGE" in saved["provenance"] and saved["converged"] is False
+
+
+def test_a_tracker_frame_yawed_about_the_vertical_is_absorbed_by_base_yaw(data):
+    clean, _, truth = data
+    th = math.radians(5.0)
+    c, s = math.cos(th), math.sin(th)
+    R = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=F64)
+    base = torch.tensor(synthetic.stand_in().base_position, dtype=F64)
+    yawed = Measurements(clean.lengths, (clean.tip - base) @ R.T + base, clean.tip_force)
+    names = (*fitting.DEFAULT_FIT, "base_yaw")
+    res = fitting.fit(synthetic.stand_in(), yawed, names)
+    err, _ = fitting.tip_errors(res.robot, res.geometry, yawed)
+    assert float(err.max()) < 1e-3 and res.values["base_yaw"] == pytest.approx(th, abs=1e-6)
+    assert res.values["bending_stiffness"] == pytest.approx(truth["bending_stiffness"], rel=1e-5)
+    without, _ = fitting.tip_errors(fitting.fit(synthetic.stand_in(), yawed).robot, res.geometry, yawed)
+    assert float(without.max()) > 5.0  # the nine parameters cannot turn the robot about the vertical

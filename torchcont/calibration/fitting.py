@@ -59,6 +59,9 @@ PARAMETERS = {
         Parameter("base_z", "mm", False, 10.0, (-10.0, 10.0)),
         Parameter("base_tilt_x", "rad", False, 0.1, (-3.0, 3.0)),
         Parameter("base_tilt_y", "rad", False, 0.1, (-3.0, 3.0)),
+        # a turn of the robot about the vertical through its base: a tracker frame yawed about the
+        # vertical (gravity stays vertical, so the two are the same); opt-in, not in DEFAULT_FIT
+        Parameter("base_yaw", "rad", False, 0.1, (-math.pi / 0.1, math.pi / 0.1)),
         # the timing model (T1)–(T4), with valve times as the command: asymptotes beyond the stroke
         Parameter("inflate_asymptote", "mm", True, bounds=(math.log(0.1), math.log(10.0)), origin="max_length"),
         Parameter("inflate_tau_ms", "ms", True, bounds=(math.log(0.1), math.log(10.0))),
@@ -70,7 +73,8 @@ PARAMETERS = {
 }
 TIMING_PARAMETERS = tuple(k for k in PARAMETERS if k.startswith(("inflate_", "deflate_")))
 ROBOT_PARAMETERS = tuple(k for k in PARAMETERS if k not in TIMING_PARAMETERS)
-DEFAULT_FIT = ROBOT_PARAMETERS  # all nine: identifiable from tips under airbag bending and hung weights
+# nine: identifiable from tips under airbag bending and hung weights (base_yaw only with --params)
+DEFAULT_FIT = tuple(k for k in ROBOT_PARAMETERS if k != "base_yaw")
 # with valve times: the rates and asymptotes too (dead times only with --params: they need short pulses)
 DEFAULT_TIMING_FIT = ("inflate_asymptote", "inflate_tau_ms", "deflate_asymptote", "deflate_tau_ms")
 
@@ -97,15 +101,18 @@ def nominal_values(robot: Robot, geometry: AirbagGeometry, timing: TimingModel |
         "base_z": 0.0,
         "base_tilt_x": 0.0,
         "base_tilt_y": 0.0,
+        "base_yaw": 0.0,
     }
 
 
 def apply(robot: Robot, geometry: AirbagGeometry, values: dict[str, float]) -> tuple[Robot, AirbagGeometry]:
     """A robot and layout with ``values`` (names of :data:`PARAMETERS`) in place of theirs; base
-    offsets are added to the base position, tilts rotate the base about its body x and y axes."""
+    offsets are added to the base position, tilts rotate the base about its body x and y axes, the
+    yaw about the vertical (−gravity)."""
     v = {**nominal_values(robot, geometry), **values}
     base = tuple(b + v[k] for b, k in zip(robot.base_position, ("base_x", "base_y", "base_z"), strict=True))
     qb = _tilted(torch.tensor(robot.base_quaternion, dtype=torch.float64), v["base_tilt_x"], v["base_tilt_y"])
+    qb = _yawed(qb, v["base_yaw"], robot.gravity)
     bad = [k for k in ("bending_stiffness", "torsional_stiffness", "radial_offset") if not v[k] > 0]
     if bad or not v["weight_per_length"] >= 0:
         raise ValueError(f"calibration values must be positive, got { ({k: v[k] for k in bad}) }")
@@ -161,6 +168,15 @@ def _tilted(qb: Tensor, tx, ty) -> Tensor:
     tx, ty = torch.as_tensor(tx, dtype=qb.dtype), torch.as_tensor(ty, dtype=qb.dtype)
     v = torch.stack(torch.broadcast_tensors(tx, ty, torch.zeros_like(tx)), -1)
     return quaternion.multiply(qb.expand(*v.shape[:-1], 4), quaternion.exp_map(v))
+
+
+def _yawed(qb: Tensor, yaw, gravity) -> Tensor:
+    """Exp(yaw · up) ⊗ q_b (…, 4): the base turned by ``yaw`` rad about the vertical up = −gravity."""
+    up = -torch.tensor(gravity, dtype=qb.dtype)
+    up = up / up.norm()
+    yaw = torch.as_tensor(yaw, dtype=qb.dtype)
+    q = quaternion.exp_map(yaw[..., None] * up)
+    return quaternion.multiply(q, qb.expand(*q.shape[:-1], 4))
 
 
 def rest_curvature(lengths: Tensor, radial_offset: Tensor, geometry: AirbagGeometry, n: int, length: float) -> Tensor:
@@ -272,6 +288,7 @@ class Model:
         base0 = torch.tensor(robot.base_position, dtype=torch.float64)
         base = base0 + torch.stack((v["base_x"], v["base_y"], v["base_z"]), -1)
         qb = _tilted(torch.tensor(robot.base_quaternion, dtype=torch.float64), v["base_tilt_x"], v["base_tilt_y"])
+        qb = _yawed(qb, v["base_yaw"], robot.gravity)
         lengths = meas.lengths if not meas.timed else valve_lengths(meas.valve_ms, meas.start_lengths, v, self.timing)
         rest = rest_curvature(lengths, v["radial_offset"], self.geometry, n, robot.length)
         init = self.init if self.init is not None and len(self.init) == M else None
