@@ -85,3 +85,10 @@ def test_the_learned_start_is_reported_only_where_tc_solve_uses_a_network():
     assert c._learned(())  # the free-space network
     assert c._learned((tc.Cylinder.preset("paper-e3.1"),))  # the E3.1 scene's network
     assert not c._learned((tc.Cylinder((150.0, 0.0, -400.0), (0.0, 1.0, 0.0), 50.0, 300.0),))
+
+
+def test_a_target_inside_a_cylinder_says_so():
+    post = tc.Cylinder((200.0, 0.0, -900.0), (0.0, 1.0, 0.0), 30.0, 200.0)
+    with pytest.raises(ControlStop, match=r"target \(200.0, 0.0, -900.0\) mm lies inside cylinder 0 \(-30.0 mm") as e:
+        ModelController(MODEL)(None, T, [post])
+    assert e.value.reason == "unreachable"

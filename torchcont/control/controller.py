@@ -232,6 +232,14 @@ class ModelController:
             cmd, start = self._target, "default"
             sol = tc.solve(self.robot, P, self.n, obstacles=obstacles, config=self.config)
         if not bool(sol.converged[0]):
+            inside = _inside(cmd, obstacles) if int(sol.status[0]) == int(tc.Status.INFEASIBLE) else None
+            if inside is not None:
+                k, phi = inside
+                where = "inside" if phi < 0 else "within the clearance of"
+                raise ControlStop(
+                    "unreachable",
+                    f"target {_fmt(cmd)} lies {where} cylinder {k} ({phi:+.1f} mm from its surface)",
+                )
             raise ControlStop(
                 "unreachable",
                 f"the model finds no stable shape with its tip at {_fmt(cmd)} "
@@ -256,6 +264,19 @@ class ModelController:
         self.last = Command(np.asarray(cmd), lengths, force, start, 1000.0 * (time.perf_counter() - t0), its)
         self.commands.append(self.last)
         return lengths
+
+
+def _inside(point, obstacles) -> tuple[int, float] | None:
+    """(index, signed surface distance mm) of the cylinder nearest ``point`` (3,) mm, or None without cylinders."""
+    from ..model.obstacles import Cylinders, signed_distance
+
+    if not obstacles:
+        return None
+    cyl = Cylinders.from_obstacles(list(obstacles), 1)
+    phi, _ = signed_distance(cyl, torch.tensor(np.asarray(point, dtype=float)[None, None], dtype=cyl.point.dtype))
+    phi = phi[0, :, 0]
+    k = int(phi.argmin())
+    return k, float(phi[k])
 
 
 def _fmt(p) -> str:
