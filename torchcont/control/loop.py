@@ -375,7 +375,8 @@ def run_path(
     try:
         drive()
     except KeyboardInterrupt as exc:  # Ctrl-C (or SIGTERM raised as one): stop, confirm the valves, log it
-        exc.valves_closed = stop("interrupted", "interrupted (KeyboardInterrupt)").valves_closed
+        why = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__  # Terminated: SIGTERM
+        exc.valves_closed = stop("interrupted", f"interrupted ({why})").valves_closed
         raise
     except _LogFailed as exc:
         raise stop("log", str(exc)) from exc.__cause__
