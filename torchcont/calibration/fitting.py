@@ -59,6 +59,9 @@ PARAMETERS = {
         Parameter("base_z", "mm", False, 10.0, (-10.0, 10.0)),
         Parameter("base_tilt_x", "rad", False, 0.1, (-3.0, 3.0)),
         Parameter("base_tilt_y", "rad", False, 0.1, (-3.0, 3.0)),
+        # a turn of the robot about the vertical through its base: a tracker frame yawed about the
+        # vertical (gravity stays vertical, so the two are the same); opt-in, not in DEFAULT_FIT
+        Parameter("base_yaw", "rad", False, 0.1, (-math.pi / 0.1, math.pi / 0.1)),
         # the timing model (T1)–(T4), with valve times as the command: asymptotes beyond the stroke
         Parameter("inflate_asymptote", "mm", True, bounds=(math.log(0.1), math.log(10.0)), origin="max_length"),
         Parameter("inflate_tau_ms", "ms", True, bounds=(math.log(0.1), math.log(10.0))),
@@ -70,7 +73,8 @@ PARAMETERS = {
 }
 TIMING_PARAMETERS = tuple(k for k in PARAMETERS if k.startswith(("inflate_", "deflate_")))
 ROBOT_PARAMETERS = tuple(k for k in PARAMETERS if k not in TIMING_PARAMETERS)
-DEFAULT_FIT = ROBOT_PARAMETERS  # all nine: identifiable from tips under airbag bending and hung weights
+# nine: identifiable from tips under airbag bending and hung weights (base_yaw only with --params)
+DEFAULT_FIT = tuple(k for k in ROBOT_PARAMETERS if k != "base_yaw")
 # with valve times: the rates and asymptotes too (dead times only with --params: they need short pulses)
 DEFAULT_TIMING_FIT = ("inflate_asymptote", "inflate_tau_ms", "deflate_asymptote", "deflate_tau_ms")
 
@@ -97,15 +101,18 @@ def nominal_values(robot: Robot, geometry: AirbagGeometry, timing: TimingModel |
         "base_z": 0.0,
         "base_tilt_x": 0.0,
         "base_tilt_y": 0.0,
+        "base_yaw": 0.0,
     }
 
 
 def apply(robot: Robot, geometry: AirbagGeometry, values: dict[str, float]) -> tuple[Robot, AirbagGeometry]:
     """A robot and layout with ``values`` (names of :data:`PARAMETERS`) in place of theirs; base
-    offsets are added to the base position, tilts rotate the base about its body x and y axes."""
+    offsets are added to the base position, tilts rotate the base about its body x and y axes, the
+    yaw about the vertical (−gravity)."""
     v = {**nominal_values(robot, geometry), **values}
     base = tuple(b + v[k] for b, k in zip(robot.base_position, ("base_x", "base_y", "base_z"), strict=True))
     qb = _tilted(torch.tensor(robot.base_quaternion, dtype=torch.float64), v["base_tilt_x"], v["base_tilt_y"])
+    qb = _yawed(qb, v["base_yaw"], robot.gravity)
     bad = [k for k in ("bending_stiffness", "torsional_stiffness", "radial_offset") if not v[k] > 0]
     if bad or not v["weight_per_length"] >= 0:
         raise ValueError(f"calibration values must be positive, got { ({k: v[k] for k in bad}) }")
@@ -161,6 +168,15 @@ def _tilted(qb: Tensor, tx, ty) -> Tensor:
     tx, ty = torch.as_tensor(tx, dtype=qb.dtype), torch.as_tensor(ty, dtype=qb.dtype)
     v = torch.stack(torch.broadcast_tensors(tx, ty, torch.zeros_like(tx)), -1)
     return quaternion.multiply(qb.expand(*v.shape[:-1], 4), quaternion.exp_map(v))
+
+
+def _yawed(qb: Tensor, yaw, gravity) -> Tensor:
+    """Exp(yaw · up) ⊗ q_b (…, 4): the base turned by ``yaw`` rad about the vertical up = −gravity."""
+    up = -torch.tensor(gravity, dtype=qb.dtype)
+    up = up / up.norm()
+    yaw = torch.as_tensor(yaw, dtype=qb.dtype)
+    q = quaternion.exp_map(yaw[..., None] * up)
+    return quaternion.multiply(q, qb.expand(*q.shape[:-1], 4))
 
 
 def rest_curvature(lengths: Tensor, radial_offset: Tensor, geometry: AirbagGeometry, n: int, length: float) -> Tensor:
@@ -272,6 +288,7 @@ class Model:
         base0 = torch.tensor(robot.base_position, dtype=torch.float64)
         base = base0 + torch.stack((v["base_x"], v["base_y"], v["base_z"]), -1)
         qb = _tilted(torch.tensor(robot.base_quaternion, dtype=torch.float64), v["base_tilt_x"], v["base_tilt_y"])
+        qb = _yawed(qb, v["base_yaw"], robot.gravity)
         lengths = meas.lengths if not meas.timed else valve_lengths(meas.valve_ms, meas.start_lengths, v, self.timing)
         rest = rest_curvature(lengths, v["radial_offset"], self.geometry, n, robot.length)
         init = self.init if self.init is not None and len(self.init) == M else None
@@ -348,6 +365,10 @@ class FitResult:
         seconds: wall-clock time of the fit.
         converged: True if least_squares met a tolerance.
         message: least_squares' message.
+        at_bound: fitted parameters that ended on a bound of :data:`PARAMETERS` (their value is the
+            bound's, not the data's).
+        undetermined: fitted parameters the measurements do not determine (a direction of the
+            Jacobian with a singular value below 1e-8 of the largest involves them): std_error inf.
     """
 
     robot: Robot
@@ -363,6 +384,37 @@ class FitResult:
     seconds: float
     converged: bool
     message: str
+    at_bound: tuple[str, ...] = ()
+    undetermined: tuple[str, ...] = ()
+
+
+RANK_RTOL = 1e-8  # singular values of J below this fraction of the largest: an undetermined direction
+RANK_ATOL = 1e-6  # ... or below this at all (σ per unit of the fitted variable: a doubling moves nothing)
+
+
+def _rho_prime(z: np.ndarray, loss: str) -> np.ndarray:
+    """ρ′(z) of least_squares' losses at z = (r / f_scale)²: the weight of each residual at the solution."""
+    if loss == "linear":
+        return np.ones_like(z)
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1.0 + z)
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z)
+    return 1.0 / (1.0 + z * z)  # arctan
+
+
+def _covariance(J: np.ndarray, s2: float) -> tuple[np.ndarray, np.ndarray]:
+    """(covariance of x (K, K) from the SVD of J (N, K) scaled by s², undetermined (K,) bool): a
+    direction with a singular value below RANK_RTOL of the largest (or RANK_ATOL) has infinite variance."""
+    _, S, Vt = np.linalg.svd(J, full_matrices=False)
+    ok = S > max(RANK_RTOL * (S[0] if S.size else 0.0), RANK_ATOL)
+    V = Vt.T
+    cov = (V[:, ok] / S[ok] ** 2) @ V[:, ok].T * s2
+    # a parameter with a share of an undetermined direction (normalised component ≥ 1e-6) is undetermined itself
+    bad = (np.abs(V[:, ~ok]) > 1e-6).any(1) if (~ok).any() else np.zeros(J.shape[1], dtype=bool)
+    return cov, bad
 
 
 def fit(
@@ -398,7 +450,7 @@ def fit(
 
     Raises:
         ValueError: unknown parameter or loss, inconsistent sections, timing parameters with
-            commanded lengths.
+            commanded lengths, fewer measured coordinates than parameters, tips that are not in mm.
     """
     from scipy.optimize import least_squares
 
@@ -410,6 +462,17 @@ def fit(
     geometry = geometry or AirbagGeometry()
     model = Model(robot, geometry, meas, parameters, n_elements, sigma, timing)
     y = model.measured()
+    if y.numel() <= len(parameters):
+        raise ValueError(
+            f"{len(meas)} poses give {y.numel()} measured coordinates, which cannot determine "
+            f"{len(parameters)} parameters: measure more poses (or fit fewer parameters)"
+        )
+    reach = (meas.tip - torch.tensor(robot.base_position, dtype=meas.tip.dtype)).norm(dim=-1)
+    if float(reach.max()) < 0.05 * robot.length:
+        raise ValueError(
+            f"every measured tip is within {float(reach.max()):.3g} mm of the base, the robot is {robot.length:g} mm "
+            "long: tips must be in mm (metres?) in the robot's base frame"
+        )
     cache: dict[bytes, tuple] = {}
     t0 = time.perf_counter()
 
@@ -451,15 +514,31 @@ def fit(
     )
     values = model.values(res.x)
     r, Jx = evaluate(res.x)
-    # covariance of x from JᵀJ, scaled by the residual variance; then to parameter units
-    dof = max(r.size - len(parameters), 1)
-    s2 = float(r @ r) / dof  # residual variance in units of σ²
-    JtJ = Jx.T @ Jx
-    cov_x = np.linalg.pinv(JtJ) * s2
+    # covariance of x from the loss-weighted Jacobian (√ρ′ J) and the loss-weighted residual variance
+    # Σρ′r²/dof, in units of σ². With a robust loss the residuals beyond 5 robust σ (1.4826 × the median
+    # |r|) are the outliers the loss set aside: they are left out of both (a 300 mm outlier otherwise
+    # inflates every standard error 6×, its ρ′r² still ~2·f_scale·|r|)
+    keep = np.ones(r.size, dtype=bool)
+    if loss != "linear":
+        spread = 1.4826 * float(np.median(np.abs(r[r != 0]))) if (r != 0).any() else 0.0
+        keep = np.abs(r) <= 5.0 * spread if spread > 0 else keep
+    dof = int(keep.sum()) - len(parameters)
+    if dof < 1:
+        raise ValueError(
+            f"{int(keep.sum())} residuals are left for {len(parameters)} parameters: nothing is left to estimate "
+            "their errors from (measure more poses)"
+        )
+    w = np.sqrt(_rho_prime((r[keep] / 2.0) ** 2, loss))  # f_scale = 2 as in least_squares above
+    s2 = float(np.sum((w * r[keep]) ** 2)) / dof
+    Jx = Jx[keep]
+    Jw = Jx * w[:, None]
+    cov_x, undetermined = _covariance(Jw, s2)
     dpdx = model.derivative(values)  # ∂p/∂x at the solution
     cov = cov_x * np.outer(dpdx, dpdx)
-    se = np.sqrt(np.clip(np.diag(cov), 0, None))
-    corr = cov / np.outer(np.where(se > 0, se, 1), np.where(se > 0, se, 1))
+    se = np.where(undetermined, math.inf, np.sqrt(np.clip(np.diag(cov), 0, None)))
+    scale = np.where((se > 0) & np.isfinite(se), se, 1.0)
+    corr = np.where(undetermined[:, None] | undetermined[None, :], math.nan, cov / np.outer(scale, scale))
+    on_bound = np.isclose(res.x, lo, rtol=0, atol=1e-6) | np.isclose(res.x, hi, rtol=0, atol=1e-6)
     new_robot, new_geom = apply(robot, geometry, values)
     new_timing = timing
     if meas.timed:
@@ -479,6 +558,8 @@ def fit(
         seconds=time.perf_counter() - t0,
         converged=bool(res.status > 0),
         message=str(res.message),
+        at_bound=tuple(k for k, b in zip(parameters, on_bound, strict=True) if b),
+        undetermined=tuple(k for k, b in zip(parameters, undetermined, strict=True) if b),
     )
 
 

@@ -23,13 +23,14 @@ import torch
 
 @dataclasses.dataclass(frozen=True)
 class Measurement:
-    """What the tracker said after a move: the mean of a few fresh valid samples.
+    """What the tracker said after a move: the mean of a few fresh valid samples (outliers left out).
 
     Attributes:
         tip_mm: (3,) tip position, mm, world frame.
         markers_mm: (M, 3) marker positions, mm (M = 0 without markers).
         sample_ms: device time of the newest sample used, ms.
         samples: how many samples were averaged.
+        rejected: samples left out as outliers (farther than ``reject_mm`` from their median).
         lengths_mm: (30,) the airbag lengths the host expects after the last move (its timing model's
             prediction for the valve times sent; the prototype does not sense them), mm; None if unknown.
     """
@@ -39,6 +40,7 @@ class Measurement:
     sample_ms: int
     samples: int
     lengths_mm: np.ndarray | None = None
+    rejected: int = 0
 
 
 class ControlStop(RuntimeError):
@@ -145,6 +147,28 @@ class ModelController:
         self._scene: tuple | None = None
         self.last: Command | None = None
 
+    def warm_up(self, target, obstacles: Sequence = ()) -> None:
+        """Compile the kernels this controller runs (minutes on a cold numba cache) before a device is open.
+
+        Per scene (without the obstacles, then with them) commands ``target`` (3,) mm as a path
+        would: once from the learned or default start, once more as a correction from that solution
+        (the contact finish compiles only there), each with its gravity-compensated lengths; then
+        forgets it all. A first command compiled while the device waits for heartbeats would trip
+        its watchdog. A target the model cannot reach is no error here (the path stops on it later).
+        """
+        target = np.asarray(target, dtype=float).reshape(3)
+        off = Measurement(target + np.array([2.0, 0.0, 0.0]), np.zeros((0, 3)), 0, 1)
+        neutral = np.full(3 * self.robot.n_sections, self.geometry.neutral_length)
+        for scene in [()] + ([tuple(obstacles)] if len(obstacles) else []):
+            self.reset(neutral)
+            try:
+                self(None, target, scene)
+                self(off, target, scene)
+            except ControlStop:
+                pass
+        self.commands.clear()
+        self.reset(neutral)
+
     def _learned(self, obstacles) -> bool:
         """Whether ``init="learned"`` starts anywhere but the default start: a checkpoint for the robot
         and n, and with obstacles one of exactly this scene (``tc.solve`` takes the default start for a
@@ -208,6 +232,14 @@ class ModelController:
             cmd, start = self._target, "default"
             sol = tc.solve(self.robot, P, self.n, obstacles=obstacles, config=self.config)
         if not bool(sol.converged[0]):
+            inside = _inside(cmd, obstacles) if int(sol.status[0]) == int(tc.Status.INFEASIBLE) else None
+            if inside is not None:
+                k, phi = inside
+                where = "inside" if phi < 0 else "within the clearance of"
+                raise ControlStop(
+                    "unreachable",
+                    f"target {_fmt(cmd)} lies {where} cylinder {k} ({phi:+.1f} mm from its surface)",
+                )
             raise ControlStop(
                 "unreachable",
                 f"the model finds no stable shape with its tip at {_fmt(cmd)} "
@@ -232,6 +264,19 @@ class ModelController:
         self.last = Command(np.asarray(cmd), lengths, force, start, 1000.0 * (time.perf_counter() - t0), its)
         self.commands.append(self.last)
         return lengths
+
+
+def _inside(point, obstacles) -> tuple[int, float] | None:
+    """(index, signed surface distance mm) of the cylinder nearest ``point`` (3,) mm, or None without cylinders."""
+    from ..model.obstacles import Cylinders, signed_distance
+
+    if not obstacles:
+        return None
+    cyl = Cylinders.from_obstacles(list(obstacles), 1)
+    phi, _ = signed_distance(cyl, torch.tensor(np.asarray(point, dtype=float)[None, None], dtype=cyl.point.dtype))
+    phi = phi[0, :, 0]
+    k = int(phi.argmin())
+    return k, float(phi[k])
 
 
 def _fmt(p) -> str:
