@@ -429,7 +429,28 @@ def test_robust_standard_errors_are_not_inflated_by_an_outlier(data):
     clean = fitting.fit(synthetic.stand_in(), plain, fitting.DEFAULT_FIT)
     robust = fitting.fit(synthetic.stand_in(), bad, fitting.DEFAULT_FIT, loss="soft_l1")
     for k in fitting.DEFAULT_FIT:  # within 30 % of the outlier-free fit's (raw residuals: ~6–50×)
-        assert robust.std_errors[k] < 1.3 * clean.std_errors[k], k
+        assert 0.7 * clean.std_errors[k] < robust.std_errors[k] < 1.3 * clean.std_errors[k], k
+
+
+@pytest.mark.parametrize("loss", ["linear", "soft_l1", "huber", "cauchy", "arctan"])
+def test_robust_standard_errors_match_the_spread_of_the_estimates(loss):
+    """A line fitted to 60 points of unit noise, 400 times with least_squares' loss (f_scale 2): the mean reported
+    standard error is within 12 % of the estimates' spread (0.91–1.05 measured; weighting by ρ′ alone gave 0.77–0.95,
+    audit17)."""
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(1)
+    t = np.linspace(-1, 1, 60)
+    A = np.stack([np.ones_like(t), t], 1)
+    est, ses = [], []
+    for _ in range(400):
+        y = A @ [1.0, 2.0] + rng.standard_normal(t.size)
+        x = least_squares(lambda x, y=y: A @ x - y, [0.0, 0.0], jac=lambda x: A, loss=loss, f_scale=2.0).x
+        cov, _ = fitting._covariance(A, fitting.robust_scale(A @ x - y, loss, 2.0, 2))
+        est.append(x)
+        ses.append(np.sqrt(np.diag(cov)))
+    ratio = np.mean(ses, 0) / np.std(est, 0)
+    assert np.all(np.abs(ratio - 1.0) < 0.12), ratio  # 400 repeats: ±3.5 % (1σ) of noise
 
 
 def test_summary_names_the_worst_measurements_and_the_outliers(data):

@@ -931,15 +931,22 @@ sys.path.insert(0, sys.argv[1])
 from torchcont.hardware.driver import Device
 from torchcont.hardware.simulator import AirbagModel, plan_lengths
 s = plan_lengths(AirbagModel(), [35.0] * 30, [[90.0] * 30])
-with Device(sys.argv[2]) as dev:
-    dev.run(s, progress=False, start_tolerance_mm=None)
+log = open(sys.argv[3], "w")  # buffered: its lines reach the file only if the process closes it
+try:
+    with Device(sys.argv[2]) as dev:
+        log.write("running\n")
+        dev.run(s, progress=False, start_tolerance_mm=None)
+finally:
+    log.write("cleaned up\n")
+    log.close()
 """
 
 
 @pytest.mark.skipif(not hasattr(__import__("signal"), "SIGHUP"), reason="POSIX signals")
 @pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
-def test_a_library_script_killed_by_a_signal_stops_the_device_then_dies_by_it(signame):
-    """`with Device(url) as dev: dev.run(...)` and SIGTERM/SIGHUP: STOP RELEASE first, then the signal's exit status."""
+def test_a_library_script_killed_by_a_signal_stops_the_device_then_dies_by_it(signame, tmp_path):
+    """`with Device(url) as dev: dev.run(...)` and SIGTERM/SIGHUP: STOP RELEASE first, the program's own cleanup
+    (an outer ``finally``, its buffered file), then the signal's exit status (audit17: it died inside close())."""
     import signal
     import subprocess
     import sys
@@ -950,7 +957,9 @@ def test_a_library_script_killed_by_a_signal_stops_the_device_then_dies_by_it(si
 
     root = str(Path(torchcont.__file__).parent.parent)
     with SimulatedDevice(config=DeviceConfig(watchdog_ms=10_000), pty=PTY) as sim:
-        p = subprocess.Popen([sys.executable, "-c", _TERM_CHILD, root, sim.url], stderr=subprocess.PIPE, text=True)
+        log = tmp_path / "child.log"
+        argv = [sys.executable, "-c", _TERM_CHILD, root, sim.url, str(log)]
+        p = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
         try:
             for _ in range(1500):
                 if sim.snapshot().device_state == DeviceState.RUNNING:
@@ -962,6 +971,7 @@ def test_a_library_script_killed_by_a_signal_stops_the_device_then_dies_by_it(si
         finally:
             p.kill()
         assert p.returncode == -getattr(signal, signame), p.stderr.read()
+        assert log.read_text() == "running\ncleaned up\n"
         with sim.lock:
             fw = sim.firmware
             assert fw.executed and fw.stop_acks and fw.stop_acks[-1][1]  # it ran, then STOP closed every valve

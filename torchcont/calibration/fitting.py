@@ -405,6 +405,31 @@ def _rho_prime(z: np.ndarray, loss: str) -> np.ndarray:
     return 1.0 / (1.0 + z * z)  # arctan
 
 
+def _rho_second(z: np.ndarray, loss: str) -> np.ndarray:
+    """ρ″(z) of least_squares' losses (see :func:`_rho_prime`)."""
+    if loss == "linear":
+        return np.zeros_like(z)
+    if loss == "soft_l1":
+        return -0.5 * (1.0 + z) ** -1.5
+    if loss == "huber":
+        return np.where(z <= 1.0, 0.0, -0.5 * np.maximum(z, 1.0) ** -1.5)
+    if loss == "cauchy":
+        return -1.0 / (1.0 + z) ** 2
+    return -2.0 * z / (1.0 + z * z) ** 2  # arctan
+
+
+def robust_scale(r: np.ndarray, loss: str, f_scale: float, n_parameters: int) -> float:
+    """s² of an M-estimate's covariance s²·(JᵀJ)⁻¹ at residuals r (Huber 1981, §7.6): K²·Σψ²/(n − p) / mean(ψ′)²
+    with ψ = ρ′(z)·r, ψ′ = ρ′(z) + 2zρ″(z), z = (r / f_scale)², K = 1 + p/n·var(ψ′)/mean(ψ′)². For the linear loss
+    it is Σr²/(n − p); weighting the residuals by ρ′ alone gave standard errors 5–23 % too small (audit17)."""
+    z = (r / f_scale) ** 2
+    psi = _rho_prime(z, loss) * r
+    dpsi = np.maximum(_rho_prime(z, loss) + 2.0 * z * _rho_second(z, loss), np.finfo(float).eps)
+    n, m = r.size, float(np.mean(dpsi))
+    K = 1.0 + n_parameters / n * float(np.var(dpsi)) / m**2
+    return K**2 * float(np.sum(psi**2)) / (n - n_parameters) / m**2
+
+
 def _covariance(J: np.ndarray, s2: float) -> tuple[np.ndarray, np.ndarray]:
     """(covariance of x (K, K) from the SVD of J (N, K) scaled by s², undetermined (K,) bool): a
     direction with a singular value below RANK_RTOL of the largest (or RANK_ATOL) has infinite variance."""
@@ -514,10 +539,9 @@ def fit(
     )
     values = model.values(res.x)
     r, Jx = evaluate(res.x)
-    # covariance of x from the loss-weighted Jacobian (√ρ′ J) and the loss-weighted residual variance
-    # Σρ′r²/dof, in units of σ². With a robust loss the residuals beyond 5 robust σ (1.4826 × the median
-    # |r|) are the outliers the loss set aside: they are left out of both (a 300 mm outlier otherwise
-    # inflates every standard error 6×, its ρ′r² still ~2·f_scale·|r|)
+    # covariance of x: s²·(JᵀJ)⁻¹ with the M-estimate's s² (robust_scale), in units of σ². With a robust loss
+    # the residuals beyond 5 robust σ (1.4826 × the median |r|) are the outliers the loss set aside: they are left
+    # out (a 300 mm outlier otherwise inflates every standard error several times)
     keep = np.ones(r.size, dtype=bool)
     if loss != "linear":
         spread = 1.4826 * float(np.median(np.abs(r[r != 0]))) if (r != 0).any() else 0.0
@@ -528,11 +552,8 @@ def fit(
             f"{int(keep.sum())} residuals are left for {len(parameters)} parameters: nothing is left to estimate "
             "their errors from (measure more poses)"
         )
-    w = np.sqrt(_rho_prime((r[keep] / 2.0) ** 2, loss))  # f_scale = 2 as in least_squares above
-    s2 = float(np.sum((w * r[keep]) ** 2)) / dof
-    Jx = Jx[keep]
-    Jw = Jx * w[:, None]
-    cov_x, undetermined = _covariance(Jw, s2)
+    s2 = robust_scale(r[keep], loss, 2.0, len(parameters))  # f_scale = 2 as in least_squares above
+    cov_x, undetermined = _covariance(Jx[keep], s2)
     dpdx = model.derivative(values)  # ∂p/∂x at the solution
     cov = cov_x * np.outer(dpdx, dpdx)
     se = np.where(undetermined, math.inf, np.sqrt(np.clip(np.diag(cov), 0, None)))

@@ -133,7 +133,11 @@ def _stop_outcome(dev) -> str:
         return "no STOP went out (the port was not open)"
     wd = dev.info.watchdog_ms if dev.info is not None else None
     within = f"within {wd} ms" if wd is not None else "within its watchdog period"
-    return f"STOP not acknowledged; the device's watchdog closes the valves {within} of the last frame it heard"
+    from .protocol import WatchdogAction
+
+    vent = dev.info is not None and int(dev.info.watchdog_action) == int(WatchdogAction.VENT)
+    then = ", then vents the airbags (deflate valves open group by group)" if vent else ""
+    return f"STOP not acknowledged; the device's watchdog closes the valves {within} of the last frame it heard{then}"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -4,13 +4,15 @@
 :func:`release` are what :class:`~torchcont.hardware.session.Session` calls from ``open()`` and
 ``close()``: while a device is open, a signal whose handler is the default (terminate) raises
 :class:`Terminated` in the main thread instead, the ``with`` block sends its STOP, and when the last
-device closes the default handler is put back and the signal raised again, so the process still dies
-by it (exit status −15 / −1); a second signal before that has its default effect at once. Handlers
-a program installed itself are never replaced.
+device closes the default handler is put back; the signal is raised again when the interpreter
+exits (``atexit``), after the program's own ``finally`` blocks and files have closed, so the process
+still dies by it (exit status −15 / −1); a second signal before the last close has its default effect
+at once. Handlers a program installed itself are never replaced.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 import signal
@@ -22,7 +24,8 @@ SIGNALS = tuple(getattr(signal, n) for n in _NAMES if hasattr(signal, n))
 _lock = threading.Lock()
 _holders = 0  # open devices that hold the handlers
 _installed: list[int] = []  # the signals whose default handler _handler replaced
-_pending: int | None = None  # the signal that arrived while held, raised again at the last release
+_pending: int | None = None  # the signal that arrived while held, raised again at exit after the last release
+_at_exit: int | None = None  # that signal, once the last device closed: atexit raises it
 
 
 class Terminated(KeyboardInterrupt):
@@ -77,16 +80,25 @@ def hold() -> bool:
 
 
 def release() -> None:
-    """One device fewer; at the last one restore the default handlers and raise a signal that arrived."""
-    global _holders, _pending
+    """One device fewer; at the last one restore the default handlers. A signal that arrived is raised again
+    when the interpreter exits, so that the :class:`Terminated` propagating now runs the program's cleanup."""
+    global _holders, _pending, _at_exit
     with _lock:
         _holders = max(0, _holders - 1)
         if _holders or not _in_main_thread():
             return
         _restore()
         sig, _pending = _pending, None
-    if sig is not None:
-        os.kill(os.getpid(), sig)  # the default handler now: the process dies by the signal it was sent
+        if sig is not None and _at_exit is None:
+            _at_exit = sig
+            atexit.register(_die_by_signal)
+
+
+def _die_by_signal() -> None:
+    """At exit: the default action of the signal the process was sent while a device was open (−15 / −1)."""
+    if _at_exit is not None:
+        signal.signal(_at_exit, signal.SIG_DFL)
+        os.kill(os.getpid(), _at_exit)
 
 
 @contextlib.contextmanager
