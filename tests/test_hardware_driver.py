@@ -926,8 +926,9 @@ def test_a_watchdog_below_20_heartbeats_is_refused(ms):
 
 
 _TERM_CHILD = r"""
-import sys
+import signal, sys
 sys.path.insert(0, sys.argv[1])
+signal.signal(getattr(signal, sys.argv[4]), signal.SIG_DFL)  # as a program not started under nohup
 from torchcont.hardware.driver import Device
 from torchcont.hardware.simulator import AirbagModel, plan_lengths
 s = plan_lengths(AirbagModel(), [35.0] * 30, [[90.0] * 30])
@@ -958,7 +959,7 @@ def test_a_library_script_killed_by_a_signal_stops_the_device_then_dies_by_it(si
     root = str(Path(torchcont.__file__).parent.parent)
     with SimulatedDevice(config=DeviceConfig(watchdog_ms=10_000), pty=PTY) as sim:
         log = tmp_path / "child.log"
-        argv = [sys.executable, "-c", _TERM_CHILD, root, sim.url, str(log)]
+        argv = [sys.executable, "-c", _TERM_CHILD, root, sim.url, str(log), signame]
         p = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
         try:
             for _ in range(1500):
