@@ -329,6 +329,34 @@ def test_hw_run_resyncs_a_reset_during_its_config(schedule_file, capsys):
         assert sim.firmware.watchdog_ms == 2000 and sim.firmware.boot_counter == 1
 
 
+def test_hw_run_a_reset_seen_by_its_final_status_is_one_line_for_the_cli(schedule_file, capsys, monkeypatch):
+    """A reset after the schedule (the final STOP or STATUS; run() re-syncs by itself): exit 1 and one line that says
+    what to do on the command line, not the Python API's "say hello()"."""
+    from torchcont.hardware import driver
+    from torchcont.hardware.errors import DeviceReset
+
+    real_run, real_status, done = driver.Device.run, driver.Device.status, []
+
+    def run(self, *a, **k):
+        out = real_run(self, *a, **k)
+        done.append(True)
+        return out
+
+    def status(self):  # the schedule's own polls answer; the one after it meets a reset
+        if done:
+            raise DeviceReset(self.url, 3, 4)
+        return real_status(self)
+
+    monkeypatch.setattr(driver.Device, "run", run)
+    monkeypatch.setattr(driver.Device, "status", status)
+    with SimulatedDevice(time_scale=50) as sim:
+        argv = ["hw", "run", str(schedule_file[0]), "--port", sim.url, "--no-progress", "--quiet"]
+        assert cli.run(parse(argv)) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert "reset (boot counter 3 → 4) after the schedule" in line and "torchcont hw run" in line
+    assert "hello()" not in line
+
+
 @contextlib.contextmanager
 def hw_simulate(capsys, argv: list[str], duration: float = 3.0):
     """``torchcont hw simulate ARGV`` on a free TCP port in a thread, as in a second terminal; yields its URL."""

@@ -980,6 +980,27 @@ def test_a_library_script_killed_by_a_signal_stops_the_device_then_dies_by_it(si
         assert sim.snapshot().all_closed and not sim.firmware.watchdog_trips
 
 
+def test_an_interrupt_while_open_starts_the_heartbeat_gives_back_the_handlers_and_the_port(monkeypatch):
+    """A signal between taking the handlers and HELLO (audit17): the handlers and the port are given back."""
+    import signal
+
+    from torchcont.hardware import session, signals
+
+    before = signal.getsignal(signal.SIGTERM)
+
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    with SimulatedDevice(pty=PTY) as sim:
+        with monkeypatch.context() as m:
+            m.setattr(session.Session, "_start_heartbeat", interrupted)
+            with pytest.raises(KeyboardInterrupt):
+                Device(sim.url, timeout=TIMEOUT).open()
+        assert signal.getsignal(signal.SIGTERM) is before and signals._holders == 0
+        with Device(sim.url, timeout=TIMEOUT) as dev:  # the port was closed: it opens again
+            assert dev.status().all_closed
+
+
 def test_open_devices_hold_the_signal_handlers_and_give_them_back():
     """While a device is open SIGTERM raises in the main thread; a program's own handler is never replaced."""
     import signal

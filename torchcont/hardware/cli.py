@@ -50,7 +50,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     where.add_argument("--port", type=int, default=0, help="TCP port on 127.0.0.1 (default: any free port)")
     where.add_argument("--pty", action="store_true", help="serve on a pseudo-terminal instead (Linux)")
     sim.add_argument(
-        "--faults", default="", help="fault injection, e.g. drop=0.1,corrupt=0.05,reboot=3:200,fault=5:0,seed=1"
+        "--faults",
+        default="",
+        help="fault injection, e.g. drop=0.1,corrupt=0.05,reboot=3:200,fault=5:0,seed=1; also dup=P,dup_s=S "
+        "(delayed duplicates), window=KIND:START_S:END_S (KIND drop_rx|drop_tx|corrupt_rx|corrupt_tx|crc_rx|stall), "
+        "reboot_on=TYPE, split, delay, delay_s, mute (torchcont.hardware.faults.Faults.parse)",
     )
     sim.add_argument("--time-scale", type=float, default=1.0, help="pneumatics run this many times faster")
     sim.add_argument("--watchdog-ms", type=int, default=1000, help="watchdog timeout, ms (default 1000)")
@@ -217,7 +221,7 @@ def _power_on_lengths(args) -> tuple[tuple[float, ...], str]:
 def _run(args) -> int:
     from ..actuation.schedule import Schedule
     from ..actuation.timing import TimingModel
-    from .driver import Device, DeviceError, DeviceFault, NotOwner, dry_run
+    from .driver import Device, DeviceError, DeviceFault, DeviceReset, NotOwner, dry_run
     from .session import check_host_watchdog_ms
     from .signals import Terminated
 
@@ -281,6 +285,12 @@ def _run(args) -> int:
         return _error(exc, EXIT_FAULT)
     except NotOwner as exc:
         return _error(exc, EXIT_NOT_OWNER)
+    except DeviceReset as exc:  # outside run() (which re-syncs by itself): the final STOP or STATUS
+        return _error(
+            f"device {exc.url} reset (boot counter {exc.old_boot_counter} → {exc.boot_counter}) after the schedule; "
+            "run `torchcont hw run` again to re-sync and see its state",
+            1,
+        )
     except DeviceError as exc:
         return _error(exc, 1)
     except ImportError as exc:

@@ -56,7 +56,7 @@ class DeviceReset(DeviceError):
 
     def __init__(self, url: str, old: int | None, new: int):
         super().__init__(f"device {url} reset (boot counter {old} → {new}); say hello() to re-sync")
-        self.boot_counter = new
+        self.url, self.old_boot_counter, self.boot_counter = url, old, new
 
 
 def _one_line(exc: BaseException) -> str:

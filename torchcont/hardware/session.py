@@ -160,12 +160,16 @@ class Session(HeartbeatMixin):
         with self._lock:
             self._closing, self._link_dead = False, False
             self._open_port()
-            self._signals_held = signals.hold()
-            # the heartbeat runs from before HELLO: the first HELLO to arrive arms the watchdog even if
-            # its reply is lost, and the heartbeats (ignored by a device this session does not hold)
-            # keep it fed while HELLO is retried
-            if self._use_heartbeat:
-                self._start_heartbeat()
+            try:  # a signal from here on finds the handlers held and is given back with the port
+                self._signals_held = signals.hold()
+                # the heartbeat runs from before HELLO: the first HELLO to arrive arms the watchdog even if
+                # its reply is lost, and the heartbeats (ignored by a device this session does not hold)
+                # keep it fed while HELLO is retried
+                if self._use_heartbeat:
+                    self._start_heartbeat()
+            except BaseException:
+                self._leave()
+                raise
             try:
                 self.hello()
             except NakError:  # refused (another session holds the device): nothing claimed, nothing to stop
