@@ -986,7 +986,7 @@ def test_an_interrupt_while_open_starts_the_heartbeat_gives_back_the_handlers_an
 
     from torchcont.hardware import session, signals
 
-    before = signal.getsignal(signal.SIGTERM)
+    before, held = signal.getsignal(signal.SIGTERM), signals._holders  # (other tests may leave devices open)
 
     def interrupted(self):
         raise KeyboardInterrupt
@@ -996,7 +996,7 @@ def test_an_interrupt_while_open_starts_the_heartbeat_gives_back_the_handlers_an
             m.setattr(session.Session, "_start_heartbeat", interrupted)
             with pytest.raises(KeyboardInterrupt):
                 Device(sim.url, timeout=TIMEOUT).open()
-        assert signal.getsignal(signal.SIGTERM) is before and signals._holders == 0
+        assert signal.getsignal(signal.SIGTERM) is before and signals._holders == held
         with Device(sim.url, timeout=TIMEOUT) as dev:  # the port was closed: it opens again
             assert dev.status().all_closed
 
