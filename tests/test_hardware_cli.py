@@ -31,6 +31,16 @@ def schedule_file(tmp_path):
     return path, s
 
 
+def _hw_run_while(sim, argv: list[str], action) -> int:
+    """``hw run ARGV --port sim`` while ``action(sim)`` runs in a thread (a signal, a cut link); its exit code."""
+    t = threading.Thread(target=action, args=(sim,))
+    t.start()
+    try:
+        return cli.run(parse([*argv, "--port", sim.url]))
+    finally:
+        t.join(timeout=5)
+
+
 def one_error_line(err: str) -> str:
     lines = [ln for ln in err.splitlines() if ln.startswith("torchcont: error:")]
     assert len(lines) == 1, err
@@ -266,12 +276,7 @@ def test_hw_run_terminated_by_a_signal_stops_the_device_like_ctrl_c(tmp_path, ca
 
     argv = ["hw", "run", str(path), "--timeout", "0.05", "--no-progress", "--quiet"]
     with SimulatedDevice(time_scale=1, pty=hasattr(os, "openpty")) as sim:
-        t = threading.Thread(target=signal_when_running, args=(sim,))
-        t.start()
-        try:
-            rc = cli.run(parse([*argv, "--port", sim.url]))
-        finally:
-            t.join(timeout=5)
+        rc = _hw_run_while(sim, argv, signal_when_running)
         assert not unhandled, f"{signame} has no handler during hw run"
         assert rc == 1
         err = capsys.readouterr().err
@@ -303,12 +308,7 @@ def test_hw_run_interrupted_while_the_link_is_down_says_the_stop_was_not_acknowl
 
     argv = ["hw", "run", str(path), "--timeout", "0.05", "--retries", "3", "--no-progress"]
     with SimulatedDevice(time_scale=1, pty=hasattr(os, "openpty")) as sim:
-        t = threading.Thread(target=cut_then_interrupt, args=(sim,))
-        t.start()
-        try:
-            rc = cli.run(parse([*argv, "--port", sim.url]))
-        finally:
-            t.join(timeout=5)
+        rc = _hw_run_while(sim, argv, cut_then_interrupt)
         assert rc == 1
         err = capsys.readouterr().err
         line = one_error_line(err)

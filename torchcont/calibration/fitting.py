@@ -421,7 +421,7 @@ def _rho_second(z: np.ndarray, loss: str) -> np.ndarray:
 def robust_scale(r: np.ndarray, loss: str, f_scale: float, n_parameters: int) -> float:
     """s² of an M-estimate's covariance s²·(JᵀJ)⁻¹ at residuals r (Huber 1981, §7.6): K²·Σψ²/(n − p) / mean(ψ′)²
     with ψ = ρ′(z)·r, ψ′ = ρ′(z) + 2zρ″(z), z = (r / f_scale)², K = 1 + p/n·var(ψ′)/mean(ψ′)². For the linear loss
-    it is Σr²/(n − p); weighting the residuals by ρ′ alone gave standard errors 5–23 % too small (audit17)."""
+    it is Σr²/(n − p) (docs/calibration.md)."""
     z = (r / f_scale) ** 2
     psi = _rho_prime(z, loss) * r
     dpsi = np.maximum(_rho_prime(z, loss) + 2.0 * z * _rho_second(z, loss), np.finfo(float).eps)
